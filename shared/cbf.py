@@ -1,0 +1,87 @@
+"""Barrier rows  A u (+ delta) >= b  for the conflict-aware QP (paper eq. 2, 16, 19-21).
+
+Safety, relative degree 1 (unicycle):
+    h' = grad h^T (b + B u) >= -gamma_s alpha_s(h)
+Safety, relative degree 2 (double integrator), HOCBF with psi_1 = grad h^T p' + alpha_s(h):
+    exact:   grad h^T A u >= -p'^T hess h p' - grad h^T a - alpha_s'(h) grad h^T p' - gamma_s alpha_s(psi_1)
+    printed: the same without alpha_s'(h) grad h^T p' (the paper's eq. 19 drops it; REFERENCES.md)
+Perception (any model with a heading eta, eta' = c + C u):
+    h_pi  = <eta, d_pi> - cos(phi_max),  alpha_pi  = (1 + exp(-tau |grad I|)) h_pi
+    h_eta = <eta, d_eta>,                alpha_eta = k_eta h_eta
+    d_pi^T C u + delta_pi >= -d_pi^T c - gamma_pi alpha_pi(h_pi)   (and likewise for eta)
+
+alpha_s(h) = sqrt(2 a_max h) is the braking-distance class-K function; its slope is
+infinite at h = 0 and it is undefined for h < 0. We use the shifted form
+    alpha_s(h) = sqrt(2 a (h + h0)) - sqrt(2 a h0)   for h >= 0,
+    alpha_s(h) = alpha_s'(0) h                        for h < 0,
+which is C^1, strictly increasing, alpha_s(0) = 0, with slope bounded by sqrt(a / (2 h0)),
+and tends to sqrt(2 a h) as h0 -> 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.barrier import BarrierValue
+from shared.params import Params
+
+
+def alpha_s(h: float, a_max: float, h0: float) -> float:
+    if h >= 0.0:
+        return math.sqrt(2.0 * a_max * (h + h0)) - math.sqrt(2.0 * a_max * h0)
+    return math.sqrt(a_max / (2.0 * h0)) * h
+
+
+def alpha_s_prime(h: float, a_max: float, h0: float) -> float:
+    if h >= 0.0:
+        return math.sqrt(2.0 * a_max) / (2.0 * math.sqrt(h + h0))
+    return math.sqrt(a_max / (2.0 * h0))
+
+
+@dataclass(frozen=True)
+class Row:
+    """A u + (slack) >= b, with the barrier value h the row protects."""
+    A: np.ndarray  # [m]
+    b: float
+    h: float
+
+
+def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[Row, float]:
+    """The hard safety row and psi_1 (= h for relative degree 1)."""
+    a, h0, gam = params.a_max, params.alpha_h0, params.gamma_s
+    g = bv.grad
+    if model.position_relative_degree == 1:
+        b_f, B = model.position_rate(x)
+        return Row(g @ B, float(-g @ b_f - gam * alpha_s(bv.h, a, h0)), bv.h), bv.h
+    pdot = model.position_velocity(x)
+    a_f, A = model.position_accel(x)
+    lf_h = float(g @ pdot)
+    psi1 = lf_h + alpha_s(bv.h, a, h0)
+    b = -float(pdot @ bv.hess @ pdot) - float(g @ a_f) - gam * alpha_s(psi1, a, h0)
+    if params.hocbf_form == "exact":
+        b -= alpha_s_prime(bv.h, a, h0) * lf_h
+    return Row(g @ A, b, bv.h), psi1
+
+
+@dataclass(frozen=True)
+class Directions:
+    """Perception directions from the EIG service (world frame, unit vectors)."""
+    d_pi: np.ndarray  # [3] spatial information-ascent direction
+    d_eta: np.ndarray  # [3] heading of steepest EIG ascent
+    grad_norm: float  # |grad_pi I|
+
+
+def perception_rows(model, x: np.ndarray, dirs: Directions, params: Params) -> tuple[Row, Row]:
+    eta = model.heading(x)
+    if eta is None:
+        raise ValueError(f"model {model.name!r} has no heading: perception rows need one")
+    c, C = model.heading_rate(x)
+    h_pi = float(eta @ dirs.d_pi) - math.cos(params.phi_max)
+    alpha_pi = (1.0 + math.exp(-params.tau * dirs.grad_norm)) * h_pi
+    row_pi = Row(dirs.d_pi @ C, float(-dirs.d_pi @ c - params.gamma_pi * alpha_pi), h_pi)
+    h_eta = float(eta @ dirs.d_eta)
+    row_eta = Row(dirs.d_eta @ C, float(-dirs.d_eta @ c - params.gamma_eta * params.k_eta * h_eta), h_eta)
+    return row_pi, row_eta

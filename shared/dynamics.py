@@ -1,0 +1,141 @@
+"""Control-affine robot models  x' = f(x) + g(x) u  (paper eq. 1), with their outputs.
+
+A model gives what the barrier rows need, nothing more:
+
+- `position(x)`: pi(x) in R^3 (a ground robot reports its fixed sensing height as z);
+- `position_relative_degree`: 1 if u acts on p' (unicycle), 2 if on p'' (double integrator);
+- degree 1: `position_rate(x) -> (b, B)` with p' = b + B u;
+- degree 2: `position_velocity(x)` = p' and `position_accel(x) -> (a, A)` with p'' = a + A u;
+- `heading(x)`: eta(x), the unit camera axis, or None when the model has none;
+- `heading_rate(x) -> (c, C)` with eta' = c + C u;
+- `step(x, u, dt)`: the integrator the simulator and the experiments use;
+- `u_bounds(params)`: the input box.
+
+Adding a robot is writing one such class (docs/robots.md shows how).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from shared.params import Params
+
+
+class DoubleIntegrator3D:
+    """x = [p (3), v (3)], u = a (3):  p' = v,  v' = u   (paper eq. 17, Case I)."""
+
+    name = "double_integrator"
+    n, m = 6, 3
+    position_relative_degree = 2
+
+    def f(self, x: np.ndarray) -> np.ndarray:
+        return np.concatenate([x[3:6], np.zeros(3)])
+
+    def g(self, x: np.ndarray) -> np.ndarray:
+        return np.vstack([np.zeros((3, 3)), np.eye(3)])
+
+    def position(self, x: np.ndarray) -> np.ndarray:
+        return x[0:3]
+
+    def position_velocity(self, x: np.ndarray) -> np.ndarray:
+        return x[3:6]
+
+    def position_accel(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros(3), np.eye(3)
+
+    def heading(self, x: np.ndarray) -> np.ndarray | None:
+        return None  # a point mass has no camera axis: no perception rows
+
+    def heading_rate(self, x: np.ndarray):
+        return None
+
+    def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        # exact for piecewise-constant acceleration (zero-order hold)
+        p, v = x[0:3], x[3:6]
+        return np.concatenate([p + v * dt + 0.5 * u * dt * dt, v + u * dt])
+
+    def u_bounds(self, params: Params) -> tuple[np.ndarray, np.ndarray]:
+        a = params.u_max_accel
+        return -a * np.ones(3), a * np.ones(3)
+
+    def brake(self, x: np.ndarray, params: Params) -> np.ndarray:
+        """Decelerate at a_max against the velocity, within the box."""
+        v = x[3:6]
+        speed = float(np.linalg.norm(v))
+        lo, hi = self.u_bounds(params)
+        if speed < 1e-9:
+            return np.zeros(3)
+        return np.clip(-params.a_max * v / speed, lo, hi)
+
+    def state_from(self, position: np.ndarray, heading: float = 0.0) -> np.ndarray:
+        return np.concatenate([np.asarray(position, dtype=np.float64), np.zeros(3)])
+
+
+class Unicycle:
+    """x = [px, py, theta], u = [v, omega]:  p' = v (cos th, sin th), th' = omega (eq. 18).
+
+    The robot moves in the plane z = `height` (its sensing height); eta = (cos th, sin th, 0).
+    """
+
+    name = "unicycle"
+    n, m = 3, 2
+    position_relative_degree = 1
+
+    def __init__(self, height: float = 0.5) -> None:
+        if not math.isfinite(height):
+            raise ValueError(f"height: expected a finite number, got {height}")
+        self.height = float(height)
+
+    def f(self, x: np.ndarray) -> np.ndarray:
+        return np.zeros(3)
+
+    def g(self, x: np.ndarray) -> np.ndarray:
+        c, s = math.cos(x[2]), math.sin(x[2])
+        return np.array([[c, 0.0], [s, 0.0], [0.0, 1.0]])
+
+    def position(self, x: np.ndarray) -> np.ndarray:
+        return np.array([x[0], x[1], self.height])
+
+    def position_rate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c, s = math.cos(x[2]), math.sin(x[2])
+        return np.zeros(3), np.array([[c, 0.0], [s, 0.0], [0.0, 0.0]])
+
+    def heading(self, x: np.ndarray) -> np.ndarray:
+        return np.array([math.cos(x[2]), math.sin(x[2]), 0.0])
+
+    def heading_rate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # eta' = J eta * omega, J eta = (-sin th, cos th) (Lemma 2)
+        return np.zeros(3), np.array([[0.0, -math.sin(x[2])], [0.0, math.cos(x[2])], [0.0, 0.0]])
+
+    def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        # exact arc for constant (v, omega) over dt
+        v, w = float(u[0]), float(u[1])
+        th = x[2]
+        if abs(w) < 1e-9:
+            dx, dy = v * dt * math.cos(th + 0.5 * w * dt), v * dt * math.sin(th + 0.5 * w * dt)
+        else:
+            dx = v / w * (math.sin(th + w * dt) - math.sin(th))
+            dy = -v / w * (math.cos(th + w * dt) - math.cos(th))
+        th2 = math.atan2(math.sin(th + w * dt), math.cos(th + w * dt))
+        return np.array([x[0] + dx, x[1] + dy, th2])
+
+    def u_bounds(self, params: Params) -> tuple[np.ndarray, np.ndarray]:
+        return np.array([params.v_min, -params.omega_max]), np.array([params.v_max, params.omega_max])
+
+    def brake(self, x: np.ndarray, params: Params) -> np.ndarray:
+        """Stop: a kinematic robot halts at once."""
+        return np.zeros(2)
+
+    def state_from(self, position: np.ndarray, heading: float = 0.0) -> np.ndarray:
+        return np.array([position[0], position[1], heading], dtype=np.float64)
+
+
+MODELS = {"double_integrator": DoubleIntegrator3D, "unicycle": Unicycle}
+
+
+def make_model(name: str, **kwargs):
+    if name not in MODELS:
+        raise ValueError(f"model: expected one of {sorted(MODELS)}, got {name!r}")
+    return MODELS[name](**kwargs)

@@ -1,0 +1,61 @@
+"""The safety filter: barrier -> rows -> conflict-aware QP, one call per control tick.
+
+`SafetyFilter.step(x, u_ref, directions)` is the whole filter step the benchmarks time:
+evaluate h_s at the robot position, build the hard safety row for the model's relative
+degree, add the perception rows when directions are given and the model has a heading,
+and solve the QP. Baselines (shared.safersplat) expose the same `step`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.barrier import BarrierValue
+from shared.cbf import Directions, perception_rows, safety_row
+from shared.params import Params
+from shared.qp import ConflictAwareQP, QPResult
+
+
+@dataclass
+class FilterResult:
+    u: np.ndarray  # [m] filtered input
+    status: str  # "ok" | "safety_infeasible" | "solver_failed"
+    h: float  # the method's barrier value at x (h_s for AV@R)
+    step_ms: float  # barrier + rows + QP
+    info: dict = field(default_factory=dict)
+
+
+class SafetyFilter:
+    def __init__(self, model, barrier, params: Params) -> None:
+        self.model = model
+        self.barrier = barrier
+        self.params = params
+        self.qp = ConflictAwareQP(model.m)
+
+    def step(self, x: np.ndarray, u_ref: np.ndarray, directions: Directions | None = None,
+             barrier_value: BarrierValue | None = None) -> FilterResult:
+        t0 = time.perf_counter()
+        prm = self.params
+        bv = barrier_value if barrier_value is not None else self.barrier.evaluate(self.model.position(x))
+        t_bar = time.perf_counter()
+        row_s, psi1 = safety_row(self.model, x, bv, prm)
+        row_pi = row_eta = None
+        use_perception = (directions is not None and prm.perception != "off"
+                          and self.model.heading(x) is not None)
+        if use_perception:
+            row_pi, row_eta = perception_rows(self.model, x, directions, prm)
+        lo, hi = self.model.u_bounds(prm)
+        res: QPResult = self.qp.solve(u_ref, row_s, lo, hi, row_pi, row_eta, w_pi=prm.w_pi, w_eta=prm.w_eta,
+                                      q=prm.q, hard_perception=prm.perception == "hard")
+        t1 = time.perf_counter()
+        info = {
+            "h_s": bv.h, "psi1": psi1, "grad_h": bv.grad, "rho_min": bv.rho_min,
+            "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,
+            "h_pi": row_pi.h if row_pi else None, "h_eta": row_eta.h if row_eta else None,
+            "qp": res, "barrier_ms": (t_bar - t0) * 1e3, "qp_ms": (t1 - t_bar) * 1e3,
+            "row_s": row_s, "row_pi": row_pi, "row_eta": row_eta,
+        }
+        return FilterResult(res.u, res.status, bv.h, (t1 - t0) * 1e3, info)

@@ -1,0 +1,91 @@
+"""AV@R collision risk of one robot position against every splat (paper Sec. III-B).
+
+The distance from the robot at p to splat i, linearised along u = (mu_i - p)/|mu_i - p|,
+is d_i ~ N(m_i, s_i^2) with m_i = |mu_i - p| and s_i^2 = u^T Sigma_i u + sigma_i^2
+(sigma_i^2: the belief's extra position variance, 0 if none). The AV@R at confidence
+eps is the mean of the worst (1 - eps) tail of d_i (REFERENCES.md: higher eps is more
+conservative):
+
+    AV@R_eps(d_i) = m_i - c_eps s_i,     c_eps = phi(Phi^-1(1 - eps)) / (1 - eps)
+
+and the risk margin of the inflated robot is rho_i(p) = m_i - c_eps s_i - r_v.
+
+This module is the plain float64 reference (all N splats, vectorised numpy), with the
+closed-form gradient and Hessian in p. Writing w = mu - p, b = |w|^2, q = w^T Sigma w / b:
+
+    grad_w q  = 2 (Sigma w - q w) / b
+    hess_w q  = 2 (Sigma - q I)/b - 2 (w grad_q^T + grad_q w^T)/b
+    grad_p rho = -(u - c grad_w s),     hess_p rho = (I - u u^T)/m - c hess_w s
+
+(grad_p = -grad_w, hess_p = hess_w, s = sqrt(q + sigma^2)).
+"""
+
+from __future__ import annotations
+
+import math
+from statistics import NormalDist
+
+import numpy as np
+
+_STD_NORMAL = NormalDist()
+
+
+def avar_coeff(eps: float) -> float:
+    """c_eps with AV@R_eps(N(m, s^2)) = m - c_eps * s, the lower (1 - eps) tail mean."""
+    if not 0.0 < eps < 1.0:
+        raise ValueError(f"eps: expected a confidence level in (0, 1), got {eps}")
+    z = _STD_NORMAL.inv_cdf(1.0 - eps)
+    return math.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi) / (1.0 - eps)
+
+
+def covariance_upper(covs: np.ndarray) -> np.ndarray:
+    """[N, 3, 3] symmetric -> [N, 6] (xx, xy, xz, yy, yz, zz), float64."""
+    c = np.asarray(covs, dtype=np.float64)
+    return np.stack([c[:, 0, 0], c[:, 0, 1], c[:, 0, 2], c[:, 1, 1], c[:, 1, 2], c[:, 2, 2]], axis=1)
+
+
+def splat_risk(p: np.ndarray, means: np.ndarray, covs: np.ndarray, pos_var: np.ndarray | None,
+               eps: float, r_v: float, derivatives: bool = True):
+    """rho_i(p) for every splat, and (if asked) grad [N, 3] and Hessian [N, 3, 3] in p.
+
+    p: [3]; means: [N, 3]; covs: [N, 3, 3]; pos_var: [N] or None.
+    """
+    c = avar_coeff(eps)
+    w = np.asarray(means, dtype=np.float64) - np.asarray(p, dtype=np.float64)  # [N, 3]
+    b = np.einsum("ni,ni->n", w, w)
+    m = np.sqrt(b)
+    Sw = np.einsum("nij,nj->ni", covs, w)
+    q = np.einsum("ni,ni->n", w, Sw) / b
+    s2 = q + (0.0 if pos_var is None else np.asarray(pos_var, dtype=np.float64))
+    s = np.sqrt(s2)
+    rho = m - c * s - r_v
+    if not derivatives:
+        return rho
+    u = w / m[:, None]
+    grad_q = 2.0 * (Sw - q[:, None] * w) / b[:, None]
+    grad_s = grad_q / (2.0 * s[:, None])
+    eye = np.eye(3)
+    hess_q = (2.0 * (covs - q[:, None, None] * eye) / b[:, None, None]
+              - 2.0 * (w[:, :, None] * grad_q[:, None, :] + grad_q[:, :, None] * w[:, None, :]) / b[:, None, None])
+    hess_s = hess_q / (2.0 * s[:, None, None]) - grad_q[:, :, None] * grad_q[:, None, :] / (4.0 * s2[:, None, None] * s[:, None, None])
+    grad = -(u - c * grad_s)
+    hess = (eye - u[:, :, None] * u[:, None, :]) / m[:, None, None] - c * hess_s
+    return rho, grad, hess
+
+
+def log_sum_exp_min(rho: np.ndarray, grad: np.ndarray | None, hess: np.ndarray | None, beta: float):
+    """h = -(1/beta) log sum exp(-beta rho_i), shifted by min rho so any beta is stable.
+
+    grad h = sum_i w_i grad rho_i,  hess h = sum_i w_i hess rho_i - beta (sum_i w_i g_i g_i^T - g g^T),
+    with w = softmax(-beta rho).
+    """
+    rho_min = float(rho.min())
+    e = np.exp(-beta * (rho - rho_min))
+    S = float(e.sum())
+    h = rho_min - math.log(S) / beta
+    if grad is None:
+        return h, None, None
+    wts = e / S
+    g = wts @ grad
+    H = np.einsum("n,nij->ij", wts, hess) - beta * (np.einsum("n,ni,nj->ij", wts, grad, grad) - np.outer(g, g))
+    return h, g, H
