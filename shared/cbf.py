@@ -50,19 +50,24 @@ class Row:
 
 
 def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[Row, float]:
-    """The hard safety row and psi_1 (= h for relative degree 1)."""
+    """The hard safety row and psi_1 (= h - h_margin for relative degree 1).
+
+    The row protects h = h_s - h_margin: the continuous-time condition holds between
+    samples only up to O(dt^2), and the margin keeps that error on the safe side of h_s = 0.
+    """
     a, h0, gam = params.a_max, params.alpha_h0, params.gamma_s
     g = bv.grad
+    h = bv.h - params.h_margin
     if model.position_relative_degree == 1:
         b_f, B = model.position_rate(x)
-        return Row(g @ B, float(-g @ b_f - gam * alpha_s(bv.h, a, h0)), bv.h), bv.h
+        return Row(g @ B, float(-g @ b_f - gam * alpha_s(h, a, h0)), bv.h), h
     pdot = model.position_velocity(x)
     a_f, A = model.position_accel(x)
     lf_h = float(g @ pdot)
-    psi1 = lf_h + alpha_s(bv.h, a, h0)
+    psi1 = lf_h + alpha_s(h, a, h0)
     b = -float(pdot @ bv.hess @ pdot) - float(g @ a_f) - gam * alpha_s(psi1, a, h0)
     if params.hocbf_form == "exact":
-        b -= alpha_s_prime(bv.h, a, h0) * lf_h
+        b -= alpha_s_prime(h, a, h0) * lf_h
     return Row(g @ A, b, bv.h), psi1
 
 

@@ -33,6 +33,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("a_max", float, 2.0, 1e-3, 100.0, unit="m/s^2", doc="braking authority in alpha_s(h)=sqrt(2 a_max h)"),
     ParamSpec("alpha_h0", float, 1e-3, 1e-9, 1.0, unit="m", doc="alpha_s is sqrt(2a(h+h0))-sqrt(2a h0): bounded slope at h=0"),
     ParamSpec("gamma_s", float, 1.0, 1e-3, 100.0, doc="safety CBF gain"),
+    ParamSpec("h_margin", float, 0.01, 0.0, 1.0, unit="m",
+              doc="the CBF keeps h_s >= h_margin: room for the sampled-data (zero-order hold) error"),
     ParamSpec("hocbf_form", str, "exact", choices=("exact", "printed"),
               doc="double-integrator HOCBF: exact derivative, or the paper's printed form"),
     ParamSpec("barrier_tol", float, 1e-9, 1e-15, 1e-3, doc="certified relative error bound of the fast h_s"),
@@ -101,6 +103,7 @@ class Params:
     a_max: float = 2.0
     alpha_h0: float = 1e-3
     gamma_s: float = 1.0
+    h_margin: float = 0.01
     hocbf_form: str = "exact"
     barrier_tol: float = 1e-9
     gamma_pi: float = 1.0

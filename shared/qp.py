@@ -77,6 +77,11 @@ class ConflictAwareQP:
         s.max_iter = max_iter
         s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         s.verbose = False
+        # primal/dual residuals alone let the complementarity gap sit at ~1e-5 with a
+        # linear (q = 1) slack cost; check the duality gap too so multipliers are exact
+        s.check_duality_gap = True
+        s.eps_duality_gap_abs = eps_abs
+        s.eps_duality_gap_rel = 0.0
         self._initialised = False
         self._H = np.zeros((self.n, self.n))
         self._g = np.zeros(self.n)
