@@ -284,9 +284,9 @@ class SpatialIndex:
 class SafetyBarrier:
     """Fast h_s with a certified truncation error (see the module docstring)."""
 
-    def __init__(self, splat_map: SplatMap, eps: float, beta: float, r_v: float, tol: float = 1e-9,
+    def __init__(self, splat_map: SplatMap | None, eps: float, beta: float, r_v: float, tol: float = 1e-9,
                  index: SpatialIndex | None = None) -> None:
-        if len(splat_map) == 0:
+        if index is None and (splat_map is None or len(splat_map) == 0):
             raise ValueError("splat_map: the map has no splats")
         if not (beta > 0 and math.isfinite(beta)):
             raise ValueError(f"beta: expected a positive number, got {beta}")
@@ -298,6 +298,11 @@ class SafetyBarrier:
         self.kappa = self.c * self.index.s_max_grid + self.r_v  # rho_i >= |mu_i - p| - kappa (gridded)
         self.n_splats = self.index.n_splats
         self._hint: tuple[np.ndarray, float] | None = None  # (last p, radius it needed)
+
+    @classmethod
+    def from_index(cls, index: SpatialIndex, eps: float, beta: float, r_v: float, tol: float = 1e-9) -> "SafetyBarrier":
+        """A barrier over an existing index (parameters change, the map does not)."""
+        return cls(None, eps, beta, r_v, tol, index=index)
 
     def _needed_radius(self, rho_min: float, log_s: float, h_near: float, n_far: int) -> float:
         # smallest R with n_far exp(-beta (R - kappa)) <= tol_abs * beta * exp(-beta rho_min) S'

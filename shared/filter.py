@@ -16,7 +16,7 @@ import numpy as np
 from shared.barrier import BarrierValue
 from shared.cbf import Directions, perception_rows, safety_row
 from shared.params import Params
-from shared.qp import ConflictAwareQP, QPResult
+from shared.qp import ConflictAwareQP
 
 
 @dataclass
@@ -26,6 +26,18 @@ class FilterResult:
     h: float  # the method's barrier value at x (h_s for AV@R)
     step_ms: float  # barrier + rows + QP
     info: dict = field(default_factory=dict)
+
+
+def filter_input(model, qp: ConflictAwareQP, x: np.ndarray, u_ref: np.ndarray, row_s, params: Params,
+                 directions: Directions | None = None):
+    """Perception rows (when asked for and possible) + the QP, given the safety row."""
+    row_pi = row_eta = None
+    if directions is not None and params.perception != "off" and model.heading(x) is not None:
+        row_pi, row_eta = perception_rows(model, x, directions, params)
+    lo, hi = model.u_bounds(params)
+    res = qp.solve(u_ref, row_s, lo, hi, row_pi, row_eta, w_pi=params.w_pi, w_eta=params.w_eta,
+                   q=params.q, hard_perception=params.perception == "hard", brake=model.brake(x, params))
+    return res, row_pi, row_eta
 
 
 class SafetyFilter:
@@ -42,14 +54,7 @@ class SafetyFilter:
         bv = barrier_value if barrier_value is not None else self.barrier.evaluate(self.model.position(x))
         t_bar = time.perf_counter()
         row_s, psi1 = safety_row(self.model, x, bv, prm)
-        row_pi = row_eta = None
-        use_perception = (directions is not None and prm.perception != "off"
-                          and self.model.heading(x) is not None)
-        if use_perception:
-            row_pi, row_eta = perception_rows(self.model, x, directions, prm)
-        lo, hi = self.model.u_bounds(prm)
-        res: QPResult = self.qp.solve(u_ref, row_s, lo, hi, row_pi, row_eta, w_pi=prm.w_pi, w_eta=prm.w_eta,
-                                      q=prm.q, hard_perception=prm.perception == "hard")
+        res, row_pi, row_eta = filter_input(self.model, self.qp, x, u_ref, row_s, prm, directions)
         t1 = time.perf_counter()
         info = {
             "h_s": bv.h, "psi1": psi1, "grad_h": bv.grad, "rho_min": bv.rho_min,

@@ -30,7 +30,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("eps", float, 0.75, 0.5, 0.999, unit="", doc="AV@R confidence level; higher is more conservative"),
     ParamSpec("beta", float, 50.0, 1.0, 1e4, unit="1/m", doc="log-sum-exp sharpness of h_s"),
     ParamSpec("r_v", float, 0.15, 0.0, 5.0, unit="m", doc="inflated robot radius"),
-    ParamSpec("a_max", float, 2.0, 1e-3, 100.0, unit="m/s^2", doc="braking authority in alpha_s(h)=sqrt(2 a_max h)"),
+    ParamSpec("a_max", float, 1.0, 1e-3, 100.0, unit="m/s^2", doc="braking assumed by alpha_s(h)=sqrt(2 a_max h); below the input bound, leaving authority for curvature"),
     ParamSpec("alpha_h0", float, 1e-3, 1e-9, 1.0, unit="m", doc="alpha_s is sqrt(2a(h+h0))-sqrt(2a h0): bounded slope at h=0"),
     ParamSpec("gamma_s", float, 1.0, 1e-3, 100.0, doc="safety CBF gain"),
     ParamSpec("h_margin", float, 0.01, 0.0, 1.0, unit="m",
@@ -54,7 +54,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("beta2", float, 1.0, 0.0, 100.0, unit="1/m", doc="mask radius decay with risk margin"),
     # --- input bounds and nominal controller
     ParamSpec("u_max_accel", float, 2.0, 1e-3, 100.0, unit="m/s^2", doc="double integrator |u_i| bound"),
-    ParamSpec("v_max", float, 1.0, 1e-3, 50.0, unit="m/s", doc="unicycle forward speed bound; PD speed clip"),
+    ParamSpec("v_max", float, 0.5, 1e-3, 50.0, unit="m/s", doc="unicycle forward speed bound; PD speed clip"),
     ParamSpec("v_min", float, 0.0, -50.0, 0.0, unit="m/s", doc="unicycle lowest speed (0: no reverse)"),
     ParamSpec("omega_max", float, 1.5, 1e-3, 50.0, unit="rad/s", doc="unicycle turn-rate bound"),
     ParamSpec("kp", float, 1.0, 0.0, 100.0, doc="nominal controller position gain"),
@@ -100,7 +100,7 @@ class Params:
     eps: float = 0.75
     beta: float = 50.0
     r_v: float = 0.15
-    a_max: float = 2.0
+    a_max: float = 1.0
     alpha_h0: float = 1e-3
     gamma_s: float = 1.0
     h_margin: float = 0.01
@@ -118,7 +118,7 @@ class Params:
     beta1: float = 1.0
     beta2: float = 1.0
     u_max_accel: float = 2.0
-    v_max: float = 1.0
+    v_max: float = 0.5
     v_min: float = 0.0
     omega_max: float = 1.5
     kp: float = 1.0

@@ -19,8 +19,10 @@ bound, so lambda = -z_in, mu+ = max(z_box, 0), mu- = max(-z_box, 0), nu = -z_box
 proxsuite does not report infeasibility of inequality/box problems (REFERENCES.md), so
 the hard safety row's feasibility within the box is decided here, in closed form: the
 largest A_s u over the box is sum_j max(A_j lo_j, A_j hi_j). When it falls short of b_s,
-or the solver does not converge, the answer is the box input that maximises A_s u
-(the best the robot can do for safety), never u_ref, and the status says so.
+or the solver does not converge, the answer is the model's brake input (a double
+integrator decelerates at a_max against its velocity, which shrinks the curvature and
+alpha' terms that made the row unattainable; a unicycle stops), or without one the box
+input that maximises A_s u; never u_ref, and the status says so.
 """
 
 from __future__ import annotations
@@ -95,7 +97,10 @@ class ConflictAwareQP:
 
     def solve(self, u_ref: np.ndarray, safety: Row, u_min: np.ndarray, u_max: np.ndarray,
               perception_pi: Row | None = None, perception_eta: Row | None = None,
-              w_pi: float = 1.0, w_eta: float = 1.0, q: int = 2, hard_perception: bool = False) -> QPResult:
+              w_pi: float = 1.0, w_eta: float = 1.0, q: int = 2, hard_perception: bool = False,
+              brake: np.ndarray | None = None) -> QPResult:
+        """One tick. `brake` is the model's fail-safe input for when the safety row cannot be
+        met (None: the box vertex that maximises A_s u)."""
         t0 = time.perf_counter()
         m = self.m
         u_ref = np.asarray(u_ref, dtype=np.float64)
@@ -103,7 +108,7 @@ class ConflictAwareQP:
         # 1. Is the hard row attainable within the box at all?
         best = float(np.maximum(A_s * u_min, A_s * u_max).sum())
         if best < safety.b - FEAS_TOL * max(1.0, abs(safety.b)):
-            u = best_safety_input(A_s, u_min, u_max, np.zeros(m))
+            u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
             return self._fallback(u, A_s, safety.b, "safety_infeasible", t0)
         # 2. The QP
         H, g, C, l, ub = self._H, self._g, self._C, self._l, self._ub
@@ -138,7 +143,7 @@ class ConflictAwareQP:
         residual = float(A_s @ u - safety.b)
         if not ok or not np.isfinite(x).all() or residual < -FEAS_TOL * max(1.0, abs(safety.b)):
             # a hard perception row can make the QP infeasible; a soft one cannot
-            u = best_safety_input(A_s, u_min, u_max, np.zeros(m))
+            u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
             return self._fallback(u, A_s, safety.b, "solver_failed", t0, iterations=int(res.info.iter))
         z_in, z_box = z[:3], z[3:]
         return QPResult(

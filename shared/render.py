@@ -116,37 +116,45 @@ def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------------
-# projection of one splat into one view (vmapped; also differentiated by torch.func)
+# projection of (view, splat) entries (batched; differentiated by torch.func.jvp)
 # ---------------------------------------------------------------------------------------
-def _project_one(theta: torch.Tensor, quat: torch.Tensor, pos: torch.Tensor, R_wc: torch.Tensor,
-                 intr: torch.Tensor) -> torch.Tensor:
-    """theta = (mu[3], log_s[3]) -> (u, v, Qa, Qb, Qc, tz, cov00, cov11) [8].
+def _project_many(theta: torch.Tensor, quat: torch.Tensor, pos: torch.Tensor, R_wc: torch.Tensor,
+                  intr: torch.Tensor) -> torch.Tensor:
+    """theta [M, 6] = (mu, log_s) -> [M, 8] = (u, v, Qa, Qb, Qc, tz, cov00, cov11), batched.
 
-    intr = (fx, fy, cx, cy, lim_x, lim_y) with lim = 1.3 tan(half fov).
+    quat [M, 4] unit, pos [M, 3], R_wc [M, 3, 3], intr [M, 6] = (fx, fy, cx, cy, lim_x, lim_y)
+    with lim = 1.3 tan(half fov). Written with plain batched ops so that torch.func.jvp can
+    give its Jacobian w.r.t. theta in one forward-mode pass.
     """
-    mu, log_s = theta[:3], theta[3:]
-    t = (mu - pos) @ R_wc
-    tx, ty, tz = t[0], t[1], t[2]
-    fx, fy, cx, cy, limx, limy = intr.unbind(0)
-    txc = tz * torch.clamp(tx / tz, -limx, limx)
-    tyc = tz * torch.clamp(ty / tz, -limy, limy)
-    zero = torch.zeros_like(tz)
-    J = torch.stack([torch.stack([fx / tz, zero, -fx * txc / (tz * tz)]),
-                     torch.stack([zero, fy / tz, -fy * tyc / (tz * tz)])])
-    T = J @ R_wc.transpose(0, 1)  # [2, 3]
-    Rq = quat_to_rotmat(quat)
-    M = Rq * torch.exp(log_s)[None, :]
-    TM = T @ M
-    cov = TM @ TM.transpose(0, 1)
-    c00 = cov[0, 0] + DILATION
-    c01 = cov[0, 1]
-    c11 = cov[1, 1] + DILATION
+    mu, log_s = theta[:, :3], theta[:, 3:]
+    t = torch.einsum("mk,mkj->mj", mu - pos, R_wc)
+    tx, ty, tz = t.unbind(1)
+    fx, fy, cx, cy, limx, limy = intr.unbind(1)
+    txc = tz * torch.minimum(torch.maximum(tx / tz, -limx), limx)
+    tyc = tz * torch.minimum(torch.maximum(ty / tz, -limy), limy)
+    iz = 1.0 / tz
+    # rows of T = J W (W = R_wc^T): T0 = fx/tz (r0 - txc/tz r2), T1 = fy/tz (r1 - tyc/tz r2), r_k = column k of R_wc
+    r0, r1, r2 = R_wc[:, :, 0], R_wc[:, :, 1], R_wc[:, :, 2]
+    T0 = (fx * iz)[:, None] * (r0 - (txc * iz)[:, None] * r2)
+    T1 = (fy * iz)[:, None] * (r1 - (tyc * iz)[:, None] * r2)
+    M = quat_to_rotmat(quat) * torch.exp(log_s)[:, None, :]  # R S
+    a0 = torch.einsum("mk,mkj->mj", T0, M)
+    a1 = torch.einsum("mk,mkj->mj", T1, M)
+    c00 = (a0 * a0).sum(1) + DILATION
+    c01 = (a0 * a1).sum(1)
+    c11 = (a1 * a1).sum(1) + DILATION
     det = c00 * c11 - c01 * c01
-    return torch.stack([fx * tx / tz + cx, fy * ty / tz + cy, c11 / det, -c01 / det, c00 / det, tz, c00, c11])
+    return torch.stack([fx * tx * iz + cx, fy * ty * iz + cy, c11 / det, -c01 / det, c00 / det, tz, c00, c11], 1)
 
 
-_project_batch = torch.func.vmap(_project_one)
-_project_jac = torch.func.vmap(torch.func.jacfwd(_project_one, argnums=0))
+def _project_jac(theta, quat, pos, R_wc, intr) -> torch.Tensor:
+    """d _project_many / d theta: [M, 8, 6], one forward-mode pass over the 6 tangents stacked."""
+    M = theta.shape[0]
+    rep = lambda x: x.repeat((6,) + (1,) * (x.dim() - 1))  # noqa: E731
+    tang = torch.eye(6, dtype=theta.dtype, device=theta.device).repeat_interleave(M, 0)
+    _, jv = torch.func.jvp(lambda th: _project_many(th, rep(quat), rep(pos), rep(R_wc), rep(intr)),
+                           (rep(theta),), (tang,))
+    return jv.reshape(6, M, 8).permute(1, 2, 0)
 
 
 def _camera_tensors(cams: list[Camera], dtype, device):
@@ -237,36 +245,6 @@ def rasterize(cams: list[Camera], splats: SplatMap | SplatTensors, *, bg=(0.0, 0
     bg_t = torch.as_tensor(np.asarray(bg, dtype=np.float64), dtype=torch.float64, device=dev)
 
     # ---- culling: conservative box from the largest scale, then the EWA box ----------
-    cand = torch.arange(S.n, device=dev) if candidates is None else torch.as_tensor(candidates, device=dev).long()
-    cand = cand[S.opacities[cand] >= ALPHA_MIN]
-    mc = S.means[cand]
-    pc = torch.einsum("nk,vkj->vnj", mc, Rwc) - torch.einsum("vk,vkj->vj", pos, Rwc)[:, None, :]
-    tz = pc[..., 2]
-    ok = (tz > nf[:, 0:1]) & (tz < nf[:, 1:2])
-    tzs = torch.where(ok, tz, torch.ones_like(tz))
-    smax = S.max_scale[cand][None, :]
-    boxes = []
-    for ax, (fa, ca, lim, size) in enumerate(((intr[:, 0], intr[:, 2], intr[:, 4], W), (intr[:, 1], intr[:, 3], intr[:, 5], H))):
-        f, c, lm = fa[:, None], ca[:, None], lim[:, None]
-        r = pc[..., ax] / tzs
-        u = f * r + c
-        rc = torch.clamp(r, -lm, lm)
-        b = SIGMA_K * torch.sqrt((f / tzs) ** 2 * (1 + rc * rc) * smax ** 2 + DILATION) + 1e-6
-        ok &= (torch.ceil(u - b - 0.5) <= size - 1) & (torch.floor(u + b - 0.5) >= 0)
-    ev, ec = torch.nonzero(ok, as_tuple=True)
-    ei = cand[ec]
-    theta = torch.cat([S.means[ei], S.log_scales[ei]], 1)
-    out = _project_batch(theta, S.quats[ei], pos[ev], Rwc[ev], intr[ev])
-    u, v, qa, qb, qc, z, c00, c11 = out.unbind(1)
-    o = S.opacities[ei]
-    k = torch.sqrt(2 * torch.log(255.0 * o).clamp_min(0)).clamp_max(SIGMA_K)
-    ex, ey = k * torch.sqrt(c00) + 1e-6, k * torch.sqrt(c11) + 1e-6
-    x0 = torch.ceil(u - ex - 0.5).clamp_min(0).long()
-    x1 = torch.floor(u + ex - 0.5).clamp_max(W - 1).long()
-    y0 = torch.ceil(v - ey - 0.5).clamp_min(0).long()
-    y1 = torch.floor(v + ey - 0.5).clamp_max(H - 1).long()
-    keep = (x1 >= x0) & (y1 >= y0)
-
     lut = None
     if fisher_ids is not None:
         fid = torch.as_tensor(np.asarray(fisher_ids) if not torch.is_tensor(fisher_ids) else fisher_ids,
@@ -275,16 +253,47 @@ def rasterize(cams: list[Camera], splats: SplatMap | SplatTensors, *, bg=(0.0, 0
         lut[fid] = torch.arange(len(fid), device=dev)
         n_f = len(fid)
     restricted = bool(restrict and lut is not None)
-    if restricted:  # clip every box to the bounding rectangle of the asked splats' boxes
-        asked = keep & (lut[ei] >= 0)
+    full = torch.tensor([0, W - 1, 0, H - 1], device=dev).repeat(V, 1)  # [V, 4] pixel rect (x0, x1, y0, y1)
+
+    def boxes(cand, rect):
+        """Entries (view, splat) whose 3-sigma EWA box has pixel centres inside rect[view]."""
+        cand = cand[S.opacities[cand] >= ALPHA_MIN]
+        pc = torch.einsum("nk,vkj->vnj", S.means[cand], Rwc) - torch.einsum("vk,vkj->vj", pos, Rwc)[:, None, :]
+        tz = pc[..., 2]
+        ok = (tz > nf[:, 0:1]) & (tz < nf[:, 1:2])
+        tzs = torch.where(ok, tz, torch.ones_like(tz))
+        smax2 = (S.max_scale[cand] ** 2)[None, :]
+        for ax in (0, 1):
+            f, c, lm = intr[:, ax, None], intr[:, 2 + ax, None], intr[:, 4 + ax, None]
+            r = pc[..., ax] / tzs
+            uu = f * r + c
+            rc = torch.clamp(r, -lm, lm)
+            bb = SIGMA_K * torch.sqrt((f / tzs) ** 2 * (1 + rc * rc) * smax2 + DILATION) + 1e-6
+            ok &= (torch.ceil(uu - bb - 0.5) <= rect[:, 2 * ax + 1, None]) & (torch.floor(uu + bb - 0.5) >= rect[:, 2 * ax, None])
+        ev, ec = torch.nonzero(ok, as_tuple=True)
+        ei = cand[ec]
+        theta = torch.cat([S.means[ei], S.log_scales[ei]], 1)
+        out = _project_many(theta, S.quats[ei], pos[ev], Rwc[ev], intr[ev])
+        o = S.opacities[ei]
+        k = torch.sqrt(2 * torch.log(255.0 * o).clamp_min(0)).clamp_max(SIGMA_K)
+        ex, ey = k * torch.sqrt(out[:, 6]) + 1e-6, k * torch.sqrt(out[:, 7]) + 1e-6
+        x0 = torch.maximum(torch.ceil(out[:, 0] - ex - 0.5).long(), rect[ev, 0])
+        x1 = torch.minimum(torch.floor(out[:, 0] + ex - 0.5).long(), rect[ev, 1])
+        y0 = torch.maximum(torch.ceil(out[:, 1] - ey - 0.5).long(), rect[ev, 2])
+        y1 = torch.minimum(torch.floor(out[:, 1] + ey - 0.5).long(), rect[ev, 3])
+        keep = (x1 >= x0) & (y1 >= y0)
+        return ev, ei, theta, out, o, x0, x1, y0, y1, keep
+
+    cand = torch.arange(S.n, device=dev) if candidates is None else torch.as_tensor(candidates, device=dev).long()
+    rect = full
+    if restricted:  # first the asked splats alone: their boxes bound the pixels that matter
+        aev, _, _, _, _, ax0, ax1, ay0, ay1, akeep = boxes(fid, full)
         big = torch.full((V,), 1 << 30, dtype=torch.int64, device=dev)
-        rx0 = big.scatter_reduce(0, ev[asked], x0[asked], "amin")
-        ry0 = big.scatter_reduce(0, ev[asked], y0[asked], "amin")
-        rx1 = (-big).scatter_reduce(0, ev[asked], x1[asked], "amax")
-        ry1 = (-big).scatter_reduce(0, ev[asked], y1[asked], "amax")
-        x0, x1 = torch.maximum(x0, rx0[ev]), torch.minimum(x1, rx1[ev])
-        y0, y1 = torch.maximum(y0, ry0[ev]), torch.minimum(y1, ry1[ev])
-        keep &= (x1 >= x0) & (y1 >= y0)
+        aev, ax0, ax1, ay0, ay1 = aev[akeep], ax0[akeep], ax1[akeep], ay0[akeep], ay1[akeep]
+        rect = torch.stack([big.scatter_reduce(0, aev, ax0, "amin"), (-big).scatter_reduce(0, aev, ax1, "amax"),
+                            big.scatter_reduce(0, aev, ay0, "amin"), (-big).scatter_reduce(0, aev, ay1, "amax")], 1)
+    ev, ei, theta, out, o, x0, x1, y0, y1, keep = boxes(cand, rect)
+    u, v, qa, qb, qc, z, c00, c11 = out.unbind(1)
     sel = torch.nonzero(keep).squeeze(1)
     n_visible = torch.bincount(ev[sel], minlength=V).tolist()
     # front-to-back within each view: sort by depth, then stably by view
@@ -434,10 +443,10 @@ def render_reference(camera: Camera, means: torch.Tensor, quats: torch.Tensor, l
     proj = []
     for i in range(means.shape[0]):
         t = Rwc.T @ (means[i] - p)
-        if not camera.near < float(t[2]) < camera.far:
+        if not camera.near < float(t[2].detach()) < camera.far:
             continue
         o = torch.sigmoid(opacity_logits[i])
-        if float(o) < ALPHA_MIN:
+        if float(o.detach()) < ALPHA_MIN:
             continue
         txc = t[2] * torch.clamp(t[0] / t[2], -limx, limx)
         tyc = t[2] * torch.clamp(t[1] / t[2], -limy, limy)
@@ -465,13 +474,13 @@ def render_reference(camera: Camera, means: torch.Tensor, quats: torch.Tensor, l
             for _, _, m, conic, o, c, z in proj:
                 d = pix - m
                 m2 = d @ conic @ d
-                if float(m2) > SIGMA_K ** 2:
+                if float(m2.detach()) > SIGMA_K ** 2:
                     continue
                 a = o * torch.exp(-0.5 * m2)
-                if float(a) < ALPHA_MIN:
+                if float(a.detach()) < ALPHA_MIN:
                     continue
                 a = torch.clamp(a, max=ALPHA_MAX)
-                if float(T * (1 - a)) < T_MIN:
+                if float((T * (1 - a)).detach()) < T_MIN:
                     break
                 C = C + a * T * c
                 D = D + a * T * z

@@ -348,10 +348,10 @@ def antipodal_pairs(scene: Scene, n: int, seed: int = 0, clearance: float = CLEA
 class SceneBuilder:
     """Collects primitives, samples oriented splats on them and assembles a `Scene`.
 
-    >>> b = SceneBuilder(seed=0)
-    >>> b.add(Disc((0, 0, 0), 3.0), rgb=(0.4, 0.45, 0.35), ground=True)
-    >>> b.add(Box((0, 0, 0.5), (1, 1, 1.1), bottom=False), rgb=(0.6, 0.6, 0.6))
-    >>> scene = b.build("mine", fly_height=1.0, description="a box")
+        b = SceneBuilder(seed=0)
+        b.add(Disc((0, 0, 0), 3.0), rgb=(0.4, 0.45, 0.35), ground=True)
+        b.add(Box((0, 0, 0.5), (1, 1, 1.1), bottom=False), rgb=(0.6, 0.6, 0.6))
+        scene = b.build("mine", fly_height=1.0, description="a box")
     """
 
     def __init__(self, seed: int = 0, density: float = DENSITY):
@@ -566,13 +566,13 @@ def _statue(b, rng, x, y, s):
         b.add(Ellipsoid(at(0, 0, 1.45 * s), (0.35 * s, 0.25 * s, 0.3 * s), R), marble)
         b.add(Ellipsoid(at(0, 0, 1.92 * s), (0.17 * s, 0.17 * s, 0.21 * s), R), marble)
     else:  # seated figure: block seat, torso, head, knees
-        b.add(Box(at(0, -0.15 * s, 0.3 * s), (0.7 * s, 0.5 * s, 0.6 * s), R), marble)
+        b.add(Box(at(0, -0.15 * s, 0.3 * s), (0.7 * s, 0.5 * s, 0.6 * s), R, bottom=False), marble)
         b.add(Box(at(0, 0.2 * s, 0.45 * s), (0.55 * s, 0.45 * s, 0.22 * s), R), marble)
         b.add(Box(at(0, -0.2 * s, 0.95 * s), (0.52 * s, 0.3 * s, 0.7 * s), R), marble)
         b.add(Ellipsoid(at(0, -0.2 * s, 1.5 * s), (0.15 * s, 0.15 * s, 0.18 * s), R), marble)
 
 
-def _statues(seed=0, *, n_statues=14, field_radius=7.0, ground_radius=11.8, density=DENSITY,
+def _statues(seed=0, *, n_statues=14, field_radius=7.0, ground_radius=12.2, density=DENSITY,
              fly_height=1.0):
     rng = np.random.default_rng(seed)
     b = SceneBuilder(seed + 1, density)
@@ -581,11 +581,11 @@ def _statues(seed=0, *, n_statues=14, field_radius=7.0, ground_radius=11.8, dens
     for x, y in spots:
         _statue(b, rng, x, y, rng.uniform(1.3, 1.6))
     return b.build("statues", fly_height=fly_height,
-                   description=f"{len(spots)} statue-like figures (1.8-2.6 m) on plinths scattered "
+                   description=f"{len(spots)} statue-like figures (2.5-4 m tall with plinths) scattered "
                                f"within {field_radius} m, on a paved disc of radius {ground_radius} m")
 
 
-def _flightgate(seed=0, *, n_gates=8, n_rings=6, n_pylons=6, arena=23.0, wall_height=3.5,
+def _flightgate(seed=0, *, n_gates=10, n_rings=8, n_pylons=8, arena=23.5, wall_height=3.5,
                 density=DENSITY, fly_height=1.0):
     rng = np.random.default_rng(seed)
     b = SceneBuilder(seed + 1, density)
@@ -601,7 +601,7 @@ def _flightgate(seed=0, *, n_gates=8, n_rings=6, n_pylons=6, arena=23.0, wall_he
         a = k * TWO_PI / n_gates + rng.normal(0, 0.05)
         r = 4.5 + rng.normal(0, 0.3)
         x, y = r * math.cos(a), r * math.sin(a)
-        yaw = a + rng.normal(0, 0.15)  # opening faces along the course (tangent)
+        yaw = a + rng.normal(0, 0.15)  # opening faces the centre: diameters pass through it
         R = rot_z(yaw)
         o, w = 0.8, 0.2
         def at(lx, z):
@@ -632,8 +632,8 @@ def _flightgate(seed=0, *, n_gates=8, n_rings=6, n_pylons=6, arena=23.0, wall_he
                                f"square arena with {wall_height} m walls")
 
 
-def _adirondacks(seed=0, *, n_trees=34, n_rocks=25, n_logs=14, n_bushes=20, forest_radius=9.0,
-                 ground_radius=11.5, density=DENSITY, fly_height=1.0):
+def _adirondacks(seed=0, *, n_trees=44, n_rocks=25, n_logs=14, n_bushes=20, forest_radius=10.0,
+                 ground_radius=12.5, density=DENSITY, fly_height=1.0):
     rng = np.random.default_rng(seed)
     b = SceneBuilder(seed + 1, density)
     b.add(Disc((0.0, 0.0, 0.0), ground_radius), (0.3, 0.27, 0.18), ground=True)

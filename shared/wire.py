@@ -414,6 +414,8 @@ class ServiceNode:
         self._entities: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._token: zenoh.LivelinessToken | None = None
+        self._alive: set[str] = set()
+        self._watching = False
 
     # -- lifetime
     def open(self) -> "ServiceNode":
@@ -439,6 +441,8 @@ class ServiceNode:
             self._entities.clear()
             self._publishers.clear()
             self._token = None
+            self._watching = False
+            self._alive.clear()
 
     def _s(self) -> zenoh.Session:
         if self.session is None:
@@ -508,6 +512,9 @@ class ServiceNode:
             service = self.keys.service_of(str(sample.key_expr))
             if service is None:
                 return
+            up = sample.kind == zenoh.SampleKind.PUT
+            with self._lock:
+                (self._alive.add if up else self._alive.discard)(service)
             try:
                 callback(service, sample.kind == zenoh.SampleKind.PUT)
             except Exception:
@@ -515,10 +522,20 @@ class ServiceNode:
 
         sub = self._s().liveliness().declare_subscriber(self.keys.alive_all, on_token, history=history)
         self._entities.append(sub)
+        self._watching = True
         return sub
 
     def alive_services(self, timeout: float = 1.0) -> set[str]:
-        """The services whose liveliness token is present now (a blocking liveliness get)."""
+        """The services whose liveliness token is present now.
+
+        After `watch_alive` this is the set the watcher tracks. Otherwise it is a blocking
+        liveliness get, which can come back empty for a moment while the router updates
+        its routes (seen with zenoh 1.10.2 right after a token appeared): poll it with a
+        deadline, or prefer `watch_alive`.
+        """
+        if self._watching:
+            with self._lock:
+                return set(self._alive)
         names = set()
         for reply in self._s().liveliness().get(self.keys.alive_all, timeout=timeout):
             if reply.ok is not None:

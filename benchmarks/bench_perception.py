@@ -1,0 +1,137 @@
+"""Perception benchmark: full direction updates (d_pi, d_eta, |grad I|) from the Fisher EIG.
+
+A 100K-splat map (shared.scenes "stonehenge" when available, else a procedural ring of
+stones on a ground plane), 64x48 pixels, ground robot at a fixed height. The mask comes
+from eq. 8-10 along a short straight reference path; r_min per waypoint is the distance to
+the nearest splat mean minus 3 of its largest scales (a stand-in for the safety barrier's
+AV@R margin). Writes docs/results/perception.json.
+
+    .venv/bin/python benchmarks/bench_perception.py [--threads 2] [--repeats 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from shared.eig import FisherPrior, ProxyEIG, ViewModel, compare_backends, candidate_poses, info_directions, risk_mask
+from shared.splatmap import SplatMap
+
+
+def procedural_stonehenge(n: int = 100_000, seed: int = 0) -> SplatMap:
+    """Ring of 12 upright stones (radius 4 m) and a ground disc, surface splats."""
+    rng = np.random.default_rng(seed)
+    n_ground = n // 3
+    n_st = n - n_ground
+    # ground disc radius 6 m at z = 0, flat splats
+    r = 6 * np.sqrt(rng.uniform(size=n_ground))
+    a = rng.uniform(0, 2 * np.pi, n_ground)
+    g_mu = np.c_[r * np.cos(a), r * np.sin(a), rng.normal(0, 0.005, n_ground)]
+    g_sc = np.c_[rng.uniform(0.03, 0.06, (n_ground, 2)), np.full(n_ground, 0.005)]
+    g_q = np.c_[np.ones(n_ground), np.zeros((n_ground, 3))]
+    g_rgb = np.clip(np.array([0.35, 0.5, 0.25]) + rng.normal(0, 0.05, (n_ground, 3)), 0.02, 0.98)
+    # stones: boxes 0.8 x 0.4 x 2.0 m, splats on their surfaces
+    k = rng.integers(0, 12, n_st)
+    ang = 2 * np.pi * k / 12
+    size = np.array([0.4, 0.8, 2.0])
+    face = rng.integers(0, 6, n_st)
+    loc = rng.uniform(-0.5, 0.5, (n_st, 3)) * size
+    axis, sign = face // 2, np.where(face % 2 == 0, -1.0, 1.0)
+    loc[np.arange(n_st), axis] = sign * size[axis] / 2
+    loc[:, 2] += size[2] / 2
+    c, s = np.cos(ang), np.sin(ang)
+    st_mu = np.c_[4 * c + c * loc[:, 0] - s * loc[:, 1], 4 * s + s * loc[:, 0] + c * loc[:, 1], loc[:, 2]]
+    st_sc = rng.uniform(0.02, 0.05, (n_st, 3))
+    st_sc[np.arange(n_st), axis] = 0.004  # flat along the face normal (face-local axes ~ stone axes)
+    half = ang / 2
+    st_q = np.c_[np.cos(half), np.zeros(n_st), np.zeros(n_st), np.sin(half)]
+    st_rgb = np.clip(0.55 + rng.normal(0, 0.06, (n_st, 1)) + np.zeros((n_st, 3)), 0.02, 0.98)
+    means = np.vstack([g_mu, st_mu])
+    quats = np.vstack([g_q, st_q])
+    scales = np.vstack([g_sc, st_sc])
+    opac = np.r_[rng.uniform(0.6, 0.99, n_ground), rng.uniform(0.5, 0.99, n_st)]
+    rgb = np.vstack([g_rgb, st_rgb])
+    pos_var = rng.uniform(1e-4, 4e-2, n).astype(np.float32)
+    return SplatMap.from_activated(means, quats, scales, opac, rgb, pos_var=pos_var)
+
+
+def load_map(n: int) -> tuple[SplatMap, str]:
+    try:
+        from shared.scenes import make_scene  # being written concurrently; optional
+
+        sc = make_scene("stonehenge")
+        return sc.map, "scenes.stonehenge"
+    except Exception:  # noqa: BLE001 - fall back to the procedural map
+        return procedural_stonehenge(n), "procedural_stonehenge"
+
+
+def main(threads: int = 2, repeats: int = 20, n: int = 100_000, width: int = 64, height: int = 48,
+         out: str = "docs/results/perception.json") -> dict:
+    torch.set_num_threads(threads)
+    load_before = os.getloadavg()[0]  # other jobs on this 2-core machine distort every timing
+    m, source = load_map(n)
+    means = m.means.astype(np.float64)
+    # robot inside the ring, heading towards a stone; reference path of 10 waypoints
+    p0 = np.array([1.5, -0.4, 0.5])
+    yaw = 0.0
+    goal = np.array([3.2, 0.0, 0.5])
+    wps = np.linspace(p0, goal, 10)
+    tree = cKDTree(means)
+    d, j = tree.query(wps)
+    r_min = d - 3 * m.scales[j].max(1)
+    beta1, beta2 = 1.0, 1.0
+    t = time.perf_counter()
+    mask = risk_mask(means, wps, r_min, beta1, beta2, tree=tree)
+    t_mask = time.perf_counter() - t
+    view = ViewModel(width=width, height=height, fov_x_deg=60.0, far=8.0)
+    field = FisherPrior(m, view=view, dtype=torch.float32)
+    field.add_view(view.camera(p0, yaw + math.pi / 2), mask)  # one earlier view: a non-trivial prior
+    info_directions(field, p0, yaw, mask)  # warm-up (torch.func tracing)
+    times, tms = [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        dirs = info_directions(field, p0, yaw, mask)
+        times.append(time.perf_counter() - t)
+        tms.append(dirs.timings)
+    med = float(np.median(times))
+    split = {k: float(np.median([tm.get(k, 0.0) for tm in tms])) * 1e3 for k in
+             ("culling", "pairs", "compositing", "fisher", "differences")}
+    proxy = ProxyEIG.from_map(m)
+    t = time.perf_counter()
+    dp = info_directions(proxy, p0, yaw, mask, step_pos=0.05, step_yaw=0.01)
+    t_proxy = time.perf_counter() - t
+    P, Y = candidate_poses(p0, yaw, radius=0.8, n_positions=6, n_headings=8)
+    rho, pval, _, _ = compare_backends(field, proxy, P, Y, mask)
+    res = {
+        "direction_hz": 1.0 / med, "direction_ms_median": med * 1e3,
+        "direction_ms_p90": float(np.percentile(times, 90)) * 1e3,
+        "width": width, "height": height, "n_splats": len(m), "n_masked": int(mask.sum()),
+        "views_per_update": 1 + 4 + 2 + 6, "backend": "fisher", "device": "cpu", "dtype": "float32",
+        "threads": threads, "split_ms": split, "mask_ms": t_mask * 1e3, "map": source,
+        "eig": dirs.eig, "grad_norm": dirs.grad_norm, "d_pi": dirs.d_pi.tolist(), "d_eta": dirs.d_eta.tolist(),
+        "proxy_direction_ms": t_proxy * 1e3, "proxy_d_pi": dp.d_pi.tolist(),
+        "spearman_fisher_vs_proxy": rho, "spearman_pvalue": pval, "n_candidates": len(P),
+        "machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+        "load_avg_1m_before": load_before, "load_avg_1m_after": os.getloadavg()[0],
+    }
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    with open(out, "w") as f:
+        json.dump(res, f, indent=2)
+    return res
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--n", type=int, default=100_000)
+    a = ap.parse_args()
+    print(json.dumps(main(threads=a.threads, repeats=a.repeats, n=a.n), indent=2))

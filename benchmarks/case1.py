@@ -1,0 +1,223 @@
+"""Case I (paper Table I): double-integrator safety filters on the four stand-in scenes.
+
+    python -m benchmarks.case1 [--quick] [--scenes stonehenge ...] [--trajectories 100]
+
+Per scene: antipodal start/goal pairs (shared.scenes.antipodal_pairs), x = [p, v] from
+rest, explicit Euler (dt = 0.05 s, up to 500 steps), SAFER-Splat's PD nominal controller
+(shared.nominal.pd_double_integrator with kp = 5, kd = 1, |v_des| <= 1 m/s,
+|u_des| <= 2 m/s^2), robot radius 0.15 m. Methods: AV@R eps = 0.75 and 0.90 (fast
+certified barrier), AV@R eps = 0.75 with the brute-force barrier, and the SAFER-Splat
+baseline. The slow methods run on an evenly spread subset of the same pairs (stated in
+the table). Ground truth: shared.contact.GroundTruthContact on the 1-sigma ellipsoids.
+See docs/case1.md for every definition.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from shared.contact import GroundTruthContact
+from shared.params import Params
+from shared.scenes import antipodal_pairs, make_scene
+
+try:
+    from shared.nominal import pd_double_integrator
+except ImportError:  # pragma: no cover - same formula, before shared/nominal.py existed
+    def pd_double_integrator(x, goal, params, goal_velocity=None):
+        p, v = x[0:3], x[3:6]
+        v_des = np.clip(params.kp * (np.asarray(goal) - p), -params.v_max, params.v_max) - v
+        return np.clip(params.kd * (v_des - v), -params.u_max_accel, params.u_max_accel)
+
+SCENES = ("stonehenge", "statues", "flightgate", "adirondacks")
+ROOT = Path(__file__).resolve().parent.parent
+R_ROBOT = 0.15  # [m]
+V_MAX = 1.0  # [m/s]
+U_MAX = 2.0  # [m/s^2]
+DT = 0.05  # [s]
+GOAL_TOL = 0.3  # [m] goal reached: min_t |p_t - g| <= GOAL_TOL
+REST_SPEED = 0.05  # [m/s] a run ends early once within GOAL_TOL of the goal and slower than this
+
+
+@dataclass(frozen=True)
+class Config:
+    scenes: tuple[str, ...] = SCENES
+    trajectories: int = 100
+    slow_trajectories: int = 10  # SAFER-Splat and brute-force AV@R
+    steps: int = 500
+    seed: int = 0
+    methods: tuple[str, ...] = ("avar_0.75", "avar_0.90", "avar_bruteforce", "safersplat")
+    out_stem: str = "case1"
+
+
+class Progress:
+    """One line on stderr, rewritten with \\r."""
+
+    def __init__(self, label: str, total: int) -> None:
+        self.label, self.total, self.t0, self.done = label, max(total, 1), time.perf_counter(), 0
+
+    def update(self, done: int, extra: str = "") -> None:
+        self.done = done
+        frac = done / self.total
+        bar = "#" * int(24 * frac) + "-" * (24 - int(24 * frac))
+        el = time.perf_counter() - self.t0
+        eta = el / frac - el if frac > 0 else float("nan")
+        sys.stderr.write(f"\r{self.label:<34} [{bar}] {done}/{self.total} {el:6.0f}s eta {eta:5.0f}s {extra:<24}")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def make_method(name: str, smap, params: Params):
+    """-> (object with .step(x, u_ref) -> FilterResult, eps or None)."""
+    if name.startswith("avar_") and name != "avar_bruteforce":
+        from shared.barrier import SafetyBarrier
+        from shared.dynamics import DoubleIntegrator3D
+        from shared.filter import SafetyFilter
+        eps = float(name.split("_")[1])
+        prm = params.updated(eps=eps)
+        return SafetyFilter(DoubleIntegrator3D(), SafetyBarrier(smap, eps, prm.beta, prm.r_v, prm.barrier_tol), prm), eps
+    if name == "avar_bruteforce":
+        from shared.barrier import BruteForceBarrier
+        from shared.dynamics import DoubleIntegrator3D
+        from shared.filter import SafetyFilter
+        return SafetyFilter(DoubleIntegrator3D(), BruteForceBarrier(smap, params.eps, params.beta, params.r_v), params), params.eps
+    if name == "safersplat":
+        from shared.safersplat import SaferSplatFilter
+        return SaferSplatFilter(smap, R_ROBOT, a=5.0, b=1.0), None
+    raise ValueError(f"method: unknown {name!r}")
+
+
+def run_trajectory(filt, start: np.ndarray, goal: np.ndarray, params: Params, steps: int):
+    """Euler-integrated closed loop. Returns positions [T+1, 3], step_ms [T], dev [T], statuses."""
+    x = np.concatenate([start, np.zeros(3)])
+    pos = [x[:3].copy()]
+    step_ms, dev, statuses = [], [], {}
+    for _ in range(steps):
+        u_des = pd_double_integrator(x, goal, params)
+        res = filt.step(x, u_des)
+        step_ms.append(res.step_ms)
+        dev.append(float(np.linalg.norm(res.u - u_des)))
+        statuses[res.status] = statuses.get(res.status, 0) + 1
+        x = np.concatenate([x[:3] + DT * x[3:], x[3:] + DT * res.u])  # explicit Euler
+        pos.append(x[:3].copy())
+        if np.linalg.norm(x[:3] - goal) <= GOAL_TOL and np.linalg.norm(x[3:]) < REST_SPEED:
+            break
+    return np.array(pos), np.array(step_ms), np.array(dev), statuses
+
+
+def subset(n_all: int, k: int) -> np.ndarray:
+    """k indices spread evenly over 0..n_all-1."""
+    k = min(k, n_all)
+    return np.unique(np.round(np.linspace(0, n_all - 1, k)).astype(int))
+
+
+def run_scene(name: str, cfg: Config) -> list[dict]:
+    scene = make_scene(name, seed=cfg.seed)
+    smap = scene.map
+    params = Params().updated(r_v=R_ROBOT, v_max=V_MAX, u_max_accel=U_MAX, kp=5.0, kd=1.0)
+    contact = GroundTruthContact(smap, R_ROBOT)
+    starts, goals = antipodal_pairs(scene, cfg.trajectories, seed=cfg.seed)
+    rows = []
+    for method in cfg.methods:
+        filt, eps = make_method(method, smap, params)
+        slow = method in ("safersplat", "avar_bruteforce")
+        idx = subset(cfg.trajectories, cfg.slow_trajectories if slow else cfg.trajectories)
+        bar = Progress(f"{name} {method}", len(idx))
+        all_ms, devs, safe, reached, min_clear, statuses = [], [], 0, 0, np.inf, {}
+        for j, i in enumerate(idx):
+            pos, ms, dev, st = run_trajectory(filt, starts[i], goals[i], params, cfg.steps)
+            clear, _ = contact.clearance_batch(pos)
+            safe += bool((clear >= 0.0).all())
+            reached += bool(np.linalg.norm(pos - goals[i], axis=1).min() <= GOAL_TOL)
+            min_clear = min(min_clear, float(clear.min()))
+            all_ms.append(ms)
+            devs.append(dev)
+            for k, v in st.items():
+                statuses[k] = statuses.get(k, 0) + v
+            bar.update(j + 1, f"{np.median(ms):.1f} ms/step")
+        bar.close()
+        ms = np.concatenate(all_ms)
+        rows.append({
+            "scene": name, "n_splats": len(smap), "method": method, "eps": eps,
+            "trajectories": int(len(idx)), "trajectory_indices": idx.tolist(),
+            "safe_rate": safe / len(idx), "goal_rate": reached / len(idx),
+            "step_ms_median": float(np.median(ms)), "step_ms_p90": float(np.percentile(ms, 90)),
+            "min_dist": min_clear, "control_dev": float(np.concatenate(devs).mean()),
+            "steps": int(ms.size), "statuses": statuses,
+        })
+    return rows
+
+
+def machine() -> str:
+    return f"{platform.node()} {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cpu, python {platform.python_version()}".strip()
+
+
+def commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=10).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"
+
+
+def table(rows: list[dict]) -> str:
+    head = ("| scene | splats | method | eps | traj | safe | goal | step ms (median / p90) | min dist [m] | control dev |\n"
+            "|---|---|---|---|---|---|---|---|---|---|\n")
+    body = ""
+    for r in rows:
+        eps = "" if r["eps"] is None else f"{r['eps']:.2f}"
+        body += (f"| {r['scene']} | {r['n_splats']} | {r['method']} | {eps} | {r['trajectories']} | "
+                 f"{100 * r['safe_rate']:.0f}% | {100 * r['goal_rate']:.0f}% | "
+                 f"{r['step_ms_median']:.2f} / {r['step_ms_p90']:.2f} | {r['min_dist']:.3f} | {r['control_dev']:.3f} |\n")
+    return head + body
+
+
+def main(cfg: Config) -> list[dict]:
+    rows = []
+    for name in cfg.scenes:
+        rows.extend(run_scene(name, cfg))
+    out = ROOT / "docs" / "results"
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"machine": machine(), "commit": commit(), "config": cfg.__dict__ | {"scenes": list(cfg.scenes),
+                                                                               "methods": list(cfg.methods)},
+           "setup": {"r_robot": R_ROBOT, "v_max": V_MAX, "u_max": U_MAX, "dt": DT, "goal_tol": GOAL_TOL},
+           "rows": rows}
+    (out / f"{cfg.out_stem}.json").write_text(json.dumps(doc, indent=1))
+    md = table(rows)
+    (out / f"{cfg.out_stem}.md").write_text(
+        f"# Case I results ({cfg.out_stem})\n\nmachine: {doc['machine']}  \ncommit: {doc['commit']}\n\n{md}")
+    print(md)
+    return rows
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smoke run (< 2 min): stonehenge, few short runs")
+    ap.add_argument("--scenes", nargs="+", choices=SCENES + ("tiny", "narrow_gap"), default=None)
+    ap.add_argument("--trajectories", type=int, default=100)
+    ap.add_argument("--slow-trajectories", type=int, default=10,
+                    help="subset size for SAFER-Splat and brute-force AV@R")
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--methods", nargs="+", default=None)
+    a = ap.parse_args()
+    if a.quick:
+        cfg = Config(scenes=tuple(a.scenes or ("stonehenge",)), trajectories=4, slow_trajectories=1,
+                     steps=min(a.steps, 300), out_stem="case1_quick")
+    else:
+        cfg = Config(scenes=tuple(a.scenes or SCENES), trajectories=a.trajectories,
+                     slow_trajectories=a.slow_trajectories, steps=a.steps)
+    if a.methods:
+        cfg = Config(**(cfg.__dict__ | {"methods": tuple(a.methods)}))
+    main(cfg)

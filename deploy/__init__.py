@@ -1,0 +1,1 @@
+"""Deployment: the process graph (graph.toml), its supervisor, Zenoh configs."""

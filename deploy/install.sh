@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Install splatpilot into ./.venv (created if missing), with the test extras.
+#
+# torch: if the venv already has a torch (say, your CUDA build), it is kept. Otherwise,
+# on a machine without an NVIDIA GPU, the CPU build torch==2.13.0 is installed first, so
+# that pip never resolves the bare `torch` requirement to a multi-GB CUDA build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${SPLATPILOT_PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+VPY=.venv/bin/python
+"$VPY" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
+if ! "$VPY" -c "import torch" >/dev/null 2>&1; then
+  if command -v nvidia-smi >/dev/null 2>&1; then
+    echo "install: NVIDIA GPU found; installing torch from the index (CUDA build)"
+    "$VPY" -m pip install -q "torch>=2.2"
+  else
+    echo "install: no torch in .venv; installing the CPU build torch==2.13.0"
+    "$VPY" -m pip install -q torch==2.13.0
+  fi
+fi
+"$VPY" -m pip install -q -e ".[test]"
+"$VPY" -m rerun analytics disable >/dev/null 2>&1 || true
+echo "install: done ($("$VPY" -c 'import torch; print("torch", torch.__version__)'))"

@@ -1,0 +1,558 @@
+"""The supervisor: runs the process graph described by one TOML file.
+
+    python -m deploy.supervisor deploy/graph.toml --log-dir runs/logs [--only a,b] [--set key=value ...]
+
+1. Starts the Zenoh router (`python -m services.router`, unless `[zenoh] router = false`)
+   on `[zenoh] listen` (port 0: a free loopback port, passed to every service as
+   {zenoh_connect} and $SPLATPILOT_ZENOH_CONNECT).
+2. Starts every `[[service]]` (or those named by --only) and waits, per service, until its
+   liveliness token `<prefix>/<robot>/alive/<name>` appears (deadline `alive_timeout_s`);
+   then prints "supervisor: all N services alive (router <endpoint>)" on stdout.
+3. Restarts a service that exits (policy "always", or "on-failure" for a non-zero exit),
+   that misses its alive deadline, or whose token stays lost for `lost_kill_s` while it
+   runs (hung), with exponential backoff (initial_s doubling to max_s) and at most
+   `max_restarts` restarts in a row (reset once it has stayed alive for max_s).
+4. On SIGINT/SIGTERM: SIGINT to every service, then the router; SIGTERM after
+   `stop_grace_s`, SIGKILL 2 s later. Exits 0.
+
+One log per service in the log dir (`<name>.log`, appended across restarts), the
+supervisor's own events in `supervisor.log` (and stderr), and the live state in
+`supervisor.state.json` (router endpoint, vars, each service's pid/state/restarts).
+
+Graph file (see deploy/graph.toml):
+
+    [graph]   robot, prefix, alive_timeout_s, stop_grace_s, lost_kill_s
+    [zenoh]   router (bool), listen, connect (external router when router = false), config_file
+    [vars]    free placeholders for args/env; a var named *_port set to 0 gets a free port
+    [[service]] name, module | command, args, env, keys, restart, max_restarts,
+                backoff = {initial_s, max_s}, alive_timeout_s, doc
+
+Placeholders in args/env: {zenoh_connect} {robot} {prefix} {log_dir} {root} and every var.
+--set key=value overrides a var (or robot / prefix).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import signal
+import socket
+import string
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+ROOT = Path(__file__).resolve().parents[1]
+RESTART_POLICIES = ("always", "on-failure", "never")
+ROUTER = "router"
+
+log = logging.getLogger("splatpilot.supervisor")
+
+
+class GraphError(ValueError):
+    """The graph file is invalid; the message names the file, the service and the field."""
+
+
+@dataclass(frozen=True)
+class Backoff:
+    initial_s: float = 0.5
+    max_s: float = 10.0
+
+    def delay(self, failures: int) -> float:
+        return min(self.initial_s * 2.0 ** max(failures - 1, 0), self.max_s)
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    command: list[str]  # resolved: [python, -m, module, *args] or the given command + args
+    env: dict[str, str]
+    keys: list[str]
+    restart: str = "always"
+    max_restarts: int = 5
+    backoff: Backoff = Backoff()
+    alive_timeout_s: float = 30.0
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class Graph:
+    path: Path
+    robot: str
+    prefix: str
+    endpoint: str  # what services connect to
+    router_listen: str | None  # None: an external router
+    router_config: str | None
+    vars: dict[str, str]
+    services: list[ServiceSpec]
+    alive_timeout_s: float = 30.0
+    stop_grace_s: float = 5.0
+    lost_kill_s: float = 15.0
+
+
+# ----------------------------------------------------------------------------- graph file
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _with_free_port(endpoint: str) -> str:
+    """tcp/127.0.0.1:0 -> tcp/127.0.0.1:<a free port> (the router needs a known port)."""
+    head, sep, port = endpoint.rpartition(":")
+    if sep and port == "0":
+        return f"{head}:{free_port()}"
+    return endpoint
+
+
+def _get(table: dict, key: str, typ: type | tuple, default: Any, where: str) -> Any:
+    """table[key] if present (checked against `typ`; a bool is not a number), else default."""
+    if key not in table:
+        return default
+    value = table[key]
+    types = typ if isinstance(typ, tuple) else (typ,)
+    if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+        names = " or ".join(t.__name__ for t in types)
+        raise GraphError(f"{where}: {key} must be {names}, got {value!r}")
+    return value
+
+
+def _fill(text: str, values: dict[str, str], where: str) -> str:
+    for _, name, _, _ in string.Formatter().parse(text):
+        if name is not None and name not in values:
+            raise GraphError(f"{where}: unknown placeholder {{{name}}} (known: {', '.join(sorted(values))})")
+    try:
+        return text.format_map(values)
+    except (ValueError, IndexError, KeyError) as e:
+        raise GraphError(f"{where}: bad placeholder in {text!r}: {e}") from e
+
+
+def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] | None = None,
+               only: list[str] | None = None) -> Graph:
+    """Read and check a graph file; resolve ports and placeholders. Raises GraphError."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise GraphError(f"{path}: {e}") from e
+    where = str(path)
+    overrides = dict(overrides or {})
+    g = data.get("graph", {})
+    z = data.get("zenoh", {})
+    raw_vars = data.get("vars", {})
+    for name, table in (("graph", g), ("zenoh", z), ("vars", raw_vars)):
+        if not isinstance(table, dict):
+            raise GraphError(f"{where}: [{name}] must be a table")
+    unknown = sorted(set(data) - {"graph", "zenoh", "vars", "service"})
+    if unknown:
+        raise GraphError(f"{where}: unknown section [{unknown[0]}]")
+
+    robot = str(overrides.pop("robot", _get(g, "robot", str, "r0", f"{where} [graph]")))
+    prefix = str(overrides.pop("prefix", _get(g, "prefix", str, "splatpilot", f"{where} [graph]")))
+    from shared.wire import Keys  # validates robot/prefix/service names the same way the wire does
+
+    try:
+        keys = Keys(robot, prefix)
+    except ValueError as e:
+        raise GraphError(f"{where} [graph]: {e}") from e
+    alive_timeout = float(_get(g, "alive_timeout_s", (int, float), 30.0, f"{where} [graph]"))
+    stop_grace = float(_get(g, "stop_grace_s", (int, float), 5.0, f"{where} [graph]"))
+    lost_kill = float(_get(g, "lost_kill_s", (int, float), 15.0, f"{where} [graph]"))
+
+    manage_router = bool(_get(z, "router", bool, True, f"{where} [zenoh]"))
+    config_file = _get(z, "config_file", str, None, f"{where} [zenoh]")
+    if manage_router:
+        listen = _with_free_port(_get(z, "listen", str, "tcp/127.0.0.1:0", f"{where} [zenoh]"))
+        endpoint = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "127.0.0.1")
+    else:
+        listen = None
+        endpoint = _get(z, "connect", str, None, f"{where} [zenoh]")
+        if not endpoint:
+            raise GraphError(f"{where} [zenoh]: router = false needs connect = \"tcp/<host>:<port>\"")
+
+    unknown_sets = sorted(set(overrides) - set(raw_vars))
+    if unknown_sets:
+        raise GraphError(f"--set {unknown_sets[0]}: not a var of {where} (vars: {', '.join(sorted(raw_vars))})")
+    vars_: dict[str, str] = {}
+    for name, value in raw_vars.items():
+        value = overrides.get(name, value)
+        if name.endswith("_port") and str(value) == "0":
+            value = free_port()
+        vars_[name] = str(value).lower() if isinstance(value, bool) else str(value)
+    values = {**vars_, "zenoh_connect": endpoint, "robot": robot, "prefix": prefix,
+              "log_dir": str(Path(log_dir).resolve()), "root": str(ROOT)}
+
+    entries = data.get("service", [])
+    if not isinstance(entries, list):
+        raise GraphError(f"{where}: [[service]] must be an array of tables")
+    services: list[ServiceSpec] = []
+    seen: set[str] = {ROUTER} if manage_router else set()
+    for i, s in enumerate(entries):
+        w = f"{where} service #{i + 1}"
+        if not isinstance(s, dict):
+            raise GraphError(f"{w}: must be a table")
+        name = _get(s, "name", str, None, w)
+        if not name:
+            raise GraphError(f"{w}: name is required")
+        w = f"{where} service {name!r}"
+        try:
+            keys.alive(name)
+        except ValueError as e:
+            raise GraphError(f"{w}: {e}") from e
+        if name in seen:
+            raise GraphError(f"{w}: duplicate name" + (" (router is the supervisor's own)" if name == ROUTER else ""))
+        seen.add(name)
+        allowed = {"name", "module", "command", "args", "env", "keys", "restart", "max_restarts", "backoff",
+                   "alive_timeout_s", "doc"}
+        extra = sorted(set(s) - allowed)
+        if extra:
+            raise GraphError(f"{w}: unknown field {extra[0]!r}")
+        module = _get(s, "module", str, None, w)
+        command = _get(s, "command", list, None, w)
+        if (module is None) == (command is None):
+            raise GraphError(f"{w}: give exactly one of module or command")
+        args = _get(s, "args", list, [], w)
+        env = _get(s, "env", dict, {}, w)
+        restart = _get(s, "restart", str, "always", w)
+        if restart not in RESTART_POLICIES:
+            raise GraphError(f"{w}: restart must be one of {list(RESTART_POLICIES)}, got {restart!r}")
+        max_restarts = _get(s, "max_restarts", int, 5, w)
+        if max_restarts < 0:
+            raise GraphError(f"{w}: max_restarts must be >= 0")
+        b = _get(s, "backoff", dict, {}, w)
+        backoff = Backoff(float(_get(b, "initial_s", (int, float), 0.5, f"{w} backoff")),
+                          float(_get(b, "max_s", (int, float), 10.0, f"{w} backoff")))
+        if not 0 < backoff.initial_s <= backoff.max_s:
+            raise GraphError(f"{w}: backoff needs 0 < initial_s <= max_s")
+        head = [sys.executable, "-m", module] if module else [str(c) for c in command]
+        cmd = [*head, *(_fill(str(a), values, f"{w} args") for a in args)]
+        env_f = {str(k): _fill(str(v), values, f"{w} env {k}") for k, v in env.items()}
+        services.append(ServiceSpec(
+            name=name, command=cmd, env=env_f, keys=[str(k) for k in _get(s, "keys", list, [], w)],
+            restart=restart, max_restarts=max_restarts, backoff=backoff,
+            alive_timeout_s=float(_get(s, "alive_timeout_s", (int, float), alive_timeout, w)),
+            doc=str(s.get("doc", "")),
+        ))
+
+    if only:
+        names = {s.name for s in services}
+        missing = sorted(set(only) - names)
+        if missing:
+            raise GraphError(f"--only {missing[0]}: no such service in {where} (services: {', '.join(sorted(names))})")
+        services = [s for s in services if s.name in only]
+
+    if manage_router:
+        router_args = ["--listen", listen, "--robot", robot, "--prefix", prefix]
+        if config_file:
+            router_args += ["--zenoh-config", config_file]
+        router = ServiceSpec(name=ROUTER, command=[sys.executable, "-m", "services.router", *router_args], env={},
+                             keys=[], restart="always", max_restarts=100, backoff=Backoff(0.2, 5.0),
+                             alive_timeout_s=alive_timeout, doc="the Zenoh router every service connects to")
+        services = [router, *services]
+    return Graph(path=path, robot=robot, prefix=prefix, endpoint=endpoint, router_listen=listen,
+                 router_config=config_file, vars=vars_, services=services, alive_timeout_s=alive_timeout,
+                 stop_grace_s=stop_grace,
+                 lost_kill_s=lost_kill)
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+@dataclass
+class Child:
+    spec: ServiceSpec
+    popen: subprocess.Popen | None = None
+    log_fh: BinaryIO | None = None
+    state: str = "pending"  # pending starting alive backoff exited failed stopped
+    starts: int = 0
+    failures: int = 0  # consecutive, for the backoff and max_restarts
+    token: bool = False
+    started_at: float = 0.0
+    alive_since: float | None = None
+    lost_since: float | None = None
+    next_start: float = 0.0
+    kill_at: float | None = None  # escalate to SIGKILL at this time
+    kill_reason: str | None = None
+    last_rc: int | None = None
+
+    @property
+    def running(self) -> bool:
+        return self.popen is not None and self.popen.poll() is None
+
+
+class Supervisor:
+    def __init__(self, graph: Graph, log_dir: str | Path) -> None:
+        self.graph = graph
+        self.log_dir = Path(log_dir)
+        self.children = {s.name: Child(s) for s in graph.services}
+        self.events: queue.Queue[tuple[str, bool]] = queue.Queue()
+        self.ready_printed = False
+        self.node: Any = None
+
+    # -- state and logs
+    def _write_state(self) -> None:
+        state = {
+            "graph": str(self.graph.path), "router": self.graph.endpoint, "robot": self.graph.robot,
+            "vars": self.graph.vars, "supervisor_pid": os.getpid(),
+            "services": {n: {"pid": c.popen.pid if c.popen else None, "state": c.state, "starts": c.starts,
+                             "alive": c.token, "last_rc": c.last_rc} for n, c in self.children.items()},
+        }
+        fd, tmp = tempfile.mkstemp(dir=self.log_dir, prefix=".state-")
+        with os.fdopen(fd, "w") as f:
+            json.dump(state, f, indent=1)
+        os.replace(tmp, self.log_dir / "supervisor.state.json")
+
+    def _start(self, c: Child, now: float) -> None:
+        spec = c.spec
+        c.starts += 1
+        if c.log_fh is None:
+            c.log_fh = open(self.log_dir / f"{spec.name}.log", "ab")
+        c.log_fh.write(f"--- supervisor: start #{c.starts} at {time.strftime('%Y-%m-%d %H:%M:%S')}: "
+                       f"{' '.join(spec.command)}\n".encode())
+        c.log_fh.flush()
+        env = dict(os.environ)
+        env.update(PYTHONUNBUFFERED="1", SPLATPILOT_ROBOT=self.graph.robot, SPLATPILOT_PREFIX=self.graph.prefix,
+                   SPLATPILOT_LOG_DIR=str(self.log_dir.resolve()), SPLATPILOT_SERVICE=spec.name)
+        env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        if spec.name != ROUTER:
+            env["SPLATPILOT_ZENOH_CONNECT"] = self.graph.endpoint
+        env.update(spec.env)
+        try:
+            c.popen = subprocess.Popen(spec.command, cwd=ROOT, env=env, stdout=c.log_fh, stderr=subprocess.STDOUT,
+                                       stdin=subprocess.DEVNULL, start_new_session=True)
+        except OSError as e:
+            log.error("supervisor: %s could not start: %s", spec.name, e)
+            c.popen = None
+            self._after_exit(c, now, rc=127)
+            return
+        c.state, c.token, c.started_at = "starting", False, now
+        c.alive_since = c.lost_since = c.kill_at = c.kill_reason = None
+        log.info("supervisor: started %s pid=%d (start #%d)", spec.name, c.popen.pid, c.starts)
+
+    def _kill(self, c: Child, reason: str, now: float) -> None:
+        if c.running and c.kill_at is None:
+            log.warning("supervisor: %s pid=%d %s; terminating", c.spec.name, c.popen.pid, reason)  # type: ignore[union-attr]
+            c.kill_reason = reason
+            c.popen.terminate()  # type: ignore[union-attr]
+            c.kill_at = now + 2.0
+
+    def _after_exit(self, c: Child, now: float, rc: int) -> None:
+        spec = c.spec
+        c.last_rc, c.token = rc, False
+        was_alive_for = now - c.alive_since if c.alive_since is not None else 0.0
+        if c.kill_reason:
+            what = f"killed ({c.kill_reason}) rc={rc}"
+        elif rc == 0:
+            what = "exited rc=0"
+        else:
+            what = f"crashed rc={rc}"
+        log.warning("supervisor: %s %s after %.1f s", spec.name, what, now - c.started_at)
+        failed = rc != 0 or c.kill_reason is not None
+        c.failures = 0 if was_alive_for >= spec.backoff.max_s else c.failures
+        wants = spec.restart == "always" or (spec.restart == "on-failure" and failed)
+        if not wants:
+            c.state = "exited"
+            log.info("supervisor: %s not restarted (policy %s)", spec.name, spec.restart)
+            return
+        c.failures += 1
+        if c.failures > spec.max_restarts:
+            c.state = "failed"
+            log.error("supervisor: %s gave up after %d restarts in a row", spec.name, spec.max_restarts)
+            return
+        delay = spec.backoff.delay(c.failures)
+        c.state, c.next_start = "backoff", now + delay
+        log.info("supervisor: restarting %s in %.2f s (restart %d/%d)", spec.name, delay, c.failures,
+                 spec.max_restarts)
+
+    # -- the loop
+    def _on_alive(self, service: str, alive: bool) -> None:  # Zenoh thread
+        self.events.put((service, alive))
+
+    def _handle_events(self, now: float) -> bool:
+        changed = False
+        while True:
+            try:
+                name, up = self.events.get_nowait()
+            except queue.Empty:
+                return changed
+            c = self.children.get(name)
+            if c is None:
+                continue
+            changed = True
+            c.token = up
+            if up and c.state == "starting" and c.running:
+                c.state, c.alive_since = "alive", now
+                log.info("supervisor: %s alive after %.2f s (pid=%d)", name, now - c.started_at, c.popen.pid)  # type: ignore[union-attr]
+            elif up and c.state == "alive":
+                if c.lost_since is not None:
+                    log.info("supervisor: %s liveliness back after %.2f s", name, now - c.lost_since)
+                c.lost_since = None
+            elif not up and c.state == "alive" and c.running:
+                c.lost_since = now
+                log.warning("supervisor: %s lost its liveliness token (process still running)", name)
+
+    def _tick(self, now: float) -> bool:
+        changed = self._handle_events(now)
+        for c in self.children.values():
+            spec = c.spec
+            if c.popen is not None and c.state in ("starting", "alive"):
+                rc = c.popen.poll()
+                if rc is not None:
+                    self._after_exit(c, now, rc)
+                    changed = True
+                    continue
+                if c.kill_at is not None and now >= c.kill_at:
+                    c.popen.kill()
+                    c.kill_at = now + 3600.0
+                elif c.state == "starting" and now - c.started_at > spec.alive_timeout_s:
+                    self._kill(c, f"not alive after {spec.alive_timeout_s:.1f} s", now)
+                elif c.state == "alive" and c.lost_since is not None and now - c.lost_since > self.graph.lost_kill_s:
+                    self._kill(c, f"liveliness lost for {self.graph.lost_kill_s:.1f} s", now)
+            elif c.state == "backoff" and now >= c.next_start:
+                self._start(c, now)
+                changed = True
+        if not self.ready_printed and all(c.state == "alive" for c in self.children.values()):
+            self.ready_printed = True
+            n = sum(1 for name in self.children if name != ROUTER)
+            print(f"supervisor: all {n} services alive (router {self.graph.endpoint})", flush=True)
+            log.info("supervisor: all %d services alive", n)
+        return changed
+
+    def run(self, stop: threading.Event) -> int:
+        from shared.wire import Keys, ServiceNode, zenoh_config
+
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        now = time.monotonic()
+        keys = Keys(self.graph.robot, self.graph.prefix)
+        router = self.children.get(ROUTER)
+        try:
+            if router is not None:
+                self._start(router, now)
+            self._write_state()
+            cfg = zenoh_config(connect=[self.graph.endpoint], mode="client",
+                               connect_timeout_ms=int(max(self.graph.alive_timeout_s, 1.0) * 1000))
+            self.node = ServiceNode("supervisor", keys, cfg, logger=log)
+            self.node.open()  # waits for the router (retrying) up to the connect timeout
+            self.node.watch_alive(self._on_alive)
+            self.node.announce()
+            for c in self.children.values():
+                if c.state == "pending":
+                    self._start(c, time.monotonic())
+            self._write_state()
+            while not stop.is_set():
+                if self._tick(time.monotonic()):
+                    self._write_state()
+                stop.wait(0.05)  # the loop's tick; events and exits are handled each tick
+        except Exception:
+            log.exception("supervisor: failed")
+            self.shutdown()
+            return 1
+        self.shutdown()
+        return 0
+
+    def shutdown(self) -> None:
+        log.info("supervisor: stopping")
+        services = [c for n, c in self.children.items() if n != ROUTER]
+        self._stop_group(services)
+        if self.node is not None:
+            self.node.close()
+            self.node = None
+        router = self.children.get(ROUTER)
+        if router is not None:
+            self._stop_group([router])
+        for c in self.children.values():
+            if c.log_fh is not None:
+                c.log_fh.close()
+                c.log_fh = None
+        self._write_state()
+        log.info("supervisor: stopped")
+
+    def _stop_group(self, children: list[Child]) -> None:
+        running = [c for c in children if c.running]
+        for c in running:
+            c.popen.send_signal(signal.SIGINT)  # type: ignore[union-attr]
+        for sig, grace in ((signal.SIGTERM, self.graph.stop_grace_s), (signal.SIGKILL, 2.0), (None, 5.0)):
+            deadline = time.monotonic() + grace
+            for c in running:
+                try:
+                    c.popen.wait(max(deadline - time.monotonic(), 0.0))  # type: ignore[union-attr]
+                except subprocess.TimeoutExpired:
+                    pass
+            running = [c for c in running if c.running]
+            if not running or sig is None:
+                break
+            for c in running:
+                log.warning("supervisor: %s did not stop; sending %s", c.spec.name, sig.name)
+                c.popen.send_signal(sig)  # type: ignore[union-attr]
+        for c in children:
+            if c.popen is not None:
+                rc = c.popen.poll()
+                c.last_rc = rc
+                c.state, c.token = "stopped", False
+                log.info("supervisor: %s stopped rc=%s", c.spec.name, rc)
+
+
+# ----------------------------------------------------------------------------- entry point
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    graph: str
+    log_dir: str
+    only: list[str] | None = None
+    overrides: dict[str, str] = field(default_factory=dict)
+
+
+def main(config: SupervisorConfig, stop: threading.Event | None = None) -> int:
+    stop = stop or threading.Event()
+    log_dir = Path(config.log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    fmt = logging.Formatter("%(asctime)s %(levelname)s %(message)s")
+    for handler in (logging.FileHandler(log_dir / "supervisor.log"), logging.StreamHandler(sys.stderr)):
+        handler.setFormatter(fmt)
+        log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    try:
+        graph = load_graph(config.graph, log_dir, config.overrides, config.only)
+    except GraphError as e:
+        log.error("supervisor: %s", e)
+        return 2
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    log.info("supervisor: graph %s, %d services, router %s, vars %s", graph.path, len(graph.services),
+             graph.endpoint, graph.vars)
+    return Supervisor(graph, log_dir).run(stop)
+
+
+def parse_args(argv: list[str] | None = None) -> SupervisorConfig:
+    ap = argparse.ArgumentParser(prog="python -m deploy.supervisor", description="Run the splatpilot process graph.")
+    ap.add_argument("graph", help="graph file, e.g. deploy/graph.toml")
+    ap.add_argument("--log-dir", required=True, help="one log per service is written here")
+    ap.add_argument("--only", default=None, help="comma-separated service names (the router always runs)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a [vars] entry (or robot / prefix); repeatable")
+    a = ap.parse_args(argv)
+    overrides = {}
+    for item in a.sets:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            ap.error(f"--set {item!r}: expected KEY=VALUE")
+        overrides[key.strip()] = value
+    only = [n.strip() for n in a.only.split(",") if n.strip()] if a.only else None
+    return SupervisorConfig(graph=a.graph, log_dir=a.log_dir, only=only, overrides=overrides)
+
+
+if __name__ == "__main__":
+    sys.exit(main(parse_args()))

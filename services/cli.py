@@ -1,0 +1,156 @@
+"""`splatpilot`: one command line for the whole system.
+
+    splatpilot demo [--scene stonehenge] [--in-process]   the main job (see README)
+    splatpilot up [--graph deploy/graph.toml]             start the service graph (supervisor)
+    splatpilot goal X Y Z [--tolerance T]                 send a goal to a running gateway
+    splatpilot status                                     health of a running graph
+    splatpilot scene inspect FILE.ply | scene generate NAME OUT.ply
+
+Exit codes: 0 ok, 1 the run failed (collision, goal not reached), 2 bad usage or input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _progress(label: str, frac: float, extra: str = "") -> None:
+    n = 30
+    k = int(round(max(0.0, min(1.0, frac)) * n))
+    sys.stderr.write(f"\r{label} [{'#' * k}{'.' * (n - k)}] {100 * frac:5.1f}% {extra}   ")
+    sys.stderr.flush()
+
+
+def _git_commit() -> str:
+    import subprocess
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parents[1], timeout=5).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"
+
+
+def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, steps: int = 1500) -> int:
+    """Closed loop of the library alone: double integrator across a scene, AV@R filter,
+    ground-truth contact checked at every step."""
+    from shared.barrier import SafetyBarrier
+    from shared.contact import GroundTruthContact
+    from shared.dynamics import DoubleIntegrator3D
+    from shared.filter import SafetyFilter
+    from shared.nominal import pd_double_integrator
+    from shared.params import Params
+    from shared.scenes import antipodal_pairs, make_scene
+
+    t0 = time.perf_counter()
+    scene = make_scene(scene_name, seed=seed)
+    prm = Params()
+    barrier = SafetyBarrier(scene.map, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
+    contact = GroundTruthContact(scene.map, prm.r_v)
+    print(f"demo: scene {scene_name}: {len(scene.map)} splats, index built in {time.perf_counter() - t0:.1f} s")
+    starts, goals = antipodal_pairs(scene, 1, seed=seed)
+    model = DoubleIntegrator3D()
+    filt = SafetyFilter(model, barrier, prm)
+    x = model.state_from(starts[0])
+    goal = goals[0]
+    dt = 1.0 / prm.control_hz
+    d0 = float(np.linalg.norm(goal - x[:3]))
+    rows, step_ms, min_clear, min_h, statuses = [], [], math.inf, math.inf, {}
+    reached_at = None
+    for k in range(steps):
+        res = filt.step(x, pd_double_integrator(x, goal, prm))
+        step_ms.append(res.step_ms)
+        statuses[res.status] = statuses.get(res.status, 0) + 1
+        x = model.step(x, res.u, dt)
+        clear, _ = contact.clearance(x[:3])
+        min_clear = min(min_clear, clear)
+        min_h = min(min_h, res.h)
+        dist = float(np.linalg.norm(goal - x[:3]))
+        rows.append({"t": (k + 1) * dt, "x": x.tolist(), "u": res.u.tolist(), "h_s": res.h, "clearance": clear})
+        if k % 10 == 0:
+            _progress("demo", 1 - dist / d0, f"h_s={res.h:+.3f} m  clearance={clear:+.3f} m")
+        if dist < 0.2 and np.linalg.norm(x[3:]) < 0.1:
+            reached_at = (k + 1) * dt
+            break
+    _progress("demo", 1 - float(np.linalg.norm(goal - x[:3])) / d0)
+    sys.stderr.write("\n")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = {
+        "mode": "in-process", "scene": scene_name, "n_splats": len(scene.map), "start": starts[0].tolist(),
+        "goal": goal.tolist(), "reached": reached_at is not None, "time_to_goal_s": reached_at,
+        "collisions": int(min_clear < 0), "min_clearance_m": min_clear, "min_h_s": min_h,
+        "step_ms_median": float(np.median(step_ms)), "step_ms_p90": float(np.percentile(step_ms, 90)),
+        "qp_status": statuses, "params": prm.as_dict(), "commit": _git_commit(),
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out_dir / "trajectory.json").write_text(json.dumps(rows))
+    print(f"demo: {'reached the goal in %.1f s' % reached_at if reached_at else 'did NOT reach the goal'}; "
+          f"min clearance {min_clear:.3f} m, min h_s {min_h:.3f} m, "
+          f"filter step median {summary['step_ms_median']:.3f} ms")
+    print(f"demo: summary {out_dir / 'summary.json'}, trajectory {out_dir / 'trajectory.json'}")
+    return 0 if reached_at is not None and min_clear >= 0 else 1
+
+
+def scene_inspect(path: str) -> int:
+    from shared.ply import read_ply
+    m = read_ply(path)
+    lo, hi = m.bounds()
+    sc = m.scales.max(axis=1)
+    op = m.opacities
+    print(f"{path}: {len(m)} splats, SH rest: {0 if m.sh_rest is None else m.sh_rest.shape[1] // 3} coeffs/channel")
+    print(f"bounds min {np.round(lo, 4).tolist()} max {np.round(hi, 4).tolist()} extent {np.round(hi - lo, 4).tolist()}")
+    print("largest scale per splat [m]: " + ", ".join(f"p{q}={np.percentile(sc, q):.4g}" for q in (5, 50, 95, 100)))
+    hist, edges = np.histogram(op, bins=10, range=(0, 1))
+    print("opacity histogram:")
+    for h, e0, e1 in zip(hist, edges[:-1], edges[1:]):
+        print(f"  {e0:.1f}-{e1:.1f} {h:8d} {'#' * int(40 * h / max(hist.max(), 1))}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="splatpilot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    d = sub.add_parser("demo", help="the main job: a goal on a built-in scene, with a recording and a summary")
+    d.add_argument("--scene", default="stonehenge")
+    d.add_argument("--in-process", action="store_true", help="run the library loop without the services")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--seed", type=int, default=0)
+    s = sub.add_parser("scene", help="generate, convert or inspect scenes")
+    s_sub = s.add_subparsers(dest="scene_cmd", required=True)
+    si = s_sub.add_parser("inspect")
+    si.add_argument("path")
+    sg = s_sub.add_parser("generate")
+    sg.add_argument("name")
+    sg.add_argument("out")
+    sg.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    try:
+        if a.cmd == "demo":
+            if a.in_process:
+                return demo_in_process(a.scene, Path(a.out), seed=a.seed)
+            from services.demo import run_demo
+            return run_demo(a.scene, Path(a.out), seed=a.seed)
+        if a.cmd == "scene" and a.scene_cmd == "inspect":
+            return scene_inspect(a.path)
+        if a.cmd == "scene" and a.scene_cmd == "generate":
+            from shared.ply import write_ply
+            from shared.scenes import make_scene
+            m = make_scene(a.name, seed=a.seed).map
+            write_ply(a.out, m)
+            print(f"wrote {a.out}: {len(m)} splats")
+            return 0
+    except (ValueError, FileNotFoundError) as e:
+        print(f"splatpilot: {e}", file=sys.stderr)
+        return 2
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,43 @@
+"""python -m services.gateway --port 8080 --zenoh-connect tcp/127.0.0.1:7447 --robot r0 [--token T]"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from services.gateway.app import GatewayConfig, main
+
+
+def _endpoints(text: str | None) -> list[str] | None:
+    return [e.strip() for e in text.split(",") if e.strip()] if text else None
+
+
+def parse_args(argv: list[str] | None = None) -> GatewayConfig:
+    ap = argparse.ArgumentParser(prog="python -m services.gateway", description=__doc__)
+    ap.add_argument("--host", default="127.0.0.1", help="bind address (default loopback)")
+    ap.add_argument("--port", type=int, default=8080, help="0: any free port")
+    ap.add_argument("--robot", default="r0")
+    ap.add_argument("--prefix", default="splatpilot")
+    ap.add_argument("--zenoh-connect", default=None, help="comma-separated endpoints, e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("--zenoh-listen", default=None)
+    ap.add_argument("--zenoh-mode", default=None, choices=("peer", "client"))
+    ap.add_argument("--zenoh-config", default=None, help="json5 Zenoh config file")
+    ap.add_argument("--token", default=None, help="bearer token (default $SPLATPILOT_TOKEN, else generated)")
+    ap.add_argument("--params-file", default=None, help="persist accepted parameters here (JSON)")
+    ap.add_argument("--request-timeout", type=float, default=1.0, help="Zenoh get timeout, s")
+    ap.add_argument("--sim-state-hz", type=float, default=10.0, help="sim state rate on /telemetry")
+    ap.add_argument("--log-level", default="info")
+    a = ap.parse_args(argv)
+    return GatewayConfig(
+        host=a.host, port=a.port, robot=a.robot, prefix=a.prefix,
+        zenoh_connect=_endpoints(a.zenoh_connect), zenoh_listen=_endpoints(a.zenoh_listen),
+        zenoh_mode=a.zenoh_mode, zenoh_config_file=a.zenoh_config, token=a.token,
+        params_file=a.params_file, request_timeout_s=a.request_timeout, sim_state_ws_hz=a.sim_state_hz,
+        log_level=a.log_level,
+    )
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.exit(main(parse_args()))

@@ -1,0 +1,459 @@
+"""The map store: serves the splat map and its belief variance, versioned and persisted.
+
+    python -m services.map_store --scene tiny --persist /var/lib/splatpilot/map [--connect tcp/127.0.0.1:7447]
+
+State: the loaded map (immutable), the per-splat belief variance `pos_var` and a version
+(an int, 1 for a fresh store). Every accepted update bumps the version by one, is
+persisted, and is announced on `keys.map_version`. Nothing else changes the map.
+
+Queryable `keys.map_query` (kind "map.query"), by "op":
+  summary                      -> {version, n_splats, bounds_min, bounds_max, source, has_pos_var, digest}
+  chunk {k, chunk_size}        -> a chunk body (shared.mapwire), of the current version
+  whole                        -> chunk 0 of a single chunk (maps of <= MAX_CHUNK_SIZE splats only)
+  region {lo[3], hi[3]}        -> {version, n, indices int64[n], <array fields of those splats>}
+                                  (splats with lo <= mean <= hi; at most max_region_splats)
+Queryable `keys.map_update` (kind "map.update"), by "op"; every op carries "base_version",
+which must equal the current version:
+  pos_var {indices int[K], pos_var float[K]}   sets pos_var[indices] (finite, >= 0)
+  pos_var_scale {indices int[K], factor}       multiplies pos_var[indices] by factor in (0, 1]
+  -> {"ok": True, "version": new, "n_splats", "digest"}; on any error {"ok": False, "error"}
+     and nothing changes. Indices must be integers, unique, in range, K >= 1.
+Publishes `keys.map_version` (kind "map.version") {version, n_splats, digest} after each
+update and at `version_hz` (late joiners).
+
+An update op is a pure function (current map, request body) -> new pos_var [N] float32
+registered in UPDATE_OPS; adding one (e.g. perception's "observation") is one function.
+
+Persistence (persist_dir): `state.json` {format, version, n_splats, base_digest, digest,
+source, pos_var_file} is the commit point; the belief variance is in
+`pos_var-<version>.npy`; `updates.jsonl` is an append-only log of accepted updates. Files
+are written to a temporary name, fsynced and renamed into place (os.replace), the array
+before the state that names it, so a crash leaves the old or the new state, never a mix.
+A restart with the same directory serves the same version and pos_var; a directory that
+belongs to another map (base digest differs) is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from shared.mapwire import (
+    MAX_CHUNK_SIZE,
+    MapSource,
+    base_digest,
+    load_map,
+    map_arrays,
+    map_chunk,
+    map_digest,
+)
+from shared.splatmap import SplatMap
+from shared.wire import Keys, ServiceNode, zenoh_config
+
+log = logging.getLogger("splatpilot.map_store")
+
+SERVICE_NAME = "map_store"
+STATE_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class MapStoreConfig:
+    source: MapSource
+    persist_dir: str | None = None  # None: nothing persisted (state lives as long as the process)
+    initial_pos_var: float = 0.0  # uniform initial belief variance [m^2]; 0: none (or the PLY's)
+    max_region_splats: int = 200_000
+    version_hz: float = 1.0
+    robot: str = "r0"
+    prefix: str = "splatpilot"
+    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    zenoh_config_file: str | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.initial_pos_var) and self.initial_pos_var >= 0):
+            raise ValueError(f"initial_pos_var: expected a finite number >= 0, got {self.initial_pos_var}")
+        if not 1 <= self.max_region_splats <= 10_000_000:
+            raise ValueError(f"max_region_splats: expected 1..1e7, got {self.max_region_splats}")
+        if not (math.isfinite(self.version_hz) and self.version_hz > 0):
+            raise ValueError(f"version_hz: expected a positive number, got {self.version_hz}")
+
+
+class Rejected(ValueError):
+    """A request the store refuses; the message goes back as {"ok": False, "error": ...}."""
+
+
+# ---------------------------------------------------------------------------- validation
+
+
+def _int(body: dict, name: str) -> int:
+    v = body.get(name)
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+        raise Rejected(f"{name}: expected an integer, got {type(v).__name__ if name in body else 'nothing'}")
+    return int(v)
+
+
+def _number(body: dict, name: str) -> float:
+    v = body.get(name)
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise Rejected(f"{name}: expected a number, got {type(v).__name__ if name in body else 'nothing'}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise Rejected(f"{name}: expected a finite number, got {v}")
+    return v
+
+
+def _vec3(body: dict, name: str) -> np.ndarray:
+    a = _array(body, name, "iuf", "3 numbers").astype(np.float64)
+    if a.shape != (3,) or not np.isfinite(a).all():
+        raise Rejected(f"{name}: expected 3 finite numbers, got {a.tolist() if a.size < 10 else list(a.shape)}")
+    return a
+
+
+def _array(body: dict, name: str, kinds: str, what: str) -> np.ndarray:
+    """A 1-D array of dtype kind in `kinds` from an ndarray or a list of numbers."""
+    if name not in body:
+        raise Rejected(f"{name}: missing")
+    v = body[name]
+    if isinstance(v, np.ndarray):
+        a = v
+    elif isinstance(v, (list, tuple)):
+        if not all(isinstance(e, (int, float)) and not isinstance(e, bool) for e in v):
+            raise Rejected(f"{name}: expected a list of {what}")
+        a = np.asarray(v) if v else np.zeros(0, dtype=np.int64 if "i" in kinds else np.float64)
+    else:
+        raise Rejected(f"{name}: expected an array of {what}, got {type(v).__name__}")
+    if a.dtype.kind not in kinds:
+        raise Rejected(f"{name}: expected {what}, got dtype {a.dtype}")
+    if a.ndim != 1:
+        raise Rejected(f"{name}: expected a 1-D array, got shape {list(a.shape)}")
+    return a
+
+
+def _indices(body: dict, n: int) -> np.ndarray:
+    idx = _array(body, "indices", "iu", "integers")
+    if idx.size == 0:
+        raise Rejected("indices: empty (nothing to update)")
+    if idx.min() < 0 or idx.max() >= n:
+        bad = idx[(idx < 0) | (idx >= n)][0]
+        raise Rejected(f"indices: {int(bad)} is out of range 0..{n - 1}")
+    idx = idx.astype(np.int64)
+    if np.unique(idx).size != idx.size:
+        raise Rejected("indices: contain duplicates")
+    return idx
+
+
+def _current_pos_var(m: SplatMap) -> np.ndarray:
+    return np.zeros(len(m), dtype=np.float32) if m.pos_var is None else np.array(m.pos_var, dtype=np.float32)
+
+
+def op_pos_var(m: SplatMap, body: dict) -> np.ndarray:
+    """{"indices": int[K], "pos_var": float[K] finite >= 0}: set those splats' variance."""
+    idx = _indices(body, len(m))
+    val = _array(body, "pos_var", "iuf", "numbers")
+    if val.shape != idx.shape:
+        raise Rejected(f"pos_var: expected {idx.size} values (as indices), got {val.size}")
+    val64 = val.astype(np.float64)
+    if not np.isfinite(val64).all():
+        raise Rejected(f"pos_var: non-finite value at position {int(np.argmax(~np.isfinite(val64)))}")
+    if (val64 < 0).any():
+        raise Rejected(f"pos_var: negative value at position {int(np.argmax(val64 < 0))}")
+    if (val64 > np.finfo(np.float32).max).any():
+        raise Rejected("pos_var: value too large for float32")
+    val32 = val64.astype(np.float32)
+    pv = _current_pos_var(m)
+    pv[idx] = val32
+    return pv
+
+
+def op_pos_var_scale(m: SplatMap, body: dict) -> np.ndarray:
+    """{"indices": int[K], "factor": (0, 1]}: multiply those splats' variance."""
+    idx = _indices(body, len(m))
+    factor = _number(body, "factor")
+    if not 0.0 < factor <= 1.0:
+        raise Rejected(f"factor: expected a value in (0, 1], got {factor}")
+    pv = _current_pos_var(m)
+    pv[idx] = (pv[idx].astype(np.float64) * factor).astype(np.float32)
+    return pv
+
+
+UpdateOp = Callable[[SplatMap, dict], np.ndarray]
+UPDATE_OPS: dict[str, UpdateOp] = {"pos_var": op_pos_var, "pos_var_scale": op_pos_var_scale}
+
+
+# ---------------------------------------------------------------------------- persistence
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
+    """Write via `write(file)` to a temp file in the same directory, fsync, os.replace."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+
+
+class Persistence:
+    """state.json + pos_var-<version>.npy + updates.jsonl in one directory."""
+
+    def __init__(self, directory: str | os.PathLike) -> None:
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.state_path = self.dir / "state.json"
+        self.log_path = self.dir / "updates.jsonl"
+
+    def load(self) -> tuple[dict, np.ndarray | None] | None:
+        """(state, pos_var or None) if a state was persisted, else None."""
+        if not self.state_path.exists():
+            return None
+        try:
+            state = json.loads(self.state_path.read_text())
+            if state.get("format") != STATE_FORMAT:
+                raise ValueError(f"format {state.get('format')!r}, expected {STATE_FORMAT}")
+            pos_var = None
+            if state.get("pos_var_file"):
+                pos_var = np.load(self.dir / state["pos_var_file"], allow_pickle=False)
+        except (OSError, ValueError, KeyError) as e:
+            raise RuntimeError(f"persist dir {self.dir}: cannot read the persisted state: {e}") from e
+        return state, pos_var
+
+    def save(self, state: dict, pos_var: np.ndarray | None) -> None:
+        """Persist atomically: the array first, then state.json naming it (the commit)."""
+        version = int(state["version"])
+        name = None
+        if pos_var is not None:
+            name = f"pos_var-{version:010d}.npy"
+            _atomic_write(self.dir / name, lambda f: np.save(f, np.asarray(pos_var, dtype=np.float32),
+                                                             allow_pickle=False))
+        state = {**state, "format": STATE_FORMAT, "pos_var_file": name}
+        _atomic_write(self.state_path, lambda f: f.write(json.dumps(state, indent=1).encode()))
+        for old in self.dir.glob("pos_var-*.npy"):  # earlier versions: no longer referenced
+            if old.name != name:
+                try:
+                    old.unlink()
+                except OSError:
+                    pass
+
+    def append_log(self, entry: dict) -> None:
+        with open(self.log_path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(entry) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+
+# ---------------------------------------------------------------------------- the store
+
+
+class MapStore:
+    """The map state and its request handlers (no transport; thread-safe)."""
+
+    def __init__(self, base_map: SplatMap, source: str, *, persist_dir: str | None = None,
+                 initial_pos_var: float = 0.0, max_region_splats: int = 200_000) -> None:
+        self.source = source
+        self.max_region_splats = int(max_region_splats)
+        self.update_ops: dict[str, UpdateOp] = dict(UPDATE_OPS)
+        self.query_ops: dict[str, Callable[[dict], dict]] = {
+            "summary": self._q_summary, "chunk": self._q_chunk, "whole": self._q_whole, "region": self._q_region,
+        }
+        self._lock = threading.RLock()
+        plain = base_map.with_pos_var(None)
+        self._base_digest = base_digest(plain)
+        n = len(plain)
+        pos_var = base_map.pos_var
+        if initial_pos_var > 0:
+            pos_var = np.full(n, initial_pos_var, dtype=np.float32)
+        self._persist = Persistence(persist_dir) if persist_dir is not None else None
+        version = 1
+        loaded = self._persist.load() if self._persist is not None else None
+        if loaded is not None:
+            state, pv = loaded
+            if state.get("base_digest") != self._base_digest or state.get("n_splats") != n:
+                raise RuntimeError(
+                    f"persist dir {persist_dir} holds the state of another map ({state.get('source')!r}, "
+                    f"{state.get('n_splats')} splats, base digest {str(state.get('base_digest'))[:12]}...), "
+                    f"not of {source!r} ({n} splats, {self._base_digest[:12]}...); use another dir or clear it")
+            if pv is not None and pv.shape != (n,):
+                raise RuntimeError(f"persist dir {persist_dir}: pos_var has shape {list(pv.shape)}, expected [{n}]")
+            version, pos_var = int(state["version"]), pv
+            log.info("map_store: restored version %d from %s", version, persist_dir)
+        self._map = plain.with_pos_var(pos_var)
+        self._version = version
+        self._digest = map_digest(self._map, self._base_digest)
+        if self._persist is not None and loaded is None:
+            self._persist.save(self._state_record(), self._map.pos_var)
+        lo, hi = (self._map.bounds() if n else (np.zeros(3), np.zeros(3)))
+        self._bounds = (lo.tolist(), hi.tolist())
+
+    # -- state
+    def snapshot(self) -> tuple[int, SplatMap, str]:
+        with self._lock:
+            return self._version, self._map, self._digest
+
+    @property
+    def version(self) -> int:
+        return self.snapshot()[0]
+
+    def _state_record(self) -> dict:
+        return {"version": self._version, "n_splats": len(self._map), "base_digest": self._base_digest,
+                "digest": self._digest, "source": self.source, "t": time.time()}
+
+    def version_notice(self) -> dict:
+        version, m, digest = self.snapshot()
+        return {"version": version, "n_splats": len(m), "digest": digest}
+
+    # -- queries
+    def query(self, body: dict) -> dict:
+        op = body.get("op")
+        handler = self.query_ops.get(op) if isinstance(op, str) else None
+        if handler is None:
+            return {"ok": False, "error": f"op: expected one of {sorted(self.query_ops)}, got {op!r}"}
+        try:
+            return handler(body)
+        except Rejected as e:
+            return {"ok": False, "error": str(e)}
+        except ValueError as e:  # from shared.mapwire argument checks
+            return {"ok": False, "error": str(e)}
+
+    def _q_summary(self, body: dict) -> dict:
+        version, m, digest = self.snapshot()
+        return {"version": version, "n_splats": len(m), "bounds_min": self._bounds[0], "bounds_max": self._bounds[1],
+                "source": self.source, "has_pos_var": m.pos_var is not None, "digest": digest,
+                "max_chunk_size": MAX_CHUNK_SIZE, "max_region_splats": self.max_region_splats}
+
+    def _q_chunk(self, body: dict) -> dict:
+        version, m, _ = self.snapshot()
+        return map_chunk(m, version, body.get("k"), body.get("chunk_size", 50_000))
+
+    def _q_whole(self, body: dict) -> dict:
+        version, m, _ = self.snapshot()
+        if len(m) > MAX_CHUNK_SIZE:
+            raise Rejected(f"whole: the map has {len(m)} splats (> {MAX_CHUNK_SIZE}); fetch it by chunks "
+                           f"(op chunk, or shared.mapwire.fetch_map)")
+        return map_chunk(m, version, 0, max(1, len(m)))
+
+    def _q_region(self, body: dict) -> dict:
+        lo, hi = _vec3(body, "lo"), _vec3(body, "hi")
+        if (lo > hi).any():
+            raise Rejected(f"region: lo {lo.tolist()} must be <= hi {hi.tolist()}")
+        version, m, _ = self.snapshot()
+        means = m.means
+        inside = np.all((means >= lo.astype(np.float32)) & (means <= hi.astype(np.float32)), axis=1)
+        idx = np.flatnonzero(inside).astype(np.int64)
+        if idx.size > self.max_region_splats:
+            raise Rejected(f"region: {idx.size} splats in the box, more than {self.max_region_splats}; "
+                           f"use a smaller box or fetch the map by chunks (op chunk)")
+        return {"version": version, "n": int(idx.size), "indices": idx, **map_arrays(m, idx)}
+
+    # -- updates
+    def update(self, body: dict) -> tuple[dict, dict | None]:
+        """Apply one update request: (reply, version notice to publish or None)."""
+        with self._lock:
+            try:
+                op = body.get("op")
+                fn = self.update_ops.get(op) if isinstance(op, str) else None
+                if fn is None:
+                    raise Rejected(f"op: expected one of {sorted(self.update_ops)}, got {op!r}")
+                base = _int(body, "base_version")
+                if base != self._version:
+                    raise Rejected(f"unknown/stale version: base_version {base}, current version {self._version}")
+                pos_var = fn(self._map, body)
+                if not (isinstance(pos_var, np.ndarray) and pos_var.shape == (len(self._map),)):
+                    raise RuntimeError(f"update op {op!r} returned no pos_var of shape [{len(self._map)}]")
+                new_map = self._map.with_pos_var(pos_var)  # validates finite, >= 0
+            except Rejected as e:
+                log.info("map_store: rejected update: %s", e)
+                return {"ok": False, "error": str(e)}, None
+            new_version = self._version + 1
+            new_digest = map_digest(new_map, self._base_digest)
+            if self._persist is not None:
+                record = {**self._state_record(), "version": new_version, "digest": new_digest, "t": time.time()}
+                try:
+                    self._persist.save(record, new_map.pos_var)
+                except OSError as e:
+                    log.error("map_store: cannot persist version %d: %s", new_version, e)
+                    return {"ok": False, "error": f"cannot persist the update: {e}"}, None
+            self._map, self._version, self._digest = new_map, new_version, new_digest
+            if self._persist is not None:
+                n_idx = int(np.size(body.get("indices"))) if "indices" in body else None
+                try:
+                    self._persist.append_log({"version": new_version, "op": op, "base_version": base,
+                                              "n_indices": n_idx, "digest": new_digest, "t": time.time()})
+                except OSError as e:  # the state is committed; the log is for people
+                    log.warning("map_store: cannot append to the update log: %s", e)
+            notice = {"version": new_version, "n_splats": len(new_map), "digest": new_digest}
+            return {"ok": True, **notice}, notice
+
+
+# ---------------------------------------------------------------------------- process
+
+
+def main(config: MapStoreConfig, stop: threading.Event | None = None) -> int:
+    """Run the map store until `stop` is set (or SIGINT/SIGTERM when run as the main thread)."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    t0 = time.perf_counter()
+    source = config.source.describe()
+    store = MapStore(load_map(config.source), source, persist_dir=config.persist_dir,
+                     initial_pos_var=config.initial_pos_var, max_region_splats=config.max_region_splats)
+    version, m, digest = store.snapshot()
+    log.info("map_store: %s, %d splats, version %d, loaded in %.2f s", source, len(m), version,
+             time.perf_counter() - t0)
+    keys = Keys(config.robot, config.prefix)
+    cfg = zenoh_config(connect=config.connect or None, config_file=config.zenoh_config_file)
+    with ServiceNode(SERVICE_NAME, keys, cfg) as node:
+        publish_lock = threading.Lock()  # notices go out in version order
+
+        def publish_notice(notice: dict | None = None) -> None:
+            with publish_lock:
+                node.publish(keys.map_version, "map.version", notice or store.version_notice())
+
+        def on_update(body: dict) -> dict:
+            with publish_lock:  # taken before the store's lock: the notice of v+1 follows v's
+                reply, notice = store.update(body)
+                if notice is not None:
+                    node.publish(keys.map_version, "map.version", notice)
+            return reply
+
+        node.queryable(keys.map_query, store.query, kind="map.query")
+        node.queryable(keys.map_update, on_update, kind="map.update")
+        publish_notice()
+        node.announce()
+        print(f"map_store: ready version={version} n_splats={len(m)} digest={digest[:12]}", flush=True)
+        period = 1.0 / config.version_hz
+        while not stop.wait(period):
+            publish_notice()
+    log.info("map_store: closed")
+    return 0

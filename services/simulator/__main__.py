@@ -1,0 +1,62 @@
+"""python -m services.simulator [options]
+
+    --model double_integrator | unicycle   --height 0.5 (unicycle sensing height)
+    --position=x,y,z --heading RAD | --x0=x1,...,xn      initial state (use '=' before negative numbers)
+    --rate-hz 50 (dt = 1/rate)  --no-realtime (run as fast as possible)  --max-ticks N
+    --scene NAME | --ply PATH (+ --scene-seed --scale --rotation --translation --min-opacity,
+                                 as the map store) ground truth for contact; none: no checks
+    --r-v 0.15 (robot ball radius) --k-sigma 1.0 --command-max-age 0.2 --a-max 2.0 --u-max-accel 2.0
+    --robot r0 --prefix splatpilot --connect tcp/127.0.0.1:7447 [--zenoh-config FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from services.map_store.__main__ import _floats, add_map_source_args, map_source_from_args
+from services.simulator.service import SimulatorConfig, main
+from shared.params import Params
+
+_P = Params()
+
+
+def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
+    ap = argparse.ArgumentParser(prog="python -m services.simulator", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", default="double_integrator", choices=["double_integrator", "unicycle"])
+    ap.add_argument("--height", type=float, default=0.5)
+    ap.add_argument("--position", type=_floats, default=(0.0, 0.0, 0.5))
+    ap.add_argument("--heading", type=float, default=0.0)
+    ap.add_argument("--x0", type=_floats, default=None)
+    ap.add_argument("--rate-hz", type=float, default=_P.control_hz)
+    ap.add_argument("--no-realtime", action="store_true")
+    ap.add_argument("--max-ticks", type=int, default=None)
+    add_map_source_args(ap, required=False)  # ground truth is optional here
+    ap.add_argument("--r-v", type=float, default=_P.r_v)
+    ap.add_argument("--k-sigma", type=float, default=1.0)
+    ap.add_argument("--command-max-age", type=float, default=_P.command_max_age_s)
+    ap.add_argument("--a-max", type=float, default=_P.a_max)
+    ap.add_argument("--u-max-accel", type=float, default=_P.u_max_accel)
+    ap.add_argument("--robot", default="r0")
+    ap.add_argument("--prefix", default="splatpilot")
+    ap.add_argument("--connect", default="tcp/127.0.0.1:7447", help="comma-separated Zenoh endpoints")
+    ap.add_argument("--zenoh-config", default=None)
+    a = ap.parse_args(argv)
+    try:
+        source = map_source_from_args(a) if (a.scene or a.ply) else None
+        return SimulatorConfig(
+            model=a.model, height=a.height, position=a.position, heading=a.heading, x0=a.x0,
+            rate_hz=a.rate_hz, map=source, r_v=a.r_v, k_sigma=a.k_sigma, command_max_age_s=a.command_max_age,
+            a_max=a.a_max, u_max_accel=a.u_max_accel, realtime=not a.no_realtime, max_ticks=a.max_ticks,
+            robot=a.robot, prefix=a.prefix, connect=[e.strip() for e in a.connect.split(",") if e.strip()],
+            zenoh_config_file=a.zenoh_config,
+        )
+    except ValueError as e:
+        ap.error(str(e))
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.exit(main(parse_args()))

@@ -1,0 +1,317 @@
+"""The simulator: integrates the robot model at a fixed rate and checks ground-truth contact.
+
+    python -m services.simulator --scene tiny --model double_integrator --position 0,0,0.6
+
+Each tick (period dt = 1 / rate_hz, deadlines on time.perf_counter so the rate does not
+drift) it
+  1. publishes `keys.sim_state` (kind "sim.state"), the state x_k with stamp = seq = k:
+       {stamp, seq, t, t_wall, x f8[n], model, position [3], heading [3] | None, paused,
+        collided, u f8[m] (the input that led to this state), cmd_stamp (stamp of the
+        command applied, or None), braking (no fresh command: brake input used)}
+  2. waits for the next deadline (commands answering x_k arrive meanwhile),
+  3. applies the latest command from `keys.ctrl_cmd` (kind "ctrl.cmd" {stamp, u, status})
+     for one dt with model.step; a command older than command_max_age_s (wall clock since
+     it was received), or none at all, means brake: the double integrator decelerates at
+     a_max against its velocity (model.brake; the last step is shortened to exactly zero
+     velocity instead of overshooting), the unicycle stops,
+  4. computes the clearance of the robot ball (radius r_v) to the 1-sigma splat
+     ellipsoids (shared.contact.GroundTruthContact); on entering contact it publishes
+     `keys.sim_collision` (kind "sim.collision") {stamp, t, position, clearance, splat}
+     and sets `collided` (sticky until reset).
+While paused, states keep coming (seq increases, paused=True) but nothing moves and t stops.
+
+Queryable `keys.sim_control` (kind "sim.control"), by "op":
+  reset {x?: f8[n] | position?: [3], heading?: rad}  back to x (default: the initial state);
+        t = 0, collided cleared, pending command dropped (seq keeps increasing)
+  pause | resume | status
+  -> {"ok": True, <status>}: seq, t, x, position, heading, model, paused, collided, ticks,
+     missed_ticks (deadline overruns), collisions, commands, bad_commands, stale_ticks,
+     clearance, rate_hz.
+A ctrl.cmd whose u is not m finite numbers is dropped and counted (bad_commands).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.contact import DEFAULT_K_SIGMA, GroundTruthContact
+from shared.dynamics import MODELS, DoubleIntegrator3D, make_model
+from shared.mapwire import MapSource, load_map
+from shared.params import Params
+from shared.splatmap import SplatMap
+from shared.wire import Keys, ServiceNode, zenoh_config
+
+log = logging.getLogger("splatpilot.simulator")
+
+SERVICE_NAME = "simulator"
+_P = Params()
+
+
+@dataclass(frozen=True)
+class SimulatorConfig:
+    model: str = "double_integrator"
+    height: float = 0.5  # unicycle sensing height [m]
+    position: tuple[float, float, float] = (0.0, 0.0, 0.5)
+    heading: float = 0.0  # unicycle heading [rad]
+    x0: tuple[float, ...] | None = None  # full initial state (overrides position/heading)
+    rate_hz: float = _P.control_hz
+    map: MapSource | None = None  # ground truth; None: no contact checks
+    r_v: float = _P.r_v  # robot ball radius for contact [m]
+    k_sigma: float = DEFAULT_K_SIGMA
+    command_max_age_s: float = _P.command_max_age_s
+    a_max: float = _P.a_max  # braking deceleration [m/s^2]
+    u_max_accel: float = _P.u_max_accel
+    realtime: bool = True
+    max_ticks: int | None = None  # stop after this many ticks (None: run until stopped)
+    robot: str = "r0"
+    prefix: str = "splatpilot"
+    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    zenoh_config_file: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"model: expected one of {sorted(MODELS)}, got {self.model!r}")
+        if not (math.isfinite(self.rate_hz) and 0 < self.rate_hz <= 10_000):
+            raise ValueError(f"rate_hz: expected a number in (0, 10000], got {self.rate_hz}")
+        if not (math.isfinite(self.r_v) and self.r_v >= 0):
+            raise ValueError(f"r_v: expected a number >= 0, got {self.r_v}")
+        if not (math.isfinite(self.command_max_age_s) and self.command_max_age_s > 0):
+            raise ValueError(f"command_max_age_s: expected a positive number, got {self.command_max_age_s}")
+        if len(self.position) != 3 or not all(math.isfinite(v) for v in self.position):
+            raise ValueError(f"position: expected 3 finite numbers, got {list(self.position)}")
+        if self.max_ticks is not None and self.max_ticks < 0:
+            raise ValueError(f"max_ticks: expected >= 0, got {self.max_ticks}")
+        self.params()  # validates a_max, u_max_accel
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def params(self) -> Params:
+        return Params(a_max=self.a_max, u_max_accel=self.u_max_accel, r_v=self.r_v,
+                      command_max_age_s=self.command_max_age_s)
+
+    def make_model(self):
+        return make_model(self.model, height=self.height) if self.model == "unicycle" else make_model(self.model)
+
+
+def _vector(value, n: int, name: str) -> np.ndarray:
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "iuf":
+            raise ValueError(f"{name}: expected numbers, got dtype {value.dtype}")
+        a = value.astype(np.float64)
+    elif isinstance(value, (list, tuple)) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                  for v in value):
+        a = np.asarray(value, dtype=np.float64)
+    else:
+        raise ValueError(f"{name}: expected {n} numbers, got {type(value).__name__}")
+    if a.shape != (n,):
+        raise ValueError(f"{name}: expected {n} numbers, got shape {list(a.shape)}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name}: expected finite numbers")
+    return a
+
+
+class Simulation:
+    """The simulated robot (no transport; thread-safe). `tick()` advances one dt."""
+
+    def __init__(self, config: SimulatorConfig, ground_truth: SplatMap | None) -> None:
+        self.config = config
+        self.model = config.make_model()
+        self.params = config.params()
+        self.dt = config.dt
+        self.contact = GroundTruthContact(ground_truth, config.r_v, config.k_sigma) \
+            if ground_truth is not None and len(ground_truth) else None
+        self.x_init = (_vector(list(config.x0), self.model.n, "x0") if config.x0 is not None
+                       else self.model.state_from(np.asarray(config.position, dtype=np.float64), config.heading))
+        self._lock = threading.Lock()
+        self.x = self.x_init.copy()
+        self.t = 0.0
+        self.seq = 0
+        self.paused = False
+        self.collided = False
+        self.in_contact = False
+        self.clearance: float | None = None
+        self.u = np.zeros(self.model.m)
+        self.cmd_stamp: int | None = None
+        self.braking = True
+        self.ticks = 0
+        self.missed_ticks = 0
+        self.collisions = 0
+        self.commands = 0
+        self.bad_commands = 0
+        self.stale_ticks = 0
+        self._cmd: tuple[np.ndarray, float, object, str] | None = None  # u, received (perf), stamp, status
+        self._update_clearance()
+
+    # -- inputs
+    def set_command(self, body: dict, now: float | None = None) -> bool:
+        """Take a ctrl.cmd body as the latest command; False (counted) if it is malformed."""
+        try:
+            u = _vector(body.get("u"), self.model.m, "u")
+        except ValueError as e:
+            with self._lock:
+                self.bad_commands += 1
+                n = self.bad_commands
+            if n <= 3 or n % 100 == 0:
+                log.warning("simulator: dropped command (%d so far): %s", n, e)
+            return False
+        received = time.perf_counter() if now is None else now
+        with self._lock:
+            self._cmd = (u, received, body.get("stamp"), str(body.get("status", "")))
+            self.commands += 1
+        return True
+
+    # -- stepping
+    def _brake_input(self) -> tuple[np.ndarray, bool]:
+        """(brake input, whether it stops the robot within this step)."""
+        u = np.asarray(self.model.brake(self.x, self.params), dtype=np.float64)
+        if isinstance(self.model, DoubleIntegrator3D):  # do not overshoot through zero velocity
+            v = self.x[3:6]
+            if np.linalg.norm(u) * self.dt >= np.linalg.norm(v):
+                return -v / self.dt, True
+        return u, False
+
+    def _update_clearance(self) -> tuple[float, int] | None:
+        if self.contact is None:
+            return None
+        c, i = self.contact.clearance(self.model.position(self.x))
+        self.clearance = c
+        return c, i
+
+    def tick(self, now: float | None = None) -> dict | None:
+        """Advance one dt with the latest fresh command (or brake); return a sim.collision
+        body if the robot just came into contact, else None."""
+        now = time.perf_counter() if now is None else now
+        with self._lock:
+            self.ticks += 1
+            self.seq += 1
+            if self.paused:
+                return None
+            cmd = self._cmd
+            if cmd is not None and now - cmd[1] <= self.config.command_max_age_s:
+                u, self.cmd_stamp, self.braking = cmd[0], cmd[2], False
+            else:
+                (u, stops), self.cmd_stamp, self.braking = self._brake_input(), None, True
+                self.stale_ticks += 1
+            x = np.asarray(self.model.step(self.x, u, self.dt), dtype=np.float64)
+            if self.braking and stops:
+                x[3:6] = 0.0  # exactly at rest (v - (v / dt) dt is not always 0 in floating point)
+            self.x = x
+            self.u = u
+            self.t += self.dt
+            hit = self._update_clearance()
+            if hit is None:
+                return None
+            clearance, splat = hit
+            touching = clearance < 0.0
+            entered = touching and not self.in_contact
+            self.in_contact = touching
+            if not entered:
+                return None
+            self.collided = True
+            self.collisions += 1
+            return {"stamp": self.seq, "t": self.t, "position": self.model.position(self.x).tolist(),
+                    "clearance": clearance, "splat": splat}
+
+    def state_body(self) -> dict:
+        with self._lock:
+            heading = self.model.heading(self.x)
+            return {"stamp": self.seq, "seq": self.seq, "t": self.t, "t_wall": time.time(), "x": self.x.copy(),
+                    "model": self.model.name, "position": self.model.position(self.x).tolist(),
+                    "heading": None if heading is None else heading.tolist(), "paused": self.paused,
+                    "collided": self.collided, "u": np.array(self.u, dtype=np.float64),
+                    "cmd_stamp": self.cmd_stamp, "braking": self.braking}
+
+    # -- control
+    def status(self) -> dict:
+        with self._lock:
+            heading = self.model.heading(self.x)
+            return {"seq": self.seq, "t": self.t, "x": self.x.copy(), "model": self.model.name,
+                    "position": self.model.position(self.x).tolist(),
+                    "heading": None if heading is None else heading.tolist(),
+                    "paused": self.paused, "collided": self.collided, "ticks": self.ticks,
+                    "missed_ticks": self.missed_ticks, "collisions": self.collisions, "commands": self.commands,
+                    "bad_commands": self.bad_commands, "stale_ticks": self.stale_ticks,
+                    "clearance": self.clearance, "rate_hz": self.config.rate_hz}
+
+    def control(self, body: dict) -> dict:
+        op = body.get("op")
+        if op == "status":
+            return self.status()
+        if op == "pause" or op == "resume":
+            with self._lock:
+                self.paused = op == "pause"
+            return self.status()
+        if op == "reset":
+            try:
+                if body.get("x") is not None:
+                    x = _vector(body["x"], self.model.n, "x")
+                elif body.get("position") is not None:
+                    pos = _vector(body["position"], 3, "position")
+                    heading = body.get("heading", 0.0)
+                    if isinstance(heading, bool) or not isinstance(heading, (int, float)) or not math.isfinite(heading):
+                        raise ValueError(f"heading: expected a finite number, got {heading!r}")
+                    x = np.asarray(self.model.state_from(pos, float(heading)), dtype=np.float64)
+                else:
+                    x = self.x_init.copy()
+            except ValueError as e:
+                return {"ok": False, "error": str(e)}
+            with self._lock:
+                self.x, self.t, self.collided, self.in_contact = x, 0.0, False, False
+                self._cmd, self.cmd_stamp, self.u = None, None, np.zeros(self.model.m)
+                self._update_clearance()  # a reset into contact is reported by the next tick
+            return self.status()
+        return {"ok": False, "error": f"op: expected one of ['pause', 'reset', 'resume', 'status'], got {op!r}"}
+
+
+def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
+    """Run the simulator until `stop` is set (or SIGINT/SIGTERM when run as the main thread)."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    ground_truth = load_map(config.map) if config.map is not None else None
+    if ground_truth is None:
+        log.warning("simulator: no ground-truth map: contact is not checked")
+    sim = Simulation(config, ground_truth)
+    keys = Keys(config.robot, config.prefix)
+    cfg = zenoh_config(connect=config.connect or None, config_file=config.zenoh_config_file)
+    with ServiceNode(SERVICE_NAME, keys, cfg) as node:
+        node.subscribe(keys.ctrl_cmd, "ctrl.cmd", sim.set_command)
+        node.queryable(keys.sim_control, sim.control, kind="sim.control")
+        node.announce()
+        print(f"simulator: ready model={config.model} rate_hz={config.rate_hz:g} "
+              f"splats={0 if ground_truth is None else len(ground_truth)}", flush=True)
+        dt = config.dt
+        deadline = time.perf_counter()
+        while not stop.is_set():
+            node.publish(keys.sim_state, "sim.state", sim.state_body())
+            if config.max_ticks is not None and sim.ticks >= config.max_ticks:
+                break
+            if config.realtime:
+                deadline += dt
+                now = time.perf_counter()
+                if now > deadline:  # the loop overran: count the missed periods, re-anchor (no burst)
+                    missed = 1 + int((now - deadline) / dt)
+                    with sim._lock:
+                        sim.missed_ticks += missed
+                    deadline = now
+                elif stop.wait(deadline - now):
+                    break
+            collision = sim.tick()
+            if collision is not None:
+                log.warning("simulator: contact at %s (clearance %.4f m, splat %d)", collision["position"],
+                            collision["clearance"], collision["splat"])
+                node.publish(keys.sim_collision, "sim.collision", collision)
+        status = sim.status()
+    log.info("simulator: closed after %d ticks (%d missed, %d collisions)", status["ticks"],
+             status["missed_ticks"], status["collisions"])
+    return 0

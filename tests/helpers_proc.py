@@ -1,0 +1,115 @@
+"""Shared test helpers for tests that start real processes.
+
+- `free_port()`: a free TCP port on 127.0.0.1.
+- `wait_until(predicate, timeout, what)`: poll a condition until it holds or the
+  deadline passes (then fail with `what`); never a bare sleep to wait for a peer.
+- `Proc` / `start_process(...)`: a subprocess with its stdout+stderr in a log file,
+  stopped with SIGINT (then SIGKILL) when the context ends; `wait_for_log` waits for
+  a line to appear.
+- `router(tmp_path)`: a real `python -m services.router` on a free loopback port.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterator, TypeVar
+
+ROOT = Path(__file__).resolve().parents[1]
+T = TypeVar("T")
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate: Callable[[], T], timeout: float = 10.0, what: str = "condition", interval: float = 0.01) -> T:
+    """Return the first truthy value of `predicate()`; fail after `timeout` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.1f} s waiting for {what}")
+        time.sleep(interval)  # polling interval of a condition with a deadline
+
+
+def child_env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SPLATPILOT_")}
+    env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.update(extra)
+    return env
+
+
+class Proc:
+    """A child process whose output goes to `log_path`."""
+
+    def __init__(self, args: list[str], log_path: Path, env: dict[str, str] | None = None) -> None:
+        self.args = args
+        self.log_path = Path(log_path)
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = open(self.log_path, "wb")
+        self.popen = subprocess.Popen(
+            args, cwd=ROOT, env=env if env is not None else child_env(),
+            stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        )
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def wait_for_log(self, text: str, timeout: float = 15.0) -> str:
+        def seen() -> str | None:
+            if self.popen.poll() is not None and text not in self.log():
+                raise AssertionError(f"{self.args} exited rc={self.popen.returncode} before {text!r}:\n{self.log()}")
+            return self.log() if text in self.log() else None
+
+        return wait_until(seen, timeout, f"{text!r} in {self.log_path.name}")
+
+    def stop(self, sig: int = signal.SIGINT, grace: float = 10.0) -> int:
+        if self.popen.poll() is None:
+            self.popen.send_signal(sig)
+            try:
+                self.popen.wait(grace)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(5)
+        self._log.close()
+        return self.popen.returncode
+
+    def __enter__(self) -> "Proc":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def start_process(args: list[str], log_path: Path, env: dict[str, str] | None = None) -> Proc:
+    return Proc(args, log_path, env)
+
+
+def python_module(module: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", module, *args]
+
+
+@contextlib.contextmanager
+def router(log_dir: Path, robot: str = "r0") -> Iterator[str]:
+    """A real Zenoh router process on a free loopback port; yields its endpoint."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with start_process(python_module("services.router", "--listen", endpoint, "--robot", robot),
+                       Path(log_dir) / "router.log") as proc:
+        proc.wait_for_log("router: listening")
+        yield endpoint
