@@ -13,9 +13,11 @@ Perception (any model with a heading eta, eta' = c + C u):
 alpha_s(h) = sqrt(2 a_max h) is the braking-distance class-K function; its slope is
 infinite at h = 0 and it is undefined for h < 0. We use the shifted form
     alpha_s(h) = sqrt(2 a (h + h0)) - sqrt(2 a h0)   for h >= 0,
-    alpha_s(h) = alpha_s'(0) h                        for h < 0,
-which is C^1, strictly increasing, alpha_s(0) = 0, with slope bounded by sqrt(a / (2 h0)),
-and tends to sqrt(2 a h) as h0 -> 0.
+    alpha_s(h) = NEG_SLOPE h  (1/s)                   for h < 0,
+which is strictly increasing and Lipschitz, alpha_s(0) = 0, with slope bounded by
+sqrt(a / (2 h0)), and tends to sqrt(2 a h) as h0 -> 0. On h < 0 a steep slope (say the
+C^1 choice alpha'(0), ~22/s) asks for accelerations the box cannot give, and the robot
+could not recover from a small violation; 1/s recovers gently.
 """
 
 from __future__ import annotations
@@ -29,16 +31,19 @@ from shared.barrier import BarrierValue
 from shared.params import Params
 
 
+NEG_SLOPE = 1.0  # [1/s] alpha_s on h < 0: a gentle recovery rate the input box can meet
+
+
 def alpha_s(h: float, a_max: float, h0: float) -> float:
     if h >= 0.0:
         return math.sqrt(2.0 * a_max * (h + h0)) - math.sqrt(2.0 * a_max * h0)
-    return math.sqrt(a_max / (2.0 * h0)) * h
+    return NEG_SLOPE * h
 
 
 def alpha_s_prime(h: float, a_max: float, h0: float) -> float:
     if h >= 0.0:
         return math.sqrt(2.0 * a_max) / (2.0 * math.sqrt(h + h0))
-    return math.sqrt(a_max / (2.0 * h0))
+    return NEG_SLOPE
 
 
 @dataclass(frozen=True)

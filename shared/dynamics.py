@@ -60,14 +60,16 @@ class DoubleIntegrator3D:
         a = params.u_max_accel
         return -a * np.ones(3), a * np.ones(3)
 
+    BRAKE_TAU = 0.1  # [s] below a_max * tau the brake is linear in v, so it stops without chatter
+
     def brake(self, x: np.ndarray, params: Params) -> np.ndarray:
-        """Decelerate at a_max against the velocity, within the box."""
+        """Decelerate at a_max against the velocity (linear near rest), within the box."""
         v = x[3:6]
         speed = float(np.linalg.norm(v))
         lo, hi = self.u_bounds(params)
-        if speed < 1e-9:
+        if speed < 1e-12:
             return np.zeros(3)
-        return np.clip(-params.a_max * v / speed, lo, hi)
+        return np.clip(-v * min(params.a_max / speed, 1.0 / self.BRAKE_TAU), lo, hi)
 
     def state_from(self, position: np.ndarray, heading: float = 0.0) -> np.ndarray:
         return np.concatenate([np.asarray(position, dtype=np.float64), np.zeros(3)])

@@ -35,8 +35,13 @@ def filter_input(model, qp: ConflictAwareQP, x: np.ndarray, u_ref: np.ndarray, r
     if directions is not None and params.perception != "off" and model.heading(x) is not None:
         row_pi, row_eta = perception_rows(model, x, directions, params)
     lo, hi = model.u_bounds(params)
+    # fail-safe when the safety row is unattainable: brake while moving; at rest, braking
+    # does nothing, so push along grad h instead (the box input maximising A_s u)
+    brake = model.brake(x, params)
+    if not np.any(np.abs(brake) > 1e-9):
+        brake = None
     res = qp.solve(u_ref, row_s, lo, hi, row_pi, row_eta, w_pi=params.w_pi, w_eta=params.w_eta,
-                   q=params.q, hard_perception=params.perception == "hard", brake=model.brake(x, params))
+                   q=params.q, hard_perception=params.perception == "hard", brake=brake)
     return res, row_pi, row_eta
 
 

@@ -44,6 +44,8 @@ import zenoh
 __all__ = [
     "SCHEMA_VERSION",
     "KINDS",
+    "GOAL_STATUSES",
+    "iter_arrays",
     "ERROR_KIND",
     "REPLY_KIND",
     "WireError",

@@ -3,6 +3,7 @@ process behind a real router (summary, fetch, region, updates, rejections, resta
 
 from __future__ import annotations
 
+import logging
 import signal
 import threading
 import time
@@ -27,7 +28,7 @@ from shared.ply import read_ply, write_ply
 from shared.scenes import make_scene
 from shared.splatmap import SplatMap
 from shared.wire import ERROR_KIND, Keys, ServiceNode, decode, encode, zenoh_config
-from tests.helpers_proc import free_port, python_module, start_process, wait_until
+from tests.helpers_proc import python_module, router, start_process, wait_until
 
 KEYS = Keys("r0")
 
@@ -168,8 +169,6 @@ def _update(node: ServiceNode, body: dict) -> dict:
 
 @pytest.fixture(scope="module")
 def router_endpoint(tmp_path_factory):
-    from tests.helpers_proc import router
-
     with router(tmp_path_factory.mktemp("router")) as endpoint:
         yield endpoint
 
@@ -312,6 +311,43 @@ def test_rejected_updates_change_nothing(store) -> None:
     _, m_after = fetch_map(node, KEYS)
     assert m_after.equals(m_before)
     assert proc.popen.poll() is None
+
+
+def test_fetch_starts_over_when_the_map_changes_mid_fetch(store) -> None:
+    """Updates race a fetch of 18 small chunks: fetch_map notices the version change, starts
+    over, and returns a consistent map (pos_var[0] holds the version that wrote it)."""
+    node, _ = store
+    retried = threading.Event()
+
+    class OnRetry(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            if "starting over" in record.getMessage():
+                retried.set()
+
+    handler = OnRetry(logging.INFO)
+    mw_log = logging.getLogger("splatpilot.mapwire")
+    old_level = mw_log.level
+    mw_log.setLevel(logging.INFO)
+    mw_log.addHandler(handler)
+    stop = threading.Event()
+
+    def updater() -> None:
+        while not stop.is_set() and not retried.is_set():
+            v = _summary(node)["version"]
+            _update(node, {"op": "pos_var", "base_version": v, "indices": [0], "pos_var": [float(v + 1)]})
+
+    thread = threading.Thread(target=updater)
+    try:
+        thread.start()
+        version, m = fetch_map(node, KEYS, chunk_size=100, tries=50)
+    finally:
+        stop.set()
+        thread.join(10)
+        mw_log.removeHandler(handler)
+        mw_log.setLevel(old_level)
+    assert retried.is_set()
+    assert m.pos_var[0] == np.float32(version)  # (fetch_map also checked the digest of that version)
+    assert m.with_pos_var(None).equals(make_scene("tiny").map)
 
 
 def test_malformed_payloads_get_error_replies_and_the_service_lives(store) -> None:

@@ -12,7 +12,6 @@ import pytest
 
 from services.simulator.service import Simulation, SimulatorConfig
 from shared.dynamics import DoubleIntegrator3D
-from shared.mapwire import MapSource
 from shared.scenes import make_scene
 from shared.wire import Keys, ServiceNode, zenoh_config
 from tests.helpers_proc import python_module, router, start_process, wait_until
@@ -43,10 +42,11 @@ def test_unicycle_follows_commands_and_stops_when_stale() -> None:
     assert not sim.set_command({"stamp": 1, "u": [float("nan"), 0.0]}) and sim.status()["bad_commands"] == 3
 
 
-def test_double_integrator_brakes_to_exact_rest() -> None:
-    cfg = SimulatorConfig(x0=(0, 0, 1, 0.5, -0.3, 0.1), a_max=2.0, rate_hz=50)
+@pytest.mark.parametrize("v0", [(0.5, -0.3, 0.1), (0.6, 0.0, 0.0), (0.04, 0.0, 0.0), (1e-12, 0.0, 0.0)])
+def test_double_integrator_brakes_to_exact_rest(v0) -> None:
+    cfg = SimulatorConfig(x0=(0, 0, 1, *v0), a_max=2.0, rate_hz=50)
     sim = Simulation(cfg, None)
-    speed = np.linalg.norm([0.5, -0.3, 0.1])
+    speed = np.linalg.norm(v0)
     n = int(np.ceil(speed / (2.0 * DT)))
     for k in range(n + 3):
         sim.tick()

@@ -35,7 +35,7 @@ import tempfile
 import threading
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -51,7 +51,6 @@ from shared.wire import GOAL_STATUSES, Keys, ServiceNode, zenoh_config
 log = logging.getLogger("splatpilot.gateway")
 
 STRICT = ConfigDict(allow_inf_nan=False, strict=True, extra="forbid")
-SIM_OPS = ("reset", "pause", "resume")
 
 
 @dataclass
@@ -72,7 +71,6 @@ class GatewayConfig:
     params_file: str | None = None  # persist accepted params (JSON) across restarts
     max_goals: int = 1000
     log_level: str = "info"
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------- models

@@ -175,7 +175,7 @@ class Simulation:
         u = np.asarray(self.model.brake(self.x, self.params), dtype=np.float64)
         if isinstance(self.model, DoubleIntegrator3D):  # do not overshoot through zero velocity
             v = self.x[3:6]
-            if np.linalg.norm(u) * self.dt >= np.linalg.norm(v):
+            if np.linalg.norm(u) * self.dt + 1e-9 >= np.linalg.norm(v):  # (model.brake is 0 below 1e-9 m/s)
                 return -v / self.dt, True
         return u, False
 
