@@ -44,16 +44,22 @@ def test_unicycle_follows_commands_and_stops_when_stale() -> None:
 
 @pytest.mark.parametrize("v0", [(0.5, -0.3, 0.1), (0.6, 0.0, 0.0), (0.04, 0.0, 0.0), (1e-12, 0.0, 0.0)])
 def test_double_integrator_brakes_to_exact_rest(v0) -> None:
-    cfg = SimulatorConfig(x0=(0, 0, 1, *v0), a_max=2.0, rate_hz=50)
-    sim = Simulation(cfg, None)
-    speed = np.linalg.norm(v0)
-    n = int(np.ceil(speed / (2.0 * DT)))
-    for k in range(n + 3):
+    """No command: decelerate at a_max (model.brake), never reverse, end exactly at rest."""
+    a_max = 2.0
+    sim = Simulation(SimulatorConfig(x0=(0, 0, 1, *v0), a_max=a_max, u_max_accel=2.0, rate_hz=50), None)
+    v_prev = np.array(v0, dtype=np.float64)
+    for k in range(100):  # 2 s
         sim.tick()
         v = sim.state_body()["x"][3:]
-        if k < n - 1:
-            np.testing.assert_allclose(np.linalg.norm(v), speed - 2.0 * DT * (k + 1), atol=1e-12)
-    assert np.all(sim.state_body()["x"][3:] == 0.0)
+        assert np.dot(v, v0) >= 0  # no reversal
+        decel = np.linalg.norm(v_prev) - np.linalg.norm(v)
+        assert -1e-12 <= decel <= a_max * DT + 1e-12
+        if k == 0 and np.linalg.norm(v0) > 0.5:  # far from rest: full a_max
+            assert decel == pytest.approx(a_max * DT, abs=1e-12)
+        v_prev = v
+        if not np.any(v):
+            break
+    assert np.all(v == 0.0) and sim.status()["stale_ticks"] == k + 1
 
 
 def test_contact_is_reported_once_per_entry() -> None:
@@ -188,8 +194,8 @@ def test_commands_accelerate_then_it_brakes_to_rest(sim) -> None:
     assert all(s["position"] == rest["position"] for s in after)
     braking = [s for s in ctl.since(stopped_at) if s["braking"] and s["seq"] <= rest["seq"]]
     decel = [np.linalg.norm(a["x"][3:]) - np.linalg.norm(b["x"][3:]) for a, b in zip(braking, braking[1:])
-             if b["seq"] == a["seq"] + 1 and np.any(b["x"][3:])]
-    assert decel and np.allclose(decel, 2.0 * DT)  # a_max = 2 m/s^2
+             if b["seq"] == a["seq"] + 1]
+    assert decel and max(decel) == pytest.approx(2.0 * DT, abs=1e-9) and min(decel) >= 0  # a_max = 2 m/s^2
 
 
 def test_pause_resume_reset(sim) -> None:

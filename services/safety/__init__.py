@@ -140,7 +140,16 @@ def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
     with ServiceNode("safety", Keys(config.robot), zenoh_config(connect=config.connect)) as node:
         svc = SafetyService(config, node)
         params = node.get(node.keys.params, "params.get", {}, timeout=1.0, reply_kind="params")
-        svc.load_map()
+        deadline = time.monotonic() + config.map_timeout_s
+        while True:  # the map store may still be loading: wait for it rather than crash
+            try:
+                svc.load_map()
+                break
+            except Exception as e:
+                if time.monotonic() > deadline or stop.is_set():
+                    raise
+                log.info("safety: waiting for the map store (%s)", e)
+                stop.wait(0.5)
         if params and params[0].get("ok", True) and "params" in params[0]:
             svc.on_params(params[0])
         node.subscribe(node.keys.params, "params", svc.on_params)

@@ -5,7 +5,7 @@
     --rate-hz 50 (dt = 1/rate)  --no-realtime (run as fast as possible)  --max-ticks N
     --scene NAME | --ply PATH (+ --scene-seed --scale --rotation --translation --min-opacity,
                                  as the map store) ground truth for contact; none: no checks
-    --r-v 0.15 (robot ball radius) --k-sigma 1.0 --command-max-age 0.2 --a-max 2.0 --u-max-accel 2.0
+    --r-v 0.15 (robot ball radius) --k-sigma 1.0 --command-max-age 0.2 --a-max A --u-max-accel U --rest-speed 1e-3
     --robot r0 --prefix splatpilot --connect tcp/127.0.0.1:7447 [--zenoh-config FILE]
 """
 
@@ -39,6 +39,7 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
     ap.add_argument("--command-max-age", type=float, default=_P.command_max_age_s)
     ap.add_argument("--a-max", type=float, default=_P.a_max)
     ap.add_argument("--u-max-accel", type=float, default=_P.u_max_accel)
+    ap.add_argument("--rest-speed", type=float, default=1e-3)
     ap.add_argument("--robot", default="r0")
     ap.add_argument("--prefix", default="splatpilot")
     ap.add_argument("--connect", default="tcp/127.0.0.1:7447", help="comma-separated Zenoh endpoints")
@@ -49,7 +50,7 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
         return SimulatorConfig(
             model=a.model, height=a.height, position=a.position, heading=a.heading, x0=a.x0,
             rate_hz=a.rate_hz, map=source, r_v=a.r_v, k_sigma=a.k_sigma, command_max_age_s=a.command_max_age,
-            a_max=a.a_max, u_max_accel=a.u_max_accel, realtime=not a.no_realtime, max_ticks=a.max_ticks,
+            a_max=a.a_max, u_max_accel=a.u_max_accel, rest_speed=a.rest_speed, realtime=not a.no_realtime, max_ticks=a.max_ticks,
             robot=a.robot, prefix=a.prefix, connect=[e.strip() for e in a.connect.split(",") if e.strip()],
             zenoh_config_file=a.zenoh_config,
         )

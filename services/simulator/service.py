@@ -12,8 +12,8 @@ drift) it
   3. applies the latest command from `keys.ctrl_cmd` (kind "ctrl.cmd" {stamp, u, status})
      for one dt with model.step; a command older than command_max_age_s (wall clock since
      it was received), or none at all, means brake: the double integrator decelerates at
-     a_max against its velocity (model.brake; the last step is shortened to exactly zero
-     velocity instead of overshooting), the unicycle stops,
+     a_max against its velocity (model.brake; it never overshoots through zero, and once
+     the speed is below rest_speed the velocity is set to exactly 0), the unicycle stops,
   4. computes the clearance of the robot ball (radius r_v) to the 1-sigma splat
      ellipsoids (shared.contact.GroundTruthContact); on entering contact it publishes
      `keys.sim_collision` (kind "sim.collision") {stamp, t, position, clearance, splat}
@@ -68,6 +68,7 @@ class SimulatorConfig:
     command_max_age_s: float = _P.command_max_age_s
     a_max: float = _P.a_max  # braking deceleration [m/s^2]
     u_max_accel: float = _P.u_max_accel
+    rest_speed: float = 1e-3  # braking below this speed [m/s] ends at rest (v = 0 exactly)
     realtime: bool = True
     max_ticks: int | None = None  # stop after this many ticks (None: run until stopped)
     robot: str = "r0"
@@ -82,6 +83,8 @@ class SimulatorConfig:
             raise ValueError(f"rate_hz: expected a number in (0, 10000], got {self.rate_hz}")
         if not (math.isfinite(self.r_v) and self.r_v >= 0):
             raise ValueError(f"r_v: expected a number >= 0, got {self.r_v}")
+        if not (math.isfinite(self.rest_speed) and self.rest_speed >= 0):
+            raise ValueError(f"rest_speed: expected a number >= 0, got {self.rest_speed}")
         if not (math.isfinite(self.command_max_age_s) and self.command_max_age_s > 0):
             raise ValueError(f"command_max_age_s: expected a positive number, got {self.command_max_age_s}")
         if len(self.position) != 3 or not all(math.isfinite(v) for v in self.position):
@@ -196,14 +199,16 @@ class Simulation:
             if self.paused:
                 return None
             cmd = self._cmd
+            stops = False
             if cmd is not None and now - cmd[1] <= self.config.command_max_age_s:
                 u, self.cmd_stamp, self.braking = cmd[0], cmd[2], False
             else:
                 (u, stops), self.cmd_stamp, self.braking = self._brake_input(), None, True
                 self.stale_ticks += 1
             x = np.asarray(self.model.step(self.x, u, self.dt), dtype=np.float64)
-            if self.braking and stops:
-                x[3:6] = 0.0  # exactly at rest (v - (v / dt) dt is not always 0 in floating point)
+            if self.braking and isinstance(self.model, DoubleIntegrator3D) and (
+                    stops or np.linalg.norm(x[3:6]) < self.config.rest_speed):
+                x[3:6] = 0.0  # at rest: a braking robot stops (model.brake alone only tends to 0)
             self.x = x
             self.u = u
             self.t += self.dt

@@ -1,0 +1,145 @@
+"""The main job: start the whole graph, send a goal over HTTP, watch it, record it.
+
+Starts `deploy/graph.toml` through the supervisor on free loopback ports, waits for
+every service's liveliness, POSTs a goal to the gateway, shows progress from the Zenoh
+telemetry until the goal is reached or aborted (or a deadline passes), then writes
+`summary.json` and a rerun recording `run.rrd` (splats, trajectory, goal, barrier values
+over time; open it with `rerun run.rrd`), and stops the graph with SIGINT.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_START = "-5.0,0.0,1.0"
+DEMO_GOAL = [0.0, 5.0, 1.0]
+
+
+def free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _http(method: str, url: str, token: str, body: dict | None = None) -> dict:
+    data = None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(url, data=data, method=method,
+                                 headers={"Authorization": f"Bearer {token}", "Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=5) as r:
+        return json.loads(r.read())
+
+
+def _write_rrd(path: Path, scene_map, telemetry: list[dict], goal: list[float]) -> None:
+    import rerun as rr
+    rr.init("splatpilot_demo", spawn=False)
+    rr.save(str(path))
+    pts = scene_map.means[:: max(1, len(scene_map) // 50000)]
+    cols = (np.clip(0.5 + 0.2820948 * scene_map.sh_dc[:: max(1, len(scene_map) // 50000)], 0, 1) * 255).astype(np.uint8)
+    rr.log("world/splats", rr.Points3D(pts, colors=cols, radii=0.01), static=True)
+    rr.log("world/goal", rr.Points3D([goal], colors=[[255, 60, 60]], radii=0.1), static=True)
+    path_pts = []
+    for k, t in enumerate(telemetry):
+        rr.set_time("tick", sequence=int(t["stamp"]))
+        p = np.asarray(t["x"])[:3]
+        path_pts.append(p)
+        if k % 5 == 0:
+            rr.log("world/trajectory", rr.LineStrips3D([np.array(path_pts)], colors=[[60, 120, 255]]))
+            rr.log("world/robot", rr.Points3D([p], colors=[[60, 120, 255]], radii=0.15))
+        if t.get("h_s") is not None:
+            rr.log("barrier/h_s", rr.Scalars(float(t["h_s"])))
+            rr.log("qp/lambda_s", rr.Scalars(float(t.get("lambda_s", 0.0))))
+            rr.log("qp/solve_ms", rr.Scalars(float(t.get("qp_ms", 0.0))))
+
+
+def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0) -> int:
+    from shared.scenes import make_scene
+    from shared.wire import Keys, ServiceNode, zenoh_config
+
+    out_dir = out_dir.resolve()
+    log_dir = out_dir / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_urlsafe(16)
+    port = free_port()
+    env = dict(os.environ, SPLATPILOT_TOKEN=token)
+    cmd = [sys.executable, "-m", "deploy.supervisor", str(ROOT / "deploy" / "graph.toml"), "--log-dir", str(log_dir),
+           "--set", f"gateway_port={port}", "--set", f"scene={scene}", "--set", f"start={DEMO_START}",
+           "--set", "model=double_integrator"]
+    print(f"demo: starting the graph (logs in {log_dir})", flush=True)
+    sup = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    telemetry: list[dict] = []
+    summary: dict = {"mode": "services", "scene": scene, "start": [float(v) for v in DEMO_START.split(",")],
+                     "goal": DEMO_GOAL}
+    try:
+        deadline = time.monotonic() + 120
+        router = None
+        for line in sup.stdout:
+            found = re.search(r"router (tcp/[0-9.]+:[0-9]+)", line)
+            if found and router is None:
+                router = found.group(1)
+            if "all" in line and "services alive" in line:
+                break
+            if time.monotonic() > deadline:
+                raise RuntimeError("the graph did not come up in 120 s")
+        if router is None:
+            raise RuntimeError(f"supervisor exited early; see {log_dir}/supervisor.log")
+        print(f"demo: graph alive (router {router}, gateway http://127.0.0.1:{port})", flush=True)
+        with ServiceNode("demo", Keys("r0"), zenoh_config(connect=[router])) as node:
+            node.subscribe(node.keys.ctrl_telemetry, "ctrl.telemetry", telemetry.append)
+            t0 = time.monotonic()
+            gid = _http("POST", f"http://127.0.0.1:{port}/goals", token,
+                        {"position": DEMO_GOAL, "tolerance": 0.3})["id"]
+            status = "active"
+            d0 = None
+            while time.monotonic() - t0 < timeout_s:
+                time.sleep(0.25)
+                status = _http("GET", f"http://127.0.0.1:{port}/goals/{gid}", token)["status"]
+                if telemetry:
+                    p = np.asarray(telemetry[-1]["x"])[:3]
+                    d = float(np.linalg.norm(p - DEMO_GOAL))
+                    d0 = d0 or d
+                    h = telemetry[-1].get("h_s")
+                    frac = max(0.0, 1 - d / d0)
+                    sys.stderr.write(f"\rdemo [{'#' * int(30 * frac)}{'.' * (30 - int(30 * frac))}] "
+                                     f"{d:5.2f} m to go  h_s={h if h is None else round(h, 3)}  {status}   ")
+                if status != "active":
+                    break
+            sys.stderr.write("\n")
+            elapsed = time.monotonic() - t0
+        hs = [t["h_s"] for t in telemetry if t.get("h_s") is not None]
+        statuses: dict[str, int] = {}
+        for t in telemetry:
+            statuses[t["status"]] = statuses.get(t["status"], 0) + 1
+        lat = [t["latency_ms"] for t in telemetry]
+        summary.update(goal_status=status, time_to_goal_s=elapsed if status == "reached" else None,
+                       ticks=len(telemetry), min_h_s=min(hs) if hs else None, qp_status=statuses,
+                       latency_ms_p50=float(np.percentile(lat, 50)) if lat else None,
+                       latency_ms_p99=float(np.percentile(lat, 99)) if lat else None)
+    finally:
+        sup.send_signal(signal.SIGINT)
+        try:
+            sup.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            sup.kill()
+    collisions = sum(1 for _ in open(log_dir / "simulator.log") if "collision" in _.lower() and "contact" in _.lower())
+    summary["collision_log_lines"] = collisions
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if telemetry:
+        _write_rrd(out_dir / "run.rrd", make_scene(scene, seed=seed).map, telemetry, DEMO_GOAL)
+    print(f"demo: goal {summary.get('goal_status')}"
+          + (f" in {summary['time_to_goal_s']:.1f} s" if summary.get("time_to_goal_s") else "")
+          + f"; min h_s {summary.get('min_h_s')}, control latency p50 {summary.get('latency_ms_p50')} ms")
+    print(f"demo: summary {out_dir / 'summary.json'}, recording {out_dir / 'run.rrd'} (rerun {out_dir / 'run.rrd'})")
+    return 0 if summary.get("goal_status") == "reached" else 1
