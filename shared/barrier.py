@@ -130,6 +130,17 @@ def _accumulate_derivs(p, mu, cov6, var, c, wt, beta, G, A, B):
 
 
 @numba.njit(cache=True)
+def _cell_range(p, R, lo, cell, dims):
+    """Grid cells [i0, i1] (inclusive, per axis) of the cube around the ball B(p, R)."""
+    i0 = np.empty(3, np.int64)
+    i1 = np.empty(3, np.int64)
+    for k in range(3):
+        i0[k] = max(0, int(math.floor((p[k] - R - lo[k]) / cell)))
+        i1[k] = min(dims[k] - 1, int(math.floor((p[k] + R - lo[k]) / cell)))
+    return i0, i1
+
+
+@numba.njit(cache=True)
 def _barrier_kernel(p, R, beta, c, r_v, lo, cell, dims, cell_start, mu, cov6, var,
                     big_mu, big_cov6, big_var):
     """rho over the grid cells within R of p (splats with |mu - p| < R) and all big splats.
@@ -139,11 +150,7 @@ def _barrier_kernel(p, R, beta, c, r_v, lo, cell, dims, cell_start, mu, cov6, va
     the log of the weight mass dropped inside the ball (relative to exp(-beta rho_min)).
     """
     n_grid = mu.shape[0]
-    i0 = np.empty(3, np.int64)
-    i1 = np.empty(3, np.int64)
-    for k in range(3):
-        i0[k] = max(0, int(math.floor((p[k] - R - lo[k]) / cell)))
-        i1[k] = min(dims[k] - 1, int(math.floor((p[k] + R - lo[k]) / cell)))
+    i0, i1 = _cell_range(p, R, lo, cell, dims)
     # pass 1: rho of every candidate
     cap = 0
     for ix in range(i0[0], i1[0] + 1):
@@ -210,11 +217,7 @@ def _barrier_kernel(p, R, beta, c, r_v, lo, cell, dims, cell_start, mu, cov6, va
 
 @numba.njit(cache=True)
 def _rho_min_kernel(p, R, c, r_v, lo, cell, dims, cell_start, mu, cov6, var, big_mu, big_cov6, big_var):
-    i0 = np.empty(3, np.int64)
-    i1 = np.empty(3, np.int64)
-    for k in range(3):
-        i0[k] = max(0, int(math.floor((p[k] - R - lo[k]) / cell)))
-        i1[k] = min(dims[k] - 1, int(math.floor((p[k] + R - lo[k]) / cell)))
+    i0, i1 = _cell_range(p, R, lo, cell, dims)
     rmin = np.inf
     R2 = R * R
     for ix in range(i0[0], i1[0] + 1):

@@ -55,6 +55,7 @@ __all__ = [
     "Keys",
     "zenoh_config",
     "ServiceNode",
+    "stop_on_signals",
     "ENV_CONFIG",
     "ENV_CONNECT",
     "ENV_LISTEN",
@@ -629,6 +630,17 @@ class ServiceNode:
                 continue
             out.append(reply_body)
         return out
+
+
+def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
+    """The stop event of a service's main(): SIGINT/SIGTERM set it when run as the main thread
+    (tests that call main() in a thread pass their own event and no handler is installed)."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        import signal
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    return stop
 
 
 def iter_arrays(body: Any) -> Iterable[np.ndarray]:

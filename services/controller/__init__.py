@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import math
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -28,7 +27,7 @@ from shared.filter import filter_input
 from shared.nominal import nominal_input
 from shared.params import Params
 from shared.qp import ConflictAwareQP
-from shared.wire import Keys, ServiceNode, zenoh_config
+from shared.wire import Keys, ServiceNode, zenoh_config, stop_on_signals
 
 log = logging.getLogger("splatpilot.controller")
 
@@ -227,10 +226,7 @@ class ControllerService:
 
 
 def main(config: ControllerConfig, stop: threading.Event | None = None) -> int:
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     with ServiceNode("controller", Keys(config.robot), zenoh_config(connect=config.connect)) as node:
         svc = ControllerService(config, node)
         got = node.get(node.keys.params, "params.get", {}, timeout=1.0, reply_kind="params")

@@ -9,11 +9,10 @@ the liveliness token `<prefix>/<robot>/alive/router`. SIGINT/SIGTERM close it.
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 from dataclasses import dataclass, field
 
-from shared.wire import Keys, ServiceNode, zenoh_config
+from shared.wire import Keys, ServiceNode, zenoh_config, stop_on_signals
 
 log = logging.getLogger("splatpilot.router")
 
@@ -28,10 +27,7 @@ class RouterConfig:
 
 def main(config: RouterConfig, stop: threading.Event | None = None) -> int:
     """Run the router until `stop` is set (or SIGINT/SIGTERM when run as the main thread)."""
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     cfg = zenoh_config(listen=config.listen, mode="router", config_file=config.zenoh_config_file)
     with ServiceNode("router", Keys(config.robot, config.prefix), cfg, announce=True):
         print(f"router: listening on {','.join(config.listen)}", flush=True)

@@ -11,7 +11,6 @@ queries with r_min per waypoint (the perception mask's input).
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -23,7 +22,7 @@ from shared.cbf import safety_row
 from shared.dynamics import make_model
 from shared.mapwire import fetch_map
 from shared.params import Params
-from shared.wire import Keys, ServiceNode, zenoh_config
+from shared.wire import Keys, ServiceNode, zenoh_config, stop_on_signals
 
 log = logging.getLogger("splatpilot.safety")
 
@@ -133,10 +132,7 @@ class SafetyService:
 
 
 def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     with ServiceNode("safety", Keys(config.robot), zenoh_config(connect=config.connect)) as node:
         svc = SafetyService(config, node)
         params = node.get(node.keys.params, "params.get", {}, timeout=1.0, reply_kind="params")
