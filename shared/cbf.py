@@ -15,9 +15,11 @@ infinite at h = 0 and it is undefined for h < 0. We use the shifted form
     alpha_s(h) = sqrt(2 a (h + h0)) - sqrt(2 a h0)   for h >= 0,
     alpha_s(h) = NEG_SLOPE h  (1/s)                   for h < 0,
 which is strictly increasing and Lipschitz, alpha_s(0) = 0, with slope bounded by
-sqrt(a / (2 h0)), and tends to sqrt(2 a h) as h0 -> 0. On h < 0 a steep slope (say the
-C^1 choice alpha'(0), ~22/s) asks for accelerations the box cannot give, and the robot
-could not recover from a small violation; 1/s recovers gently.
+sqrt(a / (2 h0)), and tends to sqrt(2 a h) as h0 -> 0. h0 (default 5 cm) keeps
+alpha_s'(0) dt well below 1 at the control rates used (a steeper alpha overshoots between
+samples). On h < 0 a steep slope (say alpha'(0) with h0 = 1 mm, ~30/s) asks for
+accelerations the box cannot give, and a shallow one (1/s) lets the robot drift deep
+before it recovers; 5/s was the best of those tried on the Case I scenes.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from shared.barrier import BarrierValue
 from shared.params import Params
 
 
-NEG_SLOPE = 1.0  # [1/s] alpha_s on h < 0: a gentle recovery rate the input box can meet
+NEG_SLOPE = 5.0  # [1/s] alpha_s on h < 0: a recovery rate the input box can meet
 
 
 def alpha_s(h: float, a_max: float, h0: float) -> float:

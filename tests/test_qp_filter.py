@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from shared.barrier import BarrierValue, BruteForceBarrier, SafetyBarrier
-from shared.cbf import Directions, Row, alpha_s, alpha_s_prime, perception_rows, safety_row
+from shared.cbf import NEG_SLOPE, Directions, Row, alpha_s, alpha_s_prime, perception_rows, safety_row
 from shared.dynamics import DoubleIntegrator3D, Unicycle
 from shared.filter import SafetyFilter
 from shared.nominal import nominal_input
@@ -132,7 +132,7 @@ def test_alpha_s_is_extended_class_k_with_bounded_slope():
     vals = np.array([alpha_s(h, a, h0) for h in hs])
     assert alpha_s(0.0, a, h0) == 0.0 and (np.diff(vals) > 0).all()
     slopes = np.array([alpha_s_prime(h, a, h0) for h in hs])
-    assert slopes.max() <= max(math.sqrt(a / (2 * h0)), 1.0) + 1e-12
+    assert slopes.max() <= max(math.sqrt(a / (2 * h0)), NEG_SLOPE) + 1e-12
     for h in [-0.3, 1e-4, 0.2, 0.9]:
         fd = (alpha_s(h + 1e-7, a, h0) - alpha_s(h - 1e-7, a, h0)) / 2e-7
         assert alpha_s_prime(h, a, h0) == pytest.approx(fd, rel=1e-5)
