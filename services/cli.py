@@ -1,12 +1,22 @@
 """`splatpilot`: one command line for the whole system.
 
     splatpilot demo [--scene stonehenge] [--in-process]   the main job (see README)
-    splatpilot up [--graph deploy/graph.toml]             start the service graph (supervisor)
-    splatpilot goal X Y Z [--tolerance T]                 send a goal to a running gateway
+    splatpilot up [--scene S] [--port P] [--detach]       start the service graph; prints URL and token
+    splatpilot down                                       stop a graph started with `up --detach`
+    splatpilot goal X Y Z [--tolerance T] [--wait]        send a goal to a running gateway
+    splatpilot cancel [GOAL_ID]                           cancel a goal (default: the newest active)
+    splatpilot params [NAME=VALUE ...]                    show or change parameters
     splatpilot status                                     health of a running graph
+    splatpilot record                                     where the rerun recording (.rrd) is
+    splatpilot bench NAME [ARGS ...]                      python -m benchmarks.NAME ARGS
     splatpilot scene inspect FILE.ply | scene generate NAME OUT.ply
 
-Exit codes: 0 ok, 1 the run failed (collision, goal not reached), 2 bad usage or input.
+The gateway URL and token: --url/--token, else $SPLATPILOT_URL/$SPLATPILOT_TOKEN, else
+the state file of `splatpilot up` (--state, $SPLATPILOT_STATE, ./runs/up/up.json).
+See docs/operator.md.
+
+Exit codes: 0 ok, 1 the run failed (collision, goal not reached, gateway unreachable,
+a service down), 2 bad usage or input (bad parameter value, bad token).
 """
 
 from __future__ import annotations
@@ -130,7 +140,70 @@ def main(argv: list[str] | None = None) -> int:
     sg.add_argument("name")
     sg.add_argument("out")
     sg.add_argument("--seed", type=int, default=0)
+
+    def target_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--url", help="gateway URL (default $SPLATPILOT_URL, else the `up` state file)")
+        p.add_argument("--token", help="gateway token (default $SPLATPILOT_TOKEN, else the `up` state file)")
+        p.add_argument("--state", help="state file of `splatpilot up` (default $SPLATPILOT_STATE or runs/up/up.json)")
+
+    u = sub.add_parser("up", help="start the service graph through the supervisor; print the gateway URL and token")
+    u.add_argument("--graph", default=str(Path(__file__).resolve().parents[1] / "deploy" / "graph.toml"))
+    u.add_argument("--log-dir", default="runs/up", help="logs, recording and the state file (up.json) go here")
+    u.add_argument("--port", type=int, default=8080, help="gateway port (0: a free one)")
+    u.add_argument("--scene", default=None, help="scene var of the graph (default: the graph's, stonehenge)")
+    u.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a graph var (repeatable), e.g. --set start=-1,0,0.6")
+    u.add_argument("--token", default=None, help="gateway token (default $SPLATPILOT_TOKEN, else a new random one)")
+    u.add_argument("--detach", action="store_true", help="leave the graph running in the background and return")
+    u.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for every service")
+    dn = sub.add_parser("down", help="stop the graph started by `splatpilot up --detach`")
+    dn.add_argument("--state", help="state file (default $SPLATPILOT_STATE or runs/up/up.json)")
+    g = sub.add_parser("goal", help="send a goal to the running gateway")
+    g.add_argument("xyz", nargs=3, type=float, metavar=("X", "Y", "Z"))
+    g.add_argument("--tolerance", type=float, default=0.2, help="m (default 0.2)")
+    g.add_argument("--heading", type=float, default=None, help="rad (unicycle)")
+    g.add_argument("--wait", action="store_true", help="show progress until the goal is reached or aborted")
+    g.add_argument("--timeout", type=float, default=300.0, help="--wait gives up after this many seconds")
+    target_args(g)
+    c = sub.add_parser("cancel", help="cancel a goal (default: the newest active one)")
+    c.add_argument("goal_id", nargs="?")
+    target_args(c)
+    pa = sub.add_parser("params", help="show the parameters, or change some: NAME=VALUE ... (all or nothing)")
+    pa.add_argument("assignments", nargs="*", metavar="NAME=VALUE")
+    target_args(pa)
+    st = sub.add_parser("status", help="health of every service of the running graph")
+    st.add_argument("--json", action="store_true", help="print the gateway's /health body")
+    target_args(st)
+    r = sub.add_parser("record", help="where the rerun recording of the running (or last) graph is")
+    r.add_argument("--state", help="state file (default $SPLATPILOT_STATE or runs/up/up.json)")
+    b = sub.add_parser("bench", help="run a benchmark: python -m benchmarks.NAME [ARGS ...]")
+    b.add_argument("name")
+    b.add_argument("args", nargs=argparse.REMAINDER)
     a = ap.parse_args(argv)
+    from services import operator as op
+    try:
+        if a.cmd == "up":
+            return op.cmd_up(a.graph, a.log_dir, a.port, a.scene, a.sets, a.token, a.detach, a.timeout)
+        if a.cmd == "down":
+            return op.cmd_down(a.state)
+        if a.cmd == "record":
+            return op.cmd_record(a.state)
+        if a.cmd == "bench":
+            return op.cmd_bench(a.name, a.args)
+        if a.cmd in ("goal", "cancel", "params", "status"):
+            t = op.resolve_target(a.url, a.token, a.state)
+            if a.cmd == "goal":
+                return op.cmd_goal(t, list(a.xyz), a.tolerance, a.heading, a.wait, a.timeout)
+            if a.cmd == "cancel":
+                return op.cmd_cancel(t, a.goal_id)
+            if a.cmd == "params":
+                return op.cmd_params(t, a.assignments)
+            return op.cmd_status(t, a.json)
+    except op.CliError as e:
+        print(f"splatpilot {a.cmd}: {e}", file=sys.stderr)
+        return e.code
+    except KeyboardInterrupt:
+        return 1
     try:
         if a.cmd == "demo":
             if a.in_process:

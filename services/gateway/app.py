@@ -17,7 +17,11 @@ Endpoints (mutating ones need `Authorization: Bearer <token>`):
     GET    /params           PATCH /params   {name: value, ...} (all or nothing)
     POST   /sim/{op}         op in reset | pause | resume
     GET    /health, /map
-    WS     /telemetry        JSON records {"topic": ..., "body": ...}
+    GET    /map/points?max=20000   a subsample of the map's splats for plotting (see map_points)
+    GET    /                 the operator dashboard (static files in services/gateway/static/)
+    WS     /telemetry        JSON records {"topic": ..., "body": ...}; topics ctrl.telemetry,
+                             ctrl.goal_status, sim.state (decimated), map.version, eig.directions
+                             (small fields only: arrays over 64 values are left out)
 """
 
 from __future__ import annotations
@@ -39,9 +43,12 @@ from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
+from pathlib import Path
+
+from fastapi import Depends, FastAPI, HTTPException, Query, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, create_model
 
@@ -49,6 +56,9 @@ from shared.params import PARAM_SPECS, Params
 from shared.wire import GOAL_STATUSES, Keys, ServiceNode, zenoh_config
 
 log = logging.getLogger("splatpilot.gateway")
+
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+RELAY_MAX_ARRAY = 64  # eig.directions relay: arrays with more values than this are left out
 
 STRICT = ConfigDict(allow_inf_nan=False, strict=True, extra="forbid")
 
@@ -139,6 +149,51 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
+def small_fields(body: dict, max_values: int = RELAY_MAX_ARRAY) -> dict:
+    """`body` without its big arrays (masks, index lists): what a browser needs to draw."""
+    out: dict = {}
+    for k, v in body.items():
+        if isinstance(v, np.ndarray) and v.size > max_values:
+            continue
+        if isinstance(v, (list, tuple)) and len(v) > max_values:
+            continue
+        out[k] = small_fields(v, max_values) if isinstance(v, dict) else v
+    return out
+
+
+def subsample_points(chunks: list[dict], n_total: int, max_points: int) -> dict:
+    """Every `stride`-th splat of the chunked map (stride = ceil(n_total / max_points)),
+    as flat lists sorted by height (a top-down view draws the highest last):
+    {n, stride, xyz [3n] m, rgb [3n] 0..255, opacity [n], pos_var [n] | None}."""
+    stride = max(1, math.ceil(n_total / max_points))
+    parts: dict[str, list[np.ndarray]] = {"means": [], "sh_dc": [], "opacity_logits": [], "pos_var": []}
+    has_var = True
+    for c in chunks:
+        start, n = int(c["start"]), len(c["means"])
+        first = (-start) % stride  # global index start + first is a multiple of stride
+        sel = slice(first, n, stride)
+        for name in ("means", "sh_dc", "opacity_logits"):
+            parts[name].append(np.asarray(c[name])[sel])
+        if c.get("pos_var") is None:
+            has_var = False
+        else:
+            parts["pos_var"].append(np.asarray(c["pos_var"])[sel])
+    if not parts["means"]:
+        return {"n": 0, "stride": stride, "xyz": [], "rgb": [], "opacity": [], "pos_var": None}
+    means = np.concatenate(parts["means"]).astype(np.float64)
+    order = np.argsort(means[:, 2], kind="stable")
+    rgb = np.clip(0.5 + 0.28209479 * np.concatenate(parts["sh_dc"]).astype(np.float64), 0.0, 1.0)
+    opacity = 1.0 / (1.0 + np.exp(-np.concatenate(parts["opacity_logits"]).astype(np.float64)))
+    var = np.concatenate(parts["pos_var"]).astype(np.float64)[order] if has_var and parts["pos_var"] else None
+    return {
+        "n": int(len(means)), "stride": stride,
+        "xyz": np.round(means[order], 4).reshape(-1).tolist(),
+        "rgb": np.round(rgb[order] * 255).astype(int).reshape(-1).tolist(),
+        "opacity": np.round(opacity[order], 3).tolist(),
+        "pos_var": None if var is None else [float(f"{v:.4g}") for v in var],
+    }
+
+
 def _field_of(loc: tuple | list) -> str:
     parts = list(loc)
     if parts and parts[0] in ("body", "query", "path", "header", "cookie"):
@@ -173,6 +228,7 @@ class Gateway:
         self.clients: set[asyncio.Queue[str]] = set()
         self.ws_dropped = 0
         self._last_sim_state = -math.inf
+        self.points_cache: dict[tuple, dict] = {}  # (map version, max) -> /map/points body
         cfg = zenoh_config(listen=config.zenoh_listen, connect=config.zenoh_connect,
                            mode=config.zenoh_mode, config_file=config.zenoh_config_file)
         self.node = ServiceNode("gateway", self.keys, cfg, logger=log)
@@ -299,6 +355,8 @@ class Gateway:
         self.node.subscribe(k.map_version, "map.version", self.on_map_version)
         self.node.subscribe(k.ctrl_telemetry, "ctrl.telemetry", lambda b: self.fan_out("ctrl.telemetry", b))
         self.node.subscribe(k.sim_state, "sim.state", self.on_sim_state)
+        self.node.subscribe(k.eig_directions, "eig.directions",
+                            lambda b: self.fan_out("eig.directions", small_fields(b)))
         self.node.queryable(k.params, lambda _body: self.params_body(), reply_kind="params")
         self.publish_params()
 
@@ -474,6 +532,53 @@ def create_app(config: GatewayConfig, token: str) -> FastAPI:
         if not reply.get("ok", False):
             raise HTTPException(502, f"map store error: {reply.get('error', 'no reason given')}")
         return to_jsonable(reply)
+
+    @app.get("/map/points", summary="A subsample of the map's splats (for plots): positions, colours, pos_var")
+    async def map_points(max_points: int = Query(20000, alias="max", ge=1, le=200_000,
+                                                 description="at most this many points")) -> dict:
+        """Every ceil(n/max)-th splat, fetched from the map store by chunks (op "chunk") and
+        cached per map version: {version, n_total, n, stride, bounds_min, bounds_max,
+        has_pos_var, xyz [3n], rgb [3n] 0..255, opacity [n], pos_var [n] | null}."""
+        summary = await ask(gw.keys.map_query, "map.query", {"op": "summary"}, "map store")
+        if not summary.get("ok", False):
+            raise HTTPException(502, f"map store error: {summary.get('error', 'no reason given')}")
+        version, n_total = summary.get("version"), int(summary.get("n_splats", 0))
+        cached = gw.points_cache.get((version, max_points))
+        if cached is not None:
+            return cached
+        chunk_size = int(min(summary.get("max_chunk_size") or 50_000, 50_000))
+        n_chunks = max(1, math.ceil(n_total / chunk_size))
+        timeout = max(config.request_timeout_s, 5.0)
+        chunks = []
+        for k in range(n_chunks):
+            replies = await asyncio.to_thread(gw.node.get, gw.keys.map_query, "map.query",
+                                              {"op": "chunk", "k": k, "chunk_size": chunk_size}, timeout)
+            if not replies:
+                raise HTTPException(503, "no map store answered")
+            c = replies[0]
+            if not c.get("ok", False):
+                raise HTTPException(502, f"map store error: {c.get('error', 'no reason given')}")
+            if c.get("version") != version:
+                raise HTTPException(503, "the map changed while it was fetched; try again")
+            chunks.append(c)
+        body = await asyncio.to_thread(subsample_points, chunks, n_total, max_points)
+        body.update(version=version, n_total=n_total, has_pos_var=body["pos_var"] is not None,
+                    bounds_min=to_jsonable(summary.get("bounds_min")), bounds_max=to_jsonable(summary.get("bounds_max")))
+        if len(gw.points_cache) > 8:
+            gw.points_cache.clear()
+        gw.points_cache[(version, max_points)] = body
+        return body
+
+    # -- dashboard
+    if STATIC_DIR.is_dir():
+        app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.get("/", include_in_schema=False)
+    async def dashboard() -> FileResponse:
+        index = STATIC_DIR / "index.html"
+        if not index.is_file():
+            raise HTTPException(404, "the dashboard is not installed (services/gateway/static/index.html)")
+        return FileResponse(index, headers={"Cache-Control": "no-cache"})
 
     # -- telemetry
     @app.websocket("/telemetry")

@@ -1,0 +1,476 @@
+// splatpilot operator dashboard: plain JS, no build step, no network beyond this gateway.
+// Everything it knows is in `window.dashboard.state` (the browser test reads it).
+"use strict";
+(() => {
+  const TOKEN_KEY = "splatpilot.token";
+  const MAX_SAMPLES = 1500;   // time-series ring (ctrl.telemetry comes at the control rate)
+  const MAX_PATH = 4000;
+  const $ = (id) => document.getElementById(id);
+
+  const state = {
+    token: localStorage.getItem(TOKEN_KEY) || "",
+    ws: "connecting", wsRecords: 0, telemetryCount: 0,
+    robot: null, heading: null, path: [], paused: null,
+    goal: null,            // {id, position, tolerance, status, reason}
+    map: null,             // /map/points body
+    mapError: null, mapVersion: null,
+    eig: null,             // latest eig.directions body (small fields)
+    nbv: null,             // latest {position, yaw} an eig.directions carried (every N-th update)
+    samples: [],           // [{t, h_s, ...}]
+    health: null, params: null, schema: null, paramErrors: {},
+    lastTelemetry: null, plotDraws: 0, mapDraws: 0,
+  };
+
+  // ------------------------------------------------------------------ HTTP
+  async function api(method, path, body) {
+    const headers = {};
+    if (body !== undefined) headers["Content-Type"] = "application/json";
+    if (method !== "GET" && state.token) headers["Authorization"] = "Bearer " + state.token;
+    const r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+    let data = null;
+    try { data = await r.json(); } catch (_) { data = null; }
+    if (r.status === 401) askToken("the gateway refused the token (401); enter the right one");
+    return { status: r.status, ok: r.ok, data };
+  }
+  function errorText(res) {
+    const d = res.data && res.data.detail;
+    if (Array.isArray(d)) return d.map((e) => (e.field ? e.field + ": " : "") + e.error).join("; ");
+    if (typeof d === "string") return d;
+    return "HTTP " + res.status;
+  }
+
+  // ------------------------------------------------------------------ token
+  function askToken(message) {
+    $("token-box").hidden = false;
+    $("token-error").textContent = message || "";
+    $("token-input").value = state.token;
+    $("token-input").focus();
+  }
+  $("token-form").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    const t = $("token-input").value.trim();
+    if (!t) { $("token-error").textContent = "the token is empty"; return; }
+    state.token = t;
+    localStorage.setItem(TOKEN_KEY, t);
+    $("token-box").hidden = true;
+  });
+  $("token-change").addEventListener("click", () => askToken(""));
+
+  // ------------------------------------------------------------------ map view
+  const mapCanvas = $("map");
+  const view = { cx: 0, cy: 0, scale: 50 };  // world (x, y) -> canvas px
+  let mapLayer = null;                         // offscreen canvas with the splats
+  function worldToCanvas(x, y) {
+    return [mapCanvas.width / 2 + (x - view.cx) * view.scale, mapCanvas.height / 2 - (y - view.cy) * view.scale];
+  }
+  function canvasToWorld(px, py) {
+    return [view.cx + (px - mapCanvas.width / 2) / view.scale, view.cy - (py - mapCanvas.height / 2) / view.scale];
+  }
+  function worldToClient(x, y) {  // world -> viewport CSS px (what a mouse event carries)
+    const r = mapCanvas.getBoundingClientRect(), [px, py] = worldToCanvas(x, y);
+    return [r.left + px * r.width / mapCanvas.width, r.top + py * r.height / mapCanvas.height];
+  }
+  function eventToWorld(ev) {  // CSS px (the canvas may be scaled) -> world
+    const r = mapCanvas.getBoundingClientRect();
+    return canvasToWorld((ev.clientX - r.left) * mapCanvas.width / r.width, (ev.clientY - r.top) * mapCanvas.height / r.height);
+  }
+  function fitView(lo, hi) {
+    const w = Math.max(hi[0] - lo[0], 0.1), h = Math.max(hi[1] - lo[1], 0.1);
+    view.cx = (lo[0] + hi[0]) / 2; view.cy = (lo[1] + hi[1]) / 2;
+    view.scale = 0.92 * Math.min(mapCanvas.width / w, mapCanvas.height / h);
+  }
+  function withRobot(lo, hi) {  // the map's x-y bounds grown to hold the robot, its path and the goal
+    lo = [lo[0], lo[1]]; hi = [hi[0], hi[1]];
+    const pts = state.path.slice(-1);
+    if (state.robot) pts.push(state.robot);
+    if (state.goal && state.goal.position) pts.push(state.goal.position);
+    for (const p of pts) { lo = [Math.min(lo[0], p[0] - 0.2), Math.min(lo[1], p[1] - 0.2)]; hi = [Math.max(hi[0], p[0] + 0.2), Math.max(hi[1], p[1] + 0.2)]; }
+    return [lo, hi];
+  }
+  function keepRobotInView() {  // refit (and redraw the splats) when the robot leaves the view
+    if (!state.robot || !state.map || !state.map.bounds_min) return;
+    const [px, py] = worldToCanvas(state.robot[0], state.robot[1]);
+    if (px >= 8 && py >= 8 && px <= mapCanvas.width - 8 && py <= mapCanvas.height - 8) return;
+    fitView(...withRobot(state.map.bounds_min, state.map.bounds_max)); renderMapLayer();
+  }
+  function viridis(t) {  // a 5-stop approximation, t in [0, 1]
+    const s = [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]];
+    t = Math.min(1, Math.max(0, t)) * (s.length - 1);
+    const i = Math.min(Math.floor(t), s.length - 2), f = t - i;
+    return s[i].map((a, k) => Math.round(a + f * (s[i + 1][k] - a)));
+  }
+  function renderMapLayer() {
+    const m = state.map;
+    mapLayer = document.createElement("canvas");
+    mapLayer.width = mapCanvas.width; mapLayer.height = mapCanvas.height;
+    if (!m || !m.n) return;
+    const g = mapLayer.getContext("2d");
+    const byVar = $("color-by-var").checked && m.pos_var;
+    let vlo = 0, vhi = 1;
+    if (byVar) {
+      const logs = m.pos_var.map((v) => Math.log10(Math.max(v, 1e-12))).sort((a, b) => a - b);
+      vlo = logs[Math.floor(0.02 * (logs.length - 1))]; vhi = logs[Math.floor(0.98 * (logs.length - 1))];
+      if (vhi - vlo < 1e-9) vhi = vlo + 1;
+    }
+    const size = Math.max(1.5, Math.min(4, view.scale * 0.04));
+    for (let i = 0; i < m.n; i++) {
+      const [px, py] = worldToCanvas(m.xyz[3 * i], m.xyz[3 * i + 1]);
+      let c;
+      if (byVar) c = viridis((Math.log10(Math.max(m.pos_var[i], 1e-12)) - vlo) / (vhi - vlo));
+      else c = [m.rgb[3 * i], m.rgb[3 * i + 1], m.rgb[3 * i + 2]];
+      g.globalAlpha = 0.25 + 0.75 * (m.opacity ? m.opacity[i] : 1);
+      g.fillStyle = `rgb(${c[0]},${c[1]},${c[2]})`;
+      g.fillRect(px - size / 2, py - size / 2, size, size);
+    }
+    g.globalAlpha = 1;
+    $("map-info").textContent = `${m.n} of ${m.n_total} splats (every ${m.stride}), map v${m.version}` +
+      (m.pos_var ? (byVar ? ", colour: log10 pos_var" : ", colour: rgb") : ", colour: rgb (no pos_var)");
+  }
+  async function loadMap() {
+    const res = await api("GET", "map/points?max=20000");
+    if (!res.ok) { state.mapError = errorText(res); $("map-info").textContent = "map: " + state.mapError; return; }
+    state.map = res.data; state.mapError = null; state.mapVersion = res.data.version;
+    if (res.data.bounds_min && res.data.bounds_max) fitView(...withRobot(res.data.bounds_min, res.data.bounds_max));
+    $("color-by-var").disabled = !res.data.pos_var;
+    renderMapLayer(); dirty.map = true;
+  }
+  $("color-by-var").addEventListener("change", () => { renderMapLayer(); dirty.map = true; });
+
+  function drawMarker(g, x, y, color, r) {
+    const [px, py] = worldToCanvas(x, y);
+    g.beginPath(); g.arc(px, py, r, 0, 2 * Math.PI); g.fillStyle = color; g.fill();
+    g.lineWidth = 1.5; g.strokeStyle = "#fff"; g.stroke();
+    return [px, py];
+  }
+  function arrow(g, x, y, dx, dy, lenPx, color) {
+    const n = Math.hypot(dx, dy); if (n < 1e-9) return;
+    const [px, py] = worldToCanvas(x, y);
+    const ex = px + lenPx * dx / n, ey = py - lenPx * dy / n;
+    g.beginPath(); g.moveTo(px, py); g.lineTo(ex, ey); g.strokeStyle = color; g.lineWidth = 2; g.stroke();
+  }
+  function drawMap() {
+    const g = mapCanvas.getContext("2d");
+    g.fillStyle = "#0b0e13"; g.fillRect(0, 0, mapCanvas.width, mapCanvas.height);
+    if (mapLayer) g.drawImage(mapLayer, 0, 0);
+    // scale bar: 1 m
+    g.strokeStyle = "#ccc"; g.lineWidth = 2; g.beginPath();
+    g.moveTo(10, mapCanvas.height - 12); g.lineTo(10 + view.scale, mapCanvas.height - 12); g.stroke();
+    g.fillStyle = "#ccc"; g.font = "11px sans-serif"; g.fillText("1 m", 14, mapCanvas.height - 16);
+    // masked region / NBV from eig.directions
+    const e = state.eig;
+    if (e) {
+      const center = e.mask_center || (state.robot && state.robot.slice(0, 3));
+      const rad = e.mask_radius ?? e.r_mask;
+      if (center && typeof rad === "number") {
+        const [px, py] = worldToCanvas(center[0], center[1]);
+        g.beginPath(); g.arc(px, py, rad * view.scale, 0, 2 * Math.PI);
+        g.fillStyle = "rgba(255,210,77,0.10)"; g.fill(); g.strokeStyle = "rgba(255,210,77,0.8)"; g.lineWidth = 1; g.stroke();
+      }
+      if (state.robot && Array.isArray(e.d_pi)) arrow(g, state.robot[0], state.robot[1], e.d_pi[0], e.d_pi[1], 30, "#ffd24d");
+      g.fillStyle = "#ffd24d"; g.font = "11px sans-serif";
+      g.fillText(`EIG ${e.backend || ""} masked ${e.n_masked ?? "?"} splats, eig=${typeof e.eig === "number" ? e.eig.toPrecision(3) : "-"}` +
+                 `, |grad|=${typeof e.grad_norm === "number" ? e.grad_norm.toPrecision(3) : "-"}`, 10, 16);
+    }
+    if (state.nbv) {
+      const p = state.nbv.position, [px, py] = worldToCanvas(p[0], p[1]);
+      if (typeof state.nbv.yaw === "number") arrow(g, p[0], p[1], Math.cos(state.nbv.yaw), Math.sin(state.nbv.yaw), 16, "#ffd24d");
+      g.fillStyle = "#ffd24d"; g.font = "16px sans-serif"; g.fillText("\u2605", px - 6, py + 6);
+    }
+    // path
+    if (state.path.length > 1) {
+      g.beginPath();
+      state.path.forEach((p, i) => { const [px, py] = worldToCanvas(p[0], p[1]); i ? g.lineTo(px, py) : g.moveTo(px, py); });
+      g.strokeStyle = "#2d6cc0"; g.lineWidth = 2; g.stroke();
+    }
+    // goal
+    const goal = state.goal;
+    if (goal && goal.position) {
+      const [px, py] = worldToCanvas(goal.position[0], goal.position[1]);
+      g.beginPath(); g.arc(px, py, Math.max(3, (goal.tolerance || 0.2) * view.scale), 0, 2 * Math.PI);
+      g.strokeStyle = goal.status === "active" || goal.status === "pending" ? "#ff4d4d" : "#aa6666"; g.lineWidth = 2; g.stroke();
+      g.beginPath(); g.moveTo(px - 6, py - 6); g.lineTo(px + 6, py + 6); g.moveTo(px + 6, py - 6); g.lineTo(px - 6, py + 6); g.stroke();
+    }
+    // robot
+    if (state.robot) {
+      const r = state.robot;
+      if (state.heading) arrow(g, r[0], r[1], state.heading[0], state.heading[1], 18, "#fff");
+      else if (r.length >= 6) arrow(g, r[0], r[1], r[3], r[4], 18, "#9cc4ff");
+      drawMarker(g, r[0], r[1], "#5aa0ff", 6);
+    }
+    state.mapDraws++;
+  }
+  mapCanvas.addEventListener("click", (ev) => {
+    const [x, y] = eventToWorld(ev);
+    $("goal-x").value = x.toFixed(3); $("goal-y").value = y.toFixed(3);
+    sendGoal();
+  });
+
+  // ------------------------------------------------------------------ goals
+  async function sendGoal() {
+    $("goal-error").textContent = "";
+    const position = ["goal-x", "goal-y", "goal-z"].map((id) => parseFloat($(id).value));
+    const tolerance = parseFloat($("goal-tol").value);
+    if (position.some((v) => !Number.isFinite(v))) { $("goal-error").textContent = "x, y and z must be numbers"; return; }
+    if (!state.token) { askToken("a goal needs the gateway token"); return; }
+    const body = { position, tolerance: Number.isFinite(tolerance) ? tolerance : 0.2 };
+    const res = await api("POST", "goals", body);
+    if (!res.ok) { $("goal-error").textContent = "goal refused: " + errorText(res); return; }
+    state.goal = { id: res.data.id, position, tolerance: body.tolerance, status: res.data.status, reason: null };
+    showGoal(); dirty.map = true;
+  }
+  async function cancelGoal() {
+    $("goal-error").textContent = "";
+    if (!state.goal) { $("goal-error").textContent = "no goal to cancel"; return; }
+    const res = await api("DELETE", "goals/" + encodeURIComponent(state.goal.id));
+    if (!res.ok) { $("goal-error").textContent = "cancel failed: " + errorText(res); return; }
+    state.goal.status = res.data.status; showGoal(); dirty.map = true;
+  }
+  function showGoal() {
+    const g = state.goal;
+    if (!g) { $("goal-status").textContent = "no goal"; return; }
+    let dist = "";
+    if (state.robot && g.position) dist = `, ${Math.hypot(state.robot[0] - g.position[0], state.robot[1] - g.position[1], state.robot[2] - g.position[2]).toFixed(2)} m to go`;
+    $("goal-status").textContent = `goal ${g.id}: ${g.status}${g.reason ? " (" + g.reason + ")" : ""}` +
+      (g.position ? ` at [${g.position.map((v) => v.toFixed(2)).join(", ")}]` : "") + dist;
+  }
+  $("goal-form").addEventListener("submit", (ev) => { ev.preventDefault(); sendGoal(); });
+  $("goal-cancel").addEventListener("click", cancelGoal);
+
+  // ------------------------------------------------------------------ simulator
+  document.querySelectorAll("button.sim").forEach((b) => b.addEventListener("click", async () => {
+    $("sim-error").textContent = "";
+    if (!state.token) { askToken("simulator control needs the gateway token"); return; }
+    const res = await api("POST", "sim/" + b.dataset.op);
+    if (!res.ok) { $("sim-error").textContent = b.dataset.op + " failed: " + errorText(res); return; }
+    if (b.dataset.op === "reset") { state.path = []; dirty.map = true; }
+    state.paused = !!res.data.paused;
+    $("sim-status").textContent = (res.data.paused ? "paused" : "running") + (res.data.t !== undefined ? `, t=${Number(res.data.t).toFixed(1)} s` : "");
+  }));
+
+  // ------------------------------------------------------------------ health
+  async function pollHealth() {
+    try {
+      const res = await api("GET", "health");
+      if (!res.ok) throw new Error(errorText(res));
+      state.health = res.data;
+      const ul = $("health"); ul.innerHTML = "";
+      for (const [name, s] of Object.entries(res.data.services)) {
+        if (name.startsWith("tester") || name === "supervisor") continue;
+        const li = document.createElement("li");
+        li.dataset.service = name; li.dataset.alive = s.alive ? "1" : "0";
+        li.innerHTML = `<span class="dot ${s.alive ? "up" : "down"}"></span>${name}`;
+        ul.appendChild(li);
+      }
+      $("health-extra").textContent = `params v${res.data.params_version}, map v${res.data.map_version ?? "?"}, ` +
+        `ws clients ${res.data.ws_clients}, dropped ${res.data.ws_dropped}`;
+      if (state.params && res.data.params_version !== state.params.version && !anyParamEdited()) loadParams();
+      if (res.data.map_version != null && res.data.map_version !== state.mapVersion) loadMap();
+      else if (!state.map) loadMap();
+    } catch (err) {
+      $("health").innerHTML = `<li><span class="dot down"></span>gateway unreachable: ${err.message}</li>`;
+    }
+  }
+
+  // ------------------------------------------------------------------ parameters
+  function paramInputs() { return Array.from($("params-form").querySelectorAll("[data-param]")); }
+  function anyParamEdited() { return paramInputs().some((el) => el.dataset.edited === "1"); }
+  function buildParamsForm(schema) {
+    const form = $("params-form"); form.innerHTML = "";
+    for (const s of schema) {
+      const row = document.createElement("div"); row.className = "param"; row.id = "param-" + s.name;
+      const label = document.createElement("label"); label.textContent = s.name + (s.unit ? ` [${s.unit}]` : "");
+      label.title = s.doc + (s.min !== null ? ` (min ${s.min}` : "") + (s.max !== null ? `, max ${s.max})` : s.min !== null ? ")" : "");
+      let input;
+      if (s.choices) {
+        input = document.createElement("select");
+        for (const c of s.choices) { const o = document.createElement("option"); o.value = String(c); o.textContent = String(c); input.appendChild(o); }
+      } else if (s.type === "bool") {
+        input = document.createElement("input"); input.type = "checkbox";
+      } else {
+        input = document.createElement("input"); input.type = "text"; input.inputMode = "decimal";
+        input.placeholder = `${s.min ?? ""}..${s.max ?? ""}`;
+      }
+      input.dataset.param = s.name; input.dataset.type = s.type; input.id = "param-input-" + s.name;
+      input.title = label.title; label.htmlFor = input.id;
+      input.addEventListener("input", () => { input.dataset.edited = "1"; row.classList.add("changed"); });
+      const err = document.createElement("span"); err.className = "error"; err.id = "param-error-" + s.name;
+      row.append(label, input, err); form.appendChild(row);
+    }
+  }
+  function fillParams(body) {
+    state.params = body;
+    $("params-version").textContent = `version ${body.version}`;
+    for (const el of paramInputs()) {
+      const v = body.params[el.dataset.param];
+      if (el.type === "checkbox") el.checked = !!v; else el.value = String(v);
+      el.dataset.edited = "0"; el.classList.remove("invalid");
+      el.closest(".param").classList.remove("changed");
+      $("param-error-" + el.dataset.param).textContent = "";
+    }
+  }
+  async function loadParams() {
+    if (!state.schema) {
+      const s = await api("GET", "params/schema");
+      if (!s.ok) { $("params-error").textContent = "schema: " + errorText(s); return; }
+      state.schema = s.data; buildParamsForm(s.data);
+    }
+    const p = await api("GET", "params");
+    if (!p.ok) { $("params-error").textContent = "params: " + errorText(p); return; }
+    fillParams(p.data);
+  }
+  function parseValue(el) {
+    const t = el.dataset.type, raw = el.type === "checkbox" ? el.checked : el.value.trim();
+    if (t === "bool") return raw;
+    if (t === "str") return raw;
+    if (raw === "") return raw;  // sent as is: the gateway names the field
+    const n = Number(raw);
+    if (!Number.isFinite(n)) return raw;
+    return t === "int" && Number.isInteger(n) ? Math.trunc(n) : n;
+  }
+  async function applyParams() {
+    $("params-error").textContent = ""; $("params-ok").textContent = "";
+    state.paramErrors = {};
+    const changes = {};
+    for (const el of paramInputs()) {
+      $("param-error-" + el.dataset.param).textContent = ""; el.classList.remove("invalid");
+      if (el.dataset.edited !== "1") continue;
+      const v = parseValue(el);
+      if (state.params && v === state.params.params[el.dataset.param]) continue;
+      changes[el.dataset.param] = v;
+    }
+    if (!Object.keys(changes).length) { $("params-ok").textContent = "nothing changed"; return; }
+    if (!state.token) { askToken("changing parameters needs the gateway token"); return; }
+    const res = await api("PATCH", "params", changes);
+    if (res.status === 422 && res.data && Array.isArray(res.data.detail)) {
+      for (const d of res.data.detail) {
+        const span = $("param-error-" + d.field);
+        state.paramErrors[d.field] = d.error;
+        if (span) { span.textContent = d.error; $("param-input-" + d.field).classList.add("invalid"); }
+        else $("params-error").textContent += (d.field ? d.field + ": " : "") + d.error + " ";
+      }
+      $("params-error").textContent = $("params-error").textContent || "not applied (all or nothing): fix the marked fields";
+      return;
+    }
+    if (!res.ok) { $("params-error").textContent = "not applied: " + errorText(res); return; }
+    fillParams(res.data);
+    $("params-ok").textContent = `applied ${Object.keys(changes).join(", ")} (version ${res.data.version})`;
+  }
+  $("params-apply").addEventListener("click", applyParams);
+  $("params-reload").addEventListener("click", () => { paramInputs().forEach((el) => (el.dataset.edited = "0")); loadParams(); });
+
+  // ------------------------------------------------------------------ plots
+  const PLOTS = [
+    { title: "barriers", series: [["h_s", "#5aa0ff"], ["psi1", "#9cc4ff"], ["h_pi", "#6bd68a"], ["h_eta", "#ffd24d"]], zero: true },
+    { title: "slacks", series: [["delta_pi", "#6bd68a"], ["delta_eta", "#ffd24d"]], zero: true },
+    { title: "multipliers", series: [["lambda_s", "#5aa0ff"], ["lambda_pi", "#6bd68a"], ["lambda_eta", "#ffd24d"]], zero: true },
+    { title: "QP solve [ms] and status", series: [["qp_ms", "#ff9f5a"]], status: true },
+  ];
+  const STATUS_COLORS = { ok: "#2e8b57", brake_no_safety: "#ff4d4d", infeasible: "#ff9f1a" };
+  const plotCanvases = PLOTS.map((p) => {
+    const c = document.createElement("canvas"); c.width = 560; c.height = 150; c.dataset.plot = p.title;
+    $("plots").appendChild(c); return c;
+  });
+  function drawPlot(c, spec) {
+    const g = c.getContext("2d"), W = c.width, H = c.height, L = 46, R = 6, T = 16, B = spec.status ? 22 : 14;
+    g.fillStyle = "#0b0e13"; g.fillRect(0, 0, W, H);
+    const S = state.samples;
+    g.fillStyle = "#8a94a6"; g.font = "11px sans-serif"; g.fillText(spec.title, L, 11);
+    if (S.length < 2) { g.fillText("waiting for telemetry", L, H / 2); return; }
+    const t0 = S[0].t, t1 = S[S.length - 1].t, dt = Math.max(t1 - t0, 1e-3);
+    let lo = Infinity, hi = -Infinity;
+    for (const [k] of spec.series) for (const s of S) { const v = s[k]; if (typeof v === "number") { lo = Math.min(lo, v); hi = Math.max(hi, v); } }
+    if (!Number.isFinite(lo)) { g.fillText("no values yet (" + spec.series.map((s) => s[0]).join(", ") + ")", L, H / 2); lo = 0; hi = 1; }
+    if (spec.zero) { lo = Math.min(lo, 0); hi = Math.max(hi, 0); }
+    if (hi - lo < 1e-9) { hi += 0.5; lo -= 0.5; }
+    const pad = 0.05 * (hi - lo); lo -= pad; hi += pad;
+    const X = (t) => L + (W - L - R) * (t - t0) / dt, Y = (v) => T + (H - T - B) * (1 - (v - lo) / (hi - lo));
+    g.strokeStyle = "#2c3442"; g.lineWidth = 1; g.beginPath(); g.moveTo(L, Y(0)); g.lineTo(W - R, Y(0)); g.stroke();
+    g.fillStyle = "#8a94a6"; g.fillText(hi.toPrecision(3), 2, T + 4); g.fillText(lo.toPrecision(3), 2, H - B);
+    g.fillText(`${dt.toFixed(1)} s`, W - 40, H - 2);
+    let lx = L + g.measureText(spec.title).width + 14;
+    for (const [k, color] of spec.series) {
+      g.strokeStyle = color; g.lineWidth = 1.5; g.beginPath(); let pen = false;
+      for (const s of S) { const v = s[k]; if (typeof v !== "number") { pen = false; continue; } pen ? g.lineTo(X(s.t), Y(v)) : g.moveTo(X(s.t), Y(v)); pen = true; }
+      g.stroke();
+      const last = S[S.length - 1][k];
+      g.fillStyle = color; const label = `${k}=${typeof last === "number" ? last.toPrecision(3) : "-"}`;
+      g.fillText(label, lx, 11); lx += g.measureText(label).width + 12;
+    }
+    if (spec.status) {
+      for (let i = 0; i < S.length - 1; i++) {
+        g.fillStyle = STATUS_COLORS[S[i].status] || "#b36bff";
+        g.fillRect(X(S[i].t), H - B + 4, Math.max(1, X(S[i + 1].t) - X(S[i].t)), 6);
+      }
+      g.fillStyle = "#8a94a6"; g.fillText(`status: ${S[S.length - 1].status}`, lx, 11);
+    }
+  }
+  function drawPlots() { PLOTS.forEach((p, i) => drawPlot(plotCanvases[i], p)); state.plotDraws++; }
+
+  // ------------------------------------------------------------------ telemetry
+  const dirty = { map: true, plots: true };
+  function onTelemetry(b) {
+    state.telemetryCount++; state.lastTelemetry = b;
+    if (Array.isArray(b.x)) {
+      state.robot = b.x;
+      const last = state.path[state.path.length - 1];
+      if (!last || Math.hypot(b.x[0] - last[0], b.x[1] - last[1]) > 0.01) {
+        state.path.push([b.x[0], b.x[1], b.x[2]]);
+        if (state.path.length > MAX_PATH) state.path.splice(0, state.path.length - MAX_PATH);
+      }
+    }
+    const s = { t: typeof b.t_wall === "number" ? b.t_wall : Date.now() / 1000, status: b.status };
+    for (const k of ["h_s", "psi1", "h_pi", "h_eta", "delta_pi", "delta_eta", "lambda_s", "lambda_pi", "lambda_eta", "qp_ms"]) s[k] = b[k];
+    state.samples.push(s);
+    if (state.samples.length > MAX_SAMPLES) state.samples.splice(0, state.samples.length - MAX_SAMPLES);
+    if (state.goal && b.goal_id === state.goal.id && b.goal_status) state.goal.status = b.goal_status;
+    dirty.map = dirty.plots = true;
+  }
+  function onRecord(rec) {
+    state.wsRecords++;
+    const b = rec.body || {};
+    switch (rec.topic) {
+      case "ctrl.telemetry": onTelemetry(b); break;
+      case "sim.state":
+        state.heading = Array.isArray(b.heading) ? b.heading : null; state.paused = !!b.paused;
+        if (!state.lastTelemetry && Array.isArray(b.x)) { state.robot = b.x; dirty.map = true; }
+        break;
+      case "ctrl.goal_status":
+        if (state.goal && b.id === state.goal.id) { state.goal.status = b.status; state.goal.reason = b.reason || null; }
+        dirty.map = true; break;
+      case "map.version": if (b.version !== state.mapVersion) loadMap(); break;
+      case "eig.directions":
+        state.eig = b;
+        if (Array.isArray(b.nbv_position)) state.nbv = { position: b.nbv_position, yaw: b.nbv_yaw };
+        dirty.map = true; break;
+    }
+  }
+  let wsDelay = 500;
+  function connect() {
+    const url = new URL("telemetry", location.href); url.protocol = location.protocol === "https:" ? "wss:" : "ws:";
+    const ws = new WebSocket(url);
+    ws.onopen = () => { state.ws = "open"; wsDelay = 500; setWs(); };
+    ws.onmessage = (ev) => { try { onRecord(JSON.parse(ev.data)); } catch (err) { console.warn("bad record", err); } };
+    ws.onclose = () => { state.ws = "closed"; setWs(); setTimeout(connect, wsDelay); wsDelay = Math.min(wsDelay * 2, 5000); };
+  }
+  function setWs() {
+    const el = $("ws-state");
+    el.textContent = "telemetry: " + (state.ws === "open" ? "live" : state.ws === "closed" ? "reconnecting" : state.ws);
+    el.className = "pill " + (state.ws === "open" ? "on" : "off");
+  }
+
+  // ------------------------------------------------------------------ frame loop (~15 Hz: cheap on small machines)
+  setInterval(() => {
+    if (dirty.map) { dirty.map = false; keepRobotInView(); drawMap(); showGoal(); }
+    if (dirty.plots) {
+      dirty.plots = false; drawPlots();
+      const r = state.robot;
+      $("robot-readout").textContent = r ? `robot [${r.slice(0, 3).map((v) => v.toFixed(2)).join(", ")}]` +
+        (state.lastTelemetry ? `  ${state.lastTelemetry.status}  h_s=${state.lastTelemetry.h_s == null ? "-" : state.lastTelemetry.h_s.toFixed(3)}` : "") : "";
+      $("plot-info").textContent = `${state.samples.length} samples, ${state.telemetryCount} telemetry records`;
+    }
+  }, 66);
+
+  window.dashboard = { state, view, worldToCanvas, canvasToWorld, worldToClient, loadMap, loadParams, sendGoal, applyParams };
+  if (!state.token) askToken("");
+  connect(); loadParams(); pollHealth(); setInterval(pollHealth, 2000);
+})();

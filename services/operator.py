@@ -1,0 +1,469 @@
+"""The operator commands of the `splatpilot` CLI: up, down, goal, cancel, params, status,
+record, bench. They talk to a running gateway over its HTTP API (and its /telemetry
+WebSocket for `goal --wait`), with the gateway's own token.
+
+Where the gateway is (first match wins):
+    1. --url / --token
+    2. $SPLATPILOT_URL / $SPLATPILOT_TOKEN
+    3. the state file `splatpilot up` writes: --state PATH, else $SPLATPILOT_STATE, else
+       ./runs/up/up.json  {url, token, supervisor_pid, log_dir, graph}  (mode 0600).
+       Its log dir also holds the supervisor's own `supervisor.state.json`.
+    4. http://127.0.0.1:8080 (the graph's default port) with no token
+
+Exit codes: 0 ok; 1 failure (gateway unreachable, goal aborted, a service down, a
+benchmark failed); 2 usage or input errors (a bad parameter, a bad token, bad arguments).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import secrets
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_LOG_DIR = Path("runs/up")
+STATE_NAME = "up.json"
+DEFAULT_URL = "http://127.0.0.1:8080"
+
+
+class CliError(Exception):
+    """A message for the user and the exit code to leave with."""
+
+    def __init__(self, message: str, code: int = 1) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+# ----------------------------------------------------------------------------- where
+
+
+def state_path(explicit: str | None = None) -> Path:
+    return Path(explicit or os.environ.get("SPLATPILOT_STATE") or DEFAULT_LOG_DIR / STATE_NAME)
+
+
+def _pid_alive(pid: int | None) -> bool:
+    if not pid:
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # a zombie (exited, not yet reaped by its parent) is not running
+        return Path(f"/proc/{int(pid)}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def read_state(explicit: str | None = None) -> dict | None:
+    path = state_path(explicit)
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    state["_path"] = str(path)
+    state["_running"] = _pid_alive(state.get("supervisor_pid"))
+    return state
+
+
+@dataclass
+class Target:
+    url: str
+    token: str | None
+    source: str
+
+
+def resolve_target(url: str | None, token: str | None, state_file: str | None = None) -> Target:
+    state = read_state(state_file)
+    live = state if state and state.get("_running") else None
+    if url or os.environ.get("SPLATPILOT_URL"):
+        src = "--url" if url else "$SPLATPILOT_URL"
+        url = url or os.environ["SPLATPILOT_URL"]
+    elif live:
+        url, src = live["url"], live["_path"]
+    else:
+        url, src = DEFAULT_URL, "default"
+    token = token or os.environ.get("SPLATPILOT_TOKEN") or (live or {}).get("token")
+    return Target(url.rstrip("/"), token, src)
+
+
+# ----------------------------------------------------------------------------- HTTP
+
+
+def request(t: Target, method: str, path: str, body: object = None, *, auth: bool = False,
+            timeout: float = 10.0) -> tuple[int, object]:
+    """(status, parsed JSON); raises CliError when the gateway cannot be reached."""
+    headers = {"Content-Type": "application/json"}
+    if auth:
+        if not t.token:
+            raise CliError("this needs the gateway token: pass --token, set SPLATPILOT_TOKEN, or start the graph "
+                           "with `splatpilot up` (it saves the token in its state file)", 2)
+        headers["Authorization"] = f"Bearer {t.token}"
+    data = None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(t.url + path, data=data, method=method, headers=headers)
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
+            status, raw = r.status, r.read()
+    except urllib.error.HTTPError as e:
+        status, raw = e.code, e.read()
+    except (urllib.error.URLError, OSError) as e:
+        reason = getattr(e, "reason", e)
+        raise CliError(f"cannot reach the gateway at {t.url} ({reason}); is the graph up? Start it with "
+                       f"`splatpilot up`, or pass --url / set SPLATPILOT_URL (found via {t.source})", 1) from None
+    try:
+        parsed = json.loads(raw) if raw else None
+    except ValueError:
+        parsed = raw.decode(errors="replace")
+    if status == 401:
+        raise CliError(f"the gateway at {t.url} refused the token (401); pass the right one with --token or "
+                       f"SPLATPILOT_TOKEN (`splatpilot up` prints it)", 2)
+    return status, parsed
+
+
+def detail_text(body: object) -> str:
+    if isinstance(body, dict):
+        d = body.get("detail")
+        if isinstance(d, list):
+            return "; ".join(f"{e.get('field')}: {e.get('error')}" if isinstance(e, dict) else str(e) for e in d)
+        if d is not None:
+            return str(d)
+    return str(body)
+
+
+def _fail_http(status: int, body: object, what: str) -> CliError:
+    code = 2 if status in (400, 404, 409, 422) else 1
+    return CliError(f"{what} failed (HTTP {status}): {detail_text(body)}", code)
+
+
+# ----------------------------------------------------------------------------- up / down
+
+
+def cmd_up(graph: str, log_dir: str, port: int, scene: str | None, sets: list[str], token: str | None,
+           detach: bool, timeout: float) -> int:
+    log_dir_p = Path(log_dir).resolve()
+    log_dir_p.mkdir(parents=True, exist_ok=True)
+    sf = log_dir_p / STATE_NAME
+    old = read_state(str(sf))
+    if old and old.get("_running"):
+        raise CliError(f"a graph from {sf} is already running (supervisor pid {old['supervisor_pid']}, "
+                       f"{old['url']}); stop it with `splatpilot down --state {sf}` or use another --log-dir", 1)
+    if port == 0:
+        from services.demo import free_port
+        port = free_port()
+    token = token or os.environ.get("SPLATPILOT_TOKEN") or secrets.token_urlsafe(18)
+    cmd = [sys.executable, "-m", "deploy.supervisor", graph, "--log-dir", str(log_dir_p),
+           "--set", f"gateway_port={port}"]
+    if scene:
+        cmd += ["--set", f"scene={scene}"]
+    for s in sets:
+        if "=" not in s:
+            raise CliError(f"--set {s!r}: expected KEY=VALUE", 2)
+        cmd += ["--set", s]
+    env = dict(os.environ, SPLATPILOT_TOKEN=token)
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    out_path = log_dir_p / "supervisor.out"
+    out = open(out_path, "ab")
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            start_new_session=detach)
+    out.close()
+    url = f"http://127.0.0.1:{port}"
+    print(f"up: starting the graph {graph} (logs in {log_dir_p})", flush=True)
+    deadline = time.monotonic() + timeout
+    start_size = 0
+    while True:
+        text = out_path.read_text(errors="replace")[start_size:]
+        if "services alive" in text:
+            break
+        if proc.poll() is not None or time.monotonic() > deadline:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                proc.wait(30)
+            tail = "\n".join(text.splitlines()[-15:])
+            raise CliError(f"the graph did not come up ({'exited rc=%s' % proc.returncode if proc.returncode else 'timed out'});"
+                           f" see {log_dir_p}/supervisor.log and the service logs there. Last lines:\n{tail}", 1)
+        time.sleep(0.2)  # polling the supervisor's output, with a deadline
+    state = {"url": url, "token": token, "supervisor_pid": proc.pid, "log_dir": str(log_dir_p), "graph": graph,
+             "dashboard": url + "/", "started": time.time()}
+    fd = os.open(sf, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        json.dump(state, f, indent=1)
+    print(f"up: all services alive")
+    print(f"gateway:   {url}")
+    print(f"dashboard: {url}/")
+    print(f"token:     {token}")
+    print(f"state:     {sf}  (other splatpilot commands read the URL and token from it)")
+    if detach:
+        print(f"up: running in the background (supervisor pid {proc.pid}); stop it with `splatpilot down"
+              + ("" if sf == state_path().resolve() else f" --state {sf}") + "`", flush=True)
+        return 0
+    print("up: Ctrl-C stops the graph", flush=True)
+    try:
+        rc = proc.wait()
+    except KeyboardInterrupt:
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(60)
+    with_suppress_unlink(sf)
+    print(f"up: the graph stopped (rc={rc})")
+    return 0 if rc == 0 else 1
+
+
+def with_suppress_unlink(path: Path) -> None:
+    try:
+        path.unlink()
+    except OSError:
+        pass
+
+
+def cmd_down(state_file: str | None, timeout: float = 60.0) -> int:
+    state = read_state(state_file)
+    if state is None:
+        raise CliError(f"no state file at {state_path(state_file)}: nothing started by `splatpilot up` here "
+                       f"(pass --state PATH)", 1)
+    pid = int(state.get("supervisor_pid") or 0)
+    if not state["_running"]:
+        with_suppress_unlink(Path(state["_path"]))
+        print(f"down: the supervisor (pid {pid}) is not running; removed {state['_path']}")
+        return 0
+    os.kill(pid, signal.SIGINT)
+    deadline = time.monotonic() + timeout
+    while _pid_alive(pid) and time.monotonic() < deadline:
+        try:  # our child when `up` ran in this process (tests); reap it
+            if os.waitpid(pid, os.WNOHANG)[0] == pid:
+                break
+        except ChildProcessError:
+            pass
+        time.sleep(0.1)  # waiting for the supervisor to stop its services, with a deadline
+    if _pid_alive(pid):
+        raise CliError(f"the supervisor (pid {pid}) did not stop in {timeout:.0f} s; see {state['log_dir']}", 1)
+    with_suppress_unlink(Path(state["_path"]))
+    print(f"down: stopped the graph (supervisor pid {pid})")
+    return 0
+
+
+# ----------------------------------------------------------------------------- goal
+
+
+def _bar(frac: float, n: int = 30) -> str:
+    k = int(round(max(0.0, min(1.0, frac)) * n))
+    return "#" * k + "." * (n - k)
+
+
+def cmd_goal(t: Target, xyz: list[float], tolerance: float, heading: float | None, wait: bool, timeout: float) -> int:
+    if not all(math.isfinite(v) for v in xyz):
+        raise CliError("X Y Z must be finite numbers", 2)
+    body: dict = {"position": xyz, "tolerance": tolerance}
+    if heading is not None:
+        body["heading"] = heading
+    status, reply = request(t, "POST", "/goals", body, auth=True)
+    if status != 201:
+        if status == 503:
+            raise CliError(f"no controller answered the gateway (HTTP 503); check `splatpilot status`", 1)
+        raise _fail_http(status, reply, "goal")
+    gid = reply["id"]  # type: ignore[index]
+    print(f"goal {gid}: {reply['status']} -> {xyz} (tolerance {tolerance} m)")  # type: ignore[index]
+    if not wait:
+        return 0
+    return wait_goal(t, gid, xyz, timeout)
+
+
+def wait_goal(t: Target, gid: str, xyz: list[float], timeout: float) -> int:
+    from websockets.sync.client import connect as ws_connect
+
+    ws_url = re.sub(r"^http", "ws", t.url) + "/telemetry"
+    d0 = dist = None
+    h_s = None
+    status = "active"
+    t0 = time.monotonic()
+    last_poll = 0.0
+    tty = sys.stderr.isatty()
+    last_print = 0.0
+    try:
+        with ws_connect(ws_url, open_timeout=5) as ws:
+            while time.monotonic() - t0 < timeout:
+                try:
+                    rec = json.loads(ws.recv(timeout=0.25))
+                except TimeoutError:
+                    rec = None
+                if rec and rec.get("topic") == "ctrl.telemetry":
+                    b = rec["body"]
+                    x = b.get("x") or []
+                    if len(x) >= 3:
+                        dist = math.dist(x[:3], xyz)
+                        d0 = d0 if d0 is not None else max(dist, 1e-6)
+                        h_s = b.get("h_s")
+                    if b.get("goal_id") == gid and b.get("goal_status") in ("reached", "aborted", "canceled"):
+                        status = b["goal_status"]
+                now = time.monotonic()
+                if now - last_poll > 0.5 or status != "active":
+                    last_poll = now
+                    code, g = request(t, "GET", f"/goals/{gid}")
+                    if code == 200:
+                        status = g["status"]  # type: ignore[index]
+                if dist is not None and (tty and now - last_print > 0.1 or now - last_print > 2.0):
+                    last_print = now
+                    frac = 1.0 - dist / d0 if d0 else 0.0
+                    hs = "-" if h_s is None else f"{h_s:+.3f}"
+                    head, tail = ("\r", "   ") if tty else ("", "\n")
+                    sys.stderr.write(f"{head}goal [{_bar(frac)}] {dist:5.2f} m to go  h_s={hs} m  {status}{tail}")
+                    sys.stderr.flush()
+                if status != "active":
+                    break
+    except KeyboardInterrupt:
+        sys.stderr.write("\n")
+        raise CliError(f"goal {gid}: stopped waiting; it is still active (cancel it with `splatpilot cancel {gid}`)", 1)
+    except OSError as e:
+        raise CliError(f"goal {gid}: lost the telemetry WebSocket at {ws_url}: {e}", 1) from None
+    if tty:
+        sys.stderr.write("\n")
+    code, g = request(t, "GET", f"/goals/{gid}")
+    rec = g if code == 200 and isinstance(g, dict) else {"status": status}
+    elapsed = time.monotonic() - t0
+    if rec["status"] == "reached":
+        print(f"goal {gid}: reached in {elapsed:.1f} s")
+        return 0
+    if rec["status"] == "active":
+        print(f"goal {gid}: still active after {timeout:.0f} s (cancel it with `splatpilot cancel {gid}`)")
+        return 1
+    print(f"goal {gid}: {rec['status']}" + (f" ({rec.get('reason')})" if rec.get("reason") else ""))
+    return 1
+
+
+def cmd_cancel(t: Target, gid: str | None) -> int:
+    if gid is None:
+        code, goals = request(t, "GET", "/goals")
+        active = [g for g in goals or [] if g.get("status") in ("pending", "active")] if code == 200 else []  # type: ignore[union-attr]
+        if not active:
+            print("cancel: no active goal")
+            return 0
+        gid = active[-1]["id"]
+    code, reply = request(t, "DELETE", f"/goals/{gid}", auth=True)
+    if code != 200:
+        raise _fail_http(code, reply, f"cancel {gid}")
+    print(f"goal {gid}: {reply['status']}")  # type: ignore[index]
+    return 0
+
+
+# ----------------------------------------------------------------------------- params
+
+
+def _parse_value(text: str) -> object:
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text  # a bare word: a string choice (perception=soft)
+
+
+def cmd_params(t: Target, assignments: list[str]) -> int:
+    from shared.params import SPEC_BY_NAME
+
+    if not assignments:
+        code, body = request(t, "GET", "/params")
+        if code != 200:
+            raise _fail_http(code, body, "params")
+        print(f"params version {body['version']}:")  # type: ignore[index]
+        for name, value in body["params"].items():  # type: ignore[index]
+            spec = SPEC_BY_NAME.get(name)
+            unit = f" [{spec.unit}]" if spec and spec.unit else ""
+            mark = "" if spec is None or value == spec.default else f"   (default {spec.default})"
+            print(f"  {name} = {value!r}{unit}{mark}")
+        return 0
+    changes: dict[str, object] = {}
+    for a in assignments:
+        name, sep, raw = a.partition("=")
+        if not sep or not name.strip():
+            raise CliError(f"{a!r} is not NAME=VALUE (e.g. `splatpilot params eps=0.9 perception=hard`)", 2)
+        changes[name.strip()] = _parse_value(raw.strip())
+    code, body = request(t, "PATCH", "/params", changes, auth=True)
+    if code == 422:
+        lines = []
+        for d in (body or {}).get("detail", []):  # type: ignore[union-attr]
+            spec = SPEC_BY_NAME.get(str(d.get("field")))
+            hint = ""
+            if spec is not None:
+                if spec.choices:
+                    hint = f" (one of {list(spec.choices)})"
+                elif spec.lo is not None or spec.hi is not None:
+                    hint = f" ({spec.kind.__name__} in [{spec.lo}, {spec.hi}]{' ' + spec.unit if spec.unit else ''})"
+            elif d.get("field") not in (None, "body"):
+                hint = " (unknown parameter; `splatpilot params` lists them)"
+            lines.append(f"  {d.get('field')}: {d.get('error')}{hint}")
+        raise CliError("not applied (all or nothing):\n" + "\n".join(lines), 2)
+    if code != 200:
+        raise _fail_http(code, body, "params")
+    print(f"params version {body['version']}: " + ", ".join(f"{k}={body['params'][k]!r}" for k in changes))  # type: ignore[index]
+    return 0
+
+
+# ----------------------------------------------------------------------------- status
+
+
+def cmd_status(t: Target, as_json: bool) -> int:
+    code, h = request(t, "GET", "/health")
+    if code != 200:
+        raise _fail_http(code, h, "status")
+    assert isinstance(h, dict)
+    if as_json:
+        print(json.dumps(h, indent=1))
+    services = {n: s for n, s in h["services"].items() if n != "supervisor"}
+    down = sorted(n for n, s in services.items() if not s["alive"])
+    if not as_json:
+        print(f"gateway {t.url} (via {t.source}): up {h['gateway']['uptime_s']:.0f} s, robot {h['gateway']['robot']}, "
+              f"params v{h['params_version']}, map v{h['map_version']}")
+        for n, s in sorted(services.items()):
+            print(f"  {'up  ' if s['alive'] else 'DOWN'} {n}")
+    if down:
+        print(f"status: {len(down)} service(s) down: {', '.join(down)} (their logs are in the graph's log dir)",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+# ----------------------------------------------------------------------------- record, bench
+
+
+def cmd_record(state_file: str | None) -> int:
+    """Where the rerun recording of the running (or last) graph is."""
+    state = read_state(state_file)
+    candidates: list[Path] = []
+    if state:
+        candidates += sorted(Path(state["log_dir"]).glob("run*.rrd"))
+    candidates += [p for p in (Path("runs/demo/run.rrd"),) if p.exists()]
+    if not candidates:
+        where = f"{state['log_dir']}/run.rrd" if state else f"{DEFAULT_LOG_DIR}/run.rrd"
+        print(f"record: no recording yet. The recorder service of the graph writes {where} while `splatpilot up` "
+              f"runs (a restart keeps the earlier file as run.<k>.rrd); `splatpilot demo` writes runs/demo/run.rrd.",
+              file=sys.stderr)
+        return 1
+    for p in candidates:
+        size = p.stat().st_size
+        live = " (being written by the running graph)" if state and state.get("_running") and \
+            str(p).startswith(state["log_dir"]) else ""
+        print(f"{p}  {size / 1e6:.1f} MB{live}")
+    print(f"open it with: rerun {candidates[0]}")
+    return 0
+
+
+def bench_names() -> list[str]:
+    return sorted(p.stem for p in (ROOT / "benchmarks").glob("*.py") if not p.stem.startswith("_"))
+
+
+def cmd_bench(name: str, args: list[str]) -> int:
+    names = bench_names()
+    if name not in names:
+        raise CliError(f"no benchmark {name!r}; available: {', '.join(names)}", 2)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    print(f"bench: python -m benchmarks.{name} {' '.join(args)}", flush=True)
+    rc = subprocess.call([sys.executable, "-m", f"benchmarks.{name}", *args], cwd=ROOT, env=env)
+    return 0 if rc == 0 else (2 if rc == 2 else 1)

@@ -1,0 +1,113 @@
+"""The operator CLI as a user runs it: `splatpilot up --detach` starts the real graph (tiny
+scene), then status / params / goal --wait / cancel / record / down as subprocesses
+against it, checking output and exit codes (0 ok, 1 failure, 2 usage or input)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.helpers_proc import ROOT, child_env, free_port
+
+TOKEN = "cli-token"
+START = "-1.2,0.0,0.6"
+GOAL = ["-0.85", "0.85", "0.6"]  # along the tiny scene's free start circle (as test_graph.py)
+
+
+def cli(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT, env=env or child_env(),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_usage_errors_without_a_graph(tmp_path: Path) -> None:
+    env = child_env(SPLATPILOT_STATE=str(tmp_path / "none.json"))
+    url = f"http://127.0.0.1:{free_port()}"
+    r = cli("status", "--url", url, env=env)
+    assert r.returncode == 1 and "cannot reach the gateway" in r.stderr and "splatpilot up" in r.stderr
+    r = cli("params", "eps", "--url", url, "--token", "x", env=env)
+    assert r.returncode == 2 and "NAME=VALUE" in r.stderr
+    r = cli("goal", "1", "2", "3", "--url", url, env=env)  # no token anywhere
+    assert r.returncode == 2 and "token" in r.stderr
+    r = cli("goal", "1", "two", "3", env=env)
+    assert r.returncode == 2  # argparse
+    r = cli("bench", "no_such_bench", env=env)
+    assert r.returncode == 2 and "available:" in r.stderr
+    r = cli("down", env=env)
+    assert r.returncode == 1 and "no state file" in r.stderr
+
+
+@pytest.fixture(scope="module")
+def up(tmp_path_factory: pytest.TempPathFactory):
+    log_dir = tmp_path_factory.mktemp("cli") / "up"
+    state = log_dir / "up.json"
+    env = child_env(SPLATPILOT_STATE=str(state))
+    r = cli("up", "--detach", "--port", "0", "--scene", "tiny", "--set", f"start={START}", "--log-dir", str(log_dir),
+            "--token", TOKEN, env=env, timeout=200)
+    assert r.returncode == 0, r.stdout + r.stderr
+    try:
+        yield {"env": env, "state": state, "log_dir": log_dir, "out": r.stdout}
+    finally:
+        if state.exists():
+            d = cli("down", env=env, timeout=90)
+            assert d.returncode == 0, d.stderr
+
+
+def test_up_prints_url_and_token_and_writes_state(up) -> None:
+    assert "gateway:   http://127.0.0.1:" in up["out"] and f"token:     {TOKEN}" in up["out"]
+    s = json.loads(up["state"].read_text())
+    assert s["token"] == TOKEN and s["url"].startswith("http://127.0.0.1:") and s["supervisor_pid"] > 0
+    assert oct(up["state"].stat().st_mode & 0o777) == "0o600"
+    r = cli("up", "--detach", "--log-dir", str(up["log_dir"]), env=up["env"])
+    assert r.returncode == 1 and "already running" in r.stderr
+
+
+def test_status_and_params(up) -> None:
+    env = up["env"]
+    r = cli("status", env=env)
+    assert r.returncode == 0, r.stderr
+    for name in ("controller", "safety", "simulator", "map_store", "gateway"):
+        assert f"up   {name}" in r.stdout
+    r = cli("params", env=env)
+    assert r.returncode == 0 and "eps = 0.75" in r.stdout
+    r = cli("params", "eps=1.5", env=env)
+    assert r.returncode == 2 and "eps:" in r.stderr and "0.999" in r.stderr and "not applied" in r.stderr
+    r = cli("params", "warp_drive=1", env=env)
+    assert r.returncode == 2 and "warp_drive" in r.stderr
+    r = cli("params", "eps=0.8", "--token", "wrong", env=env)
+    assert r.returncode == 2 and "refused the token" in r.stderr
+    r = cli("params", "eps=0.8", "perception=soft", env=env)
+    assert r.returncode == 0 and "eps=0.8" in r.stdout, r.stderr
+    r = cli("params", env=env)
+    assert "eps = 0.8" in r.stdout and "(default 0.75)" in r.stdout
+
+
+def test_goal_wait_cancel_record(up) -> None:
+    env = up["env"]
+    r = cli("goal", *GOAL, "--tolerance", "0.2", "--wait", "--timeout", "90", env=env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "reached in" in r.stdout and "m to go" in r.stderr  # the progress bar
+    r = cli("cancel", env=env)
+    assert r.returncode == 0 and "no active goal" in r.stdout
+    r = cli("goal", "-0.85", "-0.85", "0.6", env=env)  # no --wait: returns at once
+    assert r.returncode == 0 and "active" in r.stdout
+    gid = r.stdout.split()[1].rstrip(":")
+    r = cli("cancel", gid, env=env)
+    assert r.returncode == 0 and "canceled" in r.stdout, r.stdout + r.stderr
+    r = cli("record", env=env)
+    assert "run.rrd" in (r.stdout + r.stderr)
+
+
+def test_down_stops_the_graph(up) -> None:
+    env = up["env"]
+    s = json.loads(up["state"].read_text())
+    r = cli("down", env=env, timeout=90)
+    assert r.returncode == 0, r.stderr
+    assert not up["state"].exists()
+    assert not Path(f"/proc/{s['supervisor_pid']}").exists() or \
+        Path(f"/proc/{s['supervisor_pid']}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    r = cli("status", "--url", s["url"], env=env)
+    assert r.returncode == 1
