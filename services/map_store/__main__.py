@@ -7,6 +7,7 @@
     --pos-var 0.0                          uniform initial belief variance [m^2] (0: none)
     --persist DIR                          state directory (version, pos_var); none: not persisted
     --max-region 200000                    most splats a region query returns
+    --fuse-observations                    apply sim.observation messages as "observation" updates
     --robot r0 --prefix splatpilot --connect tcp/127.0.0.1:7447 [--zenoh-config FILE]
 """
 
@@ -53,6 +54,7 @@ def parse_args(argv: list[str] | None = None) -> MapStoreConfig:
     ap.add_argument("--persist", default=None)
     ap.add_argument("--max-region", type=int, default=200_000)
     ap.add_argument("--version-hz", type=float, default=1.0)
+    ap.add_argument("--fuse-observations", action="store_true")
     ap.add_argument("--robot", default="r0")
     ap.add_argument("--prefix", default="splatpilot")
     ap.add_argument("--connect", default="tcp/127.0.0.1:7447", help="comma-separated Zenoh endpoints")
@@ -61,7 +63,7 @@ def parse_args(argv: list[str] | None = None) -> MapStoreConfig:
     try:
         return MapStoreConfig(
             source=map_source_from_args(a), persist_dir=a.persist, initial_pos_var=a.pos_var,
-            max_region_splats=a.max_region, version_hz=a.version_hz, robot=a.robot, prefix=a.prefix,
+            max_region_splats=a.max_region, version_hz=a.version_hz, fuse_observations=a.fuse_observations, robot=a.robot, prefix=a.prefix,
             connect=[e.strip() for e in a.connect.split(",") if e.strip()], zenoh_config_file=a.zenoh_config,
         )
     except ValueError as e:

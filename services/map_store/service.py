@@ -16,10 +16,16 @@ Queryable `keys.map_update` (kind "map.update"), by "op"; every op carries "base
 which must equal the current version:
   pos_var {indices int[K], pos_var float[K]}   sets pos_var[indices] (finite, >= 0)
   pos_var_scale {indices int[K], factor}       multiplies pos_var[indices] by factor in (0, 1]
+  observation {pose {position[3], yaw}, rgb?, depth?}  shrinks pos_var by the Fisher of that view
+                                               (shared.belief; docs/case23.md)
   -> {"ok": True, "version": new, "n_splats", "digest"}; on any error {"ok": False, "error"}
      and nothing changes. Indices must be integers, unique, in range, K >= 1.
 Publishes `keys.map_version` (kind "map.version") {version, n_splats, digest} after each
 update and at `version_hz` (late joiners).
+With fuse_observations it subscribes `keys.sim_observation` (kind "sim.observation") and
+applies each as an "observation" update on the current version, serialised with the
+queried updates (one worker, the latest observation wins when it falls behind); a failed
+fuse is logged and leaves the previous version.
 
 An update op is a pure function (current map, request body) -> new pos_var [N] float32
 registered in UPDATE_OPS; adding one (e.g. perception's "observation") is one function.
@@ -74,6 +80,7 @@ class MapStoreConfig:
     initial_pos_var: float = 0.0  # uniform initial belief variance [m^2]; 0: none (or the PLY's)
     max_region_splats: int = 200_000
     version_hz: float = 1.0
+    fuse_observations: bool = False  # apply sim.observation messages as "observation" updates
     robot: str = "r0"
     prefix: str = "splatpilot"
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
@@ -186,8 +193,71 @@ def op_pos_var_scale(m: SplatMap, body: dict) -> np.ndarray:
     return pv
 
 
+OBS_WIDTH, OBS_HEIGHT, OBS_FOV_X_DEG = 64, 48, 60.0  # the observation camera (shared.eig.ViewModel)
+
+
+def _image(body: dict, name: str, shape: tuple[int, ...], lo: float, hi: float) -> np.ndarray | None:
+    if body.get(name) is None:
+        return None
+    a = body[name]
+    if not isinstance(a, np.ndarray) or a.dtype.kind not in "iuf":
+        raise Rejected(f"{name}: expected a numeric array of shape {list(shape)}, got {type(a).__name__}")
+    if a.shape != shape:
+        raise Rejected(f"{name}: expected shape {list(shape)}, got {list(a.shape)}")
+    a = a.astype(np.float64)
+    if not np.isfinite(a).all() or (a < lo).any() or (a > hi).any():
+        raise Rejected(f"{name}: expected finite values in [{lo}, {hi}]")
+    return a
+
+
+def op_observation(m: SplatMap, body: dict) -> np.ndarray:
+    """{"pose": {"position": [3], "yaw": rad}, "rgb"?: [48, 64, 3] in [0, 1], "depth"?: [48, 64] >= 0}.
+
+    The Fisher of the view (Camera.looking(position, yaw), 64x48, 60 deg) on the current belief
+    map shrinks pos_var (shared.belief.observe_pos_var: 1/sigma^2 += mean_a F_a / sigma_y^2).
+    The Fisher of a Gaussian likelihood does not depend on the observed values: the images are
+    checked (shape, range) and their residual against the belief's render is logged, no more.
+    Rejected: no splat in view, or a view that informs no splat (nothing would change).
+    """
+    pose = body.get("pose")
+    if not isinstance(pose, dict):
+        raise Rejected(f"pose: expected {{position: [3], yaw}}, got {type(pose).__name__ if 'pose' in body else 'nothing'}")
+    position = _vec3(pose, "position")
+    yaw = _number(pose, "yaw")
+    rgb = _image(body, "rgb", (OBS_HEIGHT, OBS_WIDTH, 3), 0.0, 1.0)
+    depth = _image(body, "depth", (OBS_HEIGHT, OBS_WIDTH), 0.0, 1e6)
+    if m.pos_var is None or not (m.pos_var > 0).any():
+        raise Rejected("observation: the map has no position variance to shrink (start the store with --pos-var)")
+    from shared.belief import observe_pos_var  # torch: imported on first use only
+    from shared.camera import Camera
+
+    try:
+        cam = Camera.looking(position, yaw, width=OBS_WIDTH, height=OBS_HEIGHT, fov_x_deg=OBS_FOV_X_DEG)
+    except ValueError as e:
+        raise Rejected(f"pose: {e}") from None
+    pv, obs = observe_pos_var(m, cam)
+    if len(obs.ids) == 0:
+        raise Rejected("observation: no splat in view")
+    if obs.n_informed == 0:
+        raise Rejected(f"observation: the view informs none of the {len(obs.ids)} splats in its frustum")
+    if rgb is not None or depth is not None:
+        from shared.render import render
+        r = render(cam, m)
+        res = []
+        if rgb is not None:
+            res.append(f"rgb rmse {float(np.sqrt(((r.rgb.numpy() - rgb) ** 2).mean())):.4f}")
+        if depth is not None:
+            res.append(f"depth rmse {float(np.sqrt(((r.depth.numpy() - depth) ** 2).mean())):.4f} m")
+        log.info("map_store: observation residual vs the belief: %s", ", ".join(res))
+    log.info("map_store: observation at %s yaw %.3f: %d splats in view, %d informed, mean var %.3g -> %.3g",
+             np.round(position, 3).tolist(), yaw, len(obs.ids), obs.n_informed, obs.mean_var_before,
+             obs.mean_var_after)
+    return pv
+
+
 UpdateOp = Callable[[SplatMap, dict], np.ndarray]
-UPDATE_OPS: dict[str, UpdateOp] = {"pos_var": op_pos_var, "pos_var_scale": op_pos_var_scale}
+UPDATE_OPS: dict[str, UpdateOp] = {"pos_var": op_pos_var, "pos_var_scale": op_pos_var_scale,
+                                   "observation": op_observation}
 
 
 # ---------------------------------------------------------------------------- persistence
@@ -378,22 +448,29 @@ class MapStore:
     # -- updates
     def update(self, body: dict) -> tuple[dict, dict | None]:
         """Apply one update request: (reply, version notice to publish or None)."""
+        # the op runs on a snapshot outside the lock (an observation's Fisher takes a while and
+        # queries must not wait for it); the commit re-checks the version under the lock
+        try:
+            op = body.get("op")
+            fn = self.update_ops.get(op) if isinstance(op, str) else None
+            if fn is None:
+                raise Rejected(f"op: expected one of {sorted(self.update_ops)}, got {op!r}")
+            base = _int(body, "base_version")
+            version, m, _ = self.snapshot()
+            if base != version:
+                raise Rejected(f"unknown/stale version: base_version {base}, current version {version}")
+            pos_var = fn(m, body)
+            if not (isinstance(pos_var, np.ndarray) and pos_var.shape == (len(m),)):
+                raise RuntimeError(f"update op {op!r} returned no pos_var of shape [{len(m)}]")
+            new_map = m.with_pos_var(pos_var)  # validates finite, >= 0
+        except Rejected as e:
+            log.info("map_store: rejected update: %s", e)
+            return {"ok": False, "error": str(e)}, None
         with self._lock:
-            try:
-                op = body.get("op")
-                fn = self.update_ops.get(op) if isinstance(op, str) else None
-                if fn is None:
-                    raise Rejected(f"op: expected one of {sorted(self.update_ops)}, got {op!r}")
-                base = _int(body, "base_version")
-                if base != self._version:
-                    raise Rejected(f"unknown/stale version: base_version {base}, current version {self._version}")
-                pos_var = fn(self._map, body)
-                if not (isinstance(pos_var, np.ndarray) and pos_var.shape == (len(self._map),)):
-                    raise RuntimeError(f"update op {op!r} returned no pos_var of shape [{len(self._map)}]")
-                new_map = self._map.with_pos_var(pos_var)  # validates finite, >= 0
-            except Rejected as e:
-                log.info("map_store: rejected update: %s", e)
-                return {"ok": False, "error": str(e)}, None
+            if self._version != base:
+                log.info("map_store: rejected update: version changed while computing it")
+                return {"ok": False, "error": f"unknown/stale version: base_version {base}, the map moved to "
+                                              f"version {self._version} while the update was computed"}, None
             new_version = self._version + 1
             new_digest = map_digest(new_map, self._base_digest)
             if self._persist is not None:
@@ -416,6 +493,63 @@ class MapStore:
 
 
 # ---------------------------------------------------------------------------- process
+
+
+class ObservationFuser:
+    """sim.observation -> "observation" update on the current version, in one worker thread.
+
+    Observations arriving while one is being fused replace each other (the latest wins):
+    the belief is a function of the views fused, and a stale one is worth less than a fresh one.
+    """
+
+    def __init__(self, store: MapStore, apply: Callable[[dict], dict]) -> None:
+        self.store = store
+        self.apply = apply
+        self._cv = threading.Condition()
+        self._pending: dict | None = None
+        self._stop = False
+        self.fused = 0
+        self.failed = 0
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, name="observation-fuser", daemon=True)
+
+    def offer(self, body: dict) -> None:
+        with self._cv:
+            if self._pending is not None:
+                self.dropped += 1
+            self._pending = body
+            self._cv.notify()
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(5.0)
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._pending is None and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                body, self._pending = self._pending, None
+            update = {"op": "observation", "base_version": self.store.version, "pose": body.get("pose"),
+                      "rgb": body.get("rgb"), "depth": body.get("depth")}
+            try:
+                reply = self.apply(update)
+            except Exception:  # the store is unchanged: update() commits only on success
+                log.exception("map_store: fusing observation %s failed", body.get("stamp"))
+                self.failed += 1
+                continue
+            if reply.get("ok"):
+                self.fused += 1
+            else:
+                self.failed += 1
+                log.info("map_store: observation %s not fused: %s", body.get("stamp"), reply.get("error"))
 
 
 def main(config: MapStoreConfig, stop: threading.Event | None = None) -> int:
@@ -449,11 +583,18 @@ def main(config: MapStoreConfig, stop: threading.Event | None = None) -> int:
 
         node.queryable(keys.map_query, store.query, kind="map.query")
         node.queryable(keys.map_update, on_update, kind="map.update")
+        fuser = None
+        if config.fuse_observations:
+            fuser = ObservationFuser(store, on_update)
+            node.subscribe(keys.sim_observation, "sim.observation", fuser.offer)
+            fuser.start()
         publish_notice()
         node.announce()
         print(f"map_store: ready version={version} n_splats={len(m)} digest={digest[:12]}", flush=True)
         period = 1.0 / config.version_hz
         while not stop.wait(period):
             publish_notice()
+        if fuser is not None:
+            fuser.stop()
     log.info("map_store: closed")
     return 0

@@ -6,6 +6,7 @@
     --scene NAME | --ply PATH (+ --scene-seed --scale --rotation --translation --min-opacity,
                                  as the map store) ground truth for contact; none: no checks
     --r-v 0.15 (robot ball radius) --k-sigma 1.0 --command-max-age 0.2 --a-max A --u-max-accel U --rest-speed 1e-3
+    --obs-hz 0 (ground-truth RGB+depth observations on sim.observation; 0: off)
     --robot r0 --prefix splatpilot --connect tcp/127.0.0.1:7447 [--zenoh-config FILE]
 """
 
@@ -33,6 +34,7 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
     ap.add_argument("--rate-hz", type=float, default=_P.control_hz)
     ap.add_argument("--no-realtime", action="store_true")
     ap.add_argument("--max-ticks", type=int, default=None)
+    ap.add_argument("--obs-hz", type=float, default=0.0)
     add_map_source_args(ap, required=False)  # ground truth is optional here
     ap.add_argument("--r-v", type=float, default=_P.r_v)
     ap.add_argument("--k-sigma", type=float, default=1.0)
@@ -50,7 +52,7 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
         return SimulatorConfig(
             model=a.model, height=a.height, position=a.position, heading=a.heading, x0=a.x0,
             rate_hz=a.rate_hz, map=source, r_v=a.r_v, k_sigma=a.k_sigma, command_max_age_s=a.command_max_age,
-            a_max=a.a_max, u_max_accel=a.u_max_accel, rest_speed=a.rest_speed, realtime=not a.no_realtime, max_ticks=a.max_ticks,
+            a_max=a.a_max, u_max_accel=a.u_max_accel, rest_speed=a.rest_speed, realtime=not a.no_realtime, max_ticks=a.max_ticks, obs_hz=a.obs_hz,
             robot=a.robot, prefix=a.prefix, connect=[e.strip() for e in a.connect.split(",") if e.strip()],
             zenoh_config_file=a.zenoh_config,
         )

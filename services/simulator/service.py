@@ -18,6 +18,12 @@ drift) it
      ellipsoids (shared.contact.GroundTruthContact); on entering contact it publishes
      `keys.sim_collision` (kind "sim.collision") {stamp, t, position, clearance, splat}
      and sets `collided` (sticky until reset).
+With obs_hz > 0 an observer thread renders the ground-truth map from the robot camera
+(shared.camera.Camera.looking(position, yaw), 64x48, 60 deg; yaw = the heading, or the
+configured heading for a model without one) at obs_hz and publishes `keys.sim_observation`
+(kind "sim.observation") {stamp (the sim.state seq it saw), t, pose {position [3], yaw},
+rgb f4[48, 64, 3], depth f4[48, 64] (expected depth, 0 where nothing), width, height,
+fov_x_deg, render_ms}. Rendering runs beside the tick loop, never in it.
 While paused, states keep coming (seq increases, paused=True) but nothing moves and t stops.
 
 Queryable `keys.sim_control` (kind "sim.control"), by "op":
@@ -71,6 +77,10 @@ class SimulatorConfig:
     rest_speed: float = 1e-3  # braking below this speed [m/s] ends at rest (v = 0 exactly)
     realtime: bool = True
     max_ticks: int | None = None  # stop after this many ticks (None: run until stopped)
+    obs_hz: float = 0.0  # ground-truth observation rate [Hz]; 0: no observations
+    obs_width: int = 64
+    obs_height: int = 48
+    obs_fov_x_deg: float = 60.0
     robot: str = "r0"
     prefix: str = "splatpilot"
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
@@ -89,6 +99,8 @@ class SimulatorConfig:
             raise ValueError(f"command_max_age_s: expected a positive number, got {self.command_max_age_s}")
         if len(self.position) != 3 or not all(math.isfinite(v) for v in self.position):
             raise ValueError(f"position: expected 3 finite numbers, got {list(self.position)}")
+        if not (math.isfinite(self.obs_hz) and 0 <= self.obs_hz <= 100):
+            raise ValueError(f"obs_hz: expected a number in [0, 100], got {self.obs_hz}")
         if self.max_ticks is not None and self.max_ticks < 0:
             raise ValueError(f"max_ticks: expected >= 0, got {self.max_ticks}")
         self.params()  # validates a_max, u_max_accel
@@ -235,6 +247,14 @@ class Simulation:
                     "collided": self.collided, "u": np.array(self.u, dtype=np.float64),
                     "cmd_stamp": self.cmd_stamp, "braking": self.braking}
 
+    # -- observations
+    def camera_pose(self) -> tuple[int, float, np.ndarray, float]:
+        """(seq, t, camera position [3], yaw) of the current state."""
+        with self._lock:
+            heading = self.model.heading(self.x)
+            yaw = self.config.heading if heading is None else math.atan2(heading[1], heading[0])
+            return self.seq, self.t, np.asarray(self.model.position(self.x), dtype=np.float64), float(yaw)
+
     # -- control
     def status(self) -> dict:
         with self._lock:
@@ -277,6 +297,50 @@ class Simulation:
         return {"ok": False, "error": f"op: expected one of ['pause', 'reset', 'resume', 'status'], got {op!r}"}
 
 
+class Observer:
+    """Renders the ground truth from the robot camera (shared.render, imported on first use)."""
+
+    def __init__(self, config: SimulatorConfig, ground_truth: SplatMap) -> None:
+        from shared.render import SplatTensors
+
+        self.config = config
+        self.splats = SplatTensors.from_map(ground_truth)
+        self.rendered = 0
+
+    def observe(self, sim: Simulation) -> dict:
+        import torch  # noqa: F401  (loaded with shared.render)
+        from shared.camera import Camera
+        from shared.render import render
+
+        c = self.config
+        seq, t, position, yaw = sim.camera_pose()
+        cam = Camera.looking(position, yaw, width=c.obs_width, height=c.obs_height, fov_x_deg=c.obs_fov_x_deg)
+        t0 = time.perf_counter()
+        r = render(cam, self.splats)
+        self.rendered += 1
+        return {"stamp": seq, "t": t, "pose": {"position": position.tolist(), "yaw": yaw},
+                "rgb": r.rgb.numpy().astype(np.float32), "depth": r.depth.numpy().astype(np.float32),
+                "width": c.obs_width, "height": c.obs_height, "fov_x_deg": c.obs_fov_x_deg,
+                "render_ms": (time.perf_counter() - t0) * 1e3}
+
+
+def _observe_loop(observer: Observer, sim: Simulation, node: ServiceNode, keys: Keys, hz: float,
+                  stop: threading.Event) -> None:
+    period = 1.0 / hz
+    deadline = time.perf_counter()
+    while not stop.is_set():
+        try:
+            node.publish(keys.sim_observation, "sim.observation", observer.observe(sim))
+        except Exception:
+            log.exception("simulator: observation failed")
+        deadline += period
+        now = time.perf_counter()
+        if now > deadline:
+            deadline = now  # rendering overran the period: no burst
+        elif stop.wait(deadline - now):
+            break
+
+
 def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
     """Run the simulator until `stop` is set (or SIGINT/SIGTERM when run as the main thread)."""
     stop = stop or threading.Event()
@@ -292,6 +356,15 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
     with ServiceNode(SERVICE_NAME, keys, cfg) as node:
         node.subscribe(keys.ctrl_cmd, "ctrl.cmd", sim.set_command)
         node.queryable(keys.sim_control, sim.control, kind="sim.control")
+        obs_stop = threading.Event()
+        obs_thread = None
+        if config.obs_hz > 0:
+            if ground_truth is None:
+                raise ValueError("obs_hz > 0 needs a ground-truth map (--scene or --ply)")
+            obs_thread = threading.Thread(target=_observe_loop, name="observer", daemon=True,
+                                          args=(Observer(config, ground_truth), sim, node, keys, config.obs_hz,
+                                                obs_stop))
+            obs_thread.start()
         node.announce()
         print(f"simulator: ready model={config.model} rate_hz={config.rate_hz:g} "
               f"splats={0 if ground_truth is None else len(ground_truth)}", flush=True)
@@ -316,6 +389,9 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
                 log.warning("simulator: contact at %s (clearance %.4f m, splat %d)", collision["position"],
                             collision["clearance"], collision["splat"])
                 node.publish(keys.sim_collision, "sim.collision", collision)
+        obs_stop.set()
+        if obs_thread is not None:
+            obs_thread.join(5.0)
         status = sim.status()
     log.info("simulator: closed after %d ticks (%d missed, %d collisions)", status["ticks"],
              status["missed_ticks"], status["collisions"])

@@ -1,0 +1,385 @@
+"""Case II / III (paper Sec. V): unicycle with safety + perception barriers on a learned map belief.
+
+    python -m benchmarks.case23 [--quick] [--scenes narrow_gap stonehenge] [--backend fisher|proxy]
+
+In process, on the library (no services). A unicycle at the scene's fly height (dt = 0.05 s,
+v <= 0.5 m/s, |omega| <= 1.5 rad/s) drives from start to goal with shared.nominal.unicycle_goto
+as u_ref, filtered by shared.filter.SafetyFilter (AV@R h_s hard, perception rows soft / hard /
+off). The map belief (shared.belief.MapBelief) starts uncertain (uniform pos_var v0); every
+`obs_every` ticks the robot's camera view (64x48, 60 deg, 4 m range) is observed: its Fisher is
+added to H, pos_var shrinks, and the safety barrier is rebuilt on a new SpatialIndex (Remark:
+the barriers are adaptive). Every `dir_every` ticks the perception directions come from
+shared.eig.info_directions on the current belief (risk mask around the current position and
+look-ahead points towards the goal; ground splats are left out of the mask: the ground is no
+obstacle for a robot at a fixed height, and masked ground below the robot pulls d_pi backwards,
+where the camera can see it), backend "fisher" (FisherPrior sharing the belief's H) or
+"proxy".
+
+Experiments: caseII_q2, caseII_q1, caseII_q2_w10 (slack weight w_pi = 10): the spatial row only
+(Case II: d_eta is set to the current heading, so the angular row reads 0 >= -k_eta and never
+binds); caseIII_q2: spatial + angular rows; off: Params(perception="off"); hard: both rows with
+no slack (Params(perception="hard")).
+
+Scenes: narrow_gap (gap 0.6 m; v0 = 0.1^2 m^2 makes h_s < 0 in the gap at the start: the passage
+is closed until the robot has looked at it) and a stonehenge stand-in (an antipodal start/goal
+pair at radius 3 m through the ring; the map cropped to a 3 m corridor around the segment so the
+Fisher stays cheap on a 2-core CPU; v0 = 0.05^2 m^2).
+
+Outputs: docs/case23/<scene>_barriers.png (h_s, h_pi, h_eta, slacks vs time),
+docs/case23/<scene>_paths.png (top view, the path green where h_pi > 0), docs/case23/<scene>_series.json,
+docs/results/case23.json {"machine","commit","rows":[...]} and docs/results/case23.md;
+--quick writes *_quick files (narrow_gap, three experiments, proxy directions, < ~90 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from shared.barrier import SafetyBarrier, SpatialIndex
+from shared.belief import MapBelief
+from shared.cbf import Directions as RowDirections
+from shared.contact import GroundTruthContact
+from shared.dynamics import Unicycle
+from shared.eig import ProxyEIG, ViewModel, info_directions, risk_mask
+from shared.filter import SafetyFilter
+from shared.nominal import unicycle_goto
+from shared.params import Params
+from shared.scenes import KIND_GROUND, make_scene
+from shared.splatmap import SplatMap
+
+ROOT = Path(__file__).resolve().parent.parent
+DT = 0.05
+GOAL_TOL = 0.3
+VIEW = ViewModel(far=4.0)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    q: int = 2
+    w_pi: float = 1.0
+    w_eta: float = 1.0
+    perception: str = "soft"
+    angular: bool = False  # Case III: the angular row takes d_eta from the EIG
+
+
+EXPERIMENTS = {
+    "caseII_q2": Experiment("caseII_q2"),
+    "caseII_q1": Experiment("caseII_q1", q=1),
+    "caseII_q2_w10": Experiment("caseII_q2_w10", w_pi=10.0),
+    "caseIII_q2": Experiment("caseIII_q2", angular=True),
+    "off": Experiment("off", perception="off"),
+    "hard": Experiment("hard", perception="hard", angular=True),
+}
+
+
+@dataclass(frozen=True)
+class Setup:
+    scene: str
+    v0: float  # initial pos_var [m^2]
+    start: tuple[float, float, float]  # x, y, heading
+    goal: tuple[float, float]
+    max_steps: int
+    crop: float | None = None  # keep splats within this horizontal distance of the start-goal segment
+    scene_kw: dict = field(default_factory=dict)
+
+
+SETUPS = {
+    "narrow_gap": Setup("narrow_gap", 0.1 ** 2, (-2.0, 0.0, 0.0), (2.0, 0.0), 400, None, {"gap": 0.6}),
+    "stonehenge": Setup("stonehenge", 0.05 ** 2, (-3.0, 0.4, 0.0), (3.0, 0.4), 500, 3.0),
+}
+
+
+@dataclass
+class Config:
+    scenes: tuple[str, ...] = ("narrow_gap", "stonehenge")
+    experiments: tuple[str, ...] = tuple(EXPERIMENTS)
+    backend: str = "fisher"
+    obs_every: int = 10  # ticks between observations (2 Hz)
+    dir_every: int = 10  # ticks between EIG direction updates (2 Hz)
+    max_steps: int | None = None  # override the setup's
+    out_dir: str = str(ROOT / "docs")
+    stem: str = "case23"
+    plots: bool = True
+
+
+def load_setup(s: Setup) -> tuple[SplatMap, float, np.ndarray]:
+    """(map, fly height, maskable [N] bool: the splats the perception mask may select)."""
+    sc = make_scene(s.scene, **s.scene_kw)
+    m = sc.map
+    maskable = np.ones(len(m), dtype=bool) if sc.kinds is None else sc.kinds != KIND_GROUND
+    if s.crop is not None:
+        a, b = np.array(s.start[:2]), np.array(s.goal)
+        xy = m.means[:, :2].astype(np.float64)
+        t = np.clip(((xy - a) @ (b - a)) / ((b - a) @ (b - a)), 0, 1)
+        d = np.linalg.norm(xy - (a + t[:, None] * (b - a)), axis=1)
+        m, maskable = m.subset(d <= s.crop), maskable[d <= s.crop]
+    return m, sc.fly_height, maskable
+
+
+def _barrier(m: SplatMap, p: Params) -> SafetyBarrier:
+    return SafetyBarrier.from_index(SpatialIndex(m), p.eps, p.beta, p.r_v, p.barrier_tol)
+
+
+def run(setup: Setup, exp: Experiment, cfg: Config, gt: SplatMap, height: float, maskable: np.ndarray) -> tuple[dict, dict]:
+    params = Params(q=exp.q, w_pi=exp.w_pi, w_eta=exp.w_eta, perception=exp.perception)
+    model = Unicycle(height=height)
+    belief = MapBelief(gt, setup.v0, view=VIEW)
+    tree = cKDTree(belief.base.means.astype(np.float64))
+    filt = SafetyFilter(model, _barrier(belief.map, params), params)
+    contact = GroundTruthContact(gt, params.r_v)
+    x = np.array(setup.start, dtype=np.float64)
+    goal = np.array([setup.goal[0], setup.goal[1], height])
+    gap_probe = np.array([0.0, 0.0, height])
+    h_probe0 = filt.barrier.h(gap_probe)
+    steps = cfg.max_steps or setup.max_steps
+    series = {k: [] for k in ("t", "x", "y", "theta", "h_s", "h_pi", "h_eta", "delta_pi", "delta_eta", "status",
+                              "v", "omega")}
+    obs_t, obs_eig, obs_var = [], [], []
+    dirs = None
+    n_infeasible = collisions = 0
+    in_contact = False
+    reached_t = None
+    t_dirs = t_obs = 0.0
+    for k in range(steps):
+        p = model.position(x)
+        if k % cfg.obs_every == 0:
+            t0 = time.perf_counter()
+            o = belief.observe_pose(p, x[2])
+            filt.barrier = _barrier(belief.map, params)
+            t_obs += time.perf_counter() - t0
+            obs_t.append(k * DT)
+            obs_eig.append(o.eig)
+            obs_var.append(o.mean_var_after)
+        if params.perception != "off" and k % cfg.dir_every == 0:
+            t0 = time.perf_counter()
+            ahead = goal - p
+            dist = float(np.linalg.norm(ahead))
+            u_dir = ahead / dist if dist > 1e-9 else model.heading(x)
+            wp = np.array([p + u_dir * min(s, dist) for s in (0.0, 0.5, 1.0, 1.5)])
+            r_min = filt.barrier.risk_min(wp)
+            mask = risk_mask(belief.base.means, wp, r_min, params.beta1, params.beta2, tree=tree) & maskable
+            field_ = belief.fisher_prior if cfg.backend == "fisher" else ProxyEIG.from_map(belief.map)
+            dirs = info_directions(field_, p, float(x[2]), mask)
+            t_dirs += time.perf_counter() - t0
+        row_dirs = None
+        if dirs is not None and params.perception != "off":
+            d_eta = dirs.d_eta if exp.angular else model.heading(x)
+            row_dirs = RowDirections(d_pi=dirs.d_pi, d_eta=d_eta, grad_norm=dirs.grad_norm)
+        u_ref = unicycle_goto(x, goal, params)
+        res = filt.step(x, u_ref, row_dirs)
+        qp = res.info["qp"]
+        n_infeasible += res.status != "ok"
+        for key, val in (("t", k * DT), ("x", x[0]), ("y", x[1]), ("theta", x[2]), ("h_s", res.h),
+                         ("h_pi", res.info["h_pi"]), ("h_eta", res.info["h_eta"] if exp.angular else None),
+                         ("delta_pi", qp.delta_pi if row_dirs is not None else None),
+                         ("delta_eta", qp.delta_eta if (row_dirs is not None and exp.angular) else None),
+                         ("status", res.status), ("v", float(res.u[0])), ("omega", float(res.u[1]))):
+            series[key].append(None if val is None else (val if isinstance(val, str) else float(val)))
+        x = model.step(x, res.u, DT)
+        c, _ = contact.clearance(model.position(x))
+        if c < 0 and not in_contact:
+            collisions += 1
+        in_contact = c < 0
+        if np.hypot(x[0] - goal[0], x[1] - goal[1]) <= GOAL_TOL:
+            reached_t = (k + 1) * DT
+            break
+    # uncertainty reduction of the splats within 1 m of the executed path
+    path = np.c_[series["x"], series["y"], np.full(len(series["x"]), height)]
+    near = np.zeros(len(gt), dtype=bool)
+    for ids in tree.query_ball_point(path[::5], 1.0):
+        near[ids] = True
+    pv = belief.map.pos_var.astype(np.float64)
+    red = float(1.0 - pv[near].mean() / setup.v0) if near.any() else 0.0
+    h_probe1 = filt.barrier.h(gap_probe)
+    row = {"experiment": exp.name, "scene": setup.scene, "q": exp.q, "w_pi": exp.w_pi,
+           "perception": exp.perception if exp.perception != "soft" else ("soft+angular" if exp.angular else "soft"),
+           "reached": reached_t is not None, "collisions": collisions,
+           "min_h_s": float(np.min(series["h_s"])), "infeasible_qp": int(n_infeasible),
+           "uncertainty_reduction": red, "eig_acquired": float(sum(obs_eig)),
+           "time_to_goal_s": reached_t, "steps": len(series["t"]), "views": belief.n_views,
+           "h_s_probe_initial": float(h_probe0), "h_s_probe_final": float(h_probe1),
+           "backend": cfg.backend if exp.perception != "off" else None,
+           "directions_s": round(t_dirs, 2), "observations_s": round(t_obs, 2)}
+    series.update(obs_t=obs_t, obs_eig=obs_eig, obs_mean_var=obs_var)
+    return row, series
+
+
+def machine() -> str:
+    return f"{platform.node()} {platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}"
+
+
+def commit() -> str:
+    """HEAD's commit, read from .git (no git process)."""
+    try:
+        head = (ROOT / ".git" / "HEAD").read_text().strip()
+        if not head.startswith("ref: "):
+            return head
+        ref = head[5:]
+        f = ROOT / ".git" / ref
+        if f.exists():
+            return f.read_text().strip()
+        for line in (ROOT / ".git" / "packed-refs").read_text().splitlines():
+            if line.endswith(" " + ref):
+                return line.split()[0]
+    except OSError:
+        pass
+    return "unknown"
+
+
+def table(rows: list[dict]) -> str:
+    out = ("| scene | experiment | perception | q | w_pi | reached | t goal [s] | collisions | min h_s [m] | "
+           "infeasible QP | unc. reduction | EIG acquired | h_s(gap/mid) start -> end [m] |\n"
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+    for r in rows:
+        tg = "-" if r["time_to_goal_s"] is None else f"{r['time_to_goal_s']:.2f}"
+        out += (f"| {r['scene']} | {r['experiment']} | {r['perception']} | {r['q']} | {r['w_pi']:g} | "
+                f"{'yes' if r['reached'] else 'no'} | {tg} | {r['collisions']} | {r['min_h_s']:.4f} | "
+                f"{r['infeasible_qp']} | {100 * r['uncertainty_reduction']:.1f}% | {r['eig_acquired']:.3g} | "
+                f"{r['h_s_probe_initial']:.4f} -> {r['h_s_probe_final']:.4f} |\n")
+    return out
+
+
+def plot(scene: str, gt: SplatMap, height: float, all_series: dict, out: Path, stem: str) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    files = []
+    fig, ax = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    for name, s in all_series.items():
+        t = np.array(s["t"])
+        ax[0].plot(t, s["h_s"], label=name)
+        for i, key in ((1, "h_pi"), (2, "h_eta")):
+            v = np.array([np.nan if a is None else a for a in s[key]])
+            if np.isfinite(v).any():
+                ax[i].plot(t, v, label=name)
+        for key, ls in (("delta_pi", "-"), ("delta_eta", ":")):
+            v = np.array([np.nan if a is None else a for a in s[key]])
+            if np.isfinite(v).any():
+                ax[3].plot(t, v, ls, label=f"{name} {key}")
+    for a, lab in zip(ax, ("h_s [m]", "h_pi", "h_eta", "slack")):
+        a.set_ylabel(lab)
+        a.grid(alpha=0.3)
+    ax[0].axhline(0, color="k", lw=0.8)
+    ax[1].axhline(0, color="k", lw=0.8)
+    ax[0].legend(fontsize=7, ncol=3)
+    ax[3].legend(fontsize=6, ncol=2)
+    ax[3].set_xlabel("t [s]")
+    fig.suptitle(f"{scene}: barriers and slacks")
+    fig.tight_layout()
+    f = out / f"{scene}_barriers{stem}.png"
+    fig.savefig(f, dpi=110)
+    plt.close(fig)
+    files.append(str(f))
+
+    names = list(all_series)
+    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3.4), squeeze=False)
+    band = np.abs(gt.means[:, 2] - height) < 0.4
+    for a, name in zip(axes[0], names):
+        s = all_series[name]
+        a.scatter(gt.means[band, 0], gt.means[band, 1], s=0.3, c="0.6")
+        pts = np.c_[s["x"], s["y"]]
+        segs = np.stack([pts[:-1], pts[1:]], 1)
+        hp = np.array([np.nan if v is None else v for v in s["h_pi"]])[:-1]
+        col = np.where(np.isnan(hp), "tab:blue", np.where(hp > 0, "tab:green", "tab:red"))
+        a.add_collection(LineCollection(segs, colors=col, linewidths=2))
+        a.set_title(name, fontsize=8)
+        a.set_aspect("equal")
+        a.set_xlim(min(pts[:, 0].min(), -2.5) - 0.5, max(pts[:, 0].max(), 2.5) + 0.5)
+        a.set_ylim(pts[:, 1].min() - 1.5, pts[:, 1].max() + 1.5)
+    fig.suptitle(f"{scene}: paths (green h_pi > 0, red h_pi <= 0, blue perception off)", fontsize=9)
+    fig.tight_layout()
+    f = out / f"{scene}_paths{stem}.png"
+    fig.savefig(f, dpi=110)
+    plt.close(fig)
+    files.append(str(f))
+    return files
+
+
+def main(cfg: Config) -> dict:
+    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    out = Path(cfg.out_dir)
+    fig_dir = out / "case23"
+    res_dir = out / "results"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    res_dir.mkdir(parents=True, exist_ok=True)
+    suffix = "" if cfg.stem == "case23" else "_" + cfg.stem.removeprefix("case23_")
+    rows, t_start = [], time.perf_counter()
+    for scene in cfg.scenes:
+        setup = SETUPS[scene]
+        gt, height, maskable = load_setup(setup)
+        all_series = {}
+        for name in cfg.experiments:
+            t0 = time.perf_counter()
+            row, series = run(setup, EXPERIMENTS[name], cfg, gt, height, maskable)
+            row["wall_s"] = round(time.perf_counter() - t0, 1)
+            rows.append(row)
+            all_series[name] = series
+            print(f"{scene:11s} {name:14s} reached={row['reached']} t={row['time_to_goal_s']} "
+                  f"min_h_s={row['min_h_s']:.4f} infeasible={row['infeasible_qp']} "
+                  f"unc_red={row['uncertainty_reduction']:.3f} eig={row['eig_acquired']:.3g} "
+                  f"h_probe {row['h_s_probe_initial']:.4f}->{row['h_s_probe_final']:.4f} ({row['wall_s']} s)",
+                  flush=True)
+        (fig_dir / f"{scene}_series{suffix}.json").write_text(json.dumps(all_series))
+        if cfg.plots:
+            plot(scene, gt, height, all_series, fig_dir, suffix)
+        doc = _write(cfg, rows, res_dir, t_start)  # after every scene: a partial run leaves its rows
+    return doc
+
+
+def _write(cfg: Config, rows: list[dict], res_dir: Path, t_start: float) -> dict:
+    doc = {"machine": machine(), "commit": commit(), "config": {**asdict(cfg), "dt": DT, "goal_tol": GOAL_TOL,
+                                                                  "view": asdict(VIEW)},
+           "setups": {k: asdict(SETUPS[k]) for k in cfg.scenes}, "rows": rows,
+           "wall_s": round(time.perf_counter() - t_start, 1)}
+    (res_dir / f"{cfg.stem}.json").write_text(json.dumps(doc, indent=1))
+    (res_dir / f"{cfg.stem}.md").write_text(f"# Case II/III results ({cfg.stem})\n\nmachine: {doc['machine']}  \n"
+                                            f"commit: {doc['commit']}  \nbackend: {cfg.backend}\n\n{table(rows)}")
+    return doc
+
+
+def parse_args(argv: list[str] | None = None) -> Config:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="narrow_gap, 3 experiments, proxy directions (< ~90 s)")
+    ap.add_argument("--scenes", nargs="+", default=None, choices=sorted(SETUPS))
+    ap.add_argument("--experiments", nargs="+", default=None, choices=list(EXPERIMENTS))
+    ap.add_argument("--backend", default=None, choices=["fisher", "proxy"])
+    ap.add_argument("--obs-every", type=int, default=None)
+    ap.add_argument("--dir-every", type=int, default=None)
+    ap.add_argument("--max-steps", type=int, default=None)
+    ap.add_argument("--out-dir", default=str(ROOT / "docs"))
+    ap.add_argument("--no-plots", action="store_true")
+    a = ap.parse_args(argv)
+    if a.quick:
+        cfg = Config(scenes=("narrow_gap",), experiments=("caseII_q2", "off", "hard"), backend="proxy",
+                     obs_every=20, dir_every=10, max_steps=200, stem="case23_quick")
+    else:
+        cfg = Config()
+    cfg.out_dir = a.out_dir
+    cfg.plots = not a.no_plots
+    for name in ("scenes", "experiments"):
+        if getattr(a, name):
+            setattr(cfg, name, tuple(getattr(a, name)))
+    for name in ("backend", "obs_every", "dir_every", "max_steps"):
+        if getattr(a, name) is not None:
+            setattr(cfg, name, getattr(a, name))
+    return cfg
+
+
+if __name__ == "__main__":
+    main(parse_args())
+    sys.exit(0)
