@@ -2,9 +2,10 @@
 
 Starts `deploy/graph.toml` through the supervisor on free loopback ports, waits for
 every service's liveliness, POSTs a goal to the gateway, shows progress from the Zenoh
-telemetry until the goal is reached or aborted (or a deadline passes), then writes
-`summary.json` and a rerun recording `run.rrd` (splats, trajectory, goal, barrier values
-over time; open it with `rerun run.rrd`), and stops the graph with SIGINT.
+telemetry until the goal is reached or aborted (or a deadline passes), stops the graph
+with SIGINT and writes `summary.json`. The graph's recorder service (services.recorder)
+writes the rerun recording `logs/run.rrd` (splats, trajectory, goal, barrier values over
+time; open it with `rerun logs/run.rrd`); the demo prints its path.
 """
 
 from __future__ import annotations
@@ -42,30 +43,7 @@ def _http(method: str, url: str, token: str, body: dict | None = None) -> dict:
         return json.loads(r.read())
 
 
-def _write_rrd(path: Path, scene_map, telemetry: list[dict], goal: list[float]) -> None:
-    import rerun as rr
-    rr.init("splatpilot_demo", spawn=False)
-    rr.save(str(path))
-    pts = scene_map.means[:: max(1, len(scene_map) // 50000)]
-    cols = (np.clip(0.5 + 0.2820948 * scene_map.sh_dc[:: max(1, len(scene_map) // 50000)], 0, 1) * 255).astype(np.uint8)
-    rr.log("world/splats", rr.Points3D(pts, colors=cols, radii=0.01), static=True)
-    rr.log("world/goal", rr.Points3D([goal], colors=[[255, 60, 60]], radii=0.1), static=True)
-    path_pts = []
-    for k, t in enumerate(telemetry):
-        rr.set_time("tick", sequence=int(t["stamp"]))
-        p = np.asarray(t["x"])[:3]
-        path_pts.append(p)
-        if k % 5 == 0:
-            rr.log("world/trajectory", rr.LineStrips3D([np.array(path_pts)], colors=[[60, 120, 255]]))
-            rr.log("world/robot", rr.Points3D([p], colors=[[60, 120, 255]], radii=0.15))
-        if t.get("h_s") is not None:
-            rr.log("barrier/h_s", rr.Scalars(float(t["h_s"])))
-            rr.log("qp/lambda_s", rr.Scalars(float(t.get("lambda_s", 0.0))))
-            rr.log("qp/solve_ms", rr.Scalars(float(t.get("qp_ms", 0.0))))
-
-
 def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0) -> int:
-    from shared.scenes import make_scene
     from shared.wire import Keys, ServiceNode, zenoh_config
 
     out_dir = out_dir.resolve()
@@ -135,11 +113,14 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0)
             sup.kill()
     collisions = sum(1 for _ in open(log_dir / "simulator.log") if "collision" in _.lower() and "contact" in _.lower())
     summary["collision_log_lines"] = collisions
+    recording = log_dir / "run.rrd"  # written by the recorder service of the graph
+    summary["recording"] = str(recording) if recording.exists() else None
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    if telemetry:
-        _write_rrd(out_dir / "run.rrd", make_scene(scene, seed=seed).map, telemetry, DEMO_GOAL)
     print(f"demo: goal {summary.get('goal_status')}"
           + (f" in {summary['time_to_goal_s']:.1f} s" if summary.get("time_to_goal_s") else "")
           + f"; min h_s {summary.get('min_h_s')}, control latency p50 {summary.get('latency_ms_p50')} ms")
-    print(f"demo: summary {out_dir / 'summary.json'}, recording {out_dir / 'run.rrd'} (rerun {out_dir / 'run.rrd'})")
+    if summary["recording"]:
+        print(f"demo: summary {out_dir / 'summary.json'}, recording {recording} (rerun {recording})")
+    else:
+        print(f"demo: summary {out_dir / 'summary.json'}; no recording at {recording} (see {log_dir}/recorder.log)")
     return 0 if summary.get("goal_status") == "reached" else 1

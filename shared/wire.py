@@ -98,6 +98,8 @@ KINDS: dict[str, tuple[str, ...]] = {
     "map.update": ("op",),  # query: apply an update -> reply ok / error
     # perception
     "eig.directions": ("stamp", "map_version"),
+    # recorder
+    "recorder.status": (),  # query with an empty body -> {path, received, logged, map_version}
     # replies
     REPLY_KIND: ("ok",),
     ERROR_KIND: ("ok", "error"),
@@ -260,6 +262,7 @@ class Keys:
     map_query: str = field(init=False)
     map_update: str = field(init=False)
     eig_directions: str = field(init=False)
+    recorder_status: str = field(init=False)
     alive_all: str = field(init=False)
 
     # attribute -> relative key (the key table of docs/wire.md)
@@ -279,6 +282,7 @@ class Keys:
         "map_query": "map/query",
         "map_update": "map/update",
         "eig_directions": "eig/directions",
+        "recorder_status": "recorder/status",
         "alive_all": "alive/*",
     }
 
