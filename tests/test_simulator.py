@@ -78,6 +78,31 @@ def test_contact_is_reported_once_per_entry() -> None:
     assert sim.control({"op": "reset"})["collided"] is False
 
 
+def test_skipped_contact_checks_are_a_certified_lower_bound() -> None:
+    """Between exact checks the published clearance never exceeds the exact one, and the
+    first tick in contact is the same as with an exact check every tick."""
+    tiny = make_scene("tiny").map
+    fast = Simulation(SimulatorConfig(position=(-1.2, -0.3, 0.6), r_v=0.1), tiny)
+    contact = fast.contact
+    first_contact_exact = first_contact_fast = None
+    skipped = 0
+    for k in range(400):
+        fast.set_command({"stamp": k, "u": [1.0, 0.3, 0.0]})
+        hit = fast.tick()
+        p = np.asarray(fast.state_body()["position"])
+        exact, _ = contact.clearance(p)
+        assert fast.clearance <= exact + 1e-12
+        skipped += fast.clearance != exact
+        if exact < 0 and first_contact_exact is None:
+            first_contact_exact = k
+        if hit is not None and first_contact_fast is None:
+            first_contact_fast = k
+        if first_contact_exact is not None:
+            break
+    assert first_contact_exact is not None and first_contact_fast == first_contact_exact
+    assert skipped > 0  # the skip did happen
+
+
 def test_config_is_checked() -> None:
     for bad in (dict(model="tank"), dict(rate_hz=0), dict(r_v=-1), dict(command_max_age_s=0),
                 dict(position=(0, 0)), dict(a_max=0.0)):

@@ -15,6 +15,7 @@ drift) it
      a_max against its velocity (model.brake; it never overshoots through zero, and once
      the speed is below rest_speed the velocity is set to exactly 0), the unicycle stops,
   4. computes the clearance of the robot ball (radius r_v) to the 1-sigma splat
+     (exact, or a certified lower bound while it has moved less than half the last exact clearance)
      ellipsoids (shared.contact.GroundTruthContact); on entering contact it publishes
      `keys.sim_collision` (kind "sim.collision") {stamp, t, position, clearance, splat}
      and sets `collided` (sticky until reset).
@@ -164,6 +165,7 @@ class Simulation:
         self.bad_commands = 0
         self.stale_ticks = 0
         self._cmd: tuple[np.ndarray, float, object, str] | None = None  # u, received (perf), stamp, status
+        self._exact: tuple[np.ndarray, float, int] | None = None  # last exact clearance check
         self._update_clearance()
 
     # -- inputs
@@ -194,10 +196,24 @@ class Simulation:
                 return -v / self.dt, True
         return u, False
 
-    def _update_clearance(self) -> tuple[float, int] | None:
+    def _update_clearance(self, exact: bool = True) -> tuple[float, int] | None:
+        """Clearance of the robot ball; exact, or a certified lower bound between exact checks.
+
+        The clearance is 1-Lipschitz in the position, so after moving d from the last exact
+        check (clearance c0) it is >= c0 - d. While d < c0 / 2 that bound is positive and
+        no contact is possible: the exact check (ms at 500K splats) is skipped.
+        """
         if self.contact is None:
             return None
-        c, i = self.contact.clearance(self.model.position(self.x))
+        p = np.asarray(self.model.position(self.x), dtype=np.float64)
+        if not exact and self._exact is not None:
+            p0, c0, i0 = self._exact
+            moved = float(np.linalg.norm(p - p0))
+            if c0 > 0.0 and moved < 0.5 * c0:
+                self.clearance = c0 - moved
+                return self.clearance, i0
+        c, i = self.contact.clearance(p)
+        self._exact = (p, c, i)
         self.clearance = c
         return c, i
 
@@ -224,7 +240,7 @@ class Simulation:
             self.x = x
             self.u = u
             self.t += self.dt
-            hit = self._update_clearance()
+            hit = self._update_clearance(exact=False)
             if hit is None:
                 return None
             clearance, splat = hit
