@@ -6,7 +6,12 @@ from eq. 8-10 along a short straight reference path; r_min per waypoint is the d
 the nearest splat mean minus 3 of its largest scales (a stand-in for the safety barrier's
 AV@R margin). Writes docs/results/perception.json.
 
-    .venv/bin/python benchmarks/bench_perception.py [--threads 2] [--repeats 20]
+    .venv/bin/python benchmarks/bench_perception.py [--threads 1] [--repeats 20] [--engine numba|torch]
+        [--compare-torch]
+
+The engine is FisherPrior's: "numba" (shared.fastraster, the fused CPU kernels; default) or
+"torch" (shared.render.rasterize). --compare-torch also times the torch engine on the same
+poses and checks the two give the same directions.
 """
 
 from __future__ import annotations
@@ -73,8 +78,21 @@ def load_map(n: int) -> tuple[SplatMap, str]:
         return procedural_stonehenge(n), "procedural_stonehenge"
 
 
-def main(threads: int = 2, repeats: int = 20, n: int = 100_000, width: int = 64, height: int = 48,
-         out: str = "docs/results/perception.json") -> dict:
+def _time_directions(field, p0, yaw, mask, repeats):
+    info_directions(field, p0, yaw, mask)  # warm-up (numba cache load / torch.func tracing)
+    times, tms = [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        dirs = info_directions(field, p0, yaw, mask)
+        times.append(time.perf_counter() - t)
+        tms.append(dirs.timings)
+    split = {k: float(np.median([tm.get(k, 0.0) for tm in tms])) * 1e3 for k in
+             ("culling", "pairs", "compositing", "fisher", "differences")}
+    return dirs, times, split
+
+
+def main(threads: int = 1, repeats: int = 20, n: int = 100_000, width: int = 64, height: int = 48,
+         out: str = "docs/results/perception.json", engine: str = "numba", compare_torch: bool = False) -> dict:
     torch.set_num_threads(threads)
     load_before = os.getloadavg()[0]  # other jobs on this 2-core machine distort every timing
     m, source = load_map(n)
@@ -92,18 +110,24 @@ def main(threads: int = 2, repeats: int = 20, n: int = 100_000, width: int = 64,
     mask = risk_mask(means, wps, r_min, beta1, beta2, tree=tree)
     t_mask = time.perf_counter() - t
     view = ViewModel(width=width, height=height, fov_x_deg=60.0, far=8.0)
-    field = FisherPrior(m, view=view, dtype=torch.float32)
+    field = FisherPrior(m, view=view, dtype=torch.float32, engine=engine)
     field.add_view(view.camera(p0, yaw + math.pi / 2), mask)  # one earlier view: a non-trivial prior
-    info_directions(field, p0, yaw, mask)  # warm-up (torch.func tracing)
-    times, tms = [], []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        dirs = info_directions(field, p0, yaw, mask)
-        times.append(time.perf_counter() - t)
-        tms.append(dirs.timings)
+    t = time.perf_counter()
+    field.add_view(view.camera(p0 - [0.3, 0, 0], yaw + math.pi / 2))  # what the service does per pose taken
+    t_add_view = time.perf_counter() - t
+    field.H[:] = 0
+    field.add_view(view.camera(p0, yaw + math.pi / 2), mask)
+    dirs, times, split = _time_directions(field, p0, yaw, mask, repeats)
     med = float(np.median(times))
-    split = {k: float(np.median([tm.get(k, 0.0) for tm in tms])) * 1e3 for k in
-             ("culling", "pairs", "compositing", "fisher", "differences")}
+    cmp = {}
+    if compare_torch and engine != "torch":
+        ft = FisherPrior(m, view=view, dtype=torch.float32, engine="torch")
+        ft.add_view(view.camera(p0, yaw + math.pi / 2), mask)
+        dt, tt, st = _time_directions(ft, p0, yaw, mask, max(3, repeats // 5))
+        cmp = {"torch_direction_ms_median": float(np.median(tt)) * 1e3, "torch_split_ms": st,
+               "torch_eig_rel_diff": abs(dt.eig - dirs.eig) / abs(dt.eig),
+               "torch_d_pi_max_diff": float(np.abs(dt.d_pi - dirs.d_pi).max()),
+               "torch_d_eta_equal": bool(np.array_equal(dt.d_eta, dirs.d_eta))}
     proxy = ProxyEIG.from_map(m)
     t = time.perf_counter()
     dp = info_directions(proxy, p0, yaw, mask, step_pos=0.05, step_yaw=0.01)
@@ -115,12 +139,14 @@ def main(threads: int = 2, repeats: int = 20, n: int = 100_000, width: int = 64,
         "direction_ms_p90": float(np.percentile(times, 90)) * 1e3,
         "width": width, "height": height, "n_splats": len(m), "n_masked": int(mask.sum()),
         "views_per_update": 1 + 4 + 2 + 6, "backend": "fisher", "device": "cpu", "dtype": "float32",
-        "threads": threads, "split_ms": split, "mask_ms": t_mask * 1e3, "map": source,
+        "compute_dtype": "float64" if engine == "numba" else "float32 projection, float64 compositing",
+        "engine": engine, "threads": threads, "split_ms": split, "add_view_all_splats_ms": t_add_view * 1e3,
+        "mask_ms": t_mask * 1e3, "map": source,
         "eig": dirs.eig, "grad_norm": dirs.grad_norm, "d_pi": dirs.d_pi.tolist(), "d_eta": dirs.d_eta.tolist(),
         "proxy_direction_ms": t_proxy * 1e3, "proxy_d_pi": dp.d_pi.tolist(),
         "spearman_fisher_vs_proxy": rho, "spearman_pvalue": pval, "n_candidates": len(P),
         "machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-        "load_avg_1m_before": load_before, "load_avg_1m_after": os.getloadavg()[0],
+        "load_avg_1m_before": load_before, "load_avg_1m_after": os.getloadavg()[0], **cmp,
     }
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with open(out, "w") as f:
@@ -130,8 +156,12 @@ def main(threads: int = 2, repeats: int = 20, n: int = 100_000, width: int = 64,
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (numba runs on one)")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--n", type=int, default=100_000)
+    ap.add_argument("--engine", default="numba", choices=["numba", "torch"])
+    ap.add_argument("--compare-torch", action="store_true")
+    ap.add_argument("--out", default="docs/results/perception.json")
     a = ap.parse_args()
-    print(json.dumps(main(threads=a.threads, repeats=a.repeats, n=a.n), indent=2))
+    print(json.dumps(main(threads=a.threads, repeats=a.repeats, n=a.n, engine=a.engine,
+                          compare_torch=a.compare_torch, out=a.out), indent=2))

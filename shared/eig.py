@@ -42,6 +42,7 @@ from scipy.stats import spearmanr
 
 from .camera import Camera
 from .fisher import DEFAULT_DEPTH_WEIGHT, unpack
+from .fastraster import FastSplats, rasterize_fast
 from .render import GROUPS, SplatTensors, rasterize
 from .splatmap import SplatMap
 
@@ -137,16 +138,28 @@ class ViewModel:
                               pitch=self.pitch, near=self.near, far=self.far)
 
 
+ENGINES = ("numba", "torch")
+
+
 class FisherPrior:
-    """Accumulated Fisher H_prior [N, 10] of the views taken, and the Fisher EIG of candidate views."""
+    """Accumulated Fisher H_prior [N, 10] of the views taken, and the Fisher EIG of candidate views.
+
+    engine: "numba" (default; shared.fastraster, the fused CPU kernels, float64) or "torch"
+    (shared.render.rasterize, batched tensors in `dtype`, any device). Both compute the same
+    Fisher; tests hold them together.
+    """
 
     backend = "fisher"
 
     def __init__(self, splats: SplatMap | SplatTensors, *, view: ViewModel = ViewModel(),
                  lam: dict[str, float] | None = None, h_init: float | np.ndarray = 0.0,
                  depth_weight: float = DEFAULT_DEPTH_WEIGHT, bg=(0.0, 0.0, 0.0),
-                 dtype: torch.dtype = torch.float32, max_views_per_batch: int = 16) -> None:
+                 dtype: torch.dtype = torch.float32, max_views_per_batch: int = 16, engine: str = "numba") -> None:
+        if engine not in ENGINES:
+            raise ValueError(f"engine: expected one of {list(ENGINES)}, got {engine!r}")
+        self.engine = engine
         self.splats = splats if isinstance(splats, SplatTensors) else SplatTensors.from_map(splats, dtype=dtype)
+        self.fast = FastSplats.from_splats(self.splats) if engine == "numba" else None
         n = self.splats.n
         self.view = view
         self.lam = default_lambdas() if lam is None else dict(lam)
@@ -167,6 +180,9 @@ class FisherPrior:
     def fisher(self, cams: list[Camera], ids: np.ndarray, timings: dict | None = None,
                restrict: bool = True) -> torch.Tensor:
         """[V, F, 10] Fisher of the splats `ids` in each camera (batched)."""
+        if self.fast is not None:
+            return rasterize_fast(cams, self.fast, bg=self.bg, fisher_ids=ids, depth_weight=self.depth_weight,
+                                  restrict=restrict, timings=timings).fisher
         out = []
         idt = torch.as_tensor(ids, dtype=torch.int64)
         for s in range(0, len(cams), self.max_views_per_batch):

@@ -1,0 +1,41 @@
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from services.eig import BACKENDS, EigConfig, main
+
+
+def parse_args(argv: list[str] | None = None) -> EigConfig:
+    d = EigConfig()
+    ap = argparse.ArgumentParser(prog="python -m services.eig",
+                                 description="splatpilot perception service: risk-aware EIG directions")
+    ap.add_argument("--connect", default="tcp/127.0.0.1:7447", help="comma-separated Zenoh router endpoints")
+    ap.add_argument("--robot", default=d.robot)
+    ap.add_argument("--model", default=d.model, choices=["double_integrator", "unicycle"],
+                    help="double_integrator: idle (no heading, no perception)")
+    ap.add_argument("--height", type=float, default=d.height, help="unicycle sensing height [m]")
+    ap.add_argument("--backend", default=d.backend, choices=list(BACKENDS))
+    ap.add_argument("--width", type=int, default=d.width, help="rendered view width [px]")
+    ap.add_argument("--image-height", type=int, default=d.image_height, help="rendered view height [px]")
+    ap.add_argument("--fov-x-deg", type=float, default=d.fov_x_deg)
+    ap.add_argument("--far", type=float, default=d.far, help="render range [m]")
+    ap.add_argument("--n-waypoints", type=int, default=d.n_waypoints)
+    ap.add_argument("--horizon", type=float, default=d.horizon_m, help="path to the goal cut at this length [m]")
+    ap.add_argument("--lookahead", type=float, default=d.lookahead_m, help="path ahead without a goal [m]")
+    ap.add_argument("--prior-move", type=float, default=d.prior_move_m, help="add a prior view after moving [m]")
+    ap.add_argument("--prior-turn", type=float, default=d.prior_turn_rad, help="... or turning [rad]")
+    ap.add_argument("--nbv-every", type=int, default=d.nbv_every, help="next-best view every N updates (0: off)")
+    ap.add_argument("--map-timeout", type=float, default=d.map_timeout_s)
+    a = ap.parse_args(argv)
+    return EigConfig(connect=[e for e in a.connect.split(",") if e], robot=a.robot, model=a.model, height=a.height,
+                     backend=a.backend, width=a.width, image_height=a.image_height, fov_x_deg=a.fov_x_deg,
+                     far=a.far, n_waypoints=a.n_waypoints, horizon_m=a.horizon, lookahead_m=a.lookahead,
+                     prior_move_m=a.prior_move, prior_turn_rad=a.prior_turn, nbv_every=a.nbv_every,
+                     map_timeout_s=a.map_timeout)
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.exit(main(parse_args()))
