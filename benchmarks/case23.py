@@ -15,7 +15,7 @@ obstacle for a robot at a fixed height, and masked ground below the robot pulls 
 where the camera can see it), backend "fisher" (FisherPrior sharing the belief's H) or
 "proxy".
 
-Experiments: caseII_q2, caseII_q1, caseII_q2_w10 (slack weight w_pi = 10): the spatial row only
+Experiments: caseII_q2, caseII_q1 (w_pi = 0.01), caseII_q2_w100 (slack weight 100x, w_pi = 1): the spatial row only
 (Case II: d_eta is set to the current heading, so the angular row reads 0 >= -k_eta and never
 binds); caseIII_q2: spatial + angular rows; off: Params(perception="off"); hard: both rows with
 no slack (Params(perception="hard")).
@@ -69,8 +69,10 @@ VIEW = ViewModel(far=4.0)
 class Experiment:
     name: str
     q: int = 2
-    w_pi: float = 1.0
-    w_eta: float = 1.0
+    # slack weights: at w = 1 the spatial row holds the heading on an uncertain wall edge
+    # and the robot never lets go of it (see docs/case23.md); 0.01 lets the goal win
+    w_pi: float = 0.01
+    w_eta: float = 0.01
     perception: str = "soft"
     angular: bool = False  # Case III: the angular row takes d_eta from the EIG
 
@@ -78,7 +80,7 @@ class Experiment:
 EXPERIMENTS = {
     "caseII_q2": Experiment("caseII_q2"),
     "caseII_q1": Experiment("caseII_q1", q=1),
-    "caseII_q2_w10": Experiment("caseII_q2_w10", w_pi=10.0),
+    "caseII_q2_w100": Experiment("caseII_q2_w100", w_pi=1.0),
     "caseIII_q2": Experiment("caseIII_q2", angular=True),
     "off": Experiment("off", perception="off"),
     "hard": Experiment("hard", perception="hard", angular=True),
