@@ -460,7 +460,7 @@ def render_reference(camera: Camera, means: torch.Tensor, quats: torch.Tensor, l
         conic = torch.linalg.inv(cov)
         m = torch.stack([camera.fx * t[0] / t[2] + camera.cx, camera.fy * t[1] / t[2] + camera.cy])
         c = torch.clamp(0.5 + SH_C0 * sh_dc[i], 0.0, 1.0)
-        proj.append((float(t[2]), i, m, conic, o, c, t[2]))
+        proj.append((float(t[2].detach()), i, m, conic, o, c, t[2]))
     proj.sort(key=lambda e: (e[0], e[1]))
     bg_t = torch.as_tensor(np.asarray(bg, dtype=np.float64), dtype=dt)
     rows_rgb, rows_d, rows_a = [], [], []
