@@ -216,7 +216,8 @@ class ControllerService:
                 qp_iter=res.iterations, qp_ms=res.solve_ms, safety_residual=res.safety_residual,
                 perception=row_pi is not None)
         self.node.publish(self.keys.ctrl_cmd, "ctrl.cmd", {"stamp": stamp, "u": np.asarray(u, dtype=np.float64),
-                                                           "status": status, "t_wall": time.time()})
+                                                           "status": status, "t_wall": time.time()},
+                          express=True)  # the simulator waits on it: no batching delay
         telemetry.update(u=np.asarray(u, dtype=np.float64), status=status,
                          ctrl_ms=(time.perf_counter() - t0) * 1e3,
                          latency_ms=(time.time() - float(state.get("t_wall", time.time()))) * 1e3)

@@ -116,7 +116,7 @@ class SafetyService:
             "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,
             "row_A": row.A, "row_b": row.b, "psi1": psi1,
             "compute_ms": (time.perf_counter() - t0) * 1e3,
-        })
+        }, express=True)  # the control loop waits on it: no batching delay
         self.answered += 1
 
     def on_risk_query(self, body: dict) -> dict:

@@ -387,7 +387,7 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
         dt = config.dt
         deadline = time.perf_counter()
         while not stop.is_set():
-            node.publish(keys.sim_state, "sim.state", sim.state_body())
+            node.publish(keys.sim_state, "sim.state", sim.state_body(), express=True)
             if config.max_ticks is not None and sim.ticks >= config.max_ticks:
                 break
             if config.realtime:
