@@ -154,3 +154,22 @@ def test_page_draws_pos_var_and_nbv(stack: Any, tmp_path) -> None:
         assert b.eval("dashboard.state.nbv.position") == [1.0, -1.0, 0.6]
         b.wait_for("dashboard.state.mapDraws > 1", 5, "a redraw")
         assert b.console_errors() == []
+
+
+@pytest.mark.skipif(find_chromium() is None, reason="no Chromium found (apt-get install -y chromium)")
+def test_page_links_the_rerun_live_view(stack: Any, tmp_path) -> None:
+    """A (fake) live recorder whose status carries a web_url: GET /recorder relays it and the
+    page shows the "rerun live view" link to it."""
+    gw, _, _ = stack
+    url = "http://127.0.0.1:9/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A10%2Fproxy"
+    with ServiceNode("recorder", KEYS, zenoh_config(connect=[gw.endpoint]), announce=True) as rec:
+        rec.queryable(KEYS.recorder_status, lambda _b: {"path": "/tmp/run.rrd", "web_url": url, "grpc_url": None,
+                                                       "web_error": None}, kind="recorder.status")
+        wait_until(lambda: gw.http.get("/recorder").status_code == 200, 10, "GET /recorder")
+        assert gw.http.get("/recorder").json()["web_url"] == url
+        with Browser(find_chromium(), log_path=tmp_path / "chromium.log") as b:
+            b.navigate(gw.url + "/")
+            b.wait_for("!document.getElementById('rerun-live').hidden", 15, "the rerun live view link")
+            assert b.eval("document.getElementById('rerun-live').getAttribute('href')") == url
+            assert b.eval("document.getElementById('recorder-path').textContent") == "/tmp/run.rrd"
+            assert b.console_errors() == []

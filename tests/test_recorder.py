@@ -133,3 +133,90 @@ def test_recorder_writes_a_readable_rrd(tmp_path):
     assert rows["/world/trajectory/00000"] == (N + 1) // 2 - 1
     assert rows["/world/splats"] >= 1 and rows["/events/map"] == rows["/world/splats"]
     assert _splat_count(out) == TINY_SPLATS * rows["/world/splats"]
+
+
+# ---------------------------------------------------------------------------- the live view
+
+
+def _listening_addresses(port: int) -> set[str]:
+    """Local addresses (hex, as /proc/net/tcp{,6} write them) with a socket listening on `port`."""
+    found = set()
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        p = Path(name)
+        if not p.exists():
+            continue
+        for line in p.read_text().splitlines()[1:]:
+            fields = line.split()
+            addr, _, hex_port = fields[1].partition(":")
+            if fields[3] == "0A" and int(hex_port, 16) == port:  # 0A: LISTEN
+                found.add(addr)
+    return found
+
+
+def test_recorder_serves_a_live_web_viewer(tmp_path):
+    """--serve-web: the .rrd is still written, the wheel's web viewer answers on loopback
+    only, its URL is in recorder.status and relayed by the gateway's GET /recorder, and
+    the viewer goes away with the recorder."""
+    import httpx
+
+    from tests.helpers_proc import free_port
+    from tests.test_gateway import start_gateway
+
+    out = tmp_path / "run.rrd"
+    web_port, grpc_port = free_port(), free_port()
+    with router(tmp_path) as ep, \
+            start_process(python_module("services.map_store", "--connect", ep, "--scene", "tiny"),
+                          tmp_path / "map_store.log") as store, \
+            start_process(python_module("services.recorder", "--connect", ep, "--robot", "r0", "--out", str(out),
+                                          "--serve-web", str(web_port), "--grpc-port", str(grpc_port)),
+                          tmp_path / "recorder.log") as rec:
+        gw = start_gateway(tmp_path, ep)
+        try:
+            store.wait_for_log("ready", timeout=60)
+            rec.wait_for_log("recorder: ready", timeout=30)
+            with ServiceNode("test", Keys("r0"), zenoh_config(connect=[ep])) as node:
+                k = node.keys
+
+                def status() -> dict | None:
+                    got = node.get(k.recorder_status, "recorder.status", {}, timeout=1.0)
+                    return got[0] if got and got[0].get("ok") else None
+
+                s = wait_until(lambda: (s := status()) and s["map_version"] is not None and s, 30, "the map logged")
+                assert s["web_url"] == (f"http://127.0.0.1:{web_port}/?url="
+                                        f"rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"), s
+                assert s["grpc_url"] == f"rerun+http://127.0.0.1:{grpc_port}/proxy" and s["web_error"] is None
+                page = wait_until(lambda: _get_or_none(httpx, s["web_url"]), 20, "the web viewer page")
+                assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+                assert "<html" in page.text.lower()
+                if Path("/proc/net/tcp").exists():  # both listen on 127.0.0.1 only
+                    assert _listening_addresses(web_port) == {"0100007F"}
+                    assert _listening_addresses(grpc_port) == {"0100007F"}
+                relayed = gw.http.get("/recorder")
+                assert relayed.status_code == 200 and relayed.json()["web_url"] == s["web_url"]
+                for i in range(1, 11):
+                    p = [0.1 * i, 0.0, 0.6]
+                    node.publish(k.sim_state, "sim.state", {"stamp": i, "seq": i, "t": 0.02 * i,
+                                                            "x": np.array(p + [0.0, 0.0, 0.0]), "position": p})
+                wait_until(lambda: (s := status()) and s["logged"]["sim.state"] == 10, 30, "the states logged")
+            assert rec.stop() == 0
+            assert "recorder: wrote" in rec.log()
+            assert _get_or_none(httpx, s["web_url"]) is None  # the viewer stopped with the recorder
+            assert not _listening_addresses(web_port)
+            r = gw.http.get("/recorder")
+            assert r.status_code == 503, r.text
+        finally:
+            gw.http.close()
+            gw.proc.stop()
+    verify = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(out)],
+                            capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    rows, blueprints = _rows_by_entity(out)
+    assert blueprints, "no default blueprint in the file"
+    assert rows["/world/robot"] == 10 and rows["/world/splats"] >= 1
+
+
+def _get_or_none(httpx, url: str):
+    try:
+        return httpx.get(url, timeout=2.0)
+    except httpx.HTTPError:
+        return None

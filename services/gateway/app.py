@@ -17,6 +17,7 @@ Endpoints (mutating ones need `Authorization: Bearer <token>`):
     GET    /params           PATCH /params   {name: value, ...} (all or nothing)
     POST   /sim/{op}         op in reset | pause | resume
     GET    /health, /map
+    GET    /recorder         the recorder's status, with its rerun live view URL (web_url) when served
     GET    /map/points?max=20000   a subsample of the map's splats for plotting (see map_points)
     GET    /                 the operator dashboard (static files in services/gateway/static/)
     WS     /telemetry        JSON records {"topic": ..., "body": ...}; topics ctrl.telemetry,
@@ -525,6 +526,13 @@ def create_app(config: GatewayConfig, token: str) -> FastAPI:
                 "ws_dropped": gw.ws_dropped,
             }
         return to_jsonable(body)
+
+    @app.get("/recorder", summary="The recorder's status: its .rrd path and, when served, the rerun live view URL")
+    async def recorder_status() -> dict:
+        """The recorder's recorder.status reply: {ok, path, received, logged, map_version,
+        n_splats_logged, errors, web_url (null unless it serves the rerun web viewer: its
+        --serve-web), grpc_url, web_error}. 503 when no recorder answers."""
+        return to_jsonable(await ask(gw.keys.recorder_status, "recorder.status", {}, "recorder"))
 
     @app.get("/map", summary="Map summary from the map store")
     async def map_summary() -> dict:

@@ -34,7 +34,19 @@ thread-local time is never shared between threads. The per-tick series (robot po
 scalars) are buffered and sent with `send_columns` every 0.5 s, which costs a list append
 per value instead of an `rr.log` call; rows then carry "tick" and "time" but no "log_time". The map is fetched on its own
 thread. Queryable `recorder/status` (kind recorder.status, empty body) ->
-{path, received {topic: n}, logged {topic: n}, map_version, n_splats_logged, errors}.
+{path, received {topic: n}, logged {topic: n}, map_version, n_splats_logged, errors,
+web_url, grpc_url, web_error}.
+
+Live view (`serve_web_port`, `--serve-web PORT`; off by default): the same RecordingStream
+gets two sinks (`set_sinks(FileSink(path), GrpcServerSink("127.0.0.1", grpc port))`), so the
+.rrd is written as before and a gRPC server buffers the recording (up to
+`web_memory_limit`, oldest data dropped first, static data kept) for viewers that connect
+late. The web viewer (HTML + wasm, bundled in the rerun wheel: no network needed) is served
+by a child process, the wheel's `rerun --serve-web --bind 127.0.0.1 ... <grpc url>` (the
+in-process `rr.serve_web_viewer` binds every interface), so both ports listen on loopback
+only. Its URL, http://127.0.0.1:<port>/?url=<grpc url>, is in the status reply (`web_url`;
+the gateway relays it on GET /recorder and the dashboard links it). The child dies with
+the recorder (PR_SET_PDEATHSIG on Linux, and it is stopped on exit).
 On SIGINT/SIGTERM (or `stop`) the Zenoh session is closed first, the queue drained, then
 the recording is flushed and its file closed (footer written), so the .rrd is complete.
 """
@@ -60,6 +72,7 @@ log = logging.getLogger("splatpilot.recorder")
 SERVICE_NAME = "recorder"
 COLOR_MODES = ("auto", "rgb", "uncertainty")
 SH_C0 = 0.28209479177387814
+LOOPBACK = "127.0.0.1"  # the live view's servers listen here only
 
 BARRIER_FIELDS = ("h_s", "h_pi", "h_eta")
 QP_FIELDS = ("delta_pi", "delta_eta", "lambda_s", "lambda_pi", "lambda_eta", "qp_ms")
@@ -84,6 +97,9 @@ class RecorderConfig:
     map_timeout_s: float = 30.0  # one fetch attempt; retried while the map store is missing
     application_id: str = "splatpilot"
     zenoh_config_file: str | None = None
+    serve_web_port: int | None = None  # None: no live view; else the web viewer's port (0: a free one)
+    grpc_port: int = 0  # the live view's gRPC server port (0: a free one); only with serve_web_port
+    web_memory_limit: str = "1GiB"  # what the gRPC server buffers for late viewers
 
     def __post_init__(self) -> None:
         if not self.out:
@@ -96,6 +112,10 @@ class RecorderConfig:
             raise ValueError(f"traj_step_m: expected a finite number >= 0, got {self.traj_step_m}")
         if self.traj_segment < 2:
             raise ValueError(f"traj_segment: expected >= 2, got {self.traj_segment}")
+        for name in ("serve_web_port", "grpc_port"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int) and 0 <= v <= 65535):
+                raise ValueError(f"{name}: expected a port in [0, 65535], got {v!r}")
 
 
 # ---------------------------------------------------------------------------- pure helpers
@@ -380,9 +400,13 @@ class Recorder:
 # ---------------------------------------------------------------------------- the service
 
 
-def open_recording(path: Path, application_id: str = "splatpilot"):
+def open_recording(path: Path, application_id: str = "splatpilot", grpc_port: int | None = None,
+                   memory_limit: str = "1GiB"):
     """A RecordingStream saving to `path` with the default blueprint (an existing file at
-    `path` is renamed to <stem>.<k><suffix> first, k = 1, 2, ...)."""
+    `path` is renamed to <stem>.<k><suffix> first, k = 1, 2, ...).
+
+    With `grpc_port` (0: a free one) it also serves the stream over gRPC on 127.0.0.1:
+    returns (rec, grpc url or None)."""
     import rerun as rr
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -393,8 +417,80 @@ def open_recording(path: Path, application_id: str = "splatpilot"):
         path.rename(kept)
         log.warning("recorder: %s existed; kept it as %s", path, kept.name)
     rec = rr.RecordingStream(application_id)
-    rec.save(str(path), default_blueprint=default_blueprint())
-    return rec
+    if grpc_port is None:
+        rec.save(str(path), default_blueprint=default_blueprint())
+        return rec, None
+    sink = rr.GrpcServerSink(bind_ip=LOOPBACK, port=grpc_port or _free_port(), server_memory_limit=memory_limit)
+    rec.set_sinks(rr.FileSink(str(path)), sink, default_blueprint=default_blueprint())
+    return rec, sink.uri
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((LOOPBACK, 0))
+        return int(s.getsockname()[1])
+
+
+def rerun_cli_path() -> str:
+    """The rerun binary of the installed wheel (rerun_cli/rerun; $RERUN_CLI_PATH overrides),
+    started directly: the `rerun` script is a Python wrapper whose child would outlive a
+    signal sent to the wrapper."""
+    import importlib.util
+    import os
+
+    override = os.environ.get("RERUN_CLI_PATH")
+    if override:
+        return override
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is None or not spec.submodule_search_locations:
+        raise RuntimeError("the rerun_cli package (part of rerun-sdk) is not installed")
+    exe = Path(list(spec.submodule_search_locations)[0]) / "rerun"
+    if not exe.is_file():
+        raise RuntimeError(f"no rerun binary at {exe}")
+    return str(exe)
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec (Linux only)
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+
+
+def web_viewer_url(web_port: int, grpc_url: str) -> str:
+    from urllib.parse import quote
+
+    return f"http://{LOOPBACK}:{web_port}/?url={quote(grpc_url, safe='')}"
+
+
+def start_web_viewer(web_port: int, grpc_url: str):
+    """Serve the wheel's web viewer on 127.0.0.1:`web_port` (0: a free one), connected to
+    `grpc_url`, from a child process: returns (Popen, the viewer URL)."""
+    import subprocess
+    import sys
+
+    port = web_port or _free_port()
+    cmd = [rerun_cli_path(), "--serve-web", "--bind", LOOPBACK, "--web-viewer-port", str(port), grpc_url]
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL,
+                            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+    return proc, web_viewer_url(port, grpc_url)
+
+
+def stop_web_viewer(proc, timeout_s: float = 3.0) -> None:
+    import subprocess
+
+    if proc is None or proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=timeout_s)
 
 
 def _map_fetcher(node: ServiceNode, config: RecorderConfig, wanted: dict, wake: threading.Event,
@@ -430,7 +526,19 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     path = Path(config.out).resolve()
-    rec = open_recording(path, config.application_id)
+    live = config.serve_web_port is not None
+    rec, grpc_url = open_recording(path, config.application_id, config.grpc_port if live else None,
+                                   config.web_memory_limit)
+    web = None
+    web_url = None
+    web_error = None
+    if live:
+        try:
+            web, web_url = start_web_viewer(config.serve_web_port, grpc_url)
+            print(f"recorder: rerun live view at {web_url}", flush=True)
+        except Exception as e:  # the recording goes on without a live view
+            web_error = f"could not start the rerun web viewer: {e}"
+            log.error("recorder: %s", web_error)
     writer = Recorder(rec, config)
     items: queue.Queue[tuple[str, Any]] = queue.Queue()
     received = {t: 0 for t in TOPICS}
@@ -455,9 +563,14 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
     def on_status(_body: dict) -> dict:
         with lock:
             got = dict(received)
+        up = web is not None and web.poll() is None
+        error = web_error
+        if web is not None and not up:
+            error = f"the rerun web viewer exited with status {web.returncode} (port taken?)"
         return {"path": str(path), "received": got, "logged": dict(writer.logged), "queued": items.qsize(),
                 "map_version": writer.map_version, "n_splats_logged": writer.n_splats_logged,
-                "errors": writer.errors}
+                "errors": writer.errors, "web_url": web_url if up else None, "grpc_url": grpc_url,
+                "web_error": error}
 
     keys = Keys(config.robot, config.prefix)
     cfg = zenoh_config(connect=config.connect or None, config_file=config.zenoh_config_file)
@@ -495,6 +608,10 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
                 break
             writer.handle(topic, body)
     finally:
+        try:
+            stop_web_viewer(web)
+        except Exception:
+            log.exception("recorder: could not stop the rerun web viewer")
         t0 = time.perf_counter()
         writer.close()
         log.info("recorder: closed %s in %.2f s (%s; %d errors)", path, time.perf_counter() - t0,

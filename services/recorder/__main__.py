@@ -19,12 +19,28 @@ def parse_args(argv: list[str] | None = None) -> RecorderConfig:
     ap.add_argument("--traj-step", type=float, default=0.02, help="a trajectory point every this much motion [m]")
     ap.add_argument("--map-timeout", type=float, default=30.0)
     ap.add_argument("--zenoh-config", default=None)
+    ap.add_argument("--serve-web", default="off", metavar="PORT|off",
+                    help="also serve the rerun web viewer (from the installed wheel, offline) on 127.0.0.1:PORT, "
+                         "live on this recording (0: a free port; off: no live view, the default)")
+    ap.add_argument("--grpc-port", type=int, default=0,
+                    help="port of the live view's gRPC server on 127.0.0.1 (0: a free one)")
+    ap.add_argument("--web-memory-limit", default="1GiB",
+                    help="what the live view buffers for late viewers (e.g. 1GiB, 25%%); the oldest data goes first")
     a = ap.parse_args(argv)
+    web = a.serve_web.strip().lower()
+    if web in ("off", "none", ""):
+        serve_web_port = None
+    else:
+        try:
+            serve_web_port = int(web)
+        except ValueError:
+            ap.error(f"--serve-web: expected a port number or off, got {a.serve_web!r}")
     try:
         return RecorderConfig(out=a.out, connect=[e for e in a.connect.split(",") if e], robot=a.robot,
                               prefix=a.prefix, max_splats=a.max_splats, color_by=a.color_by,
                               traj_step_m=a.traj_step, map_timeout_s=a.map_timeout,
-                              zenoh_config_file=a.zenoh_config)
+                              zenoh_config_file=a.zenoh_config, serve_web_port=serve_web_port,
+                              grpc_port=a.grpc_port, web_memory_limit=a.web_memory_limit)
     except ValueError as e:
         ap.error(str(e))
 

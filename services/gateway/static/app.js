@@ -18,6 +18,7 @@
     nbv: null,             // latest {position, yaw} an eig.directions carried (every N-th update)
     samples: [],           // [{t, h_s, ...}]
     health: null, params: null, schema: null, paramErrors: {},
+    recorder: null,        // GET /recorder body (web_url: the rerun live view), while a recorder is alive
     lastTelemetry: null, plotDraws: 0, mapDraws: 0,
   };
 
@@ -266,9 +267,31 @@
       if (state.params && res.data.params_version !== state.params.version && !anyParamEdited()) loadParams();
       if (res.data.map_version != null && res.data.map_version !== state.mapVersion) loadMap();
       else if (!state.map) loadMap();
+      pollRecorder();
     } catch (err) {
       $("health").innerHTML = `<li><span class="dot down"></span>gateway unreachable: ${err.message}</li>`;
     }
+  }
+
+  // ------------------------------------------------------------------ recorder (the .rrd and its rerun live view)
+  let lastRecorderPoll = -Infinity;
+  async function pollRecorder() {  // every 5 s while the health shows a live recorder
+    const s = state.health && state.health.services && state.health.services.recorder;
+    const box = $("recorder"), link = $("rerun-live");
+    if (!s || !s.alive) { box.hidden = true; state.recorder = null; return; }
+    if (performance.now() - lastRecorderPoll < 5000) return;
+    lastRecorderPoll = performance.now();
+    try {
+      const res = await api("GET", "recorder");
+      state.recorder = res.ok ? res.data : null;
+    } catch (_) { state.recorder = null; }
+    const r = state.recorder;
+    box.hidden = !r;
+    if (!r) return;
+    $("recorder-path").textContent = r.path || "";
+    link.hidden = !r.web_url;
+    if (r.web_url) link.href = r.web_url; else link.removeAttribute("href");
+    link.title = r.web_url ? "the rerun web viewer, live on this run's recording" : (r.web_error || "");
   }
 
   // ------------------------------------------------------------------ parameters
