@@ -56,6 +56,7 @@ __all__ = [
     "zenoh_config",
     "ServiceNode",
     "stop_on_signals",
+    "retry_until_ready",
     "ENV_CONFIG",
     "ENV_CONNECT",
     "ENV_LISTEN",
@@ -645,6 +646,21 @@ def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     return stop
+
+
+def retry_until_ready(fn: Callable[[], Any], timeout_s: float, stop: threading.Event, what: str,
+                      logger: logging.Logger) -> Any:
+    """Call `fn` until it succeeds (a peer such as the map store may still be loading),
+    waiting 0.5 s between tries; re-raise its error after `timeout_s` or once `stop` is set."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return fn()
+        except Exception as e:
+            if time.monotonic() > deadline or stop.is_set():
+                raise
+            logger.info("waiting for %s (%s)", what, e)
+            stop.wait(0.5)
 
 
 def iter_arrays(body: Any) -> Iterable[np.ndarray]:

@@ -54,7 +54,7 @@ from shared.eig import FisherPrior, ProxyEIG, ViewModel, info_directions, next_b
 from shared.mapwire import fetch_map
 from shared.params import Params
 from shared.splatmap import SplatMap
-from shared.wire import Keys, ServiceNode, zenoh_config
+from shared.wire import Keys, ServiceNode, zenoh_config, retry_until_ready
 
 log = logging.getLogger("splatpilot.eig")
 
@@ -370,16 +370,7 @@ def main(config: EigConfig, stop: threading.Event | None = None) -> int:
             stop.wait()
             return 0
         got = node.get(node.keys.params, "params.get", {}, timeout=1.0, reply_kind="params")
-        deadline = time.monotonic() + config.map_timeout_s
-        while True:  # the map store may still be loading: wait for it rather than crash
-            try:
-                svc.load_map()
-                break
-            except Exception as e:
-                if time.monotonic() > deadline or stop.is_set():
-                    raise
-                log.info("eig: waiting for the map store (%s)", e)
-                stop.wait(0.5)
+        retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the map store", log)
         if got and got[0].get("ok", True) and "params" in got[0]:
             svc.on_params(got[0])
         node.subscribe(node.keys.params, "params", svc.on_params)

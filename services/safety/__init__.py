@@ -22,7 +22,7 @@ from shared.cbf import safety_row
 from shared.dynamics import make_model
 from shared.mapwire import fetch_map
 from shared.params import Params
-from shared.wire import Keys, ServiceNode, zenoh_config, stop_on_signals
+from shared.wire import Keys, ServiceNode, zenoh_config, stop_on_signals, retry_until_ready
 
 log = logging.getLogger("splatpilot.safety")
 
@@ -136,16 +136,7 @@ def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
     with ServiceNode("safety", Keys(config.robot), zenoh_config(connect=config.connect)) as node:
         svc = SafetyService(config, node)
         params = node.get(node.keys.params, "params.get", {}, timeout=1.0, reply_kind="params")
-        deadline = time.monotonic() + config.map_timeout_s
-        while True:  # the map store may still be loading: wait for it rather than crash
-            try:
-                svc.load_map()
-                break
-            except Exception as e:
-                if time.monotonic() > deadline or stop.is_set():
-                    raise
-                log.info("safety: waiting for the map store (%s)", e)
-                stop.wait(0.5)
+        retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the map store", log)
         if params and params[0].get("ok", True) and "params" in params[0]:
             svc.on_params(params[0])
         node.subscribe(node.keys.params, "params", svc.on_params)
