@@ -258,6 +258,7 @@ class Recorder:
         self.tick = 0
         self.time_s = 0.0
         self.position: np.ndarray | None = None
+        self._pending_directions: list[dict] = []  # eig.directions seen before any state
         self.map_version: int | None = None
         self.n_splats_logged = 0
         self.logged: dict[str, int] = {t: 0 for t in TOPICS}
@@ -318,6 +319,9 @@ class Recorder:
             return
         self.position = p
         self._cols.add("world/robot", self.tick, self.time_s, p)
+        pending, self._pending_directions = self._pending_directions, []
+        for body in pending:
+            self._log_directions(body)
         last = self._last_traj
         if last is None or float(np.linalg.norm(p - last)) >= self.config.traj_step_m:
             self._add_traj_point(p)
@@ -378,10 +382,17 @@ class Recorder:
                                               f"coloured by {mode}"))
 
     def _on_eig_directions(self, body: dict) -> None:
-        rr = self.rr
         self._time(body.get("stamp"))
         if self.position is None:
+            # messages on different keys may arrive out of order: draw these from the
+            # robot position as soon as the first state gives one
+            if len(self._pending_directions) < 100:
+                self._pending_directions.append(body)
             return
+        self._log_directions(body)
+
+    def _log_directions(self, body: dict) -> None:
+        rr = self.rr
         for name, color in (("d_pi", (255, 160, 0)), ("d_eta", (200, 0, 200))):
             d = _vec3(body.get(name))
             if d is not None:
