@@ -6,8 +6,9 @@ Per scene: antipodal start/goal pairs (shared.scenes.antipodal_pairs), x = [p, v
 rest, explicit Euler (dt = 0.05 s, up to 500 steps), SAFER-Splat's PD nominal controller
 (shared.nominal.pd_double_integrator with kp = 5, kd = 1, |v_des| <= 1 m/s,
 |u_des| <= 2 m/s^2), robot radius 0.15 m. Methods: AV@R eps = 0.75 and 0.90 (fast
-certified barrier), AV@R eps = 0.75 with the brute-force barrier, and the SAFER-Splat
-baseline. The slow methods run on an evenly spread subset of the same pairs (stated in
+certified barrier) with the braking-distance barrier, AV@R eps = 0.75 with the paper's
+HOCBF (same barrier, same margin: the comparison isolates the row), AV@R eps = 0.75 with the
+brute-force barrier, and the SAFER-Splat baseline. The slow methods run on an evenly spread subset of the same pairs (stated in
 the table). Ground truth: shared.contact.GroundTruthContact on the 1-sigma ellipsoids.
 See docs/case1.md for every definition.
 """
@@ -26,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from shared.cbf import sampled_data_margin
 from shared.contact import GroundTruthContact
 from shared.params import Params
 from shared.scenes import antipodal_pairs, make_scene
@@ -55,7 +57,7 @@ class Config:
     slow_trajectories: int = 10  # SAFER-Splat and brute-force AV@R
     steps: int = 500
     seed: int = 0
-    methods: tuple[str, ...] = ("avar_0.75", "avar_0.90", "avar_bruteforce", "safersplat")
+    methods: tuple[str, ...] = ("avar_0.75", "avar_0.90", "avar_0.75_hocbf", "avar_bruteforce", "safersplat")
     out_stem: str = "case1"
 
 
@@ -79,34 +81,60 @@ class Progress:
         sys.stderr.flush()
 
 
-def make_method(name: str, smap, params: Params):
-    """-> (object with .step(x, u_ref) -> FilterResult, eps or None)."""
-    if name.startswith("avar_") and name != "avar_bruteforce":
-        from shared.barrier import SafetyBarrier
-        from shared.dynamics import DoubleIntegrator3D
-        from shared.filter import SafetyFilter
-        eps = float(name.split("_")[1])
-        prm = params.updated(eps=eps)
-        return SafetyFilter(DoubleIntegrator3D(), SafetyBarrier(smap, eps, prm.beta, prm.r_v, prm.barrier_tol), prm), eps
-    if name == "avar_bruteforce":
-        from shared.barrier import BruteForceBarrier
-        from shared.dynamics import DoubleIntegrator3D
-        from shared.filter import SafetyFilter
-        return SafetyFilter(DoubleIntegrator3D(), BruteForceBarrier(smap, params.eps, params.beta, params.r_v), params), params.eps
-    if name == "safersplat":
+# key -> (method as in the JSON, eps, safety row form, brute-force barrier)
+METHODS = {
+    "avar_0.75": ("avar", 0.75, "braking", False),
+    "avar_0.90": ("avar", 0.90, "braking", False),
+    "avar_0.75_hocbf": ("avar", 0.75, "exact", False),
+    "avar_0.90_hocbf": ("avar", 0.90, "exact", False),
+    "avar_bruteforce": ("avar_bruteforce", 0.75, "braking", True),
+    "safersplat": ("safer_splat", None, None, False),
+}
+SLOW = ("avar_bruteforce", "safersplat")
+
+
+def avar_params() -> Params:
+    """Params for every AV@R row: the benchmark's robot and PD, and a sampled-data margin.
+
+    At dt = 0.05 s with |u_i| <= 2 m/s^2 one held input changes |v|^2/(2 a) by up to 7.5 mm
+    more than the continuous-time row sees; shared.cbf.sampled_data_margin turns that into
+    the margin (3 cm) added to the services' 1 cm. The same margin for both row forms.
+    """
+    base = Params()
+    margin = base.h_margin + sampled_data_margin(DT, U_MAX, base.a_max)
+    return base.updated(r_v=R_ROBOT, v_max=V_MAX, u_max_accel=U_MAX, kp=5.0, kd=1.0, h_margin=margin)
+
+
+def make_method(key: str, smap, params: Params):
+    """-> (object with .step(x, u_ref) -> FilterResult, row of the METHODS table)."""
+    if key not in METHODS:
+        raise ValueError(f"method: unknown {key!r}; expected one of {sorted(METHODS)}")
+    method, eps, form, brute = METHODS[key]
+    if method == "safer_splat":
         from shared.safersplat import SaferSplatFilter
-        return SaferSplatFilter(smap, R_ROBOT, a=5.0, b=1.0), None
-    raise ValueError(f"method: unknown {name!r}")
+        return SaferSplatFilter(smap, R_ROBOT, a=5.0, b=1.0), METHODS[key]
+    from shared.barrier import BruteForceBarrier, SafetyBarrier
+    from shared.dynamics import DoubleIntegrator3D
+    from shared.filter import SafetyFilter
+    prm = params.updated(eps=eps, hocbf_form=form)
+    barrier = (BruteForceBarrier(smap, eps, prm.beta, prm.r_v) if brute
+               else SafetyBarrier(smap, eps, prm.beta, prm.r_v, prm.barrier_tol))
+    return SafetyFilter(DoubleIntegrator3D(), barrier, prm), METHODS[key]
 
 
-def run_trajectory(filt, start: np.ndarray, goal: np.ndarray, params: Params, steps: int):
-    """Euler-integrated closed loop. Returns positions [T+1, 3], step_ms [T], dev [T], statuses."""
+def run_trajectory(filt, start: np.ndarray, goal: np.ndarray, params: Params, steps: int, check=None):
+    """Euler-integrated closed loop. Returns positions [T+1, 3], step_ms [T], dev [T], statuses,
+    and the largest relative |h_fast - h| over the visited states when `check` (a fast
+    barrier) is given."""
     x = np.concatenate([start, np.zeros(3)])
     pos = [x[:3].copy()]
-    step_ms, dev, statuses = [], [], {}
+    step_ms, dev, statuses, rel_err = [], [], {}, 0.0
     for _ in range(steps):
         u_des = pd_double_integrator(x, goal, params)
         res = filt.step(x, u_des)
+        if check is not None:
+            h_fast = check.evaluate(x[:3]).h
+            rel_err = max(rel_err, abs(h_fast - res.h) / max(abs(res.h), 1e-300))
         step_ms.append(res.step_ms)
         dev.append(float(np.linalg.norm(res.u - u_des)))
         statuses[res.status] = statuses.get(res.status, 0) + 1
@@ -114,7 +142,7 @@ def run_trajectory(filt, start: np.ndarray, goal: np.ndarray, params: Params, st
         pos.append(x[:3].copy())
         if np.linalg.norm(x[:3] - goal) <= GOAL_TOL and np.linalg.norm(x[3:]) < REST_SPEED:
             break
-    return np.array(pos), np.array(step_ms), np.array(dev), statuses
+    return np.array(pos), np.array(step_ms), np.array(dev), statuses, rel_err
 
 
 def subset(n_all: int, k: int) -> np.ndarray:
@@ -126,22 +154,26 @@ def subset(n_all: int, k: int) -> np.ndarray:
 def run_scene(name: str, cfg: Config) -> list[dict]:
     scene = make_scene(name, seed=cfg.seed)
     smap = scene.map
-    params = Params().updated(r_v=R_ROBOT, v_max=V_MAX, u_max_accel=U_MAX, kp=5.0, kd=1.0)
+    params = avar_params()
     contact = GroundTruthContact(smap, R_ROBOT)
     starts, goals = antipodal_pairs(scene, cfg.trajectories, seed=cfg.seed)
     rows = []
-    for method in cfg.methods:
-        filt, eps = make_method(method, smap, params)
-        slow = method in ("safersplat", "avar_bruteforce")
-        idx = subset(cfg.trajectories, cfg.slow_trajectories if slow else cfg.trajectories)
-        bar = Progress(f"{name} {method}", len(idx))
-        all_ms, devs, safe, reached, min_clear, statuses = [], [], 0, 0, np.inf, {}
+    for key in cfg.methods:
+        filt, (method, eps, form, brute) = make_method(key, smap, params)
+        check = None
+        if brute:  # h_s of the fast barrier against brute force at every visited state
+            from shared.barrier import SafetyBarrier
+            check = SafetyBarrier(smap, eps, params.beta, params.r_v, params.barrier_tol)
+        idx = subset(cfg.trajectories, cfg.slow_trajectories if key in SLOW else cfg.trajectories)
+        bar = Progress(f"{name} {key}", len(idx))
+        all_ms, devs, safe, reached, min_clear, statuses, rel_err = [], [], 0, 0, np.inf, {}, 0.0
         for j, i in enumerate(idx):
-            pos, ms, dev, st = run_trajectory(filt, starts[i], goals[i], params, cfg.steps)
+            pos, ms, dev, st, err = run_trajectory(filt, starts[i], goals[i], params, cfg.steps, check)
             clear, _ = contact.clearance_batch(pos)
             safe += bool((clear >= 0.0).all())
             reached += bool(np.linalg.norm(pos - goals[i], axis=1).min() <= GOAL_TOL)
             min_clear = min(min_clear, float(clear.min()))
+            rel_err = max(rel_err, err)
             all_ms.append(ms)
             devs.append(dev)
             for k, v in st.items():
@@ -149,14 +181,18 @@ def run_scene(name: str, cfg: Config) -> list[dict]:
             bar.update(j + 1, f"{np.median(ms):.1f} ms/step")
         bar.close()
         ms = np.concatenate(all_ms)
-        rows.append({
-            "scene": name, "n_splats": len(smap), "method": method, "eps": eps,
+        row = {
+            "scene": name, "n_splats": len(smap), "method": method, "eps": eps, "key": key,
+            "cbf": {"braking": "braking", "exact": "hocbf"}.get(form), "h_margin": params.h_margin if eps else None,
             "trajectories": int(len(idx)), "trajectory_indices": idx.tolist(),
             "safe_rate": safe / len(idx), "goal_rate": reached / len(idx),
             "step_ms_median": float(np.median(ms)), "step_ms_p90": float(np.percentile(ms, 90)),
             "min_dist": min_clear, "control_dev": float(np.concatenate(devs).mean()),
             "steps": int(ms.size), "statuses": statuses,
-        })
+        }
+        if brute:
+            row["h_rel_err_fast_vs_bruteforce"] = rel_err
+        rows.append(row)
     return rows
 
 
@@ -173,32 +209,51 @@ def commit() -> str:
 
 
 def table(rows: list[dict]) -> str:
-    head = ("| scene | splats | method | eps | traj | safe | goal | step ms (median / p90) | min dist [m] | control dev |\n"
-            "|---|---|---|---|---|---|---|---|---|---|\n")
+    head = ("| scene | splats | method | eps | row | traj | safe | goal | step ms (median / p90) | min dist [m] | control dev |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|\n")
     body = ""
     for r in rows:
         eps = "" if r["eps"] is None else f"{r['eps']:.2f}"
-        body += (f"| {r['scene']} | {r['n_splats']} | {r['method']} | {eps} | {r['trajectories']} | "
+        body += (f"| {r['scene']} | {r['n_splats']} | {r['method']} | {eps} | {r.get('cbf') or ''} | {r['trajectories']} | "
                  f"{100 * r['safe_rate']:.0f}% | {100 * r['goal_rate']:.0f}% | "
                  f"{r['step_ms_median']:.2f} / {r['step_ms_p90']:.2f} | {r['min_dist']:.3f} | {r['control_dev']:.3f} |\n")
     return head + body
+
+
+def write(doc: dict, out_stem: str) -> str:
+    out = ROOT / "docs" / "results"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{out_stem}.json").write_text(json.dumps(doc, indent=1))
+    md = table(doc["rows"])
+    (out / f"{out_stem}.md").write_text(
+        f"# Case I results ({out_stem})\n\nmachine: {doc['machine']}  \ncommit: {doc['commit']}\n\n{md}")
+    return md
 
 
 def main(cfg: Config) -> list[dict]:
     rows = []
     for name in cfg.scenes:
         rows.extend(run_scene(name, cfg))
-    out = ROOT / "docs" / "results"
-    out.mkdir(parents=True, exist_ok=True)
     doc = {"machine": machine(), "commit": commit(), "config": cfg.__dict__ | {"scenes": list(cfg.scenes),
                                                                                "methods": list(cfg.methods)},
-           "setup": {"r_robot": R_ROBOT, "v_max": V_MAX, "u_max": U_MAX, "dt": DT, "goal_tol": GOAL_TOL},
+           "setup": {"r_robot": R_ROBOT, "v_max": V_MAX, "u_max": U_MAX, "dt": DT, "goal_tol": GOAL_TOL,
+                     "avar_h_margin": avar_params().h_margin},
            "rows": rows}
-    (out / f"{cfg.out_stem}.json").write_text(json.dumps(doc, indent=1))
-    md = table(rows)
-    (out / f"{cfg.out_stem}.md").write_text(
-        f"# Case I results ({cfg.out_stem})\n\nmachine: {doc['machine']}  \ncommit: {doc['commit']}\n\n{md}")
-    print(md)
+    print(write(doc, cfg.out_stem))
+    return rows
+
+
+def merge(parts: list[str], out_stem: str) -> list[dict]:
+    """Join the JSON of runs made in parallel (one process per core, scenes split) into one."""
+    docs = [json.loads(Path(p).read_text()) for p in parts]
+    commits = {d["commit"] for d in docs}
+    if len(commits) != 1:
+        raise ValueError(f"merge: parts come from different commits {sorted(commits)}")
+    order = {s: i for i, s in enumerate(SCENES)}
+    rows = sorted((r for d in docs for r in d["rows"]), key=lambda r: order.get(r["scene"], len(order)))
+    doc = {"machine": docs[0]["machine"], "commit": commits.pop(), "parts": [d["config"] for d in docs],
+           "setup": docs[0]["setup"], "rows": rows}
+    print(write(doc, out_stem))
     return rows
 
 
@@ -210,14 +265,20 @@ if __name__ == "__main__":
     ap.add_argument("--slow-trajectories", type=int, default=10,
                     help="subset size for SAFER-Splat and brute-force AV@R")
     ap.add_argument("--steps", type=int, default=500)
-    ap.add_argument("--methods", nargs="+", default=None)
+    ap.add_argument("--methods", nargs="+", choices=sorted(METHODS), default=None)
+    ap.add_argument("--out-stem", default=None, help="results file name under docs/results (default case1)")
+    ap.add_argument("--merge", nargs="+", metavar="JSON", default=None,
+                    help="join the results of parallel runs (e.g. scenes split over cores) into --out-stem")
     a = ap.parse_args()
+    if a.merge:
+        merge(a.merge, a.out_stem or "case1")
+        sys.exit(0)
     if a.quick:
         cfg = Config(scenes=tuple(a.scenes or ("stonehenge",)), trajectories=4, slow_trajectories=1,
-                     steps=min(a.steps, 300), out_stem="case1_quick")
+                     steps=min(a.steps, 300), out_stem=a.out_stem or "case1_quick")
     else:
         cfg = Config(scenes=tuple(a.scenes or SCENES), trajectories=a.trajectories,
-                     slow_trajectories=a.slow_trajectories, steps=a.steps)
+                     slow_trajectories=a.slow_trajectories, steps=a.steps, out_stem=a.out_stem or "case1")
     if a.methods:
         cfg = Config(**(cfg.__dict__ | {"methods": tuple(a.methods)}))
     main(cfg)

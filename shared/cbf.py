@@ -5,6 +5,7 @@ Safety, relative degree 1 (unicycle):
 Safety, relative degree 2 (double integrator), HOCBF with psi_1 = grad h^T p' + alpha_s(h):
     exact:   grad h^T A u >= -p'^T hess h p' - grad h^T a - alpha_s'(h) grad h^T p' - gamma_s alpha_s(psi_1)
     printed: the same without alpha_s'(h) grad h^T p' (the paper's eq. 19 drops it; REFERENCES.md)
+    braking: h_b = h - |p'|^2 / (2 a_max), relative degree 1, always feasible (braking_row)
 Perception (any model with a heading eta, eta' = c + C u):
     h_pi  = <eta, d_pi> - cos(phi_max),  alpha_pi  = (1 + exp(-tau |grad I|)) h_pi
     h_eta = <eta, d_eta>,                alpha_eta = k_eta h_eta
@@ -70,12 +71,53 @@ def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[
         return Row(g @ B, float(-g @ b_f - gam * alpha_s(h, a, h0)), bv.h), h
     pdot = model.position_velocity(x)
     a_f, A = model.position_accel(x)
+    if params.hocbf_form == "braking":
+        row = braking_row(x, bv, pdot, a_f, A, params)
+        if row is not None:
+            return row
     lf_h = float(g @ pdot)
     psi1 = lf_h + alpha_s(h, a, h0)
     b = -float(pdot @ bv.hess @ pdot) - float(g @ a_f) - gam * alpha_s(psi1, a, h0)
     if params.hocbf_form == "exact":
         b -= alpha_s_prime(h, a, h0) * lf_h
     return Row(g @ A, b, bv.h), psi1
+
+
+REST_SPEED = 1e-3  # [m/s] below this the braking row has no authority (A -> 0): use the HOCBF
+
+
+def braking_row(x, bv: BarrierValue, v: np.ndarray, a_f: np.ndarray, A: np.ndarray,
+                params: Params) -> tuple[Row, float] | None:
+    """Braking-distance barrier h_b = h - |v|^2 / (2 a_max), relative degree 1 in u.
+
+    h_b >= 0 says the robot can stop, braking at a_max, within its clearance h in ANY
+    direction, so tangential speed is limited too. The HOCBF limits only the approach speed
+    grad h^T v, and sliding along a surface into a concave corner of the soft-min then asks
+    for more than the input box gives (docs/case1.md). With v' = a + A u the row is
+        grad h^T v - v^T (a + A u) / a_max >= -gamma_s alpha_s(h_b).
+    Braking, u = -a_max v/|v| (A = I), gives h_b' = grad h^T v + |v| >= 0 whenever
+    |grad h| <= 1, so for h_b >= 0 the row is feasible within the box when
+    a_max <= u_max_accel. Returns None near rest with h < 0, where the row has no
+    authority (A -> 0): the HOCBF row pushes the robot out instead.
+    """
+    a, h0, gam = params.a_max, params.alpha_h0, params.gamma_s
+    h = bv.h - params.h_margin
+    speed2 = float(v @ v)
+    if speed2 < REST_SPEED ** 2 and h < 0.0:
+        return None
+    h_b = h - speed2 / (2.0 * a)
+    b = -float(bv.grad @ v) + float(v @ a_f) / a - gam * alpha_s(h_b, a, h0)
+    return Row(-(v @ A) / a, b, bv.h), h_b
+
+
+def sampled_data_margin(dt: float, u_max: float, a_max: float, m: int = 3) -> float:
+    """Margin [m] that keeps the braking barrier's sampled-data drift on the safe side.
+
+    Held over one period dt, the input moves |v|^2/(2 a) by up to dt^2 |u|^2/(2 a) more
+    than the continuous-time row accounts for (|u|^2 <= m u_max^2 in the box); on h_b < 0
+    the row restores at NEG_SLOPE, so the drift settles within that error / (dt NEG_SLOPE).
+    """
+    return dt * m * u_max ** 2 / (2.0 * a_max * NEG_SLOPE)
 
 
 @dataclass(frozen=True)

@@ -35,8 +35,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("gamma_s", float, 1.0, 1e-3, 100.0, doc="safety CBF gain"),
     ParamSpec("h_margin", float, 0.01, 0.0, 1.0, unit="m",
               doc="the CBF keeps h_s >= h_margin: room for the sampled-data (zero-order hold) error"),
-    ParamSpec("hocbf_form", str, "exact", choices=("exact", "printed"),
-              doc="double-integrator HOCBF: exact derivative, or the paper's printed form"),
+    ParamSpec("hocbf_form", str, "exact", choices=("exact", "printed", "braking"),
+              doc="double-integrator safety row: exact HOCBF, the paper's printed form, or the "
+                  "braking-distance barrier h - |v|^2/(2 a_max) (always feasible)"),
     ParamSpec("barrier_tol", float, 1e-9, 1e-15, 1e-3, doc="certified relative error bound of the fast h_s"),
     # --- perception barriers (Sec. IV-B)
     ParamSpec("gamma_pi", float, 1.0, 1e-3, 100.0, doc="spatial perception CBF gain"),
