@@ -85,8 +85,8 @@ class Progress:
 METHODS = {
     "avar_0.75": ("avar", 0.75, "braking", False),
     "avar_0.90": ("avar", 0.90, "braking", False),
-    "avar_0.75_hocbf": ("avar", 0.75, "exact", False),
-    "avar_0.90_hocbf": ("avar", 0.90, "exact", False),
+    "avar_0.75_hocbf": ("avar", 0.75, "hocbf", False),
+    "avar_0.90_hocbf": ("avar", 0.90, "hocbf", False),
     "avar_bruteforce": ("avar_bruteforce", 0.75, "braking", True),
     "safersplat": ("safer_splat", None, None, False),
 }
@@ -116,7 +116,7 @@ def make_method(key: str, smap, params: Params):
     from shared.barrier import BruteForceBarrier, SafetyBarrier
     from shared.dynamics import DoubleIntegrator3D
     from shared.filter import SafetyFilter
-    prm = params.updated(eps=eps, hocbf_form=form)
+    prm = params.updated(eps=eps, safety_form=form)
     barrier = (BruteForceBarrier(smap, eps, prm.beta, prm.r_v) if brute
                else SafetyBarrier(smap, eps, prm.beta, prm.r_v, prm.barrier_tol))
     return SafetyFilter(DoubleIntegrator3D(), barrier, prm), METHODS[key]
@@ -183,7 +183,7 @@ def run_scene(name: str, cfg: Config) -> list[dict]:
         ms = np.concatenate(all_ms)
         row = {
             "scene": name, "n_splats": len(smap), "method": method, "eps": eps, "key": key,
-            "cbf": {"braking": "braking", "exact": "hocbf"}.get(form), "h_margin": params.h_margin if eps else None,
+            "cbf": form, "h_margin": params.h_margin if eps else None,
             "trajectories": int(len(idx)), "trajectory_indices": idx.tolist(),
             "safe_rate": safe / len(idx), "goal_rate": reached / len(idx),
             "step_ms_median": float(np.median(ms)), "step_ms_p90": float(np.percentile(ms, 90)),

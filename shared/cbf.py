@@ -2,10 +2,12 @@
 
 Safety, relative degree 1 (unicycle):
     h' = grad h^T (b + B u) >= -gamma_s alpha_s(h)
-Safety, relative degree 2 (double integrator), HOCBF with psi_1 = grad h^T p' + alpha_s(h):
-    exact:   grad h^T A u >= -p'^T hess h p' - grad h^T a - alpha_s'(h) grad h^T p' - gamma_s alpha_s(psi_1)
-    printed: the same without alpha_s'(h) grad h^T p' (the paper's eq. 19 drops it; REFERENCES.md)
-    braking: h_b = h - |p'|^2 / (2 a_max), relative degree 1, always feasible (braking_row)
+Safety, relative degree 2 (double integrator), params.safety_form:
+    "braking" (default): h_b = h - |p'|^2 / (2 a_max) has relative degree 1 and braking
+        always meets its row (braking_row); it limits speed, not only approach speed
+    "hocbf" (the paper's HOCBF, exact derivative), psi_1 = grad h^T p' + alpha_s(h):
+        grad h^T A u >= -p'^T hess h p' - grad h^T a - alpha_s'(h) grad h^T p' - gamma_s alpha_s(psi_1)
+    "hocbf_printed": the same without alpha_s'(h) grad h^T p' (the paper's eq. 19 drops it)
 Perception (any model with a heading eta, eta' = c + C u):
     h_pi  = <eta, d_pi> - cos(phi_max),  alpha_pi  = (1 + exp(-tau |grad I|)) h_pi
     h_eta = <eta, d_eta>,                alpha_eta = k_eta h_eta
@@ -71,14 +73,14 @@ def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[
         return Row(g @ B, float(-g @ b_f - gam * alpha_s(h, a, h0)), bv.h), h
     pdot = model.position_velocity(x)
     a_f, A = model.position_accel(x)
-    if params.hocbf_form == "braking":
+    if params.safety_form == "braking":
         row = braking_row(x, bv, pdot, a_f, A, params)
         if row is not None:
             return row
     lf_h = float(g @ pdot)
     psi1 = lf_h + alpha_s(h, a, h0)
     b = -float(pdot @ bv.hess @ pdot) - float(g @ a_f) - gam * alpha_s(psi1, a, h0)
-    if params.hocbf_form == "exact":
+    if params.safety_form != "hocbf_printed":
         b -= alpha_s_prime(h, a, h0) * lf_h
     return Row(g @ A, b, bv.h), psi1
 

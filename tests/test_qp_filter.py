@@ -146,10 +146,10 @@ def _numeric_hdot(model, barrier, x, u, dt=1e-6):
     return xp, xm
 
 
-@pytest.mark.parametrize("form", ["exact", "printed"])
+@pytest.mark.parametrize("form", ["hocbf", "hocbf_printed"])
 def test_double_integrator_hocbf_row_is_the_derivative_of_psi1(form):
     sm = wall_map(900, 3)
-    prm = Params(hocbf_form=form, h_margin=0.0)
+    prm = Params(safety_form=form, h_margin=0.0)
     bf = BruteForceBarrier(sm, prm.eps, prm.beta, prm.r_v)
     model = DoubleIntegrator3D()
     x = np.array([-0.7, 0.2, 1.0, 0.4, -0.2, 0.1])
@@ -167,7 +167,7 @@ def test_double_integrator_hocbf_row_is_the_derivative_of_psi1(form):
     # row: A u >= b  <=>  dpsi/dt + gamma alpha(psi1) >= 0 (exact form)
     lhs = row.A @ u - row.b
     expected = dpsi + prm.gamma_s * alpha_s(p1, prm.a_max, prm.alpha_h0)
-    if form == "exact":
+    if form == "hocbf":
         assert lhs == pytest.approx(expected, rel=1e-5, abs=1e-6)
     else:  # the printed form misses alpha'(h) grad h^T v
         v = bf.evaluate(x[:3])
@@ -241,3 +241,75 @@ def test_forward_invariance_closed_loop(model_name):
             worst = min(worst, bf.h(model.position(x)))
     assert n_ok > 1000
     assert worst >= -1e-6, worst
+
+
+def test_double_integrator_braking_row_is_the_derivative_of_h_b():
+    sm = wall_map(900, 3)
+    prm = Params(safety_form="braking", h_margin=0.02)
+    bf = BruteForceBarrier(sm, prm.eps, prm.beta, prm.r_v)
+    model = DoubleIntegrator3D()
+    x = np.array([-0.7, 0.2, 1.0, 0.4, -0.2, 0.1])
+    u = np.array([0.3, -0.5, 0.2])
+
+    def h_b(x):
+        return bf.h(x[:3]) - prm.h_margin - (x[3:] @ x[3:]) / (2 * prm.a_max)
+
+    row, hb = safety_row(model, x, bf.evaluate(x[:3]), prm)
+    assert hb == pytest.approx(h_b(x), rel=1e-12)
+    dt = 1e-6
+    xdot = model.f(x) + model.g(x) @ u
+    dhb = (h_b(x + dt * xdot) - h_b(x - dt * xdot)) / (2 * dt)
+    assert row.A @ u - row.b == pytest.approx(dhb + prm.gamma_s * alpha_s(hb, prm.a_max, prm.alpha_h0),
+                                               rel=1e-6, abs=1e-7)
+
+
+def test_braking_row_is_met_by_braking_wherever_h_b_is_nonnegative():
+    """The reason for the form: braking at a_max always satisfies it (|grad h| <= 1)."""
+    sm = wall_map(3000, 8)
+    prm = Params(safety_form="braking")
+    fast = SafetyBarrier(sm, prm.eps, prm.beta, prm.r_v)
+    model = DoubleIntegrator3D()
+    lo, hi = model.u_bounds(prm)
+    rng = np.random.default_rng(2)
+    checked = 0
+    while checked < 300:
+        p = np.array([rng.uniform(0.05, 1.0), rng.uniform(-2.5, 1.45), rng.uniform(0.05, 1.5)])
+        v = rng.normal(size=3) * rng.uniform(0.01, 1.5)
+        x = np.concatenate([p, v])
+        bv = fast.evaluate(p)
+        row, h_b = safety_row(model, x, bv, prm)
+        if h_b < 0.0:
+            continue
+        assert np.linalg.norm(bv.grad) <= 1.0 + 1e-9
+        u = -prm.a_max * v / np.linalg.norm(v)
+        assert np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)
+        assert row.A @ u >= row.b - 1e-12
+        checked += 1
+
+
+def _corner_runs(form: str) -> float:
+    """Slide along wall x = 0 into the concave corner with wall y = 1.5 at up to 1 m/s (50 Hz)."""
+    sm = wall_map(6000, 21)
+    prm = Params(safety_form=form, v_max=1.0, kp=5.0, kd=1.0)
+    fast = SafetyBarrier(sm, prm.eps, prm.beta, prm.r_v)
+    bf = BruteForceBarrier(sm, prm.eps, prm.beta, prm.r_v)
+    model = DoubleIntegrator3D()
+    rng = np.random.default_rng(1)
+    worst = np.inf
+    for _ in range(2):
+        start = np.array([rng.uniform(0.3, 0.6), rng.uniform(-2.5, -1.0), rng.uniform(0.6, 1.4)])
+        goal = np.array([rng.uniform(-1.5, -0.5), rng.uniform(2.0, 3.0), start[2]])
+        x = model.state_from(start)
+        filt = SafetyFilter(model, fast, prm)
+        for _ in range(300):
+            x = model.step(x, filt.step(x, nominal_input(model, x, goal, prm)).u, 0.02)
+            worst = min(worst, bf.h(x[:3]))
+    return worst
+
+
+def test_braking_row_keeps_a_concave_corner_safe_where_the_hocbf_does_not():
+    """Closed loop, h_s against the brute force at every step. The HOCBF limits only the
+    approach speed, so sliding into the corner asks for more than the box gives; the
+    braking-distance row limits the speed itself."""
+    assert _corner_runs("hocbf") < -0.005  # the scenario is hard: the paper's row fails it
+    assert _corner_runs("braking") >= 0.0
