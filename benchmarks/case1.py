@@ -220,11 +220,35 @@ def table(rows: list[dict]) -> str:
     return head + body
 
 
+def targets(rows: list[dict]) -> str:
+    """The issue's targets, read off the rows (AV@R eps = 0.75 with the braking row)."""
+    def pick(method, scene=None, cbf="braking"):
+        return [r for r in rows if r["method"] == method and (scene is None or r["scene"] == scene)
+                and (method == "safer_splat" or (r["eps"] == 0.75 and r.get("cbf") == cbf))]
+    lines = []
+    fast = sorted(pick("avar"), key=lambda r: r["n_splats"])
+    if fast:
+        lo, hi = fast[0], fast[-1]
+        lines.append(f"- AV@R step median at {hi['n_splats']} splats: {hi['step_ms_median']:.3f} ms (target <= 0.5); "
+                     f"{hi['n_splats']}/{lo['n_splats']} ratio {hi['step_ms_median'] / lo['step_ms_median']:.2f} "
+                     f"(target <= 1.3)")
+        for r in fast:
+            base = pick("safer_splat", r["scene"])
+            if base:
+                lines.append(f"- {r['scene']}: SAFER-Splat / AV@R step median = "
+                             f"{base[0]['step_ms_median'] / r['step_ms_median']:.0f}x (target >= 1000)")
+    errs = [r["h_rel_err_fast_vs_bruteforce"] for r in rows if "h_rel_err_fast_vs_bruteforce" in r]
+    if errs:
+        lines.append(f"- h_s fast vs brute force along the trajectories: max relative difference {max(errs):.1e} "
+                     f"(target <= 1e-9)")
+    return "\n".join(lines) + "\n"
+
+
 def write(doc: dict, out_stem: str) -> str:
     out = ROOT / "docs" / "results"
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{out_stem}.json").write_text(json.dumps(doc, indent=1))
-    md = table(doc["rows"])
+    md = table(doc["rows"]) + "\n" + targets(doc["rows"])
     (out / f"{out_stem}.md").write_text(
         f"# Case I results ({out_stem})\n\nmachine: {doc['machine']}  \ncommit: {doc['commit']}\n\n{md}")
     return md
