@@ -3,11 +3,11 @@
 Safety, relative degree 1 (unicycle):
     h' = grad h^T (b + B u) >= -gamma_s alpha_s(h)
 Safety, relative degree 2 (double integrator), params.safety_form:
-    "braking" (default): h_b = h - |p'|^2 / (2 a_max) has relative degree 1 and braking
-        always meets its row (braking_row); it limits speed, not only approach speed
-    "hocbf" (the paper's HOCBF, exact derivative), psi_1 = grad h^T p' + alpha_s(h):
+    "hocbf" (default; the paper's HOCBF, exact derivative), psi_1 = grad h^T p' + alpha_s(h):
         grad h^T A u >= -p'^T hess h p' - grad h^T a - alpha_s'(h) grad h^T p' - gamma_s alpha_s(psi_1)
     "hocbf_printed": the same without alpha_s'(h) grad h^T p' (the paper's eq. 19 drops it)
+    "braking": h_b = h - |p'|^2 / (2 a_max) has relative degree 1 and braking always meets
+        its row (braking_row); it limits speed, not only approach speed
 Perception (any model with a heading eta, eta' = c + C u):
     h_pi  = <eta, d_pi> - cos(phi_max),  alpha_pi  = (1 + exp(-tau |grad I|)) h_pi
     h_eta = <eta, d_eta>,                alpha_eta = k_eta h_eta
