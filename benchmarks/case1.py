@@ -17,15 +17,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from benchmarks.provenance import RUN_COMMIT, machine
 
 from shared.cbf import sampled_data_margin
 from shared.contact import GroundTruthContact
@@ -196,18 +195,6 @@ def run_scene(name: str, cfg: Config) -> list[dict]:
     return rows
 
 
-def machine() -> str:
-    return f"{platform.node()} {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cpu, python {platform.python_version()}".strip()
-
-
-def commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              timeout=10).stdout.strip() or "unknown"
-    except Exception:
-        return "unknown"
-
-
 def table(rows: list[dict]) -> str:
     head = ("| scene | splats | method | eps | row | traj | safe | goal | step ms (median / p90) | min dist [m] | control dev |\n"
             "|---|---|---|---|---|---|---|---|---|---|---|\n")
@@ -258,7 +245,7 @@ def main(cfg: Config) -> list[dict]:
     rows = []
     for name in cfg.scenes:
         rows.extend(run_scene(name, cfg))
-    doc = {"machine": machine(), "commit": commit(), "config": cfg.__dict__ | {"scenes": list(cfg.scenes),
+    doc = {"machine": machine(), "commit": RUN_COMMIT, "config": cfg.__dict__ | {"scenes": list(cfg.scenes),
                                                                                "methods": list(cfg.methods)},
            "setup": {"r_robot": R_ROBOT, "v_max": V_MAX, "u_max": U_MAX, "dt": DT, "goal_tol": GOAL_TOL,
                      "avar_h_margin": avar_params().h_margin},

@@ -37,13 +37,14 @@ import argparse
 import json
 import math
 import os
-import platform
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from benchmarks.provenance import RUN_COMMIT, machine
 import torch
 from scipy.spatial import cKDTree
 
@@ -219,28 +220,6 @@ def run(setup: Setup, exp: Experiment, cfg: Config, gt: SplatMap, height: float,
     return row, series
 
 
-def machine() -> str:
-    return f"{platform.node()} {platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}"
-
-
-def commit() -> str:
-    """HEAD's commit, read from .git (no git process)."""
-    try:
-        head = (ROOT / ".git" / "HEAD").read_text().strip()
-        if not head.startswith("ref: "):
-            return head
-        ref = head[5:]
-        f = ROOT / ".git" / ref
-        if f.exists():
-            return f.read_text().strip()
-        for line in (ROOT / ".git" / "packed-refs").read_text().splitlines():
-            if line.endswith(" " + ref):
-                return line.split()[0]
-    except OSError:
-        pass
-    return "unknown"
-
-
 def table(rows: list[dict]) -> str:
     out = ("| scene | experiment | perception | q | w_pi | reached | t goal [s] | collisions | min h_s [m] | "
            "infeasible QP | unc. reduction | EIG acquired | h_s(gap/mid) start -> end [m] |\n"
@@ -344,7 +323,7 @@ def main(cfg: Config) -> dict:
 
 
 def _write(cfg: Config, rows: list[dict], res_dir: Path, t_start: float) -> dict:
-    doc = {"machine": machine(), "commit": commit(), "config": {**asdict(cfg), "dt": DT, "goal_tol": GOAL_TOL,
+    doc = {"machine": machine(), "commit": RUN_COMMIT, "config": {**asdict(cfg), "dt": DT, "goal_tol": GOAL_TOL,
                                                                   "view": asdict(VIEW)},
            "setups": {k: asdict(SETUPS[k]) for k in cfg.scenes}, "rows": rows,
            "wall_s": round(time.perf_counter() - t_start, 1)}

@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import re
 import signal
 import subprocess
@@ -43,38 +42,10 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.provenance import RUN_COMMIT, machine
+
 ROOT = Path(__file__).resolve().parents[1]
 LOOP_SERVICES = "map_store,safety,simulator,controller"
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{platform.node()} {cpu}, {os.cpu_count()} cpu, python {platform.python_version()}"
-
-
-def commit() -> str:
-    """The checked-out commit, read from .git (no git process)."""
-    git = ROOT / ".git"
-    try:
-        head = (git / "HEAD").read_text().strip()
-        if not head.startswith("ref: "):
-            return head
-        ref = head[5:]
-        if (git / ref).exists():
-            return (git / ref).read_text().strip()
-        for line in (git / "packed-refs").read_text().splitlines():
-            if line.endswith(" " + ref):
-                return line.split()[0]
-    except OSError:
-        pass
-    return "unknown"
 
 
 class Probe:
@@ -272,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     for rate, dur in zip(rates, durations):
         rows.append(run_rate(rate, dur, a.scene, log_root / f"{rate:g}hz", warmup_s=a.warmup))
         print(table(rows[-1:]), flush=True)
-    doc = {"machine": machine(), "commit": commit(), "scene": a.scene, "quick": a.quick,
+    doc = {"machine": machine(), "commit": RUN_COMMIT, "scene": a.scene, "quick": a.quick,
            "method": "probe: ctrl.cmd receipt minus sim.state t_wall, same host; missed ticks from "
                      "sim.control status (see docs/loop.md)", "rows": rows}
     out.parent.mkdir(parents=True, exist_ok=True)
