@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from benchmarks.provenance import RUN_COMMIT, machine
 
 from shared.barrier import BruteForceBarrier, SafetyBarrier
 from shared.dynamics import DoubleIntegrator3D
@@ -99,9 +99,7 @@ def main(argv=None) -> int:
     prm = Params()
     n_pairs, steps, n_brute = (2, 300, 5) if a.quick else (6, 1000, 30)
     rows = [run_scene(s, n_pairs, steps, n_brute, prm) for s in a.scenes]
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-    out = {"machine": f"{platform.node()} {platform.processor() or platform.machine()}, 1 thread",
-           "commit": commit, "params": prm.as_dict(), "quick": a.quick, "rows": rows}
+    out = {"machine": f"{machine()}, 1 thread", "commit": RUN_COMMIT, "params": prm.as_dict(), "quick": a.quick, "rows": rows}
     if len(rows) > 1:
         by = {r["scene"]: r for r in rows}
         if "stonehenge" in by and "adirondacks" in by:

@@ -20,10 +20,11 @@ import argparse
 import json
 import math
 import os
-import platform
 import time
 
 import numpy as np
+
+from benchmarks.provenance import RUN_COMMIT, machine
 import torch
 from scipy.spatial import cKDTree
 
@@ -145,7 +146,7 @@ def main(threads: int = 1, repeats: int = 20, n: int = 100_000, width: int = 64,
         "eig": dirs.eig, "grad_norm": dirs.grad_norm, "d_pi": dirs.d_pi.tolist(), "d_eta": dirs.d_eta.tolist(),
         "proxy_direction_ms": t_proxy * 1e3, "proxy_d_pi": dp.d_pi.tolist(),
         "spearman_fisher_vs_proxy": rho, "spearman_pvalue": pval, "n_candidates": len(P),
-        "machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+        "machine": machine(), "commit": RUN_COMMIT, "cpu_count": os.cpu_count(),
         "load_avg_1m_before": load_before, "load_avg_1m_after": os.getloadavg()[0], **cmp,
     }
     os.makedirs(os.path.dirname(out), exist_ok=True)
