@@ -38,3 +38,27 @@ def test_case1_small_run_writes_the_table_schema(tmp_path: Path) -> None:
             assert r["safe_rate"] == 1.0 and r["min_dist"] >= 0.0, r
     md = stem.with_suffix(".md").read_text()
     assert md.count("| narrow_gap |") == len(rows)
+
+
+def test_merge_joins_parts_in_scene_order_and_refuses_mixed_commits(tmp_path: Path) -> None:
+    import pytest
+
+    from benchmarks.case1 import merge
+
+    def part(name, commit, scenes):
+        rows = [{"scene": s, "n_splats": 1, "method": "avar", "eps": 0.75, "cbf": "braking", "trajectories": 1,
+                 "safe_rate": 1.0, "goal_rate": 0.0, "step_ms_median": 0.3, "step_ms_p90": 0.4, "min_dist": 0.01,
+                 "control_dev": 1.0} for s in scenes]
+        f = tmp_path / f"{name}.json"
+        f.write_text(json.dumps({"machine": "m", "commit": commit, "config": {"scenes": scenes}, "setup": {},
+                                 "rows": rows}))
+        return str(f)
+
+    a = part("a", "c1", ["adirondacks", "stonehenge"])
+    b = part("b", "c1", ["flightgate", "statues"])
+    rows = merge([a, b], str(tmp_path / "joined"))
+    assert [r["scene"] for r in rows] == ["stonehenge", "statues", "flightgate", "adirondacks"]
+    assert json.loads((tmp_path / "joined.json").read_text())["commit"] == "c1"
+    with pytest.raises(ValueError, match="different commits"):
+        merge([a, part("c", "c2", ["statues"])], str(tmp_path / "bad"))
+    assert not (tmp_path / "bad.json").exists()
