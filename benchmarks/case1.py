@@ -125,6 +125,7 @@ def run_trajectory(filt, start: np.ndarray, goal: np.ndarray, params: Params, st
     """Euler-integrated closed loop. Returns positions [T+1, 3], step_ms [T], dev [T], statuses,
     and the largest relative |h_fast - h| over the visited states when `check` (a fast
     barrier) is given."""
+    filt.reset()  # each run from a cold filter: results do not depend on the order of runs
     x = np.concatenate([start, np.zeros(3)])
     pos = [x[:3].copy()]
     step_ms, dev, statuses, rel_err = [], [], {}, 0.0

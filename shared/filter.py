@@ -52,6 +52,14 @@ class SafetyFilter:
         self.params = params
         self.qp = ConflictAwareQP(model.m)
 
+    def reset(self) -> None:
+        """Forget the QP's warm start, so that a new run does not depend on the last one.
+
+        Warm-started solves agree only to the solver tolerance, and a closed loop that
+        chatters against a surface amplifies such differences into other trajectories.
+        """
+        self.qp = ConflictAwareQP(self.model.m)
+
     def step(self, x: np.ndarray, u_ref: np.ndarray, directions: Directions | None = None,
              barrier_value: BarrierValue | None = None) -> FilterResult:
         t0 = time.perf_counter()

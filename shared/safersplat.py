@@ -207,6 +207,9 @@ class SaferSplatFilter:
         status = "safety_infeasible" if lp.status == 2 else "solver_failed"
         return None, status, int(res.info.iter)
 
+    def reset(self) -> None:
+        """Nothing to forget: the QP is built anew every step."""
+
     def step(self, x: np.ndarray, u_ref: np.ndarray) -> FilterResult:
         t0 = time.perf_counter()
         x = np.asarray(x, dtype=np.float64)

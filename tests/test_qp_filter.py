@@ -313,3 +313,27 @@ def test_braking_row_keeps_a_concave_corner_safe_where_the_hocbf_does_not():
     braking-distance row limits the speed itself."""
     assert _corner_runs("hocbf") < -0.005  # the scenario is hard: the paper's row fails it
     assert _corner_runs("braking") >= 0.0
+
+
+def test_reset_makes_a_run_independent_of_the_previous_ones():
+    """The warm start carries solver-tolerance differences from run to run; after reset()
+    a run is bit-identical to the same run on a new filter."""
+    sm = wall_map(6000, 21)
+    prm = Params(safety_form="braking", v_max=1.0, kp=5.0, kd=1.0)
+    fast = SafetyBarrier(sm, prm.eps, prm.beta, prm.r_v)
+    model = DoubleIntegrator3D()
+    goal = np.array([-1.0, 2.5, 1.0])
+
+    def run(filt, start):
+        filt.reset()
+        x, out = model.state_from(start), []
+        for _ in range(150):
+            x = model.step(x, filt.step(x, nominal_input(model, x, goal, prm)).u, 0.05)
+            out.append(x)
+        return np.array(out)
+
+    used = SafetyFilter(model, fast, prm)
+    run(used, np.array([0.5, -2.0, 0.8]))  # some history
+    again = run(used, np.array([0.4, -1.5, 1.1]))
+    fresh = run(SafetyFilter(model, fast, prm), np.array([0.4, -1.5, 1.1]))
+    np.testing.assert_array_equal(again, fresh)
