@@ -74,7 +74,7 @@ def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[
     pdot = model.position_velocity(x)
     a_f, A = model.position_accel(x)
     if params.safety_form == "braking":
-        row = braking_row(x, bv, pdot, a_f, A, params)
+        row = braking_row(bv, pdot, a_f, A, params)
         if row is not None:
             return row
     lf_h = float(g @ pdot)
@@ -88,7 +88,7 @@ def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[
 REST_SPEED = 1e-3  # [m/s] below this the braking row has no authority (A -> 0): use the HOCBF
 
 
-def braking_row(x, bv: BarrierValue, v: np.ndarray, a_f: np.ndarray, A: np.ndarray,
+def braking_row(bv: BarrierValue, v: np.ndarray, a_f: np.ndarray, A: np.ndarray,
                 params: Params) -> tuple[Row, float] | None:
     """Braking-distance barrier h_b = h - |v|^2 / (2 a_max), relative degree 1 in u.
 

@@ -82,6 +82,7 @@ class Unicycle:
     """
 
     name = "unicycle"
+    planar = True  # moves in the plane z = height
     n, m = 3, 2
     position_relative_degree = 1
 
@@ -137,7 +138,10 @@ class Unicycle:
 MODELS = {"double_integrator": DoubleIntegrator3D, "unicycle": Unicycle}
 
 
-def make_model(name: str, **kwargs):
+def make_model(name: str, height: float | None = None):
+    """The model called `name`; `height` is the plane a planar model moves in (models that
+    move in 3D have none and ignore it)."""
     if name not in MODELS:
         raise ValueError(f"model: expected one of {sorted(MODELS)}, got {name!r}")
-    return MODELS[name](**kwargs)
+    cls = MODELS[name]
+    return cls(height=height) if height is not None and getattr(cls, "planar", False) else cls()

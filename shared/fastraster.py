@@ -145,6 +145,17 @@ def _masked_rect(ef, ei, n, lut, W, H, rect):
     return x1 >= x0
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _pair_alpha(qa, qb, qc, dx, dy, o):
+    """Raw alpha of a splat at pixel offset (dx, dy), or 0 where the pair does not
+    contribute (beyond SIGMA_K or below ALPHA_MIN; ALPHA_MIN > 0)."""
+    m2 = qa * dx * dx + 2 * qb * dx * dy + qc * dy * dy
+    if m2 > SIGMA_K * SIGMA_K:
+        return 0.0
+    a = o * math.exp(-0.5 * m2)
+    return a if a >= ALPHA_MIN else 0.0
+
+
 @njit(cache=True, nogil=True)
 def _touched(ef, ei, n, lut, opac, W, touched):
     """Mark the pixels where an asked splat has a contributing pair (m2 <= 9, alpha >= 1/255)."""
@@ -158,8 +169,7 @@ def _touched(ef, ei, n, lut, opac, W, touched):
             dy = py + 0.5 - v
             for px in range(ei[e, 1], ei[e, 2] + 1):
                 dx = px + 0.5 - u
-                m2 = qa * dx * dx + 2 * qb * dx * dy + qc * dy * dy
-                if m2 <= SIGMA_K * SIGMA_K and o * math.exp(-0.5 * m2) >= ALPHA_MIN:
+                if _pair_alpha(qa, qb, qc, dx, dy, o) > 0.0:
                     touched[py * W + px] = True
 
 
@@ -179,11 +189,8 @@ def _composite(ef, ei, order, opac, rgb, W, restrict, touched, img, Tr, stopped)
                 if stopped[p] or (restrict and not touched[p]):
                     continue
                 dx = px + 0.5 - u
-                m2 = qa * dx * dx + 2 * qb * dx * dy + qc * dy * dy
-                if m2 > SIGMA_K * SIGMA_K:
-                    continue
-                a = o * math.exp(-0.5 * m2)
-                if a < ALPHA_MIN:
+                a = _pair_alpha(qa, qb, qc, dx, dy, o)
+                if a == 0.0:
                     continue
                 a = min(a, ALPHA_MAX)
                 T = Tr[p]
@@ -226,11 +233,8 @@ def _fisher_pass(ef, ei, order, opac, rgb, lut, W, restrict, touched, comp, dsum
                 if stopped[p] or (restrict and not touched[p]):
                     continue
                 dx = px + 0.5 - u
-                m2 = qa * dx * dx + 2 * qb * dx * dy + qc * dy * dy
-                if m2 > SIGMA_K * SIGMA_K:
-                    continue
-                a_raw = o * math.exp(-0.5 * m2)
-                if a_raw < ALPHA_MIN:
+                a_raw = _pair_alpha(qa, qb, qc, dx, dy, o)
+                if a_raw == 0.0:
                     continue
                 a = min(a_raw, ALPHA_MAX)
                 T = Tr[p]

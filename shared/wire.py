@@ -663,6 +663,20 @@ def retry_until_ready(fn: Callable[[], Any], timeout_s: float, stop: threading.E
             stop.wait(0.5)
 
 
+def run_on_event(event: threading.Event, stop: threading.Event, fn: Callable[[], Any],
+                 failed: Callable[[], str], logger: logging.Logger) -> None:
+    """Call `fn` each time `event` is set, until `stop`; a failure is logged (the message from
+    `failed()`) and the loop goes on, so a bad update leaves the previous state in place."""
+    while not stop.is_set():
+        if not event.wait(0.2):
+            continue
+        event.clear()
+        try:
+            fn()
+        except Exception:
+            logger.exception(failed())
+
+
 def iter_arrays(body: Any) -> Iterable[np.ndarray]:
     """Every numpy array inside a decoded body (depth first); handy for checks."""
     if isinstance(body, np.ndarray):

@@ -17,6 +17,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Callable, Iterator, TypeVar
@@ -103,6 +104,35 @@ def start_process(args: list[str], log_path: Path, env: dict[str, str] | None = 
 
 def python_module(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
+
+
+@contextlib.contextmanager
+def ws_records(url: str) -> Iterator[list[dict]]:
+    """Connect a WebSocket to `url`; while the block runs a thread appends its JSON records
+    to the list it yields."""
+    import json
+
+    from websockets.sync.client import connect
+
+    records: list[dict] = []
+    stop = threading.Event()
+    with connect(url, open_timeout=5) as ws:
+        def reader() -> None:
+            while not stop.is_set():
+                try:
+                    records.append(json.loads(ws.recv(timeout=0.1)))
+                except TimeoutError:
+                    continue
+                except Exception:
+                    return
+
+        t = threading.Thread(target=reader, daemon=True)
+        t.start()
+        try:
+            yield records
+        finally:
+            stop.set()
+            t.join(2)
 
 
 @contextlib.contextmanager

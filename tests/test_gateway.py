@@ -5,17 +5,15 @@ from __future__ import annotations
 
 import json
 import math
-import threading
 from pathlib import Path
 from typing import Any, Iterator
 
 import httpx
 import pytest
-from websockets.sync.client import connect as ws_connect
 
 from shared.params import PARAM_SPECS, Params
 from shared.wire import Keys, ServiceNode, zenoh_config
-from tests.helpers_proc import Proc, child_env, free_port, python_module, router, start_process, wait_until
+from tests.helpers_proc import Proc, child_env, free_port, python_module, router, start_process, wait_until, ws_records
 
 TOKEN = "test-token-123"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -251,21 +249,7 @@ def test_health_map_and_sim_control(stack: Any) -> None:
 
 def test_telemetry_websocket(stack: Any) -> None:
     gw, node = stack
-    with ws_connect(f"ws://127.0.0.1:{gw.port}/telemetry", open_timeout=5) as ws:
-        records: list[dict] = []
-        stop = threading.Event()
-
-        def reader() -> None:
-            while not stop.is_set():
-                try:
-                    records.append(json.loads(ws.recv(timeout=0.1)))
-                except TimeoutError:
-                    continue
-                except Exception:
-                    return
-
-        t = threading.Thread(target=reader, daemon=True)
-        t.start()
+    with ws_records(f"ws://127.0.0.1:{gw.port}/telemetry") as records:
 
         def telemetry_seen() -> bool:
             # publish until the WebSocket client has been registered and a record comes back
@@ -286,8 +270,6 @@ def test_telemetry_websocket(stack: Any) -> None:
         sims = [r for r in records if r["topic"] == "sim.state"]
         assert 1 <= len(sims) <= 3 and sims[0]["body"]["x"] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
         assert gw.http.get("/goals/g-ws").json()["status"] == "aborted"
-        stop.set()
-        t.join(2)
     wait_until(lambda: gw.http.get("/health").json()["ws_clients"] == 0, 5, "WebSocket client gone")
 
 

@@ -5,18 +5,15 @@ pos_var, cache), and the eig.directions relay on /telemetry."""
 
 from __future__ import annotations
 
-import json
 import math
-import threading
 from typing import Any, Iterator
 
 import numpy as np
 import pytest
-from websockets.sync.client import connect as ws_connect
 
 from shared.wire import Keys, ServiceNode, zenoh_config
 from tests.cdp import Browser, find_chromium
-from tests.helpers_proc import router, wait_until
+from tests.helpers_proc import router, wait_until, ws_records
 from tests.test_gateway import Gw, start_gateway
 
 KEYS = Keys("r0")
@@ -105,21 +102,7 @@ def test_map_points_subsample_colours_and_cache(stack: Any) -> None:
 
 def test_eig_directions_relay_keeps_small_fields(stack: Any) -> None:
     gw, node, _ = stack
-    records: list[dict] = []
-    with ws_connect(f"ws://127.0.0.1:{gw.port}/telemetry", open_timeout=5) as ws:
-        stop = threading.Event()
-
-        def reader() -> None:
-            while not stop.is_set():
-                try:
-                    records.append(json.loads(ws.recv(timeout=0.1)))
-                except TimeoutError:
-                    continue
-                except Exception:
-                    return
-
-        t = threading.Thread(target=reader, daemon=True)
-        t.start()
+    with ws_records(f"ws://127.0.0.1:{gw.port}/telemetry") as records:
         body = {"stamp": 5, "map_version": 3, "d_pi": np.array([1.0, 0.0, 0.0]), "nbv_position": [0.5, 0.5, 0.6],
                 "mask": np.ones(1000, dtype=bool), "timings_ms": {"eig": 1.5}}
 
@@ -128,8 +111,6 @@ def test_eig_directions_relay_keeps_small_fields(stack: Any) -> None:
             return any(r["topic"] == "eig.directions" for r in records)
 
         wait_until(seen, 5, "eig.directions on the WebSocket", interval=0.05)
-        stop.set()
-        t.join(2)
     rec = next(r for r in records if r["topic"] == "eig.directions")["body"]
     assert rec == {"stamp": 5, "map_version": 3, "d_pi": [1.0, 0.0, 0.0], "nbv_position": [0.5, 0.5, 0.6],
                    "timings_ms": {"eig": 1.5}}

@@ -47,6 +47,12 @@ def test_splat_colors_rgb_and_uncertainty():
 # ---------------------------------------------------------------------------- processes
 
 
+def _recorder_status(node: ServiceNode) -> dict | None:
+    """The recorder's status once it answers with ok, else None."""
+    got = node.get(node.keys.recorder_status, "recorder.status", {}, timeout=1.0)
+    return got[0] if got and got[0].get("ok") else None
+
+
 def _rows_by_entity(path: Path) -> tuple[collections.Counter, list]:
     from rerun.chunk import RrdReader
 
@@ -83,11 +89,7 @@ def test_recorder_writes_a_readable_rrd(tmp_path):
         with ServiceNode("test", Keys("r0"), zenoh_config(connect=[ep])) as node:
             k = node.keys
 
-            def status() -> dict | None:
-                got = node.get(k.recorder_status, "recorder.status", {}, timeout=1.0)
-                return got[0] if got and got[0].get("ok") else None
-
-            wait_until(lambda: (s := status()) and s["map_version"] is not None, 30, "the map logged")
+            wait_until(lambda: (s := _recorder_status(node)) and s["map_version"] is not None, 30, "the map logged")
             goal = [1.0, 0.5, 0.6]
             node.publish(k.ctrl_goal_status, "ctrl.goal_status",
                          {"id": "g1", "status": "active", "reason": "", "position": goal, "tolerance": 0.2})
@@ -107,7 +109,7 @@ def test_recorder_writes_a_readable_rrd(tmp_path):
             node.publish(k.ctrl_goal_status, "ctrl.goal_status",
                          {"id": "g1", "status": "reached", "reason": "within 0.2 m", "position": goal,
                           "tolerance": 0.2})
-            s = wait_until(lambda: (s := status()) and s["logged"]["ctrl.telemetry"] == N
+            s = wait_until(lambda: (s := _recorder_status(node)) and s["logged"]["ctrl.telemetry"] == N
                            and s["logged"]["sim.state"] == N and s["logged"]["ctrl.goal_status"] == 2
                            and s["logged"]["eig.directions"] == N // 20 and s, 30, "every message logged")
             assert s["errors"] == 0 and s["path"] == str(out.resolve())
@@ -177,11 +179,7 @@ def test_recorder_serves_a_live_web_viewer(tmp_path):
             with ServiceNode("test", Keys("r0"), zenoh_config(connect=[ep])) as node:
                 k = node.keys
 
-                def status() -> dict | None:
-                    got = node.get(k.recorder_status, "recorder.status", {}, timeout=1.0)
-                    return got[0] if got and got[0].get("ok") else None
-
-                s = wait_until(lambda: (s := status()) and s["map_version"] is not None and s, 30, "the map logged")
+                s = wait_until(lambda: (s := _recorder_status(node)) and s["map_version"] is not None and s, 30, "the map logged")
                 assert s["web_url"] == (f"http://127.0.0.1:{web_port}/?url="
                                         f"rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"), s
                 assert s["grpc_url"] == f"rerun+http://127.0.0.1:{grpc_port}/proxy" and s["web_error"] is None
@@ -197,7 +195,7 @@ def test_recorder_serves_a_live_web_viewer(tmp_path):
                     p = [0.1 * i, 0.0, 0.6]
                     node.publish(k.sim_state, "sim.state", {"stamp": i, "seq": i, "t": 0.02 * i,
                                                             "x": np.array(p + [0.0, 0.0, 0.0]), "position": p})
-                wait_until(lambda: (s := status()) and s["logged"]["sim.state"] == 10, 30, "the states logged")
+                wait_until(lambda: (s := _recorder_status(node)) and s["logged"]["sim.state"] == 10, 30, "the states logged")
             assert rec.stop() == 0
             assert "recorder: wrote" in rec.log()
             assert _get_or_none(httpx, s["web_url"]) is None  # the viewer stopped with the recorder

@@ -59,8 +59,7 @@ class ControllerService:
         self.config = config
         self.node = node
         self.keys = node.keys
-        kwargs = {"height": config.height} if config.model == "unicycle" else {}
-        self.model = make_model(config.model, **kwargs)
+        self.model = make_model(config.model, height=config.height)
         self.qp = ConflictAwareQP(self.model.m)
         self.params = Params()
         self.params_version = 0

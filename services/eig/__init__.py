@@ -54,7 +54,7 @@ from shared.eig import FisherPrior, ProxyEIG, ViewModel, info_directions, next_b
 from shared.mapwire import fetch_map
 from shared.params import Params
 from shared.splatmap import SplatMap
-from shared.wire import Keys, ServiceNode, zenoh_config, retry_until_ready
+from shared.wire import Keys, ServiceNode, zenoh_config, retry_until_ready, run_on_event
 
 log = logging.getLogger("splatpilot.eig")
 
@@ -166,8 +166,7 @@ class EigService:
         self.config = config
         self.node = node
         self.keys = node.keys
-        kwargs = {"height": config.height} if config.model == "unicycle" else {}
-        self.model = make_model(config.model, **kwargs)
+        self.model = make_model(config.model, height=config.height)
         self.has_heading = self.model.heading(np.zeros(self.model.n)) is not None
         self.view = ViewModel(width=config.width, height=config.image_height, fov_x_deg=config.fov_x_deg,
                               far=config.far)
@@ -250,15 +249,8 @@ class EigService:
                  getattr(cur.field, "n_views", 0), time.perf_counter() - t0)
 
     def map_loader(self, stop: threading.Event) -> None:
-        while not stop.is_set():
-            if not self._map_event.wait(0.2):
-                continue
-            self._map_event.clear()
-            try:
-                self.load_map()
-            except Exception:
-                log.exception("eig: map reload failed; keeping version %s",
-                              self.current.version if self.current else None)
+        run_on_event(self._map_event, stop, self.load_map, lambda: "eig: map reload failed; keeping version "
+                     f"{self.current.version if self.current else None}", log)
 
     # -- one update (the compute thread) -------------------------------------------------
     def _catch_up_prior(self, cur: _Current) -> None:

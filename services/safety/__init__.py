@@ -22,7 +22,7 @@ from shared.cbf import safety_row
 from shared.dynamics import make_model
 from shared.mapwire import fetch_map
 from shared.params import Params
-from shared.wire import Keys, ServiceNode, zenoh_config, stop_on_signals, retry_until_ready
+from shared.wire import Keys, ServiceNode, zenoh_config, stop_on_signals, retry_until_ready, run_on_event
 
 log = logging.getLogger("splatpilot.safety")
 
@@ -52,8 +52,7 @@ class SafetyService:
         self.config = config
         self.node = node
         self.keys = node.keys
-        kwargs = {"height": config.height} if config.model == "unicycle" else {}
-        self.model = make_model(config.model, **kwargs)
+        self.model = make_model(config.model, height=config.height)
         self.current: _Current | None = None
         self._lock = threading.Lock()  # serialises barrier use (its warm-start hint)
         self._map_event = threading.Event()
@@ -75,15 +74,8 @@ class SafetyService:
             self._map_event.set()
 
     def map_loader(self, stop: threading.Event) -> None:
-        while not stop.is_set():
-            if not self._map_event.wait(0.2):
-                continue
-            self._map_event.clear()
-            try:
-                self.load_map()
-            except Exception:
-                log.exception("safety: map reload failed; keeping version %s",
-                              self.current.version if self.current else None)
+        run_on_event(self._map_event, stop, self.load_map, lambda: "safety: map reload failed; keeping version "
+                     f"{self.current.version if self.current else None}", log)
 
     # -- parameters -----------------------------------------------------------------------
     def on_params(self, body: dict) -> None:

@@ -115,7 +115,7 @@ class SimulatorConfig:
                       command_max_age_s=self.command_max_age_s)
 
     def make_model(self):
-        return make_model(self.model, height=self.height) if self.model == "unicycle" else make_model(self.model)
+        return make_model(self.model, height=self.height)
 
 
 def _vector(value, n: int, name: str) -> np.ndarray:
