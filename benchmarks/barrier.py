@@ -22,12 +22,12 @@ import numpy as np
 
 from benchmarks.provenance import RUN_COMMIT, machine
 
-from shared.barrier import BruteForceBarrier, SafetyBarrier
-from shared.dynamics import DoubleIntegrator3D
-from shared.filter import SafetyFilter
-from shared.nominal import pd_double_integrator
+from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
+from shared.safety.dynamics import DoubleIntegrator3D
+from shared.safety.filter import SafetyFilter
+from shared.safety.nominal import pd_double_integrator
 from shared.params import Params
-from shared.scenes import antipodal_pairs, make_scene
+from shared.maps.scenes import antipodal_pairs, make_scene
 
 OUT = Path(__file__).resolve().parents[1] / "docs" / "results"
 

@@ -1,6 +1,6 @@
 """Perception benchmark: full direction updates (d_pi, d_eta, |grad I|) from the Fisher EIG.
 
-A 100K-splat map (shared.scenes "stonehenge" when available, else a procedural ring of
+A 100K-splat map (shared.maps.scenes "stonehenge" when available, else a procedural ring of
 stones on a ground plane), 64x48 pixels, ground robot at a fixed height. The mask comes
 from eq. 8-10 along a short straight reference path; r_min per waypoint is the distance to
 the nearest splat mean minus 3 of its largest scales (a stand-in for the safety barrier's
@@ -9,8 +9,8 @@ AV@R margin). Writes docs/results/perception.json.
     .venv/bin/python benchmarks/bench_perception.py [--threads 1] [--repeats 20] [--engine numba|torch]
         [--compare-torch]
 
-The engine is FisherPrior's: "numba" (shared.fastraster, the fused CPU kernels; default) or
-"torch" (shared.render.rasterize). --compare-torch also times the torch engine on the same
+The engine is FisherPrior's: "numba" (shared.perception.fastraster, the fused CPU kernels; default) or
+"torch" (shared.perception.render.rasterize). --compare-torch also times the torch engine on the same
 poses and checks the two give the same directions.
 """
 
@@ -28,8 +28,8 @@ from benchmarks.provenance import RUN_COMMIT, machine
 import torch
 from scipy.spatial import cKDTree
 
-from shared.eig import FisherPrior, ProxyEIG, ViewModel, compare_backends, candidate_poses, info_directions, risk_mask
-from shared.splatmap import SplatMap
+from shared.perception.eig import FisherPrior, ProxyEIG, ViewModel, compare_backends, candidate_poses, info_directions, risk_mask
+from shared.maps.splatmap import SplatMap
 
 
 def procedural_stonehenge(n: int = 100_000, seed: int = 0) -> SplatMap:
@@ -71,7 +71,7 @@ def procedural_stonehenge(n: int = 100_000, seed: int = 0) -> SplatMap:
 
 def load_map(n: int) -> tuple[SplatMap, str]:
     try:
-        from shared.scenes import make_scene  # being written concurrently; optional
+        from shared.maps.scenes import make_scene  # being written concurrently; optional
 
         sc = make_scene("stonehenge")
         return sc.map, "scenes.stonehenge"

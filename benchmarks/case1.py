@@ -2,14 +2,14 @@
 
     python -m benchmarks.case1 [--quick] [--scenes stonehenge ...] [--trajectories 100]
 
-Per scene: antipodal start/goal pairs (shared.scenes.antipodal_pairs), x = [p, v] from
+Per scene: antipodal start/goal pairs (shared.maps.scenes.antipodal_pairs), x = [p, v] from
 rest, explicit Euler (dt = 0.05 s, up to 500 steps), SAFER-Splat's PD nominal controller
-(shared.nominal.pd_double_integrator with kp = 5, kd = 1, |v_des| <= 1 m/s,
+(shared.safety.nominal.pd_double_integrator with kp = 5, kd = 1, |v_des| <= 1 m/s,
 |u_des| <= 2 m/s^2), robot radius 0.15 m. Methods: AV@R eps = 0.75 and 0.90 (fast
 certified barrier) with the braking-distance barrier, AV@R eps = 0.75 with the paper's
 HOCBF (same barrier, same margin: the comparison isolates the row), AV@R eps = 0.75 with the
 brute-force barrier, and the SAFER-Splat baseline. The slow methods run on an evenly spread subset of the same pairs (stated in
-the table). Ground truth: shared.contact.GroundTruthContact on the 1-sigma ellipsoids.
+the table). Ground truth: shared.safety.contact.GroundTruthContact on the 1-sigma ellipsoids.
 See docs/case1.md for every definition.
 """
 
@@ -26,14 +26,14 @@ import numpy as np
 
 from benchmarks.provenance import RUN_COMMIT, machine
 
-from shared.cbf import sampled_data_margin
-from shared.contact import GroundTruthContact
+from shared.safety.cbf import sampled_data_margin
+from shared.safety.contact import GroundTruthContact
 from shared.params import Params
-from shared.scenes import antipodal_pairs, make_scene
+from shared.maps.scenes import antipodal_pairs, make_scene
 
 try:
-    from shared.nominal import pd_double_integrator
-except ImportError:  # pragma: no cover - same formula, before shared/nominal.py existed
+    from shared.safety.nominal import pd_double_integrator
+except ImportError:  # pragma: no cover - same formula, before shared/safety/nominal.py existed
     def pd_double_integrator(x, goal, params, goal_velocity=None):
         p, v = x[0:3], x[3:6]
         v_des = np.clip(params.kp * (np.asarray(goal) - p), -params.v_max, params.v_max) - v
@@ -96,7 +96,7 @@ def avar_params() -> Params:
     """Params for every AV@R row: the benchmark's robot and PD, and a sampled-data margin.
 
     At dt = 0.05 s with |u_i| <= 2 m/s^2 one held input changes |v|^2/(2 a) by up to 7.5 mm
-    more than the continuous-time row sees; shared.cbf.sampled_data_margin turns that into
+    more than the continuous-time row sees; shared.safety.cbf.sampled_data_margin turns that into
     the margin (3 cm) added to the services' 1 cm. The same margin for both row forms.
     """
     base = Params()
@@ -110,11 +110,11 @@ def make_method(key: str, smap, params: Params):
         raise ValueError(f"method: unknown {key!r}; expected one of {sorted(METHODS)}")
     method, eps, form, brute = METHODS[key]
     if method == "safer_splat":
-        from shared.safersplat import SaferSplatFilter
+        from shared.safety.safersplat import SaferSplatFilter
         return SaferSplatFilter(smap, R_ROBOT, a=5.0, b=1.0), METHODS[key]
-    from shared.barrier import BruteForceBarrier, SafetyBarrier
-    from shared.dynamics import DoubleIntegrator3D
-    from shared.filter import SafetyFilter
+    from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
+    from shared.safety.dynamics import DoubleIntegrator3D
+    from shared.safety.filter import SafetyFilter
     prm = params.updated(eps=eps, safety_form=form)
     barrier = (BruteForceBarrier(smap, eps, prm.beta, prm.r_v) if brute
                else SafetyBarrier(smap, eps, prm.beta, prm.r_v, prm.barrier_tol))
@@ -162,7 +162,7 @@ def run_scene(name: str, cfg: Config) -> list[dict]:
         filt, (method, eps, form, brute) = make_method(key, smap, params)
         check = None
         if brute:  # h_s of the fast barrier against brute force at every visited state
-            from shared.barrier import SafetyBarrier
+            from shared.safety.barrier import SafetyBarrier
             check = SafetyBarrier(smap, eps, params.beta, params.r_v, params.barrier_tol)
         idx = subset(cfg.trajectories, cfg.slow_trajectories if key in SLOW else cfg.trajectories)
         bar = Progress(f"{name} {key}", len(idx))

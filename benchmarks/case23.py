@@ -3,13 +3,13 @@
     python -m benchmarks.case23 [--quick] [--scenes narrow_gap stonehenge] [--backend fisher|proxy]
 
 In process, on the library (no services). A unicycle at the scene's fly height (dt = 0.05 s,
-v <= 0.5 m/s, |omega| <= 1.5 rad/s) drives from start to goal with shared.nominal.unicycle_goto
-as u_ref, filtered by shared.filter.SafetyFilter (AV@R h_s hard, perception rows soft / hard /
-off). The map belief (shared.belief.MapBelief) starts uncertain (uniform pos_var v0); every
+v <= 0.5 m/s, |omega| <= 1.5 rad/s) drives from start to goal with shared.safety.nominal.unicycle_goto
+as u_ref, filtered by shared.safety.filter.SafetyFilter (AV@R h_s hard, perception rows soft / hard /
+off). The map belief (shared.perception.belief.MapBelief) starts uncertain (uniform pos_var v0); every
 `obs_every` ticks the robot's camera view (64x48, 60 deg, 4 m range) is observed: its Fisher is
 added to H, pos_var shrinks, and the safety barrier is rebuilt on a new SpatialIndex (Remark:
 the barriers are adaptive). Every `dir_every` ticks the perception directions come from
-shared.eig.info_directions on the current belief (risk mask around the current position and
+shared.perception.eig.info_directions on the current belief (risk mask around the current position and
 look-ahead points towards the goal; ground splats are left out of the mask: the ground is no
 obstacle for a robot at a fixed height, and masked ground below the robot pulls d_pi backwards,
 where the camera can see it), backend "fisher" (FisherPrior sharing the belief's H) or
@@ -48,17 +48,17 @@ from benchmarks.provenance import RUN_COMMIT, machine
 import torch
 from scipy.spatial import cKDTree
 
-from shared.barrier import SafetyBarrier, SpatialIndex
-from shared.belief import MapBelief
-from shared.cbf import Directions as RowDirections
-from shared.contact import GroundTruthContact
-from shared.dynamics import Unicycle
-from shared.eig import ProxyEIG, ViewModel, info_directions, risk_mask
-from shared.filter import SafetyFilter
-from shared.nominal import unicycle_goto
+from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.perception.belief import MapBelief
+from shared.safety.cbf import Directions as RowDirections
+from shared.safety.contact import GroundTruthContact
+from shared.safety.dynamics import Unicycle
+from shared.perception.eig import ProxyEIG, ViewModel, info_directions, risk_mask
+from shared.safety.filter import SafetyFilter
+from shared.safety.nominal import unicycle_goto
 from shared.params import Params
-from shared.scenes import KIND_GROUND, make_scene
-from shared.splatmap import SplatMap
+from shared.maps.scenes import KIND_GROUND, make_scene
+from shared.maps.splatmap import SplatMap
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = 0.05

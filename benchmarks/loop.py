@@ -122,8 +122,10 @@ def _wait(pred, timeout: float, what: str, proc: subprocess.Popen | None = None,
 
 
 def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmup_s: float = 3.0) -> dict:
-    from shared.scenes import antipodal_pairs, make_scene
-    from shared.wire import Keys, ServiceNode, zenoh_config
+    from shared.maps.scenes import antipodal_pairs, make_scene
+    from shared.wire.config import zenoh_config
+    from shared.wire.keys import Keys
+    from shared.wire.node import ServiceNode
 
     starts, goals = antipodal_pairs(make_scene(scene), 1)
     start, goal = starts[0], goals[0]

@@ -21,7 +21,7 @@ if ! "$VPY" -c "import torch" >/dev/null 2>&1; then
 fi
 "$VPY" -m pip install -q -e ".[test]"
 "$VPY" -m rerun analytics disable >/dev/null 2>&1 || true
-# A browser for the dashboard test (tests/test_dashboard.py skips without one). Only in CI
+# A browser for the dashboard test (tests/services/test_dashboard.py skips without one). Only in CI
 # (CI=true) or when asked (SPLATPILOT_INSTALL_BROWSER=1), so a plain install stays fast.
 if [ "${CI:-}" = "true" ] || [ "${SPLATPILOT_INSTALL_BROWSER:-0}" = "1" ]; then
   if command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1; then
@@ -31,7 +31,7 @@ if [ "${CI:-}" = "true" ] || [ "${SPLATPILOT_INSTALL_BROWSER:-0}" = "1" ]; then
     [ "$(id -u)" = "0" ] || SUDO="sudo -n"
     echo "install: installing Debian chromium for the dashboard test"
     if ! { $SUDO apt-get update -q >/dev/null && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q chromium >/dev/null; }; then
-      echo "install: WARNING: could not install chromium (apt-get failed); tests/test_dashboard.py will be skipped" >&2
+      echo "install: WARNING: could not install chromium (apt-get failed); tests/services/test_dashboard.py will be skipped" >&2
     fi
   fi
 fi

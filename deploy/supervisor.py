@@ -160,7 +160,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
 
     robot = str(overrides.pop("robot", _get(g, "robot", str, "r0", f"{where} [graph]")))
     prefix = str(overrides.pop("prefix", _get(g, "prefix", str, "splatpilot", f"{where} [graph]")))
-    from shared.wire import Keys  # validates robot/prefix/service names the same way the wire does
+    from shared.wire.keys import Keys  # validates robot/prefix/service names the same way the wire does
 
     try:
         keys = Keys(robot, prefix)
@@ -430,7 +430,9 @@ class Supervisor:
         return changed
 
     def run(self, stop: threading.Event) -> int:
-        from shared.wire import Keys, ServiceNode, zenoh_config
+        from shared.wire.config import zenoh_config
+        from shared.wire.keys import Keys
+        from shared.wire.node import ServiceNode
 
         self.log_dir.mkdir(parents=True, exist_ok=True)
         now = time.monotonic()

@@ -51,13 +51,13 @@ def _git_commit() -> str:
 def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, steps: int = 1500) -> int:
     """Closed loop of the library alone: double integrator across a scene, AV@R filter,
     ground-truth contact checked at every step."""
-    from shared.barrier import SafetyBarrier
-    from shared.contact import GroundTruthContact
-    from shared.dynamics import DoubleIntegrator3D
-    from shared.filter import SafetyFilter
-    from shared.nominal import pd_double_integrator
+    from shared.safety.barrier import SafetyBarrier
+    from shared.safety.contact import GroundTruthContact
+    from shared.safety.dynamics import DoubleIntegrator3D
+    from shared.safety.filter import SafetyFilter
+    from shared.safety.nominal import pd_double_integrator
     from shared.params import Params
-    from shared.scenes import antipodal_pairs, make_scene
+    from shared.maps.scenes import antipodal_pairs, make_scene
 
     t0 = time.perf_counter()
     scene = make_scene(scene_name, seed=seed)
@@ -109,7 +109,7 @@ def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, steps: int = 
 
 
 def scene_inspect(path: str) -> int:
-    from shared.ply import read_ply
+    from shared.maps.ply import read_ply
     m = read_ply(path)
     lo, hi = m.bounds()
     sc = m.scales.max(axis=1)
@@ -213,8 +213,8 @@ def main(argv: list[str] | None = None) -> int:
         if a.cmd == "scene" and a.scene_cmd == "inspect":
             return scene_inspect(a.path)
         if a.cmd == "scene" and a.scene_cmd == "generate":
-            from shared.ply import write_ply
-            from shared.scenes import make_scene
+            from shared.maps.ply import write_ply
+            from shared.maps.scenes import make_scene
             m = make_scene(a.name, seed=a.seed).map
             write_ply(a.out, m)
             print(f"wrote {a.out}: {len(m)} splats")

@@ -44,7 +44,9 @@ def _http(method: str, url: str, token: str, body: dict | None = None) -> dict:
 
 
 def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0) -> int:
-    from shared.wire import Keys, ServiceNode, zenoh_config
+    from shared.wire.config import zenoh_config
+    from shared.wire.keys import Keys
+    from shared.wire.node import ServiceNode
 
     out_dir = out_dir.resolve()
     log_dir = out_dir / "logs"

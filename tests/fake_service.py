@@ -18,7 +18,9 @@ import signal
 import sys
 import threading
 
-from shared.wire import Keys, ServiceNode, zenoh_config
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode
 
 
 def main() -> int:

@@ -13,7 +13,9 @@ import argparse
 import signal
 import threading
 
-from shared.wire import Keys, ServiceNode, zenoh_config
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode
 
 
 def main() -> int:

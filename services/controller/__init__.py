@@ -21,13 +21,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.cbf import Directions, Row
-from shared.dynamics import make_model
-from shared.filter import filter_input
-from shared.nominal import nominal_input
+from shared.safety.cbf import Directions, Row
+from shared.safety.dynamics import make_model
+from shared.safety.filter import filter_input
+from shared.safety.nominal import nominal_input
 from shared.params import Params
-from shared.qp import ConflictAwareQP
-from shared.wire import Keys, ServiceNode, zenoh_config, stop_on_signals
+from shared.safety.qp import ConflictAwareQP
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode, stop_on_signals
 
 log = logging.getLogger("splatpilot.controller")
 

@@ -13,8 +13,8 @@ At `params.eig_hz`, for the latest state:
   2. r_min per waypoint: a get on `safety/risk` (kind "safety.risk_query" {points[K,3]},
      reply "safety.risk" {r_min[K], map_version}); no answer -> nothing is published this
      cycle (the controller drops stale directions and keeps safety);
-  3. the mask (eq. 8-10, shared.eig.risk_mask with params.beta1, beta2);
-  4. shared.eig.info_directions on the field (Fisher EIG, or the authors' proxy);
+  3. the mask (eq. 8-10, shared.perception.eig.risk_mask with params.beta1, beta2);
+  4. shared.perception.eig.info_directions on the field (Fisher EIG, or the authors' proxy);
   5. publishes `eig/directions` (kind "eig.directions"):
        {stamp (of the state used), map_version, risk_map_version, t_wall, t_wall_state,
         d_pi[3], d_eta[3], grad_norm, eig, dI_dtheta, n_masked, n_waypoints, compute_ms,
@@ -49,12 +49,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from shared.dynamics import make_model
-from shared.eig import FisherPrior, ProxyEIG, ViewModel, info_directions, next_best_view, risk_mask
-from shared.mapwire import fetch_map
+from shared.safety.dynamics import make_model
+from shared.perception.eig import FisherPrior, ProxyEIG, ViewModel, info_directions, next_best_view, risk_mask
+from shared.wire.mapwire import fetch_map
 from shared.params import Params
-from shared.splatmap import SplatMap
-from shared.wire import Keys, ServiceNode, zenoh_config, retry_until_ready, run_on_event
+from shared.maps.splatmap import SplatMap
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import retry_until_ready, run_on_event, ServiceNode
 
 log = logging.getLogger("splatpilot.eig")
 

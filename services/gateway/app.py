@@ -54,7 +54,10 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, create_model
 
 from shared.params import PARAM_SPECS, Params
-from shared.wire import GOAL_STATUSES, Keys, ServiceNode, zenoh_config
+from shared.wire.codec import GOAL_STATUSES
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode
 
 log = logging.getLogger("splatpilot.gateway")
 

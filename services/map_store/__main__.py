@@ -18,7 +18,7 @@ import logging
 import sys
 
 from services.map_store.service import MapStoreConfig, main
-from shared.mapwire import MapSource
+from shared.wire.mapwire import MapSource
 
 
 def _floats(text: str | None) -> tuple[float, ...] | None:
@@ -32,7 +32,7 @@ def _floats(text: str | None) -> tuple[float, ...] | None:
 
 def add_map_source_args(ap: argparse.ArgumentParser, required: bool = True) -> None:
     src = ap.add_mutually_exclusive_group(required=required)
-    src.add_argument("--scene", help="procedural scene name (shared.scenes.SCENE_NAMES)")
+    src.add_argument("--scene", help="procedural scene name (shared.maps.scenes.SCENE_NAMES)")
     src.add_argument("--ply", help="3DGS PLY file")
     ap.add_argument("--scene-seed", type=int, default=0)
     ap.add_argument("--scale", type=float, default=1.0)

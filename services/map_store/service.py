@@ -8,7 +8,7 @@ persisted, and is announced on `keys.map_version`. Nothing else changes the map.
 
 Queryable `keys.map_query` (kind "map.query"), by "op":
   summary                      -> {version, n_splats, bounds_min, bounds_max, source, has_pos_var, digest}
-  chunk {k, chunk_size}        -> a chunk body (shared.mapwire), of the current version
+  chunk {k, chunk_size}        -> a chunk body (shared.wire.mapwire), of the current version
   whole                        -> chunk 0 of a single chunk (maps of <= MAX_CHUNK_SIZE splats only)
   region {lo[3], hi[3]}        -> {version, n, indices int64[n], <array fields of those splats>}
                                   (splats with lo <= mean <= hi; at most max_region_splats)
@@ -17,7 +17,7 @@ which must equal the current version:
   pos_var {indices int[K], pos_var float[K]}   sets pos_var[indices] (finite, >= 0)
   pos_var_scale {indices int[K], factor}       multiplies pos_var[indices] by factor in (0, 1]
   observation {pose {position[3], yaw}, rgb?, depth?}  shrinks pos_var by the Fisher of that view
-                                               (shared.belief; docs/case23.md)
+                                               (shared.perception.belief; docs/case23.md)
   -> {"ok": True, "version": new, "n_splats", "digest"}; on any error {"ok": False, "error"}
      and nothing changes. Indices must be integers, unique, in range, K >= 1.
 Publishes `keys.map_version` (kind "map.version") {version, n_splats, digest} after each
@@ -55,7 +55,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from shared.mapwire import (
+from shared.wire.mapwire import (
     MAX_CHUNK_SIZE,
     MapSource,
     base_digest,
@@ -64,8 +64,10 @@ from shared.mapwire import (
     map_chunk,
     map_digest,
 )
-from shared.splatmap import SplatMap
-from shared.wire import Keys, ServiceNode, zenoh_config
+from shared.maps.splatmap import SplatMap
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode
 
 log = logging.getLogger("splatpilot.map_store")
 
@@ -193,7 +195,7 @@ def op_pos_var_scale(m: SplatMap, body: dict) -> np.ndarray:
     return pv
 
 
-OBS_WIDTH, OBS_HEIGHT, OBS_FOV_X_DEG = 64, 48, 60.0  # the observation camera (shared.eig.ViewModel)
+OBS_WIDTH, OBS_HEIGHT, OBS_FOV_X_DEG = 64, 48, 60.0  # the observation camera (shared.perception.eig.ViewModel)
 
 
 def _image(body: dict, name: str, shape: tuple[int, ...], lo: float, hi: float) -> np.ndarray | None:
@@ -214,7 +216,7 @@ def op_observation(m: SplatMap, body: dict) -> np.ndarray:
     """{"pose": {"position": [3], "yaw": rad}, "rgb"?: [48, 64, 3] in [0, 1], "depth"?: [48, 64] >= 0}.
 
     The Fisher of the view (Camera.looking(position, yaw), 64x48, 60 deg) on the current belief
-    map shrinks pos_var (shared.belief.observe_pos_var: 1/sigma^2 += mean_a F_a / sigma_y^2).
+    map shrinks pos_var (shared.perception.belief.observe_pos_var: 1/sigma^2 += mean_a F_a / sigma_y^2).
     The Fisher of a Gaussian likelihood does not depend on the observed values: the images are
     checked (shape, range) and their residual against the belief's render is logged, no more.
     Rejected: no splat in view, or a view that informs no splat (nothing would change).
@@ -228,8 +230,8 @@ def op_observation(m: SplatMap, body: dict) -> np.ndarray:
     depth = _image(body, "depth", (OBS_HEIGHT, OBS_WIDTH), 0.0, 1e6)
     if m.pos_var is None or not (m.pos_var > 0).any():
         raise Rejected("observation: the map has no position variance to shrink (start the store with --pos-var)")
-    from shared.belief import observe_pos_var  # torch: imported on first use only
-    from shared.camera import Camera
+    from shared.perception.belief import observe_pos_var  # torch: imported on first use only
+    from shared.perception.camera import Camera
 
     try:
         cam = Camera.looking(position, yaw, width=OBS_WIDTH, height=OBS_HEIGHT, fov_x_deg=OBS_FOV_X_DEG)
@@ -241,7 +243,7 @@ def op_observation(m: SplatMap, body: dict) -> np.ndarray:
     if obs.n_informed == 0:
         raise Rejected(f"observation: the view informs none of the {len(obs.ids)} splats in its frustum")
     if rgb is not None or depth is not None:
-        from shared.render import render
+        from shared.perception.render import render
         r = render(cam, m)
         res = []
         if rgb is not None:
@@ -412,7 +414,7 @@ class MapStore:
             return handler(body)
         except Rejected as e:
             return {"ok": False, "error": str(e)}
-        except ValueError as e:  # from shared.mapwire argument checks
+        except ValueError as e:  # from shared.wire.mapwire argument checks
             return {"ok": False, "error": str(e)}
 
     def _q_summary(self, body: dict) -> dict:
@@ -429,7 +431,7 @@ class MapStore:
         version, m, _ = self.snapshot()
         if len(m) > MAX_CHUNK_SIZE:
             raise Rejected(f"whole: the map has {len(m)} splats (> {MAX_CHUNK_SIZE}); fetch it by chunks "
-                           f"(op chunk, or shared.mapwire.fetch_map)")
+                           f"(op chunk, or shared.wire.mapwire.fetch_map)")
         return map_chunk(m, version, 0, max(1, len(m)))
 
     def _q_region(self, body: dict) -> dict:

@@ -6,7 +6,7 @@ Subscribes `sim.state`, `ctrl.telemetry`, `ctrl.goal_status`, `map.version`,
 `eig.directions` and `sim.collision`, and writes what they carry into a rerun file sink
 (`RecordingStream.save`, with a default blueprint so the file opens ready to read):
 
-    world/splats            Points3D   the map (fetched with shared.mapwire.fetch_map at start
+    world/splats            Points3D   the map (fetched with shared.wire.mapwire.fetch_map at start
                                        and again on every new map.version; at most
                                        `max_splats`, a fixed random subset), coloured by
                                        the splats' RGB (SH DC) or, when the map carries
@@ -65,7 +65,9 @@ from typing import Any
 
 import numpy as np
 
-from shared.wire import Keys, ServiceNode, zenoh_config
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode
 
 log = logging.getLogger("splatpilot.recorder")
 
@@ -507,7 +509,7 @@ def stop_web_viewer(proc, timeout_s: float = 3.0) -> None:
 def _map_fetcher(node: ServiceNode, config: RecorderConfig, wanted: dict, wake: threading.Event,
                  stop: threading.Event, out: "queue.Queue[tuple[str, Any]]") -> None:
     """Fetch the map at start and whenever a version other than the last fetched is announced."""
-    from shared.mapwire import fetch_map
+    from shared.wire.mapwire import fetch_map
 
     have: int | None = None
     while not stop.is_set():

@@ -12,7 +12,9 @@ import logging
 import threading
 from dataclasses import dataclass, field
 
-from shared.wire import Keys, ServiceNode, zenoh_config, stop_on_signals
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode, stop_on_signals
 
 log = logging.getLogger("splatpilot.router")
 

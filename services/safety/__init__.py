@@ -17,12 +17,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.barrier import SafetyBarrier, SpatialIndex
-from shared.cbf import safety_row
-from shared.dynamics import make_model
-from shared.mapwire import fetch_map
+from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.safety.cbf import safety_row
+from shared.safety.dynamics import make_model
+from shared.wire.mapwire import fetch_map
 from shared.params import Params
-from shared.wire import Keys, ServiceNode, zenoh_config, stop_on_signals, retry_until_ready, run_on_event
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import retry_until_ready, run_on_event, ServiceNode, stop_on_signals
 
 log = logging.getLogger("splatpilot.safety")
 

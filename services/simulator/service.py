@@ -16,11 +16,11 @@ drift) it
      the speed is below rest_speed the velocity is set to exactly 0), the unicycle stops,
   4. computes the clearance of the robot ball (radius r_v) to the 1-sigma splat
      (exact, or a certified lower bound while it has moved less than half the last exact clearance)
-     ellipsoids (shared.contact.GroundTruthContact); on entering contact it publishes
+     ellipsoids (shared.safety.contact.GroundTruthContact); on entering contact it publishes
      `keys.sim_collision` (kind "sim.collision") {stamp, t, position, clearance, splat}
      and sets `collided` (sticky until reset).
 With obs_hz > 0 an observer thread renders the ground-truth map from the robot camera
-(shared.camera.Camera.looking(position, yaw), 64x48, 60 deg; yaw = the heading, or the
+(shared.perception.camera.Camera.looking(position, yaw), 64x48, 60 deg; yaw = the heading, or the
 configured heading for a model without one) at obs_hz and publishes `keys.sim_observation`
 (kind "sim.observation") {stamp (the sim.state seq it saw), t, pose {position [3], yaw},
 rgb f4[48, 64, 3], depth f4[48, 64] (expected depth, 0 where nothing), width, height,
@@ -48,12 +48,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.contact import DEFAULT_K_SIGMA, GroundTruthContact
-from shared.dynamics import MODELS, DoubleIntegrator3D, make_model
-from shared.mapwire import MapSource, load_map
+from shared.safety.contact import DEFAULT_K_SIGMA, GroundTruthContact
+from shared.safety.dynamics import MODELS, DoubleIntegrator3D, make_model
+from shared.wire.mapwire import MapSource, load_map
 from shared.params import Params
-from shared.splatmap import SplatMap
-from shared.wire import Keys, ServiceNode, zenoh_config
+from shared.maps.splatmap import SplatMap
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode
 
 log = logging.getLogger("splatpilot.simulator")
 
@@ -314,19 +316,19 @@ class Simulation:
 
 
 class Observer:
-    """Renders the ground truth from the robot camera (shared.render, imported on first use)."""
+    """Renders the ground truth from the robot camera (shared.perception.render, imported on first use)."""
 
     def __init__(self, config: SimulatorConfig, ground_truth: SplatMap) -> None:
-        from shared.render import SplatTensors
+        from shared.perception.render import SplatTensors
 
         self.config = config
         self.splats = SplatTensors.from_map(ground_truth)
         self.rendered = 0
 
     def observe(self, sim: Simulation) -> dict:
-        import torch  # noqa: F401  (loaded with shared.render)
-        from shared.camera import Camera
-        from shared.render import render
+        import torch  # noqa: F401  (loaded with shared.perception.render)
+        from shared.perception.camera import Camera
+        from shared.perception.render import render
 
         c = self.config
         seq, t, position, yaw = sim.camera_pose()

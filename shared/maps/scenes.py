@@ -1,0 +1,722 @@
+"""Procedural stand-ins for the paper's 3DGS scenes (Stonehenge, Statues, Flightgate,
+Adirondacks), plus a tiny test scene and a narrow-gap scene.
+
+The paper's maps are splatfacto checkpoints that are not available here, so these scenes
+are built to look like trained maps to a safety barrier: splats lie ON surfaces, each one
+flat along the surface normal (scale along the normal ~0.1 x the in-plane scale), with an
+in-plane scale of ~0.6 x the local spacing and mostly high opacity (0.6-1.0), plus ~1%
+floaters (small, isotropic, faint, in free space). Every big scene uses the same surface
+density (`DENSITY` splats per m^2, spacing ~5.8 cm), so the local density a robot sees,
+and with it the barrier's cost, is alike across scenes; the scene sizes and object counts
+are chosen to reach the paper's splat counts.
+
+World frame: metres, z up, ground plane z = 0, scenes centred on the origin in x, y.
+Everything is deterministic given the seed (layout jitter, sampling, sizes, colours).
+
+Build your own scene with `SceneBuilder` and the primitives `Rect`, `Disc`, `Box`,
+`Cylinder`, `Ellipsoid` (spheres too) and `Torus`; see docs/scenes.md.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from shared.maps.splatmap import SplatMap, quat_multiply
+
+__all__ = [
+    "DENSITY", "SCENE_NAMES", "KIND_GROUND", "KIND_OBJECT", "KIND_FLOATER",
+    "Scene", "SceneBuilder", "make_scene", "antipodal_pairs",
+    "Rect", "Disc", "Box", "Cylinder", "Ellipsoid", "Torus",
+    "normal_quats", "rot_z", "rot_y",
+]
+
+DENSITY = 300.0  # surface splats per m^2 in every big scene (spacing 1/sqrt(300) = 5.8 cm)
+IN_PLANE_FACTOR = 0.6  # in-plane std-dev / spacing
+NORMAL_FACTOR = 0.1  # normal std-dev / in-plane std-dev
+CLEARANCE = 0.5  # start/goal points keep at least this far from every splat centre [m]
+
+KIND_GROUND = 0  # ground and backdrop (walls of an arena): not counted as clutter
+KIND_OBJECT = 1  # object surfaces
+KIND_FLOATER = 2  # floaters (free-space splats that training leaves behind)
+
+TWO_PI = 2.0 * math.pi
+
+
+# ----------------------------------------------------------------------------------------
+# rotations
+# ----------------------------------------------------------------------------------------
+def rot_z(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rot_y(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_x(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def normal_quats(normals: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Unit quaternions (w, x, y, z) [N, 4] whose local z axis is `normals` [N, 3] (unit),
+    with a uniformly random rotation about that axis (the in-plane orientation)."""
+    n = np.asarray(normals, dtype=np.float64)
+    # shortest arc e_z -> n: q = (1 + n_z, e_z x n) normalised; e_z x n = (-n_y, n_x, 0)
+    q_arc = np.stack([1.0 + n[:, 2], -n[:, 1], n[:, 0], np.zeros(len(n))], axis=1)
+    flip = q_arc[:, 0] < 1e-9  # n = -e_z: half turn about x
+    q_arc[flip] = [0.0, 1.0, 0.0, 0.0]
+    q_arc /= np.linalg.norm(q_arc, axis=1, keepdims=True)
+    half = rng.uniform(0.0, math.pi, len(n))
+    q_spin = np.stack([np.cos(half), np.zeros(len(n)), np.zeros(len(n)), np.sin(half)], axis=1)
+    q = quat_multiply(q_arc, q_spin)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+# ----------------------------------------------------------------------------------------
+# primitives: each samples (points [n, 3], normals [n, 3]) at a given spacing
+# ----------------------------------------------------------------------------------------
+def _jittered_grid(rng: np.random.Generator, nu: int, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """nu*nv points in [0, 1)^2, one per grid cell, jittered inside it (like trained splats:
+    regular on average, irregular in detail)."""
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+    u = (i.ravel() + rng.uniform(0.1, 0.9, i.size)) / nu
+    v = (j.ravel() + rng.uniform(0.1, 0.9, j.size)) / nv
+    return u, v
+
+
+def _rings(rng: np.random.Generator, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ring sampling: ring k gets counts[k] points. Returns (t, s) in [0, 1): t across the
+    rings (ring index + jitter) and s along each ring (slot + jitter)."""
+    counts = np.asarray(counts, dtype=np.int64)
+    k = np.repeat(np.arange(len(counts)), counts)
+    start = np.repeat(np.cumsum(counts) - counts, counts)
+    j = np.arange(len(k)) - start
+    t = (k + rng.uniform(0.1, 0.9, len(k))) / len(counts)
+    s = (j + rng.uniform(0.1, 0.9, len(k))) / counts[k]
+    return t, s
+
+
+def _place(center, R, local_p, local_n):
+    R = np.asarray(R, dtype=np.float64)
+    return local_p @ R.T + np.asarray(center, dtype=np.float64), local_n @ R.T
+
+
+@dataclass(frozen=True)
+class Rect:
+    """A flat rectangle (not a solid): centre, size (u, v) in its plane, R (local z = normal)."""
+    center: tuple
+    size: tuple
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    solid = False
+
+    def sample(self, rng, spacing):
+        w, h = self.size
+        u, v = _jittered_grid(rng, max(1, round(w / spacing)), max(1, round(h / spacing)))
+        p = np.stack([(u - 0.5) * w, (v - 0.5) * h, np.zeros_like(u)], axis=1)
+        return _place(self.center, self.R, p, np.tile([0.0, 0.0, 1.0], (len(u), 1)))
+
+
+@dataclass(frozen=True)
+class Disc:
+    """A flat disc (not a solid): centre, radius, R (local z = normal)."""
+    center: tuple
+    radius: float
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    solid = False
+
+    def sample(self, rng, spacing):
+        n = max(1, round(2 * self.radius / spacing))
+        u, v = _jittered_grid(rng, n, n)
+        x, y = (u - 0.5) * 2 * self.radius, (v - 0.5) * 2 * self.radius
+        keep = x * x + y * y <= self.radius ** 2
+        p = np.stack([x[keep], y[keep], np.zeros(keep.sum())], axis=1)
+        return _place(self.center, self.R, p, np.tile([0.0, 0.0, 1.0], (len(p), 1)))
+
+
+@dataclass(frozen=True)
+class Box:
+    """A solid box: centre, size (full edge lengths in its local x, y, z), R. `bottom=False`
+    leaves out the local -z face (a box standing on, or sunk into, the ground)."""
+    center: tuple
+    size: tuple
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    bottom: bool = True
+    solid = True
+
+    def sample(self, rng, spacing):
+        h = 0.5 * np.asarray(self.size, dtype=np.float64)
+        ps, ns = [], []
+        for a in range(3):
+            b, c = (a + 1) % 3, (a + 2) % 3
+            for sign in (-1.0, 1.0):
+                if a == 2 and sign < 0 and not self.bottom:
+                    continue
+                u, v = _jittered_grid(rng, max(1, round(2 * h[b] / spacing)), max(1, round(2 * h[c] / spacing)))
+                p = np.empty((len(u), 3))
+                p[:, a], p[:, b], p[:, c] = sign * h[a], (2 * u - 1) * h[b], (2 * v - 1) * h[c]
+                nrm = np.zeros((len(u), 3))
+                nrm[:, a] = sign
+                ps.append(p)
+                ns.append(nrm)
+        return _place(self.center, self.R, np.concatenate(ps), np.concatenate(ns))
+
+    def contains(self, p, margin):
+        local = (p - np.asarray(self.center)) @ np.asarray(self.R)
+        return np.all(np.abs(local) < 0.5 * np.asarray(self.size) - margin, axis=1)
+
+    def bounding_radius(self):
+        return 0.5 * float(np.linalg.norm(self.size))
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """A solid cylinder: centre (middle of the axis), radius, length, R (local z = axis);
+    caps=(bottom, top) chooses which end discs get splats."""
+    center: tuple
+    radius: float
+    length: float
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    caps: tuple = (True, True)
+    solid = True
+
+    def sample(self, rng, spacing):
+        r, half = self.radius, 0.5 * self.length
+        u, v = _jittered_grid(rng, max(3, round(TWO_PI * r / spacing)), max(1, round(self.length / spacing)))
+        ang = TWO_PI * u
+        ps = [np.stack([r * np.cos(ang), r * np.sin(ang), (2 * v - 1) * half], axis=1)]
+        ns = [np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)]
+        for sign, on in zip((-1.0, 1.0), self.caps):
+            if on:
+                dp, dn = Disc((0.0, 0.0, 0.0), r).sample(rng, spacing)
+                dp[:, 2] = sign * half
+                dn[:, 2] = sign
+                ps.append(dp)
+                ns.append(dn)
+        return _place(self.center, self.R, np.concatenate(ps), np.concatenate(ns))
+
+    def contains(self, p, margin):
+        local = (p - np.asarray(self.center)) @ np.asarray(self.R)
+        return ((np.hypot(local[:, 0], local[:, 1]) < self.radius - margin)
+                & (np.abs(local[:, 2]) < 0.5 * self.length - margin))
+
+    def bounding_radius(self):
+        return math.hypot(self.radius, 0.5 * self.length)
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """A solid ellipsoid (a sphere when the three radii are equal): centre, radii, R."""
+    center: tuple
+    radii: tuple
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    solid = True
+
+    def area(self) -> float:  # Knud Thomsen's approximation (exact for a sphere)
+        a, b, c = self.radii
+        p = 1.6075
+        return 4 * math.pi * (((a * b) ** p + (a * c) ** p + (b * c) ** p) / 3) ** (1 / p)
+
+    def sample(self, rng, spacing):
+        r_eff = math.sqrt(self.area() / (4 * math.pi))
+        n_rings = max(2, round(math.pi * r_eff / spacing))
+        theta_c = (np.arange(n_rings) + 0.5) * math.pi / n_rings
+        counts = np.maximum(1, np.round(TWO_PI * r_eff * np.sin(theta_c) / spacing)).astype(int)
+        t, s = _rings(rng, counts)
+        theta, phi = math.pi * t, TWO_PI * s
+        unit = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=1)
+        radii = np.asarray(self.radii, dtype=np.float64)
+        nrm = unit / radii
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        return _place(self.center, self.R, unit * radii, nrm)
+
+    def contains(self, p, margin):
+        local = (p - np.asarray(self.center)) @ np.asarray(self.R)
+        return np.linalg.norm(local / np.asarray(self.radii), axis=1) < 1.0 - margin / min(self.radii)
+
+    def bounding_radius(self):
+        return float(max(self.radii))
+
+
+@dataclass(frozen=True)
+class Torus:
+    """A solid torus (a ring): centre, major radius, minor (tube) radius, R (local z = axis)."""
+    center: tuple
+    major: float
+    minor: float
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    solid = True
+
+    def sample(self, rng, spacing):
+        big, small = self.major, self.minor
+        n_v = max(3, round(TWO_PI * small / spacing))
+        v_c = (np.arange(n_v) + 0.5) * TWO_PI / n_v
+        counts = np.maximum(1, np.round(TWO_PI * (big + small * np.cos(v_c)) / spacing)).astype(int)
+        t, s = _rings(rng, counts)
+        v, u = TWO_PI * t, TWO_PI * s
+        rho = big + small * np.cos(v)
+        p = np.stack([rho * np.cos(u), rho * np.sin(u), small * np.sin(v)], axis=1)
+        nrm = np.stack([np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)], axis=1)
+        return _place(self.center, self.R, p, nrm)
+
+    def contains(self, p, margin):
+        local = (p - np.asarray(self.center)) @ np.asarray(self.R)
+        d = np.hypot(np.hypot(local[:, 0], local[:, 1]) - self.major, local[:, 2])
+        return d < self.minor - margin
+
+    def bounding_radius(self):
+        return self.major + self.minor
+
+
+# ----------------------------------------------------------------------------------------
+# scene and builder
+# ----------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class Scene:
+    name: str
+    map: SplatMap
+    world_min: np.ndarray  # [3] m
+    world_max: np.ndarray  # [3] m
+    fly_height: float  # z of free space where a robot travels [m]
+    start_radius: float  # radius of the start/goal circle at fly_height [m]
+    description: str
+    kinds: np.ndarray | None = None  # [N] int8: KIND_GROUND, KIND_OBJECT or KIND_FLOATER
+    start_arc: tuple = (0.0, TWO_PI)  # start angles on the circle (goals are antipodal)
+    center: tuple = (0.0, 0.0)  # x, y of the circle's centre [m]
+    spacing: float = 1.0 / math.sqrt(DENSITY)  # surface splat spacing [m]
+
+    @cached_property
+    def tree(self) -> cKDTree:
+        """k-d tree of the splat centres (built on first use)."""
+        return cKDTree(self.map.means.astype(np.float64))
+
+    def clearance(self, points: np.ndarray) -> np.ndarray:
+        """Distance [K] from each point [K, 3] to the nearest splat centre."""
+        d, _ = self.tree.query(np.atleast_2d(np.asarray(points, dtype=np.float64)))
+        return d
+
+
+def _start_points(scene: Scene, theta: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    cx, cy = scene.center
+    def at(a):
+        return np.stack([cx + radius * np.cos(a), cy + radius * np.sin(a),
+                         np.full_like(a, scene.fly_height)], axis=-1)
+    return at(theta), at(theta + math.pi)
+
+
+def antipodal_pairs(scene: Scene, n: int, seed: int = 0, clearance: float = CLEARANCE
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """n start/goal pairs (starts [n, 3], goals [n, 3]) at opposite ends of diameters of the
+    scene's start circle (radius `start_radius`, height `fly_height`), their angles evenly
+    spread over `start_arc` with a random offset. A pair whose start or goal is closer
+    than `clearance` to a splat centre is nudged (angle first, then radius outwards);
+    ValueError if no nudge within a few degrees and 1 m frees it."""
+    if n < 1:
+        raise ValueError(f"n: expected a positive number of pairs, got {n}")
+    rng = np.random.default_rng(seed)
+    lo, hi = scene.start_arc
+    span = hi - lo
+    theta = lo + (np.arange(n) + rng.uniform(0.0, 1.0)) * span / n
+    step = min(math.radians(0.5), span / n / 8)
+    nudges = sorted((k * step for k in range(-8, 9)), key=abs)
+    radii = scene.start_radius + 0.1 * np.arange(11)
+    starts, goals = np.empty((n, 3)), np.empty((n, 3))
+    for i, th in enumerate(theta):
+        for r in radii:
+            cand = th + np.asarray(nudges)
+            s, g = _start_points(scene, cand, float(r))
+            ok = np.minimum(scene.clearance(s), scene.clearance(g)) >= clearance
+            if ok.any():
+                k = int(np.argmax(ok))
+                starts[i], goals[i] = s[k], g[k]
+                break
+        else:
+            raise ValueError(f"{scene.name}: no start/goal pair near angle {th:.3f} rad with "
+                             f"clearance {clearance} m (start_radius {scene.start_radius} m)")
+    return starts, goals
+
+
+class SceneBuilder:
+    """Collects primitives, samples oriented splats on them and assembles a `Scene`.
+
+        b = SceneBuilder(seed=0)
+        b.add(Disc((0, 0, 0), 3.0), rgb=(0.4, 0.45, 0.35), ground=True)
+        b.add(Box((0, 0, 0.5), (1, 1, 1.1), bottom=False), rgb=(0.6, 0.6, 0.6))
+        scene = b.build("mine", fly_height=1.0, description="a box")
+    """
+
+    def __init__(self, seed: int = 0, density: float = DENSITY):
+        if not density > 0:
+            raise ValueError(f"density: expected a positive number of splats per m^2, got {density}")
+        self.rng = np.random.default_rng(seed)
+        self.spacing = 1.0 / math.sqrt(density)
+        self._items: list[tuple[object, np.ndarray, int]] = []
+
+    def add(self, primitive, rgb=(0.5, 0.5, 0.5), *, ground: bool = False) -> "SceneBuilder":
+        self._items.append((primitive, np.asarray(rgb, dtype=np.float64),
+                            KIND_GROUND if ground else KIND_OBJECT))
+        return self
+
+    def _surfaces(self):
+        rng, spacing = self.rng, self.spacing
+        pts, nrm, rgb, kind = [], [], [], []
+        for prim, colour, k in self._items:
+            p, n = prim.sample(rng, spacing)
+            pts.append(p)
+            nrm.append(n)
+            rgb.append(np.broadcast_to(colour, (len(p), 3)))
+            kind.append(np.full(len(p), k, dtype=np.int8))
+        pts, nrm = np.concatenate(pts), np.concatenate(nrm)
+        rgb, kind = np.concatenate(rgb), np.concatenate(kind)
+        # trained splats do not live underground or inside solids
+        keep = (kind == KIND_GROUND) | (pts[:, 2] >= 0.0)
+        tree = cKDTree(pts)
+        for prim, _, _ in self._items:
+            if not prim.solid:
+                continue
+            idx = np.asarray(tree.query_ball_point(np.asarray(prim.center, dtype=np.float64),
+                                                   prim.bounding_radius() + 1e-6), dtype=np.int64)
+            if len(idx):
+                keep[idx[prim.contains(pts[idx], 1e-3)]] = False
+        return pts[keep], nrm[keep], rgb[keep], kind[keep]
+
+    def build(self, name: str, *, fly_height: float, description: str,
+              start_radius: float | None = None, start_arc: tuple = (0.0, TWO_PI),
+              floater_fraction: float = 0.01, keep_out: np.ndarray | None = None,
+              clearance: float = CLEARANCE) -> Scene:
+        """Sample the surfaces, add floaters, choose the start circle and make the Scene.
+
+        start_radius: None picks the smallest circle at fly_height that keeps
+            clearance + 0.1 m from every object splat (so it lies outside the objects).
+        keep_out: points [K, 3] floaters keep clearance + 0.1 m away from (a passage the
+            robot must find clear); the start circle (its arc) is always kept clear.
+        """
+        rng, spacing = self.rng, self.spacing
+        pts, nrm, rgb, kind = self._surfaces()
+        n_surf = len(pts)
+        margin = clearance + 0.1
+        if start_radius is None:
+            obj = pts[kind == KIND_OBJECT]
+            dz = np.abs(obj[:, 2] - fly_height)
+            near = dz < margin
+            rho = np.hypot(obj[:, 0], obj[:, 1])
+            if near.any():
+                start_radius = float(np.max(rho[near] + np.sqrt(margin ** 2 - dz[near] ** 2)))
+            else:
+                start_radius = float(rho.max()) + margin if len(rho) else margin
+            start_radius = math.ceil(start_radius * 10) / 10  # round up to 0.1 m
+
+        # surface splats: flat along the normal, mostly opaque
+        s1 = IN_PLANE_FACTOR * spacing * np.exp(rng.normal(0.0, 0.15, n_surf))
+        s2 = IN_PLANE_FACTOR * spacing * np.exp(rng.normal(0.0, 0.15, n_surf))
+        s3 = NORMAL_FACTOR * np.sqrt(s1 * s2) * np.exp(rng.normal(0.0, 0.1, n_surf))
+        scales = np.stack([s1, s2, s3], axis=1)
+        quats = normal_quats(nrm, rng)
+        faint = rng.uniform(size=n_surf) < 0.1
+        opac = np.where(faint, rng.uniform(0.3, 0.6, n_surf), rng.uniform(0.6, 1.0, n_surf))
+        rgb = np.clip(rgb + rng.normal(0.0, 0.04, (n_surf, 3)), 0.02, 0.98)
+
+        # floaters: small, isotropic, faint, in free space away from the start circle
+        arc = np.linspace(start_arc[0], start_arc[1], max(16, int(abs(start_arc[1] - start_arc[0])
+                                                                   * start_radius / 0.02)))
+        ring = np.stack([start_radius * np.cos(arc), start_radius * np.sin(arc),
+                         np.full_like(arc, fly_height)], axis=1)
+        ring = np.concatenate([ring, ring * [-1, -1, 1]])
+        avoid = ring if keep_out is None else np.concatenate([ring, np.asarray(keep_out, dtype=np.float64)])
+        f_pts = self._floaters(int(round(floater_fraction * n_surf)), pts, avoid, margin)
+        n_f = len(f_pts)
+        f_scales = np.repeat(rng.uniform(0.005, 0.02, n_f)[:, None], 3, axis=1)
+        f_q = rng.normal(size=(n_f, 4))
+        f_q /= np.linalg.norm(f_q, axis=1, keepdims=True)
+        f_opac = rng.uniform(0.05, 0.3, n_f)
+        f_rgb = rng.uniform(0.3, 0.8, (n_f, 1)) * np.ones((1, 3))
+
+        means = np.concatenate([pts, f_pts])
+        splat_map = SplatMap.from_activated(
+            means=means, quats=np.concatenate([quats, f_q]), scales=np.concatenate([scales, f_scales]),
+            opacities=np.concatenate([opac, f_opac]), rgb=np.concatenate([rgb, f_rgb]))
+        kinds = np.concatenate([kind, np.full(n_f, KIND_FLOATER, dtype=np.int8)])
+        lo = np.minimum(means.min(axis=0), [-start_radius, -start_radius, 0.0])
+        hi = np.maximum(means.max(axis=0), [start_radius, start_radius, fly_height])
+        world_min = np.array([lo[0] - 0.5, lo[1] - 0.5, min(lo[2], 0.0)])
+        world_max = np.array([hi[0] + 0.5, hi[1] + 0.5, hi[2] + 0.5])
+        return Scene(name=name, map=splat_map, world_min=world_min, world_max=world_max,
+                     fly_height=float(fly_height), start_radius=float(start_radius),
+                     description=description, kinds=kinds, start_arc=tuple(map(float, start_arc)),
+                     spacing=spacing)
+
+    def _floaters(self, n: int, surface: np.ndarray, avoid: np.ndarray, margin: float) -> np.ndarray:
+        if n == 0:
+            return np.empty((0, 3))
+        rng = self.rng
+        lo, hi = surface.min(axis=0), surface.max(axis=0)
+        hi = np.maximum(hi, lo + 0.5)
+        t_surf, t_avoid = cKDTree(surface), cKDTree(avoid)
+        found: list[np.ndarray] = []
+        total = 0
+        for _ in range(50):
+            c = rng.uniform(lo, hi, (4 * n, 3))
+            d_s, _ = t_surf.query(c, distance_upper_bound=0.2)
+            d_a, _ = t_avoid.query(c, distance_upper_bound=margin)
+            c = c[np.isinf(d_s) & np.isinf(d_a)]
+            found.append(c)
+            total += len(c)
+            if total >= n:
+                break
+        return np.concatenate(found)[:n]
+
+
+# ----------------------------------------------------------------------------------------
+# the scenes
+# ----------------------------------------------------------------------------------------
+STONE = (0.55, 0.54, 0.5)
+GRASS = (0.33, 0.42, 0.25)
+BURY = 0.05  # objects standing on the ground are sunk this far into it [m]
+
+
+def _scatter(rng, n, r_max, min_dist, r_min=0.0, taken=None, tries=20000):
+    """Up to n points in the annulus r_min..r_max, pairwise >= min_dist apart (dart throwing)."""
+    pts = [] if taken is None else list(taken)
+    out = []
+    for _ in range(tries):
+        if len(out) == n:
+            break
+        r = math.sqrt(rng.uniform(r_min ** 2, r_max ** 2))
+        a = rng.uniform(0, TWO_PI)
+        p = np.array([r * math.cos(a), r * math.sin(a)])
+        if all(np.hypot(*(p - q)) >= min_dist for q in pts):
+            pts.append(p)
+            out.append(p)
+    return out
+
+
+def _standing_box(x, y, size, yaw, **kw):
+    """A box standing on the ground (sunk BURY into it), size = (sx, sy, height above ground)."""
+    sx, sy, h = size
+    return Box((x, y, 0.5 * (h - BURY)), (sx, sy, h + BURY), rot_z(yaw), bottom=False, **kw)
+
+
+def _stonehenge(seed=0, *, ring_radius=4.0, n_stones=16, ground_radius=7.2, n_trilithons=3,
+                density=DENSITY, fly_height=1.0):
+    rng = np.random.default_rng(seed)
+    b = SceneBuilder(seed + 1, density)
+    b.add(Disc((0.0, 0.0, 0.0), ground_radius), GRASS, ground=True)
+    step = TWO_PI / n_stones
+    top = 2.0
+    for k in range(n_stones):
+        a = k * step + rng.normal(0, 0.01)
+        r = ring_radius + rng.normal(0, 0.04)
+        size = (0.8 * rng.uniform(0.92, 1.08), 0.5 * rng.uniform(0.92, 1.08), top)
+        b.add(_standing_box(r * math.cos(a), r * math.sin(a), size, a + math.pi / 2 + rng.normal(0, 0.04)),
+              np.array(STONE) * rng.uniform(0.9, 1.1))
+    missing = set(rng.choice(n_stones, size=n_stones // 6, replace=False).tolist())
+    chord = 2 * ring_radius * math.sin(step / 2)
+    for k in range(n_stones):  # lintels on top, sunk 3 cm into the stones
+        if k in missing:
+            continue
+        a = (k + 0.5) * step
+        r = ring_radius * math.cos(step / 2)
+        b.add(Box((r * math.cos(a), r * math.sin(a), top + 0.17), (chord + 0.7, 0.5, 0.4),
+                  rot_z(a + math.pi / 2)), np.array(STONE) * rng.uniform(0.9, 1.1))
+    for k in range(n_trilithons):  # an inner horseshoe of taller trilithons
+        a = math.pi / 2 + (k - (n_trilithons - 1) / 2) * 1.0 + rng.normal(0, 0.03)
+        r, h = 2.0, 2.6
+        tangent = np.array([-math.sin(a), math.cos(a)])
+        centre = np.array([r * math.cos(a), r * math.sin(a)])
+        for side in (-1, 1):
+            x, y = centre + side * 0.55 * tangent
+            b.add(_standing_box(x, y, (0.7, 0.6, h), a + math.pi / 2), np.array(STONE) * rng.uniform(0.9, 1.1))
+        b.add(Box((centre[0], centre[1], h + 0.17), (2.2, 0.6, 0.4), rot_z(a + math.pi / 2)),
+              np.array(STONE) * rng.uniform(0.9, 1.1))
+    return b.build("stonehenge", fly_height=fly_height,
+                   description=f"{n_stones} standing stones (0.8 x 0.5 x 2.0 m) in a ring of radius "
+                               f"{ring_radius} m with lintels, {n_trilithons} inner trilithons, on a "
+                               f"grass disc of radius {ground_radius} m")
+
+
+def _statue(b, rng, x, y, s):
+    """A statue-like figure of scale s on a plinth at (x, y)."""
+    yaw = rng.uniform(0, TWO_PI)
+    R = rot_z(yaw)
+    marble = np.array((0.85, 0.84, 0.8)) * rng.uniform(0.9, 1.05)
+    plinth_h = 0.6 * s
+    b.add(_standing_box(x, y, (1.1 * s, 1.1 * s, plinth_h), yaw), (0.5, 0.48, 0.45))
+    base = np.array([x, y, plinth_h])
+    def at(lx, ly, z):
+        return base + R @ np.array([lx, ly, z])
+    kind = rng.integers(3)
+    if kind == 0:  # standing figure: legs, torso, arms, head
+        for side in (-1, 1):
+            b.add(Cylinder(at(0.14 * s * side, 0, 0.42 * s), 0.11 * s, 0.9 * s, R, caps=(False, False)), marble)
+            b.add(Cylinder(at(0.36 * s * side, 0, 1.22 * s), 0.065 * s, 0.7 * s,
+                           R @ rot_y(side * 0.25), caps=(True, True)), marble)
+        b.add(Box(at(0, 0, 1.2 * s), (0.56 * s, 0.32 * s, 0.74 * s), R), marble)
+        b.add(Ellipsoid(at(0, 0, 1.75 * s), (0.15 * s, 0.15 * s, 0.18 * s), R), marble)
+    elif kind == 1:  # bust on a column
+        b.add(Cylinder(at(0, 0, 0.6 * s), 0.18 * s, 1.2 * s, R, caps=(False, True)), marble)
+        b.add(Ellipsoid(at(0, 0, 1.45 * s), (0.35 * s, 0.25 * s, 0.3 * s), R), marble)
+        b.add(Ellipsoid(at(0, 0, 1.92 * s), (0.17 * s, 0.17 * s, 0.21 * s), R), marble)
+    else:  # seated figure: block seat, torso, head, knees
+        b.add(Box(at(0, -0.15 * s, 0.3 * s), (0.7 * s, 0.5 * s, 0.6 * s), R, bottom=False), marble)
+        b.add(Box(at(0, 0.2 * s, 0.45 * s), (0.55 * s, 0.45 * s, 0.22 * s), R), marble)
+        b.add(Box(at(0, -0.2 * s, 0.95 * s), (0.52 * s, 0.3 * s, 0.7 * s), R), marble)
+        b.add(Ellipsoid(at(0, -0.2 * s, 1.5 * s), (0.15 * s, 0.15 * s, 0.18 * s), R), marble)
+
+
+def _statues(seed=0, *, n_statues=14, field_radius=7.0, ground_radius=12.2, density=DENSITY,
+             fly_height=1.0):
+    rng = np.random.default_rng(seed)
+    b = SceneBuilder(seed + 1, density)
+    b.add(Disc((0.0, 0.0, 0.0), ground_radius), (0.45, 0.43, 0.38), ground=True)
+    spots = _scatter(rng, n_statues, field_radius, 2.6)
+    for x, y in spots:
+        _statue(b, rng, x, y, rng.uniform(1.3, 1.6))
+    return b.build("statues", fly_height=fly_height,
+                   description=f"{len(spots)} statue-like figures (2.5-4 m tall with plinths) scattered "
+                               f"within {field_radius} m, on a paved disc of radius {ground_radius} m")
+
+
+def _flightgate(seed=0, *, n_gates=10, n_rings=8, n_pylons=8, arena=23.5, wall_height=3.5,
+                density=DENSITY, fly_height=1.0):
+    rng = np.random.default_rng(seed)
+    b = SceneBuilder(seed + 1, density)
+    half = arena / 2
+    b.add(Rect((0.0, 0.0, 0.0), (arena, arena)), (0.3, 0.3, 0.32), ground=True)
+    for k in range(4):  # arena walls (backdrop), facing inwards
+        a = k * math.pi / 2
+        R = rot_z(a) @ rot_y(-math.pi / 2)  # local z -> -x rotated by a: inward normal
+        b.add(Rect((half * math.cos(a), half * math.sin(a), wall_height / 2), (wall_height, arena), R),
+              (0.6, 0.62, 0.65), ground=True)
+    orange, blue = (0.95, 0.45, 0.1), (0.15, 0.35, 0.85)
+    for k in range(n_gates):  # square gates: 1.6 m opening, 0.2 m beams, standing on the ground
+        a = k * TWO_PI / n_gates + rng.normal(0, 0.05)
+        r = 4.5 + rng.normal(0, 0.3)
+        x, y = r * math.cos(a), r * math.sin(a)
+        yaw = a + rng.normal(0, 0.15)  # opening faces the centre: diameters pass through it
+        R = rot_z(yaw)
+        o, w = 0.8, 0.2
+        def at(lx, z):
+            return np.array([x, y, 0.0]) + R @ np.array([0.0, lx, z])
+        for side in (-1, 1):
+            b.add(Box(at(side * (o + w / 2), (2 * (o + w) - BURY) / 2 - 0.0), (w, w, 2 * (o + w) + BURY), R,
+                      bottom=False), orange)
+        b.add(Box(at(0, 2 * o + 1.5 * w), (w, 2 * (o + w), w), R), orange)
+        b.add(Box(at(0, w / 2), (w, 2 * o, w), R), orange)
+    for k in range(n_rings):  # vertical torus rings on short posts
+        a = (k + 0.5) * TWO_PI / n_rings + rng.normal(0, 0.05)
+        r = 2.0 + rng.normal(0, 0.2)
+        x, y = r * math.cos(a), r * math.sin(a)
+        major, minor, zc = 0.75, 0.08, 1.1
+        R = rot_z(a + rng.normal(0, 0.2)) @ rot_y(math.pi / 2)  # axis horizontal
+        b.add(Torus((x, y, zc), major, minor, R), blue)
+        post_top = zc - major
+        b.add(Cylinder((x, y, (post_top - BURY) / 2), 0.05, post_top + BURY, caps=(False, False)), (0.2, 0.2, 0.2))
+    for k in range(n_pylons):  # tall pylons between gates
+        a = (k + 0.25) * TWO_PI / n_pylons + rng.normal(0, 0.1)
+        r = 6.8 + rng.normal(0, 0.3)
+        h = rng.uniform(2.5, 3.2)
+        b.add(Cylinder((r * math.cos(a), r * math.sin(a), (h - BURY) / 2), 0.15, h + BURY, caps=(False, True)),
+              (0.9, 0.9, 0.2))
+    return b.build("flightgate", fly_height=fly_height,
+                   description=f"drone course: {n_gates} square gates (1.6 m opening), {n_rings} torus "
+                               f"rings (0.75 m radius) on posts, {n_pylons} pylons, in a {arena} m "
+                               f"square arena with {wall_height} m walls")
+
+
+def _adirondacks(seed=0, *, n_trees=44, n_rocks=25, n_logs=14, n_bushes=20, forest_radius=10.0,
+                 ground_radius=12.5, density=DENSITY, fly_height=1.0):
+    rng = np.random.default_rng(seed)
+    b = SceneBuilder(seed + 1, density)
+    b.add(Disc((0.0, 0.0, 0.0), ground_radius), (0.3, 0.27, 0.18), ground=True)
+    bark, leaves, rock, wood = (0.35, 0.25, 0.17), (0.18, 0.38, 0.16), (0.5, 0.5, 0.48), (0.45, 0.33, 0.2)
+    trees = _scatter(rng, n_trees, forest_radius, 2.2)
+    for x, y in trees:
+        r = rng.uniform(0.12, 0.3)
+        h = rng.uniform(4.0, 7.5)
+        b.add(Cylinder((x, y, (h - BURY) / 2), r, h + BURY, caps=(False, True)), np.array(bark) * rng.uniform(0.8, 1.2))
+        rz = rng.uniform(1.0, 1.8)
+        rxy = rng.uniform(0.9, 1.5)
+        zc = max(h - 0.4 * rz, 2.4 + rz)  # canopy bottom stays above 2.4 m
+        b.add(Ellipsoid((x, y, zc), (rxy, rxy * rng.uniform(0.85, 1.15), rz), rot_z(rng.uniform(0, TWO_PI))),
+              np.array(leaves) * rng.uniform(0.8, 1.2))
+    taken = list(trees)
+    for x, y in _scatter(rng, n_rocks, forest_radius, 1.2, taken=taken):
+        taken.append(np.array([x, y]))
+        radii = (rng.uniform(0.3, 0.8), rng.uniform(0.3, 0.7), rng.uniform(0.2, 0.5))
+        b.add(Ellipsoid((x, y, 0.5 * radii[2]), radii, rot_z(rng.uniform(0, TWO_PI))),
+              np.array(rock) * rng.uniform(0.85, 1.15))
+    for x, y in _scatter(rng, n_bushes, forest_radius, 1.2, taken=taken):
+        taken.append(np.array([x, y]))
+        r = rng.uniform(0.4, 0.7)
+        b.add(Ellipsoid((x, y, 0.8 * r), (r, r, r * rng.uniform(0.9, 1.3))), np.array(leaves) * rng.uniform(0.7, 1.1))
+    for x, y in _scatter(rng, n_logs, forest_radius - 1.0, 2.5, taken=taken):
+        r, length = rng.uniform(0.12, 0.25), rng.uniform(2.0, 3.5)
+        R = rot_z(rng.uniform(0, TWO_PI)) @ rot_y(math.pi / 2)
+        b.add(Cylinder((x, y, r - 0.03), r, length, R), np.array(wood) * rng.uniform(0.8, 1.2))
+    return b.build("adirondacks", fly_height=fly_height,
+                   description=f"forest clutter within {forest_radius} m: {len(trees)} trees (trunks and "
+                               f"ellipsoid canopies above 2.4 m), rocks, bushes and fallen logs on a "
+                               f"ground disc of radius {ground_radius} m")
+
+
+def _tiny(seed=0, *, density=DENSITY, fly_height=0.6):
+    rng = np.random.default_rng(seed)
+    b = SceneBuilder(seed + 1, density)
+    b.add(Rect((0.0, 0.0, 0.0), (1.8, 1.8)), GRASS, ground=True)
+    b.add(_standing_box(0.3, 0.2, (0.25, 0.25, 0.9), rng.uniform(0, 1)), (0.7, 0.3, 0.3))
+    b.add(_standing_box(-0.3, 0.15, (0.3, 0.2, 0.7), rng.uniform(0, 1)), (0.3, 0.3, 0.7))
+    b.add(Ellipsoid((0.05, -0.3, 0.27), (0.3, 0.3, 0.3)), (0.8, 0.8, 0.3))
+    return b.build("tiny", fly_height=fly_height,
+                   description="two boxes and a sphere on a 1.8 m ground patch (for tests)")
+
+
+def _narrow_gap(seed=0, *, gap=0.5, wall_height=2.0, wall_thickness=0.2, wall_length=2.5,
+                ground_size=6.0, start_distance=2.0, density=DENSITY, fly_height=0.6):
+    if not gap > 0:
+        raise ValueError(f"gap: expected a positive width [m], got {gap}")
+    b = SceneBuilder(seed + 1, density)
+    b.add(Rect((0.0, 0.0, 0.0), (ground_size, ground_size)), GRASS, ground=True)
+    for side in (-1, 1):
+        y = side * (gap / 2 + wall_length / 2)
+        b.add(Box((0.0, y, (wall_height - BURY) / 2), (wall_thickness, wall_length, wall_height + BURY),
+                  bottom=False), (0.7, 0.68, 0.62))
+    x = np.linspace(-start_distance - 0.5, start_distance + 0.5, 200)
+    passage = np.stack([x, np.zeros_like(x), np.full_like(x, fly_height)], axis=1)
+    half_arc = 0.3
+    return b.build("narrow_gap", fly_height=fly_height, start_radius=start_distance,
+                   start_arc=(math.pi - half_arc, math.pi + half_arc), keep_out=passage,
+                   description=f"two walls ({wall_height} m high, {wall_thickness} m thick, "
+                               f"{wall_length} m long) along y at x = 0 leaving a {gap} m gap at y = 0; "
+                               f"start at x < 0, goal at x > 0 (start angles within "
+                               f"{half_arc} rad of the -x axis)")
+
+
+_BUILDERS: dict[str, Callable[..., Scene]] = {
+    "stonehenge": _stonehenge, "statues": _statues, "flightgate": _flightgate,
+    "adirondacks": _adirondacks, "tiny": _tiny, "narrow_gap": _narrow_gap,
+}
+SCENE_NAMES: tuple[str, ...] = tuple(_BUILDERS)
+
+
+def make_scene(name: str, seed: int = 0, **overrides) -> Scene:
+    """Build scene `name` (one of SCENE_NAMES) deterministically from `seed`. Keyword
+    overrides change a scene's parameters, e.g. make_scene("narrow_gap", gap=0.6); every
+    scene takes `density` (splats per m^2) and `fly_height`."""
+    if name not in _BUILDERS:
+        raise ValueError(f"unknown scene {name!r}; expected one of {', '.join(SCENE_NAMES)}")
+    fn = _BUILDERS[name]
+    allowed = [p for p in inspect.signature(fn).parameters if p != "seed"]
+    unknown = sorted(set(overrides) - set(allowed))
+    if unknown:
+        raise ValueError(f"scene {name!r}: unknown parameter(s) {', '.join(unknown)}; "
+                         f"expected some of {', '.join(allowed)}")
+    return fn(seed, **overrides)

@@ -1,0 +1,452 @@
+"""Fused numba rasteriser + diagonal Fisher: the CPU fast path under `FisherPrior`.
+
+Same model as `shared.perception.render.rasterize` (its docstring has the equations; tests hold the
+two together, and `rasterize` is itself held against `render_reference` and autograd).
+Everything here is float64. One view at a time, four loops:
+
+  1. culling + projection (`_cull_project`): the conservative box from the largest scale,
+     then the exact EWA box, against the pixel rect of the asked splats (restrict=True)
+     or the image; one pass over the candidate splats, no intermediates per (view, splat).
+  2. depth order: a stable sort of the surviving entries by tz (ties by splat index).
+  3. forward compositing (`_composite`) in depth order over each entry's box, with the
+     per-pixel state (log T, C, Dsum, stopped): since entries are visited front to back,
+     each pixel sees its splats in order without enumerating or sorting (pixel, splat)
+     pairs. T is kept as a running product and the stop rule is the reference's
+     T (1 - alpha) < 1e-4 (rasterize sums log(1 - alpha); the two agree to rounding).
+  4. the Fisher pass (`_fisher_pass`): the same order again, re-deriving T and the
+     inclusive sums, so S_pi = C_p - sum_{j<=i} w_pj c_j is known; for the asked splats'
+     pairs it accumulates, per (view, splat) entry, the 6x6 matrix
+         M = sum_p [ A2 e1 e1^T + lambda_D e2 e2^T ],  e1 = (G, 0),  e2 = (A_D G, w)
+     with G = d alpha / d(u, v, Qa, Qb, Qc), A2 = |dC/dalpha|^2 (RGB), A_D = dD/dalpha,
+     and the scalar opacity and colour sums. With J = d(u, v, Qa, Qb, Qc, tz)/d(mu, log s)
+     (analytic, `_proj_jac`, once per entry) the geometric Fisher is
+         F_theta = J[:, theta]^T M J[:, theta]
+     which is exactly sum_p [A2 (G.J_theta)^2 + lambda_D (A_D G.J_theta + w dtz/dtheta)^2],
+     the per-pair form `rasterize` uses.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numba import njit
+
+from shared.perception.camera import Camera
+from shared.perception.render import (ALPHA_MAX, ALPHA_MIN, DILATION, FOV_CLAMP, SIGMA_K, T_MIN, RasterResult, SplatTensors, as_splats,
+                     quat_to_rotmat)
+from shared.maps.splatmap import SH_C0, SplatMap
+
+
+@dataclass(eq=False)
+class FastSplats:
+    """Per-splat constants of a map in float64 numpy arrays (built once per map)."""
+
+    means: np.ndarray  # [N, 3]
+    rs: np.ndarray  # [N, 3, 3] R S (rotation times scales, column j scaled by s_j)
+    opacity: np.ndarray  # [N] sigmoid(logit)
+    rgb: np.ndarray  # [N, 3] clip(0.5 + C0 f_dc, 0, 1)
+    color_live: np.ndarray  # [N, 3] 1.0 where the colour is not clipped (its derivative is C0 w), else 0
+    smax: np.ndarray  # [N] largest scale
+
+    @property
+    def n(self) -> int:
+        return len(self.means)
+
+    @staticmethod
+    def from_splats(splats: SplatMap | SplatTensors) -> "FastSplats":
+        S = as_splats(splats)
+        d = lambda t: t.detach().to(torch.float64).cpu()  # noqa: E731
+        ls = d(S.log_scales)
+        rs = quat_to_rotmat(d(S.quats)) * torch.exp(ls)[:, None, :]
+        raw = 0.5 + SH_C0 * d(S.sh_dc)
+        c = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float64)  # noqa: E731
+        return FastSplats(means=c(d(S.means)), rs=c(rs), opacity=c(torch.sigmoid(d(S.opacity_logits))),
+                          rgb=c(raw.clamp(0.0, 1.0)), color_live=c(((raw > 0) & (raw < 1)).to(torch.float64)),
+                          smax=c(torch.exp(ls.max(1).values)))
+
+
+# ---------------------------------------------------------------------------------------
+# kernels
+# ---------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _cull_project(means, rs, opac, smax, sel, pos, R, intr, near, far, rect, ef, ei):
+    """Entries (splat, box) of the candidates `sel` whose 3-sigma EWA box meets rect.
+
+    ef [C, 6] out: u, v, Qa, Qb, Qc, tz;  ei [C, 5] out: splat, x0, x1, y0, y1.  Returns the count.
+    """
+    fx, fy, cx, cy, limx, limy = intr[0], intr[1], intr[2], intr[3], intr[4], intr[5]
+    n = 0
+    for s in range(sel.shape[0]):
+        i = sel[s]
+        o = opac[i]
+        if o < ALPHA_MIN:
+            continue
+        d0, d1, d2 = means[i, 0] - pos[0], means[i, 1] - pos[1], means[i, 2] - pos[2]
+        tz = d0 * R[0, 2] + d1 * R[1, 2] + d2 * R[2, 2]
+        if not (tz > near and tz < far):
+            continue
+        tx = d0 * R[0, 0] + d1 * R[1, 0] + d2 * R[2, 0]
+        ty = d0 * R[0, 1] + d1 * R[1, 1] + d2 * R[2, 1]
+        iz = 1.0 / tz
+        rx, ry = tx * iz, ty * iz
+        rcx = min(max(rx, -limx), limx)
+        rcy = min(max(ry, -limy), limy)
+        sm2 = smax[i] * smax[i]
+        uu = fx * rx + cx
+        bb = SIGMA_K * math.sqrt((fx * iz) ** 2 * (1 + rcx * rcx) * sm2 + DILATION) + 1e-6
+        if math.ceil(uu - bb - 0.5) > rect[1] or math.floor(uu + bb - 0.5) < rect[0]:
+            continue
+        vv = fy * ry + cy
+        bb = SIGMA_K * math.sqrt((fy * iz) ** 2 * (1 + rcy * rcy) * sm2 + DILATION) + 1e-6
+        if math.ceil(vv - bb - 0.5) > rect[3] or math.floor(vv + bb - 0.5) < rect[2]:
+            continue
+        a00 = a01 = a02 = a10 = a11 = a12 = 0.0
+        for k in range(3):
+            t0 = fx * iz * (R[k, 0] - rcx * R[k, 2])
+            t1 = fy * iz * (R[k, 1] - rcy * R[k, 2])
+            a00 += t0 * rs[i, k, 0]
+            a01 += t0 * rs[i, k, 1]
+            a02 += t0 * rs[i, k, 2]
+            a10 += t1 * rs[i, k, 0]
+            a11 += t1 * rs[i, k, 1]
+            a12 += t1 * rs[i, k, 2]
+        c00 = a00 * a00 + a01 * a01 + a02 * a02 + DILATION
+        c01 = a00 * a10 + a01 * a11 + a02 * a12
+        c11 = a10 * a10 + a11 * a11 + a12 * a12 + DILATION
+        det = c00 * c11 - c01 * c01
+        kk = min(SIGMA_K, math.sqrt(2.0 * max(math.log(255.0 * o), 0.0)))
+        ex = kk * math.sqrt(c00) + 1e-6
+        ey = kk * math.sqrt(c11) + 1e-6
+        x0 = max(int(math.ceil(uu - ex - 0.5)), rect[0])
+        x1 = min(int(math.floor(uu + ex - 0.5)), rect[1])
+        y0 = max(int(math.ceil(vv - ey - 0.5)), rect[2])
+        y1 = min(int(math.floor(vv + ey - 0.5)), rect[3])
+        if x1 < x0 or y1 < y0:
+            continue
+        ef[n, 0], ef[n, 1], ef[n, 2], ef[n, 3], ef[n, 4], ef[n, 5] = uu, vv, c11 / det, -c01 / det, c00 / det, tz
+        ei[n, 0], ei[n, 1], ei[n, 2], ei[n, 3], ei[n, 4] = i, x0, x1, y0, y1
+        n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _masked_rect(ef, ei, n, lut, W, H, rect):
+    """Bounding pixel rect of the entries of asked splats (lut >= 0); False if there are none."""
+    x0, x1, y0, y1 = W, -1, H, -1
+    for e in range(n):
+        if lut[ei[e, 0]] >= 0:
+            x0, x1 = min(x0, ei[e, 1]), max(x1, ei[e, 2])
+            y0, y1 = min(y0, ei[e, 3]), max(y1, ei[e, 4])
+    rect[0], rect[1], rect[2], rect[3] = x0, x1, y0, y1
+    return x1 >= x0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pair_alpha(qa, qb, qc, dx, dy, o):
+    """Raw alpha of a splat at pixel offset (dx, dy), or 0 where the pair does not
+    contribute (beyond SIGMA_K or below ALPHA_MIN; ALPHA_MIN > 0)."""
+    m2 = qa * dx * dx + 2 * qb * dx * dy + qc * dy * dy
+    if m2 > SIGMA_K * SIGMA_K:
+        return 0.0
+    a = o * math.exp(-0.5 * m2)
+    return a if a >= ALPHA_MIN else 0.0
+
+
+@njit(cache=True, nogil=True)
+def _touched(ef, ei, n, lut, opac, W, touched):
+    """Mark the pixels where an asked splat has a contributing pair (m2 <= 9, alpha >= 1/255)."""
+    for e in range(n):
+        i = ei[e, 0]
+        if lut[i] < 0:
+            continue
+        u, v, qa, qb, qc = ef[e, 0], ef[e, 1], ef[e, 2], ef[e, 3], ef[e, 4]
+        o = opac[i]
+        for py in range(ei[e, 3], ei[e, 4] + 1):
+            dy = py + 0.5 - v
+            for px in range(ei[e, 1], ei[e, 2] + 1):
+                dx = px + 0.5 - u
+                if _pair_alpha(qa, qb, qc, dx, dy, o) > 0.0:
+                    touched[py * W + px] = True
+
+
+@njit(cache=True, nogil=True)
+def _composite(ef, ei, order, opac, rgb, W, restrict, touched, img, Tr, stopped):
+    """Front-to-back compositing: img [P, 5] += (w c, w, w tz); Tr (transmittance, starts at 1), stopped [P]."""
+    for oi in range(order.shape[0]):
+        e = order[oi]
+        i = ei[e, 0]
+        u, v, qa, qb, qc, tz = ef[e, 0], ef[e, 1], ef[e, 2], ef[e, 3], ef[e, 4], ef[e, 5]
+        o = opac[i]
+        r, g, b = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+        for py in range(ei[e, 3], ei[e, 4] + 1):
+            dy = py + 0.5 - v
+            for px in range(ei[e, 1], ei[e, 2] + 1):
+                p = py * W + px
+                if stopped[p] or (restrict and not touched[p]):
+                    continue
+                dx = px + 0.5 - u
+                a = _pair_alpha(qa, qb, qc, dx, dy, o)
+                if a == 0.0:
+                    continue
+                a = min(a, ALPHA_MAX)
+                T = Tr[p]
+                T1 = T * (1.0 - a)
+                if T1 < T_MIN:
+                    stopped[p] = True
+                    continue
+                w = a * T
+                img[p, 0] += w * r
+                img[p, 1] += w * g
+                img[p, 2] += w * b
+                img[p, 3] += w
+                img[p, 4] += w * tz
+                Tr[p] = T1
+
+
+@njit(cache=True, nogil=True)
+def _fisher_pass(ef, ei, order, opac, rgb, lut, W, restrict, touched, comp, dsum, lam_d, mk, Mx, opa, w2):
+    """Second front-to-back pass: accumulate M [K, 6, 6], opa [K], w2 [K] for asked entries (mk[e] >= 0).
+
+    comp [P, 3] the final colour (background included), dsum [P] the final depth sum.
+    """
+    P = comp.shape[0]
+    Tr = np.ones(P)
+    stopped = np.zeros(P, dtype=np.bool_)
+    incl = np.zeros((P, 4))
+    e1 = np.zeros(6)
+    e2 = np.zeros(6)
+    for oi in range(order.shape[0]):
+        e = order[oi]
+        i = ei[e, 0]
+        k = mk[e]
+        u, v, qa, qb, qc, tz = ef[e, 0], ef[e, 1], ef[e, 2], ef[e, 3], ef[e, 4], ef[e, 5]
+        o = opac[i]
+        r, g, b = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+        for py in range(ei[e, 3], ei[e, 4] + 1):
+            dy = py + 0.5 - v
+            for px in range(ei[e, 1], ei[e, 2] + 1):
+                p = py * W + px
+                if stopped[p] or (restrict and not touched[p]):
+                    continue
+                dx = px + 0.5 - u
+                a_raw = _pair_alpha(qa, qb, qc, dx, dy, o)
+                if a_raw == 0.0:
+                    continue
+                a = min(a_raw, ALPHA_MAX)
+                T = Tr[p]
+                T1 = T * (1.0 - a)
+                if T1 < T_MIN:
+                    stopped[p] = True
+                    continue
+                w = a * T
+                incl[p, 0] += w * r
+                incl[p, 1] += w * g
+                incl[p, 2] += w * b
+                incl[p, 3] += w * tz
+                Tr[p] = T1
+                if k < 0:
+                    continue
+                inv = 1.0 / (1.0 - a)
+                A0 = r * T - (comp[p, 0] - incl[p, 0]) * inv
+                A1 = g * T - (comp[p, 1] - incl[p, 1]) * inv
+                A2c = b * T - (comp[p, 2] - incl[p, 2]) * inv
+                Ad = tz * T - (dsum[p] - incl[p, 3]) * inv
+                la = 0.0 if a_raw > ALPHA_MAX else a
+                e1[0] = la * (qa * dx + qb * dy)
+                e1[1] = la * (qb * dx + qc * dy)
+                e1[2] = -0.5 * la * dx * dx
+                e1[3] = -la * dx * dy
+                e1[4] = -0.5 * la * dy * dy
+                AA = A0 * A0 + A1 * A1 + A2c * A2c
+                for j in range(5):
+                    e2[j] = Ad * e1[j]
+                e2[5] = w
+                for j in range(6):
+                    for jj in range(j, 6):
+                        Mx[k, j, jj] += AA * e1[j] * e1[jj] + lam_d * e2[j] * e2[jj]
+                go = la * (1.0 - o)
+                opa[k] += (AA + lam_d * Ad * Ad) * go * go
+                w2[k] += w * w
+
+
+@njit(cache=True, nogil=True)
+def _proj_jac(mu, rs, pos, R, intr, J):
+    """J [6, 6] = d(u, v, Qa, Qb, Qc, tz) / d(mu [3], log s [3]) of one splat in one view (analytic)."""
+    fx, fy, limx, limy = intr[0], intr[1], intr[4], intr[5]
+    d = mu - pos
+    tx = d[0] * R[0, 0] + d[1] * R[1, 0] + d[2] * R[2, 0]
+    ty = d[0] * R[0, 1] + d[1] * R[1, 1] + d[2] * R[2, 1]
+    tz = d[0] * R[0, 2] + d[1] * R[1, 2] + d[2] * R[2, 2]
+    iz = 1.0 / tz
+    rx, ry = tx * iz, ty * iz
+    free_x = -limx < rx < limx
+    free_y = -limy < ry < limy
+    rcx = min(max(rx, -limx), limx)
+    rcy = min(max(ry, -limy), limy)
+    T0 = np.empty(3)
+    T1 = np.empty(3)
+    for k in range(3):
+        T0[k] = fx * iz * (R[k, 0] - rcx * R[k, 2])
+        T1[k] = fy * iz * (R[k, 1] - rcy * R[k, 2])
+    a0 = T0 @ rs
+    a1 = T1 @ rs
+    c00 = a0 @ a0 + DILATION
+    c01 = a0 @ a1
+    c11 = a1 @ a1 + DILATION
+    det = c00 * c11 - c01 * c01
+    dT0 = np.empty(3)
+    dT1 = np.empty(3)
+    for col in range(6):
+        if col < 3:
+            dtx, dty, dtz = R[col, 0], R[col, 1], R[col, 2]
+            diz = -iz * iz * dtz
+            drx_raw = dtx * iz + tx * diz
+            dry_raw = dty * iz + ty * diz
+            drx = drx_raw if free_x else 0.0
+            dry = dry_raw if free_y else 0.0
+            for k in range(3):
+                dT0[k] = fx * (diz * (R[k, 0] - rcx * R[k, 2]) - iz * drx * R[k, 2])
+                dT1[k] = fy * (diz * (R[k, 1] - rcy * R[k, 2]) - iz * dry * R[k, 2])
+            da0 = dT0 @ rs
+            da1 = dT1 @ rs
+            dc00 = 2.0 * (a0 @ da0)
+            dc01 = da0 @ a1 + a0 @ da1
+            dc11 = 2.0 * (a1 @ da1)
+            J[0, col] = fx * drx_raw
+            J[1, col] = fy * dry_raw
+            J[5, col] = dtz
+        else:
+            j = col - 3
+            dc00 = 2.0 * a0[j] * a0[j]
+            dc01 = 2.0 * a0[j] * a1[j]
+            dc11 = 2.0 * a1[j] * a1[j]
+            J[0, col] = J[1, col] = J[5, col] = 0.0
+        ddet = dc00 * c11 + c00 * dc11 - 2.0 * c01 * dc01
+        idet2 = 1.0 / (det * det)
+        J[2, col] = (dc11 * det - c11 * ddet) * idet2
+        J[3, col] = -(dc01 * det - c01 * ddet) * idet2
+        J[4, col] = (dc00 * det - c00 * ddet) * idet2
+
+
+@njit(cache=True, nogil=True)
+def _assemble(ei, ents, lut, means, rs, color_live, pos, R, intr, Mx, opa, w2, out):
+    """out [F, 10] += the Fisher of the asked entries `ents` (their rows of Mx, opa, w2)."""
+    J = np.zeros((6, 6))
+    c02 = SH_C0 * SH_C0
+    for k in range(ents.shape[0]):
+        i = ei[ents[k], 0]
+        row = lut[i]
+        _proj_jac(means[i], rs[i], pos, R, intr, J)
+        for a in range(6):  # symmetrise the upper triangle
+            for b in range(a):
+                Mx[k, a, b] = Mx[k, b, a]
+        for th in range(6):
+            s = 0.0
+            for a in range(6):
+                ja = J[a, th]
+                if ja == 0.0:
+                    continue
+                for b in range(6):
+                    s += ja * Mx[k, a, b] * J[b, th]
+            out[row, th] += s
+        out[row, 6] += opa[k]
+        for c in range(3):
+            out[row, 7 + c] += c02 * w2[k] * color_live[i, c]
+
+
+# ---------------------------------------------------------------------------------------
+# the public face
+# ---------------------------------------------------------------------------------------
+def _intrinsics(cam: Camera) -> np.ndarray:
+    tx, ty = cam.tan_half_fov
+    return np.array([cam.fx, cam.fy, cam.cx, cam.cy, FOV_CLAMP * tx, FOV_CLAMP * ty])
+
+
+def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSplats, *, bg=(0.0, 0.0, 0.0),
+                   fisher_ids=None, depth_weight: float = 0.0, restrict: bool = False, candidates=None,
+                   timings: dict | None = None) -> RasterResult:
+    """`shared.perception.render.rasterize` (without `keep_pairs`) on the fused numba kernels.
+
+    fisher_ids: [F] splat indices (None: images only). Returns a RasterResult with pairs=None;
+    images are valid only on the asked splats' pixels when `restricted`.
+    """
+    fs = splats if isinstance(splats, FastSplats) else FastSplats.from_splats(splats)
+    if not cams:
+        raise ValueError("cams: expected at least one camera")
+    H, W = cams[0].height, cams[0].width
+    if any(c.height != H or c.width != W for c in cams):
+        raise ValueError("cams: all cameras of one batch must have the same image size")
+    if not depth_weight >= 0:
+        raise ValueError(f"depth_weight: expected a non-negative number, got {depth_weight}")
+    V, P, N = len(cams), H * W, fs.n
+    tm = {} if timings is None else timings
+    bg_a = np.asarray(bg, dtype=np.float64).reshape(3)
+    sel = np.arange(N, dtype=np.int64) if candidates is None else np.unique(np.asarray(candidates, dtype=np.int64))
+    lut = np.full(N, -1, dtype=np.int64)
+    fid = None
+    if fisher_ids is not None:
+        fid = np.asarray(fisher_ids.cpu() if torch.is_tensor(fisher_ids) else fisher_ids, dtype=np.int64).reshape(-1)
+        if len(fid) and (fid.min() < 0 or fid.max() >= N):
+            raise ValueError(f"fisher_ids: expected indices in [0, {N}), got range [{fid.min()}, {fid.max()}]")
+        lut[fid] = np.arange(len(fid))
+    restricted = bool(restrict and fid is not None)
+    fisher = np.zeros((V, 0 if fid is None else len(fid), 10))
+    imgs = np.zeros((V, P, 5))
+    Tfin = np.ones((V, P))
+    n_visible = []
+    ef = np.empty((len(sel), 6))
+    ei = np.empty((len(sel), 5), dtype=np.int64)
+    full = np.array([0, W - 1, 0, H - 1], dtype=np.int64)
+    for vi, cam in enumerate(cams):
+        t0 = time.perf_counter()
+        pos, R, intr = cam.position, cam.rotation, _intrinsics(cam)
+        rect = full
+        if restricted:
+            fsel = np.unique(fid)
+            n_f = _cull_project(fs.means, fs.rs, fs.opacity, fs.smax, fsel, pos, R, intr, cam.near, cam.far, full,
+                                ef, ei)
+            rect = np.empty(4, dtype=np.int64)
+            if not _masked_rect(ef, ei, n_f, lut, W, H, rect):
+                n_visible.append(0)
+                tm["culling"] = tm.get("culling", 0.0) + time.perf_counter() - t0
+                continue
+        n = _cull_project(fs.means, fs.rs, fs.opacity, fs.smax, sel, pos, R, intr, cam.near, cam.far, rect, ef, ei)
+        n_visible.append(int(n))
+        order = np.argsort(ef[:n, 5], kind="stable")
+        t1 = time.perf_counter()
+        tm["culling"] = tm.get("culling", 0.0) + t1 - t0
+        touched = np.zeros(P, dtype=np.bool_)
+        if restricted:
+            _touched(ef, ei, n, lut, fs.opacity, W, touched)
+        t2 = time.perf_counter()
+        tm["pairs"] = tm.get("pairs", 0.0) + t2 - t1
+        stopped = np.zeros(P, dtype=np.bool_)
+        _composite(ef, ei, order, fs.opacity, fs.rgb, W, restricted, touched, imgs[vi], Tfin[vi], stopped)
+        t3 = time.perf_counter()
+        tm["compositing"] = tm.get("compositing", 0.0) + t3 - t2
+        if fid is not None and len(fid):
+            mk = np.full(n, -1, dtype=np.int64)
+            ents = np.nonzero(lut[ei[:n, 0]] >= 0)[0]
+            mk[ents] = np.arange(len(ents))
+            if len(ents):
+                comp = imgs[vi, :, :3] + Tfin[vi][:, None] * bg_a
+                Mx = np.zeros((len(ents), 6, 6))
+                opa = np.zeros(len(ents))
+                w2 = np.zeros(len(ents))
+                _fisher_pass(ef, ei, order, fs.opacity, fs.rgb, lut, W, restricted, touched,
+                             np.ascontiguousarray(comp), np.ascontiguousarray(imgs[vi, :, 4]), float(depth_weight),
+                             mk, Mx, opa, w2)
+                _assemble(ei, ents, lut, fs.means, fs.rs, fs.color_live, pos, R, intr, Mx, opa, w2, fisher[vi])
+            tm["fisher"] = tm.get("fisher", 0.0) + time.perf_counter() - t3
+    rgb = imgs[..., :3] + Tfin[..., None] * bg_a
+    acc, dsum = imgs[..., 3], imgs[..., 4]
+    depth = np.where(acc > 0, dsum / np.where(acc > 0, acc, 1.0), 0.0)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
+    return RasterResult(rgb=t(rgb.reshape(V, H, W, 3)), depth=t(depth.reshape(V, H, W)),
+                        depth_sum=t(dsum.reshape(V, H, W)), alpha=t(acc.reshape(V, H, W)), pairs=None,
+                        fisher=None if fid is None else t(fisher), n_visible=n_visible, restricted=restricted,
+                        timings=tm)

@@ -1,0 +1,143 @@
+"""Barrier rows  A u (+ delta) >= b  for the conflict-aware QP (paper eq. 2, 16, 19-21).
+
+Safety, relative degree 1 (unicycle):
+    h' = grad h^T (b + B u) >= -gamma_s alpha_s(h)
+Safety, relative degree 2 (double integrator), params.safety_form:
+    "hocbf" (default; the paper's HOCBF, exact derivative), psi_1 = grad h^T p' + alpha_s(h):
+        grad h^T A u >= -p'^T hess h p' - grad h^T a - alpha_s'(h) grad h^T p' - gamma_s alpha_s(psi_1)
+    "hocbf_printed": the same without alpha_s'(h) grad h^T p' (the paper's eq. 19 drops it)
+    "braking": h_b = h - |p'|^2 / (2 a_max) has relative degree 1 and braking always meets
+        its row (braking_row); it limits speed, not only approach speed
+Perception (any model with a heading eta, eta' = c + C u):
+    h_pi  = <eta, d_pi> - cos(phi_max),  alpha_pi  = (1 + exp(-tau |grad I|)) h_pi
+    h_eta = <eta, d_eta>,                alpha_eta = k_eta h_eta
+    d_pi^T C u + delta_pi >= -d_pi^T c - gamma_pi alpha_pi(h_pi)   (and likewise for eta)
+
+alpha_s(h) = sqrt(2 a_max h) is the braking-distance class-K function; its slope is
+infinite at h = 0 and it is undefined for h < 0. We use the shifted form
+    alpha_s(h) = sqrt(2 a (h + h0)) - sqrt(2 a h0)   for h >= 0,
+    alpha_s(h) = NEG_SLOPE h  (1/s)                   for h < 0,
+which is strictly increasing and Lipschitz, alpha_s(0) = 0, with slope bounded by
+sqrt(a / (2 h0)), and tends to sqrt(2 a h) as h0 -> 0. h0 (default 5 cm) keeps
+alpha_s'(0) dt well below 1 at the control rates used (a steeper alpha overshoots between
+samples). On h < 0 a steep slope (say alpha'(0) with h0 = 1 mm, ~30/s) asks for
+accelerations the box cannot give, and a shallow one (1/s) lets the robot drift deep
+before it recovers; 5/s was the best of those tried on the Case I scenes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.safety.barrier import BarrierValue
+from shared.params import Params
+
+
+NEG_SLOPE = 5.0  # [1/s] alpha_s on h < 0: a recovery rate the input box can meet
+
+
+def alpha_s(h: float, a_max: float, h0: float) -> float:
+    if h >= 0.0:
+        return math.sqrt(2.0 * a_max * (h + h0)) - math.sqrt(2.0 * a_max * h0)
+    return NEG_SLOPE * h
+
+
+def alpha_s_prime(h: float, a_max: float, h0: float) -> float:
+    if h >= 0.0:
+        return math.sqrt(2.0 * a_max) / (2.0 * math.sqrt(h + h0))
+    return NEG_SLOPE
+
+
+@dataclass(frozen=True)
+class Row:
+    """A u + (slack) >= b, with the barrier value h the row protects."""
+    A: np.ndarray  # [m]
+    b: float
+    h: float
+
+
+def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[Row, float]:
+    """The hard safety row and psi_1 (= h - h_margin for relative degree 1).
+
+    The row protects h = h_s - h_margin: the continuous-time condition holds between
+    samples only up to O(dt^2), and the margin keeps that error on the safe side of h_s = 0.
+    """
+    a, h0, gam = params.a_max, params.alpha_h0, params.gamma_s
+    g = bv.grad
+    h = bv.h - params.h_margin
+    if model.position_relative_degree == 1:
+        b_f, B = model.position_rate(x)
+        return Row(g @ B, float(-g @ b_f - gam * alpha_s(h, a, h0)), bv.h), h
+    pdot = model.position_velocity(x)
+    a_f, A = model.position_accel(x)
+    if params.safety_form == "braking":
+        row = braking_row(bv, pdot, a_f, A, params)
+        if row is not None:
+            return row
+    lf_h = float(g @ pdot)
+    psi1 = lf_h + alpha_s(h, a, h0)
+    b = -float(pdot @ bv.hess @ pdot) - float(g @ a_f) - gam * alpha_s(psi1, a, h0)
+    if params.safety_form != "hocbf_printed":
+        b -= alpha_s_prime(h, a, h0) * lf_h
+    return Row(g @ A, b, bv.h), psi1
+
+
+REST_SPEED = 1e-3  # [m/s] below this the braking row has no authority (A -> 0): use the HOCBF
+
+
+def braking_row(bv: BarrierValue, v: np.ndarray, a_f: np.ndarray, A: np.ndarray,
+                params: Params) -> tuple[Row, float] | None:
+    """Braking-distance barrier h_b = h - |v|^2 / (2 a_max), relative degree 1 in u.
+
+    h_b >= 0 says the robot can stop, braking at a_max, within its clearance h in ANY
+    direction, so tangential speed is limited too. The HOCBF limits only the approach speed
+    grad h^T v, and sliding along a surface into a concave corner of the soft-min then asks
+    for more than the input box gives (docs/case1.md). With v' = a + A u the row is
+        grad h^T v - v^T (a + A u) / a_max >= -gamma_s alpha_s(h_b).
+    Braking, u = -a_max v/|v| (A = I), gives h_b' = grad h^T v + |v| >= 0 whenever
+    |grad h| <= 1, so for h_b >= 0 the row is feasible within the box when
+    a_max <= u_max_accel. Returns None near rest with h < 0, where the row has no
+    authority (A -> 0): the HOCBF row pushes the robot out instead.
+    """
+    a, h0, gam = params.a_max, params.alpha_h0, params.gamma_s
+    h = bv.h - params.h_margin
+    speed2 = float(v @ v)
+    if speed2 < REST_SPEED ** 2 and h < 0.0:
+        return None
+    h_b = h - speed2 / (2.0 * a)
+    b = -float(bv.grad @ v) + float(v @ a_f) / a - gam * alpha_s(h_b, a, h0)
+    return Row(-(v @ A) / a, b, bv.h), h_b
+
+
+def sampled_data_margin(dt: float, u_max: float, a_max: float, m: int = 3) -> float:
+    """Margin [m] that keeps the braking barrier's sampled-data drift on the safe side.
+
+    Held over one period dt, the input moves |v|^2/(2 a) by up to dt^2 |u|^2/(2 a) more
+    than the continuous-time row accounts for (|u|^2 <= m u_max^2 in the box); on h_b < 0
+    the row restores at NEG_SLOPE, so the drift settles within that error / (dt NEG_SLOPE).
+    """
+    return dt * m * u_max ** 2 / (2.0 * a_max * NEG_SLOPE)
+
+
+@dataclass(frozen=True)
+class Directions:
+    """Perception directions from the EIG service (world frame, unit vectors)."""
+    d_pi: np.ndarray  # [3] spatial information-ascent direction
+    d_eta: np.ndarray  # [3] heading of steepest EIG ascent
+    grad_norm: float  # |grad_pi I|
+
+
+def perception_rows(model, x: np.ndarray, dirs: Directions, params: Params) -> tuple[Row, Row]:
+    eta = model.heading(x)
+    if eta is None:
+        raise ValueError(f"model {model.name!r} has no heading: perception rows need one")
+    c, C = model.heading_rate(x)
+    h_pi = float(eta @ dirs.d_pi) - math.cos(params.phi_max)
+    alpha_pi = (1.0 + math.exp(-params.tau * dirs.grad_norm)) * h_pi
+    row_pi = Row(dirs.d_pi @ C, float(-dirs.d_pi @ c - params.gamma_pi * alpha_pi), h_pi)
+    h_eta = float(eta @ dirs.d_eta)
+    row_eta = Row(dirs.d_eta @ C, float(-dirs.d_eta @ c - params.gamma_eta * params.k_eta * h_eta), h_eta)
+    return row_pi, row_eta

@@ -1,0 +1,79 @@
+"""The safety filter: barrier -> rows -> conflict-aware QP, one call per control tick.
+
+`SafetyFilter.step(x, u_ref, directions)` is the whole filter step the benchmarks time:
+evaluate h_s at the robot position, build the hard safety row for the model's relative
+degree, add the perception rows when directions are given and the model has a heading,
+and solve the QP. Baselines (shared.safety.safersplat) expose the same `step`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.safety.barrier import BarrierValue
+from shared.safety.cbf import Directions, perception_rows, safety_row
+from shared.params import Params
+from shared.safety.qp import ConflictAwareQP
+
+
+@dataclass
+class FilterResult:
+    u: np.ndarray  # [m] filtered input
+    status: str  # "ok" | "safety_infeasible" | "solver_failed"
+    h: float  # the method's barrier value at x (h_s for AV@R)
+    step_ms: float  # barrier + rows + QP
+    info: dict = field(default_factory=dict)
+
+
+def filter_input(model, qp: ConflictAwareQP, x: np.ndarray, u_ref: np.ndarray, row_s, params: Params,
+                 directions: Directions | None = None):
+    """Perception rows (when asked for and possible) + the QP, given the safety row."""
+    row_pi = row_eta = None
+    if directions is not None and params.perception != "off" and model.heading(x) is not None:
+        row_pi, row_eta = perception_rows(model, x, directions, params)
+    lo, hi = model.u_bounds(params)
+    # fail-safe when the safety row is unattainable: brake while moving; at rest, braking
+    # does nothing, so push along grad h instead (the box input maximising A_s u)
+    brake = model.brake(x, params)
+    if not np.any(np.abs(brake) > 1e-9):
+        brake = None
+    res = qp.solve(u_ref, row_s, lo, hi, row_pi, row_eta, w_pi=params.w_pi, w_eta=params.w_eta,
+                   q=params.q, hard_perception=params.perception == "hard", brake=brake)
+    return res, row_pi, row_eta
+
+
+class SafetyFilter:
+    def __init__(self, model, barrier, params: Params) -> None:
+        self.model = model
+        self.barrier = barrier
+        self.params = params
+        self.qp = ConflictAwareQP(model.m)
+
+    def reset(self) -> None:
+        """Forget the QP's warm start, so that a new run does not depend on the last one.
+
+        Warm-started solves agree only to the solver tolerance, and a closed loop that
+        chatters against a surface amplifies such differences into other trajectories.
+        """
+        self.qp = ConflictAwareQP(self.model.m)
+
+    def step(self, x: np.ndarray, u_ref: np.ndarray, directions: Directions | None = None,
+             barrier_value: BarrierValue | None = None) -> FilterResult:
+        t0 = time.perf_counter()
+        prm = self.params
+        bv = barrier_value if barrier_value is not None else self.barrier.evaluate(self.model.position(x))
+        t_bar = time.perf_counter()
+        row_s, psi1 = safety_row(self.model, x, bv, prm)
+        res, row_pi, row_eta = filter_input(self.model, self.qp, x, u_ref, row_s, prm, directions)
+        t1 = time.perf_counter()
+        info = {
+            "h_s": bv.h, "psi1": psi1, "grad_h": bv.grad, "rho_min": bv.rho_min,
+            "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,
+            "h_pi": row_pi.h if row_pi else None, "h_eta": row_eta.h if row_eta else None,
+            "qp": res, "barrier_ms": (t_bar - t0) * 1e3, "qp_ms": (t1 - t_bar) * 1e3,
+            "row_s": row_s, "row_pi": row_pi, "row_eta": row_eta,
+        }
+        return FilterResult(res.u, res.status, bv.h, (t1 - t0) * 1e3, info)

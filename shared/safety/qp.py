@@ -1,0 +1,166 @@
+"""The conflict-aware CBF-QP (paper eq. 2), solved with proxsuite (dense).
+
+    minimize_{u, d_pi, d_eta}  1/2 |u - u_ref|^2 + w_pi d_pi^q + w_eta d_eta^q
+    subject to   A_s u            >= b_s        (safety: hard)
+                 A_pi u  + d_pi   >= b_pi       (spatial perception: relaxed)
+                 A_eta u + d_eta  >= b_eta      (angular perception: relaxed)
+                 u_min <= u <= u_max,   d_pi, d_eta >= 0
+
+q = 1 is a linear slack cost, q = 2 a quadratic one. A perception row that is absent is
+disabled (lower bound -inf) so the problem keeps its shape; "hard" perception fixes its
+slack to 0. The QP object is built once per input dimension and warm-started per tick.
+
+Multipliers follow the paper's Lagrangian (all >= 0):
+    u* = u_ref + lambda_s A_s^T + lambda_pi A_pi^T + lambda_eta A_eta^T - mu+ + mu-,
+    q w_pi d_pi^(q-1) = lambda_pi + nu_pi  (and for eta).
+proxsuite's duals z satisfy H x + g + C^T z + z_box = 0, with z < 0 on an active lower
+bound, so lambda = -z_in, mu+ = max(z_box, 0), mu- = max(-z_box, 0), nu = -z_box(slack).
+
+proxsuite does not report infeasibility of inequality/box problems (REFERENCES.md), so
+the hard safety row's feasibility within the box is decided here, in closed form: the
+largest A_s u over the box is sum_j max(A_j lo_j, A_j hi_j). When it falls short of b_s,
+or the solver does not converge, the answer is the model's brake input (a double
+integrator decelerates at a_max against its velocity, which shrinks the curvature and
+alpha' terms that made the row unattainable; a unicycle stops), or without one the box
+input that maximises A_s u; never u_ref, and the status says so.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import proxsuite
+
+from shared.safety.cbf import Row
+
+_INF = np.inf
+FEAS_TOL = 1e-7  # safety row residual tolerated on a solved QP
+
+
+@dataclass(frozen=True)
+class QPResult:
+    u: np.ndarray  # [m] the filtered input
+    delta_pi: float
+    delta_eta: float
+    lambda_s: float
+    lambda_pi: float
+    lambda_eta: float
+    mu_plus: np.ndarray  # [m] multipliers of u <= u_max
+    mu_minus: np.ndarray  # [m] multipliers of u >= u_min
+    nu_pi: float
+    nu_eta: float
+    status: str  # "ok" | "safety_infeasible" | "solver_failed"
+    iterations: int
+    solve_ms: float
+    safety_residual: float  # A_s u - b_s (>= 0 when the safety row holds)
+    extra: dict = field(default_factory=dict)
+
+
+def best_safety_input(A_s: np.ndarray, lo: np.ndarray, hi: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """argmax_{lo <= u <= hi} A_s u (a box vertex); components with no effect take `fallback`."""
+    scale = float(np.abs(A_s).max()) if A_s.size else 0.0
+    u = np.where(A_s > 0, hi, lo)
+    tiny = np.abs(A_s) <= 1e-12 * max(scale, 1e-300)
+    return np.where(tiny, np.clip(fallback, lo, hi), u)
+
+
+class ConflictAwareQP:
+    """Build once per input dimension m; call `solve` every tick."""
+
+    def __init__(self, m: int, max_iter: int = 200, eps_abs: float = 1e-9) -> None:
+        self.m = m
+        self.n = m + 2
+        self._qp = proxsuite.proxqp.dense.QP(self.n, 0, 3, True)
+        s = self._qp.settings
+        s.eps_abs = eps_abs
+        s.eps_rel = 0.0
+        s.max_iter = max_iter
+        s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        s.verbose = False
+        # primal/dual residuals alone let the complementarity gap sit at ~1e-5 with a
+        # linear (q = 1) slack cost; check the duality gap too so multipliers are exact
+        s.check_duality_gap = True
+        s.eps_duality_gap_abs = eps_abs
+        s.eps_duality_gap_rel = 0.0
+        self._initialised = False
+        self._H = np.zeros((self.n, self.n))
+        self._g = np.zeros(self.n)
+        self._C = np.zeros((3, self.n))
+        self._C[1, m] = 1.0
+        self._C[2, m + 1] = 1.0
+        self._l = np.zeros(3)
+        self._u = np.full(3, _INF)
+        self._lb = np.zeros(self.n)
+        self._ub = np.zeros(self.n)
+
+    def solve(self, u_ref: np.ndarray, safety: Row, u_min: np.ndarray, u_max: np.ndarray,
+              perception_pi: Row | None = None, perception_eta: Row | None = None,
+              w_pi: float = 1.0, w_eta: float = 1.0, q: int = 2, hard_perception: bool = False,
+              brake: np.ndarray | None = None) -> QPResult:
+        """One tick. `brake` is the model's fail-safe input for when the safety row cannot be
+        met (None: the box vertex that maximises A_s u)."""
+        t0 = time.perf_counter()
+        m = self.m
+        u_ref = np.asarray(u_ref, dtype=np.float64)
+        A_s = np.asarray(safety.A, dtype=np.float64)
+        # 1. Is the hard row attainable within the box at all?
+        best = float(np.maximum(A_s * u_min, A_s * u_max).sum())
+        if best < safety.b - FEAS_TOL * max(1.0, abs(safety.b)):
+            u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
+            return self._fallback(u, A_s, safety.b, "safety_infeasible", t0)
+        # 2. The QP
+        H, g, C, l, ub = self._H, self._g, self._C, self._l, self._ub
+        H[:m, :m] = np.eye(m)
+        g[:m] = -u_ref
+        C[0, :m] = A_s
+        l[0] = safety.b
+        for k, (row, w) in enumerate(((perception_pi, w_pi), (perception_eta, w_eta))):
+            j = m + k
+            if row is None:
+                C[1 + k, :m] = 0.0
+                l[1 + k] = -_INF
+                H[j, j], g[j] = 1.0, 0.0  # slack pinned at 0 by its own cost
+            else:
+                C[1 + k, :m] = row.A
+                l[1 + k] = row.b
+                H[j, j], g[j] = (2.0 * w, 0.0) if q == 2 else (0.0, w)
+        self._lb[:m], self._ub[:m] = u_min, u_max
+        self._lb[m:] = 0.0
+        ub[m:] = 0.0 if hard_perception else _INF
+        if not self._initialised:
+            self._qp.init(H, g, None, None, C, l, self._u, self._lb, ub)
+            self._initialised = True
+        else:
+            self._qp.update(H=H, g=g, C=C, l=l, u=self._u, l_box=self._lb, u_box=ub)
+        self._qp.solve()
+        res = self._qp.results
+        x = np.array(res.x)
+        z = np.array(res.z)
+        ok = res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        u = x[:m]
+        residual = float(A_s @ u - safety.b)
+        if not ok or not np.isfinite(x).all() or residual < -FEAS_TOL * max(1.0, abs(safety.b)):
+            # a hard perception row can make the QP infeasible; a soft one cannot
+            u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
+            return self._fallback(u, A_s, safety.b, "solver_failed", t0, iterations=int(res.info.iter))
+        z_in, z_box = z[:3], z[3:]
+        return QPResult(
+            u=u.copy(), delta_pi=float(x[m]), delta_eta=float(x[m + 1]),
+            lambda_s=float(max(-z_in[0], 0.0)),
+            lambda_pi=float(max(-z_in[1], 0.0)) if perception_pi is not None else 0.0,
+            lambda_eta=float(max(-z_in[2], 0.0)) if perception_eta is not None else 0.0,
+            mu_plus=np.maximum(z_box[:m], 0.0), mu_minus=np.maximum(-z_box[:m], 0.0),
+            nu_pi=float(max(-z_box[m], 0.0)), nu_eta=float(max(-z_box[m + 1], 0.0)),
+            status="ok", iterations=int(res.info.iter), solve_ms=(time.perf_counter() - t0) * 1e3,
+            safety_residual=residual,
+        )
+
+    def _fallback(self, u, A_s, b_s, status, t0, iterations: int = 0) -> QPResult:
+        self._initialised = False  # do not warm start from a failed solve
+        zero = np.zeros(self.m)
+        return QPResult(u=u, delta_pi=0.0, delta_eta=0.0, lambda_s=0.0, lambda_pi=0.0, lambda_eta=0.0,
+                        mu_plus=zero, mu_minus=zero.copy(), nu_pi=0.0, nu_eta=0.0, status=status,
+                        iterations=iterations, solve_ms=(time.perf_counter() - t0) * 1e3,
+                        safety_residual=float(A_s @ u - b_s))

@@ -1,0 +1,94 @@
+"""Key expressions: every key of one robot under `<prefix>/<robot_id>/`, with checked chunks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+
+_BAD_CHARS = ("/", "*", "$", "#", "?")
+
+
+def _check_chunk(what: str, value: str) -> None:
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{what}: expected a non-empty string, got {value!r}")
+    bad = [c for c in _BAD_CHARS if c in value]
+    if bad:
+        raise ValueError(f"{what}: {value!r} must not contain {bad[0]!r}")
+    if value.startswith("@"):
+        raise ValueError(f"{what}: {value!r} must not start with '@'")
+    if value != value.strip() or any(c.isspace() for c in value):
+        raise ValueError(f"{what}: {value!r} must not contain whitespace")
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Every key expression of one robot, under `<prefix>/<robot_id>/`."""
+
+    robot_id: str = "r0"
+    prefix: str = "splatpilot"
+    root: str = field(init=False)
+    sim_state: str = field(init=False)
+    sim_collision: str = field(init=False)
+    sim_control: str = field(init=False)
+    sim_observation: str = field(init=False)
+    safety_terms: str = field(init=False)
+    safety_risk: str = field(init=False)
+    ctrl_cmd: str = field(init=False)
+    ctrl_telemetry: str = field(init=False)
+    ctrl_goal: str = field(init=False)
+    ctrl_goal_status: str = field(init=False)
+    params: str = field(init=False)
+    map_version: str = field(init=False)
+    map_query: str = field(init=False)
+    map_update: str = field(init=False)
+    eig_directions: str = field(init=False)
+    recorder_status: str = field(init=False)
+    alive_all: str = field(init=False)
+
+    # attribute -> relative key (the key table of docs/wire.md)
+    RELATIVE = {
+        "sim_state": "sim/state",
+        "sim_collision": "sim/collision",
+        "sim_control": "sim/control",
+        "sim_observation": "sim/observation",
+        "safety_terms": "safety/terms",
+        "safety_risk": "safety/risk",
+        "ctrl_cmd": "ctrl/cmd",
+        "ctrl_telemetry": "ctrl/telemetry",
+        "ctrl_goal": "ctrl/goal",
+        "ctrl_goal_status": "ctrl/goal_status",
+        "params": "params",
+        "map_version": "map/version",
+        "map_query": "map/query",
+        "map_update": "map/update",
+        "eig_directions": "eig/directions",
+        "recorder_status": "recorder/status",
+        "alive_all": "alive/*",
+    }
+
+    def __post_init__(self) -> None:
+        _check_chunk("prefix", self.prefix)
+        _check_chunk("robot_id", self.robot_id)
+        root = f"{self.prefix}/{self.robot_id}"
+        object.__setattr__(self, "root", root)
+        for attr, rel in self.RELATIVE.items():
+            object.__setattr__(self, attr, f"{root}/{rel}")
+
+    def alive(self, service: str) -> str:
+        """Liveliness token key of one service: `<prefix>/<robot>/alive/<service>`."""
+        _check_chunk("service", service)
+        return f"{self.root}/alive/{service}"
+
+    def service_of(self, alive_key: str) -> str | None:
+        """The service name of a liveliness key, or None if it is not one of ours."""
+        head = f"{self.root}/alive/"
+        key = str(alive_key)
+        if not key.startswith(head) or "/" in key[len(head):]:
+            return None
+        return key[len(head):] or None
+
+    def as_dict(self) -> dict[str, str]:
+        return {attr: getattr(self, attr) for attr in self.RELATIVE}
+
+

@@ -1,0 +1,376 @@
+"""A splat map on the wire: chunks, region bodies, content digests, loading, fetching.
+
+A map travels as *chunks* (replies to `map.query` {"op": "chunk", "k", "chunk_size"}),
+each a body of rows [start, start + n) of every stored array:
+
+    {"version": int,            # map version the chunk was cut from (all chunks must agree)
+     "k": int,                  # chunk index, 0 <= k < n_chunks
+     "n_chunks": int,           # ceil(n_total / chunk_size), at least 1
+     "start": int,              # first row of the chunk
+     "n_total": int,            # splats in the whole map
+     "chunk_size": int,
+     "means": f4[n, 3], "quats": f4[n, 4], "log_scales": f4[n, 3],
+     "opacity_logits": f4[n], "sh_dc": f4[n, 3],
+     "sh_rest": f4[n, 3K]       # only if the map has SH rest
+     "pos_var": f4[n]           # only if the map has a belief variance
+     "extra": {name: [n]}}      # only if the map has other PLY properties
+
+Arrays keep their stored dtype (float32), so a fetched map is bitwise equal to the
+served one (`SplatMap.equals`). 50K splats with SH degree 3 is ~12 MB per chunk.
+
+`map_digest(map)` is the content digest the map store reports: sha256 over every stored
+array (name, dtype, shape, bytes), with the belief variance hashed separately so a
+server can cache the (large, immutable) base part: digest = sha256(base | pos_var).
+
+`MapSource` + `load_map` are the one way a process loads "the map" (a named procedural
+scene or a 3DGS PLY, moved into the world frame and optionally opacity-filtered); the map
+store and the simulator both use them, so they serve and collide with the same splats.
+
+`fetch_map(node, keys)` pulls the current map from the map store (summary, then every
+chunk), checks every chunk carries the summary's version and the digest matches, and
+starts over if the map changed mid-fetch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from shared.maps.splatmap import SplatMap, quat_to_rotmat
+
+__all__ = [
+    "DEFAULT_CHUNK_SIZE",
+    "MAX_CHUNK_SIZE",
+    "ARRAY_FIELDS",
+    "MapFetchError",
+    "MapSource",
+    "load_map",
+    "base_digest",
+    "map_digest",
+    "map_arrays",
+    "map_chunk",
+    "map_to_chunks",
+    "map_from_chunks",
+    "map_from_arrays",
+    "fetch_map",
+]
+
+log = logging.getLogger("splatpilot.mapwire")
+
+DEFAULT_CHUNK_SIZE = 50_000
+MAX_CHUNK_SIZE = 200_000  # ~48 MB per reply with SH degree 3
+ARRAY_FIELDS = ("means", "quats", "log_scales", "opacity_logits", "sh_dc")  # always present
+OPTIONAL_FIELDS = ("sh_rest", "pos_var")
+
+
+class MapFetchError(RuntimeError):
+    """The map could not be fetched (no map store, error replies, or it kept changing)."""
+
+
+# ---------------------------------------------------------------------------- loading
+
+
+@dataclass(frozen=True)
+class MapSource:
+    """Where a map comes from and how it is moved into the world frame.
+
+    Exactly one of `scene` (a name of shared.maps.scenes.SCENE_NAMES, built with `scene_seed`)
+    or `ply` (a 3DGS PLY path). x_world = scale * R x + translation, with R from
+    `rotation`: 4 numbers (quaternion w, x, y, z; normalised here) or 9 numbers (a 3x3
+    matrix, row-major). Splats with opacity below `min_opacity` are dropped (default 0:
+    keep all; dropping splats removes obstacles, a safety decision).
+    """
+
+    scene: str | None = None
+    ply: str | None = None
+    scene_seed: int = 0
+    scale: float = 1.0
+    rotation: tuple[float, ...] | None = None
+    translation: tuple[float, float, float] | None = None
+    min_opacity: float = 0.0
+
+    def __post_init__(self) -> None:
+        if (self.scene is None) == (self.ply is None):
+            raise ValueError("map source: give exactly one of scene or ply")
+        if not (math.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"scale: expected a positive finite number, got {self.scale}")
+        if self.rotation is not None:
+            r = tuple(float(v) for v in self.rotation)
+            if len(r) not in (4, 9) or not all(math.isfinite(v) for v in r):
+                raise ValueError(f"rotation: expected 4 (quaternion w,x,y,z) or 9 (3x3 row-major) finite "
+                                 f"numbers, got {list(self.rotation)}")
+            object.__setattr__(self, "rotation", r)
+            self.rotation_matrix()  # validates
+        if self.translation is not None:
+            t = tuple(float(v) for v in self.translation)
+            if len(t) != 3 or not all(math.isfinite(v) for v in t):
+                raise ValueError(f"translation: expected 3 finite numbers, got {list(self.translation)}")
+            object.__setattr__(self, "translation", t)
+        if not 0.0 <= self.min_opacity < 1.0:
+            raise ValueError(f"min_opacity: expected a value in [0, 1), got {self.min_opacity}")
+
+    def rotation_matrix(self) -> np.ndarray | None:
+        if self.rotation is None:
+            return None
+        r = np.asarray(self.rotation, dtype=np.float64)
+        if r.size == 4:
+            norm = float(np.linalg.norm(r))
+            if norm < 1e-12:
+                raise ValueError("rotation: zero quaternion")
+            return quat_to_rotmat((r / norm)[None])[0]
+        R = r.reshape(3, 3)
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValueError("rotation: the 3x3 matrix is not a proper rotation")
+        return R
+
+    def describe(self) -> str:
+        """A one-line description (reported as the map's `source`)."""
+        what = f"scene:{self.scene}" + (f"@seed{self.scene_seed}" if self.scene_seed else "") \
+            if self.scene is not None else f"ply:{self.ply}"
+        parts = [what]
+        if self.scale != 1.0:
+            parts.append(f"scale={self.scale:g}")
+        if self.rotation is not None:
+            parts.append("rotation=" + ",".join(f"{v:g}" for v in self.rotation))
+        if self.translation is not None:
+            parts.append("translation=" + ",".join(f"{v:g}" for v in self.translation))
+        if self.min_opacity:
+            parts.append(f"min_opacity={self.min_opacity:g}")
+        return " ".join(parts)
+
+
+def load_map(source: MapSource) -> SplatMap:
+    """Build or read the map of `source`, in the world frame."""
+    R = source.rotation_matrix()
+    t = None if source.translation is None else np.asarray(source.translation)
+    if source.ply is not None:
+        from shared.maps.ply import read_ply
+
+        return read_ply(source.ply, scale=source.scale, rotation=R, translation=t,
+                        min_opacity=source.min_opacity)
+    from shared.maps.scenes import make_scene
+
+    m = make_scene(source.scene, seed=source.scene_seed).map
+    if source.min_opacity:
+        m = m.filter_opacity(source.min_opacity)
+    if source.scale != 1.0 or R is not None or t is not None:
+        m = m.transformed(scale=source.scale, rotation=R, translation=t)
+    return m
+
+
+# ---------------------------------------------------------------------------- digests
+
+
+def _hash_array(h: "hashlib._Hash", name: str, a: np.ndarray) -> None:
+    a = np.ascontiguousarray(a)
+    h.update(f"{name}|{a.dtype.str}|{list(a.shape)}|".encode())
+    h.update(memoryview(a.reshape(-1).view(np.uint8)))
+
+
+def base_digest(m: SplatMap) -> str:
+    """sha256 (hex) of every stored array except pos_var (extras in name order)."""
+    h = hashlib.sha256(b"splatmap-base-v1|")
+    for name in ARRAY_FIELDS:
+        _hash_array(h, name, getattr(m, name))
+    if m.sh_rest is not None:
+        _hash_array(h, "sh_rest", m.sh_rest)
+    for name in sorted(m.extra):
+        _hash_array(h, f"extra.{name}", np.asarray(m.extra[name]))
+    return h.hexdigest()
+
+
+def map_digest(m: SplatMap, base: str | None = None) -> str:
+    """Content digest of the whole map; `base` = base_digest(m) if already known."""
+    h = hashlib.sha256(b"splatmap-v1|")
+    h.update((base if base is not None else base_digest(m)).encode())
+    if m.pos_var is None:
+        h.update(b"|no-pos_var")
+    else:
+        _hash_array(h, "pos_var", m.pos_var)
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------- chunks
+
+
+def map_arrays(m: SplatMap, index: slice | np.ndarray) -> dict[str, Any]:
+    """The stored arrays of the rows `index` (a slice gives views, no copy)."""
+    body: dict[str, Any] = {name: getattr(m, name)[index] for name in ARRAY_FIELDS}
+    if m.sh_rest is not None:
+        body["sh_rest"] = m.sh_rest[index]
+    if m.pos_var is not None:
+        body["pos_var"] = m.pos_var[index]
+    if m.extra:
+        body["extra"] = {k: np.asarray(v)[index] for k, v in m.extra.items()}
+    return body
+
+
+def n_chunks_of(n_total: int, chunk_size: int) -> int:
+    return max(1, -(-n_total // chunk_size))
+
+
+def _check_chunk_size(chunk_size: Any) -> int:
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)):
+        raise ValueError(f"chunk_size: expected an integer, got {type(chunk_size).__name__}")
+    if not 1 <= int(chunk_size) <= MAX_CHUNK_SIZE:
+        raise ValueError(f"chunk_size: expected 1..{MAX_CHUNK_SIZE}, got {chunk_size}")
+    return int(chunk_size)
+
+
+def map_chunk(m: SplatMap, version: int, k: int, chunk_size: int = DEFAULT_CHUNK_SIZE) -> dict[str, Any]:
+    """Chunk `k` of `m` (see the module docstring); ValueError for a bad k or chunk_size."""
+    chunk_size = _check_chunk_size(chunk_size)
+    n = len(m)
+    n_chunks = n_chunks_of(n, chunk_size)
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= int(k) < n_chunks:
+        raise ValueError(f"k: expected a chunk index in 0..{n_chunks - 1}, got {k!r}")
+    k = int(k)
+    start = k * chunk_size
+    stop = min(n, start + chunk_size)
+    return {"version": int(version), "k": k, "n_chunks": n_chunks, "start": start, "n_total": n,
+            "chunk_size": chunk_size, **map_arrays(m, slice(start, stop))}
+
+
+def map_to_chunks(m: SplatMap, version: int, chunk_size: int = DEFAULT_CHUNK_SIZE) -> list[dict[str, Any]]:
+    """Every chunk of `m`, in order."""
+    chunk_size = _check_chunk_size(chunk_size)
+    return [map_chunk(m, version, k, chunk_size) for k in range(n_chunks_of(len(m), chunk_size))]
+
+
+def map_from_arrays(body: dict[str, Any]) -> SplatMap:
+    """A SplatMap from a body carrying the array fields (a chunk or a region reply)."""
+    missing = [f for f in ARRAY_FIELDS if f not in body]
+    if missing:
+        raise ValueError(f"map body: missing array field(s) {missing}")
+    extra = body.get("extra") or {}
+    if not isinstance(extra, dict):
+        raise ValueError(f"map body: extra must be a map, got {type(extra).__name__}")
+    return SplatMap(**{f: np.asarray(body[f]) for f in ARRAY_FIELDS},
+                    sh_rest=None if body.get("sh_rest") is None else np.asarray(body["sh_rest"]),
+                    pos_var=None if body.get("pos_var") is None else np.asarray(body["pos_var"]),
+                    extra={k: np.asarray(v) for k, v in extra.items()})
+
+
+def map_from_chunks(chunks: list[dict[str, Any]]) -> SplatMap:
+    """Reassemble a map from all of its chunks (any order). ValueError naming what is wrong:
+    chunks of different versions or maps, missing or repeated chunks, rows that do not
+    tile [0, n_total), or optional arrays present in some chunks only."""
+    if not chunks:
+        raise ValueError("map_from_chunks: no chunks")
+    for c in chunks:
+        missing = [f for f in ("version", "k", "n_chunks", "start", "n_total", *ARRAY_FIELDS) if f not in c]
+        if missing:
+            raise ValueError(f"map_from_chunks: a chunk lacks {missing}")
+    versions = {c["version"] for c in chunks}
+    if len(versions) != 1:
+        raise ValueError(f"map_from_chunks: chunks of different versions {sorted(versions)}")
+    n_total = {c["n_total"] for c in chunks}
+    n_chunks = {c["n_chunks"] for c in chunks}
+    if len(n_total) != 1 or len(n_chunks) != 1:
+        raise ValueError(f"map_from_chunks: chunks disagree on n_total {sorted(n_total)} / n_chunks {sorted(n_chunks)}")
+    (n,), (nc,) = n_total, n_chunks
+    ks = sorted(c["k"] for c in chunks)
+    if ks != list(range(nc)):
+        raise ValueError(f"map_from_chunks: expected chunks 0..{nc - 1} once each, got {ks}")
+    chunks = sorted(chunks, key=lambda c: c["k"])
+    row = 0
+    for c in chunks:
+        rows = len(c["means"])
+        if c["start"] != row:
+            raise ValueError(f"map_from_chunks: chunk {c['k']} starts at row {c['start']}, expected {row}")
+        row += rows
+    if row != n:
+        raise ValueError(f"map_from_chunks: chunks hold {row} rows, n_total is {n}")
+    for f in OPTIONAL_FIELDS + ("extra",):
+        present = {f in c and c[f] is not None for c in chunks}
+        if len(present) != 1:
+            raise ValueError(f"map_from_chunks: {f!r} is present in some chunks only")
+    extra_keys = {tuple(sorted(c.get("extra") or {})) for c in chunks}
+    if len(extra_keys) != 1:
+        raise ValueError("map_from_chunks: chunks disagree on the extra properties")
+
+    def cat(get):
+        parts = [np.asarray(get(c)) for c in chunks]
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    body: dict[str, Any] = {f: cat(lambda c, f=f: c[f]) for f in ARRAY_FIELDS}
+    for f in OPTIONAL_FIELDS:
+        if chunks[0].get(f) is not None:
+            body[f] = cat(lambda c, f=f: c[f])
+    (keys,) = extra_keys
+    if keys:
+        body["extra"] = {k: cat(lambda c, k=k: c["extra"][k]) for k in keys}
+    return map_from_arrays(body)
+
+
+# ---------------------------------------------------------------------------- fetching
+
+
+def _one_reply(replies: list[dict], what: str) -> dict:
+    if not replies:
+        raise MapFetchError(f"{what}: no reply (is the map store running?)")
+    if len(replies) > 1:
+        log.warning("%s: %d replies (more than one map store?); using the first", what, len(replies))
+    r = replies[0]
+    if r.get("ok") is not True:
+        raise MapFetchError(f"{what}: the map store answered an error: {r.get('error')}")
+    return r
+
+
+def fetch_map(node, keys, timeout: float = 10.0, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
+              tries: int = 3, verify_digest: bool = True) -> tuple[int, SplatMap]:
+    """Fetch the current map from the map store: (version, map).
+
+    node: an open shared.wire.node.ServiceNode; keys: its shared.wire.keys.Keys. Asks the summary,
+    then each chunk of `chunk_size` splats. If a chunk carries another version than the
+    summary (the map was updated mid-fetch) or the digest of the reassembled map differs,
+    it starts over, at most `tries` times. `timeout` bounds the whole call [s]. Raises
+    MapFetchError.
+    """
+    chunk_size = _check_chunk_size(chunk_size)
+    deadline = time.monotonic() + timeout
+    last = "no attempt"
+
+    def remaining() -> float:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise MapFetchError(f"fetch_map: timed out after {timeout} s ({last})")
+        return left
+
+    for attempt in range(1, tries + 1):
+        summary = _one_reply(node.get(keys.map_query, "map.query", {"op": "summary"}, timeout=remaining()),
+                             "fetch_map: summary")
+        version = summary["version"]
+        chunks: list[dict] = []
+        n_chunks = 1
+        k = 0
+        changed = False
+        while k < n_chunks:
+            c = _one_reply(node.get(keys.map_query, "map.query",
+                                    {"op": "chunk", "k": k, "chunk_size": chunk_size}, timeout=remaining()),
+                           f"fetch_map: chunk {k}")
+            if c.get("version") != version:
+                last = f"attempt {attempt}: version changed {version} -> {c.get('version')} at chunk {k}"
+                changed = True
+                break
+            n_chunks = int(c["n_chunks"])
+            chunks.append(c)
+            k += 1
+        if changed:
+            log.info("fetch_map: %s; starting over", last)
+            continue
+        m = map_from_chunks(chunks)
+        if len(m) != summary["n_splats"]:
+            raise MapFetchError(f"fetch_map: got {len(m)} splats, the summary says {summary['n_splats']}")
+        if verify_digest and summary.get("digest") is not None and map_digest(m) != summary["digest"]:
+            last = f"attempt {attempt}: digest mismatch at version {version}"
+            log.info("fetch_map: %s; starting over", last)
+            continue
+        return int(version), m
+    raise MapFetchError(f"fetch_map: the map kept changing ({tries} tries; {last})")

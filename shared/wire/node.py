@@ -1,0 +1,317 @@
+"""A small service node: one Zenoh session of one service with its liveliness token, and the
+process helpers every service main uses (signals, retry, reload loops)."""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import threading
+import time
+from typing import Any, Callable
+
+import zenoh
+
+from shared.wire.codec import ERROR_KIND, KINDS, REPLY_KIND, WireError, decode, decode_message, encode
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+
+log = logging.getLogger("splatpilot.wire")
+
+
+
+def _payload_bytes(zbytes: Any) -> bytes:
+    return zbytes.to_bytes() if hasattr(zbytes, "to_bytes") else bytes(zbytes)
+
+
+class ServiceNode:
+    """One Zenoh session of one service, with its liveliness token (context manager).
+
+        with ServiceNode("safety", Keys("r0"), zenoh_config(connect=[ep])) as node:
+            node.subscribe(node.keys.sim_state, "sim.state", on_state)
+            node.announce()            # alive once the subscriptions are in place
+            ...
+
+    Callbacks run on Zenoh's threads. A malformed message is counted in
+    `bad_messages[key]` and logged (rate-limited), a callback that raises is counted
+    in `callback_errors[key]` and logged with its traceback; neither reaches Zenoh.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        keys: Keys | None = None,
+        config: zenoh.Config | None = None,
+        *,
+        announce: bool = False,
+        logger: logging.Logger | None = None,
+    ) -> None:
+        self.name = name
+        self.keys = keys if keys is not None else Keys()
+        self.keys.alive(name)  # validates the name
+        self._config = config if config is not None else zenoh_config()
+        self._announce_on_open = announce
+        self.log = logger or logging.getLogger(f"splatpilot.{name}")
+        self.session: zenoh.Session | None = None
+        self.bad_messages: collections.Counter[str] = collections.Counter()
+        self.callback_errors: collections.Counter[str] = collections.Counter()
+        self._lock = threading.Lock()
+        self._last_warn: dict[str, float] = {}
+        self._entities: list[Any] = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._token: zenoh.LivelinessToken | None = None
+        self._alive: set[str] = set()
+        self._watching = False
+
+    # -- lifetime
+    def open(self) -> "ServiceNode":
+        if self.session is None:
+            self.session = zenoh.open(self._config)
+            if self._announce_on_open:
+                self.announce()
+        return self
+
+    def __enter__(self) -> "ServiceNode":
+        return self.open()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def close(self) -> None:
+        session, self.session = self.session, None
+        if session is None:
+            return
+        try:
+            session.close()  # undeclares every entity and the token
+        finally:
+            self._entities.clear()
+            self._publishers.clear()
+            self._token = None
+            self._watching = False
+            self._alive.clear()
+
+    def _s(self) -> zenoh.Session:
+        if self.session is None:
+            raise RuntimeError(f"ServiceNode {self.name!r} is not open")
+        return self.session
+
+    def announce(self) -> None:
+        """Declare the liveliness token `alive/<name>` (idempotent)."""
+        if self._token is None:
+            self._token = self._s().liveliness().declare_token(self.keys.alive(self.name))
+
+    @property
+    def announced(self) -> bool:
+        return self._token is not None
+
+    # -- error accounting
+    def _bad(self, key: str, err: Exception) -> None:
+        with self._lock:
+            self.bad_messages[key] += 1
+            n = self.bad_messages[key]
+            now = time.monotonic()
+            warn = now - self._last_warn.get(key, -math.inf) >= 1.0
+            if warn:
+                self._last_warn[key] = now
+        if warn:
+            self.log.warning("%s: dropped malformed message on %s (%d so far): %s", self.name, key, n, err)
+
+    def _callback_failed(self, key: str) -> None:
+        with self._lock:
+            self.callback_errors[key] += 1
+        self.log.exception("%s: callback for %s raised", self.name, key)
+
+    # -- pub/sub
+    def subscribe(self, key: str, kind: str | None, callback: Callable[[dict], None]) -> zenoh.Subscriber:
+        """Call `callback(body)` for each valid message of `kind` (None: any kind) on `key`."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            try:
+                body = decode(_payload_bytes(sample.payload), kind)
+            except WireError as e:
+                self._bad(key, e)
+                return
+            try:
+                callback(body)
+            except Exception:
+                self._callback_failed(key)
+
+        sub = self._s().declare_subscriber(key, on_sample)
+        self._entities.append(sub)
+        return sub
+
+    def publish(self, key: str, kind: str, body: dict, *, express: bool = False) -> None:
+        """Encode and put one message on `key` (a publisher per key is declared once)."""
+        payload = encode(kind, body)
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._s().declare_publisher(key, express=express)
+            self._publishers[key] = pub
+        pub.put(payload)
+
+    def watch_alive(self, callback: Callable[[str, bool], None], *, history: bool = True) -> zenoh.Subscriber:
+        """Call `callback(service, alive)` as liveliness tokens under `alive/*` come and go."""
+
+        def on_token(sample: zenoh.Sample) -> None:
+            service = self.keys.service_of(str(sample.key_expr))
+            if service is None:
+                return
+            up = sample.kind == zenoh.SampleKind.PUT
+            with self._lock:
+                (self._alive.add if up else self._alive.discard)(service)
+            try:
+                callback(service, sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                self._callback_failed(self.keys.alive_all)
+
+        sub = self._s().liveliness().declare_subscriber(self.keys.alive_all, on_token, history=history)
+        self._entities.append(sub)
+        self._watching = True
+        return sub
+
+    def alive_services(self, timeout: float = 1.0) -> set[str]:
+        """The services whose liveliness token is present now.
+
+        After `watch_alive` this is the set the watcher tracks. Otherwise it is a blocking
+        liveliness get, which can come back empty for a moment while the router updates
+        its routes (seen with zenoh 1.10.2 right after a token appeared): poll it with a
+        deadline, or prefer `watch_alive`.
+        """
+        if self._watching:
+            with self._lock:
+                return set(self._alive)
+        names = set()
+        for reply in self._s().liveliness().get(self.keys.alive_all, timeout=timeout):
+            if reply.ok is not None:
+                service = self.keys.service_of(str(reply.ok.key_expr))
+                if service:
+                    names.add(service)
+        return names
+
+    # -- queries
+    def queryable(
+        self,
+        key: str,
+        handler: Callable[[dict], dict],
+        *,
+        kind: str | None = None,
+        reply_kind: str = REPLY_KIND,
+    ) -> zenoh.Queryable:
+        """Answer gets on `key`: `handler(request_body) -> reply_body`.
+
+        The reply goes out as `reply_kind` with "ok": True added unless the handler set
+        "ok". A malformed request (counted in bad_messages) or a handler that raises is
+        answered with an ERROR_KIND reply {"ok": False, "error": "..."}.
+        """
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                payload = query.payload
+                try:
+                    body = decode(_payload_bytes(payload), kind) if payload is not None else None
+                    if body is None:
+                        if kind is not None and KINDS.get(kind):
+                            raise WireError(f"{kind}: empty request")
+                        body = {}
+                except WireError as e:
+                    self._bad(key, e)
+                    query.reply(key, encode(ERROR_KIND, {"ok": False, "error": f"malformed request: {e}"}))
+                    return
+                try:
+                    result = handler(body)
+                    if not isinstance(result, dict):
+                        raise TypeError(f"handler returned {type(result).__name__}, expected dict")
+                    reply = encode(reply_kind, result if "ok" in result else {"ok": True, **result})
+                except Exception as e:
+                    self._callback_failed(key)
+                    reply = encode(ERROR_KIND, {"ok": False, "error": f"{type(e).__name__}: {e}"})
+                query.reply(key, reply)
+            except Exception:
+                self._callback_failed(key)
+            finally:
+                # Finalise now: an exception's traceback would otherwise keep the query alive
+                # until the cycle collector runs, and the getter would wait for its timeout.
+                query.drop()
+
+        q = self._s().declare_queryable(key, on_query)
+        self._entities.append(q)
+        return q
+
+    def get(
+        self,
+        key: str,
+        kind: str,
+        body: dict,
+        timeout: float = 1.0,
+        *,
+        reply_kind: str | None = None,
+    ) -> list[dict]:
+        """Send a query and return the decoded reply bodies (blocking, up to `timeout` s).
+
+        An empty list means no queryable answered (in time). A queryable's error reply
+        comes back as {"ok": False, "error": ...}; malformed replies (or, with
+        `reply_kind`, replies of another kind) are counted in bad_messages[key] and left
+        out, and so are Zenoh-level errors such as a timeout (logged).
+        """
+        out: list[dict] = []
+        replies = self._s().get(key, payload=encode(kind, body), timeout=timeout)
+        for reply in replies:
+            sample = reply.ok
+            if sample is None:  # a Zenoh-level error (e.g. "Timeout"); our queryables never reply_err
+                err = reply.err
+                text = _payload_bytes(err.payload).decode("utf-8", "replace") if err is not None else "?"
+                self.log.warning("%s: get on %s: %s", self.name, key, text)
+                continue
+            try:
+                got_kind, reply_body = decode_message(_payload_bytes(sample.payload))
+                if reply_kind is not None and got_kind not in (reply_kind, ERROR_KIND):
+                    raise WireError(f"wrong kind: expected {reply_kind!r}, got {got_kind!r}")
+            except WireError as e:
+                self._bad(key, e)
+                continue
+            out.append(reply_body)
+        return out
+
+
+def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
+    """The stop event of a service's main(): SIGINT/SIGTERM set it when run as the main thread
+    (tests that call main() in a thread pass their own event and no handler is installed)."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        import signal
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def retry_until_ready(fn: Callable[[], Any], timeout_s: float, stop: threading.Event, what: str,
+                      logger: logging.Logger) -> Any:
+    """Call `fn` until it succeeds (a peer such as the map store may still be loading),
+    waiting 0.5 s between tries; re-raise its error after `timeout_s` or once `stop` is set."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return fn()
+        except Exception as e:
+            if time.monotonic() > deadline or stop.is_set():
+                raise
+            logger.info("waiting for %s (%s)", what, e)
+            stop.wait(0.5)
+
+
+def run_on_event(event: threading.Event, stop: threading.Event, fn: Callable[[], Any],
+                 failed: Callable[[], str], logger: logging.Logger) -> None:
+    """Call `fn` each time `event` is set, until `stop`; a failure is logged (the message from
+    `failed()`) and the loop goes on, so a bad update leaves the previous state in place."""
+    while not stop.is_set():
+        if not event.wait(0.2):
+            continue
+        event.clear()
+        try:
+            fn()
+        except Exception:
+            logger.exception(failed())
+
+

@@ -1,0 +1,193 @@
+"""deploy.supervisor with real processes: a router, test-only fake services, SIGKILL and SIGINT."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+from pathlib import Path
+
+import pytest
+
+from deploy.supervisor import GraphError, load_graph
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode
+from tests.helpers_proc import ROOT, Proc, python_module, start_process, wait_until
+
+KEYS = Keys("r0")
+
+
+def fake(name: str, *, restart: str = "always", max_restarts: int = 5, extra: str = "") -> str:
+    return f"""
+[[service]]
+name = "{name}"
+module = "tests.fake_service"
+args = ["--name", "{name}", "--zenoh-connect", "{{zenoh_connect}}", "--robot", "{{robot}}", "--tag", "{{tag}}"{extra}]
+keys = ["alive/{name}", "test/{name}/crash"]
+restart = "{restart}"
+max_restarts = {max_restarts}
+backoff = {{ initial_s = 0.1, max_s = 1.0 }}
+"""
+
+
+HEAD = """
+[graph]
+robot = "r0"
+alive_timeout_s = 15
+stop_grace_s = 5
+
+[zenoh]
+listen = "tcp/127.0.0.1:0"
+
+[vars]
+tag = "default"
+"""
+
+
+def state(log_dir: Path) -> dict:
+    path = log_dir / "supervisor.state.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def service_state(log_dir: Path, name: str) -> dict:
+    return state(log_dir).get("services", {}).get(name, {})
+
+
+def gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    try:  # a zombie waiting for its (new) parent to reap it counts as gone
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+def start_supervisor(graph: Path, log_dir: Path, *args: str) -> Proc:
+    return start_process(python_module("deploy.supervisor", str(graph), "--log-dir", str(log_dir), *args),
+                         log_dir.parent / f"{log_dir.name}-supervisor.out")
+
+
+def test_start_alive_restart_and_clean_stop(tmp_path: Path) -> None:
+    graph = tmp_path / "graph.toml"
+    graph.write_text(HEAD + fake("a") + fake("b", restart="on-failure") + fake("c"))
+    log_dir = tmp_path / "logs"
+    sup = start_supervisor(graph, log_dir, "--only", "a,b", "--set", "tag=hello")
+    with sup:
+        sup.wait_for_log("supervisor: all 2 services alive", timeout=30)
+        st = state(log_dir)
+        assert set(st["services"]) == {"router", "a", "b"}  # --only: c is not started
+        assert all(s["state"] == "alive" for s in st["services"].values())
+        endpoint = st["router"]
+
+        events: list[tuple[str, bool]] = []
+        lock = threading.Lock()
+
+        def on_alive(name: str, up: bool) -> None:
+            with lock:
+                events.append((name, up))
+
+        with ServiceNode("tester", KEYS, zenoh_config(connect=[endpoint])) as node:
+            node.watch_alive(on_alive)
+            wait_until(lambda: {"router", "a", "b", "supervisor"} <= node.alive_services(), 10, "tokens")
+
+            # SIGKILL a: restarted with a new pid, its token comes back
+            pid_a = service_state(log_dir, "a")["pid"]
+            os.kill(pid_a, signal.SIGKILL)
+            wait_until(lambda: ("a", False) in events, 10, "a's token gone")
+            wait_until(lambda: (s := service_state(log_dir, "a"))["state"] == "alive" and s["pid"] != pid_a, 15,
+                       "a restarted and alive")
+            wait_until(lambda: events.index(("a", False)) < len(events) - 1 - events[::-1].index(("a", True)), 5,
+                       "a's token back after the restart")
+            assert service_state(log_dir, "a")["starts"] == 2
+
+            # b crashes on request (rc 7, policy on-failure): restarted too
+            pid_b = service_state(log_dir, "b")["pid"]
+            node.publish(f"{KEYS.root}/test/b/crash", "test.crash", {"code": 7})
+            wait_until(lambda: (s := service_state(log_dir, "b"))["state"] == "alive" and s["pid"] != pid_b, 15,
+                       "b restarted")
+            assert service_state(log_dir, "b")["last_rc"] == 7
+            pids = [service_state(log_dir, n)["pid"] for n in ("router", "a", "b")]
+
+        # SIGINT: everything stops, supervisor exits 0
+        assert sup.stop(signal.SIGINT, grace=20) == 0, sup.log()
+    for pid in pids:
+        wait_until(lambda: gone(pid), 10, f"pid {pid} gone")
+    assert all(s["state"] == "stopped" for s in state(log_dir)["services"].values())
+
+    logs = sorted(p.name for p in log_dir.iterdir() if p.suffix == ".log")
+    assert logs == ["a.log", "b.log", "router.log", "supervisor.log"]
+    a_log = (log_dir / "a.log").read_text()
+    assert a_log.count("fake_service a: ready") == 2 and "tag=hello" in a_log
+    assert a_log.count("--- supervisor: start #") == 2
+    sup_log = (log_dir / "supervisor.log").read_text()
+    for text in ("started a pid=", "a alive after", "a crashed rc=-9", "restarting a in",
+                 "b crashed rc=7", "restarting b in", "a stopped rc=0", "router stopped rc=0"):
+        assert text in sup_log, text
+
+
+def test_restart_policies(tmp_path: Path) -> None:
+    exit_after = ', "--exit-after", "0.3", "--exit-code", '
+    graph = tmp_path / "graph.toml"
+    graph.write_text(
+        HEAD
+        + fake("never", restart="never", extra=exit_after + '"3"')
+        + fake("clean", restart="on-failure", extra=exit_after + '"0"')
+        + fake("flaky", restart="on-failure", max_restarts=2, extra=exit_after + '"5"')
+    )
+    log_dir = tmp_path / "logs"
+    with start_supervisor(graph, log_dir) as sup:
+        wait_until(lambda: [service_state(log_dir, n).get("state") for n in ("never", "clean", "flaky")]
+                   == ["exited", "exited", "failed"], 30, "terminal states")
+        assert service_state(log_dir, "never")["starts"] == 1 and service_state(log_dir, "never")["last_rc"] == 3
+        assert service_state(log_dir, "clean")["starts"] == 1 and service_state(log_dir, "clean")["last_rc"] == 0
+        assert service_state(log_dir, "flaky")["starts"] == 3  # 1 + max_restarts
+        assert service_state(log_dir, "router")["state"] == "alive"
+        assert sup.stop(signal.SIGTERM, grace=20) == 0
+    sup_log = (log_dir / "supervisor.log").read_text()
+    assert "never not restarted (policy never)" in sup_log
+    assert "clean not restarted (policy on-failure)" in sup_log
+    assert "flaky gave up after 2 restarts in a row" in sup_log
+
+
+# ----------------------------------------------------------------------------- graph file checks
+
+
+@pytest.mark.parametrize("body,message", [
+    (fake("a").replace("{{zenoh_connect}}", "{{nope}}").replace("{zenoh_connect}", "{nope}"), "unknown placeholder {nope}"),
+    (fake("a", restart="sometimes"), "restart must be one of"),
+    (fake("a") + fake("a"), "duplicate name"),
+    (fake("router"), "duplicate name"),
+    (fake("a").replace('module = "tests.fake_service"', ""), "exactly one of module or command"),
+    (fake("a").replace("max_restarts = 5", "max_restarts = true"), "max_restarts must be int"),
+    (fake("a").replace('name = "a"', 'name = "a/b"'), "must not contain '/'"),
+    (fake("a") + 'colour = "red"\n', "unknown field 'colour'"),
+])
+def test_graph_errors_name_the_problem(tmp_path: Path, body: str, message: str) -> None:
+    graph = tmp_path / "graph.toml"
+    graph.write_text(HEAD + body)
+    with pytest.raises(GraphError, match=message):
+        load_graph(graph, tmp_path)
+
+
+def test_graph_cli_errors(tmp_path: Path) -> None:
+    graph = tmp_path / "graph.toml"
+    graph.write_text(HEAD + fake("a"))
+    with pytest.raises(GraphError, match="--only zz: no such service"):
+        load_graph(graph, tmp_path, only=["zz"])
+    with pytest.raises(GraphError, match="--set colour: not a var"):
+        load_graph(graph, tmp_path, overrides={"colour": "red"})
+    g = load_graph(graph, tmp_path, overrides={"tag": "x", "robot": "r3"})
+    assert g.robot == "r3" and g.services[1].command[-1] == "x"
+    assert g.endpoint.startswith("tcp/127.0.0.1:") and not g.endpoint.endswith(":0")
+
+
+def test_deploy_graph_file_loads(tmp_path: Path) -> None:
+    g = load_graph(ROOT / "deploy" / "graph.toml", tmp_path)
+    names = [s.name for s in g.services]
+    assert names[0] == "router" and "gateway" in names
+    gateway = next(s for s in g.services if s.name == "gateway")
+    assert "--zenoh-connect" in gateway.command and g.endpoint in gateway.command

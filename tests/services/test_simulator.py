@@ -1,0 +1,302 @@
+"""services.simulator: the model in process (unicycle, braking, contact), and the real
+process behind a real router: states, commands, braking, pause/resume/reset, collisions."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.simulator.service import Simulation, SimulatorConfig
+from shared.safety.dynamics import DoubleIntegrator3D
+from shared.maps.scenes import make_scene
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode
+from tests.helpers_proc import python_module, router, start_process, wait_until
+
+KEYS = Keys("r0")
+DT = 0.02
+START = (-0.6, -0.6, 0.6)  # free space in the tiny scene (clearance ~0.43 m for r = 0.05 m)
+NEAR_BOX = (0.3, -0.7, 0.6)  # driving +y from here hits the red box at y ~ 0
+
+
+# ----------------------------------------------------------------------------- in process
+
+
+def test_unicycle_follows_commands_and_stops_when_stale() -> None:
+    cfg = SimulatorConfig(model="unicycle", height=0.4, position=(0.0, 0.0, 0.0), heading=0.5, rate_hz=50,
+                          command_max_age_s=0.1)
+    sim = Simulation(cfg, None)
+    assert sim.state_body()["position"] == [0.0, 0.0, 0.4]
+    assert sim.set_command({"stamp": 0, "u": [1.0, 0.0], "status": "ok"}, now=0.0)
+    sim.tick(now=0.05)
+    x = sim.state_body()["x"]
+    np.testing.assert_allclose(x, [DT * np.cos(0.5), DT * np.sin(0.5), 0.5], atol=1e-12)
+    assert sim.state_body()["cmd_stamp"] == 0 and not sim.state_body()["braking"]
+    sim.tick(now=0.2)  # the command is 0.2 s old > 0.1 s: stop
+    np.testing.assert_array_equal(sim.state_body()["x"], x)
+    assert sim.state_body()["braking"] and sim.status()["stale_ticks"] == 1
+    assert not sim.set_command({"stamp": 1, "u": [1.0, 0.0, 0.0]}) and not sim.set_command({"stamp": 1, "u": "go"})
+    assert not sim.set_command({"stamp": 1, "u": [float("nan"), 0.0]}) and sim.status()["bad_commands"] == 3
+
+
+@pytest.mark.parametrize("v0", [(0.5, -0.3, 0.1), (0.6, 0.0, 0.0), (0.04, 0.0, 0.0), (1e-12, 0.0, 0.0)])
+def test_double_integrator_brakes_to_exact_rest(v0) -> None:
+    """No command: decelerate at a_max (model.brake), never reverse, end exactly at rest."""
+    a_max = 2.0
+    sim = Simulation(SimulatorConfig(x0=(0, 0, 1, *v0), a_max=a_max, u_max_accel=2.0, rate_hz=50), None)
+    v_prev = np.array(v0, dtype=np.float64)
+    for k in range(100):  # 2 s
+        sim.tick()
+        v = sim.state_body()["x"][3:]
+        assert np.dot(v, v0) >= 0  # no reversal
+        decel = np.linalg.norm(v_prev) - np.linalg.norm(v)
+        assert -1e-12 <= decel <= a_max * DT + 1e-12
+        if k == 0 and np.linalg.norm(v0) > 0.5:  # far from rest: full a_max
+            assert decel == pytest.approx(a_max * DT, abs=1e-12)
+        v_prev = v
+        if not np.any(v):
+            break
+    assert np.all(v == 0.0) and sim.status()["stale_ticks"] == k + 1
+
+
+def test_contact_is_reported_once_per_entry() -> None:
+    tiny = make_scene("tiny").map
+    sim = Simulation(SimulatorConfig(position=NEAR_BOX, r_v=0.05), tiny)
+    hits = []
+    for k in range(200):
+        sim.set_command({"stamp": k, "u": [0.0, 2.0, 0.0]})
+        hit = sim.tick()
+        if hit is not None:
+            hits.append(hit)
+        if sim.state_body()["position"][1] > 0.05:
+            break
+    assert len(hits) == 1 and hits[0]["clearance"] < 0 and -0.2 < hits[0]["position"][1] < 0.1
+    assert sim.status()["collided"] and sim.status()["collisions"] == 1
+    assert sim.control({"op": "reset"})["collided"] is False
+
+
+def test_skipped_contact_checks_are_a_certified_lower_bound() -> None:
+    """Between exact checks the published clearance never exceeds the exact one, and the
+    first tick in contact is the same as with an exact check every tick."""
+    tiny = make_scene("tiny").map
+    fast = Simulation(SimulatorConfig(position=(-1.2, -0.3, 0.6), r_v=0.1), tiny)
+    contact = fast.contact
+    first_contact_exact = first_contact_fast = None
+    skipped = 0
+    for k in range(400):
+        fast.set_command({"stamp": k, "u": [1.0, 0.3, 0.0]})
+        hit = fast.tick()
+        p = np.asarray(fast.state_body()["position"])
+        exact, _ = contact.clearance(p)
+        assert fast.clearance <= exact + 1e-12
+        skipped += fast.clearance != exact
+        if exact < 0 and first_contact_exact is None:
+            first_contact_exact = k
+        if hit is not None and first_contact_fast is None:
+            first_contact_fast = k
+        if first_contact_exact is not None:
+            break
+    assert first_contact_exact is not None and first_contact_fast == first_contact_exact
+    assert skipped > 0  # the skip did happen
+
+
+def test_config_is_checked() -> None:
+    for bad in (dict(model="tank"), dict(rate_hz=0), dict(r_v=-1), dict(command_max_age_s=0),
+                dict(position=(0, 0)), dict(a_max=0.0)):
+        with pytest.raises(ValueError):
+            SimulatorConfig(**bad)
+
+
+# ----------------------------------------------------------------------------- the process
+
+
+class Controller:
+    """A test controller: records states and (if `u` is set) answers each with a ctrl.cmd."""
+
+    def __init__(self, node: ServiceNode) -> None:
+        self.node = node
+        self.lock = threading.Lock()
+        self.states: list[dict] = []
+        self.collisions: list[dict] = []
+        self.u: list[float] | None = None
+        node.subscribe(KEYS.sim_state, "sim.state", self._on_state)
+        node.subscribe(KEYS.sim_collision, "sim.collision", self._on_collision)
+
+    def _on_state(self, body: dict) -> None:
+        with self.lock:
+            self.states.append(body)
+            u = self.u
+        if u is not None:
+            self.node.publish(KEYS.ctrl_cmd, "ctrl.cmd", {"stamp": body["seq"], "u": np.asarray(u), "status": "ok"})
+
+    def _on_collision(self, body: dict) -> None:
+        with self.lock:
+            self.collisions.append(body)
+
+    def since(self, seq: int) -> list[dict]:
+        with self.lock:
+            return [s for s in self.states if s["seq"] > seq]
+
+    def last(self) -> dict | None:
+        with self.lock:
+            return self.states[-1] if self.states else None
+
+    def control(self, body: dict) -> dict:
+        (r,) = self.node.get(KEYS.sim_control, "sim.control", body, timeout=5)
+        assert r["ok"] is True, r
+        return r
+
+    def reset(self, position) -> int:
+        """Reset to rest at `position`; return the seq after which states are of the new run."""
+        with self.lock:
+            self.u = None
+        r = self.control({"op": "reset", "position": list(position)})
+        return r["seq"]
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sim")
+    with router(d) as endpoint:
+        proc = start_process(python_module("services.simulator", "--connect", endpoint, "--scene", "tiny",
+                                           "--r-v", "0.05", "--position=" + ",".join(map(str, START)),
+                                           "--rate-hz", "50", "--command-max-age", "0.2", "--a-max", "2.0"), d / "simulator.log")
+        with proc, ServiceNode("tester", KEYS, zenoh_config(connect=[endpoint])) as node:
+            def up() -> bool:
+                if proc.popen.poll() is not None:
+                    raise AssertionError(f"simulator exited rc={proc.popen.returncode}:\n{proc.log()}")
+                return "simulator" in node.alive_services(timeout=0.5)
+
+            wait_until(up, 30, "simulator liveliness")
+            yield Controller(node), proc
+            assert proc.popen.poll() is None, proc.log()
+            assert proc.stop(signal.SIGINT) == 0, proc.log()
+
+
+def test_states_arrive_in_order(sim) -> None:
+    ctl, _ = sim
+    seq0 = ctl.reset(START)
+    got = wait_until(lambda: (s := ctl.since(seq0)) and len(s) >= 10 and s, 5, "10 states")
+    seqs = [s["seq"] for s in got]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    s = got[-1]
+    assert s["stamp"] == s["seq"] and s["model"] == "double_integrator" and s["heading"] is None
+    assert s["x"].dtype == np.float64 and s["x"].shape == (6,) and s["position"] == s["x"][:3].tolist()
+    assert s["paused"] is False and s["collided"] is False and isinstance(s["t_wall"], float)
+    consecutive = [(a, b) for a, b in zip(got, got[1:]) if b["seq"] == a["seq"] + 1]
+    assert consecutive and all(abs(b["t"] - a["t"] - DT) < 1e-9 for a, b in consecutive)
+
+
+def test_commands_accelerate_then_it_brakes_to_rest(sim) -> None:
+    ctl, _ = sim
+    seq0 = ctl.reset(START)
+    with ctl.lock:
+        ctl.u = [1.0, 0.0, 0.0]
+    moved = wait_until(lambda: (s := ctl.last()) and s["seq"] > seq0 and s["position"][0] > START[0] + 0.05 and s,
+                       5, "the robot moving +x")
+    assert moved["x"][3] > 0.2 and moved["x"][4] == 0.0 and moved["x"][5] == 0.0
+    assert moved["position"][1:] == list(START[1:])
+    # each commanded step is the model's step with the applied input
+    run = ctl.since(seq0)
+    model = DoubleIntegrator3D()
+    pairs = [(a, b) for a, b in zip(run, run[1:]) if b["seq"] == a["seq"] + 1 and not b["braking"]]
+    assert len(pairs) >= 5
+    for a, b in pairs:
+        np.testing.assert_array_equal(b["u"], [1.0, 0.0, 0.0])
+        np.testing.assert_allclose(b["x"], model.step(a["x"], b["u"], DT), atol=1e-12)
+        assert b["cmd_stamp"] is not None and b["cmd_stamp"] < b["seq"]
+    # stop commanding: after command_max_age_s it brakes at a_max to exactly zero velocity
+    with ctl.lock:
+        ctl.u = None
+    stopped_at = ctl.last()["seq"]
+    rest = wait_until(lambda: (s := ctl.last()) and s["seq"] > stopped_at and not np.any(s["x"][3:]) and s,
+                      5, "the robot at rest")
+    assert rest["braking"] is True
+    after = wait_until(lambda: (s := ctl.since(rest["seq"])) and len(s) >= 3 and s, 5, "states at rest")
+    assert all(s["position"] == rest["position"] for s in after)
+    braking = [s for s in ctl.since(stopped_at) if s["braking"] and s["seq"] <= rest["seq"]]
+    decel = [np.linalg.norm(a["x"][3:]) - np.linalg.norm(b["x"][3:]) for a, b in zip(braking, braking[1:])
+             if b["seq"] == a["seq"] + 1]
+    assert decel and max(decel) == pytest.approx(2.0 * DT, abs=1e-9) and min(decel) >= 0  # a_max = 2 m/s^2
+
+
+def test_pause_resume_reset(sim) -> None:
+    ctl, _ = sim
+    seq0 = ctl.reset(START)
+    with ctl.lock:
+        ctl.u = [0.0, 0.5, 0.0]
+    wait_until(lambda: (s := ctl.last()) and s["seq"] > seq0 + 5, 5, "a few commanded states")
+    r = ctl.control({"op": "pause"})
+    assert r["paused"] is True
+    frozen = wait_until(lambda: (s := ctl.since(r["seq"])) and len(s) >= 5 and s, 5, "paused states")
+    assert all(s["paused"] for s in frozen)
+    assert all(s["t"] == frozen[0]["t"] and np.array_equal(s["x"], frozen[0]["x"]) for s in frozen)
+    r = ctl.control({"op": "resume"})
+    assert r["paused"] is False
+    going = wait_until(lambda: (s := ctl.since(r["seq"])) and s[-1]["t"] > frozen[0]["t"] + 0.05 and s, 5, "resumed")
+    assert going[-1]["position"][1] > frozen[0]["position"][1]
+    x_new = np.array([0.1, -0.7, 0.5, 0.0, 0.0, 0.0])
+    with ctl.lock:
+        ctl.u = None
+    r = ctl.control({"op": "reset", "x": x_new})
+    np.testing.assert_array_equal(r["x"], x_new)
+    assert r["t"] == 0.0 and r["collided"] is False
+    nxt = wait_until(lambda: (s := ctl.since(r["seq"])) and s, 5, "a state after reset")
+    np.testing.assert_array_equal(nxt[0]["x"], x_new)
+    for bad in ({"op": "reset", "x": [1.0, 2.0]}, {"op": "reset", "x": [float("nan")] * 6}, {"op": "jump"}):
+        (e,) = ctl.node.get(KEYS.sim_control, "sim.control", bad, timeout=5)
+        assert e["ok"] is False and e["error"]
+
+
+def test_driving_into_an_obstacle_is_a_collision(sim) -> None:
+    ctl, _ = sim
+    seq0 = ctl.reset(NEAR_BOX)
+    with ctl.lock:
+        n_before = len(ctl.collisions)
+        ctl.u = [0.0, 2.0, 0.0]
+    wait_until(lambda: len(ctl.collisions) > n_before, 5, "a sim.collision message")
+    with ctl.lock:
+        ctl.u = None
+        hit = ctl.collisions[n_before]
+    assert hit["stamp"] > seq0 and hit["clearance"] < 0 and isinstance(hit["splat"], int)
+    assert -0.2 < hit["position"][1] < 0.1 and hit["position"][0] == NEAR_BOX[0]
+    state = wait_until(lambda: next((s for s in ctl.since(seq0) if s["seq"] == hit["stamp"]), None), 5,
+                       "the state of the collision")
+    assert state["collided"] is True and state["position"] == hit["position"]
+    status = ctl.control({"op": "status"})
+    assert status["collided"] is True and status["collisions"] >= 1
+    assert ctl.reset(START) and ctl.control({"op": "status"})["collided"] is False
+
+
+def test_bad_commands_are_dropped_and_counted(sim) -> None:
+    ctl, proc = sim
+    before = ctl.control({"op": "status"})
+    ctl.node.publish(KEYS.ctrl_cmd, "ctrl.cmd", {"stamp": 0, "u": [1.0, 2.0], "status": "ok"})
+    ctl.node.publish(KEYS.ctrl_cmd, "ctrl.cmd", {"stamp": 0, "u": "fast", "status": "ok"})
+    ctl.node.session.put(KEYS.ctrl_cmd, b"\x00not msgpack")
+    wait_until(lambda: ctl.control({"op": "status"})["bad_commands"] >= before["bad_commands"] + 2, 5,
+               "bad commands counted")
+    s = wait_until(lambda: (st := ctl.control({"op": "status"}))["ticks"] > before["ticks"] and st, 5, "a tick")
+    assert isinstance(s["missed_ticks"], int) and s["rate_hz"] == 50 and s["commands"] >= 0
+    assert proc.popen.poll() is None
+
+
+def test_no_realtime_max_ticks_unicycle_process(tmp_path: Path) -> None:
+    """A second configuration end to end: unicycle, as fast as possible, exits by itself (rc 0)."""
+    with router(tmp_path) as endpoint, ServiceNode("t2", KEYS, zenoh_config(connect=[endpoint])) as node:
+        states: list[dict] = []
+        node.subscribe(KEYS.sim_state, "sim.state", states.append)
+        proc = start_process(python_module("services.simulator", "--connect", endpoint, "--model", "unicycle",
+                                           "--height", "0.3", "--position", "0,0,0", "--heading", "1.0",
+                                           "--no-realtime", "--max-ticks", "2000"), tmp_path / "uni.log")
+        with proc:
+            assert proc.popen.wait(30) == 0, proc.log()
+        assert "no ground-truth map" in proc.log()
+    if states:  # it may finish before our subscription reaches it; when seen, they are unicycle states
+        assert states[-1]["model"] == "unicycle" and states[-1]["heading"] is not None
+        assert states[-1]["position"][2] == 0.3
