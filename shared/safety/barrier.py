@@ -3,24 +3,41 @@
 Two evaluators with one interface, `.evaluate(p) -> BarrierValue` and `.risk_min(points)`:
 
 - `BruteForceBarrier`: every splat, float64 numpy (shared.safety.risk). The reference.
-- `SafetyBarrier`: a uniform grid over the splat centres, built once per map, and a
-  *certified* cutoff. Splats not evaluated all have |mu_i - p| >= R, hence
-  rho_i >= R - kappa with kappa = c_eps * s_max + r_v (s_max bounds sqrt(lambda_max(Sigma_i)
-  + sigma_i^2) over the gridded splats; the few very large splats are kept in a list that
-  is always evaluated). Their total weight T <= N_far exp(-beta (R - kappa)), and since
-  adding terms only lowers h,
+- `SafetyBarrier`: splats sorted into *size classes*, each with its own uniform grid, built
+  once per map (`SpatialIndex`), and a *certified* cutoff.
 
-      h_near - T / (beta S_near) <= h_s <= h_near.
+Why size classes. rho_i(p) = |mu_i - p| - c_eps s_i(p) - r_v with
+s_i(p) = sqrt(u^T Sigma_i u + sigma_i^2) <= s_max,i = sqrt(lambda_max(Sigma_i) + sigma_i^2), so
 
-  R is widened until T / (beta S_near) <= tol * max(|h_near|, h_floor). Splats inside the
-  ball whose weight is below exp(-50) relative to the largest are counted into T too
-  instead of getting a Hessian. The bound is on h; gradient and Hessian are checked
-  against the brute force in the tests.
+    rho_i(p) >= |mu_i - p| - kappa_i,     kappa_i = c_eps s_max,i + r_v.
+
+Trained maps have heavy-tailed sizes (the donut x20: s_max median 5 cm, max 68 cm); one
+global kappa from the largest splat would force every splat within R + 1.3 m to be
+evaluated. Class k holds the splats with s_max in a factor-2 bin and has its own
+kappa_k = c_eps max_{i in k} s_max,i + r_v. For a cut-off level `cut` (in units of rho), the
+evaluator gathers class k inside the ball |mu - p| < cut + kappa_k; every splat it does not
+gather, and every gathered one with rho_i >= cut, has rho_i >= cut. With N_out of those,
+their total weight is T <= N_out exp(-beta cut), and since adding terms only lowers h,
+
+    h_near - T / (beta S_near) <= h_s <= h_near,     S_near = sum_{rho_i < cut} exp(-beta rho_i).
+
+`cut` is raised until T / (beta S_near) <= tol * max(|h_near|, h_floor) (tol = 1e-9 by
+default); the splats with rho_i < cut get exact weights, gradients and Hessians, so the
+gradient and Hessian are those of h_near (checked against the brute force in the tests).
+
+`risk_min` (exact min_i rho_i) uses the same classes: any splat of class k with
+rho_i < r has |mu_i - p| < r + kappa_k, so scanning each class within best + kappa_k
+(best = the smallest rho found so far) finds the exact minimum. It is batched over points
+in one numba call.
+
+The numba kernels do not allocate: scratch buffers (candidate indices and rho values) are
+kept per thread and grown when a kernel reports that it needs more room.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numba
@@ -30,7 +47,8 @@ from shared.safety.risk import avar_coeff, covariance_upper, log_sum_exp_min, sp
 from shared.maps.splatmap import SplatMap
 
 H_FLOOR = 1e-3  # [m] the relative tolerance is taken w.r.t. max(|h|, H_FLOOR)
-_SKIP_EXPONENT = 50.0  # splats with beta (rho_i - rho_min) > this get no derivatives
+CLASS_FACTOR = 2.0  # size classes: s_max bins of this ratio
+_MAX_CELLS_PER_SPLAT = 8  # a class grid has at most this many cells per splat (+ 64)
 
 
 @dataclass(frozen=True)
@@ -81,207 +99,365 @@ class BruteForceBarrier:
 
 
 # ----------------------------------------------------------------------------------------
-# numba kernels: one pass for rho over the candidate cells, one for derivatives
+# numba kernels. A splat's row of `data` [N, 10] is mu (3), cov6 (6: xx xy xz yy yz zz), var.
 
 
-@numba.njit(cache=True, fastmath=False)
-def _rho_one(p, mu, cov6, var, c, r_v):
-    w0 = mu[0] - p[0]
-    w1 = mu[1] - p[1]
-    w2 = mu[2] - p[2]
+@numba.njit(cache=True, fastmath=False, inline="always")
+def _rho_row(p0, p1, p2, d, k, c, r_v):
+    w0 = d[k, 0] - p0
+    w1 = d[k, 1] - p1
+    w2 = d[k, 2] - p2
     b = w0 * w0 + w1 * w1 + w2 * w2
-    a = (cov6[0] * w0 * w0 + cov6[3] * w1 * w1 + cov6[5] * w2 * w2
-         + 2.0 * (cov6[1] * w0 * w1 + cov6[2] * w0 * w2 + cov6[4] * w1 * w2))
-    return math.sqrt(b) - c * math.sqrt(a / b + var) - r_v
+    a = (d[k, 3] * w0 * w0 + d[k, 6] * w1 * w1 + d[k, 8] * w2 * w2
+         + 2.0 * (d[k, 4] * w0 * w1 + d[k, 5] * w0 * w2 + d[k, 7] * w1 * w2))
+    return math.sqrt(b) - c * math.sqrt(a / b + d[k, 9]) - r_v
 
 
-@numba.njit(cache=True, fastmath=False)
-def _accumulate_derivs(p, mu, cov6, var, c, wt, beta, G, A, B):
-    """Add wt * grad rho to G, wt * hess rho to A, wt * grad grad^T to B (closed form, see shared.safety.risk)."""
-    w = np.empty(3)
-    w[0] = mu[0] - p[0]
-    w[1] = mu[1] - p[1]
-    w[2] = mu[2] - p[2]
-    S = np.empty((3, 3))
-    S[0, 0] = cov6[0]; S[0, 1] = cov6[1]; S[0, 2] = cov6[2]
-    S[1, 0] = cov6[1]; S[1, 1] = cov6[3]; S[1, 2] = cov6[4]
-    S[2, 0] = cov6[2]; S[2, 1] = cov6[4]; S[2, 2] = cov6[5]
-    b = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+@numba.njit(cache=True, fastmath=False, inline="always")
+def _derivs_row(p0, p1, p2, d, k, c):
+    """grad rho (3) and the upper triangle of hess rho (6: 00 01 02 11 12 22), closed form
+    (see shared.safety.risk), as scalars: no allocation."""
+    w0 = d[k, 0] - p0
+    w1 = d[k, 1] - p1
+    w2 = d[k, 2] - p2
+    s00, s01, s02, s11, s12, s22 = d[k, 3], d[k, 4], d[k, 5], d[k, 6], d[k, 7], d[k, 8]
+    b = w0 * w0 + w1 * w1 + w2 * w2
     m = math.sqrt(b)
-    Sw = np.empty(3)
-    for i in range(3):
-        Sw[i] = S[i, 0] * w[0] + S[i, 1] * w[1] + S[i, 2] * w[2]
-    q = (w[0] * Sw[0] + w[1] * Sw[1] + w[2] * Sw[2]) / b
-    s2 = q + var
+    sw0 = s00 * w0 + s01 * w1 + s02 * w2
+    sw1 = s01 * w0 + s11 * w1 + s12 * w2
+    sw2 = s02 * w0 + s12 * w1 + s22 * w2
+    q = (w0 * sw0 + w1 * sw1 + w2 * sw2) / b
+    s2 = q + d[k, 9]
     s = math.sqrt(s2)
-    gq = np.empty(3)
-    g = np.empty(3)
-    for i in range(3):
-        gq[i] = 2.0 * (Sw[i] - q * w[i]) / b
-        g[i] = -(w[i] / m - c * gq[i] / (2.0 * s))
-    for i in range(3):
-        G[i] += wt * g[i]
-        for j in range(3):
-            hq = 2.0 * ((S[i, j] - (q if i == j else 0.0)) - (w[i] * gq[j] + gq[i] * w[j])) / b
-            hs = hq / (2.0 * s) - gq[i] * gq[j] / (4.0 * s2 * s)
-            hm = ((1.0 if i == j else 0.0) - w[i] * w[j] / b) / m
-            A[i, j] += wt * (hm - c * hs)
-            B[i, j] += wt * g[i] * g[j]
+    gq0 = 2.0 * (sw0 - q * w0) / b
+    gq1 = 2.0 * (sw1 - q * w1) / b
+    gq2 = 2.0 * (sw2 - q * w2) / b
+    hc = 0.5 / s
+    g0 = -(w0 / m - c * gq0 * hc)
+    g1 = -(w1 / m - c * gq1 * hc)
+    g2 = -(w2 / m - c * gq2 * hc)
+    f = 1.0 / (4.0 * s2 * s)
+
+    def hij(sij, dij, wi, wj, gi, gj):
+        hq = 2.0 * ((sij - dij * q) - (wi * gj + gi * wj)) / b
+        hs = hq * hc - gi * gj * f
+        hm = (dij - wi * wj / b) / m
+        return hm - c * hs
+
+    h00 = hij(s00, 1.0, w0, w0, gq0, gq0)
+    h01 = hij(s01, 0.0, w0, w1, gq0, gq1)
+    h02 = hij(s02, 0.0, w0, w2, gq0, gq2)
+    h11 = hij(s11, 1.0, w1, w1, gq1, gq1)
+    h12 = hij(s12, 0.0, w1, w2, gq1, gq2)
+    h22 = hij(s22, 1.0, w2, w2, gq2, gq2)
+    return g0, g1, g2, h00, h01, h02, h11, h12, h22
 
 
 @numba.njit(cache=True)
-def _cell_range(p, R, lo, cell, dims):
-    """Grid cells [i0, i1] (inclusive, per axis) of the cube around the ball B(p, R)."""
-    i0 = np.empty(3, np.int64)
-    i1 = np.empty(3, np.int64)
-    for k in range(3):
-        i0[k] = max(0, int(math.floor((p[k] - R - lo[k]) / cell)))
-        i1[k] = min(dims[k] - 1, int(math.floor((p[k] + R - lo[k]) / cell)))
-    return i0, i1
-
-
-@numba.njit(cache=True)
-def _barrier_kernel(p, R, beta, c, r_v, lo, cell, dims, cell_start, mu, cov6, var,
-                    big_mu, big_cov6, big_var):
-    """rho over the grid cells within R of p (splats with |mu - p| < R) and all big splats.
-
-    Returns rho_min, log S' (S' = sum exp(-beta (rho - rho_min)) over the evaluated),
-    grad, hess of h_near, number evaluated, number of gridded splats left out, and
-    the log of the weight mass dropped inside the ball (relative to exp(-beta rho_min)).
-    """
-    n_grid = mu.shape[0]
-    i0, i1 = _cell_range(p, R, lo, cell, dims)
-    # pass 1: rho of every candidate
-    cap = 0
-    for ix in range(i0[0], i1[0] + 1):
-        for iy in range(i0[1], i1[1] + 1):
-            base = (ix * dims[1] + iy) * dims[2]
-            if i1[2] >= i0[2]:
-                cap += cell_start[base + i1[2] + 1] - cell_start[base + i0[2]]
-    nb = big_mu.shape[0]
-    idx = np.empty(cap + nb, np.int64)
-    rho = np.empty(cap + nb)
+def _gather(p0, p1, p2, cut, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
+            cell_start, data, idx, rho, store):
+    """rho of every splat of class k within cut + kappa_k of p. Stores (up to len(idx)) the
+    ones with rho < cut (if `store`). Returns (n with rho < cut, n evaluated, their min rho)."""
     n = 0
-    R2 = R * R
-    for ix in range(i0[0], i1[0] + 1):
-        for iy in range(i0[1], i1[1] + 1):
-            base = (ix * dims[1] + iy) * dims[2]
-            if i1[2] < i0[2]:
-                continue
-            for k in range(cell_start[base + i0[2]], cell_start[base + i1[2] + 1]):
-                d0 = mu[k, 0] - p[0]
-                d1 = mu[k, 1] - p[1]
-                d2 = mu[k, 2] - p[2]
-                if d0 * d0 + d1 * d1 + d2 * d2 < R2:
-                    idx[n] = k
-                    rho[n] = _rho_one(p, mu[k], cov6[k], var[k], c, r_v)
-                    n += 1
-    n_grid_in = n
-    for k in range(nb):
-        idx[n] = -1 - k
-        rho[n] = _rho_one(p, big_mu[k], big_cov6[k], big_var[k], c, r_v)
-        n += 1
-    G = np.zeros(3)
-    A = np.zeros((3, 3))
-    B = np.zeros((3, 3))
-    if n == 0:
-        return np.inf, 0.0, G, A, 0, n_grid, -np.inf
+    n_eval = 0
     rmin = np.inf
-    for t in range(n):
-        if rho[t] < rmin:
-            rmin = rho[t]
-    # pass 2: weights and derivatives for splats that matter
-    S = 0.0
-    dropped = 0.0
-    for t in range(n):
-        x = beta * (rho[t] - rmin)
-        if x > _SKIP_EXPONENT:
-            dropped += math.exp(-x)
+    cap = idx.shape[0]
+    for k in range(cls_lo.shape[0]):
+        R = cut + c * cls_smax[k] + r_v
+        if R <= 0.0:
             continue
-        e = math.exp(-x)
-        S += e
-        k = idx[t]
-        if k >= 0:
-            _accumulate_derivs(p, mu[k], cov6[k], var[k], c, e, beta, G, A, B)
-        else:
-            _accumulate_derivs(p, big_mu[-1 - k], big_cov6[-1 - k], big_var[-1 - k], c, e, beta, G, A, B)
-    for i in range(3):
-        G[i] /= S
-    H = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            H[i, j] = A[i, j] / S - beta * (B[i, j] / S - G[i] * G[j])
-    log_dropped = math.log(dropped) if dropped > 0 else -np.inf
-    return rmin, math.log(S), G, H, n, n_grid - n_grid_in, log_dropped
+        R2 = R * R
+        h = cls_cell[k]
+        d0, d1, d2 = cls_dims[k, 0], cls_dims[k, 1], cls_dims[k, 2]
+        ix0 = max(0, int(math.floor((p0 - R - cls_lo[k, 0]) / h)))
+        ix1 = min(d0 - 1, int(math.floor((p0 + R - cls_lo[k, 0]) / h)))
+        iy0 = max(0, int(math.floor((p1 - R - cls_lo[k, 1]) / h)))
+        iy1 = min(d1 - 1, int(math.floor((p1 + R - cls_lo[k, 1]) / h)))
+        iz0 = max(0, int(math.floor((p2 - R - cls_lo[k, 2]) / h)))
+        iz1 = min(d2 - 1, int(math.floor((p2 + R - cls_lo[k, 2]) / h)))
+        if ix1 < ix0 or iy1 < iy0 or iz1 < iz0:
+            continue
+        off = cls_off[k]
+        for ix in range(ix0, ix1 + 1):
+            for iy in range(iy0, iy1 + 1):
+                base = off + (ix * d1 + iy) * d2
+                for j in range(cell_start[base + iz0], cell_start[base + iz1 + 1]):
+                    e0 = data[j, 0] - p0
+                    e1 = data[j, 1] - p1
+                    e2 = data[j, 2] - p2
+                    if e0 * e0 + e1 * e1 + e2 * e2 < R2:
+                        r = _rho_row(p0, p1, p2, data, j, c, r_v)
+                        n_eval += 1
+                        if r < cut:
+                            if store and n < cap:
+                                idx[n] = j
+                                rho[n] = r
+                            n += 1
+                            if r < rmin:
+                                rmin = r
+    return n, n_eval, rmin
 
 
 @numba.njit(cache=True)
-def _rho_min_kernel(p, R, c, r_v, lo, cell, dims, cell_start, mu, cov6, var, big_mu, big_cov6, big_var):
-    i0, i1 = _cell_range(p, R, lo, cell, dims)
-    rmin = np.inf
-    R2 = R * R
-    for ix in range(i0[0], i1[0] + 1):
-        for iy in range(i0[1], i1[1] + 1):
-            base = (ix * dims[1] + iy) * dims[2]
-            if i1[2] < i0[2]:
-                continue
-            for k in range(cell_start[base + i0[2]], cell_start[base + i1[2] + 1]):
-                d0 = mu[k, 0] - p[0]
-                d1 = mu[k, 1] - p[1]
-                d2 = mu[k, 2] - p[2]
-                if d0 * d0 + d1 * d1 + d2 * d2 < R2:
-                    r = _rho_one(p, mu[k], cov6[k], var[k], c, r_v)
-                    if r < rmin:
-                        rmin = r
-    for k in range(big_mu.shape[0]):
-        r = _rho_one(p, big_mu[k], big_cov6[k], big_var[k], c, r_v)
-        if r < rmin:
-            rmin = r
-    return rmin
+def _min_scan(p0, p1, p2, cut, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data):
+    """min rho over the splats of class k within min(cut, best) + kappa_k (best: the running
+    minimum). Exact whenever the result is <= cut. Returns (min, n evaluated)."""
+    best = np.inf
+    n_eval = 0
+    for k in range(cls_lo.shape[0]):
+        R = min(cut, best) + c * cls_smax[k] + r_v
+        if R <= 0.0:
+            continue
+        h = cls_cell[k]
+        d0, d1, d2 = cls_dims[k, 0], cls_dims[k, 1], cls_dims[k, 2]
+        ix0 = max(0, int(math.floor((p0 - R - cls_lo[k, 0]) / h)))
+        ix1 = min(d0 - 1, int(math.floor((p0 + R - cls_lo[k, 0]) / h)))
+        iy0 = max(0, int(math.floor((p1 - R - cls_lo[k, 1]) / h)))
+        iy1 = min(d1 - 1, int(math.floor((p1 + R - cls_lo[k, 1]) / h)))
+        iz0 = max(0, int(math.floor((p2 - R - cls_lo[k, 2]) / h)))
+        iz1 = min(d2 - 1, int(math.floor((p2 + R - cls_lo[k, 2]) / h)))
+        if ix1 < ix0 or iy1 < iy0 or iz1 < iz0:
+            continue
+        off = cls_off[k]
+        kap = c * cls_smax[k] + r_v
+        for ix in range(ix0, ix1 + 1):
+            for iy in range(iy0, iy1 + 1):
+                base = off + (ix * d1 + iy) * d2
+                for j in range(cell_start[base + iz0], cell_start[base + iz1 + 1]):
+                    e0 = data[j, 0] - p0
+                    e1 = data[j, 1] - p1
+                    e2 = data[j, 2] - p2
+                    Rk = min(cut, best) + kap  # shrinks as best improves
+                    if e0 * e0 + e1 * e1 + e2 * e2 < Rk * Rk:
+                        r = _rho_row(p0, p1, p2, data, j, c, r_v)
+                        n_eval += 1
+                        if r < best:
+                            best = r
+    return best, n_eval
+
+
+@numba.njit(cache=True)
+def _far_reach(p0, p1, p2, lo, hi):
+    """Largest distance from p to the box [lo, hi] (all splat centres lie in it)."""
+    s = 0.0
+    for a, v in enumerate((p0, p1, p2)):
+        t = max(abs(v - lo[a]), abs(v - hi[a]))
+        s += t * t
+    return math.sqrt(s)
+
+
+@numba.njit(cache=True)
+def _exact_min(p0, p1, p2, cut0, step0, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
+               cell_start, data, lo, hi, kap_min):
+    cut = cut0
+    step = step0
+    reach = _far_reach(p0, p1, p2, lo, hi)
+    n_tot = 0
+    for _ in range(200):
+        best, n_eval = _min_scan(p0, p1, p2, cut, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
+                                 cell_start, data)
+        n_tot += n_eval
+        if best <= cut or cut + kap_min > reach:
+            return best, n_tot
+        if best < np.inf:
+            cut = best
+        else:
+            cut += step
+            step *= 2.0
+    return best, n_tot
+
+
+@numba.njit(cache=True)
+def _risk_min_batch(pts, out, cut0, step0, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
+                    cell_start, data, lo, hi, kap_min):
+    for i in range(pts.shape[0]):
+        out[i] = _exact_min(pts[i, 0], pts[i, 1], pts[i, 2], cut0, step0, c, r_v, cls_lo, cls_cell,
+                            cls_dims, cls_off, cls_smax, cell_start, data, lo, hi, kap_min)[0]
+
+
+@numba.njit(cache=True)
+def _barrier_kernel(p0, p1, p2, cut, beta, c, r_v, tol, h_floor, n_total, cls_lo, cls_cell, cls_dims,
+                    cls_off, cls_smax, cell_start, data, lo, hi, kap_min, idx, rho, res):
+    """Certified h_s at p. Writes into res [16]: h, grad (3), hess (6, upper), rho_min,
+    n_evaluated, error bound, the smallest cut that would have sufficed, status
+    (1 ok, -n: the scratch buffers need n entries)."""
+    reach = _far_reach(p0, p1, p2, lo, hi)
+    step = max(cls_cell[0], 0.05)
+    cap = idx.shape[0]
+    for _ in range(200):
+        n, n_eval, rmin = _gather(p0, p1, p2, cut, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
+                                  cell_start, data, idx, rho, True)
+        everything = cut + kap_min > reach  # every splat was within reach
+        if n > cap:
+            res[15] = -float(n)
+            return
+        if n == 0:
+            if everything:  # all rho >= cut: raise the cut to the minimum found
+                best = _exact_min(p0, p1, p2, cut, step, c, r_v, cls_lo, cls_cell, cls_dims, cls_off,
+                                  cls_smax, cell_start, data, lo, hi, kap_min)[0]
+                cut = best + 1e-9 + abs(best) * 1e-12
+            else:
+                cut += step
+                step *= 2.0
+            continue
+        S = 0.0
+        for t in range(n):
+            S += math.exp(-beta * (rho[t] - rmin))
+        log_s = math.log(S)
+        h = rmin - log_s / beta
+        n_out = n_total - n
+        log_tol = math.log(tol * max(abs(h), h_floor))
+        if n_out > 0:
+            log_base = math.log(float(n_out)) - log_s - math.log(beta)
+            log_bound = log_base - beta * (cut - rmin)
+        else:
+            log_base = -np.inf
+            log_bound = -np.inf
+        cut_need = rmin + (log_base - log_tol) / beta
+        if log_bound <= log_tol or n_out == 0:
+            G0 = G1 = G2 = 0.0
+            A00 = A01 = A02 = A11 = A12 = A22 = 0.0
+            B00 = B01 = B02 = B11 = B12 = B22 = 0.0
+            for t in range(n):
+                e = math.exp(-beta * (rho[t] - rmin))
+                g0, g1, g2, h00, h01, h02, h11, h12, h22 = _derivs_row(p0, p1, p2, data, idx[t], c)
+                G0 += e * g0
+                G1 += e * g1
+                G2 += e * g2
+                A00 += e * h00
+                A01 += e * h01
+                A02 += e * h02
+                A11 += e * h11
+                A12 += e * h12
+                A22 += e * h22
+                B00 += e * g0 * g0
+                B01 += e * g0 * g1
+                B02 += e * g0 * g2
+                B11 += e * g1 * g1
+                B12 += e * g1 * g2
+                B22 += e * g2 * g2
+            G0 /= S
+            G1 /= S
+            G2 /= S
+            res[0] = h
+            res[1] = G0
+            res[2] = G1
+            res[3] = G2
+            res[4] = A00 / S - beta * (B00 / S - G0 * G0)
+            res[5] = A01 / S - beta * (B01 / S - G0 * G1)
+            res[6] = A02 / S - beta * (B02 / S - G0 * G2)
+            res[7] = A11 / S - beta * (B11 / S - G1 * G1)
+            res[8] = A12 / S - beta * (B12 / S - G1 * G2)
+            res[9] = A22 / S - beta * (B22 / S - G2 * G2)
+            res[10] = rmin
+            res[11] = n_eval
+            res[12] = math.exp(log_bound) if log_bound > -700.0 else 0.0
+            res[13] = cut_need if n_out > 0 else cut
+            res[15] = 1.0
+            return
+        cut = max(cut_need + 1e-6, cut + 1e-6)
+    res[15] = 0.0  # did not converge
 
 
 class SpatialIndex:
-    """Splat data sorted into a uniform grid (CSR layout). Built once per map version.
+    """Splat data in size classes, each in its own uniform grid (CSR layout), built once per
+    map version and shared by barriers with other parameters (`SafetyBarrier.from_index`).
 
-    Splats whose largest std-dev exceeds `big_scale` are kept aside and always evaluated,
-    so that one large floater does not inflate the cutoff bound kappa for every query.
+    Class k holds the splats with s_max in [s0 f^k, s0 f^(k+1)) (f = CLASS_FACTOR, s0 the
+    smallest s_max); its grid's cell is matched to the class (its splat spacing, and at
+    least 2 x its largest s_max), capped at `_MAX_CELLS_PER_SPLAT` cells per splat.
+    `cell_size` (optional) fixes the cell of the finest class.
     """
 
-    def __init__(self, splat_map: SplatMap, cell_size: float | None = None, big_quantile: float = 0.995) -> None:
+    def __init__(self, splat_map: SplatMap, cell_size: float | None = None,
+                 class_factor: float = CLASS_FACTOR) -> None:
+        if len(splat_map) == 0:
+            raise ValueError("splat_map: the map has no splats")
+        if not class_factor > 1.0:
+            raise ValueError(f"class_factor: expected a ratio > 1, got {class_factor}")
         means, cov6, var, s_max = _map_arrays(splat_map)
         n = len(means)
-        lo, hi = means.min(axis=0), means.max(axis=0)
-        extent = np.maximum(hi - lo, 1e-6)
-        if cell_size is None:
-            # about 2 splats per cell on average for a volume fill; surfaces make cells denser
-            cell_size = float(max(extent.max() / 256.0, 2.0 * (np.prod(extent) / max(n, 1)) ** (1 / 3)))
-        self.cell = float(cell_size)
-        big_cut = float(np.quantile(s_max, big_quantile)) if n > 200 else np.inf
-        big = s_max > max(big_cut, 0.5 * self.cell)
-        self.n_big = int(big.sum())
-        keep = ~big
-        self.s_max_grid = float(s_max[keep].max()) if keep.any() else 0.0
-        self.lo = lo - 1e-9
-        self.dims = np.maximum(np.ceil(extent / self.cell).astype(np.int64) + 1, 1)
-        ijk = np.clip(((means[keep] - self.lo) / self.cell).astype(np.int64), 0, self.dims - 1)
-        flat = (ijk[:, 0] * self.dims[1] + ijk[:, 1]) * self.dims[2] + ijk[:, 2]
-        order = np.argsort(flat, kind="stable")
-        counts = np.bincount(flat, minlength=int(np.prod(self.dims)))
-        self.cell_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        keep_idx = np.flatnonzero(keep)[order]
-        self.mu = np.ascontiguousarray(means[keep_idx])
-        self.cov6 = np.ascontiguousarray(cov6[keep_idx])
-        self.var = np.ascontiguousarray(var[keep_idx])
-        self.big_mu = np.ascontiguousarray(means[big])
-        self.big_cov6 = np.ascontiguousarray(cov6[big])
-        self.big_var = np.ascontiguousarray(var[big])
-        self.n_grid = len(keep_idx)
         self.n_splats = n
+        self.lo_all = means.min(axis=0)
+        self.hi_all = means.max(axis=0)
+        extent = np.maximum(self.hi_all - self.lo_all, 1e-6)
         self.diameter = float(np.linalg.norm(extent))
+        s0 = max(float(s_max.min()), 1e-9)
+        cls = np.floor(np.log(np.maximum(s_max, s0) / s0) / math.log(class_factor) + 1e-12).astype(np.int64)
+        present = np.unique(cls)
+        los, cells, dims, offs, smaxs, counts, starts, orders = [], [], [], [], [], [], [], []
+        total_cells = 0
+        for j, k in enumerate(present):
+            sel = np.flatnonzero(cls == k)
+            m = means[sel]
+            lo, hi = m.min(axis=0), m.max(axis=0)
+            ext = np.maximum(hi - lo, 1e-6)
+            smk = float(s_max[sel].max())
+            if j == 0 and cell_size is not None:
+                h = float(cell_size)
+            else:
+                spacing = (np.prod(np.maximum(ext, 2.0 * smk)) / len(sel)) ** (1.0 / 3.0)
+                h = max(2.0 * smk, spacing, float(ext.max()) / 1024.0)
+            while True:
+                d = np.maximum(np.ceil(ext / h).astype(np.int64) + 1, 1)
+                if np.prod(d) <= _MAX_CELLS_PER_SPLAT * len(sel) + 64:
+                    break
+                h *= 1.25
+            ijk = np.clip(((m - lo) / h).astype(np.int64), 0, d - 1)
+            flat = (ijk[:, 0] * d[1] + ijk[:, 1]) * d[2] + ijk[:, 2]
+            order = np.argsort(flat, kind="stable")
+            cnt = np.bincount(flat, minlength=int(np.prod(d)))
+            los.append(lo - 1e-9)
+            cells.append(h)
+            dims.append(d)
+            offs.append(total_cells + len(offs))  # each class's CSR has prod(d) + 1 entries
+            smaxs.append(smk)
+            counts.append(cnt)
+            orders.append(sel[order])
+            total_cells += int(np.prod(d))
+        perm = np.concatenate(orders)
+        # CSR: cell_start[off_k + c] is the first row (in `data`) of cell c of class k
+        cs = []
+        row0 = 0
+        for cnt in counts:
+            cs.append(row0 + np.concatenate([[0], np.cumsum(cnt)]))
+            row0 += int(cnt.sum())
+        self.cell_start = np.ascontiguousarray(np.concatenate(cs).astype(np.int64))
+        self.data = np.ascontiguousarray(np.concatenate([means[perm], cov6[perm], var[perm, None]], axis=1))
+        self.order = perm  # data row r is splat order[r] of the map
+        self.cls_lo = np.ascontiguousarray(np.array(los, dtype=np.float64).reshape(-1, 3))
+        self.cls_cell = np.array(cells, dtype=np.float64)
+        self.cls_dims = np.ascontiguousarray(np.array(dims, dtype=np.int64).reshape(-1, 3))
+        self.cls_off = np.array(offs, dtype=np.int64)
+        self.cls_smax = np.array(smaxs, dtype=np.float64)
+        self.cls_count = np.array([len(o) for o in orders], dtype=np.int64)
+        self.cell = float(self.cls_cell[0])  # the finest class's cell [m]
+        self.s_max = float(s_max.max())
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.cls_cell)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the index arrays (what a query reads), the permutation included."""
+        return int(sum(a.nbytes for a in (self.cell_start, self.data, self.order, self.cls_lo, self.cls_cell,
+                                          self.cls_dims, self.cls_off, self.cls_smax, self.cls_count)))
 
     def grid_args(self):
-        return (self.lo, self.cell, self.dims, self.cell_start, self.mu, self.cov6, self.var,
-                self.big_mu, self.big_cov6, self.big_var)
+        return (self.cls_lo, self.cls_cell, self.cls_dims, self.cls_off, self.cls_smax, self.cell_start,
+                self.data)
+
+    def kappas(self, c: float, r_v: float) -> np.ndarray:
+        """kappa_k = c_eps s_max,k + r_v per class: rho_i >= |mu_i - p| - kappa_k in class k."""
+        return c * self.cls_smax + r_v
+
+
+class _Scratch(threading.local):
+    def __init__(self) -> None:
+        self.idx = np.empty(4096, np.int64)
+        self.rho = np.empty(4096, np.float64)
+        self.res = np.empty(16, np.float64)
 
 
 class SafetyBarrier:
@@ -298,61 +474,65 @@ class SafetyBarrier:
         self.eps, self.beta, self.r_v, self.tol = float(eps), float(beta), float(r_v), float(tol)
         self.c = avar_coeff(eps)
         self.index = index if index is not None else SpatialIndex(splat_map)
-        self.kappa = self.c * self.index.s_max_grid + self.r_v  # rho_i >= |mu_i - p| - kappa (gridded)
+        self.kappa = float(self.index.kappas(self.c, self.r_v).max())  # the largest class's bound
+        self._kap_min = float(self.index.kappas(self.c, self.r_v).min())
         self.n_splats = self.index.n_splats
-        self._hint: tuple[np.ndarray, float] | None = None  # (last p, radius it needed)
+        self._args = self.index.grid_args()
+        self._scratch = _Scratch()
+        self._hint: tuple[np.ndarray, float] | None = None  # (last p, the cut it needed)
 
     @classmethod
     def from_index(cls, index: SpatialIndex, eps: float, beta: float, r_v: float, tol: float = 1e-9) -> "SafetyBarrier":
         """A barrier over an existing index (parameters change, the map does not)."""
         return cls(None, eps, beta, r_v, tol, index=index)
 
-    def _needed_radius(self, rho_min: float, log_s: float, h_near: float, n_far: int) -> float:
-        # smallest R with n_far exp(-beta (R - kappa)) <= tol_abs * beta * exp(-beta rho_min) S'
-        tol_abs = self.tol * max(abs(h_near), H_FLOOR)
-        return self.kappa + rho_min + (math.log(max(n_far, 1)) - math.log(tol_abs * self.beta) - log_s) / self.beta
+    def _cold_cut(self, p: np.ndarray) -> float:
+        """A first cut level: the exact min rho plus the margin for all N splats."""
+        ix = self.index
+        rmin = _exact_min(p[0], p[1], p[2], 2.0 * ix.cell - self._kap_min, max(ix.cell, 0.05), self.c, self.r_v,
+                          *self._args, ix.lo_all, ix.hi_all, self._kap_min)[0]
+        tol_abs = self.tol * max(abs(rmin), H_FLOOR)
+        return rmin + (math.log(self.n_splats) - math.log(tol_abs * self.beta)) / self.beta
 
     def evaluate(self, p: np.ndarray) -> BarrierValue:
-        p = np.ascontiguousarray(p, dtype=np.float64)
-        if self._hint is not None:
-            R = self._hint[1] + 2.0 * float(np.linalg.norm(p - self._hint[0])) + 1e-3
+        p = np.asarray(p, dtype=np.float64)
+        p0, p1, p2 = float(p[0]), float(p[1]), float(p[2])
+        hint = self._hint
+        if hint is not None:
+            q, cut_prev = hint
+            dp = math.sqrt((p0 - q[0]) ** 2 + (p1 - q[1]) ** 2 + (p2 - q[2]) ** 2)
+            cut = cut_prev + 2.0 * dp + 1e-4
         else:
-            R = 4.0 * self.index.cell + self.kappa
-        args = self.index.grid_args()
-        for _ in range(60):
-            rmin, log_s, g, H, n_eval, n_far, log_drop = _barrier_kernel(
-                p, R, self.beta, self.c, self.r_v, *args)
-            if not math.isfinite(rmin):
-                R *= 2.0
+            cut = self._cold_cut(p)
+        sc = self._scratch
+        ix = self.index
+        while True:
+            _barrier_kernel(p0, p1, p2, cut, self.beta, self.c, self.r_v, self.tol, H_FLOOR, self.n_splats,
+                            *self._args, ix.lo_all, ix.hi_all, self._kap_min, sc.idx, sc.rho, sc.res)
+            r = sc.res
+            if r[15] < 0:  # grow the scratch buffers and retry
+                need = int(-r[15])
+                size = min(max(need + need // 2, 2 * len(sc.idx)), self.n_splats + 1)
+                sc.idx = np.empty(size, np.int64)
+                sc.rho = np.empty(size, np.float64)
                 continue
-            h_near = rmin - log_s / self.beta
-            # log of T / (beta S_near): far splats plus the ones dropped inside the ball
-            log_far = (math.log(n_far) - self.beta * (R - self.kappa) + self.beta * rmin) if n_far else -math.inf
-            log_t = np.logaddexp(log_far, log_drop)
-            log_bound = log_t - log_s - math.log(self.beta)
-            bound = math.exp(log_bound) if log_bound > -700 else 0.0
-            R_need = self._needed_radius(rmin, log_s, h_near, n_far)
-            if bound <= self.tol * max(abs(h_near), H_FLOOR) or n_far == 0:
-                self._hint = (p.copy(), max(R_need, 0.0))
-                return BarrierValue(h_near, g, H, rmin, n_eval, bound)
-            R = max(R_need * 1.02 + 1e-6, R * 1.1)
-        raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")  # pragma: no cover
+            if r[15] == 0:  # pragma: no cover
+                raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")
+            break
+        self._hint = ((p0, p1, p2), float(r[13]))
+        g = np.array([r[1], r[2], r[3]])
+        H = np.array([[r[4], r[5], r[6]], [r[5], r[7], r[8]], [r[6], r[8], r[9]]])
+        return BarrierValue(float(r[0]), g, H, float(r[10]), int(r[11]), float(r[12]))
 
     def h(self, p: np.ndarray) -> float:
         return self.evaluate(p).h
 
     def risk_min(self, points: np.ndarray) -> np.ndarray:
-        """Exact min_i rho_i per point [K, 3] -> [K] (r_min of the paper's risk mask)."""
-        pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        """Exact min_i rho_i per point [K, 3] -> [K] (r_min of the paper's risk mask); one
+        numba call for all points."""
+        pts = np.ascontiguousarray(np.atleast_2d(np.asarray(points, dtype=np.float64)))
         out = np.empty(len(pts))
-        args = self.index.grid_args()
-        for k, p in enumerate(pts):
-            R = 4.0 * self.index.cell + self.kappa
-            while True:
-                rmin = _rho_min_kernel(np.ascontiguousarray(p), R, self.c, self.r_v, *args)
-                # any splat outside the ball has rho >= R - kappa
-                if rmin <= R - self.kappa or R > float(np.linalg.norm(p - self.index.lo)) + self.index.diameter:
-                    out[k] = rmin
-                    break
-                R = max(2.0 * R, rmin + self.kappa + 1e-6) if math.isfinite(rmin) else 2.0 * R
+        ix = self.index
+        _risk_min_batch(pts, out, 2.0 * ix.cell - self._kap_min, max(ix.cell, 0.05), self.c, self.r_v,
+                        *self._args, ix.lo_all, ix.hi_all, self._kap_min)
         return out
