@@ -1,21 +1,18 @@
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
 
-from services.eig import BACKENDS, EigConfig, main
+from services.common import add_node_args, endpoints, run
+
+from services.eig.service import BACKENDS, EigConfig, main
 
 
 def parse_args(argv: list[str] | None = None) -> EigConfig:
     d = EigConfig()
     ap = argparse.ArgumentParser(prog="python -m services.eig",
                                  description="splatpilot perception service: risk-aware EIG directions")
-    ap.add_argument("--connect", default="tcp/127.0.0.1:7447", help="comma-separated Zenoh router endpoints")
-    ap.add_argument("--robot", default=d.robot)
-    ap.add_argument("--model", default=d.model, choices=["double_integrator", "unicycle"],
-                    help="double_integrator: idle (no heading, no perception)")
-    ap.add_argument("--height", type=float, default=d.height, help="unicycle sensing height [m]")
+    add_node_args(ap, robot=d.robot, model=d.model, model_help="double_integrator: idle (no heading, no perception)",
+                  height=d.height)
     ap.add_argument("--backend", default=d.backend, choices=list(BACKENDS))
     ap.add_argument("--width", type=int, default=d.width, help="rendered view width [px]")
     ap.add_argument("--image-height", type=int, default=d.image_height, help="rendered view height [px]")
@@ -29,7 +26,7 @@ def parse_args(argv: list[str] | None = None) -> EigConfig:
     ap.add_argument("--nbv-every", type=int, default=d.nbv_every, help="next-best view every N updates (0: off)")
     ap.add_argument("--map-timeout", type=float, default=d.map_timeout_s)
     a = ap.parse_args(argv)
-    return EigConfig(connect=[e for e in a.connect.split(",") if e], robot=a.robot, model=a.model, height=a.height,
+    return EigConfig(connect=endpoints(a.connect), robot=a.robot, model=a.model, height=a.height,
                      backend=a.backend, width=a.width, image_height=a.image_height, fov_x_deg=a.fov_x_deg,
                      far=a.far, n_waypoints=a.n_waypoints, horizon_m=a.horizon, lookahead_m=a.lookahead,
                      prior_move_m=a.prior_move, prior_turn_rad=a.prior_turn, nbv_every=a.nbv_every,
@@ -37,5 +34,4 @@ def parse_args(argv: list[str] | None = None) -> EigConfig:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    sys.exit(main(parse_args()))
+    run(main, parse_args)

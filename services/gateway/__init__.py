@@ -1,5 +1,1 @@
-"""The HTTP/WebSocket gateway service (see services/gateway/app.py)."""
-
-from services.gateway.app import GatewayConfig, create_app, main
-
-__all__ = ["GatewayConfig", "create_app", "main"]
+"""The HTTP/WebSocket gateway service (state in services/gateway/service.py, routes in routes_*.py)."""

@@ -3,14 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
 
-from services.gateway.app import GatewayConfig, main
+from services.common import endpoints, run
 
-
-def _endpoints(text: str | None) -> list[str] | None:
-    return [e.strip() for e in text.split(",") if e.strip()] if text else None
+from services.gateway.service import GatewayConfig, main
 
 
 def parse_args(argv: list[str] | None = None) -> GatewayConfig:
@@ -31,7 +27,7 @@ def parse_args(argv: list[str] | None = None) -> GatewayConfig:
     a = ap.parse_args(argv)
     return GatewayConfig(
         host=a.host, port=a.port, robot=a.robot, prefix=a.prefix,
-        zenoh_connect=_endpoints(a.zenoh_connect), zenoh_listen=_endpoints(a.zenoh_listen),
+        zenoh_connect=endpoints(a.zenoh_connect) or None, zenoh_listen=endpoints(a.zenoh_listen) or None,
         zenoh_mode=a.zenoh_mode, zenoh_config_file=a.zenoh_config, token=a.token,
         params_file=a.params_file, request_timeout_s=a.request_timeout, sim_state_ws_hz=a.sim_state_hz,
         log_level=a.log_level,
@@ -39,5 +35,4 @@ def parse_args(argv: list[str] | None = None) -> GatewayConfig:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    sys.exit(main(parse_args()))
+    run(main, parse_args)

@@ -1,5 +1,1 @@
-"""The map store service (see services/map_store/service.py)."""
-
-from services.map_store.service import UPDATE_OPS, MapStore, MapStoreConfig, main
-
-__all__ = ["UPDATE_OPS", "MapStore", "MapStoreConfig", "main"]
+"""The map store service (logic in services/map_store/service.py, validation.py, persistence.py)."""

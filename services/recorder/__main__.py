@@ -1,24 +1,21 @@
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
 
-from services.recorder import COLOR_MODES, RecorderConfig, main
+from services.common import add_node_args, endpoints, run
+
+from services.recorder.service import COLOR_MODES, RecorderConfig, main
 
 
 def parse_args(argv: list[str] | None = None) -> RecorderConfig:
     ap = argparse.ArgumentParser(prog="python -m services.recorder",
                                  description="splatpilot recorder: one rerun .rrd per run from the wire")
     ap.add_argument("--out", required=True, help="path of the .rrd file")
-    ap.add_argument("--connect", default="tcp/127.0.0.1:7447", help="comma-separated Zenoh router endpoints")
-    ap.add_argument("--robot", default="r0")
-    ap.add_argument("--prefix", default="splatpilot")
+    add_node_args(ap, prefix=True, zenoh_config=True)
     ap.add_argument("--max-splats", type=int, default=100_000, help="splats logged per map version")
     ap.add_argument("--color-by", default="auto", choices=COLOR_MODES)
     ap.add_argument("--traj-step", type=float, default=0.02, help="a trajectory point every this much motion [m]")
     ap.add_argument("--map-timeout", type=float, default=30.0)
-    ap.add_argument("--zenoh-config", default=None)
     ap.add_argument("--serve-web", default="off", metavar="PORT|off",
                     help="also serve the rerun web viewer (from the installed wheel, offline) on 127.0.0.1:PORT, "
                          "live on this recording (0: a free port; off: no live view, the default)")
@@ -36,7 +33,7 @@ def parse_args(argv: list[str] | None = None) -> RecorderConfig:
         except ValueError:
             ap.error(f"--serve-web: expected a port number or off, got {a.serve_web!r}")
     try:
-        return RecorderConfig(out=a.out, connect=[e for e in a.connect.split(",") if e], robot=a.robot,
+        return RecorderConfig(out=a.out, connect=endpoints(a.connect), robot=a.robot,
                               prefix=a.prefix, max_splats=a.max_splats, color_by=a.color_by,
                               traj_step_m=a.traj_step, map_timeout_s=a.map_timeout,
                               zenoh_config_file=a.zenoh_config, serve_web_port=serve_web_port,
@@ -46,5 +43,4 @@ def parse_args(argv: list[str] | None = None) -> RecorderConfig:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    sys.exit(main(parse_args()))
+    run(main, parse_args)

@@ -1,10 +1,10 @@
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
 
-from services.router import RouterConfig, main
+from services.common import endpoints, run
+
+from services.router.service import RouterConfig, main
 
 
 def parse_args(argv: list[str] | None = None) -> RouterConfig:
@@ -15,7 +15,7 @@ def parse_args(argv: list[str] | None = None) -> RouterConfig:
     ap.add_argument("--zenoh-config", default=None, help="json5 router config (e.g. deploy/zenoh-router.json5)")
     a = ap.parse_args(argv)
     return RouterConfig(
-        listen=[e.strip() for e in a.listen.split(",") if e.strip()],
+        listen=endpoints(a.listen),
         robot=a.robot,
         prefix=a.prefix,
         zenoh_config_file=a.zenoh_config,
@@ -23,5 +23,4 @@ def parse_args(argv: list[str] | None = None) -> RouterConfig:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    sys.exit(main(parse_args()))
+    run(main, parse_args)

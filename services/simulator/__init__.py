@@ -1,5 +1,1 @@
-"""The simulator service (see services/simulator/service.py)."""
-
-from services.simulator.service import Simulation, SimulatorConfig, main
-
-__all__ = ["Simulation", "SimulatorConfig", "main"]
+"""The simulator service (logic in services/simulator/service.py)."""

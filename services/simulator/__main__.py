@@ -13,10 +13,9 @@
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
 
-from services.map_store.__main__ import _floats, add_map_source_args, map_source_from_args
+
+from services.common import add_map_source_args, add_node_args, endpoints, floats, map_source_from_args, run
 from services.simulator.service import SimulatorConfig, main
 from shared.params import Params
 
@@ -26,11 +25,10 @@ _P = Params()
 def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
     ap = argparse.ArgumentParser(prog="python -m services.simulator", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="double_integrator", choices=["double_integrator", "unicycle"])
-    ap.add_argument("--height", type=float, default=0.5)
-    ap.add_argument("--position", type=_floats, default=(0.0, 0.0, 0.5))
+    add_node_args(ap, prefix=True, zenoh_config=True, model="double_integrator", height=0.5)
+    ap.add_argument("--position", type=floats, default=(0.0, 0.0, 0.5))
     ap.add_argument("--heading", type=float, default=0.0)
-    ap.add_argument("--x0", type=_floats, default=None)
+    ap.add_argument("--x0", type=floats, default=None)
     ap.add_argument("--rate-hz", type=float, default=_P.control_hz)
     ap.add_argument("--no-realtime", action="store_true")
     ap.add_argument("--max-ticks", type=int, default=None)
@@ -42,10 +40,6 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
     ap.add_argument("--a-max", type=float, default=_P.a_max)
     ap.add_argument("--u-max-accel", type=float, default=_P.u_max_accel)
     ap.add_argument("--rest-speed", type=float, default=1e-3)
-    ap.add_argument("--robot", default="r0")
-    ap.add_argument("--prefix", default="splatpilot")
-    ap.add_argument("--connect", default="tcp/127.0.0.1:7447", help="comma-separated Zenoh endpoints")
-    ap.add_argument("--zenoh-config", default=None)
     a = ap.parse_args(argv)
     try:
         source = map_source_from_args(a) if (a.scene or a.ply) else None
@@ -53,7 +47,7 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
             model=a.model, height=a.height, position=a.position, heading=a.heading, x0=a.x0,
             rate_hz=a.rate_hz, map=source, r_v=a.r_v, k_sigma=a.k_sigma, command_max_age_s=a.command_max_age,
             a_max=a.a_max, u_max_accel=a.u_max_accel, rest_speed=a.rest_speed, realtime=not a.no_realtime, max_ticks=a.max_ticks, obs_hz=a.obs_hz,
-            robot=a.robot, prefix=a.prefix, connect=[e.strip() for e in a.connect.split(",") if e.strip()],
+            robot=a.robot, prefix=a.prefix, connect=endpoints(a.connect),
             zenoh_config_file=a.zenoh_config,
         )
     except ValueError as e:
@@ -61,5 +55,4 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    sys.exit(main(parse_args()))
+    run(main, parse_args)

@@ -22,8 +22,8 @@ import types
 import numpy as np
 import pytest
 
-from services.controller import ControllerConfig, ControllerService
-from services.eig import EigConfig, EigService, _Current, planned_path
+from services.controller.service import ControllerConfig, ControllerService
+from services.eig.service import EigConfig, EigService, _Current, planned_path
 from shared.safety.barrier import SafetyBarrier, SpatialIndex
 from shared.safety.cbf import safety_row
 from shared.safety.dynamics import make_model

@@ -11,6 +11,7 @@ from typing import Any, Iterator
 import numpy as np
 import pytest
 
+from shared.maps.splatmap import SH_C0
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
@@ -46,7 +47,7 @@ class FakeStore:
             return {"version": self.version, "k": k, "start": k * size, "n_total": N, "chunk_size": size,
                     "n_chunks": math.ceil(N / size), "means": self.means[sl], "sh_dc": self.sh_dc[sl],
                     "opacity_logits": self.opacity[sl], "pos_var": self.pos_var[sl],
-                    "quats": np.zeros((sl.stop - sl.start, 4), np.float32),
+                    "quats": np.tile(np.float32([1, 0, 0, 0]), (sl.stop - sl.start, 1)),
                     "log_scales": np.zeros((sl.stop - sl.start, 3), np.float32)}
         raise ValueError(f"op {body['op']!r}")
 
@@ -89,7 +90,7 @@ def test_map_points_subsample_colours_and_cache(stack: Any) -> None:
     xyz = np.array(b["xyz"]).reshape(-1, 3)
     order = np.argsort(store.means[idx, 2], kind="stable")
     np.testing.assert_allclose(xyz, store.means[idx][order], atol=1e-4)
-    rgb = np.clip(0.5 + 0.28209479 * store.sh_dc[idx][order].astype(np.float64), 0, 1) * 255
+    rgb = np.clip(0.5 + SH_C0 * store.sh_dc[idx][order].astype(np.float64), 0, 1) * 255
     np.testing.assert_allclose(np.array(b["rgb"]).reshape(-1, 3), rgb, atol=0.51)
     np.testing.assert_allclose(b["pos_var"], store.pos_var[idx][order], rtol=1e-3)
     n_req = store.chunk_requests

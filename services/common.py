@@ -1,0 +1,91 @@
+"""What every service main shares: the command-line arguments of a node (--connect, --robot,
+--prefix, --model, --height, --zenoh-config), the map-source arguments of the map store and
+the simulator, the parameter bootstrap (get the gateway's current set, then follow updates)
+and the entry point (logging, exit status).
+
+Imports shared.wire only; a service's own logic stays in its service.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from shared.wire.mapwire import MapSource
+
+MODELS = ("double_integrator", "unicycle")  # shared.safety.dynamics.make_model names
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+def endpoints(text: str | None) -> list[str]:
+    """"tcp/a:1, tcp/b:2" -> ["tcp/a:1", "tcp/b:2"] (empty items dropped; None -> [])."""
+    return [e.strip() for e in text.split(",") if e.strip()] if text else []
+
+
+def add_node_args(ap: argparse.ArgumentParser, *, robot: str = "r0", prefix: bool = False,
+                  zenoh_config: bool = False, model: str | None = None, model_help: str | None = None,
+                  height: float | None = None) -> None:
+    """--connect and --robot; with prefix=True --prefix, with zenoh_config=True --zenoh-config,
+    with a default `model` --model (choices MODELS), with a default `height` --height."""
+    ap.add_argument("--connect", default=DEFAULT_CONNECT, help="comma-separated Zenoh router endpoints")
+    ap.add_argument("--robot", default=robot)
+    if prefix:
+        ap.add_argument("--prefix", default="splatpilot")
+    if zenoh_config:
+        ap.add_argument("--zenoh-config", default=None, help="json5 Zenoh config file")
+    if model is not None:
+        ap.add_argument("--model", default=model, choices=list(MODELS), help=model_help)
+    if height is not None:
+        ap.add_argument("--height", type=float, default=height, help="unicycle sensing height [m]")
+
+
+def floats(text: str | None) -> tuple[float, ...] | None:
+    """"1, 2,3" -> (1.0, 2.0, 3.0); an argparse type."""
+    if text is None:
+        return None
+    try:
+        return tuple(float(v) for v in text.replace(" ", "").split(",") if v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def add_map_source_args(ap: argparse.ArgumentParser, required: bool = True) -> None:
+    """--scene | --ply and the transform of the map (shared.wire.mapwire.MapSource)."""
+    src = ap.add_mutually_exclusive_group(required=required)
+    src.add_argument("--scene", help="procedural scene name (shared.maps.scenes.SCENE_NAMES)")
+    src.add_argument("--ply", help="3DGS PLY file")
+    ap.add_argument("--scene-seed", type=int, default=0)
+    ap.add_argument("--scale", type=float, default=1.0)
+    ap.add_argument("--rotation", type=floats, default=None, help="w,x,y,z quaternion or 9 numbers (3x3 row-major)")
+    ap.add_argument("--translation", type=floats, default=None, help="x,y,z")
+    ap.add_argument("--min-opacity", type=float, default=0.0)
+
+
+def map_source_from_args(a: argparse.Namespace) -> MapSource:
+    return MapSource(scene=a.scene, ply=a.ply, scene_seed=a.scene_seed, scale=a.scale, rotation=a.rotation,
+                     translation=a.translation, min_opacity=a.min_opacity)
+
+
+def get_params(node: Any, timeout: float = 1.0) -> dict | None:
+    """The gateway's current parameter body {version, params, epoch}, or None when no gateway
+    answered (the service then starts from shared.params.Params() and follows updates)."""
+    got = node.get(node.keys.params, "params.get", {}, timeout=timeout, reply_kind="params")
+    if got and got[0].get("ok", True) and "params" in got[0]:
+        return got[0]  # type: ignore[no-any-return]
+    return None
+
+
+def follow_params(node: Any, on_params: Callable[[dict], None], initial: dict | None) -> None:
+    """Apply `initial` (from get_params) if any, then every published parameter set."""
+    if initial is not None:
+        on_params(initial)
+    node.subscribe(node.keys.params, "params", on_params)
+
+
+def run(main: Callable[[Any], int], parse_args: Callable[[], Any]) -> None:
+    """A service's `python -m` entry: INFO logging to stderr, then sys.exit(main(parse_args()))."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.exit(main(parse_args()))

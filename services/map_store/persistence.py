@@ -1,0 +1,94 @@
+"""The map store's persistence: state.json (the commit point), pos_var-<version>.npy and
+updates.jsonl in one directory, each written to a temporary name, fsynced and renamed
+into place (see services/map_store/service.py for the layout's guarantees)."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+STATE_FORMAT = 1
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
+    """Write via `write(file)` to a temp file in the same directory, fsync, os.replace."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+
+
+class Persistence:
+    """state.json + pos_var-<version>.npy + updates.jsonl in one directory."""
+
+    def __init__(self, directory: str | os.PathLike) -> None:
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.state_path = self.dir / "state.json"
+        self.log_path = self.dir / "updates.jsonl"
+
+    def load(self) -> tuple[dict, np.ndarray | None] | None:
+        """(state, pos_var or None) if a state was persisted, else None."""
+        if not self.state_path.exists():
+            return None
+        try:
+            state = json.loads(self.state_path.read_text())
+            if state.get("format") != STATE_FORMAT:
+                raise ValueError(f"format {state.get('format')!r}, expected {STATE_FORMAT}")
+            pos_var = None
+            if state.get("pos_var_file"):
+                pos_var = np.load(self.dir / state["pos_var_file"], allow_pickle=False)
+        except (OSError, ValueError, KeyError) as e:
+            raise RuntimeError(f"persist dir {self.dir}: cannot read the persisted state: {e}") from e
+        return state, pos_var
+
+    def save(self, state: dict, pos_var: np.ndarray | None) -> None:
+        """Persist atomically: the array first, then state.json naming it (the commit)."""
+        version = int(state["version"])
+        name = None
+        if pos_var is not None:
+            name = f"pos_var-{version:010d}.npy"
+            _atomic_write(self.dir / name, lambda f: np.save(f, np.asarray(pos_var, dtype=np.float32),
+                                                             allow_pickle=False))
+        state = {**state, "format": STATE_FORMAT, "pos_var_file": name}
+        _atomic_write(self.state_path, lambda f: f.write(json.dumps(state, indent=1).encode()))
+        for old in self.dir.glob("pos_var-*.npy"):  # earlier versions: no longer referenced
+            if old.name != name:
+                try:
+                    old.unlink()
+                except OSError:
+                    pass
+
+    def append_log(self, entry: dict) -> None:
+        with open(self.log_path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(entry) + "\n")
+            f.flush()
+            os.fsync(f.fileno())

@@ -1,0 +1,144 @@
+"""The safety-risk service: h_s, its derivatives and the safety row for every robot state.
+
+    python -m services.safety --connect tcp/127.0.0.1:7447 --model double_integrator
+
+Keeps the current map version and its spatial index (rebuilt off the hot path when a
+`map.version` notice arrives, swapped in whole: a state is answered by one map version
+only). For each `sim.state` it publishes `safety.terms`; it answers `safety.risk`
+queries with r_min per waypoint (the perception mask's input).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.safety.cbf import safety_row
+from shared.safety.dynamics import make_model
+from shared.wire.mapwire import fetch_map
+from shared.params import Params
+from services.common import follow_params, get_params
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import retry_until_ready, run_on_event, ServiceNode, stop_on_signals
+
+log = logging.getLogger("splatpilot.safety")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    robot: str = "r0"
+    model: str = "double_integrator"
+    height: float = 0.5  # unicycle sensing height [m]
+    map_timeout_s: float = 60.0
+
+
+class _Current:
+    """What one answer uses: a map version, its barrier and the parameters (immutable)."""
+
+    def __init__(self, version: int, index: SpatialIndex, params: Params, params_version: int) -> None:
+        self.version = version
+        self.index = index
+        self.params = params
+        self.params_version = params_version
+        self.barrier = SafetyBarrier.from_index(index, params.eps, params.beta, params.r_v, params.barrier_tol)
+
+
+class SafetyService:
+    def __init__(self, config: SafetyConfig, node: ServiceNode) -> None:
+        self.config = config
+        self.node = node
+        self.keys = node.keys
+        self.model = make_model(config.model, height=config.height)
+        self.current: _Current | None = None
+        self._lock = threading.Lock()  # serialises barrier use (its warm-start hint)
+        self._map_event = threading.Event()
+        self._wanted_version = 0
+        self.answered = 0
+
+    # -- map versions -------------------------------------------------------------------
+    def load_map(self) -> None:
+        version, splat_map = fetch_map(self.node, self.keys, timeout=self.config.map_timeout_s)
+        index = SpatialIndex(splat_map)
+        params, pv = (self.current.params, self.current.params_version) if self.current else (Params(), 0)
+        self.current = _Current(version, index, params, pv)  # one assignment: never half-applied
+        log.info("safety: map version %d, %d splats, index cell %.3f m", version, len(splat_map), index.cell)
+
+    def on_map_version(self, body: dict) -> None:
+        v = int(body["version"])
+        if self.current is None or v != self.current.version:
+            self._wanted_version = v
+            self._map_event.set()
+
+    def map_loader(self, stop: threading.Event) -> None:
+        run_on_event(self._map_event, stop, self.load_map, lambda: "safety: map reload failed; keeping version "
+                     f"{self.current.version if self.current else None}", log)
+
+    # -- parameters -----------------------------------------------------------------------
+    def on_params(self, body: dict) -> None:
+        cur = self.current
+        if cur is None or int(body["version"]) == cur.params_version:
+            return
+        try:
+            params = Params().updated(**dict(body["params"]))
+        except (ValueError, TypeError) as e:
+            log.warning("safety: ignored params version %s: %s", body.get("version"), e)
+            return
+        self.current = _Current(cur.version, cur.index, params, int(body["version"]))
+
+    # -- the hot path ---------------------------------------------------------------------
+    def on_state(self, body: dict) -> None:
+        cur = self.current
+        if cur is None:
+            return
+        t0 = time.perf_counter()
+        x = np.asarray(body["x"], dtype=np.float64)
+        if x.shape != (self.model.n,):
+            raise ValueError(f"sim.state x: expected {self.model.n} values for {self.model.name}, got {x.shape}")
+        with self._lock:
+            bv = cur.barrier.evaluate(self.model.position(x))
+        row, psi1 = safety_row(self.model, x, bv, cur.params)
+        self.node.publish(self.keys.safety_terms, "safety.terms", {
+            "stamp": int(body["stamp"]), "t_wall_state": float(body.get("t_wall", 0.0)),
+            "map_version": cur.version, "params_version": cur.params_version, "model": self.model.name,
+            "x": x, "h": bv.h, "grad": bv.grad, "hess": bv.hess, "rho_min": bv.rho_min,
+            "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,
+            "row_A": row.A, "row_b": row.b, "psi1": psi1,
+            "compute_ms": (time.perf_counter() - t0) * 1e3,
+        }, express=True)  # the control loop waits on it: no batching delay
+        self.answered += 1
+
+    def on_risk_query(self, body: dict) -> dict:
+        cur = self.current
+        if cur is None:
+            raise RuntimeError("no map loaded yet")
+        pts = np.asarray(body["points"], dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
+            raise ValueError(f"points: expected finite [K, 3], got shape {list(pts.shape)}")
+        with self._lock:
+            r_min = cur.barrier.risk_min(pts)
+        return {"r_min": r_min, "map_version": cur.version}
+
+
+def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
+    stop = stop_on_signals(stop)
+    with ServiceNode("safety", Keys(config.robot), zenoh_config(connect=config.connect)) as node:
+        svc = SafetyService(config, node)
+        params = get_params(node)
+        retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the map store", log)
+        follow_params(node, svc.on_params, params)  # after the map: on_params needs it
+        node.subscribe(node.keys.map_version, "map.version", svc.on_map_version)
+        node.subscribe(node.keys.sim_state, "sim.state", svc.on_state)
+        node.queryable(node.keys.safety_risk, svc.on_risk_query, kind="safety.risk_query", reply_kind="safety.risk")
+        loader = threading.Thread(target=svc.map_loader, args=(stop,), daemon=True)
+        loader.start()
+        node.announce()
+        print(f"safety: ready (map version {svc.current.version})", flush=True)
+        stop.wait()
+    return 0
