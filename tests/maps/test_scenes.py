@@ -8,9 +8,22 @@ import time
 import numpy as np
 import pytest
 
-from shared.maps.scenes import (CLEARANCE, DENSITY, KIND_FLOATER, KIND_GROUND, KIND_OBJECT, SCENE_NAMES,
-                           Box, Cylinder, Disc, Ellipsoid, SceneBuilder, Torus, antipodal_pairs,
-                           make_scene)
+from shared.maps.scenes import (
+    CLEARANCE,
+    DENSITY,
+    KIND_FLOATER,
+    KIND_GROUND,
+    KIND_OBJECT,
+    SCENE_NAMES,
+    Box,
+    Cylinder,
+    Disc,
+    Ellipsoid,
+    SceneBuilder,
+    Torus,
+    antipodal_pairs,
+    make_scene,
+)
 
 BIG = {"stonehenge": 100_000, "statues": 200_000, "flightgate": 300_000, "adirondacks": 500_000}
 
@@ -222,3 +235,101 @@ def test_pairs_fail_loudly_when_the_circle_is_walled_in():
                 floater_fraction=0.0)
     with pytest.raises(ValueError, match="clearance"):
         antipodal_pairs(s, 3)
+
+
+# ----------------------------------------------------------------------------------------
+# trained-like stand-ins and the donut (statistics fitted to the donut x20)
+# ----------------------------------------------------------------------------------------
+from shared.maps.scenes import (ALL_SCENE_NAMES, DONUT_PLY, TRAINED_P, TRAINED_QUANTILES,  # noqa: E402
+                                TRAINED_SCENE_NAMES, donut_statistics, load_donut, overlap_statistics)
+
+needs_donut = pytest.mark.skipif(not DONUT_PLY.exists(), reason="the donut PLY is not beside the checkout")
+
+
+@pytest.fixture(scope="module")
+def trained_100k():
+    t0 = time.perf_counter()
+    s = make_scene("trained_100k")
+    return s, time.perf_counter() - t0
+
+
+def _size_stats(m):
+    smax = m.scales.max(axis=1)
+    return np.quantile(smax, [0.5, 0.9, 0.99]), smax.max(), float(np.mean(m.opacities < 0.07))
+
+
+def test_trained_registry():
+    assert set(TRAINED_SCENE_NAMES) == {"trained_100k", "trained_500k", "trained_1m", "trained_2m",
+                                        "donut", "donut_tiled"}
+    assert set(ALL_SCENE_NAMES) == set(SCENE_NAMES) | set(TRAINED_SCENE_NAMES)
+    assert not set(SCENE_NAMES) & set(TRAINED_SCENE_NAMES)  # the old stand-ins are unchanged
+
+
+def test_trained_100k_follows_the_donut_statistics(trained_100k):
+    s, build_s = trained_100k
+    m = s.map
+    assert len(m) == 100_000
+    assert build_s < 10.0
+    q, top, faint = _size_stats(m)
+    # the donut x20: median 5 cm, p90 18 cm, p99 36 cm, max 68 cm; 10% of opacities below 0.07
+    np.testing.assert_allclose(q, [0.0513, 0.185, 0.359], rtol=0.06)
+    assert 0.6 < top <= 0.683 + 1e-6
+    assert 0.08 < faint < 0.12
+    sc = np.sort(m.scales, axis=1)
+    assert np.median(sc[:, 1] / sc[:, 2]) == pytest.approx(0.316, rel=0.08)  # anisotropic, as trained
+    assert np.median(sc[:, 0] / sc[:, 1]) == pytest.approx(0.272, rel=0.08)
+    ov = overlap_statistics(m)
+    assert 0.010 < ov["nn_median"] < 0.025  # donut: 1.5 cm
+    assert 1.8 < ov["smax_over_nn_median"] < 3.8  # donut: 2.8
+    assert 6 <= ov["neighbours_within_smax_median"] <= 20  # donut: 11
+    assert np.isfinite(m.covariances).all()
+    # usable by Case I: start circle in free space
+    starts, goals = antipodal_pairs(s, 10, seed=0)
+    assert s.clearance(starts).min() >= CLEARANCE and s.clearance(goals).min() >= CLEARANCE
+
+
+def test_trained_scene_is_deterministic(trained_100k):
+    again = make_scene("trained_100k")
+    assert again.map.equals(trained_100k[0].map)
+    assert not make_scene("trained_100k", seed=1).map.equals(again.map)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, n", [("trained_500k", 500_000), ("trained_1m", 1_000_000), ("trained_2m", 2_000_000)])
+def test_big_trained_scenes(name, n):
+    s = make_scene(name)
+    assert len(s.map) == n
+    q, top, faint = _size_stats(s.map)
+    np.testing.assert_allclose(q, [0.0513, 0.185, 0.359], rtol=0.03)
+    ov = overlap_statistics(s.map)
+    assert 1.8 < ov["smax_over_nn_median"] < 3.8 and 6 <= ov["neighbours_within_smax_median"] <= 20
+
+
+@needs_donut
+def test_fit_constants_are_the_donut_statistics():
+    st = donut_statistics(load_donut())
+    for k, v in TRAINED_QUANTILES.items():
+        np.testing.assert_allclose(st[k], v, atol=6e-4, err_msg=k)
+    assert len(TRAINED_P) == len(TRAINED_QUANTILES["log_smax"])
+    q = np.exp(np.interp([0.5, 0.9, 0.99, 1.0], TRAINED_P, TRAINED_QUANTILES["log_smax"]))
+    np.testing.assert_allclose(q, [0.05, 0.18, 0.36, 0.68], atol=0.006)  # the figures
+
+
+@needs_donut
+def test_donut_scenes():
+    d = make_scene("donut")
+    assert len(d.map) == 45_624
+    lo, hi = d.map.bounds()
+    np.testing.assert_allclose((np.asarray(lo) + np.asarray(hi)) / 2, 0.0, atol=1e-5)  # centred
+    assert 3.5 < float(np.max(np.asarray(hi) - np.asarray(lo))) < 5.0  # ~0.2 m x 20
+    t = make_scene("donut_tiled")
+    assert len(t.map) >= 500_000 and len(t.map) % 45_624 == 0
+    q, _, _ = _size_stats(t.map)
+    np.testing.assert_allclose(q, _size_stats(d.map)[0], rtol=1e-4)  # float32 rotations
+    starts, goals = antipodal_pairs(d, 8)
+    assert d.clearance(starts).min() >= CLEARANCE
+
+
+def test_donut_scene_without_the_file_says_so(tmp_path):
+    with pytest.raises(FileNotFoundError, match="donut PLY is missing"):
+        make_scene("donut_tiled", path=tmp_path / "nope.ply")
