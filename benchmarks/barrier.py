@@ -1,19 +1,23 @@
 """Micro-benchmark of the safety barrier: certified fast evaluator vs brute force.
 
-    python -m benchmarks.barrier [--quick] [--scenes stonehenge adirondacks ...]
+    python -m benchmarks.barrier [--quick] [--scenes donut donut_tiled trained_100k ...] [--betas 20 50]
 
 Positions come from closed-loop runs of the AV@R filter itself (double integrator,
-antipodal start/goal pairs), so they pass close to surfaces as real trajectories do.
-For each scene it times, per call: the fast h/grad/Hessian, the whole filter step
-(barrier + rows + QP) and the brute force on a subset, with the number of splats
-touched and the certified error bound, and checks |h_fast - h_brute| against the
-1e-9 relative target. Writes docs/results/barrier.json and prints a table.
+antipodal start/goal pairs, the default Params: eps 0.75, beta 50), so they pass close to
+surfaces as real trajectories do. For each scene the size-class index is built once
+(build time and the bytes of its arrays are recorded); then for each beta a barrier over
+that index times, per call along the same positions in trajectory order (warm start):
+the fast h/grad/Hessian, the number of splats touched (n_evaluated) and the certified
+bound; the brute force runs on an evenly spaced subset, and |h_fast - h_brute| is checked
+against the bound. Also the whole filter step (barrier + rows + QP) at the default beta.
+Writes docs/results/barrier.json (barrier_quick.json with --quick) and prints a table.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -22,7 +26,7 @@ import numpy as np
 
 from benchmarks.provenance import RUN_COMMIT, machine
 
-from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
+from shared.safety.barrier import BruteForceBarrier, SafetyBarrier, SpatialIndex
 from shared.safety.dynamics import DoubleIntegrator3D
 from shared.safety.filter import SafetyFilter
 from shared.safety.nominal import pd_double_integrator
@@ -30,6 +34,8 @@ from shared.params import Params
 from shared.maps.scenes import antipodal_pairs, make_scene
 
 OUT = Path(__file__).resolve().parents[1] / "docs" / "results"
+DEFAULT_SCENES = ["donut", "donut_tiled", "trained_100k", "trained_500k", "trained_1m", "trained_2m",
+                  "stonehenge", "adirondacks"]
 
 
 def _bar(label, k, n):
@@ -39,14 +45,23 @@ def _bar(label, k, n):
     sys.stderr.flush()
 
 
-def run_scene(name: str, n_pairs: int, steps: int, n_brute: int, prm: Params) -> dict:
-    scene = make_scene(name)
+def _loadavg() -> str:
+    try:
+        return Path("/proc/loadavg").read_text().strip()
+    except OSError:
+        return "n/a"
+
+
+def run_scene(name: str, n_pairs: int, steps: int, n_brute: int, betas, prm: Params) -> list[dict]:
     t0 = time.perf_counter()
-    fast = SafetyBarrier(scene.map, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
+    scene = make_scene(name)
+    scene_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    index = SpatialIndex(scene.map)
     build_s = time.perf_counter() - t0
-    brute = BruteForceBarrier(scene.map, prm.eps, prm.beta, prm.r_v)
     model = DoubleIntegrator3D()
     starts, goals = antipodal_pairs(scene, n_pairs, seed=1)
+    fast = SafetyBarrier.from_index(index, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
     step_ms, points = [], []
     for i in range(n_pairs):
         filt = SafetyFilter(model, fast, prm)
@@ -59,64 +74,88 @@ def run_scene(name: str, n_pairs: int, steps: int, n_brute: int, prm: Params) ->
             if k % 50 == 0:
                 _bar(f"{name}: trajectories", i * steps + k, n_pairs * steps)
     points = np.array(points)
-    # per-call evaluator timing along the same positions (warm, in trajectory order)
-    fast._hint = None
-    eval_ms, n_eval, bounds, hs = [], [], [], []
-    for p in points:
+    rows = []
+    for beta in betas:
+        fast = SafetyBarrier.from_index(index, prm.eps, beta, prm.r_v, prm.barrier_tol)
+        brute = BruteForceBarrier(scene.map, prm.eps, beta, prm.r_v)
+        fast.evaluate(points[0])  # compile / warm the caches
+        fast._hint = None
+        eval_ms, n_eval, bounds, hs = [], [], [], []
+        for p in points:
+            t = time.perf_counter()
+            v = fast.evaluate(p)
+            eval_ms.append((time.perf_counter() - t) * 1e3)
+            n_eval.append(v.n_evaluated)
+            bounds.append(v.error_bound / max(abs(v.h), 1e-3))
+            hs.append((v.h, v.error_bound))
+        idx = np.linspace(0, len(points) - 1, n_brute).astype(int)
+        brute_ms, rel_err, within = [], [], True
+        for j, i in enumerate(idx):
+            t = time.perf_counter()
+            b = brute.evaluate(points[i])
+            brute_ms.append((time.perf_counter() - t) * 1e3)
+            err = abs(b.h - hs[i][0])
+            within &= err <= hs[i][1] + 1e-13 * max(1.0, abs(b.h))
+            rel_err.append(err / max(abs(b.h), 1e-3))
+            _bar(f"{name} beta {beta:g}: brute", j + 1, n_brute)
         t = time.perf_counter()
-        v = fast.evaluate(p)
-        eval_ms.append((time.perf_counter() - t) * 1e3)
-        n_eval.append(v.n_evaluated)
-        bounds.append(v.error_bound / max(abs(v.h), 1e-3))
-        hs.append(v.h)
-    idx = np.linspace(0, len(points) - 1, n_brute).astype(int)
-    brute_ms, rel_err = [], []
-    for j, i in enumerate(idx):
-        t = time.perf_counter()
-        b = brute.evaluate(points[i])
-        brute_ms.append((time.perf_counter() - t) * 1e3)
-        rel_err.append(abs(b.h - hs[i]) / max(abs(b.h), 1e-3))
-        _bar(f"{name}: brute force", j + 1, n_brute)
+        fast.risk_min(points)
+        risk_min_us = (time.perf_counter() - t) * 1e6 / len(points)
+        rows.append({
+            "scene": name, "beta": beta, "eps": prm.eps, "n_splats": len(scene.map), "scene_build_s": scene_s,
+            "index_build_s": build_s, "index_bytes": index.nbytes, "index_classes": index.n_classes,
+            "calls": len(points),
+            "fast_ms_median": float(np.median(eval_ms)), "fast_ms_p90": float(np.percentile(eval_ms, 90)),
+            "brute_ms_median": float(np.median(brute_ms)), "brute_ms_p90": float(np.percentile(brute_ms, 90)),
+            "speedup_median": float(np.median(brute_ms) / np.median(eval_ms)),
+            "n_evaluated_median": int(np.median(n_eval)), "n_evaluated_p90": int(np.percentile(n_eval, 90)),
+            "certified_rel_bound_max": float(np.max(bounds)), "measured_rel_err_max": float(np.max(rel_err)),
+            "error_within_certified_bound": bool(within),
+            "risk_min_us_per_point": risk_min_us,
+            "filter_step_ms_median": float(np.median(step_ms)) if beta == prm.beta else None,
+            "filter_step_ms_p90": float(np.percentile(step_ms, 90)) if beta == prm.beta else None,
+            "fraction_of_calls_within_0.3m": float(np.mean(np.array([h for h, _ in hs]) < 0.3)),
+        })
     sys.stderr.write("\n")
-    near = np.array(hs) < 0.3
-    return {
-        "scene": name, "n_splats": len(scene.map), "index_build_s": build_s, "calls": len(points),
-        "fast_ms_median": float(np.median(eval_ms)), "fast_ms_p90": float(np.percentile(eval_ms, 90)),
-        "filter_step_ms_median": float(np.median(step_ms)), "filter_step_ms_p90": float(np.percentile(step_ms, 90)),
-        "brute_ms_median": float(np.median(brute_ms)), "brute_ms_p90": float(np.percentile(brute_ms, 90)),
-        "speedup_median": float(np.median(brute_ms) / np.median(eval_ms)),
-        "n_evaluated_median": int(np.median(n_eval)), "n_evaluated_p90": int(np.percentile(n_eval, 90)),
-        "certified_rel_bound_max": float(np.max(bounds)), "measured_rel_err_max": float(np.max(rel_err)),
-        "fraction_of_calls_within_0.3m": float(near.mean()),
-    }
+    return rows
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--scenes", nargs="+", default=["stonehenge", "statues", "flightgate", "adirondacks"])
+    ap.add_argument("--quick", action="store_true", help="fewer positions and brute-force calls (< 2 min)")
+    ap.add_argument("--scenes", nargs="+", default=DEFAULT_SCENES)
+    ap.add_argument("--betas", nargs="+", type=float, default=[20.0, 50.0])
     a = ap.parse_args(argv)
     prm = Params()
-    n_pairs, steps, n_brute = (2, 300, 5) if a.quick else (6, 1000, 30)
-    rows = [run_scene(s, n_pairs, steps, n_brute, prm) for s in a.scenes]
-    out = {"machine": f"{machine()}, 1 thread", "commit": RUN_COMMIT, "params": prm.as_dict(), "quick": a.quick, "rows": rows}
-    if len(rows) > 1:
-        by = {r["scene"]: r for r in rows}
-        if "stonehenge" in by and "adirondacks" in by:
-            out["step_ratio_500k_over_100k"] = by["adirondacks"]["filter_step_ms_median"] / by["stonehenge"]["filter_step_ms_median"]
+    n_pairs, steps, n_brute = (1, 150, 2) if a.quick else (4, 600, 12)
+    load_before = _loadavg()
+    rows = []
+    for s in a.scenes:
+        rows += run_scene(s, n_pairs, steps, n_brute, a.betas, prm)
+    out = {"machine": f"{machine()}, 1 thread", "commit": RUN_COMMIT, "params": prm.as_dict(), "quick": a.quick,
+           "numba_threads": os.environ.get("NUMBA_NUM_THREADS", "default (kernels are serial)"),
+           "loadavg_before": load_before, "loadavg_after": _loadavg(), "rows": rows}
+    by = {(r["scene"], r["beta"]): r for r in rows}
+    for beta in a.betas:
+        if ("trained_2m", beta) in by and ("trained_100k", beta) in by:
+            out[f"fast_ratio_2m_over_100k_beta{beta:g}"] = (by[("trained_2m", beta)]["fast_ms_median"]
+                                                           / by[("trained_100k", beta)]["fast_ms_median"])
     OUT.mkdir(parents=True, exist_ok=True)
     name = "barrier_quick.json" if a.quick else "barrier.json"
     (OUT / name).write_text(json.dumps(out, indent=2))
-    hdr = "| scene | splats | fast h+grad+hess ms (med/p90) | filter step ms (med/p90) | brute ms (med) | speed-up | splats touched (med/p90) | certified rel. bound (max) | measured rel. err (max) |"
-    print(hdr)
-    print("|" + "---|" * 9)
+    print("| scene | splats | beta | fast h+grad+hess ms (med/p90) | brute ms (med) | brute/fast | splats touched (med/p90) "
+          "| index build s | index MB | certified rel. bound (max) | measured rel. err (max) | filter step ms (med) |")
+    print("|" + "---|" * 12)
     for r in rows:
-        print(f"| {r['scene']} | {r['n_splats']} | {r['fast_ms_median']:.3f} / {r['fast_ms_p90']:.3f} | "
-              f"{r['filter_step_ms_median']:.3f} / {r['filter_step_ms_p90']:.3f} | {r['brute_ms_median']:.1f} | "
-              f"{r['speedup_median']:.0f}x | {r['n_evaluated_median']} / {r['n_evaluated_p90']} | "
-              f"{r['certified_rel_bound_max']:.1e} | {r['measured_rel_err_max']:.1e} |")
-    if "step_ratio_500k_over_100k" in out:
-        print(f"filter step median ratio 500K / 100K: {out['step_ratio_500k_over_100k']:.2f}")
+        step = f"{r['filter_step_ms_median']:.3f}" if r["filter_step_ms_median"] is not None else "-"
+        print(f"| {r['scene']} | {r['n_splats']:,} | {r['beta']:g} | {r['fast_ms_median']:.3f} / {r['fast_ms_p90']:.3f} | "
+              f"{r['brute_ms_median']:.1f} | {r['speedup_median']:.0f}x | {r['n_evaluated_median']:,} / {r['n_evaluated_p90']:,} | "
+              f"{r['index_build_s']:.2f} | {r['index_bytes'] / 2**20:.1f} | {r['certified_rel_bound_max']:.1e} | "
+              f"{r['measured_rel_err_max']:.1e} | {step} |")
+    for k, v in out.items():
+        if k.startswith("fast_ratio"):
+            print(f"{k}: {v:.2f}")
+    print(f"loadavg before: {load_before}; after: {out['loadavg_after']}")
     print(f"wrote {OUT / name}")
     return 0
 

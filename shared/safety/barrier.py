@@ -48,6 +48,7 @@ from shared.maps.splatmap import SplatMap
 
 H_FLOOR = 1e-3  # [m] the relative tolerance is taken w.r.t. max(|h|, H_FLOOR)
 CLASS_FACTOR = 2.0  # size classes: s_max bins of this ratio
+HINT_RANGE = 0.1  # [m] a warm start is used for moves shorter than this
 _MAX_CELLS_PER_SPLAT = 8  # a class grid has at most this many cells per splat (+ 64)
 
 
@@ -498,12 +499,13 @@ class SafetyBarrier:
         p = np.asarray(p, dtype=np.float64)
         p0, p1, p2 = float(p[0]), float(p[1]), float(p[2])
         hint = self._hint
+        dp = math.inf
         if hint is not None:
             q, cut_prev = hint
             dp = math.sqrt((p0 - q[0]) ** 2 + (p1 - q[1]) ** 2 + (p2 - q[2]) ** 2)
-            cut = cut_prev + 2.0 * dp + 1e-4
-        else:
-            cut = self._cold_cut(p)
+        # along a trajectory the last cut (plus the move) is a good first guess; after a
+        # jump it would gather far too much, so start from the exact minimum instead
+        cut = cut_prev + 2.0 * dp + 1e-4 if dp < HINT_RANGE else self._cold_cut(p)
         sc = self._scratch
         ix = self.index
         while True:
