@@ -23,13 +23,20 @@ import os
 import time
 
 import numpy as np
-
-from benchmarks.provenance import RUN_COMMIT, machine
 import torch
 from scipy.spatial import cKDTree
 
-from shared.perception.eig import FisherPrior, ProxyEIG, ViewModel, compare_backends, candidate_poses, info_directions, risk_mask
+from benchmarks.provenance import RUN_COMMIT, machine
 from shared.maps.splatmap import SplatMap
+from shared.perception.eig import (
+    FisherPrior,
+    ProxyEIG,
+    ViewModel,
+    candidate_poses,
+    compare_backends,
+    info_directions,
+    risk_mask,
+)
 
 
 def procedural_stonehenge(n: int = 100_000, seed: int = 0) -> SplatMap:

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -43,22 +42,21 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from benchmarks.provenance import RUN_COMMIT, machine
 import torch
 from scipy.spatial import cKDTree
 
-from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from benchmarks.provenance import RUN_COMMIT, machine
+from shared.maps.scenes import KIND_GROUND, make_scene
+from shared.maps.splatmap import SplatMap
+from shared.params import Params
 from shared.perception.belief import MapBelief
+from shared.perception.eig import ProxyEIG, ViewModel, info_directions, risk_mask
+from shared.safety.barrier import SafetyBarrier, SpatialIndex
 from shared.safety.cbf import Directions as RowDirections
 from shared.safety.contact import GroundTruthContact
 from shared.safety.dynamics import Unicycle
-from shared.perception.eig import ProxyEIG, ViewModel, info_directions, risk_mask
 from shared.safety.filter import SafetyFilter
 from shared.safety.nominal import unicycle_goto
-from shared.params import Params
-from shared.maps.scenes import KIND_GROUND, make_scene
-from shared.maps.splatmap import SplatMap
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = 0.05
@@ -136,7 +134,9 @@ def _barrier(m: SplatMap, p: Params) -> SafetyBarrier:
     return SafetyBarrier.from_index(SpatialIndex(m), p.eps, p.beta, p.r_v, p.barrier_tol)
 
 
-def run(setup: Setup, exp: Experiment, cfg: Config, gt: SplatMap, height: float, maskable: np.ndarray) -> tuple[dict, dict]:
+def run(
+    setup: Setup, exp: Experiment, cfg: Config, gt: SplatMap, height: float, maskable: np.ndarray
+) -> tuple[dict, dict]:
     params = Params(q=exp.q, w_pi=exp.w_pi, w_eta=exp.w_eta, perception=exp.perception)
     model = Unicycle(height=height)
     belief = MapBelief(gt, setup.v0, view=VIEW)

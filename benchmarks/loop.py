@@ -233,7 +233,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="20 s at every rate")
     ap.add_argument("--scene", default="adirondacks")
     ap.add_argument("--warmup", type=float, default=3.0, help="seconds of flowing commands before measuring")
-    ap.add_argument("--out", default=None, help="JSON path (default docs/results/loop.json, loop_quick.json with --quick)")
+    ap.add_argument(
+        "--out", default=None, help="JSON path (default docs/results/loop.json, loop_quick.json with --quick)"
+    )
     ap.add_argument("--log-dir", default=None, help="where the graphs' logs go (default: a temporary folder)")
     a = ap.parse_args(argv)
     rates = [float(r) for r in a.rates.split(",") if r.strip()]

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -51,13 +50,13 @@ def _git_commit() -> str:
 def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, steps: int = 1500) -> int:
     """Closed loop of the library alone: double integrator across a scene, AV@R filter,
     ground-truth contact checked at every step."""
+    from shared.maps.scenes import antipodal_pairs, make_scene
+    from shared.params import Params
     from shared.safety.barrier import SafetyBarrier
     from shared.safety.contact import GroundTruthContact
     from shared.safety.dynamics import DoubleIntegrator3D
     from shared.safety.filter import SafetyFilter
     from shared.safety.nominal import pd_double_integrator
-    from shared.params import Params
-    from shared.maps.scenes import antipodal_pairs, make_scene
 
     t0 = time.perf_counter()
     scene = make_scene(scene_name, seed=seed)
@@ -101,7 +100,7 @@ def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, steps: int = 
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     (out_dir / "trajectory.json").write_text(json.dumps(rows))
-    print(f"demo: {'reached the goal in %.1f s' % reached_at if reached_at else 'did NOT reach the goal'}; "
+    print(f"demo: {f'reached the goal in {reached_at:.1f} s' if reached_at else 'did NOT reach the goal'}; "
           f"min clearance {min_clear:.3f} m, min h_s {min_h:.3f} m, "
           f"filter step median {summary['step_ms_median']:.3f} ms")
     print(f"demo: summary {out_dir / 'summary.json'}, trajectory {out_dir / 'trajectory.json'}")
@@ -115,7 +114,9 @@ def scene_inspect(path: str) -> int:
     sc = m.scales.max(axis=1)
     op = m.opacities
     print(f"{path}: {len(m)} splats, SH rest: {0 if m.sh_rest is None else m.sh_rest.shape[1] // 3} coeffs/channel")
-    print(f"bounds min {np.round(lo, 4).tolist()} max {np.round(hi, 4).tolist()} extent {np.round(hi - lo, 4).tolist()}")
+    print(
+        f"bounds min {np.round(lo, 4).tolist()} max {np.round(hi, 4).tolist()} extent {np.round(hi - lo, 4).tolist()}"
+    )
     print("largest scale per splat [m]: " + ", ".join(f"p{q}={np.percentile(sc, q):.4g}" for q in (5, 50, 95, 100)))
     hist, edges = np.histogram(op, bins=10, range=(0, 1))
     print("opacity histogram:")
@@ -125,7 +126,9 @@ def scene_inspect(path: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="splatpilot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="splatpilot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
     d = sub.add_parser("demo", help="the main job: a goal on a built-in scene, with a recording and a summary")
     d.add_argument("--scene", default="stonehenge")

@@ -11,8 +11,8 @@ time; open it with `rerun logs/run.rrd`); the demo prints its path.
 from __future__ import annotations
 
 import json
-import re
 import os
+import re
 import secrets
 import signal
 import subprocess

@@ -190,15 +190,18 @@ def cmd_up(graph: str, log_dir: str, port: int, scene: str | None, sets: list[st
                 proc.send_signal(signal.SIGINT)
                 proc.wait(30)
             tail = "\n".join(text.splitlines()[-15:])
-            raise CliError(f"the graph did not come up ({'exited rc=%s' % proc.returncode if proc.returncode else 'timed out'});"
-                           f" see {log_dir_p}/supervisor.log and the service logs there. Last lines:\n{tail}", 1)
+            raise CliError(
+                f"the graph did not come up ({f'exited rc={proc.returncode}' if proc.returncode else 'timed out'});"
+                f" see {log_dir_p}/supervisor.log and the service logs there. Last lines:\n{tail}",
+                1,
+            )
         time.sleep(0.2)  # polling the supervisor's output, with a deadline
     state = {"url": url, "token": token, "supervisor_pid": proc.pid, "log_dir": str(log_dir_p), "graph": graph,
              "dashboard": url + "/", "started": time.time()}
     fd = os.open(sf, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         json.dump(state, f, indent=1)
-    print(f"up: all services alive")
+    print("up: all services alive")
     print(f"gateway:   {url}")
     print(f"dashboard: {url}/")
     print(f"token:     {token}")
@@ -268,7 +271,7 @@ def cmd_goal(t: Target, xyz: list[float], tolerance: float, heading: float | Non
     status, reply = request(t, "POST", "/goals", body, auth=True)
     if status != 201:
         if status == 503:
-            raise CliError(f"no controller answered the gateway (HTTP 503); check `splatpilot status`", 1)
+            raise CliError("no controller answered the gateway (HTTP 503); check `splatpilot status`", 1)
         raise _fail_http(status, reply, "goal")
     gid = reply["id"]  # type: ignore[index]
     print(f"goal {gid}: {reply['status']} -> {xyz} (tolerance {tolerance} m)")  # type: ignore[index]
@@ -321,7 +324,7 @@ def wait_goal(t: Target, gid: str, xyz: list[float], timeout: float) -> int:
                     break
     except KeyboardInterrupt:
         sys.stderr.write("\n")
-        raise CliError(f"goal {gid}: stopped waiting; it is still active (cancel it with `splatpilot cancel {gid}`)", 1)
+        raise CliError(f"goal {gid}: stopped waiting; it is still active (cancel it with `splatpilot cancel {gid}`)", 1) from None
     except OSError as e:
         raise CliError(f"goal {gid}: lost the telemetry WebSocket at {ws_url}: {e}", 1) from None
     if tty:

@@ -20,7 +20,7 @@ class ParamSpec:
     default: Any
     lo: float | None = None  # inclusive bounds for numbers
     hi: float | None = None
-    choices: tuple | None = None
+    choices: tuple[Any, ...] | None = None
     unit: str = ""
     doc: str = ""
 
@@ -31,7 +31,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("beta", float, 50.0, 1.0, 1e4, unit="1/m", doc="log-sum-exp sharpness of h_s"),
     ParamSpec("r_v", float, 0.15, 0.0, 5.0, unit="m", doc="inflated robot radius"),
     ParamSpec("a_max", float, 2.0, 1e-3, 100.0, unit="m/s^2", doc="braking authority in alpha_s(h)=sqrt(2 a_max h)"),
-    ParamSpec("alpha_h0", float, 0.05, 1e-9, 1.0, unit="m", doc="alpha_s is sqrt(2a(h+h0))-sqrt(2a h0): bounded slope at h=0"),
+    ParamSpec("alpha_h0", float, 0.05, 1e-9, 1.0, unit="m",
+              doc="alpha_s is sqrt(2a(h+h0))-sqrt(2a h0): bounded slope at h=0"),
     ParamSpec("gamma_s", float, 1.0, 1e-3, 100.0, doc="safety CBF gain"),
     ParamSpec("h_margin", float, 0.01, 0.0, 1.0, unit="m",
               doc="the CBF keeps h_s >= h_margin: room for the sampled-data (zero-order hold) error"),

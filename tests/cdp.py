@@ -204,7 +204,7 @@ class Browser:
             self._log.close()
         shutil.rmtree(self.user_data, ignore_errors=True)
 
-    def __enter__(self) -> "Browser":
+    def __enter__(self) -> Browser:
         return self
 
     def __exit__(self, *exc: object) -> None:

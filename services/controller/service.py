@@ -21,13 +21,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.common import follow_params, get_params
+from shared.params import Params
 from shared.safety.cbf import Directions, Row
 from shared.safety.dynamics import make_model
 from shared.safety.filter import filter_input
 from shared.safety.nominal import nominal_input
-from shared.params import Params
 from shared.safety.qp import ConflictAwareQP
-from services.common import follow_params, get_params
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode, stop_on_signals

@@ -48,14 +48,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from shared.safety.dynamics import make_model
-from shared.perception.eig import FisherPrior, ProxyEIG, ViewModel, info_directions, next_best_view, risk_mask
-from shared.wire.mapwire import fetch_map
-from shared.params import Params
-from shared.maps.splatmap import SplatMap
 from services.common import follow_params, get_params
+from shared.maps.splatmap import SplatMap
+from shared.params import Params
+from shared.perception.eig import FisherPrior, ProxyEIG, ViewModel, info_directions, next_best_view, risk_mask
+from shared.safety.dynamics import make_model
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
+from shared.wire.mapwire import fetch_map
 from shared.wire.node import ServiceNode, retry_until_ready, run_on_event, stop_on_signals
 
 log = logging.getLogger("splatpilot.eig")
@@ -129,7 +129,7 @@ class _Current:
     """One map version and what is derived from it (swapped in whole)."""
 
     def __init__(self, version: int, m: SplatMap, cfg: EigConfig, view: ViewModel,
-                 poses: list[tuple[np.ndarray, float]], n_poses: int, previous: "_Current | None" = None) -> None:
+                 poses: list[tuple[np.ndarray, float]], n_poses: int, previous: _Current | None = None) -> None:
         self.version = version
         self.map = m
         same = previous is not None and all(np.array_equal(getattr(m, a), getattr(previous.map, a)) for a in GEOMETRY)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 
 from services.common import endpoints, run
-
 from services.gateway.service import GatewayConfig, main
 
 

@@ -47,6 +47,8 @@ Coordinate = Annotated[float, Field(ge=-1e6, le=1e6)]
 
 class GoalIn(BaseModel):
     model_config = STRICT
-    position: Annotated[list[Coordinate], Field(min_length=3, max_length=3, description="[x, y, z] m; a ground robot ignores z")]
+    position: Annotated[
+        list[Coordinate], Field(min_length=3, max_length=3, description="[x, y, z] m; a ground robot ignores z")
+    ]
     heading: float | None = Field(None, ge=-1e3, le=1e3, description="rad; None: any heading")
     tolerance: float = Field(0.2, gt=0.0, le=1e3, description="m")

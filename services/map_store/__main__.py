@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 
 from services.common import add_map_source_args, add_node_args, endpoints, map_source_from_args, run
-
 from services.map_store.service import MapStoreConfig, main
 
 
@@ -33,9 +32,16 @@ def parse_args(argv: list[str] | None = None) -> MapStoreConfig:
     a = ap.parse_args(argv)
     try:
         return MapStoreConfig(
-            source=map_source_from_args(a), persist_dir=a.persist, initial_pos_var=a.pos_var,
-            max_region_splats=a.max_region, version_hz=a.version_hz, fuse_observations=a.fuse_observations, robot=a.robot, prefix=a.prefix,
-            connect=endpoints(a.connect), zenoh_config_file=a.zenoh_config,
+            source=map_source_from_args(a),
+            persist_dir=a.persist,
+            initial_pos_var=a.pos_var,
+            max_region_splats=a.max_region,
+            version_hz=a.version_hz,
+            fuse_observations=a.fuse_observations,
+            robot=a.robot,
+            prefix=a.prefix,
+            connect=endpoints(a.connect),
+            zenoh_config_file=a.zenoh_config,
         )
     except ValueError as e:
         ap.error(str(e))

@@ -46,11 +46,16 @@ import math
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
+from services.map_store.persistence import Persistence
+from services.map_store.validation import UPDATE_OPS, Rejected, UpdateOp, _int, _vec3
+from shared.maps.splatmap import SplatMap
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
 from shared.wire.mapwire import (
     MAX_CHUNK_SIZE,
     MapSource,
@@ -60,11 +65,6 @@ from shared.wire.mapwire import (
     map_chunk,
     map_digest,
 )
-from services.map_store.persistence import Persistence
-from services.map_store.validation import UPDATE_OPS, Rejected, UpdateOp, _int, _vec3
-from shared.maps.splatmap import SplatMap
-from shared.wire.config import zenoh_config
-from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
 
 log = logging.getLogger("splatpilot.map_store")

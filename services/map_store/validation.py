@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -142,7 +142,9 @@ def op_observation(m: SplatMap, body: dict) -> np.ndarray:
     """
     pose = body.get("pose")
     if not isinstance(pose, dict):
-        raise Rejected(f"pose: expected {{position: [3], yaw}}, got {type(pose).__name__ if 'pose' in body else 'nothing'}")
+        raise Rejected(
+            f"pose: expected {{position: [3], yaw}}, got {type(pose).__name__ if 'pose' in body else 'nothing'}"
+        )
     position = _vec3(pose, "position")
     yaw = _number(pose, "yaw")
     rgb = _image(body, "rgb", (OBS_HEIGHT, OBS_WIDTH, 3), 0.0, 1.0)

@@ -3,7 +3,6 @@ from __future__ import annotations
 import argparse
 
 from services.common import add_node_args, endpoints, run
-
 from services.recorder.service import COLOR_MODES, RecorderConfig, main
 
 

@@ -32,7 +32,8 @@ status, map versions) take the latest state's tick and time.
 Zenoh callbacks only enqueue; one writer thread (the main one) logs, so the rerun
 thread-local time is never shared between threads. The per-tick series (robot position,
 scalars) are buffered and sent with `send_columns` every 0.5 s, which costs a list append
-per value instead of an `rr.log` call; rows then carry "tick" and "time" but no "log_time". The map is fetched on its own
+per value instead of an `rr.log` call; rows then carry "tick" and "time" but no "log_time". The map is
+fetched on its own
 thread. Queryable `recorder/status` (kind recorder.status, empty body) ->
 {path, received {topic: n}, logged {topic: n}, map_version, n_splats_logged, errors,
 web_url, grpc_url, web_error}.
@@ -361,8 +362,13 @@ class Recorder:
             self._log("world/goal", rr.Points3D([p], colors=[_GOAL_COLORS.get(status, (150, 150, 150))],
                                                    radii=0.15, labels=[f"goal {body.get('id')}"]))
         reason = body.get("reason") or ""
-        self._log("events/goal", rr.TextLog(f"goal {body.get('id')} {status}" + (f": {reason}" if reason else ""),
-                                               level=rr.TextLogLevel.WARN if status == "aborted" else rr.TextLogLevel.INFO))
+        self._log(
+            "events/goal",
+            rr.TextLog(
+                f"goal {body.get('id')} {status}" + (f": {reason}" if reason else ""),
+                level=rr.TextLogLevel.WARN if status == "aborted" else rr.TextLogLevel.INFO,
+            ),
+        )
 
     def _on_map_version(self, body: dict) -> None:
         pass  # the fetcher thread reacts to versions; this only counts them
@@ -439,7 +445,7 @@ def open_recording(path: Path, application_id: str = "splatpilot", grpc_port: in
 
 
 def _map_fetcher(node: ServiceNode, config: RecorderConfig, wanted: dict, wake: threading.Event,
-                 stop: threading.Event, out: "queue.Queue[tuple[str, Any]]") -> None:
+                 stop: threading.Event, out: queue.Queue[tuple[str, Any]]) -> None:
     """Fetch the map at start and whenever a version other than the last fetched is announced."""
     from shared.wire.mapwire import fetch_map
 

@@ -3,7 +3,6 @@ from __future__ import annotations
 import argparse
 
 from services.common import endpoints, run
-
 from services.router.service import RouterConfig, main
 
 

@@ -17,15 +17,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.common import follow_params, get_params
+from shared.params import Params
 from shared.safety.barrier import SafetyBarrier, SpatialIndex
 from shared.safety.cbf import safety_row
 from shared.safety.dynamics import make_model
-from shared.wire.mapwire import fetch_map
-from shared.params import Params
-from services.common import follow_params, get_params
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
-from shared.wire.node import retry_until_ready, run_on_event, ServiceNode, stop_on_signals
+from shared.wire.mapwire import fetch_map
+from shared.wire.node import ServiceNode, retry_until_ready, run_on_event, stop_on_signals
 
 log = logging.getLogger("splatpilot.safety")
 

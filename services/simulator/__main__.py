@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 
-
 from services.common import add_map_source_args, add_node_args, endpoints, floats, map_source_from_args, run
 from services.simulator.service import SimulatorConfig, main
 from shared.params import Params
@@ -44,10 +43,25 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
     try:
         source = map_source_from_args(a) if (a.scene or a.ply) else None
         return SimulatorConfig(
-            model=a.model, height=a.height, position=a.position, heading=a.heading, x0=a.x0,
-            rate_hz=a.rate_hz, map=source, r_v=a.r_v, k_sigma=a.k_sigma, command_max_age_s=a.command_max_age,
-            a_max=a.a_max, u_max_accel=a.u_max_accel, rest_speed=a.rest_speed, realtime=not a.no_realtime, max_ticks=a.max_ticks, obs_hz=a.obs_hz,
-            robot=a.robot, prefix=a.prefix, connect=endpoints(a.connect),
+            model=a.model,
+            height=a.height,
+            position=a.position,
+            heading=a.heading,
+            x0=a.x0,
+            rate_hz=a.rate_hz,
+            map=source,
+            r_v=a.r_v,
+            k_sigma=a.k_sigma,
+            command_max_age_s=a.command_max_age,
+            a_max=a.a_max,
+            u_max_accel=a.u_max_accel,
+            rest_speed=a.rest_speed,
+            realtime=not a.no_realtime,
+            max_ticks=a.max_ticks,
+            obs_hz=a.obs_hz,
+            robot=a.robot,
+            prefix=a.prefix,
+            connect=endpoints(a.connect),
             zenoh_config_file=a.zenoh_config,
         )
     except ValueError as e:

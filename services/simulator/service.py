@@ -48,13 +48,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.maps.splatmap import SplatMap
+from shared.params import Params
 from shared.safety.contact import DEFAULT_K_SIGMA, GroundTruthContact
 from shared.safety.dynamics import MODELS, DoubleIntegrator3D, make_model
-from shared.wire.mapwire import MapSource, load_map
-from shared.params import Params
-from shared.maps.splatmap import SplatMap
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
+from shared.wire.mapwire import MapSource, load_map
 from shared.wire.node import ServiceNode
 
 log = logging.getLogger("splatpilot.simulator")
@@ -327,6 +327,7 @@ class Observer:
 
     def observe(self, sim: Simulation) -> dict:
         import torch  # noqa: F401  (loaded with shared.perception.render)
+
         from shared.perception.camera import Camera
         from shared.perception.render import render
 

@@ -27,6 +27,7 @@ import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -68,7 +69,7 @@ _NAME_RE = re.compile(r"[^\s]+$")
 class _Element:
     name: str
     count: int
-    props: list  # [(name, type code or None for a list, list spec str or None)]
+    props: list[tuple[str, Any, Any]]  # [(name, type code or None for a list, list spec str or None)]
 
     @property
     def has_list(self) -> bool:
@@ -197,7 +198,7 @@ def _read_vertex_ascii(data: bytes, elements: list[_Element], vi: int, body: int
             values[i] = [float(t) for t in tokens]
         except ValueError:
             raise PlyError(f"{path}: vertex row {i}: a value is not a number: {ln.strip()[:80]!r}") from None
-    for j, (p, c, _) in enumerate(vertex.props):
+    for j, (p, _c, _) in enumerate(vertex.props):
         out[p] = values[:, j]
     return out
 
@@ -214,7 +215,7 @@ def _float_column(table: np.ndarray, name: str, path: str) -> np.ndarray:
     return col
 
 
-def read_ply(path: str | os.PathLike, *, scale: float = 1.0, rotation: np.ndarray | None = None,
+def read_ply(path: str | os.PathLike[str], *, scale: float = 1.0, rotation: np.ndarray | None = None,
              translation: np.ndarray | None = None, min_opacity: float = 0.0) -> SplatMap:
     """Load a 3DGS PLY file as a `SplatMap`, optionally filtered and moved into the world frame.
 
@@ -238,7 +239,7 @@ def read_ply(path: str | os.PathLike, *, scale: float = 1.0, rotation: np.ndarra
         raise PlyError(f"{path_s}: cannot read: {e.strerror}") from None
     fmt, elements, body = _parse_header(data, path_s)
     table = _read_vertex_table(data, fmt, elements, body, path_s)
-    names = list(table.dtype.names)
+    names = list(table.dtype.names or ())
 
     missing = [p for p in _REQUIRED if p not in names]
     if missing:
@@ -259,7 +260,7 @@ def read_ply(path: str | os.PathLike, *, scale: float = 1.0, rotation: np.ndarra
         if p in _REQUIRED or p in rest_names or p == "pos_var" or np.issubdtype(table[p].dtype, np.floating):
             _float_column(table, p, path_s)
 
-    def stack(cols):
+    def stack(cols: tuple[str, ...] | list[str]) -> np.ndarray:
         return np.stack([table[c] for c in cols], axis=1).astype(np.float32)
 
     quats = stack(_ROTS)
@@ -303,7 +304,7 @@ def _rotate_normals(splat_map: SplatMap, R: np.ndarray) -> SplatMap:
 # ----------------------------------------------------------------------------------------
 # writing
 # ----------------------------------------------------------------------------------------
-def write_ply(path: str | os.PathLike, splat_map: SplatMap) -> None:
+def write_ply(path: str | os.PathLike[str], splat_map: SplatMap) -> None:
     """Write `splat_map` as a binary little-endian 3DGS PLY file.
 
     Property order: x y z, [nx ny nz if all three are in `extra`], f_dc_0..2,

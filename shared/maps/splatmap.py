@@ -84,7 +84,8 @@ class SplatMap:
     @cached_property
     def unit_quats(self) -> np.ndarray:  # [N, 4] float64
         q = self.quats.astype(np.float64)
-        return q / np.linalg.norm(q, axis=1, keepdims=True)
+        out: np.ndarray = q / np.linalg.norm(q, axis=1, keepdims=True)
+        return out
 
     @cached_property
     def scales(self) -> np.ndarray:  # [N, 3] float64, std-dev along principal axes [m]
@@ -101,7 +102,8 @@ class SplatMap:
     @cached_property
     def covariances(self) -> np.ndarray:  # [N, 3, 3] float64, Sigma = R S S^T R^T
         rs = self.rotations * self.scales[:, None, :]
-        return rs @ np.swapaxes(rs, 1, 2)
+        out: np.ndarray = rs @ np.swapaxes(rs, 1, 2)
+        return out
 
     @property
     def rgb(self) -> np.ndarray:  # [N, 3] float64, view-independent colour
@@ -111,10 +113,12 @@ class SplatMap:
         return self.means.min(axis=0).astype(np.float64), self.means.max(axis=0).astype(np.float64)
 
     # ----- derived maps -------------------------------------------------------------
-    def subset(self, index: np.ndarray) -> "SplatMap":
+    def subset(self, index: np.ndarray) -> SplatMap:
         """The splats selected by a boolean mask or an index array, in that order."""
         index = np.asarray(index)
-        take = (lambda a: None if a is None else a[index])
+        def take(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[index]
+
         return SplatMap(
             means=self.means[index], quats=self.quats[index], log_scales=self.log_scales[index],
             opacity_logits=self.opacity_logits[index], sh_dc=self.sh_dc[index],
@@ -122,17 +126,17 @@ class SplatMap:
             extra={k: np.asarray(v)[index] for k, v in self.extra.items()},
         )
 
-    def with_pos_var(self, pos_var: np.ndarray | None) -> "SplatMap":
+    def with_pos_var(self, pos_var: np.ndarray | None) -> SplatMap:
         return dataclasses.replace(self, pos_var=pos_var)
 
-    def filter_opacity(self, min_opacity: float) -> "SplatMap":
+    def filter_opacity(self, min_opacity: float) -> SplatMap:
         """Drop splats with opacity below `min_opacity` (they do not occlude or collide)."""
         if not 0.0 <= min_opacity < 1.0:
             raise ValueError(f"min_opacity: expected a value in [0, 1), got {min_opacity}")
         return self if min_opacity == 0.0 else self.subset(self.opacities >= min_opacity)
 
     def transformed(self, scale: float = 1.0, rotation: np.ndarray | None = None,
-                    translation: np.ndarray | None = None) -> "SplatMap":
+                    translation: np.ndarray | None = None) -> SplatMap:
         """x -> scale * R x + t, applied to means, orientations and sizes (SH rest is kept as is)."""
         if not (np.isfinite(scale) and scale > 0):
             raise ValueError(f"scale: expected a positive finite number, got {scale}")
@@ -151,10 +155,10 @@ class SplatMap:
                                    log_scales=log_scales.astype(np.float32),
                                    pos_var=None if pos_var is None else pos_var.astype(np.float32))
 
-    def equals(self, other: "SplatMap") -> bool:
+    def equals(self, other: SplatMap) -> bool:
         """Bitwise equality of every stored array."""
-        def same(a, b):
-            return (a is None and b is None) or (a is not None and b is not None and a.shape == b.shape
+        def same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+            return bool(a is None and b is None) or (a is not None and b is not None and a.shape == b.shape
                                                  and a.dtype == b.dtype and np.array_equal(a, b))
         return (same(self.means, other.means) and same(self.quats, other.quats)
                 and same(self.log_scales, other.log_scales)
@@ -165,7 +169,7 @@ class SplatMap:
 
     @staticmethod
     def from_activated(means: np.ndarray, quats: np.ndarray, scales: np.ndarray, opacities: np.ndarray,
-                       rgb: np.ndarray, pos_var: np.ndarray | None = None) -> "SplatMap":
+                       rgb: np.ndarray, pos_var: np.ndarray | None = None) -> SplatMap:
         """Build a map from activated values (scales in metres, opacity in (0,1), rgb in [0,1])."""
         scales = np.asarray(scales, dtype=np.float64)
         opac = np.clip(np.asarray(opacities, dtype=np.float64), 1e-6, 1 - 1e-6)
@@ -199,13 +203,15 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
         i = int(np.argmax(np.diag(R)))
         j, k = (i + 1) % 3, (i + 2) % 3
         s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-        q = [0.0] * 4
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    q = np.array(q)
-    return q / np.linalg.norm(q)
+        qs = [0.0] * 4
+        qs[0] = (R[k, j] - R[j, k]) / s
+        qs[1 + i] = 0.25 * s
+        qs[1 + j] = (R[j, i] + R[i, j]) / s
+        qs[1 + k] = (R[k, i] + R[i, k]) / s
+        q = qs
+    qa = np.array(q, dtype=np.float64)
+    out: np.ndarray = qa / np.linalg.norm(qa)
+    return out
 
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -29,11 +29,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from shared.maps.splatmap import SplatMap
 from shared.perception.camera import Camera
 from shared.perception.eig import SIGMA_Y, FisherPrior, ViewModel, default_lambdas
 from shared.perception.fisher import DEFAULT_DEPTH_WEIGHT
 from shared.perception.render import SplatTensors, rasterize
-from shared.maps.splatmap import SplatMap
 
 COLLAPSES = ("mean_precision", "mean_variance", "max_variance")
 

@@ -50,7 +50,7 @@ class Camera:
     @staticmethod
     def looking(position: np.ndarray, heading: np.ndarray | float, width: int = 64, height: int = 48,
                 fov_x_deg: float = 60.0, pitch: float = 0.0, near: float = 0.05,
-                far: float = 20.0) -> "Camera":
+                far: float = 20.0) -> Camera:
         """A camera at `position` whose optical axis is `heading`.
 
         heading: a yaw angle [rad] about world z (0 = +x), or a 3-vector direction (its

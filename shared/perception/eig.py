@@ -40,11 +40,11 @@ import torch
 from scipy.spatial import cKDTree
 from scipy.stats import spearmanr
 
-from shared.perception.camera import Camera
-from shared.perception.fisher import DEFAULT_DEPTH_WEIGHT, unpack
-from shared.perception.fastraster import FastSplats, rasterize_fast
-from shared.perception.render import GROUPS, SplatTensors, rasterize
 from shared.maps.splatmap import SplatMap
+from shared.perception.camera import Camera
+from shared.perception.fastraster import FastSplats, rasterize_fast
+from shared.perception.fisher import DEFAULT_DEPTH_WEIGHT, unpack
+from shared.perception.render import GROUPS, SplatTensors, rasterize
 
 SIGMA_Y = 0.05
 SIGMA0 = {"means": 0.05, "log_scales": 0.5, "opacity": 1.0, "color": 1.0}
@@ -237,7 +237,7 @@ class ProxyEIG:
         self._cache: tuple[bytes, np.ndarray, cKDTree] | None = None
 
     @staticmethod
-    def from_map(m: SplatMap, **kw) -> "ProxyEIG":
+    def from_map(m: SplatMap, **kw) -> ProxyEIG:
         sigma = None if m.pos_var is None else np.sqrt(m.pos_var.astype(np.float64))
         return ProxyEIG(m.means, sigma, **kw)
 

@@ -35,10 +35,20 @@ import numpy as np
 import torch
 from numba import njit
 
-from shared.perception.camera import Camera
-from shared.perception.render import (ALPHA_MAX, ALPHA_MIN, DILATION, FOV_CLAMP, SIGMA_K, T_MIN, RasterResult, SplatTensors, as_splats,
-                     quat_to_rotmat)
 from shared.maps.splatmap import SH_C0, SplatMap
+from shared.perception.camera import Camera
+from shared.perception.render import (
+    ALPHA_MAX,
+    ALPHA_MIN,
+    DILATION,
+    FOV_CLAMP,
+    SIGMA_K,
+    T_MIN,
+    RasterResult,
+    SplatTensors,
+    as_splats,
+    quat_to_rotmat,
+)
 
 
 @dataclass(eq=False)
@@ -57,7 +67,7 @@ class FastSplats:
         return len(self.means)
 
     @staticmethod
-    def from_splats(splats: SplatMap | SplatTensors) -> "FastSplats":
+    def from_splats(splats: SplatMap | SplatTensors) -> FastSplats:
         S = as_splats(splats)
         d = lambda t: t.detach().to(torch.float64).cpu()  # noqa: E731
         ls = d(S.log_scales)

@@ -22,9 +22,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from shared.maps.splatmap import SplatMap
 from shared.perception.camera import Camera
 from shared.perception.render import GROUPS, SplatTensors, as_splats, rasterize
-from shared.maps.splatmap import SplatMap
 
 DEFAULT_DEPTH_WEIGHT = 0.25  # (sigma_rgb / sigma_depth)^2 with sigma_rgb = 0.05, sigma_depth = 0.1 m
 

@@ -30,8 +30,8 @@ from functools import cached_property
 import numpy as np
 import torch
 
-from shared.perception.camera import Camera
 from shared.maps.splatmap import SH_C0, SplatMap
+from shared.perception.camera import Camera
 
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
@@ -58,7 +58,7 @@ class SplatTensors:
     sh_dc: torch.Tensor  # [N, 3]
 
     @staticmethod
-    def from_map(m: SplatMap, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> "SplatTensors":
+    def from_map(m: SplatMap, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> SplatTensors:
         t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype, device=device)  # noqa: E731
         return SplatTensors(t(m.means), t(m.unit_quats), t(m.log_scales), t(m.opacity_logits), t(m.sh_dc))
 
@@ -269,7 +269,9 @@ def rasterize(cams: list[Camera], splats: SplatMap | SplatTensors, *, bg=(0.0, 0
             uu = f * r + c
             rc = torch.clamp(r, -lm, lm)
             bb = SIGMA_K * torch.sqrt((f / tzs) ** 2 * (1 + rc * rc) * smax2 + DILATION) + 1e-6
-            ok &= (torch.ceil(uu - bb - 0.5) <= rect[:, 2 * ax + 1, None]) & (torch.floor(uu + bb - 0.5) >= rect[:, 2 * ax, None])
+            ok &= (torch.ceil(uu - bb - 0.5) <= rect[:, 2 * ax + 1, None]) & (
+                torch.floor(uu + bb - 0.5) >= rect[:, 2 * ax, None]
+            )
         ev, ec = torch.nonzero(ok, as_tuple=True)
         ei = cand[ec]
         theta = torch.cat([S.means[ei], S.log_scales[ei]], 1)

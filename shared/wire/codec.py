@@ -26,11 +26,11 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 import msgpack
 import numpy as np
-
 
 log = logging.getLogger("splatpilot.wire")
 
@@ -97,7 +97,12 @@ def _default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         _check_dtype(obj.dtype, "encode")
         arr = obj if obj.flags.c_contiguous else np.array(obj, order="C")  # (ascontiguousarray makes 0-d 1-d)
-        return {_ND: True, "dtype": arr.dtype.str, "shape": list(arr.shape), "data": memoryview(arr.reshape(-1).view(np.uint8))}
+        return {
+            _ND: True,
+            "dtype": arr.dtype.str,
+            "shape": list(arr.shape),
+            "data": memoryview(arr.reshape(-1).view(np.uint8))  # type: ignore[arg-type]  # ndarray has the buffer protocol,
+        }
     if isinstance(obj, (np.bool_, np.integer, np.floating)):
         return obj.item()
     if isinstance(obj, np.generic):  # complex, datetime, object, ... scalars (complex arrays are fine)
@@ -107,21 +112,23 @@ def _default(obj: Any) -> Any:
     raise WireError(f"encode: cannot encode an object of type {type(obj).__name__}")
 
 
-def encode(kind: str, body: dict) -> bytes:
+def encode(kind: str, body: dict[str, Any]) -> bytes:
     """Pack `body` as a message of `kind` (numpy arrays and scalars allowed anywhere)."""
     if not isinstance(kind, str) or not kind:
         raise WireError(f"encode: kind must be a non-empty string, got {kind!r}")
     if not isinstance(body, dict):
         raise WireError(f"encode: body must be a dict, got {type(body).__name__}")
     try:
-        return msgpack.packb({"v": SCHEMA_VERSION, "kind": kind, "body": body}, default=_default, use_bin_type=True)
+        packed: bytes = msgpack.packb({"v": SCHEMA_VERSION, "kind": kind, "body": body}, default=_default,
+                                      use_bin_type=True)
+        return packed
     except WireError:
         raise
     except (TypeError, ValueError, OverflowError) as e:
         raise WireError(f"encode: cannot encode body of kind {kind!r}: {e}") from e
 
 
-def _object_hook(obj: dict) -> Any:
+def _object_hook(obj: dict[str, Any]) -> Any:
     if _ND not in obj:
         return obj
     if obj.get(_ND) is not True or set(obj) != {_ND, "dtype", "shape", "data"}:
@@ -146,7 +153,7 @@ def _object_hook(obj: dict) -> Any:
     return np.frombuffer(data, dtype=dtype, count=count).reshape(tuple(shape))
 
 
-def decode(payload: bytes | bytearray | memoryview, expect_kind: str | None = None) -> dict:
+def decode(payload: bytes | bytearray | memoryview, expect_kind: str | None = None) -> dict[str, Any]:
     """Unpack a message; return its body. Raise WireError naming what is wrong.
 
     With `expect_kind`, a message of another kind is an error. A known kind (see KINDS)
@@ -158,7 +165,7 @@ def decode(payload: bytes | bytearray | memoryview, expect_kind: str | None = No
     return body
 
 
-def decode_message(payload: bytes | bytearray | memoryview) -> tuple[str, dict]:
+def decode_message(payload: bytes | bytearray | memoryview) -> tuple[str, dict[str, Any]]:
     """Unpack a message of any kind; return (kind, body). Raise WireError if malformed."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise WireError(f"payload must be bytes, got {type(payload).__name__}")
@@ -167,7 +174,9 @@ def decode_message(payload: bytes | bytearray | memoryview) -> tuple[str, dict]:
     except WireError:
         raise
     except Exception as e:  # msgpack raises several types (ExtraData, FormatError, ValueError, ...)
-        raise WireError(f"malformed payload ({len(payload)} bytes): not a msgpack message: {type(e).__name__}: {e}") from e
+        raise WireError(
+            f"malformed payload ({len(payload)} bytes): not a msgpack message: {type(e).__name__}: {e}"
+        ) from e
     if not isinstance(msg, dict) or not {"v", "kind", "body"} <= set(msg):
         raise WireError("malformed payload: not an envelope {v, kind, body}")
     v = msg["v"]

@@ -38,11 +38,15 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from shared.maps.splatmap import SplatMap, quat_to_rotmat
+
+if TYPE_CHECKING:
+    from shared.wire.keys import Keys
+    from shared.wire.node import ServiceNode
 
 __all__ = [
     "DEFAULT_CHUNK_SIZE",
@@ -123,7 +127,8 @@ class MapSource:
             norm = float(np.linalg.norm(r))
             if norm < 1e-12:
                 raise ValueError("rotation: zero quaternion")
-            return quat_to_rotmat((r / norm)[None])[0]
+            rot: np.ndarray = quat_to_rotmat((r / norm)[None])[0]
+            return rot
         R = r.reshape(3, 3)
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
             raise ValueError("rotation: the 3x3 matrix is not a proper rotation")
@@ -156,6 +161,7 @@ def load_map(source: MapSource) -> SplatMap:
                         min_opacity=source.min_opacity)
     from shared.maps.scenes import make_scene
 
+    assert source.scene is not None  # __post_init__: exactly one of scene, ply
     m = make_scene(source.scene, seed=source.scene_seed).map
     if source.min_opacity:
         m = m.filter_opacity(source.min_opacity)
@@ -167,10 +173,10 @@ def load_map(source: MapSource) -> SplatMap:
 # ---------------------------------------------------------------------------- digests
 
 
-def _hash_array(h: "hashlib._Hash", name: str, a: np.ndarray) -> None:
+def _hash_array(h: hashlib._Hash, name: str, a: np.ndarray) -> None:
     a = np.ascontiguousarray(a)
     h.update(f"{name}|{a.dtype.str}|{list(a.shape)}|".encode())
-    h.update(memoryview(a.reshape(-1).view(np.uint8)))
+    h.update(memoryview(a.reshape(-1).view(np.uint8)))  # type: ignore[arg-type]  # ndarray has the buffer protocol
 
 
 def base_digest(m: SplatMap) -> str:
@@ -295,24 +301,25 @@ def map_from_chunks(chunks: list[dict[str, Any]]) -> SplatMap:
     if len(extra_keys) != 1:
         raise ValueError("map_from_chunks: chunks disagree on the extra properties")
 
-    def cat(get):
-        parts = [np.asarray(get(c)) for c in chunks]
+    def cat(name: str, extra_key: str | None = None) -> np.ndarray:
+        """Field `name` (or extra[extra_key]) of every chunk, concatenated in chunk order."""
+        parts = [np.asarray(c[name] if extra_key is None else c[name][extra_key]) for c in chunks]
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
-    body: dict[str, Any] = {f: cat(lambda c, f=f: c[f]) for f in ARRAY_FIELDS}
+    body: dict[str, Any] = {f: cat(f) for f in ARRAY_FIELDS}
     for f in OPTIONAL_FIELDS:
         if chunks[0].get(f) is not None:
-            body[f] = cat(lambda c, f=f: c[f])
+            body[f] = cat(f)
     (keys,) = extra_keys
     if keys:
-        body["extra"] = {k: cat(lambda c, k=k: c["extra"][k]) for k in keys}
+        body["extra"] = {k: cat("extra", k) for k in keys}
     return map_from_arrays(body)
 
 
 # ---------------------------------------------------------------------------- fetching
 
 
-def _one_reply(replies: list[dict], what: str) -> dict:
+def _one_reply(replies: list[dict[str, Any]], what: str) -> dict[str, Any]:
     if not replies:
         raise MapFetchError(f"{what}: no reply (is the map store running?)")
     if len(replies) > 1:
@@ -323,7 +330,7 @@ def _one_reply(replies: list[dict], what: str) -> dict:
     return r
 
 
-def fetch_map(node, keys, timeout: float = 10.0, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
+def fetch_map(node: ServiceNode, keys: Keys, timeout: float = 10.0, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
               tries: int = 3, verify_digest: bool = True) -> tuple[int, SplatMap]:
     """Fetch the current map from the map store: (version, map).
 
@@ -347,7 +354,7 @@ def fetch_map(node, keys, timeout: float = 10.0, *, chunk_size: int = DEFAULT_CH
         summary = _one_reply(node.get(keys.map_query, "map.query", {"op": "summary"}, timeout=remaining()),
                              "fetch_map: summary")
         version = summary["version"]
-        chunks: list[dict] = []
+        chunks: list[dict[str, Any]] = []
         n_chunks = 1
         k = 0
         changed = False

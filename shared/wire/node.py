@@ -8,7 +8,8 @@ import logging
 import math
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import zenoh
 
@@ -64,14 +65,14 @@ class ServiceNode:
         self._watching = False
 
     # -- lifetime
-    def open(self) -> "ServiceNode":
+    def open(self) -> ServiceNode:
         if self.session is None:
             self.session = zenoh.open(self._config)
             if self._announce_on_open:
                 self.announce()
         return self
 
-    def __enter__(self) -> "ServiceNode":
+    def __enter__(self) -> ServiceNode:
         return self.open()
 
     def __exit__(self, *exc: Any) -> None:
@@ -82,7 +83,7 @@ class ServiceNode:
         if session is None:
             return
         try:
-            session.close()  # undeclares every entity and the token
+            session.close()  # type: ignore[no-untyped-call]  # undeclares every entity and the token
         finally:
             self._entities.clear()
             self._publishers.clear()
@@ -122,7 +123,8 @@ class ServiceNode:
         self.log.exception("%s: callback for %s raised", self.name, key)
 
     # -- pub/sub
-    def subscribe(self, key: str, kind: str | None, callback: Callable[[dict], None]) -> zenoh.Subscriber:
+    def subscribe(self, key: str, kind: str | None,
+                  callback: Callable[[dict[str, Any]], None]) -> zenoh.Subscriber[None]:
         """Call `callback(body)` for each valid message of `kind` (None: any kind) on `key`."""
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -142,7 +144,7 @@ class ServiceNode:
         self._entities.append(sub)
         return sub
 
-    def publish(self, key: str, kind: str, body: dict, *, express: bool = False) -> None:
+    def publish(self, key: str, kind: str, body: dict[str, Any], *, express: bool = False) -> None:
         """Encode and put one message on `key` (a publisher per key is declared once)."""
         payload = encode(kind, body)
         pub = self._publishers.get(key)
@@ -151,7 +153,7 @@ class ServiceNode:
             self._publishers[key] = pub
         pub.put(payload)
 
-    def watch_alive(self, callback: Callable[[str, bool], None], *, history: bool = True) -> zenoh.Subscriber:
+    def watch_alive(self, callback: Callable[[str, bool], None], *, history: bool = True) -> zenoh.Subscriber[None]:
         """Call `callback(service, alive)` as liveliness tokens under `alive/*` come and go."""
 
         def on_token(sample: zenoh.Sample) -> None:
@@ -194,11 +196,11 @@ class ServiceNode:
     def queryable(
         self,
         key: str,
-        handler: Callable[[dict], dict],
+        handler: Callable[[dict[str, Any]], dict[str, Any]],
         *,
         kind: str | None = None,
         reply_kind: str = REPLY_KIND,
-    ) -> zenoh.Queryable:
+    ) -> zenoh.Queryable[None]:
         """Answer gets on `key`: `handler(request_body) -> reply_body`.
 
         The reply goes out as `reply_kind` with "ok": True added unless the handler set
@@ -233,7 +235,7 @@ class ServiceNode:
             finally:
                 # Finalise now: an exception's traceback would otherwise keep the query alive
                 # until the cycle collector runs, and the getter would wait for its timeout.
-                query.drop()
+                query.drop()  # type: ignore[no-untyped-call]
 
         q = self._s().declare_queryable(key, on_query)
         self._entities.append(q)
@@ -243,11 +245,11 @@ class ServiceNode:
         self,
         key: str,
         kind: str,
-        body: dict,
+        body: dict[str, Any],
         timeout: float = 1.0,
         *,
         reply_kind: str | None = None,
-    ) -> list[dict]:
+    ) -> list[dict[str, Any]]:
         """Send a query and return the decoded reply bodies (blocking, up to `timeout` s).
 
         An empty list means no queryable answered (in time). A queryable's error reply
@@ -255,7 +257,7 @@ class ServiceNode:
         `reply_kind`, replies of another kind) are counted in bad_messages[key] and left
         out, and so are Zenoh-level errors such as a timeout (logged).
         """
-        out: list[dict] = []
+        out: list[dict[str, Any]] = []
         replies = self._s().get(key, payload=encode(kind, body), timeout=timeout)
         for reply in replies:
             sample = reply.ok

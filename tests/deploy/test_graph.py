@@ -8,7 +8,6 @@ import os
 import re
 import signal
 import urllib.request
-from pathlib import Path
 
 import numpy as np
 import pytest

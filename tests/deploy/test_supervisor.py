@@ -115,7 +115,7 @@ def test_start_alive_restart_and_clean_stop(tmp_path: Path) -> None:
         # SIGINT: everything stops, supervisor exits 0
         assert sup.stop(signal.SIGINT, grace=20) == 0, sup.log()
     for pid in pids:
-        wait_until(lambda: gone(pid), 10, f"pid {pid} gone")
+        wait_until(lambda pid=pid: gone(pid), 10, f"pid {pid} gone")
     assert all(s["state"] == "stopped" for s in state(log_dir)["services"].values())
 
     logs = sorted(p.name for p in log_dir.iterdir() if p.suffix == ".log")
@@ -156,16 +156,22 @@ def test_restart_policies(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------- graph file checks
 
 
-@pytest.mark.parametrize("body,message", [
-    (fake("a").replace("{{zenoh_connect}}", "{{nope}}").replace("{zenoh_connect}", "{nope}"), "unknown placeholder {nope}"),
-    (fake("a", restart="sometimes"), "restart must be one of"),
-    (fake("a") + fake("a"), "duplicate name"),
-    (fake("router"), "duplicate name"),
-    (fake("a").replace('module = "tests.fake_service"', ""), "exactly one of module or command"),
-    (fake("a").replace("max_restarts = 5", "max_restarts = true"), "max_restarts must be int"),
-    (fake("a").replace('name = "a"', 'name = "a/b"'), "must not contain '/'"),
-    (fake("a") + 'colour = "red"\n', "unknown field 'colour'"),
-])
+@pytest.mark.parametrize(
+    "body,message",
+    [
+        (
+            fake("a").replace("{{zenoh_connect}}", "{{nope}}").replace("{zenoh_connect}", "{nope}"),
+            "unknown placeholder {nope}",
+        ),
+        (fake("a", restart="sometimes"), "restart must be one of"),
+        (fake("a") + fake("a"), "duplicate name"),
+        (fake("router"), "duplicate name"),
+        (fake("a").replace('module = "tests.fake_service"', ""), "exactly one of module or command"),
+        (fake("a").replace("max_restarts = 5", "max_restarts = true"), "max_restarts must be int"),
+        (fake("a").replace('name = "a"', 'name = "a/b"'), "must not contain '/'"),
+        (fake("a") + 'colour = "red"\n', "unknown field 'colour'"),
+    ],
+)
 def test_graph_errors_name_the_problem(tmp_path: Path, body: str, message: str) -> None:
     graph = tmp_path / "graph.toml"
     graph.write_text(HEAD + body)

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from shared.safety.barrier import SafetyBarrier
+from shared.maps.scenes import make_scene
+from shared.params import Params
 from shared.perception.belief import MapBelief, frustum_ids, means_fisher, observe_pos_var, posterior_pos_var
 from shared.perception.eig import SIGMA_Y, ViewModel
-from shared.params import Params
-from shared.maps.scenes import make_scene
+from shared.safety.barrier import SafetyBarrier
 
 V0 = 0.05 ** 2
 VIEW = ViewModel()
@@ -119,8 +119,8 @@ def test_looking_makes_h_s_less_conservative_near_the_observed_splats(tiny) -> N
 
 def test_means_fisher_equals_autograd_on_a_small_map() -> None:
     """sum over pixels of (d image / d mean)^2 by autograd through the reference renderer."""
-    from shared.perception.render import SplatTensors, render_reference
     from shared.maps.splatmap import SplatMap
+    from shared.perception.render import SplatTensors, render_reference
 
     rng = np.random.default_rng(1)
     n = 4

@@ -7,10 +7,20 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from shared.perception.camera import Camera
-from shared.perception.eig import (FisherPrior, ProxyEIG, ViewModel, candidate_poses, compare_backends, default_lambdas,
-                        info_directions, make_field, mask_radii, next_best_view, risk_mask)
 from shared.maps.splatmap import SplatMap
+from shared.perception.eig import (
+    FisherPrior,
+    ProxyEIG,
+    ViewModel,
+    candidate_poses,
+    compare_backends,
+    default_lambdas,
+    info_directions,
+    make_field,
+    mask_radii,
+    next_best_view,
+    risk_mask,
+)
 
 VIEW = ViewModel(width=24, height=18, fov_x_deg=60.0, far=10.0)
 
@@ -20,7 +30,8 @@ def cluster(centre, n, rng, spread=0.25):
 
 
 def two_cluster_map(seed=0, n=40) -> SplatMap:
-    """Cluster A at left-front (+y, partly outside the 60 deg view), cluster B at right-front (-y), robot at the origin facing +x."""
+    """Cluster A at left-front (+y, partly outside the 60 deg view), cluster B at right-front (-y),
+    robot at the origin facing +x."""
     rng = np.random.default_rng(seed)
     means = np.vstack([cluster([3.0, 2.0, 0.5], n, rng), cluster([3.0, -1.2, 0.5], n, rng)])
     N = len(means)

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import torch
 
+from shared.maps.splatmap import SplatMap
 from shared.perception.camera import Camera
 from shared.perception.eig import FisherPrior, ViewModel, info_directions
 from shared.perception.fastraster import FastSplats, _intrinsics, _proj_jac, rasterize_fast
 from shared.perception.render import SplatTensors, _camera_tensors, _project_jac, rasterize, render_reference
-from shared.maps.splatmap import SplatMap
 
 BG = (0.2, 0.3, 0.4)
 

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
+from shared.maps.splatmap import SplatMap
 from shared.perception.camera import Camera
 from shared.perception.fisher import fisher_diag, fisher_packed, pack
 from shared.perception.render import SplatTensors, rasterize, render_reference
-from shared.maps.splatmap import SplatMap
 
 BG = (0.2, 0.3, 0.4)
 DW = 0.25

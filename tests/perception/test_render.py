@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from shared.maps.splatmap import SplatMap
 from shared.perception.camera import Camera
 from shared.perception.render import SplatTensors, rasterize, render, render_reference
-from shared.maps.splatmap import SplatMap
 
 
 def random_scene(seed: int, n: int = 30) -> SplatMap:

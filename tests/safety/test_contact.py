@@ -7,9 +7,8 @@ import pytest
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
-from shared.safety.contact import (GroundTruthContact, ellipsoid_distance, eberly_sorted, sorted_frames,
-                            splat_radii)
 from shared.maps.splatmap import SplatMap
+from shared.safety.contact import GroundTruthContact, eberly_sorted, ellipsoid_distance, sorted_frames, splat_radii
 
 
 def _random_rotations(n, rng):
@@ -110,7 +109,8 @@ def test_eberly_matches_optimisation_reference():
     ([3.0, 0.0, 0.0], [3.0, 2.0, 1.0], 0.0),
 ])
 def test_eberly_special_branches(y, e, expected):
-    y = np.array([y]); e = np.array([e])
+    y = np.array([y])
+    e = np.array([e])
     x, _, inside, dist = eberly_sorted(y, e)
     sd = -dist[0] if inside[0] else dist[0]
     ref = reference_distance(y[0], np.zeros(3), np.eye(3), e[0], np.random.default_rng(1))

@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from shared.safety.barrier import BarrierValue, BruteForceBarrier, SafetyBarrier
+from shared.params import Params
+from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
 from shared.safety.cbf import NEG_SLOPE, Directions, Row, alpha_s, alpha_s_prime, perception_rows, safety_row
 from shared.safety.dynamics import DoubleIntegrator3D, Unicycle
 from shared.safety.filter import SafetyFilter
 from shared.safety.nominal import nominal_input
-from shared.params import Params
 from shared.safety.qp import ConflictAwareQP
 from tests.safety.test_risk_barrier import wall_map
 
@@ -193,7 +193,7 @@ def test_unicycle_rows_are_lie_derivatives():
     dirs = Directions(d_pi, d_eta, 0.7)
     rp, re = perception_rows(model, x, dirs, prm)
     for r, d, off in ((rp, d_pi, math.cos(prm.phi_max)), (re, d_eta, 0.0)):
-        hfun = lambda xx: model.heading(xx) @ d - off  # noqa: E731
+        hfun = lambda xx, d=d, off=off: model.heading(xx) @ d - off  # noqa: E731
         hd = (hfun(x + dt * xdot) - hfun(x - dt * xdot)) / (2 * dt)
         assert r.h == pytest.approx(hfun(x))
         assert r.A @ u == pytest.approx(hd, abs=1e-8)
@@ -220,7 +220,7 @@ def test_forward_invariance_closed_loop(model_name):
     dt = 0.02
     worst = np.inf
     n_ok = 0
-    for trial in range(8):
+    for _trial in range(8):
         if model_name == "double_integrator":
             model = DoubleIntegrator3D()
             start = np.array([rng.uniform(-2.8, -0.6), rng.uniform(-2.5, 1.2), rng.uniform(0.5, 1.5)])

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from shared.maps.splatmap import SplatMap
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
 from shared.safety.risk import avar_coeff, log_sum_exp_min, splat_risk
-from shared.maps.splatmap import SplatMap
 
 
 def random_map(n, seed, spread=2.0, pos_var=True):

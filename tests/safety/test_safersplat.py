@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from shared.safety.contact import ellipsoid_distance
-from shared.safety.safersplat import SaferSplatFilter, cbf_rows, prune_rows, splat_barriers
 from shared.maps.splatmap import SplatMap
+from shared.safety.contact import ellipsoid_distance
+from shared.safety.safersplat import SaferSplatFilter, prune_rows, splat_barriers
 
 
 def _ellipsoids(n, rng, thin=False):

@@ -16,12 +16,11 @@ import re
 import signal
 import urllib.error
 import urllib.request
-from pathlib import Path
 
 import pytest
 
 from tests.cdp import Browser, find_chromium
-from tests.helpers_proc import ROOT, child_env, free_port, python_module, start_process, wait_until
+from tests.helpers_proc import ROOT, child_env, free_port, python_module, start_process
 
 CHROMIUM = find_chromium()
 pytestmark = pytest.mark.skipif(

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import httpx
 import pytest
@@ -200,7 +201,9 @@ def test_goal_round_trip_with_a_fake_controller(stack: Any) -> None:
         rec = gw.http.get(f"/goals/{gid}").json()
         assert rec["status"] == "active" and rec["position"] == [1.0, 2.5, 0.3]
 
-        ctrl.publish(KEYS.ctrl_goal_status, "ctrl.goal_status", {"id": gid, "status": "reached", "reason": "within 0.2 m"})
+        ctrl.publish(
+            KEYS.ctrl_goal_status, "ctrl.goal_status", {"id": gid, "status": "reached", "reason": "within 0.2 m"}
+        )
         rec = wait_until(lambda: (g := gw.http.get(f"/goals/{gid}").json())["status"] == "reached" and g, 5, "reached")
         assert rec["reason"] == "within 0.2 m"
 
@@ -242,7 +245,12 @@ def test_health_map_and_sim_control(stack: Any) -> None:
                         kind="map.query")
         store.queryable(KEYS.sim_control, lambda b: {"op": b["op"], "paused": b["op"] == "pause"}, kind="sim.control")
         r = gw.http.get("/map")
-        assert r.status_code == 200 and r.json() == {"ok": True, "version": 4, "n_splats": 123, "bounds": [[0.0, 1.0]] * 3}
+        assert r.status_code == 200 and r.json() == {
+            "ok": True,
+            "version": 4,
+            "n_splats": 123,
+            "bounds": [[0.0, 1.0]] * 3,
+        }
         r = gw.http.post("/sim/pause", headers=AUTH)
         assert r.status_code == 200 and r.json() == {"ok": True, "op": "pause", "paused": True}
         store.publish(KEYS.map_version, "map.version", {"version": 4})

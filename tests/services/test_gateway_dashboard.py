@@ -6,7 +6,8 @@ pos_var, cache), and the eig.directions relay on /telemetry."""
 from __future__ import annotations
 
 import math
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -38,8 +39,14 @@ class FakeStore:
 
     def query(self, body: dict) -> dict:
         if body["op"] == "summary":
-            return {"version": self.version, "n_splats": N, "bounds_min": self.means.min(0), "bounds_max": self.means.max(0),
-                    "has_pos_var": True, "max_chunk_size": CHUNK}
+            return {
+                "version": self.version,
+                "n_splats": N,
+                "bounds_min": self.means.min(0),
+                "bounds_max": self.means.max(0),
+                "has_pos_var": True,
+                "max_chunk_size": CHUNK,
+            }
         if body["op"] == "chunk":
             self.chunk_requests += 1
             k, size = int(body["k"]), int(body["chunk_size"])

@@ -13,6 +13,12 @@ import numpy as np
 import pytest
 
 from services.map_store.service import MapStore
+from shared.maps.ply import read_ply, write_ply
+from shared.maps.scenes import make_scene
+from shared.maps.splatmap import SplatMap
+from shared.wire.codec import ERROR_KIND, decode, encode
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
 from shared.wire.mapwire import (
     MapFetchError,
     MapSource,
@@ -24,12 +30,6 @@ from shared.wire.mapwire import (
     map_from_chunks,
     map_to_chunks,
 )
-from shared.maps.ply import read_ply, write_ply
-from shared.maps.scenes import make_scene
-from shared.maps.splatmap import SplatMap
-from shared.wire.codec import decode, encode, ERROR_KIND
-from shared.wire.config import zenoh_config
-from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
 from tests.helpers_proc import python_module, router, start_process, wait_until
 

@@ -7,20 +7,19 @@ from __future__ import annotations
 
 import signal
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from services.map_store.service import MapStore
-from shared.safety.barrier import SafetyBarrier
+from shared.maps.scenes import make_scene
+from shared.params import Params
 from shared.perception.belief import frustum_ids
 from shared.perception.camera import Camera
-from shared.wire.mapwire import fetch_map
-from shared.params import Params
-from shared.maps.scenes import make_scene
+from shared.safety.barrier import SafetyBarrier
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
+from shared.wire.mapwire import fetch_map
 from shared.wire.node import ServiceNode
 from tests.helpers_proc import python_module, router, start_process, wait_until
 

@@ -181,7 +181,9 @@ def test_recorder_serves_a_live_web_viewer(tmp_path):
             with ServiceNode("test", Keys("r0"), zenoh_config(connect=[ep])) as node:
                 k = node.keys
 
-                s = wait_until(lambda: (s := _recorder_status(node)) and s["map_version"] is not None and s, 30, "the map logged")
+                s = wait_until(
+                    lambda: (s := _recorder_status(node)) and s["map_version"] is not None and s, 30, "the map logged"
+                )
                 assert s["web_url"] == (f"http://127.0.0.1:{web_port}/?url="
                                         f"rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"), s
                 assert s["grpc_url"] == f"rerun+http://127.0.0.1:{grpc_port}/proxy" and s["web_error"] is None
@@ -195,9 +197,14 @@ def test_recorder_serves_a_live_web_viewer(tmp_path):
                 assert relayed.status_code == 200 and relayed.json()["web_url"] == s["web_url"]
                 for i in range(1, 11):
                     p = [0.1 * i, 0.0, 0.6]
-                    node.publish(k.sim_state, "sim.state", {"stamp": i, "seq": i, "t": 0.02 * i,
-                                                            "x": np.array(p + [0.0, 0.0, 0.0]), "position": p})
-                wait_until(lambda: (s := _recorder_status(node)) and s["logged"]["sim.state"] == 10, 30, "the states logged")
+                    node.publish(
+                        k.sim_state,
+                        "sim.state",
+                        {"stamp": i, "seq": i, "t": 0.02 * i, "x": np.array(p + [0.0, 0.0, 0.0]), "position": p},
+                    )
+                wait_until(
+                    lambda: (s := _recorder_status(node)) and s["logged"]["sim.state"] == 10, 30, "the states logged"
+                )
             assert rec.stop() == 0
             assert "recorder: wrote" in rec.log()
             assert _get_or_none(httpx, s["web_url"]) is None  # the viewer stopped with the recorder

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from services.simulator.service import Simulation, SimulatorConfig
-from shared.safety.dynamics import DoubleIntegrator3D
 from shared.maps.scenes import make_scene
+from shared.safety.dynamics import DoubleIntegrator3D
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
@@ -163,9 +163,25 @@ class Controller:
 def sim(tmp_path_factory):
     d = tmp_path_factory.mktemp("sim")
     with router(d) as endpoint:
-        proc = start_process(python_module("services.simulator", "--connect", endpoint, "--scene", "tiny",
-                                           "--r-v", "0.05", "--position=" + ",".join(map(str, START)),
-                                           "--rate-hz", "50", "--command-max-age", "0.2", "--a-max", "2.0"), d / "simulator.log")
+        proc = start_process(
+            python_module(
+                "services.simulator",
+                "--connect",
+                endpoint,
+                "--scene",
+                "tiny",
+                "--r-v",
+                "0.05",
+                "--position=" + ",".join(map(str, START)),
+                "--rate-hz",
+                "50",
+                "--command-max-age",
+                "0.2",
+                "--a-max",
+                "2.0",
+            ),
+            d / "simulator.log",
+        )
         with proc, ServiceNode("tester", KEYS, zenoh_config(connect=[endpoint])) as node:
             def up() -> bool:
                 if proc.popen.poll() is not None:

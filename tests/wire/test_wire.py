@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared.wire.codec import decode, decode_message, encode, ERROR_KIND, SCHEMA_VERSION, WireError
+from shared.wire.codec import ERROR_KIND, SCHEMA_VERSION, WireError, decode, decode_message, encode
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
@@ -169,7 +169,12 @@ def test_keys_reject_bad_ids(bad: str) -> None:
 
 
 def test_zenoh_config_defaults_and_env(monkeypatch: pytest.MonkeyPatch) -> None:
-    for var in ("SPLATPILOT_ZENOH_CONFIG", "SPLATPILOT_ZENOH_CONNECT", "SPLATPILOT_ZENOH_LISTEN", "SPLATPILOT_ZENOH_MODE"):
+    for var in (
+        "SPLATPILOT_ZENOH_CONFIG",
+        "SPLATPILOT_ZENOH_CONNECT",
+        "SPLATPILOT_ZENOH_LISTEN",
+        "SPLATPILOT_ZENOH_MODE",
+    ):
         monkeypatch.delenv(var, raising=False)
     c = zenoh_config(connect=["tcp/127.0.0.1:7447"])
     assert json.loads(c.get_json("mode")) == "client"
@@ -177,7 +182,9 @@ def test_zenoh_config_defaults_and_env(monkeypatch: pytest.MonkeyPatch) -> None:
     assert json.loads(c.get_json("scouting/gossip/enabled")) is False
     assert json.loads(zenoh_config(listen=["tcp/127.0.0.1:0"]).get_json("mode")) == "peer"
     assert json.loads(zenoh_config(listen=["tcp/127.0.0.1:0"], mode="router").get_json("mode")) == "router"
-    assert json.loads(zenoh_config(connect=["tcp/127.0.0.1:1"], lease_ms=3000).get_json("transport/link/tx/lease")) == 3000
+    assert (
+        json.loads(zenoh_config(connect=["tcp/127.0.0.1:1"], lease_ms=3000).get_json("transport/link/tx/lease")) == 3000
+    )
     with pytest.raises(ValueError, match="mode"):
         zenoh_config(mode="bridge")
 
@@ -187,7 +194,9 @@ def test_zenoh_config_defaults_and_env(monkeypatch: pytest.MonkeyPatch) -> None:
 
     monkeypatch.setenv("SPLATPILOT_ZENOH_CONFIG", str(ROOT / "deploy" / "zenoh-router.json5"))
     c = zenoh_config()
-    assert json.loads(c.get_json("mode")) == "router" and json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(c.get_json("mode")) == "router" and json.loads(c.get_json("listen/endpoints")) == [
+        "tcp/127.0.0.1:7447"
+    ]
 
 
 @pytest.mark.parametrize("name", ["zenoh-router.json5", "zenoh-client.json5"])
@@ -286,7 +295,9 @@ def test_queryable_error_reply_and_callback_errors(tmp_path: Path) -> None:
             return {"echo": body["n"]}
 
         node.queryable(f"{keys.root}/test/q", handler, kind="test.q", reply_kind="test.q.reply")
-        assert node.get(f"{keys.root}/test/q", "test.q", {"n": 3}, reply_kind="test.q.reply") == [{"ok": True, "echo": 3}]
+        assert node.get(f"{keys.root}/test/q", "test.q", {"n": 3}, reply_kind="test.q.reply") == [
+            {"ok": True, "echo": 3}
+        ]
         (err,) = node.get(f"{keys.root}/test/q", "test.q", {"boom": True})
         assert err["ok"] is False and "boom requested" in err["error"]
         (err,) = node.get(f"{keys.root}/test/q", "other.kind", {"n": 1})
