@@ -36,9 +36,10 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("gamma_s", float, 1.0, 1e-3, 100.0, doc="safety CBF gain"),
     ParamSpec("h_margin", float, 0.01, 0.0, 1.0, unit="m",
               doc="the CBF keeps h_s >= h_margin: room for the sampled-data (zero-order hold) error"),
-    ParamSpec("safety_form", str, "hocbf", choices=("hocbf", "hocbf_printed", "braking"),
-              doc="double-integrator safety row: the paper's HOCBF (exact derivative), its printed "
-                  "form, or the braking-distance barrier h - |v|^2/(2 a_max) (always feasible, no sliding)"),
+    ParamSpec("safety_form", str, "backup", choices=("backup", "hocbf", "hocbf_printed", "braking"),
+              doc="double-integrator safety row: backup CBF (min h over the braking segment; always "
+                  "feasible, slides; HOCBF recovery inside the margin), the paper's HOCBF (exact "
+                  "derivative), its printed form, or the braking-distance barrier h - |v|^2/(2 a_max)"),
     ParamSpec("barrier_tol", float, 1e-9, 1e-15, 1e-3, doc="certified relative error bound of the fast h_s"),
     # --- perception barriers (Sec. IV-B)
     ParamSpec("gamma_pi", float, 1.0, 1e-3, 100.0, doc="spatial perception CBF gain"),
@@ -106,7 +107,7 @@ class Params:
     alpha_h0: float = 0.05
     gamma_s: float = 1.0
     h_margin: float = 0.01
-    safety_form: str = "hocbf"
+    safety_form: str = "backup"
     barrier_tol: float = 1e-9
     gamma_pi: float = 1.0
     gamma_eta: float = 1.0

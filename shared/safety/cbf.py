@@ -3,7 +3,11 @@
 Safety, relative degree 1 (unicycle):
     h' = grad h^T (b + B u) >= -gamma_s alpha_s(h)
 Safety, relative degree 2 (double integrator), params.safety_form:
-    "hocbf" (default; the paper's HOCBF, exact derivative), psi_1 = grad h^T p' + alpha_s(h):
+    "backup" (default; backup_row): h_bk = min of h over the straight stopping segment that
+        braking at a_max would trace, p + f v|v|/(2 a), f in [0, 1]; relative degree 1 in u,
+        and braking always meets its row (no |grad h| <= 1 or convexity assumption); inside
+        the margin (h < h_margin) the HOCBF row below pushes the robot out (recovery)
+    "hocbf" (the paper's HOCBF, exact derivative), psi_1 = grad h^T p' + alpha_s(h):
         grad h^T A u >= -p'^T hess h p' - grad h^T a - alpha_s'(h) grad h^T p' - gamma_s alpha_s(psi_1)
     "hocbf_printed": the same without alpha_s'(h) grad h^T p' (the paper's eq. 19 drops it)
     "braking": h_b = h - |p'|^2 / (2 a_max) has relative degree 1 and braking always meets
@@ -59,12 +63,18 @@ class Row:
     h: float
 
 
-def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[Row, float]:
-    """The hard safety row and psi_1 (= h - h_margin for relative degree 1).
+def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params,
+               form: str | None = None) -> tuple[Row, float]:
+    """The hard safety row and psi_1 (= h - h_margin for relative degree 1), for the forms
+    that need only h_s at the robot ("hocbf", "hocbf_printed", "braking"; `form` overrides
+    params.safety_form; "backup" needs the barrier itself: `safety_terms`).
 
     The row protects h = h_s - h_margin: the continuous-time condition holds between
     samples only up to O(dt^2), and the margin keeps that error on the safe side of h_s = 0.
     """
+    form = params.safety_form if form is None else form
+    if form == "backup":
+        form = "hocbf"
     a, h0, gam = params.a_max, params.alpha_h0, params.gamma_s
     g = bv.grad
     h = bv.h - params.h_margin
@@ -73,16 +83,137 @@ def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[
         return Row(g @ B, float(-g @ b_f - gam * alpha_s(h, a, h0)), bv.h), h
     pdot = model.position_velocity(x)
     a_f, A = model.position_accel(x)
-    if params.safety_form == "braking":
+    if form == "braking":
         row = braking_row(bv, pdot, a_f, A, params)
         if row is not None:
             return row
     lf_h = float(g @ pdot)
     psi1 = lf_h + alpha_s(h, a, h0)
     b = -float(pdot @ bv.hess @ pdot) - float(g @ a_f) - gam * alpha_s(psi1, a, h0)
-    if params.safety_form != "hocbf_printed":
+    if form != "hocbf_printed":
         b -= alpha_s_prime(h, a, h0) * lf_h
     return Row(g @ A, b, bv.h), psi1
+
+
+# ---------------------------------------------------------------------------- backup CBF
+
+BACKUP_DS = 0.05  # [m] spacing of the samples on the stopping segment
+BACKUP_MAX_SAMPLES = 16
+LIPSCHITZ_SKIP = 4.0  # |grad h| bound used only to skip sampling a segment far from everything
+
+
+@dataclass(frozen=True)
+class SafetyTerms:
+    """The safety row of one state and what it was made from."""
+    row: Row
+    psi1: float  # the row's protected value: h_bk (backup), psi_1 (HOCBF), h_b (braking), h (1st order)
+    bv: BarrierValue  # h_s at the robot
+    mode: str  # "backup" | "recovery" | the form used
+    h_bk: float  # backup value (min h over the stopping segment) - h_margin; nan if not backup
+    n_samples: int  # barrier evaluations on the stopping segment
+    f_star: float = math.nan  # where on the segment h is least (0: at the robot, 1: where it stops)
+
+
+def stopping_distance(speed: float, a: float) -> float:
+    return speed * speed / (2.0 * a)
+
+
+def backup_row(model, x: np.ndarray, barrier, bv: BarrierValue, params: Params) -> SafetyTerms:
+    """Backup-set CBF with braking as the backup policy (double integrator).
+
+    Braking at a = min(a_max, u_max_accel) against v, u_b = -a v/|v|, moves the robot along
+    the straight segment q(f) = p + f v|v|/(2a), f in [0, 1], and stops at its end. Let
+        h_bk(x) = min_f h_s(q(f)) - h_margin.
+    Under braking the remaining segment is a suffix of the current one, so h_bk cannot
+    decrease: the row  d/dt h_bk >= -gamma_s alpha_s(h_bk)  is met by u_b whenever h_bk >= 0,
+    whatever |grad h_s| is and however the level sets curve (a concave corner only shortens
+    the admissible speed). At the minimiser f* (envelope theorem), with n = grad h_s(q*),
+        d/dt h_bk = n^T v + n^T J (a_f + A u),   J = dq/dv = f* |v|/(2a) (I + v v^T/|v|^2),
+    which is the row. Sliding along a surface is allowed: a stopping segment parallel to it
+    keeps its clearance. Samples every BACKUP_DS on the segment find f*; a parabola through
+    the three around the smallest refines it. When the ends certify the segment by a
+    Lipschitz bound (h >= (h(p) + h(q(1)) - L d)/2 with L = LIPSCHITZ_SKIP) far above the
+    margin, the inner samples are skipped (the row is inactive there).
+    """
+    a = min(params.a_max, params.u_max_accel)
+    m = params.h_margin
+    p = model.position(x)
+    v = model.position_velocity(x)
+    a_f, A_acc = model.position_accel(x)
+    speed = float(np.linalg.norm(v))
+    d = stopping_distance(speed, a)
+    if speed < 1e-9 or d < 1e-6:
+        h = bv.h - m
+        return SafetyTerms(Row(np.zeros(len(A_acc[0])), -params.gamma_s * alpha_s(h, params.a_max, params.alpha_h0), bv.h),
+                           h, bv, "backup", h, 0, 0.0)
+    vhat = v / speed
+    end = p + vhat * d
+    h_end = barrier.evaluate(end)
+    n_eval = 1
+    best_f, best = 1.0, h_end
+    if bv.h < best.h:
+        best_f, best = 0.0, bv
+    if (bv.h + h_end.h - LIPSCHITZ_SKIP * d) / 2.0 < m + 0.05:
+        k = min(max(int(math.ceil(d / BACKUP_DS)), 2), BACKUP_MAX_SAMPLES)
+        fs = np.linspace(0.0, 1.0, k + 1)
+        hs = np.empty(k + 1)
+        hs[0], hs[-1] = bv.h, h_end.h
+        for i in range(1, k):
+            hs[i] = barrier.h(p + vhat * (fs[i] * d))
+        n_eval += k - 1
+        i = int(np.argmin(hs))
+        f_star = fs[i]
+        if 0 < i < k:  # parabola through the three samples around the smallest
+            den = hs[i - 1] - 2.0 * hs[i] + hs[i + 1]
+            if den > 1e-15:
+                f_star = fs[i] + 0.5 * (fs[1] - fs[0]) * (hs[i - 1] - hs[i + 1]) / den
+        elif i == 0:
+            # h falls at f = 0 (slope d n.v/|v|) but the next sample is higher: the minimum lies
+            # between; a parabola through h(0), its slope and h(f_1) places it
+            slope = d * float(bv.grad @ vhat)
+            if slope < 0.0:
+                f1 = fs[1]
+                curv = (hs[1] - hs[0] - slope * f1) / (f1 * f1)
+                f_star = min(-slope / (2.0 * curv), f1) if curv > 1e-15 else f1
+        if 0.0 < f_star < 1.0:
+            cand = barrier.evaluate(p + vhat * (f_star * d))
+            n_eval += 1
+            if cand.h <= min(hs[i], best.h):
+                best_f, best = f_star, cand
+            elif hs[i] < best.h:
+                best_f, best = fs[i], barrier.evaluate(p + vhat * (fs[i] * d))
+                n_eval += 1
+    h_bk = best.h - m
+    n = best.grad
+    J = best_f * speed / (2.0 * a) * (np.eye(3) + np.outer(vhat, vhat))
+    nJ = n @ J
+    alpha = alpha_s(h_bk, params.a_max, params.alpha_h0)  # NEG_SLOPE * h_bk below 0: restoring
+    row = Row(nJ @ A_acc, float(-n @ v - nJ @ a_f - params.gamma_s * alpha), bv.h)
+    return SafetyTerms(row, h_bk, bv, "backup", h_bk, n_eval, best_f)
+
+
+def safety_terms(model, x: np.ndarray, barrier, params: Params, bv: BarrierValue | None = None) -> SafetyTerms:
+    """The hard safety row for any model and form: what the filter and the safety service use.
+
+    "backup" for a double integrator: the backup row while h_s >= h_margin, else the exact
+    HOCBF (recovery: with alpha_s linear on negative values it asks for an outward
+    acceleration that grows with the depth, so the robot leaves the margin; docs/maths.md).
+    """
+    if bv is None:
+        bv = barrier.evaluate(model.position(x))
+    form = params.safety_form
+    if form == "backup" and model.position_relative_degree == 2:
+        terms = backup_row(model, x, barrier, bv, params)
+        if terms.f_star > 0.0:
+            return terms
+        # h is least at the robot itself (at rest, or moving away / along): d/dt h_bk = n^T v
+        # does not depend on u there, so the exact HOCBF on h_s carries the row; inside the
+        # margin its linear alpha on negative values pushes the robot out (recovery)
+        row, psi1 = safety_row(model, x, bv, params, form="hocbf")
+        mode = "recovery" if bv.h < params.h_margin else "hocbf"
+        return SafetyTerms(row, psi1, bv, mode, terms.h_bk, terms.n_samples, 0.0)
+    row, psi1 = safety_row(model, x, bv, params)
+    return SafetyTerms(row, psi1, bv, form if model.position_relative_degree == 2 else "first_order", math.nan, 0)
 
 
 REST_SPEED = 1e-3  # [m/s] below this the braking row has no authority (A -> 0): use the HOCBF

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shared.safety.barrier import BarrierValue
-from shared.safety.cbf import Directions, perception_rows, safety_row
+from shared.safety.cbf import Directions, perception_rows, safety_terms
 from shared.params import Params
 from shared.safety.qp import ConflictAwareQP
 
@@ -66,7 +66,8 @@ class SafetyFilter:
         prm = self.params
         bv = barrier_value if barrier_value is not None else self.barrier.evaluate(self.model.position(x))
         t_bar = time.perf_counter()
-        row_s, psi1 = safety_row(self.model, x, bv, prm)
+        terms = safety_terms(self.model, x, self.barrier, prm, bv)
+        row_s, psi1 = terms.row, terms.psi1
         res, row_pi, row_eta = filter_input(self.model, self.qp, x, u_ref, row_s, prm, directions)
         t1 = time.perf_counter()
         info = {
@@ -75,5 +76,6 @@ class SafetyFilter:
             "h_pi": row_pi.h if row_pi else None, "h_eta": row_eta.h if row_eta else None,
             "qp": res, "barrier_ms": (t_bar - t0) * 1e3, "qp_ms": (t1 - t_bar) * 1e3,
             "row_s": row_s, "row_pi": row_pi, "row_eta": row_eta,
+            "safety_mode": terms.mode, "h_bk": terms.h_bk, "backup_samples": terms.n_samples,
         }
         return FilterResult(res.u, res.status, bv.h, (t1 - t0) * 1e3, info)

@@ -85,6 +85,8 @@ class ConflictAwareQP:
         s.eps_duality_gap_abs = eps_abs
         s.eps_duality_gap_rel = 0.0
         self._initialised = False
+        self.n_warm_failures = 0  # warm-started solves that failed (then re-solved cold)
+        self.n_cold_rescues = 0  # ... of which the cold solve succeeded
         self._H = np.zeros((self.n, self.n))
         self._g = np.zeros(self.n)
         self._C = np.zeros((3, self.n))
@@ -129,19 +131,21 @@ class ConflictAwareQP:
         self._lb[:m], self._ub[:m] = u_min, u_max
         self._lb[m:] = 0.0
         ub[m:] = 0.0 if hard_perception else _INF
-        if not self._initialised:
-            self._qp.init(H, g, None, None, C, l, self._u, self._lb, ub)
-            self._initialised = True
-        else:
-            self._qp.update(H=H, g=g, C=C, l=l, u=self._u, l_box=self._lb, u_box=ub)
-        self._qp.solve()
-        res = self._qp.results
-        x = np.array(res.x)
-        z = np.array(res.z)
-        ok = res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        warm = self._initialised
+        res, x, ok, residual = self._solve_qp(warm, A_s, safety.b)
+        extra: dict = {}
+        if not ok and warm:
+            # a warm start can report a feasible problem infeasible (seen: PRIMAL_INFEASIBLE
+            # on 1 of 200 random instances); the row is attainable (checked above), so solve
+            # again from scratch before braking
+            self.n_warm_failures += 1
+            res, x, ok, residual = self._solve_qp(False, A_s, safety.b)
+            extra["cold_resolve"] = True
+            if ok:
+                self.n_cold_rescues += 1
         u = x[:m]
-        residual = float(A_s @ u - safety.b)
-        if not ok or not np.isfinite(x).all() or residual < -FEAS_TOL * max(1.0, abs(safety.b)):
+        z = np.array(res.z)
+        if not ok:
             # a hard perception row can make the QP infeasible; a soft one cannot
             u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
             return self._fallback(u, A_s, safety.b, "solver_failed", t0, iterations=int(res.info.iter))
@@ -154,8 +158,26 @@ class ConflictAwareQP:
             mu_plus=np.maximum(z_box[:m], 0.0), mu_minus=np.maximum(-z_box[:m], 0.0),
             nu_pi=float(max(-z_box[m], 0.0)), nu_eta=float(max(-z_box[m + 1], 0.0)),
             status="ok", iterations=int(res.info.iter), solve_ms=(time.perf_counter() - t0) * 1e3,
-            safety_residual=residual,
+            safety_residual=residual, extra=extra,
         )
+
+    def _solve_qp(self, warm: bool, A_s: np.ndarray, b_s: float):
+        """One proxsuite solve of the problem in the work arrays, warm-started or from scratch.
+        Returns (results, x, ok, safety residual); ok needs status SOLVED, finite x and the
+        safety row met within FEAS_TOL."""
+        H, g, C, l, lb, ub = self._H, self._g, self._C, self._l, self._lb, self._ub
+        if warm:
+            self._qp.update(H=H, g=g, C=C, l=l, u=self._u, l_box=lb, u_box=ub)
+        else:
+            self._qp.init(H, g, None, None, C, l, self._u, lb, ub)
+            self._initialised = True
+        self._qp.solve()
+        res = self._qp.results
+        x = np.array(res.x)
+        residual = float(A_s @ x[:self.m] - b_s) if np.isfinite(x).all() else -np.inf
+        ok = (res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED and np.isfinite(x).all()
+              and residual >= -FEAS_TOL * max(1.0, abs(b_s)))
+        return res, x, ok, residual
 
     def _fallback(self, u, A_s, b_s, status, t0, iterations: int = 0) -> QPResult:
         self._initialised = False  # do not warm start from a failed solve

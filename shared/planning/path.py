@@ -1,0 +1,290 @@
+"""Plans: from a start to a goal through the free space of the risk grid, checked against the
+exact barrier, smooth, with a speed profile the robot can follow within v_max and a_max.
+
+    planner = Planner(splat_map, params, barrier)           # grid built lazily, cached
+    plan = planner.plan(start, goal)                       # Plan(ok=True, points, speed, ...)
+    plan.ok or plan.reason                                 # "goal_in_obstacle", "no_path", ...
+
+Steps: A* over the grid's free voxels (h >= h_free, with a clearance cost), string pulling
+(longest straight segments whose trilinear h stays >= h_free), corner smoothing that is kept
+only where it stays free, resampling every `ds`, then a speed profile
+v(s) <= min(v_max, sqrt(a_lat / kappa(s))) with |dv/dt| <= a_tan forwards and backwards (stop
+at the goal). Finally the exact barrier h_s (the filter's) is evaluated along the samples;
+a sample below h_margin + clearance_check blocks its voxels and the search runs again.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy import ndimage
+
+from shared.maps.splatmap import SplatMap
+from shared.params import Params
+from shared.planning.grid import RiskGrid, build_risk_grid
+from shared.planning.search import astar, clearance_penalty
+
+Reason = Literal["", "goal_in_obstacle", "start_in_obstacle", "no_path", "outside_grid"]
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    res: float = 0.1  # voxel edge [m]
+    clearance_free: float = 0.10  # a voxel is free when h >= h_margin + this [m]
+    clearance_check: float = 0.04  # every plan sample has exact h_s >= h_margin + this [m]
+    clearance_pref: float = 0.35  # voxels closer than this to blocked ones cost more [m]
+    w_clear: float = 3.0  # cost weight of that shortfall
+    pad: float = 2.0  # the grid covers the map's splats and start/goal, plus this [m]
+    z_band: float = 1.5  # 3D: the grid spans start/goal heights -+ this (an altitude band) [m]
+    h_weight: float = 1.5  # weighted A*: routes at most this much costlier than optimal
+    ds: float = 0.05  # sample spacing of the plan [m]
+    smooth_m: float = 0.25  # corner-smoothing length [m]
+    a_lat_frac: float = 0.5  # share of a_max for turning; the rest for speeding up / braking
+    repairs: int = 4  # searches after exact-check failures
+    start_snap: float = 0.6  # a start in a blocked voxel joins the nearest free one this close [m]
+
+
+@dataclass
+class Plan:
+    ok: bool
+    reason: Reason
+    detail: str
+    points: np.ndarray  # [K, 3] positions every ds [m] (empty when not ok)
+    s: np.ndarray  # [K] arc length [m]
+    speed: np.ndarray  # [K] speed profile [m/s]
+    h_min: float  # min exact h_s over the samples [m] (nan when not ok)
+    plan_ms: float  # search + post-processing + exact check
+    grid_ms: float  # grid build (0 when cached)
+    expanded: int
+    info: dict = field(default_factory=dict)
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1]) if len(self.s) else 0.0
+
+
+def _failed(reason: Reason, detail: str, t0: float, grid_ms: float, expanded: int = 0) -> Plan:
+    e = np.empty((0, 3))
+    return Plan(False, reason, detail, e, np.empty(0), np.empty(0), math.nan,
+                (time.perf_counter() - t0) * 1e3, grid_ms, expanded)
+
+
+def resample(points: np.ndarray, ds: float) -> np.ndarray:
+    """The polyline [K, 3] resampled every ds along its length (ends kept)."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return points[:1].copy()
+    n = max(int(math.ceil(s[-1] / ds)), 1)
+    t = np.linspace(0.0, s[-1], n + 1)
+    return np.stack([np.interp(t, s, points[:, d]) for d in range(3)], axis=1)
+
+
+def arc_length(points: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+
+
+def curvature(points: np.ndarray) -> np.ndarray:
+    """Discrete curvature [K] (circle through neighbours; 0 at the ends) [1/m]."""
+    k = np.zeros(len(points))
+    if len(points) < 3:
+        return k
+    a, b, c = points[:-2], points[1:-1], points[2:]
+    ab, bc, ac = (np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1), np.linalg.norm(c - a, axis=1))
+    cross = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    k[1:-1] = 2.0 * cross / np.maximum(ab * bc * ac, 1e-12)
+    return k
+
+
+def speed_profile(points: np.ndarray, v_max: float, a_max: float, a_lat_frac: float) -> np.ndarray:
+    """v(s) <= min(v_max, sqrt(a_lat / kappa)), |v dv/ds| <= a_tan, v = 0 at the end."""
+    s = arc_length(points)
+    a_lat, a_tan = a_lat_frac * a_max, (1.0 - a_lat_frac) * a_max
+    kap = ndimage.maximum_filter1d(curvature(points), size=5)  # look a little around each sample
+    v = np.minimum(v_max, np.sqrt(a_lat / np.maximum(kap, 1e-9)))
+    v[-1] = 0.0
+    for i in range(len(v) - 2, -1, -1):  # braking towards later limits
+        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * a_tan * (s[i + 1] - s[i])))
+    for i in range(1, len(v)):  # speeding up from earlier ones
+        v[i] = min(v[i], math.sqrt(v[i - 1] ** 2 + 2.0 * a_tan * (s[i] - s[i - 1])))
+    return v
+
+
+class Planner:
+    """Plans on one map with one parameter set; the grid is built once per region and reused.
+
+    `barrier` is the filter's evaluator (anything with `.h(p)`), used for the exact check.
+    `height`: a planar model's fly height (the grid is one voxel thick there), None for 3D.
+    """
+
+    def __init__(self, splat_map: SplatMap, params: Params, barrier, height: float | None = None,
+                 options: PlanOptions | None = None) -> None:
+        if len(splat_map) == 0:
+            raise ValueError("splat_map: the map has no splats")
+        self.map = splat_map
+        self.params = params
+        self.barrier = barrier
+        self.height = height
+        self.opt = options or PlanOptions()
+        self.h_free = params.h_margin + self.opt.clearance_free
+        self.h_check = params.h_margin + self.opt.clearance_check
+        self._grid: RiskGrid | None = None
+        self._penalty = np.empty(0)
+        means = splat_map.means.astype(np.float64)
+        self._map_lo, self._map_hi = means.min(axis=0), means.max(axis=0)
+
+    # ------------------------------------------------------------------ grid
+    def grid_for(self, points: np.ndarray) -> tuple[RiskGrid, float]:
+        """A grid covering the map and `points` [K, 3] (rebuilt only when they fall outside)."""
+        pts = np.atleast_2d(points)
+        g = self._grid
+        if g is not None and all(g.index_of(p) is not None for p in pts):
+            return g, 0.0
+        pad = self.opt.pad
+        lo = np.minimum(self._map_lo, pts.min(axis=0)) - pad
+        hi = np.maximum(self._map_hi, pts.max(axis=0)) + pad
+        if self.height is not None:
+            lo[2] = hi[2] = self.height
+        else:
+            lo[2] = max(lo[2], pts[:, 2].min() - self.opt.z_band)
+            hi[2] = min(hi[2], pts[:, 2].max() + self.opt.z_band)
+        prm = self.params
+        t0 = time.perf_counter()
+        g = build_risk_grid(self.map, prm.eps, prm.beta, prm.r_v, lo, hi, self.opt.res, self.h_free)
+        self._penalty = clearance_penalty(g.clearance(), self.opt.clearance_pref, self.opt.w_clear)
+        self._grid = g
+        return g, (time.perf_counter() - t0) * 1e3
+
+    # ------------------------------------------------------------------ plan
+    def plan(self, start: np.ndarray, goal: np.ndarray) -> Plan:
+        t0 = time.perf_counter()
+        start = np.asarray(start, dtype=np.float64).copy()
+        goal = np.asarray(goal, dtype=np.float64).copy()
+        for name, p in (("start", start), ("goal", goal)):
+            if p.shape != (3,) or not np.all(np.isfinite(p)):
+                raise ValueError(f"{name}: expected 3 finite coordinates, got {p.tolist()}")
+        if self.height is not None:
+            start[2] = goal[2] = self.height
+        h_goal = float(self.barrier.h(goal))
+        grid, grid_ms = self.grid_for(np.stack([start, goal]))
+        if h_goal < self.h_check:
+            return _failed("goal_in_obstacle", f"the goal is inside the risk margin of the map "
+                           f"(h_s = {h_goal:.3f} m < {self.h_check:.3f} m)", t0, grid_ms)
+        free = grid.free.copy()
+        gi = grid.index_of(goal)
+        si = grid.index_of(start)
+        if gi is None or si is None:  # pragma: no cover - the grid covers both by construction
+            return _failed("outside_grid", "start or goal outside the planning grid", t0, grid_ms)
+        if not free[gi]:
+            # the exact barrier says free, the voxel centre does not: join the best voxel next to it
+            gi = self._snap(grid, free, gi, 1.5 * grid.res)
+            if gi is None:
+                return _failed("goal_in_obstacle", f"the goal is free (h_s = {h_goal:.3f} m) but no voxel "
+                               f"within {1.5 * grid.res:.2f} m of it has h >= {self.h_free:.3f} m", t0, grid_ms)
+        prefix = [start]
+        if not free[si]:
+            si2 = self._snap(grid, free, si, self.opt.start_snap)
+            if si2 is None:
+                return _failed("start_in_obstacle", f"no free voxel within {self.opt.start_snap} m of the start "
+                               f"(h >= {self.h_free:.3f} m)", t0, grid_ms)
+            si = si2
+        expanded_total = 0
+        penalty = self._penalty
+        for attempt in range(self.opt.repairs + 1):
+            if attempt:  # blocked samples changed the free set
+                penalty = clearance_penalty(ndimage.distance_transform_edt(free) * grid.res,
+                                            self.opt.clearance_pref, self.opt.w_clear)
+            vox, expanded = astar(free, penalty, si, gi, grid.res, self.opt.h_weight)
+            expanded_total += expanded
+            if len(vox) == 0:
+                return _failed("no_path", "the goal is not connected to the start through free space "
+                               f"(h >= {self.h_free:.3f} m)" + (" after blocking samples that failed the exact "
+                               "check" if attempt else ""), t0, grid_ms, expanded_total)
+            pts = grid.centre(vox)
+            pts = np.concatenate([np.array(prefix), pts[1:] if len(pts) > 1 else pts, goal[None]])
+            pts = self._string_pull(grid, pts)
+            pts = self._smooth(grid, pts)
+            h_exact = np.array([self.barrier.h(p) for p in pts])
+            bad = h_exact < self.h_check
+            bad[0] = False  # the robot is where it is; the filter handles a start in the margin
+            if not bad.any():
+                speed = speed_profile(pts, self.params.v_max, self.params.a_max, self.opt.a_lat_frac)
+                return Plan(True, "", "", pts, arc_length(pts), speed, float(h_exact[1:].min() if len(pts) > 1 else h_exact[0]),
+                            (time.perf_counter() - t0) * 1e3, grid_ms, expanded_total,
+                            info={"repairs": attempt, "n_samples": len(pts)})
+            for p in pts[bad]:  # block the voxels around each failing sample and search again
+                ijk = np.rint((p - grid.lo) / grid.res).astype(np.int64)
+                sl = tuple(slice(max(int(c) - 1, 0), int(c) + 2) for c in ijk)
+                free[sl] = False
+            free[si] = True
+            free[gi] = True
+        return _failed("no_path", f"every route found came closer than h_s = {self.h_check:.3f} m to the map "
+                       f"({self.opt.repairs} repairs)", t0, grid_ms, expanded_total)
+
+    @staticmethod
+    def _snap(grid: RiskGrid, free: np.ndarray, ijk: tuple[int, int, int], radius: float) -> tuple[int, int, int] | None:
+        r = max(int(math.ceil(radius / grid.res)), 1)
+        sl = tuple(slice(max(c - r, 0), c + r + 1) for c in ijk)
+        sub = free[sl]
+        if not sub.any():
+            return None
+        off = np.array([s.start for s in sl])
+        cand = np.argwhere(sub) + off
+        d = np.linalg.norm(cand - np.array(ijk), axis=1) * grid.res
+        h = grid.h[tuple(cand.T)]
+        ok = d <= radius
+        if not ok.any():
+            return None
+        k = int(np.argmax(np.where(ok, h - d, -np.inf)))
+        return int(cand[k, 0]), int(cand[k, 1]), int(cand[k, 2])
+
+    def _segment_free(self, grid: RiskGrid, a: np.ndarray, b: np.ndarray) -> bool:
+        n = max(int(math.ceil(np.linalg.norm(b - a) / (0.33 * grid.res))), 1)
+        t = np.linspace(0.0, 1.0, n + 1)[:, None]
+        return bool(np.all(grid.sample(a + t * (b - a)) >= self.h_free))
+
+    def _string_pull(self, grid: RiskGrid, pts: np.ndarray) -> np.ndarray:
+        """Keep the longest straight segments that stay free (greedy, from the start)."""
+        out = [pts[0]]
+        i, n = 0, len(pts)
+        while i < n - 1:
+            j = i + 1
+            # grow the segment while it stays free (doubling, then back off linearly)
+            step = 1
+            best = j
+            while j < n and self._segment_free(grid, pts[i], pts[j]):
+                best = j
+                step *= 2
+                j = min(i + step, n - 1) if j < n - 1 else n
+            j = best + 1
+            while j < n and self._segment_free(grid, pts[i], pts[j]):
+                best = j
+                j += 1
+            out.append(pts[best])
+            i = best
+        return np.array(out)
+
+    def _smooth(self, grid: RiskGrid, poly: np.ndarray) -> np.ndarray:
+        """Resample every ds and round the corners (moving average over smooth_m), keeping
+        the rounded samples only where they stay free; ends fixed."""
+        pts = resample(poly, self.opt.ds)
+        if len(pts) < 5:
+            return pts
+        w = max(int(self.opt.smooth_m / self.opt.ds), 1)
+        sm = pts.copy()
+        for _ in range(2):
+            padded = np.concatenate([np.repeat(sm[:1], w, axis=0), sm, np.repeat(sm[-1:], w, axis=0)])
+            kern = np.ones(2 * w + 1) / (2 * w + 1)
+            sm = np.stack([np.convolve(padded[:, d], kern, mode="valid") for d in range(3)], axis=1)
+            sm[0], sm[-1] = pts[0], pts[-1]
+        ok = grid.sample(sm) >= self.h_free
+        if not ok.all():
+            # fall back to the straight polyline around failing samples (blend over w samples)
+            wgt = ndimage.uniform_filter1d((~ok).astype(float), size=2 * w + 1)
+            wgt = np.clip(3.0 * wgt, 0.0, 1.0)[:, None]
+            sm = wgt * pts + (1.0 - wgt) * sm
+        return resample(sm, self.opt.ds)

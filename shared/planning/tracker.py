@@ -1,0 +1,78 @@
+"""A nominal controller that follows a plan: a carrot on the path, at the plan's speed.
+
+Double integrator: the carrot is the plan sample `lookahead(v)` metres of arc length past
+the nearest sample; the desired velocity points at it with the plan's speed there (the
+profile already slows for curves and stops at the goal), and the input is the velocity
+error times kd, clipped to the box. Planar models steer to the carrot with their own goto
+law, at most at the plan's speed. The tracker knows nothing of obstacles: its output is
+u_ref for the unchanged safety filter.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.params import Params
+from shared.planning.path import Plan
+from shared.safety.nominal import unicycle_goto
+
+
+@dataclass
+class TrackPoint:
+    u_ref: np.ndarray  # [m] nominal input
+    index: int  # nearest plan sample
+    cross_track: float  # distance from the robot to that sample [m]
+    remaining: float  # arc length left to the goal [m]
+    carrot: np.ndarray  # [3]
+
+
+class PathTracker:
+    """Follows one plan; `index` only moves forwards (within a search window)."""
+
+    WINDOW_M = 2.0  # how far ahead of the last nearest sample to look for the next [m]
+
+    def __init__(self, plan: Plan, params: Params, lookahead_min: float = 0.35,
+                 lookahead_time: float = 0.6) -> None:
+        if not plan.ok or len(plan.points) == 0:
+            raise ValueError(f"plan: cannot track a failed plan ({plan.reason}: {plan.detail})")
+        self.plan = plan
+        self.params = params
+        self.lookahead_min = lookahead_min
+        self.lookahead_time = lookahead_time
+        self.index = 0
+        self._ds = max(float(np.median(np.diff(plan.s))) if len(plan.s) > 1 else 0.05, 1e-6)
+
+    def step(self, model, x: np.ndarray) -> TrackPoint:
+        pts, s, speed = self.plan.points, self.plan.s, self.plan.speed
+        p = model.position(x)
+        hi = min(len(pts), self.index + int(self.WINDOW_M / self._ds) + 1)
+        d = np.linalg.norm(pts[self.index:hi] - p, axis=1)
+        self.index += int(np.argmin(d))
+        i = self.index
+        v_now = model.position_velocity(x) if model.position_relative_degree == 2 else None
+        speed_now = float(np.linalg.norm(v_now)) if v_now is not None else self.params.v_max
+        look = self.lookahead_min + self.lookahead_time * speed_now
+        j = min(int(np.searchsorted(s, s[i] + look)), len(pts) - 1)
+        carrot = pts[j]
+        remaining = float(s[-1] - s[i])
+        cross = float(np.linalg.norm(pts[i] - p))
+        prm = self.params
+        if model.position_relative_degree == 2:
+            to_c = carrot - p
+            dist = float(np.linalg.norm(to_c))
+            # the plan's speed a little ahead (it slows before curves), and never faster than
+            # a stop at the carrot allows when the carrot is the goal
+            v_plan = float(speed[min(i + 2, len(speed) - 1)])
+            if j == len(pts) - 1:
+                v_plan = min(v_plan, prm.kp * dist, math.sqrt(2.0 * 0.5 * prm.a_max * dist))
+            v_des = (v_plan / dist) * to_c if dist > 1e-9 else np.zeros(3)
+            u = np.clip(prm.kd * (v_des - v_now), -prm.u_max_accel, prm.u_max_accel)
+        else:
+            u = unicycle_goto(x, carrot, prm)
+            u[0] = min(u[0], float(speed[min(i + 2, len(speed) - 1)]) + 0.05)
+            if j == len(pts) - 1:
+                u = unicycle_goto(x, pts[-1], prm)
+        return TrackPoint(u, i, cross, remaining, carrot)
