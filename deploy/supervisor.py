@@ -24,8 +24,12 @@ Graph file (see deploy/graph.toml):
     [graph]   robot, prefix, alive_timeout_s, stop_grace_s, lost_kill_s
     [zenoh]   router (bool), listen, connect (external router when router = false), config_file
     [vars]    free placeholders for args/env; a var named *_port set to 0 gets a free port
-    [[service]] name, module | command, args, env, keys, restart, max_restarts,
-                backoff = {initial_s, max_s}, alive_timeout_s, doc
+    [defaults] restart, max_restarts, backoff, alive_timeout_s, env: what every [[service]]
+               gets unless it states its own (a service's env is merged over the default env)
+    [[service]] name, module | command, args, env, restart, max_restarts,
+                backoff = {initial_s, max_s}, alive_timeout_s, doc,
+                pubs, subs, queryables, gets: the keys it uses, relative to <prefix>/<robot>/,
+                each a key of shared.wire.keys.Keys.RELATIVE (checked at load; docs/wire.md)
 
 Placeholders in args/env: {zenoh_connect} {robot} {prefix} {log_dir} {root} and every var.
 --set key=value overrides a var (or robot / prefix).
@@ -53,6 +57,8 @@ from typing import Any, BinaryIO
 
 ROOT = Path(__file__).resolve().parents[1]
 RESTART_POLICIES = ("always", "on-failure", "never")
+KEY_ROLES = ("pubs", "subs", "queryables", "gets")
+DEFAULT_FIELDS = ("restart", "max_restarts", "backoff", "alive_timeout_s", "env")
 ROUTER = "router"
 
 log = logging.getLogger("splatpilot.supervisor")
@@ -76,7 +82,7 @@ class ServiceSpec:
     name: str
     command: list[str]  # resolved: [python, -m, module, *args] or the given command + args
     env: dict[str, str]
-    keys: list[str]
+    keys: dict[str, list[str]]  # {"pubs": [...], "subs": [...], "queryables": [...], "gets": [...]}
     restart: str = "always"
     max_restarts: int = 5
     backoff: Backoff = Backoff()
@@ -138,6 +144,34 @@ def _fill(text: str, values: dict[str, str], where: str) -> str:
         raise GraphError(f"{where}: bad placeholder in {text!r}: {e}") from e
 
 
+def merge_defaults(defaults: dict[str, Any], service: dict[str, Any], where: str) -> dict[str, Any]:
+    """The service table with every [defaults] field it does not state; env is merged
+    (the service's variables over the defaults')."""
+    out = {**{k: v for k, v in defaults.items() if k != "env"}, **service}
+    if "env" in defaults:
+        d_env = _get(defaults, "env", dict, {}, f"{where} [defaults]")
+        out["env"] = {**d_env, **_get(service, "env", dict, {}, where)}
+    return out
+
+
+def check_keys(service: dict[str, Any], where: str) -> dict[str, list[str]]:
+    """pubs/subs/queryables/gets of a service entry, each a list of keys relative to
+    <prefix>/<robot>/ that shared.wire.keys.Keys names (Keys.RELATIVE). Raises GraphError."""
+    from shared.wire.keys import Keys
+
+    known = set(Keys.RELATIVE.values())
+    out: dict[str, list[str]] = {}
+    for role in KEY_ROLES:
+        keys = _get(service, role, list, [], where)
+        for k in keys:
+            if not isinstance(k, str) or k not in known:
+                raise GraphError(f"{where}: {role}: {k!r} is not a key of shared.wire.keys.Keys "
+                                 f"(known: {', '.join(sorted(known))})")
+        if keys:
+            out[role] = list(keys)
+    return out
+
+
 def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] | None = None,
                only: list[str] | None = None) -> Graph:
     """Read and check a graph file; resolve ports and placeholders. Raises GraphError."""
@@ -154,7 +188,14 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
     for name, table in (("graph", g), ("zenoh", z), ("vars", raw_vars)):
         if not isinstance(table, dict):
             raise GraphError(f"{where}: [{name}] must be a table")
-    unknown = sorted(set(data) - {"graph", "zenoh", "vars", "service"})
+    defaults = data.get("defaults", {})
+    if not isinstance(defaults, dict):
+        raise GraphError(f"{where}: [defaults] must be a table")
+    extra_defaults = sorted(set(defaults) - set(DEFAULT_FIELDS))
+    if extra_defaults:
+        raise GraphError(f"{where} [defaults]: unknown field {extra_defaults[0]!r} "
+                         f"(allowed: {', '.join(DEFAULT_FIELDS)})")
+    unknown = sorted(set(data) - {"graph", "zenoh", "vars", "defaults", "service"})
     if unknown:
         raise GraphError(f"{where}: unknown section [{unknown[0]}]")
 
@@ -213,11 +254,13 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
         if name in seen:
             raise GraphError(f"{w}: duplicate name" + (" (router is the supervisor's own)" if name == ROUTER else ""))
         seen.add(name)
-        allowed = {"name", "module", "command", "args", "env", "keys", "restart", "max_restarts", "backoff",
-                   "alive_timeout_s", "doc"}
+        allowed = {"name", "module", "command", "args", "env", "restart", "max_restarts", "backoff",
+                   "alive_timeout_s", "doc", *KEY_ROLES}
         extra = sorted(set(s) - allowed)
         if extra:
-            raise GraphError(f"{w}: unknown field {extra[0]!r}")
+            hint = " (keys became pubs/subs/queryables/gets)" if extra[0] == "keys" else ""
+            raise GraphError(f"{w}: unknown field {extra[0]!r}{hint}")
+        s = merge_defaults(defaults, s, w)
         module = _get(s, "module", str, None, w)
         command = _get(s, "command", list, None, w)
         if (module is None) == (command is None):
@@ -239,7 +282,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
         cmd = [*head, *(_fill(str(a), values, f"{w} args") for a in args)]
         env_f = {str(k): _fill(str(v), values, f"{w} env {k}") for k, v in env.items()}
         services.append(ServiceSpec(
-            name=name, command=cmd, env=env_f, keys=[str(k) for k in _get(s, "keys", list, [], w)],
+            name=name, command=cmd, env=env_f, keys=check_keys(s, w),
             restart=restart, max_restarts=max_restarts, backoff=backoff,
             alive_timeout_s=float(_get(s, "alive_timeout_s", (int, float), alive_timeout, w)),
             doc=str(s.get("doc", "")),
@@ -257,7 +300,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
         if config_file:
             router_args += ["--zenoh-config", config_file]
         router = ServiceSpec(name=ROUTER, command=[sys.executable, "-m", "services.router", *router_args], env={},
-                             keys=[], restart="always", max_restarts=100, backoff=Backoff(0.2, 5.0),
+                             keys={}, restart="always", max_restarts=100, backoff=Backoff(0.2, 5.0),
                              alive_timeout_s=alive_timeout, doc="the Zenoh router every service connects to")
         services = [router, *services]
     return Graph(path=path, robot=robot, prefix=prefix, endpoint=endpoint, router_listen=listen,

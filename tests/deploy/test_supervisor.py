@@ -25,7 +25,6 @@ def fake(name: str, *, restart: str = "always", max_restarts: int = 5, extra: st
 name = "{name}"
 module = "tests.fake_service"
 args = ["--name", "{name}", "--zenoh-connect", "{{zenoh_connect}}", "--robot", "{{robot}}", "--tag", "{{tag}}"{extra}]
-keys = ["alive/{name}", "test/{name}/crash"]
 restart = "{restart}"
 max_restarts = {max_restarts}
 backoff = {{ initial_s = 0.1, max_s = 1.0 }}
@@ -170,6 +169,10 @@ def test_restart_policies(tmp_path: Path) -> None:
         (fake("a").replace("max_restarts = 5", "max_restarts = true"), "max_restarts must be int"),
         (fake("a").replace('name = "a"', 'name = "a/b"'), "must not contain '/'"),
         (fake("a") + 'colour = "red"\n', "unknown field 'colour'"),
+        (fake("a") + 'keys = ["sim/state (sub)"]\n', "unknown field 'keys' .keys became pubs"),
+        (fake("a") + 'pubs = ["sim/stat"]\n', "pubs: 'sim/stat' is not a key of shared.wire.keys.Keys"),
+        (fake("a") + 'gets = [3]\n', "gets: 3 is not a key"),
+        ("[defaults]\ncolour = 1\n" + fake("a"), r"\[defaults\]: unknown field 'colour'"),
     ],
 )
 def test_graph_errors_name_the_problem(tmp_path: Path, body: str, message: str) -> None:
@@ -197,3 +200,29 @@ def test_deploy_graph_file_loads(tmp_path: Path) -> None:
     assert names[0] == "router" and "gateway" in names
     gateway = next(s for s in g.services if s.name == "gateway")
     assert "--zenoh-connect" in gateway.command and g.endpoint in gateway.command
+
+
+def test_defaults_fill_what_a_service_does_not_state(tmp_path: Path) -> None:
+    graph = tmp_path / "graph.toml"
+    plain = fake("a").replace('restart = "always"\n', "").replace("max_restarts = 5\n", "")
+    plain = plain.replace("backoff = { initial_s = 0.1, max_s = 1.0 }\n", "")
+    graph.write_text(HEAD + '[defaults]\nrestart = "on-failure"\nmax_restarts = 7\nalive_timeout_s = 3.0\n'
+                     'backoff = { initial_s = 0.2, max_s = 2.0 }\nenv = { A = "1", B = "2" }\n'
+                     + plain + 'env = { B = "3" }\n' + fake("b", restart="never", max_restarts=1)
+                     + 'pubs = ["sim/state"]\nsubs = ["ctrl/cmd"]\n')
+    g = load_graph(graph, tmp_path)
+    a, b = (next(s for s in g.services if s.name == n) for n in "ab")
+    assert (a.restart, a.max_restarts, a.alive_timeout_s, a.backoff.initial_s, a.backoff.max_s) == (
+        "on-failure", 7, 3.0, 0.2, 2.0)
+    assert a.env == {"A": "1", "B": "3"} and a.keys == {}
+    assert (b.restart, b.max_restarts, b.backoff.initial_s) == ("never", 1, 0.1)  # its own values win
+    assert b.keys == {"pubs": ["sim/state"], "subs": ["ctrl/cmd"]}
+
+
+def test_deploy_graph_keys_are_keys_of_the_wire(tmp_path: Path) -> None:
+    g = load_graph(ROOT / "deploy" / "graph.toml", tmp_path)
+    known = set(Keys.RELATIVE.values())
+    used = {k for s in g.services for ks in s.keys.values() for k in ks}
+    assert used <= known and "sim/state" in used
+    sim = next(s for s in g.services if s.name == "simulator")
+    assert "sim/state" in sim.keys["pubs"] and sim.restart == "always" and sim.max_restarts == 10

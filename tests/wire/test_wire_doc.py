@@ -26,3 +26,24 @@ def test_every_kind_is_named_in_the_table():
     named = set(re.findall(r"[a-z_]+(?:\.[a-z_]+)?", table))
     missing = [k for k in KINDS if k not in named and k not in ("reply", "error")]
     assert not missing, f"docs/wire.md: kinds missing from the key table: {missing}"
+
+
+def test_graph_keys_match_the_table(tmp_path):
+    """deploy/graph.toml's pubs/subs/queryables/gets are keys of the table, and every key the
+    table says is published (or a queryable) has a publisher (or a queryable) in the graph."""
+    from deploy.supervisor import load_graph
+
+    rows = {r[1].replace("\\", ""): r for r in _table_rows()}
+    graph = load_graph(ROOT / "deploy" / "graph.toml", tmp_path)
+    by_role: dict[str, set[str]] = {}
+    for s in graph.services:
+        for role, keys in s.keys.items():
+            for k in keys:
+                assert k in rows, f"deploy/graph.toml: {s.name} {role} {k!r}: not in the docs/wire.md key table"
+                by_role.setdefault(role, set()).add(k)
+    for key, row in rows.items():
+        who = row[2]
+        if "publishes" in who:
+            assert key in by_role.get("pubs", set()), f"docs/wire.md: {key} is published, graph.toml has no pubs"
+        if "queryable" in who and "subscribers" not in who:
+            assert key in by_role.get("queryables", set()), f"docs/wire.md: {key} is a queryable; graph.toml has none"
