@@ -10,6 +10,8 @@
     splatpilot record                                     where the rerun recording (.rrd) is
     splatpilot bench NAME [ARGS ...]                      python -m benchmarks.NAME ARGS
     splatpilot scene inspect FILE.ply | scene generate NAME OUT.ply
+    splatpilot navigate (--scene S | --ply F [--scale S] [--translate X,Y,Z]) --start X,Y,Z --goal X,Y,Z
+                                                          plan + track + filter in-process (no services)
 
 The gateway URL and token: --url/--token, else $SPLATPILOT_URL/$SPLATPILOT_TOKEN, else
 the state file of `splatpilot up` (--state, $SPLATPILOT_STATE, ./runs/up/up.json).
@@ -47,64 +49,45 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, steps: int = 1500) -> int:
-    """Closed loop of the library alone: double integrator across a scene, AV@R filter,
+def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, duration_s: float = 60.0) -> int:
+    """Closed loop of the library alone: the planner's route, the path tracker and the AV@R
+    filter fly the double integrator across the scene (shared.planning.navigate);
     ground-truth contact checked at every step."""
     from shared.maps.scenes import antipodal_pairs, make_scene
     from shared.params import Params
-    from shared.safety.barrier import SafetyBarrier
+    from shared.planning.navigate import navigate
     from shared.safety.contact import GroundTruthContact
     from shared.safety.dynamics import DoubleIntegrator3D
-    from shared.safety.filter import SafetyFilter
-    from shared.safety.nominal import pd_double_integrator
 
     t0 = time.perf_counter()
     scene = make_scene(scene_name, seed=seed)
     prm = Params()
-    barrier = SafetyBarrier(scene.map, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
-    contact = GroundTruthContact(scene.map, prm.r_v)
-    print(f"demo: scene {scene_name}: {len(scene.map)} splats, index built in {time.perf_counter() - t0:.1f} s")
+    print(f"demo: scene {scene_name}: {len(scene.map)} splats, built in {time.perf_counter() - t0:.1f} s")
     starts, goals = antipodal_pairs(scene, 1, seed=seed)
-    model = DoubleIntegrator3D()
-    filt = SafetyFilter(model, barrier, prm)
-    x = model.state_from(starts[0])
-    goal = goals[0]
-    dt = 1.0 / prm.control_hz
-    d0 = float(np.linalg.norm(goal - x[:3]))
-    rows, step_ms, min_clear, min_h, statuses = [], [], math.inf, math.inf, {}
-    reached_at = None
-    for k in range(steps):
-        res = filt.step(x, pd_double_integrator(x, goal, prm))
-        step_ms.append(res.step_ms)
-        statuses[res.status] = statuses.get(res.status, 0) + 1
-        x = model.step(x, res.u, dt)
-        clear, _ = contact.clearance(x[:3])
-        min_clear = min(min_clear, clear)
-        min_h = min(min_h, res.h)
-        dist = float(np.linalg.norm(goal - x[:3]))
-        rows.append({"t": (k + 1) * dt, "x": x.tolist(), "u": res.u.tolist(), "h_s": res.h, "clearance": clear})
-        if k % 10 == 0:
-            _progress("demo", 1 - dist / d0, f"h_s={res.h:+.3f} m  clearance={clear:+.3f} m")
-        if dist < 0.2 and np.linalg.norm(x[3:]) < 0.1:
-            reached_at = (k + 1) * dt
-            break
-    _progress("demo", 1 - float(np.linalg.norm(goal - x[:3])) / d0)
-    sys.stderr.write("\n")
+    res = navigate(scene.map, starts[0], goals[0], DoubleIntegrator3D(), prm, duration_s=duration_s)
+    contact = GroundTruthContact(scene.map, prm.r_v)
+    clear = np.array([contact.clearance(p)[0] for p in res.positions])
+    min_clear = float(clear.min())
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = {
         "mode": "in-process", "scene": scene_name, "n_splats": len(scene.map), "start": starts[0].tolist(),
-        "goal": goal.tolist(), "reached": reached_at is not None, "time_to_goal_s": reached_at,
-        "collisions": int(min_clear < 0), "min_clearance_m": min_clear, "min_h_s": min_h,
-        "step_ms_median": float(np.median(step_ms)), "step_ms_p90": float(np.percentile(step_ms, 90)),
-        "qp_status": statuses, "params": prm.as_dict(), "commit": _git_commit(),
+        "goal": goals[0].tolist(), "reached": res.reached, "reason": res.reason,
+        "time_to_goal_s": None if math.isnan(res.t_goal_s) else res.t_goal_s,
+        "collisions": int((clear < 0).sum()), "min_clearance_m": min_clear, "min_h_s": float(res.h_s.min()),
+        "step_ms_median": float(np.median(res.step_ms)) if len(res.step_ms) else None,
+        "step_ms_p90": float(np.percentile(res.step_ms, 90)) if len(res.step_ms) else None,
+        "plan_ms": res.plan_ms, "grid_ms": res.grid_ms, "replans": res.replans,
+        "qp_status": res.status_counts, "safety_modes": res.mode_counts, "params": prm.as_dict(), "commit": _git_commit(),
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    rows = [{"t": k * res.dt, "p": p.tolist(), "v": v.tolist(), "clearance": float(c)}
+            for k, (p, v, c) in enumerate(zip(res.positions, res.velocities, clear))]
     (out_dir / "trajectory.json").write_text(json.dumps(rows))
-    print(f"demo: {f'reached the goal in {reached_at:.1f} s' if reached_at else 'did NOT reach the goal'}; "
-          f"min clearance {min_clear:.3f} m, min h_s {min_h:.3f} m, "
-          f"filter step median {summary['step_ms_median']:.3f} ms")
+    verdict = f"reached the goal in {res.t_goal_s:.1f} s" if res.reached else f"did NOT reach the goal ({res.reason})"
+    print(f"demo: {verdict}; min clearance {min_clear:.3f} m, min h_s {res.h_s.min():.3f} m, "
+          f"filter step median {summary['step_ms_median']:.3f} ms, plan {', '.join(f'{t:.0f}' for t in res.plan_ms)} ms")
     print(f"demo: summary {out_dir / 'summary.json'}, trajectory {out_dir / 'trajectory.json'}")
-    return 0 if reached_at is not None and min_clear >= 0 else 1
+    return 0 if res.reached and min_clear >= 0 else 1
 
 
 def scene_inspect(path: str) -> int:
@@ -179,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     target_args(st)
     r = sub.add_parser("record", help="where the rerun recording of the running (or last) graph is")
     r.add_argument("--state", help="state file (default $SPLATPILOT_STATE or runs/up/up.json)")
+    nv = sub.add_parser("navigate", help="plan, track and filter in-process on a scene or a PLY (no services)")
+    from services.navigate import add_arguments as navigate_arguments
+    navigate_arguments(nv)
     b = sub.add_parser("bench", help="run a benchmark: python -m benchmarks.NAME [ARGS ...]")
     b.add_argument("name")
     b.add_argument("args", nargs=argparse.REMAINDER)
@@ -208,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 1
     try:
+        if a.cmd == "navigate":
+            from services.navigate import run as run_navigate
+            return run_navigate(a)
         if a.cmd == "demo":
             if a.in_process:
                 return demo_in_process(a.scene, Path(a.out), seed=a.seed)

@@ -57,7 +57,7 @@ class Plan:
     s: np.ndarray  # [K] arc length [m]
     speed: np.ndarray  # [K] speed profile [m/s]
     h_min: float  # min exact h_s over the samples [m] (nan when not ok)
-    plan_ms: float  # search + post-processing + exact check
+    plan_ms: float  # search + post-processing + exact check (grid build excluded)
     grid_ms: float  # grid build (0 when cached)
     expanded: int
     info: dict = field(default_factory=dict)
@@ -70,7 +70,7 @@ class Plan:
 def _failed(reason: Reason, detail: str, t0: float, grid_ms: float, expanded: int = 0) -> Plan:
     e = np.empty((0, 3))
     return Plan(False, reason, detail, e, np.empty(0), np.empty(0), math.nan,
-                (time.perf_counter() - t0) * 1e3, grid_ms, expanded)
+                (time.perf_counter() - t0) * 1e3 - grid_ms, grid_ms, expanded)
 
 
 def resample(points: np.ndarray, ds: float) -> np.ndarray:
@@ -214,7 +214,7 @@ class Planner:
             if not bad.any():
                 speed = speed_profile(pts, self.params.v_max, self.params.a_max, self.opt.a_lat_frac)
                 return Plan(True, "", "", pts, arc_length(pts), speed, float(h_exact[1:].min() if len(pts) > 1 else h_exact[0]),
-                            (time.perf_counter() - t0) * 1e3, grid_ms, expanded_total,
+                            (time.perf_counter() - t0) * 1e3 - grid_ms, grid_ms, expanded_total,
                             info={"repairs": attempt, "n_samples": len(pts)})
             for p in pts[bad]:  # block the voxels around each failing sample and search again
                 ijk = np.rint((p - grid.lo) / grid.res).astype(np.int64)
