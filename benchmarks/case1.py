@@ -39,7 +39,7 @@ except ImportError:  # pragma: no cover - same formula, before shared/safety/nom
         v_des = np.clip(params.kp * (np.asarray(goal) - p), -params.v_max, params.v_max) - v
         return np.clip(params.kd * (v_des - v), -params.u_max_accel, params.u_max_accel)
 
-SCENES = ("stonehenge", "statues", "flightgate", "adirondacks")
+SCENES = ("stonehenge", "statues", "flightgate", "adirondacks", "donut")
 ROOT = Path(__file__).resolve().parent.parent
 R_ROBOT = 0.15  # [m]
 V_MAX = 1.0  # [m/s]
@@ -56,7 +56,8 @@ class Config:
     slow_trajectories: int = 10  # SAFER-Splat and brute-force AV@R
     steps: int = 500
     seed: int = 0
-    methods: tuple[str, ...] = ("avar_0.75", "avar_0.90", "avar_0.75_hocbf", "avar_bruteforce", "safersplat")
+    methods: tuple[str, ...] = ("avar_0.75", "avar_0.75_hocbf", "avar_0.75_backup", "planned_0.75", "planned_0.90",
+                                "avar_bruteforce", "safersplat")
     out_stem: str = "case1"
 
 
@@ -86,10 +87,17 @@ METHODS = {
     "avar_0.90": ("avar", 0.90, "braking", False),
     "avar_0.75_hocbf": ("avar", 0.75, "hocbf", False),
     "avar_0.90_hocbf": ("avar", 0.90, "hocbf", False),
+    "avar_0.75_backup": ("avar", 0.75, "backup", False),
+    "avar_0.90_backup": ("avar", 0.90, "backup", False),
     "avar_bruteforce": ("avar_bruteforce", 0.75, "braking", True),
     "safersplat": ("safer_splat", None, None, False),
+    # the planner's route, the path tracker as the nominal, the default (backup) filter
+    "planned_0.75": ("avar_planned", 0.75, "backup", False),
+    "planned_0.90": ("avar_planned", 0.90, "backup", False),
 }
 SLOW = ("avar_bruteforce", "safersplat")
+PLANNED = ("planned_0.75", "planned_0.90")
+DONUT_HEIGHT_FRACTIONS = (0.3, 0.5, 0.7)  # pairs around the donut at these fractions of its height
 
 
 def avar_params() -> Params:
@@ -121,16 +129,21 @@ def make_method(key: str, smap, params: Params):
     return SafetyFilter(DoubleIntegrator3D(), barrier, prm), METHODS[key]
 
 
-def run_trajectory(filt, start: np.ndarray, goal: np.ndarray, params: Params, steps: int, check=None):
+def run_trajectory(filt, start: np.ndarray, goal: np.ndarray, params: Params, steps: int, check=None,
+                   tracker=None):
     """Euler-integrated closed loop. Returns positions [T+1, 3], step_ms [T], dev [T], statuses,
     and the largest relative |h_fast - h| over the visited states when `check` (a fast
-    barrier) is given."""
+    barrier) is given. With a `tracker` (shared.planning.tracker.PathTracker) the nominal
+    input follows its plan instead of the PD to the goal."""
+    from shared.safety.dynamics import DoubleIntegrator3D
+
     filt.reset()  # each run from a cold filter: results do not depend on the order of runs
+    model = DoubleIntegrator3D()
     x = np.concatenate([start, np.zeros(3)])
     pos = [x[:3].copy()]
     step_ms, dev, statuses, rel_err = [], [], {}, 0.0
     for _ in range(steps):
-        u_des = pd_double_integrator(x, goal, params)
+        u_des = tracker.step(model, x).u_ref if tracker is not None else pd_double_integrator(x, goal, params)
         res = filt.step(x, u_des)
         if check is not None:
             h_fast = check.evaluate(x[:3]).h
@@ -151,15 +164,35 @@ def subset(n_all: int, k: int) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, n_all - 1, k)).astype(int))
 
 
+def scene_pairs(scene, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Start/goal pairs: antipodal on the scene's circle; for the donut (no ground), the same
+    circle at several heights through the object (DONUT_HEIGHT_FRACTIONS of its z extent)."""
+    if scene.name != "donut":
+        return antipodal_pairs(scene, n, seed=seed)
+    import dataclasses
+    z = scene.map.means[:, 2]
+    lo, hi = float(np.percentile(z, 2)), float(np.percentile(z, 98))
+    parts = [antipodal_pairs(dataclasses.replace(scene, fly_height=lo + f * (hi - lo)),
+                             -(-n // len(DONUT_HEIGHT_FRACTIONS)), seed=seed + k)
+             for k, f in enumerate(DONUT_HEIGHT_FRACTIONS)]
+    starts = np.concatenate([p[0] for p in parts])[:n]
+    goals = np.concatenate([p[1] for p in parts])[:n]
+    return starts, goals
+
+
 def run_scene(name: str, cfg: Config) -> list[dict]:
     scene = make_scene(name, seed=cfg.seed)
     smap = scene.map
     params = avar_params()
     contact = GroundTruthContact(smap, R_ROBOT)
-    starts, goals = antipodal_pairs(scene, cfg.trajectories, seed=cfg.seed)
+    starts, goals = scene_pairs(scene, cfg.trajectories, cfg.seed)
     rows = []
     for key in cfg.methods:
         filt, (method, eps, form, brute) = make_method(key, smap, params)
+        planner = None
+        if key in PLANNED:
+            from shared.planning.path import Planner
+            planner = Planner(smap, filt.params, filt.barrier)
         check = None
         if brute:  # h_s of the fast barrier against brute force at every visited state
             from shared.safety.barrier import SafetyBarrier
@@ -167,11 +200,30 @@ def run_scene(name: str, cfg: Config) -> list[dict]:
         idx = subset(cfg.trajectories, cfg.slow_trajectories if key in SLOW else cfg.trajectories)
         bar = Progress(f"{name} {key}", len(idx))
         all_ms, devs, safe, reached, min_clear, statuses, rel_err = [], [], 0, 0, np.inf, {}, 0.0
+        progress, no_path, plan_ms, grid_ms, reached_with_path = [], [], [], [], 0
         for j, i in enumerate(idx):
-            pos, ms, dev, st, err = run_trajectory(filt, starts[i], goals[i], params, cfg.steps, check)
+            tracker = None
+            if planner is not None:
+                from shared.planning.tracker import PathTracker
+                plan = planner.plan(starts[i], goals[i])
+                plan_ms.append(plan.plan_ms)
+                if plan.grid_ms:
+                    grid_ms.append(plan.grid_ms)
+                if not plan.ok:  # reported; the robot stays where it is (it is not sent anywhere)
+                    no_path.append({"pair": int(i), "reason": plan.reason, "detail": plan.detail})
+                    safe += 1
+                    progress.append(0.0)
+                    bar.update(j + 1, "no path")
+                    continue
+                tracker = PathTracker(plan, filt.params)
+            pos, ms, dev, st, err = run_trajectory(filt, starts[i], goals[i], params, cfg.steps, check, tracker)
             clear, _ = contact.clearance_batch(pos)
             safe += bool((clear >= 0.0).all())
-            reached += bool(np.linalg.norm(pos - goals[i], axis=1).min() <= GOAL_TOL)
+            got = bool(np.linalg.norm(pos - goals[i], axis=1).min() <= GOAL_TOL)
+            reached += got
+            reached_with_path += got
+            d0 = float(np.linalg.norm(goals[i] - starts[i]))
+            progress.append(1.0 - float(np.linalg.norm(pos - goals[i], axis=1).min()) / d0)
             min_clear = min(min_clear, float(clear.min()))
             rel_err = max(rel_err, err)
             all_ms.append(ms)
@@ -180,16 +232,23 @@ def run_scene(name: str, cfg: Config) -> list[dict]:
                 statuses[k] = statuses.get(k, 0) + v
             bar.update(j + 1, f"{np.median(ms):.1f} ms/step")
         bar.close()
-        ms = np.concatenate(all_ms)
+        ms = np.concatenate(all_ms) if all_ms else np.full(1, np.nan)
+        with_path = len(idx) - len(no_path)
         row = {
             "scene": name, "n_splats": len(smap), "method": method, "eps": eps, "key": key,
             "cbf": form, "h_margin": params.h_margin if eps else None,
             "trajectories": int(len(idx)), "trajectory_indices": idx.tolist(),
             "safe_rate": safe / len(idx), "goal_rate": reached / len(idx),
+            "goal_rate_with_path": reached_with_path / with_path if with_path else None,
+            "progress": float(np.mean(progress)), "no_path_pairs": no_path,
             "step_ms_median": float(np.median(ms)), "step_ms_p90": float(np.percentile(ms, 90)),
-            "min_dist": min_clear, "control_dev": float(np.concatenate(devs).mean()),
+            "min_dist": min_clear,
+            "control_dev": float(np.concatenate(devs).mean()) if devs else None,
             "steps": int(ms.size), "statuses": statuses,
         }
+        if planner is not None:
+            row["plan_ms_median"] = float(np.median(plan_ms)) if plan_ms else None
+            row["grid_build_ms"] = grid_ms
         if brute:
             row["h_rel_err_fast_vs_bruteforce"] = rel_err
         rows.append(row)
@@ -197,14 +256,21 @@ def run_scene(name: str, cfg: Config) -> list[dict]:
 
 
 def table(rows: list[dict]) -> str:
-    head = ("| scene | splats | method | eps | row | traj | safe | goal | step ms (median / p90) | min dist [m] | control dev |\n"
-            "|---|---|---|---|---|---|---|---|---|---|---|\n")
+    head = ("| scene | splats | method | eps | row | traj | safe | goal | progress | no path | step ms (median / p90) "
+            "| plan ms | min dist [m] | control dev |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     body = ""
     for r in rows:
         eps = "" if r["eps"] is None else f"{r['eps']:.2f}"
+        goal = f"{100 * r['goal_rate']:.0f}%"
+        if r.get("no_path_pairs"):
+            goal += f" ({100 * r['goal_rate_with_path']:.0f}% of those with a path)" if r["goal_rate_with_path"] is not None else ""
+        prog = f"{r['progress']:.2f}" if "progress" in r else ""
+        plan = f"{r['plan_ms_median']:.0f}" if r.get("plan_ms_median") is not None else ""
+        dev = f"{r['control_dev']:.3f}" if r.get("control_dev") is not None else ""
         body += (f"| {r['scene']} | {r['n_splats']} | {r['method']} | {eps} | {r.get('cbf') or ''} | {r['trajectories']} | "
-                 f"{100 * r['safe_rate']:.0f}% | {100 * r['goal_rate']:.0f}% | "
-                 f"{r['step_ms_median']:.2f} / {r['step_ms_p90']:.2f} | {r['min_dist']:.3f} | {r['control_dev']:.3f} |\n")
+                 f"{100 * r['safe_rate']:.0f}% | {goal} | {prog} | {len(r.get('no_path_pairs') or [])} | "
+                 f"{r['step_ms_median']:.2f} / {r['step_ms_p90']:.2f} | {plan} | {r['min_dist']:.3f} | {dev} |\n")
     return head + body
 
 
@@ -225,6 +291,12 @@ def targets(rows: list[dict]) -> str:
             if base:
                 lines.append(f"- {r['scene']}: SAFER-Splat / AV@R step median = "
                              f"{base[0]['step_ms_median'] / r['step_ms_median']:.0f}x (target >= 1000)")
+    for r in (r for r in rows if r["method"] == "avar_planned"):
+        gw = r["goal_rate_with_path"]
+        lines.append(f"- {r['scene']} planned eps {r['eps']:.2f}: safe {100 * r['safe_rate']:.0f}% (target 100%), "
+                     f"goal {'n/a' if gw is None else f'{100 * gw:.0f}%'} of {r['trajectories'] - len(r['no_path_pairs'])} "
+                     f"pairs with a path (target >= 95%), plan median {r['plan_ms_median']:.0f} ms "
+                     f"(target <= 100 ms at 500K), step median {r['step_ms_median']:.3f} ms (target <= 0.5 ms at 500K)")
     errs = [r["h_rel_err_fast_vs_bruteforce"] for r in rows if "h_rel_err_fast_vs_bruteforce" in r]
     if errs:
         lines.append(f"- h_s fast vs brute force along the trajectories: max relative difference {max(errs):.1e} "
@@ -272,7 +344,8 @@ def merge(parts: list[str], out_stem: str) -> list[dict]:
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smoke run (< 2 min): stonehenge, few short runs")
-    ap.add_argument("--scenes", nargs="+", choices=SCENES + ("tiny", "narrow_gap"), default=None)
+    ap.add_argument("--scenes", nargs="+", default=None,
+                    help=f"scenes (default {' '.join(SCENES)}; any name of shared.maps.scenes)")
     ap.add_argument("--trajectories", type=int, default=100)
     ap.add_argument("--slow-trajectories", type=int, default=10,
                     help="subset size for SAFER-Splat and brute-force AV@R")

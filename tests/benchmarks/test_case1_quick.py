@@ -13,29 +13,34 @@ from pathlib import Path
 from tests.helpers_proc import ROOT, child_env
 
 REQUIRED = {"scene", "n_splats", "method", "eps", "trajectories", "safe_rate", "goal_rate", "step_ms_median",
-            "step_ms_p90", "min_dist", "control_dev"}
+            "step_ms_p90", "min_dist", "control_dev", "progress", "no_path_pairs", "goal_rate_with_path"}
 
 
 def test_case1_small_run_writes_the_table_schema(tmp_path: Path) -> None:
     stem = tmp_path / "case1_test"
     subprocess.run([sys.executable, "-m", "benchmarks.case1", "--scenes", "narrow_gap", "--trajectories", "3",
-                    "--slow-trajectories", "1", "--steps", "120", "--out-stem", str(stem)],
+                    "--slow-trajectories", "1", "--steps", "300", "--out-stem", str(stem)],
                    cwd=ROOT, env=child_env(), check=True, timeout=300, capture_output=True)
     doc = json.loads(stem.with_suffix(".json").read_text())
     assert doc["machine"] and doc["commit"]
     rows = doc["rows"]
-    assert {r["method"] for r in rows} == {"avar", "avar_bruteforce", "safer_splat"}
+    assert {r["method"] for r in rows} == {"avar", "avar_planned", "avar_bruteforce", "safer_splat"}
     for r in rows:
         assert REQUIRED <= set(r), REQUIRED - set(r)
         assert 0.0 <= r["safe_rate"] <= 1.0 and 0.0 <= r["goal_rate"] <= 1.0
         assert r["step_ms_median"] > 0 and r["step_ms_p90"] >= r["step_ms_median"]
         assert math.isfinite(r["min_dist"]) and r["control_dev"] >= 0
+        assert -1.0 <= r["progress"] <= 1.0
         assert (r["eps"] is None) == (r["method"] == "safer_splat")
     brute = next(r for r in rows if r["method"] == "avar_bruteforce")
     assert brute["h_rel_err_fast_vs_bruteforce"] <= 1e-9
     for r in rows:
         if r["method"] == "avar" and r["cbf"] == "braking":
             assert r["safe_rate"] == 1.0 and r["min_dist"] >= 0.0, r
+    for r in rows:  # the planner + default filter rows: safe and arriving on this scene
+        if r["method"] == "avar_planned":
+            assert r["safe_rate"] == 1.0 and r["goal_rate"] == 1.0 and not r["no_path_pairs"], r
+            assert r["plan_ms_median"] > 0 and "planned" in r["key"]
     md = stem.with_suffix(".md").read_text()
     assert md.count("| narrow_gap |") == len(rows)
 
