@@ -22,7 +22,9 @@ supervisor's own events in `supervisor.log` (and stderr), and the live state in
 Graph file (see deploy/graph.toml):
 
     [graph]   robot, prefix, alive_timeout_s, stop_grace_s, lost_kill_s
-    [zenoh]   router (bool), listen, connect (external router when router = false), config_file
+    [zenoh]   router (bool), listen, connect (external router when router = false), config_file,
+              auth = "acl" (default: per-run credentials + the access control of shared.wire.acl)
+              | "usrpwd" (credentials only) | "off" (an open bus; tests of the supervisor only)
     [vars]    free placeholders for args/env; a var named *_port set to 0 gets a free port
     [defaults] restart, max_restarts, backoff, alive_timeout_s, env: what every [[service]]
                gets unless it states its own (a service's env is merged over the default env)
@@ -103,6 +105,56 @@ class Graph:
     alive_timeout_s: float = 30.0
     stop_grace_s: float = 5.0
     lost_kill_s: float = 15.0
+    auth: str = "acl"  # acl | usrpwd | off (only with the supervisor's own router)
+    auth_dir: Path | None = None  # <log_dir>/zenoh-auth: users.txt, credentials.json, acl.json, operator.json
+
+
+AUTH_MODES = ("acl", "usrpwd", "off")
+AUTH_DIR = "zenoh-auth"
+
+
+def acl_table(services: list[ServiceSpec]) -> dict[str, dict[str, Any]]:
+    """The ACL table of a graph run: shared.wire.acl.TABLE for the services it names (the one
+    key table), and for any other service what its graph entry declares (pubs/subs/queryables/
+    gets; a sub on alive/* is a liveliness watch); plus the supervisor and operator identities."""
+    from shared.wire.acl import TABLE
+
+    role_of = {"pubs": "pub", "subs": "sub", "queryables": "queryable", "gets": "get"}
+    table: dict[str, dict[str, Any]] = {}
+    for spec in services:
+        if spec.name == ROUTER:
+            continue
+        if spec.name in TABLE:
+            table[spec.name] = TABLE[spec.name]
+            continue
+        entry: dict[str, Any] = {}
+        for role, rels in spec.keys.items():
+            for rel in rels:
+                if rel.startswith("alive/"):
+                    entry["watch"] = True
+                else:
+                    entry.setdefault(role_of[role], []).append(rel)
+        table[spec.name] = entry
+    table["supervisor"] = TABLE["supervisor"]
+    table["operator"] = TABLE["operator"]
+    return table
+
+
+def write_run_credentials(graph: Graph) -> dict[str, str]:
+    """Fresh credentials (and the ACL) of this run in graph.auth_dir (0700, files 0600); also
+    operator.json, the read-only identity for tools (SPLATPILOT_ZENOH_CREDENTIALS=<it>)."""
+    from shared.wire.acl import write_auth_dir
+    from shared.wire.keys import Keys
+
+    assert graph.auth_dir is not None
+    table = acl_table(graph.services)
+    users = write_auth_dir(graph.auth_dir, list(table), Keys(graph.robot, graph.prefix), table,
+                           acl=graph.auth == "acl")
+    path = graph.auth_dir / "operator.json"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        json.dump({"users": {"operator": users["operator"]}, "default": "operator"}, f)
+    return users
 
 
 # ----------------------------------------------------------------------------- graph file
@@ -213,6 +265,12 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
 
     manage_router = bool(_get(z, "router", bool, True, f"{where} [zenoh]"))
     config_file = _get(z, "config_file", str, None, f"{where} [zenoh]")
+    auth = _get(z, "auth", str, "acl", f"{where} [zenoh]")
+    if auth not in AUTH_MODES:
+        raise GraphError(f"{where} [zenoh]: auth = {auth!r}: expected one of {', '.join(AUTH_MODES)}")
+    if not manage_router:
+        auth = "off"  # an external router brings its own credentials (SPLATPILOT_ZENOH_USER/_PASSWORD)
+    auth_dir = Path(log_dir).resolve() / AUTH_DIR if auth != "off" else None
     if manage_router:
         listen = _with_free_port(_get(z, "listen", str, "tcp/127.0.0.1:0", f"{where} [zenoh]"))
         endpoint = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "127.0.0.1")
@@ -299,6 +357,8 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
         router_args = ["--listen", listen, "--robot", robot, "--prefix", prefix]
         if config_file:
             router_args += ["--zenoh-config", config_file]
+        if auth_dir is not None:
+            router_args += ["--auth-dir", str(auth_dir)]
         router = ServiceSpec(name=ROUTER, command=[sys.executable, "-m", "services.router", *router_args], env={},
                              keys={}, restart="always", max_restarts=100, backoff=Backoff(0.2, 5.0),
                              alive_timeout_s=alive_timeout, doc="the Zenoh router every service connects to")
@@ -306,7 +366,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
     return Graph(path=path, robot=robot, prefix=prefix, endpoint=endpoint, router_listen=listen,
                  router_config=config_file, vars=vars_, services=services, alive_timeout_s=alive_timeout,
                  stop_grace_s=stop_grace,
-                 lost_kill_s=lost_kill)
+                 lost_kill_s=lost_kill, auth=auth, auth_dir=auth_dir)
 
 
 # ----------------------------------------------------------------------------- processes
@@ -342,6 +402,7 @@ class Supervisor:
         self.events: queue.Queue[tuple[str, bool]] = queue.Queue()
         self.ready_printed = False
         self.node: Any = None
+        self.credentials: dict[str, str] = {}
 
     # -- state and logs
     def _write_state(self) -> None:
@@ -370,6 +431,11 @@ class Supervisor:
         env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         if spec.name != ROUTER:
             env["SPLATPILOT_ZENOH_CONNECT"] = self.graph.endpoint
+        for k in ("SPLATPILOT_ZENOH_USER", "SPLATPILOT_ZENOH_PASSWORD", "SPLATPILOT_ZENOH_CREDENTIALS"):
+            env.pop(k, None)  # each service gets its own identity, never the caller's or a file of all
+        if spec.name != ROUTER and spec.name in self.credentials:
+            env["SPLATPILOT_ZENOH_USER"] = spec.name
+            env["SPLATPILOT_ZENOH_PASSWORD"] = self.credentials[spec.name]
         env.update(spec.env)
         try:
             c.popen = subprocess.Popen(spec.command, cwd=ROOT, env=env, stdout=c.log_fh, stderr=subprocess.STDOUT,
@@ -482,11 +548,17 @@ class Supervisor:
         keys = Keys(self.graph.robot, self.graph.prefix)
         router = self.children.get(ROUTER)
         try:
+            if self.graph.auth_dir is not None:
+                self.credentials = write_run_credentials(self.graph)
+                log.info("supervisor: bus auth %s, credentials in %s (0600)", self.graph.auth, self.graph.auth_dir)
             if router is not None:
                 self._start(router, now)
             self._write_state()
             cfg = zenoh_config(connect=[self.graph.endpoint], mode="client",
                                connect_timeout_ms=int(max(self.graph.alive_timeout_s, 1.0) * 1000))
+            if "supervisor" in self.credentials:
+                cfg.insert_json5("transport/auth/usrpwd", json.dumps(
+                    {"user": "supervisor", "password": self.credentials["supervisor"]}))
             self.node = ServiceNode("supervisor", keys, cfg, logger=log)
             self.node.open()  # waits for the router (retrying) up to the connect timeout
             self.node.watch_alive(self._on_alive)

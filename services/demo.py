@@ -76,6 +76,8 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0)
         if router is None:
             raise RuntimeError(f"supervisor exited early; see {log_dir}/supervisor.log")
         print(f"demo: graph alive (router {router}, gateway http://127.0.0.1:{port})", flush=True)
+        # the bus is authenticated: watch as the run's read-only operator identity
+        os.environ.setdefault("SPLATPILOT_ZENOH_CREDENTIALS", str(log_dir / "zenoh-auth" / "operator.json"))
         with ServiceNode("demo", Keys("r0"), zenoh_config(connect=[router])) as node:
             node.subscribe(node.keys.ctrl_telemetry, "ctrl.telemetry", telemetry.append)
             t0 = time.monotonic()

@@ -6,7 +6,12 @@
 - `Proc` / `start_process(...)`: a subprocess with its stdout+stderr in a log file,
   stopped with SIGINT (then SIGKILL) when the context ends; `wait_for_log` waits for
   a line to appear.
-- `router(tmp_path)`: a real `python -m services.router` on a free loopback port.
+- `router(tmp_path)`: a real `python -m services.router` on a free loopback port, with
+  usrpwd authentication on (credentials in <tmp_path>/zenoh-auth, one per service of
+  shared.wire.acl.TABLE plus "tester", the identity of any other session name);
+  `acl=True` also enforces the generated access control (no "tester" then). While it
+  runs, SPLATPILOT_ZENOH_CREDENTIALS points this process and `child_env()`'s children at
+  the credentials file, so every ServiceNode authenticates as its own name.
 """
 
 from __future__ import annotations
@@ -45,8 +50,13 @@ def wait_until(predicate: Callable[[], T], timeout: float = 10.0, what: str = "c
         time.sleep(interval)  # polling interval of a condition with a deadline
 
 
+_CREDENTIALS: list[str] = []  # the credentials files of the routers running now (innermost last)
+
+
 def child_env(**extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("SPLATPILOT_")}
+    if _CREDENTIALS:
+        env["SPLATPILOT_ZENOH_CREDENTIALS"] = _CREDENTIALS[-1]
     env["PYTHONUNBUFFERED"] = "1"
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.update(extra)
@@ -136,11 +146,39 @@ def ws_records(url: str) -> Iterator[list[dict]]:
             t.join(2)
 
 
+TEST_USERS = ("tester", "intruder")  # extra identities of the test credentials (not in the ACL table)
+
+
 @contextlib.contextmanager
-def router(log_dir: Path, robot: str = "r0") -> Iterator[str]:
-    """A real Zenoh router process on a free loopback port; yields its endpoint."""
+def router(log_dir: Path, robot: str = "r0", *, auth: bool = True, acl: bool = False) -> Iterator[str]:
+    """A real Zenoh router process on a free loopback port; yields its endpoint.
+
+    auth: sessions must authenticate (see the module docstring); acl: and the generated
+    access control of shared.wire.acl.TABLE is enforced (default deny)."""
+    from shared.wire.acl import TABLE, write_auth_dir
+    from shared.wire.keys import Keys
+
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with start_process(python_module("services.router", "--listen", endpoint, "--robot", robot),
-                       Path(log_dir) / "router.log") as proc:
+    args = ["--listen", endpoint, "--robot", robot]
+    cred_file = None
+    if auth:
+        auth_dir = Path(log_dir) / "zenoh-auth"
+        write_auth_dir(auth_dir, [*TABLE, *TEST_USERS], Keys(robot), acl=acl, default=None if acl else "tester")
+        args += ["--auth-dir", str(auth_dir)]
+        cred_file = str(auth_dir / "credentials.json")
+    with start_process(python_module("services.router", *args), Path(log_dir) / "router.log") as proc:
         proc.wait_for_log("router: listening")
-        yield endpoint
+        if cred_file is None:
+            yield endpoint
+            return
+        previous = os.environ.get("SPLATPILOT_ZENOH_CREDENTIALS")
+        os.environ["SPLATPILOT_ZENOH_CREDENTIALS"] = cred_file
+        _CREDENTIALS.append(cred_file)
+        try:
+            yield endpoint
+        finally:
+            _CREDENTIALS.remove(cred_file)
+            if previous is None:
+                os.environ.pop("SPLATPILOT_ZENOH_CREDENTIALS", None)
+            else:
+                os.environ["SPLATPILOT_ZENOH_CREDENTIALS"] = previous

@@ -12,12 +12,15 @@ def parse_args(argv: list[str] | None = None) -> RouterConfig:
     ap.add_argument("--robot", default="r0")
     ap.add_argument("--prefix", default="splatpilot")
     ap.add_argument("--zenoh-config", default=None, help="json5 router config (e.g. deploy/zenoh-router.json5)")
+    ap.add_argument("--auth-dir", default=None,
+                    help="credentials + ACL dir (shared.wire.acl.write_auth_dir): require usrpwd, enforce acl.json")
     a = ap.parse_args(argv)
     return RouterConfig(
         listen=endpoints(a.listen),
         robot=a.robot,
         prefix=a.prefix,
         zenoh_config_file=a.zenoh_config,
+        auth_dir=a.auth_dir,
     )
 
 

@@ -18,6 +18,48 @@ ENV_CONFIG = "SPLATPILOT_ZENOH_CONFIG"
 ENV_CONNECT = "SPLATPILOT_ZENOH_CONNECT"
 ENV_LISTEN = "SPLATPILOT_ZENOH_LISTEN"
 ENV_MODE = "SPLATPILOT_ZENOH_MODE"
+ENV_USER = "SPLATPILOT_ZENOH_USER"
+ENV_PASSWORD = "SPLATPILOT_ZENOH_PASSWORD"
+ENV_CREDENTIALS = "SPLATPILOT_ZENOH_CREDENTIALS"  # a credentials.json (tests and tools; see shared.wire.acl)
+
+
+def credentials(user: str | None = None) -> tuple[str, str] | None:
+    """The (user, password) a session should authenticate with, or None.
+
+    SPLATPILOT_ZENOH_USER + SPLATPILOT_ZENOH_PASSWORD (what the supervisor gives each
+    service) win; else, with SPLATPILOT_ZENOH_CREDENTIALS naming a credentials.json
+    ({"users": {name: password}, "default": name | null}, written by
+    shared.wire.acl.write_auth_dir), the entry of `user` (or the file's default identity).
+    """
+    env_user, env_pw = os.environ.get(ENV_USER), os.environ.get(ENV_PASSWORD)
+    if env_user and env_pw is not None:
+        return env_user, env_pw
+    path = os.environ.get(ENV_CREDENTIALS)
+    if not path:
+        return None
+    try:
+        with open(path) as f:
+            data = json.load(f)
+        users = data["users"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{ENV_CREDENTIALS}={path!r}: not a credentials file: {e}") from e
+    name = user if user is not None and user in users else data.get("default")
+    if name is None or name not in users:
+        return None
+    return str(name), str(users[name])
+
+
+def add_credentials(cfg: zenoh.Config, user: str | None = None) -> bool:
+    """Put `credentials(user)` into `cfg` (transport.auth.usrpwd) unless it names a user
+    already. Returns whether the config now carries a user."""
+    if json.loads(cfg.get_json("transport/auth/usrpwd/user")) is not None:
+        return True
+    cred = credentials(user)
+    if cred is None:
+        return False
+    cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(cred[0]))
+    cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(cred[1]))
+    return True
 
 
 
@@ -37,6 +79,7 @@ def zenoh_config(
     *,
     lease_ms: int | None = None,
     connect_timeout_ms: int = 10_000,
+    user: str | None = None,
 ) -> zenoh.Config:
     """The one Zenoh config builder of every splatpilot process.
 
@@ -51,6 +94,11 @@ def zenoh_config(
     means "client" when only `connect` is given, else "peer"; the router process
     passes mode="router". `lease_ms` lowers how long a hung (not killed) peer keeps
     its liveliness token (Zenoh's default is 10 s).
+
+    Authentication: `credentials(user)` (SPLATPILOT_ZENOH_USER/_PASSWORD, else the entry of
+    `user` in SPLATPILOT_ZENOH_CREDENTIALS) goes into transport.auth.usrpwd, unless the file
+    names a user already. `ServiceNode` adds its own name's entry when none was added here.
+    The router's side (dictionary file, access control) is services.router's.
     """
     path = os.environ.get(ENV_CONFIG) or config_file
     if path:
@@ -83,6 +131,8 @@ def zenoh_config(
         cfg.insert_json5("mode", json.dumps(mode))
     if lease_ms is not None:
         cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    if mode != "router" and (user is not None or os.environ.get(ENV_USER)):
+        add_credentials(cfg, user)  # else ServiceNode.open adds its own name's entry
     return cfg
 
 

@@ -42,6 +42,8 @@ class Keys:
     map_update: str = field(init=False)
     eig_directions: str = field(init=False)
     recorder_status: str = field(init=False)
+    plan_request: str = field(init=False)
+    plan_path: str = field(init=False)
     alive_all: str = field(init=False)
 
     # attribute -> relative key (the key table of docs/wire.md)
@@ -62,6 +64,8 @@ class Keys:
         "map_update": "map/update",
         "eig_directions": "eig/directions",
         "recorder_status": "recorder/status",
+        "plan_request": "plan/request",
+        "plan_path": "plan/path",
         "alive_all": "alive/*",
     }
 

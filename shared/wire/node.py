@@ -4,6 +4,7 @@ process helpers every service main uses (signals, retry, reload loops)."""
 from __future__ import annotations
 
 import collections
+import json
 import logging
 import math
 import threading
@@ -14,7 +15,7 @@ from typing import Any
 import zenoh
 
 from shared.wire.codec import ERROR_KIND, KINDS, REPLY_KIND, WireError, decode, decode_message, encode
-from shared.wire.config import zenoh_config
+from shared.wire.config import add_credentials, zenoh_config
 from shared.wire.keys import Keys
 
 log = logging.getLogger("splatpilot.wire")
@@ -67,6 +68,8 @@ class ServiceNode:
     # -- lifetime
     def open(self) -> ServiceNode:
         if self.session is None:
+            if json.loads(self._config.get_json("mode")) != "router":
+                add_credentials(self._config, self.name)  # no-op when the config names a user
             self.session = zenoh.open(self._config)
             if self._announce_on_open:
                 self.announce()

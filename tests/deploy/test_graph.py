@@ -45,9 +45,11 @@ def graph(tmp_path):
         assert proc.stop(signal.SIGINT, grace=30) == 0
 
 
-def test_goal_reached_with_telemetry_and_safety_restart(graph):
+def test_goal_reached_with_telemetry_and_safety_restart(graph, monkeypatch):
     base = f"http://127.0.0.1:{graph['port']}"
     telemetry, collisions = [], []
+    # the bus is authenticated and under the generated ACL: watch as the read-only operator
+    monkeypatch.setenv("SPLATPILOT_ZENOH_CREDENTIALS", str(graph["log_dir"] / "zenoh-auth" / "operator.json"))
     with ServiceNode("test", Keys("r0"), zenoh_config(connect=[graph["router"]])) as node:
         node.subscribe(node.keys.ctrl_telemetry, "ctrl.telemetry", telemetry.append)
         node.subscribe(node.keys.sim_collision, "sim.collision", collisions.append)

@@ -9,6 +9,7 @@ import threading
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from deploy.supervisor import GraphError, load_graph
 from shared.wire.config import zenoh_config
@@ -39,6 +40,7 @@ stop_grace_s = 5
 
 [zenoh]
 listen = "tcp/127.0.0.1:0"
+auth = "usrpwd"   # authenticated; the fake services declare no keys, so no ACL here (tests/wire/test_acl.py)
 
 [vars]
 tag = "default"
@@ -70,7 +72,7 @@ def start_supervisor(graph: Path, log_dir: Path, *args: str) -> Proc:
                          log_dir.parent / f"{log_dir.name}-supervisor.out")
 
 
-def test_start_alive_restart_and_clean_stop(tmp_path: Path) -> None:
+def test_start_alive_restart_and_clean_stop(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     graph = tmp_path / "graph.toml"
     graph.write_text(HEAD + fake("a") + fake("b", restart="on-failure") + fake("c"))
     log_dir = tmp_path / "logs"
@@ -89,6 +91,14 @@ def test_start_alive_restart_and_clean_stop(tmp_path: Path) -> None:
             with lock:
                 events.append((name, up))
 
+        auth = log_dir / "zenoh-auth"
+        assert all(oct(p.stat().st_mode & 0o777) == "0o600" for p in auth.iterdir()), "credentials: owner only"
+        env = {e.split("=", 1)[0]: e.split("=", 1)[1]
+               for e in Path(f"/proc/{service_state(log_dir, 'a')['pid']}/environ").read_text().split("\0") if "=" in e}
+        assert env["SPLATPILOT_ZENOH_USER"] == "a" and env["SPLATPILOT_ZENOH_PASSWORD"]
+        with pytest.raises(zenoh.ZError):  # no credentials: the router refuses the session
+            ServiceNode("tester", KEYS, zenoh_config(connect=[endpoint], connect_timeout_ms=1000)).open().close()
+        monkeypatch.setenv("SPLATPILOT_ZENOH_CREDENTIALS", str(auth / "operator.json"))
         with ServiceNode("tester", KEYS, zenoh_config(connect=[endpoint])) as node:
             node.watch_alive(on_alive)
             wait_until(lambda: {"router", "a", "b", "supervisor"} <= node.alive_services(), 10, "tokens")

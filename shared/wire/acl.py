@@ -1,0 +1,221 @@
+"""Who may do what on the bus: ONE key table as data, and what is generated from it.
+
+`TABLE` names, for every identity (a service's Zenoh username, which is its service name),
+the keys (relative to `<prefix>/<robot>/`, as in `Keys.RELATIVE`) it may
+
+    pub        put (and delete) on
+    sub        subscribe to
+    queryable  declare a queryable on and reply on
+    get        query
+
+Every identity may also declare its own liveliness token `alive/<name>`; those with
+`watch` may follow `alive/*` (liveliness subscriber and get).
+
+From the table:
+
+- `access_control(keys, table)`: the router's Zenoh `access_control` config, default deny.
+  Each allowed action is split into the message the session sends (ingress at the router)
+  and the one the router delivers to it (egress): a publisher's put is ingress-allowed only
+  for the key's owner, and delivered only to its subscribers; a query goes only from an
+  allowed getter to an allowed queryable, and the reply back the same way.
+- `write_auth_dir(dir, names)`: fresh random passwords for a run: `users.txt` (the router's
+  usrpwd dictionary), `credentials.json` ({"users": {name: password}, "default": null}),
+  `acl.json` (the generated access_control); the directory 0700, every file 0600.
+
+The router (`python -m services.router --auth-dir DIR`) reads the three files; each service
+gets only its own user and password (SPLATPILOT_ZENOH_USER / SPLATPILOT_ZENOH_PASSWORD, set
+by the supervisor), which `shared.wire.config.zenoh_config` adds to its session config.
+See docs/security.md.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from shared.wire.keys import Keys
+
+ROLES = ("pub", "sub", "queryable", "get")
+
+# The key table. A key that is not listed for an identity is denied to it.
+TABLE: dict[str, dict[str, Any]] = {
+    "simulator": {
+        "pub": ["sim/state", "sim/collision", "sim/observation"],
+        "sub": ["ctrl/cmd"],
+        "queryable": ["sim/control"],
+    },
+    "controller": {
+        "pub": ["ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry"],
+        "sub": ["sim/state", "safety/terms", "eig/directions", "params", "sim/collision", "plan/path"],
+        "queryable": ["ctrl/goal"],
+        "get": ["params", "plan/request"],
+    },
+    "safety": {
+        "pub": ["safety/terms"],
+        "sub": ["sim/state", "params", "map/version"],
+        "queryable": ["safety/risk"],
+        "get": ["params", "map/query"],
+    },
+    "map_store": {
+        "pub": ["map/version"],
+        "sub": ["sim/observation"],
+        "queryable": ["map/query", "map/update"],
+    },
+    "eig": {
+        "pub": ["eig/directions"],
+        "sub": ["sim/state", "ctrl/goal_status", "params", "map/version"],
+        "get": ["params", "map/query", "safety/risk"],
+    },
+    "recorder": {
+        "sub": ["sim/state", "ctrl/telemetry", "ctrl/goal_status", "map/version", "eig/directions",
+                "sim/collision", "plan/path"],
+        "queryable": ["recorder/status"],
+        "get": ["map/query"],
+    },
+    "gateway": {
+        "pub": ["params"],
+        "sub": ["ctrl/goal_status", "ctrl/telemetry", "sim/state", "map/version", "eig/directions", "plan/path"],
+        "queryable": ["params"],
+        "get": ["ctrl/goal", "sim/control", "map/query", "recorder/status", "plan/request"],
+        "watch": True,
+    },
+    "planner": {
+        "pub": ["plan/path"],
+        "sub": ["sim/state", "params", "map/version"],
+        "queryable": ["plan/request"],
+        "get": ["params", "map/query", "safety/risk"],
+    },
+    "supervisor": {"watch": True},
+    # Read-only tools (splatpilot demo, operator views, tests): they see, they never steer.
+    "operator": {
+        "sub": ["sim/state", "sim/collision", "sim/observation", "safety/terms", "ctrl/cmd", "ctrl/telemetry",
+                "ctrl/goal_status", "params", "map/version", "eig/directions", "plan/path"],
+        "get": ["params", "map/query", "recorder/status"],
+        "watch": True,
+    },
+}
+
+ROUTER_USER = "router"
+
+
+def known_keys() -> set[str]:
+    """Relative keys the table may name: Keys.RELATIVE's values (without the alive pattern)."""
+    return {rel for rel in Keys.RELATIVE.values() if not rel.startswith("alive/")}
+
+
+def check_table(table: Mapping[str, Mapping[str, Any]]) -> None:
+    """Raise ValueError for an unknown role, key or identity name."""
+    known = known_keys()
+    for name, entry in table.items():
+        Keys().alive(name)  # a valid single chunk
+        if name == ROUTER_USER:
+            raise ValueError(f"acl: {ROUTER_USER!r} is the router's own user")
+        for field_name, value in entry.items():
+            if field_name == "watch":
+                if not isinstance(value, bool):
+                    raise ValueError(f"acl: {name}.watch must be a bool")
+                continue
+            if field_name not in ROLES:
+                raise ValueError(f"acl: {name}: unknown role {field_name!r} (roles: {', '.join(ROLES)})")
+            for rel in value:
+                if rel not in known:
+                    raise ValueError(f"acl: {name} {field_name} {rel!r} is not a key of shared.wire.keys.Keys")
+
+
+def owners(role: str, rel: str, table: Mapping[str, Mapping[str, Any]] | None = None) -> list[str]:
+    """The identities that have `rel` under `role` (e.g. owners("pub", "sim/state") == ["simulator"])."""
+    t = TABLE if table is None else table
+    return [name for name, entry in t.items() if rel in entry.get(role, ())]
+
+
+def _rule(rule_id: str, flow: str, messages: list[str], key_exprs: Iterable[str]) -> dict[str, Any]:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages,
+            "key_exprs": sorted(set(key_exprs))}
+
+
+def access_control(keys: Keys, table: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
+    """The router's `access_control` config for `table` (default TABLE): default deny, one
+    subject per identity (by username), the rules each identity's roles need."""
+    t = TABLE if table is None else table
+    check_table(t)
+    root = keys.root
+
+    def full(rels: Iterable[str]) -> list[str]:
+        return [f"{root}/{r}" for r in rels]
+
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for name, entry in t.items():
+        mine: list[dict[str, Any]] = []
+        pub, sub = full(entry.get("pub", ())), full(entry.get("sub", ()))
+        qbl, get = full(entry.get("queryable", ())), full(entry.get("get", ()))
+        token = [keys.alive(name)]
+        watch = [keys.alive_all] if entry.get("watch") else []
+        # what the session may send (ingress at the router)
+        if pub:
+            mine.append(_rule(f"{name}.pub", "ingress", ["put", "delete"], pub))
+        if sub:
+            mine.append(_rule(f"{name}.sub", "ingress", ["declare_subscriber"], sub))
+        if qbl:
+            mine.append(_rule(f"{name}.queryable", "ingress", ["declare_queryable", "reply"], qbl))
+        if get:
+            mine.append(_rule(f"{name}.get", "ingress", ["query"], get))
+        mine.append(_rule(f"{name}.token", "ingress", ["liveliness_token"], token))
+        if watch:
+            mine.append(_rule(f"{name}.watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                              watch))
+        # what the router may deliver to it (egress). A publisher (getter) must learn of the
+        # subscribers (queryables) on its keys: a Zenoh client stops sending puts for which it
+        # saw no subscriber declaration (write-side filtering; checked with zenoh 1.10.2).
+        if pub:
+            mine.append(_rule(f"{name}.pub.in", "egress", ["declare_subscriber"], pub))
+        if get:
+            mine.append(_rule(f"{name}.get.decl", "egress", ["declare_queryable"], get))
+        if sub:
+            mine.append(_rule(f"{name}.sub.in", "egress", ["put", "delete"], sub))
+        if qbl:
+            mine.append(_rule(f"{name}.queryable.in", "egress", ["query"], qbl))
+        if get:
+            mine.append(_rule(f"{name}.get.in", "egress", ["reply"], get))
+        if watch:
+            mine.append(_rule(f"{name}.watch.in", "egress", ["liveliness_token"], watch))
+        rules.extend(mine)
+        subjects.append({"id": name, "usernames": [name]})
+        policies.append({"rules": [r["id"] for r in mine], "subjects": [name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def _write_private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.chmod(path, 0o600)  # also when the file existed with wider bits
+
+
+def write_auth_dir(directory: str | Path, names: Iterable[str], keys: Keys | None = None,
+                   table: Mapping[str, Mapping[str, Any]] | None = None, *, acl: bool = True,
+                   default: str | None = None) -> dict[str, str]:
+    """Fresh credentials for `names` (+ the router) in `directory` (0700; files 0600):
+    users.txt, credentials.json and, with `acl`, acl.json generated from `table`.
+    `default` names the identity a session without its own entry uses (tests only).
+    Returns {name: password}."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    os.chmod(d, 0o700)
+    users = {ROUTER_USER: secrets.token_urlsafe(24)}
+    for name in names:
+        Keys().alive(name)
+        users[name] = secrets.token_urlsafe(24)  # [A-Za-z0-9_-]: never a ':' or a newline
+    _write_private(d / "users.txt", "".join(f"{u}:{p}\n" for u, p in users.items()))
+    _write_private(d / "credentials.json", json.dumps({"users": users, "default": default}, indent=1))
+    if acl:
+        _write_private(d / "acl.json", json.dumps(access_control(keys or Keys(), table), indent=1))
+    elif (d / "acl.json").exists():
+        (d / "acl.json").unlink()
+    return users
