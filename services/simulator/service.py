@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import logging
 import math
+import secrets
 import signal
 import threading
 import time
@@ -166,15 +167,28 @@ class Simulation:
         self.commands = 0
         self.bad_commands = 0
         self.stale_ticks = 0
+        self.clipped_commands = 0  # inputs outside the model's box, clipped to it (as an actuator does)
+        self.old_commands = 0  # commands for an older state than the last applied one: ignored
+        self._last_cmd_stamp: int | None = None
+        self.epoch = secrets.token_hex(4)  # this run's id: a restarted simulator's stamps start again at 0
+        self._u_lo, self._u_hi = (np.asarray(b, dtype=np.float64) for b in self.model.u_bounds(self.params))
         self._cmd: tuple[np.ndarray, float, object, str] | None = None  # u, received (perf), stamp, status
         self._exact: tuple[np.ndarray, float, int] | None = None  # last exact clearance check
         self._update_clearance()
 
     # -- inputs
     def set_command(self, body: dict, now: float | None = None) -> bool:
-        """Take a ctrl.cmd body as the latest command; False (counted) if it is malformed."""
+        """Take a ctrl.cmd body as the latest command; False (counted) if it is malformed
+        (bad_commands: u not m finite numbers, stamp not an integer or for a state not yet
+        published) or for an older state than the last applied command (old_commands).
+        The input is clipped to the model's box (clipped_commands), as real actuators do."""
         try:
             u = _vector(body.get("u"), self.model.m, "u")
+            stamp = body.get("stamp")
+            if isinstance(stamp, bool) or not isinstance(stamp, int):
+                raise ValueError(f"stamp: expected an integer, got {type(stamp).__name__}")
+            if stamp < 0 or stamp > self.seq:
+                raise ValueError(f"stamp {stamp}: not a published state (latest {self.seq})")
         except ValueError as e:
             with self._lock:
                 self.bad_commands += 1
@@ -183,8 +197,15 @@ class Simulation:
                 log.warning("simulator: dropped command (%d so far): %s", n, e)
             return False
         received = time.perf_counter() if now is None else now
+        clipped = np.clip(u, self._u_lo, self._u_hi)
         with self._lock:
-            self._cmd = (u, received, body.get("stamp"), str(body.get("status", "")))
+            if self._last_cmd_stamp is not None and stamp < self._last_cmd_stamp:
+                self.old_commands += 1
+                return False
+            if not np.array_equal(clipped, u):
+                self.clipped_commands += 1
+            self._last_cmd_stamp = stamp
+            self._cmd = (clipped, received, stamp, str(body.get("status", ""))[:64])
             self.commands += 1
         return True
 
@@ -263,7 +284,7 @@ class Simulation:
                     "model": self.model.name, "position": self.model.position(self.x).tolist(),
                     "heading": None if heading is None else heading.tolist(), "paused": self.paused,
                     "collided": self.collided, "u": np.array(self.u, dtype=np.float64),
-                    "cmd_stamp": self.cmd_stamp, "braking": self.braking}
+                    "cmd_stamp": self.cmd_stamp, "braking": self.braking, "epoch": self.epoch}
 
     # -- observations
     def camera_pose(self) -> tuple[int, float, np.ndarray, float]:
@@ -283,6 +304,7 @@ class Simulation:
                     "paused": self.paused, "collided": self.collided, "ticks": self.ticks,
                     "missed_ticks": self.missed_ticks, "collisions": self.collisions, "commands": self.commands,
                     "bad_commands": self.bad_commands, "stale_ticks": self.stale_ticks,
+                    "clipped_commands": self.clipped_commands, "old_commands": self.old_commands,
                     "clearance": self.clearance, "rate_hz": self.config.rate_hz}
 
     def control(self, body: dict) -> dict:

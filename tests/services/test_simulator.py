@@ -35,7 +35,9 @@ def test_unicycle_follows_commands_and_stops_when_stale() -> None:
     assert sim.set_command({"stamp": 0, "u": [1.0, 0.0], "status": "ok"}, now=0.0)
     sim.tick(now=0.05)
     x = sim.state_body()["x"]
-    np.testing.assert_allclose(x, [DT * np.cos(0.5), DT * np.sin(0.5), 0.5], atol=1e-12)
+    v = 0.5  # u = 1 m/s is clipped to the box (v_max 0.5 m/s), as an actuator would
+    np.testing.assert_allclose(x, [v * DT * np.cos(0.5), v * DT * np.sin(0.5), 0.5], atol=1e-12)
+    assert sim.status()["clipped_commands"] == 1
     assert sim.state_body()["cmd_stamp"] == 0 and not sim.state_body()["braking"]
     sim.tick(now=0.2)  # the command is 0.2 s old > 0.1 s: stop
     np.testing.assert_array_equal(sim.state_body()["x"], x)
@@ -316,3 +318,25 @@ def test_no_realtime_max_ticks_unicycle_process(tmp_path: Path) -> None:
     if states:  # it may finish before our subscription reaches it; when seen, they are unicycle states
         assert states[-1]["model"] == "unicycle" and states[-1]["heading"] is not None
         assert states[-1]["position"][2] == 0.3
+
+
+def test_commands_are_clipped_to_the_box_and_old_or_forged_stamps_ignored() -> None:
+    """Issue 13: u = -50 does not give 10 m/s; a command for an older state than the last
+    applied one, or with a string stamp, or for a state not yet published, is ignored."""
+    cfg = SimulatorConfig(x0=(0, 0, 1, 0, 0, 0), u_max_accel=2.0, rate_hz=50)
+    sim = Simulation(cfg, None)
+    for _ in range(3):
+        sim.tick()
+    assert sim.set_command({"stamp": 3, "u": [-50.0, 0.0, 0.0]}, now=0.0)
+    for k in range(5):
+        sim.tick(now=0.0)
+    v = sim.state_body()["x"][3:]
+    assert v[0] == pytest.approx(-2.0 * 5 * DT) and sim.status()["clipped_commands"] == 1
+    assert not sim.set_command({"stamp": 2, "u": [1.0, 0.0, 0.0]})  # older state than the last applied
+    assert sim.status()["old_commands"] == 1
+    assert not sim.set_command({"stamp": "8", "u": [1.0, 0.0, 0.0]})
+    assert not sim.set_command({"stamp": 10_000, "u": [1.0, 0.0, 0.0]})  # a state not yet published
+    assert not sim.set_command({"stamp": True, "u": [1.0, 0.0, 0.0]})
+    assert sim.status()["bad_commands"] == 3
+    assert sim.set_command({"stamp": 8, "u": [0.5, 0.0, 0.0]})
+    assert sim.status()["commands"] == 2
