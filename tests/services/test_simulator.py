@@ -328,7 +328,7 @@ def test_commands_are_clipped_to_the_box_and_old_or_forged_stamps_ignored() -> N
     for _ in range(3):
         sim.tick()
     assert sim.set_command({"stamp": 3, "u": [-50.0, 0.0, 0.0]}, now=0.0)
-    for k in range(5):
+    for _ in range(5):
         sim.tick(now=0.0)
     v = sim.state_body()["x"][3:]
     assert v[0] == pytest.approx(-2.0 * 5 * DT) and sim.status()["clipped_commands"] == 1
