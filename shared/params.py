@@ -137,7 +137,7 @@ class Params:
         for spec in PARAM_SPECS:
             object.__setattr__(self, spec.name, check_value(spec, getattr(self, spec.name)))
 
-    def updated(self, **changes: Any) -> "Params":
+    def updated(self, **changes: Any) -> Params:
         """A copy with `changes` applied; every change is checked before any is applied."""
         unknown = sorted(set(changes) - set(SPEC_BY_NAME))
         if unknown:

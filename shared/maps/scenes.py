@@ -21,10 +21,10 @@ from __future__ import annotations
 
 import inspect
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -362,7 +362,7 @@ class SceneBuilder:
         self.spacing = 1.0 / math.sqrt(density)
         self._items: list[tuple[object, np.ndarray, int]] = []
 
-    def add(self, primitive, rgb=(0.5, 0.5, 0.5), *, ground: bool = False) -> "SceneBuilder":
+    def add(self, primitive, rgb=(0.5, 0.5, 0.5), *, ground: bool = False) -> SceneBuilder:
         self._items.append((primitive, np.asarray(rgb, dtype=np.float64),
                             KIND_GROUND if ground else KIND_OBJECT))
         return self
@@ -605,8 +605,10 @@ def _flightgate(seed=0, *, n_gates=10, n_rings=8, n_pylons=8, arena=23.5, wall_h
         yaw = a + rng.normal(0, 0.15)  # opening faces the centre: diameters pass through it
         R = rot_z(yaw)
         o, w = 0.8, 0.2
-        def at(lx, z):
+
+        def at(lx: float, z: float, x: float = x, y: float = y, R: np.ndarray = R) -> np.ndarray:
             return np.array([x, y, 0.0]) + R @ np.array([0.0, lx, z])
+
         for side in (-1, 1):
             b.add(Box(at(side * (o + w / 2), (2 * (o + w) - BURY) / 2 - 0.0), (w, w, 2 * (o + w) + BURY), R,
                       bottom=False), orange)
@@ -701,6 +703,16 @@ def _narrow_gap(seed=0, *, gap=0.5, wall_height=2.0, wall_thickness=0.2, wall_le
                                f"{half_arc} rad of the -x axis)")
 
 
+def _pocket(seed=0, *, density=DENSITY, fly_height=0.6):
+    b = SceneBuilder(seed + 1, density)
+    b.add(Rect((0.0, 0.0, 0.0), (6.0, 6.0)), GRASS, ground=True)
+    b.add(_standing_box(0.0, -0.3, (0.2, 1.4, 1.4), 0.0), (0.7, 0.68, 0.62))  # the wall, x = 0, y in [-1, 0.4]
+    b.add(Box((0.9, 1.1, fly_height + 0.05), (1.1, 1.1, 1.0)), (0.6, 0.4, 0.3))  # closed on all six sides
+    return b.build("pocket", fly_height=fly_height, start_radius=2.6,
+                   description="a 1.4 m wall across the way from (-2.6, 0) to (2.6, 0) and a closed 1.1 m box "
+                               f"around (0.9, 1.1, {fly_height}) (an enclosed pocket, for planner tests)")
+
+
 # ----------------------------------------------------------------------------------------
 # trained-like stand-ins and the real donut (see docs/scenes.md, "Trained-like scenes")
 # ----------------------------------------------------------------------------------------
@@ -761,7 +773,8 @@ def overlap_statistics(splat_map: SplatMap, n_probe: int = 5000, seed: int = 0) 
     d, _ = tree.query(mu[probe], k=2)
     nn = d[:, 1]
     within = np.array([len(v) - 1 for v in tree.query_ball_point(mu[probe], smax[probe])])
-    return {"nn_median": float(np.median(nn)), "smax_over_nn_median": float(np.median(smax[probe] / np.maximum(nn, 1e-12))),
+    return {"nn_median": float(np.median(nn)),
+            "smax_over_nn_median": float(np.median(smax[probe] / np.maximum(nn, 1e-12))),
             "neighbours_within_smax_median": float(np.median(within))}
 
 
@@ -904,7 +917,7 @@ def _donut_tiled(seed=0, *, nx=4, ny=3, pitch=4.5, fly_height=0.3, path=None):
 
 _BUILDERS: dict[str, Callable[..., Scene]] = {
     "stonehenge": _stonehenge, "statues": _statues, "flightgate": _flightgate,
-    "adirondacks": _adirondacks, "tiny": _tiny, "narrow_gap": _narrow_gap,
+    "adirondacks": _adirondacks, "tiny": _tiny, "narrow_gap": _narrow_gap, "pocket": _pocket,
 }
 SCENE_NAMES: tuple[str, ...] = tuple(_BUILDERS)  # the procedural stand-ins (as in the first results)
 

@@ -39,12 +39,13 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass
+from typing import cast
 
 import numba
 import numpy as np
 
-from shared.safety.risk import avar_coeff, covariance_upper, log_sum_exp_min, splat_risk
 from shared.maps.splatmap import SplatMap
+from shared.safety.risk import avar_coeff, covariance_upper, log_sum_exp_min, splat_risk
 
 H_FLOOR = 1e-3  # [m] the relative tolerance is taken w.r.t. max(|h|, H_FLOOR)
 CLASS_FACTOR = 2.0  # size classes: s_max bins of this ratio
@@ -62,7 +63,8 @@ class BarrierValue:
     error_bound: float  # certified bound on |h - h_exact| [m] (0 for brute force)
 
 
-def _map_arrays(splat_map: SplatMap):
+def _map_arrays(splat_map: SplatMap) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """means [N, 3], cov6 [N, 6], var [N], s_max [N], float64."""
     means = splat_map.means.astype(np.float64)
     cov6 = covariance_upper(splat_map.covariances)
     var = np.zeros(len(splat_map)) if splat_map.pos_var is None else splat_map.pos_var.astype(np.float64)
@@ -104,18 +106,20 @@ class BruteForceBarrier:
 
 
 @numba.njit(cache=True, fastmath=False, inline="always")
-def _rho_row(p0, p1, p2, d, k, c, r_v):
+def _rho_row(p0: float, p1: float, p2: float, d: np.ndarray, k: int, c: float, r_v: float) -> float:  # d [N, 10]
     w0 = d[k, 0] - p0
     w1 = d[k, 1] - p1
     w2 = d[k, 2] - p2
     b = w0 * w0 + w1 * w1 + w2 * w2
     a = (d[k, 3] * w0 * w0 + d[k, 6] * w1 * w1 + d[k, 8] * w2 * w2
          + 2.0 * (d[k, 4] * w0 * w1 + d[k, 5] * w0 * w2 + d[k, 7] * w1 * w2))
-    return math.sqrt(b) - c * math.sqrt(a / b + d[k, 9]) - r_v
+    r: float = math.sqrt(b) - c * math.sqrt(a / b + d[k, 9]) - r_v
+    return r
 
 
 @numba.njit(cache=True, fastmath=False, inline="always")
-def _derivs_row(p0, p1, p2, d, k, c):
+def _derivs_row(p0: float, p1: float, p2: float, d: np.ndarray, k: int,  # d [N, 10]
+                c: float) -> tuple[float, float, float, float, float, float, float, float, float]:
     """grad rho (3) and the upper triangle of hess rho (6: 00 01 02 11 12 22), closed form
     (see shared.safety.risk), as scalars: no allocation."""
     w0 = d[k, 0] - p0
@@ -139,11 +143,12 @@ def _derivs_row(p0, p1, p2, d, k, c):
     g2 = -(w2 / m - c * gq2 * hc)
     f = 1.0 / (4.0 * s2 * s)
 
-    def hij(sij, dij, wi, wj, gi, gj):
+    def hij(sij: float, dij: float, wi: float, wj: float, gi: float, gj: float) -> float:
         hq = 2.0 * ((sij - dij * q) - (wi * gj + gi * wj)) / b
         hs = hq * hc - gi * gj * f
         hm = (dij - wi * wj / b) / m
-        return hm - c * hs
+        r: float = hm - c * hs
+        return r
 
     h00 = hij(s00, 1.0, w0, w0, gq0, gq0)
     h01 = hij(s01, 0.0, w0, w1, gq0, gq1)
@@ -155,8 +160,17 @@ def _derivs_row(p0, p1, p2, d, k, c):
 
 
 @numba.njit(cache=True)
-def _gather(p0, p1, p2, cut, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
-            cell_start, data, idx, rho, store):
+def _gather(p0: float, p1: float, p2: float, cut: float, c: float, r_v: float,
+            cls_lo: np.ndarray,  # [K, 3]
+            cls_cell: np.ndarray,  # [K]
+            cls_dims: np.ndarray,  # [K, 3] int64
+            cls_off: np.ndarray,  # [K] int64
+            cls_smax: np.ndarray,  # [K]
+            cell_start: np.ndarray,  # [sum_k (prod(dims_k) + 1)] int64
+            data: np.ndarray,  # [N, 10]
+            idx: np.ndarray,  # [cap] int64 scratch
+            rho: np.ndarray,  # [cap] scratch
+            store: bool) -> tuple[int, int, float]:
     """rho of every splat of class k within cut + kappa_k of p. Stores (up to len(idx)) the
     ones with rho < cut (if `store`). Returns (n with rho < cut, n evaluated, their min rho)."""
     n = 0
@@ -200,7 +214,10 @@ def _gather(p0, p1, p2, cut, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_sm
 
 
 @numba.njit(cache=True)
-def _min_scan(p0, p1, p2, cut, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data):
+def _min_scan(p0: float, p1: float, p2: float, cut: float, c: float, r_v: float,
+              cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
+              cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
+              cell_start: np.ndarray, data: np.ndarray) -> tuple[float, int]:  # CSR starts, [N, 10]
     """min rho over the splats of class k within min(cut, best) + kappa_k (best: the running
     minimum). Exact whenever the result is <= cut. Returns (min, n evaluated)."""
     best = np.inf
@@ -238,7 +255,7 @@ def _min_scan(p0, p1, p2, cut, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_
 
 
 @numba.njit(cache=True)
-def _far_reach(p0, p1, p2, lo, hi):
+def _far_reach(p0: float, p1: float, p2: float, lo: np.ndarray, hi: np.ndarray) -> float:  # lo, hi [3]
     """Largest distance from p to the box [lo, hi] (all splat centres lie in it)."""
     s = 0.0
     for a, v in enumerate((p0, p1, p2)):
@@ -248,8 +265,11 @@ def _far_reach(p0, p1, p2, lo, hi):
 
 
 @numba.njit(cache=True)
-def _exact_min(p0, p1, p2, cut0, step0, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
-               cell_start, data, lo, hi, kap_min):
+def _exact_min(p0: float, p1: float, p2: float, cut0: float, step0: float, c: float, r_v: float,
+               cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
+               cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
+               cell_start: np.ndarray, data: np.ndarray,  # CSR starts, [N, 10]
+               lo: np.ndarray, hi: np.ndarray, kap_min: float) -> tuple[float, int]:  # lo, hi [3]
     cut = cut0
     step = step0
     reach = _far_reach(p0, p1, p2, lo, hi)
@@ -269,16 +289,24 @@ def _exact_min(p0, p1, p2, cut0, step0, c, r_v, cls_lo, cls_cell, cls_dims, cls_
 
 
 @numba.njit(cache=True)
-def _risk_min_batch(pts, out, cut0, step0, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
-                    cell_start, data, lo, hi, kap_min):
+def _risk_min_batch(pts: np.ndarray, out: np.ndarray,  # [K, 3], [K]
+                    cut0: float, step0: float, c: float, r_v: float,
+                    cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,
+                    cls_off: np.ndarray, cls_smax: np.ndarray, cell_start: np.ndarray, data: np.ndarray,
+                    lo: np.ndarray, hi: np.ndarray, kap_min: float) -> None:
     for i in range(pts.shape[0]):
         out[i] = _exact_min(pts[i, 0], pts[i, 1], pts[i, 2], cut0, step0, c, r_v, cls_lo, cls_cell,
                             cls_dims, cls_off, cls_smax, cell_start, data, lo, hi, kap_min)[0]
 
 
 @numba.njit(cache=True)
-def _barrier_kernel(p0, p1, p2, cut, beta, c, r_v, tol, h_floor, n_total, cls_lo, cls_cell, cls_dims,
-                    cls_off, cls_smax, cell_start, data, lo, hi, kap_min, idx, rho, res):
+def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c: float, r_v: float,
+                    tol: float, h_floor: float, n_total: int,
+                    cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
+                    cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
+                    cell_start: np.ndarray, data: np.ndarray,  # CSR starts, [N, 10]
+                    lo: np.ndarray, hi: np.ndarray, kap_min: float,  # lo, hi [3]
+                    idx: np.ndarray, rho: np.ndarray, res: np.ndarray) -> None:  # [cap], [cap], [16]
     """Certified h_s at p. Writes into res [16]: h, grad (3), hess (6, upper), rho_min,
     n_evaluated, error bound, the smallest cut that would have sufficed, status
     (1 ok, -n: the scratch buffers need n entries)."""
@@ -386,7 +414,13 @@ class SpatialIndex:
         s0 = max(float(s_max.min()), 1e-9)
         cls = np.floor(np.log(np.maximum(s_max, s0) / s0) / math.log(class_factor) + 1e-12).astype(np.int64)
         present = np.unique(cls)
-        los, cells, dims, offs, smaxs, counts, starts, orders = [], [], [], [], [], [], [], []
+        los: list[np.ndarray] = []
+        cells: list[float] = []
+        dims: list[np.ndarray] = []
+        offs: list[int] = []
+        smaxs: list[float] = []
+        counts: list[np.ndarray] = []
+        orders: list[np.ndarray] = []
         total_cells = 0
         for j, k in enumerate(present):
             sel = np.flatnonzero(cls == k)
@@ -445,7 +479,8 @@ class SpatialIndex:
         return int(sum(a.nbytes for a in (self.cell_start, self.data, self.order, self.cls_lo, self.cls_cell,
                                           self.cls_dims, self.cls_off, self.cls_smax, self.cls_count)))
 
-    def grid_args(self):
+    def grid_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data): the kernels' grid arguments."""
         return (self.cls_lo, self.cls_cell, self.cls_dims, self.cls_off, self.cls_smax, self.cell_start,
                 self.data)
 
@@ -474,16 +509,16 @@ class SafetyBarrier:
             raise ValueError(f"tol: expected a positive tolerance, got {tol}")
         self.eps, self.beta, self.r_v, self.tol = float(eps), float(beta), float(r_v), float(tol)
         self.c = avar_coeff(eps)
-        self.index = index if index is not None else SpatialIndex(splat_map)
+        self.index = index if index is not None else SpatialIndex(cast(SplatMap, splat_map))  # not None: checked above
         self.kappa = float(self.index.kappas(self.c, self.r_v).max())  # the largest class's bound
         self._kap_min = float(self.index.kappas(self.c, self.r_v).min())
         self.n_splats = self.index.n_splats
         self._args = self.index.grid_args()
         self._scratch = _Scratch()
-        self._hint: tuple[np.ndarray, float] | None = None  # (last p, the cut it needed)
+        self._hint: tuple[tuple[float, float, float], float] | None = None  # (last p, the cut it needed)
 
     @classmethod
-    def from_index(cls, index: SpatialIndex, eps: float, beta: float, r_v: float, tol: float = 1e-9) -> "SafetyBarrier":
+    def from_index(cls, index: SpatialIndex, eps: float, beta: float, r_v: float, tol: float = 1e-9) -> SafetyBarrier:
         """A barrier over an existing index (parameters change, the map does not)."""
         return cls(None, eps, beta, r_v, tol, index=index)
 

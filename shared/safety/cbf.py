@@ -33,12 +33,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
-from shared.safety.barrier import BarrierValue
 from shared.params import Params
-
+from shared.safety.barrier import BarrierValue
+from shared.safety.interfaces import Barrier, RelativeDegree1, RelativeDegree2, RobotModel
 
 NEG_SLOPE = 5.0  # [1/s] alpha_s on h < 0: a recovery rate the input box can meet
 
@@ -63,8 +64,8 @@ class Row:
     h: float
 
 
-def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params,
-               form: str | None = None) -> tuple[Row, float]:
+def safety_row(model: RobotModel, x: np.ndarray,  # x [n]
+               bv: BarrierValue, params: Params, form: str | None = None) -> tuple[Row, float]:
     """The hard safety row and psi_1 (= h - h_margin for relative degree 1), for the forms
     that need only h_s at the robot ("hocbf", "hocbf_printed", "braking"; `form` overrides
     params.safety_form; "backup" needs the barrier itself: `safety_terms`).
@@ -79,10 +80,11 @@ def safety_row(model, x: np.ndarray, bv: BarrierValue, params: Params,
     g = bv.grad
     h = bv.h - params.h_margin
     if model.position_relative_degree == 1:
-        b_f, B = model.position_rate(x)
+        b_f, B = cast(RelativeDegree1, model).position_rate(x)
         return Row(g @ B, float(-g @ b_f - gam * alpha_s(h, a, h0)), bv.h), h
-    pdot = model.position_velocity(x)
-    a_f, A = model.position_accel(x)
+    model2 = cast(RelativeDegree2, model)
+    pdot = model2.position_velocity(x)
+    a_f, A = model2.position_accel(x)
     if form == "braking":
         row = braking_row(bv, pdot, a_f, A, params)
         if row is not None:
@@ -118,7 +120,8 @@ def stopping_distance(speed: float, a: float) -> float:
     return speed * speed / (2.0 * a)
 
 
-def backup_row(model, x: np.ndarray, barrier, bv: BarrierValue, params: Params) -> SafetyTerms:
+def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
+               barrier: Barrier, bv: BarrierValue, params: Params) -> SafetyTerms:
     """Backup-set CBF with braking as the backup policy (double integrator).
 
     Braking at a = min(a_max, u_max_accel) against v, u_b = -a v/|v|, moves the robot along
@@ -144,8 +147,8 @@ def backup_row(model, x: np.ndarray, barrier, bv: BarrierValue, params: Params) 
     d = stopping_distance(speed, a)
     if speed < 1e-9 or d < 1e-6:
         h = bv.h - m
-        return SafetyTerms(Row(np.zeros(len(A_acc[0])), -params.gamma_s * alpha_s(h, params.a_max, params.alpha_h0), bv.h),
-                           h, bv, "backup", h, 0, 0.0)
+        rest_row = Row(np.zeros(len(A_acc[0])), -params.gamma_s * alpha_s(h, params.a_max, params.alpha_h0), bv.h)
+        return SafetyTerms(rest_row, h, bv, "backup", h, 0, 0.0)
     vhat = v / speed
     end = p + vhat * d
     h_end = barrier.evaluate(end)
@@ -192,7 +195,8 @@ def backup_row(model, x: np.ndarray, barrier, bv: BarrierValue, params: Params) 
     return SafetyTerms(row, h_bk, bv, "backup", h_bk, n_eval, best_f)
 
 
-def safety_terms(model, x: np.ndarray, barrier, params: Params, bv: BarrierValue | None = None) -> SafetyTerms:
+def safety_terms(model: RobotModel, x: np.ndarray,  # x [n]
+                 barrier: Barrier, params: Params, bv: BarrierValue | None = None) -> SafetyTerms:
     """The hard safety row for any model and form: what the filter and the safety service use.
 
     "backup" for a double integrator: the backup row while h_s >= h_margin, else the exact
@@ -203,7 +207,7 @@ def safety_terms(model, x: np.ndarray, barrier, params: Params, bv: BarrierValue
         bv = barrier.evaluate(model.position(x))
     form = params.safety_form
     if form == "backup" and model.position_relative_degree == 2:
-        terms = backup_row(model, x, barrier, bv, params)
+        terms = backup_row(cast(RelativeDegree2, model), x, barrier, bv, params)
         if terms.f_star > 0.0:
             return terms
         # h is least at the robot itself (at rest, or moving away / along): d/dt h_bk = n^T v
@@ -219,7 +223,10 @@ def safety_terms(model, x: np.ndarray, barrier, params: Params, bv: BarrierValue
 REST_SPEED = 1e-3  # [m/s] below this the braking row has no authority (A -> 0): use the HOCBF
 
 
-def braking_row(bv: BarrierValue, v: np.ndarray, a_f: np.ndarray, A: np.ndarray,
+def braking_row(bv: BarrierValue,
+                v: np.ndarray,  # [3] p'
+                a_f: np.ndarray,  # [3] drift of p''
+                A: np.ndarray,  # [3, m] input matrix of p''
                 params: Params) -> tuple[Row, float] | None:
     """Braking-distance barrier h_b = h - |v|^2 / (2 a_max), relative degree 1 in u.
 
@@ -261,11 +268,12 @@ class Directions:
     grad_norm: float  # |grad_pi I|
 
 
-def perception_rows(model, x: np.ndarray, dirs: Directions, params: Params) -> tuple[Row, Row]:
+def perception_rows(model: RobotModel, x: np.ndarray,  # x [n]
+                    dirs: Directions, params: Params) -> tuple[Row, Row]:
     eta = model.heading(x)
     if eta is None:
         raise ValueError(f"model {model.name!r} has no heading: perception rows need one")
-    c, C = model.heading_rate(x)
+    c, C = cast(tuple[np.ndarray, np.ndarray], model.heading_rate(x))  # a model with a heading has its rate
     h_pi = float(eta @ dirs.d_pi) - math.cos(params.phi_max)
     alpha_pi = (1.0 + math.exp(-params.tau * dirs.grad_norm)) * h_pi
     row_pi = Row(dirs.d_pi @ C, float(-dirs.d_pi @ c - params.gamma_pi * alpha_pi), h_pi)

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from shared.maps.splatmap import SplatMap
+
 DEFAULT_K_SIGMA = 1.0  # splat ellipsoid = 1-sigma surface, as SAFER-Splat
 _MAX_BISECT = 2200  # enough for any double bracket (Eberly: ~1100 for float64)
 
@@ -70,7 +72,7 @@ def _bisect_root(r: np.ndarray, z: np.ndarray, g: np.ndarray, n_iter: int | None
 def _bisect_fixed(rT: np.ndarray, nT: np.ndarray, s0: np.ndarray, s1: np.ndarray, n_iter: int) -> np.ndarray:
     """n_iter halvings on contiguous columns, in place (the per-step SAFER-Splat path)."""
     k = rT.shape[0]
-    s = 0.5 * (s0 + s1)
+    s: np.ndarray = 0.5 * (s0 + s1)
     g = np.empty_like(s)
     tmp = np.empty_like(s)
     for _ in range(n_iter):
@@ -130,7 +132,8 @@ def sorted_frames(points: np.ndarray, centres: np.ndarray, rotations: np.ndarray
     return SortedFrame(Q=Q, y=np.abs(yl), e=e)
 
 
-def eberly_sorted(y: np.ndarray, e: np.ndarray, n_iter: int | None = None):
+def eberly_sorted(y: np.ndarray, e: np.ndarray,  # [M, 3] each
+                  n_iter: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Closest point on the ellipsoid surface, sorted frame (y >= 0, e descending).
 
     y, e: [M, 3]. Returns (x [M, 3] closest surface point, s [M] Eberly root, NaN where a
@@ -234,7 +237,8 @@ class GroundTruthContact:
     only splats that could attain the minimum are evaluated (see module docstring).
     """
 
-    def __init__(self, splat_map, r_robot: float, k_sigma: float = DEFAULT_K_SIGMA, n_upper: int = 8):
+    def __init__(self, splat_map: SplatMap, r_robot: float, k_sigma: float = DEFAULT_K_SIGMA,
+                 n_upper: int = 8) -> None:
         if not (np.isfinite(r_robot) and r_robot >= 0):
             raise ValueError(f"r_robot: expected a non-negative number, got {r_robot}")
         if len(splat_map) == 0:
@@ -249,7 +253,7 @@ class GroundTruthContact:
         rmax = self.radii.max(axis=1)
         self._tree = cKDTree(self.centres)
         lvl = np.floor(np.log2(rmax / rmax.min())).astype(np.int64)
-        self._bins = []  # (global indices, tree, largest radius in the bin)
+        self._bins: list[tuple[np.ndarray, cKDTree, float]] = []  # (global indices, tree, largest radius in the bin)
         for b in np.unique(lvl):
             idx = np.flatnonzero(lvl == b)
             self._bins.append((idx, cKDTree(self.centres[idx]), float(rmax[idx].max())))
@@ -258,7 +262,7 @@ class GroundTruthContact:
         """Signed distance from p [3] (or [len(index), 3]) to the splats `index`."""
         return ellipsoid_distance(p, self.centres[index], self.rotations[index], self.radii[index]).signed
 
-    def clearance_batch(self, points: np.ndarray):
+    def clearance_batch(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """points [K, 3] -> (clearance [K] in metres, index [K] of the closest splat)."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         k = pts.shape[0]

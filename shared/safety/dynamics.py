@@ -17,10 +17,12 @@ Adding a robot is writing one such class (docs/robots.md shows how).
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 
 from shared.params import Params
+from shared.safety.interfaces import RobotModel
 
 
 class DoubleIntegrator3D:
@@ -48,7 +50,7 @@ class DoubleIntegrator3D:
     def heading(self, x: np.ndarray) -> np.ndarray | None:
         return None  # a point mass has no camera axis: no perception rows
 
-    def heading_rate(self, x: np.ndarray):
+    def heading_rate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         return None
 
     def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
@@ -135,13 +137,16 @@ class Unicycle:
         return np.array([position[0], position[1], heading], dtype=np.float64)
 
 
-MODELS = {"double_integrator": DoubleIntegrator3D, "unicycle": Unicycle}
+MODELS: dict[str, type[DoubleIntegrator3D] | type[Unicycle]] = {
+    "double_integrator": DoubleIntegrator3D, "unicycle": Unicycle}
 
 
-def make_model(name: str, height: float | None = None):
+def make_model(name: str, height: float | None = None) -> RobotModel:
     """The model called `name`; `height` is the plane a planar model moves in (models that
     move in 3D have none and ignore it)."""
     if name not in MODELS:
         raise ValueError(f"model: expected one of {sorted(MODELS)}, got {name!r}")
     cls = MODELS[name]
-    return cls(height=height) if height is not None and getattr(cls, "planar", False) else cls()
+    if height is not None and getattr(cls, "planar", False):
+        return cast(type[Unicycle], cls)(height=height)
+    return cls()

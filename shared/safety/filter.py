@@ -10,26 +10,31 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from shared.safety.barrier import BarrierValue
-from shared.safety.cbf import Directions, perception_rows, safety_terms
 from shared.params import Params
-from shared.safety.qp import ConflictAwareQP
+from shared.safety.barrier import BarrierValue
+from shared.safety.cbf import Directions, Row, perception_rows, safety_terms
+from shared.safety.interfaces import Barrier, RobotModel, Status
+from shared.safety.qp import ConflictAwareQP, QPResult
 
 
 @dataclass
 class FilterResult:
     u: np.ndarray  # [m] filtered input
-    status: str  # "ok" | "safety_infeasible" | "solver_failed"
+    status: Status  # "ok" | "safety_infeasible" | "solver_failed"
     h: float  # the method's barrier value at x (h_s for AV@R)
     step_ms: float  # barrier + rows + QP
-    info: dict = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
 
 
-def filter_input(model, qp: ConflictAwareQP, x: np.ndarray, u_ref: np.ndarray, row_s, params: Params,
-                 directions: Directions | None = None):
+def filter_input(model: RobotModel, qp: ConflictAwareQP,
+                 x: np.ndarray,  # [n]
+                 u_ref: np.ndarray,  # [m]
+                 row_s: Row, params: Params,
+                 directions: Directions | None = None) -> tuple[QPResult, Row | None, Row | None]:
     """Perception rows (when asked for and possible) + the QP, given the safety row."""
     row_pi = row_eta = None
     if directions is not None and params.perception != "off" and model.heading(x) is not None:
@@ -37,16 +42,15 @@ def filter_input(model, qp: ConflictAwareQP, x: np.ndarray, u_ref: np.ndarray, r
     lo, hi = model.u_bounds(params)
     # fail-safe when the safety row is unattainable: brake while moving; at rest, braking
     # does nothing, so push along grad h instead (the box input maximising A_s u)
-    brake = model.brake(x, params)
-    if not np.any(np.abs(brake) > 1e-9):
-        brake = None
+    brake_u = model.brake(x, params)  # [m]
+    brake = brake_u if np.any(np.abs(brake_u) > 1e-9) else None
     res = qp.solve(u_ref, row_s, lo, hi, row_pi, row_eta, w_pi=params.w_pi, w_eta=params.w_eta,
                    q=params.q, hard_perception=params.perception == "hard", brake=brake)
     return res, row_pi, row_eta
 
 
 class SafetyFilter:
-    def __init__(self, model, barrier, params: Params) -> None:
+    def __init__(self, model: RobotModel, barrier: Barrier, params: Params) -> None:
         self.model = model
         self.barrier = barrier
         self.params = params
@@ -60,7 +64,8 @@ class SafetyFilter:
         """
         self.qp = ConflictAwareQP(self.model.m)
 
-    def step(self, x: np.ndarray, u_ref: np.ndarray, directions: Directions | None = None,
+    def step(self, x: np.ndarray, u_ref: np.ndarray,  # x [n], u_ref [m]
+             directions: Directions | None = None,
              barrier_value: BarrierValue | None = None) -> FilterResult:
         t0 = time.perf_counter()
         prm = self.params

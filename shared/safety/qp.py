@@ -16,7 +16,7 @@ Multipliers follow the paper's Lagrangian (all >= 0):
 proxsuite's duals z satisfy H x + g + C^T z + z_box = 0, with z < 0 on an active lower
 bound, so lambda = -z_in, mu+ = max(z_box, 0), mu- = max(-z_box, 0), nu = -z_box(slack).
 
-proxsuite does not report infeasibility of inequality/box problems (REFERENCES.md), so
+proxsuite does not report infeasibility of inequality/box problems (docs/references.md §6), so
 the hard safety row's feasibility within the box is decided here, in closed form: the
 largest A_s u over the box is sum_j max(A_j lo_j, A_j hi_j). When it falls short of b_s,
 or the solver does not converge, the answer is the model's brake input (a double
@@ -29,11 +29,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import proxsuite
 
 from shared.safety.cbf import Row
+from shared.safety.interfaces import Status
 
 _INF = np.inf
 FEAS_TOL = 1e-7  # safety row residual tolerated on a solved QP
@@ -51,14 +53,15 @@ class QPResult:
     mu_minus: np.ndarray  # [m] multipliers of u >= u_min
     nu_pi: float
     nu_eta: float
-    status: str  # "ok" | "safety_infeasible" | "solver_failed"
+    status: Status  # "ok" | "safety_infeasible" | "solver_failed"
     iterations: int
     solve_ms: float
     safety_residual: float  # A_s u - b_s (>= 0 when the safety row holds)
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
 
-def best_safety_input(A_s: np.ndarray, lo: np.ndarray, hi: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+def best_safety_input(A_s: np.ndarray, lo: np.ndarray, hi: np.ndarray,  # [m] each
+                      fallback: np.ndarray) -> np.ndarray:  # [m] -> u [m]
     """argmax_{lo <= u <= hi} A_s u (a box vertex); components with no effect take `fallback`."""
     scale = float(np.abs(A_s).max()) if A_s.size else 0.0
     u = np.where(A_s > 0, hi, lo)
@@ -133,7 +136,7 @@ class ConflictAwareQP:
         ub[m:] = 0.0 if hard_perception else _INF
         warm = self._initialised
         res, x, ok, residual = self._solve_qp(warm, A_s, safety.b)
-        extra: dict = {}
+        extra: dict[str, Any] = {}
         if not ok and warm:
             # a warm start can report a feasible problem infeasible (seen: PRIMAL_INFEASIBLE
             # on 1 of 200 random instances); the row is attainable (checked above), so solve
@@ -161,7 +164,7 @@ class ConflictAwareQP:
             safety_residual=residual, extra=extra,
         )
 
-    def _solve_qp(self, warm: bool, A_s: np.ndarray, b_s: float):
+    def _solve_qp(self, warm: bool, A_s: np.ndarray, b_s: float) -> tuple[Any, np.ndarray, bool, float]:  # A_s [m]
         """One proxsuite solve of the problem in the work arrays, warm-started or from scratch.
         Returns (results, x, ok, safety residual); ok needs status SOLVED, finite x and the
         safety row met within FEAS_TOL."""
@@ -179,7 +182,8 @@ class ConflictAwareQP:
               and residual >= -FEAS_TOL * max(1.0, abs(b_s)))
         return res, x, ok, residual
 
-    def _fallback(self, u, A_s, b_s, status, t0, iterations: int = 0) -> QPResult:
+    def _fallback(self, u: np.ndarray, A_s: np.ndarray, b_s: float,  # u, A_s [m]
+                  status: Status, t0: float, iterations: int = 0) -> QPResult:
         self._initialised = False  # do not warm start from a failed solve
         zero = np.zeros(self.m)
         return QPResult(u=u, delta_pi=0.0, delta_eta=0.0, lambda_s=0.0, lambda_pi=0.0, lambda_eta=0.0,

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from statistics import NormalDist
+from typing import Literal, cast, overload
 
 import numpy as np
 
@@ -44,8 +45,19 @@ def covariance_upper(covs: np.ndarray) -> np.ndarray:
     return np.stack([c[:, 0, 0], c[:, 0, 1], c[:, 0, 2], c[:, 1, 1], c[:, 1, 2], c[:, 2, 2]], axis=1)
 
 
+@overload
 def splat_risk(p: np.ndarray, means: np.ndarray, covs: np.ndarray, pos_var: np.ndarray | None,
-               eps: float, r_v: float, derivatives: bool = True):
+               eps: float, r_v: float, derivatives: Literal[False]) -> np.ndarray: ...
+@overload
+def splat_risk(p: np.ndarray, means: np.ndarray, covs: np.ndarray, pos_var: np.ndarray | None,
+               eps: float, r_v: float,
+               derivatives: Literal[True] = ...) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+def splat_risk(p: np.ndarray,  # [3]
+               means: np.ndarray,  # [N, 3]
+               covs: np.ndarray,  # [N, 3, 3]
+               pos_var: np.ndarray | None,  # [N] or None
+               eps: float, r_v: float,
+               derivatives: bool = True) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray]:
     """rho_i(p) for every splat, and (if asked) grad [N, 3] and Hessian [N, 3, 3] in p.
 
     p: [3]; means: [N, 3]; covs: [N, 3, 3]; pos_var: [N] or None.
@@ -58,7 +70,7 @@ def splat_risk(p: np.ndarray, means: np.ndarray, covs: np.ndarray, pos_var: np.n
     q = np.einsum("ni,ni->n", w, Sw) / b
     s2 = q + (0.0 if pos_var is None else np.asarray(pos_var, dtype=np.float64))
     s = np.sqrt(s2)
-    rho = m - c * s - r_v
+    rho: np.ndarray = m - c * s - r_v  # [N]
     if not derivatives:
         return rho
     u = w / m[:, None]
@@ -67,13 +79,22 @@ def splat_risk(p: np.ndarray, means: np.ndarray, covs: np.ndarray, pos_var: np.n
     eye = np.eye(3)
     hess_q = (2.0 * (covs - q[:, None, None] * eye) / b[:, None, None]
               - 2.0 * (w[:, :, None] * grad_q[:, None, :] + grad_q[:, :, None] * w[:, None, :]) / b[:, None, None])
-    hess_s = hess_q / (2.0 * s[:, None, None]) - grad_q[:, :, None] * grad_q[:, None, :] / (4.0 * s2[:, None, None] * s[:, None, None])
+    hess_s = (hess_q / (2.0 * s[:, None, None])
+              - grad_q[:, :, None] * grad_q[:, None, :] / (4.0 * s2[:, None, None] * s[:, None, None]))
     grad = -(u - c * grad_s)
     hess = (eye - u[:, :, None] * u[:, None, :]) / m[:, None, None] - c * hess_s
     return rho, grad, hess
 
 
-def log_sum_exp_min(rho: np.ndarray, grad: np.ndarray | None, hess: np.ndarray | None, beta: float):
+@overload
+def log_sum_exp_min(rho: np.ndarray, grad: None, hess: None, beta: float) -> tuple[float, None, None]: ...
+@overload
+def log_sum_exp_min(rho: np.ndarray, grad: np.ndarray, hess: np.ndarray,
+                    beta: float) -> tuple[float, np.ndarray, np.ndarray]: ...
+def log_sum_exp_min(rho: np.ndarray,  # [N]
+                    grad: np.ndarray | None,  # [N, 3] or None
+                    hess: np.ndarray | None,  # [N, 3, 3] (with grad) or None
+                    beta: float) -> tuple[float, np.ndarray | None, np.ndarray | None]:
     """h = -(1/beta) log sum exp(-beta rho_i), shifted by min rho so any beta is stable.
 
     grad h = sum_i w_i grad rho_i,  hess h = sum_i w_i hess rho_i - beta (sum_i w_i g_i g_i^T - g g^T),
@@ -87,5 +108,6 @@ def log_sum_exp_min(rho: np.ndarray, grad: np.ndarray | None, hess: np.ndarray |
         return h, None, None
     wts = e / S
     g = wts @ grad
-    H = np.einsum("n,nij->ij", wts, hess) - beta * (np.einsum("n,ni,nj->ij", wts, grad, grad) - np.outer(g, g))
+    H = (np.einsum("n,nij->ij", wts, cast(np.ndarray, hess))
+         - beta * (np.einsum("n,ni,nj->ij", wts, grad, grad) - np.outer(g, g)))
     return h, g, H

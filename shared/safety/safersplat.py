@@ -36,25 +36,18 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import proxsuite
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull
 
+from shared.maps.splatmap import SplatMap
 from shared.safety.contact import DEFAULT_K_SIGMA, eberly_sorted, sorted_frames, splat_radii
-
-try:  # the lead's result type; same fields
-    from shared.safety.filter import FilterResult
-except ImportError:  # pragma: no cover - only before shared/safety/filter.py existed
-    @dataclass
-    class FilterResult:  # type: ignore[no-redef]
-        u: np.ndarray
-        status: str
-        h: float
-        step_ms: float
-        info: dict = field(default_factory=dict)
+from shared.safety.filter import FilterResult
+from shared.safety.interfaces import Status
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +65,10 @@ class SplatBarriers:
     inside: np.ndarray  # [N] bool, p inside the ellipsoid
 
 
-def splat_barriers(p: np.ndarray, centres: np.ndarray, rotations: np.ndarray, radii: np.ndarray,
+def splat_barriers(p: np.ndarray,  # [3]
+                   centres: np.ndarray,  # [N, 3]
+                   rotations: np.ndarray,  # [N, 3, 3]
+                   radii: np.ndarray,  # [N, 3] semi-axes
                    r_robot: float, n_iter: int | None = N_ITER_SAFERSPLAT) -> SplatBarriers:
     """h_i, grad h_i, hess h_i (world frame) for every ellipsoid.
 
@@ -110,7 +106,8 @@ def splat_barriers(p: np.ndarray, centres: np.ndarray, rotations: np.ndarray, ra
     return SplatBarriers(h=h, grad=grad, hess=hess, closest=closest, inside=inside)
 
 
-def cbf_rows(sb: SplatBarriers, v: np.ndarray, a: float, b: float):
+def cbf_rows(sb: SplatBarriers, v: np.ndarray,  # v [3]
+             a: float, b: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit-normalised rows A u >= l of the second-order exponential CBF.
 
     Returns (A [N, 3], l [N], norms [N]); a row whose gradient vanishes is left
@@ -125,7 +122,7 @@ def cbf_rows(sb: SplatBarriers, v: np.ndarray, a: float, b: float):
     return sb.grad / scale[:, None], rhs / scale, norms
 
 
-def prune_rows(A: np.ndarray, l: np.ndarray, u0: np.ndarray) -> np.ndarray:
+def prune_rows(A: np.ndarray, l: np.ndarray, u0: np.ndarray) -> np.ndarray:  # A [N, 3], l [N], u0 [3] -> [K]
     """Indices of an irredundant subset of {u : A u >= l}, given u0 with A u0 > l.
 
     Dual: with c_i = A_i u0 - l_i > 0, row i is redundant iff -A_i / c_i is not a vertex of
@@ -153,7 +150,7 @@ def prune_rows(A: np.ndarray, l: np.ndarray, u0: np.ndarray) -> np.ndarray:
 class SaferSplatFilter:
     """SAFER-Splat's filter for the double integrator; `.step(x, u_des) -> FilterResult`."""
 
-    def __init__(self, splat_map, r_robot: float, a: float = 5.0, b: float = 1.0,
+    def __init__(self, splat_map: SplatMap, r_robot: float, a: float = 5.0, b: float = 1.0,
                  k_sigma: float = DEFAULT_K_SIGMA, n_iter: int | None = N_ITER_SAFERSPLAT,
                  prune: bool = True, brake_accel: float = 2.0, max_iter: int = 1000,
                  eps_abs: float = 1e-9) -> None:
@@ -172,10 +169,10 @@ class SaferSplatFilter:
         self.n_splats = len(splat_map)
 
     def barriers(self, p: np.ndarray, n_iter: int | None | str = "default") -> SplatBarriers:
-        it = self.n_iter if n_iter == "default" else n_iter
+        it = self.n_iter if n_iter == "default" else cast("int | None", n_iter)
         return splat_barriers(p, self.centres, self.rotations, self.radii, self.r_robot, it)
 
-    def rows(self, x: np.ndarray):
+    def rows(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, SplatBarriers]:
         """All rows (A [N, 3], l [N]) at state x [6], and the barriers."""
         sb = self.barriers(x[0:3])
         A, l, _ = cbf_rows(sb, x[3:6], self.a, self.b)
@@ -186,7 +183,8 @@ class SaferSplatFilter:
         speed = float(np.linalg.norm(v))
         return np.zeros(3) if speed < 1e-9 else -self.brake_accel * v / speed
 
-    def solve_qp(self, A: np.ndarray, l: np.ndarray, u_des: np.ndarray):
+    def solve_qp(self, A: np.ndarray, l: np.ndarray,  # [K, 3], [K]
+                 u_des: np.ndarray) -> tuple[np.ndarray | None, Status, int]:  # [3]
         """min 1/2|u|^2 - u_des^T u s.t. A u >= l. Returns (u or None, status, iterations)."""
         k = A.shape[0]
         if k == 0:
@@ -204,7 +202,7 @@ class SaferSplatFilter:
             return u, "ok", int(res.info.iter)
         # proxsuite does not report infeasibility: decide it with an LP
         lp = linprog(np.zeros(3), A_ub=-A, b_ub=-l, bounds=[(None, None)] * 3, method="highs")
-        status = "safety_infeasible" if lp.status == 2 else "solver_failed"
+        status: Status = "safety_infeasible" if lp.status == 2 else "solver_failed"
         return None, status, int(res.info.iter)
 
     def reset(self) -> None:
