@@ -12,7 +12,8 @@ Queryable `keys.map_query` (kind "map.query"), by "op":
   whole                        -> chunk 0 of a single chunk (maps of <= MAX_CHUNK_SIZE splats only)
   region {lo[3], hi[3]}        -> {version, n, indices int64[n], <array fields of those splats>}
                                   (splats with lo <= mean <= hi; at most max_region_splats)
-Queryable `keys.map_update` (kind "map.update"), by "op"; every op carries "base_version",
+Queryable `keys.map_update` (kind "map.update"), by "op"; every op carries "base_version"
+(and may carry "base_digest": then it must be the current map's digest, else refused),
 which must equal the current version:
   pos_var {indices int[K], pos_var float[K]}   sets pos_var[indices] (finite, >= 0)
   pos_var_scale {indices int[K], factor}       multiplies pos_var[indices] by factor in (0, 1]
@@ -208,9 +209,12 @@ class MapStore:
             if fn is None:
                 raise Rejected(f"op: expected one of {sorted(self.update_ops)}, got {op!r}")
             base = _int(body, "base_version")
-            version, m, _ = self.snapshot()
+            version, m, digest = self.snapshot()
             if base != version:
                 raise Rejected(f"unknown/stale version: base_version {base}, current version {version}")
+            given = body.get("base_digest")
+            if given is not None and given != digest:  # a given digest must be the current map's
+                raise Rejected(f"base_digest: {str(given)[:16]!r} is not the digest of version {version}")
             pos_var = fn(m, body)
             if not (isinstance(pos_var, np.ndarray) and pos_var.shape == (len(m),)):
                 raise RuntimeError(f"update op {op!r} returned no pos_var of shape [{len(m)}]")

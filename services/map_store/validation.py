@@ -19,6 +19,10 @@ from shared.maps.splatmap import SplatMap
 log = logging.getLogger("splatpilot.map_store")
 
 
+MAX_POS_VAR = 100.0  # [m^2] a splat position variance above this (sigma 10 m) is refused: no real belief is that
+#                  unsure, and one such value makes every tick infeasible (issue 13: pos_var = 1e30 was taken)
+
+
 class Rejected(ValueError):
     """A request the store refuses; the message goes back as {"ok": False, "error": ...}."""
 
@@ -95,8 +99,9 @@ def op_pos_var(m: SplatMap, body: dict) -> np.ndarray:
         raise Rejected(f"pos_var: non-finite value at position {int(np.argmax(~np.isfinite(val64)))}")
     if (val64 < 0).any():
         raise Rejected(f"pos_var: negative value at position {int(np.argmax(val64 < 0))}")
-    if (val64 > np.finfo(np.float32).max).any():
-        raise Rejected("pos_var: value too large for float32")
+    if (val64 > MAX_POS_VAR).any():
+        raise Rejected(f"pos_var: value too large at position {int(np.argmax(val64 > MAX_POS_VAR))} "
+                       f"(at most {MAX_POS_VAR} m^2)")
     val32 = val64.astype(np.float32)
     pv = _current_pos_var(m)
     pv[idx] = val32

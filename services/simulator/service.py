@@ -170,6 +170,7 @@ class Simulation:
         self.clipped_commands = 0  # inputs outside the model's box, clipped to it (as an actuator does)
         self.old_commands = 0  # commands for an older state than the last applied one: ignored
         self._last_cmd_stamp: int | None = None
+        self.wire_drops = lambda: 0  # commands dropped before set_command (main: the node's bad_messages)
         self.epoch = secrets.token_hex(4)  # this run's id: a restarted simulator's stamps start again at 0
         self._u_lo, self._u_hi = (np.asarray(b, dtype=np.float64) for b in self.model.u_bounds(self.params))
         self._cmd: tuple[np.ndarray, float, object, str] | None = None  # u, received (perf), stamp, status
@@ -303,7 +304,7 @@ class Simulation:
                     "heading": None if heading is None else heading.tolist(),
                     "paused": self.paused, "collided": self.collided, "ticks": self.ticks,
                     "missed_ticks": self.missed_ticks, "collisions": self.collisions, "commands": self.commands,
-                    "bad_commands": self.bad_commands, "stale_ticks": self.stale_ticks,
+                    "bad_commands": self.bad_commands + self.wire_drops(), "stale_ticks": self.stale_ticks,
                     "clipped_commands": self.clipped_commands, "old_commands": self.old_commands,
                     "clearance": self.clearance, "rate_hz": self.config.rate_hz}
 
@@ -395,6 +396,7 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
     keys = Keys(config.robot, config.prefix)
     cfg = zenoh_config(connect=config.connect or None, config_file=config.zenoh_config_file)
     with ServiceNode(SERVICE_NAME, keys, cfg) as node:
+        sim.wire_drops = lambda: node.bad_messages[keys.ctrl_cmd]  # malformed on the wire (shared.wire.validate)
         node.subscribe(keys.ctrl_cmd, "ctrl.cmd", sim.set_command)
         node.queryable(keys.sim_control, sim.control, kind="sim.control")
         obs_stop = threading.Event()

@@ -17,6 +17,7 @@ import zenoh
 from shared.wire.codec import ERROR_KIND, KINDS, REPLY_KIND, WireError, decode, decode_message, encode
 from shared.wire.config import add_credentials, zenoh_config
 from shared.wire.keys import Keys
+from shared.wire.validate import validate
 
 log = logging.getLogger("splatpilot.wire")
 
@@ -135,6 +136,7 @@ class ServiceNode:
                 return
             try:
                 body = decode(_payload_bytes(sample.payload), kind)
+                validate(kind, body)  # types, shapes, finiteness, ranges (shared.wire.validate)
             except WireError as e:
                 self._bad(key, e)
                 return
@@ -220,6 +222,7 @@ class ServiceNode:
                         if kind is not None and KINDS.get(kind):
                             raise WireError(f"{kind}: empty request")
                         body = {}
+                    validate(kind, body)
                 except WireError as e:
                     self._bad(key, e)
                     query.reply(key, encode(ERROR_KIND, {"ok": False, "error": f"malformed request: {e}"}))
