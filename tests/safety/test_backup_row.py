@@ -14,13 +14,12 @@ import pytest
 
 from shared.params import Params
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
-from shared.safety.cbf import NEG_SLOPE, alpha_s, backup_row, safety_terms
+from shared.safety.cbf import NEG_SLOPE, Row, alpha_s, backup_row, safety_terms
 from shared.safety.dynamics import DoubleIntegrator3D
 from shared.safety.filter import SafetyFilter
-from shared.safety.nominal import nominal_input
 from shared.safety.qp import ConflictAwareQP
-from shared.safety.cbf import Row
-from tests.safety.test_risk_barrier import wall_map
+from tests.builders import corner_run, wall_map
+from tests.numdiff import directional
 
 MODEL = DoubleIntegrator3D()
 
@@ -53,7 +52,7 @@ def test_backup_row_is_the_derivative_of_h_bk(case):
     assert terms.h_bk == pytest.approx(h_bk_reference(bf, x, prm, 801), abs=2e-4)
     dt = 1e-4
     xdot = MODEL.f(x) + MODEL.g(x) @ u
-    fd = (h_bk_reference(bf, x + dt * xdot, prm) - h_bk_reference(bf, x - dt * xdot, prm)) / (2 * dt)
+    fd = directional(lambda xx: h_bk_reference(bf, xx, prm), x, xdot, dt)
     row_rate = terms.row.A @ u - terms.row.b - prm.gamma_s * alpha_s(terms.h_bk, prm.a_max, prm.alpha_h0)
     assert row_rate == pytest.approx(fd, abs=0.02 * (1 + abs(fd)))
 
@@ -111,31 +110,10 @@ def test_braking_meets_the_backup_row_on_the_donut_where_grad_h_exceeds_one():
     assert worst >= -2e-3
 
 
-def _corner(form: str, margin: float = 0.02):
-    """Slide along wall x = 0 into the concave corner with wall y = 1.5 at up to 1 m/s (50 Hz);
-    the goal lies behind the walls. Returns (min h_s by brute force, final y)."""
-    sm = wall_map(6000, 21)
-    prm = Params(safety_form=form, v_max=1.0, kp=5.0, kd=1.0, h_margin=margin)
-    fast = SafetyBarrier(sm, prm.eps, prm.beta, prm.r_v)
-    bf = BruteForceBarrier(sm, prm.eps, prm.beta, prm.r_v)
-    rng = np.random.default_rng(1)
-    worst, ys = np.inf, []
-    for _ in range(2):
-        start = np.array([rng.uniform(0.3, 0.6), rng.uniform(-2.5, -1.0), rng.uniform(0.6, 1.4)])
-        goal = np.array([rng.uniform(-1.5, -0.5), rng.uniform(2.0, 3.0), start[2]])
-        x = MODEL.state_from(start)
-        filt = SafetyFilter(MODEL, fast, prm)
-        for _ in range(300):
-            x = MODEL.step(x, filt.step(x, nominal_input(MODEL, x, goal, prm)).u, 0.02)
-            worst = min(worst, bf.h(x[:3]))
-        ys.append(x[1])
-    return worst, float(np.mean(ys))
-
-
 def test_backup_row_keeps_a_concave_corner_safe_and_slides_where_braking_stops():
-    h_backup, y_backup = _corner("backup")
-    h_braking, y_braking = _corner("braking")
-    h_hocbf, _ = _corner("hocbf")
+    h_backup, y_backup = corner_run("backup", 0.02)
+    h_braking, y_braking = corner_run("braking", 0.02)
+    h_hocbf, _ = corner_run("hocbf", 0.02)
     assert h_hocbf < 0.0  # the scenario is hard: the paper's HOCBF touches
     assert h_backup >= 0.0 and h_braking >= 0.0
     assert y_backup > y_braking + 1.0  # it slides along the wall into the corner; braking stops early

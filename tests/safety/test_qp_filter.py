@@ -12,7 +12,8 @@ from shared.safety.dynamics import DoubleIntegrator3D, Unicycle
 from shared.safety.filter import SafetyFilter
 from shared.safety.nominal import nominal_input
 from shared.safety.qp import ConflictAwareQP
-from tests.safety.test_risk_barrier import wall_map
+from tests.builders import corner_run, wall_map
+from tests.numdiff import directional
 
 LO2, HI2 = np.array([-2.0, -2.0]), np.array([2.0, 2.0])
 
@@ -134,21 +135,14 @@ def test_alpha_s_is_extended_class_k_with_bounded_slope():
     slopes = np.array([alpha_s_prime(h, a, h0) for h in hs])
     assert slopes.max() <= max(math.sqrt(a / (2 * h0)), NEG_SLOPE) + 1e-12
     for h in [-0.3, 1e-4, 0.2, 0.9]:
-        fd = (alpha_s(h + 1e-7, a, h0) - alpha_s(h - 1e-7, a, h0)) / 2e-7
+        fd = directional(lambda hh: alpha_s(hh, a, h0), h, 1.0, 1e-7)
         assert alpha_s_prime(h, a, h0) == pytest.approx(fd, rel=1e-5)
     assert alpha_s(1.0, a, 1e-12) == pytest.approx(math.sqrt(2 * a), rel=1e-5)
 
 
-def _numeric_hdot(model, barrier, x, u, dt=1e-6):
-    """d/dt of h (degree 1) or of psi_1 (degree 2) along the flow, by finite differences."""
-    xp = x + dt * (model.f(x) + model.g(x) @ u)
-    xm = x - dt * (model.f(x) + model.g(x) @ u)
-    return xp, xm
-
-
 @pytest.mark.parametrize("form", ["hocbf", "hocbf_printed"])
-def test_double_integrator_hocbf_row_is_the_derivative_of_psi1(form):
-    sm = wall_map(900, 3)
+def test_double_integrator_hocbf_row_is_the_derivative_of_psi1(form, wall):
+    sm = wall
     prm = Params(safety_form=form, h_margin=0.0)
     bf = BruteForceBarrier(sm, prm.eps, prm.beta, prm.r_v)
     model = DoubleIntegrator3D()
@@ -163,7 +157,7 @@ def test_double_integrator_hocbf_row_is_the_derivative_of_psi1(form):
     assert p1 == pytest.approx(psi1(x), rel=1e-12)
     dt = 1e-6
     xdot = model.f(x) + model.g(x) @ u
-    dpsi = (psi1(x + dt * xdot) - psi1(x - dt * xdot)) / (2 * dt)
+    dpsi = directional(psi1, x, xdot, dt)
     # row: A u >= b  <=>  dpsi/dt + gamma alpha(psi1) >= 0 (exact form)
     lhs = row.A @ u - row.b
     expected = dpsi + prm.gamma_s * alpha_s(p1, prm.a_max, prm.alpha_h0)
@@ -185,7 +179,7 @@ def test_unicycle_rows_are_lie_derivatives():
     row, _ = safety_row(model, x, bf.evaluate(model.position(x)), prm)
     dt = 1e-6
     xdot = model.f(x) + model.g(x) @ u
-    hdot = (bf.h(model.position(x + dt * xdot)) - bf.h(model.position(x - dt * xdot))) / (2 * dt)
+    hdot = directional(lambda xx: bf.h(model.position(xx)), x, xdot, dt)
     h = bf.h(model.position(x))
     assert row.A @ u - row.b == pytest.approx(hdot + prm.gamma_s * alpha_s(h, prm.a_max, prm.alpha_h0), rel=1e-6)
     d_pi = np.array([math.cos(1.2), math.sin(1.2), 0.0])
@@ -194,7 +188,7 @@ def test_unicycle_rows_are_lie_derivatives():
     rp, re = perception_rows(model, x, dirs, prm)
     for r, d, off in ((rp, d_pi, math.cos(prm.phi_max)), (re, d_eta, 0.0)):
         hfun = lambda xx, d=d, off=off: model.heading(xx) @ d - off  # noqa: E731
-        hd = (hfun(x + dt * xdot) - hfun(x - dt * xdot)) / (2 * dt)
+        hd = directional(hfun, x, xdot, dt)
         assert r.h == pytest.approx(hfun(x))
         assert r.A @ u == pytest.approx(hd, abs=1e-8)
     # Lemma 2: dh_pi/dt = omega (J eta)^T n
@@ -243,8 +237,8 @@ def test_forward_invariance_closed_loop(model_name):
     assert worst >= -1e-6, worst
 
 
-def test_double_integrator_braking_row_is_the_derivative_of_h_b():
-    sm = wall_map(900, 3)
+def test_double_integrator_braking_row_is_the_derivative_of_h_b(wall):
+    sm = wall
     prm = Params(safety_form="braking", h_margin=0.02)
     bf = BruteForceBarrier(sm, prm.eps, prm.beta, prm.r_v)
     model = DoubleIntegrator3D()
@@ -258,7 +252,7 @@ def test_double_integrator_braking_row_is_the_derivative_of_h_b():
     assert hb == pytest.approx(h_b(x), rel=1e-12)
     dt = 1e-6
     xdot = model.f(x) + model.g(x) @ u
-    dhb = (h_b(x + dt * xdot) - h_b(x - dt * xdot)) / (2 * dt)
+    dhb = directional(h_b, x, xdot, dt)
     assert row.A @ u - row.b == pytest.approx(dhb + prm.gamma_s * alpha_s(hb, prm.a_max, prm.alpha_h0),
                                                rel=1e-6, abs=1e-7)
 
@@ -287,32 +281,12 @@ def test_braking_row_is_met_by_braking_wherever_h_b_is_nonnegative():
         checked += 1
 
 
-def _corner_runs(form: str) -> float:
-    """Slide along wall x = 0 into the concave corner with wall y = 1.5 at up to 1 m/s (50 Hz)."""
-    sm = wall_map(6000, 21)
-    prm = Params(safety_form=form, v_max=1.0, kp=5.0, kd=1.0)
-    fast = SafetyBarrier(sm, prm.eps, prm.beta, prm.r_v)
-    bf = BruteForceBarrier(sm, prm.eps, prm.beta, prm.r_v)
-    model = DoubleIntegrator3D()
-    rng = np.random.default_rng(1)
-    worst = np.inf
-    for _ in range(2):
-        start = np.array([rng.uniform(0.3, 0.6), rng.uniform(-2.5, -1.0), rng.uniform(0.6, 1.4)])
-        goal = np.array([rng.uniform(-1.5, -0.5), rng.uniform(2.0, 3.0), start[2]])
-        x = model.state_from(start)
-        filt = SafetyFilter(model, fast, prm)
-        for _ in range(300):
-            x = model.step(x, filt.step(x, nominal_input(model, x, goal, prm)).u, 0.02)
-            worst = min(worst, bf.h(x[:3]))
-    return worst
-
-
 def test_braking_row_keeps_a_concave_corner_safe_where_the_hocbf_does_not():
     """Closed loop, h_s against the brute force at every step. The HOCBF limits only the
     approach speed, so sliding into the corner asks for more than the box gives; the
     braking-distance row limits the speed itself."""
-    assert _corner_runs("hocbf") < -0.005  # the scenario is hard: the paper's row fails it
-    assert _corner_runs("braking") >= 0.0
+    assert corner_run("hocbf")[0] < -0.005  # the scenario is hard: the paper's row fails it
+    assert corner_run("braking")[0] >= 0.0
 
 
 def test_reset_makes_a_run_independent_of_the_previous_ones():

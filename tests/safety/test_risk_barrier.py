@@ -5,32 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from shared.maps.splatmap import SplatMap
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
 from shared.safety.risk import avar_coeff, log_sum_exp_min, splat_risk
-
-
-def random_map(n, seed, spread=2.0, pos_var=True):
-    rng = np.random.default_rng(seed)
-    return SplatMap.from_activated(
-        rng.uniform(-spread, spread, (n, 3)), rng.normal(size=(n, 4)),
-        np.exp(rng.uniform(-4.5, -1.5, (n, 3))), rng.uniform(0.1, 1.0, n), rng.uniform(0, 1, (n, 3)),
-        pos_var=rng.uniform(0, 2e-3, n) if pos_var else None)
-
-
-def wall_map(n, seed):
-    """Thin splats on two perpendicular walls and a floor, like a trained surface."""
-    rng = np.random.default_rng(seed)
-    k = n // 3
-    a = np.stack([np.zeros(k), rng.uniform(-3, 3, k), rng.uniform(0, 2, k)], 1)
-    b = np.stack([rng.uniform(0, 3, k), np.full(k, 1.5), rng.uniform(0, 2, k)], 1)
-    c = np.stack([rng.uniform(-3, 3, n - 2 * k), rng.uniform(-3, 3, n - 2 * k), np.zeros(n - 2 * k)], 1)
-    means = np.vstack([a, b, c])
-    # thin axis along the wall normal: x for wall a, y for wall b, z for the floor
-    scales = np.vstack([np.tile([0.004, 0.03, 0.03], (k, 1)), np.tile([0.03, 0.004, 0.03], (k, 1)),
-                        np.tile([0.03, 0.03, 0.004], (n - 2 * k, 1))]) * rng.uniform(0.7, 1.3, (n, 1))
-    return SplatMap.from_activated(means, np.tile([1.0, 0, 0, 0], (n, 1)), scales, np.full(n, 0.9),
-                                   np.full((n, 3), 0.5))
+from tests.builders import random_map, wall_map
+from tests.numdiff import directional, partials
 
 
 @pytest.mark.parametrize("eps", [0.6, 0.75, 0.9, 0.99])
@@ -65,11 +43,6 @@ def test_anisotropic_variance_is_u_sigma_u():
     np.testing.assert_allclose(rho, np.linalg.norm(w, axis=1) - avar_coeff(0.8) * s, rtol=1e-13)
 
 
-def _fd_check(fun, grad_fun, p, h=1e-6):
-    g_fd = np.array([(fun(p + h * e) - fun(p - h * e)) / (2 * h) for e in np.eye(3)])
-    return g_fd, grad_fun(p)
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_rho_gradient_and_hessian_vs_finite_differences(seed):
     sm = random_map(40, seed)
@@ -79,10 +52,10 @@ def test_rho_gradient_and_hessian_vs_finite_differences(seed):
     rho, grad, hess = splat_risk(p, *args)
     h = 1e-6
     for k, e in enumerate(np.eye(3)):
-        rp, gp, _ = splat_risk(p + h * e, *args)
-        rm, gm, _ = splat_risk(p - h * e, *args)
-        np.testing.assert_allclose(grad[:, k], (rp - rm) / (2 * h), rtol=1e-6, atol=1e-8)
-        np.testing.assert_allclose(hess[:, :, k], (gp - gm) / (2 * h), rtol=1e-5, atol=1e-6)
+        rho_fd = directional(lambda q: splat_risk(q, *args)[0], p, e, h)
+        grad_fd = directional(lambda q: splat_risk(q, *args)[1], p, e, h)
+        np.testing.assert_allclose(grad[:, k], rho_fd, rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(hess[:, :, k], grad_fd, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("beta", [1.0, 30.0, 1e3])
@@ -92,8 +65,8 @@ def test_barrier_gradient_and_hessian_vs_finite_differences(beta):
     p = np.array([2.7, 0.3, -0.4])
     v = bf.evaluate(p)
     h = 1e-6 if beta < 100 else 1e-7
-    g_fd = np.array([(bf.h(p + h * e) - bf.h(p - h * e)) / (2 * h) for e in np.eye(3)])
-    H_fd = np.array([(bf.evaluate(p + h * e).grad - bf.evaluate(p - h * e).grad) / (2 * h) for e in np.eye(3)])
+    g_fd = partials(bf.h, p, h)
+    H_fd = partials(lambda q: bf.evaluate(q).grad, p, h)
     np.testing.assert_allclose(v.grad, g_fd, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(v.hess, H_fd.T, rtol=1e-5, atol=1e-4 * max(1.0, np.abs(v.hess).max()))
     np.testing.assert_allclose(v.hess, v.hess.T, atol=1e-10)

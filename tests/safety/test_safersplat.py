@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 from shared.maps.splatmap import SplatMap
 from shared.safety.contact import ellipsoid_distance
 from shared.safety.safersplat import SaferSplatFilter, prune_rows, splat_barriers
+from tests.numdiff import partials
 
 
 def _ellipsoids(n, rng, thin=False):
@@ -58,15 +59,9 @@ def test_gradient_and_world_hessian_match_finite_differences(thin, where):
         sb = splat_barriers(p, c1, r1, e1, r, n_iter=None)
         assert sb.inside[0] == (where == "inside")
         d = 1e-6 * float(e1.min())
-        g_fd = np.zeros(3)
-        H_fd = np.zeros((3, 3))
-        for k in range(3):
-            dp = np.zeros(3)
-            dp[k] = d
-            g_fd[k] = (_h_all(p + dp, c1, r1, e1, r)[0] - _h_all(p - dp, c1, r1, e1, r)[0]) / (2 * d)
-            gp = splat_barriers(p + dp, c1, r1, e1, r, n_iter=None).grad[0]
-            gm = splat_barriers(p - dp, c1, r1, e1, r, n_iter=None).grad[0]
-            H_fd[:, k] = (gp - gm) / (2 * d)
+        g_fd = partials(lambda q, c1=c1, r1=r1, e1=e1: _h_all(q, c1, r1, e1, r)[0], p, d)
+        H_fd = partials(lambda q, c1=c1, r1=r1, e1=e1: splat_barriers(q, c1, r1, e1, r, n_iter=None).grad[0], p,
+                        d).T
         scale_g = max(1.0, np.abs(g_fd).max())
         np.testing.assert_allclose(sb.grad[0], g_fd, atol=1e-6 * scale_g)
         scale_h = max(1.0, np.abs(H_fd).max())

@@ -9,37 +9,16 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
 
 from shared.params import PARAM_SPECS, Params
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
-from tests.helpers_proc import Proc, child_env, free_port, python_module, router, start_process, wait_until, ws_records
+from tests.gateway_helpers import AUTH, TOKEN, Gw, start_gateway
+from tests.helpers_proc import router, wait_until, ws_records
 
-TOKEN = "test-token-123"
-AUTH = {"Authorization": f"Bearer {TOKEN}"}
 KEYS = Keys("r0")
-
-
-class Gw:
-    def __init__(self, proc: Proc, port: int, endpoint: str) -> None:
-        self.proc, self.port, self.endpoint = proc, port, endpoint
-        self.url = f"http://127.0.0.1:{port}"
-        self.http = httpx.Client(base_url=self.url, timeout=10)
-
-
-def start_gateway(log_dir: Path, endpoint: str, *extra: str, token: str | None = TOKEN, name: str = "gateway") -> Gw:
-    port = free_port()
-    args = ["--port", str(port), "--zenoh-connect", endpoint, "--robot", "r0", "--request-timeout", "0.5", *extra]
-    if token is not None:
-        args += ["--token", token]
-    proc = start_process(python_module("services.gateway", *args), log_dir / f"{name}.log", env=child_env())
-    proc.wait_for_log("gateway: listening on", timeout=20)
-    gw = Gw(proc, port, endpoint)
-    wait_until(lambda: gw.http.get("/health").status_code == 200, 10, "gateway /health")
-    return gw
 
 
 @pytest.fixture(scope="module")

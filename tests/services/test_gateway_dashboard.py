@@ -17,8 +17,8 @@ from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
 from tests.cdp import Browser, find_chromium
+from tests.gateway_helpers import Gw, start_gateway
 from tests.helpers_proc import router, wait_until, ws_records
-from tests.services.test_gateway import Gw, start_gateway
 
 KEYS = Keys("r0")
 N = 2_345

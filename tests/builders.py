@@ -1,0 +1,69 @@
+"""Synthetic maps the tests build (shared by several test files; no test imports another).
+
+    random_map(n, seed)  n random anisotropic splats in a cube, with an extra position variance
+    wall_map(n, seed)    thin splats on two perpendicular walls and a floor, like a trained surface
+    corner_run(form)     the double integrator slid into the concave corner of wall_map (closed loop)
+"""
+
+from __future__ import annotations
+
+from functools import cache
+from typing import Any
+
+import numpy as np
+
+from shared.maps.splatmap import SplatMap
+from shared.params import Params
+from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
+from shared.safety.dynamics import DoubleIntegrator3D
+from shared.safety.filter import SafetyFilter
+from shared.safety.nominal import nominal_input
+
+
+def random_map(n: int, seed: int, spread: float = 2.0, pos_var: bool = True) -> SplatMap:
+    rng = np.random.default_rng(seed)
+    return SplatMap.from_activated(
+        rng.uniform(-spread, spread, (n, 3)), rng.normal(size=(n, 4)),
+        np.exp(rng.uniform(-4.5, -1.5, (n, 3))), rng.uniform(0.1, 1.0, n), rng.uniform(0, 1, (n, 3)),
+        pos_var=rng.uniform(0, 2e-3, n) if pos_var else None)
+
+
+def wall_map(n: int, seed: int) -> SplatMap:
+    """Thin splats on two perpendicular walls (x = 0, y = 1.5) and a floor (z = 0)."""
+    rng = np.random.default_rng(seed)
+    k = n // 3
+    a = np.stack([np.zeros(k), rng.uniform(-3, 3, k), rng.uniform(0, 2, k)], 1)
+    b = np.stack([rng.uniform(0, 3, k), np.full(k, 1.5), rng.uniform(0, 2, k)], 1)
+    c = np.stack([rng.uniform(-3, 3, n - 2 * k), rng.uniform(-3, 3, n - 2 * k), np.zeros(n - 2 * k)], 1)
+    means = np.vstack([a, b, c])
+    # thin axis along the wall normal: x for wall a, y for wall b, z for the floor
+    scales = np.vstack([np.tile([0.004, 0.03, 0.03], (k, 1)), np.tile([0.03, 0.004, 0.03], (k, 1)),
+                        np.tile([0.03, 0.03, 0.004], (n - 2 * k, 1))]) * rng.uniform(0.7, 1.3, (n, 1))
+    return SplatMap.from_activated(means, np.tile([1.0, 0, 0, 0], (n, 1)), scales, np.full(n, 0.9),
+                                   np.full((n, 3), 0.5))
+
+
+@cache
+def corner_run(form: str, margin: float | None = None) -> tuple[float, float]:
+    """Slide along wall x = 0 into the concave corner with wall y = 1.5 at up to 1 m/s (50 Hz);
+    the goal lies behind the walls. Two runs from cold filters; returns (min h_s by brute force
+    over every step, mean final y). `margin` is h_margin (None: the Params default). Cached:
+    the runs are deterministic, and several tests compare the same forms."""
+    sm = wall_map(6000, 21)
+    kw: dict[str, Any] = {} if margin is None else {"h_margin": margin}
+    prm = Params(safety_form=form, v_max=1.0, kp=5.0, kd=1.0, **kw)
+    fast = SafetyBarrier(sm, prm.eps, prm.beta, prm.r_v)
+    bf = BruteForceBarrier(sm, prm.eps, prm.beta, prm.r_v)
+    model = DoubleIntegrator3D()
+    rng = np.random.default_rng(1)
+    worst, ys = np.inf, []
+    for _ in range(2):
+        start = np.array([rng.uniform(0.3, 0.6), rng.uniform(-2.5, -1.0), rng.uniform(0.6, 1.4)])
+        goal = np.array([rng.uniform(-1.5, -0.5), rng.uniform(2.0, 3.0), start[2]])
+        x = model.state_from(start)
+        filt = SafetyFilter(model, fast, prm)
+        for _ in range(300):
+            x = model.step(x, filt.step(x, nominal_input(model, x, goal, prm)).u, 0.02)
+            worst = min(worst, bf.h(x[:3]))
+        ys.append(x[1])
+    return float(worst), float(np.mean(ys))
