@@ -18,7 +18,7 @@ Mask (eq. 8-10): r_mask,k = beta1 exp(-beta2 r_min,k); splat i is masked iff
 Directions (Sec. IV-B): grad_pi I by central differences at a multi-pixel scale (default
 0.1 m: the EIG is only piecewise smooth, autograd pose gradients are unreliable);
 d_pi = grad / |grad| (horizontal for a ground robot). d_eta is a unit heading *reached* from
-eta along the angular ascent (REFERENCES: with d_eta = the tangent gradient itself,
+eta along the angular ascent (docs/references.md §1: with d_eta = the tangent gradient itself,
 h_eta = <eta, d_eta> is identically zero): by default the best of a set of sampled headings
 (the current one included, so h_eta = 1 when already best), or ("gradient") eta rotated by a
 fixed step towards the sign of dI/dtheta.

@@ -3,7 +3,7 @@
 The distance from the robot at p to splat i, linearised along u = (mu_i - p)/|mu_i - p|,
 is d_i ~ N(m_i, s_i^2) with m_i = |mu_i - p| and s_i^2 = u^T Sigma_i u + sigma_i^2
 (sigma_i^2: the belief's extra position variance, 0 if none). The AV@R at confidence
-eps is the mean of the worst (1 - eps) tail of d_i (REFERENCES.md: higher eps is more
+eps is the mean of the worst (1 - eps) tail of d_i (docs/references.md §1: higher eps is more
 conservative):
 
     AV@R_eps(d_i) = m_i - c_eps s_i,     c_eps = phi(Phi^-1(1 - eps)) / (1 - eps)
