@@ -91,6 +91,7 @@ def test_braking_meets_the_backup_row_near_walls():
     assert worst >= -2e-3
 
 
+@pytest.mark.slow
 def test_braking_meets_the_backup_row_on_the_donut_where_grad_h_exceeds_one():
     from shared.maps.scenes import make_scene
     try:

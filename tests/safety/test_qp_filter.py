@@ -203,6 +203,7 @@ def test_model_steps_match_their_vector_fields():
         np.testing.assert_allclose((model.step(x, u, dt) - x) / dt, xdot, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model_name", ["double_integrator", "unicycle"])
 def test_forward_invariance_closed_loop(model_name):
     """Random starts driven into the walls: h_s >= 0 at every step, against the brute force."""
