@@ -77,15 +77,17 @@ def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, duration_s: f
         "step_ms_median": float(np.median(res.step_ms)) if len(res.step_ms) else None,
         "step_ms_p90": float(np.percentile(res.step_ms, 90)) if len(res.step_ms) else None,
         "plan_ms": res.plan_ms, "grid_ms": res.grid_ms, "replans": res.replans,
-        "qp_status": res.status_counts, "safety_modes": res.mode_counts, "params": prm.as_dict(), "commit": _git_commit(),
+        "qp_status": res.status_counts, "safety_modes": res.mode_counts, "params": prm.as_dict(),
+        "commit": _git_commit(),
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     rows = [{"t": k * res.dt, "p": p.tolist(), "v": v.tolist(), "clearance": float(c)}
             for k, (p, v, c) in enumerate(zip(res.positions, res.velocities, clear))]
     (out_dir / "trajectory.json").write_text(json.dumps(rows))
     verdict = f"reached the goal in {res.t_goal_s:.1f} s" if res.reached else f"did NOT reach the goal ({res.reason})"
+    plans = ", ".join(f"{t:.0f}" for t in res.plan_ms)
     print(f"demo: {verdict}; min clearance {min_clear:.3f} m, min h_s {res.h_s.min():.3f} m, "
-          f"filter step median {summary['step_ms_median']:.3f} ms, plan {', '.join(f'{t:.0f}' for t in res.plan_ms)} ms")
+          f"filter step median {summary['step_ms_median']:.3f} ms, plan {plans} ms")
     print(f"demo: summary {out_dir / 'summary.json'}, trajectory {out_dir / 'trajectory.json'}")
     return 0 if res.reached and min_clear >= 0 else 1
 

@@ -7,14 +7,16 @@ that very state stamp, adds the perception rows when fresh `eig.directions` exis
 the QP and publishes `ctrl.cmd` and `ctrl.telemetry`. Watchdog: no safety terms for the
 state in time -> brake at a_max (never the unfiltered nominal input); directions missing
 or older than `perception_max_age_s` -> perception rows dropped, safety kept.
-Goals arrive as `ctrl.goal` queries (from the gateway); their status is published on
-`ctrl.goal_status`: active -> reached | aborted (collision, stalled) | canceled.
+Goals arrive as `ctrl.goal` queries (from the gateway); the controller asks the planner
+(`plan.request`) for a route before it answers, follows it (shared.planning.goals.GoalBook
+with the path tracker as the nominal input), takes newer routes from `plan.path`, and asks
+again when the robot strays or stalls. Status on `ctrl.goal_status`: planning -> active ->
+reached | aborted (collision, stalled) | canceled, or unreachable (no route: it holds).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -23,10 +25,11 @@ import numpy as np
 
 from services.common import follow_params, get_params
 from shared.params import Params
+from shared.planning.goals import Goal, GoalBook
+from shared.planning.path import Plan
 from shared.safety.cbf import Directions, Row
 from shared.safety.dynamics import make_model
 from shared.safety.filter import filter_input
-from shared.safety.nominal import nominal_input
 from shared.safety.qp import ConflictAwareQP
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
@@ -41,24 +44,17 @@ class ControllerConfig:
     robot: str = "r0"
     model: str = "double_integrator"
     height: float = 0.5
-    stall_s: float = 30.0  # abort a goal whose best distance has not improved by 5 cm for this long
+    stall_s: float = 30.0  # abort a goal whose route has not shortened by 5 cm for this long
     reached_speed: float = 0.1  # double integrator: also slower than this to count as reached [m/s]
-
-
-@dataclass
-class Goal:
-    id: str
-    position: np.ndarray
-    heading: float | None
-    tolerance: float
-    status: str = "active"
-    reason: str = ""
-    best_dist: float = math.inf
-    t_best: float = field(default_factory=time.monotonic)
+    plan_timeout_s: float = 15.0  # how long a goal waits for the planner's first route
+    planner: str = "optional"  # "required": no planner answer -> the goal is aborted;
+    #                            "optional": fly straight to the goal, the filter the only guard
 
 
 class ControllerService:
     def __init__(self, config: ControllerConfig, node: ServiceNode) -> None:
+        if config.planner not in ("required", "optional"):
+            raise ValueError(f"planner: expected 'required' or 'optional', got {config.planner!r}")
         self.config = config
         self.node = node
         self.keys = node.keys
@@ -66,18 +62,41 @@ class ControllerService:
         self.qp = ConflictAwareQP(self.model.m)
         self.params = Params()
         self.params_version = 0
-        self.goal: Goal | None = None
+        self.book = GoalBook(self.model, self._publish_goal, stall_s=config.stall_s,
+                             reached_speed=config.reached_speed)
+        self._goal_lock = threading.RLock()  # goal queries, plan messages and the tick
         self._cv = threading.Condition()
         self._state: dict | None = None  # latest state body (+ "_t_recv")
         self._state_seen = -1
         self._terms: dict[int, dict] = {}
         self._directions: tuple[dict, float] | None = None
-        self.counters = {"ticks": 0, "brakes": 0, "skipped_states": 0, "perception_used": 0}
+        self.counters = {"ticks": 0, "brakes": 0, "skipped_states": 0, "perception_used": 0,
+                         "plans": 0, "replan_requests": 0, "bad_plans": 0,
+                         "bad_states": 0, "old_states": 0, "bad_directions": 0}
+
+    @property
+    def goal(self) -> Goal | None:
+        return self.book.goal
 
     # -- inputs (Zenoh threads) -----------------------------------------------------------
     def on_state(self, body: dict) -> None:
+        stamp, x = body.get("stamp"), body.get("x")
+        if isinstance(stamp, bool) or not isinstance(stamp, int) or stamp < 0:
+            self.counters["bad_states"] += 1
+            return
+        try:
+            xa = np.asarray(x, dtype=np.float64)
+        except (TypeError, ValueError):
+            xa = None
+        if xa is None or xa.shape != (self.model.n,) or not np.isfinite(xa).all():
+            self.counters["bad_states"] += 1
+            return
         body["_t_recv"] = time.monotonic()
         with self._cv:
+            last = self._state
+            if last is not None and body.get("epoch") == last.get("epoch") and stamp <= int(last["stamp"]):
+                self.counters["old_states"] += 1  # back in time (reordered or replayed): ignored
+                return
             if self._state is not None and self._state["stamp"] != self._state_seen:
                 self.counters["skipped_states"] += 1
             self._state = body
@@ -92,6 +111,10 @@ class ControllerService:
             self._cv.notify_all()
 
     def on_directions(self, body: dict) -> None:
+        # shapes and finiteness are checked on arrival (shared.wire.validate); all three must be there
+        if any(body.get(f) is None for f in ("d_pi", "d_eta", "grad_norm")):
+            self.counters["bad_directions"] += 1
+            return
         self._directions = (body, time.monotonic())
 
     def on_params(self, body: dict) -> None:
@@ -104,69 +127,74 @@ class ControllerService:
             log.warning("controller: ignored params version %s: %s", body.get("version"), e)
 
     def on_collision(self, body: dict) -> None:
-        g = self.goal
-        if g is not None and g.status == "active":
-            self._finish(g, "aborted", f"collision at {np.round(np.asarray(body['position']), 3).tolist()}")
+        with self._goal_lock:
+            self.book.abort(f"collision at {np.round(np.asarray(body['position']), 3).tolist()}")
+
+    def on_plan(self, body: dict) -> None:
+        """plan.path: a (re)planned route; followed if it is for the current goal and newer."""
+        try:
+            plan = Plan.from_body(body)
+            version = int(body["plan_version"])
+        except (ValueError, TypeError) as e:
+            self.counters["bad_plans"] += 1
+            log.warning("controller: ignored a plan: %s", e)
+            return
+        with self._goal_lock:
+            if self.book.planned(str(body.get("goal_id")), plan, version, self.params):
+                self.counters["plans"] += 1
 
     def on_goal(self, body: dict) -> dict:
         op = body.get("op")
         gid = str(body.get("id"))
         if op == "set":
-            pos = np.asarray(body.get("position"), dtype=np.float64)
-            if pos.shape != (3,) or not np.isfinite(pos).all():
-                raise ValueError(f"position: expected 3 finite numbers, got {body.get('position')!r}")
-            tol = float(body.get("tolerance") or 0.2)
-            if not (math.isfinite(tol) and tol > 0):
-                raise ValueError(f"tolerance: expected a positive number, got {tol}")
-            heading = body.get("heading")
-            if heading is not None and not math.isfinite(float(heading)):
-                raise ValueError("heading: expected a finite number")
-            old = self.goal
-            if old is not None and old.status == "active":
-                self._finish(old, "canceled", "replaced by a new goal")
-            if self.model.name == "unicycle":
-                pos[2] = self.model.height
-            self.goal = Goal(gid, pos, None if heading is None else float(heading), tol)
-            self._publish_goal(self.goal)
-            return {"id": gid, "status": "active"}
+            with self._goal_lock:
+                g = self.book.set(gid, body.get("position"), body.get("heading"), body.get("tolerance") or 0.2)
+            self._request_plan(g)  # waits for the first route (the gateway waits on this reply)
+            with self._goal_lock:
+                return {"id": gid, "status": g.status, "reason": g.reason, "plan_version": g.plan_version}
         if op == "cancel":
-            g = self.goal
-            if g is None or g.id != gid:
-                raise ValueError(f"id: no goal {gid!r}")
-            if g.status == "active":
-                self._finish(g, "canceled", "canceled by request")
+            with self._goal_lock:
+                g = self.book.cancel(gid)
             return {"id": gid, "status": g.status}
         raise ValueError(f"op: expected 'set' or 'cancel', got {op!r}")
 
-    # -- goal bookkeeping -----------------------------------------------------------------
+    # -- goal bookkeeping (shared.planning.goals) -----------------------------------------
     def _publish_goal(self, g: Goal) -> None:
         self.node.publish(self.keys.ctrl_goal_status, "ctrl.goal_status",
-                          {"id": g.id, "status": g.status, "reason": g.reason,
-                           "position": g.position, "tolerance": g.tolerance})
+                          {"id": g.id, "status": g.status, "reason": g.reason, "position": g.position,
+                           "tolerance": g.tolerance, "plan_version": g.plan_version})
+        log.info("controller: goal %s %s (%s)", g.id, g.status, g.reason)
 
-    def _finish(self, g: Goal, status: str, reason: str) -> None:
-        g.status, g.reason = status, reason
-        self._publish_goal(g)
-        log.info("controller: goal %s %s (%s)", g.id, status, reason)
+    def _robot_position(self) -> np.ndarray | None:
+        st = self._state
+        if st is None:
+            return None
+        return self.model.position(np.asarray(st["x"], dtype=np.float64))
 
-    def _goal_reference(self, x: np.ndarray) -> np.ndarray:
-        """u_ref for the active goal, or the brake/hold input when there is none."""
-        g = self.goal
-        if g is None or g.status != "active":
-            return self.model.brake(x, self.params)
-        p = self.model.position(x)
-        dist = float(np.linalg.norm((p - g.position)[:2] if self.model.name == "unicycle" else p - g.position))
-        slow = self.model.name != "double_integrator" or float(np.linalg.norm(x[3:6])) < self.config.reached_speed
-        if dist <= g.tolerance and slow:
-            self._finish(g, "reached", f"within {g.tolerance} m")
-            return self.model.brake(x, self.params)
-        now = time.monotonic()
-        if dist < g.best_dist - 0.05:
-            g.best_dist, g.t_best = dist, now
-        elif now - g.t_best > self.config.stall_s:
-            self._finish(g, "aborted", f"stalled: no progress for {self.config.stall_s:.0f} s at {dist:.2f} m")
-            return self.model.brake(x, self.params)
-        return nominal_input(self.model, x, g.position, self.params)
+    def _request_plan(self, g: Goal) -> None:
+        """Ask the planner for a route from where the robot is to goal g and follow it."""
+        start = self._robot_position()
+        body = {"goal_id": g.id, "goal": g.position, "start": start}
+        replies = self.node.get(self.keys.plan_request, "plan.request", body, timeout=self.config.plan_timeout_s,
+                                reply_kind="plan.path")
+        reply = replies[0] if replies else None
+        with self._goal_lock:
+            if reply is None or not reply.get("ok", True) and "error" in reply:
+                why = "no planner answered" if reply is None else f"planner error: {reply.get('error')}"
+                if g.status == "planning":
+                    if self.config.planner == "optional":
+                        self.book.fly_direct(g.id, f"{why}: nominal controller straight to the goal")
+                    else:
+                        self.book.abort(why)
+                return
+            self.on_plan(reply)
+
+    def _replan_async(self) -> None:
+        g = self.book.goal
+        if g is None:
+            return
+        self.counters["replan_requests"] += 1
+        threading.Thread(target=self._request_plan, args=(g,), daemon=True, name="replan").start()
 
     # -- the control loop -----------------------------------------------------------------
     def _fresh_directions(self) -> Directions | None:
@@ -193,10 +221,14 @@ class ControllerService:
         t0 = time.perf_counter()
         x = np.asarray(state["x"], dtype=np.float64)
         prm = self.params
-        u_ref = self._goal_reference(x)
+        with self._goal_lock:
+            u_ref, replan = self.book.reference(x, prm)
+            g = self.book.goal
+        if replan:
+            self._replan_async()
         telemetry = {"stamp": stamp, "t_wall": time.time(), "t_state": float(state.get("t", 0.0)),
-                     "x": x, "u_ref": u_ref, "goal_id": self.goal.id if self.goal else None,
-                     "goal_status": self.goal.status if self.goal else None,
+                     "x": x, "u_ref": u_ref, "goal_id": g.id if g else None,
+                     "goal_status": g.status if g else None, "plan_version": g.plan_version if g else 0,
                      "params_version": self.params_version, "model": self.model.name}
         if terms is None:
             u = self.model.brake(x, prm)
@@ -237,6 +269,7 @@ def main(config: ControllerConfig, stop: threading.Event | None = None) -> int:
         node.subscribe(node.keys.safety_terms, "safety.terms", svc.on_terms)
         node.subscribe(node.keys.eig_directions, "eig.directions", svc.on_directions)
         node.subscribe(node.keys.sim_collision, "sim.collision", svc.on_collision)
+        node.subscribe(node.keys.plan_path, "plan.path", svc.on_plan)
         node.queryable(node.keys.ctrl_goal, svc.on_goal, kind="ctrl.goal")
         node.announce()
         print("controller: ready", flush=True)

@@ -31,9 +31,9 @@ def require_token(request: Request, cred: HTTPAuthorizationCredentials | None = 
 AUTH: list[Any] = [Depends(require_token)]
 
 
-async def ask(gw: Gateway, key: str, kind: str, body: dict, what: str) -> dict:
+async def ask(gw: Gateway, key: str, kind: str, body: dict, what: str, timeout: float | None = None) -> dict:
     """The first reply to a Zenoh get (in a thread); 503 when no `what` answered."""
-    reply = await gw.request(key, kind, body)
+    reply = await gw.request(key, kind, body, timeout=timeout)
     if reply is None:
         raise HTTPException(503, f"no {what} answered")
     return reply

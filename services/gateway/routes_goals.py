@@ -20,15 +20,20 @@ async def post_goal(goal: GoalIn, gw: Gateway = Depends(gateway_of)) -> dict:
     request = {"op": "set", "id": gid, "position": list(goal.position), "heading": goal.heading,
                "tolerance": goal.tolerance}
     try:
-        reply = await ask(gw, gw.keys.ctrl_goal, "ctrl.goal", request, "controller")
+        # the controller answers once the planner has a route (or knows there is none)
+        reply = await ask(gw, gw.keys.ctrl_goal, "ctrl.goal", request, "controller", timeout=gw.config.goal_timeout_s)
     except HTTPException:
         gw.drop_goal(gid)
         raise
     if not reply.get("ok", False):
         gw.drop_goal(gid)
         raise refused(409, "controller refused the goal", reply)
-    gw.goal_accepted(gid, reply.get("status", "active"))
-    return {"id": gid, "status": (gw.goal(gid) or {}).get("status", "active")}
+    status = reply.get("status", "active")
+    gw.goal_accepted(gid, status, reply.get("reason", ""))
+    if status == "unreachable":  # known at submission: the robot was not sent anywhere
+        raise HTTPException(422, f"goal unreachable: {reply.get('reason') or 'no route'}")
+    return {"id": gid, "status": (gw.goal(gid) or {}).get("status", status), "reason": reply.get("reason", ""),
+            "plan_version": reply.get("plan_version", 0)}
 
 
 @router.get("/goals", summary="Known goals, oldest first")
@@ -36,12 +41,21 @@ async def list_goals(gw: Gateway = Depends(gateway_of)) -> list[dict]:
     return gw.goals_list()
 
 
-@router.get("/goals/{goal_id}", summary="Status of one goal: active, reached, aborted or canceled")
+@router.get("/goals/{goal_id}",
+            summary="Status of one goal: planning, active, reached, aborted, canceled or unreachable")
 async def get_goal(goal_id: str, gw: Gateway = Depends(gateway_of)) -> dict:
     rec = gw.goal(goal_id)
     if rec is None:
         raise HTTPException(404, f"unknown goal {goal_id!r}")
     return rec
+
+
+@router.get("/plan", summary="The newest route from the planner (every 4th sample), or 404 before the first")
+async def get_plan(gw: Gateway = Depends(gateway_of)) -> dict:
+    plan = gw.plan_body()
+    if plan is None:
+        raise HTTPException(404, "no plan yet")
+    return plan
 
 
 @router.delete("/goals/{goal_id}", dependencies=AUTH, summary="Cancel a goal")

@@ -49,6 +49,7 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
 from fastapi.staticfiles import StaticFiles
@@ -75,7 +76,8 @@ class GatewayConfig:
     zenoh_mode: str | None = None
     zenoh_config_file: str | None = None
     token: str | None = None  # None: $SPLATPILOT_TOKEN, else generated and printed
-    request_timeout_s: float = 1.0  # Zenoh get timeout for goals, sim control, map
+    request_timeout_s: float = 1.0  # Zenoh get timeout for sim control, map, cancel
+    goal_timeout_s: float = 20.0  # a new goal: the controller answers once the planner has a route
     params_publish_hz: float = 1.0
     sim_state_ws_hz: float = 10.0  # sim state records on /telemetry are decimated to this
     ws_queue: int = 256  # per-client backlog; the oldest record is dropped when full
@@ -101,6 +103,7 @@ class Gateway:
         self.services: dict[str, dict] = {}
         self.map_version: Any = None
         self.map_version_stamp: float | None = None
+        self.plan: dict | None = None  # the newest plan.path, decimated for the dashboard
         self.loop: asyncio.AbstractEventLoop | None = None
         self.clients: set[asyncio.Queue[str]] = set()
         self.ws_dropped = 0
@@ -184,6 +187,23 @@ class Gateway:
             self.map_version, self.map_version_stamp = body["version"], time.time()
         self.fan_out("map.version", body)
 
+    def on_plan(self, body: dict) -> None:
+        """plan.path: keep the newest (every 4th sample: 20 cm) for GET /plan and the dashboard."""
+        pts = np.asarray(body.get("points", np.empty((0, 3))), dtype=np.float64)
+        if pts.ndim != 2 or (len(pts) and pts.shape[1] != 3) or len(pts) > 200_000 or not np.isfinite(pts).all():
+            raise ValueError(f"plan.path points: expected finite [K, 3] (K <= 200000), got shape {list(pts.shape)}")
+        keep = pts[::4] if len(pts) <= 8 else np.vstack([pts[:-1:4], pts[-1:]])
+        rec = {"goal_id": str(body.get("goal_id")), "plan_version": int(body["plan_version"]), "ok": bool(body["ok"]),
+               "reason": str(body.get("reason", ""))[:200], "detail": str(body.get("detail", ""))[:500],
+               "map_version": body.get("map_version"), "points": keep.tolist(), "received": time.time()}
+        with self._lock:
+            self.plan = rec
+        self.fan_out("plan.path", rec)
+
+    def plan_body(self) -> dict | None:
+        with self._lock:
+            return None if self.plan is None else dict(self.plan)
+
     def on_sim_state(self, body: dict) -> None:
         now = time.monotonic()
         if now - self._last_sim_state < 1.0 / self.config.sim_state_ws_hz:
@@ -228,12 +248,14 @@ class Gateway:
         with self._lock:
             self.goals.pop(gid, None)
 
-    def goal_accepted(self, gid: str, status: str) -> None:
+    def goal_accepted(self, gid: str, status: str, reason: str = "") -> None:
         """The controller took the goal; a status message may have come first (then it wins)."""
         with self._lock:
             rec = self.goals.get(gid)
-            if rec is not None and rec["status"] == "pending":
+            if rec is not None and rec["status"] in ("pending", "planning"):
                 rec.update(status=status, updated=time.time())
+                if reason:
+                    rec["reason"] = reason
 
     def goal_canceled(self, gid: str) -> None:
         """The controller canceled the goal at our request."""
@@ -299,6 +321,7 @@ class Gateway:
         self.node.subscribe(k.map_version, "map.version", self.on_map_version)
         self.node.subscribe(k.ctrl_telemetry, "ctrl.telemetry", lambda b: self.fan_out("ctrl.telemetry", b))
         self.node.subscribe(k.sim_state, "sim.state", self.on_sim_state)
+        self.node.subscribe(k.plan_path, "plan.path", self.on_plan)
         self.node.subscribe(k.eig_directions, "eig.directions",
                             lambda b: self.fan_out("eig.directions", small_fields(b)))
         self.node.queryable(k.params, lambda _body: self.params_body(), reply_kind="params")

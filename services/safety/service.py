@@ -20,7 +20,7 @@ import numpy as np
 from services.common import follow_params, get_params
 from shared.params import Params
 from shared.safety.barrier import SafetyBarrier, SpatialIndex
-from shared.safety.cbf import safety_row
+from shared.safety.cbf import safety_terms
 from shared.safety.dynamics import make_model
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
@@ -101,15 +101,15 @@ class SafetyService:
         x = np.asarray(body["x"], dtype=np.float64)
         if x.shape != (self.model.n,):
             raise ValueError(f"sim.state x: expected {self.model.n} values for {self.model.name}, got {x.shape}")
-        with self._lock:
-            bv = cur.barrier.evaluate(self.model.position(x))
-        row, psi1 = safety_row(self.model, x, bv, cur.params)
+        with self._lock:  # the backup row evaluates the barrier along the stopping segment too
+            terms = safety_terms(self.model, x, cur.barrier, cur.params)
+        bv, row, psi1 = terms.bv, terms.row, terms.psi1
         self.node.publish(self.keys.safety_terms, "safety.terms", {
             "stamp": int(body["stamp"]), "t_wall_state": float(body.get("t_wall", 0.0)),
             "map_version": cur.version, "params_version": cur.params_version, "model": self.model.name,
             "x": x, "h": bv.h, "grad": bv.grad, "hess": bv.hess, "rho_min": bv.rho_min,
             "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,
-            "row_A": row.A, "row_b": row.b, "psi1": psi1,
+            "row_A": row.A, "row_b": row.b, "psi1": psi1, "safety_mode": terms.mode,
             "compute_ms": (time.perf_counter() - t0) * 1e3,
         }, express=True)  # the control loop waits on it: no batching delay
         self.answered += 1

@@ -708,7 +708,9 @@ def _pocket(seed=0, *, density=DENSITY, fly_height=0.6):
     b.add(Rect((0.0, 0.0, 0.0), (6.0, 6.0)), GRASS, ground=True)
     b.add(_standing_box(0.0, -0.3, (0.2, 1.4, 1.4), 0.0), (0.7, 0.68, 0.62))  # the wall, x = 0, y in [-1, 0.4]
     b.add(Box((0.9, 1.1, fly_height + 0.05), (1.1, 1.1, 1.0)), (0.6, 0.4, 0.3))  # closed on all six sides
-    return b.build("pocket", fly_height=fly_height, start_radius=2.6,
+    g = np.linspace(-0.3, 0.3, 4)
+    inside = np.stack(np.meshgrid(0.9 + g, 1.1 + g, fly_height + 0.05 + g), axis=-1).reshape(-1, 3)
+    return b.build("pocket", fly_height=fly_height, start_radius=2.6, keep_out=inside,  # no floater in the pocket
                    description="a 1.4 m wall across the way from (-2.6, 0) to (2.6, 0) and a closed 1.1 m box "
                                f"around (0.9, 1.1, {fly_height}) (an enclosed pocket, for planner tests)")
 

@@ -29,7 +29,7 @@ from shared.safety.risk import avar_coeff, covariance_upper
 
 
 @numba.njit(cache=True)
-def _accumulate(S, lo, res, dims, mu, cov6, var, smax, c, r_v, beta, h_cut):
+def _accumulate(S, lo, res, dims, mu, cov6, var, smax, c, r_v, beta, h_cut):  # type: ignore[no-untyped-def]
     """S[v] += exp(-beta rho_i(x_v)) for every splat i and voxel v within its cut-off ball."""
     nx, ny, nz = dims[0], dims[1], dims[2]
     for i in range(mu.shape[0]):
@@ -77,7 +77,8 @@ class RiskGrid:
 
     @property
     def dims(self) -> tuple[int, int, int]:
-        return self.h.shape  # type: ignore[return-value]
+        nx, ny, nz = self.h.shape
+        return int(nx), int(ny), int(nz)
 
     @property
     def free(self) -> np.ndarray:
@@ -96,14 +97,14 @@ class RiskGrid:
     def sample(self, points: np.ndarray) -> np.ndarray:
         """Trilinear h at points [K, 3] (outside the grid: h_cut)."""
         pts = (np.atleast_2d(points) - self.lo) / self.res
-        return ndimage.map_coordinates(self.h, pts.T, order=1, mode="constant", cval=self.h_cut)
+        return np.asarray(ndimage.map_coordinates(self.h, pts.T, order=1, mode="constant", cval=self.h_cut))
 
     def clearance(self) -> np.ndarray:
         """Distance [m] from each free voxel centre to the nearest blocked one (0 when blocked)."""
         free = self.free
         if free.all():
             return np.full(free.shape, np.inf)
-        return ndimage.distance_transform_edt(free) * self.res
+        return np.asarray(ndimage.distance_transform_edt(free)) * self.res
 
 
 def build_risk_grid(splat_map: SplatMap, eps: float, beta: float, r_v: float, lo: np.ndarray,
@@ -126,7 +127,8 @@ def build_risk_grid(splat_map: SplatMap, eps: float, beta: float, r_v: float, lo
     dims = np.maximum(np.floor((hi - lo) / res).astype(np.int64) + 1, 1)
     n_vox = int(np.prod(dims))
     if n_vox > 60_000_000:
-        raise ValueError(f"grid: {dims.tolist()} voxels at res {res} m is too many (> 6e7): raise res or shrink the box")
+        raise ValueError(f"grid: {dims.tolist()} voxels at res {res} m is too many (> 6e7): "
+                         "raise res or shrink the box")
     means = splat_map.means.astype(np.float64)
     var = np.zeros(len(means)) if splat_map.pos_var is None else splat_map.pos_var.astype(np.float64)
     smax = np.sqrt(splat_map.scales.max(axis=1) ** 2 + var)

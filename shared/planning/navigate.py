@@ -13,10 +13,9 @@ blocked at this clearance). Users call it to try a map; benchmarks call it in ba
 from __future__ import annotations
 
 import math
-import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -26,6 +25,7 @@ from shared.planning.path import Plan, Planner, PlanOptions
 from shared.planning.tracker import PathTracker
 from shared.safety.barrier import SafetyBarrier
 from shared.safety.filter import SafetyFilter
+from shared.safety.interfaces import RelativeDegree1, RelativeDegree2, RobotModel
 
 
 @dataclass
@@ -62,7 +62,7 @@ class NavigationResult:
         }
 
 
-def navigate(splat_map: SplatMap, start: np.ndarray, goal: np.ndarray, model, params: Params, *,
+def navigate(splat_map: SplatMap, start: np.ndarray, goal: np.ndarray, model: RobotModel, params: Params, *,
              duration_s: float = 60.0, goal_tol: float = 0.3, stray_m: float = 0.6, stall_s: float = 4.0,
              barrier: SafetyBarrier | None = None, planner: Planner | None = None,
              options: PlanOptions | None = None, x0: np.ndarray | None = None) -> NavigationResult:
@@ -80,7 +80,9 @@ def navigate(splat_map: SplatMap, start: np.ndarray, goal: np.ndarray, model, pa
     x = model.state_from(start) if x0 is None else np.asarray(x0, dtype=np.float64).copy()
     p0 = model.position(x)
     filt = SafetyFilter(model, barrier, params)
-    positions, velocities, hs, step_ms = [p0.copy()], [_rate(model, x)], [], []
+    positions, velocities = [p0.copy()], [_rate(model, x)]
+    hs: list[float] = []
+    step_ms: list[float] = []
     status: Counter[str] = Counter()
     modes: Counter[str] = Counter()
     plan_ms: list[float] = []
@@ -138,15 +140,18 @@ def navigate(splat_map: SplatMap, start: np.ndarray, goal: np.ndarray, model, pa
                    velocities, hs, status, modes, math.nan, step_ms, plan_ms, grid_ms, replans, plans, dt, start, goal)
 
 
-def _rate(model, x: np.ndarray) -> np.ndarray:
+def _rate(model: RobotModel, x: np.ndarray) -> np.ndarray:
+    """p' [3] of the state x [n]."""
     if model.position_relative_degree == 2:
-        return np.asarray(model.position_velocity(x), dtype=np.float64).copy()
-    b, B = model.position_rate(x)
-    return np.zeros(3)
+        return np.asarray(cast(RelativeDegree2, model).position_velocity(x), dtype=np.float64).copy()
+    b, B = cast(RelativeDegree1, model).position_rate(x)
+    return np.asarray(b + B @ np.zeros(B.shape[1]), dtype=np.float64)
 
 
-def _result(reached, reason, detail, positions, velocities, hs, status, modes, t_goal, step_ms, plan_ms, grid_ms,
-            replans, plans, dt, start, goal) -> NavigationResult:
+def _result(reached: bool, reason: str, detail: str, positions: list[np.ndarray], velocities: list[np.ndarray],
+            hs: list[float], status: Counter[str], modes: Counter[str], t_goal: float, step_ms: list[float],
+            plan_ms: list[float], grid_ms: float, replans: int, plans: list[np.ndarray], dt: float,
+            start: np.ndarray, goal: np.ndarray) -> NavigationResult:
     pos = np.array(positions)
     g = np.asarray(goal)
     dist0 = float(np.linalg.norm(g - np.asarray(start)))

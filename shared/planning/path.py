@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from scipy import ndimage
@@ -27,8 +27,11 @@ from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.planning.grid import RiskGrid, build_risk_grid
 from shared.planning.search import astar, clearance_penalty
+from shared.safety.interfaces import Barrier
 
 Reason = Literal["", "goal_in_obstacle", "start_in_obstacle", "no_path", "outside_grid"]
+REASONS = ("", "goal_in_obstacle", "start_in_obstacle", "no_path", "outside_grid")
+MAX_PLAN_SAMPLES = 200_000  # 10 km at 5 cm: a bound on what a plan message may carry
 
 
 @dataclass(frozen=True)
@@ -60,11 +63,44 @@ class Plan:
     plan_ms: float  # search + post-processing + exact check (grid build excluded)
     grid_ms: float  # grid build (0 when cached)
     expanded: int
-    info: dict = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
 
     @property
     def length(self) -> float:
         return float(self.s[-1]) if len(self.s) else 0.0
+
+    def to_body(self) -> dict[str, Any]:
+        """A plain dict of numbers and arrays (what the planner service publishes)."""
+        return {"ok": self.ok, "reason": self.reason, "detail": self.detail, "points": self.points,
+                "s": self.s, "speed": self.speed, "h_min": self.h_min, "plan_ms": self.plan_ms,
+                "grid_ms": self.grid_ms, "expanded": self.expanded}
+
+    @classmethod
+    def from_body(cls, body: dict[str, Any]) -> Plan:
+        """The inverse of to_body, checked: ValueError naming the field for anything malformed."""
+        ok = body.get("ok")
+        if not isinstance(ok, bool):
+            raise ValueError(f"ok: expected a bool, got {ok!r}")
+        reason, detail = body.get("reason", ""), body.get("detail", "")
+        if not isinstance(reason, str) or not isinstance(detail, str):
+            raise ValueError("reason, detail: expected strings")
+        if not ok:
+            known: Reason = reason if reason in REASONS else "no_path"  # type: ignore[assignment]
+            return _failed(known, detail[:500], time.perf_counter(), 0.0)
+        pts = np.asarray(body.get("points"), dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or not 1 <= len(pts) <= MAX_PLAN_SAMPLES:
+            raise ValueError(f"points: expected [K, 3] with 1 <= K <= {MAX_PLAN_SAMPLES}, got shape {pts.shape}")
+        s = np.asarray(body.get("s"), dtype=np.float64)
+        speed = np.asarray(body.get("speed"), dtype=np.float64)
+        for name, arr in (("s", s), ("speed", speed)):
+            if arr.shape != (len(pts),):
+                raise ValueError(f"{name}: expected shape ({len(pts)},), got {arr.shape}")
+        if not (np.isfinite(pts).all() and np.isfinite(s).all() and np.isfinite(speed).all()):
+            raise ValueError("points, s, speed: expected finite numbers")
+        if np.any(np.diff(s) < 0) or np.any(speed < 0):
+            raise ValueError("s must not decrease and speed must not be negative")
+        return cls(True, "", "", pts, s, speed, float(body.get("h_min", math.nan)), float(body.get("plan_ms", 0.0)),
+                   float(body.get("grid_ms", 0.0)), int(body.get("expanded", 0)))
 
 
 def _failed(reason: Reason, detail: str, t0: float, grid_ms: float, expanded: int = 0) -> Plan:
@@ -81,7 +117,7 @@ def resample(points: np.ndarray, ds: float) -> np.ndarray:
         return points[:1].copy()
     n = max(int(math.ceil(s[-1] / ds)), 1)
     t = np.linspace(0.0, s[-1], n + 1)
-    return np.stack([np.interp(t, s, points[:, d]) for d in range(3)], axis=1)
+    return np.stack([np.interp(t, s, points[:, d]) for d in range(3)], axis=1).astype(np.float64)
 
 
 def arc_length(points: np.ndarray) -> np.ndarray:
@@ -111,7 +147,7 @@ def speed_profile(points: np.ndarray, v_max: float, a_max: float, a_lat_frac: fl
         v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * a_tan * (s[i + 1] - s[i])))
     for i in range(1, len(v)):  # speeding up from earlier ones
         v[i] = min(v[i], math.sqrt(v[i - 1] ** 2 + 2.0 * a_tan * (s[i] - s[i - 1])))
-    return v
+    return np.asarray(v, dtype=np.float64)
 
 
 class Planner:
@@ -121,7 +157,7 @@ class Planner:
     `height`: a planar model's fly height (the grid is one voxel thick there), None for 3D.
     """
 
-    def __init__(self, splat_map: SplatMap, params: Params, barrier, height: float | None = None,
+    def __init__(self, splat_map: SplatMap, params: Params, barrier: Barrier, height: float | None = None,
                  options: PlanOptions | None = None) -> None:
         if len(splat_map) == 0:
             raise ValueError("splat_map: the map has no splats")
@@ -213,7 +249,8 @@ class Planner:
             bad[0] = False  # the robot is where it is; the filter handles a start in the margin
             if not bad.any():
                 speed = speed_profile(pts, self.params.v_max, self.params.a_max, self.opt.a_lat_frac)
-                return Plan(True, "", "", pts, arc_length(pts), speed, float(h_exact[1:].min() if len(pts) > 1 else h_exact[0]),
+                h_min = float(h_exact[1:].min() if len(pts) > 1 else h_exact[0])
+                return Plan(True, "", "", pts, arc_length(pts), speed, h_min,
                             (time.perf_counter() - t0) * 1e3 - grid_ms, grid_ms, expanded_total,
                             info={"repairs": attempt, "n_samples": len(pts)})
             for p in pts[bad]:  # block the voxels around each failing sample and search again
@@ -226,7 +263,8 @@ class Planner:
                        f"({self.opt.repairs} repairs)", t0, grid_ms, expanded_total)
 
     @staticmethod
-    def _snap(grid: RiskGrid, free: np.ndarray, ijk: tuple[int, int, int], radius: float) -> tuple[int, int, int] | None:
+    def _snap(grid: RiskGrid, free: np.ndarray, ijk: tuple[int, int, int],
+              radius: float) -> tuple[int, int, int] | None:
         r = max(int(math.ceil(radius / grid.res)), 1)
         sl = tuple(slice(max(c - r, 0), c + r + 1) for c in ijk)
         sub = free[sl]

@@ -15,7 +15,7 @@ import numpy as np
 
 
 @numba.njit(cache=True)
-def _astar(free, penalty, start, goal, res, max_expand, h_weight):
+def _astar(free, penalty, start, goal, res, max_expand, h_weight):  # type: ignore[no-untyped-def]
     nx, ny, nz = free.shape
     n = nx * ny * nz
     g = np.full(n, np.inf)
@@ -93,6 +93,7 @@ def astar(free: np.ndarray, penalty: np.ndarray, start: tuple[int, int, int], go
     and the number of voxels expanded. A step costs its length times (1 + the mean `penalty`
     of its two voxels). h_weight > 1 inflates the heuristic (weighted A*: at most h_weight
     times the optimal cost, far fewer expansions)."""
-    return _astar(np.ascontiguousarray(free), np.ascontiguousarray(penalty),
-                  np.asarray(start, dtype=np.int64), np.asarray(goal, dtype=np.int64), float(res),
-                  int(max_expand), float(h_weight))
+    path, expanded = _astar(np.ascontiguousarray(free), np.ascontiguousarray(penalty),
+                            np.asarray(start, dtype=np.int64), np.asarray(goal, dtype=np.int64), float(res),
+                            int(max_expand), float(h_weight))
+    return np.asarray(path), int(expanded)

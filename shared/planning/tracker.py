@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
 from shared.params import Params
 from shared.planning.path import Plan
+from shared.safety.interfaces import RelativeDegree2, RobotModel
 from shared.safety.nominal import unicycle_goto
 
 
@@ -45,14 +47,14 @@ class PathTracker:
         self.index = 0
         self._ds = max(float(np.median(np.diff(plan.s))) if len(plan.s) > 1 else 0.05, 1e-6)
 
-    def step(self, model, x: np.ndarray) -> TrackPoint:
+    def step(self, model: RobotModel, x: np.ndarray) -> TrackPoint:  # x [n]
         pts, s, speed = self.plan.points, self.plan.s, self.plan.speed
         p = model.position(x)
         hi = min(len(pts), self.index + int(self.WINDOW_M / self._ds) + 1)
         d = np.linalg.norm(pts[self.index:hi] - p, axis=1)
         self.index += int(np.argmin(d))
         i = self.index
-        v_now = model.position_velocity(x) if model.position_relative_degree == 2 else None
+        v_now = cast(RelativeDegree2, model).position_velocity(x) if model.position_relative_degree == 2 else None
         speed_now = float(np.linalg.norm(v_now)) if v_now is not None else self.params.v_max
         look = self.lookahead_min + self.lookahead_time * speed_now
         j = min(int(np.searchsorted(s, s[i] + look)), len(pts) - 1)
@@ -60,7 +62,7 @@ class PathTracker:
         remaining = float(s[-1] - s[i])
         cross = float(np.linalg.norm(pts[i] - p))
         prm = self.params
-        if model.position_relative_degree == 2:
+        if v_now is not None:
             to_c = carrot - p
             dist = float(np.linalg.norm(to_c))
             # the plan's speed a little ahead (it slows before curves), and never faster than

@@ -68,6 +68,9 @@ KINDS: dict[str, tuple[str, ...]] = {
     "map.update": ("op",),  # query: apply an update -> reply ok / error
     # perception
     "eig.directions": ("stamp", "map_version"),
+    # planner
+    "plan.request": ("goal_id", "goal"),  # query: start [3] optional (else the latest sim state)
+    "plan.path": ("goal_id", "plan_version", "ok"),
     # recorder
     "recorder.status": (),  # query with an empty body -> {path, received, logged, map_version}
     # replies
@@ -75,7 +78,7 @@ KINDS: dict[str, tuple[str, ...]] = {
     ERROR_KIND: ("ok", "error"),
 }
 
-GOAL_STATUSES = ("active", "reached", "aborted", "canceled")
+GOAL_STATUSES = ("planning", "active", "reached", "aborted", "canceled", "unreachable")  # shared.planning.goals
 
 
 

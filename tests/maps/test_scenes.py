@@ -44,7 +44,7 @@ def scenes(timed_scenes):
 
 
 def test_registry():
-    assert set(SCENE_NAMES) == set(BIG) | {"tiny", "narrow_gap"}
+    assert set(SCENE_NAMES) == set(BIG) | {"tiny", "narrow_gap", "pocket"}
     with pytest.raises(ValueError, match="unknown scene"):
         make_scene("atlantis")
     with pytest.raises(ValueError, match="unknown parameter.*wingspan"):
@@ -240,8 +240,16 @@ def test_pairs_fail_loudly_when_the_circle_is_walled_in():
 # ----------------------------------------------------------------------------------------
 # trained-like stand-ins and the donut (statistics fitted to the donut x20)
 # ----------------------------------------------------------------------------------------
-from shared.maps.scenes import (ALL_SCENE_NAMES, DONUT_PLY, TRAINED_P, TRAINED_QUANTILES,  # noqa: E402
-                                TRAINED_SCENE_NAMES, donut_statistics, load_donut, overlap_statistics)
+from shared.maps.scenes import (  # noqa: E402
+    ALL_SCENE_NAMES,
+    DONUT_PLY,
+    TRAINED_P,
+    TRAINED_QUANTILES,
+    TRAINED_SCENE_NAMES,
+    donut_statistics,
+    load_donut,
+    overlap_statistics,
+)
 
 needs_donut = pytest.mark.skipif(not DONUT_PLY.exists(), reason="the donut PLY is not beside the checkout")
 

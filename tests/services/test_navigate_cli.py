@@ -44,7 +44,7 @@ def test_navigate_to_a_goal_inside_an_obstacle_exits_1_with_the_reason(tmp_path)
     from shared.maps.scenes import make_scene
     scene = make_scene("narrow_gap")
     m = scene.map.means[np.argmin(np.abs(scene.map.means[:, 2] - scene.fly_height) + np.abs(scene.map.means[:, 0]))]
-    r = navigate("--scene", "narrow_gap", "--start=-2,0,%.2f" % scene.fly_height,
+    r = navigate("--scene", "narrow_gap", f"--start=-2,0,{scene.fly_height:.2f}",
                  "--goal=" + ",".join(f"{c:.3f}" for c in m), "--out", str(tmp_path / "r.json"))
     assert r.returncode == 1, r.stdout + r.stderr
     assert "goal_in_obstacle" in r.stdout

@@ -1,0 +1,19 @@
+from __future__ import annotations
+
+import argparse
+
+from services.common import add_node_args, endpoints, run
+from services.planner.service import PlannerConfig, main
+
+
+def parse_args(argv: list[str] | None = None) -> PlannerConfig:
+    ap = argparse.ArgumentParser(prog="python -m services.planner", description="splatpilot route planner")
+    add_node_args(ap, model="double_integrator", height=0.5)
+    ap.add_argument("--map-timeout", type=float, default=60.0)
+    a = ap.parse_args(argv)
+    return PlannerConfig(connect=endpoints(a.connect), robot=a.robot, model=a.model, height=a.height,
+                         map_timeout_s=a.map_timeout)
+
+
+if __name__ == "__main__":
+    run(main, parse_args)
