@@ -25,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Any, Protocol, cast
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -48,6 +49,8 @@ KIND_OBJECT = 1  # object surfaces
 KIND_FLOATER = 2  # floaters (free-space splats that training leaves behind)
 
 TWO_PI = 2.0 * math.pi
+
+Vec = tuple[float, ...] | np.ndarray  # a point, size or colour [3] (or [2]), as a tuple or an array
 
 
 # ----------------------------------------------------------------------------------------
@@ -80,7 +83,25 @@ def normal_quats(normals: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     half = rng.uniform(0.0, math.pi, len(n))
     q_spin = np.stack([np.cos(half), np.zeros(len(n)), np.zeros(len(n)), np.sin(half)], axis=1)
     q = quat_multiply(q_arc, q_spin)
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
+    return np.asarray(q / np.linalg.norm(q, axis=1, keepdims=True), dtype=np.float64)
+
+
+class Primitive(Protocol):
+    """What `SceneBuilder.add` takes: `sample(rng, spacing)` gives (points [n, 3], normals [n, 3]);
+    a `solid` one is also a `Solid` (its inside is kept free of surface splats)."""
+    solid: bool
+
+    def sample(self, rng: np.random.Generator, spacing: float) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class Solid(Primitive, Protocol):
+    """A primitive with an inside: `contains(p [K, 3], margin)` [K] bool, within `bounding_radius()` of `center`."""
+    @property
+    def center(self) -> Vec: ...
+
+    def contains(self, p: np.ndarray, margin: float) -> np.ndarray: ...
+
+    def bounding_radius(self) -> float: ...
 
 
 # ----------------------------------------------------------------------------------------
@@ -107,7 +128,8 @@ def _rings(rng: np.random.Generator, counts: np.ndarray) -> tuple[np.ndarray, np
     return t, s
 
 
-def _place(center, R, local_p, local_n):
+def _place(center: Vec, R: np.ndarray, local_p: np.ndarray,  # center [3], R [3, 3], local_p [n, 3]
+           local_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # local_n [n, 3]
     R = np.asarray(R, dtype=np.float64)
     return local_p @ R.T + np.asarray(center, dtype=np.float64), local_n @ R.T
 
@@ -115,12 +137,12 @@ def _place(center, R, local_p, local_n):
 @dataclass(frozen=True)
 class Rect:
     """A flat rectangle (not a solid): centre, size (u, v) in its plane, R (local z = normal)."""
-    center: tuple
-    size: tuple
+    center: Vec
+    size: tuple[float, ...]
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
     solid = False
 
-    def sample(self, rng, spacing):
+    def sample(self, rng: np.random.Generator, spacing: float) -> tuple[np.ndarray, np.ndarray]:
         w, h = self.size
         u, v = _jittered_grid(rng, max(1, round(w / spacing)), max(1, round(h / spacing)))
         p = np.stack([(u - 0.5) * w, (v - 0.5) * h, np.zeros_like(u)], axis=1)
@@ -130,12 +152,12 @@ class Rect:
 @dataclass(frozen=True)
 class Disc:
     """A flat disc (not a solid): centre, radius, R (local z = normal)."""
-    center: tuple
+    center: Vec
     radius: float
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
     solid = False
 
-    def sample(self, rng, spacing):
+    def sample(self, rng: np.random.Generator, spacing: float) -> tuple[np.ndarray, np.ndarray]:
         n = max(1, round(2 * self.radius / spacing))
         u, v = _jittered_grid(rng, n, n)
         x, y = (u - 0.5) * 2 * self.radius, (v - 0.5) * 2 * self.radius
@@ -148,13 +170,13 @@ class Disc:
 class Box:
     """A solid box: centre, size (full edge lengths in its local x, y, z), R. `bottom=False`
     leaves out the local -z face (a box standing on, or sunk into, the ground)."""
-    center: tuple
-    size: tuple
+    center: Vec
+    size: tuple[float, ...]
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
     bottom: bool = True
     solid = True
 
-    def sample(self, rng, spacing):
+    def sample(self, rng: np.random.Generator, spacing: float) -> tuple[np.ndarray, np.ndarray]:
         h = 0.5 * np.asarray(self.size, dtype=np.float64)
         ps, ns = [], []
         for a in range(3):
@@ -171,11 +193,11 @@ class Box:
                 ns.append(nrm)
         return _place(self.center, self.R, np.concatenate(ps), np.concatenate(ns))
 
-    def contains(self, p, margin):
-        local = (p - np.asarray(self.center)) @ np.asarray(self.R)
-        return np.all(np.abs(local) < 0.5 * np.asarray(self.size) - margin, axis=1)
+    def contains(self, p: np.ndarray, margin: float) -> np.ndarray:  # p [K, 3] -> [K] bool
+        local: np.ndarray = (p - np.asarray(self.center)) @ np.asarray(self.R)
+        return np.asarray(np.all(np.abs(local) < 0.5 * np.asarray(self.size) - margin, axis=1), dtype=bool)
 
-    def bounding_radius(self):
+    def bounding_radius(self) -> float:
         return 0.5 * float(np.linalg.norm(self.size))
 
 
@@ -183,14 +205,14 @@ class Box:
 class Cylinder:
     """A solid cylinder: centre (middle of the axis), radius, length, R (local z = axis);
     caps=(bottom, top) chooses which end discs get splats."""
-    center: tuple
+    center: Vec
     radius: float
     length: float
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
-    caps: tuple = (True, True)
+    caps: tuple[bool, bool] = (True, True)
     solid = True
 
-    def sample(self, rng, spacing):
+    def sample(self, rng: np.random.Generator, spacing: float) -> tuple[np.ndarray, np.ndarray]:
         r, half = self.radius, 0.5 * self.length
         u, v = _jittered_grid(rng, max(3, round(TWO_PI * r / spacing)), max(1, round(self.length / spacing)))
         ang = TWO_PI * u
@@ -205,29 +227,29 @@ class Cylinder:
                 ns.append(dn)
         return _place(self.center, self.R, np.concatenate(ps), np.concatenate(ns))
 
-    def contains(self, p, margin):
-        local = (p - np.asarray(self.center)) @ np.asarray(self.R)
-        return ((np.hypot(local[:, 0], local[:, 1]) < self.radius - margin)
-                & (np.abs(local[:, 2]) < 0.5 * self.length - margin))
+    def contains(self, p: np.ndarray, margin: float) -> np.ndarray:  # p [K, 3] -> [K] bool
+        local: np.ndarray = (p - np.asarray(self.center)) @ np.asarray(self.R)
+        return np.asarray((np.hypot(local[:, 0], local[:, 1]) < self.radius - margin)
+                          & (np.abs(local[:, 2]) < 0.5 * self.length - margin), dtype=bool)
 
-    def bounding_radius(self):
+    def bounding_radius(self) -> float:
         return math.hypot(self.radius, 0.5 * self.length)
 
 
 @dataclass(frozen=True)
 class Ellipsoid:
     """A solid ellipsoid (a sphere when the three radii are equal): centre, radii, R."""
-    center: tuple
-    radii: tuple
+    center: Vec
+    radii: tuple[float, ...]
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
     solid = True
 
     def area(self) -> float:  # Knud Thomsen's approximation (exact for a sphere)
         a, b, c = self.radii
         p = 1.6075
-        return 4 * math.pi * (((a * b) ** p + (a * c) ** p + (b * c) ** p) / 3) ** (1 / p)
+        return float(4 * math.pi * (((a * b) ** p + (a * c) ** p + (b * c) ** p) / 3) ** (1 / p))
 
-    def sample(self, rng, spacing):
+    def sample(self, rng: np.random.Generator, spacing: float) -> tuple[np.ndarray, np.ndarray]:
         r_eff = math.sqrt(self.area() / (4 * math.pi))
         n_rings = max(2, round(math.pi * r_eff / spacing))
         theta_c = (np.arange(n_rings) + 0.5) * math.pi / n_rings
@@ -240,24 +262,25 @@ class Ellipsoid:
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
         return _place(self.center, self.R, unit * radii, nrm)
 
-    def contains(self, p, margin):
-        local = (p - np.asarray(self.center)) @ np.asarray(self.R)
-        return np.linalg.norm(local / np.asarray(self.radii), axis=1) < 1.0 - margin / min(self.radii)
+    def contains(self, p: np.ndarray, margin: float) -> np.ndarray:  # p [K, 3] -> [K] bool
+        local: np.ndarray = (p - np.asarray(self.center)) @ np.asarray(self.R)
+        return np.asarray(np.linalg.norm(local / np.asarray(self.radii), axis=1) < 1.0 - margin / min(self.radii),
+                          dtype=bool)
 
-    def bounding_radius(self):
+    def bounding_radius(self) -> float:
         return float(max(self.radii))
 
 
 @dataclass(frozen=True)
 class Torus:
     """A solid torus (a ring): centre, major radius, minor (tube) radius, R (local z = axis)."""
-    center: tuple
+    center: Vec
     major: float
     minor: float
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
     solid = True
 
-    def sample(self, rng, spacing):
+    def sample(self, rng: np.random.Generator, spacing: float) -> tuple[np.ndarray, np.ndarray]:
         big, small = self.major, self.minor
         n_v = max(3, round(TWO_PI * small / spacing))
         v_c = (np.arange(n_v) + 0.5) * TWO_PI / n_v
@@ -269,12 +292,12 @@ class Torus:
         nrm = np.stack([np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)], axis=1)
         return _place(self.center, self.R, p, nrm)
 
-    def contains(self, p, margin):
-        local = (p - np.asarray(self.center)) @ np.asarray(self.R)
+    def contains(self, p: np.ndarray, margin: float) -> np.ndarray:  # p [K, 3] -> [K] bool
+        local: np.ndarray = (p - np.asarray(self.center)) @ np.asarray(self.R)
         d = np.hypot(np.hypot(local[:, 0], local[:, 1]) - self.major, local[:, 2])
-        return d < self.minor - margin
+        return np.asarray(d < self.minor - margin, dtype=bool)
 
-    def bounding_radius(self):
+    def bounding_radius(self) -> float:
         return self.major + self.minor
 
 
@@ -291,8 +314,8 @@ class Scene:
     start_radius: float  # radius of the start/goal circle at fly_height [m]
     description: str
     kinds: np.ndarray | None = None  # [N] int8: KIND_GROUND, KIND_OBJECT or KIND_FLOATER
-    start_arc: tuple = (0.0, TWO_PI)  # start angles on the circle (goals are antipodal)
-    center: tuple = (0.0, 0.0)  # x, y of the circle's centre [m]
+    start_arc: tuple[float, ...] = (0.0, TWO_PI)  # start angles on the circle (goals are antipodal)
+    center: tuple[float, ...] = (0.0, 0.0)  # x, y of the circle's centre [m]
     spacing: float = 1.0 / math.sqrt(DENSITY)  # surface splat spacing [m]
 
     @cached_property
@@ -303,12 +326,12 @@ class Scene:
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Distance [K] from each point [K, 3] to the nearest splat centre."""
         d, _ = self.tree.query(np.atleast_2d(np.asarray(points, dtype=np.float64)))
-        return d
+        return np.asarray(d, dtype=np.float64)
 
 
 def _start_points(scene: Scene, theta: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     cx, cy = scene.center
-    def at(a):
+    def at(a: np.ndarray) -> np.ndarray:  # a [K] -> [K, 3]
         return np.stack([cx + radius * np.cos(a), cy + radius * np.sin(a),
                          np.full_like(a, scene.fly_height)], axis=-1)
     return at(theta), at(theta + math.pi)
@@ -355,43 +378,47 @@ class SceneBuilder:
         scene = b.build("mine", fly_height=1.0, description="a box")
     """
 
-    def __init__(self, seed: int = 0, density: float = DENSITY):
+    def __init__(self, seed: int = 0, density: float = DENSITY) -> None:
         if not density > 0:
             raise ValueError(f"density: expected a positive number of splats per m^2, got {density}")
         self.rng = np.random.default_rng(seed)
         self.spacing = 1.0 / math.sqrt(density)
-        self._items: list[tuple[object, np.ndarray, int]] = []
+        self._items: list[tuple[Primitive, np.ndarray, int]] = []
 
-    def add(self, primitive, rgb=(0.5, 0.5, 0.5), *, ground: bool = False) -> SceneBuilder:
+    def add(self, primitive: Primitive, rgb: Vec = (0.5, 0.5, 0.5), *, ground: bool = False) -> SceneBuilder:
         self._items.append((primitive, np.asarray(rgb, dtype=np.float64),
                             KIND_GROUND if ground else KIND_OBJECT))
         return self
 
-    def _surfaces(self):
+    def _surfaces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         rng, spacing = self.rng, self.spacing
-        pts, nrm, rgb, kind = [], [], [], []
+        pts_l: list[np.ndarray] = []
+        nrm_l: list[np.ndarray] = []
+        rgb_l: list[np.ndarray] = []
+        kind_l: list[np.ndarray] = []
         for prim, colour, k in self._items:
             p, n = prim.sample(rng, spacing)
-            pts.append(p)
-            nrm.append(n)
-            rgb.append(np.broadcast_to(colour, (len(p), 3)))
-            kind.append(np.full(len(p), k, dtype=np.int8))
-        pts, nrm = np.concatenate(pts), np.concatenate(nrm)
-        rgb, kind = np.concatenate(rgb), np.concatenate(kind)
+            pts_l.append(p)
+            nrm_l.append(n)
+            rgb_l.append(np.broadcast_to(colour, (len(p), 3)))
+            kind_l.append(np.full(len(p), k, dtype=np.int8))
+        pts, nrm = np.concatenate(pts_l), np.concatenate(nrm_l)
+        rgb, kind = np.concatenate(rgb_l), np.concatenate(kind_l)
         # trained splats do not live underground or inside solids
         keep = (kind == KIND_GROUND) | (pts[:, 2] >= 0.0)
         tree = cKDTree(pts)
         for prim, _, _ in self._items:
             if not prim.solid:
                 continue
-            idx = np.asarray(tree.query_ball_point(np.asarray(prim.center, dtype=np.float64),
-                                                   prim.bounding_radius() + 1e-6), dtype=np.int64)
+            solid = cast(Solid, prim)
+            idx = np.asarray(tree.query_ball_point(np.asarray(solid.center, dtype=np.float64),
+                                                   solid.bounding_radius() + 1e-6), dtype=np.int64)
             if len(idx):
-                keep[idx[prim.contains(pts[idx], 1e-3)]] = False
+                keep[idx[solid.contains(pts[idx], 1e-3)]] = False
         return pts[keep], nrm[keep], rgb[keep], kind[keep]
 
     def build(self, name: str, *, fly_height: float, description: str,
-              start_radius: float | None = None, start_arc: tuple = (0.0, TWO_PI),
+              start_radius: float | None = None, start_arc: tuple[float, ...] = (0.0, TWO_PI),
               floater_fraction: float = 0.01, keep_out: np.ndarray | None = None,
               clearance: float = CLEARANCE) -> Scene:
         """Sample the surfaces, add floaters, choose the start circle and make the Scene.
@@ -484,10 +511,11 @@ GRASS = (0.33, 0.42, 0.25)
 BURY = 0.05  # objects standing on the ground are sunk this far into it [m]
 
 
-def _scatter(rng, n, r_max, min_dist, r_min=0.0, taken=None, tries=20000):
+def _scatter(rng: np.random.Generator, n: int, r_max: float, min_dist: float, r_min: float = 0.0,
+             taken: list[np.ndarray] | None = None, tries: int = 20000) -> list[np.ndarray]:  # points [2] each
     """Up to n points in the annulus r_min..r_max, pairwise >= min_dist apart (dart throwing)."""
-    pts = [] if taken is None else list(taken)
-    out = []
+    pts: list[np.ndarray] = [] if taken is None else list(taken)
+    out: list[np.ndarray] = []
     for _ in range(tries):
         if len(out) == n:
             break
@@ -500,14 +528,14 @@ def _scatter(rng, n, r_max, min_dist, r_min=0.0, taken=None, tries=20000):
     return out
 
 
-def _standing_box(x, y, size, yaw, **kw):
+def _standing_box(x: float, y: float, size: tuple[float, float, float], yaw: float, **kw: Any) -> Box:
     """A box standing on the ground (sunk BURY into it), size = (sx, sy, height above ground)."""
     sx, sy, h = size
     return Box((x, y, 0.5 * (h - BURY)), (sx, sy, h + BURY), rot_z(yaw), bottom=False, **kw)
 
 
-def _stonehenge(seed=0, *, ring_radius=4.0, n_stones=16, ground_radius=7.2, n_trilithons=3,
-                density=DENSITY, fly_height=1.0):
+def _stonehenge(seed: int = 0, *, ring_radius: float = 4.0, n_stones: int = 16, ground_radius: float = 7.2,
+                n_trilithons: int = 3, density: float = DENSITY, fly_height: float = 1.0) -> Scene:
     rng = np.random.default_rng(seed)
     b = SceneBuilder(seed + 1, density)
     b.add(Disc((0.0, 0.0, 0.0), ground_radius), GRASS, ground=True)
@@ -544,7 +572,7 @@ def _stonehenge(seed=0, *, ring_radius=4.0, n_stones=16, ground_radius=7.2, n_tr
                                f"grass disc of radius {ground_radius} m")
 
 
-def _statue(b, rng, x, y, s):
+def _statue(b: SceneBuilder, rng: np.random.Generator, x: float, y: float, s: float) -> None:
     """A statue-like figure of scale s on a plinth at (x, y)."""
     yaw = rng.uniform(0, TWO_PI)
     R = rot_z(yaw)
@@ -552,8 +580,8 @@ def _statue(b, rng, x, y, s):
     plinth_h = 0.6 * s
     b.add(_standing_box(x, y, (1.1 * s, 1.1 * s, plinth_h), yaw), (0.5, 0.48, 0.45))
     base = np.array([x, y, plinth_h])
-    def at(lx, ly, z):
-        return base + R @ np.array([lx, ly, z])
+    def at(lx: float, ly: float, z: float) -> np.ndarray:
+        return np.asarray(base + R @ np.array([lx, ly, z]), dtype=np.float64)
     kind = rng.integers(3)
     if kind == 0:  # standing figure: legs, torso, arms, head
         for side in (-1, 1):
@@ -573,8 +601,8 @@ def _statue(b, rng, x, y, s):
         b.add(Ellipsoid(at(0, -0.2 * s, 1.5 * s), (0.15 * s, 0.15 * s, 0.18 * s), R), marble)
 
 
-def _statues(seed=0, *, n_statues=14, field_radius=7.0, ground_radius=12.2, density=DENSITY,
-             fly_height=1.0):
+def _statues(seed: int = 0, *, n_statues: int = 14, field_radius: float = 7.0, ground_radius: float = 12.2,
+             density: float = DENSITY, fly_height: float = 1.0) -> Scene:
     rng = np.random.default_rng(seed)
     b = SceneBuilder(seed + 1, density)
     b.add(Disc((0.0, 0.0, 0.0), ground_radius), (0.45, 0.43, 0.38), ground=True)
@@ -586,8 +614,8 @@ def _statues(seed=0, *, n_statues=14, field_radius=7.0, ground_radius=12.2, dens
                                f"within {field_radius} m, on a paved disc of radius {ground_radius} m")
 
 
-def _flightgate(seed=0, *, n_gates=10, n_rings=8, n_pylons=8, arena=23.5, wall_height=3.5,
-                density=DENSITY, fly_height=1.0):
+def _flightgate(seed: int = 0, *, n_gates: int = 10, n_rings: int = 8, n_pylons: int = 8, arena: float = 23.5,
+                wall_height: float = 3.5, density: float = DENSITY, fly_height: float = 1.0) -> Scene:
     rng = np.random.default_rng(seed)
     b = SceneBuilder(seed + 1, density)
     half = arena / 2
@@ -607,7 +635,7 @@ def _flightgate(seed=0, *, n_gates=10, n_rings=8, n_pylons=8, arena=23.5, wall_h
         o, w = 0.8, 0.2
 
         def at(lx: float, z: float, x: float = x, y: float = y, R: np.ndarray = R) -> np.ndarray:
-            return np.array([x, y, 0.0]) + R @ np.array([0.0, lx, z])
+            return np.asarray(np.array([x, y, 0.0]) + R @ np.array([0.0, lx, z]), dtype=np.float64)
 
         for side in (-1, 1):
             b.add(Box(at(side * (o + w / 2), (2 * (o + w) - BURY) / 2 - 0.0), (w, w, 2 * (o + w) + BURY), R,
@@ -635,8 +663,9 @@ def _flightgate(seed=0, *, n_gates=10, n_rings=8, n_pylons=8, arena=23.5, wall_h
                                f"square arena with {wall_height} m walls")
 
 
-def _adirondacks(seed=0, *, n_trees=44, n_rocks=25, n_logs=14, n_bushes=20, forest_radius=10.0,
-                 ground_radius=12.5, density=DENSITY, fly_height=1.0):
+def _adirondacks(seed: int = 0, *, n_trees: int = 44, n_rocks: int = 25, n_logs: int = 14, n_bushes: int = 20,
+                 forest_radius: float = 10.0, ground_radius: float = 12.5, density: float = DENSITY,
+                 fly_height: float = 1.0) -> Scene:
     rng = np.random.default_rng(seed)
     b = SceneBuilder(seed + 1, density)
     b.add(Disc((0.0, 0.0, 0.0), ground_radius), (0.3, 0.27, 0.18), ground=True)
@@ -671,7 +700,7 @@ def _adirondacks(seed=0, *, n_trees=44, n_rocks=25, n_logs=14, n_bushes=20, fore
                                f"ground disc of radius {ground_radius} m")
 
 
-def _tiny(seed=0, *, density=DENSITY, fly_height=0.6):
+def _tiny(seed: int = 0, *, density: float = DENSITY, fly_height: float = 0.6) -> Scene:
     rng = np.random.default_rng(seed)
     b = SceneBuilder(seed + 1, density)
     b.add(Rect((0.0, 0.0, 0.0), (1.8, 1.8)), GRASS, ground=True)
@@ -682,8 +711,9 @@ def _tiny(seed=0, *, density=DENSITY, fly_height=0.6):
                    description="two boxes and a sphere on a 1.8 m ground patch (for tests)")
 
 
-def _narrow_gap(seed=0, *, gap=0.5, wall_height=2.0, wall_thickness=0.2, wall_length=2.5,
-                ground_size=6.0, start_distance=2.0, density=DENSITY, fly_height=0.6):
+def _narrow_gap(seed: int = 0, *, gap: float = 0.5, wall_height: float = 2.0, wall_thickness: float = 0.2,
+                wall_length: float = 2.5, ground_size: float = 6.0, start_distance: float = 2.0,
+                density: float = DENSITY, fly_height: float = 0.6) -> Scene:
     if not gap > 0:
         raise ValueError(f"gap: expected a positive width [m], got {gap}")
     b = SceneBuilder(seed + 1, density)
@@ -703,7 +733,7 @@ def _narrow_gap(seed=0, *, gap=0.5, wall_height=2.0, wall_thickness=0.2, wall_le
                                f"{half_arc} rad of the -x axis)")
 
 
-def _pocket(seed=0, *, density=DENSITY, fly_height=0.6):
+def _pocket(seed: int = 0, *, density: float = DENSITY, fly_height: float = 0.6) -> Scene:
     b = SceneBuilder(seed + 1, density)
     b.add(Rect((0.0, 0.0, 0.0), (6.0, 6.0)), GRASS, ground=True)
     b.add(_standing_box(0.0, -0.3, (0.2, 1.4, 1.4), 0.0), (0.7, 0.68, 0.62))  # the wall, x = 0, y in [-1, 0.4]
@@ -748,7 +778,7 @@ TRAINED_SIZES = {"trained_100k": 100_000, "trained_500k": 500_000, "trained_1m":
                  "trained_2m": 2_000_000}
 
 
-def donut_statistics(splat_map: SplatMap) -> dict:
+def donut_statistics(splat_map: SplatMap) -> dict[str, Any]:
     """The statistics the trained-like scenes are fitted to (docs/scenes.md): quantiles at
     TRAINED_P of log s_max, s_mid/s_max, s_min/s_mid and logit(opacity), the correlation of
     their normal scores, and overlap statistics of the centres."""
@@ -758,13 +788,13 @@ def donut_statistics(splat_map: SplatMap) -> dict:
             "min_over_mid": sc[:, 0] / sc[:, 1], "logit_opacity": splat_map.opacity_logits.astype(np.float64)}
     n = len(splat_map)
     z = [norm.ppf((np.argsort(np.argsort(v, kind="stable"), kind="stable") + 0.5) / n) for v in cols.values()]
-    out = {k: np.quantile(v, TRAINED_P) for k, v in cols.items()}
+    out: dict[str, Any] = {k: np.quantile(v, TRAINED_P) for k, v in cols.items()}
     out["corr"] = np.corrcoef(np.stack(z))
     out.update(overlap_statistics(splat_map))
     return out
 
 
-def overlap_statistics(splat_map: SplatMap, n_probe: int = 5000, seed: int = 0) -> dict:
+def overlap_statistics(splat_map: SplatMap, n_probe: int = 5000, seed: int = 0) -> dict[str, float]:
     """How splats overlap: median nearest-neighbour distance of the centres, median of
     s_max / that distance, and the median number of centres within s_max of a centre
     (on n_probe random splats)."""
@@ -780,7 +810,7 @@ def overlap_statistics(splat_map: SplatMap, n_probe: int = 5000, seed: int = 0) 
             "neighbours_within_smax_median": float(np.median(within))}
 
 
-def _trained_attributes(rng: np.random.Generator, n: int):
+def _trained_attributes(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Sorted scales [n, 3] (min, mid, max) and opacities [n] drawn from the donut fit."""
     z = rng.standard_normal((n, 4)) @ np.linalg.cholesky(np.asarray(TRAINED_CORR)).T
     u = _std_normal_cdf(z)
@@ -794,7 +824,7 @@ def _trained_attributes(rng: np.random.Generator, n: int):
 
 def _std_normal_cdf(z: np.ndarray) -> np.ndarray:
     from scipy.special import ndtr
-    return ndtr(z)
+    return np.asarray(ndtr(z), dtype=np.float64)
 
 
 def _circle_radius(means: np.ndarray, fly_height: float, margin: float) -> float:
@@ -807,8 +837,8 @@ def _circle_radius(means: np.ndarray, fly_height: float, margin: float) -> float
     return math.ceil(r * 10) / 10
 
 
-def _trained(seed=0, *, n_splats=100_000, density=TRAINED_DENSITY, offset=TRAINED_OFFSET, fly_height=1.0,
-             name="trained"):
+def _trained(seed: int = 0, *, n_splats: int = 100_000, density: float = TRAINED_DENSITY,
+             offset: float = TRAINED_OFFSET, fly_height: float = 1.0, name: str = "trained") -> Scene:
     """Trained-like stand-in: a field of clutter (boxes, cylinders, ellipsoids on a jittered
     lattice of ~2.8 m pitch) on a square ground, its side chosen for `n_splats`, sampled at
     `density` points per m^2; each point becomes a splat with sizes, anisotropy and opacity
@@ -827,18 +857,18 @@ def _trained(seed=0, *, n_splats=100_000, density=TRAINED_DENSITY, offset=TRAINE
         for j in range(n_side):
             x = (i + 0.5) * pitch - side / 2 + rng.uniform(-0.5, 0.5)
             y = (j + 0.5) * pitch - side / 2 + rng.uniform(-0.5, 0.5)
-            kind = rng.integers(4)
+            site = rng.integers(4)
             col = rng.uniform(0.2, 0.8, 3)
-            if kind == 0:
+            if site == 0:
                 b.add(_standing_box(x, y, (rng.uniform(0.4, 1.2), rng.uniform(0.4, 1.2), rng.uniform(0.8, 2.5)),
                                     rng.uniform(0, TWO_PI)), col)
-            elif kind == 1:
+            elif site == 1:
                 h = rng.uniform(1.0, 3.5)
                 b.add(Cylinder((x, y, (h - BURY) / 2), rng.uniform(0.1, 0.35), h + BURY, caps=(False, True)), col)
-            elif kind == 2:
+            elif site == 2:
                 r = rng.uniform(0.3, 0.7)
                 b.add(Ellipsoid((x, y, r * 0.8), (r, r * rng.uniform(0.8, 1.2), r)), col)
-            # kind 3: an empty site (open ground)
+            # site 3: an empty site (open ground)
     pts, nrm, rgb, kind = b._surfaces()
     if len(pts) > n_splats:
         keep = np.sort(rng.choice(len(pts), size=n_splats, replace=False))
@@ -880,7 +910,8 @@ def load_donut(path: str | Path | None = None) -> SplatMap:
     return read_ply(p, scale=DONUT_SCALE, translation=-DONUT_SCALE * centre)
 
 
-def _donut_scene(name, splat_map, fly_height, description, center=(0.0, 0.0)):
+def _donut_scene(name: str, splat_map: SplatMap, fly_height: float, description: str,
+                 center: tuple[float, float] = (0.0, 0.0)) -> Scene:
     margin = CLEARANCE + 0.1
     m = splat_map.means.astype(np.float64)
     rel = m - [center[0], center[1], 0.0]
@@ -893,12 +924,13 @@ def _donut_scene(name, splat_map, fly_height, description, center=(0.0, 0.0)):
                  kinds=np.full(len(splat_map), KIND_OBJECT, np.int8), center=tuple(map(float, center)))
 
 
-def _donut(seed=0, *, fly_height=0.3, path=None):
+def _donut(seed: int = 0, *, fly_height: float = 0.3, path: str | Path | None = None) -> Scene:
     return _donut_scene("donut", load_donut(path), fly_height,
                         f"the real Mip-Splatting donut x{DONUT_SCALE:g}, centred on the origin (not z = 0 ground)")
 
 
-def _donut_tiled(seed=0, *, nx=4, ny=3, pitch=4.5, fly_height=0.3, path=None):
+def _donut_tiled(seed: int = 0, *, nx: int = 4, ny: int = 3, pitch: float = 4.5, fly_height: float = 0.3,
+                 path: str | Path | None = None) -> Scene:
     """nx * ny copies of the donut x20 on a grid of `pitch` [m] (copy k turned by k * 90 deg
     about z so neighbours differ), centred on the origin."""
     base = load_donut(path)
@@ -909,7 +941,7 @@ def _donut_tiled(seed=0, *, nx=4, ny=3, pitch=4.5, fly_height=0.3, path=None):
             R = rot_z(k * math.pi / 2)
             t = np.array([(i - (nx - 1) / 2) * pitch, (j - (ny - 1) / 2) * pitch, 0.0])
             parts.append(base.transformed(rotation=R, translation=t))
-    cat = {f: np.concatenate([getattr(p, f) for p in parts])
+    cat: dict[str, Any] = {f: np.concatenate([getattr(p, f) for p in parts])
            for f in ("means", "quats", "log_scales", "opacity_logits", "sh_dc")}
     tiled = SplatMap(**cat)
     return _donut_scene("donut_tiled", tiled, fly_height,
@@ -925,7 +957,8 @@ SCENE_NAMES: tuple[str, ...] = tuple(_BUILDERS)  # the procedural stand-ins (as 
 
 
 def _trained_builder(name: str, n: int) -> Callable[..., Scene]:
-    def build(seed=0, *, n_splats=n, density=TRAINED_DENSITY, offset=TRAINED_OFFSET, fly_height=1.0):
+    def build(seed: int = 0, *, n_splats: int = n, density: float = TRAINED_DENSITY, offset: float = TRAINED_OFFSET,
+              fly_height: float = 1.0) -> Scene:
         return _trained(seed, n_splats=n_splats, density=density, offset=offset, fly_height=fly_height, name=name)
     return build
 
@@ -937,7 +970,7 @@ TRAINED_SCENE_NAMES: tuple[str, ...] = tuple(TRAINED_SIZES) + ("donut", "donut_t
 ALL_SCENE_NAMES: tuple[str, ...] = SCENE_NAMES + TRAINED_SCENE_NAMES
 
 
-def make_scene(name: str, seed: int = 0, **overrides) -> Scene:
+def make_scene(name: str, seed: int = 0, **overrides: Any) -> Scene:
     """Build scene `name` (one of ALL_SCENE_NAMES) deterministically from `seed`. Keyword
     overrides change a scene's parameters, e.g. make_scene("narrow_gap", gap=0.6); every
     scene takes `density` (splats per m^2) and `fly_height`."""
