@@ -24,8 +24,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -59,7 +61,8 @@ class SplatTensors:
 
     @staticmethod
     def from_map(m: SplatMap, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> SplatTensors:
-        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype, device=device)  # noqa: E731
+        t: Callable[[np.ndarray], torch.Tensor] = lambda a: torch.as_tensor(  # noqa: E731
+            np.asarray(a, dtype=np.float64), dtype=dtype, device=device)
         return SplatTensors(t(m.means), t(m.unit_quats), t(m.log_scales), t(m.opacity_logits), t(m.sh_dc))
 
     @property
@@ -147,17 +150,21 @@ def _project_many(theta: torch.Tensor, quat: torch.Tensor, pos: torch.Tensor, R_
     return torch.stack([fx * tx * iz + cx, fy * ty * iz + cy, c11 / det, -c01 / det, c00 / det, tz, c00, c11], 1)
 
 
-def _project_jac(theta, quat, pos, R_wc, intr) -> torch.Tensor:
+def _project_jac(theta: torch.Tensor, quat: torch.Tensor, pos: torch.Tensor,  # [M, 6], [M, 4], [M, 3]
+                R_wc: torch.Tensor, intr: torch.Tensor) -> torch.Tensor:  # [M, 3, 3], [M, 6]
     """d _project_many / d theta: [M, 8, 6], one forward-mode pass over the 6 tangents stacked."""
     M = theta.shape[0]
-    rep = lambda x: x.repeat((6,) + (1,) * (x.dim() - 1))  # noqa: E731
+    rep: Callable[[torch.Tensor], torch.Tensor] = lambda x: x.repeat((6,) + (1,) * (x.dim() - 1))  # noqa: E731
     tang = torch.eye(6, dtype=theta.dtype, device=theta.device).repeat_interleave(M, 0)
-    _, jv = torch.func.jvp(lambda th: _project_many(th, rep(quat), rep(pos), rep(R_wc), rep(intr)),
-                           (rep(theta),), (tang,))
+    _, jv = cast(tuple[torch.Tensor, torch.Tensor],  # no has_aux: (primal out, tangent out)
+                 torch.func.jvp(lambda th: _project_many(th, rep(quat), rep(pos), rep(R_wc), rep(intr)),
+                                (rep(theta),), (tang,)))
     return jv.reshape(6, M, 8).permute(1, 2, 0)
 
 
-def _camera_tensors(cams: list[Camera], dtype, device):
+def _camera_tensors(cams: list[Camera], dtype: torch.dtype, device: torch.device
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:  # pos, R, intr, near/far
+    """Per-view tensors: pos [V, 3], R [V, 3, 3], intr [V, 6], nf [V, 2]."""
     pos = torch.as_tensor(np.stack([c.position for c in cams]), dtype=dtype, device=device)
     R = torch.as_tensor(np.stack([c.rotation for c in cams]), dtype=dtype, device=device)
     intr = torch.as_tensor(np.array([[c.fx, c.fy, c.cx, c.cy, FOV_CLAMP * c.tan_half_fov[0],
@@ -195,7 +202,8 @@ class RasterResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def _enumerate_boxes(x0, x1, y0, y1):
+def _enumerate_boxes(x0: torch.Tensor, x1: torch.Tensor, y0: torch.Tensor, y1: torch.Tensor  # [E] each
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Entries with inclusive pixel boxes -> (entry index, col, row) of every pixel in each box."""
     bw = (x1 - x0 + 1).clamp_min(0)
     bh = (y1 - y0 + 1).clamp_min(0)
@@ -218,10 +226,11 @@ def _seg_excl_cumsum(x: torch.Tensor, seg_start: torch.Tensor) -> torch.Tensor:
     return cs - cs[seg_start]
 
 
-def rasterize(cams: list[Camera], splats: SplatMap | SplatTensors, *, bg=(0.0, 0.0, 0.0),
+def rasterize(cams: list[Camera], splats: SplatMap | SplatTensors, *,
+              bg: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
               fisher_ids: torch.Tensor | np.ndarray | None = None, depth_weight: float = 0.0,
               restrict: bool = False, keep_pairs: bool = False, candidates: torch.Tensor | None = None,
-              timings: dict | None = None) -> RasterResult:
+              timings: dict[str, float] | None = None) -> RasterResult:
     """Render a batch of same-size views; optionally the diagonal Fisher of `fisher_ids`.
 
     fisher_ids: [F] splat indices whose Fisher to compute (all splats still occlude).
@@ -239,7 +248,7 @@ def rasterize(cams: list[Camera], splats: SplatMap | SplatTensors, *, bg=(0.0, 0
         raise ValueError("cams: all cameras of one batch must have the same image size")
     V, P = len(cams), H * W
     dtype, dev = S.dtype, S.device
-    tm = {} if timings is None else timings
+    tm: dict[str, float] = {} if timings is None else timings
     t0 = time.perf_counter()
     pos, Rwc, intr, nf = _camera_tensors(cams, dtype, dev)
     bg_t = torch.as_tensor(np.asarray(bg, dtype=np.float64), dtype=torch.float64, device=dev)
@@ -255,7 +264,7 @@ def rasterize(cams: list[Camera], splats: SplatMap | SplatTensors, *, bg=(0.0, 0
     restricted = bool(restrict and lut is not None)
     full = torch.tensor([0, W - 1, 0, H - 1], device=dev).repeat(V, 1)  # [V, 4] pixel rect (x0, x1, y0, y1)
 
-    def boxes(cand, rect):
+    def boxes(cand: torch.Tensor, rect: torch.Tensor) -> tuple[torch.Tensor, ...]:  # cand [C], rect [V, 4]
         """Entries (view, splat) whose 3-sigma EWA box has pixel centres inside rect[view]."""
         cand = cand[S.opacities[cand] >= ALPHA_MIN]
         pc = torch.einsum("nk,vkj->vnj", S.means[cand], Rwc) - torch.einsum("vk,vkj->vj", pos, Rwc)[:, None, :]
@@ -317,7 +326,7 @@ def rasterize(cams: list[Camera], splats: SplatMap | SplatTensors, *, bg=(0.0, 0
     gpix = ev[pe] * P + py * W + px
     if restricted:
         touched = torch.zeros(V * P, dtype=torch.bool, device=dev)
-        touched[gpix[good & (lut[ei[pe]] >= 0)]] = True
+        touched[gpix[good & (cast(torch.Tensor, lut)[ei[pe]] >= 0)]] = True  # restricted: lut is set
         good &= touched[gpix]
     idx = torch.nonzero(good).squeeze(1)
     idx = idx[torch.argsort(gpix[idx], stable=True)]  # (pixel, depth) order: entries are depth-sorted
@@ -351,7 +360,7 @@ def rasterize(cams: list[Camera], splats: SplatMap | SplatTensors, *, bg=(0.0, 0
     gi = ei[pe]
     col = S.rgb[gi].to(torch.float64)
     zz = z[pe].to(torch.float64)
-    f64 = dict(dtype=torch.float64, device=dev)
+    f64: dict[str, Any] = dict(dtype=torch.float64, device=dev)
     rgb = torch.zeros(V * P, 3, **f64).index_add_(0, gpix, w[:, None] * col)
     acc = torch.zeros(V * P, **f64).index_add_(0, gpix, w)
     dsum = torch.zeros(V * P, **f64).index_add_(0, gpix, w * zz)
@@ -387,7 +396,8 @@ def rasterize(cams: list[Camera], splats: SplatMap | SplatTensors, *, bg=(0.0, 0
             # per-entry Jacobian of (u, v, Q, tz) w.r.t. (mu, log_s), only for entries with asked pairs
             ent, inv = torch.unique(pef, return_inverse=True)
             evv = ev[ent]
-            Jp = _project_jac(theta_sel[ent], S.quats[ei[ent]], pos[evv], Rwc[evv], intr[evv]).to(torch.float64)
+            theta_f = cast(torch.Tensor, theta_sel)  # set whenever lut is
+            Jp = _project_jac(theta_f[ent], S.quats[ei[ent]], pos[evv], Rwc[evv], intr[evv]).to(torch.float64)
             g = torch.einsum("kj,kji->ki", G, Jp[inv, :5, :])  # d alpha / d theta, [k, 6]
             dz = Jp[inv, 5, :]  # d tz / d theta
             o_f = S.opacities[gi[fi]].to(torch.float64)
@@ -422,17 +432,21 @@ class RenderOutput:
     pairs: Pairs  # contributing (pixel, splat) pairs, front to back per pixel
 
 
-def render(camera: Camera, splats: SplatMap | SplatTensors, bg=(0.0, 0.0, 0.0)) -> RenderOutput:
+def render(camera: Camera, splats: SplatMap | SplatTensors,
+           bg: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0)) -> RenderOutput:
     """Render one view (fast path)."""
     r = rasterize([camera], splats, bg=bg, keep_pairs=True)
-    return RenderOutput(rgb=r.rgb[0], depth=r.depth[0], depth_sum=r.depth_sum[0], alpha=r.alpha[0], pairs=r.pairs)
+    return RenderOutput(rgb=r.rgb[0], depth=r.depth[0], depth_sum=r.depth_sum[0], alpha=r.alpha[0],
+                        pairs=cast(Pairs, r.pairs))  # keep_pairs=True: pairs are set
 
 
 # ---------------------------------------------------------------------------------------
 # the slow, plainly correct reference
 # ---------------------------------------------------------------------------------------
 def render_reference(camera: Camera, means: torch.Tensor, quats: torch.Tensor, log_scales: torch.Tensor,
-                     opacity_logits: torch.Tensor, sh_dc: torch.Tensor, bg=(0.0, 0.0, 0.0)):
+                     opacity_logits: torch.Tensor, sh_dc: torch.Tensor,
+                     bg: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0)
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-splat projection and per-pixel front-to-back loop, in torch scalars (differentiable).
 
     means [N, 3], quats [N, 4] (normalised here), log_scales [N, 3], opacity_logits [N], sh_dc [N, 3].
