@@ -164,3 +164,129 @@ def test_page_links_the_rerun_live_view(stack: Any, tmp_path) -> None:
             assert b.eval("document.getElementById('rerun-live').getAttribute('href')") == url
             assert b.eval("document.getElementById('recorder-path').textContent") == "/tmp/run.rrd"
             assert b.console_errors() == []
+
+
+@pytest.mark.skipif(find_chromium() is None, reason="no Chromium found (apt-get install -y chromium)")
+def test_page_draws_the_plan_and_the_trapped_banner(stack: Any, tmp_path) -> None:
+    """plan.path records draw the route (newer versions replace it, older ones are ignored) and
+    a reload keeps it (GET /plan) with the last goal (GET /goals); the banner shows a run of
+    safety_infeasible ticks (not a short one), h_s < 0, no progress and an unreachable goal
+    with its reason, and clears when each condition clears."""
+    gw, node, _ = stack
+    gid = "plan-goal-1"
+    line = [[-1.0 + 0.05 * i, 0.02 * i, 0.6] for i in range(41)]  # 5 cm samples: the gateway keeps every 4th
+
+    def plan(version: int, points: list, goal: str = gid) -> dict:
+        return {"goal_id": goal, "plan_version": version, "map_version": 3, "params_version": 1, "ok": True,
+                "reason": "", "detail": "", "points": np.asarray(points)}
+
+    stamp = 0
+    t_wall = 1.0e9  # the page's sample clock is the telemetry's t_wall: 50 Hz ticks, published without waiting
+
+    def ticks(n: int, status: str = "ok", h_s: float = 0.2, x: tuple = (0.0, 0.0, 0.6, 0.0, 0.0, 0.0)) -> int:
+        nonlocal stamp, t_wall
+        for _ in range(n):
+            stamp += 1
+            t_wall += 0.02
+            node.publish(KEYS.ctrl_telemetry, "ctrl.telemetry",
+                         {"stamp": stamp, "t_wall": t_wall, "x": list(x), "status": status, "h_s": h_s, "psi1": h_s,
+                          "goal_id": gid, "goal_status": "active", "plan_version": 2})
+        return stamp
+
+    def banner() -> tuple[bool, str, str]:
+        return tuple(b.eval("[document.getElementById('alert-banner').hidden, "
+                            "document.getElementById('alert-banner').dataset.kinds || '', "
+                            "document.getElementById('alert-text').textContent]"))
+
+    with Browser(find_chromium(), log_path=tmp_path / "chromium.log") as b:
+        b.navigate(gw.url + "/")
+        b.wait_for("dashboard.state.ws === 'open'", 10, "the WebSocket open")
+        assert b.eval("dashboard.state.plan") is None and banner()[0]
+
+        # a plan.path record draws the route
+        def plan_seen() -> bool:
+            node.publish(KEYS.plan_path, "plan.path", plan(1, line))
+            return bool(b.eval("dashboard.state.plan !== null"))
+
+        wait_until(plan_seen, 10, "the plan in the page", interval=0.2)
+        served = gw.http.get("/plan").json()
+        assert b.eval("dashboard.state.plan.plan_version") == 1
+        assert b.eval("dashboard.state.plan.points") == served["points"] and len(served["points"]) == 11
+        b.wait_for("document.getElementById('plan-info').textContent.startsWith('plan v1')", 5, "plan v1 shown")
+
+        # a newer version replaces it; an older one is ignored
+        line2 = [[p[0], -p[1], p[2]] for p in line]
+        node.publish(KEYS.plan_path, "plan.path", plan(2, line2))
+        b.wait_for("dashboard.state.plan.plan_version === 2", 5, "plan v2 in the page")
+        n = b.eval("dashboard.state.wsRecords")
+        node.publish(KEYS.plan_path, "plan.path", plan(1, line))
+        b.wait_for(f"dashboard.state.wsRecords > {n}", 5, "the old plan record")
+        assert b.eval("dashboard.state.plan.plan_version") == 2
+        assert b.eval("dashboard.state.plan.points") == [line2[i] for i in (*range(0, 40, 4), 40)]
+        node.publish(KEYS.plan_path, "plan.path", plan(2, line2))  # GET /plan serves the newest record received
+        wait_until(lambda: gw.http.get("/plan").json()["plan_version"] == 2, 5, "GET /plan at v2 again")
+
+        # a reload keeps the plan (GET /plan) and the goal (GET /goals)
+        node.publish(KEYS.ctrl_goal_status, "ctrl.goal_status",
+                     {"id": gid, "status": "active", "reason": "", "position": [1.0, 1.0, 0.6], "tolerance": 0.2})
+        wait_until(lambda: gw.http.get(f"/goals/{gid}").status_code == 200, 5, "the goal in the gateway")
+        b.navigate(gw.url + "/")
+        b.wait_for("dashboard.state.plan && dashboard.state.plan.plan_version === 2", 10, "the plan after a reload")
+        b.wait_for(f"dashboard.state.goal && dashboard.state.goal.id === '{gid}'", 10, "the goal after a reload")
+        assert b.eval("dashboard.state.plan.ended") is None
+        assert b.eval("dashboard.state.plan.points") == gw.http.get("/plan").json()["points"]
+        b.wait_for("dashboard.state.ws === 'open'", 10, "the WebSocket open again")
+        b.wait_for("document.getElementById('plan-info').textContent.startsWith('plan v2')", 5, "plan v2 shown")
+
+        # 0.5 s of safety_infeasible: no banner; 2 s of it: the banner names it; 2 s of ok: it clears
+        n = ticks(25, "safety_infeasible")
+        b.wait_for(f"dashboard.state.telemetryCount >= {n}", 10, "the short run")
+        b.eval("dashboard.evaluateAlerts()")
+        assert banner()[0], banner()
+        n = ticks(75, "safety_infeasible")
+        b.wait_for(f"dashboard.state.telemetryCount >= {n}", 10, "the long run")
+        b.wait_for("!document.getElementById('alert-banner').hidden", 5, "the banner")
+        hidden, kinds, text = banner()
+        assert kinds == "status" and "safety_infeasible" in text, (kinds, text)
+        n = ticks(110, "ok")
+        b.wait_for(f"dashboard.state.telemetryCount >= {n}", 10, "the ok run")
+        b.wait_for("document.getElementById('alert-banner').hidden", 5, "the banner cleared")
+
+        # below h_s = 0
+        ticks(3, "ok", h_s=-0.02)
+        b.wait_for("document.getElementById('alert-banner').dataset.kinds === 'h_s'", 5, "the h_s banner")
+        assert "h_s = -0.020" in banner()[2]
+        ticks(3, "ok", h_s=0.1)
+        b.wait_for("document.getElementById('alert-banner').hidden", 5, "the h_s banner cleared")
+
+        # no progress towards the active goal (threshold shortened for the test), then progress
+        # (the gateway's record of a goal it did not send has no position: the controller's status has it)
+        node.publish(KEYS.ctrl_goal_status, "ctrl.goal_status",
+                     {"id": gid, "status": "active", "reason": "", "position": [1.0, 1.0, 0.6], "tolerance": 0.2})
+        b.wait_for("dashboard.state.goal.position !== null", 5, "the goal's position")
+        b.eval("dashboard.config.noProgressS = 1.0")
+        ticks(70)
+        b.wait_for("document.getElementById('alert-banner').dataset.kinds === 'no_progress'", 5, "no progress")
+        ticks(3, x=(0.5, 0.5, 0.6, 0.0, 0.0, 0.0))
+        b.wait_for("document.getElementById('alert-banner').hidden", 5, "the no-progress banner cleared")
+
+        # the goal turns unreachable: the banner and the goal line give the reason; the plan is marked
+        reason = "no path: the goal is in an enclosed pocket"
+        node.publish(KEYS.ctrl_goal_status, "ctrl.goal_status", {"id": gid, "status": "unreachable", "reason": reason})
+        b.wait_for("document.getElementById('alert-banner').dataset.kinds === 'unreachable'", 5, "unreachable")
+        assert reason in banner()[2]
+        b.wait_for(f"document.getElementById('goal-status').textContent.includes({reason!r})", 5, "the reason")
+        assert "unreachable" in b.eval("document.getElementById('goal-status').textContent")
+        assert b.eval("dashboard.state.plan.ended") == "unreachable"
+
+        # a new goal clears it: planning is shown, the old plan is marked replaced, then its own plan drawn
+        node.publish(KEYS.ctrl_goal_status, "ctrl.goal_status",
+                     {"id": "plan-goal-2", "status": "planning", "reason": "", "position": [0.5, -1.0, 0.6]})
+        b.wait_for("document.getElementById('goal-status').textContent.includes('planning')", 5, "planning shown")
+        b.wait_for("document.getElementById('alert-banner').hidden", 5, "the banner cleared by a new goal")
+        assert b.eval("dashboard.state.plan.ended") == "replaced"
+        node.publish(KEYS.plan_path, "plan.path", plan(3, line2, goal="plan-goal-2"))
+        b.wait_for("dashboard.state.plan.plan_version === 3 && dashboard.state.plan.ended === null", 5, "plan v3")
+        b.wait_for("dashboard.state.mapDraws > 2", 5, "a redraw")
+        b.screenshot(tmp_path / "plan.png")
+        assert b.console_errors() == []

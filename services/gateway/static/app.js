@@ -20,7 +20,21 @@
     health: null, params: null, schema: null, paramErrors: {},
     recorder: null,        // GET /recorder body (web_url: the rerun live view), while a recorder is alive
     lastTelemetry: null, plotDraws: 0, mapDraws: 0,
+    plan: null,            // newest plan.path (GET /plan): {goal_id, plan_version, ok, reason, detail, map_version,
+                           //   points [[x,y,z]...], ended: null | the final status of its goal}
+    alerts: [],            // what the banner shows: [{kind, text}], kind in status | h_s | unreachable | aborted | no_progress
+    progress: null,        // {goal, d, t}: the best distance to the active goal and when it last improved
   };
+  // banner thresholds (seconds of control ticks, metres); tests may shorten them through window.dashboard.config
+  const config = {
+    badWindowS: 2.0,       // look at this much of the newest ticks ...
+    badS: 1.0,             // ... and alarm when more than this much of it was not "ok"
+    noProgressS: 20.0,     // an active goal whose distance has not shrunk by noProgressM in this long
+    noProgressM: 0.05,
+  };
+  const BAD_STATUSES = { safety_infeasible: "safety row infeasible", solver_failed: "QP solver failed",
+                         brake_no_safety: "braking: no safety terms" };
+  const FINAL_GOAL = new Set(["reached", "aborted", "canceled", "unreachable"]);
 
   // ------------------------------------------------------------------ HTTP
   async function api(method, path, body) {
@@ -177,6 +191,7 @@
       if (typeof state.nbv.yaw === "number") arrow(g, p[0], p[1], Math.cos(state.nbv.yaw), Math.sin(state.nbv.yaw), 16, "#ffd24d");
       g.fillStyle = "#ffd24d"; g.font = "16px sans-serif"; g.fillText("\u2605", px - 6, py + 6);
     }
+    drawPlan(g);
     // path
     if (state.path.length > 1) {
       g.beginPath();
@@ -188,7 +203,7 @@
     if (goal && goal.position) {
       const [px, py] = worldToCanvas(goal.position[0], goal.position[1]);
       g.beginPath(); g.arc(px, py, Math.max(3, (goal.tolerance || 0.2) * view.scale), 0, 2 * Math.PI);
-      g.strokeStyle = goal.status === "active" || goal.status === "pending" ? "#ff4d4d" : "#aa6666"; g.lineWidth = 2; g.stroke();
+      g.strokeStyle = goal.status === "active" || goal.status === "pending" || goal.status === "planning" ? "#ff4d4d" : "#aa6666"; g.lineWidth = 2; g.stroke();
       g.beginPath(); g.moveTo(px - 6, py - 6); g.lineTo(px + 6, py + 6); g.moveTo(px + 6, py - 6); g.lineTo(px - 6, py + 6); g.stroke();
     }
     // robot
@@ -199,6 +214,91 @@
       drawMarker(g, r[0], r[1], "#5aa0ff", 6);
     }
     state.mapDraws++;
+  }
+  function drawPlan(g) {  // the planner's route: solid green while its goal runs, dashed grey once it ended
+    const plan = state.plan;
+    if (!plan) return;
+    const live = !plan.ended && plan.ok;
+    const pts = plan.points || [];
+    if (pts.length > 1) {
+      g.save();
+      g.beginPath();
+      pts.forEach((p, i) => { const [px, py] = worldToCanvas(p[0], p[1]); i ? g.lineTo(px, py) : g.moveTo(px, py); });
+      g.strokeStyle = live ? "rgba(107,214,138,0.9)" : "rgba(150,150,150,0.6)"; g.lineWidth = live ? 2.5 : 1.5;
+      if (!live) g.setLineDash([6, 5]);
+      g.stroke(); g.restore();
+      for (const p of pts) {  // a dot every sample (20 cm): the spacing shows the scale
+        const [px, py] = worldToCanvas(p[0], p[1]);
+        g.fillStyle = live ? "#6bd68a" : "#888"; g.fillRect(px - 1, py - 1, 2, 2);
+      }
+    }
+    g.font = "11px sans-serif"; g.fillStyle = live ? "#6bd68a" : "#999";
+    const label = planLabel();
+    g.fillText(label, mapCanvas.width - 10 - g.measureText(label).width, 16);
+  }
+  function planLabel() {
+    const plan = state.plan;
+    if (!plan) return "no plan";
+    let len = 0;
+    const pts = plan.points || [];
+    for (let i = 1; i < pts.length; i++) len += Math.hypot(pts[i][0] - pts[i - 1][0], pts[i][1] - pts[i - 1][1], pts[i][2] - pts[i - 1][2]);
+    const head = `plan v${plan.plan_version}`;
+    if (!plan.ok) return `${head}: no route (${plan.reason || "no reason given"})`;
+    return `${head}: ${len.toFixed(1)} m` + (plan.map_version != null ? `, map v${plan.map_version}` : "") +
+      (plan.ended ? ` (goal ${plan.ended})` : "");
+  }
+  function setPlan(b) {  // a plan.path record or the GET /plan body; older versions of the same goal are ignored
+    const cur = state.plan;
+    if (cur && b.goal_id === cur.goal_id && !(b.plan_version > cur.plan_version)) return false;
+    state.plan = { goal_id: b.goal_id, plan_version: b.plan_version, ok: !!b.ok, reason: b.reason || "",
+                   detail: b.detail || "", map_version: b.map_version ?? null,
+                   points: Array.isArray(b.points) ? b.points : [], ended: null, seq: ++seq };
+    markPlan();
+    dirty.map = true;
+    return true;
+  }
+  let seq = 0;  // arrival order of plans and goals: a plan for a goal the page has not heard of yet is not stale
+  function markPlan() {  // a plan whose goal ended (or was replaced by a newer goal) is kept, marked
+    const plan = state.plan, goal = state.goal;
+    if (!plan || !goal) return;
+    if (goal.id === plan.goal_id) plan.ended = FINAL_GOAL.has(goal.status) ? goal.status : null;
+    else plan.ended = goal.seq > plan.seq ? "replaced" : null;
+  }
+  let planFetching = false;
+  async function loadPlan() {
+    if (planFetching) return;
+    planFetching = true;
+    try {
+      const res = await api("GET", "plan");
+      if (res.ok && res.data) setPlan(res.data);
+    } finally { planFetching = false; }
+  }
+  async function loadGoals() {  // the newest goal the gateway knows (a reload, or a goal set elsewhere)
+    const res = await api("GET", "goals");
+    if (!res.ok || !Array.isArray(res.data) || !res.data.length) return;
+    const g = res.data[res.data.length - 1];
+    if (state.goal && state.goal.id !== g.id && !FINAL_GOAL.has(state.goal.status)) return;  // ours is newer
+    setGoal({ id: g.id, position: g.position, tolerance: g.tolerance, status: g.status, reason: g.reason || null });
+  }
+  function setGoal(g) {
+    const old = state.goal;
+    if (old && old.id === g.id) {
+      for (const k of ["status", "position", "tolerance"]) if (g[k] != null) old[k] = g[k];
+      if ("reason" in g) old.reason = g.reason;  // a status record says why (or null); telemetry does not
+    } else {
+      state.goal = { id: g.id, position: g.position || null, tolerance: g.tolerance ?? null,
+                     status: g.status || "pending", reason: g.reason || null, seq: ++seq };
+      state.progress = null;
+      if (!state.goal.position) fetchGoalPosition(g.id);
+    }
+    markPlan(); dirty.map = true;
+  }
+  async function fetchGoalPosition(id) {
+    const res = await api("GET", "goals/" + encodeURIComponent(id));
+    if (res.ok && res.data && state.goal && state.goal.id === id && !state.goal.position && res.data.position) {
+      state.goal.position = res.data.position; state.goal.tolerance = res.data.tolerance ?? state.goal.tolerance;
+      dirty.map = true;
+    }
   }
   mapCanvas.addEventListener("click", (ev) => {
     const [x, y] = eventToWorld(ev);
@@ -215,24 +315,31 @@
     if (!state.token) { askToken("a goal needs the gateway token"); return; }
     const body = { position, tolerance: Number.isFinite(tolerance) ? tolerance : 0.2 };
     const res = await api("POST", "goals", body);
-    if (!res.ok) { $("goal-error").textContent = "goal refused: " + errorText(res); return; }
-    state.goal = { id: res.data.id, position, tolerance: body.tolerance, status: res.data.status, reason: null };
-    showGoal(); dirty.map = true;
+    if (!res.ok) {
+      $("goal-error").textContent = "goal refused: " + errorText(res);
+      if (res.status === 422) loadGoals();  // unreachable at submission: the gateway keeps it, with its reason
+      return;
+    }
+    setGoal({ id: res.data.id, position, tolerance: body.tolerance, status: res.data.status, reason: res.data.reason || null });
+    showGoal();
   }
   async function cancelGoal() {
     $("goal-error").textContent = "";
     if (!state.goal) { $("goal-error").textContent = "no goal to cancel"; return; }
     const res = await api("DELETE", "goals/" + encodeURIComponent(state.goal.id));
     if (!res.ok) { $("goal-error").textContent = "cancel failed: " + errorText(res); return; }
-    state.goal.status = res.data.status; showGoal(); dirty.map = true;
+    setGoal({ id: state.goal.id, status: res.data.status, reason: res.data.reason || null }); showGoal();
   }
   function showGoal() {
     const g = state.goal;
     if (!g) { $("goal-status").textContent = "no goal"; return; }
     let dist = "";
     if (state.robot && g.position) dist = `, ${Math.hypot(state.robot[0] - g.position[0], state.robot[1] - g.position[1], state.robot[2] - g.position[2]).toFixed(2)} m to go`;
-    $("goal-status").textContent = `goal ${g.id}: ${g.status}${g.reason ? " (" + g.reason + ")" : ""}` +
+    const what = g.status === "planning" ? "planning (waiting for a route)" : g.status;
+    const el = $("goal-status");
+    el.textContent = `goal ${g.id}: ${what}${g.reason ? " (" + g.reason + ")" : ""}` +
       (g.position ? ` at [${g.position.map((v) => v.toFixed(2)).join(", ")}]` : "") + dist;
+    el.dataset.status = g.status;
   }
   $("goal-form").addEventListener("submit", (ev) => { ev.preventDefault(); sendGoal(); });
   $("goal-cancel").addEventListener("click", cancelGoal);
@@ -388,7 +495,8 @@
     { title: "multipliers", series: [["lambda_s", "#5aa0ff"], ["lambda_pi", "#6bd68a"], ["lambda_eta", "#ffd24d"]], zero: true },
     { title: "QP solve [ms] and status", series: [["qp_ms", "#ff9f5a"]], status: true },
   ];
-  const STATUS_COLORS = { ok: "#2e8b57", brake_no_safety: "#ff4d4d", infeasible: "#ff9f1a" };
+  const STATUS_COLORS = { ok: "#2e8b57", brake_no_safety: "#ff4d4d", safety_infeasible: "#ff9f1a", infeasible: "#ff9f1a",
+                          solver_failed: "#ff6bd6" };
   const plotCanvases = PLOTS.map((p) => {
     const c = document.createElement("canvas"); c.width = 560; c.height = 150; c.dataset.plot = p.title;
     $("plots").appendChild(c); return c;
@@ -445,8 +553,57 @@
     for (const k of ["h_s", "psi1", "h_pi", "h_eta", "delta_pi", "delta_eta", "lambda_s", "lambda_pi", "lambda_eta", "qp_ms"]) s[k] = b[k];
     state.samples.push(s);
     if (state.samples.length > MAX_SAMPLES) state.samples.splice(0, state.samples.length - MAX_SAMPLES);
-    if (state.goal && b.goal_id === state.goal.id && b.goal_status) state.goal.status = b.goal_status;
+    if (b.goal_id && b.goal_status) {
+      if (!state.goal || b.goal_id !== state.goal.id) setGoal({ id: b.goal_id, status: b.goal_status });
+      else if (state.goal.status !== b.goal_status) setGoal({ id: b.goal_id, status: b.goal_status });
+    }
+    // a newer plan than the page has (a dropped record, a reload): fetch it
+    if (typeof b.plan_version === "number" && b.plan_version > 0 && b.goal_id &&
+        (!state.plan || state.plan.goal_id !== b.goal_id || b.plan_version > state.plan.plan_version)) loadPlan();
+    trackProgress(s.t);
     dirty.map = dirty.plots = true;
+  }
+  function trackProgress(t) {  // the best distance to the running goal (active or replanning), and when it last shrank
+    const g = state.goal, r = state.robot;
+    if (!g || FINAL_GOAL.has(g.status) || !g.position || !r || state.paused) { state.progress = null; return; }
+    const d = Math.hypot(r[0] - g.position[0], r[1] - g.position[1], r[2] - g.position[2]);
+    const p = state.progress;
+    if (!p || p.goal !== g.id || d < p.d - config.noProgressM) state.progress = { goal: g.id, d, t, last: t };
+    else p.last = t;
+  }
+
+  // ------------------------------------------------------------------ banner (trapped / unsafe)
+  function evaluateAlerts() {
+    const alerts = [];
+    const S = state.samples;
+    if (S.length) {
+      const tEnd = S[S.length - 1].t, t0 = tEnd - config.badWindowS;
+      const bad = {};
+      for (let i = S.length - 1; i >= 0 && S[i].t >= t0; i--) {
+        if (!BAD_STATUSES[S[i].status]) continue;
+        const dt = i + 1 < S.length ? Math.min(S[i + 1].t - S[i].t, 0.25) : 0.02;  // a tick's share of the time
+        bad[S[i].status] = (bad[S[i].status] || 0) + Math.max(dt, 0);
+      }
+      const total = Object.values(bad).reduce((a, b) => a + b, 0);
+      if (total > config.badS) {
+        const names = Object.entries(bad).sort((a, b) => b[1] - a[1]).map(([k, v]) => `${k} (${BAD_STATUSES[k]}) ${v.toFixed(1)} s`);
+        alerts.push({ kind: "status", text: `filter not ok for ${total.toFixed(1)} s of the last ${config.badWindowS} s: ${names.join(", ")}` });
+      }
+      const b = state.lastTelemetry;
+      if (b && typeof b.h_s === "number" && b.h_s < 0) alerts.push({ kind: "h_s", text: `inside the unsafe set: h_s = ${b.h_s.toFixed(3)} < 0` });
+    }
+    const g = state.goal;
+    if (g && g.status === "unreachable") alerts.push({ kind: "unreachable", text: `goal ${g.id} unreachable: ${g.reason || "no route"}` });
+    if (g && g.status === "aborted") alerts.push({ kind: "aborted", text: `goal ${g.id} aborted: ${g.reason || "no reason given"}` });
+    const p = state.progress;
+    if (g && !FINAL_GOAL.has(g.status) && p && p.goal === g.id && p.last - p.t > config.noProgressS)
+      alerts.push({ kind: "no_progress", text: `no progress to goal ${g.id} for ${(p.last - p.t).toFixed(0)} s (${p.d.toFixed(2)} m to go): trapped?` });
+    state.alerts = alerts;
+    const el = $("alert-banner");
+    const text = alerts.map((a) => a.text).join(" \u00b7 ");
+    el.hidden = !alerts.length;
+    el.dataset.kinds = alerts.map((a) => a.kind).join(" ");
+    if ($("alert-text").textContent !== text) $("alert-text").textContent = text;
   }
   function onRecord(rec) {
     state.wsRecords++;
@@ -457,9 +614,10 @@
         state.heading = Array.isArray(b.heading) ? b.heading : null; state.paused = !!b.paused;
         if (!state.lastTelemetry && Array.isArray(b.x)) { state.robot = b.x; dirty.map = true; }
         break;
-      case "ctrl.goal_status":
-        if (state.goal && b.id === state.goal.id) { state.goal.status = b.status; state.goal.reason = b.reason || null; }
-        dirty.map = true; break;
+      case "ctrl.goal_status":  // this page's goal, or a newer one set elsewhere (CLI, another page)
+        setGoal({ id: b.id, status: b.status, reason: b.reason || null, position: b.position, tolerance: b.tolerance });
+        break;
+      case "plan.path": setPlan(b); break;
       case "map.version": if (b.version !== state.mapVersion) loadMap(); break;
       case "eig.directions":
         state.eig = b;
@@ -471,7 +629,7 @@
   function connect() {
     const url = new URL("telemetry", location.href); url.protocol = location.protocol === "https:" ? "wss:" : "ws:";
     const ws = new WebSocket(url);
-    ws.onopen = () => { state.ws = "open"; wsDelay = 500; setWs(); };
+    ws.onopen = () => { state.ws = "open"; wsDelay = 500; setWs(); loadGoals().then(loadPlan); };
     ws.onmessage = (ev) => { try { onRecord(JSON.parse(ev.data)); } catch (err) { console.warn("bad record", err); } };
     ws.onclose = () => { state.ws = "closed"; setWs(); setTimeout(connect, wsDelay); wsDelay = Math.min(wsDelay * 2, 5000); };
   }
@@ -483,7 +641,8 @@
 
   // ------------------------------------------------------------------ frame loop (~15 Hz: cheap on small machines)
   setInterval(() => {
-    if (dirty.map) { dirty.map = false; keepRobotInView(); drawMap(); showGoal(); }
+    evaluateAlerts();
+    if (dirty.map) { dirty.map = false; keepRobotInView(); drawMap(); showGoal(); $("plan-info").textContent = planLabel(); }
     if (dirty.plots) {
       dirty.plots = false; drawPlots();
       const r = state.robot;
@@ -493,7 +652,9 @@
     }
   }, 66);
 
-  window.dashboard = { state, view, worldToCanvas, canvasToWorld, worldToClient, loadMap, loadParams, sendGoal, applyParams };
+  window.dashboard = { state, config, view, worldToCanvas, canvasToWorld, worldToClient, loadMap, loadParams, loadPlan,
+                       loadGoals, sendGoal, applyParams, evaluateAlerts };
   if (!state.token) askToken("");
   connect(); loadParams(); pollHealth(); setInterval(pollHealth, 2000);
+  loadGoals().then(loadPlan);  // a reload keeps the goal and its route (again on every WebSocket (re)connect)
 })();
