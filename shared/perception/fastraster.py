@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import torch
@@ -69,21 +71,22 @@ class FastSplats:
     @staticmethod
     def from_splats(splats: SplatMap | SplatTensors) -> FastSplats:
         S = as_splats(splats)
-        d = lambda t: t.detach().to(torch.float64).cpu()  # noqa: E731
+        d: Callable[[torch.Tensor], torch.Tensor] = lambda t: t.detach().to(torch.float64).cpu()  # noqa: E731
         ls = d(S.log_scales)
         rs = quat_to_rotmat(d(S.quats)) * torch.exp(ls)[:, None, :]
         raw = 0.5 + SH_C0 * d(S.sh_dc)
-        c = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float64)  # noqa: E731
+        c: Callable[[torch.Tensor], np.ndarray] = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float64)  # noqa: E731
         return FastSplats(means=c(d(S.means)), rs=c(rs), opacity=c(torch.sigmoid(d(S.opacity_logits))),
                           rgb=c(raw.clamp(0.0, 1.0)), color_live=c(((raw > 0) & (raw < 1)).to(torch.float64)),
                           smax=c(torch.exp(ls.max(1).values)))
 
 
 # ---------------------------------------------------------------------------------------
-# kernels
+# kernels (numba: argument types are fixed at jit time from the float64 / int64 arrays the
+# callers build, so the defs carry `# type: ignore[no-untyped-def]`, as in shared/planning/grid.py)
 # ---------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def _cull_project(means, rs, opac, smax, sel, pos, R, intr, near, far, rect, ef, ei):
+def _cull_project(means, rs, opac, smax, sel, pos, R, intr, near, far, rect, ef, ei):  # type: ignore[no-untyped-def]
     """Entries (splat, box) of the candidates `sel` whose 3-sigma EWA box meets rect.
 
     ef [C, 6] out: u, v, Qa, Qb, Qc, tz;  ei [C, 5] out: splat, x0, x1, y0, y1.  Returns the count.
@@ -144,7 +147,7 @@ def _cull_project(means, rs, opac, smax, sel, pos, R, intr, near, far, rect, ef,
 
 
 @njit(cache=True, nogil=True)
-def _masked_rect(ef, ei, n, lut, W, H, rect):
+def _masked_rect(ef, ei, n, lut, W, H, rect):  # type: ignore[no-untyped-def]
     """Bounding pixel rect of the entries of asked splats (lut >= 0); False if there are none."""
     x0, x1, y0, y1 = W, -1, H, -1
     for e in range(n):
@@ -156,7 +159,7 @@ def _masked_rect(ef, ei, n, lut, W, H, rect):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _pair_alpha(qa, qb, qc, dx, dy, o):
+def _pair_alpha(qa, qb, qc, dx, dy, o):  # type: ignore[no-untyped-def]
     """Raw alpha of a splat at pixel offset (dx, dy), or 0 where the pair does not
     contribute (beyond SIGMA_K or below ALPHA_MIN; ALPHA_MIN > 0)."""
     m2 = qa * dx * dx + 2 * qb * dx * dy + qc * dy * dy
@@ -167,7 +170,7 @@ def _pair_alpha(qa, qb, qc, dx, dy, o):
 
 
 @njit(cache=True, nogil=True)
-def _touched(ef, ei, n, lut, opac, W, touched):
+def _touched(ef, ei, n, lut, opac, W, touched):  # type: ignore[no-untyped-def]
     """Mark the pixels where an asked splat has a contributing pair (m2 <= 9, alpha >= 1/255)."""
     for e in range(n):
         i = ei[e, 0]
@@ -184,7 +187,7 @@ def _touched(ef, ei, n, lut, opac, W, touched):
 
 
 @njit(cache=True, nogil=True)
-def _composite(ef, ei, order, opac, rgb, W, restrict, touched, img, Tr, stopped):
+def _composite(ef, ei, order, opac, rgb, W, restrict, touched, img, Tr, stopped):  # type: ignore[no-untyped-def]
     """Front-to-back compositing: img [P, 5] += (w c, w, w tz); Tr (transmittance, starts at 1), stopped [P]."""
     for oi in range(order.shape[0]):
         e = order[oi]
@@ -218,7 +221,7 @@ def _composite(ef, ei, order, opac, rgb, W, restrict, touched, img, Tr, stopped)
 
 
 @njit(cache=True, nogil=True)
-def _fisher_pass(ef, ei, order, opac, rgb, lut, W, restrict, touched, comp, dsum, lam_d, mk, Mx, opa, w2):
+def _fisher_pass(ef, ei, order, opac, rgb, lut, W, restrict, touched, comp, dsum, lam_d, mk, Mx, opa, w2):  # type: ignore[no-untyped-def]
     """Second front-to-back pass: accumulate M [K, 6, 6], opa [K], w2 [K] for asked entries (mk[e] >= 0).
 
     comp [P, 3] the final colour (background included), dsum [P] the final depth sum.
@@ -284,7 +287,7 @@ def _fisher_pass(ef, ei, order, opac, rgb, lut, W, restrict, touched, comp, dsum
 
 
 @njit(cache=True, nogil=True)
-def _proj_jac(mu, rs, pos, R, intr, J):
+def _proj_jac(mu, rs, pos, R, intr, J):  # type: ignore[no-untyped-def]
     """J [6, 6] = d(u, v, Qa, Qb, Qc, tz) / d(mu [3], log s [3]) of one splat in one view (analytic)."""
     fx, fy, limx, limy = intr[0], intr[1], intr[4], intr[5]
     d = mu - pos
@@ -343,7 +346,7 @@ def _proj_jac(mu, rs, pos, R, intr, J):
 
 
 @njit(cache=True, nogil=True)
-def _assemble(ei, ents, lut, means, rs, color_live, pos, R, intr, Mx, opa, w2, out):
+def _assemble(ei, ents, lut, means, rs, color_live, pos, R, intr, Mx, opa, w2, out):  # type: ignore[no-untyped-def]
     """out [F, 10] += the Fisher of the asked entries `ents` (their rows of Mx, opa, w2)."""
     J = np.zeros((6, 6))
     c02 = SH_C0 * SH_C0
@@ -376,9 +379,12 @@ def _intrinsics(cam: Camera) -> np.ndarray:
     return np.array([cam.fx, cam.fy, cam.cx, cam.cy, FOV_CLAMP * tx, FOV_CLAMP * ty])
 
 
-def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSplats, *, bg=(0.0, 0.0, 0.0),
-                   fisher_ids=None, depth_weight: float = 0.0, restrict: bool = False, candidates=None,
-                   timings: dict | None = None) -> RasterResult:
+def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSplats, *,
+                   bg: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
+                   fisher_ids: torch.Tensor | np.ndarray | Sequence[int] | None = None,  # [F]
+                   depth_weight: float = 0.0, restrict: bool = False,
+                   candidates: torch.Tensor | np.ndarray | Sequence[int] | None = None,  # [C]
+                   timings: dict[str, float] | None = None) -> RasterResult:
     """`shared.perception.render.rasterize` (without `keep_pairs`) on the fused numba kernels.
 
     fisher_ids: [F] splat indices (None: images only). Returns a RasterResult with pairs=None;
@@ -393,11 +399,11 @@ def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSpl
     if not depth_weight >= 0:
         raise ValueError(f"depth_weight: expected a non-negative number, got {depth_weight}")
     V, P, N = len(cams), H * W, fs.n
-    tm = {} if timings is None else timings
+    tm: dict[str, float] = {} if timings is None else timings
     bg_a = np.asarray(bg, dtype=np.float64).reshape(3)
     sel = np.arange(N, dtype=np.int64) if candidates is None else np.unique(np.asarray(candidates, dtype=np.int64))
     lut = np.full(N, -1, dtype=np.int64)
-    fid = None
+    fid: np.ndarray | None = None
     if fisher_ids is not None:
         fid = np.asarray(fisher_ids.cpu() if torch.is_tensor(fisher_ids) else fisher_ids, dtype=np.int64).reshape(-1)
         if len(fid) and (fid.min() < 0 or fid.max() >= N):
@@ -407,7 +413,7 @@ def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSpl
     fisher = np.zeros((V, 0 if fid is None else len(fid), 10))
     imgs = np.zeros((V, P, 5))
     Tfin = np.ones((V, P))
-    n_visible = []
+    n_visible: list[int] = []
     ef = np.empty((len(sel), 6))
     ei = np.empty((len(sel), 5), dtype=np.int64)
     full = np.array([0, W - 1, 0, H - 1], dtype=np.int64)
@@ -416,7 +422,7 @@ def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSpl
         pos, R, intr = cam.position, cam.rotation, _intrinsics(cam)
         rect = full
         if restricted:
-            fsel = np.unique(fid)
+            fsel = np.unique(cast(np.ndarray, fid))  # restricted: fid is set
             n_f = _cull_project(fs.means, fs.rs, fs.opacity, fs.smax, fsel, pos, R, intr, cam.near, cam.far, full,
                                 ef, ei)
             rect = np.empty(4, dtype=np.int64)
@@ -455,7 +461,7 @@ def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSpl
     rgb = imgs[..., :3] + Tfin[..., None] * bg_a
     acc, dsum = imgs[..., 3], imgs[..., 4]
     depth = np.where(acc > 0, dsum / np.where(acc > 0, acc, 1.0), 0.0)
-    t = lambda a: torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
+    t: Callable[[np.ndarray], torch.Tensor] = lambda a: torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
     return RasterResult(rgb=t(rgb.reshape(V, H, W, 3)), depth=t(depth.reshape(V, H, W)),
                         depth_sum=t(dsum.reshape(V, H, W)), alpha=t(acc.reshape(V, H, W)), pairs=None,
                         fisher=None if fid is None else t(fisher), n_visible=n_visible, restricted=restricted,
