@@ -3,7 +3,7 @@
     python -m services.recorder --connect tcp/127.0.0.1:7447 --robot r0 --out runs/logs/run.rrd
 
 Subscribes `sim.state`, `ctrl.telemetry`, `ctrl.goal_status`, `map.version`,
-`eig.directions` and `sim.collision`, and writes what they carry into a rerun file sink
+`eig.directions`, `sim.collision` and `plan.path`, and writes what they carry into a rerun file sink
 (`RecordingStream.save`, with a default blueprint so the file opens ready to read):
 
     world/splats            Points3D   the map (fetched with shared.wire.mapwire.fetch_map at start
@@ -19,6 +19,7 @@ Subscribes `sim.state`, `ctrl.telemetry`, `ctrl.goal_status`, `map.version`,
     world/goal              Points3D   the goal (red active, green reached, grey otherwise)
     world/eig/d_pi, d_eta   Arrows3D   the perception directions from the robot position
     world/collisions        Points3D   contacts reported by the simulator
+    world/plan              LineStrips3D  the planner's newest route (events/plan: versions, no-route reasons)
     barrier/h_s, h_pi, h_eta           Scalars (from ctrl.telemetry)
     qp/delta_pi, delta_eta, lambda_s, lambda_pi, lambda_eta, qp_ms   Scalars
     timing/latency_ms, ctrl_ms, safety_ms                            Scalars
@@ -81,7 +82,7 @@ BARRIER_FIELDS = ("h_s", "h_pi", "h_eta")
 QP_FIELDS = ("delta_pi", "delta_eta", "lambda_s", "lambda_pi", "lambda_eta", "qp_ms")
 TIMING_FIELDS = ("latency_ms", "ctrl_ms", "safety_ms")
 TOPICS = ("sim.state", "ctrl.telemetry", "ctrl.goal_status", "map.version", "eig.directions", "sim.collision",
-          "map")
+          "plan.path", "map")
 
 _GOAL_COLORS = {"active": (230, 50, 50), "reached": (40, 200, 80)}
 _ROBOT_COLOR = (60, 120, 255)
@@ -370,6 +371,21 @@ class Recorder:
             ),
         )
 
+    def _on_plan_path(self, body: dict) -> None:
+        rr = self.rr
+        self._time()
+        pts = np.asarray(body.get("points", np.empty((0, 3))), dtype=np.float64)
+        version = body.get("plan_version")
+        if body.get("ok") and pts.ndim == 2 and len(pts) >= 2 and pts.shape[1] == 3 and np.isfinite(pts).all():
+            self._log("world/plan", rr.LineStrips3D([pts[::2]], colors=[(250, 190, 40)], radii=0.015,
+                                                     labels=[f"plan v{version}"]))
+            length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+            self._log("events/plan", rr.TextLog(f"plan v{version} for goal {body.get('goal_id')}: "
+                                                f"{len(pts)} samples, {length:.1f} m"))
+        else:
+            self._log("events/plan", rr.TextLog(f"no route for goal {body.get('goal_id')}: {body.get('reason')} "
+                                                f"{body.get('detail', '')}", level=rr.TextLogLevel.WARN))
+
     def _on_map_version(self, body: dict) -> None:
         pass  # the fetcher thread reacts to versions; this only counts them
 
@@ -535,6 +551,7 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
             node.subscribe(keys.map_version, "map.version", on_map_version)
             node.subscribe(keys.eig_directions, "eig.directions", enqueue("eig.directions"))
             node.subscribe(keys.sim_collision, "sim.collision", enqueue("sim.collision"))
+            node.subscribe(keys.plan_path, "plan.path", enqueue("plan.path"))
             node.queryable(keys.recorder_status, on_status, kind="recorder.status")
             fetcher = threading.Thread(target=_map_fetcher, args=(node, config, wanted, wake, fetch_stop, items),
                                        name="recorder-map", daemon=True)
