@@ -102,7 +102,9 @@ def test_dashboard_goal_by_click_plots_and_param_error(graph, browser):
     gid = browser.wait_for("dashboard.state.goal && dashboard.state.goal.id", 10, "the goal accepted")
     sent = http("GET", f"{url}/goals/{gid}")
     assert math.dist(sent["position"], GOAL) < 0.02, sent
-    assert sent["status"] in ("active", "reached")
+    assert sent["status"] in ("planning", "active", "reached")  # the page adopts the goal from its first status record
+    browser.wait_for("dashboard.state.plan && dashboard.state.plan.goal_id === dashboard.state.goal.id", 20,
+                     "the goal's plan drawn")
 
     # the robot marker moves, the plots update
     browser.wait_for(f"Math.hypot(dashboard.state.robot[0] - ({p0[0]}), dashboard.state.robot[1] - ({p0[1]})) > 0.15",
@@ -113,6 +115,9 @@ def test_dashboard_goal_by_click_plots_and_param_error(graph, browser):
     assert browser.eval("dashboard.state.samples.filter(s => typeof s.h_s === 'number').length") > 10
     assert browser.wait_for("dashboard.state.goal.status === 'reached'", 90, "the goal reached (in the page)")
     browser.wait_for("document.getElementById('goal-status').textContent.includes('reached')", 5, "'reached' shown")
+    assert browser.eval("dashboard.state.plan.ended") == "reached"
+    assert browser.eval("dashboard.state.alerts") == []  # no trapped/unsafe banner on a clean run
+    assert browser.eval("document.getElementById('alert-banner').hidden")
 
     # a bad parameter: the gateway's 422 shows next to the field, nothing changes
     before = http("GET", f"{url}/params")
