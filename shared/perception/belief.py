@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import torch
@@ -59,11 +60,11 @@ def _collapse(prec_axes: np.ndarray, collapse: str) -> np.ndarray:
     """Per-axis precision [N, 3] (inf allowed) -> isotropic variance [N]."""
     with np.errstate(divide="ignore"):
         if collapse == "mean_precision":
-            return 1.0 / prec_axes.mean(1)
+            return np.asarray(1.0 / prec_axes.mean(1), dtype=np.float64)
         if collapse == "mean_variance":
-            return (1.0 / prec_axes).mean(1)
+            return np.asarray((1.0 / prec_axes).mean(1), dtype=np.float64)
         if collapse == "max_variance":
-            return 1.0 / prec_axes.min(1)
+            return np.asarray(1.0 / prec_axes.min(1), dtype=np.float64)
     raise ValueError(f"collapse: expected one of {list(COLLAPSES)}, got {collapse!r}")
 
 
@@ -108,7 +109,7 @@ def means_fisher(m: SplatMap | SplatTensors, camera: Camera, ids: np.ndarray, *,
     if len(ids) == 0:
         return torch.zeros((0, 10 if full else 3), dtype=torch.float64)
     r = rasterize([camera], S, fisher_ids=torch.as_tensor(ids), depth_weight=depth_weight, restrict=True)
-    F = r.fisher[0].to(torch.float64)
+    F = cast(torch.Tensor, r.fisher)[0].to(torch.float64)  # fisher_ids given: set
     return F if full else F[:, 0:3]
 
 
@@ -173,12 +174,12 @@ class MapBelief:
     def pos_var(self) -> np.ndarray:
         """[N] float64: sigma^2 = collapse(1 / v0 + H_means / sigma_y^2), bounded by v0."""
         prec = 1.0 / self.v0[:, None] + self.H[:, 0:3].numpy() / self.sigma_y ** 2
-        return np.minimum(_collapse(prec, self.collapse), self.v0)
+        return np.asarray(np.minimum(_collapse(prec, self.collapse), self.v0), dtype=np.float64)
 
     def observe(self, camera: Camera) -> Observation:
         """Add view `camera`'s Fisher (splats in its frustum) to H and update the belief map."""
         ids = frustum_ids(camera, self.base.means)
-        before = self._map.pos_var.astype(np.float64)
+        before = cast(np.ndarray, self._map.pos_var).astype(np.float64)  # with_pos_var set it
         eig = 0.0
         if len(ids):
             F = means_fisher(self.fisher_prior.splats, camera, ids, depth_weight=self.depth_weight, full=True)
@@ -190,10 +191,10 @@ class MapBelief:
         self.eig_total += eig
         pv = self.pos_var().astype(np.float32)
         self._map = self.base.with_pos_var(np.minimum(pv, before.astype(np.float32)))
-        after = self._map.pos_var
+        after = cast(np.ndarray, self._map.pos_var)
         informed = int((after[ids] < before[ids].astype(np.float32)).sum()) if len(ids) else 0
         return Observation(ids, informed, eig, float(before[ids].mean()) if len(ids) else 0.0,
                            float(after[ids].mean()) if len(ids) else 0.0)
 
-    def observe_pose(self, position, yaw: float) -> Observation:
+    def observe_pose(self, position: np.ndarray, yaw: float) -> Observation:  # position [3]
         return self.observe(self.view.camera(position, yaw))

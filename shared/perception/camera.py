@@ -95,7 +95,7 @@ class Camera:
 
     def world_to_cam(self, points: np.ndarray) -> np.ndarray:
         """points [N, 3] world -> [N, 3] camera coordinates."""
-        return (np.asarray(points, dtype=np.float64) - self.position) @ self.rotation
+        return np.asarray((np.asarray(points, dtype=np.float64) - self.position) @ self.rotation, dtype=np.float64)
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """points [N, 3] world -> (uv [N, 2] image coordinates, z [N] depth)."""

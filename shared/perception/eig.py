@@ -33,7 +33,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any, Protocol, cast
 
 import numpy as np
 import torch
@@ -45,6 +47,8 @@ from shared.perception.camera import Camera
 from shared.perception.fastraster import FastSplats, rasterize_fast
 from shared.perception.fisher import DEFAULT_DEPTH_WEIGHT, unpack
 from shared.perception.render import GROUPS, SplatTensors, rasterize
+
+Mask = np.ndarray | torch.Tensor | Sequence[int] | None  # bool [N] mask or indices [K]; None = all splats
 
 SIGMA_Y = 0.05
 SIGMA0 = {"means": 0.05, "log_scales": 0.5, "opacity": 1.0, "color": 1.0}
@@ -65,7 +69,7 @@ def _lambda_row(lam: dict[str, float]) -> torch.Tensor:
     return row
 
 
-def _as_ids(mask, n: int) -> np.ndarray:
+def _as_ids(mask: Mask, n: int) -> np.ndarray:
     """bool [N] mask or index array or None (= all) -> sorted int64 index array."""
     if mask is None:
         return np.arange(n, dtype=np.int64)
@@ -133,7 +137,7 @@ class ViewModel:
     near: float = 0.05
     far: float = 20.0
 
-    def camera(self, position, yaw: float) -> Camera:
+    def camera(self, position: np.ndarray, yaw: float) -> Camera:  # position [3]
         return Camera.looking(position, float(yaw), width=self.width, height=self.height, fov_x_deg=self.fov_x_deg,
                               pitch=self.pitch, near=self.near, far=self.far)
 
@@ -153,7 +157,7 @@ class FisherPrior:
 
     def __init__(self, splats: SplatMap | SplatTensors, *, view: ViewModel = ViewModel(),
                  lam: dict[str, float] | None = None, h_init: float | np.ndarray = 0.0,
-                 depth_weight: float = DEFAULT_DEPTH_WEIGHT, bg=(0.0, 0.0, 0.0),
+                 depth_weight: float = DEFAULT_DEPTH_WEIGHT, bg: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
                  dtype: torch.dtype = torch.float32, max_views_per_batch: int = 16, engine: str = "numba") -> None:
         if engine not in ENGINES:
             raise ValueError(f"engine: expected one of {list(ENGINES)}, got {engine!r}")
@@ -177,29 +181,31 @@ class FisherPrior:
     def n(self) -> int:
         return self.splats.n
 
-    def fisher(self, cams: list[Camera], ids: np.ndarray, timings: dict | None = None,
+    def fisher(self, cams: list[Camera], ids: np.ndarray, timings: dict[str, float] | None = None,
                restrict: bool = True) -> torch.Tensor:
         """[V, F, 10] Fisher of the splats `ids` in each camera (batched)."""
-        if self.fast is not None:
-            return rasterize_fast(cams, self.fast, bg=self.bg, fisher_ids=ids, depth_weight=self.depth_weight,
-                                  restrict=restrict, timings=timings).fisher
-        out = []
+        if self.fast is not None:  # fisher_ids given: the result's fisher is set
+            return cast(torch.Tensor, rasterize_fast(cams, self.fast, bg=self.bg, fisher_ids=ids,
+                                                     depth_weight=self.depth_weight, restrict=restrict,
+                                                     timings=timings).fisher)
+        out: list[torch.Tensor] = []
         idt = torch.as_tensor(ids, dtype=torch.int64)
         for s in range(0, len(cams), self.max_views_per_batch):
             r = rasterize(cams[s:s + self.max_views_per_batch], self.splats, bg=self.bg, fisher_ids=idt,
                           depth_weight=self.depth_weight, restrict=restrict, timings=timings)
-            out.append(r.fisher)
+            out.append(cast(torch.Tensor, r.fisher))  # fisher_ids given: set
         return torch.cat(out, 0)
 
-    def add_view(self, camera: Camera, mask=None) -> None:
+    def add_view(self, camera: Camera, mask: Mask = None) -> None:
         """H_prior += F(camera) for the splats in `mask` (None: all)."""
         ids = _as_ids(mask, self.n)
         F = self.fisher([camera], ids)[0]
         self.H.index_add_(0, torch.as_tensor(ids), F)
         self.n_views += 1
 
-    def eig_of_cameras(self, cams: list[Camera], mask=None, timings: dict | None = None,
-                       per_group: bool = False):
+    def eig_of_cameras(self, cams: list[Camera], mask: Mask = None, timings: dict[str, float] | None = None,
+                       per_group: bool = False) -> np.ndarray | tuple[np.ndarray, dict[str, np.ndarray]]:
+        """EIG [V] of each camera (and, with per_group, {group: [V]})."""
         ids = _as_ids(mask, self.n)
         if len(ids) == 0:
             z = np.zeros(len(cams))
@@ -211,14 +217,15 @@ class FisherPrior:
             return tot, {g: v.sum((1, 2)).numpy() for g, v in unpack(ratio).items()}
         return tot
 
-    def eig(self, camera: Camera, mask=None) -> float:
+    def eig(self, camera: Camera, mask: Mask = None) -> float:
         """I = sum_{i in mask} sum_theta F / (H_prior + lambda)."""
-        return float(self.eig_of_cameras([camera], mask)[0])
+        return float(cast(np.ndarray, self.eig_of_cameras([camera], mask))[0])  # per_group=False: [V]
 
-    def eig_many(self, positions: np.ndarray, yaws: np.ndarray, mask=None, timings: dict | None = None) -> np.ndarray:
+    def eig_many(self, positions: np.ndarray, yaws: np.ndarray | Sequence[float], mask: Mask = None,
+                 timings: dict[str, float] | None = None) -> np.ndarray:
         """EIG of the poses (positions [V, 3], yaws [V]) through `self.view`."""
         cams = [self.view.camera(p, y) for p, y in zip(np.asarray(positions, float), np.asarray(yaws, float))]
-        return self.eig_of_cameras(cams, mask, timings)
+        return cast(np.ndarray, self.eig_of_cameras(cams, mask, timings))  # per_group=False: [V]
 
 
 class ProxyEIG:
@@ -237,7 +244,7 @@ class ProxyEIG:
         self._cache: tuple[bytes, np.ndarray, cKDTree] | None = None
 
     @staticmethod
-    def from_map(m: SplatMap, **kw) -> ProxyEIG:
+    def from_map(m: SplatMap, **kw: Any) -> ProxyEIG:
         sigma = None if m.pos_var is None else np.sqrt(m.pos_var.astype(np.float64))
         return ProxyEIG(m.means, sigma, **kw)
 
@@ -245,13 +252,14 @@ class ProxyEIG:
     def n(self) -> int:
         return len(self.means)
 
-    def _tree(self, ids: np.ndarray):
+    def _tree(self, ids: np.ndarray) -> tuple[np.ndarray, cKDTree | None]:
         key = ids.tobytes()
         if self._cache is None or self._cache[0] != key:
             self._cache = (key, ids, cKDTree(self.means[ids]) if len(ids) else None)
         return self._cache[1], self._cache[2]
 
-    def eig_many(self, positions: np.ndarray, yaws: np.ndarray, mask=None, timings: dict | None = None) -> np.ndarray:
+    def eig_many(self, positions: np.ndarray, yaws: np.ndarray | Sequence[float], mask: Mask = None,
+                 timings: dict[str, float] | None = None) -> np.ndarray:
         ids, tree = self._tree(_as_ids(mask, self.n))
         P = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         th = np.asarray(yaws, dtype=np.float64).reshape(-1)
@@ -270,15 +278,27 @@ class ProxyEIG:
         fov = 1.0 / (1.0 + np.exp(-self.sharpness * (self.half_fov - dang)))
         dd = np.where(ok, d, 0.0)
         term = np.exp(-dd) * np.exp(-dd) * self.sigma[g] * fov
-        return np.where(ok, term, 0.0).sum(1)
+        return np.asarray(np.where(ok, term, 0.0).sum(1), dtype=np.float64)
 
-    def eig(self, camera: Camera, mask=None) -> float:
+    def eig(self, camera: Camera, mask: Mask = None) -> float:
         return float(self.eig_many(camera.position[None], [camera.yaw], mask)[0])
 
 
 # ---------------------------------------------------------------------------------------
 # next-best view and directions
 # ---------------------------------------------------------------------------------------
+class EIGField(Protocol):
+    """What the next-best-view and direction helpers take: FisherPrior or ProxyEIG."""
+
+    backend: str
+
+    @property
+    def n(self) -> int: ...
+
+    def eig_many(self, positions: np.ndarray, yaws: np.ndarray | Sequence[float], mask: Mask = None,
+                 timings: dict[str, float] | None = None) -> np.ndarray: ...
+
+
 @dataclass
 class NBVResult:
     position: np.ndarray  # [3]
@@ -289,7 +309,7 @@ class NBVResult:
     eigs: np.ndarray  # [C]
 
 
-def candidate_poses(position, yaw: float, radius: float = 0.5, n_positions: int = 8, n_headings: int = 8,
+def candidate_poses(position: np.ndarray, yaw: float, radius: float = 0.5, n_positions: int = 8, n_headings: int = 8,
                     height: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Positions on a disc (the current one and a sunflower spiral) x headings (the current one first)."""
     p0 = np.asarray(position, dtype=np.float64).reshape(3)
@@ -304,8 +324,8 @@ def candidate_poses(position, yaw: float, radius: float = 0.5, n_positions: int 
     return P, Y
 
 
-def next_best_view(field, position, yaw: float, mask=None, *, radius: float = 0.5, n_positions: int = 8,
-                   n_headings: int = 8, height: float | None = None) -> NBVResult:
+def next_best_view(field: EIGField, position: np.ndarray, yaw: float, mask: Mask = None, *, radius: float = 0.5,
+                   n_positions: int = 8, n_headings: int = 8, height: float | None = None) -> NBVResult:
     """The best of the sampled candidate poses near the current state, by the field's EIG."""
     P, Y = candidate_poses(position, yaw, radius, n_positions, n_headings, height)
     e = np.asarray(field.eig_many(P, Y, mask), dtype=np.float64)
@@ -332,8 +352,9 @@ def _unit_heading(yaw: float) -> np.ndarray:
     return np.array([math.cos(yaw), math.sin(yaw), 0.0])
 
 
-def info_directions(field, position, yaw: float, mask=None, *, step_pos: float = 0.1, step_yaw: float = 0.05,
-                    heading_offsets=(-1.2, -0.6, -0.3, 0.3, 0.6, 1.2), heading_mode: str = "sampled",
+def info_directions(field: EIGField, position: np.ndarray, yaw: float, mask: Mask = None, *, step_pos: float = 0.1,
+                    step_yaw: float = 0.05, heading_offsets: Sequence[float] = (-1.2, -0.6, -0.3, 0.3, 0.6, 1.2),
+                    heading_mode: str = "sampled",
                     heading_step: float = 0.3, planar: bool = True) -> Directions:
     """d_pi, |grad_pi I|, d_eta at (position, yaw) from one batch of EIG evaluations.
 
@@ -385,7 +406,8 @@ def info_directions(field, position, yaw: float, mask=None, *, step_pos: float =
                       backend=field.backend, timings=tm)
 
 
-def compare_backends(a, b, positions: np.ndarray, yaws: np.ndarray, mask=None):
+def compare_backends(a: EIGField, b: EIGField, positions: np.ndarray, yaws: np.ndarray, mask: Mask = None
+                     ) -> tuple[float, float, np.ndarray, np.ndarray]:
     """Spearman rank correlation of two EIG fields over candidate poses -> (rho, pvalue, eig_a, eig_b)."""
     ea = np.asarray(a.eig_many(positions, yaws, mask), dtype=np.float64)
     eb = np.asarray(b.eig_many(positions, yaws, mask), dtype=np.float64)
@@ -393,7 +415,7 @@ def compare_backends(a, b, positions: np.ndarray, yaws: np.ndarray, mask=None):
     return float(res.statistic), float(res.pvalue), ea, eb
 
 
-def make_field(backend: str, m: SplatMap, **kw):
+def make_field(backend: str, m: SplatMap, **kw: Any) -> FisherPrior | ProxyEIG:
     """'fisher' -> FisherPrior(m, **kw); 'proxy' -> ProxyEIG.from_map(m, **kw)."""
     if backend == "fisher":
         return FisherPrior(m, **kw)

@@ -19,6 +19,9 @@ Groups (columns of the packed form): means [3], log_scales [3], opacity [1] (log
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import cast
+
 import numpy as np
 import torch
 
@@ -38,9 +41,11 @@ def pack(groups: dict[str, torch.Tensor]) -> torch.Tensor:
     return torch.cat([groups[g] for g in GROUPS], dim=-1)
 
 
-def fisher_packed(cams: list[Camera], splats: SplatMap | SplatTensors, ids=None, *,
-                  depth_weight: float = DEFAULT_DEPTH_WEIGHT, bg=(0.0, 0.0, 0.0),
-                  restrict: bool = True, candidates=None, timings: dict | None = None) -> torch.Tensor:
+def fisher_packed(cams: list[Camera], splats: SplatMap | SplatTensors,
+                  ids: torch.Tensor | np.ndarray | Sequence[int] | None = None, *,  # [F]
+                  depth_weight: float = DEFAULT_DEPTH_WEIGHT, bg: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
+                  restrict: bool = True, candidates: torch.Tensor | None = None,  # [C]
+                  timings: dict[str, float] | None = None) -> torch.Tensor:
     """Diagonal Fisher of several views: [V, F, 10] for splats `ids` ([F] indices; None = all)."""
     S = as_splats(splats)
     if ids is None:
@@ -52,11 +57,13 @@ def fisher_packed(cams: list[Camera], splats: SplatMap | SplatTensors, ids=None,
         raise ValueError(f"depth_weight: expected a non-negative number, got {depth_weight}")
     r = rasterize(list(cams), S, bg=bg, fisher_ids=ids, depth_weight=depth_weight, restrict=restrict,
                   candidates=candidates, timings=timings)
-    return r.fisher
+    return cast(torch.Tensor, r.fisher)  # fisher_ids given: set
 
 
-def fisher_diag(camera: Camera, splats: SplatMap | SplatTensors, ids=None, *,
-                depth_weight: float = DEFAULT_DEPTH_WEIGHT, bg=(0.0, 0.0, 0.0)) -> dict[str, torch.Tensor]:
+def fisher_diag(camera: Camera, splats: SplatMap | SplatTensors,
+                ids: torch.Tensor | np.ndarray | Sequence[int] | None = None, *,  # bool [N] or [F]
+                depth_weight: float = DEFAULT_DEPTH_WEIGHT,
+                bg: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0)) -> dict[str, torch.Tensor]:
     """Diagonal Fisher of one view for splats `ids` (mask or indices; None = all), all splats occluding.
 
     Returns {"means": [F, 3], "log_scales": [F, 3], "opacity": [F, 1], "color": [F, 3]} (float64).
