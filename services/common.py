@@ -16,7 +16,7 @@ from typing import Any
 
 from shared.wire.mapwire import MapSource
 
-MODELS = ("double_integrator", "unicycle")  # shared.safety.dynamics.make_model names
+MODELS = ("double_integrator", "unicycle", "drone")  # shared.safety.dynamics.make_model names
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
 

@@ -46,13 +46,15 @@ import signal
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.safety.contact import DEFAULT_K_SIGMA, GroundTruthContact
-from shared.safety.dynamics import MODELS, DoubleIntegrator3D, make_model
+from shared.safety.dynamics import MODELS, make_model
+from shared.safety.interfaces import RelativeDegree2
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.mapwire import MapSource, load_map
@@ -214,10 +216,13 @@ class Simulation:
     def _brake_input(self) -> tuple[np.ndarray, bool]:
         """(brake input, whether it stops the robot within this step)."""
         u = np.asarray(self.model.brake(self.x, self.params), dtype=np.float64)
-        if isinstance(self.model, DoubleIntegrator3D):  # do not overshoot through zero velocity
-            v = self.x[3:6]
-            if np.linalg.norm(u) * self.dt + 1e-9 >= np.linalg.norm(v):  # (model.brake is 0 below 1e-9 m/s)
-                return -v / self.dt, True
+        if self.model.position_relative_degree == 2:  # do not overshoot through zero velocity
+            model2 = cast(RelativeDegree2, self.model)
+            v = model2.position_velocity(self.x)
+            a_f, A = model2.position_accel(self.x)
+            if np.linalg.norm(A @ u + a_f) * self.dt + 1e-9 >= np.linalg.norm(v):  # (brake is 0 below 1e-9 m/s)
+                # the input that stops it within this step (least squares on p'' = a + A u)
+                return np.linalg.lstsq(A, -v / self.dt - a_f, rcond=None)[0], True
         return u, False
 
     def _update_clearance(self, exact: bool = True) -> tuple[float, int] | None:
@@ -258,9 +263,10 @@ class Simulation:
                 (u, stops), self.cmd_stamp, self.braking = self._brake_input(), None, True
                 self.stale_ticks += 1
             x = np.asarray(self.model.step(self.x, u, self.dt), dtype=np.float64)
-            if self.braking and isinstance(self.model, DoubleIntegrator3D) and (
-                    stops or np.linalg.norm(x[3:6]) < self.config.rest_speed):
-                x[3:6] = 0.0  # at rest: a braking robot stops (model.brake alone only tends to 0)
+            if self.braking and self.model.position_relative_degree == 2:
+                model2 = cast(RelativeDegree2, self.model)
+                if stops or np.linalg.norm(model2.position_velocity(x)) < self.config.rest_speed:
+                    x = model2.stopped(x)  # at rest: a braking robot stops (model.brake alone only tends to 0)
             self.x = x
             self.u = u
             self.t += self.dt

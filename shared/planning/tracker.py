@@ -19,7 +19,7 @@ import numpy as np
 from shared.params import Params
 from shared.planning.path import Plan
 from shared.safety.interfaces import RelativeDegree2, RobotModel
-from shared.safety.nominal import unicycle_goto
+from shared.safety.nominal import accel_input, unicycle_goto
 
 
 @dataclass
@@ -71,7 +71,9 @@ class PathTracker:
             if j == len(pts) - 1:
                 v_plan = min(v_plan, prm.kp * dist, math.sqrt(2.0 * 0.5 * prm.a_max * dist))
             v_des = (v_plan / dist) * to_c if dist > 1e-9 else np.zeros(3)
-            u = np.clip(prm.kd * (v_des - v_now), -prm.u_max_accel, prm.u_max_accel)
+            # the velocity error times kd as p'' (the box clips it); a drone also turns its camera
+            # towards the carrot (shared.safety.nominal.accel_input)
+            u = accel_input(model, x, prm.kd * (v_des - v_now), prm, look=to_c)
         else:
             u = unicycle_goto(x, carrot, prm)
             u[0] = min(u[0], float(speed[min(i + 2, len(speed) - 1)]) + 0.05)

@@ -5,7 +5,8 @@ A model gives what the barrier rows need, nothing more:
 - `position(x)`: pi(x) in R^3 (a ground robot reports its fixed sensing height as z);
 - `position_relative_degree`: 1 if u acts on p' (unicycle), 2 if on p'' (double integrator);
 - degree 1: `position_rate(x) -> (b, B)` with p' = b + B u;
-- degree 2: `position_velocity(x)` = p' and `position_accel(x) -> (a, A)` with p'' = a + A u;
+- degree 2: `position_velocity(x)` = p', `position_accel(x) -> (a, A)` with p'' = a + A u, and
+  `stopped(x)`: x with zero velocity (the simulator's brake to rest);
 - `heading(x)`: eta(x), the unit camera axis, or None when the model has none;
 - `heading_rate(x) -> (c, C)` with eta' = c + C u;
 - `step(x, u, dt)`: the integrator the simulator and the experiments use;
@@ -73,8 +74,83 @@ class DoubleIntegrator3D:
             return np.zeros(3)
         return np.clip(-v * min(params.a_max / speed, 1.0 / self.BRAKE_TAU), lo, hi)
 
+    def stopped(self, x: np.ndarray) -> np.ndarray:
+        """x with zero velocity."""
+        y = np.array(x, dtype=np.float64)
+        y[3:6] = 0.0
+        return y
+
     def state_from(self, position: np.ndarray, heading: float = 0.0) -> np.ndarray:
         return np.concatenate([np.asarray(position, dtype=np.float64), np.zeros(3)])
+
+
+class Drone:
+    """x = [p (3), v (3), psi], u = [a (3), omega]:  p' = v,  v' = a,  psi' = omega.
+
+    A 3D double integrator with a yaw-only camera gimbal: the camera axis
+    eta = (cos psi, sin psi, 0) is independent of the direction of motion. The safety row
+    acts on the acceleration (position_relative_degree 2: the same rows as the double
+    integrator, A = [I 0]); the perception rows act on the yaw rate only
+    (eta' = C u with C nonzero in the omega column), so perception and motion do not
+    compete for one heading as they do on the unicycle.
+    """
+
+    name = "drone"
+    n, m = 7, 4
+    position_relative_degree = 2
+
+    _A = np.hstack([np.eye(3), np.zeros((3, 1))])  # p'' = A u
+
+    def f(self, x: np.ndarray) -> np.ndarray:
+        return np.concatenate([x[3:6], np.zeros(4)])
+
+    def g(self, x: np.ndarray) -> np.ndarray:
+        G = np.zeros((7, 4))
+        G[3:6, 0:3] = np.eye(3)
+        G[6, 3] = 1.0
+        return G
+
+    def position(self, x: np.ndarray) -> np.ndarray:
+        return x[0:3]
+
+    def position_velocity(self, x: np.ndarray) -> np.ndarray:
+        return x[3:6]
+
+    def position_accel(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros(3), self._A.copy()
+
+    def heading(self, x: np.ndarray) -> np.ndarray:
+        return np.array([math.cos(x[6]), math.sin(x[6]), 0.0])
+
+    def heading_rate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # eta' = (-sin psi, cos psi, 0) omega: only the omega column
+        C = np.zeros((3, 4))
+        C[0, 3], C[1, 3] = -math.sin(x[6]), math.cos(x[6])
+        return np.zeros(3), C
+
+    def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        # exact for piecewise-constant input (zero-order hold); yaw wrapped to (-pi, pi]
+        p, v, a = x[0:3], x[3:6], u[0:3]
+        psi = float(x[6]) + float(u[3]) * dt
+        psi = math.atan2(math.sin(psi), math.cos(psi))
+        return np.concatenate([p + v * dt + 0.5 * a * dt * dt, v + a * dt, [psi]])
+
+    def u_bounds(self, params: Params) -> tuple[np.ndarray, np.ndarray]:
+        a, w = params.u_max_accel, params.omega_max
+        return np.array([-a, -a, -a, -w]), np.array([a, a, a, w])
+
+    def brake(self, x: np.ndarray, params: Params) -> np.ndarray:
+        """Decelerate as the double integrator does (a_max against v, linear near rest); yaw rate 0."""
+        return np.concatenate([DoubleIntegrator3D().brake(x[0:6], params), [0.0]])
+
+    def stopped(self, x: np.ndarray) -> np.ndarray:
+        """x with zero velocity (position and yaw kept)."""
+        y = np.array(x, dtype=np.float64)
+        y[3:6] = 0.0
+        return y
+
+    def state_from(self, position: np.ndarray, heading: float = 0.0) -> np.ndarray:
+        return np.concatenate([np.asarray(position, dtype=np.float64), np.zeros(3), [float(heading)]])
 
 
 class Unicycle:
@@ -137,8 +213,8 @@ class Unicycle:
         return np.array([position[0], position[1], heading], dtype=np.float64)
 
 
-MODELS: dict[str, type[DoubleIntegrator3D] | type[Unicycle]] = {
-    "double_integrator": DoubleIntegrator3D, "unicycle": Unicycle}
+MODELS: dict[str, type[DoubleIntegrator3D] | type[Unicycle] | type[Drone]] = {
+    "double_integrator": DoubleIntegrator3D, "unicycle": Unicycle, "drone": Drone}
 
 
 def make_model(name: str, height: float | None = None) -> RobotModel:

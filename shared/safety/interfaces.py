@@ -2,7 +2,7 @@
 provide, and the status of a filtered input.
 
 `RobotModel` is the contract that shared/safety/dynamics.py states in prose (DoubleIntegrator3D,
-Unicycle implement it); `Barrier` is what the filter and the CBF rows call on
+Unicycle, Drone implement it); `Barrier` is what the filter and the CBF rows call on
 SafetyBarrier / BruteForceBarrier (shared/safety/barrier.py). Both are structural
 (`typing.Protocol`): a class satisfies them by having the members, no base class needed.
 
@@ -82,6 +82,9 @@ class RelativeDegree2(RobotModel, Protocol):
         ...
 
     def position_accel(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # p'' = a + A u: (a [3], A [3, m])
+        ...
+
+    def stopped(self, x: np.ndarray) -> np.ndarray:  # x [n] -> the same state with zero velocity [n]
         ...
 
 

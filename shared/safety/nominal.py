@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 
 from shared.params import Params
-from shared.safety.interfaces import RobotModel
+from shared.safety.interfaces import RelativeDegree2, RobotModel
 
 
 def pd_double_integrator(x: np.ndarray,  # [6] (p, v)
@@ -35,10 +36,42 @@ def unicycle_goto(x: np.ndarray, goal: np.ndarray, params: Params) -> np.ndarray
     return np.array([v, w])
 
 
+def yaw_towards(x: np.ndarray,  # [7] drone state (p, v, psi)
+                direction: np.ndarray | None,  # [3] where the camera should look (None: the velocity)
+                params: Params, min_speed: float = 0.05) -> float:
+    """The drone's nominal yaw rate: turn the camera towards the direction of travel
+    (`direction`, default the velocity; k_heading times the heading error, clipped to
+    omega_max); 0 while it is slower than `min_speed` (at rest the camera is free for the
+    perception rows). The perception rows change it."""
+    if float(np.linalg.norm(x[3:6])) < min_speed:
+        return 0.0
+    d = np.asarray(x[3:6] if direction is None else direction, dtype=np.float64)
+    if float(np.hypot(d[0], d[1])) < 1e-9:
+        return 0.0
+    err = math.remainder(math.atan2(float(d[1]), float(d[0])) - float(x[6]), 2.0 * math.pi)
+    return float(np.clip(params.k_heading * err, -params.omega_max, params.omega_max))
+
+
+def accel_input(model: RobotModel, x: np.ndarray, accel: np.ndarray,  # x [n], desired p'' [3] -> u [m]
+                params: Params, look: np.ndarray | None = None) -> np.ndarray:
+    """The input of a position_relative_degree-2 model that gives p'' = `accel` (least squares
+    on p'' = a + A u, clipped to the box); a drone's yaw rate from `yaw_towards(look)`."""
+    a_f, A = cast(RelativeDegree2, model).position_accel(x)
+    u = np.linalg.lstsq(A, np.asarray(accel, dtype=np.float64) - a_f, rcond=None)[0]
+    if model.name == "drone":
+        u[3] = yaw_towards(x, look, params)
+    lo, hi = model.u_bounds(params)
+    out: np.ndarray = np.clip(u, lo, hi)
+    return out
+
+
 def nominal_input(model: RobotModel, x: np.ndarray, goal: np.ndarray,  # x [n], goal [3] -> u_ref [m]
                   params: Params) -> np.ndarray:
     if model.name == "double_integrator":
         return pd_double_integrator(x, goal, params)
+    if model.name == "drone":
+        acc = pd_double_integrator(x[0:6], goal, params)
+        return accel_input(model, x, acc, params, look=np.asarray(goal, dtype=np.float64) - x[0:3])
     if model.name == "unicycle":
         return unicycle_goto(x, goal, params)
     raise ValueError(f"model: no nominal controller for {model.name!r}")
