@@ -123,6 +123,13 @@ class GoalBook:
             self._status(g, "active", "following the plan")
         return True
 
+    def refuse(self, gid: str, reason: str) -> None:
+        """No route can be had for goal gid (the planner failed): unreachable, the robot holds."""
+        g = self.goal
+        if g is not None and g.id == gid and g.status not in FINAL:
+            g.tracker = None
+            self._status(g, "unreachable", reason)
+
     def fly_direct(self, gid: str, reason: str) -> None:
         g = self._current(gid)
         if g.status == "planning":

@@ -29,8 +29,8 @@ from shared.planning.grid import RiskGrid, build_risk_grid
 from shared.planning.search import astar, clearance_penalty
 from shared.safety.interfaces import Barrier
 
-Reason = Literal["", "goal_in_obstacle", "start_in_obstacle", "no_path", "outside_grid"]
-REASONS = ("", "goal_in_obstacle", "start_in_obstacle", "no_path", "outside_grid")
+Reason = Literal["", "goal_in_obstacle", "start_in_obstacle", "no_path", "outside_grid", "outside_map"]
+REASONS = ("", "goal_in_obstacle", "start_in_obstacle", "no_path", "outside_grid", "outside_map")
 MAX_PLAN_SAMPLES = 200_000  # 10 km at 5 cm: a bound on what a plan message may carry
 
 
@@ -205,6 +205,11 @@ class Planner:
                 raise ValueError(f"{name}: expected 3 finite coordinates, got {p.tolist()}")
         if self.height is not None:
             start[2] = goal[2] = self.height
+        pad = self.opt.pad
+        if np.any(goal < self._map_lo - pad) or np.any(goal > self._map_hi + pad):
+            return _failed("outside_map", f"the goal {np.round(goal, 3).tolist()} is outside the map's bounds "
+                           f"{np.round(self._map_lo - pad, 2).tolist()} .. {np.round(self._map_hi + pad, 2).tolist()} "
+                           f"(splat centres -+ {pad} m)", t0, 0.0)
         h_goal = float(self.barrier.h(goal))
         grid, grid_ms = self.grid_for(np.stack([start, goal]))
         if h_goal < self.h_check:

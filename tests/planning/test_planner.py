@@ -116,6 +116,12 @@ def test_goal_inside_an_obstacle_is_refused_with_a_reason(world):
     assert "h_s" in plan.detail
 
 
+def test_goal_outside_the_map_is_refused(world):
+    _, _, planner = world
+    plan = planner.plan(np.array([-1.5, 0.0, 1.0]), np.array([40.0, 0.0, 1.0]))
+    assert not plan.ok and plan.reason == "outside_map" and "bounds" in plan.detail
+
+
 def test_goal_in_an_enclosed_pocket_has_no_path(world):
     scene, bar, planner = world
     goal = np.array([2.5, 2.5, 1.0])  # the centre of the closed box: free, but enclosed

@@ -1,7 +1,7 @@
 """The planner in the graph: goals over HTTP on the `pocket` scene (a wall across the way
 and a closed box), every service a real subprocess behind the real router.
 
-- a goal inside an obstacle is refused at submission (422) with the reason;
+- a goal inside an obstacle, or outside the map, is refused at submission (422) with the reason;
 - a goal inside the closed box (free, but enclosed) is refused as unreachable, and the
   robot does not move;
 - a goal behind the wall is reached (the straight line goes through the wall), with no
@@ -71,6 +71,8 @@ def test_goals_refused_unreachable_and_reached_behind_a_wall(graph):
     # 1. inside the wall: refused at submission, with the reason
     code, body = http("POST", f"{base}/goals", {"position": [0.0, 0.0, 0.6], "tolerance": 0.2})
     assert code == 422 and "goal_in_obstacle" in body["detail"], body
+    code, body = http("POST", f"{base}/goals", {"position": [40.0, 0.0, 0.6], "tolerance": 0.2})
+    assert code == 422 and "outside_map" in body["detail"], body
     # 2. inside the closed box: free, but no route: unreachable, and the robot is not sent anywhere
     code, body = http("POST", f"{base}/goals", {"position": [0.9, 1.1, 0.6], "tolerance": 0.2})
     assert code == 422 and "no_path" in body["detail"], body
