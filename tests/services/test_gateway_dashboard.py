@@ -287,6 +287,9 @@ def test_page_draws_the_plan_and_the_trapped_banner(stack: Any, tmp_path) -> Non
         assert b.eval("dashboard.state.plan.ended") == "replaced"
         node.publish(KEYS.plan_path, "plan.path", plan(3, line2, goal="plan-goal-2"))
         b.wait_for("dashboard.state.plan.plan_version === 3 && dashboard.state.plan.ended === null", 5, "plan v3")
+        n = ticks(3)  # late ticks of the replaced goal do not bring it back
+        b.wait_for(f"dashboard.state.telemetryCount >= {n}", 5, "the late ticks")
+        assert b.eval("dashboard.state.goal.id") == "plan-goal-2"
         b.wait_for("dashboard.state.mapDraws > 2", 5, "a redraw")
         b.screenshot(tmp_path / "plan.png")
         assert b.console_errors() == []

@@ -280,12 +280,16 @@
     if (state.goal && state.goal.id !== g.id && !FINAL_GOAL.has(state.goal.status)) return;  // ours is newer
     setGoal({ id: g.id, position: g.position, tolerance: g.tolerance, status: g.status, reason: g.reason || null });
   }
+  const retiredGoals = new Set();  // goals a newer one replaced: late records about them do not bring them back
   function setGoal(g) {
     const old = state.goal;
+    if (retiredGoals.has(g.id)) return;
     if (old && old.id === g.id) {
+      if (FINAL_GOAL.has(old.status) && !FINAL_GOAL.has(g.status)) g = { ...g, status: null };  // a late tick
       for (const k of ["status", "position", "tolerance"]) if (g[k] != null) old[k] = g[k];
       if ("reason" in g) old.reason = g.reason;  // a status record says why (or null); telemetry does not
     } else {
+      if (old) retiredGoals.add(old.id);
       state.goal = { id: g.id, position: g.position || null, tolerance: g.tolerance ?? null,
                      status: g.status || "pending", reason: g.reason || null, seq: ++seq };
       state.progress = null;
