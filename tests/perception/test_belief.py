@@ -61,6 +61,7 @@ def test_frustum_ids_match_projection(tiny) -> None:
     assert (z > cam.near).all() and (uv[:, 0] >= -8).all() and (uv[:, 0] <= 72).all()
 
 
+@pytest.mark.slow  # ~4-8 s (--durations)
 def test_observation_shrinks_seen_splats_only(tiny) -> None:
     cam = VIEW.camera(*POSE)
     pv, obs = observe_pos_var(tiny, cam)
@@ -94,6 +95,7 @@ def test_belief_matches_the_stateless_update_and_collapses_are_ordered(tiny) -> 
     assert (v_p <= v_m + 1e-15).all() and (v_m <= v_x + 1e-15).all() and (v_x <= V0).all()
 
 
+@pytest.mark.slow  # ~4-8 s (--durations)
 def test_second_look_gains_less(tiny) -> None:
     """EIG of the same view falls once it is in H (the belief and the EIG share H)."""
     b = MapBelief(tiny, V0)
