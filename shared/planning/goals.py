@@ -76,13 +76,18 @@ class GoalBook:
     def set(self, gid: str, position: Any, heading: float | None, tolerance: float) -> Goal:  # position [3]
         """A new goal (status planning); an active one is canceled first. Raises ValueError
         naming the field for a bad position, heading or tolerance, and changes nothing then."""
-        pos = np.asarray(position, dtype=np.float64)
+        try:
+            pos = np.asarray(position, dtype=np.float64)
+        except (TypeError, ValueError):
+            pos = np.empty(0)
         if pos.shape != (3,) or not np.isfinite(pos).all():
             raise ValueError(f"position: expected 3 finite numbers, got {position!r}")
-        if isinstance(tolerance, bool) or not (math.isfinite(float(tolerance)) and float(tolerance) > 0):
+        if (isinstance(tolerance, bool) or not isinstance(tolerance, (int, float))
+                or not (math.isfinite(tolerance) and tolerance > 0)):
             raise ValueError(f"tolerance: expected a positive number, got {tolerance!r}")
-        if heading is not None and not math.isfinite(float(heading)):
-            raise ValueError("heading: expected a finite number")
+        if heading is not None and (isinstance(heading, bool) or not isinstance(heading, (int, float))
+                                    or not math.isfinite(heading)):
+            raise ValueError(f"heading: expected a finite number, got {heading!r}")
         old = self.goal
         if old is not None and old.status not in FINAL:
             self._status(old, "canceled", "replaced by a new goal")
