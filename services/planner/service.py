@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -89,6 +90,23 @@ class PlannerService:
             self._rebuild()
         log.info("planner: map version %d, %d splats", version, len(splat_map))
         self._replan_active(f"map version {version}")
+        self.prebuild()
+
+    def prebuild(self, wait_s: float = 0.0) -> None:
+        """Build the risk grid around the robot's height now, so that a goal waits only for the
+        search (the grid is the slow part: seconds at 500K splats; once per map version)."""
+        deadline = time.monotonic() + wait_s
+        while self._position is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pos = self._position
+        if pos is None:
+            return
+        with self._lock:
+            if self.planner is None:
+                return
+            _, ms = self.planner.grid_for(pos[None, :])
+        if ms:
+            log.info("planner: risk grid built in %.0f ms", ms)
 
     def on_map_version(self, body: dict) -> None:
         v = body.get("version")
@@ -180,6 +198,7 @@ def main(config: PlannerConfig, stop: threading.Event | None = None) -> int:
         node.queryable(node.keys.plan_request, svc.on_request, kind="plan.request", reply_kind="plan.path")
         loader = threading.Thread(target=svc.map_loader, args=(stop,), daemon=True)
         loader.start()
+        threading.Thread(target=svc.prebuild, args=(10.0,), daemon=True, name="grid").start()
         node.announce()
         print(f"planner: ready (map version {svc.map_version})", flush=True)
         while not stop.wait(1.0):
