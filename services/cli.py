@@ -29,6 +29,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
@@ -110,18 +111,32 @@ def scene_inspect(path: str) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line usage error: `splatpilot goal: error: ... (see `splatpilot goal --help`)`
+    on stderr and exit status 2 (the subcommands' parsers are of this class too)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
+def _scene_name(text: str) -> str:
+    from shared.maps.scenes import ALL_SCENE_NAMES
+
+    if text not in ALL_SCENE_NAMES:
+        raise argparse.ArgumentTypeError(f"unknown scene {text!r}; expected one of {', '.join(ALL_SCENE_NAMES)}")
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="splatpilot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    ap = _Parser(prog="splatpilot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     d = sub.add_parser("demo", help="the main job: a goal on a built-in scene, with a recording and a summary")
-    d.add_argument("--scene", default="stonehenge")
+    d.add_argument("--scene", default="stonehenge", type=_scene_name)
     d.add_argument("--in-process", action="store_true", help="run the library loop without the services")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--seed", type=int, default=0)
     s = sub.add_parser("scene", help="generate, convert or inspect scenes")
-    s_sub = s.add_subparsers(dest="scene_cmd", required=True)
+    s_sub = s.add_subparsers(dest="scene_cmd", required=True, metavar="inspect|generate")
     si = s_sub.add_parser("inspect")
     si.add_argument("path")
     sg = s_sub.add_parser("generate")
@@ -138,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     u.add_argument("--graph", default=str(Path(__file__).resolve().parents[1] / "deploy" / "graph.toml"))
     u.add_argument("--log-dir", default="runs/up", help="logs, recording and the state file (up.json) go here")
     u.add_argument("--port", type=int, default=8080, help="gateway port (0: a free one)")
-    u.add_argument("--scene", default=None, help="scene var of the graph (default: the graph's, stonehenge)")
+    u.add_argument("--scene", default=None, type=_scene_name,
+                   help="scene var of the graph (default: the graph's, stonehenge)")
     u.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a graph var (repeatable), e.g. --set start=-1,0,0.6")
     u.add_argument("--token", default=None, help="gateway token (default $SPLATPILOT_TOKEN, else a new random one)")
@@ -147,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     dn = sub.add_parser("down", help="stop the graph started by `splatpilot up --detach`")
     dn.add_argument("--state", help="state file (default $SPLATPILOT_STATE or runs/up/up.json)")
     g = sub.add_parser("goal", help="send a goal to the running gateway")
-    g.add_argument("xyz", nargs=3, type=float, metavar=("X", "Y", "Z"))
+    for axis in ("x", "y", "z"):  # three positionals: argparse cannot format a tuple metavar (help, usage errors)
+        g.add_argument(axis, type=float, metavar=axis.upper(), help=f"goal {axis} [m]")
     g.add_argument("--tolerance", type=float, default=0.2, help="m (default 0.2)")
     g.add_argument("--heading", type=float, default=None, help="rad (unicycle)")
     g.add_argument("--wait", action="store_true", help="show progress until the goal is reached or aborted")
@@ -168,9 +185,12 @@ def main(argv: list[str] | None = None) -> int:
     from services.navigate import add_arguments as navigate_arguments
     navigate_arguments(nv)
     b = sub.add_parser("bench", help="run a benchmark: python -m benchmarks.NAME [ARGS ...]")
-    b.add_argument("name")
-    b.add_argument("args", nargs=argparse.REMAINDER)
-    a = ap.parse_args(argv)
+    b.add_argument("name", nargs="?", help="a module of benchmarks/ (omit it for the list)")
+    b.add_argument("args", nargs=argparse.REMAINDER, help="passed on to the benchmark")
+    try:
+        a = ap.parse_args(argv)
+    except SystemExit as e:  # --help (0) or a usage error (2, one line on stderr)
+        return e.code if isinstance(e.code, int) else 2
     from services import operator as op
     try:
         if a.cmd == "up":
@@ -184,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.cmd in ("goal", "cancel", "params", "status"):
             t = op.resolve_target(a.url, a.token, a.state)
             if a.cmd == "goal":
-                return op.cmd_goal(t, list(a.xyz), a.tolerance, a.heading, a.wait, a.timeout)
+                return op.cmd_goal(t, [a.x, a.y, a.z], a.tolerance, a.heading, a.wait, a.timeout)
             if a.cmd == "cancel":
                 return op.cmd_cancel(t, a.goal_id)
             if a.cmd == "params":

@@ -77,11 +77,39 @@ def read_state(explicit: str | None = None) -> dict | None:
     return state
 
 
+def other_states(looked_at: Path) -> list[Path]:
+    """State files of graphs started with `splatpilot up --log-dir runs/<dir>` (./runs/*/up.json) other
+    than the one looked at, running ones first: where the user's graph may really be."""
+    try:
+        found = [p for p in Path("runs").glob(f"*/{STATE_NAME}") if p.resolve() != looked_at.resolve()]
+    except OSError:
+        return []
+    live = {p: bool((st := read_state(str(p))) and st.get("_running")) for p in found}
+    return sorted(found, key=lambda p: (not live[p], str(p)))
+
+
+def state_hint(t: Target) -> str:
+    """' (... --state runs/<dir>/up.json ...)' when the state file looked at is not the graph's, else ''."""
+    if t.state_file is None:
+        return ""
+    others = other_states(t.state_file)
+    if t.state_found and not others:
+        return ""
+    looked = f"{t.state_file}" + ("" if t.state_found else " (not there)")
+    if not others:
+        return f"; looked for the state file of `splatpilot up` at {looked}"
+    alts = " or ".join(f"--state {p}" for p in others[:3])
+    return (f"; looked for the state file of `splatpilot up` at {looked}, but a graph was started with another "
+            f"--log-dir: pass {alts} (or set SPLATPILOT_STATE)")
+
+
 @dataclass
 class Target:
     url: str
     token: str | None
     source: str
+    state_file: Path | None = None  # the `up` state file looked at (None: URL and token given explicitly)
+    state_found: bool = False  # it exists and its supervisor runs
 
 
 def resolve_target(url: str | None, token: str | None, state_file: str | None = None) -> Target:
@@ -95,7 +123,8 @@ def resolve_target(url: str | None, token: str | None, state_file: str | None = 
     else:
         url, src = DEFAULT_URL, "default"
     token = token or os.environ.get("SPLATPILOT_TOKEN") or (live or {}).get("token")
-    return Target(url.rstrip("/"), token, src)
+    explicit = bool(src in ("--url", "$SPLATPILOT_URL") and token)
+    return Target(url.rstrip("/"), token, src, None if explicit else state_path(state_file), live is not None)
 
 
 # ----------------------------------------------------------------------------- HTTP
@@ -108,7 +137,7 @@ def request(t: Target, method: str, path: str, body: object = None, *, auth: boo
     if auth:
         if not t.token:
             raise CliError("this needs the gateway token: pass --token, set SPLATPILOT_TOKEN, or start the graph "
-                           "with `splatpilot up` (it saves the token in its state file)", 2)
+                           "with `splatpilot up` (it saves the token in its state file)" + state_hint(t), 2)
         headers["Authorization"] = f"Bearer {t.token}"
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(t.url + path, data=data, method=method, headers=headers)
@@ -120,14 +149,15 @@ def request(t: Target, method: str, path: str, body: object = None, *, auth: boo
     except (urllib.error.URLError, OSError) as e:
         reason = getattr(e, "reason", e)
         raise CliError(f"cannot reach the gateway at {t.url} ({reason}); is the graph up? Start it with "
-                       f"`splatpilot up`, or pass --url / set SPLATPILOT_URL (found via {t.source})", 1) from None
+                       f"`splatpilot up`, or pass --url / set SPLATPILOT_URL (found via {t.source})" + state_hint(t),
+                       1) from None
     try:
         parsed = json.loads(raw) if raw else None
     except ValueError:
         parsed = raw.decode(errors="replace")
     if status == 401:
         raise CliError(f"the gateway at {t.url} refused the token (401); pass the right one with --token or "
-                       f"SPLATPILOT_TOKEN (`splatpilot up` prints it)", 2)
+                       f"SPLATPILOT_TOKEN (`splatpilot up` prints it)" + state_hint(t), 2)
     return status, parsed
 
 
@@ -324,7 +354,8 @@ def wait_goal(t: Target, gid: str, xyz: list[float], timeout: float) -> int:
                     break
     except KeyboardInterrupt:
         sys.stderr.write("\n")
-        raise CliError(f"goal {gid}: stopped waiting; it is still active (cancel it with `splatpilot cancel {gid}`)", 1) from None
+        raise CliError(f"goal {gid}: stopped waiting; it is still active (cancel it with `splatpilot cancel {gid}`)",
+                       1) from None
     except OSError as e:
         raise CliError(f"goal {gid}: lost the telemetry WebSocket at {ws_url}: {e}", 1) from None
     if tty:
@@ -461,8 +492,10 @@ def bench_names() -> list[str]:
     return sorted(p.stem for p in (ROOT / "benchmarks").glob("*.py") if not p.stem.startswith("_"))
 
 
-def cmd_bench(name: str, args: list[str]) -> int:
+def cmd_bench(name: str | None, args: list[str]) -> int:
     names = bench_names()
+    if name is None:
+        raise CliError(f"which benchmark? available: {', '.join(names)} (`splatpilot bench NAME [ARGS ...]`)", 2)
     if name not in names:
         raise CliError(f"no benchmark {name!r}; available: {', '.join(names)}", 2)
     env = dict(os.environ)

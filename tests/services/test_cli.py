@@ -111,3 +111,65 @@ def test_down_stops_the_graph(up) -> None:
         Path(f"/proc/{s['supervisor_pid']}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
     r = cli("status", "--url", s["url"], env=env)
     assert r.returncode == 1
+
+
+# every subcommand with malformed arguments: exit status 2 and one line on stderr, never a traceback
+MALFORMED = [
+    [], ["nosuch"], ["goal"], ["goal", "1", "2"], ["goal", "1", "two", "3"], ["goal", "1", "2", "3", "4"],
+    ["goal", "1", "2", "3", "--tolerance", "x"],
+    ["goal", "nan", "0", "0", "--token", "t", "--url", "http://127.0.0.1:9"],
+    ["cancel", "a", "b"], ["params", "eps", "--token", "t", "--url", "http://127.0.0.1:9"],
+    ["params", "=1", "--token", "t"], ["status", "extra"], ["record", "extra"], ["down", "extra"],
+    ["up", "--port", "abc"], ["up", "--set", "novalue"], ["up", "--timeout"], ["up", "--scene", "nosuch"],
+    ["demo", "--seed", "x"], ["demo", "--scene", "nosuch", "--in-process"], ["demo", "--scene", "nosuch"],
+    ["demo", "extra"], ["scene"], ["scene", "nosuch"], ["scene", "inspect"], ["scene", "inspect", "/no/such.ply"],
+    ["scene", "generate", "nosuch", "/tmp/x.ply"], ["scene", "generate", "tiny"], ["navigate"],
+    ["navigate", "--scene", "tiny", "--start", "1,2", "--goal", "1,2,3"], ["bench"], ["bench", "no_such_bench"],
+]
+
+
+@pytest.mark.parametrize("args", MALFORMED, ids=lambda a: " ".join(a) or "(none)")
+def test_malformed_arguments_one_line_rc2(args: list[str], tmp_path: Path, monkeypatch, capsys) -> None:
+    from services.cli import main
+
+    monkeypatch.setenv("SPLATPILOT_STATE", str(tmp_path / "none.json"))
+    for var in ("SPLATPILOT_URL", "SPLATPILOT_TOKEN"):
+        monkeypatch.delenv(var, raising=False)
+    rc = main(args)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith("splatpilot")
+
+
+@pytest.mark.parametrize("cmd", ["demo", "up", "down", "goal", "cancel", "params", "status", "record", "navigate",
+                                 "bench", "scene", "scene inspect", "scene generate"])
+def test_every_help_works(cmd: str, capsys) -> None:
+    from services.cli import main
+
+    assert main([*cmd.split(), "--help"]) == 0
+    assert "usage: splatpilot" in capsys.readouterr().out
+
+
+def test_goal_usage_error_as_a_subprocess(tmp_path: Path) -> None:
+    r = cli("goal", "1", "2", env=child_env(SPLATPILOT_STATE=str(tmp_path / "none.json")))
+    assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "Z" in r.stderr and "--help" in r.stderr
+
+
+def test_token_message_names_the_state_file_elsewhere(tmp_path: Path, monkeypatch, capsys) -> None:
+    """A graph started with `up --log-dir runs/donut`: `goal` without --state says to pass it."""
+    import os
+
+    from services.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    for var in ("SPLATPILOT_URL", "SPLATPILOT_TOKEN", "SPLATPILOT_STATE"):
+        monkeypatch.delenv(var, raising=False)
+    (tmp_path / "runs" / "donut").mkdir(parents=True)
+    (tmp_path / "runs" / "donut" / "up.json").write_text(json.dumps(
+        {"url": "http://127.0.0.1:9", "token": "t", "supervisor_pid": os.getpid(), "log_dir": "runs/donut"}))
+    assert main(["goal", "3", "0", "0.5"]) == 2
+    err = capsys.readouterr().err
+    assert "--state runs/donut/up.json" in err and len(err.strip().splitlines()) == 1, err
