@@ -35,11 +35,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _http(method: str, url: str, token: str, body: dict | None = None) -> dict:
+def _http(method: str, url: str, token: str, body: dict | None = None, timeout: float = 5.0) -> dict:
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(url, data=data, method=method,
                                  headers={"Authorization": f"Bearer {token}", "Content-Type": "application/json"})
-    with urllib.request.urlopen(req, timeout=5) as r:
+    with urllib.request.urlopen(req, timeout=timeout) as r:
         return json.loads(r.read())
 
 
@@ -82,7 +82,8 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0)
             node.subscribe(node.keys.ctrl_telemetry, "ctrl.telemetry", telemetry.append)
             t0 = time.monotonic()
             gid = _http("POST", f"http://127.0.0.1:{port}/goals", token,
-                        {"position": DEMO_GOAL, "tolerance": 0.3})["id"]
+                        {"position": DEMO_GOAL, "tolerance": 0.3},
+                        timeout=30.0)["id"]  # the gateway answers once the planner has a route (<= 20 s)
             status = "active"
             d0 = None
             while time.monotonic() - t0 < timeout_s:
@@ -117,14 +118,20 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0)
             sup.kill()
     collisions = sum(1 for _ in open(log_dir / "simulator.log") if "collision" in _.lower() and "contact" in _.lower())
     summary["collision_log_lines"] = collisions
-    recording = log_dir / "run.rrd"  # written by the recorder service of the graph
+    from services.operator import headless_hint, recording_files, recording_out
+
+    recording = recording_out(ROOT / "deploy" / "graph.toml", log_dir)  # the graph's recorder --out
     summary["recording"] = str(recording) if recording.exists() else None
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"demo: goal {summary.get('goal_status')}"
           + (f" in {summary['time_to_goal_s']:.1f} s" if summary.get("time_to_goal_s") else "")
           + f"; min h_s {summary.get('min_h_s')}, control latency p50 {summary.get('latency_ms_p50')} ms")
     if summary["recording"]:
-        print(f"demo: summary {out_dir / 'summary.json'}, recording {recording} (rerun {recording})")
+        files = recording_files(recording)  # closed segments run.part<k>.rrd, then run.rrd (one recording)
+        to_open = " ".join([str(f) for f in files if ".part" in f.name] + [str(recording)])
+        print(f"demo: summary {out_dir / 'summary.json'}, recording {recording}; open it with: rerun {to_open}")
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            print(f"demo: {headless_hint(to_open)}")
     else:
         print(f"demo: summary {out_dir / 'summary.json'}; no recording at {recording} (see {log_dir}/recorder.log)")
     return 0 if summary.get("goal_status") == "reached" else 1

@@ -466,25 +466,90 @@ def cmd_status(t: Target, as_json: bool) -> int:
 # ----------------------------------------------------------------------------- record, bench
 
 
+DEFAULT_GRAPH = ROOT / "deploy" / "graph.toml"
+DEMO_LOG_DIR = Path("runs/demo/logs")  # `splatpilot demo --out runs/demo` runs its graph with --log-dir <out>/logs
+
+
+def recording_out(graph: str | Path | None, log_dir: str | Path) -> Path:
+    """Where the graph's recorder writes: its `--out` arg with {log_dir} (and other vars) filled in;
+    <log_dir>/run.rrd when the graph has no recorder --out or cannot be read."""
+    import tomllib
+
+    fallback = Path(log_dir) / "run.rrd"
+    try:
+        data = tomllib.loads(Path(graph or DEFAULT_GRAPH).read_text())
+    except (OSError, ValueError):
+        return fallback
+    for svc in data.get("service", []):
+        args = [str(x) for x in svc.get("args", [])]
+        if svc.get("module") != "services.recorder":
+            continue
+        out = next((args[i + 1] for i, x in enumerate(args[:-1]) if x == "--out"), None)
+        out = out or next((x.split("=", 1)[1] for x in args if x.startswith("--out=")), None)
+        if out is None:
+            return fallback
+        values = {k: str(v) for k, v in data.get("vars", {}).items()} | {"log_dir": str(log_dir)}
+        return Path(re.sub(r"\{(\w+)\}", lambda m, v=values: v.get(m.group(1), m.group(0)), out))
+    return fallback
+
+
+def recording_files(out: Path) -> list[Path]:
+    """The files of one recording: <stem>.rrd, closed segments <stem>.part<k>.rrd, earlier runs <stem>.<k>.rrd."""
+    if not out.parent.is_dir():
+        return []
+    return sorted(p for p in out.parent.glob(f"{out.stem}*{out.suffix}") if p.is_file()
+                  and (p == out or p.name[len(out.stem):len(out.stem) + 1] == "."))
+
+
+def headless_hint(files: str) -> str:
+    return (f"no display (ssh, a server)? `rerun --serve-web --bind 127.0.0.1 --web-viewer-port 9090 {files}` "
+            f"serves the rerun web viewer; open the URL it prints (http://127.0.0.1:9090?url=...; from another "
+            f"machine forward both ports: ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 HOST). Live while a "
+            f"graph runs: `splatpilot up --set rerun_web=9090` (docs/operator.md)")
+
+
 def cmd_record(state_file: str | None) -> int:
-    """Where the rerun recording of the running (or last) graph is."""
+    """Where the rerun recordings are: the running (or last) graph's (the state file's log dir, the
+    graph's recorder --out), `splatpilot up`'s default runs/up, the demo's runs/demo/logs, other runs/*."""
     state = read_state(state_file)
-    candidates: list[Path] = []
+    runs: list[tuple[str, Path, bool]] = []  # (what, recorder --out, being written)
     if state:
-        candidates += sorted(Path(state["log_dir"]).glob("run*.rrd"))
-    candidates += [p for p in (Path("runs/demo/run.rrd"),) if p.exists()]
-    if not candidates:
-        where = f"{state['log_dir']}/run.rrd" if state else f"{DEFAULT_LOG_DIR}/run.rrd"
-        print(f"record: no recording yet. The recorder service of the graph writes {where} while `splatpilot up` "
-              f"runs (a restart keeps the earlier file as run.<k>.rrd); `splatpilot demo` writes runs/demo/run.rrd.",
-              file=sys.stderr)
+        live = bool(state.get("_running"))
+        runs.append((f"graph of {state['_path']}" + (" (running)" if live else ""),
+                     recording_out(state.get("graph"), state["log_dir"]), live))
+    for what, log_dir in (("splatpilot up", DEFAULT_LOG_DIR), ("splatpilot demo", DEMO_LOG_DIR)):
+        runs.append((what, recording_out(None, log_dir.resolve()), False))
+    for sf in other_states(state_path(state_file)):
+        st = read_state(str(sf)) or {}
+        runs.append((f"graph of {sf}", recording_out(st.get("graph"), st.get("log_dir") or sf.parent),
+                     bool(st.get("_running"))))
+    seen: set[Path] = set()
+    found: list[tuple[str, list[Path], bool]] = []
+    for what, out, live in runs:
+        key = out.resolve()
+        if key in seen:
+            continue
+        seen.add(key)
+        files = recording_files(out)
+        if files:
+            found.append((what, files, live))
+    if not found:
+        looked = ", ".join(str(out) for _, out, _ in runs[:3])
+        print(f"record: no recording yet (looked for {looked}). The graph's recorder service writes "
+              f"<log-dir>/run.rrd while `splatpilot up --log-dir <log-dir>` runs (default {DEFAULT_LOG_DIR}); "
+              f"`splatpilot demo` writes {DEMO_LOG_DIR}/run.rrd.", file=sys.stderr)
         return 1
-    for p in candidates:
-        size = p.stat().st_size
-        live = " (being written by the running graph)" if state and state.get("_running") and \
-            str(p).startswith(state["log_dir"]) else ""
-        print(f"{p}  {size / 1e6:.1f} MB{live}")
-    print(f"open it with: rerun {candidates[0]}")
+    for what, files, live in found:
+        print(f"{what}:")
+        for p in files:
+            print(f"  {p}  {p.stat().st_size / 1e6:.1f} MB" + ("  (being written)" if live else ""))
+    what, files, _ = min(found, key=lambda f: (not f[2], -max(p.stat().st_mtime for p in f[1])))  # live, newest
+    parts = [str(p) for p in files if ".part" in p.name]
+    main_file = next((str(p) for p in files if p.name.count(".") == 1), str(files[-1]))
+    to_open = " ".join(parts + [main_file])
+    print(f"open it with: rerun {to_open}")
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        print(headless_hint(to_open))
     return 0
 
 

@@ -173,3 +173,29 @@ def test_token_message_names_the_state_file_elsewhere(tmp_path: Path, monkeypatc
     assert main(["goal", "3", "0", "0.5"]) == 2
     err = capsys.readouterr().err
     assert "--state runs/donut/up.json" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_record_finds_up_and_demo_recordings(tmp_path: Path, monkeypatch, capsys) -> None:
+    """`record` looks where the graph's recorder writes (its --out in deploy/graph.toml: <log-dir>/run.rrd):
+    runs/up/run.rrd for `up`, runs/demo/logs/run.rrd (+ segments) for `demo`; a hint for a machine without
+    a display."""
+    from services.cli import main
+    from services.operator import recording_out
+
+    assert recording_out(None, "/x/logs") == Path("/x/logs/run.rrd")
+    monkeypatch.chdir(tmp_path)
+    for var in ("SPLATPILOT_STATE", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(var, raising=False)
+    assert main(["record"]) == 1
+    err = capsys.readouterr().err
+    assert "no recording yet" in err and "runs/demo/logs/run.rrd" in err and "runs/up/run.rrd" in err
+    (tmp_path / "runs" / "up").mkdir(parents=True)
+    (tmp_path / "runs" / "up" / "run.rrd").write_bytes(b"x" * 1000)
+    (tmp_path / "runs" / "demo" / "logs").mkdir(parents=True)
+    (tmp_path / "runs" / "demo" / "logs" / "run.part0001.rrd").write_bytes(b"x")
+    (tmp_path / "runs" / "demo" / "logs" / "run.rrd").write_bytes(b"x")
+    assert main(["record"]) == 0
+    out = capsys.readouterr().out
+    assert str(tmp_path / "runs" / "up" / "run.rrd") in out
+    assert str(tmp_path / "runs" / "demo" / "logs" / "run.part0001.rrd") in out
+    assert "open it with: rerun " in out and "--serve-web" in out
