@@ -58,14 +58,14 @@ def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, duration_s: f
     from shared.params import Params
     from shared.planning.navigate import navigate
     from shared.safety.contact import GroundTruthContact
-    from shared.safety.dynamics import DoubleIntegrator3D
+    from shared.safety.dynamics import make_model
 
     t0 = time.perf_counter()
     scene = make_scene(scene_name, seed=seed)
     prm = Params()
     print(f"demo: scene {scene_name}: {len(scene.map)} splats, built in {time.perf_counter() - t0:.1f} s")
     starts, goals = antipodal_pairs(scene, 1, seed=seed)
-    res = navigate(scene.map, starts[0], goals[0], DoubleIntegrator3D(), prm, duration_s=duration_s)
+    res = navigate(scene.map, starts[0], goals[0], make_model("drone"), prm, duration_s=duration_s)
     contact = GroundTruthContact(scene.map, prm.r_v)
     clear = np.array([contact.clearance(p)[0] for p in res.positions])
     min_clear = float(clear.min())

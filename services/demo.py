@@ -56,7 +56,7 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0)
     env = dict(os.environ, SPLATPILOT_TOKEN=token)
     cmd = [sys.executable, "-m", "deploy.supervisor", str(ROOT / "deploy" / "graph.toml"), "--log-dir", str(log_dir),
            "--set", f"gateway_port={port}", "--set", f"scene={scene}", "--set", f"start={DEMO_START}",
-           "--set", "model=double_integrator"]
+           "--set", "model=drone"]
     print(f"demo: starting the graph (logs in {log_dir})", flush=True)
     sup = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     telemetry: list[dict] = []
@@ -109,7 +109,11 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0)
         summary.update(goal_status=status, time_to_goal_s=elapsed if status == "reached" else None,
                        ticks=len(telemetry), min_h_s=min(hs) if hs else None, qp_status=statuses,
                        latency_ms_p50=float(np.percentile(lat, 50)) if lat else None,
-                       latency_ms_p99=float(np.percentile(lat, 99)) if lat else None)
+                       latency_ms_p99=float(np.percentile(lat, 99)) if lat else None,
+                       model=telemetry[-1].get("model") if telemetry else None,
+                       perception_ticks=sum(1 for t in telemetry if t.get("perception")),
+                       slack_active_ticks=sum(1 for t in telemetry if (t.get("delta_pi") or 0.0) > 1e-6
+                                              or (t.get("delta_eta") or 0.0) > 1e-6))
     finally:
         sup.send_signal(signal.SIGINT)
         try:
@@ -125,7 +129,9 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"demo: goal {summary.get('goal_status')}"
           + (f" in {summary['time_to_goal_s']:.1f} s" if summary.get("time_to_goal_s") else "")
-          + f"; min h_s {summary.get('min_h_s')}, control latency p50 {summary.get('latency_ms_p50')} ms")
+          + f"; min h_s {summary.get('min_h_s')}, control latency p50 {summary.get('latency_ms_p50')} ms"
+          + f"; model {summary.get('model')}, perception rows on {summary.get('perception_ticks')} of "
+          f"{summary.get('ticks')} ticks")
     if summary["recording"]:
         files = recording_files(recording)  # closed segments run.part<k>.rrd, then run.rrd (one recording)
         to_open = " ".join([str(f) for f in files if ".part" in f.name] + [str(recording)])

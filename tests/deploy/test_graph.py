@@ -68,9 +68,9 @@ def test_goal_reached_with_telemetry_and_safety_restart(graph, monkeypatch):
         os.kill(pid, signal.SIGKILL)
         wait_until(lambda: any(t["status"] == "brake_no_safety" for t in telemetry), 10, "braking without safety")
         brakes = [t for t in telemetry if t["status"] == "brake_no_safety"]
-        for t in brakes:  # brake input opposes the velocity
+        for t in brakes:  # brake input opposes the velocity (drone / double integrator: x[3:6] = v, u[:3] = a)
             v = np.asarray(t["x"])[3:6]
-            assert float(np.asarray(t["u"]) @ v) <= 1e-9
+            assert float(np.asarray(t["u"])[:3] @ v) <= 1e-9
         wait_until(lambda: json.loads((graph["log_dir"] / "supervisor.state.json").read_text())
                    ["services"]["safety"]["pid"] != pid, 30, "safety restarted")
         status = wait_until(lambda: (s := http("GET", f"{base}/goals/{gid}")["status"]) != "active" and s, 90,
