@@ -75,7 +75,7 @@ def test_forged_inputs_from_a_credentialed_intruder_change_nothing(graph, monkey
     base = f"http://127.0.0.1:{graph['port']}"
     auth = graph["log_dir"] / "zenoh-auth"
     # no credentials: the router refuses the session
-    with pytest.raises(Exception):
+    with pytest.raises(zenoh.ZError):
         cfg = zenoh_config(connect=[graph["router"]], connect_timeout_ms=2000)
         with zenoh.open(cfg):
             pass
