@@ -202,8 +202,9 @@ class ControllerService:
         if d is None or time.monotonic() - d[1] > self.params.perception_max_age_s:
             return None
         body = d[0]
+        eig = body.get("eig")  # |grad I| / I in the adaptive gain when the EIG is known (shared.safety.cbf)
         return Directions(np.asarray(body["d_pi"], dtype=np.float64), np.asarray(body["d_eta"], dtype=np.float64),
-                          float(body["grad_norm"]))
+                          float(body["grad_norm"]), eig=float(eig) if isinstance(eig, (int, float)) else float("nan"))
 
     def tick(self, timeout: float = 0.1) -> bool:
         """Handle the newest unhandled state; False when none arrived within `timeout`."""

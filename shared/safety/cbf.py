@@ -13,8 +13,8 @@ Safety, relative degree 2 (double integrator), params.safety_form:
     "braking": h_b = h - |p'|^2 / (2 a_max) has relative degree 1 and braking always meets
         its row (braking_row); it limits speed, not only approach speed
 Perception (any model with a heading eta, eta' = c + C u):
-    h_pi  = <eta, d_pi> - cos(phi_max),  alpha_pi  = (1 + exp(-tau |grad I|)) h_pi
-    h_eta = <eta, d_eta>,                alpha_eta = k_eta h_eta
+    h_pi  = <eta, d_pi> - cos(phi_max),  alpha_pi  = (1 + exp(-tau |grad I| / I)) h_pi
+    h_eta = <eta, d_eta> - cos(phi_max), alpha_eta = k_eta h_eta
     d_pi^T C u + delta_pi >= -d_pi^T c - gamma_pi alpha_pi(h_pi)   (and likewise for eta)
 
 alpha_s(h) = sqrt(2 a_max h) is the braking-distance class-K function; its slope is
@@ -266,6 +266,15 @@ class Directions:
     d_pi: np.ndarray  # [3] spatial information-ascent direction
     d_eta: np.ndarray  # [3] heading of steepest EIG ascent
     grad_norm: float  # |grad_pi I|
+    eig: float = math.nan  # I at the current pose; when finite and > 0 the rows use |grad I| / I
+
+    @property
+    def grad_rel(self) -> float:
+        """The gradient the adaptive gain reads: |grad_pi I| / I [1/m] when I is known (the EIG's
+        scale, 1e4-1e5 on the Case II scenes, drops out, so tau [m] matters), else |grad_pi I|."""
+        if math.isfinite(self.eig) and self.eig > 0.0:
+            return self.grad_norm / self.eig
+        return self.grad_norm
 
 
 def perception_rows(model: RobotModel, x: np.ndarray,  # x [n]
@@ -275,8 +284,11 @@ def perception_rows(model: RobotModel, x: np.ndarray,  # x [n]
         raise ValueError(f"model {model.name!r} has no heading: perception rows need one")
     c, C = cast(tuple[np.ndarray, np.ndarray], model.heading_rate(x))  # a model with a heading has its rate
     h_pi = float(eta @ dirs.d_pi) - math.cos(params.phi_max)
-    alpha_pi = (1.0 + math.exp(-params.tau * dirs.grad_norm)) * h_pi
+    alpha_pi = (1.0 + math.exp(-params.tau * dirs.grad_rel)) * h_pi
     row_pi = Row(dirs.d_pi @ C, float(-dirs.d_pi @ c - params.gamma_pi * alpha_pi), h_pi)
-    h_eta = float(eta @ dirs.d_eta)
+    # the cone of h_pi around d_eta too: <eta, d_eta> alone is >= cos(largest heading offset) > 0
+    # with a sampled d_eta and never binds; with the cone it binds when the best heading is more
+    # than phi_max away (docs/maths.md)
+    h_eta = float(eta @ dirs.d_eta) - math.cos(params.phi_max)
     row_eta = Row(dirs.d_eta @ C, float(-dirs.d_eta @ c - params.gamma_eta * params.k_eta * h_eta), h_eta)
     return row_pi, row_eta

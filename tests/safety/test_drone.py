@@ -56,7 +56,7 @@ def test_drone_perception_rows_are_lie_derivatives_on_the_yaw_rate_only():
     d_pi = np.array([math.cos(1.2), math.sin(1.2), 0.0])
     d_eta = np.array([math.cos(-0.4), math.sin(-0.4), 0.0])
     rp, re = perception_rows(MODEL, x, Directions(d_pi, d_eta, 0.7), prm)
-    for r, d, off in ((rp, d_pi, math.cos(prm.phi_max)), (re, d_eta, 0.0)):
+    for r, d, off in ((rp, d_pi, math.cos(prm.phi_max)), (re, d_eta, math.cos(prm.phi_max))):
         hfun = lambda xx, d=d, off=off: MODEL.heading(xx) @ d - off  # noqa: E731
         assert r.h == pytest.approx(hfun(x))
         assert r.A @ u == pytest.approx(directional(hfun, x, xdot, 1e-6), abs=1e-8)
@@ -124,3 +124,17 @@ def test_drone_closed_loop_with_perception_is_safe():
     assert n_ok > 1000
     assert worst >= -1e-6, worst
     assert turned >= 4  # the camera has turned to the edge of the cone around d_pi in most runs
+
+
+def test_tau_acts_on_the_relative_gradient_and_the_angular_row_can_bind():
+    prm = Params(tau=10.0)
+    x = MODEL.state_from(np.zeros(3), heading=0.0)
+    d = np.array([0.0, 1.0, 0.0])  # 90 deg away: outside the 45 deg cone
+    # |grad I| = 3e4 with I = 2e5 (the scale of the Case II scenes): exp(-tau * 0.15) = 0.22, not exp(-3e5) = 0
+    rp_rel, re = perception_rows(MODEL, x, Directions(d, d, 3.0e4, eig=2.0e5), prm)
+    rp_abs, _ = perception_rows(MODEL, x, Directions(d, d, 3.0e4), prm)
+    h = -math.cos(prm.phi_max)
+    assert rp_rel.b == pytest.approx(-prm.gamma_pi * (1 + math.exp(-10.0 * 0.15)) * h)
+    assert rp_abs.b == pytest.approx(-prm.gamma_pi * h)
+    # h_eta < 0: the angular row asks for a turn towards d_eta (omega > 0 here)
+    assert re.h == pytest.approx(h) and re.b > 0.0 and re.A[3] > 0.0

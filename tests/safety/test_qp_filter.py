@@ -186,7 +186,7 @@ def test_unicycle_rows_are_lie_derivatives():
     d_eta = np.array([math.cos(-0.4), math.sin(-0.4), 0.0])
     dirs = Directions(d_pi, d_eta, 0.7)
     rp, re = perception_rows(model, x, dirs, prm)
-    for r, d, off in ((rp, d_pi, math.cos(prm.phi_max)), (re, d_eta, 0.0)):
+    for r, d, off in ((rp, d_pi, math.cos(prm.phi_max)), (re, d_eta, math.cos(prm.phi_max))):
         hfun = lambda xx, d=d, off=off: model.heading(xx) @ d - off  # noqa: E731
         hd = directional(hfun, x, xdot, dt)
         assert r.h == pytest.approx(hfun(x))
