@@ -12,6 +12,16 @@
    that misses its alive deadline, or whose token stays lost for `lost_kill_s` while it
    runs (hung), with exponential backoff (initial_s doubling to max_s) and at most
    `max_restarts` restarts in a row (reset once it has stayed alive for max_s).
+   Progress-based health: every service publishes a heartbeat `health/<name>` with its loop
+   counters (ServiceNode). A service with a `stall` rule that stops making progress is
+   SIGKILLed at once and restarted ("stalled" in supervisor.log): no heartbeat for `after_s`
+   while the others' arrive (SIGSTOPped, or its interpreter blocked), or its `input` key
+   still arriving (another service's heartbeat shows it published) while its `output` key
+   has not grown for `after_s` (a handler stuck); before its first output since a start the
+   deadline is `startup_s`.
+   A service that exits with EXIT_CONFIG (78, a configuration error: unknown scene, missing
+   file, bad arguments) is not restarted: the supervisor prints the last lines of its log,
+   stops the graph and exits 78.
 4. On SIGINT/SIGTERM: SIGINT to every service, then the router; SIGTERM after
    `stop_grace_s`, SIGKILL 2 s later. Exits 0.
 
@@ -30,6 +40,7 @@ Graph file (see deploy/graph.toml):
                gets unless it states its own (a service's env is merged over the default env)
     [[service]] name, module | command, args, env, restart, max_restarts,
                 backoff = {initial_s, max_s}, alive_timeout_s, doc,
+                stall = {input?, output?, after_s, startup_s?} (keys as in pubs/subs),
                 pubs, subs, queryables, gets: the keys it uses, relative to <prefix>/<robot>/,
                 each a key of shared.wire.keys.Keys.RELATIVE (checked at load; docs/wire.md)
 
@@ -62,6 +73,9 @@ RESTART_POLICIES = ("always", "on-failure", "never")
 KEY_ROLES = ("pubs", "subs", "queryables", "gets")
 DEFAULT_FIELDS = ("restart", "max_restarts", "backoff", "alive_timeout_s", "env")
 ROUTER = "router"
+EXIT_CONFIG = 78  # a service's configuration error (services.common.EXIT_CONFIG): never restarted
+CONFIG_ERROR_LINES = 12  # log lines printed with a configuration error
+WARMUP_AFTER_S = 3.0  # the stall deadline while a service warms up (imports, first kernels, a busy host)
 
 log = logging.getLogger("splatpilot.supervisor")
 
@@ -80,6 +94,17 @@ class Backoff:
 
 
 @dataclass(frozen=True)
+class StallRule:
+    """When a running service counts as stalled (see the module docstring)."""
+
+    after_s: float
+    input: str | None = None  # a key it subscribes to: "inputs arriving" = someone's sent count grows
+    output: str | None = None  # a key it publishes: its own sent count must grow
+    startup_s: float = 30.0  # the deadline before its first output after a start
+    warmup_s: float = 5.0  # for this long after it is alive, after_s is at least WARMUP_AFTER_S
+
+
+@dataclass(frozen=True)
 class ServiceSpec:
     name: str
     command: list[str]  # resolved: [python, -m, module, *args] or the given command + args
@@ -90,6 +115,7 @@ class ServiceSpec:
     backoff: Backoff = Backoff()
     alive_timeout_s: float = 30.0
     doc: str = ""
+    stall: StallRule | None = None
 
 
 @dataclass(frozen=True)
@@ -130,7 +156,7 @@ def acl_table(services: list[ServiceSpec]) -> dict[str, dict[str, Any]]:
         entry: dict[str, Any] = {}
         for role, rels in spec.keys.items():
             for rel in rels:
-                if rel.startswith("alive/"):
+                if rel.startswith(("alive/", "health/")):
                     entry["watch"] = True
                 else:
                     entry.setdefault(role_of[role], []).append(rel)
@@ -224,6 +250,30 @@ def check_keys(service: dict[str, Any], where: str) -> dict[str, list[str]]:
     return out
 
 
+def parse_stall(service: dict[str, Any], keys: dict[str, list[str]], where: str) -> StallRule | None:
+    """The `stall = {input?, output?, after_s, startup_s?}` table of a service entry: input one of
+    its subs, output one of its pubs. Raises GraphError."""
+    t = _get(service, "stall", dict, None, where)
+    if t is None:
+        return None
+    w = f"{where} stall"
+    extra = sorted(set(t) - {"input", "output", "after_s", "startup_s"})
+    if extra:
+        raise GraphError(f"{w}: unknown field {extra[0]!r} (allowed: input, output, after_s, startup_s)")
+    after = float(_get(t, "after_s", (int, float), None, w) or 0.0)
+    startup = float(_get(t, "startup_s", (int, float), 30.0, w))
+    if not after > 0 or not startup > 0:
+        raise GraphError(f"{w}: after_s and startup_s must be > 0")
+    inp, out = _get(t, "input", str, None, w), _get(t, "output", str, None, w)
+    if inp is not None and inp not in keys.get("subs", []):
+        raise GraphError(f"{w}: input {inp!r} is not one of its subs")
+    if out is not None and out not in keys.get("pubs", []):
+        raise GraphError(f"{w}: output {out!r} is not one of its pubs")
+    if inp is not None and out is None:
+        raise GraphError(f"{w}: an input needs an output")
+    return StallRule(after_s=after, input=inp, output=out, startup_s=startup)
+
+
 def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] | None = None,
                only: list[str] | None = None) -> Graph:
     """Read and check a graph file; resolve ports and placeholders. Raises GraphError."""
@@ -313,7 +363,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             raise GraphError(f"{w}: duplicate name" + (" (router is the supervisor's own)" if name == ROUTER else ""))
         seen.add(name)
         allowed = {"name", "module", "command", "args", "env", "restart", "max_restarts", "backoff",
-                   "alive_timeout_s", "doc", *KEY_ROLES}
+                   "alive_timeout_s", "doc", "stall", *KEY_ROLES}
         extra = sorted(set(s) - allowed)
         if extra:
             hint = " (keys became pubs/subs/queryables/gets)" if extra[0] == "keys" else ""
@@ -339,11 +389,12 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
         head = [sys.executable, "-m", module] if module else [str(c) for c in command]
         cmd = [*head, *(_fill(str(a), values, f"{w} args") for a in args)]
         env_f = {str(k): _fill(str(v), values, f"{w} env {k}") for k, v in env.items()}
+        service_keys = check_keys(s, w)
         services.append(ServiceSpec(
-            name=name, command=cmd, env=env_f, keys=check_keys(s, w),
+            name=name, command=cmd, env=env_f, keys=service_keys,
             restart=restart, max_restarts=max_restarts, backoff=backoff,
             alive_timeout_s=float(_get(s, "alive_timeout_s", (int, float), alive_timeout, w)),
-            doc=str(s.get("doc", "")),
+            doc=str(s.get("doc", "")), stall=parse_stall(s, service_keys, w),
         ))
 
     if only:
@@ -388,6 +439,10 @@ class Child:
     kill_at: float | None = None  # escalate to SIGKILL at this time
     kill_reason: str | None = None
     last_rc: int | None = None
+    hb_at: float | None = None  # when its last heartbeat (of this process) arrived
+    hb_sent: dict[str, float] = field(default_factory=dict)  # its sent counters in that heartbeat
+    out_at: float | None = None  # when its stall output last grew
+    stalls: int = 0
 
     @property
     def running(self) -> bool:
@@ -400,6 +455,10 @@ class Supervisor:
         self.log_dir = Path(log_dir)
         self.children = {s.name: Child(s) for s in graph.services}
         self.events: queue.Queue[tuple[str, bool]] = queue.Queue()
+        self.health: queue.Queue[tuple[float, dict[str, Any]]] = queue.Queue()
+        self.key_at: dict[str, float] = {}  # relative key -> when some service's sent count of it last grew
+        self.any_hb_at: dict[str, float] = {}  # service -> its last heartbeat (any process)
+        self.fatal_rc: int | None = None  # a configuration error: stop the graph, exit with this
         self.ready_printed = False
         self.node: Any = None
         self.credentials: dict[str, str] = {}
@@ -410,7 +469,8 @@ class Supervisor:
             "graph": str(self.graph.path), "router": self.graph.endpoint, "robot": self.graph.robot,
             "vars": self.graph.vars, "supervisor_pid": os.getpid(),
             "services": {n: {"pid": c.popen.pid if c.popen else None, "state": c.state, "starts": c.starts,
-                             "alive": c.token, "last_rc": c.last_rc} for n, c in self.children.items()},
+                             "alive": c.token, "last_rc": c.last_rc, "stalls": c.stalls}
+                         for n, c in self.children.items()},
         }
         fd, tmp = tempfile.mkstemp(dir=self.log_dir, prefix=".state-")
         with os.fdopen(fd, "w") as f:
@@ -447,6 +507,8 @@ class Supervisor:
             return
         c.state, c.token, c.started_at = "starting", False, now
         c.alive_since = c.lost_since = c.kill_at = c.kill_reason = None
+        c.hb_at = c.out_at = None
+        c.hb_sent = {}
         log.info("supervisor: started %s pid=%d (start #%d)", spec.name, c.popen.pid, c.starts)
 
     def _kill(self, c: Child, reason: str, now: float) -> None:
@@ -456,10 +518,38 @@ class Supervisor:
             c.popen.terminate()  # type: ignore[union-attr]
             c.kill_at = now + 2.0
 
+    def _stalled(self, c: Child, reason: str, now: float) -> None:
+        """SIGKILL at once (a stopped process never handles SIGTERM); restarted by _after_exit."""
+        if not c.running or c.kill_reason is not None:
+            return
+        c.stalls += 1
+        log.warning("supervisor: %s pid=%d stalled: %s; killing it", c.spec.name, c.popen.pid, reason)  # type: ignore[union-attr]
+        c.kill_reason = f"stalled: {reason}"
+        c.popen.kill()  # type: ignore[union-attr]
+        c.kill_at = now + 3600.0
+
+    def _log_tail(self, name: str, n: int = CONFIG_ERROR_LINES) -> list[str]:
+        """The last n lines of <name>.log since its last start (the supervisor's own start line left out)."""
+        try:
+            lines = (self.log_dir / f"{name}.log").read_text(errors="replace").splitlines()
+        except OSError:
+            return []
+        starts = [i for i, line in enumerate(lines) if line.startswith("--- supervisor: start #")]
+        lines = lines[starts[-1] + 1:] if starts else lines
+        return lines[-n:]
+
     def _after_exit(self, c: Child, now: float, rc: int) -> None:
         spec = c.spec
         c.last_rc, c.token = rc, False
         was_alive_for = now - c.alive_since if c.alive_since is not None else 0.0
+        if rc == EXIT_CONFIG and not c.kill_reason:
+            c.state = "config_error"
+            tail = self._log_tail(spec.name)
+            log.error("supervisor: %s exited with a configuration error (rc=%d): not restarted; the last lines of "
+                      "%s:\n%s", spec.name, rc, self.log_dir / f"{spec.name}.log",
+                      "\n".join(f"  | {line}" for line in tail) or "  | (empty)")
+            self.fatal_rc = EXIT_CONFIG
+            return
         if c.kill_reason:
             what = f"killed ({c.kill_reason}) rc={rc}"
         elif rc == 0:
@@ -511,8 +601,65 @@ class Supervisor:
                 c.lost_since = now
                 log.warning("supervisor: %s lost its liveliness token (process still running)", name)
 
+    def _on_health(self, body: dict[str, Any]) -> None:  # Zenoh thread
+        self.health.put((time.monotonic(), body))
+
+    def _handle_health(self) -> None:
+        while True:
+            try:
+                at, body = self.health.get_nowait()
+            except queue.Empty:
+                return
+            name = str(body.get("service"))
+            self.any_hb_at[name] = at
+            sent = body.get("sent") or {}
+            c = self.children.get(name)
+            if c is None or c.popen is None or body.get("pid") != c.popen.pid:
+                for key in sent:  # another process (a tool, an old incarnation): only what it published
+                    self.key_at.setdefault(key, at)
+                continue
+            rule = c.spec.stall
+            for key, n in sent.items():
+                if n != c.hb_sent.get(key, 0):
+                    self.key_at[key] = at
+                    if rule is not None and key == rule.output:
+                        c.out_at = at
+            c.hb_sent = dict(sent)
+            c.hb_at = at
+
+    def _check_stall(self, c: Child, now: float) -> None:
+        rule = c.spec.stall
+        if rule is None or c.state != "alive" or c.alive_since is None or c.kill_reason is not None:
+            return
+        name = c.spec.name
+        after = rule.after_s if now - c.alive_since > rule.warmup_s else max(rule.after_s, WARMUP_AFTER_S)
+        others = [t for n, t in self.any_hb_at.items() if n != name]
+        bus_up = bool(others) and now - max(others) < min(after, 0.5)  # the others' heartbeats arrive
+        hb_deadline = after if rule.output is None or c.out_at is not None else rule.startup_s  # (first kernels)
+        if c.hb_at is not None and now - c.hb_at > hb_deadline and bus_up:
+            self._stalled(c, f"no heartbeat for {now - c.hb_at:.2f} s", now)
+            return
+        if c.hb_at is None:
+            if now - c.alive_since > rule.startup_s and bus_up:
+                self._stalled(c, f"no heartbeat {rule.startup_s:.1f} s after it was alive", now)
+            return
+        if rule.output is None:
+            return
+        deadline = after if c.out_at is not None else rule.startup_s
+        last_out = c.out_at if c.out_at is not None else c.alive_since
+        if now - last_out <= deadline:
+            return
+        if rule.input is not None:
+            t_in = self.key_at.get(rule.input)
+            if t_in is None or t_in <= last_out or now - t_in > after:
+                return  # no input arrived since its last output: idle, not stalled
+            self._stalled(c, f"{rule.input} arriving but no {rule.output} for {now - last_out:.2f} s", now)
+        else:
+            self._stalled(c, f"no {rule.output} for {now - last_out:.2f} s", now)
+
     def _tick(self, now: float) -> bool:
         changed = self._handle_events(now)
+        self._handle_health()
         for c in self.children.values():
             spec = c.spec
             if c.popen is not None and c.state in ("starting", "alive"):
@@ -528,11 +675,14 @@ class Supervisor:
                     self._kill(c, f"not alive after {spec.alive_timeout_s:.1f} s", now)
                 elif c.state == "alive" and c.lost_since is not None and now - c.lost_since > self.graph.lost_kill_s:
                     self._kill(c, f"liveliness lost for {self.graph.lost_kill_s:.1f} s", now)
+                else:
+                    self._check_stall(c, now)
             elif c.state == "backoff" and now >= c.next_start:
                 self._start(c, now)
                 changed = True
         if not self.ready_printed and all(c.state == "alive" for c in self.children.values()):
             self.ready_printed = True
+            self._write_state()  # the state file says alive before the line does
             n = sum(1 for name in self.children if name != ROUTER)
             print(f"supervisor: all {n} services alive (router {self.graph.endpoint})", flush=True)
             log.info("supervisor: all %d services alive", n)
@@ -562,6 +712,7 @@ class Supervisor:
             self.node = ServiceNode("supervisor", keys, cfg, logger=log)
             self.node.open()  # waits for the router (retrying) up to the connect timeout
             self.node.watch_alive(self._on_alive)
+            self.node.watch_health(self._on_health)
             self.node.announce()
             for c in self.children.values():
                 if c.state == "pending":
@@ -570,13 +721,16 @@ class Supervisor:
             while not stop.is_set():
                 if self._tick(time.monotonic()):
                     self._write_state()
+                if self.fatal_rc is not None:
+                    log.error("supervisor: stopping the graph after a configuration error (exit %d)", self.fatal_rc)
+                    break
                 stop.wait(0.05)  # the loop's tick; events and exits are handled each tick
         except Exception:
             log.exception("supervisor: failed")
             self.shutdown()
             return 1
         self.shutdown()
-        return 0
+        return self.fatal_rc or 0
 
     def shutdown(self) -> None:
         log.info("supervisor: stopping")

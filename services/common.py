@@ -1,7 +1,8 @@
 """What every service main shares: the command-line arguments of a node (--connect, --robot,
 --prefix, --model, --height, --zenoh-config), the map-source arguments of the map store and
 the simulator, the parameter bootstrap (get the gateway's current set, then follow updates)
-and the entry point (logging, exit status).
+and the entry point (logging, exit status: EXIT_CONFIG for a configuration error, which the
+supervisor never restarts).
 
 Imports shared.wire only; a service's own logic stays in its service.py.
 """
@@ -18,6 +19,11 @@ from shared.wire.mapwire import MapSource
 
 MODELS = ("double_integrator", "unicycle", "drone")  # shared.safety.dynamics.make_model names
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+EXIT_CONFIG = 78  # a configuration error (bad arguments, unknown scene, missing file): restarting cannot help
+
+
+class ConfigError(ValueError):
+    """The service's configuration cannot work (run() exits EXIT_CONFIG with the message)."""
 
 
 def endpoints(text: str | None) -> list[str]:
@@ -65,8 +71,22 @@ def add_map_source_args(ap: argparse.ArgumentParser, required: bool = True) -> N
 
 
 def map_source_from_args(a: argparse.Namespace) -> MapSource:
-    return MapSource(scene=a.scene, ply=a.ply, scene_seed=a.scene_seed, scale=a.scale, rotation=a.rotation,
-                     translation=a.translation, min_opacity=a.min_opacity)
+    """The map source of --scene / --ply; ConfigError for an unknown scene or a PLY that is not a
+    readable file (checked here, before any loading, so the service fails at once)."""
+    import os
+
+    if a.scene:
+        from shared.maps.scenes import ALL_SCENE_NAMES
+
+        if a.scene not in ALL_SCENE_NAMES:
+            raise ConfigError(f"--scene {a.scene!r}: unknown scene; expected one of {', '.join(ALL_SCENE_NAMES)}")
+    if a.ply and not (os.path.isfile(a.ply) and os.access(a.ply, os.R_OK)):
+        raise ConfigError(f"--ply {a.ply!r}: no such readable file")
+    try:
+        return MapSource(scene=a.scene, ply=a.ply, scene_seed=a.scene_seed, scale=a.scale, rotation=a.rotation,
+                         translation=a.translation, min_opacity=a.min_opacity)
+    except ValueError as e:
+        raise ConfigError(f"map source: {e}") from e
 
 
 def get_params(node: Any, timeout: float = 1.0) -> dict | None:
@@ -86,6 +106,21 @@ def follow_params(node: Any, on_params: Callable[[dict], None], initial: dict | 
 
 
 def run(main: Callable[[Any], int], parse_args: Callable[[], Any]) -> None:
-    """A service's `python -m` entry: INFO logging to stderr, then sys.exit(main(parse_args()))."""
+    """A service's `python -m` entry: INFO logging to stderr, then sys.exit(main(parse_args())).
+    Bad arguments (argparse's usage error) or a ConfigError exit EXIT_CONFIG with the cause on stderr."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    sys.exit(main(parse_args()))
+    try:
+        config = parse_args()
+    except SystemExit as e:
+        if e.code in (0, None):
+            raise
+        sys.exit(EXIT_CONFIG)  # argparse printed the usage and the error
+    except ConfigError as e:
+        logging.getLogger("splatpilot").error("configuration error: %s", e)
+        sys.exit(EXIT_CONFIG)
+    try:
+        rc = main(config)
+    except ConfigError as e:
+        logging.getLogger("splatpilot").error("configuration error: %s", e)
+        sys.exit(EXIT_CONFIG)
+    sys.exit(rc)

@@ -65,7 +65,11 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0)
     try:
         deadline = time.monotonic() + 120
         router = None
+        seen: list[str] = []
         for line in sup.stdout:
+            seen.append(line)
+            if "configuration error" in line or line.startswith("  | "):
+                sys.stderr.write(line)  # the cause as the supervisor found it: the service's last log lines
             found = re.search(r"router (tcp/[0-9.]+:[0-9]+)", line)
             if found and router is None:
                 router = found.group(1)
@@ -73,8 +77,13 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0)
                 break
             if time.monotonic() > deadline:
                 raise RuntimeError("the graph did not come up in 120 s")
-        if router is None:
-            raise RuntimeError(f"supervisor exited early; see {log_dir}/supervisor.log")
+        if router is None or sup.poll() is not None:
+            sup.wait(30)
+            if not any("configuration error" in line for line in seen):
+                sys.stderr.write("".join(seen[-15:]))
+            print(f"demo: the graph did not come up (supervisor rc={sup.returncode}); see {log_dir}/supervisor.log",
+                  file=sys.stderr)
+            return sup.returncode or 1
         print(f"demo: graph alive (router {router}, gateway http://127.0.0.1:{port})", flush=True)
         # the bus is authenticated: watch as the run's read-only operator identity
         os.environ.setdefault("SPLATPILOT_ZENOH_CREDENTIALS", str(log_dir / "zenoh-auth" / "operator.json"))

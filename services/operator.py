@@ -219,11 +219,15 @@ def cmd_up(graph: str, log_dir: str, port: int, scene: str | None, sets: list[st
             if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
                 proc.wait(30)
-            tail = "\n".join(text.splitlines()[-15:])
+            lines = text.splitlines()
+            cause = [i for i, line in enumerate(lines) if "configuration error" in line]
+            # a configuration error (exit 78): the supervisor printed the service's last log lines
+            tail = "\n".join(lines[cause[0]:cause[0] + 16] if cause else lines[-15:])
             raise CliError(
                 f"the graph did not come up ({f'exited rc={proc.returncode}' if proc.returncode else 'timed out'});"
-                f" see {log_dir_p}/supervisor.log and the service logs there. Last lines:\n{tail}",
-                1,
+                f" see {log_dir_p}/supervisor.log and the service logs there. "
+                f"{'The cause' if cause else 'Last lines'}:\n{tail}",
+                proc.returncode if proc.returncode == 78 else 1,
             )
         time.sleep(0.2)  # polling the supervisor's output, with a deadline
     state = {"url": url, "token": token, "supervisor_pid": proc.pid, "log_dir": str(log_dir_p), "graph": graph,

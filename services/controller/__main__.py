@@ -10,9 +10,10 @@ def parse_args(argv: list[str] | None = None) -> ControllerConfig:
     ap = argparse.ArgumentParser(prog="python -m services.controller", description="splatpilot QP controller")
     add_node_args(ap, model="double_integrator", height=0.5)
     ap.add_argument("--stall-s", type=float, default=30.0, help="abort a goal with no progress for this long")
+    ap.add_argument("--state-dir", default=None, help="persist the current goal here (goal.json); resumed on restart")
     a = ap.parse_args(argv)
     return ControllerConfig(connect=endpoints(a.connect), robot=a.robot, model=a.model,
-                            height=a.height, stall_s=a.stall_s)
+                            height=a.height, stall_s=a.stall_s, state_dir=a.state_dir)
 
 
 if __name__ == "__main__":

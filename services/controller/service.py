@@ -12,14 +12,21 @@ Goals arrive as `ctrl.goal` queries (from the gateway); the controller asks the 
 with the path tracker as the nominal input), takes newer routes from `plan.path`, and asks
 again when the robot strays or stalls. Status on `ctrl.goal_status`: planning -> active ->
 reached | aborted (collision, stalled) | canceled, or unreachable (no route: it holds).
+The status of the current goal is also re-sent every `status_every_s` (so a gateway that
+restarted, or missed a message, learns it with its position and tolerance), and with
+`state_dir` the goal is persisted there (goal.json, written atomically on every change): a
+restarted controller resumes a goal that was planning or active (asks the planner again).
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -49,6 +56,8 @@ class ControllerConfig:
     plan_timeout_s: float = 15.0  # how long a goal waits for the planner's first route
     planner: str = "optional"  # "required": no planner answer -> the goal is aborted;
     #                            "optional": fly straight to the goal, the filter the only guard
+    state_dir: str | None = None  # goal.json: the current goal, resumed after a restart
+    status_every_s: float = 1.0  # re-send the current goal's status this often
 
 
 class ControllerService:
@@ -164,6 +173,55 @@ class ControllerService:
                           {"id": g.id, "status": g.status, "reason": g.reason, "position": g.position,
                            "tolerance": g.tolerance, "plan_version": g.plan_version})
         log.info("controller: goal %s %s (%s)", g.id, g.status, g.reason)
+        self._persist_goal(g)
+
+    def send_goal_status(self) -> None:
+        """Re-send the current goal's status (the gateway reconciles with it)."""
+        with self._goal_lock:
+            g = self.book.goal
+            if g is not None:
+                self.node.publish(self.keys.ctrl_goal_status, "ctrl.goal_status",
+                                  {"id": g.id, "status": g.status, "reason": g.reason, "position": g.position,
+                                   "heading": g.heading, "tolerance": g.tolerance, "plan_version": g.plan_version,
+                                   "repeat": True})
+
+    def _goal_file(self) -> Path | None:
+        return Path(self.config.state_dir) / "goal.json" if self.config.state_dir else None
+
+    def _persist_goal(self, g: Goal) -> None:
+        path = self._goal_file()
+        if path is None:
+            return
+        rec = {"id": g.id, "position": [float(v) for v in g.position], "heading": g.heading,
+               "tolerance": g.tolerance, "status": g.status, "reason": g.reason, "t_wall": time.time()}
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            with open(tmp, "w") as f:
+                json.dump(rec, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)  # atomic: a reader sees the old goal or the new one
+        except OSError as e:
+            log.warning("controller: could not persist goal %s: %s", g.id, e)
+
+    def resume_goal(self) -> Goal | None:
+        """The goal of goal.json, set again and planned (in a thread) if it was planning or active."""
+        path = self._goal_file()
+        if path is None or not path.exists():
+            return None
+        try:
+            rec = json.loads(path.read_text())
+            if rec.get("status") not in ("planning", "active"):
+                return None
+            with self._goal_lock:
+                g = self.book.set(str(rec["id"]), rec["position"], rec.get("heading"), float(rec["tolerance"]))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            log.warning("controller: not resuming the goal in %s: %s", path, e)
+            return None
+        log.info("controller: resuming goal %s (was %s)", g.id, rec.get("status"))
+        threading.Thread(target=self._request_plan, args=(g,), daemon=True, name="resume").start()
+        return g
 
     def _robot_position(self) -> np.ndarray | None:
         st = self._state
@@ -274,6 +332,11 @@ def main(config: ControllerConfig, stop: threading.Event | None = None) -> int:
         node.queryable(node.keys.ctrl_goal, svc.on_goal, kind="ctrl.goal")
         node.announce()
         print("controller: ready", flush=True)
+        svc.resume_goal()
+        next_status = time.monotonic() + config.status_every_s
         while not stop.is_set():
             svc.tick(timeout=0.1)
+            if time.monotonic() >= next_status:
+                next_status = time.monotonic() + config.status_every_s
+                svc.send_goal_status()
     return 0

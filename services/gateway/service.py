@@ -83,6 +83,7 @@ class GatewayConfig:
     ws_queue: int = 256  # per-client backlog; the oldest record is dropped when full
     params_file: str | None = None  # persist accepted params (JSON) across restarts
     max_goals: int = 1000
+    goal_stale_s: float = 3.0  # a planning/active goal not heard of for this long shows as "unknown"
     log_level: str = "info"
 
 
@@ -179,7 +180,13 @@ class Gateway:
             rec = self.goals.get(gid)
             if rec is None:  # a goal set by someone else, or before a gateway restart
                 rec = self._new_goal(gid, None, None, None)
-            rec.update(status=status, reason=body.get("reason"), updated=time.time())
+            for name in ("position", "heading", "tolerance"):  # the controller sends what it pursues
+                value = body.get(name)
+                if rec.get(name) is None and value is not None:
+                    rec[name] = np.asarray(value, dtype=np.float64).tolist() if name == "position" else float(value)
+            if not (body.get("repeat") and rec["status"] == status):
+                rec["updated"] = time.time()
+            rec.update(status=status, reason=body.get("reason"), heard=time.time())
         self.fan_out("ctrl.goal_status", body)
 
     def on_map_version(self, body: dict) -> None:
@@ -264,15 +271,26 @@ class Gateway:
             if rec is not None and rec["status"] in ("pending", "active"):
                 rec.update(status="canceled", reason=rec.get("reason") or "canceled by request", updated=time.time())
 
+    def _shown(self, rec: dict) -> dict:
+        """A copy of a goal record as shown: a planning or active goal that the controller has not
+        mentioned for goal_stale_s (it re-sends the current goal every second) is "unknown": no one
+        is known to pursue it (a controller restarting resumes it, and it shows active again)."""
+        out = dict(rec)
+        heard = rec.get("heard") or rec.get("updated") or 0.0
+        if rec["status"] in ("planning", "active") and time.time() - heard > self.config.goal_stale_s:
+            out.update(status="unknown", reason=f"no status from the controller for {time.time() - heard:.0f} s "
+                                                f"(was {rec['status']}: {rec.get('reason')})")
+        return out
+
     def goal(self, gid: str) -> dict | None:
         with self._lock:
             rec = self.goals.get(gid)
-            return dict(rec) if rec is not None else None
+            return self._shown(rec) if rec is not None else None
 
     def goals_list(self) -> list[dict]:
         """Copies of the known goals, oldest first."""
         with self._lock:
-            return [dict(r) for r in self.goals.values()]
+            return [self._shown(r) for r in self.goals.values()]
 
     # -- health, requests, caches, clients
     def health(self) -> dict:

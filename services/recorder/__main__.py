@@ -22,6 +22,9 @@ def parse_args(argv: list[str] | None = None) -> RecorderConfig:
                     help="port of the live view's gRPC server on 127.0.0.1 (0: a free one)")
     ap.add_argument("--web-memory-limit", default="1GiB",
                     help="what the live view buffers for late viewers (e.g. 1GiB, 25%%); the oldest data goes first")
+    ap.add_argument("--segment-s", type=float, default=0.0,
+                    help="close the .rrd every this many seconds (kept as <stem>.part<k>.rrd, footer written) and go "
+                         "on in a fresh one, so a crash loses at most one segment (0: one file; not with --serve-web)")
     a = ap.parse_args(argv)
     web = a.serve_web.strip().lower()
     if web in ("off", "none", ""):
@@ -36,7 +39,7 @@ def parse_args(argv: list[str] | None = None) -> RecorderConfig:
                               prefix=a.prefix, max_splats=a.max_splats, color_by=a.color_by,
                               traj_step_m=a.traj_step, map_timeout_s=a.map_timeout,
                               zenoh_config_file=a.zenoh_config, serve_web_port=serve_web_port,
-                              grpc_port=a.grpc_port, web_memory_limit=a.web_memory_limit)
+                              grpc_port=a.grpc_port, web_memory_limit=a.web_memory_limit, segment_s=a.segment_s)
     except ValueError as e:
         ap.error(str(e))
 

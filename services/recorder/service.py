@@ -51,12 +51,20 @@ the gateway relays it on GET /recorder and the dashboard links it). The child di
 the recorder (PR_SET_PDEATHSIG on Linux, and it is stopped on exit).
 On SIGINT/SIGTERM (or `stop`) the Zenoh session is closed first, the queue drained, then
 the recording is flushed and its file closed (footer written), so the .rrd is complete.
+
+Segments (`segment_s` > 0, `--segment-s`; the graph uses 10 s; not with the live view): every
+segment_s the buffered series are sent, the open file is renamed <stem>.part<k><suffix>
+(k = 1, 2, ...) and the stream saved to a fresh file at `path`, which closes the renamed one
+with its footer. So a kill -9 loses at most the open segment (the one at `path`), and every
+closed part passes `rerun rrd verify`. The parts are one recording (same recording id):
+`rerun run.part*.rrd run.rrd` opens them together; the map and static styles are in the first.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
 import signal
 import threading
@@ -104,6 +112,7 @@ class RecorderConfig:
     serve_web_port: int | None = None  # None: no live view; else the web viewer's port (0: a free one)
     grpc_port: int = 0  # the live view's gRPC server port (0: a free one); only with serve_web_port
     web_memory_limit: str = "1GiB"  # what the gRPC server buffers for late viewers
+    segment_s: float = 0.0  # > 0: close the file every this many seconds, as <stem>.part<k><suffix>
 
     def __post_init__(self) -> None:
         if not self.out:
@@ -114,6 +123,8 @@ class RecorderConfig:
             raise ValueError(f"max_splats: expected >= 1, got {self.max_splats}")
         if not (math.isfinite(self.traj_step_m) and self.traj_step_m >= 0):
             raise ValueError(f"traj_step_m: expected a finite number >= 0, got {self.traj_step_m}")
+        if not (math.isfinite(self.segment_s) and self.segment_s >= 0):
+            raise ValueError(f"segment_s: expected a finite number >= 0, got {self.segment_s}")
         if self.traj_segment < 2:
             raise ValueError(f"traj_segment: expected >= 2, got {self.traj_segment}")
         for name in ("serve_web_port", "grpc_port"):
@@ -257,8 +268,7 @@ class Recorder:
         self.flush_s = flush_s
         self._cols = _Columns()
         self._last_flush = time.monotonic()
-        # robot style, once (static), so each temporal row carries positions only
-        rec.log("world/robot", rr.Points3D.from_fields(colors=[_ROBOT_COLOR], radii=[0.12]), static=True)
+        self.restyle()
         self.tick = 0
         self.time_s = 0.0
         self.position: np.ndarray | None = None
@@ -271,6 +281,10 @@ class Recorder:
         self._segment: list[np.ndarray] = []
         self._segment_k = 0
         self._last_traj: np.ndarray | None = None
+
+    def restyle(self) -> None:
+        """The robot style, static (once per file), so each temporal row carries positions only."""
+        self.rec.log("world/robot", self.rr.Points3D.from_fields(colors=[_ROBOT_COLOR], radii=[0.12]), static=True)
 
     def _time(self, stamp: Any = None, t: Any = None) -> None:
         if isinstance(stamp, (int, np.integer)) and not isinstance(stamp, bool):
@@ -460,6 +474,33 @@ def open_recording(path: Path, application_id: str = "splatpilot", grpc_port: in
     return rec, sink.uri
 
 
+class Segments:
+    """Rotates the file sink of `rec` every `segment_s` (see the module docstring)."""
+
+    def __init__(self, rec, path: Path, segment_s: float) -> None:
+        self.rec, self.path, self.segment_s = rec, path, segment_s
+        self.started = time.monotonic()
+        self.k = 0
+        while self.part(self.k + 1).exists():  # a restarted recorder goes on numbering
+            self.k += 1
+
+    def part(self, k: int) -> Path:
+        return self.path.with_name(f"{self.path.stem}.part{k:04d}{self.path.suffix}")
+
+    def maybe_rotate(self, writer: Recorder) -> Path | None:
+        if self.segment_s <= 0 or time.monotonic() - self.started < self.segment_s:
+            return None
+        self.started = time.monotonic()
+        writer.maybe_flush(force=True)
+        self.k += 1
+        closed = self.part(self.k)
+        os.replace(self.path, closed)  # the sink keeps writing to the renamed file until replaced
+        self.rec.save(str(self.path), default_blueprint=default_blueprint())  # closes it (footer)
+        writer.restyle()
+        log.info("recorder: closed segment %s", closed.name)
+        return closed
+
+
 def _map_fetcher(node: ServiceNode, config: RecorderConfig, wanted: dict, wake: threading.Event,
                  stop: threading.Event, out: queue.Queue[tuple[str, Any]]) -> None:
     """Fetch the map at start and whenever a version other than the last fetched is announced."""
@@ -507,6 +548,7 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
             web_error = f"could not start the rerun web viewer: {e}"
             log.error("recorder: %s", web_error)
     writer = Recorder(rec, config)
+    segments = Segments(rec, path, 0.0 if live else config.segment_s)
     items: queue.Queue[tuple[str, Any]] = queue.Queue()
     received = {t: 0 for t in TOPICS}
     wanted: dict[str, int] = {}
@@ -563,8 +605,10 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
                     topic, body = items.get(timeout=0.1)
                 except queue.Empty:
                     writer.maybe_flush()
+                    segments.maybe_rotate(writer)
                     continue
                 writer.handle(topic, body)
+                segments.maybe_rotate(writer)
             fetch_stop.set()
             wake.set()
         # the session is closed: nothing more arrives; write what is queued, then close the file

@@ -39,6 +39,7 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
     ap.add_argument("--a-max", type=float, default=_P.a_max)
     ap.add_argument("--u-max-accel", type=float, default=_P.u_max_accel)
     ap.add_argument("--rest-speed", type=float, default=1e-3)
+    ap.add_argument("--state-file", default=None, help="save the last published state here; resume from it at start")
     a = ap.parse_args(argv)
     try:
         source = map_source_from_args(a) if (a.scene or a.ply) else None
@@ -63,6 +64,7 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
             prefix=a.prefix,
             connect=endpoints(a.connect),
             zenoh_config_file=a.zenoh_config,
+            state_file=a.state_file,
         )
     except ValueError as e:
         ap.error(str(e))

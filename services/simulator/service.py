@@ -10,7 +10,10 @@ drift) it
         command applied, or None), braking (no fresh command: brake input used)}
   2. waits for the next deadline (commands answering x_k arrive meanwhile),
   3. applies the latest command from `keys.ctrl_cmd` (kind "ctrl.cmd" {stamp, u, status})
-     for one dt with model.step; a command older than command_max_age_s (wall clock since
+     for one dt with model.step; a brake command (status "brake*": the controller's fail-safe)
+     is carried out here, on the current state every tick, like a stale command (so braking
+     never lags behind the state the command was computed for: speed non-increasing, at most
+     a_max); a command older than command_max_age_s (wall clock since
      it was received), or none at all, means brake: the double integrator decelerates at
      a_max against its velocity (model.brake; it never overshoots through zero, and once
      the speed is below rest_speed the velocity is set to exactly 0), the unicycle stops,
@@ -39,8 +42,10 @@ A ctrl.cmd whose u is not m finite numbers is dropped and counted (bad_commands)
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import os
 import secrets
 import signal
 import threading
@@ -50,6 +55,7 @@ from typing import cast
 
 import numpy as np
 
+from services.common import ConfigError
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.safety.contact import DEFAULT_K_SIGMA, GroundTruthContact
@@ -91,6 +97,7 @@ class SimulatorConfig:
     prefix: str = "splatpilot"
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     zenoh_config_file: str | None = None
+    state_file: str | None = None  # the last published state (JSON, replaced atomically); resumed at start
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -169,6 +176,8 @@ class Simulation:
         self.commands = 0
         self.bad_commands = 0
         self.stale_ticks = 0
+        self.brake_ticks = 0  # ticks braking on a brake command
+        self.resumed = False  # started from state_file
         self.clipped_commands = 0  # inputs outside the model's box, clipped to it (as an actuator does)
         self.old_commands = 0  # commands for an older state than the last applied one: ignored
         self._last_cmd_stamp: int | None = None
@@ -177,7 +186,44 @@ class Simulation:
         self._u_lo, self._u_hi = (np.asarray(b, dtype=np.float64) for b in self.model.u_bounds(self.params))
         self._cmd: tuple[np.ndarray, float, object, str] | None = None  # u, received (perf), stamp, status
         self._exact: tuple[np.ndarray, float, int] | None = None  # last exact clearance check
+        self._resume()
         self._update_clearance()
+
+    # -- persistence (the simulator is the robot: a restart resumes where it was)
+    def _resume(self) -> None:
+        path = self.config.state_file
+        if not path:
+            return
+        try:
+            with open(path) as f:
+                rec = json.load(f)
+            if rec.get("model") != self.model.name:
+                raise ValueError(f"model {rec.get('model')!r}, this run {self.model.name!r}")
+            x = _vector(rec["x"], self.model.n, "x")
+            t = float(rec.get("t", 0.0))
+        except FileNotFoundError:
+            return
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            log.warning("simulator: not resuming from %s: %s", path, e)
+            return
+        self.x, self.t, self.collided, self.resumed = x, t if math.isfinite(t) else 0.0, bool(rec.get("collided")), True
+        log.info("simulator: resumed from %s at %s (t=%.2f s)", path, np.round(x, 3).tolist(), self.t)
+
+    def save_state(self) -> None:
+        """Write the current state to state_file (temp file + rename: never half-written)."""
+        path = self.config.state_file
+        if not path:
+            return
+        with self._lock:
+            rec = {"model": self.model.name, "x": self.x.tolist(), "t": self.t, "seq": self.seq,
+                   "epoch": self.epoch, "collided": self.collided, "t_wall": time.time()}
+        tmp = f"{path}.{os.getpid()}.tmp"
+        try:
+            with open(tmp, "w") as f:
+                json.dump(rec, f)
+            os.replace(tmp, path)
+        except OSError as e:
+            log.warning("simulator: could not save the state to %s: %s", path, e)
 
     # -- inputs
     def set_command(self, body: dict, now: float | None = None) -> bool:
@@ -257,7 +303,10 @@ class Simulation:
                 return None
             cmd = self._cmd
             stops = False
-            if cmd is not None and now - cmd[1] <= self.config.command_max_age_s:
+            if cmd is not None and now - cmd[1] <= self.config.command_max_age_s and cmd[3].startswith("brake"):
+                (u, stops), self.cmd_stamp, self.braking = self._brake_input(), cmd[2], True
+                self.brake_ticks += 1
+            elif cmd is not None and now - cmd[1] <= self.config.command_max_age_s:
                 u, self.cmd_stamp, self.braking = cmd[0], cmd[2], False
             else:
                 (u, stops), self.cmd_stamp, self.braking = self._brake_input(), None, True
@@ -311,6 +360,7 @@ class Simulation:
                     "paused": self.paused, "collided": self.collided, "ticks": self.ticks,
                     "missed_ticks": self.missed_ticks, "collisions": self.collisions, "commands": self.commands,
                     "bad_commands": self.bad_commands + self.wire_drops(), "stale_ticks": self.stale_ticks,
+                    "brake_ticks": self.brake_ticks, "resumed": self.resumed,
                     "clipped_commands": self.clipped_commands, "old_commands": self.old_commands,
                     "clearance": self.clearance, "rate_hz": self.config.rate_hz}
 
@@ -395,7 +445,10 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-    ground_truth = load_map(config.map) if config.map is not None else None
+    try:
+        ground_truth = load_map(config.map) if config.map is not None else None
+    except (OSError, ValueError) as e:  # a PLY that cannot be read: restarting cannot help
+        raise ConfigError(f"ground-truth map {config.map}: {e}") from e
     if ground_truth is None:
         log.warning("simulator: no ground-truth map: contact is not checked")
     sim = Simulation(config, ground_truth)
@@ -421,6 +474,7 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
         deadline = time.perf_counter()
         while not stop.is_set():
             node.publish(keys.sim_state, "sim.state", sim.state_body(), express=True)
+            sim.save_state()
             if config.max_ticks is not None and sim.ticks >= config.max_ticks:
                 break
             if config.realtime:

@@ -8,8 +8,10 @@ the keys (relative to `<prefix>/<robot>/`, as in `Keys.RELATIVE`) it may
     queryable  declare a queryable on and reply on
     get        query
 
-Every identity may also declare its own liveliness token `alive/<name>`; those with
-`watch` may follow `alive/*` (liveliness subscriber and get).
+Every identity may also declare its own liveliness token `alive/<name>` and publish its
+heartbeat `health/<name>` (ServiceNode); those with `watch` may follow `alive/*` (liveliness
+subscriber and get) and subscribe to `health/*` (the supervisor's stall detection, the
+gateway's health panel).
 
 From the table:
 
@@ -103,8 +105,9 @@ ROUTER_USER = "router"
 
 
 def known_keys() -> set[str]:
-    """Relative keys the table may name: Keys.RELATIVE's values (without the alive pattern)."""
-    return {rel for rel in Keys.RELATIVE.values() if not rel.startswith("alive/")}
+    """Relative keys the table may name: Keys.RELATIVE's values (without the alive and health patterns,
+    which every identity has for its own name and `watch` gives for all)."""
+    return {rel for rel in Keys.RELATIVE.values() if not rel.endswith("/*")}
 
 
 def check_table(table: Mapping[str, Mapping[str, Any]]) -> None:
@@ -155,6 +158,7 @@ def access_control(keys: Keys, table: Mapping[str, Mapping[str, Any]] | None = N
         pub, sub = full(entry.get("pub", ())), full(entry.get("sub", ()))
         qbl, get = full(entry.get("queryable", ())), full(entry.get("get", ()))
         token = [keys.alive(name)]
+        health = [keys.health(name)]
         watch = [keys.alive_all] if entry.get("watch") else []
         # what the session may send (ingress at the router)
         if pub:
@@ -166,9 +170,15 @@ def access_control(keys: Keys, table: Mapping[str, Mapping[str, Any]] | None = N
         if get:
             mine.append(_rule(f"{name}.get", "ingress", ["query"], get))
         mine.append(_rule(f"{name}.token", "ingress", ["liveliness_token"], token))
+        mine.append(_rule(f"{name}.health", "ingress", ["put"], health))
+        # the watchers subscribe to health/* as one key expression: the declaration must reach
+        # every publisher of a heartbeat (write-side filtering), so it is delivered on the pattern
+        mine.append(_rule(f"{name}.health.in", "egress", ["declare_subscriber"], [keys.health_all]))
         if watch:
             mine.append(_rule(f"{name}.watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
                               watch))
+            mine.append(_rule(f"{name}.watch.health", "ingress", ["declare_subscriber"], [keys.health_all]))
+            mine.append(_rule(f"{name}.watch.health.in", "egress", ["put"], [keys.health_all]))
         # what the router may deliver to it (egress). A publisher (getter) must learn of the
         # subscribers (queryables) on its keys: a Zenoh client stops sending puts for which it
         # saw no subscriber declaration (write-side filtering; checked with zenoh 1.10.2).

@@ -73,6 +73,8 @@ KINDS: dict[str, tuple[str, ...]] = {
     "plan.path": ("goal_id", "plan_version", "ok"),
     # recorder
     "recorder.status": (),  # query with an empty body -> {path, received, logged, map_version}
+    # every service (ServiceNode's heartbeat on health/<name>)
+    "health": ("service", "seq", "sent", "received"),
     # replies
     REPLY_KIND: ("ok",),
     ERROR_KIND: ("ok", "error"),

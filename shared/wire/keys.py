@@ -45,6 +45,7 @@ class Keys:
     plan_request: str = field(init=False)
     plan_path: str = field(init=False)
     alive_all: str = field(init=False)
+    health_all: str = field(init=False)
 
     # attribute -> relative key (the key table of docs/wire.md)
     RELATIVE = {
@@ -67,6 +68,7 @@ class Keys:
         "plan_request": "plan/request",
         "plan_path": "plan/path",
         "alive_all": "alive/*",
+        "health_all": "health/*",  # every service's heartbeat health/<name> (ServiceNode; the supervisor watches)
     }
 
     def __post_init__(self) -> None:
@@ -81,6 +83,11 @@ class Keys:
         """Liveliness token key of one service: `<prefix>/<robot>/alive/<service>`."""
         _check_chunk("service", service)
         return f"{self.root}/alive/{service}"
+
+    def health(self, service: str) -> str:
+        """Heartbeat key of one service: `<prefix>/<robot>/health/<service>` (kind "health")."""
+        _check_chunk("service", service)
+        return f"{self.root}/health/{service}"
 
     def service_of(self, alive_key: str) -> str | None:
         """The service name of a liveliness key, or None if it is not one of ours."""

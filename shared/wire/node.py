@@ -7,6 +7,7 @@ import collections
 import json
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -21,6 +22,7 @@ from shared.wire.validate import validate
 
 log = logging.getLogger("splatpilot.wire")
 
+HEARTBEAT_S = 0.1  # default heartbeat period; $SPLATPILOT_HEARTBEAT_S overrides it (0: none)
 
 
 def _payload_bytes(zbytes: Any) -> bytes:
@@ -38,6 +40,14 @@ class ServiceNode:
     Callbacks run on Zenoh's threads. A malformed message is counted in
     `bad_messages[key]` and logged (rate-limited), a callback that raises is counted
     in `callback_errors[key]` and logged with its traceback; neither reaches Zenoh.
+
+    Heartbeat: once announced, a thread publishes `health/<name>` (kind "health") every
+    `heartbeat_s` (default $SPLATPILOT_HEARTBEAT_S or 0.1 s; 0: none) with the node's loop
+    counters, keys relative to `<prefix>/<robot>/`: `sent` (puts per key), `received`
+    (valid messages per subscribed key, counted on arrival), `handled` (callbacks and
+    query handlers that returned), and `gauges` (the service's own numbers, e.g. queue
+    depths: `node.gauges[name] = callable`). The supervisor reads them to tell a stall
+    (inputs arriving, no outputs) from an idle service (deploy/supervisor.py).
     """
 
     def __init__(
@@ -65,6 +75,14 @@ class ServiceNode:
         self._token: zenoh.LivelinessToken | None = None
         self._alive: set[str] = set()
         self._watching = False
+        self.sent: collections.Counter[str] = collections.Counter()
+        self.received: collections.Counter[str] = collections.Counter()
+        self.handled: collections.Counter[str] = collections.Counter()
+        self.gauges: dict[str, Callable[[], float]] = {}
+        env_hb = os.environ.get("SPLATPILOT_HEARTBEAT_S")
+        self.heartbeat_s = float(env_hb) if env_hb else HEARTBEAT_S
+        self._hb_stop = threading.Event()
+        self._hb_thread: threading.Thread | None = None
 
     # -- lifetime
     def open(self) -> ServiceNode:
@@ -83,6 +101,10 @@ class ServiceNode:
         self.close()
 
     def close(self) -> None:
+        self._hb_stop.set()
+        if self._hb_thread is not None and self._hb_thread is not threading.current_thread():
+            self._hb_thread.join(2.0)
+        self._hb_thread = None
         session, self.session = self.session, None
         if session is None:
             return
@@ -104,6 +126,57 @@ class ServiceNode:
         """Declare the liveliness token `alive/<name>` (idempotent)."""
         if self._token is None:
             self._token = self._s().liveliness().declare_token(self.keys.alive(self.name))
+        if self.heartbeat_s > 0 and self._hb_thread is None:
+            self._hb_stop.clear()
+            self._hb_thread = threading.Thread(target=self._heartbeat_loop, name=f"{self.name}-heartbeat",
+                                               daemon=True)
+            self._hb_thread.start()
+
+    # -- heartbeat
+    def _rel(self, key: str) -> str:
+        head = self.keys.root + "/"
+        return key[len(head):] if key.startswith(head) else key
+
+    def health_body(self, seq: int = 0) -> dict[str, Any]:
+        """The heartbeat body: counters per relative key, gauges (a gauge that raises is left out)."""
+        with self._lock:
+            sent = {self._rel(k): n for k, n in self.sent.items()}
+            received = {self._rel(k): n for k, n in self.received.items()}
+            handled = {self._rel(k): n for k, n in self.handled.items()}
+        gauges: dict[str, float] = {}
+        for name, fn in list(self.gauges.items()):
+            try:
+                value = float(fn())
+            except Exception:
+                continue
+            if math.isfinite(value):
+                gauges[name] = value
+        return {"service": self.name, "seq": seq, "pid": os.getpid(), "t_wall": time.time(), "sent": sent,
+                "received": received, "handled": handled, "gauges": gauges}
+
+    def _heartbeat_loop(self) -> None:
+        key = self.keys.health(self.name)
+        seq = 0
+        while not self._hb_stop.wait(self.heartbeat_s):
+            seq += 1
+            try:
+                payload = encode("health", self.health_body(seq))
+                session = self.session
+                if session is None:
+                    return
+                pub = self._publishers.get(key)
+                if pub is None:
+                    pub = session.declare_publisher(key, express=True)
+                    self._publishers[key] = pub
+                pub.put(payload)
+            except Exception as e:  # a closing session: the loop ends with it
+                if self.session is None:
+                    return
+                self.log.debug("%s: heartbeat failed: %s", self.name, e)
+
+    def watch_health(self, callback: Callable[[dict[str, Any]], None]) -> zenoh.Subscriber[None]:
+        """Call `callback(body)` for every heartbeat under `health/*` (kind "health")."""
+        return self.subscribe(f"{self.keys.root}/health/*", "health", callback, count=False)
 
     @property
     def announced(self) -> bool:
@@ -127,9 +200,10 @@ class ServiceNode:
         self.log.exception("%s: callback for %s raised", self.name, key)
 
     # -- pub/sub
-    def subscribe(self, key: str, kind: str | None,
-                  callback: Callable[[dict[str, Any]], None]) -> zenoh.Subscriber[None]:
-        """Call `callback(body)` for each valid message of `kind` (None: any kind) on `key`."""
+    def subscribe(self, key: str, kind: str | None, callback: Callable[[dict[str, Any]], None], *,
+                  count: bool = True) -> zenoh.Subscriber[None]:
+        """Call `callback(body)` for each valid message of `kind` (None: any kind) on `key`
+        (counted in `received[key]` on arrival and `handled[key]` once the callback returned)."""
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.PUT:
@@ -140,10 +214,16 @@ class ServiceNode:
             except WireError as e:
                 self._bad(key, e)
                 return
+            if count:
+                with self._lock:
+                    self.received[key] += 1
             try:
                 callback(body)
             except Exception:
                 self._callback_failed(key)
+            if count:
+                with self._lock:
+                    self.handled[key] += 1
 
         sub = self._s().declare_subscriber(key, on_sample)
         self._entities.append(sub)
@@ -157,6 +237,8 @@ class ServiceNode:
             pub = self._s().declare_publisher(key, express=express)
             self._publishers[key] = pub
         pub.put(payload)
+        with self._lock:
+            self.sent[key] += 1
 
     def watch_alive(self, callback: Callable[[str, bool], None], *, history: bool = True) -> zenoh.Subscriber[None]:
         """Call `callback(service, alive)` as liveliness tokens under `alive/*` come and go."""
@@ -227,6 +309,8 @@ class ServiceNode:
                     self._bad(key, e)
                     query.reply(key, encode(ERROR_KIND, {"ok": False, "error": f"malformed request: {e}"}))
                     return
+                with self._lock:
+                    self.received[key] += 1
                 try:
                     result = handler(body)
                     if not isinstance(result, dict):
@@ -236,6 +320,8 @@ class ServiceNode:
                     self._callback_failed(key)
                     reply = encode(ERROR_KIND, {"ok": False, "error": f"{type(e).__name__}: {e}"})
                 query.reply(key, reply)
+                with self._lock:
+                    self.handled[key] += 1
             except Exception:
                 self._callback_failed(key)
             finally:

@@ -89,6 +89,15 @@ def _mapping(name: str, v: Any) -> None:
         raise WireError(f"{name}: expected a map, got {type(v).__name__}")
 
 
+def _counts(name: str, v: Any) -> None:
+    """{text: integer >= 0 or number}, at most 64 entries (heartbeat counters and gauges)."""
+    if not isinstance(v, dict) or len(v) > 64:
+        raise WireError(f"{name}: expected a map of at most 64 entries")
+    for k, n in v.items():
+        _text()(f"{name} key", k)
+        _number()(f"{name}[{k}]", n)
+
+
 def _optional_number(name: str, v: Any) -> None:
     if v is not None:
         _number()(name, v)
@@ -122,6 +131,9 @@ SCHEMAS: dict[str, tuple[tuple[str, ...], dict[str, Check]]] = {
     "eig.directions": (("stamp", "map_version"),  # the controller needs d_pi, d_eta, grad_norm too (it checks)
                        {"stamp": STAMP, "map_version": STAMP, "d_pi": VEC3, "d_eta": VEC3,
                         "grad_norm": _number(0.0)}),
+    "health": (("service", "seq", "sent", "received"),
+               {"service": _text(), "seq": STAMP, "pid": STAMP, "t_wall": _number(), "sent": _counts,
+                "received": _counts, "handled": _counts, "gauges": _counts}),
 }
 
 

@@ -55,7 +55,7 @@ def test_graph_keys_agree_with_the_table(tmp_path: Path) -> None:
             continue
         for role, rels in keys.items():
             for rel in rels:
-                if rel.startswith("alive/"):
+                if rel.startswith(("alive/", "health/")):  # watching tokens and heartbeats: `watch`
                     assert TABLE[s.name].get("watch"), (s.name, rel)
                     continue
                 assert rel in TABLE[s.name].get(role_of[role], []), f"{s.name} {role} {rel}: not in shared.wire.acl"

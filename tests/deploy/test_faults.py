@@ -1,0 +1,210 @@
+"""Faults on the whole graph (deploy/graph.toml under the supervisor, tiny scene, the bus under
+the generated ACL): issue 14.
+
+- a SIGSTOPped safety service is a stall: the supervisor kills and restarts it within ~1 s
+  (measured from the SIGSTOP to its "stalled" line and to the new process);
+- meanwhile the robot brakes: on the recorded sim.state, every run of braking states has a
+  non-increasing speed, decelerating at most a_max;
+- a controller killed with SIGKILL mid-goal: the restarted one resumes the goal (goal.json) and
+  it is reached; while no controller runs, the gateway does not show it active;
+- a simulator killed with SIGKILL mid-goal resumes where the robot was (no teleport);
+- a configuration error (unknown scene) is not restarted: the supervisor prints the cause and
+  exits 78 within seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.params import Params
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode
+from tests.helpers_proc import ROOT, child_env, free_port, python_module, start_process, wait_until
+
+TOKEN = "test-token"
+START = "-1.2,0.0,0.6"
+GOALS = ([1.2, 1.2, 0.6], [-1.2, -1.2, 0.6], [1.2, -1.2, 0.6])  # around the tiny scene's patch
+pytestmark = pytest.mark.slow
+
+
+def http(method: str, url: str, body: dict | None = None) -> dict:
+    req = urllib.request.Request(url, data=None if body is None else json.dumps(body).encode(), method=method,
+                                 headers={"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=25) as r:
+        return json.loads(r.read())  # type: ignore[no-any-return]
+
+
+def sup_state(log_dir: Path) -> dict:
+    return json.loads((log_dir / "supervisor.state.json").read_text())  # type: ignore[no-any-return]
+
+
+def log_time(line: str) -> float:
+    """The wall-clock time of a supervisor.log line ("2024-01-02 03:04:05,678 ...")."""
+    stamp = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3})", line)
+    assert stamp, line
+    return datetime.strptime(stamp.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
+
+def wait_line(log_dir: Path, pattern: str, timeout: float) -> str:
+    def find() -> str | None:
+        for line in (log_dir / "supervisor.log").read_text(errors="replace").splitlines():
+            if re.search(pattern, line):
+                return line
+        return None
+    return wait_until(find, timeout, f"{pattern!r} in supervisor.log", interval=0.02)
+
+
+def speed(s: dict) -> float:
+    return float(np.linalg.norm(np.asarray(s["x"])[3:6]))
+
+
+def braking_runs(states: list[dict]) -> list[list[dict]]:
+    """Maximal runs of consecutive (same epoch, seq + 1) braking, unpaused states."""
+    runs: list[list[dict]] = []
+    cur: list[dict] = []
+    for s in states:
+        if s.get("braking") and not s.get("paused"):
+            if cur and (s["epoch"] != cur[-1]["epoch"] or s["seq"] != cur[-1]["seq"] + 1):
+                runs.append(cur)
+                cur = []
+            cur.append(s)
+        elif cur:
+            runs.append(cur)
+            cur = []
+    if cur:
+        runs.append(cur)
+    return runs
+
+
+def assert_monotone_braking(states: list[dict], a_max: float, dt: float) -> int:
+    """Every braking run: speed non-increasing, |dv| <= a_max dt. Returns the states checked."""
+    n = 0
+    for run in braking_runs(states):
+        for a, b in zip(run, run[1:], strict=False):
+            va, vb = np.asarray(a["x"])[3:6], np.asarray(b["x"])[3:6]
+            assert speed(b) <= speed(a) + 1e-9, f"speed rose while braking: {speed(a):.4f} -> {speed(b):.4f} " \
+                                                 f"(seq {a['seq']} -> {b['seq']})"
+            assert float(np.linalg.norm(vb - va)) <= a_max * dt * (1 + 1e-6) + 1e-9, "deceleration above a_max"
+            n += 1
+    return n
+
+
+@pytest.fixture(scope="module")
+def graph(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    tmp = tmp_path_factory.mktemp("faults")
+    port = free_port()
+    log_dir = tmp / "logs"
+    proc = start_process(python_module("deploy.supervisor", str(ROOT / "deploy" / "graph.toml"), "--log-dir",
+                                       str(log_dir), "--set", f"gateway_port={port}", "--set", "scene=tiny",
+                                       "--set", f"start={START}", "--set", "model=double_integrator"),
+                         tmp / "supervisor.out", env=child_env(SPLATPILOT_TOKEN=TOKEN))
+    try:
+        out = proc.wait_for_log("services alive", timeout=180)
+        router = re.search(r"router (tcp/[0-9.]+:[0-9]+)", out).group(1)  # type: ignore[union-attr]
+        yield {"base": f"http://127.0.0.1:{port}", "router": router, "log_dir": log_dir, "proc": proc,
+               "t_alive": time.monotonic()}
+    finally:
+        assert proc.stop(signal.SIGINT, grace=30) == 0
+
+
+def test_stall_brake_resume_and_no_teleport(graph, monkeypatch):  # type: ignore[no-untyped-def]
+    base, log_dir = graph["base"], graph["log_dir"]
+    states: list[dict] = []
+    collisions: list[dict] = []
+    monkeypatch.setenv("SPLATPILOT_ZENOH_CREDENTIALS", str(log_dir / "zenoh-auth" / "operator.json"))
+    prm = Params()
+    dt = 1.0 / 50
+    with ServiceNode("test", Keys("r0"), zenoh_config(connect=[graph["router"]])) as node:
+        node.subscribe(node.keys.sim_state, "sim.state", states.append)
+        node.subscribe(node.keys.sim_collision, "sim.collision", collisions.append)
+        wait_until(lambda: len(states) > 10, 20, "states")
+
+        # --- 1. a goal; while the robot moves, SIGSTOP the safety service
+        g1 = http("POST", f"{base}/goals", {"position": GOALS[0], "tolerance": 0.2})["id"]
+        wait_until(lambda: speed(states[-1]) > 0.15, 30, "the robot under way")
+        # past the supervisor's warm-up (WARMUP_AFTER_S while a service is alive < warmup_s)
+        wait_until(lambda: time.monotonic() - graph["t_alive"] > 6.0, 10, "the warm-up over", interval=0.1)
+        pid = sup_state(log_dir)["services"]["safety"]["pid"]
+        t_stop = time.time()
+        os.kill(pid, signal.SIGSTOP)
+        line = wait_line(log_dir, rf"safety pid={pid} stalled", 10)
+        detected = log_time(line) - t_stop
+        wait_until(lambda: sup_state(log_dir)["services"]["safety"]["pid"] not in (pid, None), 10, "safety restarted")
+        restarted = time.time() - t_stop
+        print(f"safety SIGSTOP: stall detected after {detected:.3f} s, new process after {restarted:.3f} s")
+        assert detected <= 1.0, line
+        assert restarted <= 2.5
+        status = wait_until(lambda: (s := http("GET", f"{base}/goals/{g1}")["status"]) not in
+                            ("planning", "active", "unknown") and s, 120, "goal 1 finished")
+        assert status == "reached", http("GET", f"{base}/goals/{g1}")
+        n = assert_monotone_braking(list(states), prm.a_max, dt)
+        print(f"braking states checked: {n}")
+        assert n >= 5
+
+        # --- 2. kill -9 the controller mid-goal: the goal is resumed and reached
+        g2 = http("POST", f"{base}/goals", {"position": GOALS[1], "tolerance": 0.2})["id"]
+        wait_until(lambda: speed(states[-1]) > 0.15, 30, "the robot under way (goal 2)")
+        cpid = sup_state(log_dir)["services"]["controller"]["pid"]
+        t_kill = time.monotonic()
+        os.kill(cpid, signal.SIGKILL)
+        shown: list[tuple[float, str, bool]] = []  # (s after the kill, status shown, a controller alive)
+
+        def finished() -> str | None:
+            rec = http("GET", f"{base}/goals/{g2}")
+            svc = sup_state(log_dir)["services"]["controller"]
+            shown.append((time.monotonic() - t_kill, rec["status"], svc["pid"] != cpid and svc["state"] == "alive"))
+            return rec["status"] if rec["status"] not in ("planning", "active", "unknown") else None
+
+        status = wait_until(finished, 120, "goal 2 finished", interval=0.2)
+        rec = http("GET", f"{base}/goals/{g2}")
+        assert status == "reached", (rec, shown)
+        assert rec["position"] == pytest.approx(GOALS[1]) and rec["tolerance"] == pytest.approx(0.2)
+        dead_active = [s for s in shown if s[0] > 3.5 and not s[2] and s[1] == "active"]
+        assert not dead_active, shown
+        assert any(s[1] == "unknown" for s in shown) or all(s[2] for s in shown if s[0] > 3.5), shown
+        assert "resuming goal " + g2 in (log_dir / "controller.log").read_text()
+
+        # --- 3. kill -9 the simulator mid-goal: the robot resumes where it was
+        http("POST", f"{base}/goals", {"position": GOALS[2], "tolerance": 0.2})
+        wait_until(lambda: speed(states[-1]) > 0.15, 30, "the robot under way (goal 3)")
+        spid = sup_state(log_dir)["services"]["simulator"]["pid"]
+        old_epoch = states[-1]["epoch"]
+        os.kill(spid, signal.SIGKILL)
+        first_new = wait_until(lambda: next((s for s in list(states) if s["epoch"] != old_epoch), None), 60,
+                               "a state of the restarted simulator")
+        last_old = [s for s in list(states) if s["epoch"] == old_epoch][-1]
+        jump = float(np.linalg.norm(np.asarray(first_new["position"]) - np.asarray(last_old["position"])))
+        print(f"simulator restart: position jump {jump:.4f} m")
+        assert jump <= 0.02, (last_old["position"], first_new["position"])
+        assert not collisions
+
+
+def test_config_error_is_not_restarted_and_shown(tmp_path):  # type: ignore[no-untyped-def]
+    log_dir = tmp_path / "logs"
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "deploy.supervisor", str(ROOT / "deploy" / "graph.toml"), "--log-dir",
+                        str(log_dir), "--set", "scene=nosuchscene", "--set", "gateway_port=0"],
+                       cwd=ROOT, env=child_env(SPLATPILOT_TOKEN=TOKEN), capture_output=True, text=True, timeout=120)
+    took = time.monotonic() - t0
+    print(f"config error: supervisor exited {p.returncode} after {took:.2f} s")
+    assert p.returncode == 78, p.stderr[-3000:]
+    assert "configuration error" in p.stderr and "unknown scene" in p.stderr, p.stderr[-3000:]
+    assert "restarting map_store" not in p.stderr and "restarting simulator" not in p.stderr
+    line = next(ln for ln in (log_dir / "supervisor.log").read_text().splitlines() if "configuration error" in ln)
+    first = (log_dir / "supervisor.log").read_text().splitlines()[0]
+    shown_after = log_time(line) - log_time(first)
+    print(f"config error shown {shown_after:.2f} s after the supervisor started")
+    assert shown_after <= 5.0
