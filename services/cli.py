@@ -2,6 +2,7 @@
 
     splatpilot demo [--scene stonehenge] [--in-process]   the main job (see README)
     splatpilot up [--scene S] [--port P] [--detach]       start the service graph; prints URL and token
+        (demo, up: --ply FILE [--scale S] [--translate X,Y,Z] instead of --scene: your own map)
     splatpilot down                                       stop a graph started with `up --detach`
     splatpilot goal X Y Z [--tolerance T] [--wait]        send a goal to a running gateway
     splatpilot cancel [GOAL_ID]                           cancel a goal (default: the newest active)
@@ -50,28 +51,30 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, duration_s: float = 60.0) -> int:
+def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, duration_s: float = 60.0, ply: str | None = None,
+                    scale: float = 1.0, translate: tuple[float, float, float] | None = None) -> int:
     """Closed loop of the library alone: the planner's route, the path tracker and the AV@R
     filter fly the double integrator across the scene (shared.planning.navigate);
     ground-truth contact checked at every step."""
-    from shared.maps.scenes import antipodal_pairs, make_scene
+    from services.demo import load_scene, start_goal
     from shared.params import Params
     from shared.planning.navigate import navigate
     from shared.safety.contact import GroundTruthContact
     from shared.safety.dynamics import make_model
 
     t0 = time.perf_counter()
-    scene = make_scene(scene_name, seed=seed)
+    scene = load_scene(scene_name, ply, scale, translate, seed)
     prm = Params()
-    print(f"demo: scene {scene_name}: {len(scene.map)} splats, built in {time.perf_counter() - t0:.1f} s")
-    starts, goals = antipodal_pairs(scene, 1, seed=seed)
+    print(f"demo: scene {scene.name}: {len(scene.map)} splats, built in {time.perf_counter() - t0:.1f} s")
+    start, goal = start_goal(scene, seed)
+    starts, goals = np.array([start]), np.array([goal])
     res = navigate(scene.map, starts[0], goals[0], make_model("drone"), prm, duration_s=duration_s)
     contact = GroundTruthContact(scene.map, prm.r_v)
     clear = np.array([contact.clearance(p)[0] for p in res.positions])
     min_clear = float(clear.min())
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = {
-        "mode": "in-process", "scene": scene_name, "n_splats": len(scene.map), "start": starts[0].tolist(),
+        "mode": "in-process", "scene": scene.name, "ply": ply, "n_splats": len(scene.map), "start": starts[0].tolist(),
         "goal": goals[0].tolist(), "reached": res.reached, "reason": res.reason,
         "time_to_goal_s": None if math.isnan(res.t_goal_s) else res.t_goal_s,
         "collisions": int((clear < 0).sum()), "min_clearance_m": min_clear, "min_h_s": float(res.h_s.min()),
@@ -108,7 +111,32 @@ def scene_inspect(path: str) -> int:
     print("opacity histogram:")
     for h, e0, e1 in zip(hist, edges[:-1], edges[1:]):
         print(f"  {e0:.1f}-{e1:.1f} {h:8d} {'#' * int(40 * h / max(hist.max(), 1))}")
+    print(suggest_scale(lo, hi))
     return 0
+
+
+ROBOT_RADIUS_M = 0.15  # Params.r_v: the robot the suggestion sizes the map for
+
+
+def suggest_scale(lo: np.ndarray, hi: np.ndarray, robot_m: float = ROBOT_RADIUS_M) -> str:
+    """A --scale that makes a robot of radius `robot_m` meaningful in the map: its largest extent
+    becomes about 4 m (13 robot diameters) when it is under 5 diameters, 20 m when it is over 50 m, rounded
+    to 1, 2 or 5 x 10^k; 1 when it already is in that range."""
+    size = float(np.max(hi - lo))
+    if not size > 0:
+        return "scale: the map has no extent (one splat?)"
+    lo_m, hi_m = 5 * 2 * robot_m, 50.0
+    if lo_m <= size <= hi_m:
+        return (f"scale: 1 (the map is {size:.3g} units across: as metres it is a "
+                f"{size / (2 * robot_m):.0f}-robot-wide space for a {robot_m} m robot)")
+    target = 13 * 2 * robot_m if size < lo_m else 20.0  # small: room to go around things; huge: a site
+    raw = target / size
+    k = math.floor(math.log10(raw))
+    scale = min((m * 10.0 ** k for m in (1, 2, 5, 10)), key=lambda c: abs(math.log(c / raw)))
+    ground = -float(lo[2]) * scale + 0.0  # no "-0"
+    return (f"suggested: --scale {scale:g} (the map is {size:.3g} units across, {size * scale:.3g} m after scaling: "
+            f"{size * scale / (2 * robot_m):.0f} diameters of a {robot_m} m robot); --translate=0,0,{ground:.3g} "
+            f"puts its lowest splat on z = 0")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -127,14 +155,44 @@ def _scene_name(text: str) -> str:
     return text
 
 
+def _xyz(text: str) -> tuple[float, float, float] | None:
+    from services.demo import parse_xyz
+
+    try:
+        return parse_xyz(text, "X,Y,Z")
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _map_problem(a: argparse.Namespace) -> str | None:
+    """--scale/--translate without --ply, a bad scale, a PLY that is not a file: the message, else None."""
+    if a.ply is None and (a.scale != 1.0 or a.translate is not None):
+        return "--scale and --translate apply to --ply (a built-in scene is already in metres)"
+    if not (math.isfinite(a.scale) and a.scale > 0):
+        return f"--scale: expected a positive number, got {a.scale}"
+    if a.ply is not None and not Path(a.ply).is_file():
+        return f"--ply {a.ply}: no such file"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = _Parser(prog="splatpilot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     d = sub.add_parser("demo", help="the main job: a goal on a built-in scene, with a recording and a summary")
-    d.add_argument("--scene", default="stonehenge", type=_scene_name)
     d.add_argument("--in-process", action="store_true", help="run the library loop without the services")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--seed", type=int, default=0)
+
+    def map_args(p: argparse.ArgumentParser, scene_default: str | None) -> None:
+        src = p.add_mutually_exclusive_group()
+        src.add_argument("--scene", default=scene_default, type=_scene_name,
+                         help=f"a built-in scene (default: {scene_default or 'the graph var, stonehenge'})")
+        src.add_argument("--ply", default=None, help="your own 3DGS PLY instead (docs/own_scene.md)")
+        p.add_argument("--scale", type=float, default=1.0, help="with --ply: x_world = scale * x_file + translate")
+        p.add_argument("--translate", type=_xyz, default=None, metavar="X,Y,Z",
+                       help="with --ply: the translation [m] after scaling (write --translate=-1,0,0 for a leading -)")
+
+    map_args(d, "stonehenge")
     s = sub.add_parser("scene", help="generate, convert or inspect scenes")
     s_sub = s.add_subparsers(dest="scene_cmd", required=True, metavar="inspect|generate")
     si = s_sub.add_parser("inspect")
@@ -153,8 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     u.add_argument("--graph", default=str(Path(__file__).resolve().parents[1] / "deploy" / "graph.toml"))
     u.add_argument("--log-dir", default="runs/up", help="logs, recording and the state file (up.json) go here")
     u.add_argument("--port", type=int, default=8080, help="gateway port (0: a free one)")
-    u.add_argument("--scene", default=None, type=_scene_name,
-                   help="scene var of the graph (default: the graph's, stonehenge)")
+    map_args(u, None)
     u.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a graph var (repeatable), e.g. --set start=-1,0,0.6")
     u.add_argument("--token", default=None, help="gateway token (default $SPLATPILOT_TOKEN, else a new random one)")
@@ -191,10 +248,14 @@ def main(argv: list[str] | None = None) -> int:
         a = ap.parse_args(argv)
     except SystemExit as e:  # --help (0) or a usage error (2, one line on stderr)
         return e.code if isinstance(e.code, int) else 2
+    if a.cmd in ("up", "demo") and (problem := _map_problem(a)):
+        print(f"splatpilot {a.cmd}: error: {problem} (see `splatpilot {a.cmd} --help`)", file=sys.stderr)
+        return 2
     from services import operator as op
     try:
         if a.cmd == "up":
-            return op.cmd_up(a.graph, a.log_dir, a.port, a.scene, a.sets, a.token, a.detach, a.timeout)
+            return op.cmd_up(a.graph, a.log_dir, a.port, a.scene, a.sets, a.token, a.detach, a.timeout,
+                             ply=a.ply, scale=a.scale, translate=a.translate)
         if a.cmd == "down":
             return op.cmd_down(a.state)
         if a.cmd == "record":
@@ -221,9 +282,10 @@ def main(argv: list[str] | None = None) -> int:
             return run_navigate(a)
         if a.cmd == "demo":
             if a.in_process:
-                return demo_in_process(a.scene, Path(a.out), seed=a.seed)
+                return demo_in_process(a.scene, Path(a.out), seed=a.seed, ply=a.ply, scale=a.scale,
+                                       translate=a.translate)
             from services.demo import run_demo
-            return run_demo(a.scene, Path(a.out), seed=a.seed)
+            return run_demo(a.scene, Path(a.out), seed=a.seed, ply=a.ply, scale=a.scale, translate=a.translate)
         if a.cmd == "scene" and a.scene_cmd == "inspect":
             return scene_inspect(a.path)
         if a.cmd == "scene" and a.scene_cmd == "generate":

@@ -58,15 +58,27 @@ def floats(text: str | None) -> tuple[float, ...] | None:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def optional_floats(text: str | None) -> tuple[float, ...] | None:
+    """floats(), with an empty value meaning "not given" (None): a graph var left at ""."""
+    return None if text is None or not text.strip() else floats(text)
+
+
+def _optional_str(text: str) -> str | None:
+    return text or None
+
+
 def add_map_source_args(ap: argparse.ArgumentParser, required: bool = True) -> None:
-    """--scene | --ply and the transform of the map (shared.wire.mapwire.MapSource)."""
+    """--scene | --ply and the transform of the map (shared.wire.mapwire.MapSource). An empty value
+    (`--scene=`, `--ply=`, `--translation=`) means not given, so a graph can pass both, one of them
+    empty (deploy/graph.toml: vars scene, ply, ply_scale, ply_translation)."""
     src = ap.add_mutually_exclusive_group(required=required)
-    src.add_argument("--scene", help="procedural scene name (shared.maps.scenes.SCENE_NAMES)")
-    src.add_argument("--ply", help="3DGS PLY file")
+    src.add_argument("--scene", type=_optional_str, help="procedural scene name (shared.maps.scenes.SCENE_NAMES)")
+    src.add_argument("--ply", type=_optional_str, help="3DGS PLY file")
     ap.add_argument("--scene-seed", type=int, default=0)
     ap.add_argument("--scale", type=float, default=1.0)
-    ap.add_argument("--rotation", type=floats, default=None, help="w,x,y,z quaternion or 9 numbers (3x3 row-major)")
-    ap.add_argument("--translation", type=floats, default=None, help="x,y,z")
+    ap.add_argument("--rotation", type=optional_floats, default=None,
+                    help="w,x,y,z quaternion or 9 numbers (3x3 row-major)")
+    ap.add_argument("--translation", type=optional_floats, default=None, help="x,y,z")
     ap.add_argument("--min-opacity", type=float, default=0.0)
 
 

@@ -180,7 +180,8 @@ def _fail_http(status: int, body: object, what: str) -> CliError:
 
 
 def cmd_up(graph: str, log_dir: str, port: int, scene: str | None, sets: list[str], token: str | None,
-           detach: bool, timeout: float) -> int:
+           detach: bool, timeout: float, ply: str | None = None, scale: float = 1.0,
+           translate: tuple[float, float, float] | None = None) -> int:
     log_dir_p = Path(log_dir).resolve()
     log_dir_p.mkdir(parents=True, exist_ok=True)
     sf = log_dir_p / STATE_NAME
@@ -199,6 +200,19 @@ def cmd_up(graph: str, log_dir: str, port: int, scene: str | None, sets: list[st
     for s in sets:
         if "=" not in s:
             raise CliError(f"--set {s!r}: expected KEY=VALUE", 2)
+    suggested_goal = None
+    if scene or ply:  # start (unless --set start=...) and a suggested goal from the map: its start circle
+        from services.demo import load_scene, map_sets, start_goal
+
+        try:
+            start, suggested_goal = start_goal(load_scene(scene, ply, scale, translate))
+        except (OSError, ValueError) as e:
+            raise CliError(f"{'--ply ' + ply if ply else '--scene ' + str(scene)}: {e}", 2) from None
+        if not any(s.split("=", 1)[0].strip() == "start" for s in sets):
+            cmd += ["--set", "start=" + ",".join(f"{v:g}" for v in start)]
+        for kv in map_sets(ply, scale, translate):
+            cmd += ["--set", kv]
+    for s in sets:
         cmd += ["--set", s]
     env = dict(os.environ, SPLATPILOT_TOKEN=token)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -240,6 +254,10 @@ def cmd_up(graph: str, log_dir: str, port: int, scene: str | None, sets: list[st
     print(f"dashboard: {url}/")
     print(f"token:     {token}")
     print(f"state:     {sf}  (other splatpilot commands read the URL and token from it)")
+    if suggested_goal is not None:
+        hint = "" if sf == state_path().resolve() else f" --state {sf}"
+        print(f"try:       splatpilot goal {' '.join(f'{v:g}' for v in suggested_goal)} --wait{hint}"
+              "  (across the map's start circle)")
     if detach:
         print(f"up: running in the background (supervisor pid {proc.pid}); stop it with `splatpilot down"
               + ("" if sf == state_path().resolve() else f" --state {sf}") + "`", flush=True)

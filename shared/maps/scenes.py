@@ -924,6 +924,19 @@ def _donut_scene(name: str, splat_map: SplatMap, fly_height: float, description:
                  kinds=np.full(len(splat_map), KIND_OBJECT, np.int8), center=tuple(map(float, center)))
 
 
+def scene_from_map(name: str, splat_map: SplatMap, fly_height: float | None = None) -> Scene:
+    """A `Scene` around any map (a loaded PLY), so `antipodal_pairs` gives it starts and goals:
+    centred on its bounds in x, y, flying at `fly_height` (default: the middle of its z extent, at
+    least 0.3 m above its lowest splat), the start circle just outside the splats near that height."""
+    if len(splat_map) == 0:
+        raise ValueError(f"{name}: the map has no splats")
+    m = splat_map.means.astype(np.float64)
+    lo, hi = m.min(axis=0), m.max(axis=0)
+    z = float(max(0.5 * (lo[2] + hi[2]), lo[2] + 0.3)) if fly_height is None else float(fly_height)
+    center = (float(0.5 * (lo[0] + hi[0])), float(0.5 * (lo[1] + hi[1])))
+    return _donut_scene(name, splat_map, z, f"{name}: a loaded map, flown at z = {z:.2f} m", center)
+
+
 def _donut(seed: int = 0, *, fly_height: float = 0.3, path: str | Path | None = None) -> Scene:
     return _donut_scene("donut", load_donut(path), fly_height,
                         f"the real Mip-Splatting donut x{DONUT_SCALE:g}, centred on the origin (not z = 0 ground)")
