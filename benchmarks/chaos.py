@@ -1,0 +1,337 @@
+"""Chaos soak: the whole graph under the supervisor, goals one after another, random faults.
+
+    python -m benchmarks.chaos                         # 30 minutes on stonehenge -> docs/results/chaos.json
+    python -m benchmarks.chaos --duration-s 60 --scene tiny --fault-every 8,12 --out /tmp/chaos.json
+
+Every `--fault-every` (uniform in [lo, hi] s; 20-40 by default) one random service of the graph,
+the router included, is killed with SIGKILL or stopped with SIGSTOP for `--stop-s` (1-5 s) and
+continued. Goals (`--goals`, or a ring across the scene) are posted over HTTP one after another;
+a goal gets `--goal-timeout-s` to finish.
+
+The JSON: `summary` {duration_s, faults_injected, collisions, goals_completed, lost_goals,
+recovery_s_p50, recovery_s_p99, memory_growth_pct, memory_worst_service, missed_ticks, ...},
+`faults` (each with its service, kind, time, pid, whether the supervisor restarted it, and its
+recovery: fault -> first ctrl.cmd whose status is not a brake, counted from the end of a SIGSTOP),
+`goals` (each with its final status), `config`, `machine`, `commit`.
+
+- lost_goals: goals that ended neither reached, unreachable nor canceled (aborted, "unknown",
+  or still unfinished after the timeout).
+- memory_growth_pct: the worst service's RSS at the end vs `--mem-baseline-s` in (5 minutes, or a
+  fifth of a short run), for services alive then whose process did not change in between.
+- missed_ticks: sim.state sequence numbers never seen by this observer (gaps within one simulator
+  epoch), plus the simulator's own deadline overruns are not visible here (its status query is not
+  the operator's).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import re
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SERVICES = ("router", "gateway", "safety", "map_store", "simulator", "controller", "planner", "recorder", "eig")
+FINAL_OK = ("reached", "unreachable", "canceled")
+SCENE_GOALS = {
+    "tiny": ([1.2, 1.2, 0.6], [-1.2, -1.2, 0.6], [1.2, -1.2, 0.6], [-1.2, 0.0, 0.6]),
+    "stonehenge": ([0.0, 5.0, 1.0], [5.0, 0.0, 1.0], [0.0, -5.0, 1.0], [-5.0, 0.0, 1.0]),
+}
+SCENE_START = {"tiny": "-1.2,0.0,0.6", "stonehenge": "-5.0,0.0,1.0"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _http(method: str, url: str, token: str, body: dict | None = None, timeout: float = 30.0) -> dict:
+    req = urllib.request.Request(url, data=None if body is None else json.dumps(body).encode(), method=method,
+                                 headers={"Authorization": f"Bearer {token}", "Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=timeout) as r:
+        return json.loads(r.read())  # type: ignore[no-any-return]
+
+
+def _rss_kb(pid: int | None) -> int | None:
+    if not pid:
+        return None
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+class Soak:
+    def __init__(self, a: argparse.Namespace) -> None:
+        self.a = a
+        self.rng = random.Random(a.seed)
+        self.log_dir = Path(a.log_dir).resolve()
+        self.token = secrets.token_urlsafe(16)
+        self.port = _free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.lock = threading.Lock()
+        self.cmds: list[tuple[float, str]] = []  # (monotonic, status)
+        self.collisions: list[dict] = []
+        self.seq: dict[str, int] = {}
+        self.missed = 0
+        self.faults: list[dict] = []
+        self.goals: list[dict] = []
+        self.stop = threading.Event()
+
+    def state(self) -> dict:
+        try:
+            return json.loads((self.log_dir / "supervisor.state.json").read_text())  # type: ignore[no-any-return]
+        except (OSError, ValueError):
+            return {}
+
+    # -- observer callbacks (Zenoh threads)
+    def on_cmd(self, body: dict) -> None:
+        with self.lock:
+            self.cmds.append((time.monotonic(), str(body.get("status", ""))))
+
+    def on_state(self, body: dict) -> None:
+        epoch, seq = str(body.get("epoch")), int(body["seq"])
+        with self.lock:
+            last = self.seq.get(epoch)
+            if last is not None and seq > last + 1:
+                self.missed += seq - last - 1
+            if last is None or seq > last:
+                self.seq[epoch] = seq
+
+    def on_collision(self, body: dict) -> None:
+        with self.lock:
+            self.collisions.append({"t": time.time(), "position": np.asarray(body["position"]).tolist()})
+
+    # -- faults
+    def inject(self, t0: float) -> None:
+        lo, hi = self.a.fault_every
+        slo, shi = self.a.stop_s
+        while not self.stop.wait(self.rng.uniform(lo, hi)):
+            if time.monotonic() - t0 > self.a.duration_s - 5:
+                return
+            name = self.rng.choice(self.a.services)
+            kind = self.rng.choice(("kill", "stop"))
+            svc = self.state().get("services", {}).get(name, {})
+            pid = svc.get("pid")
+            if not pid:
+                continue
+            f: dict[str, Any] = {"t_s": round(time.monotonic() - t0, 2), "service": name, "kind": kind, "pid": pid,
+                                 "starts_before": svc.get("starts")}
+            t_fault = time.monotonic()
+            try:
+                if kind == "kill":
+                    os.kill(pid, signal.SIGKILL)
+                    t_end = t_fault
+                else:
+                    f["stop_s"] = round(self.rng.uniform(slo, shi), 2)
+                    os.kill(pid, signal.SIGSTOP)
+                    self.stop.wait(f["stop_s"])
+                    try:
+                        os.kill(pid, signal.SIGCONT)
+                    except ProcessLookupError:
+                        pass  # the supervisor killed it as stalled
+                    t_end = time.monotonic()
+            except ProcessLookupError:
+                continue
+            f["_t_fault"], f["_t_end"] = t_fault, t_end
+            self.faults.append(f)
+            print(f"chaos: {f['t_s']:7.1f} s  {kind:4s} {name} (pid {pid})", flush=True)
+
+    def _recovery(self, f: dict, t_next: float) -> float | None:
+        with self.lock:
+            cmds = list(self.cmds)
+        after = [t for t, s in cmds if t >= f["_t_end"] and not s.startswith("brake")]
+        if not after or after[0] > t_next:
+            return None
+        return after[0] - f["_t_fault"]
+
+    # -- goals
+    def run_goals(self, t0: float) -> None:
+        goals = self.a.goals or SCENE_GOALS.get(self.a.scene, SCENE_GOALS["tiny"])
+        k = 0
+        while time.monotonic() - t0 < self.a.duration_s and not self.stop.is_set():
+            pos = list(goals[k % len(goals)])
+            k += 1
+            rec: dict[str, Any] = {"position": pos, "t_s": round(time.monotonic() - t0, 2)}
+            try:
+                rec["id"] = _http("POST", f"{self.base}/goals", self.token, {"position": pos, "tolerance": 0.3})["id"]
+            except (urllib.error.URLError, OSError, ValueError) as e:
+                rec["status"] = f"not accepted: {e}"
+                rec["final"] = False
+                self.goals.append(rec)
+                self.stop.wait(2.0)
+                continue
+            deadline = time.monotonic() + self.a.goal_timeout_s
+            status = "planning"
+            while time.monotonic() < deadline and time.monotonic() - t0 < self.a.duration_s + 30:
+                self.stop.wait(0.5)
+                try:
+                    status = _http("GET", f"{self.base}/goals/{rec['id']}", self.token, timeout=5)["status"]
+                except urllib.error.HTTPError as e:
+                    status = "unknown" if e.code == 404 else status  # a restarted gateway: the controller re-sends
+                except (urllib.error.URLError, OSError, ValueError):
+                    continue  # the gateway is restarting
+                if status not in ("planning", "active", "unknown", "pending"):
+                    break
+            rec["status"] = status
+            rec["duration_s"] = round(time.monotonic() - t0 - rec["t_s"], 2)
+            rec["final"] = status not in ("planning", "active", "unknown", "pending")
+            self.goals.append(rec)
+            print(f"chaos: goal {k} {pos} -> {status} in {rec['duration_s']:.1f} s", flush=True)
+            if time.monotonic() - t0 >= self.a.duration_s:
+                break
+
+    # -- the run
+    def run(self) -> dict:
+        from shared.wire.config import zenoh_config
+        from shared.wire.keys import Keys
+        from shared.wire.node import ServiceNode
+
+        a = self.a
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "deploy.supervisor", str(ROOT / "deploy" / "graph.toml"), "--log-dir",
+               str(self.log_dir), "--set", f"gateway_port={self.port}", "--set", f"scene={a.scene}",
+               "--set", f"start={SCENE_START.get(a.scene, SCENE_START['tiny'])}", "--set", f"model={a.model}"]
+        out = open(self.log_dir / "chaos.supervisor.out", "w")
+        sup = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, SPLATPILOT_TOKEN=self.token), stdout=out,
+                               stderr=subprocess.STDOUT)
+        summary: dict[str, Any] = {}
+        try:
+            deadline = time.monotonic() + 240
+            router = None
+            while time.monotonic() < deadline and sup.poll() is None:
+                text = (self.log_dir / "chaos.supervisor.out").read_text(errors="replace")
+                if "services alive" in text:
+                    router = re.search(r"router (tcp/[0-9.]+:[0-9]+)", text).group(1)  # type: ignore[union-attr]
+                    break
+                time.sleep(0.5)
+            if router is None:
+                raise RuntimeError(f"the graph did not come up; see {self.log_dir}")
+            os.environ["SPLATPILOT_ZENOH_CREDENTIALS"] = str(self.log_dir / "zenoh-auth" / "operator.json")
+            with ServiceNode("chaos", Keys("r0"), zenoh_config(connect=[router])) as node:
+                node.subscribe(node.keys.ctrl_cmd, "ctrl.cmd", self.on_cmd)
+                node.subscribe(node.keys.sim_state, "sim.state", self.on_state)
+                node.subscribe(node.keys.sim_collision, "sim.collision", self.on_collision)
+                t0 = time.monotonic()
+                injector = threading.Thread(target=self.inject, args=(t0,), daemon=True)
+                injector.start()
+                baseline_s = a.mem_baseline_s if a.mem_baseline_s is not None else min(300.0, a.duration_s / 5)
+                rss0: dict[str, tuple[int | None, int | None]] = {}
+
+                def sample_baseline() -> None:
+                    if not self.stop.wait(baseline_s):
+                        for n, s in self.state().get("services", {}).items():
+                            if s.get("state") == "alive":  # a service starting again has no baseline
+                                rss0[n] = (s.get("pid"), _rss_kb(s.get("pid")))
+                threading.Thread(target=sample_baseline, daemon=True).start()
+                self.run_goals(t0)
+                self.stop.set()
+                injector.join(10)
+                duration = time.monotonic() - t0
+                end = {n: (s.get("pid"), _rss_kb(s.get("pid"))) for n, s in self.state().get("services", {}).items()}
+                time.sleep(3.0)  # the last recoveries
+            growth = {n: 100.0 * (end[n][1] - r0) / r0 for n, (pid0, r0) in rss0.items()
+                      if r0 and n in end and end[n][0] == pid0 and end[n][1]}
+            times = [f["_t_fault"] for f in self.faults] + [float("inf")]
+            rec_s = []
+            final_state = self.state().get("services", {})
+            for i, f in enumerate(self.faults):
+                r = self._recovery(f, times[i + 1] + 60)
+                f["recovery_s"] = None if r is None else round(r, 3)
+                st = final_state.get(f["service"], {})
+                f["restarted"] = f["kind"] == "kill" or (st.get("starts") or 0) > (f["starts_before"] or 0)
+                if r is not None:
+                    rec_s.append(r)
+            lost = [g for g in self.goals if g.get("status") not in FINAL_OK]
+            worst = max(growth, key=lambda n: growth[n]) if growth else None
+            summary = {
+                "duration_s": round(duration, 1),
+                "faults_injected": len(self.faults),
+                "collisions": len(self.collisions),
+                "goals_completed": sum(1 for g in self.goals if g.get("status") == "reached"),
+                "goals_posted": len(self.goals),
+                "lost_goals": len(lost),
+                "recovery_s_p50": round(float(np.percentile(rec_s, 50)), 3) if rec_s else None,
+                "recovery_s_p99": round(float(np.percentile(rec_s, 99)), 3) if rec_s else None,
+                "recovery_unmeasured": len(self.faults) - len(rec_s),
+                "memory_growth_pct": round(growth[worst], 2) if worst else None,
+                "memory_worst_service": worst,
+                "memory_baseline_s": baseline_s,
+                "missed_ticks": self.missed,
+                "stalls_detected": sum(int(s.get("stalls") or 0) for s in final_state.values()),
+                "services_failed": sorted(n for n, s in final_state.items() if s.get("state") in ("failed",
+                                                                                                "config_error")),
+            }
+        finally:
+            self.stop.set()
+            sup.send_signal(signal.SIGINT)
+            try:
+                sup.wait(60)
+            except subprocess.TimeoutExpired:
+                sup.kill()
+            out.close()
+        from benchmarks.provenance import head_commit, machine
+
+        faults = [{k: v for k, v in f.items() if not k.startswith("_")} for f in self.faults]
+        return {"summary": summary, "faults": faults, "goals": self.goals, "collisions": self.collisions,
+                "config": {"scene": a.scene, "model": a.model, "duration_s": a.duration_s,
+                           "fault_every_s": a.fault_every, "stop_s": a.stop_s, "services": a.services,
+                           "seed": a.seed, "goal_timeout_s": a.goal_timeout_s},
+                "machine": machine(), "commit": head_commit(), "log_dir": str(self.log_dir)}
+
+
+def _pair(text: str) -> tuple[float, float]:
+    lo, _, hi = text.partition(",")
+    return float(lo), float(hi or lo)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.chaos", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration-s", type=float, default=1800.0)
+    ap.add_argument("--scene", default="stonehenge")
+    ap.add_argument("--model", default="double_integrator")
+    ap.add_argument("--fault-every", type=_pair, default=(20.0, 40.0), metavar="LO,HI")
+    ap.add_argument("--stop-s", type=_pair, default=(1.0, 5.0), metavar="LO,HI")
+    ap.add_argument("--services", default=",".join(SERVICES))
+    ap.add_argument("--goal-timeout-s", type=float, default=150.0)
+    ap.add_argument("--mem-baseline-s", type=float, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--log-dir", default="runs/chaos/logs")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "chaos.json"))
+    a = ap.parse_args(argv)
+    a.services = [s.strip() for s in a.services.split(",") if s.strip()]
+    a.goals = None
+    return a
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parse_args(argv)
+    result = Soak(a).run()
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(result, indent=1))
+    print(json.dumps(result["summary"], indent=1))
+    print(f"chaos: wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
