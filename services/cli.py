@@ -96,9 +96,16 @@ def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, duration_s: f
     return 0 if res.reached and min_clear >= 0 else 1
 
 
-def scene_inspect(path: str) -> int:
+def scene_inspect(path: str, scale: float = 1.0, translate: tuple[float, float, float] | None = None) -> int:
+    """Count, bounds, scales and opacities of a PLY; with scale/translate, of the map as loaded
+    (x_world = scale * x_file + translate), as `up --ply FILE --scale S --translate X,Y,Z` loads it."""
     from shared.maps.ply import read_ply
-    m = read_ply(path)
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"--scale: expected a positive number, got {scale}")
+    m = read_ply(path, scale=scale, translation=None if translate is None else np.asarray(translate))
+    if scale != 1.0 or translate is not None:
+        print(f"(as loaded with --scale {scale:g}"
+              + ("" if translate is None else f" --translate={','.join(f'{v:g}' for v in translate)}") + ")")
     lo, hi = m.bounds()
     sc = m.scales.max(axis=1)
     op = m.opacities
@@ -120,7 +127,7 @@ ROBOT_RADIUS_M = 0.15  # Params.r_v: the robot the suggestion sizes the map for
 
 def suggest_scale(lo: np.ndarray, hi: np.ndarray, robot_m: float = ROBOT_RADIUS_M) -> str:
     """A --scale that makes a robot of radius `robot_m` meaningful in the map: its largest extent
-    becomes about 4 m (13 robot diameters) when it is under 5 diameters, 20 m when it is over 50 m, rounded
+    becomes about 2 m (7 robot diameters) when it is under 5 diameters, 20 m when it is over 50 m, rounded
     to 1, 2 or 5 x 10^k; 1 when it already is in that range."""
     size = float(np.max(hi - lo))
     if not size > 0:
@@ -129,7 +136,7 @@ def suggest_scale(lo: np.ndarray, hi: np.ndarray, robot_m: float = ROBOT_RADIUS_
     if lo_m <= size <= hi_m:
         return (f"scale: 1 (the map is {size:.3g} units across: as metres it is a "
                 f"{size / (2 * robot_m):.0f}-robot-wide space for a {robot_m} m robot)")
-    target = 13 * 2 * robot_m if size < lo_m else 20.0  # small: room to go around things; huge: a site
+    target = 7 * 2 * robot_m if size < lo_m else 20.0  # small: room to go around things; huge: a site
     raw = target / size
     k = math.floor(math.log10(raw))
     scale = min((m * 10.0 ** k for m in (1, 2, 5, 10)), key=lambda c: abs(math.log(c / raw)))
@@ -197,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     s_sub = s.add_subparsers(dest="scene_cmd", required=True, metavar="inspect|generate")
     si = s_sub.add_parser("inspect")
     si.add_argument("path")
+    si.add_argument("--scale", type=float, default=1.0, help="inspect the map as loaded with this scale")
+    si.add_argument("--translate", type=_xyz, default=None, metavar="X,Y,Z", help="... and this translation [m]")
     sg = s_sub.add_parser("generate")
     sg.add_argument("name")
     sg.add_argument("out")
@@ -287,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
             from services.demo import run_demo
             return run_demo(a.scene, Path(a.out), seed=a.seed, ply=a.ply, scale=a.scale, translate=a.translate)
         if a.cmd == "scene" and a.scene_cmd == "inspect":
-            return scene_inspect(a.path)
+            return scene_inspect(a.path, a.scale, a.translate)
         if a.cmd == "scene" and a.scene_cmd == "generate":
             from shared.maps.ply import write_ply
             from shared.maps.scenes import make_scene

@@ -254,13 +254,14 @@ def cmd_up(graph: str, log_dir: str, port: int, scene: str | None, sets: list[st
     print(f"dashboard: {url}/")
     print(f"token:     {token}")
     print(f"state:     {sf}  (other splatpilot commands read the URL and token from it)")
+    shown = _shown(sf)
     if suggested_goal is not None:
-        hint = "" if sf == state_path().resolve() else f" --state {sf}"
+        hint = "" if sf == state_path().resolve() else f" --state {shown}"
         print(f"try:       splatpilot goal {' '.join(f'{v:g}' for v in suggested_goal)} --wait{hint}"
               "  (across the map's start circle)")
     if detach:
         print(f"up: running in the background (supervisor pid {proc.pid}); stop it with `splatpilot down"
-              + ("" if sf == state_path().resolve() else f" --state {sf}") + "`", flush=True)
+              + ("" if sf == state_path().resolve() else f" --state {shown}") + "`", flush=True)
         return 0
     print("up: Ctrl-C stops the graph", flush=True)
     try:
@@ -271,6 +272,14 @@ def cmd_up(graph: str, log_dir: str, port: int, scene: str | None, sets: list[st
     with_suppress_unlink(sf)
     print(f"up: the graph stopped (rc={rc})")
     return 0 if rc == 0 else 1
+
+
+def _shown(path: Path) -> Path:
+    """The path relative to the working directory when it is below it (as a user would type it)."""
+    try:
+        return path.relative_to(Path.cwd().resolve())
+    except ValueError:
+        return path
 
 
 def with_suppress_unlink(path: Path) -> None:

@@ -80,5 +80,5 @@ def test_scene_inspect_suggests_a_scale(tmp_path: Path, capsys) -> None:
     write_ply(small, m.transformed(scale=0.1))  # 18 cm across
     assert main(["scene", "inspect", str(small)]) == 0
     out = capsys.readouterr().out
-    assert "suggested: --scale 20" in out and "--translate=0,0," in out
+    assert "suggested: --scale 10" in out and "--translate=0,0," in out
     assert main(["scene", "inspect", str(tmp_path / "x.ply")]) == 2
