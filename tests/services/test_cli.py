@@ -101,6 +101,21 @@ def test_goal_wait_cancel_record(up) -> None:
     assert "run.rrd" in (r.stdout + r.stderr)
 
 
+def test_examples_http_client_and_zenoh_subscriber(up) -> None:
+    """examples/: the HTTP + WebSocket client flies a goal; the plain Zenoh subscriber reads sim/state
+    as the run's read-only operator identity (zenoh-auth/operator.json of the log dir)."""
+    env = up["env"]
+    r = subprocess.run([sys.executable, "examples/http_client.py", "--state", str(up["state"]), "--goal", *GOAL,
+                        "--timeout", "90"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "a malformed goal -> 422" in r.stdout and "'field': 'position'" in r.stdout
+    assert ": reached after" in r.stdout and "ctrl.telemetry" in r.stdout
+    r = subprocess.run([sys.executable, "examples/zenoh_subscriber.py", "--log-dir", str(up["log_dir"]),
+                        "--count", "10"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "10 messages on splatpilot/r0/sim/state" in r.stdout and "as 'operator'" in r.stdout
+
+
 def test_down_stops_the_graph(up) -> None:
     env = up["env"]
     s = json.loads(up["state"].read_text())
