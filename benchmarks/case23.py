@@ -15,6 +15,12 @@ obstacle for a robot at a fixed height, and masked ground below the robot pulls 
 where the camera can see it), backend "fisher" (FisherPrior sharing the belief's H) or
 "proxy".
 
+Drone rows (drone_off, drone_soft: shared.safety.dynamics.Drone at the fly height, u_ref from
+shared.safety.nominal.nominal_input: PD on the position, yaw towards the direction of travel; soft:
+both rows, w = 10, relative-gradient tau, the angular row with its cone, docs/maths.md).
+Every row also carries issue 15's fields: model, perception (off/soft/hard), backend, t_goal_s,
+task_unc_reduction (docs/case23.md), eig_acquired, slack_active_frac, min_h_s.
+
 Experiments: caseII_q2, caseII_q1 (w_pi = 0.01), caseII_q2_w100 (slack weight 100x, w_pi = 1): the spatial row only
 (Case II: d_eta is set to the current heading, so the angular row reads 0 >= -k_eta and never
 binds); caseIII_q2: spatial + angular rows; off: Params(perception="off"); hard: both rows with
@@ -54,9 +60,10 @@ from shared.perception.eig import ProxyEIG, ViewModel, info_directions, risk_mas
 from shared.safety.barrier import SafetyBarrier, SpatialIndex
 from shared.safety.cbf import Directions as RowDirections
 from shared.safety.contact import GroundTruthContact
-from shared.safety.dynamics import Unicycle
+from shared.safety.dynamics import Drone, Unicycle
 from shared.safety.filter import SafetyFilter
-from shared.safety.nominal import unicycle_goto
+from shared.safety.interfaces import RobotModel
+from shared.safety.nominal import nominal_input, unicycle_goto
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = 0.05
@@ -74,6 +81,7 @@ class Experiment:
     w_eta: float = 0.01
     perception: str = "soft"
     angular: bool = False  # Case III: the angular row takes d_eta from the EIG
+    model: str = "unicycle"  # "unicycle" | "drone" (camera yaw independent of motion)
 
 
 EXPERIMENTS = {
@@ -83,6 +91,9 @@ EXPERIMENTS = {
     "caseIII_q2": Experiment("caseIII_q2", angular=True),
     "off": Experiment("off", perception="off"),
     "hard": Experiment("hard", perception="hard", angular=True),
+    # the drone: the rows act on the yaw rate only, so a high slack weight cannot stall it
+    "drone_off": Experiment("drone_off", perception="off", model="drone"),
+    "drone_soft": Experiment("drone_soft", w_pi=10.0, w_eta=10.0, angular=True, model="drone"),
 }
 
 
@@ -138,12 +149,14 @@ def run(
     setup: Setup, exp: Experiment, cfg: Config, gt: SplatMap, height: float, maskable: np.ndarray
 ) -> tuple[dict, dict]:
     params = Params(q=exp.q, w_pi=exp.w_pi, w_eta=exp.w_eta, perception=exp.perception)
-    model = Unicycle(height=height)
+    drone = exp.model == "drone"
+    model: RobotModel = Drone() if drone else Unicycle(height=height)
     belief = MapBelief(gt, setup.v0, view=VIEW)
     tree = cKDTree(belief.base.means.astype(np.float64))
     filt = SafetyFilter(model, _barrier(belief.map, params), params)
     contact = GroundTruthContact(gt, params.r_v)
-    x = np.array(setup.start, dtype=np.float64)
+    x = model.state_from(np.array([setup.start[0], setup.start[1], height]), setup.start[2])
+    yaw_of = (lambda xx: float(xx[6])) if drone else (lambda xx: float(xx[2]))  # noqa: E731
     goal = np.array([setup.goal[0], setup.goal[1], height])
     gap_probe = np.array([0.0, 0.0, height])
     h_probe0 = filt.barrier.h(gap_probe)
@@ -160,7 +173,7 @@ def run(
         p = model.position(x)
         if k % cfg.obs_every == 0:
             t0 = time.perf_counter()
-            o = belief.observe_pose(p, x[2])
+            o = belief.observe_pose(p, yaw_of(x))
             filt.barrier = _barrier(belief.map, params)
             t_obs += time.perf_counter() - t0
             obs_t.append(k * DT)
@@ -175,28 +188,30 @@ def run(
             r_min = filt.barrier.risk_min(wp)
             mask = risk_mask(belief.base.means, wp, r_min, params.beta1, params.beta2, tree=tree) & maskable
             field_ = belief.fisher_prior if cfg.backend == "fisher" else ProxyEIG.from_map(belief.map)
-            dirs = info_directions(field_, p, float(x[2]), mask)
+            dirs = info_directions(field_, p, yaw_of(x), mask)
             t_dirs += time.perf_counter() - t0
         row_dirs = None
         if dirs is not None and params.perception != "off":
             d_eta = dirs.d_eta if exp.angular else model.heading(x)
-            row_dirs = RowDirections(d_pi=dirs.d_pi, d_eta=d_eta, grad_norm=dirs.grad_norm)
-        u_ref = unicycle_goto(x, goal, params)
+            row_dirs = RowDirections(d_pi=dirs.d_pi, d_eta=d_eta, grad_norm=dirs.grad_norm, eig=dirs.eig)
+        u_ref = nominal_input(model, x, goal, params) if drone else unicycle_goto(x, goal, params)
         res = filt.step(x, u_ref, row_dirs)
         qp = res.info["qp"]
         n_infeasible += res.status != "ok"
-        for key, val in (("t", k * DT), ("x", x[0]), ("y", x[1]), ("theta", x[2]), ("h_s", res.h),
+        for key, val in (("t", k * DT), ("x", x[0]), ("y", x[1]), ("theta", yaw_of(x)), ("h_s", res.h),
                          ("h_pi", res.info["h_pi"]), ("h_eta", res.info["h_eta"] if exp.angular else None),
                          ("delta_pi", qp.delta_pi if row_dirs is not None else None),
                          ("delta_eta", qp.delta_eta if (row_dirs is not None and exp.angular) else None),
-                         ("status", res.status), ("v", float(res.u[0])), ("omega", float(res.u[1]))):
+                         ("status", res.status),
+                         ("v", float(np.linalg.norm(x[3:6])) if drone else float(res.u[0])),
+                         ("omega", float(res.u[-1]))):
             series[key].append(None if val is None else (val if isinstance(val, str) else float(val)))
         x = model.step(x, res.u, DT)
         c, _ = contact.clearance(model.position(x))
         if c < 0 and not in_contact:
             collisions += 1
         in_contact = c < 0
-        if np.hypot(x[0] - goal[0], x[1] - goal[1]) <= GOAL_TOL:
+        if np.hypot(x[0] - goal[0], x[1] - goal[1]) <= GOAL_TOL and (not drone or np.linalg.norm(x[3:6]) < 0.1):
             reached_t = (k + 1) * DT
             break
     # uncertainty reduction of the splats within 1 m of the executed path
@@ -216,6 +231,11 @@ def run(
            "h_s_probe_initial": float(h_probe0), "h_s_probe_final": float(h_probe1),
            "backend": cfg.backend if exp.perception != "off" else None,
            "directions_s": round(t_dirs, 2), "observations_s": round(t_obs, 2)}
+    # the fields of issue 15 (task_unc_reduction: docs/case23.md)
+    slack = [max(a or 0.0, b or 0.0) for a, b in zip(series["delta_pi"], series["delta_eta"])]
+    row.update(model=exp.model, perception=exp.perception, t_goal_s=reached_t, task_unc_reduction=red,
+               slack_active_frac=float(np.mean([v > 1e-6 for v in slack])) if slack else 0.0,
+               angular=exp.angular)
     series.update(obs_t=obs_t, obs_eig=obs_eig, obs_mean_var=obs_var)
     return row, series
 
@@ -226,7 +246,8 @@ def table(rows: list[dict]) -> str:
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     for r in rows:
         tg = "-" if r["time_to_goal_s"] is None else f"{r['time_to_goal_s']:.2f}"
-        out += (f"| {r['scene']} | {r['experiment']} | {r['perception']} | {r['q']} | {r['w_pi']:g} | "
+        perc = f"{r.get('model', 'unicycle')} {r['perception']}{'+angular' if r.get('angular') else ''}"
+        out += (f"| {r['scene']} | {r['experiment']} | {perc} | {r['q']} | {r['w_pi']:g} | "
                 f"{'yes' if r['reached'] else 'no'} | {tg} | {r['collisions']} | {r['min_h_s']:.4f} | "
                 f"{r['infeasible_qp']} | {100 * r['uncertainty_reduction']:.1f}% | {r['eig_acquired']:.3g} | "
                 f"{r['h_s_probe_initial']:.4f} -> {r['h_s_probe_final']:.4f} |\n")
@@ -344,6 +365,7 @@ def parse_args(argv: list[str] | None = None) -> Config:
     ap.add_argument("--max-steps", type=int, default=None)
     ap.add_argument("--out-dir", default=str(ROOT / "docs"))
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--stem", default=None, help="output file stem (default case23, --quick case23_quick)")
     a = ap.parse_args(argv)
     if a.quick:
         cfg = Config(scenes=("narrow_gap",), experiments=("caseII_q2", "off", "hard"), backend="proxy",
@@ -355,7 +377,7 @@ def parse_args(argv: list[str] | None = None) -> Config:
     for name in ("scenes", "experiments"):
         if getattr(a, name):
             setattr(cfg, name, tuple(getattr(a, name)))
-    for name in ("backend", "obs_every", "dir_every", "max_steps"):
+    for name in ("backend", "obs_every", "dir_every", "max_steps", "stem"):
         if getattr(a, name) is not None:
             setattr(cfg, name, getattr(a, name))
     return cfg
