@@ -93,6 +93,18 @@ def test_dashboard_goal_by_click_plots_and_param_error(graph, browser):
     browser.wait_for("document.querySelectorAll('#params-form [data-param]').length > 20", 10, "params form")
     p0 = browser.eval("dashboard.state.robot.slice(0, 3)")
     assert math.dist(p0[:2], [float(v) for v in START.split(",")][:2]) < 0.1, p0
+    # the goal's z defaults to the robot's flying height; no pos_var on this map: that colouring is off
+    browser.wait_for("dashboard.state.goalZSet", 10, "the goal z from the robot's height")
+    assert float(browser.eval("document.getElementById('goal-z').value")) == pytest.approx(round(p0[2], 2))
+    assert browser.eval("document.getElementById('color-by-var').checked") is False
+    assert browser.eval("document.getElementById('color-by-var').disabled") is True
+    # the simulator line follows the simulated time
+    t1 = float(browser.wait_for("(document.getElementById('sim-status').textContent.match(/t=([0-9.]+) s/) || [])[1]",
+                                10, "t in the simulator line"))
+    browser.wait_for(f"parseFloat(document.getElementById('sim-status').textContent.split('t=')[1]) > {t1 + 0.3}", 10,
+                     "t advancing")
+    # the parameter form shows each range (as the CLI does)
+    assert browser.eval("document.getElementById('param-range-eps').textContent").startswith("[")
     plot_before = browser.eval("document.querySelector('canvas[data-plot=barriers]').toDataURL()")
     draws_before = browser.eval("dashboard.state.plotDraws")
 
@@ -118,6 +130,12 @@ def test_dashboard_goal_by_click_plots_and_param_error(graph, browser):
     assert browser.eval("dashboard.state.plan.ended") == "reached"
     assert browser.eval("dashboard.state.alerts") == []  # no trapped/unsafe banner on a clean run
     assert browser.eval("document.getElementById('alert-banner').hidden")
+
+    # one spike does not rescale a plot: its range stays the percentiles of the values, the spike is clipped
+    browser.eval("(() => { const S = dashboard.state.samples, s = S[S.length - 1]; "
+                 "S.push(Object.assign({}, s, {t: s.t + 0.01, h_s: 1e6})); dashboard.drawPlots(); })()")
+    lo, hi = map(float, browser.eval("document.querySelector('canvas[data-plot=barriers]').dataset.range").split(","))
+    assert hi < 100 and browser.eval("document.querySelector('canvas[data-plot=barriers]').dataset.clipped") == "1"
 
     # a bad parameter: the gateway's 422 shows next to the field, nothing changes
     before = http("GET", f"{url}/params")

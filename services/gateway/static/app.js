@@ -146,7 +146,11 @@
     if (!res.ok) { state.mapError = errorText(res); $("map-info").textContent = "map: " + state.mapError; return; }
     state.map = res.data; state.mapError = null; state.mapVersion = res.data.version;
     if (res.data.bounds_min && res.data.bounds_max) fitView(...withRobot(res.data.bounds_min, res.data.bounds_max));
-    $("color-by-var").disabled = !res.data.pos_var;
+    const cb = $("color-by-var"), hasVar = !!res.data.pos_var;  // unticked and disabled on a map without pos_var
+    if (!hasVar) cb.checked = false;
+    else if (cb.disabled) cb.checked = true;  // a map with pos_var: coloured by it until the user unticks it
+    cb.disabled = !hasVar;
+    cb.parentElement.title = hasVar ? "colour the splats by their position variance (log10)" : "this map has no pos_var";
     renderMapLayer(); dirty.map = true;
   }
   $("color-by-var").addEventListener("change", () => { renderMapLayer(); dirty.map = true; });
@@ -427,8 +431,11 @@
       input.dataset.param = s.name; input.dataset.type = s.type; input.id = "param-input-" + s.name;
       input.title = label.title; label.htmlFor = input.id;
       input.addEventListener("input", () => { input.dataset.edited = "1"; row.classList.add("changed"); });
+      const range = document.createElement("span"); range.className = "range muted"; range.id = "param-range-" + s.name;
+      range.textContent = s.choices ? s.choices.join(" | ") : s.type === "bool" ? "on/off"
+        : (s.min !== null || s.max !== null) ? `[${s.min ?? "-inf"}, ${s.max ?? "inf"}]${s.unit ? " " + s.unit : ""}` : "";
       const err = document.createElement("span"); err.className = "error"; err.id = "param-error-" + s.name;
-      row.append(label, input, err); form.appendChild(row);
+      row.append(label, input, range, err); form.appendChild(row);
     }
   }
   function fillParams(body) {
@@ -512,16 +519,26 @@
     g.fillStyle = "#8a94a6"; g.font = "11px sans-serif"; g.fillText(spec.title, L, 11);
     if (S.length < 2) { g.fillText("waiting for telemetry", L, H / 2); return; }
     const t0 = S[0].t, t1 = S[S.length - 1].t, dt = Math.max(t1 - t0, 1e-3);
-    let lo = Infinity, hi = -Infinity;
-    for (const [k] of spec.series) for (const s of S) { const v = s[k]; if (typeof v === "number") { lo = Math.min(lo, v); hi = Math.max(hi, v); } }
+    // the range: 1st..99th percentile of the values shown, so one spike does not squash the plot (points
+    // beyond it are drawn at the edge); the full range when there are few values
+    const vals = [];
+    for (const [k] of spec.series) for (const s of S) { const v = s[k]; if (typeof v === "number" && Number.isFinite(v)) vals.push(v); }
+    vals.sort((a, b) => a - b);
+    const q = (f) => vals[Math.min(vals.length - 1, Math.max(0, Math.round(f * (vals.length - 1))))];
+    let lo = vals.length ? (vals.length >= 50 ? q(0.01) : vals[0]) : Infinity;
+    let hi = vals.length ? (vals.length >= 50 ? q(0.99) : vals[vals.length - 1]) : -Infinity;
+    const clipped = vals.length > 0 && (vals[0] < lo || vals[vals.length - 1] > hi);
     if (!Number.isFinite(lo)) { g.fillText("no values yet (" + spec.series.map((s) => s[0]).join(", ") + ")", L, H / 2); lo = 0; hi = 1; }
     if (spec.zero) { lo = Math.min(lo, 0); hi = Math.max(hi, 0); }
     if (hi - lo < 1e-9) { hi += 0.5; lo -= 0.5; }
     const pad = 0.05 * (hi - lo); lo -= pad; hi += pad;
-    const X = (t) => L + (W - L - R) * (t - t0) / dt, Y = (v) => T + (H - T - B) * (1 - (v - lo) / (hi - lo));
+    const X = (t) => L + (W - L - R) * (t - t0) / dt;
+    const Y = (v) => T + (H - T - B) * (1 - (Math.min(hi, Math.max(lo, v)) - lo) / (hi - lo));
+    c.dataset.range = `${lo},${hi}`; c.dataset.clipped = clipped ? "1" : "0";
     g.strokeStyle = "#2c3442"; g.lineWidth = 1; g.beginPath(); g.moveTo(L, Y(0)); g.lineTo(W - R, Y(0)); g.stroke();
     g.fillStyle = "#8a94a6"; g.fillText(hi.toPrecision(3), 2, T + 4); g.fillText(lo.toPrecision(3), 2, H - B);
     g.fillText(`${dt.toFixed(1)} s`, W - 40, H - 2);
+    if (clipped) g.fillText("spikes clipped", W - 130, H - 2);
     let lx = L + g.measureText(spec.title).width + 14;
     for (const [k, color] of spec.series) {
       g.strokeStyle = color; g.lineWidth = 1.5; g.beginPath(); let pen = false;
@@ -609,6 +626,14 @@
     el.dataset.kinds = alerts.map((a) => a.kind).join(" ");
     if ($("alert-text").textContent !== text) $("alert-text").textContent = text;
   }
+  // the goal's z: the robot's flying height (its z when first heard of: the graph starts it at the
+  // scene's fly height), until the user types one
+  $("goal-z").addEventListener("input", () => { $("goal-z").dataset.edited = "1"; });
+  function defaultGoalZ(z) {
+    const el = $("goal-z");
+    if (el.dataset.edited === "1" || state.goalZSet || !Number.isFinite(z)) return;
+    state.goalZSet = true; el.value = String(Math.round(z * 100) / 100);
+  }
   function onRecord(rec) {
     state.wsRecords++;
     const b = rec.body || {};
@@ -617,6 +642,11 @@
       case "sim.state":
         state.heading = Array.isArray(b.heading) ? b.heading : null; state.paused = !!b.paused;
         if (!state.lastTelemetry && Array.isArray(b.x)) { state.robot = b.x; dirty.map = true; }
+        if (Array.isArray(b.x) && b.x.length >= 3) defaultGoalZ(b.x[2]);
+        if (typeof b.t === "number") {  // the simulator line follows the simulated time
+          state.simT = b.t;
+          $("sim-status").textContent = (state.paused ? "paused" : "running") + `, t=${b.t.toFixed(1)} s`;
+        }
         break;
       case "ctrl.goal_status":  // this page's goal, or a newer one set elsewhere (CLI, another page)
         setGoal({ id: b.id, status: b.status, reason: b.reason || null, position: b.position, tolerance: b.tolerance });
@@ -656,7 +686,7 @@
     }
   }, 66);
 
-  window.dashboard = { state, config, view, worldToCanvas, canvasToWorld, worldToClient, loadMap, loadParams, loadPlan,
+  window.dashboard = { state, config, view, worldToCanvas, canvasToWorld, worldToClient, loadMap, loadParams, loadPlan, drawPlots,
                        loadGoals, sendGoal, applyParams, evaluateAlerts };
   if (!state.token) askToken("");
   connect(); loadParams(); pollHealth(); setInterval(pollHealth, 2000);
