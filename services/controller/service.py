@@ -237,13 +237,15 @@ class ControllerService:
                                 reply_kind="plan.path")
         reply = replies[0] if replies else None
         with self._goal_lock:
-            if reply is None or not reply.get("ok", True) and "error" in reply:
-                why = "no planner answered" if reply is None else f"planner error: {reply.get('error')}"
+            if reply is None:  # no planner in the graph: fly straight only when allowed to
                 if g.status == "planning":
                     if self.config.planner == "optional":
-                        self.book.fly_direct(g.id, f"{why}: nominal controller straight to the goal")
+                        self.book.fly_direct(g.id, "no planner answered: nominal controller straight to the goal")
                     else:
-                        self.book.abort(why)
+                        self.book.abort("no planner answered")
+                return
+            if "error" in reply and not reply.get("ok", True):  # the planner answered but could not plan
+                self.book.refuse(g.id, f"planner error: {str(reply.get('error'))[:300]}")
                 return
             self.on_plan(reply)
 
@@ -302,11 +304,13 @@ class ControllerService:
             self.counters["perception_used"] += row_pi is not None
             telemetry.update(
                 h_s=float(terms["h"]), psi1=float(terms["psi1"]), rho_min=float(terms["rho_min"]),
+                safety_params_version=terms.get("params_version"), safety_mode=terms.get("safety_mode"),
                 map_version=int(terms["map_version"]), safety_ms=float(terms["compute_ms"]),
                 h_pi=None if row_pi is None else row_pi.h, h_eta=None if row_eta is None else row_eta.h,
                 delta_pi=res.delta_pi, delta_eta=res.delta_eta, lambda_s=res.lambda_s,
                 lambda_pi=res.lambda_pi, lambda_eta=res.lambda_eta, mu_plus=res.mu_plus, mu_minus=res.mu_minus,
                 qp_iter=res.iterations, qp_ms=res.solve_ms, safety_residual=res.safety_residual,
+                qp_warm_failures=self.qp.n_warm_failures, qp_cold_rescues=self.qp.n_cold_rescues,
                 perception=row_pi is not None)
         self.node.publish(self.keys.ctrl_cmd, "ctrl.cmd", {"stamp": stamp, "u": np.asarray(u, dtype=np.float64),
                                                            "status": status, "t_wall": time.time()},

@@ -105,6 +105,7 @@ class Gateway:
         self.map_version: Any = None
         self.map_version_stamp: float | None = None
         self.plan: dict | None = None  # the newest plan.path, decimated for the dashboard
+        self.acting: dict[str, tuple[int, float]] = {}  # service -> (params version it acts on, when seen)
         self.loop: asyncio.AbstractEventLoop | None = None
         self.clients: set[asyncio.Queue[str]] = set()
         self.ws_dropped = 0
@@ -205,7 +206,29 @@ class Gateway:
                "map_version": body.get("map_version"), "points": keep.tolist(), "received": time.time()}
         with self._lock:
             self.plan = rec
+        self._saw_params_version("planner", body.get("params_version"))
         self.fan_out("plan.path", rec)
+
+    def _saw_params_version(self, who: str, version: Any) -> None:
+        if isinstance(version, int) and not isinstance(version, bool):
+            with self._lock:
+                self.acting[who] = (version, time.time())
+
+    def on_telemetry(self, body: dict) -> None:
+        self._saw_params_version("controller", body.get("params_version"))
+        self._saw_params_version("safety", body.get("safety_params_version"))
+        self.fan_out("ctrl.telemetry", body)
+
+    def params_acting(self) -> dict:
+        """The parameter version each service last reported acting on, and the ones that differ
+        from the gateway's (seen within the last 5 s; a service that restarted with an old set,
+        or a forged parameter message, shows here: GET /health, params_acting)."""
+        now = time.time()
+        with self._lock:
+            seen = {k: {"version": v, "age_s": now - t} for k, (v, t) in self.acting.items()}
+            current = self.params_version
+        mismatch = sorted(k for k, s in seen.items() if s["age_s"] <= 5.0 and s["version"] != current)
+        return {"version": current, "services": seen, "mismatch": mismatch}
 
     def plan_body(self) -> dict | None:
         with self._lock:
@@ -295,6 +318,7 @@ class Gateway:
     # -- health, requests, caches, clients
     def health(self) -> dict:
         """The /health body: liveliness of every service, versions, message and client counters."""
+        acting = self.params_acting()  # takes the lock itself
         with self._lock:
             services = {name: dict(s) for name, s in sorted(self.services.items())}
             return {
@@ -302,6 +326,7 @@ class Gateway:
                 "services": services,
                 "alive": sorted(n for n, s in services.items() if s["alive"]),
                 "params_version": self.params_version,
+                "params_acting": acting,
                 "map_version": self.map_version,
                 "bad_messages": dict(self.node.bad_messages),
                 "ws_clients": len(self.clients),
@@ -337,7 +362,7 @@ class Gateway:
         self.node.watch_alive(self.on_alive)
         self.node.subscribe(k.ctrl_goal_status, "ctrl.goal_status", self.on_goal_status)
         self.node.subscribe(k.map_version, "map.version", self.on_map_version)
-        self.node.subscribe(k.ctrl_telemetry, "ctrl.telemetry", lambda b: self.fan_out("ctrl.telemetry", b))
+        self.node.subscribe(k.ctrl_telemetry, "ctrl.telemetry", self.on_telemetry)
         self.node.subscribe(k.sim_state, "sim.state", self.on_sim_state)
         self.node.subscribe(k.plan_path, "plan.path", self.on_plan)
         self.node.subscribe(k.eig_directions, "eig.directions",

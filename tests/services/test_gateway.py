@@ -289,3 +289,21 @@ def test_generated_token_and_persisted_params(tmp_path: Path) -> None:
         finally:
             assert gw.proc.stop() == 0
             gw.http.close()
+
+
+def test_health_flags_a_service_acting_on_other_params(stack: Any) -> None:
+    """Visible params: the version each service acts on (controller and safety through the
+    controller's telemetry, planner through plan.path) is in /health, and a difference from
+    the gateway's version is listed as a mismatch."""
+    gw, node = stack
+    current = params_now(gw)["version"]
+
+    def acting() -> dict:
+        node.publish(KEYS.ctrl_telemetry, "ctrl.telemetry",
+                     {"stamp": 1, "params_version": current, "safety_params_version": current + 7})
+        return gw.http.get("/health").json()["params_acting"]
+
+    got = wait_until(lambda: (a := acting())["services"].get("safety") and a, 5, "params versions in /health")
+    assert got["version"] == current
+    assert got["services"]["controller"]["version"] == current
+    assert got["mismatch"] == ["safety"]
