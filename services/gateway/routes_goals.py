@@ -31,7 +31,8 @@ async def post_goal(goal: GoalIn, gw: Gateway = Depends(gateway_of)) -> dict:
     status = reply.get("status", "active")
     gw.goal_accepted(gid, status, reply.get("reason", ""))
     if status == "unreachable":  # known at submission: the robot was not sent anywhere
-        raise HTTPException(422, f"goal unreachable: {reply.get('reason') or 'no route'}")
+        raise HTTPException(422, [{"field": "position",  # the documented 422 body (services/gateway/openapi.py)
+                                   "error": f"goal unreachable: {reply.get('reason') or 'no route'}"}])
     return {"id": gid, "status": (gw.goal(gid) or {}).get("status", status), "reason": reply.get("reason", ""),
             "plan_version": reply.get("plan_version", 0)}
 

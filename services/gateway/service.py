@@ -422,6 +422,9 @@ def create_app(config: GatewayConfig, token: str) -> FastAPI:
     app.state.gateway = gw
     app.state.token = token
     app.add_exception_handler(RequestValidationError, on_validation_error)
+    from services.gateway.openapi import gateway_openapi
+
+    app.openapi = lambda: gateway_openapi(app)  # type: ignore[method-assign]  # the error bodies it sends
     for module in (routes_goals, routes_params, routes_status, routes_web):
         app.include_router(module.router)
     if routes_web.STATIC_DIR.is_dir():

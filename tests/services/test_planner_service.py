@@ -70,12 +70,15 @@ def test_goals_refused_unreachable_and_reached_behind_a_wall(graph):
     base = graph
     # 1. inside the wall: refused at submission, with the reason
     code, body = http("POST", f"{base}/goals", {"position": [0.0, 0.0, 0.6], "tolerance": 0.2})
-    assert code == 422 and "goal_in_obstacle" in body["detail"], body
+    assert code == 422 and body["detail"][0]["field"] == "position", body
+    assert "goal_in_obstacle" in body["detail"][0]["error"], body
     code, body = http("POST", f"{base}/goals", {"position": [40.0, 0.0, 0.6], "tolerance": 0.2})
-    assert code == 422 and "outside_map" in body["detail"], body
+    assert code == 422 and body["detail"][0]["field"] == "position", body
+    assert "outside_map" in body["detail"][0]["error"], body
     # 2. inside the closed box: free, but no route: unreachable, and the robot is not sent anywhere
     code, body = http("POST", f"{base}/goals", {"position": [0.9, 1.1, 0.6], "tolerance": 0.2})
-    assert code == 422 and "no_path" in body["detail"], body
+    assert code == 422 and body["detail"][0]["field"] == "position", body
+    assert "no_path" in body["detail"][0]["error"], body
     goals = http("GET", f"{base}/goals")[1]
     assert goals[-1]["status"] == "unreachable", goals
     held = positions_for(base, 2.0)
