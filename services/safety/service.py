@@ -48,6 +48,8 @@ class _Current:
         self.params = params
         self.params_version = params_version
         self.barrier = SafetyBarrier.from_index(index, params.eps, params.beta, params.r_v, params.barrier_tol)
+        # its own evaluator (and lock) for safety/risk queries: they never wait on the per-state path
+        self.risk_barrier = SafetyBarrier.from_index(index, params.eps, params.beta, params.r_v, params.barrier_tol)
 
 
 class SafetyService:
@@ -58,6 +60,7 @@ class SafetyService:
         self.model = make_model(config.model, height=config.height)
         self.current: _Current | None = None
         self._lock = threading.Lock()  # serialises barrier use (its warm-start hint)
+        self._risk_lock = threading.Lock()  # safety/risk queries, on their own barrier
         self._map_event = threading.Event()
         self._wanted_version = 0
         self.answered = 0
@@ -121,8 +124,8 @@ class SafetyService:
         pts = np.asarray(body["points"], dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
             raise ValueError(f"points: expected finite [K, 3], got shape {list(pts.shape)}")
-        with self._lock:
-            r_min = cur.barrier.risk_min(pts)
+        with self._risk_lock:  # not the per-state lock; the kernel releases the GIL
+            r_min = cur.risk_barrier.risk_min(pts)
         return {"r_min": r_min, "map_version": cur.version}
 
 

@@ -288,7 +288,7 @@ def _exact_min(p0: float, p1: float, p2: float, cut0: float, step0: float, c: fl
     return best, n_tot
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # nogil: a big risk query must not stall the per-state path
 def _risk_min_batch(pts: np.ndarray, out: np.ndarray,  # [K, 3], [K]
                     cut0: float, step0: float, c: float, r_v: float,
                     cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,
