@@ -105,7 +105,8 @@ def test_examples_http_client_and_zenoh_subscriber(up) -> None:
     """examples/: the HTTP + WebSocket client flies a goal; the plain Zenoh subscriber reads sim/state
     as the run's read-only operator identity (zenoh-auth/operator.json of the log dir)."""
     env = up["env"]
-    r = subprocess.run([sys.executable, "examples/http_client.py", "--state", str(up["state"]), "--goal", *GOAL,
+    back = START.split(",")  # back to the start: the earlier tests left the robot near GOAL
+    r = subprocess.run([sys.executable, "examples/http_client.py", "--state", str(up["state"]), "--goal", *back,
                         "--timeout", "90"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "a malformed goal -> 422" in r.stdout and "'field': 'position'" in r.stdout
