@@ -16,8 +16,14 @@ recovery: fault -> first ctrl.cmd whose status is not a brake, counted from the 
 
 - lost_goals: goals that ended neither reached, unreachable nor canceled (aborted, "unknown",
   or still unfinished after the timeout).
-- memory_growth_pct: the worst service's RSS at the end vs `--mem-baseline-s` in (5 minutes, or a
-  fifth of a short run), for services alive then whose process did not change in between.
+- memory_growth_pct: the worst service's RSS at the end vs its RSS once that same process had been
+  alive for `--mem-baseline-s` (5 minutes, or a fifth of a short run): the baseline is taken per
+  process, so a service restarted by a fault gets a new one, and a process younger than that at the
+  end is left out (memory_services_measured lists the ones compared).
+- recovery_s (per fault, p50/p99 in the summary): fault -> the first of RECOVERED_RUN non-brake
+  ctrl.cmd in a row, over the faults that interrupted the loop (a brake or a silence over GAP_S by
+  the fault's end + INTERRUPT_WINDOW_S); a fault that never stops the loop has recovery_s 0 and
+  loop_interrupted false, and is not in the percentiles.
 - missed_ticks: sim.state sequence numbers never seen by this observer (gaps within one simulator
   epoch), plus the simulator's own deadline overruns are not visible here (its status query is not
   the operator's).
@@ -51,6 +57,9 @@ SCENE_GOALS = {
     "tiny": ([1.2, 1.2, 0.6], [-1.2, -1.2, 0.6], [1.2, -1.2, 0.6], [-1.2, 0.0, 0.6]),
     "stonehenge": ([0.0, 5.0, 1.0], [5.0, 0.0, 1.0], [0.0, -5.0, 1.0], [-5.0, 0.0, 1.0]),
 }
+GAP_S = 0.25  # ctrl.cmd comes at the state rate (50 Hz): a longer silence is an interruption
+INTERRUPT_WINDOW_S = 5.0  # a fault interrupts the loop if it does so by the fault's end + this
+RECOVERED_RUN = 10  # non-brake commands in a row (0.2 s) that count as recovered
 SCENE_START = {"tiny": "-1.2,0.0,0.6", "stonehenge": "-5.0,0.0,1.0"}
 
 
@@ -95,6 +104,7 @@ class Soak:
         self.faults: list[dict] = []
         self.goals: list[dict] = []
         self.stop = threading.Event()
+        self.t_obs_end = float("inf")  # when the observer stopped listening
 
     def state(self) -> dict:
         try:
@@ -155,13 +165,41 @@ class Soak:
             self.faults.append(f)
             print(f"chaos: {f['t_s']:7.1f} s  {kind:4s} {name} (pid {pid})", flush=True)
 
-    def _recovery(self, f: dict, t_next: float) -> float | None:
+    def _recovery(self, f: dict, t_next: float) -> dict[str, Any]:
+        """The loop's outage for one fault, from the ctrl.cmd stream seen here.
+
+        The loop counts as interrupted when, between the fault and `_t_end` + INTERRUPT_WINDOW_S, a
+        command is a brake or the commands stop for more than GAP_S. Then recovery_s = fault ->
+        the first non-brake command of a run of RECOVERED_RUN non-brake commands without a gap (a
+        command sent before the loop noticed the fault does not count, nor does one lone command
+        between brakes). A fault that never interrupts the loop (a recorder killed, a planner
+        stopped) has recovery_s 0: the loop never stopped. None: not recovered before the next fault
+        (+60 s)."""
         with self.lock:
-            cmds = list(self.cmds)
-        after = [t for t, s in cmds if t >= f["_t_end"] and not s.startswith("brake")]
-        if not after or after[0] > t_next:
-            return None
-        return after[0] - f["_t_fault"]
+            cmds = [(t, s) for t, s in self.cmds if f["_t_fault"] <= t < t_next]
+        t_fault, t_end = f["_t_fault"], f["_t_end"]
+        prev, start = t_fault, None
+        for i, (t, s) in enumerate(cmds):
+            if t > t_end + INTERRUPT_WINDOW_S:
+                break
+            if s.startswith("brake") or t - prev > GAP_S:
+                start = i
+                break
+            prev = t
+        if start is None:
+            last = cmds[-1][0] if cmds else t_fault
+            if not cmds or (min(t_next, self.t_obs_end) - last > GAP_S and last < t_end + INTERRUPT_WINDOW_S):
+                return {"interrupted": True, "recovery_s": None}  # the commands stopped and never came back
+            return {"interrupted": False, "recovery_s": 0.0}
+        for j in range(start, len(cmds)):
+            run = cmds[j:j + RECOVERED_RUN]
+            if len(run) < RECOVERED_RUN:
+                break
+            ok = all(not s.startswith("brake") for _, s in run)
+            if ok and all(b[0] - a[0] <= GAP_S for a, b in zip(run, run[1:])):
+                return {"interrupted": True, "recovery_s": cmds[j][0] - t_fault,
+                        "recovery_after_end_s": max(0.0, cmds[j][0] - t_end)}
+        return {"interrupted": True, "recovery_s": None}
 
     # -- goals
     def run_goals(self, t0: float) -> None:
@@ -234,13 +272,24 @@ class Soak:
                 injector = threading.Thread(target=self.inject, args=(t0,), daemon=True)
                 injector.start()
                 baseline_s = a.mem_baseline_s if a.mem_baseline_s is not None else min(300.0, a.duration_s / 5)
-                rss0: dict[str, tuple[int | None, int | None]] = {}
+                # memory baseline per process: its RSS once that process has been alive (seen
+                # "alive" here) for baseline_s; a restarted service gets a new baseline, and one
+                # restarted less than baseline_s before the end has none (left out of the growth)
+                rss0: dict[tuple[str, int], int] = {}  # (service, pid) -> RSS kB at baseline_s
+                first_alive: dict[tuple[str, int], float] = {}
 
                 def sample_baseline() -> None:
-                    if not self.stop.wait(baseline_s):
+                    while not self.stop.wait(2.0):
+                        now = time.monotonic()
                         for n, s in self.state().get("services", {}).items():
-                            if s.get("state") == "alive":  # a service starting again has no baseline
-                                rss0[n] = (s.get("pid"), _rss_kb(s.get("pid")))
+                            pid = s.get("pid")
+                            if s.get("state") != "alive" or not pid:
+                                continue
+                            first_alive.setdefault((n, pid), now)
+                            if (n, pid) not in rss0 and now - first_alive[(n, pid)] >= baseline_s:
+                                rss = _rss_kb(pid)
+                                if rss:
+                                    rss0[(n, pid)] = rss
                 threading.Thread(target=sample_baseline, daemon=True).start()
                 self.run_goals(t0)
                 self.stop.set()
@@ -248,18 +297,25 @@ class Soak:
                 duration = time.monotonic() - t0
                 end = {n: (s.get("pid"), _rss_kb(s.get("pid"))) for n, s in self.state().get("services", {}).items()}
                 time.sleep(3.0)  # the last recoveries
-            growth = {n: 100.0 * (end[n][1] - r0) / r0 for n, (pid0, r0) in rss0.items()
-                      if r0 and n in end and end[n][0] == pid0 and end[n][1]}
+                self.t_obs_end = time.monotonic()
+            growth = {n: 100.0 * (rss - rss0[(n, pid)]) / rss0[(n, pid)] for n, (pid, rss) in end.items()
+                      if pid and rss and (n, pid) in rss0}
             times = [f["_t_fault"] for f in self.faults] + [float("inf")]
-            rec_s = []
+            rec_s: list[float] = []  # faults that interrupted the loop and recovered
+            unrecovered = 0
             final_state = self.state().get("services", {})
             for i, f in enumerate(self.faults):
                 r = self._recovery(f, times[i + 1] + 60)
-                f["recovery_s"] = None if r is None else round(r, 3)
+                f["loop_interrupted"] = r["interrupted"]
+                f["recovery_s"] = None if r["recovery_s"] is None else round(r["recovery_s"], 3)
+                if "recovery_after_end_s" in r:
+                    f["recovery_after_end_s"] = round(r["recovery_after_end_s"], 3)
                 st = final_state.get(f["service"], {})
                 f["restarted"] = f["kind"] == "kill" or (st.get("starts") or 0) > (f["starts_before"] or 0)
-                if r is not None:
-                    rec_s.append(r)
+                if r["interrupted"] and r["recovery_s"] is not None:
+                    rec_s.append(r["recovery_s"])
+                elif r["interrupted"]:
+                    unrecovered += 1
             lost = [g for g in self.goals if g.get("status") not in FINAL_OK]
             worst = max(growth, key=lambda n: growth[n]) if growth else None
             summary = {
@@ -271,10 +327,13 @@ class Soak:
                 "lost_goals": len(lost),
                 "recovery_s_p50": round(float(np.percentile(rec_s, 50)), 3) if rec_s else None,
                 "recovery_s_p99": round(float(np.percentile(rec_s, 99)), 3) if rec_s else None,
-                "recovery_unmeasured": len(self.faults) - len(rec_s),
+                "faults_interrupting_loop": len(rec_s) + unrecovered,
+                "recovery_unrecovered": unrecovered,
                 "memory_growth_pct": round(growth[worst], 2) if worst else None,
                 "memory_worst_service": worst,
                 "memory_baseline_s": baseline_s,
+                "memory_services_measured": sorted(growth),
+                "memory_growth_by_service_pct": {n: round(g, 2) for n, g in sorted(growth.items())},
                 "missed_ticks": self.missed,
                 "stalls_detected": sum(int(s.get("stalls") or 0) for s in final_state.values()),
                 "services_failed": sorted(n for n, s in final_state.items() if s.get("state") in ("failed",
