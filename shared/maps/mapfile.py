@@ -1,0 +1,361 @@
+"""Map files: one immutable, memory-mappable copy of each map version per host.
+
+A map directory holds two kinds of file, both in the same layout:
+
+    base-<base_digest[:32]>.spm           every stored array but pos_var (means, quats,
+                                          log_scales, opacity_logits, sh_dc, sh_rest?, extra.*)
+    map-v<version:010d>-<digest[:16]>.spm  one map version: its pos_var (if any) and the name
+                                          and digest of its base file
+
+Versions of a map differ only in the belief variance (the map store changes nothing else),
+so a version costs 4 bytes a splat and the large base is written once for all of them.
+
+Layout of a file (little-endian):
+
+    magic   16 bytes  b"SPLATPILOT-MAP1\\n"
+    hlen    8 bytes   u64, length of the JSON header
+    header  hlen      JSON {format, kind: "base" | "version", n, columns: [{name, dtype, shape,
+                      offset, nbytes}], file_size, base_digest, [digest, version, base_file]}
+    blocks            each column's C-order bytes at its offset (64-byte aligned)
+
+`open_mapfile(path)` checks the magic, header and file size (a torn or garbled file raises
+MapFileError), maps every column read-only (np.memmap, mode "r": the operating system shares
+the pages between every process that maps the file), and checks the content digest
+(shared.wire.mapwire.base_digest / map_digest, the ones the map store reports) before it
+returns the SplatMap. The digest of a base file is checked once per process (a later open of
+the same unchanged file, e.g. at a version switch, trusts that check).
+
+`write_mapfile(map, dir, version)` writes the base (unless present) and the version file,
+each to a temporary name, fsynced, then renamed into place: a reader sees the whole file or
+none. Files are made read-only. `prune_mapdir(dir, keep)` removes all but the newest `keep`
+version files and the bases no remaining file names (a process that still maps a removed file
+keeps its pages until it drops the map: POSIX unlink semantics).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import struct
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.maps.splatmap import SplatMap
+
+__all__ = ["MapFileError", "MAP_DIR_ENV", "default_map_dir", "version_path", "find_version", "write_mapfile",
+           "open_mapfile", "prune_mapdir", "list_versions"]
+
+log = logging.getLogger("splatpilot.mapfile")
+
+MAGIC = b"SPLATPILOT-MAP1\n"
+FORMAT = 1
+ALIGN = 64
+MAP_DIR_ENV = "SPLATPILOT_MAP_DIR"
+_VERSION_RE = re.compile(r"^map-v(\d{10})-([0-9a-f]{16})\.spm$")
+_BASE_COLUMNS = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest")
+
+_verified_lock = threading.Lock()
+_verified: set[tuple[str, int, int, int, str]] = set()  # (path, inode, size, mtime_ns, digest) checked here
+
+
+class MapFileError(RuntimeError):
+    """A map file that cannot be used: missing, torn, garbled, or its content digest differs."""
+
+
+def default_map_dir() -> Path | None:
+    """The host's map directory for a service: $SPLATPILOT_MAP_DIR ("off": none), else
+    $SPLATPILOT_LOG_DIR/maps (set by the supervisor), else None (no map files)."""
+    d = os.environ.get(MAP_DIR_ENV, "").strip()
+    if d.lower() == "off":
+        return None
+    if d:
+        return Path(d)
+    log_dir = os.environ.get("SPLATPILOT_LOG_DIR", "").strip()
+    return Path(log_dir) / "maps" if log_dir else None
+
+
+def version_path(directory: str | os.PathLike[str], version: int, digest: str) -> Path:
+    return Path(directory) / f"map-v{int(version):010d}-{digest[:16]}.spm"
+
+
+def base_path(directory: str | os.PathLike[str], base_digest: str) -> Path:
+    return Path(directory) / f"base-{base_digest[:32]}.spm"
+
+
+def find_version(directory: str | os.PathLike[str], version: int, digest: str) -> Path | None:
+    p = version_path(directory, version, digest)
+    return p if p.is_file() else None
+
+
+def list_versions(directory: str | os.PathLike[str]) -> list[tuple[int, Path]]:
+    """(version, path) of every version file in `directory`, oldest first."""
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return []
+    out = [(int(m.group(1)), Path(directory) / n) for n in names if (m := _VERSION_RE.match(n))]
+    return sorted(out)
+
+
+# ---------------------------------------------------------------------------- writing
+
+
+def _columns(m: SplatMap, kind: str) -> list[tuple[str, np.ndarray]]:
+    if kind == "version":
+        return [] if m.pos_var is None else [("pos_var", np.ascontiguousarray(m.pos_var))]
+    cols = [(name, np.ascontiguousarray(getattr(m, name))) for name in _BASE_COLUMNS if getattr(m, name) is not None]
+    cols += [(f"extra.{k}", np.ascontiguousarray(np.asarray(m.extra[k]))) for k in sorted(m.extra)]
+    return cols
+
+
+def _layout(header: dict[str, Any], cols: list[tuple[str, np.ndarray]]) -> tuple[bytes, list[int]]:
+    """The header bytes (with offsets and file_size filled in) and each column's offset."""
+    pad = 0
+    while True:  # the offsets depend on the header length, which depends on the offsets' digits
+        meta = []
+        hlen = len(json.dumps({**header, "columns": [], "file_size": 0})) + pad
+        off = _align(len(MAGIC) + 8 + hlen + 200 * max(1, len(cols)))
+        offsets = []
+        for name, a in cols:
+            if a.dtype.hasobject:
+                raise ValueError(f"map file: column {name!r} has dtype {a.dtype} (object); not storable")
+            offsets.append(off)
+            meta.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": off,
+                         "nbytes": int(a.nbytes)})
+            off = _align(off + a.nbytes)
+        text = json.dumps({**header, "columns": meta, "file_size": off}).encode()
+        if len(MAGIC) + 8 + len(text) <= (offsets[0] if offsets else off):
+            return text, offsets
+        pad += 4096
+
+
+def _align(x: int) -> int:
+    return -(-x // ALIGN) * ALIGN
+
+
+def _write_atomic(path: Path, header: dict[str, Any], cols: list[tuple[str, np.ndarray]]) -> None:
+    text, offsets = _layout(header, cols)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(MAGIC + struct.pack("<Q", len(text)) + text)
+            for (_, a), off in zip(cols, offsets, strict=True):
+                f.seek(off)
+                f.write(memoryview(a.reshape(-1).view(np.uint8)))  # type: ignore[arg-type]
+            size = json.loads(text)["file_size"]
+            f.truncate(size)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o444)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    try:
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+
+
+def write_mapfile(m: SplatMap, directory: str | os.PathLike[str], version: int, *,
+                  base_digest: str | None = None, digest: str | None = None) -> Path:
+    """Write version `version` of `m` into `directory` (its base too, unless there): the
+    version file's path. `base_digest` / `digest` (shared.wire.mapwire) if already known."""
+    from shared.wire.mapwire import base_digest as _base_digest
+    from shared.wire.mapwire import map_digest
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    bdig = base_digest if base_digest is not None else _base_digest(m)
+    dig = digest if digest is not None else map_digest(m, bdig)
+    bpath = base_path(d, bdig)
+    if not _base_ok(bpath, bdig, len(m)):
+        _write_atomic(bpath, {"format": FORMAT, "kind": "base", "n": len(m), "base_digest": bdig},
+                      _columns(m, "base"))
+        _mark_verified(bpath, bdig)  # written from a map whose digest is bdig
+    vpath = version_path(d, version, dig)
+    if not vpath.is_file():
+        _write_atomic(vpath, {"format": FORMAT, "kind": "version", "n": len(m), "version": int(version),
+                              "digest": dig, "base_digest": bdig, "base_file": bpath.name},
+                      _columns(m, "version"))
+    return vpath
+
+
+def _base_ok(path: Path, digest: str, n: int) -> bool:
+    """A usable base file is already there (its header agrees; the content is checked on open)."""
+    try:
+        header = _read_header(path)
+    except (MapFileError, OSError):
+        return False
+    return bool(header.get("base_digest") == digest and header.get("n") == n)
+
+
+# ---------------------------------------------------------------------------- reading
+
+
+def _read_header(path: Path) -> dict[str, Any]:
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(len(MAGIC) + 8)
+            if len(head) < len(MAGIC) + 8 or head[:len(MAGIC)] != MAGIC:
+                raise MapFileError(f"{path}: not a splatpilot map file (bad magic)")
+            (hlen,) = struct.unpack("<Q", head[len(MAGIC):])
+            if hlen > min(size, 1 << 24):
+                raise MapFileError(f"{path}: garbled header length {hlen}")
+            text = f.read(hlen)
+    except FileNotFoundError as e:
+        raise MapFileError(f"{path}: no such map file") from e
+    try:
+        header = json.loads(text)
+    except ValueError as e:
+        raise MapFileError(f"{path}: garbled header ({e})") from e
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        fmt = header.get("format") if isinstance(header, dict) else None
+        raise MapFileError(f"{path}: unknown map file format {fmt!r}")
+    if header.get("file_size") != size:
+        raise MapFileError(f"{path}: torn map file: {size} bytes, the header says {header.get('file_size')}")
+    return header
+
+
+def _map_columns(path: Path, header: dict[str, Any]) -> dict[str, np.ndarray]:
+    n = header.get("n")
+    out: dict[str, np.ndarray] = {}
+    for c in header.get("columns", []):
+        try:
+            dtype = np.dtype(c["dtype"])
+            shape = tuple(int(s) for s in c["shape"])
+            off, nbytes = int(c["offset"]), int(c["nbytes"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise MapFileError(f"{path}: garbled column entry {c!r}") from e
+        if dtype.hasobject or not shape or shape[0] != n or int(np.prod(shape)) * dtype.itemsize != nbytes \
+                or off % ALIGN or off + nbytes > header["file_size"]:
+            raise MapFileError(f"{path}: column {c.get('name')!r} does not fit the file (shape {list(shape)}, "
+                               f"offset {off}, {nbytes} bytes)")
+        if nbytes == 0:
+            out[str(c["name"])] = np.zeros(shape, dtype)
+        else:
+            out[str(c["name"])] = np.memmap(path, dtype=dtype, mode="r", offset=off, shape=shape)
+    return out
+
+
+def _key(path: Path, digest: str) -> tuple[str, int, int, int, str]:
+    st = path.stat()
+    return (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns, digest)
+
+
+def _mark_verified(path: Path, digest: str) -> None:
+    with _verified_lock:
+        _verified.add(_key(path, digest))
+
+
+def _open_base(path: Path, expected: str, verify: bool) -> SplatMap:
+    from shared.wire.mapwire import base_digest
+
+    header = _read_header(path)
+    if header.get("kind") != "base" or header.get("base_digest") != expected:
+        raise MapFileError(f"{path}: not the base {expected[:16]}... (header: kind {header.get('kind')!r}, "
+                           f"base_digest {str(header.get('base_digest'))[:16]}...)")
+    cols = _map_columns(path, header)
+    missing = [c for c in _BASE_COLUMNS[:5] if c not in cols]
+    if missing:
+        raise MapFileError(f"{path}: missing column(s) {missing}")
+    try:
+        m = SplatMap(means=cols["means"], quats=cols["quats"], log_scales=cols["log_scales"],
+                     opacity_logits=cols["opacity_logits"], sh_dc=cols["sh_dc"], sh_rest=cols.get("sh_rest"),
+                     extra={k[len("extra."):]: v for k, v in cols.items() if k.startswith("extra.")})
+    except ValueError as e:
+        raise MapFileError(f"{path}: garbled content: {e}") from e
+    if verify:
+        key = _key(path, expected)
+        with _verified_lock:
+            known = key in _verified
+        if not known:
+            got = base_digest(m)
+            if got != expected:
+                raise MapFileError(f"{path}: content digest {got[:16]}... differs from {expected[:16]}...; "
+                                   f"not used")
+            with _verified_lock:
+                _verified.add(key)
+    return m
+
+
+def open_mapfile(path: str | os.PathLike[str], *, verify: bool = True) -> tuple[int, SplatMap]:
+    """(version, map) of a version file, every array a read-only memory map of the files.
+    MapFileError if a file is missing, torn or garbled, or (verify) a digest differs."""
+    from shared.wire.mapwire import map_digest
+
+    p = Path(path)
+    header = _read_header(p)
+    if header.get("kind") != "version":
+        raise MapFileError(f"{p}: not a version file (kind {header.get('kind')!r})")
+    try:
+        version, digest, bdig = int(header["version"]), str(header["digest"]), str(header["base_digest"])
+        bname = str(header["base_file"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise MapFileError(f"{p}: garbled header ({e})") from e
+    if "/" in bname or bname.startswith("."):
+        raise MapFileError(f"{p}: garbled base file name {bname!r}")
+    base = _open_base(p.parent / bname, bdig, verify)
+    cols = _map_columns(p, header)
+    if header.get("n") != len(base):
+        raise MapFileError(f"{p}: {header.get('n')} splats, its base {bname} has {len(base)}")
+    try:
+        m = base.with_pos_var(cols.get("pos_var"))
+    except ValueError as e:
+        raise MapFileError(f"{p}: garbled content: {e}") from e
+    if verify and map_digest(m, bdig) != digest:
+        raise MapFileError(f"{p}: content digest differs from {digest[:16]}...; not used")
+    return version, m
+
+
+# ---------------------------------------------------------------------------- cleanup
+
+
+def prune_mapdir(directory: str | os.PathLike[str], keep: int = 3, *, base_grace_s: float = 60.0) -> list[Path]:
+    """Remove all but the newest `keep` version files and every base no remaining version file
+    names and older than `base_grace_s` (a writer writes the base before its version file);
+    the paths removed. (Temporary files of writers are left alone.)"""
+    d = Path(directory)
+    versions = list_versions(d)
+    removed: list[Path] = []
+    for _, p in versions[:-keep] if keep > 0 else versions:
+        try:
+            p.unlink()
+            removed.append(p)
+        except OSError:
+            pass
+    used: set[str] = set()
+    for _, p in list_versions(d):
+        try:
+            used.add(str(_read_header(p).get("base_file")))
+        except (MapFileError, OSError):
+            pass
+    try:
+        names = os.listdir(d)
+    except OSError:
+        names = []
+    for name in names:
+        if name.startswith("base-") and name.endswith(".spm") and name not in used:
+            try:
+                if time.time() - (d / name).stat().st_mtime < base_grace_s:
+                    continue
+                (d / name).unlink()
+                removed.append(d / name)
+            except OSError:
+                pass
+    return removed

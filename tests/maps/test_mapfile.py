@@ -1,0 +1,136 @@
+"""shared.maps.mapfile: versioned, memory-mapped map files (round trip, torn / garbled / digest)."""
+
+from __future__ import annotations
+
+import mmap
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.maps.mapfile import (
+    MapFileError,
+    _read_header,
+    base_path,
+    list_versions,
+    open_mapfile,
+    prune_mapdir,
+    write_mapfile,
+)
+from shared.maps.splatmap import SplatMap
+from shared.wire.mapwire import base_digest, map_digest
+
+
+def _map(n: int = 500, seed: int = 0, sh_rest: bool = True, pos_var: bool = True) -> SplatMap:
+    rng = np.random.default_rng(seed)
+    return SplatMap(means=rng.normal(size=(n, 3)), quats=rng.normal(size=(n, 4)) + [2, 0, 0, 0],
+                    log_scales=rng.normal(-3, 0.3, (n, 3)), opacity_logits=rng.normal(size=n),
+                    sh_dc=rng.normal(size=(n, 3)), sh_rest=rng.normal(size=(n, 45)) if sh_rest else None,
+                    pos_var=rng.uniform(0, 0.01, n) if pos_var else None,
+                    extra={"f_custom": rng.normal(size=n).astype(np.float32)})
+
+
+def _replace(path: Path, data: bytes) -> None:
+    tmp = path.with_suffix(".new")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _is_mapped(a: np.ndarray) -> bool:
+    b: object = a
+    while b is not None:
+        if isinstance(b, mmap.mmap):
+            return True
+        b = getattr(b, "base", None)
+    return False
+
+
+@pytest.mark.parametrize("sh_rest,pos_var", [(True, True), (False, False)])
+def test_round_trip_is_bitwise_and_memory_mapped(tmp_path: Path, sh_rest: bool, pos_var: bool) -> None:
+    m = _map(sh_rest=sh_rest, pos_var=pos_var)
+    path = write_mapfile(m, tmp_path, 7)
+    version, got = open_mapfile(path)
+    assert version == 7 and got.equals(m)
+    assert map_digest(got) == map_digest(m) and path.name.startswith("map-v0000000007-")
+    for a in (got.means, got.quats, got.sh_dc):
+        assert not a.flags.writeable and _is_mapped(a)
+        with pytest.raises(ValueError):
+            a[0] = 0
+    assert not os.access(path, os.W_OK) or os.geteuid() == 0  # files are read-only
+
+
+def test_versions_share_one_base(tmp_path: Path) -> None:
+    m = _map()
+    write_mapfile(m, tmp_path, 1)
+    m2 = m.with_pos_var(np.full(len(m), 0.5, np.float32))
+    p2 = write_mapfile(m2, tmp_path, 2)
+    assert len(list(tmp_path.glob("base-*.spm"))) == 1
+    assert [v for v, _ in list_versions(tmp_path)] == [1, 2]
+    assert open_mapfile(p2)[1].equals(m2)
+
+
+def test_empty_map(tmp_path: Path) -> None:
+    m = _map(n=0, sh_rest=False)
+    assert open_mapfile(write_mapfile(m, tmp_path, 1))[1].equals(m)
+
+
+def test_torn_file_is_refused(tmp_path: Path) -> None:
+    m = _map()
+    p = write_mapfile(m, tmp_path, 1)
+    b = base_path(tmp_path, base_digest(m.with_pos_var(None)))
+    data = b.read_bytes()
+    os.chmod(b, 0o644)
+    b.write_bytes(data[: len(data) // 2])
+    with pytest.raises(MapFileError, match="torn map file"):
+        open_mapfile(p)
+
+
+def test_garbled_file_is_refused(tmp_path: Path) -> None:
+    p = write_mapfile(_map(), tmp_path, 1)
+    os.chmod(p, 0o644)
+    p.write_bytes(b"not a map file at all" * 10)
+    with pytest.raises(MapFileError, match="bad magic"):
+        open_mapfile(p)
+    q = tmp_path / "map-v0000000009-0000000000000000.spm"
+    q.write_bytes(b"SPLATPILOT-MAP1\n" + (50).to_bytes(8, "little") + b"{garbage")
+    with pytest.raises(MapFileError, match="garbled header|torn"):
+        open_mapfile(q)
+    with pytest.raises(MapFileError, match="no such map file"):
+        open_mapfile(tmp_path / "missing.spm")
+
+
+def test_digest_mismatch_is_refused(tmp_path: Path) -> None:
+    m = _map()
+    p = write_mapfile(m, tmp_path, 1)
+    b = base_path(tmp_path, base_digest(m.with_pos_var(None)))
+    data = bytearray(b.read_bytes())
+    means = next(c for c in _read_header(b)["columns"] if c["name"] == "means")
+    data[means["offset"] + 5] ^= 0x01  # one byte of a column, same size
+    _replace(b, bytes(data))  # a new inode: checked again
+    with pytest.raises(MapFileError, match="content digest"):
+        open_mapfile(p)
+    # the version file's own column (pos_var) is checked against the version digest
+    p2 = write_mapfile(m.with_pos_var(np.full(len(m), 0.25, np.float32)), tmp_path / "other", 3)
+    data = bytearray(p2.read_bytes())
+    pv = next(c for c in _read_header(p2)["columns"] if c["name"] == "pos_var")
+    data[pv["offset"] + 2] ^= 0x01
+    _replace(p2, bytes(data))
+    with pytest.raises(MapFileError, match="content digest"):
+        open_mapfile(p2)
+
+
+def test_prune_keeps_the_newest_and_their_base(tmp_path: Path) -> None:
+    m = _map()
+    for v in range(1, 6):
+        write_mapfile(m.with_pos_var(np.full(len(m), v, np.float32)), tmp_path, v)
+    other = _map(seed=1)
+    write_mapfile(other, tmp_path / "x", 1)
+    ob = next((tmp_path / "x").glob("base-*.spm"))
+    os.replace(ob, tmp_path / ob.name)  # an unused base
+    os.utime(tmp_path / ob.name, (0, 0))
+    _, mapped = open_mapfile(list_versions(tmp_path)[0][1])
+    removed = prune_mapdir(tmp_path, keep=2)
+    assert [v for v, _ in list_versions(tmp_path)] == [4, 5]
+    assert tmp_path / ob.name in removed and len(list(tmp_path.glob("base-*.spm"))) == 1
+    assert mapped.equals(m.with_pos_var(np.full(len(m), 1, np.float32)))  # still mapped after unlink
