@@ -7,6 +7,10 @@
     --pos-var 0.0                          uniform initial belief variance [m^2] (0: none)
     --persist DIR                          state directory (version, pos_var); none: not persisted
     --max-region 200000                    most splats a region query returns
+    --map-dir DIR                          host map directory: every version as a memory-mappable file
+                                           (default $SPLATPILOT_MAP_DIR, else $SPLATPILOT_LOG_DIR/maps;
+                                           "" or "off": none)
+    --keep-versions 3                      version files kept in the map dir (older ones removed)
     --fuse-observations                    apply sim.observation messages as "observation" updates
     --robot r0 --prefix splatpilot --connect tcp/127.0.0.1:7447 [--zenoh-config FILE]
 """
@@ -28,6 +32,8 @@ def parse_args(argv: list[str] | None = None) -> MapStoreConfig:
     ap.add_argument("--max-region", type=int, default=200_000)
     ap.add_argument("--version-hz", type=float, default=1.0)
     ap.add_argument("--fuse-observations", action="store_true")
+    ap.add_argument("--map-dir", default=None)
+    ap.add_argument("--keep-versions", type=int, default=3)
     add_node_args(ap, prefix=True, zenoh_config=True)
     a = ap.parse_args(argv)
     try:
@@ -42,6 +48,8 @@ def parse_args(argv: list[str] | None = None) -> MapStoreConfig:
             prefix=a.prefix,
             connect=endpoints(a.connect),
             zenoh_config_file=a.zenoh_config,
+            map_dir=None if a.map_dir is None else ("" if a.map_dir.strip().lower() in ("", "off") else a.map_dir),
+            keep_versions=a.keep_versions,
         )
     except ValueError as e:
         ap.error(str(e))

@@ -44,20 +44,24 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import signal
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from services.map_store.persistence import Persistence
 from services.map_store.validation import UPDATE_OPS, Rejected, UpdateOp, _int, _vec3
+from shared.maps.mapfile import MapFileError, default_map_dir, open_mapfile, prune_mapdir, write_mapfile
 from shared.maps.splatmap import SplatMap
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.mapwire import (
+    MAP_DIR_KEEP,
     MAX_CHUNK_SIZE,
     MapSource,
     base_digest,
@@ -85,8 +89,12 @@ class MapStoreConfig:
     prefix: str = "splatpilot"
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     zenoh_config_file: str | None = None
+    map_dir: str | None = None  # host map directory (shared.maps.mapfile); None: default_map_dir(); "": none
+    keep_versions: int = MAP_DIR_KEEP
 
     def __post_init__(self) -> None:
+        if self.keep_versions < 1:
+            raise ValueError(f"keep_versions: expected >= 1, got {self.keep_versions}")
         if not (math.isfinite(self.initial_pos_var) and self.initial_pos_var >= 0):
             raise ValueError(f"initial_pos_var: expected a finite number >= 0, got {self.initial_pos_var}")
         if not 1 <= self.max_region_splats <= 10_000_000:
@@ -102,8 +110,11 @@ class MapStore:
     """The map state and its request handlers (no transport; thread-safe)."""
 
     def __init__(self, base_map: SplatMap, source: str, *, persist_dir: str | None = None,
-                 initial_pos_var: float = 0.0, max_region_splats: int = 200_000) -> None:
+                 initial_pos_var: float = 0.0, max_region_splats: int = 200_000,
+                 map_dir: str | os.PathLike[str] | None = None, keep_versions: int = MAP_DIR_KEEP) -> None:
         self.source = source
+        self.map_dir = Path(map_dir) if map_dir is not None else None
+        self.keep_versions = int(keep_versions)
         self.max_region_splats = int(max_region_splats)
         self.update_ops: dict[str, UpdateOp] = dict(UPDATE_OPS)
         self.query_ops: dict[str, Callable[[dict], dict]] = {
@@ -133,10 +144,29 @@ class MapStore:
         self._map = plain.with_pos_var(pos_var)
         self._version = version
         self._digest = map_digest(self._map, self._base_digest)
+        self._map = self._to_map_dir(self._map, self._version, self._digest)
         if self._persist is not None and loaded is None:
             self._persist.save(self._state_record(), self._map.pos_var)
         lo, hi = (self._map.bounds() if n else (np.zeros(3), np.zeros(3)))
         self._bounds = (lo.tolist(), hi.tolist())
+
+    def _to_map_dir(self, m: SplatMap, version: int, digest: str) -> SplatMap:
+        """Write version `version` into the map dir and serve the memory-mapped file (its pages
+        are shared with the services of this host); `m` itself without a map dir."""
+        if self.map_dir is None:
+            return m
+        t0 = time.perf_counter()
+        try:
+            path = write_mapfile(m, self.map_dir, version, base_digest=self._base_digest, digest=digest)
+            _, mapped = open_mapfile(path)
+        except (MapFileError, OSError) as e:
+            log.error("map_store: cannot write version %d into the map dir %s: %s (services fetch it by "
+                      "chunks)", version, self.map_dir, e)
+            return m
+        removed = prune_mapdir(self.map_dir, keep=self.keep_versions)
+        log.info("map_store: version %d in %s (%.2f s)%s", version, path, time.perf_counter() - t0,
+                 f"; removed {len(removed)} old file(s)" if removed else "")
+        return mapped
 
     # -- state
     def snapshot(self) -> tuple[int, SplatMap, str]:
@@ -236,6 +266,7 @@ class MapStore:
                 except OSError as e:
                     log.error("map_store: cannot persist version %d: %s", new_version, e)
                     return {"ok": False, "error": f"cannot persist the update: {e}"}, None
+            new_map = self._to_map_dir(new_map, new_version, new_digest)  # before it is announced
             self._map, self._version, self._digest = new_map, new_version, new_digest
             if self._persist is not None:
                 n_idx = int(np.size(body.get("indices"))) if "indices" in body else None
@@ -316,8 +347,10 @@ def main(config: MapStoreConfig, stop: threading.Event | None = None) -> int:
             signal.signal(sig, lambda *_: stop.set())
     t0 = time.perf_counter()
     source = config.source.describe()
+    map_dir = default_map_dir() if config.map_dir is None else (Path(config.map_dir) if config.map_dir else None)
     store = MapStore(load_map(config.source), source, persist_dir=config.persist_dir,
-                     initial_pos_var=config.initial_pos_var, max_region_splats=config.max_region_splats)
+                     initial_pos_var=config.initial_pos_var, max_region_splats=config.max_region_splats,
+                     map_dir=map_dir, keep_versions=config.keep_versions)
     version, m, digest = store.snapshot()
     log.info("map_store: %s, %d splats, version %d, loaded in %.2f s", source, len(m), version,
              time.perf_counter() - t0)

@@ -36,9 +36,11 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -330,16 +332,61 @@ def _one_reply(replies: list[dict[str, Any]], what: str) -> dict[str, Any]:
     return r
 
 
+def _from_map_dir(map_dir: Path, version: int, digest: str) -> SplatMap | None:
+    """The version's map file in `map_dir`, memory-mapped, or None (absent or unusable)."""
+    from shared.maps.mapfile import MapFileError, find_version, open_mapfile
+
+    path = find_version(map_dir, version, digest)
+    if path is None:
+        return None
+    try:
+        got_version, m = open_mapfile(path)
+    except (MapFileError, OSError) as e:
+        log.warning("fetch_map: map file %s not used: %s", path, e)
+        return None
+    return m if got_version == version else None
+
+
+def _to_map_dir(map_dir: Path, version: int, m: SplatMap, digest: str | None) -> SplatMap:
+    """Write the fetched version into `map_dir` and map it back (the fetched copy is then
+    dropped: this process shares the file's pages); `m` itself if that fails."""
+    from shared.maps.mapfile import MapFileError, open_mapfile, prune_mapdir, write_mapfile
+
+    try:
+        path = write_mapfile(m, map_dir, version, digest=digest)
+        _, mapped = open_mapfile(path)
+        prune_mapdir(map_dir, keep=MAP_DIR_KEEP)
+    except (MapFileError, OSError, ValueError) as e:
+        log.warning("fetch_map: cannot write version %d into the map dir %s: %s", version, map_dir, e)
+        return m
+    return mapped
+
+
+MAP_DIR_KEEP = 3  # version files a map dir keeps (the newest); older ones are removed
+
+
 def fetch_map(node: ServiceNode, keys: Keys, timeout: float = 10.0, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
-              tries: int = 3, verify_digest: bool = True) -> tuple[int, SplatMap]:
+              tries: int = 3, verify_digest: bool = True,
+              map_dir: str | os.PathLike[str] | None | Literal[False] = None) -> tuple[int, SplatMap]:
     """Fetch the current map from the map store: (version, map).
 
-    node: an open shared.wire.node.ServiceNode; keys: its shared.wire.keys.Keys. Asks the summary,
-    then each chunk of `chunk_size` splats. If a chunk carries another version than the
-    summary (the map was updated mid-fetch) or the digest of the reassembled map differs,
-    it starts over, at most `tries` times. `timeout` bounds the whole call [s]. Raises
-    MapFetchError.
+    node: an open shared.wire.node.ServiceNode; keys: its shared.wire.keys.Keys. Asks the summary;
+    if the host's map directory (`map_dir`; None: shared.maps.mapfile.default_map_dir(), from
+    $SPLATPILOT_MAP_DIR / $SPLATPILOT_LOG_DIR; False: none) holds that version's file (the map
+    store writes every version there), the map is that file, memory-mapped read-only (digest
+    checked; the pages are shared with every process on the host that maps it). Otherwise it
+    asks each chunk of `chunk_size` splats, and writes the version's file into the map dir (so
+    the other processes of a host without a map store share it too). If a chunk carries
+    another version than the summary (the map was updated mid-fetch) or the digest of the
+    reassembled map differs, it starts over, at most `tries` times. `timeout` bounds the
+    whole call [s]. Raises MapFetchError.
     """
+    if map_dir is None:
+        from shared.maps.mapfile import default_map_dir
+
+        local = default_map_dir()
+    else:
+        local = Path(map_dir) if map_dir is not False else None
     chunk_size = _check_chunk_size(chunk_size)
     deadline = time.monotonic() + timeout
     last = "no attempt"
@@ -354,6 +401,11 @@ def fetch_map(node: ServiceNode, keys: Keys, timeout: float = 10.0, *, chunk_siz
         summary = _one_reply(node.get(keys.map_query, "map.query", {"op": "summary"}, timeout=remaining()),
                              "fetch_map: summary")
         version = summary["version"]
+        digest = summary.get("digest")
+        if local is not None and isinstance(digest, str):
+            mapped = _from_map_dir(local, int(version), digest)
+            if mapped is not None and len(mapped) == summary["n_splats"]:
+                return int(version), mapped
         chunks: list[dict[str, Any]] = []
         n_chunks = 1
         k = 0
@@ -379,5 +431,7 @@ def fetch_map(node: ServiceNode, keys: Keys, timeout: float = 10.0, *, chunk_siz
             last = f"attempt {attempt}: digest mismatch at version {version}"
             log.info("fetch_map: %s; starting over", last)
             continue
+        if local is not None:
+            m = _to_map_dir(local, int(version), m, digest if verify_digest and isinstance(digest, str) else None)
         return int(version), m
     raise MapFetchError(f"fetch_map: the map kept changing ({tries} tries; {last})")
