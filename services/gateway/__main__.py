@@ -20,6 +20,7 @@ def parse_args(argv: list[str] | None = None) -> GatewayConfig:
     ap.add_argument("--zenoh-config", default=None, help="json5 Zenoh config file")
     ap.add_argument("--token", default=None, help="bearer token (default $SPLATPILOT_TOKEN, else generated)")
     ap.add_argument("--params-file", default=None, help="persist accepted parameters here (JSON)")
+    ap.add_argument("--goals-file", default=None, help="persist the goal table here (JSON, atomic)")
     ap.add_argument("--request-timeout", type=float, default=1.0, help="Zenoh get timeout, s")
     ap.add_argument("--goal-timeout", type=float, default=20.0,
                     help="how long POST /goals waits for the controller (it answers once the planner has a route), s")
@@ -30,7 +31,8 @@ def parse_args(argv: list[str] | None = None) -> GatewayConfig:
         host=a.host, port=a.port, robot=a.robot, prefix=a.prefix,
         zenoh_connect=endpoints(a.zenoh_connect) or None, zenoh_listen=endpoints(a.zenoh_listen) or None,
         zenoh_mode=a.zenoh_mode, zenoh_config_file=a.zenoh_config, token=a.token,
-        params_file=a.params_file, request_timeout_s=a.request_timeout, goal_timeout_s=a.goal_timeout,
+        params_file=a.params_file, goals_file=a.goals_file, request_timeout_s=a.request_timeout,
+        goal_timeout_s=a.goal_timeout,
         sim_state_ws_hz=a.sim_state_hz,
         log_level=a.log_level,
     )

@@ -21,7 +21,8 @@ Endpoints (mutating ones need `Authorization: Bearer <token>`):
     DELETE /goals/{id}
     GET    /params           PATCH /params   {name: value, ...} (all or nothing)
     POST   /sim/{op}         op in reset | pause | resume
-    GET    /health, /map
+    GET    /health, /map     /health: liveliness, and each service's heartbeat (health/<name>: its
+                             age, counters, gauges, a stall flag; see Gateway.heartbeats)
     GET    /recorder         the recorder's status, with its rerun live view URL (web_url) when served
     GET    /map/points?max=20000   a subsample of the map's splats for plotting (see map_points)
     GET    /                 the operator dashboard (static files in services/gateway/static/)
@@ -63,6 +64,19 @@ from shared.wire.node import ServiceNode
 
 log = logging.getLogger("splatpilot.gateway")
 
+# The stall rules of deploy/graph.toml (service -> (input, output, after_s)), for the health panel's
+# stall flag (tests/services/test_gateway_health.py checks they match the graph). A service
+# without a rule is flagged only when its heartbeat stops while its liveliness token is held.
+STALL_RULES: dict[str, tuple[str | None, str | None, float]] = {
+    "gateway": (None, None, 10.0),
+    "safety": ("sim/state", "safety/terms", 0.8),
+    "map_store": (None, None, 10.0),
+    "simulator": (None, "sim/state", 0.8),
+    "controller": ("sim/state", "ctrl/cmd", 0.8),
+    "recorder": (None, None, 10.0),
+}
+INPUT_RUN_GAP_S = 0.5  # an input key not grown for this long has paused (its next growth starts a run)
+HEARTBEAT_STALE_S = 3.0  # no heartbeat for this long (no rule): stalled while its token is held
 
 
 @dataclass
@@ -82,8 +96,10 @@ class GatewayConfig:
     sim_state_ws_hz: float = 10.0  # sim state records on /telemetry are decimated to this
     ws_queue: int = 256  # per-client backlog; the oldest record is dropped when full
     params_file: str | None = None  # persist accepted params (JSON) across restarts
+    goals_file: str | None = None  # persist the goal table (JSON, atomic) across restarts
     max_goals: int = 1000
     goal_stale_s: float = 3.0  # a planning/active goal not heard of for this long shows as "unknown"
+    stall_rules: dict[str, tuple[str | None, str | None, float]] | None = None  # None: STALL_RULES
     log_level: str = "info"
 
 
@@ -100,7 +116,13 @@ class Gateway:
         self.started = time.time()
         self._lock = threading.Lock()
         self.params, self.params_version = self._load_params()
-        self.goals: collections.OrderedDict[str, dict] = collections.OrderedDict()
+        self.goals: collections.OrderedDict[str, dict] = self._load_goals()
+        self._goals_dirty = threading.Event()  # the table changed: the saver thread writes it
+        self._saver: threading.Thread | None = None
+        self._stopping = False
+        self.heartbeats: dict[str, dict] = {}  # service -> its last heartbeat and progress times
+        self.key_at: dict[str, float] = {}  # relative key -> when some heartbeat showed its sent count grow
+        self.key_run: dict[str, float] = {}  # relative key -> when its current run of growth began
         self.services: dict[str, dict] = {}
         self.map_version: Any = None
         self.map_version_stamp: float | None = None
@@ -145,6 +167,64 @@ class Gateway:
                 os.unlink(tmp)
             raise
 
+    # -- the goal table on disk
+    def _load_goals(self) -> collections.OrderedDict[str, dict]:
+        """The goal table of goals_file (empty when there is none). A file that does not parse is
+        moved aside (<file>.bad) with a warning: the table only reports goals; the controller owns
+        the goal it pursues (its own goal.json) and re-sends its status every second."""
+        goals: collections.OrderedDict[str, dict] = collections.OrderedDict()
+        path = self.config.goals_file
+        if not path or not os.path.exists(path):
+            return goals
+        try:
+            with open(path) as f:
+                saved = json.load(f)
+            for rec in saved["goals"]:
+                if not isinstance(rec, dict) or not isinstance(rec.get("id"), str) or \
+                        rec.get("status") not in (*GOAL_STATUSES, "pending"):
+                    raise ValueError(f"bad goal record {str(rec)[:200]}")
+                goals[rec["id"]] = rec
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            log.warning("gateway: goals file %s is unreadable (%s); moved to %s.bad, starting empty", path, e, path)
+            with contextlib.suppress(OSError):
+                os.replace(path, path + ".bad")
+            return collections.OrderedDict()
+        log.info("gateway: loaded %d goals from %s", len(goals), path)
+        return goals
+
+    def save_goals(self) -> None:
+        """Write the goal table to goals_file atomically (temp file, fsync, rename)."""
+        path = self.config.goals_file
+        if not path:
+            return
+        with self._lock:
+            text = json.dumps({"saved": time.time(), "goals": list(self.goals.values())}, allow_nan=False)
+        directory = os.path.dirname(os.path.abspath(path))
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".goals-", suffix=".json")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+
+    def _save_loop(self) -> None:
+        """Write the table when it changed, at most every 0.2 s (a kill -9 loses at most that)."""
+        while not self._stopping:
+            self._goals_dirty.wait(1.0)
+            if not self._goals_dirty.is_set():
+                continue
+            self._goals_dirty.clear()
+            try:
+                self.save_goals()
+            except (OSError, ValueError) as e:
+                log.warning("gateway: could not save the goals: %s", e)
+            time.sleep(0.2)  # a rate limit, not a wait for a peer
+
     def params_body(self) -> dict:
         with self._lock:
             return {"version": self.params_version, "params": self.params.as_dict(), "epoch": self.epoch}
@@ -185,10 +265,33 @@ class Gateway:
                 value = body.get(name)
                 if rec.get(name) is None and value is not None:
                     rec[name] = np.asarray(value, dtype=np.float64).tolist() if name == "position" else float(value)
+            before = (rec["status"], rec.get("reason"), rec.get("position"), rec.get("tolerance"), rec.get("heading"))
             if not (body.get("repeat") and rec["status"] == status):
                 rec["updated"] = time.time()
             rec.update(status=status, reason=body.get("reason"), heard=time.time())
+            changed = before != (rec["status"], rec.get("reason"), rec.get("position"), rec.get("tolerance"),
+                                 rec.get("heading"))
+        if changed:
+            self._goals_dirty.set()
         self.fan_out("ctrl.goal_status", body)
+
+    def on_health(self, body: dict) -> None:
+        """A heartbeat health/<name>: keep it, and when its sent counters last grew."""
+        now = time.monotonic()
+        name = str(body.get("service"))
+        sent = {str(k): int(v) for k, v in (body.get("sent") or {}).items()}
+        with self._lock:
+            hb = self.heartbeats.get(name)
+            if hb is None or hb["body"].get("pid") != body.get("pid"):  # a new process: progress from now
+                hb = {"first_at": now, "out_at": {}, "sent": {}}
+                self.heartbeats[name] = hb
+            for key, n in sent.items():
+                if n != hb["sent"].get(key, 0):
+                    hb["out_at"][key] = now
+                    if now - self.key_at.get(key, -math.inf) > INPUT_RUN_GAP_S:
+                        self.key_run[key] = now  # it resumes after a pause: inputs arrive from now
+                    self.key_at[key] = now
+            hb.update(body=body, at=now, sent=sent)
 
     def on_map_version(self, body: dict) -> None:
         with self._lock:
@@ -272,11 +375,13 @@ class Gateway:
         """Record a goal as pending before it is forwarded to the controller."""
         with self._lock:
             self._new_goal(gid, position, heading, tolerance)
+        self._goals_dirty.set()
 
     def drop_goal(self, gid: str) -> None:
         """Forget a goal that the controller never took."""
         with self._lock:
             self.goals.pop(gid, None)
+        self._goals_dirty.set()
 
     def goal_accepted(self, gid: str, status: str, reason: str = "") -> None:
         """The controller took the goal; a status message may have come first (then it wins)."""
@@ -286,6 +391,7 @@ class Gateway:
                 rec.update(status=status, updated=time.time())
                 if reason:
                     rec["reason"] = reason
+        self._goals_dirty.set()
 
     def goal_canceled(self, gid: str) -> None:
         """The controller canceled the goal at our request."""
@@ -293,6 +399,7 @@ class Gateway:
             rec = self.goals.get(gid)
             if rec is not None and rec["status"] in ("pending", "active"):
                 rec.update(status="canceled", reason=rec.get("reason") or "canceled by request", updated=time.time())
+        self._goals_dirty.set()
 
     def _shown(self, rec: dict) -> dict:
         """A copy of a goal record as shown: a planning or active goal that the controller has not
@@ -316,9 +423,45 @@ class Gateway:
             return [self._shown(r) for r in self.goals.values()]
 
     # -- health, requests, caches, clients
+    def heartbeats_view(self) -> dict[str, dict]:
+        """Each service's last heartbeat as the health panel shows it: alive (its liveliness token),
+        heartbeat_age_s, seq, pid, sent/received/handled counters, gauges, and a stall flag with its
+        reason, by the graph's rules (STALL_RULES): no heartbeat for after_s while the token is held
+        (HEARTBEAT_STALE_S without a rule), or its output not grown for after_s while its input
+        has been arriving for after_s (an input resuming after a pause is seen in the sender's
+        heartbeat up to one period before the answer shows in the service's: not a stall; no
+        input rule: the output not grown at all). The flag only reports; the supervisor acts."""
+        rules = self.config.stall_rules if self.config.stall_rules is not None else STALL_RULES
+        now = time.monotonic()
+        out: dict[str, dict] = {}
+        with self._lock:
+            for name, hb in sorted(self.heartbeats.items()):
+                body = hb["body"]
+                alive = bool(self.services.get(name, {}).get("alive", False))
+                age = now - hb["at"]
+                inp, outp, after = rules.get(name, (None, None, HEARTBEAT_STALE_S))
+                reason = None
+                if alive and age > after:
+                    reason = f"no heartbeat for {age:.1f} s"
+                elif alive and outp is not None:
+                    last_out = hb["out_at"].get(outp, hb["first_at"])
+                    t_in = self.key_at.get(inp) if inp is not None else now
+                    since = max(last_out, self.key_run.get(inp, now) if inp is not None else last_out)
+                    if now - since > after and t_in is not None and t_in > last_out and now - t_in <= after:
+                        reason = (f"{inp} arriving but no {outp} for {now - last_out:.1f} s" if inp else
+                                  f"no {outp} for {now - last_out:.1f} s")
+                out[name] = {"alive": alive, "heartbeat_age_s": round(age, 3), "seq": body.get("seq"),
+                             "pid": body.get("pid"), "sent": dict(body.get("sent") or {}),
+                             "received": dict(body.get("received") or {}),
+                             "handled": dict(body.get("handled") or {}), "gauges": dict(body.get("gauges") or {}),
+                             "stalled": reason is not None, "stall_reason": reason,
+                             "rule": {"input": inp, "output": outp, "after_s": after}}
+        return out
+
     def health(self) -> dict:
         """The /health body: liveliness of every service, versions, message and client counters."""
         acting = self.params_acting()  # takes the lock itself
+        heartbeats = self.heartbeats_view()  # so does this
         with self._lock:
             services = {name: dict(s) for name, s in sorted(self.services.items())}
             return {
@@ -331,6 +474,8 @@ class Gateway:
                 "bad_messages": dict(self.node.bad_messages),
                 "ws_clients": len(self.clients),
                 "ws_dropped": self.ws_dropped,
+                "heartbeats": heartbeats,
+                "stalled": sorted(n for n, h in heartbeats.items() if h["stalled"]),
             }
 
     async def request(self, key: str, kind: str, body: dict, timeout: float | None = None) -> dict | None:
@@ -360,6 +505,10 @@ class Gateway:
         self.node.open()
         k = self.keys
         self.node.watch_alive(self.on_alive)
+        self.node.watch_health(self.on_health)
+        if self.config.goals_file and self._saver is None:
+            self._saver = threading.Thread(target=self._save_loop, daemon=True, name="goals-saver")
+            self._saver.start()
         self.node.subscribe(k.ctrl_goal_status, "ctrl.goal_status", self.on_goal_status)
         self.node.subscribe(k.map_version, "map.version", self.on_map_version)
         self.node.subscribe(k.ctrl_telemetry, "ctrl.telemetry", self.on_telemetry)
@@ -372,6 +521,13 @@ class Gateway:
 
     def stop(self) -> None:
         self.loop = None
+        self._stopping = True
+        if self._saver is not None:
+            self._goals_dirty.set()
+            self._saver.join(2.0)
+            self._saver = None
+        with contextlib.suppress(OSError, ValueError):
+            self.save_goals()
         self.node.close()
 
 

@@ -6,6 +6,7 @@ pos_var, cache), and the eig.directions relay on /telemetry."""
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -293,3 +294,68 @@ def test_page_draws_the_plan_and_the_trapped_banner(stack: Any, tmp_path) -> Non
         b.wait_for("dashboard.state.mapDraws > 2", 5, "a redraw")
         b.screenshot(tmp_path / "plan.png")
         assert b.console_errors() == []
+
+
+@pytest.mark.skipif(find_chromium() is None, reason="no Chromium found (apt-get install -y chromium)")
+def test_page_health_panel_shows_heartbeats_and_a_stall(stack: Any, tmp_path) -> None:
+    """The health panel (issue 14): each service's heartbeat (alive, its age, counters) from
+    GET /health's `heartbeats`; a fake safety service that answers every sim.state is not
+    stalled, and is flagged STALL (by the graph's rule: sim/state arriving, no safety/terms for
+    0.8 s) once it stops answering while the states keep coming; it clears when it answers again."""
+    gw, _, _ = stack
+    cfg = zenoh_config(connect=[gw.endpoint])
+    stop_terms = [False]
+    seq = [0]
+    with ServiceNode("simulator", KEYS, cfg, announce=True) as sim, \
+            ServiceNode("safety", KEYS, cfg, announce=True) as safety:
+        def tick() -> None:
+            seq[0] += 1
+            sim.publish(KEYS.sim_state, "sim.state", {"stamp": seq[0], "seq": seq[0], "x": np.zeros(6)})
+            if not stop_terms[0]:
+                safety.publish(KEYS.safety_terms, "safety.terms",
+                               {"stamp": seq[0], "map_version": 3, "h": 0.5, "row_A": np.zeros(3), "row_b": 0.0,
+                                "psi1": 0.5, "rho_min": 0.1, "compute_ms": 0.1})
+
+        def heartbeats() -> dict:
+            return dict(gw.http.get("/health").json().get("heartbeats") or {})
+
+        with Browser(find_chromium(), log_path=tmp_path / "chromium.log") as b:
+            b.navigate(gw.url + "/")
+            t_end = [0.0]
+
+            def running(cond: str, timeout: float, what: str) -> None:
+                t_end[0] = time.monotonic() + timeout
+                while time.monotonic() < t_end[0]:
+                    tick()
+                    if b.eval(cond):
+                        return
+                    time.sleep(0.02)
+                raise AssertionError(f"timed out: {what}")
+
+            row = "document.querySelector('#health li[data-service=\"safety\"]')"
+            running(f"!!{row} && {row}.dataset.alive === '1' && {row}.dataset.hbAge !== undefined", 15,
+                    "the safety row with its heartbeat")
+            for _ in range(50):  # 1 s of states and terms: both show in the heartbeats
+                tick()
+                time.sleep(0.02)
+            hb = heartbeats()
+            assert {"safety", "simulator", "map_store"} <= set(hb), hb
+            assert hb["safety"]["alive"] and not hb["safety"]["stalled"], (hb["safety"], hb["simulator"])
+            assert hb["safety"]["heartbeat_age_s"] < 1.0 and hb["safety"]["sent"].get("safety/terms", 0) > 0, hb
+            assert hb["safety"]["rule"] == {"input": "sim/state", "output": "safety/terms", "after_s": 0.8}
+            text = b.eval(f"{row}.textContent")
+            assert "hb " in text and "out " in text and "STALL" not in text, text
+            assert b.eval(f"{row}.dataset.stalled") == "0"
+
+            stop_terms[0] = True  # the states keep coming, no terms: a stall
+            running(f"{row}.dataset.stalled === '1'", 10, "the safety row flagged STALL")
+            hb = heartbeats()["safety"]
+            assert hb["stalled"] and "no safety/terms" in hb["stall_reason"], hb
+            assert "STALL" in b.eval(f"{row}.textContent")
+            assert "safety" in b.eval("document.getElementById('health-stalled').textContent")
+            assert b.eval("document.querySelector('#health li[data-service=\"simulator\"]').dataset.stalled") == "0"
+
+            stop_terms[0] = False
+            running(f"{row}.dataset.stalled === '0'", 10, "the stall cleared")
+            b.screenshot(tmp_path / "health.png")
+            assert b.console_errors() == []

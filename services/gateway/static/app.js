@@ -364,19 +364,53 @@
   }));
 
   // ------------------------------------------------------------------ health
+  // One row per service: liveliness dot, name, a STALL badge (the gateway's stall flag, by the
+  // graph's rules), its last heartbeat's age and counters (sent / received / handled, summed over
+  // keys; per key in the tooltip) and gauges.
+  const sumCounts = (o) => Object.values(o || {}).reduce((a, b) => a + Number(b), 0);
+  const perKey = (o) => Object.entries(o || {}).map(([k, v]) => `${k}: ${v}`).join(", ") || "-";
+  function renderHealth(data) {
+    const ul = $("health"); ul.innerHTML = "";
+    const hbs = data.heartbeats || {};
+    const names = [...new Set([...Object.keys(data.services || {}), ...Object.keys(hbs)])].sort();
+    for (const name of names) {
+      if (name.startsWith("tester") || name === "supervisor") continue;
+      const s = (data.services || {})[name] || {}, hb = hbs[name];
+      const alive = !!s.alive;
+      const li = document.createElement("li");
+      li.dataset.service = name; li.dataset.alive = alive ? "1" : "0";
+      li.dataset.stalled = hb && hb.stalled ? "1" : "0";
+      const dot = document.createElement("span"); dot.className = `dot ${alive ? (hb && hb.stalled ? "stall" : "up") : "down"}`;
+      li.appendChild(dot);
+      const nm = document.createElement("span"); nm.className = "hb-name"; nm.textContent = name; li.appendChild(nm);
+      if (hb && hb.stalled) {
+        const badge = document.createElement("span"); badge.className = "hb-stall"; badge.textContent = "STALL";
+        badge.title = hb.stall_reason || ""; li.appendChild(badge);
+      }
+      const info = document.createElement("span"); info.className = "hb-info mono";
+      if (hb) {
+        const gauges = Object.entries(hb.gauges || {}).map(([k, v]) => `${k}=${Number(v).toFixed(Number.isInteger(v) ? 0 : 2)}`);
+        info.textContent = ` hb ${Number(hb.heartbeat_age_s).toFixed(1)} s, out ${sumCounts(hb.sent)}, in ${sumCounts(hb.received)}` +
+          `, handled ${sumCounts(hb.handled)}` + (gauges.length ? `, ${gauges.join(" ")}` : "");
+        info.title = `sent: ${perKey(hb.sent)}\nreceived: ${perKey(hb.received)}\nhandled: ${perKey(hb.handled)}` +
+          (hb.stall_reason ? `\nstalled: ${hb.stall_reason}` : "");
+        li.dataset.hbAge = String(hb.heartbeat_age_s);
+      } else {
+        info.textContent = " no heartbeat";
+      }
+      li.appendChild(info);
+      ul.appendChild(li);
+    }
+    const stalled = data.stalled || [];
+    $("health-stalled").textContent = stalled.length ? `stalled: ${stalled.join(", ")}` : "";
+  }
+
   async function pollHealth() {
     try {
       const res = await api("GET", "health");
       if (!res.ok) throw new Error(errorText(res));
       state.health = res.data;
-      const ul = $("health"); ul.innerHTML = "";
-      for (const [name, s] of Object.entries(res.data.services)) {
-        if (name.startsWith("tester") || name === "supervisor") continue;
-        const li = document.createElement("li");
-        li.dataset.service = name; li.dataset.alive = s.alive ? "1" : "0";
-        li.innerHTML = `<span class="dot ${s.alive ? "up" : "down"}"></span>${name}`;
-        ul.appendChild(li);
-      }
+      renderHealth(res.data);
       $("health-extra").textContent = `params v${res.data.params_version}, map v${res.data.map_version ?? "?"}, ` +
         `ws clients ${res.data.ws_clients}, dropped ${res.data.ws_dropped}`;
       if (state.params && res.data.params_version !== state.params.version && !anyParamEdited()) loadParams();
