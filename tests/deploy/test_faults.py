@@ -8,6 +8,8 @@ the generated ACL): issue 14.
 - a controller killed with SIGKILL mid-goal: the restarted one resumes the goal (goal.json) and
   it is reached; while no controller runs, the gateway does not show it active;
 - a simulator killed with SIGKILL mid-goal resumes where the robot was (no teleport);
+- a gateway killed with SIGKILL mid-goal: the restarted one knows the goal (position, tolerance)
+  and shows it reached; a finished goal survives another kill (its goal table on disk);
 - a configuration error (unknown scene) is not restarted: the supervisor prints the cause and
   exits 78 within seconds.
 """
@@ -190,6 +192,48 @@ def test_stall_brake_resume_and_no_teleport(graph, monkeypatch):  # type: ignore
         print(f"simulator restart: position jump {jump:.4f} m")
         assert jump <= 0.02, (last_old["position"], first_new["position"])
         assert not collisions
+
+
+def test_gateway_kill_keeps_the_goal(graph, monkeypatch):  # type: ignore[no-untyped-def]
+    """kill -9 of the gateway mid-goal (the supervisor restarts it): the goal is still known with
+    its position and tolerance and reaches "reached"; after another kill -9 the finished goal is
+    still there (the goal table in <log-dir>/gateway.goals.json), not 404."""
+    base, log_dir = graph["base"], graph["log_dir"]
+    states: list[dict] = []
+    monkeypatch.setenv("SPLATPILOT_ZENOH_CREDENTIALS", str(log_dir / "zenoh-auth" / "operator.json"))
+
+    def kill_gateway() -> None:
+        gpid = sup_state(log_dir)["services"]["gateway"]["pid"]
+        os.kill(gpid, signal.SIGKILL)
+        wait_until(lambda: (s := sup_state(log_dir)["services"]["gateway"])["pid"] not in (gpid, None)
+                   and s["state"] == "alive", 60, "the gateway restarted")
+
+        def up() -> bool:
+            try:
+                http("GET", f"{base}/health")
+                return True
+            except OSError:
+                return False
+        wait_until(up, 30, "the new gateway's /health", interval=0.2)
+
+    with ServiceNode("test", Keys("r0"), zenoh_config(connect=[graph["router"]])) as node:
+        node.subscribe(node.keys.sim_state, "sim.state", states.append)
+        wait_until(lambda: len(states) > 10, 20, "states")
+        here = np.asarray(states[-1]["x"])[:3]
+        goal = max(GOALS, key=lambda g: float(np.linalg.norm(np.asarray(g) - here)))
+        gid = http("POST", f"{base}/goals", {"position": goal, "tolerance": 0.25})["id"]
+        wait_until(lambda: speed(states[-1]) > 0.15, 30, "the robot under way")
+        kill_gateway()
+        rec = http("GET", f"{base}/goals/{gid}")  # at once: from the persisted table
+        assert rec["position"] == pytest.approx(goal) and rec["tolerance"] == pytest.approx(0.25), rec
+        status = wait_until(lambda: (s := http("GET", f"{base}/goals/{gid}")["status"]) not in
+                            ("planning", "active", "unknown", "pending") and s, 120, "the goal finished")
+        assert status == "reached", http("GET", f"{base}/goals/{gid}")
+        time.sleep(0.5)  # the table is written within 0.2 s of a change
+        kill_gateway()
+        rec = http("GET", f"{base}/goals/{gid}")
+        assert rec["status"] == "reached" and rec["position"] == pytest.approx(goal), rec
+        assert rec["tolerance"] == pytest.approx(0.25), rec
 
 
 def test_config_error_is_not_restarted_and_shown(tmp_path):  # type: ignore[no-untyped-def]
