@@ -145,9 +145,10 @@ def _ply_type_name(code: str) -> str:
             "f4": "float", "f8": "double"}[code]
 
 
-def _read_vertex_table(data: bytes, fmt: str, elements: list[_Element], body: int,
+def _read_vertex_table(data: bytes | np.ndarray, fmt: str, elements: list[_Element], body: int,
                        path: str) -> np.ndarray:
-    """The vertex element as a structured array (native byte order, a copy)."""
+    """The vertex element as a structured array (binary: a view of `data`, in the file's byte
+    order; ascii: native)."""
     names = [e.name for e in elements]
     if "vertex" not in names:
         raise PlyError(f"{path}: no 'vertex' element (elements: {', '.join(names) or 'none'})")
@@ -175,14 +176,13 @@ def _read_vertex_table(data: bytes, fmt: str, elements: list[_Element], body: in
         raise PlyError(f"{path}: truncated file: vertex data needs {need} bytes ({n} rows of "
                        f"{dtype.itemsize} bytes) from offset {offset}, got {max(have, 0)} "
                        f"({rows} complete rows)")
-    table = np.frombuffer(data, dtype=dtype, count=n, offset=offset)
-    return table.astype(dtype.newbyteorder("="))
+    return np.frombuffer(data, dtype=dtype, count=n, offset=offset)
 
 
-def _read_vertex_ascii(data: bytes, elements: list[_Element], vi: int, body: int,
+def _read_vertex_ascii(data: bytes | np.ndarray, elements: list[_Element], vi: int, body: int,
                        path: str) -> np.ndarray:
     vertex = elements[vi]
-    lines = data[body:].decode("ascii", errors="replace").splitlines()
+    lines = bytes(data[body:]).decode("ascii", errors="replace").splitlines()
     skip = sum(e.count for e in elements[:vi])  # one line per element instance
     rows = [ln for ln in lines[skip:skip + vertex.count]]
     if len(rows) < vertex.count:
@@ -203,7 +203,26 @@ def _read_vertex_ascii(data: bytes, elements: list[_Element], vi: int, body: int
     return out
 
 
-def _float_column(table: np.ndarray, name: str, path: str) -> np.ndarray:
+def _homogeneous_view(table: np.ndarray) -> np.ndarray | None:
+    """The structured vertex table as an [n, k] array when every property has the same float
+    type, with no padding (a view, no copy), else None."""
+    fields = table.dtype.fields
+    if not fields or table.ndim != 1:
+        return None
+    types = {f[0] for f in fields.values()}
+    if len(types) != 1:
+        return None
+    (t,) = types
+    if not np.issubdtype(t, np.floating) or table.dtype.itemsize != t.itemsize * len(fields):
+        return None
+    offsets = sorted(f[1] for f in fields.values())
+    if offsets != [j * t.itemsize for j in range(len(fields))] or \
+            [fields[n][1] for n in table.dtype.names or ()] != offsets:
+        return None
+    return table.view(t).reshape(table.shape[0], len(fields)) if table.shape[0] else np.zeros((0, len(fields)), t)
+
+
+def _float_column(table: np.ndarray | dict[str, np.ndarray], name: str, path: str) -> np.ndarray:
     col = table[name]
     if not np.issubdtype(col.dtype, np.floating):
         raise PlyError(f"{path}: property {name!r} has type {_ply_type_name(col.dtype.str[1:])}; "
@@ -234,12 +253,20 @@ def read_ply(path: str | os.PathLike[str], *, scale: float = 1.0, rotation: np.n
     """
     path_s = os.fspath(path)
     try:
-        data = Path(path_s).read_bytes()
+        with open(path_s, "rb") as f:
+            head = f.read(1 << 24)
+        fmt, elements, body = _parse_header(head, path_s)
+        data: bytes | np.ndarray = Path(path_s).read_bytes() if fmt == "ascii" else \
+            np.memmap(path_s, dtype=np.uint8, mode="r") if os.path.getsize(path_s) else head
     except OSError as e:
         raise PlyError(f"{path_s}: cannot read: {e.strerror}") from None
-    fmt, elements, body = _parse_header(data, path_s)
     table = _read_vertex_table(data, fmt, elements, body, path_s)
     names = list(table.dtype.names or ())
+    flat = _homogeneous_view(table)  # [n, k] of one float type (typical 3DGS files): column access is fast
+    col_index = {p: j for j, p in enumerate(names)}
+
+    def column(p: str) -> np.ndarray:
+        return table[p] if flat is None else flat[:, col_index[p]]
 
     missing = [p for p in _REQUIRED if p not in names]
     if missing:
@@ -256,29 +283,43 @@ def read_ply(path: str | os.PathLike[str], *, scale: float = 1.0, rotation: np.n
     rest_names = [f"f_rest_{i}" for i in rest_idx]
 
     # Every float column must be finite; non-float columns are allowed only as extras.
-    for p in names:
-        if p in _REQUIRED or p in rest_names or p == "pos_var" or np.issubdtype(table[p].dtype, np.floating):
-            _float_column(table, p, path_s)
+    if flat is not None:  # one pass over the rows, then the first bad column (in order) is named
+        bad_cols = np.zeros(len(names), dtype=bool)
+        for r0 in range(0, flat.shape[0], 1 << 18):
+            bad_cols |= ~np.isfinite(flat[r0:r0 + (1 << 18)]).all(axis=0)
+        for j in np.flatnonzero(bad_cols)[:1]:
+            _float_column({names[j]: flat[:, j]}, names[j], path_s)
+    else:
+        for p in names:
+            if p in _REQUIRED or p in rest_names or p == "pos_var" or np.issubdtype(table[p].dtype, np.floating):
+                _float_column(table, p, path_s)
 
     def stack(cols: tuple[str, ...] | list[str]) -> np.ndarray:
+        if flat is not None:
+            idx = [col_index[c] for c in cols]
+            if idx == list(range(idx[0], idx[0] + len(idx))):  # adjacent columns: a strided block copy
+                return np.array(flat[:, idx[0]:idx[0] + len(idx)], dtype=np.float32, order="C")
+            return np.stack([flat[:, j] for j in idx], axis=1).astype(np.float32)
         return np.stack([table[c] for c in cols], axis=1).astype(np.float32)
 
     quats = stack(_ROTS)
-    norms = np.linalg.norm(quats.astype(np.float64), axis=1)
-    zero = norms < 1e-12
+    q64 = quats.astype(np.float64)
+    zero = np.einsum("ij,ij->i", q64, q64) < 1e-24  # norm < 1e-12
+    del q64
     if zero.any():
         raise PlyError(f"{path_s}: zero-norm quaternion (rot_0..rot_3 all ~0) at vertex row "
                        f"{int(np.argmax(zero))}")
     pos_var = None
     if "pos_var" in names:
-        pos_var = table["pos_var"].astype(np.float32)
+        pos_var = column("pos_var").astype(np.float32)
         if (pos_var < 0).any():
             raise PlyError(f"{path_s}: property 'pos_var' is negative at vertex row "
                            f"{int(np.argmax(pos_var < 0))}")
     known = set(_REQUIRED) | set(rest_names) | {"pos_var"}
-    extra = {p: np.ascontiguousarray(table[p]) for p in names if p not in known}
+    extra = {p: np.ascontiguousarray(column(p), dtype=table.dtype[p].newbyteorder("="))
+             for p in names if p not in known}
     splat_map = SplatMap(means=stack(_MEANS), quats=quats, log_scales=stack(_SCALES),
-                         opacity_logits=table["opacity"].astype(np.float32), sh_dc=stack(_DC),
+                         opacity_logits=column("opacity").astype(np.float32), sh_dc=stack(_DC),
                          sh_rest=stack(rest_names) if rest_names else None, pos_var=pos_var,
                          extra=extra)
     if min_opacity != 0.0:

@@ -66,9 +66,11 @@ class SplatMap:
             if (pv < 0).any():
                 raise ValueError(f"pos_var: negative variance at row {int(np.argmax(pv < 0))}")
             object.__setattr__(self, "pos_var", pv)
-        norms = np.linalg.norm(self.quats.astype(np.float64), axis=1)
-        if n and (norms < 1e-12).any():
-            raise ValueError(f"quats: zero-norm quaternion at row {int(np.argmax(norms < 1e-12))}")
+        q64 = self.quats.astype(np.float64)
+        zero = np.einsum("ij,ij->i", q64, q64) < 1e-24  # norm < 1e-12
+        del q64
+        if n and zero.any():
+            raise ValueError(f"quats: zero-norm quaternion at row {int(np.argmax(zero))}")
         for k, v in self.extra.items():
             if np.asarray(v).shape != (n,):
                 raise ValueError(f"extra[{k!r}]: expected shape [{n}], got {list(np.shape(v))}")
