@@ -53,6 +53,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import queue
 import signal
@@ -75,6 +76,7 @@ DEFAULT_FIELDS = ("restart", "max_restarts", "backoff", "alive_timeout_s", "env"
 ROUTER = "router"
 EXIT_CONFIG = 78  # a service's configuration error (services.common.EXIT_CONFIG): never restarted
 CONFIG_ERROR_LINES = 12  # log lines printed with a configuration error
+INPUT_RUN_GAP_S = 0.5  # an input not grown for this long has paused; its next growth starts a run
 WARMUP_AFTER_S = 3.0  # the stall deadline while a service warms up (imports, first kernels, a busy host)
 
 log = logging.getLogger("splatpilot.supervisor")
@@ -457,6 +459,7 @@ class Supervisor:
         self.events: queue.Queue[tuple[str, bool]] = queue.Queue()
         self.health: queue.Queue[tuple[float, dict[str, Any]]] = queue.Queue()
         self.key_at: dict[str, float] = {}  # relative key -> when some service's sent count of it last grew
+        self.key_run: dict[str, float] = {}  # relative key -> when its current run of growth began
         self.any_hb_at: dict[str, float] = {}  # service -> its last heartbeat (any process)
         self.fatal_rc: int | None = None  # a configuration error: stop the graph, exit with this
         self.ready_printed = False
@@ -621,6 +624,8 @@ class Supervisor:
             rule = c.spec.stall
             for key, n in sent.items():
                 if n != c.hb_sent.get(key, 0):
+                    if at - self.key_at.get(key, -math.inf) > INPUT_RUN_GAP_S:
+                        self.key_run[key] = at  # it resumes after a pause: inputs arrive from now
                     self.key_at[key] = at
                     if rule is not None and key == rule.output:
                         c.out_at = at
@@ -653,6 +658,9 @@ class Supervisor:
             t_in = self.key_at.get(rule.input)
             if t_in is None or t_in <= last_out or now - t_in > after:
                 return  # no input arrived since its last output: idle, not stalled
+            if now - self.key_run.get(rule.input, last_out) <= deadline:
+                return  # the input resumed after a pause less than the deadline ago (its sender's
+                # heartbeat can arrive up to one period before the one that shows the answer)
             self._stalled(c, f"{rule.input} arriving but no {rule.output} for {now - last_out:.2f} s", now)
         else:
             self._stalled(c, f"no {rule.output} for {now - last_out:.2f} s", now)

@@ -1,0 +1,79 @@
+"""The supervisor's stall rule on synthetic heartbeats (no processes): an input that resumes
+after a pause (a SIGSTOPped simulator continued) is not a stall of the services that answer it,
+although the sender's heartbeat arrives before the one that shows the answer; a service that
+stops answering while its input keeps arriving is a stall within after_s + one heartbeat."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from deploy.supervisor import Supervisor, load_graph
+from tests.helpers_proc import ROOT
+
+
+class FakePopen:
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.killed = False
+
+    def poll(self) -> int | None:
+        return -9 if self.killed else None
+
+    def kill(self) -> None:
+        self.killed = True
+
+
+def test_resumed_input_is_not_a_stall_but_a_silent_answerer_is(tmp_path: Path) -> None:
+    sup = Supervisor(load_graph(ROOT / "deploy" / "graph.toml", tmp_path), tmp_path)
+    pids = {"simulator": 200, "safety": 100, "gateway": 300}
+    for name, pid in pids.items():
+        c = sup.children[name]
+        c.popen, c.state, c.alive_since = FakePopen(pid), "alive", 0.0  # type: ignore[assignment]
+    count = {"sim": 0, "terms": 0}
+
+    def beat(at: float, name: str) -> None:
+        sent = {"simulator": {"sim/state": count["sim"]}, "safety": {"safety/terms": count["terms"]},
+                "gateway": {"params": 1}}[name]
+        sup.health.put((at, {"service": name, "pid": pids[name], "sent": sent}))
+
+    def check(now: float) -> bool:
+        sup._handle_health()
+        sup._check_stall(sup.children["safety"], now)
+        return sup.children["safety"].kill_reason is not None
+
+    t = 10.0  # past the warm-up
+    while t < 12.0:  # both running: every state answered
+        count["sim"] += 5
+        count["terms"] += 5
+        for n in pids:
+            beat(t, n)
+        assert not check(t + 0.01)
+        t += 0.1
+    # the simulator stopped for 3 s (no heartbeats from it); safety idles, its heartbeat goes on
+    while t < 15.0:
+        beat(t, "safety")
+        beat(t, "gateway")
+        assert not check(t + 0.01)
+        t += 0.1
+    # it resumes: its heartbeat (sim/state grew) comes 0.05 s before safety's (terms grew)
+    count["sim"] += 5
+    beat(t, "simulator")
+    beat(t, "gateway")
+    assert not check(t + 0.01), sup.children["safety"].kill_reason
+    count["terms"] += 5
+    beat(t + 0.05, "safety")
+    assert not check(t + 0.06)
+    t += 0.1
+    # safety stops answering, the states keep coming: a stall within after_s (0.8 s) + a heartbeat
+    t_last = t - 0.05
+    found = None
+    while t < t_last + 2.0:
+        count["sim"] += 5
+        for n in pids:
+            beat(t, n)
+        if check(t + 0.01):
+            found = t + 0.01
+            break
+        t += 0.1
+    assert found is not None and found - t_last <= 1.0, (found, t_last)
+    assert "arriving but no safety/terms" in (sup.children["safety"].kill_reason or "")
