@@ -28,3 +28,35 @@ def test_chaos_short(tmp_path):
     assert s["collisions"] == 0, result["collisions"]
     assert s["lost_goals"] == 0, result["goals"]
     assert s["goals_completed"] >= 1
+
+
+def test_recovery_counts_only_faults_that_interrupt_the_loop():
+    """benchmarks.chaos recovery: a fault that never stops the loop has recovery 0 (a SIGSTOP of a
+    service off the loop does not count its stop time); a kill that makes the controller brake
+    recovers at the first of 10 non-brake commands after the brakes, measured from the fault (a
+    command sent before the loop noticed does not count); a silence in ctrl.cmd is an interruption."""
+    from benchmarks.chaos import Soak, parse_args
+
+    soak = Soak(parse_args(["--log-dir", "/tmp/unused-chaos"]))
+    soak.t_obs_end = 100.0
+    dt = 0.02
+
+    def stream(t0: float, t1: float, status: str = "ok") -> list[tuple[float, str]]:
+        return [(t0 + i * dt, status) for i in range(int(round((t1 - t0) / dt)))]
+
+    # a 3 s SIGSTOP of the recorder: commands never stop
+    soak.cmds = stream(0.0, 60.0)
+    r = soak._recovery({"_t_fault": 2.0, "_t_end": 5.0}, 50.0)
+    assert r == {"interrupted": False, "recovery_s": 0.0}
+    # safety killed at 2.0: two more ok commands, brakes from 2.1 to 3.3, one lone ok, brakes, ok from 3.5
+    soak.cmds = stream(0.0, 2.06) + stream(2.06, 3.3, "brake_no_safety") + [(3.3, "ok")] + \
+        stream(3.32, 3.5, "brake_no_safety") + stream(3.5, 60.0)
+    r = soak._recovery({"_t_fault": 2.0, "_t_end": 2.0}, 50.0)
+    assert r["interrupted"] and abs(r["recovery_s"] - 1.5) < 1e-6, r
+    # the controller killed at 2.0: no commands for 1.2 s
+    soak.cmds = stream(0.0, 2.0) + stream(3.2, 60.0)
+    r = soak._recovery({"_t_fault": 2.0, "_t_end": 2.0}, 50.0)
+    assert r["interrupted"] and abs(r["recovery_s"] - 1.2) < 1e-6, r
+    # never recovered before the next fault
+    soak.cmds = stream(0.0, 2.0) + stream(2.0, 10.0, "brake_no_safety")
+    assert soak._recovery({"_t_fault": 2.0, "_t_end": 2.0}, 8.0) == {"interrupted": True, "recovery_s": None}
