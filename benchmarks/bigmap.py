@@ -1,0 +1,206 @@
+"""Big maps: the whole graph on a PLY of N splats; memory (PSS), start, version switch, PLY read.
+
+    python -m benchmarks.bigmap [--sizes 500000,2000000] [--out docs/results/bigmap.json]
+
+For each size: a random 3DGS PLY with SH degree 3 (shared.maps.ply.write_ply; written once
+under --work), `read_ply` timed in a fresh process (`ply_read_s`), then the graph of
+deploy/graph.toml under the supervisor (auth off, so this tool may send a map update) on
+that PLY: `graph_start_s` is supervisor start until "all services alive"; after `--settle-s`
+every service's proportional set size is read from /proc/<pid>/smaps_rollup
+(`rss_by_service`, MB PSS; `total_rss_mb` their sum, the map files counted once across the
+host because PSS divides shared pages among the processes mapping them; plain RSS is in
+`rss_plain_by_service`); then one map update (pos_var_scale on 1000 splats) is sent and
+`version_switch_s` is the time until every map consumer (safety, planner, eig, recorder)
+logs that version. `loadavg` (1/5/15 min) is recorded before and after each size: the machine
+is shared with other jobs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CONSUMERS = {"safety": r"safety: map version (\d+)", "planner": r"planner: map version (\d+)",
+             "eig": r"eig: map version (\d+)", "recorder": r"recorder: map version (\d+)"}
+
+
+def _loadavg() -> list[float]:
+    return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
+
+
+def _pss_mb(pid: int) -> tuple[float, float] | None:
+    try:
+        text = Path(f"/proc/{pid}/smaps_rollup").read_text()
+    except OSError:
+        return None
+    vals = {m.group(1): int(m.group(2)) for m in re.finditer(r"^(\w+):\s+(\d+) kB", text, re.MULTILINE)}
+    return vals.get("Pss", 0) / 1024, vals.get("Rss", 0) / 1024
+
+
+def _make_ply(path: Path, n: int) -> None:
+    from shared.maps.ply import write_ply
+    from shared.maps.splatmap import SplatMap
+
+    rng = np.random.default_rng(0)
+    side = max(4.0, (n / 2000) ** (1 / 3))  # ~2000 splats per m^3, away from the start point
+
+    def f(*shape: int) -> np.ndarray:
+        return rng.standard_normal(shape, dtype=np.float32)
+
+    means = rng.uniform([-side, -side, 0], [side, side, side / 4], (n, 3)).astype(np.float32)
+    means[np.linalg.norm(means[:, :2] - [-5, 0], axis=1) < 2.0, 2] += side  # a clear volume at the start
+    m = SplatMap(means=means, quats=f(n, 4) + [2, 0, 0, 0], log_scales=f(n, 3) * 0.3 - 4.0,
+                 opacity_logits=f(n), sh_dc=f(n, 3), sh_rest=f(n, 45) * 0.1)
+    tmp = path.with_suffix(".tmp")
+    write_ply(tmp, m)
+    os.replace(tmp, path)
+
+
+def _ply_read_s(path: Path) -> float:
+    code = ("import time, sys; from shared.maps.ply import read_ply; t = time.perf_counter(); "
+            f"m = read_ply({str(path)!r}); print(time.perf_counter() - t)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    return round(float(out.stdout.strip().splitlines()[-1]), 3)
+
+
+def _graph_toml(log_dir: Path) -> Path:
+    text = (ROOT / "deploy" / "graph.toml").read_text()
+    text = text.replace("[zenoh]\n", '[zenoh]\nauth = "off"\n', 1)
+    p = log_dir / "graph.bigmap.toml"
+    p.write_text(text)
+    return p
+
+
+def _latest_versions(log_dir: Path) -> dict[str, int]:
+    out = {}
+    for name, pat in CONSUMERS.items():
+        try:
+            found = re.findall(pat, (log_dir / f"{name}.log").read_text(errors="replace"))
+        except OSError:
+            continue
+        if found:
+            out[name] = int(found[-1])
+    return out
+
+
+def run_size(n: int, work: Path, settle_s: float, start_timeout_s: float) -> dict[str, Any]:
+    from shared.wire.config import zenoh_config
+    from shared.wire.keys import Keys
+    from shared.wire.node import ServiceNode
+
+    ply = work / f"bigmap_{n}.ply"
+    if not ply.exists():
+        t0 = time.perf_counter()
+        _make_ply(ply, n)
+        print(f"bigmap: wrote {ply} ({n} splats) in {time.perf_counter() - t0:.1f} s", flush=True)
+    res: dict[str, Any] = {"splats": n, "ply_bytes": ply.stat().st_size, "loadavg_before": _loadavg()}
+    res["ply_read_s"] = _ply_read_s(ply)
+    log_dir = work / f"graph_{n}"
+    if log_dir.exists():
+        subprocess.run(["rm", "-rf", str(log_dir)], check=True)
+    log_dir.mkdir(parents=True)
+    cmd = [sys.executable, "-m", "deploy.supervisor", str(_graph_toml(log_dir)), "--log-dir", str(log_dir),
+           "--set", "gateway_port=0", "--set", "scene=", "--set", f"ply={ply}"]
+    out_path = log_dir / "supervisor.out"
+    t0 = time.monotonic()
+    with open(out_path, "w") as out:
+        sup = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        router = None
+        while time.monotonic() - t0 < start_timeout_s and sup.poll() is None:
+            m = re.search(r"services alive \(router (tcp/[0-9.]+:[0-9]+)\)", out_path.read_text(errors="replace"))
+            if m:
+                router = m.group(1)
+                break
+            time.sleep(0.1)
+        if router is None:
+            raise RuntimeError(f"the graph did not come up in {start_timeout_s} s; see {log_dir}")
+        res["graph_start_s"] = round(time.monotonic() - t0, 2)
+        deadline = time.monotonic() + 120  # the consumers load their first version
+        while len(_latest_versions(log_dir)) < len(CONSUMERS) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        time.sleep(settle_s)
+        state = json.loads((log_dir / "supervisor.state.json").read_text())
+        pss: dict[str, float] = {}
+        rss: dict[str, float] = {}
+        for name, s in state["services"].items():
+            got = _pss_mb(s["pid"]) if s.get("pid") else None
+            if got is not None:
+                pss[name], rss[name] = round(got[0], 1), round(got[1], 1)
+        res["rss_by_service"] = dict(sorted(pss.items(), key=lambda kv: -kv[1]))
+        res["rss_plain_by_service"] = dict(sorted(rss.items(), key=lambda kv: -kv[1]))
+        res["total_rss_mb"] = round(sum(pss.values()), 1)
+        res["total_plain_rss_mb"] = round(sum(rss.values()), 1)
+        maps = log_dir / "maps"
+        res["map_dir_mb"] = round(sum(p.stat().st_size for p in maps.glob("*.spm")) / 2**20, 1) if maps.is_dir() else 0
+        with ServiceNode("bigmap", Keys("r0"), zenoh_config(connect=[router])) as node:
+            (summary,) = node.get(node.keys.map_query, "map.query", {"op": "summary"}, timeout=10)
+            v = int(summary["version"])
+            idx = np.arange(0, n, max(1, n // 1000))[:1000]
+            t1 = time.monotonic()
+            (r,) = node.get(node.keys.map_update, "map.update",
+                            {"op": "pos_var_scale", "base_version": v, "indices": idx, "factor": 0.5}, timeout=30)
+            if not r.get("ok"):  # a map without pos_var: set one
+                (r,) = node.get(node.keys.map_update, "map.update",
+                                {"op": "pos_var", "base_version": v, "indices": idx,
+                                 "pos_var": np.full(len(idx), 1e-4)}, timeout=30)
+            if not r.get("ok"):
+                raise RuntimeError(f"map update refused: {r}")
+            new = int(r["version"])
+            res["update_reply_s"] = round(time.monotonic() - t1, 3)
+            seen: dict[str, float] = {}
+            while len(seen) < len(CONSUMERS) and time.monotonic() - t1 < 60:
+                for name, ver in _latest_versions(log_dir).items():
+                    if ver >= new and name not in seen:
+                        seen[name] = round(time.monotonic() - t1, 3)
+                time.sleep(0.01)
+        res["version_switch_by_service_s"] = seen
+        res["version_switch_s"] = max(seen.values()) if len(seen) == len(CONSUMERS) else None
+    finally:
+        sup.send_signal(signal.SIGINT)
+        try:
+            sup.wait(30)
+        except subprocess.TimeoutExpired:
+            sup.kill()
+    res["loadavg_after"] = _loadavg()
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.bigmap", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="500000,2000000")
+    ap.add_argument("--work", default="/tmp/splatpilot-bigmap")
+    ap.add_argument("--settle-s", type=float, default=10.0)
+    ap.add_argument("--start-timeout-s", type=float, default=300.0)
+    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "bigmap.json"))
+    a = ap.parse_args(argv)
+    work = Path(a.work)
+    work.mkdir(parents=True, exist_ok=True)
+    runs = []
+    for n in (int(float(s)) for s in a.sizes.split(",")):
+        r = run_size(n, work, a.settle_s, a.start_timeout_s)
+        print(json.dumps(r), flush=True)
+        runs.append(r)
+    keys = ("splats", "total_rss_mb", "rss_by_service", "graph_start_s", "version_switch_s", "ply_read_s")
+    doc = {"benchmark": "bigmap", "cpus": os.cpu_count(), "summary": [{k: r.get(k) for k in keys} for r in runs],
+           "runs": runs}
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(doc, indent=1) + "\n")
+    print(f"bigmap: wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
