@@ -28,7 +28,10 @@ store and the simulator both use them, so they serve and collide with the same s
 
 `fetch_map(node, keys)` pulls the current map from the map store (summary, then every
 chunk), checks every chunk carries the summary's version and the digest matches, and
-starts over if the map changed mid-fetch.
+starts over if the map changed mid-fetch. With a host map directory (shared.maps.mapfile;
+$SPLATPILOT_MAP_DIR, else $SPLATPILOT_LOG_DIR/maps) it first maps the version's file there
+(written by the map store, shared by every process of the host) and, when that file is
+absent, writes it from the chunks it fetched.
 """
 
 from __future__ import annotations
