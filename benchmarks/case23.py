@@ -57,6 +57,8 @@ from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.perception.belief import MapBelief
 from shared.perception.eig import ProxyEIG, ViewModel, info_directions, risk_mask
+from shared.planning.path import Plan, Planner, PlanOptions
+from shared.planning.tracker import PathTracker
 from shared.safety.barrier import SafetyBarrier, SpatialIndex
 from shared.safety.cbf import Directions as RowDirections
 from shared.safety.contact import GroundTruthContact
@@ -82,6 +84,8 @@ class Experiment:
     perception: str = "soft"
     angular: bool = False  # Case III: the angular row takes d_eta from the EIG
     model: str = "unicycle"  # "unicycle" | "drone" (camera yaw independent of motion)
+    planned: bool = False  # follow shared.planning routes on the belief, replanned (docs/case23.md)
+    backend: str | None = None  # the directions backend; None: Config.backend
 
 
 EXPERIMENTS = {
@@ -92,9 +96,24 @@ EXPERIMENTS = {
     "off": Experiment("off", perception="off"),
     "hard": Experiment("hard", perception="hard", angular=True),
     # the drone: the rows act on the yaw rate only, so a high slack weight cannot stall it
-    "drone_off": Experiment("drone_off", perception="off", model="drone"),
-    "drone_soft": Experiment("drone_soft", w_pi=10.0, w_eta=10.0, angular=True, model="drone"),
+    # planned rows (issue 15, docs/case23.md "Scenes where looking matters"): the route from the
+    # planner on the current belief, PathTracker as u_ref, replanned every REPLAN_EVERY ticks
+    "uni_off": Experiment("uni_off", perception="off", planned=True),
+    "uni_soft": Experiment("uni_soft", angular=True, planned=True),
+    "uni_hard": Experiment("uni_hard", perception="hard", angular=True, planned=True),
+    "drone_off": Experiment("drone_off", perception="off", model="drone", planned=True),
+    "drone_soft": Experiment("drone_soft", w_pi=10.0, w_eta=10.0, angular=True, model="drone", planned=True),
+    "drone_hard": Experiment("drone_hard", perception="hard", angular=True, model="drone", planned=True),
+    "drone_soft_proxy": Experiment("drone_soft_proxy", w_pi=10.0, w_eta=10.0, angular=True, model="drone",
+                                   planned=True, backend="proxy"),
 }
+PLANNED = ("uni_off", "uni_soft", "uni_hard", "drone_off", "drone_soft", "drone_hard", "drone_soft_proxy")
+# the planner needs h_s >= h_margin + 0.05 m; the clearance preference is short so a 0.8 m gap is not
+# dearer than the way round (docs/case23.md)
+PLAN_OPTIONS = PlanOptions(clearance_free=0.05, clearance_check=0.03, clearance_pref=0.2)
+REPLAN_EVERY = 20  # ticks (1 s)
+SWITCH_GAIN_M = 0.3  # a new route replaces the current one when at least this much shorter [m]
+MASK_AHEAD_M = 3.0  # the perception mask covers the optimistic route this far ahead [m]
 
 
 @dataclass(frozen=True)
@@ -106,11 +125,18 @@ class Setup:
     max_steps: int
     crop: float | None = None  # keep splats within this horizontal distance of the start-goal segment
     scene_kw: dict = field(default_factory=dict)
+    builder: str | None = None  # the make_scene name when it differs from `scene`
+    probe: tuple[float, float] = (0.0, 0.0)  # the gap (h_s probe; a path within 0.6 m of it took the short way)
 
 
 SETUPS = {
     "narrow_gap": Setup("narrow_gap", 0.1 ** 2, (-2.0, 0.0, 0.0), (2.0, 0.0), 400, None, {"gap": 0.6}),
     "stonehenge": Setup("stonehenge", 0.05 ** 2, (-3.0, 0.4, 0.0), (3.0, 0.4), 500, 3.0),
+    # closed under the prior, open on the mean map (docs/case23.md); the start heading of planned
+    # rows is along the first route
+    "narrow_gap_closed": Setup("narrow_gap_closed", 0.15 ** 2, (-2.0, 0.0, 0.0), (2.0, 0.0), 800, None,
+                               {"gap": 0.8}, builder="narrow_gap"),
+    "side_gap": Setup("side_gap", 0.15 ** 2, (-2.0, 0.0, 0.0), (2.0, 0.0), 800, None, {}, probe=(0.0, 1.6)),
 }
 
 
@@ -129,7 +155,7 @@ class Config:
 
 def load_setup(s: Setup) -> tuple[SplatMap, float, np.ndarray]:
     """(map, fly height, maskable [N] bool: the splats the perception mask may select)."""
-    sc = make_scene(s.scene, **s.scene_kw)
+    sc = make_scene(s.builder or s.scene, **s.scene_kw)
     m = sc.map
     maskable = np.ones(len(m), dtype=bool) if sc.kinds is None else sc.kinds != KIND_GROUND
     if s.crop is not None:
@@ -145,6 +171,81 @@ def _barrier(m: SplatMap, p: Params) -> SafetyBarrier:
     return SafetyBarrier.from_index(SpatialIndex(m), p.eps, p.beta, p.r_v, p.barrier_tol)
 
 
+class Route:
+    """The planned rows' route: the planner on the current belief (replanned), the tracker that
+    follows it, and the optimistic route on the mean map (pos_var ignored) that the perception
+    mask covers; `decisive`: splats within 0.5 m of the optimistic route from the start where the
+    prior blocks it (h_s < the planner's h_free)."""
+
+    def __init__(self, belief: MapBelief, params: Params, filt: SafetyFilter, height: float,
+                 goal: np.ndarray) -> None:
+        self.belief, self.params, self.filt, self.height, self.goal = belief, params, filt, height, goal
+        mean = belief.base
+        self.optimist = Planner(mean, params, _barrier(mean, params), height=height, options=PLAN_OPTIONS)
+        self.tracker: PathTracker | None = None
+        self.opt_route: Plan | None = None
+        self.followed: list[Plan] = []
+        self.switch_t: list[float] = []
+        self.replans = self.switches = 0
+        self.first_length: float | None = None
+        self.t_plan = 0.0
+        self.decisive = np.zeros(len(mean), dtype=bool)
+        self._t = 0.0
+
+    def replan(self, p: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        first = self.opt_route is None
+        opt = self.optimist.plan(p, self.goal)
+        self.opt_route = opt if opt.ok else self.opt_route
+        planner = Planner(self.belief.map, self.params, self.filt.barrier, height=self.height, options=PLAN_OPTIONS)
+        new = planner.plan(p, self.goal)
+        self.replans += 1
+        cur = self.tracker
+        take = False
+        if new.ok:
+            if cur is None:
+                take = True
+            else:
+                i = cur.index
+                remaining = cur.plan.length - float(cur.plan.s[i])
+                rest = cur.plan.points[i::4]
+                clear = all(self.filt.barrier.h(q) >= planner.h_check for q in rest[1:])
+                take = new.length < remaining - SWITCH_GAIN_M or not clear
+        if take:
+            self.tracker = PathTracker(new, self.params)
+            self.followed.append(new)
+            self.switch_t.append(self._t)
+            self.switches += cur is not None
+            if self.first_length is None:
+                self.first_length = new.length
+        if first and self.opt_route is not None:
+            hp = self.filt.barrier  # the prior's barrier (the first replan runs before any view)
+            pts = self.opt_route.points
+            blocked = pts[np.array([hp.h(q) < planner.h_free for q in pts])]
+            tree = cKDTree(self.belief.base.means.astype(np.float64))
+            for ids in tree.query_ball_point(blocked, 0.5) if len(blocked) else []:
+                self.decisive[ids] = True
+        self.t_plan += time.perf_counter() - t0
+        self._t += REPLAN_EVERY * DT
+
+    def heading_at_start(self, p: np.ndarray, default: float) -> float:
+        if self.tracker is None:
+            return default
+        pts = self.tracker.plan.points
+        d = pts[min(10, len(pts) - 1)] - p
+        return float(np.arctan2(d[1], d[0])) if np.hypot(d[0], d[1]) > 1e-6 else default
+
+    def mask_points(self, p: np.ndarray) -> np.ndarray:
+        """The current position and points every 0.5 m up to MASK_AHEAD_M along the optimistic route."""
+        r = self.opt_route
+        if r is None:
+            return p[None].copy()
+        i = int(np.argmin(np.linalg.norm(r.points - p, axis=1)))
+        s = r.s[i] + np.arange(0.5, MASK_AHEAD_M + 1e-9, 0.5)
+        j = np.minimum(np.searchsorted(r.s, s), len(r.points) - 1)
+        return np.concatenate([p[None], r.points[j]])
+
+
 def run(
     setup: Setup, exp: Experiment, cfg: Config, gt: SplatMap, height: float, maskable: np.ndarray
 ) -> tuple[dict, dict]:
@@ -155,10 +256,16 @@ def run(
     tree = cKDTree(belief.base.means.astype(np.float64))
     filt = SafetyFilter(model, _barrier(belief.map, params), params)
     contact = GroundTruthContact(gt, params.r_v)
-    x = model.state_from(np.array([setup.start[0], setup.start[1], height]), setup.start[2])
-    yaw_of = (lambda xx: float(xx[6])) if drone else (lambda xx: float(xx[2]))  # noqa: E731
+    start = np.array([setup.start[0], setup.start[1], height])
     goal = np.array([setup.goal[0], setup.goal[1], height])
-    gap_probe = np.array([0.0, 0.0, height])
+    heading0 = setup.start[2]
+    route = Route(belief, params, filt, height, goal) if exp.planned else None
+    if route is not None:
+        route.replan(start)
+        heading0 = route.heading_at_start(start, heading0)
+    x = model.state_from(start, heading0)
+    yaw_of = (lambda xx: float(xx[6])) if drone else (lambda xx: float(xx[2]))  # noqa: E731
+    gap_probe = np.array([setup.probe[0], setup.probe[1], height])
     h_probe0 = filt.barrier.h(gap_probe)
     steps = cfg.max_steps or setup.max_steps
     series = {k: [] for k in ("t", "x", "y", "theta", "h_s", "h_pi", "h_eta", "delta_pi", "delta_eta", "status",
@@ -176,6 +283,8 @@ def run(
             o = belief.observe_pose(p, yaw_of(x))
             filt.barrier = _barrier(belief.map, params)
             t_obs += time.perf_counter() - t0
+        if route is not None and k > 0 and k % REPLAN_EVERY == 0:
+            route.replan(p)
             obs_t.append(k * DT)
             obs_eig.append(o.eig)
             obs_var.append(o.mean_var_after)
@@ -184,17 +293,21 @@ def run(
             ahead = goal - p
             dist = float(np.linalg.norm(ahead))
             u_dir = ahead / dist if dist > 1e-9 else model.heading(x)
-            wp = np.array([p + u_dir * min(s, dist) for s in (0.0, 0.5, 1.0, 1.5)])
+            wp = (route.mask_points(p) if route is not None
+                  else np.array([p + u_dir * min(s, dist) for s in (0.0, 0.5, 1.0, 1.5)]))
             r_min = filt.barrier.risk_min(wp)
             mask = risk_mask(belief.base.means, wp, r_min, params.beta1, params.beta2, tree=tree) & maskable
-            field_ = belief.fisher_prior if cfg.backend == "fisher" else ProxyEIG.from_map(belief.map)
+            field_ = belief.fisher_prior if (exp.backend or cfg.backend) == "fisher" else ProxyEIG.from_map(belief.map)
             dirs = info_directions(field_, p, yaw_of(x), mask)
             t_dirs += time.perf_counter() - t0
         row_dirs = None
         if dirs is not None and params.perception != "off":
             d_eta = dirs.d_eta if exp.angular else model.heading(x)
             row_dirs = RowDirections(d_pi=dirs.d_pi, d_eta=d_eta, grad_norm=dirs.grad_norm, eig=dirs.eig)
-        u_ref = nominal_input(model, x, goal, params) if drone else unicycle_goto(x, goal, params)
+        if route is not None and route.tracker is not None:
+            u_ref = route.tracker.step(model, x).u_ref
+        else:
+            u_ref = nominal_input(model, x, goal, params) if drone else unicycle_goto(x, goal, params)
         res = filt.step(x, u_ref, row_dirs)
         qp = res.info["qp"]
         n_infeasible += res.status != "ok"
@@ -221,6 +334,19 @@ def run(
         near[ids] = True
     pv = belief.map.pos_var.astype(np.float64)
     red = float(1.0 - pv[near].mean() / setup.v0) if near.any() else 0.0
+    extra: dict = {}
+    if route is not None:
+        # issue 15's task-relevant set: near the executed path, or decisive for passability
+        dec = route.decisive
+        task = near | dec
+        short = bool(np.min(np.hypot(path[:, 0] - gap_probe[0], path[:, 1] - gap_probe[1])) <= 0.6)
+        extra = {"path_unc_reduction": red,
+                 "decisive_unc_reduction": float(1.0 - pv[dec].mean() / setup.v0) if dec.any() else None,
+                 "n_decisive": int(dec.sum()), "route": "short" if short else "long",
+                 "path_length_m": float(np.sum(np.hypot(np.diff(path[:, 0]), np.diff(path[:, 1])))),
+                 "replans": route.replans, "route_switches": route.switches,
+                 "first_route_m": route.first_length, "planning_s": round(route.t_plan, 2)}
+        red = float(1.0 - pv[task].mean() / setup.v0) if task.any() else 0.0
     h_probe1 = filt.barrier.h(gap_probe)
     row = {"experiment": exp.name, "scene": setup.scene, "q": exp.q, "w_pi": exp.w_pi,
            "perception": exp.perception if exp.perception != "soft" else ("soft+angular" if exp.angular else "soft"),
@@ -229,14 +355,17 @@ def run(
            "uncertainty_reduction": red, "eig_acquired": float(sum(obs_eig)),
            "time_to_goal_s": reached_t, "steps": len(series["t"]), "views": belief.n_views,
            "h_s_probe_initial": float(h_probe0), "h_s_probe_final": float(h_probe1),
-           "backend": cfg.backend if exp.perception != "off" else None,
+           "backend": (exp.backend or cfg.backend) if exp.perception != "off" else None,
            "directions_s": round(t_dirs, 2), "observations_s": round(t_obs, 2)}
     # the fields of issue 15 (task_unc_reduction: docs/case23.md)
     slack = [max(a or 0.0, b or 0.0) for a, b in zip(series["delta_pi"], series["delta_eta"])]
     row.update(model=exp.model, perception=exp.perception, t_goal_s=reached_t, task_unc_reduction=red,
                slack_active_frac=float(np.mean([v > 1e-6 for v in slack])) if slack else 0.0,
-               angular=exp.angular)
+               angular=exp.angular, planned=exp.planned, **extra)
     series.update(obs_t=obs_t, obs_eig=obs_eig, obs_mean_var=obs_var)
+    if route is not None:
+        series.update(routes=[[round(float(v), 3) for v in r.points[::4, :2].ravel()] for r in route.followed],
+                      route_t=route.switch_t)
     return row, series
 
 
@@ -298,6 +427,9 @@ def plot(scene: str, gt: SplatMap, height: float, all_series: dict, out: Path, s
         segs = np.stack([pts[:-1], pts[1:]], 1)
         hp = np.array([np.nan if v is None else v for v in s["h_pi"]])[:-1]
         col = np.where(np.isnan(hp), "tab:blue", np.where(hp > 0, "tab:green", "tab:red"))
+        for r in s.get("routes", []):  # the routes followed (planned rows), first to last
+            rp = np.asarray(r).reshape(-1, 2)
+            a.plot(rp[:, 0], rp[:, 1], "--", color="0.3", lw=0.7)
         a.add_collection(LineCollection(segs, colors=col, linewidths=2))
         a.set_title(name, fontsize=8)
         a.set_aspect("equal")

@@ -733,6 +733,26 @@ def _narrow_gap(seed: int = 0, *, gap: float = 0.5, wall_height: float = 2.0, wa
                                f"{half_arc} rad of the -x axis)")
 
 
+def _side_gap(seed: int = 0, *, gap: float = 0.8, gap_y: float = 1.6, y_low: float = -2.4, y_high: float = 4.8,
+              wall_height: float = 2.0, wall_thickness: float = 0.2, density: float = DENSITY,
+              fly_height: float = 0.6) -> Scene:
+    """A wall at x = 0 from y_low to y_high with a gap of width `gap` centred at y = gap_y, off to
+    the side of the line from (-2, 0) to (2, 0) (benchmarks/case23.py, docs/case23.md)."""
+    if not gap > 0 or not y_low < gap_y - gap / 2 < gap_y + gap / 2 < y_high:
+        raise ValueError(f"gap, gap_y: expected a positive gap inside ({y_low}, {y_high}), got {gap}, {gap_y}")
+    b = SceneBuilder(seed + 1, density)
+    b.add(Rect((0.0, (y_low + y_high) / 2, 0.0), (6.0, y_high - y_low + 1.0)), GRASS, ground=True)
+    for lo, hi in ((y_low, gap_y - gap / 2), (gap_y + gap / 2, y_high)):
+        b.add(Box((0.0, (lo + hi) / 2, (wall_height - BURY) / 2), (wall_thickness, hi - lo, wall_height + BURY),
+                  bottom=False), (0.7, 0.68, 0.62))
+    x = np.linspace(-2.5, 2.5, 200)
+    keep = np.concatenate([np.stack([x, np.zeros_like(x), np.full_like(x, fly_height)], axis=1),
+                           np.stack([x, np.full_like(x, gap_y), np.full_like(x, fly_height)], axis=1)])
+    return b.build("side_gap", fly_height=fly_height, start_radius=2.0, keep_out=keep,
+                   description=f"a wall ({wall_height} m high) at x = 0 from y = {y_low} to {y_high} with a {gap} m "
+                               f"gap at y = {gap_y}, off to the side of the way from (-2, 0) to (2, 0)")
+
+
 def _pocket(seed: int = 0, *, density: float = DENSITY, fly_height: float = 0.6) -> Scene:
     b = SceneBuilder(seed + 1, density)
     b.add(Rect((0.0, 0.0, 0.0), (6.0, 6.0)), GRASS, ground=True)
@@ -978,6 +998,8 @@ def _trained_builder(name: str, n: int) -> Callable[..., Scene]:
 
 _BUILDERS.update({name: _trained_builder(name, n) for name, n in TRAINED_SIZES.items()})
 _BUILDERS.update({"donut": _donut, "donut_tiled": _donut_tiled})
+# benchmark scenes (make_scene builds them; not in the registries above)
+_BUILDERS.update({"side_gap": _side_gap})
 # trained-like stand-ins and the real donut (make_scene builds them too; the donut ones need the PLY)
 TRAINED_SCENE_NAMES: tuple[str, ...] = tuple(TRAINED_SIZES) + ("donut", "donut_tiled")
 ALL_SCENE_NAMES: tuple[str, ...] = SCENE_NAMES + TRAINED_SCENE_NAMES
