@@ -5,9 +5,7 @@ is then completed."""
 
 import json
 import os
-import re
 import signal
-import urllib.request
 
 import numpy as np
 import pytest
@@ -15,34 +13,24 @@ import pytest
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
-from tests.helpers_proc import ROOT, child_env, free_port, python_module, start_process, wait_until
+from tests.graph_helpers import http as http_status
+from tests.graph_helpers import running_graph
+from tests.helpers_proc import wait_until
 
-TOKEN = "test-token"
 START = "-1.2,0.0,0.6"
 GOAL = [-0.85, 0.85, 0.6]  # along the tiny scene's free start circle
 
 
 def http(method, url, body=None):
-    req = urllib.request.Request(url, data=None if body is None else json.dumps(body).encode(), method=method,
-                                 headers={"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
-    with urllib.request.urlopen(req, timeout=5) as r:
-        return json.loads(r.read())
+    code, out = http_status(method, url, body, timeout=5)
+    assert code < 400, (code, out)
+    return out
 
 
 @pytest.fixture
 def graph(tmp_path):
-    port = free_port()
-    log_dir = tmp_path / "logs"
-    proc = start_process(python_module("deploy.supervisor", str(ROOT / "deploy" / "graph.toml"), "--log-dir",
-                                       str(log_dir), "--set", f"gateway_port={port}", "--set", "scene=tiny",
-                                       "--set", f"start={START}"),
-                         tmp_path / "supervisor.out", env=child_env(SPLATPILOT_TOKEN=TOKEN))
-    try:
-        out = proc.wait_for_log("services alive", timeout=120)
-        router = re.search(r"router (tcp/[0-9.]+:[0-9]+)", out).group(1)
-        yield {"port": port, "router": router, "log_dir": log_dir, "proc": proc}
-    finally:
-        assert proc.stop(signal.SIGINT, grace=30) == 0
+    with running_graph(tmp_path, "scene=tiny", f"start={START}", alive_timeout=120) as g:
+        yield g
 
 
 def test_goal_reached_with_telemetry_and_safety_restart(graph, monkeypatch):

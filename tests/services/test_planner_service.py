@@ -9,45 +9,21 @@ and a closed box), every service a real subprocess behind the real router.
 """
 
 import json
-import re
-import signal
 import time
-import urllib.error
-import urllib.request
 
 import numpy as np
 import pytest
 
-from tests.helpers_proc import ROOT, child_env, free_port, python_module, start_process, wait_until
+from tests.graph_helpers import http, running_graph
+from tests.helpers_proc import wait_until
 
-TOKEN = "test-token"
 START = np.array([-2.6, 0.0, 0.6])
-
-
-def http(method, url, body=None):
-    req = urllib.request.Request(url, data=None if body is None else json.dumps(body).encode(), method=method,
-                                 headers={"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=30) as r:
-            return r.status, json.loads(r.read())
-    except urllib.error.HTTPError as e:
-        return e.code, json.loads(e.read())
 
 
 @pytest.fixture
 def graph(tmp_path):
-    port = free_port()
-    log_dir = tmp_path / "logs"
-    proc = start_process(python_module("deploy.supervisor", str(ROOT / "deploy" / "graph.toml"), "--log-dir",
-                                       str(log_dir), "--set", f"gateway_port={port}", "--set", "scene=pocket",
-                                       "--set", "start=" + ",".join(str(c) for c in START)),
-                         tmp_path / "supervisor.out", env=child_env(SPLATPILOT_TOKEN=TOKEN))
-    try:
-        out = proc.wait_for_log("services alive", timeout=180)
-        assert re.search(r"router (tcp/[0-9.]+:[0-9]+)", out)
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        assert proc.stop(signal.SIGINT, grace=30) == 0
+    with running_graph(tmp_path, "scene=pocket", "start=" + ",".join(str(c) for c in START)) as g:
+        yield g["base"]
 
 
 def positions_for(base: str, seconds: float) -> np.ndarray:

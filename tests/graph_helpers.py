@@ -1,0 +1,54 @@
+"""The whole graph under the supervisor, for tests that drive it over HTTP (tests/deploy,
+tests/services/test_planner_service.py).
+
+    with running_graph(tmp_path, "scene=tiny", f"start={START}") as g:   # {port, base, router, log_dir, proc}
+        code, body = http("POST", f"{g['base']}/goals", {"position": [...]})
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+import signal
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from tests.helpers_proc import ROOT, child_env, free_port, python_module, start_process
+
+TOKEN = "test-token"
+
+
+def http(method: str, url: str, body: Any = None, timeout: float = 30.0) -> tuple[int, Any]:
+    """(status, JSON body) of one request with the test token; HTTP errors are returned, not raised."""
+    req = urllib.request.Request(url, data=None if body is None else json.dumps(body).encode(), method=method,
+                                 headers={"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
+
+
+@contextlib.contextmanager
+def running_graph(tmp_path: Path, *sets: str, alive_timeout: float = 180.0) -> Iterator[dict[str, Any]]:
+    """deploy/graph.toml under the supervisor on a free gateway port, with `--set` for each of
+    `sets`; stopped with SIGINT (and its exit status checked) at the end."""
+    port = free_port()
+    log_dir = tmp_path / "logs"
+    args = [str(ROOT / "deploy" / "graph.toml"), "--log-dir", str(log_dir), "--set", f"gateway_port={port}"]
+    for s in sets:
+        args += ["--set", s]
+    proc = start_process(python_module("deploy.supervisor", *args), tmp_path / "supervisor.out",
+                         env=child_env(SPLATPILOT_TOKEN=TOKEN))
+    try:
+        out = proc.wait_for_log("services alive", timeout=alive_timeout)
+        found = re.search(r"router (tcp/[0-9.]+:[0-9]+)", out)
+        assert found, out[-2000:]
+        yield {"port": port, "base": f"http://127.0.0.1:{port}", "router": found.group(1), "log_dir": log_dir,
+               "proc": proc}
+    finally:
+        assert proc.stop(signal.SIGINT, grace=30) == 0
