@@ -150,7 +150,7 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0,
             t0 = time.monotonic()
             gid = _http("POST", f"http://127.0.0.1:{port}/goals", token,
                         {"position": goal, "tolerance": 0.3},
-                        timeout=30.0)["id"]  # the gateway answers once the planner has a route (<= 20 s)
+                        timeout=35.0)["id"]  # the gateway answers once the planner has a route (<= 30 s)
             status = "active"
             d0 = None
             while time.monotonic() - t0 < timeout_s:

@@ -11,9 +11,14 @@ def parse_args(argv: list[str] | None = None) -> ControllerConfig:
     add_node_args(ap, model="double_integrator", height=0.5)
     ap.add_argument("--stall-s", type=float, default=30.0, help="abort a goal with no progress for this long")
     ap.add_argument("--state-dir", default=None, help="persist the current goal here (goal.json); resumed on restart")
+    ap.add_argument("--planner", choices=("required", "optional"), default="optional",
+                    help="required: a goal the planner does not answer is aborted; optional: flown straight "
+                         "(the filter the only guard; for graphs without a planner)")
+    ap.add_argument("--plan-timeout", type=float, default=25.0, help="how long a goal waits for its first route [s]")
     a = ap.parse_args(argv)
     return ControllerConfig(connect=endpoints(a.connect), robot=a.robot, model=a.model,
-                            height=a.height, stall_s=a.stall_s, state_dir=a.state_dir)
+                            height=a.height, stall_s=a.stall_s, state_dir=a.state_dir, planner=a.planner,
+                            plan_timeout_s=a.plan_timeout)
 
 
 if __name__ == "__main__":

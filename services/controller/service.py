@@ -53,7 +53,7 @@ class ControllerConfig:
     height: float = 0.5
     stall_s: float = 30.0  # abort a goal whose route has not shortened by 5 cm for this long
     reached_speed: float = 0.1  # double integrator: also slower than this to count as reached [m/s]
-    plan_timeout_s: float = 15.0  # how long a goal waits for the planner's first route
+    plan_timeout_s: float = 25.0  # how long a goal waits for the planner's first route
     planner: str = "optional"  # "required": no planner answer -> the goal is aborted;
     #                            "optional": fly straight to the goal, the filter the only guard
     state_dir: str | None = None  # goal.json: the current goal, resumed after a restart

@@ -22,7 +22,7 @@ def parse_args(argv: list[str] | None = None) -> GatewayConfig:
     ap.add_argument("--params-file", default=None, help="persist accepted parameters here (JSON)")
     ap.add_argument("--goals-file", default=None, help="persist the goal table here (JSON, atomic)")
     ap.add_argument("--request-timeout", type=float, default=1.0, help="Zenoh get timeout, s")
-    ap.add_argument("--goal-timeout", type=float, default=20.0,
+    ap.add_argument("--goal-timeout", type=float, default=30.0,
                     help="how long POST /goals waits for the controller (it answers once the planner has a route), s")
     ap.add_argument("--sim-state-hz", type=float, default=10.0, help="sim state rate on /telemetry")
     ap.add_argument("--log-level", default="info")

@@ -91,7 +91,7 @@ class GatewayConfig:
     zenoh_config_file: str | None = None
     token: str | None = None  # None: $SPLATPILOT_TOKEN, else generated and printed
     request_timeout_s: float = 1.0  # Zenoh get timeout for sim control, map, cancel
-    goal_timeout_s: float = 20.0  # a new goal: the controller answers once the planner has a route
+    goal_timeout_s: float = 30.0  # a new goal: the controller answers once the planner has a route (<= 25 s)
     params_publish_hz: float = 1.0
     sim_state_ws_hz: float = 10.0  # sim state records on /telemetry are decimated to this
     ws_queue: int = 256  # per-client backlog; the oldest record is dropped when full
