@@ -76,6 +76,8 @@ DEFAULT_FIELDS = ("restart", "max_restarts", "backoff", "alive_timeout_s", "env"
 ROUTER = "router"
 EXIT_CONFIG = 78  # a service's configuration error (services.common.EXIT_CONFIG): never restarted
 CONFIG_ERROR_LINES = 12  # log lines printed with a configuration error
+BUS_GAP_S = 0.5  # no heartbeat from anyone for this long: the bus (router) was down
+BUS_RETURN_GRACE_S = 3.0  # no stall verdicts for this long after it is back (clients reconnect one by one)
 INPUT_RUN_GAP_S = 0.5  # an input not grown for this long has paused; its next growth starts a run
 WARMUP_AFTER_S = 3.0  # the stall deadline while a service warms up (imports, first kernels, a busy host)
 
@@ -461,6 +463,8 @@ class Supervisor:
         self.key_at: dict[str, float] = {}  # relative key -> when some service's sent count of it last grew
         self.key_run: dict[str, float] = {}  # relative key -> when its current run of growth began
         self.any_hb_at: dict[str, float] = {}  # service -> its last heartbeat (any process)
+        self.bus_at = -math.inf  # the last heartbeat of anyone
+        self.bus_since = -math.inf  # when heartbeats came back after a silence of BUS_GAP_S (a router restart)
         self.fatal_rc: int | None = None  # a configuration error: stop the graph, exit with this
         self.ready_printed = False
         self.node: Any = None
@@ -615,6 +619,9 @@ class Supervisor:
                 return
             name = str(body.get("service"))
             self.any_hb_at[name] = at
+            if at - self.bus_at > BUS_GAP_S:
+                self.bus_since = at  # the bus is back: the services reconnect one by one
+            self.bus_at = max(self.bus_at, at)
             sent = body.get("sent") or {}
             c = self.children.get(name)
             if c is None or c.popen is None or body.get("pid") != c.popen.pid:
@@ -637,6 +644,8 @@ class Supervisor:
         if rule is None or c.state != "alive" or c.alive_since is None or c.kill_reason is not None:
             return
         name = c.spec.name
+        if now - self.bus_since < BUS_RETURN_GRACE_S:
+            return  # the bus just came back (a router restart): not every service has reconnected yet
         after = rule.after_s if now - c.alive_since > rule.warmup_s else max(rule.after_s, WARMUP_AFTER_S)
         others = [t for n, t in self.any_hb_at.items() if n != name]
         bus_up = bool(others) and now - max(others) < min(after, 0.5)  # the others' heartbeats arrive

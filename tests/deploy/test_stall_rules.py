@@ -77,3 +77,50 @@ def test_resumed_input_is_not_a_stall_but_a_silent_answerer_is(tmp_path: Path) -
         t += 0.1
     assert found is not None and found - t_last <= 1.0, (found, t_last)
     assert "arriving but no safety/terms" in (sup.children["safety"].kill_reason or "")
+
+
+def test_a_router_restart_is_not_a_stall(tmp_path: Path) -> None:
+    """After a router restart the services reconnect one by one: the first heartbeats back do not
+    make the ones still reconnecting look stalled (BUS_RETURN_GRACE_S); a SIGSTOP is still found."""
+    from deploy.supervisor import BUS_RETURN_GRACE_S
+
+    sup = Supervisor(load_graph(ROOT / "deploy" / "graph.toml", tmp_path), tmp_path)
+    pids = {"simulator": 200, "safety": 100, "gateway": 300}
+    for name, pid in pids.items():
+        c = sup.children[name]
+        c.popen, c.state, c.alive_since = FakePopen(pid), "alive", 0.0  # type: ignore[assignment]
+    n = [0]
+
+    def beat(at: float, names: tuple[str, ...]) -> None:
+        n[0] += 5
+        for name in names:
+            sent = {"simulator": {"sim/state": n[0]}, "safety": {"safety/terms": n[0]}, "gateway": {"params": n[0]}}
+            sup.health.put((at, {"service": name, "pid": pids[name], "sent": sent[name]}))
+
+    def stalled(now: float) -> bool:
+        sup._handle_health()
+        sup._check_stall(sup.children["safety"], now)
+        return sup.children["safety"].kill_reason is not None
+
+    t = 10.0
+    while t < 12.0:
+        beat(t, tuple(pids))
+        assert not stalled(t + 0.01)
+        t += 0.1
+    t += 2.0  # the router is down for 2 s: no heartbeats at all
+    t_back = t
+    while t < t_back + 2.0:  # the gateway and the simulator are back; safety reconnects 2 s later
+        beat(t, ("gateway", "simulator"))
+        assert not stalled(t + 0.01), sup.children["safety"].kill_reason
+        t += 0.1
+    while t < t_back + BUS_RETURN_GRACE_S + 1.0:
+        beat(t, tuple(pids))
+        assert not stalled(t + 0.01), sup.children["safety"].kill_reason
+        t += 0.1
+    t_stop = t  # now a SIGSTOP of safety: found within after_s + a heartbeat
+    while t < t_stop + 2.0:
+        beat(t, ("gateway", "simulator"))
+        if stalled(t + 0.01):
+            break
+        t += 0.1
+    assert sup.children["safety"].kill_reason is not None and t - t_stop <= 1.0
