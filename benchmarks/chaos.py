@@ -334,6 +334,8 @@ class Soak:
                 "memory_baseline_s": baseline_s,
                 "memory_services_measured": sorted(growth),
                 "memory_growth_by_service_pct": {n: round(g, 2) for n, g in sorted(growth.items())},
+                "memory_rss_kb_by_service": {n: [rss0[(n, pid)], rss] for n, (pid, rss) in sorted(end.items())
+                                             if pid and rss and (n, pid) in rss0},  # [at baseline, at the end]
                 "missed_ticks": self.missed,
                 "stalls_detected": sum(int(s.get("stalls") or 0) for s in final_state.values()),
                 "services_failed": sorted(n for n, s in final_state.items() if s.get("state") in ("failed",
