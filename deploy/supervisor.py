@@ -618,6 +618,8 @@ class Supervisor:
             except queue.Empty:
                 return
             name = str(body.get("service"))
+            if name == "supervisor" and body.get("pid") == os.getpid():
+                continue  # its own heartbeat comes back through its own session, router or not
             self.any_hb_at[name] = at
             if at - self.bus_at > BUS_GAP_S:
                 self.bus_since = at  # the bus is back: the services reconnect one by one

@@ -124,3 +124,24 @@ def test_a_router_restart_is_not_a_stall(tmp_path: Path) -> None:
             break
         t += 0.1
     assert sup.children["safety"].kill_reason is not None and t - t_stop <= 1.0
+
+
+def test_its_own_heartbeat_does_not_make_the_bus_look_up(tmp_path: Path) -> None:
+    """The supervisor hears its own heartbeat through its own session while the router is stopped:
+    that is not "the others' heartbeats arrive", so the loop services are not killed as stalled."""
+    import os
+
+    sup = Supervisor(load_graph(ROOT / "deploy" / "graph.toml", tmp_path), tmp_path)
+    c = sup.children["safety"]
+    c.popen, c.state, c.alive_since = FakePopen(100), "alive", 0.0  # type: ignore[assignment]
+    t = 10.0
+    while t < 11.0:
+        sup.health.put((t, {"service": "safety", "pid": 100, "sent": {"safety/terms": int(t * 50)}}))
+        sup.health.put((t, {"service": "gateway", "pid": 300, "sent": {"params": 1}}))
+        t += 0.1
+    while t < 14.0:  # the router stopped: only the supervisor's own heartbeat comes back
+        sup.health.put((t, {"service": "supervisor", "pid": os.getpid(), "sent": {}}))
+        sup._handle_health()
+        sup._check_stall(c, t + 0.01)
+        assert c.kill_reason is None, c.kill_reason
+        t += 0.1
