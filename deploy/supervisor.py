@@ -646,8 +646,9 @@ class Supervisor:
         if rule is None or c.state != "alive" or c.alive_since is None or c.kill_reason is not None:
             return
         name = c.spec.name
-        if now - self.bus_since < BUS_RETURN_GRACE_S:
-            return  # the bus just came back (a router restart): not every service has reconnected yet
+        if now - self.bus_at > BUS_GAP_S or now - self.bus_since < BUS_RETURN_GRACE_S:
+            return  # no heartbeat from anyone (the router is down), or the bus just came back and not
+            # every service has reconnected yet
         after = rule.after_s if now - c.alive_since > rule.warmup_s else max(rule.after_s, WARMUP_AFTER_S)
         others = [t for n, t in self.any_hb_at.items() if n != name]
         bus_up = bool(others) and now - max(others) < min(after, 0.5)  # the others' heartbeats arrive

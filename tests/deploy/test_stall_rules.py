@@ -145,3 +145,20 @@ def test_its_own_heartbeat_does_not_make_the_bus_look_up(tmp_path: Path) -> None
         sup._check_stall(c, t + 0.01)
         assert c.kill_reason is None, c.kill_reason
         t += 0.1
+
+
+def test_no_output_verdict_while_the_bus_is_down(tmp_path: Path) -> None:
+    """While no heartbeat arrives from anyone (a stopped router), the simulator's "no sim/state"
+    rule gives no verdict: its output cannot be seen, not known to be missing."""
+    sup = Supervisor(load_graph(ROOT / "deploy" / "graph.toml", tmp_path), tmp_path)
+    c = sup.children["simulator"]
+    c.popen, c.state, c.alive_since = FakePopen(200), "alive", 0.0  # type: ignore[assignment]
+    t = 10.0
+    while t < 11.0:
+        sup.health.put((t, {"service": "simulator", "pid": 200, "sent": {"sim/state": int(t * 50)}}))
+        sup.health.put((t, {"service": "gateway", "pid": 300, "sent": {"params": 1}}))
+        t += 0.1
+    sup._handle_health()
+    for dt in (0.5, 1.0, 2.0, 4.0):  # the router stopped: nothing arrives
+        sup._check_stall(c, t + dt)
+        assert c.kill_reason is None, c.kill_reason
