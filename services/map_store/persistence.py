@@ -6,45 +6,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from shared.maps.mapfile import atomic_write
+
 STATE_FORMAT = 1
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
-    """Write via `write(file)` to a temp file in the same directory, fsync, os.replace."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    _fsync_dir(path.parent)
 
 
 class Persistence:
@@ -77,10 +45,10 @@ class Persistence:
         name = None
         if pos_var is not None:
             name = f"pos_var-{version:010d}.npy"
-            _atomic_write(self.dir / name, lambda f: np.save(f, np.asarray(pos_var, dtype=np.float32),
+            atomic_write(self.dir / name, lambda f: np.save(f, np.asarray(pos_var, dtype=np.float32),
                                                              allow_pickle=False))
         state = {**state, "format": STATE_FORMAT, "pos_var_file": name}
-        _atomic_write(self.state_path, lambda f: f.write(json.dumps(state, indent=1).encode()))
+        atomic_write(self.state_path, lambda f: f.write(json.dumps(state, indent=1).encode()))
         for old in self.dir.glob("pos_var-*.npy"):  # earlier versions: no longer referenced
             if old.name != name:
                 try:

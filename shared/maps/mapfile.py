@@ -34,6 +34,7 @@ keeps its pages until it drops the map: POSIX unlink semantics).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -42,8 +43,9 @@ import struct
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -140,35 +142,42 @@ def _align(x: int) -> int:
     return -(-x // ALIGN) * ALIGN
 
 
-def _write_atomic(path: Path, header: dict[str, Any], cols: list[tuple[str, np.ndarray]]) -> None:
-    text, offsets = _layout(header, cols)
+def atomic_write(path: Path, write: Callable[[BinaryIO], None], mode: int | None = None) -> None:
+    """Write a file so that a reader sees the old one or the whole new one, never a torn one:
+    `write(f)` into a temporary file in the same directory, fsync, chmod `mode` (if given),
+    rename over `path`, fsync the directory. The temporary file is removed on any failure."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(MAGIC + struct.pack("<Q", len(text)) + text)
-            for (_, a), off in zip(cols, offsets, strict=True):
-                f.seek(off)
-                f.write(memoryview(a.reshape(-1).view(np.uint8)))  # type: ignore[arg-type]
-            size = json.loads(text)["file_size"]
-            f.truncate(size)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o444)
+        if mode is not None:
+            os.chmod(tmp, mode)
         os.replace(tmp, path)
     except BaseException:
-        try:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
-        except OSError:
-            pass
         raise
-    try:
+    with contextlib.suppress(OSError):
         dfd = os.open(path.parent, os.O_RDONLY)
         try:
             os.fsync(dfd)
         finally:
             os.close(dfd)
-    except OSError:
-        pass
+
+
+def _write_atomic(path: Path, header: dict[str, Any], cols: list[tuple[str, np.ndarray]]) -> None:
+    text, offsets = _layout(header, cols)
+
+    def write(f: BinaryIO) -> None:
+        f.write(MAGIC + struct.pack("<Q", len(text)) + text)
+        for (_, a), off in zip(cols, offsets, strict=True):
+            f.seek(off)
+            f.write(memoryview(a.reshape(-1).view(np.uint8)))  # type: ignore[arg-type]
+        f.truncate(json.loads(text)["file_size"])
+
+    atomic_write(path, write, mode=0o444)
 
 
 def write_mapfile(m: SplatMap, directory: str | os.PathLike[str], version: int, *,
