@@ -34,6 +34,9 @@ Queryable `keys.sim_control` (kind "sim.control"), by "op":
   reset {x?: f8[n] | position?: [3], heading?: rad}  back to x (default: the initial state);
         t = 0, collided cleared, pending command dropped (seq keeps increasing)
   pause | resume | status
+  latency  -> {"ok": True, "edges_ms": f8[B+1], "counts": i8[B], "n": int}: the command latency
+        histogram since start (state t_wall -> receipt of the first command answering it, both
+        this host's time.time()); a benchmark diffs two readings (benchmarks/loop.py)
   -> {"ok": True, <status>}: seq, t, x, position, heading, model, paused, collided, ticks,
      missed_ticks (deadline overruns), collisions, commands, bad_commands, stale_ticks,
      clearance, rate_hz.
@@ -147,6 +150,36 @@ def _vector(value, n: int, name: str) -> np.ndarray:
     return a
 
 
+class CommandLatency:
+    """The loop's latency as the robot sees it: state published (t_wall) -> the first command
+    answering that state received. A histogram (10 us bins below 5 ms, 0.1 ms to 50 ms, 5 ms
+    to 1 s, then overflow), so a 10-minute run costs no memory; stamps of the last RING states."""
+
+    RING = 1024
+    EDGES_MS = np.concatenate([np.arange(0.0, 5.0, 0.01), np.arange(5.0, 50.0, 0.1),
+                               np.arange(50.0, 1000.0 + 1e-9, 5.0), [1e9]])
+
+    def __init__(self) -> None:
+        self._stamp = np.full(self.RING, -1, dtype=np.int64)
+        self._t_wall = np.zeros(self.RING)
+        self.counts = np.zeros(len(self.EDGES_MS) - 1, dtype=np.int64)
+        self.n = 0
+
+    def published(self, stamp: int, t_wall: float) -> None:
+        i = stamp % self.RING
+        self._stamp[i], self._t_wall[i] = stamp, t_wall
+
+    def answered(self, stamp: int, t_recv: float) -> None:
+        i = stamp % self.RING
+        if self._stamp[i] != stamp:
+            return  # older than the ring: not counted (it is an old_command anyway)
+        self._stamp[i] = -1  # only the first command answering a state
+        ms = (t_recv - self._t_wall[i]) * 1e3
+        k = int(np.searchsorted(self.EDGES_MS, max(ms, 0.0), side="right")) - 1
+        self.counts[min(k, len(self.counts) - 1)] += 1
+        self.n += 1
+
+
 class Simulation:
     """The simulated robot (no transport; thread-safe). `tick()` advances one dt."""
 
@@ -186,6 +219,7 @@ class Simulation:
         self._u_lo, self._u_hi = (np.asarray(b, dtype=np.float64) for b in self.model.u_bounds(self.params))
         self._cmd: tuple[np.ndarray, float, object, str] | None = None  # u, received (perf), stamp, status
         self._exact: tuple[np.ndarray, float, int] | None = None  # last exact clearance check
+        self.latency = CommandLatency()
         self._resume()
         self._update_clearance()
 
@@ -254,6 +288,7 @@ class Simulation:
             if not np.array_equal(clipped, u):
                 self.clipped_commands += 1
             self._last_cmd_stamp = stamp
+            self.latency.answered(stamp, time.time())
             self._cmd = (clipped, received, stamp, str(body.get("status", ""))[:64])
             self.commands += 1
         return True
@@ -336,7 +371,9 @@ class Simulation:
     def state_body(self) -> dict:
         with self._lock:
             heading = self.model.heading(self.x)
-            return {"stamp": self.seq, "seq": self.seq, "t": self.t, "t_wall": time.time(), "x": self.x.copy(),
+            t_wall = time.time()
+            self.latency.published(self.seq, t_wall)
+            return {"stamp": self.seq, "seq": self.seq, "t": self.t, "t_wall": t_wall, "x": self.x.copy(),
                     "model": self.model.name, "position": self.model.position(self.x).tolist(),
                     "heading": None if heading is None else heading.tolist(), "paused": self.paused,
                     "collided": self.collided, "u": np.array(self.u, dtype=np.float64),
@@ -368,6 +405,10 @@ class Simulation:
         op = body.get("op")
         if op == "status":
             return self.status()
+        if op == "latency":
+            with self._lock:
+                return {"ok": True, "edges_ms": CommandLatency.EDGES_MS.copy(), "counts": self.latency.counts.copy(),
+                        "n": self.latency.n}
         if op == "pause" or op == "resume":
             with self._lock:
                 self.paused = op == "pause"
@@ -391,7 +432,8 @@ class Simulation:
                 self._cmd, self.cmd_stamp, self.u = None, None, np.zeros(self.model.m)
                 self._update_clearance()  # a reset into contact is reported by the next tick
             return self.status()
-        return {"ok": False, "error": f"op: expected one of ['pause', 'reset', 'resume', 'status'], got {op!r}"}
+        ops = ['latency', 'pause', 'reset', 'resume', 'status']
+        return {"ok": False, "error": f"op: expected one of {ops}, got {op!r}"}
 
 
 class Observer:

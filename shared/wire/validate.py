@@ -112,7 +112,7 @@ SCHEMAS: dict[str, tuple[tuple[str, ...], dict[str, Check]]] = {
     "sim.state": (("stamp", "seq", "x"), {"stamp": STAMP, "seq": STAMP, "x": VEC, "t": _number(),
                                           "t_wall": _number(), "epoch": _text()}),
     "sim.collision": (("stamp", "position"), {"stamp": STAMP, "position": VEC3}),
-    "sim.control": (("op",), {"op": _text(("reset", "pause", "resume", "status"))}),
+    "sim.control": (("op",), {"op": _text(("latency", "reset", "pause", "resume", "status"))}),
     "sim.observation": (("stamp", "pose"), {"stamp": STAMP, "pose": _mapping}),
     "safety.terms": (("stamp", "map_version", "h", "row_A", "row_b", "psi1", "rho_min", "compute_ms"),
                      {"stamp": STAMP, "map_version": STAMP, "params_version": STAMP, "h": _number(),

@@ -340,3 +340,39 @@ def test_commands_are_clipped_to_the_box_and_old_or_forged_stamps_ignored() -> N
     assert sim.status()["bad_commands"] == 3
     assert sim.set_command({"stamp": 8, "u": [0.5, 0.0, 0.0]})
     assert sim.status()["commands"] == 2
+
+
+def test_command_latency_histogram_counts_the_first_answer_of_each_state() -> None:
+    """Latency = receipt of the first command answering a state - that state's t_wall; a second
+    answer, an unknown stamp and a stamp older than the ring are not counted; percentiles come
+    out of the histogram to its bin width."""
+    from services.simulator.service import CommandLatency
+
+    lat = CommandLatency()
+    rng = np.random.default_rng(0)
+    truth = rng.uniform(0.2, 4.0, 500)  # ms
+    for k, ms in enumerate(truth):
+        lat.published(k, 1000.0 + k)
+        lat.answered(k, 1000.0 + k + ms * 1e-3)
+        lat.answered(k, 1000.0 + k + 1.0)  # a second command for the same state: ignored
+    lat.answered(10_000, 0.0)  # never published
+    lat.published(2000, 5.0)
+    lat.published(2000 + CommandLatency.RING, 6.0)  # overwrites stamp 2000's slot
+    lat.answered(2000, 5.001)
+    assert lat.n == 500 and lat.counts.sum() == 500
+    centres = CommandLatency.EDGES_MS[:-1]
+    cdf = np.cumsum(lat.counts) / lat.n
+    p50 = centres[np.searchsorted(cdf, 0.5)]
+    assert abs(p50 - np.percentile(truth, 50)) <= 0.011
+    lat.published(3000, 0.0)
+    lat.answered(3000, 2000.0)  # 2e6 ms: the overflow bin
+    assert lat.counts[-1] == 1
+
+
+def test_latency_op_of_the_control_queryable() -> None:
+    sim = Simulation(SimulatorConfig(model="double_integrator", rate_hz=100.0), None)
+    body = sim.state_body()
+    assert sim.set_command({"stamp": body["stamp"], "u": [0.0, 0.0, 0.0], "status": "ok"})
+    got = sim.control({"op": "latency"})
+    assert got["ok"] and got["n"] == 1 and int(got["counts"].sum()) == 1
+    assert len(got["edges_ms"]) == len(got["counts"]) + 1
