@@ -45,3 +45,47 @@ def test_closed_segments_survive_a_kill(tmp_path):
     for part in parts:
         v = subprocess.run([RERUN, "rrd", "verify", str(part)], capture_output=True, text=True, timeout=60)
         assert v.returncode == 0, (part, v.stdout, v.stderr)
+
+
+def _threads() -> int:
+    return len(os.listdir("/proc/self/task"))
+
+
+def test_rotation_leaves_no_state_behind(tmp_path):
+    """Each rotation used to leave one rerun blueprint stream behind (two threads, ~0.9 MB: the
+    recorder's ~6 MB/min in the chaos soak): 40 rotations leave the thread count where it was,
+    every closed part still carries the blueprint and passes `rerun rrd verify`, and the
+    writer's per-entity state stays bounded however many states pass."""
+    from services.recorder.service import BlueprintSource, Recorder, RecorderConfig, Segments, open_recording
+
+    path = tmp_path / "run.rrd"
+    config = RecorderConfig(out=str(path), segment_s=10.0, traj_segment=20)
+    blueprints = BlueprintSource("splatpilot")
+    rec, _ = open_recording(path, blueprints=blueprints)
+    writer = Recorder(rec, config)
+    segments = Segments(rec, path, config.segment_s, blueprints)
+    counts = []
+    for k in range(40):
+        for i in range(50):
+            n = 50 * k + i
+            writer.handle("sim.state", {"stamp": n, "t": 0.02 * n, "position": [0.03 * n, 0.0, 1.0]})
+            writer.handle("ctrl.telemetry", {"stamp": n, "t_state": 0.02 * n, "h_s": 0.3, "qp_ms": 0.2,
+                                             "status": "ok" if i else "brake"})
+            writer.handle("eig.directions", {"stamp": n, "d_pi": [1, 0, 0], "d_eta": [0, 1, 0]})
+        segments.started = -1e9  # due now
+        assert segments.maybe_rotate(writer) is not None
+        counts.append(_threads())
+        assert len(writer._segment) <= config.traj_segment
+        assert all(not ticks for ticks, _, _ in writer._cols.rows.values())  # sent and released
+    writer.close()
+    assert writer.errors == 0
+    assert counts[-1] <= counts[4], counts  # was +2 threads per rotation
+    assert set(writer._cols.rows) == {"world/robot", "barrier/h_s", "qp/qp_ms"}  # one buffer per entity
+    assert writer._segment_k == 2000 // (config.traj_segment - 1)  # states logged: the segments rolled on
+    parts = sorted(tmp_path.glob("run.part*.rrd"))
+    assert len(parts) == 40
+    for part in (parts[0], parts[20], parts[-1]):
+        v = subprocess.run([RERUN, "rrd", "verify", str(part)], capture_output=True, text=True, timeout=60)
+        assert v.returncode == 0, (part, v.stdout, v.stderr)
+        shown = subprocess.run([RERUN, "rrd", "print", "-v", str(part)], capture_output=True, text=True, timeout=60)
+        assert "blueprint" in (shown.stdout + shown.stderr).lower(), part  # the file opens with its layout
