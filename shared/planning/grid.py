@@ -18,6 +18,7 @@ Planar models (the unicycle) use a grid one voxel thick at their height.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numba
@@ -25,43 +26,108 @@ import numpy as np
 from scipy import ndimage
 
 from shared.maps.splatmap import SplatMap
-from shared.safety.risk import avar_coeff, covariance_upper
+from shared.safety.barrier import SpatialIndex
+from shared.safety.risk import avar_coeff, map_covariance_upper
+
+
+@numba.njit(cache=True, inline="always")
+def _splat_box(mu0: float, mu1: float, mu2: float, R: float, lo: np.ndarray, res: float,
+               dims: np.ndarray) -> tuple[int, int, int, int, int, int]:
+    """The voxel index box [i0, i1] x [j0, j1] x [k0, k1] covering the ball of radius R at mu."""
+    i0 = max(int(math.floor((mu0 - R - lo[0]) / res)), 0)
+    i1 = min(int(math.ceil((mu0 + R - lo[0]) / res)), dims[0] - 1)
+    j0 = max(int(math.floor((mu1 - R - lo[1]) / res)), 0)
+    j1 = min(int(math.ceil((mu1 + R - lo[1]) / res)), dims[1] - 1)
+    k0 = max(int(math.floor((mu2 - R - lo[2]) / res)), 0)
+    k1 = min(int(math.ceil((mu2 + R - lo[2]) / res)), dims[2] - 1)
+    return i0, i1, j0, j1, k0, k1
 
 
 @numba.njit(cache=True)
-def _accumulate(S, lo, res, dims, mu, cov6, var, smax, c, r_v, beta, h_cut):  # type: ignore[no-untyped-def]
-    """S[v] += exp(-beta rho_i(x_v)) for every splat i and voxel v within its cut-off ball."""
-    nx, ny, nz = dims[0], dims[1], dims[2]
-    for i in range(mu.shape[0]):
-        R = c * smax[i] + r_v + h_cut
-        i0 = max(int(math.floor((mu[i, 0] - R - lo[0]) / res)), 0)
-        i1 = min(int(math.ceil((mu[i, 0] + R - lo[0]) / res)), nx - 1)
-        j0 = max(int(math.floor((mu[i, 1] - R - lo[1]) / res)), 0)
-        j1 = min(int(math.ceil((mu[i, 1] + R - lo[1]) / res)), ny - 1)
-        k0 = max(int(math.floor((mu[i, 2] - R - lo[2]) / res)), 0)
-        k1 = min(int(math.ceil((mu[i, 2] + R - lo[2]) / res)), nz - 1)
+def _accumulate(S, lo, res, dims, d, var, s_geo, c, r_v, beta, h_cut,  # type: ignore[no-untyped-def]
+                mask, blk, bs):
+    """S[v] += exp(-beta (rho_i(x_v) - h_cut)) for every splat row i (in row order) and voxel v
+    within its cut-off ball; d [N, >=9] rows mu (3), cov6 (6). With a mask (blk [.., .., ..]
+    its any() over bs^3 blocks), only the voxels of the mask; a splat whose box meets no
+    marked block is skipped. Per voxel the terms are added in the same order either way."""
+    masked = mask.shape[0] > 0
+    for i in range(d.shape[0]):
+        R = c * math.sqrt(s_geo[i] * s_geo[i] + var[i]) + r_v + h_cut
+        i0, i1, j0, j1, k0, k1 = _splat_box(d[i, 0], d[i, 1], d[i, 2], R, lo, res, dims)
         if i0 > i1 or j0 > j1 or k0 > k1:
             continue
+        if masked:
+            hit = False
+            for ba in range(i0 // bs, i1 // bs + 1):
+                for bq in range(j0 // bs, j1 // bs + 1):
+                    for bc in range(k0 // bs, k1 // bs + 1):
+                        if blk[ba, bq, bc]:
+                            hit = True
+            if not hit:
+                continue
         R2 = R * R
         for a in range(i0, i1 + 1):
-            w0 = mu[i, 0] - (lo[0] + a * res)
+            w0 = d[i, 0] - (lo[0] + a * res)
             for b in range(j0, j1 + 1):
-                w1 = mu[i, 1] - (lo[1] + b * res)
+                w1 = d[i, 1] - (lo[1] + b * res)
                 d01 = w0 * w0 + w1 * w1
                 if d01 > R2:
                     continue
                 for k in range(k0, k1 + 1):
-                    w2 = mu[i, 2] - (lo[2] + k * res)
+                    if masked and not mask[a, b, k]:
+                        continue
+                    w2 = d[i, 2] - (lo[2] + k * res)
                     bb = d01 + w2 * w2
                     if bb > R2:
                         continue
                     if bb < 1e-24:
                         bb = 1e-24
-                    q = (cov6[i, 0] * w0 * w0 + cov6[i, 3] * w1 * w1 + cov6[i, 5] * w2 * w2
-                         + 2.0 * (cov6[i, 1] * w0 * w1 + cov6[i, 2] * w0 * w2 + cov6[i, 4] * w1 * w2)) / bb
+                    q = (d[i, 3] * w0 * w0 + d[i, 6] * w1 * w1 + d[i, 8] * w2 * w2
+                         + 2.0 * (d[i, 4] * w0 * w1 + d[i, 5] * w0 * w2 + d[i, 7] * w1 * w2)) / bb
                     rho = math.sqrt(bb) - c * math.sqrt(q + var[i]) - r_v
                     if rho < h_cut:
                         S[a, b, k] += math.exp(-beta * (rho - h_cut))
+
+
+@numba.njit(cache=True)
+def _mark(mask, lo, res, dims, d, rows, R):  # type: ignore[no-untyped-def]
+    """mask[v] = True for every voxel within R[t] of the mean of row rows[t]."""
+    for t in range(rows.shape[0]):
+        i = rows[t]
+        i0, i1, j0, j1, k0, k1 = _splat_box(d[i, 0], d[i, 1], d[i, 2], R[t], lo, res, dims)
+        R2 = R[t] * R[t]
+        for a in range(i0, i1 + 1):
+            w0 = d[i, 0] - (lo[0] + a * res)
+            for b in range(j0, j1 + 1):
+                w1 = d[i, 1] - (lo[1] + b * res)
+                for k in range(k0, k1 + 1):
+                    w2 = d[i, 2] - (lo[2] + k * res)
+                    if w0 * w0 + w1 * w1 + w2 * w2 <= R2:
+                        mask[a, b, k] = True
+
+
+_BLOCK = 8  # voxels per block edge of the coarse mask of an update
+
+
+@dataclass(frozen=True)
+class GridSource:
+    """The splat rows a grid accumulates, in a fixed order: `data` [N, >=9] (mu 3, cov6 6),
+    `var` [N] pos_var, `s_geo` [N] the largest scale. From a SpatialIndex (its arrays, not
+    copied: the planner's grid and barrier share them) or from a SplatMap (map order)."""
+
+    data: np.ndarray
+    var: np.ndarray
+    s_geo: np.ndarray
+
+    @staticmethod
+    def of(src: SplatMap | SpatialIndex) -> GridSource:
+        if isinstance(src, SpatialIndex):
+            return GridSource(src.data, src.var, src.s_geo_rows)
+        data = np.empty((len(src), 9))
+        data[:, :3] = src.means
+        data[:, 3:] = map_covariance_upper(src.quats, src.log_scales)
+        var = np.zeros(len(src)) if src.pos_var is None else src.pos_var.astype(np.float64)
+        return GridSource(data, var, np.exp(src.log_scales.max(axis=1).astype(np.float64)))
 
 
 @dataclass
@@ -74,6 +140,7 @@ class RiskGrid:
     h_free: float  # threshold of a free voxel [m]
     h_cut: float  # saturation value (no splat within reach) [m]
     build_ms: float
+    risk: tuple[float, float, float] = (math.nan, math.nan, math.nan)  # (eps, beta, r_v) it was built for
 
     @property
     def dims(self) -> tuple[int, int, int]:
@@ -107,15 +174,14 @@ class RiskGrid:
         return np.asarray(ndimage.distance_transform_edt(free)) * self.res
 
 
-def build_risk_grid(splat_map: SplatMap, eps: float, beta: float, r_v: float, lo: np.ndarray,
-                    hi: np.ndarray, res: float, h_free: float, h_cut: float | None = None) -> RiskGrid:
+def build_risk_grid(source: SplatMap | SpatialIndex | GridSource, eps: float, beta: float, r_v: float,
+                    lo: np.ndarray, hi: np.ndarray, res: float, h_free: float,
+                    h_cut: float | None = None) -> RiskGrid:
     """The risk grid over the box [lo, hi] (corners [3]) at voxel edge `res` [m].
 
-    Splats whose cut-off ball misses the box are skipped; `h_cut` (default h_free + 4/beta + res)
+    Splats whose cut-off ball misses the box add nothing; `h_cut` (default h_free + 4/beta + res)
     is where the grid saturates: values below it are the soft-min of every splat that matters.
     """
-    import time
-
     t0 = time.perf_counter()
     if not res > 0:
         raise ValueError(f"res: expected a positive voxel size, got {res}")
@@ -129,16 +195,52 @@ def build_risk_grid(splat_map: SplatMap, eps: float, beta: float, r_v: float, lo
     if n_vox > 60_000_000:
         raise ValueError(f"grid: {dims.tolist()} voxels at res {res} m is too many (> 6e7): "
                          "raise res or shrink the box")
-    means = splat_map.means.astype(np.float64)
-    var = np.zeros(len(means)) if splat_map.pos_var is None else splat_map.pos_var.astype(np.float64)
-    smax = np.sqrt(splat_map.scales.max(axis=1) ** 2 + var)
-    reach = c * smax + r_v + h_cut
-    near = np.all((means >= lo - reach[:, None]) & (means <= hi + reach[:, None]), axis=1)
-    cov6 = covariance_upper(splat_map.covariances[near])
+    src = source if isinstance(source, GridSource) else GridSource.of(source)
     S = np.zeros(tuple(int(d) for d in dims))
-    _accumulate(S, lo, float(res), dims, np.ascontiguousarray(means[near]), np.ascontiguousarray(cov6),
-                np.ascontiguousarray(var[near]), np.ascontiguousarray(smax[near]), c, float(r_v), float(beta), h_cut)
+    none = np.zeros((0, 0, 0), np.bool_)
+    _accumulate(S, lo, float(res), dims, src.data, src.var, src.s_geo, c, float(r_v), float(beta), h_cut,
+                none, none, _BLOCK)
     # h = h_cut - log(1 + S') / beta: S' holds exp(-beta (rho - h_cut)) for rho < h_cut; the 1
     # stands in for the saturated remainder, so h <= h_cut everywhere and h -> soft-min below it
     h = h_cut - np.log1p(S) / beta
-    return RiskGrid(lo, float(res), h, float(h_free), h_cut, (time.perf_counter() - t0) * 1e3)
+    return RiskGrid(lo, float(res), h, float(h_free), h_cut, (time.perf_counter() - t0) * 1e3,
+                    (float(eps), float(beta), float(r_v)))
+
+
+def update_risk_grid(grid: RiskGrid, source: SpatialIndex | GridSource, var_old: np.ndarray) -> RiskGrid:
+    """The grid of `source` from `grid`, built on a source with the same rows and geometry whose
+    pos_var was `var_old` [N] (row order): only the voxels within the cut-off ball (old or new
+    radius) of a row whose variance changed are recomputed, each from every row that reaches
+    it, in the build's order. The result equals build_risk_grid(source, ...) on the same box,
+    value for value (tests/planning/test_grid_update.py); `grid` is left as it was."""
+    t0 = time.perf_counter()
+    src = source if isinstance(source, GridSource) else GridSource.of(source)
+    eps, beta, r_v = grid.risk
+    if not math.isfinite(beta):
+        raise ValueError("grid: built without its risk parameters; rebuild it")
+    var_old = np.asarray(var_old, dtype=np.float64)
+    if var_old.shape != src.var.shape:
+        raise ValueError(f"var_old: expected {list(src.var.shape)}, got {list(var_old.shape)}")
+    rows = np.flatnonzero(var_old != src.var)
+    out = RiskGrid(grid.lo, grid.res, grid.h, grid.h_free, grid.h_cut, 0.0, grid.risk)
+    if len(rows) == 0:
+        return out
+    c = avar_coeff(eps)
+    sg = src.s_geo[rows]
+    R = c * np.sqrt(sg * sg + np.maximum(var_old[rows], src.var[rows])) + r_v + grid.h_cut
+    dims = np.array(grid.h.shape, dtype=np.int64)
+    mask = np.zeros(grid.h.shape, np.bool_)
+    _mark(mask, grid.lo, grid.res, dims, src.data, rows.astype(np.int64), R)
+    if mask.any():
+        nb = [-(-int(n) // _BLOCK) for n in dims]
+        pad = np.zeros([n * _BLOCK for n in nb], np.bool_)
+        pad[: dims[0], : dims[1], : dims[2]] = mask
+        blk = pad.reshape(nb[0], _BLOCK, nb[1], _BLOCK, nb[2], _BLOCK).any(axis=(1, 3, 5))
+        S = np.zeros(grid.h.shape)
+        _accumulate(S, grid.lo, grid.res, dims, src.data, src.var, src.s_geo, c, r_v, beta, grid.h_cut,
+                    mask, blk, _BLOCK)
+        h = grid.h.copy()
+        h[mask] = grid.h_cut - np.log1p(S[mask]) / beta
+        out.h = h
+    out.build_ms = (time.perf_counter() - t0) * 1e3
+    return out

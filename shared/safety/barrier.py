@@ -13,7 +13,8 @@ s_i(p) = sqrt(u^T Sigma_i u + sigma_i^2) <= s_max,i = sqrt(lambda_max(Sigma_i) +
 
 Trained maps have heavy-tailed sizes (the donut x20: s_max median 5 cm, max 68 cm); one
 global kappa from the largest splat would force every splat within R + 1.3 m to be
-evaluated. Class k holds the splats with s_max in a factor-2 bin and has its own
+evaluated. Class k holds the splats whose largest scale is in a factor-2 bin (the geometry
+alone decides the classes, so a pos_var update keeps them) and has its own
 kappa_k = c_eps max_{i in k} s_max,i + r_v. For a cut-off level `cut` (in units of rho), the
 evaluator gathers class k inside the ball |mu - p| < cut + kappa_k; every splat it does not
 gather, and every gathered one with rho_i >= cut, has rho_i >= cut. With N_out of those,
@@ -36,6 +37,7 @@ kept per thread and grown when a kernel reports that it needs more room.
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 from dataclasses import dataclass
@@ -45,7 +47,7 @@ import numba
 import numpy as np
 
 from shared.maps.splatmap import SplatMap
-from shared.safety.risk import avar_coeff, covariance_upper, log_sum_exp_min, splat_risk
+from shared.safety.risk import avar_coeff, log_sum_exp_min, map_covariance_upper, splat_risk
 
 H_FLOOR = 1e-3  # [m] the relative tolerance is taken w.r.t. max(|h|, H_FLOOR)
 CLASS_FACTOR = 2.0  # size classes: s_max bins of this ratio
@@ -63,14 +65,9 @@ class BarrierValue:
     error_bound: float  # certified bound on |h - h_exact| [m] (0 for brute force)
 
 
-def _map_arrays(splat_map: SplatMap) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """means [N, 3], cov6 [N, 6], var [N], s_max [N], float64."""
-    means = splat_map.means.astype(np.float64)
-    cov6 = covariance_upper(splat_map.covariances)
-    var = np.zeros(len(splat_map)) if splat_map.pos_var is None else splat_map.pos_var.astype(np.float64)
-    # sqrt(lambda_max(Sigma) + sigma^2): the largest std-dev of the distance along any direction
-    s_max = np.sqrt(splat_map.scales.max(axis=1) ** 2 + var)
-    return means, cov6, var, s_max
+def _pos_var64(splat_map: SplatMap) -> np.ndarray:
+    """pos_var [N] as float64 (zeros when the map has none)."""
+    return np.zeros(len(splat_map)) if splat_map.pos_var is None else splat_map.pos_var.astype(np.float64)
 
 
 class BruteForceBarrier:
@@ -102,23 +99,25 @@ class BruteForceBarrier:
 
 
 # ----------------------------------------------------------------------------------------
-# numba kernels. A splat's row of `data` [N, 10] is mu (3), cov6 (6: xx xy xz yy yz zz), var.
+# numba kernels. A splat's row of `geo` [N, 9] is mu (3), cov6 (6: xx xy xz yy yz zz); its
+# position variance is var[row] (a separate array: a pos_var-only update replaces it alone).
 
 
 @numba.njit(cache=True, fastmath=False, inline="always")
-def _rho_row(p0: float, p1: float, p2: float, d: np.ndarray, k: int, c: float, r_v: float) -> float:  # d [N, 10]
+def _rho_row(p0: float, p1: float, p2: float, d: np.ndarray, v: np.ndarray, k: int, c: float,  # [N, 9], [N]
+             r_v: float) -> float:
     w0 = d[k, 0] - p0
     w1 = d[k, 1] - p1
     w2 = d[k, 2] - p2
     b = w0 * w0 + w1 * w1 + w2 * w2
     a = (d[k, 3] * w0 * w0 + d[k, 6] * w1 * w1 + d[k, 8] * w2 * w2
          + 2.0 * (d[k, 4] * w0 * w1 + d[k, 5] * w0 * w2 + d[k, 7] * w1 * w2))
-    r: float = math.sqrt(b) - c * math.sqrt(a / b + d[k, 9]) - r_v
+    r: float = math.sqrt(b) - c * math.sqrt(a / b + v[k]) - r_v
     return r
 
 
 @numba.njit(cache=True, fastmath=False, inline="always")
-def _derivs_row(p0: float, p1: float, p2: float, d: np.ndarray, k: int,  # d [N, 10]
+def _derivs_row(p0: float, p1: float, p2: float, d: np.ndarray, v: np.ndarray, k: int,  # [N, 9], [N]
                 c: float) -> tuple[float, float, float, float, float, float, float, float, float]:
     """grad rho (3) and the upper triangle of hess rho (6: 00 01 02 11 12 22), closed form
     (see shared.safety.risk), as scalars: no allocation."""
@@ -132,7 +131,7 @@ def _derivs_row(p0: float, p1: float, p2: float, d: np.ndarray, k: int,  # d [N,
     sw1 = s01 * w0 + s11 * w1 + s12 * w2
     sw2 = s02 * w0 + s12 * w1 + s22 * w2
     q = (w0 * sw0 + w1 * sw1 + w2 * sw2) / b
-    s2 = q + d[k, 9]
+    s2 = q + v[k]
     s = math.sqrt(s2)
     gq0 = 2.0 * (sw0 - q * w0) / b
     gq1 = 2.0 * (sw1 - q * w1) / b
@@ -167,7 +166,8 @@ def _gather(p0: float, p1: float, p2: float, cut: float, c: float, r_v: float,
             cls_off: np.ndarray,  # [K] int64
             cls_smax: np.ndarray,  # [K]
             cell_start: np.ndarray,  # [sum_k (prod(dims_k) + 1)] int64
-            data: np.ndarray,  # [N, 10]
+            data: np.ndarray,  # [N, 9]
+            var: np.ndarray,  # [N]
             idx: np.ndarray,  # [cap] int64 scratch
             rho: np.ndarray,  # [cap] scratch
             store: bool) -> tuple[int, int, float]:
@@ -201,7 +201,7 @@ def _gather(p0: float, p1: float, p2: float, cut: float, c: float, r_v: float,
                     e1 = data[j, 1] - p1
                     e2 = data[j, 2] - p2
                     if e0 * e0 + e1 * e1 + e2 * e2 < R2:
-                        r = _rho_row(p0, p1, p2, data, j, c, r_v)
+                        r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
                         n_eval += 1
                         if r < cut:
                             if store and n < cap:
@@ -217,7 +217,7 @@ def _gather(p0: float, p1: float, p2: float, cut: float, c: float, r_v: float,
 def _min_scan(p0: float, p1: float, p2: float, cut: float, c: float, r_v: float,
               cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
               cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
-              cell_start: np.ndarray, data: np.ndarray) -> tuple[float, int]:  # CSR starts, [N, 10]
+              cell_start: np.ndarray, data: np.ndarray, var: np.ndarray) -> tuple[float, int]:  # [N, 9], [N]
     """min rho over the splats of class k within min(cut, best) + kappa_k (best: the running
     minimum). Exact whenever the result is <= cut. Returns (min, n evaluated)."""
     best = np.inf
@@ -247,7 +247,7 @@ def _min_scan(p0: float, p1: float, p2: float, cut: float, c: float, r_v: float,
                     e2 = data[j, 2] - p2
                     Rk = min(cut, best) + kap  # shrinks as best improves
                     if e0 * e0 + e1 * e1 + e2 * e2 < Rk * Rk:
-                        r = _rho_row(p0, p1, p2, data, j, c, r_v)
+                        r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
                         n_eval += 1
                         if r < best:
                             best = r
@@ -268,7 +268,7 @@ def _far_reach(p0: float, p1: float, p2: float, lo: np.ndarray, hi: np.ndarray) 
 def _exact_min(p0: float, p1: float, p2: float, cut0: float, step0: float, c: float, r_v: float,
                cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
                cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
-               cell_start: np.ndarray, data: np.ndarray,  # CSR starts, [N, 10]
+               cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR starts, [N, 9], [N]
                lo: np.ndarray, hi: np.ndarray, kap_min: float) -> tuple[float, int]:  # lo, hi [3]
     cut = cut0
     step = step0
@@ -276,7 +276,7 @@ def _exact_min(p0: float, p1: float, p2: float, cut0: float, step0: float, c: fl
     n_tot = 0
     for _ in range(200):
         best, n_eval = _min_scan(p0, p1, p2, cut, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
-                                 cell_start, data)
+                                 cell_start, data, var)
         n_tot += n_eval
         if best <= cut or cut + kap_min > reach:
             return best, n_tot
@@ -293,10 +293,10 @@ def _risk_min_batch(pts: np.ndarray, out: np.ndarray,  # [K, 3], [K]
                     cut0: float, step0: float, c: float, r_v: float,
                     cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,
                     cls_off: np.ndarray, cls_smax: np.ndarray, cell_start: np.ndarray, data: np.ndarray,
-                    lo: np.ndarray, hi: np.ndarray, kap_min: float) -> None:
+                    var: np.ndarray, lo: np.ndarray, hi: np.ndarray, kap_min: float) -> None:
     for i in range(pts.shape[0]):
         out[i] = _exact_min(pts[i, 0], pts[i, 1], pts[i, 2], cut0, step0, c, r_v, cls_lo, cls_cell,
-                            cls_dims, cls_off, cls_smax, cell_start, data, lo, hi, kap_min)[0]
+                            cls_dims, cls_off, cls_smax, cell_start, data, var, lo, hi, kap_min)[0]
 
 
 @numba.njit(cache=True)
@@ -304,7 +304,7 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
                     tol: float, h_floor: float, n_total: int,
                     cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
                     cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
-                    cell_start: np.ndarray, data: np.ndarray,  # CSR starts, [N, 10]
+                    cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
                     lo: np.ndarray, hi: np.ndarray, kap_min: float,  # lo, hi [3]
                     idx: np.ndarray, rho: np.ndarray, res: np.ndarray) -> None:  # [cap], [cap], [16]
     """Certified h_s at p. Writes into res [16]: h, grad (3), hess (6, upper), rho_min,
@@ -315,7 +315,7 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
     cap = idx.shape[0]
     for _ in range(200):
         n, n_eval, rmin = _gather(p0, p1, p2, cut, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
-                                  cell_start, data, idx, rho, True)
+                                  cell_start, data, var, idx, rho, True)
         everything = cut + kap_min > reach  # every splat was within reach
         if n > cap:
             res[15] = -float(n)
@@ -323,7 +323,7 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
         if n == 0:
             if everything:  # all rho >= cut: raise the cut to the minimum found
                 best = _exact_min(p0, p1, p2, cut, step, c, r_v, cls_lo, cls_cell, cls_dims, cls_off,
-                                  cls_smax, cell_start, data, lo, hi, kap_min)[0]
+                                  cls_smax, cell_start, data, var, lo, hi, kap_min)[0]
                 cut = best + 1e-9 + abs(best) * 1e-12
             else:
                 cut += step
@@ -349,7 +349,7 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             B00 = B01 = B02 = B11 = B12 = B22 = 0.0
             for t in range(n):
                 e = math.exp(-beta * (rho[t] - rmin))
-                g0, g1, g2, h00, h01, h02, h11, h12, h22 = _derivs_row(p0, p1, p2, data, idx[t], c)
+                g0, g1, g2, h00, h01, h02, h11, h12, h22 = _derivs_row(p0, p1, p2, data, var, idx[t], c)
                 G0 += e * g0
                 G1 += e * g1
                 G2 += e * g2
@@ -388,14 +388,30 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
     res[15] = 0.0  # did not converge
 
 
+_STRUCTURE = ("cell_start", "data", "order", "s_geo_rows", "cls_lo", "cls_cell", "cls_dims", "cls_off", "cls_count",
+              "lo_all", "hi_all")  # what depends on the geometry only (means, quaternions, log-scales)
+
+
 class SpatialIndex:
     """Splat data in size classes, each in its own uniform grid (CSR layout), built once per
-    map version and shared by barriers with other parameters (`SafetyBarrier.from_index`).
+    map geometry and shared by barriers with other parameters (`SafetyBarrier.from_index`).
 
-    Class k holds the splats with s_max in [s0 f^k, s0 f^(k+1)) (f = CLASS_FACTOR, s0 the
-    smallest s_max); its grid's cell is matched to the class (its splat spacing, and at
-    least 2 x its largest s_max), capped at `_MAX_CELLS_PER_SPLAT` cells per splat.
-    `cell_size` (optional) fixes the cell of the finest class.
+    Two parts:
+
+    - the *structure*, a function of the geometry only (means, quaternions, log-scales): the
+      classes, their grids, the row order, and `data` [N, 9] (mu, cov6 per row). Class k
+      holds the splats whose largest scale s_geo lies in [s0 f^k, s0 f^(k+1)) (f =
+      CLASS_FACTOR, s0 the smallest s_geo); its grid's cell is matched to the class (its
+      splat spacing, and at least 2 x its largest s_geo), capped at `_MAX_CELLS_PER_SPLAT`
+      cells per splat. `cell_size` (optional) fixes the cell of the finest class.
+    - the *variance part*: `var` [N] (pos_var per row) and `cls_smax` [K], the largest
+      s_max = sqrt(s_geo^2 + pos_var) in each class (the kernels' kappa_k; any upper bound on
+      a class's s_max keeps the cut certified, this is the tightest).
+
+    The map store's belief updates change pos_var only, so `updated(map)` keeps the structure
+    when the geometry is the same and recomputes the variance part (O(N), tens of ms at 6M
+    splats); the result is the same index, array for array, as one built from scratch
+    (tests/safety/test_barrier_update.py).
     """
 
     def __init__(self, splat_map: SplatMap, cell_size: float | None = None,
@@ -404,21 +420,21 @@ class SpatialIndex:
             raise ValueError("splat_map: the map has no splats")
         if not class_factor > 1.0:
             raise ValueError(f"class_factor: expected a ratio > 1, got {class_factor}")
-        means, cov6, var, s_max = _map_arrays(splat_map)
+        self.cell_size_arg = cell_size
+        self.class_factor = float(class_factor)
+        means = splat_map.means.astype(np.float64)
+        cov6 = map_covariance_upper(splat_map.quats, splat_map.log_scales)
+        s_geo = np.exp(splat_map.log_scales.max(axis=1).astype(np.float64))  # = scales.max(axis=1)
         n = len(means)
-        self.n_splats = n
         self.lo_all = means.min(axis=0)
         self.hi_all = means.max(axis=0)
-        extent = np.maximum(self.hi_all - self.lo_all, 1e-6)
-        self.diameter = float(np.linalg.norm(extent))
-        s0 = max(float(s_max.min()), 1e-9)
-        cls = np.floor(np.log(np.maximum(s_max, s0) / s0) / math.log(class_factor) + 1e-12).astype(np.int64)
+        s0 = max(float(s_geo.min()), 1e-9)
+        cls = np.floor(np.log(np.maximum(s_geo, s0) / s0) / math.log(class_factor) + 1e-12).astype(np.int64)
         present = np.unique(cls)
         los: list[np.ndarray] = []
         cells: list[float] = []
         dims: list[np.ndarray] = []
         offs: list[int] = []
-        smaxs: list[float] = []
         counts: list[np.ndarray] = []
         orders: list[np.ndarray] = []
         total_cells = 0
@@ -427,7 +443,7 @@ class SpatialIndex:
             m = means[sel]
             lo, hi = m.min(axis=0), m.max(axis=0)
             ext = np.maximum(hi - lo, 1e-6)
-            smk = float(s_max[sel].max())
+            smk = float(s_geo[sel].max())
             if j == 0 and cell_size is not None:
                 h = float(cell_size)
             else:
@@ -446,7 +462,6 @@ class SpatialIndex:
             cells.append(h)
             dims.append(d)
             offs.append(total_cells + len(offs))  # each class's CSR has prod(d) + 1 entries
-            smaxs.append(smk)
             counts.append(cnt)
             orders.append(sel[order])
             total_cells += int(np.prod(d))
@@ -458,35 +473,94 @@ class SpatialIndex:
             cs.append(row0 + np.concatenate([[0], np.cumsum(cnt)]))
             row0 += int(cnt.sum())
         self.cell_start = np.ascontiguousarray(np.concatenate(cs).astype(np.int64))
-        self.data = np.ascontiguousarray(np.concatenate([means[perm], cov6[perm], var[perm, None]], axis=1))
+        data = np.empty((n, 9))
+        data[:, :3] = means[perm]
+        del means
+        data[:, 3:] = cov6[perm]
+        del cov6
+        self.data = data
         self.order = perm  # data row r is splat order[r] of the map
+        self.s_geo_rows = s_geo[perm]  # the largest scale of each row [m]
         self.cls_lo = np.ascontiguousarray(np.array(los, dtype=np.float64).reshape(-1, 3))
         self.cls_cell = np.array(cells, dtype=np.float64)
         self.cls_dims = np.ascontiguousarray(np.array(dims, dtype=np.int64).reshape(-1, 3))
         self.cls_off = np.array(offs, dtype=np.int64)
-        self.cls_smax = np.array(smaxs, dtype=np.float64)
         self.cls_count = np.array([len(o) for o in orders], dtype=np.int64)
-        self.cell = float(self.cls_cell[0])  # the finest class's cell [m]
-        self.s_max = float(s_max.max())
+        self._geometry = _geometry_of(splat_map)
+        self._set_var(_pos_var64(splat_map))
+
+    def _set_var(self, pos_var: np.ndarray) -> None:
+        """The variance part from pos_var [N] (float64, map order)."""
+        self.var = np.ascontiguousarray(pos_var[self.order])
+        starts = np.concatenate([[0], np.cumsum(self.cls_count)[:-1]])
+        s_rows = np.sqrt(self.s_geo_rows ** 2 + self.var)
+        self.cls_smax = np.maximum.reduceat(s_rows, starts)
+        self.s_max = float(self.cls_smax.max())
+
+    # -- the geometry and pos_var-only updates ----------------------------------------------
+    def same_geometry(self, splat_map: SplatMap) -> bool:
+        """Whether `splat_map` has the geometry this index was built from (bitwise)."""
+        return _same_geometry(self._geometry, _geometry_of(splat_map))
+
+    def with_pos_var(self, pos_var: np.ndarray | None) -> SpatialIndex:
+        """This index's structure (shared, not copied) with another pos_var [N] (map order)."""
+        pv = np.zeros(self.n_splats) if pos_var is None else np.asarray(pos_var, dtype=np.float64)
+        if pv.shape != (self.n_splats,):
+            raise ValueError(f"pos_var: expected [{self.n_splats}], got {list(pv.shape)}")
+        out = copy.copy(self)
+        out._set_var(pv)
+        return out
+
+    def updated(self, splat_map: SplatMap) -> SpatialIndex:
+        """The index of `splat_map`: the structure kept when only pos_var differs, else a new one."""
+        if self.same_geometry(splat_map):
+            return self.with_pos_var(splat_map.pos_var)
+        return SpatialIndex(splat_map, self.cell_size_arg, self.class_factor)
+
+    # -- views ---------------------------------------------------------------------------
+    @property
+    def n_splats(self) -> int:
+        return int(self.data.shape[0])
 
     @property
     def n_classes(self) -> int:
         return len(self.cls_cell)
 
     @property
+    def cell(self) -> float:
+        """The finest class's cell [m]."""
+        return float(self.cls_cell[0])
+
+    @property
+    def diameter(self) -> float:
+        return float(np.linalg.norm(np.maximum(self.hi_all - self.lo_all, 1e-6)))
+
+    @property
     def nbytes(self) -> int:
         """Bytes of the index arrays (what a query reads), the permutation included."""
-        return int(sum(a.nbytes for a in (self.cell_start, self.data, self.order, self.cls_lo, self.cls_cell,
-                                          self.cls_dims, self.cls_off, self.cls_smax, self.cls_count)))
+        return int(sum(getattr(self, k).nbytes for k in _STRUCTURE) + self.var.nbytes + self.cls_smax.nbytes)
 
-    def grid_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data): the kernels' grid arguments."""
+    def grid_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                 np.ndarray]:
+        """(cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var): the kernels' grid arguments."""
         return (self.cls_lo, self.cls_cell, self.cls_dims, self.cls_off, self.cls_smax, self.cell_start,
-                self.data)
+                self.data, self.var)
 
     def kappas(self, c: float, r_v: float) -> np.ndarray:
         """kappa_k = c_eps s_max,k + r_v per class: rho_i >= |mu_i - p| - kappa_k in class k."""
         return c * self.cls_smax + r_v
+
+
+_Geometry = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def _geometry_of(splat_map: SplatMap) -> _Geometry:
+    """The arrays the structure depends on (held by reference: a memory-mapped map costs nothing)."""
+    return splat_map.means, splat_map.quats, splat_map.log_scales
+
+
+def _same_geometry(a: _Geometry, b: _Geometry) -> bool:
+    return all(x is y or (x.shape == y.shape and x.dtype == y.dtype and np.array_equal(x, y)) for x, y in zip(a, b))
 
 
 class _Scratch(threading.local):

@@ -28,6 +28,8 @@ from typing import Literal, cast, overload
 
 import numpy as np
 
+from shared.maps.splatmap import quat_to_rotmat
+
 _STD_NORMAL = NormalDist()
 
 
@@ -43,6 +45,23 @@ def covariance_upper(covs: np.ndarray) -> np.ndarray:
     """[N, 3, 3] symmetric -> [N, 6] (xx, xy, xz, yy, yz, zz), float64."""
     c = np.asarray(covs, dtype=np.float64)
     return np.stack([c[:, 0, 0], c[:, 0, 1], c[:, 0, 2], c[:, 1, 1], c[:, 1, 2], c[:, 2, 2]], axis=1)
+
+
+def map_covariance_upper(quats: np.ndarray, log_scales: np.ndarray, chunk: int = 1 << 17) -> np.ndarray:
+    """The upper triangles [N, 6] of Sigma = R S S^T R^T from raw quaternions [N, 4] and
+    log-scales [N, 3], float64, computed in chunks: the same numbers as
+    covariance_upper(SplatMap.covariances) without the [N, 3, 3] float64 rotations and
+    covariances (144 bytes a splat) that SplatMap caches on itself."""
+    n = len(quats)
+    out = np.empty((n, 6))
+    iu = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
+    for a in range(0, n, chunk):
+        q = np.asarray(quats[a:a + chunk], dtype=np.float64)
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)
+        rs = quat_to_rotmat(q) * np.exp(np.asarray(log_scales[a:a + chunk], dtype=np.float64))[:, None, :]
+        c = rs @ np.swapaxes(rs, 1, 2)
+        out[a:a + chunk] = c[:, iu[0], iu[1]]
+    return out
 
 
 @overload

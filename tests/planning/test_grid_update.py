@@ -1,0 +1,76 @@
+"""A pos_var-only update of the planner's risk grid equals a rebuild, voxel for voxel."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared.maps.scenes import antipodal_pairs, make_scene
+from shared.params import Params
+from shared.planning.grid import build_risk_grid, update_risk_grid
+from shared.planning.path import Planner
+from shared.safety.barrier import SafetyBarrier, SpatialIndex
+
+PRM = Params()
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene("trained_100k", n_splats=6000)
+
+
+def _box(m):
+    lo, hi = m.means.min(axis=0).astype(np.float64) - 0.5, m.means.max(axis=0).astype(np.float64) + 0.5
+    return lo, hi
+
+
+@pytest.mark.parametrize("planar", [False, True])
+def test_update_equals_rebuild(scene, planar):
+    rng = np.random.default_rng(0)
+    m0 = scene.map.with_pos_var(np.full(len(scene.map), 0.05 ** 2, np.float32))
+    ix0 = SpatialIndex(m0)
+    lo, hi = _box(m0)
+    if planar:
+        lo[2] = hi[2] = 0.5
+    g0 = build_risk_grid(ix0, PRM.eps, PRM.beta, PRM.r_v, lo, hi, 0.1, 0.1)
+    pv = m0.pos_var.astype(np.float64).copy()
+    idx = rng.choice(len(m0), 200, replace=False)
+    pv[idx[:150]] *= 0.3  # observed: shrinks
+    pv[idx[150:]] = 0.25 ** 2  # grows (more voxels touched than before)
+    m1 = m0.with_pos_var(pv.astype(np.float32))
+    ix1 = ix0.updated(m1)
+    g1 = update_risk_grid(g0, ix1, ix0.var)
+    ref = build_risk_grid(ix1, PRM.eps, PRM.beta, PRM.r_v, lo, hi, 0.1, 0.1)
+    assert np.array_equal(g1.h, ref.h)
+    assert not np.array_equal(g1.h, g0.h)  # the update did change voxels
+    assert g0.h is not g1.h and np.array_equal(g0.h, build_risk_grid(ix0, PRM.eps, PRM.beta, PRM.r_v, lo, hi,
+                                                                       0.1, 0.1).h)  # g0 unchanged
+    # the map-order build (no index) gives the same field up to rounding in the summation order
+    np.testing.assert_allclose(build_risk_grid(m1, PRM.eps, PRM.beta, PRM.r_v, lo, hi, 0.1, 0.1).h, ref.h,
+                               rtol=0, atol=1e-12)
+    # no change: the same grid
+    assert update_risk_grid(g1, ix1, ix1.var).h is g1.h
+
+
+def test_planner_on_an_updated_grid_plans_as_on_a_rebuilt_one(scene):
+    m0 = scene.map
+    ix0 = SpatialIndex(m0)
+    bar = SafetyBarrier.from_index(ix0, PRM.eps, PRM.beta, PRM.r_v, PRM.barrier_tol)
+    p0 = Planner(m0, PRM, bar, grid_source=ix0)
+    starts, goals = antipodal_pairs(scene, 1)
+    start, goal = starts[0], goals[0]
+    pts = np.stack([start, goal])
+    g0, _ = p0.grid_for(pts)
+    pv = np.zeros(len(m0), np.float32)
+    pv[::7] = 0.1 ** 2
+    m1 = m0.with_pos_var(pv)
+    ix1 = ix0.updated(m1)
+    bar1 = SafetyBarrier.from_index(ix1, PRM.eps, PRM.beta, PRM.r_v, PRM.barrier_tol)
+    fast = Planner(m1, PRM, bar1, grid_source=ix1)
+    fast.set_grid(update_risk_grid(g0, ix1, ix0.var))
+    slow = Planner(m1, PRM, bar1, grid_source=ix1)
+    a, b = fast.plan(start, goal), slow.plan(start, goal)
+    assert a.grid_ms == 0.0 and b.grid_ms > 0.0  # the fast one used its updated grid
+    assert a.ok == b.ok and a.reason == b.reason
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(fast.penalty, slow.penalty)
