@@ -25,8 +25,9 @@ from scipy import ndimage
 
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
-from shared.planning.grid import RiskGrid, build_risk_grid
+from shared.planning.grid import GridSource, RiskGrid, build_risk_grid
 from shared.planning.search import astar, clearance_penalty
+from shared.safety.barrier import SpatialIndex
 from shared.safety.interfaces import Barrier
 
 Reason = Literal["", "goal_in_obstacle", "start_in_obstacle", "no_path", "outside_grid", "outside_map"]
@@ -158,7 +159,8 @@ class Planner:
     """
 
     def __init__(self, splat_map: SplatMap, params: Params, barrier: Barrier, height: float | None = None,
-                 options: PlanOptions | None = None) -> None:
+                 options: PlanOptions | None = None,
+                 grid_source: GridSource | SpatialIndex | None = None) -> None:
         if len(splat_map) == 0:
             raise ValueError("splat_map: the map has no splats")
         self.map = splat_map
@@ -170,6 +172,7 @@ class Planner:
         self.h_check = params.h_margin + self.opt.clearance_check
         self._grid: RiskGrid | None = None
         self._penalty = np.empty(0)
+        self.grid_source = grid_source  # the rows the grid is built from (None: the map's)
         means = splat_map.means.astype(np.float64)
         self._map_lo, self._map_hi = means.min(axis=0), means.max(axis=0)
 
@@ -190,10 +193,25 @@ class Planner:
             hi[2] = min(hi[2], pts[:, 2].max() + self.opt.z_band)
         prm = self.params
         t0 = time.perf_counter()
-        g = build_risk_grid(self.map, prm.eps, prm.beta, prm.r_v, lo, hi, self.opt.res, self.h_free)
-        self._penalty = clearance_penalty(g.clearance(), self.opt.clearance_pref, self.opt.w_clear)
-        self._grid = g
+        src = self.grid_source if self.grid_source is not None else self.map
+        g = build_risk_grid(src, prm.eps, prm.beta, prm.r_v, lo, hi, self.opt.res, self.h_free)
+        self.set_grid(g)
         return g, (time.perf_counter() - t0) * 1e3
+
+    @property
+    def grid(self) -> RiskGrid | None:
+        return self._grid
+
+    def set_grid(self, g: RiskGrid, penalty: np.ndarray | None = None) -> None:
+        """Use grid `g` (e.g. one updated from the previous map version's); `penalty`: its
+        clearance penalty when known (the same free voxels as a grid whose penalty it is)."""
+        self._penalty = penalty if penalty is not None else clearance_penalty(
+            g.clearance(), self.opt.clearance_pref, self.opt.w_clear)
+        self._grid = g
+
+    @property
+    def penalty(self) -> np.ndarray:
+        return self._penalty
 
     # ------------------------------------------------------------------ plan
     def plan(self, start: np.ndarray, goal: np.ndarray) -> Plan:
