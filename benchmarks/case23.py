@@ -46,6 +46,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -86,6 +87,7 @@ class Experiment:
     model: str = "unicycle"  # "unicycle" | "drone" (camera yaw independent of motion)
     planned: bool = False  # follow shared.planning routes on the belief, replanned (docs/case23.md)
     backend: str | None = None  # the directions backend; None: Config.backend
+    look: bool = False  # look-ahead phase: approach the blocked short way while it may open (docs/case23.md)
 
 
 EXPERIMENTS = {
@@ -106,14 +108,29 @@ EXPERIMENTS = {
     "drone_hard": Experiment("drone_hard", perception="hard", angular=True, model="drone", planned=True),
     "drone_soft_proxy": Experiment("drone_soft_proxy", w_pi=10.0, w_eta=10.0, angular=True, model="drone",
                                    planned=True, backend="proxy"),
+    # the look-ahead phase (docs/case23.md, "Look-ahead phase"): while the short (mean-map) route is
+    # blocked under the belief, follow it towards its blocked part and look; give up after a hold.
+    # drone_off_look is the control row: the same route policy with perception off (camera along travel)
+    "drone_soft_look": Experiment("drone_soft_look", w_pi=10.0, w_eta=10.0, angular=True, model="drone",
+                                  planned=True, look=True),
+    "drone_off_look": Experiment("drone_off_look", perception="off", model="drone", planned=True, look=True),
+    "uni_soft_look": Experiment("uni_soft_look", angular=True, planned=True, look=True),
+    "uni_off_look": Experiment("uni_off_look", perception="off", planned=True, look=True),
 }
-PLANNED = ("uni_off", "uni_soft", "uni_hard", "drone_off", "drone_soft", "drone_hard", "drone_soft_proxy")
+PLANNED = ("uni_off", "uni_soft", "uni_hard", "drone_off", "drone_soft", "drone_hard", "drone_soft_proxy",
+           "drone_soft_look", "drone_off_look", "uni_soft_look", "uni_off_look")
 # the planner needs h_s >= h_margin + 0.05 m; the clearance preference is short so a 0.8 m gap is not
 # dearer than the way round (docs/case23.md)
 PLAN_OPTIONS = PlanOptions(clearance_free=0.05, clearance_check=0.03, clearance_pref=0.2)
 REPLAN_EVERY = 20  # ticks (1 s)
 SWITCH_GAIN_M = 0.3  # a new route replaces the current one when at least this much shorter [m]
 MASK_AHEAD_M = 3.0  # the perception mask covers the optimistic route this far ahead [m]
+# look-ahead phase (set before the look rows were run; LOOK_NEAR_M from a hover test that is not a
+# reported row: views from 2.6 m barely open side_gap's gap, views from ~1.1 m open it in ~4 views)
+LOOK_GAIN_M = 0.5  # the phase starts when the belief route is at least this much longer than the short one [m]
+LOOK_NEAR_M = 1.0  # "at the blocked part": within this of the first blocked sample of the short route [m]
+LOOK_HOLD_S = 3.0  # give up after this long at the blocked part without it opening [s]
+LOOK_MAX_S = 12.0  # or after this long in the phase [s]
 
 
 @dataclass(frozen=True)
@@ -151,6 +168,8 @@ class Config:
     out_dir: str = str(ROOT / "docs")
     stem: str = "case23"
     plots: bool = True
+    fig_suffix: str | None = None  # appended to the figure names; None: from the stem
+    merge: list[str] | None = None  # only merge these result stems (no runs)
 
 
 def load_setup(s: Setup) -> tuple[SplatMap, float, np.ndarray]:
@@ -178,8 +197,15 @@ class Route:
     prior blocks it (h_s < the planner's h_free)."""
 
     def __init__(self, belief: MapBelief, params: Params, filt: SafetyFilter, height: float,
-                 goal: np.ndarray) -> None:
+                 goal: np.ndarray, look: bool = False) -> None:
         self.belief, self.params, self.filt, self.height, self.goal = belief, params, filt, height, goal
+        # look-ahead phase state: None (not started), "look", "done" (opened or given up)
+        self.look = look
+        self.phase: str | None = None
+        self.look_t0 = self.near_t0 = None
+        self.look_s = 0.0
+        self.gave_up = False
+        self.opened_t: float | None = None
         mean = belief.base
         self.optimist = Planner(mean, params, _barrier(mean, params), height=height, options=PLAN_OPTIONS)
         self.tracker: PathTracker | None = None
@@ -200,8 +226,19 @@ class Route:
         planner = Planner(self.belief.map, self.params, self.filt.barrier, height=self.height, options=PLAN_OPTIONS)
         new = planner.plan(p, self.goal)
         self.replans += 1
+        if first and self.opt_route is not None:
+            hp = self.filt.barrier  # the prior's barrier (the first replan runs before any view)
+            pts = self.opt_route.points
+            blocked = pts[np.array([hp.h(q) < planner.h_free for q in pts])]
+            tree = cKDTree(self.belief.base.means.astype(np.float64))
+            for ids in tree.query_ball_point(blocked, 0.5) if len(blocked) else []:
+                self.decisive[ids] = True
         cur = self.tracker
         take = False
+        if self.look and self.phase != "done" and self._look_step(p, new, planner.h_free):
+            self.t_plan += time.perf_counter() - t0
+            self._t += REPLAN_EVERY * DT
+            return
         if new.ok:
             if cur is None:
                 take = True
@@ -218,15 +255,42 @@ class Route:
             self.switches += cur is not None
             if self.first_length is None:
                 self.first_length = new.length
-        if first and self.opt_route is not None:
-            hp = self.filt.barrier  # the prior's barrier (the first replan runs before any view)
-            pts = self.opt_route.points
-            blocked = pts[np.array([hp.h(q) < planner.h_free for q in pts])]
-            tree = cKDTree(self.belief.base.means.astype(np.float64))
-            for ids in tree.query_ball_point(blocked, 0.5) if len(blocked) else []:
-                self.decisive[ids] = True
         self.t_plan += time.perf_counter() - t0
         self._t += REPLAN_EVERY * DT
+
+    def _look_step(self, p: np.ndarray, new: Plan, h_free: float) -> bool:
+        """The look-ahead phase: True when it chose the route to follow (the optimistic one)."""
+        opt = self.opt_route
+        if opt is None or not opt.ok:
+            self.phase = "done"
+            return False
+        blocked_by_belief = not new.ok or new.length > opt.length + LOOK_GAIN_M
+        if not blocked_by_belief:  # the short way is open under the belief (or never was blocked)
+            if self.phase == "look":
+                self.opened_t = self._t
+            self.phase = "done"
+            return False
+        h = self.filt.barrier
+        pts = opt.points
+        blocked = np.array([h.h(q) < h_free for q in pts[::2]])
+        d_block = float(np.linalg.norm(pts[::2][int(np.argmax(blocked))] - p)) if blocked.any() else 0.0
+        if self.phase is None:
+            self.phase, self.look_t0 = "look", self._t
+        near = d_block <= LOOK_NEAR_M
+        self.near_t0 = (self.near_t0 if self.near_t0 is not None else self._t) if near else None
+        if ((self.near_t0 is not None and self._t - self.near_t0 >= LOOK_HOLD_S)
+                or self._t - cast(float, self.look_t0) >= LOOK_MAX_S):
+            self.phase, self.gave_up = "done", True
+            self.look_s = self._t - cast(float, self.look_t0)
+            return False
+        self.look_s = self._t - cast(float, self.look_t0)
+        self.tracker = PathTracker(opt, self.params)  # towards the blocked part (the filter keeps h_s >= 0)
+        if not self.followed or self.followed[-1] is not opt:
+            self.followed.append(opt)
+            self.switch_t.append(self._t)
+        if self.first_length is None:
+            self.first_length = opt.length
+        return True
 
     def heading_at_start(self, p: np.ndarray, default: float) -> float:
         if self.tracker is None:
@@ -259,7 +323,7 @@ def run(
     start = np.array([setup.start[0], setup.start[1], height])
     goal = np.array([setup.goal[0], setup.goal[1], height])
     heading0 = setup.start[2]
-    route = Route(belief, params, filt, height, goal) if exp.planned else None
+    route = Route(belief, params, filt, height, goal, look=exp.look) if exp.planned else None
     if route is not None:
         route.replan(start)
         heading0 = route.heading_at_start(start, heading0)
@@ -345,7 +409,9 @@ def run(
                  "n_decisive": int(dec.sum()), "route": "short" if short else "long",
                  "path_length_m": float(np.sum(np.hypot(np.diff(path[:, 0]), np.diff(path[:, 1])))),
                  "replans": route.replans, "route_switches": route.switches,
-                 "first_route_m": route.first_length, "planning_s": round(route.t_plan, 2)}
+                 "first_route_m": route.first_length, "planning_s": round(route.t_plan, 2),
+                 "look": exp.look, "look_s": round(route.look_s, 2) if exp.look else None,
+                 "look_gave_up": route.gave_up if exp.look else None, "opened_t_s": route.opened_t}
         red = float(1.0 - pv[task].mean() / setup.v0) if task.any() else 0.0
     h_probe1 = filt.barrier.h(gap_probe)
     row = {"experiment": exp.name, "scene": setup.scene, "q": exp.q, "w_pi": exp.w_pi,
@@ -383,13 +449,67 @@ def table(rows: list[dict]) -> str:
     return out
 
 
+def planned_table(rows: list[dict]) -> str:
+    """The planned rows with issue 15's fields (task_unc_reduction: docs/case23.md)."""
+    out = ("| scene | experiment | model | perception | backend | w_pi | look | reached | t goal [s] | route | "
+           "path [m] | collisions | task unc. red. | decisive unc. red. | path unc. red. | EIG acquired | "
+           "slack active | min h_s [m] | infeasible QP | h_s(gap) start -> end [m] |\n"
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+    pct = lambda v: "-" if v is None else f"{100 * v:.1f}%"  # noqa: E731
+    for r in rows:
+        if not r.get("planned"):
+            continue
+        tg = "-" if r["t_goal_s"] is None else f"{r['t_goal_s']:.2f}"
+        look = "-" if not r.get("look") else ("gave up" if r.get("look_gave_up") else
+                                              (f"opened {r['opened_t_s']:.0f} s" if r.get("opened_t_s") is not None
+                                               else "yes"))
+        out += (f"| {r['scene']} | {r['experiment']} | {r['model']} | {r['perception']} | {r['backend'] or '-'} | "
+                f"{r['w_pi']:g} | {look} | {'yes' if r['reached'] else 'no'} | {tg} | {r['route']} | "
+                f"{r['path_length_m']:.1f} | {r['collisions']} | {pct(r['task_unc_reduction'])} | "
+                f"{pct(r.get('decisive_unc_reduction'))} | {pct(r.get('path_unc_reduction'))} | "
+                f"{r['eig_acquired']:.3g} | {100 * r['slack_active_frac']:.0f}% | {r['min_h_s']:.4f} | "
+                f"{r['infeasible_qp']} | {r['h_s_probe_initial']:.3f} -> {r['h_s_probe_final']:.3f} |\n")
+    return out
+
+
+def plot_one(scene: str, name: str, s: dict, out: Path, suffix: str) -> str:
+    """One experiment's h_s, h_pi, h_eta and slacks against time (the paper's Figs. 2-6 layout)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(4, 1, figsize=(7, 7), sharex=True)
+    t = np.array(s["t"])
+    nan = lambda key: np.array([np.nan if a is None else a for a in s[key]], dtype=float)  # noqa: E731
+    ax[0].plot(t, s["h_s"], color="tab:blue")
+    ax[1].plot(t, nan("h_pi"), color="tab:green")
+    ax[2].plot(t, nan("h_eta"), color="tab:olive")
+    ax[3].plot(t, nan("delta_pi"), color="tab:green", label="delta_pi")
+    ax[3].plot(t, nan("delta_eta"), ":", color="tab:olive", label="delta_eta")
+    for a, lab in zip(ax, ("h_s [m]", "h_pi", "h_eta", "slack")):
+        a.set_ylabel(lab)
+        a.grid(alpha=0.3)
+        a.axhline(0, color="k", lw=0.6)
+    for tt in s.get("route_t", [])[1:]:
+        for a in ax:
+            a.axvline(tt, color="0.5", lw=0.6, ls="--")
+    ax[3].legend(fontsize=7)
+    ax[3].set_xlabel("t [s] (dashed: route switches)")
+    fig.suptitle(f"{scene} / {name}", fontsize=10)
+    fig.tight_layout()
+    f = out / f"{scene}_{name}{suffix}.png"
+    fig.savefig(f, dpi=100)
+    plt.close(fig)
+    return str(f)
+
+
 def plot(scene: str, gt: SplatMap, height: float, all_series: dict, out: Path, stem: str) -> list[str]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
 
-    files = []
+    files = [plot_one(scene, name, sr, out, stem) for name, sr in all_series.items()]
     fig, ax = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
     for name, s in all_series.items():
         t = np.array(s["t"])
@@ -444,6 +564,9 @@ def plot(scene: str, gt: SplatMap, height: float, all_series: dict, out: Path, s
     return files
 
 
+_LOAD0 = list(os.getloadavg())
+
+
 def main(cfg: Config) -> dict:
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
     out = Path(cfg.out_dir)
@@ -451,7 +574,8 @@ def main(cfg: Config) -> dict:
     res_dir = out / "results"
     fig_dir.mkdir(parents=True, exist_ok=True)
     res_dir.mkdir(parents=True, exist_ok=True)
-    suffix = "" if cfg.stem == "case23" else "_" + cfg.stem.removeprefix("case23_")
+    suffix = cfg.fig_suffix if cfg.fig_suffix is not None else (
+        "" if cfg.stem == "case23" else "_" + cfg.stem.removeprefix("case23_"))
     rows, t_start = [], time.perf_counter()
     for scene in cfg.scenes:
         setup = SETUPS[scene]
@@ -478,11 +602,28 @@ def main(cfg: Config) -> dict:
 def _write(cfg: Config, rows: list[dict], res_dir: Path, t_start: float) -> dict:
     doc = {"machine": machine(), "commit": RUN_COMMIT, "config": {**asdict(cfg), "dt": DT, "goal_tol": GOAL_TOL,
                                                                   "view": asdict(VIEW)},
+           "loadavg": {"start": _LOAD0, "end": list(os.getloadavg())},
            "setups": {k: asdict(SETUPS[k]) for k in cfg.scenes}, "rows": rows,
            "wall_s": round(time.perf_counter() - t_start, 1)}
     (res_dir / f"{cfg.stem}.json").write_text(json.dumps(doc, indent=1))
     (res_dir / f"{cfg.stem}.md").write_text(f"# Case II/III results ({cfg.stem})\n\nmachine: {doc['machine']}  \n"
-                                            f"commit: {doc['commit']}  \nbackend: {cfg.backend}\n\n{table(rows)}")
+                                            f"commit: {doc['commit']}  \nbackend: {cfg.backend}\n\n{table(rows)}"
+                                            f"\n## Planned rows (issue 15 fields)\n\n{planned_table(rows)}")
+    return doc
+
+
+def merge(stems: list[str], res_dir: Path, out_stem: str = "case23") -> dict:
+    """One case23.json/.md from per-scene runs (each run's machine, commit, loadavg kept per part)."""
+    parts = [json.loads((res_dir / f"{s}.json").read_text()) for s in stems]
+    rows = [r for d in parts for r in d["rows"]]
+    doc = {"parts": [{k: d.get(k) for k in ("machine", "commit", "config", "wall_s", "loadavg")} | {"stem": s}
+                     for s, d in zip(stems, parts)],
+           "setups": {k: v for d in parts for k, v in d["setups"].items()}, "rows": rows}
+    (res_dir / f"{out_stem}.json").write_text(json.dumps(doc, indent=1))
+    head = "".join(f"- {p['stem']}: commit {p['commit']}, {p['machine']}, loadavg {p.get('loadavg')}\n"
+                   for p in doc["parts"])
+    (res_dir / f"{out_stem}.md").write_text(f"# Case II/III results ({out_stem}, merged)\n\n{head}\n{table(rows)}"
+                                            f"\n## Planned rows (issue 15 fields)\n\n{planned_table(rows)}")
     return doc
 
 
@@ -498,6 +639,9 @@ def parse_args(argv: list[str] | None = None) -> Config:
     ap.add_argument("--out-dir", default=str(ROOT / "docs"))
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--stem", default=None, help="output file stem (default case23, --quick case23_quick)")
+    ap.add_argument("--fig-suffix", default=None, help="appended to the figure names (default: from the stem)")
+    ap.add_argument("--merge", nargs="+", default=None, metavar="STEM",
+                    help="only merge docs/results/<STEM>.json files into <--stem or case23>.json/.md")
     a = ap.parse_args(argv)
     if a.quick:
         cfg = Config(scenes=("narrow_gap",), experiments=("caseII_q2", "off", "hard"), backend="proxy",
@@ -509,12 +653,17 @@ def parse_args(argv: list[str] | None = None) -> Config:
     for name in ("scenes", "experiments"):
         if getattr(a, name):
             setattr(cfg, name, tuple(getattr(a, name)))
-    for name in ("backend", "obs_every", "dir_every", "max_steps", "stem"):
+    cfg.merge = a.merge
+    for name in ("backend", "obs_every", "dir_every", "max_steps", "stem", "fig_suffix"):
         if getattr(a, name) is not None:
             setattr(cfg, name, getattr(a, name))
     return cfg
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    _cfg = parse_args()
+    if _cfg.merge:
+        merge(_cfg.merge, Path(_cfg.out_dir) / "results", _cfg.stem)
+    else:
+        main(_cfg)
     sys.exit(0)
