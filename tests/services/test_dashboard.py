@@ -125,6 +125,14 @@ def test_dashboard_goal_by_click_plots_and_param_error(graph, browser):
     assert browser.eval("dashboard.state.plotDraws") > draws_before
     assert browser.eval("document.querySelector('canvas[data-plot=barriers]').toDataURL()") != plot_before
     assert browser.eval("dashboard.state.samples.filter(s => typeof s.h_s === 'number').length") > 10
+    # the perception rows and their slacks live (the graph's drone with the eig service): numbers in the
+    # samples, drawn on their own plot with the share of ticks that used them
+    browser.wait_for("dashboard.state.samples.filter(s => s.perception && typeof s.h_pi === 'number' && "
+                     "typeof s.h_eta === 'number' && typeof s.delta_pi === 'number').length > 5", 30,
+                     "perception rows in the telemetry")
+    browser.eval("dashboard.drawPlots()")
+    assert float(browser.eval("document.querySelector('canvas[data-plot=\"perception rows\"]').dataset.activeFrac")) > 0
+    assert browser.eval("document.querySelector('canvas[data-plot=slacks]').dataset.range") is not None
     assert browser.wait_for("dashboard.state.goal.status === 'reached'", 90, "the goal reached (in the page)")
     browser.wait_for("document.getElementById('goal-status').textContent.includes('reached')", 5, "'reached' shown")
     assert browser.eval("dashboard.state.plan.ended") == "reached"

@@ -535,7 +535,10 @@
 
   // ------------------------------------------------------------------ plots
   const PLOTS = [
-    { title: "barriers", series: [["h_s", "#5aa0ff"], ["psi1", "#9cc4ff"], ["h_pi", "#6bd68a"], ["h_eta", "#ffd24d"]], zero: true },
+    { title: "barriers", series: [["h_s", "#5aa0ff"], ["psi1", "#9cc4ff"]], zero: true },
+    // the perception rows on their own scale (h_pi in [-1, 1], h_eta in [-1 - cos phi_max, 1 - cos phi_max]):
+    // beside h_s in metres they are hard to read; the strip shows when the controller used them
+    { title: "perception rows", series: [["h_pi", "#6bd68a"], ["h_eta", "#ffd24d"]], zero: true, active: true },
     { title: "slacks", series: [["delta_pi", "#6bd68a"], ["delta_eta", "#ffd24d"]], zero: true },
     { title: "multipliers", series: [["lambda_s", "#5aa0ff"], ["lambda_pi", "#6bd68a"], ["lambda_eta", "#ffd24d"]], zero: true },
     { title: "QP solve [ms] and status", series: [["qp_ms", "#ff9f5a"]], status: true },
@@ -547,7 +550,7 @@
     $("plots").appendChild(c); return c;
   });
   function drawPlot(c, spec) {
-    const g = c.getContext("2d"), W = c.width, H = c.height, L = 46, R = 6, T = 16, B = spec.status ? 22 : 14;
+    const g = c.getContext("2d"), W = c.width, H = c.height, L = 46, R = 6, T = 16, B = (spec.status || spec.active) ? 22 : 14;
     g.fillStyle = "#0b0e13"; g.fillRect(0, 0, W, H);
     const S = state.samples;
     g.fillStyle = "#8a94a6"; g.font = "11px sans-serif"; g.fillText(spec.title, L, 11);
@@ -589,6 +592,17 @@
       }
       g.fillStyle = "#8a94a6"; g.fillText(`status: ${S[S.length - 1].status}`, lx, 11);
     }
+    if (spec.active) {  // green where the perception rows were in the QP, grey where not (no directions, off)
+      let n = 0;
+      for (let i = 0; i < S.length - 1; i++) {
+        n += S[i].perception === true;
+        g.fillStyle = S[i].perception === true ? "#6bd68a" : "#3a4250";
+        g.fillRect(X(S[i].t), H - B + 4, Math.max(1, X(S[i + 1].t) - X(S[i].t)), 6);
+      }
+      const frac = S.length > 1 ? n / (S.length - 1) : 0;
+      c.dataset.activeFrac = frac.toFixed(3);
+      g.fillStyle = "#8a94a6"; g.fillText(`rows active ${(100 * frac).toFixed(0)}%`, lx, 11);
+    }
   }
   function drawPlots() { PLOTS.forEach((p, i) => drawPlot(plotCanvases[i], p)); state.plotDraws++; }
 
@@ -604,7 +618,7 @@
         if (state.path.length > MAX_PATH) state.path.splice(0, state.path.length - MAX_PATH);
       }
     }
-    const s = { t: typeof b.t_wall === "number" ? b.t_wall : Date.now() / 1000, status: b.status };
+    const s = { t: typeof b.t_wall === "number" ? b.t_wall : Date.now() / 1000, status: b.status, perception: b.perception === true };
     for (const k of ["h_s", "psi1", "h_pi", "h_eta", "delta_pi", "delta_eta", "lambda_s", "lambda_pi", "lambda_eta", "qp_ms"]) s[k] = b[k];
     state.samples.push(s);
     if (state.samples.length > MAX_SAMPLES) state.samples.splice(0, state.samples.length - MAX_SAMPLES);
