@@ -63,6 +63,13 @@ RECOVERED_RUN = 10  # non-brake commands in a row (0.2 s) that count as recovere
 SCENE_START = {"tiny": "-1.2,0.0,0.6", "stonehenge": "-5.0,0.0,1.0"}
 
 
+def _loadavg() -> str:
+    try:
+        return Path("/proc/loadavg").read_text().strip()
+    except OSError:
+        return ""
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -105,6 +112,8 @@ class Soak:
         self.goals: list[dict] = []
         self.stop = threading.Event()
         self.t_obs_end = float("inf")  # when the observer stopped listening
+        self.loadavg: list[list[Any]] = []  # [t_s, /proc/loadavg] every 30 s
+        self.loadavg_before = _loadavg()
 
     def state(self) -> dict:
         try:
@@ -178,6 +187,9 @@ class Soak:
         with self.lock:
             cmds = [(t, s) for t, s in self.cmds if f["_t_fault"] <= t < t_next]
         t_fault, t_end = f["_t_fault"], f["_t_end"]
+        window = [t for t, _ in cmds if t <= t_end + INTERRUPT_WINDOW_S]
+        f["max_cmd_gap_s"] = round(max(np.diff([t_fault, *window]), default=0.0), 3)  # the longest silence
+        f["brakes"] = sum(1 for t, s in cmds if t <= t_end + INTERRUPT_WINDOW_S and s.startswith("brake"))
         prev, start = t_fault, None
         for i, (t, s) in enumerate(cmds):
             if t > t_end + INTERRUPT_WINDOW_S:
@@ -291,6 +303,11 @@ class Soak:
                                 if rss:
                                     rss0[(n, pid)] = rss
                 threading.Thread(target=sample_baseline, daemon=True).start()
+
+                def sample_load() -> None:  # the machine is shared: its load beside the figures
+                    while not self.stop.wait(30.0):
+                        self.loadavg.append([round(time.monotonic() - t0, 1), _loadavg()])
+                threading.Thread(target=sample_load, daemon=True).start()
                 self.run_goals(t0)
                 self.stop.set()
                 injector.join(10)
@@ -356,7 +373,49 @@ class Soak:
                 "config": {"scene": a.scene, "model": a.model, "duration_s": a.duration_s,
                            "fault_every_s": a.fault_every, "stop_s": a.stop_s, "services": a.services,
                            "seed": a.seed, "goal_timeout_s": a.goal_timeout_s},
-                "machine": machine(), "commit": head_commit(), "log_dir": str(self.log_dir)}
+                "machine": machine(), "commit": head_commit(), "log_dir": str(self.log_dir),
+                "loadavg_before": self.loadavg_before, "loadavg_after": _loadavg(), "loadavg": self.loadavg,
+                "phases": restart_phases(self.log_dir / "supervisor.log")}
+
+
+_LOG_LINE = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) \w+ supervisor: (\w+) (.*)$")
+
+
+def restart_phases(log_path: Path) -> list[dict[str, Any]]:
+    """Each restart's phases from the supervisor's log: [t of the kill or exit] -> started
+    (backoff) -> alive (process start, imports, map, announce), per service, in seconds."""
+    from datetime import datetime
+
+    out: list[dict[str, Any]] = []
+    open_: dict[str, dict[str, Any]] = {}
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        m = _LOG_LINE.match(line)
+        if not m:
+            continue
+        t = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+        name, rest = m.group(2), m.group(3)
+        if name == "started":  # "started <service> pid=..."
+            name, _, rest = rest.partition(" ")
+            rest = "started " + rest
+        if rest.startswith("pid=") and "stalled" in rest:
+            open_[name] = {"service": name, "cause": "stall", "t_detected": t}
+        elif rest.startswith(("crashed", "killed")):
+            r = open_.setdefault(name, {"service": name, "cause": "exit"})
+            r["t_exit"] = t
+        elif rest.startswith("started") and name in open_:
+            open_[name]["t_started"] = t
+        elif rest.startswith("alive after") and name in open_:
+            r = open_.pop(name)
+            t_exit = r.get("t_exit", r.get("t_detected", t))
+            out.append({"service": name, "cause": r["cause"],
+                        "kill_s": round(t_exit - r.get("t_detected", t_exit), 3),
+                        "backoff_s": round(r.get("t_started", t_exit) - t_exit, 3),
+                        "start_to_alive_s": round(t - r.get("t_started", t_exit), 3)})
+    return out
 
 
 def _pair(text: str) -> tuple[float, float]:

@@ -60,3 +60,25 @@ def test_recovery_counts_only_faults_that_interrupt_the_loop():
     # never recovered before the next fault
     soak.cmds = stream(0.0, 2.0) + stream(2.0, 10.0, "brake_no_safety")
     assert soak._recovery({"_t_fault": 2.0, "_t_end": 2.0}, 8.0) == {"interrupted": True, "recovery_s": None}
+
+
+def test_restart_phases_from_the_supervisor_log(tmp_path):
+    """benchmarks.chaos.restart_phases: detection -> kill, the backoff and start -> alive per restart,
+    from the supervisor's own lines (a stall kill and a crash)."""
+    from benchmarks.chaos import restart_phases
+
+    log = tmp_path / "supervisor.log"
+    log.write_text("\n".join((
+        "2026-12-16 15:29:29,231 WARNING supervisor: safety pid=18424 stalled: no heartbeat for 0.85 s; killing it",
+        "2026-12-16 15:29:29,283 WARNING supervisor: safety killed (stalled: no heartbeat for 0.85 s) rc=-9 after 2 s",
+        "2026-12-16 15:29:29,283 INFO supervisor: restarting safety in 0.50 s (restart 1/10)",
+        "2026-12-16 15:29:29,791 INFO supervisor: started safety pid=19308 (start #2)",
+        "2026-12-16 15:29:30,598 INFO supervisor: safety alive after 0.81 s (pid=19308)",
+        "2026-12-16 15:31:52,561 WARNING supervisor: planner crashed rc=-9 after 308.5 s",
+        "2026-12-16 15:31:52,561 INFO supervisor: started planner pid=20340 (start #3)",
+        "2026-12-16 15:31:54,182 INFO supervisor: planner alive after 1.62 s (pid=20340)",
+    )) + "\n")
+    assert restart_phases(log) == [
+        {"service": "safety", "cause": "stall", "kill_s": 0.052, "backoff_s": 0.508, "start_to_alive_s": 0.807},
+        {"service": "planner", "cause": "exit", "kill_s": 0.0, "backoff_s": 0.0, "start_to_alive_s": 1.621}]
+    assert restart_phases(tmp_path / "missing.log") == []
