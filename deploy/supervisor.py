@@ -11,7 +11,8 @@
 3. Restarts a service that exits (policy "always", or "on-failure" for a non-zero exit),
    that misses its alive deadline, or whose token stays lost for `lost_kill_s` while it
    runs (hung), with exponential backoff (initial_s doubling to max_s) and at most
-   `max_restarts` restarts in a row (reset once it has stayed alive for max_s).
+   `max_restarts` restarts in a row (reset once it has stayed alive for max_s); the first
+   restart of a service that had stayed alive for max_s is immediate (a one-off fault).
    Progress-based health: every service publishes a heartbeat `health/<name>` with its loop
    counters (ServiceNode). A service with a `stall` rule that stops making progress is
    SIGKILLed at once and restarted ("stalled" in supervisor.log): no heartbeat for `after_s`
@@ -95,6 +96,14 @@ class Backoff:
 
     def delay(self, failures: int) -> float:
         return min(self.initial_s * 2.0 ** max(failures - 1, 0), self.max_s)
+
+    def restart_delay(self, failures: int, was_alive_for: float) -> float:
+        """Wait before restart number `failures` in a row: none for the first restart of a
+        service that had stayed alive for max_s (a one-off fault; the control loop brakes until
+        it is back), else `delay` (a crash loop still backs off)."""
+        if failures <= 1 and was_alive_for >= self.max_s:
+            return 0.0
+        return self.delay(failures)
 
 
 @dataclass(frozen=True)
@@ -576,7 +585,7 @@ class Supervisor:
             c.state = "failed"
             log.error("supervisor: %s gave up after %d restarts in a row", spec.name, spec.max_restarts)
             return
-        delay = spec.backoff.delay(c.failures)
+        delay = spec.backoff.restart_delay(c.failures, was_alive_for)
         c.state, c.next_start = "backoff", now + delay
         log.info("supervisor: restarting %s in %.2f s (restart %d/%d)", spec.name, delay, c.failures,
                  spec.max_restarts)

@@ -236,3 +236,17 @@ def test_deploy_graph_keys_are_keys_of_the_wire(tmp_path: Path) -> None:
     assert used <= known and "sim/state" in used
     sim = next(s for s in g.services if s.name == "simulator")
     assert "sim/state" in sim.keys["pubs"] and sim.restart == "always" and sim.max_restarts == 10
+
+
+def test_first_restart_after_a_long_run_is_immediate() -> None:
+    """Backoff.restart_delay: a service that had stayed alive for max_s restarts at once (the loop
+    brakes while it is away: this was 0.5 s of every restart's recovery in the chaos soak); a
+    crash loop still backs off, doubling to max_s."""
+    from deploy.supervisor import Backoff
+
+    b = Backoff(0.5, 10.0)
+    assert b.restart_delay(1, was_alive_for=10.0) == 0.0
+    assert b.restart_delay(1, was_alive_for=200.0) == 0.0
+    assert b.restart_delay(1, was_alive_for=2.0) == 0.5  # died young: not a one-off
+    assert [b.restart_delay(k, was_alive_for=0.3) for k in (2, 3, 4, 5, 6, 7)] == [1.0, 2.0, 4.0, 8.0, 10.0, 10.0]
+    assert b.restart_delay(2, was_alive_for=200.0) == 1.0  # a second failure in a row backs off
