@@ -25,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Protocol, cast
+from typing import Any, BinaryIO, Protocol, cast
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -795,7 +795,7 @@ TRAINED_CORR = ((1.0, -0.282, -0.447, 0.309), (-0.282, 1.0, -0.233, 0.331),
 TRAINED_DENSITY = 5000.0  # surface sample points per m^2 (fitted: overlap statistics, see docs)
 TRAINED_OFFSET = 1.0  # a splat sits TRAINED_OFFSET * s_max * |N(0, 1)| off its surface, outwards
 TRAINED_SIZES = {"trained_100k": 100_000, "trained_500k": 500_000, "trained_1m": 1_000_000,
-                 "trained_2m": 2_000_000}
+                 "trained_2m": 2_000_000, "trained_6m": 6_000_000}
 
 
 def donut_statistics(splat_map: SplatMap) -> dict[str, Any]:
@@ -1017,4 +1017,101 @@ def make_scene(name: str, seed: int = 0, **overrides: Any) -> Scene:
     if unknown:
         raise ValueError(f"scene {name!r}: unknown parameter(s) {', '.join(unknown)}; "
                          f"expected some of {', '.join(allowed)}")
+    n = overrides.get("n_splats", TRAINED_SIZES.get(name, 0))
+    cache = scene_cache_dir()
+    if cache is not None and isinstance(n, int) and n >= CACHE_MIN_SPLATS:
+        return _cached_scene(cache, name, seed, overrides, lambda: fn(seed, **overrides))
     return fn(seed, **overrides)
+
+
+# ---------------------------------------------------------------------------- the scene cache
+SCENE_CACHE_ENV = "SPLATPILOT_SCENE_CACHE"
+CACHE_MIN_SPLATS = 1_000_000  # trained-like scenes of this many splats or more are cached on disk
+
+
+def scene_cache_dir() -> Path | None:
+    """Where big generated scenes are kept: $SPLATPILOT_SCENE_CACHE ("off": no cache), else
+    $XDG_CACHE_HOME/splatpilot/scenes (~/.cache/splatpilot/scenes)."""
+    import os
+
+    d = os.environ.get(SCENE_CACHE_ENV, "").strip()
+    if d.lower() == "off":
+        return None
+    if d:
+        return Path(d)
+    base = os.environ.get("XDG_CACHE_HOME", "").strip() or str(Path.home() / ".cache")
+    return Path(base) / "splatpilot" / "scenes"
+
+
+def _generator_digest() -> str:
+    """Digest of the code that generates scenes (this module and the map type): a change of
+    the generator makes new cache entries, never a stale scene."""
+    import hashlib
+
+    from shared.maps import splatmap
+
+    h = hashlib.sha256()
+    for mod_file in (__file__, splatmap.__file__):
+        h.update(Path(mod_file).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _cached_scene(cache: Path, name: str, seed: int, overrides: dict[str, Any], build: Callable[[], Scene]) -> Scene:
+    """Scene `name` from the disk cache (its map memory-mapped read-only, shared between the
+    processes that load it), generated and stored on a miss. One process generates, the others
+    wait on a lock file; entries are written to a temporary name and renamed (a torn entry is
+    never read; a garbled one is regenerated)."""
+    import fcntl
+    import hashlib
+    import json
+
+    from shared.maps.mapfile import MapFileError, atomic_write, open_mapfile, write_mapfile
+
+    key = hashlib.sha256(json.dumps([name, seed, sorted(overrides.items()), _generator_digest()],
+                                    default=str).encode()).hexdigest()[:16]
+    cache.mkdir(parents=True, exist_ok=True)
+    meta_path = cache / f"{name}-s{seed}-{key}.json"
+
+    def load() -> Scene | None:
+        try:
+            meta = json.loads(meta_path.read_text())
+            _, m = open_mapfile(cache / meta["map_file"])
+            kinds = np.load(cache / meta["kinds_file"], mmap_mode="r") if meta.get("kinds_file") else None
+            return Scene(name=meta["name"], map=m, world_min=np.asarray(meta["world_min"]),
+                         world_max=np.asarray(meta["world_max"]), fly_height=float(meta["fly_height"]),
+                         start_radius=float(meta["start_radius"]), description=meta["description"],
+                         kinds=kinds, start_arc=tuple(meta["start_arc"]), center=tuple(meta["center"]),
+                         spacing=float(meta["spacing"]))
+        except (OSError, ValueError, KeyError, TypeError, MapFileError):
+            return None
+
+    got = load()
+    if got is not None:
+        return got
+    with open(cache / f"{name}-s{seed}-{key}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be generating it
+        got = load()
+        if got is not None:
+            return got
+        sc = build()
+        vpath = write_mapfile(sc.map.with_pos_var(None), cache, 0)
+        kinds_file = None
+        if sc.kinds is not None:
+            kinds_file = f"{name}-s{seed}-{key}.kinds.npy"
+            kinds = np.ascontiguousarray(sc.kinds)
+            atomic_write(cache / kinds_file, lambda f: np.save(f, kinds))
+        meta = {"name": sc.name, "map_file": vpath.name, "kinds_file": kinds_file,
+                "world_min": sc.world_min.tolist(), "world_max": sc.world_max.tolist(),
+                "fly_height": sc.fly_height, "start_radius": sc.start_radius, "description": sc.description,
+                "start_arc": list(sc.start_arc), "center": list(sc.center), "spacing": sc.spacing,
+                "n_splats": len(sc.map), "generator": _generator_digest()}
+        text = json.dumps(meta, indent=1).encode()
+
+        def write_meta(f: BinaryIO) -> None:
+            f.write(text)
+
+        atomic_write(meta_path, write_meta)
+        got = load()
+        if got is None:
+            raise RuntimeError(f"scene cache: {meta_path} was written but cannot be read back")
+        return got

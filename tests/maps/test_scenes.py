@@ -267,7 +267,7 @@ def _size_stats(m):
 
 
 def test_trained_registry():
-    assert set(TRAINED_SCENE_NAMES) == {"trained_100k", "trained_500k", "trained_1m", "trained_2m",
+    assert set(TRAINED_SCENE_NAMES) == {"trained_100k", "trained_500k", "trained_1m", "trained_2m", "trained_6m",
                                         "donut", "donut_tiled"}
     assert set(ALL_SCENE_NAMES) == set(SCENE_NAMES) | set(TRAINED_SCENE_NAMES)
     assert not set(SCENE_NAMES) & set(TRAINED_SCENE_NAMES)  # the old stand-ins are unchanged
@@ -341,3 +341,34 @@ def test_donut_scenes():
 def test_donut_scene_without_the_file_says_so(tmp_path):
     with pytest.raises(FileNotFoundError, match="donut PLY is missing"):
         make_scene("donut_tiled", path=tmp_path / "nope.ply")
+
+
+def _mapped(a) -> bool:
+    while a is not None:
+        if isinstance(a, np.memmap):
+            return True
+        a = a.base
+    return False
+
+
+def test_big_scenes_are_cached_on_disk(tmp_path, monkeypatch):
+    import shared.maps.scenes as scenes
+
+    monkeypatch.setenv(scenes.SCENE_CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(scenes, "CACHE_MIN_SPLATS", 5000)
+    built = scenes._BUILDERS["trained_100k"](0, n_splats=6000)  # the generator itself, no cache
+    first = make_scene("trained_100k", n_splats=6000)
+    assert len(list(tmp_path.glob("trained_100k-s0-*.json"))) == 1
+    again = make_scene("trained_100k", n_splats=6000)  # from the cache: memory-mapped
+    for s in (first, again):
+        assert s.map.equals(built.map) and np.array_equal(s.kinds, built.kinds)
+        assert s.fly_height == built.fly_height and s.start_radius == built.start_radius
+        np.testing.assert_array_equal(s.world_min, built.world_min)
+    assert _mapped(again.map.means) and not _mapped(built.map.means)
+    assert not make_scene("trained_100k", n_splats=6000, seed=1).map.equals(again.map)  # its own entry
+    # a garbled entry is regenerated, not used
+    meta = next(tmp_path.glob("trained_100k-s0-*.json"))
+    meta.write_text("{garbled")
+    assert make_scene("trained_100k", n_splats=6000).map.equals(built.map)
+    monkeypatch.setenv(scenes.SCENE_CACHE_ENV, "off")
+    assert not _mapped(make_scene("trained_100k", n_splats=6000).map.means)
