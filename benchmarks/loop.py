@@ -45,7 +45,10 @@ import numpy as np
 from benchmarks.provenance import RUN_COMMIT, machine
 
 ROOT = Path(__file__).resolve().parents[1]
-LOOP_SERVICES = "map_store,safety,simulator,controller"
+# the controller plans every goal; the gateway takes it (HTTP, as a user sends it)
+LOOP_SERVICES = "map_store,safety,simulator,controller,planner,gateway"
+TOKEN = "bench-loop-token"
+LOOP_PEERS = "simulator,safety,controller"  # topology "peer": these link to each other directly
 
 
 class Probe:
@@ -121,11 +124,49 @@ def _wait(pred, timeout: float, what: str, proc: subprocess.Popen | None = None,
         time.sleep(interval)
 
 
-def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmup_s: float = 3.0) -> dict:
-    from shared.maps.scenes import antipodal_pairs, make_scene
+def _hist_percentiles(edges: np.ndarray, counts: np.ndarray) -> dict[str, float | None]:
+    """p50/p90/p99 (upper edge of the bin where the CDF crosses) and max (upper edge of the
+    last non-empty bin) of the simulator's command-latency histogram (10 us bins below 5 ms)."""
+    n = int(counts.sum())
+    if n == 0:
+        return {"p50": None, "p90": None, "p99": None, "max": None}
+    cdf = np.cumsum(counts) / n
+    upper = edges[1:]
+    out: dict[str, float | None] = {f"p{q}": round(float(upper[np.searchsorted(cdf, q / 100.0)]), 3)
+                                    for q in (50, 90, 99)}
+    out["max"] = round(float(upper[np.nonzero(counts)[0][-1]]), 3)
+    return out
+
+
+def _http(method: str, url: str, body: dict | None = None) -> tuple[int, object]:
+    import urllib.error
+    import urllib.request
+
+    req = urllib.request.Request(url, method=method, data=None if body is None else json.dumps(body).encode(),
+                                 headers={"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=60) as r:
+            return r.status, json.loads(r.read() or b"null")
+    except urllib.error.HTTPError as e:
+        return e.code, e.read().decode(errors="replace")
+
+
+def _session_as(auth_dir: Path, user: str, router: str):
+    """A Zenoh session of this benchmark with a graph identity (its credentials.json entry):
+    `operator`, the read-only one, to watch."""
     from shared.wire.config import zenoh_config
     from shared.wire.keys import Keys
     from shared.wire.node import ServiceNode
+
+    creds = json.loads((auth_dir / "credentials.json").read_text())["users"]
+    cfg = zenoh_config(connect=[router])
+    cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": creds[user]}))
+    return ServiceNode(f"bench_loop_{user}", Keys("r0"), cfg)
+
+
+def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmup_s: float = 3.0,
+             topology: str = "client") -> dict:
+    from shared.maps.scenes import antipodal_pairs, make_scene
 
     starts, goals = antipodal_pairs(make_scene(scene), 1)
     start, goal = starts[0], goals[0]
@@ -133,8 +174,10 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
     out_path = log_dir / "supervisor.out"
     cmd = [sys.executable, "-m", "deploy.supervisor", str(ROOT / "deploy" / "graph.toml"), "--log-dir", str(log_dir),
            "--only", LOOP_SERVICES, "--set", f"scene={scene}", "--set", f"rate_hz={rate_hz:g}",
-           "--set", "start=" + ",".join(f"{v:.4f}" for v in start), "--set", "model=double_integrator"]
+           "--set", "start=" + ",".join(f"{v:.4f}" for v in start), "--set", "model=double_integrator",
+           "--set", "peers=" + (LOOP_PEERS if topology == "peer" else ""), "--set", "gateway_port=0"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("SPLATPILOT_")}
+    env["SPLATPILOT_TOKEN"] = TOKEN
     t_up = time.monotonic()
     with open(out_path, "wb") as out:
         sup = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
@@ -142,30 +185,33 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
         text = _wait(lambda: (t := out_path.read_text(errors="replace")) and "services alive" in t and t, 300,
                      "the graph to come up", sup)
         router = re.search(r"router (tcp/[0-9.]+:[0-9]+)", text).group(1)
-        print(f"loop: {rate_hz:g} Hz: graph up in {time.monotonic() - t_up:.0f} s (router {router})", flush=True)
+        print(f"loop: {rate_hz:g} Hz {topology}: graph up in {time.monotonic() - t_up:.0f} s (router {router})",
+              flush=True)
         probe = Probe()
-        with ServiceNode("bench_loop", Keys("r0"), zenoh_config(connect=[router])) as node:
+        auth_dir = log_dir / "zenoh-auth"
+        port = int(json.loads((log_dir / "supervisor.state.json").read_text())["vars"]["gateway_port"])
+        with _session_as(auth_dir, "operator", router) as node:
             k = node.keys
             node.subscribe(k.sim_state, "sim.state", probe.on_state)
             node.subscribe(k.ctrl_cmd, "ctrl.cmd", probe.on_cmd)
             summary = node.get(k.map_query, "map.query", {"op": "summary"}, timeout=5.0)
             n_splats = int(summary[0]["n_splats"]) if summary and summary[0].get("ok") else None
-            reply = node.get(k.ctrl_goal, "ctrl.goal", {"op": "set", "id": "bench", "position": goal.tolist(),
-                                                        "heading": None, "tolerance": 0.3}, timeout=5.0)
-            if not reply or not reply[0].get("ok"):
-                raise RuntimeError(f"the controller did not take the goal: {reply}")
-            _wait(lambda: probe.cmd_status.get("ok", 0) >= rate_hz, 60, "filtered commands flowing", sup)
+            code, reply = _http("POST", f"http://127.0.0.1:{port}/goals",
+                                {"position": goal.tolist(), "tolerance": 0.3})
+            if code not in (200, 201, 202):
+                raise RuntimeError(f"the gateway did not take the goal: HTTP {code} {reply}")
+            _wait(lambda: probe.cmd_status.get("ok", 0) >= rate_hz, 90, "filtered commands flowing", sup)
             time.sleep(warmup_s)  # warm-up of a benchmark (caches, JIT-free but allocator and routes)
 
-            def sim_status() -> dict:
-                got = node.get(k.sim_control, "sim.control", {"op": "status"}, timeout=2.0)
+            def sim_control(op: str) -> dict:
+                got = node.get(k.sim_status, "sim.status", {"op": op}, timeout=2.0)
                 if not got or not got[0].get("ok"):
-                    raise RuntimeError(f"no simulator status: {got}")
+                    raise RuntimeError(f"no simulator {op}: {got}")
                 return got[0]
 
             load0 = os.getloadavg()[0]
             cpu0 = _cpu_seconds(log_dir)
-            s0 = sim_status()
+            s0, h0 = sim_control("status"), sim_control("latency")
             probe.start()
             t0 = time.monotonic()
             next_print = t0 + 30
@@ -176,7 +222,7 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
                     next_print += 30
                 if sup.poll() is not None:
                     raise RuntimeError(f"the supervisor exited (rc={sup.returncode}) during the run")
-            s1 = sim_status()
+            s1, h1 = sim_control("status"), sim_control("latency")
             t_window = time.monotonic() - t0
             cpu1 = _cpu_seconds(log_dir)
             wall, srecv, crecv, cstatus = probe.stop()
@@ -189,24 +235,28 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
             sup.kill()
             sup.wait(10)
     stamps = sorted(s for s in wall if s0["seq"] < s <= s1["seq"])
-    lat = np.array([(crecv[s] - wall[s]) * 1e3 for s in stamps if s in crecv])
+    probe_lat = np.array([(crecv[s] - wall[s]) * 1e3 for s in stamps if s in crecv])
     hop = np.array([(srecv[s] - wall[s]) * 1e3 for s in stamps])
     ticks = int(s1["ticks"] - s0["ticks"])
+    counts = np.asarray(h1["counts"], dtype=np.int64) - np.asarray(h0["counts"], dtype=np.int64)
+    sim_lat = _hist_percentiles(np.asarray(h1["edges_ms"], dtype=np.float64), counts)
+    answered = int(counts.sum())
 
     def pct(a: np.ndarray, q: float) -> float | None:
         return round(float(np.percentile(a, q)), 4) if a.size else None
 
     return {
-        "rate_hz": rate_hz, "duration_s": round(duration_s, 1), "ticks": ticks,
+        "topology": topology, "rate_hz": rate_hz, "duration_s": round(duration_s, 1), "ticks": ticks,
         "missed_ticks": int(s1["missed_ticks"] - s0["missed_ticks"]),
-        "latency_ms_p50": pct(lat, 50), "latency_ms_p99": pct(lat, 99),
-        "latency_ms_p90": pct(lat, 90), "latency_ms_max": round(float(lat.max()), 4) if lat.size else None,
+        "latency_ms_p50": sim_lat["p50"], "latency_ms_p99": sim_lat["p99"],
+        "latency_ms_p90": sim_lat["p90"], "latency_ms_max": sim_lat["max"],
         "n_splats": n_splats,
         "achieved_hz": round(ticks / duration_s, 2),
-        "states_seen": len(stamps), "commands_matched": int(lat.size),
-        "unanswered": len(stamps) - int(lat.size),
+        "states_published": int(s1["seq"] - s0["seq"]), "commands_answering": answered,
+        "unanswered": int(s1["seq"] - s0["seq"]) - answered,
         "stale_ticks": int(s1["stale_ticks"] - s0["stale_ticks"]),
-        "state_hop_ms_p50": pct(hop, 50), "state_hop_ms_p99": pct(hop, 99),
+        "state_hop_router_ms_p50": pct(hop, 50), "state_hop_router_ms_p99": pct(hop, 99),
+        "probe_latency_ms_p50": pct(probe_lat, 50), "probe_latency_ms_p99": pct(probe_lat, 99),
         "cmd_status": cstatus, "collided": bool(s1.get("collided")),
         "cpu_percent": {n: round(100 * (cpu1[n] - cpu0[n]) / t_window, 1) for n in cpu1 if n in cpu0},
         "loadavg_1min": [round(load0, 2), round(load1, 2)],
@@ -214,7 +264,8 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
 
 
 def table(rows: list[dict]) -> str:
-    cols = [("rate_hz", "rate Hz"), ("duration_s", "dur s"), ("ticks", "ticks"), ("missed_ticks", "missed"),
+    cols = [("topology", "topology"), ("rate_hz", "rate Hz"), ("duration_s", "dur s"), ("ticks", "ticks"),
+            ("missed_ticks", "missed"),
             ("unanswered", "unanswered"), ("stale_ticks", "stale"), ("latency_ms_p50", "p50 ms"),
             ("latency_ms_p99", "p99 ms"), ("latency_ms_max", "max ms"), ("n_splats", "splats")]
     head = "| " + " | ".join(c[1] for c in cols) + " |"
@@ -237,7 +288,13 @@ def main(argv: list[str] | None = None) -> int:
         "--out", default=None, help="JSON path (default docs/results/loop.json, loop_quick.json with --quick)"
     )
     ap.add_argument("--log-dir", default=None, help="where the graphs' logs go (default: a temporary folder)")
+    ap.add_argument("--topologies", default="peer,client",
+                    help="comma-separated: peer (simulator, safety, controller linked directly; the router for "
+                         "discovery and the rest) and/or client (everyone through the router)")
     a = ap.parse_args(argv)
+    topologies = [t.strip() for t in a.topologies.split(",") if t.strip()]
+    if not topologies or any(t not in ("peer", "client") for t in topologies):
+        ap.error(f"--topologies {a.topologies!r}: expected peer and/or client")
     rates = [float(r) for r in a.rates.split(",") if r.strip()]
     durations = [20.0] * len(rates) if a.quick else [a.duration] + [a.short] * (len(rates) - 1)
     out = Path(a.out) if a.out else ROOT / "docs" / "results" / ("loop_quick.json" if a.quick else "loop.json")
@@ -245,11 +302,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"loop: rates {rates}, durations {durations} s, scene {a.scene}, logs in {log_root}", flush=True)
     rows = []
     for rate, dur in zip(rates, durations):
-        rows.append(run_rate(rate, dur, a.scene, log_root / f"{rate:g}hz", warmup_s=a.warmup))
-        print(table(rows[-1:]), flush=True)
+        for topology in topologies:
+            rows.append(run_rate(rate, dur, a.scene, log_root / f"{rate:g}hz-{topology}", warmup_s=a.warmup,
+                                 topology=topology))
+            print(table(rows[-1:]), flush=True)
     doc = {"machine": machine(), "commit": RUN_COMMIT, "scene": a.scene, "quick": a.quick,
-           "method": "probe: ctrl.cmd receipt minus sim.state t_wall, same host; missed ticks from "
-                     "sim.control status (see docs/loop.md)", "rows": rows}
+           "method": "latency as the simulator sees it: receipt of the first ctrl.cmd answering a state minus "
+                     "that state's t_wall (sim.control 'latency' histogram, 10 us bins); missed ticks from "
+                     "sim.control status; state_hop_router = sim.state to a client probe through the router "
+                     "(see docs/loop.md)", "rows": rows}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=2) + "\n")
     print(table(rows))

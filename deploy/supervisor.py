@@ -35,7 +35,9 @@ Graph file (see deploy/graph.toml):
     [graph]   robot, prefix, alive_timeout_s, stop_grace_s, lost_kill_s
     [zenoh]   router (bool), listen, connect (external router when router = false), config_file,
               auth = "acl" (default: per-run credentials + the access control of shared.wire.acl)
-              | "usrpwd" (credentials only) | "off" (an open bus; tests of the supervisor only)
+              | "usrpwd" (credentials only) | "off" (an open bus; tests of the supervisor only),
+              peers = [names]: services that run as Zenoh peers, linked to each other directly
+              (the router stays for discovery and everyone else; docs/loop.md); --set peers=a,b
     [vars]    free placeholders for args/env; a var named *_port set to 0 gets a free port
     [defaults] restart, max_restarts, backoff, alive_timeout_s, env: what every [[service]]
                gets unless it states its own (a service's env is merged over the default env)
@@ -146,10 +148,12 @@ class Graph:
     lost_kill_s: float = 15.0
     auth: str = "acl"  # acl | usrpwd | off (only with the supervisor's own router)
     auth_dir: Path | None = None  # <log_dir>/zenoh-auth: users.txt, credentials.json, acl.json, operator.json
+    peers: tuple[str, ...] = ()  # Zenoh peers linked directly (auth: they check peers.txt, only each other)
 
 
 AUTH_MODES = ("acl", "usrpwd", "off")
 AUTH_DIR = "zenoh-auth"
+PEERS_FILE = "peers.txt"
 
 
 def acl_table(services: list[ServiceSpec]) -> dict[str, dict[str, Any]]:
@@ -193,6 +197,10 @@ def write_run_credentials(graph: Graph) -> dict[str, str]:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         json.dump({"users": {"operator": users["operator"]}, "default": "operator"}, f)
+    # the peers' own dictionary: a peer lets only the router and the other peers link to it directly
+    fd = os.open(graph.auth_dir / PEERS_FILE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write("".join(f"{n}:{users[n]}\n" for n in (ROUTER, *graph.peers) if n in users))
     return users
 
 
@@ -334,6 +342,13 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
     if not manage_router:
         auth = "off"  # an external router brings its own credentials (SPLATPILOT_ZENOH_USER/_PASSWORD)
     auth_dir = Path(log_dir).resolve() / AUTH_DIR if auth != "off" else None
+    if "peers" in overrides:
+        peers_raw: object = [n.strip() for n in str(overrides.pop("peers")).split(",") if n.strip()]
+    else:
+        peers_raw = _get(z, "peers", list, [], f"{where} [zenoh]")
+    if not isinstance(peers_raw, list) or not all(isinstance(n, str) for n in peers_raw):
+        raise GraphError(f"{where} [zenoh]: peers = {peers_raw!r}: expected a list of service names")
+    peers = tuple(dict.fromkeys(peers_raw))
     if manage_router:
         listen = _with_free_port(_get(z, "listen", str, "tcp/127.0.0.1:0", f"{where} [zenoh]"))
         endpoint = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "127.0.0.1")
@@ -427,10 +442,15 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
                              keys={}, restart="always", max_restarts=100, backoff=Backoff(0.2, 5.0),
                              alive_timeout_s=alive_timeout, doc="the Zenoh router every service connects to")
         services = [router, *services]
+    unknown_peers = sorted(set(peers) - {s.name for s in services if s.name != ROUTER})
+    if unknown_peers:
+        raise GraphError(f"{where} [zenoh]: peers: {unknown_peers[0]!r} is not a service of this graph")
+    if peers and not manage_router:
+        raise GraphError(f"{where} [zenoh]: peers need the supervisor's own router (router = true)")
     return Graph(path=path, robot=robot, prefix=prefix, endpoint=endpoint, router_listen=listen,
                  router_config=config_file, vars=vars_, services=services, alive_timeout_s=alive_timeout,
                  stop_grace_s=stop_grace,
-                 lost_kill_s=lost_kill, auth=auth, auth_dir=auth_dir)
+                 lost_kill_s=lost_kill, auth=auth, auth_dir=auth_dir, peers=peers)
 
 
 # ----------------------------------------------------------------------------- processes
@@ -512,6 +532,12 @@ class Supervisor:
         if spec.name != ROUTER and spec.name in self.credentials:
             env["SPLATPILOT_ZENOH_USER"] = spec.name
             env["SPLATPILOT_ZENOH_PASSWORD"] = self.credentials[spec.name]
+        env.pop("SPLATPILOT_ZENOH_PEER_DICTIONARY", None)
+        if spec.name in self.graph.peers:  # a peer of the loop: its own loopback port, linked to the others
+            env["SPLATPILOT_ZENOH_MODE"] = "peer"
+            env["SPLATPILOT_ZENOH_LISTEN"] = "tcp/127.0.0.1:0"
+            if self.graph.auth_dir is not None:
+                env["SPLATPILOT_ZENOH_PEER_DICTIONARY"] = str(self.graph.auth_dir / PEERS_FILE)
         env.update(spec.env)
         try:
             c.popen = subprocess.Popen(spec.command, cwd=ROOT, env=env, stdout=c.log_fh, stderr=subprocess.STDOUT,

@@ -34,12 +34,15 @@ def http(method: str, url: str, body: Any = None, timeout: float = 30.0) -> tupl
 
 
 @contextlib.contextmanager
-def running_graph(tmp_path: Path, *sets: str, alive_timeout: float = 180.0) -> Iterator[dict[str, Any]]:
+def running_graph(tmp_path: Path, *sets: str, alive_timeout: float = 180.0,
+                  only: str | None = None) -> Iterator[dict[str, Any]]:
     """deploy/graph.toml under the supervisor on a free gateway port, with `--set` for each of
-    `sets`; stopped with SIGINT (and its exit status checked) at the end."""
+    `sets` (and `--only` when given); stopped with SIGINT (and its exit status checked) at the end."""
     port = free_port()
     log_dir = tmp_path / "logs"
     args = [str(ROOT / "deploy" / "graph.toml"), "--log-dir", str(log_dir), "--set", f"gateway_port={port}"]
+    if only:
+        args += ["--only", only]
     for s in sets:
         args += ["--set", s]
     proc = start_process(python_module("deploy.supervisor", *args), tmp_path / "supervisor.out",

@@ -37,6 +37,8 @@ Queryable `keys.sim_control` (kind "sim.control"), by "op":
   latency  -> {"ok": True, "edges_ms": f8[B+1], "counts": i8[B], "n": int}: the command latency
         histogram since start (state t_wall -> receipt of the first command answering it, both
         this host's time.time()); a benchmark diffs two readings (benchmarks/loop.py)
+Queryable `keys.sim_status` (kind "sim.status"): the read-only ops status and latency, for
+operators and tools (the ACL lets the operator identity ask it, never sim/control).
   -> {"ok": True, <status>}: seq, t, x, position, heading, model, paused, collided, ticks,
      missed_ticks (deadline overruns), collisions, commands, bad_commands, stale_ticks,
      clearance, rate_hz.
@@ -500,6 +502,7 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
         sim.wire_drops = lambda: node.bad_messages[keys.ctrl_cmd]  # malformed on the wire (shared.wire.validate)
         node.subscribe(keys.ctrl_cmd, "ctrl.cmd", sim.set_command)
         node.queryable(keys.sim_control, sim.control, kind="sim.control")
+        node.queryable(keys.sim_status, sim.control, kind="sim.status")  # the validator lets only reads through
         obs_stop = threading.Event()
         obs_thread = None
         if config.obs_hz > 0:

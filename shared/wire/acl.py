@@ -48,7 +48,7 @@ TABLE: dict[str, dict[str, Any]] = {
     "simulator": {
         "pub": ["sim/state", "sim/collision", "sim/observation"],
         "sub": ["ctrl/cmd"],
-        "queryable": ["sim/control"],
+        "queryable": ["sim/control", "sim/status"],
     },
     "controller": {
         "pub": ["ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry"],
@@ -96,7 +96,7 @@ TABLE: dict[str, dict[str, Any]] = {
     "operator": {
         "sub": ["sim/state", "sim/collision", "sim/observation", "safety/terms", "ctrl/cmd", "ctrl/telemetry",
                 "ctrl/goal_status", "params", "map/version", "eig/directions", "plan/path"],
-        "get": ["params", "map/query", "recorder/status"],
+        "get": ["params", "map/query", "recorder/status", "sim/status"],
         "watch": True,
     },
 }

@@ -48,7 +48,8 @@ KINDS: dict[str, tuple[str, ...]] = {
     # simulator
     "sim.state": ("stamp", "seq", "x"),
     "sim.collision": ("stamp", "position"),
-    "sim.control": ("op",),  # query: reset | pause | resume
+    "sim.control": ("op",),  # query: reset | pause | resume | status | latency
+    "sim.status": ("op",),  # query, read-only: status | latency
     "sim.observation": ("stamp", "pose"),
     # safety
     "safety.terms": ("stamp", "map_version"),

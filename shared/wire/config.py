@@ -3,8 +3,14 @@
 Topology (see deploy/README.md and docs/wire.md): one Zenoh router process
 (`python -m services.router`, started by the supervisor) listens on
 tcp/127.0.0.1:<port>; every service opens its session in *client* mode connected to
-it. Multicast scouting and gossip are off, so nothing leaves loopback unless a
-config file says so.
+it. Multicast scouting is off, so nothing leaves loopback unless a config file says so.
+
+The loop's services may instead run as *peers* (graph [zenoh] peers, docs/loop.md): each
+listens on a loopback port of its own, connects to the router, and learns the other peers'
+locators from it by gossip (on for peers and the router, off for clients), then links to them
+directly, so a loop message crosses one TCP link instead of two. A peer accepts only
+sessions that authenticate against SPLATPILOT_ZENOH_PEER_DICTIONARY (the router and the
+other loop peers); everyone else still reaches it only through the router and its ACL.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ ENV_MODE = "SPLATPILOT_ZENOH_MODE"
 ENV_USER = "SPLATPILOT_ZENOH_USER"
 ENV_PASSWORD = "SPLATPILOT_ZENOH_PASSWORD"
 ENV_CREDENTIALS = "SPLATPILOT_ZENOH_CREDENTIALS"  # a credentials.json (tests and tools; see shared.wire.acl)
+ENV_PEER_DICTIONARY = "SPLATPILOT_ZENOH_PEER_DICTIONARY"  # usrpwd dictionary a peer checks incoming links against
 
 
 def credentials(user: str | None = None) -> tuple[str, str] | None:
@@ -88,7 +95,8 @@ def zenoh_config(
     SPLATPILOT_ZENOH_CONFIG which replaces it), built-in defaults. The mode is the
     argument, else SPLATPILOT_ZENOH_MODE, else the file's, else the default below.
 
-    Without a file the defaults are loopback-only: multicast scouting and gossip off,
+    Without a file the defaults are loopback-only: multicast scouting off, gossip on only
+    for peers and the router (see above),
     a client waits up to `connect_timeout_ms` for its router and retries (50 ms
     doubling to 1 s), and reconnects by itself if the router restarts. `mode` None
     means "client" when only `connect` is given, else "peer"; the router process
@@ -109,7 +117,6 @@ def zenoh_config(
     else:
         cfg = zenoh.Config()
         cfg.insert_json5("scouting/multicast/enabled", "false")
-        cfg.insert_json5("scouting/gossip/enabled", "false")
         cfg.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": connect_timeout_ms}))
         cfg.insert_json5(
             "connect/retry",
@@ -129,6 +136,13 @@ def zenoh_config(
         if mode not in ("peer", "client", "router"):
             raise ValueError(f"mode: expected 'peer', 'client' or 'router', got {mode!r}")
         cfg.insert_json5("mode", json.dumps(mode))
+    if not path:
+        # gossip (one hop, not multihop) lets co-located peers find each other through the router
+        cfg.insert_json5("scouting/gossip/enabled", json.dumps(mode in ("peer", "router")))
+        cfg.insert_json5("scouting/gossip/multihop", "false")
+    dictionary = os.environ.get(ENV_PEER_DICTIONARY)
+    if mode == "peer" and dictionary:
+        cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(dictionary))
     if lease_ms is not None:
         cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     if mode != "router" and (user is not None or os.environ.get(ENV_USER)):

@@ -29,6 +29,7 @@ class Keys:
     sim_state: str = field(init=False)
     sim_collision: str = field(init=False)
     sim_control: str = field(init=False)
+    sim_status: str = field(init=False)
     sim_observation: str = field(init=False)
     safety_terms: str = field(init=False)
     safety_risk: str = field(init=False)
@@ -52,6 +53,7 @@ class Keys:
         "sim_state": "sim/state",
         "sim_collision": "sim/collision",
         "sim_control": "sim/control",
+        "sim_status": "sim/status",  # read-only: status and the command-latency histogram
         "sim_observation": "sim/observation",
         "safety_terms": "safety/terms",
         "safety_risk": "safety/risk",

@@ -113,6 +113,7 @@ SCHEMAS: dict[str, tuple[tuple[str, ...], dict[str, Check]]] = {
                                           "t_wall": _number(), "epoch": _text()}),
     "sim.collision": (("stamp", "position"), {"stamp": STAMP, "position": VEC3}),
     "sim.control": (("op",), {"op": _text(("latency", "reset", "pause", "resume", "status"))}),
+    "sim.status": (("op",), {"op": _text(("latency", "status"))}),
     "sim.observation": (("stamp", "pose"), {"stamp": STAMP, "pose": _mapping}),
     "safety.terms": (("stamp", "map_version", "h", "row_A", "row_b", "psi1", "rho_min", "compute_ms"),
                      {"stamp": STAMP, "map_version": STAMP, "params_version": STAMP, "h": _number(),

@@ -376,3 +376,17 @@ def test_latency_op_of_the_control_queryable() -> None:
     got = sim.control({"op": "latency"})
     assert got["ok"] and got["n"] == 1 and int(got["counts"].sum()) == 1
     assert len(got["edges_ms"]) == len(got["counts"]) + 1
+
+
+def test_sim_status_is_read_only_over_the_wire(sim) -> None:
+    """sim/status answers status and latency; a reset or pause sent there is refused by the
+    validator (the ACL lets operators ask sim/status, never sim/control)."""
+    node = sim[0].node
+    got = node.get(KEYS.sim_status, "sim.status", {"op": "status"}, timeout=5.0)
+    assert got[0]["ok"] and got[0]["ticks"] >= 0
+    lat = node.get(KEYS.sim_status, "sim.status", {"op": "latency"}, timeout=5.0)
+    assert lat[0]["ok"] and len(lat[0]["edges_ms"]) == len(lat[0]["counts"]) + 1
+    for op in ("reset", "pause"):
+        bad = node.get(KEYS.sim_status, "sim.status", {"op": op}, timeout=5.0)
+        assert bad and not bad[0].get("ok") and "op" in bad[0]["error"], bad
+    assert not node.get(KEYS.sim_status, "sim.status", {"op": "status"}, timeout=5.0)[0]["paused"]

@@ -174,13 +174,24 @@ def test_zenoh_config_defaults_and_env(monkeypatch: pytest.MonkeyPatch) -> None:
         "SPLATPILOT_ZENOH_CONNECT",
         "SPLATPILOT_ZENOH_LISTEN",
         "SPLATPILOT_ZENOH_MODE",
+        "SPLATPILOT_ZENOH_PEER_DICTIONARY",
     ):
         monkeypatch.delenv(var, raising=False)
     c = zenoh_config(connect=["tcp/127.0.0.1:7447"])
     assert json.loads(c.get_json("mode")) == "client"
     assert json.loads(c.get_json("scouting/multicast/enabled")) is False
     assert json.loads(c.get_json("scouting/gossip/enabled")) is False
-    assert json.loads(zenoh_config(listen=["tcp/127.0.0.1:0"]).get_json("mode")) == "peer"
+    peer = zenoh_config(listen=["tcp/127.0.0.1:0"])
+    assert json.loads(peer.get_json("mode")) == "peer"
+    assert json.loads(peer.get_json("scouting/gossip/enabled")) is True  # finds co-located peers via the router
+    assert json.loads(peer.get_json("scouting/gossip/multihop")) is False
+    assert json.loads(peer.get_json("transport/auth/usrpwd/dictionary_file")) is None
+    monkeypatch.setenv("SPLATPILOT_ZENOH_PEER_DICTIONARY", "/run/peers.txt")
+    peer = zenoh_config(listen=["tcp/127.0.0.1:0"])
+    assert json.loads(peer.get_json("transport/auth/usrpwd/dictionary_file")) == "/run/peers.txt"
+    assert json.loads(zenoh_config(connect=["tcp/127.0.0.1:1"]).get_json("transport/auth/usrpwd/dictionary_file")) \
+        is None  # a client checks no one
+    monkeypatch.delenv("SPLATPILOT_ZENOH_PEER_DICTIONARY")
     assert json.loads(zenoh_config(listen=["tcp/127.0.0.1:0"], mode="router").get_json("mode")) == "router"
     assert (
         json.loads(zenoh_config(connect=["tcp/127.0.0.1:1"], lease_ms=3000).get_json("transport/link/tx/lease")) == 3000

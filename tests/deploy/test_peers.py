@@ -1,0 +1,118 @@
+"""The loop's services as Zenoh peers (graph [zenoh] peers, docs/loop.md): simulator, safety
+and controller link to each other directly, so the loop does not cross the router.
+
+Shown by what only a direct link can do: with the router SIGSTOPped for 2 s the peer loop
+keeps answering every state with filtered (non-brake) commands, while the all-client loop
+stops (the robot brakes on stale commands). And a peer lets no one else link to it: a
+session without credentials, or with the operator's (valid at the router), is refused at
+its port.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode
+from tests.graph_helpers import running_graph
+from tests.helpers_proc import wait_until
+
+LOOP = "map_store,safety,simulator,controller"
+PEERS = "simulator,safety,controller"
+RATE_HZ = 50
+SETS = ("scene=tiny", "start=-0.6,-0.6,0.6", "model=double_integrator", f"rate_hz={RATE_HZ}")
+
+
+def _operator(g: dict) -> ServiceNode:
+    creds = json.loads((g["log_dir"] / "zenoh-auth" / "operator.json").read_text())
+    cfg = zenoh_config(connect=[g["router"]])
+    cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": "operator", "password": creds["users"]["operator"]}))
+    return ServiceNode("test_peers", Keys("r0"), cfg)
+
+
+def _pids(g: dict) -> dict[str, int]:
+    state = json.loads((g["log_dir"] / "supervisor.state.json").read_text())
+    return {name: int(svc["pid"]) for name, svc in state["services"].items() if svc.get("pid")}
+
+
+def _status(node: ServiceNode) -> dict:
+    got = wait_until(lambda: node.get(node.keys.sim_status, "sim.status", {"op": "status"}, timeout=2.0), 20,
+                     "a sim/status reply")
+    assert got[0]["ok"], got
+    return got[0]
+
+
+def _loop_through_a_router_stop(g: dict) -> tuple[int, int]:
+    """(commands applied, brake ticks) by the simulator while the router was SIGSTOPped 2 s."""
+    with _operator(g) as node:
+        wait_until(lambda: _status(node)["commands"] > 2 * RATE_HZ, 60, "commands flowing")
+        s0 = _status(node)
+        router = _pids(g)["router"]
+        os.kill(router, signal.SIGSTOP)
+        try:
+            time.sleep(2.0)
+        finally:
+            os.kill(router, signal.SIGCONT)
+        s1 = _status(node)
+    n = s1["seq"] - s0["seq"]
+    assert n >= RATE_HZ, (s0, s1)
+    return s1["commands"] - s0["commands"], (s1["stale_ticks"] - s0["stale_ticks"]) + (
+        s1["brake_ticks"] - s0["brake_ticks"])
+
+
+def _listening_ports(pid: int) -> list[int]:
+    """TCP ports `pid` listens on (its socket inodes matched in /proc/net/tcp)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    ports = []
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        f = line.split()
+        if f[3] == "0A" and f[9] in inodes:  # state LISTEN
+            ports.append(int(f[1].split(":")[1], 16))
+    return ports
+
+
+@pytest.mark.slow
+def test_the_peer_loop_does_not_cross_the_router_and_admits_no_stranger(tmp_path: Path) -> None:
+    with running_graph(tmp_path, *SETS, f"peers={PEERS}", only=LOOP) as g:
+        applied, braked = _loop_through_a_router_stop(g)
+        # ~100 ticks in 2 s: the peers answered (nearly) all of them with fresh, filtered commands
+        assert applied >= 0.8 * 2 * RATE_HZ and braked <= 0.1 * 2 * RATE_HZ, (applied, braked)
+
+        ports = _listening_ports(_pids(g)["safety"])
+        assert ports, "the safety peer listens on a loopback port of its own"
+        creds = json.loads((g["log_dir"] / "zenoh-auth" / "operator.json").read_text())
+        for user in (None, "operator"):  # no credentials; the router's operator identity (not a peer's)
+            cfg = zenoh.Config()
+            cfg.insert_json5("mode", '"client"')
+            cfg.insert_json5("scouting/multicast/enabled", "false")
+            cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{p}" for p in ports]))
+            cfg.insert_json5("connect/timeout_ms", '{"client": 1500, "peer": 1500, "router": 1500}')
+            if user:
+                cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": user,
+                                                                      "password": creds["users"][user]}))
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(cfg).close()
+
+
+@pytest.mark.slow
+def test_the_client_loop_stops_with_the_router(tmp_path: Path) -> None:
+    """The contrast that makes the peer test mean something: through the router, a stopped
+    router stops the loop and the simulator brakes."""
+    with running_graph(tmp_path, *SETS, only=LOOP) as g:
+        applied, braked = _loop_through_a_router_stop(g)
+        assert applied <= 0.3 * 2 * RATE_HZ and braked >= 0.5 * 2 * RATE_HZ, (applied, braked)
