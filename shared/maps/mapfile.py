@@ -43,7 +43,7 @@ import struct
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -52,7 +52,7 @@ import numpy as np
 from shared.maps.splatmap import SplatMap
 
 __all__ = ["MapFileError", "MAP_DIR_ENV", "default_map_dir", "version_path", "find_version", "write_mapfile",
-           "open_mapfile", "prune_mapdir", "list_versions"]
+           "open_mapfile", "prune_mapdir", "list_versions", "shared_base"]
 
 log = logging.getLogger("splatpilot.mapfile")
 
@@ -191,17 +191,52 @@ def write_mapfile(m: SplatMap, directory: str | os.PathLike[str], version: int, 
     d.mkdir(parents=True, exist_ok=True)
     bdig = base_digest if base_digest is not None else _base_digest(m)
     dig = digest if digest is not None else map_digest(m, bdig)
-    bpath = base_path(d, bdig)
-    if not _base_ok(bpath, bdig, len(m)):
-        _write_atomic(bpath, {"format": FORMAT, "kind": "base", "n": len(m), "base_digest": bdig},
-                      _columns(m, "base"))
-        _mark_verified(bpath, bdig)  # written from a map whose digest is bdig
+    bpath = _ensure_base(m, d, bdig)
     vpath = version_path(d, version, dig)
     if not vpath.is_file():
         _write_atomic(vpath, {"format": FORMAT, "kind": "version", "n": len(m), "version": int(version),
                               "digest": dig, "base_digest": bdig, "base_file": bpath.name},
                       _columns(m, "version"))
     return vpath
+
+
+@contextlib.contextmanager
+def _dir_lock(d: Path) -> Iterator[None]:
+    """An exclusive lock on the map directory (its .lock file) while a base is checked and
+    written: two processes writing the same base at once would leave two inodes, and the one
+    that mapped the first would keep a second copy of the map."""
+    import fcntl
+
+    with open(d / ".lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _ensure_base(m: SplatMap, d: Path, bdig: str) -> Path:
+    bpath = base_path(d, bdig)
+    with _dir_lock(d):
+        if not _base_ok(bpath, bdig, len(m)):
+            _write_atomic(bpath, {"format": FORMAT, "kind": "base", "n": len(m), "base_digest": bdig},
+                          _columns(m, "base"))
+            _mark_verified(bpath, bdig)  # written from a map whose digest is bdig
+    return bpath
+
+
+def shared_base(m: SplatMap, directory: str | os.PathLike[str]) -> SplatMap:
+    """`m` with its stored arrays (all but pos_var) replaced by read-only maps of the host's base
+    file for them in `directory` (written first if absent): a process holding a map that the
+    map store also serves (the simulator's ground truth) shares its pages instead of holding a
+    copy. The content digest is checked; pos_var is kept as it is."""
+    from shared.wire.mapwire import base_digest as _base_digest
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    bdig = _base_digest(m)
+    bpath = _ensure_base(m, d, bdig)
+    return _open_base(bpath, bdig, True).with_pos_var(m.pos_var)
 
 
 def _base_ok(path: Path, digest: str, n: int) -> bool:

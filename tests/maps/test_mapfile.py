@@ -16,6 +16,7 @@ from shared.maps.mapfile import (
     list_versions,
     open_mapfile,
     prune_mapdir,
+    shared_base,
     write_mapfile,
 )
 from shared.maps.splatmap import SplatMap
@@ -134,3 +135,36 @@ def test_prune_keeps_the_newest_and_their_base(tmp_path: Path) -> None:
     assert [v for v, _ in list_versions(tmp_path)] == [4, 5]
     assert tmp_path / ob.name in removed and len(list(tmp_path.glob("base-*.spm"))) == 1
     assert mapped.equals(m.with_pos_var(np.full(len(m), 1, np.float32)))  # still mapped after unlink
+
+
+def _inodes_mapped(paths: list[Path]) -> set[int]:
+    """Inodes of the given files that this process maps (/proc/self/maps)."""
+    want = {os.stat(p).st_ino for p in paths}
+    got = set()
+    for line in Path("/proc/self/maps").read_text().splitlines():
+        parts = line.split()
+        if len(parts) >= 6 and int(parts[4]) in want:
+            got.add(int(parts[4]))
+    return got
+
+
+def test_shared_base_maps_the_map_stores_file(tmp_path: Path) -> None:
+    m = _map(300, seed=4)
+    vpath = write_mapfile(m, tmp_path, 1)  # what the map store writes
+    bpath = base_path(tmp_path, base_digest(m))
+    ino = os.stat(bpath).st_ino
+    own = SplatMap(means=np.array(m.means), quats=np.array(m.quats), log_scales=np.array(m.log_scales),
+                   opacity_logits=np.array(m.opacity_logits), sh_dc=np.array(m.sh_dc), sh_rest=np.array(m.sh_rest),
+                   extra={k: np.array(v) for k, v in m.extra.items()})  # a private copy (the simulator's)
+    shared = shared_base(own, tmp_path)
+    assert shared.equals(own) and _is_mapped(shared.means) and _is_mapped(shared.sh_rest)
+    assert os.stat(bpath).st_ino == ino  # not rewritten
+    assert ino in _inodes_mapped([bpath]) and vpath.is_file()
+    # absent: written, then mapped; a second caller maps the same file
+    other = tmp_path / "other"
+    a = shared_base(own, other)
+    b = shared_base(own, other)
+    assert a.equals(own) and b.equals(own)
+    assert len(list(other.glob("base-*.spm"))) == 1 and not list(other.glob("map-v*"))
+    keep = own.with_pos_var(np.full(len(own), 0.25, np.float32))
+    assert shared_base(keep, other).pos_var is not None
