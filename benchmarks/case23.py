@@ -116,9 +116,17 @@ EXPERIMENTS = {
     "drone_off_look": Experiment("drone_off_look", perception="off", model="drone", planned=True, look=True),
     "uni_soft_look": Experiment("uni_soft_look", angular=True, planned=True, look=True),
     "uni_off_look": Experiment("uni_off_look", perception="off", planned=True, look=True),
+    # the slack weight range of the drone (w_pi = w_eta)
+    "drone_soft_look_w0.1": Experiment("drone_soft_look_w0.1", w_pi=0.1, w_eta=0.1, angular=True, model="drone",
+                                       planned=True, look=True),
+    "drone_soft_look_w1": Experiment("drone_soft_look_w1", w_pi=1.0, w_eta=1.0, angular=True, model="drone",
+                                     planned=True, look=True),
+    "drone_soft_look_w100": Experiment("drone_soft_look_w100", w_pi=100.0, w_eta=100.0, angular=True, model="drone",
+                                       planned=True, look=True),
 }
 PLANNED = ("uni_off", "uni_soft", "uni_hard", "drone_off", "drone_soft", "drone_hard", "drone_soft_proxy",
-           "drone_soft_look", "drone_off_look", "uni_soft_look", "uni_off_look")
+           "drone_soft_look", "drone_off_look", "uni_soft_look", "uni_off_look", "drone_soft_look_w0.1",
+           "drone_soft_look_w1", "drone_soft_look_w100")
 # the planner needs h_s >= h_margin + 0.05 m; the clearance preference is short so a 0.8 m gap is not
 # dearer than the way round (docs/case23.md)
 PLAN_OPTIONS = PlanOptions(clearance_free=0.05, clearance_check=0.03, clearance_pref=0.2)
@@ -413,6 +421,12 @@ def run(
                  "look": exp.look, "look_s": round(route.look_s, 2) if exp.look else None,
                  "look_gave_up": route.gave_up if exp.look else None, "opened_t_s": route.opened_t}
         red = float(1.0 - pv[task].mean() / setup.v0) if task.any() else 0.0
+        # a variant (added after the first look rows were seen, reported beside the defined metric, not
+        # instead of it): the same sets without the ground splats, which are ~70% of the path set, lie
+        # 0.6 m below the fly height and are outside the camera's view below ~1.45 m ahead at pitch 0
+        ob = task & maskable
+        extra["task_unc_reduction_obstacles"] = float(1.0 - pv[ob].mean() / setup.v0) if ob.any() else None
+        extra["n_task"], extra["n_task_obstacles"] = int(task.sum()), int(ob.sum())
     h_probe1 = filt.barrier.h(gap_probe)
     row = {"experiment": exp.name, "scene": setup.scene, "q": exp.q, "w_pi": exp.w_pi,
            "perception": exp.perception if exp.perception != "soft" else ("soft+angular" if exp.angular else "soft"),
@@ -452,9 +466,9 @@ def table(rows: list[dict]) -> str:
 def planned_table(rows: list[dict]) -> str:
     """The planned rows with issue 15's fields (task_unc_reduction: docs/case23.md)."""
     out = ("| scene | experiment | model | perception | backend | w_pi | look | reached | t goal [s] | route | "
-           "path [m] | collisions | task unc. red. | decisive unc. red. | path unc. red. | EIG acquired | "
-           "slack active | min h_s [m] | infeasible QP | h_s(gap) start -> end [m] |\n"
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+           "path [m] | collisions | task unc. red. | task, no ground | decisive unc. red. | path unc. red. | "
+           "EIG acquired | slack active | min h_s [m] | infeasible QP | h_s(gap) start -> end [m] |\n"
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     pct = lambda v: "-" if v is None else f"{100 * v:.1f}%"  # noqa: E731
     for r in rows:
         if not r.get("planned"):
@@ -466,6 +480,7 @@ def planned_table(rows: list[dict]) -> str:
         out += (f"| {r['scene']} | {r['experiment']} | {r['model']} | {r['perception']} | {r['backend'] or '-'} | "
                 f"{r['w_pi']:g} | {look} | {'yes' if r['reached'] else 'no'} | {tg} | {r['route']} | "
                 f"{r['path_length_m']:.1f} | {r['collisions']} | {pct(r['task_unc_reduction'])} | "
+                f"{pct(r.get('task_unc_reduction_obstacles'))} | "
                 f"{pct(r.get('decisive_unc_reduction'))} | {pct(r.get('path_unc_reduction'))} | "
                 f"{r['eig_acquired']:.3g} | {100 * r['slack_active_frac']:.0f}% | {r['min_h_s']:.4f} | "
                 f"{r['infeasible_qp']} | {r['h_s_probe_initial']:.3f} -> {r['h_s_probe_final']:.3f} |\n")
