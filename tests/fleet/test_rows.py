@@ -1,0 +1,251 @@
+"""Inter-robot barrier rows (shared.safety.fleet): the row is the time derivative of the pair
+barrier (float64 finite differences against a brute-force reference of the segment distance),
+braking meets it, the staleness margin covers the true motion, and closed loops of two and
+four robots on head-on and crossing paths never touch (ground truth at every step) and reach
+their goals (no deadlock)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.params import Params
+from shared.safety.cbf import Row, alpha_s
+from shared.safety.dynamics import DoubleIntegrator3D, Drone
+from shared.safety.fleet import (
+    FleetQP,
+    Neighbour,
+    accel_bound,
+    braking_accel,
+    pair_row,
+    pair_rows,
+    rows_from_body,
+    segment_closest,
+    staleness_margin,
+    yield_nominal,
+)
+from shared.safety.nominal import pd_double_integrator
+from tests.numdiff import directional
+
+PRM = Params()
+R = PRM.r_v
+DI = DoubleIntegrator3D()
+
+
+def seg_dist_brute(p, d, q, e, n=401):
+    f = np.linspace(0, 1, n)
+    A = p + np.outer(f, d)
+    B = q + np.outer(f, e)
+    return float(np.sqrt(((A[:, None, :] - B[None, :, :]) ** 2).sum(-1)).min())
+
+
+def h_ref(x, nb, prm=PRM, model=DI):
+    """The pair barrier from its definition: closest segment points by brute force."""
+    a = braking_accel(prm)
+    p, v = model.position(x), model.position_velocity(x)
+    w = v * np.linalg.norm(v) / (2 * a)
+    wj = nb.velocity * np.linalg.norm(nb.velocity) / (2 * a)
+    delta = staleness_margin(float(np.linalg.norm(nb.velocity)), nb.age_s, nb.accel_bound, a)
+    return seg_dist_brute(p, w, nb.position, wj) - (R + nb.radius + prm.h_margin + delta)
+
+
+def h_exact(x, nb, prm=PRM, model=DI):
+    return pair_row(model, x, R, nb, prm).row.h
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_segment_closest_matches_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    for _ in range(10):
+        p, d, q, e = (rng.normal(size=3) for _ in range(4))
+        if seed % 4 == 0:
+            e = d * rng.uniform(-2, 2)  # parallel segments
+        if seed % 4 == 1:
+            d = np.zeros(3)  # a point
+        f, g = segment_closest(p, d, q, e)
+        assert 0 <= f <= 1 and 0 <= g <= 1
+        got = float(np.linalg.norm(p + f * d - q - g * e))
+        ref = seg_dist_brute(p, d, q, e, 401)
+        assert ref - (np.linalg.norm(d) + np.linalg.norm(e)) / 400 <= got <= ref + 1e-9
+
+
+def random_pair(rng, moving_self=True):
+    p = rng.uniform(-1, 1, 3)
+    v = rng.normal(size=3) * rng.uniform(0.2, 1.0) if moving_self else np.zeros(3)
+    q = p + rng.normal(size=3) * rng.uniform(0.6, 2.0)
+    vj = rng.normal(size=3) * rng.uniform(0.0, 0.8)
+    nb = Neighbour("r1", q, vj, R, float(rng.uniform(0, 0.2)), accel_bound(PRM))
+    return np.concatenate([p, v]), nb
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_row_is_the_derivative_of_the_pair_barrier(seed):
+    """A_row u - b - gamma alpha(h)/2 = d/dt h along x' = f + g u (the neighbour held), by
+    central differences of h (closest points by the closed form; its value checked against
+    brute force)."""
+    rng = np.random.default_rng(100 + seed)
+    model = DoubleIntegrator3D()
+    n_checked = 0
+    for _ in range(40):
+        x, nb = random_pair(rng)
+        pr = pair_row(model, x, R, nb, PRM)
+        assert pr.row.h == pytest.approx(h_ref(x, nb), abs=3e-3)
+        if not (0.0 < pr.f_star) or not math.isfinite(pr.row.b):
+            continue
+        u = rng.uniform(-2, 2, 3)
+        xdot = model.f(x) + model.g(x) @ u
+        fd = directional(lambda y, nb=nb: h_exact(y, nb), x, xdot, 1e-6)
+        pred = float(pr.row.A @ u - pr.row.b) - 0.5 * PRM.gamma_s * alpha_s(pr.row.h, PRM.a_max, PRM.alpha_h0)
+        assert fd == pytest.approx(pred, rel=1e-5, abs=1e-6)
+        n_checked += 1
+    assert n_checked >= 10
+
+
+@pytest.mark.parametrize("model", [DoubleIntegrator3D(), Drone()], ids=lambda m: m.name)
+def test_braking_meets_every_pair_row(model):
+    rng = np.random.default_rng(7)
+    met = 0
+    for _ in range(400):
+        x6, nb = random_pair(rng, moving_self=rng.uniform() < 0.9)
+        x = x6 if model.n == 6 else np.concatenate([x6, [rng.uniform(-3, 3)]])
+        pr = pair_row(model, x, R, nb, PRM)
+        if pr.row.h < 0.0:
+            continue
+        ub = model.brake(x, PRM)
+        assert float(pr.row.A @ ub) >= pr.row.b - 1e-9, (x, nb, pr)
+        met += 1
+    assert met > 150
+
+
+def test_staleness_margin_covers_the_true_motion():
+    """From a stale state, the true stopping segment after tau (any input within the bound)
+    lies within delta(tau): the stale barrier is never above the true one."""
+    rng = np.random.default_rng(3)
+    model = DoubleIntegrator3D()
+    abar = accel_bound(PRM)
+    for _ in range(300):
+        x_self, nb0 = random_pair(rng)
+        tau = float(rng.uniform(0.0, 0.3))
+        xj = np.concatenate([nb0.position, nb0.velocity])
+        steps = 30
+        u = rng.normal(size=3)
+        u *= abar / np.linalg.norm(u) * rng.uniform(0.5, 1.0)
+        for _k in range(steps):  # a worst-ish constant or switching input of norm <= abar
+            if rng.uniform() < 0.2:
+                u = -u
+            xj = model.step(xj, u, tau / steps)
+        stale = Neighbour("r1", nb0.position, nb0.velocity, R, tau, abar)
+        true = Neighbour("r1", xj[:3], xj[3:], R, 0.0, abar)
+        assert h_exact(x_self, stale) <= h_exact(x_self, true) + 1e-12
+
+
+def test_rows_travel_and_are_checked():
+    model = DoubleIntegrator3D()
+    x, nb = random_pair(np.random.default_rng(1))
+    prs = pair_rows(model, x, R, [nb], PRM)
+    body = {"pair_A": np.array([p.row.A for p in prs]), "pair_b": np.array([p.row.b for p in prs]),
+            "pair_h": np.array([p.row.h for p in prs]), "pair_n": np.array([p.normal for p in prs]),
+            "pair_lower": [True for _ in prs]}
+    rows, normals, hs, low = rows_from_body(body, 3)
+    assert len(rows) == len(prs) == 1 and low == [True]
+    assert rows_from_body({}, 3) is None
+    for bad in ({**body, "pair_A": np.ones((1, 4))}, {**body, "pair_h": np.array([np.nan])},
+                {**body, "pair_A": np.ones((20, 3))}, {**body, "pair_lower": None}):
+        with pytest.raises(ValueError):
+            rows_from_body(bad, 3)
+
+
+# ----------------------------------------------------------------------- closed loops
+
+
+def fleet_loop(starts, goals, steps=1500, dt=0.02, model=None, delay_ticks=1, prm=PRM):
+    """N robots, each filtered against the others' states `delay_ticks` old; returns the
+    smallest true centre distance minus both radii over the run and the final positions."""
+    model = model or DoubleIntegrator3D()
+    n = len(starts)
+    xs = [model.state_from(np.asarray(s, dtype=np.float64)) for s in starts]
+    hist = [[x.copy()] for x in xs]
+    qps = [FleetQP(model.m) for _ in range(n)]
+    lo, hi = model.u_bounds(prm)
+    min_gap = math.inf
+    statuses = []
+    for _ in range(steps):
+        us = []
+        for i in range(n):
+            x = xs[i]
+            nbs = []
+            for j in range(n):
+                if j == i:
+                    continue
+                xj = hist[j][max(0, len(hist[j]) - 1 - delay_ticks)]
+                nbs.append(Neighbour(f"r{j}", xj[:3].copy(), xj[3:6].copy(), R, (delay_ticks + 1) * dt,
+                                     accel_bound(prm)))
+            prs = pair_rows(model, x, R, nbs, prm)
+            u_ref = np.zeros(model.m)
+            u_ref[:3] = pd_double_integrator(x[:6], goals[i], prm)
+            u_ref = yield_nominal(u_ref, x[:3], x[3:6], [p.normal for p in prs], [p.row.h for p in prs],
+                                  [int(p.robot[1:]) < i for p in prs], prm)
+            res = qps[i].solve(u_ref, [p.row for p in prs], lo, hi, model.brake(x, prm))
+            statuses.append(res.status)
+            us.append(res.u)
+        for i in range(n):
+            xs[i] = model.step(xs[i], us[i], dt)
+            hist[i].append(xs[i].copy())
+        for i in range(n):
+            for j in range(i + 1, n):
+                min_gap = min(min_gap, float(np.linalg.norm(xs[i][:3] - xs[j][:3])) - 2 * R)
+    return min_gap, [x[:3] for x in xs], statuses
+
+
+@pytest.mark.parametrize("case", ["head_on", "head_on_offset", "crossing", "swap4"])
+def test_fleet_closed_loop_never_touches_and_arrives(case):
+    z = 1.0
+    if case == "head_on":
+        starts, goals = [(-2, 0, z), (2, 0, z)], [(2, 0, z), (-2, 0, z)]
+    elif case == "head_on_offset":
+        starts, goals = [(-2, 0.05, z), (2, 0, z)], [(2, 0.05, z), (-2, 0, z)]
+    elif case == "crossing":
+        starts, goals = [(-2, 0, z), (0, -2, z)], [(2, 0, z), (0, 2, z)]
+    else:
+        starts = [(2 * math.cos(a), 2 * math.sin(a), z) for a in np.arange(4) * math.pi / 2]
+        goals = [(-s[0], -s[1], z) for s in starts]
+    goals = [np.array(g, dtype=np.float64) for g in goals]
+    min_gap, finals, statuses = fleet_loop(starts, goals)
+    assert min_gap >= 0.0, f"robots touched: gap {min_gap:.4f} m"
+    for f, g in zip(finals, goals, strict=True):
+        assert float(np.linalg.norm(f - g)) < 0.2, (case, finals)
+
+
+def test_fleet_closed_loop_with_stale_states_never_touches():
+    """States 5 ticks (0.1 s) old: the margin keeps the pair apart, the goals are still reached."""
+    z = 1.0
+    starts, goals = [(-2, 0, z), (0, -2, z)], [np.array((2.0, 0, z)), np.array((0, 2.0, z))]
+    min_gap, finals, _ = fleet_loop(starts, goals, delay_ticks=5)
+    assert min_gap >= 0.0
+    for f, g in zip(finals, goals, strict=True):
+        assert float(np.linalg.norm(f - g)) < 0.2
+
+
+def test_fleet_qp_brakes_when_rows_conflict():
+    model = DoubleIntegrator3D()
+    lo, hi = model.u_bounds(PRM)
+    x = np.array([0, 0, 1, 0.5, 0, 0.0])
+    rows = [Row(np.array([1.0, 0, 0]), 1.5, 0.1), Row(np.array([-1.0, 0, 0]), 1.5, 0.1)]
+    res = FleetQP(3).solve(np.zeros(3), rows, lo, hi, model.brake(x, PRM))
+    assert res.status == "safety_infeasible"
+    np.testing.assert_allclose(res.u, model.brake(x, PRM))
+
+
+def test_without_the_tie_break_head_on_deadlocks(monkeypatch):
+    """The rule is needed: with the rows alone two robots head-on stop nose to nose for good
+    (safe, but neither arrives); without the rows they collide."""
+    goals = [np.array((2.0, 0, 1.0)), np.array((-2.0, 0, 1.0))]
+    import sys
+    here = sys.modules[__name__]
+    monkeypatch.setattr(here, "yield_nominal", lambda u, *a, **k: u)
+    gap, finals, _ = fleet_loop([(-2, 0, 1.0), (2, 0, 1.0)], goals)
+    assert gap >= 0.0
+    assert all(float(np.linalg.norm(f - g)) > 1.0 for f, g in zip(finals, goals, strict=True))
+    monkeypatch.setattr(here, "pair_rows", lambda *a, **k: [])
+    gap, _, _ = fleet_loop([(-2, 0, 1.0), (2, 0, 1.0)], goals)
+    assert gap < 0.0
