@@ -483,6 +483,22 @@ def _observe_loop(observer: Observer, sim: Simulation, node: ServiceNode, keys: 
             break
 
 
+def _share_with_host(ground_truth: SplatMap | None) -> SplatMap | None:
+    """The ground truth as read-only maps of the host's map file (shared.maps.mapfile.shared_base,
+    the base the map store writes for the same map), not a private copy; as loaded when the
+    host has no map directory or it cannot be written."""
+    from shared.maps.mapfile import MapFileError, default_map_dir, shared_base
+
+    d = default_map_dir()
+    if ground_truth is None or d is None or not len(ground_truth):
+        return ground_truth
+    try:
+        return shared_base(ground_truth, d)
+    except (OSError, MapFileError) as e:
+        log.warning("simulator: ground truth not shared through %s (%s); keeping a private copy", d, e)
+        return ground_truth
+
+
 def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
     """Run the simulator until `stop` is set (or SIGINT/SIGTERM when run as the main thread)."""
     stop = stop or threading.Event()
@@ -493,6 +509,7 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
         ground_truth = load_map(config.map) if config.map is not None else None
     except (OSError, ValueError) as e:  # a PLY that cannot be read: restarting cannot help
         raise ConfigError(f"ground-truth map {config.map}: {e}") from e
+    ground_truth = _share_with_host(ground_truth)
     if ground_truth is None:
         log.warning("simulator: no ground-truth map: contact is not checked")
     sim = Simulation(config, ground_truth)
