@@ -25,7 +25,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common import follow_params, get_params
+from shared.maps.splatmap import SplatMap
 from shared.params import Params
+from shared.planning.grid import update_risk_grid
 from shared.planning.path import Plan, Planner
 from shared.safety.barrier import SafetyBarrier, SpatialIndex
 from shared.safety.dynamics import make_model
@@ -66,29 +68,49 @@ class PlannerService:
         self.params_version = 0
         self.map_version = -1
         self._index: SpatialIndex | None = None
-        self._map = None
+        self._map: SplatMap | None = None
         self.planner: Planner | None = None
         self._lock = threading.Lock()  # one plan at a time; map and params swaps under it too
         self._map_event = threading.Event()
         self._position: np.ndarray | None = None
         self.active: _Active | None = None
         self.plan_version = 0
-        self.counters = {"requests": 0, "plans": 0, "unreachable": 0, "replans_map": 0}
+        self.counters = {"requests": 0, "plans": 0, "unreachable": 0, "replans_map": 0, "grid_updates": 0}
 
     # -- map and parameters -------------------------------------------------------------
-    def _rebuild(self) -> None:
-        """Under the lock: a planner for the current map and parameters (grid built lazily)."""
+    def _rebuild(self, previous: tuple[SpatialIndex, Planner] | None = None) -> None:
+        """Under the lock: a planner for the current map and parameters (grid built lazily).
+
+        `previous`: the index and planner of the map version before, when only pos_var changed
+        (the same index structure): its grid is updated where a variance changed
+        (shared.planning.grid.update_risk_grid, equal to a rebuild) instead of rebuilt."""
         prm = self.params
+        assert self._index is not None and self._map is not None
         barrier = SafetyBarrier.from_index(self._index, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
-        self.planner = Planner(self._map, prm, barrier, height=self.config.height if self.planar else None)
+        planner = Planner(self._map, prm, barrier, height=self.config.height if self.planar else None,
+                          grid_source=self._index)
+        if previous is not None:
+            old_index, old = previous
+            g = old.grid
+            if (g is not None and old_index.data is self._index.data and old.params == prm
+                    and g.risk == (prm.eps, prm.beta, prm.r_v) and g.h_free == planner.h_free):
+                g1 = update_risk_grid(g, self._index, old_index.var)
+                planner.set_grid(g1, old.penalty if np.array_equal(g1.free, g.free) else None)
+                self.counters["grid_updates"] += 1
+        self.planner = planner
 
     def load_map(self) -> None:
+        t0 = time.perf_counter()
         version, splat_map = fetch_map(self.node, self.keys, timeout=self.config.map_timeout_s)
-        index = SpatialIndex(splat_map)
+        old_index, old_planner = self._index, self.planner
+        index = old_index.updated(splat_map) if old_index is not None else SpatialIndex(splat_map)
+        kept = old_index is not None and index.data is old_index.data
         with self._lock:
             self._map, self._index, self.map_version = splat_map, index, version
-            self._rebuild()
-        log.info("planner: map version %d, %d splats", version, len(splat_map))
+            self._rebuild((old_index, old_planner) if kept and old_index is not None and old_planner else None)
+        log.info("planner: map version %d, %d splats (index %s, grid %s) in %.2f s", version, len(splat_map),
+                 "kept" if kept else "built", "updated" if self.planner and self.planner.grid else "pending",
+                 time.perf_counter() - t0)
         self._replan_active(f"map version {version}")
         self.prebuild()
 

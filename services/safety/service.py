@@ -67,11 +67,18 @@ class SafetyService:
 
     # -- map versions -------------------------------------------------------------------
     def load_map(self) -> None:
+        """The current map version: its file mapped (shared.wire.mapwire.fetch_map) and its index;
+        when only pos_var changed (the map store's belief updates) the index structure is kept and
+        only its variance part recomputed (SpatialIndex.updated: the same arrays as a rebuild)."""
+        t0 = time.perf_counter()
         version, splat_map = fetch_map(self.node, self.keys, timeout=self.config.map_timeout_s)
-        index = SpatialIndex(splat_map)
-        params, pv = (self.current.params, self.current.params_version) if self.current else (Params(), 0)
+        cur = self.current
+        index = cur.index.updated(splat_map) if cur is not None else SpatialIndex(splat_map)
+        kept = cur is not None and index.data is cur.index.data
+        params, pv = (cur.params, cur.params_version) if cur else (Params(), 0)
         self.current = _Current(version, index, params, pv)  # one assignment: never half-applied
-        log.info("safety: map version %d, %d splats, index cell %.3f m", version, len(splat_map), index.cell)
+        log.info("safety: map version %d, %d splats, index cell %.3f m (%s in %.2f s)", version, len(splat_map),
+                 index.cell, "structure kept" if kept else "built", time.perf_counter() - t0)
 
     def on_map_version(self, body: dict) -> None:
         v = int(body["version"])

@@ -110,3 +110,20 @@ def test_a_host_without_the_file_fetches_chunks_and_writes_it(setup, tmp_path: P
     assert v2 == version and m2.equals(m)
     _, m3 = fetch_map(node, KEYS, map_dir=False)  # no map dir: chunks, in memory
     assert m3.equals(m)
+
+
+def test_simulator_ground_truth_maps_the_map_stores_base(setup, monkeypatch) -> None:
+    from services.simulator.service import _share_with_host
+    from shared.wire.mapwire import MapSource, load_map
+
+    node, proc, maps, _ = setup
+    own = load_map(MapSource(scene="tiny"))  # what the simulator loads (a private copy)
+    monkeypatch.setenv("SPLATPILOT_MAP_DIR", str(maps))
+    gt = _share_with_host(own)
+    assert gt is not None and gt.equals(own)
+    store_bases = {f for f in _mapped_files(proc.popen.pid, maps) if f[0].startswith("base-")}
+    mine = {f for f in _mapped_files("self", maps) if f[0].startswith("base-")}
+    assert store_bases and store_bases <= mine  # the same file, the same inode: shared pages
+    assert len(list(maps.glob("base-*.spm"))) == 1  # nothing written beside it
+    monkeypatch.setenv("SPLATPILOT_MAP_DIR", "off")
+    assert _share_with_host(own) is own
