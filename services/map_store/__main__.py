@@ -12,6 +12,7 @@
                                            "" or "off": none)
     --keep-versions 3                      version files kept in the map dir (older ones removed)
     --fuse-observations                    apply sim.observation messages as "observation" updates
+    --site site                            a fleet's one map: keys <prefix>/<site>/map/*, every robot's observations
     --robot r0 --prefix splatpilot --connect tcp/127.0.0.1:7447 [--zenoh-config FILE]
 """
 
@@ -34,6 +35,7 @@ def parse_args(argv: list[str] | None = None) -> MapStoreConfig:
     ap.add_argument("--fuse-observations", action="store_true")
     ap.add_argument("--map-dir", default=None)
     ap.add_argument("--keep-versions", type=int, default=3)
+    ap.add_argument("--site", default=None)
     add_node_args(ap, prefix=True, zenoh_config=True)
     a = ap.parse_args(argv)
     try:
@@ -50,6 +52,7 @@ def parse_args(argv: list[str] | None = None) -> MapStoreConfig:
             zenoh_config_file=a.zenoh_config,
             map_dir=None if a.map_dir is None else ("" if a.map_dir.strip().lower() in ("", "off") else a.map_dir),
             keep_versions=a.keep_versions,
+            site=a.site or None,
         )
     except ValueError as e:
         ap.error(str(e))

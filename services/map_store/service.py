@@ -91,6 +91,7 @@ class MapStoreConfig:
     zenoh_config_file: str | None = None
     map_dir: str | None = None  # host map directory (shared.maps.mapfile); None: default_map_dir(); "": none
     keep_versions: int = MAP_DIR_KEEP
+    site: str | None = None  # a fleet's site map: keys under <prefix>/<site>/map/*, observations of every robot
 
     def __post_init__(self) -> None:
         if self.keep_versions < 1:
@@ -354,7 +355,7 @@ def main(config: MapStoreConfig, stop: threading.Event | None = None) -> int:
     version, m, digest = store.snapshot()
     log.info("map_store: %s, %d splats, version %d, loaded in %.2f s", source, len(m), version,
              time.perf_counter() - t0)
-    keys = Keys(config.robot, config.prefix)
+    keys = Keys(config.robot, config.prefix, config.site)
     cfg = zenoh_config(connect=config.connect or None, config_file=config.zenoh_config_file)
     with ServiceNode(SERVICE_NAME, keys, cfg) as node:
         publish_lock = threading.Lock()  # notices go out in version order
@@ -375,7 +376,8 @@ def main(config: MapStoreConfig, stop: threading.Event | None = None) -> int:
         fuser = None
         if config.fuse_observations:
             fuser = ObservationFuser(store, on_update)
-            node.subscribe(keys.sim_observation, "sim.observation", fuser.offer)
+            obs_key = keys.all_robots("sim/observation") if config.site is not None else keys.sim_observation
+            node.subscribe(obs_key, "sim.observation", fuser.offer)  # a site fuses every robot's
             fuser.start()
         publish_notice()
         node.announce()

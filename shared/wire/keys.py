@@ -1,4 +1,9 @@
-"""Key expressions: every key of one robot under `<prefix>/<robot_id>/`, with checked chunks."""
+"""Key expressions: every key of one robot under `<prefix>/<robot_id>/`, with checked chunks.
+
+A fleet (issue 18, docs/fleet.md) shares one map per site: with `site` set, the map keys
+(map/version, map/query, map/update) live under `<prefix>/<site>/` instead, and
+`all_robots(rel)` names one key of every robot (`<prefix>/*/<rel>`).
+"""
 
 from __future__ import annotations
 
@@ -25,6 +30,7 @@ class Keys:
 
     robot_id: str = "r0"
     prefix: str = "splatpilot"
+    site: str | None = None  # the map keys under <prefix>/<site>/ (a fleet's one map), else the robot's
     root: str = field(init=False)
     sim_state: str = field(init=False)
     sim_collision: str = field(init=False)
@@ -73,13 +79,20 @@ class Keys:
         "health_all": "health/*",  # every service's heartbeat health/<name> (ServiceNode; the supervisor watches)
     }
 
+    SITE_KEYS = ("map_version", "map_query", "map_update")  # shared by a site's robots when `site` is set
+
     def __post_init__(self) -> None:
         _check_chunk("prefix", self.prefix)
         _check_chunk("robot_id", self.robot_id)
         root = f"{self.prefix}/{self.robot_id}"
         object.__setattr__(self, "root", root)
+        if self.site is not None:
+            _check_chunk("site", self.site)
+            if self.site == self.robot_id:
+                raise ValueError(f"site: {self.site!r} must differ from the robot id")
         for attr, rel in self.RELATIVE.items():
-            object.__setattr__(self, attr, f"{root}/{rel}")
+            base = f"{self.prefix}/{self.site}" if self.site is not None and attr in self.SITE_KEYS else root
+            object.__setattr__(self, attr, f"{base}/{rel}")
 
     def alive(self, service: str) -> str:
         """Liveliness token key of one service: `<prefix>/<robot>/alive/<service>`."""
@@ -98,6 +111,25 @@ class Keys:
         if not key.startswith(head) or "/" in key[len(head):]:
             return None
         return key[len(head):] or None
+
+    def all_robots(self, rel: str) -> str:
+        """One key of every robot under the prefix: `<prefix>/*/<rel>` (e.g. "sim/state")."""
+        if rel not in self.RELATIVE.values():
+            raise ValueError(f"rel: expected one of the relative keys, got {rel!r}")
+        return f"{self.prefix}/*/{rel}"
+
+    def robot_of(self, key: str) -> str | None:
+        """The robot id of a key `<prefix>/<robot>/...`, or None if it is not under the prefix."""
+        head = f"{self.prefix}/"
+        k = str(key)
+        if not k.startswith(head):
+            return None
+        rid = k[len(head):].split("/", 1)[0]
+        return rid or None
+
+    def for_robot(self, robot_id: str) -> Keys:
+        """The keys of another robot of the same prefix and site."""
+        return Keys(robot_id, self.prefix, self.site)
 
     def as_dict(self) -> dict[str, str]:
         return {attr: getattr(self, attr) for attr in self.RELATIVE}
