@@ -27,3 +27,22 @@ def test_gap_closed_under_the_prior_open_on_the_mean(name: str) -> None:
         if label == "prior":
             assert b.h(probe) < 0
     assert passes == {"prior": False, "mean": True}
+
+
+@pytest.mark.slow
+def test_look_phase_heads_for_the_blocked_short_way() -> None:
+    """The look-ahead phase (docs/case23.md): while the short way is blocked only under the belief the
+    route followed is the mean-map one (towards the gap); without it the robot sets off the long way.
+    3 s of side_gap with perception off (the phase is a route policy, the control row of the issue)."""
+    from benchmarks.case23 import EXPERIMENTS, Config, run
+
+    s = SETUPS["side_gap"]
+    gt, height, maskable = load_setup(s)
+    cfg = Config(plots=False, max_steps=60)
+    y_end = {}
+    for name in ("drone_off_look", "drone_off"):
+        row, series = run(s, EXPERIMENTS[name], cfg, gt, height, maskable)
+        assert row["collisions"] == 0 and row["min_h_s"] >= 0
+        y_end[name] = series["y"][-1]
+    assert y_end["drone_off_look"] > 0.3  # towards the gap at y = +1.6
+    assert y_end["drone_off"] < -0.3  # round the lower wall end
