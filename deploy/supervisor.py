@@ -44,6 +44,7 @@ Graph file (see deploy/graph.toml):
     [[service]] name, module | command, args, env, restart, max_restarts,
                 backoff = {initial_s, max_s}, alive_timeout_s, doc,
                 stall = {input?, output?, after_s, startup_s?} (keys as in pubs/subs),
+                nice (0-19; services off the control loop run niced so the loop wins the CPU),
                 pubs, subs, queryables, gets: the keys it uses, relative to <prefix>/<robot>/,
                 each a key of shared.wire.keys.Keys.RELATIVE (checked at load; docs/wire.md)
 
@@ -131,6 +132,7 @@ class ServiceSpec:
     alive_timeout_s: float = 30.0
     doc: str = ""
     stall: StallRule | None = None
+    nice: int = 0  # CPU niceness (0-19) of its process: services off the control loop yield the CPU to it
 
 
 @dataclass(frozen=True)
@@ -391,7 +393,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             raise GraphError(f"{w}: duplicate name" + (" (router is the supervisor's own)" if name == ROUTER else ""))
         seen.add(name)
         allowed = {"name", "module", "command", "args", "env", "restart", "max_restarts", "backoff",
-                   "alive_timeout_s", "doc", "stall", *KEY_ROLES}
+                   "alive_timeout_s", "doc", "stall", "nice", *KEY_ROLES}
         extra = sorted(set(s) - allowed)
         if extra:
             hint = " (keys became pubs/subs/queryables/gets)" if extra[0] == "keys" else ""
@@ -414,6 +416,9 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
                           float(_get(b, "max_s", (int, float), 10.0, f"{w} backoff")))
         if not 0 < backoff.initial_s <= backoff.max_s:
             raise GraphError(f"{w}: backoff needs 0 < initial_s <= max_s")
+        nice = _get(s, "nice", int, 0, w)
+        if not 0 <= nice <= 19:
+            raise GraphError(f"{w}: nice must be in [0, 19], got {nice}")
         head = [sys.executable, "-m", module] if module else [str(c) for c in command]
         cmd = [*head, *(_fill(str(a), values, f"{w} args") for a in args)]
         env_f = {str(k): _fill(str(v), values, f"{w} env {k}") for k, v in env.items()}
@@ -422,7 +427,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             name=name, command=cmd, env=env_f, keys=service_keys,
             restart=restart, max_restarts=max_restarts, backoff=backoff,
             alive_timeout_s=float(_get(s, "alive_timeout_s", (int, float), alive_timeout, w)),
-            doc=str(s.get("doc", "")), stall=parse_stall(s, service_keys, w),
+            doc=str(s.get("doc", "")), stall=parse_stall(s, service_keys, w), nice=nice,
         ))
 
     if only:
@@ -547,6 +552,11 @@ class Supervisor:
             c.popen = None
             self._after_exit(c, now, rc=127)
             return
+        if spec.nice:
+            try:  # its main thread, before it starts any other: they inherit it
+                os.setpriority(os.PRIO_PROCESS, c.popen.pid, min(os.getpriority(os.PRIO_PROCESS, 0) + spec.nice, 19))
+            except OSError as e:
+                log.warning("supervisor: could not set nice %d on %s: %s", spec.nice, spec.name, e)
         c.state, c.token, c.started_at = "starting", False, now
         c.alive_since = c.lost_since = c.kill_at = c.kill_reason = None
         c.hb_at = c.out_at = None

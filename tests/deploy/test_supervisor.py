@@ -183,6 +183,7 @@ def test_restart_policies(tmp_path: Path) -> None:
         (fake("a") + 'pubs = ["sim/stat"]\n', "pubs: 'sim/stat' is not a key of shared.wire.keys.Keys"),
         (fake("a") + 'gets = [3]\n', "gets: 3 is not a key"),
         ("[defaults]\ncolour = 1\n" + fake("a"), r"\[defaults\]: unknown field 'colour'"),
+        (fake("a") + "nice = 20\n", r"nice must be in \[0, 19\]"),
     ],
 )
 def test_graph_errors_name_the_problem(tmp_path: Path, body: str, message: str) -> None:
@@ -250,3 +251,33 @@ def test_first_restart_after_a_long_run_is_immediate() -> None:
     assert b.restart_delay(1, was_alive_for=2.0) == 0.5  # died young: not a one-off
     assert [b.restart_delay(k, was_alive_for=0.3) for k in (2, 3, 4, 5, 6, 7)] == [1.0, 2.0, 4.0, 8.0, 10.0, 10.0]
     assert b.restart_delay(2, was_alive_for=200.0) == 1.0  # a second failure in a row backs off
+
+
+def _nice_of(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])  # field 19: nice
+
+
+def test_services_off_the_loop_run_niced(tmp_path: Path) -> None:
+    """`nice` in the graph: the process (and the threads it starts) runs at that niceness, a
+    restarted one too; the others at the supervisor's. The shipped graph nices the services off
+    the control loop, never the loop's own (simulator, safety, controller, router)."""
+    g = load_graph(ROOT / "deploy" / "graph.toml", tmp_path / "g")
+    nice = {s.name: s.nice for s in g.services}
+    assert all(nice[n] == 0 for n in ("router", "simulator", "safety", "controller")), nice
+    assert all(nice[n] > 0 for n in ("gateway", "planner", "recorder", "eig")), nice
+
+    graph = tmp_path / "graph.toml"
+    graph.write_text(HEAD + fake("low") + "nice = 7\n" + fake("plain"))
+    log_dir = tmp_path / "logs"
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    with start_supervisor(graph, log_dir) as sup:
+        sup.wait_for_log("supervisor: all 2 services alive", timeout=30)
+        pid = service_state(log_dir, "low")["pid"]
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+        assert len(tasks) > 1 and all(_nice_of(int(t.name)) == min(base + 7, 19) for t in tasks)  # Zenoh's too
+        assert _nice_of(service_state(log_dir, "plain")["pid"]) == base
+        os.kill(pid, signal.SIGKILL)
+        wait_until(lambda: (s := service_state(log_dir, "low"))["state"] == "alive" and s["pid"] != pid, 15,
+                   "low restarted")
+        assert _nice_of(service_state(log_dir, "low")["pid"]) == min(base + 7, 19)
+        assert sup.stop(signal.SIGTERM, grace=20) == 0
