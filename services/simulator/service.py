@@ -53,8 +53,10 @@ import math
 import os
 import secrets
 import signal
+import struct
 import threading
 import time
+import zlib
 from dataclasses import dataclass, field
 from typing import cast
 
@@ -102,7 +104,7 @@ class SimulatorConfig:
     prefix: str = "splatpilot"
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     zenoh_config_file: str | None = None
-    state_file: str | None = None  # the last published state (JSON, replaced atomically); resumed at start
+    state_file: str | None = None  # the last published state (StateFile: two checksummed slots); resumed at start
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -150,6 +152,67 @@ def _vector(value, n: int, name: str) -> np.ndarray:
     if not np.isfinite(a).all():
         raise ValueError(f"{name}: expected finite numbers")
     return a
+
+
+class StateFile:
+    """The last published state on disk, cheap enough for every tick and never read torn.
+
+    Two fixed slots of SLOT bytes; write n goes to slot n % 2 with one pwrite (no rename, no
+    fsync: a kill -9 keeps the page cache; the file only has to outlive the process):
+        magic "SPST" | n u8 | length u4 | crc32 u4 | JSON record, zero-padded
+    n counts writes across restarts (it goes on from the file's newest), so a reader takes
+    the intact slot (magic, length, crc) with the higher n, and a write torn by a crash
+    leaves the previous one. (Was: a JSON file replaced by rename
+    every tick, a third of the simulator's busy time at 200 Hz in py-spy.)"""
+
+    SLOT = 1024
+    MAGIC = b"SPST"
+    _HEAD = struct.Struct("<4sQII")
+
+    def __init__(self, path: str) -> None:
+        newest = self._newest(path)
+        self.n = 0 if newest is None else newest[0]
+        self.fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+        if os.fstat(self.fd).st_size < 2 * self.SLOT:
+            os.ftruncate(self.fd, 2 * self.SLOT)
+
+    def write(self, rec: dict) -> None:
+        data = json.dumps(rec, separators=(",", ":")).encode()
+        if len(data) > self.SLOT - self._HEAD.size:
+            raise ValueError(f"state record of {len(data)} B does not fit a {self.SLOT} B slot")
+        self.n += 1
+        block = self._HEAD.pack(self.MAGIC, self.n, len(data), zlib.crc32(data)) + data
+        os.pwrite(self.fd, block.ljust(self.SLOT, b"\0"), (self.n % 2) * self.SLOT)
+
+    @classmethod
+    def read(cls, path: str) -> dict | None:
+        """The newest intact record, or None (no file, or no intact slot)."""
+        newest = cls._newest(path)
+        return None if newest is None else newest[1]
+
+    @classmethod
+    def _newest(cls, path: str) -> tuple[int, dict] | None:
+        try:
+            with open(path, "rb") as f:
+                raw = f.read(2 * cls.SLOT)
+        except FileNotFoundError:
+            return None
+        best: tuple[int, dict] | None = None
+        for i in range(2):
+            slot = raw[i * cls.SLOT:(i + 1) * cls.SLOT]
+            if len(slot) < cls._HEAD.size:
+                continue
+            magic, seq, n, crc = cls._HEAD.unpack_from(slot)
+            data = slot[cls._HEAD.size:cls._HEAD.size + n]
+            if magic != cls.MAGIC or len(data) != n or zlib.crc32(data) != crc:
+                continue
+            try:
+                rec = json.loads(data)
+            except ValueError:
+                continue
+            if isinstance(rec, dict) and (best is None or seq > best[0]):
+                best = (seq, rec)
+        return best
 
 
 class CommandLatency:
@@ -222,6 +285,7 @@ class Simulation:
         self._cmd: tuple[np.ndarray, float, object, str] | None = None  # u, received (perf), stamp, status
         self._exact: tuple[np.ndarray, float, int] | None = None  # last exact clearance check
         self.latency = CommandLatency()
+        self._state_file: StateFile | None = None
         self._resume()
         self._update_clearance()
 
@@ -231,14 +295,13 @@ class Simulation:
         if not path:
             return
         try:
-            with open(path) as f:
-                rec = json.load(f)
+            rec = StateFile.read(path)
+            if rec is None:
+                return
             if rec.get("model") != self.model.name:
                 raise ValueError(f"model {rec.get('model')!r}, this run {self.model.name!r}")
             x = _vector(rec["x"], self.model.n, "x")
             t = float(rec.get("t", 0.0))
-        except FileNotFoundError:
-            return
         except (OSError, ValueError, KeyError, TypeError) as e:
             log.warning("simulator: not resuming from %s: %s", path, e)
             return
@@ -246,19 +309,18 @@ class Simulation:
         log.info("simulator: resumed from %s at %s (t=%.2f s)", path, np.round(x, 3).tolist(), self.t)
 
     def save_state(self) -> None:
-        """Write the current state to state_file (temp file + rename: never half-written)."""
+        """Write the current state to state_file (StateFile: one pwrite per tick, never half-read)."""
         path = self.config.state_file
         if not path:
             return
         with self._lock:
             rec = {"model": self.model.name, "x": self.x.tolist(), "t": self.t, "seq": self.seq,
                    "epoch": self.epoch, "collided": self.collided, "t_wall": time.time()}
-        tmp = f"{path}.{os.getpid()}.tmp"
         try:
-            with open(tmp, "w") as f:
-                json.dump(rec, f)
-            os.replace(tmp, path)
-        except OSError as e:
+            if self._state_file is None:
+                self._state_file = StateFile(path)
+            self._state_file.write(rec)
+        except (OSError, ValueError) as e:
             log.warning("simulator: could not save the state to %s: %s", path, e)
 
     # -- inputs

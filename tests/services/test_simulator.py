@@ -390,3 +390,37 @@ def test_sim_status_is_read_only_over_the_wire(sim) -> None:
         bad = node.get(KEYS.sim_status, "sim.status", {"op": op}, timeout=5.0)
         assert bad and not bad[0].get("ok") and "op" in bad[0]["error"], bad
     assert not node.get(KEYS.sim_status, "sim.status", {"op": "status"}, timeout=5.0)[0]["paused"]
+
+
+def test_state_file_keeps_the_newest_intact_record(tmp_path: Path) -> None:
+    """Two checksummed slots: the newest intact write wins across reopenings (a restarted
+    simulator's seq starts at 0 again); a torn slot falls back to the previous write; no
+    file or nothing intact is None, and a run resumes from what the last one saved."""
+    from services.simulator.service import StateFile
+
+    path = str(tmp_path / "sim.state")
+    assert StateFile.read(path) is None
+    f = StateFile(path)
+    for k in range(5):
+        f.write({"seq": k})
+    assert StateFile.read(path) == {"seq": 4}
+    g = StateFile(path)  # a restart: its writes go on after the file's newest
+    g.write({"seq": 0, "restarted": True})
+    assert StateFile.read(path) == {"seq": 0, "restarted": True}
+    with open(path, "r+b") as raw:  # tear the newest slot (a crash mid-write)
+        raw.seek((g.n % 2) * StateFile.SLOT + 30)
+        raw.write(b"\xff\xff")
+    assert StateFile.read(path) == {"seq": 4}
+    with open(path, "r+b") as raw:
+        raw.write(b"\0" * (2 * StateFile.SLOT))
+    assert StateFile.read(path) is None
+    with pytest.raises(ValueError, match="does not fit"):
+        g.write({"x": "y" * 2000})
+
+    cfg = SimulatorConfig(model="double_integrator", position=(1.0, 2.0, 0.5), state_file=path)
+    sim = Simulation(cfg, None)
+    sim.x[:3] = [3.0, -1.0, 0.7]
+    sim.save_state()
+    again = Simulation(cfg, None)
+    assert again.resumed
+    np.testing.assert_array_equal(again.x[:3], [3.0, -1.0, 0.7])
