@@ -11,6 +11,7 @@ queries with r_min per waypoint (the perception mask's input).
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -28,6 +29,18 @@ from shared.wire.mapwire import fetch_map
 from shared.wire.node import ServiceNode, retry_until_ready, run_on_event, stop_on_signals
 
 log = logging.getLogger("splatpilot.safety")
+
+
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux /proc), None where that is not known."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22: starttime
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 @dataclass(frozen=True)
@@ -138,10 +151,14 @@ class SafetyService:
 
 def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
     stop = stop_on_signals(stop)
+    t_main, age_main = time.monotonic(), process_age_s()  # interpreter + imports before this
     with ServiceNode("safety", Keys(config.robot), zenoh_config(connect=config.connect)) as node:
+        t_session = time.monotonic()
         svc = SafetyService(config, node)
         params = get_params(node)
+        t_params = time.monotonic()
         retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the map store", log)
+        t_map = time.monotonic()
         follow_params(node, svc.on_params, params)  # after the map: on_params needs it
         node.subscribe(node.keys.map_version, "map.version", svc.on_map_version)
         node.subscribe(node.keys.sim_state, "sim.state", svc.on_state)
@@ -149,6 +166,11 @@ def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
         loader = threading.Thread(target=svc.map_loader, args=(stop,), daemon=True)
         loader.start()
         node.announce()
+        # the restart path, phase by phase (a restart's recovery: benchmarks/chaos.py)
+        log.info("safety: ready %.2f s after main: session %.2f s, params %.2f s, map + index %.2f s, "
+                 "subscriptions %.2f s (interpreter + imports before main: %s)", time.monotonic() - t_main,
+                 t_session - t_main, t_params - t_session, t_map - t_params, time.monotonic() - t_map,
+                 "?" if age_main is None else f"{age_main:.2f} s")
         print(f"safety: ready (map version {svc.current.version})", flush=True)
         stop.wait()
     return 0
