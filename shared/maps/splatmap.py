@@ -129,7 +129,25 @@ class SplatMap:
         )
 
     def with_pos_var(self, pos_var: np.ndarray | None) -> SplatMap:
-        return dataclasses.replace(self, pos_var=pos_var)
+        """The same map with another pos_var (validated: [N], finite, >= 0). The other arrays are
+        this map's (already validated: not scanned again, which at millions of splats is most of
+        a version switch), and so are its cached geometry (scales, rotations, covariances)."""
+        out = object.__new__(SplatMap)
+        for f in dataclasses.fields(self):
+            object.__setattr__(out, f.name, getattr(self, f.name))
+        pv = None
+        if pos_var is not None:
+            pv = _check_array("pos_var", pos_var, (), len(self))
+            if (pv < 0).any():
+                raise ValueError(f"pos_var: negative variance at row {int(np.argmax(pv < 0))}")
+            if pv is pos_var or np.shares_memory(pv, pos_var):
+                pv = pv if not pv.flags.writeable else pv.copy()  # a map is a value: never the caller's array
+            pv.setflags(write=False)
+        object.__setattr__(out, "pos_var", pv)
+        for k in ("unit_quats", "scales", "opacities", "rotations", "covariances"):
+            if k in self.__dict__:
+                out.__dict__[k] = self.__dict__[k]
+        return out
 
     def filter_opacity(self, min_opacity: float) -> SplatMap:
         """Drop splats with opacity below `min_opacity` (they do not occlude or collide)."""
