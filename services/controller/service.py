@@ -37,6 +37,7 @@ from shared.planning.path import Plan
 from shared.safety.cbf import Directions, Row
 from shared.safety.dynamics import make_model
 from shared.safety.filter import filter_input
+from shared.safety.fleet import FleetQP, fleet_filter, rows_from_body
 from shared.safety.qp import ConflictAwareQP
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
@@ -69,6 +70,7 @@ class ControllerService:
         self.keys = node.keys
         self.model = make_model(config.model, height=config.height)
         self.qp = ConflictAwareQP(self.model.m)
+        self.fleet_qp = FleetQP(self.model.m)  # with a fleet's pair rows in the terms (shared.safety.fleet)
         self.params = Params()
         self.params_version = 0
         self.book = GoalBook(self.model, self._publish_goal, stall_s=config.stall_s,
@@ -296,6 +298,21 @@ class ControllerService:
             status = "brake_no_safety"
             self.counters["brakes"] += 1
             telemetry.update(h_s=None, map_version=None)
+        elif terms.get("pair_A") is not None:  # a fleet: map row + pair rows (shared.safety.fleet), no perception
+            row_s = Row(np.asarray(terms["row_A"], dtype=np.float64), float(terms["row_b"]), float(terms["h"]))
+            try:
+                pairs = rows_from_body(terms, self.model.m)
+            except (ValueError, TypeError):
+                pairs = None
+            if pairs is None or self.model.position_relative_degree != 2:
+                u, status = self.model.brake(x, prm), "brake_bad_pairs"
+                self.counters["brakes"] += 1
+            else:
+                fres, _ = fleet_filter(self.model, self.fleet_qp, x, u_ref, row_s, pairs, prm)  # type: ignore[arg-type]
+                u, status = fres.u, fres.status
+            telemetry.update(h_s=float(terms["h"]), map_version=int(terms["map_version"]),
+                             n_pairs=len(pairs[0]) if pairs else 0,
+                             h_pair_min=min(pairs[2]) if pairs and pairs[2] else None)
         else:
             row_s = Row(np.asarray(terms["row_A"], dtype=np.float64), float(terms["row_b"]), float(terms["h"]))
             directions = self._fresh_directions()
