@@ -25,11 +25,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common import follow_params, get_params
+from shared.maps.mapfile import default_map_dir
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.planning.grid import update_risk_grid
 from shared.planning.path import Plan, Planner
-from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.safety.barrier import SafetyBarrier, SpatialIndex, shared_index
 from shared.safety.dynamics import make_model
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
@@ -103,7 +104,7 @@ class PlannerService:
         t0 = time.perf_counter()
         version, splat_map = fetch_map(self.node, self.keys, timeout=self.config.map_timeout_s)
         old_index, old_planner = self._index, self.planner
-        index = old_index.updated(splat_map) if old_index is not None else SpatialIndex(splat_map)
+        index = old_index.updated(splat_map) if old_index is not None else shared_index(splat_map, default_map_dir())
         kept = old_index is not None and index.data is old_index.data
         with self._lock:
             self._map, self._index, self.map_version = splat_map, index, version

@@ -80,13 +80,17 @@ class SafetyService:
 
     # -- map versions -------------------------------------------------------------------
     def load_map(self) -> None:
-        """The current map version: its file mapped (shared.wire.mapwire.fetch_map) and its index;
+        """The current map version: its file mapped (shared.wire.mapwire.fetch_map) and its index (the
+        structure mapped from the host's derived file, shared with the planner: shared_index);
         when only pos_var changed (the map store's belief updates) the index structure is kept and
         only its variance part recomputed (SpatialIndex.updated: the same arrays as a rebuild)."""
+        from shared.maps.mapfile import default_map_dir
+        from shared.safety.barrier import shared_index
+
         t0 = time.perf_counter()
         version, splat_map = fetch_map(self.node, self.keys, timeout=self.config.map_timeout_s)
         cur = self.current
-        index = cur.index.updated(splat_map) if cur is not None else SpatialIndex(splat_map)
+        index = cur.index.updated(splat_map) if cur is not None else shared_index(splat_map, default_map_dir())
         kept = cur is not None and index.data is cur.index.data
         params, pv = (cur.params, cur.params_version) if cur else (Params(), 0)
         self.current = _Current(version, index, params, pv)  # one assignment: never half-applied

@@ -52,7 +52,8 @@ import numpy as np
 from shared.maps.splatmap import SplatMap
 
 __all__ = ["MapFileError", "MAP_DIR_ENV", "default_map_dir", "version_path", "find_version", "write_mapfile",
-           "open_mapfile", "prune_mapdir", "list_versions", "shared_base"]
+           "open_mapfile", "prune_mapdir", "list_versions", "shared_base", "derived_path",
+           "write_derived", "open_derived", "file_lock", "mapped_base_digest"]
 
 log = logging.getLogger("splatpilot.mapfile")
 
@@ -276,7 +277,8 @@ def _read_header(path: Path) -> dict[str, Any]:
     return header
 
 
-def _map_columns(path: Path, header: dict[str, Any]) -> dict[str, np.ndarray]:
+def _map_columns(path: Path, header: dict[str, Any], rows: bool = True) -> dict[str, np.ndarray]:
+    """Every column as a read-only memory map; `rows`: each must have header["n"] rows."""
     n = header.get("n")
     out: dict[str, np.ndarray] = {}
     for c in header.get("columns", []):
@@ -286,7 +288,7 @@ def _map_columns(path: Path, header: dict[str, Any]) -> dict[str, np.ndarray]:
             off, nbytes = int(c["offset"]), int(c["nbytes"])
         except (KeyError, TypeError, ValueError) as e:
             raise MapFileError(f"{path}: garbled column entry {c!r}") from e
-        if dtype.hasobject or not shape or shape[0] != n or int(np.prod(shape)) * dtype.itemsize != nbytes \
+        if dtype.hasobject or not shape or (rows and shape[0] != n) or int(np.prod(shape)) * dtype.itemsize != nbytes \
                 or off % ALIGN or off + nbytes > header["file_size"]:
             raise MapFileError(f"{path}: column {c.get('name')!r} does not fit the file (shape {list(shape)}, "
                                f"offset {off}, {nbytes} bytes)")
@@ -367,6 +369,76 @@ def open_mapfile(path: str | os.PathLike[str], *, verify: bool = True) -> tuple[
     return version, m
 
 
+# ---------------------------------------------------------------------------- derived files
+
+
+def derived_path(directory: str | os.PathLike[str], base_digest: str, what: str) -> Path:
+    """The file of arrays derived from a base (e.g. the barrier's spatial index): immutable,
+    like the base, and removed with it (prune_mapdir)."""
+    if not re.fullmatch(r"[a-z0-9_]{1,40}", what):
+        raise ValueError(f"what: expected [a-z0-9_]{{1,40}}, got {what!r}")
+    return Path(directory) / f"derived-{base_digest[:32]}-{what}.spm"
+
+
+def _arrays_digest(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> str:
+    import hashlib
+
+    h = hashlib.sha256(json.dumps(meta, sort_keys=True).encode())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{list(a.shape)}|".encode())
+        h.update(memoryview(a.reshape(-1).view(np.uint8)))  # type: ignore[arg-type]
+    return h.hexdigest()
+
+
+def write_derived(path: Path, base_digest: str, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+    """Write a derived file (temporary name, fsync, rename); `meta` (JSON) and the arrays'
+    content digest go into its header."""
+    cols = [(k, np.ascontiguousarray(arrays[k])) for k in sorted(arrays)]
+    _write_atomic(path, {"format": FORMAT, "kind": "derived", "n": 0, "base_digest": base_digest, "meta": meta,
+                         "digest": _arrays_digest(dict(cols), meta)}, cols)
+
+
+def open_derived(path: Path, base_digest: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """(meta, arrays memory-mapped read-only) of a derived file of base `base_digest`; its
+    content digest is checked. MapFileError if missing, torn, garbled or of another base."""
+    header = _read_header(path)
+    if header.get("kind") != "derived" or header.get("base_digest") != base_digest:
+        raise MapFileError(f"{path}: not derived from base {base_digest[:16]}...")
+    arrays = _map_columns(path, header, rows=False)
+    meta = header.get("meta")
+    if not isinstance(meta, dict) or _arrays_digest(arrays, meta) != header.get("digest"):
+        raise MapFileError(f"{path}: content digest differs; not used")
+    return meta, arrays
+
+
+@contextlib.contextmanager
+def file_lock(path: Path) -> Iterator[None]:
+    """An exclusive lock (flock) on `path` (created if absent): one process builds a derived
+    file while the others wait, then map it."""
+    import fcntl
+
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def mapped_base_digest(m: SplatMap) -> str | None:
+    """The base digest (its first 32 hex digits, as in the file name) of the base file `m`'s
+    means are a memory map of, or None (a map in memory)."""
+    a: object = m.means
+    while a is not None:
+        if isinstance(a, np.memmap):
+            name = Path(str(a.filename)).name
+            found = re.fullmatch(r"base-([0-9a-f]{32})\.spm", name)
+            return found.group(1) if found else None
+        a = getattr(a, "base", None)
+    return None
+
+
 # ---------------------------------------------------------------------------- cleanup
 
 
@@ -394,6 +466,15 @@ def prune_mapdir(directory: str | os.PathLike[str], keep: int = 3, *, base_grace
     except OSError:
         names = []
     for name in names:
+        derived = re.fullmatch(r"derived-([0-9a-f]{32})-[a-z0-9_]+\.spm(\.lock)?", name)
+        if derived and not any(u.startswith(f"base-{derived.group(1)}") for u in used):
+            try:
+                if time.time() - (d / name).stat().st_mtime >= base_grace_s:
+                    (d / name).unlink()
+                    removed.append(d / name)
+            except OSError:
+                pass
+            continue
         if name.startswith("base-") and name.endswith(".spm") and name not in used:
             try:
                 if time.time() - (d / name).stat().st_mtime < base_grace_s:

@@ -41,7 +41,8 @@ import copy
 import math
 import threading
 from dataclasses import dataclass
-from typing import cast
+from pathlib import Path
+from typing import Any, cast
 
 import numba
 import numpy as np
@@ -489,6 +490,34 @@ class SpatialIndex:
         self._geometry = _geometry_of(splat_map)
         self._set_var(_pos_var64(splat_map))
 
+    @classmethod
+    def _from_structure(cls, splat_map: SplatMap, meta: dict[str, Any], arrays: dict[str, np.ndarray]
+                        ) -> SpatialIndex:
+        """An index whose structure arrays are given (shared_index: memory-mapped from a file)."""
+        n = len(splat_map)
+        if int(meta["n_splats"]) != n:
+            raise ValueError(f"index: {meta['n_splats']} splats, the map has {n}")
+        self = cls.__new__(cls)
+        self.cell_size_arg = None
+        self.class_factor = CLASS_FACTOR
+        for k in _ROWS:
+            setattr(self, k, arrays[k])
+        dt = {"cls_dims": np.int64, "cls_off": np.int64, "cls_count": np.int64}
+        for k in _CLS_META:
+            setattr(self, k, np.ascontiguousarray(np.array(meta[k], dtype=dt.get(k, np.float64))))
+        self.cls_lo = self.cls_lo.reshape(-1, 3)
+        self.cls_dims = self.cls_dims.reshape(-1, 3)
+        k_cls = len(self.cls_cell)
+        ok = (self.data.shape == (n, 9) and self.order.shape == (n,) and self.s_geo_rows.shape == (n,)
+              and self.cls_lo.shape == (k_cls, 3) and self.cls_dims.shape == (k_cls, 3)
+              and len(self.cls_off) == k_cls and len(self.cls_count) == k_cls and int(self.cls_count.sum()) == n
+              and len(self.cell_start) == int(np.prod(self.cls_dims, axis=1).sum()) + k_cls)
+        if not ok:
+            raise ValueError("index: the structure arrays do not fit together")
+        self._geometry = _geometry_of(splat_map)
+        self._set_var(_pos_var64(splat_map))
+        return self
+
     def _set_var(self, pos_var: np.ndarray) -> None:
         """The variance part from pos_var [N] (float64, map order)."""
         self.var = np.ascontiguousarray(pos_var[self.order])
@@ -551,6 +580,56 @@ class SpatialIndex:
         return c * self.cls_smax + r_v
 
 
+INDEX_FORMAT = 1  # of the structure arrays in a derived map file (shared_index)
+_CLS_META = ("cls_lo", "cls_cell", "cls_dims", "cls_off", "cls_count", "lo_all", "hi_all")
+_ROWS = ("cell_start", "data", "order", "s_geo_rows")
+
+
+def shared_index(splat_map: SplatMap, directory: str | Path | None) -> SpatialIndex:
+    """The SpatialIndex of `splat_map`, its structure (the large arrays: `data`, `order`,
+    `s_geo_rows`, `cell_start`) memory-mapped read-only from a derived file of the map's base in
+    the host's map directory (shared.maps.mapfile.derived_path), so that the processes of a host
+    (safety, planner) share one copy; the first one builds and writes it (under a lock) and the
+    others map it. A map that is not memory-mapped from a base file in `directory`, or no
+    directory: an index in memory. The file's arrays are checked against their digest."""
+    from shared.maps.mapfile import (
+        MapFileError,
+        derived_path,
+        file_lock,
+        mapped_base_digest,
+        open_derived,
+        write_derived,
+    )
+
+    key = mapped_base_digest(splat_map)
+    if directory is None or key is None or not (Path(directory) / f"base-{key}.spm").is_file():
+        return SpatialIndex(splat_map)
+    path = derived_path(directory, key, f"barrier_index_v{INDEX_FORMAT}")
+
+    def load() -> SpatialIndex | None:
+        try:
+            meta, arrays = open_derived(path, key)
+            return SpatialIndex._from_structure(splat_map, meta, arrays)
+        except (MapFileError, KeyError, ValueError, TypeError):
+            return None
+
+    got = load()
+    if got is not None:
+        return got
+    with file_lock(path.with_name(path.name + ".lock")):
+        got = load()
+        if got is None:
+            built = SpatialIndex(splat_map)
+            meta: dict[str, Any] = {k: getattr(built, k).tolist() for k in _CLS_META}
+            meta["n_splats"] = built.n_splats
+            write_derived(path, key, meta, {k: getattr(built, k) for k in _ROWS})
+            del built
+            got = load()
+        if got is None:
+            raise RuntimeError(f"shared_index: {path} was written but cannot be read back")
+    return got
+
+
 _Geometry = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
@@ -559,8 +638,27 @@ def _geometry_of(splat_map: SplatMap) -> _Geometry:
     return splat_map.means, splat_map.quats, splat_map.log_scales
 
 
+def _mapped_at(a: np.ndarray) -> tuple[str, int, int] | None:
+    """(file, offset, size) of the read-only file map that `a` is a whole view of, or None."""
+    b: object = a
+    while b is not None:
+        if isinstance(b, np.memmap):
+            if b.flags.writeable or b.nbytes != a.nbytes:
+                return None
+            return str(b.filename), int(b.offset), int(b.nbytes)
+        b = getattr(b, "base", None)
+    return None
+
+
 def _same_geometry(a: _Geometry, b: _Geometry) -> bool:
-    return all(x is y or (x.shape == y.shape and x.dtype == y.dtype and np.array_equal(x, y)) for x, y in zip(a, b))
+    """Bitwise the same arrays: the same object, the same read-only map of an immutable map file
+    (the map files are never rewritten in place), or equal contents."""
+    def same_map(x: np.ndarray, y: np.ndarray) -> bool:
+        mx = _mapped_at(x)
+        return mx is not None and mx == _mapped_at(y) and x.shape == y.shape and x.dtype == y.dtype
+
+    return all(x is y or same_map(x, y) or (x.shape == y.shape and x.dtype == y.dtype and np.array_equal(x, y))
+               for x, y in zip(a, b, strict=True))
 
 
 class _Scratch(threading.local):

@@ -79,3 +79,49 @@ def test_geometry_change_rebuilds(trained):
     assert not ix0.same_geometry(sub)
     with pytest.raises(ValueError, match="pos_var"):
         ix0.with_pos_var(np.zeros(3))
+
+
+def _mapped(a) -> bool:
+    while a is not None:
+        if isinstance(a, np.memmap):
+            return True
+        a = a.base
+    return False
+
+
+def test_shared_index_maps_one_file_per_host(trained, tmp_path):
+    from shared.maps.mapfile import derived_path, list_versions, open_mapfile, prune_mapdir, write_mapfile
+    from shared.safety.barrier import shared_index
+
+    m0 = trained.with_pos_var(np.full(len(trained), 1e-4, np.float32))
+    write_mapfile(m0, tmp_path, 1)
+    _, mapped = open_mapfile(list_versions(tmp_path)[-1][1])
+    a = shared_index(mapped, tmp_path)  # builds and writes the file, then maps it
+    files = list(tmp_path.glob("derived-*-barrier_index_v1.spm"))
+    assert len(files) == 1
+    b = shared_index(mapped, tmp_path)  # another process: maps the same file
+    ref = SpatialIndex(m0)
+    for ix in (a, b):
+        _assert_same_index(ix, ref)
+        assert _mapped(ix.data) and _mapped(ix.cell_start) and not ix.data.flags.writeable
+    # a new version of the same base: the structure is kept without comparing contents
+    m1, _ = _belief_update(m0, np.random.default_rng(5))
+    write_mapfile(m1, tmp_path, 2)
+    _, mapped1 = open_mapfile(list_versions(tmp_path)[-1][1])
+    assert mapped1.means is not mapped.means and a.same_geometry(mapped1)
+    _assert_same_index(a.updated(mapped1), SpatialIndex(m1))
+    # a garbled index file is not used: rebuilt
+    bad = files[0]
+    bad.chmod(0o644)
+    raw = bytearray(bad.read_bytes())
+    raw[-100] ^= 0xFF
+    bad.write_bytes(bytes(raw))
+    _assert_same_index(shared_index(mapped, tmp_path), ref)
+    # a map in memory, or no directory: built in memory
+    assert not _mapped(shared_index(m0, tmp_path).data) and not _mapped(shared_index(mapped, None).data)
+    # the derived file goes with its base
+    other = trained.transformed(translation=np.array([1.0, 0.0, 0.0]))
+    for v in (3, 4):
+        write_mapfile(other, tmp_path, v)
+    prune_mapdir(tmp_path, keep=2, base_grace_s=0.0)
+    assert not derived_path(tmp_path, "0" * 32, "x").exists() and not list(tmp_path.glob("derived-*.spm"))
