@@ -88,6 +88,7 @@ class Experiment:
     planned: bool = False  # follow shared.planning routes on the belief, replanned (docs/case23.md)
     backend: str | None = None  # the directions backend; None: Config.backend
     look: bool = False  # look-ahead phase: approach the blocked short way while it may open (docs/case23.md)
+    mask: str = "risk"  # "risk": eq. 8-10 along the route; "route": the non-ground splats within 1 m of it
 
 
 EXPERIMENTS = {
@@ -116,6 +117,9 @@ EXPERIMENTS = {
     "drone_off_look": Experiment("drone_off_look", perception="off", model="drone", planned=True, look=True),
     "uni_soft_look": Experiment("uni_soft_look", angular=True, planned=True, look=True),
     "uni_off_look": Experiment("uni_off_look", perception="off", planned=True, look=True),
+    # the perception target = the task-relevant set's definition (splats within 1 m of the route ahead)
+    "drone_soft_look_route": Experiment("drone_soft_look_route", w_pi=10.0, w_eta=10.0, angular=True, model="drone",
+                                        planned=True, look=True, mask="route"),
     # the slack weight range of the drone (w_pi = w_eta)
     "drone_soft_look_w0.1": Experiment("drone_soft_look_w0.1", w_pi=0.1, w_eta=0.1, angular=True, model="drone",
                                        planned=True, look=True),
@@ -126,7 +130,7 @@ EXPERIMENTS = {
 }
 PLANNED = ("uni_off", "uni_soft", "uni_hard", "drone_off", "drone_soft", "drone_hard", "drone_soft_proxy",
            "drone_soft_look", "drone_off_look", "uni_soft_look", "uni_off_look", "drone_soft_look_w0.1",
-           "drone_soft_look_w1", "drone_soft_look_w100")
+           "drone_soft_look_w1", "drone_soft_look_w100", "drone_soft_look_route")
 # the planner needs h_s >= h_margin + 0.05 m; the clearance preference is short so a 0.8 m gap is not
 # dearer than the way round (docs/case23.md)
 PLAN_OPTIONS = PlanOptions(clearance_free=0.05, clearance_check=0.03, clearance_pref=0.2)
@@ -367,8 +371,15 @@ def run(
             u_dir = ahead / dist if dist > 1e-9 else model.heading(x)
             wp = (route.mask_points(p) if route is not None
                   else np.array([p + u_dir * min(s, dist) for s in (0.0, 0.5, 1.0, 1.5)]))
-            r_min = filt.barrier.risk_min(wp)
-            mask = risk_mask(belief.base.means, wp, r_min, params.beta1, params.beta2, tree=tree) & maskable
+            if exp.mask == "route":  # every 0.1 m between the mask points, splats within 1 m
+                dense = np.concatenate([np.linspace(a, b, 6) for a, b in zip(wp[:-1], wp[1:])]) if len(wp) > 1 else wp
+                mask = np.zeros(len(gt), dtype=bool)
+                for ids in tree.query_ball_point(dense, 1.0):
+                    mask[ids] = True
+                mask &= maskable
+            else:
+                r_min = filt.barrier.risk_min(wp)
+                mask = risk_mask(belief.base.means, wp, r_min, params.beta1, params.beta2, tree=tree) & maskable
             field_ = belief.fisher_prior if (exp.backend or cfg.backend) == "fisher" else ProxyEIG.from_map(belief.map)
             dirs = info_directions(field_, p, yaw_of(x), mask)
             t_dirs += time.perf_counter() - t0
