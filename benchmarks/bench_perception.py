@@ -99,6 +99,40 @@ def _time_directions(field, p0, yaw, mask, repeats):
     return dirs, times, split
 
 
+def _in_loop(m: SplatMap, view: ViewModel, means: np.ndarray, tree: cKDTree, p0: np.ndarray, goal: np.ndarray,
+             beta1: float, beta2: float, engine: str, n_updates: int = 40, step_m: float = 0.05,
+             turn_rad: float = 0.1) -> dict:
+    """What the eig service does per update (services/eig/service.py: the risk mask along the path
+    ahead, the current view added to the prior after moving prior_move_m or turning prior_turn_rad,
+    the directions), for a robot moving step_m and turning turn_rad per update (0.5 m/s at 10 Hz,
+    a camera that sweeps): the in-loop rate, prior views included."""
+    from services.eig.service import EigConfig
+
+    cfg = EigConfig()
+    field = FisherPrior(m, view=view, dtype=torch.float32, engine=engine)
+    d = (goal - p0) / np.linalg.norm(goal - p0)
+    last: tuple[np.ndarray, float] | None = None
+    times, adds = [], 0
+    for k in range(n_updates):
+        p = p0 + d * step_m * (k % 20)
+        yaw = 0.6 * math.sin(turn_rad * k / 0.6)
+        t = time.perf_counter()
+        wps = np.linspace(p, p + d * cfg.horizon_m, cfg.n_waypoints)
+        dd, j = tree.query(wps)
+        mask = risk_mask(means, wps, dd - 3 * m.scales[j].max(1), beta1, beta2, tree=tree)
+        if last is None or (np.linalg.norm(p - last[0]) > cfg.prior_move_m
+                            or abs(math.remainder(yaw - last[1], 2 * math.pi)) > cfg.prior_turn_rad):
+            field.add_view(view.camera(p, yaw))
+            last, adds = (p.copy(), yaw), adds + 1
+        info_directions(field, p, yaw, mask)
+        times.append(time.perf_counter() - t)
+    med = float(np.median(times[1:]))
+    return {"hz_mean": float(len(times[1:]) / np.sum(times[1:])), "ms_median": med * 1e3,
+            "ms_p90": float(np.percentile(times[1:], 90)) * 1e3, "updates": n_updates, "prior_views_added": adds,
+            "step_m": step_m, "turn_rad_per_update": turn_rad, "prior_move_m": cfg.prior_move_m,
+            "prior_turn_rad": cfg.prior_turn_rad, "far": view.far}
+
+
 def main(threads: int = 1, repeats: int = 20, n: int = 100_000, width: int = 64, height: int = 48,
          out: str = "docs/results/perception.json", engine: str = "numba", compare_torch: bool = False) -> dict:
     torch.set_num_threads(threads)
@@ -136,6 +170,7 @@ def main(threads: int = 1, repeats: int = 20, n: int = 100_000, width: int = 64,
                "torch_eig_rel_diff": abs(dt.eig - dirs.eig) / abs(dt.eig),
                "torch_d_pi_max_diff": float(np.abs(dt.d_pi - dirs.d_pi).max()),
                "torch_d_eta_equal": bool(np.array_equal(dt.d_eta, dirs.d_eta))}
+    loop = _in_loop(m, view, means, tree, p0, goal, beta1, beta2, engine)
     proxy = ProxyEIG.from_map(m)
     t = time.perf_counter()
     dp = info_directions(proxy, p0, yaw, mask, step_pos=0.05, step_yaw=0.01)
@@ -154,7 +189,7 @@ def main(threads: int = 1, repeats: int = 20, n: int = 100_000, width: int = 64,
         "proxy_direction_ms": t_proxy * 1e3, "proxy_d_pi": dp.d_pi.tolist(),
         "spearman_fisher_vs_proxy": rho, "spearman_pvalue": pval, "n_candidates": len(P),
         "machine": machine(), "commit": RUN_COMMIT, "cpu_count": os.cpu_count(),
-        "load_avg_1m_before": load_before, "load_avg_1m_after": os.getloadavg()[0], **cmp,
+        "load_avg_1m_before": load_before, "load_avg_1m_after": os.getloadavg()[0], "in_loop": loop, **cmp,
     }
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with open(out, "w") as f:
