@@ -120,6 +120,9 @@ EXPERIMENTS = {
     # the perception target = the task-relevant set's definition (splats within 1 m of the route ahead)
     "drone_soft_look_route": Experiment("drone_soft_look_route", w_pi=10.0, w_eta=10.0, angular=True, model="drone",
                                         planned=True, look=True, mask="route"),
+    # the unicycle at a 10x higher slack weight (0.1 deadlocked on narrow_gap without a planner, round 1)
+    "uni_soft_w0.1": Experiment("uni_soft_w0.1", w_pi=0.1, w_eta=0.1, angular=True, planned=True),
+    "uni_soft_look_w0.1": Experiment("uni_soft_look_w0.1", w_pi=0.1, w_eta=0.1, angular=True, planned=True, look=True),
     # the slack weight range of the drone (w_pi = w_eta)
     "drone_soft_look_w0.1": Experiment("drone_soft_look_w0.1", w_pi=0.1, w_eta=0.1, angular=True, model="drone",
                                        planned=True, look=True),
@@ -130,7 +133,8 @@ EXPERIMENTS = {
 }
 PLANNED = ("uni_off", "uni_soft", "uni_hard", "drone_off", "drone_soft", "drone_hard", "drone_soft_proxy",
            "drone_soft_look", "drone_off_look", "uni_soft_look", "uni_off_look", "drone_soft_look_w0.1",
-           "drone_soft_look_w1", "drone_soft_look_w100", "drone_soft_look_route")
+           "drone_soft_look_w1", "drone_soft_look_w100", "drone_soft_look_route", "uni_soft_w0.1",
+           "uni_soft_look_w0.1")
 # the planner needs h_s >= h_margin + 0.05 m; the clearance preference is short so a 0.8 m gap is not
 # dearer than the way round (docs/case23.md)
 PLAN_OPTIONS = PlanOptions(clearance_free=0.05, clearance_check=0.03, clearance_pref=0.2)
