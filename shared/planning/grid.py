@@ -45,13 +45,16 @@ def _splat_box(mu0: float, mu1: float, mu2: float, R: float, lo: np.ndarray, res
 
 @numba.njit(cache=True)
 def _accumulate(S, lo, res, dims, d, var, s_geo, c, r_v, beta, h_cut,  # type: ignore[no-untyped-def]
-                mask, blk, bs):
+                mask, blk, bs, rows):
     """S[v] += exp(-beta (rho_i(x_v) - h_cut)) for every splat row i (in row order) and voxel v
     within its cut-off ball; d [N, >=9] rows mu (3), cov6 (6). With a mask (blk [.., .., ..]
     its any() over bs^3 blocks), only the voxels of the mask; a splat whose box meets no
-    marked block is skipped. Per voxel the terms are added in the same order either way."""
+    marked block is skipped; `rows` (ascending; empty: all) limits the rows visited. Per voxel
+    the terms are added in row order either way."""
     masked = mask.shape[0] > 0
-    for i in range(d.shape[0]):
+    some = rows.shape[0] > 0
+    for t in range(rows.shape[0] if some else d.shape[0]):
+        i = rows[t] if some else t
         R = c * math.sqrt(s_geo[i] * s_geo[i] + var[i]) + r_v + h_cut
         i0, i1, j0, j1, k0, k1 = _splat_box(d[i, 0], d[i, 1], d[i, 2], R, lo, res, dims)
         if i0 > i1 or j0 > j1 or k0 > k1:
@@ -106,7 +109,34 @@ def _mark(mask, lo, res, dims, d, rows, R):  # type: ignore[no-untyped-def]
                         mask[a, b, k] = True
 
 
+@numba.njit(cache=True)
+def _rows_near(lo, hi, R, cls_lo, cls_cell, cls_dims, cls_off, cell_start, out):  # type: ignore[no-untyped-def]
+    """The rows of a SpatialIndex (ascending) whose mean lies within R[k] of the box [lo, hi]
+    (a superset: whole cells), class by class; out [N] receives them; returns their number."""
+    n = 0
+    for k in range(cls_lo.shape[0]):
+        h = cls_cell[k]
+        d0, d1, d2 = cls_dims[k, 0], cls_dims[k, 1], cls_dims[k, 2]
+        ix0 = max(0, int(math.floor((lo[0] - R[k] - cls_lo[k, 0]) / h)))
+        ix1 = min(d0 - 1, int(math.floor((hi[0] + R[k] - cls_lo[k, 0]) / h)))
+        iy0 = max(0, int(math.floor((lo[1] - R[k] - cls_lo[k, 1]) / h)))
+        iy1 = min(d1 - 1, int(math.floor((hi[1] + R[k] - cls_lo[k, 1]) / h)))
+        iz0 = max(0, int(math.floor((lo[2] - R[k] - cls_lo[k, 2]) / h)))
+        iz1 = min(d2 - 1, int(math.floor((hi[2] + R[k] - cls_lo[k, 2]) / h)))
+        if ix1 < ix0 or iy1 < iy0 or iz1 < iz0:
+            continue
+        off = cls_off[k]
+        for ix in range(ix0, ix1 + 1):
+            for iy in range(iy0, iy1 + 1):
+                base = off + (ix * d1 + iy) * d2
+                for j in range(cell_start[base + iz0], cell_start[base + iz1 + 1]):
+                    out[n] = j
+                    n += 1
+    return n
+
+
 _BLOCK = 8  # voxels per block edge of the coarse mask of an update
+_REBUILD_FRACTION = 0.4  # an update touching more of the grid than this recomputes it whole (same values)
 
 
 @dataclass(frozen=True)
@@ -118,11 +148,12 @@ class GridSource:
     data: np.ndarray
     var: np.ndarray
     s_geo: np.ndarray
+    index: SpatialIndex | None = None  # the rows' spatial index (an update finds the rows near it)
 
     @staticmethod
     def of(src: SplatMap | SpatialIndex) -> GridSource:
         if isinstance(src, SpatialIndex):
-            return GridSource(src.data, src.var, src.s_geo_rows)
+            return GridSource(src.data, src.var, src.s_geo_rows, src)
         data = np.empty((len(src), 9))
         data[:, :3] = src.means
         data[:, 3:] = map_covariance_upper(src.quats, src.log_scales)
@@ -141,6 +172,7 @@ class RiskGrid:
     h_cut: float  # saturation value (no splat within reach) [m]
     build_ms: float
     risk: tuple[float, float, float] = (math.nan, math.nan, math.nan)  # (eps, beta, r_v) it was built for
+    recomputed: int = -1  # voxels an update recomputed (-1: built whole)
 
     @property
     def dims(self) -> tuple[int, int, int]:
@@ -199,7 +231,7 @@ def build_risk_grid(source: SplatMap | SpatialIndex | GridSource, eps: float, be
     S = np.zeros(tuple(int(d) for d in dims))
     none = np.zeros((0, 0, 0), np.bool_)
     _accumulate(S, lo, float(res), dims, src.data, src.var, src.s_geo, c, float(r_v), float(beta), h_cut,
-                none, none, _BLOCK)
+                none, none, _BLOCK, np.zeros(0, np.int64))
     # h = h_cut - log(1 + S') / beta: S' holds exp(-beta (rho - h_cut)) for rho < h_cut; the 1
     # stands in for the saturated remainder, so h <= h_cut everywhere and h -> soft-min below it
     h = h_cut - np.log1p(S) / beta
@@ -222,7 +254,7 @@ def update_risk_grid(grid: RiskGrid, source: SpatialIndex | GridSource, var_old:
     if var_old.shape != src.var.shape:
         raise ValueError(f"var_old: expected {list(src.var.shape)}, got {list(var_old.shape)}")
     rows = np.flatnonzero(var_old != src.var)
-    out = RiskGrid(grid.lo, grid.res, grid.h, grid.h_free, grid.h_cut, 0.0, grid.risk)
+    out = RiskGrid(grid.lo, grid.res, grid.h, grid.h_free, grid.h_cut, 0.0, grid.risk, 0)
     if len(rows) == 0:
         return out
     c = avar_coeff(eps)
@@ -231,16 +263,36 @@ def update_risk_grid(grid: RiskGrid, source: SpatialIndex | GridSource, var_old:
     dims = np.array(grid.h.shape, dtype=np.int64)
     mask = np.zeros(grid.h.shape, np.bool_)
     _mark(mask, grid.lo, grid.res, dims, src.data, rows.astype(np.int64), R)
-    if mask.any():
+    frac = float(mask.mean())
+    if frac > _REBUILD_FRACTION:  # most voxels: recomputing all of them is cheaper (and the same)
+        S = np.zeros(grid.h.shape)
+        none = np.zeros((0, 0, 0), np.bool_)
+        _accumulate(S, grid.lo, grid.res, dims, src.data, src.var, src.s_geo, c, r_v, beta, grid.h_cut,
+                    none, none, _BLOCK, np.zeros(0, np.int64))
+        out.h = grid.h_cut - np.log1p(S) / beta
+        out.recomputed = int(mask.size)
+    elif frac > 0.0:
         nb = [-(-int(n) // _BLOCK) for n in dims]
         pad = np.zeros([n * _BLOCK for n in nb], np.bool_)
         pad[: dims[0], : dims[1], : dims[2]] = mask
         blk = pad.reshape(nb[0], _BLOCK, nb[1], _BLOCK, nb[2], _BLOCK).any(axis=(1, 3, 5))
+        cand = np.zeros(0, np.int64)  # all rows
+        ix = src.index
+        if ix is not None:  # only the rows whose ball can reach the marked voxels
+            where = np.argwhere(mask)
+            box_lo = grid.lo + where.min(axis=0) * grid.res
+            box_hi = grid.lo + where.max(axis=0) * grid.res
+            Rk = c * ix.cls_smax + r_v + grid.h_cut + 1e-6  # + a margin for the cells' rounding
+            buf = np.empty(ix.n_splats, np.int64)
+            k = _rows_near(box_lo, box_hi, Rk, ix.cls_lo, ix.cls_cell, ix.cls_dims, ix.cls_off, ix.cell_start, buf)
+            cand = np.sort(buf[:k])
         S = np.zeros(grid.h.shape)
-        _accumulate(S, grid.lo, grid.res, dims, src.data, src.var, src.s_geo, c, r_v, beta, grid.h_cut,
-                    mask, blk, _BLOCK)
+        if ix is None or len(cand):  # (no row near the marked voxels: they saturate, S = 0)
+            _accumulate(S, grid.lo, grid.res, dims, src.data, src.var, src.s_geo, c, r_v, beta, grid.h_cut,
+                        mask, blk, _BLOCK, cand)
         h = grid.h.copy()
         h[mask] = grid.h_cut - np.log1p(S[mask]) / beta
         out.h = h
+        out.recomputed = int(mask.sum())
     out.build_ms = (time.perf_counter() - t0) * 1e3
     return out

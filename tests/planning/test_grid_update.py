@@ -7,7 +7,7 @@ import pytest
 
 from shared.maps.scenes import antipodal_pairs, make_scene
 from shared.params import Params
-from shared.planning.grid import build_risk_grid, update_risk_grid
+from shared.planning.grid import GridSource, build_risk_grid, update_risk_grid
 from shared.planning.path import Planner
 from shared.safety.barrier import SafetyBarrier, SpatialIndex
 
@@ -25,31 +25,41 @@ def _box(m):
 
 
 @pytest.mark.parametrize("planar", [False, True])
-def test_update_equals_rebuild(scene, planar):
+@pytest.mark.parametrize("where", ["local", "spread", "map_rows"])
+def test_update_equals_rebuild(scene, planar, where):
     rng = np.random.default_rng(0)
     m0 = scene.map.with_pos_var(np.full(len(scene.map), 0.05 ** 2, np.float32))
     ix0 = SpatialIndex(m0)
     lo, hi = _box(m0)
     if planar:
         lo[2] = hi[2] = 0.5
-    g0 = build_risk_grid(ix0, PRM.eps, PRM.beta, PRM.r_v, lo, hi, 0.1, 0.1)
+    mu = m0.means.astype(np.float64)
+    if where == "spread":
+        idx = rng.choice(len(m0), 200, replace=False)
+    else:  # the splats one view sees: the nearest to a point at the fly height
+        c = np.array([np.median(mu[:, 0]), np.median(mu[:, 1]), 0.5])
+        idx = np.argsort(((mu - c) ** 2).sum(axis=1))[:200]
     pv = m0.pos_var.astype(np.float64).copy()
-    idx = rng.choice(len(m0), 200, replace=False)
     pv[idx[:150]] *= 0.3  # observed: shrinks
     pv[idx[150:]] = 0.25 ** 2  # grows (more voxels touched than before)
     m1 = m0.with_pos_var(pv.astype(np.float32))
     ix1 = ix0.updated(m1)
-    g1 = update_risk_grid(g0, ix1, ix0.var)
-    ref = build_risk_grid(ix1, PRM.eps, PRM.beta, PRM.r_v, lo, hi, 0.1, 0.1)
+    src0, src1 = (ix0, ix1) if where != "map_rows" else (GridSource.of(m0), GridSource.of(m1))
+    g0 = build_risk_grid(src0, PRM.eps, PRM.beta, PRM.r_v, lo, hi, 0.1, 0.1)
+    g1 = update_risk_grid(g0, src1, src0.var)
+    ref = build_risk_grid(src1, PRM.eps, PRM.beta, PRM.r_v, lo, hi, 0.1, 0.1)
     assert np.array_equal(g1.h, ref.h)
     assert not np.array_equal(g1.h, g0.h)  # the update did change voxels
-    assert g0.h is not g1.h and np.array_equal(g0.h, build_risk_grid(ix0, PRM.eps, PRM.beta, PRM.r_v, lo, hi,
-                                                                       0.1, 0.1).h)  # g0 unchanged
-    # the map-order build (no index) gives the same field up to rounding in the summation order
-    np.testing.assert_allclose(build_risk_grid(m1, PRM.eps, PRM.beta, PRM.r_v, lo, hi, 0.1, 0.1).h, ref.h,
-                               rtol=0, atol=1e-12)
+    if where == "spread":
+        assert g1.recomputed == g1.h.size  # most of the grid: recomputed whole
+    else:
+        assert 0 < g1.recomputed < 0.4 * g1.h.size
+    assert np.array_equal(g0.h, build_risk_grid(src0, PRM.eps, PRM.beta, PRM.r_v, lo, hi, 0.1, 0.1).h)  # unchanged
+    # the index-order and map-order builds give the same field up to rounding in the summation order
+    np.testing.assert_allclose(build_risk_grid(m1, PRM.eps, PRM.beta, PRM.r_v, lo, hi, 0.1, 0.1).h,
+                               build_risk_grid(ix1, PRM.eps, PRM.beta, PRM.r_v, lo, hi, 0.1, 0.1).h, rtol=0, atol=1e-12)
     # no change: the same grid
-    assert update_risk_grid(g1, ix1, ix1.var).h is g1.h
+    assert update_risk_grid(g1, src1, src1.var).h is g1.h
 
 
 def test_planner_on_an_updated_grid_plans_as_on_a_rebuilt_one(scene):
