@@ -5,6 +5,7 @@
         (demo, up: --ply FILE [--scale S] [--translate X,Y,Z] instead of --scene: your own map)
     splatpilot down                                       stop a graph started with `up --detach`
     splatpilot goal X Y Z [--tolerance T] [--wait]        send a goal to a running gateway
+    splatpilot goal X Y Z --robot r1 [--wait]            ... to one robot of a fleet (POST /robots/r1/goals)
     splatpilot cancel [GOAL_ID]                           cancel a goal (default: the newest active)
     splatpilot params [NAME=VALUE ...]                    show or change parameters
     splatpilot status                                     health of a running graph
@@ -30,7 +31,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -94,6 +95,39 @@ def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, duration_s: f
           f"filter step median {summary['step_ms_median']:.3f} ms, plan {plans} ms")
     print(f"demo: summary {out_dir / 'summary.json'}, trajectory {out_dir / 'trajectory.json'}")
     return 0 if res.reached and min_clear >= 0 else 1
+
+
+def robot_goal(op: Any, t: Any, robot: str, xyz: list[float], tolerance: float, heading: float | None,
+               wait: bool, timeout: float) -> int:
+    """`goal --robot ID`: POST /robots/{id}/goals; with --wait, poll its status until it ends."""
+    if not all(math.isfinite(v) for v in xyz):
+        raise op.CliError("X Y Z must be finite numbers", 2)
+    if not robot or any(c in robot for c in "/*?#$ ") or robot.startswith("@"):
+        raise op.CliError(f"--robot: {robot!r} is not a robot id", 2)
+    body: dict[str, Any] = {"position": xyz, "tolerance": tolerance}
+    if heading is not None:
+        body["heading"] = heading
+    status, reply = op.request(t, "POST", f"/robots/{robot}/goals", body, auth=True)
+    if status != 201:
+        if status == 503:
+            raise op.CliError(f"the controller of {robot} did not answer the gateway (HTTP 503)", 1)
+        raise op._fail_http(status, reply, "goal")
+    gid = reply["id"]
+    print(f"goal {gid} of {robot}: {reply['status']} -> {xyz} (tolerance {tolerance} m)")
+    if not wait:
+        return 0
+    t0 = time.monotonic()
+    st = reply["status"]
+    while time.monotonic() - t0 < timeout:
+        time.sleep(0.5)  # polling the gateway's goal table
+        code, rec = op.request(t, "GET", f"/robots/{robot}/goals/{gid}")
+        if code == 200 and isinstance(rec, dict):
+            st = rec.get("status", st)
+            if st in ("reached", "aborted", "canceled", "unreachable"):
+                print(f"goal {gid} of {robot}: {st} {rec.get('reason') or ''}".rstrip())
+                return 0 if st == "reached" else 1
+    print(f"goal {gid} of {robot}: still {st} after {timeout:g} s", file=sys.stderr)
+    return 1
 
 
 def scene_inspect(path: str, scale: float = 1.0, translate: tuple[float, float, float] | None = None) -> int:
@@ -235,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--heading", type=float, default=None, help="rad (unicycle)")
     g.add_argument("--wait", action="store_true", help="show progress until the goal is reached or aborted")
     g.add_argument("--timeout", type=float, default=300.0, help="--wait gives up after this many seconds")
+    g.add_argument("--robot", default=None, help="a fleet's robot id (the gateway's /robots/{id}/goals)")
     target_args(g)
     c = sub.add_parser("cancel", help="cancel a goal (default: the newest active one)")
     c.add_argument("goal_id", nargs="?")
@@ -273,6 +308,8 @@ def main(argv: list[str] | None = None) -> int:
             return op.cmd_bench(a.name, a.args)
         if a.cmd in ("goal", "cancel", "params", "status"):
             t = op.resolve_target(a.url, a.token, a.state)
+            if a.cmd == "goal" and a.robot is not None:
+                return robot_goal(op, t, a.robot, [a.x, a.y, a.z], a.tolerance, a.heading, a.wait, a.timeout)
             if a.cmd == "goal":
                 return op.cmd_goal(t, [a.x, a.y, a.z], a.tolerance, a.heading, a.wait, a.timeout)
             if a.cmd == "cancel":

@@ -26,6 +26,7 @@ def parse_args(argv: list[str] | None = None) -> GatewayConfig:
                     help="how long POST /goals waits for the controller (it answers once the planner has a route), s")
     ap.add_argument("--sim-state-hz", type=float, default=10.0, help="sim state rate on /telemetry")
     ap.add_argument("--log-level", default="info")
+    ap.add_argument("--robots", default="", help="a fleet: comma-separated robot ids served at /robots/{id}/...")
     a = ap.parse_args(argv)
     return GatewayConfig(
         host=a.host, port=a.port, robot=a.robot, prefix=a.prefix,
@@ -35,6 +36,7 @@ def parse_args(argv: list[str] | None = None) -> GatewayConfig:
         goal_timeout_s=a.goal_timeout,
         sim_state_ws_hz=a.sim_state_hz,
         log_level=a.log_level,
+        robots=tuple(r.strip() for r in a.robots.split(",") if r.strip()),
     )
 
 

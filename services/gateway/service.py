@@ -56,6 +56,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.staticfiles import StaticFiles
 
 from services.gateway.convert import small_fields, to_jsonable
+from services.gateway.fleet import FleetView
 from shared.params import Params
 from shared.wire.codec import GOAL_STATUSES
 from shared.wire.config import zenoh_config
@@ -101,6 +102,7 @@ class GatewayConfig:
     goal_stale_s: float = 3.0  # a planning/active goal not heard of for this long shows as "unknown"
     stall_rules: dict[str, tuple[str | None, str | None, float]] | None = None  # None: STALL_RULES
     log_level: str = "info"
+    robots: tuple[str, ...] = ()  # a fleet: robots addressed by id (/robots/{id}/...; services.gateway.fleet)
 
 
 # ----------------------------------------------------------------------------- state
@@ -136,6 +138,7 @@ class Gateway:
         cfg = zenoh_config(listen=config.zenoh_listen, connect=config.zenoh_connect,
                            mode=config.zenoh_mode, config_file=config.zenoh_config_file)
         self.node = ServiceNode("gateway", self.keys, cfg, logger=log)
+        self.fleet = FleetView(config.robots, config.prefix) if config.robots else None
 
     # -- parameters
     def _load_params(self) -> tuple[Params, int]:
@@ -517,6 +520,8 @@ class Gateway:
         self.node.subscribe(k.eig_directions, "eig.directions",
                             lambda b: self.fan_out("eig.directions", small_fields(b)))
         self.node.queryable(k.params, lambda _body: self.params_body(), reply_kind="params")
+        if self.fleet is not None:
+            self.fleet.start(self.node)
         self.publish_params()
 
     def stop(self) -> None:
@@ -547,7 +552,13 @@ def create_app(config: GatewayConfig, token: str) -> FastAPI:
     routes_goals, routes_params, routes_status and routes_web. Its lifespan opens the Zenoh
     session; the caller announces liveliness (`app.state.gateway.node.announce()`) once the
     server listens (main() does)."""
-    from services.gateway import routes_goals, routes_params, routes_status, routes_web  # they import Gateway
+    from services.gateway import (  # they import Gateway
+        routes_fleet,
+        routes_goals,
+        routes_params,
+        routes_status,
+        routes_web,
+    )
     from services.gateway.deps import on_validation_error
 
     gw = Gateway(config)
@@ -581,7 +592,7 @@ def create_app(config: GatewayConfig, token: str) -> FastAPI:
     from services.gateway.openapi import gateway_openapi
 
     app.openapi = lambda: gateway_openapi(app)  # type: ignore[method-assign]  # the error bodies it sends
-    for module in (routes_goals, routes_params, routes_status, routes_web):
+    for module in (routes_goals, routes_params, routes_status, routes_web, routes_fleet):
         app.include_router(module.router)
     if routes_web.STATIC_DIR.is_dir():
         app.mount("/static", StaticFiles(directory=routes_web.STATIC_DIR), name="static")

@@ -302,3 +302,15 @@ def rows_from_body(body: dict[str, object], m: int, max_rows: int = MAX_PAIR_ROW
         raise ValueError("pair rows: non-finite entries")
     rows = [Row(A[i].copy(), float(b[i]), float(h[i])) for i in range(k)]
     return rows, [n[i].copy() for i in range(k)], [float(v) for v in h], [bool(v) for v in low]
+
+
+def fleet_filter(model: RelativeDegree2, qp: FleetQP, x: np.ndarray,  # x [n]
+                 u_ref: np.ndarray,  # [m]
+                 row_s: Row, pairs: tuple[list[Row], list[np.ndarray], list[float], list[bool]],
+                 params: Params) -> tuple[FleetQPResult, np.ndarray]:
+    """One controller tick with pair rows: the tie-break on u_ref, then the map row and the pair
+    rows together in FleetQP. Returns (result, the nominal input used [m])."""
+    rows, normals, hs, lower = pairs
+    u_nom = yield_nominal(u_ref, model.position(x), model.position_velocity(x), normals, hs, lower, params)
+    lo, hi = model.u_bounds(params)
+    return qp.solve(u_nom, [row_s, *rows], lo, hi, model.brake(x, params)), u_nom

@@ -88,8 +88,6 @@ class Keys:
         object.__setattr__(self, "root", root)
         if self.site is not None:
             _check_chunk("site", self.site)
-            if self.site == self.robot_id:
-                raise ValueError(f"site: {self.site!r} must differ from the robot id")
         for attr, rel in self.RELATIVE.items():
             base = f"{self.prefix}/{self.site}" if self.site is not None and attr in self.SITE_KEYS else root
             object.__setattr__(self, attr, f"{base}/{rel}")

@@ -21,7 +21,7 @@ def test_without_a_site_nothing_changes():
     assert Keys("r0").as_dict() == Keys("r0", "splatpilot", None).as_dict()
 
 
-@pytest.mark.parametrize("site", ["", "a/b", "*", "r0"])
+@pytest.mark.parametrize("site", ["", "a/b", "*", "@x"])
 def test_bad_sites_are_refused(site):
     with pytest.raises(ValueError):
         Keys("r0", "splatpilot", site)

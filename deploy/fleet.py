@@ -1,0 +1,377 @@
+"""The fleet graph: N robots on H hosts sharing one site map, over linked Zenoh routers (issue 18).
+
+    python -m deploy.fleet write --robots 8 --hosts 3 --out runs/fleet.toml [--netns sp] [--rate-hz 50]
+    python -m deploy.fleet run runs/fleet.toml --log-dir runs/fleet [--seconds 60]
+
+`write` generates the graph (a TOML file: [fleet], one [[host]] per host, one [[service]] per
+process) instead of a hand-written one. Host h0 is the site: its router, the site map store
+(`--site`: map keys `<prefix>/<site>/map/*`, every robot's observations fused), the site
+safety service (services.fleet_safety: the map row and the pair rows of every robot) and the
+gateway (`--robots`: /robots/{id}/goals). Every other host runs its own router, linked to h0's
+(a star), and the simulator and controller of its robots (round robin over h1..h<H-1>; with
+H = 1 everything runs on h0). Each service is a Zenoh client of its own host's router.
+
+With `--netns NAME` the hosts are the network namespaces of deploy/netns.sh (NAME-h<i>,
+10.231.0.(10+i)); without, every host's router listens on its own loopback port. `run` (and
+`FleetRun`, which the benchmark and the tests use) checks each service's keys against
+shared.wire.keys.Keys, starts the routers, then the services (`ip netns exec` for a namespace
+host), waits until each has printed "ready", and stops them all (SIGINT, then SIGKILL) at the
+end. `cut(host)` / `join(host)` set that host's link down / up (a partition).
+
+Not here (docs/fleet.md): restarts, stall rules and the per-run ACL of deploy/supervisor.py
+(the fleet bus runs without authentication inside the namespaces).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+NETNS_SH = ROOT / "deploy" / "netns.sh"
+ROUTER_PORT = 7447
+ROUTER_LEASE_MS = 1500  # between routers: a cut link is closed after this, and redialled every <= 0.5 s
+
+# the routers' config (each host's router): loopback-style defaults of shared.wire.config plus a short
+# lease, so that after a partition the link is redialled at once instead of waiting on TCP's backoff
+ROUTER_CONFIG = """{
+  mode: "router",
+  scouting: { multicast: { enabled: false } },
+  connect: { timeout_ms: { router: -1, peer: -1, client: 10000 },
+             retry: { period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2 } },
+  transport: { link: { tx: { lease: %d, keep_alive: 4 } } },
+}
+"""
+SUBNET = "10.231.0"
+
+# relative keys (Keys.RELATIVE values) each role uses; checked at load
+ROLE_KEYS: dict[str, dict[str, list[str]]] = {
+    "map_store": {"pubs": ["map/version"], "subs": ["sim/observation"], "queryables": ["map/query", "map/update"]},
+    "fleet_safety": {"pubs": ["safety/terms"], "subs": ["sim/state"], "gets": ["map/query"]},
+    "gateway": {"pubs": ["params"], "subs": ["sim/state", "ctrl/goal_status"], "gets": ["ctrl/goal"],
+                "queryables": ["params"]},
+    "simulator": {"pubs": ["sim/state", "sim/collision", "sim/observation"], "subs": ["ctrl/cmd"],
+                  "queryables": ["sim/control"]},
+    "controller": {"pubs": ["ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry"],
+                   "subs": ["sim/state", "safety/terms", "sim/collision"], "queryables": ["ctrl/goal"]},
+}
+
+
+def robot_ids(n: int) -> list[str]:
+    return [f"r{i}" for i in range(n)]
+
+
+def start_positions(n: int, radius: float = 2.5, height: float = 1.0) -> list[tuple[float, float, float]]:
+    """Robots on a circle (inside stonehenge's ring of stones); each one's goal is its antipode."""
+    return [(round(radius * math.cos(2 * math.pi * i / n), 4), round(radius * math.sin(2 * math.pi * i / n), 4),
+             height) for i in range(n)]
+
+
+def host_of(i: int, hosts: int) -> int:
+    return 0 if hosts == 1 else 1 + i % (hosts - 1)
+
+
+def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0, model: str = "drone",
+             scene: str = "stonehenge", prefix: str = "splatpilot", site: str = "site",
+             obs_hz: float = 0.0, gateway_port: int = 0) -> dict[str, Any]:
+    """The fleet graph as a dict (written as TOML by `write`)."""
+    if not 1 <= robots <= 64 or not 1 <= hosts <= 16:
+        raise ValueError(f"robots 1..64 and hosts 1..16, got {robots}, {hosts}")
+    ids = robot_ids(robots)
+    host_list = []
+    for h in range(hosts):
+        host_list.append({"name": f"h{h}", "netns": f"{netns}-h{h}" if netns else "",
+                          "address": f"{SUBNET}.{10 + h}" if netns else "127.0.0.1",
+                          "port": ROUTER_PORT if netns else 0, "link": "" if h == 0 else "h0"})
+    services: list[dict[str, Any]] = [
+        {"name": "map_store", "host": "h0", "robot": site, "module": "services.map_store", "role": "map_store",
+         "args": ["--connect", "{connect}", "--robot", site, "--prefix", prefix, "--site", site,
+                  f"--scene={scene}", "--map-dir", "off"] + (["--fuse-observations"] if obs_hz > 0 else [])},
+        {"name": "fleet_safety", "host": "h0", "robot": site, "module": "services.fleet_safety",
+         "role": "fleet_safety",
+         "args": ["--connect", "{connect}", "--robots", ",".join(ids), "--site", site, "--prefix", prefix,
+                  "--model", model, "--rate-hz", str(rate_hz)]},
+        {"name": "gateway", "host": "h0", "robot": site, "module": "services.gateway", "role": "gateway",
+         "args": ["--zenoh-connect", "{connect}", "--robot", site, "--prefix", prefix, "--robots", ",".join(ids),
+                  "--port", str(gateway_port or (8080 if netns else 0)), "--host", "127.0.0.1"]},
+    ]
+    for i, (rid, start) in enumerate(zip(ids, start_positions(robots), strict=True)):
+        host = f"h{host_of(i, hosts)}"
+        services.append({"name": f"{rid}.simulator", "host": host, "robot": rid, "module": "services.simulator",
+                         "role": "simulator",
+                         "args": ["--connect", "{connect}", "--robot", rid, "--prefix", prefix, "--model", model,
+                                  f"--scene={scene}", "--position=" + ",".join(str(v) for v in start),
+                                  "--rate-hz", str(rate_hz), "--obs-hz", str(obs_hz)]})
+        services.append({"name": f"{rid}.controller", "host": host, "robot": rid, "module": "services.controller",
+                         "role": "controller",
+                         "args": ["--connect", "{connect}", "--robot", rid, "--model", model,
+                                  "--planner", "optional"]})
+    for s in services:
+        s.update(ROLE_KEYS[s["role"]])
+    return {"fleet": {"prefix": prefix, "site": site, "robots": ids, "hosts": hosts, "rate_hz": rate_hz,
+                      "model": model, "scene": scene, "netns": netns,
+                      "starts": [list(p) for p in start_positions(robots)]},
+            "host": host_list, "service": services}
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+
+def to_toml(graph: dict[str, Any]) -> str:
+    lines = ["# A fleet graph, generated by `python -m deploy.fleet write` (do not edit by hand: regenerate).",
+             "# Keys (pubs, subs, queryables, gets) are relative to <prefix>/<robot>/ (map/* of the site: "
+             "<prefix>/<site>/); checked against shared.wire.keys.Keys at load.", "", "[fleet]"]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in graph["fleet"].items()]
+    for table in ("host", "service"):
+        for item in graph[table]:
+            lines += ["", f"[[{table}]]"] + [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+    return "\n".join(lines) + "\n"
+
+
+def check_graph(graph: dict[str, Any]) -> None:
+    """Every service's keys are Keys' relative keys, its host exists, its names are valid chunks."""
+    from shared.wire.keys import Keys
+
+    hosts = {h["name"] for h in graph["host"]}
+    known = set(Keys.RELATIVE.values())
+    f = graph["fleet"]
+    for s in graph["service"]:
+        where = f"service {s.get('name')!r}"
+        if s.get("host") not in hosts:
+            raise ValueError(f"{where}: unknown host {s.get('host')!r}")
+        Keys(str(s["robot"]), str(f["prefix"]), str(f["site"]))  # valid chunks
+        for kind in ("pubs", "subs", "queryables", "gets"):
+            for rel in s.get(kind, []):
+                if rel not in known:
+                    raise ValueError(f"{where}: {kind} {rel!r} is not a key of shared.wire.keys.Keys")
+
+
+def load(path: str | Path) -> dict[str, Any]:
+    with open(path, "rb") as fh:
+        graph = tomllib.load(fh)
+    check_graph(graph)
+    return graph
+
+
+def netns_check() -> str | None:
+    """None when deploy/netns.sh can create namespaces here, else why not."""
+    if sys.platform != "linux":
+        return f"network namespaces need Linux (this is {sys.platform})"
+    try:
+        r = subprocess.run(["bash", str(NETNS_SH), "check"], capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"deploy/netns.sh check failed: {e}"
+    return None if r.returncode == 0 else (r.stdout.strip() or r.stderr.strip() or "netns.sh check failed")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Proc:
+    name: str
+    host: str
+    popen: subprocess.Popen[bytes]
+    log: Path
+
+
+@dataclass
+class FleetRun:
+    """Start a fleet graph (routers, then services), stop it; cut and rejoin a host's link."""
+    graph: dict[str, Any]
+    log_dir: Path
+    python: str = sys.executable
+    make_netns: bool = True  # create the namespaces with deploy/netns.sh (and remove them at the end)
+    procs: list[Proc] = field(default_factory=list)
+    endpoints: dict[str, str] = field(default_factory=dict)
+    token: str = field(default_factory=lambda: secrets.token_urlsafe(18))  # the gateway's bearer token
+    _netns_made: bool = False
+
+    @property
+    def netns(self) -> str:
+        return str(self.graph["fleet"].get("netns", ""))
+
+    def _host(self, name: str) -> dict[str, Any]:
+        return next(h for h in self.graph["host"] if h["name"] == name)
+
+    def _spawn(self, name: str, host: dict[str, Any], argv: list[str], env: dict[str, str]) -> Proc:
+        log = self.log_dir / f"{name}.log"
+        cmd = (["ip", "netns", "exec", host["netns"]] if host["netns"] else []) + argv
+        fh = open(log, "ab")  # noqa: SIM115  # the child keeps it
+        p = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT, env={**os.environ, **env},
+                             start_new_session=True)
+        fh.close()
+        proc = Proc(name, host["name"], p, log)
+        self.procs.append(proc)
+        return proc
+
+    def start(self, ready_timeout_s: float = 180.0) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        if self.netns and self.make_netns:
+            n = len(self.graph["host"])
+            subprocess.run(["bash", str(NETNS_SH), "down", str(n), self.netns], check=False, capture_output=True)
+            subprocess.run(["bash", str(NETNS_SH), "up", str(n), self.netns], check=True, capture_output=True)
+            self._netns_made = True
+        for h in self.graph["host"]:
+            port = int(h["port"]) or _free_port()
+            self.endpoints[h["name"]] = f"tcp/{h['address']}:{port}"
+        base_env = {"PYTHONUNBUFFERED": "1", "SPLATPILOT_MAP_DIR": "", "SPLATPILOT_TOKEN": self.token}
+        router_cfg = self.log_dir / "zenoh-router.json5"
+        router_cfg.write_text(ROUTER_CONFIG % ROUTER_LEASE_MS)
+        for h in self.graph["host"]:  # routers: h0 first, the others link to theirs
+            env = dict(base_env)
+            if h.get("link"):
+                env["SPLATPILOT_ZENOH_CONNECT"] = self.endpoints[h["link"]]
+            self._spawn(f"{h['name']}.router", h, [self.python, "-m", "services.router", "--listen",
+                                                    self.endpoints[h["name"]], "--robot", h["name"],
+                                                    "--prefix", self.graph["fleet"]["prefix"],
+                                                    "--zenoh-config", str(router_cfg)], env)
+        self.wait_ready([p for p in self.procs], "router: listening", 30.0)
+        started = []
+        for s in self.graph["service"]:
+            h = self._host(s["host"])
+            fill = {"connect": self.endpoints[h["name"]], "address": h["address"]}
+            args = [str(a).format(**fill) for a in s["args"]]
+            started.append(self._spawn(s["name"], h, [self.python, "-m", s["module"], *args], dict(base_env)))
+        self.wait_ready(started, None, ready_timeout_s)
+
+    def wait_ready(self, procs: list[Proc], marker: str | None, timeout: float) -> None:
+        """Until every proc's log shows its ready line ("<service>: ready", or `marker`)."""
+        deadline = time.monotonic() + timeout
+        pending = list(procs)
+        while pending:
+            for p in list(pending):
+                text = p.log.read_text(errors="replace") if p.log.exists() else ""
+                want = marker or ("gateway: listening" if p.name == "gateway" else "ready")
+                if want in text:
+                    pending.remove(p)
+                elif p.popen.poll() is not None:
+                    raise RuntimeError(f"{p.name} exited ({p.popen.returncode}): {text[-1500:]}")
+            if pending and time.monotonic() > deadline:
+                raise TimeoutError(f"not ready in {timeout:.0f} s: {[p.name for p in pending]}")
+            time.sleep(0.2)  # polling log files for a line: no bus to wait on yet
+
+    def gateway_url(self) -> str | None:
+        p = next((p for p in self.procs if p.name == "gateway"), None)
+        if p is None:
+            return None
+        for line in p.log.read_text(errors="replace").splitlines():
+            if "gateway: listening on " in line:
+                return line.split("gateway: listening on ", 1)[1].split()[0]
+        return None
+
+    def link(self, host: str, up: bool) -> None:
+        """ip link set down/up the host's link (netns hosts only)."""
+        h = self._host(host)
+        if not h["netns"]:
+            raise RuntimeError("cut/join need netns hosts (write --netns NAME)")
+        subprocess.run(["ip", "-n", h["netns"], "link", "set", "eth0", "up" if up else "down"], check=True)
+
+    def cut(self, host: str) -> None:
+        self.link(host, False)
+
+    def join(self, host: str) -> None:
+        self.link(host, True)
+
+    def pids(self) -> dict[str, int]:
+        return {p.name: p.popen.pid for p in self.procs}
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        for p in reversed(self.procs):
+            if p.popen.poll() is None:
+                try:
+                    os.killpg(p.popen.pid, signal.SIGINT)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + grace_s
+        for p in self.procs:
+            try:
+                p.popen.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.popen.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.popen.wait(5)
+        if self._netns_made:
+            subprocess.run(["bash", str(NETNS_SH), "down", str(len(self.graph["host"])), self.netns],
+                           check=False, capture_output=True)
+            self._netns_made = False
+
+    def __enter__(self) -> FleetRun:
+        try:
+            self.start()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m deploy.fleet", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    w = sub.add_parser("write", help="generate a fleet graph TOML")
+    w.add_argument("--robots", type=int, required=True)
+    w.add_argument("--hosts", type=int, default=1)
+    w.add_argument("--netns", default="", help="namespace name of deploy/netns.sh ('': loopback)")
+    w.add_argument("--rate-hz", type=float, default=50.0)
+    w.add_argument("--model", default="drone", choices=["drone", "double_integrator"])
+    w.add_argument("--scene", default="stonehenge")
+    w.add_argument("--obs-hz", type=float, default=0.0, help="observations per robot per second, fused by the site")
+    w.add_argument("--out", required=True)
+    r = sub.add_parser("run", help="run a fleet graph until SIGINT (or --seconds)")
+    r.add_argument("graph")
+    r.add_argument("--log-dir", required=True)
+    r.add_argument("--seconds", type=float, default=None)
+    a = ap.parse_args(argv)
+    if a.cmd == "write":
+        try:
+            g = generate(a.robots, a.hosts, netns=a.netns, rate_hz=a.rate_hz, model=a.model, scene=a.scene,
+                         obs_hz=a.obs_hz)
+        except ValueError as e:
+            ap.error(str(e))
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(to_toml(g))
+        print(f"wrote {a.out}: {a.robots} robots on {a.hosts} hosts")
+        return 0
+    run = FleetRun(load(a.graph), Path(a.log_dir))
+    stop = {"flag": False}
+    signal.signal(signal.SIGINT, lambda *_: stop.update(flag=True))
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(flag=True))
+    with run:
+        print(f"fleet: up, gateway {run.gateway_url()}, routers {run.endpoints}", flush=True)
+        t_end = math.inf if a.seconds is None else time.monotonic() + a.seconds
+        while not stop["flag"] and time.monotonic() < t_end:
+            time.sleep(0.5)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""The fleet graph (deploy/fleet.py): generated, checked, run; robots by id through the gateway
+(HTTP and `splatpilot goal --robot`); across network namespaces with a partition (deploy/netns.sh,
+benchmarks/fleet.py short version), skipped with the reason where namespaces cannot be made."""
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from deploy.fleet import FleetRun, check_graph, generate, host_of, load, netns_check, to_toml
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_generated_graph_places_the_site_and_the_robots(tmp_path):
+    g = generate(8, 3, netns="spx")
+    by_host: dict[str, list[str]] = {}
+    for s in g["service"]:
+        by_host.setdefault(s["host"], []).append(s["name"])
+    assert set(by_host["h0"]) == {"map_store", "fleet_safety", "gateway"}
+    assert {host_of(i, 3) for i in range(8)} == {1, 2}
+    assert sorted(n for h in ("h1", "h2") for n in by_host[h]) == sorted(
+        [f"r{i}.simulator" for i in range(8)] + [f"r{i}.controller" for i in range(8)])
+    assert [h["address"] for h in g["host"]] == ["10.231.0.10", "10.231.0.11", "10.231.0.12"]
+    assert g["host"][1]["link"] == "h0" and g["host"][0]["link"] == ""
+    path = tmp_path / "fleet.toml"
+    path.write_text(to_toml(g))
+    assert load(path) == g  # the TOML holds the whole graph
+    one = generate(2, 1)
+    assert {s["host"] for s in one["service"]} == {"h0"}
+
+
+def test_graph_check_refuses_unknown_keys_and_hosts():
+    g = generate(2, 2)
+    g["service"][3]["subs"] = ["sim/sate"]
+    with pytest.raises(ValueError, match="sim/sate"):
+        check_graph(g)
+    g = generate(2, 2)
+    g["service"][0]["host"] = "h9"
+    with pytest.raises(ValueError, match="h9"):
+        check_graph(g)
+    with pytest.raises(ValueError):
+        generate(0, 1)
+
+
+@pytest.mark.slow
+def test_loopback_fleet_robots_by_id(tmp_path):
+    """Two robots on one host (loopback): the gateway lists both, a goal for r1 by HTTP and one
+    for r0 by the CLI (`goal --robot r0 --wait`) are reached; an unknown robot is a 404."""
+    g = generate(2, 1)
+    with FleetRun(g, tmp_path / "logs") as fr:
+        url = fr.gateway_url()
+        assert url
+        auth = {"Authorization": f"Bearer {fr.token}"}
+        with httpx.Client(base_url=url, timeout=30.0) as c:
+            robots = c.get("/robots").json()
+            assert [r["id"] for r in robots] == ["r0", "r1"]
+            assert c.post("/robots/r9/goals", json={"position": [0, 0, 1]}, headers=auth).status_code == 404
+            assert c.post("/robots/r1/goals", json={"position": [0, 0, 1]}).status_code == 401
+            start1 = g["fleet"]["starts"][1]
+            r = c.post("/robots/r1/goals", json={"position": [start1[0] + 0.8, start1[1], 1.0], "tolerance": 0.25},
+                       headers=auth)
+            assert r.status_code == 201, r.text
+            gid = r.json()["id"]
+            start0 = g["fleet"]["starts"][0]
+            cli = subprocess.run(
+                [sys.executable, "-m", "services.cli", "goal", str(start0[0] - 0.8), str(start0[1]), "1.0",
+                 "--robot", "r0", "--tolerance", "0.25", "--wait", "--timeout", "60", "--url", url,
+                 "--token", fr.token], cwd=ROOT, capture_output=True, text=True, timeout=90)
+            assert cli.returncode == 0, cli.stdout + cli.stderr
+            assert "of r0: reached" in cli.stdout
+            rec = c.get(f"/robots/r1/goals/{gid}").json()
+            for _ in range(120):
+                if rec["status"] == "reached":
+                    break
+                time.sleep(0.25)  # polling the goal table
+                rec = c.get(f"/robots/r1/goals/{gid}").json()
+            assert rec["status"] == "reached", rec
+            assert c.get("/robots/r0/goals").json()[-1]["status"] == "reached"
+
+
+@pytest.mark.slow
+def test_partition_across_namespace_hosts(tmp_path):
+    """2 robots on 2 robot hosts + the site (3 namespaces): no collisions, goals reached; cutting
+    h1's link makes its robot brake and the other go on; after the rejoin it resumes."""
+    why = netns_check()
+    if why is not None:
+        pytest.skip(f"network namespaces unavailable: {why}")
+    from benchmarks.fleet import run
+
+    args = argparse.Namespace(robots=2, hosts=3, rate_hz=50.0, duration_s=28.0, cut_at=8.0, cut_s=2.0,
+                              model="drone", scene="stonehenge", obs_hz=0.0, goal_timeout_s=60.0,
+                              netns="spt", log_dir=str(tmp_path / "logs"), out=str(tmp_path / "f.json"))
+    s = run(args)["summary"]
+    assert s["collisions_robot_robot"] == 0 and s["collisions_robot_map"] == 0, s
+    assert s["pair_samples_compared"] > 1000
+    assert s["goals_completed"] >= 1, s
+    assert s["partition_brake_s"] is not None and s["partition_brake_s"] < 1.0, s  # braking, not coasting
+    assert s["partition_resume_s"] is not None and s["partition_resume_s"] < 5.0, s
+    assert s["others_ok_during_cut"] is not None and s["others_ok_during_cut"] > 0.9, s
+    assert "spt-h0" not in subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
