@@ -309,7 +309,33 @@ def _mark_verified(path: Path, digest: str) -> None:
         _verified.add(_key(path, digest))
 
 
+_bases_lock = threading.Lock()
+_bases: dict[tuple[str, int, int, int, str], SplatMap] = {}  # the bases this process opened last
+_BASES_KEPT = 2  # (read-only file maps: holding one costs address space, not memory of its own)
+
+
 def _open_base(path: Path, expected: str, verify: bool) -> SplatMap:
+    """The base map of `path`; the one this process opened before when it is among the last
+    `_BASES_KEPT` (a version switch then neither maps nor validates the base again, and its
+    arrays are the same objects: consumers recognise the same geometry at once)."""
+    try:
+        key = _key(path, expected)
+    except OSError as e:
+        raise MapFileError(f"{path}: no such map file") from e
+    with _bases_lock:
+        held = _bases.get(key)
+        verified = key in _verified
+    if held is not None and (verified or not verify):
+        return held
+    m = _open_base_file(path, expected, verify)
+    with _bases_lock:
+        _bases[key] = m
+        while len(_bases) > _BASES_KEPT:
+            del _bases[next(iter(_bases))]
+    return m
+
+
+def _open_base_file(path: Path, expected: str, verify: bool) -> SplatMap:
     from shared.wire.mapwire import base_digest
 
     header = _read_header(path)

@@ -168,3 +168,18 @@ def test_shared_base_maps_the_map_stores_file(tmp_path: Path) -> None:
     assert len(list(other.glob("base-*.spm"))) == 1 and not list(other.glob("map-v*"))
     keep = own.with_pos_var(np.full(len(own), 0.25, np.float32))
     assert shared_base(keep, other).pos_var is not None
+
+
+def test_versions_opened_by_one_process_share_its_open_base(tmp_path: Path) -> None:
+    m = _map(200, seed=6)
+    p1 = write_mapfile(m, tmp_path, 1)
+    p2 = write_mapfile(m.with_pos_var(np.full(len(m), 0.5, np.float32)), tmp_path, 2)
+    _, a = open_mapfile(p1)
+    _, b = open_mapfile(p2)
+    assert b.means is a.means and b.sh_rest is a.sh_rest  # one open base: not mapped or validated again
+    assert b.pos_var is not None and a.pos_var is not None and b.pos_var[0] == np.float32(0.5)
+    others = [_map(50, seed=s) for s in (7, 8)]
+    for k, o in enumerate(others):
+        open_mapfile(write_mapfile(o, tmp_path, 3 + k))
+    _, c = open_mapfile(p2)  # two other bases opened since: this one is opened again
+    assert c.means is not a.means and c.equals(m.with_pos_var(np.full(len(m), 0.5, np.float32)))

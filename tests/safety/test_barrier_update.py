@@ -107,6 +107,11 @@ def test_shared_index_maps_one_file_per_host(trained, tmp_path):
     # a new version of the same base: the structure is kept without comparing contents
     m1, _ = _belief_update(m0, np.random.default_rng(5))
     write_mapfile(m1, tmp_path, 2)
+    _, same_base = open_mapfile(list_versions(tmp_path)[-1][1])
+    assert same_base.means is mapped.means  # this process's open base
+    import shared.maps.mapfile as mapfile
+
+    mapfile._bases.clear()  # as if opened anew: other array objects, the same read-only file map
     _, mapped1 = open_mapfile(list_versions(tmp_path)[-1][1])
     assert mapped1.means is not mapped.means and a.same_geometry(mapped1)
     _assert_same_index(a.updated(mapped1), SpatialIndex(m1))
