@@ -617,6 +617,7 @@ def main(cfg: Config) -> dict:
             row["wall_s"] = round(time.perf_counter() - t0, 1)
             rows.append(row)
             all_series[name] = series
+            _write(cfg, rows, res_dir, t_start)  # after every row: a stopped run keeps what it finished
             print(f"{scene:11s} {name:14s} reached={row['reached']} t={row['time_to_goal_s']} "
                   f"min_h_s={row['min_h_s']:.4f} infeasible={row['infeasible_qp']} "
                   f"unc_red={row['uncertainty_reduction']:.3f} eig={row['eig_acquired']:.3g} "
