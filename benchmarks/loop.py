@@ -48,7 +48,14 @@ ROOT = Path(__file__).resolve().parents[1]
 # the controller plans every goal; the gateway takes it (HTTP, as a user sends it)
 LOOP_SERVICES = "map_store,safety,simulator,controller,planner,gateway"
 TOKEN = "bench-loop-token"
-LOOP_PEERS = "simulator,safety,controller"  # topology "peer": these link to each other directly
+# topology -> (graph --set's, services): client = everyone through the router; peer = the loop's
+# three link directly (the router for discovery and the rest); fused = safety and controller in
+# one process (services.fused), a peer of the simulator
+TOPOLOGIES: dict[str, tuple[tuple[str, ...], str]] = {
+    "client": (("peers=", "loop=split"), LOOP_SERVICES),
+    "peer": (("peers=simulator,safety,controller", "loop=split"), LOOP_SERVICES),
+    "fused": (("peers=simulator,fused", "loop=fused"), "map_store,fused,simulator,planner,gateway"),
+}
 
 
 class Probe:
@@ -172,10 +179,11 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
     start, goal = starts[0], goals[0]
     log_dir.mkdir(parents=True, exist_ok=True)
     out_path = log_dir / "supervisor.out"
+    sets, services = TOPOLOGIES[topology]
     cmd = [sys.executable, "-m", "deploy.supervisor", str(ROOT / "deploy" / "graph.toml"), "--log-dir", str(log_dir),
-           "--only", LOOP_SERVICES, "--set", f"scene={scene}", "--set", f"rate_hz={rate_hz:g}",
+           "--only", services, "--set", f"scene={scene}", "--set", f"rate_hz={rate_hz:g}",
            "--set", "start=" + ",".join(f"{v:.4f}" for v in start), "--set", "model=double_integrator",
-           "--set", "peers=" + (LOOP_PEERS if topology == "peer" else ""), "--set", "gateway_port=0"]
+           "--set", "gateway_port=0", *(a for kv in sets for a in ("--set", kv))]
     env = {k: v for k, v in os.environ.items() if not k.startswith("SPLATPILOT_")}
     env["SPLATPILOT_TOKEN"] = TOKEN
     t_up = time.monotonic()
@@ -288,13 +296,14 @@ def main(argv: list[str] | None = None) -> int:
         "--out", default=None, help="JSON path (default docs/results/loop.json, loop_quick.json with --quick)"
     )
     ap.add_argument("--log-dir", default=None, help="where the graphs' logs go (default: a temporary folder)")
-    ap.add_argument("--topologies", default="peer,client",
-                    help="comma-separated: peer (simulator, safety, controller linked directly; the router for "
-                         "discovery and the rest) and/or client (everyone through the router)")
+    ap.add_argument("--topologies", default="fused,peer,client",
+                    help="comma-separated, of: fused (safety + controller in one process, a peer of the simulator), "
+                         "peer (simulator, safety, controller linked directly; the router for discovery and the "
+                         "rest), client (everyone through the router)")
     a = ap.parse_args(argv)
     topologies = [t.strip() for t in a.topologies.split(",") if t.strip()]
-    if not topologies or any(t not in ("peer", "client") for t in topologies):
-        ap.error(f"--topologies {a.topologies!r}: expected peer and/or client")
+    if not topologies or any(t not in TOPOLOGIES for t in topologies):
+        ap.error(f"--topologies {a.topologies!r}: expected some of {', '.join(TOPOLOGIES)}")
     rates = [float(r) for r in a.rates.split(",") if r.strip()]
     durations = [20.0] * len(rates) if a.quick else [a.duration] + [a.short] * (len(rates) - 1)
     out = Path(a.out) if a.out else ROOT / "docs" / "results" / ("loop_quick.json" if a.quick else "loop.json")

@@ -41,7 +41,8 @@ Graph file (see deploy/graph.toml):
     [vars]    free placeholders for args/env; a var named *_port set to 0 gets a free port
     [defaults] restart, max_restarts, backoff, alive_timeout_s, env: what every [[service]]
                gets unless it states its own (a service's env is merged over the default env)
-    [[service]] name, module | command, args, env, restart, max_restarts,
+    [[service]] name, module | command, args, env, restart, max_restarts, when ("var=value" or
+                "var!=value": run it only then, a graph variant),
                 backoff = {initial_s, max_s}, alive_timeout_s, doc,
                 stall = {input?, output?, after_s, startup_s?} (keys as in pubs/subs),
                 nice (0-19; services off the control loop run niced so the loop wins the CPU),
@@ -156,6 +157,19 @@ class Graph:
 AUTH_MODES = ("acl", "usrpwd", "off")
 AUTH_DIR = "zenoh-auth"
 PEERS_FILE = "peers.txt"
+
+
+def _when(expr: str, vars_: dict[str, str], where: str) -> bool:
+    """A service's `when = "var=value"` (or "var!=value"): run it only then (a graph variant,
+    e.g. loop = "fused" runs the fused safety+controller instead of the two)."""
+    neg = "!=" in expr
+    var, sep, value = expr.partition("!=" if neg else "=")
+    var, value = var.strip(), value.strip()
+    if not sep or not var:
+        raise GraphError(f"{where}: when = {expr!r}: expected \"var=value\" or \"var!=value\"")
+    if var not in vars_:
+        raise GraphError(f"{where}: when = {expr!r}: {var!r} is not a var (vars: {', '.join(sorted(vars_))})")
+    return (vars_[var] == value) != neg
 
 
 def acl_table(services: list[ServiceSpec]) -> dict[str, dict[str, Any]]:
@@ -377,6 +391,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
         raise GraphError(f"{where}: [[service]] must be an array of tables")
     services: list[ServiceSpec] = []
     seen: set[str] = {ROUTER} if manage_router else set()
+    skipped: dict[str, str] = {}  # services whose `when` is false in this run: their condition
     for i, s in enumerate(entries):
         w = f"{where} service #{i + 1}"
         if not isinstance(s, dict):
@@ -393,11 +408,15 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             raise GraphError(f"{w}: duplicate name" + (" (router is the supervisor's own)" if name == ROUTER else ""))
         seen.add(name)
         allowed = {"name", "module", "command", "args", "env", "restart", "max_restarts", "backoff",
-                   "alive_timeout_s", "doc", "stall", "nice", *KEY_ROLES}
+                   "alive_timeout_s", "doc", "stall", "nice", "when", *KEY_ROLES}
         extra = sorted(set(s) - allowed)
         if extra:
             hint = " (keys became pubs/subs/queryables/gets)" if extra[0] == "keys" else ""
             raise GraphError(f"{w}: unknown field {extra[0]!r}{hint}")
+        when = _get(s, "when", str, None, w)
+        if when is not None and not _when(when, vars_, w):
+            skipped[name] = when
+            continue
         s = merge_defaults(defaults, s, w)
         module = _get(s, "module", str, None, w)
         command = _get(s, "command", list, None, w)
@@ -433,6 +452,8 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
     if only:
         names = {s.name for s in services}
         missing = sorted(set(only) - names)
+        if missing and missing[0] in skipped:
+            raise GraphError(f"--only {missing[0]}: not run in this graph (when = {skipped[missing[0]]!r})")
         if missing:
             raise GraphError(f"--only {missing[0]}: no such service in {where} (services: {', '.join(sorted(names))})")
         services = [s for s in services if s.name in only]

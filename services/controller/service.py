@@ -25,6 +25,7 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -81,6 +82,9 @@ class ControllerService:
         self._state_seen = -1
         self._terms: dict[int, dict] = {}
         self._directions: tuple[dict, float] | None = None
+        # set by services.fused: the safety terms of a state computed in this process (None: none,
+        # brake), instead of waiting for them on the bus
+        self.terms_of: Callable[[dict], dict | None] | None = None
         self.counters = {"ticks": 0, "brakes": 0, "skipped_states": 0, "perception_used": 0,
                          "plans": 0, "replan_requests": 0, "bad_plans": 0,
                          "bad_states": 0, "old_states": 0, "bad_directions": 0}
@@ -277,10 +281,13 @@ class ControllerService:
             state = self._state
             stamp = int(state["stamp"])
             self._state_seen = stamp
-            deadline = state["_t_recv"] + self.params.safety_max_age_s
-            self._cv.wait_for(lambda: stamp in self._terms or time.monotonic() >= deadline,
-                              max(0.0, deadline - time.monotonic()))
-            terms = self._terms.get(stamp)
+            if self.terms_of is None:
+                deadline = state["_t_recv"] + self.params.safety_max_age_s
+                self._cv.wait_for(lambda: stamp in self._terms or time.monotonic() >= deadline,
+                                  max(0.0, deadline - time.monotonic()))
+                terms = self._terms.get(stamp)
+        if self.terms_of is not None:  # safety in this process (services.fused): this state's terms, in line
+            terms = self.terms_of(state)
         t0 = time.perf_counter()
         x = np.asarray(state["x"], dtype=np.float64)
         prm = self.params

@@ -121,9 +121,17 @@ class SafetyService:
 
     # -- the hot path ---------------------------------------------------------------------
     def on_state(self, body: dict) -> None:
+        terms = self.terms_body(body)
+        if terms is not None:
+            self.node.publish(self.keys.safety_terms, "safety.terms", terms,
+                              express=True)  # the control loop waits on it: no batching delay
+            self.answered += 1
+
+    def terms_body(self, body: dict) -> dict | None:
+        """The safety.terms of a sim.state body (None before a map is loaded)."""
         cur = self.current
         if cur is None:
-            return
+            return None
         t0 = time.perf_counter()
         x = np.asarray(body["x"], dtype=np.float64)
         if x.shape != (self.model.n,):
@@ -131,15 +139,14 @@ class SafetyService:
         with self._lock:  # the backup row evaluates the barrier along the stopping segment too
             terms = safety_terms(self.model, x, cur.barrier, cur.params)
         bv, row, psi1 = terms.bv, terms.row, terms.psi1
-        self.node.publish(self.keys.safety_terms, "safety.terms", {
+        return {
             "stamp": int(body["stamp"]), "t_wall_state": float(body.get("t_wall", 0.0)),
             "map_version": cur.version, "params_version": cur.params_version, "model": self.model.name,
             "x": x, "h": bv.h, "grad": bv.grad, "hess": bv.hess, "rho_min": bv.rho_min,
             "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,
             "row_A": row.A, "row_b": row.b, "psi1": psi1, "safety_mode": terms.mode,
             "compute_ms": (time.perf_counter() - t0) * 1e3,
-        }, express=True)  # the control loop waits on it: no batching delay
-        self.answered += 1
+        }
 
     def on_risk_query(self, body: dict) -> dict:
         cur = self.current

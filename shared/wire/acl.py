@@ -91,6 +91,13 @@ TABLE: dict[str, dict[str, Any]] = {
         "queryable": ["plan/request"],
         "get": ["params", "map/query", "safety/risk"],
     },
+    # safety and controller in one process (services.fused, graph loop = "fused"): what both may do
+    "fused": {
+        "pub": ["safety/terms", "ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry"],
+        "sub": ["sim/state", "params", "map/version", "eig/directions", "sim/collision", "plan/path"],
+        "queryable": ["safety/risk", "ctrl/goal"],
+        "get": ["params", "map/query", "plan/request"],
+    },
     "supervisor": {"watch": True},
     # Read-only tools (splatpilot demo, operator views, tests): they see, they never steer.
     "operator": {
@@ -100,6 +107,10 @@ TABLE: dict[str, dict[str, Any]] = {
         "watch": True,
     },
 }
+
+# An identity that stands in for others in a graph variant (never beside them in one run):
+# each key still has one owner among the services of a run (tests/wire/test_acl.py).
+REPLACES: dict[str, tuple[str, ...]] = {"fused": ("safety", "controller")}
 
 ROUTER_USER = "router"
 

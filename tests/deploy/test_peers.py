@@ -116,3 +116,30 @@ def test_the_client_loop_stops_with_the_router(tmp_path: Path) -> None:
     with running_graph(tmp_path, *SETS, only=LOOP) as g:
         applied, braked = _loop_through_a_router_stop(g)
         assert applied <= 0.3 * 2 * RATE_HZ and braked >= 0.5 * 2 * RATE_HZ, (applied, braked)
+
+
+@pytest.mark.slow
+def test_the_fused_loop_reaches_a_goal_behind_a_wall_and_keeps_going_without_the_router(tmp_path: Path) -> None:
+    """loop = fused (services.fused: safety and controller in one process, a peer of the
+    simulator): the planned goal behind the pocket's wall is reached with no contact (the
+    simulator's ground-truth check), filtered commands, terms still on the bus; and with the
+    router SIGSTOPped the loop goes on."""
+    from tests.graph_helpers import http
+
+    start = "-2.6,0.0,0.6"
+    with running_graph(tmp_path, "scene=pocket", f"start={start}", "model=double_integrator", f"rate_hz={RATE_HZ}",
+                       "loop=fused", "peers=simulator,fused", only="map_store,fused,simulator,planner,gateway") as g:
+        applied, braked = _loop_through_a_router_stop(g)
+        assert applied >= 0.8 * 2 * RATE_HZ and braked <= 0.1 * 2 * RATE_HZ, (applied, braked)
+        code, body = http("POST", f"{g['base']}/goals", {"position": [2.6, 0.0, 0.6], "tolerance": 0.2})
+        assert code == 201 and body["status"] == "active", body
+        gid = body["id"]
+        with _operator(g) as node:
+            terms: list[dict] = []
+            node.subscribe(node.keys.safety_terms, "safety.terms", terms.append)
+            status = wait_until(lambda: (s := http("GET", f"{g['base']}/goals/{gid}")[1])["status"]
+                                not in ("active", "planning") and s, 120, "the goal finished")
+            assert status["status"] == "reached", status
+            assert terms and min(float(t["h"]) for t in terms) >= 0.0
+            sim = _status(node)
+        assert sim["collisions"] == 0 and not sim["collided"], sim

@@ -281,3 +281,27 @@ def test_services_off_the_loop_run_niced(tmp_path: Path) -> None:
                    "low restarted")
         assert _nice_of(service_state(log_dir, "low")["pid"]) == min(base + 7, 19)
         assert sup.stop(signal.SIGTERM, grace=20) == 0
+
+
+def test_when_picks_a_graph_variant_and_peers_are_checked(tmp_path: Path) -> None:
+    """`when = "var=value"` / "var!=value" runs a service only in that variant; a bad
+    condition, an --only of a service the variant leaves out and an unknown peer are errors
+    that name the problem; the peers get their mode, loopback port and peers dictionary."""
+    graph = tmp_path / "graph.toml"
+    graph.write_text(HEAD.replace("[vars]", '[vars]\nloop = "split"') + fake("a") + 'when = "loop=split"\n'
+                     + fake("b") + 'when = "loop!=split"\n')
+    assert [s.name for s in load_graph(graph, tmp_path).services] == ["router", "a"]
+    assert [s.name for s in load_graph(graph, tmp_path, overrides={"loop": "fused"}).services] == ["router", "b"]
+    with pytest.raises(GraphError, match=r"--only b: not run in this graph \(when = 'loop!=split'\)"):
+        load_graph(graph, tmp_path, only=["b"])
+    g = load_graph(graph, tmp_path, overrides={"peers": "a"})
+    assert g.peers == ("a",)
+    with pytest.raises(GraphError, match="peers: 'b' is not a service"):
+        load_graph(graph, tmp_path, overrides={"peers": "a,b"})
+    bad = tmp_path / "bad.toml"
+    bad.write_text(HEAD.replace("[vars]", '[vars]\nloop = "split"') + fake("a") + 'when = "colour=red"\n')
+    with pytest.raises(GraphError, match="'colour' is not a var"):
+        load_graph(bad, tmp_path)
+    bad.write_text(HEAD.replace("[vars]", '[vars]\nloop = "split"') + fake("a") + 'when = "loop"\n')
+    with pytest.raises(GraphError, match="expected \"var=value\""):
+        load_graph(bad, tmp_path)

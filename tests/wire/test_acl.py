@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from shared.wire.acl import TABLE, access_control, check_table, owners, write_auth_dir
+from shared.wire.acl import REPLACES, TABLE, access_control, check_table, owners, write_auth_dir
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
@@ -26,16 +26,23 @@ KEYS = Keys("r0")
 def test_table_is_valid_and_each_key_has_one_owner() -> None:
     check_table(TABLE)
     assert owners("pub", "sim/state") == ["simulator"]
-    assert owners("pub", "ctrl/cmd") == ["controller"]
+    assert owners("pub", "ctrl/cmd") == ["controller", "fused"]
     assert owners("pub", "params") == ["gateway"]
-    assert owners("pub", "safety/terms") == ["safety"]
+    assert owners("pub", "safety/terms") == ["safety", "fused"]
     assert owners("queryable", "sim/control") == ["simulator"]
     assert owners("queryable", "map/update") == ["map_store"]
     assert owners("pub", "plan/path") == ["planner"] and owners("queryable", "plan/request") == ["planner"]
-    for rel in {k for e in TABLE.values() for k in e.get("pub", [])}:
-        assert len(owners("pub", rel)) == 1, rel
-    for rel in {k for e in TABLE.values() for k in e.get("queryable", [])}:
-        assert len(owners("queryable", rel)) == 1, rel
+    # one owner per key among the services of a run: the default graph, and each variant in
+    # which an identity replaces others (REPLACES: fused = safety + controller in one process)
+    runs = [{n: e for n, e in TABLE.items() if n not in REPLACES}]
+    for alt, replaced in REPLACES.items():
+        runs.append({n: e for n, e in TABLE.items() if n not in replaced and (n == alt or n not in REPLACES)})
+        for role in ("pub", "queryable", "get"):  # it may do what those did, and no more
+            assert set(TABLE[alt].get(role, [])) <= {k for r in replaced for k in TABLE[r].get(role, [])}, (alt, role)
+    for run in runs:
+        for role in ("pub", "queryable"):
+            for rel in {k for e in run.values() for k in e.get(role, [])}:
+                assert len(owners(role, rel, run)) == 1, (role, rel, sorted(run))
     assert not TABLE["operator"].get("pub") and not TABLE["operator"].get("queryable")
     with pytest.raises(ValueError, match="not a key"):
         check_table({"x": {"pub": ["sim/nothing"]}})
