@@ -1,6 +1,6 @@
 """Big maps: the whole graph on a PLY of N splats; memory (PSS), start, version switch, PLY read.
 
-    python -m benchmarks.bigmap [--sizes 500000,2000000] [--out docs/results/bigmap.json]
+    python -m benchmarks.bigmap [--sizes 500000,2000000,6000000] [--out docs/results/bigmap.json]
 
 For each size: a random 3DGS PLY with SH degree 3 (shared.maps.ply.write_ply; written once
 under --work), `read_ply` timed in a fresh process (`ply_read_s`), then the graph of
@@ -9,9 +9,14 @@ that PLY: `graph_start_s` is supervisor start until "all services alive"; after 
 every service's proportional set size is read from /proc/<pid>/smaps_rollup
 (`rss_by_service`, MB PSS; `total_rss_mb` their sum, the map files counted once across the
 host because PSS divides shared pages among the processes mapping them; plain RSS is in
-`rss_plain_by_service`); then one map update (pos_var_scale on 1000 splats) is sent and
-`version_switch_s` is the time until every map consumer (safety, planner, eig, recorder)
-logs that version. `loadavg` (1/5/15 min) is recorded before and after each size: the machine
+`rss_plain_by_service`); then map updates are sent (pos_var of 1000 splats each: what a belief
+update from observations changes) and each is timed until every map consumer (safety,
+planner, eig, recorder) logs that version (each logs it once it acts on it: the safety
+service's index and the planner's grid updated): `version_switch_s` for the 1000 splats
+nearest a point inside the map (the common case: one camera view's splats), then
+`version_switch_spread_s` for 1000 splats spread over the whole map (every N/1000-th: the
+worst case for the planner's grid, whose update is local). `--settle-s` passes between them.
+`loadavg` (1/5/15 min) is recorded before and after each size: the machine
 is shared with other jobs.
 """
 
@@ -37,6 +42,12 @@ CONSUMERS = {"safety": r"safety: map version (\d+)", "planner": r"planner: map v
 
 def _loadavg() -> list[float]:
     return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
+
+
+def _mem_available_mb() -> float:
+    text = Path("/proc/meminfo").read_text()
+    m = re.search(r"^MemAvailable:\s+(\d+) kB", text, re.MULTILINE)
+    return round(int(m.group(1)) / 1024, 1) if m else float("nan")
 
 
 def _pss_mb(pid: int) -> tuple[float, float] | None:
@@ -94,6 +105,56 @@ def _latest_versions(log_dir: Path) -> dict[str, int]:
     return out
 
 
+def _nearest_splats(maps: Path, k: int) -> np.ndarray:
+    """Indices of the k splats nearest the median centre of the current map (read from the host's
+    map file, memory-mapped)."""
+    from shared.maps.mapfile import list_versions, open_mapfile
+
+    _, m = open_mapfile(list_versions(maps)[-1][1], verify=False)
+    mu = np.asarray(m.means, dtype=np.float64)
+    c = np.median(mu, axis=0)
+    d2 = ((mu - c) ** 2).sum(axis=1)
+    return np.sort(np.argpartition(d2, k)[:k]).astype(np.int64)
+
+
+def _switch(node: Any, log_dir: Path, idx: np.ndarray) -> dict[str, Any]:
+    """One pos_var update of the splats `idx`; the time until every consumer logs its version."""
+    (summary,) = node.get(node.keys.map_query, "map.query", {"op": "summary"}, timeout=10)
+    v = int(summary["version"])
+    rng = np.random.default_rng(v)
+    t1 = time.monotonic()
+    (r,) = node.get(node.keys.map_update, "map.update",
+                    {"op": "pos_var", "base_version": v, "indices": idx,
+                     "pos_var": rng.uniform(0.5e-4, 2e-4, len(idx))}, timeout=30)
+    if not r.get("ok"):
+        raise RuntimeError(f"map update refused: {r}")
+    new = int(r["version"])
+    reply_s = round(time.monotonic() - t1, 3)
+    seen: dict[str, float] = {}
+    while len(seen) < len(CONSUMERS) and time.monotonic() - t1 < 60:
+        for name, ver in _latest_versions(log_dir).items():
+            if ver >= new and name not in seen:
+                seen[name] = round(time.monotonic() - t1, 3)
+        time.sleep(0.01)
+    return {"version": new, "reply_s": reply_s, "seen": seen,
+            "switch_s": max(seen.values()) if len(seen) == len(CONSUMERS) else None}
+
+
+def _switch_lines(log_dir: Path, version: int) -> dict[str, str]:
+    """Each consumer's log line for `version` (what it kept or rebuilt, and how long it took)."""
+    out = {}
+    for name, pat in CONSUMERS.items():
+        try:
+            text = (log_dir / f"{name}.log").read_text(errors="replace")
+        except OSError:
+            continue
+        for line in text.splitlines():
+            m = re.search(pat, line)
+            if m and int(m.group(1)) == version:
+                out[name] = line.split(": ", 1)[-1][-160:]
+    return out
+
+
 def run_size(n: int, work: Path, settle_s: float, start_timeout_s: float) -> dict[str, Any]:
     from shared.wire.config import zenoh_config
     from shared.wire.keys import Keys
@@ -104,7 +165,8 @@ def run_size(n: int, work: Path, settle_s: float, start_timeout_s: float) -> dic
         t0 = time.perf_counter()
         _make_ply(ply, n)
         print(f"bigmap: wrote {ply} ({n} splats) in {time.perf_counter() - t0:.1f} s", flush=True)
-    res: dict[str, Any] = {"splats": n, "ply_bytes": ply.stat().st_size, "loadavg_before": _loadavg()}
+    res: dict[str, Any] = {"splats": n, "ply_bytes": ply.stat().st_size, "loadavg_before": _loadavg(),
+                           "mem_available_mb_before": _mem_available_mb()}
     res["ply_read_s"] = _ply_read_s(ply)
     log_dir = work / f"graph_{n}"
     if log_dir.exists():
@@ -145,28 +207,15 @@ def run_size(n: int, work: Path, settle_s: float, start_timeout_s: float) -> dic
         maps = log_dir / "maps"
         res["map_dir_mb"] = round(sum(p.stat().st_size for p in maps.glob("*.spm")) / 2**20, 1) if maps.is_dir() else 0
         with ServiceNode("bigmap", Keys("r0"), zenoh_config(connect=[router])) as node:
-            (summary,) = node.get(node.keys.map_query, "map.query", {"op": "summary"}, timeout=10)
-            v = int(summary["version"])
-            idx = np.arange(0, n, max(1, n // 1000))[:1000]
-            t1 = time.monotonic()
-            (r,) = node.get(node.keys.map_update, "map.update",
-                            {"op": "pos_var_scale", "base_version": v, "indices": idx, "factor": 0.5}, timeout=30)
-            if not r.get("ok"):  # a map without pos_var: set one
-                (r,) = node.get(node.keys.map_update, "map.update",
-                                {"op": "pos_var", "base_version": v, "indices": idx,
-                                 "pos_var": np.full(len(idx), 1e-4)}, timeout=30)
-            if not r.get("ok"):
-                raise RuntimeError(f"map update refused: {r}")
-            new = int(r["version"])
-            res["update_reply_s"] = round(time.monotonic() - t1, 3)
-            seen: dict[str, float] = {}
-            while len(seen) < len(CONSUMERS) and time.monotonic() - t1 < 60:
-                for name, ver in _latest_versions(log_dir).items():
-                    if ver >= new and name not in seen:
-                        seen[name] = round(time.monotonic() - t1, 3)
-                time.sleep(0.01)
-        res["version_switch_by_service_s"] = seen
-        res["version_switch_s"] = max(seen.values()) if len(seen) == len(CONSUMERS) else None
+            local = _nearest_splats(maps, 1000)
+            spread = np.arange(0, n, max(1, n // 1000))[:1000]
+            for tag, idx in (("", local), ("_spread", spread)):
+                sw = _switch(node, log_dir, idx)
+                res[f"update_reply{tag}_s"] = sw["reply_s"]
+                res[f"version_switch{tag}_by_service_s"] = sw["seen"]
+                res[f"version_switch{tag}_s"] = sw["switch_s"]
+                res[f"switch_log{tag}"] = _switch_lines(log_dir, sw["version"])
+                time.sleep(settle_s)
     finally:
         sup.send_signal(signal.SIGINT)
         try:
@@ -180,11 +229,12 @@ def run_size(n: int, work: Path, settle_s: float, start_timeout_s: float) -> dic
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bigmap", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", default="500000,2000000")
+    ap.add_argument("--sizes", default="500000,2000000,6000000")
     ap.add_argument("--work", default="/tmp/splatpilot-bigmap")
     ap.add_argument("--settle-s", type=float, default=10.0)
     ap.add_argument("--start-timeout-s", type=float, default=300.0)
     ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "bigmap.json"))
+    ap.add_argument("--merge", action="store_true", help="keep the runs of other sizes already in --out")
     a = ap.parse_args(argv)
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -193,9 +243,18 @@ def main(argv: list[str] | None = None) -> int:
         r = run_size(n, work, a.settle_s, a.start_timeout_s)
         print(json.dumps(r), flush=True)
         runs.append(r)
-    keys = ("splats", "total_rss_mb", "rss_by_service", "graph_start_s", "version_switch_s", "ply_read_s")
-    doc = {"benchmark": "bigmap", "cpus": os.cpu_count(), "summary": [{k: r.get(k) for k in keys} for r in runs],
-           "runs": runs}
+    keys = ("splats", "total_rss_mb", "rss_by_service", "graph_start_s", "version_switch_s", "ply_read_s",
+            "version_switch_spread_s", "loadavg_before", "loadavg_after")
+    command = " ".join(["python -m benchmarks.bigmap", *(argv if argv is not None else sys.argv[1:])])
+    doc: dict[str, Any] = {"benchmark": "bigmap", "cpus": os.cpu_count(), "command": command,
+                           "summary": [{k: r.get(k) for k in keys} for r in runs], "runs": runs}
+    if a.merge and Path(a.out).exists():  # keep the other sizes of an earlier run
+        old = json.loads(Path(a.out).read_text())
+        have = {r["splats"] for r in runs}
+        keep = [r for r in old.get("runs", []) if r.get("splats") not in have]
+        doc["runs"] = sorted(keep + runs, key=lambda r: r["splats"])
+        doc["summary"] = [{k: r.get(k) for k in keys} for r in doc["runs"]]
+        doc["command"] = f"{old.get('command', '?')}; then {doc['command']}"
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(f"bigmap: wrote {a.out}")
