@@ -89,9 +89,10 @@ def monitor(args: argparse.Namespace) -> int:
             node.subscribe(k.sim_collision, "sim.collision", on_coll)
             node.subscribe(k.ctrl_goal_status, "ctrl.goal_status", on_status)
         starts = json.loads(args.starts) if args.starts else None
+        goals = json.loads(args.goals) if args.goals else None
         print("monitor: recording", flush=True)
-        if args.gateway and starts:
-            goal_loop(args, robots, starts, rec, lock, stop_at, httpx)
+        if args.gateway and starts and goals:
+            goal_loop(args, robots, starts, goals, rec, lock, stop_at, httpx)
         while time.time() < stop_at:
             time.sleep(0.2)  # recording: a duration, not a wait for a peer
     with lock:
@@ -99,15 +100,15 @@ def monitor(args: argparse.Namespace) -> int:
     return 0
 
 
-def goal_loop(args: argparse.Namespace, robots: list[str], starts: list[list[float]], rec: dict[str, Any],
+def goal_loop(args: argparse.Namespace, robots: list[str], starts: list[list[float]], goals: list[list[float]],
+              rec: dict[str, Any],
               lock: threading.Lock, stop_at: float, httpx: Any) -> None:
     """Each robot: its antipode, then its start, and so on; the next goal once reached (or after
     --goal-timeout-s); each in its own thread."""
     headers = {"Authorization": f"Bearer {args.token}"}
 
     def one(i: int, r: str) -> None:
-        s = np.array(starts[i])
-        targets = [np.array([-s[0], -s[1], s[2]]), s]
+        targets = [np.array(goals[i]), np.array(starts[i])]
         k = 0
         with httpx.Client(base_url=args.gateway, headers=headers, timeout=10.0) as c:
             while time.time() < stop_at - 1.0:
@@ -240,7 +241,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                    "--goal-timeout-s", str(args.goal_timeout_s)]
             if h["name"] == "h0":
                 cmd += ["--gateway", "http://127.0.0.1:8080", "--token", fr.token,
-                        "--starts", json.dumps(graph["fleet"]["starts"])]
+                        "--starts", json.dumps(graph["fleet"]["starts"]),
+                        "--goals", json.dumps(graph["fleet"]["goals"])]
             mons.append(subprocess.Popen(cmd, cwd=ROOT, stdout=open(log_dir / f"monitor_{h['name']}.log", "wb"),
                                          stderr=subprocess.STDOUT))
         fr.wait_ready([Proc(f"monitor_{h['name']}", h["name"], m, log_dir / f"monitor_{h['name']}.log")
@@ -337,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.add_argument("--gateway", default=None)
         ap.add_argument("--token", default="")
         ap.add_argument("--starts", default=None)
+        ap.add_argument("--goals", default=None)
         ap.add_argument("--goal-timeout-s", type=float, default=60.0)
         return monitor(ap.parse_args(argv[1:]))
     ap = argparse.ArgumentParser(prog="python -m benchmarks.fleet", description=__doc__,

@@ -72,10 +72,24 @@ def robot_ids(n: int) -> list[str]:
     return [f"r{i}" for i in range(n)]
 
 
-def start_positions(n: int, radius: float = 2.5, height: float = 1.0) -> list[tuple[float, float, float]]:
-    """Robots on a circle (inside stonehenge's ring of stones); each one's goal is its antipode."""
-    return [(round(radius * math.cos(2 * math.pi * i / n), 4), round(radius * math.sin(2 * math.pi * i / n), 4),
-             height) for i in range(n)]
+CIRCLE = {"center": (0.2, -0.9), "radius": 1.8, "phase": 0.26}  # stonehenge: inside the ring and the horseshoe
+
+
+def start_positions(n: int, height: float = 1.0, circle: dict[str, Any] | None = None
+                    ) -> list[tuple[float, float, float]]:
+    """Robots on a circle; each one's goal is its antipode (`goal_positions`). The default circle
+    lies in stonehenge's open middle, clear of the trilithons (h_s >= 0.23 m at every start for 8)."""
+    c = circle or CIRCLE
+    (cx, cy), r, ph = c["center"], c["radius"], c["phase"]
+    angles = [ph + 2 * math.pi * i / n for i in range(n)]
+    return [(round(cx + r * math.cos(a), 4), round(cy + r * math.sin(a), 4), height) for a in angles]
+
+
+def goal_positions(n: int, height: float = 1.0, circle: dict[str, Any] | None = None
+                   ) -> list[tuple[float, float, float]]:
+    c = circle or CIRCLE
+    (cx, cy) = c["center"]
+    return [(round(2 * cx - x, 4), round(2 * cy - y, 4), z) for x, y, z in start_positions(n, height, circle)]
 
 
 def host_of(i: int, hosts: int) -> int:
@@ -121,7 +135,8 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
         s.update(ROLE_KEYS[s["role"]])
     return {"fleet": {"prefix": prefix, "site": site, "robots": ids, "hosts": hosts, "rate_hz": rate_hz,
                       "model": model, "scene": scene, "netns": netns,
-                      "starts": [list(p) for p in start_positions(robots)]},
+                      "starts": [list(p) for p in start_positions(robots)],
+                      "goals": [list(p) for p in goal_positions(robots)]},
             "host": host_list, "service": services}
 
 

@@ -3,7 +3,8 @@
     python -m services.fleet_safety --connect tcp/10.231.0.1:7447 --robots r0,r1,r2 --site site
 
 One process for the site instead of one safety service per robot: the map is fetched once
-(`<prefix>/<site>/map/query`), one index and one barrier serve every robot, and it sees every
+(`<prefix>/<site>/map/query`), one index and one barrier serve every robot (rebuilt on the loader thread when a new site
+map version is announced, e.g. after fused observations), and it sees every
 robot's `sim/state`, which is what the pair rows need. For each state of robot i it publishes
 `<prefix>/<i>/safety/terms` with the usual fields (the map's backup row, as services.safety)
 and the pair rows against the other robots (pair_A [K, m], pair_b, pair_h, pair_n, pair_lower,
@@ -35,7 +36,7 @@ from shared.safety.interfaces import RelativeDegree2
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.mapwire import fetch_map
-from shared.wire.node import ServiceNode, retry_until_ready, stop_on_signals
+from shared.wire.node import ServiceNode, retry_until_ready, run_on_event, stop_on_signals
 
 log = logging.getLogger("splatpilot.fleet_safety")
 
@@ -77,15 +78,26 @@ class FleetSafetyService:
         self._lock = threading.Lock()
         self.barrier: SafetyBarrier | None = None
         self.map_version = -1
+        self._map_event = threading.Event()
         self.answered = 0
 
     def load_map(self) -> None:
         version, splat_map = fetch_map(self.node, self.node.keys, timeout=self.config.map_timeout_s)
         index = SpatialIndex(splat_map)
         p = self.params
-        self.barrier = SafetyBarrier.from_index(index, p.eps, p.beta, p.r_v, p.barrier_tol)
-        self.map_version = version
+        barrier = SafetyBarrier.from_index(index, p.eps, p.beta, p.r_v, p.barrier_tol)
+        with self._lock:  # one state is answered with one map version
+            self.barrier, self.map_version = barrier, version
         log.info("fleet_safety: map version %d, %d splats, %d robots", version, len(splat_map), len(self.keys))
+
+    def on_map_version(self, body: dict) -> None:
+        """A new site map version (observations fused): reloaded on the loader thread, swapped whole."""
+        if int(body["version"]) != self.map_version:
+            self._map_event.set()
+
+    def map_loader(self, stop: threading.Event) -> None:
+        run_on_event(self._map_event, stop, self.load_map,
+                     lambda: f"fleet_safety: map reload failed; keeping version {self.map_version}", log)
 
     def neighbours(self, robot: str, now: float) -> list[Neighbour]:
         out = []
@@ -100,8 +112,7 @@ class FleetSafetyService:
         return out
 
     def on_state(self, robot: str, body: dict) -> None:
-        barrier = self.barrier
-        if barrier is None:
+        if self.barrier is None:
             return
         t0 = time.perf_counter()
         x = np.asarray(body["x"], dtype=np.float64)
@@ -110,15 +121,16 @@ class FleetSafetyService:
         t_wall = float(body.get("t_wall", time.time()))
         self._latest[robot] = (x, t_wall)
         prm = self.params
-        with self._lock:  # the barrier keeps a warm-start hint
-            terms = safety_terms(self.model, x, barrier, prm)
+        with self._lock:  # the barrier keeps a warm-start hint; a reload swaps barrier and version together
+            terms = safety_terms(self.model, x, self.barrier, prm)
+            version = self.map_version
         nbs = self.neighbours(robot, time.time())
         prs = pair_rows(cast(RelativeDegree2, self.model), x, prm.r_v, nbs, prm, self.config.t_free_s)
         m = self.model.m
         bv, row = terms.bv, terms.row
         mine = priority(robot)
         self.node.publish(self.keys[robot].safety_terms, "safety.terms", {
-            "stamp": int(body["stamp"]), "t_wall_state": t_wall, "map_version": self.map_version,
+            "stamp": int(body["stamp"]), "t_wall_state": t_wall, "map_version": version,
             "params_version": 0, "model": self.model.name, "x": x, "h": bv.h, "grad": bv.grad,
             "hess": bv.hess, "rho_min": bv.rho_min, "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,
             "row_A": row.A, "row_b": row.b, "psi1": terms.psi1, "safety_mode": terms.mode,
@@ -140,6 +152,8 @@ def main(config: FleetSafetyConfig, stop: threading.Event | None = None) -> int:
                      zenoh_config(connect=config.connect)) as node:
         svc = FleetSafetyService(config, node)
         retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the site map store", log)
+        node.subscribe(node.keys.map_version, "map.version", svc.on_map_version)
+        threading.Thread(target=svc.map_loader, args=(stop,), daemon=True, name="map-loader").start()
         for r, k in svc.keys.items():
             node.subscribe(k.sim_state, "sim.state", lambda body, r=r: svc.on_state(r, body))
         node.announce()
