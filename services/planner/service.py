@@ -221,7 +221,8 @@ def main(config: PlannerConfig, stop: threading.Event | None = None) -> int:
         node.queryable(node.keys.plan_request, svc.on_request, kind="plan.request", reply_kind="plan.path")
         loader = threading.Thread(target=svc.map_loader, args=(stop,), daemon=True)
         loader.start()
-        threading.Thread(target=svc.prebuild, args=(10.0,), daemon=True, name="grid").start()
+        threading.Thread(target=svc.prebuild, args=(max(config.map_timeout_s, 300.0),), daemon=True,
+                         name="grid").start()  # once the robot is seen (big maps: the simulator starts late)
         node.announce()
         print(f"planner: ready (map version {svc.map_version})", flush=True)
         while not stop.wait(1.0):
