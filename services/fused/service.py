@@ -25,6 +25,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from services.common import follow_params, get_params
 from services.controller.service import ControllerConfig, ControllerService
 from services.safety.service import SafetyConfig, SafetyService
@@ -57,6 +59,16 @@ class FusedLoop:
         self._pending: dict[str, Any] | None = None
         self.safety_errors = 0
 
+    def warm_up(self) -> None:
+        """One evaluation before announcing: the first call compiles the barrier's kernels (numba),
+        seconds on a busy machine, which must not stall the tick thread (the supervisor would
+        see a state arriving and no command; the separate safety service meanwhile lets the
+        controller brake)."""
+        t0 = time.perf_counter()
+        x = self.safety.model.state_from(np.zeros(3), 0.0)
+        self.safety.terms_body({"stamp": 0, "x": np.asarray(x, dtype=np.float64)})
+        log.info("fused: safety core warm in %.2f s", time.perf_counter() - t0)
+
     def _terms_of(self, state: dict) -> dict | None:
         try:
             terms = self.safety.terms_body(state)
@@ -84,6 +96,7 @@ def main(config: FusedConfig, stop: threading.Event | None = None) -> int:
         loop = FusedLoop(config, node)
         params = get_params(node)
         retry_until_ready(loop.safety.load_map, config.map_timeout_s, stop, "the map store", log)
+        loop.warm_up()
 
         def on_params(body: dict) -> None:
             loop.safety.on_params(body)

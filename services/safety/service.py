@@ -169,6 +169,9 @@ def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
         params = get_params(node)
         t_params = time.monotonic()
         retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the map store", log)
+        # one evaluation before announcing: the first call compiles the kernels (numba), which on a
+        # busy machine can take longer than the supervisor's wait for the first terms
+        svc.terms_body({"stamp": 0, "x": np.asarray(svc.model.state_from(np.zeros(3), 0.0), dtype=np.float64)})
         t_map = time.monotonic()
         follow_params(node, svc.on_params, params)  # after the map: on_params needs it
         node.subscribe(node.keys.map_version, "map.version", svc.on_map_version)
@@ -178,7 +181,7 @@ def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
         loader.start()
         node.announce()
         # the restart path, phase by phase (a restart's recovery: benchmarks/chaos.py)
-        log.info("safety: ready %.2f s after main: session %.2f s, params %.2f s, map + index %.2f s, "
+        log.info("safety: ready %.2f s after main: session %.2f s, params %.2f s, map + index + warm-up %.2f s, "
                  "subscriptions %.2f s (interpreter + imports before main: %s)", time.monotonic() - t_main,
                  t_session - t_main, t_params - t_session, t_map - t_params, time.monotonic() - t_map,
                  "?" if age_main is None else f"{age_main:.2f} s")
