@@ -46,6 +46,8 @@ Graph file (see deploy/graph.toml):
                 backoff = {initial_s, max_s}, alive_timeout_s, doc,
                 stall = {input?, output?, after_s, startup_s?} (keys as in pubs/subs),
                 nice (0-19; services off the control loop run niced so the loop wins the CPU),
+                spare (bool, module services: a warm spare, deploy/spare.py, imported and waiting,
+                takes over the next restart; the graph keeps one for simulator, safety, controller),
                 pubs, subs, queryables, gets: the keys it uses, relative to <prefix>/<robot>/,
                 each a key of shared.wire.keys.Keys.RELATIVE (checked at load; docs/wire.md)
 
@@ -134,6 +136,7 @@ class ServiceSpec:
     doc: str = ""
     stall: StallRule | None = None
     nice: int = 0  # CPU niceness (0-19) of its process: services off the control loop yield the CPU to it
+    spare: bool = False  # keep a warm spare (deploy/spare.py: imports done) to restart it from
 
 
 @dataclass(frozen=True)
@@ -408,7 +411,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             raise GraphError(f"{w}: duplicate name" + (" (router is the supervisor's own)" if name == ROUTER else ""))
         seen.add(name)
         allowed = {"name", "module", "command", "args", "env", "restart", "max_restarts", "backoff",
-                   "alive_timeout_s", "doc", "stall", "nice", "when", *KEY_ROLES}
+                   "alive_timeout_s", "doc", "stall", "nice", "when", "spare", *KEY_ROLES}
         extra = sorted(set(s) - allowed)
         if extra:
             hint = " (keys became pubs/subs/queryables/gets)" if extra[0] == "keys" else ""
@@ -438,6 +441,9 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
         nice = _get(s, "nice", int, 0, w)
         if not 0 <= nice <= 19:
             raise GraphError(f"{w}: nice must be in [0, 19], got {nice}")
+        spare = _get(s, "spare", bool, False, w)
+        if spare and not module:
+            raise GraphError(f"{w}: spare needs module (a warm spare imports it)")
         head = [sys.executable, "-m", module] if module else [str(c) for c in command]
         cmd = [*head, *(_fill(str(a), values, f"{w} args") for a in args)]
         env_f = {str(k): _fill(str(v), values, f"{w} env {k}") for k, v in env.items()}
@@ -446,7 +452,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             name=name, command=cmd, env=env_f, keys=service_keys,
             restart=restart, max_restarts=max_restarts, backoff=backoff,
             alive_timeout_s=float(_get(s, "alive_timeout_s", (int, float), alive_timeout, w)),
-            doc=str(s.get("doc", "")), stall=parse_stall(s, service_keys, w), nice=nice,
+            doc=str(s.get("doc", "")), stall=parse_stall(s, service_keys, w), nice=nice, spare=spare,
         ))
 
     if only:
@@ -502,6 +508,7 @@ class Child:
     hb_sent: dict[str, float] = field(default_factory=dict)  # its sent counters in that heartbeat
     out_at: float | None = None  # when its stall output last grew
     stalls: int = 0
+    spare: subprocess.Popen | None = None  # a warm spare waiting for "go" on its stdin (spec.spare)
 
     @property
     def running(self) -> bool:
@@ -531,7 +538,8 @@ class Supervisor:
             "graph": str(self.graph.path), "router": self.graph.endpoint, "robot": self.graph.robot,
             "vars": self.graph.vars, "supervisor_pid": os.getpid(),
             "services": {n: {"pid": c.popen.pid if c.popen else None, "state": c.state, "starts": c.starts,
-                             "alive": c.token, "last_rc": c.last_rc, "stalls": c.stalls}
+                             "alive": c.token, "last_rc": c.last_rc, "stalls": c.stalls,
+                             "spare_pid": c.spare.pid if c.spare is not None else None}
                          for n, c in self.children.items()},
         }
         fd, tmp = tempfile.mkstemp(dir=self.log_dir, prefix=".state-")
@@ -565,24 +573,74 @@ class Supervisor:
             if self.graph.auth_dir is not None:
                 env["SPLATPILOT_ZENOH_PEER_DICTIONARY"] = str(self.graph.auth_dir / PEERS_FILE)
         env.update(spec.env)
-        try:
-            c.popen = subprocess.Popen(spec.command, cwd=ROOT, env=env, stdout=c.log_fh, stderr=subprocess.STDOUT,
-                                       stdin=subprocess.DEVNULL, start_new_session=True)
-        except OSError as e:
-            log.error("supervisor: %s could not start: %s", spec.name, e)
-            c.popen = None
-            self._after_exit(c, now, rc=127)
-            return
-        if spec.nice:
-            try:  # its main thread, before it starts any other: they inherit it
-                os.setpriority(os.PRIO_PROCESS, c.popen.pid, min(os.getpriority(os.PRIO_PROCESS, 0) + spec.nice, 19))
+        how = ""
+        c.popen = self._take_spare(c)
+        if c.popen is not None:
+            how = ", from its warm spare"
+        else:
+            try:
+                c.popen = subprocess.Popen(spec.command, cwd=ROOT, env=env, stdout=c.log_fh,
+                                           stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
             except OSError as e:
-                log.warning("supervisor: could not set nice %d on %s: %s", spec.nice, spec.name, e)
+                log.error("supervisor: %s could not start: %s", spec.name, e)
+                c.popen = None
+                self._after_exit(c, now, rc=127)
+                return
+            self._nice(c.popen, spec)
         c.state, c.token, c.started_at = "starting", False, now
         c.alive_since = c.lost_since = c.kill_at = c.kill_reason = None
         c.hb_at = c.out_at = None
         c.hb_sent = {}
-        log.info("supervisor: started %s pid=%d (start #%d)", spec.name, c.popen.pid, c.starts)
+        log.info("supervisor: started %s pid=%d (start #%d%s)", spec.name, c.popen.pid, c.starts, how)
+        if spec.spare:
+            self._new_spare(c, env)
+
+    def _nice(self, popen: subprocess.Popen, spec: ServiceSpec) -> None:
+        if spec.nice:
+            try:  # its main thread, before it starts any other: they inherit it
+                os.setpriority(os.PRIO_PROCESS, popen.pid, min(os.getpriority(os.PRIO_PROCESS, 0) + spec.nice, 19))
+            except OSError as e:
+                log.warning("supervisor: could not set nice %d on %s: %s", spec.nice, spec.name, e)
+
+    def _take_spare(self, c: Child) -> subprocess.Popen | None:
+        """The child's warm spare, told to go, or None (none, or it died)."""
+        spare, c.spare = c.spare, None
+        if spare is None or spare.poll() is not None or spare.stdin is None:
+            return None
+        try:
+            spare.stdin.write(b"go\n")
+            spare.stdin.close()
+        except OSError:
+            spare.kill()
+            return None
+        return spare
+
+    def _new_spare(self, c: Child, env: dict[str, str]) -> None:
+        """A fresh spare for the next restart (same command and environment; it imports, then waits)."""
+        cmd = [sys.executable, "-m", "deploy.spare", *c.spec.command[2:]]  # command = [python, -m, module, *args]
+        try:
+            c.spare = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=c.log_fh, stderr=subprocess.STDOUT,
+                                       stdin=subprocess.PIPE, start_new_session=True)
+        except OSError as e:
+            log.warning("supervisor: no warm spare for %s: %s", c.spec.name, e)
+            c.spare = None
+            return
+        self._nice(c.spare, c.spec)
+
+    def _drop_spare(self, c: Child) -> None:
+        spare, c.spare = c.spare, None
+        if spare is None:
+            return
+        try:
+            if spare.stdin is not None:
+                spare.stdin.close()  # EOF: it exits without opening a session
+        except OSError:
+            pass
+        try:
+            spare.wait(5.0)
+        except subprocess.TimeoutExpired:
+            spare.kill()
+            spare.wait(5.0)
 
     def _kill(self, c: Child, reason: str, now: float) -> None:
         if c.running and c.kill_at is None:
@@ -820,6 +878,8 @@ class Supervisor:
 
     def shutdown(self) -> None:
         log.info("supervisor: stopping")
+        for c in self.children.values():
+            self._drop_spare(c)
         services = [c for n, c in self.children.items() if n != ROUTER]
         self._stop_group(services)
         if self.node is not None:

@@ -194,6 +194,54 @@ def test_stall_brake_resume_and_no_teleport(graph, monkeypatch):  # type: ignore
         assert not collisions
 
 
+def test_stopping_services_off_the_loop_never_stalls_it(graph, monkeypatch):  # type: ignore[no-untyped-def]
+    """SIGSTOP every service off the control loop at once (gateway, recorder, eig, planner: each a
+    subscriber of the loop's keys) for 3 s mid-goal: their queues fill, but every publisher puts
+    with congestion control Drop, so the loop (simulator -> safety -> controller) keeps answering
+    each state: no ctrl.cmd silence anywhere near the stop (a blocked publisher would show one of
+    ~3 s; the bound, 1 s, is a stall's, far above the 20 ms period), nobody is restarted for it,
+    and the goal is reached. The graph runs those services niced, the loop's own not."""
+    base, log_dir = graph["base"], graph["log_dir"]
+    cmds: list[float] = []
+    states: list[dict] = []
+    monkeypatch.setenv("SPLATPILOT_ZENOH_CREDENTIALS", str(log_dir / "zenoh-auth" / "operator.json"))
+    services = sup_state(log_dir)["services"]
+    off_loop = ("gateway", "recorder", "eig", "planner")
+
+    def nice(pid: int) -> int:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
+
+    assert all(nice(services[n]["pid"]) > nice(services["safety"]["pid"]) for n in off_loop)
+    assert nice(services["simulator"]["pid"]) == nice(services["controller"]["pid"]) == nice(services["safety"]["pid"])
+    with ServiceNode("test", Keys("r0"), zenoh_config(connect=[graph["router"]])) as node:
+        node.subscribe(node.keys.ctrl_cmd, "ctrl.cmd", lambda _b: cmds.append(time.monotonic()))
+        node.subscribe(node.keys.sim_state, "sim.state", states.append)
+        wait_until(lambda: len(states) > 10, 20, "states")
+        here = np.asarray(states[-1]["x"])[:3]
+        goal = max(GOALS, key=lambda g: float(np.linalg.norm(np.asarray(g) - here)))
+        gid = http("POST", f"{base}/goals", {"position": goal, "tolerance": 0.25})["id"]
+        wait_until(lambda: speed(states[-1]) > 0.15, 30, "the robot under way")
+        pids = {n: sup_state(log_dir)["services"][n]["pid"] for n in off_loop}
+        t0 = time.monotonic()
+        for pid in pids.values():
+            os.kill(pid, signal.SIGSTOP)
+        try:
+            time.sleep(3.0)
+        finally:
+            for pid in pids.values():
+                os.kill(pid, signal.SIGCONT)
+        t1 = time.monotonic()
+        time.sleep(2.0)  # the backlog they had is delivered now
+        window = [t for t in list(cmds) if t0 - 0.5 <= t <= t1 + 2.0]
+        gaps = np.diff(window)
+        print(f"off-loop SIGSTOP 3 s: {len(window)} commands, longest gap {gaps.max():.3f} s")
+        assert len(window) > 50 and gaps.max() < 1.0, gaps.max()
+        status = wait_until(lambda: (s := http("GET", f"{base}/goals/{gid}")["status"]) not in
+                            ("planning", "active", "unknown", "pending") and s, 120, "the goal finished")
+        assert status == "reached", http("GET", f"{base}/goals/{gid}")
+        assert {n: sup_state(log_dir)["services"][n]["pid"] for n in off_loop} == pids  # none restarted
+
+
 def test_gateway_kill_keeps_the_goal(graph, monkeypatch):  # type: ignore[no-untyped-def]
     """kill -9 of the gateway mid-goal (the supervisor restarts it): the goal is still known with
     its position and tolerance and reaches "reached"; after another kill -9 the finished goal is

@@ -305,3 +305,38 @@ def test_when_picks_a_graph_variant_and_peers_are_checked(tmp_path: Path) -> Non
     bad.write_text(HEAD.replace("[vars]", '[vars]\nloop = "split"') + fake("a") + 'when = "loop"\n')
     with pytest.raises(GraphError, match="expected \"var=value\""):
         load_graph(bad, tmp_path)
+
+
+def test_a_warm_spare_takes_over(tmp_path: Path) -> None:
+    """`spare = true`: beside the running service the supervisor keeps a warm spare
+    (deploy/spare.py, its imports done, no session); a restart tells it to go, so the new
+    process is the spare's (same pid), it comes alive, and a fresh spare is made. The supervisor
+    stops every spare on exit, and a spare that is never told to go never announces itself."""
+    graph = tmp_path / "graph.toml"
+    graph.write_text(HEAD + fake("a") + "spare = true\n")
+    log_dir = tmp_path / "logs"
+    with start_supervisor(graph, log_dir) as sup:
+        sup.wait_for_log("supervisor: all 1 services alive", timeout=30)
+        spare = wait_until(lambda: service_state(log_dir, "a").get("spare_pid"), 10, "a spare")
+        pid = service_state(log_dir, "a")["pid"]
+        assert spare != pid and not gone(spare)
+        os.kill(pid, signal.SIGKILL)
+        wait_until(lambda: (s := service_state(log_dir, "a"))["state"] == "alive" and s["pid"] != pid, 20,
+                   "a restarted")
+        assert service_state(log_dir, "a")["pid"] == spare  # the spare went
+        spare2 = wait_until(lambda: service_state(log_dir, "a").get("spare_pid"), 10, "a new spare")
+        assert spare2 not in (spare, pid)
+        assert "(start #2, from its warm spare)" in (log_dir / "supervisor.log").read_text()
+        a_log = (log_dir / "a.log").read_text()
+        assert a_log.count("fake_service a: ready") == 2  # the first process and the spare, not spare2
+        assert sup.stop(signal.SIGTERM, grace=20) == 0
+    for p in (spare, spare2):
+        wait_until(lambda p=p: gone(p), 10, f"spare {p} gone")
+
+
+def test_spare_needs_a_module(tmp_path: Path) -> None:
+    graph = tmp_path / "graph.toml"
+    graph.write_text(HEAD + fake("a").replace('module = "tests.fake_service"', 'command = ["sleep"]')
+                     + "spare = true\n")
+    with pytest.raises(GraphError, match="spare needs module"):
+        load_graph(graph, tmp_path / "logs")
