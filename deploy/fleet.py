@@ -98,8 +98,14 @@ def host_of(i: int, hosts: int) -> int:
 
 def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0, model: str = "drone",
              scene: str = "stonehenge", prefix: str = "splatpilot", site: str = "site",
-             obs_hz: float = 0.0, gateway_port: int = 0) -> dict[str, Any]:
-    """The fleet graph as a dict (written as TOML by `write`)."""
+             obs_hz: float = 0.0, gateway_port: int = 0, command_hold_ticks: float = 2.5) -> dict[str, Any]:
+    """The fleet graph as a dict (written as TOML by `write`).
+
+    command_hold_ticks: a simulator applies a command for at most this many control periods,
+    then brakes by itself (its --command-max-age; the one-robot graph's default is 0.2 s = 10
+    ticks at 50 Hz). The rows' 1 cm sampled-data margin covers one period of hold; on the loaded
+    machine the controller's up-to-0.1 s wait for late terms made the simulator hold a command
+    for 5-6 periods, and the 10-minute run grazed floaters by up to 2.8 mm (docs/fleet.md)."""
     if not 1 <= robots <= 64 or not 1 <= hosts <= 16:
         raise ValueError(f"robots 1..64 and hosts 1..16, got {robots}, {hosts}")
     ids = robot_ids(robots)
@@ -126,7 +132,8 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
                          "role": "simulator",
                          "args": ["--connect", "{connect}", "--robot", rid, "--prefix", prefix, "--model", model,
                                   f"--scene={scene}", "--position=" + ",".join(str(v) for v in start),
-                                  "--rate-hz", str(rate_hz), "--obs-hz", str(obs_hz)]})
+                                  "--rate-hz", str(rate_hz), "--obs-hz", str(obs_hz),
+                                  "--command-max-age", str(round(command_hold_ticks / rate_hz, 4))]})
         services.append({"name": f"{rid}.controller", "host": host, "robot": rid, "module": "services.controller",
                          "role": "controller",
                          "args": ["--connect", "{connect}", "--robot", rid, "--model", model,
