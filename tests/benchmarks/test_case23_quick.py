@@ -31,3 +31,26 @@ def test_case23_quick(tmp_path: Path) -> None:
     assert rows["off"]["reached"] and rows["off"]["uncertainty_reduction"] > 0.1
     series = json.loads((out / "case23" / "narrow_gap_series_quick.json").read_text())
     assert len(series["off"]["h_s"]) == rows["off"]["steps"]
+
+
+def test_case23_merge_keeps_every_part(tmp_path: Path) -> None:
+    """--merge joins per-scene runs: every row, each part's commit and load, the planned-rows table."""
+    from benchmarks.case23 import merge
+
+    row = {"experiment": "drone_off_look", "scene": "side_gap", "q": 2, "w_pi": 0.01, "perception": "off",
+           "reached": True, "collisions": 0, "min_h_s": 0.05, "infeasible_qp": 0, "uncertainty_reduction": 0.6,
+           "eig_acquired": 1.0, "time_to_goal_s": 11.2, "h_s_probe_initial": -0.005, "h_s_probe_final": 0.15,
+           "model": "drone", "backend": None, "t_goal_s": 11.2, "task_unc_reduction": 0.6, "slack_active_frac": 0.0,
+           "planned": True, "look": True, "look_gave_up": False, "opened_t_s": 2.0, "route": "short",
+           "path_length_m": 5.1, "task_unc_reduction_obstacles": 0.8, "decisive_unc_reduction": 0.9,
+           "path_unc_reduction": 0.6}
+    for i, scene in enumerate(("side_gap", "narrow_gap_closed")):
+        doc = {"machine": "m", "commit": f"c{i}", "config": {}, "wall_s": 1.0, "loadavg": {"start": [i]},
+               "setups": {scene: {}}, "rows": [dict(row, scene=scene)]}
+        (tmp_path / f"part{i}.json").write_text(json.dumps(doc))
+    out = merge(["part0", "part1"], tmp_path, "merged")
+    assert [r["scene"] for r in out["rows"]] == ["side_gap", "narrow_gap_closed"]
+    assert [p["commit"] for p in out["parts"]] == ["c0", "c1"]
+    assert set(out["setups"]) == {"side_gap", "narrow_gap_closed"}
+    md = (tmp_path / "merged.md").read_text()
+    assert "opened 2 s" in md and md.count("| drone_off_look |") == 4  # both tables, both scenes
