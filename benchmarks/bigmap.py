@@ -85,9 +85,12 @@ def _ply_read_s(path: Path) -> float:
     return round(float(out.stdout.strip().splitlines()[-1]), 3)
 
 
-def _graph_toml(log_dir: Path) -> Path:
+def _graph_toml(log_dir: Path, alive_timeout_s: float) -> Path:
     text = (ROOT / "deploy" / "graph.toml").read_text()
     text = text.replace("[zenoh]\n", '[zenoh]\nauth = "off"\n', 1)
+    # a big map on a small, loaded machine: the services that read it need longer to announce
+    text = re.sub(r"^alive_timeout_s = [0-9.]+", lambda m: f"alive_timeout_s = {max(alive_timeout_s, 30.0):g}",
+                  text, flags=re.MULTILINE)
     p = log_dir / "graph.bigmap.toml"
     p.write_text(text)
     return p
@@ -155,7 +158,8 @@ def _switch_lines(log_dir: Path, version: int) -> dict[str, str]:
     return out
 
 
-def run_size(n: int, work: Path, settle_s: float, start_timeout_s: float) -> dict[str, Any]:
+def run_size(n: int, work: Path, settle_s: float, start_timeout_s: float,
+             alive_timeout_s: float = 600.0) -> dict[str, Any]:
     from shared.wire.config import zenoh_config
     from shared.wire.keys import Keys
     from shared.wire.node import ServiceNode
@@ -172,7 +176,8 @@ def run_size(n: int, work: Path, settle_s: float, start_timeout_s: float) -> dic
     if log_dir.exists():
         subprocess.run(["rm", "-rf", str(log_dir)], check=True)
     log_dir.mkdir(parents=True)
-    cmd = [sys.executable, "-m", "deploy.supervisor", str(_graph_toml(log_dir)), "--log-dir", str(log_dir),
+    toml = _graph_toml(log_dir, alive_timeout_s)
+    cmd = [sys.executable, "-m", "deploy.supervisor", str(toml), "--log-dir", str(log_dir),
            "--set", "gateway_port=0", "--set", "scene=", "--set", f"ply={ply}"]
     out_path = log_dir / "supervisor.out"
     t0 = time.monotonic()
@@ -232,7 +237,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="500000,2000000,6000000")
     ap.add_argument("--work", default="/tmp/splatpilot-bigmap")
     ap.add_argument("--settle-s", type=float, default=10.0)
-    ap.add_argument("--start-timeout-s", type=float, default=300.0)
+    ap.add_argument("--start-timeout-s", type=float, default=900.0)
+    ap.add_argument("--alive-timeout-s", type=float, default=600.0,
+                    help="every service's alive_timeout_s in the benchmark's graph (the supervisor kills a "
+                         "service that has not announced by then)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "bigmap.json"))
     ap.add_argument("--merge", action="store_true", help="keep the runs of other sizes already in --out")
     a = ap.parse_args(argv)
@@ -240,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     runs = []
     for n in (int(float(s)) for s in a.sizes.split(",")):
-        r = run_size(n, work, a.settle_s, a.start_timeout_s)
+        r = run_size(n, work, a.settle_s, a.start_timeout_s, a.alive_timeout_s)
         print(json.dumps(r), flush=True)
         runs.append(r)
     keys = ("splats", "total_rss_mb", "rss_by_service", "graph_start_s", "version_switch_s", "ply_read_s",
