@@ -509,6 +509,7 @@ class Child:
     out_at: float | None = None  # when its stall output last grew
     stalls: int = 0
     spare: subprocess.Popen | None = None  # a warm spare waiting for "go" on its stdin (spec.spare)
+    env: dict[str, str] = field(default_factory=dict)  # the environment of its last start (and its spare's)
 
     @property
     def running(self) -> bool:
@@ -591,9 +592,8 @@ class Supervisor:
         c.alive_since = c.lost_since = c.kill_at = c.kill_reason = None
         c.hb_at = c.out_at = None
         c.hb_sent = {}
+        c.env = env
         log.info("supervisor: started %s pid=%d (start #%d%s)", spec.name, c.popen.pid, c.starts, how)
-        if spec.spare:
-            self._new_spare(c, env)
 
     def _nice(self, popen: subprocess.Popen, spec: ServiceSpec) -> None:
         if spec.nice:
@@ -724,6 +724,8 @@ class Supervisor:
             if up and c.state == "starting" and c.running:
                 c.state, c.alive_since = "alive", now
                 log.info("supervisor: %s alive after %.2f s (pid=%d)", name, now - c.started_at, c.popen.pid)  # type: ignore[union-attr]
+                if c.spec.spare and c.spare is None:  # once alive: a start (or a config error) never waits on it
+                    self._new_spare(c, c.env)
             elif up and c.state == "alive":
                 if c.lost_since is not None:
                     log.info("supervisor: %s liveliness back after %.2f s", name, now - c.lost_since)
