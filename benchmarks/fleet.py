@@ -19,7 +19,9 @@ Summary fields:
 - partition_brake_s: cut -> every robot of the cut host has a brake command (the latest over its
   robots); partition_resume_s: rejoin -> every one of them has a non-brake command again
   (the cut host's own monitor sees its robots throughout); others_ok_during_cut: the share of
-  the other robots' commands during the cut that were filtered, not brakes;
+  the other robots' commands during the cut that were filtered, not brakes; cut_ok_during_cut:
+  the same share for the cut host's robots from 0.3 s after the cut to the rejoin (0: braking
+  throughout);
 - cpu_pct_by_service: CPU time over the measured window / wall time, % of one core, summed
   per role (and per process in cpu_pct_by_process); loadavg before and after.
 """
@@ -275,7 +277,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cut_robots = [r for i, r in enumerate(robots) if cut_host and f"h{host_of(i, args.hosts)}" == cut_host]
     other_robots = [r for r in robots if r not in cut_robots]
     brake_s = resume_s = None
-    others_ok = None
+    others_ok = cut_ok = None
     if t_cut is not None and t_join is not None:
         rec_cut = records[int(cut_host[1:])]  # type: ignore[index]
         bt = [first_time(rec_cut["cmds"][r], t_cut, is_brake) for r in cut_robots]
@@ -284,6 +286,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         resume_s = None if any(t is None for t in rt) else max(rt) - t_join  # type: ignore[type-var, operator]
         during = [s for r in other_robots for (t, s, _) in records[0]["cmds"][r] if t_cut <= t <= t_join]
         others_ok = (sum(not is_brake(s) for s in during) / len(during)) if during else None
+        held = [s for r in cut_robots for (t, s, _) in rec_cut["cmds"][r] if t_cut + 0.3 <= t <= t_join]
+        cut_ok = (sum(not is_brake(s) for s in held) / len(held)) if held else None
     cpu_proc = {n: None if cpu0[n] is None or cpu1[n] is None else round(100 * (cpu1[n] - cpu0[n]) / wall, 2)
                 for n in pids}
     cpu_role: dict[str, float] = {}
@@ -307,6 +311,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "partition_resume_s": None if resume_s is None else round(resume_s, 3),
         "partition_cut_s": args.cut_s if t_cut else None, "cut_host": cut_host, "cut_robots": cut_robots,
         "others_ok_during_cut": None if others_ok is None else round(others_ok, 3),
+        "cut_ok_during_cut": None if cut_ok is None else round(cut_ok, 3),  # 0: the cut side brakes throughout
         "min_pair_gap_m": None if not math.isfinite(gap_min) else round(gap_min, 4),
         "pair_samples_compared": compared,
         "state_rate_hz_by_robot": rates,
