@@ -36,7 +36,7 @@ scalars) are buffered and sent with `send_columns` every 0.5 s, which costs a li
 per value instead of an `rr.log` call; rows then carry "tick" and "time" but no "log_time". The map is
 fetched on its own
 thread. Queryable `recorder/status` (kind recorder.status, empty body) ->
-{path, received {topic: n}, logged {topic: n}, map_version, n_splats_logged, errors,
+{path, received {topic: n}, logged {topic: n}, queued, dropped {topic: n}, map_version, n_splats_logged, errors,
 web_url, grpc_url, web_error}.
 
 Live view (`serve_web_port`, `--serve-web PORT`; off by default): the same RecordingStream
@@ -115,6 +115,7 @@ class RecorderConfig:
     grpc_port: int = 0  # the live view's gRPC server port (0: a free one); only with serve_web_port
     web_memory_limit: str = "1GiB"  # what the gRPC server buffers for late viewers
     segment_s: float = 0.0  # > 0: close the file every this many seconds, as <stem>.part<k><suffix>
+    max_queued: int = 3000  # messages waiting for the writer (~15 s of the loop's); beyond: dropped, counted
 
     def __post_init__(self) -> None:
         if not self.out:
@@ -127,6 +128,8 @@ class RecorderConfig:
             raise ValueError(f"traj_step_m: expected a finite number >= 0, got {self.traj_step_m}")
         if not (math.isfinite(self.segment_s) and self.segment_s >= 0):
             raise ValueError(f"segment_s: expected a finite number >= 0, got {self.segment_s}")
+        if self.max_queued < 1:
+            raise ValueError(f"max_queued: expected >= 1, got {self.max_queued}")
         if self.traj_segment < 2:
             raise ValueError(f"traj_segment: expected >= 2, got {self.traj_segment}")
         for name in ("serve_web_port", "grpc_port"):
@@ -252,6 +255,38 @@ class _Columns:
                 times.clear()
                 values.clear()
         return n
+
+
+class Inbox:
+    """The Zenoh callbacks' hand-off to the writer thread, bounded: a writer that falls behind (a
+    busy machine; the recorder runs niced) drops the newest messages and counts them per topic
+    instead of holding an ever longer backlog in memory. `put` (the map fetcher's) waits for room."""
+
+    def __init__(self, maxsize: int) -> None:
+        self.queue: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=maxsize)
+        self.dropped: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def offer(self, topic: str, body: Any) -> bool:
+        try:
+            self.queue.put_nowait((topic, body))
+            return True
+        except queue.Full:
+            with self._lock:
+                self.dropped[topic] = self.dropped.get(topic, 0) + 1
+            return False
+
+    def put(self, item: tuple[str, Any], timeout: float | None = None) -> None:
+        self.queue.put(item, timeout=timeout)
+
+    def get(self, timeout: float | None = None) -> tuple[str, Any]:
+        return self.queue.get(timeout=timeout)
+
+    def get_nowait(self) -> tuple[str, Any]:
+        return self.queue.get_nowait()
+
+    def qsize(self) -> int:
+        return self.queue.qsize()
 
 
 class Recorder:
@@ -560,7 +595,7 @@ class Segments:
 
 
 def _map_fetcher(node: ServiceNode, config: RecorderConfig, wanted: dict, wake: threading.Event,
-                 stop: threading.Event, out: queue.Queue[tuple[str, Any]]) -> None:
+                 stop: threading.Event, out: Inbox) -> None:
     """Fetch the map at start and whenever a version other than the last fetched is announced."""
     from shared.wire.mapwire import fetch_map
 
@@ -608,7 +643,7 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
             log.error("recorder: %s", web_error)
     writer = Recorder(rec, config)
     segments = Segments(rec, path, 0.0 if live else config.segment_s, blueprints)
-    items: queue.Queue[tuple[str, Any]] = queue.Queue()
+    items = Inbox(config.max_queued)
     received = {t: 0 for t in TOPICS}
     wanted: dict[str, int] = {}
     wake = threading.Event()
@@ -618,7 +653,7 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
         def on_body(body: dict) -> None:
             with lock:
                 received[topic] += 1
-            items.put((topic, body))
+            items.offer(topic, body)
         return on_body
 
     def on_map_version(body: dict) -> None:
@@ -636,6 +671,7 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
         if web is not None and not up:
             error = f"the rerun web viewer exited with status {web.returncode} (port taken?)"
         return {"path": str(path), "received": got, "logged": dict(writer.logged), "queued": items.qsize(),
+                "dropped": dict(items.dropped),
                 "map_version": writer.map_version, "n_splats_logged": writer.n_splats_logged,
                 "errors": writer.errors, "web_url": web_url if up else None, "grpc_url": grpc_url,
                 "web_error": error}

@@ -89,3 +89,22 @@ def test_rotation_leaves_no_state_behind(tmp_path):
         assert v.returncode == 0, (part, v.stdout, v.stderr)
         shown = subprocess.run([RERUN, "rrd", "print", "-v", str(part)], capture_output=True, text=True, timeout=60)
         assert "blueprint" in (shown.stdout + shown.stderr).lower(), part  # the file opens with its layout
+
+
+def test_inbox_is_bounded_and_counts_what_it_drops():
+    """The callbacks' hand-off to the writer: a writer that falls behind never holds more than
+    max_queued messages; the newest beyond that are dropped and counted per topic, the queued ones
+    come out in order."""
+    from services.recorder.service import Inbox, RecorderConfig
+
+    box = Inbox(3)
+    assert [box.offer("sim.state", {"stamp": i}) for i in range(5)] == [True, True, True, False, False]
+    assert box.offer("ctrl.telemetry", {}) is False
+    assert box.qsize() == 3 and box.dropped == {"sim.state": 2, "ctrl.telemetry": 1}
+    assert [box.get_nowait()[1]["stamp"] for _ in range(3)] == [0, 1, 2]
+    assert box.offer("sim.state", {"stamp": 9}) is True
+    assert RecorderConfig(out="x.rrd").max_queued >= 1000
+    import pytest
+
+    with pytest.raises(ValueError, match="max_queued"):
+        RecorderConfig(out="x.rrd", max_queued=0)
