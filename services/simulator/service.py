@@ -13,7 +13,8 @@ drift) it
      for one dt with model.step; a brake command (status "brake*": the controller's fail-safe)
      is carried out here, on the current state every tick, like a stale command (so braking
      never lags behind the state the command was computed for: speed non-increasing, at most
-     a_max); a command older than command_max_age_s (wall clock since
+     a_max); a command older than command_hold_s (command_max_age_s, at most
+     command_hold_periods = 2.5 periods; wall clock since
      it was received), or none at all, means brake: the double integrator decelerates at
      a_max against its velocity (model.brake; it never overshoots through zero, and once
      the speed is below rest_speed the velocity is set to exactly 0), the unicycle stops,
@@ -91,6 +92,10 @@ class SimulatorConfig:
     r_v: float = _P.r_v  # robot ball radius for contact [m]
     k_sigma: float = DEFAULT_K_SIGMA
     command_max_age_s: float = _P.command_max_age_s
+    # a command is held at most this many periods (then the robot brakes): the safety row
+    # covers one zero-order-hold period within h_margin; a command computed for x_k and held
+    # for 0.2 s (10 periods at 50 Hz) on a busy machine let a fleet robot graze floaters
+    command_hold_periods: float = 2.5
     a_max: float = _P.a_max  # braking deceleration [m/s^2]
     u_max_accel: float = _P.u_max_accel
     rest_speed: float = 1e-3  # braking below this speed [m/s] ends at rest (v = 0 exactly)
@@ -117,6 +122,8 @@ class SimulatorConfig:
             raise ValueError(f"rest_speed: expected a number >= 0, got {self.rest_speed}")
         if not (math.isfinite(self.command_max_age_s) and self.command_max_age_s > 0):
             raise ValueError(f"command_max_age_s: expected a positive number, got {self.command_max_age_s}")
+        if not (math.isfinite(self.command_hold_periods) and self.command_hold_periods >= 1):
+            raise ValueError(f"command_hold_periods: expected a number >= 1, got {self.command_hold_periods}")
         if len(self.position) != 3 or not all(math.isfinite(v) for v in self.position):
             raise ValueError(f"position: expected 3 finite numbers, got {list(self.position)}")
         if not (math.isfinite(self.obs_hz) and 0 <= self.obs_hz <= 100):
@@ -124,6 +131,11 @@ class SimulatorConfig:
         if self.max_ticks is not None and self.max_ticks < 0:
             raise ValueError(f"max_ticks: expected >= 0, got {self.max_ticks}")
         self.params()  # validates a_max, u_max_accel
+
+    def command_hold_s(self) -> float:
+        """How long a command is applied at most: command_max_age_s, and no more than
+        command_hold_periods periods."""
+        return min(self.command_max_age_s, self.command_hold_periods / self.rate_hz)
 
     @property
     def dt(self) -> float:
@@ -285,6 +297,7 @@ class Simulation:
         self._cmd: tuple[np.ndarray, float, object, str] | None = None  # u, received (perf), stamp, status
         self._exact: tuple[np.ndarray, float, int] | None = None  # last exact clearance check
         self.latency = CommandLatency()
+        self._hold_s = config.command_hold_s()
         self._state_file: StateFile | None = None
         self._resume()
         self._update_clearance()
@@ -402,10 +415,11 @@ class Simulation:
                 return None
             cmd = self._cmd
             stops = False
-            if cmd is not None and now - cmd[1] <= self.config.command_max_age_s and cmd[3].startswith("brake"):
+            fresh = cmd is not None and now - cmd[1] <= self._hold_s
+            if cmd is not None and fresh and cmd[3].startswith("brake"):
                 (u, stops), self.cmd_stamp, self.braking = self._brake_input(), cmd[2], True
                 self.brake_ticks += 1
-            elif cmd is not None and now - cmd[1] <= self.config.command_max_age_s:
+            elif cmd is not None and fresh:
                 u, self.cmd_stamp, self.braking = cmd[0], cmd[2], False
             else:
                 (u, stops), self.cmd_stamp, self.braking = self._brake_input(), None, True

@@ -424,3 +424,23 @@ def test_state_file_keeps_the_newest_intact_record(tmp_path: Path) -> None:
     again = Simulation(cfg, None)
     assert again.resumed
     np.testing.assert_array_equal(again.x[:3], [3.0, -1.0, 0.7])
+
+
+def test_a_command_is_held_at_most_a_few_periods_then_the_robot_brakes() -> None:
+    """Zero-order hold beyond one period is outside what the safety row covers: a command is
+    applied for at most command_hold_periods (2.5) periods, even when command_max_age_s is
+    longer, then the robot brakes (monotone, the backup policy)."""
+    cfg = SimulatorConfig(model="double_integrator", position=(0.0, 0.0, 1.0), rate_hz=50.0,
+                          command_max_age_s=0.2, x0=(0.0, 0.0, 1.0, 0.5, 0.0, 0.0))
+    assert cfg.command_hold_s() == pytest.approx(0.05)
+    sim = Simulation(cfg, None)
+    assert sim.set_command({"stamp": 0, "u": [1.0, 0.0, 0.0], "status": "ok"}, now=0.0)
+    sim.tick(now=0.04)  # 2 periods old: still applied
+    assert not sim.state_body()["braking"] and sim.state_body()["x"][3] > 0.5
+    v = sim.state_body()["x"][3]
+    sim.tick(now=0.06)  # 3 periods old (younger than command_max_age_s): brake
+    assert sim.state_body()["braking"] and sim.status()["stale_ticks"] == 1
+    assert sim.state_body()["x"][3] < v
+    with pytest.raises(ValueError, match="command_hold_periods"):
+        SimulatorConfig(model="double_integrator", command_hold_periods=0.5)
+    assert SimulatorConfig(model="double_integrator", rate_hz=1.0).command_hold_s() == pytest.approx(0.2)
