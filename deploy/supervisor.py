@@ -155,6 +155,7 @@ class Graph:
     auth: str = "acl"  # acl | usrpwd | off (only with the supervisor's own router)
     auth_dir: Path | None = None  # <log_dir>/zenoh-auth: users.txt, credentials.json, acl.json, operator.json
     peers: tuple[str, ...] = ()  # Zenoh peers linked directly (auth: they check peers.txt, only each other)
+    peer_endpoints: dict[str, str] = field(default_factory=dict)  # peer -> its loopback listener
 
 
 AUTH_MODES = ("acl", "usrpwd", "off")
@@ -482,7 +483,8 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
     return Graph(path=path, robot=robot, prefix=prefix, endpoint=endpoint, router_listen=listen,
                  router_config=config_file, vars=vars_, services=services, alive_timeout_s=alive_timeout,
                  stop_grace_s=stop_grace,
-                 lost_kill_s=lost_kill, auth=auth, auth_dir=auth_dir, peers=peers)
+                 lost_kill_s=lost_kill, auth=auth, auth_dir=auth_dir, peers=peers,
+                 peer_endpoints={n: f"tcp/127.0.0.1:{free_port()}" for n in peers})
 
 
 # ----------------------------------------------------------------------------- processes
@@ -569,8 +571,13 @@ class Supervisor:
             env["SPLATPILOT_ZENOH_PASSWORD"] = self.credentials[spec.name]
         env.pop("SPLATPILOT_ZENOH_PEER_DICTIONARY", None)
         if spec.name in self.graph.peers:  # a peer of the loop: its own loopback port, linked to the others
+            # each peer dials the router and every other peer itself (gossip alone left some pairs
+            # unlinked when they started together: tests/deploy/test_peers.py); the ports stay the
+            # same across restarts
             env["SPLATPILOT_ZENOH_MODE"] = "peer"
-            env["SPLATPILOT_ZENOH_LISTEN"] = "tcp/127.0.0.1:0"
+            env["SPLATPILOT_ZENOH_LISTEN"] = self.graph.peer_endpoints[spec.name]
+            env["SPLATPILOT_ZENOH_CONNECT"] = ",".join(
+                [self.graph.endpoint, *(ep for n, ep in self.graph.peer_endpoints.items() if n != spec.name)])
             if self.graph.auth_dir is not None:
                 env["SPLATPILOT_ZENOH_PEER_DICTIONARY"] = str(self.graph.auth_dir / PEERS_FILE)
         env.update(spec.env)

@@ -50,8 +50,45 @@ def _status(node: ServiceNode) -> dict:
     return got[0]
 
 
-def _loop_through_a_router_stop(g: dict) -> tuple[int, int]:
+def _tcp_sockets(pid: int) -> list[tuple[int, int, str]]:
+    """(local port, remote port, state hex) of the IPv4 TCP sockets `pid` holds."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = []
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        f = line.split()
+        if f[9] in inodes:
+            out.append((int(f[1].split(":")[1], 16), int(f[2].split(":")[1], 16), f[3]))
+    return out
+
+
+def _linked(pid_a: int, pid_b: int) -> bool:
+    """A direct established TCP link between two processes (either side may have dialled)."""
+    a, b = _tcp_sockets(pid_a), _tcp_sockets(pid_b)
+    listen_a = {lp for lp, _, st in a if st == "0A"}
+    listen_b = {lp for lp, _, st in b if st == "0A"}
+    return any(st == "01" and rp in listen_b for _, rp, st in a) or any(
+        st == "01" and rp in listen_a for _, rp, st in b)
+
+
+def _wait_for_peer_links(g: dict, names: list[str]) -> None:
+    """Gossip links the peers a moment after they start: wait until every pair is linked."""
+    def all_linked() -> bool:
+        pids = _pids(g)
+        return all(_linked(pids[a], pids[b]) for i, a in enumerate(names) for b in names[i + 1:])
+    wait_until(all_linked, 30, f"direct links between {names}")
+
+
+def _loop_through_a_router_stop(g: dict, peers: list[str] | None = None) -> tuple[int, int]:
     """(commands applied, brake ticks) by the simulator while the router was SIGSTOPped 2 s."""
+    if peers:
+        _wait_for_peer_links(g, peers)
     with _operator(g) as node:
         wait_until(lambda: _status(node)["commands"] > 2 * RATE_HZ, 60, "commands flowing")
         s0 = _status(node)
@@ -89,7 +126,7 @@ def _listening_ports(pid: int) -> list[int]:
 @pytest.mark.slow
 def test_the_peer_loop_does_not_cross_the_router_and_admits_no_stranger(tmp_path: Path) -> None:
     with running_graph(tmp_path, *SETS, f"peers={PEERS}", only=LOOP) as g:
-        applied, braked = _loop_through_a_router_stop(g)
+        applied, braked = _loop_through_a_router_stop(g, PEERS.split(","))
         # ~100 ticks in 2 s: the peers answered (nearly) all of them with fresh, filtered commands
         assert applied >= 0.8 * 2 * RATE_HZ and braked <= 0.1 * 2 * RATE_HZ, (applied, braked)
 
@@ -114,6 +151,7 @@ def test_the_client_loop_stops_with_the_router(tmp_path: Path) -> None:
     """The contrast that makes the peer test mean something: through the router, a stopped
     router stops the loop and the simulator brakes."""
     with running_graph(tmp_path, *SETS, only=LOOP) as g:
+        assert not _linked(_pids(g)["simulator"], _pids(g)["controller"])  # clients: only via the router
         applied, braked = _loop_through_a_router_stop(g)
         assert applied <= 0.3 * 2 * RATE_HZ and braked >= 0.5 * 2 * RATE_HZ, (applied, braked)
 
@@ -129,7 +167,7 @@ def test_the_fused_loop_reaches_a_goal_behind_a_wall_and_keeps_going_without_the
     start = "-2.6,0.0,0.6"
     with running_graph(tmp_path, "scene=pocket", f"start={start}", "model=double_integrator", f"rate_hz={RATE_HZ}",
                        "loop=fused", "peers=simulator,fused", only="map_store,fused,simulator,planner,gateway") as g:
-        applied, braked = _loop_through_a_router_stop(g)
+        applied, braked = _loop_through_a_router_stop(g, ["simulator", "fused"])
         assert applied >= 0.8 * 2 * RATE_HZ and braked <= 0.1 * 2 * RATE_HZ, (applied, braked)
         code, body = http("POST", f"{g['base']}/goals", {"position": [2.6, 0.0, 0.6], "tolerance": 0.2})
         assert code == 201 and body["status"] == "active", body
