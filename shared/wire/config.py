@@ -6,9 +6,9 @@ tcp/127.0.0.1:<port>; every service opens its session in *client* mode connected
 it. Multicast scouting is off, so nothing leaves loopback unless a config file says so.
 
 The loop's services may instead run as *peers* (graph [zenoh] peers, docs/loop.md): each
-listens on a loopback port of its own, connects to the router, and learns the other peers'
-locators from it by gossip (on for peers and the router, off for clients), then links to them
-directly, so a loop message crosses one TCP link instead of two. A peer accepts only
+listens on a loopback port of its own and connects to the router and to the other peers (the
+supervisor passes their endpoints; gossip, on for peers and the router, off for clients, adds
+what it learns), so a loop message crosses one TCP link instead of two. A peer accepts only
 sessions that authenticate against SPLATPILOT_ZENOH_PEER_DICTIONARY (the router and the
 other loop peers); everyone else still reaches it only through the router and its ACL.
 """
