@@ -106,21 +106,8 @@ def _loop_through_a_router_stop(g: dict, peers: list[str] | None = None) -> tupl
 
 
 def _listening_ports(pid: int) -> list[int]:
-    """TCP ports `pid` listens on (its socket inodes matched in /proc/net/tcp)."""
-    inodes = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
-        try:
-            target = os.readlink(fd)
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
-    ports = []
-    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
-        f = line.split()
-        if f[3] == "0A" and f[9] in inodes:  # state LISTEN
-            ports.append(int(f[1].split(":")[1], 16))
-    return ports
+    """TCP ports `pid` listens on."""
+    return [lp for lp, _, state in _tcp_sockets(pid) if state == "0A"]
 
 
 @pytest.mark.slow
