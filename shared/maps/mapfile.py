@@ -53,7 +53,7 @@ from shared.maps.splatmap import SplatMap
 
 __all__ = ["MapFileError", "MAP_DIR_ENV", "default_map_dir", "version_path", "find_version", "write_mapfile",
            "open_mapfile", "prune_mapdir", "list_versions", "shared_base", "derived_path",
-           "write_derived", "open_derived", "file_lock", "mapped_base_digest"]
+           "write_derived", "open_derived", "file_lock", "mapped_base_digest", "mapped_base_file"]
 
 log = logging.getLogger("splatpilot.mapfile")
 
@@ -452,17 +452,22 @@ def file_lock(path: Path) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def mapped_base_digest(m: SplatMap) -> str | None:
-    """The base digest (its first 32 hex digits, as in the file name) of the base file `m`'s
-    means are a memory map of, or None (a map in memory)."""
+def mapped_base_file(m: SplatMap) -> Path | None:
+    """The base file `m`'s means are a memory map of, or None (a map in memory)."""
     a: object = m.means
     while a is not None:
         if isinstance(a, np.memmap):
-            name = Path(str(a.filename)).name
-            found = re.fullmatch(r"base-([0-9a-f]{32})\.spm", name)
-            return found.group(1) if found else None
+            path = Path(str(a.filename))
+            return path if re.fullmatch(r"base-[0-9a-f]{32}\.spm", path.name) else None
         a = getattr(a, "base", None)
     return None
+
+
+def mapped_base_digest(m: SplatMap) -> str | None:
+    """The base digest (its first 32 hex digits, as in the file name) of the base file `m`'s
+    means are a memory map of, or None (a map in memory)."""
+    path = mapped_base_file(m)
+    return path.name[len("base-"):-len(".spm")] if path is not None else None
 
 
 # ---------------------------------------------------------------------------- cleanup

@@ -21,19 +21,29 @@ M point/ellipsoid pairs.
 
 `GroundTruthContact` answers "is the robot ball (radius r) touching any splat" exactly,
 checking only splats whose centre can matter: sd_i(p) >= |p - c_i| - max_j e_ij, so with
-an upper bound U on the minimum (the nearest few centres, exact), only splats with
-|p - c_i| <= U + max_j e_ij need the exact distance. Splats are grouped by their largest
-radius (factor-2 bins), one KD-tree per group, queried with radius U + (bin's largest).
+an upper bound U on the minimum (the exact distance of the nearest centres found), only
+splats with |p - c_i| <= U + max_j e_ij need the exact distance. The splats are looked up
+in the safety barrier's spatial index structure (shared.safety.barrier.SpatialIndex: size
+classes by the largest scale, one uniform grid per class), scanned per class within
+U + k_sigma * (the class's largest scale). For a map memory-mapped from a host map directory
+that structure is the derived file the safety service and the planner share
+(`shared_index`), and rotations and radii are computed from the mapped float32 columns for
+the candidates only: the simulator holds no copy of the map of its own (at 6M splats the
+KD-trees and float64 arrays it held were 1.7 GB).
 """
 
 from __future__ import annotations
 
+import math
+import threading
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
+from numba import njit
 
-from shared.maps.splatmap import SplatMap
+from shared.maps.splatmap import SplatMap, quat_to_rotmat
+from shared.safety.barrier import SpatialIndex, shared_index
 
 DEFAULT_K_SIGMA = 1.0  # splat ellipsoid = 1-sigma surface, as SAFER-Splat
 _MAX_BISECT = 2200  # enough for any double bracket (Eberly: ~1100 for float64)
@@ -230,69 +240,145 @@ def splat_radii(scales: np.ndarray, k_sigma: float = DEFAULT_K_SIGMA) -> np.ndar
     return k_sigma * np.asarray(scales, dtype=np.float64)
 
 
+@njit(cache=True, nogil=True)
+def _near_rows(p0: float, p1: float, p2: float, R: np.ndarray, cls_lo: np.ndarray, cls_cell: np.ndarray,
+               cls_dims: np.ndarray, cls_off: np.ndarray, cell_start: np.ndarray, data: np.ndarray,
+               out: np.ndarray) -> int:
+    """The index rows of class k whose centre is within R[k] of p (R[k] < 0: none), ascending
+    per class, into `out`; their number, or minus the room needed when `out` is too small
+    (nothing is left out then: the caller grows `out` and asks again)."""
+    n = 0
+    need = 0
+    for k in range(cls_lo.shape[0]):
+        r = R[k]
+        if r < 0.0:
+            continue
+        h = cls_cell[k]
+        d0, d1, d2 = cls_dims[k, 0], cls_dims[k, 1], cls_dims[k, 2]
+        ix0 = max(0, int(math.floor((p0 - r - cls_lo[k, 0]) / h)))
+        ix1 = min(d0 - 1, int(math.floor((p0 + r - cls_lo[k, 0]) / h)))
+        iy0 = max(0, int(math.floor((p1 - r - cls_lo[k, 1]) / h)))
+        iy1 = min(d1 - 1, int(math.floor((p1 + r - cls_lo[k, 1]) / h)))
+        iz0 = max(0, int(math.floor((p2 - r - cls_lo[k, 2]) / h)))
+        iz1 = min(d2 - 1, int(math.floor((p2 + r - cls_lo[k, 2]) / h)))
+        if ix1 < ix0 or iy1 < iy0 or iz1 < iz0:
+            continue
+        r2 = r * r
+        off = cls_off[k]
+        for ix in range(ix0, ix1 + 1):
+            for iy in range(iy0, iy1 + 1):
+                base = off + (ix * d1 + iy) * d2
+                for j in range(cell_start[base + iz0], cell_start[base + iz1 + 1]):
+                    w0, w1, w2 = data[j, 0] - p0, data[j, 1] - p1, data[j, 2] - p2
+                    if w0 * w0 + w1 * w1 + w2 * w2 <= r2:
+                        if n < out.shape[0]:
+                            out[n] = j
+                            n += 1
+                        need += 1
+    return n if need == n else -need
+
+
+def _index_for(splat_map: SplatMap, map_dir: str | Path | None) -> SpatialIndex:
+    """The barrier's index of `splat_map`: its structure mapped from the host's derived file
+    when the map is mapped from a base file (in `map_dir`, or the base file's own directory),
+    else built in memory."""
+    from shared.maps.mapfile import mapped_base_file
+
+    base = mapped_base_file(splat_map)
+    directory = map_dir if map_dir is not None else (base.parent if base is not None else None)
+    return shared_index(splat_map, directory) if base is not None else SpatialIndex(splat_map)
+
+
 class GroundTruthContact:
     """Exact clearance of a robot ball (radius r_robot) to the k-sigma splat ellipsoids.
 
     clearance(p) = min_i sd_i(p) - r_robot (negative: in contact), over ALL splats, but
     only splats that could attain the minimum are evaluated (see module docstring).
+    `map_dir`: where the index structure is shared (default: the directory of the base file
+    the map is mapped from, if it is).
     """
 
     def __init__(self, splat_map: SplatMap, r_robot: float, k_sigma: float = DEFAULT_K_SIGMA,
-                 n_upper: int = 8) -> None:
+                 n_upper: int = 8, map_dir: str | Path | None = None) -> None:
         if not (np.isfinite(r_robot) and r_robot >= 0):
             raise ValueError(f"r_robot: expected a non-negative number, got {r_robot}")
+        if not (np.isfinite(k_sigma) and k_sigma > 0):
+            raise ValueError(f"k_sigma: expected a positive number, got {k_sigma}")
         if len(splat_map) == 0:
             raise ValueError("splat_map: expected at least one splat")
         self.r_robot = float(r_robot)
         self.k_sigma = float(k_sigma)
-        self.centres = splat_map.means.astype(np.float64)
-        self.rotations = splat_map.rotations
-        self.radii = splat_radii(splat_map.scales, k_sigma)
-        self.n = self.centres.shape[0]
-        self.n_upper = min(int(n_upper), self.n)
-        rmax = self.radii.max(axis=1)
-        self._tree = cKDTree(self.centres)
-        lvl = np.floor(np.log2(rmax / rmax.min())).astype(np.int64)
-        self._bins: list[tuple[np.ndarray, cKDTree, float]] = []  # (global indices, tree, largest radius in the bin)
-        for b in np.unique(lvl):
-            idx = np.flatnonzero(lvl == b)
-            self._bins.append((idx, cKDTree(self.centres[idx]), float(rmax[idx].max())))
+        self.map = splat_map  # its float32 columns (memory maps of the host's file, when mapped)
+        self.n = len(splat_map)
+        self.n_upper = max(1, min(int(n_upper), self.n))
+        ix = _index_for(splat_map, map_dir)
+        # the structure only (the index's variance part is not needed here)
+        self._cls_lo, self._cls_cell, self._cls_dims = ix.cls_lo, ix.cls_cell, ix.cls_dims
+        self._cls_off, self._cell_start, self._data, self._order = ix.cls_off, ix.cell_start, ix.data, ix.order
+        starts = np.concatenate([[0], np.cumsum(ix.cls_count)[:-1]]).astype(np.int64)
+        # the largest k-sigma radius per class, rounded up (sd_i >= |p - c_i| - that)
+        self._cls_rmax = self.k_sigma * np.maximum.reduceat(np.asarray(ix.s_geo_rows), starts) * (1 + 1e-12)
+        self._lo, self._hi = np.asarray(ix.lo_all, dtype=np.float64), np.asarray(ix.hi_all, dtype=np.float64)
+        self._buf = np.empty(1024, dtype=np.int64)
+        self._buf_lock = threading.Lock()
+        del ix
+
+    def _rows(self, p: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """Index rows (not splat ids) of class k within R[k] of p."""
+        with self._buf_lock:
+            while True:
+                n = _near_rows(float(p[0]), float(p[1]), float(p[2]), R, self._cls_lo, self._cls_cell,
+                               self._cls_dims, self._cls_off, self._cell_start, self._data, self._buf)
+                if n >= 0:
+                    return self._buf[:n].copy()
+                self._buf = np.empty(max(-n, 2 * len(self._buf)), dtype=np.int64)
+
+    def _geometry(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(centres [M, 3], rotations [M, 3, 3], k-sigma radii [M, 3]) of the splats `ids`, float64."""
+        m = self.map
+        q = np.asarray(m.quats[ids], dtype=np.float64)
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)
+        radii = splat_radii(np.exp(np.asarray(m.log_scales[ids], dtype=np.float64)), self.k_sigma)
+        return np.asarray(m.means[ids], dtype=np.float64), quat_to_rotmat(q), radii
 
     def signed_distances(self, p: np.ndarray, index: np.ndarray) -> np.ndarray:
         """Signed distance from p [3] (or [len(index), 3]) to the splats `index`."""
-        return ellipsoid_distance(p, self.centres[index], self.rotations[index], self.radii[index]).signed
+        c, R, e = self._geometry(np.asarray(index, dtype=np.int64))
+        return ellipsoid_distance(p, c, R, e).signed
+
+    def _clearance_one(self, p: np.ndarray) -> tuple[float, int]:
+        # an upper bound U: the exact distance of the nearest centres within a growing radius
+        reach = float(np.linalg.norm(np.maximum(np.abs(p - self._lo), np.abs(p - self._hi)))) + 1.0
+        r = float(self._cls_cell[0])
+        while True:
+            rows = self._rows(p, np.full(len(self._cls_cell), r))
+            if len(rows) or r > reach:
+                break
+            r *= 2.0
+        if len(rows) > self.n_upper:
+            d2 = ((np.asarray(self._data[rows, :3]) - p) ** 2).sum(axis=1)
+            rows = rows[np.argpartition(d2, self.n_upper - 1)[: self.n_upper]]
+        ids = self._order[rows]
+        sd = self.signed_distances(p, ids)
+        j = int(np.argmin(sd))
+        best, best_i = float(sd[j]), int(ids[j])
+        # every splat that can be closer: |p - c_i| <= U + (its class's largest radius)
+        R = best + self._cls_rmax
+        cand = self._order[self._rows(p, R * (1 + 1e-12) + 1e-12)]
+        if len(cand):
+            sdc = self.signed_distances(p, cand)
+            j = int(np.argmin(sdc))
+            if sdc[j] < best:
+                best, best_i = float(sdc[j]), int(cand[j])
+        return best, best_i
 
     def clearance_batch(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """points [K, 3] -> (clearance [K] in metres, index [K] of the closest splat)."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        k = pts.shape[0]
-        _, nn = self._tree.query(pts, k=self.n_upper)
-        nn = np.asarray(nn).reshape(k, self.n_upper)
-        rows = np.repeat(np.arange(k), self.n_upper)
-        sd = self.signed_distances(pts[rows], nn.ravel()).reshape(k, self.n_upper)
-        j = np.argmin(sd, axis=1)
-        best = sd[np.arange(k), j]
-        best_i = nn[np.arange(k), j]
-        pr, pi = [], []
-        for idx, tree, rb in self._bins:
-            lists = tree.query_ball_point(pts, np.maximum(best + rb, 0.0), return_sorted=False)
-            lens = np.fromiter((len(l) for l in lists), dtype=np.int64, count=k)
-            if lens.sum() == 0:
-                continue
-            pr.append(np.repeat(np.arange(k), lens))
-            pi.append(idx[np.concatenate([np.asarray(l, dtype=np.int64) for l in lists])])
-        if pr:
-            rows = np.concatenate(pr)
-            cand = np.concatenate(pi)
-            sdc = self.signed_distances(pts[rows], cand)
-            order = np.lexsort((sdc, rows))
-            rows_s, sdc_s, cand_s = rows[order], sdc[order], cand[order]
-            first = np.ones(rows_s.size, dtype=bool)
-            first[1:] = rows_s[1:] != rows_s[:-1]
-            r0, v0, c0 = rows_s[first], sdc_s[first], cand_s[first]
-            better = v0 < best[r0]
-            best[r0[better]] = v0[better]
-            best_i[r0[better]] = c0[better]
+        best = np.empty(len(pts))
+        best_i = np.empty(len(pts), dtype=np.int64)
+        for k, p in enumerate(pts):
+            best[k], best_i[k] = self._clearance_one(p)
         return best - self.r_robot, best_i
 
     def clearance(self, p: np.ndarray) -> tuple[float, int]:
@@ -303,8 +389,13 @@ class GroundTruthContact:
     def in_contact(self, p: np.ndarray) -> bool:
         return self.clearance(p)[0] < 0.0
 
-    def brute_force_clearance(self, p: np.ndarray) -> tuple[float, int]:
-        """Reference: every splat evaluated."""
-        sd = self.signed_distances(np.asarray(p, dtype=np.float64), np.arange(self.n))
-        i = int(np.argmin(sd))
-        return float(sd[i] - self.r_robot), i
+    def brute_force_clearance(self, p: np.ndarray, chunk: int = 1 << 18) -> tuple[float, int]:
+        """Reference: every splat evaluated (in chunks of `chunk` splats)."""
+        p = np.asarray(p, dtype=np.float64).reshape(3)
+        best, best_i = math.inf, -1
+        for s in range(0, self.n, chunk):
+            sd = self.signed_distances(p, np.arange(s, min(self.n, s + chunk)))
+            j = int(np.argmin(sd))
+            if sd[j] < best:
+                best, best_i = float(sd[j]), s + j
+        return best - self.r_robot, best_i

@@ -192,3 +192,48 @@ def test_ground_truth_contact_radius_shifts_clearance():
     np.testing.assert_allclose(a.clearance_batch(pts)[0] - 0.3, b.clearance_batch(pts)[0], atol=1e-12)
     with pytest.raises(ValueError, match="r_robot"):
         GroundTruthContact(smap, r_robot=-1.0)
+
+
+def _reference_clearance(smap, p, r_robot, k_sigma):
+    """Every splat, from the map's own float64 geometry (rotations, scales): independent of the
+    index and of GroundTruthContact's per-candidate geometry."""
+    sd = ellipsoid_distance(p, smap.means.astype(np.float64), smap.rotations, splat_radii(smap.scales, k_sigma)).signed
+    return float(sd.min() - r_robot)
+
+
+@pytest.mark.parametrize("k_sigma", [1.0, 3.0])
+def test_ground_truth_contact_matches_independent_reference(k_sigma):
+    rng = np.random.default_rng(11)
+    smap = _random_map(2000, rng, extent=2.0)
+    gt = GroundTruthContact(smap, r_robot=0.1, k_sigma=k_sigma)
+    pts = np.concatenate([rng.uniform(-3, 3, size=(40, 3)), smap.means[-10:].astype(np.float64),
+                          np.array([[0.0, 0.0, 50.0], [-40.0, 3.0, 0.0]])])  # inside splats and far away
+    got, idx = gt.clearance_batch(pts)
+    for k, p in enumerate(pts):
+        assert got[k] == pytest.approx(_reference_clearance(smap, p, 0.1, k_sigma), abs=1e-12)
+        assert gt.signed_distances(p, np.array([idx[k]]))[0] - 0.1 == pytest.approx(got[k], abs=1e-12)
+
+
+def test_ground_truth_contact_on_a_mapped_map_shares_the_host_index(tmp_path):
+    """A map mapped from the host's map dir: the contact's structure is the derived index file
+    (the one safety and the planner map), not arrays of its own, and the clearance is exact."""
+    import os
+
+    from shared.maps.mapfile import open_mapfile, write_mapfile
+    from shared.safety.barrier import shared_index
+
+    rng = np.random.default_rng(12)
+    smap = _random_map(1500, rng)
+    _, mapped = open_mapfile(write_mapfile(smap, tmp_path, 1))
+    gt = GroundTruthContact(mapped, r_robot=0.15)
+    for a in (gt._data, gt._order, gt._cell_start):
+        assert isinstance(a, np.memmap) or isinstance(a.base, np.memmap)
+    derived = [p for p in tmp_path.iterdir() if p.name.startswith("derived-") and p.suffix == ".spm"]
+    assert len(derived) == 1
+    ino = os.stat(derived[0]).st_ino
+    assert os.stat(gt._data.filename).st_ino == ino
+    assert os.stat(shared_index(mapped, tmp_path).data.filename).st_ino == ino  # safety / planner: the same file
+    assert isinstance(gt.map.means, np.memmap) or isinstance(gt.map.means.base, np.memmap)
+    pts = np.concatenate([rng.uniform(-4, 4, size=(25, 3)), smap.means[:5].astype(np.float64)])
+    for p in pts:
+        assert gt.clearance(p)[0] == pytest.approx(_reference_clearance(smap, p, 0.15, 1.0), abs=1e-12)
