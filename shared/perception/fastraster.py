@@ -52,6 +52,8 @@ from shared.perception.render import (
     quat_to_rotmat,
 )
 
+MAX_RECORDED_PAIRS = 2_000_000  # per view: 56 B each (index + 6 float64), ~112 MB at most
+
 
 @dataclass(eq=False)
 class FastSplats:
@@ -221,17 +223,157 @@ def _composite(ef, ei, order, opac, rgb, W, restrict, touched, img, Tr, stopped)
 
 
 @njit(cache=True, nogil=True)
+def _composite_rec(ef, ei, order, opac, rgb, W, restrict, touched, img, Tr, stopped, mk, rec_p, rec_f, ent_start,  # type: ignore[no-untyped-def]
+                   ent_count):
+    """`_composite`, recording every contributing pair of an asked entry (mk[e] = k >= 0): its pixel
+    (rec_p), raw alpha, T before it and the inclusive sums (sum_{j<=i} w c, sum_{j<=i} w tz) just after
+    it (rec_f [., 6]); entry k's pairs are rec[ent_start[k] : ent_start[k] + ent_count[k]]. These are
+    exactly the values the second front-to-back pass of `_fisher_pass` re-derives, so `_fisher_replay`
+    needs no second compositing. Returns the number of pairs recorded."""
+    c = 0
+    for oi in range(order.shape[0]):
+        e = order[oi]
+        i = ei[e, 0]
+        k = mk[e]
+        if k >= 0:
+            ent_start[k] = c
+        u, v, qa, qb, qc, tz = ef[e, 0], ef[e, 1], ef[e, 2], ef[e, 3], ef[e, 4], ef[e, 5]
+        o = opac[i]
+        r, g, b = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+        for py in range(ei[e, 3], ei[e, 4] + 1):
+            dy = py + 0.5 - v
+            for px in range(ei[e, 1], ei[e, 2] + 1):
+                p = py * W + px
+                if stopped[p] or (restrict and not touched[p]):
+                    continue
+                dx = px + 0.5 - u
+                a_raw = _pair_alpha(qa, qb, qc, dx, dy, o)
+                if a_raw == 0.0:
+                    continue
+                a = min(a_raw, ALPHA_MAX)
+                T = Tr[p]
+                T1 = T * (1.0 - a)
+                if T1 < T_MIN:
+                    stopped[p] = True
+                    continue
+                w = a * T
+                img[p, 0] += w * r
+                img[p, 1] += w * g
+                img[p, 2] += w * b
+                img[p, 3] += w
+                img[p, 4] += w * tz
+                Tr[p] = T1
+                if k >= 0:
+                    rec_p[c] = p
+                    rec_f[c, 0] = a_raw
+                    rec_f[c, 1] = T
+                    rec_f[c, 2] = img[p, 0]
+                    rec_f[c, 3] = img[p, 1]
+                    rec_f[c, 4] = img[p, 2]
+                    rec_f[c, 5] = img[p, 4]
+                    c += 1
+        if k >= 0:
+            ent_count[k] = c - ent_start[k]
+    return c
+
+
+@njit(cache=True, nogil=True)
+def _fisher_replay(ef, ei, ents, opac, rgb, W, rec_p, rec_f, ent_start, ent_count, comp, dsum, lam_d, Mx, opa, w2):  # type: ignore[no-untyped-def]
+    """`_fisher_pass` on the pairs `_composite_rec` recorded: the same sums, term for term, for the
+    asked entries only (no second compositing, no alpha re-evaluation)."""
+    for k in range(ents.shape[0]):
+        e = ents[k]
+        i = ei[e, 0]
+        u, v, qa, qb, qc, tz = ef[e, 0], ef[e, 1], ef[e, 2], ef[e, 3], ef[e, 4], ef[e, 5]
+        o = opac[i]
+        r, g, b = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+        s00 = s01 = s02 = s03 = s04 = s11 = s12 = s13 = s14 = 0.0
+        s22 = s23 = s24 = s33 = s34 = s44 = 0.0
+        t0 = t1 = t2 = t3 = t4 = 0.0
+        so = sw = 0.0
+        for q in range(ent_start[k], ent_start[k] + ent_count[k]):
+            p = rec_p[q]
+            a_raw, T = rec_f[q, 0], rec_f[q, 1]
+            dx = (p % W) + 0.5 - u
+            dy = (p // W) + 0.5 - v
+            a = min(a_raw, ALPHA_MAX)
+            w = a * T
+            inv = 1.0 / (1.0 - a)
+            A0 = r * T - (comp[p, 0] - rec_f[q, 2]) * inv
+            A1 = g * T - (comp[p, 1] - rec_f[q, 3]) * inv
+            A2c = b * T - (comp[p, 2] - rec_f[q, 4]) * inv
+            Ad = tz * T - (dsum[p] - rec_f[q, 5]) * inv
+            la = 0.0 if a_raw > ALPHA_MAX else a
+            g0 = la * (qa * dx + qb * dy)
+            g1 = la * (qb * dx + qc * dy)
+            g2 = -0.5 * la * dx * dx
+            g3 = -la * dx * dy
+            g4 = -0.5 * la * dy * dy
+            c = A0 * A0 + A1 * A1 + A2c * A2c + lam_d * Ad * Ad
+            h0, h1, h2, h3, h4 = c * g0, c * g1, c * g2, c * g3, c * g4
+            s00 += h0 * g0
+            s01 += h0 * g1
+            s02 += h0 * g2
+            s03 += h0 * g3
+            s04 += h0 * g4
+            s11 += h1 * g1
+            s12 += h1 * g2
+            s13 += h1 * g3
+            s14 += h1 * g4
+            s22 += h2 * g2
+            s23 += h2 * g3
+            s24 += h2 * g4
+            s33 += h3 * g3
+            s34 += h3 * g4
+            s44 += h4 * g4
+            cw = Ad * w
+            t0 += cw * g0
+            t1 += cw * g1
+            t2 += cw * g2
+            t3 += cw * g3
+            t4 += cw * g4
+            go = la * (1.0 - o)
+            so += c * go * go
+            sw += w * w
+        Mx[k, 0, 0] += s00
+        Mx[k, 0, 1] += s01
+        Mx[k, 0, 2] += s02
+        Mx[k, 0, 3] += s03
+        Mx[k, 0, 4] += s04
+        Mx[k, 1, 1] += s11
+        Mx[k, 1, 2] += s12
+        Mx[k, 1, 3] += s13
+        Mx[k, 1, 4] += s14
+        Mx[k, 2, 2] += s22
+        Mx[k, 2, 3] += s23
+        Mx[k, 2, 4] += s24
+        Mx[k, 3, 3] += s33
+        Mx[k, 3, 4] += s34
+        Mx[k, 4, 4] += s44
+        Mx[k, 0, 5] += lam_d * t0
+        Mx[k, 1, 5] += lam_d * t1
+        Mx[k, 2, 5] += lam_d * t2
+        Mx[k, 3, 5] += lam_d * t3
+        Mx[k, 4, 5] += lam_d * t4
+        Mx[k, 5, 5] += lam_d * sw
+        opa[k] += so
+        w2[k] += sw
+
+
+@njit(cache=True, nogil=True)
 def _fisher_pass(ef, ei, order, opac, rgb, lut, W, restrict, touched, comp, dsum, lam_d, mk, Mx, opa, w2):  # type: ignore[no-untyped-def]
-    """Second front-to-back pass: accumulate M [K, 6, 6], opa [K], w2 [K] for asked entries (mk[e] >= 0).
+    """Second front-to-back pass: accumulate M [K, 6, 6] (upper triangle), opa [K], w2 [K] for asked
+    entries (mk[e] >= 0).
 
     comp [P, 3] the final colour (background included), dsum [P] the final depth sum.
+    M has structure (e2 = (A_D G, w), e1 = (G, 0)): M[:5, :5] = sum c G G^T with
+    c = A2 + lambda_D A_D^2, M[:5, 5] = lambda_D sum A_D w G, M[5, 5] = lambda_D sum w^2; an entry's
+    sums are kept in locals over its box and written once (the pixel loop is the hot loop).
     """
     P = comp.shape[0]
     Tr = np.ones(P)
     stopped = np.zeros(P, dtype=np.bool_)
     incl = np.zeros((P, 4))
-    e1 = np.zeros(6)
-    e2 = np.zeros(6)
     for oi in range(order.shape[0]):
         e = order[oi]
         i = ei[e, 0]
@@ -239,6 +381,10 @@ def _fisher_pass(ef, ei, order, opac, rgb, lut, W, restrict, touched, comp, dsum
         u, v, qa, qb, qc, tz = ef[e, 0], ef[e, 1], ef[e, 2], ef[e, 3], ef[e, 4], ef[e, 5]
         o = opac[i]
         r, g, b = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+        s00 = s01 = s02 = s03 = s04 = s11 = s12 = s13 = s14 = 0.0
+        s22 = s23 = s24 = s33 = s34 = s44 = 0.0
+        t0 = t1 = t2 = t3 = t4 = 0.0
+        so = sw = 0.0
         for py in range(ei[e, 3], ei[e, 4] + 1):
             dy = py + 0.5 - v
             for px in range(ei[e, 1], ei[e, 2] + 1):
@@ -269,50 +415,97 @@ def _fisher_pass(ef, ei, order, opac, rgb, lut, W, restrict, touched, comp, dsum
                 A2c = b * T - (comp[p, 2] - incl[p, 2]) * inv
                 Ad = tz * T - (dsum[p] - incl[p, 3]) * inv
                 la = 0.0 if a_raw > ALPHA_MAX else a
-                e1[0] = la * (qa * dx + qb * dy)
-                e1[1] = la * (qb * dx + qc * dy)
-                e1[2] = -0.5 * la * dx * dx
-                e1[3] = -la * dx * dy
-                e1[4] = -0.5 * la * dy * dy
-                AA = A0 * A0 + A1 * A1 + A2c * A2c
-                for j in range(5):
-                    e2[j] = Ad * e1[j]
-                e2[5] = w
-                for j in range(6):
-                    for jj in range(j, 6):
-                        Mx[k, j, jj] += AA * e1[j] * e1[jj] + lam_d * e2[j] * e2[jj]
+                g0 = la * (qa * dx + qb * dy)
+                g1 = la * (qb * dx + qc * dy)
+                g2 = -0.5 * la * dx * dx
+                g3 = -la * dx * dy
+                g4 = -0.5 * la * dy * dy
+                c = A0 * A0 + A1 * A1 + A2c * A2c + lam_d * Ad * Ad
+                h0, h1, h2, h3, h4 = c * g0, c * g1, c * g2, c * g3, c * g4
+                s00 += h0 * g0
+                s01 += h0 * g1
+                s02 += h0 * g2
+                s03 += h0 * g3
+                s04 += h0 * g4
+                s11 += h1 * g1
+                s12 += h1 * g2
+                s13 += h1 * g3
+                s14 += h1 * g4
+                s22 += h2 * g2
+                s23 += h2 * g3
+                s24 += h2 * g4
+                s33 += h3 * g3
+                s34 += h3 * g4
+                s44 += h4 * g4
+                cw = Ad * w
+                t0 += cw * g0
+                t1 += cw * g1
+                t2 += cw * g2
+                t3 += cw * g3
+                t4 += cw * g4
                 go = la * (1.0 - o)
-                opa[k] += (AA + lam_d * Ad * Ad) * go * go
-                w2[k] += w * w
+                so += c * go * go
+                sw += w * w
+        if k < 0:
+            continue
+        Mx[k, 0, 0] += s00
+        Mx[k, 0, 1] += s01
+        Mx[k, 0, 2] += s02
+        Mx[k, 0, 3] += s03
+        Mx[k, 0, 4] += s04
+        Mx[k, 1, 1] += s11
+        Mx[k, 1, 2] += s12
+        Mx[k, 1, 3] += s13
+        Mx[k, 1, 4] += s14
+        Mx[k, 2, 2] += s22
+        Mx[k, 2, 3] += s23
+        Mx[k, 2, 4] += s24
+        Mx[k, 3, 3] += s33
+        Mx[k, 3, 4] += s34
+        Mx[k, 4, 4] += s44
+        Mx[k, 0, 5] += lam_d * t0
+        Mx[k, 1, 5] += lam_d * t1
+        Mx[k, 2, 5] += lam_d * t2
+        Mx[k, 3, 5] += lam_d * t3
+        Mx[k, 4, 5] += lam_d * t4
+        Mx[k, 5, 5] += lam_d * sw
+        opa[k] += so
+        w2[k] += sw
 
 
 @njit(cache=True, nogil=True)
 def _proj_jac(mu, rs, pos, R, intr, J):  # type: ignore[no-untyped-def]
     """J [6, 6] = d(u, v, Qa, Qb, Qc, tz) / d(mu [3], log s [3]) of one splat in one view (analytic)."""
+    _proj_jac_w(mu, rs, pos, R, intr, J, np.empty((8, 3)))
+
+
+@njit(cache=True, nogil=True)
+def _proj_jac_w(mu, rs, pos, R, intr, J, wk):  # type: ignore[no-untyped-def]
+    """`_proj_jac` with a caller's work buffer wk [8, 3] (no allocation per entry: it runs once per
+    (view, asked splat), tens of thousands of times per direction update)."""
     fx, fy, limx, limy = intr[0], intr[1], intr[4], intr[5]
-    d = mu - pos
-    tx = d[0] * R[0, 0] + d[1] * R[1, 0] + d[2] * R[2, 0]
-    ty = d[0] * R[0, 1] + d[1] * R[1, 1] + d[2] * R[2, 1]
-    tz = d[0] * R[0, 2] + d[1] * R[1, 2] + d[2] * R[2, 2]
+    d0, d1, d2 = mu[0] - pos[0], mu[1] - pos[1], mu[2] - pos[2]
+    tx = d0 * R[0, 0] + d1 * R[1, 0] + d2 * R[2, 0]
+    ty = d0 * R[0, 1] + d1 * R[1, 1] + d2 * R[2, 1]
+    tz = d0 * R[0, 2] + d1 * R[1, 2] + d2 * R[2, 2]
     iz = 1.0 / tz
     rx, ry = tx * iz, ty * iz
     free_x = -limx < rx < limx
     free_y = -limy < ry < limy
     rcx = min(max(rx, -limx), limx)
     rcy = min(max(ry, -limy), limy)
-    T0 = np.empty(3)
-    T1 = np.empty(3)
+    T0, T1, dT0, dT1, a0, a1, da0, da1 = wk[0], wk[1], wk[2], wk[3], wk[4], wk[5], wk[6], wk[7]
     for k in range(3):
         T0[k] = fx * iz * (R[k, 0] - rcx * R[k, 2])
         T1[k] = fy * iz * (R[k, 1] - rcy * R[k, 2])
-    a0 = T0 @ rs
-    a1 = T1 @ rs
-    c00 = a0 @ a0 + DILATION
-    c01 = a0 @ a1
-    c11 = a1 @ a1 + DILATION
+    for j in range(3):  # a = T @ rs
+        a0[j] = T0[0] * rs[0, j] + T0[1] * rs[1, j] + T0[2] * rs[2, j]
+        a1[j] = T1[0] * rs[0, j] + T1[1] * rs[1, j] + T1[2] * rs[2, j]
+    c00 = a0[0] * a0[0] + a0[1] * a0[1] + a0[2] * a0[2] + DILATION
+    c01 = a0[0] * a1[0] + a0[1] * a1[1] + a0[2] * a1[2]
+    c11 = a1[0] * a1[0] + a1[1] * a1[1] + a1[2] * a1[2] + DILATION
     det = c00 * c11 - c01 * c01
-    dT0 = np.empty(3)
-    dT1 = np.empty(3)
+    idet2 = 1.0 / (det * det)
     for col in range(6):
         if col < 3:
             dtx, dty, dtz = R[col, 0], R[col, 1], R[col, 2]
@@ -324,11 +517,13 @@ def _proj_jac(mu, rs, pos, R, intr, J):  # type: ignore[no-untyped-def]
             for k in range(3):
                 dT0[k] = fx * (diz * (R[k, 0] - rcx * R[k, 2]) - iz * drx * R[k, 2])
                 dT1[k] = fy * (diz * (R[k, 1] - rcy * R[k, 2]) - iz * dry * R[k, 2])
-            da0 = dT0 @ rs
-            da1 = dT1 @ rs
-            dc00 = 2.0 * (a0 @ da0)
-            dc01 = da0 @ a1 + a0 @ da1
-            dc11 = 2.0 * (a1 @ da1)
+            for j in range(3):
+                da0[j] = dT0[0] * rs[0, j] + dT0[1] * rs[1, j] + dT0[2] * rs[2, j]
+                da1[j] = dT1[0] * rs[0, j] + dT1[1] * rs[1, j] + dT1[2] * rs[2, j]
+            dc00 = 2.0 * (a0[0] * da0[0] + a0[1] * da0[1] + a0[2] * da0[2])
+            dc01 = ((da0[0] * a1[0] + da0[1] * a1[1] + da0[2] * a1[2])
+                    + (a0[0] * da1[0] + a0[1] * da1[1] + a0[2] * da1[2]))
+            dc11 = 2.0 * (a1[0] * da1[0] + a1[1] * da1[1] + a1[2] * da1[2])
             J[0, col] = fx * drx_raw
             J[1, col] = fy * dry_raw
             J[5, col] = dtz
@@ -339,7 +534,6 @@ def _proj_jac(mu, rs, pos, R, intr, J):  # type: ignore[no-untyped-def]
             dc11 = 2.0 * a1[j] * a1[j]
             J[0, col] = J[1, col] = J[5, col] = 0.0
         ddet = dc00 * c11 + c00 * dc11 - 2.0 * c01 * dc01
-        idet2 = 1.0 / (det * det)
         J[2, col] = (dc11 * det - c11 * ddet) * idet2
         J[3, col] = -(dc01 * det - c01 * ddet) * idet2
         J[4, col] = (dc00 * det - c00 * ddet) * idet2
@@ -349,11 +543,12 @@ def _proj_jac(mu, rs, pos, R, intr, J):  # type: ignore[no-untyped-def]
 def _assemble(ei, ents, lut, means, rs, color_live, pos, R, intr, Mx, opa, w2, out):  # type: ignore[no-untyped-def]
     """out [F, 10] += the Fisher of the asked entries `ents` (their rows of Mx, opa, w2)."""
     J = np.zeros((6, 6))
+    wk = np.empty((8, 3))
     c02 = SH_C0 * SH_C0
     for k in range(ents.shape[0]):
         i = ei[ents[k], 0]
         row = lut[i]
-        _proj_jac(means[i], rs[i], pos, R, intr, J)
+        _proj_jac_w(means[i], rs[i], pos, R, intr, J, wk)
         for a in range(6):  # symmetrise the upper triangle
             for b in range(a):
                 Mx[k, a, b] = Mx[k, b, a]
@@ -384,8 +579,12 @@ def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSpl
                    fisher_ids: torch.Tensor | np.ndarray | Sequence[int] | None = None,  # [F]
                    depth_weight: float = 0.0, restrict: bool = False,
                    candidates: torch.Tensor | np.ndarray | Sequence[int] | None = None,  # [C]
-                   timings: dict[str, float] | None = None) -> RasterResult:
+                   timings: dict[str, float] | None = None, replay: bool = True) -> RasterResult:
     """`shared.perception.render.rasterize` (without `keep_pairs`) on the fused numba kernels.
+
+    replay (default): the compositing pass records the asked entries' pairs and the Fisher is summed
+    from the record (`_fisher_replay`); False, or more than MAX_RECORDED_PAIRS possible pairs in a
+    view: the second front-to-back pass (`_fisher_pass`). Both give the same sums (tested).
 
     fisher_ids: [F] splat indices (None: images only). Returns a RasterResult with pairs=None;
     images are valid only on the asked splats' pixels when `restricted`.
@@ -441,22 +640,37 @@ def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSpl
         t2 = time.perf_counter()
         tm["pairs"] = tm.get("pairs", 0.0) + t2 - t1
         stopped = np.zeros(P, dtype=np.bool_)
-        _composite(ef, ei, order, fs.opacity, fs.rgb, W, restricted, touched, imgs[vi], Tfin[vi], stopped)
+        ents = np.zeros(0, dtype=np.int64)
+        rec: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        if fid is not None and len(fid):
+            ents = np.nonzero(lut[ei[:n, 0]] >= 0)[0]
+        if len(ents):
+            mk = np.full(n, -1, dtype=np.int64)
+            mk[ents] = np.arange(len(ents))
+            # pairs of the asked entries are at most their boxes' pixels (and at most P each)
+            bound = int(np.minimum((ei[ents, 2] - ei[ents, 1] + 1) * (ei[ents, 4] - ei[ents, 3] + 1), P).sum())
+            if replay and bound <= MAX_RECORDED_PAIRS:
+                rec = (np.empty(bound, dtype=np.int64), np.empty((bound, 6)), np.zeros(len(ents), dtype=np.int64),
+                       np.zeros(len(ents), dtype=np.int64))
+                _composite_rec(ef, ei, order, fs.opacity, fs.rgb, W, restricted, touched, imgs[vi], Tfin[vi], stopped,
+                               mk, *rec)
+        if rec is None:
+            _composite(ef, ei, order, fs.opacity, fs.rgb, W, restricted, touched, imgs[vi], Tfin[vi], stopped)
         t3 = time.perf_counter()
         tm["compositing"] = tm.get("compositing", 0.0) + t3 - t2
-        if fid is not None and len(fid):
-            mk = np.full(n, -1, dtype=np.int64)
-            ents = np.nonzero(lut[ei[:n, 0]] >= 0)[0]
-            mk[ents] = np.arange(len(ents))
-            if len(ents):
-                comp = imgs[vi, :, :3] + Tfin[vi][:, None] * bg_a
-                Mx = np.zeros((len(ents), 6, 6))
-                opa = np.zeros(len(ents))
-                w2 = np.zeros(len(ents))
-                _fisher_pass(ef, ei, order, fs.opacity, fs.rgb, lut, W, restricted, touched,
-                             np.ascontiguousarray(comp), np.ascontiguousarray(imgs[vi, :, 4]), float(depth_weight),
-                             mk, Mx, opa, w2)
-                _assemble(ei, ents, lut, fs.means, fs.rs, fs.color_live, pos, R, intr, Mx, opa, w2, fisher[vi])
+        if len(ents):
+            comp = np.ascontiguousarray(imgs[vi, :, :3] + Tfin[vi][:, None] * bg_a)
+            dsum_v = np.ascontiguousarray(imgs[vi, :, 4])
+            Mx = np.zeros((len(ents), 6, 6))
+            opa = np.zeros(len(ents))
+            w2 = np.zeros(len(ents))
+            if rec is not None:
+                _fisher_replay(ef, ei, ents, fs.opacity, fs.rgb, W, *rec, comp, dsum_v, float(depth_weight),
+                               Mx, opa, w2)
+            else:
+                _fisher_pass(ef, ei, order, fs.opacity, fs.rgb, lut, W, restricted, touched, comp, dsum_v,
+                             float(depth_weight), mk, Mx, opa, w2)
+            _assemble(ei, ents, lut, fs.means, fs.rs, fs.color_live, pos, R, intr, Mx, opa, w2, fisher[vi])
             tm["fisher"] = tm.get("fisher", 0.0) + time.perf_counter() - t3
     rgb = imgs[..., :3] + Tfin[..., None] * bg_a
     acc, dsum = imgs[..., 3], imgs[..., 4]

@@ -40,12 +40,14 @@ def cams_for(seed: int, k: int = 3, w: int = 16, h: int = 12):
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 @pytest.mark.parametrize("restrict", [False, True])
-def test_fast_matches_torch_images_and_fisher(seed, restrict):
+@pytest.mark.parametrize("replay", [True, False])
+def test_fast_matches_torch_images_and_fisher(seed, restrict, replay):
+    # replay: the Fisher summed from the pairs the compositing recorded; False: the second pass
     S = SplatTensors.from_map(random_map(seed))
     cams = cams_for(seed)
     ids = np.arange(seed % 3, S.n, 3)
     a = rasterize(cams, S, bg=BG, fisher_ids=ids, depth_weight=0.25, restrict=restrict)
-    b = rasterize_fast(cams, S, bg=BG, fisher_ids=ids, depth_weight=0.25, restrict=restrict)
+    b = rasterize_fast(cams, S, bg=BG, fisher_ids=ids, depth_weight=0.25, restrict=restrict, replay=replay)
     assert a.n_visible == b.n_visible and a.restricted == b.restricted == restrict
     assert float(a.alpha.max()) > 0.9 and float(a.fisher.abs().max()) > 0  # non-trivial, partly saturated
     for name in ("rgb", "depth_sum", "alpha", "depth"):
@@ -126,3 +128,19 @@ def test_fisher_prior_engines_agree():
     with pytest.raises(ValueError, match="engine"):
         FisherPrior(m, engine="cuda")
     assert math.isfinite(dn.grad_norm)
+
+
+def test_replay_equals_second_pass_and_falls_back_when_the_record_would_not_fit(monkeypatch):
+    S = SplatTensors.from_map(random_map(5))
+    cams = cams_for(5, k=4, w=32, h=24)
+    ids = np.arange(0, S.n, 2)
+    a = rasterize_fast(cams, S, bg=BG, fisher_ids=ids, depth_weight=0.25, restrict=True, replay=False)
+    b = rasterize_fast(cams, S, bg=BG, fisher_ids=ids, depth_weight=0.25, restrict=True, replay=True)
+    assert float(a.fisher.abs().max()) > 0
+    torch.testing.assert_close(b.fisher, a.fisher, rtol=1e-12, atol=0)
+    for name in ("rgb", "depth_sum", "alpha"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    import shared.perception.fastraster as fr
+    monkeypatch.setattr(fr, "MAX_RECORDED_PAIRS", 0)  # no record fits: the second pass is used
+    c = rasterize_fast(cams, S, bg=BG, fisher_ids=ids, depth_weight=0.25, restrict=True, replay=True)
+    assert torch.equal(c.fisher, a.fisher)
