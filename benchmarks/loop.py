@@ -101,6 +101,22 @@ class Probe:
             return dict(self.state_wall), dict(self.state_recv), dict(self.cmd_recv), dict(self.cmd_status)
 
 
+def _policies(log_dir: Path) -> dict[str, str]:
+    """Scheduling policy of each service's main thread (what realtime=on got from the OS)."""
+    try:
+        state = json.loads((log_dir / "supervisor.state.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    names = {os.SCHED_OTHER: "other", os.SCHED_FIFO: "fifo", os.SCHED_RR: "rr"}
+    out = {}
+    for name, svc in state.get("services", {}).items():
+        try:
+            out[name] = names.get(os.sched_getscheduler(int(svc["pid"])), "?")
+        except (OSError, KeyError, ValueError, TypeError):
+            continue
+    return out
+
+
 def _cpu_seconds(log_dir: Path) -> dict[str, float]:
     """CPU time (user + system) [s] of each service of the graph, from /proc/<pid>/stat."""
     try:
@@ -172,7 +188,7 @@ def _session_as(auth_dir: Path, user: str, router: str):
 
 
 def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmup_s: float = 3.0,
-             topology: str = "client") -> dict:
+             topology: str = "client", realtime: str = "on") -> dict:
     from shared.maps.scenes import antipodal_pairs, make_scene
 
     starts, goals = antipodal_pairs(make_scene(scene), 1)
@@ -183,7 +199,7 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
     cmd = [sys.executable, "-m", "deploy.supervisor", str(ROOT / "deploy" / "graph.toml"), "--log-dir", str(log_dir),
            "--only", services, "--set", f"scene={scene}", "--set", f"rate_hz={rate_hz:g}",
            "--set", "start=" + ",".join(f"{v:.4f}" for v in start), "--set", "model=double_integrator",
-           "--set", "gateway_port=0", *(a for kv in sets for a in ("--set", kv))]
+           "--set", "gateway_port=0", "--set", f"realtime={realtime}", *(a for kv in sets for a in ("--set", kv))]
     env = {k: v for k, v in os.environ.items() if not k.startswith("SPLATPILOT_")}
     env["SPLATPILOT_TOKEN"] = TOKEN
     t_up = time.monotonic()
@@ -219,6 +235,7 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
 
             load0 = os.getloadavg()[0]
             cpu0 = _cpu_seconds(log_dir)
+            policies = _policies(log_dir)
             s0, h0 = sim_control("status"), sim_control("latency")
             probe.start()
             t0 = time.monotonic()
@@ -254,7 +271,8 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
         return round(float(np.percentile(a, q)), 4) if a.size else None
 
     return {
-        "topology": topology, "rate_hz": rate_hz, "duration_s": round(duration_s, 1), "ticks": ticks,
+        "topology": topology, "realtime": realtime, "sched_policy": policies,
+        "rate_hz": rate_hz, "duration_s": round(duration_s, 1), "ticks": ticks,
         "missed_ticks": int(s1["missed_ticks"] - s0["missed_ticks"]),
         "latency_ms_p50": sim_lat["p50"], "latency_ms_p99": sim_lat["p99"],
         "latency_ms_p90": sim_lat["p90"], "latency_ms_max": sim_lat["max"],
@@ -272,8 +290,8 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
 
 
 def table(rows: list[dict]) -> str:
-    cols = [("topology", "topology"), ("rate_hz", "rate Hz"), ("duration_s", "dur s"), ("ticks", "ticks"),
-            ("missed_ticks", "missed"),
+    cols = [("topology", "topology"), ("realtime", "rt"), ("rate_hz", "rate Hz"), ("duration_s", "dur s"),
+            ("ticks", "ticks"), ("missed_ticks", "missed"),
             ("unanswered", "unanswered"), ("stale_ticks", "stale"), ("latency_ms_p50", "p50 ms"),
             ("latency_ms_p99", "p99 ms"), ("latency_ms_max", "max ms"), ("n_splats", "splats")]
     head = "| " + " | ".join(c[1] for c in cols) + " |"
@@ -300,7 +318,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated, of: fused (safety + controller in one process, a peer of the simulator), "
                          "peer (simulator, safety, controller linked directly; the router for discovery and the "
                          "rest), client (everyone through the router)")
+    ap.add_argument("--realtime", default="on",
+                    help="comma-separated, of: on (the loop's processes SCHED_FIFO, the graph's default where the OS "
+                         "allows it), off (normal scheduling); each is run for every topology")
     a = ap.parse_args(argv)
+    realtimes = [r.strip() for r in a.realtime.split(",") if r.strip()]
+    if not realtimes or any(r not in ("on", "off") for r in realtimes):
+        ap.error(f"--realtime {a.realtime!r}: expected on, off or on,off")
     topologies = [t.strip() for t in a.topologies.split(",") if t.strip()]
     if not topologies or any(t not in TOPOLOGIES for t in topologies):
         ap.error(f"--topologies {a.topologies!r}: expected some of {', '.join(TOPOLOGIES)}")
@@ -312,8 +336,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for rate, dur in zip(rates, durations):
         for topology in topologies:
-            rows.append(run_rate(rate, dur, a.scene, log_root / f"{rate:g}hz-{topology}", warmup_s=a.warmup,
-                                 topology=topology))
+            for rt in realtimes:
+                rows.append(run_rate(rate, dur, a.scene, log_root / f"{rate:g}hz-{topology}-rt{rt}",
+                                     warmup_s=a.warmup, topology=topology, realtime=rt))
             print(table(rows[-1:]), flush=True)
     doc = {"machine": machine(), "commit": RUN_COMMIT, "scene": a.scene, "quick": a.quick,
            "method": "latency as the simulator sees it: receipt of the first ctrl.cmd answering a state minus "

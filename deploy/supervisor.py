@@ -46,6 +46,8 @@ Graph file (see deploy/graph.toml):
                 backoff = {initial_s, max_s}, alive_timeout_s, doc,
                 stall = {input?, output?, after_s, startup_s?} (keys as in pubs/subs),
                 nice (0-19; services off the control loop run niced so the loop wins the CPU),
+                rt_priority (1-99: SCHED_FIFO for the loop's processes while the var realtime = "on";
+                their background threads drop it, services.common.background_thread; docs/loop.md),
                 spare (bool, module services: a warm spare, deploy/spare.py, imported and waiting,
                 takes over the next restart; the graph keeps one for simulator, safety, controller),
                 pubs, subs, queryables, gets: the keys it uses, relative to <prefix>/<robot>/,
@@ -136,6 +138,7 @@ class ServiceSpec:
     doc: str = ""
     stall: StallRule | None = None
     nice: int = 0  # CPU niceness (0-19) of its process: services off the control loop yield the CPU to it
+    rt_priority: int = 0  # SCHED_FIFO priority (1-99) of its threads; 0: the normal scheduler
     spare: bool = False  # keep a warm spare (deploy/spare.py: imports done) to restart it from
 
 
@@ -159,6 +162,10 @@ class Graph:
 
 
 AUTH_MODES = ("acl", "usrpwd", "off")
+REALTIME_MODES = ("on", "off")  # the var `realtime`: "on" applies the services' rt_priority
+# The router carries every loop message: above the loop's services (50), below the robot itself
+# (the simulator, 60: it is the one that brakes on stale commands).
+ROUTER_RT_PRIORITY = 55
 AUTH_DIR = "zenoh-auth"
 PEERS_FILE = "peers.txt"
 
@@ -387,6 +394,9 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
         if name.endswith("_port") and str(value) == "0":
             value = free_port()
         vars_[name] = str(value).lower() if isinstance(value, bool) else str(value)
+    realtime = vars_.get("realtime", "off")
+    if realtime not in REALTIME_MODES:
+        raise GraphError(f"{where} [vars]: realtime = {realtime!r}: expected one of {', '.join(REALTIME_MODES)}")
     values = {**vars_, "zenoh_connect": endpoint, "robot": robot, "prefix": prefix,
               "log_dir": str(Path(log_dir).resolve()), "root": str(ROOT)}
 
@@ -412,7 +422,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             raise GraphError(f"{w}: duplicate name" + (" (router is the supervisor's own)" if name == ROUTER else ""))
         seen.add(name)
         allowed = {"name", "module", "command", "args", "env", "restart", "max_restarts", "backoff",
-                   "alive_timeout_s", "doc", "stall", "nice", "when", "spare", *KEY_ROLES}
+                   "alive_timeout_s", "doc", "stall", "nice", "rt_priority", "when", "spare", *KEY_ROLES}
         extra = sorted(set(s) - allowed)
         if extra:
             hint = " (keys became pubs/subs/queryables/gets)" if extra[0] == "keys" else ""
@@ -442,6 +452,9 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
         nice = _get(s, "nice", int, 0, w)
         if not 0 <= nice <= 19:
             raise GraphError(f"{w}: nice must be in [0, 19], got {nice}")
+        rt_priority = _get(s, "rt_priority", int, 0, w)
+        if not 0 <= rt_priority <= 99:
+            raise GraphError(f"{w}: rt_priority must be in [0, 99] (0: normal scheduling), got {rt_priority}")
         spare = _get(s, "spare", bool, False, w)
         if spare and not module:
             raise GraphError(f"{w}: spare needs module (a warm spare imports it)")
@@ -454,6 +467,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             restart=restart, max_restarts=max_restarts, backoff=backoff,
             alive_timeout_s=float(_get(s, "alive_timeout_s", (int, float), alive_timeout, w)),
             doc=str(s.get("doc", "")), stall=parse_stall(s, service_keys, w), nice=nice, spare=spare,
+            rt_priority=rt_priority if realtime == "on" else 0,
         ))
 
     if only:
@@ -473,7 +487,8 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             router_args += ["--auth-dir", str(auth_dir)]
         router = ServiceSpec(name=ROUTER, command=[sys.executable, "-m", "services.router", *router_args], env={},
                              keys={}, restart="always", max_restarts=100, backoff=Backoff(0.2, 5.0),
-                             alive_timeout_s=alive_timeout, doc="the Zenoh router every service connects to")
+                             alive_timeout_s=alive_timeout, doc="the Zenoh router every service connects to",
+                             rt_priority=ROUTER_RT_PRIORITY if realtime == "on" else 0)
         services = [router, *services]
     unknown_peers = sorted(set(peers) - {s.name for s in services if s.name != ROUTER})
     if unknown_peers:
@@ -534,6 +549,7 @@ class Supervisor:
         self.ready_printed = False
         self.node: Any = None
         self.credentials: dict[str, str] = {}
+        self._rt_refused = False  # the OS refused SCHED_FIFO once: do not ask again
 
     # -- state and logs
     def _write_state(self) -> None:
@@ -595,6 +611,7 @@ class Supervisor:
                 self._after_exit(c, now, rc=127)
                 return
             self._nice(c.popen, spec)
+            self._realtime(c.popen.pid, spec)
         c.state, c.token, c.started_at = "starting", False, now
         c.alive_since = c.lost_since = c.kill_at = c.kill_reason = None
         c.hb_at = c.out_at = None
@@ -609,11 +626,32 @@ class Supervisor:
             except OSError as e:
                 log.warning("supervisor: could not set nice %d on %s: %s", spec.nice, spec.name, e)
 
+    def _realtime(self, pid: int, spec: ServiceSpec) -> None:
+        """SCHED_FIFO at spec.rt_priority for every thread of pid; the threads it starts later
+        inherit it. Refused (no root, CAP_SYS_NICE or rtprio limit): one warning, normal priority."""
+        if not spec.rt_priority or self._rt_refused or not hasattr(os, "sched_setscheduler"):
+            return
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        except OSError:
+            tids = [pid]
+        try:
+            for tid in tids:
+                try:
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(spec.rt_priority))
+                except ProcessLookupError:
+                    pass  # a thread (or the process) that ended meanwhile
+        except PermissionError as e:
+            self._rt_refused = True
+            log.warning("supervisor: real-time scheduling refused (%s): the loop runs at normal priority "
+                        "(needs root, CAP_SYS_NICE or `ulimit -r`; or --set realtime=off; docs/loop.md)", e)
+
     def _take_spare(self, c: Child) -> subprocess.Popen | None:
         """The child's warm spare, told to go, or None (none, or it died)."""
         spare, c.spare = c.spare, None
         if spare is None or spare.poll() is not None or spare.stdin is None:
             return None
+        self._realtime(spare.pid, c.spec)  # before "go": the threads of its session inherit it
         try:
             spare.stdin.write(b"go\n")
             spare.stdin.close()

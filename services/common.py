@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -24,6 +25,20 @@ EXIT_CONFIG = 78  # a configuration error (bad arguments, unknown scene, missing
 
 class ConfigError(ValueError):
     """The service's configuration cannot work (run() exits EXIT_CONFIG with the message)."""
+
+
+def background_thread() -> None:
+    """Called first in a loop service's background thread (map loading, observations, replanning):
+    drop a real-time policy inherited from the process (the supervisor's rt_priority, docs/loop.md),
+    so that long work in it never holds a CPU against the tick's threads. Linux: pid 0 in
+    sched_setscheduler is the calling thread. A no-op at normal priority or off Linux."""
+    if not hasattr(os, "sched_getscheduler"):
+        return
+    try:
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError as e:  # lowering one's own priority is always allowed; say so if it is not
+        logging.getLogger(__name__).warning("could not drop real-time priority of a background thread: %s", e)
 
 
 def endpoints(text: str | None) -> list[str]:

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common import follow_params, get_params
+from services.common import background_thread, follow_params, get_params
 from shared.params import Params
 from shared.planning.goals import Goal, GoalBook
 from shared.planning.path import Plan
@@ -237,6 +237,7 @@ class ControllerService:
 
     def _request_plan(self, g: Goal) -> None:
         """Ask the planner for a route from where the robot is to goal g and follow it."""
+        background_thread()  # on its own thread: waiting for a route never holds a CPU against the tick
         start = self._robot_position()
         body = {"goal_id": g.id, "goal": g.position, "start": start}
         replies = self.node.get(self.keys.plan_request, "plan.request", body, timeout=self.config.plan_timeout_s,
@@ -315,7 +316,8 @@ class ControllerService:
                 u, status = self.model.brake(x, prm), "brake_bad_pairs"
                 self.counters["brakes"] += 1
             else:
-                fres, _ = fleet_filter(self.model, self.fleet_qp, x, u_ref, row_s, pairs, prm)  # type: ignore[arg-type]
+                fres, _ = fleet_filter(self.model, self.fleet_qp, x, u_ref, row_s, pairs, prm,  # type: ignore[arg-type]
+                                       goal=None if g is None else g.position)
                 u, status = fres.u, fres.status
             telemetry.update(h_s=float(terms["h"]), map_version=int(terms["map_version"]),
                              n_pairs=len(pairs[0]) if pairs else 0,

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.common import follow_params, get_params
+from services.common import background_thread, follow_params, get_params
 from shared.params import Params
 from shared.safety.barrier import SafetyBarrier, SpatialIndex
 from shared.safety.cbf import safety_terms
@@ -104,6 +104,7 @@ class SafetyService:
             self._map_event.set()
 
     def map_loader(self, stop: threading.Event) -> None:
+        background_thread()  # loading a map never holds a CPU against the tick
         run_on_event(self._map_event, stop, self.load_map, lambda: "safety: map reload failed; keeping version "
                      f"{self.current.version if self.current else None}", log)
 

@@ -63,7 +63,7 @@ from typing import cast
 
 import numpy as np
 
-from services.common import ConfigError
+from services.common import ConfigError, background_thread
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.safety.contact import DEFAULT_K_SIGMA, GroundTruthContact
@@ -544,6 +544,7 @@ class Observer:
 
 def _observe_loop(observer: Observer, sim: Simulation, node: ServiceNode, keys: Keys, hz: float,
                   stop: threading.Event) -> None:
+    background_thread()  # rendering observations never holds a CPU against the tick
     period = 1.0 / hz
     deadline = time.perf_counter()
     while not stop.is_set():

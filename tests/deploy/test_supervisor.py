@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import signal
+import sys
 import threading
 from pathlib import Path
 
@@ -280,6 +283,82 @@ def test_services_off_the_loop_run_niced(tmp_path: Path) -> None:
         wait_until(lambda: (s := service_state(log_dir, "low"))["state"] == "alive" and s["pid"] != pid, 15,
                    "low restarted")
         assert _nice_of(service_state(log_dir, "low")["pid"]) == min(base + 7, 19)
+        assert sup.stop(signal.SIGTERM, grace=20) == 0
+
+
+def _policy_of(tid_dir: Path) -> tuple[int, int]:
+    """(rt_priority, policy) of a thread: fields 40 and 41 of /proc/<pid>/task/<tid>/stat."""
+    f = tid_dir.joinpath("stat").read_text().rsplit(")", 1)[1].split()
+    return int(f[37]), int(f[38])
+
+
+def _rt_allowed() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (PermissionError, AttributeError):
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+def test_rt_priority_is_checked_and_follows_the_realtime_var(tmp_path: Path) -> None:
+    """The shipped graph runs the loop's processes (and only those) real-time, the robot highest;
+    realtime = "off" turns it off; a bad value is an error that names it."""
+    g = load_graph(ROOT / "deploy" / "graph.toml", tmp_path / "g")
+    rt = {s.name: s.rt_priority for s in g.services}
+    assert rt["simulator"] > rt["router"] > rt["safety"] == rt["controller"] > 0, rt
+    assert all(rt[n] == 0 for n in ("gateway", "planner", "recorder", "eig", "map_store")), rt
+    off = load_graph(ROOT / "deploy" / "graph.toml", tmp_path / "g", overrides={"realtime": "off"})
+    assert all(s.rt_priority == 0 for s in off.services)
+    with pytest.raises(GraphError, match=r"realtime = 'yes': expected one of on, off"):
+        load_graph(ROOT / "deploy" / "graph.toml", tmp_path / "g", overrides={"realtime": "yes"})
+    bad = tmp_path / "bad.toml"
+    bad.write_text(HEAD + fake("a") + "rt_priority = 100\n")
+    with pytest.raises(GraphError, match=r"rt_priority must be in \[0, 99\]"):
+        load_graph(bad, tmp_path)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO and /proc are Linux's")
+def test_realtime_services_run_fifo_and_their_background_threads_do_not(tmp_path: Path) -> None:
+    """Where the OS allows it, every thread of an rt_priority service runs SCHED_FIFO at that
+    priority (Zenoh's too, a restarted process too), except a thread that called
+    services.common.background_thread; a service without rt_priority runs normally. Where the OS
+    refuses (here: the supervisor run without CAP_SYS_NICE, as a user would be), one warning and
+    every service runs normally: the graph still comes up."""
+    graph = tmp_path / "graph.toml"
+    graph.write_text(HEAD.replace("[vars]", '[vars]\nrealtime = "on"')
+                     + fake("loop", extra=', "--background-thread"') + "rt_priority = 42\n" + fake("plain"))
+    if _rt_allowed():
+        log_dir = tmp_path / "logs"
+        with start_supervisor(graph, log_dir) as sup:
+            sup.wait_for_log("supervisor: all 2 services alive", timeout=30)
+            for start in (1, 2):
+                pid = service_state(log_dir, "loop")["pid"]
+                m = wait_until(lambda: re.search(r"fake_service loop: background tid=(\d+)",
+                                                 (log_dir / "loop.log").read_text().split("ready pid=")[-1]),
+                               10, "the background thread")
+                background = int(m.group(1))
+                tasks = {int(t.name): _policy_of(t) for t in Path(f"/proc/{pid}/task").iterdir()}
+                assert tasks.pop(background) == (0, os.SCHED_OTHER)
+                assert len(tasks) > 1 and set(tasks.values()) == {(42, os.SCHED_FIFO)}, tasks  # Zenoh's threads too
+                plain = service_state(log_dir, "plain")["pid"]
+                assert {_policy_of(t) for t in Path(f"/proc/{plain}/task").iterdir()} == {(0, os.SCHED_OTHER)}
+                if start == 1:
+                    os.kill(pid, signal.SIGKILL)
+                    wait_until(lambda old=pid: (s := service_state(log_dir, "loop"))["state"] == "alive"
+                               and s["pid"] != old, 15, "loop restarted")
+            assert sup.stop(signal.SIGTERM, grace=20) == 0
+    refuse = shutil.which("setpriv") if os.geteuid() == 0 else None
+    if os.geteuid() == 0 and refuse is None:
+        pytest.skip("root without setpriv: cannot run the supervisor without CAP_SYS_NICE here")
+    log_dir = tmp_path / "logs-refused"
+    prefix = [refuse, "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice"] if refuse else []
+    cmd = [*prefix, *python_module("deploy.supervisor", str(graph), "--log-dir", str(log_dir))]
+    with start_process(cmd, log_dir.parent / "refused-supervisor.out") as sup:
+        sup.wait_for_log("supervisor: all 2 services alive", timeout=30)
+        assert sup.log().count("real-time scheduling refused") == 1
+        pid = service_state(log_dir, "loop")["pid"]
+        assert {_policy_of(t)[1] for t in Path(f"/proc/{pid}/task").iterdir()} == {os.SCHED_OTHER}
         assert sup.stop(signal.SIGTERM, grace=20) == 0
 
 
