@@ -278,15 +278,51 @@ def _near_rows(p0: float, p1: float, p2: float, R: np.ndarray, cls_lo: np.ndarra
     return n if need == n else -need
 
 
-def _index_for(splat_map: SplatMap, map_dir: str | Path | None) -> SpatialIndex:
-    """The barrier's index of `splat_map`: its structure mapped from the host's derived file
-    when the map is mapped from a base file (in `map_dir`, or the base file's own directory),
-    else built in memory."""
-    from shared.maps.mapfile import mapped_base_file
+class CentreIndex:
+    """The splats whose centre lies within a radius of a point, looked up in the structure of the
+    safety barrier's spatial index (shared.safety.barrier.SpatialIndex: size classes by the
+    largest scale, one uniform grid per class; `data[:, :3]` are the centres in float64, `order`
+    maps index rows to splats). For a map memory-mapped from a base file of a host map
+    directory the structure is the derived file safety and the planner map (`shared_index`):
+    holding it costs no memory of its own. `s_geo_max[k]`: the largest scale in class k."""
 
-    base = mapped_base_file(splat_map)
-    directory = map_dir if map_dir is not None else (base.parent if base is not None else None)
-    return shared_index(splat_map, directory) if base is not None else SpatialIndex(splat_map)
+    def __init__(self, splat_map: SplatMap, map_dir: str | Path | None = None) -> None:
+        from shared.maps.mapfile import mapped_base_file
+
+        base = mapped_base_file(splat_map)
+        if base is not None:
+            ix = shared_index(splat_map, map_dir if map_dir is not None else base.parent)
+        else:
+            ix = SpatialIndex(splat_map)
+        self.n = len(splat_map)
+        # the structure only (the index's variance part is not needed here)
+        self.cls_lo, self.cls_cell, self.cls_dims = ix.cls_lo, ix.cls_cell, ix.cls_dims
+        self.cls_off, self.cell_start, self.data, self.order = ix.cls_off, ix.cell_start, ix.data, ix.order
+        starts = np.concatenate([[0], np.cumsum(ix.cls_count)[:-1]]).astype(np.int64)
+        self.s_geo_max = np.maximum.reduceat(np.asarray(ix.s_geo_rows), starts)
+        self.lo, self.hi = np.asarray(ix.lo_all, dtype=np.float64), np.asarray(ix.hi_all, dtype=np.float64)
+        self._buf = np.empty(1024, dtype=np.int64)
+        self._buf_lock = threading.Lock()
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.cls_cell)
+
+    def rows(self, p: np.ndarray, R: np.ndarray | float) -> np.ndarray:
+        """Index rows (not splat ids) of class k whose centre is within R[k] of p [3] (|c - p|^2 <= R^2
+        in float64; R[k] < 0: none of class k); R a number: the same for every class."""
+        Rk = np.ascontiguousarray(np.broadcast_to(np.asarray(R, dtype=np.float64), (self.n_classes,)))
+        with self._buf_lock:
+            while True:
+                n = _near_rows(float(p[0]), float(p[1]), float(p[2]), Rk, self.cls_lo, self.cls_cell,
+                               self.cls_dims, self.cls_off, self.cell_start, self.data, self._buf)
+                if n >= 0:
+                    return self._buf[:n].copy()
+                self._buf = np.empty(max(-n, 2 * len(self._buf)), dtype=np.int64)
+
+    def within(self, p: np.ndarray, r: float) -> np.ndarray:
+        """Splat ids (ascending) whose centre is within r of p [3]: |mu - p|^2 <= r^2 in float64."""
+        return np.sort(self.order[self.rows(np.asarray(p, dtype=np.float64).reshape(3), float(r))])
 
 
 class GroundTruthContact:
@@ -311,27 +347,9 @@ class GroundTruthContact:
         self.map = splat_map  # its float32 columns (memory maps of the host's file, when mapped)
         self.n = len(splat_map)
         self.n_upper = max(1, min(int(n_upper), self.n))
-        ix = _index_for(splat_map, map_dir)
-        # the structure only (the index's variance part is not needed here)
-        self._cls_lo, self._cls_cell, self._cls_dims = ix.cls_lo, ix.cls_cell, ix.cls_dims
-        self._cls_off, self._cell_start, self._data, self._order = ix.cls_off, ix.cell_start, ix.data, ix.order
-        starts = np.concatenate([[0], np.cumsum(ix.cls_count)[:-1]]).astype(np.int64)
+        self.index = CentreIndex(splat_map, map_dir)
         # the largest k-sigma radius per class, rounded up (sd_i >= |p - c_i| - that)
-        self._cls_rmax = self.k_sigma * np.maximum.reduceat(np.asarray(ix.s_geo_rows), starts) * (1 + 1e-12)
-        self._lo, self._hi = np.asarray(ix.lo_all, dtype=np.float64), np.asarray(ix.hi_all, dtype=np.float64)
-        self._buf = np.empty(1024, dtype=np.int64)
-        self._buf_lock = threading.Lock()
-        del ix
-
-    def _rows(self, p: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """Index rows (not splat ids) of class k within R[k] of p."""
-        with self._buf_lock:
-            while True:
-                n = _near_rows(float(p[0]), float(p[1]), float(p[2]), R, self._cls_lo, self._cls_cell,
-                               self._cls_dims, self._cls_off, self._cell_start, self._data, self._buf)
-                if n >= 0:
-                    return self._buf[:n].copy()
-                self._buf = np.empty(max(-n, 2 * len(self._buf)), dtype=np.int64)
+        self._cls_rmax = self.k_sigma * self.index.s_geo_max * (1 + 1e-12)
 
     def _geometry(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(centres [M, 3], rotations [M, 3, 3], k-sigma radii [M, 3]) of the splats `ids`, float64."""
@@ -348,23 +366,24 @@ class GroundTruthContact:
 
     def _clearance_one(self, p: np.ndarray) -> tuple[float, int]:
         # an upper bound U: the exact distance of the nearest centres within a growing radius
-        reach = float(np.linalg.norm(np.maximum(np.abs(p - self._lo), np.abs(p - self._hi)))) + 1.0
-        r = float(self._cls_cell[0])
+        ix = self.index
+        reach = float(np.linalg.norm(np.maximum(np.abs(p - ix.lo), np.abs(p - ix.hi)))) + 1.0
+        r = float(ix.cls_cell[0])
         while True:
-            rows = self._rows(p, np.full(len(self._cls_cell), r))
+            rows = ix.rows(p, r)
             if len(rows) or r > reach:
                 break
             r *= 2.0
         if len(rows) > self.n_upper:
-            d2 = ((np.asarray(self._data[rows, :3]) - p) ** 2).sum(axis=1)
+            d2 = ((np.asarray(ix.data[rows, :3]) - p) ** 2).sum(axis=1)
             rows = rows[np.argpartition(d2, self.n_upper - 1)[: self.n_upper]]
-        ids = self._order[rows]
+        ids = ix.order[rows]
         sd = self.signed_distances(p, ids)
         j = int(np.argmin(sd))
         best, best_i = float(sd[j]), int(ids[j])
         # every splat that can be closer: |p - c_i| <= U + (its class's largest radius)
         R = best + self._cls_rmax
-        cand = self._order[self._rows(p, R * (1 + 1e-12) + 1e-12)]
+        cand = ix.order[ix.rows(p, R * (1 + 1e-12) + 1e-12)]
         if len(cand):
             sdc = self.signed_distances(p, cand)
             j = int(np.argmin(sdc))

@@ -226,14 +226,27 @@ def test_ground_truth_contact_on_a_mapped_map_shares_the_host_index(tmp_path):
     smap = _random_map(1500, rng)
     _, mapped = open_mapfile(write_mapfile(smap, tmp_path, 1))
     gt = GroundTruthContact(mapped, r_robot=0.15)
-    for a in (gt._data, gt._order, gt._cell_start):
+    for a in (gt.index.data, gt.index.order, gt.index.cell_start):
         assert isinstance(a, np.memmap) or isinstance(a.base, np.memmap)
     derived = [p for p in tmp_path.iterdir() if p.name.startswith("derived-") and p.suffix == ".spm"]
     assert len(derived) == 1
     ino = os.stat(derived[0]).st_ino
-    assert os.stat(gt._data.filename).st_ino == ino
+    assert os.stat(gt.index.data.filename).st_ino == ino
     assert os.stat(shared_index(mapped, tmp_path).data.filename).st_ino == ino  # safety / planner: the same file
     assert isinstance(gt.map.means, np.memmap) or isinstance(gt.map.means.base, np.memmap)
     pts = np.concatenate([rng.uniform(-4, 4, size=(25, 3)), smap.means[:5].astype(np.float64)])
     for p in pts:
         assert gt.clearance(p)[0] == pytest.approx(_reference_clearance(smap, p, 0.15, 1.0), abs=1e-12)
+
+
+def test_centre_index_within_is_the_brute_force_predicate():
+    from shared.safety.contact import CentreIndex
+
+    rng = np.random.default_rng(13)
+    smap = _random_map(4000, rng)
+    ix = CentreIndex(smap)
+    mu = smap.means.astype(np.float64)
+    for p, r in [(rng.uniform(-3, 3, 3), 0.7), (np.zeros(3), 0.0), (np.array([9.0, 0, 0]), 1.0),
+                 (rng.uniform(-3, 3, 3), 10.0), (mu[7], 0.3)]:
+        ref = np.flatnonzero(((mu - p) ** 2).sum(1) <= r * r)
+        np.testing.assert_array_equal(ix.within(p, r), ref)
