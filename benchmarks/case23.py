@@ -170,6 +170,8 @@ SETUPS = {
     "narrow_gap_closed": Setup("narrow_gap_closed", 0.15 ** 2, (-2.0, 0.0, 0.0), (2.0, 0.0), 800, None,
                                {"gap": 0.8}, builder="narrow_gap"),
     "side_gap": Setup("side_gap", 0.15 ** 2, (-2.0, 0.0, 0.0), (2.0, 0.0), 800, None, {}, probe=(0.0, 1.6)),
+    # round 3 (docs/case23.md): the slot's inner faces run along the way through (seen edge-on along travel)
+    "deep_slot": Setup("deep_slot", 0.15 ** 2, (-2.5, 0.0, 0.0), (2.5, 0.0), 900, None, {}),
 }
 
 

@@ -1000,6 +1000,21 @@ _BUILDERS.update({name: _trained_builder(name, n) for name, n in TRAINED_SIZES.i
 _BUILDERS.update({"donut": _donut, "donut_tiled": _donut_tiled})
 # benchmark scenes (make_scene builds them; not in the registries above)
 _BUILDERS.update({"side_gap": _side_gap})
+
+
+def _deep_slot(seed: int = 0, *, gap: float = 0.8, depth: float = 1.6, density: float = DENSITY,
+               fly_height: float = 0.6) -> Scene:
+    """narrow_gap with walls `depth` thick: a slot whose inner faces run along the way through, seen
+    edge-on by a camera facing the direction of travel (docs/case23.md, round 3)."""
+    from dataclasses import replace  # (local: a minimal addition to this file)
+
+    sc = _narrow_gap(seed, gap=gap, wall_thickness=depth, ground_size=7.0, start_distance=2.5, density=density,
+                     fly_height=fly_height)
+    return replace(sc, name="deep_slot", description=f"a {gap} m slot {depth} m deep through two walls "
+                               f"(2 m high, 2.5 m long) at x in [-{depth / 2}, {depth / 2}]; start at x < 0")
+
+
+_BUILDERS.update({"deep_slot": _deep_slot})
 # trained-like stand-ins and the real donut (make_scene builds them too; the donut ones need the PLY)
 TRAINED_SCENE_NAMES: tuple[str, ...] = tuple(TRAINED_SIZES) + ("donut", "donut_tiled")
 ALL_SCENE_NAMES: tuple[str, ...] = SCENE_NAMES + TRAINED_SCENE_NAMES
