@@ -46,12 +46,13 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from services.common import follow_params, get_params
+from services.eig.local_field import LocalFisherField
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
-from shared.perception.eig import FisherPrior, ProxyEIG, ViewModel, info_directions, next_best_view, risk_mask
+from shared.perception.eig import FisherPrior, ProxyEIG, ViewModel, info_directions, mask_radii, next_best_view
+from shared.safety.contact import CentreIndex
 from shared.safety.dynamics import make_model
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
@@ -116,6 +117,11 @@ def planned_path(position: np.ndarray, yaw: float, goal: np.ndarray | None, n: i
 GEOMETRY = ("means", "quats", "log_scales", "opacity_logits", "sh_dc")  # what the Fisher depends on
 
 
+def _same_array(a: np.ndarray, b: np.ndarray) -> bool:
+    """Bitwise equal; at once when both are the same array (versions of one mapped base file)."""
+    return a is b or np.array_equal(a, b)
+
+
 class _Field:
     """An EIG field and how many of EigService.poses its prior holds (shared by map versions
     whose geometry is the same: the map store's fusion changes only pos_var)."""
@@ -126,29 +132,47 @@ class _Field:
 
 
 class _Current:
-    """One map version and what is derived from it (swapped in whole)."""
+    """One map version and what is derived from it (swapped in whole).
+
+    Nothing of the map is copied whole: the map is the host's map file (memory-mapped), the
+    mask's lookup is the barrier's index structure (shared.safety.contact.CentreIndex: the
+    derived file safety and the planner map) and the Fisher field holds only the splats the
+    robot's views can render (services.eig.local_field.LocalFisherField)."""
 
     def __init__(self, version: int, m: SplatMap, cfg: EigConfig, view: ViewModel,
                  poses: list[tuple[np.ndarray, float]], n_poses: int, previous: _Current | None = None) -> None:
         self.version = version
         self.map = m
-        same = previous is not None and all(np.array_equal(getattr(m, a), getattr(previous.map, a)) for a in GEOMETRY)
-        if same:
-            self.means, self.tree = previous.means, previous.tree
-        else:
-            self.means = m.means.astype(np.float64)
-            self.tree = cKDTree(self.means)
+        same = previous is not None and all(_same_array(getattr(m, a), getattr(previous.map, a)) for a in GEOMETRY)
+        self.index = previous.index if same and previous is not None else CentreIndex(m)
         if cfg.backend == "fisher":
-            if same:  # the Fisher prior does not depend on pos_var: keep it (and the views it holds)
+            if same and previous is not None:  # the Fisher prior does not depend on pos_var: keep it (and its views)
                 self.prior = previous.prior
             else:
-                f = FisherPrior(m, view=view)
+                f = LocalFisherField(m, view=view)
                 for p, y in poses:
                     f.add_view(view.camera(p, y))
                 self.prior = _Field(f, n_poses)
         else:
             self.prior = _Field(ProxyEIG.from_map(m), n_poses)  # sigma = sqrt(pos_var): rebuilt
         self.rebuilt = not same
+
+    def risk_mask(self, waypoints: np.ndarray, r_min: np.ndarray, beta1: float, beta2: float) -> np.ndarray:
+        """shared.perception.eig.risk_mask on this map (bool [N], the same predicate), its
+        candidates from the index structure instead of a KD-tree of its own."""
+        wp = np.asarray(waypoints, dtype=np.float64).reshape(-1, 3)
+        rm = np.asarray(r_min, dtype=np.float64).reshape(-1)
+        if rm.shape != (wp.shape[0],):
+            raise ValueError(f"r_min: expected {wp.shape[0]} values (one per waypoint), got {rm.shape[0]}")
+        if not (beta1 > 0 and beta2 >= 0):
+            raise ValueError(f"beta1, beta2: expected beta1 > 0 and beta2 >= 0, got {beta1}, {beta2}")
+        out = np.zeros(len(self.map), dtype=bool)
+        for p, r in zip(wp, mask_radii(rm, beta1, beta2)):
+            cand = self.index.within(p, r * (1 + 1e-9) + 1e-12)
+            if len(cand):
+                d2 = ((np.asarray(self.map.means[cand], dtype=np.float64) - p) ** 2).sum(1)
+                out[cand[d2 <= r * r]] = True
+        return out
 
     @property
     def field(self):
@@ -315,7 +339,7 @@ class EigService:
             return None
         self._catch_up_prior(cur)
         added = self._maybe_add_view(cur, position, yaw)
-        mask = risk_mask(cur.means, wps, r_min, prm.beta1, prm.beta2, tree=cur.tree)
+        mask = cur.risk_mask(wps, r_min, prm.beta1, prm.beta2)
         fisher = cfg.backend == "fisher"
         dirs = info_directions(cur.field, position, yaw, mask, **({} if fisher else {"step_pos": 0.05,
                                                                                         "step_yaw": 0.01}))
