@@ -23,7 +23,10 @@ MapFileError), maps every column read-only (np.memmap, mode "r": the operating s
 the pages between every process that maps the file), and checks the content digest
 (shared.wire.mapwire.base_digest / map_digest, the ones the map store reports) before it
 returns the SplatMap. The digest of a base file is checked once per process (a later open of
-the same unchanged file, e.g. at a version switch, trusts that check).
+the same unchanged file, e.g. at a version switch, trusts that check). After a check the
+process drops the pages the check read from its mapping (`release_pages`, MADV_DONTNEED: they
+stay in the page cache), so each process's resident set holds the columns it reads, not the
+whole file (the SH coefficients, most of a base file, are read by the map store alone).
 
 `write_mapfile(map, dir, version)` writes the base (unless present) and the version file,
 each to a temporary name, fsynced, then renamed into place: a reader sees the whole file or
@@ -53,7 +56,8 @@ from shared.maps.splatmap import SplatMap
 
 __all__ = ["MapFileError", "MAP_DIR_ENV", "default_map_dir", "version_path", "find_version", "write_mapfile",
            "open_mapfile", "prune_mapdir", "list_versions", "shared_base", "derived_path",
-           "write_derived", "open_derived", "file_lock", "mapped_base_digest", "mapped_base_file"]
+           "write_derived", "open_derived", "file_lock", "mapped_base_digest", "mapped_base_file",
+           "release_pages"]
 
 log = logging.getLogger("splatpilot.mapfile")
 
@@ -363,7 +367,43 @@ def _open_base_file(path: Path, expected: str, verify: bool) -> SplatMap:
                                    f"not used")
             with _verified_lock:
                 _verified.add(key)
+    release_pages(_map_arrays(m))  # the checks read every page: keep resident only what is used after
     return m
+
+
+def _mappings(arrays: list[np.ndarray | None]) -> list[Any]:
+    """The distinct mmap objects under the memory-mapped arrays among `arrays`."""
+    out: dict[int, Any] = {}
+    for a in arrays:
+        x: object = a
+        while x is not None:
+            if isinstance(x, np.memmap):
+                mm = getattr(x, "_mmap", None)
+                if mm is not None:
+                    out[id(mm)] = mm
+                break
+            x = getattr(x, "base", None)
+    return list(out.values())
+
+
+def release_pages(arrays: list[np.ndarray | None]) -> None:
+    """Drop this process's resident pages of the memory-mapped `arrays` (madvise MADV_DONTNEED
+    on their read-only shared file mappings). The pages stay in the page cache (reclaimable,
+    shared) and fault back in where an array is read, so a process's resident and
+    proportional set size count what it uses after, not what a digest check read once (e.g.
+    the SH coefficients, three quarters of a base file, which only the map store serves)."""
+    import mmap
+
+    advice = getattr(mmap, "MADV_DONTNEED", None)
+    if advice is None:
+        return
+    for mm in _mappings(arrays):
+        with contextlib.suppress(OSError, ValueError):
+            mm.madvise(advice)
+
+
+def _map_arrays(m: SplatMap) -> list[np.ndarray | None]:
+    return [m.means, m.quats, m.log_scales, m.opacity_logits, m.sh_dc, m.sh_rest, m.pos_var, *m.extra.values()]
 
 
 def open_mapfile(path: str | os.PathLike[str], *, verify: bool = True) -> tuple[int, SplatMap]:
@@ -433,7 +473,9 @@ def open_derived(path: Path, base_digest: str) -> tuple[dict[str, Any], dict[str
         raise MapFileError(f"{path}: not derived from base {base_digest[:16]}...")
     arrays = _map_columns(path, header, rows=False)
     meta = header.get("meta")
-    if not isinstance(meta, dict) or _arrays_digest(arrays, meta) != header.get("digest"):
+    ok = isinstance(meta, dict) and _arrays_digest(arrays, meta) == header.get("digest")
+    release_pages(list(arrays.values()))  # the check read every page: keep resident only what is used
+    if not ok or not isinstance(meta, dict):
         raise MapFileError(f"{path}: content digest differs; not used")
     return meta, arrays
 

@@ -183,3 +183,32 @@ def test_versions_opened_by_one_process_share_its_open_base(tmp_path: Path) -> N
         open_mapfile(write_mapfile(o, tmp_path, 3 + k))
     _, c = open_mapfile(p2)  # two other bases opened since: this one is opened again
     assert c.means is not a.means and c.equals(m.with_pos_var(np.full(len(m), 0.5, np.float32)))
+
+
+def _resident_kb(path: Path) -> int:
+    """This process's resident kB of its mappings of `path` (/proc/self/smaps)."""
+    total, inside = 0, False
+    for line in Path("/proc/self/smaps").read_text().splitlines():
+        head = line.split()
+        if head and "-" in head[0] and len(head) >= 5 and all(c in "0123456789abcdef-" for c in head[0]):
+            inside = len(head) >= 6 and head[-1] == str(path)
+        elif inside and line.startswith("Rss:"):
+            total += int(head[1])
+    return total
+
+
+def test_digest_check_leaves_only_what_is_read_resident(tmp_path: Path) -> None:
+    """The digest check reads every page of a base; afterwards the process holds none of them
+    resident (they stay in the page cache), and a column it reads comes back alone: the SH
+    coefficients that only the map store serves do not count in every process's memory."""
+    m = _map(n=40000, seed=7)
+    p = write_mapfile(m, tmp_path, 1)
+    b = base_path(tmp_path, base_digest(m.with_pos_var(None)))
+    _, got = open_mapfile(p)
+    size_kb = b.stat().st_size // 1024
+    assert size_kb > 8000
+    assert _resident_kb(b) < 0.05 * size_kb  # the check read it all; none of it stays resident here
+    np.testing.assert_array_equal(np.asarray(got.means), m.means)  # reading a column faults it back in
+    means_kb = m.means.nbytes // 1024
+    assert 0.5 * means_kb <= _resident_kb(b) < 0.05 * size_kb + 2 * means_kb
+    assert got.equals(m)  # the content is unchanged by the advice
