@@ -29,6 +29,7 @@ crop add exact zeros.
 
 from __future__ import annotations
 
+import ctypes
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -43,6 +44,15 @@ from shared.perception.fisher import DEFAULT_DEPTH_WEIGHT
 from shared.perception.render import DILATION, FOV_CLAMP, SIGMA_K
 
 _CHUNK = 1 << 18  # rows per pass over the mapped map when a crop is cut
+
+
+def _trim_heap() -> None:
+    """Hand freed heap back to the OS: glibc keeps the temporaries of a crop cut (~90 bytes a
+    splat, 0.26 GB at 6M) otherwise."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def render_bound(cam: Camera) -> tuple[float, float]:
@@ -168,6 +178,7 @@ class LocalFisherField(FisherPrior):
             field.H[torch.as_tensor(at)] = torch.as_tensor(self._store_h[loc])
         self._crop = _Crop(centre, reach, r0, k, ids, field)
         self.crops_cut += 1
+        _trim_heap()
         return self._crop
 
     # -- FisherPrior's interface, on the whole map's ids ------------------------------------
