@@ -246,7 +246,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                         "--starts", json.dumps(graph["fleet"]["starts"]),
                         "--goals", json.dumps(graph["fleet"]["goals"])]
             mons.append(subprocess.Popen(cmd, cwd=ROOT, stdout=open(log_dir / f"monitor_{h['name']}.log", "wb"),
-                                         stderr=subprocess.STDOUT))
+                                         stderr=subprocess.STDOUT,
+                                         env={**os.environ, **fr.env_for(f"{h['name']}.monitor")}))
         fr.wait_ready([Proc(f"monitor_{h['name']}", h["name"], m, log_dir / f"monitor_{h['name']}.log")
                        for h, m in zip(graph["host"], mons, strict=True)], "monitor: recording", 120.0)
         t_mon = time.time()

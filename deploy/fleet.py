@@ -46,7 +46,7 @@ ROUTER_LEASE_MS = 1500  # between routers: a cut link is closed after this, and 
 # the routers' config (each host's router): loopback-style defaults of shared.wire.config plus a short
 # lease, so that after a partition the link is redialled at once instead of waiting on TCP's backoff
 ROUTER_CONFIG = """{
-  mode: "router",
+  mode: "router",%s
   scouting: { multicast: { enabled: false } },
   connect: { timeout_ms: { router: -1, peer: -1, client: 10000 },
              retry: { period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2 } },
@@ -54,6 +54,17 @@ ROUTER_CONFIG = """{
 }
 """
 SUBNET = "10.231.0"
+
+
+def new_zid() -> str:
+    """A fresh Zenoh id: 32 lowercase hex digits, no leading 0 (zenoh refuses one)."""
+    return f"{secrets.randbits(128) | (1 << 127):032x}"
+
+
+def router_config(lease_ms: int, zid: str | None = None) -> str:
+    """ROUTER_CONFIG with the lease and, when given, the router's Zenoh id (hex): the ACL
+    recognises the router a router dialled by its id (usrpwd authenticates the dialling side only)."""
+    return ROUTER_CONFIG % (f'\n  id: "{zid}",' if zid else "", lease_ms)
 
 # relative keys (Keys.RELATIVE values) each role uses; checked at load
 ROLE_KEYS: dict[str, dict[str, list[str]]] = {
@@ -66,6 +77,119 @@ ROLE_KEYS: dict[str, dict[str, list[str]]] = {
     "controller": {"pubs": ["ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry"],
                    "subs": ["sim/state", "safety/terms", "sim/collision"], "queryables": ["ctrl/goal"]},
 }
+
+
+# Bus identities (auth = "acl"): every service authenticates as `<robot>.<role>` (a site service as
+# `<site>.<role>`), each host's benchmark monitor as `<host>.monitor`, every router as "router".
+# The router of each host enforces the generated access control (default deny) on its own clients:
+# a robot's services get only their robot's keys (shared.wire.acl.TABLE for their role, rooted at
+# <prefix>/<robot>/), the site services the site's keys and, per robot, what they serve.
+FLEET_SITE_GRANTS: dict[str, dict[str, list[str]]] = {  # per robot, besides the role's site keys
+    "fleet_safety": {"pub": ["safety/terms"], "sub": ["sim/state"]},
+    "gateway": {"sub": ["sim/state", "ctrl/goal_status"], "get": ["ctrl/goal"]},
+    "map_store": {},
+    "monitor": {"sub": ["sim/state", "ctrl/cmd", "sim/collision", "ctrl/goal_status"]},
+}
+FLEET_SITE_OWN: dict[str, dict[str, Any]] = {  # on the site's own root (map_store, gateway: the table's)
+    "fleet_safety": {"sub": ["map/version"], "get": ["map/query"]},
+    "monitor": {},
+}
+# router <-> router links: what a router forwards for its clients (already checked at their own router)
+ROUTER_LINK_MESSAGES = ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
+                        "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+
+
+def identity(service: dict[str, Any]) -> str:
+    """The Zenoh username of a fleet service: `<robot>.<role>` (r3.controller, site.gateway)."""
+    return f"{service['robot']}.{service['role']}"
+
+
+def fleet_access_control(graph: dict[str, Any], router_zids: dict[str, str] | None = None) -> dict[str, Any]:
+    """The routers' `access_control` for a fleet graph: default deny; one subject per identity
+    (module comment above); the robot services' rules are shared.wire.acl's for their role on
+    their own robot's root; the routers' links carry everything under the prefix.
+
+    A router link has two ends. The dialled router (h0) sees the dialling one authenticated as
+    user "router" (usrpwd). The dialling router sees the dialled one by its Zenoh id only
+    (usrpwd is one-way): `router_zids` ({host: hex id}, set in each router's config) names the
+    routers that are dialled (those that some host links to). Without it no dialled router is
+    recognised and no traffic crosses a link."""
+    from shared.wire.acl import TABLE, _rule, identity_rules
+    from shared.wire.keys import Keys
+
+    f = graph["fleet"]
+    prefix, site, robots = str(f["prefix"]), str(f["site"]), [str(r) for r in f["robots"]]
+    observations = Keys(site, prefix).all_robots("sim/observation")  # the site map store's one pattern
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+
+    def add(name: str, mine: list[dict[str, Any]]) -> None:
+        rules.extend(mine)
+        subjects.append({"id": name, "usernames": [name]})
+        policies.append({"rules": [r["id"] for r in mine], "subjects": [name]})
+
+    def on(root: Keys, rels: Any) -> list[str]:
+        return [f"{root.root}/{r}" for r in rels]
+
+    entries: list[tuple[str, str, str, str]] = [(identity(s), str(s["robot"]), str(s["role"]), str(s["name"]))
+                                               for s in graph["service"]]
+    entries += [(f"{h['name']}.monitor", str(h["name"]), "monitor", f"monitor_{h['name']}") for h in graph["host"]]
+    for name, robot, role, node_name in entries:
+        home = Keys(robot, prefix)
+        token = node_name.split(".")[-1]  # the ServiceNode's name: its liveliness token alive/<token>
+        if robot != site and role in ("simulator", "controller"):  # a robot's own services
+            e = TABLE[role]
+            mine = identity_rules(name, home, on(home, e.get("pub", ())), on(home, e.get("sub", ())),
+                                  on(home, e.get("queryable", ())), on(home, e.get("get", ())), False,
+                                  token_name=token)
+            if role == "simulator":  # the site map store subscribes every robot's observations as one pattern
+                mine.append(_rule(f"{name}.observation.in", "egress", ["declare_subscriber"], [observations]))
+            add(name, mine)
+            continue
+        own = FLEET_SITE_OWN.get(role, TABLE.get(role, {}))
+        grants = FLEET_SITE_GRANTS[role]
+        per = {k: [x for r in robots for x in on(Keys(r, prefix), grants.get(k, ()))] for k in ROLES_}
+        sub = on(home, own.get("sub", ())) + per["sub"]
+        if role == "map_store":
+            sub = [k for k in sub if not k.endswith("/sim/observation")] + [observations]
+        mine = identity_rules(name, home, on(home, own.get("pub", ())) + per["pub"], sub,
+                              on(home, own.get("queryable", ())) + per["queryable"],
+                              on(home, own.get("get", ())) + per["get"], bool(own.get("watch")), token_name=token)
+        add(name, mine)
+    everything = [f"{prefix}/**"]
+    link_rules = [_rule("router.in", "ingress", ROUTER_LINK_MESSAGES, everything),
+                  _rule("router.out", "egress", ROUTER_LINK_MESSAGES, everything)]
+    rules.extend(link_rules)
+    subjects.append({"id": "router", "usernames": ["router"]})
+    dialled = sorted({str(h["link"]) for h in graph["host"] if h.get("link")})
+    zids = [router_zids[h] for h in dialled if router_zids and h in router_zids]
+    router_subjects = ["router"]
+    if zids:
+        subjects.append({"id": "router.dialled", "zids": zids})
+        router_subjects.append("router.dialled")
+    policies.append({"rules": [r["id"] for r in link_rules], "subjects": router_subjects})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+ROLES_ = ("pub", "sub", "queryable", "get")
+AUTH_MODES = ("acl", "off")  # acl: usrpwd for every session and router link + the generated ACL; off: open bus
+
+
+def write_fleet_auth(graph: dict[str, Any], directory: str | Path,
+                     router_zids: dict[str, str] | None = None) -> dict[str, str]:
+    """Fresh credentials for every identity of the graph (+ the routers') and the generated
+    ACL in `directory` (0700, files 0600: users.txt, credentials.json, acl.json; as
+    shared.wire.acl.write_auth_dir). Returns {username: password}."""
+    import json
+
+    from shared.wire.acl import _write_private, write_auth_dir
+
+    names = [identity(s) for s in graph["service"]] + [f"{h['name']}.monitor" for h in graph["host"]]
+    users = write_auth_dir(directory, names, acl=False)
+    _write_private(Path(directory) / "acl.json", json.dumps(fleet_access_control(graph, router_zids), indent=1))
+    return users
 
 
 def robot_ids(n: int) -> list[str]:
@@ -98,7 +222,8 @@ def host_of(i: int, hosts: int) -> int:
 
 def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0, model: str = "drone",
              scene: str = "stonehenge", prefix: str = "splatpilot", site: str = "site",
-             obs_hz: float = 0.0, gateway_port: int = 0, command_hold_ticks: float = 2.5) -> dict[str, Any]:
+             obs_hz: float = 0.0, gateway_port: int = 0, command_hold_ticks: float = 2.5,
+             auth: str = "acl") -> dict[str, Any]:
     """The fleet graph as a dict (written as TOML by `write`).
 
     command_hold_ticks: a simulator applies a command for at most this many control periods,
@@ -108,6 +233,8 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
     for 5-6 periods, and the 10-minute run grazed floaters by up to 2.8 mm (docs/fleet.md)."""
     if not 1 <= robots <= 64 or not 1 <= hosts <= 16:
         raise ValueError(f"robots 1..64 and hosts 1..16, got {robots}, {hosts}")
+    if auth not in AUTH_MODES:
+        raise ValueError(f"auth: expected one of {', '.join(AUTH_MODES)}, got {auth!r}")
     ids = robot_ids(robots)
     host_list = []
     for h in range(hosts):
@@ -141,7 +268,7 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
     for s in services:
         s.update(ROLE_KEYS[s["role"]])
     return {"fleet": {"prefix": prefix, "site": site, "robots": ids, "hosts": hosts, "rate_hz": rate_hz,
-                      "model": model, "scene": scene, "netns": netns,
+                      "model": model, "scene": scene, "netns": netns, "auth": auth,
                       "starts": [list(p) for p in start_positions(robots)],
                       "goals": [list(p) for p in goal_positions(robots)]},
             "host": host_list, "service": services}
@@ -230,7 +357,20 @@ class FleetRun:
     procs: list[Proc] = field(default_factory=list)
     endpoints: dict[str, str] = field(default_factory=dict)
     token: str = field(default_factory=lambda: secrets.token_urlsafe(18))  # the gateway's bearer token
+    users: dict[str, str] = field(default_factory=dict)  # {username: password} of this run (auth = "acl")
     _netns_made: bool = False
+
+    @property
+    def auth_dir(self) -> Path | None:
+        return self.log_dir / "zenoh-auth" if self.graph["fleet"].get("auth", "off") == "acl" else None
+
+    def env_for(self, username: str) -> dict[str, str]:
+        """The environment that makes a session authenticate as `username` ({} on an open bus)."""
+        if self.auth_dir is None:
+            return {}
+        if username not in self.users:
+            raise KeyError(f"no bus identity {username!r} in this run")
+        return {"SPLATPILOT_ZENOH_USER": username, "SPLATPILOT_ZENOH_PASSWORD": self.users[username]}
 
     @property
     def netns(self) -> str:
@@ -261,8 +401,14 @@ class FleetRun:
             port = int(h["port"]) or _free_port()
             self.endpoints[h["name"]] = f"tcp/{h['address']}:{port}"
         base_env = {"PYTHONUNBUFFERED": "1", "SPLATPILOT_MAP_DIR": "", "SPLATPILOT_TOKEN": self.token}
-        router_cfg = self.log_dir / "zenoh-router.json5"
-        router_cfg.write_text(ROUTER_CONFIG % ROUTER_LEASE_MS)
+        zids = {h["name"]: new_zid() for h in self.graph["host"]}
+        for h in self.graph["host"]:
+            (self.log_dir / f"zenoh-router.{h['name']}.json5").write_text(router_config(ROUTER_LEASE_MS,
+                                                                                         zids[h["name"]]))
+        auth_args: list[str] = []
+        if self.auth_dir is not None:  # fresh per run; every router reads the one directory (one machine)
+            self.users = write_fleet_auth(self.graph, self.auth_dir, zids)
+            auth_args = ["--auth-dir", str(self.auth_dir)]
         for h in self.graph["host"]:  # routers: h0 first, the others link to theirs
             env = dict(base_env)
             if h.get("link"):
@@ -270,14 +416,17 @@ class FleetRun:
             self._spawn(f"{h['name']}.router", h, [self.python, "-m", "services.router", "--listen",
                                                     self.endpoints[h["name"]], "--robot", h["name"],
                                                     "--prefix", self.graph["fleet"]["prefix"],
-                                                    "--zenoh-config", str(router_cfg)], env)
+                                                    "--zenoh-config",
+                                                    str(self.log_dir / f"zenoh-router.{h['name']}.json5"),
+                                                    *auth_args], env)
         self.wait_ready([p for p in self.procs], "router: listening", 30.0)
         started = []
         for s in self.graph["service"]:
             h = self._host(s["host"])
             fill = {"connect": self.endpoints[h["name"]], "address": h["address"]}
             args = [str(a).format(**fill) for a in s["args"]]
-            started.append(self._spawn(s["name"], h, [self.python, "-m", s["module"], *args], dict(base_env)))
+            started.append(self._spawn(s["name"], h, [self.python, "-m", s["module"], *args],
+                                       {**base_env, **self.env_for(identity(s))}))
         self.wait_ready(started, None, ready_timeout_s)
 
     def wait_ready(self, procs: list[Proc], marker: str | None, timeout: float) -> None:
@@ -367,6 +516,8 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--model", default="drone", choices=["drone", "double_integrator"])
     w.add_argument("--scene", default="stonehenge")
     w.add_argument("--obs-hz", type=float, default=0.0, help="observations per robot per second, fused by the site")
+    w.add_argument("--auth", default="acl", choices=list(AUTH_MODES),
+                   help="acl: per-service credentials + the generated access control (default); off: an open bus")
     w.add_argument("--out", required=True)
     r = sub.add_parser("run", help="run a fleet graph until SIGINT (or --seconds)")
     r.add_argument("graph")
@@ -376,7 +527,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.cmd == "write":
         try:
             g = generate(a.robots, a.hosts, netns=a.netns, rate_hz=a.rate_hz, model=a.model, scene=a.scene,
-                         obs_hz=a.obs_hz)
+                         obs_hz=a.obs_hz, auth=a.auth)
         except ValueError as e:
             ap.error(str(e))
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)

@@ -8,9 +8,10 @@ map version is announced, e.g. after fused observations), and it sees every
 robot's `sim/state`, which is what the pair rows need. For each state of robot i it publishes
 `<prefix>/<i>/safety/terms` with the usual fields (the map's backup row, as services.safety)
 and the pair rows against the other robots (pair_A [K, m], pair_b, pair_h, pair_n, pair_lower,
-pair_robots). A neighbour's age is the wall time since its state's stamp (the hosts share
-a clock: one machine here, NTP/PTP across machines) plus one control period; older than
-t_free it is held frozen (docs/fleet.md: why that is safe in the star topology).
+pair_robots, and pair_p / pair_v: the other robots' states, for the give-way rule). A
+neighbour's age is the wall time since its state's stamp (the hosts share a clock: one
+machine here, NTP/PTP across machines) plus one control period; older than t_free it is
+held frozen (docs/fleet.md: why that is safe in the star topology).
 
 When this service cannot hear a robot's host (a partition), that robot gets no terms and its
 controller brakes within safety_max_age_s; the others are answered as before, with the
@@ -129,6 +130,7 @@ class FleetSafetyService:
         m = self.model.m
         bv, row = terms.bv, terms.row
         mine = priority(robot)
+        by_id = {nb.robot: nb for nb in nbs}
         self.node.publish(self.keys[robot].safety_terms, "safety.terms", {
             "stamp": int(body["stamp"]), "t_wall_state": t_wall, "map_version": version,
             "params_version": 0, "model": self.model.name, "x": x, "h": bv.h, "grad": bv.grad,
@@ -140,6 +142,9 @@ class FleetSafetyService:
             "pair_n": np.array([p.normal for p in prs]).reshape(len(prs), 3),
             "pair_lower": [priority(p.robot) < mine for p in prs],
             "pair_robots": [p.robot for p in prs], "pair_modes": [p.mode for p in prs],
+            # the neighbours' states as heard, for the give-way rule (shared.safety.fleet.give_way)
+            "pair_p": np.array([by_id[p.robot].position for p in prs], dtype=np.float64).reshape(len(prs), 3),
+            "pair_v": np.array([by_id[p.robot].velocity for p in prs], dtype=np.float64).reshape(len(prs), 3),
             "h_pair_min": min((p.row.h for p in prs), default=None),
             "compute_ms": (time.perf_counter() - t0) * 1e3,
         }, express=True)

@@ -46,11 +46,51 @@ braking input against the row on random states.
 At f* = 0 and rest the row has no authority (J_i = 0); when h_ij < 0 there (a neighbour came
 too close) a recovery row n^T A u >= -2 k n^T v_i - k^2 h_ij (k = NEG_SLOPE) pushes i out.
 
-Tie-break (`yield_nominal`): two robots head-on meet their rows by stopping nose to nose,
-for good. Each robot adds a sideways acceleration to its nominal input, to its right (in the
-horizontal plane) of the line to a neighbour ahead that is close, scaled by closeness; the
-robot with the higher id also gives way (its approach component is cut). Right-hand traffic
-breaks the symmetry of a head-on meeting; the priority breaks that of a crossing.
+Give-way (`give_way`, the liveness rule). The rows alone stop two robots that meet head-on
+nose to nose, for good, and a sideways nudge (`yield_nominal`, right-hand traffic: the rule
+before this one) only lets them creep past each other. So priority decides, by geometry
+that cannot stall: robots are totally ordered by id (r0 first); a robot changes only its
+*nominal* input, never a row, and only for neighbours of higher priority.
+
+- A higher-priority neighbour j that moves (horizontal speed >= MOVING_MPS) owns a lane: the
+  points within LANE_IN_M of the horizontal line through p_j along v_j, from BEHIND_M behind
+  it to AHEAD_M ahead. A robot i in that lane, or one whose goal lies across or inside it
+  (it would cross in front of j), gives way: its nominal target becomes the point abeam of
+  where it is, at LANE_OUT_M (> LANE_IN_M) from j's line on the side it is on (its left of
+  j's direction when it is on the line); one outside the lane that would cross it waits at
+  that edge. Once out of the lane it holds there, or, when its
+  goal lies behind j (a head-on meeting), moves along the lane's edge towards it, until j is
+  more than BEHIND_M past.
+- A higher-priority neighbour j at rest (arrived, or giving way itself) is a post: when it
+  lies within LANE_IN_M of i's line to its goal and ahead of i, i's target becomes the point
+  LANE_OUT_M beside j on the side away from j's offset (j on i's left when it is on the line),
+  until that line clears j by LANE_IN_M (the hysteresis LANE_OUT_M - LANE_IN_M).
+
+Liveness (sketch). Assume open space (no map obstacle within LANE_OUT_M of the lanes and
+targets used), fresh states (age < t_free), goals pairwise more than 2 LANE_OUT_M apart and
+none within LANE_OUT_M of another robot's line, and start with every h_ij > 0. (1) The
+highest-priority robot r0 gives way to nobody. Every other robot in its lane leaves it
+within the sidestep time T_side (a lateral move of LANE_OUT_M from rest under u_max and
+v_max, ~2.5 s with the defaults), and no robot enters it in front of r0. Outside the lane the
+centres are at least LANE_IN_M apart across r0's line, and LANE_IN_M is chosen so that r0's
+half-row n^T q' >= -gamma_s alpha_s(h)/2 is slack along a straight pass at that lateral
+distance at any speed the PD nominal reaches (sqrt(2) v_max with its per-axis clip): with
+d(L) = sqrt(L^2 + LANE_IN_M^2), min over L of gamma_s alpha_s(d - r_i - r_j - h_margin -
+delta_j)/2 - |v| L / d > 0 (test_lane_keeps_the_passing_row_slack). So FleetQP
+returns r0's nominal except during the at most T_side in which a yielder is still leaving,
+when it is only slowed (the brake input meets every row, so the QP never has to stop it
+for good). r0 reaches its goal by t_0 <= T_free(r0) + T_side and is at rest there from then on
+(its PD holds it; a pair row at rest has no authority unless h < 0). (2) Induction: once
+r0..r(k-1) are at rest at their goals, robot rk gives way only to posts, which it passes on
+targets LANE_OUT_M beside them (finitely many posts, each passed once: its line to the goal
+clears a passed post, which is then behind it), while every lower robot gives way to rk as
+in (1). So rk arrives by t_k <= t_(k-1) + T_free(rk) + T_side + (number of posts) T_detour.
+Every robot arrives in finite time; in practice the robots move in parallel (a robot holds
+only while a higher one is within AHEAD_M and coming) and the bound is far from tight.
+Safety is untouched: every row stays hard in FleetQP, and a failed solve brakes. Where the
+assumptions fail (a target inside clutter that the map row blocks, a goal on another
+robot's line, many robots in a small space) the rows still keep everyone apart; liveness
+is then what the closed-loop tests show, not what is proven here.
 
 `FleetQP` solves  min 1/2 |u - u_ref|^2  s.t. every hard row (the map's safety row and the
 pair rows), u in the box; if it fails or a row is not met within FEAS_TOL the answer is the
@@ -62,6 +102,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import proxsuite
@@ -69,11 +110,18 @@ import proxsuite
 from shared.params import Params
 from shared.safety.cbf import NEG_SLOPE, Row, alpha_s
 from shared.safety.interfaces import RelativeDegree2, Status
+from shared.safety.nominal import nominal_input
 
 MAX_PAIR_ROWS = 8  # the nearest neighbours get rows; the others are farther than WATCH_M
 WATCH_M = 3.0  # [m] beyond this pair barrier no row is made (it cannot bind within a tick)
 T_FREE_S = 0.25  # [s] a neighbour state older than this is held frozen (its robot brakes)
 FEAS_TOL = 1e-7
+# the give-way rule (module docstring)
+LANE_IN_M = 0.7  # [m] half-width of a higher-priority robot's lane (centre to centre)
+LANE_OUT_M = 0.85  # [m] where a robot that gives way waits: beyond LANE_IN_M (hysteresis)
+AHEAD_M = 2.5  # [m] how far ahead of a moving higher-priority robot its lane reaches
+BEHIND_M = 0.3  # [m] a robot gives way until the other is this far past it
+MOVING_MPS = 0.08  # [m/s] slower than this (horizontally) a robot is a post, not a lane
 
 
 @dataclass(frozen=True)
@@ -239,6 +287,74 @@ def yield_nominal(u_ref: np.ndarray,  # [m] nominal input (the first three entri
 
 
 @dataclass(frozen=True)
+class GiveWay:
+    """The nominal target of a robot that gives way, and to whom."""
+    target: np.ndarray  # [3] where the robot's nominal input now takes it
+    robot: str  # the higher-priority robot it gives way to
+    kind: str  # "lane" (j moves: wait beside its lane) | "post" (j at rest: pass beside it)
+
+
+def _unit_xy(v: np.ndarray) -> tuple[np.ndarray, float]:  # v [3] -> (unit [2], norm of v[:2])
+    n = float(np.hypot(v[0], v[1]))
+    return (np.asarray(v[:2], dtype=np.float64) / n if n > 1e-12 else np.zeros(2)), n
+
+
+def give_way(position: np.ndarray,  # [3] this robot
+             goal: np.ndarray | None,  # [3] its goal (None: no goal, it only leaves lanes)
+             higher: list[tuple[str, np.ndarray, np.ndarray]],  # (id, p_j [3], v_j [3]) of higher-priority robots
+             lane_in: float = LANE_IN_M, lane_out: float = LANE_OUT_M, ahead: float = AHEAD_M,
+             behind: float = BEHIND_M, moving: float = MOVING_MPS) -> GiveWay | None:
+    """The give-way rule (module docstring): None when this robot owes no way, else the target
+    for its nominal input. Of several conflicts the nearest robot's wins. Horizontal geometry;
+    the target keeps this robot's height."""
+    p = np.asarray(position, dtype=np.float64)
+    best: tuple[float, GiveWay] | None = None
+    for rid, pj, vj in higher:
+        pj = np.asarray(pj, dtype=np.float64)
+        d, speed = _unit_xy(np.asarray(vj, dtype=np.float64))
+        dist = float(np.hypot(*(p[:2] - pj[:2])))
+        if best is not None and dist >= best[0]:
+            continue
+        target: np.ndarray | None = None
+        if speed >= moving:  # j's lane: along d through p_j
+            rel = p[:2] - pj[:2]
+            s_along = float(rel @ d)
+            if not (-behind < s_along < ahead):
+                continue
+            e_vec = rel - s_along * d
+            e = float(np.linalg.norm(e_vec))
+            side = e_vec / e if e > 1e-2 else np.array([-d[1], d[0]])  # on the line: j's left
+            lat_goal = e if goal is None else float((np.asarray(goal[:2], dtype=np.float64) - pj[:2]) @ side)
+            if e >= lane_in and lat_goal >= lane_in:
+                continue  # outside the lane and staying on its side
+            # out of the lane abeam of where it is; once out, along the lane's edge towards
+            # the goal when that is behind j (a head-on pass), else hold (do not cross ahead)
+            s_goal = s_along if goal is None else float((np.asarray(goal[:2], dtype=np.float64) - pj[:2]) @ d)
+            s_target = s_goal if (e >= lane_in and s_goal < s_along) else s_along
+            lat = lane_out if e >= lane_in else max(e, lane_out)  # outside: wait at the edge, not far off
+            target = np.array([*(pj[:2] + s_target * d + lat * side), p[2]])
+            kind = "lane"
+        elif goal is not None:  # j at rest: a post on the line to the goal
+            dg, dist_goal = _unit_xy(np.asarray(goal, dtype=np.float64) - p)
+            if dist_goal < 1e-2:
+                continue
+            rel = pj[:2] - p[:2]
+            s_along = float(rel @ dg)
+            if not (0.0 < s_along < min(ahead, dist_goal + lane_in)):
+                continue
+            e_vec = rel - s_along * dg
+            e = float(np.linalg.norm(e_vec))
+            if e >= lane_in:
+                continue
+            side = -e_vec / e if e > 1e-2 else np.array([dg[1], -dg[0]])  # on the line: pass on the right
+            target = np.array([*(pj[:2] + lane_out * side), p[2]])
+            kind = "post"
+        if target is not None:
+            best = (dist, GiveWay(target, rid, kind))
+    return None if best is None else best[1]
+
+
+@dataclass(frozen=True)
 class FleetQPResult:
     u: np.ndarray  # [m]
     status: Status
@@ -283,10 +399,21 @@ class FleetQP:
         return FleetQPResult(ub_, "safety_infeasible", C[active] @ ub_ - lb[active], (time.perf_counter() - t0) * 1e3)
 
 
-def rows_from_body(body: dict[str, object], m: int, max_rows: int = MAX_PAIR_ROWS
-                   ) -> tuple[list[Row], list[np.ndarray], list[float], list[bool]] | None:
+class PairTerms(NamedTuple):
+    """The pair rows of a `safety.terms` body, checked (`rows_from_body`)."""
+    rows: list[Row]
+    normals: list[np.ndarray]  # [3] each
+    hs: list[float]
+    lower: list[bool]  # True: the other robot has priority
+    positions: np.ndarray | None  # [K, 3] the other robots' positions (None: an older body)
+    velocities: np.ndarray | None  # [K, 3]
+    robots: list[str]
+
+
+def rows_from_body(body: dict[str, object], m: int, max_rows: int = MAX_PAIR_ROWS) -> PairTerms | None:
     """The pair rows a `safety.terms` body carries (pair_A [K, m], pair_b [K], pair_h [K],
-    pair_n [K, 3], pair_lower [K]), checked: None when absent; ValueError when malformed."""
+    pair_n [K, 3], pair_lower [K], and for the give-way rule pair_p [K, 3], pair_v [K, 3],
+    pair_robots [K]), checked: None when absent; ValueError when malformed."""
     if body.get("pair_A") is None:
         return None
     A = np.asarray(body["pair_A"], dtype=np.float64)
@@ -300,17 +427,46 @@ def rows_from_body(body: dict[str, object], m: int, max_rows: int = MAX_PAIR_ROW
         raise ValueError(f"pair rows: expected K <= {max_rows} rows of {m}, got A {list(A.shape)}")
     if not (np.isfinite(A).all() and np.isfinite(h).all() and np.isfinite(n).all()) or np.isnan(b).any():
         raise ValueError("pair rows: non-finite entries")
+    pos = vel = None
+    names = body.get("pair_robots")
+    robots = [str(r) for r in names] if isinstance(names, (list, tuple)) else [f"#{i}" for i in range(k)]
+    if body.get("pair_p") is not None or body.get("pair_v") is not None:
+        pos = np.asarray(body.get("pair_p"), dtype=np.float64)
+        vel = np.asarray(body.get("pair_v"), dtype=np.float64)
+        if pos.shape != (k, 3) or vel.shape != (k, 3) or not (np.isfinite(pos).all() and np.isfinite(vel).all()):
+            raise ValueError(f"pair rows: pair_p and pair_v: expected finite [{k}, 3], got "
+                             f"{list(pos.shape)} and {list(vel.shape)}")
+        if len(robots) != k:
+            raise ValueError(f"pair rows: pair_robots: expected {k} ids, got {len(robots)}")
     rows = [Row(A[i].copy(), float(b[i]), float(h[i])) for i in range(k)]
-    return rows, [n[i].copy() for i in range(k)], [float(v) for v in h], [bool(v) for v in low]
+    return PairTerms(rows, [n[i].copy() for i in range(k)], [float(v) for v in h], [bool(v) for v in low],
+                     pos, vel, robots)
+
+
+def fleet_nominal(model: RelativeDegree2, x: np.ndarray,  # x [n]
+                  u_ref: np.ndarray,  # [m]
+                  pairs: PairTerms, params: Params, goal: np.ndarray | None = None,  # goal [3]
+                  ) -> tuple[np.ndarray, GiveWay | None]:  # -> ([m], ...)
+    """The nominal input with the give-way rule: u_ref, or the nominal controller towards the
+    give-way target. Without the neighbours' states (an older terms body) the right-hand nudge
+    `yield_nominal` of before is used instead."""
+    if pairs.positions is None or pairs.velocities is None:
+        return yield_nominal(u_ref, model.position(x), model.position_velocity(x), pairs.normals, pairs.hs,
+                             pairs.lower, params), None
+    higher = [(pairs.robots[i], pairs.positions[i], pairs.velocities[i])
+              for i in range(len(pairs.rows)) if pairs.lower[i]]
+    gw = give_way(np.asarray(model.position(x), dtype=np.float64), goal, higher)
+    if gw is None:
+        return np.asarray(u_ref, dtype=np.float64), None
+    return nominal_input(model, x, gw.target, params), gw
 
 
 def fleet_filter(model: RelativeDegree2, qp: FleetQP, x: np.ndarray,  # x [n]
                  u_ref: np.ndarray,  # [m]
-                 row_s: Row, pairs: tuple[list[Row], list[np.ndarray], list[float], list[bool]],
-                 params: Params) -> tuple[FleetQPResult, np.ndarray]:
-    """One controller tick with pair rows: the tie-break on u_ref, then the map row and the pair
-    rows together in FleetQP. Returns (result, the nominal input used [m])."""
-    rows, normals, hs, lower = pairs
-    u_nom = yield_nominal(u_ref, model.position(x), model.position_velocity(x), normals, hs, lower, params)
+                 row_s: Row, pairs: PairTerms, params: Params, goal: np.ndarray | None = None,  # goal [3]
+                 ) -> tuple[FleetQPResult, np.ndarray]:
+    """One controller tick with pair rows: the give-way rule on the nominal input, then the map
+    row and the pair rows together in FleetQP (all hard). Returns (result, the nominal used [m])."""
+    u_nom, _ = fleet_nominal(model, x, u_ref, pairs, params, goal)
     lo, hi = model.u_bounds(params)
-    return qp.solve(u_nom, [row_s, *rows], lo, hi, model.brake(x, params)), u_nom
+    return qp.solve(u_nom, [row_s, *pairs.rows], lo, hi, model.brake(x, params)), u_nom

@@ -165,51 +165,63 @@ def access_control(keys: Keys, table: Mapping[str, Mapping[str, Any]] | None = N
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for name, entry in t.items():
-        mine: list[dict[str, Any]] = []
-        pub, sub = full(entry.get("pub", ())), full(entry.get("sub", ()))
-        qbl, get = full(entry.get("queryable", ())), full(entry.get("get", ()))
-        token = [keys.alive(name)]
-        health = [keys.health(name)]
-        watch = [keys.alive_all] if entry.get("watch") else []
-        # what the session may send (ingress at the router)
-        if pub:
-            mine.append(_rule(f"{name}.pub", "ingress", ["put", "delete"], pub))
-        if sub:
-            mine.append(_rule(f"{name}.sub", "ingress", ["declare_subscriber"], sub))
-        if qbl:
-            mine.append(_rule(f"{name}.queryable", "ingress", ["declare_queryable", "reply"], qbl))
-        if get:
-            mine.append(_rule(f"{name}.get", "ingress", ["query"], get))
-        mine.append(_rule(f"{name}.token", "ingress", ["liveliness_token"], token))
-        mine.append(_rule(f"{name}.health", "ingress", ["put"], health))
-        # the watchers subscribe to health/* as one key expression: the declaration must reach
-        # every publisher of a heartbeat (write-side filtering), so it is delivered on the pattern
-        mine.append(_rule(f"{name}.health.in", "egress", ["declare_subscriber"], [keys.health_all]))
-        if watch:
-            mine.append(_rule(f"{name}.watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
-                              watch))
-            mine.append(_rule(f"{name}.watch.health", "ingress", ["declare_subscriber"], [keys.health_all]))
-            mine.append(_rule(f"{name}.watch.health.in", "egress", ["put"], [keys.health_all]))
-        # what the router may deliver to it (egress). A publisher (getter) must learn of the
-        # subscribers (queryables) on its keys: a Zenoh client stops sending puts for which it
-        # saw no subscriber declaration (write-side filtering; checked with zenoh 1.10.2).
-        if pub:
-            mine.append(_rule(f"{name}.pub.in", "egress", ["declare_subscriber"], pub))
-        if get:
-            mine.append(_rule(f"{name}.get.decl", "egress", ["declare_queryable"], get))
-        if sub:
-            mine.append(_rule(f"{name}.sub.in", "egress", ["put", "delete"], sub))
-        if qbl:
-            mine.append(_rule(f"{name}.queryable.in", "egress", ["query"], qbl))
-        if get:
-            mine.append(_rule(f"{name}.get.in", "egress", ["reply"], get))
-        if watch:
-            mine.append(_rule(f"{name}.watch.in", "egress", ["liveliness_token"], watch))
+        mine = identity_rules(name, keys, full(entry.get("pub", ())), full(entry.get("sub", ())),
+                              full(entry.get("queryable", ())), full(entry.get("get", ())),
+                              bool(entry.get("watch")))
         rules.extend(mine)
         subjects.append({"id": name, "usernames": [name]})
         policies.append({"rules": [r["id"] for r in mine], "subjects": [name]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
+
+
+def identity_rules(name: str, home: Keys, pub: list[str], sub: list[str], qbl: list[str], get: list[str],
+                   watch: bool, *, token_name: str | None = None) -> list[dict[str, Any]]:
+    """The allow rules (ids `<name>.<what>`) of one identity: its roles on the full key
+    expressions given, its own liveliness token and heartbeat under `home`
+    (`alive/<token_name>`, `health/<token_name>`; token_name defaults to name) and, with
+    `watch`, home's alive/* and health/*. A fleet (deploy/fleet.py) gives one identity keys
+    of several robots this way."""
+    own = token_name or name
+    mine: list[dict[str, Any]] = []
+    token = [home.alive(own)]
+    health = [home.health(own)]
+    watch_keys = [home.alive_all] if watch else []
+    # what the session may send (ingress at the router)
+    if pub:
+        mine.append(_rule(f"{name}.pub", "ingress", ["put", "delete"], pub))
+    if sub:
+        mine.append(_rule(f"{name}.sub", "ingress", ["declare_subscriber"], sub))
+    if qbl:
+        mine.append(_rule(f"{name}.queryable", "ingress", ["declare_queryable", "reply"], qbl))
+    if get:
+        mine.append(_rule(f"{name}.get", "ingress", ["query"], get))
+    mine.append(_rule(f"{name}.token", "ingress", ["liveliness_token"], token))
+    mine.append(_rule(f"{name}.health", "ingress", ["put"], health))
+    # the watchers subscribe to health/* as one key expression: the declaration must reach
+    # every publisher of a heartbeat (write-side filtering), so it is delivered on the pattern
+    mine.append(_rule(f"{name}.health.in", "egress", ["declare_subscriber"], [home.health_all]))
+    if watch_keys:
+        mine.append(_rule(f"{name}.watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                          watch_keys))
+        mine.append(_rule(f"{name}.watch.health", "ingress", ["declare_subscriber"], [home.health_all]))
+        mine.append(_rule(f"{name}.watch.health.in", "egress", ["put"], [home.health_all]))
+    # what the router may deliver to it (egress). A publisher (getter) must learn of the
+    # subscribers (queryables) on its keys: a Zenoh client stops sending puts for which it
+    # saw no subscriber declaration (write-side filtering; checked with zenoh 1.10.2).
+    if pub:
+        mine.append(_rule(f"{name}.pub.in", "egress", ["declare_subscriber"], pub))
+    if get:
+        mine.append(_rule(f"{name}.get.decl", "egress", ["declare_queryable"], get))
+    if sub:
+        mine.append(_rule(f"{name}.sub.in", "egress", ["put", "delete"], sub))
+    if qbl:
+        mine.append(_rule(f"{name}.queryable.in", "egress", ["query"], qbl))
+    if get:
+        mine.append(_rule(f"{name}.get.in", "egress", ["reply"], get))
+    if watch_keys:
+        mine.append(_rule(f"{name}.watch.in", "egress", ["liveliness_token"], watch_keys))
+    return mine
 
 
 def _write_private(path: Path, text: str) -> None:

@@ -92,7 +92,7 @@ def test_partition_across_namespace_hosts(tmp_path):
         pytest.skip(f"network namespaces unavailable: {why}")
     from benchmarks.fleet import run
 
-    args = argparse.Namespace(robots=2, hosts=3, rate_hz=50.0, duration_s=26.0, cut_at=1.5, cut_s=2.0,
+    args = argparse.Namespace(robots=2, hosts=3, rate_hz=50.0, duration_s=40.0, cut_at=1.5, cut_s=2.0,
                               model="drone", scene="stonehenge", obs_hz=0.0, goal_timeout_s=60.0,
                               netns="spt", log_dir=str(tmp_path / "logs"), out=str(tmp_path / "f.json"))
     s = run(args)["summary"]
@@ -107,8 +107,8 @@ def test_partition_across_namespace_hosts(tmp_path):
     # of a frozen neighbour (its margin grows to ~0.8 m at 0.5 m/s) rightly holds too.
     assert s["others_ok_during_cut"] is not None and s["others_ok_during_cut"] > 0.5, s
     assert "spt-h0" not in subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
-    if s["goals_completed"] < 1:
-        # Known (issue 18, open): on a quiet machine the head-on pair meets in the middle and
-        # creeps past each other at ~1 cm/s (the keep-right tie-break is too weak), so neither
-        # goal is reached in 26 s. Everything above (no contact, the partition) must still hold.
-        pytest.xfail(f"head-on pair still passing each other after {s['duration_s']} s (issue 18)")
+    # the head-on pair on one diameter gives way by priority (shared.safety.fleet.give_way):
+    # both first goals are reached (quiet machine: r1 at 22.6 s, r0, which the cut held for
+    # ~3 s, at 25.0 s; free flight across the circle among stonehenge's stones is ~20 s), well
+    # inside the 40 s run
+    assert s["goals_completed"] >= 2, s

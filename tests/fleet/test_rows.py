@@ -13,18 +13,22 @@ from shared.params import Params
 from shared.safety.cbf import Row, alpha_s
 from shared.safety.dynamics import DoubleIntegrator3D, Drone
 from shared.safety.fleet import (
+    LANE_IN_M,
+    LANE_OUT_M,
     FleetQP,
     Neighbour,
+    PairTerms,
     accel_bound,
     braking_accel,
+    fleet_nominal,
+    give_way,
     pair_row,
     pair_rows,
     rows_from_body,
     segment_closest,
     staleness_margin,
-    yield_nominal,
 )
-from shared.safety.nominal import pd_double_integrator
+from shared.safety.nominal import nominal_input
 from tests.numdiff import directional
 
 PRM = Params()
@@ -146,11 +150,17 @@ def test_rows_travel_and_are_checked():
     body = {"pair_A": np.array([p.row.A for p in prs]), "pair_b": np.array([p.row.b for p in prs]),
             "pair_h": np.array([p.row.h for p in prs]), "pair_n": np.array([p.normal for p in prs]),
             "pair_lower": [True for _ in prs]}
-    rows, normals, hs, low = rows_from_body(body, 3)
-    assert len(rows) == len(prs) == 1 and low == [True]
+    got = rows_from_body(body, 3)
+    assert len(got.rows) == len(prs) == 1 and got.lower == [True] and got.positions is None  # an older body
+    full = {**body, "pair_p": np.array([nb.position]), "pair_v": np.array([nb.velocity]), "pair_robots": ["r1"]}
+    got = rows_from_body(full, 3)
+    np.testing.assert_array_equal(got.positions, [nb.position])
+    assert got.robots == ["r1"]
     assert rows_from_body({}, 3) is None
     for bad in ({**body, "pair_A": np.ones((1, 4))}, {**body, "pair_h": np.array([np.nan])},
-                {**body, "pair_A": np.ones((20, 3))}, {**body, "pair_lower": None}):
+                {**body, "pair_A": np.ones((20, 3))}, {**body, "pair_lower": None},
+                {**full, "pair_p": np.ones((2, 3))}, {**full, "pair_v": np.array([[np.inf, 0, 0]])},
+                {**full, "pair_robots": []}):
         with pytest.raises(ValueError):
             rows_from_body(bad, 3)
 
@@ -158,9 +168,14 @@ def test_rows_travel_and_are_checked():
 # ----------------------------------------------------------------------- closed loops
 
 
-def fleet_loop(starts, goals, steps=1500, dt=0.02, model=None, delay_ticks=1, prm=PRM):
-    """N robots, each filtered against the others' states `delay_ticks` old; returns the
-    smallest true centre distance minus both radii over the run and the final positions."""
+def fleet_loop(starts, goals, steps=1500, dt=0.02, model=None, delay_ticks=1, prm=PRM, rule="give_way",
+               arrive_m=0.1):
+    """N robots, each filtered against the others' states `delay_ticks` old (rows, the
+    nominal rule, FleetQP, as the controller does: shared.safety.fleet.fleet_nominal); the
+    ground truth is float64 states. Returns the smallest true centre distance minus both radii
+    over every step, the final positions, the statuses and each robot's arrival time (first
+    within arrive_m of its goal; None if never). rule: "give_way", "keep_right" (the nudge of
+    before: no neighbour states), "none" (rows only)."""
     model = model or DoubleIntegrator3D()
     n = len(starts)
     xs = [model.state_from(np.asarray(s, dtype=np.float64)) for s in starts]
@@ -169,7 +184,8 @@ def fleet_loop(starts, goals, steps=1500, dt=0.02, model=None, delay_ticks=1, pr
     lo, hi = model.u_bounds(prm)
     min_gap = math.inf
     statuses = []
-    for _ in range(steps):
+    arrived = [None] * n
+    for step in range(steps):
         us = []
         for i in range(n):
             x = xs[i]
@@ -181,49 +197,93 @@ def fleet_loop(starts, goals, steps=1500, dt=0.02, model=None, delay_ticks=1, pr
                 nbs.append(Neighbour(f"r{j}", xj[:3].copy(), xj[3:6].copy(), R, (delay_ticks + 1) * dt,
                                      accel_bound(prm)))
             prs = pair_rows(model, x, R, nbs, prm)
-            u_ref = np.zeros(model.m)
-            u_ref[:3] = pd_double_integrator(x[:6], goals[i], prm)
-            u_ref = yield_nominal(u_ref, x[:3], x[3:6], [p.normal for p in prs], [p.row.h for p in prs],
-                                  [int(p.robot[1:]) < i for p in prs], prm)
-            res = qps[i].solve(u_ref, [p.row for p in prs], lo, hi, model.brake(x, prm))
+            by_id = {nb.robot: nb for nb in nbs}
+            u_ref = nominal_input(model, x, goals[i], prm)
+            pairs = PairTerms([p.row for p in prs], [p.normal for p in prs], [p.row.h for p in prs],
+                              [int(p.robot[1:]) < i for p in prs],
+                              np.array([by_id[p.robot].position for p in prs]).reshape(-1, 3),
+                              np.array([by_id[p.robot].velocity for p in prs]).reshape(-1, 3),
+                              [p.robot for p in prs])
+            if rule == "keep_right":
+                pairs = pairs._replace(positions=None, velocities=None)
+            u_nom = fleet_nominal(model, x, u_ref, pairs, prm, goals[i])[0] if rule != "none" else u_ref
+            res = qps[i].solve(u_nom, pairs.rows, lo, hi, model.brake(x, prm))
             statuses.append(res.status)
             us.append(res.u)
         for i in range(n):
             xs[i] = model.step(xs[i], us[i], dt)
             hist[i].append(xs[i].copy())
+            if arrived[i] is None and float(np.linalg.norm(xs[i][:3] - goals[i])) < arrive_m:
+                arrived[i] = (step + 1) * dt
         for i in range(n):
             for j in range(i + 1, n):
                 min_gap = min(min_gap, float(np.linalg.norm(xs[i][:3] - xs[j][:3])) - 2 * R)
-    return min_gap, [x[:3] for x in xs], statuses
+    return min_gap, [x[:3] for x in xs], statuses, arrived
 
 
-@pytest.mark.parametrize("case", ["head_on", "head_on_offset", "crossing", "swap4"])
-def test_fleet_closed_loop_never_touches_and_arrives(case):
+def free_flight_time(start, goal, model=None, dt=0.02):
+    """The time one robot alone takes from start to within 0.1 m of goal (same nominal)."""
+    _, _, _, arrived = fleet_loop([start], [np.asarray(goal, dtype=np.float64)], steps=2000, dt=dt, model=model)
+    assert arrived[0] is not None
+    return arrived[0]
+
+
+def fleet_case(case):
     z = 1.0
     if case == "head_on":
         starts, goals = [(-2, 0, z), (2, 0, z)], [(2, 0, z), (-2, 0, z)]
     elif case == "head_on_offset":
         starts, goals = [(-2, 0.05, z), (2, 0, z)], [(2, 0.05, z), (-2, 0, z)]
+    elif case == "head_on_long":
+        starts, goals = [(-4, 0, z), (4, 0, z)], [(4, 0, z), (-4, 0, z)]
     elif case == "crossing":
         starts, goals = [(-2, 0, z), (0, -2, z)], [(2, 0, z), (0, 2, z)]
-    else:
+    elif case == "crossing_low_first":  # the lower-priority robot is nearer the crossing
+        starts, goals = [(-2.5, 0, z), (0, -1.8, z)], [(2.5, 0, z), (0, 2.5, z)]
+    elif case == "overtake":  # same lane, the faster-arriving one behind
+        starts, goals = [(-3, 0, z), (-1.5, 0, z)], [(3, 0, z), (1.5, 0.0, z)]
+    elif case == "swap4":
         starts = [(2 * math.cos(a), 2 * math.sin(a), z) for a in np.arange(4) * math.pi / 2]
         goals = [(-s[0], -s[1], z) for s in starts]
-    goals = [np.array(g, dtype=np.float64) for g in goals]
-    min_gap, finals, statuses = fleet_loop(starts, goals)
+    else:
+        raise AssertionError(case)
+    return starts, [np.array(g, dtype=np.float64) for g in goals]
+
+
+CASES = ["head_on", "head_on_offset", "head_on_long", "crossing", "crossing_low_first", "overtake", "swap4"]
+
+
+SLACK_S = 4.0  # [s] per higher-priority robot met: the time to leave its lane and re-accelerate
+
+
+@pytest.mark.parametrize("model", [DoubleIntegrator3D(), Drone()], ids=lambda m: m.name)
+@pytest.mark.parametrize("case", CASES)
+def test_fleet_closed_loop_never_touches_and_arrives_in_bounded_time(case, model):
+    """Ground truth (float64 states) at every step: no pair touches (centre distance >= 2 r_v);
+    robot k gets within 0.1 m of its goal by 1.5 x its free-flight time + k SLACK_S (k: the
+    higher-priority robots it meets; in these cases every path meets every other, so k is its
+    rank), and is within 0.2 m at the end (it stays there)."""
+    starts, goals = fleet_case(case)
+    t_free = [free_flight_time(s, g, model=model) for s, g in zip(starts, goals, strict=True)]
+    bound = [1.5 * t + k * SLACK_S for k, t in enumerate(t_free)]
+    steps = int(math.ceil((max(bound) + 3.0) / 0.02))
+    min_gap, finals, statuses, arrived = fleet_loop(starts, goals, steps=steps, model=model)
     assert min_gap >= 0.0, f"robots touched: gap {min_gap:.4f} m"
-    for f, g in zip(finals, goals, strict=True):
+    for i, (f, g) in enumerate(zip(finals, goals, strict=True)):
+        assert arrived[i] is not None, (case, i, finals)
+        assert arrived[i] <= bound[i], (case, i, arrived[i], t_free[i])
         assert float(np.linalg.norm(f - g)) < 0.2, (case, finals)
 
 
 def test_fleet_closed_loop_with_stale_states_never_touches():
     """States 5 ticks (0.1 s) old: the margin keeps the pair apart, the goals are still reached."""
-    z = 1.0
-    starts, goals = [(-2, 0, z), (0, -2, z)], [np.array((2.0, 0, z)), np.array((0, 2.0, z))]
-    min_gap, finals, _ = fleet_loop(starts, goals, delay_ticks=5)
-    assert min_gap >= 0.0
-    for f, g in zip(finals, goals, strict=True):
-        assert float(np.linalg.norm(f - g)) < 0.2
+    for case in ("crossing", "head_on"):
+        starts, goals = fleet_case(case)
+        min_gap, finals, _, arrived = fleet_loop(starts, goals, steps=2000, delay_ticks=5)
+        assert min_gap >= 0.0, case
+        assert all(a is not None for a in arrived), (case, finals)
+        for f, g in zip(finals, goals, strict=True):
+            assert float(np.linalg.norm(f - g)) < 0.2
 
 
 def test_fleet_qp_brakes_when_rows_conflict():
@@ -236,16 +296,66 @@ def test_fleet_qp_brakes_when_rows_conflict():
     np.testing.assert_allclose(res.u, model.brake(x, PRM))
 
 
-def test_without_the_tie_break_head_on_deadlocks(monkeypatch):
+def test_without_the_rule_head_on_deadlocks_and_without_rows_collides():
     """The rule is needed: with the rows alone two robots head-on stop nose to nose for good
     (safe, but neither arrives); without the rows they collide."""
-    goals = [np.array((2.0, 0, 1.0)), np.array((-2.0, 0, 1.0))]
+    starts, goals = fleet_case("head_on")
+    gap, finals, _, arrived = fleet_loop(starts, goals, rule="none")
+    assert gap >= 0.0
+    assert arrived == [None, None]
+    assert all(float(np.linalg.norm(f - g)) > 1.0 for f, g in zip(finals, goals, strict=True))
     import sys
     here = sys.modules[__name__]
-    monkeypatch.setattr(here, "yield_nominal", lambda u, *a, **k: u)
-    gap, finals, _ = fleet_loop([(-2, 0, 1.0), (2, 0, 1.0)], goals)
-    assert gap >= 0.0
-    assert all(float(np.linalg.norm(f - g)) > 1.0 for f, g in zip(finals, goals, strict=True))
-    monkeypatch.setattr(here, "pair_rows", lambda *a, **k: [])
-    gap, _, _ = fleet_loop([(-2, 0, 1.0), (2, 0, 1.0)], goals)
+    saved = here.pair_rows
+    try:
+        here.pair_rows = lambda *a, **k: []
+        gap, _, _, _ = fleet_loop(starts, goals, rule="none")
+    finally:
+        here.pair_rows = saved
     assert gap < 0.0
+
+
+@pytest.mark.parametrize("speed", [0.5, 0.5 * math.sqrt(2.0)])
+def test_lane_keeps_the_passing_row_slack(speed):
+    """The liveness sketch's premise: a robot cruising past a neighbour at rest LANE_IN_M
+    beside its line (state 0.04 s old) never has its half-row bind: the row holds with zero
+    acceleration at every along-track distance, so FleetQP returns its nominal."""
+    model = DoubleIntegrator3D()
+    for L in np.linspace(-1.0, 6.0, 701):
+        x = np.array([-L, 0.0, 1.0, speed, 0.0, 0.0])
+        nb = Neighbour("r1", np.array([0.0, LANE_IN_M, 1.0]), np.zeros(3), R, 0.04, accel_bound(PRM))
+        pr = pair_row(model, x, R, nb, PRM)
+        assert pr.row.h > 0.0
+        assert float(pr.row.A @ np.zeros(3)) >= pr.row.b, (L, pr)
+
+
+def test_give_way_targets():
+    z = 1.0
+    me = np.array([1.0, 0.0, z])
+    coming = ("r0", np.array([-1.0, 0.0, z]), np.array([0.4, 0.0, 0.0]))  # along +x, towards me
+    # head-on in the lane: out to LANE_OUT_M on j's left, abeam (its goal is behind j, but it is still inside)
+    gw = give_way(me, np.array([-3.0, 0.0, z]), [coming])
+    assert gw is not None and gw.kind == "lane" and gw.robot == "r0"
+    np.testing.assert_allclose(gw.target, [1.0, LANE_OUT_M, z])
+    # out of the lane, goal behind j: along the lane's edge towards it
+    gw = give_way(np.array([1.0, 0.8, z]), np.array([-3.0, 0.0, z]), [coming])
+    np.testing.assert_allclose(gw.target, [-3.0, LANE_OUT_M, z])
+    # outside, the goal across the lane: wait at the edge, abeam
+    gw = give_way(np.array([1.0, -2.0, z]), np.array([1.0, 2.0, z]), [coming])
+    np.testing.assert_allclose(gw.target, [1.0, -LANE_OUT_M, z])
+    # outside and staying on its side, behind j, or beyond its lane's reach: no way owed
+    assert give_way(np.array([1.0, -2.0, z]), np.array([3.0, -1.5, z]), [coming]) is None
+    assert give_way(np.array([-1.5, 0.0, z]), np.array([-3.0, 0.0, z]), [coming]) is None
+    assert give_way(np.array([3.0, 0.0, z]), np.array([-3.0, 0.0, z]), [coming]) is None
+    # a post (j at rest) on the line to the goal: pass beside it, on the right when dead ahead
+    post = ("r0", np.array([0.0, 0.0, z]), np.zeros(3))
+    gw = give_way(np.array([-1.0, 0.0, z]), np.array([2.0, 0.0, z]), [post])
+    assert gw.kind == "post"
+    np.testing.assert_allclose(gw.target, [0.0, -LANE_OUT_M, z])
+    gw = give_way(np.array([-1.0, 0.2, z]), np.array([2.0, 0.2, z]), [post])  # j right of the line: pass left
+    np.testing.assert_allclose(gw.target, [0.0, LANE_OUT_M, z])
+    assert give_way(np.array([-1.0, 0.8, z]), np.array([2.0, 0.8, z]), [post]) is None  # clears it
+    assert give_way(np.array([1.0, 0.0, z]), np.array([2.0, 0.0, z]), [post]) is None  # passed: behind
+    # of two conflicts the nearer wins
+    near = ("r1", np.array([0.5, 0.0, z]), np.array([0.4, 0.0, 0.0]))
+    assert give_way(me, np.array([-3.0, 0.0, z]), [coming, near]).robot == "r1"
