@@ -12,7 +12,10 @@ the reason (goal_in_obstacle, no_path, ...) and the controller holds the robot.
 Replans, and publishes the new version, when the map version changes and the route it
 follows no longer passes the exact check (blocked) or is merely old (always: the belief may
 have opened a shorter way), and when the controller asks again (it strayed or stalled).
-Planning runs under one lock; the sim state only updates the latest known position.
+Planning and risk-grid work run under one lock, a map swap under another (held for moments:
+a version is swapped in at once, even while the first grid of a big map is being built; the
+grid worker thread then updates the grid and replans); the sim state only updates the latest
+known position.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from services.common import follow_params, get_params
 from shared.maps.mapfile import default_map_dir
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
-from shared.planning.grid import update_risk_grid
+from shared.planning.grid import RiskGrid, update_risk_grid
 from shared.planning.path import Plan, Planner
 from shared.safety.barrier import SafetyBarrier, SpatialIndex, shared_index
 from shared.safety.dynamics import make_model
@@ -58,7 +61,28 @@ class _Active:
     plan: Plan | None = None
 
 
+@dataclass
+class _GridOf:
+    """The last risk grid computed, and what it was computed for."""
+
+    grid: RiskGrid
+    var: np.ndarray  # the index's variance part (row order) it holds
+    data: np.ndarray  # the index structure's rows (the same array object: the same geometry)
+    params: Params
+    h_free: float
+    penalty: np.ndarray
+    version: int
+
+
 class PlannerService:
+    """Two locks: `_lock` guards the swap of map, index, planner and parameters (held for
+    moments), `_plan_lock` one plan or one risk-grid build / update at a time. A map version is
+    swapped in at once, whatever a grid build is doing (at 6M splats the first grid takes a
+    minute); the grid worker (`grid_worker`, its own thread) then brings the new planner's grid
+    up to date, from the last grid where only pos_var changed (update_risk_grid, the same values
+    as a rebuild), and replans the goal being followed. A plan request waits for that (the plan
+    lock): every plan is made on its version's grid."""
+
     def __init__(self, config: PlannerConfig, node: ServiceNode) -> None:
         self.config = config
         self.node = node
@@ -71,65 +95,104 @@ class PlannerService:
         self._index: SpatialIndex | None = None
         self._map: SplatMap | None = None
         self.planner: Planner | None = None
-        self._lock = threading.Lock()  # one plan at a time; map and params swaps under it too
+        self._lock = threading.Lock()  # swaps of map / index / planner / params (short)
+        self._plan_lock = threading.Lock()  # one plan, grid build or grid update at a time
         self._map_event = threading.Event()
+        self._grid_event = threading.Event()  # the grid worker: a planner may lack its grid
+        self._grid_of: _GridOf | None = None
+        self._replanned_version = -1
         self._position: np.ndarray | None = None
         self.active: _Active | None = None
         self.plan_version = 0
-        self.counters = {"requests": 0, "plans": 0, "unreachable": 0, "replans_map": 0, "grid_updates": 0}
+        self.counters = {"requests": 0, "plans": 0, "unreachable": 0, "replans_map": 0, "grid_updates": 0,
+                         "grid_builds": 0}
 
     # -- map and parameters -------------------------------------------------------------
-    def _rebuild(self, previous: tuple[SpatialIndex, Planner] | None = None) -> None:
-        """Under the lock: a planner for the current map and parameters (grid built lazily).
-
-        `previous`: the index and planner of the map version before, when only pos_var changed
-        (the same index structure): its grid is updated where a variance changed
-        (shared.planning.grid.update_risk_grid, equal to a rebuild) instead of rebuilt."""
+    def _rebuild(self) -> None:
+        """Under the lock: a planner for the current map and parameters, without a grid (the grid
+        worker updates or builds it)."""
         prm = self.params
         assert self._index is not None and self._map is not None
         barrier = SafetyBarrier.from_index(self._index, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
-        planner = Planner(self._map, prm, barrier, height=self.config.height if self.planar else None,
-                          grid_source=self._index)
-        if previous is not None:
-            old_index, old = previous
-            g = old.grid
-            if (g is not None and old_index.data is self._index.data and old.params == prm
-                    and g.risk == (prm.eps, prm.beta, prm.r_v) and g.h_free == planner.h_free):
-                g1 = update_risk_grid(g, self._index, old_index.var)
-                planner.set_grid(g1, old.penalty if np.array_equal(g1.free, g.free) else None)
-                self.counters["grid_updates"] += 1
-        self.planner = planner
+        self.planner = Planner(self._map, prm, barrier, height=self.config.height if self.planar else None,
+                               grid_source=self._index)
+        self._grid_event.set()
 
-    def load_map(self) -> None:
-        t0 = time.perf_counter()
-        version, splat_map = fetch_map(self.node, self.keys, timeout=self.config.map_timeout_s)
-        old_index, old_planner = self._index, self.planner
+    def apply_map(self, version: int, splat_map: SplatMap, t0: float | None = None) -> None:
+        """Swap in a map version (its index: the structure kept when only pos_var changed)."""
+        t0 = time.perf_counter() if t0 is None else t0
+        old_index = self._index
         index = old_index.updated(splat_map) if old_index is not None else shared_index(splat_map, default_map_dir())
         kept = old_index is not None and index.data is old_index.data
         with self._lock:
             self._map, self._index, self.map_version = splat_map, index, version
-            self._rebuild((old_index, old_planner) if kept and old_index is not None and old_planner else None)
+            self._rebuild()
         log.info("planner: map version %d, %d splats (index %s, grid %s) in %.2f s", version, len(splat_map),
-                 "kept" if kept else "built", "updated" if self.planner and self.planner.grid else "pending",
+                 "kept" if kept else "built", "to update" if kept and self._grid_of is not None else "pending",
                  time.perf_counter() - t0)
-        self._replan_active(f"map version {version}")
-        self.prebuild()
+
+    def load_map(self) -> None:
+        t0 = time.perf_counter()
+        version, splat_map = fetch_map(self.node, self.keys, timeout=self.config.map_timeout_s)
+        self.apply_map(version, splat_map, t0)
+
+    def ensure_grid(self) -> bool:
+        """Under the plan lock: the current planner's grid, updated from the last grid when only
+        pos_var changed since, else built around the map and the robot (once it is seen). Whether
+        the planner has its grid now."""
+        with self._lock:
+            planner, index, version = self.planner, self._index, self.map_version
+        if planner is None or index is None:
+            return False
+        if planner.grid is not None:
+            return True
+        last, prm = self._grid_of, planner.params
+        t0 = time.perf_counter()
+        if (last is not None and last.data is index.data and last.params == prm and last.h_free == planner.h_free
+                and last.grid.risk == (prm.eps, prm.beta, prm.r_v)):
+            g1 = update_risk_grid(last.grid, index, last.var)
+            planner.set_grid(g1, last.penalty if np.array_equal(g1.free, last.grid.free) else None)
+            self.counters["grid_updates"] += 1
+            log.info("planner: risk grid of map version %d updated in %.2f s (%d voxels recomputed)", version,
+                     time.perf_counter() - t0, g1.recomputed)
+        else:
+            pos = self._position
+            if pos is None:
+                return False
+            _, ms = planner.grid_for(pos[None, :])
+            self.counters["grid_builds"] += 1
+            log.info("planner: risk grid of map version %d built in %.0f ms", version, ms)
+        g = planner.grid
+        assert g is not None
+        self._grid_of = _GridOf(g, index.var, index.data, prm, planner.h_free, planner.penalty, version)
+        return True
+
+    def grid_worker(self, stop: threading.Event) -> None:
+        """Keep the current planner's grid up to date (a new map version or parameters), then
+        replan the goal being followed on it."""
+        while not stop.is_set():
+            self._grid_event.wait(0.2)  # (and a look every 0.2 s: the robot may be seen later)
+            self._grid_event.clear()
+            try:
+                with self._plan_lock:
+                    ready = self.ensure_grid()
+                if ready and self._replanned_version != self.map_version:
+                    version = self.map_version
+                    if self._replanned_version >= 0:
+                        self._replan_active(f"map version {version}")
+                    self._replanned_version = version
+            except Exception:
+                log.exception("planner: risk grid update failed")
+                stop.wait(1.0)
 
     def prebuild(self, wait_s: float = 0.0) -> None:
-        """Build the risk grid around the robot's height now, so that a goal waits only for the
-        search (the grid is the slow part: seconds at 500K splats; once per map version)."""
+        """Build (or update) the risk grid now, waiting up to wait_s for the robot's position, so
+        that a goal waits only for the search (the grid is the slow part: seconds at 500K splats)."""
         deadline = time.monotonic() + wait_s
         while self._position is None and time.monotonic() < deadline:
             time.sleep(0.05)
-        pos = self._position
-        if pos is None:
-            return
-        with self._lock:
-            if self.planner is None:
-                return
-            _, ms = self.planner.grid_for(pos[None, :])
-        if ms:
-            log.info("planner: risk grid built in %.0f ms", ms)
+        with self._plan_lock:
+            self.ensure_grid()
 
     def on_map_version(self, body: dict) -> None:
         v = body.get("version")
@@ -160,13 +223,18 @@ class PlannerService:
 
     # -- planning -------------------------------------------------------------------------
     def _plan(self, goal_id: str, start: np.ndarray, goal: np.ndarray) -> dict:
-        with self._lock:
-            if self.planner is None:
+        with self._plan_lock:
+            if self._position is None:
+                self._position = np.asarray(start, dtype=np.float64).copy()
+            self.ensure_grid()  # the current version's grid (updated, or built here)
+            with self._lock:
+                planner, map_version, params_version = self.planner, self.map_version, self.params_version
+            if planner is None:
                 raise RuntimeError("no map loaded yet")
-            plan = self.planner.plan(start, goal)
+            plan = planner.plan(start, goal)
             self.plan_version += 1
-            body = {"goal_id": goal_id, "plan_version": self.plan_version, "map_version": self.map_version,
-                    "params_version": self.params_version, "start": start, "goal": goal, **plan.to_body()}
+            body = {"goal_id": goal_id, "plan_version": self.plan_version, "map_version": map_version,
+                    "params_version": params_version, "start": start, "goal": goal, **plan.to_body()}
             self.active = _Active(goal_id, goal.copy(), plan)
         self.counters["plans"] += 1
         self.counters["unreachable"] += not plan.ok
@@ -221,8 +289,8 @@ def main(config: PlannerConfig, stop: threading.Event | None = None) -> int:
         node.queryable(node.keys.plan_request, svc.on_request, kind="plan.request", reply_kind="plan.path")
         loader = threading.Thread(target=svc.map_loader, args=(stop,), daemon=True)
         loader.start()
-        threading.Thread(target=svc.prebuild, args=(max(config.map_timeout_s, 300.0),), daemon=True,
-                         name="grid").start()  # once the robot is seen (big maps: the simulator starts late)
+        threading.Thread(target=svc.grid_worker, args=(stop,), daemon=True,
+                         name="grid").start()  # the first grid once the robot is seen, then each version's
         node.announce()
         print(f"planner: ready (map version {svc.map_version})", flush=True)
         while not stop.wait(1.0):
