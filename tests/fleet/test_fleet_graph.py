@@ -3,6 +3,8 @@
 benchmarks/fleet.py short version), skipped with the reason where namespaces cannot be made."""
 
 import argparse
+import json
+import os
 import subprocess
 import sys
 import time
@@ -112,3 +114,65 @@ def test_partition_across_namespace_hosts(tmp_path):
     # ~3 s, at 25.0 s; free flight across the circle among stonehenge's stones is ~20 s), well
     # inside the 40 s run
     assert s["goals_completed"] >= 2, s
+
+
+PROBE = r"""
+import json, sys, time
+import zenoh
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode
+ep, users = sys.argv[1], json.loads(open(sys.argv[2]).read())
+
+def cfg(user=None):
+    c = zenoh_config(connect=[ep], connect_timeout_ms=3000)
+    if user:
+        c.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": users[user]}))
+    return c
+
+out = {}
+try:
+    zenoh.open(cfg()).close()
+    out["stranger"] = "admitted"
+except zenoh.ZError:
+    out["stranger"] = "refused"
+r0 = Keys("r0", "splatpilot")
+seen = []
+mon = ServiceNode("monitor_h1", Keys("h1", "splatpilot"), cfg("h1.monitor")).open()
+mon.subscribe(r0.ctrl_cmd, "ctrl.cmd", lambda b: seen.append(str(b.get("who", "r0.controller"))))
+forger = ServiceNode("controller", Keys("r1", "splatpilot"), cfg("r1.controller")).open()
+t_end = time.monotonic() + 3.0
+while time.monotonic() < t_end:
+    forger.publish(r0.ctrl_cmd, "ctrl.cmd", {"stamp": 1, "u": [0.0, 0.0, -2.0, 0.0], "who": "forger"})
+    time.sleep(0.02)
+out["forged"] = seen.count("forger")
+out["genuine"] = seen.count("r0.controller")
+mon.close()
+forger.close()
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_namespace_fleet_bus_refuses_strangers_and_other_robots(tmp_path):
+    """In the namespaces: a session without credentials is refused at a robot host's router;
+    r1's controller identity publishing r0's commands reaches no one, while r0's own
+    commands flow (seen by h1's monitor identity)."""
+    why = netns_check()
+    if why is not None:
+        pytest.skip(f"network namespaces unavailable: {why}")
+    g = generate(2, 2, netns="spa")
+    with FleetRun(g, tmp_path / "logs") as fr:
+        h1 = next(h for h in g["host"] if h["name"] == "h1")
+        env = {k: v for k, v in os.environ.items() if not k.startswith("SPLATPILOT_")}
+        env["PYTHONPATH"] = str(ROOT)
+        creds = tmp_path / "probe.json"  # the two identities the probe uses (0600, as the run's own file)
+        creds.touch(0o600)
+        creds.write_text(json.dumps({u: fr.users[u] for u in ("h1.monitor", "r1.controller")}))
+        r = subprocess.run(["ip", "netns", "exec", h1["netns"], sys.executable, "-c", PROBE, fr.endpoints["h1"],
+                            str(creds)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["stranger"] == "refused", out
+    assert out["forged"] == 0, out
+    assert out["genuine"] > 20, out  # r0's controller at 50 Hz for 3 s: the monitor does hear r0's keys
