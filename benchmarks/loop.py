@@ -266,6 +266,9 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
     counts = np.asarray(h1["counts"], dtype=np.int64) - np.asarray(h0["counts"], dtype=np.int64)
     sim_lat = _hist_percentiles(np.asarray(h1["edges_ms"], dtype=np.float64), counts)
     answered = int(counts.sum())
+    edges = np.asarray(h1["edges_ms"], dtype=np.float64)
+    sim_busy, sim_late = (_hist_percentiles(edges, np.asarray(h1[k], dtype=np.int64) - np.asarray(h0[k]))
+                          for k in ("busy_counts", "late_counts"))
 
     def pct(a: np.ndarray, q: float) -> float | None:
         return round(float(np.percentile(a, q)), 4) if a.size else None
@@ -277,6 +280,7 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
         "latency_ms_p50": sim_lat["p50"], "latency_ms_p99": sim_lat["p99"],
         "latency_ms_p90": sim_lat["p90"], "latency_ms_max": sim_lat["max"],
         "n_splats": n_splats,
+        "sim_tick_busy_ms": sim_busy, "sim_wake_late_ms": sim_late,
         "achieved_hz": round(ticks / duration_s, 2),
         "states_published": int(s1["seq"] - s0["seq"]), "commands_answering": answered,
         "unanswered": int(s1["seq"] - s0["seq"]) - answered,

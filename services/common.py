@@ -10,9 +10,11 @@ Imports shared.wire only; a service's own logic stays in its service.py.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import sys
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -21,6 +23,15 @@ from shared.wire.mapwire import MapSource
 MODELS = ("double_integrator", "unicycle", "drone")  # shared.safety.dynamics.make_model names
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_CONFIG = 78  # a configuration error (bad arguments, unknown scene, missing file): restarting cannot help
+# A real-time process hands the GIL on after this long (CPython's default is 5 ms: a thread
+# running Python would hold the tick's thread up to a whole period at 200 Hz).
+REALTIME_SWITCH_INTERVAL_S = 0.0002
+BACKGROUND_NICE = -10  # a background thread of a real-time process: below the tick, above everything else
+
+
+def realtime() -> bool:
+    """Whether this thread runs under a real-time policy (the supervisor's rt_priority)."""
+    return hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
 
 
 class ConfigError(ValueError):
@@ -30,15 +41,24 @@ class ConfigError(ValueError):
 def background_thread() -> None:
     """Called first in a loop service's background thread (map loading, observations, replanning):
     drop a real-time policy inherited from the process (the supervisor's rt_priority, docs/loop.md),
-    so that long work in it never holds a CPU against the tick's threads. Linux: pid 0 in
-    sched_setscheduler is the calling thread. A no-op at normal priority or off Linux."""
-    if not hasattr(os, "sched_getscheduler"):
+    so that long work in it never holds a CPU against the tick's threads; at BACKGROUND_NICE, so
+    that the ordinary load of the machine rarely preempts it while it holds the GIL the tick needs.
+    Linux: pid 0 in sched_setscheduler is the calling thread. A no-op at normal priority."""
+    if not realtime():
         return
     try:
-        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except OSError as e:  # lowering one's own priority is always allowed; say so if it is not
-        logging.getLogger(__name__).warning("could not drop real-time priority of a background thread: %s", e)
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICE)  # this thread's
+    except OSError as e:  # allowed to a process that was allowed real-time; say so if it is not
+        logging.getLogger(__name__).warning("could not move a background thread off real-time priority: %s", e)
+
+
+def settle_heap() -> None:
+    """Called once a loop service is set up, before it announces: collect, then freeze what
+    exists (imports, map, compiled kernels) out of the cyclic GC, so a full collection during
+    the loop scans only what the loop allocates (CPython's gen-2 pass over everything costs ms)."""
+    gc.collect()
+    gc.freeze()
 
 
 def endpoints(text: str | None) -> list[str]:
@@ -136,6 +156,8 @@ def run(main: Callable[[Any], int], parse_args: Callable[[], Any]) -> None:
     """A service's `python -m` entry: INFO logging to stderr, then sys.exit(main(parse_args())).
     Bad arguments (argparse's usage error) or a ConfigError exit EXIT_CONFIG with the cause on stderr."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if realtime():
+        sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
     try:
         config = parse_args()
     except SystemExit as e:

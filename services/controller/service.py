@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common import background_thread, follow_params, get_params
+from services.common import background_thread, follow_params, get_params, settle_heap
 from shared.params import Params
 from shared.planning.goals import Goal, GoalBook
 from shared.planning.path import Plan
@@ -360,6 +360,7 @@ def main(config: ControllerConfig, stop: threading.Event | None = None) -> int:
         node.subscribe(node.keys.sim_collision, "sim.collision", svc.on_collision)
         node.subscribe(node.keys.plan_path, "plan.path", svc.on_plan)
         node.queryable(node.keys.ctrl_goal, svc.on_goal, kind="ctrl.goal")
+        settle_heap()  # the loop's GC passes scan only what the loop allocates
         node.announce()
         print("controller: ready", flush=True)
         svc.resume_goal()

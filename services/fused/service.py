@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from services.common import follow_params, get_params
+from services.common import follow_params, get_params, settle_heap
 from services.controller.service import ControllerConfig, ControllerService
 from services.safety.service import SafetyConfig, SafetyService
 from shared.wire.config import zenoh_config
@@ -114,6 +114,7 @@ def main(config: FusedConfig, stop: threading.Event | None = None) -> int:
         node.queryable(node.keys.ctrl_goal, ctl.on_goal, kind="ctrl.goal")
         loader = threading.Thread(target=loop.safety.map_loader, args=(stop,), daemon=True)
         loader.start()
+        settle_heap()  # the loop's GC passes scan only what the loop allocates
         node.announce()
         print(f"fused: ready (map version {loop.safety.current.version if loop.safety.current else None})",
               flush=True)

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.common import background_thread, follow_params, get_params
+from services.common import background_thread, follow_params, get_params, settle_heap
 from shared.params import Params
 from shared.safety.barrier import SafetyBarrier, SpatialIndex
 from shared.safety.cbf import safety_terms
@@ -180,6 +180,7 @@ def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
         node.queryable(node.keys.safety_risk, svc.on_risk_query, kind="safety.risk_query", reply_kind="safety.risk")
         loader = threading.Thread(target=svc.map_loader, args=(stop,), daemon=True)
         loader.start()
+        settle_heap()  # the loop's GC passes scan only what the loop allocates
         node.announce()
         # the restart path, phase by phase (a restart's recovery: benchmarks/chaos.py)
         log.info("safety: ready %.2f s after main: session %.2f s, params %.2f s, map + index + warm-up %.2f s, "

@@ -22,7 +22,10 @@ drift) it
      (exact, or a certified lower bound while it has moved less than half the last exact clearance)
      ellipsoids (shared.safety.contact.GroundTruthContact); on entering contact it publishes
      `keys.sim_collision` (kind "sim.collision") {stamp, t, position, clearance, splat}
-     and sets `collided` (sticky until reset).
+     and sets `collided` (sticky until reset). The exact checks run off the tick, on the
+     contact thread (Simulation.start_contact_checker): every position the bound cannot clear
+     is checked, in order, and a contact is reported with the stamp of the tick where it
+     happened, a few ms late (`collided` appears in a later state, <= CONTACT_LAG_MAX ticks).
 With obs_hz > 0 an observer thread renders the ground-truth map from the robot camera
 (shared.perception.camera.Camera.looking(position, yaw), 64x48, 60 deg; yaw = the heading, or the
 configured heading for a model without one) at obs_hz and publishes `keys.sim_observation`
@@ -48,6 +51,7 @@ A ctrl.cmd whose u is not m finite numbers is dropped and counted (bad_commands)
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import math
@@ -58,12 +62,13 @@ import struct
 import threading
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import cast
 
 import numpy as np
 
-from services.common import ConfigError, background_thread
+from services.common import ConfigError, background_thread, settle_heap
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.safety.contact import DEFAULT_K_SIGMA, GroundTruthContact
@@ -77,6 +82,9 @@ from shared.wire.node import ServiceNode
 log = logging.getLogger("splatpilot.simulator")
 
 SERVICE_NAME = "simulator"
+# Positions the contact checker may have unchecked before a tick waits for it: at 500 Hz,
+# 0.2 s of motion (the checker reports a contact at most that late; it never skips one)
+CONTACT_LAG_MAX = 100
 _P = Params()
 
 
@@ -251,10 +259,24 @@ class CommandLatency:
         if self._stamp[i] != stamp:
             return  # older than the ring: not counted (it is an old_command anyway)
         self._stamp[i] = -1  # only the first command answering a state
-        ms = (t_recv - self._t_wall[i]) * 1e3
-        k = int(np.searchsorted(self.EDGES_MS, max(ms, 0.0), side="right")) - 1
-        self.counts[min(k, len(self.counts) - 1)] += 1
-        self.n += 1
+        self.n += _count(self.counts, (t_recv - self._t_wall[i]) * 1e3)
+
+
+def _count(counts: np.ndarray, ms: float) -> int:
+    """Add ms to a histogram on CommandLatency.EDGES_MS; returns 1."""
+    k = int(np.searchsorted(CommandLatency.EDGES_MS, max(ms, 0.0), side="right")) - 1
+    counts[min(k, len(counts) - 1)] += 1
+    return 1
+
+
+class TickTimes:
+    """Where a tick's period goes, for the latency benchmark (histograms as CommandLatency's):
+    busy = the simulator's own work per tick (publish the state, persist it, integrate, bound
+    the contact), late = how long after its deadline the tick's thread woke (the OS's share)."""
+
+    def __init__(self) -> None:
+        self.busy = np.zeros(len(CommandLatency.EDGES_MS) - 1, dtype=np.int64)
+        self.late = np.zeros(len(CommandLatency.EDGES_MS) - 1, dtype=np.int64)
 
 
 class Simulation:
@@ -296,7 +318,16 @@ class Simulation:
         self._u_lo, self._u_hi = (np.asarray(b, dtype=np.float64) for b in self.model.u_bounds(self.params))
         self._cmd: tuple[np.ndarray, float, object, str] | None = None  # u, received (perf), stamp, status
         self._exact: tuple[np.ndarray, float, int] | None = None  # last exact clearance check
+        # Off-tick contact checks (start_contact_checker): the ticks' positions the certified
+        # bound could not clear, oldest first, as (seq, t, position); checked in order by a thread
+        self._pending: collections.deque[tuple[int, float, np.ndarray]] | None = None
+        self._pending_cv = threading.Condition(self._lock)
+        self._on_contact: Callable[[dict], None] = lambda body: None
+        self.contact_lag_max = 0  # the most positions ever waiting for the checker
+        self.contact_waits = 0  # ticks that waited for the checker (it was CONTACT_LAG_MAX behind)
+        self._checker_stop = threading.Event()
         self.latency = CommandLatency()
+        self.tick_times = TickTimes()
         self._hold_s = config.command_hold_s()
         self._state_file: StateFile | None = None
         self._resume()
@@ -404,9 +435,79 @@ class Simulation:
         self.clearance = c
         return c, i
 
+    def _certified(self, p: np.ndarray) -> bool:
+        """Whether the last exact check proves p clear (1-Lipschitz bound, see _update_clearance);
+        sets the clearance to that bound when it does."""
+        if self._exact is None:
+            return False
+        p0, c0, _ = self._exact
+        moved = float(np.linalg.norm(p - p0))
+        if c0 > 0.0 and moved < 0.5 * c0:
+            self.clearance = c0 - moved
+            return True
+        return False
+
+    def _contact_at(self, clearance: float, splat: int, seq: int, t: float, p: np.ndarray) -> dict | None:
+        """Contact bookkeeping for the position of tick seq (ticks in order): the sim.collision
+        body if the robot just came into contact there, else None."""
+        touching = clearance < 0.0
+        entered = touching and not self.in_contact
+        self.in_contact = touching
+        if not entered:
+            return None
+        self.collided = True
+        self.collisions += 1
+        return {"stamp": seq, "t": t, "position": p.tolist(), "clearance": clearance, "splat": splat}
+
+    def start_contact_checker(self, on_contact: Callable[[dict], None], stop: threading.Event) -> threading.Thread:
+        """Move the exact contact checks off the tick: ms at 500K splats (p99 tens of ms on a busy
+        machine), longer than a period at 200-500 Hz. The tick still clears every position it can
+        with the certified bound; the others are checked, in tick order and every one of them, by
+        this thread, which reports a contact (on_contact(sim.collision body), stamped with the tick
+        where it happened) a few ms late. Ground truth is never skipped: a tick waits while
+        CONTACT_LAG_MAX positions are still unchecked. The thread inherits the process's
+        priority (the robot's truth, not background work)."""
+        with self._lock:
+            self._pending, self._on_contact, self._checker_stop = collections.deque(), on_contact, stop
+        thread = threading.Thread(target=self._check_contacts, args=(stop,), name="contact", daemon=True)
+        thread.start()
+        return thread
+
+    def drain_contact_checks(self, timeout_s: float) -> bool:
+        """Wait until the checker has checked every pending position (True), at most timeout_s."""
+        end = time.monotonic() + timeout_s
+        with self._pending_cv:
+            while self._pending and (left := end - time.monotonic()) > 0:
+                self._pending_cv.wait(left)
+            return not self._pending
+
+    def _check_contacts(self, stop: threading.Event) -> None:
+        assert self.contact is not None and self._pending is not None
+        while True:
+            with self._pending_cv:
+                while not self._pending and not stop.is_set():
+                    self._pending_cv.wait(0.1)
+                if stop.is_set():
+                    return
+                seq, t, p = self._pending[0]
+                done = self._certified(p)  # an exact check meanwhile may clear it
+            if not done:
+                c, i = self.contact.clearance(p)  # the slow part, outside the lock
+            with self._pending_cv:
+                self._pending.popleft()
+                if not done:
+                    self._exact, self.clearance = (p, c, i), c
+                    hit = self._contact_at(c, i, seq, t, p)
+                else:  # cleared by the bound: no contact there
+                    hit, self.in_contact = None, False
+                self._pending_cv.notify_all()
+            if hit is not None:
+                self._on_contact(hit)
+
     def tick(self, now: float | None = None) -> dict | None:
         """Advance one dt with the latest fresh command (or brake); return a sim.collision
-        body if the robot just came into contact, else None."""
+        body if the robot just came into contact, else None (with the contact checker
+        started, a contact is reported by it instead)."""
         now = time.perf_counter() if now is None else now
         with self._lock:
             self.ticks += 1
@@ -432,19 +533,24 @@ class Simulation:
             self.x = x
             self.u = u
             self.t += self.dt
+            if self._pending is not None and self.contact is not None:
+                p = np.asarray(self.model.position(self.x), dtype=np.float64)
+                if not self._pending and self._certified(p):
+                    self.in_contact = False
+                    return None
+                while len(self._pending) >= CONTACT_LAG_MAX and not self._checker_stop.is_set():  # never skip it
+                    self.contact_waits += 1
+                    self._pending_cv.wait(0.05)
+                self._pending.append((self.seq, self.t, p))
+                self.contact_lag_max = max(self.contact_lag_max, len(self._pending))
+                self._pending_cv.notify_all()
+                return None
             hit = self._update_clearance(exact=False)
             if hit is None:
                 return None
             clearance, splat = hit
-            touching = clearance < 0.0
-            entered = touching and not self.in_contact
-            self.in_contact = touching
-            if not entered:
-                return None
-            self.collided = True
-            self.collisions += 1
-            return {"stamp": self.seq, "t": self.t, "position": self.model.position(self.x).tolist(),
-                    "clearance": clearance, "splat": splat}
+            return self._contact_at(clearance, splat, self.seq, self.t,
+                                    np.asarray(self.model.position(self.x), dtype=np.float64))
 
     def state_body(self) -> dict:
         with self._lock:
@@ -477,7 +583,8 @@ class Simulation:
                     "bad_commands": self.bad_commands + self.wire_drops(), "stale_ticks": self.stale_ticks,
                     "brake_ticks": self.brake_ticks, "resumed": self.resumed,
                     "clipped_commands": self.clipped_commands, "old_commands": self.old_commands,
-                    "clearance": self.clearance, "rate_hz": self.config.rate_hz}
+                    "clearance": self.clearance, "rate_hz": self.config.rate_hz,
+                    "contact_lag_max": self.contact_lag_max, "contact_waits": self.contact_waits}
 
     def control(self, body: dict) -> dict:
         op = body.get("op")
@@ -486,7 +593,8 @@ class Simulation:
         if op == "latency":
             with self._lock:
                 return {"ok": True, "edges_ms": CommandLatency.EDGES_MS.copy(), "counts": self.latency.counts.copy(),
-                        "n": self.latency.n}
+                        "n": self.latency.n, "busy_counts": self.tick_times.busy.copy(),
+                        "late_counts": self.tick_times.late.copy()}
         if op == "pause" or op == "resume":
             with self._lock:
                 self.paused = op == "pause"
@@ -606,11 +714,20 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
                                           args=(Observer(config, ground_truth), sim, node, keys, config.obs_hz,
                                                 obs_stop))
             obs_thread.start()
+        settle_heap()  # the loop's GC passes scan only what the loop allocates
         node.announce()
         print(f"simulator: ready model={config.model} rate_hz={config.rate_hz:g} "
               f"splats={0 if ground_truth is None else len(ground_truth)}", flush=True)
+        def report_contact(collision: dict) -> None:
+            log.warning("simulator: contact at %s (clearance %.4f m, splat %d)", collision["position"],
+                        collision["clearance"], collision["splat"])
+            node.publish(keys.sim_collision, "sim.collision", collision)
+
+        checker_stop = threading.Event()
+        if sim.contact is not None:
+            sim.start_contact_checker(report_contact, checker_stop)
         dt = config.dt
-        deadline = time.perf_counter()
+        deadline = woke = time.perf_counter()
         while not stop.is_set():
             node.publish(keys.sim_state, "sim.state", sim.state_body(), express=True)
             sim.save_state()
@@ -619,6 +736,8 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
             if config.realtime:
                 deadline += dt
                 now = time.perf_counter()
+                with sim._lock:
+                    _count(sim.tick_times.busy, (now - woke) * 1e3)
                 if now > deadline:  # the loop overran: count the missed periods, re-anchor (no burst)
                     missed = 1 + int((now - deadline) / dt)
                     with sim._lock:
@@ -626,11 +745,14 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
                     deadline = now
                 elif stop.wait(deadline - now):
                     break
+                woke = time.perf_counter()
+                with sim._lock:
+                    _count(sim.tick_times.late, (woke - deadline) * 1e3)
             collision = sim.tick()
             if collision is not None:
-                log.warning("simulator: contact at %s (clearance %.4f m, splat %d)", collision["position"],
-                            collision["clearance"], collision["splat"])
-                node.publish(keys.sim_collision, "sim.collision", collision)
+                report_contact(collision)
+        sim.drain_contact_checks(5.0)
+        checker_stop.set()
         obs_stop.set()
         if obs_thread is not None:
             obs_thread.join(5.0)

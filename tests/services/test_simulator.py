@@ -107,6 +107,58 @@ def test_skipped_contact_checks_are_a_certified_lower_bound() -> None:
     assert skipped > 0  # the skip did happen
 
 
+def _drive_through_boxes(sim: Simulation, ticks: int) -> list[np.ndarray]:
+    """Back and forth into the tiny scene's red box (in and out of contact 12 times); the positions."""
+    out = []
+    for k in range(ticks):
+        sim.set_command({"stamp": k, "u": [0.0, 2.0 * np.cos(0.03 * k), 0.0]})
+        sim.tick()
+        out.append(np.asarray(sim.state_body()["position"]))
+    return out
+
+
+def test_the_contact_checker_reports_every_contact_of_the_inline_check() -> None:
+    """Off the tick, the checker reports the same contacts (stamp, splat, clearance) as the
+    inline exact check, and checks every position the bound could not clear; a slow check
+    makes ticks wait (never skip) once CONTACT_LAG_MAX positions are pending."""
+    from services.simulator import service as simsvc
+
+    tiny = make_scene("tiny").map
+    cfg = SimulatorConfig(position=NEAR_BOX, r_v=0.05, rate_hz=50)
+    inline = Simulation(cfg, tiny)
+    inline_hits = []
+    for k in range(600):
+        inline.set_command({"stamp": k, "u": [0.0, 2.0 * np.cos(0.03 * k), 0.0]})
+        if (hit := inline.tick()) is not None:
+            inline_hits.append(hit)
+    assert len(inline_hits) >= 2  # the path enters contact more than once
+
+    for slow_s in (0.0, 0.002):
+        sim = Simulation(cfg, tiny)
+        exact = sim.contact.clearance
+        checked: list[np.ndarray] = [sim._exact[0]]  # the start's exact check, made inline
+
+        def slow(p: np.ndarray, exact=exact, checked=checked, slow_s=slow_s) -> tuple[float, int]:
+            checked.append(np.asarray(p).copy())
+            threading.Event().wait(slow_s)
+            return exact(p)
+
+        sim.contact.clearance = slow  # type: ignore[method-assign]
+        hits: list[dict] = []
+        stop = threading.Event()
+        sim.start_contact_checker(hits.append, stop)
+        positions = _drive_through_boxes(sim, 600)
+        assert sim.drain_contact_checks(10.0)
+        stop.set()
+        assert [(h["stamp"], h["splat"]) for h in hits] == [(h["stamp"], h["splat"]) for h in inline_hits]
+        assert np.allclose([h["clearance"] for h in hits], [h["clearance"] for h in inline_hits], atol=1e-12)
+        assert sim.status()["collisions"] == len(inline_hits)
+        for p in positions:  # every position is cleared by an exact check or by the certified bound
+            assert any(np.array_equal(p, q) or np.linalg.norm(p - q) < 0.5 * exact(q)[0] for q in checked)
+        if slow_s:
+            assert sim.status()["contact_lag_max"] <= simsvc.CONTACT_LAG_MAX
+
+
 def test_config_is_checked() -> None:
     for bad in (dict(model="tank"), dict(rate_hz=0), dict(r_v=-1), dict(command_max_age_s=0),
                 dict(position=(0, 0)), dict(a_max=0.0)):
@@ -285,7 +337,14 @@ def test_driving_into_an_obstacle_is_a_collision(sim) -> None:
     assert -0.2 < hit["position"][1] < 0.1 and hit["position"][0] == NEAR_BOX[0]
     state = wait_until(lambda: next((s for s in ctl.since(seq0) if s["seq"] == hit["stamp"]), None), 5,
                        "the state of the collision")
-    assert state["collided"] is True and state["position"] == hit["position"]
+    assert state["position"] == hit["position"]
+    # the exact check runs off the tick (contact checker): `collided` is set in a state at most
+    # CONTACT_LAG_MAX ticks after the one where the contact happened, and stays set
+    from services.simulator.service import CONTACT_LAG_MAX
+
+    flagged = wait_until(lambda: next((s for s in ctl.since(hit["stamp"]) if s["collided"]), None), 5,
+                         "a state with collided set")
+    assert hit["stamp"] <= flagged["seq"] <= hit["stamp"] + CONTACT_LAG_MAX
     status = ctl.control({"op": "status"})
     assert status["collided"] is True and status["collisions"] >= 1
     assert ctl.reset(START) and ctl.control({"op": "status"})["collided"] is False
