@@ -88,14 +88,16 @@ def load_map(n: int) -> tuple[SplatMap, str]:
 
 def _time_directions(field, p0, yaw, mask, repeats):
     info_directions(field, p0, yaw, mask)  # warm-up (numba cache load / torch.func tracing)
-    times, tms = [], []
+    times, tms, cpu = [], [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         dirs = info_directions(field, p0, yaw, mask)
         times.append(time.perf_counter() - t)
+        cpu.append(time.thread_time() - c)
         tms.append(dirs.timings)
     split = {k: float(np.median([tm.get(k, 0.0) for tm in tms])) * 1e3 for k in
              ("culling", "pairs", "compositing", "fisher", "differences")}
+    split["cpu_ms_median"] = float(np.median(cpu)) * 1e3  # this thread's CPU time per update
     return dirs, times, split
 
 
@@ -112,11 +114,11 @@ def _in_loop(m: SplatMap, view: ViewModel, means: np.ndarray, tree: cKDTree, p0:
     field = FisherPrior(m, view=view, dtype=torch.float32, engine=engine)
     d = (goal - p0) / np.linalg.norm(goal - p0)
     last: tuple[np.ndarray, float] | None = None
-    times, adds = [], 0
+    times, cpu, adds = [], [], 0
     for k in range(n_updates):
         p = p0 + d * step_m * (k % 20)
         yaw = 0.6 * math.sin(turn_rad * k / 0.6)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         wps = np.linspace(p, p + d * cfg.horizon_m, cfg.n_waypoints)
         dd, j = tree.query(wps)
         mask = risk_mask(means, wps, dd - 3 * m.scales[j].max(1), beta1, beta2, tree=tree)
@@ -126,9 +128,14 @@ def _in_loop(m: SplatMap, view: ViewModel, means: np.ndarray, tree: cKDTree, p0:
             last, adds = (p.copy(), yaw), adds + 1
         info_directions(field, p, yaw, mask)
         times.append(time.perf_counter() - t)
+        cpu.append(time.thread_time() - c)
     med = float(np.median(times[1:]))
+    # cpu_*: this thread's CPU time per update (time.thread_time): on a shared machine the wall time is
+    # a share of a core, the CPU time what an update costs (the rate one free core would give)
     return {"hz_mean": float(len(times[1:]) / np.sum(times[1:])), "ms_median": med * 1e3,
-            "ms_p90": float(np.percentile(times[1:], 90)) * 1e3, "updates": n_updates, "prior_views_added": adds,
+            "ms_p90": float(np.percentile(times[1:], 90)) * 1e3,
+            "cpu_ms_mean": float(np.mean(cpu[1:])) * 1e3, "cpu_ms_median": float(np.median(cpu[1:])) * 1e3,
+            "cpu_hz_mean": float(len(cpu[1:]) / np.sum(cpu[1:])), "updates": n_updates, "prior_views_added": adds,
             "step_m": step_m, "turn_rad_per_update": turn_rad, "prior_move_m": cfg.prior_move_m,
             "prior_turn_rad": cfg.prior_turn_rad, "far": view.far}
 
