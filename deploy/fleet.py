@@ -18,8 +18,9 @@ shared.wire.keys.Keys, starts the routers, then the services (`ip netns exec` fo
 host), waits until each has printed "ready", and stops them all (SIGINT, then SIGKILL) at the
 end. `cut(host)` / `join(host)` set that host's link down / up (a partition).
 
-Not here (docs/fleet.md): restarts, stall rules and the per-run ACL of deploy/supervisor.py
-(the fleet bus runs without authentication inside the namespaces).
+With auth = "acl" (the default) every session authenticates (usrpwd) as `<robot>.<role>`, and
+each router enforces the generated default-deny ACL (`fleet_access_control`; docs/fleet.md,
+"The bus is authenticated"). Not here: the restarts and stall rules of deploy/supervisor.py.
 """
 
 from __future__ import annotations
