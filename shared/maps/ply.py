@@ -25,6 +25,7 @@ from __future__ import annotations
 import os
 import re
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -262,12 +263,7 @@ def read_ply(path: str | os.PathLike[str], *, scale: float = 1.0, rotation: np.n
         raise PlyError(f"{path_s}: cannot read: {e.strerror}") from None
     table = _read_vertex_table(data, fmt, elements, body, path_s)
     names = list(table.dtype.names or ())
-    flat = _homogeneous_view(table)  # [n, k] of one float type (typical 3DGS files): column access is fast
-    col_index = {p: j for j, p in enumerate(names)}
-
-    def column(p: str) -> np.ndarray:
-        return table[p] if flat is None else flat[:, col_index[p]]
-
+    flat = _homogeneous_view(table)  # [n, k] of one float type (typical 3DGS files): read in one pass
     missing = [p for p in _REQUIRED if p not in names]
     if missing:
         raise PlyError(f"{path_s}: missing required vertex properties: {', '.join(missing)}")
@@ -282,24 +278,90 @@ def read_ply(path: str | os.PathLike[str], *, scale: float = 1.0, rotation: np.n
                        f"(channel-major SH coefficients)")
     rest_names = [f"f_rest_{i}" for i in rest_idx]
 
-    # Every float column must be finite; non-float columns are allowed only as extras.
-    if flat is not None:  # one pass over the rows, then the first bad column (in order) is named
-        bad_cols = np.zeros(len(names), dtype=bool)
-        for r0 in range(0, flat.shape[0], 1 << 18):
-            bad_cols |= ~np.isfinite(flat[r0:r0 + (1 << 18)]).all(axis=0)
-        for j in np.flatnonzero(bad_cols)[:1]:
-            _float_column({names[j]: flat[:, j]}, names[j], path_s)
+    known = set(_REQUIRED) | set(rest_names) | {"pos_var"}
+    if flat is not None:  # one float type, no padding (typical 3DGS files): one pass over the rows
+        splat_map = _read_homogeneous(flat, names, rest_names, known, path_s)
     else:
-        for p in names:
-            if p in _REQUIRED or p in rest_names or p == "pos_var" or np.issubdtype(table[p].dtype, np.floating):
-                _float_column(table, p, path_s)
+        splat_map = _read_table(table, names, rest_names, known, path_s)
+    if min_opacity != 0.0:
+        splat_map = splat_map.filter_opacity(min_opacity)
+    if scale != 1.0 or rotation is not None or translation is not None:
+        splat_map = splat_map.transformed(scale=scale, rotation=rotation, translation=translation)
+        if rotation is not None and all(k in splat_map.extra for k in _NORMALS):
+            splat_map = _rotate_normals(splat_map, np.asarray(rotation, dtype=np.float64))
+    return splat_map
+
+
+_ROWS_PER_PASS = 1 << 17  # rows read together (~30 MB of a 3DGS PLY with SH degree 3)
+
+
+def _read_homogeneous(flat: np.ndarray, names: list[str], rest_names: list[str], known: set[str],
+                      path_s: str) -> SplatMap:
+    """The map from an [n, k] view of the vertex table (one float type): the file's rows are
+    copied block by block, each block checked (finite, quaternion norm) and split into the
+    columns while it is in cache, so every page of the file is read once; then the map is made
+    without checking again (SplatMap.from_checked). Blocks are read by up to 4 threads."""
+    n = flat.shape[0]
+    col = {p: j for j, p in enumerate(names)}
+    groups: dict[str, list[str]] = {"means": list(_MEANS), "quats": list(_ROTS), "log_scales": list(_SCALES),
+                                    "sh_dc": list(_DC), "opacity_logits": ["opacity"]}
+    if rest_names:
+        groups["sh_rest"] = rest_names
+    if "pos_var" in col:
+        groups["pos_var"] = ["pos_var"]
+    out = {g: np.empty((n, len(cols)), dtype=np.float32) for g, cols in groups.items()}
+    take: dict[str, slice | list[int]] = {}
+    for g, cols in groups.items():
+        idx = [col[c] for c in cols]
+        take[g] = slice(idx[0], idx[0] + len(idx)) if idx == list(range(idx[0], idx[0] + len(idx))) else idx
+    extra_names = [p for p in names if p not in known]
+    extra = {p: np.empty(n, dtype=flat.dtype.newbyteorder("=")) for p in extra_names}
+    def one_block(r0: int) -> tuple[np.ndarray, int]:
+        """Rows [r0, r0 + _ROWS_PER_PASS): (columns with a non-finite value, first zero-norm row or -1)."""
+        r1 = min(n, r0 + _ROWS_PER_PASS)
+        block = np.array(flat[r0:r1])  # the rows, contiguous (read from the file once)
+        bad = ~np.isfinite(block).all(axis=0)
+        for g, t in take.items():
+            out[g][r0:r1] = block[:, t]
+        for p in extra_names:
+            extra[p][r0:r1] = block[:, col[p]]
+        q = out["quats"][r0:r1].astype(np.float64)
+        zero = np.einsum("ij,ij->i", q, q) < 1e-24  # norm < 1e-12
+        return bad, (r0 + int(np.argmax(zero))) if zero.any() else -1
+
+    # blocks in threads (numpy copies and checks without the GIL; each block writes its own rows)
+    workers = max(1, min(4, os.cpu_count() or 1, -(-n // _ROWS_PER_PASS)))
+    starts = range(0, n, _ROWS_PER_PASS)
+    if workers > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            results = list(pool.map(one_block, starts))
+    else:
+        results = [one_block(r0) for r0 in starts]
+    bad_cols = np.zeros(len(names), dtype=bool)
+    for bad, _ in results:
+        bad_cols |= bad
+    zeros = [z for _, z in results if z >= 0]
+    zero_row = min(zeros) if zeros else -1
+    for j in np.flatnonzero(bad_cols)[:1]:  # the first bad column (in order), its first bad row named
+        _float_column({names[j]: flat[:, j]}, names[j], path_s)
+    if zero_row >= 0:
+        raise PlyError(f"{path_s}: zero-norm quaternion (rot_0..rot_3 all ~0) at vertex row {zero_row}")
+    pos_var = out["pos_var"].reshape(n) if "pos_var" in out else None
+    if pos_var is not None and (pos_var < 0).any():
+        raise PlyError(f"{path_s}: property 'pos_var' is negative at vertex row {int(np.argmax(pos_var < 0))}")
+    return SplatMap.from_checked(means=out["means"], quats=out["quats"], log_scales=out["log_scales"],
+                                 opacity_logits=out["opacity_logits"].reshape(n), sh_dc=out["sh_dc"],
+                                 sh_rest=out.get("sh_rest"), pos_var=pos_var, extra=extra)
+
+
+def _read_table(table: np.ndarray, names: list[str], rest_names: list[str], known: set[str],
+                path_s: str) -> SplatMap:
+    """The map from a structured vertex table of mixed property types (column by column)."""
+    for p in names:
+        if p in _REQUIRED or p in rest_names or p == "pos_var" or np.issubdtype(table[p].dtype, np.floating):
+            _float_column(table, p, path_s)
 
     def stack(cols: tuple[str, ...] | list[str]) -> np.ndarray:
-        if flat is not None:
-            idx = [col_index[c] for c in cols]
-            if idx == list(range(idx[0], idx[0] + len(idx))):  # adjacent columns: a strided block copy
-                return np.array(flat[:, idx[0]:idx[0] + len(idx)], dtype=np.float32, order="C")
-            return np.stack([flat[:, j] for j in idx], axis=1).astype(np.float32)
         return np.stack([table[c] for c in cols], axis=1).astype(np.float32)
 
     quats = stack(_ROTS)
@@ -311,24 +373,15 @@ def read_ply(path: str | os.PathLike[str], *, scale: float = 1.0, rotation: np.n
                        f"{int(np.argmax(zero))}")
     pos_var = None
     if "pos_var" in names:
-        pos_var = column("pos_var").astype(np.float32)
+        pos_var = table["pos_var"].astype(np.float32)
         if (pos_var < 0).any():
             raise PlyError(f"{path_s}: property 'pos_var' is negative at vertex row "
                            f"{int(np.argmax(pos_var < 0))}")
-    known = set(_REQUIRED) | set(rest_names) | {"pos_var"}
-    extra = {p: np.ascontiguousarray(column(p), dtype=table.dtype[p].newbyteorder("="))
+    extra = {p: np.ascontiguousarray(table[p], dtype=table.dtype[p].newbyteorder("="))
              for p in names if p not in known}
-    splat_map = SplatMap(means=stack(_MEANS), quats=quats, log_scales=stack(_SCALES),
-                         opacity_logits=column("opacity").astype(np.float32), sh_dc=stack(_DC),
-                         sh_rest=stack(rest_names) if rest_names else None, pos_var=pos_var,
-                         extra=extra)
-    if min_opacity != 0.0:
-        splat_map = splat_map.filter_opacity(min_opacity)
-    if scale != 1.0 or rotation is not None or translation is not None:
-        splat_map = splat_map.transformed(scale=scale, rotation=rotation, translation=translation)
-        if rotation is not None and all(k in splat_map.extra for k in _NORMALS):
-            splat_map = _rotate_normals(splat_map, np.asarray(rotation, dtype=np.float64))
-    return splat_map
+    return SplatMap(means=stack(_MEANS), quats=quats, log_scales=stack(_SCALES),
+                    opacity_logits=table["opacity"].astype(np.float32), sh_dc=stack(_DC),
+                    sh_rest=stack(rest_names) if rest_names else None, pos_var=pos_var, extra=extra)
 
 
 def _rotate_normals(splat_map: SplatMap, R: np.ndarray) -> SplatMap:

@@ -79,6 +79,39 @@ class SplatMap:
             if a is not None:
                 a.setflags(write=False)  # a map is a value: changes make a new map
 
+    @classmethod
+    def from_checked(cls, *, means: np.ndarray, quats: np.ndarray, log_scales: np.ndarray,
+                     opacity_logits: np.ndarray, sh_dc: np.ndarray, sh_rest: np.ndarray | None = None,
+                     pos_var: np.ndarray | None = None, extra: dict[str, np.ndarray] | None = None) -> SplatMap:
+        """A map of arrays the caller has already checked (a reader that validated every row as
+        it read them: float32, C-contiguous, the shapes below, finite, non-zero quaternions,
+        pos_var >= 0): the shapes and dtypes are checked here, the values are not scanned again.
+        The arrays become the map's (read-only)."""
+        n = int(np.shape(means)[0])
+        arrays = {"means": (means, (n, 3)), "quats": (quats, (n, 4)), "log_scales": (log_scales, (n, 3)),
+                  "opacity_logits": (opacity_logits, (n,)), "sh_dc": (sh_dc, (n, 3))}
+        if sh_rest is not None:
+            arrays["sh_rest"] = (sh_rest, (n, int(np.shape(sh_rest)[1]) if np.ndim(sh_rest) == 2 else -1))
+        if pos_var is not None:
+            arrays["pos_var"] = (pos_var, (n,))
+        for name, (a, shape) in arrays.items():
+            if not (isinstance(a, np.ndarray) and a.dtype == np.float32 and a.shape == shape
+                    and a.flags.c_contiguous) or (name == "sh_rest" and shape[1] % 3):
+                raise ValueError(f"{name}: expected a C-contiguous float32 array of shape {list(shape)}, got "
+                                 f"{getattr(a, 'dtype', type(a).__name__)} {list(np.shape(a))}")
+        ext = dict(extra or {})
+        for k, v in ext.items():
+            if np.shape(v) != (n,):
+                raise ValueError(f"extra[{k!r}]: expected shape [{n}], got {list(np.shape(v))}")
+        out = object.__new__(cls)
+        for name, value in (("means", means), ("quats", quats), ("log_scales", log_scales),
+                            ("opacity_logits", opacity_logits), ("sh_dc", sh_dc), ("sh_rest", sh_rest),
+                            ("pos_var", pos_var), ("extra", ext)):
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)  # a map is a value
+            object.__setattr__(out, name, value)
+        return out
+
     # ----- activated quantities (float64 math) -------------------------------------
     def __len__(self) -> int:
         return int(self.means.shape[0])

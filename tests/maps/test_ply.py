@@ -410,3 +410,40 @@ def test_generated_scene_round_trips(tmp_path):
     assert back.equals(m)
     write_ply(tmp_path / "again.ply", back)
     assert (tmp_path / "again.ply").read_bytes() == out.read_bytes()
+
+
+def test_rows_read_in_blocks_equal_the_columns_and_errors_name_late_rows(tmp_path, monkeypatch):
+    """The one-pass reader of homogeneous files (blocks of rows, split into columns while in
+    cache): the same arrays as the file's columns across block boundaries, and a bad value or
+    quaternion in a late block is named by its own row."""
+    import shared.maps.ply as ply
+
+    monkeypatch.setattr(ply, "_ROWS_PER_PASS", 7)  # many blocks, and a last short one
+    props = STD + ["pos_var"]
+    table = _table(53, props, seed=4)
+    table["pos_var"] = np.abs(table["pos_var"])
+    p = tmp_path / "blocks.ply"
+    _write_raw(p, table)
+    m = read_ply(p)
+    for name, cols in (("means", ["x", "y", "z"]), ("quats", [f"rot_{i}" for i in range(4)]),
+                       ("log_scales", ["scale_0", "scale_1", "scale_2"]), ("sh_dc", ["f_dc_0", "f_dc_1", "f_dc_2"]),
+                       ("sh_rest", [f"f_rest_{i}" for i in range(45)])):
+        np.testing.assert_array_equal(getattr(m, name), np.stack([table[c] for c in cols], axis=1))
+    np.testing.assert_array_equal(m.opacity_logits, table["opacity"])
+    np.testing.assert_array_equal(m.pos_var, table["pos_var"])
+    np.testing.assert_array_equal(m.extra["nx"], table["nx"])
+    assert not m.means.flags.writeable and m.sh_rest.flags.c_contiguous
+    bad = table.copy()
+    bad["f_rest_30"][44] = np.nan
+    bad["scale_2"][50] = np.inf  # a later column, in an earlier order: the first column in file order is named
+    _write_raw(p, bad)
+    _expect(p, "'f_rest_30'", "row 44")
+    zero = table.copy()
+    for k in ("rot_0", "rot_1", "rot_2", "rot_3"):
+        zero[k][36] = 0.0
+    _write_raw(p, zero)
+    _expect(p, "zero-norm quaternion", "row 36")
+    neg = table.copy()
+    neg["pos_var"][40] = -1.0
+    _write_raw(p, neg)
+    _expect(p, "'pos_var'", "row 40")
