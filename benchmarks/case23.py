@@ -31,6 +31,9 @@ is closed until the robot has looked at it) and a stonehenge stand-in (an antipo
 pair at radius 3 m through the ring; the map cropped to a 3 m corridor around the segment so the
 Fisher stays cheap on a 2-core CPU; v0 = 0.05^2 m^2).
 
+deep_slot (round 3, docs/case23.md): narrow_gap with 1.6 m thick walls, a 0.8 m slot whose inner faces run
+along the way through; v0 = 0.15^2 m^2, start (-2.5, 0), goal (2.5, 0).
+
 Outputs: docs/case23/<scene>_barriers.png (h_s, h_pi, h_eta, slacks vs time),
 docs/case23/<scene>_paths.png (top view, the path green where h_pi > 0), docs/case23/<scene>_series.json,
 docs/results/case23.json {"machine","commit","rows":[...]} and docs/results/case23.md;
