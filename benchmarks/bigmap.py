@@ -12,10 +12,14 @@ host because PSS divides shared pages among the processes mapping them; plain RS
 `rss_plain_by_service`); then map updates are sent (pos_var of 1000 splats each: what a belief
 update from observations changes) and each is timed until every map consumer (safety,
 planner, eig, recorder) logs that version (each logs it once it acts on it: the safety
-service's index and the planner's grid updated): `version_switch_s` for the 1000 splats
+service's index swapped in, the planner's map and index swapped in): `version_switch_s` for the 1000 splats
 nearest a point inside the map (the common case: one camera view's splats), then
 `version_switch_spread_s` for 1000 splats spread over the whole map (every N/1000-th: the
-worst case for the planner's grid, whose update is local). `--settle-s` passes between them.
+worst case for the planner's grid, whose update is local). The planner's grid worker then
+updates its risk grid for the version (a plan asked meanwhile waits for it):
+`planner_grid_update[_spread]_s` is the time from the update until it logs that, and
+`first_grid_s` the time from supervisor start until the first grid is built (measured before
+the updates). `--settle-s` passes between them.
 `loadavg` (1/5/15 min) is recorded before and after each size: the machine
 is shared with other jobs.
 """
@@ -38,6 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 CONSUMERS = {"safety": r"safety: map version (\d+)", "planner": r"planner: map version (\d+)",
              "eig": r"eig: map version (\d+)", "recorder": r"recorder: map version (\d+)"}
+GRID_PATTERN = r"planner: risk grid of map version (\d+) (?:updated|built)"  # after the swap: the grid worker
 
 
 def _loadavg() -> list[float]:
@@ -134,13 +139,25 @@ def _switch(node: Any, log_dir: Path, idx: np.ndarray) -> dict[str, Any]:
     new = int(r["version"])
     reply_s = round(time.monotonic() - t1, 3)
     seen: dict[str, float] = {}
-    while len(seen) < len(CONSUMERS) and time.monotonic() - t1 < 60:
+    grid_s: float | None = None
+    while (len(seen) < len(CONSUMERS) or grid_s is None) and time.monotonic() - t1 < 60:
         for name, ver in _latest_versions(log_dir).items():
             if ver >= new and name not in seen:
                 seen[name] = round(time.monotonic() - t1, 3)
+        if grid_s is None and _grid_version(log_dir) >= new:
+            grid_s = round(time.monotonic() - t1, 3)
         time.sleep(0.01)
-    return {"version": new, "reply_s": reply_s, "seen": seen,
+    return {"version": new, "reply_s": reply_s, "seen": seen, "planner_grid_s": grid_s,
             "switch_s": max(seen.values()) if len(seen) == len(CONSUMERS) else None}
+
+
+def _grid_version(log_dir: Path) -> int:
+    """The newest map version the planner's risk grid was updated or built for (-1: none yet)."""
+    try:
+        found = re.findall(GRID_PATTERN, (log_dir / "planner.log").read_text(errors="replace"))
+    except OSError:
+        return -1
+    return max((int(v) for v in found), default=-1)
 
 
 def _switch_lines(log_dir: Path, version: int) -> dict[str, str]:
@@ -197,6 +214,10 @@ def run_size(n: int, work: Path, settle_s: float, start_timeout_s: float,
         deadline = time.monotonic() + 120  # the consumers load their first version
         while len(_latest_versions(log_dir)) < len(CONSUMERS) and time.monotonic() < deadline:
             time.sleep(0.2)
+        deadline = time.monotonic() + 300  # the planner's first risk grid (built once the robot is seen)
+        while _grid_version(log_dir) < 1 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        res["first_grid_s"] = round(time.monotonic() - t0, 2) if _grid_version(log_dir) >= 1 else None
         time.sleep(settle_s)
         state = json.loads((log_dir / "supervisor.state.json").read_text())
         pss: dict[str, float] = {}
@@ -219,6 +240,7 @@ def run_size(n: int, work: Path, settle_s: float, start_timeout_s: float,
                 res[f"update_reply{tag}_s"] = sw["reply_s"]
                 res[f"version_switch{tag}_by_service_s"] = sw["seen"]
                 res[f"version_switch{tag}_s"] = sw["switch_s"]
+                res[f"planner_grid_update{tag}_s"] = sw["planner_grid_s"]
                 res[f"switch_log{tag}"] = _switch_lines(log_dir, sw["version"])
                 time.sleep(settle_s)
     finally:
@@ -252,7 +274,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(r), flush=True)
         runs.append(r)
     keys = ("splats", "total_rss_mb", "rss_by_service", "graph_start_s", "version_switch_s", "ply_read_s",
-            "version_switch_spread_s", "loadavg_before", "loadavg_after")
+            "version_switch_spread_s", "planner_grid_update_s", "planner_grid_update_spread_s", "first_grid_s",
+            "loadavg_before", "loadavg_after")
     command = " ".join(["python -m benchmarks.bigmap", *(argv if argv is not None else sys.argv[1:])])
     doc: dict[str, Any] = {"benchmark": "bigmap", "cpus": os.cpu_count(), "command": command,
                            "summary": [{k: r.get(k) for k in keys} for r in runs], "runs": runs}
