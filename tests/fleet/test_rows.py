@@ -245,6 +245,9 @@ def fleet_case(case):
     elif case == "swap4":
         starts = [(2 * math.cos(a), 2 * math.sin(a), z) for a in np.arange(4) * math.pi / 2]
         goals = [(-s[0], -s[1], z) for s in starts]
+    elif case == "swap8":  # the benchmark's circle (deploy.fleet.CIRCLE's radius and phase), open space
+        starts = [(1.8 * math.cos(a + 0.26), 1.8 * math.sin(a + 0.26), z) for a in np.arange(8) * math.pi / 4]
+        goals = [(-s[0], -s[1], z) for s in starts]
     else:
         raise AssertionError(case)
     return starts, [np.array(g, dtype=np.float64) for g in goals]
@@ -273,6 +276,21 @@ def test_fleet_closed_loop_never_touches_and_arrives_in_bounded_time(case, model
         assert arrived[i] is not None, (case, i, finals)
         assert arrived[i] <= bound[i], (case, i, arrived[i], t_free[i])
         assert float(np.linalg.norm(f - g)) < 0.2, (case, finals)
+
+
+def test_eight_way_swap_never_touches_and_arrives_in_bounded_time():
+    """The benchmark's eight-way swap through one centre, in open space (double integrator):
+    the same checks and bound as above, with fresh states and with states 0.1 s old."""
+    starts, goals = fleet_case("swap8")
+    t_free = free_flight_time(starts[0], goals[0])  # the same distance for all
+    bound = [1.5 * t_free + k * SLACK_S for k in range(8)]
+    for delay in (1, 5):
+        min_gap, finals, _, arrived = fleet_loop(starts, goals, steps=int((max(bound) + 3.0) / 0.02),
+                                                 delay_ticks=delay)
+        assert min_gap >= 0.0, (delay, min_gap)
+        for i, (f, g) in enumerate(zip(finals, goals, strict=True)):
+            assert arrived[i] is not None and arrived[i] <= bound[i], (delay, i, arrived, t_free)
+            assert float(np.linalg.norm(f - g)) < 0.2
 
 
 def test_fleet_closed_loop_with_stale_states_never_touches():
