@@ -22,8 +22,11 @@ Layout of a file (little-endian):
 MapFileError), maps every column read-only (np.memmap, mode "r": the operating system shares
 the pages between every process that maps the file), and checks the content digest
 (shared.wire.mapwire.base_digest / map_digest, the ones the map store reports) before it
-returns the SplatMap. The digest of a base file is checked once per process (a later open of
-the same unchanged file, e.g. at a version switch, trusts that check). After a check the
+returns the SplatMap. The digest of a base file is checked once per host: the process that
+writes a base, or first checks it, records the file's inode, size and mtime beside it
+(`base-....spm.verified`); a process that finds the record matching trusts it (any write to the
+file changes them; files are read-only), and one without it reads the whole file. A later open in
+the same process (a version switch) trusts its own check. After a check the
 process drops the pages the check read from its mapping (`release_pages`, MADV_DONTNEED: they
 stay in the page cache), so each process's resident set holds the columns it reads, not the
 whole file (the SH coefficients, most of a base file, are read by the map store alone).
@@ -227,6 +230,7 @@ def _ensure_base(m: SplatMap, d: Path, bdig: str) -> Path:
             _write_atomic(bpath, {"format": FORMAT, "kind": "base", "n": len(m), "base_digest": bdig},
                           _columns(m, "base"))
             _mark_verified(bpath, bdig)  # written from a map whose digest is bdig
+            _record_host_verified(bpath, bdig)
     return bpath
 
 
@@ -350,25 +354,60 @@ def _open_base_file(path: Path, expected: str, verify: bool) -> SplatMap:
     missing = [c for c in _BASE_COLUMNS[:5] if c not in cols]
     if missing:
         raise MapFileError(f"{path}: missing column(s) {missing}")
+    extra = {k[len("extra."):]: v for k, v in cols.items() if k.startswith("extra.")}
+    key = _key(path, expected)
+    with _verified_lock:
+        known = key in _verified
+    if verify and not known and _host_verified(path, expected):
+        known = True  # checked on this host since it was written (the file is unchanged: same inode, size, mtime)
+        _mark_verified(path, expected)
     try:
-        m = SplatMap(means=cols["means"], quats=cols["quats"], log_scales=cols["log_scales"],
-                     opacity_logits=cols["opacity_logits"], sh_dc=cols["sh_dc"], sh_rest=cols.get("sh_rest"),
-                     extra={k[len("extra."):]: v for k, v in cols.items() if k.startswith("extra.")})
+        make = SplatMap.from_checked if verify else SplatMap
+        # (verify: a file whose content digest is the one expected holds what was written from a
+        # valid map, so the values are not scanned again; shapes and dtypes are checked)
+        m = make(means=cols["means"], quats=cols["quats"], log_scales=cols["log_scales"],
+                 opacity_logits=cols["opacity_logits"], sh_dc=cols["sh_dc"], sh_rest=cols.get("sh_rest"), extra=extra)
     except ValueError as e:
         raise MapFileError(f"{path}: garbled content: {e}") from e
-    if verify:
-        key = _key(path, expected)
-        with _verified_lock:
-            known = key in _verified
-        if not known:
-            got = base_digest(m)
-            if got != expected:
-                raise MapFileError(f"{path}: content digest {got[:16]}... differs from {expected[:16]}...; "
-                                   f"not used")
-            with _verified_lock:
-                _verified.add(key)
+    if verify and not known:
+        got = base_digest(m)
+        if got != expected:
+            release_pages(_map_arrays(m))
+            raise MapFileError(f"{path}: content digest {got[:16]}... differs from {expected[:16]}...; "
+                               f"not used")
+        _mark_verified(path, expected)
+        _record_host_verified(path, expected)
     release_pages(_map_arrays(m))  # the checks read every page: keep resident only what is used after
     return m
+
+
+def _verified_path(base: Path) -> Path:
+    return base.with_name(base.name + ".verified")
+
+
+def _record_host_verified(path: Path, digest: str) -> None:
+    """Record beside the base that its content digest was checked (or it was written from a map
+    of that digest), with the file's inode, size and mtime: the other processes of the host then
+    trust it while it is unchanged instead of reading 1.4 GB each at 6M splats."""
+    try:
+        st = path.stat()
+        text = json.dumps({"inode": st.st_ino, "size": st.st_size, "mtime_ns": st.st_mtime_ns, "digest": digest})
+        def write(f: BinaryIO) -> None:
+            f.write(text.encode())
+
+        atomic_write(_verified_path(path), write, mode=0o444)
+    except OSError as e:
+        log.debug("mapfile: cannot record the check of %s: %s", path, e)
+
+
+def _host_verified(path: Path, digest: str) -> bool:
+    try:
+        rec = json.loads(_verified_path(path).read_text())
+        st = path.stat()
+    except (OSError, ValueError):
+        return False
+    return bool(isinstance(rec, dict) and rec.get("digest") == digest and rec.get("inode") == st.st_ino
+                and rec.get("size") == st.st_size and rec.get("mtime_ns") == st.st_mtime_ns)
 
 
 def _mappings(arrays: list[np.ndarray | None]) -> list[Any]:
@@ -547,6 +586,12 @@ def prune_mapdir(directory: str | os.PathLike[str], keep: int = 3, *, base_grace
                     removed.append(d / name)
             except OSError:
                 pass
+            continue
+        if name.startswith("base-") and name.endswith(".spm.verified"):
+            if not (d / name[: -len(".verified")]).exists():
+                with contextlib.suppress(OSError):
+                    (d / name).unlink()
+                    removed.append(d / name)
             continue
         if name.startswith("base-") and name.endswith(".spm") and name not in used:
             try:

@@ -212,3 +212,55 @@ def test_digest_check_leaves_only_what_is_read_resident(tmp_path: Path) -> None:
     means_kb = m.means.nbytes // 1024
     assert 0.5 * means_kb <= _resident_kb(b) < 0.05 * size_kb + 2 * means_kb
     assert got.equals(m)  # the content is unchanged by the advice
+
+
+def _new_process(monkeypatch) -> list[int]:
+    """Forget this process's checks and open bases (as another process of the host), and count
+    the content digests computed from now on."""
+    import shared.maps.mapfile as mf
+    import shared.wire.mapwire as mw
+
+    monkeypatch.setattr(mf, "_verified", set())
+    monkeypatch.setattr(mf, "_bases", {})
+    calls: list[int] = []
+    real = mw.base_digest
+
+    def counting(m: SplatMap) -> str:
+        calls.append(len(m))
+        return real(m)
+
+    monkeypatch.setattr(mw, "base_digest", counting)
+    return calls
+
+
+def test_a_base_is_checked_once_per_host_and_again_when_changed(tmp_path: Path, monkeypatch) -> None:
+    m = _map(n=3000, seed=9)
+    p = write_mapfile(m, tmp_path, 1)
+    b = base_path(tmp_path, base_digest(m.with_pos_var(None)))
+    assert (tmp_path / (b.name + ".verified")).is_file()  # the writer recorded what it wrote
+    calls = _new_process(monkeypatch)
+    _, got = open_mapfile(p)
+    assert got.equals(m) and calls == []  # another process trusts the host's record
+    # the file changed in place (same inode): its mtime moved, so it is checked again, and refused
+    os.chmod(b, 0o644)
+    means = next(c for c in _read_header(b)["columns"] if c["name"] == "means")
+    with open(b, "r+b") as f:
+        f.seek(means["offset"] + 3)
+        byte = f.read(1)
+        f.seek(means["offset"] + 3)
+        f.write(bytes([byte[0] ^ 0x10]))
+    calls = _new_process(monkeypatch)
+    with pytest.raises(MapFileError, match="content digest"):
+        open_mapfile(p)
+    assert calls == [len(m)]
+    # no record (a base copied in by hand): checked, then recorded for the next process
+    (tmp_path / (b.name + ".verified")).unlink()
+    p2 = write_mapfile(m, tmp_path / "other", 1)
+    b2 = base_path(tmp_path / "other", base_digest(m.with_pos_var(None)))
+    (tmp_path / "other" / (b2.name + ".verified")).unlink()
+    calls = _new_process(monkeypatch)
+    open_mapfile(p2)
+    assert calls == [len(m)] and (tmp_path / "other" / (b2.name + ".verified")).is_file()
+    calls = _new_process(monkeypatch)
+    open_mapfile(p2)
+    assert calls == []
