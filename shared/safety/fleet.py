@@ -61,16 +61,20 @@ that cannot stall: robots are totally ordered by id (r0 first); a robot changes 
   that edge. Once out of the lane it holds there, or, when its
   goal lies behind j (a head-on meeting), moves along the lane's edge towards it, until j is
   more than BEHIND_M past.
-- A higher-priority neighbour j at rest (arrived, or giving way itself) is a post: when it
+- A neighbour j at rest (arrived, giving way itself, or pinned where it is) is a post: when it
   lies within LANE_IN_M of i's line to its goal and ahead of i, i's target becomes the point
   LANE_OUT_M beside j on the side away from j's offset (j on i's left when it is on the line),
-  until that line clears j by LANE_IN_M (the hysteresis LANE_OUT_M - LANE_IN_M).
+  until that line clears j by LANE_IN_M (the hysteresis LANE_OUT_M - LANE_IN_M). This holds
+  whatever j's priority: a lower robot that cannot leave a lane (a stone, a fault) is passed,
+  not waited for. The sides agree: a lower robot on j's line steps to j's left, and j passes a
+  post on its line on the right; off the line each moves away from the other.
 
 Liveness (sketch). Assume open space (no map obstacle within LANE_OUT_M of the lanes and
 targets used), fresh states (age < t_free), goals pairwise more than 2 LANE_OUT_M apart and
 none within LANE_OUT_M of another robot's line, and start with every h_ij > 0. (1) The
-highest-priority robot r0 gives way to nobody. Every other robot in its lane leaves it
-within the sidestep time T_side (a lateral move of LANE_OUT_M from rest under u_max and
+highest-priority robot r0 waits for nobody: it passes beside a robot at rest on its line (a
+post: one detour of bounded length each, the sides agreeing), and every other robot in its
+lane leaves it within the sidestep time T_side (a lateral move of LANE_OUT_M from rest under u_max and
 v_max, ~2.5 s with the defaults), and no robot enters it in front of r0. Outside the lane the
 centres are at least LANE_IN_M apart across r0's line, and LANE_IN_M is chosen so that r0's
 half-row n^T q' >= -gamma_s alpha_s(h)/2 is slack along a straight pass at that lateral
@@ -79,7 +83,8 @@ d(L) = sqrt(L^2 + LANE_IN_M^2), min over L of gamma_s alpha_s(d - r_i - r_j - h_
 delta_j)/2 - |v| L / d > 0 (test_lane_keeps_the_passing_row_slack). So FleetQP
 returns r0's nominal except during the at most T_side in which a yielder is still leaving,
 when it is only slowed (the brake input meets every row, so the QP never has to stop it
-for good). r0 reaches its goal by t_0 <= T_free(r0) + T_side and is at rest there from then on
+for good). r0 reaches its goal by t_0 <= T_free(r0) + T_side + (number of posts) T_detour and is at
+rest there from then on
 (its PD holds it; a pair row at rest has no authority unless h < 0). (2) Induction: once
 r0..r(k-1) are at rest at their goals, robot rk gives way only to posts, which it passes on
 targets LANE_OUT_M beside them (finitely many posts, each passed once: its line to the goal
@@ -302,19 +307,24 @@ def _unit_xy(v: np.ndarray) -> tuple[np.ndarray, float]:  # v [3] -> (unit [2], 
 def give_way(position: np.ndarray,  # [3] this robot
              goal: np.ndarray | None,  # [3] its goal (None: no goal, it only leaves lanes)
              higher: list[tuple[str, np.ndarray, np.ndarray]],  # (id, p_j [3], v_j [3]) of higher-priority robots
+             lower: list[tuple[str, np.ndarray, np.ndarray]] | None = None,  # the lower-priority ones
              lane_in: float = LANE_IN_M, lane_out: float = LANE_OUT_M, ahead: float = AHEAD_M,
              behind: float = BEHIND_M, moving: float = MOVING_MPS) -> GiveWay | None:
     """The give-way rule (module docstring): None when this robot owes no way, else the target
     for its nominal input. Of several conflicts the nearest robot's wins. Horizontal geometry;
-    the target keeps this robot's height."""
+    the target keeps this robot's height. A lower-priority robot at rest on the line to the
+    goal is a post too (it may be pinned where it stands, by a stone or a fault); a moving one
+    is never given way to."""
     p = np.asarray(position, dtype=np.float64)
     best: tuple[float, GiveWay] | None = None
-    for rid, pj, vj in higher:
+    for (rid, pj, vj), is_higher in [(h, True) for h in higher] + [(lw, False) for lw in (lower or [])]:
         pj = np.asarray(pj, dtype=np.float64)
         d, speed = _unit_xy(np.asarray(vj, dtype=np.float64))
         dist = float(np.hypot(*(p[:2] - pj[:2])))
         if best is not None and dist >= best[0]:
             continue
+        if not is_higher and speed >= moving:
+            continue  # a lower robot that moves gives way itself
         target: np.ndarray | None = None
         if speed >= moving:  # j's lane: along d through p_j
             rel = p[:2] - pj[:2]
@@ -453,9 +463,10 @@ def fleet_nominal(model: RelativeDegree2, x: np.ndarray,  # x [n]
     if pairs.positions is None or pairs.velocities is None:
         return yield_nominal(u_ref, model.position(x), model.position_velocity(x), pairs.normals, pairs.hs,
                              pairs.lower, params), None
-    higher = [(pairs.robots[i], pairs.positions[i], pairs.velocities[i])
-              for i in range(len(pairs.rows)) if pairs.lower[i]]
-    gw = give_way(np.asarray(model.position(x), dtype=np.float64), goal, higher)
+    states = [(pairs.robots[i], pairs.positions[i], pairs.velocities[i]) for i in range(len(pairs.rows))]
+    higher = [st for st, low in zip(states, pairs.lower, strict=True) if low]
+    lower = [st for st, low in zip(states, pairs.lower, strict=True) if not low]
+    gw = give_way(np.asarray(model.position(x), dtype=np.float64), goal, higher, lower)
     if gw is None:
         return np.asarray(u_ref, dtype=np.float64), None
     return nominal_input(model, x, gw.target, params), gw

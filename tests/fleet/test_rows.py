@@ -169,13 +169,14 @@ def test_rows_travel_and_are_checked():
 
 
 def fleet_loop(starts, goals, steps=1500, dt=0.02, model=None, delay_ticks=1, prm=PRM, rule="give_way",
-               arrive_m=0.1):
+               arrive_m=0.1, pinned=()):
     """N robots, each filtered against the others' states `delay_ticks` old (rows, the
     nominal rule, FleetQP, as the controller does: shared.safety.fleet.fleet_nominal); the
     ground truth is float64 states. Returns the smallest true centre distance minus both radii
     over every step, the final positions, the statuses and each robot's arrival time (first
     within arrive_m of its goal; None if never). rule: "give_way", "keep_right" (the nudge of
-    before: no neighbour states), "none" (rows only)."""
+    before: no neighbour states), "none" (rows only). Robots in `pinned` get the zero input
+    (a fault, or a stone it cannot leave: it stays where it is)."""
     model = model or DoubleIntegrator3D()
     n = len(starts)
     xs = [model.state_from(np.asarray(s, dtype=np.float64)) for s in starts]
@@ -209,7 +210,7 @@ def fleet_loop(starts, goals, steps=1500, dt=0.02, model=None, delay_ticks=1, pr
             u_nom = fleet_nominal(model, x, u_ref, pairs, prm, goals[i])[0] if rule != "none" else u_ref
             res = qps[i].solve(u_nom, pairs.rows, lo, hi, model.brake(x, prm))
             statuses.append(res.status)
-            us.append(res.u)
+            us.append(np.zeros(model.m) if i in pinned else res.u)
         for i in range(n):
             xs[i] = model.step(xs[i], us[i], dt)
             hist[i].append(xs[i].copy())
@@ -377,3 +378,24 @@ def test_give_way_targets():
     # of two conflicts the nearer wins
     near = ("r1", np.array([0.5, 0.0, z]), np.array([0.4, 0.0, 0.0]))
     assert give_way(me, np.array([-3.0, 0.0, z]), [coming, near]).robot == "r1"
+
+
+def test_a_pinned_lower_robot_is_passed_not_waited_for(monkeypatch):
+    """r1 (lower priority) sits on r0's line and cannot move (pinned: zero input). r0 passes
+    beside it (a post) and arrives in bound, with no touch at any step; when only higher robots
+    are posts (the rule without that case), r0 stops in front of it for good."""
+    import shared.safety.fleet as fleet_mod
+
+    starts, goals = [(-2.0, 0.0, 1.0), (0.0, 0.05, 1.0)], [np.array((2.0, 0.0, 1.0)), np.array((0.0, 0.05, 1.0))]
+    t_free = free_flight_time(starts[0], goals[0])
+    min_gap, finals, _, arrived = fleet_loop(starts, goals, steps=int((1.5 * t_free + SLACK_S + 3) / 0.02),
+                                             pinned={1})
+    assert min_gap >= 0.0, min_gap
+    assert arrived[0] is not None and arrived[0] <= 1.5 * t_free + SLACK_S, (arrived, t_free)
+    assert float(np.linalg.norm(finals[1] - goals[1])) < 1e-9  # it really did not move
+    original = fleet_mod.give_way
+    monkeypatch.setattr(fleet_mod, "give_way", lambda p, g, higher, lower=None, **k: original(p, g, higher, **k))
+    min_gap, finals, _, arrived = fleet_loop(starts, goals, steps=int((1.5 * t_free + SLACK_S + 3) / 0.02),
+                                             pinned={1})
+    assert min_gap >= 0.0
+    assert arrived[0] is None and float(np.linalg.norm(finals[0] - goals[0])) > 1.0
