@@ -143,6 +143,14 @@ def zenoh_config(
     dictionary = os.environ.get(ENV_PEER_DICTIONARY)
     if mode == "peer" and dictionary:
         cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(dictionary))
+    # Zenoh's shared memory is off in every splatpilot session, a config file's too. Its
+    # transport optimisation (on by default) puts every message above ~3 KB (observations,
+    # map chunks) in a 16 MiB pool per process; each receiver, the router first, maps and
+    # locks the pool of every process that ever sent it one and never lets go: +19 MB in the
+    # router per restart of a sender (zenoh 1.9 and 1.10.2; eclipse-zenoh/zenoh#2787), the
+    # memory steps of the chaos soak (docs/loop.md). The loop's messages (~270 B) are below
+    # the threshold: SHM never made them faster (benchmarks/pingpong.py).
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     if lease_ms is not None:
         cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     if mode != "router" and (user is not None or os.environ.get(ENV_USER)):
