@@ -23,6 +23,7 @@ after it are ignored.
 from __future__ import annotations
 
 import os
+import queue
 import re
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
@@ -316,21 +317,36 @@ def _read_homogeneous(flat: np.ndarray, names: list[str], rest_names: list[str],
         take[g] = slice(idx[0], idx[0] + len(idx)) if idx == list(range(idx[0], idx[0] + len(idx))) else idx
     extra_names = [p for p in names if p not in known]
     extra = {p: np.empty(n, dtype=flat.dtype.newbyteorder("=")) for p in extra_names}
+    # blocks in threads (numpy copies and checks without the GIL; each block writes its own rows).
+    # Each worker's scratch is allocated here, once: temporaries made in the threads would stay in
+    # their malloc arenas after the read (~70 MB).
+    workers = max(1, min(4, os.cpu_count() or 1, -(-n // _ROWS_PER_PASS)))
+    rows = min(n, _ROWS_PER_PASS)
+    scratch: queue.SimpleQueue[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = queue.SimpleQueue()
+    for _ in range(workers):
+        scratch.put((np.empty((rows, flat.shape[1]), dtype=flat.dtype), np.empty((rows, flat.shape[1]), dtype=bool),
+                     np.empty((rows, 4)), np.empty(rows)))
+
     def one_block(r0: int) -> tuple[np.ndarray, int]:
         """Rows [r0, r0 + _ROWS_PER_PASS): (columns with a non-finite value, first zero-norm row or -1)."""
         r1 = min(n, r0 + _ROWS_PER_PASS)
-        block = np.array(flat[r0:r1])  # the rows, contiguous (read from the file once)
-        bad = ~np.isfinite(block).all(axis=0)
-        for g, t in take.items():
-            out[g][r0:r1] = block[:, t]
-        for p in extra_names:
-            extra[p][r0:r1] = block[:, col[p]]
-        q = out["quats"][r0:r1].astype(np.float64)
-        zero = np.einsum("ij,ij->i", q, q) < 1e-24  # norm < 1e-12
-        return bad, (r0 + int(np.argmax(zero))) if zero.any() else -1
+        buf, fin, q, nrm = scratch.get()
+        try:
+            block, finite, qb, nb = buf[: r1 - r0], fin[: r1 - r0], q[: r1 - r0], nrm[: r1 - r0]
+            np.copyto(block, flat[r0:r1])  # the rows, contiguous (read from the file once)
+            np.isfinite(block, out=finite)
+            bad: np.ndarray = np.logical_not(finite.all(axis=0))
+            for g, t in take.items():
+                out[g][r0:r1] = block[:, t]
+            for p in extra_names:
+                extra[p][r0:r1] = block[:, col[p]]
+            np.copyto(qb, out["quats"][r0:r1])
+            np.einsum("ij,ij->i", qb, qb, out=nb)
+            zero = nb < 1e-24  # norm < 1e-12
+            return bad, (r0 + int(np.argmax(zero))) if zero.any() else -1
+        finally:
+            scratch.put((buf, fin, q, nrm))
 
-    # blocks in threads (numpy copies and checks without the GIL; each block writes its own rows)
-    workers = max(1, min(4, os.cpu_count() or 1, -(-n // _ROWS_PER_PASS)))
     starts = range(0, n, _ROWS_PER_PASS)
     if workers > 1:
         with ThreadPoolExecutor(max_workers=workers) as pool:
