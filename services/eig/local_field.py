@@ -9,7 +9,8 @@ so `LocalFisherField` holds those only:
 - A *crop*: the splats that any camera within `reach_m` of a centre can render, with a
   `FisherPrior` over them (the parameters copied from the memory-mapped map file, the
   crop's rows only). A camera farther than `reach_m` from the centre (or with a longer reach
-  than the crop was built for) moves the crop; the crop is also where the next view is.
+  than the crop was built for) moves the crop, centred ahead of the cameras along the way
+  they moved (0.8 reach_m ahead: the next cut comes after ~1.8 reach_m of travel).
 - The prior H of the splats outside the crop that a view has seen (a sparse store: ids and
   rows), carried into the next crop.
 
@@ -156,7 +157,13 @@ class LocalFisherField(FisherPrior):
             return self._crop
         P = np.array([c.position for c in cams], dtype=np.float64).reshape(-1, 3)
         centre = P.mean(axis=0)
-        reach = max(self.reach_m, float(np.linalg.norm(P - centre, axis=1).max()) * (1 + 1e-9))
+        spread = float(np.linalg.norm(P - centre, axis=1).max())
+        reach = max(self.reach_m, spread * (1 + 1e-9))
+        if self._crop is not None:  # moving on: centre the new crop ahead, so it lasts twice as far
+            step = centre - self._crop.centre
+            d = float(np.linalg.norm(step))
+            if d > 0:
+                centre = centre + step / d * (0.8 * max(0.0, reach - spread))
         bounds = [render_bound(c) for c in cams] + [render_bound(self.view.camera(centre, 0.0))]
         r0, k = max(b[0] for b in bounds), max(b[1] for b in bounds)
         ids = self._ids_near(centre, r0 + reach, k)
