@@ -18,9 +18,14 @@ shared.wire.keys.Keys, starts the routers, then the services (`ip netns exec` fo
 host), waits until each has printed "ready", and stops them all (SIGINT, then SIGKILL) at the
 end. `cut(host)` / `join(host)` set that host's link down / up (a partition).
 
+A service that exits while the run is up is restarted at once with the same command and
+credentials (at most MAX_RESTARTS times; never after exit code 78, a configuration error). A
+simulator resumes its last state (`--state-file`), a controller its goal (`--state-dir`), both
+under the run's log directory.
+
 With auth = "acl" (the default) every session authenticates (usrpwd) as `<robot>.<role>`, and
 each router enforces the generated default-deny ACL (`fleet_access_control`; docs/fleet.md,
-"The bus is authenticated"). Not here: the restarts and stall rules of deploy/supervisor.py.
+"The bus is authenticated"). Not here: the stall rules (heartbeats) of deploy/supervisor.py.
 """
 
 from __future__ import annotations
@@ -29,10 +34,12 @@ import argparse
 import math
 import os
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -261,11 +268,12 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
                          "args": ["--connect", "{connect}", "--robot", rid, "--prefix", prefix, "--model", model,
                                   f"--scene={scene}", "--position=" + ",".join(str(v) for v in start),
                                   "--rate-hz", str(rate_hz), "--obs-hz", str(obs_hz),
-                                  "--command-max-age", str(round(command_hold_ticks / rate_hz, 4))]})
+                                  "--command-max-age", str(round(command_hold_ticks / rate_hz, 4)),
+                                  "--state-file", "{log_dir}/" + f"{rid}.simulator.state"]})
         services.append({"name": f"{rid}.controller", "host": host, "robot": rid, "module": "services.controller",
                          "role": "controller",
                          "args": ["--connect", "{connect}", "--robot", rid, "--model", model,
-                                  "--planner", "optional"]})
+                                  "--planner", "optional", "--state-dir", "{log_dir}/" + f"{rid}.controller"]})
     for s in services:
         s.update(ROLE_KEYS[s["role"]])
     return {"fleet": {"prefix": prefix, "site": site, "robots": ids, "hosts": hosts, "rate_hz": rate_hz,
@@ -346,6 +354,13 @@ class Proc:
     host: str
     popen: subprocess.Popen[bytes]
     log: Path
+    cmd: list[str] = field(default_factory=list)  # how it was started (for a restart)
+    env: dict[str, str] = field(default_factory=dict)
+    restarts: int = 0
+
+
+CONFIG_ERROR_RC = 78  # a service's "configuration error" exit (services.common.ConfigError): never restarted
+MAX_RESTARTS = 5  # per service and run; then it stays down (and its robot brakes: no terms or no commands)
 
 
 @dataclass
@@ -359,7 +374,10 @@ class FleetRun:
     endpoints: dict[str, str] = field(default_factory=dict)
     token: str = field(default_factory=lambda: secrets.token_urlsafe(18))  # the gateway's bearer token
     users: dict[str, str] = field(default_factory=dict)  # {username: password} of this run (auth = "acl")
+    restart: bool = True  # restart a service that exits while the run is up (not the routers)
     _netns_made: bool = False
+    _stopping: threading.Event = field(default_factory=threading.Event)
+    _watcher: threading.Thread | None = None
 
     @property
     def auth_dir(self) -> Path | None:
@@ -387,9 +405,25 @@ class FleetRun:
         p = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT, env={**os.environ, **env},
                              start_new_session=True)
         fh.close()
-        proc = Proc(name, host["name"], p, log)
+        proc = Proc(name, host["name"], p, log, cmd, env)
         self.procs.append(proc)
         return proc
+
+    def _watch(self, services: list[Proc], period_s: float = 0.2) -> None:
+        """Restart a service that exits while the run is up: at once, with the same command and
+        credentials, at most MAX_RESTARTS times; never one that exited with CONFIG_ERROR_RC.
+        The controllers and the site safety service restart with nothing to resume: a robot
+        brakes while its loop is down (no terms, or no commands: the simulator's own brake)."""
+        while not self._stopping.wait(period_s):  # polling child exits: Popen offers no wait on several
+            for p in services:
+                rc = p.popen.poll()
+                if rc is None or self._stopping.is_set() or rc == CONFIG_ERROR_RC or p.restarts >= MAX_RESTARTS:
+                    continue
+                with open(p.log, "ab") as fh:
+                    fh.write(f"\nfleet: {p.name} exited ({rc}); restart {p.restarts + 1}\n".encode())
+                    p.popen = subprocess.Popen(p.cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT,
+                                               env={**os.environ, **p.env}, start_new_session=True)
+                p.restarts += 1
 
     def start(self, ready_timeout_s: float = 180.0) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -421,14 +455,24 @@ class FleetRun:
                                                     str(self.log_dir / f"zenoh-router.{h['name']}.json5"),
                                                     *auth_args], env)
         self.wait_ready([p for p in self.procs], "router: listening", 30.0)
+        for stale in [*self.log_dir.glob("*.simulator.state"), *self.log_dir.glob("*.controller")]:
+            # what an earlier run in this directory left: a restart resumes, a new run starts fresh
+            shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
         started = []
         for s in self.graph["service"]:
             h = self._host(s["host"])
-            fill = {"connect": self.endpoints[h["name"]], "address": h["address"]}
+            fill = {"connect": self.endpoints[h["name"]], "address": h["address"],
+                    "log_dir": str(self.log_dir.resolve())}
             args = [str(a).format(**fill) for a in s["args"]]
             started.append(self._spawn(s["name"], h, [self.python, "-m", s["module"], *args],
                                        {**base_env, **self.env_for(identity(s))}))
         self.wait_ready(started, None, ready_timeout_s)
+        if self.restart:
+            self._watcher = threading.Thread(target=self._watch, args=(started,), daemon=True, name="fleet-watch")
+            self._watcher.start()
+
+    def restarts(self) -> dict[str, int]:
+        return {p.name: p.restarts for p in self.procs if p.restarts}
 
     def wait_ready(self, procs: list[Proc], marker: str | None, timeout: float) -> None:
         """Until every proc's log shows its ready line ("<service>: ready", or `marker`)."""
@@ -472,6 +516,9 @@ class FleetRun:
         return {p.name: p.popen.pid for p in self.procs}
 
     def stop(self, grace_s: float = 5.0) -> None:
+        self._stopping.set()
+        if self._watcher is not None:
+            self._watcher.join(5.0)
         for p in reversed(self.procs):
             if p.popen.poll() is None:
                 try:

@@ -176,3 +176,58 @@ def test_namespace_fleet_bus_refuses_strangers_and_other_robots(tmp_path):
     assert out["stranger"] == "refused", out
     assert out["forged"] == 0, out
     assert out["genuine"] > 20, out  # r0's controller at 50 Hz for 3 s: the monitor does hear r0's keys
+
+
+@pytest.mark.slow
+def test_loopback_fleet_restarts_a_killed_service_and_the_robot_goes_on(tmp_path):
+    """kill -9 of r0's controller and of its simulator: FleetRun restarts each (same command and
+    credentials); the simulator resumes where it was (no jump back to its start), and a goal
+    sent afterwards is reached."""
+    import signal as sig
+
+    g = generate(1, 1)
+    with FleetRun(g, tmp_path / "logs") as fr:
+        url = fr.gateway_url()
+        auth = {"Authorization": f"Bearer {fr.token}"}
+        start = g["fleet"]["starts"][0]
+        with httpx.Client(base_url=url, timeout=30.0) as c:
+            goal = [start[0] - 0.6, start[1], 1.0]
+            r = c.post("/robots/r0/goals", json={"position": goal, "tolerance": 0.2}, headers=auth)
+            assert r.status_code == 201, r.text
+
+            def position():
+                return c.get("/robots").json()[0]["state"]["position"]
+
+            def reached(gid):
+                return c.get(f"/robots/r0/goals/{gid}").json()["status"] == "reached"
+
+            gid = r.json()["id"]
+            deadline = time.monotonic() + 60
+            while not reached(gid):
+                assert time.monotonic() < deadline, "first goal not reached"
+                time.sleep(0.25)  # polling the goal table
+            before = position()
+            for name in ("r0.controller", "r0.simulator"):
+                pid = fr.pids()[name]
+                os.kill(pid, sig.SIGKILL)
+                deadline = time.monotonic() + 60
+                while fr.restarts().get(name, 0) < 1 or fr.pids()[name] == pid:
+                    assert time.monotonic() < deadline, f"{name} not restarted"
+                    time.sleep(0.2)  # waiting for the watcher
+                proc = next(p for p in fr.procs if p.name == name)
+                deadline = time.monotonic() + 90
+                while proc.log.read_text(errors="replace").count(": ready") < 2:
+                    assert time.monotonic() < deadline, f"{name} restarted but not ready"
+                    time.sleep(0.2)  # polling its log for the second ready line
+            time.sleep(1.0)  # fresh states from the restarted simulator
+            after = position()
+            assert sum((a - b) ** 2 for a, b in zip(after, before, strict=True)) ** 0.5 < 0.3, (before, after)
+            goal2 = [start[0], start[1], 1.0]
+            r = c.post("/robots/r0/goals", json={"position": goal2, "tolerance": 0.2}, headers=auth)
+            assert r.status_code == 201, r.text
+            gid2 = r.json()["id"]
+            deadline = time.monotonic() + 60
+            while not reached(gid2):
+                assert time.monotonic() < deadline, "goal after the restarts not reached"
+                time.sleep(0.25)  # polling the goal table
+        assert fr.restarts() == {"r0.controller": 1, "r0.simulator": 1}
