@@ -224,6 +224,7 @@ class LocalFisherField(FisherPrior):
             _, loc = crop.local(_as_ids(mask, self.n))
             crop.field.add_view(camera, loc)
         self.n_views += 1
+        _trim_heap()  # a view of the whole crop allocates ~70 bytes a splat of temporaries
 
     def eig_of_cameras(self, cams: list[Camera], mask: Mask = None, timings: dict[str, float] | None = None,
                        per_group: bool = False) -> Any:
