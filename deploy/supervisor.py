@@ -37,7 +37,8 @@ Graph file (see deploy/graph.toml):
               auth = "acl" (default: per-run credentials + the access control of shared.wire.acl)
               | "usrpwd" (credentials only) | "off" (an open bus; tests of the supervisor only),
               peers = [names]: services that run as Zenoh peers, linked to each other directly
-              (the router stays for discovery and everyone else; docs/loop.md); --set peers=a,b
+              (the router stays for discovery and everyone else; docs/loop.md); --set peers=a,b;
+              a peer that this variant (when) or --only does not run is left out
     [vars]    free placeholders for args/env; a var named *_port set to 0 gets a free port
     [defaults] restart, max_restarts, backoff, alive_timeout_s, env: what every [[service]]
                gets unless it states its own (a service's env is merged over the default env)
@@ -470,6 +471,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             rt_priority=rt_priority if realtime == "on" else 0,
         ))
 
+    in_file = {s.name for s in services} | set(skipped)  # a peer may be a service of another variant
     if only:
         names = {s.name for s in services}
         missing = sorted(set(only) - names)
@@ -490,9 +492,11 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
                              alive_timeout_s=alive_timeout, doc="the Zenoh router every service connects to",
                              rt_priority=ROUTER_RT_PRIORITY if realtime == "on" else 0)
         services = [router, *services]
-    unknown_peers = sorted(set(peers) - {s.name for s in services if s.name != ROUTER})
+    unknown_peers = sorted(set(peers) - in_file)
     if unknown_peers:
         raise GraphError(f"{where} [zenoh]: peers: {unknown_peers[0]!r} is not a service of this graph")
+    running = {s.name for s in services if s.name != ROUTER}
+    peers = tuple(n for n in peers if n in running)  # those of this variant and --only
     if peers and not manage_router:
         raise GraphError(f"{where} [zenoh]: peers need the supervisor's own router (router = true)")
     return Graph(path=path, robot=robot, prefix=prefix, endpoint=endpoint, router_listen=listen,

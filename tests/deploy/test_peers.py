@@ -137,7 +137,7 @@ def test_the_peer_loop_does_not_cross_the_router_and_admits_no_stranger(tmp_path
 def test_the_client_loop_stops_with_the_router(tmp_path: Path) -> None:
     """The contrast that makes the peer test mean something: through the router, a stopped
     router stops the loop and the simulator brakes."""
-    with running_graph(tmp_path, *SETS, only=LOOP) as g:
+    with running_graph(tmp_path, *SETS, "peers=", only=LOOP) as g:  # every service a client
         assert not _linked(_pids(g)["simulator"], _pids(g)["controller"])  # clients: only via the router
         applied, braked = _loop_through_a_router_stop(g)
         assert applied <= 0.3 * 2 * RATE_HZ and braked >= 0.5 * 2 * RATE_HZ, (applied, braked)

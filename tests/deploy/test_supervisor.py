@@ -375,8 +375,9 @@ def test_when_picks_a_graph_variant_and_peers_are_checked(tmp_path: Path) -> Non
         load_graph(graph, tmp_path, only=["b"])
     g = load_graph(graph, tmp_path, overrides={"peers": "a"})
     assert g.peers == ("a",)
-    with pytest.raises(GraphError, match="peers: 'b' is not a service"):
-        load_graph(graph, tmp_path, overrides={"peers": "a,b"})
+    assert load_graph(graph, tmp_path, overrides={"peers": "a,b"}).peers == ("a",)  # b: another variant's
+    with pytest.raises(GraphError, match="peers: 'c' is not a service"):
+        load_graph(graph, tmp_path, overrides={"peers": "a,c"})
     bad = tmp_path / "bad.toml"
     bad.write_text(HEAD.replace("[vars]", '[vars]\nloop = "split"') + fake("a") + 'when = "colour=red"\n')
     with pytest.raises(GraphError, match="'colour' is not a var"):
