@@ -23,9 +23,10 @@ MapFileError), maps every column read-only (np.memmap, mode "r": the operating s
 the pages between every process that maps the file), and checks the content digest
 (shared.wire.mapwire.base_digest / map_digest, the ones the map store reports) before it
 returns the SplatMap. The digest of a base file is checked once per host: the process that
-writes a base, or first checks it, records the file's inode, size and mtime beside it
-(`base-....spm.verified`); a process that finds the record matching trusts it (any write to the
-file changes them; files are read-only), and one without it reads the whole file. A later open in
+writes a base, or first checks it, records the file's inode, size, mtime and ctime beside it
+(`base-....spm.verified`); a process that finds the record matching trusts it (a write or a chmod
+changes them; files are read-only), and one without it reads the whole file. (A change within
+the file system's timestamp tick after the record, a few ms, would go unseen.) A later open in
 the same process (a version switch) trusts its own check. After a check the
 process drops the pages the check read from its mapping (`release_pages`, MADV_DONTNEED: they
 stay in the page cache), so each process's resident set holds the columns it reads, not the
@@ -391,7 +392,8 @@ def _record_host_verified(path: Path, digest: str) -> None:
     trust it while it is unchanged instead of reading 1.4 GB each at 6M splats."""
     try:
         st = path.stat()
-        text = json.dumps({"inode": st.st_ino, "size": st.st_size, "mtime_ns": st.st_mtime_ns, "digest": digest})
+        text = json.dumps({"inode": st.st_ino, "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                           "ctime_ns": st.st_ctime_ns, "digest": digest})
         def write(f: BinaryIO) -> None:
             f.write(text.encode())
 
@@ -407,7 +409,8 @@ def _host_verified(path: Path, digest: str) -> bool:
     except (OSError, ValueError):
         return False
     return bool(isinstance(rec, dict) and rec.get("digest") == digest and rec.get("inode") == st.st_ino
-                and rec.get("size") == st.st_size and rec.get("mtime_ns") == st.st_mtime_ns)
+                and rec.get("size") == st.st_size and rec.get("mtime_ns") == st.st_mtime_ns
+                and rec.get("ctime_ns") == st.st_ctime_ns)
 
 
 def _mappings(arrays: list[np.ndarray | None]) -> list[Any]:
@@ -500,22 +503,29 @@ def write_derived(path: Path, base_digest: str, meta: dict[str, Any], arrays: di
     """Write a derived file (temporary name, fsync, rename); `meta` (JSON) and the arrays'
     content digest go into its header."""
     cols = [(k, np.ascontiguousarray(arrays[k])) for k in sorted(arrays)]
+    digest = _arrays_digest(dict(cols), meta)
     _write_atomic(path, {"format": FORMAT, "kind": "derived", "n": 0, "base_digest": base_digest, "meta": meta,
-                         "digest": _arrays_digest(dict(cols), meta)}, cols)
+                         "digest": digest}, cols)
+    _record_host_verified(path, digest)  # written from these arrays
 
 
 def open_derived(path: Path, base_digest: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """(meta, arrays memory-mapped read-only) of a derived file of base `base_digest`; its
-    content digest is checked. MapFileError if missing, torn, garbled or of another base."""
+    content digest is checked (once per host, as a base's). MapFileError if missing, torn,
+    garbled or of another base."""
     header = _read_header(path)
     if header.get("kind") != "derived" or header.get("base_digest") != base_digest:
         raise MapFileError(f"{path}: not derived from base {base_digest[:16]}...")
     arrays = _map_columns(path, header, rows=False)
     meta = header.get("meta")
-    ok = isinstance(meta, dict) and _arrays_digest(arrays, meta) == header.get("digest")
+    digest = str(header.get("digest"))
+    if isinstance(meta, dict) and _host_verified(path, digest):  # checked on this host since it was written
+        return meta, arrays
+    ok = isinstance(meta, dict) and _arrays_digest(arrays, meta) == digest
     release_pages(list(arrays.values()))  # the check read every page: keep resident only what is used
     if not ok or not isinstance(meta, dict):
         raise MapFileError(f"{path}: content digest differs; not used")
+    _record_host_verified(path, digest)
     return meta, arrays
 
 
@@ -578,7 +588,7 @@ def prune_mapdir(directory: str | os.PathLike[str], keep: int = 3, *, base_grace
     except OSError:
         names = []
     for name in names:
-        derived = re.fullmatch(r"derived-([0-9a-f]{32})-[a-z0-9_]+\.spm(\.lock)?", name)
+        derived = re.fullmatch(r"derived-([0-9a-f]{32})-[a-z0-9_]+\.spm(\.lock|\.verified)?", name)
         if derived and not any(u.startswith(f"base-{derived.group(1)}") for u in used):
             try:
                 if time.time() - (d / name).stat().st_mtime >= base_grace_s:

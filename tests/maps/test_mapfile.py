@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -242,6 +243,7 @@ def test_a_base_is_checked_once_per_host_and_again_when_changed(tmp_path: Path, 
     _, got = open_mapfile(p)
     assert got.equals(m) and calls == []  # another process trusts the host's record
     # the file changed in place (same inode): its mtime moved, so it is checked again, and refused
+    time.sleep(0.05)  # past the file system's timestamp tick
     os.chmod(b, 0o644)
     means = next(c for c in _read_header(b)["columns"] if c["name"] == "means")
     with open(b, "r+b") as f:
@@ -264,3 +266,26 @@ def test_a_base_is_checked_once_per_host_and_again_when_changed(tmp_path: Path, 
     calls = _new_process(monkeypatch)
     open_mapfile(p2)
     assert calls == []
+
+
+def test_a_derived_file_is_checked_once_per_host(tmp_path: Path, monkeypatch) -> None:
+    import shared.maps.mapfile as mf
+
+    path = mf.derived_path(tmp_path, "a" * 64, "thing")
+    arrays = {"x": np.arange(5000, dtype=np.float64), "y": np.ones((10, 3), np.int64)}
+    mf.write_derived(path, "a" * 64, {"k": 1}, arrays)
+    real = mf._arrays_digest
+    calls: list[int] = []
+    monkeypatch.setattr(mf, "_arrays_digest", lambda a, m: calls.append(1) or real(a, m))
+    meta, got = mf.open_derived(path, "a" * 64)  # the writer's record: trusted
+    assert meta == {"k": 1} and calls == [] and np.array_equal(got["x"], arrays["x"])
+    time.sleep(0.05)  # past the file system's timestamp tick (the record's limit: docs of mapfile)
+    os.chmod(path, 0o644)
+    raw = bytearray(path.read_bytes())
+    x = next(c for c in _read_header(path)["columns"] if c["name"] == "x")
+    raw[x["offset"] + 9] ^= 0x01  # in place: the record no longer matches, the digest is checked and differs
+    with open(path, "r+b") as f:
+        f.write(bytes(raw))
+    with pytest.raises(MapFileError, match="content digest"):
+        mf.open_derived(path, "a" * 64)
+    assert calls == [1]
