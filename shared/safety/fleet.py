@@ -50,7 +50,8 @@ Give-way (`give_way`, the liveness rule). The rows alone stop two robots that me
 nose to nose, for good, and a sideways nudge (`yield_nominal`, right-hand traffic: the rule
 before this one) only lets them creep past each other. So priority decides, by geometry
 that cannot stall: robots are totally ordered by id (r0 first); a robot changes only its
-*nominal* input, never a row, and only for neighbours of higher priority.
+*nominal* input, never a row: it gives way to moving robots of higher priority, and passes
+robots at rest of any priority.
 
 - A higher-priority neighbour j that moves (horizontal speed >= MOVING_MPS) owns a lane: the
   points within LANE_IN_M of the horizontal line through p_j along v_j, from BEHIND_M behind
@@ -58,9 +59,8 @@ that cannot stall: robots are totally ordered by id (r0 first); a robot changes 
   (it would cross in front of j), gives way: its nominal target becomes the point abeam of
   where it is, at LANE_OUT_M (> LANE_IN_M) from j's line on the side it is on (its left of
   j's direction when it is on the line); one outside the lane that would cross it waits at
-  that edge. Once out of the lane it holds there, or, when its
-  goal lies behind j (a head-on meeting), moves along the lane's edge towards it, until j is
-  more than BEHIND_M past.
+  that edge. Once out of the lane it holds there, or, when its goal lies behind j (a head-on
+  meeting), moves along the lane's edge towards it, until j is more than BEHIND_M past.
 - A neighbour j at rest (arrived, giving way itself, or pinned where it is) is a post: when it
   lies within LANE_IN_M of i's line to its goal and ahead of i, i's target becomes the point
   LANE_OUT_M beside j on the side away from j's offset (j on i's left when it is on the line),
