@@ -31,7 +31,6 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import cast
 
 import numpy as np
 import torch
@@ -146,6 +145,16 @@ def _cull_project(means, rs, opac, smax, sel, pos, R, intr, near, far, rect, ef,
         ei[n, 0], ei[n, 1], ei[n, 2], ei[n, 3], ei[n, 4] = i, x0, x1, y0, y1
         n += 1
     return n
+
+
+def _sorted_unique(ids: object) -> np.ndarray:
+    """ids as sorted unique int64 indices; an already sorted unique array (arange, a mask's
+    nonzero) is passed through after an O(N) check instead of np.unique's O(N log N) sort
+    (3.4 s per batch at 6M splats)."""
+    a = np.asarray(ids.cpu() if torch.is_tensor(ids) else ids, dtype=np.int64).reshape(-1)
+    if a.size < 2 or bool(np.all(a[1:] > a[:-1])):
+        return a
+    return np.unique(a)
 
 
 @njit(cache=True, nogil=True)
@@ -600,7 +609,7 @@ def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSpl
     V, P, N = len(cams), H * W, fs.n
     tm: dict[str, float] = {} if timings is None else timings
     bg_a = np.asarray(bg, dtype=np.float64).reshape(3)
-    sel = np.arange(N, dtype=np.int64) if candidates is None else np.unique(np.asarray(candidates, dtype=np.int64))
+    sel = np.arange(N, dtype=np.int64) if candidates is None else _sorted_unique(candidates)
     lut = np.full(N, -1, dtype=np.int64)
     fid: np.ndarray | None = None
     if fisher_ids is not None:
@@ -609,6 +618,7 @@ def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSpl
             raise ValueError(f"fisher_ids: expected indices in [0, {N}), got range [{fid.min()}, {fid.max()}]")
         lut[fid] = np.arange(len(fid))
     restricted = bool(restrict and fid is not None)
+    fsel = _sorted_unique(fid) if restricted and fid is not None else sel  # once, not per view
     fisher = np.zeros((V, 0 if fid is None else len(fid), 10))
     imgs = np.zeros((V, P, 5))
     Tfin = np.ones((V, P))
@@ -621,7 +631,6 @@ def rasterize_fast(cams: list[Camera], splats: SplatMap | SplatTensors | FastSpl
         pos, R, intr = cam.position, cam.rotation, _intrinsics(cam)
         rect = full
         if restricted:
-            fsel = np.unique(cast(np.ndarray, fid))  # restricted: fid is set
             n_f = _cull_project(fs.means, fs.rs, fs.opacity, fs.smax, fsel, pos, R, intr, cam.near, cam.far, full,
                                 ef, ei)
             rect = np.empty(4, dtype=np.int64)
