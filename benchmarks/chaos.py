@@ -23,7 +23,11 @@ recovery: fault -> first ctrl.cmd whose status is not a brake, counted from the 
 - recovery_s (per fault, p50/p99 in the summary): fault -> the first of RECOVERED_RUN non-brake
   ctrl.cmd in a row, over the faults that interrupted the loop (a brake or a silence over GAP_S by
   the fault's end + INTERRUPT_WINDOW_S); a fault that never stops the loop has recovery_s 0 and
-  loop_interrupted false, and is not in the percentiles.
+  loop_interrupted false, and is not in the percentiles. The observer's commands come through
+  the router, the loop's do not (its processes are peers): a fault whose window the simulator's
+  own counters (sim/status before the fault and INTERRUPT_WINDOW_S after its end) show unbroken
+  (the same run, ticking at its rate, not one stale or brake tick) did not interrupt the loop,
+  whatever the observer saw; such faults are marked observer_blind (a router stop blinds it).
 - missed_ticks: sim.state sequence numbers never seen by this observer (gaps within one simulator
   epoch), plus the simulator's own deadline overruns are not visible here (its status query is not
   the operator's).
@@ -111,9 +115,39 @@ class Soak:
         self.faults: list[dict] = []
         self.goals: list[dict] = []
         self.stop = threading.Event()
+        self.node: Any = None  # the observer's session (sim_counters)
         self.t_obs_end = float("inf")  # when the observer stopped listening
         self.loadavg: list[list[Any]] = []  # [t_s, /proc/loadavg] every 30 s
         self.loadavg_before = _loadavg()
+
+    def sim_counters(self) -> dict[str, Any] | None:
+        """The simulator's own tick counters now (read-only sim/status), with the time they were
+        asked; None if it does not answer. They see the loop where the observer may not: its
+        commands reach this process through the router, the simulator's straight from the loop."""
+        node = self.node
+        if node is None:
+            return None
+        t = time.monotonic()
+        try:
+            got = node.get(node.keys.sim_status, "sim.status", {"op": "status"}, timeout=2.0)
+        except Exception:  # any failure of a diagnostic query: no counters
+            return None
+        if not got or not got[0].get("ok"):
+            return None
+        b = got[0]
+        return {"t": t, "epoch": b.get("epoch"), "ticks": b.get("ticks"), "stale_ticks": b.get("stale_ticks"),
+                "brake_ticks": b.get("brake_ticks"), "rate_hz": b.get("rate_hz")}
+
+    def _sim_saw_no_outage(self, f: dict) -> bool:
+        """Whether the simulator itself shows the loop unbroken across the fault's window: the same
+        run, ticking at its rate, no stale and no brake tick from before the fault to its end +
+        INTERRUPT_WINDOW_S. Then an outage the observer saw was its own (a router fault blinds it)."""
+        s0, s1 = f.get("_sim0"), f.get("_sim1")
+        if not s0 or not s1 or s0["epoch"] != s1["epoch"] or not s0.get("rate_hz"):
+            return False
+        expected = s0["rate_hz"] * (s1["t"] - s0["t"])
+        f["sim_stale_brake_ticks"] = (s1["stale_ticks"] - s0["stale_ticks"]) + (s1["brake_ticks"] - s0["brake_ticks"])
+        return bool(s1["ticks"] - s0["ticks"] >= 0.9 * expected and f["sim_stale_brake_ticks"] == 0)
 
     def state(self) -> dict:
         try:
@@ -154,6 +188,7 @@ class Soak:
                 continue
             f: dict[str, Any] = {"t_s": round(time.monotonic() - t0, 2), "service": name, "kind": kind, "pid": pid,
                                  "starts_before": svc.get("starts")}
+            f["_sim0"] = self.sim_counters()
             t_fault = time.monotonic()
             try:
                 if kind == "kill":
@@ -171,6 +206,7 @@ class Soak:
             except ProcessLookupError:
                 continue
             f["_t_fault"], f["_t_end"] = t_fault, t_end
+            threading.Timer(INTERRUPT_WINDOW_S, lambda f=f: f.__setitem__("_sim1", self.sim_counters())).start()
             self.faults.append(f)
             print(f"chaos: {f['t_s']:7.1f} s  {kind:4s} {name} (pid {pid})", flush=True)
 
@@ -277,6 +313,7 @@ class Soak:
                 raise RuntimeError(f"the graph did not come up; see {self.log_dir}")
             os.environ["SPLATPILOT_ZENOH_CREDENTIALS"] = str(self.log_dir / "zenoh-auth" / "operator.json")
             with ServiceNode("chaos", Keys("r0"), zenoh_config(connect=[router])) as node:
+                self.node = node
                 node.subscribe(node.keys.ctrl_cmd, "ctrl.cmd", self.on_cmd)
                 node.subscribe(node.keys.sim_state, "sim.state", self.on_state)
                 node.subscribe(node.keys.sim_collision, "sim.collision", self.on_collision)
@@ -323,6 +360,8 @@ class Soak:
             final_state = self.state().get("services", {})
             for i, f in enumerate(self.faults):
                 r = self._recovery(f, times[i + 1] + 60)
+                if r["interrupted"] and self._sim_saw_no_outage(f):
+                    r, f["observer_blind"] = {"interrupted": False, "recovery_s": 0.0}, True
                 f["loop_interrupted"] = r["interrupted"]
                 f["recovery_s"] = None if r["recovery_s"] is None else round(r["recovery_s"], 3)
                 if "recovery_after_end_s" in r:

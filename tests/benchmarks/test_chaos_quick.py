@@ -82,3 +82,23 @@ def test_restart_phases_from_the_supervisor_log(tmp_path):
         {"service": "safety", "cause": "stall", "kill_s": 0.052, "backoff_s": 0.508, "start_to_alive_s": 0.807},
         {"service": "planner", "cause": "exit", "kill_s": 0.0, "backoff_s": 0.0, "start_to_alive_s": 1.621}]
     assert restart_phases(tmp_path / "missing.log") == []
+
+
+def test_an_outage_only_the_observer_saw_is_not_a_loop_outage():
+    """benchmarks.chaos: the simulator's own counters overrule the observer only when they show
+    the loop unbroken across the window (same run, ticking at its rate, no stale or brake tick);
+    a stopped simulator, a restarted one, or a single stale or brake tick leaves the observer's verdict."""
+    from benchmarks.chaos import Soak, parse_args
+
+    soak = Soak(parse_args(["--log-dir", "/tmp/unused-chaos"]))
+
+    def counters(t: float, ticks: int, stale: int = 0, brake: int = 0, epoch: str = "e1") -> dict:
+        return {"t": t, "epoch": epoch, "ticks": ticks, "stale_ticks": stale, "brake_ticks": brake, "rate_hz": 50.0}
+
+    unbroken = {"_sim0": counters(0.0, 1000), "_sim1": counters(10.0, 1500)}
+    assert soak._sim_saw_no_outage(unbroken) and unbroken["sim_stale_brake_ticks"] == 0
+    for sim1 in (counters(10.0, 1500, stale=1), counters(10.0, 1500, brake=3), counters(10.0, 1100),
+                 counters(10.0, 1500, epoch="e2")):
+        assert not soak._sim_saw_no_outage({"_sim0": counters(0.0, 1000), "_sim1": sim1}), sim1
+    assert not soak._sim_saw_no_outage({"_sim0": None, "_sim1": counters(10.0, 1500)})
+    assert not soak._sim_saw_no_outage({"_sim0": counters(0.0, 1000)})  # the second snapshot never came
