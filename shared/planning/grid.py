@@ -191,7 +191,8 @@ class RiskGrid:
         return int(ijk[0]), int(ijk[1]), int(ijk[2])
 
     def centre(self, ijk: np.ndarray) -> np.ndarray:
-        return self.lo + np.asarray(ijk, dtype=np.float64) * self.res
+        c: np.ndarray = self.lo + np.asarray(ijk, dtype=np.float64) * self.res
+        return c
 
     def sample(self, points: np.ndarray) -> np.ndarray:
         """Trilinear h at points [K, 3] (outside the grid: h_cut)."""
@@ -203,7 +204,8 @@ class RiskGrid:
         free = self.free
         if free.all():
             return np.full(free.shape, np.inf)
-        return np.asarray(ndimage.distance_transform_edt(free)) * self.res
+        d: np.ndarray = np.asarray(ndimage.distance_transform_edt(free)) * self.res
+        return d
 
 
 def build_risk_grid(source: SplatMap | SpatialIndex | GridSource, eps: float, beta: float, r_v: float,

@@ -84,7 +84,8 @@ def _astar(free, penalty, start, goal, res, max_expand, h_weight):  # type: igno
 
 def clearance_penalty(clearance: np.ndarray, clear_pref: float, w_clear: float) -> np.ndarray:
     """Per-voxel extra cost factor: w_clear * (1 - clearance / clear_pref), clipped to [0, w_clear]."""
-    return w_clear * np.clip(1.0 - clearance / max(clear_pref, 1e-9), 0.0, 1.0)
+    out: np.ndarray = w_clear * np.clip(1.0 - clearance / max(clear_pref, 1e-9), 0.0, 1.0)
+    return out
 
 
 def astar(free: np.ndarray, penalty: np.ndarray, start: tuple[int, int, int], goal: tuple[int, int, int],

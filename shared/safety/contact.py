@@ -61,7 +61,7 @@ def _bisect_root(r: np.ndarray, z: np.ndarray, g: np.ndarray, n_iter: int | None
     s1 = np.where(g < 0.0, 0.0, np.sqrt(np.einsum("mk,mk->m", n, n)) - 1.0)
     if n_iter is not None:
         return _bisect_fixed(np.ascontiguousarray(r.T), np.ascontiguousarray(n.T), s0, s1, int(n_iter))
-    s = 0.5 * (s0 + s1)
+    s: np.ndarray = 0.5 * (s0 + s1)
     active = np.arange(s.shape[0])
     for i in range(_MAX_BISECT):
         if active.size == 0:

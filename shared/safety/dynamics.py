@@ -72,7 +72,8 @@ class DoubleIntegrator3D:
         lo, hi = self.u_bounds(params)
         if speed < 1e-12:
             return np.zeros(3)
-        return np.clip(-v * min(params.a_max / speed, 1.0 / self.BRAKE_TAU), lo, hi)
+        u: np.ndarray = np.clip(-v * min(params.a_max / speed, 1.0 / self.BRAKE_TAU), lo, hi)
+        return u
 
     def stopped(self, x: np.ndarray) -> np.ndarray:
         """x with zero velocity."""
