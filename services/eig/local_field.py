@@ -178,7 +178,7 @@ class LocalFisherField(FisherPrior):
         sub = SplatMap(means=m.means[ids], quats=m.quats[ids], log_scales=m.log_scales[ids],
                        opacity_logits=m.opacity_logits[ids], sh_dc=m.sh_dc[ids])
         field = FisherPrior(sub, view=self.view, lam=self.lam, depth_weight=self.depth_weight, bg=self.bg,
-                            dtype=self._dtype, engine=self.engine)
+                            dtype=self._dtype, engine=self.engine, keep_splats=self.engine != "numba")
         del sub
         if len(self._store_ids) and len(ids):
             at, loc = _Crop(centre, reach, r0, k, self._store_ids, field).local(ids)  # ids found in the store

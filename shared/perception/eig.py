@@ -158,13 +158,19 @@ class FisherPrior:
     def __init__(self, splats: SplatMap | SplatTensors, *, view: ViewModel = ViewModel(),
                  lam: dict[str, float] | None = None, h_init: float | np.ndarray = 0.0,
                  depth_weight: float = DEFAULT_DEPTH_WEIGHT, bg: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
-                 dtype: torch.dtype = torch.float32, max_views_per_batch: int = 16, engine: str = "numba") -> None:
+                 dtype: torch.dtype = torch.float32, max_views_per_batch: int = 16, engine: str = "numba",
+                 keep_splats: bool = True) -> None:
         if engine not in ENGINES:
             raise ValueError(f"engine: expected one of {list(ENGINES)}, got {engine!r}")
+        if not keep_splats and engine != "numba":
+            raise ValueError(f"keep_splats=False: only the numba engine renders without the tensors, got {engine!r}")
         self.engine = engine
-        self.splats = splats if isinstance(splats, SplatTensors) else SplatTensors.from_map(splats, dtype=dtype)
-        self.fast = FastSplats.from_splats(self.splats) if engine == "numba" else None
-        n = self.splats.n
+        tensors = splats if isinstance(splats, SplatTensors) else SplatTensors.from_map(splats, dtype=dtype)
+        self.fast = FastSplats.from_splats(tensors) if engine == "numba" else None
+        # keep_splats=False drops the tensors once the numba constants are made (56 bytes a splat:
+        # the eig service's crop of a big map needs the constants only)
+        self._splats: SplatTensors | None = tensors if keep_splats else None
+        n = tensors.n
         self.view = view
         self.lam = default_lambdas() if lam is None else dict(lam)
         self.lam_row = _lambda_row(self.lam)
@@ -178,8 +184,14 @@ class FisherPrior:
         self.n_views = 0
 
     @property
+    def splats(self) -> SplatTensors:
+        if self._splats is None:
+            raise RuntimeError("this FisherPrior was made with keep_splats=False: it holds no splat tensors")
+        return self._splats
+
+    @property
     def n(self) -> int:
-        return self.splats.n
+        return self.fast.n if self.fast is not None else self.splats.n
 
     def fisher(self, cams: list[Camera], ids: np.ndarray, timings: dict[str, float] | None = None,
                restrict: bool = True) -> torch.Tensor:

@@ -56,13 +56,13 @@ MAX_RECORDED_PAIRS = 2_000_000  # per view: 56 B each (index + 6 float64), ~112 
 
 @dataclass(eq=False)
 class FastSplats:
-    """Per-splat constants of a map in float64 numpy arrays (built once per map)."""
+    """Per-splat constants of a map in numpy arrays, float64 (color_live a uint8 mask), built once per map."""
 
     means: np.ndarray  # [N, 3]
     rs: np.ndarray  # [N, 3, 3] R S (rotation times scales, column j scaled by s_j)
     opacity: np.ndarray  # [N] sigmoid(logit)
     rgb: np.ndarray  # [N, 3] clip(0.5 + C0 f_dc, 0, 1)
-    color_live: np.ndarray  # [N, 3] 1.0 where the colour is not clipped (its derivative is C0 w), else 0
+    color_live: np.ndarray  # [N, 3] uint8: 1 where the colour is not clipped (its derivative is C0 w), else 0
     smax: np.ndarray  # [N] largest scale
 
     @property
@@ -78,7 +78,8 @@ class FastSplats:
         raw = 0.5 + SH_C0 * d(S.sh_dc)
         c: Callable[[torch.Tensor], np.ndarray] = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float64)  # noqa: E731
         return FastSplats(means=c(d(S.means)), rs=c(rs), opacity=c(torch.sigmoid(d(S.opacity_logits))),
-                          rgb=c(raw.clamp(0.0, 1.0)), color_live=c(((raw > 0) & (raw < 1)).to(torch.float64)),
+                          rgb=c(raw.clamp(0.0, 1.0)),
+                          color_live=np.ascontiguousarray(((raw > 0) & (raw < 1)).numpy(), dtype=np.uint8),
                           smax=c(torch.exp(ls.max(1).values)))
 
 

@@ -66,6 +66,22 @@ def test_eig_drops_after_view_is_added():
     assert prior.eig(cam, mask) + prior.eig(cam, ~mask) == pytest.approx(prior.eig(cam), rel=1e-12)
 
 
+def test_a_prior_without_its_tensors_is_the_same_field():
+    """keep_splats=False (the eig service's crops): the numba constants alone give the same EIG and
+    H; the tensors are gone (a clear error), and the torch engine refuses it."""
+    m = two_cluster_map()
+    full, lean = FisherPrior(m, view=VIEW), FisherPrior(m, view=VIEW, keep_splats=False)
+    assert lean.n == full.n == len(m)
+    cam, other = VIEW.camera([0, 0, 0.5], 0.0), VIEW.camera([0, 0, 0.5], -0.5)
+    for p in (full, lean):
+        p.add_view(cam)
+    assert torch.equal(full.H, lean.H) and full.eig(other) == lean.eig(other)
+    with pytest.raises(RuntimeError, match="keep_splats=False"):
+        _ = lean.splats
+    with pytest.raises(ValueError, match="numba"):
+        FisherPrior(m, view=VIEW, engine="torch", keep_splats=False)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_risk_mask_is_exact(seed):
     rng = np.random.default_rng(seed)
