@@ -28,10 +28,6 @@ recovery: fault -> first ctrl.cmd whose status is not a brake, counted from the 
   own counters (sim/status before the fault and INTERRUPT_WINDOW_S after its end) show unbroken
   (the same run, ticking at its rate, not one stale or brake tick) did not interrupt the loop,
   whatever the observer saw; such faults are marked observer_blind (a router stop blinds it).
-  A router fault that did hold the simulator (stale or brake ticks) with its run unbroken takes
-  its recovery_s from the simulator's clock (sim/status's last_hold_wall: the last tick held,
-  plus one tick; `recovery_source` "simulator", the observer's figure kept as
-  recovery_s_observer): the observer's outage there is the router's, not the loop's.
 - missed_ticks: sim.state sequence numbers never seen by this observer (gaps within one simulator
   epoch), plus the simulator's own deadline overruns are not visible here (its status query is not
   the operator's).
@@ -140,8 +136,7 @@ class Soak:
             return None
         b = got[0]
         return {"t": t, "epoch": b.get("epoch"), "ticks": b.get("ticks"), "stale_ticks": b.get("stale_ticks"),
-                "brake_ticks": b.get("brake_ticks"), "rate_hz": b.get("rate_hz"),
-                "last_hold_wall": b.get("last_hold_wall")}
+                "brake_ticks": b.get("brake_ticks"), "rate_hz": b.get("rate_hz")}
 
     def _sim_saw_no_outage(self, f: dict) -> bool:
         """Whether the simulator itself shows the loop unbroken across the fault's window: the same
@@ -153,22 +148,6 @@ class Soak:
         expected = s0["rate_hz"] * (s1["t"] - s0["t"])
         f["sim_stale_brake_ticks"] = (s1["stale_ticks"] - s0["stale_ticks"]) + (s1["brake_ticks"] - s0["brake_ticks"])
         return bool(s1["ticks"] - s0["ticks"] >= 0.9 * expected and f["sim_stale_brake_ticks"] == 0)
-
-    def _sim_recovery(self, f: dict) -> float | None:
-        """A router fault's recovery as the simulator saw it, or None when it cannot tell: its run
-        unbroken across the window (the same run, ticking at its rate) and the last tick it held
-        (stale or brake command) inside the window; then the loop came back one tick later. The
-        observer is behind the router and sees its own outage, not the loop's (the loop's peers
-        talk past it), so for a router fault the simulator's clock is the measure."""
-        s0, s1 = f.get("_sim0"), f.get("_sim1")
-        if f.get("service") != "router" or not s0 or not s1 or s0["epoch"] != s1["epoch"] or not s0.get("rate_hz"):
-            return None
-        if s1["ticks"] - s0["ticks"] < 0.9 * s0["rate_hz"] * (s1["t"] - s0["t"]):
-            return None
-        held, t_fault = s1.get("last_hold_wall"), f.get("_t_fault_wall")
-        if held is None or t_fault is None or held == s0.get("last_hold_wall") or held < t_fault:
-            return None
-        return float(held - t_fault + 1.0 / s0["rate_hz"])
 
     def state(self) -> dict:
         try:
@@ -210,7 +189,7 @@ class Soak:
             f: dict[str, Any] = {"t_s": round(time.monotonic() - t0, 2), "service": name, "kind": kind, "pid": pid,
                                  "starts_before": svc.get("starts")}
             f["_sim0"] = self.sim_counters()
-            t_fault, f["_t_fault_wall"] = time.monotonic(), time.time()
+            t_fault = time.monotonic()
             try:
                 if kind == "kill":
                     os.kill(pid, signal.SIGKILL)
@@ -383,9 +362,6 @@ class Soak:
                 r = self._recovery(f, times[i + 1] + 60)
                 if r["interrupted"] and self._sim_saw_no_outage(f):
                     r, f["observer_blind"] = {"interrupted": False, "recovery_s": 0.0}, True
-                elif r["interrupted"] and (sim_rec := self._sim_recovery(f)) is not None:
-                    f["recovery_s_observer"] = None if r["recovery_s"] is None else round(r["recovery_s"], 3)
-                    r, f["recovery_source"] = {"interrupted": True, "recovery_s": sim_rec}, "simulator"
                 f["loop_interrupted"] = r["interrupted"]
                 f["recovery_s"] = None if r["recovery_s"] is None else round(r["recovery_s"], 3)
                 if "recovery_after_end_s" in r:

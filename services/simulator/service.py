@@ -45,8 +45,7 @@ Queryable `keys.sim_status` (kind "sim.status"): the read-only ops status and la
 operators and tools (the ACL lets the operator identity ask it, never sim/control).
   -> {"ok": True, <status>}: seq, t, x, position, heading, model, paused, collided, ticks,
      missed_ticks (deadline overruns), collisions, commands, bad_commands, stale_ticks,
-     brake_ticks, last_hold_wall (time.time() of the last tick held: stale or brake command; None
-     before any), clearance, rate_hz.
+     clearance, rate_hz.
 A ctrl.cmd whose u is not m finite numbers is dropped and counted (bad_commands).
 """
 
@@ -310,7 +309,6 @@ class Simulation:
         self.bad_commands = 0
         self.stale_ticks = 0
         self.brake_ticks = 0  # ticks braking on a brake command
-        self.last_hold_wall: float | None = None  # time.time() of the last tick held (stale or brake command)
         self.resumed = False  # started from state_file
         self.clipped_commands = 0  # inputs outside the model's box, clipped to it (as an actuator does)
         self.old_commands = 0  # commands for an older state than the last applied one: ignored
@@ -522,13 +520,11 @@ class Simulation:
             if cmd is not None and fresh and cmd[3].startswith("brake"):
                 (u, stops), self.cmd_stamp, self.braking = self._brake_input(), cmd[2], True
                 self.brake_ticks += 1
-                self.last_hold_wall = time.time()
             elif cmd is not None and fresh:
                 u, self.cmd_stamp, self.braking = cmd[0], cmd[2], False
             else:
                 (u, stops), self.cmd_stamp, self.braking = self._brake_input(), None, True
                 self.stale_ticks += 1
-                self.last_hold_wall = time.time()
             x = np.asarray(self.model.step(self.x, u, self.dt), dtype=np.float64)
             if self.braking and self.model.position_relative_degree == 2:
                 model2 = cast(RelativeDegree2, self.model)
@@ -585,7 +581,7 @@ class Simulation:
                     "paused": self.paused, "collided": self.collided, "ticks": self.ticks,
                     "missed_ticks": self.missed_ticks, "collisions": self.collisions, "commands": self.commands,
                     "bad_commands": self.bad_commands + self.wire_drops(), "stale_ticks": self.stale_ticks,
-                    "brake_ticks": self.brake_ticks, "last_hold_wall": self.last_hold_wall, "resumed": self.resumed,
+                    "brake_ticks": self.brake_ticks, "resumed": self.resumed,
                     "clipped_commands": self.clipped_commands, "old_commands": self.old_commands,
                     "clearance": self.clearance, "rate_hz": self.config.rate_hz,
                     "contact_lag_max": self.contact_lag_max, "contact_waits": self.contact_waits}

@@ -102,30 +102,3 @@ def test_an_outage_only_the_observer_saw_is_not_a_loop_outage():
         assert not soak._sim_saw_no_outage({"_sim0": counters(0.0, 1000), "_sim1": sim1}), sim1
     assert not soak._sim_saw_no_outage({"_sim0": None, "_sim1": counters(10.0, 1500)})
     assert not soak._sim_saw_no_outage({"_sim0": counters(0.0, 1000)})  # the second snapshot never came
-
-
-def test_a_router_fault_that_held_the_simulator_is_timed_by_the_simulator():
-    """benchmarks.chaos: a router fault whose window the simulator shows held (stale ticks) but
-    unbroken takes recovery from the simulator's last held tick; any other case (another service,
-    a restarted or slowed simulator, no new held tick, a held tick before the fault) gets None,
-    so the observer's figure stands."""
-    from benchmarks.chaos import Soak, parse_args
-
-    soak = Soak(parse_args(["--log-dir", "/tmp/unused-chaos"]))
-
-    def counters(t: float, ticks: int, held: float | None, epoch: str = "e1") -> dict:
-        return {"t": t, "epoch": epoch, "ticks": ticks, "stale_ticks": 0, "brake_ticks": 0, "rate_hz": 50.0,
-                "last_hold_wall": held}
-
-    def fault(service: str, sim1: dict, held0: float | None = 900.0) -> dict:
-        return {"service": service, "_t_fault_wall": 1000.0, "_sim0": counters(0.0, 1000, held0), "_sim1": sim1}
-
-    got = soak._sim_recovery(fault("router", counters(10.0, 1500, 1001.2)))
-    assert got is not None and abs(got - (1.2 + 1 / 50.0)) < 1e-9
-    for f in (fault("safety", counters(10.0, 1500, 1001.2)),  # not the observer's path
-              fault("router", counters(10.0, 1100, 1001.2)),  # the simulator itself fell behind
-              fault("router", counters(10.0, 1500, 1001.2, epoch="e2")),  # restarted
-              fault("router", counters(10.0, 1500, 900.0)),  # no new held tick
-              fault("router", counters(10.0, 1500, 999.0), held0=None),  # held before the fault
-              fault("router", counters(10.0, 1500, None), held0=None)):
-        assert soak._sim_recovery(f) is None, f

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import signal
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -40,12 +39,9 @@ def test_unicycle_follows_commands_and_stops_when_stale() -> None:
     np.testing.assert_allclose(x, [v * DT * np.cos(0.5), v * DT * np.sin(0.5), 0.5], atol=1e-12)
     assert sim.status()["clipped_commands"] == 1
     assert sim.state_body()["cmd_stamp"] == 0 and not sim.state_body()["braking"]
-    assert sim.status()["last_hold_wall"] is None  # no tick held yet
-    t_before = time.time()
     sim.tick(now=0.2)  # the command is 0.2 s old > 0.1 s: stop
     np.testing.assert_array_equal(sim.state_body()["x"], x)
     assert sim.state_body()["braking"] and sim.status()["stale_ticks"] == 1
-    assert t_before <= sim.status()["last_hold_wall"] <= time.time()  # (benchmarks.chaos times router faults by it)
     assert not sim.set_command({"stamp": 1, "u": [1.0, 0.0, 0.0]}) and not sim.set_command({"stamp": 1, "u": "go"})
     assert not sim.set_command({"stamp": 1, "u": [float("nan"), 0.0]}) and sim.status()["bad_commands"] == 3
 
