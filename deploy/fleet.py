@@ -23,9 +23,15 @@ credentials (at most MAX_RESTARTS times; never after exit code 78, a configurati
 simulator resumes its last state (`--state-file`), a controller its goal (`--state-dir`), both
 under the run's log directory.
 
+Stall rules: every service has a `stall` table (STALL_RULES, as deploy/graph.toml's). One
+watchdog per host (deploy/watchdog.py, in that host's namespace, a client of its router as
+`<host>.watchdog`) applies them to its host's services from their heartbeats; FleetRun reads
+its verdicts and SIGKILLs the process it started ("stalled: <reason>" in the service's log),
+and the restart above brings it back.
+
 With auth = "acl" (the default) every session authenticates (usrpwd) as `<robot>.<role>`, and
 each router enforces the generated default-deny ACL (`fleet_access_control`; docs/fleet.md,
-"The bus is authenticated"). Not here: the stall rules (heartbeats) of deploy/supervisor.py.
+"The bus is authenticated").
 """
 
 from __future__ import annotations
@@ -87,8 +93,20 @@ ROLE_KEYS: dict[str, dict[str, list[str]]] = {
 }
 
 
+# The stall rules per role (deploy/stall.py; keys relative to the robot, a site service's summed over
+# the robots): detection within after_s + one heartbeat for the loop, as deploy/graph.toml's.
+STALL_RULES: dict[str, dict[str, Any]] = {
+    "simulator": {"output": "sim/state", "after_s": 0.8},  # it publishes every tick
+    "controller": {"input": "sim/state", "output": "ctrl/cmd", "after_s": 0.8},  # a command (or a brake) per state
+    "fleet_safety": {"input": "sim/state", "output": "safety/terms", "after_s": 0.8},  # terms per state
+    "map_store": {"after_s": 10.0},
+    "gateway": {"after_s": 10.0},
+}
+
+
 # Bus identities (auth = "acl"): every service authenticates as `<robot>.<role>` (a site service as
-# `<site>.<role>`), each host's benchmark monitor as `<host>.monitor`, every router as "router".
+# `<site>.<role>`), each host's benchmark monitor as `<host>.monitor` and stall watchdog as
+# `<host>.watchdog` (the heartbeats of watchdog_roots), every router as "router".
 # The router of each host enforces the generated access control (default deny) on its own clients:
 # a robot's services get only their robot's keys (shared.wire.acl.TABLE for their role, rooted at
 # <prefix>/<robot>/), the site services the site's keys and, per robot, what they serve.
@@ -143,6 +161,10 @@ def fleet_access_control(graph: dict[str, Any], router_zids: dict[str, str] | No
     entries: list[tuple[str, str, str, str]] = [(identity(s), str(s["robot"]), str(s["role"]), str(s["name"]))
                                                for s in graph["service"]]
     entries += [(f"{h['name']}.monitor", str(h["name"]), "monitor", f"monitor_{h['name']}") for h in graph["host"]]
+    for h in graph["host"]:  # a stall watchdog hears the heartbeats of its host's roots, nothing else
+        name = f"{h['name']}.watchdog"
+        add(name, identity_rules(name, Keys(str(h["name"]), prefix), [], [], [], [], False, token_name="watchdog",
+                                 health_of=[Keys(r, prefix) for r in watchdog_roots(graph, str(h["name"]))]))
     for name, robot, role, node_name in entries:
         home = Keys(robot, prefix)
         token = node_name.split(".")[-1]  # the ServiceNode's name: its liveliness token alive/<token>
@@ -194,10 +216,21 @@ def write_fleet_auth(graph: dict[str, Any], directory: str | Path,
 
     from shared.wire.acl import _write_private, write_auth_dir
 
-    names = [identity(s) for s in graph["service"]] + [f"{h['name']}.monitor" for h in graph["host"]]
+    names = [identity(s) for s in graph["service"]] + [f"{h['name']}.{who}" for h in graph["host"]
+                                                       for who in ("monitor", "watchdog")]
     users = write_auth_dir(directory, names, acl=False)
     _write_private(Path(directory) / "acl.json", json.dumps(fleet_access_control(graph, router_zids), indent=1))
     return users
+
+
+def watchdog_roots(graph: dict[str, Any], host: str) -> list[str]:
+    """The roots whose heartbeats the watchdog of `host` hears: those of its services and, where a
+    site service runs, every robot's (their states are its inputs)."""
+    f = graph["fleet"]
+    mine = {str(s["robot"]) for s in graph["service"] if s["host"] == host}
+    if str(f["site"]) in mine:
+        mine |= {str(r) for r in f["robots"]}
+    return sorted(mine)
 
 
 def robot_ids(n: int) -> list[str]:
@@ -276,6 +309,7 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
                                   "--planner", "optional", "--state-dir", "{log_dir}/" + f"{rid}.controller"]})
     for s in services:
         s.update(ROLE_KEYS[s["role"]])
+        s["stall"] = dict(STALL_RULES[s["role"]])
     return {"fleet": {"prefix": prefix, "site": site, "robots": ids, "hosts": hosts, "rate_hz": rate_hz,
                       "model": model, "scene": scene, "netns": netns, "auth": auth,
                       "starts": [list(p) for p in start_positions(robots)],
@@ -292,6 +326,8 @@ def _toml_value(v: Any) -> str:
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):  # an inline table (a service's stall rule)
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
     raise TypeError(f"cannot write {type(v).__name__} as TOML")
 
 
@@ -307,7 +343,9 @@ def to_toml(graph: dict[str, Any]) -> str:
 
 
 def check_graph(graph: dict[str, Any]) -> None:
-    """Every service's keys are Keys' relative keys, its host exists, its names are valid chunks."""
+    """Every service's keys are Keys' relative keys, its host exists, its names are valid chunks,
+    its stall rule (if any) is one of deploy/supervisor.py's on its own subs and pubs."""
+    from deploy.supervisor import parse_stall
     from shared.wire.keys import Keys
 
     hosts = {h["name"] for h in graph["host"]}
@@ -322,6 +360,7 @@ def check_graph(graph: dict[str, Any]) -> None:
             for rel in s.get(kind, []):
                 if rel not in known:
                     raise ValueError(f"{where}: {kind} {rel!r} is not a key of shared.wire.keys.Keys")
+        parse_stall(s, {k: list(s.get(k, [])) for k in ("pubs", "subs")}, where)  # GraphError: a ValueError
 
 
 def load(path: str | Path) -> dict[str, Any]:
@@ -357,8 +396,10 @@ class Proc:
     cmd: list[str] = field(default_factory=list)  # how it was started (for a restart)
     env: dict[str, str] = field(default_factory=dict)
     restarts: int = 0
+    reports: bool = False  # its stdout comes through FleetRun (a watchdog's verdicts), copied to its log
 
 
+STALL_LINE = "watchdog: stalled "  # a watchdog's verdict: "watchdog: stalled <service> pid=<pid>: <reason>"
 CONFIG_ERROR_RC = 78  # a service's "configuration error" exit (services.common.ConfigError): never restarted
 MAX_RESTARTS = 5  # per service and run; then it stays down (and its robot brakes: no terms or no commands)
 
@@ -375,9 +416,11 @@ class FleetRun:
     token: str = field(default_factory=lambda: secrets.token_urlsafe(18))  # the gateway's bearer token
     users: dict[str, str] = field(default_factory=dict)  # {username: password} of this run (auth = "acl")
     restart: bool = True  # restart a service that exits while the run is up (not the routers)
+    stalls: list[dict[str, Any]] = field(default_factory=list)  # the watchdogs' verdicts acted on
     _netns_made: bool = False
     _stopping: threading.Event = field(default_factory=threading.Event)
     _watcher: threading.Thread | None = None
+    _lock: threading.Lock = field(default_factory=threading.Lock)  # a restart vs. a stall kill of one proc
 
     @property
     def auth_dir(self) -> Path | None:
@@ -398,32 +441,90 @@ class FleetRun:
     def _host(self, name: str) -> dict[str, Any]:
         return next(h for h in self.graph["host"] if h["name"] == name)
 
-    def _spawn(self, name: str, host: dict[str, Any], argv: list[str], env: dict[str, str]) -> Proc:
-        log = self.log_dir / f"{name}.log"
+    def _spawn(self, name: str, host: dict[str, Any], argv: list[str], env: dict[str, str],
+               reports: bool = False) -> Proc:
         cmd = (["ip", "netns", "exec", host["netns"]] if host["netns"] else []) + argv
-        fh = open(log, "ab")  # noqa: SIM115  # the child keeps it
-        p = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT, env={**os.environ, **env},
-                             start_new_session=True)
-        fh.close()
-        proc = Proc(name, host["name"], p, log, cmd, env)
+        proc = Proc(name, host["name"], self._popen(cmd, env, self.log_dir / f"{name}.log", reports),
+                    self.log_dir / f"{name}.log", cmd, env, reports=reports)
+        if reports:
+            self._read_reports(proc)
         self.procs.append(proc)
         return proc
 
+    def _popen(self, cmd: list[str], env: dict[str, str], log: Path, reports: bool) -> subprocess.Popen[bytes]:
+        """Start cmd with its output appended to log (or, `reports`, to a pipe that _read_reports copies there)."""
+        run_env = {**os.environ, **env}
+        if reports:
+            return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT, env=run_env,
+                                    start_new_session=True)
+        with open(log, "ab") as fh:  # the child keeps its own descriptor
+            return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT, env=run_env,
+                                    start_new_session=True)
+
+    def _read_reports(self, proc: Proc) -> None:
+        """A thread copying a watchdog's output to its log and acting on each stall verdict in it."""
+        popen = proc.popen
+
+        def read() -> None:
+            assert popen.stdout is not None
+            with open(proc.log, "ab") as fh:
+                for raw in popen.stdout:  # until the watchdog exits (EOF)
+                    fh.write(raw)
+                    fh.flush()
+                    line = raw.decode(errors="replace").strip()
+                    if line.startswith(STALL_LINE):
+                        self._on_stall(line, time.monotonic())
+
+        threading.Thread(target=read, daemon=True, name=f"fleet-{proc.name}").start()
+
+    def _on_stall(self, line: str, at: float) -> None:
+        """`watchdog: stalled <service> pid=<pid>: <reason>`: SIGKILL that process if it is still the
+        one this run started (a stopped process never handles SIGTERM); _watch restarts it."""
+        head, _, reason = line[len(STALL_LINE):].partition(": ")
+        name, _, pid_s = head.partition(" pid=")
+        with self._lock:
+            p = next((p for p in self.procs if p.name == name and not p.reports), None)
+            if (self._stopping.is_set() or p is None or not pid_s.isdigit() or p.popen.pid != int(pid_s)
+                    or p.popen.poll() is not None):
+                return  # the run stops, an unknown service, or a process that already exited (restarted meanwhile)
+            with open(p.log, "ab") as fh:
+                fh.write(f"\nfleet: {name} pid={pid_s} stalled: {reason}; killing it\n".encode())
+            try:
+                os.killpg(p.popen.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                return
+            self.stalls.append({"service": name, "pid": int(pid_s), "reason": reason, "at": at})
+
+    def _watchdog_rules(self, host: str) -> Path:
+        """watchdog.<host>.json: the stall rules of the host's services, the roots it hears (deploy/watchdog.py)."""
+        import json
+
+        f = self.graph["fleet"]
+        spec = {"prefix": f["prefix"], "site": f["site"], "host": host, "roots": watchdog_roots(self.graph, host),
+                "services": {s["name"]: {"robot": s["robot"], "stall": s["stall"]} for s in self.graph["service"]
+                             if s["host"] == host and s.get("stall")}}
+        path = self.log_dir / f"watchdog.{host}.json"
+        path.write_text(json.dumps(spec, indent=1))
+        return path
+
     def _watch(self, services: list[Proc], period_s: float = 0.2) -> None:
-        """Restart a service that exits while the run is up: at once, with the same command and
-        credentials, at most MAX_RESTARTS times; never one that exited with CONFIG_ERROR_RC.
-        The controllers and the site safety service restart with nothing to resume: a robot
-        brakes while its loop is down (no terms, or no commands: the simulator's own brake)."""
+        """Restart a service (or a watchdog) that exits while the run is up (a stall kill included):
+        at once, with the same command and credentials, at most MAX_RESTARTS times; never one that
+        exited with CONFIG_ERROR_RC. The controllers and the site safety service restart with
+        nothing to resume: a robot brakes while its loop is down (no terms, or no commands: the
+        simulator's own brake)."""
         while not self._stopping.wait(period_s):  # polling child exits: Popen offers no wait on several
             for p in services:
-                rc = p.popen.poll()
-                if rc is None or self._stopping.is_set() or rc == CONFIG_ERROR_RC or p.restarts >= MAX_RESTARTS:
-                    continue
-                with open(p.log, "ab") as fh:
-                    fh.write(f"\nfleet: {p.name} exited ({rc}); restart {p.restarts + 1}\n".encode())
-                    p.popen = subprocess.Popen(p.cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT,
-                                               env={**os.environ, **p.env}, start_new_session=True)
-                p.restarts += 1
+                with self._lock:
+                    rc = p.popen.poll()
+                    if rc is None or self._stopping.is_set() or rc == CONFIG_ERROR_RC or p.restarts >= MAX_RESTARTS:
+                        continue
+                    with open(p.log, "ab") as fh:
+                        fh.write(f"\nfleet: {p.name} exited ({rc}); restart {p.restarts + 1}\n".encode())
+                    p.popen = self._popen(p.cmd, p.env, p.log, p.reports)
+                    p.restarts += 1
+                if p.reports:
+                    self._read_reports(p)
 
     def start(self, ready_timeout_s: float = 180.0) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -467,8 +568,15 @@ class FleetRun:
             started.append(self._spawn(s["name"], h, [self.python, "-m", s["module"], *args],
                                        {**base_env, **self.env_for(identity(s))}))
         self.wait_ready(started, None, ready_timeout_s)
-        if self.restart:
-            self._watcher = threading.Thread(target=self._watch, args=(started,), daemon=True, name="fleet-watch")
+        if self.restart:  # stall kills need the restart to bring the service back
+            dogs = [self._spawn(f"{h['name']}.watchdog", h,
+                                [self.python, "-m", "deploy.watchdog", "--connect", self.endpoints[h["name"]],
+                                 "--rules", str(self._watchdog_rules(h["name"]).resolve()), "--host", h["name"]],
+                                {**base_env, **self.env_for(f"{h['name']}.watchdog")}, reports=True)
+                    for h in self.graph["host"]]
+            self.wait_ready(dogs, "watchdog: ready", 60.0)
+            self._watcher = threading.Thread(target=self._watch, args=(started + dogs,), daemon=True,
+                                             name="fleet-watch")
             self._watcher.start()
 
     def restarts(self) -> dict[str, int]:

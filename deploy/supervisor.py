@@ -19,7 +19,8 @@
    while the others' arrive (SIGSTOPped, or its interpreter blocked), or its `input` key
    still arriving (another service's heartbeat shows it published) while its `output` key
    has not grown for `after_s` (a handler stuck); before its first output since a start the
-   deadline is `startup_s`.
+   deadline is `startup_s`. The verdicts are deploy/stall.py's StallWatch (the fleet's per-host
+   watchdogs use the same one).
    A service that exits with EXIT_CONFIG (78, a configuration error: unknown scene, missing
    file, bad arguments) is not restarted: the supervisor prints the last lines of its log,
    stops the graph and exits 78.
@@ -63,7 +64,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import os
 import queue
 import signal
@@ -79,6 +79,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from deploy.stall import (  # noqa: F401  # the stall constants, re-exported for the tests and docs
+    BUS_GAP_S,
+    BUS_RETURN_GRACE_S,
+    INPUT_RUN_GAP_S,
+    WARMUP_AFTER_S,
+    StallRule,
+    StallWatch,
+)
+
 ROOT = Path(__file__).resolve().parents[1]
 RESTART_POLICIES = ("always", "on-failure", "never")
 KEY_ROLES = ("pubs", "subs", "queryables", "gets")
@@ -86,10 +95,6 @@ DEFAULT_FIELDS = ("restart", "max_restarts", "backoff", "alive_timeout_s", "env"
 ROUTER = "router"
 EXIT_CONFIG = 78  # a service's configuration error (services.common.EXIT_CONFIG): never restarted
 CONFIG_ERROR_LINES = 12  # log lines printed with a configuration error
-BUS_GAP_S = 0.5  # no heartbeat from anyone for this long: the bus (router) was down
-BUS_RETURN_GRACE_S = 3.0  # no stall verdicts for this long after it is back (clients reconnect one by one)
-INPUT_RUN_GAP_S = 0.5  # an input not grown for this long has paused; its next growth starts a run
-WARMUP_AFTER_S = 3.0  # the stall deadline while a service warms up (imports, first kernels, a busy host)
 
 log = logging.getLogger("splatpilot.supervisor")
 
@@ -113,17 +118,6 @@ class Backoff:
         if failures <= 1 and was_alive_for >= self.max_s:
             return 0.0
         return self.delay(failures)
-
-
-@dataclass(frozen=True)
-class StallRule:
-    """When a running service counts as stalled (see the module docstring)."""
-
-    after_s: float
-    input: str | None = None  # a key it subscribes to: "inputs arriving" = someone's sent count grows
-    output: str | None = None  # a key it publishes: its own sent count must grow
-    startup_s: float = 30.0  # the deadline before its first output after a start
-    warmup_s: float = 5.0  # for this long after it is alive, after_s is at least WARMUP_AFTER_S
 
 
 @dataclass(frozen=True)
@@ -525,9 +519,6 @@ class Child:
     kill_at: float | None = None  # escalate to SIGKILL at this time
     kill_reason: str | None = None
     last_rc: int | None = None
-    hb_at: float | None = None  # when its last heartbeat (of this process) arrived
-    hb_sent: dict[str, float] = field(default_factory=dict)  # its sent counters in that heartbeat
-    out_at: float | None = None  # when its stall output last grew
     stalls: int = 0
     spare: subprocess.Popen | None = None  # a warm spare waiting for "go" on its stdin (spec.spare)
     env: dict[str, str] = field(default_factory=dict)  # the environment of its last start (and its spare's)
@@ -544,11 +535,7 @@ class Supervisor:
         self.children = {s.name: Child(s) for s in graph.services}
         self.events: queue.Queue[tuple[str, bool]] = queue.Queue()
         self.health: queue.Queue[tuple[float, dict[str, Any]]] = queue.Queue()
-        self.key_at: dict[str, float] = {}  # relative key -> when some service's sent count of it last grew
-        self.key_run: dict[str, float] = {}  # relative key -> when its current run of growth began
-        self.any_hb_at: dict[str, float] = {}  # service -> its last heartbeat (any process)
-        self.bus_at = -math.inf  # the last heartbeat of anyone
-        self.bus_since = -math.inf  # when heartbeats came back after a silence of BUS_GAP_S (a router restart)
+        self.stall = StallWatch(ignore=("supervisor", os.getpid()))  # heartbeats -> stall verdicts (deploy/stall.py)
         self.fatal_rc: int | None = None  # a configuration error: stop the graph, exit with this
         self.ready_printed = False
         self.node: Any = None
@@ -618,8 +605,6 @@ class Supervisor:
             self._realtime(c.popen.pid, spec)
         c.state, c.token, c.started_at = "starting", False, now
         c.alive_since = c.lost_since = c.kill_at = c.kill_reason = None
-        c.hb_at = c.out_at = None
-        c.hb_sent = {}
         c.env = env
         log.info("supervisor: started %s pid=%d (start #%d%s)", spec.name, c.popen.pid, c.starts, how)
 
@@ -792,65 +777,19 @@ class Supervisor:
                 at, body = self.health.get_nowait()
             except queue.Empty:
                 return
-            name = str(body.get("service"))
-            if name == "supervisor" and body.get("pid") == os.getpid():
-                continue  # its own heartbeat comes back through its own session, router or not
-            self.any_hb_at[name] = at
-            if at - self.bus_at > BUS_GAP_S:
-                self.bus_since = at  # the bus is back: the services reconnect one by one
-            self.bus_at = max(self.bus_at, at)
-            sent = body.get("sent") or {}
-            c = self.children.get(name)
-            if c is None or c.popen is None or body.get("pid") != c.popen.pid:
-                for key in sent:  # another process (a tool, an old incarnation): only what it published
-                    self.key_at.setdefault(key, at)
-                continue
-            rule = c.spec.stall
-            for key, n in sent.items():
-                if n != c.hb_sent.get(key, 0):
-                    if at - self.key_at.get(key, -math.inf) > INPUT_RUN_GAP_S:
-                        self.key_run[key] = at  # it resumes after a pause: inputs arrive from now
-                    self.key_at[key] = at
-                    if rule is not None and key == rule.output:
-                        c.out_at = at
-            c.hb_sent = dict(sent)
-            c.hb_at = at
+            c = self.children.get(str(body.get("service")))
+            pid = c.popen.pid if c is not None and c.popen is not None else None
+            rule = c.spec.stall if c is not None else None
+            self.stall.heartbeat(at, body, pid, rule.output if rule is not None else None)
 
     def _check_stall(self, c: Child, now: float) -> None:
         rule = c.spec.stall
-        if rule is None or c.state != "alive" or c.alive_since is None or c.kill_reason is not None:
+        if (rule is None or c.state != "alive" or c.alive_since is None or c.kill_reason is not None
+                or c.popen is None):
             return
-        name = c.spec.name
-        if now - self.bus_at > BUS_GAP_S or now - self.bus_since < BUS_RETURN_GRACE_S:
-            return  # no heartbeat from anyone (the router is down), or the bus just came back and not
-            # every service has reconnected yet
-        after = rule.after_s if now - c.alive_since > rule.warmup_s else max(rule.after_s, WARMUP_AFTER_S)
-        others = [t for n, t in self.any_hb_at.items() if n != name]
-        bus_up = bool(others) and now - max(others) < min(after, 0.5)  # the others' heartbeats arrive
-        hb_deadline = after if rule.output is None or c.out_at is not None else rule.startup_s  # (first kernels)
-        if c.hb_at is not None and now - c.hb_at > hb_deadline and bus_up:
-            self._stalled(c, f"no heartbeat for {now - c.hb_at:.2f} s", now)
-            return
-        if c.hb_at is None:
-            if now - c.alive_since > rule.startup_s and bus_up:
-                self._stalled(c, f"no heartbeat {rule.startup_s:.1f} s after it was alive", now)
-            return
-        if rule.output is None:
-            return
-        deadline = after if c.out_at is not None else rule.startup_s
-        last_out = c.out_at if c.out_at is not None else c.alive_since
-        if now - last_out <= deadline:
-            return
-        if rule.input is not None:
-            t_in = self.key_at.get(rule.input)
-            if t_in is None or t_in <= last_out or now - t_in > after:
-                return  # no input arrived since its last output: idle, not stalled
-            if now - self.key_run.get(rule.input, last_out) <= deadline:
-                return  # the input resumed after a pause less than the deadline ago (its sender's
-                # heartbeat can arrive up to one period before the one that shows the answer)
-            self._stalled(c, f"{rule.input} arriving but no {rule.output} for {now - last_out:.2f} s", now)
-        else:
-            self._stalled(c, f"no {rule.output} for {now - last_out:.2f} s", now)
+        reason = self.stall.verdict(c.spec.name, c.popen.pid, rule, c.alive_since, now)
+        if reason is not None:
+            self._stalled(c, reason, now)
 
     def _tick(self, now: float) -> bool:
         changed = self._handle_events(now)

@@ -176,17 +176,20 @@ def access_control(keys: Keys, table: Mapping[str, Mapping[str, Any]] | None = N
 
 
 def identity_rules(name: str, home: Keys, pub: list[str], sub: list[str], qbl: list[str], get: list[str],
-                   watch: bool, *, token_name: str | None = None) -> list[dict[str, Any]]:
+                   watch: bool, *, token_name: str | None = None,
+                   health_of: Iterable[Keys] = ()) -> list[dict[str, Any]]:
     """The allow rules (ids `<name>.<what>`) of one identity: its roles on the full key
     expressions given, its own liveliness token and heartbeat under `home`
-    (`alive/<token_name>`, `health/<token_name>`; token_name defaults to name) and, with
-    `watch`, home's alive/* and health/*. A fleet (deploy/fleet.py) gives one identity keys
-    of several robots this way."""
+    (`alive/<token_name>`, `health/<token_name>`; token_name defaults to name), with
+    `watch` home's alive/* and health/*, and the health/* of every root in `health_of` (a
+    fleet's per-host stall watchdog). A fleet (deploy/fleet.py) gives one identity keys of
+    several robots this way."""
     own = token_name or name
     mine: list[dict[str, Any]] = []
     token = [home.alive(own)]
     health = [home.health(own)]
     watch_keys = [home.alive_all] if watch else []
+    heartbeats = ([home.health_all] if watch else []) + [k.health_all for k in health_of]
     # what the session may send (ingress at the router)
     if pub:
         mine.append(_rule(f"{name}.pub", "ingress", ["put", "delete"], pub))
@@ -204,8 +207,9 @@ def identity_rules(name: str, home: Keys, pub: list[str], sub: list[str], qbl: l
     if watch_keys:
         mine.append(_rule(f"{name}.watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
                           watch_keys))
-        mine.append(_rule(f"{name}.watch.health", "ingress", ["declare_subscriber"], [home.health_all]))
-        mine.append(_rule(f"{name}.watch.health.in", "egress", ["put"], [home.health_all]))
+    if heartbeats:
+        mine.append(_rule(f"{name}.watch.health", "ingress", ["declare_subscriber"], heartbeats))
+        mine.append(_rule(f"{name}.watch.health.in", "egress", ["put"], heartbeats))
     # what the router may deliver to it (egress). A publisher (getter) must learn of the
     # subscribers (queryables) on its keys: a Zenoh client stops sending puts for which it
     # saw no subscriber declaration (write-side filtering; checked with zenoh 1.10.2).

@@ -39,6 +39,7 @@ def test_generated_fleet_acl_scopes_each_identity_to_its_robot() -> None:
     rules = {r["id"]: r for r in acl["rules"]}
     names = {s["id"] for s in acl["subjects"]}
     assert names == {"site.map_store", "site.fleet_safety", "site.gateway", "h0.monitor", "h1.monitor", "router",
+                     "h0.watchdog", "h1.watchdog",
                      *(f"r{i}.{role}" for i in range(3) for role in ("simulator", "controller"))}
     for i in range(3):
         for role in ("simulator", "controller"):
