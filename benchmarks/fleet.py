@@ -320,6 +320,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "command_statuses": statuses,
         "loadavg_before": [round(v, 2) for v in load_before], "loadavg_after": [round(v, 2) for v in load_after],
         "startup_s": round(t_ready - t_start, 1),
+        "stall_kills": list(fr.stalls), "restarts": fr.restarts(),  # a false stall kill would show here
         "t_cut": t_cut, "t_join": t_join, "t_monitors": t_mon,
     }
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
