@@ -119,7 +119,12 @@ class PlannerService:
         self._grid_event.set()
 
     def apply_map(self, version: int, splat_map: SplatMap, t0: float | None = None) -> None:
-        """Swap in a map version (its index: the structure kept when only pos_var changed)."""
+        """Swap in a map version (its index: the structure kept when only pos_var changed). The
+        version in use again (a repeated map.version while it was loading) changes nothing: a
+        second swap would drop the planner's grid and wait for its update once more."""
+        if version == self.map_version:
+            log.info("planner: map version %d already in use", version)
+            return
         t0 = time.perf_counter() if t0 is None else t0
         old_index = self._index
         index = old_index.updated(splat_map) if old_index is not None else shared_index(splat_map, default_map_dir())

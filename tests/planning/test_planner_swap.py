@@ -87,3 +87,18 @@ def test_a_plan_waits_for_the_grid_of_its_version(monkeypatch):
     svc.apply_map(2, m.with_pos_var(np.full(len(m), 1e-3, np.float32)))
     body = svc._plan("g2", START, np.array([2.0, 0.0, 0.6]))
     assert body["map_version"] == 2 and svc.counters["grid_updates"] + svc.counters["grid_builds"] == 2
+
+
+def test_the_version_in_use_again_changes_nothing(monkeypatch):
+    """A repeated map.version (it came again while the version was loading: the 6M big-map run
+    swapped version 3 in twice, the second after a 17 s grid update) keeps the planner and its grid."""
+    m = make_scene("pocket").map
+    svc = _service(monkeypatch)
+    svc.apply_map(1, m)
+    with svc._plan_lock:
+        assert svc.ensure_grid()
+    planner, grid = svc.planner, svc.planner.grid
+    svc.apply_map(1, m.with_pos_var(np.full(len(m), 1e-3, np.float32)))
+    assert svc.planner is planner and svc.planner.grid is grid and svc.map_version == 1
+    svc.apply_map(2, m.with_pos_var(np.full(len(m), 1e-3, np.float32)))  # a new version does swap
+    assert svc.planner is not planner and svc.map_version == 2
