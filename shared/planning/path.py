@@ -173,8 +173,12 @@ class Planner:
         self._grid: RiskGrid | None = None
         self._penalty = np.empty(0)
         self.grid_source = grid_source  # the rows the grid is built from (None: the map's)
-        means = splat_map.means.astype(np.float64)
-        self._map_lo, self._map_hi = means.min(axis=0), means.max(axis=0)
+        if isinstance(grid_source, SpatialIndex) and grid_source.n_splats == len(splat_map):
+            # this map's index has the means' bounds already (a pass over 6M means costs 0.4 s of a swap)
+            self._map_lo, self._map_hi = grid_source.lo_all.copy(), grid_source.hi_all.copy()
+        else:
+            means = splat_map.means.astype(np.float64)
+            self._map_lo, self._map_hi = means.min(axis=0), means.max(axis=0)
 
     # ------------------------------------------------------------------ grid
     def grid_for(self, points: np.ndarray) -> tuple[RiskGrid, float]:

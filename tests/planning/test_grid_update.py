@@ -84,3 +84,20 @@ def test_planner_on_an_updated_grid_plans_as_on_a_rebuilt_one(scene):
     assert a.ok == b.ok and a.reason == b.reason
     np.testing.assert_array_equal(a.points, b.points)
     np.testing.assert_array_equal(fast.penalty, slow.penalty)
+
+
+def test_a_planner_takes_the_map_bounds_from_its_index(scene):
+    """Planner with the map's SpatialIndex as grid source: the same map bounds as from the means
+    (bitwise), without a pass over them; another map's index is not trusted for them."""
+    m = scene.map
+    ix = SpatialIndex(m)
+    bar = SafetyBarrier.from_index(ix, PRM.eps, PRM.beta, PRM.r_v, PRM.barrier_tol)
+    with_index, without = Planner(m, PRM, bar, grid_source=ix), Planner(m, PRM, bar)
+    np.testing.assert_array_equal(with_index._map_lo, without._map_lo)
+    np.testing.assert_array_equal(with_index._map_hi, without._map_hi)
+    means = m.means.astype(np.float64)
+    np.testing.assert_array_equal(without._map_lo, means.min(axis=0))
+    half = m.subset(np.arange(len(m) // 2))
+    other = Planner(half, PRM, bar, grid_source=ix)  # a different size: bounds from its own means
+    np.testing.assert_array_equal(other._map_lo, half.means.astype(np.float64).min(axis=0))
+    np.testing.assert_array_equal(other._map_hi, half.means.astype(np.float64).max(axis=0))
