@@ -334,10 +334,12 @@ def test_realtime_services_run_fifo_and_their_background_threads_do_not(tmp_path
             sup.wait_for_log("supervisor: all 2 services alive", timeout=30)
             for start in (1, 2):
                 pid = service_state(log_dir, "loop")["pid"]
-                m = wait_until(lambda: re.search(r"fake_service loop: background tid=(\d+)",
-                                                 (log_dir / "loop.log").read_text().split("ready pid=")[-1]),
-                               10, "the background thread")
-                background = int(m.group(1))
+                # the background thread of this process (its line may come before or after its
+                # ready line, and "alive" may come before both): a tid among this pid's tasks
+                background = wait_until(lambda pid=pid: next(
+                    (int(t) for t in re.findall(r"fake_service loop: background tid=(\d+)",
+                                                (log_dir / "loop.log").read_text())
+                     if Path(f"/proc/{pid}/task/{t}").exists()), None), 10, "the background thread")
                 tasks = {int(t.name): _policy_of(t) for t in Path(f"/proc/{pid}/task").iterdir()}
                 assert tasks.pop(background) == (0, os.SCHED_OTHER)
                 assert len(tasks) > 1 and set(tasks.values()) == {(42, os.SCHED_FIFO)}, tasks  # Zenoh's threads too
