@@ -153,8 +153,11 @@ def test_the_contact_checker_reports_every_contact_of_the_inline_check() -> None
         assert [(h["stamp"], h["splat"]) for h in hits] == [(h["stamp"], h["splat"]) for h in inline_hits]
         assert np.allclose([h["clearance"] for h in hits], [h["clearance"] for h in inline_hits], atol=1e-12)
         assert sim.status()["collisions"] == len(inline_hits)
+        Q = np.asarray(checked, dtype=np.float64)
+        reach = 0.5 * np.array([exact(q)[0] for q in checked])  # each exact check once
         for p in positions:  # every position is cleared by an exact check or by the certified bound
-            assert any(np.array_equal(p, q) or np.linalg.norm(p - q) < 0.5 * exact(q)[0] for q in checked)
+            d = np.linalg.norm(Q - p, axis=1)
+            assert bool(np.any((Q == p).all(axis=1) | (d < reach))), p
         if slow_s:
             assert sim.status()["contact_lag_max"] <= simsvc.CONTACT_LAG_MAX
 
