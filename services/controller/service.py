@@ -45,6 +45,7 @@ from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode, stop_on_signals
 
 log = logging.getLogger("splatpilot.controller")
+TERMS_KEPT = 64  # safety terms kept for states not yet handled (a tick waits for its state's own)
 
 
 @dataclass(frozen=True)
@@ -80,7 +81,9 @@ class ControllerService:
         self._cv = threading.Condition()
         self._state: dict | None = None  # latest state body (+ "_t_recv")
         self._state_seen = -1
-        self._terms: dict[int, dict] = {}
+        # safety terms by (epoch, stamp) of the state they answer: a restarted simulator's stamps start
+        # again at 0, so a stamp alone may name a state of the run before
+        self._terms: dict[tuple[str | None, int], dict] = {}
         self._directions: tuple[dict, float] | None = None
         # set by services.fused: the safety terms of a state computed in this process (None: none,
         # brake), instead of waiting for them on the bus
@@ -118,10 +121,11 @@ class ControllerService:
             self._cv.notify_all()
 
     def on_terms(self, body: dict) -> None:
+        epoch = body.get("epoch")
         with self._cv:
-            self._terms[int(body["stamp"])] = body
-            if len(self._terms) > 64:
-                for k in sorted(self._terms)[:-32]:
+            self._terms[(epoch if isinstance(epoch, str) else None, int(body["stamp"]))] = body
+            if len(self._terms) > TERMS_KEPT:  # the oldest arrivals go (not the smallest stamps: after a
+                for k in list(self._terms)[:-TERMS_KEPT // 2]:  # simulator restart those are the new run's)
                     del self._terms[k]
             self._cv.notify_all()
 
@@ -284,9 +288,11 @@ class ControllerService:
             self._state_seen = stamp
             if self.terms_of is None:
                 deadline = state["_t_recv"] + self.params.safety_max_age_s
-                self._cv.wait_for(lambda: stamp in self._terms or time.monotonic() >= deadline,
+                epoch = state.get("epoch")
+                key = (epoch if isinstance(epoch, str) else None, stamp)
+                self._cv.wait_for(lambda: key in self._terms or time.monotonic() >= deadline,
                                   max(0.0, deadline - time.monotonic()))
-                terms = self._terms.get(stamp)
+                terms = self._terms.get(key)
         if self.terms_of is not None:  # safety in this process (services.fused): this state's terms, in line
             terms = self.terms_of(state)
         t0 = time.perf_counter()

@@ -132,7 +132,8 @@ class FleetSafetyService:
         mine = priority(robot)
         by_id = {nb.robot: nb for nb in nbs}
         self.node.publish(self.keys[robot].safety_terms, "safety.terms", {
-            "stamp": int(body["stamp"]), "t_wall_state": t_wall, "map_version": version,
+            "stamp": int(body["stamp"]), "epoch": body.get("epoch") if isinstance(body.get("epoch"), str) else None,
+            "t_wall_state": t_wall, "map_version": version,
             "params_version": 0, "model": self.model.name, "x": x, "h": bv.h, "grad": bv.grad,
             "hess": bv.hess, "rho_min": bv.rho_min, "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,
             "row_A": row.A, "row_b": row.b, "psi1": terms.psi1, "safety_mode": terms.mode,

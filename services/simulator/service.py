@@ -85,6 +85,8 @@ SERVICE_NAME = "simulator"
 # Positions the contact checker may have unchecked before a tick waits for it: at 500 Hz,
 # 0.2 s of motion (the checker reports a contact at most that late; it never skips one)
 CONTACT_LAG_MAX = 100
+STALE_RUN_LOGGED = 3  # a run of stale ticks this long (or longer) is logged when it ends,
+STALE_LOG_EVERY_S = 1.0  # at most one such line per second (the others are counted in the next)
 _P = Params()
 
 
@@ -308,6 +310,9 @@ class Simulation:
         self.commands = 0
         self.bad_commands = 0
         self.stale_ticks = 0
+        self.stale_run = 0  # consecutive stale ticks now (logged when the run ends: an outage's length)
+        self._stale_logged_at = -math.inf
+        self._stale_runs_unlogged = 0
         self.brake_ticks = 0  # ticks braking on a brake command
         self.resumed = False  # started from state_file
         self.clipped_commands = 0  # inputs outside the model's box, clipped to it (as an actuator does)
@@ -525,6 +530,18 @@ class Simulation:
             else:
                 (u, stops), self.cmd_stamp, self.braking = self._brake_input(), None, True
                 self.stale_ticks += 1
+                self.stale_run += 1
+            if fresh and self.stale_run:
+                if self.stale_run >= STALE_RUN_LOGGED:  # an outage of the loop, as the robot saw it
+                    if now - self._stale_logged_at >= STALE_LOG_EVERY_S:
+                        log.warning("simulator: %d ticks (%.2f s) without a fresh command, braking; the command "
+                                    "now applied answers state %d of %d (%d more since the last line)",
+                                    self.stale_run, self.stale_run * self.dt, cmd[2], self.seq,
+                                    self._stale_runs_unlogged)
+                        self._stale_logged_at, self._stale_runs_unlogged = now, 0
+                    else:
+                        self._stale_runs_unlogged += 1
+                self.stale_run = 0
             x = np.asarray(self.model.step(self.x, u, self.dt), dtype=np.float64)
             if self.braking and self.model.position_relative_degree == 2:
                 model2 = cast(RelativeDegree2, self.model)

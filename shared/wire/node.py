@@ -152,7 +152,22 @@ class ServiceNode:
             if math.isfinite(value):
                 gauges[name] = value
         return {"service": self.name, "seq": seq, "pid": os.getpid(), "t_wall": time.time(), "sent": sent,
-                "received": received, "handled": handled, "gauges": gauges}
+                "received": received, "handled": handled, "gauges": gauges, "links": self.links()}
+
+    def links(self) -> dict[str, Any]:
+        """This session's Zenoh id and the ids of the peers and routers it has a direct link to.
+
+        Whether the loop's peers form a full mesh (each linked to the others directly, so the
+        loop does not cross the router) is read from these."""
+        session = self.session
+        if session is None:
+            return {"zid": None, "peers": [], "routers": []}
+        try:
+            info = session.info
+            return {"zid": str(info.zid()), "peers": sorted(str(z) for z in info.peers_zid()),
+                    "routers": sorted(str(z) for z in info.routers_zid())}
+        except Exception:  # a closing session
+            return {"zid": None, "peers": [], "routers": []}
 
     def _heartbeat_loop(self) -> None:
         key = self.keys.health(self.name)

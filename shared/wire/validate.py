@@ -103,6 +103,23 @@ def _optional_number(name: str, v: Any) -> None:
         _number()(name, v)
 
 
+MAX_LINKS = 64  # peers / routers listed in one heartbeat's `links`
+
+
+def _links(name: str, v: Any) -> None:
+    """{"zid": text | None, "peers": [text], "routers": [text]} (a heartbeat's direct Zenoh links)."""
+    if not isinstance(v, dict):
+        raise WireError(f"{name}: expected a map, got {type(v).__name__}")
+    if v.get("zid") is not None:
+        _text()(f"{name}.zid", v["zid"])
+    for part in ("peers", "routers"):
+        ids = v.get(part, [])
+        if not isinstance(ids, list) or len(ids) > MAX_LINKS:
+            raise WireError(f"{name}.{part}: expected a list of at most {MAX_LINKS} ids")
+        for z in ids:
+            _text()(f"{name}.{part}[]", z)
+
+
 STAMP = _integer()
 VEC = _array((None,))
 VEC3 = _array((3,))
@@ -116,7 +133,7 @@ SCHEMAS: dict[str, tuple[tuple[str, ...], dict[str, Check]]] = {
     "sim.status": (("op",), {"op": _text(("latency", "status"))}),
     "sim.observation": (("stamp", "pose"), {"stamp": STAMP, "pose": _mapping}),
     "safety.terms": (("stamp", "map_version", "h", "row_A", "row_b", "psi1", "rho_min", "compute_ms"),
-                     {"stamp": STAMP, "map_version": STAMP, "params_version": STAMP, "h": _number(),
+                     {"stamp": STAMP, "epoch": _text(), "map_version": STAMP, "params_version": STAMP, "h": _number(),
                       "row_A": VEC, "row_b": _number(), "psi1": _number(), "rho_min": _not_nan,
                       "compute_ms": _number(0.0)}),
     "safety.risk_query": (("points",), {"points": _array((None, 3), MAX_RISK_POINTS)}),
@@ -134,7 +151,7 @@ SCHEMAS: dict[str, tuple[tuple[str, ...], dict[str, Check]]] = {
                         "grad_norm": _number(0.0)}),
     "health": (("service", "seq", "sent", "received"),
                {"service": _text(), "seq": STAMP, "pid": STAMP, "t_wall": _number(), "sent": _counts,
-                "received": _counts, "handled": _counts, "gauges": _counts}),
+                "received": _counts, "handled": _counts, "gauges": _counts, "links": _links}),
 }
 
 
