@@ -93,7 +93,7 @@ ROLE_KEYS: dict[str, dict[str, list[str]]] = {
 }
 
 
-# The stall rules per role (deploy/stall.py; keys relative to the robot, a site service's summed over
+# The stall rules per role (shared/wire/stall.py; keys relative to the robot, a site service's summed over
 # the robots): detection within after_s + one heartbeat for the loop, as deploy/graph.toml's.
 STALL_RULES: dict[str, dict[str, Any]] = {
     "simulator": {"output": "sim/state", "after_s": 0.8},  # it publishes every tick

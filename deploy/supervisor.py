@@ -19,7 +19,7 @@
    while the others' arrive (SIGSTOPped, or its interpreter blocked), or its `input` key
    still arriving (another service's heartbeat shows it published) while its `output` key
    has not grown for `after_s` (a handler stuck); before its first output since a start the
-   deadline is `startup_s`. The verdicts are deploy/stall.py's StallWatch (the fleet's per-host
+   deadline is `startup_s`. The verdicts are shared/wire/stall.py's StallWatch (the fleet's per-host
    watchdogs use the same one).
    A service that exits with EXIT_CONFIG (78, a configuration error: unknown scene, missing
    file, bad arguments) is not restarted: the supervisor prints the last lines of its log,
@@ -79,7 +79,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from deploy.stall import (  # noqa: F401  # the stall constants, re-exported for the tests and docs
+from shared.wire.stall import (  # noqa: F401  # the stall constants, re-exported for the tests and docs
     BUS_GAP_S,
     BUS_RETURN_GRACE_S,
     INPUT_RUN_GAP_S,
@@ -535,7 +535,7 @@ class Supervisor:
         self.children = {s.name: Child(s) for s in graph.services}
         self.events: queue.Queue[tuple[str, bool]] = queue.Queue()
         self.health: queue.Queue[tuple[float, dict[str, Any]]] = queue.Queue()
-        self.stall = StallWatch(ignore=("supervisor", os.getpid()))  # heartbeats -> stall verdicts (deploy/stall.py)
+        self.stall = StallWatch(ignore=("supervisor", os.getpid()))  # heartbeats -> stall verdicts
         self.fatal_rc: int | None = None  # a configuration error: stop the graph, exit with this
         self.ready_printed = False
         self.node: Any = None

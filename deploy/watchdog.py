@@ -5,7 +5,7 @@ namespace, a Zenoh client of that host's router as `<host>.watchdog`.
 
 It follows the heartbeats `<prefix>/<root>/health/*` of the roots the rules file names (its
 host's robots; on the site host also the site and every robot: the robots' states are the site
-services' inputs) and applies deploy/stall.py's StallWatch to the services of its host, each
+services' inputs) and applies shared/wire/stall.py's StallWatch to the services of its host, each
 judged by the process whose heartbeats it hears (alive since its first one). A verdict is one
 line on stdout, once per process:
 
@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from deploy.stall import StallRule, StallWatch
+from shared.wire.stall import StallRule, StallWatch
 
 log = logging.getLogger("splatpilot.watchdog")
 

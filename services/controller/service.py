@@ -46,6 +46,7 @@ from shared.wire.node import ServiceNode, stop_on_signals
 
 log = logging.getLogger("splatpilot.controller")
 TERMS_KEPT = 64  # safety terms kept for states not yet handled (a tick waits for its state's own)
+PLAN_RETRY_S = 0.25  # a required planner that did not answer is asked again after this
 
 
 @dataclass(frozen=True)
@@ -242,14 +243,24 @@ class ControllerService:
     def _request_plan(self, g: Goal) -> None:
         """Ask the planner for a route from where the robot is to goal g and follow it."""
         background_thread()  # on its own thread: waiting for a route never holds a CPU against the tick
-        start = self._robot_position()
-        body = {"goal_id": g.id, "goal": g.position, "start": start}
-        replies = self.node.get(self.keys.plan_request, "plan.request", body, timeout=self.config.plan_timeout_s,
-                                reply_kind="plan.path")
+        deadline = time.monotonic() + self.config.plan_timeout_s
+        while True:
+            body = {"goal_id": g.id, "goal": g.position, "start": self._robot_position()}
+            replies = self.node.get(self.keys.plan_request, "plan.request", body,
+                                    timeout=max(0.1, deadline - time.monotonic()), reply_kind="plan.path")
+            if replies or self.config.planner != "required" or time.monotonic() >= deadline:
+                break
+            # no planner answered at once: with one required, it is restarting (a crash, a stall
+            # kill); the goal waits for it, planning, until plan_timeout_s (chaos soak: a goal
+            # posted while the planner restarted was aborted within 0.5 s)
+            with self._goal_lock:
+                if self.book.goal is not g or g.status != "planning":
+                    return  # replaced or canceled meanwhile
+            time.sleep(PLAN_RETRY_S)
         reply = replies[0] if replies else None
         with self._goal_lock:
             if reply is None:  # no planner in the graph: fly straight only when allowed to
-                if g.status == "planning":
+                if g.status == "planning" and self.book.goal is g:
                     if self.config.planner == "optional":
                         self.book.fly_direct(g.id, "no planner answered: nominal controller straight to the goal")
                     else:

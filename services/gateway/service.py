@@ -62,22 +62,23 @@ from shared.wire.codec import GOAL_STATUSES
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
+from shared.wire.stall import StallRule, StallWatch
 
 log = logging.getLogger("splatpilot.gateway")
 
-# The stall rules of deploy/graph.toml (service -> (input, output, after_s)), for the health panel's
-# stall flag (tests/services/test_gateway_health.py checks they match the graph). A service
+# The stall rules of deploy/graph.toml, for the health panel's stall flag
+# (tests/services/test_gateway_goals_persist.py checks they match the graph). A service
 # without a rule is flagged only when its heartbeat stops while its liveliness token is held.
-STALL_RULES: dict[str, tuple[str | None, str | None, float]] = {
-    "gateway": (None, None, 10.0),
-    "safety": ("sim/state", "safety/terms", 0.8),
-    "map_store": (None, None, 10.0),
-    "simulator": (None, "sim/state", 0.8),
-    "controller": ("sim/state", "ctrl/cmd", 0.8),
-    "recorder": (None, None, 10.0),
+STALL_RULES: dict[str, StallRule] = {
+    "gateway": StallRule(after_s=10.0),
+    "safety": StallRule(after_s=0.8, input="sim/state", output="safety/terms"),
+    "map_store": StallRule(after_s=10.0),
+    "simulator": StallRule(after_s=0.8, output="sim/state"),
+    "controller": StallRule(after_s=0.8, input="sim/state", output="ctrl/cmd"),
+    "recorder": StallRule(after_s=10.0),
 }
-INPUT_RUN_GAP_S = 0.5  # an input key not grown for this long has paused (its next growth starts a run)
 HEARTBEAT_STALE_S = 3.0  # no heartbeat for this long (no rule): stalled while its token is held
+NO_RULE = StallRule(after_s=HEARTBEAT_STALE_S)
 
 
 @dataclass
@@ -100,7 +101,7 @@ class GatewayConfig:
     goals_file: str | None = None  # persist the goal table (JSON, atomic) across restarts
     max_goals: int = 1000
     goal_stale_s: float = 3.0  # a planning/active goal not heard of for this long shows as "unknown"
-    stall_rules: dict[str, tuple[str | None, str | None, float]] | None = None  # None: STALL_RULES
+    stall_rules: dict[str, StallRule] | None = None  # None: STALL_RULES
     log_level: str = "info"
     robots: tuple[str, ...] = ()  # a fleet: robots addressed by id (/robots/{id}/...; services.gateway.fleet)
 
@@ -122,9 +123,8 @@ class Gateway:
         self._goals_dirty = threading.Event()  # the table changed: the saver thread writes it
         self._saver: threading.Thread | None = None
         self._stopping = False
-        self.heartbeats: dict[str, dict] = {}  # service -> its last heartbeat and progress times
-        self.key_at: dict[str, float] = {}  # relative key -> when some heartbeat showed its sent count grow
-        self.key_run: dict[str, float] = {}  # relative key -> when its current run of growth began
+        self.heartbeats: dict[str, dict] = {}  # service -> its last heartbeat body and arrival time
+        self.stall = StallWatch()  # heartbeats -> stall verdicts (shared/wire/stall.py, as the supervisor's)
         self.services: dict[str, dict] = {}
         self.map_version: Any = None
         self.map_version_stamp: float | None = None
@@ -254,7 +254,7 @@ class Gateway:
     # -- Zenoh callbacks (Zenoh threads)
     def on_alive(self, service: str, alive: bool) -> None:
         with self._lock:
-            self.services[service] = {"alive": alive, "since": time.time()}
+            self.services[service] = {"alive": alive, "since": time.time(), "since_mono": time.monotonic()}
 
     def on_goal_status(self, body: dict) -> None:
         gid, status = str(body["id"]), body["status"]
@@ -279,22 +279,16 @@ class Gateway:
         self.fan_out("ctrl.goal_status", body)
 
     def on_health(self, body: dict) -> None:
-        """A heartbeat health/<name>: keep it, and when its sent counters last grew."""
+        """A heartbeat health/<name>: keep it, and feed it to the stall verdicts."""
         now = time.monotonic()
         name = str(body.get("service"))
-        sent = {str(k): int(v) for k, v in (body.get("sent") or {}).items()}
+        rule = self._rules().get(name, NO_RULE)
         with self._lock:
-            hb = self.heartbeats.get(name)
-            if hb is None or hb["body"].get("pid") != body.get("pid"):  # a new process: progress from now
-                hb = {"first_at": now, "out_at": {}, "sent": {}}
-                self.heartbeats[name] = hb
-            for key, n in sent.items():
-                if n != hb["sent"].get(key, 0):
-                    hb["out_at"][key] = now
-                    if now - self.key_at.get(key, -math.inf) > INPUT_RUN_GAP_S:
-                        self.key_run[key] = now  # it resumes after a pause: inputs arrive from now
-                    self.key_at[key] = now
-            hb.update(body=body, at=now, sent=sent)
+            self.heartbeats[name] = {"body": body, "at": now}
+            self.stall.heartbeat(now, body, body.get("pid"), rule.output)  # judged by its newest process
+
+    def _rules(self) -> dict[str, StallRule]:
+        return self.config.stall_rules if self.config.stall_rules is not None else STALL_RULES
 
     def on_map_version(self, body: dict) -> None:
         with self._lock:
@@ -429,36 +423,27 @@ class Gateway:
     def heartbeats_view(self) -> dict[str, dict]:
         """Each service's last heartbeat as the health panel shows it: alive (its liveliness token),
         heartbeat_age_s, seq, pid, sent/received/handled counters, gauges, and a stall flag with its
-        reason, by the graph's rules (STALL_RULES): no heartbeat for after_s while the token is held
-        (HEARTBEAT_STALE_S without a rule), or its output not grown for after_s while its input
-        has been arriving for after_s (an input resuming after a pause is seen in the sender's
-        heartbeat up to one period before the answer shows in the service's: not a stall; no
-        input rule: the output not grown at all). The flag only reports; the supervisor acts."""
-        rules = self.config.stall_rules if self.config.stall_rules is not None else STALL_RULES
+        reason: the verdict of shared/wire/stall.py's StallWatch under the graph's rule (STALL_RULES;
+        without one, only a heartbeat missing for HEARTBEAT_STALE_S), the supervisor's own logic,
+        while its token is held. The flag only reports; the supervisor acts."""
+        rules = self._rules()
         now = time.monotonic()
         out: dict[str, dict] = {}
         with self._lock:
             for name, hb in sorted(self.heartbeats.items()):
                 body = hb["body"]
-                alive = bool(self.services.get(name, {}).get("alive", False))
-                age = now - hb["at"]
-                inp, outp, after = rules.get(name, (None, None, HEARTBEAT_STALE_S))
-                reason = None
-                if alive and age > after:
-                    reason = f"no heartbeat for {age:.1f} s"
-                elif alive and outp is not None:
-                    last_out = hb["out_at"].get(outp, hb["first_at"])
-                    t_in = self.key_at.get(inp) if inp is not None else now
-                    since = max(last_out, self.key_run.get(inp, now) if inp is not None else last_out)
-                    if now - since > after and t_in is not None and t_in > last_out and now - t_in <= after:
-                        reason = (f"{inp} arriving but no {outp} for {now - last_out:.1f} s" if inp else
-                                  f"no {outp} for {now - last_out:.1f} s")
-                out[name] = {"alive": alive, "heartbeat_age_s": round(age, 3), "seq": body.get("seq"),
+                svc = self.services.get(name, {})
+                alive = bool(svc.get("alive", False))
+                rule = rules.get(name, NO_RULE)
+                reason = (self.stall.verdict(name, body.get("pid"), rule, svc.get("since_mono", hb["at"]), now)
+                          if alive else None)
+                out[name] = {"alive": alive, "heartbeat_age_s": round(now - hb["at"], 3), "seq": body.get("seq"),
                              "pid": body.get("pid"), "sent": dict(body.get("sent") or {}),
                              "received": dict(body.get("received") or {}),
                              "handled": dict(body.get("handled") or {}), "gauges": dict(body.get("gauges") or {}),
+                             "links": body.get("links"),
                              "stalled": reason is not None, "stall_reason": reason,
-                             "rule": {"input": inp, "output": outp, "after_s": after}}
+                             "rule": {"input": rule.input, "output": rule.output, "after_s": rule.after_s}}
         return out
 
     def health(self) -> dict:

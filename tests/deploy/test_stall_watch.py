@@ -1,4 +1,4 @@
-"""deploy/stall.py's StallWatch and deploy/watchdog.py's fleet rules on synthetic heartbeats (no
+"""shared/wire/stall.py's StallWatch and deploy/watchdog.py's fleet rules on synthetic heartbeats (no
 Zenoh): a silent process is a stall within after_s + one heartbeat while the others' arrive; no
 verdict while the bus is down; keys are per robot in a fleet (a stopped simulator does not make
 its idle controller, or another robot's, look stalled); a partition (a robot's heartbeats gone)
@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 
 from deploy.fleet import STALL_RULES, generate, watchdog_roots
-from deploy.stall import StallRule, StallWatch
 from deploy.watchdog import RulesError, Watchdog, fleet_name, qualify, resolve_rule
+from shared.wire.stall import StallRule, StallWatch
 
 PREFIX, SITE = "splatpilot", "site"
 

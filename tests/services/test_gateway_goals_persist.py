@@ -25,8 +25,8 @@ KEYS = Keys("r0")
 
 def test_stall_rules_match_the_graph(tmp_path: Path) -> None:
     graph = load_graph(ROOT / "deploy" / "graph.toml", tmp_path)
-    rules = {s.name: (s.stall.input, s.stall.output, s.stall.after_s) for s in graph.services if s.stall}
-    assert rules == STALL_RULES
+    rules = {s.name: s.stall for s in graph.services if s.stall}
+    assert rules == STALL_RULES  # StallRule values: input, output, after_s, startup_s, warmup_s
 
 
 def test_goals_survive_a_gateway_kill(tmp_path: Path) -> None:

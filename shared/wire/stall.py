@@ -3,9 +3,9 @@
 Every service publishes a heartbeat `health/<name>` with its loop counters (ServiceNode:
 `sent` per key, `pid`). A `StallWatch` is fed `(arrival time, heartbeat body)` and asked, per
 service it judges, `verdict(name, pid, rule, alive_since, now)`: the reason it counts as
-stalled, or None. The one robot's supervisor (deploy/supervisor.py) and the fleet's per-host
-watchdog (deploy/watchdog.py) both use it; what they do with a verdict (SIGKILL, restart) is
-theirs.
+stalled, or None. The one robot's supervisor (deploy/supervisor.py), the fleet's per-host
+watchdog (deploy/watchdog.py) and the gateway's health panel all use it; what they do with a
+verdict (SIGKILL and restart; or, the gateway, only show it) is theirs.
 
 A service with a `StallRule` is stalled when
 
