@@ -70,6 +70,11 @@ ROUTER_CONFIG = """{
 SUBNET = "10.231.0"
 
 
+# SCHED_FIFO priorities of the loop's processes (generate(realtime=True)); as deploy/graph.toml's:
+# the simulator (the robot's clock) above the site's safety service above the controllers and routers
+LOOP_RT_PRIORITY = {"simulator": 60, "fleet_safety": 55, "controller": 50, "router": 50}
+
+
 def new_zid() -> str:
     """A fresh Zenoh id: 32 lowercase hex digits, no leading 0 (zenoh refuses one)."""
     return f"{secrets.randbits(128) | (1 << 127):032x}"
@@ -264,7 +269,7 @@ def host_of(i: int, hosts: int) -> int:
 def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0, model: str = "drone",
              scene: str = "stonehenge", prefix: str = "splatpilot", site: str = "site",
              obs_hz: float = 0.0, gateway_port: int = 0, command_hold_ticks: float = 2.5,
-             auth: str = "acl") -> dict[str, Any]:
+             auth: str = "acl", realtime: bool = True) -> dict[str, Any]:
     """The fleet graph as a dict (written as TOML by `write`).
 
     command_hold_ticks: a simulator applies a command for at most this many control periods,
@@ -310,8 +315,11 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
     for s in services:
         s.update(ROLE_KEYS[s["role"]])
         s["stall"] = dict(STALL_RULES[s["role"]])
+        if realtime and s["role"] in LOOP_RT_PRIORITY:
+            s["rt_priority"] = LOOP_RT_PRIORITY[s["role"]]
     return {"fleet": {"prefix": prefix, "site": site, "robots": ids, "hosts": hosts, "rate_hz": rate_hz,
                       "model": model, "scene": scene, "netns": netns, "auth": auth,
+                      "router_rt_priority": LOOP_RT_PRIORITY["router"] if realtime else 0,
                       "starts": [list(p) for p in start_positions(robots)],
                       "goals": [list(p) for p in goal_positions(robots)]},
             "host": host_list, "service": services}
@@ -399,6 +407,25 @@ class Proc:
     reports: bool = False  # its stdout comes through FleetRun (a watchdog's verdicts), copied to its log
 
 
+def realtime_allowed() -> bool:
+    """Whether this process may give threads SCHED_FIFO (root, CAP_SYS_NICE or an rtprio limit)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    ok = [False]
+
+    def probe() -> None:  # a throwaway thread, so this process's own policy never changes
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            ok[0] = True
+        except OSError:
+            pass
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return ok[0]
+
+
 STALL_LINE = "watchdog: stalled "  # a watchdog's verdict: "watchdog: stalled <service> pid=<pid>: <reason>"
 CONFIG_ERROR_RC = 78  # a service's "configuration error" exit (services.common.ConfigError): never restarted
 MAX_RESTARTS = 5  # per service and run; then it stays down (and its robot brakes: no terms or no commands)
@@ -418,6 +445,7 @@ class FleetRun:
     restart: bool = True  # restart a service that exits while the run is up (not the routers)
     stalls: list[dict[str, Any]] = field(default_factory=list)  # the watchdogs' verdicts acted on
     _netns_made: bool = False
+    _realtime: bool | None = None  # whether SCHED_FIFO may be given (asked once)
     _stopping: threading.Event = field(default_factory=threading.Event)
     _watcher: threading.Thread | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)  # a restart vs. a stall kill of one proc
@@ -442,7 +470,9 @@ class FleetRun:
         return next(h for h in self.graph["host"] if h["name"] == name)
 
     def _spawn(self, name: str, host: dict[str, Any], argv: list[str], env: dict[str, str],
-               reports: bool = False) -> Proc:
+               reports: bool = False, rt_priority: int = 0) -> Proc:
+        if rt_priority and self._realtime_ok():  # its threads inherit it; a restart runs the same command
+            argv = ["chrt", "--fifo", str(int(rt_priority)), *argv]
         cmd = (["ip", "netns", "exec", host["netns"]] if host["netns"] else []) + argv
         proc = Proc(name, host["name"], self._popen(cmd, env, self.log_dir / f"{name}.log", reports),
                     self.log_dir / f"{name}.log", cmd, env, reports=reports)
@@ -450,6 +480,14 @@ class FleetRun:
             self._read_reports(proc)
         self.procs.append(proc)
         return proc
+
+    def _realtime_ok(self) -> bool:
+        if self._realtime is None:
+            self._realtime = realtime_allowed() and shutil.which("chrt") is not None
+            if not self._realtime:
+                print("fleet: real-time scheduling refused here (needs root, CAP_SYS_NICE or `ulimit -r`, and "
+                      "chrt): the loop runs at normal priority", file=sys.stderr, flush=True)
+        return self._realtime
 
     def _popen(self, cmd: list[str], env: dict[str, str], log: Path, reports: bool) -> subprocess.Popen[bytes]:
         """Start cmd with its output appended to log (or, `reports`, to a pipe that _read_reports copies there)."""
@@ -554,7 +592,8 @@ class FleetRun:
                                                     "--prefix", self.graph["fleet"]["prefix"],
                                                     "--zenoh-config",
                                                     str(self.log_dir / f"zenoh-router.{h['name']}.json5"),
-                                                    *auth_args], env)
+                                                    *auth_args], env,
+                        rt_priority=int(self.graph["fleet"].get("router_rt_priority", 0)))
         self.wait_ready([p for p in self.procs], "router: listening", 30.0)
         for stale in [*self.log_dir.glob("*.simulator.state"), *self.log_dir.glob("*.controller")]:
             # what an earlier run in this directory left: a restart resumes, a new run starts fresh
@@ -566,7 +605,8 @@ class FleetRun:
                     "log_dir": str(self.log_dir.resolve())}
             args = [str(a).format(**fill) for a in s["args"]]
             started.append(self._spawn(s["name"], h, [self.python, "-m", s["module"], *args],
-                                       {**base_env, **self.env_for(identity(s))}))
+                                       {**base_env, **self.env_for(identity(s))},
+                                       rt_priority=int(s.get("rt_priority", 0))))
         self.wait_ready(started, None, ready_timeout_s)
         if self.restart:  # stall kills need the restart to bring the service back
             dogs = [self._spawn(f"{h['name']}.watchdog", h,

@@ -140,10 +140,10 @@ class Watchdog:
         out = []
         for name, rule in self.rules.items():
             tr = self.watch.tracks.get(name)
-            if tr is None or self.reported.get(name) == tr.pid or not pid_running(tr.pid):
-                continue  # nothing heard yet (its start is FleetRun's), already reported, or exited
+            if tr is None or self.reported.get(name) == tr.pid:
+                continue  # nothing heard yet (its start is FleetRun's), or already reported
             reason = self.watch.verdict(name, tr.pid, rule, tr.since, now)
-            if reason is not None:
+            if reason is not None and pid_running(tr.pid):  # (/proc read only for a verdict: 20 Hz x services)
                 self.reported[name] = tr.pid
                 out.append((name, int(tr.pid), reason))
         return out

@@ -13,7 +13,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from deploy.fleet import FleetRun, check_graph, generate, host_of, load, netns_check, to_toml
+from deploy.fleet import FleetRun, check_graph, generate, host_of, load, netns_check, realtime_allowed, to_toml
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -34,6 +34,11 @@ def test_generated_graph_places_the_site_and_the_robots(tmp_path):
     assert load(path) == g  # the TOML holds the whole graph
     one = generate(2, 1)
     assert {s["host"] for s in one["service"]} == {"h0"}
+    rt = {s["role"]: s.get("rt_priority", 0) for s in g["service"]}  # the loop real-time, as the one-robot graph
+    assert rt == {"map_store": 0, "gateway": 0, "fleet_safety": 55, "simulator": 60, "controller": 50}
+    assert g["fleet"]["router_rt_priority"] == 50
+    off = generate(8, 3, realtime=False)
+    assert all("rt_priority" not in s for s in off["service"]) and off["fleet"]["router_rt_priority"] == 0
 
 
 def test_graph_check_refuses_unknown_keys_and_hosts():
@@ -83,6 +88,12 @@ def test_loopback_fleet_robots_by_id(tmp_path):
                 rec = c.get(f"/robots/r1/goals/{gid}").json()
             assert rec["status"] == "reached", rec
             assert c.get("/robots/r0/goals").json()[-1]["status"] == "reached"
+        if realtime_allowed():  # the loop's processes run SCHED_FIFO at their priority, the others do not
+            pids = fr.pids()
+            assert os.sched_getscheduler(pids["r0.simulator"]) == os.SCHED_FIFO
+            assert os.sched_getparam(pids["r0.simulator"]).sched_priority == 60
+            assert os.sched_getscheduler(pids["h0.router"]) == os.SCHED_FIFO
+            assert os.sched_getscheduler(pids["gateway"]) == os.SCHED_OTHER
 
 
 @pytest.mark.slow
