@@ -598,7 +598,7 @@ class Simulation:
                     "paused": self.paused, "collided": self.collided, "ticks": self.ticks,
                     "missed_ticks": self.missed_ticks, "collisions": self.collisions, "commands": self.commands,
                     "bad_commands": self.bad_commands + self.wire_drops(), "stale_ticks": self.stale_ticks,
-                    "brake_ticks": self.brake_ticks, "resumed": self.resumed,
+                    "brake_ticks": self.brake_ticks, "resumed": self.resumed, "epoch": self.epoch,
                     "clipped_commands": self.clipped_commands, "old_commands": self.old_commands,
                     "clearance": self.clearance, "rate_hz": self.config.rate_hz,
                     "contact_lag_max": self.contact_lag_max, "contact_waits": self.contact_waits}
