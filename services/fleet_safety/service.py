@@ -81,6 +81,14 @@ class FleetSafetyService:
         self.map_version = -1
         self._map_event = threading.Event()
         self.answered = 0
+        # robot -> its newest state not answered yet, in arrival order: the Zenoh callback only
+        # stores it, one worker answers them. An older unanswered state of the same robot is
+        # replaced (superseded): under load the service answers fewer states, never stale ones
+        # (it once answered every state in its callback, fell 1-8 s behind at 8 robots, and every
+        # term came too late for its controller)
+        self._pending: dict[str, dict] = {}
+        self._pending_cv = threading.Condition()
+        self.superseded = 0
 
     def load_map(self) -> None:
         version, splat_map = fetch_map(self.node, self.node.keys, timeout=self.config.map_timeout_s)
@@ -113,14 +121,44 @@ class FleetSafetyService:
         return out
 
     def on_state(self, robot: str, body: dict) -> None:
+        """A robot's state (Zenoh thread): the newest position of that neighbour, and the state to answer."""
         if self.barrier is None:
             return
-        t0 = time.perf_counter()
         x = np.asarray(body["x"], dtype=np.float64)
         if x.shape != (self.model.n,):
             raise ValueError(f"sim.state x: expected {self.model.n} values, got {x.shape}")
+        body["x"] = x
+        self._latest[robot] = (x, float(body.get("t_wall", time.time())))
+        with self._pending_cv:
+            if self._pending.pop(robot, None) is not None:
+                self.superseded += 1
+            self._pending[robot] = body  # at the end: robots are answered in the order their states came
+            self._pending_cv.notify()
+
+    def answer_pending(self, stop: threading.Event) -> None:
+        """The worker: answer the oldest pending state (each robot's newest) until stop."""
+        while not stop.is_set():
+            with self._pending_cv:
+                if not self._pending_cv.wait_for(lambda: bool(self._pending), 0.2):
+                    continue
+                robot = next(iter(self._pending))
+                body = self._pending.pop(robot)
+            try:
+                self.answer(robot, body)
+            except Exception:  # one bad state or a closing session: logged, the others still answered
+                if stop.is_set():
+                    return
+                log.exception("fleet_safety: answering %s's state %s failed", robot, body.get("stamp"))
+
+    def pending(self) -> int:
+        with self._pending_cv:
+            return len(self._pending)
+
+    def answer(self, robot: str, body: dict) -> None:
+        """The terms of one robot's state: the map row and the pair rows against the others."""
+        t0 = time.perf_counter()
+        x = body["x"]
         t_wall = float(body.get("t_wall", time.time()))
-        self._latest[robot] = (x, t_wall)
         prm = self.params
         with self._lock:  # the barrier keeps a warm-start hint; a reload swaps barrier and version together
             terms = safety_terms(self.model, x, self.barrier, prm)
@@ -162,7 +200,12 @@ def main(config: FleetSafetyConfig, stop: threading.Event | None = None) -> int:
         threading.Thread(target=svc.map_loader, args=(stop,), daemon=True, name="map-loader").start()
         for r, k in svc.keys.items():
             node.subscribe(k.sim_state, "sim.state", lambda body, r=r: svc.on_state(r, body))
+        node.gauges["pending"] = svc.pending
+        node.gauges["superseded"] = lambda: svc.superseded
+        worker = threading.Thread(target=svc.answer_pending, args=(stop,), daemon=True, name="answer")
+        worker.start()
         node.announce()
         print(f"fleet_safety: ready (map version {svc.map_version}, robots {','.join(config.robots)})", flush=True)
         stop.wait()
+        worker.join(2.0)
     return 0
