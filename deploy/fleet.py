@@ -269,7 +269,7 @@ def host_of(i: int, hosts: int) -> int:
 def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0, model: str = "drone",
              scene: str = "stonehenge", prefix: str = "splatpilot", site: str = "site",
              obs_hz: float = 0.0, gateway_port: int = 0, command_hold_ticks: float = 2.5,
-             auth: str = "acl", realtime: bool = True) -> dict[str, Any]:
+             auth: str = "acl", realtime: bool = False) -> dict[str, Any]:
     """The fleet graph as a dict (written as TOML by `write`).
 
     command_hold_ticks: a simulator applies a command for at most this many control periods,

@@ -34,11 +34,11 @@ def test_generated_graph_places_the_site_and_the_robots(tmp_path):
     assert load(path) == g  # the TOML holds the whole graph
     one = generate(2, 1)
     assert {s["host"] for s in one["service"]} == {"h0"}
-    rt = {s["role"]: s.get("rt_priority", 0) for s in g["service"]}  # the loop real-time, as the one-robot graph
-    assert rt == {"map_store": 0, "gateway": 0, "fleet_safety": 55, "simulator": 60, "controller": 50}
-    assert g["fleet"]["router_rt_priority"] == 50
-    off = generate(8, 3, realtime=False)
-    assert all("rt_priority" not in s for s in off["service"]) and off["fleet"]["router_rt_priority"] == 0
+    rt = generate(8, 3, realtime=True)  # the loop real-time, as the one-robot graph (off by default)
+    assert {s["role"]: s.get("rt_priority", 0) for s in rt["service"]} == {
+        "map_store": 0, "gateway": 0, "fleet_safety": 55, "simulator": 60, "controller": 50}
+    assert rt["fleet"]["router_rt_priority"] == 50
+    assert all("rt_priority" not in s for s in g["service"]) and g["fleet"]["router_rt_priority"] == 0
 
 
 def test_graph_check_refuses_unknown_keys_and_hosts():
@@ -58,7 +58,7 @@ def test_graph_check_refuses_unknown_keys_and_hosts():
 def test_loopback_fleet_robots_by_id(tmp_path):
     """Two robots on one host (loopback): the gateway lists both, a goal for r1 by HTTP and one
     for r0 by the CLI (`goal --robot r0 --wait`) are reached; an unknown robot is a 404."""
-    g = generate(2, 1)
+    g = generate(2, 1, realtime=True)
     with FleetRun(g, tmp_path / "logs") as fr:
         url = fr.gateway_url()
         assert url
