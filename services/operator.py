@@ -532,6 +532,20 @@ def recording_files(out: Path) -> list[Path]:
                   and (p == out or p.name[len(out.stem):len(out.stem) + 1] == "."))
 
 
+def _size(p: Path) -> int:
+    try:
+        return p.stat().st_size
+    except OSError:  # renamed by the recorder since it was listed
+        return 0
+
+
+def _mtime(p: Path) -> float:
+    try:
+        return p.stat().st_mtime
+    except OSError:
+        return 0.0
+
+
 def headless_hint(files: str) -> str:
     return (f"no display (ssh, a server)? `rerun --serve-web --bind 127.0.0.1 --web-viewer-port 9090 {files}` "
             f"serves the rerun web viewer; open the URL it prints (http://127.0.0.1:9090?url=...; from another "
@@ -562,6 +576,8 @@ def cmd_record(state_file: str | None) -> int:
             continue
         seen.add(key)
         files = recording_files(out)
+        if live and out not in files and files:  # the recorder is between two segments (it renames the
+            files.append(out)  # open file to a part, then opens `out` afresh): it is being written all the same
         if files:
             found.append((what, files, live))
     if not found:
@@ -573,8 +589,9 @@ def cmd_record(state_file: str | None) -> int:
     for what, files, live in found:
         print(f"{what}:")
         for p in files:
-            print(f"  {p}  {p.stat().st_size / 1e6:.1f} MB" + ("  (being written)" if live else ""))
-    what, files, _ = min(found, key=lambda f: (not f[2], -max(p.stat().st_mtime for p in f[1])))  # live, newest
+            size = f"{_size(p) / 1e6:.1f} MB" if p.exists() else "new segment"
+            print(f"  {p}  {size}" + ("  (being written)" if live else ""))
+    what, files, _ = min(found, key=lambda f: (not f[2], -max(_mtime(p) for p in f[1])))  # live, newest
     parts = [str(p) for p in files if ".part" in p.name]
     main_file = next((str(p) for p in files if p.name.count(".") == 1), str(files[-1]))
     to_open = " ".join(parts + [main_file])
