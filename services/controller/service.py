@@ -43,6 +43,7 @@ from shared.safety.qp import ConflictAwareQP
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode, stop_on_signals
+from shared.wire.validate import epoch_of
 
 log = logging.getLogger("splatpilot.controller")
 TERMS_KEPT = 64  # safety terms kept for states not yet handled (a tick waits for its state's own)
@@ -122,9 +123,8 @@ class ControllerService:
             self._cv.notify_all()
 
     def on_terms(self, body: dict) -> None:
-        epoch = body.get("epoch")
         with self._cv:
-            self._terms[(epoch if isinstance(epoch, str) else None, int(body["stamp"]))] = body
+            self._terms[(epoch_of(body), int(body["stamp"]))] = body
             if len(self._terms) > TERMS_KEPT:  # the oldest arrivals go (not the smallest stamps: after a
                 for k in list(self._terms)[:-TERMS_KEPT // 2]:  # simulator restart those are the new run's)
                     del self._terms[k]
@@ -299,8 +299,7 @@ class ControllerService:
             self._state_seen = stamp
             if self.terms_of is None:
                 deadline = state["_t_recv"] + self.params.safety_max_age_s
-                epoch = state.get("epoch")
-                key = (epoch if isinstance(epoch, str) else None, stamp)
+                key = (epoch_of(state), stamp)
                 self._cv.wait_for(lambda: key in self._terms or time.monotonic() >= deadline,
                                   max(0.0, deadline - time.monotonic()))
                 terms = self._terms.get(key)

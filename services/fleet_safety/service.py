@@ -38,6 +38,7 @@ from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.mapwire import fetch_map
 from shared.wire.node import ServiceNode, retry_until_ready, run_on_event, stop_on_signals
+from shared.wire.validate import epoch_of
 
 log = logging.getLogger("splatpilot.fleet_safety")
 
@@ -170,7 +171,7 @@ class FleetSafetyService:
         mine = priority(robot)
         by_id = {nb.robot: nb for nb in nbs}
         self.node.publish(self.keys[robot].safety_terms, "safety.terms", {
-            "stamp": int(body["stamp"]), "epoch": body.get("epoch") if isinstance(body.get("epoch"), str) else None,
+            "stamp": int(body["stamp"]), "epoch": epoch_of(body),
             "t_wall_state": t_wall, "map_version": version,
             "params_version": 0, "model": self.model.name, "x": x, "h": bv.h, "grad": bv.grad,
             "hess": bv.hess, "rho_min": bv.rho_min, "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,

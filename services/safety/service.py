@@ -27,14 +27,9 @@ from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.mapwire import fetch_map
 from shared.wire.node import ServiceNode, retry_until_ready, run_on_event, stop_on_signals
+from shared.wire.validate import epoch_of
 
 log = logging.getLogger("splatpilot.safety")
-
-
-def _epoch(state: dict) -> str | None:
-    """The simulator run a state comes from (its stamps start at 0 in every run), echoed in the terms."""
-    epoch = state.get("epoch")
-    return epoch if isinstance(epoch, str) else None
 
 
 def process_age_s() -> float | None:
@@ -147,7 +142,7 @@ class SafetyService:
             terms = safety_terms(self.model, x, cur.barrier, cur.params)
         bv, row, psi1 = terms.bv, terms.row, terms.psi1
         return {
-            "stamp": int(body["stamp"]), "epoch": _epoch(body), "t_wall_state": float(body.get("t_wall", 0.0)),
+            "stamp": int(body["stamp"]), "epoch": epoch_of(body), "t_wall_state": float(body.get("t_wall", 0.0)),
             "map_version": cur.version, "params_version": cur.params_version, "model": self.model.name,
             "x": x, "h": bv.h, "grad": bv.grad, "hess": bv.hess, "rho_min": bv.rho_min,
             "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,

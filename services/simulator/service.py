@@ -85,8 +85,8 @@ SERVICE_NAME = "simulator"
 # Positions the contact checker may have unchecked before a tick waits for it: at 500 Hz,
 # 0.2 s of motion (the checker reports a contact at most that late; it never skips one)
 CONTACT_LAG_MAX = 100
-STALE_RUN_LOGGED = 3  # a run of stale ticks this long (or longer) is logged when it ends,
-STALE_LOG_EVERY_S = 1.0  # at most one such line per second (the others are counted in the next)
+STALE_RUN_LOGGED = 3  # a run of stale ticks this long (or longer) is an outage, logged after it ends,
+STALE_LOG_EVERY_S = 1.0  # by the outage logger thread, at most one line per second (the tick only counts)
 _P = Params()
 
 
@@ -311,8 +311,7 @@ class Simulation:
         self.bad_commands = 0
         self.stale_ticks = 0
         self.stale_run = 0  # consecutive stale ticks now (logged when the run ends: an outage's length)
-        self._stale_logged_at = -math.inf
-        self._stale_runs_unlogged = 0
+        self.outages: list[tuple[int, int, int]] = []  # (stale ticks, command stamp, seq) not yet logged
         self.brake_ticks = 0  # ticks braking on a brake command
         self.resumed = False  # started from state_file
         self.clipped_commands = 0  # inputs outside the model's box, clipped to it (as an actuator does)
@@ -532,15 +531,9 @@ class Simulation:
                 self.stale_ticks += 1
                 self.stale_run += 1
             if fresh and self.stale_run:
-                if self.stale_run >= STALE_RUN_LOGGED:  # an outage of the loop, as the robot saw it
-                    if now - self._stale_logged_at >= STALE_LOG_EVERY_S:
-                        log.warning("simulator: %d ticks (%.2f s) without a fresh command, braking; the command "
-                                    "now applied answers state %d of %d (%d more since the last line)",
-                                    self.stale_run, self.stale_run * self.dt, cmd[2], self.seq,
-                                    self._stale_runs_unlogged)
-                        self._stale_logged_at, self._stale_runs_unlogged = now, 0
-                    else:
-                        self._stale_runs_unlogged += 1
+                # an outage of the loop, as the robot saw it: counted here, written by log_outages
+                if self.stale_run >= STALE_RUN_LOGGED and len(self.outages) < 64:
+                    self.outages.append((self.stale_run, cmd[2], self.seq))
                 self.stale_run = 0
             x = np.asarray(self.model.step(self.x, u, self.dt), dtype=np.float64)
             if self.braking and self.model.position_relative_degree == 2:
@@ -667,6 +660,19 @@ class Observer:
                 "render_ms": (time.perf_counter() - t0) * 1e3}
 
 
+def log_outages(sim: Simulation, stop: threading.Event, every_s: float = STALE_LOG_EVERY_S) -> None:
+    """Write the loop's outages the tick counted (sim.outages), one line per `every_s` at most,
+    off the tick's thread and lock."""
+    while not stop.wait(every_s):
+        with sim._lock:
+            outages, sim.outages = sim.outages, []
+        if outages:
+            n, cmd_stamp, seq = max(outages)
+            log.warning("simulator: %d outage(s) of the loop since the last line; the longest: %d ticks (%.2f s) "
+                        "without a fresh command, braking, ended by the command for state %d at state %d",
+                        len(outages), n, n * sim.dt, cmd_stamp, seq)
+
+
 def _observe_loop(observer: Observer, sim: Simulation, node: ServiceNode, keys: Keys, hz: float,
                   stop: threading.Event) -> None:
     background_thread()  # rendering observations never holds a CPU against the tick
@@ -741,6 +747,7 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
             node.publish(keys.sim_collision, "sim.collision", collision)
 
         checker_stop = threading.Event()
+        threading.Thread(target=log_outages, args=(sim, checker_stop), name="outages", daemon=True).start()
         if sim.contact is not None:
             sim.start_contact_checker(report_contact, checker_stop)
         dt = config.dt

@@ -155,6 +155,13 @@ SCHEMAS: dict[str, tuple[tuple[str, ...], dict[str, Check]]] = {
 }
 
 
+def epoch_of(body: dict[str, Any]) -> str | None:
+    """The simulator run a state (or the terms answering it) comes from: its stamps start at 0 in
+    every run, so (epoch, stamp) names one state. None where the sender names no run."""
+    epoch = body.get("epoch")
+    return epoch if isinstance(epoch, str) else None
+
+
 def validate(kind: str | None, body: dict[str, Any]) -> None:
     """Raise WireError if `body` is not a valid body of `kind` (unknown kinds pass)."""
     schema = SCHEMAS.get(kind) if kind is not None else None

@@ -3,6 +3,7 @@ process behind a real router: states, commands, braking, pause/resume/reset, col
 
 from __future__ import annotations
 
+import logging
 import signal
 import threading
 from pathlib import Path
@@ -10,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.simulator.service import Simulation, SimulatorConfig
+from services.simulator.service import STALE_RUN_LOGGED, Simulation, SimulatorConfig, log_outages
 from shared.maps.scenes import make_scene
 from shared.safety.dynamics import DoubleIntegrator3D
 from shared.wire.config import zenoh_config
@@ -44,6 +45,31 @@ def test_unicycle_follows_commands_and_stops_when_stale() -> None:
     assert sim.state_body()["braking"] and sim.status()["stale_ticks"] == 1
     assert not sim.set_command({"stamp": 1, "u": [1.0, 0.0, 0.0]}) and not sim.set_command({"stamp": 1, "u": "go"})
     assert not sim.set_command({"stamp": 1, "u": [float("nan"), 0.0]}) and sim.status()["bad_commands"] == 3
+
+
+def test_outages_are_counted_on_the_tick_and_written_by_the_logger(caplog) -> None:
+    """An outage (>= STALE_RUN_LOGGED stale ticks ended by a fresh command) is queued by the tick;
+    the logger thread writes one line for all outages of its period, and a short gap is no outage."""
+    cfg = SimulatorConfig(model="unicycle", height=0.4, position=(0.0, 0.0, 0.0), rate_hz=50, command_max_age_s=0.1)
+    sim = Simulation(cfg, None)
+    t = 0.0
+    for stamp, stale in ((0, 5), (1, STALE_RUN_LOGGED - 1), (2, 7), (3, 0)):
+        for _ in range(stale):
+            t += 0.2
+            sim.tick(now=t)  # no fresh command: braking
+        assert sim.set_command({"stamp": stamp, "u": [0.1, 0.0], "status": "ok"}, now=t)
+        sim.tick(now=t)
+    assert [n for n, _, _ in sim.outages] == [5, 7]  # the run of 2 is shorter than an outage
+    stop = threading.Event()
+    with caplog.at_level(logging.WARNING, logger="splatpilot.simulator"):
+        logger = threading.Thread(target=log_outages, args=(sim, stop, 0.01))
+        logger.start()
+        wait_until(lambda: not sim.outages and any("outage" in r.message for r in caplog.records), 5.0)
+        stop.set()
+        logger.join(5.0)
+    lines = [r.message for r in caplog.records if "outage" in r.message]
+    assert len(lines) == 1 and "2 outage(s)" in lines[0] and "the longest: 7 ticks" in lines[0]
+    assert "the command for state 2" in lines[0]
 
 
 @pytest.mark.parametrize("v0", [(0.5, -0.3, 0.1), (0.6, 0.0, 0.0), (0.04, 0.0, 0.0), (1e-12, 0.0, 0.0)])
