@@ -163,6 +163,7 @@ class Setup:
     scene_kw: dict = field(default_factory=dict)
     builder: str | None = None  # the make_scene name when it differs from `scene`
     probe: tuple[float, float] = (0.0, 0.0)  # the gap (h_s probe; a path within 0.6 m of it took the short way)
+    short_probe: tuple[float, float] | None = None  # where "took the short way" is read, when not the probe
 
 
 SETUPS = {
@@ -175,6 +176,9 @@ SETUPS = {
     "side_gap": Setup("side_gap", 0.15 ** 2, (-2.0, 0.0, 0.0), (2.0, 0.0), 800, None, {}, probe=(0.0, 1.6)),
     # round 3 (docs/case23.md): the slot's inner faces run along the way through (seen edge-on along travel)
     "deep_slot": Setup("deep_slot", 0.15 ** 2, (-2.5, 0.0, 0.0), (2.5, 0.0), 900, None, {}),
+    # round 4 (docs/case23.md): a door beside the way round; its near jamb is never in a forward view
+    "side_door": Setup("side_door", 0.15 ** 2, (-2.5, 0.0, 0.0), (0.0, 2.2), 1000, None, {}, probe=(0.0, 0.85),
+                       short_probe=(0.0, 1.4)),
 }
 
 
@@ -431,7 +435,8 @@ def run(
         # issue 15's task-relevant set: near the executed path, or decisive for passability
         dec = route.decisive
         task = near | dec
-        short = bool(np.min(np.hypot(path[:, 0] - gap_probe[0], path[:, 1] - gap_probe[1])) <= 0.6)
+        sx, sy = setup.short_probe or setup.probe
+        short = bool(np.min(np.hypot(path[:, 0] - sx, path[:, 1] - sy)) <= 0.6)
         extra = {"path_unc_reduction": red,
                  "decisive_unc_reduction": float(1.0 - pv[dec].mean() / setup.v0) if dec.any() else None,
                  "n_decisive": int(dec.sum()), "route": "short" if short else "long",

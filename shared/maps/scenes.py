@@ -1015,6 +1015,36 @@ def _deep_slot(seed: int = 0, *, gap: float = 0.8, depth: float = 1.6, density: 
 
 
 _BUILDERS.update({"deep_slot": _deep_slot})
+
+
+def _side_door(seed: int = 0, *, door: float = 0.8, door_x: float = 0.0, wall_y: float = 0.7,
+               wall_thickness: float = 0.3, x_low: float = -3.6, x_high: float = 3.0, wall_height: float = 2.0,
+               density: float = DENSITY, fly_height: float = 0.6) -> Scene:
+    """A thick wall along x (y in [wall_y, wall_y + wall_thickness], x from x_low to x_high) with a door
+    of width `door` centred at x = door_x, and an end wall closing the x < x_low side: a robot on the
+    near side (y < wall_y) going round passes the door, whose near jamb (the end face before the door,
+    facing +x) a camera along its travel never sees (docs/case23.md, round 4)."""
+    if not door > 0 or not x_low < door_x - door / 2 < door_x + door / 2 < x_high:
+        raise ValueError(f"door, door_x: expected a positive door inside ({x_low}, {x_high}), got {door}, {door_x}")
+    b = SceneBuilder(seed + 1, density)
+    b.add(Rect((-0.3, 0.3, 0.0), (8.0, 5.5)), GRASS, ground=True)
+    y_c, z_c, z_size = wall_y + wall_thickness / 2, (wall_height - BURY) / 2, wall_height + BURY
+    for lo, hi in ((x_low, door_x - door / 2), (door_x + door / 2, x_high)):
+        b.add(Box(((lo + hi) / 2, y_c, z_c), (hi - lo, wall_thickness, z_size), bottom=False), (0.7, 0.68, 0.62))
+    y_cap_low = -1.5
+    b.add(Box((x_low - 0.1, (y_cap_low + wall_y + wall_thickness) / 2, z_c),
+              (0.2, wall_y + wall_thickness - y_cap_low, z_size), bottom=False), (0.62, 0.6, 0.55))
+    x = np.linspace(x_low + 0.3, x_high + 0.5, 200)
+    y = np.linspace(-0.5, 2.6, 100)
+    keep = np.concatenate([np.stack([x, np.zeros_like(x), np.full_like(x, fly_height)], axis=1),
+                           np.stack([np.full_like(y, door_x), y, np.full_like(y, fly_height)], axis=1)])
+    return b.build("side_door", fly_height=fly_height, start_radius=2.0, keep_out=keep,
+                   description=f"a {wall_thickness} m thick wall ({wall_height} m high) along x from {x_low} to "
+                               f"{x_high} at y = {wall_y} with a {door} m door at x = {door_x}, closed at "
+                               f"x = {x_low}; the door is beside the way round the wall's far end")
+
+
+_BUILDERS.update({"side_door": _side_door})
 # trained-like stand-ins and the real donut (make_scene builds them too; the donut ones need the PLY)
 TRAINED_SCENE_NAMES: tuple[str, ...] = tuple(TRAINED_SIZES) + ("donut", "donut_tiled")
 ALL_SCENE_NAMES: tuple[str, ...] = SCENE_NAMES + TRAINED_SCENE_NAMES

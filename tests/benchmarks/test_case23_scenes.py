@@ -11,7 +11,7 @@ from shared.params import Params
 from shared.planning.path import Planner
 
 
-@pytest.mark.parametrize("name", ["side_gap", "narrow_gap_closed", "deep_slot"])
+@pytest.mark.parametrize("name", ["side_gap", "narrow_gap_closed", "deep_slot", "side_door"])
 def test_gap_closed_under_the_prior_open_on_the_mean(name: str) -> None:
     s = SETUPS[name]
     gt, height, _ = load_setup(s)
@@ -23,7 +23,8 @@ def test_gap_closed_under_the_prior_open_on_the_mean(name: str) -> None:
         b = _barrier(m, params)
         plan = Planner(m, params, b, height=height, options=PLAN_OPTIONS).plan(start, goal)
         assert plan.ok, (label, plan.reason)
-        passes[label] = float(np.min(np.linalg.norm(plan.points[:, :2] - probe[:2], axis=1))) <= 0.6
+        short_probe = np.array(s.short_probe or s.probe)
+        passes[label] = float(np.min(np.linalg.norm(plan.points[:, :2] - short_probe, axis=1))) <= 0.6
         if label == "prior":
             assert b.h(probe) < 0
     assert passes == {"prior": False, "mean": True}
