@@ -179,6 +179,9 @@ SETUPS = {
     # round 4 (docs/case23.md): a door beside the way round; its near jamb is never in a forward view
     "side_door": Setup("side_door", 0.15 ** 2, (-2.5, 0.0, 0.0), (0.0, 2.2), 1000, None, {}, probe=(0.0, 0.85),
                        short_probe=(0.0, 1.4)),
+    # round 4b: the same map, the start 0.8 m past the door (the door behind the first leg)
+    "side_door_behind": Setup("side_door_behind", 0.15 ** 2, (0.8, 0.0, 0.0), (0.0, 2.2), 1000, None, {},
+                              builder="side_door", probe=(0.0, 0.85), short_probe=(0.0, 1.4)),
 }
 
 
