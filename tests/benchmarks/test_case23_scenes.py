@@ -11,7 +11,7 @@ from shared.params import Params
 from shared.planning.path import Planner
 
 
-@pytest.mark.parametrize("name", ["side_gap", "narrow_gap_closed", "deep_slot", "side_door"])
+@pytest.mark.parametrize("name", ["side_gap", "narrow_gap_closed", "deep_slot", "side_door", "side_door_behind"])
 def test_gap_closed_under_the_prior_open_on_the_mean(name: str) -> None:
     s = SETUPS[name]
     gt, height, _ = load_setup(s)
