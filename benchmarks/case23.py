@@ -182,6 +182,8 @@ SETUPS = {
     # round 4b: the same map, the start 0.8 m past the door (the door behind the first leg)
     "side_door_behind": Setup("side_door_behind", 0.15 ** 2, (0.8, 0.0, 0.0), (0.0, 2.2), 1000, None, {},
                               builder="side_door", probe=(0.0, 0.85), short_probe=(0.0, 1.4)),
+    # round 4c: the real donut (no ground, no closed gap): the route round it, a prior fitting a trained map
+    "donut_pass": Setup("donut_pass", 0.05 ** 2, (-2.8, 0.0, 0.0), (2.8, 0.0), 900, None, {}, builder="donut"),
 }
 
 
