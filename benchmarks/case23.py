@@ -184,6 +184,8 @@ SETUPS = {
                               builder="side_door", probe=(0.0, 0.85), short_probe=(0.0, 1.4)),
     # round 4c: the real donut (no ground, no closed gap): the route round it, a prior fitting a trained map
     "donut_pass": Setup("donut_pass", 0.05 ** 2, (-2.8, 0.0, 0.0), (2.8, 0.0), 900, None, {}, builder="donut"),
+    # round 4f: the 100K trained-like stand-in with the planner (issue 15, step 2)
+    "trained_100k": Setup("trained_100k", 0.05 ** 2, (0.0, -2.4, 0.0), (0.0, 2.4), 1000, None, {}),
 }
 
 
