@@ -6,8 +6,9 @@
 `write` generates the graph (a TOML file: [fleet], one [[host]] per host, one [[service]] per
 process) instead of a hand-written one. Host h0 is the site: its router, the site map store
 (`--site`: map keys `<prefix>/<site>/map/*`, every robot's observations fused), the site
-safety service (services.fleet_safety: the map row and the pair rows of every robot) and the
-gateway (`--robots`: /robots/{id}/goals). Every other host runs its own router, linked to h0's
+safety service (services.fleet_safety: the map row and the pair rows of every robot), the site
+planner (services.planner `--robots`: every robot's routes on the site map; each controller
+requires it) and the gateway (`--robots`: /robots/{id}/goals). Every other host runs its own router, linked to h0's
 (a star), and the simulator and controller of its robots (round robin over h1..h<H-1>; with
 H = 1 everything runs on h0). Each service is a Zenoh client of its own host's router.
 
@@ -94,7 +95,10 @@ ROLE_KEYS: dict[str, dict[str, list[str]]] = {
     "simulator": {"pubs": ["sim/state", "sim/collision", "sim/observation"], "subs": ["ctrl/cmd"],
                   "queryables": ["sim/control"]},
     "controller": {"pubs": ["ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry"],
-                   "subs": ["sim/state", "safety/terms", "sim/collision"], "queryables": ["ctrl/goal"]},
+                   "subs": ["sim/state", "safety/terms", "sim/collision", "plan/path"], "queryables": ["ctrl/goal"],
+                   "gets": ["plan/request"]},
+    "planner": {"pubs": ["plan/path"], "subs": ["sim/state", "map/version", "params"],
+                "queryables": ["plan/request"], "gets": ["map/query", "params"]},
 }
 
 
@@ -106,6 +110,7 @@ STALL_RULES: dict[str, dict[str, Any]] = {
     "fleet_safety": {"input": "sim/state", "output": "safety/terms", "after_s": 0.8},  # terms per state
     "map_store": {"after_s": 10.0},
     "gateway": {"after_s": 10.0},
+    "planner": {"after_s": 10.0},  # it answers on demand: only its heartbeat is watched
 }
 
 
@@ -119,10 +124,12 @@ FLEET_SITE_GRANTS: dict[str, dict[str, list[str]]] = {  # per robot, besides the
     "fleet_safety": {"pub": ["safety/terms"], "sub": ["sim/state"]},
     "gateway": {"sub": ["sim/state", "ctrl/goal_status"], "get": ["ctrl/goal"]},
     "map_store": {},
+    "planner": {"pub": ["plan/path"], "sub": ["sim/state"], "queryable": ["plan/request"]},
     "monitor": {"sub": ["sim/state", "ctrl/cmd", "sim/collision", "ctrl/goal_status"]},
 }
 FLEET_SITE_OWN: dict[str, dict[str, Any]] = {  # on the site's own root (map_store, gateway: the table's)
     "fleet_safety": {"sub": ["map/version"], "get": ["map/query"]},
+    "planner": {"sub": ["map/version", "params"], "get": ["map/query", "params"]},
     "monitor": {},
 }
 # router <-> router links: what a router forwards for its clients (already checked at their own router)
@@ -295,6 +302,10 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
          "role": "fleet_safety",
          "args": ["--connect", "{connect}", "--robots", ",".join(ids), "--site", site, "--prefix", prefix,
                   "--model", model, "--rate-hz", str(rate_hz)]},
+        # one planner for the site: every robot's routes on the one map (its grid built once)
+        {"name": "planner", "host": "h0", "robot": site, "module": "services.planner", "role": "planner",
+         "args": ["--connect", "{connect}", "--robots", ",".join(ids), "--site", site, "--prefix", prefix,
+                  "--model", model]},
         {"name": "gateway", "host": "h0", "robot": site, "module": "services.gateway", "role": "gateway",
          "args": ["--zenoh-connect", "{connect}", "--robot", site, "--prefix", prefix, "--robots", ",".join(ids),
                   "--port", str(gateway_port or (8080 if netns else 0)), "--host", "127.0.0.1"]},
@@ -311,7 +322,7 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
         services.append({"name": f"{rid}.controller", "host": host, "robot": rid, "module": "services.controller",
                          "role": "controller",
                          "args": ["--connect", "{connect}", "--robot", rid, "--model", model,
-                                  "--planner", "optional", "--state-dir", "{log_dir}/" + f"{rid}.controller"]})
+                                  "--planner", "required", "--state-dir", "{log_dir}/" + f"{rid}.controller"]})
     for s in services:
         s.update(ROLE_KEYS[s["role"]])
         s["stall"] = dict(STALL_RULES[s["role"]])

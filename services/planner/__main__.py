@@ -10,9 +10,14 @@ def parse_args(argv: list[str] | None = None) -> PlannerConfig:
     ap = argparse.ArgumentParser(prog="python -m services.planner", description="splatpilot route planner")
     add_node_args(ap, model="double_integrator", height=0.5)
     ap.add_argument("--map-timeout", type=float, default=60.0)
+    ap.add_argument("--robots", default="", help="comma-separated robot ids: one site planner for all of them")
+    ap.add_argument("--site", default="site", help="with --robots: the site whose map they share")
+    ap.add_argument("--prefix", default="splatpilot")
     a = ap.parse_args(argv)
+    robots = tuple(r.strip() for r in a.robots.split(",") if r.strip())
     return PlannerConfig(connect=endpoints(a.connect), robot=a.robot, model=a.model, height=a.height,
-                         map_timeout_s=a.map_timeout)
+                         map_timeout_s=a.map_timeout, robots=robots, prefix=a.prefix,
+                         site=a.site if robots else None)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,12 @@
 """The planner service: routes from the robot to its goal through the current belief map.
 
     python -m services.planner --connect tcp/127.0.0.1:7447 --model double_integrator
+    python -m services.planner --robots r0,r1,r2 --site site --model drone   # a fleet's site planner
+
+One process serves one robot (`--robot`) or, with `--robots`, every robot of a fleet on the site
+map (`<prefix>/<site>/map/*`): one map, one index and one risk grid for all of them, a route and a
+position per robot, each robot's requests on its own `plan/request` and its routes on its own
+`plan/path`.
 
 Answers `plan.request` queries {goal_id, goal [3], start [3]?} with a `plan.path` body and
 publishes the same on `plan/path`: {goal_id, plan_version, map_version, params_version, ok,
@@ -52,6 +58,13 @@ class PlannerConfig:
     model: str = "double_integrator"
     height: float = 0.5  # a planar model's height [m]
     map_timeout_s: float = 60.0
+    robots: tuple[str, ...] = ()  # a site planner's robots (the map: the site's); () -> just `robot`
+    prefix: str = "splatpilot"
+    site: str | None = None  # with robots: the site whose map they share
+
+    @property
+    def served(self) -> tuple[str, ...]:
+        return self.robots or (self.robot,)
 
 
 @dataclass
@@ -86,7 +99,10 @@ class PlannerService:
     def __init__(self, config: PlannerConfig, node: ServiceNode) -> None:
         self.config = config
         self.node = node
-        self.keys = node.keys
+        self.keys = node.keys  # the map's and the parameters' (a site planner: the site's)
+        # each robot's plan/request, plan/path and sim/state
+        self.robot_keys = ({r: Keys(r, config.prefix, config.site) for r in config.robots} if config.robots
+                           else {config.robot: node.keys})
         self.model = make_model(config.model, height=config.height)
         self.planar = bool(getattr(self.model, "planar", False))
         self.params = Params()
@@ -101,9 +117,9 @@ class PlannerService:
         self._grid_event = threading.Event()  # the grid worker: a planner may lack its grid
         self._grid_of: _GridOf | None = None
         self._replanned_version = -1
-        self._position: np.ndarray | None = None
-        self.active: _Active | None = None
-        self.plan_version = 0
+        self.positions: dict[str, np.ndarray] = {}  # each robot's latest position (sim.state)
+        self.active: dict[str, _Active] = {}  # the goal each robot follows
+        self.plan_version = 0  # one counter for all robots: increasing for each of them
         self.counters = {"requests": 0, "plans": 0, "unreachable": 0, "replans_map": 0, "grid_updates": 0,
                          "grid_builds": 0}
 
@@ -161,10 +177,9 @@ class PlannerService:
             log.info("planner: risk grid of map version %d updated in %.2f s (%d voxels recomputed)", version,
                      time.perf_counter() - t0, g1.recomputed)
         else:
-            pos = self._position
-            if pos is None:
+            if not self.positions:
                 return False
-            _, ms = planner.grid_for(pos[None, :])
+            _, ms = planner.grid_for(np.stack(list(self.positions.values())))
             self.counters["grid_builds"] += 1
             log.info("planner: risk grid of map version %d built in %.0f ms", version, ms)
         g = planner.grid
@@ -194,7 +209,7 @@ class PlannerService:
         """Build (or update) the risk grid now, waiting up to wait_s for the robot's position, so
         that a goal waits only for the search (the grid is the slow part: seconds at 500K splats)."""
         deadline = time.monotonic() + wait_s
-        while self._position is None and time.monotonic() < deadline:
+        while not self.positions and time.monotonic() < deadline:
             time.sleep(0.05)
         with self._plan_lock:
             self.ensure_grid()
@@ -221,16 +236,17 @@ class PlannerService:
             if self._index is not None:
                 self._rebuild()
 
-    def on_state(self, body: dict) -> None:
+    def on_state(self, body: dict, robot: str | None = None) -> None:
         x = np.asarray(body.get("x"), dtype=np.float64)
         if x.shape == (self.model.n,) and np.isfinite(x).all():
-            self._position = self.model.position(x).copy()
+            self.positions[robot or self.config.robot] = self.model.position(x).copy()
 
     # -- planning -------------------------------------------------------------------------
-    def _plan(self, goal_id: str, start: np.ndarray, goal: np.ndarray) -> dict:
+    def _plan(self, goal_id: str, start: np.ndarray, goal: np.ndarray, robot: str | None = None) -> dict:
+        robot = robot or self.config.robot
         with self._plan_lock:
-            if self._position is None:
-                self._position = np.asarray(start, dtype=np.float64).copy()
+            if robot not in self.positions:
+                self.positions[robot] = np.asarray(start, dtype=np.float64).copy()
             self.ensure_grid()  # the current version's grid (updated, or built here)
             with self._lock:
                 planner, map_version, params_version = self.planner, self.map_version, self.params_version
@@ -240,37 +256,39 @@ class PlannerService:
             self.plan_version += 1
             body = {"goal_id": goal_id, "plan_version": self.plan_version, "map_version": map_version,
                     "params_version": params_version, "start": start, "goal": goal, **plan.to_body()}
-            self.active = _Active(goal_id, goal.copy(), plan)
+            self.active[robot] = _Active(goal_id, goal.copy(), plan)
         self.counters["plans"] += 1
         self.counters["unreachable"] += not plan.ok
-        log.info("planner: goal %s plan v%d %s (%.0f ms, grid %.0f ms)", goal_id, body["plan_version"],
+        log.info("planner: %s goal %s plan v%d %s (%.0f ms, grid %.0f ms)", robot, goal_id, body["plan_version"],
                  f"{plan.length:.1f} m" if plan.ok else f"{plan.reason}: {plan.detail}", plan.plan_ms, plan.grid_ms)
-        self.node.publish(self.keys.plan_path, "plan.path", body)
+        self.node.publish(self.robot_keys[robot].plan_path, "plan.path", body)
         return body
 
-    def on_request(self, body: dict) -> dict:
-        """plan.request -> plan.path body (also published)."""
+    def on_request(self, body: dict, robot: str | None = None) -> dict:
+        """plan.request of `robot` (default: the one robot served) -> plan.path body (also published)."""
+        robot = robot or self.config.robot
         self.counters["requests"] += 1
         goal_id = body.get("goal_id")
         if not isinstance(goal_id, str) or not 0 < len(goal_id) <= MAX_ID_LEN:
             raise ValueError(f"goal_id: expected a string of 1..{MAX_ID_LEN} characters, got {goal_id!r}")
         goal = _point(body.get("goal"), "goal")
-        start = _point(body["start"], "start") if body.get("start") is not None else self._position
+        start = _point(body["start"], "start") if body.get("start") is not None else self.positions.get(robot)
         if start is None:
-            raise ValueError("start: not given and no robot state seen yet")
-        return self._plan(goal_id, start, goal)
+            raise ValueError(f"start: not given and no state of robot {robot} seen yet")
+        return self._plan(goal_id, start, goal, robot)
 
     def _replan_active(self, why: str) -> None:
-        """After a map change: a new route for the goal being followed, from where the robot is."""
-        act, pos = self.active, self._position
-        if act is None or pos is None or act.plan is None or not act.plan.ok:
-            return
-        self.counters["replans_map"] += 1
-        log.info("planner: replanning goal %s (%s)", act.goal_id, why)
-        try:
-            self._plan(act.goal_id, pos, act.goal)
-        except Exception:
-            log.exception("planner: replan of goal %s failed", act.goal_id)
+        """After a map change: a new route for the goal each robot follows, from where it is."""
+        for robot, act in list(self.active.items()):
+            pos = self.positions.get(robot)
+            if pos is None or act.plan is None or not act.plan.ok:
+                continue
+            self.counters["replans_map"] += 1
+            log.info("planner: replanning %s goal %s (%s)", robot, act.goal_id, why)
+            try:
+                self._plan(act.goal_id, pos, act.goal, robot)
+            except Exception:
+                log.exception("planner: replan of %s goal %s failed", robot, act.goal_id)
 
 
 def _point(value: object, what: str) -> np.ndarray:
@@ -282,7 +300,8 @@ def _point(value: object, what: str) -> np.ndarray:
 
 def main(config: PlannerConfig, stop: threading.Event | None = None) -> int:
     stop = stop_on_signals(stop)
-    with ServiceNode("planner", Keys(config.robot), zenoh_config(connect=config.connect)) as node:
+    home = Keys(config.site, config.prefix, config.site) if config.robots and config.site else Keys(config.robot)
+    with ServiceNode("planner", home, zenoh_config(connect=config.connect)) as node:
         svc = PlannerService(config, node)
         params = get_params(node)
         if params is not None:
@@ -290,14 +309,16 @@ def main(config: PlannerConfig, stop: threading.Event | None = None) -> int:
         retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the map store", log)
         follow_params(node, svc.on_params, None)
         node.subscribe(node.keys.map_version, "map.version", svc.on_map_version)
-        node.subscribe(node.keys.sim_state, "sim.state", svc.on_state)
-        node.queryable(node.keys.plan_request, svc.on_request, kind="plan.request", reply_kind="plan.path")
+        for robot, keys in svc.robot_keys.items():
+            node.subscribe(keys.sim_state, "sim.state", lambda body, r=robot: svc.on_state(body, r))
+            node.queryable(keys.plan_request, lambda body, r=robot: svc.on_request(body, r), kind="plan.request",
+                           reply_kind="plan.path")
         loader = threading.Thread(target=svc.map_loader, args=(stop,), daemon=True)
         loader.start()
         threading.Thread(target=svc.grid_worker, args=(stop,), daemon=True,
                          name="grid").start()  # the first grid once the robot is seen, then each version's
         node.announce()
-        print(f"planner: ready (map version {svc.map_version})", flush=True)
+        print(f"planner: ready (map version {svc.map_version}, robots {','.join(config.served)})", flush=True)
         while not stop.wait(1.0):
             pass
     return 0

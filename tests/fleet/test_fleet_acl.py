@@ -38,7 +38,8 @@ def test_generated_fleet_acl_scopes_each_identity_to_its_robot() -> None:
     assert acl["default_permission"] == "deny" and acl["enabled"]
     rules = {r["id"]: r for r in acl["rules"]}
     names = {s["id"] for s in acl["subjects"]}
-    assert names == {"site.map_store", "site.fleet_safety", "site.gateway", "h0.monitor", "h1.monitor", "router",
+    assert names == {"site.map_store", "site.fleet_safety", "site.planner", "site.gateway", "h0.monitor", "h1.monitor",
+                     "router",
                      "h0.watchdog", "h1.watchdog",
                      *(f"r{i}.{role}" for i in range(3) for role in ("simulator", "controller"))}
     for i in range(3):
@@ -52,6 +53,10 @@ def test_generated_fleet_acl_scopes_each_identity_to_its_robot() -> None:
         f"{PREFIX}/r1/{k}" for k in ("ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry"))
     assert rules["site.fleet_safety.pub"]["key_exprs"] == [f"{PREFIX}/r{i}/safety/terms" for i in range(3)]
     assert f"{PREFIX}/r2/ctrl/goal" in rules["site.gateway.get"]["key_exprs"]
+    # the site planner answers every robot's plan requests and publishes their routes, nothing else of theirs
+    assert rules["site.planner.pub"]["key_exprs"] == [f"{PREFIX}/r{i}/plan/path" for i in range(3)]
+    assert set(rules["site.planner.queryable"]["key_exprs"]) >= {f"{PREFIX}/r{i}/plan/request" for i in range(3)}
+    assert f"{PREFIX}/r1/plan/request" in rules["r1.controller.get"]["key_exprs"]
     assert "site.gateway.pub" in rules and all(k.startswith(f"{PREFIX}/site/")
                                                for k in rules["site.gateway.pub"]["key_exprs"])
     assert "h0.monitor.pub" not in rules and "h0.monitor.queryable" not in rules  # monitors only watch

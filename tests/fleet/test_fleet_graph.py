@@ -23,7 +23,10 @@ def test_generated_graph_places_the_site_and_the_robots(tmp_path):
     by_host: dict[str, list[str]] = {}
     for s in g["service"]:
         by_host.setdefault(s["host"], []).append(s["name"])
-    assert set(by_host["h0"]) == {"map_store", "fleet_safety", "gateway"}
+    assert set(by_host["h0"]) == {"map_store", "fleet_safety", "planner", "gateway"}
+    planner = next(s for s in g["service"] if s["name"] == "planner")
+    assert planner["args"][planner["args"].index("--robots") + 1] == ",".join(f"r{i}" for i in range(8))
+    assert all("required" in s["args"] for s in g["service"] if s["role"] == "controller")
     assert {host_of(i, 3) for i in range(8)} == {1, 2}
     assert sorted(n for h in ("h1", "h2") for n in by_host[h]) == sorted(
         [f"r{i}.simulator" for i in range(8)] + [f"r{i}.controller" for i in range(8)])
@@ -36,7 +39,7 @@ def test_generated_graph_places_the_site_and_the_robots(tmp_path):
     assert {s["host"] for s in one["service"]} == {"h0"}
     rt = generate(8, 3, realtime=True)  # the loop real-time, as the one-robot graph (off by default)
     assert {s["role"]: s.get("rt_priority", 0) for s in rt["service"]} == {
-        "map_store": 0, "gateway": 0, "fleet_safety": 55, "simulator": 60, "controller": 50}
+        "map_store": 0, "gateway": 0, "planner": 0, "fleet_safety": 55, "simulator": 60, "controller": 50}
     assert rt["fleet"]["router_rt_priority"] == 50
     assert all("rt_priority" not in s for s in g["service"]) and g["fleet"]["router_rt_priority"] == 0
 
@@ -202,7 +205,7 @@ def test_loopback_fleet_restarts_a_killed_service_and_the_robot_goes_on(tmp_path
         auth = {"Authorization": f"Bearer {fr.token}"}
         start = g["fleet"]["starts"][0]
         with httpx.Client(base_url=url, timeout=30.0) as c:
-            goal = [start[0] - 0.6, start[1], 1.0]
+            goal = g["fleet"]["goals"][0]  # its antipode on the start circle (clear of the stones, as every start)
             r = c.post("/robots/r0/goals", json={"position": goal, "tolerance": 0.2}, headers=auth)
             assert r.status_code == 201, r.text
 

@@ -35,10 +35,10 @@ def test_a_stopped_controller_is_killed_and_restarted_and_its_robot_goes_on(tmp_
         time.sleep(max(0.0, t_up + 5.5 - time.monotonic()))  # past the watchdogs' warm-up (5 s from the first
         # heartbeat they heard; after_s is at least 3 s before)
         (x0, y0, _), (x1, y1, _) = g["fleet"]["starts"]
-        # r0 1.2 m along the diameter towards the centre (the benchmark's free line: ~3 s at 0.5 m/s),
-        # r1 0.8 m along +x (test_fleet_graph's goal): they stay > 1.5 m apart
+        # r0 0.9 m along the diameter towards the centre (h_s 0.12 m there; at 1.2 m a stone's margin, which
+        # the site planner refuses), r1 0.8 m along +x (test_fleet_graph's goal): they stay > 1.5 m apart
         d = ((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5
-        goals = {"r0": (x0 + 1.2 * (x1 - x0) / d, y0 + 1.2 * (y1 - y0) / d, 1.0), "r1": (x1 + 0.8, y1, 1.0)}
+        goals = {"r0": (x0 + 0.9 * (x1 - x0) / d, y0 + 0.9 * (y1 - y0) / d, 1.0), "r1": (x1 + 0.8, y1, 1.0)}
         cli = []
         for rid, (x, y, z) in goals.items():
             cmd = [sys.executable, "-m", "services.cli", "goal", f"{x:.4f}", f"{y:.4f}", str(z), "--robot", rid,

@@ -28,7 +28,7 @@ class FakeNode:
 def _service(monkeypatch) -> PlannerService:
     monkeypatch.setenv("SPLATPILOT_MAP_DIR", "off")
     svc = PlannerService(PlannerConfig(model="double_integrator"), FakeNode())
-    svc._position = START.copy()
+    svc.positions["r0"] = START.copy()
     return svc
 
 
