@@ -276,14 +276,17 @@ def host_of(i: int, hosts: int) -> int:
 def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0, model: str = "drone",
              scene: str = "stonehenge", prefix: str = "splatpilot", site: str = "site",
              obs_hz: float = 0.0, gateway_port: int = 0, command_hold_ticks: float = 2.5,
-             auth: str = "acl", realtime: bool = False) -> dict[str, Any]:
+             auth: str = "acl", realtime: bool = False, planner: bool = True) -> dict[str, Any]:
     """The fleet graph as a dict (written as TOML by `write`).
 
     command_hold_ticks: a simulator applies a command for at most this many control periods,
     then brakes by itself (its --command-max-age; the one-robot graph's default is 0.2 s = 10
     ticks at 50 Hz). The rows' 1 cm sampled-data margin covers one period of hold; on the loaded
     machine the controller's up-to-0.1 s wait for late terms made the simulator hold a command
-    for 5-6 periods, and the 10-minute run grazed floaters by up to 2.8 mm (docs/fleet.md)."""
+    for 5-6 periods, and the 10-minute run grazed floaters by up to 2.8 mm (docs/fleet.md).
+
+    planner: the site planner on h0, required by every controller (routes round the stones); False:
+    no planner, each controller flies straight at its goal (the nominal controller)."""
     if not 1 <= robots <= 64 or not 1 <= hosts <= 16:
         raise ValueError(f"robots 1..64 and hosts 1..16, got {robots}, {hosts}")
     if auth not in AUTH_MODES:
@@ -302,14 +305,15 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
          "role": "fleet_safety",
          "args": ["--connect", "{connect}", "--robots", ",".join(ids), "--site", site, "--prefix", prefix,
                   "--model", model, "--rate-hz", str(rate_hz)]},
-        # one planner for the site: every robot's routes on the one map (its grid built once)
-        {"name": "planner", "host": "h0", "robot": site, "module": "services.planner", "role": "planner",
-         "args": ["--connect", "{connect}", "--robots", ",".join(ids), "--site", site, "--prefix", prefix,
-                  "--model", model]},
         {"name": "gateway", "host": "h0", "robot": site, "module": "services.gateway", "role": "gateway",
          "args": ["--zenoh-connect", "{connect}", "--robot", site, "--prefix", prefix, "--robots", ",".join(ids),
                   "--port", str(gateway_port or (8080 if netns else 0)), "--host", "127.0.0.1"]},
     ]
+    if planner:  # one planner for the site: every robot's routes on the one map (its grid built once)
+        services.insert(2, {"name": "planner", "host": "h0", "robot": site, "module": "services.planner",
+                            "role": "planner",
+                            "args": ["--connect", "{connect}", "--robots", ",".join(ids), "--site", site,
+                                     "--prefix", prefix, "--model", model]})
     for i, (rid, start) in enumerate(zip(ids, start_positions(robots), strict=True)):
         host = f"h{host_of(i, hosts)}"
         services.append({"name": f"{rid}.simulator", "host": host, "robot": rid, "module": "services.simulator",
@@ -322,7 +326,8 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
         services.append({"name": f"{rid}.controller", "host": host, "robot": rid, "module": "services.controller",
                          "role": "controller",
                          "args": ["--connect", "{connect}", "--robot", rid, "--model", model,
-                                  "--planner", "required", "--state-dir", "{log_dir}/" + f"{rid}.controller"]})
+                                  "--planner", "required" if planner else "optional",
+                                  "--state-dir", "{log_dir}/" + f"{rid}.controller"]})
     for s in services:
         s.update(ROLE_KEYS[s["role"]])
         s["stall"] = dict(STALL_RULES[s["role"]])
