@@ -224,7 +224,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise SystemExit(f"benchmarks.fleet needs network namespaces: {why}")
     graph = generate(args.robots, args.hosts, netns=args.netns, rate_hz=args.rate_hz, model=args.model,
                      scene=args.scene, obs_hz=args.obs_hz, auth=getattr(args, "auth", "acl"),
-                     realtime=getattr(args, "realtime", "off") == "on", planner=getattr(args, "planner", "on") == "on")
+                     realtime=getattr(args, "realtime", "off") == "on", planner=getattr(args, "planner", "off") == "on")
     robots = graph["fleet"]["robots"]
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -367,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="acl: the authenticated bus with the generated ACL (default); off: an open bus")
     ap.add_argument("--realtime", default="off", choices=["on", "off"],
                     help="the loop's processes at SCHED_FIFO where allowed (deploy.fleet.generate)")
-    ap.add_argument("--planner", default="on", choices=["on", "off"],
+    ap.add_argument("--planner", default="off", choices=["on", "off"],
                     help="on: the site planner, required by every controller; off: straight at the goals")
     ap.add_argument("--log-dir", default="runs/fleet")
     ap.add_argument("--out", default="docs/results/fleet.json")

@@ -6,9 +6,9 @@
 `write` generates the graph (a TOML file: [fleet], one [[host]] per host, one [[service]] per
 process) instead of a hand-written one. Host h0 is the site: its router, the site map store
 (`--site`: map keys `<prefix>/<site>/map/*`, every robot's observations fused), the site
-safety service (services.fleet_safety: the map row and the pair rows of every robot), the site
-planner (services.planner `--robots`: every robot's routes on the site map; each controller
-requires it) and the gateway (`--robots`: /robots/{id}/goals). Every other host runs its own router, linked to h0's
+safety service (services.fleet_safety: the map row and the pair rows of every robot), with
+`planner=True` the site planner (services.planner `--robots`: every robot's routes on the site
+map; each controller then requires it) and the gateway (`--robots`: /robots/{id}/goals). Every other host runs its own router, linked to h0's
 (a star), and the simulator and controller of its robots (round robin over h1..h<H-1>; with
 H = 1 everything runs on h0). Each service is a Zenoh client of its own host's router.
 
@@ -276,7 +276,7 @@ def host_of(i: int, hosts: int) -> int:
 def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0, model: str = "drone",
              scene: str = "stonehenge", prefix: str = "splatpilot", site: str = "site",
              obs_hz: float = 0.0, gateway_port: int = 0, command_hold_ticks: float = 2.5,
-             auth: str = "acl", realtime: bool = False, planner: bool = True) -> dict[str, Any]:
+             auth: str = "acl", realtime: bool = False, planner: bool = False) -> dict[str, Any]:
     """The fleet graph as a dict (written as TOML by `write`).
 
     command_hold_ticks: a simulator applies a command for at most this many control periods,
@@ -285,8 +285,9 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
     machine the controller's up-to-0.1 s wait for late terms made the simulator hold a command
     for 5-6 periods, and the 10-minute run grazed floaters by up to 2.8 mm (docs/fleet.md).
 
-    planner: the site planner on h0, required by every controller (routes round the stones); False:
-    no planner, each controller flies straight at its goal (the nominal controller)."""
+    planner: the site planner on h0, required by every controller (routes round the stones); False
+    (the default: on 2 cores it measured worse, docs/fleet.md): no planner, each controller flies
+    straight at its goal (the nominal controller)."""
     if not 1 <= robots <= 64 or not 1 <= hosts <= 16:
         raise ValueError(f"robots 1..64 and hosts 1..16, got {robots}, {hosts}")
     if auth not in AUTH_MODES:

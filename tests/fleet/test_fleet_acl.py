@@ -33,7 +33,7 @@ PREFIX = "splatpilot"
 
 
 def test_generated_fleet_acl_scopes_each_identity_to_its_robot() -> None:
-    g = generate(3, 2)
+    g = generate(3, 2, planner=True)
     acl = fleet_access_control(g)
     assert acl["default_permission"] == "deny" and acl["enabled"]
     rules = {r["id"]: r for r in acl["rules"]}

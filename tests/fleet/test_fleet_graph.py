@@ -23,10 +23,14 @@ def test_generated_graph_places_the_site_and_the_robots(tmp_path):
     by_host: dict[str, list[str]] = {}
     for s in g["service"]:
         by_host.setdefault(s["host"], []).append(s["name"])
-    assert set(by_host["h0"]) == {"map_store", "fleet_safety", "planner", "gateway"}
-    planner = next(s for s in g["service"] if s["name"] == "planner")
-    assert planner["args"][planner["args"].index("--robots") + 1] == ",".join(f"r{i}" for i in range(8))
-    assert all("required" in s["args"] for s in g["service"] if s["role"] == "controller")
+    assert set(by_host["h0"]) == {"map_store", "fleet_safety", "gateway"}
+    assert all("optional" in s["args"] for s in g["service"] if s["role"] == "controller")
+    planned = generate(8, 3, netns="spx", planner=True)  # the site planner: one for every robot, on h0
+    planner = next(s for s in planned["service"] if s["name"] == "planner")
+    assert planner["host"] == "h0" and planner["args"][planner["args"].index("--robots") + 1] == ",".join(
+        f"r{i}" for i in range(8))
+    assert all("required" in s["args"] for s in planned["service"] if s["role"] == "controller")
+    check_graph(planned)
     assert {host_of(i, 3) for i in range(8)} == {1, 2}
     assert sorted(n for h in ("h1", "h2") for n in by_host[h]) == sorted(
         [f"r{i}.simulator" for i in range(8)] + [f"r{i}.controller" for i in range(8)])
@@ -39,7 +43,7 @@ def test_generated_graph_places_the_site_and_the_robots(tmp_path):
     assert {s["host"] for s in one["service"]} == {"h0"}
     rt = generate(8, 3, realtime=True)  # the loop real-time, as the one-robot graph (off by default)
     assert {s["role"]: s.get("rt_priority", 0) for s in rt["service"]} == {
-        "map_store": 0, "gateway": 0, "planner": 0, "fleet_safety": 55, "simulator": 60, "controller": 50}
+        "map_store": 0, "gateway": 0, "fleet_safety": 55, "simulator": 60, "controller": 50}
     assert rt["fleet"]["router_rt_priority"] == 50
     assert all("rt_priority" not in s for s in g["service"]) and g["fleet"]["router_rt_priority"] == 0
 
