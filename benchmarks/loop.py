@@ -187,6 +187,62 @@ def _session_as(auth_dir: Path, user: str, router: str):
     return ServiceNode(f"bench_loop_{user}", Keys("r0"), cfg)
 
 
+class StealSampler:
+    """The machine's steal time (/proc/stat: time the hypervisor ran something else while this VM's
+    vCPUs were ready to run), sampled every `period_s` in a thread: set beside the simulator's
+    stalls, it tells a stall of the machine from one of ours. Jiffies of 1/USER_HZ s (10 ms here)."""
+
+    def __init__(self, period_s: float = 0.01) -> None:
+        self.period_s = period_s
+        self.samples: list[tuple[float, int]] = []  # (t_wall, steal jiffies summed over the CPUs)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="steal", daemon=True)
+        self.hz = os.sysconf("SC_CLK_TCK")
+
+    @staticmethod
+    def read() -> int | None:
+        try:
+            with open("/proc/stat") as fh:
+                return int(fh.readline().split()[8])
+        except (OSError, IndexError, ValueError):
+            return None
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            v = self.read()
+            if v is not None:
+                self.samples.append((time.time(), v))
+
+    def __enter__(self) -> StealSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+    def steal_ms(self, t0: float, t1: float) -> float | None:
+        """Steal between the last sample at or before t0 and the first at or after t1 [ms]."""
+        before = [v for t, v in self.samples if t <= t0]
+        after = [v for t, v in self.samples if t >= t1]
+        if not before or not after:
+            return None
+        return (after[0] - before[-1]) * 1e3 / self.hz
+
+
+def stalls_beside_steal(stalls: list, steal: StealSampler, t0: float, t1: float) -> dict:
+    """The simulator's stalls in [t0, t1] (late wake-ups and overruns >= TickTimes.STALL_NOTED_MS),
+    each with the steal time around it (from its start - 20 ms to its end + 20 ms)."""
+    rows = []
+    for t_wall, kind, ms in stalls:
+        if t0 <= t_wall <= t1:
+            rows.append({"t_wall": round(t_wall, 3), "kind": kind, "ms": ms,
+                         "steal_ms": steal.steal_ms(t_wall - ms / 1e3 - 0.02, t_wall + 0.02)})
+    with_steal = [r for r in rows if r["steal_ms"]]
+    return {"stalls": rows, "n_stalls": len(rows), "n_stalls_with_steal": len(with_steal),
+            "steal_ms_total": steal.steal_ms(t0, t1)}
+
+
 def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmup_s: float = 3.0,
              topology: str = "client", realtime: str = "on") -> dict:
     from shared.maps.scenes import antipodal_pairs, make_scene
@@ -237,6 +293,8 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
             cpu0 = _cpu_seconds(log_dir)
             policies = _policies(log_dir)
             s0, h0 = sim_control("status"), sim_control("latency")
+            steal = StealSampler().__enter__()
+            tw0 = time.time()
             probe.start()
             t0 = time.monotonic()
             next_print = t0 + 30
@@ -248,6 +306,8 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
                 if sup.poll() is not None:
                     raise RuntimeError(f"the supervisor exited (rc={sup.returncode}) during the run")
             s1, h1 = sim_control("status"), sim_control("latency")
+            tw1 = time.time()
+            steal.__exit__()
             t_window = time.monotonic() - t0
             cpu1 = _cpu_seconds(log_dir)
             wall, srecv, crecv, cstatus = probe.stop()
@@ -290,6 +350,7 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
         "cmd_status": cstatus, "collided": bool(s1.get("collided")),
         "cpu_percent": {n: round(100 * (cpu1[n] - cpu0[n]) / t_window, 1) for n in cpu1 if n in cpu0},
         "loadavg_1min": [round(load0, 2), round(load1, 2)],
+        "machine_stalls": stalls_beside_steal(h1.get("stalls", []), steal, tw0, tw1),
     }
 
 

@@ -274,11 +274,22 @@ def _count(counts: np.ndarray, ms: float) -> int:
 class TickTimes:
     """Where a tick's period goes, for the latency benchmark (histograms as CommandLatency's):
     busy = the simulator's own work per tick (publish the state, persist it, integrate, bound
-    the contact), late = how long after its deadline the tick's thread woke (the OS's share)."""
+    the contact), late = how long after its deadline the tick's thread woke (the OS's share).
+    `stalls`: the latest wake-ups late by, and overruns of, STALL_NOTED_MS or more, with their
+    wall-clock time (t_wall, "late" | "overrun", ms), so that a benchmark can set them beside
+    what the machine did then (its steal time)."""
+
+    STALL_NOTED_MS = 4.0
+    STALLS_KEPT = 64
 
     def __init__(self) -> None:
         self.busy = np.zeros(len(CommandLatency.EDGES_MS) - 1, dtype=np.int64)
         self.late = np.zeros(len(CommandLatency.EDGES_MS) - 1, dtype=np.int64)
+        self.stalls: collections.deque[tuple[float, str, float]] = collections.deque(maxlen=self.STALLS_KEPT)
+
+    def note(self, kind: str, ms: float) -> None:
+        if ms >= self.STALL_NOTED_MS:
+            self.stalls.append((time.time(), kind, round(ms, 3)))
 
 
 class Simulation:
@@ -604,7 +615,8 @@ class Simulation:
             with self._lock:
                 return {"ok": True, "edges_ms": CommandLatency.EDGES_MS.copy(), "counts": self.latency.counts.copy(),
                         "n": self.latency.n, "busy_counts": self.tick_times.busy.copy(),
-                        "late_counts": self.tick_times.late.copy()}
+                        "late_counts": self.tick_times.late.copy(),
+                        "stalls": [list(x) for x in self.tick_times.stalls]}
         if op == "pause" or op == "resume":
             with self._lock:
                 self.paused = op == "pause"
@@ -766,12 +778,14 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
                     missed = 1 + int((now - deadline) / dt)
                     with sim._lock:
                         sim.missed_ticks += missed
+                        sim.tick_times.note("overrun", (now - deadline) * 1e3)
                     deadline = now
                 elif stop.wait(deadline - now):
                     break
                 woke = time.perf_counter()
                 with sim._lock:
                     _count(sim.tick_times.late, (woke - deadline) * 1e3)
+                    sim.tick_times.note("late", (woke - deadline) * 1e3)
             collision = sim.tick()
             if collision is not None:
                 report_contact(collision)
