@@ -214,12 +214,18 @@ class StealSampler:
                 self.samples.append((time.time(), v))
 
     def __enter__(self) -> StealSampler:
+        v = self.read()
+        if v is not None:
+            self.samples.append((time.time(), v))
         self._thread.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join(2.0)
+        v = self.read()
+        if v is not None:
+            self.samples.append((time.time(), v))
 
     def steal_ms(self, t0: float, t1: float) -> float | None:
         """Steal between the last sample at or before t0 and the first at or after t1 [ms]."""

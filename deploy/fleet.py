@@ -8,9 +8,10 @@ process) instead of a hand-written one. Host h0 is the site: its router, the sit
 (`--site`: map keys `<prefix>/<site>/map/*`, every robot's observations fused), the site
 safety service (services.fleet_safety: the map row and the pair rows of every robot), with
 `planner=True` the site planner (services.planner `--robots`: every robot's routes on the site
-map; each controller then requires it) and the gateway (`--robots`: /robots/{id}/goals). Every other host runs its own router, linked to h0's
-(a star), and the simulator and controller of its robots (round robin over h1..h<H-1>; with
-H = 1 everything runs on h0). Each service is a Zenoh client of its own host's router.
+map; each controller then requires it) and the gateway (`--robots`: /robots/{id}/goals). Every
+other host runs its own router, linked to h0's (a star), and the simulator and controller of its
+robots (round robin over h1..h<H-1>; with H = 1 everything runs on h0). Each service is a Zenoh
+client of its own host's router.
 
 With `--netns NAME` the hosts are the network namespaces of deploy/netns.sh (NAME-h<i>,
 10.231.0.(10+i)); without, every host's router listens on its own loopback port. `run` (and

@@ -1,0 +1,26 @@
+"""benchmarks.loop's stall report: the simulator's noted stalls set beside the steal time sampled then."""
+
+from __future__ import annotations
+
+import time
+
+from benchmarks.loop import StealSampler, stalls_beside_steal
+from services.simulator.service import TickTimes
+
+
+def test_stalls_are_noted_and_matched_with_the_steal_around_them() -> None:
+    tt = TickTimes()
+    tt.note("late", TickTimes.STALL_NOTED_MS / 2)  # below the threshold: not a stall
+    tt.note("overrun", 7.0)
+    assert [(k, ms) for _, k, ms in tt.stalls] == [("overrun", 7.0)]
+    steal = StealSampler()
+    t = time.time()
+    steal.samples = [(t - 1.0, 100), (t - 0.05, 100), (t + 0.05, 103), (t + 1.0, 103)]  # 3 jiffies around t
+    report = stalls_beside_steal([[t, "late", 12.0], [t - 0.5, "overrun", 5.0], [t + 5, "late", 9.0]], steal,
+                                 t - 1.0, t + 1.0)
+    assert report["n_stalls"] == 2 and report["n_stalls_with_steal"] == 1  # the one at t + 5 is outside
+    assert report["stalls"][0]["steal_ms"] == 3 * 1e3 / steal.hz and report["stalls"][1]["steal_ms"] == 0.0
+    assert report["steal_ms_total"] == 3 * 1e3 / steal.hz
+    with StealSampler(period_s=0.005) as live:  # the real /proc/stat, where there is one
+        time.sleep(0.05)
+    assert StealSampler.read() is None or len(live.samples) >= 3
