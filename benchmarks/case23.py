@@ -164,6 +164,7 @@ class Setup:
     builder: str | None = None  # the make_scene name when it differs from `scene`
     probe: tuple[float, float] = (0.0, 0.0)  # the gap (h_s probe; a path within 0.6 m of it took the short way)
     short_probe: tuple[float, float] | None = None  # where "took the short way" is read, when not the probe
+    gap: bool = True  # a passage the prior closes; False: no short way to take (route "n/a")
 
 
 SETUPS = {
@@ -183,9 +184,10 @@ SETUPS = {
     "side_door_behind": Setup("side_door_behind", 0.15 ** 2, (0.8, 0.0, 0.0), (0.0, 2.2), 1000, None, {},
                               builder="side_door", probe=(0.0, 0.85), short_probe=(0.0, 1.4)),
     # round 4c: the real donut (no ground, no closed gap): the route round it, a prior fitting a trained map
-    "donut_pass": Setup("donut_pass", 0.05 ** 2, (-2.8, 0.0, 0.0), (2.8, 0.0), 900, None, {}, builder="donut"),
+    "donut_pass": Setup("donut_pass", 0.05 ** 2, (-2.8, 0.0, 0.0), (2.8, 0.0), 900, None, {}, builder="donut",
+                        gap=False),
     # round 4f: the 100K trained-like stand-in with the planner (issue 15, step 2)
-    "trained_100k": Setup("trained_100k", 0.05 ** 2, (0.0, -2.4, 0.0), (0.0, 2.4), 1000, None, {}),
+    "trained_100k": Setup("trained_100k", 0.05 ** 2, (0.0, -2.4, 0.0), (0.0, 2.4), 1000, None, {}, gap=False),
 }
 
 
@@ -446,7 +448,7 @@ def run(
         short = bool(np.min(np.hypot(path[:, 0] - sx, path[:, 1] - sy)) <= 0.6)
         extra = {"path_unc_reduction": red,
                  "decisive_unc_reduction": float(1.0 - pv[dec].mean() / setup.v0) if dec.any() else None,
-                 "n_decisive": int(dec.sum()), "route": "short" if short else "long",
+                 "n_decisive": int(dec.sum()), "route": ("short" if short else "long") if setup.gap else "n/a",
                  "path_length_m": float(np.sum(np.hypot(np.diff(path[:, 0]), np.diff(path[:, 1])))),
                  "replans": route.replans, "route_switches": route.switches,
                  "first_route_m": route.first_length, "planning_s": round(route.t_plan, 2),
