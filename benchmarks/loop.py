@@ -236,16 +236,23 @@ class StealSampler:
         return (after[0] - before[-1]) * 1e3 / self.hz
 
 
-def stalls_beside_steal(stalls: list, steal: StealSampler, t0: float, t1: float) -> dict:
+def stalls_beside_steal(stalls: list, steal: StealSampler, t0: float, t1: float, checks: list | None = None) -> dict:
     """The simulator's stalls in [t0, t1] (late wake-ups and overruns >= TickTimes.STALL_NOTED_MS),
-    each with the steal time around it (from its start - 20 ms to its end + 20 ms)."""
+    each with the steal time around it (from its start - 20 ms to its end + 20 ms) and whether one
+    of the contact thread's exact checks (`checks`: (t_wall start, ms)) overlapped it (the GIL)."""
     rows = []
     for t_wall, kind, ms in stalls:
         if t0 <= t_wall <= t1:
+            start = t_wall - ms / 1e3
+            overlap = any(c0 < t_wall and c0 + cms / 1e3 > start for c0, cms in (checks or []))
             rows.append({"t_wall": round(t_wall, 3), "kind": kind, "ms": ms,
-                         "steal_ms": steal.steal_ms(t_wall - ms / 1e3 - 0.02, t_wall + 0.02)})
+                         "steal_ms": steal.steal_ms(start - 0.02, t_wall + 0.02), "during_contact_check": overlap})
     with_steal = [r for r in rows if r["steal_ms"]]
+    in_window = [c for c in (checks or []) if t0 <= c[0] <= t1]
     return {"stalls": rows, "n_stalls": len(rows), "n_stalls_with_steal": len(with_steal),
+            "n_stalls_during_contact_check": sum(r["during_contact_check"] for r in rows),
+            "contact_checks_ge_1ms": len(in_window),
+            "contact_check_ms_total": round(sum(c[1] for c in in_window), 1),
             "steal_ms_total": steal.steal_ms(t0, t1)}
 
 
@@ -356,7 +363,7 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
         "cmd_status": cstatus, "collided": bool(s1.get("collided")),
         "cpu_percent": {n: round(100 * (cpu1[n] - cpu0[n]) / t_window, 1) for n in cpu1 if n in cpu0},
         "loadavg_1min": [round(load0, 2), round(load1, 2)],
-        "machine_stalls": stalls_beside_steal(h1.get("stalls", []), steal, tw0, tw1),
+        "machine_stalls": stalls_beside_steal(h1.get("stalls", []), steal, tw0, tw1, h1.get("contact_checks", [])),
     }
 
 

@@ -286,6 +286,8 @@ class TickTimes:
         self.busy = np.zeros(len(CommandLatency.EDGES_MS) - 1, dtype=np.int64)
         self.late = np.zeros(len(CommandLatency.EDGES_MS) - 1, dtype=np.int64)
         self.stalls: collections.deque[tuple[float, str, float]] = collections.deque(maxlen=self.STALLS_KEPT)
+        # the contact thread's exact checks (t_wall at the start, ms): which of them ran during a stall
+        self.checks: collections.deque[tuple[float, float]] = collections.deque(maxlen=4 * self.STALLS_KEPT)
 
     def note(self, kind: str, ms: float) -> None:
         if ms >= self.STALL_NOTED_MS:
@@ -507,8 +509,12 @@ class Simulation:
                 seq, t, p = self._pending[0]
                 done = self._certified(p)  # an exact check meanwhile may clear it
             if not done:
+                t_wall, t0 = time.time(), time.perf_counter()
                 c, i = self.contact.clearance(p)  # the slow part, outside the lock
+                check_ms = (time.perf_counter() - t0) * 1e3
             with self._pending_cv:
+                if not done and check_ms >= 1.0:
+                    self.tick_times.checks.append((t_wall, round(check_ms, 3)))
                 self._pending.popleft()
                 if not done:
                     self._exact, self.clearance = (p, c, i), c
@@ -616,7 +622,8 @@ class Simulation:
                 return {"ok": True, "edges_ms": CommandLatency.EDGES_MS.copy(), "counts": self.latency.counts.copy(),
                         "n": self.latency.n, "busy_counts": self.tick_times.busy.copy(),
                         "late_counts": self.tick_times.late.copy(),
-                        "stalls": [list(x) for x in self.tick_times.stalls]}
+                        "stalls": [list(x) for x in self.tick_times.stalls],
+                        "contact_checks": [list(x) for x in self.tick_times.checks]}
         if op == "pause" or op == "resume":
             with self._lock:
                 self.paused = op == "pause"
