@@ -271,6 +271,21 @@ def _count(counts: np.ndarray, ms: float) -> int:
     return 1
 
 
+def _below_the_tick() -> None:
+    """Run the calling thread one SCHED_FIFO priority below the one it inherited from the tick's
+    thread (a no-op at normal scheduling). At the tick's own priority an exact contact check held
+    a CPU the waking tick needed; at normal priority it was preempted while holding the GIL the
+    tick needed, which was worse (docs/loop.md, round 4). One below: the tick preempts it, nothing
+    else of the loop does."""
+    try:
+        if os.sched_getscheduler(0) == os.SCHED_FIFO:
+            prio = os.sched_getparam(0).sched_priority
+            if prio > 1:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio - 1))
+    except (OSError, AttributeError) as e:  # AttributeError: no sched_* on this platform
+        log.warning("simulator: contact thread priority unchanged: %s", e)
+
+
 class TickTimes:
     """Where a tick's period goes, for the latency benchmark (histograms as CommandLatency's):
     busy = the simulator's own work per tick (publish the state, persist it, integrate, bound
@@ -499,6 +514,7 @@ class Simulation:
             return not self._pending
 
     def _check_contacts(self, stop: threading.Event) -> None:
+        _below_the_tick()
         assert self.contact is not None and self._pending is not None
         while True:
             with self._pending_cv:

@@ -532,3 +532,32 @@ def test_a_command_is_held_at_most_a_few_periods_then_the_robot_brakes() -> None
     with pytest.raises(ValueError, match="command_hold_periods"):
         SimulatorConfig(model="double_integrator", command_hold_periods=0.5)
     assert SimulatorConfig(model="double_integrator", rate_hz=1.0).command_hold_s() == pytest.approx(0.2)
+
+
+def test_the_contact_thread_runs_one_priority_below_the_tick() -> None:
+    """Where real-time is allowed: a SCHED_FIFO thread that calls _below_the_tick drops by one
+    priority (docs/loop.md, round 4); at normal scheduling nothing changes."""
+    import os
+
+    from services.simulator.service import _below_the_tick
+
+    seen: dict[str, object] = {}
+
+    def probe(prio: int | None) -> None:
+        try:
+            if prio is not None:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (OSError, AttributeError) as e:
+            seen["refused"] = str(e)
+            return
+        _below_the_tick()
+        seen["policy"], seen["prio"] = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+    for prio, expected in ((None, (os.SCHED_OTHER, 0)), (10, (os.SCHED_FIFO, 9))):
+        seen.clear()
+        t = threading.Thread(target=probe, args=(prio,))
+        t.start()
+        t.join(5.0)
+        if "refused" in seen:
+            pytest.skip(f"real-time scheduling not allowed here: {seen['refused']}")
+        assert (seen["policy"], seen["prio"]) == expected
