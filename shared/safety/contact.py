@@ -158,8 +158,11 @@ def eberly_sorted(y: np.ndarray, e: np.ndarray,  # [M, 3] each
     g = np.einsum("mk,mk->m", z, z) - 1.0
     inside = g < 0.0
 
-    # branch A: y2 > 0 (any y0, y1 >= 0; zero entries drop out of G exactly)
-    a = (y[:, 2] > 0.0) & (g != 0.0)
+    # branch A: y2 > 0 (any y0, y1 >= 0; zero entries drop out of G exactly). A y2 so small that
+    # z2 - 1 rounds to -1 goes to branch B: the bracket's s0 + r2 would be 0 and x2 = y2 / 0 = inf
+    # (a splat that far, it would drop out of the minimum: a distance overestimated); on the plane
+    # to within float64, its distance is branch B's to O(y2)
+    a = (y[:, 2] > 0.0) & (g != 0.0) & (z[:, 2] - 1.0 > -1.0)
     if a.any():
         r = (e[a] / e[a, 2:3]) ** 2
         sa = _bisect_root(r, z[a], g[a], n_iter)
@@ -168,8 +171,8 @@ def eberly_sorted(y: np.ndarray, e: np.ndarray,  # [M, 3] each
     on = g == 0.0
     x[on] = y[on]
 
-    # branch B: y2 == 0 (mid-plane of the smallest axis)
-    b = (y[:, 2] == 0.0) & ~on
+    # branch B: y2 == 0 (mid-plane of the smallest axis), or within float64 of it (above)
+    b = ~a & ~on
     if b.any():
         yb, eb = y[b], e[b]
         xb = np.zeros_like(yb)
@@ -192,13 +195,13 @@ def eberly_sorted(y: np.ndarray, e: np.ndarray,  # [M, 3] each
             x2d = np.zeros_like(y2d)
             z2d = y2d / e2d
             g2d = np.einsum("mk,mk->m", z2d, z2d) - 1.0
-            c = (y2d[:, 1] > 0.0) & (g2d != 0.0)
+            c = (y2d[:, 1] > 0.0) & (g2d != 0.0) & (z2d[:, 1] - 1.0 > -1.0)  # (as branch A's y2)
             if c.any():
                 r2 = (e2d[c] / e2d[c, 1:2]) ** 2
                 sc = _bisect_root(r2, z2d[c], g2d[c], n_iter)
                 x2d[c] = r2 * y2d[c] / (sc[:, None] + r2)
             x2d[g2d == 0.0] = y2d[g2d == 0.0]
-            dd = (y2d[:, 1] == 0.0) & (g2d != 0.0)
+            dd = ~c & (g2d != 0.0)
             if dd.any():
                 ed, yd = e2d[dd], y2d[dd]
                 den = ed[:, 0] ** 2 - ed[:, 1] ** 2
@@ -276,6 +279,174 @@ def _near_rows(p0: float, p1: float, p2: float, R: np.ndarray, cls_lo: np.ndarra
                             n += 1
                         need += 1
     return n if need == n else -need
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # x / 0 -> inf or nan, as numpy
+def _bisect_one(r: np.ndarray, z: np.ndarray, k: int, g: float) -> float:
+    """_bisect_root (to convergence) for one pair: r, z [3] of which the first k are used,
+    r[k-1] == 1. The same steps as the vectorised loop (its `done` test every 8 halvings)."""
+    n = np.empty(3)
+    nn = 0.0
+    for j in range(k):
+        n[j] = r[j] * z[j]
+        nn += n[j] * n[j]
+    s0 = z[k - 1] - 1.0
+    s1 = 0.0 if g < 0.0 else math.sqrt(nn) - 1.0
+    s = 0.5 * (s0 + s1)
+    for i in range(_MAX_BISECT):
+        sm = 0.5 * (s0 + s1)
+        gm = 0.0
+        for j in range(k):
+            ratio = n[j] / (sm + r[j])
+            gm += ratio * ratio
+        gm -= 1.0
+        s = sm
+        done = sm == s0 or sm == s1 or gm == 0.0
+        a0, a1 = s0, s1
+        s0 = sm if gm > 0.0 else a0
+        s1 = sm if gm < 0.0 else a1
+        if (i & 7) == 7 and done:
+            break
+    return float(s)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # x / 0 -> inf or nan, as numpy
+def _signed_distance_one(p0: float, p1: float, p2: float, mean: np.ndarray, quat: np.ndarray,
+                         log_scale: np.ndarray, k_sigma: float) -> float:
+    """The signed distance of GroundTruthContact.signed_distances for one splat (its float32
+    columns), computed as ellipsoid_distance does (sorted frame, Eberly's branches), in one
+    compiled call that holds no GIL. (np.float64, not float(): numba keeps a float32's float()
+    in float32, and math.exp of it was float32-exact only.)"""
+    qw, qx, qy, qz = np.float64(quat[0]), np.float64(quat[1]), np.float64(quat[2]), np.float64(quat[3])
+    qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    w, x, y, z = qw / qn, qx / qn, qy / qn, qz / qn
+    R = np.empty((3, 3))
+    R[0, 0], R[0, 1], R[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    R[1, 0], R[1, 1], R[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    R[2, 0], R[2, 1], R[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    d0, d1, d2 = p0 - np.float64(mean[0]), p1 - np.float64(mean[1]), p2 - np.float64(mean[2])
+    local = np.empty(3)
+    radii = np.empty(3)
+    for i in range(3):
+        local[i] = R[0, i] * d0 + R[1, i] * d1 + R[2, i] * d2
+        radii[i] = k_sigma * math.exp(np.float64(log_scale[i]))
+    order = np.arange(3)  # a stable sort, descending radii (argsort(-radii, kind="stable"))
+    for i in range(1, 3):
+        j = i
+        while j > 0 and -radii[order[j]] < -radii[order[j - 1]]:
+            order[j], order[j - 1] = order[j - 1], order[j]
+            j -= 1
+    e = np.empty(3)
+    yv = np.empty(3)
+    zv = np.empty(3)
+    g = 0.0
+    for i in range(3):
+        e[i] = radii[order[i]]
+        yv[i] = abs(local[order[i]])
+        zv[i] = yv[i] / e[i]
+        g += zv[i] * zv[i]
+    g -= 1.0
+    xv = np.zeros(3)
+    r = np.empty(3)
+    if g == 0.0:
+        xv[:] = yv
+    elif yv[2] > 0.0 and zv[2] - 1.0 > -1.0:  # branch A (a y2 within float64 of 0: branch B)
+        for i in range(3):
+            r[i] = (e[i] / e[2]) ** 2
+        sa = _bisect_one(r, zv, 3, g)
+        for i in range(3):
+            xv[i] = r[i] * yv[i] / (sa + r[i])
+    else:  # branch B: y2 == 0, or within float64 of it
+        dd0 = e[0] ** 2 - e[2] ** 2
+        dd1 = e[1] ** 2 - e[2] ** 2
+        n0 = e[0] * yv[0]
+        n1 = e[1] * yv[1]
+        xd0 = n0 / dd0 if dd0 > 0 else math.inf
+        xd1 = n1 / dd1 if dd1 > 0 else math.inf
+        disc = 1.0 - xd0 ** 2 - xd1 ** 2
+        if n0 < dd0 and n1 < dd1 and disc > 0.0:  # the inner ridge
+            xv[0], xv[1], xv[2] = e[0] * xd0, e[1] * xd1, e[2] * math.sqrt(disc)
+        else:  # x2 = 0: the ellipse (e0, e1) at (y0, y1)
+            z2 = np.empty(3)
+            z2[0], z2[1] = yv[0] / e[0], yv[1] / e[1]
+            g2 = z2[0] * z2[0] + z2[1] * z2[1] - 1.0
+            if g2 == 0.0:
+                xv[0], xv[1] = yv[0], yv[1]
+            elif yv[1] > 0.0 and z2[1] - 1.0 > -1.0:
+                r[0], r[1] = (e[0] / e[1]) ** 2, (e[1] / e[1]) ** 2
+                sc = _bisect_one(r, z2, 2, g2)
+                xv[0], xv[1] = r[0] * yv[0] / (sc + r[0]), r[1] * yv[1] / (sc + r[1])
+            else:
+                den = e[0] ** 2 - e[1] ** 2
+                num = e[0] * yv[0]
+                if num < den:
+                    x0 = e[0] * num / (den if den > 0 else 1.0)
+                    xv[0], xv[1] = x0, e[1] * math.sqrt(max(0.0, 1.0 - (x0 / e[0]) ** 2))
+                else:
+                    xv[0], xv[1] = e[0], 0.0
+    dist = 0.0
+    for i in range(3):
+        dist += (yv[i] - xv[i]) * (yv[i] - xv[i])
+    dist = math.sqrt(dist)
+    return -dist if g < 0.0 else dist
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # x / 0 -> inf or nan, as numpy
+def _clearance_kernel(p: np.ndarray, lo: np.ndarray, hi: np.ndarray, cls_lo: np.ndarray, cls_cell: np.ndarray,
+                      cls_dims: np.ndarray, cls_off: np.ndarray, cell_start: np.ndarray, data: np.ndarray,
+                      order: np.ndarray, cls_rmax: np.ndarray, means: np.ndarray, quats: np.ndarray,
+                      log_scales: np.ndarray, k_sigma: float, n_upper: int, buf: np.ndarray) -> tuple[float, int, int]:
+    """GroundTruthContact._clearance_one in one compiled call with the GIL released: (min signed
+    distance, its splat, 0), or (0, -1, room needed) when `buf` is too small for a candidate list."""
+    p0, p1, p2 = p[0], p[1], p[2]
+    ncls = cls_cell.shape[0]
+    reach = 0.0
+    for i in range(3):
+        a = max(abs(p[i] - lo[i]), abs(p[i] - hi[i]))
+        reach += a * a
+    reach = math.sqrt(reach) + 1.0
+    rk = np.empty(ncls)
+    rad = cls_cell[0]
+    while True:  # an upper bound: the nearest centres within a growing radius
+        rk[:] = rad
+        n = _near_rows(p0, p1, p2, rk, cls_lo, cls_cell, cls_dims, cls_off, cell_start, data, buf)
+        if n < 0:
+            return 0.0, -1, -n
+        if n > 0 or rad > reach:
+            break
+        rad *= 2.0
+    best, best_i = math.inf, -1
+    if n > n_upper:  # the n_upper nearest centres
+        d2 = np.empty(n)
+        for a in range(n):
+            j = buf[a]
+            w0, w1, w2 = data[j, 0] - p0, data[j, 1] - p1, data[j, 2] - p2
+            d2[a] = w0 * w0 + w1 * w1 + w2 * w2
+        for _ in range(n_upper):
+            a = int(np.argmin(d2))
+            d2[a] = math.inf
+            i = order[buf[a]]
+            sd = _signed_distance_one(p0, p1, p2, means[i], quats[i], log_scales[i], k_sigma)
+            if sd < best:
+                best, best_i = sd, i
+    else:
+        for a in range(n):
+            i = order[buf[a]]
+            sd = _signed_distance_one(p0, p1, p2, means[i], quats[i], log_scales[i], k_sigma)
+            if sd < best:
+                best, best_i = sd, i
+    # every splat that can be closer: |p - c_i| <= U + (its class's largest radius)
+    for k in range(ncls):
+        rk[k] = (best + cls_rmax[k]) * (1 + 1e-12) + 1e-12
+    n = _near_rows(p0, p1, p2, rk, cls_lo, cls_cell, cls_dims, cls_off, cell_start, data, buf)
+    if n < 0:
+        return 0.0, -1, -n
+    for a in range(n):
+        i = order[buf[a]]
+        sd = _signed_distance_one(p0, p1, p2, means[i], quats[i], log_scales[i], k_sigma)
+        if sd < best:
+            best, best_i = sd, i
+    return best, best_i, 0
 
 
 class CentreIndex:
@@ -365,7 +536,22 @@ class GroundTruthContact:
         return ellipsoid_distance(p, c, R, e).signed
 
     def _clearance_one(self, p: np.ndarray) -> tuple[float, int]:
-        # an upper bound U: the exact distance of the nearest centres within a growing radius
+        """The compiled kernel (no GIL held: the simulator's tick thread runs beside it)."""
+        ix = self.index
+        m = self.map
+        p = np.ascontiguousarray(p, dtype=np.float64)
+        with ix._buf_lock:
+            while True:
+                best, best_i, need = _clearance_kernel(
+                    p, ix.lo, ix.hi, ix.cls_lo, ix.cls_cell, ix.cls_dims, ix.cls_off, ix.cell_start, ix.data,
+                    ix.order, self._cls_rmax, m.means, m.quats, m.log_scales, self.k_sigma, self.n_upper, ix._buf)
+                if need == 0:
+                    return float(best), int(best_i)
+                ix._buf = np.empty(max(need, 2 * len(ix._buf)), dtype=np.int64)
+
+    def _clearance_one_numpy(self, p: np.ndarray) -> tuple[float, int]:
+        """The vectorised numpy path (the reference the kernel is tested against).
+        An upper bound U: the exact distance of the nearest centres within a growing radius."""
         ix = self.index
         reach = float(np.linalg.norm(np.maximum(np.abs(p - ix.lo), np.abs(p - ix.hi)))) + 1.0
         r = float(ix.cls_cell[0])

@@ -107,6 +107,9 @@ def test_eberly_matches_optimisation_reference():
     ([0.0, 2.5, 0.5], [3.0, 2.0, 1.0], None),
     # on the surface
     ([3.0, 0.0, 0.0], [3.0, 2.0, 1.0], 0.0),
+    # within float64 of a mid-plane (z2 - 1 rounds to -1): finite, as on it (was x2 = y2 / 0 = inf)
+    ([0.5, 0.2, 1e-20], [3.0, 2.0, 1.0], None),
+    ([4.0, 1e-19, 1e-20], [3.0, 2.0, 1.0], None),
 ])
 def test_eberly_special_branches(y, e, expected):
     y = np.array([y])
@@ -250,3 +253,37 @@ def test_centre_index_within_is_the_brute_force_predicate():
                  (rng.uniform(-3, 3, 3), 10.0), (mu[7], 0.3)]:
         ref = np.flatnonzero(((mu - p) ** 2).sum(1) <= r * r)
         np.testing.assert_array_equal(ix.within(p, r), ref)
+
+
+def test_a_point_within_float64_of_a_mid_plane_is_not_dropped() -> None:
+    """The kernel and the numpy path give the mid-plane's distance, not inf (which would drop the
+    splat out of a clearance's minimum)."""
+    from shared.safety.contact import _signed_distance_one
+
+    e = np.array([3.0, 2.0, 1.0])
+    for y in ([0.5, 0.2, 1e-20], [4.0, 1e-19, 1e-20]):
+        _, _, inside, dist = eberly_sorted(np.array([y]), e[None])
+        on = eberly_sorted(np.array([[y[0], y[1], 0.0]]), e[None])[3]
+        assert np.isfinite(dist[0]) and dist[0] == pytest.approx(on[0], abs=1e-12)
+        sd = _signed_distance_one(*y, np.zeros(3, np.float32), np.array([1, 0, 0, 0], np.float32),
+                                  np.log(e).astype(np.float32), 1.0)
+        assert sd == pytest.approx(-dist[0] if inside[0] else dist[0], abs=1e-6)  # (float32 log-scales)
+
+
+@pytest.mark.parametrize("k_sigma", [1.0, 2.5])
+def test_compiled_clearance_matches_the_numpy_path(k_sigma):
+    """GroundTruthContact._clearance_one (one numba call, no GIL) against the vectorised numpy path
+    it replaced, on spread points, points near and inside splats, at splat centres (y = 0: Eberly's
+    y2 == 0 branches) and on a splat's principal planes."""
+    rng = np.random.default_rng(21)
+    smap = _random_map(2500, rng, extent=2.0)
+    gt = GroundTruthContact(smap, r_robot=0.1, k_sigma=k_sigma)
+    centres = smap.means[:15].astype(np.float64)
+    on_axis = centres[:10] + smap.rotations[:10, :, 0] * 0.01  # along a principal axis: y1 = y2 = 0
+    pts = np.concatenate([rng.uniform(-3, 3, size=(80, 3)), centres, on_axis,
+                          centres + rng.normal(size=(15, 3)) * 0.02, np.array([[30.0, -2.0, 1.0]])])
+    for p in pts:
+        c_fast, i_fast = gt._clearance_one(p)
+        c_ref, i_ref = gt._clearance_one_numpy(p)
+        assert c_fast == pytest.approx(c_ref, abs=1e-12), p
+        assert gt.signed_distances(p, np.array([i_fast]))[0] == pytest.approx(c_fast, abs=1e-12)
