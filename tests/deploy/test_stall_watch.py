@@ -155,7 +155,7 @@ def test_names_keys_and_bad_rules(tmp_path: Path) -> None:
                                                                "splatpilot/r1/safety/terms": 3, "map/version": 1}},
                 SITE, PREFIX, SITE)
     assert q["sent"]["splatpilot/*/safety/terms"] == 5 and q["sent"]["splatpilot/site/map/version"] == 1
-    assert set(STALL_RULES) == {s["role"] for s in generate(2, 2)["service"]}
+    assert set(STALL_RULES) == {s["role"] for s in generate(2, 2, planner=True)["service"]}
     for bad in ({"after_s": 0}, {"after_s": "soon"}, {"input": "sim/state"}, {"after_s": 1, "what": 2}):
         with pytest.raises(RulesError):
             resolve_rule("r0", bad, PREFIX, SITE, "r0.controller")
