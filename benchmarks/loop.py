@@ -29,6 +29,7 @@ Writes docs/results/loop.json (rows per rate) and prints a table.
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import os
 import re
@@ -209,31 +210,37 @@ class StealSampler:
 
     def _run(self) -> None:
         while not self._stop.wait(self.period_s):
-            v = self.read()
-            if v is not None:
-                self.samples.append((time.time(), v))
+            self._sample()
 
-    def __enter__(self) -> StealSampler:
+    def _sample(self) -> None:
         v = self.read()
         if v is not None:
             self.samples.append((time.time(), v))
+
+    def start(self) -> StealSampler:
+        self._sample()  # a sample at the start and at the stop bracket the run
         self._thread.start()
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def stop(self) -> None:
         self._stop.set()
         self._thread.join(2.0)
-        v = self.read()
-        if v is not None:
-            self.samples.append((time.time(), v))
+        self._sample()
+
+    def __enter__(self) -> StealSampler:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
     def steal_ms(self, t0: float, t1: float) -> float | None:
-        """Steal between the last sample at or before t0 and the first at or after t1 [ms]."""
-        before = [v for t, v in self.samples if t <= t0]
-        after = [v for t, v in self.samples if t >= t1]
-        if not before or not after:
+        """Steal between the last sample at or before t0 and the first at or after t1 [ms]
+        (the samples are in time order)."""
+        times = [t for t, _ in self.samples]
+        i, j = bisect.bisect_right(times, t0) - 1, bisect.bisect_left(times, t1)
+        if i < 0 or j >= len(times):
             return None
-        return (after[0] - before[-1]) * 1e3 / self.hz
+        return (self.samples[j][1] - self.samples[i][1]) * 1e3 / self.hz
 
 
 def stalls_beside_steal(stalls: list, steal: StealSampler, t0: float, t1: float, checks: list | None = None) -> dict:
@@ -306,7 +313,7 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
             cpu0 = _cpu_seconds(log_dir)
             policies = _policies(log_dir)
             s0, h0 = sim_control("status"), sim_control("latency")
-            steal = StealSampler().__enter__()
+            steal = StealSampler().start()
             tw0 = time.time()
             probe.start()
             t0 = time.monotonic()
@@ -320,7 +327,7 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
                     raise RuntimeError(f"the supervisor exited (rc={sup.returncode}) during the run")
             s1, h1 = sim_control("status"), sim_control("latency")
             tw1 = time.time()
-            steal.__exit__()
+            steal.stop()
             t_window = time.monotonic() - t0
             cpu1 = _cpu_seconds(log_dir)
             wall, srecv, crecv, cstatus = probe.stop()

@@ -117,8 +117,11 @@ class PlannerService:
         self._grid_event = threading.Event()  # the grid worker: a planner may lack its grid
         self._grid_of: _GridOf | None = None
         self._replanned_version = -1
-        self.positions: dict[str, np.ndarray] = {}  # each robot's latest position (sim.state)
-        self.active: dict[str, _Active] = {}  # the goal each robot follows
+        # each robot's latest position (sim.state) and the goal it follows; one key per robot served
+        # from the start, so Zenoh callbacks only assign values and a reader iterating them never
+        # sees the dict change size
+        self.positions: dict[str, np.ndarray | None] = dict.fromkeys(config.served)
+        self.active: dict[str, _Active | None] = dict.fromkeys(config.served)
         self.plan_version = 0  # one counter for all robots: increasing for each of them
         self.counters = {"requests": 0, "plans": 0, "unreachable": 0, "replans_map": 0, "grid_updates": 0,
                          "grid_builds": 0}
@@ -177,9 +180,10 @@ class PlannerService:
             log.info("planner: risk grid of map version %d updated in %.2f s (%d voxels recomputed)", version,
                      time.perf_counter() - t0, g1.recomputed)
         else:
-            if not self.positions:
+            seen = [q for q in self.positions.values() if q is not None]
+            if not seen:
                 return False
-            _, ms = planner.grid_for(np.stack(list(self.positions.values())))
+            _, ms = planner.grid_for(np.stack(seen))
             self.counters["grid_builds"] += 1
             log.info("planner: risk grid of map version %d built in %.0f ms", version, ms)
         g = planner.grid
@@ -209,7 +213,7 @@ class PlannerService:
         """Build (or update) the risk grid now, waiting up to wait_s for the robot's position, so
         that a goal waits only for the search (the grid is the slow part: seconds at 500K splats)."""
         deadline = time.monotonic() + wait_s
-        while not self.positions and time.monotonic() < deadline:
+        while all(q is None for q in self.positions.values()) and time.monotonic() < deadline:
             time.sleep(0.05)
         with self._plan_lock:
             self.ensure_grid()
@@ -239,13 +243,15 @@ class PlannerService:
     def on_state(self, body: dict, robot: str | None = None) -> None:
         x = np.asarray(body.get("x"), dtype=np.float64)
         if x.shape == (self.model.n,) and np.isfinite(x).all():
-            self.positions[robot or self.config.robot] = self.model.position(x).copy()
+            robot = robot or self.config.robot
+            if robot in self.positions:  # (only the robots served: the keys never change)
+                self.positions[robot] = self.model.position(x).copy()
 
     # -- planning -------------------------------------------------------------------------
     def _plan(self, goal_id: str, start: np.ndarray, goal: np.ndarray, robot: str | None = None) -> dict:
         robot = robot or self.config.robot
         with self._plan_lock:
-            if robot not in self.positions:
+            if self.positions.get(robot) is None:
                 self.positions[robot] = np.asarray(start, dtype=np.float64).copy()
             self.ensure_grid()  # the current version's grid (updated, or built here)
             with self._lock:
@@ -281,7 +287,7 @@ class PlannerService:
         """After a map change: a new route for the goal each robot follows, from where it is."""
         for robot, act in list(self.active.items()):
             pos = self.positions.get(robot)
-            if pos is None or act.plan is None or not act.plan.ok:
+            if act is None or pos is None or act.plan is None or not act.plan.ok:
                 continue
             self.counters["replans_map"] += 1
             log.info("planner: replanning %s goal %s (%s)", robot, act.goal_id, why)

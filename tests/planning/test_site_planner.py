@@ -33,7 +33,7 @@ def test_every_robot_gets_its_own_route_on_one_grid(monkeypatch) -> None:
     starts = {"r0": np.array([-2.6, 0.0, 0.6]), "r1": np.array([-2.6, -1.5, 0.6])}
     for r, p in starts.items():
         svc.on_state({"x": [*p, 0.0, 0.0, 0.0][:n]}, r)
-    assert set(svc.positions) == {"r0", "r1"}
+    assert all(svc.positions[r] is not None for r in ("r0", "r1"))
     goal = [2.6, 0.0, 0.6]  # behind the wall (as test_planner_service)
     b0 = svc.on_request({"goal_id": "g0", "goal": goal}, "r0")
     b1 = svc.on_request({"goal_id": "g1", "goal": goal}, "r1")
