@@ -91,14 +91,14 @@ def router_config(lease_ms: int, zid: str | None = None) -> str:
 ROLE_KEYS: dict[str, dict[str, list[str]]] = {
     "map_store": {"pubs": ["map/version"], "subs": ["sim/observation"], "queryables": ["map/query", "map/update"]},
     "fleet_safety": {"pubs": ["safety/terms"], "subs": ["sim/state"], "gets": ["map/query"]},
-    "gateway": {"pubs": ["params"], "subs": ["sim/state", "ctrl/goal_status"], "gets": ["ctrl/goal"],
+    "gateway": {"pubs": ["params"], "subs": ["sim/state_slow", "ctrl/goal_status"], "gets": ["ctrl/goal"],
                 "queryables": ["params"]},
-    "simulator": {"pubs": ["sim/state", "sim/collision", "sim/observation"], "subs": ["ctrl/cmd"],
+    "simulator": {"pubs": ["sim/state", "sim/state_slow", "sim/collision", "sim/observation"], "subs": ["ctrl/cmd"],
                   "queryables": ["sim/control"]},
-    "controller": {"pubs": ["ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry"],
+    "controller": {"pubs": ["ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry", "ctrl/telemetry_slow"],
                    "subs": ["sim/state", "safety/terms", "sim/collision", "plan/path"], "queryables": ["ctrl/goal"],
                    "gets": ["plan/request"]},
-    "planner": {"pubs": ["plan/path"], "subs": ["sim/state", "map/version", "params"],
+    "planner": {"pubs": ["plan/path"], "subs": ["sim/state_slow", "map/version", "params"],
                 "queryables": ["plan/request"], "gets": ["map/query", "params"]},
 }
 
@@ -123,9 +123,9 @@ STALL_RULES: dict[str, dict[str, Any]] = {
 # <prefix>/<robot>/), the site services the site's keys and, per robot, what they serve.
 FLEET_SITE_GRANTS: dict[str, dict[str, list[str]]] = {  # per robot, besides the role's site keys
     "fleet_safety": {"pub": ["safety/terms"], "sub": ["sim/state"]},
-    "gateway": {"sub": ["sim/state", "ctrl/goal_status"], "get": ["ctrl/goal"]},
+    "gateway": {"sub": ["sim/state_slow", "ctrl/goal_status"], "get": ["ctrl/goal"]},
     "map_store": {},
-    "planner": {"pub": ["plan/path"], "sub": ["sim/state"], "queryable": ["plan/request"]},
+    "planner": {"pub": ["plan/path"], "sub": ["sim/state_slow"], "queryable": ["plan/request"]},
     "monitor": {"sub": ["sim/state", "ctrl/cmd", "sim/collision", "ctrl/goal_status"]},
 }
 FLEET_SITE_OWN: dict[str, dict[str, Any]] = {  # on the site's own root (map_store, gateway: the table's)

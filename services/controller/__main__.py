@@ -4,6 +4,7 @@ import argparse
 
 from services.common import add_node_args, endpoints, run
 from services.controller.service import ControllerConfig, main
+from shared.wire.node import MONITOR_HZ
 
 
 def parse_args(argv: list[str] | None = None) -> ControllerConfig:
@@ -15,10 +16,14 @@ def parse_args(argv: list[str] | None = None) -> ControllerConfig:
                     help="required: a goal the planner does not answer is aborted; optional: flown straight "
                          "(the filter the only guard; for graphs without a planner)")
     ap.add_argument("--plan-timeout", type=float, default=25.0, help="how long a goal waits for its first route [s]")
+    ap.add_argument("--monitor-hz", type=float, default=MONITOR_HZ,
+                    help="copy telemetry to ctrl/telemetry_slow at most this often (the gateway's stream; 0: none)")
     a = ap.parse_args(argv)
+    if not a.monitor_hz >= 0:
+        ap.error(f"--monitor-hz: expected a number >= 0, got {a.monitor_hz}")
     return ControllerConfig(connect=endpoints(a.connect), robot=a.robot, model=a.model,
                             height=a.height, stall_s=a.stall_s, state_dir=a.state_dir, planner=a.planner,
-                            plan_timeout_s=a.plan_timeout)
+                            plan_timeout_s=a.plan_timeout, monitor_hz=a.monitor_hz)
 
 
 if __name__ == "__main__":

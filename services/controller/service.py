@@ -42,7 +42,7 @@ from shared.safety.fleet import FleetQP, fleet_filter, rows_from_body
 from shared.safety.qp import ConflictAwareQP
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
-from shared.wire.node import ServiceNode, stop_on_signals
+from shared.wire.node import MONITOR_HZ, Decimator, ServiceNode, stop_on_signals
 from shared.wire.validate import epoch_of
 
 log = logging.getLogger("splatpilot.controller")
@@ -63,6 +63,7 @@ class ControllerConfig:
     #                            "optional": fly straight to the goal, the filter the only guard
     state_dir: str | None = None  # goal.json: the current goal, resumed after a restart
     status_every_s: float = 1.0  # re-send the current goal's status this often
+    monitor_hz: float = MONITOR_HZ  # telemetry also copied to ctrl/telemetry_slow at most this often (0: none)
 
 
 class ControllerService:
@@ -75,6 +76,7 @@ class ControllerService:
         self.model = make_model(config.model, height=config.height)
         self.qp = ConflictAwareQP(self.model.m)
         self.fleet_qp = FleetQP(self.model.m)  # with a fleet's pair rows in the terms (shared.safety.fleet)
+        self._monitor = Decimator(config.monitor_hz)  # which telemetry records go to ctrl/telemetry_slow too
         self.params = Params()
         self.params_version = 0
         self.book = GoalBook(self.model, self._publish_goal, stall_s=config.stall_s,
@@ -313,15 +315,11 @@ class ControllerService:
             g = self.book.goal
         if replan:
             self._replan_async()
-        telemetry = {"stamp": stamp, "t_wall": time.time(), "t_state": float(state.get("t", 0.0)),
-                     "x": x, "u_ref": u_ref, "goal_id": g.id if g else None,
-                     "goal_status": g.status if g else None, "plan_version": g.plan_version if g else 0,
-                     "params_version": self.params_version, "model": self.model.name}
+        res = row_pi = row_eta = pairs = None
         if terms is None:
             u = self.model.brake(x, prm)
             status = "brake_no_safety"
             self.counters["brakes"] += 1
-            telemetry.update(h_s=None, map_version=None)
         elif terms.get("pair_A") is not None:  # a fleet: map row + pair rows (shared.safety.fleet), no perception
             row_s = Row(np.asarray(terms["row_A"], dtype=np.float64), float(terms["row_b"]), float(terms["h"]))
             try:
@@ -335,15 +333,28 @@ class ControllerService:
                 fres, _ = fleet_filter(self.model, self.fleet_qp, x, u_ref, row_s, pairs, prm,  # type: ignore[arg-type]
                                        goal=None if g is None else g.position)
                 u, status = fres.u, fres.status
-            telemetry.update(h_s=float(terms["h"]), map_version=int(terms["map_version"]),
-                             n_pairs=len(pairs[0]) if pairs else 0,
-                             h_pair_min=min(pairs[2]) if pairs and pairs[2] else None)
         else:
             row_s = Row(np.asarray(terms["row_A"], dtype=np.float64), float(terms["row_b"]), float(terms["h"]))
             directions = self._fresh_directions()
             res, row_pi, row_eta = filter_input(self.model, self.qp, x, u_ref, row_s, prm, directions)
             u, status = res.u, res.status
             self.counters["perception_used"] += row_pi is not None
+        u = np.asarray(u, dtype=np.float64)
+        self.node.publish(self.keys.ctrl_cmd, "ctrl.cmd", {"stamp": stamp, "u": u, "status": status,
+                                                           "t_wall": time.time()},
+                          express=True)  # the simulator waits on it: no batching delay
+        # the telemetry is built after the command is out: it is not on the state -> command path
+        telemetry = {"stamp": stamp, "t_wall": time.time(), "t_state": float(state.get("t", 0.0)),
+                     "x": x, "u_ref": u_ref, "goal_id": g.id if g else None,
+                     "goal_status": g.status if g else None, "plan_version": g.plan_version if g else 0,
+                     "params_version": self.params_version, "model": self.model.name}
+        if terms is None:
+            telemetry.update(h_s=None, map_version=None)
+        elif terms.get("pair_A") is not None:
+            telemetry.update(h_s=float(terms["h"]), map_version=int(terms["map_version"]),
+                             n_pairs=len(pairs[0]) if pairs else 0,
+                             h_pair_min=min(pairs[2]) if pairs and pairs[2] else None)
+        elif res is not None:
             telemetry.update(
                 h_s=float(terms["h"]), psi1=float(terms["psi1"]), rho_min=float(terms["rho_min"]),
                 safety_params_version=terms.get("params_version"), safety_mode=terms.get("safety_mode"),
@@ -354,13 +365,11 @@ class ControllerService:
                 qp_iter=res.iterations, qp_ms=res.solve_ms, safety_residual=res.safety_residual,
                 qp_warm_failures=self.qp.n_warm_failures, qp_cold_rescues=self.qp.n_cold_rescues,
                 perception=row_pi is not None)
-        self.node.publish(self.keys.ctrl_cmd, "ctrl.cmd", {"stamp": stamp, "u": np.asarray(u, dtype=np.float64),
-                                                           "status": status, "t_wall": time.time()},
-                          express=True)  # the simulator waits on it: no batching delay
-        telemetry.update(u=np.asarray(u, dtype=np.float64), status=status,
+        telemetry.update(u=u, status=status,
                          ctrl_ms=(time.perf_counter() - t0) * 1e3,
                          latency_ms=(time.time() - float(state.get("t_wall", time.time()))) * 1e3)
-        self.node.publish(self.keys.ctrl_telemetry, "ctrl.telemetry", telemetry)
+        self.node.publish(self.keys.ctrl_telemetry, "ctrl.telemetry", telemetry,
+                          copy_to=self.keys.ctrl_telemetry_slow if self._monitor.due() else None)
         self.counters["ticks"] += 1
         return True
 

@@ -31,7 +31,7 @@ class FleetView:
 
     def start(self, node: ServiceNode) -> None:
         for r, k in self.keys.items():
-            node.subscribe(k.sim_state, "sim.state", lambda b, r=r: self.on_state(r, b))
+            node.subscribe(k.sim_state_slow, "sim.state", lambda b, r=r: self.on_state(r, b))  # ~20 Hz
             node.subscribe(k.ctrl_goal_status, "ctrl.goal_status", lambda b, r=r: self.on_goal_status(r, b))
 
     def on_state(self, robot: str, body: dict[str, Any]) -> None:

@@ -499,8 +499,9 @@ class Gateway:
             self._saver.start()
         self.node.subscribe(k.ctrl_goal_status, "ctrl.goal_status", self.on_goal_status)
         self.node.subscribe(k.map_version, "map.version", self.on_map_version)
-        self.node.subscribe(k.ctrl_telemetry, "ctrl.telemetry", self.on_telemetry)
-        self.node.subscribe(k.sim_state, "sim.state", self.on_sim_state)
+        # the monitor streams (about 20 Hz), not every state and telemetry record of the loop
+        self.node.subscribe(k.ctrl_telemetry_slow, "ctrl.telemetry", self.on_telemetry)
+        self.node.subscribe(k.sim_state_slow, "sim.state", self.on_sim_state)
         self.node.subscribe(k.plan_path, "plan.path", self.on_plan)
         self.node.subscribe(k.eig_directions, "eig.directions",
                             lambda b: self.fan_out("eig.directions", small_fields(b)))

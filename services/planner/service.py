@@ -316,7 +316,8 @@ def main(config: PlannerConfig, stop: threading.Event | None = None) -> int:
         follow_params(node, svc.on_params, None)
         node.subscribe(node.keys.map_version, "map.version", svc.on_map_version)
         for robot, keys in svc.robot_keys.items():
-            node.subscribe(keys.sim_state, "sim.state", lambda body, r=robot: svc.on_state(body, r))
+            # the monitor stream (~20 Hz): a route starts from a recent position, not from each state
+            node.subscribe(keys.sim_state_slow, "sim.state", lambda body, r=robot: svc.on_state(body, r))
             node.queryable(keys.plan_request, lambda body, r=robot: svc.on_request(body, r), kind="plan.request",
                            reply_kind="plan.path")
         loader = threading.Thread(target=svc.map_loader, args=(stop,), daemon=True)

@@ -7,6 +7,7 @@
                                  as the map store) ground truth for contact; none: no checks
     --r-v 0.15 (robot ball radius) --k-sigma 1.0 --command-max-age 0.2 --a-max A --u-max-accel U --rest-speed 1e-3
     --obs-hz 0 (ground-truth RGB+depth observations on sim.observation; 0: off)
+    --monitor-hz 20 (states also on sim/state_slow, the off-loop services' stream; 0: off)
     --robot r0 --prefix splatpilot --connect tcp/127.0.0.1:7447 [--zenoh-config FILE]
 """
 
@@ -17,6 +18,7 @@ import argparse
 from services.common import add_map_source_args, add_node_args, endpoints, floats, map_source_from_args, run
 from services.simulator.service import SimulatorConfig, main
 from shared.params import Params
+from shared.wire.node import MONITOR_HZ
 
 _P = Params()
 
@@ -39,6 +41,8 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
     ap.add_argument("--a-max", type=float, default=_P.a_max)
     ap.add_argument("--u-max-accel", type=float, default=_P.u_max_accel)
     ap.add_argument("--rest-speed", type=float, default=1e-3)
+    ap.add_argument("--monitor-hz", type=float, default=MONITOR_HZ,
+                    help="copy states to sim/state_slow at most this often (the off-loop services' stream; 0: none)")
     ap.add_argument("--state-file", default=None, help="save the last published state here; resume from it at start")
     a = ap.parse_args(argv)
     try:
@@ -65,6 +69,7 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
             connect=endpoints(a.connect),
             zenoh_config_file=a.zenoh_config,
             state_file=a.state_file,
+            monitor_hz=a.monitor_hz,
         )
     except ValueError as e:
         ap.error(str(e))

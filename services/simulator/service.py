@@ -4,7 +4,9 @@
 
 Each tick (period dt = 1 / rate_hz, deadlines on time.perf_counter so the rate does not
 drift) it
-  1. publishes `keys.sim_state` (kind "sim.state"), the state x_k with stamp = seq = k:
+  1. publishes `keys.sim_state` (kind "sim.state"), the state x_k with stamp = seq = k (and the
+     same message on `keys.sim_state_slow` at most monitor_hz times a second, for the services
+     off the loop):
        {stamp, seq, t, t_wall, x f8[n], model, position [3], heading [3] | None, paused,
         collided, u f8[m] (the input that led to this state), cmd_stamp (stamp of the
         command applied, or None), braking (no fresh command: brake input used)}
@@ -77,7 +79,7 @@ from shared.safety.interfaces import RelativeDegree2
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.mapwire import MapSource, load_map
-from shared.wire.node import ServiceNode
+from shared.wire.node import MONITOR_HZ, Decimator, ServiceNode
 
 log = logging.getLogger("splatpilot.simulator")
 
@@ -120,6 +122,7 @@ class SimulatorConfig:
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     zenoh_config_file: str | None = None
     state_file: str | None = None  # the last published state (StateFile: two checksummed slots); resumed at start
+    monitor_hz: float = MONITOR_HZ  # states also copied to sim/state_slow at most this often (0: none)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -128,6 +131,8 @@ class SimulatorConfig:
             raise ValueError(f"rate_hz: expected a number in (0, 10000], got {self.rate_hz}")
         if not (math.isfinite(self.r_v) and self.r_v >= 0):
             raise ValueError(f"r_v: expected a number >= 0, got {self.r_v}")
+        if not self.monitor_hz >= 0:
+            raise ValueError(f"monitor_hz: expected a number >= 0, got {self.monitor_hz}")
         if not (math.isfinite(self.rest_speed) and self.rest_speed >= 0):
             raise ValueError(f"rest_speed: expected a number >= 0, got {self.rest_speed}")
         if not (math.isfinite(self.command_max_age_s) and self.command_max_age_s > 0):
@@ -787,8 +792,10 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
             sim.start_contact_checker(report_contact, checker_stop)
         dt = config.dt
         deadline = woke = time.perf_counter()
+        monitor = Decimator(config.monitor_hz)
         while not stop.is_set():
-            node.publish(keys.sim_state, "sim.state", sim.state_body(), express=True)
+            node.publish(keys.sim_state, "sim.state", sim.state_body(), express=True,
+                         copy_to=keys.sim_state_slow if monitor.due() else None)
             sim.save_state()
             if config.max_ticks is not None and sim.ticks >= config.max_ticks:
                 break

@@ -151,16 +151,15 @@ class GoalBook:
         """(u_ref, replan wanted). Without an active goal, or while planning: the brake input."""
         now = time.monotonic() if now is None else now
         g = self.goal
-        brake = self.model.brake(x, params)
         if g is None or g.status != "active":
-            return brake, False
+            return self.model.brake(x, params), False
         p = self.model.position(x)
         dist = float(np.linalg.norm(p - g.position))
         speed = (float(np.linalg.norm(cast(RelativeDegree2, self.model).position_velocity(x)))
                  if self.model.position_relative_degree == 2 else 0.0)
         if dist <= g.tolerance and speed < self.reached_speed:
             self._status(g, "reached", f"within {g.tolerance} m")
-            return brake, False
+            return self.model.brake(x, params), False
         if g.direct or g.tracker is None:
             remaining, u_ref, strayed = dist, nominal_input(self.model, x, g.position, params), False
         else:
@@ -171,7 +170,7 @@ class GoalBook:
             g.best_remaining, g.t_best = remaining, now
         elif now - g.t_best > self.stall_s:
             self._status(g, "aborted", f"stalled: no progress for {self.stall_s:.0f} s at {dist:.2f} m")
-            return brake, False
+            return self.model.brake(x, params), False
         replan = (not g.direct and (strayed or now - g.t_best > self.replan_stall_s)
                   and now - g.t_last_replan >= self.replan_every_s)
         if replan:

@@ -32,6 +32,7 @@ class DoubleIntegrator3D:
     name = "double_integrator"
     n, m = 6, 3
     position_relative_degree = 2
+    accel_rows_orthonormal = True  # position_accel's A A^T = I (shared.safety.nominal.accel_input)
 
     def f(self, x: np.ndarray) -> np.ndarray:
         return np.concatenate([x[3:6], np.zeros(3)])
@@ -61,7 +62,7 @@ class DoubleIntegrator3D:
 
     def u_bounds(self, params: Params) -> tuple[np.ndarray, np.ndarray]:
         a = params.u_max_accel
-        return -a * np.ones(3), a * np.ones(3)
+        return np.full(3, -a), np.full(3, a)
 
     BRAKE_TAU = 0.1  # [s] below a_max * tau the brake is linear in v, so it stops without chatter
 
@@ -72,7 +73,7 @@ class DoubleIntegrator3D:
         lo, hi = self.u_bounds(params)
         if speed < 1e-12:
             return np.zeros(3)
-        u: np.ndarray = np.clip(-v * min(params.a_max / speed, 1.0 / self.BRAKE_TAU), lo, hi)
+        u: np.ndarray = np.minimum(np.maximum(-v * min(params.a_max / speed, 1.0 / self.BRAKE_TAU), lo), hi)
         return u
 
     def stopped(self, x: np.ndarray) -> np.ndarray:
@@ -99,6 +100,7 @@ class Drone:
     name = "drone"
     n, m = 7, 4
     position_relative_degree = 2
+    accel_rows_orthonormal = True  # position_accel's A A^T = I (shared.safety.nominal.accel_input)
 
     _A = np.hstack([np.eye(3), np.zeros((3, 1))])  # p'' = A u
 

@@ -57,11 +57,14 @@ def accel_input(model: RobotModel, x: np.ndarray, accel: np.ndarray,  # x [n], d
     """The input of a position_relative_degree-2 model that gives p'' = `accel` (least squares
     on p'' = a + A u, clipped to the box); a drone's yaw rate from `yaw_towards(look)`."""
     a_f, A = cast(RelativeDegree2, model).position_accel(x)
-    u = np.linalg.lstsq(A, np.asarray(accel, dtype=np.float64) - a_f, rcond=None)[0]
+    b = np.asarray(accel, dtype=np.float64) - a_f
+    # A with orthonormal rows (A A^T = I: the double integrator, the drone): the least-squares
+    # input of least norm is A^T b; lstsq's SVD costs ~20 us of the loop's tick for the same
+    u = A.T @ b if getattr(model, "accel_rows_orthonormal", False) else np.linalg.lstsq(A, b, rcond=None)[0]
     if model.name == "drone":
         u[3] = yaw_towards(x, look, params)
     lo, hi = model.u_bounds(params)
-    out: np.ndarray = np.clip(u, lo, hi)
+    out: np.ndarray = np.minimum(np.maximum(u, lo), hi)  # np.clip, without its dispatch overhead
     return out
 
 

@@ -91,6 +91,8 @@ class ConflictAwareQP:
         self.n_warm_failures = 0  # warm-started solves that failed (then re-solved cold)
         self.n_cold_rescues = 0  # ... of which the cold solve succeeded
         self._H = np.zeros((self.n, self.n))
+        self._H[:m, :m] = np.eye(m)  # the input block of ||u - u_ref||^2; only the slacks' entries change
+        self._H_sent: np.ndarray | None = None  # the H proxsuite holds (update() skips an unchanged H)
         self._g = np.zeros(self.n)
         self._C = np.zeros((3, self.n))
         self._C[1, m] = 1.0
@@ -117,7 +119,6 @@ class ConflictAwareQP:
             return self._fallback(u, A_s, safety.b, "safety_infeasible", t0)
         # 2. The QP
         H, g, C, l, ub = self._H, self._g, self._C, self._l, self._ub
-        H[:m, :m] = np.eye(m)
         g[:m] = -u_ref
         C[0, :m] = A_s
         l[0] = safety.b
@@ -170,10 +171,12 @@ class ConflictAwareQP:
         safety row met within FEAS_TOL."""
         H, g, C, l, lb, ub = self._H, self._g, self._C, self._l, self._lb, self._ub
         if warm:
-            self._qp.update(H=H, g=g, C=C, l=l, u=self._u, l_box=lb, u_box=ub)
+            same_H = self._H_sent is not None and np.array_equal(H, self._H_sent)
+            self._qp.update(H=None if same_H else H, g=g, C=C, l=l, u=self._u, l_box=lb, u_box=ub)
         else:
             self._qp.init(H, g, None, None, C, l, self._u, lb, ub)
             self._initialised = True
+        self._H_sent = H.copy()
         self._qp.solve()
         res = self._qp.results
         x = np.array(res.x)

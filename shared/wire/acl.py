@@ -46,12 +46,12 @@ ROLES = ("pub", "sub", "queryable", "get")
 # The key table. A key that is not listed for an identity is denied to it.
 TABLE: dict[str, dict[str, Any]] = {
     "simulator": {
-        "pub": ["sim/state", "sim/collision", "sim/observation"],
+        "pub": ["sim/state", "sim/state_slow", "sim/collision", "sim/observation"],
         "sub": ["ctrl/cmd"],
         "queryable": ["sim/control", "sim/status"],
     },
     "controller": {
-        "pub": ["ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry"],
+        "pub": ["ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry", "ctrl/telemetry_slow"],
         "sub": ["sim/state", "safety/terms", "eig/directions", "params", "sim/collision", "plan/path"],
         "queryable": ["ctrl/goal"],
         "get": ["params", "plan/request"],
@@ -80,20 +80,21 @@ TABLE: dict[str, dict[str, Any]] = {
     },
     "gateway": {
         "pub": ["params"],
-        "sub": ["ctrl/goal_status", "ctrl/telemetry", "sim/state", "map/version", "eig/directions", "plan/path"],
+        "sub": ["ctrl/goal_status", "ctrl/telemetry_slow", "sim/state_slow", "map/version", "eig/directions",
+                "plan/path"],
         "queryable": ["params"],
         "get": ["ctrl/goal", "sim/control", "map/query", "recorder/status", "plan/request"],
         "watch": True,
     },
     "planner": {
         "pub": ["plan/path"],
-        "sub": ["sim/state", "params", "map/version"],
+        "sub": ["sim/state_slow", "params", "map/version"],
         "queryable": ["plan/request"],
         "get": ["params", "map/query", "safety/risk"],
     },
     # safety and controller in one process (services.fused, graph loop = "fused"): what both may do
     "fused": {
-        "pub": ["safety/terms", "ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry"],
+        "pub": ["safety/terms", "ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry", "ctrl/telemetry_slow"],
         "sub": ["sim/state", "params", "map/version", "eig/directions", "sim/collision", "plan/path"],
         "queryable": ["safety/risk", "ctrl/goal"],
         "get": ["params", "map/query", "plan/request"],
@@ -101,8 +102,9 @@ TABLE: dict[str, dict[str, Any]] = {
     "supervisor": {"watch": True},
     # Read-only tools (splatpilot demo, operator views, tests): they see, they never steer.
     "operator": {
-        "sub": ["sim/state", "sim/collision", "sim/observation", "safety/terms", "ctrl/cmd", "ctrl/telemetry",
-                "ctrl/goal_status", "params", "map/version", "eig/directions", "plan/path"],
+        "sub": ["sim/state", "sim/state_slow", "sim/collision", "sim/observation", "safety/terms", "ctrl/cmd",
+                "ctrl/telemetry", "ctrl/telemetry_slow", "ctrl/goal_status", "params", "map/version",
+                "eig/directions", "plan/path"],
         "get": ["params", "map/query", "recorder/status", "sim/status"],
         "watch": True,
     },

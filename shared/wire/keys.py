@@ -33,6 +33,7 @@ class Keys:
     site: str | None = None  # the map keys under <prefix>/<site>/ (a fleet's one map), else the robot's
     root: str = field(init=False)
     sim_state: str = field(init=False)
+    sim_state_slow: str = field(init=False)
     sim_collision: str = field(init=False)
     sim_control: str = field(init=False)
     sim_status: str = field(init=False)
@@ -41,6 +42,7 @@ class Keys:
     safety_risk: str = field(init=False)
     ctrl_cmd: str = field(init=False)
     ctrl_telemetry: str = field(init=False)
+    ctrl_telemetry_slow: str = field(init=False)
     ctrl_goal: str = field(init=False)
     ctrl_goal_status: str = field(init=False)
     params: str = field(init=False)
@@ -57,6 +59,10 @@ class Keys:
     # attribute -> relative key (the key table of docs/wire.md)
     RELATIVE = {
         "sim_state": "sim/state",
+        # a copy of every k-th state / telemetry record, at about MONITOR_HZ, for the services
+        # off the loop (gateway, planner): they need a recent state, not each one, and at 500 Hz
+        # decoding every message cost them and the router a third of a core (docs/loop.md)
+        "sim_state_slow": "sim/state_slow",
         "sim_collision": "sim/collision",
         "sim_control": "sim/control",
         "sim_status": "sim/status",  # read-only: status and the command-latency histogram
@@ -65,6 +71,7 @@ class Keys:
         "safety_risk": "safety/risk",
         "ctrl_cmd": "ctrl/cmd",
         "ctrl_telemetry": "ctrl/telemetry",
+        "ctrl_telemetry_slow": "ctrl/telemetry_slow",
         "ctrl_goal": "ctrl/goal",
         "ctrl_goal_status": "ctrl/goal_status",
         "params": "params",

@@ -29,6 +29,31 @@ def _payload_bytes(zbytes: Any) -> bytes:
     return zbytes.to_bytes() if hasattr(zbytes, "to_bytes") else bytes(zbytes)
 
 
+MONITOR_HZ = 20.0  # the default rate of the monitor streams (Keys: sim/state_slow, ctrl/telemetry_slow)
+
+
+class Decimator:
+    """`due()` is true at most `hz` times a second (every call when hz is inf, never when hz <= 0):
+    which loop messages also go on a monitor stream (ServiceNode.publish copy_to)."""
+
+    def __init__(self, hz: float = MONITOR_HZ) -> None:
+        if not hz == hz:  # nan
+            raise ValueError("Decimator: hz must be a number, got nan")
+        self.period = 0.0 if hz == float("inf") else (1.0 / hz if hz > 0 else float("inf"))
+        self._next = float("-inf")
+
+    def due(self, now: float | None = None) -> bool:
+        if self.period == float("inf"):
+            return False
+        now = time.monotonic() if now is None else now
+        if now < self._next:
+            return False
+        # slots of one period (the mean rate is hz, not less, when the calls come at a faster
+        # fixed rate); after a pause the next slot starts from now: no burst of catch-up copies
+        self._next = self._next + self.period if now - self._next < self.period else now + self.period
+        return True
+
+
 class ServiceNode:
     """One Zenoh session of one service, with its liveliness token (context manager).
 
@@ -244,16 +269,21 @@ class ServiceNode:
         self._entities.append(sub)
         return sub
 
-    def publish(self, key: str, kind: str, body: dict[str, Any], *, express: bool = False) -> None:
-        """Encode and put one message on `key` (a publisher per key is declared once)."""
+    def publish(self, key: str, kind: str, body: dict[str, Any], *, express: bool = False,
+                copy_to: str | None = None) -> None:
+        """Encode and put one message on `key` (a publisher per key is declared once); with
+        `copy_to`, the same bytes on that key too, after `key` (a monitor stream's copy)."""
         payload = encode(kind, body)
-        pub = self._publishers.get(key)
-        if pub is None:
-            pub = self._s().declare_publisher(key, express=express)
-            self._publishers[key] = pub
-        pub.put(payload)
-        with self._lock:
-            self.sent[key] += 1
+        for k, fast in ((key, express), (copy_to, False)):
+            if k is None:
+                continue
+            pub = self._publishers.get(k)
+            if pub is None:
+                pub = self._s().declare_publisher(k, express=fast)
+                self._publishers[k] = pub
+            pub.put(payload)
+            with self._lock:
+                self.sent[k] += 1
 
     def watch_alive(self, callback: Callable[[str, bool], None], *, history: bool = True) -> zenoh.Subscriber[None]:
         """Call `callback(service, alive)` as liveliness tokens under `alive/*` come and go."""

@@ -50,7 +50,7 @@ def test_generated_fleet_acl_scopes_each_identity_to_its_robot() -> None:
                 if r["flows"] == ["ingress"]:  # what it may send: only its own robot's keys
                     assert all(k.startswith(f"{PREFIX}/r{i}/") for k in r["key_exprs"]), r
     assert rules["r1.controller.pub"]["key_exprs"] == sorted(
-        f"{PREFIX}/r1/{k}" for k in ("ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry"))
+        f"{PREFIX}/r1/{k}" for k in ("ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry", "ctrl/telemetry_slow"))
     assert rules["site.fleet_safety.pub"]["key_exprs"] == [f"{PREFIX}/r{i}/safety/terms" for i in range(3)]
     assert f"{PREFIX}/r2/ctrl/goal" in rules["site.gateway.get"]["key_exprs"]
     # the site planner answers every robot's plan requests and publishes their routes, nothing else of theirs

@@ -31,12 +31,14 @@ X6 = np.zeros(6)
 # key attribute -> (kind, a valid-looking body to mutate, put | get)
 TEMPLATES: dict[str, tuple[str, dict[str, Any], str]] = {
     "sim_state": ("sim.state", {"stamp": 3, "seq": 3, "x": X6, "t": 0.1, "t_wall": 1.0}, "put"),
+    "sim_state_slow": ("sim.state", {"stamp": 3, "seq": 3, "x": X6, "t": 0.1, "t_wall": 1.0}, "put"),
     "sim_collision": ("sim.collision", {"stamp": 3, "position": [0.0, 0.0, 1.0]}, "put"),
     "sim_observation": ("sim.observation", {"stamp": 3, "pose": {"position": [0, 0, 1], "yaw": 0.0}}, "put"),
     "safety_terms": ("safety.terms", {"stamp": 3, "map_version": 1, "h": 0.5, "row_A": np.zeros(3), "row_b": 0.0,
                                       "psi1": 0.1, "rho_min": 0.2, "compute_ms": 0.1}, "put"),
     "ctrl_cmd": ("ctrl.cmd", {"stamp": 3, "u": np.zeros(3), "status": "ok"}, "put"),
     "ctrl_telemetry": ("ctrl.telemetry", {"stamp": 3, "x": X6, "params_version": 1}, "put"),
+    "ctrl_telemetry_slow": ("ctrl.telemetry", {"stamp": 3, "x": X6, "params_version": 1}, "put"),
     "ctrl_goal_status": ("ctrl.goal_status", {"id": "g", "status": "reached"}, "put"),
     "params": ("params", {"version": 99, "params": {"r_v": 0.0}}, "put"),
     "map_version": ("map.version", {"version": 7}, "put"),

@@ -242,7 +242,7 @@ def test_telemetry_websocket(stack: Any) -> None:
 
         def telemetry_seen() -> bool:
             # publish until the WebSocket client has been registered and a record comes back
-            node.publish(KEYS.ctrl_telemetry, "ctrl.telemetry", {"stamp": 7, "h": 0.5, "u": [0.1, float("nan")]})
+            node.publish(KEYS.ctrl_telemetry_slow, "ctrl.telemetry", {"stamp": 7, "h": 0.5, "u": [0.1, float("nan")]})
             return any(r["topic"] == "ctrl.telemetry" for r in records)
 
         wait_until(telemetry_seen, 5, "telemetry record on the WebSocket", interval=0.05)
@@ -252,7 +252,7 @@ def test_telemetry_websocket(stack: Any) -> None:
         import numpy as np
 
         for i in range(50):  # decimated to --sim-state-hz (10 Hz): a burst gives one or two
-            node.publish(KEYS.sim_state, "sim.state", {"stamp": i, "seq": i, "x": np.arange(6.0)})
+            node.publish(KEYS.sim_state_slow, "sim.state", {"stamp": i, "seq": i, "x": np.arange(6.0)})
         wait_until(lambda: any(r["topic"] == "sim.state" for r in records), 5, "sim state record")
         node.publish(KEYS.ctrl_goal_status, "ctrl.goal_status", {"id": "g-ws", "status": "aborted", "reason": "test"})
         wait_until(lambda: any(r["topic"] == "ctrl.goal_status" for r in records), 5, "goal status record")
@@ -299,7 +299,7 @@ def test_health_flags_a_service_acting_on_other_params(stack: Any) -> None:
     current = params_now(gw)["version"]
 
     def acting() -> dict:
-        node.publish(KEYS.ctrl_telemetry, "ctrl.telemetry",
+        node.publish(KEYS.ctrl_telemetry_slow, "ctrl.telemetry",
                      {"stamp": 1, "params_version": current, "safety_params_version": current + 7})
         return gw.http.get("/health").json()["params_acting"]
 

@@ -189,7 +189,7 @@ def test_page_draws_the_plan_and_the_trapped_banner(stack: Any, tmp_path) -> Non
         for _ in range(n):
             stamp += 1
             t_wall += 0.02
-            node.publish(KEYS.ctrl_telemetry, "ctrl.telemetry",
+            node.publish(KEYS.ctrl_telemetry_slow, "ctrl.telemetry",
                          {"stamp": stamp, "t_wall": t_wall, "x": list(x), "status": status, "h_s": h_s, "psi1": h_s,
                           "goal_id": gid, "goal_status": "active", "plan_version": 2})
         return stamp

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -289,6 +290,36 @@ def test_states_arrive_in_order(sim) -> None:
     assert s["paused"] is False and s["collided"] is False and isinstance(s["t_wall"], float)
     consecutive = [(a, b) for a, b in zip(got, got[1:]) if b["seq"] == a["seq"] + 1]
     assert consecutive and all(abs(b["t"] - a["t"] - DT) < 1e-9 for a, b in consecutive)
+
+
+def test_the_monitor_stream_copies_states_at_about_monitor_hz(sim) -> None:
+    """sim/state_slow (the gateway's and planner's stream) carries the very messages of sim/state,
+    one per 1/20 s slot: at 50 Hz, about 20 a second, not every state."""
+    ctl, _ = sim
+    slow: list[dict] = []
+    lock = threading.Lock()
+
+    def on_slow(body: dict) -> None:
+        with lock:
+            slow.append(body)
+
+    sub = ctl.node.subscribe(KEYS.sim_state_slow, "sim.state", on_slow)
+    try:
+        wait_until(lambda: len(slow) >= 2, 5, "the monitor stream")
+        with lock:
+            slow.clear()
+        time.sleep(3.0)
+        with lock:
+            got = list(slow)
+    finally:
+        sub.undeclare()
+    assert 45 <= len(got) <= 75, len(got)  # 20 Hz for 3 s; the full stream would be 150
+    by_seq = {s["seq"]: s for s in ctl.since(got[0]["seq"] - 1)}
+    for s in got:
+        full = by_seq.get(s["seq"])
+        assert full is not None and np.array_equal(full["x"], s["x"]) and full["t"] == s["t"], s["seq"]
+    gaps = np.diff([s["seq"] for s in got])
+    assert gaps.min() >= 2 and gaps.max() <= 6, gaps  # every 2-3 ticks, bounded
 
 
 def test_commands_accelerate_then_it_brakes_to_rest(sim) -> None:

@@ -73,7 +73,7 @@ def test_generated_access_control_is_default_deny() -> None:
     assert ac["enabled"] is True and ac["default_permission"] == "deny"
     rules = {r["id"]: r for r in ac["rules"]}
     assert rules["simulator.pub"]["key_exprs"] == sorted(
-        f"{KEYS.root}/{k}" for k in ("sim/state", "sim/collision", "sim/observation"))
+        f"{KEYS.root}/{k}" for k in ("sim/state", "sim/state_slow", "sim/collision", "sim/observation"))
     assert rules["simulator.pub"]["flows"] == ["ingress"]
     assert {s["id"] for s in ac["subjects"]} == set(TABLE)
     assert all(r["permission"] == "allow" for r in ac["rules"])

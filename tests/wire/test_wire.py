@@ -14,7 +14,7 @@ import zenoh
 from shared.wire.codec import ERROR_KIND, SCHEMA_VERSION, WireError, decode, decode_message, encode
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
-from shared.wire.node import ServiceNode
+from shared.wire.node import Decimator, ServiceNode
 from tests.helpers_proc import ROOT, python_module, router, start_process, wait_until
 
 # ----------------------------------------------------------------------------- encoding
@@ -136,6 +136,19 @@ def test_encode_rejects_what_cannot_travel(body: dict, message: str) -> None:
 
 
 # ----------------------------------------------------------------------------- keys
+
+
+def test_decimator_slots() -> None:
+    d = Decimator(20.0)  # 50 ms slots
+    ticks = [i * 0.02 for i in range(500)]  # 10 s at 50 Hz
+    due = [t for t in ticks if d.due(t)]
+    assert len(due) == 200  # the mean rate is 20 Hz, not less
+    assert max(np.diff(due)) <= 0.06 + 1e-9 and min(np.diff(due)) >= 0.04 - 1e-9
+    assert d.due(100.0) and not d.due(100.01) and d.due(100.05)  # after a pause: one copy, then slots again
+    assert not any(Decimator(0.0).due(t) for t in ticks)
+    assert all(Decimator(float("inf")).due(t) for t in ticks)
+    with pytest.raises(ValueError, match="nan"):
+        Decimator(float("nan"))
 
 
 def test_keys_layout() -> None:
