@@ -9,6 +9,9 @@
 q = 1 is a linear slack cost, q = 2 a quadratic one. A perception row that is absent is
 disabled (lower bound -inf) so the problem keeps its shape; "hard" perception fixes its
 slack to 0. The QP object is built once per input dimension and warm-started per tick.
+With no perception row (a model without a camera, perception off or its directions stale) the
+problem is the projection of u_ref on one halfspace within the box, solved exactly in closed
+form (project_on_row_and_box); proxsuite solves the rest.
 
 Multipliers follow the paper's Lagrangian (all >= 0):
     u* = u_ref + lambda_s A_s^T + lambda_pi A_pi^T + lambda_eta A_eta^T - mu+ + mu-,
@@ -69,24 +72,57 @@ def best_safety_input(A_s: np.ndarray, lo: np.ndarray, hi: np.ndarray,  # [m] ea
     return np.where(tiny, np.clip(fallback, lo, hi), u)
 
 
+def project_on_row_and_box(u_ref: np.ndarray, A_s: np.ndarray, b_s: float,  # [m], [m]
+                           lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """The QP with the safety row alone, in closed form: argmin 1/2 |u - u_ref|^2 subject to
+    A_s u >= b_s and lo <= u <= hi (the row attainable in the box: checked by the caller).
+
+    KKT: u(lambda) = clip(u_ref + lambda A_s, lo, hi) for the row's multiplier lambda >= 0, and
+    phi(lambda) = A_s u(lambda) is nondecreasing and piecewise linear, with breakpoints where a
+    component reaches its bound. lambda = 0 when clip(u_ref) meets the row, else the root of
+    phi(lambda) = b_s on the segment between two breakpoints. Returns (u, lambda, mu+, mu-), with
+    u = u_ref + lambda A_s - mu+ + mu- (the paper's signs, as ConflictAwareQP). m is the robot's
+    input dimension (2 to 4): plain floats, no solver, no numpy per component.
+    """
+    r, a = u_ref.tolist(), A_s.tolist()
+    lo_, hi_ = lo.tolist(), hi.tolist()
+    m = len(r)
+
+    def phi(lam: float) -> float:
+        return sum(a[i] * min(max(r[i] + lam * a[i], lo_[i]), hi_[i]) for i in range(m))
+
+    lam = 0.0
+    if phi(0.0) < b_s:
+        knots = sorted({t for i in range(m) if a[i] != 0.0
+                        for t in ((lo_[i] - r[i]) / a[i], (hi_[i] - r[i]) / a[i]) if t > 0.0})
+        lam_lo, f_lo = 0.0, phi(0.0)
+        lam = knots[-1] if knots else 0.0  # phi is flat past the last knot: the row's best, at its start
+        for t in knots:
+            f_t = phi(t)
+            if f_t >= b_s:  # the root is on [lam_lo, t], where phi is linear
+                lam = lam_lo + (b_s - f_lo) * (t - lam_lo) / (f_t - f_lo) if f_t > f_lo else t
+                break
+            lam_lo, f_lo = t, f_t
+    v = [r[i] + lam * a[i] for i in range(m)]
+    u = [min(max(v[i], lo_[i]), hi_[i]) for i in range(m)]
+    mu_plus = [max(v[i] - hi_[i], 0.0) for i in range(m)]
+    mu_minus = [max(lo_[i] - v[i], 0.0) for i in range(m)]
+    return np.array(u), lam, np.array(mu_plus), np.array(mu_minus)
+
+
 class ConflictAwareQP:
     """Build once per input dimension m; call `solve` every tick."""
 
-    def __init__(self, m: int, max_iter: int = 200, eps_abs: float = 1e-9) -> None:
+    def __init__(self, m: int, max_iter: int = 200, eps_abs: float = 1e-9, closed_form: bool = True) -> None:
         self.m = m
+        # with no perception row the problem is a projection on one halfspace and the box: solved
+        # exactly by project_on_row_and_box (tests/safety/test_qp_closed_form.py, against proxsuite
+        # and the KKT conditions), ~10x cheaper than proxsuite's set-up and its Python around it
+        self.closed_form = closed_form
         self.n = m + 2
-        self._qp = proxsuite.proxqp.dense.QP(self.n, 0, 3, True)
-        s = self._qp.settings
-        s.eps_abs = eps_abs
-        s.eps_rel = 0.0
-        s.max_iter = max_iter
-        s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-        s.verbose = False
-        # primal/dual residuals alone let the complementarity gap sit at ~1e-5 with a
-        # linear (q = 1) slack cost; check the duality gap too so multipliers are exact
-        s.check_duality_gap = True
-        s.eps_duality_gap_abs = eps_abs
-        s.eps_duality_gap_rel = 0.0
+        self._max_iter, self._eps_abs = max_iter, eps_abs
+        self._qp = self._new_qp()
+        self._qp_used = False
         self._initialised = False
         self.n_warm_failures = 0  # warm-started solves that failed (then re-solved cold)
         self.n_cold_rescues = 0  # ... of which the cold solve succeeded
@@ -101,6 +137,21 @@ class ConflictAwareQP:
         self._u = np.full(3, _INF)
         self._lb = np.zeros(self.n)
         self._ub = np.zeros(self.n)
+
+    def _new_qp(self) -> Any:
+        qp = proxsuite.proxqp.dense.QP(self.n, 0, 3, True)
+        s = qp.settings
+        s.eps_abs = self._eps_abs
+        s.eps_rel = 0.0
+        s.max_iter = self._max_iter
+        s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        s.verbose = False
+        # primal/dual residuals alone let the complementarity gap sit at ~1e-5 with a
+        # linear (q = 1) slack cost; check the duality gap too so multipliers are exact
+        s.check_duality_gap = True
+        s.eps_duality_gap_abs = self._eps_abs
+        s.eps_duality_gap_rel = 0.0
+        return qp
 
     def solve(self, u_ref: np.ndarray, safety: Row, u_min: np.ndarray, u_max: np.ndarray,
               perception_pi: Row | None = None, perception_eta: Row | None = None,
@@ -117,7 +168,15 @@ class ConflictAwareQP:
         if best < safety.b - FEAS_TOL * max(1.0, abs(safety.b)):
             u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
             return self._fallback(u, A_s, safety.b, "safety_infeasible", t0)
-        # 2. The QP
+        # 2. The QP: in closed form with the safety row alone, else proxsuite
+        if self.closed_form and perception_pi is None and perception_eta is None:
+            u, lam, mu_plus, mu_minus = project_on_row_and_box(u_ref, A_s, float(safety.b),
+                                                              np.asarray(u_min, dtype=np.float64),
+                                                              np.asarray(u_max, dtype=np.float64))
+            return QPResult(u=u, delta_pi=0.0, delta_eta=0.0, lambda_s=lam, lambda_pi=0.0, lambda_eta=0.0,
+                            mu_plus=mu_plus, mu_minus=mu_minus, nu_pi=0.0, nu_eta=0.0, status="ok", iterations=0,
+                            solve_ms=(time.perf_counter() - t0) * 1e3, safety_residual=float(A_s @ u - safety.b),
+                            extra={"closed_form": True})
         H, g, C, l, ub = self._H, self._g, self._C, self._l, self._ub
         g[:m] = -u_ref
         C[0, :m] = A_s
@@ -174,8 +233,10 @@ class ConflictAwareQP:
             same_H = self._H_sent is not None and np.array_equal(H, self._H_sent)
             self._qp.update(H=None if same_H else H, g=g, C=C, l=l, u=self._u, l_box=lb, u_box=ub)
         else:
+            if self._qp_used:  # from scratch means a new solver: init() on a used one keeps its adapted
+                self._qp = self._new_qp()  # penalties, and failed where a new one did not (tests)
             self._qp.init(H, g, None, None, C, l, self._u, lb, ub)
-            self._initialised = True
+            self._initialised = self._qp_used = True
         self._H_sent = H.copy()
         self._qp.solve()
         res = self._qp.results
