@@ -264,7 +264,7 @@ def stalls_beside_steal(stalls: list, steal: StealSampler, t0: float, t1: float,
 
 
 def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmup_s: float = 3.0,
-             topology: str = "client", realtime: str = "on") -> dict:
+             topology: str = "client", realtime: str = "on", probe_s: float = 10.0) -> dict:
     from shared.maps.scenes import antipodal_pairs, make_scene
 
     starts, goals = antipodal_pairs(make_scene(scene), 1)
@@ -292,8 +292,8 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
         port = int(json.loads((log_dir / "supervisor.state.json").read_text())["vars"]["gateway_port"])
         with _session_as(auth_dir, "operator", router) as node:
             k = node.keys
-            node.subscribe(k.sim_state, "sim.state", probe.on_state)
-            node.subscribe(k.ctrl_cmd, "ctrl.cmd", probe.on_cmd)
+            probe_subs = [node.subscribe(k.sim_state, "sim.state", probe.on_state),
+                          node.subscribe(k.ctrl_cmd, "ctrl.cmd", probe.on_cmd)]
             summary = node.get(k.map_query, "map.query", {"op": "summary"}, timeout=5.0)
             n_splats = int(summary[0]["n_splats"]) if summary and summary[0].get("ok") else None
             code, reply = _http("POST", f"http://127.0.0.1:{port}/goals",
@@ -318,8 +318,15 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
             probe.start()
             t0 = time.monotonic()
             next_print = t0 + 30
+            probe_until = t0 + min(probe_s, duration_s)
             while (left := duration_s - (time.monotonic() - t0)) > 0:
-                time.sleep(min(left, 1.0))
+                time.sleep(max(0.0, min(left, 1.0, probe_until - time.monotonic())) if probe_subs else min(left, 1.0))
+                if probe_subs and time.monotonic() >= probe_until:
+                    # the probe (every state and command, through the router, decoded here) is this
+                    # benchmark's own load on 2 cores: it measures the hop in the first probe_s, then leaves
+                    for sub in probe_subs:
+                        sub.undeclare()
+                    probe_subs = []
                 if time.monotonic() >= next_print:
                     print(f"loop: {rate_hz:g} Hz: {time.monotonic() - t0:.0f}/{duration_s:.0f} s", flush=True)
                     next_print += 30
@@ -367,6 +374,7 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
         "stale_ticks": int(s1["stale_ticks"] - s0["stale_ticks"]),
         "state_hop_router_ms_p50": pct(hop, 50), "state_hop_router_ms_p99": pct(hop, 99),
         "probe_latency_ms_p50": pct(probe_lat, 50), "probe_latency_ms_p99": pct(probe_lat, 99),
+        "probe_window_s": round(min(probe_s, duration_s), 1),  # state hop, probe latency and cmd_status: its first s
         "cmd_status": cstatus, "collided": bool(s1.get("collided")),
         "cpu_percent": {n: round(100 * (cpu1[n] - cpu0[n]) / t_window, 1) for n in cpu1 if n in cpu0},
         "loadavg_1min": [round(load0, 2), round(load1, 2)],
@@ -395,6 +403,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="20 s at every rate")
     ap.add_argument("--scene", default="adirondacks")
     ap.add_argument("--warmup", type=float, default=3.0, help="seconds of flowing commands before measuring")
+    ap.add_argument("--probe-s", type=float, default=10.0,
+                    help="the hop probe listens for the first this many seconds of each window, then leaves "
+                         "(its subscriptions load the router and this process)")
     ap.add_argument(
         "--out", default=None, help="JSON path (default docs/results/loop.json, loop_quick.json with --quick)"
     )
@@ -423,12 +434,13 @@ def main(argv: list[str] | None = None) -> int:
         for topology in topologies:
             for rt in realtimes:
                 rows.append(run_rate(rate, dur, a.scene, log_root / f"{rate:g}hz-{topology}-rt{rt}",
-                                     warmup_s=a.warmup, topology=topology, realtime=rt))
+                                     warmup_s=a.warmup, topology=topology, realtime=rt, probe_s=a.probe_s))
             print(table(rows[-1:]), flush=True)
     doc = {"machine": machine(), "commit": RUN_COMMIT, "scene": a.scene, "quick": a.quick,
            "method": "latency as the simulator sees it: receipt of the first ctrl.cmd answering a state minus "
                      "that state's t_wall (sim.control 'latency' histogram, 10 us bins); missed ticks from "
-                     "sim.control status; state_hop_router = sim.state to a client probe through the router "
+                     "sim.control status; state_hop_router = sim.state to a client probe through the router, "
+                     "in the first probe_window_s of the window, after which the probe unsubscribes "
                      "(see docs/loop.md)", "rows": rows}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=2) + "\n")

@@ -154,8 +154,8 @@ class GoalBook:
         if g is None or g.status != "active":
             return self.model.brake(x, params), False
         p = self.model.position(x)
-        dist = float(np.linalg.norm(p - g.position))
-        speed = (float(np.linalg.norm(cast(RelativeDegree2, self.model).position_velocity(x)))
+        dist = math.hypot(*(p - g.position).tolist())  # (3-vectors: math, not numpy's per-call overhead)
+        speed = (math.hypot(*cast(RelativeDegree2, self.model).position_velocity(x).tolist())
                  if self.model.position_relative_degree == 2 else 0.0)
         if dist <= g.tolerance and speed < self.reached_speed:
             self._status(g, "reached", f"within {g.tolerance} m")

@@ -55,16 +55,16 @@ class PathTracker:
         self.index += int(np.argmin(d))
         i = self.index
         v_now = cast(RelativeDegree2, model).position_velocity(x) if model.position_relative_degree == 2 else None
-        speed_now = float(np.linalg.norm(v_now)) if v_now is not None else self.params.v_max
+        speed_now = math.hypot(*v_now.tolist()) if v_now is not None else self.params.v_max
         look = self.lookahead_min + self.lookahead_time * speed_now
         j = min(int(np.searchsorted(s, s[i] + look)), len(pts) - 1)
         carrot = pts[j]
         remaining = float(s[-1] - s[i])
-        cross = float(np.linalg.norm(pts[i] - p))
+        cross = math.hypot(*(pts[i] - p).tolist())
         prm = self.params
         if v_now is not None:
             to_c = carrot - p
-            dist = float(np.linalg.norm(to_c))
+            dist = math.hypot(*to_c.tolist())
             # the plan's speed a little ahead (it slows before curves), and never faster than
             # a stop at the carrot allows when the carrot is the goal
             v_plan = float(speed[min(i + 2, len(speed) - 1)])
