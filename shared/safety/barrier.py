@@ -307,10 +307,12 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
                     cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
                     cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
                     lo: np.ndarray, hi: np.ndarray, kap_min: float,  # lo, hi [3]
-                    idx: np.ndarray, rho: np.ndarray, res: np.ndarray) -> None:  # [cap], [cap], [16]
+                    idx: np.ndarray, rho: np.ndarray, res: np.ndarray,  # [cap], [cap], [16]
+                    derivs: bool = True) -> None:
     """Certified h_s at p. Writes into res [16]: h, grad (3), hess (6, upper), rho_min,
     n_evaluated, error bound, the smallest cut that would have sufficed, status
-    (1 ok, -n: the scratch buffers need n entries)."""
+    (1 ok, -n: the scratch buffers need n entries). derivs=False: grad and hess are left 0
+    (h alone, the same h: it is summed before them)."""
     reach = _far_reach(p0, p1, p2, lo, hi)
     step = max(cls_cell[0], 0.05)
     cap = idx.shape[0]
@@ -348,7 +350,7 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             G0 = G1 = G2 = 0.0
             A00 = A01 = A02 = A11 = A12 = A22 = 0.0
             B00 = B01 = B02 = B11 = B12 = B22 = 0.0
-            for t in range(n):
+            for t in range(n if derivs else 0):
                 e = math.exp(-beta * (rho[t] - rmin))
                 g0, g1, g2, h00, h01, h02, h11, h12, h22 = _derivs_row(p0, p1, p2, data, var, idx[t], c)
                 G0 += e * g0
@@ -369,6 +371,16 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             G0 /= S
             G1 /= S
             G2 /= S
+            if not derivs:
+                res[0] = h
+                for i in range(1, 10):
+                    res[i] = 0.0
+                res[10] = rmin
+                res[11] = n_eval
+                res[12] = math.exp(log_bound) if log_bound > -700.0 else 0.0
+                res[13] = cut_need if n_out > 0 else cut
+                res[15] = 1.0
+                return
             res[0] = h
             res[1] = G0
             res[2] = G1
@@ -387,6 +399,40 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             return
         cut = max(cut_need + 1e-6, cut + 1e-6)
     res[15] = 0.0  # did not converge
+
+
+@numba.njit(cache=True)
+def _barrier_h_many(pts: np.ndarray, out: np.ndarray, hint: np.ndarray,  # [K, 3], [K], [5]: p, cut, has
+                    hint_range: float, cold0: float, cold_step: float, log_n: float,
+                    beta: float, c: float, r_v: float, tol: float, h_floor: float, n_total: int,
+                    cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,
+                    cls_off: np.ndarray, cls_smax: np.ndarray,
+                    cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,
+                    lo: np.ndarray, hi: np.ndarray, kap_min: float,
+                    idx: np.ndarray, rho: np.ndarray, res: np.ndarray) -> int:
+    """h_s at each point in order, as SafetyBarrier.evaluate would give it called once per point
+    (the same warm start from the previous point's cut, the same cold cut after a jump), in one
+    call. `hint` is read and updated in place. Returns the number of points done: fewer than K
+    when the scratch buffers are too small (res[15] = -need) or the cut did not converge (0)."""
+    for k in range(pts.shape[0]):
+        p0, p1, p2 = pts[k, 0], pts[k, 1], pts[k, 2]
+        dp = np.inf
+        if hint[4] > 0.0:
+            dp = math.sqrt((p0 - hint[0]) ** 2 + (p1 - hint[1]) ** 2 + (p2 - hint[2]) ** 2)
+        if dp < hint_range:
+            cut = hint[3] + 2.0 * dp + 1e-4
+        else:
+            rmin = _exact_min(p0, p1, p2, cold0, cold_step, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
+                              cell_start, data, var, lo, hi, kap_min)[0]
+            tol_abs = tol * max(abs(rmin), h_floor)
+            cut = rmin + (log_n - math.log(tol_abs * beta)) / beta
+        _barrier_kernel(p0, p1, p2, cut, beta, c, r_v, tol, h_floor, n_total, cls_lo, cls_cell, cls_dims,
+                        cls_off, cls_smax, cell_start, data, var, lo, hi, kap_min, idx, rho, res, False)
+        if res[15] <= 0.0:
+            return k
+        out[k] = res[0]
+        hint[0], hint[1], hint[2], hint[3], hint[4] = p0, p1, p2, res[13], 1.0
+    return pts.shape[0]
 
 
 _STRUCTURE = ("cell_start", "data", "order", "s_geo_rows", "cls_lo", "cls_cell", "cls_dims", "cls_off", "cls_count",
@@ -735,6 +781,34 @@ class SafetyBarrier:
 
     def h(self, p: np.ndarray) -> float:
         return self.evaluate(p).h
+
+    def h_many(self, points: np.ndarray) -> np.ndarray:
+        """h_s at each of the points [K, 3] -> [K], in order: equal to [h(p) for p in points] (the
+        same cuts, one after the other), in one numba call. The backup row's samples along the
+        stopping segment: a per-point Python call cost the tick up to 16 x ~20 us."""
+        pts = np.ascontiguousarray(np.atleast_2d(np.asarray(points, dtype=np.float64)))
+        out = np.empty(len(pts))
+        hint = np.zeros(5)
+        if self._hint is not None:
+            (hint[0], hint[1], hint[2]), hint[3] = self._hint
+            hint[4] = 1.0
+        ix, sc = self.index, self._scratch
+        done = 0
+        while done < len(pts):
+            done += _barrier_h_many(pts[done:], out[done:], hint, HINT_RANGE, 2.0 * ix.cell - self._kap_min,
+                                    max(ix.cell, 0.05), math.log(self.n_splats), self.beta, self.c, self.r_v,
+                                    self.tol, H_FLOOR, self.n_splats, *self._args, ix.lo_all, ix.hi_all,
+                                    self._kap_min, sc.idx, sc.rho, sc.res)
+            if done < len(pts):
+                if sc.res[15] == 0:  # pragma: no cover
+                    raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")
+                need = int(-sc.res[15])  # grow the scratch buffers and go on from the point that needed it
+                size = min(max(need + need // 2, 2 * len(sc.idx)), self.n_splats + 1)
+                sc.idx = np.empty(size, np.int64)
+                sc.rho = np.empty(size, np.float64)
+        if hint[4] > 0.0:
+            self._hint = ((float(hint[0]), float(hint[1]), float(hint[2])), float(hint[3]))
+        return out
 
     def risk_min(self, points: np.ndarray) -> np.ndarray:
         """Exact min_i rho_i per point [K, 3] -> [K] (r_min of the paper's risk mask); one

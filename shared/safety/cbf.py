@@ -161,8 +161,9 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
         fs = np.linspace(0.0, 1.0, k + 1)
         hs = np.empty(k + 1)
         hs[0], hs[-1] = bv.h, h_end.h
-        for i in range(1, k):
-            hs[i] = barrier.h(p + vhat * (fs[i] * d))
+        inner = p + np.outer(fs[1:k] * d, vhat)  # the same floats as p + vhat * (f d), per sample
+        h_many = getattr(barrier, "h_many", None)  # one kernel call for all (SafetyBarrier)
+        hs[1:k] = h_many(inner) if h_many is not None else [barrier.h(q) for q in inner]
         n_eval += k - 1
         i = int(np.argmin(hs))
         f_star = fs[i]

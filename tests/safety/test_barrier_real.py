@@ -123,3 +123,37 @@ def test_risk_min_batch_far_and_inside():
                      rng.uniform(-1, 1, (50, 3))])
     np.testing.assert_allclose(fast.risk_min(pts), bf.risk_min(pts), rtol=0, atol=1e-12)
     assert fast.risk_min(pts[0]).shape == (1,)
+
+
+def _segments(m, seed):
+    """Points as the backup row samples them: runs of 5 cm steps along straight segments near the
+    surface (warm starts), with jumps between the runs (cold cuts)."""
+    rng = np.random.default_rng(seed)
+    near, _ = _points(m, 6, 0, seed)
+    runs = []
+    for p in near:
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        runs.append(p + np.outer(np.arange(12) * 0.05, d))
+    return np.vstack(runs)
+
+
+@needs_donut
+def test_h_many_equals_h_called_point_by_point(donut):
+    """SafetyBarrier.h_many (one kernel call for the backup row's samples) gives exactly, bit for
+    bit, what h() point by point gives: the same warm starts and cold cuts, in order, and it
+    leaves the same warm-start hint behind; also when the scratch buffers must grow midway."""
+    pts = _segments(donut, 5)
+    one, many = SafetyBarrier(donut, 0.75, 50.0, 0.15), SafetyBarrier(donut, 0.75, 50.0, 0.15)
+    expected = np.array([one.h(p) for p in pts])
+    got = many.h_many(pts)
+    assert np.array_equal(got, expected)
+    assert many._hint == one._hint
+    # tiny scratch buffers: the batch stops where a point needs more, grows them, goes on
+    small = SafetyBarrier(donut, 0.75, 50.0, 0.15)
+    small._scratch.idx, small._scratch.rho = np.empty(8, np.int64), np.empty(8, np.float64)
+    assert np.array_equal(small.h_many(pts), expected) and len(small._scratch.idx) > 8
+    # from a warm hint (the barrier evaluated just before, as the backup row does at the segment's end)
+    one.evaluate(pts[3]), many.evaluate(pts[3])
+    assert np.array_equal(many.h_many(pts[4:9]), np.array([one.h(p) for p in pts[4:9]]))
+    assert many.h_many(np.empty((0, 3))).shape == (0,)
