@@ -432,7 +432,8 @@ def _barrier_h_many(pts: np.ndarray, out: np.ndarray, hint: np.ndarray,  # [K, 3
             return k
         out[k] = res[0]
         hint[0], hint[1], hint[2], hint[3], hint[4] = p0, p1, p2, res[13], 1.0
-    return pts.shape[0]
+    n: int = pts.shape[0]
+    return n
 
 
 _STRUCTURE = ("cell_start", "data", "order", "s_geo_rows", "cls_lo", "cls_cell", "cls_dims", "cls_off", "cls_count",
