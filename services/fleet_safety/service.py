@@ -197,6 +197,8 @@ def main(config: FleetSafetyConfig, stop: threading.Event | None = None) -> int:
                      zenoh_config(connect=config.connect)) as node:
         svc = FleetSafetyService(config, node)
         retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the site map store", log)
+        if svc.barrier is not None:  # every kernel before announcing (a first compile outlasts the stall rule)
+            log.info("fleet_safety: kernels warm in %.2f s", svc.barrier.warm_up())
         node.subscribe(node.keys.map_version, "map.version", svc.on_map_version)
         threading.Thread(target=svc.map_loader, args=(stop,), daemon=True, name="map-loader").start()
         for r, k in svc.keys.items():

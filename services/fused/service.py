@@ -65,6 +65,8 @@ class FusedLoop:
         see a state arriving and no command; the separate safety service meanwhile lets the
         controller brake)."""
         t0 = time.perf_counter()
+        if self.safety.current is not None:
+            self.safety.current.barrier.warm_up()  # every kernel of the per-state path, h_many's too
         x = self.safety.model.state_from(np.zeros(3), 0.0)
         self.safety.terms_body({"stamp": 0, "x": np.asarray(x, dtype=np.float64)})
         log.info("fused: safety core warm in %.2f s", time.perf_counter() - t0)

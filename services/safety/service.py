@@ -171,8 +171,10 @@ def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
         params = get_params(node)
         t_params = time.monotonic()
         retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the map store", log)
-        # one evaluation before announcing: the first call compiles the kernels (numba), which on a
-        # busy machine can take longer than the supervisor's wait for the first terms
+        # every kernel before announcing: the first call compiles it (numba), which on a busy
+        # machine can take longer than the supervisor's wait for the first terms
+        if svc.current is not None:
+            svc.current.barrier.warm_up()
         svc.terms_body({"stamp": 0, "x": np.asarray(svc.model.state_from(np.zeros(3), 0.0), dtype=np.float64)})
         t_map = time.monotonic()
         follow_params(node, svc.on_params, params)  # after the map: on_params needs it

@@ -761,6 +761,8 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
     if ground_truth is None:
         log.warning("simulator: no ground-truth map: contact is not checked")
     sim = Simulation(config, ground_truth)
+    if sim.contact is not None:  # compile (or load) the contact kernel now, not on the contact
+        sim.contact.clearance(sim.model.position(sim.x_init))  # thread while the tick waits for the GIL
     keys = Keys(config.robot, config.prefix)
     cfg = zenoh_config(connect=config.connect or None, config_file=config.zenoh_config_file)
     with ServiceNode(SERVICE_NAME, keys, cfg) as node:

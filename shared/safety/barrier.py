@@ -40,6 +40,7 @@ from __future__ import annotations
 import copy
 import math
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -782,6 +783,22 @@ class SafetyBarrier:
 
     def h(self, p: np.ndarray) -> float:
         return self.evaluate(p).h
+
+    def warm_up(self) -> float:
+        """Compile, or load from numba's cache, every kernel of the per-state path (evaluate,
+        h_many, risk_min) at the map's middle, and leave the warm-start hint as it was; the
+        seconds it took. A service calls it before it announces: on a fresh checkout (no cache)
+        the first call of a kernel compiles for seconds, longer than a stall rule waits (the
+        backup row's h_many, first used near a surface, had a fleet's safety service killed)."""
+        t0 = time.perf_counter()
+        hint = self._hint
+        ix = self.index
+        p = 0.5 * (np.asarray(ix.lo_all, dtype=np.float64) + np.asarray(ix.hi_all, dtype=np.float64))
+        self.evaluate(p)
+        self.h_many(np.stack([p, p + 0.01]))
+        self.risk_min(p[None, :])
+        self._hint = hint
+        return time.perf_counter() - t0
 
     def h_many(self, points: np.ndarray) -> np.ndarray:
         """h_s at each of the points [K, 3] -> [K], in order: equal to [h(p) for p in points] (the

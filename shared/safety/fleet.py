@@ -116,6 +116,7 @@ from shared.params import Params
 from shared.safety.cbf import NEG_SLOPE, Row, alpha_s
 from shared.safety.interfaces import RelativeDegree2, Status
 from shared.safety.nominal import nominal_input
+from shared.safety.qp import project_on_row_and_box
 
 MAX_PAIR_ROWS = 8  # the nearest neighbours get rows; the others are farther than WATCH_M
 WATCH_M = 3.0  # [m] beyond this pair barrier no row is made (it cannot bind within a tick)
@@ -375,8 +376,10 @@ class FleetQPResult:
 class FleetQP:
     """min 1/2 |u - u_ref|^2  s.t.  A_k u >= b_k (k < K, all hard), lo <= u <= hi."""
 
-    def __init__(self, m: int, max_rows: int = 1 + MAX_PAIR_ROWS, eps_abs: float = 1e-9) -> None:
+    def __init__(self, m: int, max_rows: int = 1 + MAX_PAIR_ROWS, eps_abs: float = 1e-9,
+                 closed_form: bool = True) -> None:
         self.m, self.k = m, max_rows
+        self.closed_form = closed_form  # one row (no robot near): shared.safety.qp.project_on_row_and_box
         self._qp = proxsuite.proxqp.dense.QP(m, 0, max_rows, True)
         s = self._qp.settings
         s.eps_abs, s.eps_rel, s.max_iter, s.verbose = eps_abs, 0.0, 200, False
@@ -395,6 +398,13 @@ class FleetQP:
                 C[i] = r.A
                 lb[i] = r.b
         active = np.isfinite(lb)
+        if self.closed_form and int(active.sum()) == 1:  # the map row alone: exact, no solver
+            i = int(np.flatnonzero(active)[0])
+            A, b = C[i], float(lb[i])
+            lo_, hi_ = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+            if float(np.maximum(A * lo_, A * hi_).sum()) >= b - FEAS_TOL * max(1.0, abs(b)):
+                u = project_on_row_and_box(np.asarray(u_ref, dtype=np.float64), A, b, lo_, hi_)[0]
+                return FleetQPResult(u, "ok", np.array([float(A @ u - b)]), (time.perf_counter() - t0) * 1e3)
         ub = np.full(self.k, np.inf)
         self._qp.init(np.eye(m), -np.asarray(u_ref, dtype=np.float64), None, None, C, lb, ub, lo, hi)
         self._qp.solve()

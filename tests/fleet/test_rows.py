@@ -399,3 +399,23 @@ def test_a_pinned_lower_robot_is_passed_not_waited_for(monkeypatch):
                                              pinned={1})
     assert min_gap >= 0.0
     assert arrived[0] is None and float(np.linalg.norm(finals[0] - goals[0])) > 1.0
+
+
+def test_fleet_qp_with_one_row_is_the_closed_form_projection():
+    """No robot near: FleetQP has the map row alone and solves it in closed form; it equals the
+    proxsuite path (closed_form=False), and an unattainable row still gives the brake."""
+    rng = np.random.default_rng(11)
+    fast, slow = FleetQP(3), FleetQP(3, closed_form=False)
+    lo, hi = DI.u_bounds(PRM)
+    brake = np.array([0.3, -0.2, 0.0])
+    for _ in range(300):
+        u_ref = rng.normal(0, 2.0, 3)
+        A = rng.normal(size=3)
+        b = float(np.maximum(A * lo, A * hi).sum()) - rng.uniform(0.0, 3.0)
+        a, c = fast.solve(u_ref, [Row(A, b, 0.1)], lo, hi, brake), slow.solve(u_ref, [Row(A, b, 0.1)], lo, hi, brake)
+        assert a.status == "ok" and a.residuals[0] >= -1e-9 * max(1.0, abs(b))
+        if c.status == "ok":
+            np.testing.assert_allclose(a.u, c.u, atol=2e-6)
+    A = np.array([1.0, 0.0, 0.0])
+    out = fast.solve(np.zeros(3), [Row(A, float(hi[0]) + 1.0, 0.1)], lo, hi, brake)
+    assert out.status == "safety_infeasible" and np.array_equal(out.u, np.clip(brake, lo, hi))

@@ -157,3 +157,27 @@ def test_h_many_equals_h_called_point_by_point(donut):
     one.evaluate(pts[3]), many.evaluate(pts[3])
     assert np.array_equal(many.h_many(pts[4:9]), np.array([one.h(p) for p in pts[4:9]]))
     assert many.h_many(np.empty((0, 3))).shape == (0,)
+
+
+def test_warm_up_compiles_every_per_state_kernel_and_keeps_the_hint():
+    """In a fresh interpreter, warm_up leaves every kernel of the per-state path compiled (so a
+    service that calls it before announcing never compiles on its first near-surface state) and
+    the warm-start hint as it was."""
+    import subprocess
+    import sys
+
+    code = (
+        "from shared.safety import barrier as B\n"
+        "from tests.builders import wall_map\n"
+        "b = B.SafetyBarrier(wall_map(600, 0), 0.75, 50.0, 0.15)\n"
+        "assert not B._barrier_h_many.signatures\n"
+        "b._hint = ((1.0, 2.0, 3.0), 0.5)\n"
+        "b.warm_up()\n"
+        "assert b._hint == ((1.0, 2.0, 3.0), 0.5), b._hint\n"
+        "for k in (B._barrier_kernel, B._barrier_h_many, B._risk_min_batch, B._exact_min):\n"
+        "    assert k.signatures, k\n"
+        "print('ok')\n")
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2]
+    r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
