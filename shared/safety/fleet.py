@@ -404,7 +404,8 @@ class FleetQP:
             lo_, hi_ = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
             if float(np.maximum(A * lo_, A * hi_).sum()) >= b - FEAS_TOL * max(1.0, abs(b)):
                 u = project_on_row_and_box(np.asarray(u_ref, dtype=np.float64), A, b, lo_, hi_)[0]
-                return FleetQPResult(u, "ok", np.array([float(A @ u - b)]), (time.perf_counter() - t0) * 1e3)
+                if np.isfinite(u).all():  # (a NaN input goes on to proxsuite, which fails it: the brake)
+                    return FleetQPResult(u, "ok", np.array([float(A @ u - b)]), (time.perf_counter() - t0) * 1e3)
         ub = np.full(self.k, np.inf)
         self._qp.init(np.eye(m), -np.asarray(u_ref, dtype=np.float64), None, None, C, lb, ub, lo, hi)
         self._qp.solve()

@@ -30,6 +30,7 @@ input that maximises A_s u; never u_ref, and the status says so.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -173,6 +174,9 @@ class ConflictAwareQP:
             u, lam, mu_plus, mu_minus = project_on_row_and_box(u_ref, A_s, float(safety.b),
                                                               np.asarray(u_min, dtype=np.float64),
                                                               np.asarray(u_max, dtype=np.float64))
+            if not (np.isfinite(u).all() and math.isfinite(lam)):  # a NaN input: never "ok", brake
+                u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
+                return self._fallback(u, A_s, safety.b, "solver_failed", t0)
             return QPResult(u=u, delta_pi=0.0, delta_eta=0.0, lambda_s=lam, lambda_pi=0.0, lambda_eta=0.0,
                             mu_plus=mu_plus, mu_minus=mu_minus, nu_pi=0.0, nu_eta=0.0, status="ok", iterations=0,
                             solve_ms=(time.perf_counter() - t0) * 1e3, safety_residual=float(A_s @ u - safety.b),

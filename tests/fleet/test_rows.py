@@ -419,3 +419,6 @@ def test_fleet_qp_with_one_row_is_the_closed_form_projection():
     A = np.array([1.0, 0.0, 0.0])
     out = fast.solve(np.zeros(3), [Row(A, float(hi[0]) + 1.0, 0.1)], lo, hi, brake)
     assert out.status == "safety_infeasible" and np.array_equal(out.u, np.clip(brake, lo, hi))
+    # a NaN nominal never comes back "ok": the brake
+    out = fast.solve(np.array([np.nan, 0.0, 0.0]), [Row(A, -1.0, 0.1)], lo, hi, brake)
+    assert out.status != "ok" and np.array_equal(out.u, np.clip(brake, lo, hi))

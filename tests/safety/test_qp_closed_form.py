@@ -79,3 +79,14 @@ def test_perception_rows_still_go_to_proxsuite():
     row = Row(np.array([1.0, 0.0]), -1.0, 0.1)
     res = qp.solve(np.zeros(2), row, np.full(2, -2.0), np.full(2, 2.0), Row(np.array([0.0, 1.0]), 0.5, 0.0))
     assert res.status == "ok" and not res.extra.get("closed_form") and res.iterations > 0
+
+
+def test_a_nan_input_is_never_ok():
+    """The closed form must not pass a NaN through as "ok" (proxsuite's path fails it): it brakes."""
+    qp = ConflictAwareQP(3)
+    lo, hi = np.full(3, -2.0), np.full(3, 2.0)
+    brake = np.array([0.5, 0.0, 0.0])
+    res = qp.solve(np.array([np.nan, 0.0, 0.0]), Row(np.array([1.0, 0.0, 0.0]), 0.5, 0.1), lo, hi, brake=brake)
+    assert res.status == "solver_failed" and np.array_equal(res.u, brake)
+    res = qp.solve(np.zeros(3), Row(np.array([np.nan, 1.0, 0.0]), 0.5, 0.1), lo, hi, brake=brake)
+    assert res.status != "ok" and np.isfinite(res.u).all()
