@@ -372,17 +372,7 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             G0 /= S
             G1 /= S
             G2 /= S
-            if not derivs:
-                res[0] = h
-                for i in range(1, 10):
-                    res[i] = 0.0
-                res[10] = rmin
-                res[11] = n_eval
-                res[12] = math.exp(log_bound) if log_bound > -700.0 else 0.0
-                res[13] = cut_need if n_out > 0 else cut
-                res[15] = 1.0
-                return
-            res[0] = h
+            res[0] = h  # (derivs False: the sums above are empty, so grad and hess come out 0)
             res[1] = G0
             res[2] = G1
             res[3] = G2
