@@ -17,7 +17,7 @@ def parse_args(argv: list[str] | None = None) -> ControllerConfig:
                          "(the filter the only guard; for graphs without a planner)")
     ap.add_argument("--plan-timeout", type=float, default=25.0, help="how long a goal waits for its first route [s]")
     ap.add_argument("--monitor-hz", type=float, default=MONITOR_HZ,
-                    help="copy telemetry to ctrl/telemetry_slow at most this often (the gateway's stream; 0: none)")
+                    help="copy telemetry to ctrl/telemetry_slow this often (the gateway's stream; 0: none)")
     a = ap.parse_args(argv)
     if not a.monitor_hz >= 0:
         ap.error(f"--monitor-hz: expected a number >= 0, got {a.monitor_hz}")

@@ -63,7 +63,7 @@ class ControllerConfig:
     #                            "optional": fly straight to the goal, the filter the only guard
     state_dir: str | None = None  # goal.json: the current goal, resumed after a restart
     status_every_s: float = 1.0  # re-send the current goal's status this often
-    monitor_hz: float = MONITOR_HZ  # telemetry also copied to ctrl/telemetry_slow at most this often (0: none)
+    monitor_hz: float = MONITOR_HZ  # telemetry also copied to ctrl/telemetry_slow once per 1/hz slot (0: none)
 
 
 class ControllerService:

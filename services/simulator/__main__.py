@@ -42,7 +42,7 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
     ap.add_argument("--u-max-accel", type=float, default=_P.u_max_accel)
     ap.add_argument("--rest-speed", type=float, default=1e-3)
     ap.add_argument("--monitor-hz", type=float, default=MONITOR_HZ,
-                    help="copy states to sim/state_slow at most this often (the off-loop services' stream; 0: none)")
+                    help="copy states to sim/state_slow this often (the off-loop services' stream; 0: none)")
     ap.add_argument("--state-file", default=None, help="save the last published state here; resume from it at start")
     a = ap.parse_args(argv)
     try:

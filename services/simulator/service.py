@@ -5,7 +5,7 @@
 Each tick (period dt = 1 / rate_hz, deadlines on time.perf_counter so the rate does not
 drift) it
   1. publishes `keys.sim_state` (kind "sim.state"), the state x_k with stamp = seq = k (and the
-     same message on `keys.sim_state_slow` at most monitor_hz times a second, for the services
+     same message on `keys.sim_state_slow` once per 1/monitor_hz slot, for the services
      off the loop):
        {stamp, seq, t, t_wall, x f8[n], model, position [3], heading [3] | None, paused,
         collided, u f8[m] (the input that led to this state), cmd_stamp (stamp of the
@@ -122,7 +122,7 @@ class SimulatorConfig:
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     zenoh_config_file: str | None = None
     state_file: str | None = None  # the last published state (StateFile: two checksummed slots); resumed at start
-    monitor_hz: float = MONITOR_HZ  # states also copied to sim/state_slow at most this often (0: none)
+    monitor_hz: float = MONITOR_HZ  # states also copied to sim/state_slow once per 1/hz slot (0: none)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:

@@ -33,8 +33,9 @@ MONITOR_HZ = 20.0  # the default rate of the monitor streams (Keys: sim/state_sl
 
 
 class Decimator:
-    """`due()` is true at most `hz` times a second (every call when hz is inf, never when hz <= 0):
-    which loop messages also go on a monitor stream (ServiceNode.publish copy_to)."""
+    """`due()` is true once per 1/hz slot, hz times a second on average (every call when hz is
+    inf, never when hz <= 0): which loop messages also go on a monitor stream
+    (ServiceNode.publish copy_to)."""
 
     def __init__(self, hz: float = MONITOR_HZ) -> None:
         if not hz == hz:  # nan
