@@ -243,7 +243,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                    "--seconds", str(args.duration_s), "--out", str(log_dir / f"monitor_{h['name']}.json"),
                    "--goal-timeout-s", str(args.goal_timeout_s)]
             if h["name"] == "h0":
-                cmd += ["--gateway", "http://127.0.0.1:8080", "--token", fr.token,
+                cmd += ["--gateway", "http://127.0.0.1:8080", f"--token={fr.token}",
                         "--starts", json.dumps(graph["fleet"]["starts"]),
                         "--goals", json.dumps(graph["fleet"]["goals"])]
             mons.append(subprocess.Popen(cmd, cwd=ROOT, stdout=open(log_dir / f"monitor_{h['name']}.log", "wb"),

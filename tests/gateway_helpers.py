@@ -29,7 +29,7 @@ def start_gateway(log_dir: Path, endpoint: str, *extra: str, token: str | None =
     port = free_port()
     args = ["--port", str(port), "--zenoh-connect", endpoint, "--robot", "r0", "--request-timeout", "0.5", *extra]
     if token is not None:
-        args += ["--token", token]
+        args += [f"--token={token}"]  # (a token may begin with "-")
     proc = start_process(python_module("services.gateway", *args), log_dir / f"{name}.log", env=child_env())
     proc.wait_for_log("gateway: listening on", timeout=20)
     gw = Gw(proc, port, endpoint)

@@ -84,7 +84,7 @@ def test_loopback_fleet_robots_by_id(tmp_path):
             cli = subprocess.run(
                 [sys.executable, "-m", "services.cli", "goal", str(start0[0] - 0.8), str(start0[1]), "1.0",
                  "--robot", "r0", "--tolerance", "0.25", "--wait", "--timeout", "60", "--url", url,
-                 "--token", fr.token], cwd=ROOT, capture_output=True, text=True, timeout=90)
+                 f"--token={fr.token}"], cwd=ROOT, capture_output=True, text=True, timeout=90)
             assert cli.returncode == 0, cli.stdout + cli.stderr
             assert "of r0: reached" in cli.stdout
             rec = c.get(f"/robots/r1/goals/{gid}").json()
