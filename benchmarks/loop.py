@@ -59,6 +59,28 @@ TOPOLOGIES: dict[str, tuple[tuple[str, ...], str]] = {
 }
 
 
+class LoopHops:
+    """The loop's own hops, from the controller's 20 Hz telemetry copy (ctrl/telemetry_slow, a
+    sample of every tick): state_hop_ms = the state's t_wall -> the controller's (or fused's)
+    callback, over the link the loop uses; handoff_ms = callback -> tick thread awake."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.rows: list[tuple[int, float, float]] = []  # (stamp, state_hop_ms, handoff_ms)
+
+    def on_telemetry(self, body: dict) -> None:
+        hop, hand, stamp = body.get("state_hop_ms"), body.get("handoff_ms"), body.get("stamp")
+        if isinstance(hop, float) and isinstance(hand, float) and isinstance(stamp, int):
+            with self.lock:
+                self.rows.append((stamp, hop, hand))
+
+    def between(self, seq0: int, seq1: int) -> tuple[np.ndarray, np.ndarray]:
+        with self.lock:
+            got = [(h, w) for s, h, w in self.rows if seq0 < s <= seq1]
+        a = np.asarray(got, dtype=np.float64).reshape(-1, 2)
+        return a[:, 0], a[:, 1]
+
+
 class Probe:
     """Receipt times of states and commands, by stamp (Zenoh threads write, lock-guarded)."""
 
@@ -294,6 +316,8 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
             k = node.keys
             probe_subs = [node.subscribe(k.sim_state, "sim.state", probe.on_state),
                           node.subscribe(k.ctrl_cmd, "ctrl.cmd", probe.on_cmd)]
+            hops = LoopHops()  # 20 Hz: kept for the whole window
+            node.subscribe(k.ctrl_telemetry_slow, "ctrl.telemetry", hops.on_telemetry)
             summary = node.get(k.map_query, "map.query", {"op": "summary"}, timeout=5.0)
             n_splats = int(summary[0]["n_splats"]) if summary and summary[0].get("ok") else None
             code, reply = _http("POST", f"http://127.0.0.1:{port}/goals",
@@ -354,8 +378,9 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
     sim_lat = _hist_percentiles(np.asarray(h1["edges_ms"], dtype=np.float64), counts)
     answered = int(counts.sum())
     edges = np.asarray(h1["edges_ms"], dtype=np.float64)
-    sim_busy, sim_late = (_hist_percentiles(edges, np.asarray(h1[k], dtype=np.int64) - np.asarray(h0[k]))
-                          for k in ("busy_counts", "late_counts"))
+    sim_busy, sim_late, cmd_hop = (_hist_percentiles(edges, np.asarray(h1[k], dtype=np.int64) - np.asarray(h0[k]))
+                                   for k in ("busy_counts", "late_counts", "hop_counts"))
+    loop_hop, handoff = hops.between(int(s0["seq"]), int(s1["seq"]))
 
     def pct(a: np.ndarray, q: float) -> float | None:
         return round(float(np.percentile(a, q)), 4) if a.size else None
@@ -373,6 +398,11 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
         "unanswered": int(s1["seq"] - s0["seq"]) - answered,
         "stale_ticks": int(s1["stale_ticks"] - s0["stale_ticks"]),
         "state_hop_router_ms_p50": pct(hop, 50), "state_hop_router_ms_p99": pct(hop, 99),
+        # the loop's own links (peer for fused and peer, the router for client), the whole window
+        "state_hop_ms_p50": pct(loop_hop, 50), "state_hop_ms_p99": pct(loop_hop, 99),
+        "state_hop_samples": int(loop_hop.size),
+        "handoff_ms_p50": pct(handoff, 50), "handoff_ms_p99": pct(handoff, 99),
+        "cmd_hop_ms_p50": cmd_hop["p50"], "cmd_hop_ms_p99": cmd_hop["p99"],
         "probe_latency_ms_p50": pct(probe_lat, 50), "probe_latency_ms_p99": pct(probe_lat, 99),
         "probe_window_s": round(min(probe_s, duration_s), 1),  # state hop, probe latency and cmd_status: its first s
         "cmd_status": cstatus, "collided": bool(s1.get("collided")),
@@ -406,6 +436,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--probe-s", type=float, default=10.0,
                     help="the hop probe listens for the first this many seconds of each window, then leaves "
                          "(its subscriptions load the router and this process)")
+    ap.add_argument("--floor-n", type=int, default=3000,
+                    help="round trips of Zenoh's own ping-pong (benchmarks.pingpong, client and peer) run first, "
+                         "alone, as the floor the loop's hops are set against; 0 skips it")
     ap.add_argument(
         "--out", default=None, help="JSON path (default docs/results/loop.json, loop_quick.json with --quick)"
     )
@@ -429,19 +462,34 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out) if a.out else ROOT / "docs" / "results" / ("loop_quick.json" if a.quick else "loop.json")
     log_root = Path(a.log_dir) if a.log_dir else Path(tempfile.mkdtemp(prefix="splatpilot-loop-"))
     print(f"loop: rates {rates}, durations {durations} s, scene {a.scene}, logs in {log_root}", flush=True)
+    floor_rows = []
+    if a.floor_n > 0:
+        from benchmarks.pingpong import floor
+
+        floor_rows = floor(["client", "peer"], a.floor_n, 200.0)
+    one_way = {r["topology"]: r["one_way_ms_p50"] for r in floor_rows}
     rows = []
     for rate, dur in zip(rates, durations):
         for topology in topologies:
             for rt in realtimes:
-                rows.append(run_rate(rate, dur, a.scene, log_root / f"{rate:g}hz-{topology}-rt{rt}",
-                                     warmup_s=a.warmup, topology=topology, realtime=rt, probe_s=a.probe_s))
+                row = run_rate(rate, dur, a.scene, log_root / f"{rate:g}hz-{topology}-rt{rt}",
+                               warmup_s=a.warmup, topology=topology, realtime=rt, probe_s=a.probe_s)
+                link = "client" if topology == "client" else "peer"  # the link the loop's state takes
+                if one_way.get(link) and row["state_hop_ms_p50"] is not None:
+                    row["state_hop_over_floor_p50"] = round(row["state_hop_ms_p50"] / one_way[link], 2)
+                    row["floor_link"] = link
+                rows.append(row)
             print(table(rows[-1:]), flush=True)
     doc = {"machine": machine(), "commit": RUN_COMMIT, "scene": a.scene, "quick": a.quick,
            "method": "latency as the simulator sees it: receipt of the first ctrl.cmd answering a state minus "
                      "that state's t_wall (sim.control 'latency' histogram, 10 us bins); missed ticks from "
                      "sim.control status; state_hop_router = sim.state to a client probe through the router, "
                      "in the first probe_window_s of the window, after which the probe unsubscribes "
-                     "(see docs/loop.md)", "rows": rows}
+                     "(see docs/loop.md); state_hop = sim.state t_wall to the controller's callback over the "
+                     "loop's own link, cmd_hop = ctrl.cmd t_wall to the simulator's receipt, handoff = callback "
+                     "to tick thread (ctrl/telemetry_slow and the simulator's histogram, the whole window); "
+                     "floor = benchmarks.pingpong one-way, run first, alone",
+           "floor": floor_rows, "rows": rows}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=2) + "\n")
     print(table(rows))

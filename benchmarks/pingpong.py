@@ -160,6 +160,34 @@ def run(topology: str, router: str, n: int, rate_hz: float, warmup: int = 200) -
             "loadavg_1min": [round(load0, 2), round(load1, 2)]}
 
 
+def floor(topologies: list[str], n: int, rate_hz: float) -> list[dict]:
+    """One row per topology (as run()), with a router of its own on a free loopback port; prints each row."""
+    import socket
+
+    with socket.socket() as sock:  # a free loopback port for the router
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    router_ep = f"tcp/127.0.0.1:{port}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SPLATPILOT_")}
+    router = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", router_ep], cwd=ROOT, env=env,
+                              stdout=subprocess.PIPE, text=True)
+    rows = []
+    try:
+        assert router.stdout is not None
+        if "listening" not in router.stdout.readline():
+            raise RuntimeError("the router did not start")
+        for t in topologies:
+            rows.append(run(t, router_ep, n, rate_hz))
+            r = rows[-1]
+            print(f"pingpong: {t:9s} one-way p50 {r['one_way_ms_p50']:.3f} ms p99 {r['one_way_ms_p99']:.3f} ms "
+                  f"(rtt p50 {r['rtt_ms_p50']:.3f} p99 {r['rtt_ms_p99']:.3f} max {r['rtt_ms_max']:.2f}; "
+                  f"lost {r['lost']}, direct peers {r['direct_peers']}, load {r['loadavg_1min']})", flush=True)
+    finally:
+        router.terminate()
+        router.wait(20)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.pingpong", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -176,29 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     bad = [t for t in topologies if t not in TOPOLOGIES]
     if bad:
         ap.error(f"--topologies: {bad[0]!r} is not one of {', '.join(TOPOLOGIES)}")
-    import socket
-
-    with socket.socket() as sock:  # a free loopback port for the router
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    router_ep = f"tcp/127.0.0.1:{port}"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SPLATPILOT_")}
-    router = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", router_ep], cwd=ROOT, env=env,
-                              stdout=subprocess.PIPE, text=True)
-    rows = []
-    try:
-        assert router.stdout is not None
-        if "listening" not in router.stdout.readline():
-            raise RuntimeError("the router did not start")
-        for t in topologies:
-            rows.append(run(t, router_ep, a.n, a.rate_hz))
-            r = rows[-1]
-            print(f"pingpong: {t:9s} one-way p50 {r['one_way_ms_p50']:.3f} ms p99 {r['one_way_ms_p99']:.3f} ms "
-                  f"(rtt p50 {r['rtt_ms_p50']:.3f} p99 {r['rtt_ms_p99']:.3f} max {r['rtt_ms_max']:.2f}; "
-                  f"lost {r['lost']}, direct peers {r['direct_peers']}, load {r['loadavg_1min']})", flush=True)
-    finally:
-        router.terminate()
-        router.wait(20)
+    rows = floor(topologies, a.n, a.rate_hz)
     doc = {"machine": machine(), "commit": RUN_COMMIT, "method": __doc__.split("\n\n")[1], "rows": rows}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(doc, indent=2) + "\n")

@@ -172,7 +172,7 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0,
         statuses: dict[str, int] = {}
         for t in telemetry:
             statuses[t["status"]] = statuses.get(t["status"], 0) + 1
-        lat = [t["latency_ms"] for t in telemetry]
+        lat = [t["latency_ms"] for t in telemetry if t.get("latency_ms") is not None]
         summary.update(goal_status=status, time_to_goal_s=elapsed if status == "reached" else None,
                        ticks=len(telemetry), min_h_s=min(hs) if hs else None, qp_status=statuses,
                        latency_ms_p50=float(np.percentile(lat, 50)) if lat else None,

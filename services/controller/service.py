@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -114,6 +115,7 @@ class ControllerService:
             self.counters["bad_states"] += 1
             return
         body["_t_recv"] = time.monotonic()
+        body["_t_recv_wall"] = time.time()  # for the state hop in the telemetry (same host, same clock)
         with self._cv:
             last = self._state
             if last is not None and body.get("epoch") == last.get("epoch") and stamp <= int(last["stamp"]):
@@ -297,6 +299,7 @@ class ControllerService:
                                      timeout):
                 return False
             state = self._state
+            t_woke = time.monotonic()
             stamp = int(state["stamp"])
             self._state_seen = stamp
             if self.terms_of is None:
@@ -365,9 +368,15 @@ class ControllerService:
                 qp_iter=res.iterations, qp_ms=res.solve_ms, safety_residual=res.safety_residual,
                 qp_warm_failures=self.qp.n_warm_failures, qp_cold_rescues=self.qp.n_cold_rescues,
                 perception=row_pi is not None)
+        t_sent = state.get("t_wall")
+        t_sent = float(t_sent) if isinstance(t_sent, (int, float)) and math.isfinite(t_sent) else None
         telemetry.update(u=u, status=status,
                          ctrl_ms=(time.perf_counter() - t0) * 1e3,
-                         latency_ms=(time.time() - float(state.get("t_wall", time.time()))) * 1e3)
+                         latency_ms=None if t_sent is None else (time.time() - t_sent) * 1e3,
+                         # the loop's own state link (sim -> this process's callback), then the
+                         # callback -> tick thread hand-off: docs/loop.md, "the loop's own hops"
+                         state_hop_ms=None if t_sent is None else (state["_t_recv_wall"] - t_sent) * 1e3,
+                         handoff_ms=(t_woke - state["_t_recv"]) * 1e3)
         self.node.publish(self.keys.ctrl_telemetry, "ctrl.telemetry", telemetry,
                           copy_to=self.keys.ctrl_telemetry_slow if self._monitor.due() else None)
         self.counters["ticks"] += 1

@@ -22,7 +22,7 @@ Subscribes `sim.state`, `ctrl.telemetry`, `ctrl.goal_status`, `map.version`,
     world/plan              LineStrips3D  the planner's newest route (events/plan: versions, no-route reasons)
     barrier/h_s, h_pi, h_eta           Scalars (from ctrl.telemetry)
     qp/delta_pi, delta_eta, lambda_s, lambda_pi, lambda_eta, qp_ms   Scalars
-    timing/latency_ms, ctrl_ms, safety_ms                            Scalars
+    timing/latency_ms, ctrl_ms, safety_ms, state_hop_ms, handoff_ms  Scalars
     ctrl/status             TextLog    the QP / watchdog status, when it changes
     events/goal, events/map TextLog    goal status changes, map versions
 
@@ -90,7 +90,7 @@ COLOR_MODES = ("auto", "rgb", "uncertainty")
 
 BARRIER_FIELDS = ("h_s", "h_pi", "h_eta")
 QP_FIELDS = ("delta_pi", "delta_eta", "lambda_s", "lambda_pi", "lambda_eta", "qp_ms")
-TIMING_FIELDS = ("latency_ms", "ctrl_ms", "safety_ms")
+TIMING_FIELDS = ("latency_ms", "ctrl_ms", "safety_ms", "state_hop_ms", "handoff_ms")
 TOPICS = ("sim.state", "ctrl.telemetry", "ctrl.goal_status", "map.version", "eig.directions", "sim.collision",
           "plan.path", "map")
 

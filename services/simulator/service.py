@@ -255,18 +255,23 @@ class CommandLatency:
         self._stamp = np.full(self.RING, -1, dtype=np.int64)
         self._t_wall = np.zeros(self.RING)
         self.counts = np.zeros(len(self.EDGES_MS) - 1, dtype=np.int64)
+        # the command's own hop: its t_wall (the controller's time.time() before the put) -> receipt
+        self.hop_counts = np.zeros(len(self.EDGES_MS) - 1, dtype=np.int64)
         self.n = 0
 
     def published(self, stamp: int, t_wall: float) -> None:
         i = stamp % self.RING
         self._stamp[i], self._t_wall[i] = stamp, t_wall
 
-    def answered(self, stamp: int, t_recv: float) -> None:
+    def answered(self, stamp: int, t_recv: float, t_sent: object = None) -> None:
+        """t_sent: the command's t_wall as it came (checked here: a stranger's field)."""
         i = stamp % self.RING
         if self._stamp[i] != stamp:
             return  # older than the ring: not counted (it is an old_command anyway)
         self._stamp[i] = -1  # only the first command answering a state
         self.n += _count(self.counts, (t_recv - self._t_wall[i]) * 1e3)
+        if isinstance(t_sent, (int, float)) and not isinstance(t_sent, bool) and math.isfinite(t_sent):
+            _count(self.hop_counts, (t_recv - float(t_sent)) * 1e3)
 
 
 def _count(counts: np.ndarray, ms: float) -> int:
@@ -433,7 +438,7 @@ class Simulation:
             if not np.array_equal(clipped, u):
                 self.clipped_commands += 1
             self._last_cmd_stamp = stamp
-            self.latency.answered(stamp, time.time())
+            self.latency.answered(stamp, time.time(), body.get("t_wall"))
             self._cmd = (clipped, received, stamp, str(body.get("status", ""))[:64])
             self.commands += 1
         return True
@@ -641,7 +646,8 @@ class Simulation:
         if op == "latency":
             with self._lock:
                 return {"ok": True, "edges_ms": CommandLatency.EDGES_MS.copy(), "counts": self.latency.counts.copy(),
-                        "n": self.latency.n, "busy_counts": self.tick_times.busy.copy(),
+                        "n": self.latency.n, "hop_counts": self.latency.hop_counts.copy(),
+                        "busy_counts": self.tick_times.busy.copy(),
                         "late_counts": self.tick_times.late.copy(),
                         "stalls": [list(x) for x in self.tick_times.stalls],
                         "contact_checks": [list(x) for x in self.tick_times.checks]}

@@ -21,6 +21,11 @@ def test_loop_benchmark_row(tmp_path: Path, topology: str) -> None:
     assert row["commands_answering"] >= 0.8 * row["states_published"], row
     assert row["latency_ms_p50"] is not None and 0.0 < row["latency_ms_p50"] <= row["latency_ms_p99"]
     assert row["cmd_status"].get("ok", 0) > 0, row["cmd_status"]
+    # the loop's own hops (20 Hz telemetry copies, the simulator's histogram): parts of the latency
+    assert row["state_hop_samples"] >= 20, row
+    assert 0.0 < row["state_hop_ms_p50"] < row["latency_ms_p50"], row
+    assert 0.0 < row["cmd_hop_ms_p50"] < row["latency_ms_p50"], row
+    assert row["handoff_ms_p50"] is not None and row["handoff_ms_p50"] >= 0.0, row
 
 
 def test_pingpong_peers_link_directly(tmp_path: Path) -> None:

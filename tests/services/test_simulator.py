@@ -488,6 +488,23 @@ def test_command_latency_histogram_counts_the_first_answer_of_each_state() -> No
     assert lat.counts[-1] == 1
 
 
+def test_command_hop_histogram_takes_only_a_finite_number_t_wall() -> None:
+    """The command's own hop (its t_wall -> receipt) is counted beside the loop's latency, for
+    the first answer only; a t_wall that is missing, not a number, a bool or not finite is a
+    stranger's field and is skipped (the latency itself is still counted)."""
+    from services.simulator.service import CommandLatency
+
+    lat = CommandLatency()
+    for k, t_sent in enumerate([1000.0003, None, "1000", True, float("nan"), float("inf"), 1000]):
+        lat.published(k, 999.999)
+        lat.answered(k, 1000.0005, t_sent)
+        lat.answered(k, 1000.0009, 1000.0)  # a second command for the state: neither counted
+    assert lat.n == 7 and lat.counts.sum() == 7
+    assert lat.hop_counts.sum() == 2  # 1000.0003 (0.2 ms) and the int 1000 (0.5 ms)
+    centres = CommandLatency.EDGES_MS[:-1]
+    assert np.allclose(np.sort(centres[np.nonzero(lat.hop_counts)[0]]), [0.2, 0.5], atol=0.011)  # to the bin
+
+
 def test_latency_op_of_the_control_queryable() -> None:
     sim = Simulation(SimulatorConfig(model="double_integrator", rate_hz=100.0), None)
     body = sim.state_body()
@@ -495,6 +512,7 @@ def test_latency_op_of_the_control_queryable() -> None:
     got = sim.control({"op": "latency"})
     assert got["ok"] and got["n"] == 1 and int(got["counts"].sum()) == 1
     assert len(got["edges_ms"]) == len(got["counts"]) + 1
+    assert int(got["hop_counts"].sum()) == 0  # the command had no t_wall
 
 
 def test_sim_status_is_read_only_over_the_wire(sim) -> None:
