@@ -395,7 +395,8 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
         "sim_tick_busy_ms": sim_busy, "sim_wake_late_ms": sim_late,
         "achieved_hz": round(ticks / duration_s, 2),
         "states_published": int(s1["seq"] - s0["seq"]), "commands_answering": answered,
-        "unanswered": int(s1["seq"] - s0["seq"]) - answered,
+        # >= 0: the answer to the state just before the window can land inside it (counted, a -1)
+        "unanswered": max(0, int(s1["seq"] - s0["seq"]) - answered),
         "stale_ticks": int(s1["stale_ticks"] - s0["stale_ticks"]),
         "state_hop_router_ms_p50": pct(hop, 50), "state_hop_router_ms_p99": pct(hop, 99),
         # the loop's own links (peer for fused and peer, the router for client), the whole window
