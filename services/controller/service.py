@@ -93,6 +93,7 @@ class ControllerService:
         # set by services.fused: the safety terms of a state computed in this process (None: none,
         # brake), instead of waiting for them on the bus
         self.terms_of: Callable[[dict], dict | None] | None = None
+        self._goal_writer: GoalFile | None = None  # goal.json, written off the tick's thread
         self.counters = {"ticks": 0, "brakes": 0, "skipped_states": 0, "perception_used": 0,
                          "plans": 0, "replan_requests": 0, "bad_plans": 0,
                          "bad_states": 0, "old_states": 0, "bad_directions": 0}
@@ -207,18 +208,15 @@ class ControllerService:
         path = self._goal_file()
         if path is None:
             return
-        rec = {"id": g.id, "position": [float(v) for v in g.position], "heading": g.heading,
-               "tolerance": g.tolerance, "status": g.status, "reason": g.reason, "t_wall": time.time()}
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            with open(tmp, "w") as f:
-                json.dump(rec, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)  # atomic: a reader sees the old goal or the new one
-        except OSError as e:
-            log.warning("controller: could not persist goal %s: %s", g.id, e)
+        if self._goal_writer is None:
+            self._goal_writer = GoalFile(path)
+        self._goal_writer.put({"id": g.id, "position": [float(v) for v in g.position], "heading": g.heading,
+                               "tolerance": g.tolerance, "status": g.status, "reason": g.reason,
+                               "t_wall": time.time()})
+
+    def flush_goal(self, timeout: float = 5.0) -> bool:
+        """Wait until the newest goal record is on disk (True), or timeout (False)."""
+        return self._goal_writer is None or self._goal_writer.flush(timeout)
 
     def resume_goal(self) -> Goal | None:
         """The goal of goal.json, set again and planned (in a thread) if it was planning or active."""
@@ -383,6 +381,56 @@ class ControllerService:
         return True
 
 
+class GoalFile:
+    """goal.json (what a restarted controller resumes), written on a thread of its own: a goal's
+    status changes on the tick's thread (GoalBook.reference), and the write's fsync held a 200 Hz
+    tick for 65 ms at a goal's arrival, long enough for the simulator to brake on 13 ticks
+    (docs/loop.md, round 6). The newest record wins; each is written whole (a temporary file,
+    fsync, then an atomic rename), so a reader sees the old goal or the new one."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._cv = threading.Condition()
+        self._pending: dict | None = None
+        self._writing = False
+        self.written = 0
+        threading.Thread(target=self._run, daemon=True, name="goal-file").start()
+
+    def put(self, record: dict) -> None:
+        with self._cv:
+            self._pending = record
+            self._cv.notify_all()
+
+    def flush(self, timeout: float = 5.0) -> bool:
+        with self._cv:
+            return self._cv.wait_for(lambda: self._pending is None and not self._writing, timeout)
+
+    def _run(self) -> None:
+        background_thread()  # never at the tick's real-time priority
+        while True:
+            with self._cv:
+                self._cv.wait_for(lambda: self._pending is not None)
+                rec, self._pending, self._writing = self._pending, None, True
+            try:
+                self._write(rec)
+            except OSError as e:
+                log.warning("controller: could not persist goal %s: %s", rec.get("id"), e)
+            finally:
+                with self._cv:
+                    self._writing = False
+                    self._cv.notify_all()
+
+    def _write(self, rec: dict) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        with open(tmp, "w") as f:
+            json.dump(rec, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        self.written += 1
+
+
 def main(config: ControllerConfig, stop: threading.Event | None = None) -> int:
     stop = stop_on_signals(stop)
     with ServiceNode("controller", Keys(config.robot), zenoh_config(connect=config.connect)) as node:
@@ -404,4 +452,5 @@ def main(config: ControllerConfig, stop: threading.Event | None = None) -> int:
             if time.monotonic() >= next_status:
                 next_status = time.monotonic() + config.status_every_s
                 svc.send_goal_status()
+        svc.flush_goal()  # the last status on disk before the process goes
     return 0

@@ -127,4 +127,5 @@ def main(config: FusedConfig, stop: threading.Event | None = None) -> int:
             if time.monotonic() >= next_status:
                 next_status = time.monotonic() + c.status_every_s
                 ctl.send_goal_status()
+        ctl.flush_goal()  # the last status on disk before the process goes
     return 0
