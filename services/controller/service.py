@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -33,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common import background_thread, follow_params, get_params, settle_heap
+from shared.maps.mapfile import atomic_write
 from shared.params import Params
 from shared.planning.goals import Goal, GoalBook
 from shared.planning.path import Plan
@@ -386,7 +386,8 @@ class GoalFile:
     status changes on the tick's thread (GoalBook.reference), and the write's fsync held a 200 Hz
     tick for 65 ms at a goal's arrival, long enough for the simulator to brake on 13 ticks
     (docs/loop.md, round 6). The newest record wins; each is written whole (a temporary file,
-    fsync, then an atomic rename), so a reader sees the old goal or the new one."""
+    fsync, then an atomic rename: shared.maps.mapfile.atomic_write), so a reader sees the old goal or
+    the new one."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -422,12 +423,7 @@ class GoalFile:
 
     def _write(self, rec: dict) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        with open(tmp, "w") as f:
-            json.dump(rec, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        atomic_write(self.path, lambda f: f.write(json.dumps(rec).encode()))
         self.written += 1
 
 
