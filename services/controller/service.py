@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common import background_thread, follow_params, get_params, settle_heap
-from shared.maps.mapfile import atomic_write
+from shared.osutil import atomic_write
 from shared.params import Params
 from shared.planning.goals import Goal, GoalBook
 from shared.planning.path import Plan
@@ -386,7 +386,7 @@ class GoalFile:
     status changes on the tick's thread (GoalBook.reference), and the write's fsync held a 200 Hz
     tick for 65 ms at a goal's arrival, long enough for the simulator to brake on 13 ticks
     (docs/loop.md, round 6). The newest record wins; each is written whole (a temporary file,
-    fsync, then an atomic rename: shared.maps.mapfile.atomic_write), so a reader sees the old goal or
+    fsync, then an atomic rename: shared.osutil.atomic_write), so a reader sees the old goal or
     the new one."""
 
     def __init__(self, path: Path) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.maps.mapfile import atomic_write
+from shared.osutil import atomic_write
 
 STATE_FORMAT = 1
 

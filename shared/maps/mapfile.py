@@ -57,6 +57,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from shared.maps.splatmap import SplatMap
+from shared.osutil import atomic_write
 
 __all__ = ["MapFileError", "MAP_DIR_ENV", "default_map_dir", "version_path", "find_version", "write_mapfile",
            "open_mapfile", "prune_mapdir", "list_versions", "shared_base", "derived_path",
@@ -149,31 +150,6 @@ def _layout(header: dict[str, Any], cols: list[tuple[str, np.ndarray]]) -> tuple
 
 def _align(x: int) -> int:
     return -(-x // ALIGN) * ALIGN
-
-
-def atomic_write(path: Path, write: Callable[[BinaryIO], None], mode: int | None = None) -> None:
-    """Write a file so that a reader sees the old one or the whole new one, never a torn one:
-    `write(f)` into a temporary file in the same directory, fsync, chmod `mode` (if given),
-    rename over `path`, fsync the directory. The temporary file is removed on any failure."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        if mode is not None:
-            os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    with contextlib.suppress(OSError):
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
 
 
 def _write_atomic(path: Path, header: dict[str, Any], cols: list[tuple[str, np.ndarray]]) -> None:

@@ -1110,7 +1110,8 @@ def _cached_scene(cache: Path, name: str, seed: int, overrides: dict[str, Any], 
     import hashlib
     import json
 
-    from shared.maps.mapfile import MapFileError, atomic_write, open_mapfile, write_mapfile
+    from shared.maps.mapfile import MapFileError, open_mapfile, write_mapfile
+    from shared.osutil import atomic_write
 
     key = hashlib.sha256(json.dumps([name, seed, sorted(overrides.items()), _generator_digest()],
                                     default=str).encode()).hexdigest()[:16]
