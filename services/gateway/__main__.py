@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 
 from services.common import endpoints, run
-from services.gateway.service import GatewayConfig, main
+from services.gateway.app import main
+from services.gateway.state import GatewayConfig
 
 
 def parse_args(argv: list[str] | None = None) -> GatewayConfig:

@@ -4,21 +4,20 @@ request that answers 503 when nobody replies, and the validation error format.""
 from __future__ import annotations
 
 import secrets
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from fastapi import Depends, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-if TYPE_CHECKING:
-    from services.gateway.service import Gateway
+from services.gateway.state import Gateway
 
 bearer = HTTPBearer(auto_error=False, description="the gateway token (printed at start when generated)")
 
 
 def gateway_of(request: Request) -> Gateway:
-    """The app's Gateway (set by create_app); use as `gw: Gateway = Depends(gateway_of)`."""
+    """The app's Gateway (set by services.gateway.app.create_app); use as `gw: Gateway = Depends(gateway_of)`."""
     return request.app.state.gateway  # type: ignore[no-any-return]
 
 

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, HTTPException
 from services.gateway.deps import AUTH, ask, gateway_of, refused
 from services.gateway.fleet import FleetView
 from services.gateway.models import GoalIn
-from services.gateway.service import Gateway
+from services.gateway.state import Gateway
 
 router = APIRouter(tags=["fleet"])
 

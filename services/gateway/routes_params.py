@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends
 
 from services.gateway.deps import AUTH, error_response, gateway_of
 from services.gateway.models import ParamsPatch
-from services.gateway.service import Gateway
+from services.gateway.state import Gateway
 from shared.params import PARAM_SPECS
 
 router = APIRouter(tags=["params"])

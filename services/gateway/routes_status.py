@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query
 
 from services.gateway.convert import subsample_points, to_jsonable
 from services.gateway.deps import AUTH, ask, gateway_of, refused
-from services.gateway.service import Gateway
+from services.gateway.state import Gateway
 from shared.wire.mapwire import DEFAULT_CHUNK_SIZE, MapFetchError, fetch_map
 
 router = APIRouter(tags=["status"])

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from deploy.supervisor import load_graph
-from services.gateway.service import STALL_RULES
+from services.gateway.state import STALL_RULES
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode

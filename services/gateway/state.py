@@ -1,34 +1,18 @@
-"""The HTTP/WebSocket gateway: goals, parameters, health, map summary, telemetry.
+"""The gateway's state: its configuration (`GatewayConfig`), the stall rules of the health
+panel, and `Gateway`, everything the endpoints share (parameters, goal table, heartbeats, map
+version, plan, WebSocket clients); its public methods are the endpoints' only way in.
 
-Glue only. HTTP requests become Zenoh messages (shared.wire); Zenoh messages become
-HTTP answers and WebSocket records. The gateway owns the parameter set: it keeps the
-current `shared.params.Params` with a version, publishes {"version", "params",
-"epoch"} on `keys.params` after each accepted change and again at 1 Hz (late joiners
-sync), and answers gets on `keys.params` with the same body.
+The gateway owns the parameter set: it keeps the current `shared.params.Params` with a version,
+publishes {"version", "params", "epoch"} on `keys.params` after each accepted change and again
+at 1 Hz (late joiners sync), and answers gets on `keys.params` with the same body.
 
-Threads: Zenoh callbacks run on Zenoh's threads; they touch shared state under
-`self._lock` and reach asyncio only through `loop.call_soon_threadsafe`. Blocking Zenoh
-gets from endpoints go through `asyncio.to_thread`.
+Threads: Zenoh callbacks run on Zenoh's threads; they touch shared state under `self._lock` and
+reach asyncio only through `loop.call_soon_threadsafe`. Blocking Zenoh gets from endpoints go
+through `asyncio.to_thread`.
 
-Layout: this file holds the configuration, the shared state (`Gateway`, whose public
-methods are the endpoints' only way in) and `create_app`/`main`; the endpoints live in
-FastAPI routers (routes_goals.py, routes_params.py, routes_status.py, routes_web.py),
-the request models in models.py, the token check and error format in deps.py.
-
-Endpoints (mutating ones need `Authorization: Bearer <token>`):
-    POST   /goals            {"position": [x, y, z], "heading"?: rad, "tolerance"?: m}
-    GET    /goals, /goals/{id}
-    DELETE /goals/{id}
-    GET    /params           PATCH /params   {name: value, ...} (all or nothing)
-    POST   /sim/{op}         op in reset | pause | resume
-    GET    /health, /map     /health: liveliness, and each service's heartbeat (health/<name>: its
-                             age, counters, gauges, a stall flag; see Gateway.heartbeats)
-    GET    /recorder         the recorder's status, with its rerun live view URL (web_url) when served
-    GET    /map/points?max=20000   a subsample of the map's splats for plotting (see map_points)
-    GET    /                 the operator dashboard (static files in services/gateway/static/)
-    WS     /telemetry        JSON records {"topic": ..., "body": ...}; topics ctrl.telemetry,
-                             ctrl.goal_status, sim.state (decimated), map.version, eig.directions
-                             (small fields only: arrays over 64 values are left out)
+Layout of the gateway: this file (state), stores.py (the parameter and goal files on disk),
+deps.py (the token check and error format), routes_*.py (the endpoints, which import this
+module), app.py (the FastAPI app built from the routes, and `main`).
 """
 
 from __future__ import annotations
@@ -39,25 +23,17 @@ import contextlib
 import json
 import logging
 import math
-import os
-import secrets
-import signal
-import tempfile
 import threading
 import time
 import uuid
-from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from fastapi import FastAPI
-from fastapi.exceptions import RequestValidationError
-from fastapi.staticfiles import StaticFiles
 
 from services.gateway.convert import small_fields, to_jsonable
 from services.gateway.fleet import FleetView
-from shared.params import Params
+from services.gateway.stores import GoalSaver, goals_text, load_goals, load_params, save_params, write_text
 from shared.wire.codec import GOAL_STATUSES
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
@@ -118,11 +94,9 @@ class Gateway:
         self.epoch = uuid.uuid4().hex[:8]
         self.started = time.time()
         self._lock = threading.Lock()
-        self.params, self.params_version = self._load_params()
-        self.goals: collections.OrderedDict[str, dict] = self._load_goals()
-        self._goals_dirty = threading.Event()  # the table changed: the saver thread writes it
-        self._saver: threading.Thread | None = None
-        self._stopping = False
+        self.params, self.params_version = load_params(config.params_file)
+        self.goals: collections.OrderedDict[str, dict] = load_goals(config.goals_file)
+        self._saver = GoalSaver(self.save_goals)  # writes the table when it changed (started with goals_file)
         self.heartbeats: dict[str, dict] = {}  # service -> its last heartbeat body and arrival time
         self.stall = StallWatch()  # heartbeats -> stall verdicts (shared/wire/stall.py, as the supervisor's)
         self.services: dict[str, dict] = {}
@@ -140,93 +114,15 @@ class Gateway:
         self.node = ServiceNode("gateway", self.keys, cfg, logger=log)
         self.fleet = FleetView(config.robots, config.prefix) if config.robots else None
 
-    # -- parameters
-    def _load_params(self) -> tuple[Params, int]:
-        path = self.config.params_file
-        if not path or not os.path.exists(path):
-            return Params(), 1
-        with open(path) as f:
-            saved = json.load(f)
-        try:
-            params = Params().updated(**saved["params"])
-            version = int(saved["version"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"params file {path!r} is invalid: {e}") from e
-        log.info("gateway: loaded params version %d from %s", version, path)
-        return params, version
-
-    def _save_params(self, params: Params, version: int) -> None:
-        path = self.config.params_file
-        if not path:
-            return
-        directory = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".params-", suffix=".json")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump({"version": version, "params": params.as_dict()}, f, indent=1)
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
-
-    # -- the goal table on disk
-    def _load_goals(self) -> collections.OrderedDict[str, dict]:
-        """The goal table of goals_file (empty when there is none). A file that does not parse is
-        moved aside (<file>.bad) with a warning: the table only reports goals; the controller owns
-        the goal it pursues (its own goal.json) and re-sends its status every second."""
-        goals: collections.OrderedDict[str, dict] = collections.OrderedDict()
-        path = self.config.goals_file
-        if not path or not os.path.exists(path):
-            return goals
-        try:
-            with open(path) as f:
-                saved = json.load(f)
-            for rec in saved["goals"]:
-                if not isinstance(rec, dict) or not isinstance(rec.get("id"), str) or \
-                        rec.get("status") not in (*GOAL_STATUSES, "pending"):
-                    raise ValueError(f"bad goal record {str(rec)[:200]}")
-                goals[rec["id"]] = rec
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            log.warning("gateway: goals file %s is unreadable (%s); moved to %s.bad, starting empty", path, e, path)
-            with contextlib.suppress(OSError):
-                os.replace(path, path + ".bad")
-            return collections.OrderedDict()
-        log.info("gateway: loaded %d goals from %s", len(goals), path)
-        return goals
-
+    # -- the goal table on disk (services/gateway/stores.py)
     def save_goals(self) -> None:
         """Write the goal table to goals_file atomically (temp file, fsync, rename)."""
         path = self.config.goals_file
         if not path:
             return
         with self._lock:
-            text = json.dumps({"saved": time.time(), "goals": list(self.goals.values())}, allow_nan=False)
-        directory = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".goals-", suffix=".json")
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
-
-    def _save_loop(self) -> None:
-        """Write the table when it changed, at most every 0.2 s (a kill -9 loses at most that)."""
-        while not self._stopping:
-            self._goals_dirty.wait(1.0)
-            if not self._goals_dirty.is_set():
-                continue
-            self._goals_dirty.clear()
-            try:
-                self.save_goals()
-            except (OSError, ValueError) as e:
-                log.warning("gateway: could not save the goals: %s", e)
-            time.sleep(0.2)  # a rate limit, not a wait for a peer
+            text = goals_text(self.goals.values())
+        write_text(path, text)
 
     def params_body(self) -> dict:
         with self._lock:
@@ -244,7 +140,7 @@ class Gateway:
                 return {"version": self.params_version, "params": self.params.as_dict(), "epoch": self.epoch}
             new = self.params.updated(**changes)
             version = self.params_version + 1
-            self._save_params(new, version)
+            save_params(self.config.params_file, new, version)
             self.params, self.params_version = new, version
             body = {"version": version, "params": new.as_dict(), "epoch": self.epoch}
             self.node.publish(self.keys.params, "params", body)
@@ -275,7 +171,7 @@ class Gateway:
             changed = before != (rec["status"], rec.get("reason"), rec.get("position"), rec.get("tolerance"),
                                  rec.get("heading"))
         if changed:
-            self._goals_dirty.set()
+            self._saver.mark()
         self.fan_out("ctrl.goal_status", body)
 
     def on_health(self, body: dict) -> None:
@@ -372,13 +268,13 @@ class Gateway:
         """Record a goal as pending before it is forwarded to the controller."""
         with self._lock:
             self._new_goal(gid, position, heading, tolerance)
-        self._goals_dirty.set()
+        self._saver.mark()
 
     def drop_goal(self, gid: str) -> None:
         """Forget a goal that the controller never took."""
         with self._lock:
             self.goals.pop(gid, None)
-        self._goals_dirty.set()
+        self._saver.mark()
 
     def goal_accepted(self, gid: str, status: str, reason: str = "") -> None:
         """The controller took the goal; a status message may have come first (then it wins)."""
@@ -388,7 +284,7 @@ class Gateway:
                 rec.update(status=status, updated=time.time())
                 if reason:
                     rec["reason"] = reason
-        self._goals_dirty.set()
+        self._saver.mark()
 
     def goal_canceled(self, gid: str) -> None:
         """The controller canceled the goal at our request."""
@@ -396,7 +292,7 @@ class Gateway:
             rec = self.goals.get(gid)
             if rec is not None and rec["status"] in ("pending", "active"):
                 rec.update(status="canceled", reason=rec.get("reason") or "canceled by request", updated=time.time())
-        self._goals_dirty.set()
+        self._saver.mark()
 
     def _shown(self, rec: dict) -> dict:
         """A copy of a goal record as shown: a planning or active goal that the controller has not
@@ -494,8 +390,7 @@ class Gateway:
         k = self.keys
         self.node.watch_alive(self.on_alive)
         self.node.watch_health(self.on_health)
-        if self.config.goals_file and self._saver is None:
-            self._saver = threading.Thread(target=self._save_loop, daemon=True, name="goals-saver")
+        if self.config.goals_file:
             self._saver.start()
         self.node.subscribe(k.ctrl_goal_status, "ctrl.goal_status", self.on_goal_status)
         self.node.subscribe(k.map_version, "map.version", self.on_map_version)
@@ -512,104 +407,7 @@ class Gateway:
 
     def stop(self) -> None:
         self.loop = None
-        self._stopping = True
-        if self._saver is not None:
-            self._goals_dirty.set()
-            self._saver.join(2.0)
-            self._saver = None
+        self._saver.stop()
         with contextlib.suppress(OSError, ValueError):
             self.save_goals()
         self.node.close()
-
-
-# ----------------------------------------------------------------------------- app
-
-
-def resolve_token(config: GatewayConfig) -> tuple[str, bool]:
-    """(token, generated): the config's, else $SPLATPILOT_TOKEN, else a new random one."""
-    token = config.token or os.environ.get("SPLATPILOT_TOKEN")
-    if token:
-        return token, False
-    return secrets.token_urlsafe(24), True
-
-
-def create_app(config: GatewayConfig, token: str) -> FastAPI:
-    """The FastAPI app: the Gateway state (app.state.gateway) and the routers of
-    routes_goals, routes_params, routes_status and routes_web. Its lifespan opens the Zenoh
-    session; the caller announces liveliness (`app.state.gateway.node.announce()`) once the
-    server listens (main() does)."""
-    from services.gateway import (  # they import Gateway
-        routes_fleet,
-        routes_goals,
-        routes_params,
-        routes_status,
-        routes_web,
-    )
-    from services.gateway.deps import on_validation_error
-
-    gw = Gateway(config)
-
-    async def republish() -> None:
-        period = 1.0 / config.params_publish_hz
-        while True:
-            await asyncio.sleep(period)  # a rate, not a wait for a peer
-            try:
-                gw.publish_params()
-            except Exception:
-                log.exception("gateway: params re-publish failed")
-
-    @contextlib.asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        await asyncio.to_thread(gw.start, asyncio.get_running_loop())
-        task = asyncio.create_task(republish())
-        try:
-            yield
-        finally:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
-            await asyncio.to_thread(gw.stop)
-
-    app = FastAPI(title="splatpilot gateway", version="1", lifespan=lifespan,
-                  description="Goals, parameters, health and telemetry of one splatpilot robot.")
-    app.state.gateway = gw
-    app.state.token = token
-    app.add_exception_handler(RequestValidationError, on_validation_error)
-    from services.gateway.openapi import gateway_openapi
-
-    app.openapi = lambda: gateway_openapi(app)  # type: ignore[method-assign]  # the error bodies it sends
-    for module in (routes_goals, routes_params, routes_status, routes_web, routes_fleet):
-        app.include_router(module.router)
-    if routes_web.STATIC_DIR.is_dir():
-        app.mount("/static", StaticFiles(directory=routes_web.STATIC_DIR), name="static")
-    return app
-
-
-def main(config: GatewayConfig) -> int:
-    """Run the gateway until SIGINT/SIGTERM."""
-    import uvicorn
-
-    token, generated = resolve_token(config)
-    if generated:
-        print(f"gateway: no token configured; generated token: {token}", flush=True)
-    app = create_app(config, token)
-
-    class Server(uvicorn.Server):
-        async def startup(self, sockets: Any = None) -> None:
-            await super().startup(sockets)
-            if not self.started:
-                return
-            port = config.port
-            with contextlib.suppress(Exception):
-                port = self.servers[0].sockets[0].getsockname()[1]
-            app.state.gateway.node.announce()  # alive once HTTP is served
-            print(f"gateway: listening on http://{config.host}:{port}", flush=True)
-
-    server = Server(uvicorn.Config(app, host=config.host, port=config.port, log_level=config.log_level,
-                                   lifespan="on"))
-    # uvicorn handles SIGINT/SIGTERM (graceful shutdown) and then re-raises the signal to the
-    # handler that was installed before it: a no-op here, so a requested stop exits 0.
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: None)
-    server.run()
-    return 0 if server.started else 1
