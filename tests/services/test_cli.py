@@ -146,7 +146,7 @@ MALFORMED = [
 
 @pytest.mark.parametrize("args", MALFORMED, ids=lambda a: " ".join(a) or "(none)")
 def test_malformed_arguments_one_line_rc2(args: list[str], tmp_path: Path, monkeypatch, capsys) -> None:
-    from services.cli import main
+    from services.cli.main import main
 
     monkeypatch.setenv("SPLATPILOT_STATE", str(tmp_path / "none.json"))
     for var in ("SPLATPILOT_URL", "SPLATPILOT_TOKEN"):
@@ -162,7 +162,7 @@ def test_malformed_arguments_one_line_rc2(args: list[str], tmp_path: Path, monke
 @pytest.mark.parametrize("cmd", ["demo", "up", "down", "goal", "cancel", "params", "status", "record", "navigate",
                                  "bench", "scene", "scene inspect", "scene generate"])
 def test_every_help_works(cmd: str, capsys) -> None:
-    from services.cli import main
+    from services.cli.main import main
 
     assert main([*cmd.split(), "--help"]) == 0
     assert "usage: splatpilot" in capsys.readouterr().out
@@ -178,7 +178,7 @@ def test_token_message_names_the_state_file_elsewhere(tmp_path: Path, monkeypatc
     """A graph started with `up --log-dir runs/donut`: `goal` without --state says to pass it."""
     import os
 
-    from services.cli import main
+    from services.cli.main import main
 
     monkeypatch.chdir(tmp_path)
     for var in ("SPLATPILOT_URL", "SPLATPILOT_TOKEN", "SPLATPILOT_STATE"):
@@ -195,8 +195,8 @@ def test_record_finds_up_and_demo_recordings(tmp_path: Path, monkeypatch, capsys
     """`record` looks where the graph's recorder writes (its --out in deploy/graph.toml: <log-dir>/run.rrd):
     runs/up/run.rrd for `up`, runs/demo/logs/run.rrd (+ segments) for `demo`; a hint for a machine without
     a display."""
-    from services.cli import main
-    from services.operator import recording_out
+    from services.cli.main import main
+    from services.cli.recording import recording_out
 
     assert recording_out(None, "/x/logs") == Path("/x/logs/run.rrd")
     monkeypatch.chdir(tmp_path)

@@ -7,7 +7,7 @@ in CI)."""
 import json
 import os
 
-from services.operator import cmd_record
+from services.cli.recording import cmd_record
 
 
 def test_record_lists_the_live_file_between_segments(tmp_path, capsys, monkeypatch) -> None:

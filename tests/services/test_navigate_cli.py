@@ -7,9 +7,10 @@ import sys
 import numpy as np
 import pytest
 
+from shared.maps.data import DONUT_PLY_NAME, data_path, missing_reason
 from tests.helpers_proc import ROOT, child_env
 
-DONUT = ROOT.parent / "shared" / "data" / "donut_mip_splatting.ply"
+DONUT = data_path(DONUT_PLY_NAME)  # $SPLATPILOT_DATA/donut_mip_splatting.ply, else <repo>/data/...
 
 
 def navigate(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -17,7 +18,7 @@ def navigate(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.skipif(not DONUT.exists(), reason=f"{DONUT} not found")
+@pytest.mark.skipif(missing_reason(DONUT_PLY_NAME) is not None, reason=missing_reason(DONUT_PLY_NAME) or "")
 def test_navigate_on_the_donut_ply_reaches_its_goal(tmp_path):
     out = tmp_path / "run.json"
     # the donut is 0.2 m across in its file: x20 gives metres, with its centre near (0.02, 0.12, 0.77)
@@ -50,3 +51,16 @@ def test_navigate_to_a_goal_inside_an_obstacle_exits_1_with_the_reason(tmp_path)
     assert "goal_in_obstacle" in r.stdout
     res = json.loads((tmp_path / "r.json").read_text())
     assert res["reached"] is False and res["reason"] == "goal_in_obstacle"
+
+
+def test_navigate_model_choices_are_the_registered_models():
+    """--model offers every robot model of shared.safety.dynamics.MODELS (drone, the main job's, included)."""
+    import argparse
+
+    from services.cli.navigate import add_arguments
+    from shared.safety.dynamics import MODELS
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    model = next(a for a in p._actions if a.dest == "model")
+    assert tuple(model.choices) == tuple(MODELS) and "drone" in model.choices

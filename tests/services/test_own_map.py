@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from deploy.supervisor import load_graph
-from services.demo import load_scene, map_sets, parse_xyz, start_goal
+from services.cli.scene_args import load_scene, map_sets, parse_xyz, start_goal
 from shared.maps.ply import write_ply
 from shared.maps.scenes import SCENE_NAMES, make_scene
 
@@ -53,7 +53,7 @@ def test_ply_flags_reach_map_store_and_simulator(tmp_path: Path) -> None:
 
 
 def test_ply_scene_start_goal_and_cli_checks(tmp_path: Path, capsys) -> None:
-    from services.cli import main
+    from services.cli.main import main
 
     ply = tmp_path / "mine.ply"
     write_ply(ply, make_scene("tiny").map)
@@ -73,7 +73,7 @@ def test_ply_scene_start_goal_and_cli_checks(tmp_path: Path, capsys) -> None:
 
 
 def test_scene_inspect_suggests_a_scale(tmp_path: Path, capsys) -> None:
-    from services.cli import main
+    from services.cli.main import main
 
     m = make_scene("tiny").map
     small = tmp_path / "small.ply"

@@ -1,16 +1,19 @@
-"""The main job: start the whole graph, send a goal over HTTP, watch it, record it.
+"""`splatpilot demo`, the main job, in its two modes.
 
-Starts `deploy/graph.toml` through the supervisor on free loopback ports, waits for
-every service's liveliness, POSTs a goal to the gateway, shows progress from the Zenoh
-telemetry until the goal is reached or aborted (or a deadline passes), stops the graph
-with SIGINT and writes `summary.json`. The graph's recorder service (services.recorder)
-writes the rerun recording `logs/run.rrd` (splats, trajectory, goal, barrier values over
-time; open it with `rerun logs/run.rrd`); the demo prints its path.
+Through the services (run_demo): starts `deploy/graph.toml` through the supervisor on free
+loopback ports, waits for every service's liveliness, POSTs a goal to the gateway, shows
+progress from the Zenoh telemetry until the goal is reached or aborted (or a deadline passes),
+stops the graph with SIGINT and writes `summary.json`. The graph's recorder service
+(services.recorder) writes the rerun recording `logs/run.rrd` (splats, trajectory, goal,
+barrier values over time; open it with `rerun logs/run.rrd`); the demo prints its path.
+
+In-process (demo_in_process, `--in-process`): the library loop alone, no services.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import secrets
@@ -23,64 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def parse_xyz(text: str | None, what: str = "--translate") -> tuple[float, float, float] | None:
-    """"X,Y,Z" -> three finite floats (None for None or ""); ValueError naming `what` otherwise."""
-    if text is None or not text.strip():
-        return None
-    try:
-        v = tuple(float(t) for t in text.replace(" ", "").split(","))
-    except ValueError:
-        v = ()
-    if len(v) != 3 or not all(np.isfinite(v)):
-        raise ValueError(f"{what}: expected X,Y,Z (three finite numbers), got {text!r}")
-    return (v[0], v[1], v[2])
+from services.cli.paths import DEFAULT_GRAPH, ROOT
+from services.cli.recording import headless_hint, recording_files, recording_out
+from services.cli.scene_args import load_scene, map_sets, start_goal
+from shared.osutil import free_port
 
 
 def _fmt(v: float | None, nd: int) -> str:
     return "-" if v is None else f"{v:.{nd}f}"
-
-
-def load_scene(scene: str | None, ply: str | None = None, scale: float = 1.0,
-               translate: tuple[float, float, float] | None = None, seed: int = 0):  # -> shared.maps.scenes.Scene
-    """The built-in scene, or a PLY moved by scale and translation (x_world = scale * x_file + t) wrapped
-    as a Scene (shared.maps.scenes.scene_from_map), as the graph's map store loads it."""
-    from shared.maps.scenes import make_scene, scene_from_map
-
-    if ply is None:
-        return make_scene(scene or "stonehenge", seed=seed)
-    from shared.maps.ply import read_ply
-
-    if not (np.isfinite(scale) and scale > 0):
-        raise ValueError(f"--scale: expected a positive number, got {scale}")
-    m = read_ply(ply, scale=scale, translation=None if translate is None else np.asarray(translate))
-    return scene_from_map(Path(ply).stem, m)
-
-
-def start_goal(sc, seed: int = 0) -> tuple[list[float], list[float]]:
-    """A start and a goal derived from the scene: the ends of a diameter of its start circle, at its
-    fly height, clear of every splat (shared.maps.scenes.antipodal_pairs)."""
-    from shared.maps.scenes import antipodal_pairs
-
-    starts, goals = antipodal_pairs(sc, 1, seed=seed)
-    return [round(float(v), 3) for v in starts[0]], [round(float(v), 3) for v in goals[0]]
-
-
-def map_sets(ply: str | None, scale: float = 1.0, translate: tuple[float, float, float] | None = None) -> list[str]:
-    """The graph vars (--set KEY=VALUE) that make map store and simulator load `ply` (deploy/graph.toml)."""
-    if ply is None:
-        return []
-    t = "" if translate is None else ",".join(f"{v:g}" for v in translate)
-    return ["scene=", f"ply={Path(ply).resolve()}", f"ply_scale={scale:g}", f"ply_translation={t}"]
-
-
-def free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _http(method: str, url: str, token: str, body: dict | None = None, timeout: float = 5.0) -> dict:
@@ -106,7 +59,7 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0,
     token = secrets.token_urlsafe(16)
     port = free_port()
     env = dict(os.environ, SPLATPILOT_TOKEN=token)
-    cmd = [sys.executable, "-m", "deploy.supervisor", str(ROOT / "deploy" / "graph.toml"), "--log-dir", str(log_dir),
+    cmd = [sys.executable, "-m", "deploy.supervisor", str(DEFAULT_GRAPH), "--log-dir", str(log_dir),
            "--set", f"gateway_port={port}", *(["--set", f"scene={scene}"] if ply is None else []),
            "--set", f"start={demo_start}",
            "--set", "model=drone"]
@@ -189,9 +142,7 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0,
             sup.kill()
     collisions = sum(1 for _ in open(log_dir / "simulator.log") if "collision" in _.lower() and "contact" in _.lower())
     summary["collision_log_lines"] = collisions
-    from services.operator import headless_hint, recording_files, recording_out
-
-    recording = recording_out(ROOT / "deploy" / "graph.toml", log_dir)  # the graph's recorder --out
+    recording = recording_out(DEFAULT_GRAPH, log_dir)  # the graph's recorder --out
     summary["recording"] = str(recording) if recording.exists() else None
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"demo: goal {summary.get('goal_status')}"
@@ -209,3 +160,55 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0,
     else:
         print(f"demo: summary {out_dir / 'summary.json'}; no recording at {recording} (see {log_dir}/recorder.log)")
     return 0 if summary.get("goal_status") == "reached" else 1
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=ROOT, timeout=5).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"
+
+
+def demo_in_process(scene_name: str, out_dir: Path, seed: int = 0, duration_s: float = 60.0, ply: str | None = None,
+                    scale: float = 1.0, translate: tuple[float, float, float] | None = None) -> int:
+    """Closed loop of the library alone: the planner's route, the path tracker and the AV@R
+    filter fly the double integrator across the scene (shared.planning.navigate);
+    ground-truth contact checked at every step."""
+    from shared.params import Params
+    from shared.planning.navigate import navigate
+    from shared.safety.contact import GroundTruthContact
+    from shared.safety.dynamics import make_model
+
+    t0 = time.perf_counter()
+    scene = load_scene(scene_name, ply, scale, translate, seed)
+    prm = Params()
+    print(f"demo: scene {scene.name}: {len(scene.map)} splats, built in {time.perf_counter() - t0:.1f} s")
+    start, goal = start_goal(scene, seed)
+    starts, goals = np.array([start]), np.array([goal])
+    res = navigate(scene.map, starts[0], goals[0], make_model("drone"), prm, duration_s=duration_s)
+    contact = GroundTruthContact(scene.map, prm.r_v)
+    clear = np.array([contact.clearance(p)[0] for p in res.positions])
+    min_clear = float(clear.min())
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = {
+        "mode": "in-process", "scene": scene.name, "ply": ply, "n_splats": len(scene.map), "start": starts[0].tolist(),
+        "goal": goals[0].tolist(), "reached": res.reached, "reason": res.reason,
+        "time_to_goal_s": None if math.isnan(res.t_goal_s) else res.t_goal_s,
+        "collisions": int((clear < 0).sum()), "min_clearance_m": min_clear, "min_h_s": float(res.h_s.min()),
+        "step_ms_median": float(np.median(res.step_ms)) if len(res.step_ms) else None,
+        "step_ms_p90": float(np.percentile(res.step_ms, 90)) if len(res.step_ms) else None,
+        "plan_ms": res.plan_ms, "grid_ms": res.grid_ms, "replans": res.replans,
+        "qp_status": res.status_counts, "safety_modes": res.mode_counts, "params": prm.as_dict(),
+        "commit": _git_commit(),
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    rows = [{"t": k * res.dt, "p": p.tolist(), "v": v.tolist(), "clearance": float(c)}
+            for k, (p, v, c) in enumerate(zip(res.positions, res.velocities, clear))]
+    (out_dir / "trajectory.json").write_text(json.dumps(rows))
+    verdict = f"reached the goal in {res.t_goal_s:.1f} s" if res.reached else f"did NOT reach the goal ({res.reason})"
+    plans = ", ".join(f"{t:.0f}" for t in res.plan_ms)
+    print(f"demo: {verdict}; min clearance {min_clear:.3f} m, min h_s {res.h_s.min():.3f} m, "
+          f"filter step median {summary['step_ms_median']:.3f} ms, plan {plans} ms")
+    print(f"demo: summary {out_dir / 'summary.json'}, trajectory {out_dir / 'trajectory.json'}")
+    return 0 if res.reached and min_clear >= 0 else 1

@@ -1,17 +1,11 @@
 """The operator commands of the `splatpilot` CLI: up, down, goal, cancel, params, status,
-record, bench. They talk to a running gateway over its HTTP API (and its /telemetry
-WebSocket for `goal --wait`), with the gateway's own token.
-
-Where the gateway is (first match wins):
-    1. --url / --token
-    2. $SPLATPILOT_URL / $SPLATPILOT_TOKEN
-    3. the state file `splatpilot up` writes: --state PATH, else $SPLATPILOT_STATE, else
-       ./runs/up/up.json  {url, token, supervisor_pid, log_dir, graph}  (mode 0600).
-       Its log dir also holds the supervisor's own `supervisor.state.json`.
-    4. http://127.0.0.1:8080 (the graph's default port) with no token
+bench. They talk to a running gateway over its HTTP API (and its /telemetry WebSocket for
+`goal --wait`), with the gateway's own token; where the gateway is: services.cli.client.
+`record` is services.cli.recording.
 
 Exit codes: 0 ok; 1 failure (gateway unreachable, goal aborted, a service down, a
-benchmark failed); 2 usage or input errors (a bad parameter, a bad token, bad arguments).
+benchmark failed); 2 usage or input errors (a bad parameter, a bad token, bad arguments);
+78 (shared.osutil.EXIT_CONFIG) when `up` found a configuration error.
 """
 
 from __future__ import annotations
@@ -25,156 +19,13 @@ import signal
 import subprocess
 import sys
 import time
-import urllib.error
-import urllib.request
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_LOG_DIR = Path("runs/up")
-STATE_NAME = "up.json"
-DEFAULT_URL = "http://127.0.0.1:8080"
-
-
-class CliError(Exception):
-    """A message for the user and the exit code to leave with."""
-
-    def __init__(self, message: str, code: int = 1) -> None:
-        super().__init__(message)
-        self.code = code
-
-
-# ----------------------------------------------------------------------------- where
-
-
-def state_path(explicit: str | None = None) -> Path:
-    return Path(explicit or os.environ.get("SPLATPILOT_STATE") or DEFAULT_LOG_DIR / STATE_NAME)
-
-
-def _pid_alive(pid: int | None) -> bool:
-    if not pid:
-        return False
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:  # a zombie (exited, not yet reaped by its parent) is not running
-        return Path(f"/proc/{int(pid)}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
-
-
-def read_state(explicit: str | None = None) -> dict | None:
-    path = state_path(explicit)
-    try:
-        state = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    state["_path"] = str(path)
-    state["_running"] = _pid_alive(state.get("supervisor_pid"))
-    return state
-
-
-def other_states(looked_at: Path) -> list[Path]:
-    """State files of graphs started with `splatpilot up --log-dir runs/<dir>` (./runs/*/up.json) other
-    than the one looked at, running ones first: where the user's graph may really be."""
-    try:
-        found = [p for p in Path("runs").glob(f"*/{STATE_NAME}") if p.resolve() != looked_at.resolve()]
-    except OSError:
-        return []
-    live = {p: bool((st := read_state(str(p))) and st.get("_running")) for p in found}
-    return sorted(found, key=lambda p: (not live[p], str(p)))
-
-
-def state_hint(t: Target) -> str:
-    """' (... --state runs/<dir>/up.json ...)' when the state file looked at is not the graph's, else ''."""
-    if t.state_file is None:
-        return ""
-    others = other_states(t.state_file)
-    if t.state_found and not others:
-        return ""
-    looked = f"{t.state_file}" + ("" if t.state_found else " (not there)")
-    if not others:
-        return f"; looked for the state file of `splatpilot up` at {looked}"
-    alts = " or ".join(f"--state {p}" for p in others[:3])
-    return (f"; looked for the state file of `splatpilot up` at {looked}, but a graph was started with another "
-            f"--log-dir: pass {alts} (or set SPLATPILOT_STATE)")
-
-
-@dataclass
-class Target:
-    url: str
-    token: str | None
-    source: str
-    state_file: Path | None = None  # the `up` state file looked at (None: URL and token given explicitly)
-    state_found: bool = False  # it exists and its supervisor runs
-
-
-def resolve_target(url: str | None, token: str | None, state_file: str | None = None) -> Target:
-    state = read_state(state_file)
-    live = state if state and state.get("_running") else None
-    if url or os.environ.get("SPLATPILOT_URL"):
-        src = "--url" if url else "$SPLATPILOT_URL"
-        url = url or os.environ["SPLATPILOT_URL"]
-    elif live:
-        url, src = live["url"], live["_path"]
-    else:
-        url, src = DEFAULT_URL, "default"
-    token = token or os.environ.get("SPLATPILOT_TOKEN") or (live or {}).get("token")
-    explicit = bool(src in ("--url", "$SPLATPILOT_URL") and token)
-    return Target(url.rstrip("/"), token, src, None if explicit else state_path(state_file), live is not None)
-
-
-# ----------------------------------------------------------------------------- HTTP
-
-
-def request(t: Target, method: str, path: str, body: object = None, *, auth: bool = False,
-            timeout: float = 10.0) -> tuple[int, object]:
-    """(status, parsed JSON); raises CliError when the gateway cannot be reached."""
-    headers = {"Content-Type": "application/json"}
-    if auth:
-        if not t.token:
-            raise CliError("this needs the gateway token: pass --token, set SPLATPILOT_TOKEN, or start the graph "
-                           "with `splatpilot up` (it saves the token in its state file)" + state_hint(t), 2)
-        headers["Authorization"] = f"Bearer {t.token}"
-    data = None if body is None else json.dumps(body).encode()
-    req = urllib.request.Request(t.url + path, data=data, method=method, headers=headers)
-    try:
-        with urllib.request.urlopen(req, timeout=timeout) as r:
-            status, raw = r.status, r.read()
-    except urllib.error.HTTPError as e:
-        status, raw = e.code, e.read()
-    except (urllib.error.URLError, OSError) as e:
-        reason = getattr(e, "reason", e)
-        raise CliError(f"cannot reach the gateway at {t.url} ({reason}); is the graph up? Start it with "
-                       f"`splatpilot up`, or pass --url / set SPLATPILOT_URL (found via {t.source})" + state_hint(t),
-                       1) from None
-    try:
-        parsed = json.loads(raw) if raw else None
-    except ValueError:
-        parsed = raw.decode(errors="replace")
-    if status == 401:
-        raise CliError(f"the gateway at {t.url} refused the token (401); pass the right one with --token or "
-                       f"SPLATPILOT_TOKEN (`splatpilot up` prints it)" + state_hint(t), 2)
-    return status, parsed
-
-
-def detail_text(body: object) -> str:
-    if isinstance(body, dict):
-        d = body.get("detail")
-        if isinstance(d, list):
-            return "; ".join(f"{e.get('field')}: {e.get('error')}" if isinstance(e, dict) else str(e) for e in d)
-        if d is not None:
-            return str(d)
-    return str(body)
-
-
-def _fail_http(status: int, body: object, what: str) -> CliError:
-    code = 2 if status in (400, 404, 409, 422) else 1
-    return CliError(f"{what} failed (HTTP {status}): {detail_text(body)}", code)
-
+from services.cli.client import CliError, Target, fail_http, pid_alive, read_state, request, state_path
+from services.cli.paths import ROOT, STATE_NAME
+from services.cli.scene_args import load_scene, map_sets, start_goal
+from shared.osutil import EXIT_CONFIG, atomic_write, free_port
 
 # ----------------------------------------------------------------------------- up / down
 
@@ -190,7 +41,6 @@ def cmd_up(graph: str, log_dir: str, port: int, scene: str | None, sets: list[st
         raise CliError(f"a graph from {sf} is already running (supervisor pid {old['supervisor_pid']}, "
                        f"{old['url']}); stop it with `splatpilot down --state {sf}` or use another --log-dir", 1)
     if port == 0:
-        from services.demo import free_port
         port = free_port()
     token = token or os.environ.get("SPLATPILOT_TOKEN") or secrets.token_urlsafe(18)
     cmd = [sys.executable, "-m", "deploy.supervisor", graph, "--log-dir", str(log_dir_p),
@@ -202,8 +52,6 @@ def cmd_up(graph: str, log_dir: str, port: int, scene: str | None, sets: list[st
             raise CliError(f"--set {s!r}: expected KEY=VALUE", 2)
     suggested_goal = None
     if scene or ply:  # start (unless --set start=...) and a suggested goal from the map: its start circle
-        from services.demo import load_scene, map_sets, start_goal
-
         try:
             start, suggested_goal = start_goal(load_scene(scene, ply, scale, translate))
         except (OSError, ValueError) as e:
@@ -235,20 +83,18 @@ def cmd_up(graph: str, log_dir: str, port: int, scene: str | None, sets: list[st
                 proc.wait(30)
             lines = text.splitlines()
             cause = [i for i, line in enumerate(lines) if "configuration error" in line]
-            # a configuration error (exit 78): the supervisor printed the service's last log lines
+            # a configuration error (exit EXIT_CONFIG): the supervisor printed the service's last log lines
             tail = "\n".join(lines[cause[0]:cause[0] + 16] if cause else lines[-15:])
             raise CliError(
                 f"the graph did not come up ({f'exited rc={proc.returncode}' if proc.returncode else 'timed out'});"
                 f" see {log_dir_p}/supervisor.log and the service logs there. "
                 f"{'The cause' if cause else 'Last lines'}:\n{tail}",
-                proc.returncode if proc.returncode == 78 else 1,
+                proc.returncode if proc.returncode == EXIT_CONFIG else 1,
             )
         time.sleep(0.2)  # polling the supervisor's output, with a deadline
     state = {"url": url, "token": token, "supervisor_pid": proc.pid, "log_dir": str(log_dir_p), "graph": graph,
              "dashboard": url + "/", "started": time.time()}
-    fd = os.open(sf, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        json.dump(state, f, indent=1)
+    atomic_write(sf, lambda f: f.write(json.dumps(state, indent=1).encode()), mode=0o600)
     print("up: all services alive")
     print(f"gateway:   {url}")
     print(f"dashboard: {url}/")
@@ -301,14 +147,14 @@ def cmd_down(state_file: str | None, timeout: float = 60.0) -> int:
         return 0
     os.kill(pid, signal.SIGINT)
     deadline = time.monotonic() + timeout
-    while _pid_alive(pid) and time.monotonic() < deadline:
+    while pid_alive(pid) and time.monotonic() < deadline:
         try:  # our child when `up` ran in this process (tests); reap it
             if os.waitpid(pid, os.WNOHANG)[0] == pid:
                 break
         except ChildProcessError:
             pass
         time.sleep(0.1)  # waiting for the supervisor to stop its services, with a deadline
-    if _pid_alive(pid):
+    if pid_alive(pid):
         raise CliError(f"the supervisor (pid {pid}) did not stop in {timeout:.0f} s; see {state['log_dir']}", 1)
     with_suppress_unlink(Path(state["_path"]))
     print(f"down: stopped the graph (supervisor pid {pid})")
@@ -333,7 +179,7 @@ def cmd_goal(t: Target, xyz: list[float], tolerance: float, heading: float | Non
     if status != 201:
         if status == 503:
             raise CliError("no controller answered the gateway (HTTP 503); check `splatpilot status`", 1)
-        raise _fail_http(status, reply, "goal")
+        raise fail_http(status, reply, "goal")
     gid = reply["id"]  # type: ignore[index]
     print(f"goal {gid}: {reply['status']} -> {xyz} (tolerance {tolerance} m)")  # type: ignore[index]
     if not wait:
@@ -404,6 +250,39 @@ def wait_goal(t: Target, gid: str, xyz: list[float], timeout: float) -> int:
     return 1
 
 
+def robot_goal(t: Target, robot: str, xyz: list[float], tolerance: float, heading: float | None,
+               wait: bool, timeout: float) -> int:
+    """`goal --robot ID`: POST /robots/{id}/goals; with --wait, poll its status until it ends."""
+    if not all(math.isfinite(v) for v in xyz):
+        raise CliError("X Y Z must be finite numbers", 2)
+    if not robot or any(c in robot for c in "/*?#$ ") or robot.startswith("@"):
+        raise CliError(f"--robot: {robot!r} is not a robot id", 2)
+    body: dict[str, Any] = {"position": xyz, "tolerance": tolerance}
+    if heading is not None:
+        body["heading"] = heading
+    status, reply = request(t, "POST", f"/robots/{robot}/goals", body, auth=True)
+    if status != 201:
+        if status == 503:
+            raise CliError(f"the controller of {robot} did not answer the gateway (HTTP 503)", 1)
+        raise fail_http(status, reply, "goal")
+    gid = reply["id"]
+    print(f"goal {gid} of {robot}: {reply['status']} -> {xyz} (tolerance {tolerance} m)")
+    if not wait:
+        return 0
+    t0 = time.monotonic()
+    st = reply["status"]
+    while time.monotonic() - t0 < timeout:
+        time.sleep(0.5)  # polling the gateway's goal table
+        code, rec = request(t, "GET", f"/robots/{robot}/goals/{gid}")
+        if code == 200 and isinstance(rec, dict):
+            st = rec.get("status", st)
+            if st in ("reached", "aborted", "canceled", "unreachable"):
+                print(f"goal {gid} of {robot}: {st} {rec.get('reason') or ''}".rstrip())
+                return 0 if st == "reached" else 1
+    print(f"goal {gid} of {robot}: still {st} after {timeout:g} s", file=sys.stderr)
+    return 1
+
+
 def cmd_cancel(t: Target, gid: str | None) -> int:
     if gid is None:
         code, goals = request(t, "GET", "/goals")
@@ -414,7 +293,7 @@ def cmd_cancel(t: Target, gid: str | None) -> int:
         gid = active[-1]["id"]
     code, reply = request(t, "DELETE", f"/goals/{gid}", auth=True)
     if code != 200:
-        raise _fail_http(code, reply, f"cancel {gid}")
+        raise fail_http(code, reply, f"cancel {gid}")
     print(f"goal {gid}: {reply['status']}")  # type: ignore[index]
     return 0
 
@@ -435,7 +314,7 @@ def cmd_params(t: Target, assignments: list[str]) -> int:
     if not assignments:
         code, body = request(t, "GET", "/params")
         if code != 200:
-            raise _fail_http(code, body, "params")
+            raise fail_http(code, body, "params")
         print(f"params version {body['version']}:")  # type: ignore[index]
         for name, value in body["params"].items():  # type: ignore[index]
             spec = SPEC_BY_NAME.get(name)
@@ -465,7 +344,7 @@ def cmd_params(t: Target, assignments: list[str]) -> int:
             lines.append(f"  {d.get('field')}: {d.get('error')}{hint}")
         raise CliError("not applied (all or nothing):\n" + "\n".join(lines), 2)
     if code != 200:
-        raise _fail_http(code, body, "params")
+        raise fail_http(code, body, "params")
     print(f"params version {body['version']}: " + ", ".join(f"{k}={body['params'][k]!r}" for k in changes))  # type: ignore[index]
     return 0
 
@@ -476,7 +355,7 @@ def cmd_params(t: Target, assignments: list[str]) -> int:
 def cmd_status(t: Target, as_json: bool) -> int:
     code, h = request(t, "GET", "/health")
     if code != 200:
-        raise _fail_http(code, h, "status")
+        raise fail_http(code, h, "status")
     assert isinstance(h, dict)
     if as_json:
         print(json.dumps(h, indent=1))
@@ -494,111 +373,7 @@ def cmd_status(t: Target, as_json: bool) -> int:
     return 0
 
 
-# ----------------------------------------------------------------------------- record, bench
-
-
-DEFAULT_GRAPH = ROOT / "deploy" / "graph.toml"
-DEMO_LOG_DIR = Path("runs/demo/logs")  # `splatpilot demo --out runs/demo` runs its graph with --log-dir <out>/logs
-
-
-def recording_out(graph: str | Path | None, log_dir: str | Path) -> Path:
-    """Where the graph's recorder writes: its `--out` arg with {log_dir} (and other vars) filled in;
-    <log_dir>/run.rrd when the graph has no recorder --out or cannot be read."""
-    import tomllib
-
-    fallback = Path(log_dir) / "run.rrd"
-    try:
-        data = tomllib.loads(Path(graph or DEFAULT_GRAPH).read_text())
-    except (OSError, ValueError):
-        return fallback
-    for svc in data.get("service", []):
-        args = [str(x) for x in svc.get("args", [])]
-        if svc.get("module") != "services.recorder":
-            continue
-        out = next((args[i + 1] for i, x in enumerate(args[:-1]) if x == "--out"), None)
-        out = out or next((x.split("=", 1)[1] for x in args if x.startswith("--out=")), None)
-        if out is None:
-            return fallback
-        values = {k: str(v) for k, v in data.get("vars", {}).items()} | {"log_dir": str(log_dir)}
-        return Path(re.sub(r"\{(\w+)\}", lambda m, v=values: v.get(m.group(1), m.group(0)), out))
-    return fallback
-
-
-def recording_files(out: Path) -> list[Path]:
-    """The files of one recording: <stem>.rrd, closed segments <stem>.part<k>.rrd, earlier runs <stem>.<k>.rrd."""
-    if not out.parent.is_dir():
-        return []
-    return sorted(p for p in out.parent.glob(f"{out.stem}*{out.suffix}") if p.is_file()
-                  and (p == out or p.name[len(out.stem):len(out.stem) + 1] == "."))
-
-
-def _size(p: Path) -> int:
-    try:
-        return p.stat().st_size
-    except OSError:  # renamed by the recorder since it was listed
-        return 0
-
-
-def _mtime(p: Path) -> float:
-    try:
-        return p.stat().st_mtime
-    except OSError:
-        return 0.0
-
-
-def headless_hint(files: str) -> str:
-    return (f"no display (ssh, a server)? `rerun --serve-web --bind 127.0.0.1 --web-viewer-port 9090 {files}` "
-            f"serves the rerun web viewer; open the URL it prints (http://127.0.0.1:9090?url=...; from another "
-            f"machine forward both ports: ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 HOST). Live while a "
-            f"graph runs: `splatpilot up --set rerun_web=9090` (docs/operator.md)")
-
-
-def cmd_record(state_file: str | None) -> int:
-    """Where the rerun recordings are: the running (or last) graph's (the state file's log dir, the
-    graph's recorder --out), `splatpilot up`'s default runs/up, the demo's runs/demo/logs, other runs/*."""
-    state = read_state(state_file)
-    runs: list[tuple[str, Path, bool]] = []  # (what, recorder --out, being written)
-    if state:
-        live = bool(state.get("_running"))
-        runs.append((f"graph of {state['_path']}" + (" (running)" if live else ""),
-                     recording_out(state.get("graph"), state["log_dir"]), live))
-    for what, log_dir in (("splatpilot up", DEFAULT_LOG_DIR), ("splatpilot demo", DEMO_LOG_DIR)):
-        runs.append((what, recording_out(None, log_dir.resolve()), False))
-    for sf in other_states(state_path(state_file)):
-        st = read_state(str(sf)) or {}
-        runs.append((f"graph of {sf}", recording_out(st.get("graph"), st.get("log_dir") or sf.parent),
-                     bool(st.get("_running"))))
-    seen: set[Path] = set()
-    found: list[tuple[str, list[Path], bool]] = []
-    for what, out, live in runs:
-        key = out.resolve()
-        if key in seen:
-            continue
-        seen.add(key)
-        files = recording_files(out)
-        if live and out not in files and files:  # the recorder is between two segments (it renames the
-            files.append(out)  # open file to a part, then opens `out` afresh): it is being written all the same
-        if files:
-            found.append((what, files, live))
-    if not found:
-        looked = ", ".join(str(out) for _, out, _ in runs[:3])
-        print(f"record: no recording yet (looked for {looked}). The graph's recorder service writes "
-              f"<log-dir>/run.rrd while `splatpilot up --log-dir <log-dir>` runs (default {DEFAULT_LOG_DIR}); "
-              f"`splatpilot demo` writes {DEMO_LOG_DIR}/run.rrd.", file=sys.stderr)
-        return 1
-    for what, files, live in found:
-        print(f"{what}:")
-        for p in files:
-            size = f"{_size(p) / 1e6:.1f} MB" if p.exists() else "new segment"
-            print(f"  {p}  {size}" + ("  (being written)" if live else ""))
-    what, files, _ = min(found, key=lambda f: (not f[2], -max(_mtime(p) for p in f[1])))  # live, newest
-    parts = [str(p) for p in files if ".part" in p.name]
-    main_file = next((str(p) for p in files if p.name.count(".") == 1), str(files[-1]))
-    to_open = " ".join(parts + [main_file])
-    print(f"open it with: rerun {to_open}")
-    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        print(headless_hint(to_open))
-    return 0
+# ----------------------------------------------------------------------------- bench
 
 
 def bench_names() -> list[str]:

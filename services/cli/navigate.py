@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from shared.safety.dynamics import MODELS, make_model
+
 
 class UsageError(ValueError):
     pass
@@ -57,7 +59,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--translate", default="0,0,0", help="PLY translation X,Y,Z after scaling [m]")
     p.add_argument("--start", required=True, help="start position X,Y,Z [m]")
     p.add_argument("--goal", required=True, help="goal position X,Y,Z [m]")
-    p.add_argument("--model", default="double_integrator", choices=("double_integrator", "unicycle"))
+    p.add_argument("--model", default="double_integrator", choices=tuple(MODELS),
+                   help="the robot model (shared.safety.dynamics.MODELS)")
     p.add_argument("--out", help="write the result JSON here")
     p.add_argument("--duration", type=float, default=60.0, help="give up after this many seconds of flight")
     p.add_argument("--goal-tol", type=float, default=0.3, help="reached within this distance [m]")
@@ -71,7 +74,6 @@ def run(a: argparse.Namespace) -> int:
     from shared.params import Params
     from shared.planning.navigate import navigate
     from shared.safety.contact import GroundTruthContact
-    from shared.safety.dynamics import make_model
 
     start = parse_xyz(a.start, "--start")
     goal = parse_xyz(a.goal, "--goal")
@@ -88,7 +90,7 @@ def run(a: argparse.Namespace) -> int:
         splat_map = read_ply(a.ply, scale=a.scale, translation=parse_xyz(a.translate, "--translate"))
         height = float(start[2])
     load_s = time.perf_counter() - t0
-    model = make_model(a.model, height=height if a.model == "unicycle" else None)
+    model = make_model(a.model, height=height)  # a planar model moves in the plane z = height; 3D ones ignore it
     lo, hi = splat_map.bounds()
     print(f"navigate: {len(splat_map)} splats, bounds {np.round(lo, 2).tolist()} .. {np.round(hi, 2).tolist()} "
           f"(loaded in {load_s:.1f} s); {a.model} from {start.tolist()} to {goal.tolist()}", file=sys.stderr)
