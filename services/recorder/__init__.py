@@ -1,1 +1,3 @@
-"""The rerun recorder service (logic in services/recorder/service.py, web viewer in web_viewer.py)."""
+"""The rerun recorder service: the transport and main in service.py, what is logged (entities,
+the writer) in entities.py, the files (recording, blueprint, segments) in segments.py, the
+configuration in config.py, the live web viewer in web_viewer.py."""

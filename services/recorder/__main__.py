@@ -3,7 +3,8 @@ from __future__ import annotations
 import argparse
 
 from services.common import add_node_args, endpoints, run
-from services.recorder.service import COLOR_MODES, RecorderConfig, main
+from services.recorder.config import COLOR_MODES, RecorderConfig
+from services.recorder.service import main
 
 
 def parse_args(argv: list[str] | None = None) -> RecorderConfig:

@@ -1,5 +1,6 @@
 """The recorder's live view: the rerun web viewer of the installed wheel, served from a child
-process on 127.0.0.1 and connected to the recording's gRPC server (see services/recorder/service.py)."""
+process on 127.0.0.1 and connected to the recording's gRPC server (services/recorder/segments.py,
+open_recording)."""
 
 from __future__ import annotations
 
@@ -7,15 +8,9 @@ import signal
 from pathlib import Path
 from typing import Any
 
+from shared.osutil import free_port
+
 LOOPBACK = "127.0.0.1"  # the live view's servers listen here only
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((LOOPBACK, 0))
-        return int(s.getsockname()[1])
 
 
 def rerun_cli_path() -> str:
@@ -58,7 +53,7 @@ def start_web_viewer(web_port: int, grpc_url: str) -> tuple[Any, str]:
     import subprocess
     import sys
 
-    port = web_port or free_port()
+    port = web_port or free_port(LOOPBACK)
     cmd = [rerun_cli_path(), "--serve-web", "--bind", LOOPBACK, "--web-viewer-port", str(port), grpc_url]
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL,
                             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)

@@ -56,7 +56,9 @@ def test_rotation_leaves_no_state_behind(tmp_path):
     recorder's ~6 MB/min in the chaos soak): 40 rotations leave the thread count where it was,
     every closed part still carries the blueprint and passes `rerun rrd verify`, and the
     writer's per-entity state stays bounded however many states pass."""
-    from services.recorder.service import BlueprintSource, Recorder, RecorderConfig, Segments, open_recording
+    from services.recorder.config import RecorderConfig
+    from services.recorder.entities import Recorder
+    from services.recorder.segments import BlueprintSource, Segments, open_recording
 
     path = tmp_path / "run.rrd"
     config = RecorderConfig(out=str(path), segment_s=10.0, traj_segment=20)
@@ -95,7 +97,8 @@ def test_inbox_is_bounded_and_counts_what_it_drops():
     """The callbacks' hand-off to the writer: a writer that falls behind never holds more than
     max_queued messages; the newest beyond that are dropped and counted per topic, the queued ones
     come out in order."""
-    from services.recorder.service import Inbox, RecorderConfig
+    from services.recorder.config import RecorderConfig
+    from services.recorder.service import Inbox
 
     box = Inbox(3)
     assert [box.offer("sim.state", {"stamp": i}) for i in range(5)] == [True, True, True, False, False]
