@@ -10,7 +10,7 @@ that index times, per call along the same positions in trajectory order (warm st
 the fast h/grad/Hessian, the number of splats touched (n_evaluated) and the certified
 bound; the brute force runs on an evenly spaced subset, and |h_fast - h_brute| is checked
 against the bound. Also the whole filter step (barrier + rows + QP) at the default beta.
-Writes docs/results/barrier.json (barrier_quick.json with --quick) and prints a table.
+Writes docs/experiments/barrier/latest.json (quick/latest.json with --quick) and prints a table.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.provenance import RUN_COMMIT, machine
+from benchmarks.results import archive_previous, latest
 
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier, SpatialIndex
 from shared.safety.dynamics import DoubleIntegrator3D
@@ -33,7 +34,6 @@ from shared.safety.nominal import pd_double_integrator
 from shared.params import Params
 from shared.maps.scenes import antipodal_pairs, make_scene
 
-OUT = Path(__file__).resolve().parents[1] / "docs" / "results"
 DEFAULT_SCENES = ["donut", "donut_tiled", "trained_100k", "trained_500k", "trained_1m", "trained_2m",
                   "stonehenge", "adirondacks"]
 
@@ -140,9 +140,9 @@ def main(argv=None) -> int:
         if ("trained_2m", beta) in by and ("trained_100k", beta) in by:
             out[f"fast_ratio_2m_over_100k_beta{beta:g}"] = (by[("trained_2m", beta)]["fast_ms_median"]
                                                            / by[("trained_100k", beta)]["fast_ms_median"])
-    OUT.mkdir(parents=True, exist_ok=True)
-    name = "barrier_quick.json" if a.quick else "barrier.json"
-    (OUT / name).write_text(json.dumps(out, indent=2))
+    dest = latest("barrier", quick=a.quick)
+    archive_previous(dest)
+    dest.write_text(json.dumps(out, indent=2))
     print("| scene | splats | beta | fast h+grad+hess ms (med/p90) | brute ms (med) | brute/fast | splats touched (med/p90) "
           "| index build s | index MB | certified rel. bound (max) | measured rel. err (max) | filter step ms (med) |")
     print("|" + "---|" * 12)
@@ -156,7 +156,7 @@ def main(argv=None) -> int:
         if k.startswith("fast_ratio"):
             print(f"{k}: {v:.2f}")
     print(f"loadavg before: {load_before}; after: {out['loadavg_after']}")
-    print(f"wrote {OUT / name}")
+    print(f"wrote {dest}")
     return 0
 
 

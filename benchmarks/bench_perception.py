@@ -4,7 +4,7 @@ A 100K-splat map (shared.maps.scenes "stonehenge" when available, else a procedu
 stones on a ground plane), 64x48 pixels, ground robot at a fixed height. The mask comes
 from eq. 8-10 along a short straight reference path; r_min per waypoint is the distance to
 the nearest splat mean minus 3 of its largest scales (a stand-in for the safety barrier's
-AV@R margin). Writes docs/results/perception.json.
+AV@R margin). Writes docs/experiments/perception/latest.json.
 
     .venv/bin/python benchmarks/bench_perception.py [--threads 1] [--repeats 20] [--engine numba|torch]
         [--compare-torch]
@@ -21,12 +21,14 @@ import json
 import math
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
 from benchmarks.provenance import RUN_COMMIT, machine
+from benchmarks.results import archive_previous, latest
 from shared.maps.splatmap import SplatMap
 from shared.perception.eig import (
     FisherPrior,
@@ -141,7 +143,7 @@ def _in_loop(m: SplatMap, view: ViewModel, means: np.ndarray, tree: cKDTree, p0:
 
 
 def main(threads: int = 1, repeats: int = 20, n: int = 100_000, width: int = 64, height: int = 48,
-         out: str = "docs/results/perception.json", engine: str = "numba", compare_torch: bool = False) -> dict:
+         out: str = str(latest("perception")), engine: str = "numba", compare_torch: bool = False) -> dict:
     torch.set_num_threads(threads)
     load_before = os.getloadavg()[0]  # other jobs on this 2-core machine distort every timing
     m, source = load_map(n)
@@ -199,6 +201,7 @@ def main(threads: int = 1, repeats: int = 20, n: int = 100_000, width: int = 64,
         "load_avg_1m_before": load_before, "load_avg_1m_after": os.getloadavg()[0], "in_loop": loop, **cmp,
     }
     os.makedirs(os.path.dirname(out), exist_ok=True)
+    archive_previous(Path(out))
     with open(out, "w") as f:
         json.dump(res, f, indent=2)
     return res
@@ -211,7 +214,7 @@ if __name__ == "__main__":
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--engine", default="numba", choices=["numba", "torch"])
     ap.add_argument("--compare-torch", action="store_true")
-    ap.add_argument("--out", default="docs/results/perception.json")
+    ap.add_argument("--out", default=str(latest("perception")))
     a = ap.parse_args()
     print(json.dumps(main(threads=a.threads, repeats=a.repeats, n=a.n, engine=a.engine,
                           compare_torch=a.compare_torch, out=a.out), indent=2))

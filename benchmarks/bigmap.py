@@ -1,6 +1,6 @@
 """Big maps: the whole graph on a PLY of N splats; memory (PSS), start, version switch, PLY read.
 
-    python -m benchmarks.bigmap [--sizes 500000,2000000,6000000] [--out docs/results/bigmap.json]
+    python -m benchmarks.bigmap [--sizes 500000,2000000,6000000] [--out docs/experiments/bigmap/latest.json]
 
 For each size: a random 3DGS PLY with SH degree 3 (shared.maps.ply.write_ply; written once
 under --work), `read_ply` timed in a fresh process (`ply_read_s`), then the graph of
@@ -38,6 +38,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from benchmarks.results import archive_previous, latest
 
 ROOT = Path(__file__).resolve().parents[1]
 CONSUMERS = {"safety": r"safety: map version (\d+)", "planner": r"planner: map version (\d+)",
@@ -263,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--alive-timeout-s", type=float, default=600.0,
                     help="every service's alive_timeout_s in the benchmark's graph (the supervisor kills a "
                          "service that has not announced by then)")
-    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "bigmap.json"))
+    ap.add_argument("--out", default=str(latest("bigmap")))
     ap.add_argument("--merge", action="store_true", help="keep the runs of other sizes already in --out")
     a = ap.parse_args(argv)
     work = Path(a.work)
@@ -287,6 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         doc["summary"] = [{k: r.get(k) for k in keys} for r in doc["runs"]]
         doc["command"] = f"{old.get('command', '?')}; then {doc['command']}"
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    archive_previous(Path(a.out))
     Path(a.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(f"bigmap: wrote {a.out}")
     return 0

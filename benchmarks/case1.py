@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.provenance import RUN_COMMIT, machine
+from benchmarks.results import EXPERIMENTS, archive_previous, stem_path
 
 from shared.safety.cbf import sampled_data_margin
 from shared.safety.contact import GroundTruthContact
@@ -305,11 +306,11 @@ def targets(rows: list[dict]) -> str:
 
 
 def write(doc: dict, out_stem: str) -> str:
-    out = ROOT / "docs" / "results"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{out_stem}.json").write_text(json.dumps(doc, indent=1))
+    dest = stem_path(EXPERIMENTS / "case1", "case1", out_stem)
+    archive_previous(dest)
+    dest.write_text(json.dumps(doc, indent=1))
     md = table(doc["rows"]) + "\n" + targets(doc["rows"])
-    (out / f"{out_stem}.md").write_text(
+    dest.with_suffix(".md").write_text(
         f"# Case I results ({out_stem})\n\nmachine: {doc['machine']}  \ncommit: {doc['commit']}\n\n{md}")
     return md
 
@@ -351,7 +352,9 @@ if __name__ == "__main__":
                     help="subset size for SAFER-Splat and brute-force AV@R")
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--methods", nargs="+", choices=sorted(METHODS), default=None)
-    ap.add_argument("--out-stem", default=None, help="results file name under docs/results (default case1)")
+    ap.add_argument("--out-stem", default=None,
+                    help="results file under docs/experiments/case1: case1 latest.json, case1_quick "
+                    "quick/latest.json, any other named/<STEM>.json (default case1)")
     ap.add_argument("--merge", nargs="+", metavar="JSON", default=None,
                     help="join the results of parallel runs (e.g. scenes split over cores) into --out-stem")
     a = ap.parse_args()

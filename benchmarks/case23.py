@@ -34,10 +34,11 @@ Fisher stays cheap on a 2-core CPU; v0 = 0.05^2 m^2).
 deep_slot (round 3, docs/case23.md): narrow_gap with 1.6 m thick walls, a 0.8 m slot whose inner faces run
 along the way through; v0 = 0.15^2 m^2, start (-2.5, 0), goal (2.5, 0).
 
-Outputs: docs/case23/<scene>_barriers.png (h_s, h_pi, h_eta, slacks vs time),
-docs/case23/<scene>_paths.png (top view, the path green where h_pi > 0), docs/case23/<scene>_series.json,
-docs/results/case23.json {"machine","commit","rows":[...]} and docs/results/case23.md;
---quick writes *_quick files (narrow_gap, three experiments, proxy directions, < ~90 s).
+Outputs (under --out-dir, default docs/experiments/case23; benchmarks.results): series/<scene>_series.json,
+latest.json {"machine","commit","rows":[...]} and latest.md (a named --stem: named/<STEM>.json/.md);
+plots/<scene>_barriers.png (h_s, h_pi, h_eta, slacks vs time) and plots/<scene>_paths.png (top view, the
+path green where h_pi > 0), not kept in git (python -m benchmarks.plots case23 redraws them from series/);
+--quick writes quick/latest.json and *_quick series (narrow_gap, three experiments, proxy directions, < ~90 s).
 """
 
 from __future__ import annotations
@@ -56,6 +57,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from benchmarks.provenance import RUN_COMMIT, machine
+from benchmarks.results import EXPERIMENTS as RESULTS
+from benchmarks.results import archive_previous, stem_path
 from shared.maps.scenes import KIND_GROUND, make_scene
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
@@ -199,7 +202,7 @@ class Config:
     obs_every: int = 10  # ticks between observations (2 Hz)
     dir_every: int = 10  # ticks between EIG direction updates (2 Hz)
     max_steps: int | None = None  # override the setup's
-    out_dir: str = str(ROOT / "docs")
+    out_dir: str = str(RESULTS / "case23")
     stem: str = "case23"
     plots: bool = True
     fig_suffix: str | None = None  # appended to the figure names; None: from the stem
@@ -619,8 +622,8 @@ _LOAD0 = list(os.getloadavg())
 def main(cfg: Config) -> dict:
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
     out = Path(cfg.out_dir)
-    fig_dir = out / "case23"
-    res_dir = out / "results"
+    fig_dir = out / "plots"  # not kept in git: python -m benchmarks.plots case23 redraws them from series/
+    res_dir = out
     fig_dir.mkdir(parents=True, exist_ok=True)
     res_dir.mkdir(parents=True, exist_ok=True)
     suffix = cfg.fig_suffix if cfg.fig_suffix is not None else (
@@ -642,7 +645,8 @@ def main(cfg: Config) -> dict:
                   f"unc_red={row['uncertainty_reduction']:.3f} eig={row['eig_acquired']:.3g} "
                   f"h_probe {row['h_s_probe_initial']:.4f}->{row['h_s_probe_final']:.4f} ({row['wall_s']} s)",
                   flush=True)
-        (fig_dir / f"{scene}_series{suffix}.json").write_text(json.dumps(all_series))
+        (out / "series").mkdir(exist_ok=True)
+        (out / "series" / f"{scene}_series{suffix}.json").write_text(json.dumps(all_series))
         if cfg.plots:
             plot(scene, gt, height, all_series, fig_dir, suffix)
         doc = _write(cfg, rows, res_dir, t_start)  # after every scene: a partial run leaves its rows
@@ -655,8 +659,10 @@ def _write(cfg: Config, rows: list[dict], res_dir: Path, t_start: float) -> dict
            "loadavg": {"start": _LOAD0, "end": list(os.getloadavg())},
            "setups": {k: asdict(SETUPS[k]) for k in cfg.scenes}, "rows": rows,
            "wall_s": round(time.perf_counter() - t_start, 1)}
-    (res_dir / f"{cfg.stem}.json").write_text(json.dumps(doc, indent=1))
-    (res_dir / f"{cfg.stem}.md").write_text(f"# Case II/III results ({cfg.stem})\n\nmachine: {doc['machine']}  \n"
+    dest = stem_path(res_dir, "case23", cfg.stem)
+    archive_previous(dest)
+    dest.write_text(json.dumps(doc, indent=1))
+    dest.with_suffix(".md").write_text(f"# Case II/III results ({cfg.stem})\n\nmachine: {doc['machine']}  \n"
                                             f"commit: {doc['commit']}  \nbackend: {cfg.backend}\n\n{table(rows)}"
                                             f"\n## Planned rows (issue 15 fields)\n\n{planned_table(rows)}")
     return doc
@@ -664,15 +670,17 @@ def _write(cfg: Config, rows: list[dict], res_dir: Path, t_start: float) -> dict
 
 def merge(stems: list[str], res_dir: Path, out_stem: str = "case23") -> dict:
     """One case23.json/.md from per-scene runs (each run's machine, commit, loadavg kept per part)."""
-    parts = [json.loads((res_dir / f"{s}.json").read_text()) for s in stems]
+    parts = [json.loads(stem_path(res_dir, "case23", s).read_text()) for s in stems]
     rows = [r for d in parts for r in d["rows"]]
     doc = {"parts": [{k: d.get(k) for k in ("machine", "commit", "config", "wall_s", "loadavg")} | {"stem": s}
                      for s, d in zip(stems, parts)],
            "setups": {k: v for d in parts for k, v in d["setups"].items()}, "rows": rows}
-    (res_dir / f"{out_stem}.json").write_text(json.dumps(doc, indent=1))
+    dest = stem_path(res_dir, "case23", out_stem)
+    archive_previous(dest)
+    dest.write_text(json.dumps(doc, indent=1))
     head = "".join(f"- {p['stem']}: commit {p['commit']}, {p['machine']}, loadavg {p.get('loadavg')}\n"
                    for p in doc["parts"])
-    (res_dir / f"{out_stem}.md").write_text(f"# Case II/III results ({out_stem}, merged)\n\n{head}\n{table(rows)}"
+    dest.with_suffix(".md").write_text(f"# Case II/III results ({out_stem}, merged)\n\n{head}\n{table(rows)}"
                                             f"\n## Planned rows (issue 15 fields)\n\n{planned_table(rows)}")
     return doc
 
@@ -686,12 +694,12 @@ def parse_args(argv: list[str] | None = None) -> Config:
     ap.add_argument("--obs-every", type=int, default=None)
     ap.add_argument("--dir-every", type=int, default=None)
     ap.add_argument("--max-steps", type=int, default=None)
-    ap.add_argument("--out-dir", default=str(ROOT / "docs"))
+    ap.add_argument("--out-dir", default=str(RESULTS / "case23"))
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--stem", default=None, help="output file stem (default case23, --quick case23_quick)")
     ap.add_argument("--fig-suffix", default=None, help="appended to the figure names (default: from the stem)")
     ap.add_argument("--merge", nargs="+", default=None, metavar="STEM",
-                    help="only merge docs/results/<STEM>.json files into <--stem or case23>.json/.md")
+                    help="only merge the named/<STEM>.json files of --out-dir into --stem's file (default latest)")
     a = ap.parse_args(argv)
     if a.quick:
         cfg = Config(scenes=("narrow_gap",), experiments=("caseII_q2", "off", "hard"), backend="proxy",
@@ -713,7 +721,7 @@ def parse_args(argv: list[str] | None = None) -> Config:
 if __name__ == "__main__":
     _cfg = parse_args()
     if _cfg.merge:
-        merge(_cfg.merge, Path(_cfg.out_dir) / "results", _cfg.stem)
+        merge(_cfg.merge, Path(_cfg.out_dir), _cfg.stem)
     else:
         main(_cfg)
     sys.exit(0)

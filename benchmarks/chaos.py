@@ -1,6 +1,6 @@
 """Chaos soak: the whole graph under the supervisor, goals one after another, random faults.
 
-    python -m benchmarks.chaos                         # 30 minutes on stonehenge -> docs/results/chaos.json
+    python -m benchmarks.chaos                         # 30 minutes on stonehenge -> docs/experiments/chaos/latest.json
     python -m benchmarks.chaos --duration-s 60 --scene tiny --fault-every 8,12 --out /tmp/chaos.json
 
 Every `--fault-every` (uniform in [lo, hi] s; 20-40 by default) one random service of the graph,
@@ -53,6 +53,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from benchmarks.results import archive_previous, latest
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVICES = ("router", "gateway", "safety", "map_store", "simulator", "controller", "planner", "recorder", "eig")
@@ -475,7 +477,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--mem-baseline-s", type=float, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-dir", default="runs/chaos/logs")
-    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "chaos.json"))
+    ap.add_argument("--out", default=str(latest("chaos")))
     a = ap.parse_args(argv)
     a.services = [s.strip() for s in a.services.split(",") if s.strip()]
     a.goals = None
@@ -486,6 +488,7 @@ def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     result = Soak(a).run()
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    archive_previous(Path(a.out))
     Path(a.out).write_text(json.dumps(result, indent=1))
     print(json.dumps(result["summary"], indent=1))
     print(f"chaos: wrote {a.out}")

@@ -1,7 +1,7 @@
 """Fleet benchmark: N robots on H namespace hosts sharing one site map; a partition (issue 18).
 
     python -m benchmarks.fleet                                   # 8 robots, 50 Hz, 3 hosts, 10 min
-    python -m benchmarks.fleet --robots 8 --hosts 3 --duration-s 180 --out docs/results/fleet.json
+    python -m benchmarks.fleet --robots 8 --hosts 3 --duration-s 180 --out docs/experiments/fleet/latest.json
     python -m benchmarks.fleet --robots 2 --hosts 3 --duration-s 30 --cut-at 12 --cut-s 3 --out /tmp/f.json
 
 deploy/fleet.py generates and starts the graph in deploy/netns.sh namespaces (NAME-h0 the
@@ -41,6 +41,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from benchmarks.results import archive_previous, latest
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -370,11 +372,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--planner", default="off", choices=["on", "off"],
                     help="on: the site planner, required by every controller; off: straight at the goals")
     ap.add_argument("--log-dir", default="runs/fleet")
-    ap.add_argument("--out", default="docs/results/fleet.json")
+    ap.add_argument("--out", default=str(latest("fleet")))
     args = ap.parse_args(argv)
     result = run(args)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    archive_previous(Path(args.out))
     print(json.dumps(result["summary"], indent=1))
     return 0
 

@@ -1,7 +1,7 @@
 """Closed-loop rate and latency over Zenoh on loopback (a script, not a test).
 
     python -m benchmarks.loop                   # 200 Hz for 600 s, then 100 and 500 Hz for 60 s each
-    python -m benchmarks.loop --quick           # 20 s at each rate (writes docs/results/loop_quick.json)
+    python -m benchmarks.loop --quick           # 20 s at each rate (writes docs/experiments/loop/quick/latest.json)
     python -m benchmarks.loop --rates 200 --duration 120 --scene stonehenge
 
 For each rate a fresh graph is started through deploy/supervisor.py with only the loop's
@@ -23,7 +23,7 @@ periods whose deadline had already passed when the loop came back to wait (see
 docs/loop.md). `unanswered` = states of the window for which no command arrived at all;
 `stale_ticks` = ticks the simulator braked because its latest command was too old.
 `cpu_percent` = CPU time of each service over the window (100 = one core), from /proc.
-Writes docs/results/loop.json (rows per rate) and prints a table.
+Writes docs/experiments/loop/latest.json (rows per rate) and prints a table.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.provenance import RUN_COMMIT, machine
+from benchmarks.results import archive_previous, latest
 
 ROOT = Path(__file__).resolve().parents[1]
 # the controller plans every goal; the gateway takes it (HTTP, as a user sends it)
@@ -441,7 +442,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="round trips of Zenoh's own ping-pong (benchmarks.pingpong, client and peer) run first, "
                          "alone, as the floor the loop's hops are set against; 0 skips it")
     ap.add_argument(
-        "--out", default=None, help="JSON path (default docs/results/loop.json, loop_quick.json with --quick)"
+        "--out", default=None, help="JSON path (default docs/experiments/loop/latest.json, quick/ with --quick)"
     )
     ap.add_argument("--log-dir", default=None, help="where the graphs' logs go (default: a temporary folder)")
     ap.add_argument("--topologies", default="fused,peer,client",
@@ -460,7 +461,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--topologies {a.topologies!r}: expected some of {', '.join(TOPOLOGIES)}")
     rates = [float(r) for r in a.rates.split(",") if r.strip()]
     durations = [20.0] * len(rates) if a.quick else [a.duration] + [a.short] * (len(rates) - 1)
-    out = Path(a.out) if a.out else ROOT / "docs" / "results" / ("loop_quick.json" if a.quick else "loop.json")
+    out = Path(a.out) if a.out else latest("loop", quick=a.quick)
     log_root = Path(a.log_dir) if a.log_dir else Path(tempfile.mkdtemp(prefix="splatpilot-loop-"))
     print(f"loop: rates {rates}, durations {durations} s, scene {a.scene}, logs in {log_root}", flush=True)
     floor_rows = []
@@ -492,6 +493,7 @@ def main(argv: list[str] | None = None) -> int:
                      "floor = benchmarks.pingpong one-way, run first, alone",
            "floor": floor_rows, "rows": rows}
     out.parent.mkdir(parents=True, exist_ok=True)
+    archive_previous(out)
     out.write_text(json.dumps(doc, indent=2) + "\n")
     print(table(rows))
     print(f"loop: wrote {out}")

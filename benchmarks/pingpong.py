@@ -1,7 +1,7 @@
 """Zenoh's own floor on this machine: a Python ping-pong between two processes (a script, not a test).
 
     python -m benchmarks.pingpong                      # 3000 round trips per topology at 200 Hz
-    python -m benchmarks.pingpong --n 20000 --rate-hz 500 --out docs/results/pingpong.json
+    python -m benchmarks.pingpong --n 20000 --rate-hz 500 --out docs/experiments/pingpong/latest.json
 
 Two processes, as the loop's services are: this one (the pinger) and an echo subprocess.
 The pinger puts a sim.state-like message (shared.wire.codec.encode, ~230 B: stamp, t,
@@ -20,7 +20,7 @@ Topologies, the same as benchmarks/loop.py's:
           this measures what enabling it costs, not a zero-copy path
 
 Pacing: one ping every 1/rate_hz, waiting for the pong first (the loop also has one
-message in flight per stage). Writes docs/results/pingpong.json and prints a table;
+message in flight per stage). Writes docs/experiments/pingpong/latest.json and prints a table;
 record the load (loadavg before/after are in the JSON): run it alone.
 """
 
@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.provenance import RUN_COMMIT, machine
+from benchmarks.results import archive_previous, latest
 
 ROOT = Path(__file__).resolve().parents[1]
 PING, PONG = "bench/ping", "bench/pong"
@@ -194,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=3000, help="round trips per topology")
     ap.add_argument("--rate-hz", type=float, default=200.0)
     ap.add_argument("--topologies", default=",".join(TOPOLOGIES))
-    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "pingpong.json"))
+    ap.add_argument("--out", default=str(latest("pingpong")))
     ap.add_argument("--echo", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--router", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -207,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = floor(topologies, a.n, a.rate_hz)
     doc = {"machine": machine(), "commit": RUN_COMMIT, "method": __doc__.split("\n\n")[1], "rows": rows}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    archive_previous(Path(a.out))
     Path(a.out).write_text(json.dumps(doc, indent=2) + "\n")
     print(f"pingpong: wrote {a.out}")
     return 0

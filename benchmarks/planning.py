@@ -8,7 +8,7 @@ the grid built once per scene and map version (its build time is reported apart)
 start/goal pair (the Case I pairs) it records the query time, the path length, and whether the
 path passes the exact-barrier check that every plan of shared.planning must pass (h_s >=
 h_margin + 0.04 m at 5 cm samples). OMPL is optional (`pip install ompl`); without it only
-the project's planner is measured. Results: docs/results/planning.json.
+the project's planner is measured. Results: docs/experiments/planning/latest.json.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.provenance import RUN_COMMIT, machine
+from benchmarks.results import archive_previous, latest
 from shared.maps.scenes import antipodal_pairs, make_scene
 from shared.params import Params
 from shared.planning.path import Planner, resample
@@ -112,7 +113,7 @@ def main() -> None:
     ap.add_argument("--scenes", nargs="+", default=["stonehenge", "adirondacks", "donut"])
     ap.add_argument("--pairs", type=int, default=8)
     ap.add_argument("--ompl-time", type=float, default=2.0, help="OMPL time limit per query [s]")
-    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "planning.json"))
+    ap.add_argument("--out", default=str(latest("planning")))
     a = ap.parse_args()
     try:
         import ompl  # noqa: F401
@@ -126,6 +127,7 @@ def main() -> None:
     doc = {"machine": machine(), "commit": RUN_COMMIT, "loadavg_before": load_before,
            "loadavg_after": Path("/proc/loadavg").read_text().split()[:3], "ompl": use_ompl, "scenes": out}
     if not a.quick:
+        archive_previous(Path(a.out))
         Path(a.out).write_text(json.dumps(doc, indent=1))
     for r in out:
         print(f"| {r['scene']} | {r['n_splats']} | grid {r['grid_ms']:.0f} ms ({r['grid_voxels']} voxels) | "

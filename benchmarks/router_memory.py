@@ -20,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+from benchmarks.results import archive_previous, latest
+
 ROOT = Path(__file__).resolve().parents[1]
 ROUTER = """
 import sys, time, zenoh
@@ -78,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cycles", type=int, default=8)
     ap.add_argument("--shm", default="on,off", help="on, off or on,off (each in its own router)")
-    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "router_memory.json"))
+    ap.add_argument("--out", default=str(latest("router_memory")))
     a = ap.parse_args(argv)
     out = {}
     for shm in a.shm.split(","):
@@ -87,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"shm {shm}: router RSS MB after each sender {rss}; {out[shm]['growth_mb_per_sender']} MB per sender")
     from benchmarks.provenance import RUN_COMMIT, machine
 
+    archive_previous(Path(a.out))
     Path(a.out).write_text(json.dumps({"machine": machine(), "commit": RUN_COMMIT, "cycles": a.cycles,
                                        "message": "5 x 8 KB per sender, 3 steady subscribers", "rows": out},
                                       indent=2) + "\n")

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.provenance import RUN_COMMIT, machine
+from benchmarks.results import archive_previous, latest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate-hz", type=float, default=200.0)
     ap.add_argument("--duration-s", type=float, default=120.0)
     ap.add_argument("--priority", type=int, default=60, help="SCHED_FIFO priority (0: normal scheduling)")
-    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "wake_jitter.json"))
+    ap.add_argument("--out", default=str(latest("wake_jitter")))
     a = ap.parse_args(argv)
     policy = "other"
     if a.priority:
@@ -54,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
            "late_ms_p9999": round(float(np.percentile(ms, 99.99)), 3), "late_ms_max": round(float(ms.max()), 3),
            "over_one_period": int(np.sum(late > dt)), "loadavg_1min": [round(load0[0], 2), round(load1[0], 2)]}
     print(json.dumps(row))
+    archive_previous(Path(a.out))
     Path(a.out).write_text(json.dumps({"machine": machine(), "commit": RUN_COMMIT, "rows": [row]}, indent=2) + "\n")
     print(f"wake_jitter: wrote {a.out}")
     return 0

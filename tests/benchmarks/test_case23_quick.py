@@ -12,10 +12,10 @@ from tests.helpers_proc import ROOT, child_env
 
 
 def test_case23_quick(tmp_path: Path) -> None:
-    out = tmp_path / "docs"
+    out = tmp_path / "case23"
     subprocess.run([sys.executable, "-m", "benchmarks.case23", "--quick", "--out-dir", str(out), "--no-plots",
                     "--max-steps", "160"], cwd=ROOT, env=child_env(), check=True, timeout=170)
-    doc = json.loads((out / "results" / "case23_quick.json").read_text())
+    doc = json.loads((out / "quick" / "latest.json").read_text())
     assert doc["machine"] and doc["commit"]
     rows = {r["experiment"]: r for r in doc["rows"]}
     assert set(rows) == {"caseII_q2", "off", "hard"}
@@ -29,7 +29,7 @@ def test_case23_quick(tmp_path: Path) -> None:
         assert r["collisions"] == 0
     assert rows["off"]["perception"] == "off" and rows["hard"]["perception"] == "hard"
     assert rows["off"]["reached"] and rows["off"]["uncertainty_reduction"] > 0.1
-    series = json.loads((out / "case23" / "narrow_gap_series_quick.json").read_text())
+    series = json.loads((out / "series" / "narrow_gap_series_quick.json").read_text())
     assert len(series["off"]["h_s"]) == rows["off"]["steps"]
 
 
@@ -47,10 +47,11 @@ def test_case23_merge_keeps_every_part(tmp_path: Path) -> None:
     for i, scene in enumerate(("side_gap", "narrow_gap_closed")):
         doc = {"machine": "m", "commit": f"c{i}", "config": {}, "wall_s": 1.0, "loadavg": {"start": [i]},
                "setups": {scene: {}}, "rows": [dict(row, scene=scene)]}
-        (tmp_path / f"part{i}.json").write_text(json.dumps(doc))
+        (tmp_path / "named").mkdir(exist_ok=True)
+        (tmp_path / "named" / f"part{i}.json").write_text(json.dumps(doc))
     out = merge(["part0", "part1"], tmp_path, "merged")
     assert [r["scene"] for r in out["rows"]] == ["side_gap", "narrow_gap_closed"]
     assert [p["commit"] for p in out["parts"]] == ["c0", "c1"]
     assert set(out["setups"]) == {"side_gap", "narrow_gap_closed"}
-    md = (tmp_path / "merged.md").read_text()
+    md = (tmp_path / "named" / "merged.md").read_text()
     assert "opened 2 s" in md and md.count("| drone_off_look |") == 4  # both tables, both scenes

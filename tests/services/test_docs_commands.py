@@ -1,4 +1,4 @@
-"""The commands of the docs run as written: every line of a ```sh block of docs/own_scene.md
+"""The commands of the docs run as written: every line of a ```sh block of docs/guide/own_scene.md
 (one session, in order: inspect, up --ply --detach, goal --wait, status, record, down, demo) and
 its python block, and the README's quick start on the tiny scene (`splatpilot demo` gets
 `--scene tiny`; `bash deploy/install.sh` is what CI has just run). They run in a scratch
@@ -49,7 +49,7 @@ def scratch(tmp_path: Path) -> Path:
 
 
 def test_commands_are_extracted() -> None:
-    own = commands(ROOT / "docs" / "own_scene.md")
+    own = commands(ROOT / "docs" / "guide" / "own_scene.md")
     assert any("scene inspect" in c for c in own) and any(" up --ply" in c for c in own)
     assert any(" goal " in c and "--wait" in c for c in own) and any(" down " in c for c in own)
     assert "bash deploy/install.sh" in commands(ROOT / "README.md")
@@ -58,7 +58,7 @@ def test_commands_are_extracted() -> None:
 @pytest.mark.slow
 @pytest.mark.skipif(not DONUT.exists(), reason=f"the donut PLY is not at {DONUT}")
 def test_own_scene_commands_run_as_written(scratch: Path) -> None:
-    cmds = commands(ROOT / "docs" / "own_scene.md")
+    cmds = commands(ROOT / "docs" / "guide" / "own_scene.md")
     started = False
     try:
         for cmd in cmds:
@@ -76,7 +76,7 @@ def test_own_scene_commands_run_as_written(scratch: Path) -> None:
         if started:
             subprocess.run(".venv/bin/splatpilot down --state runs/donut/up.json", shell=True, cwd=scratch,
                            env=child_env(), capture_output=True, timeout=90)
-    for code in blocks(ROOT / "docs" / "own_scene.md", "python"):
+    for code in blocks(ROOT / "docs" / "guide" / "own_scene.md", "python"):
         r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=child_env(), capture_output=True, text=True,
                            timeout=60)
         assert r.returncode == 0, r.stderr

@@ -1,4 +1,4 @@
-"""docs/wire.md lists every key of shared.wire.keys.Keys and every message kind of KINDS."""
+"""docs/reference/wire.md lists every key of shared.wire.keys.Keys and every message kind of KINDS."""
 
 import re
 
@@ -6,9 +6,11 @@ from shared.wire.codec import KINDS
 from shared.wire.keys import Keys
 from tests.helpers_proc import ROOT
 
+DOC = "docs/reference/wire.md"
+
 
 def _table_rows() -> list[list[str]]:
-    text = (ROOT / "docs" / "wire.md").read_text()
+    text = (ROOT / DOC).read_text()
     section = text.split("## Keys", 1)[1].split("\n## ", 1)[0]
     return [[c.strip() for c in line.strip().strip("|").split("|")] for line in section.splitlines()
             if line.startswith("|") and not line.startswith("|---")]
@@ -17,15 +19,15 @@ def _table_rows() -> list[list[str]]:
 def test_every_key_is_in_the_table():
     rows = {r[0]: r for r in _table_rows()}
     for attr, rel in Keys.RELATIVE.items():
-        assert attr in rows, f"docs/wire.md: no row for Keys.{attr}"
-        assert rows[attr][1].replace("\\", "") == rel, f"docs/wire.md: {attr} is {rel!r}, table says {rows[attr][1]!r}"
+        assert attr in rows, f"{DOC}: no row for Keys.{attr}"
+        assert rows[attr][1].replace("\\", "") == rel, f"{DOC}: {attr} is {rel!r}, table says {rows[attr][1]!r}"
 
 
 def test_every_kind_is_named_in_the_table():
     table = " ".join(" ".join(r) for r in _table_rows())
     named = set(re.findall(r"[a-z_]+(?:\.[a-z_]+)?", table))
     missing = [k for k in KINDS if k not in named and k not in ("reply", "error")]
-    assert not missing, f"docs/wire.md: kinds missing from the key table: {missing}"
+    assert not missing, f"{DOC}: kinds missing from the key table: {missing}"
 
 
 def test_graph_keys_match_the_table(tmp_path):
@@ -39,11 +41,11 @@ def test_graph_keys_match_the_table(tmp_path):
     for s in graph.services:
         for role, keys in s.keys.items():
             for k in keys:
-                assert k in rows, f"deploy/graph.toml: {s.name} {role} {k!r}: not in the docs/wire.md key table"
+                assert k in rows, f"deploy/graph.toml: {s.name} {role} {k!r}: not in the {DOC} key table"
                 by_role.setdefault(role, set()).add(k)
     for key, row in rows.items():
         who = row[2]
         if "publishes" in who:
-            assert key in by_role.get("pubs", set()), f"docs/wire.md: {key} is published, graph.toml has no pubs"
+            assert key in by_role.get("pubs", set()), f"{DOC}: {key} is published, graph.toml has no pubs"
         if "queryable" in who and "subscribers" not in who:
-            assert key in by_role.get("queryables", set()), f"docs/wire.md: {key} is a queryable; graph.toml has none"
+            assert key in by_role.get("queryables", set()), f"{DOC}: {key} is a queryable; graph.toml has none"
