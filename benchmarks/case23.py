@@ -69,10 +69,10 @@ from shared.planning.tracker import PathTracker
 from shared.safety.barrier import SafetyBarrier, SpatialIndex
 from shared.safety.cbf import Directions as RowDirections
 from shared.safety.contact import GroundTruthContact
-from shared.safety.dynamics import Drone, Unicycle
+from shared.safety.dynamics import Drone, Unicycle, nominal_input
 from shared.safety.filter import SafetyFilter
 from shared.safety.interfaces import RobotModel
-from shared.safety.nominal import nominal_input, unicycle_goto
+from shared.safety.nominal import unicycle_goto
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = 0.05

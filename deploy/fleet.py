@@ -54,6 +54,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from shared.safety.dynamics import FLEET_MODELS
+
 ROOT = Path(__file__).resolve().parent.parent
 NETNS_SH = ROOT / "deploy" / "netns.sh"
 ROUTER_PORT = 7447
@@ -727,7 +729,7 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--hosts", type=int, default=1)
     w.add_argument("--netns", default="", help="namespace name of deploy/netns.sh ('': loopback)")
     w.add_argument("--rate-hz", type=float, default=50.0)
-    w.add_argument("--model", default="drone", choices=["drone", "double_integrator"])
+    w.add_argument("--model", default="drone", choices=FLEET_MODELS)
     w.add_argument("--scene", default="stonehenge")
     w.add_argument("--obs-hz", type=float, default=0.0, help="observations per robot per second, fused by the site")
     w.add_argument("--auth", default="acl", choices=list(AUTH_MODES),

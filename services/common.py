@@ -18,9 +18,9 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from shared.safety.dynamics import MODELS
 from shared.wire.mapwire import MapSource
 
-MODELS = ("double_integrator", "unicycle", "drone")  # shared.safety.dynamics.make_model names
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_CONFIG = 78  # a configuration error (bad arguments, unknown scene, missing file): restarting cannot help
 # A real-time process hands the GIL on after this long (CPython's default is 5 ms: a thread
@@ -70,7 +70,7 @@ def add_node_args(ap: argparse.ArgumentParser, *, robot: str = "r0", prefix: boo
                   zenoh_config: bool = False, model: str | None = None, model_help: str | None = None,
                   height: float | None = None) -> None:
     """--connect and --robot; with prefix=True --prefix, with zenoh_config=True --zenoh-config,
-    with a default `model` --model (choices MODELS), with a default `height` --height."""
+    with a default `model` --model (choices shared.safety.dynamics.MODELS), with a default `height` --height."""
     ap.add_argument("--connect", default=DEFAULT_CONNECT, help="comma-separated Zenoh router endpoints")
     ap.add_argument("--robot", default=robot)
     if prefix:

@@ -25,6 +25,11 @@ class ParamSpec:
     doc: str = ""
 
 
+# The safety forms of a relative-degree-2 model (the choices of `safety_form`). Their rows are
+# shared.safety.cbf.SAFETY_FORM_TABLE, which this module, below shared.safety, cannot import:
+# cbf.py checks at import that its table lists exactly these names, in this order.
+SAFETY_FORMS: tuple[str, ...] = ("backup", "hocbf", "hocbf_printed", "braking")
+
 PARAM_SPECS: tuple[ParamSpec, ...] = (
     # --- safety barrier (Sec. III-B, IV-A)
     ParamSpec("eps", float, 0.75, 0.5, 0.999, unit="", doc="AV@R confidence level; higher is more conservative"),
@@ -36,7 +41,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("gamma_s", float, 1.0, 1e-3, 100.0, doc="safety CBF gain"),
     ParamSpec("h_margin", float, 0.01, 0.0, 1.0, unit="m",
               doc="the CBF keeps h_s >= h_margin: room for the sampled-data (zero-order hold) error"),
-    ParamSpec("safety_form", str, "backup", choices=("backup", "hocbf", "hocbf_printed", "braking"),
+    ParamSpec("safety_form", str, "backup", choices=SAFETY_FORMS,
               doc="double-integrator safety row: backup CBF (min h over the braking segment; always "
                   "feasible, slides; HOCBF recovery inside the margin), the paper's HOCBF (exact "
                   "derivative), its printed form, or the braking-distance barrier h - |v|^2/(2 a_max)"),

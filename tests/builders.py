@@ -15,9 +15,8 @@ import numpy as np
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
-from shared.safety.dynamics import DoubleIntegrator3D
+from shared.safety.dynamics import DoubleIntegrator3D, nominal_input
 from shared.safety.filter import SafetyFilter
-from shared.safety.nominal import nominal_input
 
 
 def random_map(n: int, seed: int, spread: float = 2.0, pos_var: bool = True) -> SplatMap:

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import argparse
 
-from services.common import MODELS, endpoints, run
+from services.common import endpoints, run
 from services.fleet_safety.service import FleetSafetyConfig, main
+from shared.safety.dynamics import FLEET_MODELS
 
 
 def parse_args(argv: list[str] | None = None) -> FleetSafetyConfig:
@@ -15,7 +16,7 @@ def parse_args(argv: list[str] | None = None) -> FleetSafetyConfig:
     ap.add_argument("--robots", required=True, help="comma-separated robot ids")
     ap.add_argument("--site", default="site")
     ap.add_argument("--prefix", default="splatpilot")
-    ap.add_argument("--model", default="drone", choices=[m for m in MODELS if m != "unicycle"])
+    ap.add_argument("--model", default="drone", choices=FLEET_MODELS)
     ap.add_argument("--rate-hz", type=float, default=50.0)
     ap.add_argument("--t-free", type=float, default=0.25)
     a = ap.parse_args(argv)

@@ -104,7 +104,7 @@ class PlannerService:
         self.robot_keys = ({r: Keys(r, config.prefix, config.site) for r in config.robots} if config.robots
                            else {config.robot: node.keys})
         self.model = make_model(config.model, height=config.height)
-        self.planar = bool(getattr(self.model, "planar", False))
+        self.planar = self.model.planar
         self.params = Params()
         self.params_version = 0
         self.map_version = -1
@@ -329,4 +329,3 @@ def main(config: PlannerConfig, stop: threading.Event | None = None) -> int:
         while not stop.wait(1.0):
             pass
     return 0
-

@@ -25,8 +25,8 @@ import numpy as np
 from shared.params import Params
 from shared.planning.path import Plan
 from shared.planning.tracker import PathTracker
+from shared.safety.dynamics import nominal_input
 from shared.safety.interfaces import RelativeDegree2, RobotModel
-from shared.safety.nominal import nominal_input
 
 GoalStatus = Literal["planning", "active", "reached", "aborted", "canceled", "unreachable"]
 GOAL_STATUSES: tuple[GoalStatus, ...] = ("planning", "active", "reached", "aborted", "canceled", "unreachable")
@@ -91,9 +91,10 @@ class GoalBook:
         old = self.goal
         if old is not None and old.status not in FINAL:
             self._status(old, "canceled", "replaced by a new goal")
-        if getattr(self.model, "planar", False):
+        height = self.model.height  # a planar model's; None for one that moves in 3D
+        if self.model.planar and height is not None:
             pos = pos.copy()
-            pos[2] = float(self.model.height)  # type: ignore[attr-defined]  # planar models have one
+            pos[2] = float(height)
         self.goal = Goal(gid, pos, None if heading is None else float(heading), float(tolerance))
         self.on_change(self.goal)
         return self.goal

@@ -72,7 +72,7 @@ def navigate(splat_map: SplatMap, start: np.ndarray, goal: np.ndarray, model: Ro
     dt = 1.0 / params.control_hz
     if barrier is None:
         barrier = SafetyBarrier(splat_map, params.eps, params.beta, params.r_v, params.barrier_tol)
-    height = getattr(model, "height", None) if getattr(model, "planar", False) else None
+    height = model.height if model.planar else None
     if planner is None:
         planner = Planner(splat_map, params, barrier, height=height, options=options)
     if height is not None:

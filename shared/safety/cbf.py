@@ -32,12 +32,13 @@ before it recovers; 5/s was the best of those tried on the Case I scenes.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import cast
 
 import numpy as np
 
-from shared.params import Params
+from shared.params import SAFETY_FORMS, Params
 from shared.safety.barrier import BarrierValue
 from shared.safety.interfaces import Barrier, RelativeDegree1, RelativeDegree2, RobotModel
 
@@ -64,44 +65,46 @@ class Row:
     h: float
 
 
-def safety_row(model: RobotModel, x: np.ndarray,  # x [n]
-               bv: BarrierValue, params: Params, form: str | None = None) -> tuple[Row, float]:
-    """The hard safety row and psi_1 (= h - h_margin for relative degree 1), for the forms
-    that need only h_s at the robot ("hocbf", "hocbf_printed", "braking"; `form` overrides
-    params.safety_form; "backup" needs the barrier itself: `safety_terms`).
+def first_order_row(model: RelativeDegree1, x: np.ndarray,  # x [n]
+                    bv: BarrierValue, params: Params) -> tuple[Row, float]:
+    """The safety row of a relative-degree-1 model (every form: the input acts on p'):
+    h' = grad h^T (b + B u) >= -gamma_s alpha_s(h), and h = h_s - h_margin."""
+    g = bv.grad
+    h = bv.h - params.h_margin
+    b_f, B = model.position_rate(x)
+    return Row(g @ B, float(-g @ b_f - params.gamma_s * alpha_s(h, params.a_max, params.alpha_h0)), bv.h), h
 
-    The row protects h = h_s - h_margin: the continuous-time condition holds between
-    samples only up to O(dt^2), and the margin keeps that error on the safe side of h_s = 0.
-    """
-    form = params.safety_form if form is None else form
-    if form == "backup":
-        form = "hocbf"
+
+def hocbf_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
+              bv: BarrierValue, params: Params, exact: bool = True) -> tuple[Row, float]:
+    """The HOCBF row on h = h_s - h_margin and psi_1 (module docstring); exact=False drops the
+    alpha_s'(h) grad h^T p' term, as the paper's printed eq. 19 does."""
     a, h0, gam = params.a_max, params.alpha_h0, params.gamma_s
     g = bv.grad
     h = bv.h - params.h_margin
-    if model.position_relative_degree == 1:
-        b_f, B = cast(RelativeDegree1, model).position_rate(x)
-        return Row(g @ B, float(-g @ b_f - gam * alpha_s(h, a, h0)), bv.h), h
-    model2 = cast(RelativeDegree2, model)
-    pdot = model2.position_velocity(x)
-    a_f, A = model2.position_accel(x)
-    if form == "braking":
-        row = braking_row(bv, pdot, a_f, A, params)
-        if row is not None:
-            return row
+    pdot = model.position_velocity(x)
+    a_f, A = model.position_accel(x)
     lf_h = float(g @ pdot)
     psi1 = lf_h + alpha_s(h, a, h0)
     b = -float(pdot @ bv.hess @ pdot) - float(g @ a_f) - gam * alpha_s(psi1, a, h0)
-    if form != "hocbf_printed":
+    if exact:
         b -= alpha_s_prime(h, a, h0) * lf_h
     return Row(g @ A, b, bv.h), psi1
 
 
-# ---------------------------------------------------------------------------- backup CBF
+def safety_row(model: RobotModel, x: np.ndarray,  # x [n]
+               bv: BarrierValue, params: Params, form: str | None = None) -> tuple[Row, float]:
+    """The hard safety row and psi_1 (= h - h_margin for relative degree 1) from h_s at the
+    robot alone: the form's `row` (SAFETY_FORMS; `form` overrides params.safety_form; "backup",
+    which needs the barrier along the stopping segment, gives its HOCBF row here: `safety_terms`
+    gives the backup row).
 
-BACKUP_DS = 0.05  # [m] spacing of the samples on the stopping segment
-BACKUP_MAX_SAMPLES = 16
-LIPSCHITZ_SKIP = 4.0  # |grad h| bound used only to skip sampling a segment far from everything
+    The row protects h = h_s - h_margin: the continuous-time condition holds between
+    samples only up to O(dt^2), and the margin keeps that error on the safe side of h_s = 0.
+    """
+    if model.position_relative_degree == 1:
+        return first_order_row(cast(RelativeDegree1, model), x, bv, params)
+    return safety_form(params.safety_form if form is None else form).row(cast(RelativeDegree2, model), x, bv, params)
 
 
 @dataclass(frozen=True)
@@ -114,6 +117,13 @@ class SafetyTerms:
     h_bk: float  # backup value (min h over the stopping segment) - h_margin; nan if not backup
     n_samples: int  # barrier evaluations on the stopping segment
     f_star: float = math.nan  # where on the segment h is least (0: at the robot, 1: where it stops)
+
+
+# ---------------------------------------------------------------------------- backup CBF
+
+BACKUP_DS = 0.05  # [m] spacing of the samples on the stopping segment
+BACKUP_MAX_SAMPLES = 16
+LIPSCHITZ_SKIP = 4.0  # |grad h| bound used only to skip sampling a segment far from everything
 
 
 def stopping_distance(speed: float, a: float) -> float:
@@ -196,31 +206,6 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
     return SafetyTerms(row, h_bk, bv, "backup", h_bk, n_eval, best_f)
 
 
-def safety_terms(model: RobotModel, x: np.ndarray,  # x [n]
-                 barrier: Barrier, params: Params, bv: BarrierValue | None = None) -> SafetyTerms:
-    """The hard safety row for any model and form: what the filter and the safety service use.
-
-    "backup" for a double integrator: the backup row while h_s >= h_margin, else the exact
-    HOCBF (recovery: with alpha_s linear on negative values it asks for an outward
-    acceleration that grows with the depth, so the robot leaves the margin; docs/maths.md).
-    """
-    if bv is None:
-        bv = barrier.evaluate(model.position(x))
-    form = params.safety_form
-    if form == "backup" and model.position_relative_degree == 2:
-        terms = backup_row(cast(RelativeDegree2, model), x, barrier, bv, params)
-        if terms.f_star > 0.0:
-            return terms
-        # h is least at the robot itself (at rest, or moving away / along): d/dt h_bk = n^T v
-        # does not depend on u there, so the exact HOCBF on h_s carries the row; inside the
-        # margin its linear alpha on negative values pushes the robot out (recovery)
-        row, psi1 = safety_row(model, x, bv, params, form="hocbf")
-        mode = "recovery" if bv.h < params.h_margin else "hocbf"
-        return SafetyTerms(row, psi1, bv, mode, terms.h_bk, terms.n_samples, 0.0)
-    row, psi1 = safety_row(model, x, bv, params)
-    return SafetyTerms(row, psi1, bv, form if model.position_relative_degree == 2 else "first_order", math.nan, 0)
-
-
 REST_SPEED = 1e-3  # [m/s] below this the braking row has no authority (A -> 0): use the HOCBF
 
 
@@ -249,6 +234,98 @@ def braking_row(bv: BarrierValue,
     h_b = h - speed2 / (2.0 * a)
     b = -float(bv.grad @ v) + float(v @ a_f) / a - gam * alpha_s(h_b, a, h0)
     return Row(-(v @ A) / a, b, bv.h), h_b
+
+
+# ---------------------------------------------------------------------------- the safety forms
+# params.safety_form names one of these: the row of a relative-degree-2 model (a relative-degree-1
+# model has the first-order row whatever the form). Adding a form is one `SafetyForm` here and its
+# name in shared.params.SAFETY_FORMS (CONTRIBUTING.md, "Adding a safety row").
+
+RowFn = Callable[[RelativeDegree2, np.ndarray, BarrierValue, Params], tuple[Row, float]]
+"""(model, x [n], h_s at the robot, params) -> (row, the value it protects)."""
+TermsFn = Callable[[RelativeDegree2, np.ndarray, Barrier, BarrierValue, Params], SafetyTerms]
+"""(model, x [n], barrier, h_s at the robot, params) -> the row with what it was made from."""
+
+
+@dataclass(frozen=True)
+class SafetyForm:
+    """One safety form: its row from h_s at the robot (`row`), and its terms (`terms`: the row the
+    filter and the safety services use, which may read the barrier elsewhere, as backup does)."""
+    name: str
+    row: RowFn
+    terms: TermsFn
+
+
+def _hocbf(model: RelativeDegree2, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[Row, float]:
+    return hocbf_row(model, x, bv, params, exact=True)
+
+
+def _hocbf_printed(model: RelativeDegree2, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[Row, float]:
+    return hocbf_row(model, x, bv, params, exact=False)
+
+
+def _braking(model: RelativeDegree2, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[Row, float]:
+    """The braking row; near rest inside the margin (no authority) the exact HOCBF row."""
+    a_f, A = model.position_accel(x)
+    row = braking_row(bv, model.position_velocity(x), a_f, A, params)
+    return row if row is not None else hocbf_row(model, x, bv, params, exact=True)
+
+
+def _terms_of(name: str, row: RowFn) -> TermsFn:
+    """The terms of a form whose row needs only h_s at the robot."""
+    def terms(model: RelativeDegree2, x: np.ndarray, barrier: Barrier, bv: BarrierValue,
+              params: Params) -> SafetyTerms:
+        r, psi1 = row(model, x, bv, params)
+        return SafetyTerms(r, psi1, bv, name, math.nan, 0)
+    return terms
+
+
+def backup_terms(model: RelativeDegree2, x: np.ndarray,  # x [n]
+                 barrier: Barrier, bv: BarrierValue, params: Params) -> SafetyTerms:
+    """"backup": the backup row while h_s >= h_margin, else the exact HOCBF (recovery: with
+    alpha_s linear on negative values it asks for an outward acceleration that grows with the
+    depth, so the robot leaves the margin; docs/maths.md)."""
+    terms = backup_row(model, x, barrier, bv, params)
+    if terms.f_star > 0.0:
+        return terms
+    # h is least at the robot itself (at rest, or moving away / along): d/dt h_bk = n^T v
+    # does not depend on u there, so the exact HOCBF on h_s carries the row; inside the
+    # margin its linear alpha on negative values pushes the robot out (recovery)
+    row, psi1 = hocbf_row(model, x, bv, params, exact=True)
+    mode = "recovery" if bv.h < params.h_margin else "hocbf"
+    return SafetyTerms(row, psi1, bv, mode, terms.h_bk, terms.n_samples, 0.0)
+
+
+SAFETY_FORM_TABLE: dict[str, SafetyForm] = {f.name: f for f in (
+    SafetyForm("backup", _hocbf, backup_terms),
+    SafetyForm("hocbf", _hocbf, _terms_of("hocbf", _hocbf)),
+    SafetyForm("hocbf_printed", _hocbf_printed, _terms_of("hocbf_printed", _hocbf_printed)),
+    SafetyForm("braking", _braking, _terms_of("braking", _braking)),
+)}
+# shared.params sits below shared.safety and cannot import this table: it lists the names, and
+# the two must agree (a form in one and not the other fails here, at import)
+if tuple(SAFETY_FORM_TABLE) != SAFETY_FORMS:
+    raise ImportError(f"shared.safety.cbf: the safety forms {list(SAFETY_FORM_TABLE)} differ from "
+                      f"shared.params.SAFETY_FORMS {list(SAFETY_FORMS)}")
+
+
+def safety_form(name: str) -> SafetyForm:
+    try:
+        return SAFETY_FORM_TABLE[name]
+    except KeyError:
+        raise ValueError(f"safety_form: expected one of {list(SAFETY_FORM_TABLE)}, got {name!r}") from None
+
+
+def safety_terms(model: RobotModel, x: np.ndarray,  # x [n]
+                 barrier: Barrier, params: Params, bv: BarrierValue | None = None) -> SafetyTerms:
+    """The hard safety row for any model and form: what the filter and the safety service use
+    (relative degree 1: the first-order row; 2: params.safety_form's terms, SAFETY_FORM_TABLE)."""
+    if bv is None:
+        bv = barrier.evaluate(model.position(x))
+    if model.position_relative_degree == 1:
+        row, psi1 = first_order_row(cast(RelativeDegree1, model), x, bv, params)
+        return SafetyTerms(row, psi1, bv, "first_order", math.nan, 0)
+    return safety_form(params.safety_form).terms(cast(RelativeDegree2, model), x, barrier, bv, params)
 
 
 def sampled_data_margin(dt: float, u_max: float, a_max: float, m: int = 3) -> float:

@@ -10,26 +10,35 @@ A model gives what the barrier rows need, nothing more:
 - `heading(x)`: eta(x), the unit camera axis, or None when the model has none;
 - `heading_rate(x) -> (c, C)` with eta' = c + C u;
 - `step(x, u, dt)`: the integrator the simulator and the experiments use;
-- `u_bounds(params)`: the input box.
+- `u_bounds(params)`: the input box;
+- `planar`, `height`: whether it moves in the plane z = height (a ground robot), and that height.
 
-Adding a robot is writing one such class (docs/robots.md shows how).
+`ROBOTS` at the end is the one registry of robots: each model class with its nominal
+controller. `MODELS`, `make_model`, `nominal_input` and every `--model` choice of the services
+and deploy derive from it, so adding a robot is one class (and its nominal controller) here,
+one `ROBOTS` entry, and a test (CONTRIBUTING.md, "Adding a robot model").
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import cast
 
 import numpy as np
 
 from shared.params import Params
 from shared.safety.interfaces import RobotModel
+from shared.safety.nominal import accel_input, pd_double_integrator, unicycle_goto, yaw_towards
 
 
 class DoubleIntegrator3D:
     """x = [p (3), v (3)], u = a (3):  p' = v,  v' = u   (paper eq. 17, Case I)."""
 
     name = "double_integrator"
+    planar = False
+    height = None  # moves in 3D
     n, m = 6, 3
     position_relative_degree = 2
     accel_rows_orthonormal = True  # position_accel's A A^T = I (shared.safety.nominal.accel_input)
@@ -85,6 +94,15 @@ class DoubleIntegrator3D:
     def state_from(self, position: np.ndarray, heading: float = 0.0) -> np.ndarray:
         return np.concatenate([np.asarray(position, dtype=np.float64), np.zeros(3)])
 
+    def aim_camera(self, x: np.ndarray, u: np.ndarray, look: np.ndarray | None, params: Params) -> None:
+        """No camera axis: nothing to aim (shared.safety.nominal.accel_input)."""
+
+
+def double_integrator_nominal(model: RobotModel, x: np.ndarray, goal: np.ndarray,  # x [6], goal [3]
+                              params: Params) -> np.ndarray:  # -> u_ref [3]
+    """SAFER-Splat's PD tracker (shared.safety.nominal.pd_double_integrator)."""
+    return pd_double_integrator(x, goal, params)
+
 
 class Drone:
     """x = [p (3), v (3), psi], u = [a (3), omega]:  p' = v,  v' = a,  psi' = omega.
@@ -98,6 +116,8 @@ class Drone:
     """
 
     name = "drone"
+    planar = False
+    height = None  # moves in 3D
     n, m = 7, 4
     position_relative_degree = 2
     accel_rows_orthonormal = True  # position_accel's A A^T = I (shared.safety.nominal.accel_input)
@@ -154,6 +174,17 @@ class Drone:
 
     def state_from(self, position: np.ndarray, heading: float = 0.0) -> np.ndarray:
         return np.concatenate([np.asarray(position, dtype=np.float64), np.zeros(3), [float(heading)]])
+
+    def aim_camera(self, x: np.ndarray, u: np.ndarray, look: np.ndarray | None, params: Params) -> None:
+        """u[3], the yaw rate, turns the camera towards `look` (shared.safety.nominal.yaw_towards)."""
+        u[3] = yaw_towards(x, look, params)
+
+
+def drone_nominal(model: RobotModel, x: np.ndarray, goal: np.ndarray,  # x [7], goal [3]
+                  params: Params) -> np.ndarray:  # -> u_ref [4]
+    """The double integrator's PD on the position, the camera yawed towards the goal."""
+    acc = pd_double_integrator(x[0:6], goal, params)
+    return accel_input(model, x, acc, params, look=np.asarray(goal, dtype=np.float64) - x[0:3])
 
 
 class Unicycle:
@@ -216,16 +247,64 @@ class Unicycle:
         return np.array([position[0], position[1], heading], dtype=np.float64)
 
 
-MODELS: dict[str, type[DoubleIntegrator3D] | type[Unicycle] | type[Drone]] = {
-    "double_integrator": DoubleIntegrator3D, "unicycle": Unicycle, "drone": Drone}
+def unicycle_nominal(model: RobotModel, x: np.ndarray, goal: np.ndarray,  # x [3], goal [2+]
+                     params: Params) -> np.ndarray:  # -> u_ref (v, omega)
+    """Turn toward the goal, drive (shared.safety.nominal.unicycle_goto)."""
+    return unicycle_goto(x, goal, params)
+
+
+# ---------------------------------------------------------------------------- the registry
+
+NominalController = Callable[[RobotModel, np.ndarray, np.ndarray, Params], np.ndarray]
+"""(model, x [n], goal [3], params) -> u_ref [m]: tracks the goal, knows nothing of obstacles."""
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """One robot of the registry: its model class and its nominal controller. The name and the
+    planar flag are the class's own (`name`, `planar`), read from it, not repeated here."""
+    model: type[RobotModel]
+    nominal: NominalController
+
+    @property
+    def name(self) -> str:
+        return self.model.name
+
+    @property
+    def planar(self) -> bool:
+        """True: the model moves in the plane z = height, and make_model passes the height."""
+        return self.model.planar
+
+
+ROBOTS: dict[str, RobotSpec] = {spec.name: spec for spec in (
+    RobotSpec(DoubleIntegrator3D, double_integrator_nominal),
+    RobotSpec(Unicycle, unicycle_nominal),
+    RobotSpec(Drone, drone_nominal),
+)}
+"""Every robot model by name: the one list that --model choices, make_model and nominal_input read."""
+
+MODELS: tuple[str, ...] = tuple(ROBOTS)  # the model names, in registry order
+# the models whose input acts on p'' (relative degree 2): what a fleet's pair rows need
+# (shared.safety.fleet), so the fleet's --model choices
+FLEET_MODELS: tuple[str, ...] = tuple(name for name, spec in ROBOTS.items()
+                                      if spec.model.position_relative_degree == 2)
 
 
 def make_model(name: str, height: float | None = None) -> RobotModel:
     """The model called `name`; `height` is the plane a planar model moves in (models that
     move in 3D have none and ignore it)."""
-    if name not in MODELS:
-        raise ValueError(f"model: expected one of {sorted(MODELS)}, got {name!r}")
-    cls = MODELS[name]
-    if height is not None and getattr(cls, "planar", False):
-        return cast(type[Unicycle], cls)(height=height)
-    return cls()
+    spec = ROBOTS.get(name)
+    if spec is None:
+        raise ValueError(f"model: expected one of {sorted(ROBOTS)}, got {name!r}")
+    if height is not None and spec.planar:
+        return cast(Callable[..., RobotModel], spec.model)(height=height)
+    return spec.model()
+
+
+def nominal_input(model: RobotModel, x: np.ndarray, goal: np.ndarray,  # x [n], goal [3] -> u_ref [m]
+                  params: Params) -> np.ndarray:
+    """The nominal input of `model` towards `goal`: its registered controller (ROBOTS)."""
+    spec = ROBOTS.get(model.name)
+    if spec is None:
+        raise ValueError(f"model: no nominal controller for {model.name!r}")
+    return spec.nominal(model, x, goal, params)

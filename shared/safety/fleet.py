@@ -114,8 +114,8 @@ import proxsuite
 
 from shared.params import Params
 from shared.safety.cbf import NEG_SLOPE, Row, alpha_s
+from shared.safety.dynamics import nominal_input
 from shared.safety.interfaces import RelativeDegree2, Status
-from shared.safety.nominal import nominal_input
 from shared.safety.qp import project_on_row_and_box
 
 MAX_PAIR_ROWS = 8  # the nearest neighbours get rows; the others are farther than WATCH_M

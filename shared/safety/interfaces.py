@@ -34,10 +34,15 @@ class RobotModel(Protocol):
     2 (u acts on p'', e.g. the double integrator) needs `position_velocity` and
     `position_accel`. A model without a camera axis returns None from `heading`."""
 
-    name: str  # "double_integrator", "unicycle", ... (shared.safety.dynamics.make_model)
+    name: str  # "double_integrator", "unicycle", ... (shared.safety.dynamics.ROBOTS)
     n: int  # state dimension
     m: int  # input dimension
     position_relative_degree: int  # 1 or 2
+    planar: bool  # True: moves in the plane z = height (a ground robot); False: in 3D
+
+    @property
+    def height(self) -> float | None:  # [m] the plane a planar model moves in; None for one that moves in 3D
+        ...
 
     def f(self, x: np.ndarray) -> np.ndarray:  # x [n] -> drift [n]
         ...
@@ -78,6 +83,8 @@ class RelativeDegree1(RobotModel, Protocol):
 class RelativeDegree2(RobotModel, Protocol):
     """A model whose input acts on p'' (position_relative_degree == 2)."""
 
+    accel_rows_orthonormal: bool  # position_accel's A has A A^T = I (accel_input then takes A^T b)
+
     def position_velocity(self, x: np.ndarray) -> np.ndarray:  # x [n] -> p' [3]
         ...
 
@@ -85,6 +92,11 @@ class RelativeDegree2(RobotModel, Protocol):
         ...
 
     def stopped(self, x: np.ndarray) -> np.ndarray:  # x [n] -> the same state with zero velocity [n]
+        ...
+
+    def aim_camera(self, x: np.ndarray, u: np.ndarray, look: np.ndarray | None, params: Params) -> None:
+        """Set, in u [m] in place, the inputs that move only the camera, towards `look` [3] (None:
+        the direction of travel); a model without such inputs leaves u as it is."""
         ...
 
 

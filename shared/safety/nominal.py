@@ -1,4 +1,8 @@
-"""Nominal (reference) controllers u_ref: they track the goal and know nothing of obstacles."""
+"""Nominal (reference) controllers u_ref: they track the goal and know nothing of obstacles.
+
+The building blocks the robots' nominal controllers are made of; which robot uses which is
+the registry's business (shared.safety.dynamics.ROBOTS, `nominal_input`).
+"""
 
 from __future__ import annotations
 
@@ -55,26 +59,15 @@ def yaw_towards(x: np.ndarray,  # [7] drone state (p, v, psi)
 def accel_input(model: RobotModel, x: np.ndarray, accel: np.ndarray,  # x [n], desired p'' [3] -> u [m]
                 params: Params, look: np.ndarray | None = None) -> np.ndarray:
     """The input of a position_relative_degree-2 model that gives p'' = `accel` (least squares
-    on p'' = a + A u, clipped to the box); a drone's yaw rate from `yaw_towards(look)`."""
-    a_f, A = cast(RelativeDegree2, model).position_accel(x)
+    on p'' = a + A u, clipped to the box); the inputs that move only its camera (a drone's yaw
+    rate) from the model's `aim_camera(look)`."""
+    model2 = cast(RelativeDegree2, model)
+    a_f, A = model2.position_accel(x)
     b = np.asarray(accel, dtype=np.float64) - a_f
     # A with orthonormal rows (A A^T = I: the double integrator, the drone): the least-squares
     # input of least norm is A^T b; lstsq's SVD costs ~20 us of the loop's tick for the same
-    u = A.T @ b if getattr(model, "accel_rows_orthonormal", False) else np.linalg.lstsq(A, b, rcond=None)[0]
-    if model.name == "drone":
-        u[3] = yaw_towards(x, look, params)
+    u = A.T @ b if model2.accel_rows_orthonormal else np.linalg.lstsq(A, b, rcond=None)[0]
+    model2.aim_camera(x, u, look, params)
     lo, hi = model.u_bounds(params)
     out: np.ndarray = np.minimum(np.maximum(u, lo), hi)  # np.clip, without its dispatch overhead
     return out
-
-
-def nominal_input(model: RobotModel, x: np.ndarray, goal: np.ndarray,  # x [n], goal [3] -> u_ref [m]
-                  params: Params) -> np.ndarray:
-    if model.name == "double_integrator":
-        return pd_double_integrator(x, goal, params)
-    if model.name == "drone":
-        acc = pd_double_integrator(x[0:6], goal, params)
-        return accel_input(model, x, acc, params, look=np.asarray(goal, dtype=np.float64) - x[0:3])
-    if model.name == "unicycle":
-        return unicycle_goto(x, goal, params)
-    raise ValueError(f"model: no nominal controller for {model.name!r}")

@@ -11,7 +11,7 @@ import pytest
 
 from shared.params import Params
 from shared.safety.cbf import Row, alpha_s
-from shared.safety.dynamics import DoubleIntegrator3D, Drone
+from shared.safety.dynamics import DoubleIntegrator3D, Drone, nominal_input
 from shared.safety.fleet import (
     LANE_IN_M,
     LANE_OUT_M,
@@ -28,7 +28,6 @@ from shared.safety.fleet import (
     segment_closest,
     staleness_margin,
 )
-from shared.safety.nominal import nominal_input
 from tests.numdiff import directional
 
 PRM = Params()

@@ -42,6 +42,10 @@ def test_a_model_without_the_flag_takes_lstsq():
     class Skewed:  # p'' = A u with A's rows not orthonormal: least squares, not A^T b
         name = "skewed"
         m = 3
+        accel_rows_orthonormal = False
+
+        def aim_camera(self, x, u, look, params):
+            pass
 
         def position_accel(self, x):
             return np.zeros(3), np.array([[2.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 0.5]])

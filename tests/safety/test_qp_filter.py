@@ -8,9 +8,8 @@ import pytest
 from shared.params import Params
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
 from shared.safety.cbf import NEG_SLOPE, Directions, Row, alpha_s, alpha_s_prime, perception_rows, safety_row
-from shared.safety.dynamics import DoubleIntegrator3D, Unicycle
+from shared.safety.dynamics import DoubleIntegrator3D, Unicycle, nominal_input
 from shared.safety.filter import SafetyFilter
-from shared.safety.nominal import nominal_input
 from shared.safety.qp import ConflictAwareQP
 from tests.builders import corner_run, wall_map
 from tests.numdiff import directional
