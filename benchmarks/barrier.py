@@ -27,7 +27,8 @@ import numpy as np
 from benchmarks.provenance import RUN_COMMIT, machine
 from benchmarks.results import archive_previous, latest
 
-from shared.safety.barrier import BruteForceBarrier, SafetyBarrier, SpatialIndex
+from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
+from shared.safety.spatial_index import SpatialIndex
 from shared.safety.dynamics import DoubleIntegrator3D
 from shared.safety.filter import SafetyFilter
 from shared.safety.nominal import pd_double_integrator

@@ -66,13 +66,14 @@ from shared.perception.belief import MapBelief
 from shared.perception.eig import ProxyEIG, ViewModel, info_directions, risk_mask
 from shared.planning.path import Plan, Planner, PlanOptions
 from shared.planning.tracker import PathTracker
-from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.safety.barrier import SafetyBarrier
 from shared.safety.cbf import Directions as RowDirections
 from shared.safety.contact import GroundTruthContact
 from shared.safety.dynamics import Drone, Unicycle, nominal_input
 from shared.safety.filter import SafetyFilter
 from shared.safety.interfaces import RobotModel
 from shared.safety.nominal import unicycle_goto
+from shared.safety.spatial_index import SpatialIndex
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = 0.05

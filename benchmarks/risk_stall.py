@@ -8,7 +8,8 @@ import time
 import numpy as np
 
 from shared.maps.scenes import make_scene
-from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.safety.barrier import SafetyBarrier
+from shared.safety.spatial_index import SpatialIndex
 
 sc = make_scene("adirondacks")
 ix = SpatialIndex(sc.map)

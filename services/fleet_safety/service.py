@@ -29,11 +29,12 @@ from typing import cast
 import numpy as np
 
 from shared.params import Params
-from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.safety.barrier import SafetyBarrier
 from shared.safety.cbf import safety_terms
 from shared.safety.dynamics import make_model
 from shared.safety.fleet import T_FREE_S, Neighbour, accel_bound, pair_rows
 from shared.safety.interfaces import RelativeDegree2
+from shared.safety.spatial_index import SpatialIndex
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.mapwire import fetch_map

@@ -39,8 +39,9 @@ from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.planning.grid import RiskGrid, update_risk_grid
 from shared.planning.path import Plan, Planner
-from shared.safety.barrier import SafetyBarrier, SpatialIndex, shared_index
+from shared.safety.barrier import SafetyBarrier
 from shared.safety.dynamics import make_model
+from shared.safety.spatial_index import SpatialIndex, shared_index
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.mapwire import fetch_map

@@ -20,9 +20,10 @@ import numpy as np
 
 from services.common import background_thread, follow_params, get_params, settle_heap
 from shared.params import Params
-from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.safety.barrier import SafetyBarrier
 from shared.safety.cbf import safety_terms
 from shared.safety.dynamics import make_model
+from shared.safety.spatial_index import SpatialIndex
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.mapwire import fetch_map
@@ -86,7 +87,7 @@ class SafetyService:
         when only pos_var changed (the map store's belief updates) the index structure is kept and
         only its variance part recomputed (SpatialIndex.updated: the same arrays as a rebuild)."""
         from shared.maps.mapfile import default_map_dir
-        from shared.safety.barrier import shared_index
+        from shared.safety.spatial_index import shared_index
 
         t0 = time.perf_counter()
         version, splat_map = fetch_map(self.node, self.keys, timeout=self.config.map_timeout_s)

@@ -73,8 +73,9 @@ import numpy as np
 from services.common import ConfigError, background_thread, settle_heap
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
-from shared.safety.contact import DEFAULT_K_SIGMA, GroundTruthContact
+from shared.safety.contact import GroundTruthContact
 from shared.safety.dynamics import MODELS, make_model
+from shared.safety.ellipsoid import DEFAULT_K_SIGMA
 from shared.safety.interfaces import RelativeDegree2
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys

@@ -26,8 +26,8 @@ import numpy as np
 from scipy import ndimage
 
 from shared.maps.splatmap import SplatMap
-from shared.safety.barrier import SpatialIndex
 from shared.safety.risk import avar_coeff, map_covariance_upper
+from shared.safety.spatial_index import SpatialIndex
 
 
 @numba.njit(cache=True, inline="always")

@@ -27,8 +27,8 @@ from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.planning.grid import GridSource, RiskGrid, build_risk_grid
 from shared.planning.search import astar, clearance_penalty
-from shared.safety.barrier import SpatialIndex
 from shared.safety.interfaces import Barrier
+from shared.safety.spatial_index import SpatialIndex
 
 Reason = Literal["", "goal_in_obstacle", "start_in_obstacle", "no_path", "outside_grid", "outside_map"]
 REASONS = ("", "goal_in_obstacle", "start_in_obstacle", "no_path", "outside_grid", "outside_map")

@@ -8,7 +8,7 @@ original's torch code), with y_i the closest point on the 1-sigma ellipsoid i
     grad h_i    = 2 s_i (p - y_i)
     hess h_i    = 2 s_i Q (I - J) Q^T                       (WORLD frame)
 
-where Q is the splat's sorted/reflected frame (shared.safety.contact.sorted_frames) and
+where Q is the splat's sorted/reflected frame (shared.safety.ellipsoid.sorted_frames) and
 J = dx/dy is the Jacobian of the closest-point map in that frame,
     J = diag(r / (s + r)) - w w^T / D,  w_j = r_j y_j / (s + r_j)^2,  D = sum_j r_j y_j^2 / (s + r_j)^3,
 (x_j = r_j y_j / (s + r_j), r_j = (e_j / e_2)^2, s Eberly's root). The original returns
@@ -45,7 +45,7 @@ from scipy.optimize import linprog
 from scipy.spatial import ConvexHull
 
 from shared.maps.splatmap import SplatMap
-from shared.safety.contact import DEFAULT_K_SIGMA, eberly_sorted, sorted_frames, splat_radii
+from shared.safety.ellipsoid import DEFAULT_K_SIGMA, eberly_sorted, sorted_frames, splat_radii
 from shared.safety.filter import FilterResult
 from shared.safety.interfaces import Status
 

@@ -15,7 +15,8 @@ import numpy as np
 from services.fleet_safety.service import FleetSafetyConfig, FleetSafetyService
 from shared.maps.scenes import make_scene
 from shared.params import Params
-from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.safety.barrier import SafetyBarrier
+from shared.safety.spatial_index import SpatialIndex
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode

@@ -9,7 +9,8 @@ from shared.maps.scenes import antipodal_pairs, make_scene
 from shared.params import Params
 from shared.planning.grid import GridSource, build_risk_grid, update_risk_grid
 from shared.planning.path import Planner
-from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.safety.barrier import SafetyBarrier
+from shared.safety.spatial_index import SpatialIndex
 
 PRM = Params()
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from shared.maps.scenes import DONUT_PLY, load_donut, make_scene
-from shared.safety.barrier import BruteForceBarrier, SafetyBarrier, SpatialIndex
+from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
+from shared.safety.spatial_index import SpatialIndex
 
 needs_donut = pytest.mark.skipif(not DONUT_PLY.exists(), reason="the donut PLY is not beside the checkout")
 
@@ -167,14 +168,15 @@ def test_warm_up_compiles_every_per_state_kernel_and_keeps_the_hint():
     import sys
 
     code = (
-        "from shared.safety import barrier as B\n"
+        "from shared.safety import barrier_kernels as K\n"
+        "from shared.safety.barrier import SafetyBarrier\n"
         "from tests.builders import wall_map\n"
-        "b = B.SafetyBarrier(wall_map(600, 0), 0.75, 50.0, 0.15)\n"
-        "assert not B._barrier_h_many.signatures\n"
+        "b = SafetyBarrier(wall_map(600, 0), 0.75, 50.0, 0.15)\n"
+        "assert not K._barrier_h_many.signatures\n"
         "b._hint = ((1.0, 2.0, 3.0), 0.5)\n"
         "b.warm_up()\n"
         "assert b._hint == ((1.0, 2.0, 3.0), 0.5), b._hint\n"
-        "for k in (B._barrier_kernel, B._barrier_h_many, B._risk_min_batch, B._exact_min):\n"
+        "for k in (K._barrier_kernel, K._barrier_h_many, K._risk_min_batch, K._exact_min):\n"
         "    assert k.signatures, k\n"
         "print('ok')\n")
     from pathlib import Path

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from shared.maps.scenes import make_scene
-from shared.safety.barrier import _STRUCTURE, BruteForceBarrier, SafetyBarrier, SpatialIndex
+from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
+from shared.safety.spatial_index import _STRUCTURE, SpatialIndex
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +92,7 @@ def _mapped(a) -> bool:
 
 def test_shared_index_maps_one_file_per_host(trained, tmp_path):
     from shared.maps.mapfile import derived_path, list_versions, open_mapfile, prune_mapdir, write_mapfile
-    from shared.safety.barrier import shared_index
+    from shared.safety.spatial_index import shared_index
 
     m0 = trained.with_pos_var(np.full(len(trained), 1e-4, np.float32))
     write_mapfile(m0, tmp_path, 1)

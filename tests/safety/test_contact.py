@@ -8,7 +8,8 @@ from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from shared.maps.splatmap import SplatMap
-from shared.safety.contact import GroundTruthContact, eberly_sorted, ellipsoid_distance, sorted_frames, splat_radii
+from shared.safety.contact import GroundTruthContact
+from shared.safety.ellipsoid import eberly_sorted, ellipsoid_distance, sorted_frames, splat_radii
 
 
 def _random_rotations(n, rng):
@@ -223,7 +224,7 @@ def test_ground_truth_contact_on_a_mapped_map_shares_the_host_index(tmp_path):
     import os
 
     from shared.maps.mapfile import open_mapfile, write_mapfile
-    from shared.safety.barrier import shared_index
+    from shared.safety.spatial_index import shared_index
 
     rng = np.random.default_rng(12)
     smap = _random_map(1500, rng)
@@ -258,7 +259,7 @@ def test_centre_index_within_is_the_brute_force_predicate():
 def test_a_point_within_float64_of_a_mid_plane_is_not_dropped() -> None:
     """The kernel and the numpy path give the mid-plane's distance, not inf (which would drop the
     splat out of a clearance's minimum)."""
-    from shared.safety.contact import _signed_distance_one
+    from shared.safety.ellipsoid import _signed_distance_one
 
     e = np.array([3.0, 2.0, 1.0])
     for y in ([0.5, 0.2, 1e-20], [4.0, 1e-19, 1e-20]):

@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from shared.maps.splatmap import SplatMap
-from shared.safety.contact import ellipsoid_distance
+from shared.safety.ellipsoid import ellipsoid_distance
 from shared.safety.safersplat import SaferSplatFilter, prune_rows, splat_barriers
 from tests.numdiff import partials
 

@@ -18,9 +18,10 @@ import pytest
 from services.controller.service import TERMS_KEPT, ControllerConfig, ControllerService
 from shared.maps.scenes import make_scene
 from shared.params import Params
-from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.safety.barrier import SafetyBarrier
 from shared.safety.cbf import safety_row
 from shared.safety.dynamics import make_model
+from shared.safety.spatial_index import SpatialIndex
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode

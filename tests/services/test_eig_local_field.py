@@ -96,7 +96,7 @@ def test_mapped_map_is_held_without_a_copy(tmp_path):
     safety service and the planner map (same inode), the map's columns stay memory maps, and
     the field holds a crop, not the whole map."""
     from shared.maps.mapfile import open_mapfile, write_mapfile
-    from shared.safety.barrier import shared_index
+    from shared.safety.spatial_index import shared_index
 
     m = _corridor(20000, seed=5)
     _, mapped = open_mapfile(write_mapfile(m, tmp_path, 1))

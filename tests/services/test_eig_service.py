@@ -27,9 +27,10 @@ from services.eig.service import EigConfig, EigService, _Current, planned_path
 from shared.maps.scenes import make_scene
 from shared.params import Params
 from shared.perception.eig import ViewModel
-from shared.safety.barrier import SafetyBarrier, SpatialIndex
+from shared.safety.barrier import SafetyBarrier
 from shared.safety.cbf import safety_row
 from shared.safety.dynamics import make_model
+from shared.safety.spatial_index import SpatialIndex
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode

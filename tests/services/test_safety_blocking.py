@@ -64,16 +64,17 @@ def test_a_blocked_callback_does_not_hold_back_states(tmp_path: Path) -> None:
 
 
 def test_the_risk_kernel_releases_the_gil() -> None:
-    from shared.safety import barrier
+    from shared.safety import barrier_kernels
 
-    assert barrier._risk_min_batch.targetoptions.get("nogil") is True
+    assert barrier_kernels._risk_min_batch.targetoptions.get("nogil") is True
 
 
 @pytest.mark.slow
 def test_a_map_reload_holds_the_gil_briefly() -> None:
     from shared.maps.scenes import make_scene
     from shared.params import Params
-    from shared.safety.barrier import SafetyBarrier, SpatialIndex
+    from shared.safety.barrier import SafetyBarrier
+    from shared.safety.spatial_index import SpatialIndex
 
     sc = make_scene("stonehenge")
     p = Params()

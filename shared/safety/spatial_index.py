@@ -1,0 +1,301 @@
+"""The spatial index of the safety barrier: splats in size classes, one uniform grid per class.
+
+`SpatialIndex` is built once per map geometry and read by the certified fast barrier's kernels
+(shared.safety.barrier.SafetyBarrier, shared.safety.barrier_kernels), by the planner's grids
+and by the ground-truth contact checker (shared.safety.contact.CentreIndex). Why size
+classes, and how a class's kappa_k bounds rho_i: shared.safety.barrier's docstring.
+
+`shared_index` memory-maps the index's structure from a derived file of the map's base in a
+host's map directory, so that the processes of a host share one copy.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.maps.mapfile import (
+    derived_path,
+    file_lock,
+    mapped_base_digest,
+    open_derived,
+    write_derived,
+)
+from shared.maps.mapformat import MapFileError
+from shared.maps.splatmap import SplatMap
+from shared.safety.risk import map_covariance_upper
+
+CLASS_FACTOR = 2.0  # size classes: s_max bins of this ratio
+_MAX_CELLS_PER_SPLAT = 8  # a class grid has at most this many cells per splat (+ 64)
+
+
+def _pos_var64(splat_map: SplatMap) -> np.ndarray:
+    """pos_var [N] as float64 (zeros when the map has none)."""
+    return np.zeros(len(splat_map)) if splat_map.pos_var is None else splat_map.pos_var.astype(np.float64)
+
+
+_STRUCTURE = ("cell_start", "data", "order", "s_geo_rows", "cls_lo", "cls_cell", "cls_dims", "cls_off", "cls_count",
+              "lo_all", "hi_all")  # what depends on the geometry only (means, quaternions, log-scales)
+
+
+class SpatialIndex:
+    """Splat data in size classes, each in its own uniform grid (CSR layout), built once per
+    map geometry and shared by barriers with other parameters (`SafetyBarrier.from_index`).
+
+    Two parts:
+
+    - the *structure*, a function of the geometry only (means, quaternions, log-scales): the
+      classes, their grids, the row order, and `data` [N, 9] (mu, cov6 per row). Class k
+      holds the splats whose largest scale s_geo lies in [s0 f^k, s0 f^(k+1)) (f =
+      CLASS_FACTOR, s0 the smallest s_geo); its grid's cell is matched to the class (its
+      splat spacing, and at least 2 x its largest s_geo), capped at `_MAX_CELLS_PER_SPLAT`
+      cells per splat. `cell_size` (optional) fixes the cell of the finest class.
+    - the *variance part*: `var` [N] (pos_var per row) and `cls_smax` [K], the largest
+      s_max = sqrt(s_geo^2 + pos_var) in each class (the kernels' kappa_k; any upper bound on
+      a class's s_max keeps the cut certified, this is the tightest).
+
+    The map store's belief updates change pos_var only, so `updated(map)` keeps the structure
+    when the geometry is the same and recomputes the variance part (O(N), tens of ms at 6M
+    splats); the result is the same index, array for array, as one built from scratch
+    (tests/safety/test_barrier_update.py).
+    """
+
+    def __init__(self, splat_map: SplatMap, cell_size: float | None = None,
+                 class_factor: float = CLASS_FACTOR) -> None:
+        if len(splat_map) == 0:
+            raise ValueError("splat_map: the map has no splats")
+        if not class_factor > 1.0:
+            raise ValueError(f"class_factor: expected a ratio > 1, got {class_factor}")
+        self.cell_size_arg = cell_size
+        self.class_factor = float(class_factor)
+        means = splat_map.means.astype(np.float64)
+        cov6 = map_covariance_upper(splat_map.quats, splat_map.log_scales)
+        s_geo = np.exp(splat_map.log_scales.max(axis=1).astype(np.float64))  # = scales.max(axis=1)
+        n = len(means)
+        self.lo_all = means.min(axis=0)
+        self.hi_all = means.max(axis=0)
+        s0 = max(float(s_geo.min()), 1e-9)
+        cls = np.floor(np.log(np.maximum(s_geo, s0) / s0) / math.log(class_factor) + 1e-12).astype(np.int64)
+        present = np.unique(cls)
+        los: list[np.ndarray] = []
+        cells: list[float] = []
+        dims: list[np.ndarray] = []
+        offs: list[int] = []
+        counts: list[np.ndarray] = []
+        orders: list[np.ndarray] = []
+        total_cells = 0
+        for j, k in enumerate(present):
+            sel = np.flatnonzero(cls == k)
+            m = means[sel]
+            lo, hi = m.min(axis=0), m.max(axis=0)
+            ext = np.maximum(hi - lo, 1e-6)
+            smk = float(s_geo[sel].max())
+            if j == 0 and cell_size is not None:
+                h = float(cell_size)
+            else:
+                spacing = (np.prod(np.maximum(ext, 2.0 * smk)) / len(sel)) ** (1.0 / 3.0)
+                h = max(2.0 * smk, spacing, float(ext.max()) / 1024.0)
+            while True:
+                d = np.maximum(np.ceil(ext / h).astype(np.int64) + 1, 1)
+                if np.prod(d) <= _MAX_CELLS_PER_SPLAT * len(sel) + 64:
+                    break
+                h *= 1.25
+            ijk = np.clip(((m - lo) / h).astype(np.int64), 0, d - 1)
+            flat = (ijk[:, 0] * d[1] + ijk[:, 1]) * d[2] + ijk[:, 2]
+            order = np.argsort(flat, kind="stable")
+            cnt = np.bincount(flat, minlength=int(np.prod(d)))
+            los.append(lo - 1e-9)
+            cells.append(h)
+            dims.append(d)
+            offs.append(total_cells + len(offs))  # each class's CSR has prod(d) + 1 entries
+            counts.append(cnt)
+            orders.append(sel[order])
+            total_cells += int(np.prod(d))
+        perm = np.concatenate(orders)
+        # CSR: cell_start[off_k + c] is the first row (in `data`) of cell c of class k
+        cs = []
+        row0 = 0
+        for cnt in counts:
+            cs.append(row0 + np.concatenate([[0], np.cumsum(cnt)]))
+            row0 += int(cnt.sum())
+        self.cell_start = np.ascontiguousarray(np.concatenate(cs).astype(np.int64))
+        data = np.empty((n, 9))
+        data[:, :3] = means[perm]
+        del means
+        data[:, 3:] = cov6[perm]
+        del cov6
+        self.data = data
+        self.order = perm  # data row r is splat order[r] of the map
+        self.s_geo_rows = s_geo[perm]  # the largest scale of each row [m]
+        self.cls_lo = np.ascontiguousarray(np.array(los, dtype=np.float64).reshape(-1, 3))
+        self.cls_cell = np.array(cells, dtype=np.float64)
+        self.cls_dims = np.ascontiguousarray(np.array(dims, dtype=np.int64).reshape(-1, 3))
+        self.cls_off = np.array(offs, dtype=np.int64)
+        self.cls_count = np.array([len(o) for o in orders], dtype=np.int64)
+        self._geometry = _geometry_of(splat_map)
+        self._set_var(_pos_var64(splat_map))
+
+    @classmethod
+    def _from_structure(cls, splat_map: SplatMap, meta: dict[str, Any], arrays: dict[str, np.ndarray]
+                        ) -> SpatialIndex:
+        """An index whose structure arrays are given (shared_index: memory-mapped from a file)."""
+        n = len(splat_map)
+        if int(meta["n_splats"]) != n:
+            raise ValueError(f"index: {meta['n_splats']} splats, the map has {n}")
+        self = cls.__new__(cls)
+        self.cell_size_arg = None
+        self.class_factor = CLASS_FACTOR
+        for k in _ROWS:
+            setattr(self, k, arrays[k])
+        dt = {"cls_dims": np.int64, "cls_off": np.int64, "cls_count": np.int64}
+        for k in _CLS_META:
+            setattr(self, k, np.ascontiguousarray(np.array(meta[k], dtype=dt.get(k, np.float64))))
+        self.cls_lo = self.cls_lo.reshape(-1, 3)
+        self.cls_dims = self.cls_dims.reshape(-1, 3)
+        k_cls = len(self.cls_cell)
+        ok = (self.data.shape == (n, 9) and self.order.shape == (n,) and self.s_geo_rows.shape == (n,)
+              and self.cls_lo.shape == (k_cls, 3) and self.cls_dims.shape == (k_cls, 3)
+              and len(self.cls_off) == k_cls and len(self.cls_count) == k_cls and int(self.cls_count.sum()) == n
+              and len(self.cell_start) == int(np.prod(self.cls_dims, axis=1).sum()) + k_cls)
+        if not ok:
+            raise ValueError("index: the structure arrays do not fit together")
+        self._geometry = _geometry_of(splat_map)
+        self._set_var(_pos_var64(splat_map))
+        return self
+
+    def _set_var(self, pos_var: np.ndarray) -> None:
+        """The variance part from pos_var [N] (float64, map order)."""
+        self.var = np.ascontiguousarray(pos_var[self.order])
+        starts = np.concatenate([[0], np.cumsum(self.cls_count)[:-1]])
+        s_rows = np.sqrt(self.s_geo_rows ** 2 + self.var)
+        self.cls_smax = np.maximum.reduceat(s_rows, starts)
+        self.s_max = float(self.cls_smax.max())
+
+    # -- the geometry and pos_var-only updates ----------------------------------------------
+    def same_geometry(self, splat_map: SplatMap) -> bool:
+        """Whether `splat_map` has the geometry this index was built from (bitwise)."""
+        return _same_geometry(self._geometry, _geometry_of(splat_map))
+
+    def with_pos_var(self, pos_var: np.ndarray | None) -> SpatialIndex:
+        """This index's structure (shared, not copied) with another pos_var [N] (map order)."""
+        pv = np.zeros(self.n_splats) if pos_var is None else np.asarray(pos_var, dtype=np.float64)
+        if pv.shape != (self.n_splats,):
+            raise ValueError(f"pos_var: expected [{self.n_splats}], got {list(pv.shape)}")
+        out = copy.copy(self)
+        out._set_var(pv)
+        return out
+
+    def updated(self, splat_map: SplatMap) -> SpatialIndex:
+        """The index of `splat_map`: the structure kept when only pos_var differs, else a new one."""
+        if self.same_geometry(splat_map):
+            return self.with_pos_var(splat_map.pos_var)
+        return SpatialIndex(splat_map, self.cell_size_arg, self.class_factor)
+
+    # -- views ---------------------------------------------------------------------------
+    @property
+    def n_splats(self) -> int:
+        return int(self.data.shape[0])
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.cls_cell)
+
+    @property
+    def cell(self) -> float:
+        """The finest class's cell [m]."""
+        return float(self.cls_cell[0])
+
+    @property
+    def diameter(self) -> float:
+        return float(np.linalg.norm(np.maximum(self.hi_all - self.lo_all, 1e-6)))
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the index arrays (what a query reads), the permutation included."""
+        return int(sum(getattr(self, k).nbytes for k in _STRUCTURE) + self.var.nbytes + self.cls_smax.nbytes)
+
+    def grid_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                 np.ndarray]:
+        """(cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var): the kernels' grid arguments."""
+        return (self.cls_lo, self.cls_cell, self.cls_dims, self.cls_off, self.cls_smax, self.cell_start,
+                self.data, self.var)
+
+    def kappas(self, c: float, r_v: float) -> np.ndarray:
+        """kappa_k = c_eps s_max,k + r_v per class: rho_i >= |mu_i - p| - kappa_k in class k."""
+        return c * self.cls_smax + r_v
+
+
+INDEX_FORMAT = 1  # of the structure arrays in a derived map file (shared_index)
+_CLS_META = ("cls_lo", "cls_cell", "cls_dims", "cls_off", "cls_count", "lo_all", "hi_all")
+_ROWS = ("cell_start", "data", "order", "s_geo_rows")
+
+
+def shared_index(splat_map: SplatMap, directory: str | Path | None) -> SpatialIndex:
+    """The SpatialIndex of `splat_map`, its structure (the large arrays: `data`, `order`,
+    `s_geo_rows`, `cell_start`) memory-mapped read-only from a derived file of the map's base in
+    the host's map directory (shared.maps.mapfile.derived_path), so that the processes of a host
+    (safety, planner) share one copy; the first one builds and writes it (under a lock) and the
+    others map it. A map that is not memory-mapped from a base file in `directory`, or no
+    directory: an index in memory. The file's arrays are checked against their digest."""
+    key = mapped_base_digest(splat_map)
+    if directory is None or key is None or not (Path(directory) / f"base-{key}.spm").is_file():
+        return SpatialIndex(splat_map)
+    path = derived_path(directory, key, f"barrier_index_v{INDEX_FORMAT}")
+
+    def load() -> SpatialIndex | None:
+        try:
+            meta, arrays = open_derived(path, key)
+            return SpatialIndex._from_structure(splat_map, meta, arrays)
+        except (MapFileError, KeyError, ValueError, TypeError):
+            return None
+
+    got = load()
+    if got is not None:
+        return got
+    with file_lock(path.with_name(path.name + ".lock")):
+        got = load()
+        if got is None:
+            built = SpatialIndex(splat_map)
+            meta: dict[str, Any] = {k: getattr(built, k).tolist() for k in _CLS_META}
+            meta["n_splats"] = built.n_splats
+            write_derived(path, key, meta, {k: getattr(built, k) for k in _ROWS})
+            del built
+            got = load()
+        if got is None:
+            raise RuntimeError(f"shared_index: {path} was written but cannot be read back")
+    return got
+
+
+_Geometry = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def _geometry_of(splat_map: SplatMap) -> _Geometry:
+    """The arrays the structure depends on (held by reference: a memory-mapped map costs nothing)."""
+    return splat_map.means, splat_map.quats, splat_map.log_scales
+
+
+def _mapped_at(a: np.ndarray) -> tuple[str, int, int] | None:
+    """(file, offset, size) of the read-only file map that `a` is a whole view of, or None."""
+    b: object = a
+    while b is not None:
+        if isinstance(b, np.memmap):
+            if b.flags.writeable or b.nbytes != a.nbytes:
+                return None
+            return str(b.filename), int(b.offset), int(b.nbytes)
+        b = getattr(b, "base", None)
+    return None
+
+
+def _same_geometry(a: _Geometry, b: _Geometry) -> bool:
+    """Bitwise the same arrays: the same object, the same read-only map of an immutable map file
+    (the map files are never rewritten in place), or equal contents."""
+    def same_map(x: np.ndarray, y: np.ndarray) -> bool:
+        mx = _mapped_at(x)
+        return mx is not None and mx == _mapped_at(y) and x.shape == y.shape and x.dtype == y.dtype
+
+    return all(x is y or same_map(x, y) or (x.shape == y.shape and x.dtype == y.dtype and np.array_equal(x, y))
+               for x, y in zip(a, b, strict=True))
