@@ -18,8 +18,8 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from shared.maps.source import MapSource
 from shared.safety.dynamics import MODELS
-from shared.wire.mapwire import MapSource
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_CONFIG = 78  # a configuration error (bad arguments, unknown scene, missing file): restarting cannot help
@@ -40,7 +40,7 @@ class ConfigError(ValueError):
 
 def background_thread() -> None:
     """Called first in a loop service's background thread (map loading, observations, replanning):
-    drop a real-time policy inherited from the process (the supervisor's rt_priority, docs/loop.md),
+    drop a real-time policy inherited from the process (the supervisor's rt_priority, docs/design/loop.md),
     so that long work in it never holds a CPU against the tick's threads; at BACKGROUND_NICE, so
     that the ordinary load of the machine rarely preempts it while it holds the GIL the tick needs.
     Linux: pid 0 in sched_setscheduler is the calling thread. A no-op at normal priority."""
@@ -103,7 +103,7 @@ def _optional_str(text: str) -> str | None:
 
 
 def add_map_source_args(ap: argparse.ArgumentParser, required: bool = True) -> None:
-    """--scene | --ply and the transform of the map (shared.wire.mapwire.MapSource). An empty value
+    """--scene | --ply and the transform of the map (shared.maps.source.MapSource). An empty value
     (`--scene=`, `--ply=`, `--translation=`) means not given, so a graph can pass both, one of them
     empty (deploy/graph.toml: vars scene, ply, ply_scale, ply_translation)."""
     src = ap.add_mutually_exclusive_group(required=required)

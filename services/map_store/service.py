@@ -18,7 +18,7 @@ which must equal the current version:
   pos_var {indices int[K], pos_var float[K]}   sets pos_var[indices] (finite, >= 0)
   pos_var_scale {indices int[K], factor}       multiplies pos_var[indices] by factor in (0, 1]
   observation {pose {position[3], yaw}, rgb?, depth?}  shrinks pos_var by the Fisher of that view
-                                               (shared.perception.belief; docs/case23.md)
+                                               (shared.perception.belief; docs/design/belief.md)
   -> {"ok": True, "version": new, "n_splats", "digest"}; on any error {"ok": False, "error"}
      and nothing changes. Indices must be integers, unique, in range, K >= 1.
 Publishes `keys.map_version` (kind "map.version") {version, n_splats, digest} after each
@@ -56,20 +56,14 @@ import numpy as np
 
 from services.map_store.persistence import Persistence
 from services.map_store.validation import UPDATE_OPS, Rejected, UpdateOp, _int, _vec3
-from shared.maps.mapfile import MapFileError, default_map_dir, open_mapfile, prune_mapdir, write_mapfile
+from shared.maps.digest import base_digest, map_digest
+from shared.maps.mapfile import default_map_dir, open_mapfile, prune_mapdir, write_mapfile
+from shared.maps.mapformat import MapFileError
+from shared.maps.source import MapSource, load_map
 from shared.maps.splatmap import SplatMap
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
-from shared.wire.mapwire import (
-    MAP_DIR_KEEP,
-    MAX_CHUNK_SIZE,
-    MapSource,
-    base_digest,
-    load_map,
-    map_arrays,
-    map_chunk,
-    map_digest,
-)
+from shared.wire.mapwire import MAP_DIR_KEEP, MAX_CHUNK_SIZE, map_arrays, map_chunk
 from shared.wire.node import ServiceNode
 
 log = logging.getLogger("splatpilot.map_store")

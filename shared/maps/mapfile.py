@@ -1,6 +1,6 @@
 """Map files: one immutable, memory-mappable copy of each map version per host.
 
-A map directory holds two kinds of file, both in the same layout:
+A map directory holds two kinds of file, both in the layout of shared.maps.mapformat:
 
     base-<base_digest[:32]>.spm           every stored array but pos_var (means, quats,
                                           log_scales, opacity_logits, sh_dc, sh_rest?, extra.*)
@@ -10,18 +10,12 @@ A map directory holds two kinds of file, both in the same layout:
 Versions of a map differ only in the belief variance (the map store changes nothing else),
 so a version costs 4 bytes a splat and the large base is written once for all of them.
 
-Layout of a file (little-endian):
-
-    magic   16 bytes  b"SPLATPILOT-MAP1\\n"
-    hlen    8 bytes   u64, length of the JSON header
-    header  hlen      JSON {format, kind: "base" | "version", n, columns: [{name, dtype, shape,
-                      offset, nbytes}], file_size, base_digest, [digest, version, base_file]}
-    blocks            each column's C-order bytes at its offset (64-byte aligned)
+(and derived files: arrays computed from a base, e.g. the barrier's spatial index).
 
 `open_mapfile(path)` checks the magic, header and file size (a torn or garbled file raises
 MapFileError), maps every column read-only (np.memmap, mode "r": the operating system shares
 the pages between every process that maps the file), and checks the content digest
-(shared.wire.mapwire.base_digest / map_digest, the ones the map store reports) before it
+(shared.maps.digest.base_digest / map_digest, the ones the map store reports) before it
 returns the SplatMap. The digest of a base file is checked once per host: the process that
 writes a base, or first checks it, records the file's inode, size, mtime and ctime beside it
 (`base-....spm.verified`); a process that finds the record matching trusts it (a write or a chmod
@@ -42,43 +36,38 @@ keeps its pages until it drops the map: POSIX unlink semantics).
 from __future__ import annotations
 
 import contextlib
+import fcntl
+import hashlib
 import json
 import logging
 import os
 import re
-import struct
-import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
 
+from shared.maps.digest import base_digest as _base_digest
+from shared.maps.digest import hash_array, map_digest
+from shared.maps.mapformat import FORMAT, MapFileError, map_columns, read_header, release_pages, write_file
 from shared.maps.splatmap import SplatMap
 from shared.osutil import atomic_write
 
-__all__ = ["MapFileError", "MAP_DIR_ENV", "default_map_dir", "version_path", "find_version", "write_mapfile",
+__all__ = ["MAP_DIR_ENV", "default_map_dir", "version_path", "find_version", "write_mapfile",
            "open_mapfile", "prune_mapdir", "list_versions", "shared_base", "derived_path",
-           "write_derived", "open_derived", "file_lock", "mapped_base_digest", "mapped_base_file",
-           "release_pages"]
+           "write_derived", "open_derived", "file_lock", "mapped_base_digest", "mapped_base_file"]
 
 log = logging.getLogger("splatpilot.mapfile")
 
-MAGIC = b"SPLATPILOT-MAP1\n"
-FORMAT = 1
-ALIGN = 64
 MAP_DIR_ENV = "SPLATPILOT_MAP_DIR"
 _VERSION_RE = re.compile(r"^map-v(\d{10})-([0-9a-f]{16})\.spm$")
 _BASE_COLUMNS = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest")
 
 _verified_lock = threading.Lock()
 _verified: set[tuple[str, int, int, int, str]] = set()  # (path, inode, size, mtime_ns, digest) checked here
-
-
-class MapFileError(RuntimeError):
-    """A map file that cannot be used: missing, torn, garbled, or its content digest differs."""
 
 
 def default_map_dir() -> Path | None:
@@ -127,51 +116,10 @@ def _columns(m: SplatMap, kind: str) -> list[tuple[str, np.ndarray]]:
     return cols
 
 
-def _layout(header: dict[str, Any], cols: list[tuple[str, np.ndarray]]) -> tuple[bytes, list[int]]:
-    """The header bytes (with offsets and file_size filled in) and each column's offset."""
-    pad = 0
-    while True:  # the offsets depend on the header length, which depends on the offsets' digits
-        meta = []
-        hlen = len(json.dumps({**header, "columns": [], "file_size": 0})) + pad
-        off = _align(len(MAGIC) + 8 + hlen + 200 * max(1, len(cols)))
-        offsets = []
-        for name, a in cols:
-            if a.dtype.hasobject:
-                raise ValueError(f"map file: column {name!r} has dtype {a.dtype} (object); not storable")
-            offsets.append(off)
-            meta.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": off,
-                         "nbytes": int(a.nbytes)})
-            off = _align(off + a.nbytes)
-        text = json.dumps({**header, "columns": meta, "file_size": off}).encode()
-        if len(MAGIC) + 8 + len(text) <= (offsets[0] if offsets else off):
-            return text, offsets
-        pad += 4096
-
-
-def _align(x: int) -> int:
-    return -(-x // ALIGN) * ALIGN
-
-
-def _write_atomic(path: Path, header: dict[str, Any], cols: list[tuple[str, np.ndarray]]) -> None:
-    text, offsets = _layout(header, cols)
-
-    def write(f: BinaryIO) -> None:
-        f.write(MAGIC + struct.pack("<Q", len(text)) + text)
-        for (_, a), off in zip(cols, offsets, strict=True):
-            f.seek(off)
-            f.write(memoryview(a.reshape(-1).view(np.uint8)))  # type: ignore[arg-type]
-        f.truncate(json.loads(text)["file_size"])
-
-    atomic_write(path, write, mode=0o444)
-
-
 def write_mapfile(m: SplatMap, directory: str | os.PathLike[str], version: int, *,
                   base_digest: str | None = None, digest: str | None = None) -> Path:
     """Write version `version` of `m` into `directory` (its base too, unless there): the
-    version file's path. `base_digest` / `digest` (shared.wire.mapwire) if already known."""
-    from shared.wire.mapwire import base_digest as _base_digest
-    from shared.wire.mapwire import map_digest
-
+    version file's path. `base_digest` / `digest` (shared.maps.digest) if already known."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     bdig = base_digest if base_digest is not None else _base_digest(m)
@@ -179,9 +127,9 @@ def write_mapfile(m: SplatMap, directory: str | os.PathLike[str], version: int, 
     bpath = _ensure_base(m, d, bdig)
     vpath = version_path(d, version, dig)
     if not vpath.is_file():
-        _write_atomic(vpath, {"format": FORMAT, "kind": "version", "n": len(m), "version": int(version),
-                              "digest": dig, "base_digest": bdig, "base_file": bpath.name},
-                      _columns(m, "version"))
+        write_file(vpath, {"format": FORMAT, "kind": "version", "n": len(m), "version": int(version),
+                           "digest": dig, "base_digest": bdig, "base_file": bpath.name},
+                   _columns(m, "version"))
     return vpath
 
 
@@ -190,8 +138,6 @@ def _dir_lock(d: Path) -> Iterator[None]:
     """An exclusive lock on the map directory (its .lock file) while a base is checked and
     written: two processes writing the same base at once would leave two inodes, and the one
     that mapped the first would keep a second copy of the map."""
-    import fcntl
-
     with open(d / ".lock", "a") as f:
         fcntl.flock(f, fcntl.LOCK_EX)
         try:
@@ -204,8 +150,8 @@ def _ensure_base(m: SplatMap, d: Path, bdig: str) -> Path:
     bpath = base_path(d, bdig)
     with _dir_lock(d):
         if not _base_ok(bpath, bdig, len(m)):
-            _write_atomic(bpath, {"format": FORMAT, "kind": "base", "n": len(m), "base_digest": bdig},
-                          _columns(m, "base"))
+            write_file(bpath, {"format": FORMAT, "kind": "base", "n": len(m), "base_digest": bdig},
+                       _columns(m, "base"))
             _mark_verified(bpath, bdig)  # written from a map whose digest is bdig
             _record_host_verified(bpath, bdig)
     return bpath
@@ -216,8 +162,6 @@ def shared_base(m: SplatMap, directory: str | os.PathLike[str]) -> SplatMap:
     file for them in `directory` (written first if absent): a process holding a map that the
     map store also serves (the simulator's ground truth) shares its pages instead of holding a
     copy. The content digest is checked; pos_var is kept as it is."""
-    from shared.wire.mapwire import base_digest as _base_digest
-
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     bdig = _base_digest(m)
@@ -228,60 +172,13 @@ def shared_base(m: SplatMap, directory: str | os.PathLike[str]) -> SplatMap:
 def _base_ok(path: Path, digest: str, n: int) -> bool:
     """A usable base file is already there (its header agrees; the content is checked on open)."""
     try:
-        header = _read_header(path)
+        header = read_header(path)
     except (MapFileError, OSError):
         return False
     return bool(header.get("base_digest") == digest and header.get("n") == n)
 
 
 # ---------------------------------------------------------------------------- reading
-
-
-def _read_header(path: Path) -> dict[str, Any]:
-    try:
-        size = path.stat().st_size
-        with open(path, "rb") as f:
-            head = f.read(len(MAGIC) + 8)
-            if len(head) < len(MAGIC) + 8 or head[:len(MAGIC)] != MAGIC:
-                raise MapFileError(f"{path}: not a splatpilot map file (bad magic)")
-            (hlen,) = struct.unpack("<Q", head[len(MAGIC):])
-            if hlen > min(size, 1 << 24):
-                raise MapFileError(f"{path}: garbled header length {hlen}")
-            text = f.read(hlen)
-    except FileNotFoundError as e:
-        raise MapFileError(f"{path}: no such map file") from e
-    try:
-        header = json.loads(text)
-    except ValueError as e:
-        raise MapFileError(f"{path}: garbled header ({e})") from e
-    if not isinstance(header, dict) or header.get("format") != FORMAT:
-        fmt = header.get("format") if isinstance(header, dict) else None
-        raise MapFileError(f"{path}: unknown map file format {fmt!r}")
-    if header.get("file_size") != size:
-        raise MapFileError(f"{path}: torn map file: {size} bytes, the header says {header.get('file_size')}")
-    return header
-
-
-def _map_columns(path: Path, header: dict[str, Any], rows: bool = True) -> dict[str, np.ndarray]:
-    """Every column as a read-only memory map; `rows`: each must have header["n"] rows."""
-    n = header.get("n")
-    out: dict[str, np.ndarray] = {}
-    for c in header.get("columns", []):
-        try:
-            dtype = np.dtype(c["dtype"])
-            shape = tuple(int(s) for s in c["shape"])
-            off, nbytes = int(c["offset"]), int(c["nbytes"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise MapFileError(f"{path}: garbled column entry {c!r}") from e
-        if dtype.hasobject or not shape or (rows and shape[0] != n) or int(np.prod(shape)) * dtype.itemsize != nbytes \
-                or off % ALIGN or off + nbytes > header["file_size"]:
-            raise MapFileError(f"{path}: column {c.get('name')!r} does not fit the file (shape {list(shape)}, "
-                               f"offset {off}, {nbytes} bytes)")
-        if nbytes == 0:
-            out[str(c["name"])] = np.zeros(shape, dtype)
-        else:
-            out[str(c["name"])] = np.memmap(path, dtype=dtype, mode="r", offset=off, shape=shape)
-    return out
 
 
 def _key(path: Path, digest: str) -> tuple[str, int, int, int, str]:
@@ -321,13 +218,11 @@ def _open_base(path: Path, expected: str, verify: bool) -> SplatMap:
 
 
 def _open_base_file(path: Path, expected: str, verify: bool) -> SplatMap:
-    from shared.wire.mapwire import base_digest
-
-    header = _read_header(path)
+    header = read_header(path)
     if header.get("kind") != "base" or header.get("base_digest") != expected:
         raise MapFileError(f"{path}: not the base {expected[:16]}... (header: kind {header.get('kind')!r}, "
                            f"base_digest {str(header.get('base_digest'))[:16]}...)")
-    cols = _map_columns(path, header)
+    cols = map_columns(path, header)
     missing = [c for c in _BASE_COLUMNS[:5] if c not in cols]
     if missing:
         raise MapFileError(f"{path}: missing column(s) {missing}")
@@ -347,7 +242,7 @@ def _open_base_file(path: Path, expected: str, verify: bool) -> SplatMap:
     except ValueError as e:
         raise MapFileError(f"{path}: garbled content: {e}") from e
     if verify and not known:
-        got = base_digest(m)
+        got = _base_digest(m)
         if got != expected:
             release_pages(_map_arrays(m))
             raise MapFileError(f"{path}: content digest {got[:16]}... differs from {expected[:16]}...; "
@@ -389,37 +284,6 @@ def _host_verified(path: Path, digest: str) -> bool:
                 and rec.get("ctime_ns") == st.st_ctime_ns)
 
 
-def _mappings(arrays: list[np.ndarray | None]) -> list[Any]:
-    """The distinct mmap objects under the memory-mapped arrays among `arrays`."""
-    out: dict[int, Any] = {}
-    for a in arrays:
-        x: object = a
-        while x is not None:
-            if isinstance(x, np.memmap):
-                mm = getattr(x, "_mmap", None)
-                if mm is not None:
-                    out[id(mm)] = mm
-                break
-            x = getattr(x, "base", None)
-    return list(out.values())
-
-
-def release_pages(arrays: list[np.ndarray | None]) -> None:
-    """Drop this process's resident pages of the memory-mapped `arrays` (madvise MADV_DONTNEED
-    on their read-only shared file mappings). The pages stay in the page cache (reclaimable,
-    shared) and fault back in where an array is read, so a process's resident and
-    proportional set size count what it uses after, not what a digest check read once (e.g.
-    the SH coefficients, three quarters of a base file, which only the map store serves)."""
-    import mmap
-
-    advice = getattr(mmap, "MADV_DONTNEED", None)
-    if advice is None:
-        return
-    for mm in _mappings(arrays):
-        with contextlib.suppress(OSError, ValueError):
-            mm.madvise(advice)
-
-
 def _map_arrays(m: SplatMap) -> list[np.ndarray | None]:
     return [m.means, m.quats, m.log_scales, m.opacity_logits, m.sh_dc, m.sh_rest, m.pos_var, *m.extra.values()]
 
@@ -427,10 +291,8 @@ def _map_arrays(m: SplatMap) -> list[np.ndarray | None]:
 def open_mapfile(path: str | os.PathLike[str], *, verify: bool = True) -> tuple[int, SplatMap]:
     """(version, map) of a version file, every array a read-only memory map of the files.
     MapFileError if a file is missing, torn or garbled, or (verify) a digest differs."""
-    from shared.wire.mapwire import map_digest
-
     p = Path(path)
-    header = _read_header(p)
+    header = read_header(p)
     if header.get("kind") != "version":
         raise MapFileError(f"{p}: not a version file (kind {header.get('kind')!r})")
     try:
@@ -441,7 +303,7 @@ def open_mapfile(path: str | os.PathLike[str], *, verify: bool = True) -> tuple[
     if "/" in bname or bname.startswith("."):
         raise MapFileError(f"{p}: garbled base file name {bname!r}")
     base = _open_base(p.parent / bname, bdig, verify)
-    cols = _map_columns(p, header)
+    cols = map_columns(p, header)
     if header.get("n") != len(base):
         raise MapFileError(f"{p}: {header.get('n')} splats, its base {bname} has {len(base)}")
     try:
@@ -465,13 +327,9 @@ def derived_path(directory: str | os.PathLike[str], base_digest: str, what: str)
 
 
 def _arrays_digest(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> str:
-    import hashlib
-
     h = hashlib.sha256(json.dumps(meta, sort_keys=True).encode())
     for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
-        h.update(f"{name}|{a.dtype.str}|{list(a.shape)}|".encode())
-        h.update(memoryview(a.reshape(-1).view(np.uint8)))  # type: ignore[arg-type]
+        hash_array(h, name, arrays[name])
     return h.hexdigest()
 
 
@@ -480,8 +338,8 @@ def write_derived(path: Path, base_digest: str, meta: dict[str, Any], arrays: di
     content digest go into its header."""
     cols = [(k, np.ascontiguousarray(arrays[k])) for k in sorted(arrays)]
     digest = _arrays_digest(dict(cols), meta)
-    _write_atomic(path, {"format": FORMAT, "kind": "derived", "n": 0, "base_digest": base_digest, "meta": meta,
-                         "digest": digest}, cols)
+    write_file(path, {"format": FORMAT, "kind": "derived", "n": 0, "base_digest": base_digest, "meta": meta,
+                      "digest": digest}, cols)
     _record_host_verified(path, digest)  # written from these arrays
 
 
@@ -489,10 +347,10 @@ def open_derived(path: Path, base_digest: str) -> tuple[dict[str, Any], dict[str
     """(meta, arrays memory-mapped read-only) of a derived file of base `base_digest`; its
     content digest is checked (once per host, as a base's). MapFileError if missing, torn,
     garbled or of another base."""
-    header = _read_header(path)
+    header = read_header(path)
     if header.get("kind") != "derived" or header.get("base_digest") != base_digest:
         raise MapFileError(f"{path}: not derived from base {base_digest[:16]}...")
-    arrays = _map_columns(path, header, rows=False)
+    arrays = map_columns(path, header, rows=False)
     meta = header.get("meta")
     digest = str(header.get("digest"))
     if isinstance(meta, dict) and _host_verified(path, digest):  # checked on this host since it was written
@@ -509,8 +367,6 @@ def open_derived(path: Path, base_digest: str) -> tuple[dict[str, Any], dict[str
 def file_lock(path: Path) -> Iterator[None]:
     """An exclusive lock (flock) on `path` (created if absent): one process builds a derived
     file while the others wait, then map it."""
-    import fcntl
-
     with open(path, "a") as f:
         fcntl.flock(f, fcntl.LOCK_EX)
         try:
@@ -556,7 +412,7 @@ def prune_mapdir(directory: str | os.PathLike[str], keep: int = 3, *, base_grace
     used: set[str] = set()
     for _, p in list_versions(d):
         try:
-            used.add(str(_read_header(p).get("base_file")))
+            used.add(str(read_header(p).get("base_file")))
         except (MapFileError, OSError):
             pass
     try:

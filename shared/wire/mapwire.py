@@ -1,4 +1,4 @@
-"""A splat map on the wire: chunks, region bodies, content digests, loading, fetching.
+"""A splat map on the wire: chunks, region bodies, fetching.
 
 A map travels as *chunks* (replies to `map.query` {"op": "chunk", "k", "chunk_size"}),
 each a body of rows [start, start + n) of every stored array:
@@ -18,13 +18,8 @@ each a body of rows [start, start + n) of every stored array:
 Arrays keep their stored dtype (float32), so a fetched map is bitwise equal to the
 served one (`SplatMap.equals`). 50K splats with SH degree 3 is ~12 MB per chunk.
 
-`map_digest(map)` is the content digest the map store reports: sha256 over every stored
-array (name, dtype, shape, bytes), with the belief variance hashed separately so a
-server can cache the (large, immutable) base part: digest = sha256(base | pos_var).
-
-`MapSource` + `load_map` are the one way a process loads "the map" (a named procedural
-scene or a 3DGS PLY, moved into the world frame and optionally opacity-filtered); the map
-store and the simulator both use them, so they serve and collide with the same splats.
+The content digest the map store reports is shared.maps.digest.map_digest; where "the map"
+comes from (a scene or a PLY) is shared.maps.source.
 
 `fetch_map(node, keys)` pulls the current map from the map store (summary, then every
 chunk), checks every chunk carries the summary's version and the digest matches, and
@@ -36,18 +31,18 @@ absent, writes it from the chunks it fetched.
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import math
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from shared.maps.splatmap import SplatMap, quat_to_rotmat
+from shared.maps.digest import ARRAY_FIELDS, OPTIONAL_FIELDS, map_digest
+from shared.maps.mapfile import default_map_dir, find_version, open_mapfile, prune_mapdir, write_mapfile
+from shared.maps.mapformat import MapFileError
+from shared.maps.splatmap import SplatMap
 
 if TYPE_CHECKING:
     from shared.wire.keys import Keys
@@ -56,12 +51,7 @@ if TYPE_CHECKING:
 __all__ = [
     "DEFAULT_CHUNK_SIZE",
     "MAX_CHUNK_SIZE",
-    "ARRAY_FIELDS",
     "MapFetchError",
-    "MapSource",
-    "load_map",
-    "base_digest",
-    "map_digest",
     "map_arrays",
     "map_chunk",
     "map_to_chunks",
@@ -74,137 +64,10 @@ log = logging.getLogger("splatpilot.mapwire")
 
 DEFAULT_CHUNK_SIZE = 50_000
 MAX_CHUNK_SIZE = 200_000  # ~48 MB per reply with SH degree 3
-ARRAY_FIELDS = ("means", "quats", "log_scales", "opacity_logits", "sh_dc")  # always present
-OPTIONAL_FIELDS = ("sh_rest", "pos_var")
 
 
 class MapFetchError(RuntimeError):
     """The map could not be fetched (no map store, error replies, or it kept changing)."""
-
-
-# ---------------------------------------------------------------------------- loading
-
-
-@dataclass(frozen=True)
-class MapSource:
-    """Where a map comes from and how it is moved into the world frame.
-
-    Exactly one of `scene` (a name of shared.maps.scenes.SCENE_NAMES, built with `scene_seed`)
-    or `ply` (a 3DGS PLY path). x_world = scale * R x + translation, with R from
-    `rotation`: 4 numbers (quaternion w, x, y, z; normalised here) or 9 numbers (a 3x3
-    matrix, row-major). Splats with opacity below `min_opacity` are dropped (default 0:
-    keep all; dropping splats removes obstacles, a safety decision).
-    """
-
-    scene: str | None = None
-    ply: str | None = None
-    scene_seed: int = 0
-    scale: float = 1.0
-    rotation: tuple[float, ...] | None = None
-    translation: tuple[float, float, float] | None = None
-    min_opacity: float = 0.0
-
-    def __post_init__(self) -> None:
-        if (self.scene is None) == (self.ply is None):
-            raise ValueError("map source: give exactly one of scene or ply")
-        if not (math.isfinite(self.scale) and self.scale > 0):
-            raise ValueError(f"scale: expected a positive finite number, got {self.scale}")
-        if self.rotation is not None:
-            r = tuple(float(v) for v in self.rotation)
-            if len(r) not in (4, 9) or not all(math.isfinite(v) for v in r):
-                raise ValueError(f"rotation: expected 4 (quaternion w,x,y,z) or 9 (3x3 row-major) finite "
-                                 f"numbers, got {list(self.rotation)}")
-            object.__setattr__(self, "rotation", r)
-            self.rotation_matrix()  # validates
-        if self.translation is not None:
-            t = tuple(float(v) for v in self.translation)
-            if len(t) != 3 or not all(math.isfinite(v) for v in t):
-                raise ValueError(f"translation: expected 3 finite numbers, got {list(self.translation)}")
-            object.__setattr__(self, "translation", t)
-        if not 0.0 <= self.min_opacity < 1.0:
-            raise ValueError(f"min_opacity: expected a value in [0, 1), got {self.min_opacity}")
-
-    def rotation_matrix(self) -> np.ndarray | None:
-        if self.rotation is None:
-            return None
-        r = np.asarray(self.rotation, dtype=np.float64)
-        if r.size == 4:
-            norm = float(np.linalg.norm(r))
-            if norm < 1e-12:
-                raise ValueError("rotation: zero quaternion")
-            rot: np.ndarray = quat_to_rotmat((r / norm)[None])[0]
-            return rot
-        R = r.reshape(3, 3)
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-            raise ValueError("rotation: the 3x3 matrix is not a proper rotation")
-        return R
-
-    def describe(self) -> str:
-        """A one-line description (reported as the map's `source`)."""
-        what = f"scene:{self.scene}" + (f"@seed{self.scene_seed}" if self.scene_seed else "") \
-            if self.scene is not None else f"ply:{self.ply}"
-        parts = [what]
-        if self.scale != 1.0:
-            parts.append(f"scale={self.scale:g}")
-        if self.rotation is not None:
-            parts.append("rotation=" + ",".join(f"{v:g}" for v in self.rotation))
-        if self.translation is not None:
-            parts.append("translation=" + ",".join(f"{v:g}" for v in self.translation))
-        if self.min_opacity:
-            parts.append(f"min_opacity={self.min_opacity:g}")
-        return " ".join(parts)
-
-
-def load_map(source: MapSource) -> SplatMap:
-    """Build or read the map of `source`, in the world frame."""
-    R = source.rotation_matrix()
-    t = None if source.translation is None else np.asarray(source.translation)
-    if source.ply is not None:
-        from shared.maps.ply import read_ply
-
-        return read_ply(source.ply, scale=source.scale, rotation=R, translation=t,
-                        min_opacity=source.min_opacity)
-    from shared.maps.scenes import make_scene
-
-    assert source.scene is not None  # __post_init__: exactly one of scene, ply
-    m = make_scene(source.scene, seed=source.scene_seed).map
-    if source.min_opacity:
-        m = m.filter_opacity(source.min_opacity)
-    if source.scale != 1.0 or R is not None or t is not None:
-        m = m.transformed(scale=source.scale, rotation=R, translation=t)
-    return m
-
-
-# ---------------------------------------------------------------------------- digests
-
-
-def _hash_array(h: hashlib._Hash, name: str, a: np.ndarray) -> None:
-    a = np.ascontiguousarray(a)
-    h.update(f"{name}|{a.dtype.str}|{list(a.shape)}|".encode())
-    h.update(memoryview(a.reshape(-1).view(np.uint8)))  # type: ignore[arg-type]  # ndarray has the buffer protocol
-
-
-def base_digest(m: SplatMap) -> str:
-    """sha256 (hex) of every stored array except pos_var (extras in name order)."""
-    h = hashlib.sha256(b"splatmap-base-v1|")
-    for name in ARRAY_FIELDS:
-        _hash_array(h, name, getattr(m, name))
-    if m.sh_rest is not None:
-        _hash_array(h, "sh_rest", m.sh_rest)
-    for name in sorted(m.extra):
-        _hash_array(h, f"extra.{name}", np.asarray(m.extra[name]))
-    return h.hexdigest()
-
-
-def map_digest(m: SplatMap, base: str | None = None) -> str:
-    """Content digest of the whole map; `base` = base_digest(m) if already known."""
-    h = hashlib.sha256(b"splatmap-v1|")
-    h.update((base if base is not None else base_digest(m)).encode())
-    if m.pos_var is None:
-        h.update(b"|no-pos_var")
-    else:
-        _hash_array(h, "pos_var", m.pos_var)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------------- chunks
@@ -337,8 +200,6 @@ def _one_reply(replies: list[dict[str, Any]], what: str) -> dict[str, Any]:
 
 def _from_map_dir(map_dir: Path, version: int, digest: str) -> SplatMap | None:
     """The version's map file in `map_dir`, memory-mapped, or None (absent or unusable)."""
-    from shared.maps.mapfile import MapFileError, find_version, open_mapfile
-
     path = find_version(map_dir, version, digest)
     if path is None:
         return None
@@ -353,8 +214,6 @@ def _from_map_dir(map_dir: Path, version: int, digest: str) -> SplatMap | None:
 def _to_map_dir(map_dir: Path, version: int, m: SplatMap, digest: str | None) -> SplatMap:
     """Write the fetched version into `map_dir` and map it back (the fetched copy is then
     dropped: this process shares the file's pages); `m` itself if that fails."""
-    from shared.maps.mapfile import MapFileError, open_mapfile, prune_mapdir, write_mapfile
-
     try:
         path = write_mapfile(m, map_dir, version, digest=digest)
         _, mapped = open_mapfile(path)
@@ -385,8 +244,6 @@ def fetch_map(node: ServiceNode, keys: Keys, timeout: float = 10.0, *, chunk_siz
     whole call [s]. Raises MapFetchError.
     """
     if map_dir is None:
-        from shared.maps.mapfile import default_map_dir
-
         local = default_map_dir()
     else:
         local = Path(map_dir) if map_dir is not False else None

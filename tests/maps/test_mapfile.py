@@ -1,4 +1,5 @@
-"""shared.maps.mapfile: versioned, memory-mapped map files (round trip, torn / garbled / digest)."""
+"""shared.maps.mapfile and shared.maps.mapformat: versioned, memory-mapped map files (round trip,
+torn / garbled / digest)."""
 
 from __future__ import annotations
 
@@ -10,9 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from shared.maps.digest import base_digest, map_digest
 from shared.maps.mapfile import (
-    MapFileError,
-    _read_header,
     base_path,
     list_versions,
     open_mapfile,
@@ -20,8 +20,8 @@ from shared.maps.mapfile import (
     shared_base,
     write_mapfile,
 )
+from shared.maps.mapformat import MapFileError, read_header
 from shared.maps.splatmap import SplatMap
-from shared.wire.mapwire import base_digest, map_digest
 
 
 def _map(n: int = 500, seed: int = 0, sh_rest: bool = True, pos_var: bool = True) -> SplatMap:
@@ -107,7 +107,7 @@ def test_digest_mismatch_is_refused(tmp_path: Path) -> None:
     p = write_mapfile(m, tmp_path, 1)
     b = base_path(tmp_path, base_digest(m.with_pos_var(None)))
     data = bytearray(b.read_bytes())
-    means = next(c for c in _read_header(b)["columns"] if c["name"] == "means")
+    means = next(c for c in read_header(b)["columns"] if c["name"] == "means")
     data[means["offset"] + 5] ^= 0x01  # one byte of a column, same size
     _replace(b, bytes(data))  # a new inode: checked again
     with pytest.raises(MapFileError, match="content digest"):
@@ -115,7 +115,7 @@ def test_digest_mismatch_is_refused(tmp_path: Path) -> None:
     # the version file's own column (pos_var) is checked against the version digest
     p2 = write_mapfile(m.with_pos_var(np.full(len(m), 0.25, np.float32)), tmp_path / "other", 3)
     data = bytearray(p2.read_bytes())
-    pv = next(c for c in _read_header(p2)["columns"] if c["name"] == "pos_var")
+    pv = next(c for c in read_header(p2)["columns"] if c["name"] == "pos_var")
     data[pv["offset"] + 2] ^= 0x01
     _replace(p2, bytes(data))
     with pytest.raises(MapFileError, match="content digest"):
@@ -219,18 +219,17 @@ def _new_process(monkeypatch) -> list[int]:
     """Forget this process's checks and open bases (as another process of the host), and count
     the content digests computed from now on."""
     import shared.maps.mapfile as mf
-    import shared.wire.mapwire as mw
 
     monkeypatch.setattr(mf, "_verified", set())
     monkeypatch.setattr(mf, "_bases", {})
     calls: list[int] = []
-    real = mw.base_digest
+    real = mf._base_digest  # shared.maps.digest.base_digest, as the map files use it
 
     def counting(m: SplatMap) -> str:
         calls.append(len(m))
         return real(m)
 
-    monkeypatch.setattr(mw, "base_digest", counting)
+    monkeypatch.setattr(mf, "_base_digest", counting)
     return calls
 
 
@@ -245,7 +244,7 @@ def test_a_base_is_checked_once_per_host_and_again_when_changed(tmp_path: Path, 
     # the file changed in place (same inode): its mtime moved, so it is checked again, and refused
     time.sleep(0.05)  # past the file system's timestamp tick
     os.chmod(b, 0o644)
-    means = next(c for c in _read_header(b)["columns"] if c["name"] == "means")
+    means = next(c for c in read_header(b)["columns"] if c["name"] == "means")
     with open(b, "r+b") as f:
         f.seek(means["offset"] + 3)
         byte = f.read(1)
@@ -282,7 +281,7 @@ def test_a_derived_file_is_checked_once_per_host(tmp_path: Path, monkeypatch) ->
     time.sleep(0.05)  # past the file system's timestamp tick (the record's limit: docs of mapfile)
     os.chmod(path, 0o644)
     raw = bytearray(path.read_bytes())
-    x = next(c for c in _read_header(path)["columns"] if c["name"] == "x")
+    x = next(c for c in read_header(path)["columns"] if c["name"] == "x")
     raw[x["offset"] + 9] ^= 0x01  # in place: the record no longer matches, the digest is checked and differs
     with open(path, "r+b") as f:
         f.write(bytes(raw))

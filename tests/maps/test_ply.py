@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from shared.maps.data import DONUT_PLY_NAME, data_path, missing_reason
 from shared.maps.ply import PlyError, read_ply, write_ply
 from shared.maps.splatmap import SplatMap, quat_to_rotmat
 
-DONUT = Path(__file__).resolve().parents[3] / "shared" / "data" / "donut_mip_splatting.ply"
-if not DONUT.exists():  # the team's reference folder sits beside the repository
-    DONUT = Path("/work/shared/data/donut_mip_splatting.ply")
-needs_donut = pytest.mark.skipif(not DONUT.exists(), reason="donut_mip_splatting.ply not available")
+DONUT = data_path(DONUT_PLY_NAME)  # $SPLATPILOT_DATA/donut_mip_splatting.ply, else <repo>/data/...
+needs_donut = pytest.mark.skipif(missing_reason(DONUT_PLY_NAME) is not None,
+                                 reason=missing_reason(DONUT_PLY_NAME) or "")
 
 STD = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
        + [f"f_rest_{i}" for i in range(45)]

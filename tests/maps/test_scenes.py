@@ -1,4 +1,4 @@
-"""shared/maps/scenes.py: procedural scenes that look like trained 3DGS maps to a barrier."""
+"""shared/maps/scenes/: procedural scenes that look like trained 3DGS maps to a barrier."""
 
 from __future__ import annotations
 
@@ -240,18 +240,18 @@ def test_pairs_fail_loudly_when_the_circle_is_walled_in():
 # ----------------------------------------------------------------------------------------
 # trained-like stand-ins and the donut (statistics fitted to the donut x20)
 # ----------------------------------------------------------------------------------------
+from shared.maps.data import DONUT_PLY_NAME, missing_reason  # noqa: E402
 from shared.maps.scenes import (  # noqa: E402
     ALL_SCENE_NAMES,
-    DONUT_PLY,
-    TRAINED_P,
-    TRAINED_QUANTILES,
     TRAINED_SCENE_NAMES,
     donut_statistics,
     load_donut,
     overlap_statistics,
 )
+from shared.maps.scenes.trained import TRAINED_P, TRAINED_QUANTILES  # noqa: E402
 
-needs_donut = pytest.mark.skipif(not DONUT_PLY.exists(), reason="the donut PLY is not beside the checkout")
+needs_donut = pytest.mark.skipif(missing_reason(DONUT_PLY_NAME) is not None,
+                                 reason=missing_reason(DONUT_PLY_NAME) or "")
 
 
 @pytest.fixture(scope="module")
@@ -352,11 +352,12 @@ def _mapped(a) -> bool:
 
 
 def test_big_scenes_are_cached_on_disk(tmp_path, monkeypatch):
-    import shared.maps.scenes as scenes
+    import shared.maps.scenes.cache as cache
+    from shared.maps.scenes.catalogue import _BUILDERS
 
-    monkeypatch.setenv(scenes.SCENE_CACHE_ENV, str(tmp_path))
-    monkeypatch.setattr(scenes, "CACHE_MIN_SPLATS", 5000)
-    built = scenes._BUILDERS["trained_100k"](0, n_splats=6000)  # the generator itself, no cache
+    monkeypatch.setenv(cache.SCENE_CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(cache, "CACHE_MIN_SPLATS", 5000)
+    built = _BUILDERS["trained_100k"](0, n_splats=6000)  # the generator itself, no cache
     first = make_scene("trained_100k", n_splats=6000)
     assert len(list(tmp_path.glob("trained_100k-s0-*.json"))) == 1
     again = make_scene("trained_100k", n_splats=6000)  # from the cache: memory-mapped
@@ -370,5 +371,5 @@ def test_big_scenes_are_cached_on_disk(tmp_path, monkeypatch):
     meta = next(tmp_path.glob("trained_100k-s0-*.json"))
     meta.write_text("{garbled")
     assert make_scene("trained_100k", n_splats=6000).map.equals(built.map)
-    monkeypatch.setenv(scenes.SCENE_CACHE_ENV, "off")
+    monkeypatch.setenv(cache.SCENE_CACHE_ENV, "off")
     assert not _mapped(make_scene("trained_100k", n_splats=6000).map.means)

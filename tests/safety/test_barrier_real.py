@@ -5,11 +5,13 @@ would scan everything."""
 import numpy as np
 import pytest
 
-from shared.maps.scenes import DONUT_PLY, load_donut, make_scene
+from shared.maps.data import DONUT_PLY_NAME, missing_reason
+from shared.maps.scenes import load_donut, make_scene
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
 from shared.safety.spatial_index import SpatialIndex
 
-needs_donut = pytest.mark.skipif(not DONUT_PLY.exists(), reason="the donut PLY is not beside the checkout")
+needs_donut = pytest.mark.skipif(missing_reason(DONUT_PLY_NAME) is not None,
+                                 reason=missing_reason(DONUT_PLY_NAME) or "")
 
 
 @pytest.fixture(scope="module")

@@ -14,9 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from shared.maps.data import DONUT_PLY_NAME, data_dir, missing_reason
 from tests.helpers_proc import ROOT, child_env
-
-DONUT = Path("/work/shared/data/donut_mip_splatting.ply")
 
 
 def blocks(path: Path, lang: str) -> list[str]:
@@ -45,6 +44,7 @@ def run(cmd: str, cwd: Path, timeout: float) -> subprocess.CompletedProcess:
 @pytest.fixture
 def scratch(tmp_path: Path) -> Path:
     os.symlink(ROOT / ".venv" if (ROOT / ".venv").exists() else Path(sys.prefix), tmp_path / ".venv")
+    os.symlink(data_dir(), tmp_path / "data")  # the data files ($SPLATPILOT_DATA), as data/ in a checkout
     return tmp_path
 
 
@@ -56,7 +56,7 @@ def test_commands_are_extracted() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not DONUT.exists(), reason=f"the donut PLY is not at {DONUT}")
+@pytest.mark.skipif(missing_reason(DONUT_PLY_NAME) is not None, reason=missing_reason(DONUT_PLY_NAME) or "")
 def test_own_scene_commands_run_as_written(scratch: Path) -> None:
     cmds = commands(ROOT / "docs" / "guide" / "own_scene.md")
     started = False

@@ -14,11 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from shared.maps.digest import map_digest
 from shared.maps.mapfile import list_versions
 from shared.maps.scenes import make_scene
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
-from shared.wire.mapwire import fetch_map, map_digest
+from shared.wire.mapwire import fetch_map
 from shared.wire.node import ServiceNode
 from tests.helpers_proc import python_module, router, start_process, wait_until
 
@@ -114,7 +115,7 @@ def test_a_host_without_the_file_fetches_chunks_and_writes_it(setup, tmp_path: P
 
 def test_simulator_ground_truth_maps_the_map_stores_base(setup, monkeypatch) -> None:
     from services.simulator.service import _share_with_host
-    from shared.wire.mapwire import MapSource, load_map
+    from shared.maps.source import MapSource, load_map
 
     node, proc, maps, _ = setup
     own = load_map(MapSource(scene="tiny"))  # what the simulator loads (a private copy)

@@ -13,19 +13,17 @@ import numpy as np
 import pytest
 
 from services.map_store.service import MapStore
+from shared.maps.digest import base_digest, map_digest
 from shared.maps.ply import read_ply, write_ply
 from shared.maps.scenes import make_scene
+from shared.maps.source import MapSource, load_map
 from shared.maps.splatmap import SplatMap
 from shared.wire.codec import ERROR_KIND, decode, encode
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.mapwire import (
     MapFetchError,
-    MapSource,
-    base_digest,
     fetch_map,
-    load_map,
-    map_digest,
     map_from_arrays,
     map_from_chunks,
     map_to_chunks,

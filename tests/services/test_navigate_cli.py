@@ -7,9 +7,10 @@ import sys
 import numpy as np
 import pytest
 
+from shared.maps.data import DONUT_PLY_NAME, data_path, missing_reason
 from tests.helpers_proc import ROOT, child_env
 
-DONUT = ROOT.parent / "shared" / "data" / "donut_mip_splatting.ply"
+DONUT = data_path(DONUT_PLY_NAME)  # $SPLATPILOT_DATA/donut_mip_splatting.ply, else <repo>/data/...
 
 
 def navigate(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -17,7 +18,7 @@ def navigate(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.skipif(not DONUT.exists(), reason=f"{DONUT} not found")
+@pytest.mark.skipif(missing_reason(DONUT_PLY_NAME) is not None, reason=missing_reason(DONUT_PLY_NAME) or "")
 def test_navigate_on_the_donut_ply_reaches_its_goal(tmp_path):
     out = tmp_path / "run.json"
     # the donut is 0.2 m across in its file: x20 gives metres, with its centre near (0.02, 0.12, 0.77)
