@@ -19,13 +19,13 @@ from typing import Any
 import numpy as np
 
 from shared.maps.mapfile import (
-    MapFileError,
     derived_path,
     file_lock,
     mapped_base_digest,
     open_derived,
     write_derived,
 )
+from shared.maps.mapformat import MapFileError
 from shared.maps.splatmap import SplatMap
 from shared.safety.risk import map_covariance_upper
 
