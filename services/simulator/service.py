@@ -71,6 +71,7 @@ from typing import cast
 import numpy as np
 
 from services.common import ConfigError, background_thread, settle_heap
+from shared.maps.source import MapSource, load_map
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.safety.contact import GroundTruthContact
@@ -79,7 +80,6 @@ from shared.safety.ellipsoid import DEFAULT_K_SIGMA
 from shared.safety.interfaces import RelativeDegree2
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
-from shared.wire.mapwire import MapSource, load_map
 from shared.wire.node import MONITOR_HZ, Decimator, ServiceNode
 
 log = logging.getLogger("splatpilot.simulator")
@@ -742,7 +742,8 @@ def _share_with_host(ground_truth: SplatMap | None) -> SplatMap | None:
     """The ground truth as read-only maps of the host's map file (shared.maps.mapfile.shared_base,
     the base the map store writes for the same map), not a private copy; as loaded when the
     host has no map directory or it cannot be written."""
-    from shared.maps.mapfile import MapFileError, default_map_dir, shared_base
+    from shared.maps.mapfile import default_map_dir, shared_base
+    from shared.maps.mapformat import MapFileError
 
     d = default_map_dir()
     if ground_truth is None or d is None or not len(ground_truth):
