@@ -10,7 +10,7 @@ certified barrier) with the braking-distance barrier, AV@R eps = 0.75 with the p
 HOCBF (same barrier, same margin: the comparison isolates the row), AV@R eps = 0.75 with the
 brute-force barrier, and the SAFER-Splat baseline. The slow methods run on an evenly spread subset of the same pairs (stated in
 the table). Ground truth: shared.safety.contact.GroundTruthContact on the 1-sigma ellipsoids.
-See docs/case1.md for every definition.
+See docs/experiments/case1/README.md for every definition.
 """
 
 from __future__ import annotations

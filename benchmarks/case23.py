@@ -17,9 +17,9 @@ where the camera can see it), backend "fisher" (FisherPrior sharing the belief's
 
 Drone rows (drone_off, drone_soft: shared.safety.dynamics.Drone at the fly height, u_ref from
 shared.safety.nominal.nominal_input: PD on the position, yaw towards the direction of travel; soft:
-both rows, w = 10, relative-gradient tau, the angular row with its cone, docs/maths.md).
+both rows, w = 10, relative-gradient tau, the angular row with its cone, docs/design/maths.md).
 Every row also carries issue 15's fields: model, perception (off/soft/hard), backend, t_goal_s,
-task_unc_reduction (docs/case23.md), eig_acquired, slack_active_frac, min_h_s.
+task_unc_reduction (docs/experiments/case23/README.md), eig_acquired, slack_active_frac, min_h_s.
 
 Experiments: caseII_q2, caseII_q1 (w_pi = 0.01), caseII_q2_w100 (slack weight 100x, w_pi = 1): the spatial row only
 (Case II: d_eta is set to the current heading, so the angular row reads 0 >= -k_eta and never
@@ -31,8 +31,8 @@ is closed until the robot has looked at it) and a stonehenge stand-in (an antipo
 pair at radius 3 m through the ring; the map cropped to a 3 m corridor around the segment so the
 Fisher stays cheap on a 2-core CPU; v0 = 0.05^2 m^2).
 
-deep_slot (round 3, docs/case23.md): narrow_gap with 1.6 m thick walls, a 0.8 m slot whose inner faces run
-along the way through; v0 = 0.15^2 m^2, start (-2.5, 0), goal (2.5, 0).
+deep_slot (round 3, docs/experiments/case23/README.md): narrow_gap with 1.6 m thick walls, a 0.8 m slot whose
+inner faces run along the way through; v0 = 0.15^2 m^2, start (-2.5, 0), goal (2.5, 0).
 
 Outputs (under --out-dir, default docs/experiments/case23; benchmarks.results): series/<scene>_series.json,
 latest.json {"machine","commit","rows":[...]} and latest.md (a named --stem: named/<STEM>.json/.md);
@@ -86,15 +86,16 @@ class Experiment:
     name: str
     q: int = 2
     # slack weights: at w = 1 the spatial row holds the heading on an uncertain wall edge
-    # and the robot never lets go of it (see docs/case23.md); 0.01 lets the goal win
+    # and the robot never lets go of it (see docs/experiments/case23/README.md); 0.01 lets the goal win
     w_pi: float = 0.01
     w_eta: float = 0.01
     perception: str = "soft"
     angular: bool = False  # Case III: the angular row takes d_eta from the EIG
     model: str = "unicycle"  # "unicycle" | "drone" (camera yaw independent of motion)
-    planned: bool = False  # follow shared.planning routes on the belief, replanned (docs/case23.md)
+    planned: bool = False  # follow shared.planning routes on the belief, replanned (docs/experiments/case23/README.md)
     backend: str | None = None  # the directions backend; None: Config.backend
-    look: bool = False  # look-ahead phase: approach the blocked short way while it may open (docs/case23.md)
+    # look-ahead phase: approach the blocked short way while it may open (docs/experiments/case23/README.md)
+    look: bool = False
     mask: str = "risk"  # "risk": eq. 8-10 along the route; "route": the non-ground splats within 1 m of it
 
 
@@ -106,7 +107,7 @@ EXPERIMENTS = {
     "off": Experiment("off", perception="off"),
     "hard": Experiment("hard", perception="hard", angular=True),
     # the drone: the rows act on the yaw rate only, so a high slack weight cannot stall it
-    # planned rows (issue 15, docs/case23.md "Scenes where looking matters"): the route from the
+    # planned rows (issue 15, docs/experiments/case23/README.md "Scenes where looking matters"): the route from the
     # planner on the current belief, PathTracker as u_ref, replanned every REPLAN_EVERY ticks
     "uni_off": Experiment("uni_off", perception="off", planned=True),
     "uni_soft": Experiment("uni_soft", angular=True, planned=True),
@@ -116,7 +117,7 @@ EXPERIMENTS = {
     "drone_hard": Experiment("drone_hard", perception="hard", angular=True, model="drone", planned=True),
     "drone_soft_proxy": Experiment("drone_soft_proxy", w_pi=10.0, w_eta=10.0, angular=True, model="drone",
                                    planned=True, backend="proxy"),
-    # the look-ahead phase (docs/case23.md, "Look-ahead phase"): while the short (mean-map) route is
+    # the look-ahead phase (docs/experiments/case23/README.md, "Look-ahead phase"): while the short (mean-map) route is
     # blocked under the belief, follow it towards its blocked part and look; give up after a hold.
     # drone_off_look is the control row: the same route policy with perception off (camera along travel)
     "drone_soft_look": Experiment("drone_soft_look", w_pi=10.0, w_eta=10.0, angular=True, model="drone",
@@ -143,7 +144,7 @@ PLANNED = ("uni_off", "uni_soft", "uni_hard", "drone_off", "drone_soft", "drone_
            "drone_soft_look_w1", "drone_soft_look_w100", "drone_soft_look_route", "uni_soft_w0.1",
            "uni_soft_look_w0.1")
 # the planner needs h_s >= h_margin + 0.05 m; the clearance preference is short so a 0.8 m gap is not
-# dearer than the way round (docs/case23.md)
+# dearer than the way round (docs/experiments/case23/README.md)
 PLAN_OPTIONS = PlanOptions(clearance_free=0.05, clearance_check=0.03, clearance_pref=0.2)
 REPLAN_EVERY = 20  # ticks (1 s)
 SWITCH_GAIN_M = 0.3  # a new route replaces the current one when at least this much shorter [m]
@@ -174,14 +175,15 @@ class Setup:
 SETUPS = {
     "narrow_gap": Setup("narrow_gap", 0.1 ** 2, (-2.0, 0.0, 0.0), (2.0, 0.0), 400, None, {"gap": 0.6}),
     "stonehenge": Setup("stonehenge", 0.05 ** 2, (-3.0, 0.4, 0.0), (3.0, 0.4), 500, 3.0),
-    # closed under the prior, open on the mean map (docs/case23.md); the start heading of planned
+    # closed under the prior, open on the mean map (docs/experiments/case23/README.md); the start heading of planned
     # rows is along the first route
     "narrow_gap_closed": Setup("narrow_gap_closed", 0.15 ** 2, (-2.0, 0.0, 0.0), (2.0, 0.0), 800, None,
                                {"gap": 0.8}, builder="narrow_gap"),
     "side_gap": Setup("side_gap", 0.15 ** 2, (-2.0, 0.0, 0.0), (2.0, 0.0), 800, None, {}, probe=(0.0, 1.6)),
-    # round 3 (docs/case23.md): the slot's inner faces run along the way through (seen edge-on along travel)
+    # round 3 (docs/experiments/case23/README.md): the slot's inner faces run along the way through
+    # (seen edge-on along travel)
     "deep_slot": Setup("deep_slot", 0.15 ** 2, (-2.5, 0.0, 0.0), (2.5, 0.0), 900, None, {}),
-    # round 4 (docs/case23.md): a door beside the way round; its near jamb is never in a forward view
+    # round 4 (docs/experiments/case23/README.md): a door beside the way round; its near jamb is never in a forward view
     "side_door": Setup("side_door", 0.15 ** 2, (-2.5, 0.0, 0.0), (0.0, 2.2), 1000, None, {}, probe=(0.0, 0.85),
                        short_probe=(0.0, 1.4)),
     # round 4b: the same map, the start 0.8 m past the door (the door behind the first leg)
@@ -475,7 +477,7 @@ def run(
            "h_s_probe_initial": float(h_probe0), "h_s_probe_final": float(h_probe1),
            "backend": (exp.backend or cfg.backend) if exp.perception != "off" else None,
            "directions_s": round(t_dirs, 2), "observations_s": round(t_obs, 2)}
-    # the fields of issue 15 (task_unc_reduction: docs/case23.md)
+    # the fields of issue 15 (task_unc_reduction: docs/experiments/case23/README.md)
     slack = [max(a or 0.0, b or 0.0) for a, b in zip(series["delta_pi"], series["delta_eta"])]
     row.update(model=exp.model, perception=exp.perception, t_goal_s=reached_t, task_unc_reduction=red,
                slack_active_frac=float(np.mean([v > 1e-6 for v in slack])) if slack else 0.0,
@@ -502,7 +504,7 @@ def table(rows: list[dict]) -> str:
 
 
 def planned_table(rows: list[dict]) -> str:
-    """The planned rows with issue 15's fields (task_unc_reduction: docs/case23.md)."""
+    """The planned rows with issue 15's fields (task_unc_reduction: docs/experiments/case23/README.md)."""
     out = ("| scene | experiment | model | perception | backend | w_pi | look | reached | t goal [s] | route | "
            "path [m] | collisions | task unc. red. | task, no ground | decisive unc. red. | path unc. red. | "
            "EIG acquired | slack active | min h_s [m] | infeasible QP | h_s(gap) start -> end [m] |\n"

@@ -20,7 +20,7 @@ command over the same router hop at about the same moment.
 Missed ticks come from the simulator itself: the "sim.control" {"op": "status"} query,
 read at the start and the end of the measurement window; `missed_ticks` counts control
 periods whose deadline had already passed when the loop came back to wait (see
-docs/loop.md). `unanswered` = states of the window for which no command arrived at all;
+docs/design/loop.md). `unanswered` = states of the window for which no command arrived at all;
 `stale_ticks` = ticks the simulator braked because its latest command was too old.
 `cpu_percent` = CPU time of each service over the window (100 = one core), from /proc.
 Writes docs/experiments/loop/latest.json (rows per rate) and prints a table.
@@ -487,7 +487,7 @@ def main(argv: list[str] | None = None) -> int:
                      "that state's t_wall (sim.control 'latency' histogram, 10 us bins); missed ticks from "
                      "sim.control status; state_hop_router = sim.state to a client probe through the router, "
                      "in the first probe_window_s of the window, after which the probe unsubscribes "
-                     "(see docs/loop.md); state_hop = sim.state t_wall to the controller's callback over the "
+                     "(see docs/design/loop.md); state_hop = sim.state t_wall to the controller's callback over the "
                      "loop's own link, cmd_hop = ctrl.cmd t_wall to the simulator's receipt, handoff = callback "
                      "to tick thread (ctrl/telemetry_slow and the simulator's histogram, the whole window); "
                      "floor = benchmarks.pingpong one-way, run first, alone",

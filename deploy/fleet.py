@@ -32,7 +32,7 @@ its verdicts and SIGKILLs the process it started ("stalled: <reason>" in the ser
 and the restart above brings it back.
 
 With auth = "acl" (the default) every session authenticates (usrpwd) as `<robot>.<role>`, and
-each router enforces the generated default-deny ACL (`fleet_access_control`; docs/fleet.md,
+each router enforces the generated default-deny ACL (`fleet_access_control`; docs/design/fleet.md,
 "The bus is authenticated").
 """
 
@@ -286,10 +286,10 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
     then brakes by itself (its --command-max-age; the one-robot graph's default is 0.2 s = 10
     ticks at 50 Hz). The rows' 1 cm sampled-data margin covers one period of hold; on the loaded
     machine the controller's up-to-0.1 s wait for late terms made the simulator hold a command
-    for 5-6 periods, and the 10-minute run grazed floaters by up to 2.8 mm (docs/fleet.md).
+    for 5-6 periods, and the 10-minute run grazed floaters by up to 2.8 mm (docs/experiments/fleet/README.md).
 
     planner: the site planner on h0, required by every controller (routes round the stones); False
-    (the default: on 2 cores it measured worse, docs/fleet.md): no planner, each controller flies
+    (the default: on 2 cores it measured worse, docs/experiments/fleet/README.md): no planner, each controller flies
     straight at its goal (the nominal controller)."""
     if not 1 <= robots <= 64 or not 1 <= hosts <= 16:
         raise ValueError(f"robots 1..64 and hosts 1..16, got {robots}, {hosts}")

@@ -3,14 +3,14 @@
 
     python examples/zenoh_subscriber.py --log-dir runs/up [--count 20] [--key sim/state]
 
-The bus is authenticated (docs/security.md): a session without credentials is refused by the
+The bus is authenticated (docs/reference/security.md): a session without credentials is refused by the
 router. Every run of the supervisor writes a read-only identity for tools,
 `<log-dir>/zenoh-auth/operator.json` ({"users": {"operator": PASSWORD}, "default": "operator"});
 this uses it for `transport.auth.usrpwd`. The router's endpoint is in
 `<log-dir>/supervisor.state.json` ("router"). The operator identity may only subscribe and
 send read-only queries: a put from it is dropped by the router.
 
-A message is a msgpack envelope {"v": schema version, "kind", "body"} (docs/wire.md); an array
+A message is a msgpack envelope {"v": schema version, "kind", "body"} (docs/reference/wire.md); an array
 is a map {"__nd__": true, "dtype", "shape", "data": bytes}.
 Exit status: 0 when --count messages arrived, 1 otherwise.
 """
@@ -38,7 +38,7 @@ def array_hook(obj: dict) -> object:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--log-dir", required=True, help="the graph's log dir (splatpilot up --log-dir, default runs/up)")
-    ap.add_argument("--key", default="sim/state", help="a key relative to <prefix>/<robot>/ (docs/wire.md)")
+    ap.add_argument("--key", default="sim/state", help="a key relative to <prefix>/<robot>/ (docs/reference/wire.md)")
     ap.add_argument("--prefix", default="splatpilot", help="the graph's [graph] prefix")
     ap.add_argument("--count", type=int, default=20)
     ap.add_argument("--timeout", type=float, default=30.0)

@@ -17,7 +17,7 @@
 
 The gateway URL and token: --url/--token, else $SPLATPILOT_URL/$SPLATPILOT_TOKEN, else
 the state file of `splatpilot up` (--state, $SPLATPILOT_STATE, ./runs/up/up.json).
-See docs/operator.md.
+See docs/guide/operator.md.
 
 Exit codes: 0 ok, 1 the run failed (collision, goal not reached, gateway unreachable,
 a service down), 2 bad usage or input (bad parameter value, bad token).

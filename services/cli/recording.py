@@ -61,7 +61,7 @@ def headless_hint(files: str) -> str:
     return (f"no display (ssh, a server)? `rerun --serve-web --bind 127.0.0.1 --web-viewer-port 9090 {files}` "
             f"serves the rerun web viewer; open the URL it prints (http://127.0.0.1:9090?url=...; from another "
             f"machine forward both ports: ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 HOST). Live while a "
-            f"graph runs: `splatpilot up --set rerun_web=9090` (docs/operator.md)")
+            f"graph runs: `splatpilot up --set rerun_web=9090` (docs/guide/operator.md)")
 
 
 def cmd_record(state_file: str | None) -> int:

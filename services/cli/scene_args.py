@@ -83,7 +83,7 @@ def add_map_args(p: argparse.ArgumentParser, scene_default: str | None) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--scene", default=scene_default, type=scene_name,
                      help=f"a built-in scene (default: {scene_default or 'the graph var, stonehenge'})")
-    src.add_argument("--ply", default=None, help="your own 3DGS PLY instead (docs/own_scene.md)")
+    src.add_argument("--ply", default=None, help="your own 3DGS PLY instead (docs/guide/own_scene.md)")
     p.add_argument("--scale", type=float, default=1.0, help="with --ply: x_world = scale * x_file + translate")
     p.add_argument("--translate", type=xyz, default=None, metavar="X,Y,Z",
                    help="with --ply: the translation [m] after scaling (write --translate=-1,0,0 for a leading -)")

@@ -372,7 +372,7 @@ class ControllerService:
                          ctrl_ms=(time.perf_counter() - t0) * 1e3,
                          latency_ms=None if t_sent is None else (time.time() - t_sent) * 1e3,
                          # the loop's own state link (sim -> this process's callback), then the
-                         # callback -> tick thread hand-off: docs/loop.md, "the loop's own hops"
+                         # callback -> tick thread hand-off: docs/design/loop.md, "What runs"
                          state_hop_ms=None if t_sent is None else (state["_t_recv_wall"] - t_sent) * 1e3,
                          handoff_ms=(t_woke - state["_t_recv"]) * 1e3)
         self.node.publish(self.keys.ctrl_telemetry, "ctrl.telemetry", telemetry,
@@ -385,7 +385,7 @@ class GoalFile:
     """goal.json (what a restarted controller resumes), written on a thread of its own: a goal's
     status changes on the tick's thread (GoalBook.reference), and the write's fsync held a 200 Hz
     tick for 65 ms at a goal's arrival, long enough for the simulator to brake on 13 ticks
-    (docs/loop.md, round 6). The newest record wins; each is written whole (a temporary file,
+    (docs/decisions/0001-goal-file-off-the-tick.md). The newest record wins; each is written whole (a temporary file,
     fsync, then an atomic rename: shared.osutil.atomic_write), so a reader sees the old goal or
     the new one."""
 

@@ -1,2 +1,2 @@
 """The site safety service of a fleet: one process answers every robot's states with the map's
-safety row and the inter-robot rows (shared.safety.fleet); docs/fleet.md."""
+safety row and the inter-robot rows (shared.safety.fleet); docs/design/fleet.md."""

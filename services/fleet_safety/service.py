@@ -11,7 +11,7 @@ and the pair rows against the other robots (pair_A [K, m], pair_b, pair_h, pair_
 pair_robots, and pair_p / pair_v: the other robots' states, for the give-way rule). A
 neighbour's age is the wall time since its state's stamp (the hosts share a clock: one
 machine here, NTP/PTP across machines) plus one control period; older than t_free it is
-held frozen (docs/fleet.md: why that is safe in the star topology).
+held frozen (docs/design/fleet.md: why that is safe in the star topology).
 
 When this service cannot hear a robot's host (a partition), that robot gets no terms and its
 controller brakes within safety_max_age_s; the others are answered as before, with the

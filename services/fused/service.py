@@ -1,4 +1,4 @@
-"""Safety and controller in one process: the loop's optional fused variant (docs/loop.md).
+"""Safety and controller in one process: the loop's optional fused variant (docs/design/loop.md).
 
     python -m services.fused --connect tcp/127.0.0.1:7447 --model double_integrator --state-dir DIR
 

@@ -1,6 +1,6 @@
 """The map belief: per-splat position variance from the Fisher information of the views taken.
 
-Laplace approximation of the posterior over a splat's mean mu_i (docs/case23.md derives it):
+Laplace approximation of the posterior over a splat's mean mu_i (docs/design/belief.md derives it):
     prior        mu_i ~ N(mu_hat_i, v0_i I)                      (v0 = the initial pos_var)
     likelihood   y = render(mu) + n,  n ~ N(0, sigma_y^2 I)      (RGB, and depth weighted as in
                                                                   shared.perception.fisher)

@@ -219,7 +219,7 @@ def braking_row(bv: BarrierValue,
     h_b >= 0 says the robot can stop, braking at a_max, within its clearance h in ANY
     direction, so tangential speed is limited too. The HOCBF limits only the approach speed
     grad h^T v, and sliding along a surface into a concave corner of the soft-min then asks
-    for more than the input box gives (docs/case1.md). With v' = a + A u the row is
+    for more than the input box gives (docs/experiments/case1/README.md). With v' = a + A u the row is
         grad h^T v - v^T (a + A u) / a_max >= -gamma_s alpha_s(h_b).
     Braking, u = -a_max v/|v| (A = I), gives h_b' = grad h^T v + |v| >= 0 whenever
     |grad h| <= 1, so for h_b >= 0 the row is feasible within the box when
@@ -284,7 +284,7 @@ def backup_terms(model: RelativeDegree2, x: np.ndarray,  # x [n]
                  barrier: Barrier, bv: BarrierValue, params: Params) -> SafetyTerms:
     """"backup": the backup row while h_s >= h_margin, else the exact HOCBF (recovery: with
     alpha_s linear on negative values it asks for an outward acceleration that grows with the
-    depth, so the robot leaves the margin; docs/maths.md)."""
+    depth, so the robot leaves the margin; docs/design/maths.md)."""
     terms = backup_row(model, x, barrier, bv, params)
     if terms.f_star > 0.0:
         return terms
@@ -366,7 +366,7 @@ def perception_rows(model: RobotModel, x: np.ndarray,  # x [n]
     row_pi = Row(dirs.d_pi @ C, float(-dirs.d_pi @ c - params.gamma_pi * alpha_pi), h_pi)
     # the cone of h_pi around d_eta too: <eta, d_eta> alone is >= cos(largest heading offset) > 0
     # with a sampled d_eta and never binds; with the cone it binds when the best heading is more
-    # than phi_max away (docs/maths.md)
+    # than phi_max away (docs/design/maths.md)
     h_eta = float(eta @ dirs.d_eta) - math.cos(params.phi_max)
     row_eta = Row(dirs.d_eta @ C, float(-dirs.d_eta @ c - params.gamma_eta * params.k_eta * h_eta), h_eta)
     return row_pi, row_eta

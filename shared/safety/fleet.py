@@ -19,7 +19,7 @@ the true segment lies within delta_j(tau) of the stale one and the stale h_ij is
 bound on the true one. A neighbour whose state is older than `t_free` is held frozen
 (delta_j(t_free)): the fleet's rule is that a robot whose safety input from the site is
 older than `t_free` brakes (the controller's safety_max_age_s), and braking keeps it on its
-stopping segment; docs/fleet.md states where that assumption holds (star topology, the site
+stopping segment; docs/design/fleet.md states where that assumption holds (star topology, the site
 safety service).
 
 The row (envelope theorem at the closest pair (f*, g*), n the unit vector from q_j* to q_i*):

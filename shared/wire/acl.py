@@ -27,7 +27,7 @@ From the table:
 The router (`python -m services.router --auth-dir DIR`) reads the three files; each service
 gets only its own user and password (SPLATPILOT_ZENOH_USER / SPLATPILOT_ZENOH_PASSWORD, set
 by the supervisor), which `shared.wire.config.zenoh_config` adds to its session config.
-See docs/security.md.
+See docs/reference/security.md.
 """
 
 from __future__ import annotations

@@ -43,7 +43,7 @@ ERROR_KIND = "error"
 
 # Known message kinds -> fields a body must carry (decode checks their presence; extra
 # fields are allowed, so a producer may add fields without breaking consumers).
-# Unknown kinds are accepted with no field check. docs/wire.md documents every field.
+# Unknown kinds are accepted with no field check. docs/reference/wire.md documents every field.
 KINDS: dict[str, tuple[str, ...]] = {
     # simulator
     "sim.state": ("stamp", "seq", "x"),

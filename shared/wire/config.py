@@ -1,11 +1,11 @@
 """One helper builds every Zenoh config.
 
-Topology (see deploy/README.md and docs/wire.md): one Zenoh router process
+Topology (see deploy/README.md and docs/reference/wire.md): one Zenoh router process
 (`python -m services.router`, started by the supervisor) listens on
 tcp/127.0.0.1:<port>; every service opens its session in *client* mode connected to
 it. Multicast scouting is off, so nothing leaves loopback unless a config file says so.
 
-The loop's services may instead run as *peers* (graph [zenoh] peers, docs/loop.md): each
+The loop's services may instead run as *peers* (graph [zenoh] peers, docs/design/loop.md): each
 listens on a loopback port of its own and connects to the router and to the other peers (the
 supervisor passes their endpoints; gossip, on for peers and the router, off for clients, adds
 what it learns), so a loop message crosses one TCP link instead of two. A peer accepts only
@@ -148,7 +148,7 @@ def zenoh_config(
     # map chunks) in a 16 MiB pool per process; each receiver, the router first, maps and
     # locks the pool of every process that ever sent it one and never lets go: +19 MB in the
     # router per restart of a sender (zenoh 1.9 and 1.10.2; eclipse-zenoh/zenoh#2787), the
-    # memory steps of the chaos soak (docs/loop.md). The loop's messages (~270 B) are below
+    # memory steps of the chaos soak (docs/decisions/0004-shared-memory-off.md). The loop's messages (~270 B) are below
     # the threshold: SHM never made them faster (benchmarks/pingpong.py).
     cfg.insert_json5("transport/shared_memory/enabled", "false")
     if lease_ms is not None:

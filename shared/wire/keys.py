@@ -1,6 +1,6 @@
 """Key expressions: every key of one robot under `<prefix>/<robot_id>/`, with checked chunks.
 
-A fleet (issue 18, docs/fleet.md) shares one map per site: with `site` set, the map keys
+A fleet (issue 18, docs/design/fleet.md) shares one map per site: with `site` set, the map keys
 (map/version, map/query, map/update) live under `<prefix>/<site>/` instead, and
 `all_robots(rel)` names one key of every robot (`<prefix>/*/<rel>`).
 """
@@ -56,12 +56,12 @@ class Keys:
     alive_all: str = field(init=False)
     health_all: str = field(init=False)
 
-    # attribute -> relative key (the key table of docs/wire.md)
+    # attribute -> relative key (the key table of docs/reference/wire.md)
     RELATIVE = {
         "sim_state": "sim/state",
         # a copy of every k-th state / telemetry record, at about MONITOR_HZ, for the services
         # off the loop (gateway, planner): they need a recent state, not each one, and at 500 Hz
-        # decoding every message cost them and the router a third of a core (docs/loop.md)
+        # decoding every message cost them and the router a third of a core (docs/decisions/0010-monitor-streams.md)
         "sim_state_slow": "sim/state_slow",
         "sim_collision": "sim/collision",
         "sim_control": "sim/control",

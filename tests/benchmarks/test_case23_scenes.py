@@ -1,4 +1,4 @@
-"""The scenes of benchmarks.case23 where looking matters (docs/case23.md): each gap is closed under
+"""The scenes of benchmarks.case23 where looking matters (docs/experiments/case23/README.md): each gap is closed under
 the prior (h_s < 0, the planner goes the long way) and open on the mean map (the planner passes it)."""
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ def test_gap_closed_under_the_prior_open_on_the_mean(name: str) -> None:
 
 @pytest.mark.slow
 def test_look_phase_heads_for_the_blocked_short_way() -> None:
-    """The look-ahead phase (docs/case23.md): while the short way is blocked only under the belief the
-    route followed is the mean-map one (towards the gap); without it the robot sets off the long way.
+    """The look-ahead phase (docs/experiments/case23/README.md): while the short way is blocked only under
+    the belief the route followed is the mean-map one (towards the gap); without it the robot sets off the long way.
     3 s of side_gap with perception off (the phase is a route policy, the control row of the issue)."""
     from benchmarks.case23 import EXPERIMENTS, Config, run
 

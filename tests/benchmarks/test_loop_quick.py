@@ -1,5 +1,5 @@
 """The loop and ping-pong benchmarks run end to end (short versions; figures come from the
-full runs, docs/loop.md). benchmarks.loop once broke silently when the bus got its ACL: this
+full runs, docs/design/loop.md). benchmarks.loop once broke silently when the bus got its ACL: this
 keeps it working in every topology it offers."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The loop's services as Zenoh peers (graph [zenoh] peers, docs/loop.md): simulator, safety
+"""The loop's services as Zenoh peers (graph [zenoh] peers, docs/design/loop.md): simulator, safety
 and controller link to each other directly, so the loop does not cross the router.
 
 Shown by what only a direct link can do: with the router SIGSTOPped for 2 s the peer loop

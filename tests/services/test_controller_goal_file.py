@@ -1,7 +1,7 @@
 """goal.json is written off the tick's thread (services.controller.service.GoalFile).
 
 A goal's status changes inside the tick (GoalBook.reference); the write's fsync held a 200 Hz
-tick for 65 ms when a goal was reached (docs/loop.md, round 6). Here a disk that holds every
+tick for 65 ms when a goal was reached (docs/decisions/0001-goal-file-off-the-tick.md). Here a disk that holds every
 fsync until it is let go: the caller's puts return while the writer waits, the newest record is
 the one on disk, and every write happened on the writer's own thread."""
 

@@ -1,5 +1,5 @@
 """What can block the safety service's per-state path (issue 14: the 2-minute silent stall;
-the argument is in docs/architecture.md, watchdogs). These pin the facts it rests on:
+the argument is in docs/design/architecture.md, watchdogs). These pin the facts it rests on:
 
 - Zenoh dispatch: a callback that blocks (a slow safety/risk query, a slow map.version or
   params callback) on the same session does not hold back sim.state deliveries;

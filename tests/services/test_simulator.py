@@ -585,7 +585,7 @@ def test_a_command_is_held_at_most_a_few_periods_then_the_robot_brakes() -> None
 
 def test_the_contact_thread_runs_one_priority_below_the_tick() -> None:
     """Where real-time is allowed: a SCHED_FIFO thread that calls _below_the_tick drops by one
-    priority (docs/loop.md, round 4); at normal scheduling nothing changes."""
+    priority (docs/decisions/0009-contact-check-below-the-tick.md); at normal scheduling nothing changes."""
     import os
 
     from services.simulator.service import _below_the_tick
