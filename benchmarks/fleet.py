@@ -218,7 +218,8 @@ def is_brake(status: str) -> bool:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from deploy.fleet import FleetRun, Proc, generate, host_of, netns_check
+    from deploy.fleet import generate, host_of
+    from deploy.fleet_run import FleetRun, Proc, netns_check
     from shared.params import Params
 
     why = netns_check()

@@ -1,4 +1,4 @@
-"""The fleet's stall watchdog: one per host (deploy/fleet.py FleetRun starts it), in that host's
+"""The fleet's stall watchdog: one per host (deploy/fleet_run.py FleetRun starts it), in that host's
 namespace, a Zenoh client of that host's router as `<host>.watchdog`.
 
     python -m deploy.watchdog --connect tcp/10.231.0.11:7447 --rules runs/fleet/watchdog.h1.json
@@ -36,6 +36,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from services.common import ConfigError, run
+from shared.wire.config import zenoh_config
+from shared.wire.keys import Keys
+from shared.wire.node import ServiceNode, stop_on_signals
 from shared.wire.stall import StallRule, StallWatch
 
 log = logging.getLogger("splatpilot.watchdog")
@@ -150,11 +154,6 @@ class Watchdog:
 
 
 def main(connect: list[str], rules_path: str, host: str, stop: threading.Event | None = None) -> int:
-    from services.common import ConfigError
-    from shared.wire.config import zenoh_config
-    from shared.wire.keys import Keys
-    from shared.wire.node import ServiceNode, stop_on_signals
-
     stop = stop_on_signals(stop)
     try:
         dog = Watchdog.from_file(rules_path)
@@ -196,6 +195,4 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 if __name__ == "__main__":
-    from services.common import run
-
     run(lambda a: main([e.strip() for e in a.connect.split(",") if e.strip()], a.rules, a.host), parse_args)

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from deploy.supervisor import Supervisor, load_graph
+from deploy.graph import load_graph
+from deploy.supervisor import Supervisor
 from tests.helpers_proc import ROOT
 
 
@@ -82,7 +83,7 @@ def test_resumed_input_is_not_a_stall_but_a_silent_answerer_is(tmp_path: Path) -
 def test_a_router_restart_is_not_a_stall(tmp_path: Path) -> None:
     """After a router restart the services reconnect one by one: the first heartbeats back do not
     make the ones still reconnecting look stalled (BUS_RETURN_GRACE_S); a SIGSTOP is still found."""
-    from deploy.supervisor import BUS_RETURN_GRACE_S
+    from shared.wire.stall import BUS_RETURN_GRACE_S
 
     sup = Supervisor(load_graph(ROOT / "deploy" / "graph.toml", tmp_path), tmp_path)
     pids = {"simulator": 200, "safety": 100, "gateway": 300}

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from deploy.fleet import STALL_RULES, generate, watchdog_roots
+from deploy.fleet import STALL_RULES, generate
+from deploy.fleet_bus import watchdog_roots
 from deploy.watchdog import RulesError, Watchdog, fleet_name, qualify, resolve_rule
 from shared.wire.stall import StallRule, StallWatch
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from deploy.supervisor import GraphError, load_graph
+from deploy.graph import GraphError, load_graph
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
@@ -246,7 +246,7 @@ def test_first_restart_after_a_long_run_is_immediate() -> None:
     """Backoff.restart_delay: a service that had stayed alive for max_s restarts at once (the loop
     brakes while it is away: this was 0.5 s of every restart's recovery in the chaos soak); a
     crash loop still backs off, doubling to max_s."""
-    from deploy.supervisor import Backoff
+    from deploy.graph import Backoff
 
     b = Backoff(0.5, 10.0)
     assert b.restart_delay(1, was_alive_for=10.0) == 0.0

@@ -16,14 +16,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from deploy.fleet import (
-    ROUTER_LEASE_MS,
-    fleet_access_control,
-    generate,
-    new_zid,
-    router_config,
-    write_fleet_auth,
-)
+from deploy.fleet import generate
+from deploy.fleet_bus import ROUTER_LEASE_MS, fleet_access_control, new_zid, router_config, write_fleet_auth
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode

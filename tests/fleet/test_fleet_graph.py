@@ -13,7 +13,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from deploy.fleet import FleetRun, check_graph, generate, host_of, load, netns_check, realtime_allowed, to_toml
+from deploy.fleet import check_graph, generate, host_of, load, to_toml
+from deploy.fleet_run import FleetRun, netns_check, realtime_allowed
 
 ROOT = Path(__file__).resolve().parents[2]
 

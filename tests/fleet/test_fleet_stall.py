@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from deploy.fleet import FleetRun, generate, netns_check
+from deploy.fleet import generate
+from deploy.fleet_run import FleetRun, netns_check
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy.supervisor import load_graph
+from deploy.graph import load_graph
 from services.gateway.state import STALL_RULES
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys

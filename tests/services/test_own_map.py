@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.supervisor import load_graph
+from deploy.graph import load_graph
 from services.cli.scene_args import load_scene, map_sets, parse_xyz, start_goal
 from shared.maps.ply import write_ply
 from shared.maps.scenes import SCENE_NAMES, make_scene

@@ -52,7 +52,7 @@ def test_table_is_valid_and_each_key_has_one_owner() -> None:
 
 def test_graph_keys_agree_with_the_table(tmp_path: Path) -> None:
     """deploy/graph.toml's pubs/subs/queryables/gets (documentation) never grant more than the table."""
-    from deploy.supervisor import load_graph
+    from deploy.graph import load_graph
 
     graph = load_graph(ROOT / "deploy" / "graph.toml", tmp_path)
     role_of = {"pubs": "pub", "subs": "sub", "queryables": "queryable", "gets": "get"}

@@ -33,7 +33,7 @@ def test_every_kind_is_named_in_the_table():
 def test_graph_keys_match_the_table(tmp_path):
     """deploy/graph.toml's pubs/subs/queryables/gets are keys of the table, and every key the
     table says is published (or a queryable) has a publisher (or a queryable) in the graph."""
-    from deploy.supervisor import load_graph
+    from deploy.graph import load_graph
 
     rows = {r[1].replace("\\", ""): r for r in _table_rows()}
     graph = load_graph(ROOT / "deploy" / "graph.toml", tmp_path)

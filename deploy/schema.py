@@ -1,0 +1,113 @@
+"""The graph file's format as a typed model (pydantic), and the JSON schema generated from it.
+
+    python -m deploy.graph schema > graph.schema.json
+
+`GraphFile` is one graph file (deploy/graph.toml): [graph], [zenoh], [vars], [defaults] and the
+[[service]] entries, each field with its type, range and default. deploy/graph.py's loader takes
+its field names from here (SECTIONS, DEFAULT_FIELDS, SERVICE_FIELDS, STALL_FIELDS), so the schema
+and the loader name the same fields; the loader keeps its own checks and messages (the file, the
+service and the field), resolves the placeholders and applies `when`, --only and --set.
+tests/deploy/test_graph_schema.py checks that deploy/graph.toml validates against the model.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Scalar = str | int | float | bool  # a TOML value that a placeholder, an argument or a variable may hold
+
+
+class _Table(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class GraphSection(_Table):
+    """[graph]: the robot, the key prefix and the supervisor's deadlines."""
+    robot: str = "r0"
+    prefix: str = "splatpilot"
+    alive_timeout_s: float = Field(30.0, description="per service: its liveliness token must appear within this")
+    stop_grace_s: float = Field(5.0, description="SIGINT, then SIGTERM after this, SIGKILL 2 s later")
+    lost_kill_s: float = Field(15.0, description="a running service without its token this long is restarted")
+
+
+class ZenohSection(_Table):
+    """[zenoh]: the router the supervisor runs (or an external one), the bus's auth, the peers."""
+    router: bool = Field(True, description="run `python -m services.router`; false: connect to an external one")
+    listen: str = Field("tcp/127.0.0.1:0", description="the router's endpoint (port 0: a free loopback port)")
+    connect: str | None = Field(None, description="the external router (router = false)")
+    config_file: str | None = Field(None, description="a Zenoh config for the router (json5)")
+    auth: Literal["acl", "usrpwd", "off"] = Field(
+        "acl", description="acl: per-run credentials + shared.wire.acl's access control; usrpwd: credentials "
+                           "only; off: an open bus")
+    peers: list[str] = Field(default_factory=list, description="services run as Zenoh peers linked directly")
+
+
+class BackoffTable(_Table):
+    """A service's restart backoff: initial_s doubling to max_s."""
+    initial_s: float = Field(0.5, gt=0)
+    max_s: float = Field(10.0, gt=0)
+
+
+class StallTable(_Table):
+    """A service's progress rule (shared/wire/stall.py): keys as in its subs (input) and pubs (output)."""
+    input: str | None = Field(None, description="one of its subs; needs an output")
+    output: str | None = Field(None, description="one of its pubs")
+    after_s: float = Field(gt=0, description="no heartbeat (or no output growth) this long: stalled")
+    startup_s: float = Field(30.0, gt=0, description="the deadline before its first output since a start")
+
+
+RestartPolicy = Literal["always", "on-failure", "never"]
+
+
+class DefaultsSection(_Table):
+    """[defaults]: what every [[service]] gets unless it states its own (env is merged)."""
+    restart: RestartPolicy | None = None
+    max_restarts: int | None = Field(None, ge=0)
+    backoff: BackoffTable | None = None
+    alive_timeout_s: float | None = None
+    env: dict[str, Scalar] | None = None
+
+
+class ServiceEntry(_Table):
+    """One [[service]]: a module (`python -m`) or a command, its arguments, keys and policies."""
+    name: str = Field(description="a key chunk: its liveliness token is <prefix>/<robot>/alive/<name>")
+    module: str | None = Field(None, description="run as `python -m <module> <args>` (exactly one of module, command)")
+    command: list[Scalar] | None = Field(None, description="run as `<command> <args>`")
+    args: list[Scalar] = Field(default_factory=list, description="placeholders {name} filled at load")
+    env: dict[str, Scalar] = Field(default_factory=dict, description="merged over [defaults] env")
+    restart: RestartPolicy = "always"
+    max_restarts: int = Field(5, ge=0)
+    backoff: BackoffTable = Field(default_factory=BackoffTable)
+    alive_timeout_s: float | None = Field(None, description="default: [graph] alive_timeout_s")
+    doc: Any = ""
+    stall: StallTable | None = None
+    nice: int = Field(0, ge=0, le=19, description="CPU niceness: services off the control loop yield the CPU to it")
+    rt_priority: int = Field(0, ge=0, le=99, description="SCHED_FIFO priority while the var realtime = \"on\"")
+    when: str | None = Field(None, description="\"var=value\" or \"var!=value\": run it only then (a graph variant)")
+    spare: bool = Field(False, description="keep a warm spare (deploy/spare.py) to restart it from (module only)")
+    pubs: list[str] = Field(default_factory=list, description="keys relative to <prefix>/<robot>/ (Keys.RELATIVE)")
+    subs: list[str] = Field(default_factory=list)
+    queryables: list[str] = Field(default_factory=list)
+    gets: list[str] = Field(default_factory=list)
+
+
+class GraphFile(_Table):
+    """A splatpilot process graph (deploy/graph.toml), run by `python -m deploy.supervisor`."""
+    graph: GraphSection = Field(default_factory=GraphSection)
+    zenoh: ZenohSection = Field(default_factory=ZenohSection)
+    vars: dict[str, Scalar] = Field(default_factory=dict, description="free placeholders; *_port = 0: a free port")
+    defaults: DefaultsSection = Field(default_factory=DefaultsSection)
+    service: list[ServiceEntry] = Field(default_factory=list)
+
+
+SECTIONS = tuple(GraphFile.model_fields)
+DEFAULT_FIELDS = tuple(DefaultsSection.model_fields)
+SERVICE_FIELDS = frozenset(ServiceEntry.model_fields)
+STALL_FIELDS = tuple(StallTable.model_fields)
+
+
+def json_schema() -> dict[str, Any]:
+    """The JSON schema of a graph file, generated from GraphFile."""
+    return GraphFile.model_json_schema()
