@@ -16,7 +16,8 @@ from __future__ import annotations
 import argparse
 
 from services.common import add_map_source_args, add_node_args, endpoints, floats, map_source_from_args, run
-from services.simulator.service import SimulatorConfig, main
+from services.simulator.config import SimulatorConfig
+from services.simulator.service import main
 from shared.params import Params
 from shared.wire.node import MONITOR_HZ
 

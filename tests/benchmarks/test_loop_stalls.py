@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 
 from benchmarks.loop import StealSampler, stalls_beside_steal
-from services.simulator.service import TickTimes
+from services.simulator.timing import TickTimes
 
 
 def test_stalls_are_noted_and_matched_with_the_steal_around_them() -> None:

@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.simulator.service import STALE_RUN_LOGGED, Simulation, SimulatorConfig, log_outages
+from services.simulator.config import SimulatorConfig
+from services.simulator.service import log_outages
+from services.simulator.simulation import STALE_RUN_LOGGED, Simulation
 from shared.maps.scenes import make_scene
 from shared.safety.dynamics import DoubleIntegrator3D
 from shared.wire.config import zenoh_config
@@ -148,7 +150,7 @@ def test_the_contact_checker_reports_every_contact_of_the_inline_check() -> None
     """Off the tick, the checker reports the same contacts (stamp, splat, clearance) as the
     inline exact check, and checks every position the bound could not clear; a slow check
     makes ticks wait (never skip) once CONTACT_LAG_MAX positions are pending."""
-    from services.simulator import service as simsvc
+    from services.simulator import contact as simcontact
 
     tiny = make_scene("tiny").map
     cfg = SimulatorConfig(position=NEAR_BOX, r_v=0.05, rate_hz=50)
@@ -186,7 +188,7 @@ def test_the_contact_checker_reports_every_contact_of_the_inline_check() -> None
             d = np.linalg.norm(Q - p, axis=1)
             assert bool(np.any((Q == p).all(axis=1) | (d < reach))), p
         if slow_s:
-            assert sim.status()["contact_lag_max"] <= simsvc.CONTACT_LAG_MAX
+            assert sim.status()["contact_lag_max"] <= simcontact.CONTACT_LAG_MAX
 
 
 def test_config_is_checked() -> None:
@@ -400,7 +402,7 @@ def test_driving_into_an_obstacle_is_a_collision(sim) -> None:
     assert state["position"] == hit["position"]
     # the exact check runs off the tick (contact checker): `collided` is set in a state at most
     # CONTACT_LAG_MAX ticks after the one where the contact happened, and stays set
-    from services.simulator.service import CONTACT_LAG_MAX
+    from services.simulator.contact import CONTACT_LAG_MAX
 
     flagged = wait_until(lambda: next((s for s in ctl.since(hit["stamp"]) if s["collided"]), None), 5,
                          "a state with collided set")
@@ -465,7 +467,7 @@ def test_command_latency_histogram_counts_the_first_answer_of_each_state() -> No
     """Latency = receipt of the first command answering a state - that state's t_wall; a second
     answer, an unknown stamp and a stamp older than the ring are not counted; percentiles come
     out of the histogram to its bin width."""
-    from services.simulator.service import CommandLatency
+    from services.simulator.timing import CommandLatency
 
     lat = CommandLatency()
     rng = np.random.default_rng(0)
@@ -492,7 +494,7 @@ def test_command_hop_histogram_takes_only_a_finite_number_t_wall() -> None:
     """The command's own hop (its t_wall -> receipt) is counted beside the loop's latency, for
     the first answer only; a t_wall that is missing, not a number, a bool or not finite is a
     stranger's field and is skipped (the latency itself is still counted)."""
-    from services.simulator.service import CommandLatency
+    from services.simulator.timing import CommandLatency
 
     lat = CommandLatency()
     for k, t_sent in enumerate([1000.0003, None, "1000", True, float("nan"), float("inf"), 1000]):
@@ -533,7 +535,7 @@ def test_state_file_keeps_the_newest_intact_record(tmp_path: Path) -> None:
     """Two checksummed slots: the newest intact write wins across reopenings (a restarted
     simulator's seq starts at 0 again); a torn slot falls back to the previous write; no
     file or nothing intact is None, and a run resumes from what the last one saved."""
-    from services.simulator.service import StateFile
+    from services.simulator.simulation import StateFile
 
     path = str(tmp_path / "sim.state")
     assert StateFile.read(path) is None
@@ -588,7 +590,7 @@ def test_the_contact_thread_runs_one_priority_below_the_tick() -> None:
     priority (docs/decisions/0009-contact-check-below-the-tick.md); at normal scheduling nothing changes."""
     import os
 
-    from services.simulator.service import _below_the_tick
+    from services.simulator.contact import _below_the_tick
 
     seen: dict[str, object] = {}
 
