@@ -373,6 +373,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
         services = [s for s in services if s.name in only]
 
     if manage_router:
+        assert listen is not None  # the supervisor's own router listens
         router_args = ["--listen", listen, "--robot", robot, "--prefix", prefix]
         if config_file:
             router_args += ["--zenoh-config", config_file]

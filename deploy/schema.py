@@ -27,35 +27,35 @@ class GraphSection(_Table):
     """[graph]: the robot, the key prefix and the supervisor's deadlines."""
     robot: str = "r0"
     prefix: str = "splatpilot"
-    alive_timeout_s: float = Field(30.0, description="per service: its liveliness token must appear within this")
-    stop_grace_s: float = Field(5.0, description="SIGINT, then SIGTERM after this, SIGKILL 2 s later")
-    lost_kill_s: float = Field(15.0, description="a running service without its token this long is restarted")
+    alive_timeout_s: float = Field(default=30.0, description="per service: its alive token must appear within this")
+    stop_grace_s: float = Field(default=5.0, description="SIGINT, then SIGTERM after this, SIGKILL 2 s later")
+    lost_kill_s: float = Field(default=15.0, description="a running service without its token this long is restarted")
 
 
 class ZenohSection(_Table):
     """[zenoh]: the router the supervisor runs (or an external one), the bus's auth, the peers."""
-    router: bool = Field(True, description="run `python -m services.router`; false: connect to an external one")
-    listen: str = Field("tcp/127.0.0.1:0", description="the router's endpoint (port 0: a free loopback port)")
-    connect: str | None = Field(None, description="the external router (router = false)")
-    config_file: str | None = Field(None, description="a Zenoh config for the router (json5)")
+    router: bool = Field(default=True, description="run `python -m services.router`; false: connect to an external one")
+    listen: str = Field(default="tcp/127.0.0.1:0", description="the router's endpoint (port 0: a free loopback port)")
+    connect: str | None = Field(default=None, description="the external router (router = false)")
+    config_file: str | None = Field(default=None, description="a Zenoh config for the router (json5)")
     auth: Literal["acl", "usrpwd", "off"] = Field(
-        "acl", description="acl: per-run credentials + shared.wire.acl's access control; usrpwd: credentials "
-                           "only; off: an open bus")
+        default="acl", description="acl: per-run credentials + shared.wire.acl's access control; usrpwd: "
+                                   "credentials only; off: an open bus")
     peers: list[str] = Field(default_factory=list, description="services run as Zenoh peers linked directly")
 
 
 class BackoffTable(_Table):
     """A service's restart backoff: initial_s doubling to max_s."""
-    initial_s: float = Field(0.5, gt=0)
-    max_s: float = Field(10.0, gt=0)
+    initial_s: float = Field(default=0.5, gt=0)
+    max_s: float = Field(default=10.0, gt=0)
 
 
 class StallTable(_Table):
     """A service's progress rule (shared/wire/stall.py): keys as in its subs (input) and pubs (output)."""
-    input: str | None = Field(None, description="one of its subs; needs an output")
-    output: str | None = Field(None, description="one of its pubs")
+    input: str | None = Field(default=None, description="one of its subs; needs an output")
+    output: str | None = Field(default=None, description="one of its pubs")
     after_s: float = Field(gt=0, description="no heartbeat (or no output growth) this long: stalled")
-    startup_s: float = Field(30.0, gt=0, description="the deadline before its first output since a start")
+    startup_s: float = Field(default=30.0, gt=0, description="the deadline before its first output since a start")
 
 
 RestartPolicy = Literal["always", "on-failure", "never"]
@@ -64,7 +64,7 @@ RestartPolicy = Literal["always", "on-failure", "never"]
 class DefaultsSection(_Table):
     """[defaults]: what every [[service]] gets unless it states its own (env is merged)."""
     restart: RestartPolicy | None = None
-    max_restarts: int | None = Field(None, ge=0)
+    max_restarts: int | None = Field(default=None, ge=0)
     backoff: BackoffTable | None = None
     alive_timeout_s: float | None = None
     env: dict[str, Scalar] | None = None
@@ -73,20 +73,20 @@ class DefaultsSection(_Table):
 class ServiceEntry(_Table):
     """One [[service]]: a module (`python -m`) or a command, its arguments, keys and policies."""
     name: str = Field(description="a key chunk: its liveliness token is <prefix>/<robot>/alive/<name>")
-    module: str | None = Field(None, description="run as `python -m <module> <args>` (exactly one of module, command)")
-    command: list[Scalar] | None = Field(None, description="run as `<command> <args>`")
+    module: str | None = Field(default=None, description="run as `python -m <module> <args>` (or command)")
+    command: list[Scalar] | None = Field(default=None, description="run as `<command> <args>`")
     args: list[Scalar] = Field(default_factory=list, description="placeholders {name} filled at load")
     env: dict[str, Scalar] = Field(default_factory=dict, description="merged over [defaults] env")
     restart: RestartPolicy = "always"
-    max_restarts: int = Field(5, ge=0)
+    max_restarts: int = Field(default=5, ge=0)
     backoff: BackoffTable = Field(default_factory=BackoffTable)
-    alive_timeout_s: float | None = Field(None, description="default: [graph] alive_timeout_s")
+    alive_timeout_s: float | None = Field(default=None, description="default: [graph] alive_timeout_s")
     doc: Any = ""
     stall: StallTable | None = None
-    nice: int = Field(0, ge=0, le=19, description="CPU niceness: services off the control loop yield the CPU to it")
-    rt_priority: int = Field(0, ge=0, le=99, description="SCHED_FIFO priority while the var realtime = \"on\"")
-    when: str | None = Field(None, description="\"var=value\" or \"var!=value\": run it only then (a graph variant)")
-    spare: bool = Field(False, description="keep a warm spare (deploy/spare.py) to restart it from (module only)")
+    nice: int = Field(default=0, ge=0, le=19, description="CPU niceness: off the control loop, yield to it")
+    rt_priority: int = Field(default=0, ge=0, le=99, description="SCHED_FIFO priority while the var realtime = \"on\"")
+    when: str | None = Field(default=None, description="\"var=value\" or \"var!=value\": run it only then")
+    spare: bool = Field(default=False, description="a warm spare (deploy/spare.py) to restart from")
     pubs: list[str] = Field(default_factory=list, description="keys relative to <prefix>/<robot>/ (Keys.RELATIVE)")
     subs: list[str] = Field(default_factory=list)
     queryables: list[str] = Field(default_factory=list)

@@ -119,7 +119,11 @@ class Supervisor:
                          for n, c in self.children.items()},
         }
         text = json.dumps(state, indent=1).encode()
-        atomic_write(self.log_dir / "supervisor.state.json", lambda f: f.write(text))
+
+        def write(f: BinaryIO) -> None:
+            f.write(text)
+
+        atomic_write(self.log_dir / "supervisor.state.json", write)
 
     def _start(self, c: Child, now: float) -> None:
         spec = c.spec
