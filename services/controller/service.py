@@ -39,7 +39,7 @@ from shared.planning.path import Plan
 from shared.safety.cbf import Directions, Row
 from shared.safety.dynamics import make_model
 from shared.safety.filter import filter_input
-from shared.safety.fleet import FleetQP, fleet_filter, rows_from_body
+from shared.safety.fleet import MAX_PAIR_ROWS, fleet_filter, rows_from_body
 from shared.safety.qp import ConflictAwareQP
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
@@ -76,7 +76,8 @@ class ControllerService:
         self.keys = node.keys
         self.model = make_model(config.model, height=config.height)
         self.qp = ConflictAwareQP(self.model.m)
-        self.fleet_qp = FleetQP(self.model.m)  # with a fleet's pair rows in the terms (shared.safety.fleet)
+        # with a fleet's pair rows in the terms (shared.safety.fleet): the same QP, room for them as hard rows
+        self.fleet_qp = ConflictAwareQP(self.model.m, max_hard=MAX_PAIR_ROWS)
         self._monitor = Decimator(config.monitor_hz)  # which telemetry records go to ctrl/telemetry_slow too
         self.params = Params()
         self.params_version = 0
@@ -321,7 +322,7 @@ class ControllerService:
             u = self.model.brake(x, prm)
             status = "brake_no_safety"
             self.counters["brakes"] += 1
-        elif terms.get("pair_A") is not None:  # a fleet: map row + pair rows (shared.safety.fleet), no perception
+        elif terms.get("pair_A") is not None:  # a fleet: map row + pair rows (shared.safety.fleet), perception soft
             row_s = Row(np.asarray(terms["row_A"], dtype=np.float64), float(terms["row_b"]), float(terms["h"]))
             try:
                 pairs = rows_from_body(terms, self.model.m)
@@ -332,7 +333,7 @@ class ControllerService:
                 self.counters["brakes"] += 1
             else:
                 fres, _ = fleet_filter(self.model, self.fleet_qp, x, u_ref, row_s, pairs, prm,  # type: ignore[arg-type]
-                                       goal=None if g is None else g.position)
+                                       goal=None if g is None else g.position, directions=self._fresh_directions())
                 u, status = fres.u, fres.status
         else:
             row_s = Row(np.asarray(terms["row_A"], dtype=np.float64), float(terms["row_b"]), float(terms["h"]))

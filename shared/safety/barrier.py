@@ -92,6 +92,9 @@ class BruteForceBarrier:
     def h(self, p: np.ndarray) -> float:
         return log_sum_exp_min(self.rho(p), None, None, self.beta)[0]
 
+    def h_many(self, points: np.ndarray) -> np.ndarray:  # points [K, 3] -> h_s [K]
+        return np.array([self.h(p) for p in points], dtype=np.float64)
+
     def risk_min(self, points: np.ndarray) -> np.ndarray:
         return np.array([self.rho(p).min() for p in np.atleast_2d(points)])
 

@@ -172,8 +172,7 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
         hs = np.empty(k + 1)
         hs[0], hs[-1] = bv.h, h_end.h
         inner = p + np.outer(fs[1:k] * d, vhat)  # the same floats as p + vhat * (f d), per sample
-        h_many = getattr(barrier, "h_many", None)  # one kernel call for all (SafetyBarrier)
-        hs[1:k] = h_many(inner) if h_many is not None else [barrier.h(q) for q in inner]
+        hs[1:k] = barrier.h_many(inner)  # one kernel call for all (SafetyBarrier)
         n_eval += k - 1
         i = int(np.argmin(hs))
         f_star = fs[i]

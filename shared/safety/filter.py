@@ -30,15 +30,23 @@ class FilterResult:
     info: dict[str, Any] = field(default_factory=dict)
 
 
+def perception_rows_for(model: RobotModel, x: np.ndarray,  # x [n]
+                        directions: Directions | None, params: Params) -> tuple[Row | None, Row | None]:
+    """The perception rows (pi, eta) when asked for and possible: directions given, perception
+    not "off", and the model has a heading; else (None, None)."""
+    if directions is not None and params.perception != "off" and model.heading(x) is not None:
+        return perception_rows(model, x, directions, params)
+    return None, None
+
+
 def filter_input(model: RobotModel, qp: ConflictAwareQP,
                  x: np.ndarray,  # [n]
                  u_ref: np.ndarray,  # [m]
                  row_s: Row, params: Params,
                  directions: Directions | None = None) -> tuple[QPResult, Row | None, Row | None]:
-    """Perception rows (when asked for and possible) + the QP, given the safety row."""
-    row_pi = row_eta = None
-    if directions is not None and params.perception != "off" and model.heading(x) is not None:
-        row_pi, row_eta = perception_rows(model, x, directions, params)
+    """Perception rows (when asked for and possible) + the QP, given the safety row (a fleet
+    robot's pair rows as well: shared.safety.fleet.fleet_filter)."""
+    row_pi, row_eta = perception_rows_for(model, x, directions, params)
     lo, hi = model.u_bounds(params)
     # fail-safe when the safety row is unattainable: brake while moving; at rest, braking
     # does nothing, so push along grad h instead (the box input maximising A_s u)

@@ -80,7 +80,7 @@ centres are at least LANE_IN_M apart across r0's line, and LANE_IN_M is chosen s
 half-row n^T q' >= -gamma_s alpha_s(h)/2 is slack along a straight pass at that lateral
 distance at any speed the PD nominal reaches (sqrt(2) v_max with its per-axis clip): with
 d(L) = sqrt(L^2 + LANE_IN_M^2), min over L of gamma_s alpha_s(d - r_i - r_j - h_margin -
-delta_j)/2 - |v| L / d > 0 (test_lane_keeps_the_passing_row_slack). So FleetQP
+delta_j)/2 - |v| L / d > 0 (test_lane_keeps_the_passing_row_slack). So the QP
 returns r0's nominal except during the at most T_side in which a yielder is still leaving,
 when it is only slowed (the brake input meets every row, so the QP never has to stop it
 for good). r0 reaches its goal by t_0 <= T_free(r0) + T_side + (number of posts) T_detour and is at
@@ -92,36 +92,36 @@ clears a passed post, which is then behind it), while every lower robot gives wa
 in (1). So rk arrives by t_k <= t_(k-1) + T_free(rk) + T_side + (number of posts) T_detour.
 Every robot arrives in finite time; in practice the robots move in parallel (a robot holds
 only while a higher one is within AHEAD_M and coming) and the bound is far from tight.
-Safety is untouched: every row stays hard in FleetQP, and a failed solve brakes. Where the
+Safety is untouched: every row stays hard in the QP, and a failed solve brakes. Where the
 assumptions fail (a target inside clutter that the map row blocks, a goal on another
 robot's line, many robots in a small space) the rows still keep everyone apart; liveness
 is then what the closed-loop tests show, not what is proven here.
 
-`FleetQP` solves  min 1/2 |u - u_ref|^2  s.t. every hard row (the map's safety row and the
-pair rows), u in the box; if it fails or a row is not met within FEAS_TOL the answer is the
-model's brake input, which meets every row whose barrier is >= 0 (never u_ref).
+The QP is the single robot's (`fleet_filter`: shared.safety.qp.ConflictAwareQP, built with
+max_hard = MAX_PAIR_ROWS): min 1/2 |u - u_ref|^2 (+ the perception slacks' cost) s.t. every hard
+row (the map's safety row and the pair rows), the perception rows relaxed, u in the box; if it
+fails or a hard row is not met within FEAS_TOL the answer is the model's brake input, which meets
+every row whose barrier is >= 0 (never u_ref).
 """
 
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-import proxsuite
 
 from shared.params import Params
-from shared.safety.cbf import NEG_SLOPE, Row, alpha_s
+from shared.safety.cbf import NEG_SLOPE, Directions, Row, alpha_s
 from shared.safety.dynamics import nominal_input
-from shared.safety.interfaces import RelativeDegree2, Status
-from shared.safety.qp import project_on_row_and_box
+from shared.safety.filter import perception_rows_for
+from shared.safety.interfaces import RelativeDegree2
+from shared.safety.qp import ConflictAwareQP, QPResult
 
 MAX_PAIR_ROWS = 8  # the nearest neighbours get rows; the others are farther than WATCH_M
 WATCH_M = 3.0  # [m] beyond this pair barrier no row is made (it cannot bind within a tick)
 T_FREE_S = 0.25  # [s] a neighbour state older than this is held frozen (its robot brakes)
-FEAS_TOL = 1e-7
 # the give-way rule (module docstring)
 LANE_IN_M = 0.7  # [m] half-width of a higher-priority robot's lane (centre to centre)
 LANE_OUT_M = 0.85  # [m] where a robot that gives way waits: beyond LANE_IN_M (hysteresis)
@@ -365,61 +365,6 @@ def give_way(position: np.ndarray,  # [3] this robot
     return None if best is None else best[1]
 
 
-@dataclass(frozen=True)
-class FleetQPResult:
-    u: np.ndarray  # [m]
-    status: Status
-    residuals: np.ndarray  # [K] A_k u - b_k (>= 0 when met)
-    solve_ms: float
-
-
-class FleetQP:
-    """min 1/2 |u - u_ref|^2  s.t.  A_k u >= b_k (k < K, all hard), lo <= u <= hi."""
-
-    def __init__(self, m: int, max_rows: int = 1 + MAX_PAIR_ROWS, eps_abs: float = 1e-9,
-                 closed_form: bool = True) -> None:
-        self.m, self.k = m, max_rows
-        self.closed_form = closed_form  # one row (no robot near): shared.safety.qp.project_on_row_and_box
-        self._qp = proxsuite.proxqp.dense.QP(m, 0, max_rows, True)
-        s = self._qp.settings
-        s.eps_abs, s.eps_rel, s.max_iter, s.verbose = eps_abs, 0.0, 200, False
-        self.n_failed = 0
-
-    def solve(self, u_ref: np.ndarray, rows: list[Row],  # u_ref [m]
-              lo: np.ndarray, hi: np.ndarray, brake: np.ndarray) -> FleetQPResult:  # lo, hi, brake [m]
-        t0 = time.perf_counter()
-        m = self.m
-        if len(rows) > self.k:
-            raise ValueError(f"rows: at most {self.k}, got {len(rows)}")
-        C = np.zeros((self.k, m))
-        lb = np.full(self.k, -np.inf)
-        for i, r in enumerate(rows):
-            if math.isfinite(r.b):
-                C[i] = r.A
-                lb[i] = r.b
-        active = np.isfinite(lb)
-        if self.closed_form and int(active.sum()) == 1:  # the map row alone: exact, no solver
-            i = int(np.flatnonzero(active)[0])
-            A, b = C[i], float(lb[i])
-            lo_, hi_ = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-            if float(np.maximum(A * lo_, A * hi_).sum()) >= b - FEAS_TOL * max(1.0, abs(b)):
-                u = project_on_row_and_box(np.asarray(u_ref, dtype=np.float64), A, b, lo_, hi_)[0]
-                if np.isfinite(u).all():  # (a NaN input goes on to proxsuite, which fails it: the brake)
-                    return FleetQPResult(u, "ok", np.array([float(A @ u - b)]), (time.perf_counter() - t0) * 1e3)
-        ub = np.full(self.k, np.inf)
-        self._qp.init(np.eye(m), -np.asarray(u_ref, dtype=np.float64), None, None, C, lb, ub, lo, hi)
-        self._qp.solve()
-        res = self._qp.results
-        u = np.array(res.x)
-        ok = res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED and np.isfinite(u).all()
-        resid = C[active] @ u - lb[active] if ok else np.full(int(active.sum()), -np.inf)
-        if ok and (resid >= -FEAS_TOL * np.maximum(1.0, np.abs(lb[active]))).all():
-            return FleetQPResult(np.clip(u, lo, hi), "ok", resid, (time.perf_counter() - t0) * 1e3)
-        self.n_failed += 1
-        ub_ = np.clip(brake, lo, hi)
-        return FleetQPResult(ub_, "safety_infeasible", C[active] @ ub_ - lb[active], (time.perf_counter() - t0) * 1e3)
-
-
 class PairTerms(NamedTuple):
     """The pair rows of a `safety.terms` body, checked (`rows_from_body`)."""
     rows: list[Row]
@@ -483,12 +428,18 @@ def fleet_nominal(model: RelativeDegree2, x: np.ndarray,  # x [n]
     return nominal_input(model, x, gw.target, params), gw
 
 
-def fleet_filter(model: RelativeDegree2, qp: FleetQP, x: np.ndarray,  # x [n]
+def fleet_filter(model: RelativeDegree2, qp: ConflictAwareQP, x: np.ndarray,  # x [n]
                  u_ref: np.ndarray,  # [m]
                  row_s: Row, pairs: PairTerms, params: Params, goal: np.ndarray | None = None,  # goal [3]
-                 ) -> tuple[FleetQPResult, np.ndarray]:
-    """One controller tick with pair rows: the give-way rule on the nominal input, then the map
-    row and the pair rows together in FleetQP (all hard). Returns (result, the nominal used [m])."""
+                 directions: Directions | None = None) -> tuple[QPResult, np.ndarray]:
+    """One controller tick with pair rows: the give-way rule on the nominal input, then the one
+    QP (shared.safety.qp.ConflictAwareQP, built with max_hard >= MAX_PAIR_ROWS): the map row and
+    the pair rows hard, the perception rows soft when `directions` are given (as filter_input).
+    The fail-safe is the model's brake input, also at rest (it meets every pair row whose
+    barrier is >= 0). Returns (result, the nominal used [m])."""
     u_nom, _ = fleet_nominal(model, x, u_ref, pairs, params, goal)
+    row_pi, row_eta = perception_rows_for(model, x, directions, params)
     lo, hi = model.u_bounds(params)
-    return qp.solve(u_nom, [row_s, *pairs.rows], lo, hi, model.brake(x, params)), u_nom
+    res = qp.solve(u_nom, row_s, lo, hi, row_pi, row_eta, w_pi=params.w_pi, w_eta=params.w_eta, q=params.q,
+                   hard_perception=params.perception == "hard", brake=model.brake(x, params), hard=pairs.rows)
+    return res, u_nom

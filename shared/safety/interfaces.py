@@ -103,12 +103,16 @@ class RelativeDegree2(RobotModel, Protocol):
 @runtime_checkable
 class Barrier(Protocol):
     """The safety barrier h_s(p) of a map (paper eq. 5-7): its value with derivatives, its
-    value alone, and the smallest risk margin rho over the splats at many points."""
+    value alone (at one point, and at many: the backup row's samples in one call), and the
+    smallest risk margin rho over the splats at many points."""
 
     def evaluate(self, p: np.ndarray) -> BarrierValue:  # p [3] -> h, grad [3], hess [3, 3], rho_min, ...
         ...
 
     def h(self, p: np.ndarray) -> float:  # p [3] -> h_s(p) [m]
+        ...
+
+    def h_many(self, points: np.ndarray) -> np.ndarray:  # points [K, 3] -> h_s at each [K] [m], as h() each
         ...
 
     def risk_min(self, points: np.ndarray) -> np.ndarray:  # points [K, 3] -> min_i rho_i [K] [m]

@@ -1,20 +1,27 @@
-"""The conflict-aware CBF-QP (paper eq. 2), solved with proxsuite (dense).
+"""The conflict-aware CBF-QP (paper eq. 2), solved with proxsuite (dense): the one QP of the
+safety filter, for a robot alone and for a robot of a fleet.
 
     minimize_{u, d_pi, d_eta}  1/2 |u - u_ref|^2 + w_pi d_pi^q + w_eta d_eta^q
     subject to   A_s u            >= b_s        (safety: hard)
+                 A_k u            >= b_k        (further hard rows, k < K: a fleet's pair rows)
                  A_pi u  + d_pi   >= b_pi       (spatial perception: relaxed)
                  A_eta u + d_eta  >= b_eta      (angular perception: relaxed)
                  u_min <= u <= u_max,   d_pi, d_eta >= 0
 
+The hard rows are the safety row and the list `hard` (room for K of them is made when the QP
+is built: `max_hard`; a row whose b is not finite is inactive, as a pair row with no authority
+has b = -inf); the soft rows are the two perception rows.
+
 q = 1 is a linear slack cost, q = 2 a quadratic one. A perception row that is absent is
 disabled (lower bound -inf) so the problem keeps its shape; "hard" perception fixes its
 slack to 0. The QP object is built once per input dimension and warm-started per tick.
-With no perception row (a model without a camera, perception off or its directions stale) the
-problem is the projection of u_ref on one halfspace within the box, solved exactly in closed
-form (project_on_row_and_box); proxsuite solves the rest.
+With no perception row (a model without a camera, perception off or its directions stale) and
+no active further hard row (no robot near) the problem is the projection of u_ref on one
+halfspace within the box, solved exactly in closed form (project_on_row_and_box); proxsuite
+solves the rest.
 
 Multipliers follow the paper's Lagrangian (all >= 0):
-    u* = u_ref + lambda_s A_s^T + lambda_pi A_pi^T + lambda_eta A_eta^T - mu+ + mu-,
+    u* = u_ref + lambda_s A_s^T + sum_k lambda_k A_k^T + lambda_pi A_pi^T + lambda_eta A_eta^T - mu+ + mu-,
     q w_pi d_pi^(q-1) = lambda_pi + nu_pi  (and for eta).
 proxsuite's duals z satisfy H x + g + C^T z + z_box = 0, with z < 0 on an active lower
 bound, so lambda = -z_in, mu+ = max(z_box, 0), mu- = max(-z_box, 0), nu = -z_box(slack).
@@ -25,13 +32,18 @@ largest A_s u over the box is sum_j max(A_j lo_j, A_j hi_j). When it falls short
 or the solver does not converge, the answer is the model's brake input (a double
 integrator decelerates at a_max against its velocity, which shrinks the curvature and
 alpha' terms that made the row unattainable; a unicycle stops), or without one the box
-input that maximises A_s u; never u_ref, and the status says so.
+input that maximises A_s u; never u_ref, and the status says so. The further hard rows
+together may be unattainable too, which proxsuite cannot tell from a failure to converge: a
+solve with such rows that fails (or leaves one unmet beyond FEAS_TOL) is "safety_infeasible",
+and its answer the brake input, which meets every pair row whose barrier is >= 0
+(shared.safety.fleet).
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -62,6 +74,9 @@ class QPResult:
     solve_ms: float
     safety_residual: float  # A_s u - b_s (>= 0 when the safety row holds)
     extra: dict[str, Any] = field(default_factory=dict)
+    lambda_hard: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [K] multipliers of the further hard rows
+    hard_residuals: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [K] A_k u - b_k (>= 0 when met;
+    #                                                                           0 for an inactive row)
 
 
 def best_safety_input(A_s: np.ndarray, lo: np.ndarray, hi: np.ndarray,  # [m] each
@@ -112,10 +127,14 @@ def project_on_row_and_box(u_ref: np.ndarray, A_s: np.ndarray, b_s: float,  # [m
 
 
 class ConflictAwareQP:
-    """Build once per input dimension m; call `solve` every tick."""
+    """Build once per input dimension m (and room for `max_hard` further hard rows: a fleet
+    robot's pair rows, shared.safety.fleet.MAX_PAIR_ROWS); call `solve` every tick."""
 
-    def __init__(self, m: int, max_iter: int = 200, eps_abs: float = 1e-9, closed_form: bool = True) -> None:
+    def __init__(self, m: int, max_iter: int = 200, eps_abs: float = 1e-9, closed_form: bool = True,
+                 max_hard: int = 0) -> None:
         self.m = m
+        self.max_hard = max_hard
+        self.n_in = 3 + max_hard  # the inequality rows: safety, pi, eta, then the further hard rows
         # with no perception row the problem is a projection on one halfspace and the box: solved
         # exactly by project_on_row_and_box (tests/safety/test_qp_closed_form.py, against proxsuite
         # and the KKT conditions), ~10x cheaper than proxsuite's set-up and its Python around it
@@ -131,16 +150,16 @@ class ConflictAwareQP:
         self._H[:m, :m] = np.eye(m)  # the input block of ||u - u_ref||^2; only the slacks' entries change
         self._H_sent: np.ndarray | None = None  # the H proxsuite holds (update() skips an unchanged H)
         self._g = np.zeros(self.n)
-        self._C = np.zeros((3, self.n))
+        self._C = np.zeros((self.n_in, self.n))
         self._C[1, m] = 1.0
         self._C[2, m + 1] = 1.0
-        self._l = np.zeros(3)
-        self._u = np.full(3, _INF)
+        self._l = np.zeros(self.n_in)
+        self._u = np.full(self.n_in, _INF)
         self._lb = np.zeros(self.n)
         self._ub = np.zeros(self.n)
 
     def _new_qp(self) -> Any:
-        qp = proxsuite.proxqp.dense.QP(self.n, 0, 3, True)
+        qp = proxsuite.proxqp.dense.QP(self.n, 0, self.n_in, True)
         s = qp.settings
         s.eps_abs = self._eps_abs
         s.eps_rel = 0.0
@@ -157,34 +176,44 @@ class ConflictAwareQP:
     def solve(self, u_ref: np.ndarray, safety: Row, u_min: np.ndarray, u_max: np.ndarray,
               perception_pi: Row | None = None, perception_eta: Row | None = None,
               w_pi: float = 1.0, w_eta: float = 1.0, q: int = 2, hard_perception: bool = False,
-              brake: np.ndarray | None = None) -> QPResult:
-        """One tick. `brake` is the model's fail-safe input for when the safety row cannot be
-        met (None: the box vertex that maximises A_s u)."""
+              brake: np.ndarray | None = None, hard: Sequence[Row] = ()) -> QPResult:
+        """One tick. `brake` is the model's fail-safe input for when the hard rows cannot be
+        met (None: the box vertex that maximises A_s u); `hard`: the further hard rows (at most
+        max_hard; those whose b is not finite are inactive)."""
         t0 = time.perf_counter()
         m = self.m
+        if len(hard) > self.max_hard:
+            raise ValueError(f"hard: at most {self.max_hard} rows, got {len(hard)}")
+        active = [i for i, r in enumerate(hard) if math.isfinite(r.b)]
         u_ref = np.asarray(u_ref, dtype=np.float64)
         A_s = np.asarray(safety.A, dtype=np.float64)
         # 1. Is the hard row attainable within the box at all?
         best = float(np.maximum(A_s * u_min, A_s * u_max).sum())
         if best < safety.b - FEAS_TOL * max(1.0, abs(safety.b)):
             u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
-            return self._fallback(u, A_s, safety.b, "safety_infeasible", t0)
+            return self._fallback(u, A_s, safety.b, "safety_infeasible", t0, hard=hard, active=active)
         # 2. The QP: in closed form with the safety row alone, else proxsuite
-        if self.closed_form and perception_pi is None and perception_eta is None:
+        if self.closed_form and perception_pi is None and perception_eta is None and not active:
             u, lam, mu_plus, mu_minus = project_on_row_and_box(u_ref, A_s, float(safety.b),
                                                               np.asarray(u_min, dtype=np.float64),
                                                               np.asarray(u_max, dtype=np.float64))
             if not (np.isfinite(u).all() and math.isfinite(lam)):  # a NaN input: never "ok", brake
                 u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
-                return self._fallback(u, A_s, safety.b, "solver_failed", t0)
+                return self._fallback(u, A_s, safety.b, "solver_failed", t0, hard=hard)
             return QPResult(u=u, delta_pi=0.0, delta_eta=0.0, lambda_s=lam, lambda_pi=0.0, lambda_eta=0.0,
                             mu_plus=mu_plus, mu_minus=mu_minus, nu_pi=0.0, nu_eta=0.0, status="ok", iterations=0,
                             solve_ms=(time.perf_counter() - t0) * 1e3, safety_residual=float(A_s @ u - safety.b),
-                            extra={"closed_form": True})
+                            extra={"closed_form": True}, lambda_hard=np.zeros(len(hard)),
+                            hard_residuals=np.zeros(len(hard)))
         H, g, C, l, ub = self._H, self._g, self._C, self._l, self._ub
         g[:m] = -u_ref
         C[0, :m] = A_s
         l[0] = safety.b
+        C[3:, :m] = 0.0
+        l[3:] = -_INF  # an unused or inactive hard row: no lower bound
+        for i in active:
+            C[3 + i, :m] = hard[i].A
+            l[3 + i] = hard[i].b
         for k, (row, w) in enumerate(((perception_pi, w_pi), (perception_eta, w_eta))):
             j = m + k
             if row is None:
@@ -199,24 +228,31 @@ class ConflictAwareQP:
         self._lb[m:] = 0.0
         ub[m:] = 0.0 if hard_perception else _INF
         warm = self._initialised
-        res, x, ok, residual = self._solve_qp(warm, A_s, safety.b)
+        res, x, ok, residual = self._solve_qp(warm, A_s, safety.b, active)
         extra: dict[str, Any] = {}
         if not ok and warm:
             # a warm start can report a feasible problem infeasible (seen: PRIMAL_INFEASIBLE
             # on 1 of 200 random instances); the row is attainable (checked above), so solve
             # again from scratch before braking
             self.n_warm_failures += 1
-            res, x, ok, residual = self._solve_qp(False, A_s, safety.b)
+            res, x, ok, residual = self._solve_qp(False, A_s, safety.b, active)
             extra["cold_resolve"] = True
             if ok:
                 self.n_cold_rescues += 1
         u = x[:m]
         z = np.array(res.z)
         if not ok:
-            # a hard perception row can make the QP infeasible; a soft one cannot
+            # a hard perception row can make the QP infeasible, and so can further hard rows
+            # together (then "safety_infeasible": proxsuite cannot tell it from a failure); a soft
+            # perception row cannot
             u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
-            return self._fallback(u, A_s, safety.b, "solver_failed", t0, iterations=int(res.info.iter))
-        z_in, z_box = z[:3], z[3:]
+            return self._fallback(u, A_s, safety.b, "safety_infeasible" if active else "solver_failed", t0,
+                                  iterations=int(res.info.iter), hard=hard, active=active)
+        z_in, z_box = z[:self.n_in], z[self.n_in:]
+        lambda_hard, hard_res = np.zeros(len(hard)), np.zeros(len(hard))
+        for i in active:
+            lambda_hard[i] = max(-z_in[3 + i], 0.0)
+            hard_res[i] = float(hard[i].A @ u - hard[i].b)
         return QPResult(
             u=u.copy(), delta_pi=float(x[m]), delta_eta=float(x[m + 1]),
             lambda_s=float(max(-z_in[0], 0.0)),
@@ -225,13 +261,14 @@ class ConflictAwareQP:
             mu_plus=np.maximum(z_box[:m], 0.0), mu_minus=np.maximum(-z_box[:m], 0.0),
             nu_pi=float(max(-z_box[m], 0.0)), nu_eta=float(max(-z_box[m + 1], 0.0)),
             status="ok", iterations=int(res.info.iter), solve_ms=(time.perf_counter() - t0) * 1e3,
-            safety_residual=residual, extra=extra,
+            safety_residual=residual, extra=extra, lambda_hard=lambda_hard, hard_residuals=hard_res,
         )
 
-    def _solve_qp(self, warm: bool, A_s: np.ndarray, b_s: float) -> tuple[Any, np.ndarray, bool, float]:  # A_s [m]
+    def _solve_qp(self, warm: bool, A_s: np.ndarray, b_s: float,  # A_s [m]
+                  active: list[int]) -> tuple[Any, np.ndarray, bool, float]:
         """One proxsuite solve of the problem in the work arrays, warm-started or from scratch.
         Returns (results, x, ok, safety residual); ok needs status SOLVED, finite x and the
-        safety row met within FEAS_TOL."""
+        hard rows (the safety row and the `active` further ones) met within FEAS_TOL."""
         H, g, C, l, lb, ub = self._H, self._g, self._C, self._l, self._lb, self._ub
         if warm:
             same_H = self._H_sent is not None and np.array_equal(H, self._H_sent)
@@ -248,13 +285,22 @@ class ConflictAwareQP:
         residual = float(A_s @ x[:self.m] - b_s) if np.isfinite(x).all() else -np.inf
         ok = (res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED and np.isfinite(x).all()
               and residual >= -FEAS_TOL * max(1.0, abs(b_s)))
+        if ok and active:
+            rows = [3 + i for i in active]
+            b_k = l[rows]
+            ok = bool((C[rows, :self.m] @ x[:self.m] - b_k >= -FEAS_TOL * np.maximum(1.0, np.abs(b_k))).all())
         return res, x, ok, residual
 
     def _fallback(self, u: np.ndarray, A_s: np.ndarray, b_s: float,  # u, A_s [m]
-                  status: Status, t0: float, iterations: int = 0) -> QPResult:
+                  status: Status, t0: float, iterations: int = 0, hard: Sequence[Row] = (),
+                  active: Sequence[int] = ()) -> QPResult:
         self._initialised = False  # do not warm start from a failed solve
         zero = np.zeros(self.m)
+        hard_res = np.zeros(len(hard))
+        for i in active:
+            hard_res[i] = float(hard[i].A @ u - hard[i].b)
         return QPResult(u=u, delta_pi=0.0, delta_eta=0.0, lambda_s=0.0, lambda_pi=0.0, lambda_eta=0.0,
                         mu_plus=zero, mu_minus=zero.copy(), nu_pi=0.0, nu_eta=0.0, status=status,
                         iterations=iterations, solve_ms=(time.perf_counter() - t0) * 1e3,
-                        safety_residual=float(A_s @ u - b_s))
+                        safety_residual=float(A_s @ u - b_s), lambda_hard=np.zeros(len(hard)),
+                        hard_residuals=hard_res)

@@ -15,7 +15,7 @@ from shared.safety.dynamics import DoubleIntegrator3D, Drone, nominal_input
 from shared.safety.fleet import (
     LANE_IN_M,
     LANE_OUT_M,
-    FleetQP,
+    MAX_PAIR_ROWS,
     Neighbour,
     PairTerms,
     accel_bound,
@@ -28,11 +28,22 @@ from shared.safety.fleet import (
     segment_closest,
     staleness_margin,
 )
+from shared.safety.qp import ConflictAwareQP
 from tests.numdiff import directional
 
 PRM = Params()
 R = PRM.r_v
 DI = DoubleIntegrator3D()
+
+
+def fleet_qp(m):
+    """The one QP with room for the pair rows, as the controller builds it."""
+    return ConflictAwareQP(m, max_hard=MAX_PAIR_ROWS)
+
+
+def open_space(m):
+    """The map row of open space: no constraint (the closed loops here have no map)."""
+    return Row(np.zeros(m), -math.inf, math.inf)
 
 
 def seg_dist_brute(p, d, q, e, n=401):
@@ -170,7 +181,7 @@ def test_rows_travel_and_are_checked():
 def fleet_loop(starts, goals, steps=1500, dt=0.02, model=None, delay_ticks=1, prm=PRM, rule="give_way",
                arrive_m=0.1, pinned=()):
     """N robots, each filtered against the others' states `delay_ticks` old (rows, the
-    nominal rule, FleetQP, as the controller does: shared.safety.fleet.fleet_nominal); the
+    nominal rule, the QP with the pair rows hard, as the controller does: shared.safety.fleet.fleet_filter); the
     ground truth is float64 states. Returns the smallest true centre distance minus both radii
     over every step, the final positions, the statuses and each robot's arrival time (first
     within arrive_m of its goal; None if never). rule: "give_way", "keep_right" (the nudge of
@@ -180,7 +191,7 @@ def fleet_loop(starts, goals, steps=1500, dt=0.02, model=None, delay_ticks=1, pr
     n = len(starts)
     xs = [model.state_from(np.asarray(s, dtype=np.float64)) for s in starts]
     hist = [[x.copy()] for x in xs]
-    qps = [FleetQP(model.m) for _ in range(n)]
+    qps = [fleet_qp(model.m) for _ in range(n)]
     lo, hi = model.u_bounds(prm)
     min_gap = math.inf
     statuses = []
@@ -207,7 +218,7 @@ def fleet_loop(starts, goals, steps=1500, dt=0.02, model=None, delay_ticks=1, pr
             if rule == "keep_right":
                 pairs = pairs._replace(positions=None, velocities=None)
             u_nom = fleet_nominal(model, x, u_ref, pairs, prm, goals[i])[0] if rule != "none" else u_ref
-            res = qps[i].solve(u_nom, pairs.rows, lo, hi, model.brake(x, prm))
+            res = qps[i].solve(u_nom, open_space(model.m), lo, hi, brake=model.brake(x, prm), hard=pairs.rows)
             statuses.append(res.status)
             us.append(np.zeros(model.m) if i in pinned else res.u)
         for i in range(n):
@@ -309,9 +320,10 @@ def test_fleet_qp_brakes_when_rows_conflict():
     lo, hi = model.u_bounds(PRM)
     x = np.array([0, 0, 1, 0.5, 0, 0.0])
     rows = [Row(np.array([1.0, 0, 0]), 1.5, 0.1), Row(np.array([-1.0, 0, 0]), 1.5, 0.1)]
-    res = FleetQP(3).solve(np.zeros(3), rows, lo, hi, model.brake(x, PRM))
-    assert res.status == "safety_infeasible"
-    np.testing.assert_allclose(res.u, model.brake(x, PRM))
+    for safety, hard in ((open_space(3), rows), (rows[0], rows[1:])):  # two pair rows, or map row and pair row
+        res = fleet_qp(3).solve(np.zeros(3), safety, lo, hi, brake=model.brake(x, PRM), hard=hard)
+        assert res.status == "safety_infeasible"
+        np.testing.assert_allclose(res.u, model.brake(x, PRM))
 
 
 def test_without_the_rule_head_on_deadlocks_and_without_rows_collides():
@@ -337,7 +349,7 @@ def test_without_the_rule_head_on_deadlocks_and_without_rows_collides():
 def test_lane_keeps_the_passing_row_slack(speed):
     """The liveness sketch's premise: a robot cruising past a neighbour at rest LANE_IN_M
     beside its line (state 0.04 s old) never has its half-row bind: the row holds with zero
-    acceleration at every along-track distance, so FleetQP returns its nominal."""
+    acceleration at every along-track distance, so the QP returns its nominal."""
     model = DoubleIntegrator3D()
     for L in np.linspace(-1.0, 6.0, 701):
         x = np.array([-L, 0.0, 1.0, speed, 0.0, 0.0])
@@ -401,23 +413,27 @@ def test_a_pinned_lower_robot_is_passed_not_waited_for(monkeypatch):
 
 
 def test_fleet_qp_with_one_row_is_the_closed_form_projection():
-    """No robot near: FleetQP has the map row alone and solves it in closed form; it equals the
-    proxsuite path (closed_form=False), and an unattainable row still gives the brake."""
+    """No robot near (pair rows absent, or at rest with no authority: b = -inf): the QP has the map
+    row alone and solves it in closed form; it equals the proxsuite path (closed_form=False), and
+    an unattainable row still gives the brake."""
     rng = np.random.default_rng(11)
-    fast, slow = FleetQP(3), FleetQP(3, closed_form=False)
+    fast, slow = fleet_qp(3), ConflictAwareQP(3, max_hard=MAX_PAIR_ROWS, closed_form=False)
     lo, hi = DI.u_bounds(PRM)
     brake = np.array([0.3, -0.2, 0.0])
-    for _ in range(300):
+    for k in range(300):
         u_ref = rng.normal(0, 2.0, 3)
         A = rng.normal(size=3)
         b = float(np.maximum(A * lo, A * hi).sum()) - rng.uniform(0.0, 3.0)
-        a, c = fast.solve(u_ref, [Row(A, b, 0.1)], lo, hi, brake), slow.solve(u_ref, [Row(A, b, 0.1)], lo, hi, brake)
-        assert a.status == "ok" and a.residuals[0] >= -1e-9 * max(1.0, abs(b))
+        idle = [Row(np.zeros(3), -math.inf, 0.5)] * (k % 3)  # pair rows at rest, h >= 0: inactive
+        a = fast.solve(u_ref, Row(A, b, 0.1), lo, hi, brake=brake, hard=idle)
+        c = slow.solve(u_ref, Row(A, b, 0.1), lo, hi, brake=brake, hard=idle)
+        assert a.status == "ok" and a.extra.get("closed_form") and a.safety_residual >= -1e-9 * max(1.0, abs(b))
         if c.status == "ok":
             np.testing.assert_allclose(a.u, c.u, atol=2e-6)
     A = np.array([1.0, 0.0, 0.0])
-    out = fast.solve(np.zeros(3), [Row(A, float(hi[0]) + 1.0, 0.1)], lo, hi, brake)
+    out = fast.solve(np.zeros(3), Row(A, float(hi[0]) + 1.0, 0.1), lo, hi, brake=brake)
     assert out.status == "safety_infeasible" and np.array_equal(out.u, np.clip(brake, lo, hi))
-    # a NaN nominal never comes back "ok": the brake
-    out = fast.solve(np.array([np.nan, 0.0, 0.0]), [Row(A, -1.0, 0.1)], lo, hi, brake)
-    assert out.status != "ok" and np.array_equal(out.u, np.clip(brake, lo, hi))
+    # a NaN nominal never comes back "ok": the brake (with the map row alone, and with a pair row)
+    for hard in ([], [Row(np.array([0.0, 1.0, 0.0]), -1.0, 0.3)]):
+        out = fast.solve(np.array([np.nan, 0.0, 0.0]), Row(A, -1.0, 0.1), lo, hi, brake=brake, hard=hard)
+        assert out.status != "ok" and np.array_equal(out.u, np.clip(brake, lo, hi))

@@ -152,8 +152,8 @@ def test_qp_resolves_cold_when_a_warm_start_fails(monkeypatch):
     assert first.status == "ok"
     real = qp._solve_qp
 
-    def failing_warm(warm, A_s, b_s):
-        res, x, ok, resid = real(warm, A_s, b_s)
+    def failing_warm(warm, A_s, b_s, *rest):  # rest: the active further hard rows (none here)
+        res, x, ok, resid = real(warm, A_s, b_s, *rest)
         return (res, x, False, resid) if warm else (res, x, ok, resid)
 
     monkeypatch.setattr(qp, "_solve_qp", failing_warm)

@@ -25,7 +25,10 @@ def test_models_and_barriers_satisfy_the_protocols() -> None:
     m = SplatMap(means=np.zeros((1, 3), np.float32), quats=np.float32([[1, 0, 0, 0]]),
                  log_scales=np.full((1, 3), -2.0, np.float32), opacity_logits=np.zeros(1, np.float32),
                  sh_dc=np.zeros((1, 3), np.float32))
-    assert isinstance(BruteForceBarrier(m, eps=0.1, beta=50.0, r_v=0.1), Barrier)
+    bf = BruteForceBarrier(m, eps=0.1, beta=50.0, r_v=0.1)
+    assert isinstance(bf, Barrier)
+    pts = np.array([[0.3, 0.0, 0.1], [0.0, -0.5, 0.2], [1.0, 1.0, 1.0]])
+    assert np.array_equal(bf.h_many(pts), [bf.h(p) for p in pts]) and bf.h_many(np.empty((0, 3))).shape == (0,)
 
 
 def test_status_literal_lists_every_status() -> None:
