@@ -16,7 +16,7 @@ so `LocalFisherField` holds those only:
 
 Exactness. A splat i is rendered by a camera at c only if the rasteriser keeps it: depth tz
 in (near, far) and its 3-sigma screen box (SIGMA_K, DILATION, the FOV_CLAMP'd lateral
-Jacobian: shared.perception.render and fastraster's `_cull_project`) meets the image. That
+Jacobian: shared.perception.render and raster_kernels's `_cull_project`) meets the image. That
 box bounds its lateral offset, |t_x| <= tz a_x + b_x s_i with a_x = (U_x + 3 sqrt(DILATION)) / f_x
 (U_x the widest pixel distance from the principal point plus a pixel) and
 b_x = SIGMA_K sqrt(1 + lim_x^2), so

@@ -122,7 +122,8 @@ def test_looking_makes_h_s_less_conservative_near_the_observed_splats(tiny) -> N
 def test_means_fisher_equals_autograd_on_a_small_map() -> None:
     """sum over pixels of (d image / d mean)^2 by autograd through the reference renderer."""
     from shared.maps.splatmap import SplatMap
-    from shared.perception.render import SplatTensors, render_reference
+    from shared.perception.render import SplatTensors
+    from shared.perception.render_reference import render_reference
 
     rng = np.random.default_rng(1)
     n = 4

@@ -16,8 +16,10 @@ import torch
 from shared.maps.splatmap import SplatMap
 from shared.perception.camera import Camera
 from shared.perception.eig import FisherPrior, ViewModel, info_directions
-from shared.perception.fastraster import FastSplats, _intrinsics, _proj_jac, rasterize_fast
-from shared.perception.render import SplatTensors, _camera_tensors, _project_jac, rasterize, render_reference
+from shared.perception.fastraster import FastSplats, _intrinsics, rasterize_fast
+from shared.perception.fisher_kernels import _proj_jac
+from shared.perception.render import SplatTensors, _camera_tensors, _project_jac, rasterize
+from shared.perception.render_reference import render_reference
 
 BG = (0.2, 0.3, 0.4)
 

@@ -7,7 +7,8 @@ import torch
 from shared.maps.splatmap import SplatMap
 from shared.perception.camera import Camera
 from shared.perception.fisher import fisher_diag, fisher_packed, pack
-from shared.perception.render import SplatTensors, rasterize, render_reference
+from shared.perception.render import SplatTensors, rasterize
+from shared.perception.render_reference import render_reference
 
 BG = (0.2, 0.3, 0.4)
 DW = 0.25

@@ -8,7 +8,8 @@ import torch
 
 from shared.maps.splatmap import SplatMap
 from shared.perception.camera import Camera
-from shared.perception.render import SplatTensors, rasterize, render, render_reference
+from shared.perception.render import SplatTensors, rasterize, render
+from shared.perception.render_reference import render_reference
 
 
 def random_scene(seed: int, n: int = 30) -> SplatMap:
