@@ -4,7 +4,7 @@
     keys     every key expression of one robot
     config   the one Zenoh config builder
     node     ServiceNode (session + liveliness + checked pub/sub/query) and process helpers
-    mapwire  map summaries, chunked map transfer, map sources
+    mapwire  chunked map transfer, region bodies, fetch_map (the map itself: shared.maps)
 
 May import: numpy, msgpack, zenoh, `shared.params`, `shared.maps`.
 """
