@@ -19,10 +19,10 @@ from collections.abc import Callable
 from typing import Any
 
 from shared.maps.source import MapSource
+from shared.osutil import EXIT_CONFIG
 from shared.safety.dynamics import MODELS
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
-EXIT_CONFIG = 78  # a configuration error (bad arguments, unknown scene, missing file): restarting cannot help
 # A real-time process hands the GIL on after this long (CPython's default is 5 ms: a thread
 # running Python would hold the tick's thread up to a whole period at 200 Hz).
 REALTIME_SWITCH_INTERVAL_S = 0.0002

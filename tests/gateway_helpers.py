@@ -12,7 +12,8 @@ from pathlib import Path
 
 import httpx
 
-from tests.helpers_proc import Proc, child_env, free_port, python_module, start_process, wait_until
+from shared.osutil import free_port
+from tests.helpers_proc import Proc, child_env, python_module, start_process, wait_until
 
 TOKEN = "test-token-123"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -17,7 +17,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from tests.helpers_proc import ROOT, child_env, free_port, python_module, start_process
+from shared.osutil import free_port
+from tests.helpers_proc import ROOT, child_env, python_module, start_process
 
 TOKEN = "test-token"
 

@@ -1,6 +1,5 @@
 """Shared test helpers for tests that start real processes.
 
-- `free_port()`: a free TCP port on 127.0.0.1.
 - `wait_until(predicate, timeout, what)`: poll a condition until it holds or the
   deadline passes (then fail with `what`); never a bare sleep to wait for a peer.
 - `Proc` / `start_process(...)`: a subprocess with its stdout+stderr in a log file,
@@ -19,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -28,14 +26,10 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TypeVar
 
+from shared.osutil import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 T = TypeVar("T")
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(predicate: Callable[[], T], timeout: float = 10.0, what: str = "condition", interval: float = 0.01) -> T:

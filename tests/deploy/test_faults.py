@@ -30,11 +30,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from shared.osutil import free_port
 from shared.params import Params
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
-from tests.helpers_proc import ROOT, child_env, free_port, python_module, start_process, wait_until
+from tests.helpers_proc import ROOT, child_env, python_module, start_process, wait_until
 
 TOKEN = "test-token"
 START = "-1.2,0.0,0.6"

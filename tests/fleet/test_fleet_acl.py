@@ -18,10 +18,11 @@ import zenoh
 
 from deploy.fleet import generate
 from deploy.fleet_bus import ROUTER_LEASE_MS, fleet_access_control, new_zid, router_config, write_fleet_auth
+from shared.osutil import free_port
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
-from tests.helpers_proc import child_env, free_port, python_module, start_process, wait_until
+from tests.helpers_proc import child_env, python_module, start_process, wait_until
 
 PREFIX = "splatpilot"
 

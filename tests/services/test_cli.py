@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers_proc import ROOT, child_env, free_port
+from shared.osutil import free_port
+from tests.helpers_proc import ROOT, child_env
 
 TOKEN = "cli-token"
 START = "-1.2,0.0,0.6"

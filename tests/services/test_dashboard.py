@@ -19,8 +19,9 @@ import urllib.request
 
 import pytest
 
+from shared.osutil import free_port
 from tests.cdp import Browser, find_chromium
-from tests.helpers_proc import ROOT, child_env, free_port, python_module, start_process
+from tests.helpers_proc import ROOT, child_env, python_module, start_process
 
 CHROMIUM = find_chromium()
 pytestmark = pytest.mark.skipif(

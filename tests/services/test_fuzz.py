@@ -18,12 +18,13 @@ from typing import Any
 import numpy as np
 import pytest
 
+from shared.osutil import free_port
 from shared.wire.codec import encode
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
 from shared.wire.validate import MAX_RISK_POINTS
-from tests.helpers_proc import ROOT, child_env, free_port, python_module, start_process, wait_until
+from tests.helpers_proc import ROOT, child_env, python_module, start_process, wait_until
 
 KEYS = Keys("r0")
 X6 = np.zeros(6)

@@ -163,8 +163,8 @@ def test_recorder_serves_a_live_web_viewer(tmp_path):
     the viewer goes away with the recorder."""
     import httpx
 
+    from shared.osutil import free_port
     from tests.gateway_helpers import start_gateway
-    from tests.helpers_proc import free_port
 
     out = tmp_path / "run.rrd"
     web_port, grpc_port = free_port(), free_port()
