@@ -48,7 +48,8 @@ _CREDENTIALS: list[str] = []  # the credentials files of the routers running now
 
 
 def child_env(**extra: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SPLATPILOT_")}
+    # (SPLATPILOT_DATA is kept: where the data files are, shared.maps.data, not a setting of a service)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SPLATPILOT_") or k == "SPLATPILOT_DATA"}
     if _CREDENTIALS:
         env["SPLATPILOT_ZENOH_CREDENTIALS"] = _CREDENTIALS[-1]
     env["PYTHONUNBUFFERED"] = "1"
