@@ -11,8 +11,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.maps.ply import read_ply
-from shared.maps.scenes import make_scene
 from shared.maps.splatmap import SplatMap, quat_to_rotmat
 
 __all__ = ["MapSource", "load_map"]
@@ -92,6 +90,11 @@ def load_map(source: MapSource) -> SplatMap:
     """Build or read the map of `source`, in the world frame."""
     R = source.rotation_matrix()
     t = None if source.translation is None else np.asarray(source.translation)
+    # (imported here, not above: the PLY reader and the scenes (scipy.spatial) take ~0.5 s to import,
+    # and only a process that loads the map needs them, not every one that parses a MapSource)
+    from shared.maps.ply import read_ply
+    from shared.maps.scenes import make_scene
+
     if source.ply is not None:
         return read_ply(source.ply, scale=source.scale, rotation=R, translation=t,
                         min_opacity=source.min_opacity)
