@@ -4,9 +4,10 @@
     python -m benchmarks.fleet --robots 8 --hosts 3 --duration-s 180 --out docs/experiments/fleet/latest.json
     python -m benchmarks.fleet --robots 2 --hosts 3 --duration-s 30 --cut-at 12 --cut-s 3 --out /tmp/f.json
 
-deploy/fleet.py generates and starts the graph in deploy/netns.sh namespaces (NAME-h0 the
-site). One monitor process per host (`python -m benchmarks.fleet monitor`, run inside that
-host's namespace, a Zenoh client of its router) records every robot's sim/state, ctrl/cmd and
+deploy/fleet.py generates the graph, and the supervisor (deploy/supervisor.py, in this process)
+runs it per host in deploy/netns.sh namespaces (NAME-h0 the site). One monitor process per host
+(`python -m benchmarks.fleet monitor`, run inside that host's namespace, a Zenoh client of its
+router) records every robot's sim/state, ctrl/cmd and
 sim/collision that reaches it; the monitor on h0 also sends goals through the gateway
 (`POST /robots/{id}/goals`: each robot to its antipode on the start circle, then back, again
 and again). At --cut-at the link of host h1 goes down (`ip link set down`) for --cut-s seconds.
@@ -217,9 +218,27 @@ def is_brake(status: str) -> bool:
 # ----------------------------------------------------------------------------- run
 
 
+def wait_for_line(logs: list[Path], procs: list[subprocess.Popen[bytes]], line: str, timeout: float) -> None:
+    """Until every log shows `line` (RuntimeError if its process exits first, TimeoutError after timeout)."""
+    deadline = time.monotonic() + timeout
+    pending = list(zip(logs, procs, strict=True))
+    while pending:
+        for log, p in list(pending):
+            text = log.read_text(errors="replace") if log.exists() else ""
+            if line in text:
+                pending.remove((log, p))
+            elif p.poll() is not None:
+                raise RuntimeError(f"{log.name}: exited ({p.returncode}): {text[-1500:]}")
+        if pending and time.monotonic() > deadline:
+            raise TimeoutError(f"not ready in {timeout:.0f} s: {[log.name for log, _ in pending]}")
+        time.sleep(0.2)  # polling log files for a line
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from deploy.fleet import generate, host_of
-    from deploy.fleet_run import FleetRun, Proc, netns_check
+    from deploy.fleet import generate, host_of, to_toml
+    from deploy.graph import load_graph
+    from deploy.hosts import netns_check
+    from deploy.supervisor import Supervisor
     from shared.params import Params
 
     why = netns_check()
@@ -232,7 +251,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     load_before = os.getloadavg()
-    fr = FleetRun(graph, log_dir)
+    graph_file = log_dir / "fleet.toml"
+    graph_file.write_text(to_toml(graph))
+    fr = Supervisor(load_graph(graph_file, log_dir), log_dir)
     t_start = time.time()
     with fr:
         t_ready = time.time()
@@ -252,8 +273,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             mons.append(subprocess.Popen(cmd, cwd=ROOT, stdout=open(log_dir / f"monitor_{h['name']}.log", "wb"),
                                          stderr=subprocess.STDOUT,
                                          env={**os.environ, **fr.env_for(f"{h['name']}.monitor")}))
-        fr.wait_ready([Proc(f"monitor_{h['name']}", h["name"], m, log_dir / f"monitor_{h['name']}.log")
-                       for h, m in zip(graph["host"], mons, strict=True)], "monitor: recording", 120.0)
+        wait_for_line([log_dir / f"monitor_{h['name']}.log" for h in graph["host"]], mons, "monitor: recording", 120.0)
         t_mon = time.time()
         cut_host = "h1" if args.hosts > 1 else None
         t_cut = t_join = None
@@ -377,8 +397,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     result = run(args)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     archive_previous(Path(args.out))
+    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps(result["summary"], indent=1))
     return 0
 

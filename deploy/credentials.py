@@ -12,7 +12,7 @@ import json
 import os
 from typing import Any
 
-from deploy.graph import PEERS_FILE, ROUTER, Graph, ServiceSpec
+from deploy.records import PEERS_FILE, ROUTER, Graph, ServiceSpec
 from shared.wire.acl import TABLE, write_auth_dir
 from shared.wire.keys import Keys
 

@@ -1,38 +1,36 @@
 """The fleet graph: N robots on H hosts sharing one site map, over linked Zenoh routers (issue 18).
 
     python -m deploy.fleet write --robots 8 --hosts 3 --out runs/fleet.toml [--netns sp] [--rate-hz 50]
-    python -m deploy.fleet run runs/fleet.toml --log-dir runs/fleet [--seconds 60]
+    python -m deploy.supervisor runs/fleet.toml --log-dir runs/fleet      # run it (deploy/supervisor.py)
 
-`write` generates the graph (a TOML file: [fleet], one [[host]] per host, one [[service]] per
-process) instead of a hand-written one. Host h0 is the site: its router, the site map store
-(`--site`: map keys `<prefix>/<site>/map/*`, every robot's observations fused), the site
-safety service (services.fleet_safety: the map row and the pair rows of every robot), with
-`planner=True` the site planner (services.planner `--robots`: every robot's routes on the site
-map; each controller then requires it) and the gateway (`--robots`: /robots/{id}/goals). Every
-other host runs its own router, linked to h0's (a star), and the simulator and controller of its
-robots (round robin over h1..h<H-1>; with H = 1 everything runs on h0). Each service is a Zenoh
-client of its own host's router.
+`write` generates the graph: a graph file as deploy/graph.toml's (deploy/schema.py's model) with
+[fleet] (the site, the robots, their starts and goals), one [[host]] per host and one [[service]]
+per process, each with its `host`, `robot` and `role`, instead of a hand-written one. Host h0 is
+the site: its router, the site map store (`--site`: map keys `<prefix>/<site>/map/*`, every
+robot's observations fused), the site safety service (services.fleet_safety: the map row and the
+pair rows of every robot), with `planner=True` the site planner (services.planner `--robots`:
+every robot's routes on the site map; each controller then requires it) and the gateway
+(`--robots`: /robots/{id}/goals). Every other host runs its own router, linked to h0's (a star),
+and the simulator and controller of its robots (round robin over h1..h<H-1>; with H = 1
+everything runs on h0). Each service is a Zenoh client of its own host's router.
 
 With `--netns NAME` the hosts are the network namespaces of deploy/netns.sh (NAME-h<i>,
 10.231.0.(10+i)); without, every host's router listens on its own loopback port. `load` checks
 each service's keys against shared.wire.keys.Keys and its stall rule (STALL_RULES, as
-deploy/graph.toml's); `run` starts it with deploy/fleet_run.py's FleetRun (restarts, stall
-watchdogs, partitions). The bus (routers' config, identities, the generated ACL):
-deploy/fleet_bus.py.
+deploy/graph.toml's). The supervisor runs it per host (routers, netns, stall watchdogs,
+restarts, partitions: deploy/hosts.py); the bus (routers' config, identities, the generated
+ACL): deploy/fleet_bus.py.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
-import time
 import tomllib
 from pathlib import Path
 from typing import Any
 
-from deploy.fleet_run import FleetRun
 from deploy.graph import parse_stall
 from shared.safety.dynamics import FLEET_MODELS
 from shared.wire.keys import Keys
@@ -75,6 +73,15 @@ STALL_RULES: dict[str, dict[str, Any]] = {
 
 
 AUTH_MODES = ("acl", "off")  # acl: usrpwd for every session and router link + the generated ACL; off: open bus
+
+# A fleet service that exits while the run is up is restarted at once (0.01 s, then doubling: under
+# 0.2 s for the fifth) with the same command and credentials, at most 5 times in a run (max_s: the
+# failures never reset within a day), never after EXIT_CONFIG; a service's start may take 180 s.
+# SPLATPILOT_MAP_DIR off: no map files on the hosts (the site map store serves the map).
+FLEET_DEFAULTS: dict[str, Any] = {"restart": "always", "max_restarts": 5,
+                                  "backoff": {"initial_s": 0.01, "max_s": 86400.0},
+                                  "env": {"SPLATPILOT_MAP_DIR": "off"}}
+ALIVE_TIMEOUT_S = 180.0
 
 
 def robot_ids(n: int) -> list[str]:
@@ -132,33 +139,33 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
                           "port": ROUTER_PORT if netns else 0, "link": "" if h == 0 else "h0"})
     services: list[dict[str, Any]] = [
         {"name": "map_store", "host": "h0", "robot": site, "module": "services.map_store", "role": "map_store",
-         "args": ["--connect", "{connect}", "--robot", site, "--prefix", prefix, "--site", site,
+         "args": ["--connect", "{zenoh_connect}", "--robot", site, "--prefix", prefix, "--site", site,
                   f"--scene={scene}", "--map-dir", "off"] + (["--fuse-observations"] if obs_hz > 0 else [])},
         {"name": "fleet_safety", "host": "h0", "robot": site, "module": "services.fleet_safety",
          "role": "fleet_safety",
-         "args": ["--connect", "{connect}", "--robots", ",".join(ids), "--site", site, "--prefix", prefix,
+         "args": ["--connect", "{zenoh_connect}", "--robots", ",".join(ids), "--site", site, "--prefix", prefix,
                   "--model", model, "--rate-hz", str(rate_hz)]},
         {"name": "gateway", "host": "h0", "robot": site, "module": "services.gateway", "role": "gateway",
-         "args": ["--zenoh-connect", "{connect}", "--robot", site, "--prefix", prefix, "--robots", ",".join(ids),
+         "args": ["--zenoh-connect", "{zenoh_connect}", "--robot", site, "--prefix", prefix, "--robots", ",".join(ids),
                   "--port", str(gateway_port or (8080 if netns else 0)), "--host", "127.0.0.1"]},
     ]
     if planner:  # one planner for the site: every robot's routes on the one map (its grid built once)
         services.insert(2, {"name": "planner", "host": "h0", "robot": site, "module": "services.planner",
                             "role": "planner",
-                            "args": ["--connect", "{connect}", "--robots", ",".join(ids), "--site", site,
+                            "args": ["--connect", "{zenoh_connect}", "--robots", ",".join(ids), "--site", site,
                                      "--prefix", prefix, "--model", model]})
     for i, (rid, start) in enumerate(zip(ids, start_positions(robots), strict=True)):
         host = f"h{host_of(i, hosts)}"
         services.append({"name": f"{rid}.simulator", "host": host, "robot": rid, "module": "services.simulator",
                          "role": "simulator",
-                         "args": ["--connect", "{connect}", "--robot", rid, "--prefix", prefix, "--model", model,
+                         "args": ["--connect", "{zenoh_connect}", "--robot", rid, "--prefix", prefix, "--model", model,
                                   f"--scene={scene}", "--position=" + ",".join(str(v) for v in start),
                                   "--rate-hz", str(rate_hz), "--obs-hz", str(obs_hz),
                                   "--command-max-age", str(round(command_hold_ticks / rate_hz, 4)),
                                   "--state-file", "{log_dir}/" + f"{rid}.simulator.state"]})
         services.append({"name": f"{rid}.controller", "host": host, "robot": rid, "module": "services.controller",
                          "role": "controller",
-                         "args": ["--connect", "{connect}", "--robot", rid, "--model", model,
+                         "args": ["--connect", "{zenoh_connect}", "--robot", rid, "--model", model,
                                   "--planner", "required" if planner else "optional",
                                   "--state-dir", "{log_dir}/" + f"{rid}.controller"]})
     for s in services:
@@ -166,8 +173,11 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
         s["stall"] = dict(STALL_RULES[s["role"]])
         if realtime and s["role"] in LOOP_RT_PRIORITY:
             s["rt_priority"] = LOOP_RT_PRIORITY[s["role"]]
-    return {"fleet": {"prefix": prefix, "site": site, "robots": ids, "hosts": hosts, "rate_hz": rate_hz,
-                      "model": model, "scene": scene, "netns": netns, "auth": auth,
+    return {"graph": {"robot": site, "prefix": prefix, "alive_timeout_s": ALIVE_TIMEOUT_S},
+            "zenoh": {"auth": auth}, "vars": {"realtime": "on" if realtime else "off"},
+            "defaults": {k: dict(v) if isinstance(v, dict) else v for k, v in FLEET_DEFAULTS.items()},
+            "fleet": {"site": site, "robots": ids, "hosts": hosts, "rate_hz": rate_hz,
+                      "model": model, "scene": scene, "netns": netns,
                       "router_rt_priority": LOOP_RT_PRIORITY["router"] if realtime else 0,
                       "starts": [list(p) for p in start_positions(robots)],
                       "goals": [list(p) for p in goal_positions(robots)]},
@@ -189,10 +199,12 @@ def _toml_value(v: Any) -> str:
 
 
 def to_toml(graph: dict[str, Any]) -> str:
-    lines = ["# A fleet graph, generated by `python -m deploy.fleet write` (do not edit by hand: regenerate).",
+    lines = ["# A fleet graph, generated by `python -m deploy.fleet write` (do not edit by hand: regenerate);",
+             "# run it with `python -m deploy.supervisor FILE --log-dir DIR`.",
              "# Keys (pubs, subs, queryables, gets) are relative to <prefix>/<robot>/ (map/* of the site: "
-             "<prefix>/<site>/); checked against shared.wire.keys.Keys at load.", "", "[fleet]"]
-    lines += [f"{k} = {_toml_value(v)}" for k, v in graph["fleet"].items()]
+             "<prefix>/<site>/); checked against shared.wire.keys.Keys at load."]
+    for table in ("graph", "zenoh", "vars", "defaults", "fleet"):
+        lines += ["", f"[{table}]"] + [f"{k} = {_toml_value(v)}" for k, v in graph[table].items()]
     for table in ("host", "service"):
         for item in graph[table]:
             lines += ["", f"[[{table}]]"] + [f"{k} = {_toml_value(v)}" for k, v in item.items()]
@@ -204,7 +216,7 @@ def check_graph(graph: dict[str, Any]) -> None:
     its stall rule (if any) is one of deploy/supervisor.py's on its own subs and pubs."""
     hosts = {h["name"] for h in graph["host"]}
     known = set(Keys.RELATIVE.values())
-    f = graph["fleet"]
+    f = {**graph["fleet"], "prefix": graph["graph"]["prefix"]}
     for s in graph["service"]:
         where = f"service {s.get('name')!r}"
         if s.get("host") not in hosts:
@@ -240,10 +252,6 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--auth", default="acl", choices=list(AUTH_MODES),
                    help="acl: per-service credentials + the generated access control (default); off: an open bus")
     w.add_argument("--out", required=True)
-    r = sub.add_parser("run", help="run a fleet graph until SIGINT (or --seconds)")
-    r.add_argument("graph")
-    r.add_argument("--log-dir", required=True)
-    r.add_argument("--seconds", type=float, default=None)
     a = ap.parse_args(argv)
     if a.cmd == "write":
         try:
@@ -255,16 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         Path(a.out).write_text(to_toml(g))
         print(f"wrote {a.out}: {a.robots} robots on {a.hosts} hosts")
         return 0
-    run = FleetRun(load(a.graph), Path(a.log_dir))
-    stop = {"flag": False}
-    signal.signal(signal.SIGINT, lambda *_: stop.update(flag=True))
-    signal.signal(signal.SIGTERM, lambda *_: stop.update(flag=True))
-    with run:
-        print(f"fleet: up, gateway {run.gateway_url()}, routers {run.endpoints}", flush=True)
-        t_end = math.inf if a.seconds is None else time.monotonic() + a.seconds
-        while not stop["flag"] and time.monotonic() < t_end:
-            time.sleep(0.5)
-    return 0
+    return 2
 
 
 if __name__ == "__main__":

@@ -81,7 +81,7 @@ def fleet_access_control(graph: dict[str, Any], router_zids: dict[str, str] | No
     routers that are dialled (those that some host links to). Without it no dialled router is
     recognised and no traffic crosses a link."""
     f = graph["fleet"]
-    prefix, site, robots = str(f["prefix"]), str(f["site"]), [str(r) for r in f["robots"]]
+    prefix, site, robots = str(graph["graph"]["prefix"]), str(f["site"]), [str(r) for r in f["robots"]]
     observations = Keys(site, prefix).all_robots("sim/observation")  # the site map store's one pattern
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []

@@ -1,10 +1,11 @@
-"""The graph file of the supervisor: its typed records and its loader (deploy/graph.toml).
+"""The graph file of the supervisor: its loader (deploy/graph.toml, and a fleet graph's hosts).
 
     python -m deploy.graph schema              # the file format's JSON schema (deploy/schema.py's model)
     python -m deploy.graph check FILE [--set key=value ...]   # load and check a graph file
 
-Holds GraphError, the records the supervisor runs from (Backoff, ServiceSpec, Graph), and
-`load_graph` with its checks (merge_defaults, check_keys, parse_stall): it reads the TOML, checks
+Holds `load_graph` with its checks (merge_defaults, check_keys, parse_stall, load_hosts) and a
+fleet graph's per-host processes (host_processes); the records it makes (Graph, ServiceSpec,
+HostSpec, Backoff, GraphError) are deploy/records.py's. It reads the TOML, checks
 every field (the field names are those of deploy/schema.py's model), resolves ports and
 placeholders and applies `when`, --only and --set. The file's format:
 
@@ -30,8 +31,14 @@ placeholders and applies `when`, --only and --set. The file's format:
                 pubs, subs, queryables, gets: the keys it uses, relative to <prefix>/<robot>/,
                 each a key of shared.wire.keys.Keys.RELATIVE (checked at load; docs/reference/wire.md)
 
-Placeholders in args/env: {zenoh_connect} {robot} {prefix} {log_dir} {root} and every var.
---set key=value overrides a var (or robot / prefix).
+    [fleet]   a fleet graph (deploy/fleet.py writes one): site, robots, netns, router_rt_priority,
+              rate_hz, model, scene, starts, goals
+    [[host]]  name, netns, address, port (0: a free one), link (the host its router dials); with
+              hosts, every service names its `host`, `robot` (its bus root) and `role` (its bus
+              identity <robot>.<role>); the supervisor runs <host>.router and <host>.watchdog on each
+
+Placeholders in args/env: {zenoh_connect} (a fleet service: its host's router) {robot} {prefix}
+{log_dir} {root} and every var. --set key=value overrides a var (or robot / prefix).
 """
 
 from __future__ import annotations
@@ -41,85 +48,29 @@ import json
 import string
 import sys
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from deploy.schema import DEFAULT_FIELDS, SECTIONS, SERVICE_FIELDS, STALL_FIELDS, json_schema
+from deploy.records import (
+    AUTH_DIR,
+    AUTH_MODES,
+    REALTIME_MODES,
+    ROOT,
+    ROUTER,
+    ROUTER_RT_PRIORITY,
+    Backoff,
+    Graph,
+    GraphError,
+    HostSpec,
+    ServiceSpec,
+)
+from deploy.schema import DEFAULT_FIELDS, FLEET_FIELDS, HOST_FIELDS, SECTIONS, SERVICE_FIELDS, STALL_FIELDS, json_schema
 from shared.osutil import free_port
 from shared.wire.keys import Keys
 from shared.wire.stall import StallRule
 
-ROOT = Path(__file__).resolve().parents[1]
 RESTART_POLICIES = ("always", "on-failure", "never")
 KEY_ROLES = ("pubs", "subs", "queryables", "gets")
-ROUTER = "router"
-
-
-class GraphError(ValueError):
-    """The graph file is invalid; the message names the file, the service and the field."""
-
-
-@dataclass(frozen=True)
-class Backoff:
-    initial_s: float = 0.5
-    max_s: float = 10.0
-
-    def delay(self, failures: int) -> float:
-        return min(self.initial_s * 2.0 ** max(failures - 1, 0), self.max_s)
-
-    def restart_delay(self, failures: int, was_alive_for: float) -> float:
-        """Wait before restart number `failures` in a row: none for the first restart of a
-        service that had stayed alive for max_s (a one-off fault; the control loop brakes until
-        it is back), else `delay` (a crash loop still backs off)."""
-        if failures <= 1 and was_alive_for >= self.max_s:
-            return 0.0
-        return self.delay(failures)
-
-
-@dataclass(frozen=True)
-class ServiceSpec:
-    name: str
-    command: list[str]  # resolved: [python, -m, module, *args] or the given command + args
-    env: dict[str, str]
-    keys: dict[str, list[str]]  # {"pubs": [...], "subs": [...], "queryables": [...], "gets": [...]}
-    restart: str = "always"
-    max_restarts: int = 5
-    backoff: Backoff = Backoff()
-    alive_timeout_s: float = 30.0
-    doc: str = ""
-    stall: StallRule | None = None
-    nice: int = 0  # CPU niceness (0-19) of its process: services off the control loop yield the CPU to it
-    rt_priority: int = 0  # SCHED_FIFO priority (1-99) of its threads; 0: the normal scheduler
-    spare: bool = False  # keep a warm spare (deploy/spare.py: imports done) to restart it from
-
-
-@dataclass(frozen=True)
-class Graph:
-    path: Path
-    robot: str
-    prefix: str
-    endpoint: str  # what services connect to
-    router_listen: str | None  # None: an external router
-    router_config: str | None
-    vars: dict[str, str]
-    services: list[ServiceSpec]
-    alive_timeout_s: float = 30.0
-    stop_grace_s: float = 5.0
-    lost_kill_s: float = 15.0
-    auth: str = "acl"  # acl | usrpwd | off (only with the supervisor's own router)
-    auth_dir: Path | None = None  # <log_dir>/zenoh-auth: users.txt, credentials.json, acl.json, operator.json
-    peers: tuple[str, ...] = ()  # Zenoh peers linked directly (auth: they check peers.txt, only each other)
-    peer_endpoints: dict[str, str] = field(default_factory=dict)  # peer -> its loopback listener
-
-
-AUTH_MODES = ("acl", "usrpwd", "off")
-REALTIME_MODES = ("on", "off")  # the var `realtime`: "on" applies the services' rt_priority
-# The router carries every loop message: above the loop's services (50), below the robot itself
-# (the simulator, 60: it is the one that brakes on stale commands).
-ROUTER_RT_PRIORITY = 55
-AUTH_DIR = "zenoh-auth"
-PEERS_FILE = "peers.txt"
 
 
 def _when(expr: str, vars_: dict[str, str], where: str) -> bool:
@@ -218,6 +169,36 @@ def parse_stall(service: dict[str, Any], keys: dict[str, list[str]], where: str)
     return StallRule(after_s=after, input=inp, output=out, startup_s=startup)
 
 
+def load_hosts(data: dict[str, Any], where: str, prefix: str) -> tuple[tuple[HostSpec, ...], dict[str, Any]]:
+    """The [[host]] entries (each with its router's endpoint; port 0: a free port) and the [fleet]
+    table of a fleet graph; ((), {}) for a graph without hosts. Raises GraphError."""
+    entries, fleet = data.get("host", []), data.get("fleet", {})
+    if not isinstance(entries, list) or not isinstance(fleet, dict):
+        raise GraphError(f"{where}: [[host]] must be an array of tables and [fleet] a table")
+    if not entries:
+        return (), {}
+    extra = sorted(set(fleet) - set(FLEET_FIELDS))
+    if extra:
+        raise GraphError(f"{where} [fleet]: unknown field {extra[0]!r} (allowed: {', '.join(FLEET_FIELDS)})")
+    hosts: list[HostSpec] = []
+    for i, h in enumerate(entries):
+        w = f"{where} host #{i + 1}"
+        if not isinstance(h, dict) or sorted(set(h) - set(HOST_FIELDS)):
+            raise GraphError(f"{w}: a table of {', '.join(HOST_FIELDS)}")
+        name = _get(h, "name", str, "", w)
+        try:
+            Keys(name, prefix)
+        except ValueError as e:
+            raise GraphError(f"{w}: {e}") from e
+        link = _get(h, "link", str, "", w)
+        if name in {x.name for x in hosts} or (link and link not in {x.name for x in hosts}):
+            raise GraphError(f"{w}: a duplicate name, or a link {link!r} to no host before it")
+        port = _get(h, "port", int, 0, w) or free_port()
+        hosts.append(HostSpec(name=name, netns=_get(h, "netns", str, "", w), link=link,
+                              endpoint=f"tcp/{_get(h, 'address', str, '127.0.0.1', w)}:{port}"))
+    return tuple(hosts), fleet
+
+
 def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] | None = None,
                only: list[str] | None = None) -> Graph:
     """Read and check a graph file; resolve ports and placeholders. Raises GraphError."""
@@ -270,7 +251,14 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
     if not isinstance(peers_raw, list) or not all(isinstance(n, str) for n in peers_raw):
         raise GraphError(f"{where} [zenoh]: peers = {peers_raw!r}: expected a list of service names")
     peers = tuple(dict.fromkeys(peers_raw))
-    if manage_router:
+    hosts, fleet = load_hosts(data, where, prefix)
+    by_host = {h.name: h for h in hosts}
+    if hosts and (not manage_router or peers or auth == "usrpwd"):
+        raise GraphError(f"{where} [zenoh]: a graph with hosts runs its own routers (router = true), "
+                         "without peers, with auth \"acl\" or \"off\"")
+    if hosts:
+        listen, endpoint = None, hosts[0].endpoint
+    elif manage_router:
         listen = _with_free_port(_get(z, "listen", str, "tcp/127.0.0.1:0", f"{where} [zenoh]"))
         endpoint = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "127.0.0.1")
     else:
@@ -350,9 +338,16 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
         spare = _get(s, "spare", bool, False, w)
         if spare and not module:
             raise GraphError(f"{w}: spare needs module (a warm spare imports it)")
+        host_name, srv_robot, role = (_get(s, k, str, None, w) for k in ("host", "robot", "role"))
+        host = by_host.get(str(host_name))
+        if bool(hosts) != (host_name is not None) or (hosts and (host is None or not role or spare)):
+            raise GraphError(f"{w}: host = {host_name!r}: with [[host]] entries every service names one of them "
+                             "and its role (no spare); without, none")
+        srv_robot = srv_robot or robot
+        mine = {**values, "robot": srv_robot, "zenoh_connect": host.endpoint} if host else values
         head = [sys.executable, "-m", module] if module else [str(c) for c in command]
-        cmd = [*head, *(_fill(str(a), values, f"{w} args") for a in args)]
-        env_f = {str(k): _fill(str(v), values, f"{w} env {k}") for k, v in env.items()}
+        cmd = [*head, *(_fill(str(a), mine, f"{w} args") for a in args)]
+        env_f = {str(k): _fill(str(v), mine, f"{w} env {k}") for k, v in env.items()}
         service_keys = check_keys(s, w)
         services.append(ServiceSpec(
             name=name, command=cmd, env=env_f, keys=service_keys,
@@ -360,6 +355,9 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             alive_timeout_s=float(_get(s, "alive_timeout_s", (int, float), alive_timeout, w)),
             doc=str(s.get("doc", "")), stall=parse_stall(s, service_keys, w), nice=nice, spare=spare,
             rt_priority=rt_priority if realtime == "on" else 0,
+            host=host_name, robot=srv_robot if host else None, user=f"{srv_robot}.{role}" if host else None,
+            connect=host.endpoint if host else None, netns=host.netns if host else "",
+            ready=None if host is None else "gateway: listening" if role == "gateway" else "ready",
         ))
 
     in_file = {s.name for s in services} | set(skipped)  # a peer may be a service of another variant
@@ -372,7 +370,10 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
             raise GraphError(f"--only {missing[0]}: no such service in {where} (services: {', '.join(sorted(names))})")
         services = [s for s in services if s.name in only]
 
-    if manage_router:
+    if hosts:
+        services = host_processes(hosts, fleet, defaults, services, prefix, Path(log_dir).resolve(), auth_dir,
+                                  alive_timeout, realtime == "on", where)
+    elif manage_router:
         assert listen is not None  # the supervisor's own router listens
         router_args = ["--listen", listen, "--robot", robot, "--prefix", prefix]
         if config_file:
@@ -387,7 +388,7 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
     unknown_peers = sorted(set(peers) - in_file)
     if unknown_peers:
         raise GraphError(f"{where} [zenoh]: peers: {unknown_peers[0]!r} is not a service of this graph")
-    running = {s.name for s in services if s.name != ROUTER}
+    running = {s.name for s in services if s.name != ROUTER}  # (a graph with hosts has no peers)
     peers = tuple(n for n in peers if n in running)  # those of this variant and --only
     if peers and not manage_router:
         raise GraphError(f"{where} [zenoh]: peers need the supervisor's own router (router = true)")
@@ -395,7 +396,38 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
                  router_config=config_file, vars=vars_, services=services, alive_timeout_s=alive_timeout,
                  stop_grace_s=stop_grace,
                  lost_kill_s=lost_kill, auth=auth, auth_dir=auth_dir, peers=peers,
-                 peer_endpoints={n: f"tcp/127.0.0.1:{free_port()}" for n in peers})
+                 peer_endpoints={n: f"tcp/127.0.0.1:{free_port()}" for n in peers}, hosts=hosts, fleet=fleet,
+                 data=data)
+
+
+def host_processes(hosts: tuple[HostSpec, ...], fleet: dict[str, Any], defaults: dict[str, Any],
+                   services: list[ServiceSpec], prefix: str, log_dir: Path, auth_dir: Path | None,
+                   alive_timeout: float, realtime: bool, where: str) -> list[ServiceSpec]:
+    """A fleet graph's processes: each host's router (stage 0: h0 first, each dialling its link's;
+    its config zenoh-router.<host>.json5 in the log dir), the services (stage 1), each host's stall
+    watchdog (stage 2, deploy/watchdog.py: the rules file watchdog.<host>.json; restarted as
+    [defaults] says)."""
+    auth = ["--auth-dir", str(auth_dir)] if auth_dir is not None else []
+    rt = _get(fleet, "router_rt_priority", int, 0, f"{where} [fleet]") if realtime else 0
+    routers = [ServiceSpec(
+        name=f"{h.name}.{ROUTER}", env={}, keys={}, restart="always", max_restarts=100, backoff=Backoff(0.2, 5.0),
+        command=[sys.executable, "-m", "services.router", "--listen", h.endpoint, "--robot", h.name, "--prefix",
+                 prefix, "--zenoh-config", str(log_dir / f"zenoh-router.{h.name}.json5"), *auth],
+        alive_timeout_s=alive_timeout, doc=f"the Zenoh router of host {h.name}", rt_priority=rt, host=h.name,
+        robot=h.name, connect=next((x.endpoint for x in hosts if x.name == h.link), None), netns=h.netns,
+        ready="router: listening", stage=0) for h in hosts]
+    d = merge_defaults(defaults, {}, f"{where} [defaults]")
+    b = d.get("backoff", {})
+    dogs = [ServiceSpec(
+        name=f"{h.name}.watchdog", env={}, keys={}, restart=str(d.get("restart", "always")),
+        max_restarts=int(d.get("max_restarts", 5)), backoff=Backoff(float(b.get("initial_s", 0.5)),
+                                                                     float(b.get("max_s", 10.0))),
+        command=[sys.executable, "-m", "deploy.watchdog", "--connect", h.endpoint, "--rules",
+                 str(log_dir / f"watchdog.{h.name}.json"), "--host", h.name],
+        alive_timeout_s=alive_timeout, doc=f"the stall watchdog of host {h.name}", host=h.name, robot=h.name,
+        user=f"{h.name}.watchdog", connect=h.endpoint, netns=h.netns, ready="watchdog: ready", stage=2)
+        for h in hosts]
+    return [*routers, *services, *dogs]
 
 
 # ----------------------------------------------------------------------------- command line

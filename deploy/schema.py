@@ -3,7 +3,9 @@
     python -m deploy.graph schema > graph.schema.json
 
 `GraphFile` is one graph file (deploy/graph.toml): [graph], [zenoh], [vars], [defaults] and the
-[[service]] entries, each field with its type, range and default. deploy/graph.py's loader takes
+[[service]] entries, each field with its type, range and default; a fleet graph (deploy/fleet.py
+writes one) adds [fleet] (the site, its robots, their starts and goals) and one [[host]] per
+host, and gives each service its `host`, `robot` and `role`. deploy/graph.py's loader takes
 its field names from here (SECTIONS, DEFAULT_FIELDS, SERVICE_FIELDS, STALL_FIELDS), so the schema
 and the loader name the same fields; the loader keeps its own checks and messages (the file, the
 service and the field), resolves the placeholders and applies `when`, --only and --set.
@@ -42,6 +44,32 @@ class ZenohSection(_Table):
         default="acl", description="acl: per-run credentials + shared.wire.acl's access control; usrpwd: "
                                    "credentials only; off: an open bus")
     peers: list[str] = Field(default_factory=list, description="services run as Zenoh peers linked directly")
+
+
+class FleetSection(_Table):
+    """[fleet]: what a fleet graph (deploy/fleet.py) was generated for; the supervisor reads site,
+    robots, netns and router_rt_priority, the benchmark the starts and goals."""
+    site: str = Field(default="site", description="the site's root: the map keys <prefix>/<site>/map/*")
+    robots: list[str] = Field(default_factory=list, description="the robots' ids (their roots <prefix>/<id>/)")
+    hosts: int = Field(default=1, ge=1, description="how many [[host]] entries")
+    rate_hz: float = Field(default=50.0, gt=0, description="the control loop's rate")
+    model: str = "drone"
+    scene: str = "stonehenge"
+    netns: str = Field(default="", description="deploy/netns.sh's NAME: the supervisor makes (and removes) the "
+                                                "hosts' namespaces NAME-h<i>; '': none")
+    router_rt_priority: int = Field(default=0, ge=0, le=99, description="SCHED_FIFO of the hosts' routers "
+                                                                        "(while realtime = \"on\")")
+    starts: list[list[float]] = Field(default_factory=list, description="each robot's start position")
+    goals: list[list[float]] = Field(default_factory=list, description="each robot's first goal (its antipode)")
+
+
+class HostEntry(_Table):
+    """One [[host]]: its own router (h0 first, the others linked to theirs), in a namespace or not."""
+    name: str = Field(description="a key chunk: its router is <name>.router, its watchdog <name>.watchdog")
+    netns: str = Field(default="", description="network namespace: its processes run `ip netns exec <netns>`")
+    address: str = Field(default="127.0.0.1", description="its router's address")
+    port: int = Field(default=0, ge=0, le=65535, description="its router's port (0: a free port)")
+    link: str = Field(default="", description="the host whose router its router dials ('': none)")
 
 
 class BackoffTable(_Table):
@@ -91,6 +119,10 @@ class ServiceEntry(_Table):
     subs: list[str] = Field(default_factory=list)
     queryables: list[str] = Field(default_factory=list)
     gets: list[str] = Field(default_factory=list)
+    host: str | None = Field(default=None, description="a fleet graph: the [[host]] it runs on (then required)")
+    robot: str | None = Field(default=None, description="its bus root (default: [graph] robot)")
+    role: str | None = Field(default=None, description="a fleet graph: its role (shared.wire.acl.TABLE's, or a "
+                                                       "site role): its bus identity is <robot>.<role>")
 
 
 class GraphFile(_Table):
@@ -100,12 +132,16 @@ class GraphFile(_Table):
     vars: dict[str, Scalar] = Field(default_factory=dict, description="free placeholders; *_port = 0: a free port")
     defaults: DefaultsSection = Field(default_factory=DefaultsSection)
     service: list[ServiceEntry] = Field(default_factory=list)
+    fleet: FleetSection | None = None
+    host: list[HostEntry] = Field(default_factory=list)
 
 
 SECTIONS = tuple(GraphFile.model_fields)
 DEFAULT_FIELDS = tuple(DefaultsSection.model_fields)
 SERVICE_FIELDS = frozenset(ServiceEntry.model_fields)
 STALL_FIELDS = tuple(StallTable.model_fields)
+FLEET_FIELDS = tuple(FleetSection.model_fields)
+HOST_FIELDS = tuple(HostEntry.model_fields)
 
 
 def json_schema() -> dict[str, Any]:

@@ -3,7 +3,8 @@ priority and warm spare.
 
 - `service_env`: the environment of a service (its robot, prefix and log dir, its router or its
   peers, its own bus identity only, the graph entry's env).
-- `set_nice` and `Scheduler.realtime`: CPU niceness and SCHED_FIFO of a started process.
+- `set_nice` and `Scheduler.realtime`: CPU niceness and SCHED_FIFO of a started process;
+  `realtime_allowed`: whether this process may give SCHED_FIFO at all.
 - `start_spare`, `take_spare`, `drop_spare`: a warm spare (deploy/spare.py): a process that has
   done its imports and waits for "go" on its stdin, to take over the service's next restart.
 """
@@ -14,29 +15,35 @@ import logging
 import os
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import BinaryIO
 
-from deploy.graph import PEERS_FILE, ROOT, ROUTER, Graph, ServiceSpec
+from deploy.records import PEERS_FILE, ROOT, ROUTER, Graph, ServiceSpec
 
 log = logging.getLogger("splatpilot.supervisor")
 
 
 def service_env(graph: Graph, spec: ServiceSpec, log_dir: Path, credentials: dict[str, str]) -> dict[str, str]:
     """The environment a service starts with: the supervisor's own, less any bus identity, plus
-    the graph's robot/prefix/log dir, its router (or, for a peer, its listener and the other
-    peers), its own credentials and its graph entry's env."""
+    the graph's (or its own) robot, prefix and log dir, its router (or, for a peer, its listener and
+    the other peers; a fleet service: its host's router), its own credentials and its graph entry's env."""
     env = dict(os.environ)
-    env.update(PYTHONUNBUFFERED="1", SPLATPILOT_ROBOT=graph.robot, SPLATPILOT_PREFIX=graph.prefix,
+    env.update(PYTHONUNBUFFERED="1", SPLATPILOT_ROBOT=spec.robot or graph.robot, SPLATPILOT_PREFIX=graph.prefix,
                SPLATPILOT_LOG_DIR=str(log_dir.resolve()), SPLATPILOT_SERVICE=spec.name)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    if spec.name != ROUTER:
+    if graph.hosts:  # a fleet graph: its own host's router (a router: the one it dials, if any)
+        env.pop("SPLATPILOT_ZENOH_CONNECT", None)
+        if spec.connect:
+            env["SPLATPILOT_ZENOH_CONNECT"] = spec.connect
+    elif spec.name != ROUTER:
         env["SPLATPILOT_ZENOH_CONNECT"] = graph.endpoint
     for k in ("SPLATPILOT_ZENOH_USER", "SPLATPILOT_ZENOH_PASSWORD", "SPLATPILOT_ZENOH_CREDENTIALS"):
         env.pop(k, None)  # each service gets its own identity, never the caller's or a file of all
-    if spec.name != ROUTER and spec.name in credentials:
-        env["SPLATPILOT_ZENOH_USER"] = spec.name
-        env["SPLATPILOT_ZENOH_PASSWORD"] = credentials[spec.name]
+    user = spec.user or spec.name  # a fleet service's: <robot>.<role>
+    if spec.name != ROUTER and user in credentials:
+        env["SPLATPILOT_ZENOH_USER"] = user
+        env["SPLATPILOT_ZENOH_PASSWORD"] = credentials[user]
     env.pop("SPLATPILOT_ZENOH_PEER_DICTIONARY", None)
     if spec.name in graph.peers:  # a peer of the loop: its own loopback port, linked to the others
         # each peer dials the router and every other peer itself (gossip alone left some pairs
@@ -58,6 +65,25 @@ def set_nice(popen: subprocess.Popen, spec: ServiceSpec) -> None:
             os.setpriority(os.PRIO_PROCESS, popen.pid, min(os.getpriority(os.PRIO_PROCESS, 0) + spec.nice, 19))
         except OSError as e:
             log.warning("supervisor: could not set nice %d on %s: %s", spec.nice, spec.name, e)
+
+
+def realtime_allowed() -> bool:
+    """Whether this process may give threads SCHED_FIFO (root, CAP_SYS_NICE or an rtprio limit)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    ok = [False]
+
+    def probe() -> None:  # a throwaway thread, so this process's own policy never changes
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            ok[0] = True
+        except OSError:
+            pass
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return ok[0]
 
 
 class Scheduler:

@@ -31,9 +31,18 @@ One log per service in the log dir (`<name>.log`, appended across restarts), the
 supervisor's own events in `supervisor.log` (and stderr), and the live state in
 `supervisor.state.json` (router endpoint, vars, each service's pid/state/restarts).
 
-The graph file, its records (ServiceSpec, Graph) and its loader are deploy/graph.py (the format:
+A graph with hosts (a fleet graph, deploy/fleet.py) runs per host (deploy/hosts.py): one router
+per host (h0 first, the others dialling theirs), each process under `ip netns exec <netns>` where
+its host has one, each service a client of its own host's router as `<robot>.<role>` with the
+fleet's ACL (deploy/fleet_bus.py); started by stage (routers, services, then one stall watchdog
+per host), each seen up by its ready line in its log; a watchdog's verdict SIGKILLs the process,
+which the restart policy above brings back. In this process: `with Supervisor(graph, log_dir) as
+sup:` (pids(), restarts(), stalls, endpoints, env_for, gateway_url, cut/join).
+
+The graph file's loader is deploy/graph.py (its records: deploy/records.py; the format:
 deploy/schema.py, `python -m deploy.graph schema`); the run's credentials and ACL are
-deploy/credentials.py. This module holds the processes: Child, Supervisor and the entry point.
+deploy/credentials.py; a child's record, restart policy and stop are deploy/children.py. This
+module holds the Supervisor and the entry point.
 """
 
 from __future__ import annotations
@@ -43,6 +52,7 @@ import json
 import logging
 import os
 import queue
+import secrets
 import signal
 import subprocess
 import sys
@@ -52,8 +62,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from deploy.children import Child, after_exit, stop_children
 from deploy.credentials import write_run_credentials
-from deploy.graph import ROOT, ROUTER, Graph, GraphError, ServiceSpec, load_graph
+from deploy.graph import load_graph
+from deploy.hosts import Hosts, log_since, verdicts
+from deploy.records import ROOT, ROUTER, Graph, GraphError
 from deploy.spawn import Scheduler, drop_spare, service_env, set_nice, start_spare, take_spare
 from shared.osutil import EXIT_CONFIG, atomic_write
 from shared.wire.config import zenoh_config
@@ -61,37 +74,10 @@ from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
 from shared.wire.stall import StallWatch
 
-CONFIG_ERROR_LINES = 12  # log lines printed with a configuration error (EXIT_CONFIG: never restarted)
-
 log = logging.getLogger("splatpilot.supervisor")
 
 
 # ----------------------------------------------------------------------------- processes
-
-
-@dataclass
-class Child:
-    spec: ServiceSpec
-    popen: subprocess.Popen | None = None
-    log_fh: BinaryIO | None = None
-    state: str = "pending"  # pending starting alive backoff exited failed stopped
-    starts: int = 0
-    failures: int = 0  # consecutive, for the backoff and max_restarts
-    token: bool = False
-    started_at: float = 0.0
-    alive_since: float | None = None
-    lost_since: float | None = None
-    next_start: float = 0.0
-    kill_at: float | None = None  # escalate to SIGKILL at this time
-    kill_reason: str | None = None
-    last_rc: int | None = None
-    stalls: int = 0
-    spare: subprocess.Popen | None = None  # a warm spare waiting for "go" on its stdin (spec.spare)
-    env: dict[str, str] = field(default_factory=dict)  # the environment of its last start (and its spare's)
-
-    @property
-    def running(self) -> bool:
-        return self.popen is not None and self.popen.poll() is None
 
 
 class Supervisor:
@@ -107,11 +93,19 @@ class Supervisor:
         self.node: Any = None
         self.credentials: dict[str, str] = {}
         self.sched = Scheduler()  # SCHED_FIFO for the loop's processes (until the OS refuses once)
+        self.hosts = Hosts(graph, self.log_dir) if graph.hosts else None  # a fleet graph: per host
+        self.token = os.environ.get("SPLATPILOT_TOKEN") or secrets.token_urlsafe(18)  # a fleet gateway's
+        self.stalls: list[dict[str, Any]] = []  # host mode: the watchdogs' verdicts acted on
+        self._thread: threading.Thread | None = None  # the in-process handle's (with Supervisor(...) as sup)
+        self._stop = threading.Event()
+        self._rc: int | None = None
+        self._log_handler: logging.Handler = logging.NullHandler()
 
     # -- state and logs
     def _write_state(self) -> None:
         state = {
             "graph": str(self.graph.path), "router": self.graph.endpoint, "robot": self.graph.robot,
+            "endpoints": self.endpoints,
             "vars": self.graph.vars, "supervisor_pid": os.getpid(),
             "services": {n: {"pid": c.popen.pid if c.popen else None, "state": c.state, "starts": c.starts,
                              "alive": c.token, "last_rc": c.last_rc, "stalls": c.stalls,
@@ -134,6 +128,9 @@ class Supervisor:
                        f"{' '.join(spec.command)}\n".encode())
         c.log_fh.flush()
         env = service_env(self.graph, spec, self.log_dir, self.credentials)
+        if self.hosts is not None:
+            env["SPLATPILOT_TOKEN"] = self.token
+        c.log_offset = c.log_fh.tell()
         how = ""
         spare, c.spare = c.spare, None
         c.popen = take_spare(spare, spec, self.sched)
@@ -141,12 +138,13 @@ class Supervisor:
             how = ", from its warm spare"
         else:
             try:
-                c.popen = subprocess.Popen(spec.command, cwd=ROOT, env=env, stdout=c.log_fh,
+                c.popen = subprocess.Popen([*(("ip", "netns", "exec", spec.netns) if spec.netns else ()),
+                                            *spec.command], cwd=ROOT, env=env, stdout=c.log_fh,
                                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
             except OSError as e:
                 log.error("supervisor: %s could not start: %s", spec.name, e)
                 c.popen = None
-                self._after_exit(c, now, rc=127)
+                self._exited(c, now, 127)
                 return
             set_nice(c.popen, spec)
             self.sched.realtime(c.popen.pid, spec)
@@ -163,7 +161,7 @@ class Supervisor:
             c.kill_at = now + 2.0
 
     def _stalled(self, c: Child, reason: str, now: float) -> None:
-        """SIGKILL at once (a stopped process never handles SIGTERM); restarted by _after_exit."""
+        """SIGKILL at once (a stopped process never handles SIGTERM); restarted by _exited."""
         if not c.running or c.kill_reason is not None:
             return
         c.stalls += 1
@@ -172,51 +170,9 @@ class Supervisor:
         c.popen.kill()  # type: ignore[union-attr]
         c.kill_at = now + 3600.0
 
-    def _log_tail(self, name: str, n: int = CONFIG_ERROR_LINES) -> list[str]:
-        """The last n lines of <name>.log since its last start (the supervisor's own start line left out)."""
-        try:
-            lines = (self.log_dir / f"{name}.log").read_text(errors="replace").splitlines()
-        except OSError:
-            return []
-        starts = [i for i, line in enumerate(lines) if line.startswith("--- supervisor: start #")]
-        lines = lines[starts[-1] + 1:] if starts else lines
-        return lines[-n:]
-
-    def _after_exit(self, c: Child, now: float, rc: int) -> None:
-        spec = c.spec
-        c.last_rc, c.token = rc, False
-        was_alive_for = now - c.alive_since if c.alive_since is not None else 0.0
-        if rc == EXIT_CONFIG and not c.kill_reason:
-            c.state = "config_error"
-            tail = self._log_tail(spec.name)
-            log.error("supervisor: %s exited with a configuration error (rc=%d): not restarted; the last lines of "
-                      "%s:\n%s", spec.name, rc, self.log_dir / f"{spec.name}.log",
-                      "\n".join(f"  | {line}" for line in tail) or "  | (empty)")
-            self.fatal_rc = EXIT_CONFIG
-            return
-        if c.kill_reason:
-            what = f"killed ({c.kill_reason}) rc={rc}"
-        elif rc == 0:
-            what = "exited rc=0"
-        else:
-            what = f"crashed rc={rc}"
-        log.warning("supervisor: %s %s after %.1f s", spec.name, what, now - c.started_at)
-        failed = rc != 0 or c.kill_reason is not None
-        c.failures = 0 if was_alive_for >= spec.backoff.max_s else c.failures
-        wants = spec.restart == "always" or (spec.restart == "on-failure" and failed)
-        if not wants:
-            c.state = "exited"
-            log.info("supervisor: %s not restarted (policy %s)", spec.name, spec.restart)
-            return
-        c.failures += 1
-        if c.failures > spec.max_restarts:
-            c.state = "failed"
-            log.error("supervisor: %s gave up after %d restarts in a row", spec.name, spec.max_restarts)
-            return
-        delay = spec.backoff.restart_delay(c.failures, was_alive_for)
-        c.state, c.next_start = "backoff", now + delay
-        log.info("supervisor: restarting %s in %.2f s (restart %d/%d)", spec.name, delay, c.failures,
-                 spec.max_restarts)
+    def _exited(self, c: Child, now: float, rc: int) -> None:
+        if after_exit(c, now, rc, self.log_dir):
+            self.fatal_rc = EXIT_CONFIG  # a configuration error: stop the graph, exit with it
 
     # -- the loop
     def _on_alive(self, service: str, alive: bool) -> None:  # Zenoh thread
@@ -270,15 +226,49 @@ class Supervisor:
         if reason is not None:
             self._stalled(c, reason, now)
 
+    def _host_events(self, now: float) -> bool:
+        """Host mode: the ready lines of starting processes, the watchdogs' verdicts, the starts of
+        the next stage (routers, then services, then watchdogs)."""
+        changed = False
+        for c in self.children.values():
+            log_path = self.log_dir / f"{c.spec.name}.log"
+            if c.state == "starting" and c.running and c.spec.ready and c.spec.ready in log_since(log_path,
+                                                                                                   c.log_offset):
+                c.state, c.alive_since, c.token, changed = "alive", now, True, True
+                log.info("supervisor: %s ready after %.2f s (pid=%d)", c.spec.name, now - c.started_at,
+                         c.popen.pid)  # type: ignore[union-attr]
+            if c.spec.stage == 2 and c.popen is not None:  # a watchdog: its verdicts since the last tick
+                text = log_since(log_path, c.read_to)
+                whole = text[:text.rfind("\n") + 1]
+                c.read_to += len(whole.encode())
+                for name, pid, reason in verdicts(whole):
+                    victim = self.children.get(name)
+                    if victim is None or victim.popen is None or victim.popen.pid != pid or not victim.running:
+                        continue  # an unknown service, or a process that already exited (restarted meanwhile)
+                    if victim.log_fh is not None:
+                        victim.log_fh.write(f"--- supervisor: {name} pid={pid} stalled: {reason}; killing it\n"
+                                            .encode())
+                        victim.log_fh.flush()
+                    self._stalled(victim, reason, now)
+                    self.stalls.append({"service": name, "pid": pid, "reason": reason, "at": now})
+        for c in self.children.values():
+            if c.state == "pending" and all(o.state == "alive" for o in self.children.values()
+                                            if o.spec.stage < c.spec.stage):
+                self._start(c, now)
+                changed = True
+        return changed
+
     def _tick(self, now: float) -> bool:
         changed = self._handle_events(now)
         self._handle_health()
+        if self.hosts is not None:
+            changed = self._host_events(now) or changed
         for c in self.children.values():
             spec = c.spec
             if c.popen is not None and c.state in ("starting", "alive"):
                 rc = c.popen.poll()
                 if rc is not None:
-                    self._after_exit(c, now, rc)
+                    self._exited(c, now, rc)
                     changed = True
                     continue
                 if c.kill_at is not None and now >= c.kill_at:
@@ -288,7 +278,7 @@ class Supervisor:
                     self._kill(c, f"not alive after {spec.alive_timeout_s:.1f} s", now)
                 elif c.state == "alive" and c.lost_since is not None and now - c.lost_since > self.graph.lost_kill_s:
                     self._kill(c, f"liveliness lost for {self.graph.lost_kill_s:.1f} s", now)
-                else:
+                elif self.hosts is None:  # (a fleet's stall rules are its watchdogs')
                     self._check_stall(c, now)
             elif c.state == "backoff" and now >= c.next_start:
                 self._start(c, now)
@@ -296,7 +286,7 @@ class Supervisor:
         if not self.ready_printed and all(c.state == "alive" for c in self.children.values()):
             self.ready_printed = True
             self._write_state()  # the state file says alive before the line does
-            n = sum(1 for name in self.children if name != ROUTER)
+            n = sum(1 for name, c in self.children.items() if name != ROUTER and c.spec.stage == 1)
             print(f"supervisor: all {n} services alive (router {self.graph.endpoint})", flush=True)
             log.info("supervisor: all %d services alive", n)
         return changed
@@ -307,25 +297,17 @@ class Supervisor:
         keys = Keys(self.graph.robot, self.graph.prefix)
         router = self.children.get(ROUTER)
         try:
-            if self.graph.auth_dir is not None:
+            if self.hosts is not None:  # routers, services, watchdogs: started by stage in _tick, seen by log
+                self.credentials = self.hosts.prepare()
+            elif self.graph.auth_dir is not None:
                 self.credentials = write_run_credentials(self.graph)
+            if self.graph.auth_dir is not None:
                 log.info("supervisor: bus auth %s, credentials in %s (0600)", self.graph.auth, self.graph.auth_dir)
             if router is not None:
                 self._start(router, now)
             self._write_state()
-            cfg = zenoh_config(connect=[self.graph.endpoint], mode="client",
-                               connect_timeout_ms=int(max(self.graph.alive_timeout_s, 1.0) * 1000))
-            if "supervisor" in self.credentials:
-                cfg.insert_json5("transport/auth/usrpwd", json.dumps(
-                    {"user": "supervisor", "password": self.credentials["supervisor"]}))
-            self.node = ServiceNode("supervisor", keys, cfg, logger=log)
-            self.node.open()  # waits for the router (retrying) up to the connect timeout
-            self.node.watch_alive(self._on_alive)
-            self.node.watch_health(self._on_health)
-            self.node.announce()
-            for c in self.children.values():
-                if c.state == "pending":
-                    self._start(c, time.monotonic())
+            if self.hosts is None:
+                self._open_node(keys)
             self._write_state()
             while not stop.is_set():
                 if self._tick(time.monotonic()):
@@ -341,49 +323,122 @@ class Supervisor:
         self.shutdown()
         return self.fatal_rc or 0
 
+    def _open_node(self, keys: Keys) -> None:
+        """The supervisor's own session (the router's client): liveliness and heartbeats; then every start."""
+        cfg = zenoh_config(connect=[self.graph.endpoint], mode="client",
+                           connect_timeout_ms=int(max(self.graph.alive_timeout_s, 1.0) * 1000))
+        if "supervisor" in self.credentials:
+            cfg.insert_json5("transport/auth/usrpwd", json.dumps(
+                {"user": "supervisor", "password": self.credentials["supervisor"]}))
+        self.node = ServiceNode("supervisor", keys, cfg, logger=log)
+        self.node.open()  # waits for the router (retrying) up to the connect timeout
+        self.node.watch_alive(self._on_alive)
+        self.node.watch_health(self._on_health)
+        self.node.announce()
+        for c in self.children.values():
+            if c.state == "pending":
+                self._start(c, time.monotonic())
+
     def shutdown(self) -> None:
         log.info("supervisor: stopping")
         for c in self.children.values():
             spare, c.spare = c.spare, None
             drop_spare(spare)
-        services = [c for n, c in self.children.items() if n != ROUTER]
-        self._stop_group(services)
+        services = [c for n, c in self.children.items() if n != ROUTER and c.spec.stage != 0]
+        stop_children(services, self.graph.stop_grace_s)
         if self.node is not None:
             self.node.close()
             self.node = None
-        router = self.children.get(ROUTER)
-        if router is not None:
-            self._stop_group([router])
+        routers = [c for n, c in self.children.items() if n == ROUTER or c.spec.stage == 0]
+        stop_children(routers, self.graph.stop_grace_s)
         for c in self.children.values():
             if c.log_fh is not None:
                 c.log_fh.close()
                 c.log_fh = None
+        if self.hosts is not None:
+            self.hosts.teardown()
         self._write_state()
         log.info("supervisor: stopped")
 
-    def _stop_group(self, children: list[Child]) -> None:
-        running = [c for c in children if c.running]
-        for c in running:
-            c.popen.send_signal(signal.SIGINT)  # type: ignore[union-attr]
-        for sig, grace in ((signal.SIGTERM, self.graph.stop_grace_s), (signal.SIGKILL, 2.0), (None, 5.0)):
-            deadline = time.monotonic() + grace
-            for c in running:
-                try:
-                    c.popen.wait(max(deadline - time.monotonic(), 0.0))  # type: ignore[union-attr]
-                except subprocess.TimeoutExpired:
-                    pass
-            running = [c for c in running if c.running]
-            if not running or sig is None:
-                break
-            for c in running:
-                log.warning("supervisor: %s did not stop; sending %s", c.spec.name, sig.name)
-                c.popen.send_signal(sig)  # type: ignore[union-attr]
-        for c in children:
-            if c.popen is not None:
-                rc = c.popen.poll()
-                c.last_rc = rc
-                c.state, c.token = "stopped", False
-                log.info("supervisor: %s stopped rc=%s", c.spec.name, rc)
+    # -- the in-process handle (the fleet benchmark, the tests): with Supervisor(graph, log_dir) as sup: ...
+    def __enter__(self) -> Supervisor:
+        """Run the graph in a thread of this process until every process is up (wait_ready)."""
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self._log_handler = logging.FileHandler(self.log_dir / "supervisor.log")
+        self._log_handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+        log.addHandler(self._log_handler)
+        log.setLevel(logging.INFO)
+        self._thread = threading.Thread(target=lambda: setattr(self, "_rc", self.run(self._stop)), daemon=True,
+                                        name="supervisor")
+        self._thread.start()
+        try:
+            self.wait_ready()
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        log.removeHandler(self._log_handler)
+        self._log_handler.close()
+
+    def wait_ready(self, timeout_s: float | None = None) -> None:
+        """Until every process is up ("all N services alive"); RuntimeError if the run ends or gives a
+        service up first, TimeoutError after timeout_s (default: twice the graph's alive_timeout_s)."""
+        deadline = time.monotonic() + (2 * self.graph.alive_timeout_s if timeout_s is None else timeout_s)
+        while not self.ready_printed:
+            down = [n for n, c in self.children.items() if c.state in ("failed", "config_error", "exited")]
+            if down or self._thread is None or not self._thread.is_alive():
+                raise RuntimeError(f"the graph stopped (exit {self._rc}; down: {down}); see {self.log_dir}")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"not up: {[n for n, c in self.children.items() if c.state != 'alive']}")
+            time.sleep(0.05)  # the supervisor's thread sets ready_printed
+
+    @property
+    def endpoints(self) -> dict[str, str]:
+        """Each host's router (a graph without hosts: {"router": its router})."""
+        return self.hosts.endpoints if self.hosts is not None else {ROUTER: self.graph.endpoint}
+
+    @property
+    def users(self) -> dict[str, str]:
+        """{username: password} of this run's bus identities ({} on an open bus)."""
+        return self.credentials
+
+    def env_for(self, username: str) -> dict[str, str]:
+        """The environment that makes a session authenticate as `username` ({} on an open bus)."""
+        if self.graph.auth_dir is None:
+            return {}
+        if username not in self.credentials:
+            raise KeyError(f"no bus identity {username!r} in this run")
+        return {"SPLATPILOT_ZENOH_USER": username, "SPLATPILOT_ZENOH_PASSWORD": self.credentials[username]}
+
+    def pids(self) -> dict[str, int]:
+        return {n: c.popen.pid for n, c in self.children.items() if c.popen is not None}
+
+    def restarts(self) -> dict[str, int]:
+        """{name: restarts in this run} of every process restarted at least once."""
+        return {n: c.starts - 1 for n, c in self.children.items() if c.starts > 1}
+
+    def gateway_url(self) -> str | None:
+        """The gateway's URL, from its log line "gateway: listening on <url>" (None: none yet)."""
+        for line in log_since(self.log_dir / "gateway.log", 0).splitlines():
+            if "gateway: listening on " in line:
+                return line.split("gateway: listening on ", 1)[1].split()[0]
+        return None
+
+    def cut(self, host: str) -> None:
+        """That host's link down (a partition; namespace hosts only)."""
+        if self.hosts is None:
+            raise RuntimeError("cut/join need a graph with hosts")
+        self.hosts.link(host, False)
+
+    def join(self, host: str) -> None:
+        if self.hosts is None:
+            raise RuntimeError("cut/join need a graph with hosts")
+        self.hosts.link(host, True)
 
 
 # ----------------------------------------------------------------------------- entry point

@@ -1,5 +1,5 @@
-"""The fleet's stall watchdog: one per host (deploy/fleet_run.py FleetRun starts it), in that host's
-namespace, a Zenoh client of that host's router as `<host>.watchdog`.
+"""The fleet's stall watchdog: one per host (the supervisor starts it for a graph with hosts), in that
+host's namespace, a Zenoh client of that host's router as `<host>.watchdog`.
 
     python -m deploy.watchdog --connect tcp/10.231.0.11:7447 --rules runs/fleet/watchdog.h1.json
 
@@ -11,15 +11,15 @@ line on stdout, once per process:
 
     watchdog: stalled <service> pid=<pid>: <reason>
 
-FleetRun reads it and SIGKILLs that pid if it is still the process it started (PIDs are global
-across network namespaces), then restarts it. The watchdog itself kills nothing.
+The supervisor reads it from this watchdog's log and SIGKILLs that pid if it is still the process
+it started (PIDs are global across network namespaces), then restarts it. The watchdog itself kills nothing.
 
 Heartbeats are qualified for the fleet: service `controller` of root r0 is `r0.controller` (the
 fleet's name), a site service keeps its name; the keys of its counters become full key
 expressions, plus `<prefix>/*/<rel>`: the sum over the robots. A robot service's stall keys are
 its robot's, a site service's are those sums (it answers every robot).
 
-Rules file (JSON, written by FleetRun): {"prefix", "site", "host", "roots": [root, ...],
+Rules file (JSON, written by the supervisor, deploy/hosts.py): {"prefix", "site", "host", "roots": [root, ...],
 "services": {name: {"robot": root, "stall": {input?, output?, after_s, startup_s?}}}}.
 """
 
@@ -145,7 +145,7 @@ class Watchdog:
         for name, rule in self.rules.items():
             tr = self.watch.tracks.get(name)
             if tr is None or self.reported.get(name) == tr.pid:
-                continue  # nothing heard yet (its start is FleetRun's), or already reported
+                continue  # nothing heard yet (its start is the supervisor's), or already reported
             reason = self.watch.verdict(name, tr.pid, rule, tr.since, now)
             if reason is not None and pid_running(tr.pid):  # (/proc read only for a verdict: 20 Hz x services)
                 self.reported[name] = tr.pid
@@ -189,7 +189,7 @@ def main(connect: list[str], rules_path: str, host: str, stop: threading.Event |
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m deploy.watchdog", description="The fleet's per-host stall watchdog.")
     ap.add_argument("--connect", required=True, help="this host's router, e.g. tcp/10.231.0.11:7447")
-    ap.add_argument("--rules", required=True, help="the rules file FleetRun writes (watchdog.<host>.json)")
+    ap.add_argument("--rules", required=True, help="the rules file the supervisor writes (watchdog.<host>.json)")
     ap.add_argument("--host", required=True, help="this host's name (its bus identity is <host>.watchdog)")
     return ap.parse_args(argv)
 

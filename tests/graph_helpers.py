@@ -1,8 +1,11 @@
 """The whole graph under the supervisor, for tests that drive it over HTTP (tests/deploy,
-tests/services/test_planner_service.py).
+tests/services/test_planner_service.py), and a generated fleet graph under the supervisor in this
+process (tests/fleet).
 
     with running_graph(tmp_path, "scene=tiny", f"start={START}") as g:   # {port, base, router, log_dir, proc}
         code, body = http("POST", f"{g['base']}/goals", {"position": [...]})
+    with fleet_supervisor(generate(2, 1), tmp_path) as sup:            # deploy.supervisor.Supervisor
+        sup.gateway_url(), sup.pids(), sup.restarts(), sup.stalls, sup.cut("h1"), ...
 """
 
 from __future__ import annotations
@@ -17,6 +20,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from deploy.fleet import to_toml
+from deploy.graph import load_graph
+from deploy.supervisor import Supervisor
 from shared.osutil import free_port
 from tests.helpers_proc import ROOT, child_env, python_module, start_process
 
@@ -56,3 +62,12 @@ def running_graph(tmp_path: Path, *sets: str, alive_timeout: float = 180.0,
                "proc": proc}
     finally:
         assert proc.stop(signal.SIGINT, grace=30) == 0
+
+
+def fleet_supervisor(graph: dict[str, Any], tmp_path: Path) -> Supervisor:
+    """A generated fleet graph (deploy.fleet.generate) written to tmp_path/fleet.toml and loaded as the
+    supervisor loads it, its logs in tmp_path/logs: `with fleet_supervisor(g, tmp_path) as sup:` runs it."""
+    path = tmp_path / "fleet.toml"
+    path.write_text(to_toml(graph))
+    log_dir = tmp_path / "logs"
+    return Supervisor(load_graph(path, log_dir), log_dir)

@@ -34,7 +34,8 @@ def test_schema_command_prints_the_models_schema(capsys: pytest.CaptureFixture[s
     assert graph_cli.main(["schema"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed == GraphFile.model_json_schema() == json_schema()
-    assert set(printed["properties"]) == set(SECTIONS) == {"graph", "zenoh", "vars", "defaults", "service"}
+    assert set(printed["properties"]) == set(SECTIONS) == {"graph", "zenoh", "vars", "defaults", "service", "fleet",
+                                                           "host"}
     service = printed["$defs"]["ServiceEntry"]
     assert set(service["properties"]) == SERVICE_FIELDS and service["additionalProperties"] is False
 
@@ -86,3 +87,22 @@ def test_state_file_on_a_full_disk_raises_and_leaves_the_last_one(tmp_path: Path
     assert e.value.errno == errno.ENOSPC
     assert (tmp_path / "supervisor.state.json").read_text() == before
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")) == []
+
+
+def test_a_fleet_graph_is_a_graph_file_with_hosts(tmp_path: Path) -> None:
+    """deploy.fleet's graph validates against the model and loads; with [[host]] entries every service
+    names its host and role, a host's link names a host before it, and peers are refused."""
+    from deploy.fleet import generate, to_toml
+
+    path = tmp_path / "fleet.toml"
+    path.write_text(to_toml(generate(2, 2)))
+    GraphFile.model_validate(tomllib.loads(path.read_text()))
+    g = load_graph(path, tmp_path)
+    assert [h.name for h in g.hosts] == ["h0", "h1"] and g.fleet["robots"] == ["r0", "r1"]
+    text = path.read_text()
+    for bad, match in ((text.replace('host = "h1"', 'host = "h7"', 1), "host"),
+                       (text.replace('link = "h0"', 'link = "h5"'), "link"),
+                       (text.replace('[zenoh]\n', '[zenoh]\npeers = ["gateway"]\n'), "peers")):
+        path.write_text(bad)
+        with pytest.raises(GraphError, match=match):
+            load_graph(path, tmp_path)

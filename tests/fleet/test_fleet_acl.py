@@ -66,8 +66,8 @@ def test_generated_fleet_acl_scopes_each_identity_to_its_robot() -> None:
 
 @contextlib.contextmanager
 def fleet_routers(tmp: Path, rogue: bool = False) -> Iterator[tuple[dict[str, str], dict[str, str]]]:
-    """h0 and h1 routers as FleetRun starts them (one auth dir, h1 dialling h0 as "router"); with
-    `rogue`, a third router without credentials dialling h0. Yields (endpoints, users)."""
+    """h0 and h1 routers as the supervisor starts them for a fleet graph (one auth dir, h1 dialling h0
+    as "router"); with `rogue`, a third router without credentials dialling h0. Yields (endpoints, users)."""
     g = generate(2, 2)
     zids = {h: new_zid() for h in ("h0", "h1", "rogue")}
     users = write_fleet_auth(g, tmp / "zenoh-auth", {"h0": zids["h0"], "h1": zids["h1"]})

@@ -1,6 +1,7 @@
-"""The fleet graph (deploy/fleet.py): generated, checked, run; robots by id through the gateway
-(HTTP and `splatpilot goal --robot`); across network namespaces with a partition (deploy/netns.sh,
-benchmarks/fleet.py short version), skipped with the reason where namespaces cannot be made."""
+"""The fleet graph (deploy/fleet.py): generated, checked, a graph file of the one format (deploy/schema.py),
+run by the supervisor per host; robots by id through the gateway (HTTP and `splatpilot goal --robot`);
+across network namespaces with a partition (deploy/netns.sh, benchmarks/fleet.py short version),
+skipped with the reason where namespaces cannot be made."""
 
 import argparse
 import json
@@ -8,13 +9,18 @@ import os
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import httpx
 import pytest
 
 from deploy.fleet import check_graph, generate, host_of, load, to_toml
-from deploy.fleet_run import FleetRun, netns_check, realtime_allowed
+from deploy.graph import load_graph
+from deploy.hosts import netns_check
+from deploy.schema import GraphFile
+from deploy.spawn import realtime_allowed
+from tests.graph_helpers import fleet_supervisor
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -40,6 +46,14 @@ def test_generated_graph_places_the_site_and_the_robots(tmp_path):
     path = tmp_path / "fleet.toml"
     path.write_text(to_toml(g))
     assert load(path) == g  # the TOML holds the whole graph
+    GraphFile.model_validate(tomllib.loads(path.read_text()))  # a graph file of the one format
+    run = load_graph(path, tmp_path / "logs")  # as the supervisor loads it: a router and a watchdog per host
+    assert [h.netns for h in run.hosts] == ["spx-h0", "spx-h1", "spx-h2"] and run.endpoint == "tcp/10.231.0.10:7447"
+    names = [s.name for s in run.services]
+    assert names[:3] == ["h0.router", "h1.router", "h2.router"] and names[-3:] == [f"h{i}.watchdog" for i in range(3)]
+    ctrl = next(s for s in run.services if s.name == "r0.controller")
+    assert (ctrl.host, ctrl.user, ctrl.connect, ctrl.netns) == ("h1", "r0.controller", "tcp/10.231.0.11:7447", "spx-h1")
+    assert "tcp/10.231.0.11:7447" in ctrl.command and (ctrl.restart, ctrl.max_restarts) == ("always", 5)
     one = generate(2, 1)
     assert {s["host"] for s in one["service"]} == {"h0"}
     rt = generate(8, 3, realtime=True)  # the loop real-time, as the one-robot graph (off by default)
@@ -67,7 +81,7 @@ def test_loopback_fleet_robots_by_id(tmp_path):
     """Two robots on one host (loopback): the gateway lists both, a goal for r1 by HTTP and one
     for r0 by the CLI (`goal --robot r0 --wait`) are reached; an unknown robot is a 404."""
     g = generate(2, 1, realtime=True)
-    with FleetRun(g, tmp_path / "logs") as fr:
+    with fleet_supervisor(g, tmp_path) as fr:
         url = fr.gateway_url()
         assert url
         auth = {"Authorization": f"Bearer {fr.token}"}
@@ -181,7 +195,7 @@ def test_namespace_fleet_bus_refuses_strangers_and_other_robots(tmp_path):
     if why is not None:
         pytest.skip(f"network namespaces unavailable: {why}")
     g = generate(2, 2, netns="spa")
-    with FleetRun(g, tmp_path / "logs") as fr:
+    with fleet_supervisor(g, tmp_path) as fr:
         h1 = next(h for h in g["host"] if h["name"] == "h1")
         env = {k: v for k, v in os.environ.items() if not k.startswith("SPLATPILOT_")}
         env["PYTHONPATH"] = str(ROOT)
@@ -199,13 +213,13 @@ def test_namespace_fleet_bus_refuses_strangers_and_other_robots(tmp_path):
 
 @pytest.mark.slow
 def test_loopback_fleet_restarts_a_killed_service_and_the_robot_goes_on(tmp_path):
-    """kill -9 of r0's controller and of its simulator: FleetRun restarts each (same command and
+    """kill -9 of r0's controller and of its simulator: the supervisor restarts each (same command and
     credentials); the simulator resumes where it was (no jump back to its start), and a goal
     sent afterwards is reached."""
     import signal as sig
 
     g = generate(1, 1)
-    with FleetRun(g, tmp_path / "logs") as fr:
+    with fleet_supervisor(g, tmp_path) as fr:
         url = fr.gateway_url()
         auth = {"Authorization": f"Bearer {fr.token}"}
         start = g["fleet"]["starts"][0]
@@ -232,10 +246,10 @@ def test_loopback_fleet_restarts_a_killed_service_and_the_robot_goes_on(tmp_path
                 deadline = time.monotonic() + 60
                 while fr.restarts().get(name, 0) < 1 or fr.pids()[name] == pid:
                     assert time.monotonic() < deadline, f"{name} not restarted"
-                    time.sleep(0.2)  # waiting for the watcher
-                proc = next(p for p in fr.procs if p.name == name)
+                    time.sleep(0.2)  # waiting for the supervisor's restart
+                log = fr.log_dir / f"{name}.log"
                 deadline = time.monotonic() + 90
-                while proc.log.read_text(errors="replace").count(": ready") < 2:
+                while log.read_text(errors="replace").count(": ready") < 2:
                     assert time.monotonic() < deadline, f"{name} restarted but not ready"
                     time.sleep(0.2)  # polling its log for the second ready line
             time.sleep(1.0)  # fresh states from the restarted simulator

@@ -1,4 +1,4 @@
-"""Stall rules in the fleet (deploy/watchdog.py, FleetRun): a SIGSTOPped controller is found by
+"""Stall rules in the fleet (deploy/watchdog.py, the supervisor per host): a SIGSTOPped controller is found by
 its host's watchdog within ~1 s, killed and restarted; the other robot is untouched and the
 stopped one's goal, resumed by its restarted controller, is reached. 2 robots on 3 hosts:
 network namespaces (deploy/netns.sh) where they can be made, else loopback routers."""
@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 
 from deploy.fleet import generate
-from deploy.fleet_run import FleetRun, netns_check
+from deploy.hosts import netns_check
+from tests.graph_helpers import fleet_supervisor
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -26,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_a_stopped_controller_is_killed_and_restarted_and_its_robot_goes_on(tmp_path: Path) -> None:
     netns = "spw" if netns_check() is None else ""  # namespaces where allowed, else the same on loopback
     g = generate(2, 3, netns=netns)
-    with FleetRun(g, tmp_path / "logs") as fr:
+    with fleet_supervisor(g, tmp_path) as fr:
         t_up = time.monotonic()
         h0 = next(h for h in g["host"] if h["name"] == "h0")
         url = fr.gateway_url()
@@ -58,7 +59,7 @@ def test_a_stopped_controller_is_killed_and_restarted_and_its_robot_goes_on(tmp_
         deadline = t_stop + 10
         while not fr.stalls:
             assert time.monotonic() < deadline, "the stopped controller was not found"
-            time.sleep(0.05)  # polling FleetRun's record of the watchdogs' verdicts
+            time.sleep(0.05)  # polling the supervisor's record of the watchdogs' verdicts
         stall = fr.stalls[0]
         assert stall["service"] == "r0.controller" and stall["pid"] == pid, fr.stalls
         m = re.match(r"no heartbeat for ([0-9.]+) s", stall["reason"])
@@ -67,14 +68,14 @@ def test_a_stopped_controller_is_killed_and_restarted_and_its_robot_goes_on(tmp_
         host = next(s["host"] for s in g["service"] if s["name"] == "r0.controller")
         assert f"watchdog: stalled r0.controller pid={pid}: no heartbeat" in (
             fr.log_dir / f"{host}.watchdog.log").read_text()
-        proc = next(p for p in fr.procs if p.name == "r0.controller")
+        ctrl_log = fr.log_dir / "r0.controller.log"
         deadline = time.monotonic() + 90
-        while "resuming goal" not in proc.log.read_text(errors="replace"):  # (logged just after "ready")
+        while "resuming goal" not in ctrl_log.read_text(errors="replace"):  # (logged just after "ready")
             assert time.monotonic() < deadline, "r0's controller killed but not back with its goal"
             time.sleep(0.2)  # polling its log
-        log = proc.log.read_text(errors="replace")
+        log = ctrl_log.read_text(errors="replace")
         assert log.count("controller: ready") == 2
-        assert f"fleet: r0.controller pid={pid} stalled: no heartbeat" in log
+        assert f"supervisor: r0.controller pid={pid} stalled: no heartbeat" in log
         outs = []
         for p in cli:
             out, _ = p.communicate(timeout=200)
