@@ -1,5 +1,7 @@
 """What every service main shares: the command-line arguments of a node (--connect, --robot,
---prefix, --model, --height, --zenoh-config), the map-source arguments of the map store and
+--prefix, --model, --height, --zenoh-config), the fields every node's configuration shares
+(`NodeConfig`) and the one way a main builds its configuration from the parsed arguments
+(`config_from_args`), the map-source arguments of the map store and
 the simulator, the parameter bootstrap (get the gateway's current set, then follow updates)
 and the entry point (logging, exit status: EXIT_CONFIG for a configuration error, which the
 supervisor never restarts).
@@ -10,13 +12,14 @@ Imports shared.wire only; a service's own logic stays in its service.py.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import logging
 import os
 import sys
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 from shared.maps.source import MapSource
 from shared.osutil import EXIT_CONFIG
@@ -64,6 +67,38 @@ def settle_heap() -> None:
 def endpoints(text: str | None) -> list[str]:
     """"tcp/a:1, tcp/b:2" -> ["tcp/a:1", "tcp/b:2"] (empty items dropped; None -> [])."""
     return [e.strip() for e in text.split(",") if e.strip()] if text else []
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class NodeConfig:
+    """The fields of every node's configuration that add_node_args' flags set (--connect, --robot);
+    a service's config derives from it and declares the others it has (prefix, zenoh_config_file,
+    model, height, ...). Keyword-only, so a derived config keeps its own positional fields."""
+
+    connect: list[str] = dataclasses.field(default_factory=lambda: [DEFAULT_CONNECT])  # Zenoh router endpoints
+    robot: str = "r0"
+
+
+C = TypeVar("C")
+
+
+def config_from_args(cls: type[C], a: argparse.Namespace, **given: Any) -> C:
+    """A service's config dataclass `cls` from the parsed arguments `a` (add_node_args' and its own):
+    every field named as an argument takes its value (`connect` through endpoints(), `zenoh_config_file`
+    from --zenoh-config), `given` sets the others (arguments under another name, or converted), and a
+    field neither names keeps its default. The config's own checks (ValueError) run as usual."""
+    args = vars(a)
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        if f.name in given:
+            continue
+        if f.name == "connect" and "connect" in args:
+            values["connect"] = endpoints(args["connect"])
+        elif f.name == "zenoh_config_file" and "zenoh_config" in args:
+            values["zenoh_config_file"] = args["zenoh_config"]
+        elif f.name in args:
+            values[f.name] = args[f.name]
+    return cls(**values, **given)
 
 
 def add_node_args(ap: argparse.ArgumentParser, *, robot: str = "r0", prefix: bool = False,

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.common import add_node_args, endpoints, run
+from services.common import add_node_args, config_from_args, run
 from services.controller.service import ControllerConfig, main
 from shared.wire.node import MONITOR_HZ
 
@@ -21,9 +21,7 @@ def parse_args(argv: list[str] | None = None) -> ControllerConfig:
     a = ap.parse_args(argv)
     if not a.monitor_hz >= 0:
         ap.error(f"--monitor-hz: expected a number >= 0, got {a.monitor_hz}")
-    return ControllerConfig(connect=endpoints(a.connect), robot=a.robot, model=a.model,
-                            height=a.height, stall_s=a.stall_s, state_dir=a.state_dir, planner=a.planner,
-                            plan_timeout_s=a.plan_timeout, monitor_hz=a.monitor_hz)
+    return config_from_args(ControllerConfig, a, plan_timeout_s=a.plan_timeout)
 
 
 if __name__ == "__main__":

@@ -26,12 +26,12 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from services.common import background_thread, follow_params, get_params, settle_heap
+from services.common import NodeConfig, background_thread, follow_params, get_params, settle_heap
 from shared.osutil import atomic_write
 from shared.params import Params
 from shared.planning.goals import Goal, GoalBook
@@ -52,9 +52,7 @@ PLAN_RETRY_S = 0.25  # a required planner that did not answer is asked again aft
 
 
 @dataclass(frozen=True)
-class ControllerConfig:
-    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    robot: str = "r0"
+class ControllerConfig(NodeConfig):  # connect, robot
     model: str = "double_integrator"
     height: float = 0.5
     stall_s: float = 30.0  # abort a goal whose route has not shortened by 5 cm for this long

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.common import add_node_args, endpoints, run
+from services.common import add_node_args, config_from_args, run
 from services.eig.service import BACKENDS, EigConfig, main
 
 
@@ -25,11 +25,8 @@ def parse_args(argv: list[str] | None = None) -> EigConfig:
     ap.add_argument("--nbv-every", type=int, default=d.nbv_every, help="next-best view every N updates (0: off)")
     ap.add_argument("--map-timeout", type=float, default=d.map_timeout_s)
     a = ap.parse_args(argv)
-    return EigConfig(connect=endpoints(a.connect), robot=a.robot, model=a.model, height=a.height,
-                     backend=a.backend, width=a.width, image_height=a.image_height, fov_x_deg=a.fov_x_deg,
-                     far=a.far, n_waypoints=a.n_waypoints, horizon_m=a.horizon, lookahead_m=a.lookahead,
-                     prior_move_m=a.prior_move, prior_turn_rad=a.prior_turn, nbv_every=a.nbv_every,
-                     map_timeout_s=a.map_timeout)
+    return config_from_args(EigConfig, a, horizon_m=a.horizon, lookahead_m=a.lookahead, prior_move_m=a.prior_move,
+                            prior_turn_rad=a.prior_turn, map_timeout_s=a.map_timeout)
 
 
 if __name__ == "__main__":

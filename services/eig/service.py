@@ -43,11 +43,11 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from services.common import follow_params, get_params
+from services.common import NodeConfig, follow_params, get_params
 from services.eig.local_field import LocalFisherField
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
@@ -65,9 +65,7 @@ BACKENDS = ("fisher", "proxy")
 
 
 @dataclass(frozen=True)
-class EigConfig:
-    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    robot: str = "r0"
+class EigConfig(NodeConfig):  # connect, robot
     model: str = "double_integrator"
     height: float = 0.5  # unicycle sensing height [m]
     backend: str = "fisher"  # "fisher" | "proxy"

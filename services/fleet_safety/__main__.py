@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.common import endpoints, run
+from services.common import config_from_args, run
 from services.fleet_safety.service import FleetSafetyConfig, main
 from shared.safety.dynamics import FLEET_MODELS
 
@@ -21,9 +21,8 @@ def parse_args(argv: list[str] | None = None) -> FleetSafetyConfig:
     ap.add_argument("--t-free", type=float, default=0.25)
     a = ap.parse_args(argv)
     try:
-        return FleetSafetyConfig(robots=tuple(r.strip() for r in a.robots.split(",") if r.strip()),
-                                 connect=endpoints(a.connect), prefix=a.prefix, site=a.site, model=a.model,
-                                 rate_hz=a.rate_hz, t_free_s=a.t_free)
+        return config_from_args(FleetSafetyConfig, a, robots=tuple(r.strip() for r in a.robots.split(",") if r.strip()),
+                                t_free_s=a.t_free)
     except ValueError as e:
         ap.error(str(e))
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.common import endpoints, run
+from services.common import config_from_args, endpoints, run
 from services.gateway.app import main
 from services.gateway.state import GatewayConfig
 
@@ -29,14 +29,10 @@ def parse_args(argv: list[str] | None = None) -> GatewayConfig:
     ap.add_argument("--log-level", default="info")
     ap.add_argument("--robots", default="", help="a fleet: comma-separated robot ids served at /robots/{id}/...")
     a = ap.parse_args(argv)
-    return GatewayConfig(
-        host=a.host, port=a.port, robot=a.robot, prefix=a.prefix,
+    return config_from_args(
+        GatewayConfig, a,
         zenoh_connect=endpoints(a.zenoh_connect) or None, zenoh_listen=endpoints(a.zenoh_listen) or None,
-        zenoh_mode=a.zenoh_mode, zenoh_config_file=a.zenoh_config, token=a.token,
-        params_file=a.params_file, goals_file=a.goals_file, request_timeout_s=a.request_timeout,
-        goal_timeout_s=a.goal_timeout,
-        sim_state_ws_hz=a.sim_state_hz,
-        log_level=a.log_level,
+        request_timeout_s=a.request_timeout, goal_timeout_s=a.goal_timeout, sim_state_ws_hz=a.sim_state_hz,
         robots=tuple(r.strip() for r in a.robots.split(",") if r.strip()),
     )
 

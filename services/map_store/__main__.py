@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.common import add_map_source_args, add_node_args, endpoints, map_source_from_args, run
+from services.common import add_map_source_args, add_node_args, config_from_args, map_source_from_args, run
 from services.map_store.service import MapStoreConfig, main
 
 
@@ -39,19 +39,13 @@ def parse_args(argv: list[str] | None = None) -> MapStoreConfig:
     add_node_args(ap, prefix=True, zenoh_config=True)
     a = ap.parse_args(argv)
     try:
-        return MapStoreConfig(
+        return config_from_args(
+            MapStoreConfig, a,
             source=map_source_from_args(a),
             persist_dir=a.persist,
             initial_pos_var=a.pos_var,
             max_region_splats=a.max_region,
-            version_hz=a.version_hz,
-            fuse_observations=a.fuse_observations,
-            robot=a.robot,
-            prefix=a.prefix,
-            connect=endpoints(a.connect),
-            zenoh_config_file=a.zenoh_config,
             map_dir=None if a.map_dir is None else ("" if a.map_dir.strip().lower() in ("", "off") else a.map_dir),
-            keep_versions=a.keep_versions,
             site=a.site or None,
         )
     except ValueError as e:

@@ -49,11 +49,12 @@ import signal
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from services.common import NodeConfig
 from services.map_store.persistence import Persistence
 from services.map_store.validation import UPDATE_OPS, Rejected, UpdateOp, _int, _vec3
 from shared.maps.digest import base_digest, map_digest
@@ -72,16 +73,14 @@ SERVICE_NAME = "map_store"
 
 
 @dataclass(frozen=True)
-class MapStoreConfig:
+class MapStoreConfig(NodeConfig):  # connect, robot
     source: MapSource
     persist_dir: str | None = None  # None: nothing persisted (state lives as long as the process)
     initial_pos_var: float = 0.0  # uniform initial belief variance [m^2]; 0: none (or the PLY's)
     max_region_splats: int = 200_000
     version_hz: float = 1.0
     fuse_observations: bool = False  # apply sim.observation messages as "observation" updates
-    robot: str = "r0"
     prefix: str = "splatpilot"
-    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     zenoh_config_file: str | None = None
     map_dir: str | None = None  # host map directory (shared.maps.mapfile); None: default_map_dir(); "": none
     keep_versions: int = MAP_DIR_KEEP

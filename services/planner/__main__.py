@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.common import add_node_args, endpoints, run
+from services.common import add_node_args, config_from_args, run
 from services.planner.service import PlannerConfig, main
 
 
@@ -15,9 +15,8 @@ def parse_args(argv: list[str] | None = None) -> PlannerConfig:
     ap.add_argument("--prefix", default="splatpilot")
     a = ap.parse_args(argv)
     robots = tuple(r.strip() for r in a.robots.split(",") if r.strip())
-    return PlannerConfig(connect=endpoints(a.connect), robot=a.robot, model=a.model, height=a.height,
-                         map_timeout_s=a.map_timeout, robots=robots, prefix=a.prefix,
-                         site=a.site if robots else None)
+    return config_from_args(PlannerConfig, a, map_timeout_s=a.map_timeout, robots=robots,
+                            site=a.site if robots else None)
 
 
 if __name__ == "__main__":

@@ -29,11 +29,11 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from services.common import follow_params, get_params
+from services.common import NodeConfig, follow_params, get_params
 from shared.maps.mapfile import default_map_dir
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
@@ -53,9 +53,7 @@ MAX_ID_LEN = 64
 
 
 @dataclass(frozen=True)
-class PlannerConfig:
-    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    robot: str = "r0"
+class PlannerConfig(NodeConfig):  # connect, robot
     model: str = "double_integrator"
     height: float = 0.5  # a planar model's height [m]
     map_timeout_s: float = 60.0

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.common import add_node_args, endpoints, run
+from services.common import add_node_args, config_from_args, run
 from services.recorder.config import COLOR_MODES, RecorderConfig
 from services.recorder.service import main
 
@@ -36,11 +36,8 @@ def parse_args(argv: list[str] | None = None) -> RecorderConfig:
         except ValueError:
             ap.error(f"--serve-web: expected a port number or off, got {a.serve_web!r}")
     try:
-        return RecorderConfig(out=a.out, connect=endpoints(a.connect), robot=a.robot,
-                              prefix=a.prefix, max_splats=a.max_splats, color_by=a.color_by,
-                              traj_step_m=a.traj_step, map_timeout_s=a.map_timeout,
-                              zenoh_config_file=a.zenoh_config, serve_web_port=serve_web_port,
-                              grpc_port=a.grpc_port, web_memory_limit=a.web_memory_limit, segment_s=a.segment_s)
+        return config_from_args(RecorderConfig, a, traj_step_m=a.traj_step, map_timeout_s=a.map_timeout,
+                                serve_web_port=serve_web_port)
     except ValueError as e:
         ap.error(str(e))
 

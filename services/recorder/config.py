@@ -4,16 +4,16 @@ modes of the map (`COLOR_MODES`). Imported by entities.py, segments.py and servi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+
+from services.common import NodeConfig
 
 COLOR_MODES = ("auto", "rgb", "uncertainty")
 
 
 @dataclass(frozen=True)
-class RecorderConfig:
+class RecorderConfig(NodeConfig):  # connect, robot
     out: str  # path of the .rrd file (its folder is created)
-    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    robot: str = "r0"
     prefix: str = "splatpilot"
     max_splats: int = 100_000  # splats logged per map version (a fixed random subset beyond that)
     color_by: str = "auto"  # auto (uncertainty when the map has pos_var, else rgb) | rgb | uncertainty

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.common import endpoints, run
+from services.common import config_from_args, endpoints, run
 from services.router.service import RouterConfig, main
 
 
@@ -15,13 +15,7 @@ def parse_args(argv: list[str] | None = None) -> RouterConfig:
     ap.add_argument("--auth-dir", default=None,
                     help="credentials + ACL dir (shared.wire.acl.write_auth_dir): require usrpwd, enforce acl.json")
     a = ap.parse_args(argv)
-    return RouterConfig(
-        listen=endpoints(a.listen),
-        robot=a.robot,
-        prefix=a.prefix,
-        zenoh_config_file=a.zenoh_config,
-        auth_dir=a.auth_dir,
-    )
+    return config_from_args(RouterConfig, a, listen=endpoints(a.listen))
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.common import add_node_args, endpoints, run
+from services.common import add_node_args, config_from_args, run
 from services.safety.service import SafetyConfig, main
 
 
@@ -11,8 +11,7 @@ def parse_args(argv: list[str] | None = None) -> SafetyConfig:
     add_node_args(ap, model="double_integrator", height=0.5)
     ap.add_argument("--map-timeout", type=float, default=60.0)
     a = ap.parse_args(argv)
-    return SafetyConfig(connect=endpoints(a.connect), robot=a.robot, model=a.model,
-                        height=a.height, map_timeout_s=a.map_timeout)
+    return config_from_args(SafetyConfig, a, map_timeout_s=a.map_timeout)
 
 
 if __name__ == "__main__":

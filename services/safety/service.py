@@ -14,11 +14,11 @@ import logging
 import os
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from services.common import background_thread, follow_params, get_params, settle_heap
+from services.common import NodeConfig, background_thread, follow_params, get_params, settle_heap
 from shared.params import Params
 from shared.safety.barrier import SafetyBarrier
 from shared.safety.cbf import safety_terms
@@ -46,9 +46,7 @@ def process_age_s() -> float | None:
 
 
 @dataclass(frozen=True)
-class SafetyConfig:
-    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    robot: str = "r0"
+class SafetyConfig(NodeConfig):  # connect, robot
     model: str = "double_integrator"
     height: float = 0.5  # unicycle sensing height [m]
     map_timeout_s: float = 60.0

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.common import add_map_source_args, add_node_args, endpoints, floats, map_source_from_args, run
+from services.common import add_map_source_args, add_node_args, config_from_args, floats, map_source_from_args, run
 from services.simulator.config import SimulatorConfig
 from services.simulator.service import main
 from shared.params import Params
@@ -48,30 +48,8 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
     a = ap.parse_args(argv)
     try:
         source = map_source_from_args(a) if (a.scene or a.ply) else None
-        return SimulatorConfig(
-            model=a.model,
-            height=a.height,
-            position=a.position,
-            heading=a.heading,
-            x0=a.x0,
-            rate_hz=a.rate_hz,
-            map=source,
-            r_v=a.r_v,
-            k_sigma=a.k_sigma,
-            command_max_age_s=a.command_max_age,
-            a_max=a.a_max,
-            u_max_accel=a.u_max_accel,
-            rest_speed=a.rest_speed,
-            realtime=not a.no_realtime,
-            max_ticks=a.max_ticks,
-            obs_hz=a.obs_hz,
-            robot=a.robot,
-            prefix=a.prefix,
-            connect=endpoints(a.connect),
-            zenoh_config_file=a.zenoh_config,
-            state_file=a.state_file,
-            monitor_hz=a.monitor_hz,
-        )
+        return config_from_args(SimulatorConfig, a, map=source, command_max_age_s=a.command_max_age,
+                                realtime=not a.no_realtime)
     except ValueError as e:
         ap.error(str(e))
 

@@ -5,19 +5,20 @@ observations and the transport. Imported by the simulator's other modules."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
+from services.common import NodeConfig
+from shared.maps.source import MapSource
 from shared.params import Params
-from shared.safety.contact import DEFAULT_K_SIGMA
 from shared.safety.dynamics import MODELS, make_model
-from shared.wire.mapwire import MapSource
+from shared.safety.ellipsoid import DEFAULT_K_SIGMA
 from shared.wire.node import MONITOR_HZ
 
 _P = Params()
 
 
 @dataclass(frozen=True)
-class SimulatorConfig:
+class SimulatorConfig(NodeConfig):  # connect, robot
     model: str = "double_integrator"
     height: float = 0.5  # unicycle sensing height [m]
     position: tuple[float, float, float] = (0.0, 0.0, 0.5)
@@ -41,9 +42,7 @@ class SimulatorConfig:
     obs_width: int = 64
     obs_height: int = 48
     obs_fov_x_deg: float = 60.0
-    robot: str = "r0"
     prefix: str = "splatpilot"
-    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     zenoh_config_file: str | None = None
     state_file: str | None = None  # the last published state (StateFile: two checksummed slots); resumed at start
     monitor_hz: float = MONITOR_HZ  # states also copied to sim/state_slow once per 1/hz slot (0: none)

@@ -19,10 +19,10 @@ from services.common import ConfigError, settle_heap
 from services.simulator.config import SimulatorConfig
 from services.simulator.observer import Observer, observe_loop
 from services.simulator.simulation import Simulation
+from shared.maps.source import load_map
 from shared.maps.splatmap import SplatMap
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
-from shared.wire.mapwire import load_map
 from shared.wire.node import Decimator, ServiceNode
 
 log = logging.getLogger("splatpilot.simulator")
@@ -49,7 +49,8 @@ def _share_with_host(ground_truth: SplatMap | None) -> SplatMap | None:
     """The ground truth as read-only maps of the host's map file (shared.maps.mapfile.shared_base,
     the base the map store writes for the same map), not a private copy; as loaded when the
     host has no map directory or it cannot be written."""
-    from shared.maps.mapfile import MapFileError, default_map_dir, shared_base
+    from shared.maps.mapfile import default_map_dir, shared_base
+    from shared.maps.mapformat import MapFileError
 
     d = default_map_dir()
     if ground_truth is None or d is None or not len(ground_truth):
