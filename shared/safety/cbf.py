@@ -39,6 +39,7 @@ from typing import cast
 import numpy as np
 
 from shared.params import SAFETY_FORMS, Params
+from shared.safety.backup_segment import certified_samples, local_minima, vertex
 from shared.safety.barrier import BarrierValue
 from shared.safety.interfaces import Barrier, RelativeDegree1, RelativeDegree2, RobotModel
 
@@ -117,17 +118,51 @@ class SafetyTerms:
     h_bk: float  # backup value (min h over the stopping segment) - h_margin; nan if not backup
     n_samples: int  # barrier evaluations on the stopping segment
     f_star: float = math.nan  # where on the segment h is least (0: at the robot, 1: where it stops)
+    extra: tuple[Row, ...] = ()  # further hard rows (backup: the other minima of the segment, f = 1)
 
 
 # ---------------------------------------------------------------------------- backup CBF
 
-BACKUP_DS = 0.05  # [m] spacing of the samples on the stopping segment
-BACKUP_MAX_SAMPLES = 16
-LIPSCHITZ_SKIP = 4.0  # |grad h| bound used only to skip sampling a segment far from everything
+BACKUP_DS = 0.25  # [m] first spacing of the samples on the stopping segment (refined: backup_segment)
+BACKUP_MAX_SAMPLES = 2000  # sample budget per tick; beyond it the row takes the certified lower bound
+BACKUP_LIPSCHITZ = 4.0  # [m/m] bound on |grad h_s . vhat| the certificate uses (donut: max 3.2)
+BACKUP_TOL = 0.002  # [m] the certified minimum is at most this (+ BACKUP_SLACK of h_bk) below the sampled one
+BACKUP_SLACK = 0.5  # share of the sampled h_bk the certificate may lose (h_bk >= 0 keeps the true one >= -TOL)
+BACKUP_SKIP = 0.05  # [m] intervals certified above h_margin + this are left unrefined
+BACKUP_BAND = 0.05  # [m] rows at every local minimum within this of the lowest
+MAX_BACKUP_ROWS = 6  # rows of the backup set: the lowest minima (and f = 1 always)
+LIPSCHITZ_SKIP = BACKUP_LIPSCHITZ  # the bound that skips the inner samples when both ends are far
+STATIONARY_SLOPE = 0.05  # |n . vhat| below which a row's point counts as a stationary point of h
 
 
 def stopping_distance(speed: float, a: float) -> float:
     return speed * speed / (2.0 * a)
+
+
+def _point_row(model: RelativeDegree2, x: np.ndarray, f: float, val: BarrierValue, h_value: float,
+               speed: float, vhat: np.ndarray, a: float, params: Params, primary: bool) -> Row:
+    """The row d/dt h_s(q(f)) >= -gamma_s alpha_s(h_value - h_margin), f held, and relaxed to what
+    braking gives when q(f) is a stationary point of h on the segment or its end (there the
+    exact value is invariant under braking: docs/design/maths.md). The primary row (the lowest
+    point) is relaxed only while h_value >= h_margin: below it asks for recovery, and the QP
+    brakes when that cannot be met; the further rows are relaxed there too, so that they never
+    stand in the way of the primary row's recovery."""
+    a_f, A_acc = model.position_accel(x)
+    n = val.grad
+    n_v = float(n @ vhat)
+    nJ = (f * speed / (2.0 * a)) * (n + n_v * vhat)  # n^T J, J = f |v|/(2a) (I + vhat vhat^T)
+    alpha = alpha_s(h_value - params.h_margin, params.a_max, params.alpha_h0)
+    A_row = nJ @ A_acc
+    b = float(-speed * n_v - nJ @ a_f - params.gamma_s * alpha)
+    if (alpha >= 0.0 or not primary) and (f >= 1.0 or abs(n_v) <= STATIONARY_SLOPE):
+        want = -a * vhat - a_f  # the backup input: p'' = -a vhat
+        if getattr(model, "accel_rows_orthonormal", False):  # A A^T = I: u = A^T want meets it exactly
+            b = min(b, float(A_row @ (A_acc.T @ want)))
+        else:
+            u_b = np.linalg.lstsq(A_acc, want, rcond=None)[0]
+            if np.allclose(A_acc @ u_b, want, atol=1e-9):
+                b = min(b, float(A_row @ u_b))
+    return Row(A_row, b, val.h)
 
 
 def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
@@ -137,22 +172,21 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
     Braking at a = min(a_max, u_max_accel) against v, u_b = -a v/|v|, moves the robot along
     the straight segment q(f) = p + f v|v|/(2a), f in [0, 1], and stops at its end. Let
         h_bk(x) = min_f h_s(q(f)) - h_margin.
-    Under braking the remaining segment is a suffix of the current one, so h_bk cannot
-    decrease: the row  d/dt h_bk >= -gamma_s alpha_s(h_bk)  is met by u_b whenever h_bk >= 0,
-    whatever |grad h_s| is and however the level sets curve (a concave corner only shortens
-    the admissible speed). At the minimiser f* (envelope theorem), with n = grad h_s(q*),
-        d/dt h_bk = n^T v + n^T J (a_f + A u),   J = dq/dv = f* |v|/(2a) (I + v v^T/|v|^2),
-    which is the row. Sliding along a surface is allowed: a stopping segment parallel to it
-    keeps its clearance. Samples every BACKUP_DS on the segment find f*; a parabola through
-    the three around the smallest refines it. When the ends certify the segment by a
-    Lipschitz bound (h >= (h(p) + h(q(1)) - L d)/2 with L = LIPSCHITZ_SKIP) far above the
-    margin, the inner samples are skipped (the row is inactive there).
+    Under braking the remaining segment is a suffix of the current one (its points fixed in
+    space), so every local minimum of h on it keeps its value, and so does the end:
+    d/dt h_s(q(f)) = (1 - f) n^T v, 0 at f = 1 and at a stationary point. One row per local
+    minimum within BACKUP_BAND of the lowest, and one at f = 1 always (the row's point q(f*)
+    with f* held, n = grad h_s(q*)):
+        d/dt h_s(q*) = n^T v + n^T J (a_f + A u),   J = f* |v|/(2a) (I + v v^T/|v|^2).
+    The lowest is the primary row, the others `extra` hard rows. The samples are certified
+    between them by a Lipschitz bound (shared.safety.backup_segment): the true minimum is at
+    most BACKUP_TOL below the sampled one (or above h_margin + BACKUP_SKIP).
     """
     a = min(params.a_max, params.u_max_accel)
     m = params.h_margin
     p = model.position(x)
     v = model.position_velocity(x)
-    a_f, A_acc = model.position_accel(x)
+    _, A_acc = model.position_accel(x)
     speed = float(np.linalg.norm(v))
     d = stopping_distance(speed, a)
     if speed < 1e-9 or d < 1e-6:
@@ -160,49 +194,47 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
         rest_row = Row(np.zeros(len(A_acc[0])), -params.gamma_s * alpha_s(h, params.a_max, params.alpha_h0), bv.h)
         return SafetyTerms(rest_row, h, bv, "backup", h, 0, 0.0)
     vhat = v / speed
-    end = p + vhat * d
-    h_end = barrier.evaluate(end)
+    h_end = barrier.evaluate(p + vhat * d)
     n_eval = 1
-    best_f, best = 1.0, h_end
-    if bv.h < best.h:
-        best_f, best = 0.0, bv
-    if (bv.h + h_end.h - LIPSCHITZ_SKIP * d) / 2.0 < m + 0.05:
-        k = min(max(int(math.ceil(d / BACKUP_DS)), 2), BACKUP_MAX_SAMPLES)
-        fs = np.linspace(0.0, 1.0, k + 1)
-        hs = np.empty(k + 1)
-        hs[0], hs[-1] = bv.h, h_end.h
-        inner = p + np.outer(fs[1:k] * d, vhat)  # the same floats as p + vhat * (f d), per sample
-        hs[1:k] = barrier.h_many(inner)  # one kernel call for all (SafetyBarrier)
-        n_eval += k - 1
-        i = int(np.argmin(hs))
-        f_star = fs[i]
-        if 0 < i < k:  # parabola through the three samples around the smallest
-            den = hs[i - 1] - 2.0 * hs[i] + hs[i + 1]
-            if den > 1e-15:
-                f_star = fs[i] + 0.5 * (fs[1] - fs[0]) * (hs[i - 1] - hs[i + 1]) / den
-        elif i == 0:
-            # h falls at f = 0 (slope d n.v/|v|) but the next sample is higher: the minimum lies
-            # between; a parabola through h(0), its slope and h(f_1) places it
-            slope = d * float(bv.grad @ vhat)
-            if slope < 0.0:
+    points: list[tuple[float, BarrierValue, float]] = [(1.0, h_end, h_end.h)]  # (f, value there, h it protects)
+    if (bv.h + h_end.h - BACKUP_LIPSCHITZ * d) / 2.0 < m + BACKUP_SKIP:
+        seg = certified_samples(barrier, p, vhat, d, bv.h, h_end.h, m, BACKUP_LIPSCHITZ, BACKUP_TOL,
+                                BACKUP_SKIP, BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SLACK)
+        n_eval += seg.n_eval
+        fs, hs = seg.fs, seg.hs
+        last = len(fs) - 1
+        for i in local_minima(hs, BACKUP_BAND, MAX_BACKUP_ROWS):
+            if i == last:
+                continue
+            if i == 0:
+                # h falls at f = 0 (slope d n.v/|v|) but the next sample is higher: the minimum lies
+                # between; a parabola through h(0), its slope and h(f_1) places it
+                slope = d * float(bv.grad @ vhat)
+                if slope >= 0.0:
+                    points.append((0.0, bv, bv.h))
+                    continue
                 f1 = fs[1]
                 curv = (hs[1] - hs[0] - slope * f1) / (f1 * f1)
                 f_star = min(-slope / (2.0 * curv), f1) if curv > 1e-15 else f1
-        if 0.0 < f_star < 1.0:
+            else:
+                f_star = vertex(fs, hs, i)
             cand = barrier.evaluate(p + vhat * (f_star * d))
             n_eval += 1
-            if cand.h <= min(hs[i], best.h):
-                best_f, best = f_star, cand
-            elif hs[i] < best.h:
-                best_f, best = fs[i], barrier.evaluate(p + vhat * (fs[i] * d))
+            if cand.h > hs[i] and i > 0:
+                f_star, cand = float(fs[i]), barrier.evaluate(p + vhat * (fs[i] * d))
                 n_eval += 1
-    h_bk = best.h - m
-    n = best.grad
-    J = best_f * speed / (2.0 * a) * (np.eye(3) + np.outer(vhat, vhat))
-    nJ = n @ J
-    alpha = alpha_s(h_bk, params.a_max, params.alpha_h0)  # NEG_SLOPE * h_bk below 0: restoring
-    row = Row(nJ @ A_acc, float(-n @ v - nJ @ a_f - params.gamma_s * alpha), bv.h)
-    return SafetyTerms(row, h_bk, bv, "backup", h_bk, n_eval, best_f)
+            points.append((f_star, cand, cand.h))
+        if not seg.certified:  # the budget ran out: the lowest point carries the certified bound
+            j = min(range(len(points)), key=lambda k: points[k][2])
+            points[j] = (points[j][0], points[j][1], min(points[j][2], seg.lower_bound))
+    elif bv.h < h_end.h:
+        points.append((0.0, bv, bv.h))
+    points.sort(key=lambda t: t[2])
+    f0, _, h0 = points[0]
+    rows = [_point_row(model, x, f, val, hv, speed, vhat, a, params, k == 0) for k, (f, val, hv) in enumerate(points)]
+    extra = tuple(r for (f, _, _), r in zip(points[1:], rows[1:]) if f > 0.0)  # f = 0: no authority
+    h_bk = h0 - m
+    return SafetyTerms(rows[0], h_bk, bv, "backup", h_bk, n_eval, f0, extra)
 
 
 REST_SPEED = 1e-3  # [m/s] below this the braking row has no authority (A -> 0): use the HOCBF
@@ -287,12 +319,16 @@ def backup_terms(model: RelativeDegree2, x: np.ndarray,  # x [n]
     terms = backup_row(model, x, barrier, bv, params)
     if terms.f_star > 0.0:
         return terms
+    if bv.h >= params.h_margin + BACKUP_SKIP and float(bv.grad @ model.position_velocity(x)) >= 0.0:
+        # least at the robot, far from the margin and not approaching: the row (J = 0) is met by any u;
+        # the HOCBF there only asked for the impossible (far-field curvature at speed) and braked
+        return terms
     # h is least at the robot itself (at rest, or moving away / along): d/dt h_bk = n^T v
     # does not depend on u there, so the exact HOCBF on h_s carries the row; inside the
     # margin its linear alpha on negative values pushes the robot out (recovery)
     row, psi1 = hocbf_row(model, x, bv, params, exact=True)
     mode = "recovery" if bv.h < params.h_margin else "hocbf"
-    return SafetyTerms(row, psi1, bv, mode, terms.h_bk, terms.n_samples, 0.0)
+    return SafetyTerms(row, psi1, bv, mode, terms.h_bk, terms.n_samples, 0.0, terms.extra)
 
 
 SAFETY_FORM_TABLE: dict[str, SafetyForm] = {f.name: f for f in (

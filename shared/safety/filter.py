@@ -8,7 +8,10 @@ and solve the QP. Baselines (shared.safety.safersplat) expose the same `step`.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -16,9 +19,11 @@ import numpy as np
 
 from shared.params import Params
 from shared.safety.barrier import BarrierValue
-from shared.safety.cbf import Directions, Row, perception_rows, safety_terms
+from shared.safety.cbf import MAX_BACKUP_ROWS, Directions, Row, perception_rows, safety_terms
 from shared.safety.interfaces import Barrier, RobotModel, Status
 from shared.safety.qp import ConflictAwareQP, QPResult
+
+HARD_TOL = 1e-7  # residual tolerated on a further hard row (as the QP's FEAS_TOL)
 
 
 @dataclass
@@ -43,17 +48,36 @@ def filter_input(model: RobotModel, qp: ConflictAwareQP,
                  x: np.ndarray,  # [n]
                  u_ref: np.ndarray,  # [m]
                  row_s: Row, params: Params,
-                 directions: Directions | None = None) -> tuple[QPResult, Row | None, Row | None]:
-    """Perception rows (when asked for and possible) + the QP, given the safety row (a fleet
-    robot's pair rows as well: shared.safety.fleet.fleet_filter)."""
+                 directions: Directions | None = None,
+                 hard: Sequence[Row] = ()) -> tuple[QPResult, Row | None, Row | None]:
+    """Perception rows (when asked for and possible) + the QP, given the safety row and further
+    hard rows (the backup set's other minima: SafetyTerms.extra; a fleet robot's pair rows go
+    through shared.safety.fleet.fleet_filter).
+
+    The QP is solved with the safety row alone first (closed form without perception rows); only
+    when that answer breaks a further hard row is it solved again with all of them, which gives
+    the same optimum (rows an optimum meets do not move it). More rows than the QP has room for
+    (qp.max_hard) keep the most violated; should one still be broken, the robot brakes."""
     row_pi, row_eta = perception_rows_for(model, x, directions, params)
     lo, hi = model.u_bounds(params)
     # fail-safe when the safety row is unattainable: brake while moving; at rest, braking
     # does nothing, so push along grad h instead (the box input maximising A_s u)
     brake_u = model.brake(x, params)  # [m]
     brake = brake_u if np.any(np.abs(brake_u) > 1e-9) else None
+    hard_pi = params.perception == "hard"
     res = qp.solve(u_ref, row_s, lo, hi, row_pi, row_eta, w_pi=params.w_pi, w_eta=params.w_eta,
-                   q=params.q, hard_perception=params.perception == "hard", brake=brake)
+                   q=params.q, hard_perception=hard_pi, brake=brake)
+    if not hard or res.status != "ok":
+        return res, row_pi, row_eta
+    broken = [r for r in hard if math.isfinite(r.b) and float(r.A @ res.u) < r.b - HARD_TOL * max(1.0, abs(r.b))]
+    if not broken:
+        return res, row_pi, row_eta
+    rows = sorted(hard, key=lambda r: float(r.A @ res.u) - r.b)[:qp.max_hard]
+    res = qp.solve(u_ref, row_s, lo, hi, row_pi, row_eta, w_pi=params.w_pi, w_eta=params.w_eta,
+                   q=params.q, hard_perception=hard_pi, brake=brake, hard=rows)
+    if res.status == "ok" and any(float(r.A @ res.u) < r.b - HARD_TOL * max(1.0, abs(r.b)) for r in hard):
+        u = np.clip(brake_u, lo, hi)  # a row the QP had no room for is broken: brake
+        res = dataclasses.replace(res, u=u, status="safety_infeasible")
     return res, row_pi, row_eta
 
 
@@ -62,7 +86,7 @@ class SafetyFilter:
         self.model = model
         self.barrier = barrier
         self.params = params
-        self.qp = ConflictAwareQP(model.m)
+        self.qp = ConflictAwareQP(model.m, max_hard=MAX_BACKUP_ROWS)
 
     def reset(self) -> None:
         """Forget the QP's warm start, so that a new run does not depend on the last one.
@@ -70,7 +94,7 @@ class SafetyFilter:
         Warm-started solves agree only to the solver tolerance, and a closed loop that
         chatters against a surface amplifies such differences into other trajectories.
         """
-        self.qp = ConflictAwareQP(self.model.m)
+        self.qp = ConflictAwareQP(self.model.m, max_hard=MAX_BACKUP_ROWS)
 
     def step(self, x: np.ndarray, u_ref: np.ndarray,  # x [n], u_ref [m]
              directions: Directions | None = None,
@@ -81,7 +105,7 @@ class SafetyFilter:
         t_bar = time.perf_counter()
         terms = safety_terms(self.model, x, self.barrier, prm, bv)
         row_s, psi1 = terms.row, terms.psi1
-        res, row_pi, row_eta = filter_input(self.model, self.qp, x, u_ref, row_s, prm, directions)
+        res, row_pi, row_eta = filter_input(self.model, self.qp, x, u_ref, row_s, prm, directions, terms.extra)
         t1 = time.perf_counter()
         info = {
             "h_s": bv.h, "psi1": psi1, "grad_h": bv.grad, "rho_min": bv.rho_min,
@@ -90,5 +114,6 @@ class SafetyFilter:
             "qp": res, "barrier_ms": (t_bar - t0) * 1e3, "qp_ms": (t1 - t_bar) * 1e3,
             "row_s": row_s, "row_pi": row_pi, "row_eta": row_eta,
             "safety_mode": terms.mode, "h_bk": terms.h_bk, "backup_samples": terms.n_samples,
+            "backup_rows": 1 + len(terms.extra),
         }
         return FilterResult(res.u, res.status, bv.h, (t1 - t0) * 1e3, info)

@@ -1,0 +1,117 @@
+"""Where h_s is least on the stopping segment, with a certificate between the samples.
+
+The backup row (shared.safety.cbf.backup_row) needs the minima of h(f) = h_s(p + f d vhat),
+f in [0, 1], d the braking distance. A fixed number of samples misses a thin dip at speed
+(issue 29: a point splat between two samples 14 cm apart read +2 mm where the dense value was
+-1.23 cm). Here the spacing is tied to a Lipschitz bound L of h_s along the segment
+(|grad h_s . vhat| <= L): on an interval [f_i, f_i+1] of length w = (f_i+1 - f_i) d,
+
+    min h >= lb_i = (h_i + h_i+1 - L w) / 2,
+
+and every interval whose lb_i is below the target  min(min_j h_j - tol, h_margin + skip)  is
+split (into as many pieces as that bound asks for, at most SPLIT_MAX per round) until none is.
+Then  min_f h(f) >= min(sampled minimum - tol, h_margin + skip): the sampled minima carry the
+rows, and the true minimum is within tol of them (or far from the margin). If the sample budget
+runs out first, the result says so and carries the certified lower bound, which the row uses
+(a conservative value: never fail open).
+
+The local minima of the samples within `band` of the lowest (and f = 1 always) are refined by
+a parabola through the three samples around each and returned lowest first.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.safety.interfaces import Barrier
+
+SPLIT_MAX = 16  # pieces an interval is split into per round
+MAX_ROUNDS = 12
+
+
+@dataclass(frozen=True)
+class SegmentSamples:
+    fs: np.ndarray  # [K] sample positions on the segment, sorted, fs[0] = 0, fs[-1] = 1
+    hs: np.ndarray  # [K] h_s at them
+    n_eval: int  # barrier evaluations made here (h only)
+    certified: bool  # every interval's lower bound reached the target
+    lower_bound: float  # certified lower bound of min_f h(f) [m]
+
+
+def lower_bounds(fs: np.ndarray, hs: np.ndarray, d: float, lip: float) -> np.ndarray:  # -> [K-1]
+    """The Lipschitz lower bound of h on each interval between two samples."""
+    out: np.ndarray = 0.5 * (hs[:-1] + hs[1:] - lip * np.diff(fs) * d)
+    return out
+
+
+def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: float,  # p, vhat [3]
+                      h0: float, h1: float, margin: float, lip: float, tol: float, skip: float,
+                      ds: float, max_samples: int, slack: float = 0.0) -> SegmentSamples:
+    """Samples of h on q(f) = p + f d vhat, spaced so that no dip deeper than
+    tol + slack (h_min - margin)^+ below the sampled minimum h_min (nor below margin + skip) lies
+    between two of them (module docstring). h0 = h(q(0)), h1 = h(q(1)) are known; ds is the first
+    spacing (a Lipschitz bound certifies far from surfaces with few samples: refined where needed)."""
+    k = max(int(math.ceil(d / ds)), 2)
+    fs = np.linspace(0.0, 1.0, k + 1)
+    hs = np.empty(k + 1)
+    hs[0], hs[-1] = h0, h1
+    hs[1:k] = barrier.h_many(p + np.outer(fs[1:k] * d, vhat))
+    n_eval = k - 1
+    for _ in range(MAX_ROUNDS):
+        lb = lower_bounds(fs, hs, d, lip)
+        target = min(target_of(float(hs.min()), margin, tol, slack), margin + skip)
+        bad = np.flatnonzero(lb < target)
+        if bad.size == 0:
+            return SegmentSamples(fs, hs, n_eval, True, min(float(lb.min()), target))
+        lo = np.minimum(hs[bad], hs[bad + 1])
+        width = np.diff(fs)[bad] * d
+        pieces = np.clip(np.ceil(lip * width / (2.0 * np.maximum(lo - target, tol))), 2, SPLIT_MAX).astype(int)
+        if n_eval + int((pieces - 1).sum()) > max_samples:
+            break
+        new_f = np.concatenate([fs[i] + (fs[i + 1] - fs[i]) * np.arange(1, n) / n for i, n in zip(bad, pieces)])
+        new_h = barrier.h_many(p + np.outer(new_f * d, vhat))
+        n_eval += len(new_f)
+        fs = np.concatenate([fs, new_f])
+        hs = np.concatenate([hs, new_h])
+        order = np.argsort(fs, kind="stable")
+        fs, hs = fs[order], hs[order]
+    lb = lower_bounds(fs, hs, d, lip)
+    return SegmentSamples(fs, hs, n_eval, False, float(lb.min()))
+
+
+def target_of(h_min: float, margin: float, tol: float, slack: float) -> float:
+    """The level every interval's lower bound must reach: h_min - tol - slack (h_min - margin)^+."""
+    return h_min - tol - slack * max(h_min - margin, 0.0)
+
+
+def local_minima(hs: np.ndarray, band: float, max_rows: int) -> list[int]:
+    """Indices of the local minima of the samples within `band` of the lowest, lowest first,
+    at most max_rows of them; the last sample (f = 1, the stopping point) always included."""
+    k = len(hs)
+    left = np.empty(k, dtype=bool)
+    right = np.empty(k, dtype=bool)
+    left[0], right[-1] = True, True
+    left[1:] = hs[1:] <= hs[:-1]
+    right[:-1] = hs[:-1] < hs[1:]  # a plateau counts once, at its last sample
+    right[-1] = True
+    idx = np.flatnonzero(left & right & (hs <= float(hs.min()) + band))
+    idx = idx[np.argsort(hs[idx], kind="stable")][:max_rows]
+    out = [int(i) for i in idx]
+    if k - 1 not in out:
+        out.append(k - 1)
+    return out
+
+
+def vertex(fs: np.ndarray, hs: np.ndarray, i: int) -> float:
+    """The vertex of the parabola through samples i-1, i, i+1 (0 < i < K-1), kept within
+    [f_i-1, f_i+1]; f_i when the three are not convex."""
+    fa, fb, fc = fs[i - 1], fs[i], fs[i + 1]
+    ha, hb, hc = hs[i - 1], hs[i], hs[i + 1]
+    num = (fb - fa) ** 2 * (hb - hc) - (fb - fc) ** 2 * (hb - ha)
+    den = (fb - fa) * (hb - hc) - (fb - fc) * (hb - ha)
+    if not den < -1e-300:  # convex: den < 0 for this sign convention
+        return float(fb)
+    return float(min(max(fb - 0.5 * num / den, fa), fc))
