@@ -7,6 +7,7 @@
                                  as the map store) ground truth for contact; none: no checks
     --r-v 0.15 (robot ball radius) --k-sigma 1.0 --command-max-age 0.2 --a-max A --u-max-accel U --rest-speed 1e-3
     --obs-hz 0 (ground-truth RGB+depth observations on sim.observation; 0: off)
+    --state-file PATH --state-max-age 120 --v-max 0.5 (resume from PATH if it is recent and possible)
     --monitor-hz 20 (states also on sim/state_slow, the off-loop services' stream; 0: off)
     --robot r0 --prefix splatpilot --connect tcp/127.0.0.1:7447 [--zenoh-config FILE]
 """
@@ -45,11 +46,15 @@ def parse_args(argv: list[str] | None = None) -> SimulatorConfig:
     ap.add_argument("--monitor-hz", type=float, default=MONITOR_HZ,
                     help="copy states to sim/state_slow this often (the off-loop services' stream; 0: none)")
     ap.add_argument("--state-file", default=None, help="save the last published state here; resume from it at start")
+    ap.add_argument("--state-max-age", type=float, default=120.0,
+                    help="a state file written longer ago than this [s] is not resumed (nor one from the future)")
+    ap.add_argument("--v-max", type=float, default=_P.v_max,
+                    help="the nominal's speed clip [m/s]: a state file much faster than it is resumed at rest")
     a = ap.parse_args(argv)
     try:
         source = map_source_from_args(a) if (a.scene or a.ply) else None
         return config_from_args(SimulatorConfig, a, map=source, command_max_age_s=a.command_max_age,
-                                realtime=not a.no_realtime)
+                                realtime=not a.no_realtime, state_max_age_s=a.state_max_age)
     except ValueError as e:
         ap.error(str(e))
 

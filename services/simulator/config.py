@@ -45,6 +45,8 @@ class SimulatorConfig(NodeConfig):  # connect, robot
     prefix: str = "splatpilot"
     zenoh_config_file: str | None = None
     state_file: str | None = None  # the last published state (StateFile: two checksummed slots); resumed at start
+    state_max_age_s: float = 120.0  # an older state file is not resumed (resume.check_resume)
+    v_max: float = _P.v_max  # the nominal's speed clip: a resumed state faster than resume.max_speed(v_max) is held
     monitor_hz: float = MONITOR_HZ  # states also copied to sim/state_slow once per 1/hz slot (0: none)
 
     def __post_init__(self) -> None:
@@ -66,6 +68,10 @@ class SimulatorConfig(NodeConfig):  # connect, robot
             raise ValueError(f"position: expected 3 finite numbers, got {list(self.position)}")
         if not (math.isfinite(self.obs_hz) and 0 <= self.obs_hz <= 100):
             raise ValueError(f"obs_hz: expected a number in [0, 100], got {self.obs_hz}")
+        if not (math.isfinite(self.state_max_age_s) and self.state_max_age_s > 0):
+            raise ValueError(f"state_max_age_s: expected a positive number, got {self.state_max_age_s}")
+        if not (math.isfinite(self.v_max) and self.v_max > 0):
+            raise ValueError(f"v_max: expected a positive number, got {self.v_max}")
         if self.max_ticks is not None and self.max_ticks < 0:
             raise ValueError(f"max_ticks: expected >= 0, got {self.max_ticks}")
         self.params()  # validates a_max, u_max_accel

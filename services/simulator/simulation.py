@@ -66,6 +66,7 @@ import numpy as np
 
 from services.simulator.config import SimulatorConfig
 from services.simulator.contact import ContactChecks
+from services.simulator.resume import check_resume, map_id
 from services.simulator.timing import CommandLatency, TickClock, TickTimes
 from shared.maps.splatmap import SplatMap
 from shared.safety.contact import GroundTruthContact
@@ -188,6 +189,8 @@ class Simulation(ContactChecks):
         self.outages: list[tuple[int, int, int]] = []  # (stale ticks, command stamp, seq) not yet logged
         self.brake_ticks = 0  # ticks braking on a brake command
         self.resumed = False  # started from state_file
+        self.resume_note: str | None = None  # why the state file was not resumed (or resumed at rest)
+        self._map_id = map_id(config.map)  # written beside the state: a file of another map is not resumed
         self.clipped_commands = 0  # inputs outside the model's box, clipped to it (as an actuator does)
         self.old_commands = 0  # commands for an older state than the last applied one: ignored
         self._last_cmd_stamp: int | None = None
@@ -219,6 +222,9 @@ class Simulation(ContactChecks):
 
     # -- persistence (the simulator is the robot: a restart resumes where it was)
     def _resume(self) -> None:
+        """Start from the state file's newest record if it passes resume.check_resume (age, run
+        identity, bounds, contact, speed); else from the configured start, saying why
+        (resume_note in the status, one log line)."""
         path = self.config.state_file
         if not path:
             return
@@ -229,12 +235,24 @@ class Simulation(ContactChecks):
             if rec.get("model") != self.model.name:
                 raise ValueError(f"model {rec.get('model')!r}, this run {self.model.name!r}")
             x = _vector(rec["x"], self.model.n, "x")
-            t = float(rec.get("t", 0.0))
+            got = check_resume(rec, x, model=self.model, robot=self.config.robot, map_source=self.config.map,
+                               contact=self.contact, start=np.asarray(self.model.position(self.x_init)),
+                               v_max=self.config.v_max, a_max=self.config.a_max,
+                               max_age_s=self.config.state_max_age_s)
         except (OSError, ValueError, KeyError, TypeError) as e:
-            log.warning("simulator: not resuming from %s: %s", path, e)
+            self.resume_note = f"not resumed: {e}"
+            log.warning("simulator: not resuming from %s: %s; starting at %s", path, e,
+                        np.round(self.x_init, 3).tolist())
             return
-        self.x, self.t, self.collided, self.resumed = x, t if math.isfinite(t) else 0.0, bool(rec.get("collided")), True
-        log.info("simulator: resumed from %s at %s (t=%.2f s)", path, np.round(x, 3).tolist(), self.t)
+        if got.x is None:
+            self.resume_note = f"not resumed: {got.note}"
+            log.warning("simulator: not resuming from %s: %s; starting at %s", path, got.note,
+                        np.round(self.x_init, 3).tolist())
+            return
+        self.x, self.t, self.collided, self.resumed, self.resume_note = got.x, got.t, got.collided, True, got.note
+        if got.note is not None:
+            log.warning("simulator: resuming from %s: %s", path, got.note)
+        log.info("simulator: resumed from %s at %s (t=%.2f s)", path, np.round(self.x, 3).tolist(), self.t)
 
     def save_state(self) -> None:
         """Write the current state to state_file (StateFile: one pwrite per tick, never half-read)."""
@@ -243,7 +261,8 @@ class Simulation(ContactChecks):
             return
         with self._lock:
             rec = {"model": self.model.name, "x": self.x.tolist(), "t": self.t, "seq": self.seq,
-                   "epoch": self.epoch, "collided": self.collided, "t_wall": time.time()}
+                   "epoch": self.epoch, "collided": self.collided, "t_wall": time.time(),
+                   "robot": self.config.robot, "map": self._map_id}
         try:
             if self._state_file is None:
                 self._state_file = StateFile(path)
@@ -364,7 +383,8 @@ class Simulation(ContactChecks):
                     "paused": self.paused, "collided": self.collided, "ticks": self.ticks,
                     "missed_ticks": self.missed_ticks, "collisions": self.collisions, "commands": self.commands,
                     "bad_commands": self.bad_commands + self.wire_drops(), "stale_ticks": self.stale_ticks,
-                    "brake_ticks": self.brake_ticks, "resumed": self.resumed, "epoch": self.epoch,
+                    "brake_ticks": self.brake_ticks, "resumed": self.resumed, "resume_note": self.resume_note,
+                    "epoch": self.epoch,
                     "clipped_commands": self.clipped_commands, "old_commands": self.old_commands,
                     "clearance": self.clearance, "rate_hz": self.config.rate_hz,
                     "contact_lag_max": self.contact_lag_max, "contact_waits": self.contact_waits}
