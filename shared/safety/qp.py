@@ -1,5 +1,9 @@
-"""The conflict-aware CBF-QP (paper eq. 2), solved with proxsuite (dense): the one QP of the
-safety filter, for a robot alone and for a robot of a fleet.
+"""The conflict-aware CBF-QP (paper eq. 2), solved exactly (shared.safety.qp_exact: the KKT
+system of one mode of the constraints at a time, the last tick's first, every mode level by level
+when that fails): the one QP of the safety filter, for a robot alone and for a robot of a fleet.
+method="proxsuite" keeps the dense proxsuite solve described below (warm-started, cold re-solve);
+"proxsuite_kkt" lets proxsuite's answer suggest the mode that qp_exact then checks. proxsuite was
+wrong on 23 of 1,809 feasible instances of the rows' shape (issue 29); benchmarks/qp_exact.py.
 
     minimize_{u, d_pi, d_eta}  1/2 |u - u_ref|^2 + w_pi d_pi^q + w_eta d_eta^q
     subject to   A_s u            >= b_s        (safety: hard)
@@ -52,9 +56,11 @@ import proxsuite
 
 from shared.safety.cbf import Row
 from shared.safety.interfaces import Status
+from shared.safety.qp_exact import SmallQP, mode_of_point, scale_of, solve_exact
 
 _INF = np.inf
 FEAS_TOL = 1e-7  # safety row residual tolerated on a solved QP
+METHODS = ("exact", "proxsuite_kkt", "proxsuite")
 
 
 @dataclass(frozen=True)
@@ -131,8 +137,16 @@ class ConflictAwareQP:
     robot's pair rows, shared.safety.fleet.MAX_PAIR_ROWS); call `solve` every tick."""
 
     def __init__(self, m: int, max_iter: int = 200, eps_abs: float = 1e-9, closed_form: bool = True,
-                 max_hard: int = 0) -> None:
+                 max_hard: int = 0, method: str = "exact") -> None:
+        if method not in METHODS:
+            raise ValueError(f"method: one of {METHODS}, got {method!r}")
         self.m = m
+        # "exact": shared.safety.qp_exact (the last tick's mode first); "proxsuite_kkt": proxsuite,
+        # its answer's mode solved and KKT-checked by qp_exact (which enumerates when the check
+        # fails); "proxsuite": proxsuite alone (the old path, kept for comparison)
+        self.method = method
+        self._last_mode: tuple[tuple[int, ...], int] | None = None
+        self._mode_key: tuple[int, int, tuple[int, ...]] | None = None
         self.max_hard = max_hard
         self.n_in = 3 + max_hard  # the inequality rows: safety, pi, eta, then the further hard rows
         # with no perception row the problem is a projection on one halfspace and the box: solved
@@ -205,6 +219,18 @@ class ConflictAwareQP:
                             solve_ms=(time.perf_counter() - t0) * 1e3, safety_residual=float(A_s @ u - safety.b),
                             extra={"closed_form": True}, lambda_hard=np.zeros(len(hard)),
                             hard_residuals=np.zeros(len(hard)))
+        if self.method != "proxsuite":
+            return self._solve_exact(u_ref, safety, hard, active, u_min, u_max, perception_pi, perception_eta,
+                                     w_pi, w_eta, q, hard_perception, brake, t0)
+        return self._solve_proxsuite(u_ref, safety, hard, active, u_min, u_max, perception_pi, perception_eta,
+                                     w_pi, w_eta, q, hard_perception, brake, t0)
+
+    def _solve_proxsuite(self, u_ref: np.ndarray, safety: Row, hard: Sequence[Row], active: list[int],  # u_ref [m]
+                         u_min: np.ndarray, u_max: np.ndarray,  # [m] each
+                         perception_pi: Row | None, perception_eta: Row | None, w_pi: float, w_eta: float,
+                         q: int, hard_perception: bool, brake: np.ndarray | None, t0: float) -> QPResult:
+        m = self.m
+        A_s = np.asarray(safety.A, dtype=np.float64)
         H, g, C, l, ub = self._H, self._g, self._C, self._l, self._ub
         g[:m] = -u_ref
         C[0, :m] = A_s
@@ -291,10 +317,88 @@ class ConflictAwareQP:
             ok = bool((C[rows, :self.m] @ x[:self.m] - b_k >= -FEAS_TOL * np.maximum(1.0, np.abs(b_k))).all())
         return res, x, ok, residual
 
+    def _small_qp(self, u_ref: np.ndarray, safety: Row, hard: Sequence[Row], active: list[int],  # u_ref [m]
+                  u_min: np.ndarray, u_max: np.ndarray,  # [m] each
+                  soft: list[tuple[int, Row, float]], hard_soft: list[tuple[int, Row]], q: int) -> SmallQP:
+        """The problem for shared.safety.qp_exact: hard rows [safety, active further rows, hard
+        perception rows], soft rows the relaxed perception rows."""
+        m = self.m
+        lead = [safety] if math.isfinite(safety.b) else []  # b = -inf: a row with no say (open space)
+        hard_rows = lead + [hard[i] for i in active] + [r for _, r in hard_soft]
+        G = np.array([np.asarray(r.A, dtype=np.float64) for r in hard_rows]).reshape(len(hard_rows), m)
+        S = np.array([np.asarray(r.A, dtype=np.float64) for _, r, _ in soft]).reshape(len(soft), m)
+        return SmallQP(r=u_ref, G=G, h=np.array([float(r.b) for r in hard_rows]), S=S,
+                       s=np.array([float(r.b) for _, r, _ in soft]), w=np.array([w for _, _, w in soft]),
+                       q=tuple(q for _ in soft), lo=np.asarray(u_min, dtype=np.float64),
+                       hi=np.asarray(u_max, dtype=np.float64))
+
+    def _solve_exact(self, u_ref: np.ndarray, safety: Row, hard: Sequence[Row], active: list[int],  # u_ref [m]
+                     u_min: np.ndarray, u_max: np.ndarray,  # [m] each
+                     perception_pi: Row | None, perception_eta: Row | None, w_pi: float, w_eta: float,
+                     q: int, hard_perception: bool, brake: np.ndarray | None, t0: float) -> QPResult:
+        """The exact answer (shared.safety.qp_exact); with method "proxsuite_kkt" proxsuite's answer
+        first suggests the mode. No mode meets the KKT conditions only when the hard rows cannot be
+        met together in the box: then the brake, as a failed solve."""
+        m = self.m
+        A_s = np.asarray(safety.A, dtype=np.float64)
+        rows = [(k, r, w) for k, (r, w) in enumerate(((perception_pi, w_pi), (perception_eta, w_eta))) if r is not None]
+        soft = [] if hard_perception else rows
+        hard_soft = [(k, r) for k, r, _ in rows] if hard_perception else []
+        p = self._small_qp(u_ref, safety, hard, active, u_min, u_max, soft, hard_soft, q)
+        finite = bool(np.isfinite(np.concatenate([p.r, p.G.ravel(), p.h, p.S.ravel(), p.s, p.w, p.lo, p.hi])).all()
+                      and not math.isnan(safety.b) and np.isfinite(A_s).all())
+        s0 = int(math.isfinite(safety.b))  # the safety row's place among the hard rows (0 or none)
+        guesses: list[tuple[tuple[int, ...], int]] = []
+        last = self._last_mode if self._mode_key == p.key() else None
+        extra: dict[str, Any] = {"exact": True}
+        if finite and self.method == "proxsuite_kkt":
+            pre = self._solve_proxsuite(u_ref, safety, hard, active, u_min, u_max, perception_pi, perception_eta,
+                                        w_pi, w_eta, q, hard_perception, brake, t0)
+            if pre.status == "ok":
+                guesses.append(mode_of_point(p, pre.u, 1e-7 * scale_of(p)))
+        if last is not None:
+            guesses.append(last)
+        sol = solve_exact(p, tuple(guesses)) if finite else None
+        if sol is None:
+            u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
+            return self._fallback(u, A_s, safety.b, "safety_infeasible" if active else "solver_failed", t0,
+                                  hard=hard, active=active)
+        self._last_mode, self._mode_key = sol.mode, p.key()
+        extra["modes_tried"] = sol.n_tried
+        extra["warm_hit"] = bool(guesses) and sol.n_tried <= len(guesses)
+        u = sol.u
+        lam_pi = lam_eta = nu_pi = nu_eta = d_pi = d_eta = 0.0
+        for j, (k, _r, w) in enumerate(soft):
+            lam, d = float(sol.lambda_soft[j]), float(sol.delta[j])
+            nu = max((w if q == 1 else 2.0 * w * d) - lam, 0.0)
+            if k == 0:
+                lam_pi, d_pi, nu_pi = lam, d, nu
+            else:
+                lam_eta, d_eta, nu_eta = lam, d, nu
+        for j, (k, _r) in enumerate(hard_soft):
+            w = w_pi if k == 0 else w_eta
+            lam = float(sol.lambda_hard[s0 + len(active) + j])
+            nu = max((w if q == 1 else 0.0) - lam, 0.0)
+            if k == 0:
+                lam_pi, nu_pi = lam, nu
+            else:
+                lam_eta, nu_eta = lam, nu
+        lambda_hard, hard_res = np.zeros(len(hard)), np.zeros(len(hard))
+        for j, i in enumerate(active):
+            lambda_hard[i] = float(sol.lambda_hard[s0 + j])
+            hard_res[i] = float(hard[i].A @ u - hard[i].b)
+        return QPResult(
+            u=u, delta_pi=d_pi, delta_eta=d_eta, lambda_s=float(sol.lambda_hard[0]) if s0 else 0.0, lambda_pi=lam_pi,
+            lambda_eta=lam_eta, mu_plus=sol.mu_plus, mu_minus=sol.mu_minus, nu_pi=nu_pi, nu_eta=nu_eta,
+            status="ok", iterations=sol.n_tried, solve_ms=(time.perf_counter() - t0) * 1e3,
+            safety_residual=float(A_s @ u - safety.b), extra=extra, lambda_hard=lambda_hard, hard_residuals=hard_res,
+        )
+
     def _fallback(self, u: np.ndarray, A_s: np.ndarray, b_s: float,  # u, A_s [m]
                   status: Status, t0: float, iterations: int = 0, hard: Sequence[Row] = (),
                   active: Sequence[int] = ()) -> QPResult:
         self._initialised = False  # do not warm start from a failed solve
+        self._last_mode = None
         zero = np.zeros(self.m)
         hard_res = np.zeros(len(hard))
         for i in active:

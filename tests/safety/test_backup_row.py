@@ -145,7 +145,7 @@ def test_recovery_from_inside_the_unsafe_set_in_bounded_time():
 
 
 def test_qp_resolves_cold_when_a_warm_start_fails(monkeypatch):
-    qp = ConflictAwareQP(3, closed_form=False)  # proxsuite's path (the safety row alone is closed form)
+    qp = ConflictAwareQP(3, closed_form=False, method="proxsuite")  # proxsuite's path (not closed form, not exact)
     lo, hi = -2 * np.ones(3), 2 * np.ones(3)
     row = Row(np.array([1.0, 0.2, 0.0]), 0.3, 0.1)
     first = qp.solve(np.array([-1.0, 0.0, 0.5]), row, lo, hi)
