@@ -203,12 +203,13 @@ def _stationarity(res, inst, hard_perception=False):
     return out
 
 
-def check_against_reference(insts, qps, fresh, keep_times=False):
-    """Solve each instance with qps[m] (fresh: forget the warm start first) and compare with the reference."""
+def check_against_reference(insts, qps, fresh, keep_times=False, refs=None):
+    """Solve each instance with qps[m] (fresh: forget the warm start first) and compare with the
+    reference (refs: the references of insts, computed once for several methods)."""
     out = dict(n=len(insts), n_feasible=0, n_infeasible=0, false_infeasible=0, false_feasible=0,
                objective_misses=0, max_objective_error=0.0, max_stationarity=0.0, min_hard_residual=math.inf,
                warm_hits=0, misses=[])
-    times = []
+    times, feasible = [], []
     for n, inst in enumerate(insts):
         qp = qps[len(inst["u_ref"])]
         if fresh:
@@ -217,8 +218,10 @@ def check_against_reference(insts, qps, fresh, keep_times=False):
         t0 = time.perf_counter()
         res = solve_qp(qp, inst)
         times.append(time.perf_counter() - t0)
+        ref_n = solve_reference(inst) if refs is None else refs[n]
         out["warm_hits"] += bool(res.extra.get("warm_hit"))
-        ref = solve_reference(inst)
+        ref = ref_n
+        feasible.append(ref is not None)
         if ref is None:
             out["n_infeasible"] += 1
             out["false_feasible"] += res.status == "ok"
@@ -240,7 +243,11 @@ def check_against_reference(insts, qps, fresh, keep_times=False):
                                        *[float(v) for v in res.hard_residuals])
     if keep_times:
         t = np.array(times) * 1e6
+        ok = np.array(feasible)
         out["solve_us"] = dict(median=float(np.median(t)), p99=float(np.percentile(t, 99)), max=float(t.max()))
+        out["solve_us_feasible"] = dict(median=float(np.median(t[ok])), p99=float(np.percentile(t[ok], 99)))
+        if (~ok).any():
+            out["solve_us_infeasible"] = dict(median=float(np.median(t[~ok])), p99=float(np.percentile(t[~ok], 99)))
     return out
 
 
@@ -318,13 +325,16 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=None)
     args = ap.parse_args(argv)
     n = args.n or (1000 if args.quick else 10000)
-    doc = dict(commit=RUN_COMMIT, machine=machine(), n=n, methods={})
-    for meth in METHODS:
-        doc["methods"][meth] = {}
-        for seq in (False, True):
+    doc = dict(commit=RUN_COMMIT, machine=machine(), n=n, methods={m: {} for m in METHODS})
+    for seq in (False, True):
+        insts = instances(n, 29 + seq, seq)
+        t0 = time.perf_counter()
+        refs = [solve_reference(inst) for inst in insts]
+        print(f"reference: {len(insts)} instances in {time.perf_counter() - t0:.0f} s", flush=True)
+        for meth in METHODS:
             qps = {m: ConflictAwareQP(m, max_hard=2, method=meth) for m in (2, 3, 4)}
             t0 = time.perf_counter()
-            out = check_against_reference(instances(n, 29 + seq, seq), qps, fresh=not seq, keep_times=True)
+            out = check_against_reference(insts, qps, fresh=not seq, keep_times=True, refs=refs)
             out["misses"] = out["misses"][:20]
             out["wall_s"] = time.perf_counter() - t0
             name = "warm_sequences" if seq else "independent"
@@ -332,7 +342,9 @@ def main(argv=None):
             print(f"{meth:14s} {name:15s} feasible {out['n_feasible']:5d} infeasible {out['n_infeasible']:4d} "
                   f"false-inf {out['false_infeasible']:3d} false-feas {out['false_feasible']:3d} "
                   f"obj>1e-9 {out['objective_misses']:3d} max err {out['max_objective_error']:.1e} "
-                  f"solve us median {out['solve_us']['median']:.0f} p99 {out['solve_us']['p99']:.0f}", flush=True)
+                  f"solve us median {out['solve_us']['median']:.0f} p99 {out['solve_us']['p99']:.0f} "
+                  f"(feasible {out['solve_us_feasible']['median']:.0f} / {out['solve_us_feasible']['p99']:.0f})",
+                  flush=True)
     doc["filter_step"] = filter_step_timing(2 if args.quick else 4)
     for meth in METHODS:
         f = doc["filter_step"][meth]

@@ -348,24 +348,27 @@ class ConflictAwareQP:
         finite = bool(np.isfinite(np.concatenate([p.r, p.G.ravel(), p.h, p.S.ravel(), p.s, p.w, p.lo, p.hi])).all()
                       and not math.isnan(safety.b) and np.isfinite(A_s).all())
         s0 = int(math.isfinite(safety.b))  # the safety row's place among the hard rows (0 or none)
-        guesses: list[tuple[tuple[int, ...], int]] = []
         last = self._last_mode if self._mode_key == p.key() else None
+        guesses: list[tuple[tuple[int, ...], int]] = [] if last is None else [last]
         extra: dict[str, Any] = {"exact": True}
+        sol = None
         if finite and self.method == "proxsuite_kkt":
-            pre = self._solve_proxsuite(u_ref, safety, hard, active, u_min, u_max, perception_pi, perception_eta,
-                                        w_pi, w_eta, q, hard_perception, brake, t0)
-            if pre.status == "ok":
-                guesses.append(mode_of_point(p, pre.u, 1e-7 * scale_of(p)))
-        if last is not None:
-            guesses.append(last)
-        sol = solve_exact(p, tuple(guesses)) if finite else None
+            # the last tick's mode; when it is not the answer, proxsuite's answer suggests one
+            sol = solve_exact(p, tuple(guesses), search=False) if guesses else None
+            if sol is None:
+                pre = self._solve_proxsuite(u_ref, safety, hard, active, u_min, u_max, perception_pi,
+                                            perception_eta, w_pi, w_eta, q, hard_perception, brake, t0)
+                extra["proxsuite"] = pre.status
+                guesses = [mode_of_point(p, pre.u, 1e-7 * scale_of(p))] if pre.status == "ok" else []
+        if finite and sol is None:
+            sol = solve_exact(p, tuple(guesses))
         if sol is None:
             u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
             return self._fallback(u, A_s, safety.b, "safety_infeasible" if active else "solver_failed", t0,
                                   hard=hard, active=active)
         self._last_mode, self._mode_key = sol.mode, p.key()
         extra["modes_tried"] = sol.n_tried
-        extra["warm_hit"] = bool(guesses) and sol.n_tried <= len(guesses)
+        extra["warm_hit"] = last is not None and sol.mode == last and "proxsuite" not in extra
         u = sol.u
         lam_pi = lam_eta = nu_pi = nu_eta = d_pi = d_eta = 0.0
         for j, (k, _r, w) in enumerate(soft):

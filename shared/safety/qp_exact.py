@@ -326,9 +326,11 @@ def _solution(p: SmallQP, eq: tuple[int, ...], pattern: int, u: np.ndarray,  # u
                          n_tried=n_tried)
 
 
-def solve_exact(p: SmallQP, guesses: tuple[tuple[tuple[int, ...], int], ...] = ()) -> ExactSolution | None:
+def solve_exact(p: SmallQP, guesses: tuple[tuple[tuple[int, ...], int], ...] = (),
+                search: bool = True) -> ExactSolution | None:
     """The exact answer, or None when the hard rows cannot be met within the box. `guesses`:
-    modes to try first (a warm start: the last tick's mode)."""
+    modes to try first (a warm start: the last tick's mode); search=False: the guesses only
+    (None then says only that none of them is the answer)."""
     m, J = len(p.r), len(p.h)
     pool = _pool_size(m, J, p.q)
     n_tried = 0
@@ -340,7 +342,7 @@ def solve_exact(p: SmallQP, guesses: tuple[tuple[tuple[int, ...], int], ...] = (
         n_tried += 1
         if one is not None:
             return _solution(p, eq, pattern, one[0], one[1], n_tried)
-    for rel_tol in (TOL, LOOSE_TOL):
+    for rel_tol in (TOL, LOOSE_TOL) if search else ():
         for level in _levels(p.key()):
             got = _try(p, level.eq, level.pattern, rel_tol * sc)
             n_tried += len(level.pattern)
