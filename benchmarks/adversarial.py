@@ -39,6 +39,7 @@ from shared.params import Params
 from shared.planning.path import Planner
 from shared.planning.tracker import PathTracker
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
+from shared.safety.cbf import backup_margin
 from shared.safety.dynamics import DoubleIntegrator3D
 from shared.safety.filter import SafetyFilter
 
@@ -123,6 +124,8 @@ class Loop:
     statuses: dict[str, int]
     step_ms: list[float]
     max_speed: float
+    min_h_bk: float  # the filter's sampled h_bk at the ticks (backup mode)
+    max_grad: float  # largest |grad h_s| at the ticks (the certificate assumes <= BACKUP_LIPSCHITZ)
 
 
 def closed_loop(sm: SplatMap, x0: np.ndarray, prm: Params, steps: int, dt: float = 0.02,
@@ -137,6 +140,8 @@ def closed_loop(sm: SplatMap, x0: np.ndarray, prm: Params, steps: int, dt: float
     x = np.asarray(x0, dtype=np.float64).copy()
     lo_tick = lo_all = bf.h(x[:3])
     below = 0
+    lo_bk = math.inf
+    max_grad = 0.0
     statuses: dict[str, int] = {}
     times: list[float] = []
     vmax = float(np.linalg.norm(x[3:]))
@@ -147,6 +152,10 @@ def closed_loop(sm: SplatMap, x0: np.ndarray, prm: Params, steps: int, dt: float
         else:
             u_ref = nominal(x, k)
         res = filt.step(x, u_ref)
+        max_grad = max(max_grad, float(np.linalg.norm(res.info["grad_h"])))
+        hb = res.info.get("h_bk", math.nan)
+        if res.info.get("safety_mode") == "backup" and math.isfinite(hb):
+            lo_bk = min(lo_bk, float(hb))
         statuses[res.status] = statuses.get(res.status, 0) + 1
         times.append(res.step_ms)
         u = res.u
@@ -159,7 +168,7 @@ def closed_loop(sm: SplatMap, x0: np.ndarray, prm: Params, steps: int, dt: float
                 lo_tick = min(lo_tick, hv)
         x = MODEL.step(x, u, dt)
         vmax = max(vmax, float(np.linalg.norm(x[3:])))
-    return Loop(lo_tick, lo_all, lo_all < 0.0, below, statuses, times, vmax)
+    return Loop(lo_tick, lo_all, lo_all < 0.0, below, statuses, times, vmax, lo_bk, max_grad)
 
 
 # ---------------------------------------------------------------------------- adversarial episodes
@@ -237,7 +246,8 @@ def run_episodes(sm: SplatMap, prm: Params, n: int, v_max: float, steps: int, se
         loop = closed_loop(sm, x0, prm, steps, nominal=nominal_fn(kind, mu, prm, rng), sub=sub, judge=bf)
         out.append({"v0": v0, "nominal": kind, "min_h_tick": loop.min_h_tick, "min_h_between": loop.min_h_between,
                     "contact": loop.contact, "below_margin": loop.below_margin, "statuses": loop.statuses,
-                    "max_speed": loop.max_speed, "step_ms_median": float(np.median(loop.step_ms))})
+                    "max_speed": loop.max_speed, "step_ms_median": float(np.median(loop.step_ms)),
+                    "min_h_bk": loop.min_h_bk, "max_grad": loop.max_grad})
     return out
 
 
@@ -328,11 +338,12 @@ def layouts(prm: Params, speeds: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0)) -> li
         ("two_minima", two_minima_layout, {}), ("between_samples", between_samples_layout, {"end": 0.01}),
         ("between_samples_deep", between_samples_layout, {"end": 0.01, "depth": -0.0123})]
     for name, fn, kw in cases:
-        for v0 in speeds:
+        for v0 in speeds if "depth" not in kw else (2.0, 3.0):  # deep: the issue's dip, unsafe from the start
             sm, x0 = fn(v0, prm, **kw)
             loop = closed_loop(sm, x0, prm, steps=int(v0 / 0.04) + 40)
             rows.append({"layout": name, "v0": v0, "min_h_tick": loop.min_h_tick,
-                         "min_h_between": loop.min_h_between, "contact": loop.contact, "statuses": loop.statuses})
+                         "min_h_between": loop.min_h_between, "contact": loop.contact, "statuses": loop.statuses,
+                         "min_h_bk": loop.min_h_bk, "max_grad": loop.max_grad})
     return rows
 
 
@@ -362,6 +373,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                              "min_h_between": lo, "min_h_tick": min(e["min_h_tick"] for e in eps),
                              "below_margin_points": sum(e["below_margin"] for e in eps),
                              "infeasible_ticks": sum(e["statuses"].get("safety_infeasible", 0) for e in eps),
+                             "min_h_bk": min(e["min_h_bk"] for e in eps),
+                             "max_grad": max(e["max_grad"] for e in eps),
                              "wall_s": time.time() - t0, "runs": eps}
         print(f"{name}: {len(eps)} episodes, contacts {doc['maps'][name]['contacts']}, min h_s between ticks "
               f"{lo:+.4f} m", flush=True)
@@ -372,11 +385,53 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for s, t in doc["timing"]["scenes"].items():
             print(f"filter step {s}: old {t['old_median_ms']:.3f} ms, new {t['new_median_ms']:.3f} ms, "
                   f"ratio {t['ratio']:.2f}")
+    doc["floor"] = prm.h_margin - backup_margin(0.02, prm.u_max_accel, prm.a_max)
     out = latest("adversarial", quick=args.quick)
     archive_previous(out)
     out.write_text(json.dumps(doc, indent=1, default=float))
+    (out.parent / "README.md").write_text(readme(doc, args))
     print(f"wrote {out}")
     return doc
+
+
+def readme(doc: dict[str, Any], args: argparse.Namespace) -> str:
+    """The verdict table first, then the command."""
+    floor = doc["floor"]
+    lines = ["# Adversarial closed loops of the backup-set filter (issue 29)", "",
+             f"Judged by brute-force h_s (float64) at every tick and {SUB} points of the exact flow within each; "
+             f"50 Hz, h_margin {doc['params']['h_margin']} m; the documented floor "
+             f"h_margin - backup_margin(dt) = {floor:+.4f} m (shared.safety.cbf.backup_margin).", "",
+             "| case | episodes | contacts | min h_s between ticks | >= floor | >= h_margin | min h_bk at ticks "
+             "| max grad h_s | infeasible ticks |", "|---|---|---|---|---|---|---|---|---|"]
+    m = doc["params"]["h_margin"]
+    for name, r in doc["maps"].items():
+        lines.append(f"| {name} (start <= {doc['params']['v_max_start']} m/s) | {r['episodes']} | {r['contacts']} "
+                     f"| {r['min_h_between']:+.4f} | {'yes' if r['min_h_between'] >= floor else 'NO'} "
+                     f"| {'yes' if r['min_h_between'] >= m else 'no'} | {r['min_h_bk']:+.4f} | {r['max_grad']:.2f} "
+                     f"| {r['infeasible_ticks']} |")
+    for r in doc["layouts"]:
+        lo = r["min_h_between"]
+        lines.append(f"| layout {r['layout']} {r['v0']} m/s | 1 | {int(r['contact'])} | {lo:+.4f} "
+                     f"| {'yes' if lo >= floor else 'NO'} | {'yes' if lo >= m else 'no'} "
+                     f"| {r['min_h_bk']:+.4f} | {r['max_grad']:.2f} | {r['statuses'].get('safety_infeasible', 0)} |")
+    if "timing" in doc:
+        lines += ["", "Filter step on recorded planned Case I states (planned_0.75), the same states, fresh processes "
+                  f"alternating; baseline: this tree with {', '.join(CHANGED)} at {doc['timing']['baseline']}:", "",
+                  "| scene | states | baseline median [ms] | new median [ms] | ratio (target <= 1.3) |",
+                  "|---|---|---|---|---|"]
+        for s, t in doc["timing"]["scenes"].items():
+            lines.append(f"| {s} | {t['states']} | {t['old_median_ms']:.3f} | {t['new_median_ms']:.3f} "
+                         f"| {t['ratio']:.2f} |")
+    lines += ["", "The layouts: two_minima (a graze mid-segment and a splat past the stop, h_bk = +1 mm), "
+              "between_samples (a graze midway between two of the old 16 samples, and a splat past the stop), "
+              "between_samples_deep (the same graze 1.23 cm below the margin: unsafe from the start, the robot must "
+              "steer round it). Episodes: a start aimed at a random splat whose stopping segment clears the margin "
+              "by 2-300 mm; nominal full acceleration at it, through it, or bang-bang.", "",
+              "Repeat:", "", "    SPLATPILOT_DATA=/work/shared/data .venv/bin/python -m benchmarks.adversarial "
+              f"--episodes {args.episodes} --steps {args.steps} --v-max {args.v_max}"
+              + (f" --baseline {args.baseline}" if args.baseline else ""), "",
+              f"commit {doc['commit']}", ""]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -373,6 +373,19 @@ def sampled_data_margin(dt: float, u_max: float, a_max: float, m: int = 3) -> fl
     return dt * m * u_max ** 2 / (2.0 * a_max * NEG_SLOPE)
 
 
+def backup_margin(dt: float, u_max: float, a_max: float, m: int = 3) -> float:
+    """Margin [m] the backup rows need between ticks: h_s >= h_margin - backup_margin while the
+    sampled h_bk >= 0 at the ticks (docs/design/maths.md, "The margin").
+
+    The certificate loses at most BACKUP_TOL (at h_bk = 0). Within a tick, with u held, the robot
+    is p(t) = p + v t + u t^2/2, within (a + |u|) t^2/2 of the point |v| t along its stopping
+    segment (or of its end, when |v| t passes it), so by the Lipschitz bound L of h_s,
+    h_s(p(t)) >= min over the segment - L (a + |u|) dt^2 / 2, |u| <= sqrt(m) u_max.
+    """
+    a = min(a_max, u_max)
+    return BACKUP_TOL + BACKUP_LIPSCHITZ * (a + math.sqrt(m) * u_max) * dt * dt / 2.0
+
+
 @dataclass(frozen=True)
 class Directions:
     """Perception directions from the EIG service (world frame, unit vectors)."""
@@ -390,18 +403,46 @@ class Directions:
         return self.grad_norm
 
 
+TURN_FLOOR = 0.1  # share of |C| below which a perception row has lost its turn authority
+
+
+def turn_direction(d: np.ndarray, C: np.ndarray, h: float) -> np.ndarray:  # d [3], C [3, m] -> [3]
+    """The direction whose row is built: d, or, where h < 0 and d^T C has lost its authority
+    (d behind the camera, |d^T C| -> 0), d tilted towards a turn: d + s lam TURN_FLOOR w, with w
+    the unit heading rate of the input with most turn authority, s the sign of d^T C on it (+1,
+    a left turn, when 0) and lam = 1 - |d^T C| / (TURN_FLOOR |C|) (0 at the floor: continuous).
+    The row then asks for that turn; h keeps its value (docs/design/maths.md)."""
+    scale = float(np.linalg.norm(C))
+    coef = d @ C
+    if h >= 0.0 or scale == 0.0:
+        return d
+    lam = 1.0 - float(np.linalg.norm(coef)) / (TURN_FLOOR * scale)
+    if lam <= 0.0:
+        return d
+    j = int(np.argmax(np.linalg.norm(C, axis=0)))
+    w = C[:, j] / float(np.linalg.norm(C[:, j]))
+    sign = -1.0 if coef[j] < 0.0 else 1.0
+    out: np.ndarray = d + sign * lam * TURN_FLOOR * w
+    return out
+
+
 def perception_rows(model: RobotModel, x: np.ndarray,  # x [n]
                     dirs: Directions, params: Params) -> tuple[Row, Row]:
+    """The two perception rows. d_pi and d_eta are taken as constant over a tick (their rate
+    <eta, d'> is bounded in docs/design/maths.md); a direction behind the camera turns by
+    `turn_direction`."""
     eta = model.heading(x)
     if eta is None:
         raise ValueError(f"model {model.name!r} has no heading: perception rows need one")
     c, C = cast(tuple[np.ndarray, np.ndarray], model.heading_rate(x))  # a model with a heading has its rate
     h_pi = float(eta @ dirs.d_pi) - math.cos(params.phi_max)
     alpha_pi = (1.0 + math.exp(-params.tau * dirs.grad_rel)) * h_pi
-    row_pi = Row(dirs.d_pi @ C, float(-dirs.d_pi @ c - params.gamma_pi * alpha_pi), h_pi)
+    d_pi = turn_direction(dirs.d_pi, C, h_pi)
+    row_pi = Row(d_pi @ C, float(-d_pi @ c - params.gamma_pi * alpha_pi), h_pi)
     # the cone of h_pi around d_eta too: <eta, d_eta> alone is >= cos(largest heading offset) > 0
     # with a sampled d_eta and never binds; with the cone it binds when the best heading is more
     # than phi_max away (docs/design/maths.md)
     h_eta = float(eta @ dirs.d_eta) - math.cos(params.phi_max)
-    row_eta = Row(dirs.d_eta @ C, float(-dirs.d_eta @ c - params.gamma_eta * params.k_eta * h_eta), h_eta)
+    d_eta = turn_direction(dirs.d_eta, C, h_eta)
+    row_eta = Row(d_eta @ C, float(-d_eta @ c - params.gamma_eta * params.k_eta * h_eta), h_eta)
     return row_pi, row_eta

@@ -13,15 +13,36 @@ every backup row against finite differences and braking, and adversarial loops o
 at up to 6 m/s.
 """
 
+import math
+
 import numpy as np
 import pytest
 
-from benchmarks.adversarial import MODEL, between_samples_layout, closed_loop, dense_h, run_episodes, two_minima_layout
+from benchmarks.adversarial import (
+    MODEL,
+    between_samples_layout,
+    closed_loop,
+    dense_h,
+    point_map,
+    run_episodes,
+    two_minima_layout,
+)
 from shared.maps.data import data_path
 from shared.maps.scenes.trained import DONUT_PLY_NAME, load_donut
 from shared.params import Params
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
-from shared.safety.cbf import BACKUP_SLACK, BACKUP_TOL, alpha_s, backup_row, safety_terms
+from shared.safety.cbf import (
+    BACKUP_LIPSCHITZ,
+    BACKUP_SLACK,
+    BACKUP_TOL,
+    Directions,
+    alpha_s,
+    backup_margin,
+    backup_row,
+    perception_rows,
+    safety_terms,
+)
+from shared.safety.dynamics import Drone
 from shared.safety.filter import SafetyFilter
 from tests.numdiff import directional
 
@@ -130,4 +151,24 @@ def test_adversarial_loops_on_the_donut_up_to_6_m_s():
     eps = run_episodes(load_donut(), PRM, 6, 6.0, 40, seed=3, sub=2)
     assert len(eps) >= 5
     worst = min(e["min_h_between"] for e in eps)
-    assert not any(e["contact"] for e in eps) and worst >= 0.0, f"min h_s {worst:+.4f} m"
+    floor = PRM.h_margin - backup_margin(0.02, PRM.u_max_accel, PRM.a_max)
+    assert floor == pytest.approx(0.01 - 0.002 - 4.0 * (2.0 + 3**0.5 * 2.0) * 0.02**2 / 2)  # +3.6 mm
+    assert not any(e["contact"] for e in eps) and worst >= floor, f"min h_s {worst:+.4f} m"
+    assert max(e["max_grad"] for e in eps) <= BACKUP_LIPSCHITZ  # the certificate's assumption held
+
+
+def test_a_direction_behind_the_camera_still_turns_the_drone():
+    """Item 5: d_eta (and d_pi) exactly behind the camera gave the rows a yaw coefficient 0, and
+    h_eta moved only through round-off; the fallback turn makes the camera reach the cone."""
+    drone = Drone()
+    prm = Params(w_pi=100.0, w_eta=100.0)
+    x = drone.state_from(np.zeros(3), heading=0.0)
+    behind = np.array([-1.0, 0.0, 0.0])
+    rp, re = perception_rows(drone, x, Directions(behind, behind, 1.0), prm)
+    assert abs(re.A[3]) > 0.05 and abs(rp.A[3]) > 0.05 and re.b > 0.0  # was exactly 0
+    sm = point_map(np.array([[30.0, 30.0, 30.0]]))  # nothing near
+    filt = SafetyFilter(drone, SafetyBarrier(sm, prm.eps, prm.beta, prm.r_v), prm)
+    for _ in range(250):  # 5 s at 50 Hz, omega <= omega_max
+        res = filt.step(x, np.zeros(4), Directions(behind, behind, 1.0))
+        x = drone.step(x, res.u, 0.02)
+    assert float(drone.heading(x) @ behind) >= math.cos(prm.phi_max) - 0.01  # at the cone (h_eta -> 0-)
