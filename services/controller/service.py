@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common import NodeConfig, background_thread, follow_params, get_params, settle_heap
+from services.diskfault import DiskFault
 from shared.osutil import atomic_write
 from shared.params import Params
 from shared.planning.goals import Goal, GoalBook
@@ -209,6 +210,8 @@ class ControllerService:
             return
         if self._goal_writer is None:
             self._goal_writer = GoalFile(path)
+            writer = self._goal_writer
+            self.node.degraded["disk"] = lambda: writer.disk.reason
         self._goal_writer.put({"id": g.id, "position": [float(v) for v in g.position], "heading": g.heading,
                                "tolerance": g.tolerance, "status": g.status, "reason": g.reason,
                                "t_wall": time.time()})
@@ -386,10 +389,13 @@ class GoalFile:
     tick for 65 ms at a goal's arrival, long enough for the simulator to brake on 13 ticks
     (docs/decisions/0001-goal-file-off-the-tick.md). The newest record wins; each is written whole (a temporary file,
     fsync, then an atomic rename: shared.osutil.atomic_write), so a reader sees the old goal or
-    the new one."""
+    the new one. A disk fault (a full or read-only disk) is logged once and kept in `disk`
+    (services.diskfault: the heartbeat's degraded "disk"); the tick never waits for it, and the
+    next record tries again."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
+        self.disk = DiskFault(f"controller: goal file {path}", log)
         self._cv = threading.Condition()
         self._pending: dict | None = None
         self._writing = False
@@ -413,8 +419,9 @@ class GoalFile:
                 rec, self._pending, self._writing = self._pending, None, True
             try:
                 self._write(rec)
-            except OSError as e:
-                log.warning("controller: could not persist goal %s: %s", rec.get("id"), e)
+                self.disk.ok()
+            except OSError as e:  # ENOSPC, EROFS, EIO: logged once; the goal goes on (degraded: disk)
+                self.disk.failed(e)
             finally:
                 with self._cv:
                     self._writing = False

@@ -318,7 +318,8 @@ class Gateway:
     # -- health, requests, caches, clients
     def heartbeats_view(self) -> dict[str, dict]:
         """Each service's last heartbeat as the health panel shows it: alive (its liveliness token),
-        heartbeat_age_s, seq, pid, sent/received/handled counters, gauges, and a stall flag with its
+        heartbeat_age_s, seq, pid, sent/received/handled counters, gauges, degraded (why it runs degraded,
+        {"disk": ...}), and a stall flag with its
         reason: the verdict of shared/wire/stall.py's StallWatch under the graph's rule (STALL_RULES;
         without one, only a heartbeat missing for HEARTBEAT_STALE_S), the supervisor's own logic,
         while its token is held. The flag only reports; the supervisor acts."""
@@ -338,6 +339,8 @@ class Gateway:
                              "received": dict(body.get("received") or {}),
                              "handled": dict(body.get("handled") or {}), "gauges": dict(body.get("gauges") or {}),
                              "links": body.get("links"),
+                             "degraded": ({str(k)[:32]: str(v)[:200] for k, v in body["degraded"].items()}
+                                          if isinstance(body.get("degraded"), dict) else {}),  # e.g. disk
                              "stalled": reason is not None, "stall_reason": reason,
                              "rule": {"input": rule.input, "output": rule.output, "after_s": rule.after_s}}
         return out

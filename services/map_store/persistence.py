@@ -1,16 +1,26 @@
 """The map store's persistence: state.json (the commit point), pos_var-<version>.npy and
 updates.jsonl in one directory, each written to a temporary name, fsynced and renamed
-into place (see services/map_store/service.py for the layout's guarantees)."""
+into place (see services/map_store/service.py for the layout's guarantees).
+
+Disk faults (a full or read-only disk: ENOSPC, EROFS, EIO; issue 33): `fault` (services.diskfault)
+says so, logged once, and the map store's heartbeat carries it (degraded: disk). A save that
+fails still raises OSError: the update is refused and the map stays at the committed version
+(a restart never goes back a version); the next save tries again and clears the fault. The
+update log is for people: a failed append is only counted in the fault, never raised."""
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 from pathlib import Path
 
 import numpy as np
 
+from services.diskfault import DiskFault
 from shared.osutil import atomic_write
+
+log = logging.getLogger("splatpilot.map_store")
 
 STATE_FORMAT = 1
 
@@ -23,6 +33,8 @@ class Persistence:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.state_path = self.dir / "state.json"
         self.log_path = self.dir / "updates.jsonl"
+        self.fault = DiskFault(f"map_store: persist dir {self.dir}", log)
+        self.log_fault = DiskFault(f"map_store: update log {self.log_path}", log)
 
     def load(self) -> tuple[dict, np.ndarray | None] | None:
         """(state, pos_var or None) if a state was persisted, else None."""
@@ -40,7 +52,16 @@ class Persistence:
         return state, pos_var
 
     def save(self, state: dict, pos_var: np.ndarray | None) -> None:
-        """Persist atomically: the array first, then state.json naming it (the commit)."""
+        """Persist atomically: the array first, then state.json naming it (the commit). OSError
+        (a disk fault) is raised after `fault` records it."""
+        try:
+            self._save(state, pos_var)
+        except OSError as e:
+            self.fault.failed(e)
+            raise
+        self.fault.ok()
+
+    def _save(self, state: dict, pos_var: np.ndarray | None) -> None:
         version = int(state["version"])
         name = None
         if pos_var is not None:
@@ -57,7 +78,19 @@ class Persistence:
                     pass
 
     def append_log(self, entry: dict) -> None:
-        with open(self.log_path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(entry) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        """Append to updates.jsonl; a disk fault is recorded in log_fault (logged once), not raised."""
+        if not self.log_fault.may_try():
+            return
+        try:
+            with open(self.log_path, "a", encoding="utf-8") as f:
+                f.write(json.dumps(entry) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as e:
+            self.log_fault.failed(e)
+            return
+        self.log_fault.ok()
+
+    def degraded(self) -> str | None:
+        """Why the persistence runs degraded (the heartbeat's "disk"), None while it does not."""
+        return self.fault.reason or self.log_fault.reason

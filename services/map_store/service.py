@@ -140,9 +140,16 @@ class MapStore:
         self._digest = map_digest(self._map, self._base_digest)
         self._map = self._to_map_dir(self._map, self._version, self._digest)
         if self._persist is not None and loaded is None:
-            self._persist.save(self._state_record(), self._map.pos_var)
+            try:
+                self._persist.save(self._state_record(), self._map.pos_var)
+            except OSError:  # a full or read-only disk: serve the map, degraded (Persistence.fault, logged)
+                pass
         lo, hi = (self._map.bounds() if n else (np.zeros(3), np.zeros(3)))
         self._bounds = (lo.tolist(), hi.tolist())
+
+    def disk_fault(self) -> str | None:
+        """Why persistence runs degraded (a disk fault), None while it does not."""
+        return self._persist.degraded() if self._persist is not None else None
 
     def _to_map_dir(self, m: SplatMap, version: int, digest: str) -> SplatMap:
         """Write version `version` into the map dir and serve the memory-mapped file (its pages
@@ -257,8 +264,8 @@ class MapStore:
                 record = {**self._state_record(), "version": new_version, "digest": new_digest, "t": time.time()}
                 try:
                     self._persist.save(record, new_map.pos_var)
-                except OSError as e:
-                    log.error("map_store: cannot persist version %d: %s", new_version, e)
+                except OSError as e:  # logged once by Persistence.fault (degraded: disk)
+                    log.debug("map_store: cannot persist version %d: %s", new_version, e)
                     return {"ok": False, "error": f"cannot persist the update: {e}"}, None
             new_map = self._to_map_dir(new_map, new_version, new_digest)  # before it is announced
             self._map, self._version, self._digest = new_map, new_version, new_digest
@@ -364,6 +371,7 @@ def main(config: MapStoreConfig, stop: threading.Event | None = None) -> int:
                     node.publish(keys.map_version, "map.version", notice)
             return reply
 
+        node.degraded["disk"] = store.disk_fault  # persistence stopped by a full or read-only disk
         node.queryable(keys.map_query, store.query, kind="map.query")
         node.queryable(keys.map_update, on_update, kind="map.update")
         fuser = None

@@ -27,6 +27,9 @@ class RecorderConfig(NodeConfig):  # connect, robot
     web_memory_limit: str = "1GiB"  # what the gRPC server buffers for late viewers
     segment_s: float = 0.0  # > 0: close the file every this many seconds, as <stem>.part<k><suffix>
     max_queued: int = 3000  # messages waiting for the writer (~15 s of the loop's); beyond: dropped, counted
+    max_bytes: int = 256 * 1024 * 1024  # the recording's files on disk at most (oldest closed segments go; 0: no limit)
+    max_age_s: float = 0.0  # closed segments older than this are removed (0: no age limit)
+    min_free_bytes: int = 64 * 1024 * 1024  # below this free on its disk the recorder stops writing (0: never)
 
     def __post_init__(self) -> None:
         if not self.out:
@@ -39,6 +42,12 @@ class RecorderConfig(NodeConfig):  # connect, robot
             raise ValueError(f"traj_step_m: expected a finite number >= 0, got {self.traj_step_m}")
         if not (math.isfinite(self.segment_s) and self.segment_s >= 0):
             raise ValueError(f"segment_s: expected a finite number >= 0, got {self.segment_s}")
+        for name in ("max_bytes", "min_free_bytes"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name}: expected a whole number of bytes >= 0, got {v!r}")
+        if not (math.isfinite(self.max_age_s) and self.max_age_s >= 0):
+            raise ValueError(f"max_age_s: expected a finite number >= 0, got {self.max_age_s}")
         if self.max_queued < 1:
             raise ValueError(f"max_queued: expected >= 1, got {self.max_queued}")
         if self.traj_segment < 2:

@@ -10,15 +10,31 @@ closed part passes `rerun rrd verify`. The parts are one recording (same recordi
 `rerun run.part*.rrd run.rrd` opens them together; the map and static styles are in the first.
 Every part carries the default blueprint, from one blueprint stream per recorder (BlueprintSource:
 `rec.save(..., default_blueprint=...)` per segment leaked a rerun stream each time, ~6 MB/min).
+
+Budget (issue 33: ~0.8 MB per 10 s segment, 180 segments in 30 min, never pruned, filled a
+partition by itself): `max_bytes` (--max-bytes, default 256 MiB) and `max_age_s` (--max-age, 0:
+no age limit) bound what the recording keeps on disk. After every rotation (and at start) the
+closed files of this recording (<stem>.part<k><suffix>, and <stem>.<k><suffix> kept from earlier
+runs) are removed oldest first (modification time) while the total with the open segment is
+over max_bytes, or while older than max_age_s; the open segment is always kept. The map and the
+static styles are logged into the first part: once it is pruned, a viewer of the later parts
+shows the trajectory without the map.
+
+Disk faults (a full or read-only disk): `disk` (services.diskfault, the heartbeat's degraded
+"disk") is set when a rotation fails with OSError, or the disk's free space is below
+min_free_bytes (checked once a second); then `writing` is False: the service stops logging
+(messages are dropped, counted) until the free space is back above twice min_free_bytes.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import re
 import time
 from pathlib import Path
 
+from services.diskfault import DiskFault
 from services.recorder.entities import Recorder, default_blueprint
 from services.recorder.web_viewer import LOOPBACK
 from shared.osutil import free_port
@@ -103,10 +119,15 @@ def open_recording(path: Path, application_id: str = "splatpilot", grpc_port: in
 
 
 class Segments:
-    """Rotates the file sink of `rec` every `segment_s` (see the module docstring)."""
+    """Rotates the file sink of `rec` every `segment_s`, prunes the closed files to the budget,
+    and watches the disk (see the module docstring)."""
 
-    def __init__(self, rec, path: Path, segment_s: float, blueprints: BlueprintSource | None = None) -> None:
+    SPACE_CHECK_S = 1.0
+
+    def __init__(self, rec, path: Path, segment_s: float, blueprints: BlueprintSource | None = None, *,
+                 max_bytes: int = 0, max_age_s: float = 0.0, min_free_bytes: int = 0) -> None:
         self.rec, self.path, self.segment_s = rec, path, segment_s
+        self.max_bytes, self.max_age_s, self.min_free_bytes = max_bytes, max_age_s, min_free_bytes
         if blueprints is None:
             from rerun.recording_stream import get_application_id
 
@@ -116,19 +137,113 @@ class Segments:
         self.k = 0
         while self.part(self.k + 1).exists():  # a restarted recorder goes on numbering
             self.k += 1
+        self.disk = DiskFault(f"recorder: {path.parent}", log)
+        self.writing = True  # False while the disk is short of space: the service drops what it would log
+        self.pruned = 0  # files removed for the budget since start
+        self.pruned_bytes = 0
+        self._next_space_check = 0.0
+        self.prune()
 
     def part(self, k: int) -> Path:
         return self.path.with_name(f"{self.path.stem}.part{k:04d}{self.path.suffix}")
 
+    def closed_files(self) -> list[Path]:
+        """This recording's closed files (parts, and files kept from earlier runs), oldest first."""
+        pattern = re.compile(re.escape(self.path.stem) + r"\.(part)?\d+" + re.escape(self.path.suffix) + "$")
+        found = []
+        for p in self.path.parent.iterdir():
+            if p != self.path and pattern.match(p.name):
+                try:
+                    found.append((p.stat().st_mtime, p.name, p))
+                except OSError:  # removed meanwhile
+                    continue
+        return [p for _, _, p in sorted(found)]
+
+    def total_bytes(self) -> int:
+        files = self.closed_files() + [self.path]
+        return sum(p.stat().st_size for p in files if p.exists())
+
+    def prune(self, now: float | None = None) -> list[Path]:
+        """Remove closed files, oldest first, while over max_bytes (with the open segment) or older
+        than max_age_s; the removed paths."""
+        if self.max_bytes <= 0 and self.max_age_s <= 0:
+            return []
+        now = time.time() if now is None else now
+        try:
+            files = [(p, p.stat()) for p in self.closed_files()]
+            total = sum(st.st_size for _, st in files) + (self.path.stat().st_size if self.path.exists() else 0)
+        except OSError as e:
+            log.warning("recorder: cannot size the recording's files: %s", e)
+            return []
+        removed = []
+        for p, st in files:
+            old = self.max_age_s > 0 and now - st.st_mtime > self.max_age_s
+            if not old and not (self.max_bytes > 0 and total > self.max_bytes):
+                break
+            try:
+                p.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError as e:
+                log.warning("recorder: cannot remove %s: %s", p.name, e)
+                continue
+            total -= st.st_size
+            removed.append(p)
+            self.pruned += 1
+            self.pruned_bytes += st.st_size
+        if removed:
+            log.info("recorder: removed %d old segment(s) (%s .. %s) for the budget; %.1f MB kept",
+                     len(removed), removed[0].name, removed[-1].name, total / 1e6)
+        return removed
+
+    def check_space(self, now: float | None = None) -> bool:
+        """Whether to go on writing: False while the disk has less than min_free_bytes free
+        (checked every SPACE_CHECK_S; back above twice that to write again)."""
+        if self.min_free_bytes <= 0:
+            return self.writing
+        now = time.monotonic() if now is None else now
+        if now < self._next_space_check:
+            return self.writing
+        self._next_space_check = now + self.SPACE_CHECK_S
+        try:
+            st = os.statvfs(self.path.parent)
+        except OSError as e:
+            self.disk.failed(e)
+            self.writing = False
+            return False
+        free = st.f_bavail * st.f_frsize
+        if free < self.min_free_bytes and self.writing:
+            self.writing = False
+            self.disk.failed(OSError(28, f"{free / 1e6:.1f} MB free, below the {self.min_free_bytes / 1e6:.1f} MB "
+                                         f"the recorder keeps free"))
+        elif not self.writing and free >= 2 * self.min_free_bytes:
+            self.writing = True
+            self.disk.ok()
+        return self.writing
+
     def maybe_rotate(self, writer: Recorder) -> Path | None:
+        self.check_space()
         if self.segment_s <= 0 or time.monotonic() - self.started < self.segment_s:
             return None
         self.started = time.monotonic()
+        if not self.writing:  # out of space: nothing to close, nothing to start
+            return None
         writer.maybe_flush(force=True)
+        closed = self.part(self.k + 1)
+        try:
+            os.replace(self.path, closed)  # the sink keeps writing to the renamed file until replaced
+        except OSError as e:  # the open segment goes on; tried again at the next rotation
+            self.disk.failed(e)
+            return None
         self.k += 1
-        closed = self.part(self.k)
-        os.replace(self.path, closed)  # the sink keeps writing to the renamed file until replaced
-        self.blueprints.save(self.rec, self.path)  # closes it (footer)
+        try:
+            self.blueprints.save(self.rec, self.path)  # closes it (footer)
+        except Exception as e:  # rerun reports I/O errors as its own exceptions: the file sink stays on `closed`
+            self.disk.failed(e if isinstance(e, OSError) else OSError(5, str(e)))
+            return closed
+        if self.writing:
+            self.disk.ok()
         writer.restyle()
         log.info("recorder: closed segment %s", closed.name)
+        self.prune()
         return closed

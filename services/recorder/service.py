@@ -17,7 +17,8 @@ per value instead of an `rr.log` call; rows then carry "tick" and "time" but no 
 fetched on its own
 thread. Queryable `recorder/status` (kind recorder.status, empty body) ->
 {path, received {topic: n}, logged {topic: n}, queued, dropped {topic: n}, map_version, n_splats_logged, errors,
-web_url, grpc_url, web_error}.
+web_url, grpc_url, web_error, degraded {disk?: why}, unwritten {topic: n} (not logged: the disk was short of
+space), pruned, pruned_bytes (old segments removed for the --max-bytes / --max-age budget)}.
 
 Live view (`serve_web_port`, `--serve-web PORT`; off by default): the same RecordingStream
 gets two sinks (`set_sinks(FileSink(path), GrpcServerSink("127.0.0.1", grpc port))`), so the
@@ -140,7 +141,9 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
             web_error = f"could not start the rerun web viewer: {e}"
             log.error("recorder: %s", web_error)
     writer = Recorder(rec, config)
-    segments = Segments(rec, path, 0.0 if live else config.segment_s, blueprints)
+    segments = Segments(rec, path, 0.0 if live else config.segment_s, blueprints, max_bytes=config.max_bytes,
+                        max_age_s=config.max_age_s, min_free_bytes=config.min_free_bytes)
+    unwritten = {t: 0 for t in TOPICS}  # messages not logged while the disk was short of space
     items = Inbox(config.max_queued)
     received = {t: 0 for t in TOPICS}
     wanted: dict[str, int] = {}
@@ -172,7 +175,8 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
                 "dropped": dict(items.dropped),
                 "map_version": writer.map_version, "n_splats_logged": writer.n_splats_logged,
                 "errors": writer.errors, "web_url": web_url if up else None, "grpc_url": grpc_url,
-                "web_error": error}
+                "web_error": error, "degraded": {"disk": segments.disk.reason} if segments.disk.reason else {},
+                "unwritten": dict(unwritten), "pruned": segments.pruned, "pruned_bytes": segments.pruned_bytes}
 
     keys = Keys(config.robot, config.prefix)
     cfg = zenoh_config(connect=config.connect or None, config_file=config.zenoh_config_file)
@@ -188,11 +192,13 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
             node.subscribe(keys.sim_collision, "sim.collision", enqueue("sim.collision"))
             node.subscribe(keys.plan_path, "plan.path", enqueue("plan.path"))
             node.queryable(keys.recorder_status, on_status, kind="recorder.status")
+            node.degraded["disk"] = lambda: segments.disk.reason  # writes stopped: a full or read-only disk
             fetcher = threading.Thread(target=_map_fetcher, args=(node, config, wanted, wake, fetch_stop, items),
                                        name="recorder-map", daemon=True)
             fetcher.start()
             node.announce()
             print(f"recorder: ready, writing {path}", flush=True)
+            held_map: Any = None
             while not stop.is_set():
                 try:
                     topic, body = items.get(timeout=0.1)
@@ -200,7 +206,15 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
                     writer.maybe_flush()
                     segments.maybe_rotate(writer)
                     continue
-                writer.handle(topic, body)
+                if segments.writing:
+                    if held_map is not None:  # the map that came while the disk was short of space
+                        writer.handle("map", held_map)
+                        held_map = None
+                    writer.handle(topic, body)
+                elif topic == "map":
+                    held_map = body
+                elif topic in unwritten:
+                    unwritten[topic] += 1
                 segments.maybe_rotate(writer)
             fetch_stop.set()
             wake.set()
@@ -211,7 +225,8 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
                 topic, body = items.get_nowait()
             except queue.Empty:
                 break
-            writer.handle(topic, body)
+            if segments.writing:
+                writer.handle(topic, body)
     finally:
         try:
             stop_web_viewer(web)

@@ -82,6 +82,7 @@ def main(config: SimulatorConfig, stop: threading.Event | None = None) -> int:
     cfg = zenoh_config(connect=config.connect or None, config_file=config.zenoh_config_file)
     with ServiceNode(SERVICE_NAME, keys, cfg) as node:
         sim.wire_drops = lambda: node.bad_messages[keys.ctrl_cmd]  # malformed on the wire (shared.wire.validate)
+        node.degraded["disk"] = lambda: sim.disk.reason  # the state file's writes stopped (a full disk)
         node.subscribe(keys.ctrl_cmd, "ctrl.cmd", sim.set_command)
         node.queryable(keys.sim_control, sim.control, kind="sim.control")
         node.queryable(keys.sim_status, sim.control, kind="sim.status")  # the validator lets only reads through

@@ -50,6 +50,7 @@ A ctrl.cmd whose u is not m finite numbers is dropped and counted (bad_commands)
 from __future__ import annotations
 
 import collections
+import errno
 import json
 import logging
 import math
@@ -64,6 +65,7 @@ from typing import cast
 
 import numpy as np
 
+from services.diskfault import DiskFault
 from services.simulator.config import SimulatorConfig
 from services.simulator.contact import ContactChecks
 from services.simulator.resume import check_resume, map_id
@@ -104,7 +106,9 @@ class StateFile:
     n counts writes across restarts (it goes on from the file's newest), so a reader takes
     the intact slot (magic, length, crc) with the higher n, and a write torn by a crash
     leaves the previous one. (Was: a JSON file replaced by rename
-    every tick, a third of the simulator's busy time at 200 Hz in py-spy.)"""
+    every tick, a third of the simulator's busy time at 200 Hz in py-spy.) Both slots are
+    allocated when the file is opened, so a full disk fails the open (ENOSPC), not a later write;
+    Simulation.save_state then stops writing and says so (degraded: disk)."""
 
     SLOT = 1024
     MAGIC = b"SPST"
@@ -114,8 +118,17 @@ class StateFile:
         newest = self._newest(path)
         self.n = 0 if newest is None else newest[0]
         self.fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
-        if os.fstat(self.fd).st_size < 2 * self.SLOT:
-            os.ftruncate(self.fd, 2 * self.SLOT)
+        try:  # both slots allocated now (not a sparse file): a disk that fills later cannot fail a write
+            if os.fstat(self.fd).st_size < 2 * self.SLOT:
+                try:
+                    os.posix_fallocate(self.fd, 0, 2 * self.SLOT)
+                except OSError as e:
+                    if e.errno not in (errno.EOPNOTSUPP, errno.EINVAL):
+                        raise
+                    os.ftruncate(self.fd, 2 * self.SLOT)  # a file system without fallocate
+        except OSError:
+            os.close(self.fd)
+            raise
 
     def write(self, rec: dict) -> None:
         data = json.dumps(rec, separators=(",", ":")).encode()
@@ -124,6 +137,12 @@ class StateFile:
         self.n += 1
         block = self._HEAD.pack(self.MAGIC, self.n, len(data), zlib.crc32(data)) + data
         os.pwrite(self.fd, block.ljust(self.SLOT, b"\0"), (self.n % 2) * self.SLOT)
+
+    def close(self) -> None:
+        try:
+            os.close(self.fd)
+        except OSError:
+            pass
 
     @classmethod
     def read(cls, path: str) -> dict | None:
@@ -212,6 +231,7 @@ class Simulation(ContactChecks):
         self.clock = TickClock(self.dt, self.tick_times, self._lock)  # the tick's schedule (main)
         self._hold_s = config.command_hold_s()
         self._state_file: StateFile | None = None
+        self.disk = DiskFault(f"simulator: state file {config.state_file}", log)  # its writes' disk faults
         self._resume()
         self._update_clearance()
 
@@ -263,12 +283,22 @@ class Simulation(ContactChecks):
             rec = {"model": self.model.name, "x": self.x.tolist(), "t": self.t, "seq": self.seq,
                    "epoch": self.epoch, "collided": self.collided, "t_wall": time.time(),
                    "robot": self.config.robot, "map": self._map_id}
+        if not self.disk.may_try():  # a full or read-only disk: stopped, retried every RETRY_S
+            return
         try:
             if self._state_file is None:
                 self._state_file = StateFile(path)
             self._state_file.write(rec)
-        except (OSError, ValueError) as e:
+        except OSError as e:  # ENOSPC, EROFS, EIO: the loop goes on; degraded: disk (heartbeat, status)
+            self.disk.failed(e)
+            if self._state_file is not None:
+                self._state_file.close()
+                self._state_file = None
+            return
+        except ValueError as e:
             log.warning("simulator: could not save the state to %s: %s", path, e)
+            return
+        self.disk.ok()
 
     # -- inputs
     def set_command(self, body: dict, now: float | None = None) -> bool:
@@ -384,7 +414,7 @@ class Simulation(ContactChecks):
                     "missed_ticks": self.missed_ticks, "collisions": self.collisions, "commands": self.commands,
                     "bad_commands": self.bad_commands + self.wire_drops(), "stale_ticks": self.stale_ticks,
                     "brake_ticks": self.brake_ticks, "resumed": self.resumed, "resume_note": self.resume_note,
-                    "epoch": self.epoch,
+                    "epoch": self.epoch, "degraded": {"disk": self.disk.reason} if self.disk.reason else {},
                     "clipped_commands": self.clipped_commands, "old_commands": self.old_commands,
                     "clearance": self.clearance, "rate_hz": self.config.rate_hz,
                     "contact_lag_max": self.contact_lag_max, "contact_waits": self.contact_waits}

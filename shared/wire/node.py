@@ -72,8 +72,10 @@ class ServiceNode:
     counters, keys relative to `<prefix>/<robot>/`: `sent` (puts per key), `received`
     (valid messages per subscribed key, counted on arrival), `handled` (callbacks and
     query handlers that returned), and `gauges` (the service's own numbers, e.g. queue
-    depths: `node.gauges[name] = callable`). The supervisor reads them to tell a stall
-    (inputs arriving, no outputs) from an idle service (deploy/supervisor.py).
+    depths: `node.gauges[name] = callable`), and `degraded` ({reason kind: text}, e.g. "disk": a
+    file write the service stopped; `node.degraded["disk"] = callable -> str | None`). The
+    supervisor reads them to tell a stall (inputs arriving, no outputs) from an idle service
+    (deploy/supervisor.py).
     """
 
     def __init__(
@@ -105,6 +107,8 @@ class ServiceNode:
         self.received: collections.Counter[str] = collections.Counter()
         self.handled: collections.Counter[str] = collections.Counter()
         self.gauges: dict[str, Callable[[], float]] = {}
+        # why the service runs degraded (e.g. "disk": a write it stopped), None while it is not
+        self.degraded: dict[str, Callable[[], str | None]] = {}
         env_hb = os.environ.get("SPLATPILOT_HEARTBEAT_S")
         self.heartbeat_s = float(env_hb) if env_hb else HEARTBEAT_S
         self._hb_stop = threading.Event()
@@ -177,8 +181,17 @@ class ServiceNode:
                 continue
             if math.isfinite(value):
                 gauges[name] = value
+        degraded: dict[str, str] = {}
+        for name, why in list(self.degraded.items()):
+            try:
+                reason = why()
+            except Exception:
+                continue
+            if reason:
+                degraded[name] = str(reason)[:200]
         return {"service": self.name, "seq": seq, "pid": os.getpid(), "t_wall": time.time(), "sent": sent,
-                "received": received, "handled": handled, "gauges": gauges, "links": self.links()}
+                "received": received, "handled": handled, "gauges": gauges, "links": self.links(),
+                "degraded": degraded}
 
     def links(self) -> dict[str, Any]:
         """This session's Zenoh id and the ids of the peers and routers it has a direct link to.
