@@ -37,7 +37,7 @@ from services.cli.navigate import add_arguments as navigate_arguments
 from services.cli.navigate import run as run_navigate
 from services.cli.paths import DEFAULT_GRAPH
 from services.cli.recording import cmd_record
-from services.cli.scene_args import add_map_args, map_problem, xyz
+from services.cli.scene_args import add_map_args, join_negative_coords, map_problem, xyz
 from services.cli.scene_cmd import scene_generate, scene_inspect
 
 
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("name", nargs="?", help="a module of benchmarks/ (omit it for the list)")
     b.add_argument("args", nargs=argparse.REMAINDER, help="passed on to the benchmark")
     try:
-        a = ap.parse_args(argv)
+        a = ap.parse_args(join_negative_coords(sys.argv[1:] if argv is None else list(argv)))
     except SystemExit as e:  # --help (0) or a usage error (2, one line on stderr)
         return e.code if isinstance(e.code, int) else 2
     if a.cmd in ("up", "demo") and (problem := map_problem(a)):

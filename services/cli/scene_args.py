@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +71,32 @@ def scene_name(text: str) -> str:
     return text
 
 
+# the options that take a point or a vector: a value that begins with a minus sign ("-1,0,1") is one
+# argparse would take for an option (it knows only single negative numbers)
+COORD_OPTIONS = ("--start", "--goal", "--translate")
+_NUMBER_LIST = re.compile(r"^-\s*[0-9.][0-9.eE+\-\s]*(,\s*[-+]?[0-9.][0-9.eE+\-\s]*)*$")
+
+
+def join_negative_coords(argv: list[str]) -> list[str]:
+    """`--start -1,0,1` -> `--start=-1,0,1` for every option of COORD_OPTIONS (so a coordinate that
+    begins with a minus sign works with a space as with `=`); every other token is left as it is.
+    Nothing after a bare `--` is touched."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok == "--":
+            out.extend(argv[i:])
+            break
+        if tok in COORD_OPTIONS and i + 1 < len(argv) and _NUMBER_LIST.match(argv[i + 1]):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
+
+
 def xyz(text: str) -> tuple[float, float, float] | None:
     """argparse type of --translate: parse_xyz with argparse's error."""
     try:
@@ -86,7 +113,7 @@ def add_map_args(p: argparse.ArgumentParser, scene_default: str | None) -> None:
     src.add_argument("--ply", default=None, help="your own 3DGS PLY instead (docs/guide/own_scene.md)")
     p.add_argument("--scale", type=float, default=1.0, help="with --ply: x_world = scale * x_file + translate")
     p.add_argument("--translate", type=xyz, default=None, metavar="X,Y,Z",
-                   help="with --ply: the translation [m] after scaling (write --translate=-1,0,0 for a leading -)")
+                   help="with --ply: the translation [m] after scaling")
 
 
 def map_problem(a: argparse.Namespace) -> str | None:
