@@ -86,7 +86,8 @@ def config_from_args(cls: type[C], a: argparse.Namespace, **given: Any) -> C:
     """A service's config dataclass `cls` from the parsed arguments `a` (add_node_args' and its own):
     every field named as an argument takes its value (`connect` through endpoints(), `zenoh_config_file`
     from --zenoh-config), `given` sets the others (arguments under another name, or converted), and a
-    field neither names keeps its default. The config's own checks (ValueError) run as usual."""
+    field neither names keeps its default. The config's own checks run as usual; a ValueError of theirs
+    becomes a ConfigError (run() exits EXIT_CONFIG: restarting cannot mend a bad setting)."""
     args = vars(a)
     values: dict[str, Any] = {}
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
@@ -98,7 +99,12 @@ def config_from_args(cls: type[C], a: argparse.Namespace, **given: Any) -> C:
             values["zenoh_config_file"] = args["zenoh_config"]
         elif f.name in args:
             values[f.name] = args[f.name]
-    return cls(**values, **given)
+    try:
+        return cls(**values, **given)
+    except ConfigError:
+        raise
+    except ValueError as e:
+        raise ConfigError(f"{cls.__name__}: {e}") from e
 
 
 def add_node_args(ap: argparse.ArgumentParser, *, robot: str = "r0", prefix: bool = False,

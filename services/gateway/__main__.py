@@ -28,12 +28,22 @@ def parse_args(argv: list[str] | None = None) -> GatewayConfig:
     ap.add_argument("--sim-state-hz", type=float, default=10.0, help="sim state rate on /telemetry")
     ap.add_argument("--log-level", default="info")
     ap.add_argument("--robots", default="", help="a fleet: comma-separated robot ids served at /robots/{id}/...")
+    ap.add_argument("--params-rate", type=float, default=1.0,
+                    help="PATCH /params: accepted changes per second and client after the burst (then 429)")
+    ap.add_argument("--params-burst", type=int, default=10, help="PATCH /params: changes a client may make at once")
+    ap.add_argument("--goal-margin", type=float, default=2.0,
+                    help="POST /goals: how far outside the map's splat centres a goal may lie, m (else 422)")
+    ap.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                    help="a WebSocket Origin allowed besides the gateway's own, e.g. https://ops.example:443 "
+                         "(repeatable; '*': any)")
     a = ap.parse_args(argv)
     return config_from_args(
         GatewayConfig, a,
         zenoh_connect=endpoints(a.zenoh_connect) or None, zenoh_listen=endpoints(a.zenoh_listen) or None,
         request_timeout_s=a.request_timeout, goal_timeout_s=a.goal_timeout, sim_state_ws_hz=a.sim_state_hz,
         robots=tuple(r.strip() for r in a.robots.split(",") if r.strip()),
+        params_rate_hz=a.params_rate, params_burst=a.params_burst, goal_margin_m=a.goal_margin,
+        allow_origins=tuple(a.allow_origin),
     )
 
 

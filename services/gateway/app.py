@@ -38,8 +38,10 @@ from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
 from fastapi.staticfiles import StaticFiles
 
+from services.common import ConfigError
 from services.gateway import routes_fleet, routes_goals, routes_params, routes_status, routes_web
 from services.gateway.deps import on_validation_error
+from services.gateway.guards import checked_limiter, on_method_not_allowed
 from services.gateway.openapi import gateway_openapi
 from services.gateway.state import Gateway, GatewayConfig
 
@@ -59,6 +61,7 @@ def create_app(config: GatewayConfig, token: str) -> FastAPI:
     routes_goals, routes_params, routes_status and routes_web. Its lifespan opens the Zenoh
     session; the caller announces liveliness (`app.state.gateway.node.announce()`) once the
     server listens (main() does)."""
+    limiter = checked_limiter(config)  # (ValueError: a bad setting)
     gw = Gateway(config)
 
     async def republish() -> None:
@@ -86,7 +89,9 @@ def create_app(config: GatewayConfig, token: str) -> FastAPI:
                   description="Goals, parameters, health and telemetry of one splatpilot robot.")
     app.state.gateway = gw
     app.state.token = token
+    app.state.params_limiter = limiter
     app.add_exception_handler(RequestValidationError, on_validation_error)
+    app.add_exception_handler(405, on_method_not_allowed)  # Allow: every method of the path
     app.openapi = lambda: gateway_openapi(app)  # type: ignore[method-assign]  # the error bodies it sends
     for module in (routes_goals, routes_params, routes_status, routes_web, routes_fleet):
         app.include_router(module.router)
@@ -100,7 +105,10 @@ def main(config: GatewayConfig) -> int:
     token, generated = resolve_token(config)
     if generated:
         print(f"gateway: no token configured; generated token: {token}", flush=True)
-    app = create_app(config, token)
+    try:
+        app = create_app(config, token)
+    except ValueError as e:  # an invalid params file or setting: exit EXIT_CONFIG (never restarted), not 1
+        raise ConfigError(str(e)) from e
 
     class Server(uvicorn.Server):
         async def startup(self, sockets: Any = None) -> None:

@@ -7,6 +7,7 @@ import uuid
 from fastapi import APIRouter, Depends, HTTPException
 
 from services.gateway.deps import AUTH, ask, gateway_of, refused
+from services.gateway.guards import check_goal_in_bounds
 from services.gateway.models import GoalIn
 from services.gateway.state import Gateway
 
@@ -15,6 +16,7 @@ router = APIRouter(tags=["goals"])
 
 @router.post("/goals", status_code=201, dependencies=AUTH, summary="Set a goal (forwarded to the controller)")
 async def post_goal(goal: GoalIn, gw: Gateway = Depends(gateway_of)) -> dict:
+    await check_goal_in_bounds(gw, list(goal.position))  # 422 naming the map's bounds (plus a margin)
     gid = uuid.uuid4().hex[:12]
     gw.add_goal(gid, list(goal.position), goal.heading, goal.tolerance)
     request = {"op": "set", "id": gid, "position": list(goal.position), "heading": goal.heading,

@@ -1,4 +1,5 @@
-"""The browser side: GET / (the operator dashboard, static files) and WS /telemetry."""
+"""The browser side: GET / (the operator dashboard, static files) and WS /telemetry (only from the
+gateway's own origin or one of --allow-origin: another page's is refused before the handshake, HTTP 403)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ from pathlib import Path
 
 from fastapi import APIRouter, HTTPException, WebSocket
 from fastapi.responses import FileResponse
+
+from services.gateway.guards import origin_allowed
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 
@@ -25,6 +28,9 @@ async def dashboard() -> FileResponse:
 @router.websocket("/telemetry")
 async def telemetry(ws: WebSocket) -> None:
     gw = ws.app.state.gateway
+    if not origin_allowed(ws.scope, ws.headers.get("origin"), gw.config.allow_origins):
+        await ws.close(code=1008)  # before accept: the server answers the handshake with 403
+        return
     await ws.accept()
     queue: asyncio.Queue[str] = asyncio.Queue(maxsize=gw.config.ws_queue)
     gw.add_client(queue)

@@ -23,6 +23,7 @@ import contextlib
 import json
 import logging
 import math
+import os
 import threading
 import time
 import uuid
@@ -38,7 +39,7 @@ from shared.wire.codec import GOAL_STATUSES
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
-from shared.wire.stall import StallRule, StallWatch
+from shared.wire.stall import BUS_GAP_S, StallRule, StallWatch
 
 log = logging.getLogger("splatpilot.gateway")
 
@@ -52,6 +53,7 @@ STALL_RULES: dict[str, StallRule] = {
     "simulator": StallRule(after_s=0.8, output="sim/state"),
     "controller": StallRule(after_s=0.8, input="sim/state", output="ctrl/cmd"),
     "recorder": StallRule(after_s=10.0),
+    "planner": StallRule(after_s=10.0),
 }
 HEARTBEAT_STALE_S = 3.0  # no heartbeat for this long (no rule): stalled while its token is held
 NO_RULE = StallRule(after_s=HEARTBEAT_STALE_S)
@@ -80,6 +82,10 @@ class GatewayConfig:
     stall_rules: dict[str, StallRule] | None = None  # None: STALL_RULES
     log_level: str = "info"
     robots: tuple[str, ...] = ()  # a fleet: robots addressed by id (/robots/{id}/...; services.gateway.fleet)
+    params_rate_hz: float = 1.0  # accepted parameter changes per second and client (then 429, Retry-After)
+    params_burst: int = 10  # ... after a burst of this many
+    goal_margin_m: float = 2.0  # a goal may lie this far outside the splat centres' bounds (the planner's pad)
+    allow_origins: tuple[str, ...] = ()  # WebSocket Origins allowed besides the gateway's own ("*": any)
 
 
 # ----------------------------------------------------------------------------- state
@@ -98,7 +104,9 @@ class Gateway:
         self.goals: collections.OrderedDict[str, dict] = load_goals(config.goals_file)
         self._saver = GoalSaver(self.save_goals)  # writes the table when it changed (started with goals_file)
         self.heartbeats: dict[str, dict] = {}  # service -> its last heartbeat body and arrival time
-        self.stall = StallWatch()  # heartbeats -> stall verdicts (shared/wire/stall.py, as the supervisor's)
+        # heartbeats -> stall verdicts (shared/wire/stall.py, as the supervisor's); its own heartbeat comes back
+        # through its own session, router or not: it is not proof that the others can be heard
+        self.stall = StallWatch(ignore=("gateway", os.getpid()))
         self.services: dict[str, dict] = {}
         self.map_version: Any = None
         self.map_version_stamp: float | None = None
@@ -109,6 +117,7 @@ class Gateway:
         self.ws_dropped = 0
         self._last_sim_state = -math.inf
         self.points_cache: dict[tuple, dict] = {}  # (map version, max) -> /map/points body
+        self.bounds_cache: tuple[Any, float, Any] | None = None  # (map version, when, bounds): guards.map_bounds
         cfg = zenoh_config(listen=config.zenoh_listen, connect=config.zenoh_connect,
                            mode=config.zenoh_mode, config_file=config.zenoh_config_file)
         self.node = ServiceNode("gateway", self.keys, cfg, logger=log)
@@ -327,13 +336,17 @@ class Gateway:
         now = time.monotonic()
         out: dict[str, dict] = {}
         with self._lock:
+            deaf = self.bus_quiet_s(now) > BUS_GAP_S  # no other heartbeat at all: the router (or our link) is down
             for name, hb in sorted(self.heartbeats.items()):
                 body = hb["body"]
                 svc = self.services.get(name, {})
                 alive = bool(svc.get("alive", False))
                 rule = rules.get(name, NO_RULE)
+                me = (name, body.get("pid")) == self.stall.ignore  # this process answers: not stalled
                 reason = (self.stall.verdict(name, body.get("pid"), rule, svc.get("since_mono", hb["at"]), now)
-                          if alive else None)
+                          if alive and not me else None)
+                state = ("ok" if me else "down" if not alive else "unknown" if deaf
+                         else "stalled" if reason is not None else "ok")
                 out[name] = {"alive": alive, "heartbeat_age_s": round(now - hb["at"], 3), "seq": body.get("seq"),
                              "pid": body.get("pid"), "sent": dict(body.get("sent") or {}),
                              "received": dict(body.get("received") or {}),
@@ -341,14 +354,30 @@ class Gateway:
                              "links": body.get("links"),
                              "degraded": ({str(k)[:32]: str(v)[:200] for k, v in body["degraded"].items()}
                                           if isinstance(body.get("degraded"), dict) else {}),  # e.g. disk
-                             "stalled": reason is not None, "stall_reason": reason,
+                             "stalled": reason is not None, "stall_reason": reason, "state": state,
                              "rule": {"input": rule.input, "output": rule.output, "after_s": rule.after_s}}
         return out
+
+    def bus_quiet_s(self, now: float) -> float:
+        """Since the last heartbeat of any other service (0 before the first)."""
+        at = self.stall.bus_at
+        return now - at if math.isfinite(at) else 0.0
+
+    def router_view(self) -> dict:
+        """Whether the others can be heard: when none of their heartbeats arrives at once, the router
+        (or this gateway's link to it) is what stalled, and every other service is 'unknown'."""
+        quiet = self.bus_quiet_s(time.monotonic())
+        if quiet <= BUS_GAP_S:
+            return {"reachable": True, "quiet_s": round(quiet, 3), "reason": None}
+        return {"reachable": False, "quiet_s": round(quiet, 3),
+                "reason": f"no heartbeat from any other service for {quiet:.1f} s: the router (or this gateway's "
+                          "link to it) is stalled or unreachable; the others' state is unknown"}
 
     def health(self) -> dict:
         """The /health body: liveliness of every service, versions, message and client counters."""
         acting = self.params_acting()  # takes the lock itself
         heartbeats = self.heartbeats_view()  # so does this
+        link = self.router_view()
         with self._lock:
             services = {name: dict(s) for name, s in sorted(self.services.items())}
             return {
@@ -362,7 +391,9 @@ class Gateway:
                 "ws_clients": len(self.clients),
                 "ws_dropped": self.ws_dropped,
                 "heartbeats": heartbeats,
-                "stalled": sorted(n for n, h in heartbeats.items() if h["stalled"]),
+                "router": link,
+                "stalled": sorted(n for n, h in heartbeats.items() if h["stalled"]) + ([] if link["reachable"]
+                                                                                      else ["router"]),
             }
 
     async def request(self, key: str, kind: str, body: dict, timeout: float | None = None) -> dict | None:

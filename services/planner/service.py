@@ -22,13 +22,24 @@ Planning and risk-grid work run under one lock, a map swap under another (held f
 a version is swapped in at once, even while the first grid of a big map is being built; the
 grid worker thread then updates the grid and replans); the sim state only updates the latest
 known position.
+
+Storms of parameter changes coalesce: each change swaps in a planner without a grid, and a grid
+build in flight for a planner that has since been replaced is cancelled between two chunks of
+rows (shared.planning.grid.BuildCancelled), so only the newest parameter set is built. A plan
+request waits for at most the build in flight and its own (after PLAN_PATIENCE_S its build is
+no longer cancelled: a route on a set one change old beats none). A goal outside the map's
+bounds is answered at once, without waiting for a grid. The builds run off the heartbeat's
+thread, in numba without the GIL: the heartbeat never stops during a build. Gauges in the
+heartbeat: grid_builds, grid_cancelled, grid_building (1 while a build runs).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +48,7 @@ from services.common import NodeConfig, follow_params, get_params
 from shared.maps.mapfile import default_map_dir
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
-from shared.planning.grid import RiskGrid, update_risk_grid
+from shared.planning.grid import BuildCancelled, RiskGrid, update_risk_grid
 from shared.planning.path import Plan, Planner
 from shared.safety.barrier import SafetyBarrier
 from shared.safety.dynamics import make_model
@@ -50,6 +61,7 @@ from shared.wire.node import ServiceNode, retry_until_ready, run_on_event, stop_
 log = logging.getLogger("splatpilot.planner")
 
 MAX_ID_LEN = 64
+PLAN_PATIENCE_S = 5.0  # a plan request's grid build is cancellable (superseded: start over) this long
 
 
 @dataclass(frozen=True)
@@ -123,7 +135,7 @@ class PlannerService:
         self.active: dict[str, _Active | None] = dict.fromkeys(config.served)
         self.plan_version = 0  # one counter for all robots: increasing for each of them
         self.counters = {"requests": 0, "plans": 0, "unreachable": 0, "replans_map": 0, "grid_updates": 0,
-                         "grid_builds": 0}
+                         "grid_builds": 0, "grid_cancelled": 0, "grid_building": 0}
 
     # -- map and parameters -------------------------------------------------------------
     def _rebuild(self) -> None:
@@ -159,14 +171,31 @@ class PlannerService:
         version, splat_map = fetch_map(self.node, self.keys, timeout=self.config.map_timeout_s)
         self.apply_map(version, splat_map, t0)
 
-    def ensure_grid(self) -> bool:
+    def ensure_grid(self, patience: float = math.inf, stop: threading.Event | None = None) -> bool:
         """Under the plan lock: the current planner's grid, updated from the last grid when only
         pos_var changed since, else built around the map and the robot (once it is seen). Whether
-        the planner has its grid now."""
+        the planner has its grid now: False also when a build was cancelled, because the planner
+        was superseded (new parameters or a new map version) before `patience` (monotonic; after
+        it the build runs to its end) or `stop` was set."""
         with self._lock:
             planner, index, version = self.planner, self._index, self.map_version
         if planner is None or index is None:
             return False
+
+        def cancelled() -> bool:
+            return (self.planner is not planner and time.monotonic() < patience) or (stop is not None and stop.is_set())
+
+        try:
+            return self._ensure_grid(planner, index, version, cancelled)
+        except BuildCancelled:
+            self.counters["grid_cancelled"] += 1
+            log.info("planner: risk grid build of map version %d, params version %d superseded: cancelled",
+                     version, self.params_version)
+            return False
+        finally:
+            self.counters["grid_building"] = 0
+
+    def _ensure_grid(self, planner: Planner, index: SpatialIndex, version: int, cancelled: Callable[[], bool]) -> bool:
         if planner.grid is not None:
             return True
         last, prm = self._grid_of, planner.params
@@ -182,7 +211,8 @@ class PlannerService:
             seen = [q for q in self.positions.values() if q is not None]
             if not seen:
                 return False
-            _, ms = planner.grid_for(np.stack(seen))
+            self.counters["grid_building"] = 1
+            _, ms = planner.grid_for(np.stack(seen), cancelled=cancelled)
             self.counters["grid_builds"] += 1
             log.info("planner: risk grid of map version %d built in %.0f ms", version, ms)
         g = planner.grid
@@ -198,7 +228,7 @@ class PlannerService:
             self._grid_event.clear()
             try:
                 with self._plan_lock:
-                    ready = self.ensure_grid()
+                    ready = self.ensure_grid(stop=stop)
                 if ready and self._replanned_version != self.map_version:
                     version = self.map_version
                     if self._replanned_version >= 0:
@@ -252,11 +282,14 @@ class PlannerService:
         with self._plan_lock:
             if self.positions.get(robot) is None:
                 self.positions[robot] = np.asarray(start, dtype=np.float64).copy()
-            self.ensure_grid()  # the current version's grid (updated, or built here)
-            with self._lock:
-                planner, map_version, params_version = self.planner, self.map_version, self.params_version
-            if planner is None:
-                raise RuntimeError("no map loaded yet")
+            patience = time.monotonic() + PLAN_PATIENCE_S
+            while True:  # the current version's grid (updated, or built here); superseded: the newer one
+                with self._lock:
+                    planner, map_version, params_version = self.planner, self.map_version, self.params_version
+                if planner is None:
+                    raise RuntimeError("no map loaded yet")
+                if self.ensure_grid(patience) or planner is self.planner:
+                    break
             plan = planner.plan(start, goal)
             self.plan_version += 1
             body = {"goal_id": goal_id, "plan_version": self.plan_version, "map_version": map_version,
@@ -280,7 +313,30 @@ class PlannerService:
         start = _point(body["start"], "start") if body.get("start") is not None else self.positions.get(robot)
         if start is None:
             raise ValueError(f"start: not given and no state of robot {robot} seen yet")
-        return self._plan(goal_id, start, goal, robot)
+        outside = self._outside_map(goal_id, start, goal, robot)
+        return outside if outside is not None else self._plan(goal_id, start, goal, robot)
+
+    def _outside_map(self, goal_id: str, start: np.ndarray, goal: np.ndarray, robot: str) -> dict | None:
+        """A goal outside the map's bounds (Planner.plan's own check, made before it needs a grid)
+        answered at once, without the plan lock: a far goal never waits behind a grid build."""
+        with self._lock:
+            planner, index, map_version, params_version = (self.planner, self._index, self.map_version,
+                                                           self.params_version)
+        if planner is None or index is None:
+            return None
+        g = goal.copy()
+        if planner.height is not None:
+            g[2] = planner.height
+        pad = planner.opt.pad
+        if not (np.any(g < index.lo_all - pad) or np.any(g > index.hi_all + pad)):
+            return None
+        plan = planner.plan(start, goal)  # returns outside_map before it looks at the grid
+        body = {"goal_id": goal_id, "plan_version": self.plan_version, "map_version": map_version,
+                "params_version": params_version, "start": start, "goal": goal, **plan.to_body()}
+        self.counters["plans"] += 1
+        self.counters["unreachable"] += 1
+        log.info("planner: %s goal %s %s: %s", robot, goal_id, plan.reason, plan.detail)
+        return body
 
     def _replan_active(self, why: str) -> None:
         """After a map change: a new route for the goal each robot follows, from where it is."""
@@ -308,6 +364,8 @@ def main(config: PlannerConfig, stop: threading.Event | None = None) -> int:
     home = Keys(config.site, config.prefix, config.site) if config.robots and config.site else Keys(config.robot)
     with ServiceNode("planner", home, zenoh_config(connect=config.connect)) as node:
         svc = PlannerService(config, node)
+        for name in ("grid_builds", "grid_cancelled", "grid_building"):
+            node.gauges[name] = lambda n=name: svc.counters[n]
         params = get_params(node)
         if params is not None:
             svc.on_params(params)
@@ -328,3 +386,4 @@ def main(config: PlannerConfig, stop: threading.Event | None = None) -> int:
         while not stop.wait(1.0):
             pass
     return 0
+

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numba
@@ -43,7 +44,7 @@ def _splat_box(mu0: float, mu1: float, mu2: float, R: float, lo: np.ndarray, res
     return i0, i1, j0, j1, k0, k1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # (nogil: the process's other threads, e.g. its heartbeat, run meanwhile)
 def _accumulate(S, lo, res, dims, d, var, s_geo, c, r_v, beta, h_cut,  # type: ignore[no-untyped-def]
                 mask, blk, bs, rows):
     """S[v] += exp(-beta (rho_i(x_v) - h_cut)) for every splat row i (in row order) and voxel v
@@ -136,6 +137,11 @@ def _rows_near(lo, hi, R, cls_lo, cls_cell, cls_dims, cls_off, cell_start, out):
 
 
 _BLOCK = 8  # voxels per block edge of the coarse mask of an update
+_CHUNK_ROWS = 8192  # a build accumulates this many rows at a time, asking `cancelled` between chunks
+
+
+class BuildCancelled(Exception):
+    """A risk-grid build whose `cancelled()` said yes between two chunks (it was superseded)."""
 _REBUILD_FRACTION = 0.4  # an update touching more of the grid than this recomputes it whole (same values)
 
 
@@ -210,11 +216,13 @@ class RiskGrid:
 
 def build_risk_grid(source: SplatMap | SpatialIndex | GridSource, eps: float, beta: float, r_v: float,
                     lo: np.ndarray, hi: np.ndarray, res: float, h_free: float,
-                    h_cut: float | None = None) -> RiskGrid:
+                    h_cut: float | None = None, cancelled: Callable[[], bool] | None = None) -> RiskGrid:
     """The risk grid over the box [lo, hi] (corners [3]) at voxel edge `res` [m].
 
     Splats whose cut-off ball misses the box add nothing; `h_cut` (default h_free + 4/beta + res)
     is where the grid saturates: values below it are the soft-min of every splat that matters.
+    With `cancelled`, the rows are accumulated _CHUNK_ROWS at a time (in row order: the same
+    values) and BuildCancelled is raised as soon as `cancelled()` is true between two chunks.
     """
     t0 = time.perf_counter()
     if not res > 0:
@@ -232,8 +240,14 @@ def build_risk_grid(source: SplatMap | SpatialIndex | GridSource, eps: float, be
     src = source if isinstance(source, GridSource) else GridSource.of(source)
     S = np.zeros(tuple(int(d) for d in dims))
     none = np.zeros((0, 0, 0), np.bool_)
-    _accumulate(S, lo, float(res), dims, src.data, src.var, src.s_geo, c, float(r_v), float(beta), h_cut,
-                none, none, _BLOCK, np.zeros(0, np.int64))
+    n_rows = len(src.data)
+    step = n_rows if cancelled is None else _CHUNK_ROWS
+    for r0 in range(0, n_rows, max(step, 1)):
+        if cancelled is not None and cancelled():
+            raise BuildCancelled(f"risk grid build cancelled after {r0} of {n_rows} rows")
+        rows = np.zeros(0, np.int64) if cancelled is None else np.arange(r0, min(r0 + step, n_rows), dtype=np.int64)
+        _accumulate(S, lo, float(res), dims, src.data, src.var, src.s_geo, c, float(r_v), float(beta), h_cut,
+                    none, none, _BLOCK, rows)
     # h = h_cut - log(1 + S') / beta: S' holds exp(-beta (rho - h_cut)) for rho < h_cut; the 1
     # stands in for the saturated remainder, so h <= h_cut everywhere and h -> soft-min below it
     h = h_cut - np.log1p(S) / beta

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -181,8 +182,10 @@ class Planner:
             self._map_lo, self._map_hi = means.min(axis=0), means.max(axis=0)
 
     # ------------------------------------------------------------------ grid
-    def grid_for(self, points: np.ndarray) -> tuple[RiskGrid, float]:
-        """A grid covering the map and `points` [K, 3] (rebuilt only when they fall outside)."""
+    def grid_for(self, points: np.ndarray,
+                 cancelled: Callable[[], bool] | None = None) -> tuple[RiskGrid, float]:
+        """A grid covering the map and `points` [K, 3] (rebuilt only when they fall outside);
+        `cancelled`: build_risk_grid's (BuildCancelled when it says yes, the grid left as it was)."""
         pts = np.atleast_2d(points)
         g = self._grid
         if g is not None and all(g.index_of(p) is not None for p in pts):
@@ -198,7 +201,7 @@ class Planner:
         prm = self.params
         t0 = time.perf_counter()
         src = self.grid_source if self.grid_source is not None else self.map
-        g = build_risk_grid(src, prm.eps, prm.beta, prm.r_v, lo, hi, self.opt.res, self.h_free)
+        g = build_risk_grid(src, prm.eps, prm.beta, prm.r_v, lo, hi, self.opt.res, self.h_free, cancelled=cancelled)
         self.set_grid(g)
         return g, (time.perf_counter() - t0) * 1e3
 
