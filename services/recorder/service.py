@@ -233,7 +233,10 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
         except Exception:
             log.exception("recorder: could not stop the rerun web viewer")
         t0 = time.perf_counter()
-        writer.close()
+        try:
+            writer.close()
+        except Exception as e:  # rerun's file writer stopped on a disk fault (ENOSPC): what it had is lost
+            log.warning("recorder: could not close %s: %s", path, e)
         log.info("recorder: closed %s in %.2f s (%s; %d errors)", path, time.perf_counter() - t0,
                  ", ".join(f"{k} {v}" for k, v in writer.logged.items() if v), writer.errors)
     print(f"recorder: wrote {path}", flush=True)
