@@ -93,7 +93,7 @@ def _accumulate(S, lo, res, dims, d, var, s_geo, c, r_v, beta, h_cut,  # type: i
                         S[a, b, k] += math.exp(-beta * (rho - h_cut))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _mark(mask, lo, res, dims, d, rows, R):  # type: ignore[no-untyped-def]
     """mask[v] = True for every voxel within R[t] of the mean of row rows[t]."""
     for t in range(rows.shape[0]):
@@ -110,7 +110,7 @@ def _mark(mask, lo, res, dims, d, rows, R):  # type: ignore[no-untyped-def]
                         mask[a, b, k] = True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _rows_near(lo, hi, R, cls_lo, cls_cell, cls_dims, cls_off, cell_start, out):  # type: ignore[no-untyped-def]
     """The rows of a SpatialIndex (ascending) whose mean lies within R[k] of the box [lo, hi]
     (a superset: whole cells), class by class; out [N] receives them; returns their number."""
