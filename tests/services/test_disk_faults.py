@@ -23,8 +23,10 @@ from services.diskfault import DiskFault
 from services.map_store.persistence import Persistence
 from services.simulator.config import SimulatorConfig
 from services.simulator.simulation import Simulation
+from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
+from tests.helpers_proc import python_module, router, start_process, wait_until
 
 
 @contextlib.contextmanager
@@ -144,3 +146,24 @@ def test_map_store_persistence_refuses_to_commit_on_a_full_disk_and_says_so(tmp_
         assert "persist dir" in pers.degraded() and pers.fault.failures == 2
         assert len(_errors(caplog, "persist dir")) == 1 and len(_errors(caplog, "update log")) == 1
         assert not list(pers.dir.glob("*.tmp*"))  # no temporary file left behind
+
+
+def test_a_simulator_process_that_cannot_write_its_state_file_runs_on_and_its_heartbeat_says_so(
+        tmp_path: Path) -> None:
+    keys = Keys("r0")
+    state = tmp_path / "sim.state"
+    state.mkdir()  # os.open(dir, O_RDWR): EISDIR on every try
+    with router(tmp_path) as ep, ServiceNode("tester", keys, zenoh_config(connect=[ep])) as node:
+        beats: list[dict] = []
+        states: list[dict] = []
+        node.watch_health(lambda b: beats.append(b) if b["service"] == "simulator" else None)
+        node.subscribe(keys.sim_state, "sim.state", states.append)
+        with start_process(python_module("services.simulator", "--connect", ep, "--rate-hz", "50",
+                                         "--state-file", str(state)), tmp_path / "sim.log") as proc:
+            beat = wait_until(lambda: next((b for b in reversed(beats) if b.get("degraded")), None), 30,
+                              "a degraded heartbeat")
+            assert "EISDIR" in beat["degraded"]["disk"] and str(state) in beat["degraded"]["disk"]
+            n = len(states)
+            wait_until(lambda: len(states) >= n + 50, 10, "50 more states")  # the loop goes on
+            assert proc.log().count("writes stopped (degraded: disk)") == 1
+            assert proc.stop() == 0, proc.log()
