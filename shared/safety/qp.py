@@ -1,9 +1,9 @@
 """The conflict-aware CBF-QP (paper eq. 2), solved exactly (shared.safety.qp_exact: the KKT
-system of one mode of the constraints at a time, the last tick's first, every mode level by level
-when that fails): the one QP of the safety filter, for a robot alone and for a robot of a fleet.
-method="proxsuite" keeps the dense proxsuite solve described below (warm-started, cold re-solve);
-"proxsuite_kkt" lets proxsuite's answer suggest the mode that qp_exact then checks. proxsuite was
-wrong on 23 of 1,809 feasible instances of the rows' shape (issue 29); benchmarks/qp_exact.py.
+system of one mode of the constraints at a time, accepted only when it meets the KKT conditions;
+the last tick's mode first, then the modes proxsuite's answer suggests, then every mode level by
+level): the one QP of the safety filter, for a robot alone and for a robot of a fleet.
+method="proxsuite" keeps the dense proxsuite solve described below alone (warm-started, cold
+re-solve); it was wrong on ~1% of instances of the rows' shape (issue 29; benchmarks/qp_exact.py).
 
     minimize_{u, d_pi, d_eta}  1/2 |u - u_ref|^2 + w_pi d_pi^q + w_eta d_eta^q
     subject to   A_s u            >= b_s        (safety: hard)
@@ -137,13 +137,14 @@ class ConflictAwareQP:
     robot's pair rows, shared.safety.fleet.MAX_PAIR_ROWS); call `solve` every tick."""
 
     def __init__(self, m: int, max_iter: int = 200, eps_abs: float = 1e-9, closed_form: bool = True,
-                 max_hard: int = 0, method: str = "exact") -> None:
+                 max_hard: int = 0, method: str = "proxsuite_kkt") -> None:
         if method not in METHODS:
             raise ValueError(f"method: one of {METHODS}, got {method!r}")
         self.m = m
-        # "exact": shared.safety.qp_exact (the last tick's mode first); "proxsuite_kkt": proxsuite,
-        # its answer's mode solved and KKT-checked by qp_exact (which enumerates when the check
-        # fails); "proxsuite": proxsuite alone (the old path, kept for comparison)
+        # "proxsuite_kkt" (the default): the last tick's mode, then proxsuite's answer's modes, solved
+        # and KKT-checked by qp_exact, which enumerates every mode when they fail; "exact": the last
+        # tick's mode, then the enumeration (no proxsuite: 5x slower on a cold solve); "proxsuite":
+        # proxsuite alone (the old path, wrong on ~1% of instances, kept for comparison)
         self.method = method
         self._last_mode: tuple[tuple[int, ...], int] | None = None
         self._mode_key: tuple[int, int, tuple[int, ...]] | None = None
@@ -359,7 +360,9 @@ class ConflictAwareQP:
                 pre = self._solve_proxsuite(u_ref, safety, hard, active, u_min, u_max, perception_pi,
                                             perception_eta, w_pi, w_eta, q, hard_perception, brake, t0)
                 extra["proxsuite"] = pre.status
-                guesses = [mode_of_point(p, pre.u, 1e-7 * scale_of(p))] if pre.status == "ok" else []
+                sc = scale_of(p)
+                guesses = [] if pre.status != "ok" else list(dict.fromkeys(
+                    mode_of_point(p, pre.u, t * sc) for t in (1e-7, 1e-9, 1e-5)))
         if finite and sol is None:
             sol = solve_exact(p, tuple(guesses))
         if sol is None:

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 TOL = 1e-10  # KKT tolerance, relative to the problem's scale
+STRICT = 1e-12  # a violation of a bound or hard row that is round-off, relative to the scale
 LOOSE_TOL = 1e-7  # the second pass, before a problem is called infeasible: an ill-conditioned mode (a
 #                   vertex fixed through a row with a tiny coefficient) meets the KKT conditions to ~1e-10
 
@@ -335,13 +336,27 @@ def solve_exact(p: SmallQP, guesses: tuple[tuple[tuple[int, ...], int], ...] = (
     pool = _pool_size(m, J, p.q)
     n_tried = 0
     sc = scale_of(p)
-    for eq, pattern in guesses:
-        if any(e >= pool for e in eq) or pattern >> len(p.s) or len(eq) > m:
+    expanded: list[tuple[tuple[int, ...], int]] = []
+    for eq, pattern in guesses:  # a point on more than m constraints (a vertex, a degenerate one): m of them
+        if len(eq) <= m:
+            expanded.append((eq, pattern))
+        elif len(eq) <= m + 3:
+            expanded += [(sub, pattern) for sub in itertools.combinations(eq, m)]
+    # a mode accepted within tol but off a hard row or bound by more than round-off (STRICT) may
+    # have left out a row that is active: keep looking, and return the least violation found
+    best: tuple[float, ExactSolution] | None = None
+    strict = STRICT * sc
+    for eq, pattern in dict.fromkeys(expanded):
+        if any(e >= pool for e in eq) or pattern >> len(p.s):
             continue
         one = _try_one(p, eq, pattern, TOL * sc)
         n_tried += 1
         if one is not None:
-            return _solution(p, eq, pattern, one[0], one[1], n_tried)
+            v = violation(p, one[0])
+            if v <= strict:
+                return _solution(p, eq, pattern, one[0], one[1], n_tried)
+            if best is None or v < best[0]:
+                best = (v, _solution(p, eq, pattern, one[0], one[1], n_tried))
     for rel_tol in (TOL, LOOSE_TOL) if search else ():
         for level in _levels(p.key()):
             got = _try(p, level.eq, level.pattern, rel_tol * sc)
@@ -351,8 +366,20 @@ def solve_exact(p: SmallQP, guesses: tuple[tuple[tuple[int, ...], int], ...] = (
                 eq, pattern = tuple(level.eq[i].tolist()), int(level.pattern[i])
                 one = _try_one(p, eq, pattern, rel_tol * sc)  # the same mode, bounds eliminated
                 u, lam = (got[1], got[2]) if one is None else one
-                return _solution(p, eq, pattern, u, lam, n_tried)
-    return None
+                v = violation(p, u)
+                if v <= strict:
+                    return _solution(p, eq, pattern, u, lam, n_tried)
+                if best is None or v < best[0]:
+                    best = (v, _solution(p, eq, pattern, u, lam, n_tried))
+        if best is not None:
+            break
+    return None if best is None else best[1]
+
+
+def violation(p: SmallQP, u: np.ndarray) -> float:  # u [m]
+    """The largest violation of a bound or a hard row at u (0 when u meets them all)."""
+    v = max(0.0, float(np.max(p.lo - u)), float(np.max(u - p.hi)))
+    return max(v, float(np.max(p.h - p.G @ u))) if len(p.h) else v
 
 
 def mode_of_point(p: SmallQP, u: np.ndarray, tol: float) -> tuple[tuple[int, ...], int]:  # u [m]

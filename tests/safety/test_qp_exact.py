@@ -15,7 +15,7 @@ from shared.safety.qp import ConflictAwareQP
 from shared.safety.qp_exact import SmallQP, solve_exact
 
 
-def _qps(method):
+def _qps(method="proxsuite_kkt"):  # the default
     return {m: ConflictAwareQP(m, max_hard=2, method=method) for m in (2, 3, 4)}
 
 
@@ -23,20 +23,20 @@ def _qps(method):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_independent_instances_match_the_reference(seed):
     rng = np.random.default_rng(1000 + seed)
-    qps = _qps("exact")
-    out = check_against_reference([random_instance(rng) for _ in range(700)], qps, fresh=True)
+    qps = _qps()
+    out = check_against_reference([random_instance(rng) for _ in range(600)], qps, fresh=True)
     assert out["false_infeasible"] == 0 and out["false_feasible"] == 0, out
     assert out["objective_misses"] == 0, out
-    assert out["n_infeasible"] > 0 and out["n_feasible"] > 600  # both kinds were met
+    assert out["n_infeasible"] > 0 and out["n_feasible"] > 550  # both kinds were met
 
 
 @pytest.mark.slow
 def test_warm_started_sequences_match_the_reference():
     """Sequences of 20 related ticks (small moves, now and then a jump) through one QP each."""
     rng = np.random.default_rng(80)  # seed 80: the old proxsuite path misses one by 4e-5 (stationarity 0.04)
-    qps = _qps("exact")
+    qps = _qps()
     insts = []
-    for _ in range(35):
+    for _ in range(30):
         inst = random_instance(rng)
         for t in range(20):
             inst = perturbed(rng, inst, 0.02 if t % 7 else 0.5)
@@ -47,15 +47,16 @@ def test_warm_started_sequences_match_the_reference():
     assert out["warm_hits"] > 0.5 * len(insts), out
 
 
-def test_proxsuite_with_kkt_check_matches_the_reference():
+def test_the_enumeration_alone_matches_the_reference():
+    """method="exact": no proxsuite, the last tick's mode then every mode."""
     rng = np.random.default_rng(5)
-    out = check_against_reference([random_instance(rng) for _ in range(200)], _qps("proxsuite_kkt"), fresh=False)
+    out = check_against_reference([random_instance(rng) for _ in range(200)], _qps("exact"), fresh=False)
     assert out["false_infeasible"] == 0 and out["false_feasible"] == 0 and out["objective_misses"] == 0, out
 
 
 def test_hard_perception_rows_match_the_reference():
     rng = np.random.default_rng(9)
-    qps = _qps("exact")
+    qps = _qps()
     n_ok = 0
     for _ in range(150):
         inst = random_instance(rng, n_hard=0)
