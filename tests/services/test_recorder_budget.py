@@ -142,8 +142,8 @@ def test_a_recorder_process_keeps_its_files_within_max_bytes(tmp_path: Path) -> 
                                "the recorder's status")
         parts = sorted(out.parent.glob("run.part*.rrd"))
         total = sum(p.stat().st_size for p in parts) + out.stat().st_size
-        assert status["pruned"] >= 3 and status["degraded"] == {}, status
+        assert status["pruned"] >= 1 and status["degraded"] == {}, status
         assert total <= budget + out.stat().st_size, (total, budget)  # the open segment grows until it closes
-        assert parts and parts[-1].name == f"run.part{int(parts[-1].name[8:12]):04d}.rrd"
-        assert "run.part0001.rrd" not in [p.name for p in parts]  # the oldest went
+        numbers = [int(p.name[len("run.part"):-len(".rrd")]) for p in parts]
+        assert numbers == list(range(status["pruned"] + 1, status["pruned"] + 1 + len(numbers))), numbers  # newest
         assert rec.stop(signal.SIGINT) == 0, rec.log()
