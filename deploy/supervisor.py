@@ -60,15 +60,16 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 from deploy.children import Child, after_exit, stop_children
 from deploy.credentials import write_run_credentials
 from deploy.graph import load_graph
 from deploy.hosts import Hosts, log_since, verdicts
+from deploy.logdir import DiskFault, DroppingFileHandler, child_log, make_log_dir, save_token, say, write_state
 from deploy.records import ROOT, ROUTER, Graph, GraphError
 from deploy.spawn import Scheduler, drop_spare, service_env, set_nice, start_spare, take_spare
-from shared.osutil import EXIT_CONFIG, atomic_write
+from shared.osutil import EXIT_CONFIG
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
@@ -94,7 +95,8 @@ class Supervisor:
         self.credentials: dict[str, str] = {}
         self.sched = Scheduler()  # SCHED_FIFO for the loop's processes (until the OS refuses once)
         self.hosts = Hosts(graph, self.log_dir) if graph.hosts else None  # a fleet graph: per host
-        self.token = os.environ.get("SPLATPILOT_TOKEN") or secrets.token_urlsafe(18)  # a fleet gateway's
+        self.token = os.environ.get("SPLATPILOT_TOKEN") or secrets.token_urlsafe(18)  # every gateway's
+        self.disk = DiskFault()  # a write that failed (full or read-only disk): degraded, never stopped
         self.stalls: list[dict[str, Any]] = []  # host mode: the watchdogs' verdicts acted on
         self._thread: threading.Thread | None = None  # the in-process handle's (with Supervisor(...) as sup)
         self._stop = threading.Event()
@@ -112,25 +114,16 @@ class Supervisor:
                              "spare_pid": c.spare.pid if c.spare is not None else None}
                          for n, c in self.children.items()},
         }
-        text = json.dumps(state, indent=1).encode()
-
-        def write(f: BinaryIO) -> None:
-            f.write(text)
-
-        atomic_write(self.log_dir / "supervisor.state.json", write)
+        write_state(self.log_dir / "supervisor.state.json", json.dumps(state, indent=1).encode(), self.disk)
 
     def _start(self, c: Child, now: float) -> None:
         spec = c.spec
         c.starts += 1
-        if c.log_fh is None:
-            c.log_fh = open(self.log_dir / f"{spec.name}.log", "ab")
-        c.log_fh.write(f"--- supervisor: start #{c.starts} at {time.strftime('%Y-%m-%d %H:%M:%S')}: "
-                       f"{' '.join(spec.command)}\n".encode())
-        c.log_fh.flush()
+        c.log_fh = child_log(c.log_fh, self.log_dir / f"{spec.name}.log", f"--- supervisor: start #{c.starts} at "
+                             f"{time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(spec.command)}\n", self.disk)
         env = service_env(self.graph, spec, self.log_dir, self.credentials)
-        if self.hosts is not None:
-            env["SPLATPILOT_TOKEN"] = self.token
-        c.log_offset = c.log_fh.tell()
+        env["SPLATPILOT_TOKEN"] = self.token  # the gateway never generates (and logs) one itself
+        c.log_offset = c.log_fh.tell() if c.log_fh is not None else 0
         how = ""
         spare, c.spare = c.spare, None
         c.popen = take_spare(spare, spec, self.sched)
@@ -139,7 +132,7 @@ class Supervisor:
         else:
             try:
                 c.popen = subprocess.Popen([*(("ip", "netns", "exec", spec.netns) if spec.netns else ()),
-                                            *spec.command], cwd=ROOT, env=env, stdout=c.log_fh,
+                                            *spec.command], cwd=ROOT, env=env, stdout=c.log_fh or subprocess.DEVNULL,
                                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
             except OSError as e:
                 log.error("supervisor: %s could not start: %s", spec.name, e)
@@ -245,10 +238,8 @@ class Supervisor:
                     victim = self.children.get(name)
                     if victim is None or victim.popen is None or victim.popen.pid != pid or not victim.running:
                         continue  # an unknown service, or a process that already exited (restarted meanwhile)
-                    if victim.log_fh is not None:
-                        victim.log_fh.write(f"--- supervisor: {name} pid={pid} stalled: {reason}; killing it\n"
-                                            .encode())
-                        victim.log_fh.flush()
+                    victim.log_fh = child_log(victim.log_fh, self.log_dir / f"{name}.log", f"--- supervisor: {name} "
+                                              f"pid={pid} stalled: {reason}; killing it\n", self.disk)
                     self._stalled(victim, reason, now)
                     self.stalls.append({"service": name, "pid": pid, "reason": reason, "at": now})
         for c in self.children.values():
@@ -287,12 +278,13 @@ class Supervisor:
             self.ready_printed = True
             self._write_state()  # the state file says alive before the line does
             n = sum(1 for name, c in self.children.items() if name != ROUTER and c.spec.stage == 1)
-            print(f"supervisor: all {n} services alive (router {self.graph.endpoint})", flush=True)
+            say(f"supervisor: all {n} services alive (router {self.graph.endpoint})", self.disk)
             log.info("supervisor: all %d services alive", n)
         return changed
 
     def run(self, stop: threading.Event) -> int:
-        self.log_dir.mkdir(parents=True, exist_ok=True)
+        make_log_dir(self.log_dir)
+        save_token(self.log_dir, self.token, self.disk)
         now = time.monotonic()
         keys = Keys(self.graph.robot, self.graph.prefix)
         router = self.children.get(ROUTER)
@@ -331,6 +323,7 @@ class Supervisor:
             cfg.insert_json5("transport/auth/usrpwd", json.dumps(
                 {"user": "supervisor", "password": self.credentials["supervisor"]}))
         self.node = ServiceNode("supervisor", keys, cfg, logger=log)
+        self.node.degraded["disk"] = self.disk.degraded
         self.node.open()  # waits for the router (retrying) up to the connect timeout
         self.node.watch_alive(self._on_alive)
         self.node.watch_health(self._on_health)
@@ -363,8 +356,8 @@ class Supervisor:
     # -- the in-process handle (the fleet benchmark, the tests): with Supervisor(graph, log_dir) as sup: ...
     def __enter__(self) -> Supervisor:
         """Run the graph in a thread of this process until every process is up (wait_ready)."""
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        self._log_handler = logging.FileHandler(self.log_dir / "supervisor.log")
+        make_log_dir(self.log_dir)
+        self._log_handler = DroppingFileHandler(self.log_dir / "supervisor.log", self.disk)
         self._log_handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         log.addHandler(self._log_handler)
         log.setLevel(logging.INFO)
@@ -454,10 +447,14 @@ class SupervisorConfig:
 
 def main(config: SupervisorConfig, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
-    log_dir = Path(config.log_dir)
-    log_dir.mkdir(parents=True, exist_ok=True)
+    log_dir, disk = Path(config.log_dir), DiskFault()
+    try:
+        make_log_dir(log_dir)
+    except (OSError, ValueError) as e:
+        print(f"supervisor: --log-dir: {e}", file=sys.stderr)
+        return 2
     fmt = logging.Formatter("%(asctime)s %(levelname)s %(message)s")
-    for handler in (logging.FileHandler(log_dir / "supervisor.log"), logging.StreamHandler(sys.stderr)):
+    for handler in (DroppingFileHandler(log_dir / "supervisor.log", disk), logging.StreamHandler(sys.stderr)):
         handler.setFormatter(fmt)
         log.addHandler(handler)
     log.setLevel(logging.INFO)
@@ -471,7 +468,9 @@ def main(config: SupervisorConfig, stop: threading.Event | None = None) -> int:
             signal.signal(sig, lambda *_: stop.set())
     log.info("supervisor: graph %s, %d services, router %s, vars %s", graph.path, len(graph.services),
              graph.endpoint, graph.vars)
-    return Supervisor(graph, log_dir).run(stop)
+    sup = Supervisor(graph, log_dir)
+    sup.disk = disk  # the log handler's: one fault for every write
+    return sup.run(stop)
 
 
 def parse_args(argv: list[str] | None = None) -> SupervisorConfig:

@@ -193,9 +193,34 @@ def follow_params(node: Any, on_params: Callable[[dict], None], initial: dict | 
     node.subscribe(node.keys.params, "params", on_params)
 
 
+class _DropOnOSError:
+    """A text stream whose write/flush drop their text on OSError (ENOSPC, EROFS, EIO) instead of raising."""
+
+    def __init__(self, stream: Any) -> None:
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        try:
+            return int(self._stream.write(text))
+        except OSError:
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except OSError:
+            pass
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+
 def run(main: Callable[[Any], int], parse_args: Callable[[], Any]) -> None:
     """A service's `python -m` entry: INFO logging to stderr, then sys.exit(main(parse_args())).
-    Bad arguments (argparse's usage error) or a ConfigError exit EXIT_CONFIG with the cause on stderr."""
+    Bad arguments (argparse's usage error) or a ConfigError exit EXIT_CONFIG with the cause on stderr.
+    stdout and stderr (the service's log file, under the supervisor) drop what they cannot write: a
+    full or read-only log disk never stops a service (issue 33 item 2)."""
+    sys.stdout, sys.stderr = _DropOnOSError(sys.stdout), _DropOnOSError(sys.stderr)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if realtime():
         sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]  # the checkout: deploy/, benchmarks/ and the graph live here
+# where the packages deploy/, services/ and shared/ are: the checkout, or site-packages when installed
+# from the wheel (deploy/graph.toml and the Zenoh configs are package data; benchmarks/ is the checkout's)
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_GRAPH = ROOT / "deploy" / "graph.toml"
 DEFAULT_LOG_DIR = Path("runs/up")
 STATE_NAME = "up.json"
