@@ -277,24 +277,6 @@ def record_case1_states(scene_name: str, n_traj: int, steps: int, seed: int = 0)
     return np.array(xs), np.array(us)
 
 
-def time_states(path: str, repeats: int = 3) -> dict[str, float]:
-    """Median SafetyFilter.step [ms] over the recorded states in `path` (npz: scene, xs, us), with
-    the code this process imports (a baseline tree runs it through PYTHONPATH)."""
-    rec = np.load(path)
-    sm = make_scene(str(rec["scene"]), seed=0).map
-    filt, _ = case1.make_method("planned_0.75", sm, case1.avar_params())
-    for x, u in zip(rec["xs"][:50], rec["us"][:50]):  # warm the kernels
-        filt.step(x, u)
-    ms = []
-    for _ in range(repeats):
-        filt.reset()
-        for x, u in zip(rec["xs"], rec["us"]):
-            t0 = time.perf_counter()
-            filt.step(x, u)
-            ms.append((time.perf_counter() - t0) * 1e3)
-    return {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)), "n": len(ms)}
-
-
 CHANGED = ("shared/safety/cbf.py", "shared/safety/filter.py", "shared/safety/backup_segment.py")  # issue 29's files
 
 
@@ -320,7 +302,7 @@ def timing(baseline: str, scenes: tuple[str, ...], n_traj: int, steps: int, roun
         for _ in range(rounds):
             for label, tree in (("old", tmp), ("new", ROOT)):
                 env = dict(os.environ, PYTHONPATH=str(tree))
-                cmd = [sys.executable, "-m", "benchmarks.adversarial", "--time-states", str(rec)]
+                cmd = [sys.executable, "-m", "benchmarks.filter_timing", str(rec)]
                 res = subprocess.run(cmd, env=env, cwd=tree, capture_output=True, text=True, check=True)
                 runs[label].append(json.loads(res.stdout.strip().splitlines()[-1])["median_ms"])
         old, new = float(np.median(runs["old"])), float(np.median(runs["new"]))
@@ -354,11 +336,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--v-max", type=float, default=3.0, help="largest start speed [m/s]")
     ap.add_argument("--quick", action="store_true", help="a smoke run: 4 episodes per map, no timing")
     ap.add_argument("--baseline", default="", help="commit to time the filter step against (default: none)")
-    ap.add_argument("--time-states", default="", help=argparse.SUPPRESS)  # the timing subprocess
+    ap.add_argument("--sub", type=int, default=SUB, help="points judged within each tick")
     args = ap.parse_args(argv)
-    if args.time_states:
-        print(json.dumps(time_states(args.time_states)))
-        return {}
     prm = Params()
     n = 4 if args.quick else args.episodes
     doc: dict[str, Any] = {"commit": RUN_COMMIT, "machine": machine(), "params": {"dt": 0.02, "sub": SUB,
@@ -367,7 +346,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for name in ("donut", "stonehenge", "trained_100k"):
         sm = load_donut() if name == "donut" else make_scene(name).map
         t0 = time.time()
-        eps = run_episodes(sm, prm, n, args.v_max, args.steps, seed=29)
+        eps = run_episodes(sm, prm, n, args.v_max, args.steps, seed=29, sub=args.sub)
         lo = min(e["min_h_between"] for e in eps)
         doc["maps"][name] = {"episodes": len(eps), "contacts": sum(e["contact"] for e in eps),
                              "min_h_between": lo, "min_h_tick": min(e["min_h_tick"] for e in eps),
@@ -380,15 +359,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{lo:+.4f} m", flush=True)
     for r in doc["layouts"]:
         print(f"layout {r['layout']} v0 {r['v0']}: min h_s between ticks {r['min_h_between']:+.4f} m")
+    doc["floor"] = prm.h_margin - backup_margin(0.02, prm.u_max_accel, prm.a_max)
+    doc["params"]["sub"] = args.sub
+    out = latest("adversarial", quick=args.quick)
+    archive_previous(out)
+    out.write_text(json.dumps(doc, indent=1, default=float))  # before the timing: the episodes are kept
     if args.baseline and not args.quick:
         doc["timing"] = timing(args.baseline, ("stonehenge", "donut"), n_traj=4, steps=200)
         for s, t in doc["timing"]["scenes"].items():
             print(f"filter step {s}: old {t['old_median_ms']:.3f} ms, new {t['new_median_ms']:.3f} ms, "
                   f"ratio {t['ratio']:.2f}")
-    doc["floor"] = prm.h_margin - backup_margin(0.02, prm.u_max_accel, prm.a_max)
-    out = latest("adversarial", quick=args.quick)
-    archive_previous(out)
-    out.write_text(json.dumps(doc, indent=1, default=float))
+        out.write_text(json.dumps(doc, indent=1, default=float))
     (out.parent / "README.md").write_text(readme(doc, args))
     print(f"wrote {out}")
     return doc
@@ -398,7 +379,8 @@ def readme(doc: dict[str, Any], args: argparse.Namespace) -> str:
     """The verdict table first, then the command."""
     floor = doc["floor"]
     lines = ["# Adversarial closed loops of the backup-set filter (issue 29)", "",
-             f"Judged by brute-force h_s (float64) at every tick and {SUB} points of the exact flow within each; "
+             f"Judged by brute-force h_s (float64) at {doc['params']['sub']} points of the exact flow in each tick "
+             "(its end included); "
              f"50 Hz, h_margin {doc['params']['h_margin']} m; the documented floor "
              f"h_margin - backup_margin(dt) = {floor:+.4f} m (shared.safety.cbf.backup_margin).", "",
              "| case | episodes | contacts | min h_s between ticks | >= floor | >= h_margin | min h_bk at ticks "
@@ -428,7 +410,7 @@ def readme(doc: dict[str, Any], args: argparse.Namespace) -> str:
               "steer round it). Episodes: a start aimed at a random splat whose stopping segment clears the margin "
               "by 2-300 mm; nominal full acceleration at it, through it, or bang-bang.", "",
               "Repeat:", "", "    SPLATPILOT_DATA=/work/shared/data .venv/bin/python -m benchmarks.adversarial "
-              f"--episodes {args.episodes} --steps {args.steps} --v-max {args.v_max}"
+              f"--episodes {args.episodes} --steps {args.steps} --v-max {args.v_max} --sub {args.sub}"
               + (f" --baseline {args.baseline}" if args.baseline else ""), "",
               f"commit {doc['commit']}", ""]
     return "\n".join(lines)
