@@ -18,8 +18,8 @@ SENDER = """
 import sys, time, zenoh
 from shared.wire.config import zenoh_config
 with zenoh.open(zenoh_config(connect=[sys.argv[1]], user="tester")) as s:
-    for k in range(40):
-        s.put(sys.argv[2], bytes([k % 256]) * 20000)
+    for k in range(40):  # BLOCK: a burst of puts is not dropped by congestion control on a loaded machine
+        s.put(sys.argv[2], bytes([k % 256]) * 20000, congestion_control=zenoh.CongestionControl.BLOCK)
     print("sent", flush=True)
     time.sleep(float(sys.argv[3]))  # until the test has them (shared memory is read from the sender's pool)
 """
