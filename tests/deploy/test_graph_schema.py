@@ -67,10 +67,11 @@ def test_loader_and_model_name_the_same_fields(tmp_path: Path) -> None:
     GraphFile.model_validate(tomllib.loads(path.read_text()))
 
 
-def test_state_file_on_a_full_disk_raises_and_leaves_the_last_one(tmp_path: Path,
-                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
-    """supervisor.state.json goes through shared.osutil.atomic_write: on ENOSPC the error reaches
-    the caller (as before), the last whole state stays and no temporary file is left behind."""
+def test_state_file_on_a_full_disk_degrades_and_leaves_the_last_one(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """supervisor.state.json goes through shared.osutil.atomic_write: on ENOSPC the supervisor does not
+    raise (issue 33: a full disk never stops the graph); it is degraded, writes no more states, the
+    last whole state stays and no temporary file is left behind."""
     import shared.osutil
 
     sup = Supervisor(load_graph(GRAPH, tmp_path), tmp_path)
@@ -82,9 +83,10 @@ def test_state_file_on_a_full_disk_raises_and_leaves_the_last_one(tmp_path: Path
 
     monkeypatch.setattr(shared.osutil.os, "fsync", full)
     sup.children["gateway"].state = "alive"
-    with pytest.raises(OSError) as e:
-        sup._write_state()
-    assert e.value.errno == errno.ENOSPC
+    sup._write_state()
+    assert sup.disk.reason is not None and "No space left" in sup.disk.reason
+    monkeypatch.undo()
+    sup._write_state()  # no more writes once degraded
     assert (tmp_path / "supervisor.state.json").read_text() == before
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")) == []
 
