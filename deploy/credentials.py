@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 from typing import Any
 
 from deploy.records import PEERS_FILE, ROUTER, Graph, ServiceSpec
-from shared.wire.acl import TABLE, write_auth_dir
+from shared.wire.acl import TABLE, peer_access_control, write_auth_dir
 from shared.wire.keys import Keys
 
 
@@ -57,4 +58,31 @@ def write_run_credentials(graph: Graph) -> dict[str, str]:
     fd = os.open(graph.auth_dir / PEERS_FILE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write("".join(f"{n}:{users[n]}\n" for n in (ROUTER, *graph.peers) if n in users))
+    if graph.auth == "acl":
+        write_peer_acls(graph, table)
     return users
+
+
+def peer_acl_file(graph: Graph, name: str) -> Path:
+    assert graph.auth_dir is not None
+    return graph.auth_dir / f"peer-acl.{name}.json"
+
+
+def write_peer_acls(graph: Graph, table: dict[str, dict[str, Any]]) -> None:
+    """Each loop peer's access_control (shared.wire.acl.peer_access_control) for its own listener: the
+    peers before it dial it, with their rules of the one key table. A peer that listens on none
+    (the first) needs none."""
+    keys = Keys(graph.robot, graph.prefix)
+    for i, name in enumerate(graph.peers):
+        endpoint = graph.peer_endpoints.get(name, "")
+        if not endpoint:
+            continue
+        protocol, _, where = endpoint.partition("/")
+        if protocol == "unixsock-stream":  # its socket's directory: private
+            Path(where).parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+            for stale in (Path(where), Path(where + ".lock")):
+                stale.unlink(missing_ok=True)
+        acl = peer_access_control(keys, table, protocol, graph.peers[:i])
+        fd = os.open(peer_acl_file(graph, name), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            json.dump(acl, f)

@@ -45,8 +45,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import secrets
 import string
 import sys
+import tempfile
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -66,6 +68,7 @@ from deploy.records import (
 )
 from deploy.schema import DEFAULT_FIELDS, FLEET_FIELDS, HOST_FIELDS, SECTIONS, SERVICE_FIELDS, STALL_FIELDS, json_schema
 from shared.osutil import free_port
+from shared.wire.acl import PEER_PROTOCOLS
 from shared.wire.keys import Keys
 from shared.wire.stall import StallRule
 
@@ -197,6 +200,24 @@ def load_hosts(data: dict[str, Any], where: str, prefix: str) -> tuple[tuple[Hos
         hosts.append(HostSpec(name=name, netns=_get(h, "netns", str, "", w), link=link,
                               endpoint=f"tcp/{_get(h, 'address', str, '127.0.0.1', w)}:{port}"))
     return tuple(hosts), fleet
+
+
+def peer_endpoints(peers: tuple[str, ...], acl_dir: Path | None, where: str) -> dict[str, str]:
+    """Each loop peer's listener. Without the ACL: a loopback tcp port each (a full mesh). Under the
+    ACL (shared.wire.acl.peer_access_control): in the order of `peers`, the first listens on none
+    (""), the next ones on a protocol of their own (PEER_PROTOCOLS: ws, then a unix socket in the
+    0700 auth dir); each dials only the ones after it."""
+    if acl_dir is None:
+        return {n: f"tcp/127.0.0.1:{free_port()}" for n in peers}
+    if len(peers) > len(PEER_PROTOCOLS) + 1:
+        raise GraphError(f"{where} [zenoh]: peers: at most {len(PEER_PROTOCOLS) + 1} run as peers under "
+                         f"auth = \"acl\", got {len(peers)} ({', '.join(peers)})")
+    sock_dir = acl_dir  # a unix socket's path has at most 107 bytes: a short private dir for a long one
+    if len(str(acl_dir)) > 80:
+        sock_dir = Path(tempfile.gettempdir()) / f"splatpilot-{secrets.token_hex(6)}"
+    eps = {"ws": lambda n: f"ws/127.0.0.1:{free_port()}",
+           "unixsock-stream": lambda n: f"unixsock-stream/{sock_dir / n}.sock"}
+    return {n: "" if i == 0 else eps[PEER_PROTOCOLS[i - 1]](n) for i, n in enumerate(peers)}
 
 
 def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] | None = None,
@@ -396,7 +417,8 @@ def load_graph(path: str | Path, log_dir: str | Path, overrides: dict[str, str] 
                  router_config=config_file, vars=vars_, services=services, alive_timeout_s=alive_timeout,
                  stop_grace_s=stop_grace,
                  lost_kill_s=lost_kill, auth=auth, auth_dir=auth_dir, peers=peers,
-                 peer_endpoints={n: f"tcp/127.0.0.1:{free_port()}" for n in peers}, hosts=hosts, fleet=fleet,
+                 peer_endpoints=peer_endpoints(peers, auth_dir if auth == "acl" else None, where), hosts=hosts,
+                 fleet=fleet,
                  data=data)
 
 

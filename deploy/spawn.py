@@ -19,6 +19,7 @@ import threading
 from pathlib import Path
 from typing import BinaryIO
 
+from deploy.credentials import peer_acl_file
 from deploy.records import PEERS_FILE, ROOT, ROUTER, Graph, ServiceSpec
 
 log = logging.getLogger("splatpilot.supervisor")
@@ -50,9 +51,17 @@ def service_env(graph: Graph, spec: ServiceSpec, log_dir: Path, credentials: dic
         # unlinked when they started together: tests/deploy/test_peers.py); the ports stay the
         # same across restarts
         env["SPLATPILOT_ZENOH_MODE"] = "peer"
-        env["SPLATPILOT_ZENOH_LISTEN"] = graph.peer_endpoints[spec.name]
-        env["SPLATPILOT_ZENOH_CONNECT"] = ",".join(
-            [graph.endpoint, *(ep for n, ep in graph.peer_endpoints.items() if n != spec.name)])
+        env["SPLATPILOT_ZENOH_LISTEN"] = graph.peer_endpoints[spec.name] or "none"
+        others = [n for n in graph.peers if n != spec.name]
+        if graph.auth == "acl":  # under the ACL: only the peers after it (shared.wire.acl.peer_access_control)
+            others = list(graph.peers[graph.peers.index(spec.name) + 1:])
+            acl = peer_acl_file(graph, spec.name)
+            if acl.exists():
+                env["SPLATPILOT_ZENOH_PEER_ACL"] = str(acl)
+            unixsock = graph.peer_endpoints[spec.name].partition("unixsock-stream/")[2]
+            for stale in (Path(unixsock), Path(unixsock + ".lock")) if unixsock else ():
+                stale.unlink(missing_ok=True)  # a killed peer's socket: its restart listens there again
+        env["SPLATPILOT_ZENOH_CONNECT"] = ",".join([graph.endpoint, *(graph.peer_endpoints[n] for n in others)])
         if graph.auth_dir is not None:
             env["SPLATPILOT_ZENOH_PEER_DICTIONARY"] = str(graph.auth_dir / PEERS_FILE)
     env.update(spec.env)

@@ -258,3 +258,43 @@ def write_auth_dir(directory: str | Path, names: Iterable[str], keys: Keys | Non
     elif (d / "acl.json").exists():
         (d / "acl.json").unlink()
     return users
+
+
+# The loop's direct (peer) links under the ACL. Zenoh 1.10.2 knows the usrpwd username of a link
+# only on the side that accepted it; on the side that dialed, no subject with `usernames` matches,
+# and a subject without them matches every link (subjects add up). So each peer accepts links on a
+# protocol of its own, dials the others only on theirs (and the router on tcp), and its ACL tells
+# the two apart by link protocol: a link on its own protocol is one it accepted (the dialer's
+# username is known: that identity's rules of the table, default deny); a link on any other one it
+# dialed itself, to an endpoint the supervisor gave it (the router, whose ACL has filtered what it
+# forwards, or a higher-ranked loop peer): allowed. Gossip is off on such a peer, so it never dials
+# an endpoint it merely heard of.
+PEER_PROTOCOLS = ("ws", "unixsock-stream")  # accepted by the 2nd, 3rd peer of a loop; the 1st listens on none
+LINK_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+
+
+def peer_access_control(keys: Keys, table: Mapping[str, Mapping[str, Any]], accepts: str,
+                        callers: Iterable[str]) -> dict[str, Any]:
+    """The `access_control` of a loop peer that accepts links on protocol `accepts` from the
+    identities `callers` (each with its rules of `table`, like the router's), everything it dialed
+    on another protocol allowed; anyone else on `accepts` (the router's user included) is denied."""
+    check_table(table)
+    if accepts not in LINK_PROTOCOLS or accepts == "tcp":
+        raise ValueError(f"acl: a peer accepts on one of {PEER_PROTOCOLS}, not {accepts!r}")
+    dialed = [p for p in LINK_PROTOCOLS if p != accepts]
+    everything = ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply", "liveliness_token",
+                  "declare_liveliness_subscriber", "liveliness_query"]
+    rules: list[dict[str, Any]] = [{"id": "dialed", "permission": "allow", "flows": ["ingress", "egress"],
+                                    "messages": everything, "key_exprs": ["**"]}]
+    subjects: list[dict[str, Any]] = [{"id": "dialed", "link_protocols": dialed}]
+    policies: list[dict[str, Any]] = [{"rules": ["dialed"], "subjects": ["dialed"]}]
+    root = keys.root
+    for name in callers:
+        entry = table[name]
+        pub, sub, qbl, get = ([f"{root}/{r}" for r in entry.get(role, ())] for role in ROLES)
+        mine = identity_rules(name, keys, pub, sub, qbl, get, bool(entry.get("watch")))
+        rules.extend(mine)
+        subjects.append({"id": name, "usernames": [name], "link_protocols": [accepts]})
+        policies.append({"rules": [r["id"] for r in mine], "subjects": [name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}

@@ -28,6 +28,7 @@ ENV_USER = "SPLATPILOT_ZENOH_USER"
 ENV_PASSWORD = "SPLATPILOT_ZENOH_PASSWORD"
 ENV_CREDENTIALS = "SPLATPILOT_ZENOH_CREDENTIALS"  # a credentials.json (tests and tools; see shared.wire.acl)
 ENV_PEER_DICTIONARY = "SPLATPILOT_ZENOH_PEER_DICTIONARY"  # usrpwd dictionary a peer checks incoming links against
+ENV_PEER_ACL = "SPLATPILOT_ZENOH_PEER_ACL"  # a loop peer's access_control json (deploy/credentials.py writes it)
 
 
 def credentials(user: str | None = None) -> tuple[str, str] | None:
@@ -123,7 +124,7 @@ def zenoh_config(
             json.dumps({"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}),
         )
     connect = _env_list(ENV_CONNECT) or connect
-    listen = _env_list(ENV_LISTEN) or listen
+    listen = [] if os.environ.get(ENV_LISTEN) == "none" else (_env_list(ENV_LISTEN) or listen)
     if mode is None:
         mode = os.environ.get(ENV_MODE) or None
     if connect is not None:
@@ -143,6 +144,15 @@ def zenoh_config(
     dictionary = os.environ.get(ENV_PEER_DICTIONARY)
     if mode == "peer" and dictionary:
         cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(dictionary))
+    peer_acl = os.environ.get(ENV_PEER_ACL)
+    if mode == "peer" and peer_acl:  # the loop peer's own ACL (shared.wire.acl.peer_access_control)
+        try:
+            with open(peer_acl) as f:
+                cfg.insert_json5("access_control", json.dumps(json.load(f)))
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{ENV_PEER_ACL}={peer_acl!r}: not an access_control file: {e}") from e
+        # it dials the endpoints it was given, never one it heard of (the ACL trusts what it dialed)
+        cfg.insert_json5("scouting/gossip/enabled", "false")
     # Zenoh's shared memory is off in every splatpilot session, a config file's too. Its
     # transport optimisation (on by default) puts every message above ~3 KB (observations,
     # map chunks) in a 16 MiB pool per process; each receiver, the router first, maps and

@@ -77,11 +77,28 @@ def _linked(pid_a: int, pid_b: int) -> bool:
         st == "01" and rp in listen_a for _, rp, st in b)
 
 
+def _unix_accepted(pid: int) -> int:
+    """How many connected unix sockets `pid` holds on a listener path of its own (*.sock): the links
+    it accepted on its unix-socket listener (a loop peer under the ACL, shared.wire.acl)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    return sum(1 for line in Path("/proc/net/unix").read_text().splitlines()[1:]
+               if len(f := line.split()) >= 8 and f[6] in inodes and f[5] == "03" and f[7].endswith(".sock"))
+
+
 def _wait_for_peer_links(g: dict, names: list[str]) -> None:
-    """Gossip links the peers a moment after they start: wait until every pair is linked."""
+    """The peers link a moment after they start: wait until every pair is linked (over loopback TCP,
+    or the later one's unix socket: under the ACL each dials only the ones after it)."""
     def all_linked() -> bool:
         pids = _pids(g)
-        return all(_linked(pids[a], pids[b]) for i, a in enumerate(names) for b in names[i + 1:])
+        return all(_linked(pids[a], pids[b]) or _unix_accepted(pids[b]) >= i + 1
+                   for i, a in enumerate(names) for b in names[i + 1:])
     wait_until(all_linked, 30, f"direct links between {names}")
 
 
@@ -124,7 +141,7 @@ def test_the_peer_loop_does_not_cross_the_router_and_admits_no_stranger(tmp_path
             cfg = zenoh.Config()
             cfg.insert_json5("mode", '"client"')
             cfg.insert_json5("scouting/multicast/enabled", "false")
-            cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{p}" for p in ports]))
+            cfg.insert_json5("connect/endpoints", json.dumps([f"ws/127.0.0.1:{p}" for p in ports]))  # its ws listener
             cfg.insert_json5("connect/timeout_ms", '{"client": 1500, "peer": 1500, "router": 1500}')
             if user:
                 cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": user,
