@@ -380,7 +380,7 @@ def readme(doc: dict[str, Any], args: argparse.Namespace) -> str:
     floor = doc["floor"]
     lines = ["# Adversarial closed loops of the backup-set filter (issue 29)", "",
              f"Judged by brute-force h_s (float64) at {doc['params']['sub']} points of the exact flow in each tick "
-             "(its end included); "
+             f"(its end included; the layouts at {SUB}); "
              f"50 Hz, h_margin {doc['params']['h_margin']} m; the documented floor "
              f"h_margin - backup_margin(dt) = {floor:+.4f} m (shared.safety.cbf.backup_margin).", "",
              "| case | episodes | contacts | min h_s between ticks | >= floor | >= h_margin | min h_bk at ticks "
