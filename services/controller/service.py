@@ -37,9 +37,9 @@ from shared.osutil import atomic_write
 from shared.params import Params
 from shared.planning.goals import Goal, GoalBook
 from shared.planning.path import Plan
-from shared.safety.cbf import Directions, Row
+from shared.safety.cbf import MAX_BACKUP_ROWS, Directions, Row
 from shared.safety.dynamics import make_model
-from shared.safety.filter import filter_input
+from shared.safety.filter import backup_rows_from_body, filter_input
 from shared.safety.fleet import MAX_PAIR_ROWS, fleet_filter, rows_from_body
 from shared.safety.qp import ConflictAwareQP
 from shared.wire.config import zenoh_config
@@ -74,9 +74,9 @@ class ControllerService:
         self.node = node
         self.keys = node.keys
         self.model = make_model(config.model, height=config.height)
-        self.qp = ConflictAwareQP(self.model.m)
+        self.qp = ConflictAwareQP(self.model.m, max_hard=MAX_BACKUP_ROWS)  # room for the backup set's rows
         # with a fleet's pair rows in the terms (shared.safety.fleet): the same QP, room for them as hard rows
-        self.fleet_qp = ConflictAwareQP(self.model.m, max_hard=MAX_PAIR_ROWS)
+        self.fleet_qp = ConflictAwareQP(self.model.m, max_hard=MAX_PAIR_ROWS + MAX_BACKUP_ROWS)
         self._monitor = Decimator(config.monitor_hz)  # which telemetry records go to ctrl/telemetry_slow too
         self.params = Params()
         self.params_version = 0
@@ -329,19 +329,26 @@ class ControllerService:
                 pairs = rows_from_body(terms, self.model.m)
             except (ValueError, TypeError):
                 pairs = None
-            if pairs is None or self.model.position_relative_degree != 2:
+            extra = backup_rows_from_body(terms, self.model.m)
+            if pairs is None or extra is None or self.model.position_relative_degree != 2:
                 u, status = self.model.brake(x, prm), "brake_bad_pairs"
                 self.counters["brakes"] += 1
             else:
                 fres, _ = fleet_filter(self.model, self.fleet_qp, x, u_ref, row_s, pairs, prm,  # type: ignore[arg-type]
-                                       goal=None if g is None else g.position, directions=self._fresh_directions())
+                                       goal=None if g is None else g.position, directions=self._fresh_directions(),
+                                       extra=extra)
                 u, status = fres.u, fres.status
         else:
             row_s = Row(np.asarray(terms["row_A"], dtype=np.float64), float(terms["row_b"]), float(terms["h"]))
-            directions = self._fresh_directions()
-            res, row_pi, row_eta = filter_input(self.model, self.qp, x, u_ref, row_s, prm, directions)
-            u, status = res.u, res.status
-            self.counters["perception_used"] += row_pi is not None
+            extra = backup_rows_from_body(terms, self.model.m)
+            if extra is None:  # malformed further rows: never fly on the primary row alone
+                u, status = self.model.brake(x, prm), "brake_bad_terms"
+                self.counters["brakes"] += 1
+            else:
+                directions = self._fresh_directions()
+                res, row_pi, row_eta = filter_input(self.model, self.qp, x, u_ref, row_s, prm, directions, extra)
+                u, status = res.u, res.status
+                self.counters["perception_used"] += row_pi is not None
         u = np.asarray(u, dtype=np.float64)
         self.node.publish(self.keys.ctrl_cmd, "ctrl.cmd", {"stamp": stamp, "u": u, "status": status,
                                                            "t_wall": time.time()},

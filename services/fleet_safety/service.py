@@ -32,6 +32,7 @@ from shared.params import Params
 from shared.safety.barrier import SafetyBarrier
 from shared.safety.cbf import safety_terms
 from shared.safety.dynamics import make_model
+from shared.safety.filter import backup_rows_body
 from shared.safety.fleet import T_FREE_S, Neighbour, accel_bound, pair_rows
 from shared.safety.interfaces import RelativeDegree2
 from shared.safety.spatial_index import SpatialIndex
@@ -177,6 +178,7 @@ class FleetSafetyService:
             "params_version": 0, "model": self.model.name, "x": x, "h": bv.h, "grad": bv.grad,
             "hess": bv.hess, "rho_min": bv.rho_min, "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,
             "row_A": row.A, "row_b": row.b, "psi1": terms.psi1, "safety_mode": terms.mode,
+            **backup_rows_body(terms.extra, m),  # the backup set's further rows, hard as the map row
             "pair_A": np.array([p.row.A for p in prs]).reshape(len(prs), m),
             "pair_b": np.array([p.row.b for p in prs], dtype=np.float64),
             "pair_h": np.array([p.row.h for p in prs], dtype=np.float64),

@@ -23,6 +23,7 @@ from shared.params import Params
 from shared.safety.barrier import SafetyBarrier
 from shared.safety.cbf import safety_terms
 from shared.safety.dynamics import make_model
+from shared.safety.filter import backup_rows_body
 from shared.safety.spatial_index import SpatialIndex
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
@@ -146,6 +147,8 @@ class SafetyService:
             "x": x, "h": bv.h, "grad": bv.grad, "hess": bv.hess, "rho_min": bv.rho_min,
             "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,
             "row_A": row.A, "row_b": row.b, "psi1": psi1, "safety_mode": terms.mode,
+            # the backup set's further minima (and its stopping point): hard rows of the controller's QP
+            **backup_rows_body(terms.extra, self.model.m),
             "compute_ms": (time.perf_counter() - t0) * 1e3,
         }
 

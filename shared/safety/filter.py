@@ -26,6 +26,35 @@ from shared.safety.qp import ConflictAwareQP, QPResult
 HARD_TOL = 1e-7  # residual tolerated on a further hard row (as the QP's FEAS_TOL)
 
 
+def backup_rows_body(extra: Sequence[Row], m: int) -> dict[str, np.ndarray]:
+    """The backup set's further rows (SafetyTerms.extra) as safety.terms fields:
+    extra_A [K, m], extra_b [K], extra_h [K] (K = 0 when there are none)."""
+    return {"extra_A": np.array([r.A for r in extra], dtype=np.float64).reshape(len(extra), m),
+            "extra_b": np.array([r.b for r in extra], dtype=np.float64),
+            "extra_h": np.array([r.h for r in extra], dtype=np.float64)}
+
+
+def backup_rows_from_body(body: dict[str, Any], m: int) -> list[Row] | None:
+    """The further hard rows of a safety.terms body (backup_rows_body); [] when it has none
+    (another safety form), None when they are malformed: the caller brakes (never fails open).
+    A row's b may be -inf (a row that cannot bind); +inf or NaN, or more than MAX_BACKUP_ROWS
+    rows, is malformed."""
+    if body.get("extra_A") is None and body.get("extra_b") is None:
+        return []
+    try:
+        A = np.asarray(body["extra_A"], dtype=np.float64)
+        b = np.asarray(body["extra_b"], dtype=np.float64)
+        h = np.asarray(body.get("extra_h", np.full(len(b), math.nan)), dtype=np.float64)
+    except (KeyError, TypeError, ValueError):
+        return None
+    k = b.shape[0] if b.ndim == 1 else -1
+    if k < 0 or k > MAX_BACKUP_ROWS or A.shape != (k, m) or h.shape != (k,):
+        return None
+    if not np.isfinite(A).all() or np.isnan(b).any() or (b == np.inf).any():
+        return None
+    return [Row(A[i].copy(), float(b[i]), float(h[i])) for i in range(k)]
+
+
 @dataclass
 class FilterResult:
     u: np.ndarray  # [m] filtered input

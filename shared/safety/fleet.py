@@ -107,6 +107,7 @@ every row whose barrier is >= 0 (never u_ref).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -431,15 +432,18 @@ def fleet_nominal(model: RelativeDegree2, x: np.ndarray,  # x [n]
 def fleet_filter(model: RelativeDegree2, qp: ConflictAwareQP, x: np.ndarray,  # x [n]
                  u_ref: np.ndarray,  # [m]
                  row_s: Row, pairs: PairTerms, params: Params, goal: np.ndarray | None = None,  # goal [3]
-                 directions: Directions | None = None) -> tuple[QPResult, np.ndarray]:
+                 directions: Directions | None = None,
+                 extra: Sequence[Row] = ()) -> tuple[QPResult, np.ndarray]:
     """One controller tick with pair rows: the give-way rule on the nominal input, then the one
-    QP (shared.safety.qp.ConflictAwareQP, built with max_hard >= MAX_PAIR_ROWS): the map row and
-    the pair rows hard, the perception rows soft when `directions` are given (as filter_input).
+    QP (shared.safety.qp.ConflictAwareQP, built with max_hard >= MAX_PAIR_ROWS + len(extra)): the
+    map row, the backup set's further rows (`extra`, SafetyTerms.extra) and the pair rows hard,
+    the perception rows soft when `directions` are given (as filter_input).
     The fail-safe is the model's brake input, also at rest (it meets every pair row whose
     barrier is >= 0). Returns (result, the nominal used [m])."""
     u_nom, _ = fleet_nominal(model, x, u_ref, pairs, params, goal)
     row_pi, row_eta = perception_rows_for(model, x, directions, params)
     lo, hi = model.u_bounds(params)
     res = qp.solve(u_nom, row_s, lo, hi, row_pi, row_eta, w_pi=params.w_pi, w_eta=params.w_eta, q=params.q,
-                   hard_perception=params.perception == "hard", brake=model.brake(x, params), hard=pairs.rows)
+                   hard_perception=params.perception == "hard", brake=model.brake(x, params),
+                   hard=[*extra, *pairs.rows])
     return res, u_nom
