@@ -35,8 +35,8 @@ def _below_the_tick() -> None:
     """Run the calling thread one SCHED_FIFO priority below the one it inherited from the tick's
     thread (a no-op at normal scheduling). At the tick's own priority an exact contact check held
     a CPU the waking tick needed; at normal priority it was preempted while holding the GIL the
-    tick needed, which was worse (docs/loop.md, round 4). One below: the tick preempts it, nothing
-    else of the loop does."""
+    tick needed, which was worse (docs/decisions/0009-contact-check-below-the-tick.md). One below:
+    the tick preempts it, nothing else of the loop does."""
     try:
         if os.sched_getscheduler(0) == os.SCHED_FIFO:
             prio = os.sched_getparam(0).sched_priority
