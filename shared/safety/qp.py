@@ -156,7 +156,11 @@ class ConflictAwareQP:
         self.closed_form = closed_form
         self.n = m + 2
         self._max_iter, self._eps_abs = max_iter, eps_abs
-        self._qp = self._new_qp()
+        # proxsuite is given only the rows in use: safety, pi, eta and the active further rows (zero
+        # rows with no bounds made its infeasibility detection run 214,382 inner iterations, 2.5 s,
+        # on a hard-perception tick with room for 6 rows); a new row count is a new (cold) object
+        self._rows_in_qp = 3
+        self._qp = self._new_qp(3)
         self._qp_used = False
         self._initialised = False
         self.n_warm_failures = 0  # warm-started solves that failed (then re-solved cold)
@@ -173,8 +177,8 @@ class ConflictAwareQP:
         self._lb = np.zeros(self.n)
         self._ub = np.zeros(self.n)
 
-    def _new_qp(self) -> Any:
-        qp = proxsuite.proxqp.dense.QP(self.n, 0, self.n_in, True)
+    def _new_qp(self, n_rows: int) -> Any:
+        qp = proxsuite.proxqp.dense.QP(self.n, 0, n_rows, True)
         s = qp.settings
         s.eps_abs = self._eps_abs
         s.eps_rel = 0.0
@@ -275,10 +279,10 @@ class ConflictAwareQP:
             u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
             return self._fallback(u, A_s, safety.b, "safety_infeasible" if active else "solver_failed", t0,
                                   iterations=int(res.info.iter), hard=hard, active=active)
-        z_in, z_box = z[:self.n_in], z[self.n_in:]
+        z_in, z_box = z[:3 + len(active)], z[3 + len(active):]  # proxsuite's rows: safety, pi, eta, the active
         lambda_hard, hard_res = np.zeros(len(hard)), np.zeros(len(hard))
-        for i in active:
-            lambda_hard[i] = max(-z_in[3 + i], 0.0)
+        for j, i in enumerate(active):
+            lambda_hard[i] = max(-z_in[3 + j], 0.0)
             hard_res[i] = float(hard[i].A @ u - hard[i].b)
         return QPResult(
             u=u.copy(), delta_pi=float(x[m]), delta_eta=float(x[m + 1]),
@@ -296,14 +300,19 @@ class ConflictAwareQP:
         """One proxsuite solve of the problem in the work arrays, warm-started or from scratch.
         Returns (results, x, ok, safety residual); ok needs status SOLVED, finite x and the
         hard rows (the safety row and the `active` further ones) met within FEAS_TOL."""
-        H, g, C, l, lb, ub = self._H, self._g, self._C, self._l, self._lb, self._ub
+        H, g, lb, ub = self._H, self._g, self._lb, self._ub
+        in_use = [0, 1, 2] + [3 + i for i in active]
+        C, l, u_in = self._C[in_use], self._l[in_use], self._u[in_use]
+        if len(in_use) != self._rows_in_qp:  # another row count: a new object, from scratch
+            self._rows_in_qp = len(in_use)
+            self._qp, self._qp_used, warm = self._new_qp(len(in_use)), False, False
         if warm:
             same_H = self._H_sent is not None and np.array_equal(H, self._H_sent)
-            self._qp.update(H=None if same_H else H, g=g, C=C, l=l, u=self._u, l_box=lb, u_box=ub)
+            self._qp.update(H=None if same_H else H, g=g, C=C, l=l, u=u_in, l_box=lb, u_box=ub)
         else:
             if self._qp_used:  # from scratch means a new solver: init() on a used one keeps its adapted
-                self._qp = self._new_qp()  # penalties, and failed where a new one did not (tests)
-            self._qp.init(H, g, None, None, C, l, self._u, lb, ub)
+                self._qp = self._new_qp(len(in_use))  # penalties, and failed where a new one did not (tests)
+            self._qp.init(H, g, None, None, C, l, u_in, lb, ub)
             self._initialised = self._qp_used = True
         self._H_sent = H.copy()
         self._qp.solve()
@@ -313,7 +322,7 @@ class ConflictAwareQP:
         ok = (res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED and np.isfinite(x).all()
               and residual >= -FEAS_TOL * max(1.0, abs(b_s)))
         if ok and active:
-            rows = [3 + i for i in active]
+            rows = list(range(3, 3 + len(active)))  # the active further rows, in proxsuite's rows
             b_k = l[rows]
             ok = bool((C[rows, :self.m] @ x[:self.m] - b_k >= -FEAS_TOL * np.maximum(1.0, np.abs(b_k))).all())
         return res, x, ok, residual
