@@ -140,7 +140,6 @@ def run_trajectory(filt, start: np.ndarray, goal: np.ndarray, params: Params, st
     barrier) is given. With a `tracker` (shared.planning.tracker.PathTracker) the nominal
     input follows its plan instead of the PD to the goal."""
     from shared.safety.dynamics import DoubleIntegrator3D
-    from shared.safety.filter import SafetyFilter
 
     filt.reset()  # each run from a cold filter: results do not depend on the order of runs
     model = DoubleIntegrator3D()
@@ -150,7 +149,7 @@ def run_trajectory(filt, start: np.ndarray, goal: np.ndarray, params: Params, st
     for _ in range(steps):
         u_des = tracker.step(model, x).u_ref if tracker is not None else pd_double_integrator(x, goal, params)
         # the tick the input is held: the backup form's shield predicts the next state with it
-        res = filt.step(x, u_des, dt=DT) if isinstance(filt, SafetyFilter) else filt.step(x, u_des)
+        res = filt.step(x, u_des, dt=DT)
         if check is not None:
             h_fast = check.evaluate(x[:3]).h
             rel_err = max(rel_err, abs(h_fast - res.h) / max(abs(res.h), 1e-300))

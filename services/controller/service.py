@@ -50,6 +50,7 @@ from shared.wire.validate import epoch_of
 log = logging.getLogger("splatpilot.controller")
 TERMS_KEPT = 64  # safety terms kept for states not yet handled (a tick waits for its state's own)
 PLAN_RETRY_S = 0.25  # a required planner that did not answer is asked again after this
+PARAMS_KEPT = 8  # params versions remembered for the shield (a change in flight needs the one before)
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,9 @@ class ControllerService:
         self.params = Params()
         self.params_version = 0
         self.book = GoalBook(self.model, self._publish_goal, stall_s=config.stall_s,
+        # the last few params versions heard, by version: the shield checks a state's terms with the
+        # parameters the safety service computed them with (shielding.shield_step)
+        self.params_seen: dict[int, Params] = {0: self.params}
                              reached_speed=config.reached_speed)
         self._goal_lock = threading.RLock()  # goal queries, plan messages and the tick
         self._cv = threading.Condition()
@@ -163,9 +167,18 @@ class ControllerService:
             self.params = Params().updated(**dict(body["params"]))
             self.params_version = int(body["version"])
         except (ValueError, TypeError) as e:
+            self.params_seen[self.params_version] = self.params
+            while len(self.params_seen) > PARAMS_KEPT:
+                self.params_seen.pop(next(iter(self.params_seen)))
             log.warning("controller: ignored params version %s: %s", body.get("version"), e)
 
     def on_collision(self, body: dict) -> None:
+    def params_of(self, version: object) -> Params | None:
+        """The Params of a params version heard lately (None: not known here)."""
+        if isinstance(version, bool) or not isinstance(version, int):
+            return None
+        return self.params_seen.get(version)
+
         with self._goal_lock:
             self.book.abort(f"collision at {np.round(np.asarray(body['position']), 3).tolist()}")
 
@@ -310,7 +323,7 @@ class ControllerService:
                 absent: str) -> tuple[np.ndarray, str, bool]:
         """The QP's answer through the backup shield where the terms ask for it (shielding.shield_step)."""
         u, status, braked, checked = shield_step(self.model, x, np.asarray(u, dtype=np.float64), status, terms, prm,
-                                                 self.params_version, self.barrier_of, absent)
+                                                 self.params_of, self.barrier_of, absent)
         self.counters["shield_checks"] += checked
         self.shield_checked = checked  # this tick's, for its telemetry
         self.counters["shield_brakes"] += braked

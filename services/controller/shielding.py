@@ -27,7 +27,7 @@ from shared.safety.interfaces import RelativeDegree2, RobotModel
 from shared.safety.spatial_index import SpatialIndex, shared_index
 from shared.wire.keys import Keys
 from shared.wire.mapwire import fetch_map
-from shared.wire.node import ServiceNode
+from shared.wire.node import ServiceNode, run_on_event
 
 log = logging.getLogger("splatpilot.controller")
 MAP_RETRY_S = 1.0  # a map that could not be fetched is asked for again after this
@@ -39,12 +39,12 @@ class ShieldMap:
     def __init__(self, node: ServiceNode | None, keys: Keys | None, timeout: float = 30.0) -> None:
         self.node, self.keys, self.timeout = node, keys, timeout
         self._map: tuple[int, SpatialIndex] | None = None  # (version, its index): swapped in whole
-        self._barrier: tuple[tuple[int, SpatialIndex, tuple[float, ...]], SafetyBarrier] | None = None
+        # barriers of the current index by barrier settings (eps, beta, r_v, barrier_tol): a params
+        # change in flight keeps the old version's barrier beside the new one's (the terms name theirs)
+        self._barriers: tuple[SpatialIndex, dict[tuple[float, ...], SafetyBarrier]] | None = None
         self._event = threading.Event()
         self._event.set()  # the first load
-        self._wanted = -1
         self.loads = 0
-        self.failures = 0
 
     @property
     def version(self) -> int | None:
@@ -63,7 +63,7 @@ class ShieldMap:
         prm = Params()
         barrier = SafetyBarrier.from_index(index, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
         barrier.warm_up()  # the kernels compiled here (numba), before the tick can use this version
-        self._barrier = ((version, index, (prm.eps, prm.beta, prm.r_v, prm.barrier_tol)), barrier)
+        self._barriers = (index, {_settings(prm): barrier})
         self.use(version, index)
         self.loads += 1
         log.info("controller: shield map version %d, %d splats", version, len(splat_map))
@@ -71,42 +71,39 @@ class ShieldMap:
     def on_map_version(self, body: dict) -> None:
         v = body.get("version")
         if isinstance(v, int) and not isinstance(v, bool) and v != self.version:
-            self._wanted = v
             self._event.set()
 
     def follow(self, stop: threading.Event) -> None:
-        """The loader thread: loads on each new version notice; a failed load is retried."""
+        """The loader thread: loads on each new version notice; a failed load is retried every
+        MAP_RETRY_S (a "check" brakes meanwhile); a notice during a load makes it load again."""
         background_thread()  # loading a map never holds a CPU against the tick
-        while not stop.is_set():
-            if not self._event.wait(0.2):
-                continue
-            self._event.clear()
-            try:
-                self.load()
-            except Exception as e:  # the map store away or the map unreadable: a "check" brakes meanwhile
-                self.failures += 1
-                if self.failures == 1 or self.failures % 60 == 0:
-                    log.warning("controller: shield map load failed (%d times): %s; keeping version %s",
-                                self.failures, e, self.version)
-                stop.wait(MAP_RETRY_S)
-                self._event.set()
-                continue
-            if self._wanted > (self.version or 0):  # a newer version was announced during the load
-                self._event.set()
+        run_on_event(self._event, stop, self.load,
+                     lambda: f"controller: shield map load failed; keeping version {self.version}", log,
+                     retry_s=MAP_RETRY_S)
 
     def barrier_for(self, version: int, params: Params) -> SafetyBarrier | None:
-        """The barrier of map `version` with `params`' barrier settings; None without that version."""
+        """The barrier of map `version` with `params`' barrier settings; None without that version.
+        A barrier for settings not seen yet is made here, on the tick: it is a view of the shared
+        index (about 20 us on the donut; the kernels were compiled by `load`)."""
         cur = self._map
         if cur is None or cur[0] != version:
             return None
         index = cur[1]
-        key = (version, index, (params.eps, params.beta, params.r_v, params.barrier_tol))
-        cached = self._barrier
-        if cached is not None and cached[0][0] == version and cached[0][1] is index and cached[0][2] == key[2]:
-            return cached[1]
-        b = SafetyBarrier.from_index(index, params.eps, params.beta, params.r_v, params.barrier_tol)
-        self._barrier = (key, b)
+        cached = self._barriers
+        if cached is None or cached[0] is not index:
+            cached = self._barriers = (index, {})
+        key = _settings(params)
+        b = cached[1].get(key)
+        if b is None:
+            if len(cached[1]) >= 4:  # the settings of the last few params versions, no more
+                cached[1].pop(next(iter(cached[1])))
+            b = cached[1][key] = SafetyBarrier.from_index(index, params.eps, params.beta, params.r_v,
+                                                          params.barrier_tol)
         return b
+
+
+def _settings(params: Params) -> tuple[float, ...]:
+    return (params.eps, params.beta, params.r_v, params.barrier_tol)
 
 
 def _number(v: object) -> float | None:
@@ -116,32 +113,37 @@ def _number(v: object) -> float | None:
 
 
 BarrierOf = Callable[[int, Params], "SafetyBarrier | None"]  # (map version, params) -> that version's barrier
+ParamsOf = Callable[[object], "Params | None"]  # a params version (as the terms give it) -> its Params, if known
 
 
 def shield_step(model: RobotModel, x: np.ndarray, u: np.ndarray, status: str, terms: dict, params: Params,
-                params_version: int, barrier_of: BarrierOf | None,
+                params_of: ParamsOf, barrier_of: BarrierOf | None,
                 absent: str = "check") -> tuple[np.ndarray, str, bool, bool]:
     """(u to command, status, whether the shield braked, whether it checked) for the QP's answer u.
 
     Runs the exact shield when the terms say "check" (or say nothing of it in a backup mode and
-    `absent` is "check": the safety service always sends it, so a sender that does not know the
-    field is not taken as clear; the fleet's terms carry none yet: absent "clear"); brakes with
-    "brake_shield_unchecked" when it cannot (no barrier of the terms' map version and parameter
-    version here, or h_bk / h_cert malformed). A "clear" answer outside the box is checked too."""
+    `absent` is "check": the safety services always send it, so a sender that does not know the
+    field is not taken as clear). The check uses the parameters the terms were computed with
+    (`params_of` their params_version: h_bk and h_cert are that version's), so a params change in
+    flight is checked, not braked for. Brakes (with `params`, the controller's own) as
+    "brake_shield_unchecked" when it cannot: that params version not known here, no barrier of
+    the terms' map version, or h_bk / h_cert malformed. A "clear" answer outside the box is checked too."""
     mode = terms.get("safety_mode")
     if status != "ok" or model.position_relative_degree != 2 or mode not in SHIELD_MODES:
         return u, status, False, False
-    lo, hi = model.u_bounds(params)
+    tp = params_of(terms.get("params_version"))
+    if tp is None:
+        return model.brake(x, params), "brake_shield_unchecked", False, False
+    lo, hi = model.u_bounds(tp)
     flag = terms.get("shield", absent)
     if flag == "clear" and bool(np.all(u >= lo - 1e-9)) and bool(np.all(u <= hi + 1e-9)):
         return u, status, False, False
     h_bk, h_cert, version = _number(terms.get("h_bk")), _number(terms.get("h_cert")), terms.get("map_version")
     ok_version = isinstance(version, int) and not isinstance(version, bool)
-    barrier = barrier_of(int(cast(int, version)), params) if barrier_of is not None and ok_version else None
-    same_params = terms.get("params_version") == params_version
-    if h_bk is None or h_cert is None or barrier is None or not same_params:
+    barrier = barrier_of(int(cast(int, version)), tp) if barrier_of is not None and ok_version else None
+    if h_bk is None or h_cert is None or barrier is None:
         return model.brake(x, params), "brake_shield_unchecked", False, False
     hold = _number(terms.get("hold_s"))  # the simulator's period the safety service bounded the check for
-    dt = hold if hold is not None and 1e-4 <= hold <= 1.0 else 1.0 / params.control_hz
-    u_out, braked, _ = shield(cast(RelativeDegree2, model), x, u, h_bk, h_cert, barrier, params, dt)
+    dt = hold if hold is not None and 1e-4 <= hold <= 1.0 else 1.0 / tp.control_hz
+    u_out, braked, _ = shield(cast(RelativeDegree2, model), x, u, h_bk, h_cert, barrier, tp, dt)
     return np.asarray(u_out, dtype=np.float64), status, braked, True

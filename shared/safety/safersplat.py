@@ -208,7 +208,9 @@ class SaferSplatFilter:
     def reset(self) -> None:
         """Nothing to forget: the QP is built anew every step."""
 
-    def step(self, x: np.ndarray, u_ref: np.ndarray) -> FilterResult:
+    def step(self, x: np.ndarray, u_ref: np.ndarray, dt: float | None = None) -> FilterResult:
+        """dt, the tick the input is held, is not used (SAFER-Splat's CBF is continuous-time): it is
+        taken so that both filters are stepped alike."""
         t0 = time.perf_counter()
         x = np.asarray(x, dtype=np.float64)
         u_des = np.asarray(u_ref, dtype=np.float64)

@@ -455,9 +455,15 @@ def retry_until_ready(fn: Callable[[], Any], timeout_s: float, stop: threading.E
 
 
 def run_on_event(event: threading.Event, stop: threading.Event, fn: Callable[[], Any],
-                 failed: Callable[[], str], logger: logging.Logger) -> None:
+                 failed: Callable[[], str], logger: logging.Logger, retry_s: float | None = None) -> int:
     """Call `fn` each time `event` is set, until `stop`; a failure is logged (the message from
-    `failed()`) and the loop goes on, so a bad update leaves the previous state in place."""
+    `failed()`) and the loop goes on, so a bad update leaves the previous state in place.
+
+    With `retry_s`, a failed call is made again after `retry_s` without waiting for the next
+    event (a fail-closed reader, e.g. the controller's shield map, must not wait for the next
+    map notice to recover), and the failures are logged the first time and every 60th after.
+    An event set while `fn` runs makes it run once more. Returns the number of failures."""
+    failures = 0
     while not stop.is_set():
         if not event.wait(0.2):
             continue
@@ -465,6 +471,14 @@ def run_on_event(event: threading.Event, stop: threading.Event, fn: Callable[[],
         try:
             fn()
         except Exception:
-            logger.exception(failed())
+            failures += 1
+            if retry_s is None:
+                logger.exception(failed())
+                continue
+            if failures == 1 or failures % 60 == 0:
+                logger.warning("%s (%d failures, retrying every %.1f s)", failed(), failures, retry_s, exc_info=True)
+            stop.wait(retry_s)
+            event.set()
+    return failures
 
 

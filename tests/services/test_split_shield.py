@@ -153,13 +153,32 @@ def test_a_check_without_that_map_versions_barrier_brakes(services, ctl_version)
     assert status == "brake_shield_unchecked" and not shielded
     np.testing.assert_allclose(u, MODEL.brake(x0, PRM))
     assert ctl.counters["shield_unchecked"] == n + 1
-    # params of another version than the terms' are not the shield's either
+    # terms of a params version the controller never heard: it cannot know their box and barrier
     _use_map(safety, ctl, sm, VERSION, VERSION)
-    ctl.params_version = 7
+    terms_unknown = dict(terms, params_version=7)
+    assert ctl.command(x0, np.array([2.0, 0.0, 0.0]), terms_unknown, PRM, None, None)[1] == "brake_shield_unchecked"
+
+
+def test_a_params_change_in_flight_is_checked_with_the_terms_own_params(services):
+    """The controller has moved to params version 1 (another r_v: other barrier settings) while
+    the terms still answer version 0: the shield checks with version 0's parameters, as the terms
+    were computed, and does not brake for the change (it used to, until both services agreed)."""
+    safety, ctl = services
+    sm, x0 = two_minima_layout(3.0, PRM)
+    _use_map(safety, ctl, sm, VERSION, VERSION)
+    terms = decode(encode("safety.terms", safety.terms_body({"stamp": 0, "epoch": "e", "x": x0})))
+    assert terms["shield"] == "check" and terms["params_version"] == 0
+    old_params, old_version = ctl.params, ctl.params_version
+    ctl.on_params({"version": 1, "params": {"r_v": PRM.r_v + 0.05}})
     try:
-        assert ctl.command(x0, np.array([2.0, 0.0, 0.0]), terms, PRM, None, None)[1] == "brake_shield_unchecked"
+        assert ctl.params_version == 1 and ctl.params_of(0) is old_params
+        n = ctl.counters["shield_checks"]
+        u, status, *_ = ctl.command(x0, np.array([2.0, 0.0, 0.0]), terms, ctl.params, None, None)
+        assert status != "brake_shield_unchecked" and ctl.counters["shield_checks"] == n + 1
+        # the barrier the check used is version 0's: the old r_v
+        assert ctl.barrier_of(VERSION, old_params).r_v == PRM.r_v
     finally:
-        ctl.params_version = 0
+        ctl.params, ctl.params_version = old_params, old_version
 
 
 @pytest.mark.parametrize("bad", [{"h_bk": "x"}, {"h_cert": None}, {"h_bk": True}, {"map_version": "3"}])
@@ -188,7 +207,7 @@ def test_the_hold_time_is_the_simulators_period(services):
     safety, ctl = services
     sm, x0 = two_minima_layout(3.0, PRM)
     _use_map(safety, ctl, sm, VERSION, VERSION)
-    safety._last_state = None
+    safety.hold.reset()
     holds = [safety.terms_body({"stamp": k, "epoch": "h", "x": x0, "t": 10.0 + k / 200.0})["hold_s"]
              for k in (0, 1, 3)]
     assert holds[0] == DT and abs(holds[1] - 0.005) < 1e-9 and abs(holds[2] - 0.005) < 1e-9  # a skipped state too
