@@ -350,11 +350,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--quick", action="store_true", help="a smoke run: 4 episodes per map, no timing")
     ap.add_argument("--baseline", default="", help="commit to time the filter step against (default: none)")
     ap.add_argument("--sub", type=int, default=SUB, help="points judged within each tick")
+    ap.add_argument("--timing-only", action="store_true",
+                    help="only the filter-step timing against --baseline, added to the last full run's JSON "
+                         "(the episodes need no quiet machine; the timing does)")
     args = ap.parse_args(argv)
+    if args.timing_only:
+        return timing_only(args)
     prm = Params()
     n = 4 if args.quick else args.episodes
     doc: dict[str, Any] = {"commit": RUN_COMMIT, "machine": machine(), "params": {"dt": 0.02, "sub": SUB,
-                           "h_margin": prm.h_margin, "v_max_start": args.v_max, "episodes_per_map": n},
+                           "h_margin": prm.h_margin, "v_max_start": args.v_max, "episodes_per_map": n,
+                                                               "steps": args.steps},
                            "load_before": os.getloadavg(), "layouts": layouts(prm), "maps": {}}
     for name in ("donut", "stonehenge", "trained_100k"):
         sm = load_donut() if name == "donut" else make_scene(name).map
@@ -381,13 +387,35 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     archive_previous(out)
     out.write_text(json.dumps(doc, indent=1, default=float))  # before the timing: the episodes are kept
     if args.baseline and not args.quick:
-        doc["timing"] = timing(args.baseline, ("stonehenge", "donut"), n_traj=4, steps=200)
-        for s, t in doc["timing"]["scenes"].items():
-            print(f"filter step {s}: old {t['old_median_ms']:.3f} ms, new {t['new_median_ms']:.3f} ms, "
-                  f"ratio {t['ratio']:.2f}")
-        doc["load_after_timing"] = os.getloadavg()
+        add_timing(doc, args.baseline)
         out.write_text(json.dumps(doc, indent=1, default=float))
     (out.parent / "README.md").write_text(readme(doc, args))
+    print(f"wrote {out}")
+    return doc
+
+
+def add_timing(doc: dict[str, Any], baseline: str) -> None:
+    doc["load_before_timing"] = os.getloadavg()
+    doc["timing"] = timing(baseline, ("stonehenge", "donut"), n_traj=4, steps=200)
+    for s, t in doc["timing"]["scenes"].items():
+        print(f"filter step {s}: old {t['old_median_ms']:.3f} ms, new {t['new_median_ms']:.3f} ms, "
+              f"ratio {t['ratio']:.2f}")
+    doc["load_after_timing"] = os.getloadavg()
+
+
+def timing_only(args: argparse.Namespace) -> dict[str, Any]:
+    """The timing, run alone after the episodes, written into the full run's JSON and README."""
+    if not args.baseline:
+        raise SystemExit("--timing-only needs --baseline COMMIT")
+    out = latest("adversarial", quick=False)
+    doc = json.loads(out.read_text())
+    add_timing(doc, args.baseline)
+    doc["timing"]["commit"] = RUN_COMMIT
+    out.write_text(json.dumps(doc, indent=1, default=float))
+    p = doc["params"]
+    run = argparse.Namespace(quick=False, episodes=p["episodes_per_map"], steps=p.get("steps", args.steps),
+                             v_max=p["v_max_start"], sub=p["sub"], baseline=args.baseline)
+    (out.parent / "README.md").write_text(readme(doc, run))
     print(f"wrote {out}")
     return doc
 
@@ -429,7 +457,11 @@ def readme(doc: dict[str, Any], args: argparse.Namespace) -> str:
     if "load_before" in doc:
         lines += ["", f"Load average (1, 5, 15 min) before {tuple(round(v, 2) for v in doc['load_before'])}, after "
                   f"{tuple(round(v, 2) for v in doc.get('load_after', ()))}: a 2-core machine shared with other jobs; "
-                  "the timings are measured under that load."]
+                  "the episodes' results do not depend on it."]
+    if "load_after_timing" in doc:
+        before = tuple(round(v, 2) for v in doc.get("load_before_timing", ()))
+        lines += ["", f"The timing's load average before {before}, after "
+                  f"{tuple(round(v, 2) for v in doc['load_after_timing'])}."]
     lines += ["", "The layouts: two_minima (a graze mid-segment and a splat past the stop, h_bk = +1 mm), "
               "between_samples (a graze midway between two of the old 16 samples, and a splat past the stop), "
               "between_samples_deep (the same graze 1.23 cm below the margin: unsafe from the start, the robot must "
