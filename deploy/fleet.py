@@ -52,8 +52,9 @@ ROLE_KEYS: dict[str, dict[str, list[str]]] = {
     "simulator": {"pubs": ["sim/state", "sim/state_slow", "sim/collision", "sim/observation"], "subs": ["ctrl/cmd"],
                   "queryables": ["sim/control"]},
     "controller": {"pubs": ["ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry", "ctrl/telemetry_slow"],
-                   "subs": ["sim/state", "safety/terms", "sim/collision", "plan/path"], "queryables": ["ctrl/goal"],
-                   "gets": ["plan/request"]},
+                   # map/*: the site's, the shield's barrier (services.controller.shielding)
+                   "subs": ["sim/state", "safety/terms", "sim/collision", "plan/path", "map/version"],
+                   "queryables": ["ctrl/goal"], "gets": ["plan/request", "map/query"]},
     "planner": {"pubs": ["plan/path"], "subs": ["sim/state_slow", "map/version", "params"],
                 "queryables": ["plan/request"], "gets": ["map/query", "params"]},
 }
@@ -165,7 +166,7 @@ def generate(robots: int, hosts: int, *, netns: str = "", rate_hz: float = 50.0,
                                   "--state-file", "{log_dir}/" + f"{rid}.simulator.state"]})
         services.append({"name": f"{rid}.controller", "host": host, "robot": rid, "module": "services.controller",
                          "role": "controller",
-                         "args": ["--connect", "{zenoh_connect}", "--robot", rid, "--model", model,
+                         "args": ["--connect", "{zenoh_connect}", "--robot", rid, "--site", site, "--model", model,
                                   "--planner", "required" if planner else "optional",
                                   "--state-dir", "{log_dir}/" + f"{rid}.controller"]})
     for s in services:

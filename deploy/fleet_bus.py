@@ -95,6 +95,12 @@ def fleet_access_control(graph: dict[str, Any], router_zids: dict[str, str] | No
     def on(root: Keys, rels: Any) -> list[str]:
         return [f"{root.root}/{r}" for r in rels]
 
+    site_rels = {Keys.RELATIVE[a] for a in Keys.SITE_KEYS}
+    site_root = Keys(site, prefix)
+
+    def on_robot(root: Keys, rels: Any) -> list[str]:  # a robot's service: map/* is the site's (its shield map)
+        return [f"{(site_root if r in site_rels else root).root}/{r}" for r in rels]
+
     entries: list[tuple[str, str, str, str]] = [(identity(s), str(s["robot"]), str(s["role"]), str(s["name"]))
                                                for s in graph["service"]]
     entries += [(f"{h['name']}.monitor", str(h["name"]), "monitor", f"monitor_{h['name']}") for h in graph["host"]]
@@ -107,8 +113,8 @@ def fleet_access_control(graph: dict[str, Any], router_zids: dict[str, str] | No
         token = node_name.split(".")[-1]  # the ServiceNode's name: its liveliness token alive/<token>
         if robot != site and role in ("simulator", "controller"):  # a robot's own services
             e = TABLE[role]
-            mine = identity_rules(name, home, on(home, e.get("pub", ())), on(home, e.get("sub", ())),
-                                  on(home, e.get("queryable", ())), on(home, e.get("get", ())), False,
+            mine = identity_rules(name, home, on_robot(home, e.get("pub", ())), on_robot(home, e.get("sub", ())),
+                                  on_robot(home, e.get("queryable", ())), on_robot(home, e.get("get", ())), False,
                                   token_name=token)
             if role == "simulator":  # the site map store subscribes every robot's observations as one pattern
                 mine.append(_rule(f"{name}.observation.in", "egress", ["declare_subscriber"], [observations]))

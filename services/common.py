@@ -25,6 +25,7 @@ from typing import Any, TypeVar
 from shared.maps.source import MapSource
 from shared.osutil import EXIT_CONFIG
 from shared.safety.dynamics import MODELS
+from shared.wire.validate import epoch_of
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 # A real-time process hands the GIL on after this long (CPython's default is 5 ms: a thread
@@ -201,6 +202,35 @@ def follow_params(node: Any, on_params: Callable[[dict], None], initial: dict | 
     if initial is not None:
         on_params(initial)
     node.subscribe(node.keys.params, "params", on_params)
+
+
+class HoldEstimator:
+    """How long the command for a robot's state will be held: the simulator's period, measured from
+    that robot's states' t and stamps in the same run (epoch), 0.1 ms to 1 s; else the fallback
+    (1 / control_hz). The tick-to-tick shield is checked for this hold (shared.safety.backup_shield
+    shield_clear, services.controller.shielding). One estimator per robot: the safety service has
+    one, the site safety service one per robot of the fleet."""
+
+    MIN_S, MAX_S = 1e-4, 1.0
+
+    def __init__(self) -> None:
+        self._last: tuple[str | None, int, float] | None = None  # (epoch, stamp, t) of the last timed state
+
+    def reset(self) -> None:
+        self._last = None
+
+    def hold_s(self, body: dict, fallback_s: float) -> float:
+        """The hold for this state (a skipped stamp divides the time; another run starts over)."""
+        t, stamp, epoch = body.get("t"), body.get("stamp"), epoch_of(body)
+        last, hold = self._last, fallback_s
+        if isinstance(t, bool) or isinstance(stamp, bool):  # not a time, not a stamp
+            return hold
+        if isinstance(t, (int, float)) and isinstance(stamp, int) and math.isfinite(t):
+            if last is not None and last[0] == epoch and stamp > last[1]:
+                period = (float(t) - last[2]) / (stamp - last[1])
+                hold = period if self.MIN_S <= period <= self.MAX_S else hold
+            self._last = (epoch, stamp, float(t))
+        return hold
 
 
 class _DropOnOSError:

@@ -16,6 +16,8 @@ def parse_args(argv: list[str] | None = None) -> ControllerConfig:
                     help="required: a goal the planner does not answer is aborted; optional: flown straight "
                          "(the filter the only guard; for graphs without a planner)")
     ap.add_argument("--plan-timeout", type=float, default=25.0, help="how long a goal waits for its first route [s]")
+    ap.add_argument("--site", default=None,
+                    help="a fleet's site: the shield's map is the site's (<prefix>/<site>/map/*)")
     ap.add_argument("--monitor-hz", type=float, default=MONITOR_HZ,
                     help="copy telemetry to ctrl/telemetry_slow this often (the gateway's stream; 0: none)")
     a = ap.parse_args(argv)

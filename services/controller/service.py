@@ -65,6 +65,7 @@ class ControllerConfig(NodeConfig):  # connect, robot
     state_dir: str | None = None  # goal.json: the current goal, resumed after a restart
     status_every_s: float = 1.0  # re-send the current goal's status this often
     monitor_hz: float = MONITOR_HZ  # telemetry also copied to ctrl/telemetry_slow once per 1/hz slot (0: none)
+    site: str | None = None  # a fleet's site: the map keys (the shield's map) are <prefix>/<site>/map/*
 
     def __post_init__(self) -> None:
         check_positive(self, "stall_s", "plan_timeout_s", "status_every_s")
@@ -86,10 +87,10 @@ class ControllerService:
         self._monitor = Decimator(config.monitor_hz)  # which telemetry records go to ctrl/telemetry_slow too
         self.params = Params()
         self.params_version = 0
-        self.book = GoalBook(self.model, self._publish_goal, stall_s=config.stall_s,
         # the last few params versions heard, by version: the shield checks a state's terms with the
         # parameters the safety service computed them with (shielding.shield_step)
         self.params_seen: dict[int, Params] = {0: self.params}
+        self.book = GoalBook(self.model, self._publish_goal, stall_s=config.stall_s,
                              reached_speed=config.reached_speed)
         self._goal_lock = threading.RLock()  # goal queries, plan messages and the tick
         self._cv = threading.Condition()
@@ -166,19 +167,19 @@ class ControllerService:
         try:
             self.params = Params().updated(**dict(body["params"]))
             self.params_version = int(body["version"])
-        except (ValueError, TypeError) as e:
             self.params_seen[self.params_version] = self.params
             while len(self.params_seen) > PARAMS_KEPT:
                 self.params_seen.pop(next(iter(self.params_seen)))
+        except (ValueError, TypeError) as e:
             log.warning("controller: ignored params version %s: %s", body.get("version"), e)
 
-    def on_collision(self, body: dict) -> None:
     def params_of(self, version: object) -> Params | None:
         """The Params of a params version heard lately (None: not known here)."""
         if isinstance(version, bool) or not isinstance(version, int):
             return None
         return self.params_seen.get(version)
 
+    def on_collision(self, body: dict) -> None:
         with self._goal_lock:
             self.book.abort(f"collision at {np.round(np.asarray(body['position']), 3).tolist()}")
 
@@ -355,7 +356,7 @@ class ControllerService:
             else:
                 fres, _ = fleet_filter(self.model, self.fleet_qp, x, u_ref, row_s, pairs, prm,  # type: ignore[arg-type]
                                        goal=goal, directions=directions, extra=extra)
-                u, status, shielded = self._shield(x, fres.u, fres.status, terms, prm, "clear")
+                u, status, shielded = self._shield(x, fres.u, fres.status, terms, prm, "check")
         else:
             row_s = Row(np.asarray(terms["row_A"], dtype=np.float64), float(terms["row_b"]), float(terms["h"]))
             extra = backup_rows_from_body(terms, self.model.m)
@@ -445,8 +446,10 @@ class ControllerService:
 
 def main(config: ControllerConfig, stop: threading.Event | None = None) -> int:
     stop = stop_on_signals(stop)
-    with ServiceNode("controller", Keys(config.robot), zenoh_config(connect=config.connect)) as node:
+    with ServiceNode("controller", Keys(config.robot, site=config.site), zenoh_config(connect=config.connect)) as node:
         svc = ControllerService(config, node)
+        for name in ("shield_checks", "shield_brakes", "shield_unchecked"):  # in the heartbeat (a fleet's check)
+            node.gauges[name] = lambda n=name: svc.counters[n]
         follow_params(node, svc.on_params, get_params(node))
         node.subscribe(node.keys.sim_state, "sim.state", svc.on_state)
         node.subscribe(node.keys.safety_terms, "safety.terms", svc.on_terms)

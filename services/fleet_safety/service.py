@@ -28,7 +28,9 @@ from typing import cast
 
 import numpy as np
 
+from services.common import HoldEstimator
 from shared.params import Params
+from shared.safety.backup_shield import shield_clear
 from shared.safety.barrier import SafetyBarrier
 from shared.safety.cbf import safety_terms
 from shared.safety.dynamics import make_model
@@ -92,6 +94,9 @@ class FleetSafetyService:
         self._pending: dict[str, dict] = {}
         self._pending_cv = threading.Condition()
         self.superseded = 0
+        # per robot, its simulator's period from its own states (t, stamp, epoch): the hold the
+        # controller's tick-to-tick shield is checked for (as services.safety)
+        self.holds = {r: HoldEstimator() for r in config.robots}
 
     def load_map(self) -> None:
         version, splat_map = fetch_map(self.node, self.node.keys, timeout=self.config.map_timeout_s)
@@ -158,13 +163,26 @@ class FleetSafetyService:
             return len(self._pending)
 
     def answer(self, robot: str, body: dict) -> None:
-        """The terms of one robot's state: the map row and the pair rows against the others."""
+        """Publish the terms of one robot's state (terms_body)."""
+        self.node.publish(self.keys[robot].safety_terms, "safety.terms", self.terms_body(robot, body), express=True)
+        self.answered += 1
+
+    def terms_body(self, robot: str, body: dict) -> dict:
+        """The safety.terms of one robot's state: the map row, the tick-to-tick shield's flag for it
+        (`shield`, `h_bk`, `h_cert`, `hold_s`: as services.safety) and the pair rows against the others."""
         t0 = time.perf_counter()
         x = body["x"]
         t_wall = float(body.get("t_wall", time.time()))
         prm = self.params
+        hold = self.holds[robot].hold_s(body, 1.0 / prm.control_hz)
+        model = cast(RelativeDegree2, self.model)
         with self._lock:  # the barrier keeps a warm-start hint; a reload swaps barrier and version together
-            terms = safety_terms(self.model, x, self.barrier, prm)
+            barrier = self.barrier
+            if barrier is None:
+                raise RuntimeError("no site map loaded yet")
+            terms = safety_terms(self.model, x, barrier, prm)
+            # "clear" only where the shield could not replace any input of the box (shield_clear)
+            clear = shield_clear(model, x, terms.mode, terms.h_bk, terms.h_cert, barrier, prm, hold)
             version = self.map_version
         nbs = self.neighbours(robot, time.time())
         prs = pair_rows(cast(RelativeDegree2, self.model), x, prm.r_v, nbs, prm, self.config.t_free_s)
@@ -172,12 +190,13 @@ class FleetSafetyService:
         bv, row = terms.bv, terms.row
         mine = priority(robot)
         by_id = {nb.robot: nb for nb in nbs}
-        self.node.publish(self.keys[robot].safety_terms, "safety.terms", {
+        return {
             "stamp": int(body["stamp"]), "epoch": epoch_of(body),
             "t_wall_state": t_wall, "map_version": version,
             "params_version": 0, "model": self.model.name, "x": x, "h": bv.h, "grad": bv.grad,
             "hess": bv.hess, "rho_min": bv.rho_min, "n_evaluated": bv.n_evaluated, "error_bound": bv.error_bound,
             "row_A": row.A, "row_b": row.b, "psi1": terms.psi1, "safety_mode": terms.mode,
+            "h_bk": terms.h_bk, "h_cert": terms.h_cert, "shield": "clear" if clear else "check", "hold_s": hold,
             **backup_rows_body(terms.extra, m),  # the backup set's further rows, hard as the map row
             "pair_A": np.array([p.row.A for p in prs]).reshape(len(prs), m),
             "pair_b": np.array([p.row.b for p in prs], dtype=np.float64),
@@ -190,8 +209,7 @@ class FleetSafetyService:
             "pair_v": np.array([by_id[p.robot].velocity for p in prs], dtype=np.float64).reshape(len(prs), 3),
             "h_pair_min": min((p.row.h for p in prs), default=None),
             "compute_ms": (time.perf_counter() - t0) * 1e3,
-        }, express=True)
-        self.answered += 1
+        }
 
 
 def main(config: FleetSafetyConfig, stop: threading.Event | None = None) -> int:

@@ -11,7 +11,6 @@ queries with r_min per waypoint (the perception mask's input).
 from __future__ import annotations
 
 import logging
-import math
 import os
 import threading
 import time
@@ -20,7 +19,15 @@ from typing import cast
 
 import numpy as np
 
-from services.common import NodeConfig, background_thread, check_positive, follow_params, get_params, settle_heap
+from services.common import (
+    HoldEstimator,
+    NodeConfig,
+    background_thread,
+    check_positive,
+    follow_params,
+    get_params,
+    settle_heap,
+)
 from shared.params import Params
 from shared.safety.backup_shield import shield_clear
 from shared.safety.barrier import SafetyBarrier
@@ -85,7 +92,7 @@ class SafetyService:
         self._map_event = threading.Event()
         self._wanted_version = 0
         self.answered = 0
-        self._last_state: tuple[str | None, int, float] | None = None  # (epoch, stamp, t): the simulator's period
+        self.hold = HoldEstimator()  # the simulator's period, from its states' t and stamps
 
     # -- map versions -------------------------------------------------------------------
     def load_map(self) -> None:
@@ -146,7 +153,7 @@ class SafetyService:
         x = np.asarray(body["x"], dtype=np.float64)
         if x.shape != (self.model.n,):
             raise ValueError(f"sim.state x: expected {self.model.n} values for {self.model.name}, got {x.shape}")
-        hold = self.hold_s(body, cur.params)
+        hold = self.hold.hold_s(body, 1.0 / cur.params.control_hz)
         with self._lock:  # the backup row evaluates the barrier along the stopping segment too
             terms = safety_terms(self.model, x, cur.barrier, cur.params)
             # whether the controller's answer needs the tick-to-tick shield: "clear" when it could not
@@ -166,18 +173,6 @@ class SafetyService:
             **backup_rows_body(terms.extra, self.model.m),
             "compute_ms": (time.perf_counter() - t0) * 1e3,
         }
-
-    def hold_s(self, body: dict, params: Params) -> float:
-        """How long the command for this state will be held: the simulator's period, from its states'
-        t and stamps (the same run, 0.1 ms to 1 s), else 1 / control_hz."""
-        t, stamp, epoch = body.get("t"), body.get("stamp"), epoch_of(body)
-        last, hold = self._last_state, 1.0 / params.control_hz
-        if isinstance(t, (int, float)) and isinstance(stamp, int) and math.isfinite(t):
-            if last is not None and last[0] == epoch and stamp > last[1]:
-                period = (float(t) - last[2]) / (stamp - last[1])
-                hold = period if 1e-4 <= period <= 1.0 else hold
-            self._last_state = (epoch, stamp, float(t))
-        return hold
 
     def on_risk_query(self, body: dict) -> dict:
         cur = self.current

@@ -25,6 +25,7 @@ from shared.wire.node import ServiceNode
 from tests.helpers_proc import child_env, python_module, start_process, wait_until
 
 PREFIX = "splatpilot"
+SITE_MAP = {f"{PREFIX}/site/map/version", f"{PREFIX}/site/map/query", f"{PREFIX}/site/map/update"}
 
 
 def test_generated_fleet_acl_scopes_each_identity_to_its_robot() -> None:
@@ -42,8 +43,14 @@ def test_generated_fleet_acl_scopes_each_identity_to_its_robot() -> None:
             name = f"r{i}.{role}"
             mine = [r for r in acl["rules"] if r["id"].startswith(name + ".")]
             for r in mine:
-                if r["flows"] == ["ingress"]:  # what it may send: only its own robot's keys
-                    assert all(k.startswith(f"{PREFIX}/r{i}/") for k in r["key_exprs"]), r
+                if r["flows"] == ["ingress"]:  # what it may send: only its own robot's keys (a controller: and
+                    # the site map's notices and queries, its shield's barrier; services.controller.shielding)
+                    reads = role == "controller" and r["id"].endswith((".sub", ".get"))
+                    assert all(k.startswith(f"{PREFIX}/r{i}/") or (reads and k in SITE_MAP) for k in r["key_exprs"]), r
+    assert set(rules["r1.controller.sub"]["key_exprs"]) & SITE_MAP == {f"{PREFIX}/site/map/version"}
+    assert set(rules["r1.controller.get"]["key_exprs"]) & SITE_MAP == {f"{PREFIX}/site/map/query"}
+    assert not any("/map/" in k for r in acl["rules"] if r["id"].startswith("r") for k in r["key_exprs"]
+                   if not k.startswith(f"{PREFIX}/site/")), "a robot's own map/* keys: nobody serves them in a fleet"
     assert rules["r1.controller.pub"]["key_exprs"] == sorted(
         f"{PREFIX}/r1/{k}" for k in ("ctrl/cmd", "ctrl/goal_status", "ctrl/telemetry", "ctrl/telemetry_slow"))
     assert rules["site.fleet_safety.pub"]["key_exprs"] == [f"{PREFIX}/r{i}/safety/terms" for i in range(3)]
