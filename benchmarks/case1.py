@@ -30,6 +30,8 @@ from benchmarks.results import EXPERIMENTS, archive_previous, stem_path
 
 from shared.safety.cbf import sampled_data_margin
 from shared.safety.contact import GroundTruthContact
+from shared.safety.risk import avar_coeff
+from shared.safety.risk_tight import level_set_map
 from shared.params import Params
 from shared.maps.scenes import antipodal_pairs, make_scene
 
@@ -98,9 +100,18 @@ METHODS = {
     # the planner's route, the path tracker as the nominal, the default (backup) filter
     "planned_0.75": ("avar_planned", 0.75, "backup", False),
     "planned_0.90": ("avar_planned", 0.90, "backup", False),
+    # the same on the opacity-aware form (issue 31 item 5): a splat is its density level set at
+    # tau = exp(-c_eps^2 / 2); judged against the ground truth of that meaning (the level sets)
+    "planned_0.75_opacity": ("avar_planned_opacity", 0.75, "backup", False),
 }
 SLOW = ("avar_bruteforce", "safersplat")
-PLANNED = ("planned_0.75", "planned_0.90")
+PLANNED = ("planned_0.75", "planned_0.90", "planned_0.75_opacity")
+OPACITY = ("planned_0.75_opacity",)
+
+
+def opacity_tau(eps: float) -> float:
+    """The level at which an opaque splat's level set is today's AV@R ellipsoid E_c."""
+    return float(np.exp(-avar_coeff(eps) ** 2 / 2.0))
 DONUT_HEIGHT_FRACTIONS = (0.3, 0.5, 0.7)  # pairs around the donut at these fractions of its height
 
 
@@ -193,11 +204,16 @@ def run_scene(name: str, cfg: Config) -> list[dict]:
     starts, goals = scene_pairs(scene, cfg.trajectories, cfg.seed)
     rows = []
     for key in cfg.methods:
-        filt, (method, eps, form, brute) = make_method(key, smap, params)
+        fmap, judge = smap, contact
+        if key in OPACITY:  # the filter and planner on the form's map, judged by its level sets
+            tau = opacity_tau(METHODS[key][1])
+            fmap = level_set_map(smap, tau, METHODS[key][1])
+            judge = GroundTruthContact(level_set_map(smap, tau), R_ROBOT)
+        filt, (method, eps, form, brute) = make_method(key, fmap, params)
         planner = None
         if key in PLANNED:
             from shared.planning.path import Planner
-            planner = Planner(smap, filt.params, filt.barrier)
+            planner = Planner(fmap, filt.params, filt.barrier)
         check = None
         if brute:  # h_s of the fast barrier against brute force at every visited state
             from shared.safety.barrier import SafetyBarrier
@@ -222,7 +238,7 @@ def run_scene(name: str, cfg: Config) -> list[dict]:
                     continue
                 tracker = PathTracker(plan, filt.params)
             pos, ms, dev, st, err = run_trajectory(filt, starts[i], goals[i], params, cfg.steps, check, tracker)
-            clear, _ = contact.clearance_batch(pos)
+            clear, _ = judge.clearance_batch(pos)
             safe += bool((clear >= 0.0).all())
             got = bool(np.linalg.norm(pos - goals[i], axis=1).min() <= GOAL_TOL)
             reached += got
@@ -240,7 +256,8 @@ def run_scene(name: str, cfg: Config) -> list[dict]:
         ms = np.concatenate(all_ms) if all_ms else np.full(1, np.nan)
         with_path = len(idx) - len(no_path)
         row = {
-            "scene": name, "n_splats": len(smap), "method": method, "eps": eps, "key": key,
+            "scene": name, "n_splats": len(fmap), "method": method, "eps": eps, "key": key,
+            "ground_truth": "1-sigma ellipsoids" if key not in OPACITY else f"opacity level sets, tau {tau:.3f}",
             "cbf": form, "h_margin": params.h_margin if eps else None,
             "trajectories": int(len(idx)), "trajectory_indices": idx.tolist(),
             "safe_rate": safe / len(idx), "goal_rate": reached / len(idx),

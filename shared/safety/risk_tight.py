@@ -28,11 +28,13 @@ differentiation of F(t, y) = 1.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Literal, overload
 
 import numpy as np
 
+from shared.maps.splatmap import SplatMap
 from shared.safety.risk import avar_coeff
 
 _NEWTON_ITERS = 100
@@ -48,6 +50,25 @@ def opacity_scale(opacities: np.ndarray, tau: float) -> np.ndarray:
     ratio = np.where(a > tau, a / tau, 1.0)
     k = np.sqrt(2.0 * np.log(ratio))
     return np.where(a > tau, k, np.nan)
+
+
+def level_set_map(splat_map: SplatMap, tau: float, eps: float | None = None) -> SplatMap:
+    """The map of the opacity-aware form at level tau: the splats with alpha_i > tau, each with
+    its scales times k_i, so that its 1-sigma ellipsoid is E_k,i (the form's obstacle: the
+    ground truth of its meaning, e.g. for shared.safety.contact.GroundTruthContact).
+
+    With `eps`, the scales are times k_i / c_eps instead: today's linearised risk on that map,
+    |mu - p| - c_eps sqrt(u^T Sigma' u + sigma^2) - r_v, is then the linearised opacity-aware
+    risk |mu - p| - sqrt(k_i^2 u^T Sigma u + c_eps^2 sigma^2) - r_v (the belief's pos_var sigma^2
+    keeps its AV@R coefficient), so the certified fast barrier, the planner and the filter run
+    it unchanged. That map is built for one eps: a later eps change scales every level
+    ellipsoid by c_new / c_old (build it again)."""
+    k = opacity_scale(splat_map.opacities, tau)
+    keep = np.isfinite(k) & (k > 0.0)
+    sub = splat_map.subset(keep)
+    factor = k[keep] if eps is None else k[keep] / avar_coeff(eps)
+    log_scales = np.asarray(sub.log_scales, dtype=np.float64) + np.log(factor)[:, None]
+    return dataclasses.replace(sub, log_scales=log_scales.astype(np.float32))
 
 
 def _solve_t(y: np.ndarray, e2: np.ndarray, outside: np.ndarray) -> np.ndarray:
