@@ -1,15 +1,17 @@
 """Issue 29 in a running fleet: every process real (the supervisor, the routers with the generated
-ACL, the site map store, the site safety service, the simulator, the controller, the gateway), one
-robot sent at the nearest stone of stonehenge (no planner: straight at it, the filter the only
-guard). Its controller loads the SITE map for its shield under the fleet ACL (map/version and
-map/query of <prefix>/<site>/), checks the answers the site safety service marks "check", and never
-brakes unchecked: its heartbeat's gauges (heard as the host's watchdog identity) say so. Before
+ACL, the site map store, the site safety service, the simulators, the controllers, the gateway),
+two robots, each sent at the stone of stonehenge nearest its start (no planner: straight at it, the
+filter the only guard). Each controller loads the SITE map for its shield under the fleet ACL
+(map/version and map/query of <prefix>/<site>/), checks the answers the site safety service marks
+"check", and never brakes unchecked: their heartbeats' gauges (heard as the host's watchdog
+identity) say so. Before
 this change the fleet controller had no site map (its map keys were its own robot's, which nobody
 serves and the ACL denied) and the site safety service sent no shield field: shield_checks 0."""
 
 import json
 import threading
 import time
+from collections.abc import Callable
 
 import httpx
 import numpy as np
@@ -37,37 +39,43 @@ def _at_the_nearest_stone(start: list[float]) -> list[float]:
 
 
 @pytest.mark.slow
-def test_a_fleet_controller_checks_its_answers_with_the_site_map_under_the_acl(tmp_path):
-    g = generate(1, 1)
-    assert g["zenoh"]["auth"] == "acl"
+def test_fleet_controllers_check_their_answers_with_the_site_map_under_the_acl(tmp_path):
+    g = generate(2, 1)
+    robots = g["fleet"]["robots"]
+    assert g["zenoh"]["auth"] == "acl" and robots == ["r0", "r1"]
     with fleet_supervisor(g, tmp_path) as fr:
-        beats: list[dict] = []
+        beats: dict[str, dict] = {}
         lock = threading.Lock()
         cfg = zenoh_config(connect=[fr.endpoints["h0"]], connect_timeout_ms=3000)
         cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": "h0.watchdog",
                                                               "password": fr.users["h0.watchdog"]}))
         with ServiceNode("watchdog", Keys("h0", PREFIX), cfg) as dog:
-            def hear(body: dict) -> None:
+            def hear(robot: str) -> Callable[[dict], None]:
+                def on_beat(body: dict) -> None:
+                    with lock:
+                        beats[robot] = dict(body.get("gauges") or {})
+                return on_beat
+
+            for rid in robots:
+                dog.subscribe(f"{PREFIX}/{rid}/health/controller", "health", hear(rid), count=False)
+
+            def gauges() -> dict[str, dict]:
                 with lock:
-                    beats.append(body)
+                    return {r: dict(b) for r, b in beats.items()}
 
-            dog.subscribe(f"{PREFIX}/r0/health/controller", "health", hear, count=False)
-
-            def gauges() -> dict:
-                with lock:
-                    return dict(beats[-1].get("gauges") or {}) if beats else {}
-
-            wait_until(lambda: "shield_checks" in gauges(), 20, "r0's controller's heartbeat with its gauges")
-            url = fr.gateway_url()
-            goal = _at_the_nearest_stone(g["fleet"]["starts"][0])
-            with httpx.Client(base_url=url, timeout=30.0) as c:
-                r = c.post("/robots/r0/goals", json={"position": goal, "tolerance": 0.1},
-                           headers={"Authorization": f"Bearer {fr.token}"})
-                assert r.status_code == 201, r.text
-            wait_until(lambda: gauges().get("shield_checks", 0) >= 25, 40,
-                       "r0's controller checking its answers near the stone")
-            time.sleep(1.0)  # a second more at the stone
+            wait_until(lambda: all("shield_checks" in gauges().get(r, {}) for r in robots), 20,
+                       "each controller's heartbeat with its gauges")
+            with httpx.Client(base_url=fr.gateway_url(), timeout=30.0) as c:
+                for rid, start in zip(robots, g["fleet"]["starts"], strict=True):
+                    r = c.post(f"/robots/{rid}/goals", json={"position": _at_the_nearest_stone(start),
+                                                             "tolerance": 0.1},
+                               headers={"Authorization": f"Bearer {fr.token}"})
+                    assert r.status_code == 201, r.text
+            wait_until(lambda: all(gauges()[r].get("shield_checks", 0) >= 25 for r in robots), 40,
+                       "each controller checking its answers near its stone")
+            time.sleep(1.0)  # a second more at the stones
             last = gauges()
-    assert last["shield_checks"] >= 25 and last["shield_unchecked"] == 0, last
-    log = (tmp_path / "logs" / "r0.controller.log").read_text()
-    assert "controller: shield map version" in log, log[-2000:]
+    for rid in robots:
+        assert last[rid]["shield_checks"] >= 25 and last[rid]["shield_unchecked"] == 0, last
+        log = (tmp_path / "logs" / f"{rid}.controller.log").read_text()
+        assert "controller: shield map version" in log, log[-2000:]
