@@ -59,6 +59,8 @@ class ShieldMap:
         assert self.node is not None and self.keys is not None
         version, splat_map = fetch_map(self.node, self.keys, timeout=self.timeout)
         cur = self._map
+        if cur is not None and cur[0] == version:  # a notice of the version this load had already fetched
+            return
         index = cur[1].updated(splat_map) if cur is not None else shared_index(splat_map, default_map_dir())
         prm = Params()
         barrier = SafetyBarrier.from_index(index, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
