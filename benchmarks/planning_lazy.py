@@ -1,6 +1,7 @@
-"""The lazy risk field against the full grid, in one process (issue 32 deliverable 1).
+"""The lazy risk field against the full grid and against an earlier lazy field, in one process
+(issue 32 deliverable 1).
 
-    python -m benchmarks.planning_lazy [--n 500000] [--pairs 5] [--quick]
+    python -m benchmarks.planning_lazy [--n 500000] [--pairs 5] [--quick] [--baseline COMMIT] [--no-full]
 
 On a `trained_100k` scene of --n splats (pos_var 0.03^2 everywhere): per start/goal pair, a
 route from scratch (a new Planner: its field or grid built for the plan) with the full grid
@@ -8,26 +9,38 @@ route from scratch (a new Planner: its field or grid built for the plan) with th
 (shared.planning.lazyfield: only the blocks the search reads); then the replan after a pos_var
 update of the ~300 splats nearest the route's middle (one view's worth): the full grid's
 update_risk_grid + plan against LazyRiskField.updated + plan. Both planners must find the
-same route (the same voxels: the field's values are the grid's). Results:
-docs/experiments/planning/lazy/latest.json, with the load (uptime) before and after.
+same route (the same voxels: the field's values are the grid's).
+
+--baseline COMMIT: the lazy field of shared/planning/lazyfield.py at COMMIT (loaded from
+`git show` as a module of its own; the rest of the tree is this one) is timed in the same
+process on the same pairs, alternating which goes first, and must find the same routes
+(`same_as_baseline`). Results: docs/experiments/planning/lazy/latest.json, with the load
+(uptime) before and after.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 
-from benchmarks.provenance import RUN_COMMIT, machine
+from benchmarks.provenance import ROOT, RUN_COMMIT, machine
 from benchmarks.results import archive_previous, latest
 from shared.maps.scenes import antipodal_pairs, make_scene
 from shared.params import Params
 from shared.planning import lazyfield
-from shared.planning.grid import update_risk_grid
-from shared.planning.lazyfield import LazyRiskField
+from shared.planning import path as plan_path
+from shared.planning.grid import RiskGrid, update_risk_grid
 from shared.planning.path import Planner, PlanOptions
 from shared.safety.barrier import SafetyBarrier
 from shared.safety.spatial_index import SpatialIndex
@@ -37,6 +50,68 @@ def _ms(t0: float) -> float:
     return round((time.perf_counter() - t0) * 1e3, 2)
 
 
+def load_baseline(commit: str) -> ModuleType:
+    """shared/planning/lazyfield.py as it was at `commit`, as the module `lazyfield_baseline`."""
+    src = subprocess.run(["git", "show", f"{commit}:shared/planning/lazyfield.py"], cwd=ROOT, capture_output=True,
+                         text=True, check=True).stdout
+    d = Path(tempfile.mkdtemp(prefix="planning_lazy_baseline_"))
+    (d / "lazyfield_baseline.py").write_text(src)
+    spec = importlib.util.spec_from_file_location("lazyfield_baseline", d / "lazyfield_baseline.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["lazyfield_baseline"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def use(mod: ModuleType) -> None:
+    """Make the planner build its lazy fields with `mod`'s classes."""
+    plan_path.LazyRiskField = mod.LazyRiskField  # type: ignore[misc,attr-defined]
+    plan_path.LazyFree = mod.LazyFree  # type: ignore[misc,attr-defined]
+
+
+def warm_up(mod: ModuleType, prm: Params) -> None:
+    """numba's compilation (or its cache) before any timing."""
+    use(mod)
+    warm = make_scene("trained_100k", n_splats=2000)
+    wb = SafetyBarrier(warm.map, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
+    ws, wg = antipodal_pairs(warm, 1)
+    Planner(warm.map, prm, wb, grid_source=wb.index, options=PlanOptions(lazy=True)).plan(ws[0], wg[0])
+
+
+def scratch(mod: ModuleType, m: Any, prm: Params, barrier: SafetyBarrier, ix: SpatialIndex, box: np.ndarray,
+            s: np.ndarray, g: np.ndarray) -> tuple[dict[str, Any], Any, Any]:
+    use(mod)
+    t = time.perf_counter()
+    lazy = Planner(m, prm, barrier, grid_source=ix, options=PlanOptions(lazy=True))
+    lazy.grid_for(box)  # (the field: an empty cache on the box, nothing evaluated)
+    pl = lazy.plan(s, g)
+    row = {"scratch_ms": _ms(t)}
+    f = lazy.grid
+    assert isinstance(f, mod.LazyRiskField)
+    row.update(blocks=f.done.size, blocks_read=f.blocks_evaluated, blocks_exact=f.blocks_exact)
+    if hasattr(f, "blocks_decided"):
+        row.update(blocks_decided=f.blocks_decided, voxels_made_exact=int(f.counts[1]))
+    return row, pl, f
+
+
+def replan(mod: ModuleType, f: Any, m: Any, pv: np.ndarray, prm: Params, barrier: SafetyBarrier, ix: SpatialIndex,
+           ix1: SpatialIndex, box: np.ndarray, s: np.ndarray, g: np.ndarray) -> tuple[dict[str, Any], Any]:
+    use(mod)
+    t = time.perf_counter()
+    f1 = f.updated(ix1, ix.var)
+    lazy1 = Planner(m.with_pos_var(pv), prm, barrier, grid_source=ix1, options=PlanOptions(lazy=True))
+    lazy1.grid_for(box)
+    lazy1.set_grid(f1)
+    p1 = lazy1.plan(s, g)
+    return {"replan_ms": _ms(t), "update_ms": round(f1.build_ms, 2), "blocks_dropped": f1.recomputed,
+            "replan_ok": p1.ok}, p1
+
+
+def _same(a: Any, b: Any) -> bool:
+    return bool(a.ok == b.ok and (not a.ok or np.array_equal(a.points, b.points)))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=500_000)
@@ -44,14 +119,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="20K splats, 2 pairs")
     ap.add_argument("--block", type=int, default=lazyfield.BLOCK, help="voxels per block edge")
     ap.add_argument("--no-full", action="store_true", help="skip the full grid (big maps)")
+    ap.add_argument("--baseline", default="", help="commit whose lazyfield.py to time against (default: none)")
     args = ap.parse_args(argv)
     n, pairs = (20_000, 2) if args.quick else (args.n, args.pairs)
     lazyfield.BLOCK = args.block
     prm = Params()
-    warm = make_scene("trained_100k", n_splats=2000)  # numba's compilation (or its cache) before any timing
-    wb = SafetyBarrier(warm.map, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
-    ws, wg = antipodal_pairs(warm, 1)
-    Planner(warm.map, prm, wb, grid_source=wb.index, options=PlanOptions(lazy=True)).plan(ws[0], wg[0])
+    variants: dict[str, ModuleType] = {"new": lazyfield}
+    if args.baseline:
+        variants["old"] = load_baseline(args.baseline)
+        setattr(variants["old"], "BLOCK", args.block)  # noqa: B010
+    for mod in variants.values():
+        warm_up(mod, prm)
     load_before = os.getloadavg()
     t0 = time.perf_counter()
     scene = make_scene("trained_100k", n_splats=n)
@@ -62,53 +140,55 @@ def main(argv: list[str] | None = None) -> int:
     index_s = time.perf_counter() - t0
     barrier = SafetyBarrier.from_index(ix, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
     starts, goals = antipodal_pairs(scene, pairs)
+    use(lazyfield)
     full = None if args.no_full else Planner(m, prm, barrier, grid_source=ix)
     box = np.concatenate([starts, goals])  # one box for every pair and both planners: the same voxels
     rows = []
     rng = np.random.default_rng(0)
     for k, (s, g) in enumerate(zip(starts, goals, strict=True)):
-        row: dict = {"pair": k}
-        t = time.perf_counter()
-        lazy = Planner(m, prm, barrier, grid_source=ix, options=PlanOptions(lazy=True))
-        lazy.grid_for(box)  # (the field: an empty cache on the box, nothing evaluated)
-        pl = lazy.plan(s, g)
-        row.update(lazy_scratch_ms=_ms(t), ok=pl.ok, reason=pl.reason, length_m=round(pl.length, 3),
-                   expanded=pl.expanded)
-        f = lazy.grid
-        assert isinstance(f, LazyRiskField)
-        row.update(blocks=f.done.size, blocks_read=f.blocks_evaluated, blocks_exact=f.blocks_exact)
+        row: dict[str, Any] = {"pair": k}
+        order = list(variants) if k % 2 == 0 else list(variants)[::-1]  # alternate which goes first
+        plans, fields = {}, {}
+        for name in order:
+            r, plans[name], fields[name] = scratch(variants[name], m, prm, barrier, ix, box, s, g)
+            row.update({("lazy_" if name == "new" else "old_") + key: v for key, v in r.items()})
+        pl = plans["new"]
+        row.update(ok=pl.ok, reason=pl.reason, length_m=round(pl.length, 3), expanded=pl.expanded)
+        if "old" in plans:
+            row["same_as_baseline"] = _same(pl, plans["old"])
+        use(lazyfield)
         if full is not None:
             t = time.perf_counter()
             full.grid_for(box)
             pf = full.plan(s, g)
             built = full.grid.build_ms if k == 0 and full.grid is not None else 0.0
-            row.update(full_scratch_ms=_ms(t), full_grid_ms=round(built, 1),
-                       same_route=bool(pf.ok == pl.ok and (not pf.ok or np.array_equal(pf.points, pl.points))))
+            row.update(full_scratch_ms=_ms(t), full_grid_ms=round(built, 1), same_route=_same(pf, pl))
         if not pl.ok:
             rows.append(row)
             print(row, flush=True)
             continue
         mid = pl.points[len(pl.points) // 2]
         near = np.argsort(np.linalg.norm(m.means - mid, axis=1))[:300]
+        assert m.pos_var is not None
         pv = m.pos_var.copy()
         pv[near] = rng.uniform(0.0, 0.15, len(near)) ** 2
         ix1 = ix.with_pos_var(pv)
-        t = time.perf_counter()
-        f1 = f.updated(ix1, ix.var)
-        lazy1 = Planner(m.with_pos_var(pv), prm, barrier, grid_source=ix1, options=PlanOptions(lazy=True))
-        lazy1.grid_for(box)
-        lazy1.set_grid(f1)
-        p1 = lazy1.plan(pl.points[len(pl.points) // 4], g)
-        row.update(lazy_replan_ms=_ms(t), lazy_update_ms=round(f1.build_ms, 2), blocks_dropped=f1.recomputed,
-                   replan_ok=p1.ok)
-        if full is not None and full.grid is not None:
+        s1 = pl.points[len(pl.points) // 4]
+        replans = {}
+        for name in order:
+            r, replans[name] = replan(variants[name], fields[name], m, pv, prm, barrier, ix, ix1, box, s1, g)
+            row.update({("lazy_" if name == "new" else "old_") + key: v for key, v in r.items()})
+        if "old" in replans:
+            row["same_replan_as_baseline"] = _same(replans["new"], replans["old"])
+        use(lazyfield)
+        if full is not None and isinstance(full.grid, RiskGrid):
             t = time.perf_counter()
             g1 = update_risk_grid(full.grid, ix1, ix.var)
             full1 = Planner(m.with_pos_var(pv), prm, barrier, grid_source=ix1)
             full1.set_grid(g1)  # (the updated grid: no build)
-            q1 = full1.plan(pl.points[len(pl.points) // 4], g)
+            q1 = full1.plan(s1, g)
             row.update(full_replan_ms=_ms(t), full_update_ms=round(g1.build_ms, 1),
-                       same_replan=bool(q1.ok == p1.ok and (not q1.ok or np.array_equal(q1.points, p1.points))))
+                       same_replan=_same(q1, replans["new"]))
         rows.append(row)
         print(row, flush=True)
 
@@ -116,12 +196,20 @@ def main(argv: list[str] | None = None) -> int:
         v = [r[key] for r in rows if key in r and r.get("ok", True)]
         return float(np.median(v)) if v else None
 
-    summary = {k: med(k) for k in ("lazy_scratch_ms", "full_scratch_ms", "lazy_replan_ms", "full_replan_ms")}
+    keys = ("lazy_scratch_ms", "old_scratch_ms", "full_scratch_ms", "lazy_replan_ms", "old_replan_ms", "full_replan_ms")
+    summary: dict[str, Any] = {k: med(k) for k in keys if med(k) is not None}
+    for what in ("scratch", "replan"):
+        ratios = [r[f"lazy_{what}_ms"] / r[f"old_{what}_ms"] for r in rows
+                  if r.get("ok") and f"old_{what}_ms" in r and f"lazy_{what}_ms" in r]
+        if ratios:
+            summary[f"{what}_ratio_new_over_old_median"] = round(float(np.median(ratios)), 3)
     doc = {"experiment": "planning/lazy", "commit": RUN_COMMIT, "machine": machine(), "n_splats": n,
-           "block": args.block, "scene": "trained_100k", "pos_var": 0.03 ** 2,
+           "block": args.block, "scene": "trained_100k", "pos_var": 0.03 ** 2, "baseline": args.baseline or None,
            "scene_s": round(scene_s, 2), "index_s": round(index_s, 2),
            "load_before": list(load_before), "load_after": list(os.getloadavg()),
            "note": "measured on a loaded 2-core machine shared with other engineers (see load_*); "
+                   "lazy_* the field of this tree, old_* that of --baseline's lazyfield.py, timed alternately in "
+                   "one process on the same pairs; "
                    "the first full_scratch_ms includes the whole grid build (full_grid_ms), later ones reuse it; "
                    "full_replan_ms = update_risk_grid (full_update_ms) + the plan",
            "median": summary, "rows": rows}

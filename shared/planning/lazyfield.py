@@ -27,248 +27,18 @@ every plan is still checked against the exact barrier (shared.planning.path).
 
 from __future__ import annotations
 
-import heapq
 import math
 import time
 from typing import Any
 
-import numba
 import numpy as np
 from scipy import ndimage
 
-from shared.planning.grid import _rows_near, _splat_box
+from shared.planning.lazy_kernels import _astar_lazy, _drop_blocks, _ensure_box, _ensure_cells
 from shared.safety.risk import avar_coeff
 from shared.safety.spatial_index import SpatialIndex
 
 BLOCK = 8  # voxels per block edge
-
-
-@numba.njit(cache=True, nogil=True)
-def _eval_block(h, lo, res, dims, b0, b1, b2, bsz, d, var, s_geo, c, r_v, beta, h_cut,  # type: ignore[no-untyped-def]
-                cls_lo, cls_cell, cls_dims, cls_off, cell_start, Rk, buf, h_free, exact):
-    """Block (b0, b1, b2): unless `exact`, first a lower bound of h over it (every row's rho at
-    least its distance to the block less the block's half-diagonal, less c sqrt(s^2 + var) + r_v:
-    each term of the build's sum at most exp(-beta (that - h_cut))); when it is >= h_free the
-    block is free, its voxels hold the bound, and 1 is returned. Else the build's sum, voxel by
-    voxel, over the rows near it in row order (2)."""
-    a0, q0, k0 = b0 * bsz[0], b1 * bsz[1], b2 * bsz[2]
-    a1, q1, k1 = min(a0 + bsz[0], dims[0]) - 1, min(q0 + bsz[1], dims[1]) - 1, min(k0 + bsz[2], dims[2]) - 1
-    blo = np.array([lo[0] + a0 * res, lo[1] + q0 * res, lo[2] + k0 * res])
-    bhi = np.array([lo[0] + a1 * res, lo[1] + q1 * res, lo[2] + k1 * res])
-    n = _rows_near(blo, bhi, Rk, cls_lo, cls_cell, cls_dims, cls_off, cell_start, buf)
-    if not exact:
-        xc = 0.5 * (blo + bhi)
-        hd = 0.5 * math.sqrt(((bhi - blo) ** 2).sum())
-        S_up = 0.0
-        for t in range(n):
-            i = buf[t]
-            dd = math.sqrt((d[i, 0] - xc[0]) ** 2 + (d[i, 1] - xc[1]) ** 2 + (d[i, 2] - xc[2]) ** 2)
-            rho_lb = dd - hd - c * math.sqrt(s_geo[i] * s_geo[i] + var[i]) - r_v
-            if rho_lb < h_cut:
-                S_up += math.exp(-beta * (rho_lb - h_cut))
-        h_lb = h_cut - math.log1p(S_up) / beta - 1e-9  # (1e-9: the rounding of the exact sums)
-        if h_lb >= h_free:
-            h[a0:a1 + 1, q0:q1 + 1, k0:k1 + 1] = h_lb
-            return 1
-    rows = np.sort(buf[:n])
-    S = np.zeros((a1 - a0 + 1, q1 - q0 + 1, k1 - k0 + 1))
-    for t in range(n):
-        i = rows[t]
-        R = c * math.sqrt(s_geo[i] * s_geo[i] + var[i]) + r_v + h_cut
-        i0, i1, j0, j1, l0, l1 = _splat_box(d[i, 0], d[i, 1], d[i, 2], R, lo, res, dims)
-        i0, i1, j0, j1, l0, l1 = max(i0, a0), min(i1, a1), max(j0, q0), min(j1, q1), max(l0, k0), min(l1, k1)
-        R2 = R * R
-        for a in range(i0, i1 + 1):
-            w0 = d[i, 0] - (lo[0] + a * res)
-            for b in range(j0, j1 + 1):
-                w1 = d[i, 1] - (lo[1] + b * res)
-                d01 = w0 * w0 + w1 * w1
-                if d01 > R2:
-                    continue
-                for k in range(l0, l1 + 1):
-                    w2 = d[i, 2] - (lo[2] + k * res)
-                    bb = d01 + w2 * w2
-                    if bb > R2:
-                        continue
-                    if bb < 1e-24:
-                        bb = 1e-24
-                    q = (d[i, 3] * w0 * w0 + d[i, 6] * w1 * w1 + d[i, 8] * w2 * w2
-                         + 2.0 * (d[i, 4] * w0 * w1 + d[i, 5] * w0 * w2 + d[i, 7] * w1 * w2)) / bb
-                    rho = math.sqrt(bb) - c * math.sqrt(q + var[i]) - r_v
-                    if rho < h_cut:
-                        S[a - a0, b - q0, k - k0] += math.exp(-beta * (rho - h_cut))
-    for a in range(a0, a1 + 1):
-        for b in range(q0, q1 + 1):
-            for k in range(k0, k1 + 1):
-                h[a, b, k] = h_cut - math.log1p(S[a - a0, b - q0, k - k0]) / beta
-    return 2
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _h_at(F, P, a, b, k, exact=False):  # type: ignore[no-untyped-def]
-    """h at voxel (a, b, k), its block evaluated first if it was not (`exact`: the build's value,
-    else a lower bound >= h_free may do). F: the field's arrays, P its scalars."""
-    h, done, lo, dims, bsz, d, var, s_geo, cls_lo, cls_cell, cls_dims, cls_off, cell_start, Rk, buf, cnt = F
-    res, c, r_v, beta, h_cut, h_free = P[0], P[1], P[2], P[3], P[4], P[5]
-    b0, b1, b2 = a // bsz[0], b // bsz[1], k // bsz[2]
-    st = done[b0, b1, b2]
-    if st == 0 or (exact and st == 1):
-        done[b0, b1, b2] = _eval_block(h, lo, res, dims, b0, b1, b2, bsz, d, var, s_geo, c, r_v, beta, h_cut,
-                                       cls_lo, cls_cell, cls_dims, cls_off, cell_start, Rk, buf, h_free, exact)
-        cnt[0] += 1
-    return h[a, b, k]
-
-
-@numba.njit(cache=True, nogil=True)
-def _ensure_box(F, P, i0, i1, j0, j1, k0, k1, exact):  # type: ignore[no-untyped-def]
-    bsz = F[4]
-    for b0 in range(i0 // bsz[0], i1 // bsz[0] + 1):
-        for b1 in range(j0 // bsz[1], j1 // bsz[1] + 1):
-            for b2 in range(k0 // bsz[2], k1 // bsz[2] + 1):
-                _h_at(F, P, b0 * bsz[0], b1 * bsz[1], b2 * bsz[2], exact)
-
-
-@numba.njit(cache=True, nogil=True)
-def _ensure_cells(F, P, f, exact):  # type: ignore[no-untyped-def]
-    """The blocks of the in-grid corners of the cells f [K, 3] (floor of voxel coordinates)."""
-    dims = F[3]
-    for t in range(f.shape[0]):
-        for x in range(f[t, 0], f[t, 0] + 2):
-            if x < 0 or x >= dims[0]:
-                continue
-            for y in range(f[t, 1], f[t, 1] + 2):
-                if y < 0 or y >= dims[1]:
-                    continue
-                for z in range(f[t, 2], f[t, 2] + 2):
-                    if 0 <= z < dims[2]:
-                        _h_at(F, P, x, y, z, exact)
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _free_at(F, P, blocked, a, b, k):  # type: ignore[no-untyped-def]
-    return (not blocked[a, b, k]) and _h_at(F, P, a, b, k) >= P[5]
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _penalty_at(F, P, blocked, pen, pen_done, offs, dist, a, b, k):  # type: ignore[no-untyped-def]
-    """w (1 - d / d_pref) clipped to [0, w], d the distance to the nearest blocked voxel (cached)."""
-    if pen_done[a, b, k]:
-        return pen[a, b, k]
-    dims = F[3]
-    w, pref = P[6], P[7]
-    v = 0.0
-    for t in range(offs.shape[0]):
-        x, y, z = a + offs[t, 0], b + offs[t, 1], k + offs[t, 2]
-        if x < 0 or y < 0 or z < 0 or x >= dims[0] or y >= dims[1] or z >= dims[2]:
-            continue
-        if not _free_at(F, P, blocked, x, y, z):
-            v = w * min(max(1.0 - dist[t] / pref, 0.0), 1.0)
-            break
-    pen[a, b, k] = v
-    pen_done[a, b, k] = True
-    return v
-
-
-@numba.njit(cache=True, nogil=True)
-def _astar_lazy(F, P, blocked, pen, pen_done, offs, dist, start, goal, max_expand, h_weight):  # type: ignore[no-untyped-def]
-    """shared.planning.search._astar with free and penalty read from the lazy field (the same
-    heap and the same order: the same path on the same values)."""
-    dims = F[3]
-    res = P[0]
-    nx, ny, nz = dims[0], dims[1], dims[2]
-    n = nx * ny * nz
-    g = np.zeros(n)  # (zeros and a flag: untouched pages stay unmapped on a big grid)
-    seen = np.zeros(n, dtype=np.bool_)
-    parent = np.zeros(n, dtype=np.int64)
-    closed = np.zeros(n, dtype=np.bool_)
-    s = (start[0] * ny + start[1]) * nz + start[2]
-    t = (goal[0] * ny + goal[1]) * nz + goal[2]
-    g[s] = 0.0
-    seen[s] = True
-    parent[s] = -1
-    heap = [(0.0, s)]
-    expanded = 0
-    gx, gy, gz = goal[0], goal[1], goal[2]
-    while len(heap) > 0:
-        f, v = heapq.heappop(heap)
-        if closed[v]:
-            continue
-        closed[v] = True
-        expanded += 1
-        if v == t or expanded > max_expand:
-            break
-        k = v % nz
-        j = (v // nz) % ny
-        i = v // (ny * nz)
-        pv = _penalty_at(F, P, blocked, pen, pen_done, offs, dist, i, j, k)
-        for di in range(-1, 2):
-            a = i + di
-            if a < 0 or a >= nx:
-                continue
-            for dj in range(-1, 2):
-                b = j + dj
-                if b < 0 or b >= ny:
-                    continue
-                for dk in range(-1, 2):
-                    if di == 0 and dj == 0 and dk == 0:
-                        continue
-                    c = k + dk
-                    if c < 0 or c >= nz:
-                        continue
-                    if not _free_at(F, P, blocked, a, b, c):
-                        continue
-                    w = (a * ny + b) * nz + c
-                    if closed[w]:
-                        continue
-                    step = res * math.sqrt(di * di + dj * dj + dk * dk)
-                    pw = _penalty_at(F, P, blocked, pen, pen_done, offs, dist, a, b, c)
-                    cost = g[v] + step * (1.0 + 0.5 * (pv + pw))
-                    if not seen[w] or cost < g[w]:
-                        g[w] = cost
-                        seen[w] = True
-                        parent[w] = v
-                        hh = res * math.sqrt((a - gx) ** 2 + (b - gy) ** 2 + (c - gz) ** 2)
-                        heapq.heappush(heap, (cost + h_weight * hh, w))
-    if not closed[t]:
-        return np.empty((0, 3), dtype=np.int64), expanded
-    count = 0
-    v = t
-    while v != -1:
-        count += 1
-        v = parent[v]
-    out = np.empty((count, 3), dtype=np.int64)
-    v = t
-    for q in range(count - 1, -1, -1):
-        out[q, 2] = v % nz
-        out[q, 1] = (v // nz) % ny
-        out[q, 0] = v // (ny * nz)
-        v = parent[v]
-    return out, expanded
-
-
-@numba.njit(cache=True, nogil=True)
-def _drop_blocks(done, pen_done, lo, res, dims, bsz, d, rows, R, halo):  # type: ignore[no-untyped-def]
-    """Mark unevaluated every block within R[t] of row rows[t]'s mean (its box), and the
-    penalties within `halo` voxels of them; returns the number of blocks dropped."""
-    n = 0
-    for t in range(rows.shape[0]):
-        i = rows[t]
-        i0, i1, j0, j1, k0, k1 = _splat_box(d[i, 0], d[i, 1], d[i, 2], R[t], lo, res, dims)
-        if i0 > i1 or j0 > j1 or k0 > k1:
-            continue
-        for b0 in range(i0 // bsz[0], i1 // bsz[0] + 1):
-            for b1 in range(j0 // bsz[1], j1 // bsz[1] + 1):
-                for b2 in range(k0 // bsz[2], k1 // bsz[2] + 1):
-                    if done[b0, b1, b2] == 0:
-                        continue
-                    done[b0, b1, b2] = 0
-                    n += 1
-                    for a in range(max(b0 * bsz[0] - halo, 0), min((b0 + 1) * bsz[0] + halo, dims[0])):
-                        for b in range(max(b1 * bsz[1] - halo, 0), min((b1 + 1) * bsz[1] + halo, dims[1])):
-                            for k in range(max(b2 * bsz[2] - halo, 0), min((b2 + 1) * bsz[2] + halo, dims[2])):
-                                pen_done[a, b, k] = False
-    return n
-
 
 
 def _offsets(res: float, pref: float, planar: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -310,12 +80,20 @@ class LazyRiskField:
         nb = -(-dims // self.bsz)
         # zeros (calloc): the pages of blocks never read are never mapped
         self.h = np.zeros(tuple(int(x) for x in dims))
-        self.done = np.zeros(tuple(int(x) for x in nb), np.int8)  # 0 not yet, 1 free by its bound, 2 exact
+        self.done = np.zeros(tuple(int(x) for x in nb), np.int8)  # 0 not yet, 1 free by its bound, 2 exact, 3 decided
+        self.sat = np.zeros(self.h.shape, np.bool_)  # decided blocks' voxels holding an upper bound < h_free
+        self._bix = np.zeros((3, int(dims.max())), np.int64)  # voxel index -> block index, per axis
+        for ax in range(3):
+            self._bix[ax, : dims[ax]] = np.arange(dims[ax]) // self.bsz[ax]
+        beta = float(beta)
+        # a partial sum past this blocks its voxel for good (lazy_kernels: ~1e-6 / beta below h_free)
+        self.S_stop = (math.expm1(beta * (self.h_cut - self.h_free)) * (1.0 + 1e-6) + 1e-6
+                       if self.h_cut > self.h_free else math.inf)
         self.pen = np.zeros(self.h.shape)
         self.pen_done = np.zeros(self.h.shape, np.bool_)
         self.clearance_pref, self.w_clear = float(clearance_pref), float(w_clear)
         self.offs, self.dist = _offsets(self.res, self.clearance_pref, bool(dims[2] == 1))
-        self.counts = np.zeros(1, np.int64)  # blocks evaluated
+        self.counts = np.zeros(2, np.int64)  # blocks evaluated, voxels made exact one at a time
         self.build_ms = 0.0
         self.recomputed = -1
         self._buf = np.empty(index.n_splats, np.int64)
@@ -334,19 +112,26 @@ class LazyRiskField:
     def blocks_exact(self) -> int:
         return int(np.count_nonzero(self.done == 2))
 
+    @property
+    def blocks_decided(self) -> int:
+        """Blocks whose blocked voxels may hold an upper bound < h_free (their sums stopped early)."""
+        return int(np.count_nonzero(self.done == 3))
+
     def _F(self) -> tuple:  # type: ignore[type-arg]
         ix = self.index
         Rk = self.c * ix.cls_smax + self.risk[2] + self.h_cut + 1e-6  # + a margin for the cells' rounding
         return (self.h, self.done, self.lo, self._dims, self.bsz, ix.data, ix.var, ix.s_geo_rows, ix.cls_lo,
-                ix.cls_cell, ix.cls_dims, ix.cls_off, ix.cell_start, Rk, self._buf, self.counts)
+                ix.cls_cell, ix.cls_dims, ix.cls_off, ix.cell_start, Rk, self._buf, self.counts, self.sat, self._bix)
 
     def _P(self) -> tuple[float, ...]:
+        reach = float(np.abs(self.offs).max()) if len(self.offs) else 0.0
         return (self.res, self.c, self.risk[2], self.risk[1], self.h_cut, self.h_free, self.w_clear,
-                max(self.clearance_pref, 1e-9))
+                max(self.clearance_pref, 1e-9), self.S_stop, reach)
 
     def ensure(self, i0: int, i1: int, j0: int, j1: int, k0: int, k1: int, exact: bool = True) -> None:
         """Evaluate every block meeting the voxel box [i0, i1] x [j0, j1] x [k0, k1] (clipped);
-        `exact`: the build's values (else a block may hold its lower bound, when >= h_free)."""
+        `exact`: the build's values (else a block may hold its lower bound, when >= h_free, and a
+        blocked voxel an upper bound < h_free)."""
         d = self._dims
         i0, j0, k0 = max(i0, 0), max(j0, 0), max(k0, 0)
         i1, j1, k1 = min(i1, int(d[0]) - 1), min(j1, int(d[1]) - 1), min(k1, int(d[2]) - 1)
@@ -366,16 +151,18 @@ class LazyRiskField:
     def sample(self, points: np.ndarray) -> np.ndarray:
         """Trilinear h at points [K, 3] (outside the grid: h_cut), as RiskGrid.sample wherever the
         value is below h_free (there every corner is exact); elsewhere possibly a lower bound
-        >= h_free (corners free by their block's bound): the same comparisons with h_free."""
+        >= h_free (corners free by their block's bound): the same comparisons with h_free. (A
+        corner holding an upper bound, below h_free, makes the point's corners exact first.)"""
         pts = (np.atleast_2d(points) - self.lo) / self.res
         if not len(pts):
             return np.empty(0)
         f = np.floor(pts).astype(np.int64)
-        _ensure_cells(self._F(), self._P(), f, False)
+        F, P = self._F(), self._P()
+        capped = _ensure_cells(F, P, f, False)
         out = np.asarray(ndimage.map_coordinates(self.h, pts.T, order=1, mode="constant", cval=self.h_cut))
-        low = out < self.h_free
-        if low.any():  # a bound below h_free in the mix: the exact values decide (blocks held as bounds only)
-            _ensure_cells(self._F(), self._P(), np.ascontiguousarray(f[low]), True)
+        low = (out < self.h_free) | capped
+        if low.any():  # a bound in the mix may decide wrongly: the exact values decide
+            _ensure_cells(F, P, np.ascontiguousarray(f[low]), True)
             out[low] = ndimage.map_coordinates(self.h, pts[low].T, order=1, mode="constant", cval=self.h_cut)
         return out
 
