@@ -63,9 +63,16 @@ def _eval_block(h, sat, lo, res, dims, b0, b1, b2, bsz, d, var, s_geo, c, r_v, b
     for t in range(n):
         i = rows[t]
         R = c * math.sqrt(s_geo[i] * s_geo[i] + var[i]) + r_v + h_cut
+        R2 = R * R
+        # a row whose ball misses the box of the block's voxel centres adds nothing (with a
+        # margin far above the rounding of the voxel tests below)
+        e0 = max(blo[0] - d[i, 0], 0.0, d[i, 0] - bhi[0])
+        e1 = max(blo[1] - d[i, 1], 0.0, d[i, 1] - bhi[1])
+        e2 = max(blo[2] - d[i, 2], 0.0, d[i, 2] - bhi[2])
+        if e0 * e0 + e1 * e1 + e2 * e2 > R2 * (1.0 + 1e-9) + 1e-12:
+            continue
         i0, i1, j0, j1, l0, l1 = _splat_box(d[i, 0], d[i, 1], d[i, 2], R, lo, res, dims)
         i0, i1, j0, j1, l0, l1 = max(i0, a0), min(i1, a1), max(j0, q0), min(j1, q1), max(l0, k0), min(l1, k1)
-        R2 = R * R
         for a in range(i0, i1 + 1):
             w0 = d[i, 0] - (lo[0] + a * res)
             for b in range(j0, j1 + 1):
@@ -113,9 +120,6 @@ def _exact_voxel(F, P, a, b, k):  # type: ignore[no-untyped-def]
     for t in range(n):
         i = buf[t]
         R = c * math.sqrt(s_geo[i] * s_geo[i] + var[i]) + r_v + h_cut
-        i0, i1, j0, j1, l0, l1 = _splat_box(d[i, 0], d[i, 1], d[i, 2], R, lo, res, dims)
-        if a < i0 or a > i1 or b < j0 or b > j1 or k < l0 or k > l1:
-            continue
         R2 = R * R
         w0 = d[i, 0] - (lo[0] + a * res)
         w1 = d[i, 1] - (lo[1] + b * res)
@@ -124,6 +128,9 @@ def _exact_voxel(F, P, a, b, k):  # type: ignore[no-untyped-def]
             continue
         w2 = d[i, 2] - (lo[2] + k * res)
         if d01 + w2 * w2 > R2:
+            continue
+        i0, i1, j0, j1, l0, l1 = _splat_box(d[i, 0], d[i, 1], d[i, 2], R, lo, res, dims)
+        if a < i0 or a > i1 or b < j0 or b > j1 or k < l0 or k > l1:
             continue
         buf[m] = i
         m += 1
