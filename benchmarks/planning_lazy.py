@@ -117,17 +117,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=500_000)
     ap.add_argument("--pairs", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="20K splats, 2 pairs")
-    ap.add_argument("--block", type=int, default=lazyfield.BLOCK, help="voxels per block edge")
+    ap.add_argument("--block", type=int, default=0, help="voxels per block edge, both fields (default: each its own)")
     ap.add_argument("--no-full", action="store_true", help="skip the full grid (big maps)")
     ap.add_argument("--baseline", default="", help="commit whose lazyfield.py to time against (default: none)")
     args = ap.parse_args(argv)
     n, pairs = (20_000, 2) if args.quick else (args.n, args.pairs)
-    lazyfield.BLOCK = args.block
+    if args.block:
+        lazyfield.BLOCK = args.block
     prm = Params()
     variants: dict[str, ModuleType] = {"new": lazyfield}
     if args.baseline:
         variants["old"] = load_baseline(args.baseline)
-        setattr(variants["old"], "BLOCK", args.block)  # noqa: B010
+        if args.block:
+            setattr(variants["old"], "BLOCK", args.block)  # noqa: B010
     for mod in variants.values():
         warm_up(mod, prm)
     load_before = os.getloadavg()
@@ -140,6 +142,10 @@ def main(argv: list[str] | None = None) -> int:
     index_s = time.perf_counter() - t0
     barrier = SafetyBarrier.from_index(ix, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
     starts, goals = antipodal_pairs(scene, pairs)
+    for mod in variants.values():  # untimed: the barrier's one-time gradient front (the filter's), the update path
+        _, pl0, f0 = scratch(mod, m, prm, barrier, ix, np.concatenate([starts, goals]), starts[0], goals[0])
+        if pl0.ok and m.pos_var is not None:
+            replan(mod, f0, m, m.pos_var, prm, barrier, ix, ix, np.concatenate([starts, goals]), starts[0], goals[0])
     use(lazyfield)
     full = None if args.no_full else Planner(m, prm, barrier, grid_source=ix)
     box = np.concatenate([starts, goals])  # one box for every pair and both planners: the same voxels
@@ -204,7 +210,9 @@ def main(argv: list[str] | None = None) -> int:
         if ratios:
             summary[f"{what}_ratio_new_over_old_median"] = round(float(np.median(ratios)), 3)
     doc = {"experiment": "planning/lazy", "commit": RUN_COMMIT, "machine": machine(), "n_splats": n,
-           "block": args.block, "scene": "trained_100k", "pos_var": 0.03 ** 2, "baseline": args.baseline or None,
+           "block": args.block or lazyfield.BLOCK,
+           "baseline_block": getattr(variants.get("old"), "BLOCK", None), "scene": "trained_100k",
+           "pos_var": 0.03 ** 2, "baseline": args.baseline or None,
            "scene_s": round(scene_s, 2), "index_s": round(index_s, 2),
            "load_before": list(load_before), "load_after": list(os.getloadavg()),
            "note": "measured on a loaded 2-core machine shared with other engineers (see load_*); "

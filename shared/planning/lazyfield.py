@@ -38,7 +38,8 @@ from shared.planning.lazy_kernels import _astar_lazy, _drop_blocks, _ensure_box,
 from shared.safety.risk import avar_coeff
 from shared.safety.spatial_index import SpatialIndex
 
-BLOCK = 8  # voxels per block edge
+BLOCK = 4  # voxels per block edge (3D): 4^3 read ~25% faster than 8^3 per route (benchmarks.planning_lazy --block)
+BLOCK_PLANAR = 8  # planar grids: 8 x 8 x 1
 
 
 def _offsets(res: float, pref: float, planar: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -76,7 +77,8 @@ class LazyRiskField:
             raise ValueError(f"grid: {dims.tolist()} voxels at res {res} m is too many (> 6e7): "
                              "raise res or shrink the box")
         self._dims = dims
-        self.bsz = np.minimum(np.full(3, int(BLOCK if block is None else block), np.int64), dims)
+        edge = (BLOCK_PLANAR if dims[2] == 1 else BLOCK) if block is None else block
+        self.bsz = np.minimum(np.full(3, int(edge), np.int64), dims)
         nb = -(-dims // self.bsz)
         # zeros (calloc): the pages of blocks never read are never mapped
         self.h = np.zeros(tuple(int(x) for x in dims))
