@@ -1,7 +1,7 @@
 """The lazy risk field against the full grid and against an earlier lazy field, in one process
 (issue 32 deliverable 1).
 
-    python -m benchmarks.planning_lazy [--n 500000] [--pairs 5] [--quick] [--baseline COMMIT] [--no-full]
+    python -m benchmarks.planning_lazy [--n 500000] [--pairs 5] [--quick] [--baseline COMMIT] [--no-full] [--stem S]
 
 On a `trained_100k` scene of --n splats (pos_var 0.03^2 everywhere): per start/goal pair, a
 route from scratch (a new Planner: its field or grid built for the plan) with the full grid
@@ -21,6 +21,7 @@ process on the same pairs, alternating which goes first, and must find the same 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import os
@@ -35,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.provenance import ROOT, RUN_COMMIT, machine
-from benchmarks.results import archive_previous, latest
+from benchmarks.results import archive_previous, latest, stem_path
 from shared.maps.scenes import antipodal_pairs, make_scene
 from shared.params import Params
 from shared.planning import lazyfield
@@ -120,6 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--block", type=int, default=0, help="voxels per block edge, both fields (default: each its own)")
     ap.add_argument("--no-full", action="store_true", help="skip the full grid (big maps)")
     ap.add_argument("--baseline", default="", help="commit whose lazyfield.py to time against (default: none)")
+    ap.add_argument("--scene", default="trained_100k", help="the scene (make_scene name; --n splats of it)")
+    ap.add_argument("--radius", type=float, default=0.0,
+                    help="the start circle's radius [m] (default: the scene's; trained_6m's 22.2 m is outside its map)")
+    ap.add_argument("--stem", default="", help="write docs/experiments/planning/lazy/named/<stem>.json instead")
     args = ap.parse_args(argv)
     n, pairs = (20_000, 2) if args.quick else (args.n, args.pairs)
     if args.block:
@@ -134,7 +139,9 @@ def main(argv: list[str] | None = None) -> int:
         warm_up(mod, prm)
     load_before = os.getloadavg()
     t0 = time.perf_counter()
-    scene = make_scene("trained_100k", n_splats=n)
+    scene = make_scene(args.scene, n_splats=n)
+    if args.radius > 0:
+        scene = dataclasses.replace(scene, start_radius=args.radius)
     m = scene.map.with_pos_var(np.full(len(scene.map), 0.03 ** 2, np.float32))
     scene_s = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -145,7 +152,10 @@ def main(argv: list[str] | None = None) -> int:
     for mod in variants.values():  # untimed: the barrier's one-time gradient front (the filter's), the update path
         _, pl0, f0 = scratch(mod, m, prm, barrier, ix, np.concatenate([starts, goals]), starts[0], goals[0])
         if pl0.ok and m.pos_var is not None:
-            replan(mod, f0, m, m.pos_var, prm, barrier, ix, ix, np.concatenate([starts, goals]), starts[0], goals[0])
+            pv0 = m.pos_var.copy()
+            pv0[:10] *= 2.0  # (a change: the drop kernel runs)
+            replan(mod, f0, m, pv0, prm, barrier, ix, ix.with_pos_var(pv0), np.concatenate([starts, goals]), starts[0],
+                   goals[0])
     use(lazyfield)
     full = None if args.no_full else Planner(m, prm, barrier, grid_source=ix)
     box = np.concatenate([starts, goals])  # one box for every pair and both planners: the same voxels
@@ -211,7 +221,8 @@ def main(argv: list[str] | None = None) -> int:
             summary[f"{what}_ratio_new_over_old_median"] = round(float(np.median(ratios)), 3)
     doc = {"experiment": "planning/lazy", "commit": RUN_COMMIT, "machine": machine(), "n_splats": n,
            "block": args.block or lazyfield.BLOCK,
-           "baseline_block": getattr(variants.get("old"), "BLOCK", None), "scene": "trained_100k",
+           "baseline_block": getattr(variants.get("old"), "BLOCK", None), "scene": args.scene,
+           "start_radius": scene.start_radius,
            "pos_var": 0.03 ** 2, "baseline": args.baseline or None,
            "scene_s": round(scene_s, 2), "index_s": round(index_s, 2),
            "load_before": list(load_before), "load_after": list(os.getloadavg()),
@@ -222,6 +233,9 @@ def main(argv: list[str] | None = None) -> int:
                    "full_replan_ms = update_risk_grid (full_update_ms) + the plan",
            "median": summary, "rows": rows}
     path = latest("planning/lazy", quick=args.quick)
+    if args.stem:
+        path = stem_path(path.parent, "planning/lazy", args.stem)
+        path.parent.mkdir(parents=True, exist_ok=True)
     archive_previous(path)
     path.write_text(json.dumps(doc, indent=1) + "\n")
     print(json.dumps(summary), "->", path)
