@@ -1,7 +1,9 @@
 """The lazy risk field against the full grid and against an earlier lazy field, in one process
 (issue 32 deliverable 1).
 
-    python -m benchmarks.planning_lazy [--n 500000] [--pairs 5] [--quick] [--baseline COMMIT] [--no-full] [--stem S]
+    python -m benchmarks.planning_lazy [--n 500000] [--pairs 5] [--quick] [--baseline COMMIT] [--no-full]
+        [--scene NAME] [--pad M] [--radius M] [--stem S]
+    (6M: --scene trained_6m --n 6000000 --pad 7 --no-full: that scene's start circle is outside its map)
 
 On a `trained_100k` scene of --n splats (pos_var 0.03^2 everywhere): per start/goal pair, a
 route from scratch (a new Planner: its field or grid built for the plan) with the full grid
@@ -46,6 +48,8 @@ from shared.planning.path import Planner, PlanOptions
 from shared.safety.barrier import SafetyBarrier
 from shared.safety.spatial_index import SpatialIndex
 
+PAD = [PlanOptions().pad]  # the planners' pad around the map [m] (--pad)
+
 
 def _ms(t0: float) -> float:
     return round((time.perf_counter() - t0) * 1e3, 2)
@@ -84,7 +88,7 @@ def scratch(mod: ModuleType, m: Any, prm: Params, barrier: SafetyBarrier, ix: Sp
             s: np.ndarray, g: np.ndarray) -> tuple[dict[str, Any], Any, Any]:
     use(mod)
     t = time.perf_counter()
-    lazy = Planner(m, prm, barrier, grid_source=ix, options=PlanOptions(lazy=True))
+    lazy = Planner(m, prm, barrier, grid_source=ix, options=PlanOptions(lazy=True, pad=PAD[0]))
     lazy.grid_for(box)  # (the field: an empty cache on the box, nothing evaluated)
     pl = lazy.plan(s, g)
     row = {"scratch_ms": _ms(t)}
@@ -101,7 +105,7 @@ def replan(mod: ModuleType, f: Any, m: Any, pv: np.ndarray, prm: Params, barrier
     use(mod)
     t = time.perf_counter()
     f1 = f.updated(ix1, ix.var)
-    lazy1 = Planner(m.with_pos_var(pv), prm, barrier, grid_source=ix1, options=PlanOptions(lazy=True))
+    lazy1 = Planner(m.with_pos_var(pv), prm, barrier, grid_source=ix1, options=PlanOptions(lazy=True, pad=PAD[0]))
     lazy1.grid_for(box)
     lazy1.set_grid(f1)
     p1 = lazy1.plan(s, g)
@@ -124,9 +128,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene", default="trained_100k", help="the scene (make_scene name; --n splats of it)")
     ap.add_argument("--radius", type=float, default=0.0,
                     help="the start circle's radius [m] (default: the scene's; trained_6m's 22.2 m is outside its map)")
+    ap.add_argument("--pad", type=float, default=PlanOptions().pad,
+                    help="the planners' grid pad around the map's splats [m] (start circles outside the map)")
     ap.add_argument("--stem", default="", help="write docs/experiments/planning/lazy/named/<stem>.json instead")
     args = ap.parse_args(argv)
     n, pairs = (20_000, 2) if args.quick else (args.n, args.pairs)
+    PAD[0] = args.pad
     if args.block:
         lazyfield.BLOCK = args.block
     prm = Params()
@@ -157,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             replan(mod, f0, m, pv0, prm, barrier, ix, ix.with_pos_var(pv0), np.concatenate([starts, goals]), starts[0],
                    goals[0])
     use(lazyfield)
-    full = None if args.no_full else Planner(m, prm, barrier, grid_source=ix)
+    full = None if args.no_full else Planner(m, prm, barrier, grid_source=ix, options=PlanOptions(pad=args.pad))
     box = np.concatenate([starts, goals])  # one box for every pair and both planners: the same voxels
     rows = []
     rng = np.random.default_rng(0)
@@ -200,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         if full is not None and isinstance(full.grid, RiskGrid):
             t = time.perf_counter()
             g1 = update_risk_grid(full.grid, ix1, ix.var)
-            full1 = Planner(m.with_pos_var(pv), prm, barrier, grid_source=ix1)
+            full1 = Planner(m.with_pos_var(pv), prm, barrier, grid_source=ix1, options=PlanOptions(pad=args.pad))
             full1.set_grid(g1)  # (the updated grid: no build)
             q1 = full1.plan(s1, g)
             row.update(full_replan_ms=_ms(t), full_update_ms=round(g1.build_ms, 1),
@@ -222,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     doc = {"experiment": "planning/lazy", "commit": RUN_COMMIT, "machine": machine(), "n_splats": n,
            "block": args.block or lazyfield.BLOCK,
            "baseline_block": getattr(variants.get("old"), "BLOCK", None), "scene": args.scene,
-           "start_radius": scene.start_radius,
+           "start_radius": scene.start_radius, "pad": args.pad,
            "pos_var": 0.03 ** 2, "baseline": args.baseline or None,
            "scene_s": round(scene_s, 2), "index_s": round(index_s, 2),
            "load_before": list(load_before), "load_after": list(os.getloadavg()),
