@@ -1,0 +1,138 @@
+"""Routes that looking can open (issue 32 item 3): direct, look-then-pass, or the long way.
+
+The planner plans on the belief: a splat's position variance sigma_i^2 (pos_var) widens its
+risk, so a passage between uncertain splats can be closed on the belief and open on the
+geometry. Looking shrinks sigma_i^2 by the Fisher information of the view (shared.perception
+belief: 1/sigma_new^2 = 1/sigma^2 + mean_a F_a / sigma_y^2, which depends on the view and the
+means, not on what is seen), so the belief after a view can be PREDICTED before flying there.
+
+    decision = decide(planner_for, belief, start, goal, predict)
+
+1. The belief route B (the long way, or none) and the geometric route G (pos_var 0: the
+   route looking could at best open). G not shorter than B by `min_gain`: "direct" (B).
+2. The passage: G's samples whose exact belief h_s is below the planner's check level.
+3. Viewpoints: samples of G before the passage, `view_back` metres of arc back, free on the
+   belief, facing the passage. For each, `predict(belief, position, yaw)` gives pos_var after
+   one view; views are independent frames, so n of them are predicted by applying it n times.
+   The passage is expected to open after n views when the predicted belief's h_s reaches the
+   planner's free level at every passage sample (so its search can route there). The first
+   viewpoint in `view_back`'s order that opens it within `max_looks` views.
+4. look_then_pass when start -> view (belief) + view -> goal (predicted belief) is at most
+   `min_gain` times B's length (or B does not exist); else "fallback" (B), with the reason.
+
+After the look the caller replans on the belief as it has become (an ordinary plan): if the
+passage opened, that route goes through it; if not, it goes the long way. Nothing here is a
+safety claim: every route is a plan of the ordinary planner (exactly checked on its own map),
+and the filter is the last line, so a passage that did not open is never entered.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from shared.maps.splatmap import SplatMap
+from shared.planning.path import Plan, Planner
+
+PlanKind = Literal["direct", "look_then_pass", "fallback"]
+PLAN_KINDS: tuple[str, ...] = ("direct", "look_then_pass", "fallback")
+PlannerFor = Callable[[SplatMap], Planner]  # a map (a belief) -> a planner on it
+# (belief, position [3], yaw) -> pos_var [N] after one view from there
+Predict = Callable[[SplatMap, np.ndarray, float], np.ndarray]
+
+
+@dataclass(frozen=True)
+class LookDecision:
+    kind: PlanKind
+    route: Plan | None  # what to fly now: B (direct, fallback) or start -> viewpoint (look_then_pass)
+    reason: str  # why, in words (telemetry)
+    through: Plan | None = None  # look_then_pass: viewpoint -> goal on the predicted belief
+    viewpoint: np.ndarray | None = None  # [3]
+    yaw: float = math.nan  # the heading to look in at the viewpoint [rad]
+    n_looks: int = 0  # views to take there (independent frames: their Fisher adds)
+    passage: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # [K, 3] G's samples the belief blocks
+    lengths: dict[str, float] = field(default_factory=dict)  # belief, geometric, look (view + through) [m]
+
+    def summary(self) -> dict[str, object]:
+        """The decision as plain numbers (telemetry, recordings)."""
+        return {"plan_kind": self.kind, "reason": self.reason,
+                "viewpoint": None if self.viewpoint is None else [float(v) for v in self.viewpoint],
+                "yaw": None if math.isnan(self.yaw) else float(self.yaw), "n_looks": self.n_looks,
+                "passage_samples": int(len(self.passage)),
+                **{f"length_{k}": float(v) if math.isfinite(v) else None for k, v in self.lengths.items()}}
+
+
+def _length(plan: Plan | None) -> float:
+    return plan.length if plan is not None and plan.ok else math.inf
+
+
+def predict_looks(belief: SplatMap, predict: Predict, view: np.ndarray, yaw: float, passage: np.ndarray,
+                  planner_for: PlannerFor, max_looks: int) -> tuple[int, SplatMap, Planner]:
+    """The fewest views (<= max_looks) from `view` after which the predicted belief frees every
+    passage sample (h_s >= the planner's free level, so its search can route there): (n, that
+    belief, a planner on it); n = 0 when none does."""
+    m = belief
+    for n in range(1, max_looks + 1):
+        m = m.with_pos_var(np.asarray(predict(m, view, yaw), dtype=np.float32))
+        planner = planner_for(m)
+        if float(np.min(planner.barrier.h_many(passage))) >= planner.h_free:
+            return n, m, planner
+    return 0, m, planner
+
+
+def decide(planner_for: PlannerFor, belief: SplatMap, start: np.ndarray, goal: np.ndarray, predict: Predict,
+           min_gain: float = 0.8, view_back: tuple[float, ...] = (1.0, 1.5, 2.0, 0.6, 2.5),
+           max_looks: int = 10) -> LookDecision:
+    """Direct, look-then-pass or fallback from `start` to `goal` on the `belief` (module docstring).
+    `view_back`: arc lengths [m] before the passage at which viewpoints are tried, in order;
+    `max_looks`: the most views taken at a viewpoint (the robot holds there while it takes them)."""
+    on_belief = planner_for(belief)
+    b = on_belief.plan(start, goal)
+    g = planner_for(belief.with_pos_var(None)).plan(start, goal)
+    lengths = {"belief": _length(b), "geometric": _length(g)}
+    if not g.ok:
+        return LookDecision("fallback", b if b.ok else None, f"no route even without uncertainty ({g.reason})",
+                            lengths=lengths)
+    if lengths["geometric"] > min_gain * lengths["belief"]:
+        return LookDecision("direct", b, "looking could shorten the route by less than "
+                            f"{100 * (1 - min_gain):.0f}%", lengths=lengths)
+    h_g = np.asarray(on_belief.barrier.h_many(g.points), dtype=np.float64)
+    blocked = np.flatnonzero(h_g < on_belief.h_check)
+    if blocked.size == 0:  # G is free on the belief too: B differs only by its search
+        return LookDecision("direct", b, "the geometric route is free on the belief", lengths=lengths)
+    passage = g.points[blocked]
+    first = int(blocked[0])
+    aim = passage.mean(axis=0)
+    tried = 0
+    for back in view_back:
+        j = int(np.searchsorted(g.s, g.s[first] - back))
+        if j >= first or g.s[first] - back < 0.0 or h_g[j] < on_belief.h_free:
+            continue
+        view = g.points[j].copy()
+        d = aim - view
+        yaw = math.atan2(float(d[1]), float(d[0]))
+        tried += 1
+        n_looks, _, on_after = predict_looks(belief, predict, view, yaw, passage, planner_for, max_looks)
+        if n_looks == 0:
+            continue  # views from here would not open it
+        to_view = on_belief.plan(start, view)
+        through = on_after.plan(view, goal)
+        look = _length(to_view) + _length(through)
+        lengths["look"] = look
+        if not math.isfinite(look):
+            continue
+        if look > min_gain * lengths["belief"]:
+            return LookDecision("fallback", b, f"the passage would open from {np.round(view, 2).tolist()}, but "
+                                f"going there and through ({look:.1f} m) saves too little on the long way "
+                                f"({lengths['belief']:.1f} m)", passage=passage, lengths=lengths)
+        return LookDecision("look_then_pass", to_view, f"the passage is expected to open after looking from "
+                            f"{np.round(view, 2).tolist()} ({look:.1f} m against {lengths['belief']:.1f} m)",
+                            through=through, viewpoint=view, yaw=yaw, n_looks=n_looks, passage=passage,
+                            lengths=lengths)
+    why = "no viewpoint free on the belief before the passage" if tried == 0 else \
+        f"none of {tried} reachable viewpoints would open the passage in {max_looks} views"
+    return LookDecision("fallback", b if b.ok else None, why, passage=passage, lengths=lengths)

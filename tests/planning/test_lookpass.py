@@ -1,0 +1,80 @@
+"""Routes that looking can open (issue 32 item 3, shared.planning.lookpass): the decision on the
+side_gap wall (a 0.8 m gap whose edges the prior makes uncertain: closed on the belief, open on the
+means), and closed loops that take the gap only when looking has opened it, judged against the
+ground truth at every tick and between ticks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks.look_then_pass import SIDE_GAP, Case, planner_factory, prior, run_case
+from shared.maps.scenes import make_scene
+from shared.params import Params
+from shared.perception.belief import MapBelief, observe_pos_var
+from shared.perception.eig import ViewModel
+from shared.planning.lookpass import decide
+
+PRM = Params()
+VIEW = ViewModel()
+NO_VIEWS = 10 ** 6  # ticks: no views along travel, no periodic replans (only the decided look)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene("side_gap")
+
+
+def _decide(scene, sigma: float):
+    belief = MapBelief(scene.map, prior(scene.map, sigma, SIDE_GAP), view=VIEW)
+    h = scene.fly_height
+    planner_for = planner_factory(PRM, h)
+
+    def predict(m, p, yaw):
+        return observe_pos_var(m, VIEW.camera(p, yaw))[0]
+    return decide(planner_for, belief.map, np.array([-2.0, 0.0, h]), np.array([2.0, 0.0, h]), predict), \
+        belief, planner_for
+
+
+def test_a_gap_closed_by_uncertainty_is_worth_a_look(scene):
+    d, belief, planner_for = _decide(scene, 0.15)
+    assert d.kind == "look_then_pass", d.reason
+    assert len(d.passage) > 0 and np.all(np.abs(d.passage[:, 0]) < 0.6)  # the blocked samples are at the wall
+    on_belief = planner_for(belief.map)
+    assert float(on_belief.barrier.h(d.viewpoint)) >= on_belief.h_free  # a viewpoint the robot may reach
+    assert np.min(on_belief.barrier.h_many(d.passage)) < on_belief.h_check  # closed on the belief
+    # the prediction: after n_looks views from there the passage reaches the planner's free level
+    assert d.n_looks >= 1
+    for _ in range(d.n_looks):
+        belief.observe_pose(d.viewpoint, d.yaw)
+    on_after = planner_for(belief.map)
+    assert np.min(on_after.barrier.h_many(d.passage)) >= on_after.h_free
+    assert d.through is not None and d.through.ok and d.route is not None and d.route.ok
+    assert d.lengths["look"] <= 0.8 * d.lengths["belief"]
+    assert d.summary()["plan_kind"] == "look_then_pass"
+
+
+def test_certain_edges_go_direct_and_a_deep_prior_falls_back(scene):
+    d, *_ = _decide(scene, 0.01)  # the gap is open on the belief: nothing to look at
+    assert d.kind == "direct" and d.route is not None and d.route.ok
+    d, *_ = _decide(scene, 0.5)  # one view does not open it: the long way, with the reason
+    assert d.kind == "fallback" and d.route is not None and d.route.ok and "would open" in d.reason, d.reason
+
+
+def test_the_robot_looks_then_passes_and_the_ground_truth_holds():
+    (row,) = run_case(Case("side_gap", "side_gap", 0.15, SIDE_GAP, (-2.0, 0.0), (2.0, 0.0), max_steps=700),
+                      obs_every=NO_VIEWS, replan_every=NO_VIEWS, experiments=("look",))
+    assert row["plan_kind"] == "look_then_pass" and row["looked"]
+    assert row["reached"] and row["through_gap"], row
+    assert row["collisions"] == 0 and row["min_clearance_truth"] >= 0.0, row  # every tick and 4 points between
+    assert row["min_h_belief"] >= 0.0, row  # the filter on the belief as it was at each tick
+
+
+def test_a_passage_that_stays_closed_after_the_look_is_never_entered():
+    """A predictor that wrongly says the view clears every variance: the robot goes to look, the
+    belief still blocks the gap, and the replan takes the long way round the wall."""
+    (row,) = run_case(Case("wrong", "side_gap", 0.5, SIDE_GAP, (-2.0, 0.0), (2.0, 0.0), predictor="clears_all",
+                           max_steps=900), obs_every=NO_VIEWS, replan_every=NO_VIEWS, experiments=("look",))
+    assert row["plan_kind"] == "look_then_pass" and row["looked"]
+    assert row["reached"] and not row["through_gap"], row
+    assert row["collisions"] == 0 and row["min_clearance_truth"] >= 0.0, row
