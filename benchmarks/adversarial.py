@@ -353,6 +353,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--timing-only", action="store_true",
                     help="only the filter-step timing against --baseline, added to the last full run's JSON "
                          "(the episodes need no quiet machine; the timing does)")
+    ap.add_argument("--timing-rounds", type=int, default=2, help="old/new runs of the timing, alternately")
     args = ap.parse_args(argv)
     if args.timing_only:
         return timing_only(args)
@@ -387,16 +388,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     archive_previous(out)
     out.write_text(json.dumps(doc, indent=1, default=float))  # before the timing: the episodes are kept
     if args.baseline and not args.quick:
-        add_timing(doc, args.baseline)
+        add_timing(doc, args.baseline, args.timing_rounds)
         out.write_text(json.dumps(doc, indent=1, default=float))
     (out.parent / "README.md").write_text(readme(doc, args))
     print(f"wrote {out}")
     return doc
 
 
-def add_timing(doc: dict[str, Any], baseline: str) -> None:
+def add_timing(doc: dict[str, Any], baseline: str, rounds: int = 2) -> None:
     doc["load_before_timing"] = os.getloadavg()
-    doc["timing"] = timing(baseline, ("stonehenge", "donut"), n_traj=4, steps=200)
+    doc["timing"] = timing(baseline, ("stonehenge", "donut"), n_traj=4, steps=200, rounds=rounds)
     for s, t in doc["timing"]["scenes"].items():
         print(f"filter step {s}: old {t['old_median_ms']:.3f} ms, new {t['new_median_ms']:.3f} ms, "
               f"ratio {t['ratio']:.2f}")
@@ -409,7 +410,7 @@ def timing_only(args: argparse.Namespace) -> dict[str, Any]:
         raise SystemExit("--timing-only needs --baseline COMMIT")
     out = latest("adversarial", quick=False)
     doc = json.loads(out.read_text())
-    add_timing(doc, args.baseline)
+    add_timing(doc, args.baseline, args.timing_rounds)
     doc["timing"]["commit"] = RUN_COMMIT
     out.write_text(json.dumps(doc, indent=1, default=float))
     p = doc["params"]

@@ -59,11 +59,19 @@ def backup_value(model: RelativeDegree2, x: np.ndarray, barrier: Barrier, params
     return (low if seg.certified else min(low, seg.lower_bound)) - m
 
 
-def _to_segment(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:  # q, a, b [3]
-    ab = b - a
-    den = float(ab @ ab)
-    t = 0.0 if den <= 0.0 else min(max(float((q - a) @ ab) / den, 0.0), 1.0)
-    return float(np.linalg.norm(q - a - t * ab))
+def _to_segment(q: tuple[float, ...], a: tuple[float, ...], b: tuple[float, ...]) -> float:  # q, a, b: 3 floats
+    """The distance from q to the segment [a, b] (plain floats: this runs every tick, on 3-vectors)."""
+    abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    qx, qy, qz = q[0] - a[0], q[1] - a[1], q[2] - a[2]
+    den = abx * abx + aby * aby + abz * abz
+    t = 0.0 if den <= 0.0 else min(max((qx * abx + qy * aby + qz * abz) / den, 0.0), 1.0)
+    return math.sqrt((qx - t * abx) ** 2 + (qy - t * aby) ** 2 + (qz - t * abz) ** 2)
+
+
+def _stop_point(p: np.ndarray, v: np.ndarray, a: float) -> tuple[float, ...]:
+    """p + v |v| / (2 a): the end of the stopping segment."""
+    k = math.sqrt(float(v[0]) ** 2 + float(v[1]) ** 2 + float(v[2]) ** 2) / (2.0 * a)
+    return (float(p[0]) + k * float(v[0]), float(p[1]) + k * float(v[1]), float(p[2]) + k * float(v[2]))
 
 
 def segment_shift(model: RelativeDegree2, x: np.ndarray, x_next: np.ndarray, a: float) -> float:
@@ -71,9 +79,9 @@ def segment_shift(model: RelativeDegree2, x: np.ndarray, x_next: np.ndarray, a: 
     to a convex set is convex along a line, so the farthest is at one of the new segment's ends."""
     p, v = model.position(x), model.position_velocity(x)
     p1, v1 = model.position(x_next), model.position_velocity(x_next)
-    e = p + v * float(np.linalg.norm(v)) / (2.0 * a)
-    e1 = p1 + v1 * float(np.linalg.norm(v1)) / (2.0 * a)
-    return max(_to_segment(p1, p, e), _to_segment(e1, p, e))
+    a0 = (float(p[0]), float(p[1]), float(p[2]))
+    e, e1 = _stop_point(p, v, a), _stop_point(p1, v1, a)
+    return max(_to_segment((float(p1[0]), float(p1[1]), float(p1[2])), a0, e), _to_segment(e1, a0, e))
 
 
 def braking_input(model: RelativeDegree2, x: np.ndarray, params: Params, dt: float) -> np.ndarray | None:
