@@ -15,10 +15,11 @@ means, not on what is seen), so the belief after a view can be PREDICTED before 
    belief, facing the passage. For each, `predict(belief, position, yaw)` gives pos_var after
    one view; views are independent frames, so n of them are predicted by applying it n times.
    The passage is expected to open after n views when the predicted belief's h_s reaches the
-   planner's free level at every passage sample (so its search can route there). The first
-   viewpoint in `view_back`'s order that opens it within `max_looks` views.
-4. look_then_pass when start -> view (belief) + view -> goal (predicted belief) is at most
-   `min_gain` times B's length (or B does not exist); else "fallback" (B), with the reason.
+   planner's free level at every passage sample (so its search can route there). Of the
+   viewpoints that open it within `max_looks` views, the cheapest: start -> view -> goal plus the
+   hold (n views of `view_period_s`) counted in metres at cruise speed.
+4. look_then_pass when that cost is at most `min_gain` times B's length (or B does not exist);
+   else "fallback" (B), with the reason.
 
 After the look the caller replans on the belief as it has become (an ordinary plan): if the
 passage opened, that route goes through it; if not, it goes the long way. Nothing here is a
@@ -85,11 +86,12 @@ def predict_looks(belief: SplatMap, predict: Predict, view: np.ndarray, yaw: flo
 
 
 def decide(planner_for: PlannerFor, belief: SplatMap, start: np.ndarray, goal: np.ndarray, predict: Predict,
-           min_gain: float = 0.8, view_back: tuple[float, ...] = (1.0, 1.5, 2.0, 0.6, 2.5),
-           max_looks: int = 10) -> LookDecision:
+           min_gain: float = 0.8, view_back: tuple[float, ...] = (0.6, 1.0, 1.5, 2.0, 2.5),
+           max_looks: int = 10, view_period_s: float = 0.05) -> LookDecision:
     """Direct, look-then-pass or fallback from `start` to `goal` on the `belief` (module docstring).
-    `view_back`: arc lengths [m] before the passage at which viewpoints are tried, in order;
-    `max_looks`: the most views taken at a viewpoint (the robot holds there while it takes them)."""
+    `view_back`: arc lengths [m] before the passage at which viewpoints are tried; `max_looks`: the
+    most views taken at a viewpoint (the robot holds there, one view every `view_period_s`). Of the
+    viewpoints that open the passage, the cheapest: route length plus the hold in metres of cruise."""
     on_belief = planner_for(belief)
     b = on_belief.plan(start, goal)
     g = planner_for(belief.with_pos_var(None)).plan(start, goal)
@@ -107,7 +109,8 @@ def decide(planner_for: PlannerFor, belief: SplatMap, start: np.ndarray, goal: n
     passage = g.points[blocked]
     first = int(blocked[0])
     aim = passage.mean(axis=0)
-    tried = 0
+    tried, opening = 0, []  # (cost [m], viewpoint, yaw, views, to_view, through)
+    hold_m = view_period_s * on_belief.params.v_max  # a view held at the viewpoint, in metres of cruise
     for back in view_back:
         j = int(np.searchsorted(g.s, g.s[first] - back))
         if j >= first or g.s[first] - back < 0.0 or h_g[j] < on_belief.h_free:
@@ -122,17 +125,18 @@ def decide(planner_for: PlannerFor, belief: SplatMap, start: np.ndarray, goal: n
         to_view = on_belief.plan(start, view)
         through = on_after.plan(view, goal)
         look = _length(to_view) + _length(through)
-        lengths["look"] = look
-        if not math.isfinite(look):
-            continue
-        if look > min_gain * lengths["belief"]:
-            return LookDecision("fallback", b, f"the passage would open from {np.round(view, 2).tolist()}, but "
-                                f"going there and through ({look:.1f} m) saves too little on the long way "
-                                f"({lengths['belief']:.1f} m)", passage=passage, lengths=lengths)
-        return LookDecision("look_then_pass", to_view, f"the passage is expected to open after looking from "
-                            f"{np.round(view, 2).tolist()} ({look:.1f} m against {lengths['belief']:.1f} m)",
-                            through=through, viewpoint=view, yaw=yaw, n_looks=n_looks, passage=passage,
-                            lengths=lengths)
-    why = "no viewpoint free on the belief before the passage" if tried == 0 else \
-        f"none of {tried} reachable viewpoints would open the passage in {max_looks} views"
-    return LookDecision("fallback", b if b.ok else None, why, passage=passage, lengths=lengths)
+        if math.isfinite(look):
+            opening.append((look + n_looks * hold_m, view, yaw, n_looks, to_view, through))
+    if not opening:
+        why = "no viewpoint free on the belief before the passage" if tried == 0 else \
+            f"none of {tried} reachable viewpoints would open the passage in {max_looks} views"
+        return LookDecision("fallback", b if b.ok else None, why, passage=passage, lengths=lengths)
+    cost, view, yaw, n_looks, to_view, through = min(opening, key=lambda o: o[0])  # the cheapest look
+    lengths["look"] = cost
+    if cost > min_gain * lengths["belief"]:
+        return LookDecision("fallback", b, f"the passage would open from {np.round(view, 2).tolist()}, but going "
+                            f"there, looking and through ({cost:.1f} m) saves too little on the long way "
+                            f"({lengths['belief']:.1f} m)", passage=passage, lengths=lengths)
+    return LookDecision("look_then_pass", to_view, f"the passage is expected to open after {n_looks} views from "
+                        f"{np.round(view, 2).tolist()} ({cost:.1f} m with the views against {lengths['belief']:.1f} m)",
+                        through=through, viewpoint=view, yaw=yaw, n_looks=n_looks, passage=passage, lengths=lengths)
