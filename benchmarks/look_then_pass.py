@@ -44,9 +44,9 @@ from benchmarks.results import archive_previous, latest
 from shared.maps.scenes import make_scene
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
-from shared.perception.belief import MapBelief, observe_pos_var
+from shared.perception.belief import MapBelief, ViewPredictor
 from shared.perception.eig import ViewModel
-from shared.planning.lookpass import LookDecision, decide
+from shared.planning.lookpass import LookDecision, Predict, decide
 from shared.planning.path import Plan, Planner
 from shared.planning.tracker import PathTracker
 from shared.safety.barrier import SafetyBarrier
@@ -89,6 +89,11 @@ def prior(m: SplatMap, sigma: float, region: tuple[float, float, float, float]) 
     x, y, wx, wy = region
     near = (np.abs(mu[:, 0] - x) < wx) & (np.abs(mu[:, 1] - y) < wy) & (mu[:, 2] > 0.05)
     return np.where(near, sigma ** 2, 1e-4)
+
+
+def clears_all(m: SplatMap, position: np.ndarray, yaw: float, n_views: int) -> np.ndarray:
+    """A predictor that is wrong on purpose: any view clears every variance."""
+    return np.zeros(len(m), dtype=np.float32)
 
 
 def planner_factory(prm: Params, height: float) -> Callable[[SplatMap], Planner]:
@@ -183,12 +188,7 @@ def run_case(case: Case, prm: Params | None = None, obs_every: int = 4, replan_e
         decision = None
         t0 = time.perf_counter()
         if experiment == "look":
-            if case.predictor == "fisher":
-                def predict(m: SplatMap, p: np.ndarray, yaw: float) -> np.ndarray:
-                    return observe_pos_var(m, VIEW.camera(p, yaw))[0]
-            else:
-                def predict(m: SplatMap, p: np.ndarray, yaw: float) -> np.ndarray:
-                    return np.zeros(len(m))
+            predict: Predict = ViewPredictor(VIEW) if case.predictor == "fisher" else clears_all
             decision = decide(planner_for, belief.map, start, goal, predict)
         decide_s = time.perf_counter() - t0
         out = fly(belief, truth, start, goal, prm, planner_for, decision, case.region, case.max_steps, obs_every,

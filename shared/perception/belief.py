@@ -133,6 +133,49 @@ def observe_pos_var(m: SplatMap, camera: Camera, *, sigma_y: float = SIGMA_Y,
     return post, Observation(ids, informed, float("nan"), before, after)
 
 
+class ViewPredictor:
+    """The belief after n views from one pose, predicted before the robot flies there
+    (shared.planning.lookpass): the Fisher of the means depends on the view and on the map's
+    geometry (means, shapes, opacities, colours), not on pos_var, so it is rendered once per pose
+    and n views from it add n times that Fisher (independent frames; the mean-precision update is
+    linear: the same result as observe_pos_var applied n times, up to its float32 rounding)."""
+
+    def __init__(self, view: ViewModel = ViewModel(), *, sigma_y: float = SIGMA_Y,
+                 depth_weight: float = DEFAULT_DEPTH_WEIGHT, max_poses: int = 64) -> None:
+        self.view = view
+        self.sigma_y = float(sigma_y)
+        self.depth_weight = float(depth_weight)
+        self.max_poses = int(max_poses)
+        self._fisher: dict[tuple[int, float, float, float, float], np.ndarray] = {}
+        self.renders = 0
+
+    def fisher(self, m: SplatMap, position: np.ndarray, yaw: float) -> np.ndarray:  # -> [N, 3]
+        """The diagonal Fisher of the means [N, 3] of one view from (position, yaw) (0 outside it)."""
+        p = np.asarray(position, dtype=np.float64)
+        key = (id(m.means), round(float(p[0]), 6), round(float(p[1]), 6), round(float(p[2]), 6), round(float(yaw), 9))
+        got = self._fisher.get(key)
+        if got is not None:
+            return got
+        camera = self.view.camera(p, float(yaw))
+        ids = frustum_ids(camera, m.means)
+        F = np.zeros((len(m), 3))
+        if len(ids):
+            F[ids] = means_fisher(m, camera, ids, depth_weight=self.depth_weight).numpy()
+        if len(self._fisher) >= self.max_poses:
+            self._fisher.pop(next(iter(self._fisher)))
+        self._fisher[key] = F
+        self.renders += 1
+        return F
+
+    def __call__(self, m: SplatMap, position: np.ndarray, yaw: float, n_views: int = 1) -> np.ndarray:
+        """pos_var [N] float32 of belief m after n_views views from (position, yaw)."""
+        if n_views < 0:
+            raise ValueError(f"n_views: expected a count >= 0, got {n_views}")
+        prior = np.zeros(len(m)) if m.pos_var is None else m.pos_var.astype(np.float64)
+        post = posterior_pos_var(prior, n_views * self.fisher(m, position, yaw), self.sigma_y).astype(np.float32)
+        return np.minimum(post, prior.astype(np.float32))
+
+
 class MapBelief:
     """The belief map of a run: fixed means, initial variance v0 [N] and accumulated Fisher H [N, 10].
 

@@ -12,8 +12,9 @@ means, not on what is seen), so the belief after a view can be PREDICTED before 
    route looking could at best open). G not shorter than B by `min_gain`: "direct" (B).
 2. The passage: G's samples whose exact belief h_s is below the planner's check level.
 3. Viewpoints: samples of G before the passage, `view_back` metres of arc back, free on the
-   belief, facing the passage. For each, `predict(belief, position, yaw)` gives pos_var after
-   one view; views are independent frames, so n of them are predicted by applying it n times.
+   belief, facing the passage. For each, `predict(belief, position, yaw, n)` gives pos_var after
+   n views from there (independent frames: their Fisher adds, so one render per pose serves
+   every n: shared.perception.belief.ViewPredictor).
    The passage is expected to open after n views when the predicted belief's h_s reaches the
    planner's free level at every passage sample (so its search can route there). Of the
    viewpoints that open it within `max_looks` views, the cheapest: start -> view -> goal plus the
@@ -42,8 +43,8 @@ from shared.planning.path import Plan, Planner
 PlanKind = Literal["direct", "look_then_pass", "fallback"]
 PLAN_KINDS: tuple[str, ...] = ("direct", "look_then_pass", "fallback")
 PlannerFor = Callable[[SplatMap], Planner]  # a map (a belief) -> a planner on it
-# (belief, position [3], yaw) -> pos_var [N] after one view from there
-Predict = Callable[[SplatMap, np.ndarray, float], np.ndarray]
+# (belief, position [3], yaw, n) -> pos_var [N] after n views from there (e.g. shared.perception.belief.ViewPredictor)
+Predict = Callable[[SplatMap, np.ndarray, float, int], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -76,9 +77,8 @@ def predict_looks(belief: SplatMap, predict: Predict, view: np.ndarray, yaw: flo
     """The fewest views (<= max_looks) from `view` after which the predicted belief frees every
     passage sample (h_s >= the planner's free level, so its search can route there): (n, that
     belief, a planner on it); n = 0 when none does."""
-    m = belief
     for n in range(1, max_looks + 1):
-        m = m.with_pos_var(np.asarray(predict(m, view, yaw), dtype=np.float32))
+        m = belief.with_pos_var(np.asarray(predict(belief, view, yaw, n), dtype=np.float32))
         planner = planner_for(m)
         if float(np.min(planner.barrier.h_many(passage))) >= planner.h_free:
             return n, m, planner

@@ -11,7 +11,7 @@ import pytest
 from benchmarks.look_then_pass import SIDE_GAP, Case, planner_factory, prior, run_case
 from shared.maps.scenes import make_scene
 from shared.params import Params
-from shared.perception.belief import MapBelief, observe_pos_var
+from shared.perception.belief import MapBelief, ViewPredictor, observe_pos_var
 from shared.perception.eig import ViewModel
 from shared.planning.lookpass import decide
 
@@ -30,10 +30,21 @@ def _decide(scene, sigma: float):
     h = scene.fly_height
     planner_for = planner_factory(PRM, h)
 
-    def predict(m, p, yaw):
-        return observe_pos_var(m, VIEW.camera(p, yaw))[0]
-    return decide(planner_for, belief.map, np.array([-2.0, 0.0, h]), np.array([2.0, 0.0, h]), predict), \
+    return decide(planner_for, belief.map, np.array([-2.0, 0.0, h]), np.array([2.0, 0.0, h]), ViewPredictor(VIEW)), \
         belief, planner_for
+
+
+def test_n_predicted_views_are_n_views_applied_one_after_the_other(scene):
+    belief = MapBelief(scene.map, prior(scene.map, 0.15, SIDE_GAP), view=VIEW)
+    pose, yaw = np.array([-1.0, 0.9, scene.fly_height]), 0.6
+    predictor = ViewPredictor(VIEW)
+    m = belief.map
+    for _ in range(3):
+        m = m.with_pos_var(observe_pos_var(m, VIEW.camera(pose, yaw))[0])
+    predicted = predictor(belief.map, pose, yaw, 3)
+    assert predictor.renders == 1
+    np.testing.assert_allclose(predicted, m.pos_var, rtol=1e-5, atol=1e-12)
+    assert (predicted < belief.map.pos_var).sum() > 100  # the view sees the gap's edges
 
 
 def test_a_gap_closed_by_uncertainty_is_worth_a_look(scene):
