@@ -10,6 +10,8 @@ map), and on an interval [f_i, f_i+1] of length w = (f_i+1 - f_i) d,
     lb_i = (h_i + h_i+1 - G w) / 2 >= T   with G = lip(T)   proves   h >= T on it
 
 (if h fell below T inside, h >= T between each end and its crossing, so h_i + h_i+1 - 2T <= G w).
+G is the smaller of the map-wide bound and the barrier's bound on this very segment
+(`segment_lipschitz`: the splats near it; the map-wide one is set by its worst splat anywhere).
 Every interval whose lb_i is below the target  T = min(min_j h_j - tol, h_margin + skip)  is split
 (into as many pieces as that bound asks for, at most SPLIT_MAX per round) until none is. Then
 min_f h(f) >= T: the sampled minima carry the rows, and the true minimum is within tol of them (or
@@ -62,6 +64,7 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
     tol + slack (h_min - margin)^+ below the sampled minimum h_min (nor below margin + skip) lies
     between two of them (module docstring). h0 = h(q(0)), h1 = h(q(1)) are known; ds is the first
     spacing (the gradient bound certifies far from surfaces with few samples: refined where needed)."""
+    lip = segment_lipschitz(barrier, p, p + d * vhat, lip)
     k = max(int(math.ceil(d / ds)), 2)
     fs = np.linspace(0.0, 1.0, k + 1)
     hs = np.empty(k + 1)
@@ -91,6 +94,24 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
         order = np.argsort(fs, kind="stable")
         fs, hs = fs[order], hs[order]
     return SegmentSamples(fs, hs, n_eval, False, _fallback_bound(fs, hs, d, lip), g)
+
+
+def segment_lipschitz(barrier: Barrier, a: np.ndarray, b: np.ndarray, lip: Lipschitz) -> Lipschitz:
+    """lip tightened on the segment [a, b] by the barrier's own bound there, when it has one
+    (SafetyBarrier.segment_gradient_bound: from the splats near the segment, at every level): both
+    bound |grad h_s| on the segment where h_s >= level, so their minimum does. The map-wide bound
+    is set by its worst splat anywhere (near surfaces at negative levels, 6-12 on indoor_500k, where
+    the local one is ~1.2-2): the samples' spacing grows by that factor."""
+    local = getattr(barrier, "segment_gradient_bound", None)
+    if local is None:
+        return lip
+    g_seg = float(local(a, b))
+    if not g_seg < math.inf:  # a centre on the segment (or no bound): the map-wide one alone
+        return lip
+
+    def tightened(level: float) -> float:
+        return min(lip(level), g_seg)
+    return tightened
 
 
 def _fallback_bound(fs: np.ndarray, hs: np.ndarray, d: float, lip: Lipschitz, step: float = 0.01) -> float:

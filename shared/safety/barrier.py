@@ -73,7 +73,14 @@ from typing import cast
 import numpy as np
 
 from shared.maps.splatmap import SplatMap
-from shared.safety.barrier_kernels import RES_SIZE, _barrier_h_many, _barrier_kernel, _exact_min, _risk_min_batch
+from shared.safety.barrier_kernels import (
+    RES_SIZE,
+    _barrier_h_many,
+    _barrier_kernel,
+    _exact_min,
+    _risk_min_batch,
+    _segment_slope,
+)
 from shared.safety.risk import avar_coeff, log_sum_exp_min, splat_risk
 from shared.safety.spatial_index import SpatialIndex
 
@@ -81,6 +88,7 @@ H_FLOOR = 1e-3  # [m] the relative tolerance is taken w.r.t. max(|h|, H_FLOOR)
 HINT_RANGE = 0.1  # [m] a warm start is used for moves shorter than this
 COLD_COUNT = 20_000  # the cold cut's guess of the splats near p (a guess only: the kernel raises a short cut)
 DERIV_TOL = 1e-9  # the weight share the gradient and Hessian may leave out (their error is bounded)
+SEGMENT_REACH = 0.3  # [m] segment_gradient_bound visits the splats within this (+ c s_max,k) of the segment
 
 
 @dataclass(frozen=True)
@@ -258,6 +266,25 @@ class SafetyBarrier:
         if hint[4] > 0.0:
             self._hint = ((float(hint[0]), float(hint[1]), float(hint[2])), float(hint[3]))
         return out
+
+    def segment_gradient_bound(self, a: np.ndarray, b: np.ndarray, reach: float = SEGMENT_REACH) -> float:
+        """G >= |grad h_s| at every point of the segment [a, b] (a, b [3]), from the splats near it.
+
+        grad h_s is a convex combination of the grad rho_i, and |grad rho_i|^2 = 1 + t_i^2 with
+        t_i <= c (sqrt A_i - sqrt B_i) / m_i (shared.safety.lipschitz: Bhatia-Davis, maximised over
+        u^T Sigma u + sigma^2 in [B_i, A_i]) <= c sqrt A_i / D_i, m_i = |mu_i - q| >= D_i the distance
+        from mu_i to the segment. The splats within reach + c s_max,k of it (class k) are visited;
+        any other has t_i <= c s_max,k / (reach + c s_max,k) < 1. So G = sqrt(1 + max_i t_i^2), at
+        every level of h (the map-wide lipschitz_of(level) bounds every point where h >= level:
+        the far splats set it, a large flat splat anywhere in the map; near the segment they are
+        few). inf when a splat's centre lies on the segment."""
+        a = np.asarray(a, dtype=np.float64)
+        b = np.asarray(b, dtype=np.float64)
+        if not (np.isfinite(a).all() and np.isfinite(b).all() and a.shape == b.shape == (3,)):
+            return math.inf
+        t = _segment_slope(float(a[0]), float(a[1]), float(a[2]), float(b[0]), float(b[1]), float(b[2]),
+                           float(reach), self.c, *self._args, self.index.s_geo_rows)
+        return math.sqrt(1.0 + t * t) if math.isfinite(t) else math.inf
 
     def risk_min(self, points: np.ndarray) -> np.ndarray:
         """Exact min_i rho_i per point [K, 3] -> [K] (r_min of the paper's risk mask); one

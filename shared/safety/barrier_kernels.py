@@ -8,7 +8,9 @@ forms and the exact minimum are in shared.safety.barrier_rows (re-exported here)
   splats in the cells within cut + delta2 + kappa_k (the *local count*: a certified bound of
   the truncated tail that does not grow with the map, see shared.safety.barrier);
 - `_barrier_kernel`: h, and the gradient and Hessian over the terms whose weight matters,
-  with certified bounds on the error of all three; `_barrier_h_many`: h alone at many points.
+  with certified bounds on the error of all three; `_barrier_h_many`: h alone at many points;
+- `_segment_slope`: a bound on |grad rho_i| over a whole segment from the splats near it (the
+  backup row's local gradient bound).
 
 The kernels do not allocate: the caller passes scratch buffers (candidate indices, rho values,
 weights) and grows them when a kernel reports that it needs more room.
@@ -23,7 +25,7 @@ import numpy as np
 
 from shared.safety.barrier_rows import _derivs_row, _exact_min, _far_reach, _rho_row, _risk_min_batch
 
-__all__ = ["_barrier_h_many", "_barrier_kernel", "_exact_min", "_gather", "_risk_min_batch"]
+__all__ = ["_barrier_h_many", "_barrier_kernel", "_exact_min", "_gather", "_risk_min_batch", "_segment_slope"]
 
 RES_SIZE = 20  # the kernel's result vector (see _barrier_kernel)
 
@@ -293,3 +295,61 @@ def _barrier_h_many(pts: np.ndarray, out: np.ndarray, hint: np.ndarray,  # [K, 3
         hint[0], hint[1], hint[2], hint[3], hint[4] = p0, p1, p2, res[13], 1.0
     n: int = pts.shape[0]
     return n
+
+
+@numba.njit(cache=True)
+def _seg_dist2(x0: float, x1: float, x2: float, a0: float, a1: float, a2: float,
+               u0: float, u1: float, u2: float, L: float) -> float:
+    """|x - q|^2 for the nearest q on the segment a + t u, t in [0, L] (u a unit vector)."""
+    w0, w1, w2 = x0 - a0, x1 - a1, x2 - a2
+    t = min(max(w0 * u0 + w1 * u1 + w2 * u2, 0.0), L)
+    w0 -= t * u0
+    w1 -= t * u1
+    w2 -= t * u2
+    return w0 * w0 + w1 * w1 + w2 * w2
+
+
+@numba.njit(cache=True)
+def _segment_slope(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float, reach: float, c: float,
+                   cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
+                   cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
+                   cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
+                   s_geo: np.ndarray) -> float:  # [N] the largest scale per row
+    """t_max >= c sqrt(A_i) / D_i over every splat, D_i its centre's distance to the segment [a, b]
+    and A_i = lambda_max(Sigma_i) + sigma_i^2 (so |grad rho_i| <= sqrt(1 + t_max^2) on the whole
+    segment: shared.safety.barrier.SafetyBarrier.segment_gradient_bound). The splats of class k
+    within R_k = reach + c s_max,k are visited; every other one has D_i >= R_k, so c s_max,k / R_k
+    bounds it. inf when a centre lies on the segment."""
+    ux, uy, uz = b0 - a0, b1 - a1, b2 - a2
+    L = math.sqrt(ux * ux + uy * uy + uz * uz)
+    if L > 0.0:
+        ux, uy, uz = ux / L, uy / L, uz / L
+    t_max = 0.0
+    for k in range(cls_lo.shape[0]):
+        cs = c * cls_smax[k] * (1.0 + 1e-9)
+        R = reach + cs
+        t_max = max(t_max, cs / R)  # the splats not visited
+        R2 = R * R
+        h = cls_cell[k]
+        lo0, lo1, lo2 = cls_lo[k, 0], cls_lo[k, 1], cls_lo[k, 2]
+        d0, d1, d2 = cls_dims[k, 0], cls_dims[k, 1], cls_dims[k, 2]
+        ix0 = max(0, int(math.floor((min(a0, b0) - R - lo0) / h)))
+        ix1 = min(d0 - 1, int(math.floor((max(a0, b0) + R - lo0) / h)))
+        iy0 = max(0, int(math.floor((min(a1, b1) - R - lo1) / h)))
+        iy1 = min(d1 - 1, int(math.floor((max(a1, b1) + R - lo1) / h)))
+        iz0 = max(0, int(math.floor((min(a2, b2) - R - lo2) / h)))
+        iz1 = min(d2 - 1, int(math.floor((max(a2, b2) + R - lo2) / h)))
+        if ix1 < ix0 or iy1 < iy0 or iz1 < iz0:
+            continue
+        off = cls_off[k]
+        for ix in range(ix0, ix1 + 1):
+            for iy in range(iy0, iy1 + 1):
+                base = off + (ix * d1 + iy) * d2
+                for j in range(cell_start[base + iz0], cell_start[base + iz1 + 1]):
+                    D2 = _seg_dist2(data[j, 0], data[j, 1], data[j, 2], a0, a1, a2, ux, uy, uz, L)
+                    if D2 < R2:
+                        if not D2 > 0.0:
+                            return np.inf
+                        sa = math.sqrt(s_geo[j] * s_geo[j] * (1.0 + 1e-9) + var[j]) * (1.0 + 1e-12)
+                        t_max = max(t_max, c * sa / math.sqrt(D2))
+    return t_max
