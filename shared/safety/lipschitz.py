@@ -43,7 +43,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy import ndimage
 
 from shared.safety.risk import avar_coeff, covariance_upper
 
@@ -107,8 +106,12 @@ def gradient_front(cov6: np.ndarray, var: np.ndarray,  # cov6 [N, 6] (xx xy xz y
     k = np.clip(np.where(sqrt_b >= SQRT_B_LO, k + 1.0, 0.0), 0, LEVELS).astype(np.int64)  # 0: below SQRT_B_LO
     level_b = np.concatenate([[0.0], SQRT_B_LO * np.exp(step * np.arange(LEVELS))])  # [LEVELS + 1]
     present = np.flatnonzero(np.bincount(k, minlength=LEVELS + 1))
-    best_a = np.asarray(ndimage.maximum(sqrt_a, labels=k, index=present), dtype=np.float64)
-    lb = np.minimum(level_b[present], np.asarray(ndimage.minimum(sqrt_b, labels=k, index=present)))
+    best_a = np.full(LEVELS + 1, -np.inf)  # per level its largest A and smallest B (ufunc.at: O(N), no sort)
+    np.maximum.at(best_a, k, sqrt_a)
+    min_b = np.full(LEVELS + 1, np.inf)
+    np.minimum.at(min_b, k, sqrt_b)
+    best_a = best_a[present]
+    lb = np.minimum(level_b[present], min_b[present])
     run = np.maximum.accumulate(best_a)  # a level dominated by a lower one (no smaller A) drops out
     keep = np.ones(len(best_a), dtype=bool)
     keep[1:] = run[1:] > run[:-1]

@@ -27,7 +27,7 @@ from shared.maps.mapfile import (
 )
 from shared.maps.mapformat import MapFileError
 from shared.maps.splatmap import SplatMap
-from shared.safety.risk import map_covariance_upper
+from shared.safety.index_kernels import _cell_keys, _class_bounds, _csr_starts, _largest_log_scale, _scatter_rows
 
 CLASS_FACTOR = 2.0  # size classes: s_max bins of this ratio
 _MAX_CELLS_PER_SPLAT = 8  # a class grid has at most this many cells per splat (+ 64)
@@ -72,70 +72,59 @@ class SpatialIndex:
             raise ValueError(f"class_factor: expected a ratio > 1, got {class_factor}")
         self.cell_size_arg = cell_size
         self.class_factor = float(class_factor)
-        means = splat_map.means.astype(np.float64)
-        cov6 = map_covariance_upper(splat_map.quats, splat_map.log_scales)
-        s_geo = np.exp(splat_map.log_scales.max(axis=1).astype(np.float64))  # = scales.max(axis=1)
+        means = np.ascontiguousarray(splat_map.means)  # (float32: read as float64 by the kernels)
+        log_scales = np.ascontiguousarray(splat_map.log_scales)
         n = len(means)
-        self.lo_all = means.min(axis=0)
-        self.hi_all = means.max(axis=0)
+        s_geo = np.empty(n)
+        _largest_log_scale(log_scales, s_geo)
+        s_geo = np.exp(s_geo)  # = scales.max(axis=1): lambda_max(Sigma) = s_geo^2
         s0 = max(float(s_geo.min()), 1e-9)
         cls = np.floor(np.log(np.maximum(s_geo, s0) / s0) / math.log(class_factor) + 1e-12).astype(np.int64)
-        present = np.unique(cls)
-        los: list[np.ndarray] = []
-        cells: list[float] = []
-        dims: list[np.ndarray] = []
-        offs: list[int] = []
-        counts: list[np.ndarray] = []
-        orders: list[np.ndarray] = []
-        total_cells = 0
-        for j, k in enumerate(present):
-            sel = np.flatnonzero(cls == k)
-            m = means[sel]
-            lo, hi = m.min(axis=0), m.max(axis=0)
-            ext = np.maximum(hi - lo, 1e-6)
-            smk = float(s_geo[sel].max())
+        present = np.flatnonzero(np.bincount(cls))
+        dense = np.full(int(present[-1]) + 1, -1, np.int64)
+        dense[present] = np.arange(len(present))
+        cls = dense[cls]
+        lo_k, hi_k, count_k, smax_k = _class_bounds(means, cls, s_geo, len(present))
+        self.lo_all = lo_k.min(axis=0)
+        self.hi_all = hi_k.max(axis=0)
+        cells = np.empty(len(present))
+        dims = np.empty((len(present), 3), np.int64)
+        for j in range(len(present)):
+            ext = np.maximum(hi_k[j] - lo_k[j], 1e-6)
+            n_j, smk = int(count_k[j]), float(smax_k[j])
             if j == 0 and cell_size is not None:
                 h = float(cell_size)
             else:
-                spacing = (np.prod(np.maximum(ext, 2.0 * smk)) / len(sel)) ** (1.0 / 3.0)
+                spacing = (np.prod(np.maximum(ext, 2.0 * smk)) / n_j) ** (1.0 / 3.0)
                 h = max(2.0 * smk, spacing, float(ext.max()) / 1024.0)
             while True:
                 d = np.maximum(np.ceil(ext / h).astype(np.int64) + 1, 1)
-                if np.prod(d) <= _MAX_CELLS_PER_SPLAT * len(sel) + 64:
+                if np.prod(d) <= _MAX_CELLS_PER_SPLAT * n_j + 64:
                     break
                 h *= 1.25
-            ijk = np.clip(((m - lo) / h).astype(np.int64), 0, d - 1)
-            flat = (ijk[:, 0] * d[1] + ijk[:, 1]) * d[2] + ijk[:, 2]
-            order = np.argsort(flat, kind="stable")
-            cnt = np.bincount(flat, minlength=int(np.prod(d)))
-            los.append(lo - 1e-9)
-            cells.append(h)
-            dims.append(d)
-            offs.append(total_cells + len(offs))  # each class's CSR has prod(d) + 1 entries
-            counts.append(cnt)
-            orders.append(sel[order])
-            total_cells += int(np.prod(d))
-        perm = np.concatenate(orders)
+            cells[j], dims[j] = h, d
+        n_cells = np.prod(dims, axis=1)
+        base = np.concatenate([[0], np.cumsum(n_cells)[:-1]]).astype(np.int64)  # the first key of each class
+        # the CSR by a counting sort on key = base_k + cell: the stable argsort of the key, without the sort
+        key, count = _cell_keys(means, cls, lo_k, cells, dims, base, int(n_cells.sum()))
+        del cls
+        first = np.zeros(len(count) + 1, np.int64)
+        np.cumsum(count, out=first[1:])
+        del count
+        self.order = np.empty(n, np.int64)  # data row r is splat order[r] of the map
+        self.data = np.empty((n, 9))
+        self.s_geo_rows = np.empty(n)  # the largest scale of each row [m]
+        _scatter_rows(key, first[:-1], means, np.ascontiguousarray(splat_map.quats), log_scales, s_geo, self.order,
+                      self.data, self.s_geo_rows)
+        del key
         # CSR: cell_start[off_k + c] is the first row (in `data`) of cell c of class k
-        cs = []
-        row0 = 0
-        for cnt in counts:
-            cs.append(row0 + np.concatenate([[0], np.cumsum(cnt)]))
-            row0 += int(cnt.sum())
-        self.cell_start = np.ascontiguousarray(np.concatenate(cs).astype(np.int64))
-        data = np.empty((n, 9))
-        data[:, :3] = means[perm]
-        del means
-        data[:, 3:] = cov6[perm]
-        del cov6
-        self.data = data
-        self.order = perm  # data row r is splat order[r] of the map
-        self.s_geo_rows = s_geo[perm]  # the largest scale of each row [m]
-        self.cls_lo = np.ascontiguousarray(np.array(los, dtype=np.float64).reshape(-1, 3))
-        self.cls_cell = np.array(cells, dtype=np.float64)
-        self.cls_dims = np.ascontiguousarray(np.array(dims, dtype=np.int64).reshape(-1, 3))
-        self.cls_off = np.array(offs, dtype=np.int64)
-        self.cls_count = np.array([len(o) for o in orders], dtype=np.int64)
+        self.cell_start = np.empty(len(first) - 1 + len(present), np.int64)
+        _csr_starts(first, base, n_cells, self.cell_start)
+        self.cls_lo = np.ascontiguousarray(lo_k - 1e-9)
+        self.cls_cell = cells
+        self.cls_dims = np.ascontiguousarray(dims)
+        self.cls_off = base + np.arange(len(present))  # each class's CSR has prod(d) + 1 entries
+        self.cls_count = np.array(count_k)
         self._geometry = _geometry_of(splat_map)
         self._set_scale_range(splat_map)
         self._set_var(_pos_var64(splat_map))
