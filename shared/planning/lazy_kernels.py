@@ -24,7 +24,8 @@ import math
 import numba
 import numpy as np
 
-from shared.planning.grid import _rows_near, _splat_box
+from shared.planning.grid import _risk_term, _rows_near, _splat_box
+from shared.planning.search import _walk_back
 
 
 @numba.njit(cache=True, nogil=True)
@@ -88,13 +89,7 @@ def _eval_block(h, sat, lo, res, dims, b0, b1, b2, bsz, d, var, s_geo, c, r_v, b
                     if S[a - a0, b - q0, k - k0] > stop:  # blocked already: the rest cannot free it
                         cut[a - a0, b - q0, k - k0] = True
                         continue
-                    if bb < 1e-24:
-                        bb = 1e-24
-                    q = (d[i, 3] * w0 * w0 + d[i, 6] * w1 * w1 + d[i, 8] * w2 * w2
-                         + 2.0 * (d[i, 4] * w0 * w1 + d[i, 5] * w0 * w2 + d[i, 7] * w1 * w2)) / bb
-                    rho = math.sqrt(bb) - c * math.sqrt(q + var[i]) - r_v
-                    if rho < h_cut:
-                        S[a - a0, b - q0, k - k0] += math.exp(-beta * (rho - h_cut))
+                    S[a - a0, b - q0, k - k0] += _risk_term(d, var, i, w0, w1, w2, bb, c, r_v, beta, h_cut)
     some = False
     for a in range(a0, a1 + 1):
         for b in range(q0, q1 + 1):
@@ -142,14 +137,7 @@ def _exact_voxel(F, P, a, b, k):  # type: ignore[no-untyped-def]
         w1 = d[i, 1] - (lo[1] + b * res)
         d01 = w0 * w0 + w1 * w1
         w2 = d[i, 2] - (lo[2] + k * res)
-        bb = d01 + w2 * w2
-        if bb < 1e-24:
-            bb = 1e-24
-        q = (d[i, 3] * w0 * w0 + d[i, 6] * w1 * w1 + d[i, 8] * w2 * w2
-             + 2.0 * (d[i, 4] * w0 * w1 + d[i, 5] * w0 * w2 + d[i, 7] * w1 * w2)) / bb
-        rho = math.sqrt(bb) - c * math.sqrt(q + var[i]) - r_v
-        if rho < h_cut:
-            S += math.exp(-beta * (rho - h_cut))
+        S += _risk_term(d, var, i, w0, w1, w2, d01 + w2 * w2, c, r_v, beta, h_cut)
     h[a, b, k] = h_cut - math.log1p(S) / beta
     sat[a, b, k] = False
     cnt[1] += 1
@@ -314,19 +302,7 @@ def _astar_lazy(F, P, blocked, pen, pen_done, offs, dist, start, goal, max_expan
                         heapq.heappush(heap, (cost + h_weight * hh, w))
     if not closed[t]:
         return np.empty((0, 3), dtype=np.int64), expanded
-    count = 0
-    v = t
-    while v != -1:
-        count += 1
-        v = parent[v]
-    out = np.empty((count, 3), dtype=np.int64)
-    v = t
-    for q in range(count - 1, -1, -1):
-        out[q, 2] = v % nz
-        out[q, 1] = (v // nz) % ny
-        out[q, 0] = v // (ny * nz)
-        v = parent[v]
-    return out, expanded
+    return _walk_back(parent, t, ny, nz), expanded
 
 
 @numba.njit(cache=True, nogil=True)

@@ -66,7 +66,13 @@ def _astar(free, penalty, start, goal, res, max_expand, h_weight):  # type: igno
                         heapq.heappush(heap, (cost + h_weight * hh, w))
     if not closed[t]:
         return np.empty((0, 3), dtype=np.int64), expanded
-    # walk back
+    return _walk_back(parent, t, ny, nz), expanded
+
+
+@numba.njit(cache=True, nogil=True)
+def _walk_back(parent: np.ndarray,  # [nx ny nz] int64: the flat voxel each was reached from, -1 at the start
+               t: int, ny: int, nz: int) -> np.ndarray:  # [K, 3] int64
+    """The voxels from the start to flat voxel t, following parent back from t (A*'s path)."""
     count = 0
     v = t
     while v != -1:
@@ -79,7 +85,7 @@ def _astar(free, penalty, start, goal, res, max_expand, h_weight):  # type: igno
         out[q, 1] = (v // nz) % ny
         out[q, 0] = v // (ny * nz)
         v = parent[v]
-    return out, expanded
+    return out
 
 
 def clearance_penalty(clearance: np.ndarray, clear_pref: float, w_clear: float) -> np.ndarray:
