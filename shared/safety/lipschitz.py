@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.safety.lipschitz_kernels import _front_levels
 from shared.safety.risk import avar_coeff, covariance_upper
 
 
@@ -83,40 +84,26 @@ def gradient_front(cov6: np.ndarray, var: np.ndarray,  # cov6 [N, 6] (xx xy xz y
     """The front of a map's splats from their covariances' upper triangles and pos_var. sqrt(B)
     is rounded down onto LEVELS log levels (smaller B only raises the bound: still rigorous), and
     each level keeps its largest A: O(N), no sort (2M splats in a fraction of a second)."""
-    xx, xy, xz, yy, yz, zz = (cov6[:, k] for k in range(6))
     if lam_max is None:
-        lam_max = _lambda_max(xx, xy, xz, yy, yz, zz)
-    tr = xx + yy + zz
-    det = xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz) + xz * (xy * yz - yy * xz)
-    rest = np.maximum(tr - lam_max, 0.0)  # lambda_min + lambda_mid
-    with np.errstate(divide="ignore", invalid="ignore"):
-        prod = np.where(lam_max > 0.0, np.maximum(det, 0.0) / lam_max, 0.0)  # lambda_min lambda_mid
-        # the smaller root of z^2 - rest z + prod (the stable form), less the determinant's
-        # round-off (<~ 1e-14 lambda_max^3, over lambda_max rest): a lower bound of lambda_min
-        root = np.sqrt(np.maximum(rest * rest - 4.0 * prod, 0.0))
-        lam_min = np.where(rest > 0.0, 2.0 * prod / np.where(rest > 0.0, rest + root, 1.0), 0.0)
-        round_off = np.where(rest > 0.0, 1e-14 * lam_max * lam_max / np.where(rest > 0.0, rest, 1.0), 0.0)
-        lam_min = lam_min * (1.0 - 1e-9) - round_off
-    lam_min = np.clip(lam_min, 0.0, lam_max)
-    sqrt_a = np.sqrt(lam_max + var)
-    sqrt_b = np.sqrt(lam_min + var)
+        lam_max = _lambda_max(*(cov6[:, k] for k in range(6)))
+    # per splat: lambda_min as the smaller root of z^2 - (tr - lambda_max) z + det / lambda_max (the
+    # stable form), less the determinant's round-off (<~ 1e-14 lambda_max^3, over lambda_max (tr -
+    # lambda_max)): a lower bound; then sqrt A, sqrt B (one numba pass: lipschitz_kernels),
+    # and each row's level (0: below SQRT_B_LO), each level's largest A and smallest B
     step = math.log(SQRT_B_HI / SQRT_B_LO) / (LEVELS - 1)
-    with np.errstate(divide="ignore"):
-        k = np.floor(np.log(np.maximum(sqrt_b, 1e-300) / SQRT_B_LO) / step)
-    k = np.clip(np.where(sqrt_b >= SQRT_B_LO, k + 1.0, 0.0), 0, LEVELS).astype(np.int64)  # 0: below SQRT_B_LO
+    best_a, min_b = np.full(LEVELS + 1, -np.inf), np.full(LEVELS + 1, np.inf)
+    count = np.zeros(LEVELS + 1, np.int64)
+    _front_levels(cov6, np.ascontiguousarray(var, dtype=np.float64), np.ascontiguousarray(lam_max, dtype=np.float64),
+                  SQRT_B_LO, step, best_a, min_b, count)
     level_b = np.concatenate([[0.0], SQRT_B_LO * np.exp(step * np.arange(LEVELS))])  # [LEVELS + 1]
-    present = np.flatnonzero(np.bincount(k, minlength=LEVELS + 1))
-    best_a = np.full(LEVELS + 1, -np.inf)  # per level its largest A and smallest B (ufunc.at: O(N), no sort)
-    np.maximum.at(best_a, k, sqrt_a)
-    min_b = np.full(LEVELS + 1, np.inf)
-    np.minimum.at(min_b, k, sqrt_b)
+    present = np.flatnonzero(count)
     best_a = best_a[present]
     lb = np.minimum(level_b[present], min_b[present])
     run = np.maximum.accumulate(best_a)  # a level dominated by a lower one (no smaller A) drops out
     keep = np.ones(len(best_a), dtype=bool)
     keep[1:] = run[1:] > run[:-1]
     return GradientFront(np.ascontiguousarray(best_a[keep] * (1.0 + 1e-12)), np.ascontiguousarray(lb[keep]),
-                         len(sqrt_a))
+                         len(cov6))
 
 
 def _lambda_max(xx: np.ndarray, xy: np.ndarray, xz: np.ndarray, yy: np.ndarray, yz: np.ndarray,

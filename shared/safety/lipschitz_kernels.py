@@ -1,0 +1,68 @@
+"""The per-splat pass of shared.safety.lipschitz.gradient_front in one numba loop.
+
+`_sqrt_ab` gives sqrt A = sqrt(lambda_max + sigma^2) and sqrt B = sqrt(lambda_min + sigma^2) of
+one splat, lambda_min the smaller root of z^2 - (tr - lambda_max) z + det / lambda_max less its
+round-off margin (lipschitz's docstring): the numpy expressions it replaced, term for term and in
+their order (the same numbers, tests/safety/test_lipschitz_kernels.py). `_front_levels` takes
+every row's level and keeps each level's largest sqrt A and smallest sqrt B in the same loop,
+without the ~30 temporary [N] arrays of the numpy pass (6M splats: ~0.1 s).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sqrt_ab(xx: float, xy: float, xz: float, yy: float, yz: float, zz: float, lm: float,
+             v: float) -> tuple[float, float]:
+    """(sqrt A, sqrt B) of the splat with covariance (xx xy xz yy yz zz), lambda_max lm, pos_var v."""
+    tr = xx + yy + zz
+    det = xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz) + xz * (xy * yz - yy * xz)
+    rest = max(tr - lm, 0.0)  # lambda_min + lambda_mid
+    prod = max(det, 0.0) / lm if lm > 0.0 else 0.0  # lambda_min lambda_mid
+    root = math.sqrt(max(rest * rest - 4.0 * prod, 0.0))
+    lam_min = 2.0 * prod / (rest + root) if rest > 0.0 else 0.0
+    round_off = 1e-14 * lm * lm / rest if rest > 0.0 else 0.0
+    lam_min = lam_min * (1.0 - 1e-9) - round_off
+    lam_min = min(max(lam_min, 0.0), lm)
+    return math.sqrt(lm + v), math.sqrt(lam_min + v)
+
+
+@numba.njit(cache=True, nogil=True)
+def _front_rows(cov6: np.ndarray,  # [N, >=6] (xx xy xz yy yz zz) in columns 0..5
+                var: np.ndarray,  # [N] float64
+                lam_max: np.ndarray,  # [N] float64: lambda_max (an upper bound)
+                sqrt_a: np.ndarray,  # [N] float64, written
+                sqrt_b: np.ndarray,  # [N] float64, written
+                ) -> None:
+    """_sqrt_ab of every row (the per-row values, for the tests)."""
+    for i in range(cov6.shape[0]):
+        sqrt_a[i], sqrt_b[i] = _sqrt_ab(cov6[i, 0], cov6[i, 1], cov6[i, 2], cov6[i, 3], cov6[i, 4], cov6[i, 5],
+                                        lam_max[i], var[i])
+
+
+@numba.njit(cache=True, nogil=True)
+def _front_levels(cov6: np.ndarray,  # [N, >=6] (xx xy xz yy yz zz) in columns 0..5
+                  var: np.ndarray,  # [N] float64
+                  lam_max: np.ndarray,  # [N] float64: lambda_max (an upper bound)
+                  b_lo: float, step: float,  # the levels: sqrt B >= b_lo exp(step (k - 1)) at level k >= 1
+                  best_a: np.ndarray,  # [L + 1] float64 (-inf): the largest sqrt A of each level, updated
+                  min_b: np.ndarray,  # [L + 1] float64 (+inf): the smallest sqrt B of each level, updated
+                  count: np.ndarray,  # [L + 1] int64 (0): the rows of each level, updated
+                  ) -> None:
+    """Each row's (sqrt A, sqrt B) and level k (sqrt B rounded down onto the log levels; 0 below
+    b_lo, at most L), and per level the largest sqrt A, the smallest sqrt B and the count."""
+    top = float(best_a.shape[0] - 1)
+    for i in range(cov6.shape[0]):
+        sa, sb = _sqrt_ab(cov6[i, 0], cov6[i, 1], cov6[i, 2], cov6[i, 3], cov6[i, 4], cov6[i, 5], lam_max[i], var[i])
+        kf = np.floor(math.log(max(sb, 1e-300) / b_lo) / step) + 1.0 if sb >= b_lo else 0.0
+        k = int(min(max(kf, 0.0), top))
+        if sa > best_a[k]:
+            best_a[k] = sa
+        if sb < min_b[k]:
+            min_b[k] = sb
+        count[k] += 1
