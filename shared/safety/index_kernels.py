@@ -137,3 +137,30 @@ def _csr_starts(first: np.ndarray,  # [n_keys + 1] int64: the exclusive prefix s
     for k in range(base.shape[0]):
         for c in range(n_cells[k] + 1):
             out[base[k] + k + c] = first[base[k] + c]
+
+
+@numba.njit(cache=True, nogil=True)
+def _variance_rows(order: np.ndarray,  # [N] int64: data row r is splat order[r]
+                   pos_var: np.ndarray,  # [N] (map order; float32 or float64)
+                   s_geo_rows: np.ndarray,  # [N]
+                   cls_count: np.ndarray,  # [K] int64: the rows of each class, in row order
+                   var: np.ndarray,  # [N] float64, written: pos_var per row
+                   cls_smax: np.ndarray,  # [K] float64, written: max over the class of sqrt(s_geo^2 + var)
+                   ) -> tuple[float, int]:
+    """The variance part of the index in one pass; returns (the smallest var, the first splat
+    whose pos_var is not finite and >= 0, or -1)."""
+    r = 0
+    v_min = math.inf
+    bad = -1
+    for k in range(cls_count.shape[0]):
+        m = -math.inf
+        for _ in range(cls_count[k]):
+            v = np.float64(pos_var[order[r]])
+            if not (0.0 <= v < math.inf) and (bad < 0 or order[r] < bad):
+                bad = order[r]
+            var[r] = v
+            v_min = min(v_min, v)
+            m = max(m, math.sqrt(s_geo_rows[r] * s_geo_rows[r] + v))
+            r += 1
+        cls_smax[k] = m
+    return v_min, bad

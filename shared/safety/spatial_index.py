@@ -27,15 +27,22 @@ from shared.maps.mapfile import (
 )
 from shared.maps.mapformat import MapFileError
 from shared.maps.splatmap import SplatMap
-from shared.safety.index_kernels import _cell_keys, _class_bounds, _csr_starts, _largest_log_scale, _scatter_rows
+from shared.safety.index_kernels import (
+    _cell_keys,
+    _class_bounds,
+    _csr_starts,
+    _largest_log_scale,
+    _scatter_rows,
+    _variance_rows,
+)
 
 CLASS_FACTOR = 2.0  # size classes: s_max bins of this ratio
 _MAX_CELLS_PER_SPLAT = 8  # a class grid has at most this many cells per splat (+ 64)
 
 
 def _pos_var64(splat_map: SplatMap) -> np.ndarray:
-    """pos_var [N] as float64 (zeros when the map has none)."""
-    return np.zeros(len(splat_map)) if splat_map.pos_var is None else splat_map.pos_var.astype(np.float64)
+    """pos_var [N] (zeros when the map has none; float32 as stored: the kernels read it as float64)."""
+    return np.zeros(len(splat_map)) if splat_map.pos_var is None else np.asarray(splat_map.pos_var)
 
 
 _STRUCTURE = ("cell_start", "data", "order", "s_geo_rows", "cls_lo", "cls_cell", "cls_dims", "cls_off", "cls_count",
@@ -164,14 +171,16 @@ class SpatialIndex:
         self.s_geo_max = float(self.s_geo_rows.max())
 
     def _set_var(self, pos_var: np.ndarray) -> None:
-        """The variance part from pos_var [N] (float64, map order)."""
-        self.var = np.ascontiguousarray(pos_var[self.order])
-        starts = np.concatenate([[0], np.cumsum(self.cls_count)[:-1]])
-        s_rows = np.sqrt(self.s_geo_rows ** 2 + self.var)
-        self.cls_smax = np.maximum.reduceat(s_rows, starts)
+        """The variance part from pos_var [N] (map order; read as float64), in one pass."""
+        var, cls_smax = np.empty(self.n_splats), np.empty(self.n_classes)
+        v_min, bad = _variance_rows(self.order, np.ascontiguousarray(pos_var), self.s_geo_rows, self.cls_count, var,
+                                    cls_smax)
+        if bad >= 0:
+            raise ValueError(f"pos_var: expected finite values >= 0, got {float(pos_var[bad])} at splat {bad}")
+        self.var, self.cls_smax = var, cls_smax
         self.s_max = float(self.cls_smax.max())
         # s_i(p) = sqrt(u^T Sigma_i u + sigma_i^2) >= s_lo for every splat and direction
-        self.s_lo = math.sqrt(self.s_min_geo ** 2 + float(self.var.min()))
+        self.s_lo = math.sqrt(self.s_min_geo ** 2 + v_min)
 
     # -- the geometry and pos_var-only updates ----------------------------------------------
     def same_geometry(self, splat_map: SplatMap) -> bool:
@@ -180,7 +189,9 @@ class SpatialIndex:
 
     def with_pos_var(self, pos_var: np.ndarray | None) -> SpatialIndex:
         """This index's structure (shared, not copied) with another pos_var [N] (map order)."""
-        pv = np.zeros(self.n_splats) if pos_var is None else np.asarray(pos_var, dtype=np.float64)
+        pv = np.zeros(self.n_splats) if pos_var is None else np.asarray(pos_var)
+        if pv.dtype not in (np.float32, np.float64):  # (float32 as a map stores it: read as float64)
+            pv = pv.astype(np.float64)
         if pv.shape != (self.n_splats,):
             raise ValueError(f"pos_var: expected [{self.n_splats}], got {list(pv.shape)}")
         out = copy.copy(self)

@@ -99,3 +99,19 @@ def test_build_matches_the_numpy_build(name: str, splat_map: SplatMap, cell: flo
     s_rows = np.sqrt(ref["s_geo_rows"] ** 2 + pv[ref["order"]])
     starts = np.concatenate([[0], np.cumsum(ref["cls_count"])[:-1]])
     assert np.array_equal(ix.cls_smax, np.maximum.reduceat(s_rows, starts))
+
+
+def test_with_pos_var_rejects_bad_variances_and_changes_nothing() -> None:
+    m = make_scene("trained_100k", n_splats=3000).map
+    ix = SpatialIndex(m)
+    var, smax = ix.var.copy(), ix.cls_smax.copy()
+    for bad in (np.nan, -1e-6, np.inf):
+        pv = np.full(len(m), 1e-4)
+        pv[17] = bad
+        with pytest.raises(ValueError, match="pos_var: expected finite values >= 0.*at splat 17"):
+            ix.with_pos_var(pv)
+    assert np.array_equal(ix.var, var) and np.array_equal(ix.cls_smax, smax)
+    pv = np.linspace(0.0, 1e-3, len(m))
+    ix1 = ix.with_pos_var(pv.astype(np.float32))
+    assert np.array_equal(ix1.var, pv.astype(np.float32).astype(np.float64)[ix.order])
+    assert ix1.s_lo == math.sqrt(ix.s_min_geo ** 2 + 0.0)
