@@ -52,6 +52,17 @@ and H. Both bounds are returned
 (`grad_error_bound`, `hess_error_bound`) and tested against the float64 brute force
 (tests/safety/test_barrier_surrounded.py); docs/design/maths.md derives them.
 
+The trajectory cache (issue 31 item 2). Along a trajectory (and along the backup row's samples,
+all within the stopping distance of p) the same splats are gathered again and again. The
+evaluator keeps, per thread, the candidates of one ball: every splat of class k within
+cut_c + kappa_k + delta of the point q where it was built, and n_box over the cells within
+cut_c + delta2 + kappa_k + delta of q. A point p with |p - q| <= delta and a cut <= cut_c
+evaluates the held candidates within cut + kappa_k of it and nothing else: every splat within
+cut + kappa_k of p is held, and every splat within cut + delta2 + kappa_k of p is counted (a
+larger local count: the tail bound above still holds, for a slightly larger cut). Any other
+point, or a cut above cut_c, rebuilds it there (cut_c = cut + 2 delta + 1e-3: the warm start's
+cut after a move of up to delta). `cache_delta` = 0 turns it off.
+
 `risk_min` (exact min_i rho_i) uses the same classes: any splat of class k with
 rho_i < r has |mu_i - p| < r + kappa_k, so scanning each class within best + kappa_k
 (best = the smallest rho found so far) finds the exact minimum. It is batched over points
@@ -74,6 +85,11 @@ import numpy as np
 
 from shared.maps.splatmap import SplatMap
 from shared.safety.barrier_kernels import (
+    C_BUILDS,
+    C_DELTA,
+    C_HITS,
+    C_SIZE,
+    C_VALID,
     RES_SIZE,
     _barrier_h_many,
     _barrier_kernel,
@@ -88,6 +104,7 @@ H_FLOOR = 1e-3  # [m] the relative tolerance is taken w.r.t. max(|h|, H_FLOOR)
 HINT_RANGE = 0.1  # [m] a warm start is used for moves shorter than this
 COLD_COUNT = 20_000  # the cold cut's guess of the splats near p (a guess only: the kernel raises a short cut)
 DERIV_TOL = 1e-9  # the weight share the gradient and Hessian may leave out (their error is bounded)
+CACHE_DELTA = 0.03  # [m] the trajectory cache serves the points within this of where it was built
 SEGMENT_REACH = 0.3  # [m] segment_gradient_bound visits the splats within this (+ c s_max,k) of the segment
 
 
@@ -137,17 +154,25 @@ class BruteForceBarrier:
 
 
 class _Scratch(threading.local):
-    def __init__(self) -> None:
+    def __init__(self, cache_delta: float) -> None:
         self.idx = np.empty(4096, np.int64)
         self.rho = np.empty(4096, np.float64)
         self.ew = np.empty(4096, np.float64)
         self.res = np.empty(RES_SIZE, np.float64)
+        # the trajectory cache (barrier_kernels._cache_ready): candidate rows, their kappa_k, state
+        self.crows = np.empty(4096, np.int64)
+        self.ckap = np.empty(4096, np.float64)
+        self.cst = np.zeros(C_SIZE, np.float64)
+        self.cst[C_DELTA] = cache_delta
 
     def grow(self, need: int, n_splats: int) -> None:
         size = min(max(need + need // 2, 2 * len(self.idx)), n_splats + 1)
         self.idx = np.empty(size, np.int64)
         self.rho = np.empty(size, np.float64)
         self.ew = np.empty(size, np.float64)
+        self.crows = np.empty(size, np.int64)
+        self.ckap = np.empty(size, np.float64)
+        self.cst[C_VALID] = 0.0
 
 
 class SafetyBarrier:
@@ -155,7 +180,8 @@ class SafetyBarrier:
     `BruteForceBarrier` above."""
 
     def __init__(self, splat_map: SplatMap | None, eps: float, beta: float, r_v: float, tol: float = 1e-9,
-                 index: SpatialIndex | None = None, deriv_tol: float = DERIV_TOL) -> None:
+                 index: SpatialIndex | None = None, deriv_tol: float = DERIV_TOL,
+                 cache_delta: float = CACHE_DELTA) -> None:
         if index is None and (splat_map is None or len(splat_map) == 0):
             raise ValueError("splat_map: the map has no splats")
         if not (beta > 0 and math.isfinite(beta)):
@@ -164,6 +190,8 @@ class SafetyBarrier:
             raise ValueError(f"tol: expected a positive tolerance, got {tol}")
         if not 0 <= deriv_tol < 1:
             raise ValueError(f"deriv_tol: expected a share in [0, 1), got {deriv_tol}")
+        if not (0.0 <= cache_delta < math.inf):
+            raise ValueError(f"cache_delta: expected a distance >= 0 [m] (0: no cache), got {cache_delta}")
         self.deriv_tol = float(deriv_tol)
         self.eps, self.beta, self.r_v, self.tol = float(eps), float(beta), float(r_v), float(tol)
         self.c = avar_coeff(eps)
@@ -175,14 +203,20 @@ class SafetyBarrier:
         # the local count's outer radius: the (N - n_box) splats beyond it weigh <= 1 splat at the cut
         self._delta2 = math.log(max(self.n_splats, 2)) / self.beta
         self._log_n_cold = math.log(min(self.n_splats, COLD_COUNT))
-        self._scratch = _Scratch()
+        self._scratch = _Scratch(float(cache_delta))
         self._hint: tuple[tuple[float, float, float], float] | None = None  # (last p, the cut it needed)
 
     @classmethod
     def from_index(cls, index: SpatialIndex, eps: float, beta: float, r_v: float, tol: float = 1e-9,
-                   deriv_tol: float = DERIV_TOL) -> SafetyBarrier:
+                   deriv_tol: float = DERIV_TOL, cache_delta: float = CACHE_DELTA) -> SafetyBarrier:
         """A barrier over an existing index (parameters change, the map does not)."""
-        return cls(None, eps, beta, r_v, tol, index=index, deriv_tol=deriv_tol)
+        return cls(None, eps, beta, r_v, tol, index=index, deriv_tol=deriv_tol, cache_delta=cache_delta)
+
+    @property
+    def cache_stats(self) -> tuple[int, int]:
+        """(rebuilds, hits) of this thread's trajectory cache."""
+        cst = self._scratch.cst
+        return int(cst[C_BUILDS]), int(cst[C_HITS])
 
     def _cold_cut(self, p: np.ndarray) -> float:
         """A first cut level: the exact min rho plus the margin for COLD_COUNT splats (the
@@ -209,7 +243,8 @@ class SafetyBarrier:
         while True:
             _barrier_kernel(p0, p1, p2, cut, self.beta, self.c, self.r_v, self.tol, H_FLOOR, self.n_splats,
                             self._delta2, self.deriv_tol, ix.s_lo, ix.s_geo_max, *self._args,
-                            ix.lo_all, ix.hi_all, self._kap_min, sc.idx, sc.rho, sc.ew, sc.res)
+                            ix.lo_all, ix.hi_all, self._kap_min, sc.idx, sc.rho, sc.ew, sc.res,
+                            sc.crows, sc.ckap, sc.cst)
             r = sc.res
             if r[15] < 0:  # grow the scratch buffers and retry
                 sc.grow(int(-r[15]), self.n_splats)
@@ -239,6 +274,7 @@ class SafetyBarrier:
         self.evaluate(p)
         self.h_many(np.stack([p, p + 0.01]))
         self.risk_min(p[None, :])
+        self.segment_gradient_bound(p, p + 0.01)
         self._hint = hint
         return time.perf_counter() - t0
 
@@ -258,7 +294,8 @@ class SafetyBarrier:
             done += _barrier_h_many(pts[done:], out[done:], hint, HINT_RANGE, 2.0 * ix.cell - self._kap_min,
                                     max(ix.cell, 0.05), self._log_n_cold, self.beta, self.c, self.r_v,
                                     self.tol, H_FLOOR, self.n_splats, self._delta2, *self._args,
-                                    ix.lo_all, ix.hi_all, self._kap_min, sc.idx, sc.rho, sc.ew, sc.res)
+                                    ix.lo_all, ix.hi_all, self._kap_min, sc.idx, sc.rho, sc.ew, sc.res,
+                                    sc.crows, sc.ckap, sc.cst)
             if done < len(pts):
                 if sc.res[15] == 0:  # pragma: no cover
                     raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")

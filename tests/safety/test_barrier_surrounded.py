@@ -128,3 +128,58 @@ def test_fast_matches_brute_force_inside_the_donuts_hole():
     pts[:, 2] *= 0.3
     w = _check(m, pts, deriv_tol=1e-6)
     assert w["h"] <= 1e-9
+
+
+def _legs(m: SplatMap, seed: int, n_legs: int = 4, steps: int = 12, step: float = 0.004) -> np.ndarray:
+    """Short straight legs of `step` moves (a trajectory at 200 Hz): from points near the walls
+    and inside floater clouds."""
+    rng = np.random.default_rng(seed)
+    starts = np.vstack([states_near(m, n_legs - n_legs // 2, seed=seed, d_lo=0.05, d_hi=0.4),
+                        _floater_states(m, n_legs // 2, seed=seed)])
+    out = []
+    for a in starts:
+        u = rng.normal(size=3)
+        out.append(a + np.outer(np.arange(steps) * step, u / np.linalg.norm(u)))
+    return np.vstack(out)
+
+
+def test_the_trajectory_cache_matches_brute_force_and_a_jump_rebuilds_it(room):
+    """The cached candidates (issue 31 item 2: the ball of cut_c + kappa_k + delta around where the
+    cache was built, reused while the robot stays within delta): h, gradient and Hessian within
+    their certified bounds of the float64 brute force along legs near walls and inside floater
+    clouds, and the same values as without the cache within those bounds; the cache is really
+    used (hits), and a jump far away rebuilds it (a stale cache would miss the splats near the
+    new point: h off by metres)."""
+    bf = BruteForceBarrier(room, 0.75, 50.0, 0.15)
+    cached = SafetyBarrier(room, 0.75, 50.0, 0.15, tol=1e-9, deriv_tol=1e-6)
+    plain = SafetyBarrier(room, 0.75, 50.0, 0.15, tol=1e-9, deriv_tol=1e-6, cache_delta=0.0)
+    pts = _legs(room, seed=3)
+    # a jump from the room's middle (a high cut) to a wall ~2 m away (a lower one): the cut alone
+    # would not rebuild the cache there, the distance must (a stale cache still holds some splats
+    # within reach of the new point, not its nearest: measured, h off by up to 0.55 m)
+    high = states_near(room, 1, seed=99, d_lo=0.8, d_hi=1.2)[0]
+    lows = states_near(room, 64, seed=98, d_lo=0.03, d_hi=0.08)
+    for dist in (1.6, 1.8, 2.0, 2.2):
+        low = lows[np.argmin(np.abs(np.linalg.norm(lows - high, axis=1) - dist))]
+        assert np.linalg.norm(low - high) > 1.5
+        pts = np.vstack([pts, high, low, low + 0.004])
+    for p in pts:
+        a, b, c = bf.evaluate(p), cached.evaluate(p), plain.evaluate(p)
+        assert abs(a.h - b.h) <= b.error_bound + 1e-13 * max(1.0, abs(a.h)), (p, a.h, b.h, b.error_bound)
+        assert b.error_bound <= 1e-9 * max(abs(b.h), 1e-3)
+        assert float(np.linalg.norm(a.grad - b.grad)) <= b.grad_error_bound + 1e-12 * (1.0 + np.linalg.norm(a.grad))
+        e_hess = float(np.linalg.norm(a.hess - b.hess, 2))
+        assert e_hess <= b.hess_error_bound + 1e-11 * (1.0 + np.linalg.norm(a.hess, 2))
+        assert abs(b.h - c.h) <= b.error_bound + c.error_bound + 1e-15
+        assert b.rho_min == pytest.approx(a.rho_min, abs=1e-12)
+    builds, hits = cached.cache_stats
+    assert hits >= len(pts) // 2 and builds >= 4, (builds, hits)
+    assert plain.cache_stats == (0, 0)
+    before = cached.cache_stats[0]
+    cached.evaluate(pts[0])  # back from far away: a rebuild, not a hit
+    assert cached.cache_stats[0] == before + 1
+    # h_many along a segment from the cache, as the backup row's samples: within the bounds
+    seg = pts[0] + np.outer(np.linspace(0.0, 0.05, 9), np.array([0.6, 0.0, 0.8]))
+    assert np.all(np.abs(cached.h_many(seg) - bf.h_many(seg)) <= 1e-9 * np.maximum(np.abs(bf.h_many(seg)), 1e-3))
+    with pytest.raises(ValueError, match="cache_delta"):
+        SafetyBarrier(room, 0.75, 50.0, 0.15, cache_delta=-1.0)
