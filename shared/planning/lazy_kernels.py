@@ -307,23 +307,42 @@ def _astar_lazy(F, P, blocked, pen, pen_done, offs, dist, start, goal, max_expan
 
 @numba.njit(cache=True, nogil=True)
 def _drop_blocks(done, pen_done, lo, res, dims, bsz, d, rows, R, halo):  # type: ignore[no-untyped-def]
-    """Mark unevaluated every block within R[t] of row rows[t]'s mean (its box), and the
-    penalties within `halo` voxels of them; returns the number of blocks dropped."""
+    """Mark unevaluated every block that row rows[t] (ball radius R[t] about its mean) can reach,
+    and the penalties within `halo` voxels of them; returns the number of blocks dropped.
+
+    A row reaches a block when its mean is within R + hd of the block's centre xc (hd the
+    half-diagonal of the block's voxel centres, as _eval_block takes them): its bound's term is
+    there exactly then (rho_lb < h_cut), and a voxel centre within R of the mean is within hd of
+    xc. Every other block holds the same values, bound or exact, before and after."""
     n = 0
+    hd_full = 0.5 * res * math.sqrt(float((bsz[0] - 1) ** 2 + (bsz[1] - 1) ** 2 + (bsz[2] - 1) ** 2))
     for t in range(rows.shape[0]):
         i = rows[t]
-        i0, i1, j0, j1, k0, k1 = _splat_box(d[i, 0], d[i, 1], d[i, 2], R[t], lo, res, dims)
+        reach = R[t] + hd_full
+        i0, i1, j0, j1, k0, k1 = _splat_box(d[i, 0], d[i, 1], d[i, 2], reach, lo, res, dims)
         if i0 > i1 or j0 > j1 or k0 > k1:
             continue
         for b0 in range(i0 // bsz[0], i1 // bsz[0] + 1):
+            a0, a1 = b0 * bsz[0], min((b0 + 1) * bsz[0], dims[0]) - 1
             for b1 in range(j0 // bsz[1], j1 // bsz[1] + 1):
+                q0, q1 = b1 * bsz[1], min((b1 + 1) * bsz[1], dims[1]) - 1
                 for b2 in range(k0 // bsz[2], k1 // bsz[2] + 1):
                     if done[b0, b1, b2] == 0:
                         continue
+                    l0, l1 = b2 * bsz[2], min((b2 + 1) * bsz[2], dims[2]) - 1
+                    # the block's voxel centres' box (its centre, its half-diagonal), as _eval_block's
+                    x0, x1 = lo[0] + a0 * res, lo[0] + a1 * res
+                    y0, y1 = lo[1] + q0 * res, lo[1] + q1 * res
+                    z0, z1 = lo[2] + l0 * res, lo[2] + l1 * res
+                    hd = 0.5 * math.sqrt((x1 - x0) ** 2 + (y1 - y0) ** 2 + (z1 - z0) ** 2)
+                    dd = math.sqrt((d[i, 0] - 0.5 * (x0 + x1)) ** 2 + (d[i, 1] - 0.5 * (y0 + y1)) ** 2
+                                   + (d[i, 2] - 0.5 * (z0 + z1)) ** 2)
+                    if dd > (R[t] + hd) * (1.0 + 1e-9) + 1e-9:  # (a margin far above the rounding)
+                        continue
                     done[b0, b1, b2] = 0
                     n += 1
-                    for a in range(max(b0 * bsz[0] - halo, 0), min((b0 + 1) * bsz[0] + halo, dims[0])):
-                        for b in range(max(b1 * bsz[1] - halo, 0), min((b1 + 1) * bsz[1] + halo, dims[1])):
-                            for k in range(max(b2 * bsz[2] - halo, 0), min((b2 + 1) * bsz[2] + halo, dims[2])):
+                    for a in range(max(a0 - halo, 0), min(a1 + 1 + halo, dims[0])):
+                        for b in range(max(q0 - halo, 0), min(q1 + 1 + halo, dims[1])):
+                            for k in range(max(l0 - halo, 0), min(l1 + 1 + halo, dims[2])):
                                 pen_done[a, b, k] = False
     return n
