@@ -84,12 +84,8 @@ from typing import cast
 import numpy as np
 
 from shared.maps.splatmap import SplatMap
+from shared.safety.barrier_cache import C_BUILDS, C_DELTA, C_HITS, C_SIZE, C_VALID
 from shared.safety.barrier_kernels import (
-    C_BUILDS,
-    C_DELTA,
-    C_HITS,
-    C_SIZE,
-    C_VALID,
     RES_SIZE,
     _barrier_h_many,
     _barrier_kernel,
@@ -159,7 +155,7 @@ class _Scratch(threading.local):
         self.rho = np.empty(4096, np.float64)
         self.ew = np.empty(4096, np.float64)
         self.res = np.empty(RES_SIZE, np.float64)
-        # the trajectory cache (barrier_kernels._cache_ready): candidate rows, their kappa_k, state
+        # the trajectory cache (shared.safety.barrier_cache): candidate rows, their kappa_k, state
         self.crows = np.empty(4096, np.int64)
         self.ckap = np.empty(4096, np.float64)
         self.cst = np.zeros(C_SIZE, np.float64)

@@ -9,8 +9,7 @@ forms and the exact minimum are in shared.safety.barrier_rows (re-exported here)
   the truncated tail that does not grow with the map, see shared.safety.barrier);
 - `_barrier_kernel`: h, and the gradient and Hessian over the terms whose weight matters,
   with certified bounds on the error of all three; `_barrier_h_many`: h alone at many points;
-- `_cache_ready`, `_gather_list`: the trajectory cache (the candidates of a ball around the last
-  rebuild point, reused while the robot stays within delta of it: certified, see _cache_ready);
+- the trajectory cache's kernels are in shared.safety.barrier_cache;
 - `_segment_slope`: a bound on |grad rho_i| over a whole segment from the splats near it (the
   backup row's local gradient bound).
 
@@ -25,6 +24,18 @@ import math
 import numba
 import numpy as np
 
+from shared.safety.barrier_cache import (
+    C_BUILDS,
+    C_CUT,
+    C_DELTA,
+    C_N,
+    C_NBOX,
+    C_Q0,
+    C_VALID,
+    _cache_hit,
+    _gather_build,
+    _gather_list,
+)
 from shared.safety.barrier_rows import _derivs_row, _exact_min, _far_reach, _rho_row, _risk_min_batch
 
 __all__ = ["_barrier_h_many", "_barrier_kernel", "_exact_min", "_gather", "_risk_min_batch", "_segment_slope"]
@@ -43,13 +54,10 @@ def _gather(p0: float, p1: float, p2: float, cut: float, delta2: float, c: float
             data: np.ndarray,  # [N, 9]
             var: np.ndarray,  # [N]
             idx: np.ndarray,  # [cap] int64 scratch
-            rho: np.ndarray,  # [cap] scratch
-            rows_only: bool = False) -> tuple[int, int, float]:
+            rho: np.ndarray) -> tuple[int, int, float]:  # [cap] scratch
     """rho of every splat of class k within cut + kappa_k of p, stored (up to len(idx)) whatever
     its value. Returns (n evaluated, n in the cells within cut + delta2 + kappa_k, the min rho):
-    every splat not evaluated has rho >= cut, and every splat not counted has rho >= cut + delta2.
-    rows_only: the rows and their class's kappa_k (in `rho`) alone, no rho computed (the
-    trajectory cache's candidates)."""
+    every splat not evaluated has rho >= cut, and every splat not counted has rho >= cut + delta2."""
     n = 0
     n_box = 0
     rmin = np.inf
@@ -107,12 +115,6 @@ def _gather(p0: float, p1: float, p2: float, cut: float, delta2: float, c: float
                     e1 = data[j, 1] - p1
                     e2 = data[j, 2] - p2
                     if e0 * e0 + e1 * e1 + e2 * e2 < R2:
-                        if rows_only:
-                            if n < cap:
-                                idx[n] = j
-                                rho[n] = kap
-                            n += 1
-                            continue
                         r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
                         if n < cap:
                             idx[n] = j
@@ -121,72 +123,6 @@ def _gather(p0: float, p1: float, p2: float, cut: float, delta2: float, c: float
                         if r < rmin:
                             rmin = r
     return n, n_box, rmin
-
-
-@numba.njit(cache=True)
-def _gather_list(p0: float, p1: float, p2: float, cut: float, c: float, r_v: float, data: np.ndarray,
-                 var: np.ndarray, crows: np.ndarray, ckap: np.ndarray, n_c: int,  # [N, 9], [N], [cap] x 2
-                 idx: np.ndarray, rho: np.ndarray) -> tuple[int, float]:  # [cap] x 2
-    """_gather's evaluation over the trajectory cache's candidates (rows crows[:n_c], kappa_k of
-    each in ckap): rho of every candidate within cut + kappa_k of p, in the cache's order."""
-    n = 0
-    rmin = np.inf
-    cap = idx.shape[0]
-    for t in range(n_c):
-        R = cut + ckap[t]
-        if R <= 0.0:
-            continue
-        j = crows[t]
-        e0 = data[j, 0] - p0
-        e1 = data[j, 1] - p1
-        e2 = data[j, 2] - p2
-        if e0 * e0 + e1 * e1 + e2 * e2 < R * R:
-            r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
-            if n < cap:
-                idx[n] = j
-                rho[n] = r
-            n += 1
-            if r < rmin:
-                rmin = r
-    return n, rmin
-
-
-# the trajectory cache's state vector (SafetyBarrier keeps one per thread)
-C_Q0, C_CUT, C_N, C_NBOX, C_DELTA, C_VALID, C_BUILDS, C_HITS, C_SIZE = 0, 3, 4, 5, 6, 7, 8, 9, 10
-
-
-@numba.njit(cache=True)
-def _cache_ready(p0: float, p1: float, p2: float, cut: float, delta2: float, c: float, r_v: float,
-                 cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray, cls_off: np.ndarray,
-                 cls_smax: np.ndarray, cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,
-                 crows: np.ndarray, ckap: np.ndarray, cst: np.ndarray) -> int:  # [cap] x 2, [C_SIZE]
-    """Whether the cache serves p at this cut (1), rebuilding it around p when p is more than delta
-    from its centre q or the cut above its cut_c; 0: no cache (delta 0); -n: it needs n entries.
-
-    The cache holds every splat of class k within cut_c + kappa_k + delta of q, and n_box the splats
-    in the cells within cut_c + delta2 + kappa_k + delta of q. For |p - q| <= delta and cut <= cut_c
-    every splat within cut + kappa_k of p is held (so the ones not evaluated have rho >= cut, as in
-    _gather), and every splat within cut + delta2 + kappa_k of p is counted: n_box is a (larger)
-    local count, the tail bound still holds. A rebuild takes cut_c = cut + 2 delta + 1e-3: the
-    warm start's cut along a move of up to delta (shared.safety.barrier) stays below it."""
-    dl = cst[C_DELTA]
-    if not dl > 0.0:
-        return 0
-    if cst[C_VALID] > 0.0 and cut <= cst[C_CUT]:
-        dq = math.sqrt((p0 - cst[C_Q0]) ** 2 + (p1 - cst[C_Q0 + 1]) ** 2 + (p2 - cst[C_Q0 + 2]) ** 2)
-        if dq <= dl:
-            cst[C_HITS] += 1.0
-            return 1
-    cut_c = cut + 2.0 * dl + 1e-3
-    cst[C_VALID] = 0.0
-    n_c, n_box, _ = _gather(p0, p1, p2, cut_c + dl, delta2, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
-                            cell_start, data, var, crows, ckap, True)
-    if n_c > min(crows.shape[0], ckap.shape[0]):
-        return -n_c
-    cst[C_Q0], cst[C_Q0 + 1], cst[C_Q0 + 2] = p0, p1, p2
-    cst[C_CUT], cst[C_N], cst[C_NBOX], cst[C_VALID] = cut_c, n_c, n_box, 1.0
-    cst[C_BUILDS] += 1.0
-    return 1
 
 
 @numba.njit(cache=True, inline="always")
@@ -211,7 +147,7 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
                     cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
                     lo: np.ndarray, hi: np.ndarray, kap_min: float,  # lo, hi [3]
                     idx: np.ndarray, rho: np.ndarray, ew: np.ndarray, res: np.ndarray,  # [cap] x 3, [RES_SIZE]
-                    crows: np.ndarray, ckap: np.ndarray, cst: np.ndarray,  # the trajectory cache: _cache_ready
+                    crows: np.ndarray, ckap: np.ndarray, cst: np.ndarray,  # the trajectory cache: barrier_cache
                     derivs: bool = True) -> None:
     """Certified h_s at p. Writes into res [RES_SIZE]: h, grad (3), hess (6, upper), rho_min,
     n_evaluated, error bound of h, the smallest cut that would have sufficed, n terms in the
@@ -222,14 +158,22 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
     step = max(cls_cell[0], 0.05)
     cap = min(idx.shape[0], rho.shape[0], ew.shape[0])
     for _ in range(200):
-        ready = _cache_ready(p0, p1, p2, cut, delta2, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
-                             cell_start, data, var, crows, ckap, cst)
-        if ready < 0:
-            res[15] = float(ready)
-            return
-        if ready == 1:
+        mode = _cache_hit(p0, p1, p2, cut, cst)
+        if mode == 1:
             n, rmin = _gather_list(p0, p1, p2, cut, c, r_v, data, var, crows, ckap, int(cst[C_N]), idx, rho)
             n_box = int(cst[C_NBOX])
+        elif mode == 2:  # rebuild around p: cut_c = cut + 2 delta + 1e-3 (a warm start's cut after a move <= delta)
+            dl = cst[C_DELTA]
+            cst[C_VALID] = 0.0
+            n, n_box, rmin, n_c = _gather_build(p0, p1, p2, cut, 3.0 * dl + 1e-3, delta2, c, r_v, cls_lo, cls_cell,
+                                                cls_dims, cls_off, cls_smax, cell_start, data, var, idx, rho,
+                                                crows, ckap)
+            if n_c > min(crows.shape[0], ckap.shape[0]):
+                res[15] = -float(n_c)
+                return
+            cst[C_Q0], cst[C_Q0 + 1], cst[C_Q0 + 2] = p0, p1, p2
+            cst[C_CUT], cst[C_N], cst[C_NBOX], cst[C_VALID] = cut + 2.0 * dl + 1e-3, n_c, n_box, 1.0
+            cst[C_BUILDS] += 1.0
         else:
             n, n_box, rmin = _gather(p0, p1, p2, cut, delta2, c, r_v, cls_lo, cls_cell, cls_dims, cls_off,
                                      cls_smax, cell_start, data, var, idx, rho)

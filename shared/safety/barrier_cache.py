@@ -1,0 +1,160 @@
+"""The trajectory cache of the certified fast barrier (shared.safety.barrier.SafetyBarrier, whose
+docstring proves it): the candidate splats of one ball around the point where it was built, reused
+by the evaluations within delta of that point (shared.safety.barrier_kernels._barrier_kernel).
+
+- `_cache_hit`: whether the cache serves a point at a cut, or must be rebuilt there;
+- `_gather_build`: the barrier's gather at a cut and, in the same grid walk, the cache's candidates;
+- `_gather_list`: the gather over the cache's candidates.
+
+The state vector `cst` [C_SIZE] (its centre q, cut_c, the number of candidates, the local count,
+delta, valid, rebuilds, hits) and the candidate buffers are kept per thread by SafetyBarrier.
+numba's on-disk cache of barrier_kernels (which inlines these) does not see an edit of this file
+alone: clear shared/safety/__pycache__/barrier_kernels.*.nb[ic] after one.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from shared.safety.barrier_rows import _rho_row
+
+# the trajectory cache's state vector (SafetyBarrier keeps one per thread)
+C_Q0, C_CUT, C_N, C_NBOX, C_DELTA, C_VALID, C_BUILDS, C_HITS, C_SIZE = 0, 3, 4, 5, 6, 7, 8, 9, 10
+
+__all__ = ["C_BUILDS", "C_CUT", "C_DELTA", "C_HITS", "C_N", "C_NBOX", "C_Q0", "C_SIZE", "C_VALID", "_cache_hit",
+           "_gather_build", "_gather_list"]
+
+
+@numba.njit(cache=True)
+def _gather_list(p0: float, p1: float, p2: float, cut: float, c: float, r_v: float, data: np.ndarray,
+                 var: np.ndarray, crows: np.ndarray, ckap: np.ndarray, n_c: int,  # [N, 9], [N], [cap] x 2
+                 idx: np.ndarray, rho: np.ndarray) -> tuple[int, float]:  # [cap] x 2
+    """_gather's evaluation over the trajectory cache's candidates (rows crows[:n_c], kappa_k of
+    each in ckap): rho of every candidate within cut + kappa_k of p, in the cache's order."""
+    n = 0
+    rmin = np.inf
+    cap = idx.shape[0]
+    for t in range(n_c):
+        R = cut + ckap[t]
+        if R <= 0.0:
+            continue
+        j = crows[t]
+        e0 = data[j, 0] - p0
+        e1 = data[j, 1] - p1
+        e2 = data[j, 2] - p2
+        if e0 * e0 + e1 * e1 + e2 * e2 < R * R:
+            r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
+            if n < cap:
+                idx[n] = j
+                rho[n] = r
+            n += 1
+            if r < rmin:
+                rmin = r
+    return n, rmin
+
+
+@numba.njit(cache=True)
+def _cache_hit(p0: float, p1: float, p2: float, cut: float, cst: np.ndarray) -> int:  # cst [C_SIZE]
+    """0: no cache (delta 0); 1: the cache serves p at this cut; 2: rebuild it around p.
+
+    The cache holds every splat of class k within cut_c + kappa_k + delta of its point q, and n_box
+    the splats in the cells within cut_c + delta2 + kappa_k + delta of q (`_gather_build`). For
+    |p - q| <= delta and cut <= cut_c every splat within cut + kappa_k of p is held (so the ones not
+    evaluated have rho >= cut, as in _gather) and every splat within cut + delta2 + kappa_k of p is
+    counted: n_box is a (larger) local count, the tail bound still holds."""
+    dl = cst[C_DELTA]
+    if not dl > 0.0:
+        return 0
+    if cst[C_VALID] > 0.0 and cut <= cst[C_CUT]:
+        dq = math.sqrt((p0 - cst[C_Q0]) ** 2 + (p1 - cst[C_Q0 + 1]) ** 2 + (p2 - cst[C_Q0 + 2]) ** 2)
+        if dq <= dl:
+            cst[C_HITS] += 1.0
+            return 1
+    return 2
+
+
+@numba.njit(cache=True)
+def _gather_build(p0: float, p1: float, p2: float, cut: float, grow: float, delta2: float, c: float, r_v: float,
+                  cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray, cls_off: np.ndarray,
+                  cls_smax: np.ndarray, cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,
+                  idx: np.ndarray, rho: np.ndarray, crows: np.ndarray,  # [cap] x 3
+                  ckap: np.ndarray) -> tuple[int, int, float, int]:  # [cap]
+    """_gather at this cut and, in the same walk, the cache's candidates at cut + grow: the rows
+    within cut + grow + kappa_k of p (and their kappa_k) into crows, ckap. The count is taken over
+    the cells within cut + grow + delta2 + kappa_k (a larger local count, valid for this cut too).
+    Returns (n evaluated, n_box, min rho, n candidates)."""
+    n = 0
+    n_c = 0
+    n_box = 0
+    rmin = np.inf
+    cap = idx.shape[0]
+    cap_c = min(crows.shape[0], ckap.shape[0])
+    for k in range(cls_lo.shape[0]):
+        kap = c * cls_smax[k] + r_v
+        R = cut + kap
+        R2 = R * R if R > 0.0 else -1.0
+        Ro = cut + grow + kap
+        Ro2 = Ro * Ro
+        Rc = Ro + delta2
+        if Rc <= 0.0:
+            continue
+        h = cls_cell[k]
+        lo0, lo1, lo2 = cls_lo[k, 0], cls_lo[k, 1], cls_lo[k, 2]
+        d0, d1, d2 = cls_dims[k, 0], cls_dims[k, 1], cls_dims[k, 2]
+        cx0 = max(0, int(math.floor((p0 - Rc - lo0) / h)))
+        cx1 = min(d0 - 1, int(math.floor((p0 + Rc - lo0) / h)))
+        cy0 = max(0, int(math.floor((p1 - Rc - lo1) / h)))
+        cy1 = min(d1 - 1, int(math.floor((p1 + Rc - lo1) / h)))
+        cz0 = max(0, int(math.floor((p2 - Rc - lo2) / h)))
+        cz1 = min(d2 - 1, int(math.floor((p2 + Rc - lo2) / h)))
+        if cx1 < cx0 or cy1 < cy0 or cz1 < cz0:
+            continue
+        if Ro > 0.0:
+            ix0 = max(0, int(math.floor((p0 - Ro - lo0) / h)))
+            ix1 = min(d0 - 1, int(math.floor((p0 + Ro - lo0) / h)))
+            iy0 = max(0, int(math.floor((p1 - Ro - lo1) / h)))
+            iy1 = min(d1 - 1, int(math.floor((p1 + Ro - lo1) / h)))
+            iz0 = max(0, int(math.floor((p2 - Ro - lo2) / h)))
+            iz1 = min(d2 - 1, int(math.floor((p2 + Ro - lo2) / h)))
+        else:
+            ix0, ix1, iy0, iy1, iz0, iz1 = 1, 0, 1, 0, 1, 0
+        off = cls_off[k]
+        for ix in range(cx0, cx1 + 1):
+            in_x = ix0 <= ix <= ix1
+            dx = max(0.0, max(lo0 + ix * h - p0, p0 - (lo0 + (ix + 1) * h)))
+            for iy in range(cy0, cy1 + 1):
+                base = off + (ix * d1 + iy) * d2
+                n_box += cell_start[base + cz1 + 1] - cell_start[base + cz0]
+                if not (in_x and iy0 <= iy <= iy1 and iz0 <= iz1):
+                    continue
+                dy = max(0.0, max(lo1 + iy * h - p1, p1 - (lo1 + (iy + 1) * h)))
+                rz2 = Ro2 - dx * dx - dy * dy
+                if rz2 <= 0.0:
+                    continue
+                rz = math.sqrt(rz2)
+                jz0 = max(iz0, int(math.floor((p2 - rz - lo2) / h)))
+                jz1 = min(iz1, int(math.floor((p2 + rz - lo2) / h)))
+                if jz1 < jz0:
+                    continue
+                for j in range(cell_start[base + jz0], cell_start[base + jz1 + 1]):
+                    e0 = data[j, 0] - p0
+                    e1 = data[j, 1] - p1
+                    e2 = data[j, 2] - p2
+                    d2_ = e0 * e0 + e1 * e1 + e2 * e2
+                    if d2_ < Ro2:
+                        if n_c < cap_c:
+                            crows[n_c] = j
+                            ckap[n_c] = kap
+                        n_c += 1
+                        if d2_ < R2:
+                            r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
+                            if n < cap:
+                                idx[n] = j
+                                rho[n] = r
+                            n += 1
+                            if r < rmin:
+                                rmin = r
+    return n, n_box, rmin, n_c
