@@ -99,6 +99,7 @@ class RosTopics:
         self.telemetry_at = 0.0  # monotonic
         self.health: dict[str, tuple[dict[str, Any], float]] = {}  # service -> (body, monotonic time)
         self.plan: np.ndarray | None = None
+        self.plan_info: dict[str, Any] = {}  # the newest plan's decision (plan_decision, viewpoint), for diagnostics
         self.rejected = 0
         self._next_markers = 0
         self._next_diagnostics = 0
@@ -133,6 +134,9 @@ class RosTopics:
     def plan_path(self, body: dict[str, Any]) -> list[Out]:
         pts = body.get("points")
         t_ns = time.time_ns()
+        words, vp = body.get("decision"), _vec(body.get("viewpoint"), 3)
+        self.plan_info = {"plan_decision": words[:200] if isinstance(words, str) else "",
+                          "viewpoint": None if vp is None else vp.round(3).tolist()}
         if not body.get("ok"):
             self.plan = None
             return [self._out("plan", rm.path(np.zeros((0, 3)), t_ns, self.frame_id), t_ns)]
@@ -164,7 +168,8 @@ class RosTopics:
         now = time.monotonic()
         age = None if self.telemetry is None else now - self.telemetry_at
         health = {k: (b, now - t) for k, (b, t) in self.health.items()}
-        return self._out("diagnostics", views.diagnostics(self.robot, self.telemetry, age, health, t_ns), t_ns)
+        tel = None if self.telemetry is None else {**self.telemetry, **self.plan_info}
+        return self._out("diagnostics", views.diagnostics(self.robot, tel, age, health, t_ns), t_ns)
 
     def splat_map(self, splats: Any) -> Out:
         t_ns = time.time_ns()

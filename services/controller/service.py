@@ -33,6 +33,7 @@ import numpy as np
 
 from services.common import NodeConfig, background_thread, check_positive, follow_params, get_params, settle_heap
 from services.controller.goal_file import GoalFile
+from services.controller.look_hold import LookHold, parse_look
 from services.controller.shielding import BarrierOf, ShieldMap, shield_step
 from shared.params import Params
 from shared.planning.goals import Goal, GoalBook
@@ -116,6 +117,7 @@ class ControllerService:
         # no progress with a goal active: the perception rows are let go for a while and the route is
         # asked for again (issue 34: a unicycle the rows held at a wall)
         self.release = StallRelease()
+        self.look = LookHold()  # a look_then_pass route's hold at its viewpoint (look_hold.py)
 
     @property
     def goal(self) -> Goal | None:
@@ -188,6 +190,7 @@ class ControllerService:
         try:
             plan = Plan.from_body(body)
             version = int(body["plan_version"])
+            kind, look = parse_look(body)
         except (ValueError, TypeError) as e:
             self.counters["bad_plans"] += 1
             log.warning("controller: ignored a plan: %s", e)
@@ -195,6 +198,7 @@ class ControllerService:
         with self._goal_lock:
             if self.book.planned(str(body.get("goal_id")), plan, version, self.params):
                 self.counters["plans"] += 1
+                self.look.followed(str(body.get("goal_id")), version, kind, look)
 
     def on_goal(self, body: dict) -> dict:
         op = body.get("op")
@@ -398,20 +402,26 @@ class ControllerService:
         if self.release.just_released:
             self.counters["perception_releases"] += 1
             replan = True
+        hold, ask = self.look.step(g.id if g else None, active, self.model.position(x))
+        if hold:  # at the viewpoint: brake and look (the stall replans wait: holding is not stalling)
+            u_ref, replan = self.model.brake(x, prm), False
+        replan = replan or ask
         if replan:
             self._replan_async()
         goal = None if g is None else g.position
         u, status, shielded, res, row_pi, row_eta, pairs = self.command(x, u_ref, terms, prm, goal,
                                                                         self._fresh_directions() if rows_ok else None)
         u = np.asarray(u, dtype=np.float64)
-        self.node.publish(self.keys.ctrl_cmd, "ctrl.cmd", {"stamp": stamp, "u": u, "status": status,
-                                                           "t_wall": time.time()},
-                          express=True)  # the simulator waits on it: no batching delay
+        cmd = {"stamp": stamp, "u": u, "status": status, "t_wall": time.time()}
+        if hold:
+            cmd["look_yaw"] = self.look.look_yaw  # the camera at the passage (the simulator renders there)
+        self.node.publish(self.keys.ctrl_cmd, "ctrl.cmd", cmd, express=True)  # the simulator waits on it
         # the telemetry is built after the command is out: it is not on the state -> command path
         telemetry = {"stamp": stamp, "t_wall": time.time(), "t_state": float(state.get("t", 0.0)),
                      "x": x, "u_ref": u_ref, "goal_id": g.id if g else None,
                      "goal_status": g.status if g else None, "plan_version": g.plan_version if g else 0,
-                     "params_version": self.params_version, "model": self.model.name}
+                     "params_version": self.params_version, "model": self.model.name,
+                     "plan_kind": self.look.plan_kind, "look_hold": hold}
         if terms is None:
             telemetry.update(h_s=None, map_version=None)
         elif terms.get("pair_A") is not None:

@@ -208,7 +208,8 @@ class Gateway:
         keep = pts[::4] if len(pts) <= 8 else np.vstack([pts[:-1:4], pts[-1:]])
         rec = {"goal_id": str(body.get("goal_id")), "plan_version": int(body["plan_version"]), "ok": bool(body["ok"]),
                "reason": str(body.get("reason", ""))[:200], "detail": str(body.get("detail", ""))[:500],
-               "map_version": body.get("map_version"), "points": keep.tolist(), "received": time.time()}
+               "map_version": body.get("map_version"), "points": keep.tolist(), "received": time.time(),
+               **_decision_of(body)}
         with self._lock:
             self.plan = rec
         self._saw_params_version("planner", body.get("params_version"))
@@ -445,3 +446,22 @@ class Gateway:
         with contextlib.suppress(OSError, ValueError):
             self.save_goals()
         self.node.close()
+
+
+def _decision_of(body: dict) -> dict[str, Any]:
+    """A plan.path body's decision for the dashboard (issue 32 item 4: services/planner/looks.py):
+    plan_kind (direct | look_then_pass | fallback, else None), its words, the viewpoint [3] or None,
+    and the look's yaw while the robot is to hold there."""
+    kind = body.get("plan_kind")
+    vp = body.get("viewpoint")
+    try:
+        v = np.asarray(vp, dtype=np.float64) if vp is not None else None
+    except (TypeError, ValueError):
+        v = None
+    look = body.get("look") if isinstance(body.get("look"), dict) else None
+    yaw = look.get("yaw") if look is not None else None
+    return {"plan_kind": kind if kind in ("direct", "look_then_pass", "fallback") else None,
+            "decision": str(body.get("decision") or "")[:300],
+            "viewpoint": v.tolist() if v is not None and v.shape == (3,) and np.isfinite(v).all() else None,
+            "look_yaw": float(yaw) if isinstance(yaw, (int, float)) and not isinstance(yaw, bool)
+            and math.isfinite(yaw) else None}

@@ -15,10 +15,16 @@ def parse_args(argv: list[str] | None = None) -> PlannerConfig:
     ap.add_argument("--prefix", default="splatpilot")
     ap.add_argument("--lazy-grid", action="store_true",
                     help="evaluate the risk field only where the search goes (no whole-grid build)")
+    # (python -m services.planner.looking: look-then-pass on; services/planner/looks.py)
+    ap.add_argument("--look-hold", type=float, default=4.0, help="the longest hold at a viewpoint [s]")
+    ap.add_argument("--look-view-period", type=float, default=0.2,
+                    help="a view's cost at the viewpoint in the decision [s] (the simulator's obs period)")
+    ap.add_argument("--look-max-looks", type=int, default=10, help="the most views a look may count on")
     a = ap.parse_args(argv)
     robots = tuple(r.strip() for r in a.robots.split(",") if r.strip())
     return config_from_args(PlannerConfig, a, map_timeout_s=a.map_timeout, robots=robots,
-                            site=a.site if robots else None)
+                            site=a.site if robots else None, look_hold_s=a.look_hold,
+                            look_view_period_s=a.look_view_period, look_max_looks=a.look_max_looks)
 
 
 if __name__ == "__main__":

@@ -44,12 +44,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.common import NodeConfig, check_positive, follow_params, get_params
+from services.common import ConfigError, NodeConfig, check_positive, follow_params, get_params
+from services.planner.looks import Look, LookPlanner, check_hold_s, decision_fields
 from shared.maps.mapfile import default_map_dir
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.planning.grid import BuildCancelled, RiskGrid, update_risk_grid
 from shared.planning.lazyfield import LazyRiskField
+from shared.planning.lookpass import Predict
 from shared.planning.path import Plan, Planner, PlanOptions
 from shared.safety.barrier import SafetyBarrier
 from shared.safety.dynamics import make_model
@@ -74,9 +76,14 @@ class PlannerConfig(NodeConfig):  # connect, robot
     prefix: str = "splatpilot"
     site: str | None = None  # with robots: the site whose map they share
     lazy_grid: bool = False  # the risk field evaluated only where the search goes (shared.planning.lazyfield)
+    look_then_pass: bool = False  # decide new goals with shared.planning.lookpass (looks.py; entry: looking.py)
+    look_hold_s: float = 4.0  # the longest hold at a viewpoint before the long way [s]
+    look_view_period_s: float = 0.2  # a view's cost at the viewpoint in the decision (the simulator's obs period)
+    look_max_looks: int = 10  # the most views a look may count on
 
     def __post_init__(self) -> None:
-        check_positive(self, "map_timeout_s")
+        check_positive(self, "map_timeout_s", "look_view_period_s", "look_max_looks")
+        check_hold_s(self.look_hold_s)
 
     @property
     def served(self) -> tuple[str, ...]:
@@ -88,6 +95,10 @@ class _Active:
     goal_id: str
     goal: np.ndarray
     plan: Plan | None = None
+    kind: str = "direct"  # the decision that made this goal's routes (services/planner/looks.py)
+    decision: str = ""
+    viewpoint: np.ndarray | None = None
+    look: Look | None = None  # a look in progress: re-checked by the grid worker (_look_tick)
 
 
 @dataclass
@@ -112,7 +123,9 @@ class PlannerService:
     as a rebuild), and replans the goal being followed. A plan request waits for that (the plan
     lock): every plan is made on its version's grid."""
 
-    def __init__(self, config: PlannerConfig, node: ServiceNode) -> None:
+    def __init__(self, config: PlannerConfig, node: ServiceNode, predict: Predict | None = None) -> None:
+        if config.look_then_pass and predict is None:
+            raise ConfigError("look_then_pass needs the view predictor: run python -m services.planner.looking")
         self.config = config
         self.node = node
         self.keys = node.keys  # the map's and the parameters' (a site planner: the site's)
@@ -141,6 +154,8 @@ class PlannerService:
         self.plan_version = 0  # one counter for all robots: increasing for each of them
         self.counters = {"requests": 0, "plans": 0, "unreachable": 0, "replans_map": 0, "grid_updates": 0,
                          "grid_builds": 0, "grid_cancelled": 0, "grid_building": 0}
+        self.looks = (LookPlanner(predict, config.look_hold_s, config.look_view_period_s, config.look_max_looks)
+                      if config.look_then_pass and predict is not None else None)
 
     # -- map and parameters -------------------------------------------------------------
     def _rebuild(self) -> None:
@@ -243,6 +258,8 @@ class PlannerService:
                     if self._replanned_version >= 0:
                         self._replan_active(f"map version {version}")
                     self._replanned_version = version
+                if ready and self.looks is not None:
+                    self._look_tick()
             except Exception:
                 log.exception("planner: risk grid update failed")
                 stop.wait(1.0)
@@ -286,7 +303,9 @@ class PlannerService:
                 self.positions[robot] = self.model.position(x).copy()
 
     # -- planning -------------------------------------------------------------------------
-    def _plan(self, goal_id: str, start: np.ndarray, goal: np.ndarray, robot: str | None = None) -> dict:
+    def _plan(self, goal_id: str, start: np.ndarray, goal: np.ndarray, robot: str | None = None,
+              asked: bool = False) -> dict | None:
+        """A route for the goal, published; None only for a look that goes on (not `asked`)."""
         robot = robot or self.config.robot
         with self._plan_lock:
             if self.positions.get(robot) is None:
@@ -295,15 +314,21 @@ class PlannerService:
             while True:  # the current version's grid (updated, or built here); superseded: the newer one
                 with self._lock:
                     planner, map_version, params_version = self.planner, self.map_version, self.params_version
-                if planner is None:
+                    index = self._index
+                if planner is None or index is None:
                     raise RuntimeError("no map loaded yet")
                 if self.ensure_grid(patience) or planner is self.planner:
                     break
-            plan = planner.plan(start, goal)
+            decided = self._decided(planner, index, map_version, goal_id, start, goal, robot, asked)
+            if decided is None:
+                return None  # a look goes on: nothing new to fly
+            plan, fields, look = decided
             self.plan_version += 1
             body = {"goal_id": goal_id, "plan_version": self.plan_version, "map_version": map_version,
-                    "params_version": params_version, "start": start, "goal": goal, **plan.to_body()}
-            self.active[robot] = _Active(goal_id, goal.copy(), plan)
+                    "params_version": params_version, "start": start, "goal": goal, **plan.to_body(), **fields}
+            vp = fields["viewpoint"]
+            self.active[robot] = _Active(goal_id, goal.copy(), plan, str(fields["plan_kind"]), str(fields["decision"]),
+                                         None if vp is None else np.asarray(vp, dtype=np.float64), look)
         self.counters["plans"] += 1
         self.counters["unreachable"] += not plan.ok
         log.info("planner: %s goal %s plan v%d %s (%.0f ms, grid %.0f ms)", robot, goal_id, body["plan_version"],
@@ -323,7 +348,11 @@ class PlannerService:
         if start is None:
             raise ValueError(f"start: not given and no state of robot {robot} seen yet")
         outside = self._outside_map(goal_id, start, goal, robot)
-        return outside if outside is not None else self._plan(goal_id, start, goal, robot)
+        if outside is not None:
+            return outside
+        body = self._plan(goal_id, start, goal, robot, asked=True)
+        assert body is not None  # (asked: always a route)
+        return body
 
     def _outside_map(self, goal_id: str, start: np.ndarray, goal: np.ndarray, robot: str) -> dict | None:
         """A goal outside the map's bounds (Planner.plan's own check, made before it needs a grid)
@@ -341,7 +370,8 @@ class PlannerService:
             return None
         plan = planner.plan(start, goal)  # returns outside_map before it looks at the grid
         body = {"goal_id": goal_id, "plan_version": self.plan_version, "map_version": map_version,
-                "params_version": params_version, "start": start, "goal": goal, **plan.to_body()}
+                "params_version": params_version, "start": start, "goal": goal, **plan.to_body(),
+                **decision_fields("direct", "", None, None)}
         self.counters["plans"] += 1
         self.counters["unreachable"] += 1
         log.info("planner: %s goal %s %s: %s", robot, goal_id, plan.reason, plan.detail)
@@ -351,14 +381,67 @@ class PlannerService:
         """After a map change: a new route for the goal each robot follows, from where it is."""
         for robot, act in list(self.active.items()):
             pos = self.positions.get(robot)
-            if act is None or pos is None or act.plan is None or not act.plan.ok:
-                continue
+            if act is None or pos is None or act.plan is None or not act.plan.ok or act.look is not None:
+                continue  # (a look in progress is re-checked by _look_tick)
             self.counters["replans_map"] += 1
             log.info("planner: replanning %s goal %s (%s)", robot, act.goal_id, why)
             try:
                 self._plan(act.goal_id, pos, act.goal, robot)
             except Exception:
                 log.exception("planner: replan of %s goal %s failed", robot, act.goal_id)
+
+
+    # -- look-then-pass (services/planner/looks.py) ---------------------------------------
+    def _decided(self, planner: Planner, index: SpatialIndex, map_version: int, goal_id: str, start: np.ndarray,
+                 goal: np.ndarray, robot: str, asked: bool) -> tuple[Plan, dict[str, object], Look | None] | None:
+        """Under the plan lock: (the route, its decision fields, the look that goes on) for a goal;
+        None while a look goes on and nobody asked (module looks.py)."""
+        act = self.active.get(robot)
+        same = act if act is not None and act.goal_id == goal_id else None
+        if self.looks is None:
+            return planner.plan(start, goal), decision_fields("direct", "", None, None), None
+        if same is not None and same.look is None:  # a replan of a decided goal: an ordinary plan, the same kind
+            return planner.plan(start, goal), decision_fields(same.kind, same.decision, same.viewpoint, None), None
+        if same is None:
+            def planner_for(m: SplatMap) -> Planner:  # the belief's planner itself; others share its index
+                if m is planner.map:
+                    return planner
+                ix = index.updated(m)
+                barrier = SafetyBarrier.from_index(ix, planner.params.eps, planner.params.beta, planner.params.r_v,
+                                                   planner.params.barrier_tol)
+                return Planner(m, planner.params, barrier, height=planner.height, grid_source=ix,
+                               options=planner.opt)
+
+            d, look = self.looks.decide(planner_for, planner.map, start, goal, goal_id)
+            if look is not None:
+                look.checked_version = map_version
+            log.info("planner: %s goal %s: %s: %s", robot, goal_id, d.kind, d.reason)
+            route = d.route if d.route is not None else planner.plan(start, goal)
+            return route, decision_fields(d.kind, d.reason, d.viewpoint, look), look
+        look = same.look
+        assert look is not None
+        look.checked_version = map_version
+        over = self.looks.after_look(look, planner, start, goal, asked)
+        if over is not None:
+            log.info("planner: %s goal %s look over: %s", robot, goal_id, over[1]["decision"])
+            return over[0], over[1], None
+        if not asked:
+            return None
+        # asked while flying to the viewpoint (strayed, stalled): the route there again, the same look
+        return (planner.plan(start, look.viewpoint),
+                decision_fields("look_then_pass", look.decision.reason, look.viewpoint, look), look)
+
+    def _look_tick(self) -> None:
+        """The grid worker's: re-check each look in progress that is due (looks.LookPlanner.due)."""
+        assert self.looks is not None
+        for robot, act in list(self.active.items()):
+            pos = self.positions.get(robot)
+            if act is None or act.look is None or pos is None or not self.looks.due(act.look, pos, self.map_version):
+                continue
+            try:
+                self._plan(act.goal_id, pos, act.goal, robot)
+            except Exception:
+                log.exception("planner: look re-check of %s goal %s failed", robot, act.goal_id)
 
 
 def _point(value: object, what: str) -> np.ndarray:
@@ -368,13 +451,16 @@ def _point(value: object, what: str) -> np.ndarray:
     return p
 
 
-def main(config: PlannerConfig, stop: threading.Event | None = None) -> int:
+def main(config: PlannerConfig, stop: threading.Event | None = None, predict: Predict | None = None) -> int:
     stop = stop_on_signals(stop)
     home = Keys(config.site, config.prefix, config.site) if config.robots and config.site else Keys(config.robot)
     with ServiceNode("planner", home, zenoh_config(connect=config.connect)) as node:
-        svc = PlannerService(config, node)
+        svc = PlannerService(config, node, predict)
         for name in ("grid_builds", "grid_cancelled", "grid_building"):
             node.gauges[name] = lambda n=name: svc.counters[n]
+        if svc.looks is not None:
+            for name in svc.looks.counters:
+                node.gauges[name] = lambda n=name: svc.looks.counters[n]  # type: ignore[union-attr]
         params = get_params(node)
         if params is not None:
             svc.on_params(params)

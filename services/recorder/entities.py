@@ -18,7 +18,9 @@ it logs them as (with `default_blueprint`, the layout every file opens with):
     world/goal              Points3D   the goal (red active, green reached, grey otherwise)
     world/eig/d_pi, d_eta   Arrows3D   the perception directions from the robot position
     world/collisions        Points3D   contacts reported by the simulator
-    world/plan              LineStrips3D  the planner's newest route (events/plan: versions, no-route reasons)
+    world/plan              LineStrips3D  the planner's newest route (events/plan: versions, no-route reasons,
+                                          plan_kind and the decision's words)
+    world/viewpoint         Points3D   a look-then-pass route's viewpoint (services/planner/looks.py)
     barrier/h_s, h_pi, h_eta           Scalars (from ctrl.telemetry)
     qp/delta_pi, delta_eta, lambda_s, lambda_pi, lambda_eta, qp_ms   Scalars
     timing/latency_ms, ctrl_ms, safety_ms, state_hop_ms, handoff_ms  Scalars
@@ -315,12 +317,22 @@ class Recorder:
         self._time()
         pts = np.asarray(body.get("points", np.empty((0, 3))), dtype=np.float64)
         version = body.get("plan_version")
+        # the decision (issue 32 item 4: services/planner/looks.py): its kind, its words, the viewpoint
+        kind = body.get("plan_kind") if body.get("plan_kind") in ("direct", "look_then_pass", "fallback") else None
+        words = str(body.get("decision") or "")[:300]
+        vp = _vec3(body.get("viewpoint"))
         if body.get("ok") and pts.ndim == 2 and len(pts) >= 2 and pts.shape[1] == 3 and np.isfinite(pts).all():
             self._log("world/plan", rr.LineStrips3D([pts[::2]], colors=[(250, 190, 40)], radii=0.015,
-                                                     labels=[f"plan v{version}"]))
+                                                     labels=[f"plan v{version}" + (f" ({kind})" if kind else "")]))
             length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
             self._log("events/plan", rr.TextLog(f"plan v{version} for goal {body.get('goal_id')}: "
-                                                f"{len(pts)} samples, {length:.1f} m"))
+                                                f"{len(pts)} samples, {length:.1f} m"
+                                                + (f", {kind}" if kind else "") + (f": {words}" if words else "")))
+            if vp is not None:
+                look = body.get("look") if isinstance(body.get("look"), dict) else {}
+                hold = " (hold and look here)" if look else ""
+                self._log("world/viewpoint", rr.Points3D([vp], colors=[(80, 200, 255)], radii=0.08,
+                                                         labels=[f"viewpoint{hold}"]))
         else:
             self._log("events/plan", rr.TextLog(f"no route for goal {body.get('goal_id')}: {body.get('reason')} "
                                                 f"{body.get('detail', '')}", level=rr.TextLogLevel.WARN))

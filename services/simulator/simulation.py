@@ -32,7 +32,8 @@ drift) it
      happened, a few ms late (`collided` appears in a later state, <= CONTACT_LAG_MAX ticks).
 With obs_hz > 0 an observer thread renders the ground-truth map from the robot camera
 (shared.perception.camera.Camera.looking(position, yaw), 64x48, 60 deg; yaw = the heading, or the
-configured heading for a model without one) at obs_hz and publishes `keys.sim_observation`
+configured heading for a model without one; the latest command's look_yaw while the controller aims
+the camera at a look's passage) at obs_hz and publishes `keys.sim_observation`
   reset {x?: f8[n] | position?: [3], heading?: rad}  back to x (default: the initial state);
         t = 0, collided cleared, pending command dropped (seq keeps increasing)
   pause | resume | status
@@ -217,6 +218,7 @@ class Simulation(ContactChecks):
         self.epoch = secrets.token_hex(4)  # this run's id: a restarted simulator's stamps start again at 0
         self._u_lo, self._u_hi = (np.asarray(b, dtype=np.float64) for b in self.model.u_bounds(self.params))
         self._cmd: tuple[np.ndarray, float, object, str] | None = None  # u, received (perf), stamp, status
+        self.look_yaw: float | None = None  # the camera's yaw while the controller aims it (ctrl.cmd look_yaw)
         self._exact: tuple[np.ndarray, float, int] | None = None  # last exact clearance check
         # Off-tick contact checks (start_contact_checker): the ticks' positions the certified
         # bound could not clear, oldest first, as (seq, t, position); checked in order by a thread
@@ -332,6 +334,9 @@ class Simulation(ContactChecks):
             self.latency.answered(stamp, time.time(), body.get("t_wall"))
             self._cmd = (clipped, received, stamp, str(body.get("status", ""))[:64])
             self.commands += 1
+            look = body.get("look_yaw")  # the controller aims the camera (a look's hold); else it follows the heading
+            ok = isinstance(look, (int, float)) and not isinstance(look, bool) and math.isfinite(look)
+            self.look_yaw = float(look) if ok else None
         return True
 
     # -- stepping
@@ -401,6 +406,7 @@ class Simulation(ContactChecks):
         with self._lock:
             heading = self.model.heading(self.x)
             yaw = self.config.heading if heading is None else math.atan2(heading[1], heading[0])
+            yaw = yaw if self.look_yaw is None else self.look_yaw
             return self.seq, self.t, np.asarray(self.model.position(self.x), dtype=np.float64), float(yaw)
 
     # -- control
@@ -452,6 +458,7 @@ class Simulation(ContactChecks):
             with self._lock:
                 self.x, self.t, self.collided, self.in_contact = x, 0.0, False, False
                 self._cmd, self.cmd_stamp, self.u = None, None, np.zeros(self.model.m)
+                self.look_yaw = None
                 self._update_clearance()  # a reset into contact is reported by the next tick
             return self.status()
         ops = ['latency', 'pause', 'reset', 'resume', 'status']

@@ -23,7 +23,8 @@ MAX_DIAG_SERVICES = 64
 
 # telemetry fields copied into the safety status's values, in this order (absent ones are left out)
 SAFETY_VALUES = ("status", "h_s", "h_pi", "h_eta", "delta_pi", "delta_eta", "lambda_s", "qp_iter", "qp_ms",
-                 "safety_residual", "psi1", "rho_min", "map_version", "goal_id", "goal_status", "latency_ms")
+                 "safety_residual", "psi1", "rho_min", "map_version", "goal_id", "goal_status", "latency_ms",
+                 "plan_kind", "look_hold", "plan_decision", "viewpoint")  # (the last two: from plan.path)
 
 CLOUD_FIELDS = ("x", "y", "z", "opacity", "scale_x", "scale_y", "scale_z", "rot_w", "rot_x", "rot_y", "rot_z")
 MAX_CLOUD_POINTS = 200_000  # the cap on any budget: 8.8 MB of PointCloud2

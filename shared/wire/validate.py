@@ -137,7 +137,7 @@ SCHEMAS: dict[str, tuple[tuple[str, ...], dict[str, Check]]] = {
                       "row_A": VEC, "row_b": _number(), "psi1": _number(), "rho_min": _not_nan,
                       "compute_ms": _number(0.0)}),
     "safety.risk_query": (("points",), {"points": _array((None, 3), MAX_RISK_POINTS)}),
-    "ctrl.cmd": (("stamp", "u"), {"stamp": STAMP, "u": VEC, "status": _text()}),
+    "ctrl.cmd": (("stamp", "u"), {"stamp": STAMP, "u": VEC, "status": _text(), "look_yaw": _optional_number}),
     "ctrl.telemetry": (("stamp",), {"stamp": STAMP, "params_version": STAMP}),
     "ctrl.goal": (("op", "id"), {"op": _text(("set", "cancel")), "id": _text(), "position": VEC3,
                                  "tolerance": _optional_number, "heading": _optional_number}),

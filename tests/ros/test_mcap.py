@@ -21,6 +21,7 @@ mcap_ros2_decoder = pytest.importorskip("mcap_ros2.decoder", reason="the [ros] e
 from rosbags.rosbag2 import Reader  # noqa: E402
 
 from shared.ros import messages as rm  # noqa: E402
+from shared.ros import views  # noqa: E402
 from shared.wire.config import zenoh_config  # noqa: E402
 from shared.wire.keys import Keys  # noqa: E402
 from shared.wire.node import ServiceNode  # noqa: E402
@@ -86,11 +87,15 @@ def test_bags_read_back_and_survive_a_kill(tmp_path: Path) -> None:
                     "stamp": i, "seq": i, "t": 0.02 * i, "t_wall": time.time(), "x": x, "model": "double_integrator",
                     "position": x[:3].tolist(), "u": np.zeros(3), "braking": False})
                 if i % 25 == 1:
-                    node.publish(node.keys.ctrl_telemetry, "ctrl.telemetry", {"stamp": i, "status": "ok", "h_s": 0.4})
+                    node.publish(node.keys.ctrl_telemetry, "ctrl.telemetry", {"stamp": i, "status": "ok", "h_s": 0.4,
+                                                                              "plan_kind": "look_then_pass",
+                                                                              "look_hold": True})
                 if i == 5:
                     node.publish(node.keys.plan_path, "plan.path", {
                         "goal_id": "g1", "plan_version": 1, "ok": True,
-                        "points": np.array([[-1.2, 0.0, 0.6], [0.0, 0.5, 0.6], [1.0, 1.0, 0.6]])})
+                        "points": np.array([[-1.2, 0.0, 0.6], [0.0, 0.5, 0.6], [1.0, 1.0, 0.6]]),
+                        "plan_kind": "look_then_pass", "decision": "the passage is expected to open after 3 views",
+                        "viewpoint": [1.0, 1.0, 0.6]})
                 time.sleep(0.02)
             os.kill(rec.pid, signal.SIGKILL)
             rec.popen.wait(10)
@@ -116,6 +121,12 @@ def test_bags_read_back_and_survive_a_kill(tmp_path: Path) -> None:
         plan = by_rosbags["/r0/plan"][-1]
         assert len(plan.poses) == 3 and plan.poses[1].pose.position.y == pytest.approx(0.5)
     assert any("/r0/diagnostics" in read_mcap(b / f"{b.name}.mcap") for b in bags)
+    # the plan's decision in the safety filter's diagnostics (issue 32 item 4), read back by rosbags
+    filt = [views.diagnostic_values(st) for b in bags for d in read_rosbag2(b).get("/r0/diagnostics", [])
+            for st in d.status if st.name.endswith("/safety_filter")]
+    assert any(v.get("plan_kind") == "look_then_pass" and v.get("look_hold") == "True"
+               and "open after 3 views" in v.get("plan_decision", "") and v.get("viewpoint") == "[1.0, 1.0, 0.6]"
+               for v in filt), filt[-1:]
     assert sorted(out.parent.glob("run.part*.rrd"))  # the .rrd segments go on beside the bags
 
 

@@ -178,8 +178,11 @@ def test_page_draws_the_plan_and_the_trapped_banner(stack: Any, tmp_path) -> Non
     line = [[-1.0 + 0.05 * i, 0.02 * i, 0.6] for i in range(41)]  # 5 cm samples: the gateway keeps every 4th
 
     def plan(version: int, points: list, goal: str = gid) -> dict:
+        look = {"viewpoint": [0.5, 0.5, 0.6], "yaw": 0.5, "n_looks": 3, "hold_s": 4.0}  # v2: a look (issue 32)
         return {"goal_id": goal, "plan_version": version, "map_version": 3, "params_version": 1, "ok": True,
-                "reason": "", "detail": "", "points": np.asarray(points)}
+                "reason": "", "detail": "", "points": np.asarray(points),
+                **({"plan_kind": "look_then_pass", "decision": "the passage is expected to open after 3 views",
+                    "viewpoint": look["viewpoint"], "look": look} if version == 2 else {"plan_kind": "direct"})}
 
     stamp = 0
     t_wall = 1.0e9  # the page's sample clock is the telemetry's t_wall: 50 Hz ticks, published without waiting
@@ -219,6 +222,10 @@ def test_page_draws_the_plan_and_the_trapped_banner(stack: Any, tmp_path) -> Non
         line2 = [[p[0], -p[1], p[2]] for p in line]
         node.publish(KEYS.plan_path, "plan.path", plan(2, line2))
         b.wait_for("dashboard.state.plan.plan_version === 2", 5, "plan v2 in the page")
+        decided = "[dashboard.state.plan.plan_kind, dashboard.state.plan.viewpoint, dashboard.state.plan.look_yaw]"
+        assert b.eval(decided) == ["look_then_pass", [0.5, 0.5, 0.6], 0.5]
+        b.wait_for("document.getElementById('plan-info').textContent.includes('look_then_pass | the passage is "
+                   "expected to open after 3 views')", 5, "the decision shown")
         n = b.eval("dashboard.state.wsRecords")
         node.publish(KEYS.plan_path, "plan.path", plan(1, line))
         b.wait_for(f"dashboard.state.wsRecords > {n}", 5, "the old plan record")

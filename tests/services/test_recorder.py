@@ -78,6 +78,18 @@ def _splat_count(path: Path) -> int:
     return n
 
 
+def _texts(path: Path, entity: str) -> list[str]:
+    from rerun.chunk import RrdReader
+
+    out = []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path == entity:
+            batch = chunk.to_record_batch()
+            col = [c for c in batch.schema.names if c.endswith(":Text") or c.endswith("text")][0]
+            out += [str(v[0] if isinstance(v, list) else v) for v in batch.column(col).to_pylist() if v is not None]
+    return out
+
+
 def test_recorder_writes_a_readable_rrd(tmp_path):
     out = tmp_path / "rec" / "run.rrd"
     with router(tmp_path) as ep, \
@@ -108,12 +120,18 @@ def test_recorder_writes_a_readable_rrd(tmp_path):
                     node.publish(k.eig_directions, "eig.directions",
                                  {"stamp": i, "map_version": 1, "d_pi": np.array([0.0, 1.0, 0.0]),
                                   "d_eta": np.array([1.0, 0.0, 0.0]), "grad_norm": 1.0})
+            node.publish(k.plan_path, "plan.path", {  # a look-then-pass route (issue 32 item 4)
+                "goal_id": "g1", "plan_version": 1, "ok": True, "points": np.array([[-1.2, 0, 0.6], [0.0, 0.5, 0.6]]),
+                "plan_kind": "look_then_pass", "decision": "the passage is expected to open after 3 views",
+                "viewpoint": [0.0, 0.5, 0.6], "look": {"viewpoint": [0.0, 0.5, 0.6], "yaw": 0.5, "n_looks": 3,
+                                                        "hold_s": 4.0}})
             node.publish(k.ctrl_goal_status, "ctrl.goal_status",
                          {"id": "g1", "status": "reached", "reason": "within 0.2 m", "position": goal,
                           "tolerance": 0.2})
             s = wait_until(lambda: (s := _recorder_status(node)) and s["logged"]["ctrl.telemetry"] == N
                            and s["logged"]["sim.state"] == N and s["logged"]["ctrl.goal_status"] == 2
-                           and s["logged"]["eig.directions"] == N // 20 and s, 30, "every message logged")
+                           and s["logged"]["eig.directions"] == N // 20 and s["logged"]["plan.path"] == 1 and s, 30,
+                           "every message logged")
             assert s["errors"] == 0 and s["path"] == str(out.resolve())
             assert s["n_splats_logged"] == TINY_SPLATS
         assert rec.stop() == 0
@@ -132,6 +150,8 @@ def test_recorder_writes_a_readable_rrd(tmp_path):
     assert rows["/timing/latency_ms"] == N
     assert rows["/ctrl/status"] == 2  # logged when it changes: ok, then brake_no_safety
     assert rows["/world/goal"] == 2 and rows["/events/goal"] == 2
+    assert rows["/world/plan"] == 1 and rows["/events/plan"] == 1 and rows["/world/viewpoint"] == 1
+    assert "look_then_pass: the passage is expected to open after 3 views" in _texts(out, "/events/plan")[0]
     assert rows["/world/eig/d_pi"] == N // 20 and rows["/world/eig/d_eta"] == N // 20
     # 0.01 m steps with a 0.02 m trajectory step: every other state, one segment of 200 points
     assert rows["/world/trajectory/00000"] == (N + 1) // 2 - 1

@@ -236,9 +236,24 @@
         g.fillStyle = live ? "#6bd68a" : "#888"; g.fillRect(px - 1, py - 1, 2, 2);
       }
     }
+    if (plan.viewpoint) {  // a look-then-pass route's viewpoint (a ring; the look's heading while it holds)
+      const [vx, vy] = worldToCanvas(plan.viewpoint[0], plan.viewpoint[1]);
+      g.save(); g.strokeStyle = "#50c8ff"; g.lineWidth = 2;
+      g.beginPath(); g.arc(vx, vy, 7, 0, 2 * Math.PI); g.stroke();
+      if (plan.look_yaw != null) {
+        const [ax, ay] = worldToCanvas(plan.viewpoint[0] + 0.6 * Math.cos(plan.look_yaw),
+                                       plan.viewpoint[1] + 0.6 * Math.sin(plan.look_yaw));
+        g.beginPath(); g.moveTo(vx, vy); g.lineTo(ax, ay); g.stroke();
+      }
+      g.restore();
+    }
     g.font = "11px sans-serif"; g.fillStyle = live ? "#6bd68a" : "#999";
     const label = planLabel();
     g.fillText(label, mapCanvas.width - 10 - g.measureText(label).width, 16);
+    if (plan.decision) {  // the decision's words (direct / look-then-pass / fallback: why)
+      const words = plan.decision.length > 110 ? plan.decision.slice(0, 107) + "..." : plan.decision;
+      g.fillStyle = "#9cc"; g.fillText(words, mapCanvas.width - 10 - g.measureText(words).width, 30);
+    }
   }
   function planLabel() {
     const plan = state.plan;
@@ -249,14 +264,21 @@
     const head = `plan v${plan.plan_version}`;
     if (!plan.ok) return `${head}: no route (${plan.reason || "no reason given"})`;
     return `${head}: ${len.toFixed(1)} m` + (plan.map_version != null ? `, map v${plan.map_version}` : "") +
-      (plan.ended ? ` (goal ${plan.ended})` : "");
+      (plan.plan_kind ? `, ${plan.plan_kind}` : "") + (plan.ended ? ` (goal ${plan.ended})` : "");
+  }
+  function planInfo() {  // the label, then the decision's words (issue 32: why this route)
+    const plan = state.plan;
+    return planLabel() + (plan && plan.decision ? ` | ${plan.decision}` : "");
   }
   function setPlan(b) {  // a plan.path record or the GET /plan body; older versions of the same goal are ignored
     const cur = state.plan;
     if (cur && b.goal_id === cur.goal_id && !(b.plan_version > cur.plan_version)) return false;
     state.plan = { goal_id: b.goal_id, plan_version: b.plan_version, ok: !!b.ok, reason: b.reason || "",
                    detail: b.detail || "", map_version: b.map_version ?? null,
-                   points: Array.isArray(b.points) ? b.points : [], ended: null, seq: ++seq };
+                   points: Array.isArray(b.points) ? b.points : [], ended: null, seq: ++seq,
+                   plan_kind: b.plan_kind || null, decision: b.decision || "",
+                   viewpoint: Array.isArray(b.viewpoint) && b.viewpoint.length === 3 ? b.viewpoint : null,
+                   look_yaw: typeof b.look_yaw === "number" ? b.look_yaw : null };
     markPlan();
     dirty.map = true;
     return true;
@@ -736,7 +758,7 @@
   // ------------------------------------------------------------------ frame loop (~15 Hz: cheap on small machines)
   setInterval(() => {
     evaluateAlerts();
-    if (dirty.map) { dirty.map = false; keepRobotInView(); drawMap(); showGoal(); $("plan-info").textContent = planLabel(); }
+    if (dirty.map) { dirty.map = false; keepRobotInView(); drawMap(); showGoal(); $("plan-info").textContent = planInfo(); }
     if (dirty.plots) {
       dirty.plots = false; drawPlots();
       const r = state.robot;
