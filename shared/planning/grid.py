@@ -45,19 +45,16 @@ def _splat_box(mu0: float, mu1: float, mu2: float, R: float, lo: np.ndarray, res
 
 
 @numba.njit(cache=True, inline="always")
-def _risk_term(d: np.ndarray,  # [N, >=9] rows mu (3), cov6 (6)
-               var: np.ndarray,  # [N]
-               i: int, w0: float, w1: float, w2: float, bb: float, c: float, r_v: float, beta: float,
-               h_cut: float) -> float:
-    """Row i's term of the field's sum at the voxel w = mu_i - x away (bb = |w|^2):
-    exp(-beta (rho_i - h_cut)) when rho_i = |w| - c sqrt(w^T Sigma_i w / |w|^2 + var_i) - r_v < h_cut,
-    else 0 (adding 0 leaves a sum as it is: the callers add it either way)."""
+def _voxel_rho(d: np.ndarray,  # [N, >=9] rows mu (3), cov6 (6)
+             var: np.ndarray,  # [N]
+             i: int, w0: float, w1: float, w2: float, bb: float, c: float, r_v: float) -> float:
+    """rho_i = |w| - c sqrt(w^T Sigma_i w / |w|^2 + var_i) - r_v of row i at the voxel w = mu_i - x away
+    (bb = |w|^2, floored at 1e-24); the field adds exp(-beta (rho_i - h_cut)) where rho_i < h_cut."""
     if bb < 1e-24:
         bb = 1e-24
     q = (d[i, 3] * w0 * w0 + d[i, 6] * w1 * w1 + d[i, 8] * w2 * w2
          + 2.0 * (d[i, 4] * w0 * w1 + d[i, 5] * w0 * w2 + d[i, 7] * w1 * w2)) / bb
-    rho = math.sqrt(bb) - c * math.sqrt(q + var[i]) - r_v
-    return math.exp(-beta * (rho - h_cut)) if rho < h_cut else 0.0
+    return math.sqrt(bb) - c * math.sqrt(q + var[i]) - r_v
 
 
 @numba.njit(cache=True, nogil=True)  # (nogil: the process's other threads, e.g. its heartbeat, run meanwhile)
@@ -100,7 +97,9 @@ def _accumulate(S, lo, res, dims, d, var, s_geo, c, r_v, beta, h_cut,  # type: i
                     bb = d01 + w2 * w2
                     if bb > R2:
                         continue
-                    S[a, b, k] += _risk_term(d, var, i, w0, w1, w2, bb, c, r_v, beta, h_cut)
+                    rho = _voxel_rho(d, var, i, w0, w1, w2, bb, c, r_v)
+                    if rho < h_cut:
+                        S[a, b, k] += math.exp(-beta * (rho - h_cut))
 
 
 @numba.njit(cache=True, nogil=True)

@@ -24,7 +24,7 @@ import math
 import numba
 import numpy as np
 
-from shared.planning.grid import _risk_term, _rows_near, _splat_box
+from shared.planning.grid import _voxel_rho, _rows_near, _splat_box
 from shared.planning.search import _walk_back
 
 
@@ -89,7 +89,9 @@ def _eval_block(h, sat, lo, res, dims, b0, b1, b2, bsz, d, var, s_geo, c, r_v, b
                     if S[a - a0, b - q0, k - k0] > stop:  # blocked already: the rest cannot free it
                         cut[a - a0, b - q0, k - k0] = True
                         continue
-                    S[a - a0, b - q0, k - k0] += _risk_term(d, var, i, w0, w1, w2, bb, c, r_v, beta, h_cut)
+                    rho = _voxel_rho(d, var, i, w0, w1, w2, bb, c, r_v)
+                    if rho < h_cut:
+                        S[a - a0, b - q0, k - k0] += math.exp(-beta * (rho - h_cut))
     some = False
     for a in range(a0, a1 + 1):
         for b in range(q0, q1 + 1):
@@ -137,7 +139,9 @@ def _exact_voxel(F, P, a, b, k):  # type: ignore[no-untyped-def]
         w1 = d[i, 1] - (lo[1] + b * res)
         d01 = w0 * w0 + w1 * w1
         w2 = d[i, 2] - (lo[2] + k * res)
-        S += _risk_term(d, var, i, w0, w1, w2, d01 + w2 * w2, c, r_v, beta, h_cut)
+        rho = _voxel_rho(d, var, i, w0, w1, w2, d01 + w2 * w2, c, r_v)
+        if rho < h_cut:
+            S += math.exp(-beta * (rho - h_cut))
     h[a, b, k] = h_cut - math.log1p(S) / beta
     sat[a, b, k] = False
     cnt[1] += 1
