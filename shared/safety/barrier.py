@@ -61,7 +61,9 @@ evaluates the held candidates within cut + kappa_k of it and nothing else: every
 cut + kappa_k of p is held, and every splat within cut + delta2 + kappa_k of p is counted (a
 larger local count: the tail bound above still holds, for a slightly larger cut). Any other
 point, or a cut above cut_c, rebuilds it there (cut_c = cut + 2 delta + 1e-3: the warm start's
-cut after a move of up to delta). `cache_delta` = 0 turns it off.
+cut after a move of up to delta) when p is within 2 delta of the point evaluated before it (along a
+trajectory; scattered points, a planner's path knots, take the plain gather and leave the cache
+alone). `cache_delta` = 0 turns it off.
 
 `risk_min` (exact min_i rho_i) uses the same classes: any splat of class k with
 rho_i < r has |mu_i - p| < r + kappa_k, so scanning each class within best + kappa_k
@@ -84,7 +86,7 @@ from typing import cast
 import numpy as np
 
 from shared.maps.splatmap import SplatMap
-from shared.safety.barrier_cache import C_BUILDS, C_DELTA, C_HITS, C_SIZE, C_VALID
+from shared.safety.barrier_cache import C_BUILDS, C_DELTA, C_HITS, C_N, C_SIZE, C_VALID
 from shared.safety.barrier_kernels import (
     RES_SIZE,
     _barrier_h_many,
@@ -166,9 +168,11 @@ class _Scratch(threading.local):
         self.idx = np.empty(size, np.int64)
         self.rho = np.empty(size, np.float64)
         self.ew = np.empty(size, np.float64)
-        self.crows = np.empty(size, np.int64)
-        self.ckap = np.empty(size, np.float64)
-        self.cst[C_VALID] = 0.0
+        # the cache's candidates move over (the retry then takes the path it would have taken)
+        n_c = int(self.cst[C_N]) if self.cst[C_VALID] > 0.0 else 0
+        crows, ckap = np.empty(max(size, n_c), np.int64), np.empty(max(size, n_c), np.float64)
+        crows[:n_c], ckap[:n_c] = self.crows[:n_c], self.ckap[:n_c]
+        self.crows, self.ckap = crows, ckap
 
 
 class SafetyBarrier:

@@ -22,10 +22,10 @@ import numpy as np
 from shared.safety.barrier_rows import _rho_row
 
 # the trajectory cache's state vector (SafetyBarrier keeps one per thread)
-C_Q0, C_CUT, C_N, C_NBOX, C_DELTA, C_VALID, C_BUILDS, C_HITS, C_SIZE = 0, 3, 4, 5, 6, 7, 8, 9, 10
+C_Q0, C_CUT, C_N, C_NBOX, C_DELTA, C_VALID, C_BUILDS, C_HITS, C_LAST, C_SIZE = 0, 3, 4, 5, 6, 7, 8, 9, 10, 13
 
-__all__ = ["C_BUILDS", "C_CUT", "C_DELTA", "C_HITS", "C_N", "C_NBOX", "C_Q0", "C_SIZE", "C_VALID", "_cache_hit",
-           "_gather_build", "_gather_list"]
+__all__ = ["C_BUILDS", "C_CUT", "C_DELTA", "C_HITS", "C_LAST", "C_N", "C_NBOX", "C_Q0", "C_SIZE", "C_VALID",
+           "_cache_hit", "_gather_build", "_gather_list", "_moved_near"]
 
 
 @numba.njit(cache=True)
@@ -57,8 +57,19 @@ def _gather_list(p0: float, p1: float, p2: float, cut: float, c: float, r_v: flo
 
 
 @numba.njit(cache=True)
-def _cache_hit(p0: float, p1: float, p2: float, cut: float, cst: np.ndarray) -> int:  # cst [C_SIZE]
-    """0: no cache (delta 0); 1: the cache serves p at this cut; 2: rebuild it around p.
+def _moved_near(p0: float, p1: float, p2: float, cst: np.ndarray) -> bool:  # cst [C_SIZE]
+    """Whether p is within 2 delta of the last point evaluated (a trajectory, where a rebuilt cache
+    pays), and p becomes the last point. Scattered points (a planner's path knots) skip the cache."""
+    dl = cst[C_DELTA]
+    near: bool = (p0 - cst[C_LAST]) ** 2 + (p1 - cst[C_LAST + 1]) ** 2 + (p2 - cst[C_LAST + 2]) ** 2 <= 4.0 * dl * dl
+    cst[C_LAST], cst[C_LAST + 1], cst[C_LAST + 2] = p0, p1, p2
+    return near
+
+
+@numba.njit(cache=True)
+def _cache_hit(p0: float, p1: float, p2: float, cut: float, cst: np.ndarray, near: bool) -> int:  # [C_SIZE]
+    """0: no cache (delta 0, or p not `near` the last point: _moved_near); 1: the cache serves p at
+    this cut; 2: rebuild it around p.
 
     The cache holds every splat of class k within cut_c + kappa_k + delta of its point q, and n_box
     the splats in the cells within cut_c + delta2 + kappa_k + delta of q (`_gather_build`). For
@@ -73,7 +84,7 @@ def _cache_hit(p0: float, p1: float, p2: float, cut: float, cst: np.ndarray) -> 
         if dq <= dl:
             cst[C_HITS] += 1.0
             return 1
-    return 2
+    return 2 if near else 0
 
 
 @numba.njit(cache=True)

@@ -28,6 +28,7 @@ from shared.safety.barrier_cache import (
     C_BUILDS,
     C_CUT,
     C_DELTA,
+    C_LAST,
     C_N,
     C_NBOX,
     C_Q0,
@@ -35,6 +36,7 @@ from shared.safety.barrier_cache import (
     _cache_hit,
     _gather_build,
     _gather_list,
+    _moved_near,
 )
 from shared.safety.barrier_rows import _derivs_row, _exact_min, _far_reach, _rho_row, _risk_min_batch
 
@@ -157,8 +159,10 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
     reach = _far_reach(p0, p1, p2, lo, hi)
     step = max(cls_cell[0], 0.05)
     cap = min(idx.shape[0], rho.shape[0], ew.shape[0])
+    last0, last1, last2 = cst[C_LAST], cst[C_LAST + 1], cst[C_LAST + 2]  # restored when the buffers must grow
+    near = _moved_near(p0, p1, p2, cst)
     for _ in range(200):
-        mode = _cache_hit(p0, p1, p2, cut, cst)
+        mode = _cache_hit(p0, p1, p2, cut, cst, near)
         if mode == 1:
             n, rmin = _gather_list(p0, p1, p2, cut, c, r_v, data, var, crows, ckap, int(cst[C_N]), idx, rho)
             n_box = int(cst[C_NBOX])
@@ -168,8 +172,9 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             n, n_box, rmin, n_c = _gather_build(p0, p1, p2, cut, 3.0 * dl + 1e-3, delta2, c, r_v, cls_lo, cls_cell,
                                                 cls_dims, cls_off, cls_smax, cell_start, data, var, idx, rho,
                                                 crows, ckap)
-            if n_c > min(crows.shape[0], ckap.shape[0]):
-                res[15] = -float(n_c)
+            if n_c > min(crows.shape[0], ckap.shape[0]) or n > cap:  # grow, and rebuild on the retry
+                cst[C_LAST], cst[C_LAST + 1], cst[C_LAST + 2] = last0, last1, last2
+                res[15] = -float(max(n, n_c))
                 return
             cst[C_Q0], cst[C_Q0 + 1], cst[C_Q0 + 2] = p0, p1, p2
             cst[C_CUT], cst[C_N], cst[C_NBOX], cst[C_VALID] = cut + 2.0 * dl + 1e-3, n_c, n_box, 1.0
@@ -178,7 +183,8 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             n, n_box, rmin = _gather(p0, p1, p2, cut, delta2, c, r_v, cls_lo, cls_cell, cls_dims, cls_off,
                                      cls_smax, cell_start, data, var, idx, rho)
         everything = cut + kap_min > reach  # every splat was within reach
-        if n > cap:
+        if n > cap:  # the retry after growing takes the same path (the cache is kept: _Scratch.grow)
+            cst[C_LAST], cst[C_LAST + 1], cst[C_LAST + 2] = last0, last1, last2
             res[15] = -float(n)
             return
         if n == 0:

@@ -148,8 +148,8 @@ def test_the_trajectory_cache_matches_brute_force_and_a_jump_rebuilds_it(room):
     cache was built, reused while the robot stays within delta): h, gradient and Hessian within
     their certified bounds of the float64 brute force along legs near walls and inside floater
     clouds, and the same values as without the cache within those bounds; the cache is really
-    used (hits), and a jump far away rebuilds it (a stale cache would miss the splats near the
-    new point: h off by metres)."""
+    used (hits), and a jump far away is not served from it (a stale cache would miss the splats
+    near the new point: h off by centimetres); scattered points do not rebuild it."""
     bf = BruteForceBarrier(room, 0.75, 50.0, 0.15)
     cached = SafetyBarrier(room, 0.75, 50.0, 0.15, tol=1e-9, deriv_tol=1e-6)
     plain = SafetyBarrier(room, 0.75, 50.0, 0.15, tol=1e-9, deriv_tol=1e-6, cache_delta=0.0)
@@ -175,9 +175,15 @@ def test_the_trajectory_cache_matches_brute_force_and_a_jump_rebuilds_it(room):
     builds, hits = cached.cache_stats
     assert hits >= len(pts) // 2 and builds >= 4, (builds, hits)
     assert plain.cache_stats == (0, 0)
-    before = cached.cache_stats[0]
-    cached.evaluate(pts[0])  # back from far away: a rebuild, not a hit
-    assert cached.cache_stats[0] == before + 1
+    builds, hits = cached.cache_stats
+    v = cached.evaluate(pts[0])  # back from far away: the plain gather, not a hit
+    assert cached.cache_stats == (builds, hits)
+    assert abs(v.h - bf.h(pts[0])) <= v.error_bound + 1e-13
+    cached.evaluate(pts[0] + 0.004)  # a step from there: a trajectory again, rebuilt around it
+    assert cached.cache_stats == (builds + 1, hits)
+    scattered = SafetyBarrier(room, 0.75, 50.0, 0.15)
+    scattered.h_many(states_near(room, 8, seed=12))  # points metres apart (a path's knots): no rebuilds
+    assert scattered.cache_stats == (0, 0)
     # h_many along a segment from the cache, as the backup row's samples: within the bounds
     seg = pts[0] + np.outer(np.linspace(0.0, 0.05, 9), np.array([0.6, 0.0, 0.8]))
     assert np.all(np.abs(cached.h_many(seg) - bf.h_many(seg)) <= 1e-9 * np.maximum(np.abs(bf.h_many(seg)), 1e-3))
