@@ -2,7 +2,8 @@
 (issue 32 deliverable 1).
 
     python -m benchmarks.planning_lazy [--n 500000] [--pairs 5] [--quick] [--baseline COMMIT] [--no-full]
-        [--scene NAME] [--pad M] [--radius M] [--stem S]
+        [--scene NAME] [--pad M] [--radius M] [--stem S] [--baseline-kernels]
+        [--index-baseline COMMIT]
     (6M: --scene trained_6m --n 6000000 --pad 7 --no-full: that scene's start circle is outside its map)
 
 On a `trained_100k` scene of --n splats (pos_var 0.03^2 everywhere): per start/goal pair, a
@@ -55,16 +56,21 @@ def _ms(t0: float) -> float:
     return round((time.perf_counter() - t0) * 1e3, 2)
 
 
-def load_baseline(commit: str) -> ModuleType:
-    """shared/planning/lazyfield.py as it was at `commit`, as the module `lazyfield_baseline`."""
-    src = subprocess.run(["git", "show", f"{commit}:shared/planning/lazyfield.py"], cwd=ROOT, capture_output=True,
+def load_baseline(commit: str, path: str = "shared/planning/lazyfield.py", kernels: bool = False) -> ModuleType:
+    """`path` as it was at `commit`, as the module `<its name>_baseline` (the rest of the tree is this
+    one; `kernels`: lazyfield's shared/planning/lazy_kernels.py too, as it was at `commit`)."""
+    src = subprocess.run(["git", "show", f"{commit}:{path}"], cwd=ROOT, capture_output=True,
                          text=True, check=True).stdout
+    if kernels:
+        load_baseline(commit, "shared/planning/lazy_kernels.py")
+        src = src.replace("from shared.planning.lazy_kernels import", "from lazy_kernels_baseline import")
+    name = Path(path).stem + "_baseline"
     d = Path(tempfile.mkdtemp(prefix="planning_lazy_baseline_"))
-    (d / "lazyfield_baseline.py").write_text(src)
-    spec = importlib.util.spec_from_file_location("lazyfield_baseline", d / "lazyfield_baseline.py")
+    (d / f"{name}.py").write_text(src)
+    spec = importlib.util.spec_from_file_location(name, d / f"{name}.py")
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
-    sys.modules["lazyfield_baseline"] = mod
+    sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
 
@@ -79,9 +85,10 @@ def warm_up(mod: ModuleType, prm: Params) -> None:
     """numba's compilation (or its cache) before any timing."""
     use(mod)
     warm = make_scene("trained_100k", n_splats=2000)
-    wb = SafetyBarrier(warm.map, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
+    wm = warm.map.with_pos_var(np.full(len(warm.map), 0.03 ** 2, np.float32))  # (the timed maps' dtypes)
+    wb = SafetyBarrier(wm, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
     ws, wg = antipodal_pairs(warm, 1)
-    Planner(warm.map, prm, wb, grid_source=wb.index, options=PlanOptions(lazy=True)).plan(ws[0], wg[0])
+    Planner(wm, prm, wb, grid_source=wb.index, options=PlanOptions(lazy=True)).plan(ws[0], wg[0])
 
 
 def scratch(mod: ModuleType, m: Any, prm: Params, barrier: SafetyBarrier, ix: SpatialIndex, box: np.ndarray,
@@ -130,6 +137,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="the start circle's radius [m] (default: the scene's; trained_6m's 22.2 m is outside its map)")
     ap.add_argument("--pad", type=float, default=PlanOptions().pad,
                     help="the planners' grid pad around the map's splats [m] (start circles outside the map)")
+    ap.add_argument("--baseline-kernels", action="store_true",
+                    help="--baseline's shared/planning/lazy_kernels.py too (default: this tree's)")
+    ap.add_argument("--index-baseline", default="",
+                    help="commit whose shared/safety/spatial_index.py to time the index build against, after the first "
+                         "route (default: none)")
     ap.add_argument("--stem", default="", help="write docs/experiments/planning/lazy/named/<stem>.json instead")
     args = ap.parse_args(argv)
     n, pairs = (20_000, 2) if args.quick else (args.n, args.pairs)
@@ -139,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     prm = Params()
     variants: dict[str, ModuleType] = {"new": lazyfield}
     if args.baseline:
-        variants["old"] = load_baseline(args.baseline)
+        variants["old"] = load_baseline(args.baseline, kernels=args.baseline_kernels)
         if args.block:
             setattr(variants["old"], "BLOCK", args.block)  # noqa: B010
     for mod in variants.values():
@@ -152,17 +164,45 @@ def main(argv: list[str] | None = None) -> int:
     m = scene.map.with_pos_var(np.full(len(scene.map), 0.03 ** 2, np.float32))
     scene_s = time.perf_counter() - t0
     t0 = time.perf_counter()
+    for a in (m.means, m.quats, m.log_scales, m.pos_var):  # the map's pages read in (a map that has arrived)
+        np.asarray(a).sum()
+    touch_s = time.perf_counter() - t0
+    starts, goals = antipodal_pairs(scene, pairs)
+    # the first route on the map: the index, the barrier, then the field + search of the first pair, cold
+    t0 = time.perf_counter()
     ix = SpatialIndex(m)
     index_s = time.perf_counter() - t0
     barrier = SafetyBarrier.from_index(ix, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
-    starts, goals = antipodal_pairs(scene, pairs)
-    for mod in variants.values():  # untimed: the barrier's one-time gradient front (the filter's), the update path
-        _, pl0, f0 = scratch(mod, m, prm, barrier, ix, np.concatenate([starts, goals]), starts[0], goals[0])
+    barrier_s = time.perf_counter() - t0 - index_s
+    first: dict[str, Any] = {}
+    for mod in variants.values():  # (the first: timed as the first route; then the update path, untimed)
+        tries = 0
+        for s0, g0 in zip(starts, goals, strict=True):  # (a pair whose goal is in an obstacle fails in ms)
+            r0, pl0, f0 = scratch(mod, m, prm, barrier, ix, np.concatenate([starts, goals]), s0, g0)
+            tries += 1
+            if pl0.ok:
+                break
+        if not first:
+            first = {"index_s": round(index_s, 3), "barrier_s": round(barrier_s, 3),
+                     "field_and_search_s": round(r0["scratch_ms"] / 1e3, 3), "ok": pl0.ok, "pairs_tried": tries,
+                     "first_route_s": round(time.perf_counter() - t0, 3)}
+            print("first route", first, flush=True)
         if pl0.ok and m.pos_var is not None:
             pv0 = m.pos_var.copy()
             pv0[:10] *= 2.0  # (a change: the drop kernel runs)
-            replan(mod, f0, m, pv0, prm, barrier, ix, ix.with_pos_var(pv0), np.concatenate([starts, goals]), starts[0],
-                   goals[0])
+            replan(mod, f0, m, pv0, prm, barrier, ix, ix.with_pos_var(pv0), np.concatenate([starts, goals]), s0, g0)
+    if args.index_baseline:  # the old build on the same map, after ours (its pages are in either way)
+        old_ix = load_baseline(args.index_baseline, "shared/safety/spatial_index.py")
+        t0 = time.perf_counter()
+        ix_old = old_ix.SpatialIndex(m)
+        first["old_index_s"] = round(time.perf_counter() - t0, 3)
+        first["index_ratio_new_over_old"] = round(index_s / first["old_index_s"], 3)
+        first["old_index_same_structure"] = all(np.array_equal(getattr(ix, k), getattr(ix_old, k)) for k in
+                                                ("cell_start", "order", "s_geo_rows", "cls_lo", "cls_cell", "cls_dims",
+                                                 "cls_off", "cls_count", "cls_smax"))
+        first["old_index_data_max_abs_diff"] = float(np.abs(ix.data - ix_old.data).max())
+        del ix_old
+        print("old index", first, flush=True)
     use(lazyfield)
     full = None if args.no_full else Planner(m, prm, barrier, grid_source=ix, options=PlanOptions(pad=args.pad))
     box = np.concatenate([starts, goals])  # one box for every pair and both planners: the same voxels
@@ -230,10 +270,14 @@ def main(argv: list[str] | None = None) -> int:
            "block": args.block or lazyfield.BLOCK,
            "baseline_block": getattr(variants.get("old"), "BLOCK", None), "scene": args.scene,
            "start_radius": scene.start_radius, "pad": args.pad,
-           "pos_var": 0.03 ** 2, "baseline": args.baseline or None,
-           "scene_s": round(scene_s, 2), "index_s": round(index_s, 2),
+           "pos_var": 0.03 ** 2, "baseline": args.baseline or None, "baseline_kernels": args.baseline_kernels,
+           "scene_s": round(scene_s, 2), "map_touch_s": round(touch_s, 2), "index_s": round(index_s, 2),
+           "first_route": first,
            "load_before": list(load_before), "load_after": list(os.getloadavg()),
            "note": "measured on a loaded 2-core machine shared with other engineers (see load_*); "
+                   "first_route: SpatialIndex + SafetyBarrier.from_index + the field and search of the pairs up to "
+                   "the first that has a route (pairs_tried), cold "
+                   "(numba compiled; the map opened (scene_s) and its pages read (map_touch_s) before); "
                    "lazy_* the field of this tree, old_* that of --baseline's lazyfield.py, timed alternately in "
                    "one process on the same pairs; "
                    "the first full_scratch_ms includes the whole grid build (full_grid_ms), later ones reuse it; "
