@@ -12,7 +12,8 @@ The cell of a splat, ijk = clip(int((mu - lo_k) / h_k), 0, d_k - 1), is the same
 arithmetic as the numpy build's, so the structure (classes, order, cell_start) is the same array
 for array; Sigma's entries are plain float64 sums of three products (numpy's batched matmul
 rounds some of them differently: within an ulp of the larger terms,
-tests/safety/test_spatial_index_build.py).
+tests/safety/test_spatial_index_build.py). `_variance_rows` is the variance part (pos_var per row,
+each class's largest sqrt(s_geo^2 + pos_var)) in one pass, for the build and for pos_var updates.
 """
 
 from __future__ import annotations

@@ -69,6 +69,11 @@ class SpatialIndex:
     when the geometry is the same and recomputes the variance part (O(N), tens of ms at 6M
     splats); the result is the same index, array for array, as one built from scratch
     (tests/safety/test_barrier_update.py).
+
+    The build is a few numba passes over the map's float32 arrays (shared.safety.index_kernels:
+    the CSR by a counting sort, each row written as its splat is read): ~1.5-2.5 s at 6M splats
+    on the shared 2-core machine, 9.8-22 s for the numpy build it replaced, with the same
+    structure (tests/safety/test_spatial_index_build.py).
     """
 
     def __init__(self, splat_map: SplatMap, cell_size: float | None = None,
