@@ -41,9 +41,13 @@ def in_gap(p: np.ndarray) -> bool:
     return abs(float(p[0])) < 0.3 and abs(float(p[1]) - GAP_Y) < 0.6
 
 
-def run_look(tmp_path: Path, *, fuse: bool, hold_s: float = 6.0, reach_s: float = 60.0) -> dict[str, Any]:
+def run_look(tmp_path: Path, *, fuse: bool, hold_s: float = 6.0, reach_s: float = 90.0,
+             looking: bool = True) -> dict[str, Any]:
     """Start the stack, set the goal, wait for its end; what was seen (module docstring). fuse
-    False: the store does not fuse the observations, so looking changes nothing."""
+    False: the store does not fuse the observations, so looking changes nothing; looking False:
+    the plain planner (perception off: the belief route). t_goal_s: from the first route's arrival
+    to the goal's end (the simulator runs in real time), so the decision's own time is apart
+    (decided_s: the goal query's answer, cold numba caches included)."""
     scene = make_scene("side_gap", density=SCENE_DENSITY, y_high=3.2)
     h = scene.fly_height
     belief = scene.map.with_pos_var(prior(scene.map, SIGMA, SIDE_GAP).astype(np.float32))
@@ -56,7 +60,7 @@ def run_look(tmp_path: Path, *, fuse: bool, hold_s: float = 6.0, reach_s: float 
     def keep(name: str):
         def cb(body: dict) -> None:
             with lock:
-                seen[name].append(body)
+                seen[name].append({**body, "_t": time.monotonic()})
         return cb
 
     with contextlib.ExitStack() as st:
@@ -72,10 +76,11 @@ def run_look(tmp_path: Path, *, fuse: bool, hold_s: float = 6.0, reach_s: float 
         sim = start("simulator", "services.simulator", "--model", "double_integrator", "--ply", str(truth),
                     f"--position={START[0]},{START[1]},{h}", f"--heading={math.pi}", "--rate-hz", "20",
                     "--obs-hz", "2")
+        # (the first decision compiles numba kernels where their caches are cold: a minute under load)
         ctrl = start("controller", "services.controller", "--model", "double_integrator", "--planner", "required",
-                     "--plan-timeout", "80")
-        planner = start("planner", "services.planner.looking", "--model", "double_integrator", "--lazy-grid",
-                        "--look-hold", str(hold_s), "--look-view-period", "0.05")
+                     "--plan-timeout", "150")
+        planner = start("planner", "services.planner.looking" if looking else "services.planner", "--model",
+                        "double_integrator", "--lazy-grid", "--look-hold", str(hold_s), "--look-view-period", "0.05")
         node = st.enter_context(ServiceNode("tester", KEYS, zenoh_config(connect=[ep])))
         node.subscribe(KEYS.plan_path, "plan.path", keep("plans"))
         node.subscribe(KEYS.ctrl_telemetry, "ctrl.telemetry", keep("telemetry"))
@@ -88,22 +93,26 @@ def run_look(tmp_path: Path, *, fuse: bool, hold_s: float = 6.0, reach_s: float 
             p.wait_for_log(f"{name}: ready", timeout=90)
         t0 = time.monotonic()
         (reply,) = node.get(KEYS.ctrl_goal, "ctrl.goal", {"op": "set", "id": "g1", "position": [*GOAL, h],
-                                                         "tolerance": 0.3}, timeout=90)
+                                                         "tolerance": 0.3}, timeout=160)
         decided_s = time.monotonic() - t0
 
-        def over() -> str | None:
+        def over() -> dict | None:
             with lock:
-                done = [s["status"] for s in seen["status"] if s.get("id") == "g1"
+                done = [s for s in seen["status"] if s.get("id") == "g1"
                         and s["status"] in ("reached", "aborted", "unreachable", "canceled")]
-            return done[-1] if done else None
+            return done[0] if done else None
 
-        final = wait_until(over, reach_s, "the goal's end", interval=0.2)
+        end = wait_until(over, reach_s, "the goal's end", interval=0.2)
+        final = end["status"]
+        with lock:
+            first_route = min((p["_t"] for p in seen["plans"] if p.get("goal_id") == "g1"), default=end["_t"])
+        t_goal_s = end["_t"] - first_route
         (status,) = node.get(KEYS.sim_status, "sim.status", {"op": "status"}, timeout=10)
         took_s = time.monotonic() - t0
         logs = {name: p.log() for name, p in (("planner", planner), ("controller", ctrl), ("map_store", store))}
     with lock:
         return {**{k: list(v) for k, v in seen.items()}, "reply": reply, "final": final, "sim_status": status,
-                "decided_s": decided_s, "took_s": took_s, "logs": logs, "fly_height": h}
+                "decided_s": decided_s, "took_s": took_s, "t_goal_s": t_goal_s, "logs": logs, "fly_height": h}
 
 
 def check_safe(run: dict[str, Any]) -> None:
