@@ -17,8 +17,8 @@ def parse_args(argv: list[str] | None = None) -> PlannerConfig:
                     help="evaluate the risk field only where the search goes (no whole-grid build)")
     # (python -m services.planner.looking: look-then-pass on; services/planner/looks.py)
     ap.add_argument("--look-hold", type=float, default=4.0, help="the longest hold at a viewpoint [s]")
-    ap.add_argument("--look-view-period", type=float, default=0.2,
-                    help="a view's cost at the viewpoint in the decision [s] (the simulator's obs period)")
+    ap.add_argument("--look-view-period", type=float, default=0.05,
+                    help="a view's cost at the viewpoint in the decision [s] (the real hold is longer: obs_hz)")
     ap.add_argument("--look-max-looks", type=int, default=10, help="the most views a look may count on")
     a = ap.parse_args(argv)
     robots = tuple(r.strip() for r in a.robots.split(",") if r.strip())

@@ -78,7 +78,7 @@ class PlannerConfig(NodeConfig):  # connect, robot
     lazy_grid: bool = False  # the risk field evaluated only where the search goes (shared.planning.lazyfield)
     look_then_pass: bool = False  # decide new goals with shared.planning.lookpass (looks.py; entry: looking.py)
     look_hold_s: float = 4.0  # the longest hold at a viewpoint before the long way [s]
-    look_view_period_s: float = 0.2  # a view's cost at the viewpoint in the decision (the simulator's obs period)
+    look_view_period_s: float = 0.05  # a view's cost at the viewpoint in the decision (lookpass.decide's default)
     look_max_looks: int = 10  # the most views a look may count on
 
     def __post_init__(self) -> None:
