@@ -24,7 +24,7 @@ import math
 import numba
 import numpy as np
 
-from shared.planning.grid import _voxel_rho, _rows_near, _splat_box
+from shared.planning.grid import _rows_near, _splat_box, _voxel_rho
 from shared.planning.search import _walk_back
 
 
