@@ -143,7 +143,7 @@ def _legs(m: SplatMap, seed: int, n_legs: int = 4, steps: int = 12, step: float 
     return np.vstack(out)
 
 
-def test_the_trajectory_cache_matches_brute_force_and_a_jump_rebuilds_it(room):
+def test_the_trajectory_cache_matches_brute_force_and_a_jump_is_not_served_from_it(room):
     """The cached candidates (issue 31 item 2: the ball of cut_c + kappa_k + delta around where the
     cache was built, reused while the robot stays within delta): h, gradient and Hessian within
     their certified bounds of the float64 brute force along legs near walls and inside floater
