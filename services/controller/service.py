@@ -460,6 +460,7 @@ def main(config: ControllerConfig, stop: threading.Event | None = None) -> int:
         svc = ControllerService(config, node)
         for name in ("shield_checks", "shield_brakes", "shield_unchecked"):  # in the heartbeat (a fleet's check)
             node.gauges[name] = lambda n=name: svc.counters[n]
+        node.gauges["shield_map_loads"] = lambda: svc.shield_map.loads  # 0: every "check" brakes (no map yet)
         follow_params(node, svc.on_params, get_params(node))
         node.subscribe(node.keys.sim_state, "sim.state", svc.on_state)
         node.subscribe(node.keys.safety_terms, "safety.terms", svc.on_terms)

@@ -63,8 +63,10 @@ def test_fleet_controllers_check_their_answers_with_the_site_map_under_the_acl(t
                 with lock:
                     return {r: dict(b) for r, b in beats.items()}
 
-            wait_until(lambda: all("shield_checks" in gauges().get(r, {}) for r in robots), 20,
-                       "each controller's heartbeat with its gauges")
+            # until its shield map is loaded a controller brakes every "check" (counted unchecked): on a
+            # loaded machine the first load (numba kernels from the cache, the index) can lag the heartbeat
+            wait_until(lambda: all(gauges().get(r, {}).get("shield_map_loads", 0) >= 1 for r in robots), 60,
+                       "each controller's heartbeat with its shield map loaded")
             with httpx.Client(base_url=fr.gateway_url(), timeout=30.0) as c:
                 for rid, start in zip(robots, g["fleet"]["starts"], strict=True):
                     r = c.post(f"/robots/{rid}/goals", json={"position": _at_the_nearest_stone(start),
