@@ -168,6 +168,26 @@ class LazyRiskField:
             out[low] = ndimage.map_coordinates(self.h, pts[low].T, order=1, mode="constant", cval=self.h_cut)
         return out
 
+    def all_free(self, points: np.ndarray, chunk: int = 32) -> bool:
+        """np.all(self.sample(points) >= h_free) for points [K, 3] along a segment, read in order a
+        chunk at a time and stopping at the first point that stays below h_free once its corners are
+        exact: the same answer (a point's value, once its corners are exact, is the build's, whatever
+        else was read), without the reads past the first blocked point (string pulling's long
+        segments cross walls)."""
+        pts_all = (np.atleast_2d(points) - self.lo) / self.res
+        F, P = self._F(), self._P()
+        for c0 in range(0, len(pts_all), chunk):
+            pts = pts_all[c0:c0 + chunk]
+            f = np.floor(pts).astype(np.int64)
+            capped = _ensure_cells(F, P, f, False)
+            out = np.asarray(ndimage.map_coordinates(self.h, pts.T, order=1, mode="constant", cval=self.h_cut))
+            for t in np.flatnonzero((out < self.h_free) | capped):  # a bound in the mix: the exact values decide
+                _ensure_cells(F, P, np.ascontiguousarray(f[t:t + 1]), True)
+                v = ndimage.map_coordinates(self.h, pts[t:t + 1].T, order=1, mode="constant", cval=self.h_cut)
+                if not float(v[0]) >= self.h_free:
+                    return False
+        return True
+
     # -- pos_var updates ---------------------------------------------------------------------
     def updated(self, index: SpatialIndex, var_old: np.ndarray) -> LazyRiskField:
         """The field of `index` (the same structure as this field's, another pos_var; var_old [N]

@@ -340,6 +340,8 @@ class Planner:
     def _segment_free(self, grid: Field, a: np.ndarray, b: np.ndarray) -> bool:
         n = max(int(math.ceil(np.linalg.norm(b - a) / (0.33 * grid.res))), 1)
         t = np.linspace(0.0, 1.0, n + 1)[:, None]
+        if isinstance(grid, LazyRiskField):  # (in order, stopping at the first blocked sample: the same answer)
+            return grid.all_free(a + t * (b - a))
         return bool(np.all(grid.sample(a + t * (b - a)) >= self.h_free))
 
     def _string_pull(self, grid: Field, pts: np.ndarray) -> np.ndarray:
