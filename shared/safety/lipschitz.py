@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.safety.lipschitz_kernels import _front_levels
+from shared.safety.lipschitz_kernels import _front_levels, _front_levels_geo, _lam_min_rows
 from shared.safety.risk import avar_coeff, covariance_upper
 
 
@@ -86,15 +86,25 @@ def gradient_front(cov6: np.ndarray, var: np.ndarray,  # cov6 [N, 6] (xx xy xz y
     each level keeps its largest A: O(N), no sort (2M splats in a fraction of a second)."""
     if lam_max is None:
         lam_max = _lambda_max(*(cov6[:, k] for k in range(6)))
+    step, best_a, min_b, count = _front_arrays()
     # per splat: lambda_min as the smaller root of z^2 - (tr - lambda_max) z + det / lambda_max (the
     # stable form), less the determinant's round-off (<~ 1e-14 lambda_max^3, over lambda_max (tr -
     # lambda_max)): a lower bound; then sqrt A, sqrt B (one numba pass: lipschitz_kernels),
     # and each row's level (0: below SQRT_B_LO), each level's largest A and smallest B
-    step = math.log(SQRT_B_HI / SQRT_B_LO) / (LEVELS - 1)
-    best_a, min_b = np.full(LEVELS + 1, -np.inf), np.full(LEVELS + 1, np.inf)
-    count = np.zeros(LEVELS + 1, np.int64)
     _front_levels(cov6, np.ascontiguousarray(var, dtype=np.float64), np.ascontiguousarray(lam_max, dtype=np.float64),
                   SQRT_B_LO, step, best_a, min_b, count)
+    return _front_of_levels(step, best_a, min_b, count, len(cov6))
+
+
+def _front_arrays() -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """The levels' step and their empty (largest sqrt A, smallest sqrt B, count)."""
+    step = math.log(SQRT_B_HI / SQRT_B_LO) / (LEVELS - 1)
+    return step, np.full(LEVELS + 1, -np.inf), np.full(LEVELS + 1, np.inf), np.zeros(LEVELS + 1, np.int64)
+
+
+def _front_of_levels(step: float, best_a: np.ndarray, min_b: np.ndarray,  # [LEVELS + 1] each
+                     count: np.ndarray, n: int) -> GradientFront:
+    """The front from each level's largest sqrt A and smallest sqrt B (levels without rows left out)."""
     level_b = np.concatenate([[0.0], SQRT_B_LO * np.exp(step * np.arange(LEVELS))])  # [LEVELS + 1]
     present = np.flatnonzero(count)
     best_a = best_a[present]
@@ -102,8 +112,37 @@ def gradient_front(cov6: np.ndarray, var: np.ndarray,  # cov6 [N, 6] (xx xy xz y
     run = np.maximum.accumulate(best_a)  # a level dominated by a lower one (no smaller A) drops out
     keep = np.ones(len(best_a), dtype=bool)
     keep[1:] = run[1:] > run[:-1]
-    return GradientFront(np.ascontiguousarray(best_a[keep] * (1.0 + 1e-12)), np.ascontiguousarray(lb[keep]),
-                         len(cov6))
+    return GradientFront(np.ascontiguousarray(best_a[keep] * (1.0 + 1e-12)), np.ascontiguousarray(lb[keep]), n)
+
+
+# each index structure's lambda_min per row (geometry only), keyed by id of its `data` array (shared by
+# every with_pos_var of it; the entry goes with the array): a pos_var update's front is then one pass of
+# sqrt, sqrt and log per row instead of the eigenvalue bounds
+_LAM_MIN: dict[int, tuple[weakref.ref[np.ndarray], np.ndarray]] = {}
+
+
+def geometry_lam_min(data: np.ndarray, s_geo: np.ndarray) -> np.ndarray:  # data [N, >=9], s_geo [N] -> [N]
+    """lambda_min (a lower bound) of each row of an index's `data` (Sigma's upper triangle in columns
+    3..8), lambda_max = (s_geo (1 + 1e-9))^2; computed once per structure and kept while `data` lives."""
+    key = id(data)
+    got = _LAM_MIN.get(key)
+    if got is not None and got[0]() is data:
+        return got[1]
+    out = np.empty(len(data))
+    _lam_min_rows(data[:, 3:9], np.ascontiguousarray(s_geo, dtype=np.float64), out)
+    _LAM_MIN[key] = (weakref.ref(data), out)
+    weakref.finalize(data, _LAM_MIN.pop, key, None)
+    return out
+
+
+def index_front(data: np.ndarray, s_geo: np.ndarray, var: np.ndarray) -> GradientFront:  # [N, >=9], [N], [N]
+    """gradient_front(data[:, 3:9], var, (s_geo (1 + 1e-9))^2), the same numbers, from the structure's
+    kept lambda_min (geometry_lam_min): after a pos_var update, a pass of sqrt and log per row."""
+    lam_min = geometry_lam_min(data, s_geo)
+    step, best_a, min_b, count = _front_arrays()
+    _front_levels_geo(np.ascontiguousarray(s_geo, dtype=np.float64), lam_min,
+                      np.ascontiguousarray(var, dtype=np.float64), SQRT_B_LO, step, best_a, min_b, count)
+    return _front_of_levels(step, best_a, min_b, count, len(data))
 
 
 def _lambda_max(xx: np.ndarray, xy: np.ndarray, xz: np.ndarray, yy: np.ndarray, yz: np.ndarray,
@@ -139,9 +178,13 @@ def front_of(barrier: Any) -> GradientFront | None:
         return got
     if index is not None and hasattr(index, "data") and hasattr(index, "var"):
         s_geo = getattr(index, "s_geo_rows", None)  # the largest scale: lambda_max = s_geo^2 exactly
-        lam_max = None if s_geo is None else (np.asarray(s_geo, dtype=np.float64) * (1.0 + 1e-9)) ** 2
-        front = gradient_front(np.asarray(index.data[:, 3:9], dtype=np.float64),
-                               np.asarray(index.var, dtype=np.float64), lam_max)
+        data = index.data
+        if s_geo is not None and isinstance(data, np.ndarray) and data.dtype == np.float64 and data.ndim == 2:
+            front = index_front(data, s_geo, index.var)  # (lambda_min kept per structure)
+        else:
+            lam_max = None if s_geo is None else (np.asarray(s_geo, dtype=np.float64) * (1.0 + 1e-9)) ** 2
+            front = gradient_front(np.asarray(data[:, 3:9], dtype=np.float64),
+                                   np.asarray(index.var, dtype=np.float64), lam_max)
     elif hasattr(barrier, "covs") and hasattr(barrier, "means"):
         cov6 = covariance_upper(barrier.covs)
         pv = getattr(barrier, "pos_var", None)

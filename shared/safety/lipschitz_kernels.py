@@ -17,9 +17,8 @@ import numpy as np
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _sqrt_ab(xx: float, xy: float, xz: float, yy: float, yz: float, zz: float, lm: float,
-             v: float) -> tuple[float, float]:
-    """(sqrt A, sqrt B) of the splat with covariance (xx xy xz yy yz zz), lambda_max lm, pos_var v."""
+def _lam_min(xx: float, xy: float, xz: float, yy: float, yz: float, zz: float, lm: float) -> float:
+    """lambda_min (a lower bound) of the covariance (xx xy xz yy yz zz) with lambda_max lm: geometry only."""
     tr = xx + yy + zz
     det = xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz) + xz * (xy * yz - yy * xz)
     rest = max(tr - lm, 0.0)  # lambda_min + lambda_mid
@@ -28,8 +27,50 @@ def _sqrt_ab(xx: float, xy: float, xz: float, yy: float, yz: float, zz: float, l
     lam_min = 2.0 * prod / (rest + root) if rest > 0.0 else 0.0
     round_off = 1e-14 * lm * lm / rest if rest > 0.0 else 0.0
     lam_min = lam_min * (1.0 - 1e-9) - round_off
-    lam_min = min(max(lam_min, 0.0), lm)
-    return math.sqrt(lm + v), math.sqrt(lam_min + v)
+    return min(max(lam_min, 0.0), lm)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sqrt_ab(xx: float, xy: float, xz: float, yy: float, yz: float, zz: float, lm: float,
+             v: float) -> tuple[float, float]:
+    """(sqrt A, sqrt B) of the splat with covariance (xx xy xz yy yz zz), lambda_max lm, pos_var v."""
+    return math.sqrt(lm + v), math.sqrt(_lam_min(xx, xy, xz, yy, yz, zz, lm) + v)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _level_add(sa: float, sb: float, b_lo: float, step: float, best_a: np.ndarray, min_b: np.ndarray,
+               count: np.ndarray) -> None:
+    """Row (sqrt A, sqrt B) into its level (sqrt B rounded down onto the log levels; 0 below b_lo)."""
+    top = float(best_a.shape[0] - 1)
+    kf = np.floor(math.log(max(sb, 1e-300) / b_lo) / step) + 1.0 if sb >= b_lo else 0.0
+    k = int(min(max(kf, 0.0), top))
+    if sa > best_a[k]:
+        best_a[k] = sa
+    if sb < min_b[k]:
+        min_b[k] = sb
+    count[k] += 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _lam_min_rows(cov6: np.ndarray,  # [N, >=6] (xx xy xz yy yz zz) in columns 0..5
+                  s_geo: np.ndarray,  # [N] the largest scale: lambda_max = (s_geo (1 + 1e-9))^2
+                  out: np.ndarray,  # [N] float64, written: lambda_min (a lower bound)
+                  ) -> None:
+    """Each row's lambda_min (geometry only: it survives pos_var updates)."""
+    for i in range(cov6.shape[0]):
+        t = s_geo[i] * (1.0 + 1e-9)
+        out[i] = _lam_min(cov6[i, 0], cov6[i, 1], cov6[i, 2], cov6[i, 3], cov6[i, 4], cov6[i, 5], t * t)
+
+
+@numba.njit(cache=True, nogil=True)
+def _front_levels_geo(s_geo: np.ndarray,  # [N] the largest scale: lambda_max = (s_geo (1 + 1e-9))^2
+                      lam_min: np.ndarray,  # [N] float64: _lam_min_rows's
+                      var: np.ndarray,  # [N] float64
+                      b_lo: float, step: float, best_a: np.ndarray, min_b: np.ndarray, count: np.ndarray) -> None:
+    """_front_levels from the rows' kept lambda_min: a sqrt, a sqrt and a log per row (the same numbers)."""
+    for i in range(s_geo.shape[0]):
+        t = s_geo[i] * (1.0 + 1e-9)
+        _level_add(math.sqrt(t * t + var[i]), math.sqrt(lam_min[i] + var[i]), b_lo, step, best_a, min_b, count)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -56,13 +97,6 @@ def _front_levels(cov6: np.ndarray,  # [N, >=6] (xx xy xz yy yz zz) in columns 0
                   ) -> None:
     """Each row's (sqrt A, sqrt B) and level k (sqrt B rounded down onto the log levels; 0 below
     b_lo, at most L), and per level the largest sqrt A, the smallest sqrt B and the count."""
-    top = float(best_a.shape[0] - 1)
     for i in range(cov6.shape[0]):
         sa, sb = _sqrt_ab(cov6[i, 0], cov6[i, 1], cov6[i, 2], cov6[i, 3], cov6[i, 4], cov6[i, 5], lam_max[i], var[i])
-        kf = np.floor(math.log(max(sb, 1e-300) / b_lo) / step) + 1.0 if sb >= b_lo else 0.0
-        k = int(min(max(kf, 0.0), top))
-        if sa > best_a[k]:
-            best_a[k] = sa
-        if sb < min_b[k]:
-            min_b[k] = sb
-        count[k] += 1
+        _level_add(sa, sb, b_lo, step, best_a, min_b, count)
