@@ -33,8 +33,9 @@ import torch
 from shared.maps.splatmap import SplatMap
 from shared.perception.camera import Camera
 from shared.perception.eig import SIGMA_Y, FisherPrior, ViewModel, default_lambdas
+from shared.perception.fastraster import FastSplats, rasterize_fast
 from shared.perception.fisher import DEFAULT_DEPTH_WEIGHT
-from shared.perception.render import SplatTensors, rasterize
+from shared.perception.render import SplatTensors
 
 COLLAPSES = ("mean_precision", "mean_variance", "max_variance")
 
@@ -102,13 +103,17 @@ class Observation:
     mean_var_after: float
 
 
-def means_fisher(m: SplatMap | SplatTensors, camera: Camera, ids: np.ndarray, *,
+def means_fisher(m: SplatMap | SplatTensors | FastSplats, camera: Camera, ids: np.ndarray, *,
                  depth_weight: float = DEFAULT_DEPTH_WEIGHT, full: bool = False) -> torch.Tensor:
-    """The diagonal Fisher of view `camera` for splats `ids`: [K, 3] (means) or [K, 10] if full."""
-    S = m if isinstance(m, SplatTensors) else SplatTensors.from_map(m, dtype=torch.float32)
+    """The diagonal Fisher of view `camera` for splats `ids`: [K, 3] (means) or [K, 10] if full.
+    On the fused numba kernels in float64 (shared.perception.fastraster: the Fisher of
+    shared.perception.render.rasterize, held together by tests/perception/test_fastraster.py;
+    about 100x faster than the float32 torch path on the CPU). Pass a FastSplats to render the same
+    map many times without converting it each time."""
     if len(ids) == 0:
         return torch.zeros((0, 10 if full else 3), dtype=torch.float64)
-    r = rasterize([camera], S, fisher_ids=torch.as_tensor(ids), depth_weight=depth_weight, restrict=True)
+    r = rasterize_fast([camera], m, fisher_ids=np.asarray(ids, dtype=np.int64), depth_weight=depth_weight,
+                       restrict=True)
     F = cast(torch.Tensor, r.fisher)[0].to(torch.float64)  # fisher_ids given: set
     return F if full else F[:, 0:3]
 
@@ -147,7 +152,14 @@ class ViewPredictor:
         self.depth_weight = float(depth_weight)
         self.max_poses = int(max_poses)
         self._fisher: dict[tuple[int, float, float, float, float], np.ndarray] = {}
+        self._fast: tuple[np.ndarray, FastSplats] | None = None  # the last geometry's render arrays (its means held)
         self.renders = 0
+
+    def _splats(self, m: SplatMap) -> FastSplats:
+        """m's render arrays, converted once per geometry (a pos_var update keeps the means array)."""
+        if self._fast is None or self._fast[0] is not m.means:
+            self._fast = (m.means, FastSplats.from_splats(m))
+        return self._fast[1]
 
     def fisher(self, m: SplatMap, position: np.ndarray, yaw: float) -> np.ndarray:  # -> [N, 3]
         """The diagonal Fisher of the means [N, 3] of one view from (position, yaw) (0 outside it)."""
@@ -160,7 +172,7 @@ class ViewPredictor:
         ids = frustum_ids(camera, m.means)
         F = np.zeros((len(m), 3))
         if len(ids):
-            F[ids] = means_fisher(m, camera, ids, depth_weight=self.depth_weight).numpy()
+            F[ids] = means_fisher(self._splats(m), camera, ids, depth_weight=self.depth_weight).numpy()
         if len(self._fisher) >= self.max_poses:
             self._fisher.pop(next(iter(self._fisher)))
         self._fisher[key] = F
@@ -225,7 +237,8 @@ class MapBelief:
         before = cast(np.ndarray, self._map.pos_var).astype(np.float64)  # with_pos_var set it
         eig = 0.0
         if len(ids):
-            F = means_fisher(self.fisher_prior.splats, camera, ids, depth_weight=self.depth_weight, full=True)
+            splats = self.fisher_prior.fast if self.fisher_prior.fast is not None else self.fisher_prior.splats
+            F = means_fisher(splats, camera, ids, depth_weight=self.depth_weight, full=True)
             it = torch.as_tensor(ids)
             eig = float((F / (self.H[it] + self.fisher_prior.lam_row)).sum())
             self.H.index_add_(0, it, F)
