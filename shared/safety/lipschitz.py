@@ -37,6 +37,7 @@ certify nothing and brake (never fail open).
 from __future__ import annotations
 
 import math
+import threading
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -44,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.safety.lipschitz_kernels import _front_levels, _front_levels_geo, _lam_min_rows
+from shared.safety.lipschitz_kernels import _front_levels, _front_levels_geo, _front_update, _lam_min_rows
 from shared.safety.risk import avar_coeff, covariance_upper
 
 
@@ -115,34 +116,64 @@ def _front_of_levels(step: float, best_a: np.ndarray, min_b: np.ndarray,  # [LEV
     return GradientFront(np.ascontiguousarray(best_a[keep] * (1.0 + 1e-12)), np.ascontiguousarray(lb[keep]), n)
 
 
-# each index structure's lambda_min per row (geometry only), keyed by id of its `data` array (shared by
-# every with_pos_var of it; the entry goes with the array): a pos_var update's front is then one pass of
-# sqrt, sqrt and log per row instead of the eigenvalue bounds
-_LAM_MIN: dict[int, tuple[weakref.ref[np.ndarray], np.ndarray]] = {}
+class _Geometry:
+    """An index structure's lambda_min per row (geometry only), and its front's levels for the pos_var
+    it was last computed with (each row's level, each level's largest sqrt A, smallest sqrt B, count)."""
+
+    def __init__(self, lam_min: np.ndarray) -> None:  # [N]
+        self.lam_min = lam_min
+        self.lock = threading.Lock()
+        self.var: np.ndarray | None = None  # [N] the pos_var the levels are for
+        self.level = np.zeros(len(lam_min), np.int16)
+        _, self.best_a, self.min_b, self.count = _front_arrays()
+
+
+# keyed by id of the structure's `data` array (shared by every with_pos_var of it; the entry goes with the
+# array): a pos_var update's front then costs the changed rows (and the levels they may have led), not the
+# eigenvalue bounds of every row
+_GEOMETRY: dict[int, tuple[weakref.ref[np.ndarray], _Geometry]] = {}
+UPDATE_FRACTION = 0.125  # more changed rows than this share of the map: a full pass
+
+
+def _geometry(data: np.ndarray, s_geo: np.ndarray) -> _Geometry:
+    key = id(data)
+    got = _GEOMETRY.get(key)
+    if got is not None and got[0]() is data:
+        return got[1]
+    lam_min = np.empty(len(data))
+    _lam_min_rows(data[:, 3:9], np.ascontiguousarray(s_geo, dtype=np.float64), lam_min)
+    geo = _Geometry(lam_min)
+    _GEOMETRY[key] = (weakref.ref(data), geo)
+    weakref.finalize(data, _GEOMETRY.pop, key, None)
+    return geo
 
 
 def geometry_lam_min(data: np.ndarray, s_geo: np.ndarray) -> np.ndarray:  # data [N, >=9], s_geo [N] -> [N]
     """lambda_min (a lower bound) of each row of an index's `data` (Sigma's upper triangle in columns
     3..8), lambda_max = (s_geo (1 + 1e-9))^2; computed once per structure and kept while `data` lives."""
-    key = id(data)
-    got = _LAM_MIN.get(key)
-    if got is not None and got[0]() is data:
-        return got[1]
-    out = np.empty(len(data))
-    _lam_min_rows(data[:, 3:9], np.ascontiguousarray(s_geo, dtype=np.float64), out)
-    _LAM_MIN[key] = (weakref.ref(data), out)
-    weakref.finalize(data, _LAM_MIN.pop, key, None)
-    return out
+    return _geometry(data, s_geo).lam_min
 
 
 def index_front(data: np.ndarray, s_geo: np.ndarray, var: np.ndarray) -> GradientFront:  # [N, >=9], [N], [N]
     """gradient_front(data[:, 3:9], var, (s_geo (1 + 1e-9))^2), the same numbers, from the structure's
-    kept lambda_min (geometry_lam_min): after a pos_var update, a pass of sqrt and log per row."""
-    lam_min = geometry_lam_min(data, s_geo)
-    step, best_a, min_b, count = _front_arrays()
-    _front_levels_geo(np.ascontiguousarray(s_geo, dtype=np.float64), lam_min,
-                      np.ascontiguousarray(var, dtype=np.float64), SQRT_B_LO, step, best_a, min_b, count)
-    return _front_of_levels(step, best_a, min_b, count, len(data))
+    kept lambda_min and levels: a pass of sqrt and log per row the first time, then (another pos_var of
+    the same structure) the changed rows and the levels they may have led (lipschitz_kernels._front_update)."""
+    geo = _geometry(data, s_geo)
+    sg = np.ascontiguousarray(s_geo, dtype=np.float64)
+    v = np.ascontiguousarray(var, dtype=np.float64)
+    step = math.log(SQRT_B_HI / SQRT_B_LO) / (LEVELS - 1)
+    with geo.lock:
+        rows = None if geo.var is None else np.flatnonzero(geo.var != v)
+        if rows is not None and geo.var is not None and len(rows) <= UPDATE_FRACTION * len(v):
+            if len(rows):
+                _front_update(sg, geo.lam_min, geo.var, v, rows.astype(np.int64), geo.level, SQRT_B_LO, step,
+                              geo.best_a, geo.min_b, geo.count)
+                geo.var[rows] = v[rows]
+        else:
+            _, geo.best_a, geo.min_b, geo.count = _front_arrays()
+            _front_levels_geo(sg, geo.lam_min, v, SQRT_B_LO, step, geo.best_a, geo.min_b, geo.count, geo.level)
+            geo.var = v.copy()
+        return _front_of_levels(step, geo.best_a, geo.min_b, geo.count, len(data))
 
 
 def _lambda_max(xx: np.ndarray, xy: np.ndarray, xz: np.ndarray, yy: np.ndarray, yz: np.ndarray,

@@ -38,12 +38,17 @@ def _sqrt_ab(xx: float, xy: float, xz: float, yy: float, yz: float, zz: float, l
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
+def _level_of(sb: float, b_lo: float, step: float, top: int) -> int:
+    """sqrt B's level: rounded down onto the log levels b_lo exp(step (k - 1)), 0 below b_lo, at most top."""
+    kf = np.floor(math.log(max(sb, 1e-300) / b_lo) / step) + 1.0 if sb >= b_lo else 0.0
+    return int(min(max(kf, 0.0), float(top)))
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
 def _level_add(sa: float, sb: float, b_lo: float, step: float, best_a: np.ndarray, min_b: np.ndarray,
                count: np.ndarray) -> None:
     """Row (sqrt A, sqrt B) into its level (sqrt B rounded down onto the log levels; 0 below b_lo)."""
-    top = float(best_a.shape[0] - 1)
-    kf = np.floor(math.log(max(sb, 1e-300) / b_lo) / step) + 1.0 if sb >= b_lo else 0.0
-    k = int(min(max(kf, 0.0), top))
+    k = _level_of(sb, b_lo, step, best_a.shape[0] - 1)
     if sa > best_a[k]:
         best_a[k] = sa
     if sb < min_b[k]:
@@ -66,11 +71,62 @@ def _lam_min_rows(cov6: np.ndarray,  # [N, >=6] (xx xy xz yy yz zz) in columns 0
 def _front_levels_geo(s_geo: np.ndarray,  # [N] the largest scale: lambda_max = (s_geo (1 + 1e-9))^2
                       lam_min: np.ndarray,  # [N] float64: _lam_min_rows's
                       var: np.ndarray,  # [N] float64
-                      b_lo: float, step: float, best_a: np.ndarray, min_b: np.ndarray, count: np.ndarray) -> None:
+                      b_lo: float, step: float, best_a: np.ndarray, min_b: np.ndarray, count: np.ndarray,
+                      level: np.ndarray,  # [N] int16, written: each row's level
+                      ) -> None:
     """_front_levels from the rows' kept lambda_min: a sqrt, a sqrt and a log per row (the same numbers)."""
+    top = best_a.shape[0] - 1
     for i in range(s_geo.shape[0]):
         t = s_geo[i] * (1.0 + 1e-9)
-        _level_add(math.sqrt(t * t + var[i]), math.sqrt(lam_min[i] + var[i]), b_lo, step, best_a, min_b, count)
+        sa, sb = math.sqrt(t * t + var[i]), math.sqrt(lam_min[i] + var[i])
+        level[i] = _level_of(sb, b_lo, step, top)
+        _level_add(sa, sb, b_lo, step, best_a, min_b, count)
+
+
+@numba.njit(cache=True, nogil=True)
+def _front_update(s_geo: np.ndarray, lam_min: np.ndarray,  # [N], [N]: as _front_levels_geo's
+                  var_old: np.ndarray, var: np.ndarray,  # [N] the pos_var the levels hold, the new one
+                  rows: np.ndarray,  # [M] int64: the rows whose pos_var changed
+                  level: np.ndarray,  # [N] int16: each row's level, updated
+                  b_lo: float, step: float, best_a: np.ndarray, min_b: np.ndarray, count: np.ndarray) -> int:
+    """_front_levels_geo's (best_a, min_b, count, level) for `var`, from theirs for `var_old`: each changed
+    row leaves its level and joins its new one (a max / min takes a new value exactly); a level whose
+    largest sqrt A or smallest sqrt B may have been the leaving row's is found again from its rows (one
+    scan of `level`). The same numbers as a full pass. Returns the levels scanned again."""
+    top = best_a.shape[0] - 1
+    dirty = np.zeros(best_a.shape[0], np.bool_)
+    for t in range(rows.shape[0]):
+        i = rows[t]
+        u = s_geo[i] * (1.0 + 1e-9)
+        lm = u * u
+        ko = level[i]
+        count[ko] -= 1
+        if math.sqrt(lm + var_old[i]) >= best_a[ko] or math.sqrt(lam_min[i] + var_old[i]) <= min_b[ko]:
+            dirty[ko] = True  # (it may have held the level's extreme)
+        sa, sb = math.sqrt(lm + var[i]), math.sqrt(lam_min[i] + var[i])
+        kn = _level_of(sb, b_lo, step, top)
+        level[i] = kn
+        count[kn] += 1
+        if sa > best_a[kn]:
+            best_a[kn] = sa
+        if sb < min_b[kn]:
+            min_b[kn] = sb
+    n_dirty = 0
+    for k in range(dirty.shape[0]):
+        if dirty[k]:
+            best_a[k], min_b[k] = -np.inf, np.inf
+            n_dirty += 1
+    if n_dirty:
+        for j in range(s_geo.shape[0]):
+            k = level[j]
+            if dirty[k]:
+                u = s_geo[j] * (1.0 + 1e-9)
+                sa, sb = math.sqrt(u * u + var[j]), math.sqrt(lam_min[j] + var[j])
+                if sa > best_a[k]:
+                    best_a[k] = sa
+                if sb < min_b[k]:
+                    min_b[k] = sb
+    return n_dirty
 
 
 @numba.njit(cache=True, nogil=True)

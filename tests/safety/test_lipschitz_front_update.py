@@ -1,6 +1,7 @@
 """The gradient front of a pos_var update from the structure's kept lambda_min
 (shared.safety.lipschitz.index_front / front_of) equals a rebuild (gradient_front on the
-covariances), bitwise, and the lambda_min pass runs once per structure, not per pos_var."""
+covariances), bitwise: the changed rows move between levels, a level whose extreme leaves is found
+again; the lambda_min pass runs once per structure, not per pos_var."""
 
 from __future__ import annotations
 
@@ -22,17 +23,21 @@ def rebuilt(ix: SpatialIndex) -> lipschitz.GradientFront:
 
 
 def test_front_after_pos_var_updates_equals_a_rebuild() -> None:
+    """Each barrier's front (computed in turn: each from the levels of the one before) is its rebuild."""
     m = make_scene("trained_100k", n_splats=20_000).map
     m = m.with_pos_var(np.full(len(m), 0.03 ** 2, np.float32))
     ix = SpatialIndex(m)
     rng = np.random.default_rng(5)
     barriers = [SafetyBarrier.from_index(ix, PRM.eps, PRM.beta, PRM.r_v, PRM.barrier_tol)]
-    for big in (0.0, 0.15, 1e-4):  # some rows raised, then some to 0 and tiny ones
-        assert m.pos_var is not None
+    assert m.pos_var is not None
+    lead = int(np.argmax(ix.s_geo_rows))  # the largest sqrt A: its level's (and the front's) extreme
+    for big in (0.0, 0.15, 1e-4, -1.0, 0.05):  # rows raised, some to 0, tiny ones; -1: back to the first
         pv = m.pos_var.astype(np.float64)
-        rows = rng.choice(len(pv), 300, replace=False)
-        pv[rows] = rng.uniform(0.0, big, len(rows)) ** 2
-        pv[rows[:20]] = 0.0
+        if big >= 0.0:
+            rows = rng.choice(len(pv), 300, replace=False)
+            pv[rows] = rng.uniform(0.0, big, len(rows)) ** 2
+            pv[rows[:20]] = 0.0
+            pv[lead] = [0.0, 0.1, 1e-6, 0.0, 0.2][len(barriers) - 1] ** 2  # the extreme leaves its level
         ix = ix.with_pos_var(pv)
         barriers.append(SafetyBarrier.from_index(ix, PRM.eps, PRM.beta, PRM.r_v, PRM.barrier_tol))
     lam = geometry_lam_min(ix.data, ix.s_geo_rows)
@@ -49,4 +54,4 @@ def test_front_after_pos_var_updates_equals_a_rebuild() -> None:
     np.testing.assert_array_equal(geometry_lam_min(other.data, other.s_geo_rows), lam)
     key = id(other.data)
     del other
-    assert key not in lipschitz._LAM_MIN  # the entry goes with its structure
+    assert key not in lipschitz._GEOMETRY  # the entry goes with its structure
