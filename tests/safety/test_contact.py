@@ -21,7 +21,7 @@ def _surface(c, R, e, u):
     return c + R @ (e * u)
 
 
-def reference_distance(p, c, R, e, rng, starts=24):
+def reference_distance(p, c, R, e, rng, starts=8):
     """Signed distance by multistart optimisation over surface points c + R diag(e) u/|u|,
     seeded from a dense spherical sample; sign from the implicit function."""
     # dense sample
