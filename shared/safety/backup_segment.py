@@ -25,12 +25,15 @@ a parabola through the three samples around each and returned lowest first.
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from shared.safety.interfaces import Barrier
+from shared.safety.lipschitz import LEVEL_STEP, LEVEL_TOP
 
 SPLIT_MAX = 16  # pieces an interval is split into per round
 MAX_ROUNDS = 12
@@ -59,11 +62,19 @@ def lower_bounds(fs: np.ndarray, hs: np.ndarray, d: float, lip: float) -> np.nda
 
 def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: float,  # p, vhat [3]
                       h0: float, h1: float, margin: float, lip: Lipschitz, tol: float, skip: float,
-                      ds: float, max_samples: int, slack: float = 0.0) -> SegmentSamples:
+                      ds: float, max_samples: int, slack: float = 0.0, grid: bool = False) -> SegmentSamples:
     """Samples of h on q(f) = p + f d vhat, spaced so that no dip deeper than
     tol + slack (h_min - margin)^+ below the sampled minimum h_min (nor below margin + skip) lies
     between two of them (module docstring). h0 = h(q(0)), h1 = h(q(1)) are known; ds is the first
-    spacing (the gradient bound certifies far from surfaces with few samples: refined where needed)."""
+    spacing (the gradient bound certifies far from surfaces with few samples: refined where needed).
+
+    grid=True says that lip is shared.safety.lipschitz.lipschitz_of(barrier)'s (constant between
+    LEVEL_STEP levels, capped at LEVEL_TOP): on a barrier with `segment_rounds` (SafetyBarrier) the
+    whole loop then runs in one numba call (shared.safety.segment_kernels), the same samples and
+    the same result as the loop below (tests/safety/test_backup_segment_rounds.py)."""
+    rounds = getattr(barrier, "segment_rounds", None) if grid else None
+    if rounds is not None:
+        return _numba_rounds(barrier, rounds, p, vhat, d, h0, h1, margin, lip, tol, skip, ds, max_samples, slack)
     lip = segment_lipschitz(barrier, p, p + d * vhat, lip)
     k = max(int(math.ceil(d / ds)), 2)
     fs = np.linspace(0.0, 1.0, k + 1)
@@ -94,6 +105,34 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
         order = np.argsort(fs, kind="stable")
         fs, hs = fs[order], hs[order]
     return SegmentSamples(fs, hs, n_eval, False, _fallback_bound(fs, hs, d, lip), g)
+
+
+_LEVEL_TABLES: weakref.WeakKeyDictionary[Any, np.ndarray] = weakref.WeakKeyDictionary()
+LEVEL_TABLE_SIZE = 256  # levels LEVEL_STEP apart below LEVEL_TOP (grown when one falls below)
+
+
+def _numba_rounds(barrier: Barrier, rounds: Callable[..., Any], p: np.ndarray, vhat: np.ndarray, d: float,
+                  h0: float, h1: float, margin: float, lip: Lipschitz, tol: float, skip: float, ds: float,
+                  max_samples: int, slack: float) -> SegmentSamples:
+    """certified_samples on SafetyBarrier.segment_rounds: the level table of lip (per barrier, filled
+    as levels are met), the segment's own bound, the fallback bound in Python when not certified."""
+    b = p + d * vhat
+    local = getattr(barrier, "segment_gradient_bound", None)
+    g_seg = float(local(p, b)) if local is not None else math.inf
+    if not g_seg < math.inf:
+        g_seg = math.inf  # the map-wide bound alone (segment_lipschitz)
+    tab = _LEVEL_TABLES.get(barrier)
+    if tab is None:
+        tab = np.full(LEVEL_TABLE_SIZE, np.nan)
+    top_index = int(math.floor(LEVEL_TOP / LEVEL_STEP + 1e-9))
+    fs, hs, n_eval, certified, lb, g, tab = rounds(
+        p, vhat, d, h0, h1, (margin, tol, skip, slack, ds), (max_samples, MAX_ROUNDS, SPLIT_MAX), g_seg,
+        (LEVEL_TOP, LEVEL_STEP, top_index), lip, tab)
+    _LEVEL_TABLES[barrier] = tab
+    if certified:
+        return SegmentSamples(fs, hs, n_eval, True, lb, g)
+    tight = lip if g_seg == math.inf else (lambda level: min(lip(level), g_seg))
+    return SegmentSamples(fs, hs, n_eval, False, _fallback_bound(fs, hs, d, tight), g)
 
 
 def segment_lipschitz(barrier: Barrier, a: np.ndarray, b: np.ndarray, lip: Lipschitz) -> Lipschitz:

@@ -54,7 +54,7 @@ def backup_value(model: RelativeDegree2, x: np.ndarray, barrier: Barrier, params
     if (h0 + h1 - lip(m + BACKUP_SKIP) * d) / 2.0 >= m + BACKUP_SKIP:
         return min(h0, h1) - m  # certified >= margin + skip everywhere on it
     seg = certified_samples(barrier, p, vhat, d, h0, h1, m, lip, BACKUP_TOL, BACKUP_SKIP, BACKUP_DS,
-                            BACKUP_MAX_SAMPLES, BACKUP_SLACK)
+                            BACKUP_MAX_SAMPLES, BACKUP_SLACK, grid=True)
     low = float(seg.hs.min())
     return (low if seg.certified else min(low, seg.lower_bound)) - m
 

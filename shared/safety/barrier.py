@@ -80,6 +80,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import cast
 
@@ -96,6 +97,20 @@ from shared.safety.barrier_kernels import (
     _segment_slope,
 )
 from shared.safety.risk import avar_coeff, log_sum_exp_min, splat_risk
+from shared.safety.segment_kernels import (
+    CERTIFIED,
+    FAILED,
+    GROW,
+    NEED_LEVEL,
+    S_G,
+    S_K,
+    S_LB,
+    S_LEVEL,
+    S_LEVEL_IDX,
+    S_N_EVAL,
+    ST_SIZE,
+    _segment_rounds,
+)
 from shared.safety.spatial_index import SpatialIndex
 
 H_FLOOR = 1e-3  # [m] the relative tolerance is taken w.r.t. max(|h|, H_FLOOR)
@@ -275,6 +290,8 @@ class SafetyBarrier:
         self.h_many(np.stack([p, p + 0.01]))
         self.risk_min(p[None, :])
         self.segment_gradient_bound(p, p + 0.01)
+        self.segment_rounds(p, np.array([1.0, 0.0, 0.0]), 0.5, 1.0, 1.0, (0.1, 0.002, 0.05, 0.5, 0.25), (8, 2, 4),
+                            math.inf, (0.3, 0.01, 30), lambda level: 1.0, np.full(1, np.nan))
         self._hint = hint
         return time.perf_counter() - t0
 
@@ -303,6 +320,53 @@ class SafetyBarrier:
         if hint[4] > 0.0:
             self._hint = ((float(hint[0]), float(hint[1]), float(hint[2])), float(hint[3]))
         return out
+
+    def segment_rounds(self, p: np.ndarray, vhat: np.ndarray, d: float, h0: float, h1: float,  # p, vhat [3]
+                       bounds: tuple[float, float, float, float, float],  # margin, tol, skip, slack, ds
+                       limits: tuple[int, int, int], g_seg: float,  # max samples, max rounds, split max
+                       levels: tuple[float, float, int], lip: Callable[[float], float],  # top, step, top index
+                       lip_tab: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, bool, float, float, np.ndarray]:
+        """shared.safety.backup_segment.certified_samples' loop in one numba call (its h samples as
+        h_many gives them: the same warm starts); -> (fs, hs, n_eval, certified, lower bound (nan when
+        not certified), g, lip_tab: the level table, grown when a level fell below it)."""
+        margin, tol, skip, slack, ds = bounds
+        max_samples, max_rounds, split_max = limits
+        top, step, top_index = levels
+        k0 = max(int(math.ceil(d / ds)), 2)
+        size = k0 + 2 + max_samples
+        fs, hs, pend_f, pend_h = np.empty(size), np.empty(size), np.empty(size), np.empty(size)
+        pend_pts, st, hint = np.empty((size, 3)), np.zeros(ST_SIZE), np.zeros(5)
+        if self._hint is not None:
+            (hint[0], hint[1], hint[2]), hint[3] = self._hint
+            hint[4] = 1.0
+        ix, sc = self.index, self._scratch
+        while True:
+            code = _segment_rounds(float(p[0]), float(p[1]), float(p[2]), float(vhat[0]), float(vhat[1]),
+                                   float(vhat[2]), d, h0, h1, margin, tol, skip, slack, ds, max_samples, max_rounds,
+                                   split_max, g_seg, lip_tab, top, step, top_index, fs, hs, pend_f, pend_h,
+                                   pend_pts, st, hint, HINT_RANGE, 2.0 * ix.cell - self._kap_min,
+                                   max(ix.cell, 0.05), self._log_n_cold, self.beta, self.c, self.r_v, self.tol,
+                                   H_FLOOR, self.n_splats, self._delta2, *self._args, ix.lo_all, ix.hi_all,
+                                   self._kap_min, sc.idx, sc.rho, sc.ew, sc.res, sc.crows, sc.ckap, sc.cst)
+            if code == NEED_LEVEL:
+                t = int(st[S_LEVEL_IDX])
+                if t >= len(lip_tab):
+                    lip_tab = np.concatenate([lip_tab, np.full(t + 1 - len(lip_tab) + len(lip_tab), np.nan)])
+                g = lip(float(st[S_LEVEL]))
+                lip_tab[t] = g if g == g else math.inf  # NaN (no bound) breaks the loop as inf does
+                continue
+            if code == GROW:
+                sc.grow(int(-sc.res[15]), self.n_splats)
+                continue
+            if code == FAILED:  # pragma: no cover
+                raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")
+            break
+        if hint[4] > 0.0:
+            self._hint = ((float(hint[0]), float(hint[1]), float(hint[2])), float(hint[3]))
+        k = int(st[S_K])
+        certified = code == CERTIFIED
+        return (fs[:k].copy(), hs[:k].copy(), int(st[S_N_EVAL]), certified,
+                float(st[S_LB]) if certified else math.nan, float(st[S_G]), lip_tab)
 
     def segment_gradient_bound(self, a: np.ndarray, b: np.ndarray, reach: float = SEGMENT_REACH) -> float:
         """G >= |grad h_s| at every point of the segment [a, b] (a, b [3]), from the splats near it.

@@ -201,7 +201,7 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
     h_cert = (bv.h + h_end.h - lip(m + BACKUP_SKIP) * d) / 2.0  # proves h_s >= it on the segment when >= m + skip
     if h_cert < m + BACKUP_SKIP:
         seg = certified_samples(barrier, p, vhat, d, bv.h, h_end.h, m, lip, BACKUP_TOL,
-                                BACKUP_SKIP, BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SLACK)
+                                BACKUP_SKIP, BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SLACK, grid=True)
         n_eval += seg.n_eval
         fs, hs = seg.fs, seg.hs
         h_cert = seg.lower_bound

@@ -1,0 +1,143 @@
+"""The backup row's certified samples (shared.safety.backup_segment.certified_samples) in one numba call.
+
+`_segment_rounds` runs the whole loop of certified_samples: the first samples ds apart, then the
+rounds (target, the gradient bound at its level, the intervals' lower bounds, the split), with the
+samples evaluated by shared.safety.barrier_kernels._barrier_h_many in the order the Python loop
+evaluates them (the same warm starts: the same h, bitwise). Before, each round was ~10 numpy calls
+on arrays of 5-40 samples and one h_many call, ~0.1 ms of Python a round near surfaces.
+
+It stops and hands back to Python (which resumes it with the state it left in `fs`, `hs`, `pend`
+and `st`) where Python is needed:
+- NEED_LEVEL: the map-wide gradient bound at a level not yet in `lip_tab` (the caller fills
+  lip_tab[st[S_LEVEL_IDX]] with lip(st[S_LEVEL]) and resumes);
+- GROW: the barrier's scratch buffers are too small for a sample (res[15] = -need: the caller grows
+  them and resumes with the pending samples from st[S_PEND_DONE] on, as SafetyBarrier.h_many does).
+It ends with CERTIFIED (st[S_LB] = the least interval bound, >= the target), or with OUT_OF_BUDGET
+(the budget, the rounds or an infinite bound: the caller takes the fallback bound), as the loop does.
+
+The level grid is shared.safety.lipschitz.lipschitz_of's: levels rounded down to `step`, at most
+`top`; lip_tab[j] holds G at the level top_index - j (in steps), NaN until computed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from shared.safety.barrier_kernels import _barrier_h_many
+
+CERTIFIED, OUT_OF_BUDGET, NEED_LEVEL, GROW, FAILED = 1, 2, 3, 4, 5
+# st[...]: the state kept between calls
+S_K, S_N_EVAL, S_ROUNDS, S_N_PEND, S_PEND_DONE, S_G, S_LB, S_LEVEL, S_LEVEL_IDX, S_STARTED = range(10)
+ST_SIZE = 10
+
+
+@numba.njit(cache=True)
+def _merge(fs: np.ndarray, hs: np.ndarray, k: int, pf: np.ndarray, ph: np.ndarray, n: int) -> int:  # -> the new K
+    """Merge the sorted pending samples (pf, ph)[:n] into (fs, hs)[:k] in place, as a stable sort of
+    the concatenation (old first on a tie)."""
+    i, j, w = k - 1, n - 1, k + n - 1
+    while j >= 0:
+        if i >= 0 and fs[i] > pf[j]:
+            fs[w], hs[w] = fs[i], hs[i]
+            i -= 1
+        else:
+            fs[w], hs[w] = pf[j], ph[j]
+            j -= 1
+        w -= 1
+    return k + n
+
+
+@numba.njit(cache=True)
+def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: float, d: float,
+                    h0: float, h1: float, margin: float, tol: float, skip: float, slack: float, ds: float,
+                    max_samples: int, max_rounds: int, split_max: int, g_seg: float,
+                    lip_tab: np.ndarray, top: float, step: float, top_index: int,  # [L]
+                    fs: np.ndarray, hs: np.ndarray, pend_f: np.ndarray, pend_h: np.ndarray,  # [B] each
+                    pend_pts: np.ndarray, st: np.ndarray, hint: np.ndarray,  # [B, 3], [ST_SIZE], [5]
+                    hint_range: float, cold0: float, cold_step: float, log_n: float,
+                    beta: float, c: float, r_v: float, btol: float, h_floor: float, n_total: int, delta2: float,
+                    cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,
+                    cls_off: np.ndarray, cls_smax: np.ndarray,
+                    cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,
+                    lo: np.ndarray, hi: np.ndarray, kap_min: float,
+                    idx: np.ndarray, rho: np.ndarray, ew: np.ndarray, res: np.ndarray,
+                    crows: np.ndarray, ckap: np.ndarray, cst: np.ndarray) -> int:
+    if st[S_STARTED] == 0.0:  # the first samples: linspace(0, 1, k + 1), the ends known
+        k = max(int(math.ceil(d / ds)), 2)
+        inv = 1.0 / k
+        fs[0], hs[0], fs[1], hs[1] = 0.0, h0, 1.0, h1
+        for i in range(1, k):
+            f = i * inv
+            pend_f[i - 1] = f
+            pend_pts[i - 1, 0] = p0 + (f * d) * v0
+            pend_pts[i - 1, 1] = p1 + (f * d) * v1
+            pend_pts[i - 1, 2] = p2 + (f * d) * v2
+        st[S_K], st[S_N_EVAL], st[S_ROUNDS], st[S_N_PEND], st[S_PEND_DONE] = 2.0, k - 1, 0.0, k - 1, 0.0
+        st[S_G], st[S_STARTED] = math.nan, 1.0
+    while True:
+        n_pend, done = int(st[S_N_PEND]), int(st[S_PEND_DONE])
+        if n_pend > 0:
+            while done < n_pend:
+                got = _barrier_h_many(pend_pts[done:n_pend], pend_h[done:n_pend], hint, hint_range, cold0, cold_step,
+                                      log_n, beta, c, r_v, btol, h_floor, n_total, delta2, cls_lo, cls_cell,
+                                      cls_dims, cls_off, cls_smax, cell_start, data, var, lo, hi, kap_min,
+                                      idx, rho, ew, res, crows, ckap, cst)
+                done += got
+                if done < n_pend:
+                    st[S_PEND_DONE] = done
+                    return GROW if res[15] < 0.0 else FAILED
+            st[S_K] = _merge(fs, hs, int(st[S_K]), pend_f, pend_h, n_pend)
+            st[S_N_PEND], st[S_PEND_DONE] = 0.0, 0.0
+        kk = int(st[S_K])
+        if st[S_ROUNDS] >= max_rounds:
+            return OUT_OF_BUDGET
+        h_min = hs[0]
+        for i in range(1, kk):
+            h_min = min(h_min, hs[i])
+        target = min(h_min - tol - slack * max(h_min - margin, 0.0), margin + skip)
+        if not math.isfinite(target):
+            g = g_seg  # lip(target) = inf there; the tightened bound is g_seg
+        else:
+            j = int(math.floor(min(target, top) / step + 1e-9))
+            t = top_index - j
+            g = lip_tab[t] if t < lip_tab.shape[0] else math.nan
+            if g != g:  # not in the table yet (or beyond it): Python computes it
+                st[S_LEVEL], st[S_LEVEL_IDX] = target, t
+                return NEED_LEVEL
+            g = min(g, g_seg)
+        st[S_G] = g
+        if not math.isfinite(g):
+            return OUT_OF_BUDGET
+        st[S_ROUNDS] += 1.0
+        lb_min = math.inf
+        need = 0
+        for i in range(kk - 1):
+            lb = 0.5 * (hs[i] + hs[i + 1] - g * (fs[i + 1] - fs[i]) * d)
+            if lb < target:
+                n = int(min(max(math.ceil(g * ((fs[i + 1] - fs[i]) * d)
+                                          / (2.0 * max(min(hs[i], hs[i + 1]) - target, tol))), 2.0), split_max))
+                need += n - 1
+            lb_min = min(lb_min, lb)
+        if need == 0:
+            st[S_LB] = lb_min
+            return CERTIFIED
+        if int(st[S_N_EVAL]) + need > max_samples:
+            return OUT_OF_BUDGET
+        w = 0
+        for i in range(kk - 1):
+            if 0.5 * (hs[i] + hs[i + 1] - g * (fs[i + 1] - fs[i]) * d) < target:
+                df = fs[i + 1] - fs[i]
+                n = int(min(max(math.ceil(g * (df * d) / (2.0 * max(min(hs[i], hs[i + 1]) - target, tol))), 2.0),
+                            split_max))
+                for q in range(1, n):
+                    f = fs[i] + df * q / n
+                    pend_f[w] = f
+                    pend_pts[w, 0] = p0 + (f * d) * v0
+                    pend_pts[w, 1] = p1 + (f * d) * v1
+                    pend_pts[w, 2] = p2 + (f * d) * v2
+                    w += 1
+        st[S_N_EVAL] += need
+        st[S_N_PEND], st[S_PEND_DONE] = w, 0.0
