@@ -58,7 +58,7 @@ def _eval_block(h, sat, lo, res, dims, b0, b1, b2, bsz, d, var, s_geo, c, r_v, b
             h[a0:a1 + 1, q0:q1 + 1, k0:k1 + 1] = h_lb
             return 1
     stop = math.inf if exact else S_stop
-    rows = np.sort(buf[:n])
+    rows = buf[:n]  # (ascending already: _rows_near walks classes, then cells, in row order)
     S = np.zeros((a1 - a0 + 1, q1 - q0 + 1, k1 - k0 + 1))
     cut = np.zeros(S.shape, np.bool_)
     for t in range(n):
@@ -131,7 +131,7 @@ def _exact_voxel(F, P, a, b, k):  # type: ignore[no-untyped-def]
             continue
         buf[m] = i
         m += 1
-    rows = np.sort(buf[:m])  # (only these: their terms are added in row order)
+    rows = buf[:m]  # (only these, still ascending: their terms are added in row order)
     S = 0.0
     for t in range(m):
         i = rows[t]

@@ -1,6 +1,7 @@
 """LazyRiskField.all_free (string pulling's segment test, read in order and stopping at the first
 blocked sample) gives np.all(sample(points) >= h_free) on every segment, on fields in any state,
-and reads fewer blocks than sampling the whole segment."""
+and reads fewer blocks than sampling the whole segment; _rows_near's rows come in row order (the
+block sums rely on it instead of sorting them)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 
 from shared.maps.scenes import make_scene
 from shared.params import Params
-from shared.planning.grid import build_risk_grid
+from shared.planning.grid import _rows_near, build_risk_grid
 from shared.planning.lazyfield import LazyRiskField
 from shared.safety.spatial_index import SpatialIndex
 
@@ -42,3 +43,21 @@ def test_all_free_equals_sampling(planar: bool) -> None:
     assert answers[True] > 10 and answers[False] > 10  # both answers tested
     assert early.blocks_evaluated < whole.blocks_evaluated
     assert early.counts[1] <= whole.counts[1]
+
+
+def test_rows_near_are_ascending() -> None:
+    """_rows_near gives the rows in row order (the block and voxel sums add their terms in it, unsorted)."""
+    m = make_scene("trained_100k", n_splats=6000).map
+    ix = SpatialIndex(m.with_pos_var(np.full(len(m), 0.03 ** 2, np.float32)))
+    lo_all, hi_all = ix.lo_all, ix.hi_all
+    rng = np.random.default_rng(4)
+    buf = np.empty(ix.n_splats, np.int64)
+    ns = []
+    for _ in range(200):
+        lo = lo_all + rng.uniform(-0.2, 1.0, 3) * (hi_all - lo_all)
+        hi = lo + rng.uniform(0.0, 1.5, 3)
+        R = rng.uniform(0.0, 1.0) + ix.cls_smax
+        n = _rows_near(lo, hi, R, ix.cls_lo, ix.cls_cell, ix.cls_dims, ix.cls_off, ix.cell_start, buf)
+        assert np.all(np.diff(buf[:n]) > 0)
+        ns.append(n)
+    assert max(ns) > 100  # (boxes that gather many rows, from several classes)
