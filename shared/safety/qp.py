@@ -56,7 +56,7 @@ import proxsuite
 
 from shared.safety.cbf import Row
 from shared.safety.interfaces import Status
-from shared.safety.qp_exact import SmallQP, mode_of_point, scale_of, solve_exact
+from shared.safety.qp_exact import LOOSE_TOL, SmallQP, mode_of_point, scale_of, solve_exact
 
 _INF = np.inf
 FEAS_TOL = 1e-7  # safety row residual tolerated on a solved QP
@@ -130,6 +130,28 @@ def project_on_row_and_box(u_ref: np.ndarray, A_s: np.ndarray, b_s: float,  # [m
     mu_plus = [max(v[i] - hi_[i], 0.0) for i in range(m)]
     mu_minus = [max(lo_[i] - v[i], 0.0) for i in range(m)]
     return np.array(u), lam, np.array(mu_plus), np.array(mu_minus)
+
+
+def pair_infeasible(p: SmallQP, tol: float) -> bool:
+    """True when two hard rows G u >= h (and no soft rows) cannot be met together in the box, by
+    more than qp_exact's acceptance tolerance `tol`: then no mode of solve_exact is accepted and
+    it returns None (the caller brakes), which this decides in closed form. Farkas: the rows are
+    infeasible iff some c_t = (1 - t) G_0 + t G_1, t in [0, 1], has max_box c_t u < (1 - t) h_0 + t h_1;
+    phi(t) = max_box c_t u - (...) is convex and piecewise linear in t, least at t = 0, 1 or where a
+    component of c_t changes sign. Relaxed by tol (box and rows, as solve_exact accepts), phi gains
+    at most tol (|c_t|_1 + 1): asked below -2 tol (|c_t|_1 + 1), so False whenever in doubt."""
+    if len(p.h) != 2 or len(p.s) or not np.isfinite(p.h).all():
+        return False
+    g0, g1 = p.G[0].tolist(), p.G[1].tolist()
+    h0, h1 = float(p.h[0]), float(p.h[1])
+    lo, hi = p.lo.tolist(), p.hi.tolist()
+    ts = [0.0, 1.0] + [a / (a - b) for a, b in zip(g0, g1, strict=True) if a != b and 0.0 < a / (a - b) < 1.0]
+    for t in ts:
+        c = [(1.0 - t) * a + t * b for a, b in zip(g0, g1, strict=True)]
+        best = sum(max(cj * lj, cj * uj) for cj, lj, uj in zip(c, lo, hi, strict=True))
+        if best - ((1.0 - t) * h0 + t * h1) < -2.0 * tol * (sum(abs(cj) for cj in c) + 1.0):
+            return True
+    return False
 
 
 class ConflictAwareQP:
@@ -358,6 +380,11 @@ class ConflictAwareQP:
         finite = bool(np.isfinite(np.concatenate([p.r, p.G.ravel(), p.h, p.S.ravel(), p.s, p.w, p.lo, p.hi])).all()
                       and not math.isnan(safety.b) and np.isfinite(A_s).all())
         s0 = int(math.isfinite(safety.b))  # the safety row's place among the hard rows (0 or none)
+        if finite and not soft and pair_infeasible(p, LOOSE_TOL * scale_of(p)):
+            # the enumeration below would end with no mode (5-7 ms on indoor_500k): brake at once
+            u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
+            return self._fallback(u, A_s, safety.b, "safety_infeasible" if active else "solver_failed", t0,
+                                  hard=hard, active=active)
         last = self._last_mode if self._mode_key == p.key() else None
         guesses: list[tuple[tuple[int, ...], int]] = [] if last is None else [last]
         extra: dict[str, Any] = {"exact": True}
