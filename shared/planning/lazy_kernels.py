@@ -53,8 +53,10 @@ def _eval_block(h, sat, lo, res, dims, b0, b1, b2, bsz, d, var, s_geo, c, r_v, b
             rho_lb = dd - hd - c * math.sqrt(s_geo[i] * s_geo[i] + var[i]) - r_v
             if rho_lb < h_cut:
                 S_up += math.exp(-beta * (rho_lb - h_cut))
+                if S_up > S_stop:  # the bound is below h_free already (S_stop's margin): the sums decide
+                    break
         h_lb = h_cut - math.log1p(S_up) / beta - 1e-9  # (1e-9: the rounding of the exact sums)
-        if h_lb >= h_free:
+        if S_up <= S_stop and h_lb >= h_free:
             h[a0:a1 + 1, q0:q1 + 1, k0:k1 + 1] = h_lb
             return 1
     stop = math.inf if exact else S_stop
