@@ -15,7 +15,8 @@ update_risk_grid + plan against LazyRiskField.updated + plan. Both planners must
 same route (the same voxels: the field's values are the grid's).
 
 --baseline COMMIT: the lazy field of shared/planning/lazyfield.py at COMMIT (loaded from
-`git show` as a module of its own; the rest of the tree is this one) is timed in the same
+`git show` as a module of its own; with --baseline-kernels its lazy_kernels.py and its planner,
+shared/planning/path.py, too; the rest of the tree is this one) is timed in the same
 process on the same pairs, alternating which goes first, and must find the same routes
 (`same_as_baseline`). Results: docs/experiments/planning/lazy/latest.json, with the load
 (uptime) before and after.
@@ -61,9 +62,11 @@ def load_baseline(commit: str, path: str = "shared/planning/lazyfield.py", kerne
     one; `kernels`: lazyfield's shared/planning/lazy_kernels.py too, as it was at `commit`)."""
     src = subprocess.run(["git", "show", f"{commit}:{path}"], cwd=ROOT, capture_output=True,
                          text=True, check=True).stdout
-    if kernels:
+    if kernels and path.endswith("lazyfield.py"):
         load_baseline(commit, "shared/planning/lazy_kernels.py")
         src = src.replace("from shared.planning.lazy_kernels import", "from lazy_kernels_baseline import")
+    if kernels and path.endswith("path.py"):  # the planner of `commit` on the lazy field of `commit`
+        src = src.replace("from shared.planning.lazyfield import", "from lazyfield_baseline import")
     name = Path(path).stem + "_baseline"
     d = Path(tempfile.mkdtemp(prefix="planning_lazy_baseline_"))
     (d / f"{name}.py").write_text(src)
@@ -75,10 +78,23 @@ def load_baseline(commit: str, path: str = "shared/planning/lazyfield.py", kerne
     return mod
 
 
+PLANNERS: dict[str, ModuleType] = {}  # a lazy field module's name -> the planner module that plans on it
+
+
 def use(mod: ModuleType) -> None:
     """Make the planner build its lazy fields with `mod`'s classes."""
-    plan_path.LazyRiskField = mod.LazyRiskField  # type: ignore[misc,attr-defined]
-    plan_path.LazyFree = mod.LazyFree  # type: ignore[misc,attr-defined]
+    pm = PLANNERS.get(mod.__name__, plan_path)
+    pm.LazyRiskField = mod.LazyRiskField  # type: ignore[attr-defined]
+    pm.LazyFree = mod.LazyFree  # type: ignore[attr-defined]
+
+
+def planner(mod: ModuleType) -> Any:
+    """The Planner class that plans on `mod`'s field (--baseline-kernels: the baseline's path.py)."""
+    return PLANNERS.get(mod.__name__, plan_path).Planner
+
+
+def options(mod: ModuleType, **kw: Any) -> Any:
+    return PLANNERS.get(mod.__name__, plan_path).PlanOptions(**kw)
 
 
 def warm_up(mod: ModuleType, prm: Params) -> None:
@@ -88,14 +104,14 @@ def warm_up(mod: ModuleType, prm: Params) -> None:
     wm = warm.map.with_pos_var(np.full(len(warm.map), 0.03 ** 2, np.float32))  # (the timed maps' dtypes)
     wb = SafetyBarrier(wm, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
     ws, wg = antipodal_pairs(warm, 1)
-    Planner(wm, prm, wb, grid_source=wb.index, options=PlanOptions(lazy=True)).plan(ws[0], wg[0])
+    planner(mod)(wm, prm, wb, grid_source=wb.index, options=options(mod, lazy=True)).plan(ws[0], wg[0])
 
 
 def scratch(mod: ModuleType, m: Any, prm: Params, barrier: SafetyBarrier, ix: SpatialIndex, box: np.ndarray,
             s: np.ndarray, g: np.ndarray) -> tuple[dict[str, Any], Any, Any]:
     use(mod)
     t = time.perf_counter()
-    lazy = Planner(m, prm, barrier, grid_source=ix, options=PlanOptions(lazy=True, pad=PAD[0]))
+    lazy = planner(mod)(m, prm, barrier, grid_source=ix, options=options(mod, lazy=True, pad=PAD[0]))
     lazy.grid_for(box)  # (the field: an empty cache on the box, nothing evaluated)
     pl = lazy.plan(s, g)
     row = {"scratch_ms": _ms(t)}
@@ -112,7 +128,8 @@ def replan(mod: ModuleType, f: Any, m: Any, pv: np.ndarray, prm: Params, barrier
     use(mod)
     t = time.perf_counter()
     f1 = f.updated(ix1, ix.var)
-    lazy1 = Planner(m.with_pos_var(pv), prm, barrier, grid_source=ix1, options=PlanOptions(lazy=True, pad=PAD[0]))
+    lazy1 = planner(mod)(m.with_pos_var(pv), prm, barrier, grid_source=ix1,
+                         options=options(mod, lazy=True, pad=PAD[0]))
     lazy1.grid_for(box)
     lazy1.set_grid(f1)
     p1 = lazy1.plan(s, g)
@@ -138,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pad", type=float, default=PlanOptions().pad,
                     help="the planners' grid pad around the map's splats [m] (start circles outside the map)")
     ap.add_argument("--baseline-kernels", action="store_true",
-                    help="--baseline's shared/planning/lazy_kernels.py too (default: this tree's)")
+                    help="--baseline's shared/planning/lazy_kernels.py and path.py (the planner) too "
+                         "(default: this tree's)")
     ap.add_argument("--index-baseline", default="",
                     help="commit whose shared/safety/spatial_index.py to time the index build against, after the first "
                          "route (default: none)")
@@ -152,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     variants: dict[str, ModuleType] = {"new": lazyfield}
     if args.baseline:
         variants["old"] = load_baseline(args.baseline, kernels=args.baseline_kernels)
+        if args.baseline_kernels:
+            PLANNERS[variants["old"].__name__] = load_baseline(args.baseline, "shared/planning/path.py", kernels=True)
         if args.block:
             setattr(variants["old"], "BLOCK", args.block)  # noqa: B010
     for mod in variants.values():
