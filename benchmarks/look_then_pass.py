@@ -46,7 +46,7 @@ from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.perception.belief import MapBelief, ViewPredictor
 from shared.perception.eig import ViewModel
-from shared.planning.lookpass import LookDecision, Predict, decide
+from shared.planning.lookpass import APPROACH_M, LookDecision, Predict, decide, opens
 from shared.planning.path import Plan, Planner
 from shared.planning.tracker import PathTracker
 from shared.safety.barrier import SafetyBarrier
@@ -59,6 +59,7 @@ MODEL = DoubleIntegrator3D()
 DT = 0.05
 SUB = 4  # points between two ticks at which the ground truth is judged
 GOAL_TOL = 0.3  # [m]
+ARRIVED_M = 0.15  # at the viewpoint within this [m] (lookpass.decide's arrive_m)
 VIEW = ViewModel()
 
 
@@ -111,26 +112,27 @@ def planner_factory(prm: Params, height: float) -> Callable[[SplatMap], Planner]
 
 def fly(belief: MapBelief, truth: GroundTruthContact, start: np.ndarray, goal: np.ndarray, prm: Params,
         planner_for: Callable[[SplatMap], Planner], decision: LookDecision | None, region: tuple[float, ...],
-        max_steps: int = 1200, obs_every: int = 4, replan_every: int = 20) -> dict[str, Any]:
+        max_steps: int = 1200, obs_every: int = 4, replan_every: int = 20,
+        approach_m: float = APPROACH_M) -> dict[str, Any]:
     """One closed loop (module docstring); decision None: the off row. `region`: the passage
     (x, y, half-widths), where "through_gap" is read."""
     first = planner_for(belief.map)
     route: Plan | None = decision.route if decision is not None else first.plan(start, goal)
     if route is None or not route.ok:
         return {"reached": False, "collisions": 0, "t_goal_s": None, "reason": "no route", "looked": False,
-                "through_gap": False, "replans": 0}
+                "through_gap": False, "replans": 0, "views_at_viewpoint": 0, "opened_on": ""}
     view_at = decision.viewpoint if decision is not None and decision.kind == "look_then_pass" else None
     x = np.concatenate([start, np.zeros(3)])
     tracker = PathTracker(route, prm)
     filt = SafetyFilter(MODEL, first.barrier, prm)
     lo_truth, lo_belief, contacts, looked, replans = math.inf, math.inf, 0, False, 0
     passed_through = False
-    views_taken = 0
+    views_taken, held, opened_on = 0, False, ""  # views at the viewpoint; where the passage opened
     heading = np.array([1.0, 0.0, 0.0])
 
-    def replan(p: np.ndarray) -> None:
+    def replan(p: np.ndarray, planner: Planner | None = None) -> None:
         nonlocal tracker, filt, replans
-        planner = planner_for(belief.map)
+        planner = planner or planner_for(belief.map)
         plan = planner.plan(p, goal)
         filt = SafetyFilter(MODEL, planner.barrier, prm)  # the filter on the belief as it has become
         if plan.ok:
@@ -142,16 +144,24 @@ def fly(belief: MapBelief, truth: GroundTruthContact, start: np.ndarray, goal: n
         if float(np.linalg.norm(p - goal)) <= GOAL_TOL:
             return {"reached": True, "collisions": contacts, "t_goal_s": k * DT, "looked": looked,
                     "replans": replans, "min_clearance_truth": lo_truth, "min_h_belief": lo_belief,
-                    "through_gap": passed_through}
+                    "through_gap": passed_through, "views_at_viewpoint": views_taken, "opened_on": opened_on}
         holding = False
-        if view_at is not None and not looked and float(np.linalg.norm(p - view_at)) < 0.15:
-            assert decision is not None  # held there, braking, one view of the passage a tick
-            belief.observe_pose(p, float(decision.yaw))
-            views_taken += 1
-            holding = views_taken < decision.n_looks
-            if not holding:
-                looked = True
-                replan(p)
+        to_view = math.inf if view_at is None or looked else float(np.linalg.norm(p - view_at))
+        if to_view <= max(approach_m, ARRIVED_M):
+            assert decision is not None  # the camera at the passage (a double integrator's yaw is free)
+            belief.observe_pose(p, float(decision.yaw))  # one view a tick, as at the viewpoint
+            at_view = held or to_view < ARRIVED_M
+            held |= at_view
+            views_taken += int(at_view)
+            now = planner_for(belief.map)
+            if opens(now, decision.passage):  # open: through it from here, no stop if on the way
+                looked, opened_on = True, "hold" if held else "approach"
+                replan(p, now)
+            elif at_view:  # at the viewpoint, still closed: hold n views, then the belief's route
+                holding = views_taken < decision.n_looks
+                if not holding:
+                    looked, opened_on = True, "not_opened"
+                    replan(p, now)
         elif k and k % obs_every == 0:  # the camera along the direction of motion
             v = x[3:5]
             if float(np.hypot(*v)) > 0.05:
@@ -169,13 +179,16 @@ def fly(belief: MapBelief, truth: GroundTruthContact, start: np.ndarray, goal: n
         x = MODEL.step(x, res.u, DT)
         passed_through |= bool(abs(x[0] - region[0]) < 0.1 and abs(x[1] - region[1]) < 0.6 * region[3])
     return {"reached": False, "collisions": contacts, "t_goal_s": None, "looked": looked, "replans": replans,
-            "min_clearance_truth": lo_truth, "min_h_belief": lo_belief, "through_gap": passed_through}
+            "min_clearance_truth": lo_truth, "min_h_belief": lo_belief, "through_gap": passed_through,
+            "views_at_viewpoint": views_taken, "opened_on": opened_on}
 
 
 def run_case(case: Case, prm: Params | None = None, obs_every: int = 4, replan_every: int = 20,
-             experiments: tuple[str, ...] = ("off", "look")) -> list[dict[str, Any]]:
-    """The off row and the look row of one case (`obs_every` / `replan_every` in ticks; a large
-    value turns the views along travel / the periodic replans off)."""
+             experiments: tuple[str, ...] = ("off", "look_stop", "look")) -> list[dict[str, Any]]:
+    """The rows of one case (`obs_every` / `replan_every` in ticks; a large value turns the views
+    along travel / the periodic replans off): off, look (the camera at the passage on the approach,
+    through as soon as it opens) and look_stop (the views only at the viewpoint: approach_m 0, in
+    the decision's cost too; the behaviour before the approach's views, for the ratio in one run)."""
     prm = prm or Params()
     scene = make_scene(case.scene)
     truth = GroundTruthContact(scene.map, prm.r_v)
@@ -187,12 +200,13 @@ def run_case(case: Case, prm: Params | None = None, obs_every: int = 4, replan_e
         belief = MapBelief(scene.map, prior(scene.map, case.sigma, case.region), view=VIEW)
         decision = None
         t0 = time.perf_counter()
-        if experiment == "look":
+        approach_m = 0.0 if experiment == "look_stop" else APPROACH_M
+        if experiment != "off":
             predict: Predict = ViewPredictor(VIEW) if case.predictor == "fisher" else clears_all
-            decision = decide(planner_for, belief.map, start, goal, predict)
+            decision = decide(planner_for, belief.map, start, goal, predict, approach_m=approach_m, arrive_m=ARRIVED_M)
         decide_s = time.perf_counter() - t0
         out = fly(belief, truth, start, goal, prm, planner_for, decision, case.region, case.max_steps, obs_every,
-                  replan_every)
+                  replan_every, approach_m)
         rows.append({"scene": case.scene, "case": case.name, "experiment": experiment,
                      "plan_kind": decision.kind if decision is not None else
                      ("direct" if out.get("reason") != "no route" else "no_route"),
@@ -215,9 +229,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         rows = run_case(case)
         doc["rows"].extend(rows)
         for r in rows:
-            print(f"{case.name:28s} {r['experiment']:5s} {r['plan_kind']:15s} reached {r['reached']} "
+            print(f"{case.name:28s} {r['experiment']:9s} {r['plan_kind']:15s} reached {r['reached']} "
                   f"collisions {r['collisions']} t_goal {r['t_goal_s']} ratio {r['t_goal_ratio_vs_off']} "
-                  f"through the gap {r['through_gap']}", flush=True)
+                  f"through the gap {r['through_gap']} opened {r['opened_on']!r} "
+                  f"views at the viewpoint {r['views_at_viewpoint']} decide {r['decide_s']:.2f} s", flush=True)
     doc["load_after"] = os.getloadavg()
     out = latest("look_then_pass", quick=args.quick)
     archive_previous(out)

@@ -2,9 +2,12 @@
 
 A plan.path body may carry `look` {viewpoint [3], yaw, n_looks, hold_s}: the route ends at the
 viewpoint, and there the robot holds, braking (the model's brake input as the nominal: the filter
-still has the last word), with the camera aimed at `yaw` (ctrl.cmd `look_yaw`: the simulator
-renders its views there, the map store fuses them) until the planner sends the next route (the
-passage opened, or the long way). The hold has its own timeout: `hold_s` + HOLD_SLACK_S after the
+still has the last word), until the planner sends the next route (the passage opened, or the long
+way). The camera is aimed at `yaw` (ctrl.cmd `look_yaw`: the simulator renders its views there,
+the map store fuses them) from APPROACH_M before the viewpoint on (shared.planning.lookpass: the
+views on the approach count; the planner re-checks the passage at every map version and sends
+the route through as soon as it opens, so often there is no stop at all).
+The hold has its own timeout: `hold_s` + HOLD_SLACK_S after the
 robot arrived it asks the planner again (which then falls back), and the stall replans of the goal
 book are held back meanwhile (holding is not stalling). A plan without `look` ends any hold.
 """
@@ -16,6 +19,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+
+from shared.planning.lookpass import APPROACH_M  # the camera at the passage from this near the viewpoint [m]
 
 HOLD_SLACK_S = 2.0  # past the planner's hold_s: its answer had this long to come
 HOLD_AT_M = 0.25  # at the viewpoint within this [m] (the planner's looks.ARRIVED_M)
@@ -68,6 +73,7 @@ class LookHold:
         self.plan_kind = "direct"  # of the route followed (telemetry)
         self.t_arrived: float | None = None
         self.holding = False  # this tick's
+        self.aiming = False  # this tick's: the camera at the passage (on the approach or holding)
         self.expired = 0  # holds that timed out (the planner asked again)
 
     def followed(self, goal_id: str, plan_version: int, kind: str, look: dict[str, object] | None) -> None:
@@ -80,21 +86,24 @@ class LookHold:
              now: float | None = None) -> tuple[bool, bool]:
         """(hold this tick, ask the planner again now): the ask comes once, when the hold times out."""
         o = self.order
-        self.holding = False
+        self.holding = self.aiming = False
         if o is None or not active or goal_id != o.goal_id:
             return False, False
         now = time.monotonic() if now is None else now
         if self.t_arrived is None:
-            if float(np.linalg.norm(position - o.viewpoint)) > HOLD_AT_M:
+            away = float(np.linalg.norm(position - o.viewpoint))
+            self.aiming = away <= APPROACH_M
+            if away > HOLD_AT_M:
                 return False, False
             self.t_arrived = now
         if now - self.t_arrived > o.hold_s + HOLD_SLACK_S:
             self.order = None  # given up: the route's end is here (the robot stays), and a route is asked for
             self.expired += 1
             return False, True
-        self.holding = True
+        self.holding = self.aiming = True
         return True, False
 
     @property
     def look_yaw(self) -> float | None:
-        return self.order.yaw if self.holding and self.order is not None else None
+        """The camera's yaw this tick [rad] while it is aimed at the passage, else None (the heading)."""
+        return self.order.yaw if self.aiming and self.order is not None else None

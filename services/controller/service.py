@@ -413,8 +413,8 @@ class ControllerService:
                                                                         self._fresh_directions() if rows_ok else None)
         u = np.asarray(u, dtype=np.float64)
         cmd = {"stamp": stamp, "u": u, "status": status, "t_wall": time.time()}
-        if hold:
-            cmd["look_yaw"] = self.look.look_yaw  # the camera at the passage (the simulator renders there)
+        if self.look.look_yaw is not None:  # the camera at the passage, approaching or holding (look_hold.py)
+            cmd["look_yaw"] = self.look.look_yaw
         self.node.publish(self.keys.ctrl_cmd, "ctrl.cmd", cmd, express=True)  # the simulator waits on it
         # the telemetry is built after the command is out: it is not on the state -> command path
         telemetry = {"stamp": stamp, "t_wall": time.time(), "t_state": float(state.get("t", 0.0)),

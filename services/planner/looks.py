@@ -33,8 +33,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.maps.splatmap import SplatMap
+from shared.planning.lazyfield import LazyRiskField
 from shared.planning.lookpass import LookDecision, PlannerFor, Predict, decide
 from shared.planning.path import Plan, Planner
+from shared.safety.barrier import SafetyBarrier
+from shared.safety.spatial_index import SpatialIndex
 
 MAX_DECISION_LEN = 300  # characters of the decision's words in a plan.path body
 ARRIVED_M = 0.25  # the robot is at the viewpoint within this [m] (the controller holds within the same)
@@ -81,7 +84,7 @@ class LookPlanner:
     def decide(self, planner_for: PlannerFor, belief: SplatMap, start: np.ndarray, goal: np.ndarray,
                goal_id: str) -> tuple[LookDecision, Look | None]:
         d = decide(planner_for, belief, start, goal, self.predict, max_looks=self.max_looks,
-                   view_period_s=self.view_period_s)
+                   view_period_s=self.view_period_s, arrive_m=ARRIVED_M)
         if d.kind != "look_then_pass":
             return d, None
         self.counters["looks"] += 1
@@ -133,6 +136,26 @@ class LookPlanner:
         if look.t_arrived is None:
             return float(np.linalg.norm(position - look.viewpoint)) <= ARRIVED_M
         return now - look.t_arrived >= look.hold_s
+
+
+def snapshot_planners(planner: Planner, index: SpatialIndex) -> PlannerFor:
+    """The decision's planners on a snapshot (the service's planner and its index at one map
+    version), all its own: the decision runs off the plan lock while the grid worker swaps versions
+    in. The belief's own planner shares the snapshot's grid when that is a plain RiskGrid (read
+    only: a plan copies its free set, an update makes a new grid), but not a LazyRiskField (its
+    update takes its storage over): then it evaluates a field of its own. Other beliefs (the
+    predicted ones) get planners on index.updated (the same structure)."""
+    prm = planner.params
+
+    def planner_for(m: SplatMap) -> Planner:
+        ix = index.updated(m)
+        barrier = SafetyBarrier.from_index(ix, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
+        p = Planner(m, prm, barrier, height=planner.height, grid_source=ix, options=planner.opt)
+        g = planner.grid
+        if m is planner.map and g is not None and not isinstance(g, LazyRiskField):
+            p.set_grid(g, planner.penalty)
+        return p
+    return planner_for
 
 
 def through(plan: Plan, passage: np.ndarray) -> bool:

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.common import ConfigError, NodeConfig, check_positive, follow_params, get_params
-from services.planner.looks import Look, LookPlanner, check_hold_s, decision_fields
+from services.planner.looks import Look, LookPlanner, check_hold_s, decision_fields, snapshot_planners
 from shared.maps.mapfile import default_map_dir
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
@@ -146,6 +146,7 @@ class PlannerService:
         self._grid_event = threading.Event()  # the grid worker: a planner may lack its grid
         self._grid_of: _GridOf | None = None
         self._replanned_version = -1
+        self._deciding: dict[str, int] = {}  # each robot's latest new goal's decision (a newer one supersedes)
         # each robot's latest position (sim.state) and the goal it follows; one key per robot served
         # from the start, so Zenoh callbacks only assign values and a reader iterating them never
         # sees the dict change size
@@ -153,7 +154,7 @@ class PlannerService:
         self.active: dict[str, _Active | None] = dict.fromkeys(config.served)
         self.plan_version = 0  # one counter for all robots: increasing for each of them
         self.counters = {"requests": 0, "plans": 0, "unreachable": 0, "replans_map": 0, "grid_updates": 0,
-                         "grid_builds": 0, "grid_cancelled": 0, "grid_building": 0}
+                         "grid_builds": 0, "grid_cancelled": 0, "grid_building": 0, "decisions_superseded": 0}
         self.looks = (LookPlanner(predict, config.look_hold_s, config.look_view_period_s, config.look_max_looks)
                       if config.look_then_pass and predict is not None else None)
 
@@ -305,7 +306,9 @@ class PlannerService:
     # -- planning -------------------------------------------------------------------------
     def _plan(self, goal_id: str, start: np.ndarray, goal: np.ndarray, robot: str | None = None,
               asked: bool = False) -> dict | None:
-        """A route for the goal, published; None only for a look that goes on (not `asked`)."""
+        """A route for the goal, published; None only for a look that goes on (not `asked`). A new
+        goal's look decision runs off the plan lock (below); RuntimeError when a newer goal of the
+        robot came meanwhile (it supersedes this one: nothing is published)."""
         robot = robot or self.config.robot
         with self._plan_lock:
             if self.positions.get(robot) is None:
@@ -319,16 +322,40 @@ class PlannerService:
                     raise RuntimeError("no map loaded yet")
                 if self.ensure_grid(patience) or planner is self.planner:
                     break
-            decided = self._decided(planner, index, map_version, goal_id, start, goal, robot, asked)
-            if decided is None:
-                return None  # a look goes on: nothing new to fly
-            plan, fields, look = decided
-            self.plan_version += 1
-            body = {"goal_id": goal_id, "plan_version": self.plan_version, "map_version": map_version,
-                    "params_version": params_version, "start": start, "goal": goal, **plan.to_body(), **fields}
-            vp = fields["viewpoint"]
-            self.active[robot] = _Active(goal_id, goal.copy(), plan, str(fields["plan_kind"]), str(fields["decision"]),
-                                         None if vp is None else np.asarray(vp, dtype=np.float64), look)
+            act = self.active.get(robot)
+            if self.looks is None or (act is not None and act.goal_id == goal_id):
+                decided = self._decided(planner, map_version, goal_id, start, goal, robot, asked)
+                return None if decided is None else self._publish(robot, goal_id, start, goal, map_version,
+                                                                   params_version, *decided)
+            self._deciding[robot] = ticket = self._deciding.get(robot, 0) + 1
+            self.active[robot] = None  # the old goal's route is over: no replans of it meanwhile
+        # a new goal's decision (seconds) on this snapshot of the belief, off the plan lock: map
+        # versions swap in and their grids update meanwhile (looks.snapshot_planners: its own planners)
+        d, look = self.looks.decide(snapshot_planners(planner, index), planner.map, start, goal, goal_id)
+        log.info("planner: %s goal %s: %s: %s", robot, goal_id, d.kind, d.reason)
+        with self._plan_lock:
+            if self._deciding.get(robot) != ticket:
+                self.counters["decisions_superseded"] += 1
+                raise RuntimeError(f"goal {goal_id}: superseded by a newer goal of robot {robot} while deciding")
+            if look is not None:
+                look.checked_version = map_version  # a newer version is re-checked by the grid worker
+            route = d.route if d.route is not None else snapshot_planners(planner, index)(planner.map).plan(start, goal)
+            body = self._publish(robot, goal_id, start, goal, map_version, params_version, route,
+                                 decision_fields(d.kind, d.reason, d.viewpoint, look), look)
+            if map_version != self.map_version and self._replanned_version > map_version:
+                self._replanned_version = map_version  # decided on an older version: the worker replans it
+                self._grid_event.set()
+        return body
+
+    def _publish(self, robot: str, goal_id: str, start: np.ndarray, goal: np.ndarray, map_version: int,
+                 params_version: int, plan: Plan, fields: dict[str, object], look: Look | None) -> dict:
+        """Under the plan lock: the route becomes the robot's, published."""
+        self.plan_version += 1
+        body = {"goal_id": goal_id, "plan_version": self.plan_version, "map_version": map_version,
+                "params_version": params_version, "start": start, "goal": goal, **plan.to_body(), **fields}
+        vp = fields["viewpoint"]
+        self.active[robot] = _Active(goal_id, goal.copy(), plan, str(fields["plan_kind"]), str(fields["decision"]),
+                                     None if vp is None else np.asarray(vp, dtype=np.float64), look)
         self.counters["plans"] += 1
         self.counters["unreachable"] += not plan.ok
         log.info("planner: %s goal %s plan v%d %s (%.0f ms, grid %.0f ms)", robot, goal_id, body["plan_version"],
@@ -392,34 +419,16 @@ class PlannerService:
 
 
     # -- look-then-pass (services/planner/looks.py) ---------------------------------------
-    def _decided(self, planner: Planner, index: SpatialIndex, map_version: int, goal_id: str, start: np.ndarray,
-                 goal: np.ndarray, robot: str, asked: bool) -> tuple[Plan, dict[str, object], Look | None] | None:
-        """Under the plan lock: (the route, its decision fields, the look that goes on) for a goal;
-        None while a look goes on and nobody asked (module looks.py)."""
-        act = self.active.get(robot)
-        same = act if act is not None and act.goal_id == goal_id else None
-        if self.looks is None:
+    def _decided(self, planner: Planner, map_version: int, goal_id: str, start: np.ndarray, goal: np.ndarray,
+                 robot: str, asked: bool) -> tuple[Plan, dict[str, object], Look | None] | None:
+        """Under the plan lock, for a goal already decided (or without looks): (the route, its decision
+        fields, the look that goes on); None while a look goes on and nobody asked (module looks.py)."""
+        same = self.active.get(robot)
+        if self.looks is None or same is None:
             return planner.plan(start, goal), decision_fields("direct", "", None, None), None
-        if same is not None and same.look is None:  # a replan of a decided goal: an ordinary plan, the same kind
+        if same.look is None:  # a replan of a decided goal: an ordinary plan, the same kind
             return planner.plan(start, goal), decision_fields(same.kind, same.decision, same.viewpoint, None), None
-        if same is None:
-            def planner_for(m: SplatMap) -> Planner:  # the belief's planner itself; others share its index
-                if m is planner.map:
-                    return planner
-                ix = index.updated(m)
-                barrier = SafetyBarrier.from_index(ix, planner.params.eps, planner.params.beta, planner.params.r_v,
-                                                   planner.params.barrier_tol)
-                return Planner(m, planner.params, barrier, height=planner.height, grid_source=ix,
-                               options=planner.opt)
-
-            d, look = self.looks.decide(planner_for, planner.map, start, goal, goal_id)
-            if look is not None:
-                look.checked_version = map_version
-            log.info("planner: %s goal %s: %s: %s", robot, goal_id, d.kind, d.reason)
-            route = d.route if d.route is not None else planner.plan(start, goal)
-            return route, decision_fields(d.kind, d.reason, d.viewpoint, look), look
         look = same.look
-        assert look is not None
         look.checked_version = map_version
         over = self.looks.after_look(look, planner, start, goal, asked)
         if over is not None:

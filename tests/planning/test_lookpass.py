@@ -13,7 +13,7 @@ from shared.maps.scenes import make_scene
 from shared.params import Params
 from shared.perception.belief import MapBelief, ViewPredictor, observe_pos_var
 from shared.perception.eig import ViewModel
-from shared.planning.lookpass import decide
+from shared.planning.lookpass import decide, stop_and_go_s
 
 PRM = Params()
 VIEW = ViewModel()
@@ -77,6 +77,8 @@ def test_the_robot_looks_then_passes_and_the_ground_truth_holds():
                       obs_every=NO_VIEWS, replan_every=NO_VIEWS, experiments=("look",))
     assert row["plan_kind"] == "look_then_pass" and row["looked"]
     assert row["reached"] and row["through_gap"], row
+    # the approach's views count: it opens before the n views the viewpoint alone needs
+    assert row["opened_on"] in ("approach", "hold") and row["views_at_viewpoint"] < row["decision"]["n_looks"], row
     assert row["collisions"] == 0 and row["min_clearance_truth"] >= 0.0, row  # every tick and 4 points between
     assert row["min_h_belief"] >= 0.0, row  # the filter on the belief as it was at each tick
 
@@ -89,3 +91,18 @@ def test_a_passage_that_stays_closed_after_the_look_is_never_entered():
     assert row["plan_kind"] == "look_then_pass" and row["looked"]
     assert row["reached"] and not row["through_gap"], row
     assert row["collisions"] == 0 and row["min_clearance_truth"] >= 0.0, row
+
+
+def test_a_stop_at_the_viewpoint_costs_the_trackers_arrival_and_the_restart():
+    # v 0.5 m/s, kp 1/s: from d0 = 0.5 m to 0.15 m in ln(0.5 / 0.15) s against 0.7 s at cruise,
+    # and 0.5 / (2 * 2) s more to re-accelerate
+    assert stop_and_go_s(0.5, 1.0, 2.0, 0.15) == pytest.approx(np.log(0.5 / 0.15) - 0.7 + 0.125)
+    assert stop_and_go_s(0.5, 1.0, 2.0, 0.6) == pytest.approx(0.125)  # arrives before it slows: the restart only
+    d, *_ = _decide(scene_map := make_scene("side_gap"), 0.15)
+    assert d.kind == "look_then_pass"
+    stop = decide(planner_factory(PRM, scene_map.fly_height), MapBelief(
+        scene_map.map, prior(scene_map.map, 0.15, SIDE_GAP), view=VIEW).map, np.array([-2.0, 0.0, 0.6]),
+        np.array([2.0, 0.0, 0.6]), ViewPredictor(VIEW), approach_m=0.0)
+    assert not stop.on_approach and stop.lengths["look"] >= d.lengths["look"] - 1e-9
+    # the stop's cost is in the look's length: routes + stop_and_go_s v + n T v
+    assert stop.lengths["look"] > stop.route.length + stop.through.length + 0.5 * stop_and_go_s(0.5, 1.0, 2.0, 0.15)

@@ -1,7 +1,8 @@
 """The controller's hold at a look's viewpoint and the simulator's aimed camera (issue 32), in
 process: a plan.path `look` is checked field by field (a malformed one names the field and changes
-nothing), the hold starts at the viewpoint, brakes until the next route or its timeout (then it
-asks once), and ctrl.cmd's look_yaw turns the simulator's camera only while it is sent."""
+nothing), the camera is aimed at the passage on the approach, the hold starts at the viewpoint,
+brakes until the next route or its timeout (then it asks once), and ctrl.cmd's look_yaw turns the
+simulator's camera only while it is sent."""
 
 from __future__ import annotations
 
@@ -39,8 +40,10 @@ def test_the_hold_brakes_at_the_viewpoint_until_its_timeout_then_asks_once():
     hold = LookHold()
     hold.followed("g1", 1, kind, look)
     vp = np.array(LOOK["viewpoint"])
-    assert hold.step("g1", True, vp + [1.0, 0, 0], now=0.0) == (False, False)  # on the way
+    assert hold.step("g1", True, vp + [2.0, 0, 0], now=0.0) == (False, False)  # on the way
     assert hold.look_yaw is None
+    assert hold.step("g1", True, vp + [1.0, 0, 0], now=0.0) == (False, False)  # on the approach: flies on,
+    assert hold.look_yaw == 0.5  # the camera already at the passage (its views count)
     assert hold.step("g2", True, vp, now=0.0) == (False, False)  # another goal's
     assert hold.step("g1", True, vp + [0.2, 0, 0], now=10.0) == (True, False)  # arrived: hold
     assert hold.look_yaw == 0.5
