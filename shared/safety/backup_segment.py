@@ -73,7 +73,7 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
     whole loop then runs in one numba call (shared.safety.segment_kernels), the same samples and
     the same result as the loop below (tests/safety/test_backup_segment_rounds.py)."""
     rounds = getattr(barrier, "segment_rounds", None) if grid else None
-    if rounds is not None:
+    if rounds is not None and all(math.isfinite(float(v)) for v in (*p, *vhat, d)):  # else the loop below
         return _numba_rounds(barrier, rounds, p, vhat, d, h0, h1, margin, lip, tol, skip, ds, max_samples, slack)
     lip = segment_lipschitz(barrier, p, p + d * vhat, lip)
     k = max(int(math.ceil(d / ds)), 2)
@@ -115,18 +115,14 @@ def _numba_rounds(barrier: Barrier, rounds: Callable[..., Any], p: np.ndarray, v
                   h0: float, h1: float, margin: float, lip: Lipschitz, tol: float, skip: float, ds: float,
                   max_samples: int, slack: float) -> SegmentSamples:
     """certified_samples on SafetyBarrier.segment_rounds: the level table of lip (per barrier, filled
-    as levels are met), the segment's own bound, the fallback bound in Python when not certified."""
-    b = p + d * vhat
-    local = getattr(barrier, "segment_gradient_bound", None)
-    g_seg = float(local(p, b)) if local is not None else math.inf
-    if not g_seg < math.inf:
-        g_seg = math.inf  # the map-wide bound alone (segment_lipschitz)
+    as levels are met); the segment's own bound is taken there (the same as segment_lipschitz's); the
+    fallback bound in Python when not certified."""
     tab = _LEVEL_TABLES.get(barrier)
     if tab is None:
         tab = np.full(LEVEL_TABLE_SIZE, np.nan)
     top_index = int(math.floor(LEVEL_TOP / LEVEL_STEP + 1e-9))
-    fs, hs, n_eval, certified, lb, g, tab = rounds(
-        p, vhat, d, h0, h1, (margin, tol, skip, slack, ds), (max_samples, MAX_ROUNDS, SPLIT_MAX), g_seg,
+    fs, hs, n_eval, certified, lb, g, g_seg, tab = rounds(
+        p, vhat, d, h0, h1, (margin, tol, skip, slack, ds), (max_samples, MAX_ROUNDS, SPLIT_MAX),
         (LEVEL_TOP, LEVEL_STEP, top_index), lip, tab)
     _LEVEL_TABLES[barrier] = tab
     if certified:

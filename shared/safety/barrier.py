@@ -103,6 +103,7 @@ from shared.safety.segment_kernels import (
     GROW,
     NEED_LEVEL,
     S_G,
+    S_G_SEG,
     S_K,
     S_LB,
     S_LEVEL,
@@ -291,7 +292,7 @@ class SafetyBarrier:
         self.risk_min(p[None, :])
         self.segment_gradient_bound(p, p + 0.01)
         self.segment_rounds(p, np.array([1.0, 0.0, 0.0]), 0.5, 1.0, 1.0, (0.1, 0.002, 0.05, 0.5, 0.25), (8, 2, 4),
-                            math.inf, (0.3, 0.01, 30), lambda level: 1.0, np.full(1, np.nan))
+                            (0.3, 0.01, 30), lambda level: 1.0, np.full(1, np.nan))
         self._hint = hint
         return time.perf_counter() - t0
 
@@ -323,12 +324,14 @@ class SafetyBarrier:
 
     def segment_rounds(self, p: np.ndarray, vhat: np.ndarray, d: float, h0: float, h1: float,  # p, vhat [3]
                        bounds: tuple[float, float, float, float, float],  # margin, tol, skip, slack, ds
-                       limits: tuple[int, int, int], g_seg: float,  # max samples, max rounds, split max
+                       limits: tuple[int, int, int],  # max samples, max rounds, split max
                        levels: tuple[float, float, int], lip: Callable[[float], float],  # top, step, top index
-                       lip_tab: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, bool, float, float, np.ndarray]:
+                       lip_tab: np.ndarray,  # [L]
+                       ) -> tuple[np.ndarray, np.ndarray, int, bool, float, float, float, np.ndarray]:
         """shared.safety.backup_segment.certified_samples' loop in one numba call (its h samples as
-        h_many gives them: the same warm starts); -> (fs, hs, n_eval, certified, lower bound (nan when
-        not certified), g, lip_tab: the level table, grown when a level fell below it)."""
+        h_many gives them: the same warm starts; G the smaller of lip and segment_gradient_bound on
+        [p, p + d vhat]); -> (fs, hs, n_eval, certified, lower bound (nan when not certified), g, the
+        segment's own bound (inf: none), lip_tab: the level table, grown when a level fell below it)."""
         margin, tol, skip, slack, ds = bounds
         max_samples, max_rounds, split_max = limits
         top, step, top_index = levels
@@ -343,7 +346,8 @@ class SafetyBarrier:
         while True:
             code = _segment_rounds(float(p[0]), float(p[1]), float(p[2]), float(vhat[0]), float(vhat[1]),
                                    float(vhat[2]), d, h0, h1, margin, tol, skip, slack, ds, max_samples, max_rounds,
-                                   split_max, g_seg, lip_tab, top, step, top_index, fs, hs, pend_f, pend_h,
+                                   split_max, SEGMENT_REACH, ix.s_geo_rows, lip_tab, top, step, top_index, fs, hs,
+                                   pend_f, pend_h,
                                    pend_pts, st, hint, HINT_RANGE, 2.0 * ix.cell - self._kap_min,
                                    max(ix.cell, 0.05), self._log_n_cold, self.beta, self.c, self.r_v, self.tol,
                                    H_FLOOR, self.n_splats, self._delta2, *self._args, ix.lo_all, ix.hi_all,
@@ -366,7 +370,7 @@ class SafetyBarrier:
         k = int(st[S_K])
         certified = code == CERTIFIED
         return (fs[:k].copy(), hs[:k].copy(), int(st[S_N_EVAL]), certified,
-                float(st[S_LB]) if certified else math.nan, float(st[S_G]), lip_tab)
+                float(st[S_LB]) if certified else math.nan, float(st[S_G]), float(st[S_G_SEG]), lip_tab)
 
     def segment_gradient_bound(self, a: np.ndarray, b: np.ndarray, reach: float = SEGMENT_REACH) -> float:
         """G >= |grad h_s| at every point of the segment [a, b] (a, b [3]), from the splats near it.

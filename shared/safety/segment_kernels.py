@@ -26,12 +26,12 @@ import math
 import numba
 import numpy as np
 
-from shared.safety.barrier_kernels import _barrier_h_many
+from shared.safety.barrier_kernels import _barrier_h_many, _segment_slope
 
 CERTIFIED, OUT_OF_BUDGET, NEED_LEVEL, GROW, FAILED = 1, 2, 3, 4, 5
 # st[...]: the state kept between calls
-S_K, S_N_EVAL, S_ROUNDS, S_N_PEND, S_PEND_DONE, S_G, S_LB, S_LEVEL, S_LEVEL_IDX, S_STARTED = range(10)
-ST_SIZE = 10
+S_K, S_N_EVAL, S_ROUNDS, S_N_PEND, S_PEND_DONE, S_G, S_LB, S_LEVEL, S_LEVEL_IDX, S_STARTED, S_G_SEG = range(11)
+ST_SIZE = 11
 
 
 @numba.njit(cache=True)
@@ -53,7 +53,7 @@ def _merge(fs: np.ndarray, hs: np.ndarray, k: int, pf: np.ndarray, ph: np.ndarra
 @numba.njit(cache=True)
 def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: float, d: float,
                     h0: float, h1: float, margin: float, tol: float, skip: float, slack: float, ds: float,
-                    max_samples: int, max_rounds: int, split_max: int, g_seg: float,
+                    max_samples: int, max_rounds: int, split_max: int, reach: float, s_geo: np.ndarray,  # [N]
                     lip_tab: np.ndarray, top: float, step: float, top_index: int,  # [L]
                     fs: np.ndarray, hs: np.ndarray, pend_f: np.ndarray, pend_h: np.ndarray,  # [B] each
                     pend_pts: np.ndarray, st: np.ndarray, hint: np.ndarray,  # [B, 3], [ST_SIZE], [5]
@@ -66,6 +66,10 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
                     idx: np.ndarray, rho: np.ndarray, ew: np.ndarray, res: np.ndarray,
                     crows: np.ndarray, ckap: np.ndarray, cst: np.ndarray) -> int:
     if st[S_STARTED] == 0.0:  # the first samples: linspace(0, 1, k + 1), the ends known
+        # the segment's own gradient bound (SafetyBarrier.segment_gradient_bound; inf: none, a centre on it)
+        t = _segment_slope(p0, p1, p2, p0 + d * v0, p1 + d * v1, p2 + d * v2, reach, c, cls_lo, cls_cell, cls_dims,
+                           cls_off, cls_smax, cell_start, data, var, s_geo)
+        st[S_G_SEG] = math.sqrt(1.0 + t * t) if math.isfinite(t) else math.inf
         k = max(int(math.ceil(d / ds)), 2)
         inv = 1.0 / k
         fs[0], hs[0], fs[1], hs[1] = 0.0, h0, 1.0, h1
@@ -77,6 +81,7 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
             pend_pts[i - 1, 2] = p2 + (f * d) * v2
         st[S_K], st[S_N_EVAL], st[S_ROUNDS], st[S_N_PEND], st[S_PEND_DONE] = 2.0, k - 1, 0.0, k - 1, 0.0
         st[S_G], st[S_STARTED] = math.nan, 1.0
+    g_seg = st[S_G_SEG]
     while True:
         n_pend, done = int(st[S_N_PEND]), int(st[S_PEND_DONE])
         if n_pend > 0:
