@@ -59,6 +59,7 @@ MODEL = DoubleIntegrator3D()
 DT = 0.05
 SUB = 4  # points between two ticks at which the ground truth is judged
 GOAL_TOL = 0.3  # [m]
+MAX_LOOKS = 10  # the longest hold at the viewpoint, in views (decide's max_looks; the services' look_hold_s)
 ARRIVED_M = 0.15  # at the viewpoint within this [m] (lookpass.decide's arrive_m)
 VIEW = ViewModel()
 
@@ -157,8 +158,8 @@ def fly(belief: MapBelief, truth: GroundTruthContact, start: np.ndarray, goal: n
             if opens(now, decision.passage):  # open: through it from here, no stop if on the way
                 looked, opened_on = True, "hold" if held else "approach"
                 replan(p, now)
-            elif at_view:  # at the viewpoint, still closed: hold n views, then the belief's route
-                holding = views_taken < decision.n_looks
+            elif at_view:  # at the viewpoint, still closed: hold (at most MAX_LOOKS views), then the belief's route
+                holding = views_taken < MAX_LOOKS
                 if not holding:
                     looked, opened_on = True, "not_opened"
                     replan(p, now)

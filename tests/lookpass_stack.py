@@ -33,6 +33,7 @@ KEYS = Keys("r0")
 SIGMA = 0.11  # the prior std-dev near the gap [m]: the decision counts on a few views (3 in process)
 START, GOAL = (-2.0, 0.0), (2.0, 0.0)
 GAP_Y = 1.6  # side_gap: the gap's centre (x = 0)
+OBS_HZ = 2.0  # the simulator's views [Hz]; the looking planner counts one view every 1 / OBS_HZ s (--look-view-period)
 SCENE_DENSITY = 120.0  # splats per m^2 (the benchmark's 300 makes 23K; 7K here: the decision's renders are short)
 
 
@@ -75,12 +76,13 @@ def run_look(tmp_path: Path, *, fuse: bool, hold_s: float = 6.0, reach_s: float 
         safety = start("safety", "services.safety", "--model", "double_integrator")
         sim = start("simulator", "services.simulator", "--model", "double_integrator", "--ply", str(truth),
                     f"--position={START[0]},{START[1]},{h}", f"--heading={math.pi}", "--rate-hz", "20",
-                    "--obs-hz", "2")
+                    "--obs-hz", str(OBS_HZ))
         # (the first decision compiles numba kernels where their caches are cold: a minute under load)
         ctrl = start("controller", "services.controller", "--model", "double_integrator", "--planner", "required",
                      "--plan-timeout", "150")
         planner = start("planner", "services.planner.looking" if looking else "services.planner", "--model",
-                        "double_integrator", "--lazy-grid", "--look-hold", str(hold_s), "--look-view-period", "0.05")
+                        "double_integrator", "--lazy-grid", "--look-hold", str(hold_s),
+                        "--look-view-period", str(1.0 / OBS_HZ))
         node = st.enter_context(ServiceNode("tester", KEYS, zenoh_config(connect=[ep])))
         node.subscribe(KEYS.plan_path, "plan.path", keep("plans"))
         node.subscribe(KEYS.ctrl_telemetry, "ctrl.telemetry", keep("telemetry"))

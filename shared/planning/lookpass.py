@@ -20,13 +20,14 @@ means, not on what is seen), so the belief after a view can be PREDICTED before 
    Looking on the approach: from `approach_m` before the viewpoint the camera is aimed at the
    passage (the decision's yaw: a double integrator's camera yaw is free of its motion), a view
    every `view_period_s`; at cruise at most the approach takes approach_m / v_max, so at least
-   n_app = floor(approach_m / (v_max T)) views. They are predicted as n_app views from the
-   approach's FIRST pose (the farthest from the passage: fewer pixels per splat, the least
-   informative of the approach), so the prediction errs towards "not on the way". Opened on the
-   approach: the route through is taken there, no stop: the look costs the routes only. Else the
-   robot stops at the viewpoint and holds n views (the fewest that open it from there, <=
-   `max_looks`): the routes plus stop_and_go_s (the tracker's arrival and the re-acceleration,
-   below) plus n T, in metres at cruise. Of the viewpoints that open it, the cheapest.
+   n_app = floor(approach_m / (v_max T)) views. They are predicted in up to 4 stretches of the
+   approach, each stretch's views from its first pose (the farthest from the passage: fewer pixels
+   per splat, the least informative of the stretch), so the prediction errs towards "not on the
+   way"; Fisher adds over poses. Opened on the approach: the route through is taken there, no
+   stop: the look costs the routes only. Else the robot stops at the viewpoint and holds n views
+   (the fewest that open it from there on top of the approach's, <= `max_looks`): the routes
+   plus stop_and_go_s (the tracker's arrival and the re-acceleration, below) plus n T, in metres
+   at cruise. Of the viewpoints that open it, the cheapest.
 4. look_then_pass when that cost is at most `min_gain` times B's length (or B does not exist);
    else "fallback" (B), with the reason.
 
@@ -94,13 +95,21 @@ def stop_and_go_s(v: float, kp: float, a_max: float, arrive_m: float) -> float:
     return math.log(d0 / arrive_m) / kp - (d0 - arrive_m) / v + v / (2.0 * a_max)
 
 
-def approach_pose(to_view: Plan, approach_m: float) -> tuple[np.ndarray, float]:
-    """(the first pose [3] of the approach: `approach_m` of arc before the viewpoint, or the route's
-    start; the approach's length [m])."""
+def approach_poses(to_view: Plan, approach_m: float, view_m: float, k_max: int = 4) -> list[tuple[np.ndarray, int]]:
+    """The approach's views as (pose [3], views) for up to k_max stretches of the last `approach_m`
+    of arc before the viewpoint (or all of the route): each stretch's views (one every `view_m` of
+    arc: at cruise, the fewest) at its start, the pose of the stretch farthest from the passage."""
     s_end = float(to_view.s[-1])
-    j = int(np.searchsorted(to_view.s, max(s_end - approach_m, 0.0)))
-    j = min(j, len(to_view.points) - 1)
-    return to_view.points[j].copy(), s_end - float(to_view.s[j])
+    length = min(approach_m, s_end)
+    n_all = int(length / view_m)
+    if n_all == 0:
+        return []
+    k = min(k_max, n_all)
+    out = []
+    for i in range(k):
+        j = min(int(np.searchsorted(to_view.s, s_end - length * (1.0 - i / k))), len(to_view.points) - 1)
+        out.append((to_view.points[j].copy(), n_all * (i + 1) // k - n_all * i // k))
+    return out
 
 
 def opens(planner: Planner, passage: np.ndarray) -> bool:
@@ -164,16 +173,14 @@ def decide(planner_for: PlannerFor, belief: SplatMap, start: np.ndarray, goal: n
         to_view = on_belief.plan(start, view)
         if not to_view.ok:
             continue
-        p_app, l_app = approach_pose(to_view, approach_m)
-        n_app = int(l_app / hold_m)  # views on the approach at cruise (the least: it slows down)
-        on_approach, on_after = False, on_belief
-        if n_app > 0:
-            on_after = planner_for(belief.with_pos_var(np.asarray(predict(belief, p_app, yaw, n_app),
-                                                                  dtype=np.float32)))
-            on_approach = opens(on_after, passage)
+        on_way = belief  # the belief after the approach's views (predicted)
+        for pose, n in approach_poses(to_view, approach_m, hold_m):
+            on_way = on_way.with_pos_var(np.asarray(predict(on_way, pose, yaw, n), dtype=np.float32))
+        on_after = planner_for(on_way) if on_way is not belief else on_belief
+        on_approach = on_way is not belief and opens(on_after, passage)
         n_looks, extra = max_looks, 0.0  # opened on the way: the hold only bounds a wrong prediction
-        if not on_approach:
-            n_looks, _, on_after = predict_looks(belief, predict, view, yaw, passage, planner_for, max_looks)
+        if not on_approach:  # the stop, and the fewest views at the viewpoint on top of the approach's
+            n_looks, _, on_after = predict_looks(on_way, predict, view, yaw, passage, planner_for, max_looks)
             if n_looks == 0:
                 continue  # views from here would not open it
             extra = stop_m + n_looks * hold_m

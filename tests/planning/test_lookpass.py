@@ -8,12 +8,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.look_then_pass import SIDE_GAP, Case, planner_factory, prior, run_case
+from benchmarks.look_then_pass import MAX_LOOKS, SIDE_GAP, Case, planner_factory, prior, run_case
 from shared.maps.scenes import make_scene
 from shared.params import Params
 from shared.perception.belief import MapBelief, ViewPredictor, observe_pos_var
 from shared.perception.eig import ViewModel
-from shared.planning.lookpass import decide, stop_and_go_s
+from shared.planning.lookpass import APPROACH_M, approach_poses, decide, stop_and_go_s
 
 PRM = Params()
 VIEW = ViewModel()
@@ -54,8 +54,12 @@ def test_a_gap_closed_by_uncertainty_is_worth_a_look(scene):
     on_belief = planner_for(belief.map)
     assert float(on_belief.barrier.h(d.viewpoint)) >= on_belief.h_free  # a viewpoint the robot may reach
     assert np.min(on_belief.barrier.h_many(d.passage)) < on_belief.h_check  # closed on the belief
-    # the prediction: after n_looks views from there the passage reaches the planner's free level
-    assert d.n_looks >= 1
+    # the prediction: after the approach's views (each stretch's from its first pose) and n_looks
+    # views from the viewpoint, applied one by one, the passage reaches the planner's free level
+    assert d.n_looks >= 1 and not d.on_approach
+    for pose, n in approach_poses(d.route, APPROACH_M, 0.05 * PRM.v_max):
+        for _ in range(n):
+            belief.observe_pose(pose, d.yaw)
     for _ in range(d.n_looks):
         belief.observe_pose(d.viewpoint, d.yaw)
     on_after = planner_for(belief.map)
@@ -77,8 +81,10 @@ def test_the_robot_looks_then_passes_and_the_ground_truth_holds():
                       obs_every=NO_VIEWS, replan_every=NO_VIEWS, experiments=("look",))
     assert row["plan_kind"] == "look_then_pass" and row["looked"]
     assert row["reached"] and row["through_gap"], row
-    # the approach's views count: it opens before the n views the viewpoint alone needs
-    assert row["opened_on"] in ("approach", "hold") and row["views_at_viewpoint"] < row["decision"]["n_looks"], row
+    # the approach's views count: it opens (the views at the viewpoint alone: not in MAX_LOOKS, the
+    # benchmark's look_stop row), within 2 of the views the decision predicted on top of the approach's
+    assert row["opened_on"] in ("approach", "hold") and row["views_at_viewpoint"] < MAX_LOOKS, row
+    assert abs(row["views_at_viewpoint"] - row["decision"]["n_looks"]) <= 2, row
     assert row["collisions"] == 0 and row["min_clearance_truth"] >= 0.0, row  # every tick and 4 points between
     assert row["min_h_belief"] >= 0.0, row  # the filter on the belief as it was at each tick
 
