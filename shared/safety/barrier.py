@@ -96,6 +96,7 @@ from shared.safety.barrier_kernels import (
     _risk_min_batch,
     _segment_slope,
 )
+from shared.safety.lipschitz import front_of
 from shared.safety.risk import avar_coeff, log_sum_exp_min, splat_risk
 from shared.safety.segment_kernels import (
     CERTIFIED,
@@ -282,7 +283,9 @@ class SafetyBarrier:
         h_many, risk_min) at the map's middle, and leave the warm-start hint as it was; the
         seconds it took. A service calls it before it announces: on a fresh checkout (no cache)
         the first call of a kernel compiles for seconds, longer than a stall rule waits (the
-        backup row's h_many, first used near a surface, had a fleet's safety service killed)."""
+        backup row's h_many, first used near a surface, had a fleet's safety service killed).
+        It also computes the map's gradient front (shared.safety.lipschitz.front_of, cached on the
+        index), which the backup row's first step would otherwise pay: ~40 ms at 500K."""
         t0 = time.perf_counter()
         hint = self._hint
         ix = self.index
@@ -293,6 +296,7 @@ class SafetyBarrier:
         self.segment_gradient_bound(p, p + 0.01)
         self.segment_rounds(p, np.array([1.0, 0.0, 0.0]), 0.5, 1.0, 1.0, (0.1, 0.002, 0.05, 0.5, 0.25), (8, 2, 4),
                             (0.3, 0.01, 30), lambda level: 1.0, np.full(1, np.nan))
+        front_of(self)
         self._hint = hint
         return time.perf_counter() - t0
 
