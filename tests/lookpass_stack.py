@@ -1,6 +1,7 @@
 """Look-then-pass through the services (issue 32 items 3 and 4): a real router, map store, safety
-service, simulator, controller and the looking planner (python -m services.planner.looking) in
-subprocesses, on the side_gap wall (tests/services/test_lookpass_services*.py).
+service, simulator, controller, the eig service (python -m services.eig --predict: the Fisher of
+the planner's candidate views, eig/predict) and the looking planner (python -m
+services.planner.looking) in subprocesses, on the side_gap wall (tests/services/test_lookpass_services*.py).
 
 The belief: the scene's means with the wall near the gap uncertain (sigma SIGMA, written into the
 store's PLY as its pos_var column: closed on the belief, open on the means; the simulator flies the
@@ -80,6 +81,7 @@ def run_look(tmp_path: Path, *, fuse: bool, hold_s: float = 6.0, reach_s: float 
         # (the first decision compiles numba kernels where their caches are cold: a minute under load)
         ctrl = start("controller", "services.controller", "--model", "double_integrator", "--planner", "required",
                      "--plan-timeout", "150")
+        eig = start("eig", "services.eig", "--model", "double_integrator", "--predict") if looking else None
         planner = start("planner", "services.planner.looking" if looking else "services.planner", "--model",
                         "double_integrator", "--lazy-grid", "--look-hold", str(hold_s),
                         "--look-view-period", str(1.0 / OBS_HZ))
@@ -91,8 +93,9 @@ def run_look(tmp_path: Path, *, fuse: bool, hold_s: float = 6.0, reach_s: float 
         node.subscribe(KEYS.sim_collision, "sim.collision", keep("collisions"))
         node.subscribe(KEYS.ctrl_goal_status, "ctrl.goal_status", keep("status"))
         for name, p in (("map_store", store), ("safety", safety), ("simulator", sim), ("controller", ctrl),
-                        ("planner", planner)):
-            p.wait_for_log(f"{name}: ready", timeout=90)
+                        ("planner", planner), ("eig", eig)):
+            if p is not None:
+                p.wait_for_log(f"{name}: ready", timeout=90)
         t0 = time.monotonic()
         (reply,) = node.get(KEYS.ctrl_goal, "ctrl.goal", {"op": "set", "id": "g1", "position": [*GOAL, h],
                                                          "tolerance": 0.3}, timeout=160)
@@ -111,7 +114,8 @@ def run_look(tmp_path: Path, *, fuse: bool, hold_s: float = 6.0, reach_s: float 
         t_goal_s = end["_t"] - first_route
         (status,) = node.get(KEYS.sim_status, "sim.status", {"op": "status"}, timeout=10)
         took_s = time.monotonic() - t0
-        logs = {name: p.log() for name, p in (("planner", planner), ("controller", ctrl), ("map_store", store))}
+        logs = {name: p.log() for name, p in (("planner", planner), ("controller", ctrl), ("map_store", store),
+                                               ("eig", eig)) if p is not None}
     with lock:
         return {**{k: list(v) for k, v in seen.items()}, "reply": reply, "final": final, "sim_status": status,
                 "decided_s": decided_s, "took_s": took_s, "t_goal_s": t_goal_s, "logs": logs, "fly_height": h}

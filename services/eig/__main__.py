@@ -24,6 +24,8 @@ def parse_args(argv: list[str] | None = None) -> EigConfig:
     ap.add_argument("--prior-turn", type=float, default=d.prior_turn_rad, help="... or turning [rad]")
     ap.add_argument("--nbv-every", type=int, default=d.nbv_every, help="next-best view every N updates (0: off)")
     ap.add_argument("--map-timeout", type=float, default=d.map_timeout_s)
+    ap.add_argument("--predict", action="store_true",
+                    help="answer eig/predict also with a model without heading (loads the map for it)")
     a = ap.parse_args(argv)
     return config_from_args(EigConfig, a, horizon_m=a.horizon, lookahead_m=a.lookahead, prior_move_m=a.prior_move,
                             prior_turn_rad=a.prior_turn, map_timeout_s=a.map_timeout)

@@ -31,10 +31,14 @@ observation fusion changes only pos_var) keeps the prior; another geometry rebui
 the loader thread, from the kept poses (the last `max_prior_views`). The proxy backend has
 no prior (its sigma is the map's pos_var, which the map store's fusion lowers).
 
+Query `eig/predict` (services/eig/predict.py): the Fisher of one candidate view on this
+service's map, for the looking planner's look decision.
+
 Model: perception needs a heading. With the double integrator the service announces,
 logs once why, and idles (it publishes nothing and does not fetch the map), so one graph
-file serves both models. Malformed inputs are dropped and logged (rate-limited); a failing
-update is logged and the next one tried.
+file serves both models; with `--predict` it loads the map and answers eig/predict only.
+Malformed inputs are dropped and logged (rate-limited); a failing update is logged and the
+next one tried.
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ import numpy as np
 
 from services.common import NodeConfig, follow_params, get_params
 from services.eig.local_field import LocalFisherField
+from services.eig.predict import PredictAnswer
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.perception.eig import FisherPrior, ProxyEIG, ViewModel, info_directions, mask_radii, next_best_view
@@ -82,6 +87,7 @@ class EigConfig(NodeConfig):  # connect, robot
     nbv_every: int = 0  # every N-th update also the next-best view (0: never)
     risk_timeout_s: float = 0.5
     map_timeout_s: float = 60.0
+    predict: bool = False  # answer eig/predict also where the model has no heading (it loads the map for it)
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -157,6 +163,8 @@ class _Current:
         else:
             self.prior = _Field(ProxyEIG.from_map(m), n_poses)  # sigma = sqrt(pos_var): rebuilt
         self.rebuilt = not same
+        # the first version of this geometry: eig/predict's Fisher holds for it on (services/eig/predict.py)
+        self.geometry_since: int = previous.geometry_since if same and previous is not None else version
 
     def risk_mask(self, waypoints: np.ndarray, r_min: np.ndarray, beta1: float, beta2: float) -> np.ndarray:
         """shared.perception.eig.risk_mask on this map (bool [N], the same predicate), its
@@ -378,7 +386,9 @@ def main(config: EigConfig, stop: threading.Event | None = None) -> int:
     stop = stop_on_signals(stop)
     with ServiceNode("eig", Keys(config.robot), zenoh_config(connect=config.connect)) as node:
         svc = EigService(config, node)
-        if not svc.has_heading:
+        predict = PredictAnswer(lambda: None if svc.current is None else
+                                (svc.current.version, svc.current.geometry_since, svc.current.map), svc._map_event.set)
+        if not svc.has_heading and not config.predict:
             log.warning("eig: model %r has no heading; the perception barriers need one, so this service "
                         "publishes nothing (run the graph with model=unicycle for perception)", config.model)
             node.announce()
@@ -389,6 +399,16 @@ def main(config: EigConfig, stop: threading.Event | None = None) -> int:
         retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the map store", log)
         follow_params(node, svc.on_params, params)
         node.subscribe(node.keys.map_version, "map.version", svc.on_map_version)
+        node.queryable(node.keys.eig_predict, predict, kind="eig.predict")
+        for name in predict.counters:
+            node.gauges[name] = lambda n=name: predict.counters[n]
+        if not svc.has_heading:  # --predict: the map and eig/predict only (no directions without a heading)
+            threading.Thread(target=svc.map_loader, args=(stop,), daemon=True).start()
+            node.announce()
+            print(f"eig: ready (map version {svc.current.version}, eig/predict only: model {config.model} has "
+                  "no heading)", flush=True)
+            stop.wait()
+            return 0
         node.subscribe(node.keys.ctrl_goal_status, "ctrl.goal_status", svc.on_goal_status)
         node.subscribe(node.keys.sim_state, "sim.state", svc.on_state)
         loader = threading.Thread(target=svc.map_loader, args=(stop,), daemon=True)

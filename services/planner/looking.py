@@ -2,10 +2,12 @@
 
     python -m services.planner.looking --connect tcp/127.0.0.1:7447 [the planner's arguments, --look-hold 4]
 
-The same service as `python -m services.planner`, given the view predictor
-(shared.perception.belief.ViewPredictor: the Fisher of a view, the map store's observation camera).
-Its own entry because the predictor brings torch (about 3 s of CPU at every start): the plain
-planner, which most graphs and tests start, stays without it.
+The same service as `python -m services.planner`, its view prediction through the eig service
+(services/planner/predicting.py: the Fisher of a candidate view is a get on `eig/predict`, the
+pos_var after n views computed here; no answer: the decision is a fallback). The eig service must
+run beside it (`python -m services.eig --predict` where the model has no heading). Its own entry
+because the prediction's maths (shared.perception.belief) brings torch (about 3 s of CPU at every
+start): the plain planner, which most graphs and tests start, stays without it.
 """
 
 from __future__ import annotations
@@ -15,9 +17,8 @@ import threading
 
 from services.common import run
 from services.planner.__main__ import parse_args as planner_args
+from services.planner.predicting import EigPredict
 from services.planner.service import PlannerConfig, main
-from shared.perception.belief import ViewPredictor
-from shared.perception.eig import ViewModel
 
 
 def parse_args(argv: list[str] | None = None) -> PlannerConfig:
@@ -25,7 +26,7 @@ def parse_args(argv: list[str] | None = None) -> PlannerConfig:
 
 
 def looking_main(config: PlannerConfig, stop: threading.Event | None = None) -> int:
-    return main(config, stop, predict=ViewPredictor(ViewModel()))
+    return main(config, stop, predict=EigPredict())
 
 
 if __name__ == "__main__":

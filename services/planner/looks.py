@@ -5,9 +5,12 @@ predictor, and with it torch: the plain planner stays without) decides each NEW 
 shared.planning.lookpass.decide on the belief map the planner holds (the map store's current
 version): direct (the belief route), fallback (the belief route, with the reason), or
 look_then_pass: the route to the viewpoint, and in the plan.path body `look` {viewpoint [3], yaw,
-n_looks, hold_s}. The prediction is the Fisher of a view (shared.perception.belief.ViewPredictor,
-the same camera as the map store's observation op), made in the planner's process: it already
-holds the belief, so no second copy of the map travels and no new key is needed.
+n_looks, hold_s}. The prediction is the Fisher of a view, the eig service's (a get on eig/predict
+per (map version, pose): services/planner/predicting.py, services/eig/predict.py; the map store's
+observation camera), and the pos_var after n views from it computed here; when the eig service
+gives none, the prediction is unavailable and the decision a fallback with that reason (never a
+look on a guess). (A local Predict, e.g. shared.perception.belief.ViewPredictor, is still taken
+as it is: the in-process tests.)
 
 The look itself is the ordinary observation path: the controller holds the robot at the viewpoint
 (braking) and aims the camera at the passage (ctrl.cmd look_yaw), the simulator renders that view,
@@ -29,6 +32,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -38,10 +42,22 @@ from shared.planning.lookpass import LookDecision, PlannerFor, Predict, decide
 from shared.planning.path import Plan, Planner
 from shared.safety.barrier import SafetyBarrier
 from shared.safety.spatial_index import SpatialIndex
+from shared.wire.node import ServiceNode
 
 MAX_DECISION_LEN = 300  # characters of the decision's words in a plan.path body
 ARRIVED_M = 0.25  # the robot is at the viewpoint within this [m] (the controller holds within the same)
 PASSAGE_NEAR_M = 0.3  # a route this near a passage sample goes through the passage [m]
+
+
+class PredictUnavailable(RuntimeError):
+    """No prediction of a view could be had (the eig service did not answer, or not usably)."""
+
+
+@runtime_checkable
+class PredictAt(Protocol):
+    """A predictor bound per decision to the service's node and the belief's map version."""
+
+    def at(self, node: ServiceNode, map_version: int) -> Predict: ...
 
 
 @dataclass
@@ -74,17 +90,29 @@ def decision_fields(kind: str, decision: str, viewpoint: np.ndarray | None, look
 class LookPlanner:
     """The decision for a new goal, and the re-check of a look in progress (module docstring)."""
 
-    def __init__(self, predict: Predict, hold_s: float, view_period_s: float, max_looks: int) -> None:
-        self.predict = predict  # (belief, position, yaw, n) -> pos_var after n views (looking.py's ViewPredictor)
+    def __init__(self, predict: Predict | PredictAt, hold_s: float, view_period_s: float, max_looks: int,
+                 node: ServiceNode | None = None) -> None:
+        self.predict = predict  # (belief, position, yaw, n) -> pos_var after n views, or one per (node, version)
+        self.node = node
         self.hold_s = float(hold_s)
         self.view_period_s = float(view_period_s)
         self.max_looks = int(max_looks)
-        self.counters = {"looks": 0, "look_passes": 0, "look_fallbacks": 0}
+        self.counters = {"looks": 0, "look_passes": 0, "look_fallbacks": 0, "predict_unavailable": 0}
 
     def decide(self, planner_for: PlannerFor, belief: SplatMap, start: np.ndarray, goal: np.ndarray,
-               goal_id: str) -> tuple[LookDecision, Look | None]:
-        d = decide(planner_for, belief, start, goal, self.predict, max_looks=self.max_looks,
-                   view_period_s=self.view_period_s, arrive_m=ARRIVED_M)
+               goal_id: str, map_version: int = -1) -> tuple[LookDecision, Look | None]:
+        predict = self.predict
+        if isinstance(predict, PredictAt):
+            if self.node is None:
+                raise RuntimeError("LookPlanner: a per-version predictor needs the service's node")
+            predict = predict.at(self.node, map_version)
+        try:
+            d = decide(planner_for, belief, start, goal, predict, max_looks=self.max_looks,
+                       view_period_s=self.view_period_s, arrive_m=ARRIVED_M)
+        except PredictUnavailable as e:  # no look on a guess: the belief route
+            self.counters["predict_unavailable"] += 1
+            b = planner_for(belief).plan(start, goal)
+            return LookDecision("fallback", b if b.ok else None, f"the view prediction is unavailable ({e})"), None
         if d.kind != "look_then_pass":
             return d, None
         self.counters["looks"] += 1

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.common import ConfigError, NodeConfig, check_positive, follow_params, get_params
-from services.planner.looks import Look, LookPlanner, check_hold_s, decision_fields, snapshot_planners
+from services.planner.looks import Look, LookPlanner, PredictAt, check_hold_s, decision_fields, snapshot_planners
 from shared.maps.mapfile import default_map_dir
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
@@ -123,7 +123,7 @@ class PlannerService:
     as a rebuild), and replans the goal being followed. A plan request waits for that (the plan
     lock): every plan is made on its version's grid."""
 
-    def __init__(self, config: PlannerConfig, node: ServiceNode, predict: Predict | None = None) -> None:
+    def __init__(self, config: PlannerConfig, node: ServiceNode, predict: Predict | PredictAt | None = None) -> None:
         if config.look_then_pass and predict is None:
             raise ConfigError("look_then_pass needs the view predictor: run python -m services.planner.looking")
         self.config = config
@@ -155,7 +155,7 @@ class PlannerService:
         self.plan_version = 0  # one counter for all robots: increasing for each of them
         self.counters = {"requests": 0, "plans": 0, "unreachable": 0, "replans_map": 0, "grid_updates": 0,
                          "grid_builds": 0, "grid_cancelled": 0, "grid_building": 0, "decisions_superseded": 0}
-        self.looks = (LookPlanner(predict, config.look_hold_s, config.look_view_period_s, config.look_max_looks)
+        self.looks = (LookPlanner(predict, config.look_hold_s, config.look_view_period_s, config.look_max_looks, node)
                       if config.look_then_pass and predict is not None else None)
 
     # -- map and parameters -------------------------------------------------------------
@@ -331,7 +331,7 @@ class PlannerService:
             self.active[robot] = None  # the old goal's route is over: no replans of it meanwhile
         # a new goal's decision (seconds) on this snapshot of the belief, off the plan lock: map
         # versions swap in and their grids update meanwhile (looks.snapshot_planners: its own planners)
-        d, look = self.looks.decide(snapshot_planners(planner, index), planner.map, start, goal, goal_id)
+        d, look = self.looks.decide(snapshot_planners(planner, index), planner.map, start, goal, goal_id, map_version)
         log.info("planner: %s goal %s: %s: %s", robot, goal_id, d.kind, d.reason)
         with self._plan_lock:
             if self._deciding.get(robot) != ticket:
@@ -460,7 +460,8 @@ def _point(value: object, what: str) -> np.ndarray:
     return p
 
 
-def main(config: PlannerConfig, stop: threading.Event | None = None, predict: Predict | None = None) -> int:
+def main(config: PlannerConfig, stop: threading.Event | None = None,
+         predict: Predict | PredictAt | None = None) -> int:
     stop = stop_on_signals(stop)
     home = Keys(config.site, config.prefix, config.site) if config.robots and config.site else Keys(config.robot)
     with ServiceNode("planner", home, zenoh_config(connect=config.connect)) as node:

@@ -92,6 +92,7 @@ TABLE: dict[str, dict[str, Any]] = {
     "eig": {
         "pub": ["eig/directions"],
         "sub": ["sim/state", "ctrl/goal_status", "params", "map/version"],
+        "queryable": ["eig/predict"],  # the Fisher of a candidate view (the looking planner's look decision)
         "get": ["params", "map/query", "safety/risk"],
     },
     "recorder": {
@@ -112,7 +113,7 @@ TABLE: dict[str, dict[str, Any]] = {
         "pub": ["plan/path"],
         "sub": ["sim/state_slow", "params", "map/version"],
         "queryable": ["plan/request"],
-        "get": ["params", "map/query", "safety/risk"],
+        "get": ["params", "map/query", "safety/risk", "eig/predict"],  # eig/predict: look-then-pass
     },
     # safety and controller in one process (services.fused, graph loop = "fused"): what both may do
     "fused": {

@@ -69,6 +69,7 @@ KINDS: dict[str, tuple[str, ...]] = {
     "map.update": ("op",),  # query: apply an update -> reply ok / error
     # perception
     "eig.directions": ("stamp", "map_version"),
+    "eig.predict": ("map_version", "position", "yaw"),  # query -> {map_version, ids [K], fisher [K, 3]}
     # planner
     "plan.request": ("goal_id", "goal"),  # query: start [3] optional (else the latest sim state)
     "plan.path": ("goal_id", "plan_version", "ok"),

@@ -50,6 +50,7 @@ class Keys:
     map_query: str = field(init=False)
     map_update: str = field(init=False)
     eig_directions: str = field(init=False)
+    eig_predict: str = field(init=False)
     recorder_status: str = field(init=False)
     plan_request: str = field(init=False)
     plan_path: str = field(init=False)
@@ -79,6 +80,7 @@ class Keys:
         "map_query": "map/query",
         "map_update": "map/update",
         "eig_directions": "eig/directions",
+        "eig_predict": "eig/predict",  # query: the Fisher of one candidate view (the looking planner)
         "recorder_status": "recorder/status",
         "plan_request": "plan/request",
         "plan_path": "plan/path",

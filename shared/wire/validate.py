@@ -149,6 +149,8 @@ SCHEMAS: dict[str, tuple[tuple[str, ...], dict[str, Check]]] = {
     "eig.directions": (("stamp", "map_version"),  # the controller needs d_pi, d_eta, grad_norm too (it checks)
                        {"stamp": STAMP, "map_version": STAMP, "d_pi": VEC3, "d_eta": VEC3,
                         "grad_norm": _number(0.0)}),
+    "eig.predict": (("map_version", "position", "yaw"), {"map_version": STAMP, "position": VEC3,
+                                                         "yaw": _number(-4 * math.pi, 4 * math.pi)}),
     "health": (("service", "seq", "sent", "received"),
                {"service": _text(), "seq": STAMP, "pid": STAMP, "t_wall": _number(), "sent": _counts,
                 "received": _counts, "handled": _counts, "gauges": _counts, "links": _links}),

@@ -32,6 +32,7 @@ def test_table_is_valid_and_each_key_has_one_owner() -> None:
     assert owners("queryable", "sim/control") == ["simulator"]
     assert owners("queryable", "map/update") == ["map_store"]
     assert owners("pub", "plan/path") == ["planner"] and owners("queryable", "plan/request") == ["planner"]
+    assert owners("queryable", "eig/predict") == ["eig"] and "eig/predict" in TABLE["planner"]["get"]
     # one owner per key among the services of a run: the default graph, and each variant in
     # which an identity replaces others (REPLACES: fused = safety + controller in one process)
     runs = [{n: e for n, e in TABLE.items() if n not in REPLACES}]
