@@ -48,9 +48,13 @@ def test_a_stopped_controller_is_killed_and_restarted_and_its_robot_goes_on(tmp_
             cli.append(subprocess.Popen((["ip", "netns", "exec", h0["netns"]] if netns else []) + cmd, cwd=ROOT,
                                         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
         goal_file = fr.log_dir / "r0.controller" / "goal.json"
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120  # a fresh checkout's first fleet start compiles numba kernels cold
         while not (goal_file.exists() and json.loads(goal_file.read_text()).get("status") == "active"):
-            assert time.monotonic() < deadline, "r0's goal never became active"
+            if time.monotonic() >= deadline:  # say what the goal command printed (it failed once in CI, cause unseen)
+                for p in cli:
+                    p.kill()
+                outs = [p.communicate(timeout=10)[0] for p in cli]
+                raise AssertionError(f"r0's goal never became active; the goal commands printed: {outs}")
             time.sleep(0.1)  # polling the controller's goal file
         time.sleep(0.5)  # under way
         pid = fr.pids()["r0.controller"]
