@@ -48,7 +48,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import cast
 
@@ -64,7 +64,7 @@ from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.perception.belief import MapBelief
 from shared.perception.eig import ProxyEIG, ViewModel, info_directions, risk_mask
-from shared.perception.relevance import DecisiveSet, decisive_set, route_samples
+from shared.perception.relevance import DecisiveSet, arrival_ticks, decisive_set, route_samples
 from shared.planning.path import Plan, Planner, PlanOptions
 from shared.planning.tracker import PathTracker
 from shared.safety.barrier import SafetyBarrier
@@ -182,6 +182,13 @@ class Setup:
     probe: tuple[float, float] = (0.0, 0.0)  # the gap (h_s probe; a path within 0.6 m of it took the short way)
     short_probe: tuple[float, float] | None = None  # where "took the short way" is read, when not the probe
     gap: bool = True  # a passage the prior closes; False: no short way to take (route "n/a")
+    # the planner's grid pad (PlanOptions.pad); None: PLAN_OPTIONS'. A scene whose splats do not span its workspace
+    # (benchmarks.random_perception's, without ground) sets it so that the grid covers start and goal
+    plan_pad: float | None = None
+
+    @property
+    def plan_options(self) -> PlanOptions:
+        return PLAN_OPTIONS if self.plan_pad is None else replace(PLAN_OPTIONS, pad=self.plan_pad)
 
 
 SETUPS = {
@@ -249,8 +256,9 @@ class Route:
     prior blocks it (h_s < the planner's h_free)."""
 
     def __init__(self, belief: MapBelief, params: Params, filt: SafetyFilter, height: float,
-                 goal: np.ndarray, look: bool = False) -> None:
+                 goal: np.ndarray, look: bool = False, options: PlanOptions = PLAN_OPTIONS) -> None:
         self.belief, self.params, self.filt, self.height, self.goal = belief, params, filt, height, goal
+        self.options = options
         # look-ahead phase state: None (not started), "look", "done" (opened or given up)
         self.look = look
         self.phase: str | None = None
@@ -259,7 +267,7 @@ class Route:
         self.gave_up = False
         self.opened_t: float | None = None
         mean = belief.base
-        self.optimist = Planner(mean, params, _barrier(mean, params), height=height, options=PLAN_OPTIONS)
+        self.optimist = Planner(mean, params, _barrier(mean, params), height=height, options=options)
         self.tracker: PathTracker | None = None
         self.opt_route: Plan | None = None
         self.followed: list[Plan] = []
@@ -275,7 +283,7 @@ class Route:
         first = self.opt_route is None
         opt = self.optimist.plan(p, self.goal)
         self.opt_route = opt if opt.ok else self.opt_route
-        planner = Planner(self.belief.map, self.params, self.filt.barrier, height=self.height, options=PLAN_OPTIONS)
+        planner = Planner(self.belief.map, self.params, self.filt.barrier, height=self.height, options=self.options)
         new = planner.plan(p, self.goal)
         self.replans += 1
         if first and self.opt_route is not None:
@@ -374,8 +382,8 @@ def decisive_for(setup: Setup, gt: SplatMap, height: float) -> DecisiveSet:
     belief = MapBelief(gt, setup.v0, view=VIEW)
     start = np.array([setup.start[0], setup.start[1], height])
     goal = np.array([setup.goal[0], setup.goal[1], height])
-    plan = Planner(belief.map, params, _barrier(belief.map, params), height=height, options=PLAN_OPTIONS).plan(
-        start, goal)
+    plan = Planner(belief.map, params, _barrier(belief.map, params), height=height,
+                   options=setup.plan_options).plan(start, goal)
     pts, v = (plan.points, plan.speed) if plan.ok else (np.stack([start, goal]), np.full(2, params.v_max))
     route, speed = route_samples(pts, v)
     m = belief.map
@@ -403,7 +411,8 @@ def run(
     start = np.array([setup.start[0], setup.start[1], height])
     goal = np.array([setup.goal[0], setup.goal[1], height])
     heading0 = setup.start[2]
-    route = Route(belief, params, filt, height, goal, look=exp.look) if exp.planned else None
+    route = (Route(belief, params, filt, height, goal, look=exp.look, options=setup.plan_options) if exp.planned
+             else None)
     if route is not None:
         route.replan(start)
         heading0 = route.heading_at_start(start, heading0)
@@ -415,6 +424,8 @@ def run(
     series = {k: [] for k in ("t", "x", "y", "theta", "h_s", "h_pi", "h_eta", "delta_pi", "delta_eta", "status",
                               "v", "omega")}
     obs_t, obs_eig, obs_var = [], [], []
+    view_ticks: list[int] = []
+    view_pv: list[np.ndarray] = []  # the decisive splats' pos_var after each view (the payoff ahead)
     dirs = None
     n_infeasible = collisions = 0
     in_contact = False
@@ -428,6 +439,8 @@ def run(
             filt.barrier = _barrier(belief.map, params)
             t_obs += time.perf_counter() - t0
             obs_t.append(k * DT)  # every view, t = 0 included (issue 34 item 5)
+            view_ticks.append(k)
+            view_pv.append(np.asarray(belief.map.pos_var, dtype=np.float64)[decisive.ids])
             obs_eig.append(o.eig)
             obs_var.append(o.mean_var_after)
         if route is not None and k > 0 and k % REPLAN_EVERY == 0:
@@ -460,7 +473,7 @@ def run(
             d_eta = dirs.d_eta if exp.angular else model.heading(x)
             row_dirs = RowDirections(d_pi=dirs.d_pi, d_eta=d_eta, grad_norm=dirs.grad_norm, eig=dirs.eig)
         if route is not None and route.tracker is not None:
-            u_ref = route.tracker.step(model, x).u_ref
+            u_ref = route.tracker.step(model, x, rejoin=not rows_on).u_ref  # released: back to the route first
         else:
             u_ref = nominal_input(model, x, goal, params) if drone else unicycle_goto(x, goal, params)
         res = filt.step(x, u_ref, row_dirs)
@@ -526,7 +539,11 @@ def run(
     # the fields of issue 15 (task_unc_reduction: docs/experiments/case23/README.md)
     slack = [max(a or 0.0, b or 0.0) for a, b in zip(series["delta_pi"], series["delta_eta"])]
     pv_final = belief.map.pos_var.astype(np.float64)
-    row.update(decisive_payoff=decisive.payoff(pv_final), n_decisive_ahead=int(len(decisive.ids)),
+    arrival = arrival_ticks(path, decisive.points, decisive.envelope)
+    payoff_ahead = decisive.payoff_ahead(np.array(view_ticks), np.array(view_pv).reshape(len(view_ticks), -1),
+                                         arrival)
+    row.update(decisive_payoff=decisive.payoff(pv_final), decisive_payoff_ahead=payoff_ahead,
+               n_decisive_ahead=int(len(decisive.ids)),
                decisive_weight_sum=float(decisive.weight.sum()), decisive_points=decisive.n_binding_points,
                deadlock=deadlock, released_s=round(released_ticks * DT, 2),
                releases=release.releases if release is not None else 0,

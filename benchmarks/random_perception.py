@@ -7,8 +7,10 @@ Every case (family, seed) runs benchmarks.case23.run for each model's two rows, 
 Fisher directions, the default mask (Params: beta1 0.9 m, beta2 0) and the stall release; both rows are scored on
 one common set (benchmarks.case23.decisive_for: the splats deciding h_s within the stopping envelope along the
 route planned from the start on the prior, shared.perception.relevance). A row of the result, per (family, model,
-seed): payoff_ratio = decisive payoff soft / off, time_ratio = t_goal soft / off (both reached), collisions,
-reached, deadlock (of the soft row; the off row's beside them), today's task_unc_reduction ratio beside it.
+seed): payoff_ratio = decisive payoff ahead soft / off (each route point scored on the belief the robot had
+when it got there; payoff_ratio_final on the final belief, the first run's), time_ratio = t_goal soft / off
+(both reached), collisions, reached, deadlock (of the soft row; the off row's beside them), today's
+task_unc_reduction ratio beside it.
 
 The seeds are fixed here (SEEDS) and the predictions (PREDICTIONS) were written before the first run
 (docs/experiments/random_perception/README.md). Outputs: docs/experiments/random_perception/latest.json
@@ -32,7 +34,7 @@ from benchmarks.provenance import RUN_COMMIT, machine
 from benchmarks.results import EXPERIMENTS as RESULTS
 from benchmarks.results import archive_previous, stem_path
 from shared.maps.scenes import KIND_GROUND, make_scene
-from shared.maps.scenes.random_perception import FAMILIES, random_case
+from shared.maps.scenes.random_perception import FAMILIES, random_case, workspace_pad
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.perception.belief import MapBelief
@@ -61,7 +63,9 @@ def case_setup(family: str, seed: int, max_steps: int | None = None) -> tuple[Se
     c = random_case(family, seed)
     sc = make_scene("random_perception", seed) if family == "procedural" else make_scene("donut")
     maskable = np.ones(len(sc.map), dtype=bool) if sc.kinds is None else sc.kinds != KIND_GROUND
-    setup = Setup(f"{family}_{seed}", V0[family], c.start, c.goal, max_steps or MAX_STEPS[family], gap=False)
+    pad = workspace_pad(sc.map.means) if family == "procedural" else None
+    setup = Setup(f"{family}_{seed}", V0[family], c.start, c.goal, max_steps or MAX_STEPS[family], gap=False,
+                  plan_pad=pad)
     return setup, sc.map, sc.fly_height, maskable
 
 
@@ -83,10 +87,13 @@ def episode_pair(family: str, seed: int, model: str, cfg: Config, max_steps: int
     off, soft = rows["off"], rows["soft"]
     both = off["reached"] and soft["reached"]
     return {"family": family, "model": model, "seed": seed, "kinds": list(random_case(family, seed).kinds),
-            "payoff_ratio": _ratio(soft["decisive_payoff"], off["decisive_payoff"]),
+            # the payoff ahead: each route point scored on the belief the robot had when it got there
+            "payoff_ratio": _ratio(soft["decisive_payoff_ahead"], off["decisive_payoff_ahead"]),
+            "payoff_ratio_final": _ratio(soft["decisive_payoff"], off["decisive_payoff"]),
             "time_ratio": _ratio(soft["t_goal_s"], off["t_goal_s"]) if both else None,
             "collisions": soft["collisions"], "reached": soft["reached"], "deadlock": soft["deadlock"],
-            "payoff_off": off["decisive_payoff"], "payoff_soft": soft["decisive_payoff"],
+            "payoff_off": off["decisive_payoff_ahead"], "payoff_soft": soft["decisive_payoff_ahead"],
+            "payoff_final_off": off["decisive_payoff"], "payoff_final_soft": soft["decisive_payoff"],
             "task_unc_ratio": _ratio(soft["task_unc_reduction"], off["task_unc_reduction"]),
             "collisions_off": off["collisions"], "reached_off": off["reached"], "deadlock_off": off["deadlock"],
             "n_decisive": len(dec.ids), "decisive_points": dec.n_binding_points,
@@ -114,6 +121,7 @@ def summary(rows: list[dict]) -> dict:
                 continue
             out[f"{model}/{fam}"] = {
                 "cases": len(sel), "payoff_ratio": _dist([r["payoff_ratio"] for r in sel], "min"),
+                "payoff_ratio_final": _dist([r.get("payoff_ratio_final") for r in sel], "min"),
                 "time_ratio": _dist([r["time_ratio"] for r in sel], "max"),
                 "task_unc_ratio": _dist([r["task_unc_ratio"] for r in sel], "min"),
                 "collisions": int(sum(r["collisions"] for r in sel)),

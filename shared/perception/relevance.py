@@ -9,7 +9,11 @@ docs/design/perception.md ("Safety-decisive uncertainty") derives it. In short, 
 - its weight is how much its uncertainty moves h_s there, from the soft-min weights w_ik = softmax(-beta rho)_i:
       |d h_s(p_k) / d pos_var_i| = w_ik c_eps / (2 s_ik),   s_ik = sqrt(u^T Sigma_i u + pos_var_i);
 - the payoff of a final belief (pos_var) is the first-order share of that h_s gain it delivered:
-      R = sum_(k,i decisive) g_ik (pv0_i - pv_i) / sum g_ik pv0_i   in [0, 1] while pv <= pv0.
+      R = sum_(k,i decisive) g_ik (pv0_i - pv_i) / sum g_ik pv0_i   in [0, 1] while pv <= pv0;
+- the payoff *ahead* scores each route point's terms on the belief the robot had when it got there (the last
+  view taken before it came within the envelope d_k of p_k): a view of a splat after the robot has passed the
+  points it decided did not make those points safer (issue 34's finding 2):
+      R_ahead = sum_(k,i) g_ik (pv0_i - pv_i(t_k)) / sum g_ik pv0_i,   t_k = arrival at p_k.
 
 The weights are computed once, on the prior belief and one route (the planned route from the start): the same
 set and weights score every row of a comparison.
@@ -36,6 +40,11 @@ class DecisiveSet:
     pos_var0: np.ndarray  # [M] the prior pos_var of those splats [m^2]
     n_points: int  # route points scored
     n_binding_points: int  # route points with at least one decisive splat
+    points: np.ndarray  # [K, 3] the route points scored
+    envelope: np.ndarray  # [K] their stopping envelopes d_k [m]
+    pair_point: np.ndarray  # [P] the route point k of each decisive (point, splat) pair
+    pair_splat: np.ndarray  # [P] the splat of each pair, as an index into `ids`
+    pair_weight: np.ndarray  # [P] g_ik [1/m]; summed per splat it is `weight`
 
     @property
     def h_gain_available_m(self) -> float:
@@ -49,6 +58,43 @@ class DecisiveSet:
             return 0.0
         pv = np.asarray(pos_var, dtype=np.float64)[self.ids]
         return float(self.weight @ (self.pos_var0 - pv) / total)
+
+    def payoff_ahead(self, view_ticks: np.ndarray, pos_var_views: np.ndarray, arrival: np.ndarray) -> float:
+        """R_ahead: the share of the available h_s gain delivered before the robot got to each point.
+
+        view_ticks [V] (non-decreasing): the tick of each view; pos_var_views [V, M]: the pos_var of `ids` after
+        that view; arrival [K]: the tick at which the robot got to each route point (`arrival_ticks`). A point's
+        terms use the last view at or before its arrival (none: the prior, no gain)."""
+        total = self.h_gain_available_m
+        ticks = np.asarray(view_ticks, dtype=np.float64).reshape(-1)
+        pvv = np.asarray(pos_var_views, dtype=np.float64)
+        arr = np.asarray(arrival, dtype=np.float64).reshape(-1)
+        if pvv.shape != (len(ticks), len(self.ids)) or arr.shape != (self.n_points,):
+            raise ValueError(f"pos_var_views, arrival: expected [{len(ticks)}, {len(self.ids)}] and "
+                             f"[{self.n_points}], got {list(pvv.shape)} and {list(arr.shape)}")
+        if np.any(np.diff(ticks) < 0):
+            raise ValueError("view_ticks: expected non-decreasing ticks")
+        if total <= 0 or len(self.pair_point) == 0:
+            return 0.0
+        v = np.searchsorted(ticks, arr[self.pair_point], side="right") - 1  # the last view at or before
+        pv0 = self.pos_var0[self.pair_splat]
+        pv = np.where(v >= 0, pvv[np.maximum(v, 0), self.pair_splat], pv0)
+        return float(self.pair_weight @ (pv0 - pv) / total)
+
+
+def arrival_ticks(path: np.ndarray, points: np.ndarray, envelope: np.ndarray) -> np.ndarray:
+    """[K] the first tick at which `path` [T, 3] (one position per tick) comes within envelope[k] of points[k];
+    a point it never comes that close to: the tick of its closest approach."""
+    P = np.asarray(path, dtype=np.float64).reshape(-1, 3)
+    Q = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    env = np.asarray(envelope, dtype=np.float64).reshape(-1)
+    if len(P) == 0 or env.shape != (len(Q),):
+        raise ValueError(f"path, envelope: expected a non-empty path and {len(Q)} envelopes, got {len(P)} "
+                         f"positions and {env.shape[0]}")
+    d = np.linalg.norm(P[None, :, :] - Q[:, None, :], axis=2)  # [K, T]
+    inside = d <= env[:, None]
+    first: np.ndarray = np.where(inside.any(axis=1), np.argmax(inside, axis=1), np.argmin(d, axis=1))
+    return first.astype(np.int64)
 
 
 def route_samples(points: np.ndarray, speed: np.ndarray | None = None, spacing: float = DEFAULT_SPACING_M,
@@ -90,6 +136,7 @@ def decisive_set(means: np.ndarray, covs: np.ndarray, pos_var: np.ndarray, route
     reach = float(env.max(initial=0.0)) + 40.0 / beta + c * float(s_max.max(initial=0.0)) + r_v
     acc = np.zeros(len(mu))
     n_bind = 0
+    pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (point k, splat, g_ik) per binding point
     tree = cKDTree(mu) if len(mu) else None
     for k, p in enumerate(R):
         ids = np.asarray(tree.query_ball_point(p, reach), dtype=np.int64) if tree is not None else np.zeros(0, int)
@@ -105,6 +152,12 @@ def decisive_set(means: np.ndarray, covs: np.ndarray, pos_var: np.ndarray, route
         d = mu[ids] - p
         q = np.einsum("ni,nij,nj->n", d, covs[ids], d) / np.einsum("ni,ni->n", d, d)
         s = np.sqrt(q + pv[ids])
-        np.add.at(acc, ids[bind], w[bind] * c / (2 * s[bind]))
+        g = w[bind] * c / (2 * s[bind])
+        np.add.at(acc, ids[bind], g)
+        pairs.append((np.full(int(bind.sum()), k, dtype=np.int64), ids[bind], g))
     sel = np.flatnonzero(acc > 0)
-    return DecisiveSet(ids=sel, weight=acc[sel], pos_var0=pv[sel].copy(), n_points=len(R), n_binding_points=n_bind)
+    pk, pi, pg = (np.concatenate(a) for a in zip(*pairs)) if pairs else (np.zeros(0, np.int64),) * 2 + (np.zeros(0),)
+    keep = pg > 0  # (a weight that underflowed to 0 is no pair: its splat may not be in `sel`)
+    return DecisiveSet(ids=sel, weight=acc[sel], pos_var0=pv[sel].copy(), n_points=len(R), n_binding_points=n_bind,
+                       points=R.copy(), envelope=env, pair_point=pk[keep], pair_splat=np.searchsorted(sel, pi[keep]),
+                       pair_weight=pg[keep])

@@ -21,6 +21,8 @@ def test_quick_random_run(tmp_path) -> None:
         assert r["family"] == "procedural" and r["model"] == "drone" and r["collisions"] == 0
         assert 0.0 <= r["payoff_off"] <= 1.0 and 0.0 <= r["payoff_soft"] <= 1.0 and r["n_decisive"] > 0
         assert r["payoff_ratio"] is None or math.isfinite(r["payoff_ratio"])
+        # the payoff ahead never exceeds the final belief's (views only lower pos_var)
+        assert r["payoff_off"] <= r["payoff_final_off"] + 1e-12 and r["payoff_soft"] <= r["payoff_final_soft"] + 1e-12
     eps = doc["episodes"]
     assert [e["experiment"] for e in eps] == list(ROWS["drone"]) * 2
     # every view counts (t = 0 included): a view every 10 ticks over 60 ticks

@@ -5,8 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from benchmarks.case23 import PLAN_OPTIONS, VIEW, _barrier
+from benchmarks.random_perception import case_setup
 from shared.maps.scenes import KIND_OBJECT, make_scene
 from shared.maps.scenes.random_perception import END_CLEARANCE, FAMILIES, KINDS, random_case, random_perception_scene
+from shared.params import Params
+from shared.perception.belief import MapBelief
+from shared.planning.path import Planner
 
 
 @pytest.mark.parametrize("family", FAMILIES)
@@ -52,3 +57,17 @@ def test_bad_family_and_seed() -> None:
         random_case("nope", 0)
     with pytest.raises(ValueError, match="seed"):
         random_case("donut", -1)
+
+
+@pytest.mark.parametrize("seed", [1, 3, 21])
+def test_goal_beyond_the_obstacles_has_a_route(seed: int) -> None:
+    """Seeds whose goal lies more than the default 2 m pad beyond every splat: the planner refused it as
+    outside the map and both rows deadlocked at the start. The case's plan options cover the workspace."""
+    setup, gt, height, _ = case_setup("procedural", seed)
+    belief, p = MapBelief(gt, setup.v0, view=VIEW), Params()
+    start, goal = np.array([*setup.start[:2], height]), np.array([*setup.goal, height])
+    default = Planner(belief.map, p, _barrier(belief.map, p), height=height, options=PLAN_OPTIONS).plan(start, goal)
+    assert not default.ok and default.reason == "outside_map"  # what the first run met
+    plan = Planner(belief.map, p, _barrier(belief.map, p), height=height, options=setup.plan_options).plan(start, goal)
+    assert plan.ok, plan.detail
+    assert setup.plan_options.pad > PLAN_OPTIONS.pad

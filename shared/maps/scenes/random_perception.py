@@ -32,6 +32,7 @@ WALL_HEIGHT = 1.2  # [m]
 WALL_THICKNESS = 0.2  # [m]
 END_CLEARANCE = 0.7  # obstacles keep this far from the start and the goal [m]
 FLY_HEIGHT = 0.6  # procedural scenes [m]
+WORKSPACE = (7.5, 6.0)  # the ground patch (x, y extent) the procedural routes lie in, centred on the origin [m]
 _WALL_RGB = (0.7, 0.68, 0.62)
 _PILLAR_RGB = (0.6, 0.45, 0.35)
 
@@ -147,6 +148,17 @@ def random_case(family: str, seed: int) -> RandomCase:
     return _procedural(int(seed)) if family == "procedural" else _donut(int(seed))
 
 
+def workspace_pad(means: np.ndarray, minimum: float = 2.0) -> float:
+    """The planner's grid pad (PlanOptions.pad) that makes its grid cover the procedural WORKSPACE around the
+    splats `means` [N, 3]: without ground the splats span only the obstacles, and a goal beyond them by more
+    than the default pad was refused as outside the map (seeds 1, 3 and 21 of the first run)."""
+    m = np.asarray(means, dtype=np.float64)
+    half = np.array(WORKSPACE) / 2
+    # the pad reaches from the splats' bounds out to the workspace's on every side
+    need = max(float(np.max(m[:, :2].min(axis=0) + half)), float(np.max(half - m[:, :2].max(axis=0))), 0.0)
+    return max(minimum, need)
+
+
 def random_perception_scene(seed: int = 0, *, density: float = DENSITY, fly_height: float = FLY_HEIGHT,
                             ground: bool = False) -> Scene:
     """The procedural case `seed`'s scene (make_scene("random_perception", seed)). No ground by default: it is
@@ -154,7 +166,7 @@ def random_perception_scene(seed: int = 0, *, density: float = DENSITY, fly_heig
     case = random_case("procedural", seed)
     b = SceneBuilder(seed + 1, density)
     if ground:
-        b.add(Rect((0.0, 0.0, 0.0), (7.5, 6.0)), GRASS, ground=True)
+        b.add(Rect((0.0, 0.0, 0.0), WORKSPACE), GRASS, ground=True)
     z_c, z_size = (WALL_HEIGHT - BURY) / 2, WALL_HEIGHT + BURY
     for o in case.obstacles:
         if o.kind == "ahead":
