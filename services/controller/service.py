@@ -395,7 +395,8 @@ class ControllerService:
         x = np.asarray(state["x"], dtype=np.float64)
         prm = self.params
         with self._goal_lock:
-            u_ref, replan = self.book.reference(x, prm)
+            # the release's state from the last tick: while it holds, a unicycle rejoins its route
+            u_ref, replan = self.book.reference(x, prm, rejoin=self.release.released)
             g = self.book.goal
         active = g is not None and g.status == "active"
         rows_ok = self.release.use_rows(time.monotonic(), self.model.position(x), active)

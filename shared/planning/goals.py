@@ -148,8 +148,10 @@ class GoalBook:
             self._status(g, "aborted", reason)
 
     # -- every tick -----------------------------------------------------------------------
-    def reference(self, x: np.ndarray, params: Params, now: float | None = None) -> tuple[np.ndarray, bool]:
-        """(u_ref, replan wanted). Without an active goal, or while planning: the brake input."""
+    def reference(self, x: np.ndarray, params: Params, now: float | None = None,
+                  rejoin: bool = False) -> tuple[np.ndarray, bool]:
+        """(u_ref, replan wanted). Without an active goal, or while planning: the brake input. `rejoin`:
+        the tracker heads back to the route first (PathTracker.step; while a stall released the rows)."""
         now = time.monotonic() if now is None else now
         g = self.goal
         if g is None or g.status != "active":
@@ -164,7 +166,7 @@ class GoalBook:
         if g.direct or g.tracker is None:
             remaining, u_ref, strayed = dist, nominal_input(self.model, x, g.position, params), False
         else:
-            tp = g.tracker.step(self.model, x)
+            tp = g.tracker.step(self.model, x, rejoin=rejoin)
             remaining = tp.remaining + dist * (tp.remaining < 1e-9)
             u_ref, strayed = tp.u_ref, tp.cross_track > self.stray_m
         if remaining < g.best_remaining - 0.05:

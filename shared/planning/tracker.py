@@ -47,7 +47,15 @@ class PathTracker:
         self.index = 0
         self._ds = max(float(np.median(np.diff(plan.s))) if len(plan.s) > 1 else 0.05, 1e-6)
 
-    def step(self, model: RobotModel, x: np.ndarray) -> TrackPoint:  # x [n]
+    # while rejoining, the carrot is REJOIN_LOOKAHEAD_M - cross-track ahead along the plan (at least the nearest
+    # sample): short enough that its chord keeps the plan's own heading where a replanned plan bends away from a wall
+    REJOIN_LOOKAHEAD_M = 0.15
+
+    def step(self, model: RobotModel, x: np.ndarray, rejoin: bool = False) -> TrackPoint:  # x [n]
+        """u_ref towards the carrot. `rejoin` (a planar robot whose perception rows a stall released,
+        shared.safety.filter.StallRelease): the carrot comes back to REJOIN_LOOKAHEAD_M - cross-track ahead,
+        at least the nearest sample, so that a unicycle pushed off the route towards an obstacle heads
+        back to it instead of cutting across (docs/design/perception.md, the unicycle paragraph)."""
         pts, s, speed = self.plan.points, self.plan.s, self.plan.speed
         p = model.position(x)
         hi = min(len(pts), self.index + int(self.WINDOW_M / self._ds) + 1)
@@ -56,11 +64,13 @@ class PathTracker:
         i = self.index
         v_now = cast(RelativeDegree2, model).position_velocity(x) if model.position_relative_degree == 2 else None
         speed_now = math.hypot(*v_now.tolist()) if v_now is not None else self.params.v_max
+        cross = math.hypot(*(pts[i] - p).tolist())
         look = self.lookahead_min + self.lookahead_time * speed_now
+        if rejoin and v_now is None:
+            look = max(0.0, self.REJOIN_LOOKAHEAD_M - cross)
         j = min(int(np.searchsorted(s, s[i] + look)), len(pts) - 1)
         carrot = pts[j]
         remaining = float(s[-1] - s[i])
-        cross = math.hypot(*(pts[i] - p).tolist())
         prm = self.params
         if v_now is not None:
             to_c = carrot - p

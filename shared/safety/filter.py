@@ -144,7 +144,10 @@ class StallRelease:
     release in the same run (up to `max_hold_s`); the window restarts after one, so the robot gets
     `window_s` with the rows back before it can stall again. `just_released` is True on the call that
     started a release: a caller with a route replans then (a robot jammed at a wall by the rows stays
-    jammed under its old route's tracker: case23 side_door_behind, the unicycle at w = 0.1).
+    jammed under its old route's tracker: case23 side_door_behind, the unicycle at w = 0.1). `released`
+    is the last call's answer negated: while it holds, a unicycle's tracker rejoins its route
+    (shared.planning.tracker.PathTracker.step(rejoin=True)): releasing the rows alone does not free a
+    unicycle they left facing a wall (docs/design/perception.md, the unicycle paragraph).
     """
 
     def __init__(self, window_s: float = 2.0, min_progress_m: float = 0.2, hold_s: float = 4.0,
@@ -157,12 +160,17 @@ class StallRelease:
         self._trace: list[tuple[float, np.ndarray]] = []
         self._until = -math.inf
         self.releases = 0
-        self.just_released = False
+        self.just_released = self.released = False
 
     def reset(self) -> None:
-        self._trace, self._until, self.releases, self.just_released = [], -math.inf, 0, False
+        self._trace, self._until, self.releases = [], -math.inf, 0
+        self.just_released = self.released = False
 
     def use_rows(self, t: float, position: np.ndarray, active: bool = True) -> bool:
+        self.released = not self._use_rows(t, position, active)
+        return not self.released
+
+    def _use_rows(self, t: float, position: np.ndarray, active: bool) -> bool:
         p = np.asarray(position, dtype=np.float64).reshape(-1)[:3]
         self.just_released = False
         if not active or not np.isfinite(p).all() or not math.isfinite(t):
