@@ -19,8 +19,13 @@ import numpy as np
 from numba import njit
 
 from shared.maps.splatmap import SH_C0
+from shared.osutil import clear_stale_numba_cache
 from shared.perception.raster_kernels import _pair_alpha
 from shared.perception.render import ALPHA_MAX, DILATION, T_MIN
+
+# numba's cache does not see edits of the modules compiled in here
+clear_stale_numba_cache(__file__, ("shared.maps.splatmap", "shared.perception.raster_kernels",
+                                   "shared.perception.render"))
 
 _FISHER_ZERO = (0.0,) * 22  # an entry's sums before its first pair (see _fisher_add)
 

@@ -16,7 +16,11 @@ import math
 
 from numba import njit
 
+from shared.osutil import clear_stale_numba_cache
 from shared.perception.render import ALPHA_MAX, ALPHA_MIN, DILATION, SIGMA_K, T_MIN
+
+# numba's cache does not see edits of the modules compiled in here
+clear_stale_numba_cache(__file__, ("shared.perception.render",))
 
 
 @njit(cache=True, nogil=True)

@@ -24,8 +24,12 @@ import math
 import numba
 import numpy as np
 
+from shared.osutil import clear_stale_numba_cache
 from shared.planning.grid import _rows_near, _splat_box, _voxel_rho
 from shared.planning.search import _walk_back
+
+# numba's cache does not see edits of the modules compiled in here
+clear_stale_numba_cache(__file__, ("shared.planning.grid", "shared.planning.search"))
 
 
 @numba.njit(cache=True, nogil=True)

@@ -9,7 +9,7 @@ by the evaluations within delta of that point (shared.safety.barrier_kernels._ba
 The state vector `cst` [C_SIZE] (its centre q, cut_c, the number of candidates, the local count,
 delta, valid, rebuilds, hits) and the candidate buffers are kept per thread by SafetyBarrier.
 numba's on-disk cache of barrier_kernels (which inlines these) does not see an edit of this file
-alone: clear shared/safety/__pycache__/barrier_kernels.*.nb[ic] after one.
+alone; shared.osutil.clear_stale_numba_cache, called by every kernel module, drops it after one.
 """
 
 from __future__ import annotations
@@ -19,7 +19,11 @@ import math
 import numba
 import numpy as np
 
+from shared.osutil import clear_stale_numba_cache
 from shared.safety.barrier_rows import _rho_row
+
+# numba's cache does not see edits of the modules compiled in here
+clear_stale_numba_cache(__file__, ("shared.safety.barrier_rows",))
 
 # the trajectory cache's state vector (SafetyBarrier keeps one per thread)
 C_Q0, C_CUT, C_N, C_NBOX, C_DELTA, C_VALID, C_BUILDS, C_HITS, C_LAST, C_SIZE = 0, 3, 4, 5, 6, 7, 8, 9, 10, 13

@@ -24,6 +24,7 @@ import math
 import numba
 import numpy as np
 
+from shared.osutil import clear_stale_numba_cache
 from shared.safety.barrier_cache import (
     C_BUILDS,
     C_CUT,
@@ -39,6 +40,9 @@ from shared.safety.barrier_cache import (
     _moved_near,
 )
 from shared.safety.barrier_rows import _derivs_row, _exact_min, _far_reach, _rho_row, _risk_min_batch
+
+# numba's cache does not see edits of the modules compiled in here
+clear_stale_numba_cache(__file__, ("shared.safety.barrier_cache", "shared.safety.barrier_rows"))
 
 __all__ = ["_barrier_h_many", "_barrier_kernel", "_exact_min", "_gather", "_risk_min_batch", "_segment_slope"]
 
