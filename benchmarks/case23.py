@@ -465,7 +465,10 @@ def run(
             dirs = info_directions(field_, p, yaw_of(x), mask)
             t_dirs += time.perf_counter() - t0
         row_dirs = None
-        rows_on = release is None or params.perception == "off" or release.use_rows(k * DT, p)
+        # a unicycle's off rows too: the tracker jams them at a wall as well (procedural seed 5), and a stall
+        # replans and rejoins the route; a drone's off rows keep no release (their look phase holds still)
+        rows_on = (release is None or (params.perception == "off" and drone)
+                   or release.use_rows(k * DT, p))
         released_ticks += not rows_on
         if release is not None and release.just_released and route is not None:
             route.replan(p, force=True)  # the jam outlives the rows under the old route's tracker
