@@ -25,6 +25,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -56,6 +57,18 @@ PREDICTIONS = {
     "note": "drone >= 1.3x on the procedural family (beside walls), nearer 1.2x on the donut; the unicycle below "
             "its 1.15x target (its camera is its motion); no deadlock with the stall release",
 }
+# the second full run (payoff ahead, the workspace pad, the rejoin rule, the unicycle's weight from TUNE_SEEDS),
+# written before it: the procedural family saturates (the off rows' forward views resolve >= 94% of the decisive
+# uncertainty before the robot gets there on most seeds), so the drone's pooled median stays near 1.1
+PREDICTIONS_RUN2 = {
+    "drone": {"procedural_median": 1.0, "donut_median": 1.7, "all_median": 1.1, "time_ratio_median": 1.0,
+              "collisions": 0, "deadlocks": 0},
+    "unicycle": {"procedural_median": 1.0, "donut_median": 1.1, "all_median": 1.02, "time_ratio_median": 1.0,
+                 "collisions": 0, "deadlocks": 0},
+}
+# the unicycle's slack weight is chosen on seeds of their own (--tune-unicycle), never on SEEDS
+TUNE_SEEDS: dict[str, tuple[int, ...]] = {"procedural": tuple(range(100, 108)), "donut": tuple(range(100, 108))}
+TUNE_WEIGHTS = (0.1, 0.3, 1.0)
 _LOAD0 = list(os.getloadavg())
 
 
@@ -133,6 +146,42 @@ def summary(rows: list[dict]) -> dict:
     return out
 
 
+def tune_unicycle(families: tuple[str, ...], weights: tuple[float, ...] = TUNE_WEIGHTS) -> dict:
+    """The unicycle's soft row at each slack weight w (w_pi = w_eta) against its off row on TUNE_SEEDS: per
+    weight the median payoff-ahead and time ratios, collisions and deadlocks (the choice: the largest median
+    payoff with median time ratio <= 1.1 and no collision or deadlock)."""
+    cfg = Config(backend="fisher", obs_every=10, dir_every=10, plots=False)
+    per_w: dict[float, list[dict]] = {w: [] for w in weights}
+    for fam in families:
+        for seed in TUNE_SEEDS[fam]:
+            setup, gt, height, maskable = case_setup(fam, seed)
+            dec = decisive_for(setup, gt, height)
+            off, _ = run(setup, EXPERIMENTS["uni_off"], cfg, gt, height, maskable, decisive=dec)
+            for w in weights:
+                exp = replace(EXPERIMENTS["uni_soft_w0.1"], name=f"uni_soft_w{w}", w_pi=w, w_eta=w)
+                soft, _ = run(setup, exp, cfg, gt, height, maskable, decisive=dec)
+                both = off["reached"] and soft["reached"]
+                r = {"family": fam, "seed": seed, "w": w,
+                     "payoff_ratio": _ratio(soft["decisive_payoff_ahead"], off["decisive_payoff_ahead"]),
+                     "time_ratio": _ratio(soft["t_goal_s"], off["t_goal_s"]) if both else None,
+                     "collisions": soft["collisions"], "deadlock": soft["deadlock"], "reached": soft["reached"],
+                     "deadlock_off": off["deadlock"]}
+                per_w[w].append(r)
+                print(f"tune {fam:10s} {seed:3d} w {w:4.2f} payoff {r['payoff_ratio']} time {r['time_ratio']} "
+                      f"coll {r['collisions']} deadlock {r['deadlock']}", flush=True)
+    out = {"seeds": {f: list(TUNE_SEEDS[f]) for f in families}, "weights": {}}
+    for w, rows in per_w.items():
+        out["weights"][str(w)] = {"payoff_ratio": _dist([r["payoff_ratio"] for r in rows], "min"),
+                                  "time_ratio": _dist([r["time_ratio"] for r in rows], "max"),
+                                  "collisions": int(sum(r["collisions"] for r in rows)),
+                                  "deadlocks": int(sum(r["deadlock"] for r in rows)),
+                                  "not_reached": int(sum(not r["reached"] for r in rows)), "rows": rows}
+    ok = [w for w in weights if out["weights"][str(w)]["collisions"] == 0 and out["weights"][str(w)]["deadlocks"] == 0
+          and out["weights"][str(w)]["time_ratio"].get("median", 9.0) <= 1.1]
+    out["chosen"] = max(ok, key=lambda w: out["weights"][str(w)]["payoff_ratio"].get("median", 0.0)) if ok else None
+    return out
+
+
 def mask_cost(families: tuple[str, ...], seeds: int = 4, positions: int = 3) -> dict:
     """The EIG rate the mask costs: info_directions on the prior belief at points along the planned route,
     the default mask (beta1 0.9, beta2 0) against the paper's (1, 1), the same poses."""
@@ -170,7 +219,8 @@ def write(doc_rows: list[dict], stem: str, cfg_doc: dict, t_start: float, extra:
     rows = [{k: v for k, v in r.items() if k != "episodes"} for r in doc_rows]
     doc = {"machine": machine(), "commit": RUN_COMMIT, "config": cfg_doc, "seeds": {k: list(v) for k, v in
                                                                                    SEEDS.items()},
-           "predictions": PREDICTIONS, "loadavg": {"start": _LOAD0, "end": list(os.getloadavg())},
+           "predictions": PREDICTIONS, "predictions_run2": PREDICTIONS_RUN2,
+           "loadavg": {"start": _LOAD0, "end": list(os.getloadavg())},
            "summary": summary(rows), "rows": rows, "episodes": episodes,
            "wall_s": round(time.perf_counter() - t_start, 1), **(extra or {})}
     dest = stem_path(res_dir, NAME, stem)
@@ -186,7 +236,8 @@ def merge(stems: list[str], out_stem: str = NAME) -> dict:
     rows = [r for d in parts for r in d["rows"]]
     doc = {"parts": [{k: d.get(k) for k in ("machine", "commit", "config", "loadavg", "wall_s", "mask_cost")}
                      | {"stem": s} for s, d in zip(stems, parts)],
-           "seeds": parts[0]["seeds"], "predictions": parts[0]["predictions"], "summary": summary(rows),
+           "seeds": parts[0]["seeds"], "predictions": parts[0]["predictions"],
+           "predictions_run2": parts[0].get("predictions_run2"), "summary": summary(rows),
            "rows": rows, "episodes": [e for d in parts for e in d["episodes"]]}
     dest = stem_path(res_dir, NAME, out_stem)
     archive_previous(dest)
@@ -203,6 +254,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--stem", default=None)
     ap.add_argument("--merge", nargs="+", default=None, metavar="STEM")
     ap.add_argument("--mask-cost", action="store_true", help="only measure the mask's EIG rate")
+    ap.add_argument("--tune-unicycle", action="store_true", help="only the unicycle's weight sweep on TUNE_SEEDS")
     a = ap.parse_args(argv)
     if a.merge:
         return merge(a.merge, a.stem or NAME)
@@ -216,6 +268,11 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _run(a: argparse.Namespace, t_start: float) -> dict:
+    if a.tune_unicycle:
+        tu = tune_unicycle(tuple(a.families))
+        print(json.dumps({w: {k: v for k, v in d.items() if k != "rows"} for w, d in tu["weights"].items()}, indent=1))
+        print("chosen", tu["chosen"])
+        return write([], a.stem or "tune_unicycle", {"tune_unicycle": True}, t_start, {"tune": tu})
     if a.mask_cost:
         mc = mask_cost(tuple(a.families))
         print(json.dumps(mc, indent=1))
