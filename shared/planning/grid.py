@@ -27,8 +27,13 @@ import numpy as np
 from scipy import ndimage
 
 from shared.maps.splatmap import SplatMap
+from shared.osutil import clear_stale_numba_cache
+from shared.safety.cell_kernels import _cell_box, _column_rows
 from shared.safety.risk import avar_coeff, map_covariance_upper
 from shared.safety.spatial_index import SpatialIndex
+
+# numba's cache does not see edits of the modules compiled in here
+clear_stale_numba_cache(__file__, ("shared.safety.cell_kernels",))
 
 
 @numba.njit(cache=True, inline="always")
@@ -67,6 +72,7 @@ def _accumulate(S, lo, res, dims, d, var, s_geo, c, r_v, beta, h_cut,  # type: i
     the terms are added in row order either way."""
     masked = mask.shape[0] > 0
     some = rows.shape[0] > 0
+    no_cut = np.zeros((0, 0, 0), np.bool_)  # (never written: the build's sums have no stop)
     for t in range(rows.shape[0] if some else d.shape[0]):
         i = rows[t] if some else t
         R = c * math.sqrt(s_geo[i] * s_geo[i] + var[i]) + r_v + h_cut
@@ -82,24 +88,38 @@ def _accumulate(S, lo, res, dims, d, var, s_geo, c, r_v, beta, h_cut,  # type: i
                             hit = True
             if not hit:
                 continue
-        R2 = R * R
-        for a in range(i0, i1 + 1):
-            w0 = d[i, 0] - (lo[0] + a * res)
-            for b in range(j0, j1 + 1):
-                w1 = d[i, 1] - (lo[1] + b * res)
-                d01 = w0 * w0 + w1 * w1
-                if d01 > R2:
+        _add_row(S, 0, 0, 0, no_cut, math.inf, mask, d, var, i, R * R, i0, i1, j0, j1, k0, k1, lo, res, c, r_v,
+                 beta, h_cut)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _add_row(S, a0, q0, k0, cut, stop, mask, d, var, i, R2,  # type: ignore[no-untyped-def]
+             i0, i1, j0, j1, l0, l1, lo, res, c, r_v, beta, h_cut):
+    """Row i's terms exp(-beta (rho_i - h_cut)) added to S (indexed from voxel (a0, q0, k0)) at
+    the voxels of the box [i0, i1] x [j0, j1] x [l0, l1] within its ball (R2 = R^2), only those
+    of `mask` unless it is empty. A voxel whose sum is past `stop` already is flagged in `cut`
+    instead (no term can make it free: the lazy field's decided blocks; the build's stop is inf)."""
+    masked = mask.shape[0] > 0
+    for a in range(i0, i1 + 1):
+        w0 = d[i, 0] - (lo[0] + a * res)
+        for b in range(j0, j1 + 1):
+            w1 = d[i, 1] - (lo[1] + b * res)
+            d01 = w0 * w0 + w1 * w1
+            if d01 > R2:
+                continue
+            for k in range(l0, l1 + 1):
+                if masked and not mask[a, b, k]:
                     continue
-                for k in range(k0, k1 + 1):
-                    if masked and not mask[a, b, k]:
-                        continue
-                    w2 = d[i, 2] - (lo[2] + k * res)
-                    bb = d01 + w2 * w2
-                    if bb > R2:
-                        continue
-                    rho = _voxel_rho(d, var, i, w0, w1, w2, bb, c, r_v)
-                    if rho < h_cut:
-                        S[a, b, k] += math.exp(-beta * (rho - h_cut))
+                w2 = d[i, 2] - (lo[2] + k * res)
+                bb = d01 + w2 * w2
+                if bb > R2:
+                    continue
+                if S[a - a0, b - q0, k - k0] > stop:
+                    cut[a - a0, b - q0, k - k0] = True
+                    continue
+                rho = _voxel_rho(d, var, i, w0, w1, w2, bb, c, r_v)
+                if rho < h_cut:
+                    S[a - a0, b - q0, k - k0] += math.exp(-beta * (rho - h_cut))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -125,21 +145,13 @@ def _rows_near(lo, hi, R, cls_lo, cls_cell, cls_dims, cls_off, cell_start, out):
     (a superset: whole cells), class by class; out [N] receives them; returns their number."""
     n = 0
     for k in range(cls_lo.shape[0]):
-        h = cls_cell[k]
-        d0, d1, d2 = cls_dims[k, 0], cls_dims[k, 1], cls_dims[k, 2]
-        ix0 = max(0, int(math.floor((lo[0] - R[k] - cls_lo[k, 0]) / h)))
-        ix1 = min(d0 - 1, int(math.floor((hi[0] + R[k] - cls_lo[k, 0]) / h)))
-        iy0 = max(0, int(math.floor((lo[1] - R[k] - cls_lo[k, 1]) / h)))
-        iy1 = min(d1 - 1, int(math.floor((hi[1] + R[k] - cls_lo[k, 1]) / h)))
-        iz0 = max(0, int(math.floor((lo[2] - R[k] - cls_lo[k, 2]) / h)))
-        iz1 = min(d2 - 1, int(math.floor((hi[2] + R[k] - cls_lo[k, 2]) / h)))
-        if ix1 < ix0 or iy1 < iy0 or iz1 < iz0:
-            continue
-        off = cls_off[k]
+        d1, d2 = cls_dims[k, 1], cls_dims[k, 2]
+        ix0, ix1, iy0, iy1, iz0, iz1 = _cell_box(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2], R[k], cls_lo[k, 0],
+                                                 cls_lo[k, 1], cls_lo[k, 2], cls_cell[k], cls_dims[k, 0], d1, d2)
         for ix in range(ix0, ix1 + 1):
             for iy in range(iy0, iy1 + 1):
-                base = off + (ix * d1 + iy) * d2
-                for j in range(cell_start[base + iz0], cell_start[base + iz1 + 1]):
+                j0, j1 = _column_rows(cell_start, cls_off[k], d1, d2, ix, iy, iz0, iz1)
+                for j in range(j0, j1):
                     out[n] = j
                     n += 1
     return n

@@ -25,11 +25,11 @@ import numba
 import numpy as np
 
 from shared.osutil import clear_stale_numba_cache
-from shared.planning.grid import _rows_near, _splat_box, _voxel_rho
+from shared.planning.grid import _add_row, _rows_near, _splat_box, _voxel_rho
 from shared.planning.search import _walk_back
 
 # numba's cache does not see edits of the modules compiled in here
-clear_stale_numba_cache(__file__, ("shared.planning.grid", "shared.planning.search"))
+clear_stale_numba_cache(__file__, ("shared.planning.grid", "shared.planning.search", "shared.safety.cell_kernels"))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -67,6 +67,7 @@ def _eval_block(h, sat, lo, res, dims, b0, b1, b2, bsz, d, var, s_geo, c, r_v, b
     rows = buf[:n]  # (ascending already: _rows_near walks classes, then cells, in row order)
     S = np.zeros((a1 - a0 + 1, q1 - q0 + 1, k1 - k0 + 1))
     cut = np.zeros(S.shape, np.bool_)
+    no_mask = np.zeros((0, 0, 0), np.bool_)
     for t in range(n):
         i = rows[t]
         R = c * math.sqrt(s_geo[i] * s_geo[i] + var[i]) + r_v + h_cut
@@ -80,24 +81,8 @@ def _eval_block(h, sat, lo, res, dims, b0, b1, b2, bsz, d, var, s_geo, c, r_v, b
             continue
         i0, i1, j0, j1, l0, l1 = _splat_box(d[i, 0], d[i, 1], d[i, 2], R, lo, res, dims)
         i0, i1, j0, j1, l0, l1 = max(i0, a0), min(i1, a1), max(j0, q0), min(j1, q1), max(l0, k0), min(l1, k1)
-        for a in range(i0, i1 + 1):
-            w0 = d[i, 0] - (lo[0] + a * res)
-            for b in range(j0, j1 + 1):
-                w1 = d[i, 1] - (lo[1] + b * res)
-                d01 = w0 * w0 + w1 * w1
-                if d01 > R2:
-                    continue
-                for k in range(l0, l1 + 1):
-                    w2 = d[i, 2] - (lo[2] + k * res)
-                    bb = d01 + w2 * w2
-                    if bb > R2:
-                        continue
-                    if S[a - a0, b - q0, k - k0] > stop:  # blocked already: the rest cannot free it
-                        cut[a - a0, b - q0, k - k0] = True
-                        continue
-                    rho = _voxel_rho(d, var, i, w0, w1, w2, bb, c, r_v)
-                    if rho < h_cut:
-                        S[a - a0, b - q0, k - k0] += math.exp(-beta * (rho - h_cut))
+        _add_row(S, a0, q0, k0, cut, stop, no_mask, d, var, i, R2, i0, i1, j0, j1, l0, l1, lo, res, c, r_v, beta,
+                 h_cut)
     some = False
     for a in range(a0, a1 + 1):
         for b in range(q0, q1 + 1):

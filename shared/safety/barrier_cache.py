@@ -3,7 +3,8 @@ docstring proves it): the candidate splats of one ball around the point where it
 by the evaluations within delta of that point (shared.safety.barrier_kernels._barrier_kernel).
 
 - `_cache_hit`: whether the cache serves a point at a cut, or must be rebuilt there;
-- `_gather_build`: the barrier's gather at a cut and, in the same grid walk, the cache's candidates;
+- `_gather`: the barrier's gather at a cut (rho of the splats within the cut's reach, the local
+  count) and, when the cache is rebuilt, in the same grid walk, the cache's candidates;
 - `_gather_list`: the gather over the cache's candidates.
 
 The state vector `cst` [C_SIZE] (its centre q, cut_c, the number of candidates, the local count,
@@ -20,16 +21,17 @@ import numba
 import numpy as np
 
 from shared.osutil import clear_stale_numba_cache
-from shared.safety.barrier_rows import _rho_row
+from shared.safety.barrier_rows import _dist2_row, _rho_row
+from shared.safety.cell_kernels import _cell_box
 
 # numba's cache does not see edits of the modules compiled in here
-clear_stale_numba_cache(__file__, ("shared.safety.barrier_rows",))
+clear_stale_numba_cache(__file__, ("shared.safety.barrier_rows", "shared.safety.cell_kernels"))
 
 # the trajectory cache's state vector (SafetyBarrier keeps one per thread)
 C_Q0, C_CUT, C_N, C_NBOX, C_DELTA, C_VALID, C_BUILDS, C_HITS, C_LAST, C_SIZE = 0, 3, 4, 5, 6, 7, 8, 9, 10, 13
 
 __all__ = ["C_BUILDS", "C_CUT", "C_DELTA", "C_HITS", "C_LAST", "C_N", "C_NBOX", "C_Q0", "C_SIZE", "C_VALID",
-           "_cache_hit", "_gather_build", "_gather_list", "_moved_near"]
+           "_cache_hit", "_gather", "_gather_list", "_moved_near"]
 
 
 @numba.njit(cache=True)
@@ -46,18 +48,22 @@ def _gather_list(p0: float, p1: float, p2: float, cut: float, c: float, r_v: flo
         if R <= 0.0:
             continue
         j = crows[t]
-        e0 = data[j, 0] - p0
-        e1 = data[j, 1] - p1
-        e2 = data[j, 2] - p2
-        if e0 * e0 + e1 * e1 + e2 * e2 < R * R:
-            r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
-            if n < cap:
-                idx[n] = j
-                rho[n] = r
-            n += 1
-            if r < rmin:
-                rmin = r
+        if _dist2_row(p0, p1, p2, data, j) < R * R:
+            n, rmin = _keep(idx, rho, n, cap, j, _rho_row(p0, p1, p2, data, var, j, c, r_v), rmin)
     return n, rmin
+
+
+@numba.njit(cache=True, inline="always")
+def _keep(idx: np.ndarray, rho: np.ndarray, n: int, cap: int, j: int, r: float,  # [cap] x 2
+          rmin: float) -> tuple[int, float]:
+    """Row j's rho r into slot n while there is room (the caller grows the buffers to the count
+    and asks again); -> (the count, the running min rho)."""
+    if n < cap:
+        idx[n] = j
+        rho[n] = r
+    if r < rmin:
+        rmin = r
+    return n + 1, rmin
 
 
 @numba.njit(cache=True)
@@ -76,7 +82,7 @@ def _cache_hit(p0: float, p1: float, p2: float, cut: float, cst: np.ndarray, nea
     this cut; 2: rebuild it around p.
 
     The cache holds every splat of class k within cut_c + kappa_k + delta of its point q, and n_box
-    the splats in the cells within cut_c + delta2 + kappa_k + delta of q (`_gather_build`). For
+    the splats in the cells within cut_c + delta2 + kappa_k + delta of q (`_gather`, build=True). For
     |p - q| <= delta and cut <= cut_c every splat within cut + kappa_k of p is held (so the ones not
     evaluated have rho >= cut, as in _gather) and every splat within cut + delta2 + kappa_k of p is
     counted: n_box is a (larger) local count, the tail bound still holds."""
@@ -92,59 +98,61 @@ def _cache_hit(p0: float, p1: float, p2: float, cut: float, cst: np.ndarray, nea
 
 
 @numba.njit(cache=True)
-def _gather_build(p0: float, p1: float, p2: float, cut: float, grow: float, delta2: float, c: float, r_v: float,
-                  cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray, cls_off: np.ndarray,
-                  cls_smax: np.ndarray, cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,
-                  idx: np.ndarray, rho: np.ndarray, crows: np.ndarray,  # [cap] x 3
-                  ckap: np.ndarray) -> tuple[int, int, float, int]:  # [cap]
-    """_gather at this cut and, in the same walk, the cache's candidates at cut + grow: the rows
-    within cut + grow + kappa_k of p (and their kappa_k) into crows, ckap. The count is taken over
-    the cells within cut + grow + delta2 + kappa_k (a larger local count, valid for this cut too).
-    Returns (n evaluated, n_box, min rho, n candidates)."""
+def _gather(p0: float, p1: float, p2: float, cut: float, grow: float, delta2: float, c: float, r_v: float,
+            cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
+            cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
+            cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
+            idx: np.ndarray, rho: np.ndarray, crows: np.ndarray,  # [cap] x 3
+            ckap: np.ndarray, build: bool) -> tuple[int, int, float, int]:  # [cap]
+    """rho of every splat of class k within cut + kappa_k of p, stored (up to len(idx)) whatever its
+    value; returns (n evaluated, n_box, the min rho, n candidates). Every splat not evaluated has
+    rho >= cut, and every splat not counted in n_box has rho >= cut + delta2.
+
+    build=False (the barrier's gather): n_box counts the cells within cut + delta2 + kappa_k.
+    build=True (the cache's rebuild), in the same walk: the cache's candidates at cut + grow, the
+    rows within cut + grow + kappa_k of p (and their kappa_k), into crows, ckap; the count is taken
+    over the cells within cut + grow + kappa_k + delta2 (a larger local count, valid for this cut too)."""
     n = 0
     n_c = 0
     n_box = 0
     rmin = np.inf
     cap = idx.shape[0]
-    cap_c = min(crows.shape[0], ckap.shape[0])
+    cap_c = min(crows.shape[0], ckap.shape[0]) if build else 0
     for k in range(cls_lo.shape[0]):
         kap = c * cls_smax[k] + r_v
         R = cut + kap
         R2 = R * R if R > 0.0 else -1.0
-        Ro = cut + grow + kap
+        if build:
+            Ro = cut + grow + kap
+            Rc = Ro + delta2
+        else:
+            Ro = R
+            Rc = cut + delta2 + kap
         Ro2 = Ro * Ro
-        Rc = Ro + delta2
         if Rc <= 0.0:
             continue
         h = cls_cell[k]
         lo0, lo1, lo2 = cls_lo[k, 0], cls_lo[k, 1], cls_lo[k, 2]
         d0, d1, d2 = cls_dims[k, 0], cls_dims[k, 1], cls_dims[k, 2]
-        cx0 = max(0, int(math.floor((p0 - Rc - lo0) / h)))
-        cx1 = min(d0 - 1, int(math.floor((p0 + Rc - lo0) / h)))
-        cy0 = max(0, int(math.floor((p1 - Rc - lo1) / h)))
-        cy1 = min(d1 - 1, int(math.floor((p1 + Rc - lo1) / h)))
-        cz0 = max(0, int(math.floor((p2 - Rc - lo2) / h)))
-        cz1 = min(d2 - 1, int(math.floor((p2 + Rc - lo2) / h)))
+        # the count box (radius Rc) and, inside it, the gather box (radius Ro)
+        cx0, cx1, cy0, cy1, cz0, cz1 = _cell_box(p0, p0, p1, p1, p2, p2, Rc, lo0, lo1, lo2, h, d0, d1, d2)
         if cx1 < cx0 or cy1 < cy0 or cz1 < cz0:
             continue
         if Ro > 0.0:
-            ix0 = max(0, int(math.floor((p0 - Ro - lo0) / h)))
-            ix1 = min(d0 - 1, int(math.floor((p0 + Ro - lo0) / h)))
-            iy0 = max(0, int(math.floor((p1 - Ro - lo1) / h)))
-            iy1 = min(d1 - 1, int(math.floor((p1 + Ro - lo1) / h)))
-            iz0 = max(0, int(math.floor((p2 - Ro - lo2) / h)))
-            iz1 = min(d2 - 1, int(math.floor((p2 + Ro - lo2) / h)))
+            ix0, ix1, iy0, iy1, iz0, iz1 = _cell_box(p0, p0, p1, p1, p2, p2, Ro, lo0, lo1, lo2, h, d0, d1, d2)
         else:
             ix0, ix1, iy0, iy1, iz0, iz1 = 1, 0, 1, 0, 1, 0
         off = cls_off[k]
         for ix in range(cx0, cx1 + 1):
             in_x = ix0 <= ix <= ix1
+            # the x distance from p to this column of cells
             dx = max(0.0, max(lo0 + ix * h - p0, p0 - (lo0 + (ix + 1) * h)))
             for iy in range(cy0, cy1 + 1):
                 base = off + (ix * d1 + iy) * d2
                 n_box += cell_start[base + cz1 + 1] - cell_start[base + cz0]
                 if not (in_x and iy0 <= iy <= iy1 and iz0 <= iz1):
                     continue
+                # only the cells of this column that the ball reaches
                 dy = max(0.0, max(lo1 + iy * h - p1, p1 - (lo1 + (iy + 1) * h)))
                 rz2 = Ro2 - dx * dx - dy * dy
                 if rz2 <= 0.0:
@@ -155,21 +163,12 @@ def _gather_build(p0: float, p1: float, p2: float, cut: float, grow: float, delt
                 if jz1 < jz0:
                     continue
                 for j in range(cell_start[base + jz0], cell_start[base + jz1 + 1]):
-                    e0 = data[j, 0] - p0
-                    e1 = data[j, 1] - p1
-                    e2 = data[j, 2] - p2
-                    d2_ = e0 * e0 + e1 * e1 + e2 * e2
+                    d2_ = _dist2_row(p0, p1, p2, data, j)
                     if d2_ < Ro2:
                         if n_c < cap_c:
                             crows[n_c] = j
                             ckap[n_c] = kap
                         n_c += 1
                         if d2_ < R2:
-                            r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
-                            if n < cap:
-                                idx[n] = j
-                                rho[n] = r
-                            n += 1
-                            if r < rmin:
-                                rmin = r
+                            n, rmin = _keep(idx, rho, n, cap, j, _rho_row(p0, p1, p2, data, var, j, c, r_v), rmin)
     return n, n_box, rmin, n_c

@@ -4,12 +4,12 @@ They read the grid arguments of a shared.safety.spatial_index.SpatialIndex (`gri
 cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var); the per-row closed
 forms and the exact minimum are in shared.safety.barrier_rows (re-exported here).
 
-- `_gather`: rho of every splat of class k within cut + kappa_k of p, and the number of
-  splats in the cells within cut + delta2 + kappa_k (the *local count*: a certified bound of
-  the truncated tail that does not grow with the map, see shared.safety.barrier);
 - `_barrier_kernel`: h, and the gradient and Hessian over the terms whose weight matters,
   with certified bounds on the error of all three; `_barrier_h_many`: h alone at many points;
-- the trajectory cache's kernels are in shared.safety.barrier_cache;
+- the gather (shared.safety.barrier_cache._gather: rho of every splat of class k within
+  cut + kappa_k of p, and the number of splats in the cells within cut + delta2 + kappa_k, the
+  *local count*: a certified bound of the truncated tail that does not grow with the map, see
+  shared.safety.barrier) and the trajectory cache's kernels are in shared.safety.barrier_cache;
 - `_segment_slope`: a bound on |grad rho_i| over a whole segment from the splats near it (the
   backup row's local gradient bound).
 
@@ -35,100 +35,20 @@ from shared.safety.barrier_cache import (
     C_Q0,
     C_VALID,
     _cache_hit,
-    _gather_build,
+    _gather,
     _gather_list,
     _moved_near,
 )
-from shared.safety.barrier_rows import _derivs_row, _exact_min, _far_reach, _rho_row, _risk_min_batch
+from shared.safety.barrier_rows import _derivs_row, _exact_min, _far_reach, _risk_min_batch
+from shared.safety.cell_kernels import _cell_box, _column_rows
 
 # numba's cache does not see edits of the modules compiled in here
-clear_stale_numba_cache(__file__, ("shared.safety.barrier_cache", "shared.safety.barrier_rows"))
+clear_stale_numba_cache(__file__, ("shared.safety.barrier_cache", "shared.safety.barrier_rows",
+                                   "shared.safety.cell_kernels"))
 
-__all__ = ["_barrier_h_many", "_barrier_kernel", "_exact_min", "_gather", "_risk_min_batch", "_segment_slope"]
+__all__ = ["_barrier_h_many", "_barrier_kernel", "_exact_min", "_risk_min_batch", "_segment_slope"]
 
 RES_SIZE = 20  # the kernel's result vector (see _barrier_kernel)
-
-
-@numba.njit(cache=True)
-def _gather(p0: float, p1: float, p2: float, cut: float, delta2: float, c: float, r_v: float,
-            cls_lo: np.ndarray,  # [K, 3]
-            cls_cell: np.ndarray,  # [K]
-            cls_dims: np.ndarray,  # [K, 3] int64
-            cls_off: np.ndarray,  # [K] int64
-            cls_smax: np.ndarray,  # [K]
-            cell_start: np.ndarray,  # [sum_k (prod(dims_k) + 1)] int64
-            data: np.ndarray,  # [N, 9]
-            var: np.ndarray,  # [N]
-            idx: np.ndarray,  # [cap] int64 scratch
-            rho: np.ndarray) -> tuple[int, int, float]:  # [cap] scratch
-    """rho of every splat of class k within cut + kappa_k of p, stored (up to len(idx)) whatever
-    its value. Returns (n evaluated, n in the cells within cut + delta2 + kappa_k, the min rho):
-    every splat not evaluated has rho >= cut, and every splat not counted has rho >= cut + delta2."""
-    n = 0
-    n_box = 0
-    rmin = np.inf
-    cap = idx.shape[0]
-    for k in range(cls_lo.shape[0]):
-        kap = c * cls_smax[k] + r_v
-        R = cut + kap
-        R2 = R * R
-        Rc = cut + delta2 + kap
-        if Rc <= 0.0:
-            continue
-        h = cls_cell[k]
-        lo0, lo1, lo2 = cls_lo[k, 0], cls_lo[k, 1], cls_lo[k, 2]
-        d0, d1, d2 = cls_dims[k, 0], cls_dims[k, 1], cls_dims[k, 2]
-        # the count box (radius Rc) and, inside it, the gather box (radius R)
-        cx0 = max(0, int(math.floor((p0 - Rc - lo0) / h)))
-        cx1 = min(d0 - 1, int(math.floor((p0 + Rc - lo0) / h)))
-        cy0 = max(0, int(math.floor((p1 - Rc - lo1) / h)))
-        cy1 = min(d1 - 1, int(math.floor((p1 + Rc - lo1) / h)))
-        cz0 = max(0, int(math.floor((p2 - Rc - lo2) / h)))
-        cz1 = min(d2 - 1, int(math.floor((p2 + Rc - lo2) / h)))
-        if cx1 < cx0 or cy1 < cy0 or cz1 < cz0:
-            continue
-        if R > 0.0:
-            ix0 = max(0, int(math.floor((p0 - R - lo0) / h)))
-            ix1 = min(d0 - 1, int(math.floor((p0 + R - lo0) / h)))
-            iy0 = max(0, int(math.floor((p1 - R - lo1) / h)))
-            iy1 = min(d1 - 1, int(math.floor((p1 + R - lo1) / h)))
-            iz0 = max(0, int(math.floor((p2 - R - lo2) / h)))
-            iz1 = min(d2 - 1, int(math.floor((p2 + R - lo2) / h)))
-        else:
-            ix0, ix1, iy0, iy1, iz0, iz1 = 1, 0, 1, 0, 1, 0
-        off = cls_off[k]
-        for ix in range(cx0, cx1 + 1):
-            in_x = ix0 <= ix <= ix1
-            # the x distance from p to this column of cells
-            dx = max(0.0, max(lo0 + ix * h - p0, p0 - (lo0 + (ix + 1) * h)))
-            for iy in range(cy0, cy1 + 1):
-                base = off + (ix * d1 + iy) * d2
-                n_box += cell_start[base + cz1 + 1] - cell_start[base + cz0]
-                if not (in_x and iy0 <= iy <= iy1 and iz0 <= iz1):
-                    continue
-                # only the cells of this column that the ball reaches
-                dy = max(0.0, max(lo1 + iy * h - p1, p1 - (lo1 + (iy + 1) * h)))
-                rz2 = R2 - dx * dx - dy * dy
-                if rz2 <= 0.0:
-                    continue
-                rz = math.sqrt(rz2)
-                jz0 = max(iz0, int(math.floor((p2 - rz - lo2) / h)))
-                jz1 = min(iz1, int(math.floor((p2 + rz - lo2) / h)))
-                if jz1 < jz0:
-                    continue
-                for j in range(cell_start[base + jz0], cell_start[base + jz1 + 1]):
-                    e0 = data[j, 0] - p0
-                    e1 = data[j, 1] - p1
-                    e2 = data[j, 2] - p2
-                    if e0 * e0 + e1 * e1 + e2 * e2 < R2:
-                        r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
-                        if n < cap:
-                            idx[n] = j
-                            rho[n] = r
-                        n += 1
-                        if r < rmin:
-                            rmin = r
-    return n, n_box, rmin
 
 
 @numba.njit(cache=True, inline="always")
@@ -173,9 +93,9 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
         elif mode == 2:  # rebuild around p: cut_c = cut + 2 delta + 1e-3 (a warm start's cut after a move <= delta)
             dl = cst[C_DELTA]
             cst[C_VALID] = 0.0
-            n, n_box, rmin, n_c = _gather_build(p0, p1, p2, cut, 3.0 * dl + 1e-3, delta2, c, r_v, cls_lo, cls_cell,
-                                                cls_dims, cls_off, cls_smax, cell_start, data, var, idx, rho,
-                                                crows, ckap)
+            n, n_box, rmin, n_c = _gather(p0, p1, p2, cut, 3.0 * dl + 1e-3, delta2, c, r_v, cls_lo, cls_cell,
+                                          cls_dims, cls_off, cls_smax, cell_start, data, var, idx, rho,
+                                          crows, ckap, True)
             if n_c > min(crows.shape[0], ckap.shape[0]) or n > cap:  # grow, and rebuild on the retry
                 cst[C_LAST], cst[C_LAST + 1], cst[C_LAST + 2] = last0, last1, last2
                 res[15] = -float(max(n, n_c))
@@ -184,8 +104,8 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             cst[C_CUT], cst[C_N], cst[C_NBOX], cst[C_VALID] = cut + 2.0 * dl + 1e-3, n_c, n_box, 1.0
             cst[C_BUILDS] += 1.0
         else:
-            n, n_box, rmin = _gather(p0, p1, p2, cut, delta2, c, r_v, cls_lo, cls_cell, cls_dims, cls_off,
-                                     cls_smax, cell_start, data, var, idx, rho)
+            n, n_box, rmin, _ = _gather(p0, p1, p2, cut, 0.0, delta2, c, r_v, cls_lo, cls_cell, cls_dims, cls_off,
+                                        cls_smax, cell_start, data, var, idx, rho, crows, ckap, False)
         everything = cut + kap_min > reach  # every splat was within reach
         if n > cap:  # the retry after growing takes the same path (the cache is kept: _Scratch.grow)
             cst[C_LAST], cst[C_LAST + 1], cst[C_LAST + 2] = last0, last1, last2
@@ -372,22 +292,14 @@ def _segment_slope(a0: float, a1: float, a2: float, b0: float, b1: float, b2: fl
         R = reach + cs
         t_max = max(t_max, cs / R)  # the splats not visited
         R2 = R * R
-        h = cls_cell[k]
-        lo0, lo1, lo2 = cls_lo[k, 0], cls_lo[k, 1], cls_lo[k, 2]
-        d0, d1, d2 = cls_dims[k, 0], cls_dims[k, 1], cls_dims[k, 2]
-        ix0 = max(0, int(math.floor((min(a0, b0) - R - lo0) / h)))
-        ix1 = min(d0 - 1, int(math.floor((max(a0, b0) + R - lo0) / h)))
-        iy0 = max(0, int(math.floor((min(a1, b1) - R - lo1) / h)))
-        iy1 = min(d1 - 1, int(math.floor((max(a1, b1) + R - lo1) / h)))
-        iz0 = max(0, int(math.floor((min(a2, b2) - R - lo2) / h)))
-        iz1 = min(d2 - 1, int(math.floor((max(a2, b2) + R - lo2) / h)))
-        if ix1 < ix0 or iy1 < iy0 or iz1 < iz0:
-            continue
-        off = cls_off[k]
+        d1, d2 = cls_dims[k, 1], cls_dims[k, 2]
+        ix0, ix1, iy0, iy1, iz0, iz1 = _cell_box(min(a0, b0), max(a0, b0), min(a1, b1), max(a1, b1), min(a2, b2),
+                                                 max(a2, b2), R, cls_lo[k, 0], cls_lo[k, 1], cls_lo[k, 2],
+                                                 cls_cell[k], cls_dims[k, 0], d1, d2)
         for ix in range(ix0, ix1 + 1):
             for iy in range(iy0, iy1 + 1):
-                base = off + (ix * d1 + iy) * d2
-                for j in range(cell_start[base + iz0], cell_start[base + iz1 + 1]):
+                j0, j1 = _column_rows(cell_start, cls_off[k], d1, d2, ix, iy, iz0, iz1)
+                for j in range(j0, j1):
                     D2 = _seg_dist2(data[j, 0], data[j, 1], data[j, 2], a0, a1, a2, ux, uy, uz, L)
                     if D2 < R2:
                         if not D2 > 0.0:
