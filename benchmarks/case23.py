@@ -391,6 +391,24 @@ def decisive_for(setup: Setup, gt: SplatMap, height: float) -> DecisiveSet:
                         eps=params.eps, beta=params.beta, r_v=params.r_v, a_max=params.a_max)
 
 
+def own_path_payoff(m: SplatMap, pv_prior: np.ndarray, path: np.ndarray, speed: np.ndarray, view_ticks: np.ndarray,
+                    view_log: list[tuple[np.ndarray, np.ndarray]], params: Params) -> tuple[DecisiveSet, float]:
+    """The payoff ahead on the row's own executed path (its decisive set on the prior belief, at the speeds it
+    flew), beside the common set's: a row that found a shorter way is not scored on splats it never needed.
+    `view_log`: per view, (the splats it changed, their pos_var after it)."""
+    route, v = route_samples(path, speed)
+    own = decisive_set(m.means, m.covariances, pv_prior, route, v, eps=params.eps, beta=params.beta, r_v=params.r_v,
+                       a_max=params.a_max)
+    cur = pv_prior[own.ids].copy()
+    views = np.empty((len(view_log), len(own.ids)))
+    for n, (ids, vals) in enumerate(view_log):
+        j = np.searchsorted(own.ids, ids)
+        hit = (j < len(own.ids)) & (own.ids[np.minimum(j, len(own.ids) - 1)] == ids) if len(own.ids) else ids < 0
+        cur[j[hit]] = vals[hit]
+        views[n] = cur
+    return own, own.payoff_ahead(view_ticks, views, arrival_ticks(path, own.points, own.envelope))
+
+
 def run(
     setup: Setup, exp: Experiment, cfg: Config, gt: SplatMap, height: float, maskable: np.ndarray,
     decisive: DecisiveSet | None = None,
@@ -426,6 +444,9 @@ def run(
     obs_t, obs_eig, obs_var = [], [], []
     view_ticks: list[int] = []
     view_pv: list[np.ndarray] = []  # the decisive splats' pos_var after each view (the payoff ahead)
+    pv_prior = np.asarray(belief.map.pos_var, dtype=np.float64).copy()
+    view_log: list[tuple[np.ndarray, np.ndarray]] = []  # per view: the splats it changed and their pos_var
+    pv_last = pv_prior.copy()
     dirs = None
     n_infeasible = collisions = 0
     in_contact = False
@@ -440,7 +461,11 @@ def run(
             t_obs += time.perf_counter() - t0
             obs_t.append(k * DT)  # every view, t = 0 included (issue 34 item 5)
             view_ticks.append(k)
-            view_pv.append(np.asarray(belief.map.pos_var, dtype=np.float64)[decisive.ids])
+            pv_now = np.asarray(belief.map.pos_var, dtype=np.float64)
+            view_pv.append(pv_now[decisive.ids])
+            changed = np.flatnonzero(pv_now != pv_last)
+            view_log.append((changed, pv_now[changed]))
+            pv_last = pv_now.copy()
             obs_eig.append(o.eig)
             obs_var.append(o.mean_var_after)
         if route is not None and k > 0 and k % REPLAN_EVERY == 0:
@@ -545,7 +570,10 @@ def run(
     arrival = arrival_ticks(path, decisive.points, decisive.envelope)
     payoff_ahead = decisive.payoff_ahead(np.array(view_ticks), np.array(view_pv).reshape(len(view_ticks), -1),
                                          arrival)
+    own, own_payoff = own_path_payoff(belief.map, pv_prior, path, np.abs(np.array(series["v"], dtype=np.float64)),
+                                      np.array(view_ticks), view_log, params)
     row.update(decisive_payoff=decisive.payoff(pv_final), decisive_payoff_ahead=payoff_ahead,
+               decisive_payoff_own=own_payoff, n_decisive_own=int(len(own.ids)),
                n_decisive_ahead=int(len(decisive.ids)),
                decisive_weight_sum=float(decisive.weight.sum()), decisive_points=decisive.n_binding_points,
                deadlock=deadlock, released_s=round(released_ticks * DT, 2),

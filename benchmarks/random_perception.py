@@ -103,6 +103,10 @@ def episode_pair(family: str, seed: int, model: str, cfg: Config, max_steps: int
             # the payoff ahead: each route point scored on the belief the robot had when it got there
             "payoff_ratio": _ratio(soft["decisive_payoff_ahead"], off["decisive_payoff_ahead"]),
             "payoff_ratio_final": _ratio(soft["decisive_payoff"], off["decisive_payoff"]),
+            # each row on its own flown path's decisive set (a row that found a shorter way is not scored on
+            # splats it never needed)
+            "payoff_ratio_own": _ratio(soft["decisive_payoff_own"], off["decisive_payoff_own"]),
+            "payoff_own_off": off["decisive_payoff_own"], "payoff_own_soft": soft["decisive_payoff_own"],
             "time_ratio": _ratio(soft["t_goal_s"], off["t_goal_s"]) if both else None,
             "collisions": soft["collisions"], "reached": soft["reached"], "deadlock": soft["deadlock"],
             "payoff_off": off["decisive_payoff_ahead"], "payoff_soft": soft["decisive_payoff_ahead"],
@@ -135,6 +139,7 @@ def summary(rows: list[dict]) -> dict:
             out[f"{model}/{fam}"] = {
                 "cases": len(sel), "payoff_ratio": _dist([r["payoff_ratio"] for r in sel], "min"),
                 "payoff_ratio_final": _dist([r.get("payoff_ratio_final") for r in sel], "min"),
+                "payoff_ratio_own": _dist([r.get("payoff_ratio_own") for r in sel], "min"),
                 "time_ratio": _dist([r["time_ratio"] for r in sel], "max"),
                 "task_unc_ratio": _dist([r["task_unc_ratio"] for r in sel], "min"),
                 "collisions": int(sum(r["collisions"] for r in sel)),

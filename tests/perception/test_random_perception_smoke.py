@@ -21,6 +21,7 @@ def test_quick_random_run(tmp_path) -> None:
         assert r["family"] == "procedural" and r["model"] == "drone" and r["collisions"] == 0
         assert 0.0 <= r["payoff_off"] <= 1.0 and 0.0 <= r["payoff_soft"] <= 1.0 and r["n_decisive"] > 0
         assert r["payoff_ratio"] is None or math.isfinite(r["payoff_ratio"])
+        assert 0.0 <= r["payoff_own_off"] <= 1.0 and 0.0 <= r["payoff_own_soft"] <= 1.0
         # the payoff ahead never exceeds the final belief's (views only lower pos_var)
         assert r["payoff_off"] <= r["payoff_final_off"] + 1e-12 and r["payoff_soft"] <= r["payoff_final_soft"] + 1e-12
     eps = doc["episodes"]
