@@ -68,7 +68,7 @@ PREDICTIONS_RUN2 = {
 }
 # the unicycle's slack weight is chosen on seeds of their own (--tune-unicycle), never on SEEDS
 TUNE_SEEDS: dict[str, tuple[int, ...]] = {"procedural": tuple(range(100, 108)), "donut": tuple(range(100, 108))}
-TUNE_WEIGHTS = (0.1, 0.3, 1.0)
+TUNE_WEIGHTS = (0.1, 0.15, 0.2, 0.3, 1.0)
 _LOAD0 = list(os.getloadavg())
 
 
@@ -260,6 +260,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--merge", nargs="+", default=None, metavar="STEM")
     ap.add_argument("--mask-cost", action="store_true", help="only measure the mask's EIG rate")
     ap.add_argument("--tune-unicycle", action="store_true", help="only the unicycle's weight sweep on TUNE_SEEDS")
+    ap.add_argument("--tune-weights", nargs="+", type=float, default=list(TUNE_WEIGHTS), help="the weights swept")
     a = ap.parse_args(argv)
     if a.merge:
         return merge(a.merge, a.stem or NAME)
@@ -274,7 +275,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 def _run(a: argparse.Namespace, t_start: float) -> dict:
     if a.tune_unicycle:
-        tu = tune_unicycle(tuple(a.families))
+        tu = tune_unicycle(tuple(a.families), tuple(a.tune_weights))
         print(json.dumps({w: {k: v for k, v in d.items() if k != "rows"} for w, d in tu["weights"].items()}, indent=1))
         print("chosen", tu["chosen"])
         return write([], a.stem or "tune_unicycle", {"tune_unicycle": True}, t_start, {"tune": tu})
