@@ -28,7 +28,7 @@ from scipy import ndimage
 
 from shared.maps.splatmap import SplatMap
 from shared.osutil import clear_stale_numba_cache
-from shared.safety.cell_kernels import _cell_box, _column_rows
+from shared.safety.cell_kernels import _cell_box
 from shared.safety.risk import avar_coeff, map_covariance_upper
 from shared.safety.spatial_index import SpatialIndex
 
@@ -150,8 +150,8 @@ def _rows_near(lo, hi, R, cls_lo, cls_cell, cls_dims, cls_off, cell_start, out):
                                                  cls_lo[k, 1], cls_lo[k, 2], cls_cell[k], cls_dims[k, 0], d1, d2)
         for ix in range(ix0, ix1 + 1):
             for iy in range(iy0, iy1 + 1):
-                j0, j1 = _column_rows(cell_start, cls_off[k], d1, d2, ix, iy, iz0, iz1)
-                for j in range(j0, j1):
+                base = cls_off[k] + (ix * d1 + iy) * d2
+                for j in range(cell_start[base + iz0], cell_start[base + iz1 + 1]):
                     out[n] = j
                     n += 1
     return n

@@ -82,7 +82,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 
@@ -300,6 +300,14 @@ class SafetyBarrier:
         self._hint = hint
         return time.perf_counter() - t0
 
+    def _h_many_args(self) -> tuple[Any, ...]:
+        """_barrier_h_many's arguments after `hint`: the warm start's range, the cold cut, the
+        tolerances, the grid, the scratch buffers as they are now (a grow replaces them)."""
+        ix, sc = self.index, self._scratch
+        return (HINT_RANGE, 2.0 * ix.cell - self._kap_min, max(ix.cell, 0.05), self._log_n_cold, self.beta, self.c,
+                self.r_v, self.tol, H_FLOOR, self.n_splats, self._delta2, *self._args, ix.lo_all, ix.hi_all,
+                self._kap_min, sc.idx, sc.rho, sc.ew, sc.res, sc.crows, sc.ckap, sc.cst)
+
     def h_many(self, points: np.ndarray) -> np.ndarray:
         """h_s at each of the points [K, 3] -> [K], in order: equal to [h(p) for p in points] (the
         same cuts, one after the other), in one numba call. The backup row's samples along the
@@ -310,14 +318,10 @@ class SafetyBarrier:
         if self._hint is not None:
             (hint[0], hint[1], hint[2]), hint[3] = self._hint
             hint[4] = 1.0
-        ix, sc = self.index, self._scratch
+        sc = self._scratch
         done = 0
         while done < len(pts):
-            done += _barrier_h_many(pts[done:], out[done:], hint, HINT_RANGE, 2.0 * ix.cell - self._kap_min,
-                                    max(ix.cell, 0.05), self._log_n_cold, self.beta, self.c, self.r_v,
-                                    self.tol, H_FLOOR, self.n_splats, self._delta2, *self._args,
-                                    ix.lo_all, ix.hi_all, self._kap_min, sc.idx, sc.rho, sc.ew, sc.res,
-                                    sc.crows, sc.ckap, sc.cst)
+            done += _barrier_h_many(pts[done:], out[done:], hint, *self._h_many_args())
             if done < len(pts):
                 if sc.res[15] == 0:  # pragma: no cover
                     raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")
@@ -346,16 +350,12 @@ class SafetyBarrier:
         if self._hint is not None:
             (hint[0], hint[1], hint[2]), hint[3] = self._hint
             hint[4] = 1.0
-        ix, sc = self.index, self._scratch
+        sc = self._scratch
         while True:
             code = _segment_rounds(float(p[0]), float(p[1]), float(p[2]), float(vhat[0]), float(vhat[1]),
                                    float(vhat[2]), d, h0, h1, margin, tol, skip, slack, ds, max_samples, max_rounds,
-                                   split_max, SEGMENT_REACH, ix.s_geo_rows, lip_tab, top, step, top_index, fs, hs,
-                                   pend_f, pend_h,
-                                   pend_pts, st, hint, HINT_RANGE, 2.0 * ix.cell - self._kap_min,
-                                   max(ix.cell, 0.05), self._log_n_cold, self.beta, self.c, self.r_v, self.tol,
-                                   H_FLOOR, self.n_splats, self._delta2, *self._args, ix.lo_all, ix.hi_all,
-                                   self._kap_min, sc.idx, sc.rho, sc.ew, sc.res, sc.crows, sc.ckap, sc.cst)
+                                   split_max, SEGMENT_REACH, self.index.s_geo_rows, lip_tab, top, step, top_index,
+                                   fs, hs, pend_f, pend_h, pend_pts, st, hint, self._h_many_args())
             if code == NEED_LEVEL:
                 t = int(st[S_LEVEL_IDX])
                 if t >= len(lip_tab):

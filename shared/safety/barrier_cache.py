@@ -4,7 +4,7 @@ by the evaluations within delta of that point (shared.safety.barrier_kernels._ba
 
 - `_cache_hit`: whether the cache serves a point at a cut, or must be rebuilt there;
 - `_gather`: the barrier's gather at a cut (rho of the splats within the cut's reach, the local
-  count) and, when the cache is rebuilt, in the same grid walk, the cache's candidates;
+  count); `_gather_build`: the same and, in the same grid walk (`_gather_walk`), the cache's candidates;
 - `_gather_list`: the gather over the cache's candidates.
 
 The state vector `cst` [C_SIZE] (its centre q, cut_c, the number of candidates, the local count,
@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from shared.osutil import clear_stale_numba_cache
-from shared.safety.barrier_rows import _dist2_row, _rho_row
+from shared.safety.barrier_rows import _rho_row
 from shared.safety.cell_kernels import _cell_box
 
 # numba's cache does not see edits of the modules compiled in here
@@ -31,7 +31,7 @@ clear_stale_numba_cache(__file__, ("shared.safety.barrier_rows", "shared.safety.
 C_Q0, C_CUT, C_N, C_NBOX, C_DELTA, C_VALID, C_BUILDS, C_HITS, C_LAST, C_SIZE = 0, 3, 4, 5, 6, 7, 8, 9, 10, 13
 
 __all__ = ["C_BUILDS", "C_CUT", "C_DELTA", "C_HITS", "C_LAST", "C_N", "C_NBOX", "C_Q0", "C_SIZE", "C_VALID",
-           "_cache_hit", "_gather", "_gather_list", "_moved_near"]
+           "_cache_hit", "_gather", "_gather_build", "_gather_list", "_moved_near"]
 
 
 @numba.njit(cache=True)
@@ -48,22 +48,18 @@ def _gather_list(p0: float, p1: float, p2: float, cut: float, c: float, r_v: flo
         if R <= 0.0:
             continue
         j = crows[t]
-        if _dist2_row(p0, p1, p2, data, j) < R * R:
-            n, rmin = _keep(idx, rho, n, cap, j, _rho_row(p0, p1, p2, data, var, j, c, r_v), rmin)
+        e0 = data[j, 0] - p0
+        e1 = data[j, 1] - p1
+        e2 = data[j, 2] - p2
+        if e0 * e0 + e1 * e1 + e2 * e2 < R * R:
+            r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
+            if n < cap:
+                idx[n] = j
+                rho[n] = r
+            n += 1
+            if r < rmin:
+                rmin = r
     return n, rmin
-
-
-@numba.njit(cache=True, inline="always")
-def _keep(idx: np.ndarray, rho: np.ndarray, n: int, cap: int, j: int, r: float,  # [cap] x 2
-          rmin: float) -> tuple[int, float]:
-    """Row j's rho r into slot n while there is room (the caller grows the buffers to the count
-    and asks again); -> (the count, the running min rho)."""
-    if n < cap:
-        idx[n] = j
-        rho[n] = r
-    if r < rmin:
-        rmin = r
-    return n + 1, rmin
 
 
 @numba.njit(cache=True)
@@ -82,7 +78,7 @@ def _cache_hit(p0: float, p1: float, p2: float, cut: float, cst: np.ndarray, nea
     this cut; 2: rebuild it around p.
 
     The cache holds every splat of class k within cut_c + kappa_k + delta of its point q, and n_box
-    the splats in the cells within cut_c + delta2 + kappa_k + delta of q (`_gather`, build=True). For
+    the splats in the cells within cut_c + delta2 + kappa_k + delta of q (`_gather_build`). For
     |p - q| <= delta and cut <= cut_c every splat within cut + kappa_k of p is held (so the ones not
     evaluated have rho >= cut, as in _gather) and every splat within cut + delta2 + kappa_k of p is
     counted: n_box is a (larger) local count, the tail bound still holds."""
@@ -98,20 +94,44 @@ def _cache_hit(p0: float, p1: float, p2: float, cut: float, cst: np.ndarray, nea
 
 
 @numba.njit(cache=True)
-def _gather(p0: float, p1: float, p2: float, cut: float, grow: float, delta2: float, c: float, r_v: float,
+def _gather(p0: float, p1: float, p2: float, cut: float, delta2: float, c: float, r_v: float,
             cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
             cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
             cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
-            idx: np.ndarray, rho: np.ndarray, crows: np.ndarray,  # [cap] x 3
-            ckap: np.ndarray, build: bool) -> tuple[int, int, float, int]:  # [cap]
-    """rho of every splat of class k within cut + kappa_k of p, stored (up to len(idx)) whatever its
-    value; returns (n evaluated, n_box, the min rho, n candidates). Every splat not evaluated has
-    rho >= cut, and every splat not counted in n_box has rho >= cut + delta2.
+            idx: np.ndarray, rho: np.ndarray) -> tuple[int, int, float]:  # [cap] x 2
+    """rho of every splat of class k within cut + kappa_k of p, stored (up to len(idx)) whatever
+    its value. Returns (n evaluated, n in the cells within cut + delta2 + kappa_k, the min rho):
+    every splat not evaluated has rho >= cut, and every splat not counted has rho >= cut + delta2."""
+    n, n_box, rmin, _ = _gather_walk(p0, p1, p2, cut, 0.0, delta2, c, r_v, cls_lo, cls_cell, cls_dims, cls_off,
+                                     cls_smax, cell_start, data, var, idx, rho, idx, rho, False)
+    return n, n_box, rmin
 
-    build=False (the barrier's gather): n_box counts the cells within cut + delta2 + kappa_k.
-    build=True (the cache's rebuild), in the same walk: the cache's candidates at cut + grow, the
-    rows within cut + grow + kappa_k of p (and their kappa_k), into crows, ckap; the count is taken
-    over the cells within cut + grow + kappa_k + delta2 (a larger local count, valid for this cut too)."""
+
+@numba.njit(cache=True)
+def _gather_build(p0: float, p1: float, p2: float, cut: float, grow: float, delta2: float, c: float, r_v: float,
+                  cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray, cls_off: np.ndarray,
+                  cls_smax: np.ndarray, cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,
+                  idx: np.ndarray, rho: np.ndarray, crows: np.ndarray,  # [cap] x 3
+                  ckap: np.ndarray) -> tuple[int, int, float, int]:  # [cap]
+    """_gather at this cut and, in the same walk, the cache's candidates at cut + grow: the rows
+    within cut + grow + kappa_k of p (and their kappa_k) into crows, ckap. The count is taken over
+    the cells within cut + grow + delta2 + kappa_k (a larger local count, valid for this cut too).
+    Returns (n evaluated, n_box, min rho, n candidates)."""
+    return _gather_walk(p0, p1, p2, cut, grow, delta2, c, r_v, cls_lo, cls_cell, cls_dims, cls_off, cls_smax,
+                        cell_start, data, var, idx, rho, crows, ckap, True)
+
+
+@numba.njit(cache=True, inline="always")
+def _gather_walk(p0: float, p1: float, p2: float, cut: float, grow: float, delta2: float, c: float, r_v: float,
+                 cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
+                 cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
+                 cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
+                 idx: np.ndarray, rho: np.ndarray, crows: np.ndarray,  # [cap] x 3
+                 ckap: np.ndarray, build: bool) -> tuple[int, int, float, int]:  # [cap]
+    """The walk of _gather (build=False: the count box at cut + delta2 + kappa_k) and of
+    _gather_build (build=True: the candidates at Ro = cut + grow + kappa_k, the count box at
+    Ro + delta2, grow >= 0), each radius in its own float order. Inlined into both with `build` a
+    constant, so that its branches fold away (a flag read at run time cost ~5 % of an evaluation)."""
     n = 0
     n_c = 0
     n_box = 0
@@ -163,12 +183,21 @@ def _gather(p0: float, p1: float, p2: float, cut: float, grow: float, delta2: fl
                 if jz1 < jz0:
                     continue
                 for j in range(cell_start[base + jz0], cell_start[base + jz1 + 1]):
-                    d2_ = _dist2_row(p0, p1, p2, data, j)
-                    if d2_ < Ro2:
+                    e0 = data[j, 0] - p0
+                    e1 = data[j, 1] - p1
+                    e2 = data[j, 2] - p2
+                    d2_ = e0 * e0 + e1 * e1 + e2 * e2
+                    if build and d2_ < Ro2:
                         if n_c < cap_c:
                             crows[n_c] = j
                             ckap[n_c] = kap
                         n_c += 1
-                        if d2_ < R2:
-                            n, rmin = _keep(idx, rho, n, cap, j, _rho_row(p0, p1, p2, data, var, j, c, r_v), rmin)
+                    if d2_ < R2:  # (then d2_ < Ro2 too: grow >= 0)
+                        r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
+                        if n < cap:
+                            idx[n] = j
+                            rho[n] = r
+                        n += 1
+                        if r < rmin:
+                            rmin = r
     return n, n_box, rmin, n_c

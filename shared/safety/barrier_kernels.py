@@ -6,7 +6,7 @@ forms and the exact minimum are in shared.safety.barrier_rows (re-exported here)
 
 - `_barrier_kernel`: h, and the gradient and Hessian over the terms whose weight matters,
   with certified bounds on the error of all three; `_barrier_h_many`: h alone at many points;
-- the gather (shared.safety.barrier_cache._gather: rho of every splat of class k within
+- the gathers (shared.safety.barrier_cache._gather: rho of every splat of class k within
   cut + kappa_k of p, and the number of splats in the cells within cut + delta2 + kappa_k, the
   *local count*: a certified bound of the truncated tail that does not grow with the map, see
   shared.safety.barrier) and the trajectory cache's kernels are in shared.safety.barrier_cache;
@@ -36,11 +36,12 @@ from shared.safety.barrier_cache import (
     C_VALID,
     _cache_hit,
     _gather,
+    _gather_build,
     _gather_list,
     _moved_near,
 )
 from shared.safety.barrier_rows import _derivs_row, _exact_min, _far_reach, _risk_min_batch
-from shared.safety.cell_kernels import _cell_box, _column_rows
+from shared.safety.cell_kernels import _cell_box
 
 # numba's cache does not see edits of the modules compiled in here
 clear_stale_numba_cache(__file__, ("shared.safety.barrier_cache", "shared.safety.barrier_rows",
@@ -93,9 +94,9 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
         elif mode == 2:  # rebuild around p: cut_c = cut + 2 delta + 1e-3 (a warm start's cut after a move <= delta)
             dl = cst[C_DELTA]
             cst[C_VALID] = 0.0
-            n, n_box, rmin, n_c = _gather(p0, p1, p2, cut, 3.0 * dl + 1e-3, delta2, c, r_v, cls_lo, cls_cell,
-                                          cls_dims, cls_off, cls_smax, cell_start, data, var, idx, rho,
-                                          crows, ckap, True)
+            n, n_box, rmin, n_c = _gather_build(p0, p1, p2, cut, 3.0 * dl + 1e-3, delta2, c, r_v, cls_lo, cls_cell,
+                                                cls_dims, cls_off, cls_smax, cell_start, data, var, idx, rho,
+                                                crows, ckap)
             if n_c > min(crows.shape[0], ckap.shape[0]) or n > cap:  # grow, and rebuild on the retry
                 cst[C_LAST], cst[C_LAST + 1], cst[C_LAST + 2] = last0, last1, last2
                 res[15] = -float(max(n, n_c))
@@ -104,8 +105,8 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             cst[C_CUT], cst[C_N], cst[C_NBOX], cst[C_VALID] = cut + 2.0 * dl + 1e-3, n_c, n_box, 1.0
             cst[C_BUILDS] += 1.0
         else:
-            n, n_box, rmin, _ = _gather(p0, p1, p2, cut, 0.0, delta2, c, r_v, cls_lo, cls_cell, cls_dims, cls_off,
-                                        cls_smax, cell_start, data, var, idx, rho, crows, ckap, False)
+            n, n_box, rmin = _gather(p0, p1, p2, cut, delta2, c, r_v, cls_lo, cls_cell, cls_dims, cls_off,
+                                     cls_smax, cell_start, data, var, idx, rho)
         everything = cut + kap_min > reach  # every splat was within reach
         if n > cap:  # the retry after growing takes the same path (the cache is kept: _Scratch.grow)
             cst[C_LAST], cst[C_LAST + 1], cst[C_LAST + 2] = last0, last1, last2
@@ -298,8 +299,8 @@ def _segment_slope(a0: float, a1: float, a2: float, b0: float, b1: float, b2: fl
                                                  cls_cell[k], cls_dims[k, 0], d1, d2)
         for ix in range(ix0, ix1 + 1):
             for iy in range(iy0, iy1 + 1):
-                j0, j1 = _column_rows(cell_start, cls_off[k], d1, d2, ix, iy, iz0, iz1)
-                for j in range(j0, j1):
+                base = cls_off[k] + (ix * d1 + iy) * d2
+                for j in range(cell_start[base + iz0], cell_start[base + iz1 + 1]):
                     D2 = _seg_dist2(data[j, 0], data[j, 1], data[j, 2], a0, a1, a2, ux, uy, uz, L)
                     if D2 < R2:
                         if not D2 > 0.0:

@@ -6,7 +6,6 @@ They read the grid arguments of a shared.safety.spatial_index.SpatialIndex (`gri
 cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var). A splat's row of `data`
 [N, 9] is mu (3), cov6 (6: xx xy xz yy yz zz); its position variance is var[row].
 
-- `_dist2_row`: a row's squared centre distance, the ball test of every walk;
 - `_rho_row`, `_derivs_row`: rho_i(p) and its gradient and Hessian for one row, closed form
   (the scalar form of shared.safety.risk.splat_risk, which the brute force
   shared.safety.barrier.BruteForceBarrier uses over every splat);
@@ -21,7 +20,7 @@ import numba
 import numpy as np
 
 from shared.osutil import clear_stale_numba_cache
-from shared.safety.cell_kernels import _cell_box, _column_rows
+from shared.safety.cell_kernels import _cell_box
 
 # numba's cache does not see edits of the modules compiled in here
 clear_stale_numba_cache(__file__, ("shared.safety.cell_kernels",))
@@ -37,16 +36,6 @@ def _rho_row(p0: float, p1: float, p2: float, d: np.ndarray, v: np.ndarray, k: i
     a = (d[k, 3] * w0 * w0 + d[k, 6] * w1 * w1 + d[k, 8] * w2 * w2
          + 2.0 * (d[k, 4] * w0 * w1 + d[k, 5] * w0 * w2 + d[k, 7] * w1 * w2))
     r: float = math.sqrt(b) - c * math.sqrt(a / b + v[k]) - r_v
-    return r
-
-
-@numba.njit(cache=True, fastmath=False, inline="always")
-def _dist2_row(p0: float, p1: float, p2: float, d: np.ndarray, k: int) -> float:  # [N, >=3]
-    """|mu_k - p|^2 of row k (the walks' ball test)."""
-    e0 = d[k, 0] - p0
-    e1 = d[k, 1] - p1
-    e2 = d[k, 2] - p2
-    r: float = e0 * e0 + e1 * e1 + e2 * e2
     return r
 
 
@@ -110,10 +99,13 @@ def _min_scan(p0: float, p1: float, p2: float, cut: float, c: float, r_v: float,
         kap = c * cls_smax[k] + r_v
         for ix in range(ix0, ix1 + 1):
             for iy in range(iy0, iy1 + 1):
-                j0, j1 = _column_rows(cell_start, cls_off[k], d1, d2, ix, iy, iz0, iz1)
-                for j in range(j0, j1):
+                base = cls_off[k] + (ix * d1 + iy) * d2
+                for j in range(cell_start[base + iz0], cell_start[base + iz1 + 1]):
+                    e0 = data[j, 0] - p0
+                    e1 = data[j, 1] - p1
+                    e2 = data[j, 2] - p2
                     Rk = min(cut, best) + kap  # shrinks as best improves
-                    if _dist2_row(p0, p1, p2, data, j) < Rk * Rk:
+                    if e0 * e0 + e1 * e1 + e2 * e2 < Rk * Rk:
                         r = _rho_row(p0, p1, p2, data, var, j, c, r_v)
                         n_eval += 1
                         if r < best:

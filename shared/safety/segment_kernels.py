@@ -22,6 +22,7 @@ The level grid is shared.safety.lipschitz.lipschitz_of's: levels rounded down to
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numba
 import numpy as np
@@ -62,17 +63,14 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
                     lip_tab: np.ndarray, top: float, step: float, top_index: int,  # [L]
                     fs: np.ndarray, hs: np.ndarray, pend_f: np.ndarray, pend_h: np.ndarray,  # [B] each
                     pend_pts: np.ndarray, st: np.ndarray, hint: np.ndarray,  # [B, 3], [ST_SIZE], [5]
-                    hint_range: float, cold0: float, cold_step: float, log_n: float,
-                    beta: float, c: float, r_v: float, btol: float, h_floor: float, n_total: int, delta2: float,
-                    cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,
-                    cls_off: np.ndarray, cls_smax: np.ndarray,
-                    cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,
-                    lo: np.ndarray, hi: np.ndarray, kap_min: float,
-                    idx: np.ndarray, rho: np.ndarray, ew: np.ndarray, res: np.ndarray,
-                    crows: np.ndarray, ckap: np.ndarray, cst: np.ndarray) -> int:
+                    hm: tuple[Any, ...]) -> int:  # _barrier_h_many's arguments after `hint`
+    """See the module docstring; `hm` is passed on to _barrier_h_many as it is (SafetyBarrier._h_many_args:
+    hint_range, the cold cut, the tolerances, c (hm[5]), the grid arguments (hm[11:19]), the scratch)."""
+    res = hm[25]  # the scratch's result vector: res[15] < 0 asks for larger buffers
     if st[S_STARTED] == 0.0:  # the first samples: linspace(0, 1, k + 1), the ends known
         # the segment's own gradient bound (SafetyBarrier.segment_gradient_bound; inf: none, a centre on it)
-        t = _segment_slope(p0, p1, p2, p0 + d * v0, p1 + d * v1, p2 + d * v2, reach, c, cls_lo, cls_cell, cls_dims,
+        cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var = hm[11:19]
+        t = _segment_slope(p0, p1, p2, p0 + d * v0, p1 + d * v1, p2 + d * v2, reach, hm[5], cls_lo, cls_cell, cls_dims,
                            cls_off, cls_smax, cell_start, data, var, s_geo)
         st[S_G_SEG] = math.sqrt(1.0 + t * t) if math.isfinite(t) else math.inf
         k = max(int(math.ceil(d / ds)), 2)
@@ -91,10 +89,7 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
         n_pend, done = int(st[S_N_PEND]), int(st[S_PEND_DONE])
         if n_pend > 0:
             while done < n_pend:
-                got = _barrier_h_many(pend_pts[done:n_pend], pend_h[done:n_pend], hint, hint_range, cold0, cold_step,
-                                      log_n, beta, c, r_v, btol, h_floor, n_total, delta2, cls_lo, cls_cell,
-                                      cls_dims, cls_off, cls_smax, cell_start, data, var, lo, hi, kap_min,
-                                      idx, rho, ew, res, crows, ckap, cst)
+                got = _barrier_h_many(pend_pts[done:n_pend], pend_h[done:n_pend], hint, *hm)
                 done += got
                 if done < n_pend:
                     st[S_PEND_DONE] = done
