@@ -135,6 +135,9 @@ EXPERIMENTS = {
                                         planned=True, look=True, mask="route"),
     # the unicycle at a 10x higher slack weight (0.1 deadlocked on narrow_gap without a planner, round 1)
     "uni_soft_w0.1": Experiment("uni_soft_w0.1", w_pi=0.1, w_eta=0.1, angular=True, planned=True),
+    # issue 34: the unicycle's weight chosen on benchmarks.random_perception's TUNE_SEEDS (--tune-unicycle: the largest
+    # median payoff with median time ratio <= 1.1; 0.3 cost 1.22x the time)
+    "uni_soft_w0.2": Experiment("uni_soft_w0.2", w_pi=0.2, w_eta=0.2, angular=True, planned=True),
     "uni_soft_look_w0.1": Experiment("uni_soft_look_w0.1", w_pi=0.1, w_eta=0.1, angular=True, planned=True, look=True),
     # issue 34: the same rows without the stall release (round 4e's deadlock), and with the paper's mask form
     "uni_soft_w0.1_norelease": Experiment("uni_soft_w0.1_norelease", w_pi=0.1, w_eta=0.1, angular=True,
@@ -154,7 +157,8 @@ EXPERIMENTS = {
 PLANNED = ("uni_off", "uni_soft", "uni_hard", "drone_off", "drone_soft", "drone_hard", "drone_soft_proxy",
            "drone_soft_look", "drone_off_look", "uni_soft_look", "uni_off_look", "drone_soft_look_w0.1",
            "drone_soft_look_w1", "drone_soft_look_w100", "drone_soft_look_route", "uni_soft_w0.1",
-           "uni_soft_look_w0.1", "uni_soft_w0.1_norelease", "drone_soft_paper_mask", "uni_soft_w0.1_paper_mask")
+           "uni_soft_look_w0.1", "uni_soft_w0.2", "uni_soft_w0.1_norelease", "drone_soft_paper_mask",
+           "uni_soft_w0.1_paper_mask")
 # the planner needs h_s >= h_margin + 0.05 m; the clearance preference is short so a 0.8 m gap is not
 # dearer than the way round (docs/experiments/case23/README.md)
 PLAN_OPTIONS = PlanOptions(clearance_free=0.05, clearance_check=0.03, clearance_pref=0.2)

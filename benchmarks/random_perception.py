@@ -47,7 +47,9 @@ from shared.safety.spatial_index import SpatialIndex
 NAME = "random_perception"
 # fixed before the first run (issue 34: >= 30 seeds per family)
 SEEDS: dict[str, tuple[int, ...]] = {"procedural": tuple(range(30)), "donut": tuple(range(30))}
-ROWS = {"drone": ("drone_off", "drone_soft"), "unicycle": ("uni_off", "uni_soft_w0.1")}
+# the unicycle's soft row: w = 0.2, chosen on TUNE_SEEDS (named/tune_unicycle*.json) before the second full run
+# (the first ran w = 0.1)
+ROWS = {"drone": ("drone_off", "drone_soft"), "unicycle": ("uni_off", "uni_soft_w0.2")}
 V0 = {"procedural": 0.1 ** 2, "donut": 0.05 ** 2}  # the prior pos_var [m^2] (donut: as donut_pass)
 MAX_STEPS = {"procedural": 600, "donut": 800}  # 30 s / 40 s at dt = 0.05
 # written before the first run (the medians over each model's 60 cases)
