@@ -31,13 +31,16 @@ def head_commit() -> str:
     """HEAD's commit, read from .git (works without a git binary); "unknown" outside a checkout."""
     git = ROOT / ".git"
     try:
+        if git.is_file():  # a worktree: .git says where its HEAD is, and commondir where the refs are
+            git = (ROOT / git.read_text().strip().removeprefix("gitdir:").strip()).resolve()
         head = (git / "HEAD").read_text().strip()
         if not head.startswith("ref: "):
             return head
         ref = head[5:]
-        if (git / ref).exists():
-            return (git / ref).read_text().strip()
-        for line in (git / "packed-refs").read_text().splitlines():
+        common = (git / (git / "commondir").read_text().strip()).resolve() if (git / "commondir").exists() else git
+        if (common / ref).exists():
+            return (common / ref).read_text().strip()
+        for line in (common / "packed-refs").read_text().splitlines():
             if line.endswith(" " + ref):
                 return line.split()[0]
     except OSError:
