@@ -61,6 +61,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-opacity", type=float, default=0.0,
                    help="drop splats below this opacity (default 0: every splat is an obstacle; dropping them is "
                         "a safety decision: `splatpilot scene inspect` suggests a value)")
+    p.add_argument("--opacity-level", type=float, default=None, metavar="TAU",
+                   help="the opacity-aware risk (docs/maths.md): a splat is an obstacle only where its density "
+                        "alpha exp(-d^2/2) exceeds TAU in (0, 1), and contacts are judged against those level sets; "
+                        "default: off, every splat counts with the linearised AV@R risk")
     p.add_argument("--start", required=True, help="start position X,Y,Z [m]")
     p.add_argument("--goal", required=True, help="goal position X,Y,Z [m]")
     p.add_argument("--model", default="double_integrator", choices=tuple(MODELS),
@@ -78,6 +82,7 @@ def run(a: argparse.Namespace) -> int:
     from shared.params import Params
     from shared.planning.navigate import navigate
     from shared.safety.contact import GroundTruthContact
+    from shared.safety.risk_tight import level_set_map
 
     start = parse_xyz(a.start, "--start")
     goal = parse_xyz(a.goal, "--goal")
@@ -86,6 +91,9 @@ def run(a: argparse.Namespace) -> int:
     prm = Params().updated(**parse_sets(a.sets))
     if not 0.0 <= a.min_opacity < 1.0:
         raise UsageError(f"--min-opacity: expected a value in [0, 1), got {a.min_opacity}")
+    tau = a.opacity_level
+    if tau is not None and not 0.0 < tau < 1.0:
+        raise UsageError(f"--opacity-level: expected a density level in (0, 1), got {tau}")
     t0 = time.perf_counter()
     if a.scene:
         scene = make_scene(a.scene)
@@ -98,6 +106,13 @@ def run(a: argparse.Namespace) -> int:
     splat_map = splat_map.filter_opacity(a.min_opacity)
     if len(splat_map) == 0:
         raise UsageError(f"--min-opacity {a.min_opacity:g}: no splat is left")
+    # the opacity-aware form: the barrier runs on the level-set map built for this eps (its own linearised risk is
+    # the form's), and its ground truth is the level sets themselves
+    truth = splat_map if tau is None else level_set_map(splat_map, tau)
+    if tau is not None:
+        splat_map = level_set_map(splat_map, tau, prm.eps)
+        if len(splat_map) == 0:
+            raise UsageError(f"--opacity-level {tau:g}: no splat is denser than that level")
     load_s = time.perf_counter() - t0
     model = make_model(a.model, height=height)  # a planar model moves in the plane z = height; 3D ones ignore it
     lo, hi = splat_map.bounds()
@@ -105,13 +120,14 @@ def run(a: argparse.Namespace) -> int:
           f"(loaded in {load_s:.1f} s); {a.model} from {start.tolist()} to {goal.tolist()}", file=sys.stderr)
     warnings = warn_floaters(splat_map, {"start": start, "goal": goal}, prm)
     res = navigate(splat_map, start, goal, model, prm, duration_s=a.duration, goal_tol=a.goal_tol)
-    contact = GroundTruthContact(splat_map, prm.r_v)
+    contact = GroundTruthContact(truth, prm.r_v)
     clear = np.array([contact.clearance(p)[0] for p in res.positions])
     out = res.to_json()
     out.update({
         "source": a.scene or a.ply, "model": a.model, "start": start.tolist(), "goal": goal.tolist(),
         "n_splats": len(splat_map), "min_clearance_m": float(clear.min()), "contacts": int((clear < 0).sum()),
         "params": prm.as_dict(), "min_opacity": a.min_opacity, "warnings": warnings,
+        "risk_form": "linear" if tau is None else "opacity", "opacity_level": tau,
     })
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)

@@ -5,6 +5,7 @@ that frees it; a start blocked by a wall gets no floater advice."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -92,3 +93,21 @@ def test_navigate_warns_of_a_start_in_floaters_and_names_the_min_opacity(ply: Pa
     r = navigate("--ply", str(ply), "--start", ",".join(map(str, CLOUD)), "--goal", "2.0,0,1.2", "--duration", "20",
                  "--min-opacity", "0.1")
     assert "warning:" not in r.stderr and r.returncode == 0, r.stdout + r.stderr
+
+
+def test_navigate_with_the_opacity_aware_form(ply: Path, tmp_path: Path) -> None:
+    """--opacity-level 0.1: the cloud (opacity 0.08) is no surface at that level, so a start inside it is not
+    floater-blocked and the robot gets there, judged against the level sets; a bad level changes nothing."""
+    out = tmp_path / "nav.json"
+    r = navigate("--ply", str(ply), "--start", ",".join(map(str, CLOUD)), "--goal", "2.0,0,1.2", "--duration", "20",
+                 "--opacity-level", "0.1", "--out", str(out))
+    assert "warning:" not in r.stderr and r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads(out.read_text())
+    assert doc["risk_form"] == "opacity" and doc["opacity_level"] == 0.1 and doc["reached"] and doc["contacts"] == 0
+    assert doc["n_splats"] == len(wall_and_cloud()) - 600  # the walls alone
+    # the level sets of the opaque walls (k = sqrt(2 ln 9) = 2.1 sigma) are thicker than the linear form's
+    # 1.27 sigma: the clearance is judged against them
+    assert doc["min_clearance_m"] >= 0.0
+    r = navigate("--ply", str(ply), "--start", ",".join(map(str, CLOUD)), "--goal", "2.0,0,1.2",
+                 "--opacity-level", "1.5", "--out", str(tmp_path / "bad.json"))
+    assert r.returncode == 2 and "--opacity-level" in r.stderr and not (tmp_path / "bad.json").exists()
