@@ -102,6 +102,7 @@ class Experiment:
     release: bool = True
     beta1: float | None = None  # the mask's constants; None: Params' (beta1 0.9 m, beta2 0: a fixed radius)
     beta2: float | None = None
+    mask_from: float = 0.0  # > 0: the mask's route points start this far ahead (Route.mask_points) [m]
 
 
 EXPERIMENTS = {
@@ -363,15 +364,16 @@ class Route:
         d = pts[min(10, len(pts) - 1)] - p
         return float(np.arctan2(d[1], d[0])) if np.hypot(d[0], d[1]) > 1e-6 else default
 
-    def mask_points(self, p: np.ndarray) -> np.ndarray:
-        """The current position and points every 0.5 m up to MASK_AHEAD_M along the optimistic route."""
+    def mask_points(self, p: np.ndarray, start: float = 0.0) -> np.ndarray:
+        """The current position and points every 0.5 m up to MASK_AHEAD_M along the optimistic route;
+        `start` > 0: the points from `start` ahead only (what the route has reached is left out)."""
         r = self.opt_route
         if r is None:
             return p[None].copy()
         i = int(np.argmin(np.linalg.norm(r.points - p, axis=1)))
-        s = r.s[i] + np.arange(0.5, MASK_AHEAD_M + 1e-9, 0.5)
+        s = r.s[i] + np.arange(max(0.5, start), MASK_AHEAD_M + 1e-9, 0.5)
         j = np.minimum(np.searchsorted(r.s, s), len(r.points) - 1)
-        return np.concatenate([p[None], r.points[j]])
+        return r.points[j] if start > 0 else np.concatenate([p[None], r.points[j]])
 
 
 DEADLOCK_WINDOW_S = 5.0  # not reached, and moved less than DEADLOCK_MOVE_M over the last 5 s: a deadlock
@@ -479,7 +481,7 @@ def run(
             ahead = goal - p
             dist = float(np.linalg.norm(ahead))
             u_dir = ahead / dist if dist > 1e-9 else model.heading(x)
-            wp = (route.mask_points(p) if route is not None
+            wp = (route.mask_points(p, exp.mask_from) if route is not None
                   else np.array([p + u_dir * min(s, dist) for s in (0.0, 0.5, 1.0, 1.5)]))
             if exp.mask == "route":  # every 0.1 m between the mask points, splats within 1 m
                 dense = np.concatenate([np.linspace(a, b, 6) for a, b in zip(wp[:-1], wp[1:])]) if len(wp) > 1 else wp
