@@ -82,6 +82,9 @@ GOAL_TOL = 0.3
 VIEW = ViewModel(far=4.0)
 
 
+MASK_AHEAD_M = 3.0  # the perception mask covers the optimistic route this far ahead [m]
+
+
 @dataclass(frozen=True)
 class Experiment:
     name: str
@@ -103,6 +106,10 @@ class Experiment:
     beta1: float | None = None  # the mask's constants; None: Params' (beta1 0.9 m, beta2 0: a fixed radius)
     beta2: float | None = None
     mask_from: float = 0.0  # > 0: the mask's route points start this far ahead (Route.mask_points) [m]
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.mask_from < MASK_AHEAD_M:
+            raise ValueError(f"mask_from: expected a distance in [0, {MASK_AHEAD_M}) m, got {self.mask_from}")
 
 
 EXPERIMENTS = {
@@ -165,7 +172,6 @@ PLANNED = ("uni_off", "uni_soft", "uni_hard", "drone_off", "drone_soft", "drone_
 PLAN_OPTIONS = PlanOptions(clearance_free=0.05, clearance_check=0.03, clearance_pref=0.2)
 REPLAN_EVERY = 20  # ticks (1 s)
 SWITCH_GAIN_M = 0.3  # a new route replaces the current one when at least this much shorter [m]
-MASK_AHEAD_M = 3.0  # the perception mask covers the optimistic route this far ahead [m]
 # look-ahead phase (set before the look rows were run; LOOK_NEAR_M from a hover test that is not a
 # reported row: views from 2.6 m barely open side_gap's gap, views from ~1.1 m open it in ~4 views)
 LOOK_GAIN_M = 0.5  # the phase starts when the belief route is at least this much longer than the short one [m]
@@ -497,8 +503,9 @@ def run(
             t_dirs += time.perf_counter() - t0
         row_dirs = None
         # a unicycle's off rows too: the tracker jams them at a wall as well (procedural seed 5), and a stall
-        # replans and rejoins the route; a drone's off rows keep no release (their look phase holds still)
-        rows_on = (release is None or (params.perception == "off" and drone)
+        # replans and rejoins the route; a drone's off rows and the look rows keep none (the look phase holds
+        # still on purpose)
+        rows_on = (release is None or (params.perception == "off" and (drone or exp.look))
                    or release.use_rows(k * DT, p))
         released_ticks += not rows_on
         if release is not None and release.just_released and route is not None:

@@ -184,7 +184,8 @@ def tune_unicycle(families: tuple[str, ...], weights: tuple[float, ...] = TUNE_W
                                   "deadlocks": int(sum(r["deadlock"] for r in rows)),
                                   "not_reached": int(sum(not r["reached"] for r in rows)), "rows": rows}
     ok = [w for w in weights if out["weights"][str(w)]["collisions"] == 0 and out["weights"][str(w)]["deadlocks"] == 0
-          and out["weights"][str(w)]["time_ratio"].get("median", 9.0) <= 1.1]
+          and out["weights"][str(w)]["not_reached"] == 0 and out["weights"][str(w)]["time_ratio"].get("median", 9.0)
+          <= 1.1]
     out["chosen"] = max(ok, key=lambda w: out["weights"][str(w)]["payoff_ratio"].get("median", 0.0)) if ok else None
     return out
 

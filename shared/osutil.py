@@ -57,41 +57,61 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+def _numba_cache_dirs(kernel_file: str) -> list[Path]:
+    """Where numba may keep `kernel_file`'s disk cache: the in-tree __pycache__, and under NUMBA_CACHE_DIR or
+    numba's user-wide folder (~/.cache/numba on Linux) the subfolder numba names after the source's directory
+    (numba.core.caching._CacheLocator.get_suitable_cache_subpath: "<dir name>_<sha1 of its absolute path>")."""
+    parent = os.path.dirname(os.path.abspath(kernel_file))
+    sub = f"{os.path.basename(parent)}_{hashlib.sha1(parent.encode()).hexdigest()}"
+    dirs = [Path(parent) / "__pycache__"]
+    user = os.environ.get("NUMBA_CACHE_DIR")
+    if user:
+        dirs.append(Path(user) / sub)
+    xdg = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    dirs.append(Path(xdg) / "numba" / sub)
+    return dirs
+
+
 def clear_stale_numba_cache(kernel_file: str, deps: Sequence[str]) -> bool:
     """Delete `kernel_file`'s numba disk cache (cache=True) when a module it compiles in has changed.
 
-    numba keys that cache on the kernel file's own timestamp only, so after an edit of a module whose njit
+    numba keys that cache on the kernel file's own source only, so after an edit of a module whose njit
     functions or constants the kernels use (`deps`: module names, already imported), the old machine code
     stays in use. The sources of `deps` are hashed into a stamp beside the cache; when the stamp differs (or
-    is missing), the kernel file's index and data files go and numba compiles afresh. The in-tree
-    __pycache__ and NUMBA_CACHE_DIR are handled; a directory that cannot be written is left alone (numba
-    cannot cache there either). Returns True when it deleted anything."""
-    src = Path(kernel_file).resolve()
+    is missing), the kernel file's index and data files go and numba compiles afresh. Every folder numba may
+    use is handled (`_numba_cache_dirs`); one that cannot be written is left alone (numba cannot cache there
+    either), and the stamp is written only once every stale file is gone. Processes that start together at
+    most compile twice (numba copes with files removed under it); a process still running the old code may
+    save a new signature's stale machine code after the stamp was written (restart such processes after an
+    edit). Returns True when it deleted anything."""
+    src_stem = Path(kernel_file).stem
     h = hashlib.sha256()
     for name in deps:
         mod = sys.modules[name]
         h.update(name.encode() + b"\0" + Path(str(mod.__file__)).read_bytes())
-    digest = h.hexdigest()
+    digest = h.hexdigest().encode()
 
     def put_digest(fh: BinaryIO) -> None:
-        fh.write(digest.encode())
+        fh.write(digest)
 
-    dirs = [src.parent / "__pycache__"]
-    user = os.environ.get("NUMBA_CACHE_DIR")
-    if user:  # numba's _UserProvidedCacheLocator: the source's directory, made relative, under it
-        dirs.append(Path(user) / os.path.splitdrive(str(src.parent))[1].lstrip(os.sep))
     cleared = False
-    for d in dirs:
-        stamp = d / f"{src.stem}.deps"
+    for d in _numba_cache_dirs(kernel_file):
+        stamp = d / f"{src_stem}.deps"
         with contextlib.suppress(OSError):
-            if stamp.read_text() == digest:
+            if stamp.read_bytes() == digest:
                 continue
         if not d.is_dir():
             continue
-        for f in [*d.glob(f"{src.stem}.*.nbi"), *d.glob(f"{src.stem}.*.nbc")]:
-            with contextlib.suppress(OSError):  # another process may have removed it (numba copes)
+        all_gone = True
+        for f in [*d.glob(f"{src_stem}.*.nbi"), *d.glob(f"{src_stem}.*.nbc")]:
+            try:
                 f.unlink()
                 cleared = True
-        with contextlib.suppress(OSError):
-            atomic_write(stamp, put_digest)
+            except FileNotFoundError:  # another process removed it first (numba copes)
+                pass
+            except OSError:
+                all_gone = False
+        if all_gone:  # a stamp over a stale file that could not go would hide it for good
+            with contextlib.suppress(OSError):
+                atomic_write(stamp, put_digest)
     return cleared

@@ -62,7 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="drop splats below this opacity (default 0: every splat is an obstacle; dropping them is "
                         "a safety decision: `splatpilot scene inspect` suggests a value)")
     p.add_argument("--opacity-level", type=float, default=None, metavar="TAU",
-                   help="the opacity-aware risk (docs/maths.md): a splat is an obstacle only where its density "
+                   help="the opacity-aware risk (docs/design/maths.md): a splat is an obstacle only where its density "
                         "alpha exp(-d^2/2) exceeds TAU in (0, 1), and contacts are judged against those level sets; "
                         "default: off, every splat counts with the linearised AV@R risk")
     p.add_argument("--start", required=True, help="start position X,Y,Z [m]")

@@ -11,8 +11,8 @@ docs/design/perception.md ("Safety-decisive uncertainty") derives it. In short, 
 - the payoff of a final belief (pos_var) is the first-order share of that h_s gain it delivered:
       R = sum_(k,i decisive) g_ik (pv0_i - pv_i) / sum g_ik pv0_i   in [0, 1] while pv <= pv0;
 - the payoff *ahead* scores each route point's terms on the belief the robot had when it got there (the last
-  view taken before it came within the envelope d_k of p_k): a view of a splat after the robot has passed the
-  points it decided did not make those points safer (issue 34's finding 2):
+  view taken at or before the tick it came within the envelope d_k of p_k): a view of a splat after the robot
+  has passed the points it decided did not make those points safer (issue 34's finding 2):
       R_ahead = sum_(k,i) g_ik (pv0_i - pv_i(t_k)) / sum g_ik pv0_i,   t_k = arrival at p_k.
 
 The weights are computed once, on the prior belief and one route (the planned route from the start): the same
@@ -74,7 +74,7 @@ class DecisiveSet:
                              f"[{self.n_points}], got {list(pvv.shape)} and {list(arr.shape)}")
         if np.any(np.diff(ticks) < 0):
             raise ValueError("view_ticks: expected non-decreasing ticks")
-        if total <= 0 or len(self.pair_point) == 0:
+        if total <= 0 or len(self.pair_point) == 0 or len(ticks) == 0:  # no view: the prior everywhere
             return 0.0
         v = np.searchsorted(ticks, arr[self.pair_point], side="right") - 1  # the last view at or before
         pv0 = self.pos_var0[self.pair_splat]

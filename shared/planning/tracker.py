@@ -35,6 +35,9 @@ class PathTracker:
     """Follows one plan; `index` only moves forwards (within a search window)."""
 
     WINDOW_M = 2.0  # how far ahead of the last nearest sample to look for the next [m]
+    # while rejoining, the carrot is REJOIN_LOOKAHEAD_M - cross-track ahead along the plan (at least the nearest
+    # sample): short enough that its chord keeps the plan's own heading where a replanned plan bends away from a wall
+    REJOIN_LOOKAHEAD_M = 0.15
 
     def __init__(self, plan: Plan, params: Params, lookahead_min: float = 0.35,
                  lookahead_time: float = 0.6) -> None:
@@ -46,10 +49,6 @@ class PathTracker:
         self.lookahead_time = lookahead_time
         self.index = 0
         self._ds = max(float(np.median(np.diff(plan.s))) if len(plan.s) > 1 else 0.05, 1e-6)
-
-    # while rejoining, the carrot is REJOIN_LOOKAHEAD_M - cross-track ahead along the plan (at least the nearest
-    # sample): short enough that its chord keeps the plan's own heading where a replanned plan bends away from a wall
-    REJOIN_LOOKAHEAD_M = 0.15
 
     def step(self, model: RobotModel, x: np.ndarray, rejoin: bool = False) -> TrackPoint:  # x [n]
         """u_ref towards the carrot. `rejoin` (a planar robot whose perception rows a stall released,

@@ -27,8 +27,12 @@ from numba import njit
 
 from shared.maps.mapfile import mapped_base_file
 from shared.maps.splatmap import SplatMap, quat_to_rotmat
+from shared.osutil import clear_stale_numba_cache
 from shared.safety.ellipsoid import DEFAULT_K_SIGMA, _signed_distance_one, ellipsoid_distance, splat_radii
 from shared.safety.spatial_index import SpatialIndex, shared_index
+
+# numba's cache does not see edits of the modules compiled in here
+clear_stale_numba_cache(__file__, ("shared.safety.ellipsoid",))
 
 
 @njit(cache=True, nogil=True)

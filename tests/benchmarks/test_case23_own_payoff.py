@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.case23 import own_path_payoff
+from benchmarks.case23 import MASK_AHEAD_M, Experiment, own_path_payoff
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.perception.relevance import arrival_ticks, decisive_set, route_samples
@@ -42,3 +42,12 @@ def test_own_path_payoff_matches_full_arrays() -> None:
     assert got == pytest.approx(want, rel=1e-12)
     # splat 1 is never resolved and splat 0 only after the robot passed it: less than the final belief's
     assert 0.0 < got < ref.payoff(full[-1])
+
+
+def test_mask_from_outside_the_mask_is_refused() -> None:
+    """A mask starting at or beyond MASK_AHEAD_M would have no route point at all."""
+    with pytest.raises(ValueError, match="mask_from"):
+        Experiment("x", mask_from=MASK_AHEAD_M)
+    with pytest.raises(ValueError, match="mask_from"):
+        Experiment("x", mask_from=-0.1)
+    assert Experiment("x", mask_from=1.0).mask_from == 1.0

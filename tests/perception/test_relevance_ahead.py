@@ -55,6 +55,11 @@ def test_a_view_after_arrival_does_not_count() -> None:
     assert ds.payoff_ahead(np.array([35]), np.array([[0.0, 0.0]]), arrival) == 0.0
 
 
+def test_no_view_at_all_is_the_prior() -> None:
+    ds, _ = _two_point_case()
+    assert ds.payoff_ahead(np.zeros(0), np.zeros((0, 2)), np.array([10, 30])) == 0.0
+
+
 def test_payoff_ahead_rejects_bad_shapes() -> None:
     ds, v0 = _two_point_case()
     with pytest.raises(ValueError, match="pos_var_views"):
