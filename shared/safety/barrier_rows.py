@@ -6,9 +6,10 @@ They read the grid arguments of a shared.safety.spatial_index.SpatialIndex (`gri
 cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var). A splat's row of `data`
 [N, 9] is mu (3), cov6 (6: xx xy xz yy yz zz); its position variance is var[row].
 
-- `_rho_row`, `_derivs_row`: rho_i(p) and its gradient and Hessian for one row, closed form
-  (the scalar form of shared.safety.risk.splat_risk, which the brute force
-  shared.safety.barrier.BruteForceBarrier uses over every splat);
+- `_rho_row`: rho_i(p) for one row; `_derivs_terms`: its gradient and Hessian, closed form (the
+  scalar form of shared.safety.risk.splat_risk, which the brute force
+  shared.safety.barrier.BruteForceBarrier uses over every splat); `_derivs_block`: their weighted
+  sums over a block of packed terms, vectorised;
 - `_min_scan`, `_exact_min`, `_risk_min_batch`: the exact min_i rho_i.
 """
 
@@ -39,34 +40,30 @@ def _rho_row(p0: float, p1: float, p2: float, d: np.ndarray, v: np.ndarray, k: i
     return r
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
-def _derivs_row(p0: float, p1: float, p2: float, d: np.ndarray, v: np.ndarray, k: int,  # [N, 9], [N]
-                c: float) -> tuple[float, float, float, float, float, float, float, float, float]:
-    """grad rho (3) and the upper triangle of hess rho (6: 00 01 02 11 12 22), closed form
-    (see shared.safety.risk), as scalars: no allocation."""
-    w0 = d[k, 0] - p0
-    w1 = d[k, 1] - p1
-    w2 = d[k, 2] - p2
-    s00, s01, s02, s11, s12, s22 = d[k, 3], d[k, 4], d[k, 5], d[k, 6], d[k, 7], d[k, 8]
-    b = w0 * w0 + w1 * w1 + w2 * w2
-    ib = 1.0 / b  # the divisions once: a row's 6 Hessian entries share them
-    m = math.sqrt(b)
-    im = 1.0 / m
+@numba.njit(cache=True, inline="always")
+def _derivs_terms(w0: float, w1: float, w2: float, s00: float, s01: float, s02: float, s11: float, s12: float,
+                  s22: float, v: float, c: float
+                  ) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """grad rho (3) and the upper triangle of hess rho (6: 00 01 02 11 12 22) of a splat at
+    w = mu - p with covariance (s00 .. s22) and position variance v, closed form (see
+    shared.safety.risk), as scalars. Two divisions and two square roots: 1/m = 1/sqrt(b) gives
+    1/b = (1/m)^2, and hc = 1/(2 s) gives c / (4 s^3) = 2 c hc^3."""
+    im = 1.0 / math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    ib = im * im
     sw0 = s00 * w0 + s01 * w1 + s02 * w2
     sw1 = s01 * w0 + s11 * w1 + s12 * w2
     sw2 = s02 * w0 + s12 * w1 + s22 * w2
     q = (w0 * sw0 + w1 * sw1 + w2 * sw2) * ib
-    s2 = q + v[k]
-    s = math.sqrt(s2)
+    s2 = q + v
+    hc = 0.5 / math.sqrt(s2)
     gq0 = 2.0 * (sw0 - q * w0) * ib
     gq1 = 2.0 * (sw1 - q * w1) * ib
     gq2 = 2.0 * (sw2 - q * w2) * ib
-    hc = 0.5 / s
     ch = c * hc
     g0 = -(w0 * im - ch * gq0)
     g1 = -(w1 * im - ch * gq1)
     g2 = -(w2 * im - ch * gq2)
-    cf = c * hc / (2.0 * s2)  # c / (4 s^3)
+    cf = 2.0 * ch * hc * hc  # c / (4 s^3)
     u0, u1, u2 = w0 * im, w1 * im, w2 * im
     k2 = 2.0 * ib * ch  # c hq / (2 s) = k2 ((S - q I) - (w gq^T + gq w^T))
 
@@ -78,6 +75,47 @@ def _derivs_row(p0: float, p1: float, p2: float, d: np.ndarray, v: np.ndarray, k
     h12 = (-u1 * u2) * im - k2 * (s12 - (w1 * gq2 + gq1 * w2)) + cf * gq1 * gq2
     h22 = (1.0 - u2 * u2) * im - k2 * ((s22 - q) - 2.0 * w2 * gq2) + cf * gq2 * gq2
     return g0, g1, g2, h00, h01, h02, h11, h12, h22
+
+
+DERIV_BLOCK = 128  # terms per vectorised block of the derivative sums (11 fields x 8 B x 128: in L1)
+DERIV_FIELDS = 11  # w (3), cov6 (6), var, weight
+
+
+# fastmath: only reassociation and contraction (the sums vectorise: 4 terms at once), and numpy's
+# error model (a Python-style division check blocks the vectoriser). The derivative sums are not
+# part of h's certificate; their rounding stays ~1e-16 relative (tested against the brute force).
+# A term here never has w = 0: the gather computed its rho first, which raises there.
+@numba.njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy")
+def _derivs_block(c: float, w0: np.ndarray, w1: np.ndarray, w2: np.ndarray,  # [n] each
+                  s00: np.ndarray, s01: np.ndarray, s02: np.ndarray, s11: np.ndarray, s12: np.ndarray,
+                  s22: np.ndarray, v: np.ndarray, e: np.ndarray
+                  ) -> tuple[float, float, float, float, float, float, float, float, float, float, float, float,
+                             float, float, float]:
+    """sum_t e_t grad rho_t (3), sum_t e_t hess rho_t (6, upper) and sum_t e_t grad rho_t grad rho_t^T
+    (6, upper) over the packed terms (structure of arrays: one array per field, all of length n)."""
+    G0 = G1 = G2 = 0.0
+    A00 = A01 = A02 = A11 = A12 = A22 = 0.0
+    B00 = B01 = B02 = B11 = B12 = B22 = 0.0
+    for t in range(e.shape[0]):
+        et = e[t]
+        g0, g1, g2, h00, h01, h02, h11, h12, h22 = _derivs_terms(w0[t], w1[t], w2[t], s00[t], s01[t], s02[t],
+                                                                 s11[t], s12[t], s22[t], v[t], c)
+        G0 += et * g0
+        G1 += et * g1
+        G2 += et * g2
+        A00 += et * h00
+        A01 += et * h01
+        A02 += et * h02
+        A11 += et * h11
+        A12 += et * h12
+        A22 += et * h22
+        B00 += et * g0 * g0
+        B01 += et * g0 * g1
+        B02 += et * g0 * g2
+        B11 += et * g1 * g1
+        B12 += et * g1 * g2
+        B22 += et * g2 * g2
+    return G0, G1, G2, A00, A01, A02, A11, A12, A22, B00, B01, B02, B11, B12, B22
 
 
 @numba.njit(cache=True)
