@@ -18,12 +18,34 @@ min_f h(f) >= T: the sampled minima carry the rows, and the true minimum is with
 far from the margin). If the sample budget runs out first, the result says so and carries a
 certified lower bound (`_fallback_bound`), which the row uses (never fail open).
 
+The samples' tolerance (issue 31 item 3). A sample is h_E = -(1/beta) log S_E over the splats the
+kernel evaluated (SafetyBarrier.sample_h_many), to tol max(|h_E|, floor) with tol = SAMPLE_TOL,
+floor = SAMPLE_FLOOR, not to the barrier's 1e-9 max(|h|, 1 mm) (~1e-12 m near a surface, where the
+certificate asks for BACKUP_TOL = 2 mm). The truncation only leaves positive terms out: the full sum
+is S_E + R with 0 <= R <= T (T the tail's bound, shared.safety.barrier), and the kernel stops once
+T / (beta S_E) <= tol max(|h_E|, floor). So
+
+    0 <= h_E - h_s = (1/beta) log(1 + R / S_E) <= R / (beta S_E) <= err = tol max(|h_E|, floor),
+
+i.e. h_E - err <= h_s <= h_E (err is taken with tol (1 + SAMPLE_ERR_PAD), above the rounding of the
+stop). Everything certified uses the lower values lows = hs - err: the intervals' bounds
+lb_i = (low_i + low_i+1 - G w) / 2, the split's min(low_i, low_i+1) - T, `lower_bound` and the fallback
+bound. The target keeps the computed values (h_min = min hs), so the certificate says what it said
+(min h >= T = min hs - tol - ...). The returned hs stay the computed values: they place the minima (the
+rows take evaluate() at the vertices and compare it with hs, like with like) and, as an upper bound of
+h_s at a point of the segment, min hs is still >= the true minimum. The ends h0, h1 (evaluate's) get
+the same err (an over-estimate). The price: err <= 1e-5 m where |h| <= 0.1 m (0.5% of BACKUP_TOL, a
+few more splits); the gain: the cut falls by ln(tol floor / (1e-9 max(|h|, 1 mm))) / beta, ~0.24 m at
+beta 50, h = 5 cm, and with it the splats a sample sums. A barrier without sample_h_many gives its
+h_many, taken as exact (err = 0, as before).
+
 The local minima of the samples within `band` of the lowest (and f = 1 always) are refined by
 a parabola through the three samples around each and returned lowest first.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 from collections.abc import Callable
@@ -39,6 +61,10 @@ SPLIT_MAX = 16  # pieces an interval is split into per round
 MAX_ROUNDS = 12
 UNCERTIFIED_DEPTH = 1.0  # [m] below the lowest sample: the bound when none can be certified (the row brakes)
 FALLBACK_LEVELS = 40  # levels tried (LEVEL_STEP apart, downwards) for the bound when the budget ran out
+SAMPLE_TOL = 1e-4  # the samples' tolerance, relative to max(|h|, SAMPLE_FLOOR) (the barrier's own: 1e-9)
+SAMPLE_FLOOR = 0.1  # [m]: a sample's error is at most 1e-5 m where |h| <= 0.1 m (BACKUP_TOL: 2 mm)
+# (filter step p99 on indoor_500k's legs, under load: 1e-9 / 1 mm 1.85-2.0 ms, 1e-6 / 1 mm 1.50,
+# 1e-4 / 0.1 m 1.24-1.37, 1e-4 / 1 m and 3e-4 / 1 m 1.14-1.38: no faster beyond the noise)
 
 Lipschitz = Callable[[float], float]
 """level [m] -> a bound on |grad h_s| wherever h_s >= level (inf: none)."""
@@ -47,11 +73,12 @@ Lipschitz = Callable[[float], float]
 @dataclass(frozen=True)
 class SegmentSamples:
     fs: np.ndarray  # [K] sample positions on the segment, sorted, fs[0] = 0, fs[-1] = 1
-    hs: np.ndarray  # [K] h_s at them
+    hs: np.ndarray  # [K] the computed h_E at them (>= h_s there; they place the minima and the target)
     n_eval: int  # barrier evaluations made here (h only)
     certified: bool  # every interval's lower bound reached the target
     lower_bound: float  # certified lower bound of min_f h(f) [m]: min_i lb_i (>= the target) when certified
     lip: float = math.nan  # the gradient bound the target's level used
+    lows: np.ndarray | None = None  # [K] certified lower values hs - err (<= h_s there): the bounds use them
 
 
 def lower_bounds(fs: np.ndarray, hs: np.ndarray, d: float, lip: float) -> np.ndarray:  # -> [K-1]
@@ -67,44 +94,67 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
     tol + slack (h_min - margin)^+ below the sampled minimum h_min (nor below margin + skip) lies
     between two of them (module docstring). h0 = h(q(0)), h1 = h(q(1)) are known; ds is the first
     spacing (the gradient bound certifies far from surfaces with few samples: refined where needed).
+    The samples are to SAMPLE_TOL where the barrier has sample_h_many, their lower values in every
+    bound (`lows`; module docstring).
 
     grid=True says that lip is shared.safety.lipschitz.lipschitz_of(barrier)'s (constant between
     LEVEL_STEP levels, capped at LEVEL_TOP): on a barrier with `segment_rounds` (SafetyBarrier) the
     whole loop then runs in one numba call (shared.safety.segment_kernels), the same samples and
     the same result as the loop below (tests/safety/test_backup_segment_rounds.py)."""
+    sample = sampler_of(barrier)
     rounds = getattr(barrier, "segment_rounds", None) if grid else None
-    if rounds is not None and all(math.isfinite(float(v)) for v in (*p, *vhat, d)):  # else the loop below
+    if rounds is not None and sample is not None and all(math.isfinite(float(v)) for v in (*p, *vhat, d)):
         return _numba_rounds(barrier, rounds, p, vhat, d, h0, h1, margin, lip, tol, skip, ds, max_samples, slack)
     lip = segment_lipschitz(barrier, p, p + d * vhat, lip)
+    if sample is None:  # a barrier without loose samples: its h_many, taken as exact (as before)
+        h_of, scale, floor = barrier.h_many, 0.0, 0.0
+    else:
+        s_tol, floor, scale = sample(SAMPLE_TOL, SAMPLE_FLOOR)
+        h_of = functools.partial(barrier.sample_h_many, tol=s_tol, h_floor=floor)  # type: ignore[attr-defined]
     k = max(int(math.ceil(d / ds)), 2)
     fs = np.linspace(0.0, 1.0, k + 1)
     hs = np.empty(k + 1)
     hs[0], hs[-1] = h0, h1
-    hs[1:k] = barrier.h_many(p + np.outer(fs[1:k] * d, vhat))
+    hs[1:k] = h_of(p + np.outer(fs[1:k] * d, vhat))
     n_eval = k - 1
     g = math.nan
     for _ in range(MAX_ROUNDS):
+        lows = hs - sample_errors(hs, scale, floor)
         target = min(target_of(float(hs.min()), margin, tol, slack), margin + skip)
         g = lip(target)
         if not math.isfinite(g):
             break
-        lb = lower_bounds(fs, hs, d, g)
+        lb = lower_bounds(fs, lows, d, g)
         bad = np.flatnonzero(lb < target)
-        if bad.size == 0:
-            return SegmentSamples(fs, hs, n_eval, True, float(lb.min()), g)  # >= target; a bound (docstring)
-        lo = np.minimum(hs[bad], hs[bad + 1])
+        if bad.size == 0:  # >= target; a bound (docstring)
+            return SegmentSamples(fs, hs, n_eval, True, float(lb.min()), g, lows)
+        lo = np.minimum(lows[bad], lows[bad + 1])
         width = np.diff(fs)[bad] * d
         pieces = np.clip(np.ceil(g * width / (2.0 * np.maximum(lo - target, tol))), 2, SPLIT_MAX).astype(int)
         if n_eval + int((pieces - 1).sum()) > max_samples:
             break
         new_f = np.concatenate([fs[i] + (fs[i + 1] - fs[i]) * np.arange(1, n) / n for i, n in zip(bad, pieces)])
-        new_h = barrier.h_many(p + np.outer(new_f * d, vhat))
+        new_h = h_of(p + np.outer(new_f * d, vhat))
         n_eval += len(new_f)
         fs = np.concatenate([fs, new_f])
         hs = np.concatenate([hs, new_h])
         order = np.argsort(fs, kind="stable")
         fs, hs = fs[order], hs[order]
-    return SegmentSamples(fs, hs, n_eval, False, _fallback_bound(fs, hs, d, lip), g)
+    lows = hs - sample_errors(hs, scale, floor)
+    return SegmentSamples(fs, hs, n_eval, False, _fallback_bound(fs, lows, d, lip), g, lows)
+
+
+def sampler_of(barrier: Barrier) -> Callable[[float, float], tuple[float, float, float]] | None:
+    """The barrier's loose samples (SafetyBarrier.sample_tolerance, .sample_h_many), or None."""
+    tolerance = getattr(barrier, "sample_tolerance", None)
+    return tolerance if tolerance is not None and hasattr(barrier, "sample_h_many") else None
+
+
+def sample_errors(hs: np.ndarray, scale: float, floor: float) -> np.ndarray:  # [K] -> [K]
+    """err = scale max(|h_E|, floor): h_E - err <= h_s <= h_E at a sample (module docstring);
+    the same float operations as segment_kernels._lower."""
+    out: np.ndarray = scale * np.maximum(np.abs(hs), floor)
+    return out
 
 
 _LEVEL_TABLES: weakref.WeakKeyDictionary[Any, np.ndarray] = weakref.WeakKeyDictionary()
@@ -121,14 +171,16 @@ def _numba_rounds(barrier: Barrier, rounds: Callable[..., Any], p: np.ndarray, v
     if tab is None:
         tab = np.full(LEVEL_TABLE_SIZE, np.nan)
     top_index = int(math.floor(LEVEL_TOP / LEVEL_STEP + 1e-9))
+    sample = barrier.sample_tolerance(SAMPLE_TOL, SAMPLE_FLOOR)  # type: ignore[attr-defined]
     fs, hs, n_eval, certified, lb, g, g_seg, tab = rounds(
         p, vhat, d, h0, h1, (margin, tol, skip, slack, ds), (max_samples, MAX_ROUNDS, SPLIT_MAX),
-        (LEVEL_TOP, LEVEL_STEP, top_index), lip, tab)
+        (LEVEL_TOP, LEVEL_STEP, top_index), lip, tab, sample)
     _LEVEL_TABLES[barrier] = tab
+    lows = hs - sample_errors(hs, sample[2], sample[1])
     if certified:
-        return SegmentSamples(fs, hs, n_eval, True, lb, g)
+        return SegmentSamples(fs, hs, n_eval, True, lb, g, lows)
     tight = lip if g_seg == math.inf else (lambda level: min(lip(level), g_seg))
-    return SegmentSamples(fs, hs, n_eval, False, _fallback_bound(fs, hs, d, tight), g)
+    return SegmentSamples(fs, hs, n_eval, False, _fallback_bound(fs, lows, d, tight), g, lows)
 
 
 def segment_lipschitz(barrier: Barrier, a: np.ndarray, b: np.ndarray, lip: Lipschitz) -> Lipschitz:

@@ -122,6 +122,7 @@ COLD_COUNT = 20_000  # the cold cut's guess of the splats near p (a guess only: 
 DERIV_TOL = 1e-9  # the weight share the gradient and Hessian may leave out (their error is bounded)
 CACHE_DELTA = 0.03  # [m] the trajectory cache serves the points within this of where it was built
 SEGMENT_REACH = 0.3  # [m] segment_gradient_bound visits the splats within this (+ c s_max,k) of the segment
+SAMPLE_ERR_PAD = 1e-6  # sample_tolerance's error scale is tol (1 + this): above the kernel's stop by its rounding
 
 
 @dataclass(frozen=True)
@@ -223,6 +224,9 @@ class SafetyBarrier:
         self._log_n_cold = math.log(min(self.n_splats, COLD_COUNT))
         self._scratch = _Scratch(float(cache_delta))
         self._hint: tuple[tuple[float, float, float], float] | None = None  # (last p, the cut it needed)
+        # the backup row's looser samples keep their own warm start and trajectory cache (sample_h_many)
+        self._sample_scratch = _Scratch(float(cache_delta))
+        self._sample_hint = np.zeros(5)  # p, the cut it needed, has
 
     @classmethod
     def from_index(cls, index: SpatialIndex, eps: float, beta: float, r_v: float, tol: float = 1e-9,
@@ -301,13 +305,26 @@ class SafetyBarrier:
         self._hint = hint
         return time.perf_counter() - t0
 
-    def _h_many_args(self) -> tuple[Any, ...]:
+    def _h_many_args(self, tol: float | None = None, h_floor: float = H_FLOOR,
+                     scratch: _Scratch | None = None) -> tuple[Any, ...]:
         """_barrier_h_many's arguments after `hint`: the warm start's range, the cold cut, the
-        tolerances, the grid, the scratch buffers as they are now (a grow replaces them)."""
-        ix, sc = self.index, self._scratch
+        tolerances (the barrier's own, or the samples' tol and floor: sample_h_many), the grid, the
+        scratch buffers as they are now (a grow replaces them; evaluate's, or the samples' own)."""
+        ix = self.index
+        sc = self._scratch if scratch is None else scratch
         return (HINT_RANGE, 2.0 * ix.cell - self._kap_min, max(ix.cell, 0.05), self._log_n_cold, self.beta, self.c,
-                self.r_v, self.tol, H_FLOOR, self.n_splats, self._delta2, *self._args, ix.lo_all, ix.hi_all,
-                self._kap_min, sc.idx, sc.rho, sc.ew, sc.res, sc.crows, sc.ckap, sc.cst)
+                self.r_v, self.tol if tol is None else tol, h_floor, self.n_splats, self._delta2, *self._args,
+                ix.lo_all, ix.hi_all, self._kap_min, sc.idx, sc.rho, sc.ew, sc.res, sc.crows, sc.ckap, sc.cst)
+
+    def _run_h_many(self, pts: np.ndarray, out: np.ndarray, hint: np.ndarray, tol: float | None, h_floor: float,
+                    scratch: _Scratch) -> None:
+        done = 0
+        while done < len(pts):
+            done += _barrier_h_many(pts[done:], out[done:], hint, *self._h_many_args(tol, h_floor, scratch))
+            if done < len(pts):
+                if scratch.res[15] == 0:  # pragma: no cover
+                    raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")
+                scratch.grow(int(-scratch.res[15]), self.n_splats)  # and go on from the point that needed it
 
     def h_many(self, points: np.ndarray) -> np.ndarray:
         """h_s at each of the points [K, 3] -> [K], in order: equal to [h(p) for p in points] (the
@@ -319,16 +336,28 @@ class SafetyBarrier:
         if self._hint is not None:
             (hint[0], hint[1], hint[2]), hint[3] = self._hint
             hint[4] = 1.0
-        sc = self._scratch
-        done = 0
-        while done < len(pts):
-            done += _barrier_h_many(pts[done:], out[done:], hint, *self._h_many_args())
-            if done < len(pts):
-                if sc.res[15] == 0:  # pragma: no cover
-                    raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")
-                sc.grow(int(-sc.res[15]), self.n_splats)  # and go on from the point that needed it
+        self._run_h_many(pts, out, hint, None, H_FLOOR, self._scratch)
         if hint[4] > 0.0:
             self._hint = ((float(hint[0]), float(hint[1]), float(hint[2])), float(hint[3]))
+        return out
+
+    def sample_tolerance(self, tol: float, h_floor: float) -> tuple[float, float, float]:
+        """The samples' tolerance (never finer than the barrier's own): (tol, floor, err_scale) with
+        every value h_E of sample_h_many at them within h_E - err_scale max(|h_E|, floor) <= h_s <= h_E
+        (err_scale = tol (1 + SAMPLE_ERR_PAD): the kernel stops once its tail bound is <= tol max(|h_E|,
+        floor); the pad covers the rounding of that comparison; shared.safety.backup_segment)."""
+        t, f = max(float(tol), self.tol), max(float(h_floor), H_FLOOR)
+        return t, f, t * (1.0 + SAMPLE_ERR_PAD)
+
+    def sample_h_many(self, points: np.ndarray, tol: float, h_floor: float) -> np.ndarray:
+        """h_E at each of the points [K, 3] -> [K], as h_many but to the looser tolerance
+        tol max(|h_E|, h_floor) (from sample_tolerance) and with the samples' own warm start and
+        trajectory cache: evaluate's and h_many's are left as they were (a loose sample's cut would
+        start evaluate's next cut too low, and the cache moved to the samples changes which splats
+        evaluate sums). h_E >= h_s: the truncation only leaves positive terms out of the sum."""
+        pts = np.ascontiguousarray(np.atleast_2d(np.asarray(points, dtype=np.float64)))
+        out = np.empty(len(pts))
+        self._run_h_many(pts, out, self._sample_hint, tol, h_floor, self._sample_scratch)
         return out
 
     def segment_rounds(self, p: np.ndarray, vhat: np.ndarray, d: float, h0: float, h1: float,  # p, vhat [3]
@@ -336,27 +365,29 @@ class SafetyBarrier:
                        limits: tuple[int, int, int],  # max samples, max rounds, split max
                        levels: tuple[float, float, int], lip: Callable[[float], float],  # top, step, top index
                        lip_tab: np.ndarray,  # [L]
+                       sample: tuple[float, float, float] | None = None,  # sample_tolerance's (tol, floor, scale)
                        ) -> tuple[np.ndarray, np.ndarray, int, bool, float, float, float, np.ndarray]:
         """shared.safety.backup_segment.certified_samples' loop in one numba call (its h samples as
-        h_many gives them: the same warm starts; G the smaller of lip and segment_gradient_bound on
-        [p, p + d vhat]); -> (fs, hs, n_eval, certified, lower bound (nan when not certified), g, the
-        segment's own bound (inf: none), lip_tab: the level table, grown when a level fell below it)."""
+        sample_h_many gives them: the same warm starts; the bounds on the certified lower values
+        h_E - err_scale max(|h_E|, floor); G the smaller of lip and segment_gradient_bound on
+        [p, p + d vhat]); -> (fs, hs (the values h_E), n_eval, certified, lower bound (nan when not
+        certified), g, the segment's own bound (inf: none), lip_tab: the level table, grown when a
+        level fell below it). sample=None: the barrier's own tolerance."""
         margin, tol, skip, slack, ds = bounds
         max_samples, max_rounds, split_max = limits
         top, step, top_index = levels
+        s_tol, s_floor, err_scale = self.sample_tolerance(self.tol, H_FLOOR) if sample is None else sample
         k0 = max(int(math.ceil(d / ds)), 2)
         size = k0 + 2 + max_samples
         fs, hs, pend_f, pend_h = np.empty(size), np.empty(size), np.empty(size), np.empty(size)
-        pend_pts, st, hint = np.empty((size, 3)), np.zeros(ST_SIZE), np.zeros(5)
-        if self._hint is not None:
-            (hint[0], hint[1], hint[2]), hint[3] = self._hint
-            hint[4] = 1.0
-        sc = self._scratch
+        pend_pts, st = np.empty((size, 3)), np.zeros(ST_SIZE)
+        sc = self._sample_scratch
         while True:
             code = _segment_rounds(float(p[0]), float(p[1]), float(p[2]), float(vhat[0]), float(vhat[1]),
-                                   float(vhat[2]), d, h0, h1, margin, tol, skip, slack, ds, max_samples, max_rounds,
-                                   split_max, SEGMENT_REACH, self.index.s_geo_rows, lip_tab, top, step, top_index,
-                                   fs, hs, pend_f, pend_h, pend_pts, st, hint, self._h_many_args())
+                                   float(vhat[2]), d, h0, h1, margin, tol, skip, slack, ds, err_scale, max_samples,
+                                   max_rounds, split_max, SEGMENT_REACH, self.index.s_geo_rows, lip_tab, top, step,
+                                   top_index, fs, hs, pend_f, pend_h, pend_pts, st, self._sample_hint,
+                                   self._h_many_args(s_tol, s_floor, sc))
             if code == NEED_LEVEL:
                 t = int(st[S_LEVEL_IDX])
                 if t >= len(lip_tab):
@@ -370,8 +401,6 @@ class SafetyBarrier:
             if code == FAILED:  # pragma: no cover
                 raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")
             break
-        if hint[4] > 0.0:
-            self._hint = ((float(hint[0]), float(hint[1]), float(hint[2])), float(hint[3]))
         k = int(st[S_K])
         certified = code == CERTIFIED
         return (fs[:k].copy(), hs[:k].copy(), int(st[S_N_EVAL]), certified,

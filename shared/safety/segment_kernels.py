@@ -15,6 +15,10 @@ and `st`) where Python is needed:
 It ends with CERTIFIED (st[S_LB] = the least interval bound, >= the target), or with OUT_OF_BUDGET
 (the budget, the rounds or an infinite bound: the caller takes the fallback bound), as the loop does.
 
+The samples are to the looser tolerance of SafetyBarrier.sample_h_many (`hm` carries its tol and floor,
+and the samples' own warm start `hint` and scratch), and every bound is on the certified lower values
+h - err_scale max(|h|, floor) (`_lower`), the target on the computed ones: backup_segment's docstring.
+
 The level grid is shared.safety.lipschitz.lipschitz_of's: levels rounded down to `step`, at most
 `top`; lip_tab[j] holds G at the level top_index - j (in steps), NaN until computed.
 """
@@ -56,17 +60,27 @@ def _merge(fs: np.ndarray, hs: np.ndarray, k: int, pf: np.ndarray, ph: np.ndarra
     return k + n
 
 
+@numba.njit(cache=True, inline="always")
+def _lower(h: float, err_scale: float, h_floor: float) -> float:
+    """The certified lower value of a sample h_E (backup_segment.sample_errors, the same float operations)."""
+    return h - err_scale * max(abs(h), h_floor)
+
+
 @numba.njit(cache=True)
 def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: float, d: float,
                     h0: float, h1: float, margin: float, tol: float, skip: float, slack: float, ds: float,
-                    max_samples: int, max_rounds: int, split_max: int, reach: float, s_geo: np.ndarray,  # [N]
+                    err_scale: float, max_samples: int, max_rounds: int, split_max: int, reach: float,
+                    s_geo: np.ndarray,  # [N]
                     lip_tab: np.ndarray, top: float, step: float, top_index: int,  # [L]
                     fs: np.ndarray, hs: np.ndarray, pend_f: np.ndarray, pend_h: np.ndarray,  # [B] each
                     pend_pts: np.ndarray, st: np.ndarray, hint: np.ndarray,  # [B, 3], [ST_SIZE], [5]
                     hm: tuple[Any, ...]) -> int:  # _barrier_h_many's arguments after `hint`
     """See the module docstring; `hm` is passed on to _barrier_h_many as it is (SafetyBarrier._h_many_args:
-    hint_range, the cold cut, the tolerances, c (hm[5]), the grid arguments (hm[11:19]), the scratch)."""
+    hint_range, the cold cut, the samples' tolerance and floor (hm[7], hm[8]), c (hm[5]), the grid
+    arguments (hm[11:19]), the scratch). The bounds use the certified lower values
+    hs - err_scale max(|hs|, floor) (_lower); the target, the computed values hs."""
     res = hm[25]  # the scratch's result vector: res[15] < 0 asks for larger buffers
+    h_floor = hm[8]
     if st[S_STARTED] == 0.0:  # the first samples: linspace(0, 1, k + 1), the ends known
         # the segment's own gradient bound (SafetyBarrier.segment_gradient_bound; inf: none, a centre on it)
         cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var = hm[11:19]
@@ -119,11 +133,13 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
         st[S_ROUNDS] += 1.0
         lb_min = math.inf
         need = 0
+        lo_next = _lower(hs[0], err_scale, h_floor)
         for i in range(kk - 1):
-            lb = 0.5 * (hs[i] + hs[i + 1] - g * (fs[i + 1] - fs[i]) * d)
+            lo_i, lo_next = lo_next, _lower(hs[i + 1], err_scale, h_floor)
+            lb = 0.5 * (lo_i + lo_next - g * (fs[i + 1] - fs[i]) * d)
             if lb < target:
                 n = int(min(max(math.ceil(g * ((fs[i + 1] - fs[i]) * d)
-                                          / (2.0 * max(min(hs[i], hs[i + 1]) - target, tol))), 2.0), split_max))
+                                          / (2.0 * max(min(lo_i, lo_next) - target, tol))), 2.0), split_max))
                 need += n - 1
             lb_min = min(lb_min, lb)
         if need == 0:
@@ -132,10 +148,12 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
         if int(st[S_N_EVAL]) + need > max_samples:
             return OUT_OF_BUDGET
         w = 0
+        lo_next = _lower(hs[0], err_scale, h_floor)
         for i in range(kk - 1):
-            if 0.5 * (hs[i] + hs[i + 1] - g * (fs[i + 1] - fs[i]) * d) < target:
+            lo_i, lo_next = lo_next, _lower(hs[i + 1], err_scale, h_floor)
+            if 0.5 * (lo_i + lo_next - g * (fs[i + 1] - fs[i]) * d) < target:
                 df = fs[i + 1] - fs[i]
-                n = int(min(max(math.ceil(g * (df * d) / (2.0 * max(min(hs[i], hs[i + 1]) - target, tol))), 2.0),
+                n = int(min(max(math.ceil(g * (df * d) / (2.0 * max(min(lo_i, lo_next) - target, tol))), 2.0),
                             split_max))
                 for q in range(1, n):
                     f = fs[i] + df * q / n

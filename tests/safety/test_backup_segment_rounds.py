@@ -47,6 +47,12 @@ class _PythonLoop:
     def h_many(self, pts):
         return self._b.h_many(pts)
 
+    def sample_tolerance(self, tol, h_floor):
+        return self._b.sample_tolerance(tol, h_floor)
+
+    def sample_h_many(self, pts, tol, h_floor):
+        return self._b.sample_h_many(pts, tol, h_floor)
+
     def segment_gradient_bound(self, a, b):
         return self._b.segment_gradient_bound(a, b)
 
@@ -102,14 +108,14 @@ def test_level_table_and_scratch_growth(room):
         h0, h1 = (float(h) for h in fast.h_many(np.stack([p, p + d * vhat])))
         twin.h_many(np.stack([p, p + d * vhat]))
         for b in (fast, twin):  # scratch buffers too small for a sample: the kernel hands back, Python grows them
-            sc = b._scratch
+            sc = b._sample_scratch  # the samples' own (SafetyBarrier.sample_h_many)
             sc.idx, sc.rho, sc.ew = np.empty(8, np.int64), np.empty(8), np.empty(8)
         rest = (BACKUP_TOL, BACKUP_SKIP, BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SLACK)
         # a margin far below the surface: targets below the level table's first size (it grows)
         new = certified_samples(fast, p, vhat, d, h0, h1, -3.0, lipschitz_of(fast), *rest, grid=True)
         old = certified_samples(slow, p, vhat, d, h0, h1, -3.0, lipschitz_of(twin), *rest)
         _same(new, old)
-        grown += len(fast._scratch.idx) > 8
+        grown += len(fast._sample_scratch.idx) > 8
     assert grown == 6
 
 

@@ -98,9 +98,10 @@ def test_certified_samples_against_the_dense_reference(room):
         low = float(seg.hs.min())
         if low < MARGIN + BACKUP_SKIP:
             assert float(dense.min()) >= target_of(low, MARGIN, BACKUP_TOL, BACKUP_SLACK) - 1e-9
-        # the samples are h_s: each one equal to the brute force within the barrier's tolerance
+        # the samples bracket h_s: lows <= the brute force <= hs (the loose samples' certified error)
         ref = bf.h_many(a + np.outer(seg.fs * d, vhat))
-        assert np.all(np.abs(ref - seg.hs) <= 1e-9 * np.maximum(np.abs(ref), 1e-3) + 1e-15)
+        slack = 1e-12 * np.maximum(np.abs(ref), 1e-3)  # the two sums' rounding
+        assert np.all(seg.lows <= ref + slack) and np.all(ref <= seg.hs + slack)
         assert seg.lip <= wide.lip
     assert n_local <= 0.6 * n_wide, (n_local, n_wide)
 
