@@ -202,11 +202,16 @@ def run_indoor(a, prm: Params) -> int:
                              "step_ms_p50": _pct(st, 50), "step_ms_p99": _pct(st, 99),
                              "n_evaluated_p50": _pct(rs[0]["n_evaluated"], 50),
                              "n_evaluated_p99": _pct(rs[0]["n_evaluated"], 99),
+                             # the backup row's samples a step (its h evaluations: shared.safety.cbf)
+                             "backup_samples_mean": float(np.mean(rs[0].get("backup_samples", [np.nan]))),
+                             "backup_samples_p99": _pct(rs[0].get("backup_samples", [np.nan]), 99),
                              "index_build_s": float(np.median([r["index_build_s"] for r in rs]))}
             h_old, h_new = np.array(runs["old"][0]["h"]), np.array(runs["new"][0]["h"])
             row["max_rel_h_difference"] = float(np.max(np.abs(h_old - h_new) / np.maximum(np.abs(h_old), 1e-3)))
             row["eval_p50_new_over_old"] = row["new"]["eval_ms_p50"] / row["old"]["eval_ms_p50"]
             row["eval_p99_new_over_old"] = row["new"]["eval_ms_p99"] / row["old"]["eval_ms_p99"]
+            row["step_p50_new_over_old"] = row["new"]["step_ms_p50"] / row["old"]["step_ms_p50"]
+            row["step_p99_new_over_old"] = row["new"]["step_ms_p99"] / row["old"]["step_ms_p99"]
             rows.append(row)
             sys.stderr.write("\n")
     finally:
@@ -234,6 +239,13 @@ def run_indoor(a, prm: Params) -> int:
               f"{n['eval_ms_p50']:.3f} / {n['eval_ms_p99']:.3f} | {r['eval_p50_new_over_old']:.2f}, "
               f"{r['eval_p99_new_over_old']:.2f} | {o['n_evaluated_p50']:,.0f} / {n['n_evaluated_p50']:,.0f} | "
               f"{o['step_ms_p50']:.3f} / {o['step_ms_p99']:.3f} | {n['step_ms_p50']:.3f} / {n['step_ms_p99']:.3f} |")
+    print("| scene | filter step new/old p50, p99 | backup samples a step, mean / p99: old | new |")
+    print("|" + "---|" * 4)
+    for r in rows:
+        o, n = r["old"], r["new"]
+        print(f"| {r['scene']} | {r['step_p50_new_over_old']:.2f}, {r['step_p99_new_over_old']:.2f} | "
+              f"{o['backup_samples_mean']:.2f} / {o['backup_samples_p99']:.0f} | "
+              f"{n['backup_samples_mean']:.2f} / {n['backup_samples_p99']:.0f} |")
     for k, v in out.items():
         if "_over_100k" in k:
             print(f"{k}: {v:.2f}")

@@ -46,7 +46,7 @@ def main(path: str) -> int:
         h.append(v.h)
     prm = Params()
     model = DoubleIntegrator3D()
-    step_ms = []
+    step_ms, samples = [], []
     for a, b in zip(z["starts"], z["goals"], strict=True):
         filt = SafetyFilter(model, bar, prm)
         x = model.state_from(a)
@@ -54,9 +54,10 @@ def main(path: str) -> int:
             t = time.thread_time()
             res = filt.step(x, pd_double_integrator(x, b, prm))
             step_ms.append((time.thread_time() - t) * 1e3)
+            samples.append(int(res.info.get("backup_samples", 0)))  # the backup row's h evaluations
             x = model.step(x, res.u, 1.0 / prm.control_hz)
     print(json.dumps({"shared": str(shared.__file__), "eval_ms": eval_ms, "n_evaluated": n_eval, "h": h,
-                      "step_ms": step_ms,
+                      "step_ms": step_ms, "backup_samples": samples,
                       "index_build_s": build_s}))
     return 0
 
