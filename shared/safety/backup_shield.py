@@ -44,12 +44,14 @@ def backup_value(model: RelativeDegree2, x: np.ndarray, barrier: Barrier, params
     m = params.h_margin
     p = model.position(x)
     v = model.position_velocity(x)
-    speed = float(np.linalg.norm(v))
+    speed = math.sqrt(float(v.dot(v)))  # = np.linalg.norm(v), bitwise
     d = stopping_distance(speed, a)
     if speed < 1e-9 or d < 1e-6:
         return barrier.h(p) - m
     vhat = v / speed
-    h0, h1 = (float(h) for h in barrier.h_many(np.stack([p, p + vhat * d])))
+    ends = np.empty((2, 3))
+    ends[0], ends[1] = p, p + vhat * d
+    h0, h1 = (float(h) for h in np.asarray(barrier.h_many(ends), dtype=np.float64).tolist())
     lip = lipschitz_of(barrier)
     if (h0 + h1 - lip(m + BACKUP_SKIP) * d) / 2.0 >= m + BACKUP_SKIP:
         return min(h0, h1) - m  # certified >= margin + skip everywhere on it
@@ -68,20 +70,19 @@ def _to_segment(q: tuple[float, ...], a: tuple[float, ...], b: tuple[float, ...]
     return math.sqrt((qx - t * abx) ** 2 + (qy - t * aby) ** 2 + (qz - t * abz) ** 2)
 
 
-def _stop_point(p: np.ndarray, v: np.ndarray, a: float) -> tuple[float, ...]:
+def _stop_point(p: list[float], v: list[float], a: float) -> tuple[float, ...]:  # p, v: 3 floats
     """p + v |v| / (2 a): the end of the stopping segment."""
-    k = math.sqrt(float(v[0]) ** 2 + float(v[1]) ** 2 + float(v[2]) ** 2) / (2.0 * a)
-    return (float(p[0]) + k * float(v[0]), float(p[1]) + k * float(v[1]), float(p[2]) + k * float(v[2]))
+    k = math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2) / (2.0 * a)
+    return (p[0] + k * v[0], p[1] + k * v[1], p[2] + k * v[2])
 
 
 def segment_shift(model: RelativeDegree2, x: np.ndarray, x_next: np.ndarray, a: float) -> float:
     """D: the farthest any point of x_next's stopping segment is from x's (as sets). The distance
     to a convex set is convex along a line, so the farthest is at one of the new segment's ends."""
-    p, v = model.position(x), model.position_velocity(x)
-    p1, v1 = model.position(x_next), model.position_velocity(x_next)
-    a0 = (float(p[0]), float(p[1]), float(p[2]))
+    p, v = model.position(x).tolist(), model.position_velocity(x).tolist()
+    p1, v1 = model.position(x_next).tolist(), model.position_velocity(x_next).tolist()
     e, e1 = _stop_point(p, v, a), _stop_point(p1, v1, a)
-    return max(_to_segment((float(p1[0]), float(p1[1]), float(p1[2])), a0, e), _to_segment(e1, a0, e))
+    return max(_to_segment(tuple(p1), tuple(p), e), _to_segment(e1, tuple(p), e))
 
 
 def braking_input(model: RelativeDegree2, x: np.ndarray, params: Params, dt: float) -> np.ndarray | None:

@@ -32,7 +32,7 @@ before it recovers; 5/s was the best of those tried on the Case I scenes.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import cast
 
@@ -82,16 +82,23 @@ def hocbf_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
     """The HOCBF row on h = h_s - h_margin and psi_1 (module docstring); exact=False drops the
     alpha_s'(h) grad h^T p' term, as the paper's printed eq. 19 does."""
     a, h0, gam = params.a_max, params.alpha_h0, params.gamma_s
-    g = bv.grad
+    g = bv.grad.tolist()
     h = bv.h - params.h_margin
-    pdot = model.position_velocity(x)
+    pdot = model.position_velocity(x).tolist()
     a_f, A = model.position_accel(x)
-    lf_h = float(g @ pdot)
+    # 3-vector maths on Python floats, each sum in numpy's order: the numpy form's values, bitwise
+    lf_h = short_dot(g, pdot)
     psi1 = lf_h + alpha_s(h, a, h0)
-    b = -float(pdot @ bv.hess @ pdot) - float(g @ a_f) - gam * alpha_s(psi1, a, h0)
+    curv = short_dot(_vec_mat(pdot, bv.hess.tolist()), pdot)  # pdot^T hess h pdot
+    b = -curv - short_dot(g, a_f.tolist()) - gam * alpha_s(psi1, a, h0)
     if exact:
         b -= alpha_s_prime(h, a, h0) * lf_h
-    return Row(g @ A, b, bv.h), psi1
+    return Row(np.array(_vec_mat(g, A.tolist())), b, bv.h), psi1
+
+
+def _vec_mat(v: Sequence[float], M: list[list[float]]) -> list[float]:
+    """v^T M for a short v [k] and M [k, m], each sum left to right (as numpy's v @ M here)."""
+    return [short_dot(v, col) for col in zip(*M, strict=True)]
 
 
 def safety_row(model: RobotModel, x: np.ndarray,  # x [n]
@@ -139,30 +146,51 @@ def stopping_distance(speed: float, a: float) -> float:
     return speed * speed / (2.0 * a)
 
 
-def _point_row(model: RelativeDegree2, x: np.ndarray, f: float, val: BarrierValue, h_value: float,
-               speed: float, vhat: np.ndarray, a: float, params: Params, primary: bool) -> Row:
+def _point_row(model: RelativeDegree2, accel: tuple[np.ndarray, np.ndarray], f: float, val: BarrierValue,
+               h_value: float, speed: float, vhat: tuple[float, float, float], a: float, params: Params,
+               primary: bool) -> Row:
     """The row d/dt h_s(q(f)) >= -gamma_s alpha_s(h_value - h_margin), f held, and relaxed to what
     braking gives when q(f) is a stationary point of h on the segment or its end (there the
     exact value is invariant under braking: docs/design/maths.md). The primary row (the lowest
     point) is relaxed only while h_value >= h_margin: below it asks for recovery, and the QP
     brakes when that cannot be met; the further rows are relaxed there too, so that they never
-    stand in the way of the primary row's recovery."""
-    a_f, A_acc = model.position_accel(x)
-    n = val.grad
-    n_v = float(n @ vhat)
-    nJ = (f * speed / (2.0 * a)) * (n + n_v * vhat)  # n^T J, J = f |v|/(2a) (I + vhat vhat^T)
+    stand in the way of the primary row's recovery.
+
+    accel = model.position_accel(x) (a_f [3], A [3, m]); vhat as 3 floats. The 3-vector maths is on
+    Python floats (a few numpy calls per row cost more than the sums): each sum is taken in numpy's
+    order for these lengths, so the row is the same, bitwise, as the numpy form
+    (tests/safety/test_filter_fast_paths.py)."""
+    a_f, A_acc = accel
+    n0, n1, n2 = val.grad.tolist()
+    w0, w1, w2 = vhat
+    n_v = n0 * w0 + n1 * w1 + n2 * w2
+    k = f * speed / (2.0 * a)
+    j0, j1, j2 = k * (n0 + n_v * w0), k * (n1 + n_v * w1), k * (n2 + n_v * w2)  # n^T J, J = f|v|/(2a) (I + vhat vhat^T)
     alpha = alpha_s(h_value - params.h_margin, params.a_max, params.alpha_h0)
-    A_row = nJ @ A_acc
-    b = float(-speed * n_v - nJ @ a_f - params.gamma_s * alpha)
+    A_rows = A_acc.tolist()
+    A_row = [j0 * c0 + j1 * c1 + j2 * c2 for c0, c1, c2 in zip(*A_rows, strict=True)]
+    f0, f1, f2 = a_f.tolist()
+    b = -speed * n_v - (j0 * f0 + j1 * f1 + j2 * f2) - params.gamma_s * alpha
     if (alpha >= 0.0 or not primary) and (f >= 1.0 or abs(n_v) <= STATIONARY_SLOPE):
-        want = -a * vhat - a_f  # the backup input: p'' = -a vhat
-        if getattr(model, "accel_rows_orthonormal", False):  # A A^T = I: u = A^T want meets it exactly
-            b = min(b, float(A_row @ (A_acc.T @ want)))
+        want = (-a * w0 - f0, -a * w1 - f1, -a * w2 - f2)  # the backup input: p'' = -a vhat
+        if model.accel_rows_orthonormal:  # A A^T = I: u = A^T want meets it exactly
+            u_b = [want[0] * c0 + want[1] * c1 + want[2] * c2 for c0, c1, c2 in zip(*A_rows, strict=True)]
+            b = min(b, short_dot(A_row, u_b))
         else:
-            u_b = np.linalg.lstsq(A_acc, want, rcond=None)[0]
-            if np.allclose(A_acc @ u_b, want, atol=1e-9):
-                b = min(b, float(A_row @ u_b))
-    return Row(A_row, b, val.h)
+            u_arr = np.linalg.lstsq(A_acc, np.array(want), rcond=None)[0]
+            if np.allclose(A_acc @ u_arr, want, atol=1e-9):
+                b = min(b, float(np.array(A_row) @ u_arr))
+    return Row(np.array(A_row), float(b), val.h)
+
+
+def short_dot(a: Sequence[float], b: Sequence[float]) -> float:
+    """sum_i a_i b_i over short vectors (3-vectors, inputs of m <= 8), left to right: numpy's order for
+    these lengths, so float(np.dot(a, b)) bitwise (tests/safety/test_filter_fast_paths.py), without
+    numpy's per-call cost."""
+    out = a[0] * b[0]
+    for i in range(1, len(a)):
+        out += a[i] * b[i]
+    return out
 
 
 def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
@@ -186,14 +214,15 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
     m = params.h_margin
     p = model.position(x)
     v = model.position_velocity(x)
-    _, A_acc = model.position_accel(x)
-    speed = float(np.linalg.norm(v))
+    accel = model.position_accel(x)
+    speed = math.sqrt(float(v.dot(v)))  # = np.linalg.norm(v), bitwise
     d = stopping_distance(speed, a)
     if speed < 1e-9 or d < 1e-6:
         h = bv.h - m
-        rest_row = Row(np.zeros(len(A_acc[0])), -params.gamma_s * alpha_s(h, params.a_max, params.alpha_h0), bv.h)
+        rest_row = Row(np.zeros(len(accel[1][0])), -params.gamma_s * alpha_s(h, params.a_max, params.alpha_h0), bv.h)
         return SafetyTerms(rest_row, h, bv, "backup", h, 0, 0.0, (), h - bv.error_bound)
     vhat = v / speed
+    vhat3 = cast(tuple[float, float, float], tuple(vhat.tolist()))
     h_end = barrier.evaluate(p + vhat * d)
     n_eval = 1
     points: list[tuple[float, BarrierValue, float]] = [(1.0, h_end, h_end.h)]  # (f, value there, h it protects)
@@ -234,7 +263,8 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
         points.append((0.0, bv, bv.h))
     points.sort(key=lambda t: t[2])
     f0, _, h0 = points[0]
-    rows = [_point_row(model, x, f, val, hv, speed, vhat, a, params, k == 0) for k, (f, val, hv) in enumerate(points)]
+    rows = [_point_row(model, accel, f, val, hv, speed, vhat3, a, params, k == 0)
+            for k, (f, val, hv) in enumerate(points)]
     extra = tuple(r for (f, _, _), r in zip(points[1:], rows[1:]) if f > 0.0)  # f = 0: no authority
     h_bk = h0 - m
     return SafetyTerms(rows[0], h_bk, bv, "backup", h_bk, n_eval, f0, extra, min(h_cert, h0) - m)

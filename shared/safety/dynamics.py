@@ -33,6 +33,25 @@ from shared.safety.interfaces import RobotModel
 from shared.safety.nominal import accel_input, pd_double_integrator, unicycle_goto, yaw_towards
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """a, read-only: a model's constant matrices and input boxes are shared between calls (the filter
+    asks for them several times a tick), so a caller that writes into one fails instead of changing it."""
+    a.setflags(write=False)
+    return a
+
+
+def _box(cache: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]], lo: tuple[float, ...],
+         hi: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The input box (lo [m], hi [m]) as read-only arrays, made once per distinct bounds."""
+    key = lo + hi
+    got = cache.get(key)
+    if got is None:
+        if len(cache) > 64:  # a sweep over many params: keep the cache bounded
+            cache.clear()
+        got = cache[key] = (_frozen(np.array(lo, dtype=np.float64)), _frozen(np.array(hi, dtype=np.float64)))
+    return got
+
+
 class DoubleIntegrator3D:
     """x = [p (3), v (3)], u = a (3):  p' = v,  v' = u   (paper eq. 17, Case I)."""
 
@@ -55,8 +74,12 @@ class DoubleIntegrator3D:
     def position_velocity(self, x: np.ndarray) -> np.ndarray:
         return x[3:6]
 
+    _A_F = _frozen(np.zeros(3))  # p'' = a_f + A u: constant (read-only, shared by every call)
+    _A = _frozen(np.eye(3))
+    _BOXES: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
+
     def position_accel(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return np.zeros(3), np.eye(3)
+        return self._A_F, self._A
 
     def heading(self, x: np.ndarray) -> np.ndarray | None:
         return None  # a point mass has no camera axis: no perception rows
@@ -65,23 +88,26 @@ class DoubleIntegrator3D:
         return None
 
     def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
-        # exact for piecewise-constant acceleration (zero-order hold)
-        p, v = x[0:3], x[3:6]
-        return np.concatenate([p + v * dt + 0.5 * u * dt * dt, v + u * dt])
+        # exact for piecewise-constant acceleration (zero-order hold); on floats, numpy's
+        # p + v dt + 0.5 u dt dt term by term in the same order (the same values, bitwise)
+        px, py, pz, vx, vy, vz = x[0:6].tolist()
+        ax, ay, az = np.asarray(u, dtype=np.float64).tolist()
+        return np.array([px + vx * dt + 0.5 * ax * dt * dt, py + vy * dt + 0.5 * ay * dt * dt,
+                         pz + vz * dt + 0.5 * az * dt * dt, vx + ax * dt, vy + ay * dt, vz + az * dt])
 
     def u_bounds(self, params: Params) -> tuple[np.ndarray, np.ndarray]:
-        a = params.u_max_accel
-        return np.full(3, -a), np.full(3, a)
+        a = float(params.u_max_accel)
+        return _box(self._BOXES, (-a, -a, -a), (a, a, a))
 
     BRAKE_TAU = 0.1  # [s] below a_max * tau the brake is linear in v, so it stops without chatter
 
     def brake(self, x: np.ndarray, params: Params) -> np.ndarray:
         """Decelerate at a_max against the velocity (linear near rest), within the box."""
         v = x[3:6]
-        speed = float(np.linalg.norm(v))
-        lo, hi = self.u_bounds(params)
+        speed = math.sqrt(float(v.dot(v)))  # = np.linalg.norm(v), bitwise, without its dispatch
         if speed < 1e-12:
             return np.zeros(3)
+        lo, hi = self.u_bounds(params)
         u: np.ndarray = np.minimum(np.maximum(-v * min(params.a_max / speed, 1.0 / self.BRAKE_TAU), lo), hi)
         return u
 
@@ -122,7 +148,10 @@ class Drone:
     position_relative_degree = 2
     accel_rows_orthonormal = True  # position_accel's A A^T = I (shared.safety.nominal.accel_input)
 
-    _A = np.hstack([np.eye(3), np.zeros((3, 1))])  # p'' = A u
+    _A = _frozen(np.hstack([np.eye(3), np.zeros((3, 1))]))  # p'' = A u (read-only, shared by every call)
+    _A_F = _frozen(np.zeros(3))
+    _BOXES: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
+    _DI = DoubleIntegrator3D()  # its brake
 
     def f(self, x: np.ndarray) -> np.ndarray:
         return np.concatenate([x[3:6], np.zeros(4)])
@@ -140,7 +169,7 @@ class Drone:
         return x[3:6]
 
     def position_accel(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return np.zeros(3), self._A.copy()
+        return self._A_F, self._A
 
     def heading(self, x: np.ndarray) -> np.ndarray:
         return np.array([math.cos(x[6]), math.sin(x[6]), 0.0])
@@ -153,18 +182,20 @@ class Drone:
 
     def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         # exact for piecewise-constant input (zero-order hold); yaw wrapped to (-pi, pi]
-        p, v, a = x[0:3], x[3:6], u[0:3]
-        psi = float(x[6]) + float(u[3]) * dt
+        px, py, pz, vx, vy, vz, yaw = x[0:7].tolist()
+        ax, ay, az, omega = np.asarray(u, dtype=np.float64).tolist()
+        psi = yaw + omega * dt
         psi = math.atan2(math.sin(psi), math.cos(psi))
-        return np.concatenate([p + v * dt + 0.5 * a * dt * dt, v + a * dt, [psi]])
+        return np.array([px + vx * dt + 0.5 * ax * dt * dt, py + vy * dt + 0.5 * ay * dt * dt,
+                         pz + vz * dt + 0.5 * az * dt * dt, vx + ax * dt, vy + ay * dt, vz + az * dt, psi])
 
     def u_bounds(self, params: Params) -> tuple[np.ndarray, np.ndarray]:
-        a, w = params.u_max_accel, params.omega_max
-        return np.array([-a, -a, -a, -w]), np.array([a, a, a, w])
+        a, w = float(params.u_max_accel), float(params.omega_max)
+        return _box(self._BOXES, (-a, -a, -a, -w), (a, a, a, w))
 
     def brake(self, x: np.ndarray, params: Params) -> np.ndarray:
         """Decelerate as the double integrator does (a_max against v, linear near rest); yaw rate 0."""
-        return np.concatenate([DoubleIntegrator3D().brake(x[0:6], params), [0.0]])
+        return np.concatenate([self._DI.brake(x[0:6], params), [0.0]])
 
     def stopped(self, x: np.ndarray) -> np.ndarray:
         """x with zero velocity (position and yaw kept)."""
@@ -236,8 +267,11 @@ class Unicycle:
         th2 = math.atan2(math.sin(th + w * dt), math.cos(th + w * dt))
         return np.array([x[0] + dx, x[1] + dy, th2])
 
+    _BOXES: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
+
     def u_bounds(self, params: Params) -> tuple[np.ndarray, np.ndarray]:
-        return np.array([params.v_min, -params.omega_max]), np.array([params.v_max, params.omega_max])
+        w = float(params.omega_max)
+        return _box(self._BOXES, (float(params.v_min), -w), (float(params.v_max), w))
 
     def brake(self, x: np.ndarray, params: Params) -> np.ndarray:
         """Stop: a kinematic robot halts at once."""

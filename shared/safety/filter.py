@@ -20,7 +20,7 @@ import numpy as np
 from shared.params import Params
 from shared.safety.backup_shield import shield
 from shared.safety.barrier import BarrierValue
-from shared.safety.cbf import MAX_BACKUP_ROWS, Directions, Row, perception_rows, safety_terms
+from shared.safety.cbf import MAX_BACKUP_ROWS, Directions, Row, perception_rows, safety_terms, short_dot
 from shared.safety.interfaces import Barrier, RelativeDegree2, RobotModel, Status
 from shared.safety.qp import ConflictAwareQP, QPResult
 
@@ -117,18 +117,20 @@ def filter_input(model: RobotModel, qp: ConflictAwareQP,
     # fail-safe when the safety row is unattainable: brake while moving; at rest, braking
     # does nothing, so push along grad h instead (the box input maximising A_s u)
     brake_u = model.brake(x, params)  # [m]
-    brake = brake_u if np.any(np.abs(brake_u) > 1e-9) else None
+    brake = brake_u if any(abs(c) > 1e-9 for c in brake_u.tolist()) else None
     hard_pi = params.perception == "hard"
     res = qp.solve(u_ref, row_s, lo, hi, row_pi, row_eta, w_pi=w_pi, w_eta=w_eta,
                    q=params.q, hard_perception=hard_pi, brake=brake)
     if not hard or res.status != "ok":
         return res, row_pi, row_eta
-    broken = [r for r in hard if math.isfinite(r.b) and float(r.A @ res.u) < r.b - HARD_TOL * max(1.0, abs(r.b))]
+    u_l = res.u.tolist()  # A u on floats, left to right (numpy's order for m <= 8: the same values)
+    broken = [r for r in hard
+              if math.isfinite(r.b) and short_dot(r.A.tolist(), u_l) < r.b - HARD_TOL * max(1.0, abs(r.b))]
     if not broken:
         return res, row_pi, row_eta
     rows = sorted(hard, key=lambda r: float(r.A @ res.u) - r.b)[:qp.max_hard]
     res = qp.solve(u_ref, row_s, lo, hi, row_pi, row_eta, w_pi=w_pi, w_eta=w_eta,
-                   q=params.q, hard_perception=hard_pi, brake=brake, hard=rows)
+                   q=params.q, hard_perception=hard_pi, brake=brake, hard=rows, guess=res.u)
     if res.status == "ok" and any(float(r.A @ res.u) < r.b - HARD_TOL * max(1.0, abs(r.b)) for r in hard):
         u = np.clip(brake_u, lo, hi)  # a row the QP had no room for is broken: brake
         res = dataclasses.replace(res, u=u, status="safety_infeasible")

@@ -106,18 +106,31 @@ def project_on_row_and_box(u_ref: np.ndarray, A_s: np.ndarray, b_s: float,  # [m
     u = u_ref + lambda A_s - mu+ + mu- (the paper's signs, as ConflictAwareQP). m is the robot's
     input dimension (2 to 4): plain floats, no solver, no numpy per component.
     """
-    r, a = u_ref.tolist(), A_s.tolist()
-    lo_, hi_ = lo.tolist(), hi.tolist()
+    u, lam, mu_plus, mu_minus = _project_floats(u_ref.tolist(), A_s.tolist(), b_s, lo.tolist(), hi.tolist())
+    return np.array(u), lam, np.array(mu_plus), np.array(mu_minus)
+
+
+def _project_floats(r: list[float], a: list[float], b_s: float, lo_: list[float],
+                    hi_: list[float]) -> tuple[list[float], float, list[float], list[float]]:
+    """project_on_row_and_box on lists of floats (ConflictAwareQP.solve has them already)."""
     m = len(r)
+    comps = list(zip(a, r, lo_, hi_, strict=True))
 
     def phi(lam: float) -> float:
-        return sum(a[i] * min(max(r[i] + lam * a[i], lo_[i]), hi_[i]) for i in range(m))
+        # sum_i a_i clip(r_i + lam a_i, lo_i, hi_i), left to right; the conditionals are min(max(.)) exactly
+        out = 0.0
+        for ai, ri, li, hi in comps:
+            c = ri + lam * ai
+            c = li if li > c else c
+            out += ai * (hi if hi < c else c)
+        return out
 
     lam = 0.0
-    if phi(0.0) < b_s:
+    f_lo = phi(0.0)
+    if f_lo < b_s:
         knots = sorted({t for i in range(m) if a[i] != 0.0
                         for t in ((lo_[i] - r[i]) / a[i], (hi_[i] - r[i]) / a[i]) if t > 0.0})
-        lam_lo, f_lo = 0.0, phi(0.0)
+        lam_lo = 0.0
         lam = knots[-1] if knots else 0.0  # phi is flat past the last knot: the row's best, at its start
         for t in knots:
             f_t = phi(t)
@@ -129,7 +142,19 @@ def project_on_row_and_box(u_ref: np.ndarray, A_s: np.ndarray, b_s: float,  # [m
     u = [min(max(v[i], lo_[i]), hi_[i]) for i in range(m)]
     mu_plus = [max(v[i] - hi_[i], 0.0) for i in range(m)]
     mu_minus = [max(lo_[i] - v[i], 0.0) for i in range(m)]
-    return np.array(u), lam, np.array(mu_plus), np.array(mu_minus)
+    return u, lam, mu_plus, mu_minus
+
+
+def box_best(a: list[float], lo: list[float], hi: list[float]) -> float:
+    """max over the box lo <= u <= hi of a^T u: float(np.maximum(a * lo, a * hi).sum()) on floats,
+    bitwise (np.maximum's NaN when either product is NaN, and the sum left to right, numpy's order
+    for m < 8; tests/safety/test_filter_fast_paths.py)."""
+    out = 0.0
+    for i in range(len(a)):
+        x, y = a[i] * lo[i], a[i] * hi[i]
+        t = x if x > y else (y if y >= x else math.nan)
+        out = t if i == 0 else out + t
+    return out
 
 
 def pair_infeasible(p: SmallQP, tol: float) -> bool:
@@ -152,6 +177,19 @@ def pair_infeasible(p: SmallQP, tol: float) -> bool:
         if best - ((1.0 - t) * h0 + t * h1) < -2.0 * tol * (sum(abs(cj) for cj in c) + 1.0):
             return True
     return False
+
+
+def guess_modes(p: SmallQP, u: np.ndarray) -> list[tuple[tuple[int, ...], int]]:  # u [m]
+    """Modes to try first from a point u that breaks some hard rows (the answer before they were added):
+    its active set with those rows as equalities; its active rows alone with them; them alone. A mode
+    is only ever a guess: solve_exact accepts it only where it meets the KKT conditions."""
+    m = len(p.r)
+    tol = 1e-9 * scale_of(p)
+    eq, pattern = mode_of_point(p, u, tol)
+    broken = [2 * m + j for j in range(len(p.h)) if float(p.G[j] @ u) < p.h[j] - tol]
+    rows = [e for e in eq if e >= 2 * m]
+    out = [tuple(sorted({*eq, *broken})), tuple(sorted({*rows, *broken})), tuple(broken)]
+    return [(e, pattern) for e in dict.fromkeys(out)]
 
 
 class ConflictAwareQP:
@@ -217,10 +255,14 @@ class ConflictAwareQP:
     def solve(self, u_ref: np.ndarray, safety: Row, u_min: np.ndarray, u_max: np.ndarray,
               perception_pi: Row | None = None, perception_eta: Row | None = None,
               w_pi: float = 1.0, w_eta: float = 1.0, q: int = 2, hard_perception: bool = False,
-              brake: np.ndarray | None = None, hard: Sequence[Row] = ()) -> QPResult:
+              brake: np.ndarray | None = None, hard: Sequence[Row] = (),
+              guess: np.ndarray | None = None) -> QPResult:
         """One tick. `brake` is the model's fail-safe input for when the hard rows cannot be
         met (None: the box vertex that maximises A_s u); `hard`: the further hard rows (at most
-        max_hard; those whose b is not finite are inactive)."""
+        max_hard; those whose b is not finite are inactive). `guess` [m]: a point whose active set,
+        with the rows it breaks, is tried first (the answer without the further rows, which
+        filter_input has): when it meets the KKT conditions it is the answer (the optimum is unique),
+        and proxsuite's cold solve (0.5-1 ms) is skipped."""
         t0 = time.perf_counter()
         m = self.m
         if len(hard) > self.max_hard:
@@ -228,27 +270,30 @@ class ConflictAwareQP:
         active = [i for i, r in enumerate(hard) if math.isfinite(r.b)]
         u_ref = np.asarray(u_ref, dtype=np.float64)
         A_s = np.asarray(safety.A, dtype=np.float64)
+        u_min = np.asarray(u_min, dtype=np.float64)
+        u_max = np.asarray(u_max, dtype=np.float64)
+        # m is 2 to 4: the closed-form path works on lists of floats (numpy's per-call cost dominates)
+        a_l, lo_l, hi_l = A_s.tolist(), u_min.tolist(), u_max.tolist()
         # 1. Is the hard row attainable within the box at all?
-        best = float(np.maximum(A_s * u_min, A_s * u_max).sum())
+        best = box_best(a_l, lo_l, hi_l)
         if best < safety.b - FEAS_TOL * max(1.0, abs(safety.b)):
             u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
             return self._fallback(u, A_s, safety.b, "safety_infeasible", t0, hard=hard, active=active)
         # 2. The QP: in closed form with the safety row alone, else proxsuite
         if self.closed_form and perception_pi is None and perception_eta is None and not active:
-            u, lam, mu_plus, mu_minus = project_on_row_and_box(u_ref, A_s, float(safety.b),
-                                                              np.asarray(u_min, dtype=np.float64),
-                                                              np.asarray(u_max, dtype=np.float64))
-            if not (np.isfinite(u).all() and math.isfinite(lam)):  # a NaN input: never "ok", brake
+            u_l, lam, mu_plus, mu_minus = _project_floats(u_ref.tolist(), a_l, float(safety.b), lo_l, hi_l)
+            u = np.array(u_l)
+            if not (all(math.isfinite(c) for c in u_l) and math.isfinite(lam)):  # a NaN input: never "ok", brake
                 u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
                 return self._fallback(u, A_s, safety.b, "solver_failed", t0, hard=hard)
             return QPResult(u=u, delta_pi=0.0, delta_eta=0.0, lambda_s=lam, lambda_pi=0.0, lambda_eta=0.0,
-                            mu_plus=mu_plus, mu_minus=mu_minus, nu_pi=0.0, nu_eta=0.0, status="ok", iterations=0,
-                            solve_ms=(time.perf_counter() - t0) * 1e3, safety_residual=float(A_s @ u - safety.b),
-                            extra={"closed_form": True}, lambda_hard=np.zeros(len(hard)),
-                            hard_residuals=np.zeros(len(hard)))
+                            mu_plus=np.array(mu_plus), mu_minus=np.array(mu_minus), nu_pi=0.0, nu_eta=0.0,
+                            status="ok", iterations=0, solve_ms=(time.perf_counter() - t0) * 1e3,
+                            safety_residual=float(A_s @ u - safety.b), extra={"closed_form": True},
+                            lambda_hard=np.zeros(len(hard)), hard_residuals=np.zeros(len(hard)))
         if self.method != "proxsuite":
             return self._solve_exact(u_ref, safety, hard, active, u_min, u_max, perception_pi, perception_eta,
-                                     w_pi, w_eta, q, hard_perception, brake, t0)
+                                     w_pi, w_eta, q, hard_perception, brake, t0, guess)
         return self._solve_proxsuite(u_ref, safety, hard, active, u_min, u_max, perception_pi, perception_eta,
                                      w_pi, w_eta, q, hard_perception, brake, t0)
 
@@ -367,7 +412,8 @@ class ConflictAwareQP:
     def _solve_exact(self, u_ref: np.ndarray, safety: Row, hard: Sequence[Row], active: list[int],  # u_ref [m]
                      u_min: np.ndarray, u_max: np.ndarray,  # [m] each
                      perception_pi: Row | None, perception_eta: Row | None, w_pi: float, w_eta: float,
-                     q: int, hard_perception: bool, brake: np.ndarray | None, t0: float) -> QPResult:
+                     q: int, hard_perception: bool, brake: np.ndarray | None, t0: float,
+                     guess: np.ndarray | None = None) -> QPResult:
         """The exact answer (shared.safety.qp_exact); with method "proxsuite_kkt" proxsuite's answer
         first suggests the mode. No mode meets the KKT conditions only when the hard rows cannot be
         met together in the box: then the brake, as a failed solve."""
@@ -387,6 +433,8 @@ class ConflictAwareQP:
                                   hard=hard, active=active)
         last = self._last_mode if self._mode_key == p.key() else None
         guesses: list[tuple[tuple[int, ...], int]] = [] if last is None else [last]
+        if finite and guess is not None:
+            guesses += guess_modes(p, np.asarray(guess, dtype=np.float64))
         extra: dict[str, Any] = {"exact": True}
         sol = None
         if finite and self.method == "proxsuite_kkt":
