@@ -785,9 +785,15 @@ def _write(cfg: Config, rows: list[dict], res_dir: Path, t_start: float) -> dict
 
 
 def merge(stems: list[str], res_dir: Path, out_stem: str = "case23") -> dict:
-    """One case23.json/.md from per-scene runs (each run's machine, commit, loadavg kept per part)."""
+    """One case23.json/.md from per-scene runs (each run's machine, commit, loadavg kept per part).
+    A later part's row supersedes an earlier part's row of the same (scene, experiment), in its place:
+    a rerun after a change replaces the stale row, and the part it came from names its commit."""
     parts = [json.loads(stem_path(res_dir, "case23", s).read_text()) for s in stems]
-    rows = [r for d in parts for r in d["rows"]]
+    latest: dict[tuple[str, str], dict] = {}
+    for s, d in zip(stems, parts):
+        for r in d["rows"]:
+            latest[(r["scene"], r["experiment"])] = dict(r, part=s)
+    rows = list(latest.values())  # dict order: where the key was first seen, with the last part's row
     doc = {"parts": [{k: d.get(k) for k in ("machine", "commit", "config", "wall_s", "loadavg")} | {"stem": s}
                      for s, d in zip(stems, parts)],
            "setups": {k: v for d in parts for k, v in d["setups"].items()}, "rows": rows}

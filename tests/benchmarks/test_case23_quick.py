@@ -55,3 +55,24 @@ def test_case23_merge_keeps_every_part(tmp_path: Path) -> None:
     assert set(out["setups"]) == {"side_gap", "narrow_gap_closed"}
     md = (tmp_path / "named" / "merged.md").read_text()
     assert "opened 2 s" in md and md.count("| drone_off_look |") == 4  # both tables, both scenes
+
+
+def test_case23_merge_later_part_supersedes(tmp_path: Path) -> None:
+    """A rerun part replaces the earlier row of the same (scene, experiment), in its place, and names itself."""
+    from benchmarks.case23 import merge
+
+    base = {"q": 2, "w_pi": 0.01, "perception": "off", "collisions": 0, "min_h_s": 0.05, "infeasible_qp": 0,
+            "uncertainty_reduction": 0.5, "eig_acquired": 1.0, "h_s_probe_initial": 0.0, "h_s_probe_final": 0.0,
+            "model": "unicycle", "backend": None, "task_unc_reduction": 0.5, "slack_active_frac": 0.0}
+    old = [dict(base, scene="a", experiment="uni_off", reached=False, time_to_goal_s=None, t_goal_s=None),
+           dict(base, scene="a", experiment="uni_soft", reached=True, time_to_goal_s=9.0, t_goal_s=9.0)]
+    new = [dict(base, scene="a", experiment="uni_off", reached=True, time_to_goal_s=23.6, t_goal_s=23.6)]
+    (tmp_path / "named").mkdir()
+    for stem, rows, commit in (("old", old, "c0"), ("rerun", new, "c1")):
+        doc = {"machine": "m", "commit": commit, "config": {}, "wall_s": 1.0, "loadavg": {}, "setups": {"a": {}},
+               "rows": rows}
+        (tmp_path / "named" / f"{stem}.json").write_text(json.dumps(doc))
+    out = merge(["old", "rerun"], tmp_path, "merged")
+    assert [(r["experiment"], r["reached"], r["part"]) for r in out["rows"]] == [
+        ("uni_off", True, "rerun"), ("uni_soft", True, "old")]
+    assert [p["commit"] for p in out["parts"]] == ["c0", "c1"]
