@@ -107,9 +107,14 @@ class DoubleIntegrator3D:
         speed = math.sqrt(float(v.dot(v)))  # = np.linalg.norm(v), bitwise, without its dispatch
         if speed < 1e-12:
             return np.zeros(3)
-        lo, hi = self.u_bounds(params)
-        u: np.ndarray = np.minimum(np.maximum(-v * min(params.a_max / speed, 1.0 / self.BRAKE_TAU), lo), hi)
-        return u
+        a = float(params.u_max_accel)
+        k = min(params.a_max / speed, 1.0 / self.BRAKE_TAU)
+        # np.minimum(np.maximum(-v k, -a), a) on floats (a NaN stays NaN, as numpy's): the same values
+        out = []
+        for c in (-vi * k for vi in v.tolist()):
+            c = -a if -a > c else c
+            out.append(a if a < c else c)
+        return np.array(out)
 
     def stopped(self, x: np.ndarray) -> np.ndarray:
         """x with zero velocity."""
