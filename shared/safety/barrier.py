@@ -122,6 +122,7 @@ COLD_COUNT = 20_000  # the cold cut's guess of the splats near p (a guess only: 
 DERIV_TOL = 1e-9  # the weight share the gradient and Hessian may leave out (their error is bounded)
 CACHE_DELTA = 0.03  # [m] the trajectory cache serves the points within this of where it was built
 SEGMENT_REACH = 0.3  # [m] segment_gradient_bound visits the splats within this (+ c s_max,k) of the segment
+_HESS_AT = np.array([[4, 5, 6], [5, 7, 8], [6, 8, 9]])  # the kernel's res entries of the Hessian
 SAMPLE_ERR_PAD = 1e-6  # sample_tolerance's error scale is tol (1 + this): above the kernel's stop by its rounding
 
 
@@ -275,8 +276,8 @@ class SafetyBarrier:
                 raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")
             break
         self._hint = ((p0, p1, p2), float(r[13]))
-        g = np.array([r[1], r[2], r[3]])
-        H = np.array([[r[4], r[5], r[6]], [r[5], r[7], r[8]], [r[6], r[8], r[9]]])
+        g = r[1:4].copy()
+        H = r[_HESS_AT]  # a new [3, 3] array (fancy indexing copies): ~2 us less than from nested lists
         return BarrierValue(float(r[0]), g, H, float(r[10]), int(r[11]), float(r[12]), float(r[16]), float(r[17]),
                             int(r[14]))
 
