@@ -89,7 +89,6 @@ import numpy as np
 from shared.maps.splatmap import SplatMap
 from shared.safety.barrier_cache import C_BUILDS, C_DELTA, C_HITS, C_N, C_SIZE, C_VALID
 from shared.safety.barrier_kernels import (
-    EW_EXTRA,
     RES_SIZE,
     _barrier_h_many,
     _barrier_kernel,
@@ -175,7 +174,7 @@ class _Scratch(threading.local):
     def __init__(self, cache_delta: float) -> None:
         self.idx = np.empty(4096, np.int64)
         self.rho = np.empty(4096, np.float64)
-        self.ew = np.empty(4096 + EW_EXTRA, np.float64)  # the weights, then the derivatives' block
+        self.ew = np.empty(4096, np.float64)
         self.res = np.empty(RES_SIZE, np.float64)
         # the trajectory cache (shared.safety.barrier_cache): candidate rows, their kappa_k, state
         self.crows = np.empty(4096, np.int64)
@@ -187,7 +186,7 @@ class _Scratch(threading.local):
         size = min(max(need + need // 2, 2 * len(self.idx)), n_splats + 1)
         self.idx = np.empty(size, np.int64)
         self.rho = np.empty(size, np.float64)
-        self.ew = np.empty(size + EW_EXTRA, np.float64)
+        self.ew = np.empty(size, np.float64)
         # the cache's candidates move over (the retry then takes the path it would have taken)
         n_c = int(self.cst[C_N]) if self.cst[C_VALID] > 0.0 else 0
         crows, ckap = np.empty(max(size, n_c), np.int64), np.empty(max(size, n_c), np.float64)

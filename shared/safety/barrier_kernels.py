@@ -40,26 +40,16 @@ from shared.safety.barrier_cache import (
     _gather_list,
     _moved_near,
 )
-from shared.safety.barrier_rows import (
-    DERIV_BLOCK,
-    DERIV_FIELDS,
-    _derivs_block,
-    _exact_min,
-    _far_reach,
-    _risk_min_batch,
-)
+from shared.safety.barrier_rows import _derivs_sums, _exact_min, _far_reach, _risk_min_batch
 from shared.safety.cell_kernels import _cell_box
 
 # numba's cache does not see edits of the modules compiled in here
 clear_stale_numba_cache(__file__, ("shared.safety.barrier_cache", "shared.safety.barrier_rows",
                                    "shared.safety.cell_kernels"))
 
-__all__ = ["EW_EXTRA", "_barrier_h_many", "_barrier_kernel", "_exact_min", "_risk_min_batch", "_segment_slope"]
+__all__ = ["_barrier_h_many", "_barrier_kernel", "_exact_min", "_risk_min_batch", "_segment_slope"]
 
 RES_SIZE = 20  # the kernel's result vector (see _barrier_kernel)
-# `ew` holds the weights [cap] and after them the derivative pass's packed block (DERIV_FIELDS x
-# DERIV_BLOCK): a scratch `ew` is this much longer than idx and rho
-EW_EXTRA = DERIV_FIELDS * DERIV_BLOCK
 
 
 @numba.njit(cache=True, inline="always")
@@ -93,7 +83,7 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
     are left 0 (h alone, the same h)."""
     reach = _far_reach(p0, p1, p2, lo, hi)
     step = max(cls_cell[0], 0.05)
-    cap = min(idx.shape[0], rho.shape[0], ew.shape[0] - EW_EXTRA)  # ew[cap:]: the derivatives' block
+    cap = min(idx.shape[0], rho.shape[0], ew.shape[0])
     last0, last1, last2 = cst[C_LAST], cst[C_LAST + 1], cst[C_LAST + 2]  # restored when the buffers must grow
     near = _moved_near(p0, p1, p2, cst)
     for _ in range(200):
@@ -165,50 +155,20 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             budget = deriv_tol * S - tail  # terms lighter than budget / n are left out of the derivatives
             thr = budget / n if budget > 0.0 else 0.0
             rho_drop = np.inf  # the smallest rho left out
-            # the included terms, packed DERIV_BLOCK at a time (structure of arrays in ew[cap:]),
-            # summed by the vectorised _derivs_block
-            nB = DERIV_BLOCK
-            blk = ew[cap:cap + EW_EXTRA]
-            bw0, bw1, bw2, bs00 = blk[:nB], blk[nB:2 * nB], blk[2 * nB:3 * nB], blk[3 * nB:4 * nB]
-            bs01, bs02, bs11, bs12 = blk[4 * nB:5 * nB], blk[5 * nB:6 * nB], blk[6 * nB:7 * nB], blk[7 * nB:8 * nB]
-            bs22, bv, be = blk[8 * nB:9 * nB], blk[9 * nB:10 * nB], blk[10 * nB:11 * nB]
-            t = 0
-            while t < n:
-                nb = 0
-                while t < n and nb < nB:
-                    e = ew[t]
-                    t += 1
-                    if e < thr:
-                        W += e
-                        rho_drop = min(rho_drop, rho[t - 1])
-                        continue
-                    j = idx[t - 1]
-                    n_d += 1
-                    Sd += e
-                    bw0[nb], bw1[nb], bw2[nb] = data[j, 0] - p0, data[j, 1] - p1, data[j, 2] - p2
-                    bs00[nb], bs01[nb], bs02[nb] = data[j, 3], data[j, 4], data[j, 5]
-                    bs11[nb], bs12[nb], bs22[nb] = data[j, 6], data[j, 7], data[j, 8]
-                    bv[nb], be[nb] = var[j], e
-                    nb += 1
-                if nb == 0:
+            for t in range(n):  # the included terms move to the front of idx and ew (neither is read later)
+                e = ew[t]
+                if e < thr:
+                    W += e
+                    rho_drop = min(rho_drop, rho[t])
                     continue
-                r = _derivs_block(c, bw0[:nb], bw1[:nb], bw2[:nb], bs00[:nb], bs01[:nb], bs02[:nb], bs11[:nb],
-                                  bs12[:nb], bs22[:nb], bv[:nb], be[:nb])
-                G0 += r[0]
-                G1 += r[1]
-                G2 += r[2]
-                A00 += r[3]
-                A01 += r[4]
-                A02 += r[5]
-                A11 += r[6]
-                A12 += r[7]
-                A22 += r[8]
-                B00 += r[9]
-                B01 += r[10]
-                B02 += r[11]
-                B11 += r[12]
-                B12 += r[13]
-                B22 += r[14]
+                idx[n_d] = idx[t]
+                ew[n_d] = e
+                n_d += 1
+                Sd += e
+            # their sums, vectorised (shared.safety.barrier_rows._derivs_sums)
+            r = _derivs_sums(c, idx[:n_d], ew[:n_d], data, var, p0, p1, p2)
+            G0, G1, G2, A00, A01, A02, A11, A12, A22 = r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]
+            B00, B01, B02, B11, B12, B22 = r[9], r[10], r[11], r[12], r[13], r[14]
             if rho_drop < np.inf:  # the left-out terms: m = rho + r_v + c s >= rho_drop + r_v + c s_lo
                 gb, hb = _term_bounds(rho_drop + r_v + c * s_lo, s_lo, sg_max, c)
                 g_drop = max(g_drop, gb)

@@ -8,8 +8,8 @@ cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var). A splat's
 
 - `_rho_row`: rho_i(p) for one row; `_derivs_terms`: its gradient and Hessian, closed form (the
   scalar form of shared.safety.risk.splat_risk, which the brute force
-  shared.safety.barrier.BruteForceBarrier uses over every splat); `_derivs_block`: their weighted
-  sums over a block of packed terms, vectorised;
+  shared.safety.barrier.BruteForceBarrier uses over every splat); `_derivs_sums`: their weighted
+  sums over many rows, vectorised;
 - `_min_scan`, `_exact_min`, `_risk_min_batch`: the exact min_i rho_i.
 """
 
@@ -77,29 +77,26 @@ def _derivs_terms(w0: float, w1: float, w2: float, s00: float, s01: float, s02: 
     return g0, g1, g2, h00, h01, h02, h11, h12, h22
 
 
-DERIV_BLOCK = 128  # terms per vectorised block of the derivative sums (11 fields x 8 B x 128: in L1)
-DERIV_FIELDS = 11  # w (3), cov6 (6), var, weight
-
-
-# fastmath: only reassociation and contraction (the sums vectorise: 4 terms at once), and numpy's
-# error model (a Python-style division check blocks the vectoriser). The derivative sums are not
-# part of h's certificate; their rounding stays ~1e-16 relative (tested against the brute force).
-# A term here never has w = 0: the gather computed its rho first, which raises there.
+# fastmath: only reassociation and contraction (the sums vectorise: 4 terms at once, the rows' loads
+# gathered into vectors), and numpy's error model (a Python-style division check blocks the vectoriser).
+# The derivative sums are not part of h's certificate; their rounding stays ~1e-16 relative (tested
+# against the brute force). A row here never has w = 0: the gather computed its rho first, which raises there.
 @numba.njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy")
-def _derivs_block(c: float, w0: np.ndarray, w1: np.ndarray, w2: np.ndarray,  # [n] each
-                  s00: np.ndarray, s01: np.ndarray, s02: np.ndarray, s11: np.ndarray, s12: np.ndarray,
-                  s22: np.ndarray, v: np.ndarray, e: np.ndarray
-                  ) -> tuple[float, float, float, float, float, float, float, float, float, float, float, float,
-                             float, float, float]:
+def _derivs_sums(c: float, rows: np.ndarray, e: np.ndarray, data: np.ndarray, var: np.ndarray,  # [n] x 2, [N, 9], [N]
+                 p0: float, p1: float, p2: float
+                 ) -> tuple[float, float, float, float, float, float, float, float, float, float, float, float,
+                            float, float, float]:
     """sum_t e_t grad rho_t (3), sum_t e_t hess rho_t (6, upper) and sum_t e_t grad rho_t grad rho_t^T
-    (6, upper) over the packed terms (structure of arrays: one array per field, all of length n)."""
+    (6, upper) over the rows[t] of data (mu, cov6) and var, with weights e[t]."""
     G0 = G1 = G2 = 0.0
     A00 = A01 = A02 = A11 = A12 = A22 = 0.0
     B00 = B01 = B02 = B11 = B12 = B22 = 0.0
     for t in range(e.shape[0]):
+        j = rows[t]
         et = e[t]
-        g0, g1, g2, h00, h01, h02, h11, h12, h22 = _derivs_terms(w0[t], w1[t], w2[t], s00[t], s01[t], s02[t],
-                                                                 s11[t], s12[t], s22[t], v[t], c)
+        g0, g1, g2, h00, h01, h02, h11, h12, h22 = _derivs_terms(data[j, 0] - p0, data[j, 1] - p1, data[j, 2] - p2,
+                                                                 data[j, 3], data[j, 4], data[j, 5], data[j, 6],
+                                                                 data[j, 7], data[j, 8], var[j], c)
         G0 += et * g0
         G1 += et * g1
         G2 += et * g2

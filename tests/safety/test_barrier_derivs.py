@@ -1,16 +1,15 @@
 """The fast barrier's vectorised derivative pass (shared.safety.barrier_rows._derivs_terms,
-_derivs_block; barrier_kernels packs the included terms DERIV_BLOCK at a time into the end of the
-`ew` scratch): the closed form against shared.safety.risk.splat_risk, the block sums against a
-plain sum, and evaluate's gradient and Hessian against the brute force where the terms span
-several blocks, with terms left out inside a block, and after the scratch had to grow."""
+_derivs_sums; barrier_kernels moves the included terms to the front of idx and ew): the closed
+form against shared.safety.risk.splat_risk, the sums against a plain sum, and evaluate's gradient
+and Hessian against the brute force with many terms, with terms left out among them (deriv_tol
+1e-3), and after the scratch buffers had to grow."""
 
 import numpy as np
 import pytest
 
 from benchmarks.barrier_room import room_map, states_near
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
-from shared.safety.barrier_kernels import EW_EXTRA
-from shared.safety.barrier_rows import DERIV_BLOCK, _derivs_block, _derivs_terms
+from shared.safety.barrier_rows import _derivs_sums, _derivs_terms
 from shared.safety.risk import avar_coeff, splat_risk
 
 
@@ -46,22 +45,21 @@ def test_closed_form_matches_splat_risk():
     assert np.all(np.abs(t[:, 3:] - H_up) <= 1e-11 * scale)
 
 
-@pytest.mark.parametrize("n", [1, DERIV_BLOCK - 1, DERIV_BLOCK, 2 * DERIV_BLOCK + 17])
-def test_block_sums_equal_a_plain_sum(n):
-    means, covs, var = _random_splats(n, seed=n)
+@pytest.mark.parametrize("n", [1, 3, 4, 5, 301])
+def test_sums_equal_a_plain_sum(n):
+    """Any n (the vectorised loop's remainder too), rows in any order, some weights 0."""
+    means, covs, var = _random_splats(n + 7, seed=n)
+    data = np.concatenate([means, np.stack([covs[:, a, b] for a, b in UPPER], axis=1)], axis=1)
+    rows = np.random.default_rng(n).permutation(n + 7)[:n].astype(np.int64)
     p = np.array([0.3, 0.2, -0.1])
     c = avar_coeff(0.9)
     rng = np.random.default_rng(7)
-    e = rng.uniform(0.0, 1.0, n) * (rng.uniform(size=n) < 0.8)  # weight 0: the term is left out
-    w = means - p
-    cols = [w[:, 0], w[:, 1], w[:, 2]] + [covs[:, a, b] for a, b in UPPER] + [var, e]
-    got = np.array(_derivs_block(c, *[np.ascontiguousarray(x) for x in cols]))
-    t = _terms(p, means, covs, var, c)
+    e = rng.uniform(0.0, 1.0, n) * (rng.uniform(size=n) < 0.8)
+    got = np.array(_derivs_sums(c, rows, e, data, var, *p))
+    t = _terms(p, means[rows], covs[rows], var[rows], c)
     g = t[:, :3]
-    want = np.concatenate([e @ g, e @ t[:, 3:],
-                           [e @ (g[:, a] * g[:, b]) for a, b in UPPER]])
-    mag = np.concatenate([np.abs(e) @ np.abs(g), np.abs(e) @ np.abs(t[:, 3:]),
-                          [np.abs(e) @ np.abs(g[:, a] * g[:, b]) for a, b in UPPER]])
+    want = np.concatenate([e @ g, e @ t[:, 3:], [e @ (g[:, a] * g[:, b]) for a, b in UPPER]])
+    mag = np.concatenate([e @ np.abs(g), e @ np.abs(t[:, 3:]), [e @ np.abs(g[:, a] * g[:, b]) for a, b in UPPER]])
     assert np.all(np.abs(got - want) <= 1e-13 * mag + 1e-300)
 
 
@@ -71,37 +69,37 @@ def room():
 
 
 @pytest.mark.parametrize("deriv_tol", [1e-9, 1e-3])
-def test_evaluate_over_several_blocks_within_its_bounds(room, deriv_tol):
-    """States whose derivative terms fill several blocks (n_derivs > DERIV_BLOCK, not a multiple of
-    it); deriv_tol 1e-3 leaves terms out in the middle of blocks. Gradient and Hessian within their
-    certified bounds against the float64 brute force (plus the sums' round-off)."""
+def test_evaluate_with_many_terms_within_its_bounds(room, deriv_tol):
+    """States with hundreds of derivative terms; deriv_tol 1e-3 leaves terms out among them (the
+    kept ones move to the front of the scratch). Gradient and Hessian within their certified bounds
+    against the float64 brute force (plus the sums' round-off)."""
     bf = BruteForceBarrier(room, 0.75, 50.0, 0.15)
     fast = SafetyBarrier(room, 0.75, 50.0, 0.15, tol=1e-9, deriv_tol=deriv_tol)
     pts = states_near(room, 24, seed=3, d_lo=0.05, d_hi=0.6)
-    spans = 0
+    many = 0
     for p in pts:
         a, b = bf.evaluate(p), fast.evaluate(p)
-        spans += b.n_derivs > DERIV_BLOCK and b.n_derivs % DERIV_BLOCK != 0
+        many += b.n_derivs > (200 if deriv_tol < 1e-6 else 100)
         assert abs(a.h - b.h) <= b.error_bound + 1e-13 * max(1.0, abs(a.h))
         assert np.linalg.norm(a.grad - b.grad) <= b.grad_error_bound + 1e-12 * (1.0 + np.linalg.norm(a.grad))
         assert np.linalg.norm(a.hess - b.hess, 2) <= b.hess_error_bound + 1e-11 * (1.0 + np.linalg.norm(a.hess, 2))
         if deriv_tol > 1e-6:
             assert b.n_derivs < b.n_evaluated  # terms really were left out
-    assert spans >= (len(pts) // 2 if deriv_tol < 1e-6 else 3)
+    assert many >= (len(pts) // 2 if deriv_tol < 1e-6 else 3)
 
 
 def test_a_short_scratch_grows_and_gives_the_same_values(room):
-    """An `ew` without room for the derivative block (and tiny idx, rho) is grown, and the values
-    are bitwise those of a barrier that never had to grow."""
+    """Scratch buffers too small (idx, rho, ew of 8) are grown, and the values are bitwise those of
+    a barrier that never had to grow."""
     pts = states_near(room, 6, seed=9, d_lo=0.05, d_hi=0.6)
     ref = SafetyBarrier(room, 0.75, 50.0, 0.15)
     short = SafetyBarrier(room, 0.75, 50.0, 0.15)
     sc = short._scratch
-    sc.idx, sc.rho, sc.ew = np.empty(8, np.int64), np.empty(8), np.empty(EW_EXTRA // 2)
+    sc.idx, sc.rho, sc.ew = np.empty(8, np.int64), np.empty(8), np.empty(8)
     for p in pts:
         ref._hint = short._hint = None
         a, b = ref.evaluate(p), short.evaluate(p)
         assert (a.h, a.error_bound, a.n_evaluated, a.n_derivs) == (b.h, b.error_bound, b.n_evaluated, b.n_derivs)
         np.testing.assert_array_equal(a.grad, b.grad)
         np.testing.assert_array_equal(a.hess, b.hess)
-    assert len(sc.ew) > EW_EXTRA
+    assert len(sc.ew) > 8
