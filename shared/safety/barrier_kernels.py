@@ -155,16 +155,20 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             budget = deriv_tol * S - tail  # terms lighter than budget / n are left out of the derivatives
             thr = budget / n if budget > 0.0 else 0.0
             rho_drop = np.inf  # the smallest rho left out
-            for t in range(n):  # the included terms move to the front of idx and ew (neither is read later)
-                e = ew[t]
-                if e < thr:
-                    W += e
-                    rho_drop = min(rho_drop, rho[t])
-                    continue
-                idx[n_d] = idx[t]
-                ew[n_d] = e
-                n_d += 1
-                Sd += e
+            if thr > 0.0:
+                for t in range(n):  # the included terms move to the front of idx and ew (neither is read later)
+                    e = ew[t]
+                    if e < thr:
+                        W += e
+                        rho_drop = min(rho_drop, rho[t])
+                        continue
+                    idx[n_d] = idx[t]
+                    ew[n_d] = e
+                    n_d += 1
+                    Sd += e
+            else:  # all of them (the rule near surfaces, where the tail outweighs deriv_tol): Sd is S, same order
+                n_d = n
+                Sd = S
             # their sums, vectorised (shared.safety.barrier_rows._derivs_sums)
             r = _derivs_sums(c, idx[:n_d], ew[:n_d], data, var, p0, p1, p2)
             G0, G1, G2, A00, A01, A02, A11, A12, A22 = r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]
