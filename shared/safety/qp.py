@@ -181,14 +181,14 @@ def pair_infeasible(p: SmallQP, tol: float) -> bool:
 
 def guess_modes(p: SmallQP, u: np.ndarray) -> list[tuple[tuple[int, ...], int]]:  # u [m]
     """Modes to try first from a point u that breaks some hard rows (the answer before they were added):
-    those rows alone as equalities (the answer on 49 of 55 second solves along indoor and donut loops), with
-    u's active rows, with its whole active set. Guesses only: solve_exact accepts one where it meets the KKT."""
+    its active set with those rows as equalities; its active rows alone with them; them alone. A mode
+    is only ever a guess: solve_exact accepts it only where it meets the KKT conditions."""
     m = len(p.r)
     tol = 1e-9 * scale_of(p)
     eq, pattern = mode_of_point(p, u, tol)
     broken = [2 * m + j for j in range(len(p.h)) if float(p.G[j] @ u) < p.h[j] - tol]
     rows = [e for e in eq if e >= 2 * m]
-    out = [tuple(broken), tuple(sorted({*rows, *broken})), tuple(sorted({*eq, *broken}))]
+    out = [tuple(sorted({*eq, *broken})), tuple(sorted({*rows, *broken})), tuple(broken)]
     return [(e, pattern) for e in dict.fromkeys(out)]
 
 

@@ -259,4 +259,4 @@ def test_guess_modes_hold_the_broken_rows():
                 lo=-np.full(3, 2.0), hi=np.full(3, 2.0))
     u = np.array([0.5, 0.0, 2.0])  # row 0 active, row 1 broken, hi_2 active
     modes = guess_modes(p, u)
-    assert modes == [((7,), 0), ((6, 7), 0), ((5, 6, 7), 0)]
+    assert modes == [((5, 6, 7), 0), ((6, 7), 0), ((7,), 0)]
