@@ -97,7 +97,7 @@ from shared.safety.barrier_kernels import (
     _segment_slope,
 )
 from shared.safety.lipschitz import front_of
-from shared.safety.risk import avar_coeff, log_sum_exp_min, splat_risk
+from shared.safety.risk import at_centre, avar_coeff, log_sum_exp_min, splat_risk
 from shared.safety.segment_kernels import (
     CERTIFIED,
     FAILED,
@@ -157,8 +157,19 @@ class BruteForceBarrier:
 
     def evaluate(self, p: np.ndarray) -> BarrierValue:
         rho, grad, hess = splat_risk(p, self.means, self.covs, self.pos_var, self.eps, self.r_v)
-        h, g, H = log_sum_exp_min(rho, grad, hess, self.beta)
-        return BarrierValue(h, g, H, float(rho.min()), self.n_splats, 0.0)
+        ctr = at_centre(p, self.means)
+        if not ctr.any():
+            h, g, H = log_sum_exp_min(rho, grad, hess, self.beta)
+            return BarrierValue(h, g, H, float(rho.min()), self.n_splats, 0.0)
+        # p at a splat's centre: h over every term (that one at its lower value), the derivatives over
+        # the others (renormalised, as SafetyBarrier's kernel does); the centre's weight is left out, so
+        # the derivatives' error is unbounded (no gradient exists there)
+        h = log_sum_exp_min(rho, None, None, self.beta)[0]
+        keep = ~ctr
+        g, H = np.zeros(3), np.zeros((3, 3))
+        if keep.any() and np.exp(-self.beta * (rho[keep] - rho.min())).sum() > 0.0:
+            _, g, H = log_sum_exp_min(rho[keep], grad[keep], hess[keep], self.beta)
+        return BarrierValue(h, g, H, float(rho.min()), self.n_splats, 0.0, math.inf, math.inf, int(keep.sum()))
 
     def h(self, p: np.ndarray) -> float:
         return log_sum_exp_min(self.rho(p), None, None, self.beta)[0]

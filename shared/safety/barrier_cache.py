@@ -25,7 +25,8 @@ from shared.safety.barrier_rows import _rho_row
 from shared.safety.cell_kernels import _cell_box
 
 # numba's cache does not see edits of the modules compiled in here
-clear_stale_numba_cache(__file__, ("shared.safety.barrier_rows", "shared.safety.cell_kernels"))
+clear_stale_numba_cache(__file__, ("shared.safety.barrier_rows", "shared.safety.cell_kernels",
+                                   "shared.safety.risk"))
 
 # the trajectory cache's state vector (SafetyBarrier keeps one per thread)
 C_Q0, C_CUT, C_N, C_NBOX, C_DELTA, C_VALID, C_BUILDS, C_HITS, C_LAST, C_SIZE = 0, 3, 4, 5, 6, 7, 8, 9, 10, 13

@@ -42,10 +42,11 @@ from shared.safety.barrier_cache import (
 )
 from shared.safety.barrier_rows import _derivs_sums, _exact_min, _far_reach, _risk_min_batch
 from shared.safety.cell_kernels import _cell_box
+from shared.safety.risk import CENTRE_B2
 
 # numba's cache does not see edits of the modules compiled in here
 clear_stale_numba_cache(__file__, ("shared.safety.barrier_cache", "shared.safety.barrier_rows",
-                                   "shared.safety.cell_kernels"))
+                                   "shared.safety.cell_kernels", "shared.safety.risk"))
 
 __all__ = ["_barrier_h_many", "_barrier_kernel", "_exact_min", "_risk_min_batch", "_segment_slope"]
 
@@ -63,6 +64,27 @@ def _term_bounds(m: float, s: float, sg: float, c: float) -> tuple[float, float]
         return g, np.inf
     hb = 1.0 / m + c * (2.0 * sg * sg / (m * m * s) + 4.0 * sg / (m * m))
     return g, hb
+
+
+@numba.njit(cache=True, inline="always")
+def _at_centre(p0: float, p1: float, p2: float, data: np.ndarray, j: int) -> bool:  # data [N, 9]
+    """Whether p is at row j's centre: _rho_row's b, in its float order, below CENTRE_B2."""
+    w0 = data[j, 0] - p0
+    w1 = data[j, 1] - p1
+    w2 = data[j, 2] - p2
+    at: bool = w0 * w0 + w1 * w1 + w2 * w2 < CENTRE_B2
+    return at
+
+
+@numba.njit(cache=True)
+def _count_centres(p0: float, p1: float, p2: float, n: int, idx: np.ndarray, rho: np.ndarray,  # [cap] x 2
+                   data: np.ndarray, lim: float) -> int:  # [N, 9]
+    """The gathered terms t < n at a splat's centre, among those with rho[t] <= lim."""
+    k = 0
+    for t in range(n):
+        if rho[t] <= lim and _at_centre(p0, p1, p2, data, idx[t]):
+            k += 1
+    return k
 
 
 @numba.njit(cache=True)
@@ -155,9 +177,17 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             budget = deriv_tol * S - tail  # terms lighter than budget / n are left out of the derivatives
             thr = budget / n if budget > 0.0 else 0.0
             rho_drop = np.inf  # the smallest rho left out
-            if thr > 0.0:
+            # a term at a splat's centre has no derivative: left out, its weight in W, its bounds inf.
+            # Its rho is <= -r_v (shared.safety.risk's convention), so above that no row is read.
+            n_ctr = _count_centres(p0, p1, p2, n, idx, rho, data, -r_v) if rmin <= -r_v else 0
+            if n_ctr > 0:
+                g_drop, h_drop = np.inf, np.inf
+            if thr > 0.0 or n_ctr > 0:
                 for t in range(n):  # the included terms move to the front of idx and ew (neither is read later)
                     e = ew[t]
+                    if n_ctr > 0 and rho[t] <= -r_v and _at_centre(p0, p1, p2, data, idx[t]):
+                        W += e
+                        continue
                     if e < thr:
                         W += e
                         rho_drop = min(rho_drop, rho[t])
@@ -192,6 +222,9 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             e_g = delta * (g_drop + g_norm) if delta > 0.0 else 0.0
             e_h = (delta * (h_drop + a_norm) + beta * (delta * (g_drop * g_drop + b_norm)
                                                         + e_g * (2.0 * g_norm + e_g))) if delta > 0.0 else 0.0
+        elif W > 0.0:  # every term was at a centre: no derivative at all
+            e_g = np.inf
+            e_h = np.inf
         else:
             e_g = 0.0
             e_h = 0.0

@@ -6,7 +6,8 @@ They read the grid arguments of a shared.safety.spatial_index.SpatialIndex (`gri
 cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var). A splat's row of `data`
 [N, 9] is mu (3), cov6 (6: xx xy xz yy yz zz); its position variance is var[row].
 
-- `_rho_row`: rho_i(p) for one row; `_derivs_terms`: its gradient and Hessian, closed form (the
+- `_rho_row`: rho_i(p) for one row (at a centre, b < CENTRE_B2, shared.safety.risk's lower
+  value); `_derivs_terms`: its gradient and Hessian, closed form (the
   scalar form of shared.safety.risk.splat_risk, which the brute force
   shared.safety.barrier.BruteForceBarrier uses over every splat); `_derivs_sums`: their weighted
   sums over many rows, vectorised;
@@ -22,9 +23,10 @@ import numpy as np
 
 from shared.osutil import clear_stale_numba_cache
 from shared.safety.cell_kernels import _cell_box
+from shared.safety.risk import CENTRE_B2
 
 # numba's cache does not see edits of the modules compiled in here
-clear_stale_numba_cache(__file__, ("shared.safety.cell_kernels",))
+clear_stale_numba_cache(__file__, ("shared.safety.cell_kernels", "shared.safety.risk"))
 
 
 @numba.njit(cache=True, fastmath=False, inline="always")
@@ -34,6 +36,9 @@ def _rho_row(p0: float, p1: float, p2: float, d: np.ndarray, v: np.ndarray, k: i
     w1 = d[k, 1] - p1
     w2 = d[k, 2] - p2
     b = w0 * w0 + w1 * w1 + w2 * w2
+    if b < CENTRE_B2:  # at the centre: the lower value over every direction (shared.safety.risk)
+        rc: float = -c * math.sqrt(d[k, 3] + d[k, 6] + d[k, 8] + v[k]) - r_v
+        return rc
     a = (d[k, 3] * w0 * w0 + d[k, 6] * w1 * w1 + d[k, 8] * w2 * w2
          + 2.0 * (d[k, 4] * w0 * w1 + d[k, 5] * w0 * w2 + d[k, 7] * w1 * w2))
     r: float = math.sqrt(b) - c * math.sqrt(a / b + v[k]) - r_v
@@ -80,7 +85,7 @@ def _derivs_terms(w0: float, w1: float, w2: float, s00: float, s01: float, s02: 
 # fastmath: only reassociation and contraction (the sums vectorise: 4 terms at once, the rows' loads
 # gathered into vectors), and numpy's error model (a Python-style division check blocks the vectoriser).
 # The derivative sums are not part of h's certificate; their rounding stays ~1e-16 relative (tested
-# against the brute force). A row here never has w = 0: the gather computed its rho first, which raises there.
+# against the brute force). A row here is never at a centre (b < CENTRE_B2): _barrier_kernel leaves those out.
 @numba.njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy")
 def _derivs_sums(c: float, rows: np.ndarray, e: np.ndarray, data: np.ndarray, var: np.ndarray,  # [n] x 2, [N, 9], [N]
                  p0: float, p1: float, p2: float

@@ -18,6 +18,19 @@ closed-form gradient and Hessian in p. Writing w = mu - p, b = |w|^2, q = w^T Si
     grad_p rho = -(u - c grad_w s),     hess_p rho = (I - u u^T)/m - c hess_w s
 
 (grad_p = -grad_w, hess_p = hess_w, s = sqrt(q + sigma^2)).
+
+At a splat's centre (b = |w|^2 < CENTRE_B2, p within 1e-12 m of mu_i, where u is undefined
+and 1/m, 1/b blow up) the convention is
+
+    rho_i := -c_eps sqrt(tr Sigma_i + sigma_i^2) - r_v,
+
+a certified lower value: tr Sigma_i >= lambda_max >= u^T Sigma_i u for every u, so it is <= the
+infimum of m_i - c_eps s_i - r_v over every direction and every m_i >= 0 (h_s only goes down: the
+rows brake or recover there, the robot is deep inside the splat). rho_i is not differentiable
+there: its gradient and Hessian come back 0 and the callers leave such a term out of the
+derivative sums, its weight counted as left out (the derivatives' error bound is then inf:
+shared.safety.barrier). The same b, in the same float order, decides it in every evaluator
+(the brute force here, the fast kernels' shared.safety.barrier_rows._rho_row).
 """
 
 from __future__ import annotations
@@ -31,6 +44,7 @@ import numpy as np
 from shared.maps.splatmap import quat_to_rotmat
 
 _STD_NORMAL = NormalDist()
+CENTRE_B2 = 1e-24  # [m^2] |mu_i - p|^2 below this: p is at splat i's centre (see the module docstring)
 
 
 def avar_coeff(eps: float) -> float:
@@ -84,12 +98,21 @@ def splat_risk(p: np.ndarray,  # [3]
     c = avar_coeff(eps)
     w = np.asarray(means, dtype=np.float64) - np.asarray(p, dtype=np.float64)  # [N, 3]
     b = np.einsum("ni,ni->n", w, w)
+    ctr = b < CENTRE_B2  # at a centre: the convention below, after the formula run on a safe b and w
+    any_ctr = bool(ctr.any())
+    if any_ctr:
+        w = np.where(ctr[:, None], 1.0, w)
+        b = np.where(ctr, 3.0, b)
     m = np.sqrt(b)
     Sw = np.einsum("nij,nj->ni", covs, w)
     q = np.einsum("ni,ni->n", w, Sw) / b
     s2 = q + (0.0 if pos_var is None else np.asarray(pos_var, dtype=np.float64))
     s = np.sqrt(s2)
     rho: np.ndarray = m - c * s - r_v  # [N]
+    if any_ctr:
+        tr = np.trace(np.asarray(covs, dtype=np.float64)[ctr], axis1=1, axis2=2)
+        v = 0.0 if pos_var is None else np.asarray(pos_var, dtype=np.float64)[ctr]
+        rho[ctr] = -c * np.sqrt(tr + v) - r_v
     if not derivatives:
         return rho
     u = w / m[:, None]
@@ -102,7 +125,17 @@ def splat_risk(p: np.ndarray,  # [3]
               - grad_q[:, :, None] * grad_q[:, None, :] / (4.0 * s2[:, None, None] * s[:, None, None]))
     grad = -(u - c * grad_s)
     hess = (eye - u[:, :, None] * u[:, None, :]) / m[:, None, None] - c * hess_s
+    if any_ctr:  # not differentiable there: 0, left out by the callers (BruteForceBarrier.evaluate)
+        grad[ctr] = 0.0
+        hess[ctr] = 0.0
     return rho, grad, hess
+
+
+def at_centre(p: np.ndarray, means: np.ndarray) -> np.ndarray:  # p [3], means [N, 3] -> [N] bool
+    """Whether p sits at splat i's centre (|mu_i - p|^2 < CENTRE_B2, the b of splat_risk)."""
+    w = np.asarray(means, dtype=np.float64) - np.asarray(p, dtype=np.float64)
+    ctr: np.ndarray = np.einsum("ni,ni->n", w, w) < CENTRE_B2
+    return ctr
 
 
 @overload

@@ -1,0 +1,123 @@
+"""A state exactly at a splat's centre (|mu_i - p|^2 < CENTRE_B2): rho_i := -c sqrt(tr Sigma_i +
+sigma_i^2) - r_v, a certified lower value (shared.safety.risk). Before, SafetyBarrier.evaluate,
+h_many and risk_min raised ZeroDivisionError there (so did the filter step: a crafted sim.state
+crashed the controller's tick thread) and BruteForceBarrier.evaluate returned NaN."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from benchmarks.barrier_room import room_map
+from shared.maps.splatmap import SplatMap
+from shared.params import Params
+from shared.safety.backup_shield import backup_value, shield
+from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
+from shared.safety.cbf import safety_terms
+from shared.safety.dynamics import DoubleIntegrator3D
+from shared.safety.filter import SafetyFilter
+from shared.safety.risk import CENTRE_B2, avar_coeff, splat_risk
+
+PRM = Params()
+MODEL = DoubleIntegrator3D()
+ROW = 123  # a splat of the room
+OFFSETS = (0.0, 1e-13)  # at the centre: b = 0 and b = 3e-26 < CENTRE_B2
+
+
+@pytest.fixture(scope="module")
+def room() -> SplatMap:
+    m = room_map(8000)
+    rng = np.random.default_rng(5)  # a belief's extra variance on every splat: the convention's sigma_i^2
+    return SplatMap(means=m.means, quats=m.quats, log_scales=m.log_scales, opacity_logits=m.opacity_logits,
+                    sh_dc=m.sh_dc, pos_var=rng.uniform(0.0, 1e-4, len(m)).astype(np.float32))
+
+
+@pytest.fixture(scope="module")
+def bars(room: SplatMap) -> tuple[SafetyBarrier, BruteForceBarrier]:
+    return SafetyBarrier(room, PRM.eps, PRM.beta, PRM.r_v), BruteForceBarrier(room, PRM.eps, PRM.beta, PRM.r_v)
+
+
+def _centre(room: SplatMap, off: float) -> np.ndarray:
+    return np.asarray(room.means[ROW], dtype=np.float64) + off
+
+
+def test_the_risk_at_a_centre_is_the_lower_value_over_every_direction(room: SplatMap) -> None:
+    c = avar_coeff(PRM.eps)
+    cov = room.covariances[ROW].astype(np.float64)
+    var = float(room.pos_var[ROW])  # type: ignore[index]
+    want = -c * math.sqrt(float(np.trace(cov)) + var) - PRM.r_v
+    for off in OFFSETS:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no 0/0 on the way
+            rho, g, H = splat_risk(_centre(room, off), room.means, room.covariances, room.pos_var, PRM.eps, PRM.r_v)
+        assert rho[ROW] == pytest.approx(want, rel=1e-14, abs=1e-15)
+        assert not g[ROW].any() and not H[ROW].any() and np.isfinite(rho).all()
+    # below the formula in every direction, at every distance the threshold covers (1e-12 m)
+    lam_max = float(np.linalg.eigvalsh(cov)[-1])
+    assert want <= -c * math.sqrt(lam_max + var) - PRM.r_v
+    u = np.random.default_rng(1).normal(size=(200, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    near = splat_risk(_centre(room, 0.0) - 1e-9 * u[0], room.means[ROW:ROW + 1], room.covariances[ROW:ROW + 1],
+                      room.pos_var[ROW:ROW + 1], PRM.eps, PRM.r_v, derivatives=False)  # type: ignore[index]
+    assert want <= float(near[0])
+    s_dir = np.sqrt(np.einsum("ni,ij,nj->n", u, cov, u) + var)
+    assert (want <= -c * s_dir - PRM.r_v).all()
+
+
+@pytest.mark.parametrize("off", OFFSETS)
+def test_fast_and_brute_force_agree_at_the_centre_within_the_certificate(bars, room: SplatMap, off: float) -> None:
+    fast, brute = bars
+    p = _centre(room, off)
+    v, ref = fast.evaluate(p), brute.evaluate(p)  # old code: ZeroDivisionError, NaN
+    for x in (v.h, *v.grad, *v.hess.ravel(), v.error_bound, ref.h, *ref.grad, *ref.hess.ravel()):
+        assert math.isfinite(x)
+    assert ref.h <= v.h + 1e-12 and v.h - v.error_bound <= ref.h + 1e-12
+    assert v.rho_min == pytest.approx(ref.rho_min, abs=1e-14)
+    # the centre's term has no derivative: left out, the bound says so (inf), the rest agree
+    assert v.grad_error_bound == math.inf and v.hess_error_bound == math.inf and ref.grad_error_bound == math.inf
+    np.testing.assert_allclose(v.grad, ref.grad, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(v.hess, ref.hess, rtol=1e-6, atol=1e-6)
+    fresh = SafetyBarrier(room, PRM.eps, PRM.beta, PRM.r_v)
+    assert fresh.h_many(np.stack([p, p, p + 1e-3]))[0] == pytest.approx(v.h, abs=2 * v.error_bound + 1e-12)
+    rm = fresh.risk_min(p[None, :])[0]
+    assert rm == pytest.approx(float(brute.risk_min(p[None, :])[0]), abs=1e-14)
+    t, f, _ = fresh.sample_tolerance(1e-6, 1e-3)
+    assert np.isfinite(fresh.sample_h_many(np.stack([p, p + 1e-3]), t, f)).all()
+    fs, hs, _, _, _, g, _, _ = fresh.segment_rounds(p, np.array([1.0, 0.0, 0.0]), 0.5, v.h, v.h,
+                                                    (0.1, 0.002, 0.05, 0.5, 0.25), (8, 2, 4), (0.3, 0.01, 30),
+                                                    lambda level: 1.0, np.full(1, np.nan))
+    assert np.isfinite(hs).all() and len(fs) == len(hs)
+    assert fresh.segment_gradient_bound(p, p + 0.01) > 1e6  # a centre on (or 1e-13 m off) the segment: inf or huge
+
+
+def test_next_to_the_centre_the_formula_holds_and_agrees_with_the_brute_force(bars, room: SplatMap) -> None:
+    fast, brute = bars
+    d = np.array([0.6, -0.48, 0.64])
+    for r in (1e-11, 1e-6, 1e-3):
+        p = _centre(room, 0.0) + r * d
+        assert float(np.sum((room.means[ROW] - p) ** 2)) >= CENTRE_B2
+        v, ref = fast.evaluate(p), brute.evaluate(p)
+        assert ref.h <= v.h + 1e-12 and v.h - v.error_bound <= ref.h + 1e-12
+        scale = 1.0 + float(np.abs(ref.grad).max())
+        assert np.abs(v.grad - ref.grad).max() <= v.grad_error_bound + 1e-9 * scale
+        assert math.isfinite(v.grad_error_bound)
+    # the centre is the lowest: the convention only lowers h
+    assert fast.evaluate(_centre(room, 0.0)).h <= fast.evaluate(_centre(room, 0.0) + 1e-11 * d).h
+
+
+@pytest.mark.parametrize("off", OFFSETS)
+def test_the_filter_step_at_a_centre_brakes_and_does_not_raise(bars, room: SplatMap, off: float) -> None:
+    fast, _ = bars
+    for v in (np.zeros(3), np.array([0.5, 0.0, 0.0]), np.array([0.0, -1.5, 0.3])):
+        x = MODEL.state_from(_centre(room, off))
+        x[3:6] = v
+        res = SafetyFilter(MODEL, fast, PRM).step(x, np.array([1.0, 0.0, 0.0]))  # old code: ZeroDivisionError
+        assert np.isfinite(res.u).all() and np.isfinite(res.h)
+        assert res.h < 0.0 and (res.status != "ok" or res.info["safety_mode"] in ("recovery", "brake"))
+        # the backup row's samples and the shield at that state
+        terms = safety_terms(MODEL, x, fast, PRM)
+        assert not math.isnan(terms.h_bk) and terms.h_bk < 0.0
+        assert not math.isnan(backup_value(MODEL, x, fast, PRM))
+        u, _, _ = shield(MODEL, x, np.array([1.0, 0.0, 0.0]), terms.h_bk, terms.h_cert, fast, PRM, 0.02)
+        assert np.isfinite(u).all()
