@@ -21,6 +21,21 @@ convex set is convex along a line, so its maximum on the new segment is at an en
 min h_s over it >= min over the old one - G D (G the map's gradient bound at the margin,
 shared.safety.lipschitz), and h_cert - G D >= 0 proves it (h_cert: the certified lower bound of
 the true h_bk that backup_row found, SafetyTerms.h_cert).
+
+The samples at x+ (issue 31). `backup_value` takes every value of h_s, the segment's two ends
+included, from the barrier's loose samples (shared.safety.backup_segment.sampler_of: h_E =
+sample_h_many, to SAMPLE_TOL max(|h_E|, SAMPLE_FLOOR) instead of the barrier's 1e-9 max(|h|, 1 mm)).
+The truncation only leaves positive terms of the soft-min's sum out, so (backup_segment's docstring)
+
+    h_E - err <= h_s <= h_E,   err = sample_errors(h_E) <= 1e-5 m where |h| <= 0.1 m.
+
+Every value that certifies something is the lower one, h_E - err: the early test
+(l0 + l1 - G d) / 2 >= h_margin + skip on the ends, certified_samples' interval bounds, and the
+value returned (min over the samples of h_E - err, or the certified bound below it), which the
+shield compares with min(h_bk, 0): with the old exact ends it returned min(h0, ..., h1); each lower
+value is <= the exact one, so it can only be lower by err (brake where the old one did not, never
+the other way) except where the samples themselves move. A barrier without sample_h_many keeps
+h_many (err = 0: the old values).
 """
 
 from __future__ import annotations
@@ -31,15 +46,16 @@ import math
 import numpy as np
 
 from shared.params import Params
-from shared.safety.backup_segment import certified_samples
+from shared.safety.backup_segment import SAMPLE_FLOOR, SAMPLE_TOL, certified_samples, sample_errors, sampler_of
 from shared.safety.cbf import BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SKIP, BACKUP_SLACK, BACKUP_TOL, stopping_distance
 from shared.safety.interfaces import Barrier, RelativeDegree2
 from shared.safety.lipschitz import lipschitz_of
 
 
 def backup_value(model: RelativeDegree2, x: np.ndarray, barrier: Barrier, params: Params) -> float:  # x [n]
-    """The sampled, certified h_bk of state x (as backup_row's, without the rows): the least sample
-    of h_s on the stopping segment - h_margin, or the certified bound where the budget ran out."""
+    """A certified-sampled h_bk of state x (as backup_row's, without the rows): the least LOWER value
+    h_E - err of the loose samples of h_s on the stopping segment - h_margin, or the certified bound
+    where the budget ran out (module docstring: h_E - err <= h_s <= h_E)."""
     a = min(params.a_max, params.u_max_accel)
     m = params.h_margin
     p = model.position(x)
@@ -51,13 +67,24 @@ def backup_value(model: RelativeDegree2, x: np.ndarray, barrier: Barrier, params
     vhat = v / speed
     ends = np.empty((2, 3))
     ends[0], ends[1] = p, p + vhat * d
-    h0, h1 = (float(h) for h in np.asarray(barrier.h_many(ends), dtype=np.float64).tolist())
+    sample = sampler_of(barrier)
+    if sample is None:  # no loose samples: h_many, exact (err = 0)
+        hs_end = np.asarray(barrier.h_many(ends), dtype=np.float64)
+        lows_end = hs_end
+    else:
+        s_tol, floor, scale = sample(SAMPLE_TOL, SAMPLE_FLOOR)
+        hs_end = np.asarray(barrier.sample_h_many(ends, tol=s_tol, h_floor=floor),  # type: ignore[attr-defined]
+                            dtype=np.float64)
+        lows_end = hs_end - sample_errors(hs_end, scale, floor)
+    h0, h1 = (float(h) for h in hs_end.tolist())
+    l0, l1 = (float(h) for h in lows_end.tolist())
     lip = lipschitz_of(barrier)
-    if (h0 + h1 - lip(m + BACKUP_SKIP) * d) / 2.0 >= m + BACKUP_SKIP:
-        return min(h0, h1) - m  # certified >= margin + skip everywhere on it
+    if (l0 + l1 - lip(m + BACKUP_SKIP) * d) / 2.0 >= m + BACKUP_SKIP:
+        return min(l0, l1) - m  # certified h_s >= margin + skip everywhere on it (so > 0 >= min(h_bk, 0))
+    # h0, h1: the computed values (certified_samples takes their err itself, like its own samples')
     seg = certified_samples(barrier, p, vhat, d, h0, h1, m, lip, BACKUP_TOL, BACKUP_SKIP, BACKUP_DS,
                             BACKUP_MAX_SAMPLES, BACKUP_SLACK, grid=True)
-    low = float(seg.hs.min())
+    low = float((seg.hs if seg.lows is None else seg.lows).min())
     return (low if seg.certified else min(low, seg.lower_bound)) - m
 
 
