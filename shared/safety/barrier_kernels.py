@@ -88,6 +88,33 @@ def _count_centres(p0: float, p1: float, p2: float, n: int, idx: np.ndarray, rho
 
 
 @numba.njit(cache=True)
+def _keep_off_centre(p0: float, p1: float, p2: float, n: int, idx: np.ndarray, rho: np.ndarray,  # [cap] x 2
+                     ew: np.ndarray, data: np.ndarray, thr: float, lim: float,  # [cap], [N, 9]
+                     W: float) -> tuple[int, float, float, float]:
+    """_barrier_kernel's pass that moves the terms kept in the derivatives to the front of idx and ew,
+    where some term is at a splat's centre (those have rho <= lim): they are left out, their weight
+    added to W, as the ones lighter than thr. -> (n kept, their weight, W, the smallest rho left out
+    by weight). Its own function: the usual pass (no centre) stays as it was, to the instruction."""
+    n_d = 0
+    Sd = 0.0
+    rho_drop = np.inf
+    for t in range(n):
+        e = ew[t]
+        if rho[t] <= lim and _at_centre(p0, p1, p2, data, idx[t]):
+            W += e
+            continue
+        if e < thr:
+            W += e
+            rho_drop = min(rho_drop, rho[t])
+            continue
+        idx[n_d] = idx[t]
+        ew[n_d] = e
+        n_d += 1
+        Sd += e
+    return n_d, Sd, W, rho_drop
+
+
+@numba.njit(cache=True)
 def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c: float, r_v: float,
                     tol: float, h_floor: float, n_total: int, delta2: float, deriv_tol: float,
                     s_lo: float, sg_max: float,
@@ -182,12 +209,10 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             n_ctr = _count_centres(p0, p1, p2, n, idx, rho, data, -r_v) if rmin <= -r_v else 0
             if n_ctr > 0:
                 g_drop, h_drop = np.inf, np.inf
-            if thr > 0.0 or n_ctr > 0:
+                n_d, Sd, W, rho_drop = _keep_off_centre(p0, p1, p2, n, idx, rho, ew, data, thr, -r_v, W)
+            elif thr > 0.0:
                 for t in range(n):  # the included terms move to the front of idx and ew (neither is read later)
                     e = ew[t]
-                    if n_ctr > 0 and rho[t] <= -r_v and _at_centre(p0, p1, p2, data, idx[t]):
-                        W += e
-                        continue
                     if e < thr:
                         W += e
                         rho_drop = min(rho_drop, rho[t])
