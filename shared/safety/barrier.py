@@ -52,6 +52,12 @@ and H. Both bounds are returned
 (`grad_error_bound`, `hess_error_bound`) and tested against the float64 brute force
 (tests/safety/test_barrier_surrounded.py); docs/design/maths.md derives them.
 
+At a splat's centre (|mu_i - p|^2 < shared.safety.risk.CENTRE_B2) rho_i is
+-c_eps sqrt(tr Sigma_i + sigma_i^2) - r_v, a certified lower value (shared.safety.risk), in both
+evaluators; the certificate above holds for h_s with that rho_i. Its term has no derivative: it
+is left out of the gradient and Hessian sums, its weight counted in W with G = H = inf, so both
+bounds are inf there (tests/safety/test_barrier_centre.py).
+
 The trajectory cache (issue 31 item 2). Along a trajectory (and along the backup row's samples,
 all within the stopping distance of p) the same splats are gathered again and again. The
 evaluator keeps, per thread, the candidates of one ball: every splat of class k within

@@ -24,6 +24,11 @@ the closest point on the ellipsoid in its eigenframe: x_j = e_j^2 y_j / (e_j^2 +
 root of F(t) = sum_j e_j^2 y_j^2 / (e_j^2 + t)^2 = 1 (t > 0 outside, in (-e_min^2, 0) inside);
 the gradient is the outward unit normal at x and the Hessian follows by implicit
 differentiation of F(t, y) = 1.
+
+At a splat's centre (|y|^2 < shared.safety.risk.CENTRE_B2, where the root's e_min^2 + t is 0)
+sd := -e_min - |y| (exact at y = 0; sd is 1-Lipschitz, so a lower value within 1e-12 m), with 0
+derivatives (not differentiable there); the linearised opacity form takes shared.safety.risk's
+convention, -k_i sqrt(tr A_i) - r_v.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from typing import Literal, overload
 import numpy as np
 
 from shared.maps.splatmap import SplatMap
-from shared.safety.risk import avar_coeff
+from shared.safety.risk import CENTRE_B2, avar_coeff
 
 _NEWTON_ITERS = 100
 _BISECT_ITERS = 80
@@ -135,6 +140,19 @@ def ellipsoid_signed_distance(p: np.ndarray,  # [3]
     kk = np.broadcast_to(np.asarray(k, dtype=np.float64), (len(lam),))
     e2 = kk[:, None] ** 2 * np.maximum(lam, 0.0)  # squared semi-axes
     y = np.einsum("nji,nj->ni", R, np.asarray(p, dtype=np.float64) - np.asarray(means, dtype=np.float64))
+    yy = np.einsum("ni,ni->n", y, y)
+    ctr = yy < CENTRE_B2
+    if ctr.any():  # at a centre (module docstring); the other rows as without it
+        off = ~ctr
+        sd_c = np.empty(len(lam))
+        sd_c[ctr] = -np.sqrt(e2[ctr].min(axis=1)) - np.sqrt(yy[ctr])
+        g_c, H_c = np.zeros((len(lam), 3)), np.zeros((len(lam), 3, 3))
+        if off.any() and derivatives:
+            sd_c[off], g_c[off], H_c[off] = ellipsoid_signed_distance(p, np.asarray(means)[off], None, kk[off], True,
+                                                                      (lam[off], R[off]))
+        elif off.any():
+            sd_c[off] = ellipsoid_signed_distance(p, np.asarray(means)[off], None, kk[off], False, (lam[off], R[off]))
+        return (sd_c, g_c, H_c) if derivatives else sd_c
     outside = np.sum(y * y / e2, axis=1) > 1.0
     t = _solve_t(y, e2, outside)
     den = e2 + t[:, None]
@@ -200,8 +218,12 @@ def opacity_splat_risk(p: np.ndarray, means: np.ndarray, covs: np.ndarray, opaci
     if linearised:
         w = mu - np.asarray(p, dtype=np.float64)
         b = np.einsum("ni,ni->n", w, w)
-        q = np.einsum("ni,nij,nj->n", w, cv, w) / b
-        out[keep] = np.sqrt(b) - k[keep] * np.sqrt(q) - r_v
+        ctr = b < CENTRE_B2  # at a centre: shared.safety.risk's convention
+        q = np.einsum("ni,nij,nj->n", w, cv, w) / np.where(ctr, 1.0, b)
+        lin = np.sqrt(b) - k[keep] * np.sqrt(q) - r_v
+        if ctr.any():
+            lin[ctr] = -k[keep][ctr] * np.sqrt(np.trace(cv[ctr], axis1=1, axis2=2)) - r_v
+        out[keep] = lin
     else:
         out[keep] = ellipsoid_signed_distance(p, mu, cv, k[keep], derivatives=False) - r_v
     return out

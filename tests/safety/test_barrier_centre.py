@@ -18,6 +18,7 @@ from shared.safety.cbf import safety_terms
 from shared.safety.dynamics import DoubleIntegrator3D
 from shared.safety.filter import SafetyFilter
 from shared.safety.risk import CENTRE_B2, avar_coeff, splat_risk
+from shared.safety.risk_tight import opacity_splat_risk, tight_splat_risk
 
 PRM = Params()
 MODEL = DoubleIntegrator3D()
@@ -121,3 +122,26 @@ def test_the_filter_step_at_a_centre_brakes_and_does_not_raise(bars, room: Splat
         assert not math.isnan(backup_value(MODEL, x, fast, PRM))
         u, _, _ = shield(MODEL, x, np.array([1.0, 0.0, 0.0]), terms.h_bk, terms.h_cert, fast, PRM, 0.02)
         assert np.isfinite(u).all()
+
+
+def test_the_tight_and_opacity_forms_are_finite_lower_values_at_a_centre(room: SplatMap) -> None:
+    c = avar_coeff(PRM.eps)
+    cov = room.covariances.astype(np.float64)
+    A = cov + room.pos_var.astype(np.float64)[:, None, None] * np.eye(3)  # type: ignore[union-attr]
+    lam_min = float(np.linalg.eigvalsh(A[ROW])[0])
+    for off in OFFSETS:
+        p = _centre(room, off)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # old code: 0/0 (RuntimeWarning), NaN
+            rho_t, g, H = tight_splat_risk(p, room.means, cov, room.pos_var, PRM.eps, PRM.r_v)
+            lin = opacity_splat_risk(p, room.means, cov, room.opacities, 0.1, PRM.r_v, linearised=True)
+            ex = opacity_splat_risk(p, room.means, cov, room.opacities, 0.1, PRM.r_v)
+        assert np.isfinite(rho_t).all() and np.isfinite(g).all() and np.isfinite(H).all()
+        assert rho_t[ROW] == pytest.approx(-c * math.sqrt(lam_min) - PRM.r_v - off * math.sqrt(3), abs=1e-12)
+        assert not np.isnan(lin).any() and not np.isnan(ex).any()
+        assert lin[ROW] <= ex[ROW] + 1e-12  # the linearised form stays below the exact one
+        # the other rows as without the centre row
+        others = np.arange(len(room)) != ROW
+        ref = tight_splat_risk(p, room.means[others], cov[others], room.pos_var[others], PRM.eps, PRM.r_v,  # type: ignore[index]
+                               derivatives=False)
+        np.testing.assert_array_equal(rho_t[others], ref)
