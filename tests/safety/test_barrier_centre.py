@@ -145,3 +145,27 @@ def test_the_tight_and_opacity_forms_are_finite_lower_values_at_a_centre(room: S
         ref = tight_splat_risk(p, room.means[others], cov[others], room.pos_var[others], PRM.eps, PRM.r_v,  # type: ignore[index]
                                derivatives=False)
         np.testing.assert_array_equal(rho_t[others], ref)
+
+
+def test_a_closed_loop_through_a_centre_runs_on(bars, room: SplatMap) -> None:
+    """The double integrator driven at 0.5 m/s straight through splat ROW's centre (a tick lands
+    on it) and started on it: every tick returns a finite input; at the centre h < 0 and the
+    filter does not pass the nominal input through."""
+    fast, _ = bars
+    filt = SafetyFilter(MODEL, fast, PRM)
+    dt = 1.0 / PRM.control_hz
+    mu = _centre(room, 0.0)
+    x = MODEL.state_from(mu - np.array([0.5 * dt * 5, 0.0, 0.0]))
+    x[3] = 0.5
+    seen_centre = False
+    for k in range(12):
+        if k == 5:
+            x[:3] = mu  # the crafted state: exactly on the centre
+            seen_centre = True
+        res = filt.step(x, np.array([0.0, 0.0, 0.0]))
+        assert np.isfinite(res.u).all() and math.isfinite(res.h)
+        if k == 5:
+            assert res.h < 0.0 and (res.status != "ok" or res.info["safety_mode"] in ("recovery", "brake"))
+        x = MODEL.step(x, res.u, dt)
+        assert np.isfinite(x).all()
+    assert seen_centre
