@@ -36,7 +36,7 @@ from shared.safety.barrier_kernels import _barrier_h_many, _segment_slope
 
 # numba's cache does not see edits of the modules compiled in here
 clear_stale_numba_cache(__file__, ("shared.safety.barrier_kernels", "shared.safety.barrier_cache",
-                                   "shared.safety.barrier_rows", "shared.safety.cell_kernels"))
+                                   "shared.safety.barrier_rows", "shared.safety.cell_kernels", "shared.safety.risk"))
 
 CERTIFIED, OUT_OF_BUDGET, NEED_LEVEL, GROW, FAILED = 1, 2, 3, 4, 5
 # st[...]: the state kept between calls
