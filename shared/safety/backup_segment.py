@@ -52,6 +52,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
 
 from shared.safety.interfaces import Barrier
@@ -103,7 +104,8 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
     the same result as the loop below (tests/safety/test_backup_segment_rounds.py)."""
     sample = sampler_of(barrier)
     rounds = getattr(barrier, "segment_rounds", None) if grid else None
-    if rounds is not None and sample is not None and all(math.isfinite(float(v)) for v in (*p, *vhat, d)):
+    # a sum is finite only where every term is (inf and NaN propagate); an overflow takes the loop: the same result
+    if rounds is not None and sample is not None and math.isfinite(sum(p.tolist()) + sum(vhat.tolist()) + d):
         return _numba_rounds(barrier, rounds, p, vhat, d, h0, h1, margin, lip, tol, skip, ds, max_samples, slack)
     lip = segment_lipschitz(barrier, p, p + d * vhat, lip)
     if sample is None:  # a barrier without loose samples: its h_many, taken as exact (as before)
@@ -157,6 +159,15 @@ def sample_errors(hs: np.ndarray, scale: float, floor: float) -> np.ndarray:  # 
     return out
 
 
+@numba.njit(cache=True)
+def _lower_values(hs: np.ndarray, scale: float, floor: float) -> np.ndarray:  # [K] -> [K]
+    """hs - sample_errors(hs, scale, floor) in one call (the same float operations: the same bits)."""
+    out = np.empty(len(hs))
+    for i in range(len(hs)):
+        out[i] = hs[i] - scale * max(abs(hs[i]), floor)
+    return out
+
+
 _LEVEL_TABLES: weakref.WeakKeyDictionary[Any, np.ndarray] = weakref.WeakKeyDictionary()
 LEVEL_TABLE_SIZE = 256  # levels LEVEL_STEP apart below LEVEL_TOP (grown when one falls below)
 
@@ -176,7 +187,7 @@ def _numba_rounds(barrier: Barrier, rounds: Callable[..., Any], p: np.ndarray, v
         p, vhat, d, h0, h1, (margin, tol, skip, slack, ds), (max_samples, MAX_ROUNDS, SPLIT_MAX),
         (LEVEL_TOP, LEVEL_STEP, top_index), lip, tab, sample)
     _LEVEL_TABLES[barrier] = tab
-    lows = hs - sample_errors(hs, sample[2], sample[1])
+    lows = _lower_values(hs, sample[2], sample[1])
     if certified:
         return SegmentSamples(fs, hs, n_eval, True, lb, g, lows)
     tight = lip if g_seg == math.inf else (lambda level: min(lip(level), g_seg))
@@ -225,7 +236,35 @@ def target_of(h_min: float, margin: float, tol: float, slack: float) -> float:
 
 def local_minima(hs: np.ndarray, band: float, max_rows: int) -> list[int]:
     """Indices of the local minima of the samples within `band` of the lowest, lowest first,
-    at most max_rows of them; the last sample (f = 1, the stopping point) always included."""
+    at most max_rows of them; the last sample (f = 1, the stopping point) always included.
+    (One numba call, `_minima`: the numpy form, `local_minima_numpy`, cost ~14 us a call in array
+    set-up on the 10-100 samples of a segment; the same indices, ties in the same order.)"""
+    out: list[int] = _minima(np.ascontiguousarray(hs, dtype=np.float64), float(band), int(max_rows)).tolist()
+    if len(hs) - 1 not in out:
+        out.append(len(hs) - 1)
+    return out
+
+
+@numba.njit(cache=True)
+def _minima(hs: np.ndarray, band: float, max_rows: int) -> np.ndarray:  # [K] -> the minima, lowest first
+    k = len(hs)
+    if k == 0:
+        return np.empty(0, np.int64)
+    level = hs.min() + band
+    idx = np.empty(k, np.int64)
+    n = 0
+    for i in range(k):
+        h = hs[i]
+        if (i == 0 or h <= hs[i - 1]) and (i == k - 1 or h < hs[i + 1]) and h <= level:  # a plateau: its last
+            idx[n] = i
+            n += 1
+    idx = idx[:n]
+    order = np.argsort(hs[idx], kind="mergesort")  # stable, as np.argsort(kind="stable")
+    return idx[order][:max(max_rows, 0)]
+
+
+def local_minima_numpy(hs: np.ndarray, band: float, max_rows: int) -> list[int]:
+    """local_minima in numpy (the reference of tests/safety/test_backup_segment_minima.py)."""
     k = len(hs)
     left = np.empty(k, dtype=bool)
     right = np.empty(k, dtype=bool)

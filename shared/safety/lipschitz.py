@@ -246,12 +246,42 @@ LEVEL_TOP = 0.3  # [m] levels above this use this one (its G is near the far-fie
 
 def lipschitz_of(barrier: Any) -> Callable[[float], float]:
     """level -> G(level rounded down to LEVEL_STEP, at most LEVEL_TOP): the bound the backup
-    certificate and the planner use (a few dozen levels at most, each cached on the front)."""
+    certificate and the planner use (a few dozen levels at most, each cached on the front).
+
+    One function per barrier (cached while it lives), which keeps the levels it was asked for: a
+    barrier's front (front_of: per index, for the index's lifetime), c and r_v are fixed when it is
+    made, so G at a level is too; ~3 us a call through gradient_bound, ~0.1 us from the memo (the
+    filter step asks 3-5 times: h_margin, h_margin + skip, the samples' targets)."""
+    try:
+        got = _LIPS.get(barrier)
+    except TypeError:  # not weak-referenceable: no cache
+        return _level_bound(lambda: barrier)
+    if got is None:  # the cached one holds the barrier weakly (a strong reference would keep it alive)
+        got = _LIPS[barrier] = _level_bound(weakref.ref(barrier))
+    return got
+
+
+_LIPS: weakref.WeakKeyDictionary[Any, Callable[[float], float]] = weakref.WeakKeyDictionary()
+LIP_MEMO = 4096  # levels kept per barrier (a tick's targets are continuous: beyond this, computed)
+
+
+def _level_bound(barrier_of: Callable[[], Any]) -> Callable[[float], float]:
+    memo: dict[float, float] = {}
+
     def lip(level: float) -> float:
+        got = memo.get(level)
+        if got is not None:
+            return got
         if not math.isfinite(level):
             return math.inf
         q = math.floor(min(level, LEVEL_TOP) / LEVEL_STEP + 1e-9) * LEVEL_STEP
-        return gradient_bound(barrier, round(q, 6))
+        barrier = barrier_of()
+        if barrier is None:  # gone: no bound (the callers brake)
+            return math.inf
+        out = gradient_bound(barrier, round(q, 6))
+        if len(memo) < LIP_MEMO:
+            memo[level] = out
+        return out
     return lip
 
 
