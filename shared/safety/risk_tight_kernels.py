@@ -6,7 +6,8 @@ the squared semi-axes e2 = k^2 lambda [N, 3] of E_k(Sigma + sigma^2 I).
 tight_rho(p, mu, R, e2, r_v, g, H, work, derivatives) returns sd(p, E) - r_v and (with
 `derivatives`) writes the gradient into g [3] and the Hessian into H [3, 3]; `work` is the
 caller's scratch, `new_work()` ([7, 3, 3]: no allocation inside). The same closed forms as
-risk_tight.ellipsoid_signed_distance, tested against it in tests/safety/test_risk_tight_kernels.py.
+risk_tight.ellipsoid_signed_distance, tested against it in tests/safety/test_risk_tight_kernels.py
+(and at a splat's centre, where both take risk_tight's convention, in tests/safety/test_barrier_centre.py).
 
 Cost, measured once over indoor_100k's splats at one point (load ~4): 0.22 us a splat for the
 value, 0.33 us with the derivatives, against 0.009 us for the linearised value. A scalar-local
@@ -22,6 +23,12 @@ import math
 
 import numba
 import numpy as np
+
+from shared.osutil import clear_stale_numba_cache
+from shared.safety.risk import CENTRE_B2
+
+# numba's cache does not see edits of the modules compiled in here
+clear_stale_numba_cache(__file__, ("shared.safety.risk",))
 
 _ITERS = 100
 
@@ -66,6 +73,12 @@ def tight_rho(p: np.ndarray, mu: np.ndarray, R: np.ndarray, e2: np.ndarray, r_v:
     Hy = work[3]
     for j in range(3):
         y[j] = (R[0, j] * (p[0] - mu[0]) + R[1, j] * (p[1] - mu[1]) + R[2, j] * (p[2] - mu[2]))
+    yy = y[0] * y[0] + y[1] * y[1] + y[2] * y[2]
+    if yy < CENTRE_B2:  # at the centre: risk_tight's convention, -e_min - |y| (e_min^2 + t would be 0)
+        if derivatives:
+            g[:] = 0.0
+            H[:, :] = 0.0
+        return -math.sqrt(min(e2[0], e2[1], e2[2])) - math.sqrt(yy) - r_v
     m2 = 0.0
     lower = -1e300
     e2min = e2[0]

@@ -19,6 +19,7 @@ from shared.safety.dynamics import DoubleIntegrator3D
 from shared.safety.filter import SafetyFilter
 from shared.safety.risk import CENTRE_B2, avar_coeff, splat_risk
 from shared.safety.risk_tight import opacity_splat_risk, tight_splat_risk
+from shared.safety.risk_tight_kernels import new_work, tight_frames, tight_rho
 
 PRM = Params()
 MODEL = DoubleIntegrator3D()
@@ -169,3 +170,17 @@ def test_a_closed_loop_through_a_centre_runs_on(bars, room: SplatMap) -> None:
         x = MODEL.step(x, res.u, dt)
         assert np.isfinite(x).all()
     assert seen_centre
+
+
+def test_the_tight_kernel_takes_the_same_value_at_a_centre(room: SplatMap) -> None:
+    cov = room.covariances[ROW:ROW + 1].astype(np.float64)
+    var = room.pos_var[ROW:ROW + 1]  # type: ignore[index]
+    k = avar_coeff(PRM.eps)
+    R, e2 = tight_frames(cov, var, k)
+    g, H, work = np.empty(3), np.empty((3, 3)), new_work()
+    for off in OFFSETS:
+        p = _centre(room, off)
+        ref = tight_splat_risk(p, room.means[ROW:ROW + 1], cov, var, PRM.eps, PRM.r_v, derivatives=False)
+        got = tight_rho(p, np.asarray(room.means[ROW], dtype=np.float64), R[0], e2[0], PRM.r_v, g, H, work, True)
+        assert got == pytest.approx(float(ref[0]), abs=1e-15)  # old code: ZeroDivisionError
+        assert not g.any() and not H.any()
