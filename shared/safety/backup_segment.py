@@ -55,8 +55,12 @@ from typing import Any
 import numba
 import numpy as np
 
+from shared.osutil import clear_stale_numba_cache
 from shared.safety.interfaces import Barrier
 from shared.safety.lipschitz import LEVEL_STEP, LEVEL_TOP
+
+# the rule for cached kernels (CONTRIBUTING); this module's kernels compile in nothing from other modules today
+clear_stale_numba_cache(__file__, ())
 
 SPLIT_MAX = 16  # pieces an interval is split into per round
 MAX_ROUNDS = 12

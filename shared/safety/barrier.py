@@ -53,7 +53,8 @@ and H. Both bounds are returned
 (tests/safety/test_barrier_surrounded.py); docs/design/maths.md derives them.
 
 At a splat's centre (|mu_i - p|^2 < shared.safety.risk.CENTRE_B2) rho_i is
--c_eps sqrt(tr Sigma_i + sigma_i^2) - r_v, a certified lower value (shared.safety.risk), in both
+-c_eps sqrt(max_j Sigma_i,jj + sigma_i^2) - r_v, the infimum over the axis directions
+(shared.safety.risk; >= -kappa_k, so the gather and the tail bound hold for it), in both
 evaluators; the certificate above holds for h_s with that rho_i. Its term has no derivative: it
 is left out of the gradient and Hessian sums, its weight counted in W with G = H = inf, so both
 bounds are inf there (tests/safety/test_barrier_centre.py).

@@ -36,8 +36,8 @@ def _rho_row(p0: float, p1: float, p2: float, d: np.ndarray, v: np.ndarray, k: i
     w1 = d[k, 1] - p1
     w2 = d[k, 2] - p2
     b = w0 * w0 + w1 * w1 + w2 * w2
-    if b < CENTRE_B2:  # at the centre: the lower value over every direction (shared.safety.risk)
-        rc: float = -c * math.sqrt(d[k, 3] + d[k, 6] + d[k, 8] + v[k]) - r_v
+    if b < CENTRE_B2:  # at the centre: the axis directions' infimum (shared.safety.risk), >= -kappa_k
+        rc: float = -c * math.sqrt(max(d[k, 3], d[k, 6], d[k, 8]) + v[k]) - r_v
         return rc
     a = (d[k, 3] * w0 * w0 + d[k, 6] * w1 * w1 + d[k, 8] * w2 * w2
          + 2.0 * (d[k, 4] * w0 * w1 + d[k, 5] * w0 * w2 + d[k, 7] * w1 * w2))

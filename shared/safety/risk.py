@@ -22,11 +22,18 @@ closed-form gradient and Hessian in p. Writing w = mu - p, b = |w|^2, q = w^T Si
 At a splat's centre (b = |w|^2 < CENTRE_B2, p within 1e-12 m of mu_i, where u is undefined
 and 1/m, 1/b blow up) the convention is
 
-    rho_i := -c_eps sqrt(tr Sigma_i + sigma_i^2) - r_v,
+    rho_i := -c_eps sqrt(max_j Sigma_i,jj + sigma_i^2) - r_v,
 
-a certified lower value: tr Sigma_i >= lambda_max >= u^T Sigma_i u for every u, so it is <= the
-infimum of m_i - c_eps s_i - r_v over every direction and every m_i >= 0 (h_s only goes down: the
-rows brake or recover there, the robot is deep inside the splat). rho_i is not differentiable
+the formula's infimum over the three axis directions u = e_j (u^T Sigma_i u = Sigma_i,jj) at m_i = 0:
+deep inside the splat (h_s < -r_v there: the rows brake or recover). Why not the infimum over every
+direction (lambda_max) or the trace: the fast kernels' gather and tail bound rely on
+rho_i >= |mu_i - p| - kappa_k, kappa_k = c_eps s_max,k + r_v with s_max,k^2 >= lambda_max +
+sigma^2 over class k (shared.safety.barrier), and max_j Sigma_jj <= lambda_max keeps that, where the
+trace (up to 3 lambda_max) did not: the first form took it, and a review found the fast h 1.6 mm
+above the brute force at a centre beside a larger splat, its bound 5e-11
+(tests/safety/test_barrier_centre.py). lambda_max itself would keep it too, but its evaluation in the
+gather's innermost loop cost evaluate 11-15% (a Jacobi solve inlined there, even never taken:
+measured alone); the diagonal costs nothing. rho_i is not differentiable
 there: its gradient and Hessian come back 0 and the callers leave such a term out of the
 derivative sums, its weight counted as left out (the derivatives' error bound is then inf:
 shared.safety.barrier). The same b, in the same float order, decides it in every evaluator
@@ -78,6 +85,13 @@ def map_covariance_upper(quats: np.ndarray, log_scales: np.ndarray, chunk: int =
     return out
 
 
+def centre_variance(covs: np.ndarray) -> np.ndarray:  # [K, 3, 3] -> [K]
+    """The largest diagonal entry of each covariance: u^T Sigma u over the axis directions at most
+    (the convention at a centre, module docstring)."""
+    out: np.ndarray = np.asarray(covs, dtype=np.float64).diagonal(axis1=1, axis2=2).max(axis=1)
+    return out
+
+
 @overload
 def splat_risk(p: np.ndarray, means: np.ndarray, covs: np.ndarray, pos_var: np.ndarray | None,
                eps: float, r_v: float, derivatives: Literal[False]) -> np.ndarray: ...
@@ -110,9 +124,9 @@ def splat_risk(p: np.ndarray,  # [3]
     s = np.sqrt(s2)
     rho: np.ndarray = m - c * s - r_v  # [N]
     if any_ctr:
-        tr = np.trace(np.asarray(covs, dtype=np.float64)[ctr], axis1=1, axis2=2)
+        dmax = centre_variance(np.asarray(covs, dtype=np.float64)[ctr])
         v = 0.0 if pos_var is None else np.asarray(pos_var, dtype=np.float64)[ctr]
-        rho[ctr] = -c * np.sqrt(tr + v) - r_v
+        rho[ctr] = -c * np.sqrt(dmax + v) - r_v
     if not derivatives:
         return rho
     u = w / m[:, None]

@@ -28,7 +28,7 @@ differentiation of F(t, y) = 1.
 At a splat's centre (|y|^2 < shared.safety.risk.CENTRE_B2, where the root's e_min^2 + t is 0)
 sd := -e_min - |y| (exact at y = 0; sd is 1-Lipschitz, so a lower value within 1e-12 m), with 0
 derivatives (not differentiable there); the linearised opacity form takes shared.safety.risk's
-convention, -k_i sqrt(tr A_i) - r_v.
+convention, -k_i sqrt(max_j A_i,jj) - r_v.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from typing import Literal, overload
 import numpy as np
 
 from shared.maps.splatmap import SplatMap
-from shared.safety.risk import CENTRE_B2, avar_coeff
+from shared.safety.risk import CENTRE_B2, avar_coeff, centre_variance
 
 _NEWTON_ITERS = 100
 _BISECT_ITERS = 80
@@ -222,7 +222,7 @@ def opacity_splat_risk(p: np.ndarray, means: np.ndarray, covs: np.ndarray, opaci
         q = np.einsum("ni,nij,nj->n", w, cv, w) / np.where(ctr, 1.0, b)
         lin = np.sqrt(b) - k[keep] * np.sqrt(q) - r_v
         if ctr.any():
-            lin[ctr] = -k[keep][ctr] * np.sqrt(np.trace(cv[ctr], axis1=1, axis2=2)) - r_v
+            lin[ctr] = -k[keep][ctr] * np.sqrt(centre_variance(cv[ctr])) - r_v
         out[keep] = lin
     else:
         out[keep] = ellipsoid_signed_distance(p, mu, cv, k[keep], derivatives=False) - r_v

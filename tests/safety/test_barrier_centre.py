@@ -1,7 +1,8 @@
-"""A state exactly at a splat's centre (|mu_i - p|^2 < CENTRE_B2): rho_i := -c sqrt(tr Sigma_i +
-sigma_i^2) - r_v, a certified lower value (shared.safety.risk). Before, SafetyBarrier.evaluate,
-h_many and risk_min raised ZeroDivisionError there (so did the filter step: a crafted sim.state
-crashed the controller's tick thread) and BruteForceBarrier.evaluate returned NaN."""
+"""A state exactly at a splat's centre (|mu_i - p|^2 < CENTRE_B2): rho_i := -c sqrt(max_j Sigma_i,jj +
+sigma_i^2) - r_v, the infimum over the axis directions, >= the gather's -kappa_k (shared.safety.risk).
+Before, SafetyBarrier.evaluate, h_many and risk_min raised ZeroDivisionError there (so did the
+filter step: a crafted sim.state crashed the controller's tick thread) and BruteForceBarrier.evaluate
+returned NaN."""
 
 import math
 import warnings
@@ -44,27 +45,57 @@ def _centre(room: SplatMap, off: float) -> np.ndarray:
     return np.asarray(room.means[ROW], dtype=np.float64) + off
 
 
-def test_the_risk_at_a_centre_is_the_lower_value_over_every_direction(room: SplatMap) -> None:
+def test_the_risk_at_a_centre_is_the_axis_directions_infimum(room: SplatMap) -> None:
     c = avar_coeff(PRM.eps)
     cov = room.covariances[ROW].astype(np.float64)
     var = float(room.pos_var[ROW])  # type: ignore[index]
-    want = -c * math.sqrt(float(np.trace(cov)) + var) - PRM.r_v
+    lam_max = float(np.linalg.eigvalsh(cov)[-1])
+    want = -c * math.sqrt(float(np.diag(cov).max()) + var) - PRM.r_v
     for off in OFFSETS:
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # no 0/0 on the way
             rho, g, H = splat_risk(_centre(room, off), room.means, room.covariances, room.pos_var, PRM.eps, PRM.r_v)
         assert rho[ROW] == pytest.approx(want, rel=1e-14, abs=1e-15)
         assert not g[ROW].any() and not H[ROW].any() and np.isfinite(rho).all()
-    # below the formula in every direction, at every distance the threshold covers (1e-12 m)
-    lam_max = float(np.linalg.eigvalsh(cov)[-1])
-    assert want <= -c * math.sqrt(lam_max + var) - PRM.r_v
-    u = np.random.default_rng(1).normal(size=(200, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    near = splat_risk(_centre(room, 0.0) - 1e-9 * u[0], room.means[ROW:ROW + 1], room.covariances[ROW:ROW + 1],
-                      room.pos_var[ROW:ROW + 1], PRM.eps, PRM.r_v, derivatives=False)  # type: ignore[index]
-    assert want <= float(near[0])
-    s_dir = np.sqrt(np.einsum("ni,ij,nj->n", u, cov, u) + var)
-    assert (want <= -c * s_dir - PRM.r_v).all()
+    # the infimum over the axis directions, and never below the infimum over every direction (lambda_max):
+    # the gather's bound rho_i >= -kappa_k holds (kappa_k >= c sqrt(lambda_max + var) + r_v)
+    assert want >= -c * math.sqrt(lam_max + var) - PRM.r_v
+    axes = [-c * math.sqrt(cov[j, j] + var) - PRM.r_v for j in range(3)]
+    assert want == pytest.approx(min(axes), rel=1e-14)
+    near = [float(splat_risk(_centre(room, 0.0) - 1e-9 * e, room.means[ROW:ROW + 1], room.covariances[ROW:ROW + 1],
+                             room.pos_var[ROW:ROW + 1], PRM.eps, PRM.r_v, derivatives=False)[0])  # type: ignore[index]
+            for e in np.eye(3)]
+    assert want == pytest.approx(min(near), abs=1e-8)  # 1e-9 m off along the best axis
+
+
+def test_a_centre_beside_a_larger_splat_is_gathered() -> None:
+    """A round splat B (c s_B = 1 m) with p on its centre and a splat A three times larger (another
+    size class) whose rho is 5 cm lower: the fast h equals the brute force within its bound. With the
+    trace (sqrt(3) c s_B), B's rho fell below -kappa_B, the cut below it, and B was neither gathered
+    nor counted: the fast h read 1.6 mm high with a bound of 5e-11 (found in review; this test fails
+    on that form)."""
+    c = avar_coeff(PRM.eps)
+    s_b = 1.0 / c
+    s_a = 3.0 * s_b
+    m_a = c * s_a - c * s_b - 0.05  # rho_A = rho_B (the convention) - 0.05
+    far = np.random.default_rng(0).uniform(20, 30, (40, 3))
+    means = np.vstack([[0.0, 0.0, 0.0], [m_a, 0.0, 0.0], far]).astype(np.float32)
+    n = len(means)
+    ls = np.full((n, 3), math.log(0.05), np.float32)
+    ls[0], ls[1] = math.log(s_b), math.log(s_a)
+    m = SplatMap(means=means, quats=np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)), log_scales=ls,
+                 opacity_logits=np.full(n, 5.0, np.float32), sh_dc=np.zeros((n, 3), np.float32))
+    p = m.means[0].astype(np.float64)
+    brute = BruteForceBarrier(m, PRM.eps, PRM.beta, PRM.r_v)
+    fast = SafetyBarrier(m, PRM.eps, PRM.beta, PRM.r_v)
+    rho = brute.rho(p)
+    assert rho[0] == pytest.approx(-c * s_b - PRM.r_v, rel=1e-6)  # float32 scales: the convention's value
+    h_b = brute.h(p)
+    v = fast.evaluate(p)
+    assert v.h <= h_b + v.error_bound + 1e-12 and v.h >= h_b - 1e-9 * max(abs(h_b), 1e-3) - 1e-12
+    assert v.n_evaluated >= 2  # B is in the sum
+    assert fast.h_many(p[None, :])[0] == pytest.approx(h_b, rel=1e-9)
+    assert fast.risk_min(p[None, :])[0] == pytest.approx(float(rho.min()), rel=1e-12)
 
 
 @pytest.mark.parametrize("off", OFFSETS)
