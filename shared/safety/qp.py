@@ -90,7 +90,7 @@ def best_safety_input(A_s: np.ndarray, lo: np.ndarray, hi: np.ndarray,  # [m] ea
     """argmax_{lo <= u <= hi} A_s u (a box vertex); components with no effect take `fallback`."""
     scale = float(np.abs(A_s).max()) if A_s.size else 0.0
     u = np.where(A_s > 0, hi, lo)
-    tiny = np.abs(A_s) <= 1e-12 * max(scale, 1e-300)
+    tiny = ~(np.abs(A_s) > 1e-12 * max(scale, 1e-300))  # and NaN: a direction not to trust
     return np.where(tiny, np.clip(fallback, lo, hi), u)
 
 
@@ -276,7 +276,7 @@ class ConflictAwareQP:
         a_l, lo_l, hi_l = A_s.tolist(), u_min.tolist(), u_max.tolist()
         # 1. Is the hard row attainable within the box at all?
         best = box_best(a_l, lo_l, hi_l)
-        if best < safety.b - FEAS_TOL * max(1.0, abs(safety.b)):
+        if not best >= safety.b - FEAS_TOL * max(1.0, abs(safety.b)):  # or NaN, a broken row: brake
             u = best_safety_input(A_s, u_min, u_max, np.zeros(m)) if brake is None else np.clip(brake, u_min, u_max)
             return self._fallback(u, A_s, safety.b, "safety_infeasible", t0, hard=hard, active=active)
         # 2. The QP: in closed form with the safety row alone, else proxsuite
