@@ -88,13 +88,13 @@ def _count_centres(p0: float, p1: float, p2: float, n: int, idx: np.ndarray, rho
 
 
 @numba.njit(cache=True)
-def _keep_off_centre(p0: float, p1: float, p2: float, n: int, idx: np.ndarray, rho: np.ndarray,  # [cap] x 2
-                     ew: np.ndarray, data: np.ndarray, thr: float, lim: float,  # [cap], [N, 9]
-                     W: float) -> tuple[int, float, float, float]:
-    """_barrier_kernel's pass that moves the terms kept in the derivatives to the front of idx and ew,
-    where some term is at a splat's centre (those have rho <= lim): they are left out, their weight
-    added to W, as the ones lighter than thr. -> (n kept, their weight, W, the smallest rho left out
-    by weight). Its own function: the usual pass (no centre) stays as it was, to the instruction."""
+def _keep_terms(p0: float, p1: float, p2: float, n: int, idx: np.ndarray, rho: np.ndarray,  # [cap] x 2
+                ew: np.ndarray, data: np.ndarray, thr: float, lim: float,  # [cap], [N, 9]
+                W: float) -> tuple[int, float, float, float]:
+    """_barrier_kernel's pass that moves the terms kept in the derivatives to the front of idx and ew:
+    the terms lighter than thr, and those at a splat's centre (which have rho <= lim; lim = -inf where
+    none is), are left out, their weight added to W. -> (n kept, their weight, W, the smallest rho left
+    out by weight)."""
     n_d = 0
     Sd = 0.0
     rho_drop = np.inf
@@ -207,20 +207,12 @@ def _barrier_kernel(p0: float, p1: float, p2: float, cut: float, beta: float, c:
             # a term at a splat's centre has no derivative: left out, its weight in W, its bounds inf.
             # Its rho is <= -r_v (shared.safety.risk's convention), so above that no row is read.
             n_ctr = _count_centres(p0, p1, p2, n, idx, rho, data, -r_v) if rmin <= -r_v else 0
-            if n_ctr > 0:
-                g_drop, h_drop = np.inf, np.inf
-                n_d, Sd, W, rho_drop = _keep_off_centre(p0, p1, p2, n, idx, rho, ew, data, thr, -r_v, W)
-            elif thr > 0.0:
-                for t in range(n):  # the included terms move to the front of idx and ew (neither is read later)
-                    e = ew[t]
-                    if e < thr:
-                        W += e
-                        rho_drop = min(rho_drop, rho[t])
-                        continue
-                    idx[n_d] = idx[t]
-                    ew[n_d] = e
-                    n_d += 1
-                    Sd += e
+            if n_ctr > 0 or thr > 0.0:  # the included terms move to the front of idx and ew (neither is read later)
+                if n_ctr > 0:
+                    g_drop, h_drop = np.inf, np.inf
+                # lim -inf: no term is at a centre (rho is finite), the centre test is never made
+                n_d, Sd, W, rho_drop = _keep_terms(p0, p1, p2, n, idx, rho, ew, data, thr,
+                                                   -r_v if n_ctr > 0 else -np.inf, W)
             else:  # all of them (the rule near surfaces, where the tail outweighs deriv_tol): Sd is S, same order
                 n_d = n
                 Sd = S

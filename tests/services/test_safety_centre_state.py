@@ -3,22 +3,17 @@ service's terms and the controller's command for it, through the wire codec, on 
 over a real router. Before the barrier's centre convention (shared.safety.risk) the service's
 terms_body raised ZeroDivisionError there (the per-state callback of the deployed loop)."""
 
-import contextlib
 import math
 
 import numpy as np
 import pytest
 
 from benchmarks.barrier_room import room_map
-from services.controller.service import ControllerConfig, ControllerService
-from services.safety.service import SafetyConfig, SafetyService, _Current
+from services.safety.service import _Current
 from shared.params import Params
 from shared.safety.spatial_index import SpatialIndex
 from shared.wire.codec import decode, encode
-from shared.wire.config import zenoh_config
-from shared.wire.keys import Keys
-from shared.wire.node import ServiceNode
-from tests.helpers_proc import router
+from tests.services.split_pair import safety_and_controller
 
 PRM = Params()
 
@@ -26,12 +21,7 @@ PRM = Params()
 @pytest.fixture(scope="module")
 def services(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("centre_state")
-    with contextlib.ExitStack() as st:
-        ep = st.enter_context(router(tmp))
-        safety_node = st.enter_context(ServiceNode("safety", Keys("r0"), zenoh_config(connect=[ep])))
-        ctl_node = st.enter_context(ServiceNode("controller", Keys("r0"), zenoh_config(connect=[ep])))
-        safety = SafetyService(SafetyConfig(connect=[ep], model="double_integrator"), safety_node)
-        ctl = ControllerService(ControllerConfig(connect=[ep], model="double_integrator"), ctl_node)
+    with safety_and_controller(tmp) as (safety, ctl):
         sm = room_map(8000)
         safety.current = _Current(4, SpatialIndex(sm), PRM, 0)
         ctl.shield_map.use(4, SpatialIndex(sm))

@@ -10,15 +10,14 @@ from h_bk = +1 mm at 1.2-3 m/s, 50 Hz; h_s is judged by brute force at every tic
 on the exact flow. Without the shield (the split loop before this change) the same loop ends in
 contact, which the test checks too."""
 
-import contextlib
 import math
 
 import numpy as np
 import pytest
 
 from benchmarks.adversarial import MODEL, SUB, dip_bound, episode_start, nominal_fn, two_minima_layout
-from services.controller.service import ControllerConfig, ControllerService
-from services.safety.service import SafetyConfig, SafetyService, _Current
+from services.controller.service import ControllerService
+from services.safety.service import SafetyService, _Current
 from shared.maps.scenes import make_scene
 from shared.params import Params
 from shared.safety.backup_shield import backup_value
@@ -26,10 +25,7 @@ from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
 from shared.safety.cbf import backup_floor
 from shared.safety.spatial_index import SpatialIndex
 from shared.wire.codec import decode, encode
-from shared.wire.config import zenoh_config
-from shared.wire.keys import Keys
-from shared.wire.node import ServiceNode
-from tests.helpers_proc import router
+from tests.services.split_pair import safety_and_controller
 
 PRM = Params()
 DT = 1.0 / PRM.control_hz
@@ -40,13 +36,8 @@ VERSION = 3
 @pytest.fixture(scope="module")
 def services(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("split_shield")
-    with contextlib.ExitStack() as st:
-        ep = st.enter_context(router(tmp))
-        safety_node = st.enter_context(ServiceNode("safety", Keys("r0"), zenoh_config(connect=[ep])))
-        ctl_node = st.enter_context(ServiceNode("controller", Keys("r0"), zenoh_config(connect=[ep])))
-        safety = SafetyService(SafetyConfig(connect=[ep], model="double_integrator"), safety_node)
-        ctl = ControllerService(ControllerConfig(connect=[ep], model="double_integrator"), ctl_node)
-        yield safety, ctl
+    with safety_and_controller(tmp) as pair:
+        yield pair
 
 
 def _use_map(safety: SafetyService, ctl: ControllerService, sm, version: int, ctl_version: int | None) -> None:
