@@ -220,8 +220,13 @@ def test_page_draws_the_plan_and_the_trapped_banner(stack: Any, tmp_path) -> Non
 
         # a newer version replaces it; an older one is ignored
         line2 = [[p[0], -p[1], p[2]] for p in line]
-        node.publish(KEYS.plan_path, "plan.path", plan(2, line2))
-        b.wait_for("dashboard.state.plan.plan_version === 2", 5, "plan v2 in the page")
+        # (published until seen, as v1 above: a plan record is best effort on the bus; a page that missed
+        # one catches up from GET /plan when telemetry names a newer plan_version)
+        def v2_seen() -> bool:
+            node.publish(KEYS.plan_path, "plan.path", plan(2, line2))
+            return bool(b.eval("dashboard.state.plan.plan_version === 2"))
+
+        wait_until(v2_seen, 10, "plan v2 in the page", interval=0.2)
         decided = "[dashboard.state.plan.plan_kind, dashboard.state.plan.viewpoint, dashboard.state.plan.look_yaw]"
         assert b.eval(decided) == ["look_then_pass", [0.5, 0.5, 0.6], 0.5]
         b.wait_for("document.getElementById('plan-info').textContent.includes('look_then_pass | the passage is "
