@@ -54,15 +54,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import numba
 import numpy as np
 
-from shared.osutil import clear_stale_numba_cache
 from shared.safety.interfaces import Barrier
 from shared.safety.lipschitz import LEVEL_STEP, LEVEL_TOP
-
-# the rule for cached kernels (CONTRIBUTING); this module's kernels compile in nothing from other modules today
-clear_stale_numba_cache(__file__, ())
+from shared.safety.segment_kernels import _lower_values, _minima
 
 SPLIT_MAX = 16  # pieces an interval is split into per round
 MAX_ROUNDS = 12
@@ -165,15 +161,6 @@ def sample_errors(hs: np.ndarray, scale: float, floor: float) -> np.ndarray:  # 
     return out
 
 
-@numba.njit(cache=True)
-def _lower_values(hs: np.ndarray, scale: float, floor: float) -> np.ndarray:  # [K] -> [K]
-    """hs - sample_errors(hs, scale, floor) in one call (the same float operations: the same bits)."""
-    out = np.empty(len(hs))
-    for i in range(len(hs)):
-        out[i] = hs[i] - scale * max(abs(hs[i]), floor)
-    return out
-
-
 _LEVEL_TABLES: weakref.WeakKeyDictionary[Any, np.ndarray] = weakref.WeakKeyDictionary()
 LEVEL_TABLE_SIZE = 256  # levels LEVEL_STEP apart below LEVEL_TOP (grown when one falls below)
 
@@ -249,24 +236,6 @@ def local_minima(hs: np.ndarray, band: float, max_rows: int) -> list[int]:
     if len(hs) - 1 not in out:
         out.append(len(hs) - 1)
     return out
-
-
-@numba.njit(cache=True)
-def _minima(hs: np.ndarray, band: float, max_rows: int) -> np.ndarray:  # [K] -> the minima, lowest first
-    k = len(hs)
-    if k == 0:
-        return np.empty(0, np.int64)
-    level = hs.min() + band
-    idx = np.empty(k, np.int64)
-    n = 0
-    for i in range(k):
-        h = hs[i]
-        if (i == 0 or h <= hs[i - 1]) and (i == k - 1 or h < hs[i + 1]) and h <= level:  # a plateau: its last
-            idx[n] = i
-            n += 1
-    idx = idx[:n]
-    order = np.argsort(hs[idx], kind="mergesort")  # stable, as np.argsort(kind="stable")
-    return idx[order][:max(max_rows, 0)]
 
 
 def local_minima_numpy(hs: np.ndarray, band: float, max_rows: int) -> list[int]:

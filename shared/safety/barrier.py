@@ -118,6 +118,8 @@ from shared.safety.segment_kernels import (
     S_LEVEL_IDX,
     S_N_EVAL,
     ST_SIZE,
+    _lower_values,
+    _minima,
     _segment_rounds,
 )
 from shared.safety.spatial_index import SpatialIndex
@@ -319,6 +321,10 @@ class SafetyBarrier:
         self.segment_gradient_bound(p, p + 0.01)
         self.segment_rounds(p, np.array([1.0, 0.0, 0.0]), 0.5, 1.0, 1.0, (0.1, 0.002, 0.05, 0.5, 0.25), (8, 2, 4),
                             (0.3, 0.01, 30), lambda level: 1.0, np.full(1, np.nan))
+        # the backup row's two small kernels on the samples (backup_segment): the first call of each
+        # in a process loads it from numba's cache, 10-15 ms, on the first tick near a surface
+        _lower_values(np.zeros(2), 1e-4, H_FLOOR)
+        _minima(np.zeros(3), 0.05, 6)
         front_of(self)
         self._hint = hint
         return time.perf_counter() - t0

@@ -67,6 +67,34 @@ def _lower(h: float, err_scale: float, h_floor: float) -> float:
 
 
 @numba.njit(cache=True)
+def _lower_values(hs: np.ndarray, scale: float, floor: float) -> np.ndarray:  # [K] -> [K]
+    """backup_segment's hs - sample_errors(hs, scale, floor) in one call (the same float operations: the same bits)."""
+    out = np.empty(len(hs))
+    for i in range(len(hs)):
+        out[i] = hs[i] - scale * max(abs(hs[i]), floor)
+    return out
+
+
+@numba.njit(cache=True)
+def _minima(hs: np.ndarray, band: float, max_rows: int) -> np.ndarray:  # [K] -> the minima, lowest first
+    """backup_segment.local_minima's loop: the samples' local minima within band of the lowest."""
+    k = len(hs)
+    if k == 0:
+        return np.empty(0, np.int64)
+    level = hs.min() + band
+    idx = np.empty(k, np.int64)
+    n = 0
+    for i in range(k):
+        h = hs[i]
+        if (i == 0 or h <= hs[i - 1]) and (i == k - 1 or h < hs[i + 1]) and h <= level:  # a plateau: its last
+            idx[n] = i
+            n += 1
+    idx = idx[:n]
+    order = np.argsort(hs[idx], kind="mergesort")  # stable, as np.argsort(kind="stable")
+    return idx[order][:max(max_rows, 0)]
+
+
+@numba.njit(cache=True)
 def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: float, d: float,
                     h0: float, h1: float, margin: float, tol: float, skip: float, slack: float, ds: float,
                     err_scale: float, max_samples: int, max_rounds: int, split_max: int, reach: float,
