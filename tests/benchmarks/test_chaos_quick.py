@@ -1,5 +1,5 @@
-"""benchmarks/chaos.py, short (issue 14 item 7, issue 33): 40 s on the tiny scene with a fault
-every 4-6 s, one of each kind (kill, stop, disk_full on the log dir's own tmpfs, an impossible
+"""benchmarks/chaos.py, short (issue 14 item 7, issue 33): 25 s on the tiny scene with a fault
+every 2-3 s, one of each kind (kill, stop, disk_full on the log dir's own tmpfs, an impossible
 state file); the JSON has the summary fields and every fault with its outcome; no collision, no
 lost goal, the supervisor never exits, the simulator refuses the state file."""
 
@@ -18,8 +18,8 @@ FIELDS = ("duration_s", "faults_injected", "collisions", "goals_completed", "los
 @pytest.mark.slow
 def test_chaos_short(tmp_path):
     out = tmp_path / "chaos.json"
-    p = subprocess.run([sys.executable, "-m", "benchmarks.chaos", "--duration-s", "40", "--scene", "tiny",
-                        "--fault-every", "4,6", "--stop-s", "1,2", "--disk-full-s", "2,3", "--disk-mb", "160",
+    p = subprocess.run([sys.executable, "-m", "benchmarks.chaos", "--duration-s", "25", "--scene", "tiny",
+                        "--fault-every", "2,3", "--stop-s", "1,2", "--disk-full-s", "2,3", "--disk-mb", "160",
                         "--log-dir", str(tmp_path / "logs"), "--out", str(out)],
                        cwd=ROOT, env=child_env(), capture_output=True, text=True, timeout=420)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
