@@ -5,6 +5,8 @@ four robots on head-on and crossing paths never touch (ground truth at every ste
 their goals (no deadlock)."""
 
 import math
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import pytest
@@ -295,9 +297,15 @@ def test_eight_way_swap_never_touches_and_arrives_in_bounded_time():
     starts, goals = fleet_case("swap8")
     t_free = free_flight_time(starts[0], goals[0])  # the same distance for all
     bound = [1.5 * t_free + k * SLACK_S for k in range(8)]
-    for delay in (1, 5):
-        min_gap, finals, _, arrived = fleet_loop(starts, goals, steps=int((max(bound) + 3.0) / 0.02),
-                                                 delay_ticks=delay)
+    steps = int((max(bound) + 3.0) / 0.02)
+    delays = (1, 5)
+    # the two loops are independent and CPU-bound: one process each (the suite runs on one core
+    # of two; spawned, not forked from a process that may hold other tests' threads); the same
+    # fleet_loop, the same steps, the same checks on each result
+    with ProcessPoolExecutor(len(delays), mp_context=multiprocessing.get_context("spawn")) as pool:
+        jobs = [pool.submit(fleet_loop, starts, goals, steps=steps, delay_ticks=d) for d in delays]
+        runs = [j.result() for j in jobs]
+    for delay, (min_gap, finals, _, arrived) in zip(delays, runs, strict=True):
         assert min_gap >= 0.0, (delay, min_gap)
         for i, (f, g) in enumerate(zip(finals, goals, strict=True)):
             assert arrived[i] is not None and arrived[i] <= bound[i], (delay, i, arrived, t_free)
