@@ -68,12 +68,12 @@ from shared.perception.relevance import DecisiveSet, arrival_ticks, decisive_set
 from shared.planning.path import Plan, Planner, PlanOptions
 from shared.planning.tracker import PathTracker
 from shared.safety.barrier import SafetyBarrier
-from shared.safety.cbf import Directions as RowDirections
 from shared.safety.contact import GroundTruthContact
 from shared.safety.dynamics import Drone, Unicycle, nominal_input
 from shared.safety.filter import SafetyFilter, StallRelease
 from shared.safety.interfaces import RobotModel
 from shared.safety.nominal import unicycle_goto
+from shared.safety.perception_rows import Directions as RowDirections
 from shared.safety.spatial_index import SpatialIndex
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -26,9 +26,9 @@ from benchmarks.barrier_room import walk
 from shared.maps.scenes import make_scene
 from shared.params import Params
 from shared.safety.barrier import SafetyBarrier
-from shared.safety.cbf import Directions
 from shared.safety.dynamics import make_model, nominal_input
 from shared.safety.filter import FilterResult, SafetyFilter
+from shared.safety.perception_rows import Directions
 
 
 def _floats(a: Any) -> list[float]:

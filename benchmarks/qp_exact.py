@@ -30,9 +30,10 @@ from benchmarks.results import archive_previous, latest
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.safety.barrier import SafetyBarrier
-from shared.safety.cbf import Directions, Row
+from shared.safety.cbf import Row
 from shared.safety.dynamics import Drone, nominal_input
 from shared.safety.filter import SafetyFilter
+from shared.safety.perception_rows import Directions
 from shared.safety.qp import METHODS, ConflictAwareQP
 
 

@@ -38,10 +38,11 @@ from services.controller.shielding import BarrierOf, ShieldMap, shield_step
 from shared.params import Params
 from shared.planning.goals import Goal, GoalBook
 from shared.planning.path import Plan
-from shared.safety.cbf import MAX_BACKUP_ROWS, Directions, Row
+from shared.safety.cbf import MAX_BACKUP_ROWS, Row
 from shared.safety.dynamics import make_model
 from shared.safety.filter import StallRelease, backup_rows_from_body, filter_input
 from shared.safety.fleet import MAX_PAIR_ROWS, fleet_filter, rows_from_body
+from shared.safety.perception_rows import Directions
 from shared.safety.qp import ConflictAwareQP
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys

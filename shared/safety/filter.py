@@ -20,8 +20,9 @@ import numpy as np
 from shared.params import Params
 from shared.safety.backup_shield import shield
 from shared.safety.barrier import BarrierValue
-from shared.safety.cbf import MAX_BACKUP_ROWS, Directions, Row, perception_rows, safety_terms, short_dot
+from shared.safety.cbf import MAX_BACKUP_ROWS, Row, safety_terms, short_dot
 from shared.safety.interfaces import Barrier, RelativeDegree2, RobotModel, Status
+from shared.safety.perception_rows import Directions, perception_rows
 from shared.safety.qp import ConflictAwareQP, QPResult
 
 HARD_TOL = 1e-7  # residual tolerated on a further hard row (as the QP's FEAS_TOL)

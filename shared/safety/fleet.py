@@ -114,10 +114,11 @@ from typing import NamedTuple
 import numpy as np
 
 from shared.params import Params
-from shared.safety.cbf import NEG_SLOPE, Directions, Row, alpha_s
+from shared.safety.cbf import NEG_SLOPE, Row, alpha_s
 from shared.safety.dynamics import nominal_input
 from shared.safety.filter import perception_rows_for
 from shared.safety.interfaces import RelativeDegree2
+from shared.safety.perception_rows import Directions
 from shared.safety.qp import ConflictAwareQP, QPResult
 
 MAX_PAIR_ROWS = 8  # the nearest neighbours get rows; the others are farther than WATCH_M

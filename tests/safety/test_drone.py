@@ -9,10 +9,11 @@ import pytest
 
 from shared.params import Params
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
-from shared.safety.cbf import Directions, perception_rows, safety_terms
+from shared.safety.cbf import safety_terms
 from shared.safety.dynamics import Drone, make_model, nominal_input
 from shared.safety.filter import SafetyFilter
 from shared.safety.interfaces import RelativeDegree2, RobotModel
+from shared.safety.perception_rows import Directions, perception_rows
 from tests.builders import wall_map
 from tests.numdiff import directional
 

@@ -7,9 +7,10 @@ import pytest
 
 from shared.params import Params
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
-from shared.safety.cbf import NEG_SLOPE, Directions, Row, alpha_s, alpha_s_prime, perception_rows, safety_row
+from shared.safety.cbf import NEG_SLOPE, Row, alpha_s, alpha_s_prime, safety_row
 from shared.safety.dynamics import DoubleIntegrator3D, Unicycle, nominal_input
 from shared.safety.filter import SafetyFilter
+from shared.safety.perception_rows import Directions, perception_rows
 from shared.safety.qp import ConflictAwareQP
 from tests.builders import corner_run, wall_map
 from tests.numdiff import directional
