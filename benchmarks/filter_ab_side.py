@@ -4,10 +4,11 @@ baseline, through PYTHONPATH): the filter's decisions and its step times along c
     python benchmarks/filter_ab_side.py SCENE LEGS STEPS MODEL [MODEL ...]   # prints one JSON object
 
 It uses only what both sides have: make_scene, SafetyBarrier(map, eps, beta, r_v, tol), warm_up,
-SafetyFilter.step, nominal_input, Directions, and benchmarks.barrier_room.walk for the legs (the
-legs of benchmarks.barrier --indoor: 1 cm steps between points 0.2-1.0 m from the nearest opaque
-splat, seed 7). Per leg a new filter drives the model from the leg's start to its end; the drone
-and the unicycle get perception directions that turn with the tick (their QP has soft rows). Times
+SafetyFilter.step, nominal_input, Directions (perception_rows, or cbf before 53fb283), and
+benchmarks.barrier_room.walk for the legs (the legs of benchmarks.barrier --indoor: 1 cm steps
+between points 0.2-1.0 m from the nearest opaque splat, seed 7). Per leg a new filter drives the
+model from the leg's start to its end; the drone and the unicycle get perception directions that
+turn with the tick (their QP has soft rows). Times
 are CPU time of the thread (time.thread_time).
 """
 
@@ -28,7 +29,11 @@ from shared.params import Params
 from shared.safety.barrier import SafetyBarrier
 from shared.safety.dynamics import make_model, nominal_input
 from shared.safety.filter import FilterResult, SafetyFilter
-from shared.safety.perception_rows import Directions
+
+try:
+    from shared.safety.perception_rows import Directions
+except ImportError:  # a baseline from before 53fb283, where the perception rows were in cbf
+    from shared.safety.cbf import Directions  # type: ignore[attr-defined,no-redef]
 
 
 def _floats(a: Any) -> list[float]:
