@@ -11,6 +11,8 @@ router) records every robot's sim/state, ctrl/cmd and
 sim/collision that reaches it; the monitor on h0 also sends goals through the gateway
 (`POST /robots/{id}/goals`: each robot to its antipode on the start circle, then back, again
 and again). At --cut-at the link of host h1 goes down (`ip link set down`) for --cut-s seconds.
+--until-reached N ends the run before --duration-s once every robot has reached N goals (the h0
+monitor then writes <log-dir>/monitors.stop, which the other monitors poll: the tests' short run).
 
 Summary fields:
 - collisions_robot_robot: pairs closer than both radii (centres interpolated in time from the
@@ -98,11 +100,21 @@ def monitor(args: argparse.Namespace) -> int:
         print("monitor: recording", flush=True)
         if args.gateway and starts and goals:
             goal_loop(args, robots, starts, goals, rec, lock, stop_at, httpx)
-        while time.time() < stop_at:
-            time.sleep(0.2)  # recording: a duration, not a wait for a peer
+        stop_file = Path(args.stop_file) if args.stop_file else None
+        while time.time() < stop_at and not (stop_file and stop_file.exists()):
+            time.sleep(0.2)  # recording: a duration (or until the goals are in), not a wait for a peer
+            if stop_file and args.until_reached > 0 and all_reached(rec, lock, robots, args.until_reached):
+                stop_file.write_text(f"every robot reached {args.until_reached} goal(s)\n")
     with lock:
         out.write_text(json.dumps(rec))
     return 0
+
+
+def all_reached(rec: dict[str, Any], lock: threading.Lock, robots: list[str], n: int) -> bool:
+    """Has every robot reached at least n goals (the goal loop's records)?"""
+    with lock:
+        done = [g["robot"] for g in rec["goals"] if g.get("status") == "reached"]
+    return all(done.count(r) >= n for r in robots)
 
 
 def goal_loop(args: argparse.Namespace, robots: list[str], starts: list[list[float]], goals: list[list[float]],
@@ -261,13 +273,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         cpu0 = {n: cpu_ticks(p) for n, p in pids.items()}
         w0 = time.monotonic()
         mons = []
+        until_reached = int(getattr(args, "until_reached", 0) or 0)
+        stop_file = log_dir / "monitors.stop"
+        stop_file.unlink(missing_ok=True)
         for h in graph["host"]:
             cmd = ["ip", "netns", "exec", h["netns"], sys.executable, "-m", "benchmarks.fleet", "monitor",
                    "--host", h["name"], "--connect", fr.endpoints[h["name"]], "--robots", ",".join(robots),
                    "--seconds", str(args.duration_s), "--out", str(log_dir / f"monitor_{h['name']}.json"),
                    "--goal-timeout-s", str(args.goal_timeout_s)]
+            if until_reached:
+                cmd += ["--stop-file", str(stop_file)]
             if h["name"] == "h0":
-                cmd += ["--gateway", "http://127.0.0.1:8080", f"--token={fr.token}",
+                cmd += ["--until-reached", str(until_reached),
+                        "--gateway", "http://127.0.0.1:8080", f"--token={fr.token}",
                         "--starts", json.dumps(graph["fleet"]["starts"]),
                         "--goals", json.dumps(graph["fleet"]["goals"])]
             mons.append(subprocess.Popen(cmd, cwd=ROOT, stdout=open(log_dir / f"monitor_{h['name']}.log", "wb"),
@@ -344,6 +362,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "command_statuses": statuses,
         "loadavg_before": [round(v, 2) for v in load_before], "loadavg_after": [round(v, 2) for v in load_after],
         "startup_s": round(t_ready - t_start, 1),
+        "ended_by_goals": bool(until_reached) and stop_file.exists(),  # --until-reached: before --duration-s
         "stall_kills": list(fr.stalls), "restarts": fr.restarts(),  # a false stall kill would show here
         "t_cut": t_cut, "t_join": t_join, "t_monitors": t_mon,
     }
@@ -372,6 +391,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.add_argument("--starts", default=None)
         ap.add_argument("--goals", default=None)
         ap.add_argument("--goal-timeout-s", type=float, default=60.0)
+        ap.add_argument("--until-reached", type=int, default=0)
+        ap.add_argument("--stop-file", default=None)
         return monitor(ap.parse_args(argv[1:]))
     ap = argparse.ArgumentParser(prog="python -m benchmarks.fleet", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -386,6 +407,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--obs-hz", type=float, default=0.0)
     ap.add_argument("--goal-timeout-s", type=float, default=60.0)
     ap.add_argument("--netns", default="spf")
+    ap.add_argument("--until-reached", type=int, default=0,
+                    help="end the run once every robot has reached this many goals (0: run --duration-s)")
     ap.add_argument("--auth", default="acl", choices=["acl", "off"],
                     help="acl: the authenticated bus with the generated ACL (default); off: an open bus")
     ap.add_argument("--realtime", default="off", choices=["on", "off"],

@@ -129,7 +129,8 @@ def test_partition_across_namespace_hosts(tmp_path):
 
     args = argparse.Namespace(robots=2, hosts=3, rate_hz=50.0, duration_s=40.0, cut_at=1.5, cut_s=2.0,
                               model="drone", scene="stonehenge", obs_hz=0.0, goal_timeout_s=60.0,
-                              netns="spt", log_dir=str(tmp_path / "logs"), out=str(tmp_path / "f.json"))
+                              until_reached=1, netns="spt", log_dir=str(tmp_path / "logs"),
+                              out=str(tmp_path / "f.json"))
     s = run(args)["summary"]
     assert s["collisions_robot_robot"] == 0 and s["collisions_robot_map"] == 0, s
     assert s["pair_samples_compared"] > 1000
@@ -145,7 +146,7 @@ def test_partition_across_namespace_hosts(tmp_path):
     # the head-on pair on one diameter gives way by priority (shared.safety.fleet.give_way):
     # both first goals are reached (quiet machine: r1 at 22.6 s, r0, which the cut held for
     # ~3 s, at 25.0 s; free flight across the circle among stonehenge's stones is ~20 s), well
-    # inside the 40 s run
+    # inside the 40 s run, which ends once both are in (until_reached=1)
     assert s["goals_completed"] >= 2, s
 
 
@@ -224,7 +225,9 @@ def test_loopback_fleet_restarts_a_killed_service_and_the_robot_goes_on(tmp_path
         auth = {"Authorization": f"Bearer {fr.token}"}
         start = g["fleet"]["starts"][0]
         with httpx.Client(base_url=url, timeout=30.0) as c:
-            goal = g["fleet"]["goals"][0]  # its antipode on the start circle (clear of the stones, as every start)
+            # 0.8 m in from its start (test_loopback_fleet_robots_by_id's goal for r0: clear of the
+            # stones, no planner in this graph): far enough that a jump back to the start shows
+            goal = [start[0] - 0.8, start[1], 1.0]
             r = c.post("/robots/r0/goals", json={"position": goal, "tolerance": 0.2}, headers=auth)
             assert r.status_code == 201, r.text
 
