@@ -2,7 +2,7 @@
 the default filter step): the same values, bitwise, where the fast path keeps numpy's order of
 operations, and the same answer where it takes another route (the QP's guessed modes).
 
-- short_dot / _vec_mat (cbf) and box_best / _project_floats (qp) on Python floats against numpy's
+- short_dot / _vec_mat (cbf) and box_best / project_floats (qp_closed) on Python floats against numpy's
   dot, v @ M, np.maximum(...).sum() and the generator form of the projection;
 - each model's cached constants (position_accel, u_bounds: read-only, equal to fresh ones) and its
   step and brake on floats against the numpy formulas;
@@ -21,7 +21,8 @@ from shared.params import Params
 from shared.safety.barrier import BarrierValue
 from shared.safety.cbf import Row, _point_row, _vec_mat, alpha_s, alpha_s_prime, hocbf_row, short_dot
 from shared.safety.dynamics import ROBOTS, DoubleIntegrator3D, Drone, make_model
-from shared.safety.qp import ConflictAwareQP, _project_floats, box_best, guess_modes
+from shared.safety.qp import ConflictAwareQP
+from shared.safety.qp_closed import box_best, guess_modes, project_floats
 from shared.safety.qp_exact import SmallQP
 
 PRM = Params()
@@ -102,7 +103,7 @@ def test_projection_on_floats_is_the_old_one(m):
         lo, hi = -rng.uniform(0.5, 3, size=m), rng.uniform(0.5, 3, size=m)
         b = float(rng.normal() * 3.0)
         args = (r.tolist(), a.tolist(), b, lo.tolist(), hi.tolist())
-        assert _project_floats(*args) == _project_reference(*args)
+        assert project_floats(*args) == _project_reference(*args)
 
 
 @pytest.mark.parametrize("name", list(ROBOTS))

@@ -1,4 +1,4 @@
-"""The safety-row-alone QP in closed form (shared.safety.qp.project_on_row_and_box, what
+"""The safety-row-alone QP in closed form (shared.safety.qp_closed.project_on_row_and_box, what
 ConflictAwareQP.solve uses when no perception row is given) against proxsuite on the same
 problem (closed_form=False) and against the KKT conditions, on random and degenerate instances."""
 
@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from shared.safety.cbf import Row
-from shared.safety.qp import ConflictAwareQP, project_on_row_and_box
+from shared.safety.qp import ConflictAwareQP
+from shared.safety.qp_closed import project_on_row_and_box
 from tests.safety.test_qp_filter import kkt_residuals
 
 

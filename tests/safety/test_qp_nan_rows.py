@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from shared.safety.cbf import Row
-from shared.safety.qp import ConflictAwareQP, best_safety_input
+from shared.safety.qp import ConflictAwareQP
+from shared.safety.qp_closed import best_safety_input
 
 LO, HI = np.full(3, -2.0), np.full(3, 2.0)
 U_REF = np.array([1.5, -0.5, 0.25])

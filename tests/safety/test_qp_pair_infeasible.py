@@ -1,4 +1,4 @@
-"""qp.pair_infeasible: two hard rows that cannot be met together in the box, decided in closed form
+"""qp_closed.pair_infeasible: two hard rows that cannot be met together in the box, decided in closed form
 (Farkas) before the QP's mode enumeration, which took 5-7 ms to find no mode on indoor_500k and
 then braked. Where it says infeasible, the enumeration (shared.safety.qp_exact.solve_exact) finds
 no mode either, on random instances and on ones built to be just infeasible, and it says so for
@@ -8,8 +8,9 @@ no mode, and answers its solution elsewhere (on the code before it: an ImportErr
 import numpy as np
 
 from shared.safety.cbf import Row
-from shared.safety.qp import LOOSE_TOL, ConflictAwareQP, pair_infeasible
-from shared.safety.qp_exact import SmallQP, scale_of, solve_exact
+from shared.safety.qp import ConflictAwareQP
+from shared.safety.qp_closed import pair_infeasible
+from shared.safety.qp_exact import LOOSE_TOL, SmallQP, scale_of, solve_exact
 
 
 def _problem(rng, G, h):
