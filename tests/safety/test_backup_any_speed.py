@@ -35,16 +35,15 @@ from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
 from shared.safety.cbf import (
     BACKUP_SLACK,
     BACKUP_TOL,
-    Directions,
     alpha_s,
     backup_floor,
     backup_margin,
     backup_row,
-    perception_rows,
     safety_terms,
 )
 from shared.safety.dynamics import Drone
 from shared.safety.filter import SafetyFilter
+from shared.safety.perception_rows import Directions, perception_rows
 from tests.numdiff import directional
 
 PRM = Params()
