@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.provenance import RUN_COMMIT, machine
+from benchmarks.provenance import RUN_COMMIT, loadavg, machine
 from benchmarks.results import archive_previous, latest
 
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
@@ -59,13 +59,6 @@ def _bar(label, k, n):
     f = k / max(n, 1)
     sys.stderr.write(f"\r{label:<28} [{'#' * int(f * w)}{'.' * (w - int(f * w))}] {k}/{n}")
     sys.stderr.flush()
-
-
-def _loadavg() -> str:
-    try:
-        return Path("/proc/loadavg").read_text().strip()
-    except OSError:
-        return "n/a"
 
 
 def run_scene(name: str, n_pairs: int, steps: int, n_brute: int, betas, prm: Params) -> list[dict]:
@@ -173,7 +166,7 @@ def run_indoor(a, prm: Params) -> int:
         except (KeyError, ValueError):
             continue
         names.append(n)
-    load_before = _loadavg()
+    load_before = loadavg()
     tmp = Path(tempfile.mkdtemp(prefix="barrier_indoor_"))
     old_root = tmp / "baseline"
     subprocess.run(["git", "worktree", "add", "--detach", str(old_root), a.baseline], cwd=ROOT, check=True,
@@ -217,7 +210,7 @@ def run_indoor(a, prm: Params) -> int:
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(old_root)], cwd=ROOT, capture_output=True)
     out = {"machine": f"{machine()}, 1 thread", "commit": RUN_COMMIT, "baseline": a.baseline, "quick": a.quick,
-           "params": prm.as_dict(), "rounds": a.rounds, "loadavg_before": load_before, "loadavg_after": _loadavg(),
+           "params": prm.as_dict(), "rounds": a.rounds, "loadavg_before": load_before, "loadavg_after": loadavg(),
            "clock": "time.thread_time (CPU time of the thread)", "rows": rows}
     by = {r["scene"]: r for r in rows}
     for pre in ("room", "indoor"):
@@ -267,13 +260,13 @@ def main(argv=None) -> int:
     if a.indoor:
         return run_indoor(a, prm)
     n_pairs, steps, n_brute = (1, 150, 2) if a.quick else (4, 600, 12)
-    load_before = _loadavg()
+    load_before = loadavg()
     rows = []
     for s in a.scenes:
         rows += run_scene(s, n_pairs, steps, n_brute, a.betas, prm)
     out = {"machine": f"{machine()}, 1 thread", "commit": RUN_COMMIT, "params": prm.as_dict(), "quick": a.quick,
            "numba_threads": os.environ.get("NUMBA_NUM_THREADS", "default (kernels are serial)"),
-           "loadavg_before": load_before, "loadavg_after": _loadavg(), "rows": rows}
+           "loadavg_before": load_before, "loadavg_after": loadavg(), "rows": rows}
     by = {(r["scene"], r["beta"]): r for r in rows}
     for beta in a.betas:
         if ("trained_2m", beta) in by and ("trained_100k", beta) in by:

@@ -26,17 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.provenance import ROOT, RUN_COMMIT, machine
+from benchmarks.provenance import ROOT, RUN_COMMIT, loadavg, machine
 from benchmarks.results import archive_previous, latest
 
 MODELS = ["double_integrator", "drone", "unicycle"]
-
-
-def _loadavg() -> str:
-    try:
-        return Path("/proc/loadavg").read_text().strip()
-    except OSError:
-        return "n/a"
 
 
 def _side(root: Path, scene: str, legs: int, steps: int) -> dict[str, Any]:
@@ -69,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="the JSON (default docs/experiments/filter_ab/...)")
     a = ap.parse_args(argv)
     scenes = ["indoor_500k"] if a.quick else ["indoor_500k", "donut"]
-    load_before = _loadavg()
+    load_before = loadavg()
     tmp = Path(tempfile.mkdtemp(prefix="filter_ab_"))
     old_root = tmp / "baseline"
     subprocess.run(["git", "worktree", "add", "--detach", str(old_root), a.baseline], cwd=ROOT, check=True,
@@ -99,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         subprocess.run(["git", "worktree", "remove", "--force", str(old_root)], cwd=ROOT, capture_output=True)
     out = {"machine": f"{machine()}, 1 thread", "commit": RUN_COMMIT, "baseline": a.baseline, "quick": a.quick,
            "rounds": a.rounds, "legs": a.legs, "steps": a.steps, "loadavg_before": load_before,
-           "loadavg_after": _loadavg(), "clock": "time.thread_time (CPU time of the thread)", "rows": rows}
+           "loadavg_after": loadavg(), "clock": "time.thread_time (CPU time of the thread)", "rows": rows}
     dest = a.out if a.out is not None else latest("filter_ab", quick=a.quick)
     if a.out is None:
         archive_previous(dest)

@@ -36,7 +36,7 @@ import numpy as np
 
 import shared.safety.filter as filter_module
 from benchmarks.barrier_room import walk
-from benchmarks.provenance import RUN_COMMIT, machine
+from benchmarks.provenance import RUN_COMMIT, loadavg, machine
 from benchmarks.results import archive_previous, latest
 from shared.maps.scenes import make_scene
 from shared.params import Params
@@ -47,13 +47,6 @@ from shared.safety.filter import SafetyFilter
 from shared.safety.nominal import pd_double_integrator
 
 PHASES = ["total", "evaluate", "terms", "seg_rounds", "qp", "shield"]
-
-
-def _loadavg() -> str:
-    try:
-        return Path("/proc/loadavg").read_text().strip()
-    except OSError:
-        return "n/a"
 
 
 def _timed(fn: Callable[..., Any], acc: dict[str, float], key: str) -> Callable[..., Any]:
@@ -89,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--top", type=int, default=40)
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
-    load_before = _loadavg()
+    load_before = loadavg()
     prm = Params()
     m = make_scene(a.scene).map
     pts = walk(m, 4, 100, seed=7)
@@ -142,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         if o is not None:
             oracle.append({"step_ms": r["total"] * 1e3, "mode": r["mode"], "samples_now": r["samples"], **o})
     out = {"machine": f"{machine()}, 1 thread", "commit": RUN_COMMIT, "scene": a.scene, "reps": a.reps,
-           "clock": "time.thread_time", "loadavg_before": load_before, "loadavg_after": _loadavg(),
+           "clock": "time.thread_time", "loadavg_before": load_before, "loadavg_after": loadavg(),
            "step_ms_p50": float(np.percentile(tot, 50)), "step_ms_p99": float(np.percentile(tot, 99)),
            "all": summary(rows), "top_2pct": summary(top), "oracle": oracle}
     dest = a.out or latest("barrier/indoor/anatomy")

@@ -58,3 +58,11 @@ def _dirty() -> bool:
 
 
 RUN_COMMIT = head_commit() + ("+dirty" if _dirty() else "")
+
+
+def loadavg() -> str:
+    """/proc/loadavg as it reads (a benchmark records it before and after its run), "n/a" where there is none."""
+    try:
+        return Path("/proc/loadavg").read_text().strip()
+    except OSError:
+        return "n/a"

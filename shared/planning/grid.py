@@ -28,12 +28,13 @@ from scipy import ndimage
 
 from shared.maps.splatmap import SplatMap
 from shared.osutil import clear_stale_numba_cache
+from shared.safety.barrier_rows import _centre_rho
 from shared.safety.cell_kernels import _cell_box
 from shared.safety.risk import CENTRE_B2, avar_coeff, map_covariance_upper
 from shared.safety.spatial_index import SpatialIndex
 
 # numba's cache does not see edits of the modules compiled in here
-clear_stale_numba_cache(__file__, ("shared.safety.cell_kernels", "shared.safety.risk"))
+clear_stale_numba_cache(__file__, ("shared.safety.barrier_rows", "shared.safety.cell_kernels", "shared.safety.risk"))
 
 
 @numba.njit(cache=True, inline="always")
@@ -54,12 +55,12 @@ def _voxel_rho(d: np.ndarray,  # [N, >=9] rows mu (3), cov6 (6)
              var: np.ndarray,  # [N]
              i: int, w0: float, w1: float, w2: float, bb: float, c: float, r_v: float) -> float:
     """rho_i = |w| - c sqrt(w^T Sigma_i w / |w|^2 + var_i) - r_v of row i at the voxel w = mu_i - x away
-    (bb = |w|^2); at the splat's centre (bb < CENTRE_B2) the barrier's value there, shared.safety.risk's
-    -c sqrt(max_j Sigma_jj + var_i) - r_v (the formula's u is undefined: a floor on bb gave any value in
+    (bb = |w|^2); at the splat's centre (bb < CENTRE_B2) the barrier's value there (barrier_rows._centre_rho:
+    -c sqrt(max_j Sigma_jj + var_i) - r_v) (the formula's u is undefined: a floor on bb gave any value in
     [-c sqrt(lambda_max + var_i), -c sqrt(var_i)] - r_v, up to c sqrt(lambda_max) above the barrier's).
     The field adds exp(-beta (rho_i - h_cut)) where rho_i < h_cut."""
     if bb < CENTRE_B2:
-        return -c * math.sqrt(max(d[i, 3], d[i, 6], d[i, 8]) + var[i]) - r_v
+        return _centre_rho(d, var, i, c, r_v)
     q = (d[i, 3] * w0 * w0 + d[i, 6] * w1 * w1 + d[i, 8] * w2 * w2
          + 2.0 * (d[i, 4] * w0 * w1 + d[i, 5] * w0 * w2 + d[i, 7] * w1 * w2)) / bb
     return math.sqrt(bb) - c * math.sqrt(q + var[i]) - r_v

@@ -29,8 +29,8 @@ from shared.planning.grid import _add_row, _rows_near, _splat_box, _voxel_rho
 from shared.planning.search import _walk_back
 
 # numba's cache does not see edits of the modules compiled in here
-clear_stale_numba_cache(__file__, ("shared.planning.grid", "shared.planning.search", "shared.safety.cell_kernels",
-                                   "shared.safety.risk"))
+clear_stale_numba_cache(__file__, ("shared.planning.grid", "shared.planning.search", "shared.safety.barrier_rows",
+                                   "shared.safety.cell_kernels", "shared.safety.risk"))
 
 
 @numba.njit(cache=True, nogil=True)

@@ -30,15 +30,22 @@ clear_stale_numba_cache(__file__, ("shared.safety.cell_kernels", "shared.safety.
 
 
 @numba.njit(cache=True, fastmath=False, inline="always")
+def _centre_rho(d: np.ndarray, v: np.ndarray, k: int, c: float, r_v: float) -> float:  # [N, 9], [N]
+    """rho of row k at its own centre (|mu - p|^2 < CENTRE_B2): the axis directions' infimum,
+    -c sqrt(max_j Sigma_jj + var) - r_v (shared.safety.risk's convention), >= -kappa_k."""
+    rc: float = -c * math.sqrt(max(d[k, 3], d[k, 6], d[k, 8]) + v[k]) - r_v
+    return rc
+
+
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _rho_row(p0: float, p1: float, p2: float, d: np.ndarray, v: np.ndarray, k: int, c: float,  # [N, 9], [N]
              r_v: float) -> float:
     w0 = d[k, 0] - p0
     w1 = d[k, 1] - p1
     w2 = d[k, 2] - p2
     b = w0 * w0 + w1 * w1 + w2 * w2
-    if b < CENTRE_B2:  # at the centre: the axis directions' infimum (shared.safety.risk), >= -kappa_k
-        rc: float = -c * math.sqrt(max(d[k, 3], d[k, 6], d[k, 8]) + v[k]) - r_v
-        return rc
+    if b < CENTRE_B2:
+        return _centre_rho(d, v, k, c, r_v)
     a = (d[k, 3] * w0 * w0 + d[k, 6] * w1 * w1 + d[k, 8] * w2 * w2
          + 2.0 * (d[k, 4] * w0 * w1 + d[k, 5] * w0 * w2 + d[k, 7] * w1 * w2))
     r: float = math.sqrt(b) - c * math.sqrt(a / b + v[k]) - r_v

@@ -71,7 +71,7 @@ def _lower_values(hs: np.ndarray, scale: float, floor: float) -> np.ndarray:  # 
     """backup_segment's hs - sample_errors(hs, scale, floor) in one call (the same float operations: the same bits)."""
     out = np.empty(len(hs))
     for i in range(len(hs)):
-        out[i] = hs[i] - scale * max(abs(hs[i]), floor)
+        out[i] = _lower(hs[i], scale, floor)
     return out
 
 
