@@ -12,8 +12,7 @@ convex), with h_near = -(1/beta) log S_near >= h_s:
 
 D = dist(mu_i, axis) - r_c <= |mu_i - q|, s_lb <= sqrt(u^T Sigma u + sigma^2) over the capsule (its
 value at the axis' midpoint less the Lipschitz bound sqrt(lambda_max) / D of s over the distance, or
-sqrt(lambda_min + sigma_i^2), lambda_min >= det / lambda_max^2, where that one is weak); and every far
-splat has rho_i(q) >= reach - r_v, so S_far(q) <= N exp(-beta (reach - r_v)).
+sqrt(lambda_min + sigma_i^2), lambda_min >= det / lambda_max^2, where that one is weak); and every far splat has rho_i(q) >= reach - r_v, so S_far(q) <= N exp(-beta (reach - r_v)).
 
 On an interval [q_a, q_b] of width w with certified lower values lo_a, lo_b of h_s and upper values
 h_a, h_b (the samples: backup_segment), G_all a bound on |grad h_s| there at every level
@@ -100,9 +99,8 @@ def _segment_curvature(a0: float, a1: float, a2: float, b0: float, b1: float, b2
                     s_mid = math.sqrt(max(q / (w0 * w0 + w1 * w1 + w2 * w2), 0.0) + var[j]) * (1.0 - 1e-9)
                     s_lb = max(s_mid - sl * half / D, math.sqrt(var[j]) * (1.0 - 1e-9))
                     if s_lb < 0.5 * s_mid:  # the Lipschitz bound is weak (a flat splat seen face-on): its thickness
-                        lam_min = _lambda_min_lower(data[j, 3], data[j, 4], data[j, 5], data[j, 6], data[j, 7],
-                                                    data[j, 8], lam)
-                        s_lb = max(s_lb, math.sqrt(lam_min + var[j]) * (1.0 - 1e-9))
+                        s_lb = max(s_lb, math.sqrt(_lambda_min_lower(data[j, 3], data[j, 4], data[j, 5], data[j, 6],
+                                                                     data[j, 7], data[j, 8], lam) + var[j]) * (1.0 - 1e-9))
                     if not s_lb > 0.0:
                         return np.inf, 0.0, n_near
                     t = c * math.sqrt(lam + var[j]) * (1.0 + 1e-12) / D
