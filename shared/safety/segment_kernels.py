@@ -10,9 +10,6 @@ It stops and hands back to Python (which resumes it with the state it left in `f
 and `st`) where Python is needed:
 - NEED_LEVEL: the map-wide gradient bound at a level not yet in `lip_tab` (the caller fills
   lip_tab[st[S_LEVEL_IDX]] with lip(st[S_LEVEL]) and resumes);
-- NEED_CURVATURE: a round would split and the curvature bound has not been asked for yet (the caller
-  fills st[S_M], st[S_LOG_FAR] from SafetyBarrier's capsule bound, shared.safety.curvature_kernels, and
-  resumes: the round is made again with it; M = inf where there is none);
 - GROW: the barrier's scratch buffers are too small for a sample (res[15] = -need: the caller grows
   them and resumes with the pending samples from st[S_PEND_DONE] on, as SafetyBarrier.h_many does).
 It ends with CERTIFIED (st[S_LB] = the least interval bound, >= the target), or with OUT_OF_BUDGET
@@ -36,18 +33,15 @@ import numpy as np
 
 from shared.osutil import clear_stale_numba_cache
 from shared.safety.barrier_kernels import _barrier_h_many, _segment_slope
-from shared.safety.curvature_kernels import _curvature_lower, _curvature_pieces
 
 # numba's cache does not see edits of the modules compiled in here
 clear_stale_numba_cache(__file__, ("shared.safety.barrier_kernels", "shared.safety.barrier_cache",
-                                   "shared.safety.barrier_rows", "shared.safety.cell_kernels", "shared.safety.risk",
-                                   "shared.safety.curvature_kernels"))
+                                   "shared.safety.barrier_rows", "shared.safety.cell_kernels", "shared.safety.risk"))
 
-CERTIFIED, OUT_OF_BUDGET, NEED_LEVEL, GROW, FAILED, NEED_CURVATURE = 1, 2, 3, 4, 5, 6
+CERTIFIED, OUT_OF_BUDGET, NEED_LEVEL, GROW, FAILED = 1, 2, 3, 4, 5
 # st[...]: the state kept between calls
-(S_K, S_N_EVAL, S_ROUNDS, S_N_PEND, S_PEND_DONE, S_G, S_LB, S_LEVEL, S_LEVEL_IDX, S_STARTED, S_G_SEG,
- S_M, S_LOG_FAR) = range(13)
-ST_SIZE = 13
+S_K, S_N_EVAL, S_ROUNDS, S_N_PEND, S_PEND_DONE, S_G, S_LB, S_LEVEL, S_LEVEL_IDX, S_STARTED, S_G_SEG = range(11)
+ST_SIZE = 11
 
 
 @numba.njit(cache=True)
@@ -100,27 +94,6 @@ def _minima(hs: np.ndarray, band: float, max_rows: int) -> np.ndarray:  # [K] ->
     return idx[order][:max(max_rows, 0)]
 
 
-@numba.njit(cache=True, inline="always")
-def _interval_pieces(lo_a: float, lo_b: float, h_a: float, h_b: float, df: float, d: float, g: float,
-                     g_seg: float, big_m: float, log_far: float, beta: float, target: float, tol: float,
-                     split_max: int) -> tuple[int, float]:
-    """One interval of a round, f in [f_a, f_a + df]: (1 when it reaches the target, else the pieces to
-    split it into: the fewer that the two bounds ask for, in [2, split_max]; its certified lower bound,
-    the larger of the gradient bound's (lo_a + lo_b - g w) / 2 and, once asked for (big_m not NaN), the
-    curvature bound's, curvature_kernels._curvature_lower). The gradient bound's float operations are
-    backup_segment's (lower_bounds, the split): the same bits."""
-    w = df * d
-    lb = 0.5 * (lo_a + lo_b - g * df * d)
-    if lb < target and big_m == big_m:
-        lb = max(lb, _curvature_lower(lo_a, lo_b, h_a, h_b, w, big_m, log_far, g_seg, beta))
-    if not lb < target:
-        return 1, lb
-    n = float(math.ceil(g * w / (2.0 * max(min(lo_a, lo_b) - target, tol))))
-    if big_m == big_m:
-        n = min(n, _curvature_pieces(lo_a, lo_b, h_a, h_b, w, big_m, log_far, g_seg, beta, target))
-    return int(min(max(n, 2.0), split_max)), lb
-
-
 @numba.njit(cache=True)
 def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: float, d: float,
                     h0: float, h1: float, margin: float, tol: float, skip: float, slack: float, ds: float,
@@ -152,9 +125,8 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
             pend_pts[i - 1, 1] = p1 + (f * d) * v1
             pend_pts[i - 1, 2] = p2 + (f * d) * v2
         st[S_K], st[S_N_EVAL], st[S_ROUNDS], st[S_N_PEND], st[S_PEND_DONE] = 2.0, k - 1, 0.0, k - 1, 0.0
-        st[S_G], st[S_STARTED], st[S_M], st[S_LOG_FAR] = math.nan, 1.0, math.nan, math.nan
+        st[S_G], st[S_STARTED] = math.nan, 1.0
     g_seg = st[S_G_SEG]
-    beta = hm[4]
     while True:
         n_pend, done = int(st[S_N_PEND]), int(st[S_PEND_DONE])
         if n_pend > 0:
@@ -187,37 +159,36 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
         if not math.isfinite(g):
             return OUT_OF_BUDGET
         st[S_ROUNDS] += 1.0
-        big_m, log_far = st[S_M], st[S_LOG_FAR]  # NaN: not asked for yet (the bound is then the gradient's alone)
         lb_min = math.inf
         need = 0
         lo_next = _lower(hs[0], err_scale, h_floor)
         for i in range(kk - 1):
             lo_i, lo_next = lo_next, _lower(hs[i + 1], err_scale, h_floor)
-            n, lb = _interval_pieces(lo_i, lo_next, hs[i], hs[i + 1], fs[i + 1] - fs[i], d, g, g_seg, big_m,
-                                     log_far, beta, target, tol, split_max)
-            need += n - 1
+            lb = 0.5 * (lo_i + lo_next - g * (fs[i + 1] - fs[i]) * d)
+            if lb < target:
+                n = int(min(max(math.ceil(g * ((fs[i + 1] - fs[i]) * d)
+                                          / (2.0 * max(min(lo_i, lo_next) - target, tol))), 2.0), split_max))
+                need += n - 1
             lb_min = min(lb_min, lb)
         if need == 0:
             st[S_LB] = lb_min
             return CERTIFIED
-        if big_m != big_m:  # a split: ask for the curvature bound first, and make this round again with it
-            st[S_ROUNDS] -= 1.0
-            return NEED_CURVATURE
         if int(st[S_N_EVAL]) + need > max_samples:
             return OUT_OF_BUDGET
         w = 0
         lo_next = _lower(hs[0], err_scale, h_floor)
         for i in range(kk - 1):
             lo_i, lo_next = lo_next, _lower(hs[i + 1], err_scale, h_floor)
-            df = fs[i + 1] - fs[i]
-            n, _ = _interval_pieces(lo_i, lo_next, hs[i], hs[i + 1], df, d, g, g_seg, big_m, log_far, beta, target,
-                                    tol, split_max)
-            for q in range(1, n):
-                f = fs[i] + df * q / n
-                pend_f[w] = f
-                pend_pts[w, 0] = p0 + (f * d) * v0
-                pend_pts[w, 1] = p1 + (f * d) * v1
-                pend_pts[w, 2] = p2 + (f * d) * v2
-                w += 1
+            if 0.5 * (lo_i + lo_next - g * (fs[i + 1] - fs[i]) * d) < target:
+                df = fs[i + 1] - fs[i]
+                n = int(min(max(math.ceil(g * (df * d) / (2.0 * max(min(lo_i, lo_next) - target, tol))), 2.0),
+                            split_max))
+                for q in range(1, n):
+                    f = fs[i] + df * q / n
+                    pend_f[w] = f
+                    pend_pts[w, 0] = p0 + (f * d) * v0
+                    pend_pts[w, 1] = p1 + (f * d) * v1
+                    pend_pts[w, 2] = p2 + (f * d) * v2
+                    w += 1
         st[S_N_EVAL] += need
         st[S_N_PEND], st[S_PEND_DONE] = w, 0.0
