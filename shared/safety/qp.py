@@ -54,10 +54,11 @@ from typing import Any
 import numpy as np
 import proxsuite
 
-from shared.safety.cbf import Row
+from shared.safety.cbf import Row, short_dot
 from shared.safety.interfaces import Status
 from shared.safety.qp_closed import best_safety_input, box_best, guess_modes, pair_infeasible, project_floats
 from shared.safety.qp_exact import LOOSE_TOL, SmallQP, mode_of_point, scale_of, solve_exact
+from shared.safety.qp_hard import guess_modes_floats, hard_rows_answer, scale_floats
 
 _INF = np.inf
 FEAS_TOL = 1e-7  # safety row residual tolerated on a solved QP
@@ -316,6 +317,10 @@ class ConflictAwareQP:
         rows = [(k, r, w) for k, (r, w) in enumerate(((perception_pi, w_pi), (perception_eta, w_eta))) if r is not None]
         soft = [] if hard_perception else rows
         hard_soft = [(k, r) for k, r, _ in rows] if hard_perception else []
+        if not rows and guess is not None:  # hard rows alone, a guess: the float path (qp_hard) when it verifies
+            fast = self._hard_rows_floats(u_ref, safety, hard, active, u_min, u_max, guess, t0)
+            if fast is not None:
+                return fast
         p = self._small_qp(u_ref, safety, hard, active, u_min, u_max, soft, hard_soft, q)
         finite = bool(np.isfinite(np.concatenate([p.r, p.G.ravel(), p.h, p.S.ravel(), p.s, p.w, p.lo, p.hi])).all()
                       and not math.isnan(safety.b) and np.isfinite(A_s).all())
@@ -377,6 +382,52 @@ class ConflictAwareQP:
             status="ok", iterations=sol.n_tried, solve_ms=(time.perf_counter() - t0) * 1e3,
             safety_residual=float(A_s @ u - safety.b), extra=extra, lambda_hard=lambda_hard, hard_residuals=hard_res,
         )
+
+    def _hard_rows_floats(self, u_ref: np.ndarray, safety: Row, hard: Sequence[Row], active: list[int],  # [m]
+                          u_min: np.ndarray, u_max: np.ndarray, guess: np.ndarray,  # [m] each
+                          t0: float) -> QPResult | None:
+        """_solve_exact's answer for hard rows alone, on floats (shared.safety.qp_hard): the last mode and
+        the guess's modes, each accepted only where it meets the KKT conditions; None: _solve_exact decides."""
+        m = self.m
+        lead = [safety] if math.isfinite(safety.b) else []  # b = -inf: a row with no say
+        rows = lead + [hard[i] for i in active]
+        G = [r.A.tolist() for r in rows]
+        h = [float(r.b) for r in rows]
+        r_l, lo_l, hi_l, g_l = u_ref.tolist(), u_min.tolist(), u_max.tolist(), np.asarray(guess).tolist()
+        # a sum is finite only where every term is (inf and NaN propagate; an overflow takes _solve_exact)
+        if math.isnan(safety.b) or len(g_l) != m or not math.isfinite(sum(r_l) + sum(lo_l) + sum(hi_l) + sum(h)
+                                                                      + sum(g_l) + sum(sum(a) for a in G)):
+            return None
+        key = (m, len(h), ())
+        last = self._last_mode if self._mode_key == key else None
+        sc = scale_floats(r_l, G, h, lo_l, hi_l)
+        modes = ([] if last is None else [last]) + guess_modes_floats(G, h, lo_l, hi_l, g_l, 1e-9 * sc)
+        got = hard_rows_answer(r_l, G, h, lo_l, hi_l, modes, sc)
+        if got is None:
+            return None
+        u_l, lam, mode, n_tried = got
+        self._last_mode, self._mode_key = mode, key
+        mu_plus, mu_minus, lam_rows = [0.0] * m, [0.0] * m, [0.0] * len(h)
+        for e, v in zip(mode[0], lam, strict=True):
+            if e < m:
+                mu_minus[e] = max(v, 0.0)
+            elif e < 2 * m:
+                mu_plus[e - m] = max(v, 0.0)
+            else:
+                lam_rows[e - 2 * m] = max(v, 0.0)
+        s0 = len(lead)
+        lambda_hard, hard_res = np.zeros(len(hard)), np.zeros(len(hard))
+        for j, i in enumerate(active):
+            lambda_hard[i] = lam_rows[s0 + j]
+            hard_res[i] = short_dot(hard[i].A.tolist(), u_l) - hard[i].b
+        return QPResult(
+            u=np.array(u_l), delta_pi=0.0, delta_eta=0.0, lambda_s=lam_rows[0] if s0 else 0.0, lambda_pi=0.0,
+            lambda_eta=0.0, mu_plus=np.array(mu_plus), mu_minus=np.array(mu_minus), nu_pi=0.0, nu_eta=0.0,
+            status="ok", iterations=n_tried, solve_ms=(time.perf_counter() - t0) * 1e3,
+            safety_residual=short_dot(safety.A.tolist(), u_l) - safety.b,
+            extra={"exact": True, "floats": True, "modes_tried": n_tried,
+                   "warm_hit": last is not None and mode == last},
+            lambda_hard=lambda_hard, hard_residuals=hard_res)
 
     def _fallback(self, u: np.ndarray, A_s: np.ndarray, b_s: float,  # u, A_s [m]
                   status: Status, t0: float, iterations: int = 0, hard: Sequence[Row] = (),
