@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.safety.curvature_kernels import curvature_lower, curvature_pieces
 from shared.safety.interfaces import Barrier
 from shared.safety.lipschitz import LEVEL_STEP, LEVEL_TOP
 from shared.safety.segment_kernels import _lower_values, _minima
@@ -110,6 +111,10 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
     if rounds is not None and sample is not None and math.isfinite(sum(p.tolist()) + sum(vhat.tolist()) + d):
         return _numba_rounds(barrier, rounds, p, vhat, d, h0, h1, margin, lip, tol, skip, ds, max_samples, slack)
     lip = segment_lipschitz(barrier, p, p + d * vhat, lip)
+    curvature = getattr(barrier, "segment_curvature", None)
+    local = getattr(barrier, "segment_gradient_bound", None)
+    g_all = math.inf if local is None else float(local(p, p + d * vhat))  # at every level (the curvature's h_up)
+    big_m = log_far = math.nan  # the curvature bound: asked for at the first round that would split
     if sample is None:  # a barrier without loose samples: its h_many, taken as exact (as before)
         h_of, scale, floor = barrier.h_many, 0.0, 0.0
     else:
@@ -130,11 +135,23 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
             break
         lb = lower_bounds(fs, lows, d, g)
         bad = np.flatnonzero(lb < target)
+        if bad.size > 0 and math.isnan(big_m) and curvature is not None:
+            big_m, log_far = curvature(p, p + d * vhat, max(h0, h1))
+        if not math.isnan(big_m):  # the curvature bound where the gradient's falls short (segment_kernels)
+            for i in bad.tolist():
+                lb[i] = max(lb[i], curvature_lower(lows[i], lows[i + 1], hs[i], hs[i + 1], (fs[i + 1] - fs[i]) * d,
+                                                   big_m, log_far, g_all, barrier.beta))  # type: ignore[attr-defined]
+            bad = np.flatnonzero(lb < target)
         if bad.size == 0:  # >= target; a bound (docstring)
             return SegmentSamples(fs, hs, n_eval, True, float(lb.min()), g, lows)
         lo = np.minimum(lows[bad], lows[bad + 1])
         width = np.diff(fs)[bad] * d
-        pieces = np.clip(np.ceil(g * width / (2.0 * np.maximum(lo - target, tol))), 2, SPLIT_MAX).astype(int)
+        n_lip = np.ceil(g * width / (2.0 * np.maximum(lo - target, tol)))
+        if not math.isnan(big_m):
+            n_lip = np.array([min(n, curvature_pieces(lows[i], lows[i + 1], hs[i], hs[i + 1], w, big_m, log_far,
+                                                      g_all, barrier.beta, target))  # type: ignore[attr-defined]
+                              for n, i, w in zip(n_lip.tolist(), bad.tolist(), width.tolist(), strict=True)])
+        pieces = np.clip(n_lip, 2, SPLIT_MAX).astype(int)
         if n_eval + int((pieces - 1).sum()) > max_samples:
             break
         new_f = np.concatenate([fs[i] + (fs[i + 1] - fs[i]) * np.arange(1, n) / n for i, n in zip(bad, pieces)])

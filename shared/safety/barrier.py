@@ -103,6 +103,7 @@ from shared.safety.barrier_kernels import (
     _risk_min_batch,
     _segment_slope,
 )
+from shared.safety.curvature import CurvatureCapsules
 from shared.safety.lipschitz import front_of
 from shared.safety.risk import at_centre, avar_coeff, log_sum_exp_min, splat_risk
 from shared.safety.segment_kernels import (
@@ -247,6 +248,8 @@ class SafetyBarrier:
         # the backup row's looser samples keep their own warm start and trajectory cache (sample_h_many)
         self._sample_scratch = _Scratch(float(cache_delta))
         self._sample_hint = np.zeros(5)  # p, the cut it needed, has
+        # the backup row's curvature bound, kept for the segments of the next ticks (shared.safety.curvature)
+        self._curvature = CurvatureCapsules(self.index, self.c, self.r_v, self.beta)
 
     @classmethod
     def from_index(cls, index: SpatialIndex, eps: float, beta: float, r_v: float, tol: float = 1e-9,
@@ -319,6 +322,7 @@ class SafetyBarrier:
         self.h_many(np.stack([p, p + 0.01]))
         self.risk_min(p[None, :])
         self.segment_gradient_bound(p, p + 0.01)
+        self.segment_curvature(p, p + 0.01, 0.0)
         self.segment_rounds(p, np.array([1.0, 0.0, 0.0]), 0.5, 1.0, 1.0, (0.1, 0.002, 0.05, 0.5, 0.25), (8, 2, 4),
                             (0.3, 0.01, 30), lambda level: 1.0, np.full(1, np.nan))
         # the backup row's two small kernels on the samples (backup_segment): the first call of each
@@ -394,9 +398,10 @@ class SafetyBarrier:
         """shared.safety.backup_segment.certified_samples' loop in one numba call (its h samples as
         sample_h_many gives them: the same warm starts; the bounds on the certified lower values
         h_E - err_scale max(|h_E|, floor); G the smaller of lip and segment_gradient_bound on
-        [p, p + d vhat]); -> (fs, hs (the values h_E), n_eval, certified, lower bound (nan when not
-        certified), g, the segment's own bound (inf: none), lip_tab: the level table, grown when a
-        level fell below it). sample=None: the barrier's own tolerance."""
+        [p, p + d vhat]; where a round would split, the curvature bound too: segment_curvature);
+        -> (fs, hs (the values h_E), n_eval, certified, lower bound (nan when not certified), g, the
+        segment's own bound (inf: none), lip_tab: the level table, grown when a level fell below it).
+        sample=None: the barrier's own tolerance."""
         margin, tol, skip, slack, ds = bounds
         max_samples, max_rounds, split_max = limits
         top, step, top_index = levels
@@ -411,7 +416,7 @@ class SafetyBarrier:
                                    float(vhat[2]), d, h0, h1, margin, tol, skip, slack, ds, err_scale, max_samples,
                                    max_rounds, split_max, SEGMENT_REACH, self.index.s_geo_rows, lip_tab, top, step,
                                    top_index, fs, hs, pend_f, pend_h, pend_pts, st, self._sample_hint,
-                                   self._h_many_args(s_tol, s_floor, sc))
+                                   self._curvature.cap, self._h_many_args(s_tol, s_floor, sc))
             if code == NEED_LEVEL:
                 t = int(st[S_LEVEL_IDX])
                 if t >= len(lip_tab):
@@ -429,6 +434,12 @@ class SafetyBarrier:
         certified = code == CERTIFIED
         return (fs[:k].copy(), hs[:k].copy(), int(st[S_N_EVAL]), certified,
                 float(st[S_LB]) if certified else math.nan, float(st[S_G]), float(st[S_G_SEG]), lip_tab)
+
+    def segment_curvature(self, a: np.ndarray, b: np.ndarray, h_hi: float) -> tuple[float, float]:
+        """(M, log_far): h_s >= min(lo_a, lo_b) - M w^2 / 8 - eps on an interval of [a, b] (a, b [3]),
+        eps from log_far (shared.safety.curvature_kernels); h_hi: the larger value at its ends. From
+        the last capsule when [a, b] lies in it (shared.safety.curvature); (inf, 0): no bound."""
+        return self._curvature.bound(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), float(h_hi))
 
     def segment_gradient_bound(self, a: np.ndarray, b: np.ndarray, reach: float = SEGMENT_REACH) -> float:
         """G >= |grad h_s| at every point of the segment [a, b] (a, b [3]), from the splats near it.

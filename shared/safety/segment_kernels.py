@@ -33,15 +33,18 @@ import numpy as np
 
 from shared.osutil import clear_stale_numba_cache
 from shared.safety.barrier_kernels import _barrier_h_many, _segment_slope
+from shared.safety.curvature_kernels import _capsule_bound, _curvature_lower, _curvature_pieces
 
 # numba's cache does not see edits of the modules compiled in here
 clear_stale_numba_cache(__file__, ("shared.safety.barrier_kernels", "shared.safety.barrier_cache",
-                                   "shared.safety.barrier_rows", "shared.safety.cell_kernels", "shared.safety.risk"))
+                                   "shared.safety.barrier_rows", "shared.safety.cell_kernels", "shared.safety.risk",
+                                   "shared.safety.curvature_kernels"))
 
 CERTIFIED, OUT_OF_BUDGET, NEED_LEVEL, GROW, FAILED = 1, 2, 3, 4, 5
 # st[...]: the state kept between calls
-S_K, S_N_EVAL, S_ROUNDS, S_N_PEND, S_PEND_DONE, S_G, S_LB, S_LEVEL, S_LEVEL_IDX, S_STARTED, S_G_SEG = range(11)
-ST_SIZE = 11
+(S_K, S_N_EVAL, S_ROUNDS, S_N_PEND, S_PEND_DONE, S_G, S_LB, S_LEVEL, S_LEVEL_IDX, S_STARTED, S_G_SEG,
+ S_M, S_LOG_FAR) = range(13)
+ST_SIZE = 13
 
 
 @numba.njit(cache=True)
@@ -94,6 +97,27 @@ def _minima(hs: np.ndarray, band: float, max_rows: int) -> np.ndarray:  # [K] ->
     return idx[order][:max(max_rows, 0)]
 
 
+@numba.njit(cache=True, inline="always")
+def _interval_pieces(lo_a: float, lo_b: float, h_a: float, h_b: float, df: float, d: float, g: float,
+                     g_seg: float, big_m: float, log_far: float, beta: float, target: float, tol: float,
+                     split_max: int) -> tuple[int, float]:
+    """One interval of a round, f in [f_a, f_a + df]: (1 when it reaches the target, else the pieces to
+    split it into: the fewer that the two bounds ask for, in [2, split_max]; its certified lower bound,
+    the larger of the gradient bound's (lo_a + lo_b - g w) / 2 and, once asked for (big_m not NaN), the
+    curvature bound's, curvature_kernels._curvature_lower). The gradient bound's float operations are
+    backup_segment's (lower_bounds, the split): the same bits."""
+    w = df * d
+    lb = 0.5 * (lo_a + lo_b - g * df * d)
+    if lb < target and big_m == big_m:
+        lb = max(lb, _curvature_lower(lo_a, lo_b, h_a, h_b, w, big_m, log_far, g_seg, beta))
+    if not lb < target:
+        return 1, lb
+    n = float(math.ceil(g * w / (2.0 * max(min(lo_a, lo_b) - target, tol))))
+    if big_m == big_m:
+        n = min(n, _curvature_pieces(lo_a, lo_b, h_a, h_b, w, big_m, log_far, g_seg, beta, target))
+    return int(min(max(n, 2.0), split_max)), lb
+
+
 @numba.njit(cache=True)
 def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: float, d: float,
                     h0: float, h1: float, margin: float, tol: float, skip: float, slack: float, ds: float,
@@ -102,6 +126,7 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
                     lip_tab: np.ndarray, top: float, step: float, top_index: int,  # [L]
                     fs: np.ndarray, hs: np.ndarray, pend_f: np.ndarray, pend_h: np.ndarray,  # [B] each
                     pend_pts: np.ndarray, st: np.ndarray, hint: np.ndarray,  # [B, 3], [ST_SIZE], [5]
+                    cap: np.ndarray,  # [CAP_SIZE] the curvature capsule (shared.safety.curvature), read and written
                     hm: tuple[Any, ...]) -> int:  # _barrier_h_many's arguments after `hint`
     """See the module docstring; `hm` is passed on to _barrier_h_many as it is (SafetyBarrier._h_many_args:
     hint_range, the cold cut, the samples' tolerance and floor (hm[7], hm[8]), c (hm[5]), the grid
@@ -125,8 +150,9 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
             pend_pts[i - 1, 1] = p1 + (f * d) * v1
             pend_pts[i - 1, 2] = p2 + (f * d) * v2
         st[S_K], st[S_N_EVAL], st[S_ROUNDS], st[S_N_PEND], st[S_PEND_DONE] = 2.0, k - 1, 0.0, k - 1, 0.0
-        st[S_G], st[S_STARTED] = math.nan, 1.0
+        st[S_G], st[S_STARTED], st[S_M], st[S_LOG_FAR] = math.nan, 1.0, math.nan, math.nan
     g_seg = st[S_G_SEG]
+    beta = hm[4]
     while True:
         n_pend, done = int(st[S_N_PEND]), int(st[S_PEND_DONE])
         if n_pend > 0:
@@ -159,36 +185,41 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
         if not math.isfinite(g):
             return OUT_OF_BUDGET
         st[S_ROUNDS] += 1.0
+        big_m, log_far = st[S_M], st[S_LOG_FAR]  # NaN: not asked for yet (the bound is then the gradient's alone)
         lb_min = math.inf
         need = 0
         lo_next = _lower(hs[0], err_scale, h_floor)
         for i in range(kk - 1):
             lo_i, lo_next = lo_next, _lower(hs[i + 1], err_scale, h_floor)
-            lb = 0.5 * (lo_i + lo_next - g * (fs[i + 1] - fs[i]) * d)
-            if lb < target:
-                n = int(min(max(math.ceil(g * ((fs[i + 1] - fs[i]) * d)
-                                          / (2.0 * max(min(lo_i, lo_next) - target, tol))), 2.0), split_max))
-                need += n - 1
+            n, lb = _interval_pieces(lo_i, lo_next, hs[i], hs[i + 1], fs[i + 1] - fs[i], d, g, g_seg, big_m,
+                                     log_far, beta, target, tol, split_max)
+            need += n - 1
             lb_min = min(lb_min, lb)
         if need == 0:
             st[S_LB] = lb_min
             return CERTIFIED
+        if big_m != big_m:  # a split: the curvature bound first (the capsule's, or a walk), and this round again
+            cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var = hm[11:19]
+            st[S_M], st[S_LOG_FAR] = _capsule_bound(p0, p1, p2, p0 + d * v0, p1 + d * v1, p2 + d * v2, max(h0, h1), cap,
+                                                    hm[5], hm[6], beta, hm[9], cls_lo, cls_cell, cls_dims, cls_off,
+                                                    cls_smax, cell_start, data, var, s_geo)
+            st[S_ROUNDS] -= 1.0
+            continue
         if int(st[S_N_EVAL]) + need > max_samples:
             return OUT_OF_BUDGET
         w = 0
         lo_next = _lower(hs[0], err_scale, h_floor)
         for i in range(kk - 1):
             lo_i, lo_next = lo_next, _lower(hs[i + 1], err_scale, h_floor)
-            if 0.5 * (lo_i + lo_next - g * (fs[i + 1] - fs[i]) * d) < target:
-                df = fs[i + 1] - fs[i]
-                n = int(min(max(math.ceil(g * (df * d) / (2.0 * max(min(lo_i, lo_next) - target, tol))), 2.0),
-                            split_max))
-                for q in range(1, n):
-                    f = fs[i] + df * q / n
-                    pend_f[w] = f
-                    pend_pts[w, 0] = p0 + (f * d) * v0
-                    pend_pts[w, 1] = p1 + (f * d) * v1
-                    pend_pts[w, 2] = p2 + (f * d) * v2
-                    w += 1
+            df = fs[i + 1] - fs[i]
+            n, _ = _interval_pieces(lo_i, lo_next, hs[i], hs[i + 1], df, d, g, g_seg, big_m, log_far, beta, target,
+                                    tol, split_max)
+            for q in range(1, n):
+                f = fs[i] + df * q / n
+                pend_f[w] = f
+                pend_pts[w, 0] = p0 + (f * d) * v0
+                pend_pts[w, 1] = p1 + (f * d) * v1
+                pend_pts[w, 2] = p2 + (f * d) * v2
+                w += 1
         st[S_N_EVAL] += need
         st[S_N_PEND], st[S_PEND_DONE] = w, 0.0

@@ -23,6 +23,7 @@ from shared.params import Params
 from shared.safety.backup_segment import SAMPLE_FLOOR, SAMPLE_TOL, certified_samples, lower_bounds, target_of
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
 from shared.safety.cbf import BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SKIP, BACKUP_SLACK, BACKUP_TOL
+from shared.safety.curvature_kernels import curvature_lower
 from shared.safety.dynamics import DoubleIntegrator3D
 from shared.safety.filter import SafetyFilter
 from shared.safety.lipschitz import lipschitz_of
@@ -83,6 +84,23 @@ class _PythonLoop:
     def segment_gradient_bound(self, a, b):
         return self._b.segment_gradient_bound(a, b)
 
+    def segment_curvature(self, a, b, h_hi):
+        return self._b.segment_curvature(a, b, h_hi)
+
+
+def _interval_bound(barrier, seg, p, vhat, d, h0, h1, margin) -> float:
+    """min over the intervals of the bound the rounds certify: the gradient bound's, raised by the
+    curvature bound's (curvature_kernels) on the intervals where the gradient's is below the target."""
+    lb = lower_bounds(seg.fs, seg.lows, d, seg.lip)
+    target = min(target_of(float(seg.hs.min()), margin, BACKUP_TOL, BACKUP_SLACK), margin + BACKUP_SKIP)
+    if (lb < target).any():
+        big_m, log_far = barrier.segment_curvature(p, p + d * vhat, max(h0, h1))  # the capsule's: the same
+        g_all = barrier.segment_gradient_bound(p, p + d * vhat)
+        for i in np.flatnonzero(lb < target):
+            lb[i] = max(lb[i], curvature_lower(seg.lows[i], seg.lows[i + 1], seg.hs[i], seg.hs[i + 1],
+                                               (seg.fs[i + 1] - seg.fs[i]) * d, big_m, log_far, g_all, BETA))
+    return float(lb.min())
+
 
 @pytest.mark.parametrize("margin", [0.01, 0.3])
 def test_certified_samples_against_the_dense_reference(room, margin):
@@ -110,8 +128,9 @@ def test_certified_samples_against_the_dense_reference(room, margin):
             # the certificate: the certified lower bound is below the dense minimum of h_s
             assert seg.lower_bound <= dense_min, (p, vhat, d, seg.lower_bound, dense_min)
             if seg.certified:
-                # it is the intervals' bound on the lows (the loose samples' error is in it)
-                assert seg.lower_bound == float(lower_bounds(seg.fs, seg.lows, d, seg.lip).min())
+                # it is the intervals' bound on the lows (the loose samples' error is in it): the
+                # gradient bound's, or the curvature bound's where that one falls short of the target
+                assert seg.lower_bound == _interval_bound(fast, seg, p, vhat, d, h0, h1, margin)
                 # and the sampled minimum is no further above the dense one than the target allows
                 low = float(seg.hs.min())
                 assert dense_min >= min(target_of(low, margin, BACKUP_TOL, BACKUP_SLACK), margin + BACKUP_SKIP)

@@ -56,6 +56,9 @@ class _PythonLoop:
     def segment_gradient_bound(self, a, b):
         return self._b.segment_gradient_bound(a, b)
 
+    def segment_curvature(self, a, b, h_hi):
+        return self._b.segment_curvature(a, b, h_hi)
+
     def risk_min(self, pts):
         return self._b.risk_min(pts)
 
