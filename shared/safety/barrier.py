@@ -104,6 +104,7 @@ from shared.safety.barrier_kernels import (
     _segment_slope,
 )
 from shared.safety.curvature import CurvatureCapsules
+from shared.safety.curvature_kernels import capsule_gradient
 from shared.safety.lipschitz import front_of
 from shared.safety.risk import at_centre, avar_coeff, log_sum_exp_min, splat_risk
 from shared.safety.segment_kernels import (
@@ -456,6 +457,11 @@ class SafetyBarrier:
         b = np.asarray(b, dtype=np.float64)
         if not (np.isfinite(a).all() and np.isfinite(b).all() and a.shape == b.shape == (3,)):
             return math.inf
+        if reach == SEGMENT_REACH:  # the kept curvature capsule's when [a, b] lies in it (the rounds' rule too)
+            g = float(capsule_gradient(float(a[0]), float(a[1]), float(a[2]), float(b[0]), float(b[1]), float(b[2]),
+                                       self._curvature.cap))
+            if g < math.inf:
+                return g
         t = _segment_slope(float(a[0]), float(a[1]), float(a[2]), float(b[0]), float(b[1]), float(b[2]),
                            float(reach), self.c, *self._args, self.index.s_geo_rows)
         return math.sqrt(1.0 + t * t) if math.isfinite(t) else math.inf

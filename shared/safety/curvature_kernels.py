@@ -47,8 +47,8 @@ CURVATURE_EPS = 1e-4  # [m] the far splats' share of the bound the reach is chos
 H_PAD = 0.05  # [m] above the query's ends: the values of h_s the reach is chosen for
 REACH_MAX = 1.5  # [m] a longer reach (a very sparse map or a very high query) is not walked: no bound
 # cap[...]: the capsule kept between calls (one per barrier: shared.safety.curvature.CurvatureCapsules)
-CAP_VALID, CAP_A, CAP_B, CAP_HI, CAP_M, CAP_LOG_FAR, CAP_WALKS, CAP_HITS = 0, 1, 4, 7, 8, 9, 10, 11
-CAP_SIZE = 12
+CAP_VALID, CAP_A, CAP_B, CAP_HI, CAP_M, CAP_LOG_FAR, CAP_WALKS, CAP_HITS, CAP_G = 0, 1, 4, 7, 8, 9, 10, 11, 12
+CAP_SIZE = 13
 
 
 @numba.njit(cache=True, inline="always")
@@ -69,10 +69,13 @@ def _segment_curvature(a0: float, a1: float, a2: float, b0: float, b1: float, b2
                        cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
                        cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
                        cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
-                       s_geo: np.ndarray) -> tuple[float, float, int]:  # [N] the largest scale per row
-    """(M, log_far, n_near) for every point within r_c of the axis [a, b] (module docstring):
-    h_near'' >= -M there, S_far <= exp(log_far). M = inf (no bound) when a centre lies within r_c
-    of the axis, when s has no positive lower bound there, or when no splat is near."""
+                       s_geo: np.ndarray) -> tuple[float, float, int, float]:  # [N] the largest scale per row
+    """(M, log_far, n_near, G) for every point within r_c of the axis [a, b] (module docstring):
+    h_near'' >= -M there, S_far <= exp(log_far), and |grad h_s| <= G at every level (as
+    SafetyBarrier.segment_gradient_bound: t_i <= c sqrt(A_i) / D over the near splats, c s_max,k /
+    (reach + c s_max,k) over the far ones of class k). M = inf (no bound) when a centre lies within r_c
+    of the axis (G = inf too), when s has no positive lower bound there (G = inf: the walk stopped), or
+    when no splat is near."""
     ux, uy, uz = b0 - a0, b1 - a1, b2 - a2
     L = math.sqrt(ux * ux + uy * uy + uz * uz)
     if L > 0.0:
@@ -81,8 +84,11 @@ def _segment_curvature(a0: float, a1: float, a2: float, b0: float, b1: float, b2
     half = 0.5 * L + r_c  # the farthest a point of the capsule is from its midpoint
     big_m = 0.0
     n_near = 0
+    t_all = 0.0
     for k in range(cls_lo.shape[0]):
-        R = reach + c * cls_smax[k] * (1.0 + 1e-9) + r_c
+        cs = c * cls_smax[k] * (1.0 + 1e-9)
+        t_all = max(t_all, cs / (reach + cs))  # the far splats of class k: |mu_i - q| >= R - r_c = reach + cs
+        R = reach + cs + r_c
         R2 = R * R
         d1, d2 = cls_dims[k, 1], cls_dims[k, 2]
         ix0, ix1, iy0, iy1, iz0, iz1 = _cell_box(min(a0, b0), max(a0, b0), min(a1, b1), max(a1, b1), min(a2, b2),
@@ -98,7 +104,7 @@ def _segment_curvature(a0: float, a1: float, a2: float, b0: float, b1: float, b2
                     n_near += 1
                     D = (math.sqrt(D2) - r_c) * (1.0 - 1e-12)  # <= |mu_i - q| for every q of the capsule
                     if not D > 0.0:
-                        return np.inf, 0.0, n_near
+                        return np.inf, 0.0, n_near, np.inf
                     lam = s_geo[j] * s_geo[j] * (1.0 + 1e-9)  # >= lambda_max(Sigma_i)
                     sl = math.sqrt(lam)
                     w0, w1, w2 = data[j, 0] - m0, data[j, 1] - m1, data[j, 2] - m2
@@ -111,14 +117,16 @@ def _segment_curvature(a0: float, a1: float, a2: float, b0: float, b1: float, b2
                                                     data[j, 8], lam)
                         s_lb = max(s_lb, math.sqrt(lam_min + var[j]) * (1.0 - 1e-9))
                     if not s_lb > 0.0:
-                        return np.inf, 0.0, n_near
+                        return np.inf, 0.0, n_near, np.inf
                     t = c * math.sqrt(lam + var[j]) * (1.0 + 1e-12) / D
+                    t_all = max(t_all, t)
                     kk = c * (lam / (D * D * s_lb) + 3.0 * sl / (D * D))
                     big_m = max(big_m, (kk + beta * (1.0 + t * t)) * (1.0 + 1e-9))
+    g_all = math.sqrt(1.0 + t_all * t_all) * (1.0 + 1e-12)
     if n_near == 0:
-        return np.inf, 0.0, 0
+        return np.inf, 0.0, 0, g_all
     log_far = math.log(float(max(n_total, 1))) - beta * (reach - r_v) + 1e-9
-    return big_m, log_far, n_near
+    return big_m, log_far, n_near, g_all
 
 
 @numba.njit(cache=True, inline="always")
@@ -131,6 +139,16 @@ def _to_axis(q0: float, q1: float, q2: float, cap: np.ndarray) -> float:
     t = 0.0 if den <= 0.0 else min(max((w0 * ab0 + w1 * ab1 + w2 * ab2) / den, 0.0), 1.0)
     w0, w1, w2 = w0 - t * ab0, w1 - t * ab1, w2 - t * ab2
     return math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+
+
+@numba.njit(cache=True)
+def capsule_gradient(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float, cap: np.ndarray) -> float:
+    """The kept capsule's bound on |grad h_s| (at every level) when the segment [a, b] lies in it, else inf
+    (the caller walks: SafetyBarrier.segment_gradient_bound)."""
+    if cap[CAP_VALID] > 0.0 and _to_axis(a0, a1, a2, cap) <= CAPSULE_R and _to_axis(b0, b1, b2, cap) <= CAPSULE_R:
+        g: float = cap[CAP_G]
+        return g
+    return np.inf
 
 
 @numba.njit(cache=True)
@@ -161,10 +179,11 @@ def _capsule_bound(a0: float, a1: float, a2: float, b0: float, b1: float, b2: fl
     reach = reach_for(hi, r_v, beta, n_total)
     if reach > REACH_MAX:
         return np.inf, 0.0
-    big_m, log_far, _ = _segment_curvature(a0, a1, a2, b0, b1, b2, CAPSULE_R, reach, c, r_v, beta, n_total, cls_lo,
-                                           cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var, s_geo)
+    big_m, log_far, _, g_all = _segment_curvature(a0, a1, a2, b0, b1, b2, CAPSULE_R, reach, c, r_v, beta, n_total,
+                                                  cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var,
+                                                  s_geo)
     cap[CAP_A], cap[CAP_A + 1], cap[CAP_A + 2], cap[CAP_B], cap[CAP_B + 1], cap[CAP_B + 2] = a0, a1, a2, b0, b1, b2
-    cap[CAP_HI], cap[CAP_M], cap[CAP_LOG_FAR], cap[CAP_VALID] = hi, big_m, log_far, 1.0
+    cap[CAP_HI], cap[CAP_M], cap[CAP_LOG_FAR], cap[CAP_G], cap[CAP_VALID] = hi, big_m, log_far, g_all, 1.0
     cap[CAP_WALKS] += 1.0
     return big_m, log_far
 

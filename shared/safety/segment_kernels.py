@@ -33,7 +33,7 @@ import numpy as np
 
 from shared.osutil import clear_stale_numba_cache
 from shared.safety.barrier_kernels import _barrier_h_many, _segment_slope
-from shared.safety.curvature_kernels import _capsule_bound, _curvature_lower, _curvature_pieces
+from shared.safety.curvature_kernels import _capsule_bound, _curvature_lower, _curvature_pieces, capsule_gradient
 
 # numba's cache does not see edits of the modules compiled in here
 clear_stale_numba_cache(__file__, ("shared.safety.barrier_kernels", "shared.safety.barrier_cache",
@@ -136,10 +136,15 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
     h_floor = hm[8]
     if st[S_STARTED] == 0.0:  # the first samples: linspace(0, 1, k + 1), the ends known
         # the segment's own gradient bound (SafetyBarrier.segment_gradient_bound; inf: none, a centre on it)
-        cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var = hm[11:19]
-        t = _segment_slope(p0, p1, p2, p0 + d * v0, p1 + d * v1, p2 + d * v2, reach, hm[5], cls_lo, cls_cell, cls_dims,
-                           cls_off, cls_smax, cell_start, data, var, s_geo)
-        st[S_G_SEG] = math.sqrt(1.0 + t * t) if math.isfinite(t) else math.inf
+        # (the kept curvature capsule's when the segment lies in it: SafetyBarrier.segment_gradient_bound's rule)
+        g_cap = capsule_gradient(p0, p1, p2, p0 + d * v0, p1 + d * v1, p2 + d * v2, cap)
+        if g_cap < math.inf:
+            st[S_G_SEG] = g_cap
+        else:
+            cls_lo, cls_cell, cls_dims, cls_off, cls_smax, cell_start, data, var = hm[11:19]
+            t = _segment_slope(p0, p1, p2, p0 + d * v0, p1 + d * v1, p2 + d * v2, reach, hm[5], cls_lo, cls_cell,
+                               cls_dims, cls_off, cls_smax, cell_start, data, var, s_geo)
+            st[S_G_SEG] = math.sqrt(1.0 + t * t) if math.isfinite(t) else math.inf
         k = max(int(math.ceil(d / ds)), 2)
         inv = 1.0 / k
         fs[0], hs[0], fs[1], hs[1] = 0.0, h0, 1.0, h1

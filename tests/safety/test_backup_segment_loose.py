@@ -88,14 +88,13 @@ class _PythonLoop:
         return self._b.segment_curvature(a, b, h_hi)
 
 
-def _interval_bound(barrier, seg, p, vhat, d, h0, h1, margin) -> float:
+def _interval_bound(barrier, seg, p, vhat, d, h0, h1, margin, g_all) -> float:
     """min over the intervals of the bound the rounds certify: the gradient bound's, raised by the
     curvature bound's (curvature_kernels) on the intervals where the gradient's is below the target."""
     lb = lower_bounds(seg.fs, seg.lows, d, seg.lip)
     target = min(target_of(float(seg.hs.min()), margin, BACKUP_TOL, BACKUP_SLACK), margin + BACKUP_SKIP)
     if (lb < target).any():
         big_m, log_far = barrier.segment_curvature(p, p + d * vhat, max(h0, h1))  # the capsule's: the same
-        g_all = barrier.segment_gradient_bound(p, p + d * vhat)
         for i in np.flatnonzero(lb < target):
             lb[i] = max(lb[i], curvature_lower(seg.lows[i], seg.lows[i + 1], seg.hs[i], seg.hs[i + 1],
                                                (seg.fs[i + 1] - seg.fs[i]) * d, big_m, log_far, g_all, BETA))
@@ -119,6 +118,7 @@ def test_certified_samples_against_the_dense_reference(room, margin):
         dense_min = float(dense.min()) - 1e-12 * max(abs(float(dense.min())), 1e-3)  # its own certified error
         h0, h1 = (float(h) for h in fast.h_many(np.stack([p, p + d * vhat])))
         rest = (margin, BACKUP_TOL, BACKUP_SKIP, BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SLACK)
+        g_all = fast.segment_gradient_bound(p, p + d * vhat)  # as the rounds take it (before they walk a capsule)
         numba_seg = certified_samples(fast, p, vhat, d, h0, h1, rest[0], lip_f, *rest[1:], grid=True)
         python_seg = certified_samples(_PythonLoop(twin), p, vhat, d, h0, h1, rest[0], lip_t, *rest[1:])
         for seg in (numba_seg, python_seg):
@@ -130,7 +130,7 @@ def test_certified_samples_against_the_dense_reference(room, margin):
             if seg.certified:
                 # it is the intervals' bound on the lows (the loose samples' error is in it): the
                 # gradient bound's, or the curvature bound's where that one falls short of the target
-                assert seg.lower_bound == _interval_bound(fast, seg, p, vhat, d, h0, h1, margin)
+                assert seg.lower_bound == _interval_bound(fast, seg, p, vhat, d, h0, h1, margin, g_all)
                 # and the sampled minimum is no further above the dense one than the target allows
                 low = float(seg.hs.min())
                 assert dense_min >= min(target_of(low, margin, BACKUP_TOL, BACKUP_SLACK), margin + BACKUP_SKIP)

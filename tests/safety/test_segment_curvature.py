@@ -2,7 +2,8 @@
 against the float64 brute force on a room with floaters and large flat splats:
 
 - M bounds -lambda_min of the brute-force Hessian of h_s at points all over the capsule (any direction),
-  near walls, inside floater clouds and beside the large splats; a centre within the capsule gives none;
+  near walls, inside floater clouds and beside the large splats, and the capsule's G bounds |grad h_s|
+  there; a centre within the capsule gives none;
 - the far part: the splats the walk leaves out (their centre beyond reach + c sqrt(A_i) + r_c of the axis)
   sum to at most exp(log_far) at points of the capsule;
 - certified_samples with it: the certified lower bound is below the dense minimum of h_s on short
@@ -22,7 +23,7 @@ from shared.safety.backup_segment import certified_samples
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
 from shared.safety.cbf import BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SKIP, BACKUP_SLACK, BACKUP_TOL
 from shared.safety.curvature import CurvatureCapsules
-from shared.safety.curvature_kernels import CAPSULE_R, H_PAD, _segment_curvature, reach_for
+from shared.safety.curvature_kernels import CAP_G, CAPSULE_R, H_PAD, _segment_curvature, reach_for
 from shared.safety.lipschitz import lipschitz_of
 
 EPS, BETA, R_V, MARGIN = 0.75, 50.0, 0.15, 0.01
@@ -63,8 +64,12 @@ def test_curvature_bounds_the_brute_force_hessian(room):
         assert big_m > BETA  # beta (1 + t^2) at least
         if not math.isfinite(big_m):
             continue
-        worst = max(-float(np.linalg.eigvalsh(bf.evaluate(q).hess)[0]) for q in _capsule_points(a, b, 24, rng))
+        values = [bf.evaluate(q) for q in _capsule_points(a, b, 24, rng)]
+        worst = max(-float(np.linalg.eigvalsh(v.hess)[0]) for v in values)
         assert worst <= big_m, (a, b, worst, big_m)
+        # the capsule's gradient bound (it serves segment_gradient_bound for the segments inside it)
+        g_cap = float(capsules.cap[CAP_G])
+        assert max(float(np.linalg.norm(v.grad)) for v in values) <= g_cap, (a, b, g_cap)
         ratios.append(worst / big_m)
     assert len(ratios) >= 14, len(ratios)
 
@@ -84,7 +89,7 @@ def test_far_part_is_bounded(room):
     sqrt_a = np.sqrt(np.linalg.eigvalsh(lam)[:, -1] + (0.0 if bf.pos_var is None else bf.pos_var))
     for a, b in _segments(m, 8, seed=5, lo=0.01, hi=0.2):
         for reach in (R_V + 0.05, R_V + 0.15, 0.6):  # short reaches: a bound that is not vacuous
-            _, log_far, n_near = _segment_curvature(*a, *b, CAPSULE_R, reach, fast.c, R_V, BETA, fast.n_splats,
+            _, log_far, n_near, _ = _segment_curvature(*a, *b, CAPSULE_R, reach, fast.c, R_V, BETA, fast.n_splats,
                                                     *ix.grid_args(), ix.s_geo_rows)
             assert n_near > 0
             ab = b - a
@@ -152,7 +157,7 @@ def test_capsule_serves_the_segments_inside_it(room):
     assert inside == (big_m, log_far) and (capsules.walks, capsules.hits) == (1, 1)
     ix = fast.index
     reach = reach_for(0.02 + H_PAD, R_V, BETA, fast.n_splats)  # the capsule's
-    tight, _, _ = _segment_curvature(*(a + shift), *(b + shift), 0.0, reach, fast.c, R_V, BETA, fast.n_splats,
+    tight, _, _, _ = _segment_curvature(*(a + shift), *(b + shift), 0.0, reach, fast.c, R_V, BETA, fast.n_splats,
                                      *ix.grid_args(), ix.s_geo_rows)
     assert big_m >= tight  # the capsule's bound covers its points: the segment's own (capsule 0) is no larger
     capsules.bound(a + 3.0 * shift, b + 3.0 * shift, 0.03)  # outside: a new walk
