@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -205,6 +206,34 @@ def _try(p: SmallQP, eq: np.ndarray, pattern: np.ndarray,  # [B, k], [B]
     return int(idx[best]), u[best], lam[best]
 
 
+def mode_multipliers(eq: tuple[int, ...], grad: Sequence[float], lam_r: Sequence[float], m: int) -> list[float]:
+    """A mode's multipliers in eq's order: a lower bound's grad_i, an upper bound's -grad_i (grad = Q u - c -
+    the rows' N^T lambda: 0 on the free coordinates, a bound's multiplier on a fixed one), a row's its own."""
+    lam, t = [], 0
+    for e in eq:
+        if e < m:
+            lam.append(grad[e])
+        elif e < 2 * m:
+            lam.append(-grad[e - m])
+        else:
+            lam.append(lam_r[t])
+            t += 1
+    return lam
+
+
+def stationary_and_feasible(u: Sequence[float], free: Sequence[int], grad: Sequence[float], lam: Sequence[float],
+                            lo: Sequence[float], hi: Sequence[float], G: Sequence[Sequence[float]], h: Sequence[float],
+                            tol: float) -> bool:
+    """Stationarity at round-off on the free coordinates, the box and the hard rows to tol (a mode's
+    tests, before its multipliers' signs)."""
+    m = len(u)
+    stat_tol = 1e3 * tol * (1.0 + max((abs(v) for v in lam), default=0.0))
+    for i in free:  # stationarity at round-off, the box
+        if abs(grad[i]) > stat_tol or u[i] < lo[i] - tol or u[i] > hi[i] + tol:
+            return False
+    return all(sum(G[j][i] * u[i] for i in range(m)) >= h[j] - tol for j in range(len(h)))
+
+
 def _try_one(p: SmallQP, eq: tuple[int, ...], pattern: int, tol: float) -> tuple[np.ndarray, np.ndarray] | None:
     """One mode (a warm start's guess): the same conditions as _try, in plain floats around one
     small linear solve (numpy's per-call cost dominates arrays of 2 to 8). Returns (u, lambda) or None."""
@@ -261,22 +290,9 @@ def _try_one(p: SmallQP, eq: tuple[int, ...], pattern: int, tol: float) -> tuple
     lam_r = sol[nf:]
     grad = [sum(Q[i][i2] * u[i2] for i2 in range(m)) - c[i] - sum(rows[j][i] * lam_r[j] for j in range(kr))
             for i in range(m)]  # 0 on the free coordinates; a bound's multiplier on a fixed one
-    lam, t = [], 0
-    for e in eq:
-        if e < m:
-            lam.append(grad[e])
-        elif e < 2 * m:
-            lam.append(-grad[e - m])
-        else:
-            lam.append(lam_r[t])
-            t += 1
-    stat_tol = 1e3 * tol * (1.0 + max((abs(v) for v in lam), default=0.0))
-    for i in free:  # stationarity at round-off, the box
-        if abs(grad[i]) > stat_tol or u[i] < lo[i] - tol or u[i] > hi[i] + tol:
-            return None
-    for j in range(J):
-        if sum(G[j][i] * u[i] for i in range(m)) < h[j] - tol:
-            return None
+    lam = mode_multipliers(eq, grad, lam_r, m)
+    if not stationary_and_feasible(u, free, grad, lam, lo, hi, G, h, tol):
+        return None
     for i, e in enumerate(eq):
         if lam[i] < -tol or (e >= 2 * m + J and lam[i] > w[e - 2 * m - J] + tol):
             return None

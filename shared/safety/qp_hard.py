@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from shared.safety.qp_exact import STRICT, TOL
+from shared.safety.qp_exact import STRICT, TOL, mode_multipliers, stationary_and_feasible
 
 Mode = tuple[tuple[int, ...], int]  # (equalities as pool indices, soft rows on: 0 here), qp_exact's
 
@@ -107,23 +107,9 @@ def try_hard_mode(r: Sequence[float], G: Sequence[Sequence[float]], h: Sequence[
     for i in range(m):
         u[i] = fixed[i] if i in fixed else r[i] + sum(lam_r[a] * rows[a][i] for a in range(k))
     grad = [u[i] - r[i] - sum(rows[a][i] * lam_r[a] for a in range(k)) for i in range(m)]
-    lam: list[float] = []
-    t = 0
-    for e in eq:
-        if e < m:
-            lam.append(grad[e])
-        elif e < 2 * m:
-            lam.append(-grad[e - m])
-        else:
-            lam.append(lam_r[t])
-            t += 1
-    stat_tol = 1e3 * tol * (1.0 + max((abs(v) for v in lam), default=0.0))
-    for i in free:
-        if abs(grad[i]) > stat_tol or u[i] < lo[i] - tol or u[i] > hi[i] + tol:
-            return None
-    for j in range(J):
-        if sum(G[j][i] * u[i] for i in range(m)) < h[j] - tol:
-            return None
+    lam = mode_multipliers(eq, grad, lam_r, m)
+    if not stationary_and_feasible(u, free, grad, lam, lo, hi, G, h, tol):
+        return None
     if any(v < -tol for v in lam):
         return None
     return u, lam
