@@ -41,6 +41,12 @@ few more splits); the gain: the cut falls by ln(tol floor / (1e-9 max(|h|, 1 mm)
 beta 50, h = 5 cm, and with it the splats a sample sums. A barrier without sample_h_many gives its
 h_many, taken as exact (err = 0, as before).
 
+The curvature bound (issue 31 item 3; shared.safety.curvature_kernels). At the first round that would
+split, the barrier's `segment_curvature` gives (M, log_far) for a capsule around the segment, and an
+interval is then also certified by min(low_i, low_i+1) - M w^2 / 8 - eps (eps from log_far and the
+segment's gradient bound at every level), wherever the gradient bound's lb_i falls short of the target;
+the split takes the fewer pieces the two ask for. Both bounds are certified, so their maximum is.
+
 The local minima of the samples within `band` of the lowest (and f = 1 always) are refined by
 a parabola through the three samples around each and returned lowest first.
 """

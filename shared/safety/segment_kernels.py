@@ -1,7 +1,10 @@
 """The backup row's certified samples (shared.safety.backup_segment.certified_samples) in one numba call.
 
 `_segment_rounds` runs the whole loop of certified_samples: the first samples ds apart, then the
-rounds (target, the gradient bound at its level, the intervals' lower bounds, the split), with the
+rounds (target, the gradient bound at its level, the intervals' lower bounds, the split; from the first
+round that would split, the curvature capsule's bound too: `cap`, read and written here through
+shared.safety.curvature_kernels._capsule_bound, whose gradient bound also serves as the segment's own
+inside it), with the
 samples evaluated by shared.safety.barrier_kernels._barrier_h_many in the order the Python loop
 evaluates them (the same warm starts: the same h, bitwise). Before, each round was ~10 numpy calls
 on arrays of 5-40 samples and one h_many call, ~0.1 ms of Python a round near surfaces.
