@@ -35,8 +35,9 @@ bound. The target keeps the computed values (h_min = min hs), so the certificate
 rows take evaluate() at the vertices and keep a vertex unless it reads above hs[i]: hs[i] is an upper
 value, so a vertex may be kept where h_s(f_i) is up to err lower, inside BACKUP_TOL, while h_cert comes
 from the lower values) and, as an upper bound of h_s at a point of the segment, min hs is still >= the
-true minimum. The ends h0, h1 (evaluate's) get
-the same err (an over-estimate). The price: err <= 1e-5 m where |h| <= 0.1 m (0.5% of BACKUP_TOL, a
+true minimum. The ends get the same err: h0
+(evaluate's, an over-estimate) and h1 (the row's sample_value: SafetyBarrier.sample_evaluate at the samples'
+tolerance, with the gradient its row needs). The price: err <= 1e-5 m where |h| <= 0.1 m (0.5% of BACKUP_TOL, a
 few more splits); the gain: the cut falls by ln(tol floor / (1e-9 max(|h|, 1 mm))) / beta, ~0.24 m at
 beta 50, h = 5 cm, and with it the splats a sample sums. A barrier without sample_h_many gives its
 h_many, taken as exact (err = 0, as before).
@@ -62,6 +63,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.safety.barrier import BarrierValue
 from shared.safety.curvature_kernels import curvature_lower, curvature_pieces
 from shared.safety.interfaces import Barrier
 from shared.safety.lipschitz import LEVEL_STEP, LEVEL_TOP
@@ -175,6 +177,19 @@ def sampler_of(barrier: Barrier) -> Callable[[float, float], tuple[float, float,
     """The barrier's loose samples (SafetyBarrier.sample_tolerance, .sample_h_many), or None."""
     tolerance = getattr(barrier, "sample_tolerance", None)
     return tolerance if tolerance is not None and hasattr(barrier, "sample_h_many") else None
+
+
+def sample_value(barrier: Barrier, q: np.ndarray) -> tuple[BarrierValue, float]:  # q [3]
+    """(h_s with its derivatives at q, err): the barrier's sample_evaluate at the samples' tolerance where it
+    has one (h - err <= h_s <= h, err = sample_errors'; a gradient for a row, not evaluate's 1e-9), else
+    evaluate (err 0, taken as exact as everywhere else)."""
+    sample = sampler_of(barrier)
+    evaluate = getattr(barrier, "sample_evaluate", None)
+    if sample is None or evaluate is None:
+        return barrier.evaluate(q), 0.0
+    s_tol, floor, scale = sample(SAMPLE_TOL, SAMPLE_FLOOR)
+    val: BarrierValue = evaluate(q, tol=s_tol, h_floor=floor)
+    return val, scale * max(abs(val.h), floor)
 
 
 def sample_errors(hs: np.ndarray, scale: float, floor: float) -> np.ndarray:  # [K] -> [K]

@@ -120,9 +120,16 @@ def braking_input(model: RelativeDegree2, x: np.ndarray, params: Params, dt: flo
     speed = float(np.linalg.norm(v))
     want = -a * v / speed if speed >= a * dt else -v / dt
     a_f, A = model.position_accel(x)
-    u = np.zeros(model.m) if speed == 0.0 else np.linalg.lstsq(A, want - a_f, rcond=None)[0]
+    if speed == 0.0:
+        u = np.zeros(model.m)
+    elif model.accel_rows_orthonormal:  # A A^T = I: A^T b meets A u = b (lstsq and allclose cost ~0.3 ms a brake)
+        u = A.T @ (want - a_f)
+    else:
+        u = np.linalg.lstsq(A, want - a_f, rcond=None)[0]
     lo, hi = model.u_bounds(params)
-    if np.any(u < lo - 1e-9) or np.any(u > hi + 1e-9) or not np.allclose(A @ u + a_f, want, atol=1e-9):
+    if bool((u < lo - 1e-9).any() or (u > hi + 1e-9).any()):
+        return None
+    if not bool((np.abs(A @ u + a_f - want) <= 1e-9 + 1e-5 * np.abs(want)).all()):  # np.allclose's test, cheaper
         return None
     out: np.ndarray = np.clip(u, lo, hi)
     return out

@@ -216,6 +216,12 @@ class _Scratch(threading.local):
         self.crows, self.ckap = crows, ckap
 
 
+def _value_of(r: np.ndarray) -> BarrierValue:  # r: _barrier_kernel's res [RES_SIZE]
+    H = r[_HESS_AT]  # a new [3, 3] array (fancy indexing copies): ~2 us less than from nested lists
+    return BarrierValue(float(r[0]), r[1:4].copy(), H, float(r[10]), int(r[11]), float(r[12]), float(r[16]),
+                        float(r[17]), int(r[14]))
+
+
 class SafetyBarrier:
     """Fast h_s with a certified truncation error (see the module docstring); its reference is
     `BruteForceBarrier` above."""
@@ -264,13 +270,13 @@ class SafetyBarrier:
         cst = self._scratch.cst
         return int(cst[C_BUILDS]), int(cst[C_HITS])
 
-    def _cold_cut(self, p: np.ndarray) -> float:
+    def _cold_cut(self, p: np.ndarray, tol: float | None = None, h_floor: float = H_FLOOR) -> float:
         """A first cut level: the exact min rho plus the margin for COLD_COUNT splats (the
-        kernel raises it when the splats counted near p need more)."""
+        kernel raises it when the splats counted near p need more); tol None: the barrier's own."""
         ix = self.index
         rmin = _exact_min(p[0], p[1], p[2], 2.0 * ix.cell - self._kap_min, max(ix.cell, 0.05), self.c, self.r_v,
                           *self._args, ix.lo_all, ix.hi_all, self._kap_min)[0]
-        tol_abs = self.tol * max(abs(rmin), H_FLOOR)
+        tol_abs = (self.tol if tol is None else tol) * max(abs(rmin), h_floor)
         return rmin + (self._log_n_cold - math.log(tol_abs * self.beta)) / self.beta
 
     def evaluate(self, p: np.ndarray) -> BarrierValue:
@@ -284,25 +290,38 @@ class SafetyBarrier:
         # along a trajectory the last cut (plus the move) is a good first guess; after a
         # jump it would gather far too much, so start from the exact minimum instead
         cut = cut_prev + 2.0 * dp + 1e-4 if dp < HINT_RANGE else self._cold_cut(p)
-        sc = self._scratch
+        r = self._run_kernel(p0, p1, p2, cut, self.tol, H_FLOOR, self._scratch)
+        self._hint = ((p0, p1, p2), float(r[13]))
+        return _value_of(r)
+
+    def sample_evaluate(self, p: np.ndarray, tol: float, h_floor: float) -> BarrierValue:
+        """evaluate (h, grad, Hessian) at the samples' tolerance tol max(|h_E|, h_floor) (sample_tolerance's),
+        with the samples' warm start and trajectory cache: the h_E of sample_h_many from the same state, bitwise
+        (h_E - err <= h_s <= h_E). The backup row's segment end and minima need a gradient, not evaluate's
+        1e-9: at 1e-4 / 0.1 m the cut is ~0.25 m shorter, ~1/4 of the splats near a surface (issue 31)."""
+        p = np.asarray(p, dtype=np.float64)
+        p0, p1, p2 = float(p[0]), float(p[1]), float(p[2])
+        hint = self._sample_hint  # read and written as _barrier_h_many does
+        dp = math.sqrt((p0 - hint[0]) ** 2 + (p1 - hint[1]) ** 2 + (p2 - hint[2]) ** 2) if hint[4] > 0.0 else math.inf
+        cut = float(hint[3]) + 2.0 * dp + 1e-4 if dp < HINT_RANGE else self._cold_cut(p, tol, h_floor)
+        r = self._run_kernel(p0, p1, p2, cut, tol, h_floor, self._sample_scratch)
+        hint[0], hint[1], hint[2], hint[3], hint[4] = p0, p1, p2, r[13], 1.0
+        return _value_of(r)
+
+    def _run_kernel(self, p0: float, p1: float, p2: float, cut: float, tol: float, h_floor: float,
+                    sc: _Scratch) -> np.ndarray:
+        """_barrier_kernel at p from `cut`, with the derivatives, growing sc's buffers when it asks; its res."""
         ix = self.index
         while True:
-            _barrier_kernel(p0, p1, p2, cut, self.beta, self.c, self.r_v, self.tol, H_FLOOR, self.n_splats,
-                            self._delta2, self.deriv_tol, ix.s_lo, ix.s_geo_max, *self._args,
-                            ix.lo_all, ix.hi_all, self._kap_min, sc.idx, sc.rho, sc.ew, sc.res,
-                            sc.crows, sc.ckap, sc.cst)
-            r = sc.res
-            if r[15] < 0:  # grow the scratch buffers and retry
-                sc.grow(int(-r[15]), self.n_splats)
+            _barrier_kernel(p0, p1, p2, cut, self.beta, self.c, self.r_v, tol, h_floor, self.n_splats, self._delta2,
+                            self.deriv_tol, ix.s_lo, ix.s_geo_max, *self._args, ix.lo_all, ix.hi_all, self._kap_min,
+                            sc.idx, sc.rho, sc.ew, sc.res, sc.crows, sc.ckap, sc.cst)
+            if sc.res[15] < 0:  # grow the scratch buffers and retry
+                sc.grow(int(-sc.res[15]), self.n_splats)
                 continue
-            if r[15] == 0:  # pragma: no cover
+            if sc.res[15] == 0:  # pragma: no cover
                 raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")
-            break
-        self._hint = ((p0, p1, p2), float(r[13]))
-        g = r[1:4].copy()
-        H = r[_HESS_AT]  # a new [3, 3] array (fancy indexing copies): ~2 us less than from nested lists
-        return BarrierValue(float(r[0]), g, H, float(r[10]), int(r[11]), float(r[12]), float(r[16]), float(r[17]),
-                            int(r[14]))
+            return sc.res
 
     def h(self, p: np.ndarray) -> float:
         return self.evaluate(p).h

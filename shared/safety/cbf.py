@@ -36,7 +36,7 @@ from typing import cast
 import numpy as np
 
 from shared.params import SAFETY_FORMS, Params
-from shared.safety.backup_segment import certified_samples, local_minima, vertex
+from shared.safety.backup_segment import certified_samples, local_minima, sample_value, vertex
 from shared.safety.barrier import BarrierValue
 from shared.safety.interfaces import Barrier, RelativeDegree1, RelativeDegree2, RobotModel
 from shared.safety.lipschitz import lipschitz_of
@@ -220,11 +220,14 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
         return SafetyTerms(rest_row, h, bv, "backup", h, 0, 0.0, (), h - bv.error_bound)
     vhat = v / speed
     vhat3 = cast(tuple[float, float, float], tuple(vhat.tolist()))
-    h_end = barrier.evaluate(p + vhat * d)
+    # the end and the minima at the samples' tolerance (h - err <= h_s <= h): the rows need their gradient,
+    # every certified value below takes the lower value (as the samples')
+    h_end, err_end = sample_value(barrier, p + vhat * d)
     n_eval = 1
     points: list[tuple[float, BarrierValue, float]] = [(1.0, h_end, h_end.h)]  # (f, value there, h it protects)
     lip = lipschitz_of(barrier)  # |grad h_s| <= lip(level) where h_s >= level, from the map (shared.safety.lipschitz)
-    h_cert = (bv.h + h_end.h - lip(m + BACKUP_SKIP) * d) / 2.0  # proves h_s >= it on the segment when >= m + skip
+    # proves h_s >= it on the segment when >= m + skip
+    h_cert = (bv.h + (h_end.h - err_end) - lip(m + BACKUP_SKIP) * d) / 2.0
     if h_cert < m + BACKUP_SKIP:
         seg = certified_samples(barrier, p, vhat, d, bv.h, h_end.h, m, lip, BACKUP_TOL,
                                 BACKUP_SKIP, BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SLACK, grid=True)
@@ -247,10 +250,10 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
                 f_star = min(-slope / (2.0 * curv), f1) if curv > 1e-15 else f1
             else:
                 f_star = vertex(fs, hs, i)
-            cand = barrier.evaluate(p + vhat * (f_star * d))
+            cand = sample_value(barrier, p + vhat * (f_star * d))[0]
             n_eval += 1
             if cand.h > hs[i] and i > 0:
-                f_star, cand = float(fs[i]), barrier.evaluate(p + vhat * (fs[i] * d))
+                f_star, cand = float(fs[i]), sample_value(barrier, p + vhat * (fs[i] * d))[0]
                 n_eval += 1
             points.append((f_star, cand, cand.h))
         if not seg.certified:  # the budget ran out: the lowest point carries the certified bound
@@ -264,7 +267,7 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
             for k, (f, val, hv) in enumerate(points)]
     extra = tuple(r for (f, _, _), r in zip(points[1:], rows[1:]) if f > 0.0)  # f = 0: no authority
     h_bk = h0 - m
-    return SafetyTerms(rows[0], h_bk, bv, "backup", h_bk, n_eval, f0, extra, min(h_cert, h0) - m)
+    return SafetyTerms(rows[0], h_bk, bv, "backup", h_bk, n_eval, f0, extra, min(h_cert, h0, h_end.h - err_end) - m)
 
 
 REST_SPEED = 1e-3  # [m/s] below this the braking row has no authority (A -> 0): use the HOCBF

@@ -7,9 +7,10 @@ lows = hs - err in every bound, on the surrounded room of benchmarks.barrier_roo
 - certified_samples, the numba rounds and the Python loop, against the dense reference (h_s to 1e-12
   every 1 mm of the segment): the certified lower bound is below the dense minimum, the sampled minimum
   within BACKUP_TOL (+ the slack term) of it, and the bound is the lows' own;
-- the samples leave evaluate alone: along closed loops of the filter every evaluate and h_many result
-  is, bitwise, that of the same calls replayed on a barrier that makes no samples (on the code
-  before, the samples moved evaluate's warm start and trajectory cache: this one fails there).
+- the samples leave evaluate alone (and so do the end's and minima's sample_evaluate, on the samples'
+  state): along closed loops of the filter every evaluate and h_many result is, bitwise, that of the
+  same calls replayed on a barrier that makes no samples (on the code before, the samples moved
+  evaluate's warm start and trajectory cache: this one fails there).
 On the code before this change the first two fail too (no sample_h_many, no lows).
 """
 
@@ -80,6 +81,9 @@ class _PythonLoop:
 
     def sample_h_many(self, pts, tol, h_floor):
         return self._b.sample_h_many(pts, tol, h_floor)
+
+    def sample_evaluate(self, p, tol, h_floor):
+        return self._b.sample_evaluate(p, tol, h_floor)
 
     def segment_gradient_bound(self, a, b):
         return self._b.segment_gradient_bound(a, b)
@@ -171,7 +175,8 @@ def test_the_samples_leave_evaluate_bitwise_alone_along_closed_loops(room):
             r = filt.step(x, pd_double_integrator(x, b, prm))
             n_samples += r.info["backup_samples"]
             x = model.step(x, r.u, 1.0 / prm.control_hz)
-    assert n_samples > 40 and len(rec.calls) > 150, (n_samples, len(rec.calls))
+    # one evaluate a tick at least (the segment's end and minima take sample_evaluate: issue 31)
+    assert n_samples > 40 and len(rec.calls) >= 150, (n_samples, len(rec.calls))
     replay = SafetyBarrier(room, EPS, BETA, R_V)
     for kind, q, got in rec.calls:
         if kind == "h_many":

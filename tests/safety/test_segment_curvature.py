@@ -117,6 +117,9 @@ class _GradientOnly:
     def sample_h_many(self, pts, tol, h_floor):
         return self._b.sample_h_many(pts, tol, h_floor)
 
+    def sample_evaluate(self, p, tol, h_floor):
+        return self._b.sample_evaluate(p, tol, h_floor)
+
     def segment_gradient_bound(self, a, b):
         return self._b.segment_gradient_bound(a, b)
 
