@@ -3,6 +3,7 @@
     random_map(n, seed)  n random anisotropic splats in a cube, with an extra position variance
     wall_map(n, seed)    thin splats on two perpendicular walls and a floor, like a trained surface
     corner_run(form)     the double integrator slid into the concave corner of wall_map (closed loop)
+    Without(barrier, *names)  the barrier with some of its methods hidden: the path a barrier without them takes
 """
 
 from __future__ import annotations
@@ -66,3 +67,17 @@ def corner_run(form: str, margin: float | None = None) -> tuple[float, float]:
             worst = min(worst, bf.h(x[:3]))
         ys.append(x[1])
     return float(worst), float(np.mean(ys))
+
+
+class Without:
+    """`barrier` with the methods `names` hidden (getattr raises AttributeError, as on a barrier that has
+    none): e.g. Without(b, "segment_rounds") takes certified_samples' Python loop, Without(b, "segment_rounds",
+    "segment_curvature") its loop with the gradient bound alone. Everything else is the barrier's own."""
+
+    def __init__(self, barrier: Any, *names: str) -> None:
+        self._barrier, self._hidden = barrier, frozenset(names)
+
+    def __getattr__(self, name: str) -> Any:
+        if name in self._hidden:
+            raise AttributeError(f"{type(self._barrier).__name__}.{name} is hidden here")
+        return getattr(self._barrier, name)

@@ -118,10 +118,10 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
     # a sum is finite only where every term is (inf and NaN propagate); an overflow takes the loop: the same result
     if rounds is not None and sample is not None and math.isfinite(sum(p.tolist()) + sum(vhat.tolist()) + d):
         return _numba_rounds(barrier, rounds, p, vhat, d, h0, h1, margin, lip, tol, skip, ds, max_samples, slack)
-    lip = segment_lipschitz(barrier, p, p + d * vhat, lip)
-    curvature = getattr(barrier, "segment_curvature", None)
     local = getattr(barrier, "segment_gradient_bound", None)
     g_all = math.inf if local is None else float(local(p, p + d * vhat))  # at every level (the curvature's h_up)
+    lip = tightened_by(lip, g_all)
+    curvature = getattr(barrier, "segment_curvature", None)
     big_m = log_far = math.nan  # the curvature bound: asked for at the first round that would split
     if sample is None:  # a barrier without loose samples: its h_many, taken as exact (as before)
         h_of, scale, floor = barrier.h_many, 0.0, 0.0
@@ -221,8 +221,7 @@ def _numba_rounds(barrier: Barrier, rounds: Callable[..., Any], p: np.ndarray, v
     lows = _lower_values(hs, sample[2], sample[1])
     if certified:
         return SegmentSamples(fs, hs, n_eval, True, lb, g, lows)
-    tight = lip if g_seg == math.inf else (lambda level: min(lip(level), g_seg))
-    return SegmentSamples(fs, hs, n_eval, False, _fallback_bound(fs, lows, d, tight), g, lows)
+    return SegmentSamples(fs, hs, n_eval, False, _fallback_bound(fs, lows, d, tightened_by(lip, g_seg)), g, lows)
 
 
 def segment_lipschitz(barrier: Barrier, a: np.ndarray, b: np.ndarray, lip: Lipschitz) -> Lipschitz:
@@ -232,10 +231,12 @@ def segment_lipschitz(barrier: Barrier, a: np.ndarray, b: np.ndarray, lip: Lipsc
     is set by its worst splat anywhere (near surfaces at negative levels, 6-12 on indoor_500k, where
     the local one is ~1.2-2): the samples' spacing grows by that factor."""
     local = getattr(barrier, "segment_gradient_bound", None)
-    if local is None:
-        return lip
-    g_seg = float(local(a, b))
-    if not g_seg < math.inf:  # a centre on the segment (or no bound): the map-wide one alone
+    return lip if local is None else tightened_by(lip, float(local(a, b)))
+
+
+def tightened_by(lip: Lipschitz, g_seg: float) -> Lipschitz:
+    """min(lip(level), g_seg): lip where g_seg is no bound (inf, NaN: a centre on the segment)."""
+    if not g_seg < math.inf:
         return lip
 
     def tightened(level: float) -> float:

@@ -101,10 +101,9 @@ from shared.safety.barrier_kernels import (
     _barrier_kernel,
     _exact_min,
     _risk_min_batch,
-    _segment_slope,
 )
 from shared.safety.curvature import CurvatureCapsules
-from shared.safety.curvature_kernels import capsule_gradient
+from shared.safety.curvature_kernels import _segment_slope, capsule_gradient
 from shared.safety.lipschitz import front_of
 from shared.safety.risk import at_centre, avar_coeff, log_sum_exp_min, splat_risk
 from shared.safety.segment_kernels import (
@@ -461,28 +460,28 @@ class SafetyBarrier:
         the last capsule when [a, b] lies in it (shared.safety.curvature); (inf, 0): no bound."""
         return self._curvature.bound(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), float(h_hi))
 
-    def segment_gradient_bound(self, a: np.ndarray, b: np.ndarray, reach: float = SEGMENT_REACH) -> float:
+    def segment_gradient_bound(self, a: np.ndarray, b: np.ndarray) -> float:
         """G >= |grad h_s| at every point of the segment [a, b] (a, b [3]), from the splats near it.
 
         grad h_s is a convex combination of the grad rho_i, and |grad rho_i|^2 = 1 + t_i^2 with
         t_i <= c (sqrt A_i - sqrt B_i) / m_i (shared.safety.lipschitz: Bhatia-Davis, maximised over
         u^T Sigma u + sigma^2 in [B_i, A_i]) <= c sqrt A_i / D_i, m_i = |mu_i - q| >= D_i the distance
-        from mu_i to the segment. The splats within reach + c s_max,k of it (class k) are visited;
-        any other has t_i <= c s_max,k / (reach + c s_max,k) < 1. So G = sqrt(1 + max_i t_i^2), at
-        every level of h (the map-wide lipschitz_of(level) bounds every point where h >= level:
-        the far splats set it, a large flat splat anywhere in the map; near the segment they are
-        few). inf when a splat's centre lies on the segment."""
+        from mu_i to the segment. The splats within SEGMENT_REACH + c s_max,k of it (class k) are
+        visited; any other has t_i <= c s_max,k / (SEGMENT_REACH + c s_max,k) < 1. So G = sqrt(1 +
+        max_i t_i^2), at every level of h (the map-wide lipschitz_of(level) bounds every point where
+        h >= level: the far splats set it, a large flat splat anywhere in the map; near the segment
+        they are few). The kept curvature capsule's bound serves a segment inside it (its walk bounds
+        the same t_i over the whole capsule: shared.safety.curvature), as in the rounds. inf when a
+        splat's centre lies on the segment."""
         a = np.asarray(a, dtype=np.float64)
         b = np.asarray(b, dtype=np.float64)
         if not (np.isfinite(a).all() and np.isfinite(b).all() and a.shape == b.shape == (3,)):
             return math.inf
-        if reach == SEGMENT_REACH:  # the kept curvature capsule's when [a, b] lies in it (the rounds' rule too)
-            g = float(capsule_gradient(float(a[0]), float(a[1]), float(a[2]), float(b[0]), float(b[1]), float(b[2]),
-                                       self._curvature.cap))
-            if g < math.inf:
-                return g
-        t = _segment_slope(float(a[0]), float(a[1]), float(a[2]), float(b[0]), float(b[1]), float(b[2]),
-                           float(reach), self.c, *self._args, self.index.s_geo_rows)
+        a0, a1, a2, b0, b1, b2 = float(a[0]), float(a[1]), float(a[2]), float(b[0]), float(b[1]), float(b[2])
+        g = float(capsule_gradient(a0, a1, a2, b0, b1, b2, self._curvature.cap))
+        if g < math.inf:
+            return g
+        t = _segment_slope(a0, a1, a2, b0, b1, b2, SEGMENT_REACH, self.c, *self._args, self.index.s_geo_rows)
         return math.sqrt(1.0 + t * t) if math.isfinite(t) else math.inf
 
     def risk_min(self, points: np.ndarray) -> np.ndarray:

@@ -10,8 +10,8 @@ forms and the exact minimum are in shared.safety.barrier_rows (re-exported here)
   cut + kappa_k of p, and the number of splats in the cells within cut + delta2 + kappa_k, the
   *local count*: a certified bound of the truncated tail that does not grow with the map, see
   shared.safety.barrier) and the trajectory cache's kernels are in shared.safety.barrier_cache;
-- `_segment_slope`: a bound on |grad rho_i| over a whole segment from the splats near it (the
-  backup row's local gradient bound).
+- `_seg_dist2`: a point's squared distance to a segment (the walks near a stopping segment,
+  shared.safety.curvature_kernels, take it).
 
 The kernels do not allocate: the caller passes scratch buffers (candidate indices, rho values,
 weights) and grows them when a kernel reports that it needs more room.
@@ -41,14 +41,13 @@ from shared.safety.barrier_cache import (
     _moved_near,
 )
 from shared.safety.barrier_rows import _derivs_sums, _exact_min, _far_reach, _risk_min_batch
-from shared.safety.cell_kernels import _cell_box
 from shared.safety.risk import CENTRE_B2
 
 # numba's cache does not see edits of the modules compiled in here
 clear_stale_numba_cache(__file__, ("shared.safety.barrier_cache", "shared.safety.barrier_rows",
                                    "shared.safety.cell_kernels", "shared.safety.risk"))
 
-__all__ = ["_barrier_h_many", "_barrier_kernel", "_exact_min", "_risk_min_batch", "_segment_slope"]
+__all__ = ["_barrier_h_many", "_barrier_kernel", "_exact_min", "_risk_min_batch", "_seg_dist2"]
 
 RES_SIZE = 20  # the kernel's result vector (see _barrier_kernel)
 
@@ -313,41 +312,3 @@ def _seg_dist2(x0: float, x1: float, x2: float, a0: float, a1: float, a2: float,
     w1 -= t * u1
     w2 -= t * u2
     return w0 * w0 + w1 * w1 + w2 * w2
-
-
-@numba.njit(cache=True)
-def _segment_slope(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float, reach: float, c: float,
-                   cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
-                   cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
-                   cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
-                   s_geo: np.ndarray) -> float:  # [N] the largest scale per row
-    """t_max >= c sqrt(A_i) / D_i over every splat, D_i its centre's distance to the segment [a, b]
-    and A_i = lambda_max(Sigma_i) + sigma_i^2 (so |grad rho_i| <= sqrt(1 + t_max^2) on the whole
-    segment: shared.safety.barrier.SafetyBarrier.segment_gradient_bound). The splats of class k
-    within R_k = reach + c s_max,k are visited; every other one has D_i >= R_k, so c s_max,k / R_k
-    bounds it. inf when a centre lies on the segment."""
-    ux, uy, uz = b0 - a0, b1 - a1, b2 - a2
-    L = math.sqrt(ux * ux + uy * uy + uz * uz)
-    if L > 0.0:
-        ux, uy, uz = ux / L, uy / L, uz / L
-    t_max = 0.0
-    for k in range(cls_lo.shape[0]):
-        cs = c * cls_smax[k] * (1.0 + 1e-9)
-        R = reach + cs
-        t_max = max(t_max, cs / R)  # the splats not visited
-        R2 = R * R
-        d1, d2 = cls_dims[k, 1], cls_dims[k, 2]
-        ix0, ix1, iy0, iy1, iz0, iz1 = _cell_box(min(a0, b0), max(a0, b0), min(a1, b1), max(a1, b1), min(a2, b2),
-                                                 max(a2, b2), R, cls_lo[k, 0], cls_lo[k, 1], cls_lo[k, 2],
-                                                 cls_cell[k], cls_dims[k, 0], d1, d2)
-        for ix in range(ix0, ix1 + 1):
-            for iy in range(iy0, iy1 + 1):
-                base = cls_off[k] + (ix * d1 + iy) * d2
-                for j in range(cell_start[base + iz0], cell_start[base + iz1 + 1]):
-                    D2 = _seg_dist2(data[j, 0], data[j, 1], data[j, 2], a0, a1, a2, ux, uy, uz, L)
-                    if D2 < R2:
-                        if not D2 > 0.0:
-                            return np.inf
-                        sa = math.sqrt(s_geo[j] * s_geo[j] * (1.0 + 1e-9) + var[j]) * (1.0 + 1e-12)
-                        t_max = max(t_max, c * sa / math.sqrt(D2))
-    return t_max

@@ -25,6 +25,10 @@ weight W = S_far / S <= exp(log_far + beta h_up), and h_s = h_near - (1/beta) lo
 
 Next to the gradient bound's (lo_a + lo_b - G w) / 2 this certifies intervals ~4x longer near surfaces
 (M ~ 90-240 1/m on indoor_500k and the donut: benchmarks.curvature_bound), so the rounds split less.
+
+One walk over the splats near a segment serves both bounds (`_segment_walk`): `_segment_curvature` (the
+capsule's M, far weight and gradient bound) and `_segment_slope` (the gradient bound alone, on the segment
+itself: SafetyBarrier.segment_gradient_bound and the rounds' start outside a capsule).
 """
 
 from __future__ import annotations
@@ -64,18 +68,19 @@ def _lambda_min_lower(xx: float, xy: float, xz: float, yy: float, yz: float, zz:
 
 
 @numba.njit(cache=True)
-def _segment_curvature(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float, r_c: float,
-                       reach: float, c: float, r_v: float, beta: float, n_total: int,
-                       cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
-                       cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
-                       cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
-                       s_geo: np.ndarray) -> tuple[float, float, int, float]:  # [N] the largest scale per row
-    """(M, log_far, n_near, G) for every point within r_c of the axis [a, b] (module docstring):
-    h_near'' >= -M there, S_far <= exp(log_far), and |grad h_s| <= G at every level (as
-    SafetyBarrier.segment_gradient_bound: t_i <= c sqrt(A_i) / D over the near splats, c s_max,k /
-    (reach + c s_max,k) over the far ones of class k). M = inf (no bound) when a centre lies within r_c
-    of the axis (G = inf too), when s has no positive lower bound there (G = inf: the walk stopped), or
-    when no splat is near."""
+def _segment_walk(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float, r_c: float,
+                  reach: float, curvature: bool, c: float, beta: float,
+                  cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
+                  cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
+                  cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
+                  s_geo: np.ndarray) -> tuple[float, int, float]:  # [N] the largest scale per row
+    """The one walk over the splats near the capsule of radius r_c around the axis [a, b] (class k: centre
+    within R_k = reach + c s_max,k + r_c of the axis): (M, n_near, t_max) with t_max >= c sqrt(A_i) / D_i
+    for every splat (D_i = dist(mu_i, axis) - r_c <= |mu_i - q| for q in the capsule; the far ones of
+    class k have D_i >= reach + c s_max,k, so c s_max,k / (reach + c s_max,k) bounds them), so
+    |grad rho_i| <= sqrt(1 + t_max^2) there; and, with `curvature`, M = max over the near splats of
+    (K_i + beta (1 + t_i^2)) (module docstring; 0 without). t_max = inf when a centre lies within r_c of the
+    axis, or (curvature) s has no positive lower bound there: the walk stops (M = inf)."""
     ux, uy, uz = b0 - a0, b1 - a1, b2 - a2
     L = math.sqrt(ux * ux + uy * uy + uz * uz)
     if L > 0.0:
@@ -104,8 +109,12 @@ def _segment_curvature(a0: float, a1: float, a2: float, b0: float, b1: float, b2
                     n_near += 1
                     D = (math.sqrt(D2) - r_c) * (1.0 - 1e-12)  # <= |mu_i - q| for every q of the capsule
                     if not D > 0.0:
-                        return np.inf, 0.0, n_near, np.inf
+                        return np.inf, n_near, np.inf
                     lam = s_geo[j] * s_geo[j] * (1.0 + 1e-9)  # >= lambda_max(Sigma_i)
+                    t = c * math.sqrt(lam + var[j]) * (1.0 + 1e-12) / D
+                    t_all = max(t_all, t)
+                    if not curvature:
+                        continue
                     sl = math.sqrt(lam)
                     w0, w1, w2 = data[j, 0] - m0, data[j, 1] - m1, data[j, 2] - m2
                     q = (data[j, 3] * w0 * w0 + data[j, 6] * w1 * w1 + data[j, 8] * w2 * w2
@@ -117,11 +126,28 @@ def _segment_curvature(a0: float, a1: float, a2: float, b0: float, b1: float, b2
                                                     data[j, 8], lam)
                         s_lb = max(s_lb, math.sqrt(lam_min + var[j]) * (1.0 - 1e-9))
                     if not s_lb > 0.0:
-                        return np.inf, 0.0, n_near, np.inf
-                    t = c * math.sqrt(lam + var[j]) * (1.0 + 1e-12) / D
-                    t_all = max(t_all, t)
+                        return np.inf, n_near, np.inf
                     kk = c * (lam / (D * D * s_lb) + 3.0 * sl / (D * D))
                     big_m = max(big_m, (kk + beta * (1.0 + t * t)) * (1.0 + 1e-9))
+    return big_m, n_near, t_all
+
+
+@numba.njit(cache=True)
+def _segment_curvature(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float, r_c: float,
+                       reach: float, c: float, r_v: float, beta: float, n_total: int,
+                       cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
+                       cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
+                       cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
+                       s_geo: np.ndarray) -> tuple[float, float, int, float]:  # [N] the largest scale per row
+    """(M, log_far, n_near, G) for every point within r_c of the axis [a, b] (module docstring):
+    h_near'' >= -M there, S_far <= exp(log_far), and |grad h_s| <= G at every level (as
+    SafetyBarrier.segment_gradient_bound). M = inf (no bound) when a centre lies within r_c of the axis
+    (G = inf too), when s has no positive lower bound there (G = inf: the walk stopped), or when no
+    splat is near."""
+    big_m, n_near, t_all = _segment_walk(a0, a1, a2, b0, b1, b2, r_c, reach, True, c, beta, cls_lo, cls_cell,
+                                         cls_dims, cls_off, cls_smax, cell_start, data, var, s_geo)
+    if not t_all < np.inf:
+        return np.inf, 0.0, n_near, np.inf
     g_all = math.sqrt(1.0 + t_all * t_all) * (1.0 + 1e-12)
     if n_near == 0:
         return np.inf, 0.0, 0, g_all
@@ -129,16 +155,30 @@ def _segment_curvature(a0: float, a1: float, a2: float, b0: float, b1: float, b2
     return big_m, log_far, n_near, g_all
 
 
+@numba.njit(cache=True)
+def _segment_slope(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float, reach: float, c: float,
+                   cls_lo: np.ndarray, cls_cell: np.ndarray, cls_dims: np.ndarray,  # [K, 3], [K], [K, 3]
+                   cls_off: np.ndarray, cls_smax: np.ndarray,  # [K], [K]
+                   cell_start: np.ndarray, data: np.ndarray, var: np.ndarray,  # CSR, [N, 9], [N]
+                   s_geo: np.ndarray) -> float:  # [N] the largest scale per row
+    """t_max >= c sqrt(A_i) / D_i over every splat, D_i its centre's distance to the segment [a, b] and
+    A_i = lambda_max(Sigma_i) + sigma_i^2, so |grad rho_i| <= sqrt(1 + t_max^2) on the whole segment
+    (SafetyBarrier.segment_gradient_bound): _segment_walk on the segment itself (r_c = 0), without the
+    curvature. inf when a centre lies on the segment."""
+    t: float = _segment_walk(a0, a1, a2, b0, b1, b2, 0.0, reach, False, c, 0.0, cls_lo, cls_cell, cls_dims, cls_off,
+                             cls_smax, cell_start, data, var, s_geo)[2]
+    return t
+
+
 @numba.njit(cache=True, inline="always")
 def _to_axis(q0: float, q1: float, q2: float, cap: np.ndarray) -> float:
     """The distance from q to the capsule's axis [cap[CAP_A:CAP_A+3], cap[CAP_B:CAP_B+3]]."""
     a0, a1, a2 = cap[CAP_A], cap[CAP_A + 1], cap[CAP_A + 2]
-    ab0, ab1, ab2 = cap[CAP_B] - a0, cap[CAP_B + 1] - a1, cap[CAP_B + 2] - a2
-    w0, w1, w2 = q0 - a0, q1 - a1, q2 - a2
-    den = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
-    t = 0.0 if den <= 0.0 else min(max((w0 * ab0 + w1 * ab1 + w2 * ab2) / den, 0.0), 1.0)
-    w0, w1, w2 = w0 - t * ab0, w1 - t * ab1, w2 - t * ab2
-    return math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    u0, u1, u2 = cap[CAP_B] - a0, cap[CAP_B + 1] - a1, cap[CAP_B + 2] - a2
+    L = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    if L > 0.0:
+        u0, u1, u2 = u0 / L, u1 / L, u2 / L
+    return math.sqrt(_seg_dist2(q0, q1, q2, a0, a1, a2, u0, u1, u2, L))
 
 
 @numba.njit(cache=True)

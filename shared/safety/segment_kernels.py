@@ -35,8 +35,14 @@ import numba
 import numpy as np
 
 from shared.osutil import clear_stale_numba_cache
-from shared.safety.barrier_kernels import _barrier_h_many, _segment_slope
-from shared.safety.curvature_kernels import _capsule_bound, _curvature_lower, _curvature_pieces, capsule_gradient
+from shared.safety.barrier_kernels import _barrier_h_many
+from shared.safety.curvature_kernels import (
+    _capsule_bound,
+    _curvature_lower,
+    _curvature_pieces,
+    _segment_slope,
+    capsule_gradient,
+)
 
 # numba's cache does not see edits of the modules compiled in here
 clear_stale_numba_cache(__file__, ("shared.safety.barrier_kernels", "shared.safety.barrier_cache",

@@ -29,6 +29,7 @@ from shared.safety.dynamics import DoubleIntegrator3D
 from shared.safety.filter import SafetyFilter
 from shared.safety.lipschitz import lipschitz_of
 from shared.safety.nominal import pd_double_integrator
+from tests.builders import Without
 
 EPS, BETA, R_V = 0.75, 50.0, 0.15
 
@@ -66,32 +67,6 @@ def test_a_loose_sample_brackets_the_brute_force(room):
     assert fast._hint is None and fast.cache_stats == (0, 0)
 
 
-class _PythonLoop:
-    """The barrier without segment_rounds: certified_samples' Python loop."""
-
-    def __init__(self, barrier: SafetyBarrier) -> None:
-        self._b = barrier
-        self.index, self.c, self.r_v, self.eps, self.beta = barrier.index, barrier.c, barrier.r_v, barrier.eps, 50.0
-
-    def h_many(self, pts):
-        return self._b.h_many(pts)
-
-    def sample_tolerance(self, tol, h_floor):
-        return self._b.sample_tolerance(tol, h_floor)
-
-    def sample_h_many(self, pts, tol, h_floor):
-        return self._b.sample_h_many(pts, tol, h_floor)
-
-    def sample_evaluate(self, p, tol, h_floor):
-        return self._b.sample_evaluate(p, tol, h_floor)
-
-    def segment_gradient_bound(self, a, b):
-        return self._b.segment_gradient_bound(a, b)
-
-    def segment_curvature(self, a, b, h_hi):
-        return self._b.segment_curvature(a, b, h_hi)
-
-
 def _interval_bound(barrier, seg, p, vhat, d, h0, h1, margin, g_all) -> float:
     """min over the intervals of the bound the rounds certify: the gradient bound's, raised by the
     curvature bound's (curvature_kernels) on the intervals where the gradient's is below the target."""
@@ -124,7 +99,7 @@ def test_certified_samples_against_the_dense_reference(room, margin):
         rest = (margin, BACKUP_TOL, BACKUP_SKIP, BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SLACK)
         g_all = fast.segment_gradient_bound(p, p + d * vhat)  # as the rounds take it (before they walk a capsule)
         numba_seg = certified_samples(fast, p, vhat, d, h0, h1, rest[0], lip_f, *rest[1:], grid=True)
-        python_seg = certified_samples(_PythonLoop(twin), p, vhat, d, h0, h1, rest[0], lip_t, *rest[1:])
+        python_seg = certified_samples(Without(twin, "segment_rounds"), p, vhat, d, h0, h1, rest[0], lip_t, *rest[1:])
         for seg in (numba_seg, python_seg):
             assert seg.lows is not None
             assert np.array_equal(seg.lows, seg.hs - scale * np.maximum(np.abs(seg.hs), floor))

@@ -20,6 +20,7 @@ from shared.safety.dynamics import DoubleIntegrator3D
 from shared.safety.filter import SafetyFilter
 from shared.safety.lipschitz import lipschitz_of
 from shared.safety.nominal import pd_double_integrator
+from tests.builders import Without
 
 EPS, BETA, R_V, MARGIN = 0.75, 50.0, 0.15, 0.01
 
@@ -28,42 +29,6 @@ EPS, BETA, R_V, MARGIN = 0.75, 50.0, 0.15, 0.01
 def room():
     m = room_map(30_000, seed=5)
     return m, SafetyBarrier(m, EPS, BETA, R_V), SafetyBarrier(m, EPS, BETA, R_V)
-
-
-class _PythonLoop:
-    """A barrier without segment_rounds: certified_samples takes its Python loop."""
-
-    def __init__(self, barrier: SafetyBarrier) -> None:
-        self._b = barrier
-        self.index, self.c, self.r_v = barrier.index, barrier.c, barrier.r_v
-        self.eps, self.beta = barrier.eps, barrier.beta
-
-    def evaluate(self, p):
-        return self._b.evaluate(p)
-
-    def h(self, p):
-        return self._b.h(p)
-
-    def h_many(self, pts):
-        return self._b.h_many(pts)
-
-    def sample_tolerance(self, tol, h_floor):
-        return self._b.sample_tolerance(tol, h_floor)
-
-    def sample_h_many(self, pts, tol, h_floor):
-        return self._b.sample_h_many(pts, tol, h_floor)
-
-    def sample_evaluate(self, p, tol, h_floor):
-        return self._b.sample_evaluate(p, tol, h_floor)
-
-    def segment_gradient_bound(self, a, b):
-        return self._b.segment_gradient_bound(a, b)
-
-    def segment_curvature(self, a, b, h_hi):
-        return self._b.segment_curvature(a, b, h_hi)
-
-    def risk_min(self, pts):
-        return self._b.risk_min(pts)
 
 
 def _same(a, b):
@@ -85,7 +50,7 @@ def _cases(m, k, seed):
 @pytest.mark.parametrize("max_samples", [BACKUP_MAX_SAMPLES, 6])
 def test_the_same_samples_as_the_python_loop(room, max_samples):
     m, fast, twin = room
-    slow = _PythonLoop(twin)
+    slow = Without(twin, "segment_rounds")
     lip_f, lip_s = lipschitz_of(fast), lipschitz_of(twin)
     n_cert = n_budget = 0
     for margin in (MARGIN, 0.3):  # 0.3: the targets sit far below the margin + skip (deeper levels)
@@ -108,7 +73,7 @@ def test_the_same_samples_as_the_python_loop(room, max_samples):
 def test_level_table_and_scratch_growth(room):
     m, _, _ = room
     fast, twin = SafetyBarrier(m, EPS, BETA, R_V), SafetyBarrier(m, EPS, BETA, R_V)
-    slow = _PythonLoop(twin)
+    slow = Without(twin, "segment_rounds")
     grown = 0
     for p, vhat, d in _cases(m, 6, seed=4):
         h0, h1 = (float(h) for h in fast.h_many(np.stack([p, p + d * vhat])))
@@ -133,7 +98,7 @@ def test_filter_decisions_unchanged_along_closed_loops(room):
     pts = states_near(m, 6, seed=8, d_lo=0.05, d_hi=0.4)
     n_samples = 0
     for a, b in zip(pts[:3], pts[3:], strict=True):
-        f_new, f_old = SafetyFilter(model, fast, prm), SafetyFilter(model, _PythonLoop(twin), prm)
+        f_new, f_old = SafetyFilter(model, fast, prm), SafetyFilter(model, Without(twin, "segment_rounds"), prm)
         x = model.state_from(a)
         for _ in range(60):
             u_ref = pd_double_integrator(x, b, prm)

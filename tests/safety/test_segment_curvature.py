@@ -25,6 +25,7 @@ from shared.safety.cbf import BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SKIP, BACKUP
 from shared.safety.curvature import CurvatureCapsules
 from shared.safety.curvature_kernels import CAP_G, CAPSULE_R, H_PAD, _segment_curvature, reach_for
 from shared.safety.lipschitz import lipschitz_of
+from tests.builders import Without
 
 EPS, BETA, R_V, MARGIN = 0.75, 50.0, 0.15, 0.01
 
@@ -101,29 +102,6 @@ def test_far_part_is_bounded(room):
                 assert s_far <= math.exp(log_far), (a, b, reach, s_far, math.exp(log_far))
 
 
-class _GradientOnly:
-    """The barrier without its curvature bound: certified_samples' rounds with the gradient bound alone."""
-
-    def __init__(self, barrier: SafetyBarrier) -> None:
-        self._b = barrier
-        self.index, self.c, self.r_v, self.eps, self.beta = barrier.index, barrier.c, barrier.r_v, barrier.eps, BETA
-
-    def h_many(self, pts):
-        return self._b.h_many(pts)
-
-    def sample_tolerance(self, tol, h_floor):
-        return self._b.sample_tolerance(tol, h_floor)
-
-    def sample_h_many(self, pts, tol, h_floor):
-        return self._b.sample_h_many(pts, tol, h_floor)
-
-    def sample_evaluate(self, p, tol, h_floor):
-        return self._b.sample_evaluate(p, tol, h_floor)
-
-    def segment_gradient_bound(self, a, b):
-        return self._b.segment_gradient_bound(a, b)
-
-
 def test_certificate_on_short_segments_against_the_dense_reference(room):
     m, _, _ = room
     fast, twin = SafetyBarrier(m, EPS, BETA, R_V), SafetyBarrier(m, EPS, BETA, R_V)
@@ -139,7 +117,8 @@ def test_certificate_on_short_segments_against_the_dense_reference(room):
         margin = min(h0, h1) - 0.002  # held at the margin: the rounds must certify the whole segment near it
         rest = (BACKUP_TOL, BACKUP_SKIP, BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SLACK)
         seg = certified_samples(fast, a, vhat, d, h0, h1, margin, lip_f, *rest, grid=True)
-        plain = certified_samples(_GradientOnly(twin), a, vhat, d, h0, h1, margin, lip_t, *rest)
+        gradient_only = Without(twin, "segment_rounds", "segment_curvature")  # the rounds with the gradient bound alone
+        plain = certified_samples(gradient_only, a, vhat, d, h0, h1, margin, lip_t, *rest)
         for s in (seg, plain):
             assert s.lower_bound <= dense_min, (a, b, s.lower_bound, dense_min)
         n_certified += seg.certified
