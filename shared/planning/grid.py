@@ -127,6 +127,23 @@ def _add_row(S, a0, q0, k0, cut, stop, mask, d, var, i, R2,  # type: ignore[no-u
 
 
 @numba.njit(cache=True, nogil=True)
+def _h_of_sums(S: np.ndarray, h_cut: float, beta: float) -> np.ndarray:  # S [K] -> h [K]
+    out = np.empty(S.shape[0])
+    for i in range(S.shape[0]):
+        out[i] = h_cut - math.log1p(S[i]) / beta
+    return out
+
+
+def h_of_sums(S: np.ndarray, h_cut: float, beta: float) -> np.ndarray:  # S [...] -> h, the same shape
+    """h = h_cut - log1p(S) / beta per voxel, with libm's log1p, as the lazy field's blocks
+    (shared.planning.lazy_kernels) take it: numpy's log1p takes a SIMD form on AVX-512 machines that
+    differs from libm's by an ulp at some voxels, and the lazy field must equal the grid bit for bit."""
+    flat = np.ascontiguousarray(S, dtype=np.float64).reshape(-1)
+    out: np.ndarray = _h_of_sums(flat, float(h_cut), float(beta)).reshape(np.shape(S))
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def _mark(mask, lo, res, dims, d, rows, R):  # type: ignore[no-untyped-def]
     """mask[v] = True for every voxel within R[t] of the mean of row rows[t]."""
     for t in range(rows.shape[0]):
@@ -275,7 +292,7 @@ def build_risk_grid(source: SplatMap | SpatialIndex | GridSource, eps: float, be
                     none, none, _BLOCK, rows)
     # h = h_cut - log(1 + S') / beta: S' holds exp(-beta (rho - h_cut)) for rho < h_cut; the 1
     # stands in for the saturated remainder, so h <= h_cut everywhere and h -> soft-min below it
-    h = h_cut - np.log1p(S) / beta
+    h = h_of_sums(S, h_cut, beta)
     return RiskGrid(lo, float(res), h, float(h_free), h_cut, (time.perf_counter() - t0) * 1e3,
                     (float(eps), float(beta), float(r_v)))
 
@@ -310,7 +327,7 @@ def update_risk_grid(grid: RiskGrid, source: SpatialIndex | GridSource, var_old:
         none = np.zeros((0, 0, 0), np.bool_)
         _accumulate(S, grid.lo, grid.res, dims, src.data, src.var, src.s_geo, c, r_v, beta, grid.h_cut,
                     none, none, _BLOCK, np.zeros(0, np.int64))
-        out.h = grid.h_cut - np.log1p(S) / beta
+        out.h = h_of_sums(S, grid.h_cut, beta)
         out.recomputed = int(mask.size)
     elif frac > 0.0:
         nb = [-(-int(n) // _BLOCK) for n in dims]
@@ -332,7 +349,7 @@ def update_risk_grid(grid: RiskGrid, source: SpatialIndex | GridSource, var_old:
             _accumulate(S, grid.lo, grid.res, dims, src.data, src.var, src.s_geo, c, r_v, beta, grid.h_cut,
                         mask, blk, _BLOCK, cand)
         h = grid.h.copy()
-        h[mask] = grid.h_cut - np.log1p(S[mask]) / beta
+        h[mask] = h_of_sums(S[mask], grid.h_cut, beta)
         out.h = h
         out.recomputed = int(mask.sum())
     out.build_ms = (time.perf_counter() - t0) * 1e3

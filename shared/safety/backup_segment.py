@@ -32,12 +32,12 @@ stop). Everything certified uses the lower values lows = hs - err: the intervals
 lb_i = (low_i + low_i+1 - G w) / 2, the split's min(low_i, low_i+1) - T, `lower_bound` and the fallback
 bound. The target keeps the computed values (h_min = min hs), so the certificate says what it said
 (min h >= T = min hs - tol - ...). The returned hs stay the computed values: they place the minima (the
-rows take evaluate() at the vertices and keep a vertex unless it reads above hs[i]: hs[i] is an upper
-value, so a vertex may be kept where h_s(f_i) is up to err lower, inside BACKUP_TOL, while h_cert comes
-from the lower values) and, as an upper bound of h_s at a point of the segment, min hs is still >= the
-true minimum. The ends get the same err: h0
-(evaluate's, an over-estimate) and h1 (the row's sample_value: SafetyBarrier.sample_evaluate at the samples'
-tolerance, with the gradient its row needs). The price: err <= 1e-5 m where |h| <= 0.1 m (0.5% of BACKUP_TOL, a
+rows take `sample_value` at the vertices, the same tolerance with a gradient, and keep a vertex unless it
+reads above hs[i]: hs[i] is an upper value, so a vertex may be kept where h_s(f_i) is up to err lower, inside
+BACKUP_TOL, while h_cert comes from the lower values) and, as an upper bound of h_s at a point of the
+segment, min hs is still >= the true minimum. The ends get the same err: h0 (evaluate's, an over-estimate)
+and h1 (the row's sample_value: SafetyBarrier.sample_evaluate at the samples' tolerance).
+The price: err <= 1e-5 m where |h| <= 0.1 m (0.5% of BACKUP_TOL, a
 few more splits); the gain: the cut falls by ln(tol floor / (1e-9 max(|h|, 1 mm))) / beta, ~0.24 m at
 beta 50, h = 5 cm, and with it the splats a sample sums. A barrier without sample_h_many gives its
 h_many, taken as exact (err = 0, as before).
