@@ -223,11 +223,12 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
     # the end and the minima at the samples' tolerance (h - err <= h_s <= h): the rows need their gradient,
     # every certified value below takes the lower value (as the samples')
     h_end, err_end = sample_value(barrier, p + vhat * d)
+    low_end = h_end.h - err_end  # <= h_s at the end
     n_eval = 1
     points: list[tuple[float, BarrierValue, float]] = [(1.0, h_end, h_end.h)]  # (f, value there, h it protects)
     lip = lipschitz_of(barrier)  # |grad h_s| <= lip(level) where h_s >= level, from the map (shared.safety.lipschitz)
     # proves h_s >= it on the segment when >= m + skip
-    h_cert = (bv.h + (h_end.h - err_end) - lip(m + BACKUP_SKIP) * d) / 2.0
+    h_cert = (bv.h + low_end - lip(m + BACKUP_SKIP) * d) / 2.0
     if h_cert < m + BACKUP_SKIP:
         seg = certified_samples(barrier, p, vhat, d, bv.h, h_end.h, m, lip, BACKUP_TOL,
                                 BACKUP_SKIP, BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SLACK, grid=True)
@@ -267,7 +268,7 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
             for k, (f, val, hv) in enumerate(points)]
     extra = tuple(r for (f, _, _), r in zip(points[1:], rows[1:]) if f > 0.0)  # f = 0: no authority
     h_bk = h0 - m
-    return SafetyTerms(rows[0], h_bk, bv, "backup", h_bk, n_eval, f0, extra, min(h_cert, h0, h_end.h - err_end) - m)
+    return SafetyTerms(rows[0], h_bk, bv, "backup", h_bk, n_eval, f0, extra, min(h_cert, h0, low_end) - m)
 
 
 REST_SPEED = 1e-3  # [m/s] below this the braking row has no authority (A -> 0): use the HOCBF
