@@ -24,7 +24,7 @@ from deploy.fleet import to_toml
 from deploy.graph import load_graph
 from deploy.supervisor import Supervisor
 from shared.osutil import free_port
-from tests.helpers_proc import ROOT, child_env, python_module, start_process
+from tests.helpers_proc import ROOT, Proc, child_env, python_module, start_process
 
 TOKEN = "test-token"
 
@@ -55,13 +55,36 @@ def running_graph(tmp_path: Path, *sets: str, alive_timeout: float = 180.0,
     proc = start_process(python_module("deploy.supervisor", *args), tmp_path / "supervisor.out",
                          env=child_env(SPLATPILOT_TOKEN=TOKEN))
     try:
-        out = proc.wait_for_log("services alive", timeout=alive_timeout)
+        out = wait_services_alive(proc, log_dir, alive_timeout)
         found = re.search(r"router (tcp/[0-9.]+:[0-9]+)", out)
         assert found, out[-2000:]
         yield {"port": port, "base": f"http://127.0.0.1:{port}", "router": found.group(1), "log_dir": log_dir,
                "proc": proc}
     finally:
         assert proc.stop(signal.SIGINT, grace=30) == 0
+
+
+def wait_services_alive(proc: Proc, log_dir: Path, timeout: float) -> str:
+    """The supervisor's output once it says "services alive"; on a timeout the error carries
+    `startup_report`, so that a slow or stuck start can be read from CI's output alone."""
+    try:
+        return proc.wait_for_log("services alive", timeout=timeout)
+    except AssertionError as e:
+        raise AssertionError(f"{e}\n{startup_report(proc.log(), log_dir)}") from None
+
+
+def startup_report(supervisor_out: str, log_dir: Path, lines: int = 25) -> str:
+    """The supervisor's own lines, the services it never saw alive, and the tail of each one's log: what a
+    timeout in a graph's start needs to be read from CI's output alone."""
+    started = set(re.findall(r"started (\w+) pid=", supervisor_out))
+    alive = set(re.findall(r"supervisor: (\w+) alive after", supervisor_out))
+    parts = ["--- supervisor.out (tail)", *supervisor_out.splitlines()[-40:],
+             f"--- never alive: {sorted(started - alive) or 'none'}"]
+    for name in sorted(started - alive):
+        path = log_dir / f"{name}.log"
+        text = path.read_text(errors="replace") if path.is_file() else "(no log)"
+        parts += [f"--- {path.name} (tail)", *text.splitlines()[-lines:]]
+    return "\n".join(parts)
 
 
 def fleet_supervisor(graph: dict[str, Any], tmp_path: Path) -> Supervisor:

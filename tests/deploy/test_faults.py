@@ -35,6 +35,7 @@ from shared.params import Params
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
+from tests.graph_helpers import wait_services_alive
 from tests.helpers_proc import ROOT, child_env, python_module, start_process, wait_until
 
 TOKEN = "test-token"
@@ -115,7 +116,7 @@ def graph(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-
                                        "--set", f"start={START}", "--set", "model=double_integrator"),
                          tmp / "supervisor.out", env=child_env(SPLATPILOT_TOKEN=TOKEN))
     try:
-        out = proc.wait_for_log("services alive", timeout=180)
+        out = wait_services_alive(proc, log_dir, 180)
         router = re.search(r"router (tcp/[0-9.]+:[0-9]+)", out).group(1)  # type: ignore[union-attr]
         yield {"base": f"http://127.0.0.1:{port}", "router": router, "log_dir": log_dir, "proc": proc,
                "t_alive": time.monotonic()}

@@ -21,6 +21,7 @@ import pytest
 
 from shared.osutil import free_port
 from tests.cdp import Browser, find_chromium
+from tests.graph_helpers import wait_services_alive
 from tests.helpers_proc import ROOT, child_env, python_module, start_process
 
 CHROMIUM = find_chromium()
@@ -51,7 +52,7 @@ def graph(tmp_path_factory: pytest.TempPathFactory):
                                        "--set", f"start={START}"),
                          tmp / "supervisor.out", env=child_env(SPLATPILOT_TOKEN=TOKEN))
     try:
-        proc.wait_for_log("services alive", timeout=120)
+        wait_services_alive(proc, tmp / "logs", 120)
         yield {"url": f"http://127.0.0.1:{port}", "tmp": tmp}
     finally:
         assert proc.stop(signal.SIGINT, grace=30) == 0

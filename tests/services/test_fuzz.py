@@ -24,6 +24,7 @@ from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
 from shared.wire.validate import MAX_RISK_POINTS
+from tests.graph_helpers import wait_services_alive
 from tests.helpers_proc import ROOT, child_env, python_module, start_process, wait_until
 
 KEYS = Keys("r0")
@@ -84,7 +85,7 @@ def graph(tmp_path):
                                        "--set", "start=-1.2,0.0,0.6"),
                          tmp_path / "supervisor.out", env=child_env(SPLATPILOT_TOKEN="t"))
     try:
-        out = proc.wait_for_log("services alive", timeout=120)
+        out = wait_services_alive(proc, log_dir, 120)
         router = re.search(r"router (tcp/[0-9.]+:[0-9]+)", out).group(1)
         yield {"router": router, "log_dir": log_dir}
     finally:
