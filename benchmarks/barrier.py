@@ -88,7 +88,7 @@ def run_scene(name: str, n_pairs: int, steps: int, n_brute: int, betas, prm: Par
         fast = SafetyBarrier.from_index(index, prm.eps, beta, prm.r_v, prm.barrier_tol)
         brute = BruteForceBarrier(scene.map, prm.eps, beta, prm.r_v)
         fast.evaluate(points[0])  # compile / warm the caches
-        fast._hint = None
+        fast.forget_warm_start()
         eval_ms, n_eval, bounds, hs = [], [], [], []
         for p in points:
             t = time.perf_counter()

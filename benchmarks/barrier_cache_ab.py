@@ -57,7 +57,7 @@ def main(argv=None) -> int:
         worst = 0.0
         for _ in range(a.rounds):
             for d, bar in bars.items():
-                bar._hint = None
+                bar.forget_warm_start()
                 for p in pts:
                     t = time.thread_time()
                     bar.evaluate(p)

@@ -250,10 +250,12 @@ class SafetyBarrier:
         self._delta2 = math.log(max(self.n_splats, 2)) / self.beta
         self._log_n_cold = math.log(min(self.n_splats, COLD_COUNT))
         self._scratch = _Scratch(float(cache_delta))
-        self._hint: tuple[tuple[float, float, float], float] | None = None  # (last p, the cut it needed)
+        # the warm start [5]: the last p, the cut it needed, whether there is one (as _barrier_h_many keeps it;
+        # a thread that reads it half written gets a poorer first cut, which the kernel raises if too low)
+        self._hint = np.zeros(5)
         # the backup row's looser samples keep their own warm start and trajectory cache (sample_h_many)
         self._sample_scratch = _Scratch(float(cache_delta))
-        self._sample_hint = np.zeros(5)  # p, the cut it needed, has
+        self._sample_hint = np.zeros(5)
         # the backup row's curvature bound, kept for the segments of the next ticks (shared.safety.curvature)
         self._curvature = CurvatureCapsules(self.index, self.c, self.r_v, self.beta)
 
@@ -278,32 +280,37 @@ class SafetyBarrier:
         tol_abs = (self.tol if tol is None else tol) * max(abs(rmin), h_floor)
         return rmin + (self._log_n_cold - math.log(tol_abs * self.beta)) / self.beta
 
+    @property
+    def warm_start(self) -> tuple[tuple[float, float, float], float] | None:
+        """evaluate's warm start: (the last p, the cut it needed); None before the first evaluation (or after
+        forget_warm_start), when the next one starts from the exact minimum."""
+        h = self._hint.tolist()
+        return ((h[0], h[1], h[2]), h[3]) if h[4] > 0.0 else None
+
+    def forget_warm_start(self) -> None:
+        """The next evaluate starts cold (from the exact minimum), as after a jump (tests, cold-start benchmarks)."""
+        self._hint[:] = 0.0
+
     def evaluate(self, p: np.ndarray) -> BarrierValue:
-        p = np.asarray(p, dtype=np.float64)
-        p0, p1, p2 = float(p[0]), float(p[1]), float(p[2])
-        hint = self._hint
-        dp = math.inf
-        if hint is not None:
-            q, cut_prev = hint
-            dp = math.sqrt((p0 - q[0]) ** 2 + (p1 - q[1]) ** 2 + (p2 - q[2]) ** 2)
-        # along a trajectory the last cut (plus the move) is a good first guess; after a
-        # jump it would gather far too much, so start from the exact minimum instead
-        cut = cut_prev + 2.0 * dp + 1e-4 if dp < HINT_RANGE else self._cold_cut(p)
-        r = self._run_kernel(p0, p1, p2, cut, self.tol, H_FLOOR, self._scratch)
-        self._hint = ((p0, p1, p2), float(r[13]))
-        return _value_of(r)
+        return self._warm_evaluate(np.asarray(p, dtype=np.float64), self._hint, self.tol, H_FLOOR, self._scratch)
 
     def sample_evaluate(self, p: np.ndarray, tol: float, h_floor: float) -> BarrierValue:
         """evaluate (h, grad, Hessian) at the samples' tolerance tol max(|h_E|, h_floor) (sample_tolerance's),
         with the samples' warm start and trajectory cache: the h_E of sample_h_many from the same state, bitwise
         (h_E - err <= h_s <= h_E). The backup row's segment end and minima need a gradient, not evaluate's
         1e-9: at 1e-4 / 0.1 m the cut is ~0.25 m shorter, ~1/4 of the splats near a surface (issue 31)."""
-        p = np.asarray(p, dtype=np.float64)
+        return self._warm_evaluate(np.asarray(p, dtype=np.float64), self._sample_hint, tol, h_floor,
+                                   self._sample_scratch)
+
+    def _warm_evaluate(self, p: np.ndarray, hint: np.ndarray, tol: float, h_floor: float,
+                       sc: _Scratch) -> BarrierValue:
+        """The kernel at p from the warm start `hint` [5] (read and written as _barrier_h_many does): along a
+        trajectory the last cut plus twice the move is a good first guess; after a jump it would gather far
+        too much, so start from the exact minimum instead."""
         p0, p1, p2 = float(p[0]), float(p[1]), float(p[2])
-        hint = self._sample_hint  # read and written as _barrier_h_many does
         dp = math.sqrt((p0 - hint[0]) ** 2 + (p1 - hint[1]) ** 2 + (p2 - hint[2]) ** 2) if hint[4] > 0.0 else math.inf
         cut = float(hint[3]) + 2.0 * dp + 1e-4 if dp < HINT_RANGE else self._cold_cut(p, tol, h_floor)
-        r = self._run_kernel(p0, p1, p2, cut, tol, h_floor, self._sample_scratch)
+        r = self._run_kernel(p0, p1, p2, cut, tol, h_floor, sc)
         hint[0], hint[1], hint[2], hint[3], hint[4] = p0, p1, p2, r[13], 1.0
         return _value_of(r)
 
@@ -334,7 +341,7 @@ class SafetyBarrier:
         It also computes the map's gradient front (shared.safety.lipschitz.front_of, cached on the
         index), which the backup row's first step would otherwise pay: ~40 ms at 500K."""
         t0 = time.perf_counter()
-        hint = self._hint
+        hint = self._hint.copy()
         ix = self.index
         p = 0.5 * (np.asarray(ix.lo_all, dtype=np.float64) + np.asarray(ix.hi_all, dtype=np.float64))
         self.evaluate(p)
@@ -349,7 +356,7 @@ class SafetyBarrier:
         _lower_values(np.zeros(2), 1e-4, H_FLOOR)
         _minima(np.zeros(3), 0.05, 6)
         front_of(self)
-        self._hint = hint
+        self._hint[:] = hint
         return time.perf_counter() - t0
 
     def _h_many_args(self, tol: float | None = None, h_floor: float = H_FLOOR,
@@ -379,13 +386,7 @@ class SafetyBarrier:
         stopping segment: a per-point Python call cost the tick up to 16 x ~20 us."""
         pts = np.ascontiguousarray(np.atleast_2d(np.asarray(points, dtype=np.float64)))
         out = np.empty(len(pts))
-        hint = np.zeros(5)
-        if self._hint is not None:
-            (hint[0], hint[1], hint[2]), hint[3] = self._hint
-            hint[4] = 1.0
-        self._run_h_many(pts, out, hint, None, H_FLOOR, self._scratch)
-        if hint[4] > 0.0:
-            self._hint = ((float(hint[0]), float(hint[1]), float(hint[2])), float(hint[3]))
+        self._run_h_many(pts, out, self._hint, None, H_FLOOR, self._scratch)
         return out
 
     def sample_tolerance(self, tol: float, h_floor: float) -> tuple[float, float, float]:

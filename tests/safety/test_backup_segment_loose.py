@@ -64,7 +64,7 @@ def test_a_loose_sample_brackets_the_brute_force(room):
         # it is the loose tolerance: further from h_s than the barrier's own 1e-9 somewhere
         assert float(np.max((hs - ref) / np.maximum(np.abs(ref), 1e-3))) > 1e-8
     # the samples' own warm start and cache: evaluate's are not touched
-    assert fast._hint is None and fast.cache_stats == (0, 0)
+    assert fast.warm_start is None and fast.cache_stats == (0, 0)
 
 
 def _interval_bound(barrier, seg, p, vhat, d, h0, h1, margin, g_all) -> float:

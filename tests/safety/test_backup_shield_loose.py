@@ -83,4 +83,4 @@ def test_the_shield_leaves_evaluate_alone(room):
         x = np.concatenate([p, 1.5 * v / np.linalg.norm(v)])
         assert math.isfinite(backup_value(MODEL, x, fast, PRM))
     # the samples' own warm start and cache: evaluate's are untouched (old code: h_many moved _hint)
-    assert fast._hint is None and fast.cache_stats == (0, 0)
+    assert fast.warm_start is None and fast.cache_stats == (0, 0)

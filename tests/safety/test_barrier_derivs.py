@@ -97,7 +97,8 @@ def test_a_short_scratch_grows_and_gives_the_same_values(room):
     sc = short._scratch
     sc.idx, sc.rho, sc.ew = np.empty(8, np.int64), np.empty(8), np.empty(8)
     for p in pts:
-        ref._hint = short._hint = None
+        ref.forget_warm_start()  # no warm start: both from the cold cut
+        short.forget_warm_start()
         a, b = ref.evaluate(p), short.evaluate(p)
         assert (a.h, a.error_bound, a.n_evaluated, a.n_derivs) == (b.h, b.error_bound, b.n_evaluated, b.n_derivs)
         np.testing.assert_array_equal(a.grad, b.grad)

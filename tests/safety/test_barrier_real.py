@@ -50,7 +50,7 @@ def _check(m, eps, beta, seed, n_near=10, n_far=6):
     worst = 0.0
     for k, p in enumerate(np.vstack([near, far])):
         if k % 3 == 0:
-            fast._hint = None  # some cold starts, some warm (from the previous point)
+            fast.forget_warm_start()  # some cold starts, some warm (from the previous point)
         a, b = bf.evaluate(p), fast.evaluate(p)
         err = abs(a.h - b.h)
         # the certified bound holds, and it meets the 1e-9 relative target
@@ -151,7 +151,7 @@ def test_h_many_equals_h_called_point_by_point(donut):
     expected = np.array([one.h(p) for p in pts])
     got = many.h_many(pts)
     assert np.array_equal(got, expected)
-    assert many._hint == one._hint
+    assert many.warm_start == one.warm_start
     # tiny scratch buffers: the batch stops where a point needs more, grows them, goes on
     small = SafetyBarrier(donut, 0.75, 50.0, 0.15)
     small._scratch.idx, small._scratch.rho = np.empty(8, np.int64), np.empty(8, np.float64)
@@ -175,9 +175,9 @@ def test_warm_up_compiles_every_per_state_kernel_and_keeps_the_hint():
         "from tests.builders import wall_map\n"
         "b = SafetyBarrier(wall_map(600, 0), 0.75, 50.0, 0.15)\n"
         "assert not K._barrier_h_many.signatures\n"
-        "b._hint = ((1.0, 2.0, 3.0), 0.5)\n"
+        "b._hint[:] = (1.0, 2.0, 3.0, 0.5, 1.0)\n"
         "b.warm_up()\n"
-        "assert b._hint == ((1.0, 2.0, 3.0), 0.5), b._hint\n"
+        "assert b.warm_start == ((1.0, 2.0, 3.0), 0.5), b.warm_start\n"
         "for k in (K._barrier_kernel, K._barrier_h_many, K._risk_min_batch, K._exact_min):\n"
         "    assert k.signatures, k\n"
         "print('ok')\n")

@@ -38,7 +38,7 @@ def _check(m: SplatMap, pts: np.ndarray, deriv_tol: float, eps: float = 0.75, be
     worst = {"h": 0.0, "grad": 0.0, "hess": 0.0, "grad_err": 0.0, "hess_err": 0.0, "grad_bound": 0.0}
     for k, p in enumerate(pts):
         if k % 4 == 0:
-            fast._hint = None  # cold starts and warm ones
+            fast.forget_warm_start()  # cold starts and warm ones
         a, b = bf.evaluate(p), fast.evaluate(p)
         e_h = abs(a.h - b.h)
         e_g = float(np.linalg.norm(a.grad - b.grad))
@@ -111,7 +111,8 @@ def test_splats_far_away_do_not_raise_the_cost(room):
     one, many = SafetyBarrier(room, 0.75, 50.0, 0.15), SafetyBarrier(far, 0.75, 50.0, 0.15)
     n_one, n_many = [], []
     for p in pts:
-        one._hint = many._hint = None
+        one.forget_warm_start()
+        many.forget_warm_start()
         one.evaluate(p), many.evaluate(p)
         a, b = one.evaluate(p), many.evaluate(p)  # warm: the cut each needed, as along a trajectory
         assert abs(a.h - b.h) <= a.error_bound + b.error_bound + 1e-15

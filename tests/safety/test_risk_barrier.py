@@ -103,7 +103,7 @@ def test_fast_barrier_matches_brute_force(make, seed, beta):
     points = np.vstack([path, rng.uniform(-3, 3, (20, 3))])
     for k, p in enumerate(points):
         if k == len(path):
-            fast._hint = None
+            fast.forget_warm_start()
         a, b = bf.evaluate(p), fast.evaluate(p)
         assert abs(a.h - b.h) <= 1e-9 * max(abs(a.h), 1e-3)
         assert abs(a.h - b.h) <= b.error_bound + 1e-14
