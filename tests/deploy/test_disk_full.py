@@ -28,6 +28,7 @@ from shared.osutil import free_port
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
 from shared.wire.node import ServiceNode
+from tests.graph_helpers import wait_services_alive
 from tests.helpers_proc import ROOT, child_env, python_module, start_process, wait_until
 
 START = "-1.2,0.0,0.6"
@@ -58,12 +59,7 @@ def graph(tmpfs: Path, tmp_path_factory: pytest.TempPathFactory):  # type: ignor
                                        "--set", f"start={START}", "--set", "model=double_integrator"),
                          out, env=child_env())  # no SPLATPILOT_TOKEN: the supervisor makes one
     try:
-        try:
-            text = proc.wait_for_log("services alive", timeout=180)
-        except AssertionError as e:  # the logs live on the tmpfs, unmounted at teardown: show them now
-            tails = {p.name: p.read_text(errors="replace")[-3000:] for p in sorted(log_dir.glob("*.log"))
-                     if p.name in ("gateway.log", "supervisor.log")}
-            raise AssertionError(f"{e}; logs: {tails}") from e
+        text = wait_services_alive(proc, log_dir, 180)  # (its report reads the tmpfs logs before teardown)
         router = re.search(r"router (tcp/[0-9.]+:[0-9]+)", text).group(1)  # type: ignore[union-attr]
         yield {"base": f"http://127.0.0.1:{port}", "router": router, "log_dir": log_dir, "proc": proc, "out": out}
     finally:
