@@ -203,21 +203,32 @@ _LEVEL_TABLES: weakref.WeakKeyDictionary[Any, np.ndarray] = weakref.WeakKeyDicti
 LEVEL_TABLE_SIZE = 256  # levels LEVEL_STEP apart below LEVEL_TOP (grown when one falls below)
 
 
+def level_table(barrier: Barrier) -> np.ndarray:
+    """The barrier's table of lip at the level grid (`level_grid`), NaN where not computed yet."""
+    tab = _LEVEL_TABLES.get(barrier)
+    return np.full(LEVEL_TABLE_SIZE, np.nan) if tab is None else tab
+
+
+def keep_level_table(barrier: Barrier, tab: np.ndarray) -> None:
+    _LEVEL_TABLES[barrier] = tab
+
+
+def level_grid() -> tuple[float, float, int]:
+    """(top, step, the index of top): lipschitz_of's levels, as the rounds' kernels read the table."""
+    return LEVEL_TOP, LEVEL_STEP, int(math.floor(LEVEL_TOP / LEVEL_STEP + 1e-9))
+
+
 def _numba_rounds(barrier: Barrier, rounds: Callable[..., Any], p: np.ndarray, vhat: np.ndarray, d: float,
                   h0: float, h1: float, margin: float, lip: Lipschitz, tol: float, skip: float, ds: float,
                   max_samples: int, slack: float) -> SegmentSamples:
     """certified_samples on SafetyBarrier.segment_rounds: the level table of lip (per barrier, filled
     as levels are met); the segment's own bound is taken there (the same as segment_lipschitz's); the
     fallback bound in Python when not certified."""
-    tab = _LEVEL_TABLES.get(barrier)
-    if tab is None:
-        tab = np.full(LEVEL_TABLE_SIZE, np.nan)
-    top_index = int(math.floor(LEVEL_TOP / LEVEL_STEP + 1e-9))
     sample = barrier.sample_tolerance(SAMPLE_TOL, SAMPLE_FLOOR)  # type: ignore[attr-defined]
     fs, hs, n_eval, certified, lb, g, g_seg, tab = rounds(
         p, vhat, d, h0, h1, (margin, tol, skip, slack, ds), (max_samples, MAX_ROUNDS, SPLIT_MAX),
-        (LEVEL_TOP, LEVEL_STEP, top_index), lip, tab, sample)
-    _LEVEL_TABLES[barrier] = tab
+        level_grid(), lip, level_table(barrier), sample)
+    keep_level_table(barrier, tab)
     lows = _lower_values(hs, sample[2], sample[1])
     if certified:
         return SegmentSamples(fs, hs, n_eval, True, lb, g, lows)

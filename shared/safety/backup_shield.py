@@ -42,14 +42,30 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from shared.params import Params
-from shared.safety.backup_segment import SAMPLE_FLOOR, SAMPLE_TOL, certified_samples, sample_errors, sampler_of
+from shared.safety.backup_segment import (
+    MAX_ROUNDS,
+    SAMPLE_FLOOR,
+    SAMPLE_TOL,
+    SPLIT_MAX,
+    _fallback_bound,
+    certified_samples,
+    keep_level_table,
+    level_grid,
+    level_table,
+    sample_errors,
+    sampler_of,
+    tightened_by,
+)
 from shared.safety.cbf import BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SKIP, BACKUP_SLACK, BACKUP_TOL, stopping_distance
 from shared.safety.interfaces import Barrier, RelativeDegree2
 from shared.safety.lipschitz import lipschitz_of
+from shared.safety.segment_kernels import _lower_values
 
 
 def backup_value(model: RelativeDegree2, x: np.ndarray, barrier: Barrier, params: Params) -> float:  # x [n]
@@ -65,9 +81,12 @@ def backup_value(model: RelativeDegree2, x: np.ndarray, barrier: Barrier, params
     if speed < 1e-9 or d < 1e-6:
         return barrier.h(p) - m
     vhat = v / speed
+    sample = sampler_of(barrier)
+    fused = getattr(barrier, "segment_low", None)
+    if fused is not None and sample is not None and math.isfinite(sum(p.tolist()) + sum(vhat.tolist()) + d):
+        return _fused_value(barrier, fused, p, vhat, d, m, sample(SAMPLE_TOL, SAMPLE_FLOOR))
     ends = np.empty((2, 3))
     ends[0], ends[1] = p, p + vhat * d
-    sample = sampler_of(barrier)
     if sample is None:  # no loose samples: h_many, exact (err = 0)
         hs_end = np.asarray(barrier.h_many(ends), dtype=np.float64)
         lows_end = hs_end
@@ -86,6 +105,21 @@ def backup_value(model: RelativeDegree2, x: np.ndarray, barrier: Barrier, params
                             BACKUP_MAX_SAMPLES, BACKUP_SLACK, grid=True)
     low = float((seg.hs if seg.lows is None else seg.lows).min())
     return (low if seg.certified else min(low, seg.lower_bound)) - m
+
+
+def _fused_value(barrier: Barrier, fused: Callable[..., Any], p: np.ndarray, vhat: np.ndarray, d: float, m: float,
+                 sample: tuple[float, float, float]) -> float:
+    """backup_value's ends, early test and certified samples in one numba call (SafetyBarrier.segment_low):
+    the same values, bitwise, as the calls below it in backup_value (tests/safety/test_backup_value_fused.py)."""
+    lip = lipschitz_of(barrier)
+    certified, low, fs, hs, g_seg, tab = fused(p, vhat, d, lip(m + BACKUP_SKIP), (m, BACKUP_TOL, BACKUP_SKIP,
+                                               BACKUP_SLACK, BACKUP_DS), (BACKUP_MAX_SAMPLES, MAX_ROUNDS, SPLIT_MAX),
+                                               level_grid(), lip, level_table(barrier), sample)
+    keep_level_table(barrier, tab)
+    if certified:
+        return float(low) - m
+    lows = _lower_values(hs, sample[2], sample[1])
+    return min(float(low), _fallback_bound(fs, lows, d, tightened_by(lip, g_seg))) - m
 
 
 def _to_segment(q: tuple[float, ...], a: tuple[float, ...], b: tuple[float, ...]) -> float:  # q, a, b: 3 floats

@@ -87,7 +87,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -102,27 +101,11 @@ from shared.safety.barrier_kernels import (
     _exact_min,
     _risk_min_batch,
 )
+from shared.safety.barrier_segments import SegmentQueries
 from shared.safety.curvature import CurvatureCapsules
-from shared.safety.curvature_kernels import _segment_slope, capsule_gradient
 from shared.safety.lipschitz import front_of
 from shared.safety.risk import at_centre, avar_coeff, log_sum_exp_min, splat_risk
-from shared.safety.segment_kernels import (
-    CERTIFIED,
-    FAILED,
-    GROW,
-    NEED_LEVEL,
-    S_G,
-    S_G_SEG,
-    S_K,
-    S_LB,
-    S_LEVEL,
-    S_LEVEL_IDX,
-    S_N_EVAL,
-    ST_SIZE,
-    _lower_values,
-    _minima,
-    _segment_rounds,
-)
+from shared.safety.segment_kernels import _lower_values, _minima
 from shared.safety.spatial_index import SpatialIndex
 
 H_FLOOR = 1e-3  # [m] the relative tolerance is taken w.r.t. max(|h|, H_FLOOR)
@@ -130,7 +113,6 @@ HINT_RANGE = 0.1  # [m] a warm start is used for moves shorter than this
 COLD_COUNT = 20_000  # the cold cut's guess of the splats near p (a guess only: the kernel raises a short cut)
 DERIV_TOL = 1e-9  # the weight share the gradient and Hessian may leave out (their error is bounded)
 CACHE_DELTA = 0.03  # [m] the trajectory cache serves the points within this of where it was built
-SEGMENT_REACH = 0.3  # [m] segment_gradient_bound visits the splats within this (+ c s_max,k) of the segment
 _HESS_AT = np.array([[4, 5, 6], [5, 7, 8], [6, 8, 9]])  # the kernel's res entries of the Hessian
 SAMPLE_ERR_PAD = 1e-6  # sample_tolerance's error scale is tol (1 + this): above the kernel's stop by its rounding
 
@@ -221,9 +203,9 @@ def _value_of(r: np.ndarray) -> BarrierValue:  # r: _barrier_kernel's res [RES_S
                         float(r[17]), int(r[14]))
 
 
-class SafetyBarrier:
+class SafetyBarrier(SegmentQueries):
     """Fast h_s with a certified truncation error (see the module docstring); its reference is
-    `BruteForceBarrier` above."""
+    `BruteForceBarrier` above. Along a segment (the backup row's samples): shared.safety.barrier_segments."""
 
     def __init__(self, splat_map: SplatMap | None, eps: float, beta: float, r_v: float, tol: float = 1e-9,
                  index: SpatialIndex | None = None, deriv_tol: float = DERIV_TOL,
@@ -349,8 +331,9 @@ class SafetyBarrier:
         self.risk_min(p[None, :])
         self.segment_gradient_bound(p, p + 0.01)
         self.segment_curvature(p, p + 0.01, 0.0)
-        self.segment_rounds(p, np.array([1.0, 0.0, 0.0]), 0.5, 1.0, 1.0, (0.1, 0.002, 0.05, 0.5, 0.25), (8, 2, 4),
-                            (0.3, 0.01, 30), lambda level: 1.0, np.full(1, np.nan))
+        for g_skip in (None, 1.0):  # the row's rounds, and the shield's (segment_low)
+            self._rounds(g_skip, p, np.array([1.0, 0.0, 0.0]), 0.5, 1.0, 1.0, (0.1, 0.002, 0.05, 0.5, 0.25), (8, 2, 4),
+                         (0.3, 0.01, 30), lambda level: 1.0, np.full(1, np.nan), None)
         # the backup row's two small kernels on the samples (backup_segment): the first call of each
         # in a process loads it from numba's cache, 10-15 ms, on the first tick near a surface
         _lower_values(np.zeros(2), 1e-4, H_FLOOR)
@@ -407,83 +390,6 @@ class SafetyBarrier:
         out = np.empty(len(pts))
         self._run_h_many(pts, out, self._sample_hint, tol, h_floor, self._sample_scratch)
         return out
-
-    def segment_rounds(self, p: np.ndarray, vhat: np.ndarray, d: float, h0: float, h1: float,  # p, vhat [3]
-                       bounds: tuple[float, float, float, float, float],  # margin, tol, skip, slack, ds
-                       limits: tuple[int, int, int],  # max samples, max rounds, split max
-                       levels: tuple[float, float, int], lip: Callable[[float], float],  # top, step, top index
-                       lip_tab: np.ndarray,  # [L]
-                       sample: tuple[float, float, float] | None = None,  # sample_tolerance's (tol, floor, scale)
-                       ) -> tuple[np.ndarray, np.ndarray, int, bool, float, float, float, np.ndarray]:
-        """shared.safety.backup_segment.certified_samples' loop in one numba call (its h samples as
-        sample_h_many gives them: the same warm starts; the bounds on the certified lower values
-        h_E - err_scale max(|h_E|, floor); G the smaller of lip and segment_gradient_bound on
-        [p, p + d vhat]; where a round would split, the curvature bound too: segment_curvature);
-        -> (fs, hs (the values h_E), n_eval, certified, lower bound (nan when not certified), g, the
-        segment's own bound (inf: none), lip_tab: the level table, grown when a level fell below it).
-        sample=None: the barrier's own tolerance."""
-        margin, tol, skip, slack, ds = bounds
-        max_samples, max_rounds, split_max = limits
-        top, step, top_index = levels
-        s_tol, s_floor, err_scale = self.sample_tolerance(self.tol, H_FLOOR) if sample is None else sample
-        k0 = max(int(math.ceil(d / ds)), 2)
-        size = k0 + 2 + max_samples
-        fs, hs, pend_f, pend_h = np.empty(size), np.empty(size), np.empty(size), np.empty(size)
-        pend_pts, st = np.empty((size, 3)), np.zeros(ST_SIZE)
-        sc = self._sample_scratch
-        while True:
-            code = _segment_rounds(float(p[0]), float(p[1]), float(p[2]), float(vhat[0]), float(vhat[1]),
-                                   float(vhat[2]), d, h0, h1, margin, tol, skip, slack, ds, err_scale, max_samples,
-                                   max_rounds, split_max, SEGMENT_REACH, self.index.s_geo_rows, lip_tab, top, step,
-                                   top_index, fs, hs, pend_f, pend_h, pend_pts, st, self._sample_hint,
-                                   self._curvature.cap, self._h_many_args(s_tol, s_floor, sc))
-            if code == NEED_LEVEL:
-                t = int(st[S_LEVEL_IDX])
-                if t >= len(lip_tab):
-                    lip_tab = np.concatenate([lip_tab, np.full(t + 1 - len(lip_tab) + len(lip_tab), np.nan)])
-                g = lip(float(st[S_LEVEL]))
-                lip_tab[t] = g if g == g else math.inf  # NaN (no bound) breaks the loop as inf does
-                continue
-            if code == GROW:
-                sc.grow(int(-sc.res[15]), self.n_splats)
-                continue
-            if code == FAILED:  # pragma: no cover
-                raise RuntimeError("SafetyBarrier: the cutoff bound did not converge")
-            break
-        k = int(st[S_K])
-        certified = code == CERTIFIED
-        return (fs[:k].copy(), hs[:k].copy(), int(st[S_N_EVAL]), certified,
-                float(st[S_LB]) if certified else math.nan, float(st[S_G]), float(st[S_G_SEG]), lip_tab)
-
-    def segment_curvature(self, a: np.ndarray, b: np.ndarray, h_hi: float) -> tuple[float, float]:
-        """(M, log_far): h_s >= min(lo_a, lo_b) - M w^2 / 8 - eps on an interval of [a, b] (a, b [3]),
-        eps from log_far (shared.safety.curvature_kernels); h_hi: the larger value at its ends. From
-        the last capsule when [a, b] lies in it (shared.safety.curvature); (inf, 0): no bound."""
-        return self._curvature.bound(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), float(h_hi))
-
-    def segment_gradient_bound(self, a: np.ndarray, b: np.ndarray) -> float:
-        """G >= |grad h_s| at every point of the segment [a, b] (a, b [3]), from the splats near it.
-
-        grad h_s is a convex combination of the grad rho_i, and |grad rho_i|^2 = 1 + t_i^2 with
-        t_i <= c (sqrt A_i - sqrt B_i) / m_i (shared.safety.lipschitz: Bhatia-Davis, maximised over
-        u^T Sigma u + sigma^2 in [B_i, A_i]) <= c sqrt A_i / D_i, m_i = |mu_i - q| >= D_i the distance
-        from mu_i to the segment. The splats within SEGMENT_REACH + c s_max,k of it (class k) are
-        visited; any other has t_i <= c s_max,k / (SEGMENT_REACH + c s_max,k) < 1. So G = sqrt(1 +
-        max_i t_i^2), at every level of h (the map-wide lipschitz_of(level) bounds every point where
-        h >= level: the far splats set it, a large flat splat anywhere in the map; near the segment
-        they are few). The kept curvature capsule's bound serves a segment inside it (its walk bounds
-        the same t_i over the whole capsule: shared.safety.curvature), as in the rounds. inf when a
-        splat's centre lies on the segment."""
-        a = np.asarray(a, dtype=np.float64)
-        b = np.asarray(b, dtype=np.float64)
-        if not (np.isfinite(a).all() and np.isfinite(b).all() and a.shape == b.shape == (3,)):
-            return math.inf
-        a0, a1, a2, b0, b1, b2 = float(a[0]), float(a[1]), float(a[2]), float(b[0]), float(b[1]), float(b[2])
-        g = float(capsule_gradient(a0, a1, a2, b0, b1, b2, self._curvature.cap))
-        if g < math.inf:
-            return g
-        t = _segment_slope(a0, a1, a2, b0, b1, b2, SEGMENT_REACH, self.c, *self._args, self.index.s_geo_rows)
-        return math.sqrt(1.0 + t * t) if math.isfinite(t) else math.inf
 
     def risk_min(self, points: np.ndarray) -> np.ndarray:
         """Exact min_i rho_i per point [K, 3] -> [K] (r_min of the paper's risk mask); one

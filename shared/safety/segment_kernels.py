@@ -49,11 +49,11 @@ clear_stale_numba_cache(__file__, ("shared.safety.barrier_kernels", "shared.safe
                                    "shared.safety.barrier_rows", "shared.safety.cell_kernels", "shared.safety.risk",
                                    "shared.safety.curvature_kernels"))
 
-CERTIFIED, OUT_OF_BUDGET, NEED_LEVEL, GROW, FAILED = 1, 2, 3, 4, 5
-# st[...]: the state kept between calls
+CERTIFIED, OUT_OF_BUDGET, NEED_LEVEL, GROW, FAILED, EARLY = 1, 2, 3, 4, 5, 6
+# st[...]: the state kept between calls (S_ENDS on: _segment_low's)
 (S_K, S_N_EVAL, S_ROUNDS, S_N_PEND, S_PEND_DONE, S_G, S_LB, S_LEVEL, S_LEVEL_IDX, S_STARTED, S_G_SEG,
- S_M, S_LOG_FAR) = range(13)
-ST_SIZE = 13
+ S_M, S_LOG_FAR, S_ENDS, S_H0, S_H1, S_LOW) = range(17)
+ST_SIZE = 17
 
 
 @numba.njit(cache=True)
@@ -237,3 +237,44 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
                 w += 1
         st[S_N_EVAL] += need
         st[S_N_PEND], st[S_PEND_DONE] = w, 0.0
+
+
+@numba.njit(cache=True)
+def _segment_low(g_skip: float, p0: float, p1: float, p2: float, v0: float, v1: float, v2: float, d: float,
+                 margin: float, tol: float, skip: float, slack: float, ds: float, err_scale: float, max_samples: int,
+                 max_rounds: int, split_max: int, reach: float, s_geo: np.ndarray, lip_tab: np.ndarray, top: float,
+                 step: float, top_index: int, fs: np.ndarray, hs: np.ndarray, pend_f: np.ndarray, pend_h: np.ndarray,
+                 pend_pts: np.ndarray, st: np.ndarray, hint: np.ndarray, cap: np.ndarray, hm: tuple[Any, ...]) -> int:
+    """shared.safety.backup_shield.backup_value's samples in one call (resumed as _segment_rounds is): h_E at
+    the segment's two ends (as sample_h_many([p, p + d vhat]) gives them: the same warm start, then the same
+    points), the early test (lo_0 + lo_1 - g_skip d) / 2 >= margin + skip on their lower values (EARLY), else
+    _segment_rounds from those ends. st[S_LOW]: the least lower value of the samples (min(lo_0, lo_1) when
+    EARLY; NaN when one is). Its float operations are backup_value's: the same bits."""
+    res = hm[25]
+    h_floor = hm[8]
+    if st[S_ENDS] == 0.0:
+        pend_pts[0, 0], pend_pts[0, 1], pend_pts[0, 2] = p0, p1, p2
+        pend_pts[1, 0], pend_pts[1, 1], pend_pts[1, 2] = p0 + v0 * d, p1 + v1 * d, p2 + v2 * d
+        done = int(st[S_PEND_DONE])
+        done += _barrier_h_many(pend_pts[done:2], pend_h[done:2], hint, *hm)
+        if done < 2:
+            st[S_PEND_DONE] = done
+            return GROW if res[15] < 0.0 else FAILED
+        st[S_H0], st[S_H1], st[S_PEND_DONE], st[S_ENDS] = pend_h[0], pend_h[1], 0.0, 1.0
+        lo0, lo1 = _lower(pend_h[0], err_scale, h_floor), _lower(pend_h[1], err_scale, h_floor)
+        if (lo0 + lo1 - g_skip * d) / 2.0 >= margin + skip:
+            st[S_LOW] = lo1 if lo1 < lo0 else lo0  # Python's min(lo0, lo1)
+            st[S_K] = 2.0
+            fs[0], hs[0], fs[1], hs[1] = 0.0, pend_h[0], 1.0, pend_h[1]
+            return EARLY
+    code = _segment_rounds(p0, p1, p2, v0, v1, v2, d, st[S_H0], st[S_H1], margin, tol, skip, slack, ds, err_scale,
+                           max_samples, max_rounds, split_max, reach, s_geo, lip_tab, top, step, top_index, fs, hs,
+                           pend_f, pend_h, pend_pts, st, hint, cap, hm)
+    if code == CERTIFIED or code == OUT_OF_BUDGET:
+        low = _lower(hs[0], err_scale, h_floor)
+        for i in range(1, int(st[S_K])):
+            lo = _lower(hs[i], err_scale, h_floor)
+            if lo < low or lo != lo:  # NaN spreads, as numpy's min
+                low = lo
+        st[S_LOW] = low
+    return code
