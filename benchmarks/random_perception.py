@@ -153,19 +153,29 @@ def summary(rows: list[dict]) -> dict:
     return out
 
 
+# the rows a weight sweep compares: (the off row, the soft row whose w_pi = w_eta is swept)
+TUNE_ROWS = {"unicycle": ("uni_off", "uni_soft_w0.1"), "drone": ("drone_off", "drone_soft")}
+TUNE_WEIGHTS_DRONE = (3.0, 10.0, 30.0, 100.0)
+
+
 def tune_unicycle(families: tuple[str, ...], weights: tuple[float, ...] = TUNE_WEIGHTS) -> dict:
-    """The unicycle's soft row at each slack weight w (w_pi = w_eta) against its off row on TUNE_SEEDS: per
+    return tune_weights("unicycle", families, weights)
+
+
+def tune_weights(model: str, families: tuple[str, ...], weights: tuple[float, ...]) -> dict:
+    """The model's soft row at each slack weight w (w_pi = w_eta) against its off row on TUNE_SEEDS: per
     weight the median payoff-ahead and time ratios, collisions and deadlocks (the choice: the largest median
     payoff with median time ratio <= 1.1 and no collision or deadlock)."""
+    off_row, soft_row = TUNE_ROWS[model]
     cfg = Config(backend="fisher", obs_every=10, dir_every=10, plots=False)
     per_w: dict[float, list[dict]] = {w: [] for w in weights}
     for fam in families:
         for seed in TUNE_SEEDS[fam]:
             setup, gt, height, maskable = case_setup(fam, seed)
             dec = decisive_for(setup, gt, height)
-            off, _ = run(setup, EXPERIMENTS["uni_off"], cfg, gt, height, maskable, decisive=dec)
+            off, _ = run(setup, EXPERIMENTS[off_row], cfg, gt, height, maskable, decisive=dec)
             for w in weights:
-                exp = replace(EXPERIMENTS["uni_soft_w0.1"], name=f"uni_soft_w{w}", w_pi=w, w_eta=w)
+                exp = replace(EXPERIMENTS[soft_row], name=f"{soft_row}_w{w}", w_pi=w, w_eta=w)
                 soft, _ = run(setup, exp, cfg, gt, height, maskable, decisive=dec)
                 both = off["reached"] and soft["reached"]
                 r = {"family": fam, "seed": seed, "w": w,
@@ -263,7 +273,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--merge", nargs="+", default=None, metavar="STEM")
     ap.add_argument("--mask-cost", action="store_true", help="only measure the mask's EIG rate")
     ap.add_argument("--tune-unicycle", action="store_true", help="only the unicycle's weight sweep on TUNE_SEEDS")
-    ap.add_argument("--tune-weights", nargs="+", type=float, default=list(TUNE_WEIGHTS), help="the weights swept")
+    ap.add_argument("--tune-drone", action="store_true", help="only the drone's weight sweep on TUNE_SEEDS")
+    ap.add_argument("--tune-weights", nargs="+", type=float, default=None,
+                    help=f"the weights swept (default: {list(TUNE_WEIGHTS)}; the drone's {list(TUNE_WEIGHTS_DRONE)})")
     a = ap.parse_args(argv)
     if a.merge:
         return merge(a.merge, a.stem or NAME)
@@ -277,11 +289,13 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _run(a: argparse.Namespace, t_start: float) -> dict:
-    if a.tune_unicycle:
-        tu = tune_unicycle(tuple(a.families), tuple(a.tune_weights))
+    if a.tune_unicycle or a.tune_drone:
+        model = "unicycle" if a.tune_unicycle else "drone"
+        weights = a.tune_weights or (TUNE_WEIGHTS if a.tune_unicycle else TUNE_WEIGHTS_DRONE)
+        tu = tune_weights(model, tuple(a.families), tuple(weights))
         print(json.dumps({w: {k: v for k, v in d.items() if k != "rows"} for w, d in tu["weights"].items()}, indent=1))
         print("chosen", tu["chosen"])
-        return write([], a.stem or "tune_unicycle", {"tune_unicycle": True}, t_start, {"tune": tu})
+        return write([], a.stem or f"tune_{model}", {f"tune_{model}": True}, t_start, {"tune": tu})
     if a.mask_cost:
         mc = mask_cost(tuple(a.families))
         print(json.dumps(mc, indent=1))
