@@ -51,6 +51,32 @@ def decision(res: FilterResult) -> dict[str, Any]:
             "mu": _floats(q.mu_plus) + _floats(q.mu_minus), "delta": [float(q.delta_pi), float(q.delta_eta)]}
 
 
+def drive(bar: SafetyBarrier, name: str, legs: np.ndarray, steps: int,
+          prm: Params) -> tuple[list[dict[str, Any]], list[float]]:
+    """(every tick's decision, its step ms) along the legs (`walk`'s points, `steps` a leg), a new filter per leg
+    driving model `name` from the leg's start to its end; a model with a heading gets perception directions that
+    turn with the tick (its QP has soft rows)."""
+    starts, goals = legs[::steps], legs[steps - 1::steps]
+    decisions, step_ms = [], []
+    for leg, (a, b) in enumerate(zip(starts, goals, strict=True)):
+        model = make_model(name, height=float(a[2]))
+        filt = SafetyFilter(model, bar, prm)
+        x = model.state_from(a, 0.3)
+        for k in range(steps):
+            u_ref = nominal_input(model, x, b, prm)
+            dirs = None
+            if model.heading(x) is not None:
+                th = 0.05 * k + leg
+                dirs = Directions(np.array([math.cos(th), math.sin(th), 0.0]),
+                                  np.array([math.cos(th + 1.0), math.sin(th + 1.0), 0.0]), 0.5, 2.0)
+            t = time.thread_time()
+            res = filt.step(x, u_ref, dirs)
+            step_ms.append((time.thread_time() - t) * 1e3)
+            decisions.append(decision(res))
+            x = model.step(x, res.u, 1.0 / prm.control_hz)
+    return decisions, step_ms
+
+
 def main(argv: list[str]) -> int:
     scene, legs, steps, models = argv[0], int(argv[1]), int(argv[2]), argv[3:]
     prm = Params()
@@ -58,26 +84,9 @@ def main(argv: list[str]) -> int:
     bar = SafetyBarrier(m, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
     bar.warm_up()
     pts = walk(m, legs, steps, seed=7)
-    starts, goals = pts[::steps], pts[steps - 1::steps]
     out: dict[str, Any] = {"shared": str(shared.__file__), "models": {}}
     for name in models:
-        decisions, step_ms = [], []
-        for leg, (a, b) in enumerate(zip(starts, goals, strict=True)):
-            model = make_model(name, height=float(a[2]))
-            filt = SafetyFilter(model, bar, prm)
-            x = model.state_from(a, 0.3)
-            for k in range(steps):
-                u_ref = nominal_input(model, x, b, prm)
-                dirs = None
-                if model.heading(x) is not None:
-                    th = 0.05 * k + leg
-                    dirs = Directions(np.array([math.cos(th), math.sin(th), 0.0]),
-                                      np.array([math.cos(th + 1.0), math.sin(th + 1.0), 0.0]), 0.5, 2.0)
-                t = time.thread_time()
-                res = filt.step(x, u_ref, dirs)
-                step_ms.append((time.thread_time() - t) * 1e3)
-                decisions.append(decision(res))
-                x = model.step(x, res.u, 1.0 / prm.control_hz)
+        decisions, step_ms = drive(bar, name, pts, steps, prm)
         out["models"][name] = {"decisions": decisions, "step_ms": step_ms}
     print(json.dumps(out))
     return 0

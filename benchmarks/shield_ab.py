@@ -5,11 +5,12 @@
 Two barriers over the same map: this tree's, and a subclass without `segment_low`, on which
 backup_shield.backup_value takes sample_h_many at the segment's ends, the early test and certified_samples one
 after the other (the code before). Each drives the closed loops of benchmarks.filter_ab_side (the legs of
-benchmarks.barrier --indoor, 4 x 100 ticks; the drone with perception directions), the two sides alternately,
-`--alternations` times: both see the same phases of this machine, so the per-pair ratios measure the change (the
-same code reads up to 1.6x apart between phases here, docs/experiments/barrier/README.md). Every tick's input is
-compared exactly (the change must not move a decision). Step times are CPU time of the thread (time.thread_time);
-reported: p50, p99 and mean over all alternations, and the medians of the per-pair ratios new / old.
+benchmarks.barrier --indoor, 4 x 100 ticks; the drone with perception directions: filter_ab_side.drive), the two
+sides alternately, `--alternations` times: both see the same phases of this machine, so the per-pair ratios measure
+the change (the same code reads up to 1.6x apart between phases here, docs/experiments/barrier/README.md). Every
+tick's decision is compared exactly (filter_ab.first_difference: the change must not move one). Step times are
+CPU time of the thread (time.thread_time); reported: p50, p99 and mean over all alternations, and the medians of
+the per-pair ratios new / old.
 Writes docs/experiments/barrier/shield/ab/latest.json (or --out).
 """
 
@@ -17,22 +18,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from benchmarks.barrier_room import walk
+from benchmarks.filter_ab import first_difference
+from benchmarks.filter_ab_side import drive
 from benchmarks.provenance import RUN_COMMIT, loadavg, machine
 from benchmarks.results import EXPERIMENTS, archive_previous
 from shared.maps.scenes import make_scene
 from shared.params import Params
 from shared.safety.barrier import SafetyBarrier
-from shared.safety.dynamics import make_model, nominal_input
-from shared.safety.filter import SafetyFilter
-from shared.safety.perception_rows import Directions
 
 OUT = EXPERIMENTS / "barrier" / "shield" / "ab" / "latest.json"
 
@@ -40,30 +38,6 @@ OUT = EXPERIMENTS / "barrier" / "shield" / "ab" / "latest.json"
 class Sequential(SafetyBarrier):
     """The barrier without segment_low: the shield's calls in turn, as before."""
     segment_low = None
-
-
-def closed_loops(bar: SafetyBarrier, model_name: str, legs: np.ndarray, steps: int,
-                 prm: Params) -> tuple[np.ndarray, np.ndarray]:
-    """(step ms [L * steps], inputs [L * steps, m]) along the legs, a new filter per leg (filter_ab_side's loops)."""
-    starts, goals = legs[::steps], legs[steps - 1::steps]
-    times, inputs = [], []
-    for leg, (a, b) in enumerate(zip(starts, goals, strict=True)):
-        model = make_model(model_name, height=float(a[2]))
-        filt = SafetyFilter(model, bar, prm)
-        x = model.state_from(a, 0.3)
-        for k in range(steps):
-            u_ref = nominal_input(model, x, b, prm)
-            dirs = None
-            if model.heading(x) is not None:
-                th = 0.05 * k + leg
-                dirs = Directions(np.array([math.cos(th), math.sin(th), 0.0]),
-                                  np.array([math.cos(th + 1.0), math.sin(th + 1.0), 0.0]), 0.5, 2.0)
-            t = time.thread_time()
-            res = filt.step(x, u_ref, dirs)
-            times.append((time.thread_time() - t) * 1e3)
-            inputs.append(res.u.copy())
-            x = model.step(x, res.u, 1.0 / prm.control_hz)
-    return np.array(times), np.array(inputs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,11 +66,11 @@ def main(argv: list[str] | None = None) -> int:
         for k in range(a.alternations):
             got = {}
             for side in (("new", "old") if k % 2 == 0 else ("old", "new")):
-                got[side] = closed_loops(sides[side], name, legs, a.steps, prm)
-                runs[side].append(got[side][0])
-            identical &= bool(np.array_equal(got["new"][1], got["old"][1]))
+                got[side] = drive(sides[side], name, legs, a.steps, prm)
+                runs[side].append(np.array(got[side][1]))
+            identical &= first_difference(got["old"][0], got["new"][0]) is None
         row: dict[str, Any] = {"scene": a.scene, "model": name, "ticks": a.legs * a.steps,
-                               "alternations": a.alternations, "inputs_identical": identical}
+                               "alternations": a.alternations, "decisions_identical": identical}
         for side, ts in runs.items():
             t = np.concatenate(ts)
             row[side] = {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
@@ -108,13 +82,13 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
     out = {"experiment": "shield_ab", "commit": RUN_COMMIT, "machine": machine(), "clock": "time.thread_time",
            "loadavg_before": load_before, "loadavg_after": loadavg(), "rows": rows}
-    print("| scene | model | ticks | inputs identical | old p50 / p99 / mean ms | new | new/old p50, p99, mean "
+    print("| scene | model | ticks | decisions identical | old p50 / p99 / mean ms | new | new/old p50, p99, mean "
           "(median of pairs) |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         o, n = r["old"], r["new"]
         print(f"| {r['scene']} | {r['model']} | {r['ticks']} x {r['alternations']} | "
-              f"{'yes' if r['inputs_identical'] else 'NO'} | {o['p50_ms']:.3f} / {o['p99_ms']:.3f} / "
+              f"{'yes' if r['decisions_identical'] else 'NO'} | {o['p50_ms']:.3f} / {o['p99_ms']:.3f} / "
               f"{o['mean_ms']:.3f} | {n['p50_ms']:.3f} / {n['p99_ms']:.3f} / {n['mean_ms']:.3f} | "
               f"{r['p50_ratio_median']:.2f}, {r['p99_ratio_median']:.2f}, {r['mean_ratio_median']:.2f} |")
     print(f"loadavg before: {load_before}; after: {out['loadavg_after']}")
@@ -122,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=1) + "\n")
     print(f"wrote {a.out}")
-    return 0 if all(r["inputs_identical"] for r in rows) else 1
+    return 0 if all(r["decisions_identical"] for r in rows) else 1
 
 
 if __name__ == "__main__":
