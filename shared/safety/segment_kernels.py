@@ -248,8 +248,9 @@ def _segment_low(g_skip: float, p0: float, p1: float, p2: float, v0: float, v1: 
     """shared.safety.backup_shield.backup_value's samples in one call (resumed as _segment_rounds is): h_E at
     the segment's two ends (as sample_h_many([p, p + d vhat]) gives them: the same warm start, then the same
     points), the early test (lo_0 + lo_1 - g_skip d) / 2 >= margin + skip on their lower values (EARLY), else
-    _segment_rounds from those ends. st[S_LOW]: the least lower value of the samples (min(lo_0, lo_1) when
-    EARLY; NaN when one is). Its float operations are backup_value's: the same bits."""
+    _segment_rounds from those ends. st[S_LOW]: the least lower value of the samples (Python's min(lo_0, lo_1)
+    when EARLY, which needs both finite; after the rounds NaN when any is, as numpy's min). Its float operations
+    are backup_value's: the same bits."""
     res = hm[25]
     h_floor = hm[8]
     if st[S_ENDS] == 0.0:
