@@ -7,9 +7,9 @@ The closed loops of benchmarks.barrier --indoor (the double integrator, PD to th
 ticks, barrier_ab.py's loop), after SafetyBarrier.warm_up, `--reps` times in this interpreter. Each phase
 of SafetyFilter.step is timed by wrapping it (time.thread_time; the wrappers add ~1 us a call):
 `evaluate` (every SafetyBarrier.evaluate: at x, at the segment's end, at the minima), `terms` (safety_terms:
-the backup row, its samples and evaluations), `seg_rounds` (SafetyBarrier.segment_rounds: the row's and
-the shield's certified samples), `qp` (filter_input), `shield` (backup_shield.shield at x+). Reported over
-all steps and over the slowest 2%.
+the backup row, its samples and evaluations), `seg_rounds` (the certified samples: SafetyBarrier.segment_rounds,
+the row's, and segment_low, the shield's ends and samples in one call), `qp` (filter_input), `shield`
+(backup_shield.shield at x+). Reported over all steps and over the slowest 2%.
 
 The sample oracle, on the `--top` slowest steps of the last rep: along the stopping segment (201 points,
 SafetyBarrier.evaluate) the largest |dh/df| and the largest concavity max(-d2h/df2), f in [0, 1]. The
@@ -93,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     acc: dict[str, float] = collections.defaultdict(float)
     bar.evaluate = _timed(bar.evaluate, acc, "evaluate")  # type: ignore[method-assign]
     bar.segment_rounds = _timed(bar.segment_rounds, acc, "seg_rounds")  # type: ignore[method-assign]
+    bar.segment_low = _timed(bar.segment_low, acc, "seg_rounds")  # type: ignore[method-assign]
     originals = {name: getattr(filter_module, name) for name in ("safety_terms", "filter_input", "shield")}
     for name, key in (("safety_terms", "terms"), ("filter_input", "qp"), ("shield", "shield")):
         setattr(filter_module, name, _timed(originals[name], acc, key))
