@@ -6,10 +6,11 @@ and how many samples the backup row's certificate would need with tighter bounds
 The closed loops of benchmarks.barrier --indoor (the double integrator, PD to the leg's end, 4 legs x 100
 ticks, barrier_ab.py's loop), after SafetyBarrier.warm_up, `--reps` times in this interpreter. Each phase
 of SafetyFilter.step is timed by wrapping it (time.thread_time; the wrappers add ~1 us a call):
-`evaluate` (every SafetyBarrier.evaluate: at x, at the segment's end, at the minima), `terms` (safety_terms:
+`evaluate` (SafetyBarrier.evaluate: h_s at x), `terms` (safety_terms:
 the backup row, its samples and evaluations), `seg_rounds` (the certified samples: SafetyBarrier.segment_rounds,
 the row's, and segment_low, the shield's ends and samples in one call), `qp` (filter_input), `shield`
-(backup_shield.shield at x+). Reported over all steps and over the slowest 2%.
+(backup_shield.shield at x+), and `kernels`: every numba kernel call of the step, whatever its phase (the
+rest of `total` is Python). Reported over all steps and over the slowest 2%.
 
 The sample oracle, on the `--top` slowest steps of the last rep: along the stopping segment (201 points,
 SafetyBarrier.evaluate) the largest |dh/df| and the largest concavity max(-d2h/df2), f in [0, 1]. The
@@ -34,6 +35,10 @@ from typing import Any
 
 import numpy as np
 
+import shared.safety.backup_segment
+import shared.safety.backup_shield
+import shared.safety.barrier
+import shared.safety.barrier_segments
 import shared.safety.filter as filter_module
 from benchmarks.barrier_room import walk
 from benchmarks.provenance import RUN_COMMIT, loadavg, machine
@@ -46,7 +51,12 @@ from shared.safety.dynamics import DoubleIntegrator3D
 from shared.safety.filter import SafetyFilter
 from shared.safety.nominal import pd_double_integrator
 
-PHASES = ["total", "evaluate", "terms", "seg_rounds", "qp", "shield"]
+PHASES = ["total", "evaluate", "terms", "seg_rounds", "qp", "shield", "kernels"]
+# the numba kernels the step calls, where it calls them (module globals): their time is `kernels`
+KERNELS = {shared.safety.barrier: ("_barrier_kernel", "_barrier_h_many", "_exact_min"),
+           shared.safety.barrier_segments: ("_segment_rounds", "_segment_low"),
+           shared.safety.backup_segment: ("_lower_values", "_minima"),
+           shared.safety.backup_shield: ("_lower_values",)}
 
 
 def _timed(fn: Callable[..., Any], acc: dict[str, float], key: str) -> Callable[..., Any]:
@@ -97,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     originals = {name: getattr(filter_module, name) for name in ("safety_terms", "filter_input", "shield")}
     for name, key in (("safety_terms", "terms"), ("filter_input", "qp"), ("shield", "shield")):
         setattr(filter_module, name, _timed(originals[name], acc, key))
+    kernels = {(mod, name): getattr(mod, name) for mod, names in KERNELS.items() for name in names}
+    for (mod, name), fn in kernels.items():
+        setattr(mod, name, _timed(fn, acc, "kernels"))
     rows: list[dict[str, Any]] = []
     try:
         for rep in range(a.reps):
@@ -116,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for name, fn in originals.items():
             setattr(filter_module, name, fn)
+        for (mod, name), fn in kernels.items():
+            setattr(mod, name, fn)
     tot = np.array([r["total"] for r in rows]) * 1e3
     top = [r for r, t in zip(rows, tot, strict=True) if t >= np.percentile(tot, 98)]
 
