@@ -115,8 +115,7 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
     the same result as the loop below (tests/safety/test_backup_segment_rounds.py)."""
     sample = sampler_of(barrier)
     rounds = getattr(barrier, "segment_rounds", None) if grid else None
-    # a sum is finite only where every term is (inf and NaN propagate); an overflow takes the loop: the same result
-    if rounds is not None and sample is not None and math.isfinite(sum(p.tolist()) + sum(vhat.tolist()) + d):
+    if rounds is not None and sample is not None and finite_segment(p, vhat, d):
         return _numba_rounds(barrier, rounds, p, vhat, d, h0, h1, margin, lip, tol, skip, ds, max_samples, slack)
     local = getattr(barrier, "segment_gradient_bound", None)
     g_all = math.inf if local is None else float(local(p, p + d * vhat))  # at every level (the curvature's h_up)
@@ -204,7 +203,7 @@ LEVEL_TABLE_SIZE = 256  # levels LEVEL_STEP apart below LEVEL_TOP (grown when on
 
 
 def level_table(barrier: Barrier) -> np.ndarray:
-    """The barrier's table of lip at the level grid (`level_grid`), NaN where not computed yet."""
+    """The barrier's table of lip at the level grid (`LEVEL_GRID`), NaN where not computed yet."""
     tab = _LEVEL_TABLES.get(barrier)
     return np.full(LEVEL_TABLE_SIZE, np.nan) if tab is None else tab
 
@@ -213,9 +212,14 @@ def keep_level_table(barrier: Barrier, tab: np.ndarray) -> None:
     _LEVEL_TABLES[barrier] = tab
 
 
-def level_grid() -> tuple[float, float, int]:
-    """(top, step, the index of top): lipschitz_of's levels, as the rounds' kernels read the table."""
-    return LEVEL_TOP, LEVEL_STEP, int(math.floor(LEVEL_TOP / LEVEL_STEP + 1e-9))
+# (top, step, the index of top): lipschitz_of's levels, as the rounds' kernels read the table
+LEVEL_GRID = (LEVEL_TOP, LEVEL_STEP, int(math.floor(LEVEL_TOP / LEVEL_STEP + 1e-9)))
+
+
+def finite_segment(p: np.ndarray, vhat: np.ndarray, d: float) -> bool:  # p, vhat [3]
+    """Every coordinate of the segment finite (a sum is finite only where every term is: inf and NaN
+    propagate; an overflow counts as not finite, and takes the Python loop: the same result)."""
+    return math.isfinite(sum(p.tolist()) + sum(vhat.tolist()) + d)
 
 
 def _numba_rounds(barrier: Barrier, rounds: Callable[..., Any], p: np.ndarray, vhat: np.ndarray, d: float,
@@ -227,7 +231,7 @@ def _numba_rounds(barrier: Barrier, rounds: Callable[..., Any], p: np.ndarray, v
     sample = barrier.sample_tolerance(SAMPLE_TOL, SAMPLE_FLOOR)  # type: ignore[attr-defined]
     fs, hs, n_eval, certified, lb, g, g_seg, tab = rounds(
         p, vhat, d, h0, h1, (margin, tol, skip, slack, ds), (max_samples, MAX_ROUNDS, SPLIT_MAX),
-        level_grid(), lip, level_table(barrier), sample)
+        LEVEL_GRID, lip, level_table(barrier), sample)
     keep_level_table(barrier, tab)
     lows = _lower_values(hs, sample[2], sample[1])
     if certified:

@@ -49,14 +49,15 @@ import numpy as np
 
 from shared.params import Params
 from shared.safety.backup_segment import (
+    LEVEL_GRID,
     MAX_ROUNDS,
     SAMPLE_FLOOR,
     SAMPLE_TOL,
     SPLIT_MAX,
     _fallback_bound,
     certified_samples,
+    finite_segment,
     keep_level_table,
-    level_grid,
     level_table,
     sample_errors,
     sampler_of,
@@ -83,7 +84,7 @@ def backup_value(model: RelativeDegree2, x: np.ndarray, barrier: Barrier, params
     vhat = v / speed
     sample = sampler_of(barrier)
     fused = getattr(barrier, "segment_low", None)
-    if fused is not None and sample is not None and math.isfinite(sum(p.tolist()) + sum(vhat.tolist()) + d):
+    if fused is not None and sample is not None and finite_segment(p, vhat, d):
         return _fused_value(barrier, fused, p, vhat, d, m, sample(SAMPLE_TOL, SAMPLE_FLOOR))
     ends = np.empty((2, 3))
     ends[0], ends[1] = p, p + vhat * d
@@ -114,7 +115,7 @@ def _fused_value(barrier: Barrier, fused: Callable[..., Any], p: np.ndarray, vha
     lip = lipschitz_of(barrier)
     certified, low, fs, hs, g_seg, tab = fused(p, vhat, d, lip(m + BACKUP_SKIP), (m, BACKUP_TOL, BACKUP_SKIP,
                                                BACKUP_SLACK, BACKUP_DS), (BACKUP_MAX_SAMPLES, MAX_ROUNDS, SPLIT_MAX),
-                                               level_grid(), lip, level_table(barrier), sample)
+                                               LEVEL_GRID, lip, level_table(barrier), sample)
     keep_level_table(barrier, tab)
     if certified:
         return float(low) - m
