@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import json
+import math
 import os
 import re
 import signal
@@ -65,23 +66,25 @@ TOPOLOGIES: dict[str, tuple[tuple[str, ...], str]] = {
 class LoopHops:
     """The loop's own hops, from the controller's 20 Hz telemetry copy (ctrl/telemetry_slow, a
     sample of every tick): state_hop_ms = the state's t_wall -> the controller's (or fused's)
-    callback, over the link the loop uses; handoff_ms = callback -> tick thread awake."""
+    callback, over the link the loop uses; handoff_ms = callback -> tick thread awake; tick_ms = tick
+    thread awake -> its command put (the terms in line or the wait for them, the QP, the shield)."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.rows: list[tuple[int, float, float]] = []  # (stamp, state_hop_ms, handoff_ms)
+        self.rows: list[tuple[int, float, float, float]] = []  # (stamp, state_hop_ms, handoff_ms, tick_ms)
 
     def on_telemetry(self, body: dict) -> None:
         hop, hand, stamp = body.get("state_hop_ms"), body.get("handoff_ms"), body.get("stamp")
-        if isinstance(hop, float) and isinstance(hand, float) and isinstance(stamp, int):
+        tick = body.get("tick_ms", math.nan)  # nan: a controller from before the field
+        if isinstance(hop, float) and isinstance(hand, float) and isinstance(stamp, int) and isinstance(tick, float):
             with self.lock:
-                self.rows.append((stamp, hop, hand))
+                self.rows.append((stamp, hop, hand, tick))
 
-    def between(self, seq0: int, seq1: int) -> tuple[np.ndarray, np.ndarray]:
+    def between(self, seq0: int, seq1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         with self.lock:
-            got = [(h, w) for s, h, w in self.rows if seq0 < s <= seq1]
-        a = np.asarray(got, dtype=np.float64).reshape(-1, 2)
-        return a[:, 0], a[:, 1]
+            got = [(h, w, k) for s, h, w, k in self.rows if seq0 < s <= seq1]
+        a = np.asarray(got, dtype=np.float64).reshape(-1, 3)
+        return a[:, 0], a[:, 1], a[:, 2][np.isfinite(a[:, 2])]
 
 
 class Probe:
@@ -383,7 +386,7 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
     edges = np.asarray(h1["edges_ms"], dtype=np.float64)
     sim_busy, sim_late, cmd_hop = (_hist_percentiles(edges, np.asarray(h1[k], dtype=np.int64) - np.asarray(h0[k]))
                                    for k in ("busy_counts", "late_counts", "hop_counts"))
-    loop_hop, handoff = hops.between(int(s0["seq"]), int(s1["seq"]))
+    loop_hop, handoff, tick = hops.between(int(s0["seq"]), int(s1["seq"]))
 
     def pct(a: np.ndarray, q: float) -> float | None:
         return round(float(np.percentile(a, q)), 4) if a.size else None
@@ -406,6 +409,7 @@ def run_rate(rate_hz: float, duration_s: float, scene: str, log_dir: Path, warmu
         "state_hop_ms_p50": pct(loop_hop, 50), "state_hop_ms_p99": pct(loop_hop, 99),
         "state_hop_samples": int(loop_hop.size),
         "handoff_ms_p50": pct(handoff, 50), "handoff_ms_p99": pct(handoff, 99),
+        "tick_ms_p50": pct(tick, 50), "tick_ms_p99": pct(tick, 99),
         "cmd_hop_ms_p50": cmd_hop["p50"], "cmd_hop_ms_p99": cmd_hop["p99"],
         "probe_latency_ms_p50": pct(probe_lat, 50), "probe_latency_ms_p99": pct(probe_lat, 99),
         "probe_window_s": round(min(probe_s, duration_s), 1),  # state hop, probe latency and cmd_status: its first s

@@ -418,6 +418,7 @@ class ControllerService:
         if self.look.look_yaw is not None:  # the camera at the passage, approaching or holding (look_hold.py)
             cmd["look_yaw"] = self.look.look_yaw
         self.node.publish(self.keys.ctrl_cmd, "ctrl.cmd", cmd, express=True)  # the simulator waits on it
+        t_put = time.monotonic()
         # the telemetry is built after the command is out: it is not on the state -> command path
         telemetry = {"stamp": stamp, "t_wall": time.time(), "t_state": float(state.get("t", 0.0)),
                      "x": x, "u_ref": u_ref, "goal_id": g.id if g else None,
@@ -449,7 +450,10 @@ class ControllerService:
                          # the loop's own state link (sim -> this process's callback), then the
                          # callback -> tick thread hand-off: docs/design/loop.md, "What runs"
                          state_hop_ms=None if t_sent is None else (state["_t_recv_wall"] - t_sent) * 1e3,
-                         handoff_ms=(t_woke - state["_t_recv"]) * 1e3)
+                         handoff_ms=(t_woke - state["_t_recv"]) * 1e3,
+                         # tick thread awake -> its command put: the terms (in line, or the wait for
+                         # them), the QP and the shield
+                         tick_ms=(t_put - t_woke) * 1e3)
         self.node.publish(self.keys.ctrl_telemetry, "ctrl.telemetry", telemetry,
                           copy_to=self.keys.ctrl_telemetry_slow if self._monitor.due() else None)
         self.counters["ticks"] += 1

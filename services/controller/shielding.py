@@ -118,6 +118,12 @@ BarrierOf = Callable[[int, Params], "SafetyBarrier | None"]  # (map version, par
 ParamsOf = Callable[[object], "Params | None"]  # a params version (as the terms give it) -> its Params, if known
 
 
+def _within(u: list[float], lo: list[float], hi: list[float]) -> bool:
+    """lo - 1e-9 <= u <= hi + 1e-9 componentwise (a NaN is outside), on floats: this runs every tick."""
+    return len(u) == len(lo) == len(hi) and all(
+        lo_i - 1e-9 <= u_i <= hi_i + 1e-9 for u_i, lo_i, hi_i in zip(u, lo, hi, strict=True))
+
+
 def shield_step(model: RobotModel, x: np.ndarray, u: np.ndarray, status: str, terms: dict, params: Params,
                 params_of: ParamsOf, barrier_of: BarrierOf | None,
                 absent: str = "check") -> tuple[np.ndarray, str, bool, bool]:
@@ -138,7 +144,7 @@ def shield_step(model: RobotModel, x: np.ndarray, u: np.ndarray, status: str, te
         return model.brake(x, params), "brake_shield_unchecked", False, False
     lo, hi = model.u_bounds(tp)
     flag = terms.get("shield", absent)
-    if flag == "clear" and bool(np.all(u >= lo - 1e-9)) and bool(np.all(u <= hi + 1e-9)):
+    if flag == "clear" and _within(u.tolist(), lo.tolist(), hi.tolist()):
         return u, status, False, False
     h_bk, h_cert, version = _number(terms.get("h_bk")), _number(terms.get("h_cert")), terms.get("map_version")
     ok_version = isinstance(version, int) and not isinstance(version, bool)

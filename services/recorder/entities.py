@@ -23,7 +23,7 @@ it logs them as (with `default_blueprint`, the layout every file opens with):
     world/viewpoint         Points3D   a look-then-pass route's viewpoint (services/planner/looks.py)
     barrier/h_s, h_pi, h_eta           Scalars (from ctrl.telemetry)
     qp/delta_pi, delta_eta, lambda_s, lambda_pi, lambda_eta, qp_ms   Scalars
-    timing/latency_ms, ctrl_ms, safety_ms, state_hop_ms, handoff_ms  Scalars
+    timing/latency_ms, ctrl_ms, safety_ms, state_hop_ms, handoff_ms, tick_ms  Scalars
     ctrl/status             TextLog    the QP / watchdog status, when it changes
     events/goal, events/map TextLog    goal status changes, map versions
 
@@ -52,7 +52,7 @@ log = logging.getLogger("splatpilot.recorder")
 
 BARRIER_FIELDS = ("h_s", "h_pi", "h_eta")
 QP_FIELDS = ("delta_pi", "delta_eta", "lambda_s", "lambda_pi", "lambda_eta", "qp_ms")
-TIMING_FIELDS = ("latency_ms", "ctrl_ms", "safety_ms", "state_hop_ms", "handoff_ms")
+TIMING_FIELDS = ("latency_ms", "ctrl_ms", "safety_ms", "state_hop_ms", "handoff_ms", "tick_ms")
 TOPICS = ("sim.state", "ctrl.telemetry", "ctrl.goal_status", "map.version", "eig.directions", "sim.collision",
           "plan.path", "map")
 

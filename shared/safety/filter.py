@@ -52,6 +52,8 @@ def backup_rows_from_body(body: dict[str, Any], m: int) -> list[Row] | None:
     k = b.shape[0] if b.ndim == 1 else -1
     if k < 0 or k > MAX_BACKUP_ROWS or A.shape != (k, m) or h.shape != (k,):
         return None
+    if k == 0:  # most ticks: nothing to check
+        return []
     if not np.isfinite(A).all() or np.isnan(b).any() or (b == np.inf).any():
         return None
     return [Row(A[i].copy(), float(b[i]), float(h[i])) for i in range(k)]

@@ -26,6 +26,8 @@ def test_loop_benchmark_row(tmp_path: Path, topology: str) -> None:
     assert 0.0 < row["state_hop_ms_p50"] < row["latency_ms_p50"], row
     assert 0.0 < row["cmd_hop_ms_p50"] < row["latency_ms_p50"], row
     assert row["handoff_ms_p50"] is not None and row["handoff_ms_p50"] >= 0.0, row
+    # the tick's own part (wake -> command put) lies inside the latency
+    assert row["tick_ms_p50"] is not None and 0.0 < row["tick_ms_p50"] < row["latency_ms_p50"], row
 
 
 def test_pingpong_peers_link_directly(tmp_path: Path) -> None:

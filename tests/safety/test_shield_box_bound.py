@@ -117,3 +117,27 @@ def test_a_model_that_is_not_a_zero_order_hold_of_the_acceleration_is_never_clea
     x = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
     assert shift_bound(Drifting(), x, PRM, DT) == np.inf
     assert np.isfinite(shift_bound(make_model("double_integrator"), x, PRM, DT))
+
+
+def _quick_shift_bound_numpy(model, x, params, dt) -> float:
+    """quick_shift_bound as numpy writes it (the reference of its float form)."""
+    a = min(params.a_max, params.u_max_accel)
+    s = float(np.linalg.norm(model.position_velocity(x)))
+    a_f, A = model.position_accel(x)
+    lo, hi = model.u_bounds(params)
+    R = float(np.linalg.norm(a_f)) + float(np.linalg.norm(A, axis=0) @ np.maximum(np.abs(lo), np.abs(hi)))
+    return s * dt + 0.5 * R * dt * dt + s * R * dt / a + 1.5 * (R * dt) ** 2 / (2.0 * a)
+
+
+@pytest.mark.parametrize("model_name", ["double_integrator", "drone"])
+def test_the_quick_bound_on_floats_is_numpys_bitwise(model_name):
+    model = make_model(model_name)
+    rng = np.random.default_rng(31)
+    params = [PRM, PRM.updated(u_max_accel=3.7, a_max=1.3), PRM.updated(u_max_accel=0.9, a_max=2.5)]
+    for k in range(400):
+        x = _states(model, rng, np.zeros((1, 3)), 1)[0]
+        if model_name == "drone":
+            x[6:] = rng.normal(scale=2.0, size=x.size - 6)  # yaw (and its rate): the input matrix turns
+        prm = params[k % len(params)]
+        for dt in (DT, 0.005, 0.1):
+            assert quick_shift_bound(model, x, prm, dt) == _quick_shift_bound_numpy(model, x, prm, dt), (k, x, dt)

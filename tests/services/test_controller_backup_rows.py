@@ -73,6 +73,8 @@ def test_the_further_rows_bind_in_the_controllers_qp(controller):
     {"extra_A": np.ones((1, 3)), "extra_b": np.array([np.nan]), "extra_h": np.array([0.0])},  # NaN b
     {"extra_A": np.full((1, 3), np.nan), "extra_b": np.array([0.0]), "extra_h": np.array([0.0])},
     {"extra_A": np.ones((2, 3)), "extra_b": np.array([0.0]), "extra_h": np.array([0.0])},  # counts differ
+    {"extra_A": np.ones((0, 2)), "extra_b": np.zeros(0), "extra_h": np.zeros(0)},  # no rows, but of the wrong m
+    {"extra_A": np.ones((0, 3)), "extra_b": np.zeros(0), "extra_h": np.zeros(1)},  # no rows, one h
     {"extra_A": np.ones((MAX_BACKUP_ROWS + 1, 3)), "extra_b": np.zeros(MAX_BACKUP_ROWS + 1),
      "extra_h": np.zeros(MAX_BACKUP_ROWS + 1)},  # more than the QP has room for
     {"extra_A": "rows", "extra_b": np.array([0.0])},
