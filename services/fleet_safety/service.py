@@ -103,9 +103,13 @@ class FleetSafetyService:
         index = SpatialIndex(splat_map)
         p = self.params
         barrier = SafetyBarrier.from_index(index, p.eps, p.beta, p.r_v, p.barrier_tol)
+        # every kernel, the gradient front and the level table, here (on the loader thread after the first
+        # version), not on the version's first tick near a surface; a first compile outlasts the stall rule
+        warm_s = barrier.warm_up()
         with self._lock:  # one state is answered with one map version
             self.barrier, self.map_version = barrier, version
-        log.info("fleet_safety: map version %d, %d splats, %d robots", version, len(splat_map), len(self.keys))
+        log.info("fleet_safety: map version %d, %d splats, %d robots (kernels warm in %.2f s)", version,
+                 len(splat_map), len(self.keys), warm_s)
 
     def on_map_version(self, body: dict) -> None:
         """A new site map version (observations fused): reloaded on the loader thread, swapped whole."""
@@ -218,8 +222,6 @@ def main(config: FleetSafetyConfig, stop: threading.Event | None = None) -> int:
                      zenoh_config(connect=config.connect)) as node:
         svc = FleetSafetyService(config, node)
         retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the site map store", log)
-        if svc.barrier is not None:  # every kernel before announcing (a first compile outlasts the stall rule)
-            log.info("fleet_safety: kernels warm in %.2f s", svc.barrier.warm_up())
         node.subscribe(node.keys.map_version, "map.version", svc.on_map_version)
         threading.Thread(target=svc.map_loader, args=(stop,), daemon=True, name="map-loader").start()
         for r, k in svc.keys.items():

@@ -66,13 +66,11 @@ class FusedLoop:
         self.safety_errors = 0
 
     def warm_up(self) -> None:
-        """One evaluation before announcing: the first call compiles the barrier's kernels (numba),
+        """One state's terms before announcing: the first call compiles the barrier's kernels (numba),
         seconds on a busy machine, which must not stall the tick thread (the supervisor would
         see a state arriving and no command; the separate safety service meanwhile lets the
-        controller brake)."""
+        controller brake). SafetyService.load_map warmed the barrier's own kernels (warm_up)."""
         t0 = time.perf_counter()
-        if self.safety.current is not None:
-            self.safety.current.barrier.warm_up()  # every kernel of the per-state path, h_many's too
         x = self.safety.model.state_from(np.zeros(3), 0.0)
         self.safety.terms_body({"stamp": 0, "x": np.asarray(x, dtype=np.float64)})
         log.info("fused: safety core warm in %.2f s", time.perf_counter() - t0)

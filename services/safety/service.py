@@ -109,7 +109,11 @@ class SafetyService:
         index = cur.index.updated(splat_map) if cur is not None else shared_index(splat_map, default_map_dir())
         kept = cur is not None and index.data is cur.index.data
         params, pv = (cur.params, cur.params_version) if cur else (Params(), 0)
-        self.current = _Current(version, index, params, pv)  # one assignment: never half-applied
+        new = _Current(version, index, params, pv)
+        # here, on the loader thread: the version's gradient front and level table (~10 ms at 500K), which
+        # its first tick near a surface would otherwise pay (2-3 ms more than the next one's)
+        new.barrier.warm_up()
+        self.current = new  # one assignment: never half-applied
         log.info("safety: map version %d, %d splats, index cell %.3f m (%s in %.2f s)", version, len(splat_map),
                  index.cell, "structure kept" if kept else "built", time.perf_counter() - t0)
 
@@ -194,11 +198,9 @@ def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
         svc = SafetyService(config, node)
         params = get_params(node)
         t_params = time.monotonic()
+        # load_map warms every kernel before announcing (SafetyBarrier.warm_up): the first call compiles
+        # it (numba), which on a busy machine can take longer than the supervisor's wait for the first terms
         retry_until_ready(svc.load_map, config.map_timeout_s, stop, "the map store", log)
-        # every kernel before announcing: the first call compiles it (numba), which on a busy
-        # machine can take longer than the supervisor's wait for the first terms
-        if svc.current is not None:
-            svc.current.barrier.warm_up()
         svc.terms_body({"stamp": 0, "x": np.asarray(svc.model.state_from(np.zeros(3), 0.0), dtype=np.float64)})
         t_map = time.monotonic()
         follow_params(node, svc.on_params, params)  # after the map: on_params needs it

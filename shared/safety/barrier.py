@@ -321,7 +321,8 @@ class SafetyBarrier(SegmentQueries):
         the first call of a kernel compiles for seconds, longer than a stall rule waits (the
         backup row's h_many, first used near a surface, had a fleet's safety service killed).
         It also computes the map's gradient front (shared.safety.lipschitz.front_of, cached on the
-        index), which the backup row's first step would otherwise pay: ~40 ms at 500K."""
+        index), which the backup row's first step would otherwise pay: ~40 ms at 500K, and the
+        rounds' table of its bound at every level (backup_segment.fill_level_table, ~8 ms at 500K)."""
         t0 = time.perf_counter()
         hint = self._hint.copy()
         ix = self.index
@@ -339,6 +340,8 @@ class SafetyBarrier(SegmentQueries):
         _lower_values(np.zeros(2), 1e-4, H_FLOOR)
         _minima(np.zeros(3), 0.05, 6)
         front_of(self)
+        from shared.safety.backup_segment import fill_level_table  # (it imports this module)
+        fill_level_table(self)  # the rounds' gradient bound at every level: no hand-back on a first visit
         self._hint[:] = hint
         return time.perf_counter() - t0
 
