@@ -56,7 +56,6 @@ from __future__ import annotations
 
 import functools
 import math
-import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -66,7 +65,7 @@ import numpy as np
 from shared.safety.barrier import BarrierValue
 from shared.safety.curvature_kernels import curvature_lower, curvature_pieces
 from shared.safety.interfaces import Barrier
-from shared.safety.lipschitz import LEVEL_STEP, LEVEL_TOP, lipschitz_of
+from shared.safety.level_table import LEVEL_GRID, keep_level_table, level_table
 from shared.safety.segment_kernels import _lower_values, _minima
 
 SPLIT_MAX = 16  # pieces an interval is split into per round
@@ -196,38 +195,6 @@ def sample_errors(hs: np.ndarray, scale: float, floor: float) -> np.ndarray:  # 
     the same float operations as segment_kernels._lower."""
     out: np.ndarray = scale * np.maximum(np.abs(hs), floor)
     return out
-
-
-# (top, step, the index of top): lipschitz_of's levels, as the rounds' kernels read the table
-LEVEL_GRID = (LEVEL_TOP, LEVEL_STEP, int(math.floor(LEVEL_TOP / LEVEL_STEP + 1e-9)))
-_LEVEL_TABLES: weakref.WeakKeyDictionary[Any, np.ndarray] = weakref.WeakKeyDictionary()
-LEVEL_TABLE_SIZE = 256  # levels LEVEL_STEP apart below LEVEL_TOP (grown when one falls below)
-
-
-def level_table(barrier: Barrier) -> np.ndarray:
-    """The barrier's table of lip at the level grid (`LEVEL_GRID`), NaN where not computed yet."""
-    tab = _LEVEL_TABLES.get(barrier)
-    return np.full(LEVEL_TABLE_SIZE, np.nan) if tab is None else tab
-
-
-def keep_level_table(barrier: Barrier, tab: np.ndarray) -> None:
-    _LEVEL_TABLES[barrier] = tab
-
-
-def fill_level_table(barrier: Barrier) -> None:
-    """Every level of the barrier's table computed now (SafetyBarrier.warm_up): otherwise the rounds' kernels
-    hand back to Python for each level the first time a target falls on it (16 times on the first pass over
-    indoor_500k's 12 legs), on ticks near surfaces, the slowest. Entry t is lip at the grid level
-    (top_index - t) step, which lip rounds every target of that entry down to: the same values as filled
-    one at a time (tests/safety/test_level_table.py)."""
-    top, step, top_index = LEVEL_GRID
-    lip = lipschitz_of(barrier)
-    tab = level_table(barrier).copy()
-    for t in range(len(tab)):
-        if tab[t] != tab[t]:
-            g = lip((top_index - t) * step)
-            tab[t] = g if g == g else math.inf  # as the rounds' driver stores it
-    keep_level_table(barrier, tab)
 
 
 def finite_segment(p: np.ndarray, vhat: np.ndarray, d: float) -> bool:  # p, vhat [3]

@@ -49,7 +49,6 @@ import numpy as np
 
 from shared.params import Params
 from shared.safety.backup_segment import (
-    LEVEL_GRID,
     MAX_ROUNDS,
     SAMPLE_FLOOR,
     SAMPLE_TOL,
@@ -57,8 +56,6 @@ from shared.safety.backup_segment import (
     _fallback_bound,
     certified_samples,
     finite_segment,
-    keep_level_table,
-    level_table,
     sample_errors,
     sampler_of,
     tightened_by,
@@ -73,6 +70,7 @@ from shared.safety.cbf import (
     stopping_distance,
 )
 from shared.safety.interfaces import Barrier, RelativeDegree2
+from shared.safety.level_table import LEVEL_GRID, keep_level_table, level_table
 from shared.safety.lipschitz import lipschitz_of
 from shared.safety.segment_kernels import _lower_values
 

@@ -103,6 +103,7 @@ from shared.safety.barrier_kernels import (
 )
 from shared.safety.barrier_segments import SegmentQueries
 from shared.safety.curvature import CurvatureCapsules
+from shared.safety.level_table import fill_level_table
 from shared.safety.lipschitz import front_of
 from shared.safety.risk import at_centre, avar_coeff, log_sum_exp_min, splat_risk
 from shared.safety.segment_kernels import _lower_values, _minima
@@ -322,7 +323,7 @@ class SafetyBarrier(SegmentQueries):
         backup row's h_many, first used near a surface, had a fleet's safety service killed).
         It also computes the map's gradient front (shared.safety.lipschitz.front_of, cached on the
         index), which the backup row's first step would otherwise pay: ~40 ms at 500K, and the
-        rounds' table of its bound at every level (backup_segment.fill_level_table, ~8 ms at 500K)."""
+        rounds' table of its bound at every level (level_table.fill_level_table, ~8 ms at 500K)."""
         t0 = time.perf_counter()
         hint = self._hint.copy()
         ix = self.index
@@ -340,7 +341,6 @@ class SafetyBarrier(SegmentQueries):
         _lower_values(np.zeros(2), 1e-4, H_FLOOR)
         _minima(np.zeros(3), 0.05, 6)
         front_of(self)
-        from shared.safety.backup_segment import fill_level_table  # (it imports this module)
         fill_level_table(self)  # the rounds' gradient bound at every level: no hand-back on a first visit
         self._hint[:] = hint
         return time.perf_counter() - t0

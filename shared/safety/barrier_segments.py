@@ -47,7 +47,7 @@ SEGMENT_REACH = 0.3  # [m] segment_gradient_bound visits the splats within this 
 GridArgs = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 Bounds = tuple[float, float, float, float, float]  # margin, tol, skip, slack, ds
 Limits = tuple[int, int, int]  # max samples, max rounds, split max
-Levels = tuple[float, float, int]  # the level grid: top, step, top index (backup_segment.LEVEL_GRID)
+Levels = tuple[float, float, int]  # the level grid: top, step, top index (shared.safety.level_table.LEVEL_GRID)
 
 
 class SegmentQueries:

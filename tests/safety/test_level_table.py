@@ -1,5 +1,5 @@
 """SafetyBarrier.warm_up fills the backup rounds' table of the map's gradient bound at every level
-(shared.safety.backup_segment.fill_level_table): each entry is what the rounds' driver would have stored
+(shared.safety.level_table.fill_level_table): each entry is what the rounds' driver would have stored
 the first time a target fell on it (lip rounds every target of an entry down to its grid level), the
 closed loop's decisions are bitwise those of a barrier that fills the table one level at a time, and
 after warm_up the kernels never hand back to Python for a level."""
@@ -12,16 +12,16 @@ import pytest
 import shared.safety.barrier_segments as barrier_segments
 from benchmarks.barrier_room import room_map, states_near
 from shared.params import Params
-from shared.safety.backup_segment import (
+from shared.safety.barrier import SafetyBarrier
+from shared.safety.dynamics import DoubleIntegrator3D
+from shared.safety.filter import SafetyFilter
+from shared.safety.level_table import (
     LEVEL_GRID,
     LEVEL_TABLE_SIZE,
     fill_level_table,
     keep_level_table,
     level_table,
 )
-from shared.safety.barrier import SafetyBarrier
-from shared.safety.dynamics import DoubleIntegrator3D
-from shared.safety.filter import SafetyFilter
 from shared.safety.lipschitz import lipschitz_of
 from shared.safety.nominal import pd_double_integrator
 from shared.safety.segment_kernels import NEED_LEVEL

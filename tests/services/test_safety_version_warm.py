@@ -6,7 +6,7 @@ A real map store and the service's own load_map over a real router."""
 import numpy as np
 
 from services.safety.service import SafetyConfig, SafetyService
-from shared.safety.backup_segment import level_table
+from shared.safety.level_table import level_table
 from shared.safety.lipschitz import _FRONTS
 from shared.wire.config import zenoh_config
 from shared.wire.keys import Keys
