@@ -258,19 +258,18 @@ def quick_shift_bound(model: RelativeDegree2, x: np.ndarray, params: Params, dt:
     box from the columns' norms; it gives up the braking part's cancellation of v dt (the reason
     shift_bound is tight), so it decides only states far from the margin."""
     a = min(params.a_max, params.u_max_accel)
-    s = _norm(model.position_velocity(x).tolist())
+    v = model.position_velocity(x).tolist()
+    s = math.sqrt(short_dot(v, v))
     a_f, A = model.position_accel(x)
     lo, hi = model.u_bounds(params)
-    # on floats (the safety service runs this every tick): numpy's norm(A, axis=0) adds A's rows in turn,
-    # and its `@` is short_dot's order, so R is numpy's, bitwise (tests/safety/test_shield_box_bound.py)
-    cols = [math.sqrt(c0 * c0 + c1 * c1 + c2 * c2) for c0, c1, c2 in zip(*A.tolist(), strict=True)]
+    # on floats (the safety service runs this every tick): numpy's norms are sqrt(v.v) and norm(A, axis=0)
+    # adds A's rows in turn, both short_dot's order, as is its `@`: R is numpy's, bitwise
+    # (tests/safety/test_shield_box_bound.py)
+    f = a_f.tolist()
+    cols = [math.sqrt(short_dot(col, col)) for col in zip(*A.tolist(), strict=True)]
     reach = [max(abs(lo_i), abs(hi_i)) for lo_i, hi_i in zip(lo.tolist(), hi.tolist(), strict=True)]
-    R = _norm(a_f.tolist()) + short_dot(cols, reach)
+    R = math.sqrt(short_dot(f, f)) + short_dot(cols, reach)
     return s * dt + 0.5 * R * dt * dt + s * R * dt / a + W_REMAINDER * (R * dt) ** 2 / (2.0 * a)
-
-
-def _norm(v: list[float]) -> float:  # v: 3 floats -> float(np.linalg.norm(v)), bitwise (sqrt of v.v)
-    return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 
 
 def shield_clear(model: RelativeDegree2, x: np.ndarray, mode: str, h_bk: float, h_cert: float, barrier: Barrier,
