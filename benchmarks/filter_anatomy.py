@@ -1,16 +1,17 @@
 """Where the default filter step's time goes on a surrounded stand-in (issue 31: filter step p99 <= 0.5 ms),
 and how many samples the backup row's certificate would need with tighter bounds.
 
-    python -m benchmarks.filter_anatomy [--scene indoor_500k] [--reps 3] [--top 40]
+    python -m benchmarks.filter_anatomy [--scene indoor_500k] [--reps 3] [--top 40] [--legs 4 --steps 100]
 
-The closed loops of benchmarks.barrier --indoor (the double integrator, PD to the leg's end, 4 legs x 100
-ticks, barrier_ab.py's loop), after SafetyBarrier.warm_up, `--reps` times in this interpreter. Each phase
-of SafetyFilter.step is timed by wrapping it (time.thread_time; the wrappers add ~1 us a call):
+The closed loops of benchmarks.barrier --indoor (the double integrator, PD to the leg's end, `--legs` x
+`--steps` ticks: 4 x 100 its --quick, 12 x 150 its full run; barrier_ab.py's loop), after
+SafetyBarrier.warm_up, `--reps` times in this interpreter. Each phase of SafetyFilter.step is timed by
+wrapping it (time.thread_time; the wrappers add ~1 us a call):
 `evaluate` (SafetyBarrier.evaluate: h_s at x), `terms` (safety_terms:
 the backup row, its samples and evaluations), `seg_rounds` (the certified samples: SafetyBarrier.segment_rounds,
 the row's, and segment_low, the shield's ends and samples in one call), `qp` (filter_input), `shield`
 (backup_shield.shield at x+), and `kernels`: every numba kernel call of the step, whatever its phase (the
-rest of `total` is Python). Reported over all steps and over the slowest 2%.
+rest of `total` is Python). Reported over all steps and over the slowest 2% and 1%.
 
 The sample oracle, on the `--top` slowest steps of the last rep: along the stopping segment (201 points,
 SafetyBarrier.evaluate) the largest |dh/df| and the largest concavity max(-d2h/df2), f in [0, 1]. The
@@ -90,13 +91,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene", default="indoor_500k")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--top", type=int, default=40)
+    ap.add_argument("--legs", type=int, default=4, help="legs of the walk (benchmarks.barrier --indoor: 12)")
+    ap.add_argument("--steps", type=int, default=100, help="ticks a leg (benchmarks.barrier --indoor: 150)")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
     load_before = loadavg()
     prm = Params()
     m = make_scene(a.scene).map
-    pts = walk(m, 4, 100, seed=7)
-    starts, goals = pts[::100], pts[99::100]
+    pts = walk(m, a.legs, a.steps, seed=7)
+    starts, goals = pts[::a.steps], pts[a.steps - 1::a.steps]
     bar = SafetyBarrier(m, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
     bar.warm_up()
     model = DoubleIntegrator3D()
@@ -113,16 +116,21 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     try:
         for rep in range(a.reps):
-            for start, goal in zip(starts, goals, strict=True):
+            for leg, (start, goal) in enumerate(zip(starts, goals, strict=True)):
                 filt = SafetyFilter(model, bar, prm)
                 x = model.state_from(start)
-                for _ in range(100):
+                for tick in range(a.steps):
                     acc.clear()
                     u_ref = pd_double_integrator(x, goal, prm)
                     t = time.thread_time()
                     res = filt.step(x, u_ref)
                     total = time.thread_time() - t
-                    rows.append({"rep": rep, "x": x.copy(), "total": total, "mode": res.info["safety_mode"],
+                    qp_extra = res.info["qp"].extra
+                    rows.append({"rep": rep, "leg": leg, "tick": tick, "x": x.copy(), "total": total,
+                                 "mode": res.info["safety_mode"], "n_evaluated": res.info["n_evaluated"],
+                                 "qp_path": "closed_form" if qp_extra.get("closed_form") else
+                                 "hard_floats" if qp_extra.get("floats") else "exact" if qp_extra.get("exact") else
+                                 "other", "shield_checks": res.info["shield_checks"],
                                  "samples": res.info["backup_samples"], "shielded": res.info["shielded"],
                                  **{k: v for k, v in acc.items()}})
                     x = model.step(x, res.u, 1.0 / prm.control_hz)
@@ -133,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             setattr(mod, name, fn)
     tot = np.array([r["total"] for r in rows]) * 1e3
     top = [r for r, t in zip(rows, tot, strict=True) if t >= np.percentile(tot, 98)]
+    top1 = [r for r, t in zip(rows, tot, strict=True) if t >= np.percentile(tot, 99)]
 
     def summary(sel: list[dict[str, Any]]) -> dict[str, Any]:
         out: dict[str, Any] = {"steps": len(sel), "modes": dict(collections.Counter(r["mode"] for r in sel))}
@@ -141,6 +150,10 @@ def main(argv: list[str] | None = None) -> int:
         for k in ("evaluate", "seg_rounds"):
             out[f"{k}_calls_mean"] = float(np.mean([r.get("n_" + k, 0) for r in sel]))
         out["samples_mean"] = float(np.mean([r["samples"] for r in sel]))
+        out["n_evaluated_mean"] = float(np.mean([r["n_evaluated"] for r in sel]))
+        out["qp_paths"] = dict(collections.Counter(r["qp_path"] for r in sel))
+        out["shield_checks_mean"] = float(np.mean([r["shield_checks"] for r in sel]))
+        out["legs"] = dict(collections.Counter(int(r["leg"]) for r in sel))
         return out
 
     a_brake = min(prm.a_max, prm.u_max_accel)
@@ -151,9 +164,11 @@ def main(argv: list[str] | None = None) -> int:
         if o is not None:
             oracle.append({"step_ms": r["total"] * 1e3, "mode": r["mode"], "samples_now": r["samples"], **o})
     out = {"machine": f"{machine()}, 1 thread", "commit": RUN_COMMIT, "scene": a.scene, "reps": a.reps,
+           "legs": a.legs, "steps": a.steps,
            "clock": "time.thread_time", "loadavg_before": load_before, "loadavg_after": loadavg(),
            "step_ms_p50": float(np.percentile(tot, 50)), "step_ms_p99": float(np.percentile(tot, 99)),
-           "all": summary(rows), "top_2pct": summary(top), "oracle": oracle}
+           "all": summary(rows), "top_2pct": summary(top),
+           "top_1pct": summary(top1), "oracle": oracle}
     dest = a.out or latest("barrier/indoor/anatomy")
     dest.parent.mkdir(parents=True, exist_ok=True)
     archive_previous(dest)
@@ -162,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
           f"({len(rows)} steps, thread time, phases wrapped)")
     print("| steps | " + " | ".join(f"{k} ms" for k in PHASES) + " | evaluate calls | samples |")
     print("|" + "---|" * (len(PHASES) + 3))
-    for name in ("all", "top_2pct"):
+    for name in ("all", "top_2pct", "top_1pct"):
         s = out[name]
         print(f"| {name} ({s['steps']}) | " + " | ".join(f"{s[f'{k}_ms_mean']:.3f}" for k in PHASES)
               + f" | {s['evaluate_calls_mean']:.2f} | {s['samples_mean']:.1f} |")

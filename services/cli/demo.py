@@ -21,6 +21,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -43,6 +44,34 @@ def _http(method: str, url: str, token: str, body: dict | None = None, timeout: 
                                  headers={"Authorization": f"Bearer {token}", "Content-Type": "application/json"})
     with urllib.request.urlopen(req, timeout=timeout) as r:
         return json.loads(r.read())
+
+
+GOAL_RETRY_S = 30.0  # [s] how long the demo retries a goal the gateway answers 503 for
+
+
+def post_goal(url: str, token: str, body: dict, retry_s: float = GOAL_RETRY_S) -> dict:
+    """POST the goal; a 503 (no controller or map store answered the gateway: the graph has only just come
+    up, or a service is being restarted) is retried after its Retry-After, for up to retry_s. The gateway
+    has dropped a goal it answered 503 for, so the retry is a new goal, not a second one. Any other error,
+    or a 503 after retry_s, is raised."""
+    deadline = time.monotonic() + retry_s
+    while True:
+        try:
+            return _http("POST", url, token, body, timeout=35.0)  # answered once the planner has a route (<= 30 s)
+        except urllib.error.HTTPError as e:
+            if e.code != 503 or time.monotonic() >= deadline:
+                raise
+            try:
+                wait = min(max(float(e.headers.get("Retry-After", "1")), 0.1), 5.0)
+            except ValueError:
+                wait = 1.0
+            try:
+                detail = json.loads(e.read() or b"{}").get("detail", e.reason)
+            except (ValueError, AttributeError):
+                detail = e.reason
+            print(f"demo: the gateway answered 503 ({detail}); trying the goal again in {wait:g} s",
+                  file=sys.stderr, flush=True)
+            time.sleep(wait)
 
 
 def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0, ply: str | None = None,
@@ -104,9 +133,7 @@ def run_demo(scene: str, out_dir: Path, seed: int = 0, timeout_s: float = 120.0,
         with ServiceNode("demo", Keys("r0"), zenoh_config(connect=[router])) as node:
             node.subscribe(node.keys.ctrl_telemetry, "ctrl.telemetry", telemetry.append)
             t0 = time.monotonic()
-            gid = _http("POST", f"http://127.0.0.1:{port}/goals", token,
-                        {"position": goal, "tolerance": 0.3},
-                        timeout=35.0)["id"]  # the gateway answers once the planner has a route (<= 30 s)
+            gid = post_goal(f"http://127.0.0.1:{port}/goals", token, {"position": goal, "tolerance": 0.3})["id"]
             status = "active"
             d0 = None
             while time.monotonic() - t0 < timeout_s:
