@@ -58,7 +58,8 @@ from shared.safety.cbf import Row, short_dot
 from shared.safety.interfaces import Status
 from shared.safety.qp_closed import best_safety_input, box_best, guess_modes, pair_infeasible, project_floats
 from shared.safety.qp_exact import LOOSE_TOL, SmallQP, mode_of_point, scale_of, solve_exact
-from shared.safety.qp_hard import guess_modes_floats, hard_rows_answer, scale_floats
+from shared.safety.qp_hard_kernels import _hard_answer
+from shared.safety.qp_hard_kernels import warm_up as warm_up_hard_answer
 
 _INF = np.inf
 FEAS_TOL = 1e-7  # safety row residual tolerated on a solved QP
@@ -104,6 +105,8 @@ class ConflictAwareQP:
         self._last_mode: tuple[tuple[int, ...], int] | None = None
         self._mode_key: tuple[int, int, tuple[int, ...]] | None = None
         self.max_hard = max_hard
+        if max_hard:
+            warm_up_hard_answer()  # the second solve's kernel, loaded before the first tick that needs it
         self.n_in = 3 + max_hard  # the inequality rows: safety, pi, eta, then the further hard rows
         # with no perception row the problem is a projection on one halfspace and the box: solved
         # exactly by project_on_row_and_box (tests/safety/test_qp_closed_form.py, against proxsuite
@@ -391,21 +394,24 @@ class ConflictAwareQP:
         m = self.m
         lead = [safety] if math.isfinite(safety.b) else []  # b = -inf: a row with no say
         rows = lead + [hard[i] for i in active]
-        G = [r.A.tolist() for r in rows]
-        h = [float(r.b) for r in rows]
-        r_l, lo_l, hi_l, g_l = u_ref.tolist(), u_min.tolist(), u_max.tolist(), np.asarray(guess).tolist()
-        # a sum is finite only where every term is (inf and NaN propagate; an overflow takes _solve_exact)
-        if math.isnan(safety.b) or len(g_l) != m or not math.isfinite(sum(r_l) + sum(lo_l) + sum(hi_l) + sum(h)
-                                                                      + sum(g_l) + sum(sum(a) for a in G)):
+        g_arr = np.ascontiguousarray(guess, dtype=np.float64)  # C arrays only: one compiled signature
+        if math.isnan(safety.b) or g_arr.shape != (m,):
             return None
+        G = np.array([r.A for r in rows], dtype=np.float64).reshape(len(rows), m)
+        h = [float(r.b) for r in rows]
         key = (m, len(h), ())
         last = self._last_mode if self._mode_key == key else None
-        sc = scale_floats(r_l, G, h, lo_l, hi_l)
-        modes = ([] if last is None else [last]) + guess_modes_floats(G, h, lo_l, hi_l, g_l, 1e-9 * sc)
-        got = hard_rows_answer(r_l, G, h, lo_l, hi_l, modes, sc)
-        if got is None:
+        has_last = last is not None and last[1] == 0  # a mode with soft rows on is not tried here (qp_hard)
+        last_eq = np.array(last[0] if last is not None and has_last else (), dtype=np.int64)
+        out_u, out_lam, out_eq = np.empty(m), np.empty(m), np.empty(m, dtype=np.int64)
+        # qp_hard's finiteness test, guesses and modes in one numba call (shared.safety.qp_hard_kernels)
+        r_c, lo_c, hi_c = (np.ascontiguousarray(v, dtype=np.float64) for v in (u_ref, u_min, u_max))
+        found, n_eq, n_tried = _hard_answer(r_c, G, np.array(h), lo_c, hi_c, g_arr, last_eq, len(last_eq),
+                                            has_last, out_u, out_lam, out_eq)
+        if not found:
             return None
-        u_l, lam, mode, n_tried = got
+        u_l, lam = out_u.tolist(), out_lam[:n_eq].tolist()
+        mode = (tuple(out_eq[:n_eq].tolist()), 0)
         self._last_mode, self._mode_key = mode, key
         mu_plus, mu_minus, lam_rows = [0.0] * m, [0.0] * m, [0.0] * len(h)
         for e, v in zip(mode[0], lam, strict=True):

@@ -1,4 +1,6 @@
-"""The QP with hard rows alone, one guessed mode at a time, on plain floats (the filter's second solve).
+"""The QP with hard rows alone, one guessed mode at a time, on plain floats (the filter's second solve):
+the reference of shared.safety.qp_hard_kernels, which ConflictAwareQP calls (the same float operations in
+numba, bitwise: tests/safety/test_qp_hard_kernels.py).
 
     minimize_u 1/2 |u - r|^2   subject to   G_j u >= h_j (the safety row and the backup set's further
                                             rows),  lo <= u <= hi

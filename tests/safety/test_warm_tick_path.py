@@ -4,7 +4,8 @@ The first call of a numba kernel in a process compiles it or loads it from numba
 (10-15 ms each when cached): in a 200 Hz loop that is a missed tick, and it fell on the first
 tick near a surface, where the backup row's small sample kernels are first used (issue 31: the
 first two steps of every fresh run on indoor_500k took 9-14 ms). Checked in a fresh interpreter
-(this one has compiled everything already), over closed loops of the double integrator (backup,
+(this one has compiled everything already), the filters built before the ticks (as a service builds them
+when it starts), over closed loops of the double integrator (backup,
 hocbf and recovery modes, the shield at x+), the drone and the unicycle on an indoor stand-in.
 """
 
@@ -34,6 +35,10 @@ m = make_scene("indoor_100k").map
 pts = walk(m, 2, 100, seed=7)
 bar = SafetyBarrier(m, prm.eps, prm.beta, prm.r_v, prm.barrier_tol)
 bar.warm_up()
+models = (DoubleIntegrator3D(), Drone(), Unicycle(height=float(pts[0][2])))
+# built before the ticks, as a service builds its filter when it starts: the QP loads the second solve's
+# kernel then (shared.safety.qp_hard_kernels.warm_up)
+filters = [SafetyFilter(model, bar, prm) for model in models]
 loads = []
 compile_for_args = dispatcher.Dispatcher._compile_for_args
 def spy(self, *args, **kwargs):  # a call with no overload in memory: a compile or a cache load
@@ -41,8 +46,7 @@ def spy(self, *args, **kwargs):  # a call with no overload in memory: a compile 
     return compile_for_args(self, *args, **kwargs)
 dispatcher.Dispatcher._compile_for_args = spy
 out = {}
-for model in (DoubleIntegrator3D(), Drone(), Unicycle(height=float(pts[0][2]))):
-    filt = SafetyFilter(model, bar, prm)
+for model, filt in zip(models, filters):
     modes, shield_checks = set(), 0
     for leg in range(2):
         x, goal = model.state_from(pts[leg * 100]), pts[leg * 100 + 99]

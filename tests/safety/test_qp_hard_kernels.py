@@ -1,0 +1,145 @@
+"""The second solve's numba kernel (shared.safety.qp_hard_kernels._hard_answer) against its reference, the
+Python of shared.safety.qp_hard (the path ConflictAwareQP._hard_rows_floats took before): the same answer
+bitwise (u, the multipliers, the mode, the modes tried) or the same refusal, on random instances with the
+first answer as the guess, guesses at the box and on the rows, a last mode from the tick before (some not
+valid any more, one with more equalities than m, one with soft rows on), parallel rows (a singular Gram
+system), rows the box cannot meet, and NaN or inf anywhere. Then through ConflictAwareQP as filter_input
+calls it: its answers carry extra["floats"] and the same bits as the reference."""
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.safety.cbf import Row
+from shared.safety.qp import ConflictAwareQP
+from shared.safety.qp_hard import guess_modes_floats, hard_rows_answer, scale_floats
+from shared.safety.qp_hard_kernels import _hard_answer
+from tests.safety.test_qp_hard_rows import instance
+
+
+def reference(r, G, h, lo, hi, guess, last):
+    """ConflictAwareQP._hard_rows_floats' answer before the kernel: (u, lam, mode, n_tried) or None."""
+    r_l, lo_l, hi_l, g_l = list(r), list(lo), list(hi), list(guess)
+    G_l, h_l = [list(row) for row in G], list(h)
+    if not math.isfinite(sum(r_l) + sum(lo_l) + sum(hi_l) + sum(h_l) + sum(g_l) + sum(sum(a) for a in G_l)):
+        return None
+    sc = scale_floats(r_l, G_l, h_l, lo_l, hi_l)
+    modes = ([] if last is None else [last]) + guess_modes_floats(G_l, h_l, lo_l, hi_l, g_l, 1e-9 * sc)
+    return hard_rows_answer(r_l, G_l, h_l, lo_l, hi_l, modes, sc)
+
+
+def kernel(r, G, h, lo, hi, guess, last):
+    m = len(r)
+    has_last = last is not None and last[1] == 0
+    last_eq = np.array(last[0] if has_last else (), dtype=np.int64)
+    out_u, out_lam, out_eq = np.empty(m), np.empty(m), np.empty(m, dtype=np.int64)
+    arr = [np.asarray(v, dtype=np.float64) for v in (r, lo, hi, guess)]
+    found, n_eq, n_tried = _hard_answer(arr[0], np.asarray(G, dtype=np.float64).reshape(len(h), m),
+                                        np.asarray(h, dtype=np.float64), arr[1], arr[2], arr[3], last_eq,
+                                        len(last_eq), has_last, out_u, out_lam, out_eq)
+    if not found:
+        return None
+    return out_u.tolist(), out_lam[:n_eq].tolist(), (tuple(out_eq[:n_eq].tolist()), 0), n_tried
+
+
+def assert_same(ref, got, what):
+    if ref is None:
+        assert got is None, what
+        return
+    assert got is not None, what
+    u_r, lam_r, mode_r, n_r = ref
+    u_k, lam_k, mode_k, n_k = got
+    assert mode_k == mode_r and n_k == n_r, what
+    assert u_k == u_r and lam_k == lam_r, what  # bitwise: the same float operations in the same order
+
+
+def cases(rng, m, n):
+    """(r, G, h, lo, hi, guess, last) instances of the second solve, of every kind the docstring names."""
+    last = None
+    for k in range(n):
+        u_ref, rows, lo, hi = instance(rng, m, 1 + k % 5)
+        G = np.array([row.A for row in rows])
+        h = np.array([row.b for row in rows])
+        first = ConflictAwareQP(m).solve(u_ref, rows[0], lo, hi)
+        guess = first.u.copy()
+        kind = k % 8
+        if kind == 1:  # the guess at a corner of the box
+            guess = np.where(rng.random(m) < 0.5, lo, hi)
+        elif kind == 2 and len(rows) > 2:  # two parallel rows: the Gram system is singular where both bind
+            G[2] = 2.0 * G[1]
+            h[2] = 2.0 * h[1]
+        elif kind == 3:  # a row the box cannot meet
+            G[-1] = np.abs(G[-1]) + 0.1
+            h[-1] = float(np.abs(G[-1]) @ np.maximum(np.abs(lo), np.abs(hi))) + 1.0
+        elif kind == 4:  # a non-finite entry somewhere
+            where = rng.integers(4)
+            bad = [math.nan, math.inf, -math.inf][k % 3]
+            if where == 0:
+                u_ref = u_ref.copy()
+                u_ref[0] = bad
+            elif where == 1:
+                G[0, -1] = bad
+            elif where == 2:
+                h[-1] = bad
+            else:
+                guess[0] = bad
+        elif kind == 5:  # the guess on a row
+            j = rng.integers(len(h))
+            a = G[j]
+            guess = guess + a * (h[j] - float(a @ guess)) / float(a @ a)
+        this_last = last
+        if k % 11 == 3:
+            this_last = (tuple(range(m + 1)), 0)  # more equalities than coordinates
+        elif k % 11 == 7:
+            this_last = ((0,), 1)  # a mode with a soft row on: not tried on this path
+        elif k % 11 == 9:
+            this_last = ((2 * m + len(h) + 3,), 0)  # a pool index out of range
+        yield u_ref, G, h, lo, hi, guess, this_last
+        got = reference(u_ref, G, h, lo, hi, guess, this_last)
+        last = got[2] if got is not None else last
+
+
+@pytest.mark.parametrize("m", [2, 3, 4, 6])
+def test_the_kernel_gives_the_reference_bits(m):
+    rng = np.random.default_rng(500 + m)
+    found = refused = 0
+    for n, (r, G, h, lo, hi, guess, last) in enumerate(cases(rng, m, 400)):
+        ref = reference(r, G, h, lo, hi, guess, last)
+        assert_same(ref, kernel(r, G, h, lo, hi, guess, last), (m, n))
+        found += ref is not None
+        refused += ref is None
+    assert found > 60 and refused > 30, (found, refused)  # both outcomes are exercised
+
+
+def test_through_the_qp_as_filter_input_calls_it():
+    rng = np.random.default_rng(9)
+    qp = ConflictAwareQP(3, max_hard=6)
+    n_floats = 0
+    for n in range(300):
+        u_ref, rows, lo, hi = instance(rng, 3, 1 + n % 4)
+        last = qp._last_mode if qp._mode_key == (3, len(rows), ()) else None
+        first = qp.solve(u_ref, rows[0], lo, hi)
+        res = qp.solve(u_ref, rows[0], lo, hi, hard=rows[1:], guess=first.u)
+        assert res.status == "ok", n
+        ref = reference(u_ref, np.array([r.A for r in rows]), np.array([r.b for r in rows]), lo, hi, first.u, last)
+        if res.extra.get("floats"):
+            n_floats += 1
+            assert ref is not None and res.u.tolist() == ref[0] and res.extra["modes_tried"] == ref[3], n
+            assert qp._last_mode == ref[2]
+        else:
+            assert ref is None, n  # handed to qp_exact only where the reference refused too
+    assert n_floats > 150
+
+
+def test_a_row_with_no_say_is_left_out():
+    """A safety row with b = -inf (open space) is not among the kernel's rows, as before."""
+    qp = ConflictAwareQP(3, max_hard=2)
+    lo, hi = -np.ones(3), np.ones(3)
+    u_ref = np.array([0.9, -0.2, 0.1])
+    safety = Row(np.array([1.0, 0.0, 0.0]), -math.inf, 1.0)
+    hard = [Row(np.array([-1.0, 0.0, 0.0]), -0.5, 0.2)]  # u_0 <= 0.5
+    first = qp.solve(u_ref, safety, lo, hi)
+    res = qp.solve(u_ref, safety, lo, hi, hard=hard, guess=first.u)
+    assert res.extra.get("floats") and res.u.tolist() == [0.5, -0.2, 0.1]
+    assert res.lambda_s == 0.0 and res.lambda_hard[0] == pytest.approx(0.4)
