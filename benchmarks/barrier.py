@@ -20,7 +20,10 @@ nearest opaque splat ("within 1 m of a surface", `states_near`), and closed loop
 from leg start to leg end. Old and new run in separate interpreters on the same points
 (benchmarks/barrier_ab.py; the old one in a git worktree of `--baseline`, default the commit
 before issue 31's barrier), alternately, `--rounds` times; the times are CPU time of the thread
-(time.thread_time). Writes docs/experiments/barrier/indoor/latest.json.
+(time.thread_time). Each percentile is over every round's times pooled; `*_p99_state_min` is the p99 over
+states of each state's least time over the rounds (every round does the same work on the same states, so
+what the rounds differ by is the machine: on this VM the pooled p99 of one code moved by 40% from round to
+round in stop 48). Writes docs/experiments/barrier/indoor/latest.json.
 """
 
 from __future__ import annotations
@@ -193,6 +196,10 @@ def run_indoor(a, prm: Params) -> int:
                 st = [t for r in rs for t in r["step_ms"]]
                 row[side] = {"eval_ms_p50": _pct(ev, 50), "eval_ms_p99": _pct(ev, 99),
                              "step_ms_p50": _pct(st, 50), "step_ms_p99": _pct(st, 99),
+                             # each state's least time over the rounds (the same states and work in every
+                             # round), then the p99 over states: the code's own tail, without the rounds' noise
+                             "eval_ms_p99_state_min": _pct(np.min([r["eval_ms"] for r in rs], axis=0), 99),
+                             "step_ms_p99_state_min": _pct(np.min([r["step_ms"] for r in rs], axis=0), 99),
                              "n_evaluated_p50": _pct(rs[0]["n_evaluated"], 50),
                              "n_evaluated_p99": _pct(rs[0]["n_evaluated"], 99),
                              # the backup row's samples a step (its h evaluations: shared.safety.cbf)
@@ -205,6 +212,8 @@ def run_indoor(a, prm: Params) -> int:
             row["eval_p99_new_over_old"] = row["new"]["eval_ms_p99"] / row["old"]["eval_ms_p99"]
             row["step_p50_new_over_old"] = row["new"]["step_ms_p50"] / row["old"]["step_ms_p50"]
             row["step_p99_new_over_old"] = row["new"]["step_ms_p99"] / row["old"]["step_ms_p99"]
+            row["step_p99_state_min_new_over_old"] = (row["new"]["step_ms_p99_state_min"]
+                                                      / row["old"]["step_ms_p99_state_min"])
             rows.append(row)
             sys.stderr.write("\n")
     finally:
@@ -232,13 +241,17 @@ def run_indoor(a, prm: Params) -> int:
               f"{n['eval_ms_p50']:.3f} / {n['eval_ms_p99']:.3f} | {r['eval_p50_new_over_old']:.2f}, "
               f"{r['eval_p99_new_over_old']:.2f} | {o['n_evaluated_p50']:,.0f} / {n['n_evaluated_p50']:,.0f} | "
               f"{o['step_ms_p50']:.3f} / {o['step_ms_p99']:.3f} | {n['step_ms_p50']:.3f} / {n['step_ms_p99']:.3f} |")
-    print("| scene | filter step new/old p50, p99 | backup samples a step, mean / p99: old | new |")
-    print("|" + "---|" * 4)
+    print("| scene | filter step new/old p50, p99 | backup samples a step, mean / p99: old | new "
+          "| p99 of each state's least time over the rounds: evaluate old / new, step old / new (new/old) |")
+    print("|" + "---|" * 5)
     for r in rows:
         o, n = r["old"], r["new"]
         print(f"| {r['scene']} | {r['step_p50_new_over_old']:.2f}, {r['step_p99_new_over_old']:.2f} | "
               f"{o['backup_samples_mean']:.2f} / {o['backup_samples_p99']:.0f} | "
-              f"{n['backup_samples_mean']:.2f} / {n['backup_samples_p99']:.0f} |")
+              f"{n['backup_samples_mean']:.2f} / {n['backup_samples_p99']:.0f} | "
+              f"{o['eval_ms_p99_state_min']:.3f} / {n['eval_ms_p99_state_min']:.3f}, "
+              f"{o['step_ms_p99_state_min']:.3f} / {n['step_ms_p99_state_min']:.3f} "
+              f"({r['step_p99_state_min_new_over_old']:.2f}) |")
     for k, v in out.items():
         if "_over_100k" in k:
             print(f"{k}: {v:.2f}")
