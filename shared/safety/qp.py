@@ -394,18 +394,21 @@ class ConflictAwareQP:
         m = self.m
         lead = [safety] if math.isfinite(safety.b) else []  # b = -inf: a row with no say
         rows = lead + [hard[i] for i in active]
-        g_arr = np.ascontiguousarray(guess, dtype=np.float64)  # C arrays only: one compiled signature
+        # new writable C arrays: one compiled signature (the models' input boxes are read-only arrays, another
+        # numba type, which would be compiled or loaded on the tick of the first second solve)
+        g_arr = np.array(guess, dtype=np.float64)
         if math.isnan(safety.b) or g_arr.shape != (m,):
             return None
         G = np.array([r.A for r in rows], dtype=np.float64).reshape(len(rows), m)
         h = [float(r.b) for r in rows]
         key = (m, len(h), ())
         last = self._last_mode if self._mode_key == key else None
-        has_last = last is not None and last[1] == 0  # a mode with soft rows on is not tried here (qp_hard)
+        has_last = bool(last is not None and last[1] == 0)  # a mode with soft rows on is not tried here (qp_hard)
         last_eq = np.array(last[0] if last is not None and has_last else (), dtype=np.int64)
         out_u, out_lam, out_eq = np.empty(m), np.empty(m), np.empty(m, dtype=np.int64)
         # qp_hard's finiteness test, guesses and modes in one numba call (shared.safety.qp_hard_kernels)
-        r_c, lo_c, hi_c = (np.ascontiguousarray(v, dtype=np.float64) for v in (u_ref, u_min, u_max))
+        r_c, lo_c, hi_c = np.array(u_ref, dtype=np.float64), np.array(u_min, dtype=np.float64), np.array(
+            u_max, dtype=np.float64)
         found, n_eq, n_tried = _hard_answer(r_c, G, np.array(h), lo_c, hi_c, g_arr, last_eq, len(last_eq),
                                             has_last, out_u, out_lam, out_eq)
         if not found:

@@ -143,3 +143,51 @@ def test_a_row_with_no_say_is_left_out():
     res = qp.solve(u_ref, safety, lo, hi, hard=hard, guess=first.u)
     assert res.extra.get("floats") and res.u.tolist() == [0.5, -0.2, 0.1]
     assert res.lambda_s == 0.0 and res.lambda_hard[0] == pytest.approx(0.4)
+
+
+WARM_SCRIPT = r"""
+import json
+import numba.core.dispatcher as dispatcher
+import numpy as np
+from shared.safety.cbf import Row
+from shared.safety.dynamics import DoubleIntegrator3D
+from shared.safety.qp import ConflictAwareQP
+from shared.params import Params
+from tests.safety.test_qp_hard_rows import instance
+
+qp = ConflictAwareQP(3, max_hard=6)  # built as a service builds it, before its ticks
+lo, hi = DoubleIntegrator3D().u_bounds(Params())  # the model's box: read-only arrays
+loads = []
+compile_for_args = dispatcher.Dispatcher._compile_for_args
+def spy(self, *args, **kwargs):
+    loads.append(self.py_func.__module__ + "." + self.py_func.__name__)
+    return compile_for_args(self, *args, **kwargs)
+dispatcher.Dispatcher._compile_for_args = spy
+rng = np.random.default_rng(3)
+floats = 0
+for n in range(60):
+    u_ref, rows, _, _ = instance(rng, 3, 1 + n % 3)
+    u_view = np.stack([u_ref, u_ref], axis=1)[:, 0] if n % 2 else u_ref  # a strided view, then a plain array
+    first = qp.solve(u_view, rows[0], lo, hi)
+    res = qp.solve(u_view, rows[0], lo, hi, hard=rows[1:], guess=first.u)
+    floats += bool(res.extra.get("floats"))
+print(json.dumps({"loads": loads, "floats": floats, "readonly": not lo.flags.writeable}))
+"""
+
+
+def test_the_second_solve_loads_no_kernel_on_a_tick():
+    """With the models' read-only input boxes and a strided u_ref, the kernel runs the signature that
+    ConflictAwareQP loaded when it was built: nothing is compiled or loaded on the tick (in a fresh
+    interpreter: this one has every signature already). On the code before, the read-only box was a
+    second signature, loaded (or compiled) on the first second solve of a run."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    r = subprocess.run([sys.executable, "-c", WARM_SCRIPT], cwd=root, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["readonly"] and out["floats"] > 20, out
+    assert out["loads"] == [], out
