@@ -113,6 +113,7 @@ def main(config: FusedConfig, stop: threading.Event | None = None) -> int:
             loop.controller.on_params(body)
 
         follow_params(node, on_params, params)
+        loop.safety.apply_params()  # the initial set before the announce (the loader applies the ones after)
         ctl = loop.controller
         node.subscribe(node.keys.map_version, "map.version", loop.safety.on_map_version)
         node.subscribe(node.keys.sim_state, "sim.state", ctl.on_state)

@@ -89,8 +89,11 @@ class SafetyService:
         self.current: _Current | None = None
         self._lock = threading.Lock()  # serialises barrier use (its warm-start hint)
         self._risk_lock = threading.Lock()  # safety/risk queries, on their own barrier
-        self._map_event = threading.Event()
+        self._map_event = threading.Event()  # the loader thread's: a map version or parameters to apply
         self._wanted_version = 0
+        self._map_wanted = False  # a new map version was announced (on_map_version)
+        self._pending_lock = threading.Lock()
+        self._pending_params: tuple[Params, int] | None = None  # the newest parameters not yet applied
         self.answered = 0
         self.hold = HoldEstimator()  # the simulator's period, from its states' t and stamps
 
@@ -121,24 +124,56 @@ class SafetyService:
         v = int(body["version"])
         if self.current is None or v != self.current.version:
             self._wanted_version = v
+            self._map_wanted = True
             self._map_event.set()
 
     def map_loader(self, stop: threading.Event) -> None:
         background_thread()  # loading a map never holds a CPU against the tick
-        run_on_event(self._map_event, stop, self.load_map, lambda: "safety: map reload failed; keeping version "
+        run_on_event(self._map_event, stop, self.update, lambda: "safety: map reload failed; keeping version "
                      f"{self.current.version if self.current else None}", log)
+
+    def update(self) -> None:
+        """The loader thread's work on each event: the announced map version (load_map), then the newest
+        parameters (apply_params). Both make the next _Current from the current one on this one thread, so
+        neither can drop the other's change (a map loaded beside a parameter change used to keep the old
+        parameters), and both warm its barrier here, off the tick."""
+        try:
+            if self._map_wanted:
+                self._map_wanted = False
+                self.load_map()
+        finally:
+            self.apply_params()
 
     # -- parameters -----------------------------------------------------------------------
     def on_params(self, body: dict) -> None:
+        """A parameter set from the bus: checked here, applied by the loader thread (apply_params), which
+        builds its barrier and warms it (the level table the rounds would fill on the first ticks)."""
         cur = self.current
-        if cur is None or int(body["version"]) == cur.params_version:
+        version = int(body["version"])
+        if cur is not None and version == cur.params_version:
             return
         try:
             params = Params().updated(**dict(body["params"]))
         except (ValueError, TypeError) as e:
             log.warning("safety: ignored params version %s: %s", body.get("version"), e)
             return
-        self.current = _Current(cur.version, cur.index, params, int(body["version"]))
+        with self._pending_lock:
+            self._pending_params = (params, version)
+        self._map_event.set()
+
+    def apply_params(self) -> None:
+        """The newest parameters from on_params, if any, as the current ones (once a map is loaded; until then
+        they wait): a new _Current of the same map version, its barrier warmed before the one assignment."""
+        cur = self.current
+        if cur is None:
+            return
+        with self._pending_lock:
+            pending, self._pending_params = self._pending_params, None
+        if pending is None or pending[1] == cur.params_version:
+            return
+        new = _Current(cur.version, cur.index, pending[0], pending[1])
+        new.barrier.warm_up()
+        self.current = new
 
     # -- the hot path ---------------------------------------------------------------------
     def on_state(self, body: dict) -> None:
@@ -204,6 +239,7 @@ def main(config: SafetyConfig, stop: threading.Event | None = None) -> int:
         svc.terms_body({"stamp": 0, "x": np.asarray(svc.model.state_from(np.zeros(3), 0.0), dtype=np.float64)})
         t_map = time.monotonic()
         follow_params(node, svc.on_params, params)  # after the map: on_params needs it
+        svc.apply_params()  # the initial set before the announce (the loader applies the ones after)
         node.subscribe(node.keys.map_version, "map.version", svc.on_map_version)
         node.subscribe(node.keys.sim_state, "sim.state", svc.on_state)
         node.queryable(node.keys.safety_risk, svc.on_risk_query, kind="safety.risk_query", reply_kind="safety.risk")
