@@ -7,10 +7,10 @@ ticks) are run once; every second solve filter_input asks for (the safety row's 
 row of the backup set: ConflictAwareQP.solve with `hard` and `guess`) is kept with the QP's last mode at that
 moment. Each is then timed `--reps` times in this one process, the two sides interleaved call by call
 (this VM's speed swings by 2x within minutes: separate runs cannot compare ~30 us):
-- `kernel`: shared.safety.qp_hard_kernels._hard_answer, as ConflictAwareQP._hard_rows_floats calls it
-  (the arrays it builds included);
-- `python`: shared.safety.qp_hard's functions, as _hard_rows_floats called them before stop 48 (its lists
-  and the finiteness sum included).
+- `kernel`: shared.safety.qp_hard_kernels.hard_answer, as ConflictAwareQP._hard_rows_floats calls it
+  (the arrays it builds for the numba call included);
+- `python`: shared.safety.qp_hard.hard_rows_reference, the path _hard_rows_floats took before stop 48 (its
+  lists and the finiteness sum included).
 Both answer the same (checked on every instance, bitwise). The QPResult built around either is the same code
 and is not timed. Reports the medians of the per-instance medians and their ratio (time.perf_counter);
 writes docs/experiments/qp_second_solve/latest.json.
@@ -36,8 +36,8 @@ from shared.safety.dynamics import DoubleIntegrator3D
 from shared.safety.filter import SafetyFilter
 from shared.safety.nominal import pd_double_integrator
 from shared.safety.qp import ConflictAwareQP
-from shared.safety.qp_hard import guess_modes_floats, hard_rows_answer, scale_floats
-from shared.safety.qp_hard_kernels import _hard_answer
+from shared.safety.qp_hard import hard_rows_reference
+from shared.safety.qp_hard_kernels import hard_answer
 
 Instance = tuple[np.ndarray, np.ndarray, list[float], np.ndarray, np.ndarray, np.ndarray, Any]
 
@@ -81,26 +81,12 @@ def capture(scene: str, legs: int, steps: int) -> list[Instance]:
 
 def run_kernel(inst: Instance) -> Any:
     r, G, h, lo, hi, guess, last = inst
-    m = len(r)
-    has_last = bool(last is not None and last[1] == 0)
-    last_eq = np.array(last[0] if last is not None and has_last else (), dtype=np.int64)
-    out_u, out_lam, out_eq = np.empty(m), np.empty(m), np.empty(m, dtype=np.int64)
-    found, n_eq, n_tried = _hard_answer(np.array(r), G.reshape(len(h), m), np.array(h), np.array(lo), np.array(hi),
-                                        np.array(guess), last_eq, len(last_eq), has_last, out_u, out_lam, out_eq)
-    if not found:
-        return None
-    return out_u.tolist(), out_lam[:n_eq].tolist(), (tuple(out_eq[:n_eq].tolist()), 0), n_tried
+    return hard_answer(r, G, h, lo, hi, guess, last)
 
 
 def run_python(inst: Instance) -> Any:
     r, G, h, lo, hi, guess, last = inst
-    G_l = [row.tolist() for row in G]
-    r_l, lo_l, hi_l, g_l = r.tolist(), lo.tolist(), hi.tolist(), guess.tolist()
-    if not math.isfinite(sum(r_l) + sum(lo_l) + sum(hi_l) + sum(h) + sum(g_l) + sum(sum(a) for a in G_l)):
-        return None
-    sc = scale_floats(r_l, G_l, h, lo_l, hi_l)
-    modes = ([] if last is None else [last]) + guess_modes_floats(G_l, h, lo_l, hi_l, g_l, 1e-9 * sc)
-    return hard_rows_answer(r_l, G_l, h, lo_l, hi_l, modes, sc)
+    return hard_rows_reference(r.tolist(), G.tolist(), h, lo.tolist(), hi.tolist(), guess.tolist(), last)
 
 
 def main(argv: list[str] | None = None) -> int:

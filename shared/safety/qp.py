@@ -58,7 +58,7 @@ from shared.safety.cbf import Row, short_dot
 from shared.safety.interfaces import Status
 from shared.safety.qp_closed import best_safety_input, box_best, guess_modes, pair_infeasible, project_floats
 from shared.safety.qp_exact import LOOSE_TOL, SmallQP, mode_of_point, scale_of, solve_exact
-from shared.safety.qp_hard_kernels import _hard_answer
+from shared.safety.qp_hard_kernels import hard_answer
 from shared.safety.qp_hard_kernels import warm_up as warm_up_hard_answer
 
 _INF = np.inf
@@ -394,27 +394,17 @@ class ConflictAwareQP:
         m = self.m
         lead = [safety] if math.isfinite(safety.b) else []  # b = -inf: a row with no say
         rows = lead + [hard[i] for i in active]
-        # new writable C arrays: one compiled signature (the models' input boxes are read-only arrays, another
-        # numba type, which would be compiled or loaded on the tick of the first second solve)
-        g_arr = np.array(guess, dtype=np.float64)
+        g_arr = np.asarray(guess, dtype=np.float64)
         if math.isnan(safety.b) or g_arr.shape != (m,):
             return None
-        G = np.array([r.A for r in rows], dtype=np.float64).reshape(len(rows), m)
         h = [float(r.b) for r in rows]
         key = (m, len(h), ())
         last = self._last_mode if self._mode_key == key else None
-        has_last = bool(last is not None and last[1] == 0)  # a mode with soft rows on is not tried here (qp_hard)
-        last_eq = np.array(last[0] if last is not None and has_last else (), dtype=np.int64)
-        out_u, out_lam, out_eq = np.empty(m), np.empty(m), np.empty(m, dtype=np.int64)
         # qp_hard's finiteness test, guesses and modes in one numba call (shared.safety.qp_hard_kernels)
-        r_c, lo_c, hi_c = np.array(u_ref, dtype=np.float64), np.array(u_min, dtype=np.float64), np.array(
-            u_max, dtype=np.float64)
-        found, n_eq, n_tried = _hard_answer(r_c, G, np.array(h), lo_c, hi_c, g_arr, last_eq, len(last_eq),
-                                            has_last, out_u, out_lam, out_eq)
-        if not found:
+        got = hard_answer(u_ref, [r.A for r in rows], h, u_min, u_max, g_arr, last)
+        if got is None:
             return None
-        u_l, lam = out_u.tolist(), out_lam[:n_eq].tolist()
-        mode = (tuple(out_eq[:n_eq].tolist()), 0)
+        u_l, lam, mode, n_tried = got
         self._last_mode, self._mode_key = mode, key
         mu_plus, mu_minus, lam_rows = [0.0] * m, [0.0] * m, [0.0] * len(h)
         for e, v in zip(mode[0], lam, strict=True):

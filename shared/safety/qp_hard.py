@@ -139,3 +139,18 @@ def hard_rows_answer(r: Sequence[float], G: Sequence[Sequence[float]], h: Sequen
         if v <= strict:
             return [min(max(x, a), b) for x, a, b in zip(u, lo, hi, strict=True)], lam, mode, n
     return None
+
+
+def hard_rows_reference(r: Sequence[float], G: Sequence[Sequence[float]], h: Sequence[float], lo: Sequence[float],
+                        hi: Sequence[float], guess: Sequence[float],
+                        last: Mode | None) -> tuple[list[float], list[float], Mode, int] | None:
+    """The second solve as ConflictAwareQP ran it before qp_hard_kernels (its reference): None when a sum of the
+    inputs is not finite (inf and NaN propagate; an overflow counts), else hard_rows_answer over the last mode
+    and the guess's (guess_modes_floats)."""
+    r_l, lo_l, hi_l, g_l, h_l = list(r), list(lo), list(hi), list(guess), list(h)
+    G_l = [list(row) for row in G]
+    if not math.isfinite(sum(r_l) + sum(lo_l) + sum(hi_l) + sum(h_l) + sum(g_l) + sum(sum(a) for a in G_l)):
+        return None
+    sc = scale_floats(r_l, G_l, h_l, lo_l, hi_l)
+    modes = ([] if last is None else [last]) + guess_modes_floats(G_l, h_l, lo_l, hi_l, g_l, 1e-9 * sc)
+    return hard_rows_answer(r_l, G_l, h_l, lo_l, hi_l, modes, sc)

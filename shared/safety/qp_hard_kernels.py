@@ -22,6 +22,7 @@ import math
 
 import numba
 import numpy as np
+import numpy.typing as npt
 
 from shared.osutil import clear_stale_numba_cache
 from shared.safety.qp_exact import STRICT, TOL
@@ -329,11 +330,34 @@ def _hard_answer(r: np.ndarray, G: np.ndarray, h: np.ndarray, lo: np.ndarray, hi
     return False, 0, n_modes
 
 
+Mode = tuple[tuple[int, ...], int]  # qp_exact's (equalities as pool indices, soft rows on)
+
+
+def hard_answer(r: npt.ArrayLike, G: npt.ArrayLike, h: npt.ArrayLike, lo: npt.ArrayLike,  # [m] [J, m] [J] [m]
+                hi: npt.ArrayLike, guess: npt.ArrayLike,  # [m] [m]
+                last: Mode | None) -> tuple[list[float], list[float], Mode, int] | None:
+    """_hard_answer as qp_hard.hard_rows_reference answers: (u, lambda in the mode's order, the mode, modes
+    tried) or None. `last` is tried first unless it has soft rows on (qp_hard skips those). Every array is
+    handed over as a new writable C array: one compiled signature (the models' input boxes are read-only
+    arrays, another numba type, which would be loaded or compiled on the tick of the first second solve)."""
+    f64 = np.float64
+    r_a, h_a = np.array(r, dtype=f64), np.array(h, dtype=f64)
+    m = len(r_a)
+    has_last = bool(last is not None and last[1] == 0)
+    last_eq = np.array(last[0] if last is not None and has_last else (), dtype=np.int64)
+    out_u, out_lam, out_eq = np.empty(m), np.empty(m), np.empty(m, dtype=np.int64)
+    found, n_eq, n_tried = _hard_answer(r_a, np.array(G, dtype=f64).reshape(len(h_a), m), h_a,
+                                        np.array(lo, dtype=f64), np.array(hi, dtype=f64),
+                                        np.array(guess, dtype=f64), last_eq, len(last_eq), has_last,
+                                        out_u, out_lam, out_eq)
+    if not found:
+        return None
+    return out_u.tolist(), out_lam[:n_eq].tolist(), (tuple(out_eq[:n_eq].tolist()), 0), n_tried
+
+
 @functools.cache
 def warm_up() -> None:
     """Load _hard_answer from numba's cache (or compile it) once per process, before a tick needs it:
     ConflictAwareQP calls it when it is built (the first second solve of a loop would pay ~10 ms, or the
     compile on a fresh checkout)."""
-    z = np.zeros(2)
-    _hard_answer(z, np.ones((1, 2)), np.zeros(1), -np.ones(2), np.ones(2), z.copy(), np.zeros(0, dtype=np.int64), 0,
-                 False, np.empty(2), np.empty(2), np.empty(2, dtype=np.int64))
+    hard_answer(np.zeros(2), [[1.0, 1.0]], [0.0], -np.ones(2), np.ones(2), np.zeros(2), None)

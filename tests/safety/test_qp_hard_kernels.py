@@ -13,34 +13,13 @@ import pytest
 
 from shared.safety.cbf import Row
 from shared.safety.qp import ConflictAwareQP
-from shared.safety.qp_hard import guess_modes_floats, hard_rows_answer, scale_floats
-from shared.safety.qp_hard_kernels import _hard_answer
+from shared.safety.qp_hard import hard_rows_reference
+from shared.safety.qp_hard_kernels import hard_answer
 from tests.safety.test_qp_hard_rows import instance
 
 
 def reference(r, G, h, lo, hi, guess, last):
-    """ConflictAwareQP._hard_rows_floats' answer before the kernel: (u, lam, mode, n_tried) or None."""
-    r_l, lo_l, hi_l, g_l = list(r), list(lo), list(hi), list(guess)
-    G_l, h_l = [list(row) for row in G], list(h)
-    if not math.isfinite(sum(r_l) + sum(lo_l) + sum(hi_l) + sum(h_l) + sum(g_l) + sum(sum(a) for a in G_l)):
-        return None
-    sc = scale_floats(r_l, G_l, h_l, lo_l, hi_l)
-    modes = ([] if last is None else [last]) + guess_modes_floats(G_l, h_l, lo_l, hi_l, g_l, 1e-9 * sc)
-    return hard_rows_answer(r_l, G_l, h_l, lo_l, hi_l, modes, sc)
-
-
-def kernel(r, G, h, lo, hi, guess, last):
-    m = len(r)
-    has_last = last is not None and last[1] == 0
-    last_eq = np.array(last[0] if has_last else (), dtype=np.int64)
-    out_u, out_lam, out_eq = np.empty(m), np.empty(m), np.empty(m, dtype=np.int64)
-    arr = [np.asarray(v, dtype=np.float64) for v in (r, lo, hi, guess)]
-    found, n_eq, n_tried = _hard_answer(arr[0], np.asarray(G, dtype=np.float64).reshape(len(h), m),
-                                        np.asarray(h, dtype=np.float64), arr[1], arr[2], arr[3], last_eq,
-                                        len(last_eq), has_last, out_u, out_lam, out_eq)
-    if not found:
-        return None
-    return out_u.tolist(), out_lam[:n_eq].tolist(), (tuple(out_eq[:n_eq].tolist()), 0), n_tried
+    return hard_rows_reference(r.tolist(), G.tolist(), h.tolist(), lo.tolist(), hi.tolist(), guess.tolist(), last)
 
 
 def assert_same(ref, got, what):
@@ -106,7 +85,7 @@ def test_the_kernel_gives_the_reference_bits(m):
     found = refused = 0
     for n, (r, G, h, lo, hi, guess, last) in enumerate(cases(rng, m, 400)):
         ref = reference(r, G, h, lo, hi, guess, last)
-        assert_same(ref, kernel(r, G, h, lo, hi, guess, last), (m, n))
+        assert_same(ref, hard_answer(r, G, h, lo, hi, guess, last), (m, n))
         found += ref is not None
         refused += ref is None
     assert found > 60 and refused > 30, (found, refused)  # both outcomes are exercised
