@@ -43,8 +43,9 @@ beta 50, h = 5 cm, and with it the splats a sample sums. A barrier without sampl
 h_many, taken as exact (err = 0, as before).
 
 The curvature bound (issue 31 item 3; shared.safety.curvature_kernels). At the first round that would
-split, the barrier's `segment_curvature` gives (M, log_far) for a capsule around the segment, and an
-interval is then also certified by min(low_i, low_i+1) - M w^2 / 8 - eps (eps from log_far and the
+split, the barrier's `segment_curvature` gives (M, log_far, T) for a capsule around the segment, and an
+interval is then also certified by min(low_i, low_i+1) - M_w w^2 / 8 - eps (M_w <= M the soft-min's
+weighted curvature bound from T and the interval's upper values, eps from log_far and the
 segment's gradient bound at every level), wherever the gradient bound's lb_i falls short of the target;
 the split takes the fewer pieces the two ask for. Both bounds are certified, so their maximum is.
 
@@ -121,6 +122,7 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
     lip = tightened_by(lip, g_all)
     curvature = getattr(barrier, "segment_curvature", None)
     big_m = log_far = math.nan  # the curvature bound: asked for at the first round that would split
+    t_sums = np.zeros(0)  # and its weighted sums T_k
     if sample is None:  # a barrier without loose samples: its h_many, taken as exact (as before)
         h_of, scale, floor = barrier.h_many, 0.0, 0.0
     else:
@@ -142,11 +144,11 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
         lb = lower_bounds(fs, lows, d, g)
         bad = np.flatnonzero(lb < target)
         if bad.size > 0 and math.isnan(big_m) and curvature is not None:
-            big_m, log_far = curvature(p, p + d * vhat, max(h0, h1))
+            big_m, log_far, t_sums = curvature(p, p + d * vhat, max(h0, h1))
         if not math.isnan(big_m):  # the curvature bound where the gradient's falls short (segment_kernels)
             for i in bad.tolist():
                 lb[i] = max(lb[i], curvature_lower(lows[i], lows[i + 1], hs[i], hs[i + 1], (fs[i + 1] - fs[i]) * d,
-                                                   big_m, log_far, g_all, barrier.beta))  # type: ignore[attr-defined]
+                                                   big_m, log_far, g_all, barrier.beta, t_sums))  # type: ignore[attr-defined]
             bad = np.flatnonzero(lb < target)
         if bad.size == 0:  # >= target; a bound (docstring)
             return SegmentSamples(fs, hs, n_eval, True, float(lb.min()), g, lows)
@@ -155,7 +157,7 @@ def certified_samples(barrier: Barrier, p: np.ndarray, vhat: np.ndarray, d: floa
         n_lip = np.ceil(g * width / (2.0 * np.maximum(lo - target, tol)))
         if not math.isnan(big_m):
             n_lip = np.array([min(n, curvature_pieces(lows[i], lows[i + 1], hs[i], hs[i + 1], w, big_m, log_far,
-                                                      g_all, barrier.beta, target))  # type: ignore[attr-defined]
+                                                      g_all, barrier.beta, target, t_sums))  # type: ignore[attr-defined]
                               for n, i, w in zip(n_lip.tolist(), bad.tolist(), width.tolist(), strict=True)])
         pieces = np.clip(n_lip, 2, SPLIT_MAX).astype(int)
         if n_eval + int((pieces - 1).sum()) > max_samples:

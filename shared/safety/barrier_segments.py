@@ -139,10 +139,11 @@ class SegmentQueries:
             k = int(st[S_K])
             return code, st, fs[:k].copy(), hs[:k].copy(), lip_tab
 
-    def segment_curvature(self, a: np.ndarray, b: np.ndarray, h_hi: float) -> tuple[float, float]:
-        """(M, log_far): h_s >= min(lo_a, lo_b) - M w^2 / 8 - eps on an interval of [a, b] (a, b [3]),
-        eps from log_far (shared.safety.curvature_kernels); h_hi: the larger value at its ends. From
-        the last capsule when [a, b] lies in it (shared.safety.curvature); (inf, 0): no bound."""
+    def segment_curvature(self, a: np.ndarray, b: np.ndarray, h_hi: float) -> tuple[float, float, np.ndarray]:
+        """(M, log_far, T): h_s >= min(lo_a, lo_b) - M_w w^2 / 8 - eps on an interval of [a, b] (a, b [3]),
+        M_w <= M from T and eps from log_far (shared.safety.curvature_kernels.curvature_lower); h_hi: the
+        larger value at its ends. From the last capsule when [a, b] lies in it (shared.safety.curvature);
+        (inf, 0, -): no bound."""
         return self._curvature.bound(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), float(h_hi))
 
     def segment_gradient_bound(self, a: np.ndarray, b: np.ndarray) -> float:

@@ -37,6 +37,8 @@ import numpy as np
 from shared.osutil import clear_stale_numba_cache
 from shared.safety.barrier_kernels import _barrier_h_many
 from shared.safety.curvature_kernels import (
+    CAP_TAB,
+    N_THR,
     _capsule_bound,
     _curvature_lower,
     _curvature_pieces,
@@ -52,8 +54,8 @@ clear_stale_numba_cache(__file__, ("shared.safety.barrier_kernels", "shared.safe
 CERTIFIED, OUT_OF_BUDGET, NEED_LEVEL, GROW, FAILED, EARLY = 1, 2, 3, 4, 5, 6
 # st[...]: the state kept between calls (S_ENDS on: _segment_low's)
 (S_K, S_N_EVAL, S_ROUNDS, S_N_PEND, S_PEND_DONE, S_G, S_LB, S_LEVEL, S_LEVEL_IDX, S_STARTED, S_G_SEG,
- S_M, S_LOG_FAR, S_ENDS, S_H0, S_H1, S_LOW) = range(17)
-ST_SIZE = 17
+ S_M, S_LOG_FAR, S_ENDS, S_H0, S_H1, S_LOW, S_TAB) = range(18)
+ST_SIZE = S_TAB + N_THR  # st[S_TAB:]: the capsule's T_k, copied with S_M (curvature_kernels._weighted_m)
 
 
 @numba.njit(cache=True)
@@ -109,7 +111,7 @@ def _minima(hs: np.ndarray, band: float, max_rows: int) -> np.ndarray:  # [K] ->
 @numba.njit(cache=True, inline="always")
 def _interval_pieces(lo_a: float, lo_b: float, h_a: float, h_b: float, df: float, d: float, g: float,
                      g_seg: float, big_m: float, log_far: float, beta: float, target: float, tol: float,
-                     split_max: int) -> tuple[int, float]:
+                     split_max: int, tab: np.ndarray) -> tuple[int, float]:
     """One interval of a round, f in [f_a, f_a + df]: (1 when it reaches the target, else the pieces to
     split it into: the fewer that the two bounds ask for, in [2, split_max]; its certified lower bound,
     the larger of the gradient bound's (lo_a + lo_b - g w) / 2 and, once asked for (big_m not NaN), the
@@ -118,12 +120,12 @@ def _interval_pieces(lo_a: float, lo_b: float, h_a: float, h_b: float, df: float
     w = df * d
     lb = 0.5 * (lo_a + lo_b - g * df * d)
     if lb < target and big_m == big_m:
-        lb = max(lb, _curvature_lower(lo_a, lo_b, h_a, h_b, w, big_m, log_far, g_seg, beta))
+        lb = max(lb, _curvature_lower(lo_a, lo_b, h_a, h_b, w, big_m, log_far, g_seg, beta, tab))
     if not lb < target:
         return 1, lb
     n = float(math.ceil(g * w / (2.0 * max(min(lo_a, lo_b) - target, tol))))
     if big_m == big_m:
-        n = min(n, _curvature_pieces(lo_a, lo_b, h_a, h_b, w, big_m, log_far, g_seg, beta, target))
+        n = min(n, _curvature_pieces(lo_a, lo_b, h_a, h_b, w, big_m, log_far, g_seg, beta, target, tab))
     return int(min(max(n, 2.0), split_max)), lb
 
 
@@ -200,13 +202,14 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
             return OUT_OF_BUDGET
         st[S_ROUNDS] += 1.0
         big_m, log_far = st[S_M], st[S_LOG_FAR]  # NaN: not asked for yet (the bound is then the gradient's alone)
+        tab = st[S_TAB:S_TAB + N_THR]
         lb_min = math.inf
         need = 0
         lo_next = _lower(hs[0], err_scale, h_floor)
         for i in range(kk - 1):
             lo_i, lo_next = lo_next, _lower(hs[i + 1], err_scale, h_floor)
             n, lb = _interval_pieces(lo_i, lo_next, hs[i], hs[i + 1], fs[i + 1] - fs[i], d, g, g_seg, big_m,
-                                     log_far, beta, target, tol, split_max)
+                                     log_far, beta, target, tol, split_max, tab)
             need += n - 1
             lb_min = min(lb_min, lb)
         if need == 0:
@@ -217,6 +220,7 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
             st[S_M], st[S_LOG_FAR] = _capsule_bound(p0, p1, p2, p0 + d * v0, p1 + d * v1, p2 + d * v2, max(h0, h1), cap,
                                                     hm[5], hm[6], beta, hm[9], cls_lo, cls_cell, cls_dims, cls_off,
                                                     cls_smax, cell_start, data, var, s_geo)
+            st[S_TAB:S_TAB + N_THR] = cap[CAP_TAB:CAP_TAB + N_THR]
             st[S_ROUNDS] -= 1.0
             continue
         if int(st[S_N_EVAL]) + need > max_samples:
@@ -227,7 +231,7 @@ def _segment_rounds(p0: float, p1: float, p2: float, v0: float, v1: float, v2: f
             lo_i, lo_next = lo_next, _lower(hs[i + 1], err_scale, h_floor)
             df = fs[i + 1] - fs[i]
             n, _ = _interval_pieces(lo_i, lo_next, hs[i], hs[i + 1], df, d, g, g_seg, big_m, log_far, beta, target,
-                                    tol, split_max)
+                                    tol, split_max, tab)
             for q in range(1, n):
                 f = fs[i] + df * q / n
                 pend_f[w] = f

@@ -73,10 +73,11 @@ def _interval_bound(barrier, seg, p, vhat, d, h0, h1, margin, g_all) -> float:
     lb = lower_bounds(seg.fs, seg.lows, d, seg.lip)
     target = min(target_of(float(seg.hs.min()), margin, BACKUP_TOL, BACKUP_SLACK), margin + BACKUP_SKIP)
     if (lb < target).any():
-        big_m, log_far = barrier.segment_curvature(p, p + d * vhat, max(h0, h1))  # the capsule's: the same
+        big_m, log_far, t_sums = barrier.segment_curvature(p, p + d * vhat, max(h0, h1))  # the capsule's: the same
         for i in np.flatnonzero(lb < target):
             lb[i] = max(lb[i], curvature_lower(seg.lows[i], seg.lows[i + 1], seg.hs[i], seg.hs[i + 1],
-                                               (seg.fs[i + 1] - seg.fs[i]) * d, big_m, log_far, g_all, BETA))
+                                               (seg.fs[i + 1] - seg.fs[i]) * d, big_m, log_far, g_all, BETA,
+                                               t_sums))
     return float(lb.min())
 
 
