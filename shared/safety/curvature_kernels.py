@@ -283,6 +283,8 @@ def _weighted_m(big_m: float, tab: np.ndarray, h_near_up: float, beta: float) ->
     h_near_up) T_k), each w_i = exp(-beta (rho_i - h_near)) <= exp(-beta (rho_lb,i - h_near_up))."""
     scale = math.exp(beta * h_near_up) * (1.0 + 1e-12)
     best = big_m
+    if not scale < math.inf:  # (h_up this high gives no far-part bound either: the callers stop before)
+        return best
     for k in range(N_THR):
         best = min(best, (beta * THR_FACTORS[k] + tab[k] * scale) * (1.0 + 1e-12))
     return best
