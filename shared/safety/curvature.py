@@ -5,8 +5,9 @@ within CAPSULE_R of the axis it was computed on (shared.safety.curvature_kernels
 >= -M_w from the weighted bound's T, and S_far <= exp(log_far) at every point of the capsule, which is
 convex). A robot held at a surface moves its stopping segment by ~v dt a tick (1.5 mm at 0.3 m/s,
 200 Hz), so one walk over the splats near the capsule serves the backup row and the shield of several
-ticks; a segment outside it gets a new walk on its own axis. The capsule lives in one small array, `cap`, which the backup row's rounds
-(shared.safety.segment_kernels) read and write in numba: no return to Python for it.
+ticks; a segment outside it gets a new walk on its own axis. The capsule lives in one small array,
+`cap`, which the backup row's rounds (shared.safety.segment_kernels) read and write in numba: no return
+to Python for it.
 """
 
 from __future__ import annotations
