@@ -239,6 +239,9 @@ class SafetyBarrier(SegmentQueries):
         # the backup row's looser samples keep their own warm start and trajectory cache (sample_h_many)
         self._sample_scratch = _Scratch(float(cache_delta))
         self._sample_hint = np.zeros(5)
+        # and the robot's own point at that tolerance (robot_evaluate: the backup form's h_s at the robot)
+        self._robot_scratch = _Scratch(float(cache_delta))
+        self._robot_hint = np.zeros(5)
         # the backup row's curvature bound, kept for the segments of the next ticks (shared.safety.curvature)
         self._curvature = CurvatureCapsules(self.index, self.c, self.r_v, self.beta)
 
@@ -284,6 +287,15 @@ class SafetyBarrier(SegmentQueries):
         1e-9: at 1e-4 / 0.1 m the cut is ~0.25 m shorter, ~1/4 of the splats near a surface (issue 31)."""
         return self._warm_evaluate(np.asarray(p, dtype=np.float64), self._sample_hint, tol, h_floor,
                                    self._sample_scratch)
+
+    def robot_evaluate(self, p: np.ndarray, tol: float, h_floor: float) -> BarrierValue:
+        """sample_evaluate at the robot's own position, with a warm start and trajectory cache of its own: the
+        robot's track and its stopping segment's samples (d ahead of it) are two tracks, and one warm start
+        for both would start each from the other's cut. The backup form's h_s at the robot
+        (shared.safety.cbf.robot_value): its row takes the lower value h - error_bound, as it takes the
+        samples' (issue 31: 2.5x fewer splats than evaluate's 1e-9 at indoor_500k's states)."""
+        return self._warm_evaluate(np.asarray(p, dtype=np.float64), self._robot_hint, tol, h_floor,
+                                   self._robot_scratch)
 
     def _warm_evaluate(self, p: np.ndarray, hint: np.ndarray, tol: float, h_floor: float,
                        sc: _Scratch) -> BarrierValue:

@@ -36,7 +36,15 @@ from typing import cast
 import numpy as np
 
 from shared.params import SAFETY_FORMS, Params
-from shared.safety.backup_segment import certified_samples, local_minima, sample_value, vertex
+from shared.safety.backup_segment import (
+    SAMPLE_FLOOR,
+    SAMPLE_TOL,
+    certified_samples,
+    local_minima,
+    sample_value,
+    sampler_of,
+    vertex,
+)
 from shared.safety.barrier import BarrierValue
 from shared.safety.interfaces import Barrier, RelativeDegree1, RelativeDegree2, RobotModel
 from shared.safety.lipschitz import lipschitz_of
@@ -190,6 +198,17 @@ def short_dot(a: Sequence[float], b: Sequence[float]) -> float:
     return out
 
 
+def _first_sample(barrier: Barrier, bv: BarrierValue) -> float:
+    """The robot's h as certified_samples' first sample, which it lowers by the samples' err (h - err <= h_s):
+    robot_value's and evaluate's as they are (their error bound is within err), a coarser one lowered; a
+    barrier without loose samples: as it is (certified_samples takes its values as exact, as evaluate's)."""
+    sample = sampler_of(barrier)
+    if sample is None:
+        return bv.h
+    _, floor, scale = sample(SAMPLE_TOL, SAMPLE_FLOOR)
+    return bv.h if bv.error_bound <= scale * max(abs(bv.h), floor) else bv.h - bv.error_bound
+
+
 def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
                barrier: Barrier, bv: BarrierValue, params: Params) -> SafetyTerms:
     """Backup-set CBF with braking as the backup policy (double integrator).
@@ -227,10 +246,11 @@ def backup_row(model: RelativeDegree2, x: np.ndarray,  # x [n]
     n_eval = 1
     points: list[tuple[float, BarrierValue, float]] = [(1.0, h_end, h_end.h)]  # (f, value there, h it protects)
     lip = lipschitz_of(barrier)  # |grad h_s| <= lip(level) where h_s >= level, from the map (shared.safety.lipschitz)
-    # proves h_s >= it on the segment when >= m + skip
-    h_cert = (bv.h + low_end - lip(m + BACKUP_SKIP) * d) / 2.0
+    # proves h_s >= it on the segment when >= m + skip; from the lower values at both ends (bv: robot_value's,
+    # at the samples' tolerance for this form: h - error_bound <= h_s)
+    h_cert = (bv.h - bv.error_bound + low_end - lip(m + BACKUP_SKIP) * d) / 2.0
     if h_cert < m + BACKUP_SKIP:
-        seg = certified_samples(barrier, p, vhat, d, bv.h, h_end.h, m, lip, BACKUP_TOL,
+        seg = certified_samples(barrier, p, vhat, d, _first_sample(barrier, bv), h_end.h, m, lip, BACKUP_TOL,
                                 BACKUP_SKIP, BACKUP_DS, BACKUP_MAX_SAMPLES, BACKUP_SLACK, grid=True)
         n_eval += seg.n_eval
         fs, hs = seg.fs, seg.hs
@@ -319,6 +339,9 @@ class SafetyForm:
     name: str
     row: RowFn
     terms: TermsFn
+    # h_s at the robot at the samples' tolerance (robot_value): the form's certificate takes its lower value,
+    # h - error_bound, as it takes the samples'; False: evaluate's 1e-9 (a row from h_s at the robot alone)
+    loose_at_robot: bool = False
 
 
 def _hocbf(model: RelativeDegree2, x: np.ndarray, bv: BarrierValue, params: Params) -> tuple[Row, float]:
@@ -366,7 +389,7 @@ def backup_terms(model: RelativeDegree2, x: np.ndarray,  # x [n]
 
 
 SAFETY_FORM_TABLE: dict[str, SafetyForm] = {f.name: f for f in (
-    SafetyForm("backup", _hocbf, backup_terms),
+    SafetyForm("backup", _hocbf, backup_terms, loose_at_robot=True),
     SafetyForm("hocbf", _hocbf, _terms_of("hocbf", _hocbf)),
     SafetyForm("hocbf_printed", _hocbf_printed, _terms_of("hocbf_printed", _hocbf_printed)),
     SafetyForm("braking", _braking, _terms_of("braking", _braking)),
@@ -385,12 +408,34 @@ def safety_form(name: str) -> SafetyForm:
         raise ValueError(f"safety_form: expected one of {list(SAFETY_FORM_TABLE)}, got {name!r}") from None
 
 
+def robot_value(model: RobotModel, x: np.ndarray, barrier: Barrier, params: Params) -> BarrierValue:  # x [n]
+    """h_s at the robot, to the tolerance its safety row needs: a relative-degree-2 model under a form with
+    loose_at_robot (the default "backup") at the samples' tolerance (SAMPLE_TOL max(|h|, SAMPLE_FLOOR): 1e-5 m
+    near a surface, where its certificate asks for BACKUP_TOL = 2 mm; h - error_bound <= h_s <= h) on the
+    barrier's robot warm start (SafetyBarrier.robot_evaluate); every other row, or a barrier without loose
+    samples, evaluate's own (1e-9). At indoor_500k's states near surfaces the loose value sums 292 splats
+    at the median where evaluate sums 1,446 (issue 31)."""
+    p = model.position(x)
+    robot_evaluate = getattr(barrier, "robot_evaluate", None)
+    sample = sampler_of(barrier)
+    if (model.position_relative_degree == 2 and robot_evaluate is not None and sample is not None
+            and safety_form(params.safety_form).loose_at_robot):
+        s_tol, floor, scale = sample(SAMPLE_TOL, SAMPLE_FLOOR)
+        val: BarrierValue = robot_evaluate(p, s_tol, floor)
+        # the samples' err (sample_value's, padded for the kernel's rounding), the bound the certificate takes
+        err = max(val.error_bound, scale * max(abs(val.h), floor))
+        return BarrierValue(val.h, val.grad, val.hess, val.rho_min, val.n_evaluated, err, val.grad_error_bound,
+                            val.hess_error_bound, val.n_derivs)
+    return barrier.evaluate(p)
+
+
 def safety_terms(model: RobotModel, x: np.ndarray,  # x [n]
                  barrier: Barrier, params: Params, bv: BarrierValue | None = None) -> SafetyTerms:
     """The hard safety row for any model and form: what the filter and the safety service use
-    (relative degree 1: the first-order row; 2: params.safety_form's terms, SAFETY_FORM_TABLE)."""
+    (relative degree 1: the first-order row; 2: params.safety_form's terms, SAFETY_FORM_TABLE);
+    bv: h_s at the robot (default robot_value's: the tolerance the form's row needs)."""
     if bv is None:
-        bv = barrier.evaluate(model.position(x))
+        bv = robot_value(model, x, barrier, params)
     if model.position_relative_degree == 1:
         row, psi1 = first_order_row(cast(RelativeDegree1, model), x, bv, params)
         return SafetyTerms(row, psi1, bv, "first_order", math.nan, 0)

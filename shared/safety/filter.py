@@ -1,7 +1,8 @@
 """The safety filter: barrier -> rows -> conflict-aware QP, one call per control tick.
 
 `SafetyFilter.step(x, u_ref, directions)` is the whole filter step the benchmarks time:
-evaluate h_s at the robot position, build the hard safety row for the model's relative
+evaluate h_s at the robot position (shared.safety.cbf.robot_value: to the tolerance the row needs,
+the samples' for the backup form), build the hard safety row for the model's relative
 degree, add the perception rows when directions are given and the model has a heading,
 and solve the QP. Baselines (shared.safety.safersplat) expose the same `step`.
 """
@@ -20,7 +21,7 @@ import numpy as np
 from shared.params import Params
 from shared.safety.backup_shield import shield
 from shared.safety.barrier import BarrierValue
-from shared.safety.cbf import MAX_BACKUP_ROWS, Row, safety_terms, short_dot
+from shared.safety.cbf import MAX_BACKUP_ROWS, Row, robot_value, safety_terms, short_dot
 from shared.safety.interfaces import Barrier, RelativeDegree2, RobotModel, Status
 from shared.safety.perception_rows import Directions, perception_rows
 from shared.safety.qp import ConflictAwareQP, QPResult
@@ -214,12 +215,13 @@ class SafetyFilter:
     def step(self, x: np.ndarray, u_ref: np.ndarray,  # x [n], u_ref [m]
              directions: Directions | None = None,
              barrier_value: BarrierValue | None = None, dt: float | None = None) -> FilterResult:
-        """One tick; dt [s] (default 1 / control_hz) is how long u will be held: the backup form
+        """One tick; barrier_value: h_s at the robot where the caller has it (default robot_value's);
+        dt [s] (default 1 / control_hz) is how long u will be held: the backup form
         brakes instead of an input that would lower h_bk below min(h_bk, 0) by the next tick
         (shared.safety.backup_shield)."""
         t0 = time.perf_counter()
         prm = self.params
-        bv = barrier_value if barrier_value is not None else self.barrier.evaluate(self.model.position(x))
+        bv = barrier_value if barrier_value is not None else robot_value(self.model, x, self.barrier, prm)
         t_bar = time.perf_counter()
         terms = safety_terms(self.model, x, self.barrier, prm, bv)
         row_s, psi1 = terms.row, terms.psi1

@@ -148,10 +148,12 @@ def test_the_samples_leave_evaluate_bitwise_alone_along_closed_loops(room):
         filt = SafetyFilter(model, rec, prm)
         x = model.state_from(a)
         for _ in range(50):
+            # h_s at the robot as a reader of the map asks it (telemetry, the safety service): the filter's
+            # own takes robot_evaluate, its samples sample_evaluate, and neither may move evaluate's state
+            rec.evaluate(model.position(x))
             r = filt.step(x, pd_double_integrator(x, b, prm))
             n_samples += r.info["backup_samples"]
             x = model.step(x, r.u, 1.0 / prm.control_hz)
-    # one evaluate a tick at least (the segment's end and minima take sample_evaluate: issue 31)
     assert n_samples > 40 and len(rec.calls) >= 150, (n_samples, len(rec.calls))
     replay = SafetyBarrier(room, EPS, BETA, R_V)
     for kind, q, got in rec.calls:
