@@ -6,8 +6,8 @@ and how many samples the backup row's certificate would need with tighter bounds
 The closed loops of benchmarks.barrier --indoor (the double integrator, PD to the leg's end, `--legs` x
 `--steps` ticks: 4 x 100 its --quick, 12 x 150 its full run; barrier_ab.py's loop), after
 SafetyBarrier.warm_up, `--reps` times in this interpreter. Each phase of SafetyFilter.step is timed by
-wrapping it (time.thread_time; the wrappers add ~1 us a call):
-`evaluate` (SafetyBarrier.evaluate: h_s at x), `terms` (safety_terms:
+wrapping it (time.thread_time; the wrappers add ~1 us a call): `evaluate` (h_s at x: SafetyBarrier.evaluate,
+or robot_evaluate, the backup form's, cbf.robot_value), `terms` (safety_terms:
 the backup row, its samples and evaluations), `seg_rounds` (the certified samples: SafetyBarrier.segment_rounds,
 the row's, and segment_low, the shield's ends and samples in one call), `qp` (filter_input), `shield`
 (backup_shield.shield at x+), and `kernels`: every numba kernel call of the step, whatever its phase (the
@@ -105,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     model = DoubleIntegrator3D()
     acc: dict[str, float] = collections.defaultdict(float)
     bar.evaluate = _timed(bar.evaluate, acc, "evaluate")  # type: ignore[method-assign]
+    bar.robot_evaluate = _timed(bar.robot_evaluate, acc, "evaluate")  # type: ignore[method-assign]
     bar.segment_rounds = _timed(bar.segment_rounds, acc, "seg_rounds")  # type: ignore[method-assign]
     bar.segment_low = _timed(bar.segment_low, acc, "seg_rounds")  # type: ignore[method-assign]
     originals = {name: getattr(filter_module, name) for name in ("safety_terms", "filter_input", "shield")}
