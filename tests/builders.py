@@ -4,6 +4,7 @@
     wall_map(n, seed)    thin splats on two perpendicular walls and a floor, like a trained surface
     corner_run(form)     the double integrator slid into the concave corner of wall_map (closed loop)
     Without(barrier, *names)  the barrier with some of its methods hidden: the path a barrier without them takes
+    room_walks(m, ...)   short walks from points near the walls and inside the floater clouds of a room map
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.barrier_room import states_near
 from shared.maps.splatmap import SplatMap
 from shared.params import Params
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
@@ -81,3 +83,19 @@ class Without:
         if name in self._hidden:
             raise AttributeError(f"{type(self._barrier).__name__}.{name} is hidden here")
         return getattr(self._barrier, name)
+
+
+def room_walks(m: SplatMap, n_wall: int, n_floater: int, seed: int, walk_seed: int, steps: int,
+               d_hi: float) -> np.ndarray:
+    """[(n_wall + n_floater) steps, 3]: points 2 cm-d_hi from the opaque splats (states_near, seed) and 2-10 cm
+    inside floater clouds (seed + 1), each the start of a walk of `steps` points 1 cm apart in a random
+    direction (walk_seed): the warm start and the trajectory cache in use, and the cold cut at each jump."""
+    rng = np.random.default_rng(walk_seed)
+    near = np.vstack([states_near(m, n_wall, seed=seed, d_lo=0.02, d_hi=d_hi),
+                      states_near(m, n_floater, seed=seed + 1, d_lo=0.02, d_hi=0.1, surfaces_only=False)])
+    out = []
+    for a in near:
+        u = rng.normal(size=3)
+        u /= np.linalg.norm(u)
+        out.extend(a + 0.01 * k * u for k in range(steps))
+    return np.array(out)

@@ -179,12 +179,13 @@ def sampler_of(barrier: Barrier) -> Callable[[float, float], tuple[float, float,
     return tolerance if tolerance is not None and hasattr(barrier, "sample_h_many") else None
 
 
-def sample_value(barrier: Barrier, q: np.ndarray) -> tuple[BarrierValue, float]:  # q [3]
+def sample_value(barrier: Barrier, q: np.ndarray, at_robot: bool = False) -> tuple[BarrierValue, float]:  # q [3]
     """(h_s with its derivatives at q, err): the barrier's sample_evaluate at the samples' tolerance where it
     has one (h - err <= h_s <= h, err = sample_errors'; a gradient for a row, not evaluate's 1e-9), else
-    evaluate (err 0, taken as exact as everywhere else)."""
+    evaluate (err 0, taken as exact as everywhere else). at_robot: on the robot's own warm start
+    (robot_evaluate: the robot's track, not the samples'; shared.safety.cbf.robot_value)."""
     sample = sampler_of(barrier)
-    evaluate = getattr(barrier, "sample_evaluate", None)
+    evaluate = getattr(barrier, "robot_evaluate" if at_robot else "sample_evaluate", None)
     if sample is None or evaluate is None:
         return barrier.evaluate(q), 0.0
     s_tol, floor, scale = sample(SAMPLE_TOL, SAMPLE_FLOOR)

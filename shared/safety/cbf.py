@@ -416,17 +416,14 @@ def robot_value(model: RobotModel, x: np.ndarray, barrier: Barrier, params: Para
     samples, evaluate's own (1e-9). At indoor_500k's states near surfaces the loose value sums 292 splats
     at the median where evaluate sums 1,446 (issue 31)."""
     p = model.position(x)
-    robot_evaluate = getattr(barrier, "robot_evaluate", None)
-    sample = sampler_of(barrier)
-    if (model.position_relative_degree == 2 and robot_evaluate is not None and sample is not None
-            and safety_form(params.safety_form).loose_at_robot):
-        s_tol, floor, scale = sample(SAMPLE_TOL, SAMPLE_FLOOR)
-        val: BarrierValue = robot_evaluate(p, s_tol, floor)
-        # the samples' err (sample_value's, padded for the kernel's rounding), the bound the certificate takes
-        err = max(val.error_bound, scale * max(abs(val.h), floor))
-        return BarrierValue(val.h, val.grad, val.hess, val.rho_min, val.n_evaluated, err, val.grad_error_bound,
-                            val.hess_error_bound, val.n_derivs)
-    return barrier.evaluate(p)
+    if model.position_relative_degree != 2 or not safety_form(params.safety_form).loose_at_robot:
+        return barrier.evaluate(p)
+    val, err = sample_value(barrier, p, at_robot=True)
+    if err <= val.error_bound:  # evaluate's (a barrier without loose samples: err 0)
+        return val
+    # the samples' err (padded for the kernel's rounding) as its error bound: the one the certificate takes
+    return BarrierValue(val.h, val.grad, val.hess, val.rho_min, val.n_evaluated, err, val.grad_error_bound,
+                        val.hess_error_bound, val.n_derivs)
 
 
 def safety_terms(model: RobotModel, x: np.ndarray,  # x [n]

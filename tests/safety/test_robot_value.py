@@ -22,6 +22,7 @@ from shared.safety.backup_segment import SAMPLE_FLOOR, SAMPLE_TOL
 from shared.safety.barrier import BarrierValue, BruteForceBarrier, SafetyBarrier
 from shared.safety.cbf import robot_value, safety_terms, stopping_distance
 from shared.safety.dynamics import DoubleIntegrator3D, Unicycle
+from tests.builders import room_walks
 
 EPS, BETA, R_V = 0.75, 50.0, 0.15
 
@@ -34,14 +35,7 @@ def room():
 
 def _walks(m) -> np.ndarray:
     """Points 2-30 cm from walls and 2-10 cm inside floater clouds, each the start of a 1 cm-step walk."""
-    rng = np.random.default_rng(8)
-    near = np.vstack([states_near(m, 10, seed=31, d_lo=0.02, d_hi=0.3),
-                      states_near(m, 6, seed=32, d_lo=0.02, d_hi=0.1, surfaces_only=False)])
-    out = []
-    for a in near:
-        u = rng.normal(size=3)
-        out.extend(a + 0.01 * k * u / np.linalg.norm(u) for k in range(5))
-    return np.array(out)
+    return room_walks(m, 10, 6, seed=31, walk_seed=8, steps=5, d_hi=0.3)
 
 
 def test_the_backup_forms_robot_value_brackets_the_brute_force(room):

@@ -16,6 +16,7 @@ import pytest
 from benchmarks.barrier_room import room_map, states_near
 from shared.safety.backup_segment import SAMPLE_FLOOR, SAMPLE_TOL, sample_value
 from shared.safety.barrier import BruteForceBarrier, SafetyBarrier
+from tests.builders import room_walks
 
 EPS, BETA, R_V = 0.75, 50.0, 0.15
 
@@ -28,15 +29,7 @@ def room():
 
 def _points(m) -> np.ndarray:
     """Near walls, inside floater clouds, and short trajectories (1 cm steps) from some of them."""
-    rng = np.random.default_rng(5)
-    near = np.vstack([states_near(m, 16, seed=11, d_lo=0.02, d_hi=0.4),
-                      states_near(m, 8, seed=12, d_lo=0.02, d_hi=0.1, surfaces_only=False)])
-    out = []
-    for a in near:
-        u = rng.normal(size=3)
-        u /= np.linalg.norm(u)
-        out.extend(a + 0.01 * k * u for k in range(4))
-    return np.array(out)
+    return room_walks(m, 16, 8, seed=11, walk_seed=5, steps=4, d_hi=0.4)
 
 
 def test_sample_evaluate_is_certified_against_the_brute_force(room):
